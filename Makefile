@@ -1,0 +1,24 @@
+# `make run` and `make test` do all the set-up on a fresh machine (the .installed stamp) first.
+PYTHON ?= python3
+PLUGINS := plugins/fusionkit-complementary plugins/fusionkit-peers
+
+.installed: pyproject.toml $(wildcard plugins/*/pyproject.toml)
+	@# ecospy (an independent FMU importer used by the tests) needs Debian's libtbb12
+	@if ! ldconfig -p | grep -q 'libtbb.so.12'; then \
+	  if [ "$$(id -u)" = 0 ] && command -v apt-get >/dev/null; then \
+	    (apt-get update -qq && apt-get install -y -qq libtbb12) >/dev/null; \
+	  else echo "note: libtbb12 is missing; the ecospy FMU test will be skipped"; fi; \
+	fi
+	$(PYTHON) -m pip install -q -e ".[test]"
+	for p in $(PLUGINS); do if [ -d $$p ]; then $(PYTHON) -m pip install -q -e $$p || exit 1; fi; done
+	touch .installed
+
+install: .installed
+
+run: .installed
+	$(PYTHON) -m fusionkit run configs/paper_test1.yaml -o runs/paper_test1.mcap --eval --eval-out runs/paper_test1
+
+test: .installed
+	$(PYTHON) -m pytest -q
+
+.PHONY: install run test

@@ -1,0 +1,8 @@
+"""Built-in estimators, registered through the ``fusionkit`` entry point like any third-party plugin."""
+
+from ..hookspec import hookimpl
+
+
+@hookimpl
+def fusionkit_estimators():
+    return []

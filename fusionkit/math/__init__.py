@@ -1,0 +1,1 @@
+"""Mathematics: rotations, hybrid functions, finite-horizon LQ."""

@@ -1,0 +1,1 @@
+"""Measurement and process models (pure functions)."""

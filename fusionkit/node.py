@@ -1,0 +1,181 @@
+"""What a plugin provides: node classes with a declared parameter schema and typed ports.
+
+A plugin kind is a class deriving from :class:`Source`, :class:`Calibrator`, :class:`Estimator` or
+:class:`Sink`. The class declares, as class attributes, its registered ``name``, a one-line ``summary``,
+its parameters (:class:`Param`: type, canonical unit, default, range) and its input and output ports
+(:class:`Port`: record-type names). The graph validator, ``fusionkit plugins NAME`` and the docs all read
+this one schema.
+
+The runtime drives nodes in time windows ``[t_start, t_end)``. A source's :meth:`Source.read` returns
+every record it has with ``t < t_end`` not yet returned. A processing node's :meth:`Processor.process`
+receives, for each connected input port, all records of the window, and returns its outputs for the same
+window: records stamped before the window's start are refused (they would make results depend on the
+chunk size), so a node that needs a calibration window emits nothing, or records flagged invalid, until
+it has it. Nodes carry their state across calls, so the result of a run does not depend on the window
+length; :func:`fusionkit.records.merge_order` gives the time order across ports.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass, field
+from typing import Any, ClassVar, Mapping, Sequence
+
+from .records import Chunk, RecordType
+
+REQUIRED = object()
+"""Sentinel default of a parameter that the config must give."""
+
+PARAM_TYPES = ("float", "int", "bool", "str", "floats", "path", "mapping")
+
+
+@dataclass(frozen=True)
+class Param:
+    """One parameter of a plugin.
+
+    type: one of "float", "int", "bool", "str", "floats" (a list of numbers), "path" (a file path,
+    resolved against the config's folder), "mapping" (a free-form dict, checked by the plugin).
+    unit: the canonical unit of a "float" or "floats" value; a config may write "<number> <unit>".
+    minimum, maximum: inclusive range of a number (each element of "floats").
+    choices: the allowed values of a "str".
+    length: the required length of a "floats" (None: any).
+    """
+
+    name: str
+    type: str
+    default: Any = REQUIRED
+    unit: str = ""
+    minimum: float | None = None
+    maximum: float | None = None
+    choices: tuple[Any, ...] | None = None
+    length: int | None = None
+    doc: str = ""
+    nullable: bool = False
+
+    def __post_init__(self) -> None:
+        if self.type not in PARAM_TYPES:
+            raise ValueError(f"parameter {self.name!r}: type {self.type!r} is not one of {PARAM_TYPES}")
+
+    @property
+    def required(self) -> bool:
+        return self.default is REQUIRED
+
+    def describe_range(self) -> str:
+        if self.choices is not None:
+            return "one of " + ", ".join(map(str, self.choices))
+        lo = "-inf" if self.minimum is None else f"{self.minimum:g}"
+        hi = "inf" if self.maximum is None else f"{self.maximum:g}"
+        return "" if self.minimum is None and self.maximum is None else f"[{lo}, {hi}]"
+
+
+@dataclass(frozen=True)
+class Port:
+    """An input or output port. ``types``: the record-type names it takes (inputs) or gives (outputs, one)."""
+
+    name: str
+    types: tuple[str, ...]
+    required: bool = True
+    doc: str = ""
+
+    def __post_init__(self) -> None:
+        if isinstance(self.types, str):
+            object.__setattr__(self, "types", (self.types,))
+
+
+@dataclass
+class NodeContext:
+    """What the runtime gives a node: its name, counters for the run summary, warnings, and the config's folder."""
+
+    name: str
+    base_dir: str = "."
+    counters: dict[str, int] = field(default_factory=dict)
+    warnings: list[str] = field(default_factory=list)
+    max_warnings: int = 20
+
+    def count(self, key: str, n: int = 1) -> None:
+        """Add ``n`` to the counter ``key`` (for example "nan_dropped"); counters appear in the summary and log."""
+        if n:
+            self.counters[key] = self.counters.get(key, 0) + int(n)
+
+    def warn(self, message: str, t: float | None = None) -> None:
+        """Record a warning (the first ``max_warnings`` are kept verbatim, the rest are counted)."""
+        text = f"t={t:.3f} s: {message}" if t is not None and math.isfinite(t) else message
+        if len(self.warnings) < self.max_warnings:
+            self.warnings.append(text)
+        self.count("warnings")
+
+
+class Node:
+    """Common base of every plugin kind. Subclasses set the class attributes below."""
+
+    kind: ClassVar[str] = ""
+    name: ClassVar[str] = ""
+    summary: ClassVar[str] = ""
+    params: ClassVar[Sequence[Param]] = ()
+    inputs: ClassVar[Sequence[Port]] = ()
+    outputs: ClassVar[Sequence[Port]] = ()
+    record_types: ClassVar[Sequence[RecordType]] = ()
+    """Record types of the outputs, where they are not built-in ones (diagnostics, gains)."""
+
+    def __init__(self, params: Mapping[str, Any], ctx: NodeContext) -> None:
+        """``params`` has been validated against :attr:`params` and converted to canonical units."""
+        self.p = dict(params)
+        self.ctx = ctx
+
+    def state_metadata(self) -> dict[str, Any]:
+        """Fitted or learnt values worth storing in the log (calibration coefficients); JSON-serialisable."""
+        return {}
+
+
+class Source(Node):
+    kind = "source"
+
+    def start_time(self) -> float:
+        """The time of the source's first record, s (the runtime starts its windows there)."""
+        raise NotImplementedError
+
+    def end_time(self) -> float:
+        """The time of its last record, s, or math.inf for an open-ended stream (for progress display)."""
+        return math.inf
+
+    def read(self, t_end: float) -> dict[str, Chunk]:
+        """Every record with ``t < t_end`` not returned yet, per output port. An exhausted source returns empty chunks."""
+        raise NotImplementedError
+
+    @property
+    def exhausted(self) -> bool:
+        raise NotImplementedError
+
+
+class Processor(Node):
+    """A node that consumes streams: a calibrator, an estimator or a sink."""
+
+    def process(self, inputs: Mapping[str, Chunk], t_end: float) -> dict[str, Chunk]:
+        """Consume this window's records (every connected input port is present, possibly empty).
+
+        Returns output chunks for this window (ports may be omitted when there is nothing to give).
+        """
+        raise NotImplementedError
+
+    def finish(self) -> dict[str, Chunk]:
+        """Called once after the last window; returns any final records (stamped in the last window)."""
+        return {}
+
+
+class Calibrator(Processor):
+    kind = "calibrator"
+
+
+class Estimator(Processor):
+    kind = "estimator"
+
+
+class Sink(Processor):
+    kind = "sink"
+
+    def close(self) -> None:
+        """Release files; called once, also when the run fails."""
+
+
+KINDS = ("source", "calibrator", "estimator", "sink")
+BASES: dict[str, type[Node]] = {"source": Source, "calibrator": Calibrator, "estimator": Estimator, "sink": Sink}

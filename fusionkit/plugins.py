@@ -1,0 +1,188 @@
+"""The plugin manager: built-ins and third-party plugins through one path, the ``fusionkit`` entry points.
+
+Each entry point names a module (or object) holding ``@hookimpl`` functions (see :mod:`fusionkit.hookspec`).
+Loading is per entry point and never all-or-nothing: an entry point that fails to import, whose hook
+has a bad signature, or that registers a class with a duplicate or invalid name is recorded as a
+:class:`PluginError` naming its distribution and entry point, and every other plugin stays available.
+
+Disabling: ``Registry.load(disabled=...)`` or the environment variable ``FUSIONKIT_DISABLE_PLUGINS``
+(comma-separated) takes entry-point names (``builtin-estimators``) or plugin names (``ekf``).
+"""
+
+from __future__ import annotations
+
+import difflib
+import os
+from dataclasses import dataclass, field
+from importlib import metadata
+from typing import Any, Iterable
+
+import pluggy
+
+from . import hookspec
+from .errors import PluginError
+from .node import BASES, KINDS, Node, Param, Port
+from .records import ANY, BUILTIN_TYPES, RecordType
+
+GROUP = "fusionkit"
+_KIND_HOOKS = {
+    "source": "fusionkit_sources",
+    "calibrator": "fusionkit_calibrators",
+    "estimator": "fusionkit_estimators",
+    "sink": "fusionkit_sinks",
+}
+
+
+@dataclass(frozen=True)
+class PluginInfo:
+    """A registered plugin class and where it came from."""
+
+    name: str
+    kind: str
+    cls: type[Node]
+    distribution: str
+    version: str
+    entry_point: str
+
+    @property
+    def summary(self) -> str:
+        return self.cls.summary
+
+
+@dataclass
+class Registry:
+    """Every plugin class by name, the record types, and the load errors (which never hide the others)."""
+
+    plugins: dict[str, PluginInfo] = field(default_factory=dict)
+    record_types: dict[str, RecordType] = field(default_factory=lambda: {t.name: t for t in BUILTIN_TYPES})
+    errors: list[PluginError] = field(default_factory=list)
+    disabled: frozenset[str] = frozenset()
+
+    @classmethod
+    def load(cls, disabled: Iterable[str] = (), entry_points: Iterable[metadata.EntryPoint] | None = None) -> Registry:
+        """Discover the entry points of the group ``fusionkit`` and register their hook implementations."""
+        env = os.environ.get("FUSIONKIT_DISABLE_PLUGINS", "")
+        off = frozenset(disabled) | frozenset(s.strip() for s in env.split(",") if s.strip())
+        reg = cls(disabled=off)
+        eps = list(entry_points) if entry_points is not None else list(metadata.entry_points(group=GROUP))
+        for ep in sorted(eps, key=lambda e: (e.dist.name if e.dist else "", e.name)):
+            if ep.name in off:
+                continue
+            dist = ep.dist.name if ep.dist else "?"
+            version = ep.dist.version if ep.dist else "?"
+            try:
+                obj = ep.load()
+            except Exception as exc:  # any import-time failure of a third-party module
+                reg.errors.append(PluginError(
+                    f"plugin entry point {ep.name!r} = {ep.value!r} of distribution {dist!r} {version} failed to "
+                    f"import: {type(exc).__name__}: {exc}"))
+                continue
+            reg.register(obj, distribution=dist, version=version, entry_point=ep.name)
+        return reg
+
+    def register(self, obj: Any, distribution: str = "<local>", version: str = "", entry_point: str = "<direct>") -> None:
+        """Register one plugin object (a module or object with ``@hookimpl`` functions)."""
+        where = f"entry point {entry_point!r} of distribution {distribution!r}"
+        pm = pluggy.PluginManager(hookspec.PROJECT)
+        pm.add_hookspecs(hookspec)
+        try:
+            pm.register(obj, name=entry_point)
+            pm.check_pending()
+        except pluggy.PluginValidationError as exc:
+            self.errors.append(PluginError(f"{where}: bad hook implementation: {exc}"))
+            return
+        try:
+            for rtype in _flatten(pm.hook.fusionkit_record_types()):
+                if not isinstance(rtype, RecordType):
+                    raise PluginError(f"fusionkit_record_types returned {rtype!r}, not a RecordType")
+                self._add_record_type(rtype, where)
+            for kind, hook in _KIND_HOOKS.items():
+                for plugin_cls in _flatten(getattr(pm.hook, hook)()):
+                    self._add_class(kind, plugin_cls, distribution, version, entry_point, where)
+        except Exception as exc:
+            self.errors.append(exc if isinstance(exc, PluginError) and where in str(exc)
+                               else PluginError(f"{where}: {type(exc).__name__}: {exc}"))
+
+    def _add_record_type(self, rtype: RecordType, where: str) -> None:
+        known = self.record_types.get(rtype.name)
+        if known is not None and known != rtype:
+            raise PluginError(f"{where}: record type {rtype.name!r} is already defined differently")
+        self.record_types[rtype.name] = rtype
+
+    def _add_class(self, kind: str, plugin_cls: Any, dist: str, version: str, ep: str, where: str) -> None:
+        base = BASES[kind]
+        if not (isinstance(plugin_cls, type) and issubclass(plugin_cls, base)):
+            self.errors.append(PluginError(f"{where}: {plugin_cls!r} returned by the {kind} hook is not a "
+                                           f"subclass of fusionkit.node.{base.__name__}"))
+            return
+        name = plugin_cls.name
+        problem = _schema_problem(plugin_cls)
+        if problem:
+            self.errors.append(PluginError(f"{where}: plugin class {plugin_cls.__qualname__}: {problem}"))
+            return
+        if name in self.disabled:
+            return
+        if name in self.plugins:
+            other = self.plugins[name]
+            self.errors.append(PluginError(
+                f"{where}: plugin name {name!r} is already registered by entry point {other.entry_point!r} of "
+                f"distribution {other.distribution!r}; the second registration is ignored"))
+            return
+        for rtype in plugin_cls.record_types:
+            try:
+                self._add_record_type(rtype, where)
+            except PluginError as exc:
+                self.errors.append(exc)
+                return
+        self.plugins[name] = PluginInfo(name, kind, plugin_cls, dist, version, ep)
+
+    def get(self, name: str) -> PluginInfo:
+        if name in self.plugins:
+            return self.plugins[name]
+        raise KeyError(self.unknown_message(name))
+
+    def unknown_message(self, name: str) -> str:
+        close = difflib.get_close_matches(name, list(self.plugins), n=3, cutoff=0.5)
+        hint = f"; did you mean {', '.join(repr(c) for c in close)}?" if close else ""
+        if name in self.disabled:
+            return f"plugin {name!r} is disabled (FUSIONKIT_DISABLE_PLUGINS or --disable)"
+        broken = [str(e) for e in self.errors if repr(name) in str(e)]
+        if broken:
+            return f"plugin {name!r} failed to load: {broken[0]}"
+        return (f"unknown plugin {name!r}{hint} (known: {', '.join(sorted(self.plugins)) or 'none'}; "
+                "`fusionkit plugins` lists them)")
+
+    def by_kind(self, kind: str) -> list[PluginInfo]:
+        return sorted((p for p in self.plugins.values() if p.kind == kind), key=lambda p: p.name)
+
+
+def _flatten(results: list) -> list:
+    out = []
+    for r in results:
+        if r is None:
+            continue
+        out.extend(r if isinstance(r, (list, tuple)) else [r])
+    return out
+
+
+def _schema_problem(cls: type[Node]) -> str | None:
+    """What is wrong with a plugin class's declared schema, or None."""
+    if not isinstance(cls.name, str) or not cls.name.isidentifier():
+        return f"name {cls.name!r} must be a non-empty identifier"
+    if cls.kind not in KINDS:
+        return f"kind {cls.kind!r} is not one of {KINDS}"
+    for group in ("params", "inputs", "outputs"):
+        items = getattr(cls, group)
+        names = [i.name for i in items]
+        if len(set(names)) != len(names):
+            return f"duplicate names in {group}: {names}"
+        want = Param if group == "params" else Port
+        for i in items:
+            if not isinstance(i, want):
+                return f"{group} entry {i!r} is not a fusionkit.node.{want.__name__}"
+    for port in cls.outputs:
+        if len(port.types) != 1 or port.types[0] == ANY:
+            return f"output port {port.name!r} must give exactly one concrete record type, not {port.types}"
+    if cls.kind == "source" and cls.inputs:
+        return "a source has no inputs"
+    return None

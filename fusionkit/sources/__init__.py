@@ -1,0 +1,11 @@
+"""Built-in sources, registered through the ``fusionkit`` entry point like any third-party plugin."""
+
+from ..hookspec import hookimpl
+
+
+@hookimpl
+def fusionkit_sources():
+    # Imported when the hook is called, so that a plugin listing does not pay for h5py or pyulog.
+    from .mcap_replay import McapSource
+
+    return [McapSource]

@@ -1,0 +1,68 @@
+"""Plugin discovery: entry points, broken plugins that never hide the others, disabling, the listing."""
+
+from importlib.metadata import EntryPoint
+
+import pytest
+
+from fusionkit.cli import main
+from fusionkit.plugins import Registry
+
+
+def test_builtins_and_third_party_found_through_entry_points(complementary_installed):
+    reg = Registry.load()
+    comp = reg.get("complementary")
+    assert comp.distribution == "fusionkit-complementary" and comp.entry_point == "complementary"
+    assert reg.get("mcap").distribution == "fusionkit" and reg.get("mcap").entry_point == "builtin-sources"
+
+
+def test_disabled_by_plugin_or_entry_point_name(complementary_installed, monkeypatch):
+    assert "complementary" not in Registry.load(disabled=["complementary"]).plugins
+    assert "mcap" not in Registry.load(disabled=["builtin-sources"]).plugins
+    monkeypatch.setenv("FUSIONKIT_DISABLE_PLUGINS", "complementary, csv_sink")
+    reg = Registry.load()
+    assert "complementary" not in reg.plugins and "csv_sink" not in reg.plugins
+    assert "disabled" in reg.unknown_message("complementary")
+
+
+class _Dist:
+    name, version = "broken-dist", "9.9"
+
+
+def _ep(name, value):
+    ep = EntryPoint(name, value, "fusionkit")
+    return ep._for(_Dist()) if hasattr(ep, "_for") else ep
+
+
+def test_broken_plugins_are_named_and_hide_nothing(tmp_path, monkeypatch):
+    (tmp_path / "bad_import.py").write_text("import does_not_exist\n")
+    (tmp_path / "bad_signature.py").write_text(
+        "from fusionkit import hookimpl\n@hookimpl\ndef fusionkit_sources(unexpected):\n    return []\n")
+    (tmp_path / "duplicate.py").write_text(
+        "from fusionkit import hookimpl\nfrom fusionkit.sources.mcap_replay import McapSource\n"
+        "class Again(McapSource):\n    pass\n@hookimpl\ndef fusionkit_sources():\n    return [Again]\n")
+    (tmp_path / "not_a_node.py").write_text(
+        "from fusionkit import hookimpl\n@hookimpl\ndef fusionkit_estimators():\n    return [dict]\n")
+    monkeypatch.syspath_prepend(str(tmp_path))
+    good = [ep for ep in __import__("importlib.metadata").metadata.entry_points(group="fusionkit")
+            if ep.name == "builtin-sources"]
+    eps = good + [_ep(n, n) for n in ("bad_import", "bad_signature", "duplicate", "not_a_node")]
+    reg = Registry.load(entry_points=eps)
+    text = "\n".join(map(str, reg.errors))
+    assert len(reg.errors) == 4, text
+    assert "'bad_import'" in text and "broken-dist" in text and "ModuleNotFoundError" in text
+    assert "'bad_signature'" in text and "bad hook implementation" in text
+    assert "'duplicate'" in text and "plugin name 'mcap' is already registered" in text
+    assert "'not_a_node'" in text and "not a subclass of fusionkit.node.Estimator" in text
+    assert "mcap" in reg.plugins  # the good one survives
+
+
+def test_plugins_command_lists_and_describes(capsys, complementary_installed):
+    assert main(["plugins"]) == 0
+    out = capsys.readouterr().out
+    assert "complementary" in out and "estimator" in out and "fusionkit-complementary 0.1.0" in out
+    assert main(["plugins", "complementary"]) == 0
+    out = capsys.readouterr().out
+    assert "tau_tilt: float, unit s, default 2.0, [0.001, inf]" in out
+    assert "heading (heading, optional)" in out and "attitude (attitude)" in out
+    assert main(["plugins", "complimentary"]) == 2
+    assert "did you mean 'complementary'" in capsys.readouterr().err
