@@ -7,5 +7,6 @@ from ..hookspec import hookimpl
 def fusionkit_sources():
     # Imported when the hook is called, so that a plugin listing does not pay for h5py or pyulog.
     from .mcap_replay import McapSource
+    from .sim_vehicle import SimVehicle
 
-    return [McapSource]
+    return [McapSource, SimVehicle]
