@@ -23,10 +23,18 @@ from pathlib import Path
 from typing import Any, Iterable
 
 import numpy as np
+import struct
+import zlib
+
+import zstandard
+from mcap.data_stream import RecordBuilder
 from mcap.exceptions import McapError
+from mcap.opcode import Opcode
+from mcap.records import (Channel, ChunkIndex, DataEnd, Footer, Header, Message, Metadata,
+                          MetadataIndex, Schema, Statistics, SummaryOffset)
+from mcap.records import Chunk as McapChunk
 from mcap.stream_reader import StreamReader
-from mcap.records import Channel, Message, Metadata, Schema
-from mcap.writer import CompressionType, Writer
+from mcap.writer import MCAP0_MAGIC
 
 from .records import Chunk, Field, RecordType
 
@@ -39,15 +47,168 @@ def topic_of(node: str, port: str) -> str:
     return f"/{node}/{port}"
 
 
+class _ChunkedWriter:
+    """A minimal MCAP writer that takes messages in bulk (the ``mcap`` package's Writer costs ~40 us a message).
+
+    It writes the same records as ``mcap.writer.Writer`` (built with ``mcap.records``): header; chunks of
+    schemas, channels and messages, each followed by its message indexes; metadata; then data end, a
+    summary (schemas, channels, statistics, chunk and metadata indexes, summary offsets) and the footer.
+    Tested against the ``mcap`` package's seeking and streaming readers.
+    """
+
+    def __init__(self, fh, chunk_size: int) -> None:
+        self._fh = fh
+        self._chunk_size = chunk_size
+        self._zstd = zstandard.ZstdCompressor(level=3)
+        self._parts: list[bytes] = []
+        self._size = 0
+        self._index: dict[int, list[np.ndarray]] = {}
+        self._t_min = None
+        self._t_max = 0
+        self.schemas: list[Schema] = []
+        self.channels: list[Channel] = []
+        self.stats = Statistics(attachment_count=0, channel_count=0, channel_message_counts={}, chunk_count=0,
+                                message_count=0, message_end_time=0, message_start_time=0, metadata_count=0,
+                                schema_count=0)
+        self.chunk_indexes: list[ChunkIndex] = []
+        self.metadata_indexes: list[MetadataIndex] = []
+        self._fh.write(MCAP0_MAGIC)
+        self._emit(Header(profile="", library="fusionkit"))
+
+    def _emit(self, record) -> int:
+        b = RecordBuilder()
+        record.write(b)
+        data = b.end()
+        offset = self._fh.tell()
+        self._fh.write(data)
+        return offset, len(data)
+
+    def _in_chunk(self, record) -> None:
+        b = RecordBuilder()
+        record.write(b)
+        data = b.end()
+        self._parts.append(data)
+        self._size += len(data)
+
+    def schema(self, name: str, encoding: str, data: bytes) -> int:
+        sch = Schema(id=len(self.schemas) + 1, name=name, encoding=encoding, data=data)
+        self.schemas.append(sch)
+        self.stats.schema_count += 1
+        self._in_chunk(sch)
+        return sch.id
+
+    def channel(self, topic: str, schema_id: int, metadata: dict[str, str]) -> int:
+        ch = Channel(id=len(self.channels) + 1, topic=topic, message_encoding="json", schema_id=schema_id,
+                     metadata=metadata)
+        self.channels.append(ch)
+        self.stats.channel_count += 1
+        self._in_chunk(ch)
+        return ch.id
+
+    def messages(self, channel_id: int, stamps: np.ndarray, payloads: list[bytes], first_seq: int) -> None:
+        """Append messages of one channel; ``stamps`` are log (= publish) times in ns."""
+        n = len(payloads)
+        sizes = np.fromiter(map(len, payloads), dtype=np.int64, count=n) + 31  # 9 record + 22 fixed bytes
+        offsets = self._size + np.concatenate([[0], np.cumsum(sizes[:-1])])
+        head = np.empty(n, dtype=_MESSAGE_HEAD)
+        head["op"] = 0x05
+        head["length"] = sizes - 9
+        head["channel"] = channel_id
+        head["sequence"] = (first_seq + np.arange(n)) & 0xFFFFFFFF
+        head["log_time"] = stamps
+        head["publish_time"] = stamps
+        raw = head.tobytes()
+        parts = self._parts
+        for i, payload in enumerate(payloads):
+            parts.append(raw[31 * i:31 * i + 31])
+            parts.append(payload)
+        self._size += int(sizes.sum())
+        self._index.setdefault(channel_id, []).append(np.column_stack([stamps, offsets]).astype(np.uint64))
+        lo, hi = int(stamps.min()), int(stamps.max())
+        self._t_min = lo if self._t_min is None else min(self._t_min, lo)
+        self._t_max = max(self._t_max, hi)
+        st = self.stats
+        st.message_start_time = lo if st.message_count == 0 else min(st.message_start_time, lo)
+        st.message_end_time = max(st.message_end_time, hi)
+        st.message_count += n
+        st.channel_message_counts[channel_id] = st.channel_message_counts.get(channel_id, 0) + n
+        if self._size >= self._chunk_size:
+            self.flush_chunk()
+
+    def flush_chunk(self) -> None:
+        if not self._index:  # schemas and channels with no message yet wait for the next chunk
+            return
+        data = b"".join(self._parts)
+        compressed = self._zstd.compress(data)
+        chunk = McapChunk(message_start_time=self._t_min, message_end_time=self._t_max,
+                          uncompressed_size=len(data), uncompressed_crc=zlib.crc32(data), compression="zstd",
+                          data=compressed)
+        start, length = self._emit(chunk)
+        index_start = self._fh.tell()
+        offsets = {}
+        for cid, blocks in self._index.items():
+            recs = np.concatenate(blocks)
+            offsets[cid] = self._fh.tell()
+            # a MessageIndex record, written from the array at once (mcap.records writes entry by entry)
+            body = recs.astype("<u8").tobytes()
+            self._fh.write(struct.pack("<BQHI", 0x07, 6 + len(body), cid, len(body)) + body)
+        self.chunk_indexes.append(ChunkIndex(
+            message_start_time=self._t_min, message_end_time=self._t_max, chunk_start_offset=start,
+            chunk_length=length, message_index_offsets=offsets, message_index_length=self._fh.tell() - index_start,
+            compression="zstd", compressed_size=len(compressed), uncompressed_size=len(data)))
+        self.stats.chunk_count += 1
+        self._parts, self._size, self._index, self._t_min, self._t_max = [], 0, {}, None, 0
+
+    def metadata(self, name: str, data: dict[str, str]) -> None:
+        offset, length = self._emit(Metadata(name=name, metadata=data))
+        self.metadata_indexes.append(MetadataIndex(offset=offset, length=length, name=name))
+        self.stats.metadata_count += 1
+
+    def finish(self) -> None:
+        self.flush_chunk()
+        if self._parts:  # channels registered but never written to
+            data = b"".join(self._parts)
+            compressed = self._zstd.compress(data)
+            self._emit(McapChunk(message_start_time=0, message_end_time=0, uncompressed_size=len(data),
+                                 uncompressed_crc=zlib.crc32(data), compression="zstd", data=compressed))
+            self._parts = []
+        self._emit(DataEnd(data_section_crc=0))
+        summary_start = self._fh.tell()
+        b = RecordBuilder()
+        groups = []
+        for opcode, records in ((Opcode.SCHEMA, self.schemas), (Opcode.CHANNEL, self.channels),
+                                (Opcode.STATISTICS, [self.stats]), (Opcode.CHUNK_INDEX, self.chunk_indexes),
+                                (Opcode.METADATA_INDEX, self.metadata_indexes)):
+            if not records:
+                continue
+            g0 = b.count
+            for r in records:
+                r.write(b)
+            groups.append(SummaryOffset(group_opcode=opcode, group_start=summary_start + g0, group_length=b.count - g0))
+        summary_offset_start = summary_start + b.count
+        for g in groups:
+            g.write(b)
+        summary = b.end()
+        crc = zlib.crc32(summary)
+        crc = zlib.crc32(struct.pack("<BQQQ", Opcode.FOOTER, 20, summary_start, summary_offset_start), crc)
+        self._fh.write(summary)
+        self._emit(Footer(summary_start=summary_start, summary_offset_start=summary_offset_start, summary_crc=crc))
+        self._fh.write(MCAP0_MAGIC)
+
+
+_MESSAGE_HEAD = np.dtype([("op", "<u1"), ("length", "<u8"), ("channel", "<u2"), ("sequence", "<u4"),
+                          ("log_time", "<u8"), ("publish_time", "<u8")])
+assert _MESSAGE_HEAD.itemsize == 31
+
+
 class StageLogger:
     """Writes chunks to an MCAP file; a context manager, idempotent close."""
 
-    def __init__(self, path: str | Path, metadata: dict[str, Any] | None = None, chunk_size: int = 256 * 1024) -> None:
+    def __init__(self, path: str | Path, metadata: dict[str, Any] | None = None, chunk_size: int = 512 * 1024) -> None:
         self.path = Path(path)
         self.path.parent.mkdir(parents=True, exist_ok=True)
         self._fh = open(self.path, "wb")
-        self._writer = Writer(self._fh, chunk_size=chunk_size, compression=CompressionType.ZSTD)
-        self._writer.start(profile="", library="fusionkit")
+        self._writer = _ChunkedWriter(self._fh, chunk_size)
         self._channels: dict[str, tuple[int, str, str]] = {}
         self._schemas: dict[str, int] = {}
         self._seq = 0
@@ -59,19 +220,19 @@ class StageLogger:
         self._fh.flush()
 
     def add_metadata(self, name: str, data: dict[str, Any]) -> None:
-        self._writer.add_metadata(name, {k: v if isinstance(v, str) else json.dumps(v, default=str)
-                                         for k, v in data.items()})
+        self._writer.metadata(name, {k: v if isinstance(v, str) else json.dumps(v, default=str)
+                                     for k, v in data.items()})
 
     def _channel(self, topic: str, rtype: RecordType) -> tuple[int, str, str]:
         ch = self._channels.get(topic)
         if ch is None:
             sid = self._schemas.get(rtype.name)
             if sid is None:
-                sid = self._writer.register_schema(SCHEMA_PREFIX + rtype.name, "jsonschema",
-                                                   json.dumps(rtype.json_schema()).encode())
+                sid = self._writer.schema(SCHEMA_PREFIX + rtype.name, "jsonschema", json.dumps(rtype.json_schema()).encode())
                 self._schemas[rtype.name] = sid
-            cid = self._writer.register_channel(topic, "json", sid, {"record_type": rtype.name})
-            template = "{" + ",".join(['"t":%r'] + [f'"{c}":%r' for c in rtype.columns]) + "}"
+            cid = self._writer.channel(topic, sid, {"record_type": rtype.name})
+            # 17 significant digits read back to the same float64, so a replay is bit for bit
+            template = "{" + ",".join(['"t":%.17g'] + [f'"{c}":%.17g' for c in rtype.columns]) + "}"
             ch = (cid, template, rtype.name)
             self._channels[topic] = ch
         elif ch[2] != rtype.name:
@@ -84,22 +245,20 @@ class StageLogger:
             return
         cid, template, _ = self._channel(topic, chunk.rtype)
         rows = np.column_stack([chunk.t, chunk.values])
-        finite = np.isfinite(rows).all(axis=1)
-        stamps = np.round(np.maximum(chunk.t, 0.0) * 1e9).astype(np.int64).tolist()
-        add = self._writer.add_message
-        seq = self._seq
-        for i, row in enumerate(rows.tolist()):
-            if finite[i]:
-                data = template % tuple(row)
-            else:
-                data = template % tuple(x if math.isfinite(x) else None for x in row)
-                data = data.replace("None", "null")
-            add(cid, stamps[i], data.encode(), stamps[i], seq)
-            seq += 1
-        self._seq = seq
+        stamps = np.round(np.maximum(chunk.t, 0.0) * 1e9).astype(np.uint64)
+        if np.isfinite(rows).all():
+            payloads = [(template % tuple(r)).encode() for r in rows.tolist()]
+        else:
+            null_template = template.replace("%.17g", "%s")
+            payloads = [(template % tuple(r)).encode() if ok else
+                        (null_template % tuple(repr(x) if math.isfinite(x) else "null" for x in r)).encode()
+                        for r, ok in zip(rows.tolist(), np.isfinite(rows).all(axis=1).tolist())]
+        self._writer.messages(cid, stamps, payloads, self._seq)
+        self._seq += n
         self.counts[topic] = self.counts.get(topic, 0) + n
 
     def flush(self) -> None:
+        self._writer.flush_chunk()
         self._fh.flush()
 
     def close(self, summary: dict[str, Any] | None = None) -> None:
@@ -107,6 +266,7 @@ class StageLogger:
             return
         self._closed = True
         try:
+            self._writer.flush_chunk()
             if summary is not None:
                 self.add_metadata(META_SUMMARY, summary)
             self._writer.finish()
@@ -178,9 +338,14 @@ def read_log(path: str | Path, topics: Iterable[str] | None = None) -> LogConten
     rtypes: dict[str, RecordType] = {}
     for cid, (topic, rtype) in channels.items():
         data = rows[topic]
-        cols = ("t",) + rtype.columns
-        arr = np.array([[np.nan if (x := d.get(c)) is None else x for c in cols]
-                        for d in map(json.loads, data)], dtype=np.float64).reshape(len(data), len(cols))
+        cols = ["t", *rtype.columns]
+        dicts = json.loads(b"[" + b",".join(data) + b"]") if data else []
+        if all(list(d) == cols for d in dicts):  # fusionkit's own messages: keys in schema order
+            values = [list(d.values()) for d in dicts]
+        else:
+            values = [[d.get(c) for c in cols] for d in dicts]
+        # None (a logged null) becomes NaN
+        arr = np.array(values, dtype=np.float64).reshape(len(dicts), len(cols))
         streams[topic] = Chunk(rtype, arr[:, 0], arr[:, 1:])
         rtypes[topic] = rtype
     return LogContents(streams, meta, truncated, rtypes)

@@ -1,0 +1,40 @@
+"""The command line, end to end on the simulator and the sample third-party plugin."""
+
+import numpy as np
+
+from fusionkit.cli import main
+from fusionkit.mcaplog import read_streams
+
+GRAPH = """\
+name: cli
+nodes:
+  sim:
+    plugin: sim_vehicle
+    params: {preset: test1, duration: 20 s, seed: 3}
+  comp:
+    plugin: complementary
+    inputs: {gyro: sim.gyro, accel: sim.accel}
+"""
+
+
+def test_validate_run_and_log_info(write, tmp_path, capsys, complementary_installed):
+    cfg = write(GRAPH)
+    assert main(["validate", str(cfg)]) == 0
+    assert "ok (2 nodes: sim -> comp)" in capsys.readouterr().out
+    out = tmp_path / "r.mcap"
+    assert main(["run", str(cfg), "-o", str(out), "-q", "--set", "comp.tau_tilt=500 ms"]) == 0
+    text = capsys.readouterr().out
+    assert "graph cli: ok, 2 nodes" in text and str(out) in text
+    att = read_streams(out)["/comp/attitude"]
+    assert len(att) == 1000 and np.all(np.isfinite(att.values))
+    assert main(["log", "info", str(out)]) == 0
+    text = capsys.readouterr().out
+    assert "/comp/attitude" in text and "1000" in text and "50.00" in text
+
+
+def test_errors_are_printed_without_traceback(write, capsys, complementary_installed):
+    cfg = write(GRAPH.replace("duration: 20 s", "duration: 20 parsecs"))
+    assert main(["validate", str(cfg)]) == 2
+    err = capsys.readouterr().err
+    assert err.startswith("fusionkit: error: ") and "graph.yaml:5:" in err and "node 'sim'" in err
+    assert "Traceback" not in err
