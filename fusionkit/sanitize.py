@@ -45,7 +45,7 @@ def sanitize(chunk: Chunk, policy: str, ctx: NodeContext, stream: str, *, last_t
     nan_rows = ~np.all(np.isfinite(v), axis=1) & ~non_inc
     if policy == "fail" and (non_inc.any() or nan_rows.any()):
         i = int(np.argmax(non_inc | nan_rows))
-        what = (f"timestamp {t[i]!r} is not after the previous {prev[i]!r}" if non_inc[i]
+        what = (f"timestamp {float(t[i])!r} is not after the previous {float(prev[i])!r}" if non_inc[i]
                 else f"non-finite value {v[i].tolist()}")
         raise BadRecordError(f"{ctx.name}: stream {stream!r}, row {i} (t={t[i]:.6f} s): {what}; "
                              "set the source's policy to 'drop' or 'hold' to accept such records")

@@ -1,0 +1,187 @@
+"""The canonical frames, and the conversions of recorded data into them.
+
+Canonical frames: navigation frame NED (x north, y east, z down), body frame FRD (x forward, y right,
+z down). An attitude is the quaternion (scalar first, Hamilton) that rotates body FRD vectors into NED,
+as in :mod:`fusionkit.math.rotations`.
+
+Recorded data comes in other frames: ENU navigation (KITTI, BROAD), FLU body (KITTI OXTS, ROS), a z-up
+sensor frame (BROAD), or any axis labelling of a CSV. Every conversion here is a proper rotation, so it
+applies alike to vectors (specific force, field) and to pseudo-vectors (angular rate).
+
+For a body whose data frame ``S`` is related to FRD by ``v_frd = M v_s`` and a navigation frame ``N``
+related to NED by ``v_ned = C v_n``, an attitude ``R_ns`` (S relative to N) becomes
+``R_ned_frd = C R_ns M^T``; as quaternions ``q = q_C * q_ns * conj(q_M)``.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+
+from . import units
+from .math.rotations import (
+    euler_to_quat,
+    matrix_to_quat,
+    quat_canonical,
+    quat_conj,
+    quat_mul,
+    quat_to_euler,
+    wrap_2pi,
+    wrap_pi,
+)
+
+# v_ned = ENU_TO_NED @ v_enu: north = y_enu, east = x_enu, down = -z_enu. A proper rotation (180 deg
+# about the horizontal axis halfway between north and east) that is its own inverse.
+ENU_TO_NED = np.array([[0.0, 1.0, 0.0], [1.0, 0.0, 0.0], [0.0, 0.0, -1.0]])
+NED_TO_ENU = ENU_TO_NED.T
+
+# v_frd = FLU_TO_FRD @ v_flu: 180 deg about x; also its own inverse.
+FLU_TO_FRD = np.diag([1.0, -1.0, -1.0])
+FRD_TO_FLU = FLU_TO_FRD.T
+
+NAV_FRAMES = ("NED", "ENU")
+
+# direction of a data axis labelled by a letter, expressed in FRD
+_AXIS_LETTERS = {
+    "F": (1.0, 0.0, 0.0), "B": (-1.0, 0.0, 0.0),
+    "R": (0.0, 1.0, 0.0), "L": (0.0, -1.0, 0.0),
+    "D": (0.0, 0.0, 1.0), "U": (0.0, 0.0, -1.0),
+}
+
+
+class FrameError(ValueError):
+    """A frame name or matrix that does not describe a proper rotation into the canonical frames."""
+
+
+def enu_to_ned(v):
+    """ENU vectors (east, north, up) as NED vectors (north, east, down), shape (..., 3); same unit."""
+    v = np.asarray(v, float)
+    return np.stack([v[..., 1], v[..., 0], -v[..., 2]], axis=-1)
+
+
+def ned_to_enu(v):
+    """NED vectors as ENU vectors, shape (..., 3); the inverse of :func:`enu_to_ned` (and the same map)."""
+    return enu_to_ned(v)
+
+
+def flu_to_frd(v):
+    """Body FLU vectors (forward, left, up) as body FRD vectors (forward, right, down), shape (..., 3)."""
+    v = np.asarray(v, float)
+    return np.stack([v[..., 0], -v[..., 1], -v[..., 2]], axis=-1)
+
+
+def frd_to_flu(v):
+    """Body FRD vectors as FLU vectors; the inverse of :func:`flu_to_frd` (and the same map)."""
+    return flu_to_frd(v)
+
+
+def body_axes_to_frd(frame: str) -> np.ndarray:
+    """The matrix ``M`` with ``v_frd = M v_data`` for a data frame named by its axes' directions.
+
+    ``frame``: three letters, the direction of the data's x, y and z axes, each one of F(orward),
+    B(ack), R(ight), L(eft), U(p), D(own): "FRD" (identity), "FLU", "RFU", "FLD" is refused (left-handed).
+    Raises FrameError for an unknown letter, a repeated axis or a left-handed frame.
+    """
+    name = str(frame).strip().upper()
+    if len(name) != 3 or any(c not in _AXIS_LETTERS for c in name):
+        raise FrameError(f"body frame {frame!r}: give three letters from F, B, R, L, U, D naming the "
+                         "directions of the data's x, y, z axes (for example FRD, FLU, RFU), or a 3x3 matrix")
+    m = np.column_stack([_AXIS_LETTERS[c] for c in name])
+    return check_rotation_matrix(m, f"body frame {frame!r}")
+
+
+def check_rotation_matrix(m, what: str = "matrix") -> np.ndarray:
+    """``m`` as a (3, 3) float array, if it is a proper rotation (orthonormal, det +1, to 1e-6); else FrameError."""
+    try:
+        a = np.asarray(m, float).reshape(3, 3)
+    except (ValueError, TypeError):
+        raise FrameError(f"{what}: expected 3x3 = 9 numbers (rows), got {m!r}") from None
+    if not np.allclose(a @ a.T, np.eye(3), atol=1e-6):
+        raise FrameError(f"{what}: {a.tolist()} is not orthonormal (rows must be unit and perpendicular)")
+    if np.linalg.det(a) < 0:
+        raise FrameError(f"{what}: {a.tolist()} is left-handed (determinant -1); a rotation is needed, since "
+                         "angular rates do not convert correctly through a reflection")
+    return a
+
+
+def nav_to_ned_matrix(nav: str) -> np.ndarray:
+    """The matrix ``C`` with ``v_ned = C v_nav`` for the navigation frame "NED" or "ENU"."""
+    if nav == "NED":
+        return np.eye(3)
+    if nav == "ENU":
+        return ENU_TO_NED.copy()
+    raise FrameError(f"navigation frame {nav!r} is not one of {', '.join(NAV_FRAMES)}")
+
+
+def rotate_vectors(m: np.ndarray, v) -> np.ndarray:
+    """``m @ v`` for each row of ``v`` (shape (n, 3)); NaN rows stay NaN."""
+    return np.asarray(v, float) @ np.asarray(m, float).T
+
+
+def convert_attitude(q, nav_to_ned: np.ndarray, data_to_frd: np.ndarray) -> np.ndarray:
+    """An attitude of a data frame relative to a navigation frame, as body FRD relative to NED.
+
+    q: shape (..., 4), scalar first, rotating data-frame vectors into the navigation frame.
+    nav_to_ned: ``C`` with ``v_ned = C v_nav``; data_to_frd: ``M`` with ``v_frd = M v_data``.
+    Returns ``q_C * q * conj(q_M)`` with a non-negative scalar part; NaN rows stay NaN.
+    """
+    q_c = matrix_to_quat(check_rotation_matrix(nav_to_ned, "navigation-frame matrix"))
+    q_m = matrix_to_quat(check_rotation_matrix(data_to_frd, "body-frame matrix"))
+    return quat_canonical(quat_mul(quat_mul(q_c, np.asarray(q, float)), quat_conj(q_m)))
+
+
+def enu_flu_to_ned_frd(q_enu_flu) -> np.ndarray:
+    """Attitude of a FLU body relative to ENU, as FRD relative to NED; quaternions scalar first, (..., 4)."""
+    return convert_attitude(q_enu_flu, ENU_TO_NED, FLU_TO_FRD)
+
+
+def enu_yaw_to_ned_heading(yaw):
+    """ENU yaw (0 = east, counter-clockwise positive, rad) as NED heading (0 = north, clockwise), in (-pi, pi]."""
+    return wrap_pi(np.pi / 2 - np.asarray(yaw, float))
+
+
+def ned_heading_to_enu_yaw(heading):
+    """NED heading (rad, from north clockwise) as ENU yaw (from east counter-clockwise), in (-pi, pi]."""
+    return wrap_pi(np.pi / 2 - np.asarray(heading, float))
+
+
+def kitti_attitude(roll, pitch, yaw) -> np.ndarray:
+    """KITTI OXTS roll, pitch, yaw (rad) as the quaternion of body FRD relative to NED, shape (..., 4).
+
+    OXTS angles are ZYX Euler angles of the FLU body relative to ENU: ``R_enu_flu = Rz(yaw) Ry(pitch)
+    Rx(roll)`` (roll positive left side up, pitch positive front down, yaw 0 = east counter-clockwise),
+    as in the KITTI devkit's pose computation. In NED/FRD this is roll, -pitch, pi/2 - yaw.
+    """
+    return enu_flu_to_ned_frd(euler_to_quat(roll, pitch, yaw))
+
+
+def course_from_velocity(vn, ve):
+    """Course over ground, rad, from north clockwise, in [0, 2 pi), of NED velocity components (m/s)."""
+    return wrap_2pi(np.arctan2(np.asarray(ve, float), np.asarray(vn, float)))
+
+
+def attitude_values(q) -> np.ndarray:
+    """Rows of the ATTITUDE record type (roll, pitch, heading, qw, qx, qy, qz) of NED/FRD quaternions (n, 4).
+
+    The quaternion is normalised and given a non-negative scalar part; rows with a NaN stay all NaN.
+    """
+    q = np.asarray(q, float).reshape(-1, 4)
+    ok = np.all(np.isfinite(q), axis=1)
+    out = np.full((q.shape[0], 7), np.nan)
+    if ok.any():
+        qn = quat_canonical(q[ok] / np.linalg.norm(q[ok], axis=1, keepdims=True))
+        out[ok, :3] = quat_to_euler(qn)
+        out[ok, 3:] = qn
+    return out
+
+
+def to_canonical(values, unit: str, canonical: str, what: str) -> np.ndarray:
+    """``values`` given in ``unit`` converted to ``canonical`` (see :mod:`fusionkit.units`).
+
+    ``what`` names the data (file and stream) for the error: a UnitError names it, the unit and the
+    allowed units.
+    """
+    try:
+        f = units.factor(unit, canonical)
+    except units.UnitError as e:
+        raise units.UnitError(f"{what}: {e}") from None
+    return np.asarray(values, float) * f

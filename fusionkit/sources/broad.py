@@ -1,0 +1,141 @@
+"""A source reading one BROAD trial (Laidig et al., Data 6(7):72, 2021), HDF5 or MATLAB .mat.
+
+BROAD's IMU frame ``S`` is a z-up sensor frame: at rest, aligned with ENU, ``imu_acc`` is about
+[0, 0, +9.81]. The body FRD frame is ``S`` turned 180 deg about its x axis, ``v_frd = Rx(pi) v_s``, and
+the optical reference ``opt_quat`` (S relative to ENU) becomes FRD relative to NED by
+:func:`fusionkit.frames.convert_attitude`. Both changes of frame are fixed rotations, so BROAD's error
+metric (total, heading and inclination angles of ``q_est * inv(q_ref)``) is unchanged by them.
+
+The reference keeps its NaN rows (marker occlusions) as NaN: the ``policy`` is applied to the sensor
+streams only, so that an evaluation masks the same samples as the official one.
+"""
+
+from __future__ import annotations
+
+from pathlib import Path
+from typing import Any, Mapping
+
+import numpy as np
+
+from .. import frames
+from ..node import NodeContext, Param, Port
+from ..records import ACCEL, ATTITUDE, GYRO, MAG, Chunk, diagnostics_type
+from .csv_source import POLICY_PARAM, RecordedSource, require_file, resolve_path
+
+MOVEMENT = diagnostics_type("movement", ["moving"],
+                            doc="1 where BROAD evaluates errors (the movement phase of a trial), else 0")
+
+# v_frd = SENSOR_TO_FRD v_s: 180 deg about the sensor's x axis takes z-up to z-down
+SENSOR_TO_FRD = frames.FLU_TO_FRD
+
+BROAD_FIELDS = ("imu_gyr", "imu_acc", "imu_mag", "opt_quat", "movement", "sampling_rate")
+
+
+def load_broad(path: Path) -> dict[str, np.ndarray]:
+    """The fields of a BROAD trial file as arrays: imu_* (N, 3), opt_quat (N, 4), movement (N,), sampling_rate.
+
+    Reads HDF5 (sampling rate in the attribute ``sampling_rate``) or .mat v5 (a (1, 1) variable, and
+    ``movement`` as (N, 1) uint8). Raises KeyError naming the file and the missing field.
+    """
+    with open(path, "rb") as fh:
+        magic = fh.read(8)
+    if magic == b"\x89HDF\r\n\x1a\n":
+        out = _load_hdf5(path)
+    else:
+        out = _load_mat(path)
+    n = out["imu_gyr"].shape[0]
+    for name, width in (("imu_gyr", 3), ("imu_acc", 3), ("imu_mag", 3), ("opt_quat", 4)):
+        if out[name].shape != (n, width):
+            raise ValueError(f"{path}: field {name!r} has shape {out[name].shape}, expected ({n}, {width})")
+    if out["movement"].shape != (n,):
+        raise ValueError(f"{path}: field 'movement' has {out['movement'].shape[0]} rows, expected {n}")
+    if not (np.isfinite(out["sampling_rate"]) and out["sampling_rate"] > 0):
+        raise ValueError(f"{path}: sampling_rate {out['sampling_rate']!r} is not a positive number of Hz")
+    return out
+
+
+def _load_hdf5(path: Path) -> dict[str, np.ndarray]:
+    import h5py
+
+    with h5py.File(path, "r") as f:
+        out = {}
+        for name in BROAD_FIELDS[:-1]:
+            if name not in f:
+                raise KeyError(f"{path}: no dataset {name!r}; a BROAD trial has {', '.join(BROAD_FIELDS)}")
+            out[name] = np.asarray(f[name][()])
+        if "sampling_rate" in f.attrs:
+            rate = f.attrs["sampling_rate"]
+        elif "sampling_rate" in f:
+            rate = f["sampling_rate"][()]
+        else:
+            raise KeyError(f"{path}: no attribute 'sampling_rate' (Hz)")
+    out = {k: v.astype(float) for k, v in out.items()}
+    out["movement"] = out["movement"].reshape(-1)
+    out["sampling_rate"] = float(np.asarray(rate).reshape(-1)[0])
+    return out
+
+
+def _load_mat(path: Path) -> dict[str, np.ndarray]:
+    import scipy.io
+
+    try:
+        m = scipy.io.loadmat(path)
+    except NotImplementedError:
+        # MATLAB v7.3 files are HDF5 underneath; the shared BROAD .mat files are v5
+        raise ValueError(f"{path}: a MATLAB v7.3 file; save it as v7 or use the HDF5 trial") from None
+    out = {}
+    for name in BROAD_FIELDS:
+        if name not in m:
+            raise KeyError(f"{path}: no variable {name!r}; a BROAD trial has {', '.join(BROAD_FIELDS)}")
+        out[name] = np.asarray(m[name], float)
+    out["movement"] = out["movement"].reshape(-1)
+    out["sampling_rate"] = float(out["sampling_rate"].reshape(-1)[0])
+    return out
+
+
+def broad_sensor_to_frd(v_sensor) -> np.ndarray:
+    """BROAD sensor-frame vectors (z up) as body FRD vectors, shape (n, 3); same unit."""
+    return frames.rotate_vectors(SENSOR_TO_FRD, v_sensor)
+
+
+def broad_quat_to_ned_frd(q_enu_sensor) -> np.ndarray:
+    """BROAD ``opt_quat`` (sensor relative to ENU, scalar first) as body FRD relative to NED, (n, 4)."""
+    return frames.convert_attitude(q_enu_sensor, frames.ENU_TO_NED, SENSOR_TO_FRD)
+
+
+class BroadSource(RecordedSource):
+    """One BROAD trial: gyro, accel, mag in body FRD, the optical reference and the movement flag."""
+
+    name = "broad"
+    summary = "A BROAD benchmark trial (HDF5 or .mat): IMU streams, optical reference, movement phase."
+    params = (
+        Param("path", "path", doc="the trial file, .hdf5 or .mat"),
+        POLICY_PARAM,
+    )
+    outputs = (
+        Port("gyro", "gyro", doc="angular rate, rad/s, body FRD"),
+        Port("accel", "accel", doc="specific force, m/s^2, body FRD"),
+        Port("mag", "mag", doc="magnetic flux density, uT, body FRD"),
+        Port("reference", "attitude", doc="optical reference, body FRD relative to NED; NaN while occluded"),
+        Port("movement", "movement", doc="1 during the movement phase, where errors are evaluated"),
+    )
+    record_types = (MOVEMENT,)
+
+    def __init__(self, params: Mapping[str, Any], ctx: NodeContext) -> None:
+        super().__init__(params, ctx)
+        self.path = require_file(resolve_path(self.p["path"], ctx), "BROAD trial")
+        d = load_broad(self.path)
+        self.sampling_rate = d["sampling_rate"]
+        t = np.arange(d["imu_gyr"].shape[0]) / self.sampling_rate
+        streams = {
+            "gyro": Chunk(GYRO, t, broad_sensor_to_frd(d["imu_gyr"])),
+            "accel": Chunk(ACCEL, t, broad_sensor_to_frd(d["imu_acc"])),
+            "mag": Chunk(MAG, t, broad_sensor_to_frd(d["imu_mag"])),
+            "reference": Chunk(ATTITUDE, t, frames.attitude_values(broad_quat_to_ned_frd(d["opt_quat"]))),
+            "movement": Chunk(MOVEMENT, t, (d["movement"] != 0).astype(float)),
+        }
+        self._set_streams(streams, sanitized=("gyro", "accel", "mag"))
+        ctx.count("reference.nan_kept", int(np.isnan(streams["reference"].values[:, 3]).sum()))
+
+    def state_metadata(self) -> dict[str, Any]:
+        return {"file": str(self.path), "sampling_rate_hz": self.sampling_rate}
