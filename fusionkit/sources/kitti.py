@@ -23,7 +23,7 @@ from .. import frames
 from ..node import NodeContext, Param, Port
 from ..records import ACCEL, ATTITUDE, GYRO, Chunk
 from ..units import STANDARD_GRAVITY
-from .csv_source import POLICY_PARAM, RecordedSource, gps_chunk, require_file, resolve_path
+from ._recorded import POLICY_PARAM, RecordedSource, gps_chunk, require_file, resolve_path
 
 _DEG = np.pi / 180.0
 

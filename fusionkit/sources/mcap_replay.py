@@ -14,14 +14,11 @@ Records are replayed exactly as logged (the log stores floats at full precision)
 
 from __future__ import annotations
 
-import math
-
-import numpy as np
-
 from ..errors import ConfigError, Location
 from ..mcaplog import read_log
-from ..node import Param, Port, Source
+from ..node import Param, Port
 from ..records import ACCEL, ATTITUDE, GPS, GYRO, GYRO_BIAS, HEADING, MAG, Chunk, RecordType
+from ._recorded import RecordedSource
 
 _PORTS: dict[str, RecordType] = {
     "gyro": GYRO, "accel": ACCEL, "mag": MAG, "gps": GPS, "heading": HEADING, "gyro_bias": GYRO_BIAS,
@@ -29,7 +26,7 @@ _PORTS: dict[str, RecordType] = {
 }
 
 
-class McapSource(Source):
+class McapSource(RecordedSource):
     name = "mcap"
     summary = "Replays chosen channels of a fusionkit MCAP log (a crashed run's log is read up to its last chunk)."
     params = (
@@ -53,7 +50,7 @@ class McapSource(Source):
                               "params.path") from None
         if contents.truncated:
             ctx.warn(f"{self.p['path']} was cut short; replaying up to its last complete chunk")
-        self._streams: dict[str, Chunk] = {}
+        streams = {}
         for port, topic in topics.items():
             if topic not in contents.streams:
                 raise ConfigError(f"the log has no channel {topic!r}", Location(self.p["path"]), ctx.name,
@@ -63,26 +60,6 @@ class McapSource(Source):
             if ch.rtype.name != want.name:
                 raise ConfigError(f"channel {topic!r} carries {ch.rtype.name!r} records, port {port!r} takes "
                                   f"{want.name!r}", Location(self.p["path"]), ctx.name, f"params.topics.{port}")
-            self._streams[port] = Chunk(want, ch.t, ch.values)
-        self._pos = {p: 0 for p in self._streams}
-
-    def start_time(self) -> float:
-        ts = [c.t[0] for c in self._streams.values() if len(c)]
-        return float(min(ts)) if ts else 0.0
-
-    def end_time(self) -> float:
-        ts = [c.t[-1] for c in self._streams.values() if len(c)]
-        return float(max(ts)) if ts else 0.0
-
-    def read(self, t_end: float) -> dict[str, Chunk]:
-        out = {}
-        for port, ch in self._streams.items():
-            i = self._pos[port]
-            k = int(np.searchsorted(ch.t, t_end, side="left"))
-            out[port] = ch.slice(i, k)
-            self._pos[port] = k
-        return out
-
-    @property
-    def exhausted(self) -> bool:
-        return all(self._pos[p] >= len(c) for p, c in self._streams.items())
+            streams[port] = Chunk(want, ch.t, ch.values)
+        # a log is replayed as it was written: no policy is applied again
+        self._set_streams(streams, sanitized=())

@@ -46,11 +46,12 @@ from typing import Any, Mapping
 import numpy as np
 
 from ..math.rotations import euler_to_quat
-from ..node import NodeContext, Param, Port, Source
+from ..node import NodeContext, Param, Port
 from ..records import ACCEL, ATTITUDE, GPS, GYRO, GYRO_BIAS, MAG, Chunk
 from ..sim import sensors as sn
 from ..sim import trajectory as tr
 from ..units import STANDARD_GRAVITY
+from ._recorded import RecordedSource
 
 EARTH_RATE = 7.292115e-5  # rad/s, WGS 84
 
@@ -77,7 +78,7 @@ def _rows(values: Any, width: int, name: str) -> np.ndarray:
     return a.reshape(-1, width)
 
 
-class SimVehicle(Source):
+class SimVehicle(RecordedSource):
     """Seeded simulator of the paper's ground-vehicle experiment: IMU, magnetometer, GPS and the truth."""
 
     name = "sim_vehicle"
@@ -159,12 +160,12 @@ class SimVehicle(Source):
                              f"{p['preset']!r}")
         self.duration = duration
         self._rngs = dict(zip(STREAMS, (np.random.default_rng(s) for s in np.random.SeedSequence(p["seed"]).spawn(len(STREAMS)))))
-        self._chunks = self._generate()
-        for chunk in self._chunks.values():
+        # simulated streams are clean by construction: no bad-record policy to apply
+        self._set_streams(self._generate(), sanitized=())
+        for chunk in self._streams.values():
             # read() hands out views: a consumer that edits one in place must not change later reads
             chunk.t.setflags(write=False)
             chunk.values.setflags(write=False)
-        self._cursor = {k: 0 for k in self._chunks}
 
     # -- generation -------------------------------------------------------------------------------
 
@@ -224,27 +225,6 @@ class SimVehicle(Source):
                                                                  euler_to_quat(truth.roll, truth.pitch, truth.heading)])),
             "truth_bias": Chunk(GYRO_BIAS, t_imu, np.column_stack([gyro_bias, np.zeros_like(gyro_bias)])),
         }
-
-    # -- the Source interface ---------------------------------------------------------------------
-
-    def start_time(self) -> float:
-        return 0.0
-
-    def end_time(self) -> float:
-        return float(max(c.t[-1] for c in self._chunks.values() if len(c)))
-
-    def read(self, t_end: float) -> dict[str, Chunk]:
-        out = {}
-        for port, chunk in self._chunks.items():
-            start = self._cursor[port]
-            stop = max(start, int(np.searchsorted(chunk.t, t_end, side="left")))
-            out[port] = chunk.slice(start, stop)
-            self._cursor[port] = stop
-        return out
-
-    @property
-    def exhausted(self) -> bool:
-        return all(self._cursor[k] >= len(c) for k, c in self._chunks.items())
 
     def state_metadata(self) -> dict[str, Any]:
         """The true constants of the run: magnetometer calibration, field, turn-on biases, scale factors."""

@@ -18,7 +18,7 @@ import numpy as np
 from .. import frames
 from ..node import NodeContext, Param, Port
 from ..records import ACCEL, ATTITUDE, GYRO, MAG, Chunk
-from .csv_source import POLICY_PARAM, RecordedSource, gps_chunk, require_file, resolve_path
+from ._recorded import POLICY_PARAM, RecordedSource, gps_chunk, require_file, resolve_path
 
 # PX4 marks a sensor_combined relative timestamp that has no sample with this value
 RELATIVE_TIMESTAMP_INVALID = 0x7FFFFFFF
