@@ -1,0 +1,118 @@
+"""Tilt-compensated magnetometer heading (paper Eq. 10 to 12; design note section 6).
+
+Roll and pitch come from the accelerometer by levelling or from an attitude estimate. With specific
+force f (m/s^2, body FRD), at rest f = -g_body = -R^T [0, 0, g], so
+
+    phi = atan2(-f_y, -f_z),   theta = atan2(f_x, sqrt(f_y^2 + f_z^2)).
+
+The field (body FRD) is levelled into the horizontal frame (NED, ZYX Euler):
+
+    M_h_x = M_x cos theta + M_y sin theta sin phi + M_z cos phi sin theta
+    M_h_y = M_y cos phi - M_z sin phi          (not M_y cos phi + M_z sin phi: 82 deg wrong at 20 deg roll)
+    psi_raw = atan2(-M_h_y, M_h_x) mod 2 pi    (equals the paper's quadrant table, Eq. 12)
+
+The output heading is psi_raw + declination, wrapped to (-pi, pi]. Declination (east positive) makes a
+magnetic heading a true one; a heading_swing table fitted against GPS absorbs it in its constant term, so
+leave it 0 when one follows.
+"""
+
+from __future__ import annotations
+
+import math
+from typing import Any, Mapping
+
+import numpy as np
+
+from ..math.rotations import wrap_2pi, wrap_pi
+from ..node import Calibrator, NodeContext, Param, Port
+from ..records import ACCEL, ATTITUDE, HEADING, Chunk
+from ..units import STANDARD_GRAVITY
+from ._common import LatestHold
+
+SOURCE_MAGNETOMETER = 2.0
+
+
+def roll_pitch_from_specific_force(f: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Roll and pitch (rad, ZYX) of a body at rest from its specific force f (..., 3), m/s^2, body FRD."""
+    f = np.asarray(f, float)
+    fx, fy, fz = f[..., 0], f[..., 1], f[..., 2]
+    return np.arctan2(-fy, -fz), np.arctan2(fx, np.hypot(fy, fz))
+
+
+def horizontal_field(m: np.ndarray, roll: np.ndarray, pitch: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """The field's north-like and east-like horizontal components (M_h_x, M_h_y) in the levelled frame,
+    from the body-FRD field m (..., 3) and roll, pitch (rad): Eq. 10 to 11 with the correct M_h_y."""
+    m = np.asarray(m, float)
+    mx, my, mz = m[..., 0], m[..., 1], m[..., 2]
+    sp, cp, st, ct = np.sin(roll), np.cos(roll), np.sin(pitch), np.cos(pitch)
+    return mx * ct + my * st * sp + mz * cp * st, my * cp - mz * sp
+
+
+def tilt_compensated_heading(m: np.ndarray, roll: np.ndarray, pitch: np.ndarray) -> np.ndarray:
+    """psi_raw (rad, [0, 2 pi), magnetic north, clockwise) = atan2(-M_h_y, M_h_x) mod 2 pi."""
+    mhx, mhy = horizontal_field(m, roll, pitch)
+    return np.asarray(wrap_2pi(np.arctan2(-mhy, mhx)), float)
+
+
+class TiltHeading(Calibrator):
+    """Magnetometer (+ accelerometer or attitude) -> HEADING, source 2, one record per magnetometer sample.
+
+    Roll and pitch are those of the latest accelerometer (or attitude) record at or before each
+    magnetometer sample. ``valid`` = 1 when the field and the tilt are finite, the tilt record is at most
+    ``max_age`` old and (tilt_from 'accel') | |f| - gravity | <= accel_tolerance (else the accelerometer
+    is not measuring gravity alone and the tilt is wrong). The heading is NaN when it cannot be computed.
+    Counters: ``invalid``, ``accel_not_gravity``, ``no_tilt``.
+    """
+
+    name = "tilt_heading"
+    summary = "tilt-compensated magnetometer heading (paper Eq. 10 to 12)"
+    params = (
+        Param("tilt_from", "str", "accel", choices=("accel", "attitude"),
+              doc="roll and pitch from the accelerometer (levelling) or from an attitude input"),
+        Param("declination", "float", 0.0, unit="rad", minimum=-math.pi, maximum=math.pi,
+              doc="magnetic declination, east positive, added to the heading"),
+        Param("gravity", "float", STANDARD_GRAVITY, unit="m/s^2", minimum=0.0, doc="local gravity"),
+        Param("accel_tolerance", "float", 0.5, unit="m/s^2", minimum=0.0,
+              doc="valid only when | |f| - gravity | is at most this"),
+        Param("max_age", "float", 0.5, unit="s", minimum=0.0, doc="the tilt record may be at most this old"),
+    )
+    inputs = (Port("mag", ("mag",), doc="calibrated magnetometer, body FRD"),
+              Port("accel", ("accel",), required=False, doc="specific force, body FRD (tilt_from 'accel')"),
+              Port("attitude", ("attitude",), required=False, doc="roll and pitch (tilt_from 'attitude')"))
+    outputs = (Port("heading", ("heading",), doc="magnetic heading psi_raw + declination, source 2"),)
+
+    def __init__(self, params: Mapping[str, Any], ctx: NodeContext) -> None:
+        super().__init__(params, ctx)
+        self.tilt_port = self.p["tilt_from"]
+        width = len(ACCEL.fields) if self.tilt_port == "accel" else len(ATTITUDE.fields)
+        self.hold = LatestHold(width)
+
+    def process(self, inputs: Mapping[str, Chunk], t_end: float) -> dict[str, Chunk]:
+        mag = inputs.get("mag")
+        tilt = inputs.get(self.tilt_port)
+        if self.tilt_port not in inputs:
+            from ._common import CalibrationError, who
+            raise CalibrationError(f"{who(self)}: tilt_from={self.tilt_port!r} needs its "
+                                   f"{self.tilt_port!r} input connected")
+        if mag is None or len(mag) == 0:
+            self.hold.lookup(tilt, np.empty(0))
+            return {}
+        vals, t_tilt = self.hold.lookup(tilt, mag.t)
+        p = self.p
+        if self.tilt_port == "accel":
+            roll, pitch = roll_pitch_from_specific_force(vals)
+            norm_ok = np.abs(np.linalg.norm(vals, axis=1) - p["gravity"]) <= p["accel_tolerance"]
+        else:
+            roll, pitch = vals[:, ATTITUDE.index("roll")], vals[:, ATTITUDE.index("pitch")]
+            norm_ok = np.ones(len(mag), bool)
+        heading = np.asarray(wrap_pi(tilt_compensated_heading(mag.values, roll, pitch) + p["declination"]), float)
+        heading = heading.reshape(-1)
+        fresh = mag.t - t_tilt <= p["max_age"]
+        computable = np.isfinite(heading) & fresh
+        valid = computable & norm_ok
+        self.ctx.count("no_tilt", int(np.sum(~fresh)))
+        self.ctx.count("accel_not_gravity", int(np.sum(computable & ~norm_ok)))
+        self.ctx.count("invalid", int(np.sum(~valid)))
+        heading = np.where(computable, heading, np.nan)
+        return {"heading": Chunk(HEADING, mag.t.copy(),
+                                 np.column_stack([heading, valid.astype(float), np.full(len(mag), SOURCE_MAGNETOMETER)]))}
