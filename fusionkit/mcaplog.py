@@ -30,6 +30,7 @@ import zstandard
 from mcap.data_stream import RecordBuilder
 from mcap.exceptions import McapError
 from mcap.opcode import Opcode
+from mcap.reader import make_reader
 from mcap.records import (Channel, ChunkIndex, DataEnd, Footer, Header, Message, Metadata,
                           MetadataIndex, Schema, Statistics, SummaryOffset)
 from mcap.records import Chunk as McapChunk
@@ -331,7 +332,7 @@ def read_log(path: str | Path, topics: Iterable[str] | None = None) -> LogConten
                         rows[ch[0]].append(rec.data)
                 elif isinstance(rec, Metadata):
                     meta[rec.name] = {k: _maybe_json(v) for k, v in rec.metadata.items()}
-        except (McapError, EOFError, ValueError, KeyError, OSError) as exc:
+        except (McapError, EOFError, ValueError, KeyError, OSError, struct.error) as exc:
             truncated = True
             meta.setdefault("_read_error", {"error": f"{type(exc).__name__}: {exc}"})
     streams: dict[str, Chunk] = {}
@@ -357,8 +358,17 @@ def read_streams(path: str | Path, topics: Iterable[str] | None = None) -> dict[
 
 
 def read_metadata(path: str | Path) -> dict[str, Any]:
-    """The run's metadata: "graph" (as run), "command", "versions", and "summary" when the run ended."""
-    meta = read_log(path, topics=()).metadata
+    """The run's metadata: "graph" (as run), "command", "versions", and "summary" when the run ended.
+
+    A finished log is read through its metadata index (without decompressing a chunk); a log cut short
+    has none and is read sequentially.
+    """
+    try:
+        with open(path, "rb") as fh:
+            meta = {m.name: {k: _maybe_json(v) for k, v in m.metadata.items()}
+                    for m in make_reader(fh).iter_metadata()}
+    except (McapError, EOFError, ValueError, OSError, struct.error):
+        meta = read_log(path, topics=()).metadata
     out = dict(meta.get(META_RUN, {}))
     if META_SUMMARY in meta:
         out["summary"] = meta[META_SUMMARY]

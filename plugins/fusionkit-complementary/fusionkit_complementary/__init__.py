@@ -1,7 +1,7 @@
 """A complementary attitude filter, packaged as a third-party fusionkit plugin.
 
 The gyro is integrated on the quaternion; the tilt is pulled toward the accelerometer's gravity
-direction with time constant ``tau_tilt`` and the heading toward a heading aid with ``tau_heading``.
+direction with time constant ``tau_tilt`` and the heading toward each valid heading aid by the share (aid interval / ``tau_heading``) of its error.
 Frames: body FRD, navigation NED; the accelerometer gives specific force (about [0, 0, -g] at rest).
 """
 
@@ -38,6 +38,7 @@ class ComplementaryFilter(Estimator):
         self.t = None
         self.f = None
         self.aid = None
+        self.t_aid = None
 
     def process(self, inputs, t_end):
         ports, rows = merge_order(inputs, _PORTS)
@@ -49,7 +50,10 @@ class ComplementaryFilter(Estimator):
                 continue
             if port == 1:
                 h = inputs["heading"].values[row]
-                self.aid = h[0] if h[1] > 0.5 else None
+                if h[1] > 0.5 and self.q is not None:
+                    self._heading_update(h[0], inputs["heading"].t[row])
+                elif h[1] > 0.5:
+                    self.aid = h[0]
                 continue
             t, w = gyro.t[row], gyro.values[row]
             if self.q is None:
@@ -71,16 +75,20 @@ class ComplementaryFilter(Estimator):
         if self.f is not None and np.all(np.isfinite(self.f)):
             down_meas = -self.f / max(np.linalg.norm(self.f), 1e-9)  # gravity direction, body axes
             down_est = quat_rotate(np.array([q[0], -q[1], -q[2], -q[3]]), [0.0, 0.0, 1.0])
-            correction += np.cross(down_est, down_meas) / self.p["tau_tilt"]
-        if self.aid is not None:
-            err = wrap_pi(self.aid - quat_to_euler(q)[2])
-            # a rotation about NED down, expressed in body axes
-            correction += quat_rotate(np.array([q[0], -q[1], -q[2], -q[3]]), [0.0, 0.0, err]) / self.p["tau_heading"]
-            self.aid = None
+            # d(down_est)/dt = down_est x omega: this rate turns down_est toward down_meas
+            correction += np.cross(down_meas, down_est) / self.p["tau_tilt"]
         if not np.all(np.isfinite(w)):
             self.ctx.count("nan_gyro")
             return q
         return quat_normalize(quat_mul(q, rotvec_to_quat((w + correction) * dt)))
+
+
+    def _heading_update(self, heading, t):
+        """Turn about NED down by the share of the heading error that one aid interval earns."""
+        share = 1.0 if self.t_aid is None else min(1.0, (t - self.t_aid) / self.p["tau_heading"])
+        self.t_aid = t
+        err = wrap_pi(heading - quat_to_euler(self.q)[2])
+        self.q = quat_normalize(quat_mul(rotvec_to_quat(np.array([0.0, 0.0, share * err])), self.q))
 
 
 def _level(f, heading):
