@@ -5,4 +5,7 @@ from ..hookspec import hookimpl
 
 @hookimpl
 def fusionkit_estimators():
-    return []
+    from .bplpo import BPLPOEstimator
+    from .ekf import EKFEstimator
+
+    return [BPLPOEstimator, EKFEstimator]

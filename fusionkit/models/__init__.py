@@ -1,1 +1,0 @@
-"""Measurement and process models (pure functions)."""
