@@ -47,12 +47,15 @@ class RunSummary:
     status: str = "ok"
     error: str | None = None
     fitted: dict[str, dict[str, Any]] = field(default_factory=dict)
+    node_seconds: dict[str, float] = field(default_factory=dict)  # wall time inside each node's read/process
+    log_seconds: float = 0.0  # wall time spent writing the log
 
     def as_dict(self) -> dict[str, Any]:
         return {"graph": self.graph, "output": str(self.output) if self.output else None, "nodes": self.nodes,
                 "samples": self.samples, "counters": self.counters, "warnings": self.warnings,
                 "wall_seconds": self.wall_seconds, "sim_seconds": self.sim_seconds, "status": self.status,
-                "error": self.error, "fitted": self.fitted}
+                "error": self.error, "fitted": self.fitted, "node_seconds": self.node_seconds,
+                "log_seconds": self.log_seconds}
 
     def text(self) -> str:
         lines = [f"graph {self.graph}: {self.status}, {len(self.nodes)} nodes, "
@@ -60,7 +63,8 @@ class RunSummary:
         for node, plugin in self.nodes.items():
             n = sum(v for k, v in self.samples.items() if k.startswith(f"/{node}/"))
             extra = ", ".join(f"{k} {v}" for k, v in sorted(self.counters.get(node, {}).items()))
-            lines.append(f"  {node:<14} {plugin:<16} {n:>9} records" + (f"  ({extra})" if extra else ""))
+            secs = self.node_seconds.get(node, 0.0)
+            lines.append(f"  {node:<14} {plugin:<16} {n:>9} records {secs:>7.2f} s" + (f"  ({extra})" if extra else ""))
         for node, ws in self.warnings.items():
             for w in ws[:5]:
                 lines.append(f"  warning: {node}: {w}")
@@ -69,7 +73,7 @@ class RunSummary:
         if self.error:
             lines.append(f"  error: {self.error}")
         if self.output:
-            lines.append(f"  log: {self.output}")
+            lines.append(f"  log: {self.output} ({self.log_seconds:.2f} s writing)")
         return "\n".join(lines)
 
 
@@ -120,6 +124,9 @@ def run_graph(graph: Graph, registry: Registry, output: str | Path | None = None
     t_last = max(s.end_time() for s in sources.values())
     bar = _progress(progress, t0, t_last)
     t = t0
+    node_seconds = dict.fromkeys(graph.order, 0.0)
+    log_seconds = 0.0
+    clock = time.perf_counter
     status, error = "ok", None
     current = ""
     try:
@@ -130,13 +137,16 @@ def run_graph(graph: Graph, registry: Registry, output: str | Path | None = None
                 current = name
                 node = nodes[name]
                 spec = graph.nodes[name]
+                c0 = clock()
                 if isinstance(node, Source):
                     outs = node.read(t_end)
                 else:
                     ins = {port: window[a].get(b) or Chunk.empty(_out_type(graph, a, b, registry))
                            for port, (a, b) in spec.inputs.items()}
                     outs = node.process(ins, t_end)
+                node_seconds[name] += clock() - c0
                 outs = _check_outputs(name, node, outs or {}, t, t_end, last_t)
+                c0 = clock()
                 window[name] = outs
                 for port, ch in outs.items():
                     if len(ch):
@@ -146,6 +156,7 @@ def run_graph(graph: Graph, registry: Registry, output: str | Path | None = None
                             logger.log(topic, ch)
                         for tap in taps:
                             tap(topic, ch)
+                log_seconds += clock() - c0
             t = t_end
             if bar is not None:
                 bar.update(min(t, t_last) - bar.n - t0 if math.isfinite(t_last) else 0)
@@ -183,7 +194,7 @@ def run_graph(graph: Graph, registry: Registry, output: str | Path | None = None
             {n: dict(c.counters) for n, c in ctxs.items() if c.counters},
             {n: list(c.warnings) for n, c in ctxs.items() if c.warnings},
             time.perf_counter() - started, max(0.0, min(t, t_last) - t0) if math.isfinite(t_last) else t - t0,
-            status, error, {n: m for n, node in nodes.items() if (m := _fitted(node))})
+            status, error, {n: m for n, node in nodes.items() if (m := _fitted(node))}, node_seconds, log_seconds)
         if logger is not None:
             logger.close(summary.as_dict() | {"output": str(output)})
     return summary

@@ -1,0 +1,42 @@
+# The paper's reference experiment, test 2 (Keighobadi et al. 2021, section 4 and Table 4), simulated:
+# a ground vehicle, 550 s, stationary about 100 s in all, more manoeuvres; IMU at 50 Hz, GPS at 1 Hz.
+# Calibration as in the paper: gyro on-off bias over the stationary alignment, centripetal compensation
+# with GPS speed, tilt-compensated magnetometer heading with the five-term swing table fitted against
+# GPS course, GPS course as the heading aid above 2 m/s and the magnetometer heading otherwise (Eq. 9).
+name: paper_test2
+chunk: 1 s
+nodes:
+  sim:
+    plugin: sim_vehicle
+    params: {preset: test2, seed: 1}
+  gyro_cal:
+    plugin: gyro_bias
+    inputs: {gyro: sim.gyro, accel: sim.accel}
+    params: {mode: given, window_start: 0 s, window_end: 55 s}
+  accel_cal:
+    plugin: centripetal
+    inputs: {accel: sim.accel, gyro: gyro_cal.gyro, gps: sim.gps}
+  mag_heading:
+    plugin: tilt_heading
+    inputs: {mag: sim.mag, accel: accel_cal.accel}
+  swing:
+    # The paper fits its table over 5 s; at 1 Hz that is five equations for five unknowns over a
+    # heading span of a few degrees, which the fit refuses as ill-conditioned. 240 s of driving
+    # covers the route's first loop, so every heading is seen.
+    plugin: heading_swing
+    inputs: {heading: mag_heading.heading, gps: sim.gps}
+    params: {window: 240 s}
+  course:
+    plugin: gps_course
+    inputs: {gps: sim.gps}
+    params: {min_speed: 2 m/s}
+  bplpo:
+    plugin: bplpo
+    inputs: &aided {gyro: gyro_cal.gyro, accel: accel_cal.accel, gps_heading: course.heading,
+                    mag_heading: swing.heading}
+    params: {mode: recursive}
+  ekf:
+    plugin: ekf
+    inputs: *aided
+evaluate:
+  windows: ["55:"]   # after the stationary alignment, as the paper's statistics
