@@ -39,6 +39,16 @@ def cmd_run(args) -> int:
     return 0
 
 
+def cmd_rerun(args) -> int:
+    from .runtime import graph_from_log, run_graph
+
+    reg = _registry(args)
+    graph = graph_from_log(args.log, reg)
+    summary = run_graph(graph, reg, args.output, progress=not args.quiet, command=sys.argv)
+    print(summary.text())
+    return 0
+
+
 def cmd_validate(args) -> int:
     reg = _registry(args)
     graph = load_graph(args.config, reg, args.set or ())
@@ -168,6 +178,12 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--no-plots", action="store_true")
     with_set(p)
     p.set_defaults(func=cmd_run)
+
+    p = sub.add_parser("rerun", help="run again the graph a log was written by, from the log's metadata alone")
+    p.add_argument("log")
+    p.add_argument("-o", "--output", required=True, help="the new MCAP log")
+    p.add_argument("-q", "--quiet", action="store_true")
+    p.set_defaults(func=cmd_rerun)
 
     p = sub.add_parser("validate", help="check a graph without running it")
     p.add_argument("config")

@@ -25,7 +25,7 @@ import numpy as np
 
 from . import __version__
 from .errors import FusionkitError, NodeRunError
-from .graph import Graph, load_graph
+from .graph import Graph, load_graph, parse_graph
 from .mcaplog import StageLogger, topic_of
 from .node import Node, NodeContext, Source
 from .plugins import Registry
@@ -116,7 +116,8 @@ def run_graph(graph: Graph, registry: Registry, output: str | Path | None = None
     if output is not None:
         logger = StageLogger(output, {"graph": graph.as_run(), "versions": versions(registry),
                                       "command": list(command) if command is not None else sys.argv,
-                                      "config": graph.path, "overrides": graph.overrides})
+                                      "config": graph.path, "base_dir": str(Path(graph.base_dir).resolve()),
+                                      "overrides": graph.overrides})
     taps = list(taps)
     samples: dict[str, int] = {}
     last_t: dict[str, float] = {}
@@ -207,6 +208,19 @@ def run_config(config: str | Path, output: str | Path | None = None, overrides: 
     registry = registry or Registry.load(disabled=disabled)
     graph = load_graph(config, registry, overrides)
     return run_graph(graph, registry, output, chunk_seconds, progress, command)
+
+
+def graph_from_log(log: str | Path, registry: Registry) -> Graph:
+    """The graph a log was written by, rebuilt from its metadata alone (relative paths as they were resolved)."""
+    import yaml
+
+    from .mcaplog import read_metadata
+
+    meta = read_metadata(log)
+    if "graph" not in meta:
+        raise FusionkitError(f"{log}: the log has no 'fusionkit' metadata with the graph it was run with")
+    text = yaml.safe_dump(meta["graph"], sort_keys=False)
+    return parse_graph(text, registry, filename=f"{log} (graph as run)", base_dir=meta.get("base_dir", "."))
 
 
 def _out_type(graph: Graph, node: str, port: str, registry: Registry):

@@ -38,3 +38,15 @@ def test_errors_are_printed_without_traceback(write, capsys, complementary_insta
     err = capsys.readouterr().err
     assert err.startswith("fusionkit: error: ") and "graph.yaml:5:" in err and "node 'sim'" in err
     assert "Traceback" not in err
+
+
+def test_a_run_is_reproduced_from_its_log_alone(write, tmp_path, capsys, complementary_installed):
+    cfg = write(GRAPH)
+    first, second = tmp_path / "a.mcap", tmp_path / "b.mcap"
+    assert main(["run", str(cfg), "-o", str(first), "-q", "--set", "comp.tau_tilt=0.7"]) == 0
+    cfg.unlink()  # the config is gone: only the log remains
+    assert main(["rerun", str(first), "-o", str(second), "-q"]) == 0
+    a, b = read_streams(first), read_streams(second)
+    assert set(a) == set(b)
+    for topic in a:
+        np.testing.assert_array_equal(a[topic].values, b[topic].values)
