@@ -1,0 +1,18 @@
+"""FMU export of the fusionkit observers and the ctypes binding of their C99 core.
+
+* :func:`fusionkit.fmu.export.export_fmu`: a native FMI 2.0 or 3.0 co-simulation FMU (C only, no Python
+  inside) of the ``ekf`` or ``bplpo`` estimator with its calibrations.
+* :mod:`fusionkit.fmu.ccore`: the same C core over whole numpy arrays (the estimators' ``backend: c``).
+* :mod:`fusionkit.fmu.variables`: the one description of the FMU's variables, from which
+  :mod:`fusionkit.fmu.model_description` renders both model descriptions and the C header.
+"""
+
+from __future__ import annotations
+
+__all__ = ["export_fmu"]
+
+
+def export_fmu(*args, **kwargs):
+    """See :func:`fusionkit.fmu.export.export_fmu` (imported lazily: fmpy is needed only to validate)."""
+    from .export import export_fmu as _export_fmu
+    return _export_fmu(*args, **kwargs)

@@ -1,0 +1,487 @@
+"""ctypes binding of the C99 observer core (``fusionkit/fmu/csrc/observer.c``): the loop over samples in C.
+
+This is the fast path for the Python estimators' ``backend: c``. The C core is the one the FMUs are
+built from; it follows :func:`fusionkit.estimators.ekf.ekf_step` and
+:func:`fusionkit.estimators.bplpo.bplpo_step` operation for operation (tests/fmu/test_c_core.py holds
+them to 1e-9 rad).
+
+Two levels:
+
+* :func:`run_ekf`, :func:`run_bplpo` (:func:`run`): the estimators' whole driver
+  (:class:`fusionkit.estimators._euler_common.EulerEstimator`) for one heading port and
+  ``initial = "given"``: arrays in, the plugin's output rows out.
+* :class:`CoreFilter`: a C filter with its state kept between calls; :meth:`CoreFilter.run` continues
+  the driver (so a run split in two equals one unbroken run) and :meth:`CoreFilter.steps` runs
+  pre-resolved steps (``dt``, measured rate, bias, full measurement ``y`` and the present rows), which is
+  what a driver that resolves its own inputs needs.
+
+The shared library is built on first use with the machine's C compiler (``$CC``, else ``cc``, ``gcc``
+or ``clang``) into a cache folder (``$FUSIONKIT_CACHE`` or ``~/.cache/fusionkit``), keyed by a hash of
+the sources and the compiler, unless a prebuilt one is named by ``$FUSIONKIT_CCORE_LIB`` or ships next to
+this module (``libfusionkit_core.so``, e.g. in a binary wheel). Without a
+compiler, :func:`available` is False, one warning is issued, and :func:`run` falls back to the Python
+estimator (same results, slower).
+"""
+
+from __future__ import annotations
+
+import ctypes
+import hashlib
+import math
+import os
+import shutil
+import subprocess
+import tempfile
+import threading
+import warnings
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any, Mapping
+
+import numpy as np
+
+CSRC = Path(__file__).with_name("csrc")
+_SOURCES = ("observer.c", "observer.h")
+_CFLAGS = ("-std=c99", "-O2", "-fPIC", "-shared")
+
+ESTIMATORS = ("ekf", "bplpo")
+_MODEL = {"angles": 0, "vector": 1}
+_MODE = {"recursive": 0, "sliding": 1}
+_REFRESH = {"step": 0, "every_k": 1, "attitude_change": 2}
+_AID = {"gps": 1, "mag": 2}
+_STATUS = {1: "a parameter is out of range", 2: "an input is not finite or dt <= 0",
+           3: "a linear system is singular (the model is degenerate here)"}
+
+
+class CCoreError(RuntimeError):
+    """The C core refused a call (bad parameter, singular system) or cannot be built."""
+
+
+# ----------------------------------------------------------------------------------------------
+# the C structs, mirrored (their sizes are checked against the library's fk_struct_size)
+# ----------------------------------------------------------------------------------------------
+
+_MAX_N, _MAX_M, _MAX_E = 8, 4, 4
+
+
+class FkParams(ctypes.Structure):
+    _fields_ = [
+        ("estimator", ctypes.c_int), ("model", ctypes.c_int), ("q", ctypes.c_double * 3),
+        ("r", ctypes.c_double * _MAX_E), ("gravity", ctypes.c_double), ("sigma0", ctypes.c_double * 3),
+        ("cos_min", ctypes.c_double), ("sigma_max", ctypes.c_double), ("mode", ctypes.c_int),
+        ("n_blocks", ctypes.c_int), ("m_orders", ctypes.c_int), ("horizon", ctypes.c_double),
+        ("gain_refresh", ctypes.c_int), ("refresh_k", ctypes.c_int), ("refresh_threshold", ctypes.c_double),
+    ]
+
+
+class FkState(ctypes.Structure):
+    _fields_ = [
+        ("x", ctypes.c_double * 3), ("sigma", ctypes.c_double * 9), ("gain", ctypes.c_double * (3 * _MAX_E)),
+        ("gain_rows", ctypes.c_int), ("gain_x", ctypes.c_double * 3), ("since_refresh_t", ctypes.c_double),
+        ("since_refresh_steps", ctypes.c_long),
+    ]
+
+
+class FkDriver(ctypes.Structure):
+    _fields_ = [
+        ("initialised", ctypes.c_int), ("t_prev", ctypes.c_double), ("accel", ctypes.c_double * 3),
+        ("accel_t", ctypes.c_double), ("heading_t", ctypes.c_double), ("pending", ctypes.c_int),
+        ("pending_heading", ctypes.c_double),
+    ]
+
+
+# ----------------------------------------------------------------------------------------------
+# building and loading
+# ----------------------------------------------------------------------------------------------
+
+def find_compiler() -> str | None:
+    """The C compiler: ``$CC`` if set (and found), else the first of cc, gcc, clang on PATH."""
+    env = os.environ.get("CC")
+    if env:
+        found = shutil.which(env.split()[0])
+        if found:
+            return found
+    for name in ("cc", "gcc", "clang"):
+        found = shutil.which(name)
+        if found:
+            return found
+    return None
+
+
+def _cache_dir() -> Path:
+    base = os.environ.get("FUSIONKIT_CACHE")
+    return Path(base) if base else Path.home() / ".cache" / "fusionkit"
+
+
+def build_library(out_dir: Path | None = None, compiler: str | None = None) -> Path:
+    """Compile the core into a shared library (cached by source hash) and return its path.
+
+    Raises :class:`CCoreError` naming what is missing when there is no compiler or the build fails.
+    """
+    cc = compiler or find_compiler()
+    if cc is None:
+        raise CCoreError("no C compiler found: set $CC or install cc, gcc or clang to build the fusionkit C core")
+    h = hashlib.sha256()
+    for name in _SOURCES:
+        h.update((CSRC / name).read_bytes())
+    h.update(cc.encode())
+    h.update(" ".join(_CFLAGS).encode())
+    out_dir = Path(out_dir) if out_dir else _cache_dir() / f"ccore-{h.hexdigest()[:16]}"
+    lib = out_dir / "libfusionkit_core.so"
+    if lib.exists():
+        return lib
+    out_dir.mkdir(parents=True, exist_ok=True)
+    # build into a temporary name and rename, so that concurrent builders never load a partial file
+    fd, tmp = tempfile.mkstemp(suffix=".so", dir=out_dir)
+    os.close(fd)
+    cmd = [cc, *_CFLAGS, "-o", tmp, str(CSRC / "observer.c"), "-lm"]
+    res = subprocess.run(cmd, capture_output=True, text=True)
+    if res.returncode != 0:
+        os.unlink(tmp)
+        raise CCoreError(f"building the C core failed ({' '.join(cmd)}):\n{res.stderr}")
+    os.replace(tmp, lib)
+    return lib
+
+
+_lock = threading.Lock()
+_lib: ctypes.CDLL | None = None
+_load_error: str | None = None
+
+
+def _declare(lib: ctypes.CDLL) -> None:
+    P = ctypes.POINTER
+    dp = P(ctypes.c_double)
+    vp = ctypes.c_void_p
+    lib.fk_struct_size.argtypes = [ctypes.c_int]
+    lib.fk_struct_size.restype = ctypes.c_size_t
+    lib.fk_check_params.argtypes = [vp, ctypes.c_char_p, ctypes.c_size_t]
+    lib.fk_init_state.argtypes = [vp, dp, vp]
+    lib.fk_init_state.restype = None
+    lib.fk_driver_init.argtypes = [vp]
+    lib.fk_driver_init.restype = None
+    lib.fk_run.argtypes = [vp, vp, vp, vp, dp, ctypes.c_double, ctypes.c_double, ctypes.c_int, ctypes.c_long,
+                           dp, dp, dp, dp, dp, dp, dp, dp, dp, dp, dp, dp, P(ctypes.c_long)]
+    lib.fk_steps.argtypes = [vp, vp, vp, ctypes.c_long, dp, dp, dp, dp, P(ctypes.c_int), dp, dp, dp,
+                             P(ctypes.c_int), P(ctypes.c_long)]
+    lib.fk_observer_gain.argtypes = [vp, dp, dp, ctypes.c_int, dp, dp, dp, ctypes.c_double, ctypes.c_int,
+                                     ctypes.c_int, dp, dp]
+    lib.fk_lu_solve.argtypes = [ctypes.c_int, dp, ctypes.c_int, dp, P(ctypes.c_int)]
+    lib.fk_integration_matrix.argtypes = [ctypes.c_int, ctypes.c_int, ctypes.c_double, dp]
+    lib.fk_integration_matrix.restype = None
+    lib.fk_gram_diagonal.argtypes = [ctypes.c_int, ctypes.c_int, ctypes.c_double, dp]
+    lib.fk_gram_diagonal.restype = None
+    for name, which, cls in (("fk_params", 0, FkParams), ("fk_state", 1, FkState), ("fk_driver", 3, FkDriver)):
+        if lib.fk_struct_size(which) != ctypes.sizeof(cls):
+            raise CCoreError(f"struct {name} of the C core ({lib.fk_struct_size(which)} bytes) does not match "
+                             f"its ctypes mirror ({ctypes.sizeof(cls)} bytes): update fusionkit/fmu/ccore.py")
+
+
+def library() -> ctypes.CDLL:
+    """The loaded core, built on first use; :class:`CCoreError` if that is impossible."""
+    global _lib, _load_error
+    with _lock:
+        if _lib is not None:
+            return _lib
+        if _load_error is not None:
+            raise CCoreError(_load_error)
+        try:
+            shipped = Path(__file__).with_name("libfusionkit_core.so")
+            path = os.environ.get("FUSIONKIT_CCORE_LIB") or (shipped if shipped.exists() else build_library())
+            lib = ctypes.CDLL(str(path))
+            _declare(lib)
+        except (CCoreError, OSError) as exc:
+            _load_error = str(exc)
+            raise CCoreError(_load_error) from exc
+        _lib = lib
+        return lib
+
+
+def available() -> bool:
+    """True when the C core can be used (built or buildable); warns once (one line) when not."""
+    try:
+        library()
+        return True
+    except CCoreError as exc:
+        if not getattr(available, "_warned", False):
+            available._warned = True  # type: ignore[attr-defined]
+            first = str(exc).splitlines()[0]
+            warnings.warn(f"fusionkit C core unavailable, using the Python estimator: {first}", RuntimeWarning,
+                          stacklevel=2)
+        return False
+
+
+def _dp(a: np.ndarray | None):
+    return None if a is None else a.ctypes.data_as(ctypes.POINTER(ctypes.c_double))
+
+
+# ----------------------------------------------------------------------------------------------
+# params
+# ----------------------------------------------------------------------------------------------
+
+def full_params(estimator: str, params: Mapping[str, Any] | None = None) -> dict[str, Any]:
+    """The estimator plugin's params at their defaults, updated with ``params`` (unknown names refused)."""
+    cls = estimator_class(estimator)
+    from ..estimators._euler_common import default_params
+    return default_params(cls, **dict(params or {}))
+
+
+def estimator_class(estimator: str):
+    if estimator == "ekf":
+        from ..estimators.ekf import EKFEstimator
+        return EKFEstimator
+    if estimator == "bplpo":
+        from ..estimators.bplpo import BPLPOEstimator
+        return BPLPOEstimator
+    raise ValueError(f"estimator must be one of {', '.join(ESTIMATORS)}, got {estimator!r}")
+
+
+def _choice(table: Mapping[str, int], name: str, value: Any) -> int:
+    try:
+        return table[value]
+    except KeyError:
+        raise ValueError(f"{name} must be one of {', '.join(table)}, got {value!r}") from None
+
+
+def make_params(estimator: str, params: Mapping[str, Any]) -> FkParams:
+    """The C ``fk_params`` of a full param dict (see :func:`full_params`); checked by the core."""
+    from ..models import ahrs
+    from ..estimators._euler_common import SIGMA_MAX
+    p = FkParams()
+    p.estimator = 0 if estimator == "ekf" else 1
+    p.model = _choice(_MODEL, "model", params["model"])
+    r = params["r_angles"] if params["model"] == "angles" else params["r_vector"]
+    p.q[:] = [float(v) for v in params["q"]]
+    rr = [float(v) for v in r] + [1.0] * (4 - len(r))
+    p.r[:] = rr
+    p.gravity = float(params["gravity"])
+    p.sigma0[:] = [float(v) for v in params["sigma0"]]
+    p.cos_min = ahrs.COS_PITCH_MIN
+    p.sigma_max = SIGMA_MAX
+    if estimator == "bplpo":
+        p.mode = _choice(_MODE, "mode", params["mode"])
+        p.n_blocks = int(params["n_blocks"])
+        p.m_orders = int(params["m_orders"])
+        p.horizon = float(params["horizon"])
+        p.gain_refresh = _choice(_REFRESH, "gain_refresh", params["gain_refresh"])
+        p.refresh_k = int(params["refresh_k"])
+        p.refresh_threshold = float(params["refresh_threshold"])
+    else:
+        p.mode, p.n_blocks, p.m_orders, p.horizon, p.gain_refresh, p.refresh_k = 0, 1, 2, 1.0, 0, 1
+    msg = ctypes.create_string_buffer(256)
+    if library().fk_check_params(ctypes.byref(p), msg, 256) != 0:
+        raise ValueError(f"{estimator}: {msg.value.decode()}")
+    return p
+
+
+# ----------------------------------------------------------------------------------------------
+# the filter
+# ----------------------------------------------------------------------------------------------
+
+@dataclass
+class CoreResult:
+    """Output rows of a run, as the estimator plugin emits them (one per emitted gyro sample).
+
+    t (k,) s; attitude (k, 7) roll, pitch, heading (rad) and quaternion; nu (k, 4) innovations, NaN where
+    absent; norm (k,); aid (k,) 0 none, 1 GPS, 2 magnetometer; gain (k, 12) row-major 3 x 4, NaN-padded.
+    """
+
+    t: np.ndarray
+    attitude: np.ndarray
+    nu: np.ndarray
+    norm: np.ndarray
+    aid: np.ndarray
+    gain: np.ndarray
+
+    @property
+    def euler(self) -> np.ndarray:
+        return self.attitude[:, :3]
+
+
+def _f64(name: str, a: Any, shape: tuple[int, ...]) -> np.ndarray:
+    arr = np.ascontiguousarray(np.asarray(a, dtype=np.float64))
+    if arr.shape != shape:
+        raise ValueError(f"{name} must have shape {shape}, got {arr.shape}")
+    return arr
+
+
+class CoreFilter:
+    """One C filter instance: params, state and driver state, continued across calls.
+
+    ``estimator``: "ekf" or "bplpo"; ``params``: the plugin's params (defaults filled in). Only
+    ``initial = "given"`` is supported by :meth:`run` (the rest-alignment belongs to the Python driver).
+    """
+
+    def __init__(self, estimator: str, params: Mapping[str, Any] | None = None) -> None:
+        self.estimator = estimator
+        self.params = full_params(estimator, params)
+        self._lib = library()
+        self._p = make_params(estimator, self.params)
+        self._s = FkState()
+        self._d = FkDriver()
+        # the workspace (about 0.8 MB) is allocated once, here; the C core never allocates
+        self._w = ctypes.create_string_buffer(self._lib.fk_struct_size(2))
+        self._x0 = np.ascontiguousarray(np.asarray(self.params["initial_attitude"], float))
+        self._lib.fk_driver_init(ctypes.byref(self._d))
+        self._lib.fk_init_state(ctypes.byref(self._p), _dp(self._x0), ctypes.byref(self._s))
+
+    # state access ------------------------------------------------------------------------------
+    @property
+    def x(self) -> np.ndarray:
+        """Current roll, pitch, heading, rad."""
+        return np.array(self._s.x[:])
+
+    @property
+    def sigma(self) -> np.ndarray:
+        """Current error covariance (3, 3), rad^2."""
+        return np.array(self._s.sigma[:]).reshape(3, 3)
+
+    def reset_state(self, x: Any, sigma: Any | None = None) -> None:
+        """Restart the filter at attitude ``x`` (rad) with covariance ``sigma`` (default diag(sigma0))."""
+        x = _f64("x", x, (3,))
+        self._lib.fk_init_state(ctypes.byref(self._p), _dp(x), ctypes.byref(self._s))
+        if sigma is not None:
+            self._s.sigma[:] = [float(v) for v in _f64("sigma", sigma, (3, 3)).ravel()]
+
+    # the driver --------------------------------------------------------------------------------
+    def run(self, t: Any, gyro: Any, accel: Any, heading: Any = None, heading_valid: Any = None,
+            bias: Any = None, aid: str = "gps") -> CoreResult:
+        """Continue the driver over samples at times ``t`` (s, (n,)); see :func:`run`."""
+        if self.params["initial"] != "given":
+            raise ValueError("the C core's driver supports initial = 'given' only; pass the initial attitude "
+                             "in initial_attitude (or use the Python estimator for 'rest')")
+        t = _f64("t", t, (np.asarray(t).size,))
+        n = t.shape[0]
+        gyro = _f64("gyro", gyro, (n, 3))
+        accel = _f64("accel", accel, (n, 3))
+        if (heading is None) != (heading_valid is None):
+            raise ValueError("give heading and heading_valid together, or neither")
+        hd = None if heading is None else _f64("heading", heading, (n,))
+        hv = None if heading_valid is None else _f64("heading_valid", np.broadcast_to(heading_valid, (n,)), (n,))
+        b = None if bias is None else _f64("bias", np.broadcast_to(np.asarray(bias, float), (n, 3)), (n, 3))
+        code = _choice(_AID, "aid", aid)
+        x = np.empty((n, 3))
+        nu = np.empty((n, 4))
+        norm = np.empty(n)
+        aid_out = np.empty(n)
+        gain = np.empty((n, 12))
+        emitted = np.empty(n)
+        failed = ctypes.c_long(-1)
+        st = self._lib.fk_run(
+            ctypes.byref(self._p), ctypes.byref(self._s), self._w, ctypes.byref(self._d), _dp(self._x0),
+            float(self.params["max_dt"]), float(self.params["aid_timeout"]), code, n, _dp(t), _dp(gyro),
+            _dp(accel), _dp(b), _dp(hd), _dp(hv), _dp(x), _dp(nu), _dp(norm), _dp(aid_out), _dp(gain),
+            _dp(emitted), ctypes.byref(failed))
+        if st != 0:
+            raise CCoreError(f"{self.estimator}: step at t = {t[failed.value]!r} s failed: {_STATUS.get(st, st)}")
+        keep = emitted == 1.0
+        from ..math.rotations import euler_to_quat
+        xe = x[keep]
+        q = euler_to_quat(xe[:, 0], xe[:, 1], xe[:, 2]) if len(xe) else np.empty((0, 4))
+        return CoreResult(t=t[keep], attitude=np.column_stack([xe, q]), nu=nu[keep], norm=norm[keep],
+                          aid=aid_out[keep], gain=gain[keep])
+
+    # pre-resolved steps ------------------------------------------------------------------------
+    def steps(self, dt: Any, omega_measured: Any, bias: Any, y: Any, rows: Any) -> dict[str, np.ndarray]:
+        """Run ``n`` steps whose inputs are already resolved (the loop of ``bplpo_step`` / ``ekf_step``).
+
+        dt (n,) s; omega_measured, bias (n, 3) rad/s; y (n, e_full) the full measurement (NaN where
+        absent); rows (n, e_full) booleans, True where a row is present. Returns ``x`` (n, 3),
+        ``nu`` (n, 4), ``gain`` (n, 12), ``flags`` (n,) (1 pitch guard, 2 covariance ceiling, 4 refreshed).
+        """
+        dt = _f64("dt", dt, (np.asarray(dt).size,))
+        n = dt.shape[0]
+        om = _f64("omega_measured", omega_measured, (n, 3))
+        b = _f64("bias", np.broadcast_to(np.asarray(bias, float), (n, 3)), (n, 3))
+        yy = np.asarray(y, float)
+        rr = np.asarray(rows, bool)
+        if yy.ndim != 2 or yy.shape[0] != n or yy.shape[1] not in (3, 4) or rr.shape != yy.shape:
+            raise ValueError(f"y and rows must have shape (n, e_full) with n = {n}, got {yy.shape} and {rr.shape}")
+        y4 = np.full((n, 4), np.nan)
+        y4[:, :yy.shape[1]] = yy
+        mask = np.ascontiguousarray((rr * (1 << np.arange(rr.shape[1]))).sum(axis=1), dtype=np.intc)
+        x = np.empty((n, 3))
+        nu = np.empty((n, 4))
+        gain = np.empty((n, 12))
+        flags = np.empty(n, dtype=np.intc)
+        failed = ctypes.c_long(-1)
+        ip = ctypes.POINTER(ctypes.c_int)
+        st = self._lib.fk_steps(ctypes.byref(self._p), ctypes.byref(self._s), self._w, n, _dp(dt), _dp(om),
+                                _dp(b), _dp(y4), mask.ctypes.data_as(ip), _dp(x), _dp(nu), _dp(gain),
+                                flags.ctypes.data_as(ip), ctypes.byref(failed))
+        if st != 0:
+            raise CCoreError(f"{self.estimator}: step {failed.value} failed: {_STATUS.get(st, st)}")
+        return {"x": x, "nu": nu, "gain": gain, "flags": flags}
+
+
+# ----------------------------------------------------------------------------------------------
+# one-call entry points
+# ----------------------------------------------------------------------------------------------
+
+def _times(dt_or_t: Any, n: int) -> np.ndarray:
+    a = np.asarray(dt_or_t, float)
+    if a.ndim == 0:
+        if not (math.isfinite(float(a)) and a > 0):
+            raise ValueError(f"a scalar dt must be a finite step > 0 s, got {float(a)!r}")
+        return np.arange(n) * float(a)
+    if a.shape != (n,):
+        raise ValueError(f"dt_or_t must be a scalar step (s) or n = {n} sample times (s), got shape {a.shape}")
+    return a
+
+
+def _python_run(estimator: str, params: Mapping[str, Any], t: np.ndarray, gyro: np.ndarray, accel: np.ndarray,
+                heading: Any, heading_valid: Any, bias: Any, aid: str) -> CoreResult:
+    """The same run through the Python estimator plugin (the fallback without a compiler)."""
+    from ..node import NodeContext
+    from ..records import ACCEL, GYRO, GYRO_BIAS, HEADING, Chunk
+    est = estimator_class(estimator)(full_params(estimator, params), NodeContext(estimator))
+    inputs = {"gyro": Chunk(GYRO, t, gyro), "accel": Chunk(ACCEL, t, accel)}
+    if heading is not None:
+        hv = np.broadcast_to(np.asarray(heading_valid, float), t.shape)
+        src = np.full(t.shape, float(_AID[aid]))
+        inputs["gps_heading" if aid == "gps" else "mag_heading"] = Chunk(HEADING, t, np.column_stack([heading, hv, src]))
+    if bias is not None:
+        b = np.broadcast_to(np.asarray(bias, float), (len(t), 3))
+        inputs["gyro_bias"] = Chunk(GYRO_BIAS, t, np.column_stack([b, np.zeros_like(b)]))
+    out = est.process(inputs, float(t[-1]) + 1.0 if len(t) else 0.0)
+    if not out:
+        e = np.empty((0,))
+        return CoreResult(e, np.empty((0, 7)), np.empty((0, 4)), e, e, np.empty((0, 12)))
+    inn = out["innovation"].values
+    return CoreResult(t=out["attitude"].t, attitude=out["attitude"].values, nu=inn[:, :4], norm=inn[:, 4],
+                      aid=inn[:, 5], gain=out["gain"].values)
+
+
+def run(estimator: str, gyro: Any, accel: Any, heading: Any, heading_valid: Any, dt_or_t: Any,
+        params: Mapping[str, Any] | None = None, *, bias: Any = None, aid: str = "gps") -> CoreResult:
+    """Run an estimator over whole arrays with the loop in C.
+
+    gyro (n, 3) measured rate, rad/s; accel (n, 3) specific force, m/s^2, at the same times; heading (n,)
+    rad and heading_valid (n,) (1 valid, 0 not) a heading aid at the same times, or both None;
+    dt_or_t: a scalar step (s) or the (n,) sample times (s); params: the plugin's params (initial =
+    "given" is implied unless given); bias: (3,) or (n, 3) gyro bias, rad/s; aid: which port the heading
+    feeds, "gps" or "mag" (its code appears in ``aid``). Returns the plugin's output rows
+    (:class:`CoreResult`). Without a compiler, warns once and runs the Python estimator instead.
+    """
+    params = dict(params or {})
+    params.setdefault("initial", "given")
+    gyro = np.asarray(gyro, float)
+    t = _times(dt_or_t, gyro.shape[0] if gyro.ndim == 2 else -1)
+    if not available():
+        return _python_run(estimator, params, t, gyro, np.asarray(accel, float), heading, heading_valid, bias, aid)
+    return CoreFilter(estimator, params).run(t, gyro, accel, heading, heading_valid, bias=bias, aid=aid)
+
+
+def run_ekf(gyro: Any, accel: Any, heading: Any, heading_valid: Any, dt_or_t: Any,
+            params: Mapping[str, Any] | None = None, **kwargs: Any) -> CoreResult:
+    """:func:`run` with the ``ekf`` estimator."""
+    return run("ekf", gyro, accel, heading, heading_valid, dt_or_t, params, **kwargs)
+
+
+def run_bplpo(gyro: Any, accel: Any, heading: Any, heading_valid: Any, dt_or_t: Any,
+              params: Mapping[str, Any] | None = None, **kwargs: Any) -> CoreResult:
+    """:func:`run` with the ``bplpo`` estimator (``mode`` "recursive" or "sliding" in params)."""
+    return run("bplpo", gyro, accel, heading, heading_valid, dt_or_t, params, **kwargs)
+
+
+__all__ = ["CCoreError", "CoreFilter", "CoreResult", "available", "build_library", "find_compiler",
+           "full_params", "library", "make_params", "run", "run_bplpo", "run_ekf"]

@@ -1,0 +1,446 @@
+/*
+ * The neutral model of the fusionkit FMUs: state machine, variable access, calibrations, heading-aid
+ * selection and the co-simulation step. See model.h. The variable tables come from the generated
+ * fk_variables.h (rendered from fusionkit/fmu/variables.py).
+ */
+#include "model.h"
+
+#include <math.h>
+#include <stdarg.h>
+#include <stdio.h>
+#include <string.h>
+
+#include "fk_variables.h"
+
+#define FK_SNAPSHOT_MAGIC 0x464b5331u /* "FKS1" */
+
+const char *fk_state_name(int state)
+{
+    switch (state) {
+    case FK_ST_INSTANTIATED: return "Instantiated";
+    case FK_ST_INITIALIZATION: return "InitializationMode";
+    case FK_ST_STEP: return "StepMode";
+    case FK_ST_TERMINATED: return "Terminated";
+    case FK_ST_ERROR: return "Error";
+    case FK_ST_FATAL: return "Fatal";
+    default: return "unknown";
+    }
+}
+
+void fk_log(fk_instance *m, fk_fmi_status status, const char *category, const char *fmt, ...)
+{
+    char buf[512];
+    va_list ap;
+    if (!m || !m->logger) return;
+    /* errors and warnings are always reported; call traces only when asked for */
+    if (status == FK_S_OK && !(m->logging_on && m->log_calls)) return;
+    va_start(ap, fmt);
+    vsnprintf(buf, sizeof buf, fmt, ap);
+    va_end(ap);
+    m->logger(m->logger_env, m->name, status, category, buf);
+}
+
+#define LOG_ERROR(m, ...) fk_log((m), FK_S_ERROR, "logStatusError", __VA_ARGS__)
+
+fk_fmi_status fk_allowed(fk_instance *m, const char *function, int states)
+{
+    if (!m) return FK_S_ERROR;
+    if (m->state & states) {
+        fk_log(m, FK_S_OK, "logCalls", "%s", function);
+        return FK_S_OK;
+    }
+    LOG_ERROR(m, "%s is not allowed in state %s", function, fk_state_name(m->state));
+    return FK_S_ERROR;
+}
+
+/* ------------------------------------------------------------------------------------------ */
+/* start values and checks                                                                     */
+/* ------------------------------------------------------------------------------------------ */
+
+#define SET_START(vr, kind, lv, start, name) lv = start;
+
+static void set_start_values(fk_model_data *d)
+{
+    memset(d, 0, sizeof *d);
+    fk_default_params(&d->p);   /* cos_min and sigma_max are not variables */
+    FK_REAL_VARIABLES(SET_START)
+    FK_INTEGER_VARIABLES(SET_START)
+    FK_BOOLEAN_VARIABLES(SET_START)
+    d->gps_t = -INFINITY;
+    fk_init_state(&d->p, d->x0, &d->s);
+}
+
+static int check_model_data(const fk_model_data *d, char *msg, size_t size)
+{
+    if (fk_check_params(&d->p, msg, size) != FK_OK) return 0;
+    if (!(isfinite(d->max_dt) && d->max_dt > 0.0)) { snprintf(msg, size, "max_dt must be > 0 s, got %g", d->max_dt); return 0; }
+    if (!(isfinite(d->aid_timeout) && d->aid_timeout >= 0.0)) { snprintf(msg, size, "aid_timeout must be >= 0 s, got %g", d->aid_timeout); return 0; }
+    if (!(isfinite(d->cal.min_gps_speed) && d->cal.min_gps_speed >= 0.0)) {
+        snprintf(msg, size, "min_gps_speed must be >= 0 m/s, got %g", d->cal.min_gps_speed);
+        return 0;
+    }
+    return 1;
+}
+
+static void update_outputs(fk_model_data *d, const double nu[4], int aid)
+{
+    double sum = 0.0;
+    d->y.roll = d->s.x[0];
+    d->y.pitch = d->s.x[1];
+    d->y.heading = d->s.x[2];
+    fk_euler_to_quat(d->s.x, d->y.q);
+    d->y.aid = aid;
+    for (int i = 0; i < 4; i++)
+        if (nu && isfinite(nu[i])) sum += nu[i] * nu[i];
+    d->y.innovation_norm = sqrt(sum);
+}
+
+/* ------------------------------------------------------------------------------------------ */
+/* life cycle                                                                                  */
+/* ------------------------------------------------------------------------------------------ */
+
+fk_instance *fk_instantiate(const char *name, const char *token, fk_logger logger, void *env, int logging_on,
+                            fk_alloc alloc, fk_free_fn free_memory)
+{
+    fk_instance tmp;
+    memset(&tmp, 0, sizeof tmp);
+    tmp.logger = logger;
+    tmp.logger_env = env;
+    snprintf(tmp.name, sizeof tmp.name, "%s", name ? name : "");
+    if (!name || !name[0]) {
+        LOG_ERROR(&tmp, "instantiate: the instance name must not be empty");
+        return NULL;
+    }
+    if (!token || strcmp(token, FK_INSTANTIATION_TOKEN) != 0) {
+        LOG_ERROR(&tmp, "instantiate: token %s does not match this FMU's %s (wrong modelDescription.xml?)",
+                  token ? token : "(null)", FK_INSTANTIATION_TOKEN);
+        return NULL;
+    }
+    if (!alloc || !free_memory) {
+        LOG_ERROR(&tmp, "instantiate: memory functions are missing");
+        return NULL;
+    }
+    fk_instance *m = (fk_instance *)alloc(1, sizeof *m);
+    fk_workspace *w = m ? (fk_workspace *)alloc(1, sizeof *w) : NULL;
+    if (!m || !w) {
+        if (m) free_memory(m);
+        LOG_ERROR(&tmp, "instantiate: out of memory (%lu bytes)", (unsigned long)(sizeof *m + sizeof *w));
+        return NULL;
+    }
+    *m = tmp;
+    m->w = w;
+    m->logging_on = logging_on;
+    m->alloc = alloc;
+    m->free_memory = free_memory;
+    set_start_values(&m->d);
+    m->state = FK_ST_INSTANTIATED;
+    return m;
+}
+
+void fk_free_instance(fk_instance *m)
+{
+    if (!m) return;
+    fk_free_fn f = m->free_memory;
+    f(m->w);
+    f(m);
+}
+
+fk_fmi_status fk_set_debug_logging(fk_instance *m, int on, size_t n, const char *const categories[])
+{
+    static const char *known[] = {"logStatusError", "logStatusWarning", "logCalls"};
+    m->logging_on = on;
+    m->log_calls = (n == 0) ? on : 0;
+    for (size_t i = 0; i < n; i++) {
+        int ok = 0;
+        for (size_t k = 0; k < sizeof known / sizeof known[0]; k++)
+            if (categories[i] && strcmp(categories[i], known[k]) == 0) ok = 1;
+        if (!ok) {
+            LOG_ERROR(m, "setDebugLogging: unknown log category %s", categories[i] ? categories[i] : "(null)");
+            return FK_S_ERROR;
+        }
+        if (strcmp(categories[i], "logCalls") == 0) m->log_calls = on;
+    }
+    return FK_S_OK;
+}
+
+fk_fmi_status fk_enter_initialization(fk_instance *m, double start_time)
+{
+    if (!isfinite(start_time)) {
+        LOG_ERROR(m, "enterInitializationMode: start time must be finite");
+        return FK_S_ERROR;
+    }
+    m->d.time = start_time;
+    m->state = FK_ST_INITIALIZATION;
+    return FK_S_OK;
+}
+
+fk_fmi_status fk_exit_initialization(fk_instance *m)
+{
+    char msg[256];
+    if (!check_model_data(&m->d, msg, sizeof msg)) {
+        LOG_ERROR(m, "exitInitializationMode: %s", msg);
+        return FK_S_ERROR;
+    }
+    fk_init_state(&m->d.p, m->d.x0, &m->d.s);
+    m->d.gps_t = -INFINITY;
+    m->d.steps = 0;
+    update_outputs(&m->d, NULL, FK_AID_NONE);
+    m->state = FK_ST_STEP;
+    return FK_S_OK;
+}
+
+fk_fmi_status fk_terminate(fk_instance *m)
+{
+    m->state = FK_ST_TERMINATED;
+    return FK_S_OK;
+}
+
+fk_fmi_status fk_reset(fk_instance *m)
+{
+    set_start_values(&m->d);
+    m->state = FK_ST_INSTANTIATED;
+    return FK_S_OK;
+}
+
+/* ------------------------------------------------------------------------------------------ */
+/* the co-simulation step                                                                      */
+/* ------------------------------------------------------------------------------------------ */
+
+/* Paper Eq. 9, as the Python driver: GPS is the selected aid while its last valid fix is recent
+ * (within aid_timeout) and is used only at a step with a fresh fix; otherwise the external heading
+ * aid when it has a sample, else the calibrated magnetometer heading. */
+static int select_aid(fk_model_data *d, double t_end, double *heading)
+{
+    const double min_speed = d->cal.min_gps_speed;
+    int gps_fresh = d->u.gps_valid && d->u.gps_speed >= min_speed;
+    double mh;
+    if (gps_fresh) d->gps_t = t_end;
+    if (t_end - d->gps_t <= d->aid_timeout) {
+        if (!gps_fresh) return FK_AID_NONE;
+        *heading = fk_wrap_pi(d->u.gps_course);
+        return FK_AID_GPS;
+    }
+    if (d->u.heading_aid_valid) {
+        *heading = fk_wrap_pi(d->u.heading_aid);
+        return FK_AID_MAG;
+    }
+    if (d->use_magnetometer && fk_mag_heading(&d->cal, d->u.mag, d->u.accel, &mh)) {
+        *heading = mh;
+        return FK_AID_MAG;
+    }
+    return FK_AID_NONE;
+}
+
+fk_fmi_status fk_do_step(fk_instance *m, double t, double h)
+{
+    fk_model_data *d = &m->d;
+    char msg[256];
+    if (!(isfinite(h) && h > 0.0)) {
+        LOG_ERROR(m, "doStep: communicationStepSize must be finite and > 0, got %g", h);
+        return FK_S_ERROR;
+    }
+    if (!isfinite(t) || fabs(t - d->time) > 1e-9 * (fabs(t) > 1.0 ? fabs(t) : 1.0)) {
+        LOG_ERROR(m, "doStep: currentCommunicationPoint %.17g differs from the FMU's time %.17g", t, d->time);
+        return FK_S_ERROR;
+    }
+    if (!check_model_data(d, msg, sizeof msg)) {
+        LOG_ERROR(m, "doStep: %s", msg);
+        return FK_S_ERROR;
+    }
+    const double t_end = t + h;
+    const double dt = h > d->max_dt ? d->max_dt : h;
+    double heading = NAN, y[4], nu[4];
+    fk_model_data saved_aid = *d;   /* the aid bookkeeping is restored if the step fails */
+    int aid = select_aid(d, t_end, &heading);
+    fk_measurement_vector(&d->p, d->u.accel, heading, y);
+    int rows = fk_accel_rows(&d->p) | (aid != FK_AID_NONE ? (1 << fk_heading_row(&d->p)) : 0);
+    /* fk_step subtracts the calibration's gyro bias: omega = gyro - bias */
+    int st = fk_step(&d->p, &d->s, m->w, dt, d->u.gyro, d->cal.gyro_bias, y, rows, nu, NULL);
+    if (st != FK_OK) {
+        *d = saved_aid;
+        LOG_ERROR(m, "doStep at t = %g s: the estimator step failed (%s); reset the FMU or restore a state", t,
+                  st == FK_ERR_SINGULAR ? "singular linear system" : "bad input");
+        m->state = FK_ST_ERROR;
+        return FK_S_ERROR;
+    }
+    update_outputs(d, nu, aid);
+    d->time = t_end;
+    d->steps++;
+    return FK_S_OK;
+}
+
+/* ------------------------------------------------------------------------------------------ */
+/* variable access                                                                             */
+/* ------------------------------------------------------------------------------------------ */
+
+#define REF_CASE(vr, kind_, lv, start, name_) case vr: *ptr = &(lv); *kind = kind_; *name = name_; return 1;
+
+static int real_ref(fk_model_data *d, unsigned vr, double **ptr, int *kind, const char **name)
+{
+    switch (vr) { FK_REAL_VARIABLES(REF_CASE) default: return 0; }
+}
+
+static int integer_ref(fk_model_data *d, unsigned vr, int **ptr, int *kind, const char **name)
+{
+    switch (vr) { FK_INTEGER_VARIABLES(REF_CASE) default: return 0; }
+}
+
+static int boolean_ref(fk_model_data *d, unsigned vr, int **ptr, int *kind, const char **name)
+{
+    switch (vr) { FK_BOOLEAN_VARIABLES(REF_CASE) default: return 0; }
+}
+
+#define GET_STATES (FK_ST_INITIALIZATION | FK_ST_STEP | FK_ST_TERMINATED | FK_ST_ERROR)
+
+#define DEFINE_GET(fname, T, ref, type_name)                                                         \
+    fk_fmi_status fname(fk_instance *m, const char *f, const unsigned *vr, size_t n, T *v)          \
+    {                                                                                              \
+        if (fk_allowed(m, f, GET_STATES) != FK_S_OK) return FK_S_ERROR;                            \
+        if (n > 0 && (!vr || !v)) { LOG_ERROR(m, "%s: null array", f); return FK_S_ERROR; }      \
+        for (size_t i = 0; i < n; i++) {                                                           \
+            T *p; int kind; const char *name;                                                      \
+            if (!ref(&m->d, vr[i], &p, &kind, &name)) {                                            \
+                LOG_ERROR(m, "%s: %u is not the value reference of a " type_name " variable", f, vr[i]); \
+                return FK_S_ERROR;                                                                 \
+            }                                                                                      \
+            v[i] = *p;                                                                             \
+        }                                                                                          \
+        return FK_S_OK;                                                                            \
+    }
+
+DEFINE_GET(fk_get_real, double, real_ref, "Real/Float64")
+DEFINE_GET(fk_get_integer, int, integer_ref, "Integer/Int32")
+DEFINE_GET(fk_get_boolean, int, boolean_ref, "Boolean")
+
+/* whether a variable of `kind` may be set in `state` */
+static int settable(fk_instance *m, const char *f, const char *name, int kind)
+{
+    if (kind == FK_OUTPUT || kind == FK_INDEPENDENT) {
+        LOG_ERROR(m, "%s: %s is %s and cannot be set", f, name, kind == FK_OUTPUT ? "an output" : "the independent variable");
+        return 0;
+    }
+    int allowed = (kind == FK_FIXED) ? (FK_ST_INSTANTIATED | FK_ST_INITIALIZATION)
+                                     : (FK_ST_INSTANTIATED | FK_ST_INITIALIZATION | FK_ST_STEP);
+    if (!(m->state & allowed)) {
+        LOG_ERROR(m, "%s: %s (%s) cannot be set in state %s", f, name,
+                  kind == FK_FIXED ? "a fixed parameter" : kind == FK_TUNABLE ? "a tunable parameter" : "an input",
+                  fk_state_name(m->state));
+        return 0;
+    }
+    return 1;
+}
+
+/* All values are checked before any is stored, and the parameters' ranges after: a refused call
+ * leaves the instance as it was. */
+#define DEFINE_SET(fname, T, ref, type_name, VALUE_OK, VALUE_FMT, VALUE_ARG)                         \
+    fk_fmi_status fname(fk_instance *m, const char *f, const unsigned *vr, size_t n, const T *v)    \
+    {                                                                                              \
+        char msg[256];                                                                             \
+        if (fk_allowed(m, f, FK_ST_INSTANTIATED | FK_ST_INITIALIZATION | FK_ST_STEP) != FK_S_OK)   \
+            return FK_S_ERROR;                                                                     \
+        if (n > 0 && (!vr || !v)) { LOG_ERROR(m, "%s: null array", f); return FK_S_ERROR; }      \
+        for (size_t i = 0; i < n; i++) {                                                           \
+            T *p; int kind; const char *name;                                                      \
+            if (!ref(&m->d, vr[i], &p, &kind, &name)) {                                            \
+                LOG_ERROR(m, "%s: %u is not the value reference of a " type_name " variable", f, vr[i]); \
+                return FK_S_ERROR;                                                                 \
+            }                                                                                      \
+            if (!settable(m, f, name, kind)) return FK_S_ERROR;                                    \
+            if (!(VALUE_OK)) {                                                                     \
+                LOG_ERROR(m, "%s: the value " VALUE_FMT " of %s is refused", f, VALUE_ARG, name);    \
+                return FK_S_ERROR;                                                                 \
+            }                                                                                      \
+        }                                                                                          \
+        fk_model_data saved = m->d;                                                                \
+        for (size_t i = 0; i < n; i++) {                                                           \
+            T *p; int kind; const char *name;                                                      \
+            if (ref(&m->d, vr[i], &p, &kind, &name)) *p = v[i];                                    \
+        }                                                                                          \
+        if (!check_model_data(&m->d, msg, sizeof msg)) {                                           \
+            m->d = saved;                                                                          \
+            LOG_ERROR(m, "%s: %s", f, msg);                                                        \
+            return FK_S_ERROR;                                                                     \
+        }                                                                                          \
+        return FK_S_OK;                                                                            \
+    }
+
+DEFINE_SET(fk_set_real, double, real_ref, "Real/Float64", isfinite(v[i]), "%g (not finite)", v[i])
+DEFINE_SET(fk_set_integer, int, integer_ref, "Integer/Int32", 1, "%d", v[i])
+DEFINE_SET(fk_set_boolean, int, boolean_ref, "Boolean", (v[i] == 0 || v[i] == 1), "%d (not 0 or 1)", v[i])
+
+/* ------------------------------------------------------------------------------------------ */
+/* checkpoints                                                                                 */
+/* ------------------------------------------------------------------------------------------ */
+
+#define STATE_STATES (FK_ST_INSTANTIATED | FK_ST_INITIALIZATION | FK_ST_STEP | FK_ST_TERMINATED | FK_ST_ERROR)
+
+fk_fmi_status fk_get_fmu_state(fk_instance *m, void **snapshot)
+{
+    if (!snapshot) { LOG_ERROR(m, "getFMUState: null pointer"); return FK_S_ERROR; }
+    fk_snapshot *s = (fk_snapshot *)*snapshot;
+    if (s && s->magic != FK_SNAPSHOT_MAGIC) { LOG_ERROR(m, "getFMUState: not a state of this FMU"); return FK_S_ERROR; }
+    if (!s) {
+        /* a checkpoint is the one allocation after instantiation; the importer asks for it */
+        s = (fk_snapshot *)m->alloc(1, sizeof *s);
+        if (!s) { LOG_ERROR(m, "getFMUState: out of memory"); return FK_S_ERROR; }
+    }
+    s->magic = FK_SNAPSHOT_MAGIC;
+    s->state = m->state;
+    s->d = m->d;
+    *snapshot = s;
+    return FK_S_OK;
+}
+
+fk_fmi_status fk_set_fmu_state(fk_instance *m, const void *snapshot)
+{
+    const fk_snapshot *s = (const fk_snapshot *)snapshot;
+    if (!s || s->magic != FK_SNAPSHOT_MAGIC) { LOG_ERROR(m, "setFMUState: not a state of this FMU"); return FK_S_ERROR; }
+    m->d = s->d;
+    m->state = s->state;
+    return FK_S_OK;
+}
+
+fk_fmi_status fk_free_fmu_state(fk_instance *m, void **snapshot)
+{
+    if (!snapshot || !*snapshot) return FK_S_OK;
+    fk_snapshot *s = (fk_snapshot *)*snapshot;
+    if (s->magic != FK_SNAPSHOT_MAGIC) { LOG_ERROR(m, "freeFMUState: not a state of this FMU"); return FK_S_ERROR; }
+    s->magic = 0;
+    m->free_memory(s);
+    *snapshot = NULL;
+    return FK_S_OK;
+}
+
+size_t fk_serialized_size(void) { return sizeof(fk_snapshot); }
+
+fk_fmi_status fk_serialize(fk_instance *m, const void *snapshot, char *buffer, size_t size)
+{
+    const fk_snapshot *s = (const fk_snapshot *)snapshot;
+    if (!s || s->magic != FK_SNAPSHOT_MAGIC) { LOG_ERROR(m, "serializeFMUState: not a state of this FMU"); return FK_S_ERROR; }
+    if (!buffer || size < sizeof *s) {
+        LOG_ERROR(m, "serializeFMUState: buffer of %lu bytes, %lu needed", (unsigned long)size, (unsigned long)sizeof *s);
+        return FK_S_ERROR;
+    }
+    memcpy(buffer, s, sizeof *s);
+    return FK_S_OK;
+}
+
+fk_fmi_status fk_deserialize(fk_instance *m, const char *buffer, size_t size, void **snapshot)
+{
+    fk_snapshot tmp;
+    if (!buffer || !snapshot || size != sizeof tmp) {
+        LOG_ERROR(m, "deSerializeFMUState: %lu bytes given, a state of this FMU has %lu", (unsigned long)size,
+                  (unsigned long)sizeof tmp);
+        return FK_S_ERROR;
+    }
+    memcpy(&tmp, buffer, sizeof tmp);
+    if (tmp.magic != FK_SNAPSHOT_MAGIC) { LOG_ERROR(m, "deSerializeFMUState: not a state of this FMU"); return FK_S_ERROR; }
+    fk_snapshot *s = (fk_snapshot *)*snapshot;
+    if (!s) {
+        s = (fk_snapshot *)m->alloc(1, sizeof *s);
+        if (!s) { LOG_ERROR(m, "deSerializeFMUState: out of memory"); return FK_S_ERROR; }
+    }
+    *s = tmp;
+    *snapshot = s;
+    return FK_S_OK;
+}

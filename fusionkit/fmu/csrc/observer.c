@@ -1,0 +1,916 @@
+/*
+ * fusionkit observer core (C99). See observer.h for the interface and the conventions.
+ */
+#include "observer.h"
+
+#include <math.h>
+#include <stdio.h>
+#include <string.h>
+
+#define FK_PI 3.14159265358979323846
+#define FK_TWO_PI 6.28318530717958647692
+
+/* ------------------------------------------------------------------------------------------ */
+/* small helpers                                                                               */
+/* ------------------------------------------------------------------------------------------ */
+
+/* ahrs.wrap_angle: the IEEE remainder (exact), then -pi mapped to pi */
+double fk_wrap_pi(double a)
+{
+    double w = remainder(a, FK_TWO_PI);
+    return (w <= -FK_PI) ? FK_PI : w;
+}
+
+static int all_finite(const double *v, int n)
+{
+    for (int i = 0; i < n; i++)
+        if (!isfinite(v[i])) return 0;
+    return 1;
+}
+
+/* ahrs.normalize_euler: pitch back into [-pi/2, pi/2] through (phi + pi, pi - theta, psi + pi) */
+void fk_normalize_euler(const double x[3], double out[3])
+{
+    double phi = x[0], theta = fk_wrap_pi(x[1]), psi = x[2];
+    if (theta > 0.5 * FK_PI) {
+        theta = FK_PI - theta;
+        phi += FK_PI;
+        psi += FK_PI;
+    } else if (theta < -0.5 * FK_PI) {
+        theta = -FK_PI - theta;
+        phi += FK_PI;
+        psi += FK_PI;
+    }
+    out[0] = fk_wrap_pi(phi);
+    out[1] = theta;
+    out[2] = fk_wrap_pi(psi);
+}
+
+/* rotations.euler_to_quat */
+void fk_euler_to_quat(const double x[3], double q[4])
+{
+    double cr = cos(0.5 * x[0]), sr = sin(0.5 * x[0]);
+    double cp = cos(0.5 * x[1]), sp = sin(0.5 * x[1]);
+    double cy = cos(0.5 * x[2]), sy = sin(0.5 * x[2]);
+    q[0] = cr * cp * cy + sr * sp * sy;
+    q[1] = sr * cp * cy - cr * sp * sy;
+    q[2] = cr * sp * cy + sr * cp * sy;
+    q[3] = cr * cp * sy - sr * sp * cy;
+}
+
+double fk_guarded_cos(double theta, double cos_min, int *engaged)
+{
+    double c = cos(theta);
+    if (fabs(c) >= cos_min) {
+        if (engaged) *engaged = 0;
+        return c;
+    }
+    if (engaged) *engaged = 1;
+    return (c >= 0.0) ? cos_min : -cos_min;
+}
+
+/* paper Eq. 4, with the guarded cos (ahrs.kinematics) */
+void fk_kinematics(const double x[3], const double w[3], double cos_min, double f[3])
+{
+    double sp = sin(x[0]), cp = cos(x[0]), st = sin(x[1]);
+    double ct = fk_guarded_cos(x[1], cos_min, NULL);
+    double b = w[1] * sp + w[2] * cp;
+    f[0] = w[0] + b * st / ct;
+    f[1] = w[1] * cp - w[2] * sp;
+    f[2] = b / ct;
+}
+
+void fk_kinematics_jacobian(const double x[3], const double w[3], double cos_min, double F[9])
+{
+    double sp = sin(x[0]), cp = cos(x[0]), st = sin(x[1]);
+    double ct = fk_guarded_cos(x[1], cos_min, NULL);
+    double a = w[1] * cp - w[2] * sp;
+    double b = w[1] * sp + w[2] * cp;
+    double ct2 = ct * ct;
+    F[0] = a * st / ct; F[1] = b / ct2;      F[2] = 0.0;
+    F[3] = -b;          F[4] = 0.0;          F[5] = 0.0;
+    F[6] = a / ct;      F[7] = b * st / ct2; F[8] = 0.0;
+}
+
+/* B(x) with f = B(x) omega: the gyro noise enters through it (Gw = B) */
+void fk_input_matrix(const double x[3], double cos_min, double B[9])
+{
+    double sp = sin(x[0]), cp = cos(x[0]), st = sin(x[1]);
+    double ct = fk_guarded_cos(x[1], cos_min, NULL);
+    B[0] = 1.0; B[1] = sp * st / ct; B[2] = cp * st / ct;
+    B[3] = 0.0; B[4] = cp;           B[5] = -sp;
+    B[6] = 0.0; B[7] = sp / ct;      B[8] = cp / ct;
+}
+
+/* ahrs.accel_roll_pitch: f = -g_body at rest = [g s_theta, -g c_theta s_phi, -g c_theta c_phi] */
+void fk_accel_roll_pitch(const double f[3], double *roll, double *pitch)
+{
+    *roll = atan2(-f[1], -f[2]);
+    *pitch = atan2(f[0], sqrt(f[1] * f[1] + f[2] * f[2]));
+}
+
+/* ------------------------------------------------------------------------------------------ */
+/* dense LU with partial pivoting                                                              */
+/* ------------------------------------------------------------------------------------------ */
+
+int fk_lu_solve(int n, double *A, int nrhs, double *B, int *piv)
+{
+    for (int k = 0; k < n; k++) {
+        int p = k;
+        double best = fabs(A[k * n + k]);
+        for (int i = k + 1; i < n; i++) {
+            double v = fabs(A[i * n + k]);
+            if (v > best) { best = v; p = i; }
+        }
+        if (!(best > 0.0) || !isfinite(best)) return FK_ERR_SINGULAR;
+        piv[k] = p;
+        if (p != k) {
+            for (int j = 0; j < n; j++) { double t = A[k * n + j]; A[k * n + j] = A[p * n + j]; A[p * n + j] = t; }
+            for (int j = 0; j < nrhs; j++) { double t = B[k * nrhs + j]; B[k * nrhs + j] = B[p * nrhs + j]; B[p * nrhs + j] = t; }
+        }
+        double inv = 1.0 / A[k * n + k];
+        for (int i = k + 1; i < n; i++) {
+            double m = A[i * n + k] * inv;
+            if (m == 0.0) continue;   /* the KKT matrices are sparse: skip empty rows */
+            A[i * n + k] = m;
+            double *ai = A + i * n, *ak = A + k * n;
+            for (int j = k + 1; j < n; j++) ai[j] -= m * ak[j];
+            for (int j = 0; j < nrhs; j++) B[i * nrhs + j] -= m * B[k * nrhs + j];
+        }
+    }
+    for (int i = n - 1; i >= 0; i--) {
+        for (int j = 0; j < nrhs; j++) {
+            double s = B[i * nrhs + j];
+            for (int k = i + 1; k < n; k++) s -= A[i * n + k] * B[k * nrhs + j];
+            B[i * nrhs + j] = s / A[i * n + i];
+        }
+    }
+    return all_finite(B, n * nrhs) ? FK_OK : FK_ERR_SINGULAR;
+}
+
+/* ------------------------------------------------------------------------------------------ */
+/* hybrid functions (fusionkit.math.hybrid)                                                    */
+/* ------------------------------------------------------------------------------------------ */
+
+/* P (n x n, n = N M): E = h/2 [[1,1,0..],[-1/3,0,1/3,..],...] on the diagonal blocks, h e1 e1^T above.
+ * (PAPER ERROR 1: the paper prints E with h instead of h/2.) */
+void fk_integration_matrix(int N, int M, double tf, double *P)
+{
+    int n = N * M;
+    double h = tf / N;
+    memset(P, 0, sizeof(double) * (size_t)n * (size_t)n);
+    for (int b = 0; b < N; b++) {
+        double *E = P + (size_t)(b * M) * n + b * M;
+        E[0] = 0.5 * h;
+        if (M > 1) E[1] = 0.5 * h;
+        for (int m = 1; m < M; m++) {
+            E[m * n + (m - 1)] = -0.5 * h / (2 * m + 1);
+            if (m + 1 < M) E[m * n + (m + 1)] = 0.5 * h / (2 * m + 1);
+        }
+        for (int c = b + 1; c < N; c++) P[(size_t)(b * M) * n + c * M] = h;
+    }
+}
+
+/* diagonal of L_M = blockdiag(T), T = (tf/N) diag(1, 1/3, ..., 1/(2M-1)) */
+void fk_gram_diagonal(int N, int M, double tf, double *d)
+{
+    for (int b = 0; b < N; b++)
+        for (int m = 0; m < M; m++) d[b * M + m] = (tf / N) / (2.0 * m + 1.0);
+}
+
+/* ------------------------------------------------------------------------------------------ */
+/* observer gain: dual LQ problem by hybrid functions (fusionkit.math.lq.observer_gain)        */
+/* ------------------------------------------------------------------------------------------ */
+
+/*
+ * Dual problem z' = Fd z + G u on [0, T] with Fd = F^T, G = H^T (constant, so the time reversal
+ * leaves them unchanged), Wx = W, Wu = Rv, S = Sigma0. Unknowns, component-major: a (l n),
+ * U (e n), multipliers (l n). KKT (lq module docstring):
+ *   [[Wx kron PLPT + S kron w w^T, 0, A^T], [0, Wu kron L, B^T], [A, B, 0]] z = rhs
+ *   A = Fd kron P^T - I, B = G kron I_n,
+ *   rhs = [-(Wx kron PLd1 + S kron w) X0; 0; -(Fd kron d1) X0],  X0 = I_l (l right-hand sides)
+ * with w = L_M d1 (exact endpoint, PAPER ERROR 2). The value matrix (PAPER ERROR 3)
+ *   V = X^T (Wx kron L) X + U^T (Wu kron L) U + xT^T S xT,  X = (I kron P^T) a + I kron d1,
+ *   xT = I + (I kron w^T) a,
+ * is Sigma(T); the gain is L = Sigma H^T Rv^-1.
+ */
+int fk_observer_gain(fk_workspace *w, const double *F, const double *H, int e, const double *W,
+                     const double *Rv, const double *Sigma0, double T, int N, int M, double *L,
+                     double *Sigma)
+{
+    const int l = FK_L;
+    const int n = N * M;
+    const int ln = l * n, en = e * n, size = 2 * l * n + e * n;
+    double Ld[FK_MAX_NM], d1[FK_MAX_NM], wv[FK_MAX_NM], PLd1[FK_MAX_NM];
+    double Wx[9], S[9], Wu[FK_MAX_E * FK_MAX_E];
+    double *K = w->K, *Z = w->Z, *P = w->P, *PLPT = w->PLPT, *X = w->X;
+
+    if (N < 1 || N > FK_MAX_N || M < 1 || M > FK_MAX_M || e < 1 || e > FK_MAX_E || !(T > 0.0) || !isfinite(T))
+        return FK_ERR_PARAM;
+
+    /* the weights enter through their symmetric parts (as in lq._problem) */
+    for (int i = 0; i < l; i++)
+        for (int j = 0; j < l; j++) {
+            Wx[i * l + j] = 0.5 * (W[i * l + j] + W[j * l + i]);
+            S[i * l + j] = 0.5 * (Sigma0[i * l + j] + Sigma0[j * l + i]);
+        }
+    for (int i = 0; i < e; i++)
+        for (int j = 0; j < e; j++) Wu[i * e + j] = 0.5 * (Rv[i * e + j] + Rv[j * e + i]);
+
+    fk_integration_matrix(N, M, T, P);
+    fk_gram_diagonal(N, M, T, Ld);
+    for (int k = 0; k < n; k++) {
+        d1[k] = (k % M == 0) ? 1.0 : 0.0;
+        wv[k] = Ld[k] * d1[k];
+    }
+    for (int k = 0; k < n; k++) {
+        double s = 0.0;
+        for (int m = 0; m < n; m++) s += P[k * n + m] * wv[m];
+        PLd1[k] = s;
+        for (int m = 0; m < n; m++) {
+            double t = 0.0;
+            for (int j = 0; j < n; j++) t += P[k * n + j] * Ld[j] * P[m * n + j];
+            PLPT[k * n + m] = t;
+        }
+    }
+
+    /* With Rv diagonal (always so in the estimators) the U block is eliminated first:
+     * U = -Rb^-1 B^T lam, Rb = Wu kron L_M diagonal, leaving
+     *   [[Wx kron PLPT + S kron w w^T, A^T], [A, -(G Wu^-1 G^T) kron L_M^-1]] [a; lam] = [r_a; r_lam]
+     * of size 2 l n instead of (2 l + e) n: the same solution, (2l/(2l+e))^3 of the LU's work. */
+    int reduced = 1;
+    for (int p = 0; p < e; p++)
+        for (int r = 0; r < e; r++)
+            if ((p != r && Wu[p * e + r] != 0.0) || (p == r && !(Wu[p * e + p] > 0.0))) reduced = 0;
+    const int sz = reduced ? 2 * ln : size;
+    const int r_u = ln, r_lam = reduced ? ln : ln + en;
+    memset(K, 0, sizeof(double) * (size_t)sz * (size_t)sz);
+    memset(Z, 0, sizeof(double) * (size_t)sz * (size_t)l);
+    for (int i = 0; i < l; i++)
+        for (int j = 0; j < l; j++) {
+            double wx = Wx[i * l + j], s = S[i * l + j], fd = F[j * l + i]; /* Fd = F^T */
+            for (int k = 0; k < n; k++) {
+                double *row = K + (size_t)(i * n + k) * sz;
+                for (int m = 0; m < n; m++) row[j * n + m] = wx * PLPT[k * n + m] + s * wv[k] * wv[m];
+                for (int m = 0; m < n; m++) {
+                    /* A[i n + k, j n + m] = Fd_ij P^T_km - delta; placed at (lam, a) and (a, lam) */
+                    double a = fd * P[m * n + k] - ((i == j && k == m) ? 1.0 : 0.0);
+                    K[(size_t)(r_lam + i * n + k) * sz + j * n + m] = a;
+                    K[(size_t)(j * n + m) * sz + r_lam + i * n + k] = a;
+                }
+                Z[(i * n + k) * l + j] = -(wx * PLd1[k] + s * wv[k]);
+                Z[(r_lam + i * n + k) * l + j] = -fd * d1[k];
+            }
+        }
+    if (reduced) {
+        for (int i = 0; i < l; i++)
+            for (int j = 0; j < l; j++) {
+                double c = 0.0;   /* (G Wu^-1 G^T)_ij, G = H^T */
+                for (int p = 0; p < e; p++) c += H[p * l + i] * H[p * l + j] / Wu[p * e + p];
+                for (int k = 0; k < n; k++) K[(size_t)(r_lam + i * n + k) * sz + r_lam + j * n + k] = -c / Ld[k];
+            }
+    } else {
+        for (int p = 0; p < e; p++) {
+            for (int r = 0; r < e; r++)
+                for (int k = 0; k < n; k++) K[(size_t)(r_u + p * n + k) * sz + r_u + r * n + k] = Wu[p * e + r] * Ld[k];
+            for (int i = 0; i < l; i++) {
+                double g = H[p * l + i];  /* G = H^T: G_ip = H_pi */
+                for (int k = 0; k < n; k++) {
+                    K[(size_t)(r_lam + i * n + k) * sz + r_u + p * n + k] = g;
+                    K[(size_t)(r_u + p * n + k) * sz + r_lam + i * n + k] = g;
+                }
+            }
+        }
+    }
+
+    int st = fk_lu_solve(sz, K, l, Z, w->piv);
+    if (st != FK_OK) return st;
+    double *U = w->U;
+    for (int p = 0; p < e; p++)
+        for (int k = 0; k < n; k++)
+            for (int r = 0; r < l; r++) {
+                if (reduced) {
+                    double g = 0.0;
+                    for (int i = 0; i < l; i++) g += H[p * l + i] * Z[(r_lam + i * n + k) * l + r];
+                    U[(p * n + k) * l + r] = -g / (Wu[p * e + p] * Ld[k]);
+                } else {
+                    U[(p * n + k) * l + r] = Z[(r_u + p * n + k) * l + r];
+                }
+            }
+
+    /* X = (I kron P^T) a + I kron d1; xT = I + (I kron w^T) a */
+    double xT[9];
+    for (int i = 0; i < l; i++)
+        for (int r = 0; r < l; r++) {
+            double s = (i == r) ? 1.0 : 0.0;
+            for (int k = 0; k < n; k++) {
+                double x = (i == r) ? d1[k] : 0.0;
+                for (int m = 0; m < n; m++) x += P[m * n + k] * Z[(i * n + m) * l + r];
+                X[(i * n + k) * l + r] = x;
+                s += wv[k] * Z[(i * n + k) * l + r];
+            }
+            xT[i * l + r] = s;
+        }
+    double V[9];
+    for (int r = 0; r < l; r++)
+        for (int c = 0; c < l; c++) {
+            double v = 0.0;
+            for (int i = 0; i < l; i++)
+                for (int j = 0; j < l; j++) {
+                    double wx = Wx[i * l + j], t = 0.0;
+                    if (wx != 0.0) {
+                        for (int k = 0; k < n; k++) t += X[(i * n + k) * l + r] * Ld[k] * X[(j * n + k) * l + c];
+                        v += wx * t;
+                    }
+                    v += xT[i * l + r] * S[i * l + j] * xT[j * l + c];
+                }
+            for (int p = 0; p < e; p++)
+                for (int q = 0; q < e; q++) {
+                    double wu = Wu[p * e + q], t = 0.0;
+                    if (wu == 0.0) continue;
+                    for (int k = 0; k < n; k++)
+                        t += U[(p * n + k) * l + r] * Ld[k] * U[(q * n + k) * l + c];
+                    v += wu * t;
+                }
+            V[r * l + c] = v;
+        }
+    for (int r = 0; r < l; r++)
+        for (int c = 0; c < l; c++) Sigma[r * l + c] = 0.5 * (V[r * l + c] + V[c * l + r]);
+
+    /* L = Sigma H^T Rv^-1 = (Rv^-1 H Sigma)^T */
+    double A[FK_MAX_E * FK_MAX_E], B[FK_MAX_E * FK_L];
+    int piv[FK_MAX_E];
+    memcpy(A, Wu, sizeof(double) * (size_t)(e * e));
+    for (int p = 0; p < e; p++)
+        for (int c = 0; c < l; c++) {
+            double s = 0.0;
+            for (int i = 0; i < l; i++) s += H[p * l + i] * Sigma[i * l + c];
+            B[p * l + c] = s;
+        }
+    st = fk_lu_solve(e, A, l, B, piv);
+    if (st != FK_OK) return st;
+    for (int i = 0; i < l; i++)
+        for (int p = 0; p < e; p++) L[i * e + p] = B[p * l + i];
+    return FK_OK;
+}
+
+/* ------------------------------------------------------------------------------------------ */
+/* parameters and state                                                                        */
+/* ------------------------------------------------------------------------------------------ */
+
+void fk_default_params(fk_params *p)
+{
+    /* the defaults of _euler_common.COMMON_PARAMS and bplpo.BPLPOEstimator.params */
+    memset(p, 0, sizeof *p);
+    p->estimator = FK_BPLPO;
+    p->model = FK_ANGLES;
+    p->q[0] = 1.1e-3; p->q[1] = 1.1e-3; p->q[2] = 1.6e-1;
+    p->r[0] = 0.9; p->r[1] = 0.9; p->r[2] = 0.5; p->r[3] = 0.5;
+    p->gravity = 9.80665;
+    p->sigma0[0] = 1e-2; p->sigma0[1] = 1e-2; p->sigma0[2] = 2.5e-1;
+    p->cos_min = 1e-2;
+    p->sigma_max = 10.0;
+    p->mode = FK_RECURSIVE;
+    p->n_blocks = 3;
+    p->m_orders = 2;
+    p->horizon = 1.0;
+    p->gain_refresh = FK_REFRESH_STEP;
+    p->refresh_k = 10;
+    p->refresh_threshold = 1.0 * FK_PI / 180.0;
+}
+
+#define CHECK(cond, ...) do { if (!(cond)) { if (message && size) snprintf(message, size, __VA_ARGS__); return FK_ERR_PARAM; } } while (0)
+
+int fk_check_params(const fk_params *p, char *message, size_t size)
+{
+    CHECK(p->estimator == FK_EKF || p->estimator == FK_BPLPO, "estimator must be 0 (ekf) or 1 (bplpo), got %d", p->estimator);
+    CHECK(p->model == FK_ANGLES || p->model == FK_VECTOR, "model must be 0 (angles) or 1 (vector), got %d", p->model);
+    for (int i = 0; i < 3; i++) {
+        CHECK(isfinite(p->q[i]) && p->q[i] >= 0.0, "q[%d] must be finite and >= 0 rad^2/s^2, got %g", i + 1, p->q[i]);
+        CHECK(isfinite(p->sigma0[i]) && p->sigma0[i] >= 0.0, "sigma0[%d] must be finite and >= 0 rad^2, got %g", i + 1, p->sigma0[i]);
+    }
+    for (int i = 0; i < fk_measurement_size(p); i++)
+        CHECK(isfinite(p->r[i]) && p->r[i] >= 1e-12, "r[%d] must be finite and >= 1e-12, got %g", i + 1, p->r[i]);
+    CHECK(isfinite(p->gravity) && p->gravity >= 1.0 && p->gravity <= 20.0, "gravity must be in [1, 20] m/s^2, got %g", p->gravity);
+    CHECK(isfinite(p->cos_min) && p->cos_min > 0.0 && p->cos_min < 1.0, "cos_min must be in (0, 1), got %g", p->cos_min);
+    CHECK(isfinite(p->sigma_max) && p->sigma_max > 0.0, "sigma_max must be > 0 rad^2, got %g", p->sigma_max);
+    if (p->estimator == FK_BPLPO) {
+        CHECK(p->mode == FK_RECURSIVE || p->mode == FK_SLIDING, "mode must be 0 (recursive) or 1 (sliding), got %d", p->mode);
+        CHECK(p->n_blocks >= 1 && p->n_blocks <= FK_MAX_N, "n_blocks must be in [1, %d] (the C core's FK_MAX_N), got %d", FK_MAX_N, p->n_blocks);
+        CHECK(p->m_orders >= 1 && p->m_orders <= FK_MAX_M, "m_orders must be in [1, %d] (the C core's FK_MAX_M), got %d", FK_MAX_M, p->m_orders);
+        CHECK(isfinite(p->horizon) && p->horizon >= 1e-3 && p->horizon <= 600.0, "horizon must be in [0.001, 600] s, got %g", p->horizon);
+        CHECK(p->gain_refresh >= FK_REFRESH_STEP && p->gain_refresh <= FK_REFRESH_ATTITUDE,
+              "gain_refresh must be 0 (step), 1 (every_k) or 2 (attitude_change), got %d", p->gain_refresh);
+        CHECK(p->refresh_k >= 1, "refresh_k must be >= 1, got %d", p->refresh_k);
+        CHECK(isfinite(p->refresh_threshold) && p->refresh_threshold >= 0.0, "refresh_threshold must be >= 0 rad, got %g", p->refresh_threshold);
+    }
+    return FK_OK;
+}
+#undef CHECK
+
+int fk_measurement_size(const fk_params *p) { return p->model == FK_VECTOR ? 4 : 3; }
+int fk_heading_row(const fk_params *p) { return fk_measurement_size(p) - 1; }
+int fk_accel_rows(const fk_params *p) { return p->model == FK_VECTOR ? 0x7 : 0x3; }
+
+void fk_init_state(const fk_params *p, const double x0[3], fk_state *s)
+{
+    memset(s, 0, sizeof *s);
+    fk_normalize_euler(x0, s->x);
+    for (int i = 0; i < 3; i++) {
+        s->sigma[i * 3 + i] = p->sigma0[i];
+        s->gain_x[i] = x0[i];
+    }
+    s->gain_rows = -1;
+}
+
+void fk_measurement_vector(const fk_params *p, const double f[3], double heading, double y[4])
+{
+    if (p->model == FK_ANGLES) {
+        fk_accel_roll_pitch(f, &y[0], &y[1]);
+        y[2] = heading;
+        y[3] = NAN;
+    } else {
+        y[0] = f[0]; y[1] = f[1]; y[2] = f[2]; y[3] = heading;
+    }
+}
+
+/* h(x) and H = dh/dx, all rows (ahrs.measurement_model, measurement_jacobian: no pitch guard) */
+static void measurement_model(const fk_params *p, const double x[3], double h[4], double H[12])
+{
+    memset(H, 0, sizeof(double) * 12);
+    if (p->model == FK_ANGLES) {
+        h[0] = x[0]; h[1] = x[1]; h[2] = x[2]; h[3] = NAN;
+        H[0] = 1.0; H[4] = 1.0; H[8] = 1.0;
+        return;
+    }
+    double g = p->gravity;
+    double sp = sin(x[0]), cp = cos(x[0]), st = sin(x[1]), ct = cos(x[1]);
+    /* specific force at rest = -gravity_body(x); the negation is applied as in the Python (-(g ...)) */
+    h[0] = -(-g * st); h[1] = -(g * ct * sp); h[2] = -(g * ct * cp); h[3] = x[2];
+    H[1] = g * ct;
+    H[3] = -g * ct * cp; H[4] = g * st * sp;
+    H[6] = g * ct * sp;  H[7] = g * st * cp;
+    H[11] = 1.0;
+}
+
+static int is_angle_row(const fk_params *p, int i)
+{
+    return p->model == FK_ANGLES ? (i == 0 || i == 2) : (i == 3);
+}
+
+/* _euler_common.reduced_measurement: nu (e), H (e, 3), r (e) of the present rows; nu_full (4) */
+static int reduced_measurement(const fk_params *p, const double x[3], const double y[4], int rows,
+                               double *nu, double *H, double *r, double nu_full[4], int idx[4])
+{
+    double h[4], Hall[12];
+    int e_full = fk_measurement_size(p), e = 0;
+    for (int i = 0; i < 4; i++) nu_full[i] = NAN;
+    if (!rows) return 0;
+    measurement_model(p, x, h, Hall);
+    for (int i = 0; i < e_full; i++) {
+        if (!(rows & (1 << i))) continue;
+        double v = y[i] - h[i];
+        if (is_angle_row(p, i) && isfinite(v)) v = fk_wrap_pi(v);
+        nu[e] = v;
+        nu_full[i] = v;
+        for (int j = 0; j < 3; j++) H[e * 3 + j] = Hall[i * 3 + j];
+        r[e] = p->r[i];
+        idx[e] = i;
+        e++;
+    }
+    return e;
+}
+
+/* covariance_ceiling: P' = D P D, D = diag(min(1, sqrt(sigma_max / max(P_ii, sigma_max)))) */
+static int covariance_ceiling(double P[9], double sigma_max)
+{
+    int any = 0;
+    double s[3];
+    for (int i = 0; i < 3; i++)
+        if (P[i * 4] > sigma_max) any = 1;
+    if (!any) return 0;
+    for (int i = 0; i < 3; i++) {
+        double d = P[i * 4] > sigma_max ? P[i * 4] : sigma_max;
+        double v = sqrt(sigma_max / d);
+        s[i] = v < 1.0 ? v : 1.0;
+    }
+    for (int i = 0; i < 3; i++)
+        for (int j = 0; j < 3; j++) P[i * 3 + j] = P[i * 3 + j] * s[i] * s[j];
+    return 1;
+}
+
+static void symmetrize3(double P[9])
+{
+    for (int i = 0; i < 3; i++)
+        for (int j = i + 1; j < 3; j++) {
+            double m = 0.5 * (P[i * 3 + j] + P[j * 3 + i]);
+            P[i * 3 + j] = m;
+            P[j * 3 + i] = m;
+        }
+}
+
+/* C (r x c) = A (r x k) B (k x c), all row-major; transposes via strides */
+static void matmul(int r, int k, int c, const double *A, int a_rs, int a_cs, const double *B, int b_rs,
+                   int b_cs, double *C)
+{
+    for (int i = 0; i < r; i++)
+        for (int j = 0; j < c; j++) {
+            double s = 0.0;
+            for (int m = 0; m < k; m++) s += A[i * a_rs + m * a_cs] * B[m * b_rs + j * b_cs];
+            C[i * c + j] = s;
+        }
+}
+
+/* W = B diag(q) B^T */
+static void process_weight(const double B[9], const double q[3], double W[9])
+{
+    double Bq[9];
+    for (int i = 0; i < 3; i++)
+        for (int j = 0; j < 3; j++) Bq[i * 3 + j] = B[i * 3 + j] * q[j];
+    matmul(3, 3, 3, Bq, 3, 1, B, 1, 3, W);
+}
+
+/* ------------------------------------------------------------------------------------------ */
+/* EKF step (ekf.ekf_step, steps 1 to 7)                                                       */
+/* ------------------------------------------------------------------------------------------ */
+
+static int ekf_step(const fk_params *p, fk_state *s, double dt, const double omega[3], const double y[4],
+                    int rows, double nu_full[4], int *flags)
+{
+    double F[9], B[9], f[3], xp[3], tmp[3], Fd[9], FP[9], P[9], W[9];
+    int guard = 0;
+    fk_kinematics_jacobian(s->x, omega, p->cos_min, F);                               /* 2 */
+    fk_input_matrix(s->x, p->cos_min, B);
+    fk_guarded_cos(s->x[1], p->cos_min, &guard);
+    fk_kinematics(s->x, omega, p->cos_min, f);                                        /* 3 */
+    for (int i = 0; i < 3; i++) tmp[i] = s->x[i] + dt * f[i];
+    fk_normalize_euler(tmp, xp);
+    for (int i = 0; i < 9; i++) Fd[i] = ((i % 4) == 0 ? 1.0 : 0.0) + dt * F[i];      /* 4 */
+    matmul(3, 3, 3, Fd, 3, 1, s->sigma, 3, 1, FP);
+    matmul(3, 3, 3, FP, 3, 1, Fd, 1, 3, P);
+    process_weight(B, p->q, W);
+    for (int i = 0; i < 9; i++) P[i] += dt * W[i];
+
+    double nu[4], H[12], r[4];
+    int idx[4];
+    int e = reduced_measurement(p, xp, y, rows, nu, H, r, nu_full, idx);              /* 5 */
+    double x_new[3], gain[12];
+    if (e > 0) {                                                                       /* 6 */
+        double HP[12], S[16], KT[12], K[12], A[9], AP[9], KR[12], KRK[9];
+        int piv[4];
+        matmul(e, 3, 3, H, 3, 1, P, 3, 1, HP);
+        matmul(e, 3, e, HP, 3, 1, H, 1, 3, S);
+        for (int i = 0; i < e; i++) S[i * e + i] += r[i] / dt;
+        memcpy(KT, HP, sizeof(double) * (size_t)(e * 3));
+        int st = fk_lu_solve(e, S, 3, KT, piv);
+        if (st != FK_OK) return st;
+        for (int i = 0; i < 3; i++)
+            for (int j = 0; j < e; j++) K[i * e + j] = KT[j * 3 + i];
+        for (int i = 0; i < 3; i++) {
+            double c = 0.0;
+            for (int j = 0; j < e; j++) c += K[i * e + j] * nu[j];
+            tmp[i] = xp[i] + c;
+        }
+        fk_normalize_euler(tmp, x_new);
+        matmul(3, e, 3, K, e, 1, H, 3, 1, A);
+        for (int i = 0; i < 9; i++) A[i] = ((i % 4) == 0 ? 1.0 : 0.0) - A[i];
+        matmul(3, 3, 3, A, 3, 1, P, 3, 1, AP);
+        matmul(3, 3, 3, AP, 3, 1, A, 1, 3, P);
+        for (int i = 0; i < 3; i++)
+            for (int j = 0; j < e; j++) KR[i * e + j] = K[i * e + j] * (r[j] / dt);
+        matmul(3, e, 3, KR, e, 1, K, 1, e, KRK);
+        for (int i = 0; i < 9; i++) P[i] += KRK[i];
+        for (int i = 0; i < 3 * e; i++) gain[i] = K[i] / dt;
+    } else {
+        memcpy(x_new, xp, sizeof x_new);
+    }
+    symmetrize3(P);                                                                    /* 7 */
+    int ceiling = covariance_ceiling(P, p->sigma_max);
+    if (!all_finite(P, 9) || !all_finite(x_new, 3)) return FK_ERR_SINGULAR;
+    memcpy(s->x, x_new, sizeof x_new);
+    memcpy(s->sigma, P, sizeof P);
+    memcpy(s->gain, gain, sizeof(double) * (size_t)(3 * e));
+    s->gain_rows = rows;
+    memcpy(s->gain_x, x_new, sizeof x_new);
+    s->since_refresh_t = 0.0;
+    s->since_refresh_steps = 0;
+    if (flags) *flags = (guard ? FK_FLAG_PITCH_GUARD : 0) | (ceiling ? FK_FLAG_CEILING : 0) | FK_FLAG_REFRESHED;
+    return FK_OK;
+}
+
+/* ------------------------------------------------------------------------------------------ */
+/* BPLPO step (bplpo.bplpo_step, steps 1 to 4)                                                 */
+/* ------------------------------------------------------------------------------------------ */
+
+static int refresh_due(const fk_params *p, const fk_state *s, int rows)
+{
+    if (s->gain_rows < 0 || s->gain_rows != rows) return 1;
+    if (p->gain_refresh == FK_REFRESH_STEP) return 1;
+    if (p->gain_refresh == FK_REFRESH_EVERY_K) return s->since_refresh_steps + 1 >= p->refresh_k;
+    double moved = 0.0;
+    for (int i = 0; i < 3; i++) {
+        double d = fabs(fk_wrap_pi(s->x[i] - s->gain_x[i]));
+        if (d > moved) moved = d;
+    }
+    return moved > p->refresh_threshold;
+}
+
+/* (H, Rv) of the present rows at x (bplpo._measurement_rows); with no row, a zero row of unit noise
+ * (no information). Returns e; Rv is (e, e). */
+static int measurement_rows(const fk_params *p, const double x[3], int rows, double H[12], double Rv[16])
+{
+    double hall[4], Hall[12];
+    int e = 0;
+    memset(Rv, 0, sizeof(double) * 16);
+    if (!rows) {
+        H[0] = H[1] = H[2] = 0.0;
+        Rv[0] = 1.0;
+        return 1;
+    }
+    measurement_model(p, x, hall, Hall);
+    for (int i = 0; i < fk_measurement_size(p); i++)
+        if (rows & (1 << i)) {
+            for (int j = 0; j < 3; j++) H[e * 3 + j] = Hall[i * 3 + j];
+            e++;
+        }
+    for (int i = 0, k = 0; i < fk_measurement_size(p); i++)
+        if (rows & (1 << i)) { Rv[k * e + k] = p->r[i]; k++; }
+    return e;
+}
+
+/* bplpo.riccati_step: one N = 1, M = 2 step of the filter Riccati equation over T seconds, by the
+ * time scaling s = t / T: the problem on [0, T] with (F, Qw, Rv) is the one on [0, 1] with
+ * (T F, T Qw, Rv / T), whose gain is T L. Outputs L (3, e) = g.L / T and the symmetrized Sigma. */
+static int riccati_step(const fk_params *p, fk_workspace *w, const double F[9], const double B[9],
+                        const double H[12], const double Rv[16], int e, const double sigma[9], double T,
+                        double L[12], double sigma_out[9])
+{
+    double TF[9], Tq[3], W[9], Rs[16];
+    for (int i = 0; i < 9; i++) TF[i] = T * F[i];
+    for (int i = 0; i < 3; i++) Tq[i] = T * p->q[i];
+    process_weight(B, Tq, W);
+    for (int i = 0; i < e * e; i++) Rs[i] = Rv[i] / T;
+    int st = fk_observer_gain(w, TF, H, e, W, Rs, sigma, 1.0, 1, 2, L, sigma_out);
+    if (st != FK_OK) return st;
+    for (int i = 0; i < 3 * e; i++) L[i] /= T;
+    symmetrize3(sigma_out);
+    return FK_OK;
+}
+
+static int bplpo_step(const fk_params *p, fk_state *s, fk_workspace *w, double dt, const double omega[3],
+                      const double y[4], int rows, double nu_full[4], int *flags)
+{
+    const double *x = s->x;
+    int guard = 0, ceiling = 0;
+    fk_guarded_cos(x[1], p->cos_min, &guard);
+    double t_acc = s->since_refresh_t + dt;                                            /* 2 */
+    int refreshed = refresh_due(p, s, rows);
+    double sigma[9], L[12];
+    int e_gain = 0;
+    if (refreshed) {
+        double F[9], B[9], H[12], Rv[16];
+        fk_kinematics_jacobian(x, omega, p->cos_min, F);
+        fk_input_matrix(x, p->cos_min, B);
+        int e = measurement_rows(p, x, rows, H, Rv);
+        int st;
+        if (p->mode == FK_RECURSIVE) {
+            memcpy(sigma, s->sigma, sizeof sigma);
+            if (s->since_refresh_t > 0.0) {
+                /* catch up over the steps since the last refresh, with the rows in effect then */
+                double H0[12], R0[16], L0[12], caught[9];
+                int e0 = measurement_rows(p, x, s->gain_rows, H0, R0);
+                st = riccati_step(p, w, F, B, H0, R0, e0, sigma, s->since_refresh_t, L0, caught);
+                if (st != FK_OK) return st;
+                ceiling = covariance_ceiling(caught, p->sigma_max);
+                memcpy(sigma, caught, sizeof sigma);
+            }
+            double next[9];
+            st = riccati_step(p, w, F, B, H, Rv, e, sigma, dt, L, next);
+            if (st != FK_OK) return st;
+            if (covariance_ceiling(next, p->sigma_max)) ceiling = 1;
+            memcpy(sigma, next, sizeof sigma);
+        } else {
+            double W[9], S0[9] = {0};
+            process_weight(B, p->q, W);
+            for (int i = 0; i < 3; i++) S0[i * 4] = p->sigma0[i];
+            st = fk_observer_gain(w, F, H, e, W, Rv, S0, p->horizon, p->n_blocks, p->m_orders, L, sigma);
+            if (st != FK_OK) return st;
+            symmetrize3(sigma);
+        }
+        e_gain = rows ? e : 0;
+    }
+    double nu[4], Hr[12], r[4];
+    int idx[4];
+    int e = reduced_measurement(p, x, y, rows, nu, Hr, r, nu_full, idx);               /* 3 */
+    const double *gain = refreshed ? L : s->gain;
+    double f[3], tmp[3], x_new[3];
+    fk_kinematics(x, omega, p->cos_min, f);                                            /* 4 */
+    for (int i = 0; i < 3; i++) {
+        double c = 0.0;
+        for (int j = 0; j < e; j++) c += gain[i * e + j] * nu[j];
+        tmp[i] = x[i] + dt * (e ? f[i] + c : f[i]);
+    }
+    fk_normalize_euler(tmp, x_new);
+    if (!all_finite(x_new, 3)) return FK_ERR_SINGULAR;
+    if (refreshed) {
+        memcpy(s->sigma, sigma, sizeof sigma);
+        memcpy(s->gain, L, sizeof(double) * (size_t)(3 * e_gain));
+        s->gain_rows = rows;
+        memcpy(s->gain_x, s->x, sizeof s->gain_x);
+        s->since_refresh_t = 0.0;
+        s->since_refresh_steps = 0;
+    } else {
+        s->since_refresh_t = t_acc;
+        s->since_refresh_steps += 1;
+    }
+    memcpy(s->x, x_new, sizeof x_new);
+    if (flags) *flags = (guard ? FK_FLAG_PITCH_GUARD : 0) | (ceiling ? FK_FLAG_CEILING : 0) | (refreshed ? FK_FLAG_REFRESHED : 0);
+    return FK_OK;
+}
+
+int fk_step(const fk_params *p, fk_state *s, fk_workspace *w, double dt, const double omega_measured[3],
+            const double bias[3], const double y[4], int rows, double nu_full[4], int *flags)
+{
+    double omega[3], nu_tmp[4];
+    if (!(dt > 0.0) || !isfinite(dt) || !all_finite(omega_measured, 3) || !all_finite(bias, 3)) return FK_ERR_INPUT;
+    rows &= (1 << fk_measurement_size(p)) - 1;
+    for (int i = 0; i < fk_measurement_size(p); i++)
+        if ((rows & (1 << i)) && !isfinite(y[i])) return FK_ERR_INPUT;
+    for (int i = 0; i < 3; i++) omega[i] = omega_measured[i] - bias[i];                 /* 1 */
+    if (!nu_full) nu_full = nu_tmp;
+    if (p->estimator == FK_EKF) return ekf_step(p, s, dt, omega, y, rows, nu_full, flags);
+    return bplpo_step(p, s, w, dt, omega, y, rows, nu_full, flags);
+}
+
+void fk_padded_gain(const fk_params *p, const fk_state *s, double out[12])
+{
+    for (int i = 0; i < 12; i++) out[i] = NAN;
+    if (s->gain_rows < 0) return;
+    int e = 0, cols[4];
+    for (int i = 0; i < fk_measurement_size(p); i++)
+        if (s->gain_rows & (1 << i)) cols[e++] = i;
+    for (int i = 0; i < 3; i++)
+        for (int j = 0; j < e; j++) out[i * 4 + cols[j]] = s->gain[i * e + j];
+}
+
+/* ------------------------------------------------------------------------------------------ */
+/* the driver over arrays (_euler_common.EulerEstimator, one heading port, initial = "given")  */
+/* ------------------------------------------------------------------------------------------ */
+
+void fk_driver_init(fk_driver *d)
+{
+    memset(d, 0, sizeof *d);
+    d->accel_t = -INFINITY;
+    d->heading_t = -INFINITY;
+}
+
+static void emit(const fk_params *p, const fk_state *s, long k, const double nu[4], int aid, double *x_out,
+                 double *nu_out, double *norm_out, double *aid_out, double *gain_out, double *emitted)
+{
+    if (x_out) memcpy(x_out + 3 * k, s->x, sizeof(double) * 3);
+    if (nu_out) memcpy(nu_out + 4 * k, nu, sizeof(double) * 4);
+    if (norm_out) {
+        double sum = 0.0;
+        int any = 0;
+        for (int i = 0; i < 4; i++)
+            if (isfinite(nu[i])) { sum += nu[i] * nu[i]; any = 1; }
+        norm_out[k] = any ? sqrt(sum) : NAN;
+    }
+    if (aid_out) aid_out[k] = aid;
+    if (gain_out) fk_padded_gain(p, s, gain_out + 12 * k);
+    if (emitted) emitted[k] = 1.0;
+}
+
+int fk_run(const fk_params *p, fk_state *s, fk_workspace *w, fk_driver *d, const double x0[3],
+           double max_dt, double aid_timeout, int aid_code, long n, const double *t, const double *gyro,
+           const double *accel, const double *bias, const double *heading, const double *heading_valid,
+           double *x_out, double *nu_out, double *norm_out, double *aid_out, double *gain_out,
+           double *emitted, long *failed_at)
+{
+    static const double zero[3] = {0.0, 0.0, 0.0};
+    const double nan4[4] = {NAN, NAN, NAN, NAN};
+    double bias_now[3] = {0.0, 0.0, 0.0};
+    for (long k = 0; k < n; k++) {
+        const double tk = t[k];
+        if (x_out) for (int i = 0; i < 3; i++) x_out[3 * k + i] = NAN;
+        if (nu_out) for (int i = 0; i < 4; i++) nu_out[4 * k + i] = NAN;
+        if (norm_out) norm_out[k] = NAN;
+        if (aid_out) aid_out[k] = NAN;
+        if (gain_out) for (int i = 0; i < 12; i++) gain_out[12 * k + i] = NAN;
+        if (emitted) emitted[k] = 0.0;
+        /* events at equal times: accel, heading, bias, then gyro (PRIORITY) */
+        if (all_finite(accel + 3 * k, 3)) {
+            memcpy(d->accel, accel + 3 * k, sizeof d->accel);
+            d->accel_t = tk;
+        }
+        if (heading && heading_valid) {
+            double hv = heading[k], v = heading_valid[k];
+            if (!(isfinite(v) && v < 0.5) && isfinite(hv) && isfinite(v)) {
+                /* a newer sample before the next step supersedes the older one */
+                d->pending = 1;
+                d->pending_heading = fk_wrap_pi(hv);
+                d->heading_t = tk;
+            }
+        }
+        if (bias && all_finite(bias + 3 * k, 3)) memcpy(bias_now, bias + 3 * k, sizeof bias_now);
+        else if (!bias) memcpy(bias_now, zero, sizeof bias_now);
+        const double *wk = gyro + 3 * k;
+        if (!d->initialised) {
+            if (!all_finite(wk, 3)) continue;
+            fk_init_state(p, x0, s);
+            d->initialised = 1;
+            d->t_prev = tk;
+            d->pending = 0;   /* aid samples before initialisation are discarded */
+            emit(p, s, k, nan4, FK_AID_NONE, x_out, nu_out, norm_out, aid_out, NULL, emitted);
+            continue;   /* the completing sample's gain output is NaN: no gain yet */
+        }
+        if (!(tk > d->t_prev)) continue;
+        if (!all_finite(wk, 3)) {
+            emit(p, s, k, nan4, FK_AID_NONE, x_out, nu_out, norm_out, aid_out, gain_out, emitted);
+            continue;
+        }
+        double dt = tk - d->t_prev;
+        d->t_prev = tk;
+        if (dt > max_dt) dt = max_dt;
+        int aid = FK_AID_NONE;
+        double hd = NAN;
+        if (tk - d->heading_t <= aid_timeout && d->pending) {
+            aid = aid_code;
+            hd = d->pending_heading;
+        }
+        d->pending = 0;   /* a pending sample is used at this step or dropped */
+        int accel_ok = tk - d->accel_t <= aid_timeout;
+        double f[3], y[4], nu[4];
+        for (int i = 0; i < 3; i++) f[i] = accel_ok ? d->accel[i] : NAN;
+        fk_measurement_vector(p, f, hd, y);
+        int rows = (accel_ok ? fk_accel_rows(p) : 0) | (aid != FK_AID_NONE ? (1 << fk_heading_row(p)) : 0);
+        int st = fk_step(p, s, w, dt, wk, bias_now, y, rows, nu, NULL);
+        if (st != FK_OK) {
+            if (failed_at) *failed_at = k;
+            return st;
+        }
+        emit(p, s, k, nu, aid, x_out, nu_out, norm_out, aid_out, gain_out, emitted);
+    }
+    return FK_OK;
+}
+
+/* ------------------------------------------------------------------------------------------ */
+/* calibrations (FMU)                                                                          */
+/* ------------------------------------------------------------------------------------------ */
+
+void fk_calibrate_gyro(const fk_calibration *c, const double raw[3], double out[3])
+{
+    for (int i = 0; i < 3; i++) out[i] = raw[i] - c->gyro_bias[i];
+}
+
+int fk_mag_heading(const fk_calibration *c, const double mag[3], const double accel[3], double *heading)
+{
+    double d[3], m[3], roll, pitch;
+    if (!all_finite(mag, 3) || !all_finite(accel, 3)) return 0;
+    for (int i = 0; i < 3; i++) d[i] = mag[i] - c->hard_iron[i];
+    for (int i = 0; i < 3; i++) m[i] = c->soft_iron[i * 3] * d[0] + c->soft_iron[i * 3 + 1] * d[1] + c->soft_iron[i * 3 + 2] * d[2];
+    fk_accel_roll_pitch(accel, &roll, &pitch);
+    double sp = sin(roll), cp = cos(roll), st = sin(pitch), ct = cos(pitch);
+    /* paper section 2.2 (design note 6): M_h_y = M_y cos phi - M_z sin phi (not +) */
+    double mhx = m[0] * ct + m[1] * st * sp + m[2] * cp * st;
+    double mhy = m[1] * cp - m[2] * sp;
+    if (mhx == 0.0 && mhy == 0.0) return 0;
+    double raw = atan2(-mhy, mhx);
+    /* PAPER ERROR 5: psi_m = psi_raw + delta_psi(psi_raw), not delta_psi alone */
+    const double *k = c->swing;
+    double psi = raw + k[0] + k[1] * sin(raw) + k[2] * cos(raw) + k[3] * sin(2.0 * raw) + k[4] * cos(2.0 * raw);
+    *heading = fk_wrap_pi(psi);
+    return isfinite(*heading);
+}
+
+int fk_steps(const fk_params *p, fk_state *s, fk_workspace *w, long n, const double *dt,
+             const double *omega_measured, const double *bias, const double *y, const int *rows,
+             double *x_out, double *nu_out, double *gain_out, int *flags_out, long *failed_at)
+{
+    for (long k = 0; k < n; k++) {
+        double nu[4];
+        int flags = 0;
+        int st = fk_step(p, s, w, dt[k], omega_measured + 3 * k, bias + 3 * k, y + 4 * k, rows[k], nu, &flags);
+        if (st != FK_OK) {
+            if (failed_at) *failed_at = k;
+            return st;
+        }
+        if (x_out) memcpy(x_out + 3 * k, s->x, sizeof(double) * 3);
+        if (nu_out) memcpy(nu_out + 4 * k, nu, sizeof nu);
+        if (gain_out) fk_padded_gain(p, s, gain_out + 12 * k);
+        if (flags_out) flags_out[k] = flags;
+    }
+    return FK_OK;
+}
+
+size_t fk_struct_size(int which)
+{
+    switch (which) {
+    case 0: return sizeof(fk_params);
+    case 1: return sizeof(fk_state);
+    case 2: return sizeof(fk_workspace);
+    case 3: return sizeof(fk_driver);
+    case 4: return sizeof(fk_calibration);
+    default: return 0;
+    }
+}

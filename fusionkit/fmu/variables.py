@@ -1,0 +1,229 @@
+"""The one description of the FMU's variables.
+
+Every variable of the exported FMUs is listed here once: its name, causality, variability, type, value
+reference, start value, unit, description, and ``c_ref``, the C lvalue that stores it inside the
+model data (``d`` is a ``fk_model_data *``, see ``csrc/model.h``). :mod:`fusionkit.fmu.model_description`
+renders the FMI 2.0 and FMI 3.0 model descriptions *and* the C header with the value-reference enum and
+the access tables from this list, so the XML and the C code cannot drift apart.
+
+Names follow the estimator plugins' params (``q[1]`` is the first entry of the ``q`` param; arrays use
+the FMI "structured" naming convention, 1-based). Enumerated params are Integer variables:
+``estimator`` 0 ekf, 1 bplpo; ``model`` 0 angles, 1 vector; ``mode`` 0 recursive, 1 sliding;
+``gain_refresh`` 0 step, 1 every_k, 2 attitude_change. Value references are stable: they depend on the
+position in this list only, never on the estimator or the params.
+
+Semantics of a co-simulation step ``doStep(t, h)`` (see csrc/model.c): the inputs set before the call are
+the sensor samples the step consumes (the Python driver's sample at the end of the step), the step size
+is ``dt = min(h, max_dt)``, and the outputs are the estimate at ``t + h``. So the Python driver's run on
+samples ``t_0, t_1, ...`` (initialised at ``t_0``) is reproduced by feeding the sample of ``t_k+1`` at the
+communication point ``t_k``. Heading aid per step (paper Eq. 9, as the Python driver): GPS is the selected
+aid while its last fresh fix (``gps_valid`` and ``gps_speed >= min_gps_speed``) is at most ``aid_timeout``
+old, and is used only at steps with a fresh fix; otherwise the external ``heading_aid`` when
+``heading_aid_valid``, else the calibrated magnetometer heading (when ``use_magnetometer`` and the field is
+not zero). Every Real input must be finite (NaN is refused with an error), also while its valid flag is
+false.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+from typing import Any, Mapping
+
+import numpy as np
+
+TYPES = ("Real", "Integer", "Boolean")
+CAUSALITIES = ("parameter", "input", "output", "independent")
+VARIABILITIES = ("fixed", "tunable", "continuous", "discrete")
+
+MODEL_CODES = {"angles": 0, "vector": 1}
+MODE_CODES = {"recursive": 0, "sliding": 1}
+REFRESH_CODES = {"step": 0, "every_k": 1, "attitude_change": 2}
+ESTIMATOR_CODES = {"ekf": 0, "bplpo": 1}
+
+CALIBRATION_KEYS = ("gyro_bias", "hard_iron", "soft_iron", "swing", "min_gps_speed", "use_magnetometer")
+CALIBRATION_DEFAULTS: dict[str, Any] = {
+    "gyro_bias": [0.0, 0.0, 0.0],
+    "hard_iron": [0.0, 0.0, 0.0],
+    "soft_iron": [[1.0, 0.0, 0.0], [0.0, 1.0, 0.0], [0.0, 0.0, 1.0]],
+    "swing": [0.0, 0.0, 0.0, 0.0, 0.0],
+    "min_gps_speed": 2.0,
+    "use_magnetometer": True,
+}
+"""Calibration applied inside the FMU (identity by default). ``swing`` = (a, b, c, d, e), rad."""
+
+
+@dataclass(frozen=True)
+class Variable:
+    """One scalar FMU variable."""
+
+    name: str
+    vr: int
+    type: str
+    causality: str
+    variability: str
+    c_ref: str
+    start: float | int | bool | None
+    unit: str = ""
+    description: str = ""
+
+    def __post_init__(self) -> None:
+        if self.type not in TYPES or self.causality not in CAUSALITIES or self.variability not in VARIABILITIES:
+            raise ValueError(f"variable {self.name!r}: bad type/causality/variability "
+                             f"({self.type}, {self.causality}, {self.variability})")
+
+    @property
+    def kind(self) -> str:
+        """The C access kind: FK_FIXED, FK_TUNABLE, FK_INPUT, FK_OUTPUT or FK_INDEPENDENT."""
+        if self.causality == "parameter":
+            return "FK_FIXED" if self.variability == "fixed" else "FK_TUNABLE"
+        return {"input": "FK_INPUT", "output": "FK_OUTPUT", "independent": "FK_INDEPENDENT"}[self.causality]
+
+
+UNITS: dict[str, dict[str, float]] = {
+    # name: SI base-unit exponents (and factor), for <UnitDefinitions>
+    "s": {"s": 1},
+    "rad": {"rad": 1},
+    "rad/s": {"rad": 1, "s": -1},
+    "rad2": {"rad": 2},
+    "rad2/s2": {"rad": 2, "s": -2},
+    "m/s": {"m": 1, "s": -1},
+    "m/s2": {"m": 1, "s": -2},
+    "uT": {"kg": 1, "s": -2, "A": -1, "factor": 1e-6},
+}
+
+
+def _vec(name: str, n: int, values: Any) -> list[float]:
+    arr = np.asarray(values, dtype=float).reshape(-1)
+    if arr.shape != (n,) or not np.all(np.isfinite(arr)):
+        raise ValueError(f"{name} must be {n} finite numbers, got {values!r}")
+    return [float(v) for v in arr]
+
+
+def full_calibration(calibration: Mapping[str, Any] | None) -> dict[str, Any]:
+    """The calibration with defaults filled in and shapes checked (unknown keys refused)."""
+    cal = dict(CALIBRATION_DEFAULTS)
+    given = dict(calibration or {})
+    unknown = set(given) - set(CALIBRATION_KEYS)
+    if unknown:
+        raise ValueError(f"unknown calibration keys {sorted(unknown)}; known: {', '.join(CALIBRATION_KEYS)}")
+    cal.update(given)
+    out: dict[str, Any] = {
+        "gyro_bias": _vec("calibration gyro_bias (rad/s)", 3, cal["gyro_bias"]),
+        "hard_iron": _vec("calibration hard_iron (uT)", 3, cal["hard_iron"]),
+        "soft_iron": _vec("calibration soft_iron (3 x 3)", 9, cal["soft_iron"]),
+        "swing": _vec("calibration swing (a, b, c, d, e; rad)", 5, cal["swing"]),
+    }
+    speed = float(cal["min_gps_speed"])
+    if not (math.isfinite(speed) and speed >= 0.0):
+        raise ValueError(f"calibration min_gps_speed must be >= 0 m/s, got {cal['min_gps_speed']!r}")
+    out["min_gps_speed"] = speed
+    out["use_magnetometer"] = bool(cal["use_magnetometer"])
+    return out
+
+
+def variables(estimator: str, params: Mapping[str, Any], calibration: Mapping[str, Any] | None = None) -> tuple[Variable, ...]:
+    """The FMU's variables, with start values from the estimator's full params and the calibration.
+
+    ``params``: the estimator plugin's params with every key present (see
+    :func:`fusionkit.fmu.ccore.full_params`).
+    """
+    if estimator not in ESTIMATOR_CODES:
+        raise ValueError(f"estimator must be one of {', '.join(ESTIMATOR_CODES)}, got {estimator!r}")
+    p = params
+    cal = full_calibration(calibration)
+    bplpo = estimator == "bplpo"
+    r = list(p["r_angles"]) + [1.0] if p["model"] == "angles" else list(p["r_vector"])
+    out: list[Variable] = []
+
+    def add(name, type_, causality, variability, c_ref, start, unit="", description=""):
+        out.append(Variable(name, len(out), type_, causality, variability, c_ref, start, unit, description))
+
+    def add_vec(name, n, c_base, starts, causality, variability, unit, description, type_="Real"):
+        for i in range(n):
+            add(f"{name}[{i + 1}]", type_, causality, variability, f"{c_base}[{i}]", starts[i] if starts else None,
+                unit, f"{description} ({i + 1} of {n})")
+
+    add("time", "Real", "independent", "continuous", "d->time", None, "s", "simulation time")
+    # the estimator (structural: fixed)
+    add("estimator", "Integer", "parameter", "fixed", "d->p.estimator", ESTIMATOR_CODES[estimator], "",
+        "0 ekf, 1 bplpo")
+    add("model", "Integer", "parameter", "fixed", "d->p.model", MODEL_CODES[p["model"]], "",
+        "measurement model: 0 angles (roll, pitch, heading), 1 vector (specific force, heading)")
+    add_vec("q", 3, "d->p.q", _vec("q", 3, p["q"]), "parameter", "tunable", "rad2/s2",
+            "gyro noise intensity per body axis (process noise)")
+    add_vec("r", 4, "d->p.r", _vec("r", 4, r), "parameter", "tunable", "",
+            "measurement noise of each row: angles rad^2 (r[4] unused), vector (m/s^2)^2 x3 and rad^2")
+    add("gravity", "Real", "parameter", "fixed", "d->p.gravity", float(p["gravity"]), "m/s2",
+        "gravity magnitude of the vector model")
+    add_vec("sigma0", 3, "d->p.sigma0", _vec("sigma0", 3, p["sigma0"]), "parameter", "fixed", "rad2",
+            "initial error covariance diagonal (bplpo sliding: covariance at the start of every horizon)")
+    add_vec("initial_attitude", 3, "d->x0", _vec("initial_attitude", 3, p["initial_attitude"]), "parameter",
+            "fixed", "rad", "roll, pitch, heading at the start")
+    add("max_dt", "Real", "parameter", "tunable", "d->max_dt", float(p["max_dt"]), "s",
+        "longest filter step; a longer communication step is clipped to it")
+    add("aid_timeout", "Real", "parameter", "tunable", "d->aid_timeout", float(p["aid_timeout"]), "s",
+        "GPS heading counts as the selected aid for this long after its last valid fix (paper Eq. 9)")
+    add("mode", "Integer", "parameter", "fixed", "d->p.mode", MODE_CODES[p["mode"]] if bplpo else 0, "",
+        "bplpo: 0 recursive, 1 sliding")
+    add("n_blocks", "Integer", "parameter", "fixed", "d->p.n_blocks", int(p["n_blocks"]) if bplpo else 3, "",
+        "bplpo sliding: block-pulse count N (1 to 8)")
+    add("m_orders", "Integer", "parameter", "fixed", "d->p.m_orders", int(p["m_orders"]) if bplpo else 2, "",
+        "bplpo sliding: Legendre orders M (1 to 4)")
+    add("horizon", "Real", "parameter", "fixed", "d->p.horizon", float(p["horizon"]) if bplpo else 1.0, "s",
+        "bplpo sliding: dual horizon")
+    add("gain_refresh", "Integer", "parameter", "fixed", "d->p.gain_refresh",
+        REFRESH_CODES[p["gain_refresh"]] if bplpo else 0, "", "bplpo: 0 every step, 1 every refresh_k steps, "
+        "2 on attitude change")
+    add("refresh_k", "Integer", "parameter", "tunable", "d->p.refresh_k", int(p["refresh_k"]) if bplpo else 10,
+        "", "bplpo: steps between gain refreshes (gain_refresh = 1)")
+    add("refresh_threshold", "Real", "parameter", "tunable", "d->p.refresh_threshold",
+        float(p["refresh_threshold"]) if bplpo else float(np.deg2rad(1.0)), "rad",
+        "bplpo: attitude change that triggers a refresh (gain_refresh = 2)")
+    # calibrations applied inside the FMU
+    add_vec("gyro_bias", 3, "d->cal.gyro_bias", cal["gyro_bias"], "parameter", "tunable", "rad/s",
+            "gyro bias, true rate = measured - bias")
+    add_vec("hard_iron", 3, "d->cal.hard_iron", cal["hard_iron"], "parameter", "tunable", "uT",
+            "magnetometer hard iron")
+    for i in range(3):
+        for j in range(3):
+            add(f"soft_iron[{i + 1},{j + 1}]", "Real", "parameter", "tunable", f"d->cal.soft_iron[{3 * i + j}]",
+                cal["soft_iron"][3 * i + j], "", "magnetometer soft iron matrix: m = soft_iron (m_raw - hard_iron)")
+    add_vec("swing", 5, "d->cal.swing", cal["swing"], "parameter", "tunable", "rad",
+            "heading swing table a, b, c, d, e: psi = psi_raw + a + b sin + c cos + d sin 2 + e cos 2")
+    add("min_gps_speed", "Real", "parameter", "tunable", "d->cal.min_gps_speed", cal["min_gps_speed"], "m/s",
+        "GPS course is a heading at or above this ground speed")
+    add("use_magnetometer", "Boolean", "parameter", "tunable", "d->use_magnetometer", cal["use_magnetometer"], "",
+        "use the magnetometer heading when no GPS or external heading is selected")
+    # inputs
+    add_vec("gyro", 3, "d->u.gyro", [0.0] * 3, "input", "continuous", "rad/s", "measured body rate, FRD")
+    add_vec("accel", 3, "d->u.accel", [0.0, 0.0, -float(p["gravity"])], "input", "continuous", "m/s2",
+            "specific force, FRD (about [0, 0, -g] at rest, level)")
+    add_vec("mag", 3, "d->u.mag", [0.0] * 3, "input", "continuous", "uT", "magnetic field, FRD (zero: no magnetometer)")
+    add("heading_aid", "Real", "input", "continuous", "d->u.heading_aid", 0.0, "rad",
+        "external heading aid (a calibrated heading from outside), used when heading_aid_valid")
+    add("heading_aid_valid", "Boolean", "input", "discrete", "d->u.heading_aid_valid", False, "",
+        "true when heading_aid is a new sample for this step")
+    add("gps_course", "Real", "input", "continuous", "d->u.gps_course", 0.0, "rad", "GPS course over ground")
+    add("gps_speed", "Real", "input", "continuous", "d->u.gps_speed", 0.0, "m/s", "GPS ground speed")
+    add("gps_valid", "Boolean", "input", "discrete", "d->u.gps_valid", False, "",
+        "true when the GPS course is a new valid fix for this step")
+    # outputs
+    for name, c_ref, unit, doc in (("roll", "d->y.roll", "rad", "ZYX roll"), ("pitch", "d->y.pitch", "rad", "ZYX pitch"),
+                                   ("heading", "d->y.heading", "rad", "ZYX heading, (-pi, pi]"),
+                                   ("qw", "d->y.q[0]", "", "quaternion scalar part (body to NED)"),
+                                   ("qx", "d->y.q[1]", "", "quaternion x"), ("qy", "d->y.q[2]", "", "quaternion y"),
+                                   ("qz", "d->y.q[3]", "", "quaternion z")):
+        add(name, "Real", "output", "discrete", c_ref, None, unit, doc)
+    add("aid", "Integer", "output", "discrete", "d->y.aid", None, "",
+        "heading aid used at the last step: 0 none, 1 GPS, 2 magnetometer (or external heading)")
+    add("innovation_norm", "Real", "output", "discrete", "d->y.innovation_norm", None, "",
+        "Euclidean norm of the last innovation (heading wrapped; 0 before the first step)")
+    return tuple(out)
+
+
+def by_name(vs: tuple[Variable, ...]) -> dict[str, Variable]:
+    return {v.name: v for v in vs}
+
+
+__all__ = ["CALIBRATION_DEFAULTS", "UNITS", "Variable", "by_name", "full_calibration", "variables"]
