@@ -147,11 +147,15 @@ def cmd_batch(args) -> int:
 
 
 def cmd_export_fmu(args) -> int:
-    from .fmu.export import export_from_graph
+    from .fmu.export import ExportError
+    from .fmu.from_graph import export_from_graph
 
     reg = _registry(args)
     graph = load_graph(args.config, reg, args.set or ())
-    path = export_from_graph(graph, args.node, fmi_version=args.fmi, output=Path(args.output))
+    try:
+        path = export_from_graph(graph, args.node, fmi_version=args.fmi, output=Path(args.output), log=args.log)
+    except (ExportError, ValueError) as exc:
+        raise FusionkitError(f"export-fmu: {exc}") from None
     print(f"wrote {path}")
     return 0
 
@@ -224,6 +228,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--node", required=True)
     p.add_argument("--fmi", type=int, choices=(2, 3), default=2)
     p.add_argument("-o", "--output", required=True)
+    p.add_argument("--log", help="a run log of this graph: the calibrations fitted in it go into the FMU")
     with_set(p)
     p.set_defaults(func=cmd_export_fmu)
     return ap
