@@ -122,7 +122,7 @@ from core import fakeplugins
 reg = Registry.load()
 reg.register(fakeplugins, "tests", "0", "fakeplugins")
 g = parse_graph('''nodes:
-  src: {{plugin: spin, params: {{duration: 100000 s, rate: 200 Hz}}}}
+  src: {{plugin: spin, params: {{duration: 3000 s, rate: 200 Hz}}}}
 ''', reg)
 print("started", flush=True)
 run_graph(g, reg, {out!r}, chunk_seconds=1.0)
