@@ -43,11 +43,18 @@ linear in ``x0``; solving the KKT system for the ``l`` unit vectors ``x0 = e_i``
 accurate), and ``K(0) = Wu(0)^-1 G(0)^T P_hf`` (``u(0) = -K(0) x0``). Reading ``K`` off ``u(0)``
 converges only at ``O(h^M)``.
 
+Structured solver: for constant ``F, G, Wx, Wu`` the KKT system decouples into N identical blocks
+(block-pulse structure of ``P``), each of which is one Gauss-Legendre collocation step, i.e. a diagonal
+Pade step of the Hamiltonian system; ``value_matrix``, ``feedback_gain`` and ``observer_gain`` use that
+recursion by default (``method="structured"``: N solves of size 2 l) and the KKT system with
+``method="dense"``. Derivation in the notes above ``_value_matrix_structured``.
+
 Observer (section 4, duality with time reversal): see :func:`observer_gain`.
 """
 
 from __future__ import annotations
 
+import math
 from collections.abc import Callable
 from dataclasses import dataclass
 from functools import lru_cache
@@ -55,6 +62,7 @@ from typing import Any
 
 import numpy as np
 from scipy.integrate import solve_ivp
+from scipy.linalg.lapack import dgesv as _dgesv
 
 from .hybrid import (
     HybridBasis,
@@ -478,8 +486,167 @@ def _value_matrix_constant(F: np.ndarray, G: np.ndarray, Wx: np.ndarray, Wu: np.
     KR = np.bincount(tp.flat, weights=theta[tp.param] * tp.coef, minlength=size * (size + l))
     KR = KR.reshape(size, size + l)
     R = KR[:, size:]
-    z = _solve(KR[:, :size], R)
+    z = _solve(np.ascontiguousarray(KR[:, :size]), R)  # a strided view is 400x slower in threaded OpenBLAS
     return _value_from_solution(R, tf * Wx + S, z)
+
+
+# --- structured solver (constant coefficients) ------------------------------------------------
+#
+# Derivation (checked numerically against the dense KKT in tests/math/test_lq_structured.py; the steps
+# to port are in _value_matrix_structured's docstring).
+#
+# 1. Block decoupling. P = I_N kron E + (strictly upper ones) kron H with H = h e1 e1^T. Writing a, X, U
+#    as l x NM matrices with block columns a_n, X_n, U_n (l x M, e x M), X = a P + x0 d1^T reads
+#        X_n = a_n E + x_{n-1} e1^T,    x_n = x_{n-1} + h a_n e1   (x_0 = x0, x_N = x(tf) exactly),
+#    because H only carries each earlier block's integral forward. With constant data F~ = F kron I,
+#    Qb = Wx kron L_M and Rb = Wu kron L_M are block diagonal, so the dynamics and the cost are sums of
+#    one and the same block function of (x_{n-1}, a_n, U_n): the KKT system is the optimality system of
+#    an N-stage discrete LQ problem in the block-start states x_n (l entries). Eliminating a_n, U_n and
+#    the block's multipliers stage by stage (dynamic programming, exact for this QP) gives a backward
+#    recursion V_{n-1} = Phi(V_n), V_N = S, and P_hf = V_0.
+# 2. One block is one Gauss-Legendre collocation step. The block dynamics (I - F kron E^T) vec a_n =
+#    (F kron e1) x_{n-1} + (G kron I_M) vec U_n say Proj_{M-1}(x' - F x - G u) = 0 on the block, for
+#    x = x_{n-1} + integral a_n of degree M: the degree-M residual is a multiple of P_M, i.e. it vanishes
+#    at the M Gauss nodes (roots of P_M). Also Proj_{M-1} x = x at those nodes, so the block's cost
+#    terms are the M-node Gauss quadratures of x^T Wx x and u^T Wu u (exact, degree 2M - 2). The block
+#    is therefore the M-stage Gauss Runge-Kutta discretisation with stage controls; for a symplectic
+#    scheme with positive weights the discrete costate follows the same scheme (Hager, Numer. Math. 87,
+#    2000), so the block's optimality conditions are the Gauss step on the Hamiltonian system
+#        y' = Ham y,  y = [x; lam],  Ham = [[F, -G Wu^-1 G^T], [-Wx, -F^T]],  lam = V x,
+#    and for constant Ham the Gauss step is the diagonal (M, M) Pade approximant of exp(h Ham):
+#        Np y_{n-1} = Nm y_n,   Np = sum_k c_k (h Ham)^k,  Nm = sum_k c_k (-h Ham)^k,
+#        c_k = (2M - k)! M! / ((2M)! k! (M - k)!).
+# 3. With lam_n = V_n x_n and lam_{n-1} = V_{n-1} x_{n-1}, the block relation is linear in the pair
+#    (V_{n-1}, T_n), T_n: x_{n-1} -> x_n:
+#        [Np[:, l:],  -(Nm[:, :l] + Nm[:, l:] V_n)] [V_{n-1}; T_n] = -Np[:, :l]
+#    one 2l x 2l solve with l right-hand sides per block. No inverse of Np or Nm is formed, so the
+#    recursion stays defined when h eig(Ham) hits a pole of the Pade approximant (the dense KKT is
+#    regular there too; checked at h = 2 for M = 1).
+# So the (2 l + q) N M KKT system reduces to N solves of size 2 l (6 for the AHRS, independent of the
+# number of measurements q = e, which enters only through the l x l product G Wu^-1 G^T).
+# Round-off: at the AHRS sizes and rates the two paths agree to 2e-13 (tests). On stiff random blocks
+# (h max|F_ij| of 1 to 6) they differed by up to 4e-11; against a 40-digit solution of the same KKT
+# system (mpmath, a one-off check, not in the tests) the structured error was up to 4e-11 and the
+# dense one up to 1.4e-11, neither path more accurate in every case.
+
+_METHODS = ("dense", "structured")
+
+
+def _check_method(method: Any) -> str:
+    if method not in _METHODS:  # a str compare; also rejects non-str values
+        raise ValueError(f"method must be one of {_METHODS!r}, got {method!r}")
+    return method
+
+
+@lru_cache(maxsize=16)
+def _pade_half_coefficients(M: int) -> tuple[float, ...]:
+    """``c_k 2^k`` for ``k = 0..M``: the (M, M) Pade coefficients of ``exp`` in powers of ``Y = Z/2``.
+
+    ``c_k = (2M - k)! M! / ((2M)! k! (M - k)!)`` (numerator of the diagonal Pade approximant of
+    ``exp(z)``); working in ``Y = (h/2) Ham`` makes the first two coefficients exactly 1. M = 1: (1, 1);
+    M = 2: (1, 1, 1/3); M = 3: (1, 1, 2/5, 1/15).
+    """
+    f = math.factorial
+    return tuple(f(2 * M - k) * f(M) * 2**k / (f(2 * M) * f(k) * f(M - k)) for k in range(M + 1))
+
+
+def _small_solve(A: np.ndarray, B: np.ndarray) -> np.ndarray:
+    """``A^-1 B`` by LAPACK dgesv (LU with partial pivoting).
+
+    On a 6 x 6 system with 3 right-hand sides ``numpy.linalg.solve`` took 28 us here and dgesv 5.5 us
+    (medians, loaded 2-core machine): nearly all of it call overhead, which is what the structured
+    solver's time consists of at the AHRS sizes, not flops.
+    """
+    _, _, x, info = _dgesv(A, B)
+    if info != 0:
+        raise ValueError("the structured block system is singular (exactly, in floating point); "
+                         "check that Wu is positive definite, or use method='dense'")
+    return x
+
+
+def _value_matrix_structured(F: np.ndarray, GRG: np.ndarray, Wx: np.ndarray, S: np.ndarray,
+                             N: int, M: int, tf: float) -> np.ndarray:
+    """Value matrix ``P_hf`` of the constant-coefficient problem without the KKT system.
+
+    Equal (to round-off) to the dense KKT solution of the same hybrid-function problem; derivation in
+    the comment above. Inputs: ``F (l, l)``, ``GRG = G Wu^-1 G^T (l, l)`` (dual problem: ``H^T Rv^-1 H``
+    with ``F`` replaced by the model's ``F^T``), symmetric ``Wx``, ``S``; ``N`` blocks, ``M`` orders,
+    horizon ``tf``. Only ``h = tf / N`` enters (time scaling).
+
+    Algorithm (small dense operations; ``l2 = 2 l``):
+
+    1. ``Y = (h/2) [[F, -GRG], [-Wx, -F^T]]``                         (l2 x l2)
+    2. ``Ev = sum_{k even} g_k Y^k``, ``Od = sum_{k odd} g_k Y^k`` with ``g = _pade_half_coefficients(M)``
+       (M - 1 products of l2 x l2 matrices); ``Np = Ev + Od``, ``Nm = Ev - Od``.
+       M = 2: ``Ev = I + Y Y / 3``, ``Od = Y``.
+    3. ``V = S``; repeat N times (blocks n = N..1):
+         ``Bm = Nm[:, :l] + Nm[:, l:] V``                              (l2 x l product)
+         ``A = [Np[:, l:], -Bm]``                                       (l2 x l2)
+         solve ``A Z = -Np[:, :l]`` (LU, partial pivoting, l right-hand sides); ``V = Z[:l]``
+         (``Z[l:]`` is the block's closed-loop state map, not needed).
+       Then ``V = (V + V^T) / 2``: V is symmetric in exact arithmetic, the solves leave round-off.
+       (The code carries ``W = -V``, solving ``[Np[:, l:], -Nm[:, :l] + Nm[:, l:] W] [W'; -T] =
+       Np[:, :l]``, which is the same system with both unknown blocks negated and saves the
+       negations.)
+    4. ``P_hf = V``.
+
+    Recursive observer mode (N = 1, M = 2, ``tf = dt``, ``S = Sigma_k``) in closed form:
+    ``Y = (dt/2) [[F^T, -H^T Rv^-1 H], [-W, -F]]``, ``Ev = I + Y^2/3``,
+    ``[Ev[:, l:] + Y[:, l:],  -(Ev[:, :l] - Y[:, :l] + (Ev[:, l:] - Y[:, l:]) Sigma_k)] [Sigma_{k+1}; T] =
+    -(Ev[:, :l] + Y[:, :l])``: one 6 x 6 product, one 6 x 3 product and one 6 x 6 solve for l = 3,
+    against the 20 x 20 KKT solve (e = 4).
+    """
+    l = F.shape[0]
+    l2 = 2 * l
+    g = _pade_half_coefficients(M)
+    # Y = (h/2) Ham: plain block copies and one multiply by the signed scale (scalar ufuncs with out=
+    # slices cost several times an array-array operation here)
+    Y = np.empty((l2, l2))
+    Y[:l, :l] = F
+    Y[:l, l:] = GRG
+    Y[l:, :l] = Wx
+    Y[l:, l:] = F.T
+    Y *= _hamiltonian_signs(l) * (0.5 * tf / N)
+    # even and odd parts of the Pade polynomial in Y (g_0 = g_1 = 1)
+    Od = Y
+    Ev = _identity(l2)
+    Yk = Y
+    for k in range(2, M + 1):
+        Yk = Yk @ Y
+        if k % 2 == 0:
+            Ev = Ev + g[k] * Yk
+        else:
+            Od = Od + g[k] * Yk
+    Np = Ev + Od
+    Nm_x_neg = Od[:, :l] - Ev[:, :l]   # -Nm[:, :l]
+    Nm_lam = Ev[:, l:] - Od[:, l:]  # Nm[:, l:]
+    # The block system [Np_lam, -(Nm_x + Nm_lam V)] [V_{n-1}; T_n] = -Np_x is solved for the negated
+    # unknowns, [Np_lam, -Nm_x + Nm_lam W] [W_{n-1}; -T_n] = Np_x with W = -V, so that no block needs
+    # a separate negation and the solution feeds the next block as it is.
+    A = np.empty((l2, l2))
+    A[:, :l] = Np[:, l:]
+    rhs = Np[:, :l]
+    Wn = -S
+    for _ in range(N):
+        np.matmul(Nm_lam, Wn, out=A[:, l:])
+        A[:, l:] += Nm_x_neg
+        Wn = _small_solve(A, rhs)[:l]
+    # V is symmetric in exact arithmetic; symmetrise away the round-off of the solves once, at the end
+    # (per block would change nothing measurable: the tests compare with the dense KKT to 1e-12)
+    return (Wn + Wn.T) * -0.5
+
+
+@lru_cache(maxsize=16)
+def _hamiltonian_signs(l: int) -> np.ndarray:
+    """``[[+1, -1], [-1, -1]]`` in ``l x l`` blocks: the signs of ``Ham = [[F, -GRG], [-Wx, -F^T]]``."""
+    s = -np.ones((2 * l, 2 * l))
+    s[:l, :l] = 1.0
+    return _readonly(s)
+
+
+@lru_cache(maxsize=16)
+def _identity(n: int) -> np.ndarray:
+    return _readonly(np.eye(n))
 
 
 # ----------------------------------------------------------------------------------------------
@@ -548,25 +715,36 @@ def solve_lq(
     return LQSolution(J=J, X=X.reshape(l, n), U=U.reshape(q, n), a=a.reshape(l, n), x_tf=x_tf, basis=hb)
 
 
-def _value_matrix(prob: _Problem, hb: HybridBasis) -> np.ndarray:
-    """``P_hf``: PAPER ERROR 3, the l unit initial states as l right-hand sides of one factorisation."""
+def _value_matrix(prob: _Problem, hb: HybridBasis, method: str = "dense") -> np.ndarray:
+    """``P_hf``: PAPER ERROR 3, the l unit initial states as l right-hand sides of one factorisation
+    (``method="dense"``), or the structured block recursion for constant data (``"structured"``)."""
     F, G, Wx, Wu = prob.F, prob.G, prob.Wx, prob.Wu
     if F.func is None and G.func is None and Wx.func is None and Wu.func is None:
+        if method == "structured":
+            GRG = G.const @ np.linalg.solve(Wu.const, G.const.T)
+            return _value_matrix_structured(F.const, GRG, Wx.const, prob.S, hb.N, hb.M, hb.tf)
         return _value_matrix_constant(F.const, G.const, Wx.const, Wu.const, prob.S, hb.N, hb.M, hb.tf)
     kkt = _assemble(prob, hb, with_gram=False)
     return _value_from_solution(kkt.R, kkt.R0, _solve(kkt.K, kkt.R))
 
 
 def value_matrix(
-    F: MatrixArg, G: MatrixArg, Wx: MatrixArg, Wu: MatrixArg, S: Any, tf: float, N: int, M: int
+    F: MatrixArg, G: MatrixArg, Wx: MatrixArg, Wu: MatrixArg, S: Any, tf: float, N: int, M: int,
+    *, method: str = "structured",
 ) -> np.ndarray:
     """Value matrix ``P_hf`` (``l x l``, symmetric) with optimal ``J = 1/2 x0^T P_hf x0``.
 
     ``P_hf`` approximates the Riccati solution ``P(0)`` to ``O(h^(2M))``. It is obtained by solving the KKT
     system for the ``l`` unit vectors ``x0 = e_i`` with one factorisation (PAPER ERROR 3: the paper's
     ``u = K_o [0; -x]`` is undefined as printed). Arguments as in :func:`solve_lq`.
+
+    ``method``: ``"dense"`` solves the KKT system; ``"structured"`` (default) uses, for constant ``F, G,
+    Wx, Wu``, the block recursion of the structured solver (module notes above
+    ``_value_matrix_structured``: N solves of size 2 l instead of one of size (2 l + q) N M), equal to
+    the dense result to round-off. Time-varying data always take the dense KKT path.
     """
-    return _value_matrix(_problem(F, G, Wx, Wu, S), _basis(N, M, tf))
+    method = _check_method(method)
+    return _value_matrix(_problem(F, G, Wx, Wu, S), _basis(N, M, tf), method)
 
 
 def _gain(prob: _Problem, P_hf: np.ndarray) -> np.ndarray:
@@ -579,16 +757,18 @@ def _gain(prob: _Problem, P_hf: np.ndarray) -> np.ndarray:
 
 
 def feedback_gain(
-    F: MatrixArg, G: MatrixArg, Wx: MatrixArg, Wu: MatrixArg, S: Any, tf: float, N: int, M: int
+    F: MatrixArg, G: MatrixArg, Wx: MatrixArg, Wu: MatrixArg, S: Any, tf: float, N: int, M: int,
+    *, method: str = "structured",
 ) -> tuple[np.ndarray, np.ndarray]:
     """Optimal feedback gain at ``t = 0`` and value matrix: ``(K0, P_hf)``.
 
     ``K0 = Wu(0)^-1 G(0)^T P_hf`` (shape ``(q, l)``, ``u(0) = -K0 x0``), ``P_hf`` from
     :func:`value_matrix` (PAPER ERROR 3). Converges at ``O(h^(2M))``; reading ``K`` off ``u(0)`` would
-    converge only at ``O(h^M)``.
+    converge only at ``O(h^M)``. ``method`` as in :func:`value_matrix`.
     """
+    method = _check_method(method)
     prob = _problem(F, G, Wx, Wu, S)
-    P_hf = _value_matrix(prob, _basis(N, M, tf))
+    P_hf = _value_matrix(prob, _basis(N, M, tf), method)
     return _gain(prob, P_hf), P_hf
 
 
@@ -616,7 +796,8 @@ def _reversed_transpose(func: Callable[[float], Any], T: float, name: str) -> Ca
 
 
 def observer_gain(
-    F: MatrixArg, H: MatrixArg, Gw: Any, Qw: Any, Rv: Any, Sigma0: Any, T: float, N: int, M: int
+    F: MatrixArg, H: MatrixArg, Gw: Any, Qw: Any, Rv: Any, Sigma0: Any, T: float, N: int, M: int,
+    *, method: str = "structured",
 ) -> ObserverGain:
     """Continuous observer (Kalman-Bucy) gain at time ``T`` by the dual hybrid-function LQ problem.
 
@@ -639,13 +820,22 @@ def observer_gain(
     ``Sigma_{k+1} := result.Sigma`` (one Riccati step, 20 x 20 KKT for l = 3, e = 4); ``sliding`` mode
     ``T = horizon, N = 3, M = 2`` (60 x 60 KKT). With constant ``F, H`` the KKT pattern is cached per
     ``(N, M, l, e)`` (independent of ``T`` by time scaling, so a jittering ``T`` costs nothing extra),
-    filled by one scatter of the data and solved once for the ``l`` right-hand sides.
+    filled by one scatter of the data and solved once for the ``l`` right-hand sides
+    (``method="dense"``). ``method="structured"`` (the default) skips the KKT system for constant
+    ``F, H``: N solves of size 2 l (6 x 6 for the AHRS, for e = 3 or 4 alike) on the Hamiltonian
+    [[F^T, -H^T Rv^-1 H], [-Gw Qw Gw^T, -F]] (module notes above ``_value_matrix_structured``), equal to
+    the dense result to round-off (1e-12 relative in tests/math/test_lq_structured.py) and faster
+    (benchmarks/gain_cost.md): at the paper's (1, 2) and (3, 2) about 1.3 times for the solver and 1.1
+    to 1.2 times for the whole call, where Python call overheads dominate both paths (the flop counts
+    differ 7 and 77 times), 2 to 60 times at large N M. Callable ``F`` or ``H`` always take the dense
+    KKT path.
 
     Returns
     -------
     :class:`ObserverGain` with ``L (l, e)`` and ``Sigma (l, l)``.
     """
     N, M, T = _check_count("N", N), _check_count("M", M), _check_horizon("T", T)
+    method = _check_method(method)
     F0 = _as_matrix("F(t=0)", F(0.0)) if callable(F) else _as_matrix("F", F)
     if F0.shape[0] != F0.shape[1]:
         raise ValueError(f"F must be square (l, l), got shape {F0.shape}")
@@ -673,7 +863,13 @@ def observer_gain(
     Rinv = _spd_inverse("Rv", Rs)
     S0 = 0.5 * (S0 + S0.T)
     if not callable(F) and not callable(H):
-        # hot path of the estimators: cached template, one scatter, one solve
+        if method == "structured":
+            # hot path of the estimators: the dual problem's G Wu^-1 G^T is H^T Rv^-1 H, and
+            # H^T Rv^-1 is reused for the gain
+            HR = HT.T @ Rinv
+            Sigma = _value_matrix_structured(F0.T, HR @ HT, W, S0, N, M, T)
+            return ObserverGain(L=Sigma @ HR, Sigma=Sigma)
+        # dense: cached template, one scatter, one solve
         Sigma = _value_matrix_constant(F0.T, HT.T, W, Rs, S0, N, M, T)
     else:
         Fd = (_Coef("F", None, _reversed_transpose(F, T, "F"), (l, l)) if callable(F)

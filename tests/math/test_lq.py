@@ -273,10 +273,10 @@ def test_observer_constant_path_is_horizon_independent_cache():
     per (N, M, l, e) (time scaling), so new T values neither rebuild it nor change the answer."""
     F, H, Gw, Qw, Rv, Sigma0 = tv_observer_model()
     Fc, Hc = F(0.1), H(0.1)
-    observer_gain(Fc, Hc, Gw, Qw, Rv, Sigma0, 0.02, 1, 2)
+    observer_gain(Fc, Hc, Gw, Qw, Rv, Sigma0, 0.02, 1, 2, method="dense")
     misses = lq._template.cache_info().misses
     for T in 0.02 + 1e-5 * np.arange(1, 30):
-        g = observer_gain(Fc, Hc, Gw, Qw, Rv, Sigma0, float(T), 1, 2)
+        g = observer_gain(Fc, Hc, Gw, Qw, Rv, Sigma0, float(T), 1, 2, method="dense")
     assert lq._template.cache_info().misses == misses
     # same result as the general assembly on the unscaled horizon (callables take that path)
     g_general = observer_gain(lambda t: Fc, lambda t: Hc, Gw, Qw, Rv, Sigma0, float(T), 1, 2)
