@@ -29,6 +29,10 @@ def require_file(path: Path, what: str) -> Path:
     return path
 
 
+DURATION_PARAM = Param("duration", "float", None, unit="s", minimum=0.0, nullable=True,
+                       doc="read only the first this many seconds of the recording (default: all of it)")
+
+
 class RecordedSource(Source):
     """A source whose streams are loaded, converted and sanitised in full when it is built.
 
@@ -47,6 +51,10 @@ class RecordedSource(Source):
         if unknown:
             raise ValueError(f"{type(self).__name__}: streams {sorted(unknown)} have no output port")
         self._streams: dict[str, Chunk] = {}
+        limit = self.p.get("duration")
+        if limit is not None:
+            t0 = min((c.t[0] for c in streams.values() if len(c)), default=0.0)
+            streams = {port: c.split_at(t0 + limit)[0] for port, c in streams.items()}
         for port, chunk in streams.items():
             self._streams[port] = (sanitize(chunk, self.p["policy"], self.ctx, port) if port in sanitized
                                    else self._time_ordered(chunk, port))

@@ -20,7 +20,7 @@ import numpy as np
 from .. import frames
 from ..node import NodeContext, Param, Port
 from ..records import ACCEL, ATTITUDE, GYRO, MAG, Chunk, diagnostics_type
-from ._recorded import POLICY_PARAM, RecordedSource, require_file, resolve_path
+from ._recorded import DURATION_PARAM, POLICY_PARAM, RecordedSource, require_file, resolve_path
 
 MOVEMENT = diagnostics_type("movement", ["moving"],
                             doc="1 where BROAD evaluates errors (the movement phase of a trial), else 0")
@@ -111,6 +111,7 @@ class BroadSource(RecordedSource):
     params = (
         Param("path", "path", doc="the trial file, .hdf5 or .mat"),
         POLICY_PARAM,
+        DURATION_PARAM,
     )
     outputs = (
         Port("gyro", "gyro", doc="angular rate, rad/s, body FRD"),
