@@ -6,6 +6,8 @@ from ..hookspec import hookimpl
 @hookimpl
 def fusionkit_estimators():
     from .bplpo import BPLPOEstimator
+    from .bplpo_quaternion import QuaternionBplpo
     from .ekf import EKFEstimator
+    from .mekf import Mekf
 
-    return [BPLPOEstimator, EKFEstimator]
+    return [BPLPOEstimator, EKFEstimator, Mekf, QuaternionBplpo]

@@ -1,0 +1,138 @@
+"""``bplpo_quaternion``: the BPLPO observer on the quaternion error-state model.
+
+The correction gain comes from the dual hybrid-function construction (design note sections 3 to 5,
+:func:`fusionkit.math.lq.observer_gain`) applied to the continuous-time linearization ``F, G`` of
+:mod:`fusionkit.models.quaternion` and the measurement rows in use (accelerometer tilt: 3 rows; heading:
+1 row; at rest, the gyro as a bias measurement: 3 rows). Recursive mode: horizon ``T`` = the time since
+the last refresh, ``N = 1``, ``M = 2``, ``Sigma0 = Sigma_k``, ``Sigma_{k+1} := result.Sigma``: one
+Riccati step by hybrid functions.
+
+The continuous gain ``L`` is applied as the paper's recursion with ``dt`` (design note, paper error 4):
+``x <- x + dt_meas L nu`` with ``dt_meas`` the sample period of that measurement, which with a noise
+density ``Rc`` equals ``Sigma H^T (Rc/dt)^-1 nu``.
+
+Refresh: the gain is recomputed every ``gain_refresh_steps`` gyro samples, and at once when the set of
+measurements in use changes (rest begins or ends, the magnetometer is rejected or comes back, the
+accelerometer is gated). Between refreshes the gain is carried along with the body rotation
+(``L_now = diag(M, M) L_ref M^T``, ``M = R_now^T R_ref``: the gain is fixed in the navigation frame,
+where it varies slowly, not in the body frame, where it turns at the body rate) and the accelerometer
+columns are scaled by ``Rc_ref / Rc`` for the dynamic-acceleration noise of each sample.
+
+The projections of the attitude corrections (heading only for the magnetometer, tilt only for the
+accelerometer) are applied to each correction as in ``mekf``; ``Sigma`` is the covariance of the
+unprojected observer (an approximation the outputs' 1-sigma values inherit).
+
+Parameters as ``mekf`` (:data:`fusionkit.estimators._quaternion_common.COMMON_PARAMS`), plus
+``gain_refresh_steps``, ``hybrid_order`` (M) and ``hybrid_intervals`` (N).
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from typing import Any, Mapping
+
+import numpy as np
+
+from ..models import quaternion as qm
+from ..node import NodeContext, Param
+from ._quaternion_common import COMMON_PARAMS, QuaternionEstimator, accel_noise_density, project_correction
+
+CHANNELS = ("accel", "mag", "rest")
+
+
+@dataclass
+class ChannelGain:
+    """The gain columns of one measurement channel at the last refresh."""
+
+    L: np.ndarray          # (6, e_channel)
+    Rc: float              # noise density at the refresh, rad^2 s (isotropic)
+    R_ref: np.ndarray      # attitude matrix at the refresh, body -> NED
+
+
+class QuaternionBplpo(QuaternionEstimator):
+    """BPLPO observer (dual hybrid-function gains) for attitude and gyro bias on the quaternion model."""
+
+    name = "bplpo_quaternion"
+    summary = "BPLPO observer on the quaternion error-state model: attitude and gyro bias, any motion"
+    params = COMMON_PARAMS + (
+        Param("gain_refresh_steps", "int", 8, "", 1, 10000,
+              doc="gyro samples between gain refreshes (also refreshed when the measurements in use change)"),
+        Param("hybrid_order", "int", 2, "", 1, 8, doc="M: Legendre order of the hybrid functions"),
+        Param("hybrid_intervals", "int", 1, "", 1, 64, doc="N: block-pulse intervals over the horizon"),
+    )
+
+    def __init__(self, params: Mapping[str, Any], ctx: NodeContext) -> None:
+        super().__init__(params, ctx)
+        from ..math.lq import observer_gain
+        self._observer_gain = observer_gain
+        self.Qc = self.s.process_noise()
+        self.gains: dict[str, ChannelGain] = {}
+        self.active: tuple[str, ...] = ()
+        self.steps = 0
+        self.horizon = 0.0
+        self.refreshes = 0
+
+    def predict(self, omega_hat: np.ndarray, dt: float) -> None:
+        # Sigma is propagated by the hybrid-function step at each refresh, over the whole horizon
+        self.steps += 1
+        self.horizon += dt
+
+    def on_availability(self, available: dict[str, bool]) -> None:
+        active = tuple(c for c in CHANNELS if available.get(c))
+        if active != self.active or self.steps >= int(self.p["gain_refresh_steps"]):
+            self._refresh(active)
+
+    def _channel_rows(self, channel: str) -> tuple[np.ndarray, float]:
+        q, s = self.st.q, self.s
+        if channel == "accel":
+            return qm.accel_jacobian(q), accel_noise_density(s.gravity, s)
+        if channel == "mag":
+            return qm.mag_heading_jacobian(q), s.mag_noise ** 2
+        H = np.zeros((3, 6))
+        H[:, 3:] = np.eye(3)
+        return H, s.rest_gyro_noise ** 2
+
+    def _refresh(self, active: tuple[str, ...]) -> None:
+        st = self.st
+        T = self.horizon if self.horizon > 0 else (st.dt_gyro if st.dt_gyro > 0 else 1e-3)
+        F, G = qm.error_dynamics(st.omega_hat)
+        self.active = active
+        self.steps = 0
+        self.horizon = 0.0
+        if not active:
+            # no measurement: one Riccati step with a zero-weight dummy row keeps Sigma's propagation exact
+            H, Rc = np.zeros((1, 6)), np.array([[1.0]])
+        else:
+            rows = [self._channel_rows(c) for c in active]
+            H = np.vstack([r[0] for r in rows])
+            Rc = np.diag(np.concatenate([np.full(r[0].shape[0], r[1]) for r in rows]))
+        gain = self._observer_gain(F, H, G, self.Qc, Rc, self.P, T, int(self.p["hybrid_intervals"]),
+                                   int(self.p["hybrid_order"]))
+        self.P = 0.5 * (gain.Sigma + gain.Sigma.T)
+        self.refreshes += 1
+        self.gains = {}
+        R_ref = qm.quat_matrix(st.q)
+        col = 0
+        for c in active:
+            e = 3 if c != "mag" else 1
+            self.gains[c] = ChannelGain(gain.L[:, col:col + e].copy(), float(Rc[col, col]), R_ref)
+            col += e
+
+    def correct(self, channel: str, H: np.ndarray, nu: np.ndarray, r: float, dt_meas: float,
+                keep: str | None) -> np.ndarray:
+        if channel not in self.gains:
+            self._refresh(tuple(c for c in CHANNELS if c in self.active or c == channel))
+        g = self.gains[channel]
+        M = qm.quat_matrix(self.st.q).T @ g.R_ref          # reference body axes -> current body axes
+        L = np.vstack([M @ g.L[:3], M @ g.L[3:]])
+        if channel != "mag":
+            L = L @ M.T                                     # the residual is in body axes too
+        dx = (dt_meas * g.Rc / r) * (L @ nu)
+        if keep is not None:
+            dx[:3] = project_correction(dx[:3], self.st.q, keep)
+        return dx
+
+    def state_metadata(self) -> dict[str, Any]:
+        out = super().state_metadata()
+        out["gain_refreshes"] = self.refreshes
+        return out

@@ -1,0 +1,94 @@
+"""``mekf``: multiplicative extended Kalman filter on the quaternion error-state model.
+
+State: attitude ``q`` (body FRD -> NED) and gyro bias ``b`` (rad/s); error state ``[delta_theta,
+delta_b]`` (:mod:`fusionkit.models.quaternion`). Valid through every attitude (no Euler singularity) and at
+high rates (the discrete transition is exact for a rate constant over a gyro interval).
+
+Per gyro sample: ``q <- q * exp((omega_m - b) dt)``, ``P <- Phi P Phi^T + Qw dt``; at rest, the gyro
+sample measures the bias. Per accelerometer sample: tilt update on the normalised specific force (noise
+grown with the dynamic acceleration, gated beyond ``accel_gate``). Per accepted magnetometer sample:
+heading-only update. Each measurement of noise density ``Rc`` (rad^2 s) taken every ``dt`` s counts as a
+discrete measurement of variance ``Rc / dt``, so the filter does not depend on the sensor rates. The
+covariance update is Joseph's form, which stays exact for the projected (heading-only / tilt-only) gains.
+
+Default parameters (:data:`fusionkit.estimators._quaternion_common.COMMON_PARAMS`), one set for every
+motion, chosen on physical grounds for MEMS IMUs on handheld or vehicle bodies:
+
+* ``gyro_noise`` 0.015 rad/s/sqrt(Hz): far above a MEMS gyro's white noise (about 1e-4), because in
+  motion the scale-factor, misalignment and g-sensitivity errors dominate (0.3 % at 10 rad/s is
+  0.03 rad/s); with ``accel_noise`` 0.5 m/s^2/sqrt(Hz) (0.05 rad sqrt(s) in direction) it gives a tilt
+  time constant of (0.05 / 0.015) = 3.4 s (VQF's is 3 s), after the 2 s low-pass of the specific force
+  in a gyro-stabilised frame (``accel_filter_time``) that removes the back-and-forth accelerations of a
+  moving body;
+* ``mag_noise`` 0.3 rad sqrt(s): indoor fields are distorted by a few degrees, correlated over seconds
+  as the body moves; a heading time constant of 0.3 / 0.015 = 20 s averages them;
+* rest: gyro within 2 deg/s of its 0.5 s low-pass (and below 2 deg/s), accelerometer within
+  0.5 m/s^2, for 1.5 s (VQF's thresholds); the bias measurement at rest uses the sensor's own white noise
+  (``rest_gyro_noise`` 0.003 rad/s/sqrt(Hz));
+* magnetic disturbance: 10 % norm, 10 deg dip (VQF's thresholds), new field accepted after 20 s of
+  consistency while turning, any field after 60 s of rejection.
+
+On BROAD (benchmarks/broad_quaternion.md) the time constants were what mattered: on five trials (01, 07,
+15, 21, 30), (gyro_noise, mag_noise) = (0.01, 0.05) / (0.01, 0.1) / (0.01, 0.2) / (0.015, 0.3) gave a
+mean total RMSE of 3.11 / 2.61 / 2.30 / 2.13 deg; gyro_noise alone (0.005 / 0.02 at mag_noise 0.05)
+traded heading against inclination (VQF on the same five: 2.54).
+"""
+
+from __future__ import annotations
+
+from typing import Any, Mapping
+
+import numpy as np
+
+from ..models import quaternion as qm
+from ..node import NodeContext
+from ._quaternion_common import COMMON_PARAMS, QuaternionEstimator, project_correction
+
+_I6 = np.eye(6)
+
+
+class Mekf(QuaternionEstimator):
+    """Multiplicative EKF for attitude and gyro bias, with rest, dynamic-acceleration and magnetic-disturbance handling."""
+
+    name = "mekf"
+    summary = "quaternion multiplicative EKF: attitude and gyro bias, any motion, magnetic disturbance rejection"
+    params = COMMON_PARAMS
+
+    def __init__(self, params: Mapping[str, Any], ctx: NodeContext) -> None:
+        super().__init__(params, ctx)
+        self.Qc = self.s.process_noise()
+
+    def predict(self, omega_hat: np.ndarray, dt: float) -> None:
+        Phi = qm.transition(omega_hat, dt)
+        # G Qw G^T = Qw (G = diag(-I, I)); first order in dt is ample at gyro rates
+        self.P = Phi @ self.P @ Phi.T + self.Qc * dt
+
+    def correct(self, channel: str, H: np.ndarray, nu: np.ndarray, r: float, dt_meas: float,
+                keep: str | None) -> np.ndarray:
+        R = r / dt_meas                                    # discrete variance of one sample
+        P = self.P
+        PHt = P @ H.T                                      # (6, m)
+        S = H @ PHt
+        m = S.shape[0]
+        S.flat[::m + 1] += R
+        K = PHt @ inv_small(S)
+        if keep is not None:
+            K[:3] = project_correction(K[:3], self.st.q, keep)
+        # Joseph's form (I - K H) P (I - K H)^T + K R K^T, expanded: exact for any gain, projected ones too
+        KPH = K @ PHt.T
+        P = P - KPH - KPH.T + K @ S @ K.T
+        self.P = 0.5 * (P + P.T)
+        return K @ nu
+
+
+def inv_small(S: np.ndarray) -> np.ndarray:
+    """Inverse of a 1 x 1 or symmetric 3 x 3 matrix, written out (np.linalg costs more than the arithmetic here)."""
+    if S.shape[0] == 1:
+        return np.array([[1.0 / S[0, 0]]])
+    if S.shape[0] != 3:
+        return np.linalg.inv(S)
+    (a, b, c), (_, d, e), (_, _, f) = S.tolist()
+    A, B, C = d * f - e * e, c * e - b * f, b * e - c * d
+    det = a * A + b * B + c * C
+    D, E, F = a * f - c * c, b * c - a * e, a * d - b * b
+    return np.array([[A, B, C], [B, D, E], [C, E, F]]) / det
