@@ -23,6 +23,7 @@ from .. import frames
 from ..node import NodeContext, Param, Port
 from ..records import ACCEL, ATTITUDE, GYRO, Chunk
 from ..units import STANDARD_GRAVITY
+from ..sim.sensors import white_noise
 from ._recorded import POLICY_PARAM, RecordedSource, gps_chunk, require_file, resolve_path
 
 _DEG = np.pi / 180.0
@@ -124,7 +125,7 @@ class KittiOxtsSource(RecordedSource):
         Param("inject_errors", "bool", False, doc="add the MEMS-grade sensor errors below"),
         Param("seed", "int", 0, doc="seed of the error and GPS noise generator"),
         Param("gyro_noise_density", "float", 0.05 * _DEG, unit="rad/s/sqrt(Hz)", minimum=0.0,
-              doc="white gyro noise density (Table 1: 0.05 deg/s/sqrt(Hz))"),
+              doc="white gyro noise density, one-sided as datasheets give it (Table 1: 0.05 deg/s/sqrt(Hz))"),
         Param("gyro_turn_on_bias", "float", 3.0 * _DEG, unit="rad/s", minimum=0.0,
               doc="1-sigma constant gyro bias per axis, drawn once (Table 1: 3 deg/s)"),
         Param("gyro_bias_instability", "float", 0.01 * _DEG, unit="rad/s", minimum=0.0,
@@ -174,8 +175,8 @@ class KittiOxtsSource(RecordedSource):
         b_g = p["gyro_turn_on_bias"] * rng.standard_normal(3)
         b_a = p["accel_turn_on_bias"] * rng.standard_normal(3)
         drift = gauss_markov(rng, t, p["gyro_bias_instability"], p["bias_correlation_time"])
-        # a noise density N (per sqrt(Hz)) sampled every dt gives a per-sample sigma of N / sqrt(dt)
-        w_g = p["gyro_noise_density"] / np.sqrt(dt) * rng.standard_normal(gyro.shape)
+        # the density is one-sided, as datasheets and the simulator read it: sigma = N sqrt(rate / 2)
+        w_g = white_noise(len(t), p["gyro_noise_density"], 1.0 / dt, rng)
         w_a = p["accel_noise"] * rng.standard_normal(accel.shape)
         self.injected = {"gyro_turn_on_bias": b_g.tolist(), "accel_turn_on_bias": b_a.tolist()}
         return gyro + b_g + drift + w_g, accel + b_a + w_a

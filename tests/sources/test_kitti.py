@@ -160,10 +160,10 @@ def test_injected_errors_statistics_and_seed(make_node, tmp_path):
             "accel_noise": 0.0, "accel_turn_on_bias": 0.0}
     clean = make_node(KittiOxtsSource, path=str(d)).stream("gyro").values
     np.testing.assert_array_equal(clean, 0.0)
-    # white gyro noise: per-sample sigma = density / sqrt(dt) = 0.05 deg/s/sqrt(Hz) * sqrt(10 Hz)
+    # white gyro noise, one-sided density: per-sample sigma = 0.05 deg/s/sqrt(Hz) * sqrt(10 Hz / 2)
     noise = make_node(KittiOxtsSource, path=str(d), inject_errors=True,
                       **{**zero, "gyro_noise_density": np.radians(0.05)}).stream("gyro").values
-    assert noise.std(axis=0) == pytest.approx(np.full(3, np.radians(0.05) * np.sqrt(10)), rel=0.06)
+    assert noise.std(axis=0) == pytest.approx(np.full(3, np.radians(0.05) * np.sqrt(5)), rel=0.06)
     # turn-on biases: constant over the run, the same for the same seed and reported in the metadata
     runs = [make_node(KittiOxtsSource, path=str(d), inject_errors=True, seed=s,
                       **{**zero, "gyro_turn_on_bias": np.radians(3.0), "accel_turn_on_bias": 0.02 * 9.80665})
