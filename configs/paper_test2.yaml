@@ -1,5 +1,5 @@
 # The paper's reference experiment, test 2 (Keighobadi et al. 2021, section 4 and Table 4), simulated:
-# a ground vehicle, 550 s, stationary about 100 s in all, more manoeuvres; IMU at 50 Hz, GPS at 1 Hz.
+# a ground vehicle, 550 s with more manoeuvres, stationary 100 s in all (the first 40 s, then four stops); IMU at 50 Hz, GPS at 1 Hz.
 # Calibration as in the paper: gyro on-off bias over the stationary alignment, centripetal compensation
 # with GPS speed, tilt-compensated magnetometer heading with the five-term swing table fitted against
 # GPS course, GPS course as the heading aid above 2 m/s and the magnetometer heading otherwise (Eq. 9).
@@ -12,7 +12,7 @@ nodes:
   gyro_cal:
     plugin: gyro_bias
     inputs: {gyro: sim.gyro, accel: sim.accel}
-    params: {mode: given, window_start: 0 s, window_end: 55 s}
+    params: {mode: given, window_start: 0 s, window_end: 40 s}   # the initial standstill
   accel_cal:
     plugin: centripetal
     inputs: {accel: sim.accel, gyro: gyro_cal.gyro, gps: sim.gps}
@@ -39,4 +39,4 @@ nodes:
     plugin: ekf
     inputs: *aided
 evaluate:
-  windows: ["55:"]   # after the stationary alignment, as the paper's statistics
+  windows: ["40:"]   # after the stationary alignment, as the paper's statistics

@@ -108,12 +108,13 @@ def _ids_for(paths: Sequence[Path]) -> list[str]:
 
 
 def plan_inputs(pattern: str, input_param: str) -> list[RunSpec]:
-    """One run per file matching the glob ``pattern`` (``**`` recursive); ``input_param`` gets its absolute path."""
+    """One run per file or folder matching the glob ``pattern`` (``**`` recursive; a KITTI drive is a
+    folder); ``input_param`` gets its absolute path."""
     _check_param(input_param, "--input-param")
     paths = sorted(Path(p).resolve() for p in globmod.glob(os.path.expanduser(pattern), recursive=True)
-                   if Path(p).is_file())
+                   if Path(p).exists())
     if not paths:
-        raise BatchError(f"--inputs {pattern!r} matches no file")
+        raise BatchError(f"--inputs {pattern!r} matches no file or folder")
     return [RunSpec(rid, (f"{input_param}={p}",), str(p)) for rid, p in zip(_ids_for(paths), paths)]
 
 

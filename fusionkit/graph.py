@@ -232,7 +232,8 @@ def load_graph(path: str | Path, registry: Registry, overrides: Iterable[str] = 
         text = path.read_text()
     except OSError as exc:
         raise ConfigError(f"cannot read the graph file: {exc.strerror}", Location(str(path))) from None
-    return parse_graph(text, registry, filename=str(path), base_dir=str(path.parent), overrides=overrides)
+    # absolute, so that a path resolved here is never joined to the folder a second time by a node
+    return parse_graph(text, registry, filename=str(path), base_dir=str(path.parent.resolve()), overrides=overrides)
 
 
 def parse_graph(text: str, registry: Registry, filename: str = "<config>", base_dir: str = ".",

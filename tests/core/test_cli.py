@@ -1,5 +1,7 @@
 """The command line, end to end on the simulator and the sample third-party plugin."""
 
+from pathlib import Path
+
 import numpy as np
 
 from fusionkit.cli import main
@@ -50,3 +52,18 @@ def test_a_run_is_reproduced_from_its_log_alone(write, tmp_path, capsys, complem
     assert set(a) == set(b)
     for topic in a:
         np.testing.assert_array_equal(a[topic].values, b[topic].values)
+
+
+def test_relative_paths_resolve_against_the_config_folder_once(tmp_path, monkeypatch):
+    fixture = Path(__file__).resolve().parents[1] / "fixtures" / "broad" / "02_undisturbed_slow_rotation_B_cut.hdf5"
+    (tmp_path / "data").mkdir()
+    (tmp_path / "data" / "trial.hdf5").symlink_to(fixture)
+    (tmp_path / "configs").mkdir()
+    (tmp_path / "configs" / "g.yaml").write_text("""\
+nodes:
+  imu: {plugin: broad, params: {path: ../data/trial.hdf5}}
+  out: {plugin: csv_sink, inputs: {stream: imu.gyro}, params: {path: ../gyro.csv}}
+""")
+    monkeypatch.chdir(tmp_path)
+    assert main(["run", "configs/g.yaml", "--no-log", "-q"]) == 0
+    assert (tmp_path / "gyro.csv").read_text().startswith("t [s],wx [rad/s]")

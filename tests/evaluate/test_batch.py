@@ -85,7 +85,7 @@ def test_plan_inputs_ids_and_absolute_paths(tmp_path):
     assert specs[0].overrides == (f"imu.path={(tmp_path / 'a' / 'trial_1.hdf5').resolve()}",)
     specs = batch.plan_inputs(str(tmp_path / "a" / "*.hdf5"), "imu.path")
     assert [s.run_id for s in specs] == ["trial_1", "trial_2"]
-    with pytest.raises(ValueError, match="matches no file"):
+    with pytest.raises(ValueError, match="matches no file or folder"):
         batch.plan_inputs(str(tmp_path / "*.nope"), "imu.path")
 
 
