@@ -45,6 +45,16 @@ stamped before the current window); the completing gyro sample gets a row with t
 innovations and NaN gain (no step: there is no previous gyro time to give a dt), and aid samples that
 arrived before it are discarded. Gyro samples before it are not integrated (the device is at rest).
 
+Backends
+--------
+``backend = "numpy"`` runs the driver below in Python around the step functions of ``ekf.py`` and
+``bplpo.py``, the readable reference. ``"c"`` runs the same driver, steps and outputs in the C99 core
+(:class:`fusionkit.fmu.ccore.CoreDriver`, ``fusionkit/fmu/csrc/observer.c``, the core the FMUs are built
+from): one call per window, equal to the reference within 1e-9 rad (tests/estimators/test_backends.py)
+and independent of the window length (the C state carries over). ``"auto"`` (default) takes ``"c"`` when
+the C library is available and the params are within its compile-time limits (sliding ``n_blocks`` <= 8,
+``m_orders`` <= 4), else ``"numpy"`` with one one-line warning.
+
 Bad inputs (counted with ``ctx.count``)
 ---------------------------------------
 ``gyro.nan``: a non-finite gyro sample: the step is skipped, the row repeats the previous attitude.
@@ -192,6 +202,7 @@ def symmetrize(P: np.ndarray) -> np.ndarray:
 # ----------------------------------------------------------------------------------------------
 
 R_VECTOR_DEFAULT = (86.55, 86.55, 86.55, 0.5)
+BACKENDS = ("auto", "numpy", "c")
 
 COMMON_PARAMS: tuple[Param, ...] = (
     Param("model", "str", "angles", choices=ahrs.MODELS,
@@ -223,6 +234,10 @@ COMMON_PARAMS: tuple[Param, ...] = (
           doc="a heading aid (or accelerometer sample) older than this is no longer 'recent' (paper Eq. 9)"),
     Param("max_dt", "float", 0.5, unit="s", minimum=1e-6,
           doc="longest step the filter takes; a longer gyro interval is counted as a gap and clipped"),
+    Param("backend", "str", "auto", choices=BACKENDS,
+          doc="'numpy': the Python reference; 'c': the loop over a window's samples in the C core (same "
+              "results to 1e-9 rad, far faster); 'auto': 'c' when the C library is available, else 'numpy' "
+              "with one warning"),
 )
 
 
@@ -309,8 +324,45 @@ class EulerEstimator(Estimator):
         self.accel_rows = (0, 1) if model == "angles" else (0, 1, 2)
         self.heading_row = ahrs.heading_row(model)
         self._in = _Inputs()
-        self.state: FilterState | None = None
+        self._core = None
+        self._c_state_stale = False
+        self.state = None
         self._step: Callable[[FilterState, StepInput], tuple[FilterState, StepInfo]] = self._make_step()
+        self.backend, self._core = self._resolve_backend(p.get("backend", "numpy"))
+
+    def _resolve_backend(self, backend: str):
+        """``("numpy", None)`` or ``("c", CoreDriver)`` for the ``backend`` param (module docstring)."""
+        if backend == "numpy":
+            return "numpy", None
+        from ..fmu import ccore
+        if self.name not in ccore.ESTIMATORS:
+            if backend == "c":
+                raise ValueError(f"{self.ctx.name}: backend 'c' exists for {', '.join(ccore.ESTIMATORS)} only")
+            return "numpy", None
+        if not ccore.available():  # warns once per process, one line
+            if backend == "c":
+                raise ValueError(f"{self.ctx.name}: backend 'c' requested, but the C core is unavailable "
+                                 f"({ccore.unavailable_reason()}); use backend 'numpy' or 'auto'")
+            return "numpy", None
+        try:
+            return "c", ccore.CoreDriver(self.name, self.p)
+        except ValueError as exc:  # params beyond the C core's compile-time limits
+            if backend == "c":
+                raise ValueError(f"{self.ctx.name}: backend 'c': {exc}") from None
+            self.ctx.warn(f"{self.ctx.name}: backend 'auto' uses numpy: the C core refuses these params ({exc})")
+            return "numpy", None
+
+    @property
+    def state(self) -> FilterState | None:
+        """The filter state (None before initialisation); with backend c, read from the C core."""
+        if self._core is not None and self._c_state_stale:
+            self._c_state_stale = False
+            self._state = FilterState(**self._core.filter_state()) if self._core.initialised else None
+        return self._state
+
+    @state.setter
+    def state(self, value: FilterState | None) -> None:
+        self._state = value
 
     # subclass interface ------------------------------------------------------------------------
     def _make_step(self) -> Callable[[FilterState, StepInput], tuple[FilterState, StepInfo]]:
@@ -443,6 +495,8 @@ class EulerEstimator(Estimator):
 
     # the runtime interface ---------------------------------------------------------------------
     def process(self, inputs: Mapping[str, Chunk], t_end: float) -> dict[str, Chunk]:
+        if self._core is not None:
+            return self._process_c(inputs)
         ports, idx = merge_order(inputs, PRIORITY)
         rows_out: list = []
         chunks = [inputs.get(name) for name in PRIORITY]
@@ -460,6 +514,61 @@ class EulerEstimator(Estimator):
             else:
                 self._on_heading(name, t, float(v[ch.rtype.index("heading")]), float(v[ch.rtype.index("valid")]))
         return self._outputs(rows_out)
+
+    def _process_c(self, inputs: Mapping[str, Chunk]) -> dict[str, Chunk]:
+        """``backend = "c"``: the same driver in one C call per window (:class:`ccore.CoreDriver`)."""
+        core = self._core
+        in_order = True
+        for port, name in enumerate(PRIORITY):
+            ch = inputs.get(name)
+            if ch is None or len(ch) == 0:
+                core.set_stream(port, None, None)
+                continue
+            t = np.asarray(ch.t, float)
+            # the C core merges time-sorted streams itself; otherwise it follows merge_order's order
+            in_order = in_order and bool(np.all(t[1:] >= t[:-1]))
+            if name in ("gps_heading", "mag_heading"):
+                core.set_stream(port, t, ch.values, ch.rtype.index("heading"), ch.rtype.index("valid"))
+            else:
+                core.set_stream(port, t, ch.values)
+        out = core.drive(None if in_order else merge_order(inputs, PRIORITY))
+        for name, n in out["counts"].items():
+            self.ctx.count(name, n)
+        self._warn_c(out)
+        self._c_state_stale = True   # self.state is rebuilt from the C state when read
+        if "error" in out:
+            raise FloatingPointError(f"{self.ctx.name}: {out['error']}")
+        t = out["t"]
+        if not len(t):
+            return {}
+        return {
+            "attitude": Chunk(ATTITUDE, t, out["attitude"]),
+            "innovation": Chunk(INNOVATION, t, out["innovation"]),
+            "gain": Chunk(GAIN, t, out["gain"]),
+        }
+
+    def _warn_c(self, out: Mapping[str, Any]) -> None:
+        """The numpy driver's warnings, from the C driver's row flags, in the same order."""
+        from ..fmu.ccore import FLAG_PITCH_GUARD, ROW_GAP, ROW_INIT_NO_HEADING
+        flags = out["flags"]
+        s = self._in
+        mask = ROW_GAP | ROW_INIT_NO_HEADING | (0 if s.guard_warned else FLAG_PITCH_GUARD)
+        hits = np.flatnonzero(flags & mask) if len(flags) else ()
+        for k in hits.tolist() if len(hits) else ():
+            f, t = int(flags[k]), float(out["t"][k])
+            if f & ROW_INIT_NO_HEADING:
+                self.ctx.warn(f"{self.ctx.name}: no heading aid during the {self.p['init_duration']:g} s "
+                              "initialisation; the heading starts at 0", t)
+            if f & ROW_GAP:
+                self.ctx.warn(f"{self.ctx.name}: gyro interval of {float(out['dt'][k]):.3f} s exceeds max_dt = "
+                              f"{self.p['max_dt']:g} s; the step uses max_dt", t)
+            if f & FLAG_PITCH_GUARD and not s.guard_warned:
+                s.guard_warned = True
+                pitch = float(out["attitude"][k, 1])
+                self.ctx.warn(f"{self.ctx.name}: |pitch| = {math.degrees(abs(pitch)):.2f} deg "
+                              f"exceeds {math.degrees(math.acos(self.cfg.cos_min)):.2f} deg, near +-90 deg where "
+                              f"the Euler model is singular; |cos(pitch)| is clamped to {self.cfg.cos_min:g} "
+                              "(warned once; counted as pitch_guard)", t)
 
     def _outputs(self, rows_out: list) -> dict[str, Chunk]:
         if not rows_out:
@@ -492,7 +601,7 @@ def default_params(cls: type[EulerEstimator], **overrides: Any) -> dict[str, Any
 
 
 __all__ = [
-    "AID_GPS", "AID_MAG", "AID_NONE", "COMMON_PARAMS", "EulerEstimator", "FilterConfig", "FilterState",
+    "AID_GPS", "AID_MAG", "AID_NONE", "BACKENDS", "COMMON_PARAMS", "EulerEstimator", "FilterConfig", "FilterState",
     "GAIN", "INNOVATION", "SIGMA_MAX", "StepInfo", "StepInput", "covariance_ceiling", "default_params",
     "pad_gain", "reduced_measurement", "symmetrize",
 ]

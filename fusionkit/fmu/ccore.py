@@ -5,20 +5,27 @@ built from; it follows :func:`fusionkit.estimators.ekf.ekf_step` and
 :func:`fusionkit.estimators.bplpo.bplpo_step` operation for operation (tests/fmu/test_c_core.py holds
 them to 1e-9 rad).
 
-Two levels:
+Three levels:
 
-* :func:`run_ekf`, :func:`run_bplpo` (:func:`run`): the estimators' whole driver
-  (:class:`fusionkit.estimators._euler_common.EulerEstimator`) for one heading port and
-  ``initial = "given"``: arrays in, the plugin's output rows out.
+* :class:`CoreDriver`: the plugins' whole driver (``fk_drive``) over the five input streams of
+  :class:`fusionkit.estimators._euler_common.EulerEstimator` (paper Eq. 9 with both heading ports,
+  ``initial`` "rest" or "given", NaN skipping and counting, gaps), one call per window, the three
+  output record arrays out; this is ``backend: c`` of the ``ekf`` and ``bplpo`` plugins.
+* :func:`run_ekf`, :func:`run_bplpo` (:func:`run`): the driver for one heading port and
+  ``initial = "given"`` over whole arrays sampled together: arrays in, the plugin's output rows out.
 * :class:`CoreFilter`: a C filter with its state kept between calls; :meth:`CoreFilter.run` continues
-  the driver (so a run split in two equals one unbroken run) and :meth:`CoreFilter.steps` runs
+  that driver (so a run split in two equals one unbroken run) and :meth:`CoreFilter.steps` runs
   pre-resolved steps (``dt``, measured rate, bias, full measurement ``y`` and the present rows), which is
   what a driver that resolves its own inputs needs.
 
-The shared library is built on first use with the machine's C compiler (``$CC``, else ``cc``, ``gcc``
+The observer gain is computed by the structured solver (``lq`` method "structured": N block solves of
+size 6 on the Hamiltonian's Pade approximant; for the recursive mode, one), the same default as the
+Python estimators; the dense KKT solver stays as ``fk_observer_gain_kkt`` for cross-checks.
+
+The shared library is the one the install built next to this module (setup.py; used when its recorded
+source hash matches the sources here), else it is built on first use with the machine's C compiler (``$CC``, else ``cc``, ``gcc``
 or ``clang``) into a cache folder (``$FUSIONKIT_CACHE`` or ``~/.cache/fusionkit``), keyed by a hash of
-the sources and the compiler, unless a prebuilt one is named by ``$FUSIONKIT_CCORE_LIB`` or ships next to
-this module (``libfusionkit_core.so``, e.g. in a binary wheel). Without a
+the sources and the compiler, unless a prebuilt one is named by ``$FUSIONKIT_CCORE_LIB``. Without a
 compiler, :func:`available` is False, one warning is issued, and :func:`run` falls back to the Python
 estimator (same results, slower).
 """
@@ -90,6 +97,43 @@ class FkDriver(ctypes.Structure):
     ]
 
 
+N_PORTS = 5
+PORTS = ("accel", "gps_heading", "mag_heading", "gyro_bias", "gyro")
+"""The driver's input ports in the C core's order (fk_port), which is ``_euler_common.PRIORITY``."""
+COUNT_NAMES = ("accel.nan", "gps_heading.nan", "gps_heading.invalid", "mag_heading.nan", "mag_heading.invalid",
+               "gyro_bias.nan", "gyro.nan", "gyro.non_increasing", "gyro.gap", "pitch_guard",
+               "covariance_ceiling", "gain_refreshes")
+"""The plugin's counter names of the C core's counters (fk_count), in order."""
+FLAG_PITCH_GUARD, FLAG_CEILING, FLAG_REFRESHED = 1, 2, 4
+ROW_GAP, ROW_INIT, ROW_INIT_NO_HEADING = 8, 16, 32
+
+
+class FkStream(ctypes.Structure):
+    _fields_ = [("n", ctypes.c_long), ("t", ctypes.c_void_p), ("v", ctypes.c_void_p), ("stride", ctypes.c_long),
+                ("col", ctypes.c_int), ("col_valid", ctypes.c_int)]
+
+
+class FkDriveConfig(ctypes.Structure):
+    _fields_ = [("max_dt", ctypes.c_double), ("aid_timeout", ctypes.c_double), ("init_duration", ctypes.c_double),
+                ("initial_rest", ctypes.c_int), ("x0", ctypes.c_double * 3)]
+
+
+class FkDriveState(ctypes.Structure):
+    _fields_ = [
+        ("initialised", ctypes.c_int), ("t_prev", ctypes.c_double), ("have_accel", ctypes.c_int),
+        ("accel", ctypes.c_double * 3), ("accel_t", ctypes.c_double), ("bias", ctypes.c_double * 3),
+        ("pending", ctypes.c_int * 2), ("pending_heading", ctypes.c_double * 2),
+        ("last_valid_t", ctypes.c_double * 2), ("have_first_accel", ctypes.c_int), ("first_accel_t", ctypes.c_double),
+        ("accel_sum", ctypes.c_double * 3), ("accel_n", ctypes.c_long), ("have_first_heading", ctypes.c_int),
+        ("first_heading", ctypes.c_double), ("have_trig", ctypes.c_int), ("trig", ctypes.c_double * 4),
+    ]
+
+
+class FkDriveOut(ctypes.Structure):
+    _fields_ = [("t", ctypes.c_void_p), ("attitude", ctypes.c_void_p), ("innovation", ctypes.c_void_p),
+                ("gain", ctypes.c_void_p), ("flags", ctypes.c_void_p), ("dt", ctypes.c_void_p)]
+
+
 # ----------------------------------------------------------------------------------------------
 # building and loading
 # ----------------------------------------------------------------------------------------------
@@ -106,6 +150,15 @@ def find_compiler() -> str | None:
         if found:
             return found
     return None
+
+
+def source_hash() -> str:
+    """Hash of the core's sources (observer.c, observer.h), as setup.py computes it; a library records
+    the hash it was built from (``fk_source_hash``)."""
+    h = hashlib.sha256()
+    for name in _SOURCES:
+        h.update((CSRC / name).read_bytes())
+    return h.hexdigest()[:16]
 
 
 def _cache_dir() -> Path:
@@ -134,7 +187,7 @@ def build_library(out_dir: Path | None = None, compiler: str | None = None) -> P
     # build into a temporary name and rename, so that concurrent builders never load a partial file
     fd, tmp = tempfile.mkstemp(suffix=".so", dir=out_dir)
     os.close(fd)
-    cmd = [cc, *_CFLAGS, "-o", tmp, str(CSRC / "observer.c"), "-lm"]
+    cmd = [cc, *_CFLAGS, f'-DFK_SOURCE_HASH="{source_hash()}"', "-o", tmp, str(CSRC / "observer.c"), "-lm"]
     res = subprocess.run(cmd, capture_output=True, text=True)
     if res.returncode != 0:
         os.unlink(tmp)
@@ -165,15 +218,40 @@ def _declare(lib: ctypes.CDLL) -> None:
                              P(ctypes.c_int), P(ctypes.c_long)]
     lib.fk_observer_gain.argtypes = [vp, dp, dp, ctypes.c_int, dp, dp, dp, ctypes.c_double, ctypes.c_int,
                                      ctypes.c_int, dp, dp]
+    lib.fk_observer_gain_kkt.argtypes = lib.fk_observer_gain.argtypes
+    lib.fk_drive_init.argtypes = [vp]
+    lib.fk_drive_init.restype = None
+    lib.fk_drive.argtypes = [vp, vp, vp, vp, vp, vp, ctypes.c_long, vp, vp, vp, P(ctypes.c_long), vp,
+                             P(ctypes.c_double)]
     lib.fk_lu_solve.argtypes = [ctypes.c_int, dp, ctypes.c_int, dp, P(ctypes.c_int)]
     lib.fk_integration_matrix.argtypes = [ctypes.c_int, ctypes.c_int, ctypes.c_double, dp]
     lib.fk_integration_matrix.restype = None
     lib.fk_gram_diagonal.argtypes = [ctypes.c_int, ctypes.c_int, ctypes.c_double, dp]
     lib.fk_gram_diagonal.restype = None
-    for name, which, cls in (("fk_params", 0, FkParams), ("fk_state", 1, FkState), ("fk_driver", 3, FkDriver)):
+    for name, which, cls in (("fk_params", 0, FkParams), ("fk_state", 1, FkState), ("fk_driver", 3, FkDriver),
+                             ("fk_drive_state", 5, FkDriveState), ("fk_drive_config", 6, FkDriveConfig),
+                             ("fk_stream", 7, FkStream), ("fk_drive_out", 8, FkDriveOut)):
         if lib.fk_struct_size(which) != ctypes.sizeof(cls):
             raise CCoreError(f"struct {name} of the C core ({lib.fk_struct_size(which)} bytes) does not match "
                              f"its ctypes mirror ({ctypes.sizeof(cls)} bytes): update fusionkit/fmu/ccore.py")
+
+
+def _shipped_library() -> Path | None:
+    """The library the install built next to this module (setup.py), if it matches the sources beside it.
+
+    An editable checkout whose C sources changed after ``pip install -e`` would otherwise load a stale
+    core; then the cache build takes over (its key is the source hash too).
+    """
+    shipped = Path(__file__).with_name("libfusionkit_core.so")
+    if not shipped.exists():
+        return None
+    try:
+        lib = ctypes.CDLL(str(shipped))
+        lib.fk_source_hash.restype = ctypes.c_char_p
+        built_from = lib.fk_source_hash().decode()
+    except (OSError, AttributeError):
+        return None
+    return shipped if built_from == source_hash() else None
 
 
 def library() -> ctypes.CDLL:
@@ -185,8 +263,7 @@ def library() -> ctypes.CDLL:
         if _load_error is not None:
             raise CCoreError(_load_error)
         try:
-            shipped = Path(__file__).with_name("libfusionkit_core.so")
-            path = os.environ.get("FUSIONKIT_CCORE_LIB") or (shipped if shipped.exists() else build_library())
+            path = os.environ.get("FUSIONKIT_CCORE_LIB") or _shipped_library() or build_library()
             lib = ctypes.CDLL(str(path))
             _declare(lib)
         except (CCoreError, OSError) as exc:
@@ -194,6 +271,15 @@ def library() -> ctypes.CDLL:
             raise CCoreError(_load_error) from exc
         _lib = lib
         return lib
+
+
+def unavailable_reason() -> str:
+    """The first line of why the core cannot be loaded ("" when it can)."""
+    try:
+        library()
+        return ""
+    except CCoreError as exc:
+        return str(exc).splitlines()[0]
 
 
 def available() -> bool:
@@ -208,6 +294,11 @@ def available() -> bool:
             warnings.warn(f"fusionkit C core unavailable, using the Python estimator: {first}", RuntimeWarning,
                           stacklevel=2)
         return False
+
+
+def _addr(a: np.ndarray) -> int:
+    """The data address of a C-contiguous array (cheaper than ``a.ctypes.data``, which builds an object)."""
+    return a.__array_interface__["data"][0]
 
 
 def _dp(a: np.ndarray | None):
@@ -413,6 +504,117 @@ class CoreFilter:
         return {"x": x, "nu": nu, "gain": gain, "flags": flags}
 
 
+class CoreDriver:
+    """The estimator plugin's whole driver in C (``fk_drive``): the five input streams in, the three
+    output record arrays out, with the state (filter and input handling) kept between calls.
+
+    This is what ``backend: c`` of the ``ekf`` and ``bplpo`` plugins runs: the loop over a window's
+    events, the heading-aid selection of paper Eq. 9 with both heading ports, ``initial = "rest"`` or
+    ``"given"``, NaN skipping and counting, gaps. ``estimator``: "ekf" or "bplpo"; ``params``: the
+    plugin's full params.
+    """
+
+    def __init__(self, estimator: str, params: Mapping[str, Any]) -> None:
+        self.estimator = estimator
+        self.params = dict(params)
+        self._lib = library()
+        self._p = make_params(estimator, self.params)
+        self._s = FkState()
+        self._d = FkDriveState()
+        self._c = FkDriveConfig()
+        self._c.max_dt = float(params["max_dt"])
+        self._c.aid_timeout = float(params["aid_timeout"])
+        self._c.init_duration = float(params["init_duration"])
+        self._c.initial_rest = 1 if params["initial"] == "rest" else 0
+        self._c.x0[:] = [float(v) for v in params["initial_attitude"]]
+        self._w = ctypes.create_string_buffer(self._lib.fk_struct_size(2))
+        self._lib.fk_drive_init(ctypes.byref(self._d))
+        self._lib.fk_init_state(ctypes.byref(self._p), _dp(np.zeros(3)), ctypes.byref(self._s))
+        self._streams = (FkStream * N_PORTS)()
+        self._counts = (ctypes.c_long * len(COUNT_NAMES))()
+        self._counts_np = np.frombuffer(self._counts, dtype=np.int_)   # a view: no copy per window
+        self._refs: list = []
+        self._out = FkDriveOut()
+        self._n_rows = ctypes.c_long(0)
+        self._failed = ctypes.c_double(math.nan)
+        # the call's fixed arguments, converted once: per-window overhead matters at the runtime's
+        # 1 s windows (a few hundred samples per call)
+        self._fixed = tuple(ctypes.byref(o) for o in (self._p, self._s)) + (self._w,) + tuple(
+            ctypes.byref(o) for o in (self._d, self._c, self._streams))
+        self._tail = tuple(ctypes.byref(o) for o in (self._out, self._n_rows, self._counts, self._failed))
+
+    @property
+    def initialised(self) -> bool:
+        return bool(self._d.initialised)
+
+    def filter_state(self) -> dict[str, Any]:
+        """The C filter state as the Python ``FilterState`` fields (x, sigma, gain, gain_rows, gain_x,
+        since_refresh_t, since_refresh_steps); gain_rows None before the first step."""
+        s = self._s
+        rows = None if s.gain_rows < 0 else tuple(i for i in range(4) if s.gain_rows & (1 << i))
+        e = len(rows) if rows else 0
+        return {"x": np.array(s.x[:]), "sigma": np.array(s.sigma[:]).reshape(3, 3),
+                "gain": np.array(s.gain[:3 * e]).reshape(3, e), "gain_rows": rows, "gain_x": np.array(s.gain_x[:]),
+                "since_refresh_t": float(s.since_refresh_t), "since_refresh_steps": int(s.since_refresh_steps)}
+
+    def set_stream(self, port: int, t: np.ndarray | None, values: np.ndarray | None, col: int = 0,
+                   col_valid: int = 0) -> None:
+        """Give port ``port`` (index into :data:`PORTS`) its samples for the next :meth:`drive`:
+        ``t`` (n,) float64 and ``values`` (n, k) float64 C-contiguous (None: no samples)."""
+        st = self._streams[port]
+        if t is None or len(t) == 0:
+            st.n, st.t, st.v, st.stride, st.col, st.col_valid = 0, None, None, 0, 0, 0
+            return
+        t = np.ascontiguousarray(t, dtype=np.float64)
+        values = np.ascontiguousarray(values, dtype=np.float64)
+        if values.ndim != 2 or values.shape[0] != t.shape[0]:
+            raise ValueError(f"port {PORTS[port]}: values must have shape (n, k) with n = {t.shape[0]}")
+        self._refs += [t, values]
+        st.n, st.t, st.v = t.shape[0], _addr(t), _addr(values)
+        st.stride, st.col, st.col_valid = values.shape[1], col, col_valid
+
+    def drive(self, order: tuple[np.ndarray, np.ndarray] | None = None) -> dict[str, Any]:
+        """Run the driver over the streams set by :meth:`set_stream` (then cleared).
+
+        ``order``: the event order ``(port, row)`` as :func:`fusionkit.records.merge_order` gives it
+        with ports indexed as :data:`PORTS`, or None when every stream is sorted in time (the C core
+        merges them, in the same order). Returns ``t``, ``attitude`` (k, 7), ``innovation`` (k, 6),
+        ``gain`` (k, 12), ``flags`` (k,), ``dt`` (k,) and ``counts`` {counter name: increment}.
+        """
+        n_gyro = int(self._streams[4].n)
+        # the float outputs are contiguous blocks of one buffer: one allocation and one address per call
+        m = n_gyro
+        buf = np.empty(27 * m)
+        flags = np.empty(m, dtype=np.intc)
+        out = {"t": buf[:m], "attitude": buf[m:8 * m].reshape(m, 7), "innovation": buf[8 * m:14 * m].reshape(m, 6),
+               "gain": buf[14 * m:26 * m].reshape(m, 12), "flags": flags, "dt": buf[26 * m:]}
+        o = self._out
+        base, size = _addr(buf), buf.itemsize
+        o.t, o.attitude, o.innovation, o.gain, o.dt = (base, base + m * size, base + 8 * m * size,
+                                                       base + 14 * m * size, base + 26 * m * size)
+        o.flags = _addr(flags)
+        self._counts_np[:] = 0
+        if order is None:
+            ev_port = ev_row = None
+            n_events = 0
+        else:
+            ev_port = np.ascontiguousarray(order[0], dtype=np.intc)
+            ev_row = np.ascontiguousarray(order[1], dtype=np.int_)
+            n_events = ev_port.shape[0]
+        st = self._lib.fk_drive(*self._fixed, n_events, None if ev_port is None else _addr(ev_port),
+                                None if ev_row is None else _addr(ev_row), *self._tail)
+        self._refs = []
+        ctypes.memset(self._streams, 0, ctypes.sizeof(self._streams))   # no stale pointers
+        k = self._n_rows.value
+        res: dict[str, Any] = {name: a[:k] for name, a in out.items()}
+        counts = self._counts_np
+        res["counts"] = ({COUNT_NAMES[i]: int(counts[i]) for i in np.flatnonzero(counts)} if counts.any() else {})
+        if st != 0:
+            res["error"] = (f"{self.estimator}: the step at t = {self._failed.value!r} s failed: "
+                            f"{_STATUS.get(st, st)}")
+        return res
+
+
 # ----------------------------------------------------------------------------------------------
 # one-call entry points
 # ----------------------------------------------------------------------------------------------
@@ -433,7 +635,7 @@ def _python_run(estimator: str, params: Mapping[str, Any], t: np.ndarray, gyro: 
     """The same run through the Python estimator plugin (the fallback without a compiler)."""
     from ..node import NodeContext
     from ..records import ACCEL, GYRO, GYRO_BIAS, HEADING, Chunk
-    est = estimator_class(estimator)(full_params(estimator, params), NodeContext(estimator))
+    est = estimator_class(estimator)(full_params(estimator, {**params, "backend": "numpy"}), NodeContext(estimator))
     inputs = {"gyro": Chunk(GYRO, t, gyro), "accel": Chunk(ACCEL, t, accel)}
     if heading is not None:
         hv = np.broadcast_to(np.asarray(heading_valid, float), t.shape)
@@ -483,5 +685,5 @@ def run_bplpo(gyro: Any, accel: Any, heading: Any, heading_valid: Any, dt_or_t: 
     return run("bplpo", gyro, accel, heading, heading_valid, dt_or_t, params, **kwargs)
 
 
-__all__ = ["CCoreError", "CoreFilter", "CoreResult", "available", "build_library", "find_compiler",
+__all__ = ["CCoreError", "CoreDriver", "CoreFilter", "CoreResult", "available", "build_library", "find_compiler",
            "full_params", "library", "make_params", "run", "run_bplpo", "run_ekf"]

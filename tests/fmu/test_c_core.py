@@ -239,6 +239,7 @@ def test_no_compiler_falls_back_to_python_with_one_warning(monkeypatch, tmp_path
     monkeypatch.setattr(ccore, "_lib", None)
     monkeypatch.setattr(ccore, "_load_error", None)
     monkeypatch.setattr(ccore, "find_compiler", lambda: None)
+    monkeypatch.setattr(ccore, "_shipped_library", lambda: None)  # the install-built library would be found
     monkeypatch.setenv("FUSIONKIT_CACHE", str(tmp_path))
     monkeypatch.delenv("FUSIONKIT_CCORE_LIB", raising=False)
     monkeypatch.setattr(ccore.available, "_warned", False, raising=False)

@@ -8,9 +8,10 @@
  * give the same estimate to 1e-9 rad; tests/fmu/test_c_core.py holds them together.
  *
  * Memory: nothing here allocates. The caller owns, per filter, one fk_params, one fk_state (the whole
- * evolving state: copy it to checkpoint) and one fk_workspace (scratch of the gain computation, sized by
- * the compile-time maxima FK_MAX_N, FK_MAX_M: about 0.8 MB); there is no global state, so any number of
- * filters run side by side.
+ * evolving state: copy it to checkpoint) and one fk_workspace (scratch of the dense KKT gain,
+ * fk_observer_gain_kkt, sized by the compile-time maxima FK_MAX_N, FK_MAX_M: about 0.8 MB; the
+ * estimators' structured gain solver works on the stack and does not touch it); there is no global
+ * state, so any number of filters run side by side.
  *
  * Conventions: state x = [roll, pitch, heading] (rad, ZYX, NED/FRD), gyro in rad/s (body FRD),
  * specific force in m/s^2 (about [0, 0, -g] at rest, level), magnetic field in uT, time in s.
@@ -152,9 +153,90 @@ int fk_steps(const fk_params *p, fk_state *s, fk_workspace *w, long n, const dou
              const double *omega_measured, const double *bias, const double *y, const int *rows,
              double *x_out, double *nu_out, double *gain_out, int *flags_out, long *failed_at);
 
+/* The estimators' whole driver (_euler_common.EulerEstimator.process) over the record streams of the
+ * five input ports: every heading-aid rule of paper Eq. 9 with both heading ports, initial = "rest"
+ * (roll and pitch from the mean specific force over init_duration, heading from the first aid) or
+ * "given", NaN skipping and counting, gaps, and the three outputs in the plugin's record layout. The
+ * state (fk_state + fk_drive_state) carries over between calls, so a run split into windows equals an
+ * unbroken one. */
+enum fk_port { FK_PORT_ACCEL = 0, FK_PORT_GPS = 1, FK_PORT_MAG = 2, FK_PORT_BIAS = 3, FK_PORT_GYRO = 4,
+               FK_N_PORTS = 5 };   /* _euler_common.PRIORITY: the order of events at equal times */
+/* counters (the plugin's ctx.count names in the comments) */
+enum fk_count { FK_C_ACCEL_NAN = 0 /* accel.nan */, FK_C_GPS_NAN /* gps_heading.nan */,
+                FK_C_GPS_INVALID /* gps_heading.invalid */, FK_C_MAG_NAN /* mag_heading.nan */,
+                FK_C_MAG_INVALID /* mag_heading.invalid */, FK_C_BIAS_NAN /* gyro_bias.nan */,
+                FK_C_GYRO_NAN /* gyro.nan */, FK_C_GYRO_NON_INCREASING /* gyro.non_increasing */,
+                FK_C_GYRO_GAP /* gyro.gap */, FK_C_PITCH_GUARD /* pitch_guard */,
+                FK_C_CEILING /* covariance_ceiling */, FK_C_REFRESHES /* gain_refreshes */, FK_N_COUNTS };
+/* row flags, besides FK_FLAG_* of the step */
+#define FK_ROW_GAP 8              /* the interval exceeded max_dt (the step used max_dt) */
+#define FK_ROW_INIT 16            /* the row completing the initialisation */
+#define FK_ROW_INIT_NO_HEADING 32 /* ... without a heading aid: the heading started at 0 */
+
+/* One input stream: n samples at times t (non-decreasing, unless the caller passes the event order),
+ * row k's values at v + k * stride; col: first value column (x of a vector, the heading of a heading
+ * record), col_valid: the valid column of a heading record. n = 0 for an absent port. */
+typedef struct fk_stream {
+    long n;
+    const double *t;
+    const double *v;
+    long stride;
+    int col;
+    int col_valid;
+} fk_stream;
+
+typedef struct fk_drive_config {
+    double max_dt;          /* s */
+    double aid_timeout;     /* s */
+    double init_duration;   /* s */
+    int initial_rest;       /* 1: "rest", 0: "given" */
+    double x0[3];           /* rad, initial_attitude for "given" */
+} fk_drive_config;
+
+/* the driver's view of the input streams between steps (_euler_common._Inputs) */
+typedef struct fk_drive_state {
+    int initialised;
+    double t_prev;
+    int have_accel;
+    double accel[3];
+    double accel_t;
+    double bias[3];
+    int pending[2];             /* GPS, magnetometer: a sample waits for its gyro step */
+    double pending_heading[2];  /* rad */
+    double last_valid_t[2];     /* s, -inf: none */
+    int have_first_accel;
+    double first_accel_t;
+    double accel_sum[3];
+    long accel_n;
+    int have_first_heading;
+    double first_heading;
+    int have_trig;              /* 1 when trig holds sin, cos of roll and of pitch at the current x */
+    double trig[4];
+} fk_drive_state;
+
+/* outputs, one row per emitted gyro sample (at most the gyro count); any pointer may be NULL */
+typedef struct fk_drive_out {
+    double *t;           /* (n,) s */
+    double *attitude;    /* (n, 7) roll, pitch, heading, quaternion w x y z */
+    double *innovation;  /* (n, 6) nu0..nu3, norm, aid */
+    double *gain;        /* (n, 12) */
+    int *flags;          /* (n,) FK_FLAG_* | FK_ROW_* */
+    double *dt;          /* (n,) the raw gyro interval, s (NaN on rows without a step) */
+} fk_drive_out;
+
+void fk_drive_init(fk_drive_state *d);
+/* ev_port, ev_row: the event order (port, row) of n_events events, or NULL to merge the time-sorted
+ * streams here (same order). counts (FK_N_COUNTS) are incremented. *n_rows: rows written;
+ * *failed_t: the gyro time of a failing step (the return value is then its status). */
+int fk_drive(const fk_params *p, fk_state *s, fk_workspace *w, fk_drive_state *d, const fk_drive_config *c,
+             const fk_stream streams[FK_N_PORTS], long n_events, const int *ev_port, const long *ev_row,
+             fk_drive_out *o, long *n_rows, long counts[FK_N_COUNTS], double *failed_t);
+
 /* sizeof of the structs, for bindings that mirror them: 0 fk_params, 1 fk_state, 2 fk_workspace,
- * 3 fk_driver, 4 fk_calibration */
+ * 3 fk_driver, 4 fk_calibration, 5 fk_drive_state, 6 fk_drive_config, 7 fk_stream, 8 fk_drive_out */
 size_t fk_struct_size(int which);
+/* hash of the sources this library was built from ("" when not recorded) */
+const char *fk_source_hash(void);
 
 /* ---- calibrations and the heading aid (FMU) ---- */
 void fk_calibrate_gyro(const fk_calibration *c, const double raw[3], double out[3]);
@@ -178,11 +260,17 @@ void fk_gram_diagonal(int N, int M, double tf, double *d);
 /* LU with partial pivoting, in place; A (n, n), B (n, nrhs) overwritten with the solution. */
 int fk_lu_solve(int n, double *A, int nrhs, double *B, int *piv);
 /* Observer gain by the dual hybrid-function LQ problem with time reversal (lq.observer_gain with
- * constant F, H): F (l, l), H (e, l), W (l, l) = Gw Qw Gw^T, Rv (e, e), Sigma0 (l, l), horizon T.
- * Outputs L (l, e) and Sigma (l, l). */
+ * constant F, H): F (l, l), H (e, l), W (l, l) = Gw Qw Gw^T, Rv (e, e) symmetric positive definite,
+ * Sigma0 (l, l), horizon T. Outputs L (l, e) and Sigma (l, l). By the structured solver
+ * (lq method="structured", the estimators' default): N solves of size 2 l; w is not used (may be NULL). */
 int fk_observer_gain(fk_workspace *w, const double *F, const double *H, int e, const double *W,
                      const double *Rv, const double *Sigma0, double T, int N, int M, double *L,
                      double *Sigma);
+/* The same gain by the dense KKT system ((2 l + e) N M unknowns; lq method="dense"), kept as the
+ * independent cross-check of the structured solver and for the gain-cost comparison. */
+int fk_observer_gain_kkt(fk_workspace *w, const double *F, const double *H, int e, const double *W,
+                         const double *Rv, const double *Sigma0, double T, int N, int M, double *L,
+                         double *Sigma);
 
 #ifdef __cplusplus
 }
