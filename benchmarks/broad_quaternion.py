@@ -80,16 +80,17 @@ def rmse(trial: dict, q_est: np.ndarray) -> tuple[float, float, float]:
 
 
 def estimator_classes() -> dict:
-    from fusionkit.estimators.bplpo_quaternion import QuaternionBplpo
+    """label -> (plugin class, parameter overrides): the registered plugins at their defaults."""
+    from fusionkit.estimators.bplpo_node import Bplpo
     from fusionkit.estimators.mekf import Mekf
     from fusionkit_peers.estimators import ImufusionEstimator, MadgwickEstimator, VqfEstimator
-    return {"mekf": Mekf, "bplpo_quaternion": QuaternionBplpo, "vqf": VqfEstimator,
-            "imufusion": ImufusionEstimator, "madgwick": MadgwickEstimator}
+    return {"mekf": (Mekf, {}), "bplpo_quaternion": (Bplpo, {"model": "quaternion"}), "vqf": (VqfEstimator, {}),
+            "imufusion": (ImufusionEstimator, {}), "madgwick": (MadgwickEstimator, {})}
 
 
-def run_node(cls, trial: dict, window: float) -> np.ndarray:
+def run_node(cls, trial: dict, window: float, overrides: dict | None = None) -> np.ndarray:
     """Drive one node over a trial in windows; returns q (n, 4) at every gyro sample (NaN before the first output)."""
-    params = {p.name: p.default for p in cls.params}
+    params = {p.name: p.default for p in cls.params} | dict(overrides or {})
     node = cls(params, NodeContext(cls.name))
     t = trial["t"]
     q = np.full((t.size, 4), np.nan)
@@ -192,7 +193,7 @@ def main(argv: list[str] | None = None) -> int:
         trial = load_trial(p)
         for e in args.estimators:
             t0 = time.process_time()
-            q = run_node(classes[e], trial, args.window)
+            q = run_node(*classes[e][:1], trial, args.window, classes[e][1])
             timing[e][p.stem] = time.process_time() - t0
             results[e][p.stem] = rmse(trial, q)
             print(f"{p.stem:42s} {e:18s} " + " ".join(f"{v:6.2f}" for v in results[e][p.stem])

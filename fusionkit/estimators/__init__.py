@@ -5,9 +5,9 @@ from ..hookspec import hookimpl
 
 @hookimpl
 def fusionkit_estimators():
-    from .bplpo import BPLPOEstimator
-    from .bplpo_quaternion import QuaternionBplpo
+    # bplpo is one node over two models: the paper's Euler angles and the quaternion with bias states
+    from .bplpo_node import Bplpo
     from .ekf import EKFEstimator
     from .mekf import Mekf
 
-    return [BPLPOEstimator, EKFEstimator, Mekf, QuaternionBplpo]
+    return [Bplpo, EKFEstimator, Mekf]

@@ -119,7 +119,13 @@ def export_from_graph(graph: Graph, node: str, fmi_version: int, output: Path, l
     spec = graph.nodes[node]
     if spec.plugin.name not in ("bplpo", "ekf"):
         raise FusionkitError(f"node {node!r} is a {spec.plugin.name!r}; only bplpo and ekf nodes export as FMUs")
-    params = dict(spec.params)
+    if spec.params.get("model") == "quaternion":
+        raise FusionkitError(f"node {node!r}: the FMU carries the paper's Euler-angle observer; model 'quaternion' "
+                             "has no C core yet")
+    from ..estimators.bplpo import BPLPOEstimator
+
+    euler = {p.name for p in BPLPOEstimator.params} if spec.plugin.name == "bplpo" else set(spec.params)
+    params = {k: v for k, v in spec.params.items() if k in euler}
     if params.get("initial") == "rest":
         # the FMU has no alignment window: it starts where the Python estimator's alignment ended
         start = _first_attitude(log, node) if log is not None else None

@@ -267,4 +267,4 @@ def test_ports_params_and_status_type():
 def test_registered_through_the_hook():
     from fusionkit.estimators import fusionkit_estimators
     names = {c.name for c in fusionkit_estimators()}
-    assert {"mekf", "bplpo_quaternion"} <= names
+    assert {"mekf", "bplpo"} <= names
