@@ -414,10 +414,23 @@ def broad_section(out: Path, trials: Sequence[str] | None, workers: int, resume:
               "| trial | result |", "|---|---|"]
     for tid in sorted(facts):
         lines.append(f"| {tid} | {facts[tid]['ellipsoid'].replace('|', '/')} |")
-    lines += [""] + failures(res) + [f"Per-run figures: `{res.out_dir}/summary.md`.", "",
-              "Quaternion estimators (mekf, bplpo_quaternion, vqf, imufusion, madgwick) on the same trials: "
-              "see [broad_quaternion.md](broad_quaternion.md).", ""]
+    lines += [""] + failures(res) + [f"Per-run figures: `{res.out_dir}/summary.md`.", ""] + quaternion_section()
     return lines, summary
+
+
+def quaternion_section() -> list[str]:
+    """The quaternion estimators' BROAD tables, as benchmarks/broad_quaternion.py last wrote them (its own
+    command, machine and date stay with them)."""
+    md = Path(__file__).with_name("broad_quaternion.md")
+    head = ["### Quaternion estimators on the same trials", "",
+            "mekf, bplpo with model quaternion, vqf, imufusion and Madgwick, measured by "
+            "`benchmarks/broad_quaternion.py`; copied here from [broad_quaternion.md](broad_quaternion.md) "
+            "as that script wrote it:", ""]
+    if not md.exists():
+        return head[:3] + ["(not run yet: `python3 benchmarks/broad_quaternion.py`)", ""]
+    body = md.read_text().splitlines()
+    # its title becomes a quoted block under this section's heading
+    return head + ["> " + line if line else ">" for line in body[1:]] + [""]
 
 
 # ----------------------------------------------------------------------------------------------- main
