@@ -36,6 +36,6 @@ def test_logged_file_is_valid_mcap_and_round_trips(tmp_path):
         assert summary.statistics.message_count == n + n // 2
         assert summary.statistics.chunk_count == len(summary.chunk_indexes) > 3
         assert sorted(c.topic for c in summary.channels.values()) == ["/a/attitude", "/a/gyro"]
-        window = list(reader.iter_messages(topics=["/a/gyro"], start_time=10_000_000_000, end_time=11_000_000_000))
+        window = list(reader.iter_messages(topics=["/a/gyro"], starting_at=10_000_000_000, ending_before=11_000_000_000))
         assert len(window) == 50
         assert [m.name for m in reader.iter_metadata()] == ["fusionkit", "fusionkit.summary"]
