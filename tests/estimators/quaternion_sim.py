@@ -132,3 +132,30 @@ def errors_deg(q_est: np.ndarray, q_ref: np.ndarray):
     heading = 2 * np.arctan(np.abs(z / np.maximum(w, 1e-300)))
     incl = 2 * np.arccos(np.clip(np.sqrt(e[:, 0] ** 2 + z ** 2), 0, 1))
     return np.degrees(total), np.degrees(heading), np.degrees(incl)
+
+
+DECL = float(np.arctan2(M_REF[1], M_REF[0]))  # rad: the declination of M_REF
+SETTLED = 10.0      # s: rest (4 s) and the loop (3 s) are over
+
+
+def clean_field_params(cls, **kw):
+    """``cls``'s default params for this simulation's declination and clean field.
+
+    The simulated field is clean (0.3 uT white noise on 18 uT horizontal at 100 Hz: 0.002 rad sqrt(s)),
+    unlike an indoor field, for which the default is meant: a 4 s heading time constant, not 20 s.
+    """
+    from fusionkit.estimators._quaternion_common import default_params
+
+    p = default_params(cls.params)
+    p["declination"] = DECL
+    p["mag_noise"] = 0.06
+    p.update(kw)
+    return p
+
+
+def attitude_errors(sim: Sim, out) -> tuple[np.ndarray, tuple[np.ndarray, np.ndarray, np.ndarray]]:
+    """Times and BROAD-style (total, heading, inclination) errors, deg, of an estimator's attitude output."""
+    a = out["attitude"]
+    idx = np.searchsorted(sim.t, a.t)
+    assert np.allclose(sim.t[idx], a.t)
+    return a.t, errors_deg(a.cols("qw", "qx", "qy", "qz"), sim.q[idx])

@@ -1,39 +1,19 @@
 """``bplpo_quaternion``: the BPLPO observer (dual hybrid-function gains) on the quaternion error-state model,
 on the simulated tumbling body of quaternion_sim.py, and its gain against an independent Riccati solution."""
 
-import math
 
 import numpy as np
 import pytest
 from scipy.integrate import solve_ivp
 
-from fusionkit.estimators._quaternion_common import accel_noise_density, default_params
+from fusionkit.estimators._quaternion_common import accel_noise_density
 from fusionkit.estimators.bplpo_quaternion import QuaternionBplpo
 from fusionkit.estimators.mekf import Mekf
 from fusionkit.math import rotations as rot
 from fusionkit.models import quaternion as qm
 from fusionkit.node import NodeContext
 
-from .quaternion_sim import BIAS, M_REF, errors_deg, run, simulate  # noqa: E402
-
-DECL = math.atan2(M_REF[1], M_REF[0])
-SETTLED = 10.0
-
-
-def params(cls=QuaternionBplpo, **kw):
-    p = default_params(cls.params)
-    p["declination"] = DECL
-    # the simulated field is clean (0.3 uT white noise on 18 uT horizontal at 100 Hz: 0.002 rad sqrt(s)),
-    # unlike an indoor field, for which the default is meant: a 4 s heading time constant, not 20 s
-    p["mag_noise"] = 0.06
-    p.update(kw)
-    return p
-
-
-def errors(sim, out):
-    a = out["attitude"]
-    return a.t, errors_deg(a.cols("qw", "qx", "qy", "qz"), sim.q[np.searchsorted(sim.t, a.t)])
-
+from .quaternion_sim import BIAS, SETTLED, attitude_errors, clean_field_params, run, simulate
 
 @pytest.fixture(scope="module")
 def magnet_sim():
@@ -42,14 +22,14 @@ def magnet_sim():
 
 @pytest.fixture(scope="module")
 def magnet_run(magnet_sim):
-    return run(QuaternionBplpo, params(), magnet_sim, 0.5)
+    return run(QuaternionBplpo, clean_field_params(QuaternionBplpo), magnet_sim, 0.5)
 
 
 def test_tumbling_through_pitch_90_with_a_magnet(magnet_sim, magnet_run):
     node, out = magnet_run
     pitch = np.degrees(rot.quat_to_euler(magnet_sim.q)[:, 1])
     assert pitch.max() > 89.5 and pitch.min() < -89.0
-    t, (tot, hd, inc) = errors(magnet_sim, out)
+    t, (tot, hd, inc) = attitude_errors(magnet_sim, out)
     late = t > SETTLED
     assert inc[late].max() < 1.0
     assert hd[late].max() < 5.0 and np.sqrt(np.mean(hd[late] ** 2)) < 1.0
@@ -70,7 +50,7 @@ def test_bias_converges(magnet_run):
 def test_agrees_with_the_mekf(magnet_sim, magnet_run):
     """Same model, same noise: the hybrid-function Riccati step and the discrete EKF nearly coincide."""
     _, out_b = magnet_run
-    _, out_m = run(Mekf, params(Mekf), magnet_sim, 0.5)
+    _, out_m = run(Mekf, clean_field_params(Mekf), magnet_sim, 0.5)
     qb = out_b["attitude"].cols("qw", "qx", "qy", "qz")
     qe = out_m["attitude"].cols("qw", "qx", "qy", "qz")
     diff = np.degrees(rot.quat_angle(rot.quat_mul(qb, rot.quat_conj(qe))))
@@ -79,8 +59,8 @@ def test_agrees_with_the_mekf(magnet_sim, magnet_run):
 
 def test_window_length_does_not_change_results():
     sim = simulate(duration=12.0)
-    _, a = run(QuaternionBplpo, params(), sim, 0.37)
-    _, b = run(QuaternionBplpo, params(), sim, 1.3)
+    _, a = run(QuaternionBplpo, clean_field_params(QuaternionBplpo), sim, 0.37)
+    _, b = run(QuaternionBplpo, clean_field_params(QuaternionBplpo), sim, 1.3)
     for k in ("attitude", "bias", "status"):
         np.testing.assert_array_equal(a[k].t, b[k].t)
         np.testing.assert_allclose(a[k].values, b[k].values, rtol=0, atol=1e-12)
@@ -98,7 +78,7 @@ def riccati(F, H, W, Rc, S0, T):
 
 @pytest.mark.parametrize("steps", [1, 8])
 def test_gain_refresh_is_one_riccati_step(steps):
-    node = QuaternionBplpo(params(gain_refresh_steps=steps), NodeContext("b"))
+    node = QuaternionBplpo(clean_field_params(QuaternionBplpo, gain_refresh_steps=steps), NodeContext("b"))
     st = node.st
     st.q = rot.euler_to_quat(0.4, 1.45, -2.0)           # near pitch 90 deg: no singularity here
     st.omega_hat = np.array([3.0, -10.0, 5.0])            # fast rotation
@@ -126,7 +106,7 @@ def test_gain_refresh_is_one_riccati_step(steps):
 def test_gain_is_carried_with_the_body_rotation():
     """Between refreshes the gain turns with the body: the correction for a tilt error fixed in NED is the
     same whether the gain was computed before or after a turn of the body."""
-    node = QuaternionBplpo(params(), NodeContext("b"))
+    node = QuaternionBplpo(clean_field_params(QuaternionBplpo), NodeContext("b"))
     st = node.st
     st.q = rot.euler_to_quat(0.2, 0.3, 0.5)
     st.dt_gyro = 0.01
@@ -145,7 +125,7 @@ def test_gain_is_carried_with_the_body_rotation():
     # the carried correction points (in NED) along the tilt error, with the size of a fresh gain's
     cos = dx_nav @ tilt_err_nav / (np.linalg.norm(dx_nav) * np.linalg.norm(tilt_err_nav))
     assert cos > 0.99
-    fresh = QuaternionBplpo(params(), NodeContext("b"))
+    fresh = QuaternionBplpo(clean_field_params(QuaternionBplpo), NodeContext("b"))
     fresh.st.q, fresh.st.dt_gyro, fresh.P, fresh.horizon = q1, 0.01, np.diag([1e-3] * 3 + [1e-6] * 3), 0.01
     fresh._refresh(("accel",))
     dx_fresh = fresh.correct("accel", H, y - qm.accel_prediction(q1), r, 0.01, "tilt")

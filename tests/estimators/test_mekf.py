@@ -14,28 +14,7 @@ from fusionkit.math import rotations as rot
 from fusionkit.node import NodeContext
 from fusionkit.records import ACCEL, GYRO, MAG, Chunk
 
-from .quaternion_sim import BIAS, M_REF, errors_deg, run, simulate
-
-DECL = math.atan2(M_REF[1], M_REF[0])
-SETTLED = 10.0      # s: rest (4 s) and the loop (3 s) are over
-
-
-def params(**kw):
-    p = default_params(Mekf.params)
-    p["declination"] = DECL
-    # the simulated field is clean (0.3 uT white noise on 18 uT horizontal at 100 Hz: 0.002 rad sqrt(s)),
-    # unlike an indoor field, for which the default is meant: a 4 s heading time constant, not 20 s
-    p["mag_noise"] = 0.06
-    p.update(kw)
-    return p
-
-
-def errors(sim, out):
-    a = out["attitude"]
-    idx = np.searchsorted(sim.t, a.t)
-    assert np.allclose(sim.t[idx], a.t)
-    return a.t, errors_deg(a.cols("qw", "qx", "qy", "qz"), sim.q[idx])
-
+from .quaternion_sim import BIAS, SETTLED, attitude_errors, clean_field_params, errors_deg, run, simulate
 
 @pytest.fixture(scope="module")
 def tumbling():
@@ -44,7 +23,7 @@ def tumbling():
 
 @pytest.fixture(scope="module")
 def tumbling_run(tumbling):
-    return run(Mekf, params(), tumbling, 0.5)
+    return run(Mekf, clean_field_params(Mekf), tumbling, 0.5)
 
 
 @pytest.fixture(scope="module")
@@ -60,7 +39,7 @@ def test_simulation_passes_through_pitch_90(tumbling):
 
 def test_inclination_below_1_deg_and_heading_tracks(tumbling, tumbling_run):
     _, out = tumbling_run
-    t, (tot, hd, inc) = errors(tumbling, out)
+    t, (tot, hd, inc) = attitude_errors(tumbling, out)
     late = t > SETTLED
     assert inc[late].max() < 1.0
     assert np.sqrt(np.mean(hd[late] ** 2)) < 1.0
@@ -87,8 +66,8 @@ def test_bias_converges_to_the_injected_bias(tumbling, tumbling_run):
 
 
 def test_magnet_is_rejected_and_heading_stays_bounded(magnet_sim):
-    node, out = run(Mekf, params(), magnet_sim, 0.5)
-    t, (tot, hd, inc) = errors(magnet_sim, out)
+    node, out = run(Mekf, clean_field_params(Mekf), magnet_sim, 0.5)
+    t, (tot, hd, inc) = attitude_errors(magnet_sim, out)
     st = out["status"]
     strong = (st.t > 14.5) & (st.t < 18.5)
     assert st.col("mag_rejected")[strong].mean() > 0.95
@@ -98,25 +77,25 @@ def test_magnet_is_rejected_and_heading_stays_bounded(magnet_sim):
     assert inc[t > SETTLED].max() < 1.0
     assert node.ctx.counters["mag_rejected"] > 0
     # without rejection the same magnet pulls the heading far off: the test can fail
-    _, out_off = run(Mekf, params(mag_norm_threshold=100.0, mag_dip_threshold=math.pi), magnet_sim, 0.5)
-    _, (_, hd_off, _) = errors(magnet_sim, out_off)
+    _, out_off = run(Mekf, clean_field_params(Mekf, mag_norm_threshold=100.0, mag_dip_threshold=math.pi), magnet_sim, 0.5)
+    _, (_, hd_off, _) = attitude_errors(magnet_sim, out_off)
     assert hd_off[t > SETTLED].max() > 10.0
 
 
 def test_window_length_does_not_change_results():
     sim = simulate(duration=12.0)
-    _, a = run(Mekf, params(), sim, 0.37)
-    _, b = run(Mekf, params(), sim, 1.3)
+    _, a = run(Mekf, clean_field_params(Mekf), sim, 0.37)
+    _, b = run(Mekf, clean_field_params(Mekf), sim, 1.3)
     for k in ("attitude", "bias", "status"):
         np.testing.assert_array_equal(a[k].t, b[k].t)
         np.testing.assert_allclose(a[k].values, b[k].values, rtol=0, atol=1e-12)
 
 
 def test_6d_mode_flags_drifting_heading(tumbling):
-    _, out = run(Mekf, params(), tumbling, 1.0, with_mag=False)
+    _, out = run(Mekf, clean_field_params(Mekf), tumbling, 1.0, with_mag=False)
     st = out["status"]
     assert st.col("mag_available").max() == 0.0 and st.col("mag_rejected").max() == 0.0
-    t, (tot, hd, inc) = errors(tumbling, out)
+    t, (tot, hd, inc) = attitude_errors(tumbling, out)
     assert inc[t > SETTLED].max() < 1.0
     # heading is not observed: its uncertainty grows while moving (it only stays put at rest)
     hs = st.col("heading_sigma")
@@ -134,7 +113,7 @@ def test_nan_taps_and_sustained_acceleration():
     sus = (sim.t >= 15.0) & (sim.t < 19.0)
     R = rot.quat_to_matrix(sim.q[sus])
     acc[sus] += np.einsum("nji,j->ni", R, np.array([3.0, 0.0, -3.0]))
-    node = Mekf(params(), NodeContext("mekf"))
+    node = Mekf(clean_field_params(Mekf), NodeContext("mekf"))
     out = node.process({"gyro": Chunk(GYRO, sim.t, gyr), "accel": Chunk(ACCEL, sim.t, acc),
                         "mag": Chunk(MAG, sim.t, sim.mag)}, sim.t[-1] + 1.0)
     assert node.ctx.counters["nan_accel"] == 1 and node.ctx.counters["nan_gyro"] == 1
@@ -148,7 +127,7 @@ def test_nan_taps_and_sustained_acceleration():
     _, _, inc = errors_deg(out["attitude"].cols("qw", "qx", "qy", "qz"), sim.q[np.searchsorted(sim.t, out["attitude"].t)])
     assert inc[out["attitude"].t > SETTLED].max() < 2.0      # 1.2 s pass before the low-pass trips the gate
     # without the gate the same acceleration tilts the estimate much further: the test can fail
-    node2 = Mekf(params(accel_gate=100.0), NodeContext("mekf"))
+    node2 = Mekf(clean_field_params(Mekf, accel_gate=100.0), NodeContext("mekf"))
     out2 = node2.process({"gyro": Chunk(GYRO, sim.t, gyr), "accel": Chunk(ACCEL, sim.t, acc),
                           "mag": Chunk(MAG, sim.t, sim.mag)}, sim.t[-1] + 1.0)
     _, _, inc2 = errors_deg(out2["attitude"].cols("qw", "qx", "qy", "qz"), sim.q[np.searchsorted(sim.t, out2["attitude"].t)])
@@ -157,7 +136,7 @@ def test_nan_taps_and_sustained_acceleration():
 
 def test_magnetometer_at_its_own_rate():
     sim = simulate(duration=20.0)
-    node = Mekf(params(), NodeContext("mekf"))
+    node = Mekf(clean_field_params(Mekf), NodeContext("mekf"))
     sl = slice(None, None, 4)                               # 25 Hz magnetometer
     out = node.process({"gyro": Chunk(GYRO, sim.t, sim.gyro), "accel": Chunk(ACCEL, sim.t, sim.accel),
                         "mag": Chunk(MAG, sim.t[sl] + 0.003, sim.mag[sl])}, sim.t[-1] + 1.0)
@@ -178,7 +157,7 @@ def test_mekf_update_equals_textbook_kalman_update():
     P0 = A @ A.T * 1e-3 + np.eye(6) * 1e-4
     H = rng.normal(size=(3, 6))
     nu = rng.normal(size=3) * 0.01
-    node = Mekf(params(), NodeContext("mekf"))
+    node = Mekf(clean_field_params(Mekf), NodeContext("mekf"))
     node.st.q = rot.euler_to_quat(0.1, 0.2, 0.3)
     node.P = P0.copy()
     dx = node.correct("accel", H, nu, 0.02, 0.01, None)
