@@ -795,6 +795,25 @@ def _reversed_transpose(func: Callable[[float], Any], T: float, name: str) -> Ca
     return dual
 
 
+def _observer_weights(Gw: Any, Qw: Any, Rv: Any, Sigma0: Any, l: int, e: int) -> tuple[np.ndarray, ...]:
+    """Shape-checked, symmetrised ``W = Gw Qw Gw^T`` (l, l), ``Rv`` (e, e) and ``Sigma0`` (l, l)."""
+    Gwm = _as_matrix("Gw", Gw)
+    if Gwm.shape[0] != l:
+        raise ValueError(f"Gw must have shape ({l}, p), got {Gwm.shape}")
+    p = Gwm.shape[1]
+    Qwm = _as_matrix("Qw", Qw)
+    if Qwm.shape != (p, p):
+        raise ValueError(f"Qw must have shape ({p}, {p}), got {Qwm.shape}")
+    Rvm = _as_matrix("Rv", Rv)
+    if Rvm.shape != (e, e):
+        raise ValueError(f"Rv must have shape ({e}, {e}), got {Rvm.shape}")
+    S0 = _as_matrix("Sigma0", Sigma0)
+    if S0.shape != (l, l):
+        raise ValueError(f"Sigma0 must have shape ({l}, {l}), got {S0.shape}")
+    W = Gwm @ Qwm @ Gwm.T
+    return 0.5 * (W + W.T), 0.5 * (Rvm + Rvm.T), 0.5 * (S0 + S0.T)
+
+
 def observer_gain(
     F: MatrixArg, H: MatrixArg, Gw: Any, Qw: Any, Rv: Any, Sigma0: Any, T: float, N: int, M: int,
     *, method: str = "structured",
@@ -844,24 +863,8 @@ def observer_gain(
     if HT.shape[1] != l:
         raise ValueError(f"H must have shape (e, {l}), got {HT.shape}")
     e = HT.shape[0]
-    Gwm = _as_matrix("Gw", Gw)
-    if Gwm.shape[0] != l:
-        raise ValueError(f"Gw must have shape ({l}, p), got {Gwm.shape}")
-    p = Gwm.shape[1]
-    Qwm = _as_matrix("Qw", Qw)
-    if Qwm.shape != (p, p):
-        raise ValueError(f"Qw must have shape ({p}, {p}), got {Qwm.shape}")
-    Rvm = _as_matrix("Rv", Rv)
-    if Rvm.shape != (e, e):
-        raise ValueError(f"Rv must have shape ({e}, {e}), got {Rvm.shape}")
-    S0 = _as_matrix("Sigma0", Sigma0)
-    if S0.shape != (l, l):
-        raise ValueError(f"Sigma0 must have shape ({l}, {l}), got {S0.shape}")
-    W = Gwm @ Qwm @ Gwm.T
-    W = 0.5 * (W + W.T)
-    Rs = 0.5 * (Rvm + Rvm.T)
+    W, Rs, S0 = _observer_weights(Gw, Qw, Rv, Sigma0, l, e)
     Rinv = _spd_inverse("Rv", Rs)
-    S0 = 0.5 * (S0 + S0.T)
     if not callable(F) and not callable(H):
         if method == "structured":
             # hot path of the estimators: the dual problem's G Wu^-1 G^T is H^T Rv^-1 H, and
@@ -966,17 +969,7 @@ def kalman_bucy_reference(
         raise ValueError(f"F must be square (l, l), got shape {Fc.shape}")
     Hc = _coef("H", H, (None, l))
     e = Hc.shape[0]
-    Gwm = _as_matrix("Gw", Gw)
-    Qwm = _as_matrix("Qw", Qw)
-    if Gwm.shape[0] != l or Qwm.shape != (Gwm.shape[1], Gwm.shape[1]):
-        raise ValueError(f"Gw must be ({l}, p) and Qw (p, p), got {Gwm.shape} and {Qwm.shape}")
-    W = Gwm @ Qwm @ Gwm.T
-    Rvm = _as_matrix("Rv", Rv)
-    if Rvm.shape != (e, e):
-        raise ValueError(f"Rv must have shape ({e}, {e}), got {Rvm.shape}")
-    S0 = _as_matrix("Sigma0", Sigma0)
-    if S0.shape != (l, l):
-        raise ValueError(f"Sigma0 must have shape ({l}, {l}), got {S0.shape}")
+    W, Rvm, S0 = _observer_weights(Gw, Qw, Rv, Sigma0, l, e)
 
     def rhs(t: float, s: np.ndarray) -> np.ndarray:
         Sg = s.reshape(l, l)
