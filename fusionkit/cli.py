@@ -5,11 +5,13 @@ from __future__ import annotations
 import argparse
 import json
 import math
+import os
 import sys
+import traceback
 from pathlib import Path
 
 from . import __version__
-from .errors import FusionkitError
+from .errors import EXIT_FAILED, EXIT_INTERRUPTED, EXIT_USAGE, FusionkitError, NodeRunError, exit_code
 from .graph import describe_port, load_graph
 from .node import REQUIRED
 from .plugins import Registry
@@ -163,6 +165,8 @@ def cmd_export_fmu(args) -> int:
 def build_parser() -> argparse.ArgumentParser:
     ap = argparse.ArgumentParser(prog="fusionkit", description=__doc__)
     ap.add_argument("--version", action="version", version=f"fusionkit {__version__}")
+    ap.add_argument("--traceback", action="store_true",
+                    help="on an error, also print the Python traceback (file and line, also inside plugins)")
     ap.add_argument("--disable", action="append", metavar="PLUGIN",
                     help="disable a plugin or entry point by name (repeatable)")
     sub = ap.add_subparsers(dest="command", required=True)
@@ -231,19 +235,55 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--log", help="a run log of this graph: the calibrations fitted in it go into the FMU")
     with_set(p)
     p.set_defaults(func=cmd_export_fmu)
+    # --traceback is also accepted after the command name (SUPPRESS: it does not reset the global one)
+    for parser in [*sub.choices.values(), *lsub.choices.values()]:
+        parser.add_argument("--traceback", action="store_true", default=argparse.SUPPRESS, help=argparse.SUPPRESS)
     return ap
 
 
 def main(argv: list[str] | None = None) -> int:
-    args = build_parser().parse_args(argv)
+    """Run one command; every failure ends in one ``fusionkit: error:`` line and its exit code (see
+    :func:`fusionkit.errors.exit_code`), a Python traceback only with ``--traceback``."""
+    try:
+        args = build_parser().parse_args(argv)
+    except SystemExit as exc:  # argparse: --help / --version (0) or a usage error (2)
+        return int(exc.code or 0) if not isinstance(exc.code, str) else EXIT_USAGE
+    show_tb = bool(getattr(args, "traceback", False))
     try:
         return args.func(args)
-    except FusionkitError as exc:
-        print(f"fusionkit: error: {exc}", file=sys.stderr)
-        return 2
     except KeyboardInterrupt:
         print("fusionkit: interrupted; the log written so far is readable", file=sys.stderr)
-        return 130
+        return EXIT_INTERRUPTED
+    except BrokenPipeError:
+        # the reader of our output went away (`fusionkit ... | head`): stop quietly, without a second error
+        # when Python flushes stdout at exit
+        try:
+            sys.stdout = open(os.devnull, "w")
+        except OSError:
+            pass
+        print("fusionkit: output pipe closed by the reader; output truncated", file=sys.stderr)
+        return EXIT_FAILED
+    except BaseException as exc:  # noqa: BLE001 - the one place where every failure becomes a message
+        if isinstance(exc, SystemExit):
+            raise
+        print(f"fusionkit: error: {_describe(exc)}", file=sys.stderr)
+        if show_tb:
+            traceback.print_exception(exc, file=sys.stderr)
+        elif not isinstance(exc, FusionkitError) or isinstance(exc, NodeRunError):
+            print("fusionkit: run again with --traceback to see where it was raised", file=sys.stderr)
+        return exit_code(exc)
+
+
+def _describe(exc: BaseException) -> str:
+    """One line for an exception that reached the command line."""
+    if isinstance(exc, FusionkitError):
+        return str(exc)
+    if isinstance(exc, MemoryError):
+        return "out of memory (a config or file much larger than expected?)"
+    if isinstance(exc, OSError) and exc.strerror:
+        where = f"{exc.filename}: " if exc.filename else ""
+        return f"{where}{exc.strerror}"
+    return f"unexpected {type(exc).__name__}: {exc} (a bug in fusionkit or a plugin; please report it)"
 
 
 if __name__ == "__main__":

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass
 
 
@@ -55,6 +56,18 @@ class PluginError(FusionkitError):
     """A plugin that could not be loaded or registered; names its distribution and entry point."""
 
 
+class UsageError(FusionkitError):
+    """A command line that cannot be carried out as written (bad option value, unusable output path)."""
+
+
+class DataError(FusionkitError):
+    """Input data that cannot be used (unreadable, binary, empty, truncated); names the file and line."""
+
+
+class SecurityError(FusionkitError):
+    """A graph taken from a log that would read or write outside its folder, or run an unknown plugin."""
+
+
 class NodeRunError(FusionkitError):
     """A node failed while the graph ran; names the node and the time of the window it failed in."""
 
@@ -62,4 +75,20 @@ class NodeRunError(FusionkitError):
         self.node = node
         self.t = t
         self.cause = cause
-        super().__init__(f"node {node!r} failed at t = {t:.3f} s: {type(cause).__name__}: {cause}")
+        # before the first window (building the node) there is no time to name
+        when = f"at t = {t:.3f} s" if math.isfinite(t) else "while starting (before the first window)"
+        super().__init__(f"node {node!r} failed {when}: {type(cause).__name__}: {cause}")
+
+
+# The exit codes of the `fusionkit` command (docs/reliability.md): 0 ok, 1 a run or batch that failed,
+# 2 a usage or configuration error, 130 interrupted. Usage-like errors are those found before any data is read.
+EXIT_OK, EXIT_FAILED, EXIT_USAGE, EXIT_INTERRUPTED = 0, 1, 2, 130
+
+
+def exit_code(exc: BaseException) -> int:
+    """The exit code the command line gives for ``exc``."""
+    if isinstance(exc, KeyboardInterrupt):
+        return EXIT_INTERRUPTED
+    if isinstance(exc, (ConfigError, PluginError, UsageError, SecurityError)):
+        return EXIT_USAGE
+    return EXIT_FAILED

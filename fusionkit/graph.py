@@ -90,27 +90,44 @@ class _Marked:
         return self.marks.get(path, default or Location(self.filename))
 
 
-def load_yaml(text: str, filename: str = "<config>") -> tuple[Any, _Marked]:
-    """Parse YAML safely, keeping the line and column of every value."""
+MAX_YAML_NODES = 100_000
+"""Most values one YAML document may expand to (aliases included). A graph has a few hundred; an alias
+bomb (aliases of aliases) has billions, and would exhaust the memory before any check could run."""
+
+
+class _Budget:
+    def __init__(self, limit: int) -> None:
+        self.left = limit
+
+
+def load_yaml(text: str, filename: str = "<config>", max_nodes: int = MAX_YAML_NODES) -> tuple[Any, _Marked]:
+    """Parse YAML safely, keeping the line and column of every value; refuse documents that expand to more
+    than ``max_nodes`` values."""
     marks = _Marked(filename)
     loader = yaml.SafeLoader(text)
     try:
         node = loader.get_single_node()
         if node is None:
             return None, marks
-        return _construct(loader, node, (), marks), marks
+        return _construct(loader, node, (), marks, _Budget(max_nodes)), marks
     except yaml.MarkedYAMLError as exc:
         mark = exc.problem_mark or exc.context_mark
         loc = Location(filename, mark.line + 1, mark.column + 1) if mark else Location(filename)
         raise ConfigError(f"malformed YAML: {exc.problem or exc}", loc) from None
     except yaml.YAMLError as exc:
         raise ConfigError(f"malformed YAML: {exc}", Location(filename)) from None
+    except RecursionError:
+        raise ConfigError("malformed YAML: nested too deeply (or a recursive alias)", Location(filename)) from None
     finally:
         loader.dispose()
 
 
-def _construct(loader: yaml.SafeLoader, node: yaml.Node, path: tuple, marks: _Marked) -> Any:
+def _construct(loader: yaml.SafeLoader, node: yaml.Node, path: tuple, marks: _Marked, budget: _Budget) -> Any:
     here = Location(marks.filename, node.start_mark.line + 1, node.start_mark.column + 1)
+    budget.left -= 1
+    if budget.left < 0:
+        raise ConfigError(f"the YAML expands to more than {MAX_YAML_NODES:,} values (aliases of aliases: an alias "
+                          "bomb?); a graph needs a few hundred. Refused here, while expanding", here)
     marks.marks[path] = here
     plain = {yaml.MappingNode: "tag:yaml.org,2002:map", yaml.SequenceNode: "tag:yaml.org,2002:seq"}
     if type(node) in plain and node.tag != plain[type(node)]:
@@ -118,18 +135,30 @@ def _construct(loader: yaml.SafeLoader, node: yaml.Node, path: tuple, marks: _Ma
     if isinstance(node, yaml.MappingNode):
         out: dict[Any, Any] = {}
         for k_node, v_node in node.value:
+            k_loc = Location(marks.filename, k_node.start_mark.line + 1, k_node.start_mark.column + 1)
+            if not isinstance(k_node, yaml.ScalarNode):
+                raise ConfigError("mapping keys must be plain scalars, not a list or mapping", k_loc)
             key = loader.construct_object(k_node, deep=True)
             if not isinstance(key, (str, int, float, bool)):
-                raise ConfigError(f"mapping keys must be plain scalars, not {key!r}",
-                                  Location(marks.filename, k_node.start_mark.line + 1, k_node.start_mark.column + 1))
+                raise ConfigError(f"mapping keys must be plain scalars, not {key!r}", k_loc)
             if key in out:
-                raise ConfigError(f"duplicate key {key!r}",
-                                  Location(marks.filename, k_node.start_mark.line + 1, k_node.start_mark.column + 1))
-            out[key] = _construct(loader, v_node, path + (key,), marks)
+                raise ConfigError(f"duplicate key {key!r}", k_loc)
+            out[key] = _construct(loader, v_node, path + (key,), marks, budget)
         return out
     if isinstance(node, yaml.SequenceNode):
-        return [_construct(loader, v, path + (i,), marks) for i, v in enumerate(node.value)]
+        return [_construct(loader, v, path + (i,), marks, budget) for i, v in enumerate(node.value)]
     return loader.construct_object(node, deep=True)
+
+
+def decode_text(data: bytes, filename: str) -> str:
+    """``data`` as UTF-8 text, or a ConfigError naming the file, line and the byte that is not UTF-8."""
+    try:
+        return data.decode("utf-8-sig")
+    except UnicodeDecodeError as exc:
+        line = data[: exc.start].count(b"\n") + 1
+        col = exc.start - (data.rfind(b"\n", 0, exc.start) + 1) + 1
+        raise ConfigError(f"the file is not UTF-8 text (byte 0x{data[exc.start]:02x}); save it as UTF-8",
+                          Location(filename, line, col)) from None
 
 
 # --------------------------------------------------------------------------------------- parameters
@@ -190,6 +219,8 @@ def _number(param: Param, value: Any) -> float:
         raise ValueError(str(exc)) from None
     if math.isnan(x):
         raise ValueError("NaN is not allowed")
+    if math.isinf(x) and not param.allow_inf:
+        raise ValueError(f"{value!r} is infinite; a finite number is needed ({_allowed(param)})")
     return x
 
 
@@ -220,18 +251,20 @@ def parse_override(text: str) -> tuple[str, str, Any]:
     if not sep or not dot or not node or not param:
         raise ConfigError(f"--set {text!r}: write --set NODE.PARAM=VALUE", Location("<command line>"))
     try:
-        value = yaml.safe_load(val) if val.strip() else None
-    except yaml.YAMLError as exc:
-        raise ConfigError(f"--set {text!r}: the value is not valid YAML: {exc}", Location("<command line>")) from None
+        value = load_yaml(val, f"<command line: --set {text}>")[0] if val.strip() else None
+    except ConfigError as exc:
+        raise ConfigError(f"--set {text!r}: the value is not valid YAML: {exc.message}",
+                          Location("<command line>")) from None
     return node, param, value
 
 
 def load_graph(path: str | Path, registry: Registry, overrides: Iterable[str] = ()) -> Graph:
     path = Path(path)
     try:
-        text = path.read_text()
+        data = path.read_bytes()
     except OSError as exc:
         raise ConfigError(f"cannot read the graph file: {exc.strerror}", Location(str(path))) from None
+    text = decode_text(data, str(path))
     # absolute, so that a path resolved here is never joined to the folder a second time by a node
     return parse_graph(text, registry, filename=str(path), base_dir=str(path.parent.resolve()), overrides=overrides)
 
@@ -379,12 +412,31 @@ def _check_params(info: PluginInfo, raw: dict, base_dir: str, node: str, p: tupl
             values[k] = check_param(schema[k], v, base_dir)
         except ValueError as exc:
             err(f"{exc}", p + ("params", k), node, f"params.{k}")
+    complete = len(values) == len(raw)
     for q in info.cls.params:
         if q.name not in raw:
             if q.required:
                 err(f"required parameter {q.name!r} is missing ({_allowed(q)})", p, node, f"params.{q.name}")
+                complete = False
             else:
                 values[q.name] = q.default
+    if not complete:
+        return values  # the cross-checks need every parameter valid
+    for q in info.cls.params:
+        if q.type == "path" and q.io == "read" and values.get(q.name) is not None \
+                and not Path(values[q.name]).exists():
+            err(f"{values[q.name]!r} does not exist (the file this node reads)", p + ("params", q.name), node,
+                f"params.{q.name}")
+            complete = False
+    if not complete:
+        return values
+    try:
+        problems = list(info.cls.check_params(values) or ())
+    except Exception as exc:  # a plugin's own check must not crash validation
+        problems = [(None, f"check_params failed: {type(exc).__name__}: {exc}")]
+    for fld, msg in problems:
+        where = p + ("params", fld) if fld in raw else p
+        err(msg, where, node, f"params.{fld}" if fld else None)
     return values
 
 

@@ -39,6 +39,10 @@ class Param:
     minimum, maximum: inclusive range of a number (each element of "floats").
     choices: the allowed values of a "str".
     length: the required length of a "floats" (None: any).
+    allow_inf: whether +-inf is a meaningful value of a number; without it only finite numbers pass, so an
+    open range (no maximum) means "any finite value".
+    io: for a "path": "read" (the file must exist when the graph is validated), "write" (the node writes
+    it) or "" (unknown). ``fusionkit rerun`` refuses graphs from logs whose paths leave the new log's folder.
     """
 
     name: str
@@ -51,6 +55,8 @@ class Param:
     length: int | None = None
     doc: str = ""
     nullable: bool = False
+    allow_inf: bool = False
+    io: str = ""
 
     def __post_init__(self) -> None:
         if self.type not in PARAM_TYPES:
@@ -63,9 +69,10 @@ class Param:
     def describe_range(self) -> str:
         if self.choices is not None:
             return "one of " + ", ".join(map(str, self.choices))
-        lo = "-inf" if self.minimum is None else f"{self.minimum:g}"
-        hi = "inf" if self.maximum is None else f"{self.maximum:g}"
-        return "" if self.minimum is None and self.maximum is None else f"[{lo}, {hi}]"
+        # finite numbers only unless allow_inf: an open end reads "(-inf" / "inf)"
+        lo = ("[-inf" if self.allow_inf else "(-inf") if self.minimum is None else f"[{self.minimum:g}"
+        hi = ("inf]" if self.allow_inf else "inf)") if self.maximum is None else f"{self.maximum:g}]"
+        return "" if self.minimum is None and self.maximum is None else f"{lo}, {hi}"
 
 
 @dataclass(frozen=True)
@@ -121,6 +128,12 @@ class Node:
         """``params`` has been validated against :attr:`params` and converted to canonical units."""
         self.p = dict(params)
         self.ctx = ctx
+
+    @classmethod
+    def check_params(cls, params: Mapping[str, Any]) -> list[tuple[str | None, str]]:
+        """Checks across parameters that need no data (``fusionkit validate`` runs them): a list of
+        (parameter name or None, what is wrong and what is allowed). ``params`` are canonical values."""
+        return []
 
     def state_metadata(self) -> dict[str, Any]:
         """Fitted or learnt values worth storing in the log (calibration coefficients); JSON-serialisable."""

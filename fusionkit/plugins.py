@@ -65,7 +65,9 @@ class Registry:
         off = frozenset(disabled) | frozenset(s.strip() for s in env.split(",") if s.strip())
         reg = cls(disabled=off)
         eps = list(entry_points) if entry_points is not None else list(metadata.entry_points(group=GROUP))
-        for ep in sorted(eps, key=lambda e: (e.dist.name if e.dist else "", e.name)):
+        # fusionkit's own entry points first: a third-party plugin can never take a built-in's name
+        for ep in sorted(eps, key=lambda e: (not _is_builtin(e.dist.name if e.dist else ""),
+                                             e.dist.name if e.dist else "", e.name)):
             if ep.name in off:
                 continue
             dist = ep.dist.name if ep.dist else "?"
@@ -124,10 +126,23 @@ class Registry:
             return
         if name in self.plugins:
             other = self.plugins[name]
-            self.errors.append(PluginError(
-                f"{where}: plugin name {name!r} is already registered by entry point {other.entry_point!r} of "
-                f"distribution {other.distribution!r}; the second registration is ignored"))
-            return
+            if _is_builtin(dist) and not _is_builtin(other.distribution):
+                # registered directly in the other order: the built-in still wins
+                self.errors.append(PluginError(
+                    f"entry point {other.entry_point!r} of distribution {other.distribution!r} {other.version}: "
+                    f"plugin name {name!r} clashes with the built-in {kind} of distribution {dist!r}; the "
+                    f"built-in is used and {other.distribution!r}'s plugin is ignored (it must be renamed)"))
+                del self.plugins[name]
+            else:
+                if _is_builtin(other.distribution):
+                    what = (f"clashes with the built-in {other.kind} of distribution {other.distribution!r}; the "
+                            f"built-in is used and this plugin of {dist!r} {version} is ignored (it must be renamed)")
+                else:
+                    what = (f"is already registered by entry point {other.entry_point!r} of distribution "
+                            f"{other.distribution!r} {other.version}; the one from {other.distribution!r} is used "
+                            f"and this registration from {dist!r} is ignored")
+                self.errors.append(PluginError(f"{where}: plugin name {name!r} {what}"))
+                return
         for rtype in plugin_cls.record_types:
             try:
                 self._add_record_type(rtype, where)
@@ -154,6 +169,13 @@ class Registry:
 
     def by_kind(self, kind: str) -> list[PluginInfo]:
         return sorted((p for p in self.plugins.values() if p.kind == kind), key=lambda p: p.name)
+
+
+BUILTIN_DISTRIBUTION = "fusionkit"
+
+
+def _is_builtin(distribution: str) -> bool:
+    return distribution == BUILTIN_DISTRIBUTION
 
 
 def _flatten(results: list) -> list:

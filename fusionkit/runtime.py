@@ -27,7 +27,7 @@ from . import __version__
 from .errors import FusionkitError, NodeRunError
 from .graph import Graph, load_graph, parse_graph
 from .mcaplog import StageLogger, topic_of
-from .node import Node, NodeContext, Source
+from .node import Estimator, Node, NodeContext, Source
 from .plugins import Registry
 from .records import Chunk
 
@@ -167,8 +167,15 @@ def run_graph(graph: Graph, registry: Registry, output: str | Path | None = None
             if not isinstance(node, Source):
                 outs = _check_outputs(name, node, node.finish() or {}, -math.inf, math.inf, last_t)
                 for port, ch in outs.items():
-                    if len(ch) and logger is not None:
-                        logger.log(topic_of(name, port), ch)
+                    if len(ch):
+                        samples[topic_of(name, port)] = samples.get(topic_of(name, port), 0) + len(ch)
+                        if logger is not None:
+                            logger.log(topic_of(name, port), ch)
+        for name in graph.order:
+            # an estimator with no output is a run nobody should trust as "ok" without a word
+            if isinstance(nodes[name], Estimator) and not any(k.startswith(f"/{name}/") for k in samples):
+                ctxs[name].warn("produced no records (its inputs were empty, or every record was dropped; see the "
+                                "sources' counters)")
     except Exception as exc:
         if isinstance(exc, NodeRunError):
             status, error = "failed", str(exc)

@@ -10,7 +10,13 @@ Policies:
   value are dropped); non-increasing timestamps are still dropped, since no value can repair them.
 - ``fail``: raise :class:`BadRecordError` at the first bad record, naming the stream, time and row.
 Gaps (an interval longer than ``gap_factor`` times the median interval) are counted and warned about
-under every policy; they are never filled in.
+under every policy; they are never filled in. Rows dropped for non-increasing time get one warning line
+with the size of the largest backward jump.
+
+Plausibility limits (:data:`PLAUSIBLE`): a finite value beyond what any sensor of that record type can
+report (a gyro at 1e300 rad/s) is a bad record like NaN: counted as ``<stream>.implausible``, warned
+about, and dropped, held or failed on by the policy. The limits are deliberately far beyond real sensors'
+full-scale ranges, so they only catch corrupt data, never a fast but real motion.
 """
 
 from __future__ import annotations
@@ -21,6 +27,14 @@ from .node import NodeContext
 from .records import Chunk
 
 POLICIES = ("drop", "hold", "fail")
+
+PLAUSIBLE: dict[str, tuple[tuple[int, ...], float, str]] = {
+    # record type: (value columns checked, largest plausible |value|, unit); see docs/reliability.md
+    "gyro": ((0, 1, 2), 200.0, "rad/s"),  # 11,500 deg/s: about three times a 4,000 deg/s MEMS full scale
+    "accel": ((0, 1, 2), 5000.0, "m/s^2"),  # about 510 g: above the 200 g of high-g MEMS accelerometers
+    "mag": ((0, 1, 2), 10000.0, "uT"),  # 100 gauss; the Earth's field is 25..65 uT
+    "gps": ((1, 2, 3, 4), 1000.0, "m/s"),  # speed and NED velocity: above any vehicle an AHRS rides in
+}
 
 
 class BadRecordError(ValueError):
@@ -42,14 +56,26 @@ def sanitize(chunk: Chunk, policy: str, ctx: NodeContext, stream: str, *, last_t
     bad_t = ~np.isfinite(t)
     prev = np.maximum.accumulate(np.concatenate([[last_t], np.where(bad_t, -np.inf, t)]))[:-1]
     non_inc = bad_t | (t <= prev)
-    nan_rows = ~np.all(np.isfinite(v), axis=1) & ~non_inc
+    implausible = implausible_rows(chunk.rtype.name, v) & ~non_inc
+    nan_rows = (~np.all(np.isfinite(v), axis=1) | implausible) & ~non_inc
     if policy == "fail" and (non_inc.any() or nan_rows.any()):
         i = int(np.argmax(non_inc | nan_rows))
         what = (f"timestamp {float(t[i])!r} is not after the previous {float(prev[i])!r}" if non_inc[i]
+                else f"implausible value {v[i].tolist()} ({plausible_text(chunk.rtype.name)})" if implausible[i]
                 else f"non-finite value {v[i].tolist()}")
         raise BadRecordError(f"{ctx.name}: stream {stream!r}, row {i} (t={t[i]:.6f} s): {what}; "
                              "set the source's policy to 'drop' or 'hold' to accept such records")
     ctx.count(f"{stream}.non_increasing", int(non_inc.sum()))
+    if non_inc.any():
+        ctx.warn(describe_non_increasing(stream, t, prev, non_inc))
+    if implausible.any():
+        i = int(np.argmax(implausible))
+        ctx.count(f"{stream}.implausible", int(implausible.sum()))
+        ctx.warn(f"stream {stream!r}: {int(implausible.sum())} record(s) beyond the plausibility limit "
+                 f"({plausible_text(chunk.rtype.name)}), the first at row {i} (t = {t[i]:.3f} s): "
+                 f"{v[i].tolist()}; treated as bad records (policy {policy!r})")
+        v = v.copy()
+        v[implausible] = np.nan
     keep = ~non_inc
     if policy == "hold" and nan_rows.any():
         held = v.copy()
@@ -60,13 +86,16 @@ def sanitize(chunk: Chunk, policy: str, ctx: NodeContext, stream: str, *, last_t
             idx = np.maximum.accumulate(np.where(ok, np.arange(col.size), 0))
             held[:, j] = col[idx][1:]
         still_bad = ~np.all(np.isfinite(held), axis=1)
-        ctx.count(f"{stream}.nan_held", int((nan_rows & ~still_bad).sum()))
-        ctx.count(f"{stream}.nan", int((still_bad & keep).sum()))
+        ctx.count(f"{stream}.nan_held", int((nan_rows & ~implausible & ~still_bad).sum()))
+        ctx.count(f"{stream}.nan", int((still_bad & keep & ~implausible).sum()))
         keep &= ~still_bad
         v = held
     else:
-        ctx.count(f"{stream}.nan", int(nan_rows.sum()))
+        ctx.count(f"{stream}.nan", int((nan_rows & ~implausible).sum()))
         keep &= ~nan_rows
+    if not keep.any():
+        ctx.warn(f"stream {stream!r}: all {len(t)} records are bad (NaN, implausible or out of time order); "
+                 "the stream is empty")
     out = Chunk(chunk.rtype, t[keep], v[keep])
     if len(out) > 2:
         dt = np.diff(np.concatenate([[last_t], out.t]) if np.isfinite(last_t) else out.t)
@@ -78,3 +107,30 @@ def sanitize(chunk: Chunk, policy: str, ctx: NodeContext, stream: str, *, last_t
             ctx.warn(f"stream {stream!r}: {int(gaps.sum())} gap(s), the first of {dt[k]:.3f} s "
                      f"(median interval {med:.4f} s)")
     return out
+
+
+def implausible_rows(rtype: str, values: np.ndarray) -> np.ndarray:
+    """Rows of ``values`` (of record type ``rtype``) with a finite value beyond :data:`PLAUSIBLE`'s limit."""
+    if rtype not in PLAUSIBLE or values.size == 0:
+        return np.zeros(len(values), bool)
+    cols, limit, _ = PLAUSIBLE[rtype]
+    with np.errstate(invalid="ignore"):
+        a = np.abs(values[:, list(cols)])
+        return np.any(np.isfinite(a) & (a > limit), axis=1)
+
+
+def plausible_text(rtype: str) -> str:
+    cols, limit, unit = PLAUSIBLE[rtype]
+    return f"|value| <= {limit:g} {unit} for {rtype}"
+
+
+def describe_non_increasing(stream: str, t: np.ndarray, prev: np.ndarray, bad: np.ndarray) -> str:
+    """One warning line for the rows dropped because their time is not after the previous one."""
+    with np.errstate(invalid="ignore"):
+        back = np.where(bad & np.isfinite(t), prev - t, 0.0)
+    i = int(np.argmax(back))
+    n = int(bad.sum())
+    if back[i] > 0:
+        return (f"stream {stream!r}: {n} row(s) dropped whose time is not after an earlier one; the largest "
+                f"backward jump is {back[i]:.3f} s at row {i} (t = {t[i]:.3f} s after {prev[i]:.3f} s)")
+    return f"stream {stream!r}: {n} row(s) dropped with a repeated or non-finite time (first at row {int(np.argmax(bad))})"

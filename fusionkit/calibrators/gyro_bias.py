@@ -178,8 +178,8 @@ class GyroBias(Calibrator):
               doc="a later standstill differing from the estimate by more (any axis) is steady motion: ignored"),
         Param("max_speed", "float", 0.5, unit="m/s", minimum=0.0,
               doc="with GPS connected: stationary only when the latest valid GPS speed is at most this"),
-        Param("save", "path", None, nullable=True, doc="write the estimate here (JSON) when it is frozen"),
-        Param("load", "path", None, nullable=True,
+        Param("save", "path", None, nullable=True, io="write", doc="write the estimate here (JSON) when it is frozen"),
+        Param("load", "path", None, nullable=True, io="read",
               doc="use the estimate of this file from the first sample (no window is needed)"),
     )
     inputs = (Port("gyro", ("gyro",), doc="measured angular rate"),

@@ -146,8 +146,8 @@ class HeadingSwing(Calibrator):
         Param("ridge", "float", 0.0, minimum=0.0, doc="ridge weight on b..e (0: plain least squares)"),
         Param("before_fit", "str", "raw", choices=("raw", "invalid"),
               doc="before (or without) a table: pass the raw heading valid as it came, or flagged invalid"),
-        Param("save", "path", None, nullable=True, doc="write the coefficients here (JSON) once fitted"),
-        Param("load", "path", None, nullable=True, doc="use the coefficients of this file (overrides mode)"),
+        Param("save", "path", None, nullable=True, io="write", doc="write the coefficients here (JSON) once fitted"),
+        Param("load", "path", None, nullable=True, io="read", doc="use the coefficients of this file (overrides mode)"),
     )
     inputs = (Port("heading", ("heading",), doc="raw magnetometer heading (tilt_heading)"),
               Port("gps", ("gps",), required=False, doc="GPS course and speed (mode 'fit')"))

@@ -216,8 +216,8 @@ class MagEllipsoid(Calibrator):
         Param("hard_iron", "floats", [0.0, 0.0, 0.0], unit="uT", length=3, doc="mode 'given': h"),
         Param("soft_iron", "floats", [1.0, 0.0, 0.0, 0.0, 1.0, 0.0, 0.0, 0.0, 1.0], length=9,
               doc="mode 'given': W, row-major"),
-        Param("save", "path", None, nullable=True, doc="write the calibration here (JSON) once made"),
-        Param("load", "path", None, nullable=True, doc="use the calibration of this file (overrides mode)"),
+        Param("save", "path", None, nullable=True, io="write", doc="write the calibration here (JSON) once made"),
+        Param("load", "path", None, nullable=True, io="read", doc="use the calibration of this file (overrides mode)"),
     )
     inputs = (Port("mag", ("mag",), doc="raw magnetometer"),)
     outputs = (Port("mag", ("mag",), doc="calibrated magnetometer, m_cal = W (m - h)"),

@@ -11,7 +11,7 @@ from ..records import ANY
 class CsvSink(Sink):
     name = "csv_sink"
     summary = "Writes one stream of any record type to a CSV file."
-    params = (Param("path", "path", doc="the CSV file to write"),)
+    params = (Param("path", "path", io="write", doc="the CSV file to write"),)
     inputs = (Port("stream", (ANY,), doc="the stream to write"),)
 
     def __init__(self, params, ctx):

@@ -10,7 +10,7 @@ import numpy as np
 from .. import frames
 from ..node import NodeContext, Param, Source
 from ..records import BUILTIN_TYPES, GPS, Chunk
-from ..sanitize import POLICIES, BadRecordError, sanitize
+from ..sanitize import POLICIES, BadRecordError, describe_non_increasing, sanitize
 
 POLICY_PARAM = Param("policy", "str", "drop", choices=POLICIES,
                      doc="bad-record policy for the sensor streams (see fusionkit.sanitize)")
@@ -73,6 +73,8 @@ class RecordedSource(Source):
                                  f"the previous {float(prev[i])!r}; set the source's policy to 'drop' or 'hold' "
                                  "to accept such records")
         self.ctx.count(f"{port}.non_increasing", int(bad.sum()))
+        if bad.any():
+            self.ctx.warn(describe_non_increasing(port, t, prev, bad))
         return Chunk(chunk.rtype, t[~bad], chunk.values[~bad])
 
     def stream(self, port: str) -> Chunk:

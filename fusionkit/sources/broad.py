@@ -109,7 +109,7 @@ class BroadSource(RecordedSource):
     name = "broad"
     summary = "A BROAD benchmark trial (HDF5 or .mat): IMU streams, optical reference, movement phase."
     params = (
-        Param("path", "path", doc="the trial file, .hdf5 or .mat"),
+        Param("path", "path", io="read", doc="the trial file, .hdf5 or .mat"),
         POLICY_PARAM,
         DURATION_PARAM,
     )

@@ -10,6 +10,7 @@ from __future__ import annotations
 
 import csv
 import math
+from dataclasses import dataclass
 from pathlib import Path
 from typing import Any, Mapping
 
@@ -20,7 +21,8 @@ from ..math.rotations import euler_to_quat
 from ..node import NodeContext, Param, Port
 from ..records import ACCEL, ATTITUDE, GYRO, MAG, Chunk
 from ._recorded import POLICY_PARAM, RecordedSource, gps_chunk, require_file, resolve_path
-from ..units import UnitError
+from ..errors import DataError
+from ..units import UnitError, convert
 
 # ---------------------------------------------------------------------------------------------------
 # CSV
@@ -30,42 +32,163 @@ _COLUMN_KEYS = ("t", "gyro", "accel", "mag", "reference", "gps", "gps_valid")
 _UNIT_KEYS = {"t": "s", "gyro": "rad/s", "accel": "m/s^2", "mag": "uT", "reference": "rad", "gps": "m/s"}
 
 
-def read_csv_columns(path: Path, names: list[str], delimiter: str = ",") -> dict[str, np.ndarray]:
+@dataclass
+class CsvColumns:
+    """The named columns of a CSV file: values (NaN where a cell is empty or unreadable), which cells
+    were empty, and the lines that were skipped, each with why."""
+
+    values: dict[str, np.ndarray]
+    empty: dict[str, np.ndarray]
+    skipped: list[str]
+    rows: int
+
+
+def read_csv_columns(path: Path, names: list[str], delimiter: str = ",", strict: bool = False) -> CsvColumns:
     """The named columns of a CSV file with a header row, as float arrays; empty cells are NaN.
 
-    Raises KeyError naming the file, the missing column and the columns there are, and ValueError naming
-    the file, line, column and the cell that is not a number.
+    A row with more or fewer cells than the header, and a last line without a line break (a file cut
+    off while it was written: ``0.00983`` may have become ``0.00``), are skipped and listed in
+    ``skipped``; with ``strict`` they raise DataError instead. Raises KeyError naming the file, the
+    missing column and the columns there are; ValueError naming the file, line, column and the cell that
+    is not a number; DataError for a file that is not UTF-8 text or holds no data rows.
     """
-    with open(path, newline="") as fh:
-        reader = csv.reader(fh, delimiter=delimiter)
+    try:
+        raw = Path(path).read_bytes()
+    except IsADirectoryError:
+        raise DataError(f"{path}: is a folder, not a CSV file") from None
+    if b"\0" in raw[:65536]:
+        raise DataError(f"{path}: this is a binary file (it holds NUL bytes), not a CSV text file")
+    try:
+        text = raw.decode("utf-8-sig")
+    except UnicodeDecodeError as exc:
+        line = raw[: exc.start].count(b"\n") + 1
+        raise DataError(f"{path}, line {line}: not UTF-8 text (byte 0x{raw[exc.start]:02x} at offset "
+                        f"{exc.start}); a CSV file must be UTF-8 (or ASCII) text") from None
+    lines = text.splitlines(keepends=True)
+    try:
+        reader = csv.reader(lines, delimiter=delimiter)
         try:
             header = [h.strip() for h in next(reader)]
         except StopIteration:
-            raise ValueError(f"{path}: the file is empty; a header row naming the columns is needed") from None
+            raise DataError(f"{path}: the file is empty; a header row naming the columns is needed") from None
         index = {}
         for name in names:
             if name not in header:
                 raise KeyError(f"{path}: no column {name!r}; the header has {', '.join(header)}")
             index[name] = header.index(name)
         cols: dict[str, list[float]] = {n: [] for n in names}
-        for line_no, row in enumerate(reader, start=2):
+        empty: dict[str, list[bool]] = {n: [] for n in names}
+        skipped: list[str] = []
+        last = max((i for i, ln in enumerate(lines) if ln.strip()), default=0) + 1  # 1-based last non-blank line
+        cut = not lines[-1].endswith(("\n", "\r"))
+        for row in reader:
+            line_no = reader.line_num
             if not row or all(not c.strip() for c in row):
                 continue  # a blank line (often the last) is not a record
+            problem = None
+            if len(row) != len(header):
+                problem = f"line {line_no} has {len(row)} cells, the header {len(header)}"
+            elif cut and line_no == last:
+                problem = (f"line {line_no}, the last, has no line break at its end: the file looks cut off "
+                           "while it was written, so its last value may be incomplete")
+            if problem:
+                if strict:
+                    raise DataError(f"{path}: {problem} (policy 'fail'; 'drop' or 'hold' skip such lines)")
+                skipped.append(problem)
+                continue
             for name, j in index.items():
-                cell = row[j].strip() if j < len(row) else ""
+                cell = row[j].strip()
+                empty[name].append(not cell)
                 try:
                     cols[name].append(float(cell) if cell else math.nan)
                 except ValueError:
                     raise ValueError(f"{path}, line {line_no}, column {name!r}: {cell!r} is not a number") from None
-    return {n: np.asarray(v, float) for n, v in cols.items()}
+    except csv.Error as exc:
+        raise DataError(f"{path}: not a readable CSV file: {exc}") from None
+    n = len(cols[names[0]]) if names else 0
+    if n == 0:
+        raise DataError(f"{path}: no data rows after the header" + (f" ({len(skipped)} line(s) skipped: "
+                                                                    f"{skipped[0]})" if skipped else ""))
+    return CsvColumns({k: np.asarray(v, float) for k, v in cols.items()},
+                      {k: np.asarray(v, bool) for k, v in empty.items()}, skipped, n)
 
 
-def _column_list(path: Path, key: str, value: Any, lengths: tuple[int, ...]) -> list[str]:
-    """A stream's column names from the mapping, checked for count."""
-    if isinstance(value, str) or not isinstance(value, (list, tuple)) or len(value) not in lengths:
-        raise ValueError(f"{path}: columns.{key} must be a list of {' or '.join(map(str, lengths))} column names, "
-                         f"got {value!r}")
-    return [str(v) for v in value]
+_LENGTHS = {"gyro": (3,), "accel": (3,), "mag": (3,), "reference": (3, 4), "gps": (3,)}
+
+
+def settings_problems(p: Mapping[str, Any]) -> list[tuple[str | None, str]]:
+    """What is wrong with a CSV source's settings (canonical parameter values), without reading the file."""
+    return [(field, msg) for field, msg, _ in _settings_problems(p)]
+
+
+def _settings_problems(p: Mapping[str, Any]) -> list[tuple[str | None, str, type[ValueError]]]:
+    out = _Problems()
+    spec = p.get("columns") or {}
+    unit_spec = p.get("units") or {}
+    if not isinstance(unit_spec, dict):
+        out.append(("units", f"{unit_spec!r} is not a mapping of stream to unit"))
+        unit_spec = {}
+    unknown = set(spec) - set(_COLUMN_KEYS)
+    if unknown:
+        out.append(("columns", f"unknown key(s) {sorted(map(str, unknown))}; allowed: {', '.join(_COLUMN_KEYS)}"))
+    if "t" not in spec:
+        out.append(("columns", "columns.t (the time column) is required"))
+    elif not isinstance(spec["t"], (str, int)) or isinstance(spec["t"], bool):
+        out.append(("columns", f"columns.t must be one column name, got {spec['t']!r}"))
+    if not set(spec) & set(_LENGTHS):
+        out.append(("columns", "columns names no stream; give at least one of gyro, accel, mag, reference, gps"))
+    for key, lengths in _LENGTHS.items():
+        value = spec.get(key)
+        if key in spec and (isinstance(value, str) or not isinstance(value, (list, tuple))
+                            or len(value) not in lengths or not all(isinstance(v, (str, int)) for v in value)):
+            out.append(("columns", f"columns.{key} must be a list of {' or '.join(map(str, lengths))} column "
+                                   f"names, got {value!r}"))
+    if "gps_valid" in spec and not isinstance(spec["gps_valid"], (str, int)):
+        out.append(("columns", f"columns.gps_valid must be one column name, got {spec['gps_valid']!r}"))
+    unknown = set(unit_spec) - set(_UNIT_KEYS)
+    if unknown:
+        out.append(("units", f"unknown key(s) {sorted(map(str, unknown))}; allowed: {', '.join(_UNIT_KEYS)}"))
+    for key, unit in unit_spec.items():
+        if key not in _UNIT_KEYS:
+            continue
+        if key == "reference" and len(spec.get("reference") or ()) == 4 and unit not in ("", "rad"):
+            out.append(("units", f"units.reference {unit!r} applies to Euler angles; a quaternion (4 columns) "
+                                 "has no unit"), UnitError)
+            continue
+        try:
+            convert(1.0, str(unit), _UNIT_KEYS[key])
+        except UnitError as exc:
+            out.append(("units", f"units.{key}: {exc}"), UnitError)
+    if p.get("body_matrix") is not None:
+        try:
+            frames.check_rotation_matrix(p["body_matrix"], "body_matrix")
+        except frames.FrameError as exc:
+            out.append(("body_matrix", str(exc)), frames.FrameError)
+    else:
+        try:
+            frames.body_axes_to_frd(p.get("body_frame", "FRD"))
+        except frames.FrameError as exc:
+            out.append(("body_frame", str(exc)), frames.FrameError)
+    d = p.get("delimiter", ",")
+    if not isinstance(d, str) or len(d) != 1 or d in "\"\r\n":
+        out.append(("delimiter", f"{d!r}: one character other than a quote or line break, such as ',' ';' or "
+                                 "'\\t' (write \"\\t\" in YAML for a tab)"))
+    return out
+
+
+class _Problems(list):
+    def append(self, item, cls=ValueError):  # type: ignore[override]
+        super().append((*item, cls))
+
+
+def _names(spec: dict) -> list[str]:
+    names = [str(spec["t"])]
+    for key in _LENGTHS:
+        if key in spec:
+            names += [str(v) for v in spec[key]]
+    if "gps_valid" in spec:
+        names.append(str(spec["gps_valid"]))
+    return list(dict.fromkeys(names))
 
 
 class CsvSource(RecordedSource):
@@ -80,7 +203,7 @@ class CsvSource(RecordedSource):
     name = "csv"
     summary = "Sensor streams from a CSV file with a header row (any units, body and navigation frame)."
     params = (
-        Param("path", "path", doc="the CSV file; a header row names the columns"),
+        Param("path", "path", io="read", doc="the CSV file; a header row names the columns"),
         POLICY_PARAM,
         Param("columns", "mapping",
               doc="which columns give each stream: t (one name), gyro / accel / mag (3 names, data-frame "
@@ -107,17 +230,29 @@ class CsvSource(RecordedSource):
         Port("gps", "gps", required=False, doc="GPS velocity, NED, m/s, with course and speed"),
     )
 
+    @classmethod
+    def check_params(cls, params: Mapping[str, Any]) -> list[tuple[str | None, str]]:
+        """Every setting that can be checked without reading the file: columns, units, frames, delimiter."""
+        return settings_problems(params)
+
     def __init__(self, params: Mapping[str, Any], ctx: NodeContext) -> None:
         super().__init__(params, ctx)
         self.path = require_file(resolve_path(self.p["path"], ctx), "CSV file")
+        problems = _settings_problems(self.p)
+        if problems:
+            _, msg, cls = problems[0]
+            raise cls(f"{self.path}: {msg}")
         spec = dict(self.p["columns"] or {})
         unit_spec = dict(self.p.get("units") or {})
-        self._check_keys(spec, unit_spec)
         m = self._body_matrix()
         c = frames.nav_to_ned_matrix(self.p["nav_frame"])
 
-        names = self._names(spec)
-        data = read_csv_columns(self.path, names, self.p["delimiter"])
+        names = _names(spec)
+        table = read_csv_columns(self.path, names, self.p["delimiter"], strict=self.p["policy"] == "fail")
+        if table.skipped:
+            ctx.count("csv.skipped_lines", len(table.skipped))
+            ctx.warn(f"{self.path}: {len(table.skipped)} line(s) skipped, the first: {table.skipped[0]}")
+        data = table.values
         t = frames.to_canonical(data[spec["t"]], unit_spec.get("t", "s"), "s", f"{self.path}, column {spec['t']!r}")
         if self.p["relative_time"] and len(t):
             t = t - t[np.isfinite(t)][0] if np.isfinite(t).any() else t
@@ -131,20 +266,19 @@ class CsvSource(RecordedSource):
             streams["reference"] = self._reference(data, spec, unit_spec, t, c, m)
         if "gps" in spec:
             streams["gps"] = self._gps(data, spec, unit_spec, t, c)
+        # A row where every cell of a sensor stream is empty has no sample of that stream (a slower stream in
+        # a mixed-rate file): the sample is absent, not bad, so no policy applies to it and nothing is counted.
+        # The reference keeps such rows as NaN: there they mark occlusions, which evaluation must see.
+        for key, chunk in streams.items():
+            if key == "reference":
+                continue
+            cols = [str(n) for n in spec[key]]
+            present = ~np.all(np.column_stack([table.empty[n] for n in cols]), axis=1)
+            streams[key] = Chunk(chunk.rtype, chunk.t[present], chunk.values[present])
+            if not present.any():
+                ctx.warn(f"{self.path}: stream {key!r} (columns {', '.join(cols)}) has no values in any row")
         # the reference keeps its NaN rows (occlusions), like the other recorded sources
         self._set_streams(streams, sanitized=("gyro", "accel", "mag", "gps"))
-
-    def _check_keys(self, spec: dict, unit_spec: dict) -> None:
-        unknown = set(spec) - set(_COLUMN_KEYS)
-        if unknown:
-            raise ValueError(f"{self.path}: columns has unknown key(s) {sorted(unknown)}; allowed: {', '.join(_COLUMN_KEYS)}")
-        if "t" not in spec:
-            raise ValueError(f"{self.path}: columns.t (the time column) is required")
-        if not set(spec) & {"gyro", "accel", "mag", "reference", "gps"}:
-            raise ValueError(f"{self.path}: columns names no stream; give at least one of gyro, accel, mag, reference, gps")
-        unknown = set(unit_spec) - set(_UNIT_KEYS)
-        if unknown:
-            raise ValueError(f"{self.path}: units has unknown key(s) {sorted(unknown)}; allowed: {', '.join(_UNIT_KEYS)}")
 
     def _body_matrix(self) -> np.ndarray:
         if self.p.get("body_matrix") is not None:
@@ -153,16 +287,6 @@ class CsvSource(RecordedSource):
             return frames.body_axes_to_frd(self.p["body_frame"])
         except frames.FrameError as e:
             raise frames.FrameError(f"{self.path}: {e}") from None
-
-    def _names(self, spec: dict) -> list[str]:
-        lengths = {"gyro": (3,), "accel": (3,), "mag": (3,), "reference": (3, 4), "gps": (3,)}
-        names = [str(spec["t"])]
-        for key, ok in lengths.items():
-            if key in spec:
-                names += _column_list(self.path, key, spec[key], ok)
-        if "gps_valid" in spec:
-            names.append(str(spec["gps_valid"]))
-        return list(dict.fromkeys(names))
 
     def _stream(self, data, spec, unit_spec, key, canonical) -> np.ndarray:
         """The columns of stream ``key`` as an (n, k) array in ``canonical`` units (not yet rotated)."""

@@ -120,7 +120,7 @@ class KittiOxtsSource(RecordedSource):
     name = "kitti_oxts"
     summary = "A KITTI raw OXTS drive folder: IMU streams, INS attitude reference, 1 Hz GPS course; optional MEMS errors."
     params = (
-        Param("path", "path", doc="the drive folder holding timestamps.txt and data/"),
+        Param("path", "path", io="read", doc="the drive folder holding timestamps.txt and data/"),
         POLICY_PARAM,
         Param("inject_errors", "bool", False, doc="add the MEMS-grade sensor errors below"),
         Param("seed", "int", 0, doc="seed of the error and GPS noise generator"),

@@ -30,7 +30,7 @@ class McapSource(RecordedSource):
     name = "mcap"
     summary = "Replays chosen channels of a fusionkit MCAP log (a crashed run's log is read up to its last chunk)."
     params = (
-        Param("path", "path", doc="the MCAP log to replay"),
+        Param("path", "path", io="read", doc="the MCAP log to replay"),
         Param("topics", "mapping", doc="output port -> logged topic, e.g. {gyro: /gyro_cal/gyro}; ports: "
               + ", ".join(_PORTS)),
     )

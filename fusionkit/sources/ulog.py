@@ -39,7 +39,7 @@ class ULogSource(RecordedSource):
     name = "ulog"
     summary = "A PX4 ULog flight log: sensor_combined, magnetometer, GPS and the autopilot's attitude."
     params = (
-        Param("path", "path", doc="the .ulg file"),
+        Param("path", "path", io="read", doc="the .ulg file"),
         POLICY_PARAM,
         Param("instance", "int", 0, minimum=0, doc="multi-instance id of each topic to read"),
     )

@@ -81,7 +81,7 @@ nodes:
 @pytest.mark.parametrize("value,expect", [
     ("fast", "cannot read 'fast' as a quantity"),
     ("2 m", "unit 'm' is a m unit, but a value in s is needed"),
-    ("-1 s", "out of range [0.1, inf] s"),
+    ("-1 s", "out of range [0.1, inf) s"),
     ("[1, 2]", "expected a number"),
 ])
 def test_bad_parameter_type_unit_range(registry, value, expect):

@@ -51,7 +51,7 @@ def test_broken_plugins_are_named_and_hide_nothing(tmp_path, monkeypatch):
     assert len(reg.errors) == 4, text
     assert "'bad_import'" in text and "broken-dist" in text and "ModuleNotFoundError" in text
     assert "'bad_signature'" in text and "bad hook implementation" in text
-    assert "'duplicate'" in text and "plugin name 'mcap' is already registered" in text
+    assert "'duplicate'" in text and "plugin name 'mcap' clashes with the built-in source" in text
     assert "'not_a_node'" in text and "not a subclass of fusionkit.node.Estimator" in text
     assert "mcap" in reg.plugins  # the good one survives
 
@@ -62,7 +62,7 @@ def test_plugins_command_lists_and_describes(capsys, complementary_installed):
     assert "complementary" in out and "estimator" in out and "fusionkit-complementary 0.1.0" in out
     assert main(["plugins", "complementary"]) == 0
     out = capsys.readouterr().out
-    assert "tau_tilt: float, unit s, default 2.0, [0.001, inf]" in out
+    assert "tau_tilt: float, unit s, default 2.0, [0.001, inf)" in out
     assert "heading (heading, optional)" in out and "attitude (attitude)" in out
     assert main(["plugins", "complimentary"]) == 2
     assert "did you mean 'complementary'" in capsys.readouterr().err

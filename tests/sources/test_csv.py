@@ -111,18 +111,22 @@ def test_same_streams_as_the_kitti_source(make_node, tmp_path, fixtures_dir):
         np.testing.assert_allclose(csv_src.stream(port).values, kitti.stream(port).values, atol=1e-9, err_msg=port)
 
 
-def test_empty_cells_follow_the_policy(make_node, tmp_path, window_check):
+def test_empty_cells_are_absent_samples_and_partial_rows_follow_the_policy(make_node, tmp_path, window_check):
     n = 10
     mag = np.full((n, 3), np.nan)
-    mag[::3] = [10.0, 0.0, 40.0]   # a slower magnetometer leaves most cells empty
+    mag[::3] = [10.0, 0.0, 40.0]   # a slower magnetometer leaves most cells empty: absent samples
+    mag[6, 1] = np.nan             # one row with one empty cell of three: a bad record
     path = imu_csv(tmp_path, np.zeros((n, 3)), np.tile([0, 0, -9.8], (n, 1)), mag)
     drop = make_node(CsvSource, path=str(path), columns=IMU_COLUMNS)
-    assert len(drop.stream("mag")) == 4 and len(drop.stream("gyro")) == n
-    assert drop.ctx.counters["mag.nan"] == 6
+    assert len(drop.stream("mag")) == 3 and len(drop.stream("gyro")) == n
+    assert drop.ctx.counters["mag.nan"] == 1
     hold = make_node(CsvSource, path=str(path), columns=IMU_COLUMNS, policy="hold")
-    assert len(hold.stream("mag")) == n and hold.ctx.counters["mag.nan_held"] == 6
-    with pytest.raises(BadRecordError, match="'mag', row 1"):
+    assert len(hold.stream("mag")) == 4 and hold.ctx.counters["mag.nan_held"] == 1
+    np.testing.assert_allclose(hold.stream("mag").t, np.arange(0, n, 3) * 0.01)
+    with pytest.raises(BadRecordError, match="'mag', row 2"):
         make_node(CsvSource, path=str(path), columns=IMU_COLUMNS, policy="fail")
+    mag[6, 1] = 0.0
+    path = imu_csv(tmp_path, np.zeros((n, 3)), np.tile([0, 0, -9.8], (n, 1)), mag)
     out = window_check(lambda: make_node(CsvSource, path=str(path), columns=IMU_COLUMNS), windows=(0.004, 0.03, 1.0))
     assert len(out["mag"]) == 4 and len(out["reference"]) == 0
 
@@ -133,8 +137,8 @@ def test_empty_cells_follow_the_policy(make_node, tmp_path, window_check):
     ({"columns": {"t": "time", "gyros": ["gx", "gy", "gz"]}}, ValueError, r"unknown key\(s\) \['gyros'\]; allowed: t, gyro"),
     ({"columns": {"gyro": ["gx", "gy", "gz"]}}, ValueError, r"columns.t .* is required"),
     ({"columns": IMU_COLUMNS, "units": {"gyro": "deg/sec"}}, UnitError,
-     r"imu.csv, columns gx, gy, gz \(gyro\): unknown unit 'deg/sec'.*deg/s"),
-    ({"columns": IMU_COLUMNS, "units": {"mag": "g"}}, UnitError, r"columns mx, my, mz \(mag\).*'g' is a m/s\^2 unit.*gauss"),
+     r"imu.csv: units.gyro: unknown unit 'deg/sec'.*deg/s"),
+    ({"columns": IMU_COLUMNS, "units": {"mag": "g"}}, UnitError, r"imu.csv: units.mag: .*'g' is a m/s\^2 unit.*gauss"),
     ({"columns": IMU_COLUMNS, "body_frame": "FLD"}, frames.FrameError, r"imu.csv: body frame 'FLD'.*left-handed"),
     ({"columns": IMU_COLUMNS, "body_matrix": [1, 0, 0, 0, 1, 0, 0, 0, -1]}, frames.FrameError, r"body_matrix.*left-handed"),
 ])
@@ -171,6 +175,7 @@ def test_reference_keeps_nan_rows_but_not_backward_times(make_node, tmp_path):
     ref = make_node(CsvSource, path=str(path), columns=columns, policy="drop")
     np.testing.assert_allclose(ref.stream("reference").t, [0.0, 0.1, 0.2])
     assert np.isnan(ref.stream("reference").values[1]).all()   # an occlusion stays for the evaluation to mask
-    assert ref.ctx.counters == {"reference.non_increasing": 1}
+    assert ref.ctx.counters == {"reference.non_increasing": 1, "warnings": 1}
+    assert "backward jump is 0.050 s at row 3" in ref.ctx.warnings[0]
     with pytest.raises(BadRecordError, match=r"'reference', row 3: timestamp 0.15"):
         make_node(CsvSource, path=str(path), columns=columns, policy="fail")
