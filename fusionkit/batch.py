@@ -38,7 +38,7 @@ from typing import Any, Callable, Iterable, Iterator, Mapping, Sequence
 import numpy as np
 
 from . import report
-from .errors import FusionkitError
+from .errors import FusionkitError, UsageError
 from .evaluate import ANGLES
 
 DEFAULT_WORKERS = 2
@@ -51,7 +51,7 @@ RunFunction = Callable[[str, "RunSpec", Path], Mapping[str, Any]]
 # ------------------------------------------------------------------------------------------ planning
 
 
-class BatchError(FusionkitError, ValueError):
+class BatchError(UsageError, ValueError):
     """A batch that cannot be planned or started (no file matches, bad seeds, duplicate ids)."""
 
 
@@ -138,8 +138,19 @@ class EvalRun:
         from .evaluate import evaluate_run
         from .runtime import run_config
 
+        from .plugins import Registry
+
         log = Path(run_dir) / f"{spec.run_id}.mcap"
-        run_config(config, output=log, overrides=spec.overrides, chunk_seconds=self.chunk_seconds, progress=False)
+        registry = Registry.load()
+        summary = run_config(config, output=log, overrides=spec.overrides, chunk_seconds=self.chunk_seconds,
+                             progress=False, registry=registry)
+        empty = [n for n, plugin in summary.nodes.items() if registry.plugins.get(plugin) is not None
+                 and registry.plugins[plugin].kind == "estimator"
+                 and not any(k.startswith(f"/{n}/") for k in summary.samples)]
+        if empty:
+            # an "ok" member without estimates would silently shrink the aggregate
+            raise FusionkitError(f"estimator node(s) {', '.join(map(repr, empty))} produced no records; "
+                                 f"warnings: {summary.warnings}")
         return evaluate_run(log, self.windows).metrics()
 
 
@@ -327,7 +338,11 @@ def _dask_results(run_function, config, todo, run_dir, scheduler) -> Iterator[tu
         from dask.distributed import Client, as_completed as dask_as_completed
     except ImportError as exc:  # the optional extra "batch"
         raise BatchError("--scheduler needs dask.distributed: pip install 'fusionkit[batch]'") from exc
-    client = Client(scheduler)
+    _reach_scheduler(scheduler)
+    try:
+        client = Client(scheduler, timeout=SCHEDULER_TIMEOUT)
+    except (OSError, TimeoutError) as exc:
+        raise BatchError(f"--scheduler {scheduler}: cannot connect within {SCHEDULER_TIMEOUT} ({exc})") from None
     try:
         futures = {}
         for spec in todo:
@@ -346,6 +361,25 @@ def _dask_results(run_function, config, todo, run_dir, scheduler) -> Iterator[tu
             client.cancel([f for f, _ in futures.values()])
     finally:
         client.close()
+
+
+SCHEDULER_TIMEOUT = "10s"
+
+
+def _reach_scheduler(address: str, timeout: float = 5.0) -> None:
+    """Fail in seconds, with the address, when nothing listens there (Dask itself retries for 30 s)."""
+    m = re.fullmatch(r"(?:tcp://)?\[?([^\]/]+?)\]?:(\d+)/?", address.strip())
+    if not m:
+        if "://" in address and not address.startswith("tcp://"):
+            return  # another transport (tls://, inproc://, ucx://): leave it to Dask
+        raise BatchError(f"--scheduler {address!r}: write the scheduler's address as tcp://HOST:PORT "
+                         "(for example tcp://127.0.0.1:8786)")
+    try:
+        with socket.create_connection((m.group(1), int(m.group(2))), timeout=timeout):
+            pass
+    except OSError as exc:
+        raise BatchError(f"--scheduler {address}: no Dask scheduler answers there ({exc.strerror or exc}); "
+                         "start one with `dask scheduler`, or check the address") from None
 
 
 def _failure(spec: RunSpec, exc: BaseException) -> dict[str, Any]:
@@ -378,7 +412,10 @@ def run_batch(config: str | Path, specs: Sequence[RunSpec], out_dir: str | Path,
     config = str(Path(config).resolve()) if Path(config).is_file() else str(config)
     out = Path(out_dir).resolve()
     run_dir = out / RUNS_DIR
-    run_dir.mkdir(parents=True, exist_ok=True)
+    try:
+        run_dir.mkdir(parents=True, exist_ok=True)
+    except OSError as exc:
+        raise BatchError(f"--out {out_dir}: cannot create the batch folder {run_dir}: {exc.strerror}") from None
     fn = run_function if run_function is not None else EvalRun()
     digest = config_digest(config)
     records: dict[str, dict[str, Any]] = {}
@@ -486,6 +523,12 @@ def batch_command(config: str | Path, inputs: str | None = None, input_param: st
         raise BatchError("give either --inputs GLOB with --input-param NODE.PARAM, "
                          "or --seeds A..B with --seed-param NODE.PARAM")
     specs = plan_inputs(inputs, input_param) if inputs is not None else plan_seeds(seeds, seed_param)
+    if run_function is None and specs:
+        # a bad --seed-param or --input-param fails once, here, not once per member
+        from .graph import load_graph
+        from .plugins import Registry
+
+        load_graph(config, Registry.load(), specs[0].overrides)
     fn = run_function if run_function is not None else EvalRun(tuple(windows) if windows else None)
     result = run_batch(config, specs, out_dir, fn, workers=workers, scheduler=scheduler, progress=progress)
     print(f"batch {config}: {len(specs)} runs, {len(result.ok)} ok, {len(result.failed)} failed, "

@@ -135,14 +135,7 @@ def cmd_eval(args) -> int:
 def cmd_batch(args) -> int:
     from .batch import batch_command
 
-    seeds = None
-    if args.seeds:
-        a, _, b = args.seeds.partition("..")
-        try:
-            seeds = list(range(int(a), int(b) + 1))
-        except ValueError:
-            raise FusionkitError(f"--seeds {args.seeds!r}: write A..B, for example 1..10") from None
-    result = batch_command(args.config, inputs=args.inputs, input_param=args.input_param, seeds=seeds,
+    result = batch_command(args.config, inputs=args.inputs, input_param=args.input_param, seeds=args.seeds,
                            seed_param=args.seed_param, scheduler=args.scheduler, out_dir=args.out,
                            workers=args.workers, progress=not args.quiet)
     return 0 if not getattr(result, "failed", None) else 1

@@ -675,9 +675,23 @@ STATS_COLUMNS = ("window", "estimator", "metric", "angle", "mv_deg", "sd_deg", "
 
 
 def default_eval_dir(run_path: str | Path) -> Path:
-    """Where ``fusionkit eval RUN.mcap`` writes without --out: a folder "<RUN>_eval" next to the log."""
+    """Where ``fusionkit eval RUN.mcap`` writes without --out: a folder "<RUN>_eval" next to the log, unless
+    that is a tracked part of fusionkit's own source checkout; then "runs/<RUN>_eval" there (git ignores runs/)."""
     p = Path(run_path)
-    return p.with_name(p.stem + "_eval")
+    target = p.with_name(p.stem + "_eval")
+    repo = _source_checkout()
+    if repo is not None:
+        folder = p.resolve().parent
+        ignored = [repo / d for d in ("runs", "batch")]
+        if folder.is_relative_to(repo) and not any(folder.is_relative_to(d) for d in ignored):
+            return repo / "runs" / target.name
+    return target
+
+
+def _source_checkout() -> Path | None:
+    """The root of the fusionkit git checkout this module runs from, if it runs from one."""
+    root = Path(__file__).resolve().parents[1]
+    return root if (root / ".git").exists() and (root / "pyproject.toml").exists() else None
 
 
 def eval_command(run_path: str | Path, windows: str | Iterable[str] | None = None,
@@ -709,5 +723,5 @@ def eval_command(run_path: str | Path, windows: str | Iterable[str] | None = Non
     out = Path(out_dir) if out_dir is not None else default_eval_dir(run_path)
     report.write_eval_report(result, out, plots=plots)
     print(result_markdown(result), end="")
-    print(f"\nwritten: {', '.join(str(f) for f in result.files)}")
+    print(f"\nwritten to {out}: {', '.join(str(f) for f in result.files)}")
     return result
