@@ -44,8 +44,14 @@ def cmd_run(args) -> int:
 def cmd_rerun(args) -> int:
     from .runtime import graph_from_log, run_graph
 
+    from .logtrust import check_graph_from_log, describe_graph
+    from .mcaplog import read_metadata
+
     reg = _registry(args)
     graph = graph_from_log(args.log, reg)
+    print(describe_graph(graph))
+    for concern in check_graph_from_log(graph, read_metadata(args.log), reg, args.output, confirmed=args.yes):
+        print(f"fusionkit: warning: confirmed with --yes: {concern}", file=sys.stderr)
     summary = run_graph(graph, reg, args.output, progress=not args.quiet, command=sys.argv)
     print(summary.text())
     return 0
@@ -184,6 +190,9 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("log")
     p.add_argument("-o", "--output", required=True, help="the new MCAP log")
     p.add_argument("-q", "--quiet", action="store_true")
+    p.add_argument("--yes", action="store_true",
+                   help="run even if the log's graph touches files outside the new log's folder, or names plugin "
+                        "versions that are not installed (the graph is shown first)")
     p.set_defaults(func=cmd_rerun)
 
     p = sub.add_parser("validate", help="check a graph without running it")

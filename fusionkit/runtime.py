@@ -226,8 +226,15 @@ def graph_from_log(log: str | Path, registry: Registry) -> Graph:
     meta = read_metadata(log)
     if "graph" not in meta:
         raise FusionkitError(f"{log}: the log has no 'fusionkit' metadata with the graph it was run with")
-    text = yaml.safe_dump(meta["graph"], sort_keys=False)
-    return parse_graph(text, registry, filename=f"{log} (graph as run)", base_dir=meta.get("base_dir", "."))
+    if not isinstance(meta["graph"], dict):
+        raise FusionkitError(f"{log}: the log's 'graph' metadata is not a graph (a mapping with 'nodes')")
+    base_dir = meta.get("base_dir", ".")
+    try:
+        text = yaml.safe_dump(meta["graph"], sort_keys=False)
+    except (yaml.YAMLError, RecursionError) as exc:
+        raise FusionkitError(f"{log}: the log's 'graph' metadata cannot be read as a graph: {exc}") from None
+    return parse_graph(text, registry, filename=f"{log} (graph as run)",
+                       base_dir=base_dir if isinstance(base_dir, str) else ".")
 
 
 def _out_type(graph: Graph, node: str, port: str, registry: Registry):
