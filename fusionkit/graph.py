@@ -104,8 +104,9 @@ def load_yaml(text: str, filename: str = "<config>", max_nodes: int = MAX_YAML_N
     """Parse YAML safely, keeping the line and column of every value; refuse documents that expand to more
     than ``max_nodes`` values."""
     marks = _Marked(filename)
-    loader = yaml.SafeLoader(text)
+    loader = None
     try:
+        loader = yaml.SafeLoader(text)  # already reads the text: a non-printable character fails here
         node = loader.get_single_node()
         if node is None:
             return None, marks
@@ -114,12 +115,18 @@ def load_yaml(text: str, filename: str = "<config>", max_nodes: int = MAX_YAML_N
         mark = exc.problem_mark or exc.context_mark
         loc = Location(filename, mark.line + 1, mark.column + 1) if mark else Location(filename)
         raise ConfigError(f"malformed YAML: {exc.problem or exc}", loc) from None
+    except yaml.reader.ReaderError as exc:
+        line = text.count("\n", 0, exc.position) + 1
+        col = exc.position - (text.rfind("\n", 0, exc.position) + 1) + 1
+        raise ConfigError(f"malformed YAML: {exc.reason} {exc.character!r} (a binary file?)",
+                          Location(filename, line, col)) from None
     except yaml.YAMLError as exc:
         raise ConfigError(f"malformed YAML: {exc}", Location(filename)) from None
     except RecursionError:
         raise ConfigError("malformed YAML: nested too deeply (or a recursive alias)", Location(filename)) from None
     finally:
-        loader.dispose()
+        if loader is not None:
+            loader.dispose()
 
 
 def _construct(loader: yaml.SafeLoader, node: yaml.Node, path: tuple, marks: _Marked, budget: _Budget) -> Any:
@@ -292,8 +299,8 @@ def parse_graph(text: str, registry: Registry, filename: str = "<config>", base_
     if "chunk" in data:
         try:
             chunk = parse_quantity(data["chunk"], "s")
-            if not chunk > 0:
-                raise UnitError(f"{chunk} s is not positive")
+            if not (chunk > 0 and math.isfinite(chunk)):
+                raise UnitError(f"{chunk} s is not a positive, finite window length")
         except UnitError as exc:
             err(f"chunk: {exc}", ("chunk",))
 
