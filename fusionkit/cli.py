@@ -268,7 +268,7 @@ def main(argv: list[str] | None = None) -> int:
     except BaseException as exc:  # noqa: BLE001 - the one place where every failure becomes a message
         if isinstance(exc, SystemExit):
             raise
-        print(f"fusionkit: error: {_describe(exc)}", file=sys.stderr)
+        print(f"fusionkit: error: {_describe(exc, getattr(args, 'log', None))}", file=sys.stderr)
         if show_tb:
             traceback.print_exception(exc, file=sys.stderr)
         elif not isinstance(exc, FusionkitError) or isinstance(exc, NodeRunError):
@@ -276,8 +276,14 @@ def main(argv: list[str] | None = None) -> int:
         return exit_code(exc)
 
 
-def _describe(exc: BaseException) -> str:
-    """One line for an exception that reached the command line."""
+def _describe(exc: BaseException, log: str | None = None) -> str:
+    """One line for an exception that reached the command line; ``log``: the run log the command was given."""
+    if log and not isinstance(exc, (FusionkitError, MemoryError, OSError)):
+        # the log's bytes went through a decoder (zstd, lz4, JSON, the MCAP reader) that gave up on them
+        return (f"{log}: cannot read it as a run log: {type(exc).__name__}: {exc} (damaged, cut short, or not a "
+                "fusionkit MCAP log?)")
+    if log and isinstance(exc, FusionkitError) and Path(log).name not in str(exc):
+        return f"{log}: {exc}"
     if isinstance(exc, FusionkitError):
         return str(exc)
     if isinstance(exc, MemoryError):
