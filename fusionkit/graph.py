@@ -90,7 +90,7 @@ class _Marked:
         return self.marks.get(path, default or Location(self.filename))
 
 
-MAX_YAML_NODES = 100_000
+MAX_YAML_NODES = 20_000
 """Most values one YAML document may expand to (aliases included). A graph has a few hundred; an alias
 bomb (aliases of aliases) has billions, and would exhaust the memory before any check could run."""
 

@@ -75,7 +75,7 @@ def test_an_alias_bomb_is_refused_with_file_and_line(write, registry, capsys):
     levels = ["a0: &a0 [x, x, x, x, x, x, x, x, x]"]
     levels += [f"a{i}: &a{i} [{', '.join([f'*a{i - 1}'] * 9)}]" for i in range(1, 9)]
     cfg = write("\n".join(levels) + "\nnodes: {sim: {plugin: sim_vehicle, params: {preset: *a8}}}\n")
-    with pytest.raises(ConfigError, match=r"graph.yaml:\d+:\d+: the YAML expands to more than 100,000 values"):
+    with pytest.raises(ConfigError, match=r"graph.yaml:\d+:\d+: the YAML expands to more than 20,000 values"):
         load_graph(cfg, registry)
     assert main(["validate", str(cfg)]) == 2
     err = capsys.readouterr().err
