@@ -287,14 +287,40 @@ def record_path(out_dir: Path, run_id: str) -> Path:
     return Path(out_dir) / RUNS_DIR / f"{run_id}.json"
 
 
-def _finished(out_dir: Path, spec: RunSpec, digest: str) -> dict[str, Any] | None:
-    """The record of an earlier successful run of the same spec and config, or None (then it is run again)."""
+def inputs_digest(spec: RunSpec) -> str:
+    """SHA-256 over the contents of every file an override names (a folder: every file's relative path, size
+    and modification time), so that a resumed batch reruns a member whose recording changed under its name."""
+    h = hashlib.sha256()
+    for ov in spec.overrides:
+        value = ov.split("=", 1)[1] if "=" in ov else ""
+        p = Path(value).expanduser()
+        try:
+            if value and p.is_file():
+                h.update(ov.encode())
+                with open(p, "rb") as fh:
+                    for block in iter(lambda: fh.read(1 << 20), b""):
+                        h.update(block)
+            elif value and p.is_dir():
+                h.update(ov.encode())
+                for f in sorted(q for q in p.rglob("*") if q.is_file()):
+                    st = f.stat()
+                    h.update(f"{f.relative_to(p)}\0{st.st_size}\0{st.st_mtime_ns}\n".encode())
+        except OSError:
+            h.update(f"{ov}: unreadable".encode())
+    return h.hexdigest()
+
+
+def _finished(out_dir: Path, spec: RunSpec, digest: str, inputs: str | None = None) -> dict[str, Any] | None:
+    """The record of an earlier successful run of the same spec, config and input contents, or None (then it
+    is run again)."""
     p = record_path(out_dir, spec.run_id)
     try:
         rec = json.loads(p.read_text())
     except (OSError, ValueError):
         return None
     same = rec.get("overrides") == list(spec.overrides) and rec.get("config_sha256") == digest
+    if inputs is not None:
+        same = same and rec.get("inputs_sha256") == inputs
     return rec if rec.get("status") == "ok" and same else None
 
 
@@ -419,8 +445,9 @@ def run_batch(config: str | Path, specs: Sequence[RunSpec], out_dir: str | Path,
     fn = run_function if run_function is not None else EvalRun()
     digest = config_digest(config)
     records: dict[str, dict[str, Any]] = {}
+    input_digests = {spec.run_id: inputs_digest(spec) for spec in specs}
     for spec in specs:
-        done = _finished(out, spec, digest)
+        done = _finished(out, spec, digest, input_digests[spec.run_id])
         if done is not None:
             records[spec.run_id] = done
     resumed = len(records)
@@ -435,6 +462,7 @@ def run_batch(config: str | Path, specs: Sequence[RunSpec], out_dir: str | Path,
             for spec, rec in stream:
                 rec["config"] = config
                 rec["config_sha256"] = digest
+                rec["inputs_sha256"] = input_digests[spec.run_id]
                 report.write_json(record_path(out, spec.run_id), rec)
                 records[spec.run_id] = rec
                 if bar is not None:
