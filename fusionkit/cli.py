@@ -33,7 +33,7 @@ def cmd_run(args) -> int:
     summary = run_graph(graph, reg, output, args.chunk, progress=not args.quiet, command=sys.argv)
     print(summary.text())
     if args.eval and output is not None:
-        from .evaluate import eval_command
+        from .report import eval_command
 
         eval_command(output, windows=args.window or None, out_dir=args.eval_out, plots=not args.no_plots)
     return 0
@@ -124,7 +124,7 @@ def cmd_log_info(args) -> int:
 
 
 def cmd_eval(args) -> int:
-    from .evaluate import eval_command
+    from .report import eval_command
 
     eval_command(args.log, windows=args.window or None, out_dir=args.out, plots=not args.no_plots)
     return 0

@@ -17,11 +17,21 @@ Definitions used throughout (stated once, here, and repeated in every table):
   paper's Tables 3 and 4 (MV and SD), extended by RMSE and max.
 - **Windows** are given in seconds relative to the first sample of the reference stream
   (``"60:"`` skips the first 60 s, e.g. the alignment period; ``"A:B"`` is ``A <= t - t0 < B``).
-- **BROAD metrics** (Laidig et al., Data 6(7):72, 2021), exactly as the dataset defines them: see
-  :func:`broad_angles` and :func:`broad_metrics`.
+- **Rotation-distance errors** (BROAD's metrics, Laidig et al., Data 6(7):72, 2021), exactly as the
+  dataset defines them: total, heading and inclination angle of ``q_est * inv(q_ref)``, see
+  :func:`broad_angles` and :func:`broad_metrics`. They are computed for every estimator on every source
+  with a reference: over the samples the movement channel marks as moving when the log has one (BROAD),
+  over every aligned sample of the window otherwise. Unlike Euler-angle errors they stay meaningful
+  near pitch +-90 deg.
+- **Gimbal lock.** Within :data:`GIMBAL_LOCK_MARGIN_DEG` of pitch +-90 deg roll and heading are
+  ill-defined (a 1 deg rotation error can move them by 1 / cos(pitch) deg or more, and a reference at
+  pitch 90 may read roll 180 / heading -150 for the attitude an estimator reports as roll 0 /
+  heading 30). Euler rows of a window whose reference comes that close are marked, with the share of
+  samples concerned; judge those by the rotation-distance errors.
 
 The pure functions here take numpy arrays and :class:`~fusionkit.records.Chunk` objects; reading a log
-(:func:`evaluate_run`) and the one-call command of ``fusionkit eval`` (:func:`eval_command`) sit on top.
+is :func:`evaluate_run`. Writing files and the ``fusionkit eval`` command live in
+:mod:`fusionkit.report`, which imports this module (never the other way round).
 """
 
 from __future__ import annotations
@@ -46,6 +56,10 @@ ERROR_DEFINITION = ("error = estimate - reference, deg; roll and heading errors 
 class EvaluationError(FusionkitError, ValueError):
     """A run that cannot be evaluated as asked (no reference, a bad window); the CLI prints it plainly."""
 
+
+GIMBAL_LOCK_MARGIN_DEG = 5.0
+"""A reference pitch within this of +-90 deg marks a window's Euler rows: there roll and heading errors are
+amplified by at least 1 / cos(85 deg) = 11.5 and mean little."""
 
 DEFAULT_GAP_FACTOR = 3.0
 """A reference interval longer than this many median intervals is a gap: nothing is interpolated across it."""
@@ -377,7 +391,12 @@ def compare_attitude(estimate: Chunk, reference: Chunk, name: str = "", topic: s
 
 @dataclass(frozen=True)
 class EstimatorStats:
-    """One estimator's error statistics over one window (deg); ``broad`` when the log has a movement channel."""
+    """One estimator's error statistics over one window (deg).
+
+    broad: the rotation-distance errors (BROAD's definitions; over the movement samples when the log has
+    a movement channel, else over every aligned sample). gimbal_lock: the share (0 to 1) of the window's
+    aligned samples whose reference pitch is within :data:`GIMBAL_LOCK_MARGIN_DEG` of +-90 deg.
+    """
 
     estimator: str
     topic: str
@@ -386,6 +405,12 @@ class EstimatorStats:
     pitch: AngleStats
     heading: AngleStats
     broad: BroadMetrics | None = None
+    gimbal_lock: float = 0.0
+
+    @property
+    def near_gimbal_lock(self) -> bool:
+        """True when any reference sample of the window is within the gimbal-lock margin."""
+        return self.gimbal_lock > 0.0
 
     def angle(self, name: str) -> AngleStats:
         return {"roll": self.roll, "pitch": self.pitch, "heading": self.heading}[name]
@@ -395,18 +420,29 @@ class EstimatorStats:
         for a in ANGLES:
             d[a] = self.angle(a).to_dict()
         d["broad"] = None if self.broad is None else self.broad.to_dict()
+        d["gimbal_lock_fraction"] = self.gimbal_lock
         return d
 
 
 def window_stats(cmp: AttitudeComparison, window: Window = WHOLE_RUN, t0: float = 0.0) -> EstimatorStats:
     """The statistics of a comparison over the samples with ``window.start <= t - t0 < window.stop``."""
-    sel = cmp.valid & window.contains(cmp.t - t0)
+    in_win = window.contains(cmp.t - t0)
+    sel = cmp.valid & in_win
     per = [angle_stats(cmp.error[sel, k]) for k in range(3)]
-    broad = None
     if cmp.moving is not None:
-        in_win = window.contains(cmp.t - t0)
         broad = broad_metrics(cmp.q_est[in_win], cmp.q_ref[in_win], cmp.moving[in_win])
-    return EstimatorStats(cmp.name, cmp.topic, window, per[0], per[1], per[2], broad)
+    else:
+        broad = broad_metrics(cmp.q_est[sel], cmp.q_ref[sel])
+    return EstimatorStats(cmp.name, cmp.topic, window, per[0], per[1], per[2], broad,
+                          gimbal_lock_fraction(cmp.reference[sel, 1]))
+
+
+def gimbal_lock_fraction(pitch_rad: np.ndarray, margin_deg: float = GIMBAL_LOCK_MARGIN_DEG) -> float:
+    """The share of pitch samples (rad) within ``margin_deg`` of +-90 deg; 0 for no samples."""
+    pitch_rad = np.asarray(pitch_rad, float)
+    if not pitch_rad.size:
+        return 0.0
+    return float(np.mean(np.abs(pitch_rad) > math.radians(90.0 - margin_deg)))
 
 
 # --------------------------------------------------------------------------------------- finding roles
@@ -518,6 +554,7 @@ class EvalResult:
             d = {a: s.angle(a).to_dict() for a in ANGLES}
             if s.broad is not None:
                 d["broad"] = s.broad.to_dict()
+            d["gimbal_lock_fraction"] = s.gimbal_lock
             out.setdefault(s.window.label, {})[s.estimator] = d
         return out
 
@@ -594,8 +631,30 @@ def _fmt(x: float, digits: int = 2) -> str:
     return f"{round(float(x), digits) + 0.0:.{digits}f}"
 
 
+GIMBAL_MARK = "(gimbal lock)"
+
+
+def _angle_label(a: str, stats: Sequence[EstimatorStats]) -> str:
+    """The angle's row label, marked for roll and heading when the reference came near gimbal lock."""
+    if a != "pitch" and any(s.near_gimbal_lock for s in stats):
+        return f"{a} {GIMBAL_MARK}"
+    return a
+
+
+def gimbal_lock_note(stats: Sequence[EstimatorStats]) -> str:
+    """A sentence for the reader when the window's reference came near pitch +-90 deg; "" otherwise."""
+    share = max((s.gimbal_lock for s in stats), default=0.0)
+    if share <= 0.0:
+        return ""
+    return (f"{GIMBAL_MARK}: the reference pitch is within {GIMBAL_LOCK_MARGIN_DEG:g} deg of +-90 deg on "
+            f"{100.0 * share:.1f} % of this window's samples, where roll and heading are ill-defined: their "
+            "Euler errors there mean little; judge by the rotation-distance errors.")
+
+
 def table3_markdown(stats: Sequence[EstimatorStats], digits: int = 2) -> str:
-    """The paper's Table 3/4 layout: rows roll, pitch, heading; an MV and SD column pair per estimator (deg)."""
+    """The paper's Table 3/4 layout: rows roll, pitch, heading; an MV and SD column pair per estimator (deg).
+
+    Roll and heading rows are marked when the reference came near gimbal lock (:func:`gimbal_lock_note`)."""
     names = [s.estimator for s in stats]
     head = "| angle | " + " | ".join(f"{n} MV (deg) | {n} SD (deg)" for n in names) + " |"
     sep = "|---|" + "---:|---:|" * len(names)
@@ -605,7 +664,7 @@ def table3_markdown(stats: Sequence[EstimatorStats], digits: int = 2) -> str:
         for s in stats:
             st = s.angle(a)
             cells += [_fmt(st.mv_deg, digits), _fmt(st.sd_deg, digits)]
-        rows.append(f"| {a} | " + " | ".join(cells) + " |")
+        rows.append(f"| {_angle_label(a, stats)} | " + " | ".join(cells) + " |")
     return "\n".join(rows)
 
 
@@ -616,17 +675,17 @@ def detail_markdown(stats: Sequence[EstimatorStats], digits: int = 2) -> str:
     for s in stats:
         for a in ANGLES:
             st = s.angle(a)
-            rows.append(f"| {s.estimator} | {a} | {_fmt(st.mv_deg, digits)} | {_fmt(st.sd_deg, digits)} | "
+            rows.append(f"| {s.estimator} | {_angle_label(a, [s])} | {_fmt(st.mv_deg, digits)} | {_fmt(st.sd_deg, digits)} | "
                         f"{_fmt(st.rmse_deg, digits)} | {_fmt(st.max_abs_deg, digits)} | {st.n} |")
     return "\n".join(rows)
 
 
 def broad_markdown(stats: Sequence[EstimatorStats], digits: int = 2) -> str:
-    """BROAD's RMSE of total, heading and inclination error per estimator (deg); "" when none has them."""
+    """RMSE of the rotation-distance errors (BROAD's total, heading, inclination) per estimator (deg)."""
     with_broad = [s for s in stats if s.broad is not None]
     if not with_broad:
         return ""
-    rows = ["| estimator | total RMSE (deg) | heading RMSE (deg) | inclination RMSE (deg) | n moving |",
+    rows = ["| estimator | total RMSE (deg) | heading RMSE (deg) | inclination RMSE (deg) | n |",
             "|---|---:|---:|---:|---:|"]
     for s in with_broad:
         b = s.broad
@@ -636,16 +695,21 @@ def broad_markdown(stats: Sequence[EstimatorStats], digits: int = 2) -> str:
 
 
 def result_markdown(result: EvalResult) -> str:
-    """The whole evaluation as Markdown: per window, Table 3 layout, details and BROAD metrics."""
+    """The whole evaluation as Markdown: per window, Table 3 layout, details and rotation-distance errors."""
     parts = [f"# Attitude errors{f' of {result.run_path}' if result.run_path else ''}", "",
              f"Reference: `{result.reference_topic}`. {ERROR_DEFINITION}. Windows in s after the reference's "
              f"first sample (t0 = {result.t0:.3f} s)."]
     for w in result.windows:
         stats = result.for_window(w)
         parts += ["", f"## Window {w.label} s", "", table3_markdown(stats), "", detail_markdown(stats)]
+        note = gimbal_lock_note(stats)
+        if note:
+            parts += ["", note]
         b = broad_markdown(stats)
         if b:
-            parts += ["", f"BROAD metrics (movement mask `{result.movement_topic}`):", "", b]
+            over = (f"the samples the movement channel `{result.movement_topic}` marks as moving"
+                    if result.movement_topic else "every aligned sample of the window")
+            parts += ["", f"Rotation-distance errors (BROAD's definitions, over {over}):", "", b]
     if result.notes:
         parts += ["", "Notes:", ""] + [f"- {n}" for n in result.notes]
     return "\n".join(parts) + "\n"
@@ -659,55 +723,15 @@ def stats_rows(stats: Iterable[EstimatorStats]) -> list[dict[str, Any]]:
             st = s.angle(a)
             rows.append({"window": s.window.label, "estimator": s.estimator, "metric": "error", "angle": a,
                          "mv_deg": st.mv_deg, "sd_deg": st.sd_deg, "rmse_deg": st.rmse_deg,
-                         "max_abs_deg": st.max_abs_deg, "n": st.n})
+                         "max_abs_deg": st.max_abs_deg, "n": st.n, "gimbal_lock_fraction": s.gimbal_lock})
         if s.broad is not None:
             for a, v in (("total", s.broad.total_rmse_deg), ("heading", s.broad.heading_rmse_deg),
                          ("inclination", s.broad.inclination_rmse_deg)):
                 rows.append({"window": s.window.label, "estimator": s.estimator, "metric": "broad", "angle": a,
-                             "mv_deg": None, "sd_deg": None, "rmse_deg": v, "max_abs_deg": None, "n": s.broad.n})
+                             "mv_deg": None, "sd_deg": None, "rmse_deg": v, "max_abs_deg": None, "n": s.broad.n,
+                             "gimbal_lock_fraction": None})
     return rows
 
 
-STATS_COLUMNS = ("window", "estimator", "metric", "angle", "mv_deg", "sd_deg", "rmse_deg", "max_abs_deg", "n")
-
-
-# ---------------------------------------------------------------------------------------------- command
-
-
-def default_eval_dir(run_path: str | Path) -> Path:
-    """Where ``fusionkit eval RUN.mcap`` writes without --out: a folder "<RUN>_eval" next to the log."""
-    p = Path(run_path)
-    return p.with_name(p.stem + "_eval")
-
-
-def eval_command(run_path: str | Path, windows: str | Iterable[str] | None = None,
-                 out_dir: str | Path | None = None, plots: bool = True) -> EvalResult:
-    """``fusionkit eval RUN.mcap [--window A:B ...] [--out DIR]``: evaluate a run log, print, write files.
-
-    run_path: the MCAP log of a run (``fusionkit run``). The reference is its attitude channel on a port
-    named "reference"; the estimators are the attitude channels of the non-source nodes.
-    windows: one or more "A:B" specs, seconds after the reference's first sample ("60:" skips the
-    first minute; each window gets its own tables); None: the windows of the graph's ``evaluate:``
-    section as logged, else the whole run.
-    out_dir: the folder for the files (created); None means "<RUN>_eval" next to the log.
-    plots: also write PNG plots (attitude and errors per estimator, trajectory).
-
-    Prints the Markdown tables (paper Table 3 layout, then details and BROAD metrics) to stdout, and
-    writes ``eval.md``, ``eval.csv`` (long format), ``eval.json`` and, with plots, ``attitude_<name>.png``
-    and ``trajectory.png`` (skipped with a note when the log has neither a position nor a GPS channel).
-    Returns the :class:`EvalResult` (its ``files`` lists what was written). Raises
-    :class:`EvaluationError` (a FusionkitError and a ValueError) when the log does not exist, has no
-    reference channel, or a window is malformed.
-    """
-    from . import report
-
-    if not Path(run_path).is_file():
-        raise EvaluationError(f"run log {str(run_path)!r} does not exist "
-                              "(write one with `fusionkit run CONFIG -o RUN.mcap`)")
-
-    result = evaluate_run(run_path, windows)
-    out = Path(out_dir) if out_dir is not None else default_eval_dir(run_path)
-    report.write_eval_report(result, out, plots=plots)
-    print(result_markdown(result), end="")
-    print(f"\nwritten: {', '.join(str(f) for f in result.files)}")
-    return result
+STATS_COLUMNS = ("window", "estimator", "metric", "angle", "mv_deg", "sd_deg", "rmse_deg", "max_abs_deg", "n",
+                 "gimbal_lock_fraction")

@@ -18,8 +18,8 @@ from typing import Any, Iterable, Mapping, Sequence
 
 import numpy as np
 
-from .evaluate import (ANGLES, STATS_COLUMNS, AttitudeComparison, EvalResult, result_markdown,
-                       stats_rows, topic_parts)
+from .evaluate import (ANGLES, STATS_COLUMNS, AttitudeComparison, EvalResult, EvaluationError, evaluate_run,
+                       result_markdown, stats_rows, topic_parts)
 from .records import Chunk
 
 # ------------------------------------------------------------------------------------------- writers
@@ -258,3 +258,43 @@ def write_eval_report(result: EvalResult, out_dir: str | Path, plots: bool = Tru
     files.append(write_json(out / "eval.json", result.to_dict()))
     result.files.extend(files)
     return files
+
+
+# -------------------------------------------------------------------------------------- the command
+
+
+def default_eval_dir(run_path: str | Path) -> Path:
+    """Where ``fusionkit eval RUN.mcap`` writes without --out: a folder "<RUN>_eval" next to the log."""
+    p = Path(run_path)
+    return p.with_name(p.stem + "_eval")
+
+
+def eval_command(run_path: str | Path, windows: str | Iterable[str] | None = None,
+                 out_dir: str | Path | None = None, plots: bool = True) -> EvalResult:
+    """``fusionkit eval RUN.mcap [--window A:B ...] [--out DIR]``: evaluate a run log, print, write files.
+
+    run_path: the MCAP log of a run (``fusionkit run``). The reference is its attitude channel on a port
+    named "reference"; the estimators are the attitude channels of the non-source nodes.
+    windows: one or more "A:B" specs, seconds after the reference's first sample ("60:" skips the
+    first minute; each window gets its own tables); None: the windows of the graph's ``evaluate:``
+    section as logged, else the whole run.
+    out_dir: the folder for the files (created); None means "<RUN>_eval" next to the log.
+    plots: also write PNG plots (attitude and errors per estimator, trajectory).
+
+    Prints the Markdown tables (paper Table 3 layout, then details and BROAD metrics) to stdout, and
+    writes ``eval.md``, ``eval.csv`` (long format), ``eval.json`` and, with plots, ``attitude_<name>.png``
+    and ``trajectory.png`` (skipped with a note when the log has neither a position nor a GPS channel).
+    Returns the :class:`EvalResult` (its ``files`` lists what was written). Raises
+    :class:`EvaluationError` (a FusionkitError and a ValueError) when the log does not exist, has no
+    reference channel, or a window is malformed.
+    """
+    if not Path(run_path).is_file():
+        raise EvaluationError(f"run log {str(run_path)!r} does not exist "
+                              "(write one with `fusionkit run CONFIG -o RUN.mcap`)")
+
+    result = evaluate_run(run_path, windows)
+    out = Path(out_dir) if out_dir is not None else default_eval_dir(run_path)
+    write_eval_report(result, out, plots=plots)
+    print(result_markdown(result), end="")
+    print(f"\nwritten: {', '.join(str(f) for f in result.files)}")
+    return result

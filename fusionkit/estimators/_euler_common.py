@@ -153,6 +153,21 @@ class StepInfo:
     refreshed: bool = False
 
 
+def pitch_guard_message(node: str, pitch_after: float, cos_min: float) -> str:
+    """The once-per-run warning of the pitch guard.
+
+    The guard acts on the pitch *before* a step (``|cos(pitch)| < cos_min``, i.e. ``|pitch|`` above
+    ``acos(cos_min)``); the state the driver can report is the one *after* the step, which the aid's
+    correction may already have moved back below that limit. So the message states the limit the
+    guard used and calls the reported pitch what it is, instead of claiming that it exceeds the limit.
+    """
+    limit = math.degrees(math.acos(cos_min))
+    return (f"{node}: the pitch came within {90.0 - limit:.2f} deg of +-90 deg (|pitch| > {limit:.2f} deg, "
+            f"|cos(pitch)| < {cos_min:g}), where the Euler model is singular; |cos(pitch)| was clamped to "
+            f"{cos_min:g} in that step (|pitch| after the step: {math.degrees(abs(pitch_after)):.2f} deg; "
+            "warned once; counted as pitch_guard)")
+
+
 def reduced_measurement(cfg: FilterConfig, x: np.ndarray, inp: StepInput):
     """``(nu, H, R, nu_full)`` for the present rows at attitude ``x``.
 
@@ -475,10 +490,7 @@ class EulerEstimator(Estimator):
             self.ctx.count("pitch_guard")
             if not s.guard_warned:
                 s.guard_warned = True
-                self.ctx.warn(f"{self.ctx.name}: |pitch| = {math.degrees(abs(float(self.state.x[1]))):.2f} deg "
-                              f"exceeds {math.degrees(math.acos(self.cfg.cos_min)):.2f} deg, near +-90 deg where "
-                              f"the Euler model is singular; |cos(pitch)| is clamped to {self.cfg.cos_min:g} "
-                              "(warned once; counted as pitch_guard)", t)
+                self.ctx.warn(pitch_guard_message(self.ctx.name, float(self.state.x[1]), self.cfg.cos_min), t)
         if info.ceiling:
             self.ctx.count("covariance_ceiling")
         if info.refreshed:
@@ -565,10 +577,7 @@ class EulerEstimator(Estimator):
             if f & FLAG_PITCH_GUARD and not s.guard_warned:
                 s.guard_warned = True
                 pitch = float(out["attitude"][k, 1])
-                self.ctx.warn(f"{self.ctx.name}: |pitch| = {math.degrees(abs(pitch)):.2f} deg "
-                              f"exceeds {math.degrees(math.acos(self.cfg.cos_min)):.2f} deg, near +-90 deg where "
-                              f"the Euler model is singular; |cos(pitch)| is clamped to {self.cfg.cos_min:g} "
-                              "(warned once; counted as pitch_guard)", t)
+                self.ctx.warn(pitch_guard_message(self.ctx.name, pitch, self.cfg.cos_min), t)
 
     def _outputs(self, rows_out: list) -> dict[str, Chunk]:
         if not rows_out:

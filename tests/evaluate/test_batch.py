@@ -252,9 +252,11 @@ nodes:
     for rec in r.ok:
         assert Path(rec["log"]).exists()
         stats = rec["metrics"]["2:"]["est"]
-        assert set(stats) == {"roll", "pitch", "heading"}
+        # Euler errors, the rotation-distance errors (every source with a reference has them), gimbal lock
+        assert set(stats) == {"roll", "pitch", "heading", "broad", "gimbal_lock_fraction"}
         # 12 s at the simulator's 50 Hz IMU rate, from 2 s on
-        assert stats["roll"]["n"] == 500
+        assert stats["roll"]["n"] == 500 == stats["broad"]["n"]
+        assert stats["gimbal_lock_fraction"] == 0.0
     # different seeds give different noise, so different statistics
     assert r.ok[0]["metrics"] != r.ok[1]["metrics"]
     # the logged run evaluates to the same numbers as the batch recorded

@@ -103,7 +103,7 @@ def test_trajectory_prefers_position_channel():
 
 def test_eval_command_on_a_logged_run(tmp_path, capsys):
     run = write_log(tmp_path / "run.mcap", synthetic_streams())
-    r = ev.eval_command(run, windows=["0:10", "10:"], out_dir=tmp_path / "out")
+    r = report.eval_command(run, windows=["0:10", "10:"], out_dir=tmp_path / "out")
     out = capsys.readouterr().out
     assert "| angle | bplpo MV (deg) | bplpo SD (deg) | ekf MV (deg) | ekf SD (deg) |" in out
     assert "| roll | 0.50 | 0.00 | -0.50 | 0.00 |" in out
@@ -120,7 +120,10 @@ def test_eval_command_on_a_logged_run(tmp_path, capsys):
     assert late_ekf["pitch"]["mv_deg"] == pytest.approx(1.0)
     assert late_ekf["pitch"]["n"] == len(np.arange(0.0, 20.0, 0.06)[np.arange(0.0, 20.0, 0.06) >= 10.0])
     rows = list(csv.DictReader((tmp_path / "out" / "eval.csv").open()))
-    assert len(rows) == 2 * 2 * 3
+    # per window and estimator: three Euler rows and three rotation-distance rows (every source has them)
+    assert len(rows) == 2 * 2 * (3 + 3)
+    assert {x["metric"] for x in rows} == {"error", "broad"}
+    assert "Rotation-distance errors (BROAD's definitions, over every aligned sample of the window)" in out
     assert float(next(x for x in rows if x["window"] == "0:10" and x["estimator"] == "bplpo"
                       and x["angle"] == "heading")["mv_deg"]) == pytest.approx(2.0)
 
@@ -133,7 +136,7 @@ def test_eval_command_broad_metrics_from_a_movement_channel(tmp_path, capsys):
     # occluded reference rows (NaN, written as null in the log) are left out, not interpolated across
     streams["/sim/reference"].values[600:650] = np.nan
     run = write_log(tmp_path / "broad.mcap", streams)
-    r = ev.eval_command(run, out_dir=tmp_path / "o", plots=False)
+    r = report.eval_command(run, out_dir=tmp_path / "o", plots=False)
     out = capsys.readouterr().out
     b = r.for_window(ev.WHOLE_RUN)[0]
     assert r.movement_topic == "/sim/movement"
@@ -143,7 +146,8 @@ def test_eval_command_broad_metrics_from_a_movement_channel(tmp_path, capsys):
     assert b.broad.heading_rmse_deg == pytest.approx(2.0, abs=0.02)
     assert b.broad.inclination_rmse_deg == pytest.approx(0.5, abs=0.02)
     assert b.roll.n == 1000 - 50
-    assert "BROAD metrics (movement mask `/sim/movement`)" in out
+    assert ("Rotation-distance errors (BROAD's definitions, over the samples the movement channel "
+            "`/sim/movement` marks as moving)") in out
     data = json.loads((tmp_path / "o" / "eval.json").read_text())
     assert data["stats"][0]["broad"]["n"] == 450
 
@@ -151,14 +155,14 @@ def test_eval_command_broad_metrics_from_a_movement_channel(tmp_path, capsys):
 def test_eval_command_defaults_and_notes(tmp_path, capsys):
     graph = dict(GRAPH, evaluate={"windows": ["5:"]})
     run = write_log(tmp_path / "r2.mcap", synthetic_streams(with_gps=False), graph)
-    r = ev.eval_command(run, plots=True)
+    r = report.eval_command(run, plots=True)
     capsys.readouterr()
     assert r.windows == (ev.Window(5.0),)
     assert any("trajectory plot skipped" in n for n in r.notes)
     out_dir = tmp_path / "r2_eval"
     assert (out_dir / "eval.md").exists() and not (out_dir / "trajectory.png").exists()
     assert "trajectory plot skipped" in (out_dir / "eval.md").read_text()
-    r = ev.eval_command(run, plots=False, out_dir=tmp_path / "np")
+    r = report.eval_command(run, plots=False, out_dir=tmp_path / "np")
     capsys.readouterr()
     assert not list((tmp_path / "np").glob("*.png"))
 
@@ -168,12 +172,12 @@ def test_eval_command_without_reference_says_so(tmp_path):
     del streams["/sim/reference"]
     run = write_log(tmp_path / "noref.mcap", streams)
     with pytest.raises(ev.EvaluationError, match="reference"):
-        ev.eval_command(run, out_dir=tmp_path / "o")
+        report.eval_command(run, out_dir=tmp_path / "o")
     # a FusionkitError, so the CLI prints it without a traceback
     from fusionkit.errors import FusionkitError
 
     with pytest.raises(FusionkitError, match="does not exist"):
-        ev.eval_command(tmp_path / "missing.mcap")
+        report.eval_command(tmp_path / "missing.mcap")
 
 
 def test_eval_of_a_log_without_graph(tmp_path, capsys):
@@ -183,7 +187,7 @@ def test_eval_of_a_log_without_graph(tmp_path, capsys):
     with StageLogger(path, None) as log:
         for topic, ch in synthetic_streams(with_gps=False).items():
             log.log(topic, ch)
-    r = ev.eval_command(path, out_dir=tmp_path / "o", plots=False)
+    r = report.eval_command(path, out_dir=tmp_path / "o", plots=False)
     capsys.readouterr()
     assert any("no graph metadata" in n for n in r.notes)
     # without the graph every non-reference attitude channel is an estimator
@@ -200,8 +204,75 @@ def test_eval_of_a_log_cut_short(tmp_path, capsys):
     data = full.read_bytes()
     cut = tmp_path / "cut.mcap"
     cut.write_bytes(data[: int(len(data) * 0.8)])
-    r = ev.eval_command(cut, out_dir=tmp_path / "o", plots=False)
+    r = report.eval_command(cut, out_dir=tmp_path / "o", plots=False)
     capsys.readouterr()
     assert any("cut short" in n for n in r.notes)
     s = r.for_window(ev.WHOLE_RUN)[0]
     assert 0 < s.roll.n and s.roll.mv_deg == pytest.approx(0.5 if s.estimator == "bplpo" else -0.5)
+
+
+def _near_lock_streams():
+    """A reference that pitches up to 89 deg and back; the estimate is the reference turned by 1 deg about
+    body z (at level, a pure heading error of 1 deg)."""
+    from fusionkit.math.rotations import quat_mul, quat_to_euler
+
+    t = np.arange(0.0, 20.0, 0.02)
+    pitch = D(89.0) * np.sin(np.pi * t / 20.0) ** 2 * (t >= 10.0)   # level for 0-10 s, then up to 89 deg
+    q_ref = euler_to_quat(0.0 * t, pitch, np.full_like(t, D(30.0)))
+    q_err = np.tile([math.cos(D(0.5)), 0.0, 0.0, math.sin(D(0.5))], (len(t), 1))  # 1 deg about body z
+    q_est = quat_mul(q_ref, q_err)
+    e = quat_to_euler(q_est)
+    ref = Chunk(ATTITUDE, t, np.column_stack([0.0 * t, pitch, np.full_like(t, D(30.0)), q_ref]))
+    est = Chunk(ATTITUDE, t, np.column_stack([e, q_est]))
+    return {"/sim/reference": ref, "/bplpo/attitude": est}
+
+
+def test_rotation_distance_for_every_source_and_gimbal_lock_marked(tmp_path, capsys):
+    run = write_log(tmp_path / "lock.mcap", _near_lock_streams(),
+                    {"name": "lock", "nodes": {"sim": GRAPH["nodes"]["sim"], "bplpo": GRAPH["nodes"]["bplpo"]}})
+    r = report.eval_command(run, windows=["0:10", "10:"], out_dir=tmp_path / "o", plots=False)
+    out = capsys.readouterr().out
+    level, up = r.for_window(ev.parse_window("0:10"))[0], r.for_window(ev.parse_window("10:"))[0]
+    # the rotation distance is the 1 deg everywhere, gimbal lock or not (independent: the error built in)
+    for s in (level, up):
+        assert s.broad.total_rmse_deg == pytest.approx(1.0, abs=1e-6)
+    assert level.heading.rmse_deg == pytest.approx(1.0, abs=1e-6) and not level.near_gimbal_lock
+    assert level.roll.rmse_deg < 1e-6
+    # near 89 deg pitch the same 1 deg shows as tens of degrees of roll and heading error
+    assert up.roll.max_abs_deg > 20 and up.heading.max_abs_deg > 20
+    # the samples within 5 deg of 90: 89 sin^2(pi t / 20) > 85 (independent count on the time grid)
+    t = np.arange(0.0, 20.0, 0.02)
+    t_up = t[t >= 10.0]
+    expected = np.mean(89.0 * np.sin(np.pi * t_up / 20.0) ** 2 > 85.0)
+    assert up.gimbal_lock == pytest.approx(expected) and 0 < expected < 1
+    md = (tmp_path / "o" / "eval.md").read_text()
+    win_up = md.split("## Window 10: s")[1]
+    win_level = md.split("## Window 10: s")[0]
+    assert "| roll (gimbal lock) |" in win_up and "| heading (gimbal lock) |" in win_up
+    assert "| pitch |" in win_up and "(gimbal lock)" not in win_level
+    assert f"{100 * expected:.1f} % of this window's samples" in win_up
+    assert "judge by the rotation-distance errors" in out
+    data = json.loads((tmp_path / "o" / "eval.json").read_text())
+    assert data["stats"][1]["gimbal_lock_fraction"] == pytest.approx(expected)
+
+
+def test_gimbal_lock_fraction_margin():
+    p = np.radians([0.0, 84.9, 85.1, -85.1, -90.0, 89.99])
+    assert ev.gimbal_lock_fraction(p) == pytest.approx(4 / 6)
+    assert ev.gimbal_lock_fraction(p, margin_deg=0.5) == pytest.approx(2 / 6)
+    assert ev.gimbal_lock_fraction(np.array([])) == 0.0
+
+
+def test_evaluate_does_not_import_report():
+    """Imports run one way: report (writers, the eval command) -> evaluate, never back (issue 14 item 4)."""
+    import ast
+    import inspect
+
+    tree = ast.parse(inspect.getsource(ev))
+    imported = set()
+    for node in ast.walk(tree):   # function-level imports too
+        if isinstance(node, ast.ImportFrom):
+            imported.add((node.module or "") + ":" + ",".join(a.name for a in node.names))
+        elif isinstance(node, ast.Import):
+            imported.update(a.name for a in node.names)
+    assert not [m for m in imported if "report" in m], imported

@@ -1,0 +1,97 @@
+"""Why recursive BPLPO equals the EKF and sliding BPLPO is worse on simulated tests 1 and 2.
+
+Runs configs/paper_test{1,2}.yaml once per seed with several ``bplpo`` variants beside the ``ekf``
+(all on the same simulated sensors and calibrations), and records per variant: the error statistics
+(MV, SD, RMSE per angle, deg, in the config's evaluation window) and the observer gains the estimators
+log (``gain`` channel: the correction rate per unit innovation, 1/s), whose median over the window says
+how fast each filter trusts the aids (a larger gain: faster, noisier).
+
+    nice -n 10 .venv/bin/python benchmarks/bplpo_vs_ekf.py --test 1 --seeds 1-10 --out /tmp/x.json
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+import yaml
+
+ROOT = Path(__file__).resolve().parents[1]
+sys.path.insert(0, str(ROOT))
+
+from fusionkit.evaluate import evaluate_streams  # noqa: E402
+from fusionkit.graph import parse_graph  # noqa: E402
+from fusionkit.plugins import Registry  # noqa: E402
+from fusionkit.records import Chunk  # noqa: E402
+from fusionkit.runtime import run_graph  # noqa: E402
+
+# name -> bplpo params (ekf is always run, with the config's params)
+VARIANTS = {
+    "recursive": {"mode": "recursive"},
+    "sliding": {"mode": "sliding"},                       # the paper's N = 3, M = 2, horizon 1 s
+}
+
+
+def parse_seeds(text: str) -> list[int]:
+    if "-" in text:
+        a, b = text.split("-")
+        return list(range(int(a), int(b) + 1))
+    return [int(s) for s in text.split(",")]
+
+
+def run_seed(test: int, seed: int, variants: dict) -> dict:
+    cfg_path = ROOT / "configs" / f"paper_test{test}.yaml"
+    raw = yaml.safe_load(cfg_path.read_text())
+    raw["nodes"]["sim"]["params"]["seed"] = seed
+    base = raw["nodes"].pop("bplpo")
+    for name, params in variants.items():
+        node = json.loads(json.dumps(base))
+        node["params"] = {**(node.get("params") or {}), **params}
+        raw["nodes"][f"bplpo_{name}"] = node
+    registry = Registry.load()
+    graph = parse_graph(yaml.safe_dump(raw), registry, str(cfg_path), str(cfg_path.parent))
+    parts: dict[str, list[Chunk]] = {}
+    run_graph(graph, registry, taps=[lambda topic, ch: parts.setdefault(topic, []).append(ch)])
+    streams = {tp: Chunk(chs[0].rtype, np.concatenate([c.t for c in chs]), np.vstack([c.values for c in chs]))
+               for tp, chs in parts.items()}
+    window = raw["evaluate"]["windows"][0]
+    res = evaluate_streams(streams, raw, windows=[window])
+    out: dict = {}
+    start = float(window.split(":")[0])
+    for s in res.stats:
+        d = {a: {"mv": s.angle(a).mv_deg, "sd": s.angle(a).sd_deg, "rmse": s.angle(a).rmse_deg} for a in ("roll", "pitch", "heading")}
+        gain = streams.get(f"/{s.estimator}/gain")
+        if gain is not None:
+            # L (3 x 4, row-major): the diagonal L[i, i] is how fast angle i follows its own aid row
+            g = gain.values[gain.t >= start][:, [0, 5, 10]]
+            d["gain_diag_median"] = [float(np.nanmedian(g[:, i])) if np.isfinite(g[:, i]).any() else None
+                                     for i in range(3)]
+        out[s.estimator] = d
+    return out
+
+
+def main() -> int:
+    ap = argparse.ArgumentParser()
+    ap.add_argument("--test", type=int, choices=(1, 2), default=1)
+    ap.add_argument("--seeds", default="1-10")
+    ap.add_argument("--variants", default=None, help="JSON object name -> bplpo params (default: recursive, sliding)")
+    ap.add_argument("--out", required=True)
+    a = ap.parse_args()
+    variants = json.loads(a.variants) if a.variants else VARIANTS
+    results = {"test": a.test, "variants": variants, "seeds": {}}
+    t0 = time.time()
+    for seed in parse_seeds(a.seeds):
+        results["seeds"][seed] = run_seed(a.test, seed, variants)
+        Path(a.out).write_text(json.dumps(results, indent=1))
+        print(f"seed {seed} done, {time.time() - t0:.0f} s", flush=True)
+    results["wall_s"] = time.time() - t0
+    Path(a.out).write_text(json.dumps(results, indent=1))
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
