@@ -23,11 +23,11 @@ import yaml
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 
-from fusionkit.evaluate import evaluate_streams  # noqa: E402
-from fusionkit.graph import parse_graph  # noqa: E402
-from fusionkit.plugins import Registry  # noqa: E402
-from fusionkit.records import Chunk  # noqa: E402
-from fusionkit.runtime import run_graph  # noqa: E402
+from fusionkit.evaluate import evaluate_streams
+from fusionkit.graph import parse_graph
+from fusionkit.plugins import Registry
+from fusionkit.records import Chunk
+from fusionkit.runtime import run_graph
 
 # name -> bplpo params (ekf is always run, with the config's params)
 VARIANTS = {

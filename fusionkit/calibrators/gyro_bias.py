@@ -14,6 +14,17 @@ the accelerometer is connected, that of the accelerometer (samples at or before 
 ``max_speed``; the first ``detect_window`` seconds of a run are never stationary. A detected
 standstill seeds its mean with the gyro samples of the window that detected it.
 
+Motion check (mode "given"): a window that is not a standstill would take the motion for bias (a car
+turning 90 deg in a 20 s window adds 4.5 deg/s to the yaw "bias"). When the window closes (or the run
+ends inside it), its statistics are checked: the per-axis standard deviation of the gyro samples against
+``gyro_std_max``, the largest per-axis mean against ``max_bias`` (a mean rate no turn-on bias reaches:
+a steady turn that the spread misses), the accelerometer's per-axis standard deviation (if connected)
+against ``accel_std_max``, and the largest valid GPS speed in the window (if connected) against
+``max_speed``. ``motion_check`` says what a failed check does: "error" (default) stops the run with a
+:class:`CalibrationError` naming the node, the window and the measured rates; "warn" keeps the estimate
+and warns with the same figures (counter ``window_motion``); "off" skips the check. A window made of
+fewer than ``detect_window`` seconds of samples is judged all the same (a short window is no excuse).
+
 Variance alone cannot tell a standstill from steady motion (constant speed, constant turn rate on a
 smooth road: a simulated urban drive gave 35 "standstills" and a 3.6 deg/s RMS error in the yaw bias
 when every one was trusted). Two guards: a later standstill whose mean differs from the current
@@ -152,6 +163,10 @@ class _State:
     accel_stats: MovingStats | None = None
     gps_t: float = -math.inf                # latest valid GPS record: time (s) and speed (m/s)
     gps_speed: float = math.nan
+    window_accel: RunningMean | None = None  # given mode: accelerometer samples inside the window
+    window_gps_max: float = -math.inf        # given mode: largest valid GPS speed inside the window, m/s
+    checked: bool = False                    # given mode: the motion check has run
+    motion: dict | None = None               # what the motion check measured
 
 
 class GyroBias(Calibrator):
@@ -178,6 +193,12 @@ class GyroBias(Calibrator):
               doc="a later standstill differing from the estimate by more (any axis) is steady motion: ignored"),
         Param("max_speed", "float", 0.5, unit="m/s", minimum=0.0,
               doc="with GPS connected: stationary only when the latest valid GPS speed is at most this"),
+        Param("motion_check", "str", "error", choices=("error", "warn", "off"),
+              doc="mode 'given': when the window shows motion (gyro or accelerometer spread, mean rate, GPS "
+                  "speed): stop with an error, warn and keep the estimate, or do not check"),
+        Param("max_bias", "float", 0.2, unit="rad/s", minimum=0.0,
+              doc="mode 'given': a window mean rate above this on any axis is motion, not bias "
+                  "(0.2 rad/s = 11.5 deg/s, above 3 sigma of a 3 deg/s MEMS turn-on bias)"),
         Param("save", "path", None, nullable=True, doc="write the estimate here (JSON) when it is frozen"),
         Param("load", "path", None, nullable=True,
               doc="use the estimate of this file from the first sample (no window is needed)"),
@@ -227,12 +248,60 @@ class GyroBias(Calibrator):
                          info={"origin": s.origin, "sigma_is": "std/sqrt(n), ddof=1"})
         s.dirty = False
 
+    def _in_window(self, t: float) -> bool:
+        return self.p["window_start"] <= t < self.p["window_end"]
+
+    def _check_motion(self) -> None:
+        """The motion check of the closed window (module docstring): raise, warn, or record only."""
+        s, p = self.state, self.p
+        if s.checked or p["mode"] != "given" or s.origin != "window" or s.acc is None:
+            return
+        s.checked = True
+        if p["motion_check"] == "off":
+            return
+        acc = s.acc
+        g_std = [math.sqrt(max(m, 0.0) / (acc.n - 1)) if acc.n > 1 else 0.0 for m in acc.m2]
+        found = []
+        k = max(range(3), key=lambda i: g_std[i])
+        if g_std[k] > p["gyro_std_max"]:
+            found.append(f"gyro std {math.degrees(g_std[k]):.2f} deg/s on axis {'xyz'[k]} (gyro_std_max = "
+                         f"{math.degrees(p['gyro_std_max']):.2f} deg/s)")
+        k = max(range(3), key=lambda i: abs(acc.mean[i]))
+        if abs(acc.mean[k]) > p["max_bias"]:
+            found.append(f"mean rate {math.degrees(acc.mean[k]):.2f} deg/s on axis {'xyz'[k]} (max_bias = "
+                         f"{math.degrees(p['max_bias']):.2f} deg/s)")
+        a = s.window_accel
+        a_std = ([math.sqrt(max(m, 0.0) / (a.n - 1)) for m in a.m2] if a is not None and a.n > 1 else None)
+        if a_std is not None:
+            k = max(range(3), key=lambda i: a_std[i])
+            if a_std[k] > p["accel_std_max"]:
+                found.append(f"accelerometer std {a_std[k]:.3g} m/s^2 on axis {'xyz'[k]} (accel_std_max = "
+                             f"{p['accel_std_max']:g} m/s^2)")
+        if s.window_gps_max > p["max_speed"]:
+            found.append(f"GPS speed up to {s.window_gps_max:.2f} m/s (max_speed = {p['max_speed']:g} m/s)")
+        s.motion = {"moving": bool(found), "gyro_std_rad_s": g_std, "gyro_mean_rad_s": list(acc.mean),
+                    "accel_std_m_s2": a_std,
+                    "gps_speed_max_m_s": s.window_gps_max if math.isfinite(s.window_gps_max) else None}
+        if not found:
+            return
+        mean = ", ".join(f"{math.degrees(x):.2f}" for x in acc.mean)
+        what = (f"{who(self)}: the bias window [{p['window_start']:g}, {p['window_end']:g}) s is not a "
+                f"standstill: {'; '.join(found)}. Its mean rate ({mean}) deg/s (x, y, z) would be taken for "
+                "gyro bias, motion included")
+        if p["motion_check"] == "error":
+            raise CalibrationError(what + ". Give a window in which the sensor stands still (window_start, "
+                                          "window_end), use mode 'detect', or set motion_check: warn to keep "
+                                          "this estimate anyway.")
+        self.ctx.count("window_motion")
+        self.ctx.warn(what + " (motion_check = warn: the estimate is kept)")
+
     def _given_step(self, t: float, v: list[float], finite: bool) -> None:
         s, p = self.state, self.p
         if s.frozen:
             return
         if t >= p["window_end"]:
             s.frozen = True
+            self._check_motion()
             self._freeze()
         elif t >= p["window_start"] and finite:
             if s.acc is None:
@@ -303,7 +372,8 @@ class GyroBias(Calibrator):
         self.ctx.count("nonfinite_gyro", int(n - finite.sum()))
         gv, gt, fin = gyro.values.tolist(), gyro.t.tolist(), finite.tolist()
         detect = self.p["mode"] == "detect"
-        if detect:
+        given_aids = not detect and not self.state.frozen and (accel is not None or gps is not None)
+        if detect or given_aids:
             merged = {k: c for k, c in (("accel", accel), ("gps", gps), ("gyro", gyro)) if c is not None}
             ports, rows = merge_order(merged, ["accel", "gps", "gyro"])  # aids at t before gyro at t: causal
             av = accel.values.tolist() if accel is not None else []
@@ -311,17 +381,26 @@ class GyroBias(Calibrator):
             afin = np.all(np.isfinite(accel.values), axis=1).tolist() if accel is not None else []
             if gps is not None:
                 gspeed, gvalid, gt_ = gps.col("speed").tolist(), gps.col("valid").tolist(), gps.t.tolist()
+            elif not detect:
+                gspeed = gvalid = gt_ = []
         else:
             ports, rows = np.full(n, 2, np.intp), np.arange(n)
         s = self.state
         for port, k in zip(ports.tolist(), rows.tolist()):
             if port == 0:  # accel
-                if afin[k] and s.accel_stats is not None:
+                if not detect:
+                    if afin[k] and not s.frozen and self._in_window(at[k]):
+                        if s.window_accel is None:
+                            s.window_accel = RunningMean()
+                        s.window_accel.add(av[k])
+                elif afin[k] and s.accel_stats is not None:
                     s.accel_stats.push(at[k], av[k])
                 continue
             if port == 1:  # gps: remember the latest valid speed
                 if gvalid[k] == 1.0 and math.isfinite(gspeed[k]):
                     s.gps_t, s.gps_speed = gt_[k], gspeed[k]
+                    if not detect and self._in_window(gt_[k]):
+                        s.window_gps_max = max(s.window_gps_max, gspeed[k])
                 continue
             if detect:
                 self._detect_step(gt[k], gv[k], fin[k], use_accel)
@@ -335,6 +414,7 @@ class GyroBias(Calibrator):
         return out
 
     def finish(self) -> dict[str, Chunk]:
+        self._check_motion()   # a run that ended inside the window
         if self.state.estimate is None:
             self.ctx.warn("no gyro bias was estimated: " + (
                 f"no gyro sample fell in [{self.p['window_start']:g}, {self.p['window_end']:g}) s"
@@ -349,4 +429,5 @@ class GyroBias(Calibrator):
         if s.estimate is None:
             return {"bias_rad_s": None}
         return {"bias_rad_s": list(s.estimate), "sigma_rad_s": [x if math.isfinite(x) else None for x in s.sigma],
-                "n": s.n, "origin": s.origin, "sigma_is": "std/sqrt(n), ddof=1"}
+                "n": s.n, "origin": s.origin, "sigma_is": "std/sqrt(n), ddof=1",
+                **({"window_motion": s.motion} if s.motion is not None else {})}

@@ -1,7 +1,7 @@
 """The true motion of a ground vehicle, built from smooth profiles with analytic derivatives.
 
 A route is a list of :class:`Segment` s. Over each segment the speed goes from its value at the segment's
-start to ``speed_end`` and the heading turns by ``heading_change``, both along the quintic smoothstep
+start (for the first segment ``Route.initial_speed``, 0 unless the drive starts moving) to ``speed_end`` and the heading turns by ``heading_change``, both along the quintic smoothstep
 ``S(tau) = 10 tau^3 - 15 tau^4 + 6 tau^5`` (``tau`` in [0, 1] across the segment). ``S`` has zero first and
 second derivatives at both ends, so speed, longitudinal acceleration, heading, heading rate and heading
 acceleration are continuous across segments, and the body rates are continuous too.
@@ -81,7 +81,8 @@ DEFAULT_GRADE = (GradeComponent(0.7, 900.0, 0.3), GradeComponent(0.3, 260.0, 1.9
 class Route:
     """A route: the segments, the initial heading (rad, from north clockwise), the grade and body roll.
 
-    grade_amplitude: rad, the largest road grade (pitch) angle. body_roll_per_g: rad, the suspension roll
+    initial_speed: m/s (>= 0), the speed at t = 0: 0 for a drive that starts with a standstill, more for
+    one that is already moving in its first sample (as the KITTI drives are). grade_amplitude: rad, the largest road grade (pitch) angle. body_roll_per_g: rad, the suspension roll
     angle under 1 g of lateral acceleration (passenger cars: about 3 to 7 deg/g). gravity: m/s^2.
     """
 
@@ -91,11 +92,14 @@ class Route:
     grade: tuple[GradeComponent, ...] = DEFAULT_GRADE
     body_roll_per_g: float = math.radians(4.0)
     gravity: float = STANDARD_GRAVITY
+    initial_speed: float = 0.0
 
     def __post_init__(self) -> None:
         if not self.segments:
             raise ValueError("a route needs at least one segment")
-        v_prev = 0.0
+        if not (self.initial_speed >= 0 and math.isfinite(self.initial_speed)):
+            raise ValueError(f"initial_speed must be a finite number >= 0 m/s, got {self.initial_speed!r}")
+        v_prev = self.initial_speed
         for i, seg in enumerate(self.segments):
             if not (seg.duration > 0 and math.isfinite(seg.duration)):
                 raise ValueError(f"segment {i}: duration must be a finite number > 0 s, got {seg.duration!r}")
@@ -168,7 +172,7 @@ def _table(route: Route) -> _SegmentTable:
     dur = np.array([s.duration for s in route.segments])
     v_end = np.array([s.speed_end for s in route.segments])
     dpsi = np.array([s.heading_change for s in route.segments])
-    v0 = np.concatenate([[0.0], v_end[:-1]])
+    v0 = np.concatenate([[route.initial_speed], v_end[:-1]])
     t0 = np.concatenate([[0.0], np.cumsum(dur)[:-1]])
     psi0 = route.initial_heading + np.concatenate([[0.0], np.cumsum(dpsi)[:-1]])
     # distance over a whole segment: T (v0 + dv * integral_0^1 S) = T (v0 + dv / 2)
@@ -242,7 +246,7 @@ def evaluate(route: Route, t: np.ndarray) -> TrueMotion:
 def stationary_intervals(route: Route) -> list[tuple[float, float]]:
     """The [start, end] intervals (s) in which the speed is exactly zero (merged where adjacent)."""
     out: list[tuple[float, float]] = []
-    t0, v_prev = 0.0, 0.0
+    t0, v_prev = 0.0, route.initial_speed
     for seg in route.segments:
         if v_prev == 0.0 and seg.speed_end == 0.0:
             if out and out[-1][1] == t0:
@@ -287,20 +291,34 @@ _TEST2 = (
     (10, 0, 0),        # parked at the end
 )
 
+# A drive without standstill, like the KITTI drives: moving at 8 m/s in the first sample, a right turn of
+# 105 deg within the first 20 s, then urban driving with slow-downs but no stop, and a loop so that
+# every heading is visited. (duration s, speed at the end m/s, heading change deg)
+_MOVING_START = (
+    (5, 9, 0), (8, 9, 105), (7, 11, 0),          # the turn: 105 deg between 5 and 13 s
+    (30, 11, 0), (8, 5, 0), (8, 5, -90), (10, 10, 0), (40, 10, 0),
+    (8, 6, 0), (30, 6, 360),                     # a loop: every heading once
+    (10, 12, 0), (60, 12, 0), (8, 6, 0), (10, 6, -135), (10, 10, 0), (40, 10, 0),
+    (8, 4, 0), (8, 4, 90), (10, 9, 0), (30, 9, 0),
+)
+
 PRESETS: dict[str, dict] = {
     "test1": {"segments": _TEST1, "initial_heading": 30.0,
               "doc": "paper test 1: 580 s, stationary for the first 55 s"},
     "test2": {"segments": _TEST2, "initial_heading": 200.0,
               "doc": "paper test 2: 550 s, many manoeuvres, stationary about 100 s in total"},
+    "moving_start": {"segments": _MOVING_START, "initial_heading": 250.0, "initial_speed": 8.0,
+                     "doc": "a drive with no standstill (348 s): moving at 8 m/s from the first sample, "
+                            "a 105 deg right turn in its first 13 s, as the KITTI drives"},
 }
 
 
 def preset_route(name: str, *, grade_amplitude: float = math.radians(2.0),
                  body_roll_per_g: float = math.radians(4.0)) -> Route:
-    """The route of a preset ("test1" or "test2"); grade_amplitude and body_roll_per_g in rad."""
+    """The route of a preset (a key of :data:`PRESETS`); grade_amplitude and body_roll_per_g in rad."""
     if name not in PRESETS:
         raise ValueError(f"unknown preset {name!r}; presets: {', '.join(PRESETS)}")
     p = PRESETS[name]
     segs = tuple(Segment(float(d), float(v), _deg(h)) for d, v, h in p["segments"])
     return Route(segs, initial_heading=_deg(p["initial_heading"]), grade_amplitude=grade_amplitude,
-                 body_roll_per_g=body_roll_per_g)
+                 body_roll_per_g=body_roll_per_g, initial_speed=float(p.get("initial_speed", 0.0)))

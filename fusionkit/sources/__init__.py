@@ -7,10 +7,11 @@ from ..hookspec import hookimpl
 def fusionkit_sources():
     # Imported when the hook is called, so that a plugin listing does not pay for h5py or pyulog.
     from .mcap_replay import McapSource
+    from .sim_handheld import SimHandheld
     from .sim_vehicle import SimVehicle
     from .broad import BroadSource
     from .csv_source import CsvSource
     from .kitti import KittiOxtsSource
     from .ulog import ULogSource
 
-    return [McapSource, SimVehicle, CsvSource, BroadSource, KittiOxtsSource, ULogSource]
+    return [McapSource, SimVehicle, SimHandheld, CsvSource, BroadSource, KittiOxtsSource, ULogSource]

@@ -1,7 +1,8 @@
 """``sim_vehicle``: a seeded simulation of the paper's reference experiment (Keighobadi et al. 2021, section 4
 and Table 1; bplpo-math.md section 7).
 
-A ground vehicle on an urban route (:mod:`fusionkit.sim.trajectory`, presets ``test1`` and ``test2``),
+A ground vehicle on an urban route (:mod:`fusionkit.sim.trajectory`, presets ``test1``, ``test2`` and
+``moving_start``, a drive with no standstill),
 carrying an ADIS16407-class IMU, an HMC1022-class magnetometer and a Garmin-35-class GPS
 (:mod:`fusionkit.sim.sensors`). Everything is generated at construction, vectorised (a 580 s run at
 50 Hz takes well under a second), and handed out by :meth:`SimVehicle.read` in whatever windows the
@@ -85,7 +86,9 @@ class SimVehicle(RecordedSource):
     summary = "simulated ground vehicle of the paper's experiment (ADIS16407 IMU, HMC1022 magnetometer, Garmin 35 GPS)"
     params = (
         Param("preset", "str", "test1", choices=tuple(tr.PRESETS),
-              doc="route: test1 (580 s, stationary for the first 55 s) or test2 (550 s, many manoeuvres, about 100 s stationary)"),
+              doc="route: test1 (580 s, stationary for the first 55 s), test2 (550 s, many manoeuvres, about 100 s "
+                  "stationary) or moving_start (348 s, no standstill: moving from the first sample, a 105 deg "
+                  "turn in the first 13 s, as the KITTI drives)"),
         Param("duration", "float", None, unit="s", minimum=0.0, nullable=True,
               doc="run length, at most the preset's; empty: the preset's whole length"),
         Param("seed", "int", 0, minimum=0, doc="seed of every random draw"),

@@ -172,3 +172,22 @@ def test_heading_is_wrapped_and_quaternion_matches_the_matrix():
     assert np.all((m.heading > -np.pi) & (m.heading <= np.pi))
     np.testing.assert_allclose(m.heading, wrap_pi(m.heading_unwrapped), atol=1e-12)
     np.testing.assert_allclose(quat_to_matrix(m.quat), m.dcm, atol=1e-12)
+
+
+def test_moving_start_has_no_standstill_and_turns_early_like_kitti():
+    route = ROUTES["moving_start"]
+    assert tr.stationary_intervals(route) == []
+    m = tr.evaluate(route, np.arange(0.0, route.duration, 0.02))
+    assert m.speed[0] == 8.0 and m.speed.min() >= 4.0          # moving in the first sample, never stopping
+    turn = np.degrees(m.heading_unwrapped[np.searchsorted(m.t, 20.0)] - m.heading_unwrapped[0])
+    assert 90.0 <= turn <= 120.0                                # the KITTI drives: 90 to 124 deg in 20 s
+    # the distance integrates the speed from the initial speed (trapezoid on the 0.02 s grid)
+    dist = np.concatenate([[0.0], np.cumsum(0.5 * (m.speed[1:] + m.speed[:-1]) * 0.02)])
+    np.testing.assert_allclose(m.distance, dist, atol=1e-3)
+
+
+def test_route_initial_speed_is_checked():
+    with pytest.raises(ValueError, match="initial_speed"):
+        tr.Route((tr.Segment(5, 3.0),), initial_speed=-1.0)
+    # a turn in the first segment is allowed when the drive starts moving
+    tr.Route((tr.Segment(5, 3.0, 1.0),), initial_speed=2.0)
