@@ -70,6 +70,12 @@ def run_seed(test: int, seed: int, variants: dict) -> dict:
             g = gain.values[gain.t >= start][:, [0, 5, 10]]
             d["gain_diag_median"] = [float(np.nanmedian(g[:, i])) if np.isfinite(g[:, i]).any() else None
                                      for i in range(3)]
+            inn = streams[f"/{s.estimator}/innovation"]
+            aid = inn.col("aid")[np.searchsorted(inn.t, gain.t[gain.t >= start])]
+            # the heading gain at the steps that used each heading aid (1 = GPS course, 2 = magnetometer)
+            d["heading_gain_median_gps"] = float(np.nanmedian(g[aid == 1, 2])) if np.any(aid == 1) else None
+            d["heading_gain_median_mag"] = float(np.nanmedian(g[aid == 2, 2])) if np.any(aid == 2) else None
+            d["steps_gps"], d["steps_mag"] = int(np.sum(aid == 1)), int(np.sum(aid == 2))
         out[s.estimator] = d
     return out
 

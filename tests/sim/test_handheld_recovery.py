@@ -1,0 +1,64 @@
+"""Recovery from each of BROAD's disturbance kinds on the simulated handheld IMU (sim_handheld).
+
+The bounds are those a good filter meets: VQF 2.1 with its defaults (peers plugin) meets every one, on
+seeds 1 to 5, with a margin (measured with ``python -m tests.sim.handheld_scenarios vqf,mekf``; VQF's
+worst values over those seeds: attached_short inclination 0.51, heading during 7.02, heading after 0.45;
+attached_long inclination 0.56, heading after 0.66; stationary inclination 0.56, heading during 3.64,
+heading after 0.81; taps_vibration inclination during the taps 0.96, heading during them 0.97,
+inclination during the vibration 0.54, heading after 0.57). The checks run here on seed 1 for VQF (so that a
+bound never drifts into one only the tested filter meets) and for today's ``mekf``; where mekf fails,
+the test is ``xfail(strict=True)`` with the reason, so that an improved filter flips it.
+"""
+
+from __future__ import annotations
+
+from functools import lru_cache
+
+import pytest
+
+from fusionkit.plugins import Registry
+
+from .handheld_scenarios import CHECKS, run_scenario, worst
+
+pytestmark = pytest.mark.slow
+
+MEKF_FAILS = {
+    ("attached_long", "heading", 180.0): (
+        "magnet attached 20 to 150 s: mekf's heading error jumps to about 115 deg at 80 s (20 s + "
+        "mag_max_rejection_time = 60 s: the disturbed field is taken as the reference), and 30 to 60 s after "
+        "the magnet comes off it is still about 65 deg (VQF: 0.4 to 0.7 deg); issue 12 asks for a field "
+        "whose trust falls continuously instead of a reject/accept switch"),
+}
+
+
+@lru_cache(maxsize=None)
+def errors(scenario: str, estimator: str):
+    return run_scenario(scenario, (estimator,), seed=1)[estimator]
+
+
+def _cases(estimator: str):
+    for scenario, checks in CHECKS.items():
+        for quantity, start, end, bound in checks:
+            marks = []
+            reason = MEKF_FAILS.get((scenario, quantity, start)) if estimator == "mekf" else None
+            if reason:
+                marks.append(pytest.mark.xfail(strict=True, reason=reason))
+            yield pytest.param(scenario, quantity, start, end, bound, marks=marks,
+                               id=f"{scenario}-{quantity}-{start:g}-{end:g}")
+
+
+def _check(estimator, scenario, quantity, start, end, bound):
+    got = worst(errors(scenario, estimator), quantity, start, end)
+    assert got <= bound, f"{estimator} on {scenario}: {quantity} error up to {got:.2f} deg in [{start:g}, {end:g}) s > {bound:g}"
+
+
+@pytest.mark.parametrize("scenario, quantity, start, end, bound", list(_cases("mekf")))
+def test_mekf_recovers(scenario, quantity, start, end, bound):
+    _check("mekf", scenario, quantity, start, end, bound)
+
+
+@pytest.mark.parametrize("scenario, quantity, start, end, bound", list(_cases("vqf")))
+def test_the_bounds_are_fair_vqf_meets_them(scenario, quantity, start, end, bound):
+    if "vqf" not in Registry.load().plugins:
+        pytest.skip("the fusionkit-peers plugin (vqf) is not installed: `make test` installs it")
+    _check("vqf", scenario, quantity, start, end, bound)
