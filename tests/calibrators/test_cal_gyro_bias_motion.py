@@ -95,7 +95,7 @@ def test_kitti_fixture_turn_is_refused():
 
 
 def _still(t0, t1, bias=(0.02, -0.03, 0.01), seed=0):
-    t = np.arange(int(round(t0 * RATE)), int(round(t1 * RATE))) / RATE
+    t = np.arange(round(t0 * RATE), round(t1 * RATE)) / RATE
     rng = np.random.default_rng(seed)
     w = np.asarray(bias) + 0.004 * rng.standard_normal((len(t), 3))
     f = np.array([0.0, 0.0, -9.81]) + 0.01 * rng.standard_normal((len(t), 3))
@@ -125,7 +125,7 @@ def test_gps_speed_in_the_window_is_motion():
 
 
 def test_run_ending_inside_the_window_is_checked_too():
-    t, w, f = _still(0.0, 6.0)
+    t, w, _ = _still(0.0, 6.0)
     w[t > 3.0, 2] += 0.2 * np.sin(2.0 * t[t > 3.0])   # starts turning at 3 s
     node = make(GyroBias, mode="given", window_start=0.0, window_end=20.0)
     with pytest.raises(CalibrationError, match=r"\[0, 20\) s is not a standstill"):

@@ -66,7 +66,7 @@ def test_envelope_and_vibration_derivatives():
     # (S'' has a kink at the ramp ends: there the central difference is off by about h S''' / 2)
     np.testing.assert_allclose(dde, _fd(lambda x: ds.envelope(x, 0.0, 6.0, 0.5)[1], t, h), atol=1e-3)
     assert np.all(e[(t >= 0.5) & (t <= 5.5)] == 1.0) and np.all(e[(t < 0) | (t > 6)] == 0.0)
-    x, dx, ddx = ds.vibration_profile(t, 25.0, 0.3, 0.0, 6.0, 0.5)
+    _, dx, ddx = ds.vibration_profile(t, 25.0, 0.3, 0.0, 6.0, 0.5)
     np.testing.assert_allclose(dx, _fd(lambda s: ds.vibration_profile(s, 25.0, 0.3, 0.0, 6.0, 0.5)[0], t, 1e-7),
                                atol=1e-6 * np.abs(dx).max())
     np.testing.assert_allclose(ddx, _fd(lambda s: ds.vibration_profile(s, 25.0, 0.3, 0.0, 6.0, 0.5)[1], t, 1e-7),

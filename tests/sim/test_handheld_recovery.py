@@ -12,7 +12,7 @@ the test is ``xfail(strict=True)`` with the reason, so that an improved filter f
 
 from __future__ import annotations
 
-from functools import lru_cache
+from functools import cache
 
 import pytest
 
@@ -31,7 +31,7 @@ MEKF_FAILS = {
 }
 
 
-@lru_cache(maxsize=None)
+@cache
 def errors(scenario: str, estimator: str):
     return run_scenario(scenario, (estimator,), seed=1)[estimator]
 
