@@ -22,8 +22,8 @@ a steady turn that the spread misses), the accelerometer's per-axis standard dev
 against ``accel_std_max``, and the largest valid GPS speed in the window (if connected) against
 ``max_speed``. ``motion_check`` says what a failed check does: "error" (default) stops the run with a
 :class:`CalibrationError` naming the node, the window and the measured rates; "warn" keeps the estimate
-and warns with the same figures (counter ``window_motion``); "off" skips the check. A window made of
-fewer than ``detect_window`` seconds of samples is judged all the same (a short window is no excuse).
+and warns with the same figures (counter ``window_motion``); "off" skips the check. What the
+check measured is kept in the node's fitted state (``window_motion``).
 
 Variance alone cannot tell a standstill from steady motion (constant speed, constant turn rate on a
 smooth road: a simulated urban drive gave 35 "standstills" and a 3.6 deg/s RMS error in the yaw bias
