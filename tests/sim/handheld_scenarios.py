@@ -19,14 +19,14 @@ from fusionkit.plugins import Registry
 from fusionkit.records import Chunk
 from fusionkit.runtime import run_graph
 
-_MAGNET = {"attached_moment": [0.02, 0.01, -0.01], "attached_offset": [0.05, 0.0, 0.0],   # about 35 uT at the IMU
+_MAGNET = {"attached_moment": [0.02, 0.01, -0.01], "attached_offset": [0.05, 0.0, 0.0],   # 34 uT at the IMU
            "attached_soft_iron": [0.1, 0, 0, 0, 0.05, 0, 0, 0, -0.05]}
 SCENARIOS: dict[str, dict] = {
     # a magnet fixed to the body for 40 s of the tour through every attitude
     "attached_short": {**_MAGNET, "attached_interval": [20.0, 60.0]},
     # ... and for 130 s: longer than a rejection time limit of 60 s (BROAD's 60 s stretch of issue 12)
     "attached_long": {**_MAGNET, "attached_interval": [20.0, 150.0]},
-    # two magnets beside the 2 m walk (closest approach about 0.3 m: 10 to 40 uT)
+    # two magnets beside the 2 m walk (closest approach 0.27 and 0.30 m: up to 11 uT at the IMU)
     "stationary": {"magnets": [1.0, 0.3, 0.0, 0.0, 0.0, 3.0, 1.5, -0.25, 0.1, 2.0, 0.0, 0.0]},
     # six taps of 25 to 50 m/s^2 and 1 to 3 rad/s while the body turns, then 40 s of vibration
     "taps_vibration": {"taps": [30, 30, 2, 31.5, 40, 3, 33, 25, 2, 35, 30, 1, 36.2, 50, 3, 40, 30, 2],
