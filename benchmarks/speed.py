@@ -15,8 +15,8 @@ Sections of the report (every figure is measured by this script, in one run, on 
    the issue quotes (2.2 M samples/s), so also as ratios to this run's vqf updateBatch (>= 0.455 and
    >= 0.0455), because the machine is shared and absolute figures move with its load; numpy backends
    >= 3 x ahrs EKF.
-3. The C backend in a local-only ``-O3 -march=native`` build (compiled here into a temporary folder and
-   loaded through ``FUSIONKIT_CCORE_LIB`` in a child process, with vqf updateBatch re-measured there).
+3. The C backend in a local-only ``-O3 -march=native`` build (built here by CMakeLists.txt with -DFUSIONKIT_NATIVE=ON into a temporary folder and
+   loaded through ``FUSIONKIT_CORE_LIB`` in a child process, with vqf updateBatch re-measured there).
    The installed library and the FMUs use the portable ``-std=c99 -O2``.
 4. ``fusionkit run configs/paper_test1.yaml`` (the whole CLI, a child process) with and without MCAP
    logging, backends numpy and c: wall time and the run summary's per-node times.
@@ -226,17 +226,18 @@ def throughput(n: int, repeats: int, slow_repeats: int, only_c: bool = False) ->
 
 def native_throughput(n: int, repeats: int) -> dict | None:
     """Section 3: the C backend from a -O3 -march=native build, in a child process."""
-    from fusionkit.fmu import ccore
-    cc = ccore.find_compiler()
-    if cc is None:
+    from fusionkit import native
+    if shutil.which("cmake") is None:
         return None
     tmp = Path(tempfile.mkdtemp(prefix="fk-native-"))
-    lib = tmp / "libfusionkit_core.so"
-    flags = ["-std=c99", "-O3", "-march=native", "-fPIC", "-shared"]
-    cmd = [cc, *flags, f'-DFK_SOURCE_HASH="{ccore.source_hash()}"', "-o", str(lib),
-           str(ccore.CSRC / "observer.c"), "-lm"]
-    subprocess.run(cmd, check=True)
-    env = dict(os.environ, FUSIONKIT_CCORE_LIB=str(lib))
+    # the package's own build description with its FUSIONKIT_NATIVE option (what FUSIONKIT_NATIVE_BUILD=1
+    # pip install selects); Release: the flags a wheel build gets
+    subprocess.run(["cmake", "-S", str(ROOT), "-B", str(tmp), "-DCMAKE_BUILD_TYPE=Release", "-DFUSIONKIT_NATIVE=ON"],
+                   check=True, capture_output=True)
+    subprocess.run(["cmake", "--build", str(tmp)], check=True, capture_output=True)
+    lib = tmp / native.library_filename()
+    flags = ["-std=c99", "-O3", "-march=native", "-fPIC"]
+    env = dict(os.environ, FUSIONKIT_CORE_LIB=str(lib))
     out = subprocess.run([sys.executable, __file__, "--child-native", str(n), str(repeats)], env=env,
                          capture_output=True, text=True, check=True)
     shutil.rmtree(tmp, ignore_errors=True)
@@ -342,7 +343,7 @@ def memory_runs(tmp: Path, hours: float) -> dict:
     cfg.write_text(MEMORY_GRAPH.format(path=h5))
     py = sys.executable
     base_rss, base_wall = child_maxrss([py, "-c", "import fusionkit.runtime, fusionkit.sources.broad, "
-                                        "fusionkit.estimators.ekf, fusionkit.fmu.ccore as c; c.library()"])
+                                        "fusionkit.estimators.ekf, fusionkit.native as c; c.library()"])
     nolog_rss, nolog_wall = child_maxrss([py, "-m", "fusionkit", "run", str(cfg), "-q", "--no-log"])
     log_rss, log_wall = child_maxrss([py, "-m", "fusionkit", "run", str(cfg), "-q", "-o", str(tmp / "hour.mcap")])
     mcap_mb = (tmp / "hour.mcap").stat().st_size / 1e6
@@ -391,14 +392,13 @@ def main(argv: list[str] | None = None) -> None:
     if args.quick:
         args.samples, args.repeats, args.slow_repeats, args.hours = 10_000, 2, 1, 0.05
 
-    from fusionkit.fmu import ccore
+    from fusionkit import native
     started = _dt.datetime.now(_dt.UTC)
     mach = machine()
     load0 = load()
-    lib_path = ccore.library()._name
-    shipped = ccore._shipped_library()
-    lib_kind = ("the library the install built next to the package" if shipped and str(shipped) == lib_path
-                else "built on first use into ccore's cache")
+    lib_path = native.library()._name
+    lib_kind = ("$FUSIONKIT_CORE_LIB" if os.environ.get("FUSIONKIT_CORE_LIB")
+                else "the library the package build (CMake) installed")
     command = "python3 " + " ".join([str(Path(sys.argv[0]))] + (argv if argv is not None else sys.argv[1:]))
     print("throughput ...", flush=True)
     rates = throughput(args.samples, args.repeats, args.slow_repeats)
@@ -425,7 +425,7 @@ def main(argv: list[str] | None = None) -> None:
           f"{finished:%H:%M} UTC.", "",
           f"Machine: {mach['cpu']}, nproc {mach['nproc']} (shared with other work: figures move with the "
           f"load; compare within this run). Python {mach['python']}, numpy {mach['numpy']}, {mach['platform']}.",
-          f"C core: `{lib_path}` ({lib_kind}, flags `{' '.join(ccore._CFLAGS)}`: portable).", "",
+          f"C core: `{lib_path}` ({lib_kind}, flags `-std=c99 -O2 -fPIC`: portable).", "",
           f"Load (`uptime`): before `{load0}`; after the throughput section `{load1}`; after the runs "
           f"`{load2}`; after the memory section `{load3}`.", ""]
 
@@ -495,7 +495,7 @@ def main(argv: list[str] | None = None) -> None:
         nr = native["rates"]
         L += [f"The same C sources built with `{native['flags']}` (not portable; never used for the FMUs "
               "or the installed library unless `FUSIONKIT_NATIVE_BUILD=1` at install), loaded through "
-              "`FUSIONKIT_CCORE_LIB` in a child process; vqf updateBatch measured again there.", "",
+              "`FUSIONKIT_CORE_LIB` in a child process; vqf updateBatch measured again there.", "",
               "| filter | samples/s | ratio to vqf updateBatch (same process) |", "|---|---:|---:|"]
         for name, v in sorted(nr.items(), key=lambda kv: -kv[1]):
             L.append(f"| {name} | {fmt(v)} | {v / nr['vqf updateBatch']:.3f} |")

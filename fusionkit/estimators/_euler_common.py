@@ -49,8 +49,8 @@ Backends
 --------
 ``backend = "numpy"`` runs the driver below in Python around the step functions of ``ekf.py`` and
 ``bplpo.py``, the readable reference. ``"c"`` runs the same driver, steps and outputs in the C99 core
-(:class:`fusionkit.fmu.ccore.CoreDriver`, ``fusionkit/fmu/csrc/observer.c``, the core the FMUs are built
-from): one call per window, equal to the reference within 1e-9 rad (tests/estimators/test_backends.py)
+(:class:`fusionkit.native.euler.CoreDriver`, ``core/src/observer.c``, whose driver ``fk_drive`` is also the
+FMUs' step): one call per window, equal to the reference within 1e-9 rad (tests/estimators/test_backends.py)
 and independent of the window length (the C state carries over). ``"auto"`` (default) takes ``"c"`` when
 the C library is available and the params are within its compile-time limits (sliding ``n_blocks`` <= 8,
 ``m_orders`` <= 4), else ``"numpy"`` with one one-line warning.
@@ -79,6 +79,8 @@ import numpy as np
 
 from ..math.rotations import euler_to_quat
 from ..models import ahrs
+from ..native import euler as native_euler
+from .. import native
 from ..node import Estimator, NodeContext, Param, Port
 from ..records import ATTITUDE, Chunk, diagnostics_type, merge_order
 from ..units import STANDARD_GRAVITY
@@ -334,18 +336,18 @@ class EulerEstimator(Estimator):
         """``("numpy", None)`` or ``("c", CoreDriver)`` for the ``backend`` param (module docstring)."""
         if backend == "numpy":
             return "numpy", None
-        from ..fmu import ccore
-        if self.name not in ccore.ESTIMATORS:
+        if self.name not in native_euler.ESTIMATORS:
             if backend == "c":
-                raise ValueError(f"{self.ctx.name}: backend 'c' exists for {', '.join(ccore.ESTIMATORS)} only")
+                raise ValueError(f"{self.ctx.name}: backend 'c' exists for {', '.join(native_euler.ESTIMATORS)} only")
             return "numpy", None
-        if not ccore.available():  # warns once per process, one line
-            if backend == "c":
-                raise ValueError(f"{self.ctx.name}: backend 'c' requested, but the C core is unavailable "
-                                 f"({ccore.unavailable_reason()}); use backend 'numpy' or 'auto'")
+        if backend == "c" and native.unavailable_reason():
+            raise ValueError(f"{self.ctx.name}: backend 'c' requested, but the C core is unavailable "
+                             f"({native.unavailable_reason()}); use backend 'numpy' or 'auto'")
+        if not native.available():  # 'auto': warns once per process, one line
             return "numpy", None
         try:
-            return "c", ccore.CoreDriver(self.name, self.p)
+            return "c", native_euler.CoreDriver(self.name, self.p, cos_min=self.cfg.cos_min,
+                                                   sigma_max=self.cfg.sigma_max)
         except ValueError as exc:  # params beyond the C core's compile-time limits
             if backend == "c":
                 raise ValueError(f"{self.ctx.name}: backend 'c': {exc}") from None
@@ -516,7 +518,7 @@ class EulerEstimator(Estimator):
         return self._outputs(rows_out)
 
     def _process_c(self, inputs: Mapping[str, Chunk]) -> dict[str, Chunk]:
-        """``backend = "c"``: the same driver in one C call per window (:class:`ccore.CoreDriver`)."""
+        """``backend = "c"``: the same driver in one C call per window (:class:`native_euler.CoreDriver`)."""
         core = self._core
         in_order = True
         for port, name in enumerate(PRIORITY):
@@ -549,7 +551,7 @@ class EulerEstimator(Estimator):
 
     def _warn_c(self, out: Mapping[str, Any]) -> None:
         """The numpy driver's warnings, from the C driver's row flags, in the same order."""
-        from ..fmu.ccore import FLAG_PITCH_GUARD, ROW_GAP, ROW_INIT_NO_HEADING
+        from ..native.euler import FLAG_PITCH_GUARD, ROW_GAP, ROW_INIT_NO_HEADING
         flags = out["flags"]
         s = self._in
         mask = ROW_GAP | ROW_INIT_NO_HEADING | (0 if s.guard_warned else FLAG_PITCH_GUARD)

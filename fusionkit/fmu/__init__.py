@@ -1,8 +1,8 @@
-"""FMU export of the fusionkit observers and the ctypes binding of their C99 core.
+"""FMU export of the fusionkit observers (the C sources are the top-level ``core/`` and ``fmu/``; the
+ctypes binding of the core is :mod:`fusionkit.native`).
 
 * :func:`fusionkit.fmu.export.export_fmu`: a native FMI 2.0 or 3.0 co-simulation FMU (C only, no Python
   inside) of the ``ekf`` or ``bplpo`` estimator with its calibrations.
-* :mod:`fusionkit.fmu.ccore`: the same C core over whole numpy arrays (the estimators' ``backend: c``).
 * :mod:`fusionkit.fmu.variables`: the one description of the FMU's variables, from which
   :mod:`fusionkit.fmu.model_description` renders both model descriptions and the C header.
 """

@@ -1,8 +1,9 @@
 """Export an estimator as a native FMI 2.0 or FMI 3.0 co-simulation FMU (C only, no Python inside).
 
 :func:`export_fmu` is the one entry point (the CLI ``fusionkit export-fmu`` calls it): it renders the
-model description and the C header from :mod:`fusionkit.fmu.variables`, copies the C99 sources
-(``csrc/``: the observer core, the neutral model and both FMI wrappers, with the FMI headers), compiles
+model description and the C header from :mod:`fusionkit.fmu.variables`, copies the C99 sources (the
+estimator core of the top-level ``core/``; the neutral model and both FMI wrappers of ``fmu/src``; the
+vendored FMI headers of ``fmu/third_party`` with their licence), flat into the FMU's ``sources/``, compiles
 the shared library with the machine's C compiler, zips the FMU with its sources (so ``fmpy compile``
 can rebuild it: FMI 2 ``<SourceFiles>``, FMI 3 ``sources/buildDescription.xml``) and validates it with
 fmpy when fmpy is installed.
@@ -22,14 +23,19 @@ import zipfile
 from pathlib import Path
 from typing import Any, Mapping
 
+from .. import native
+from ..estimators.euler_arrays import full_params
 from . import model_description as md
-from .ccore import find_compiler, full_params
 from .variables import full_calibration, variables
 
-CSRC = Path(__file__).with_name("csrc")
-C_SOURCES = ("observer.c", "observer.h", "model.c", "model.h", "fmi2_wrapper.c", "fmi3_wrapper.c",
-             "fmi2Functions.h", "fmi2FunctionTypes.h", "fmi2TypesPlatform.h",
-             "fmi3Functions.h", "fmi3FunctionTypes.h", "fmi3PlatformTypes.h")
+# an FMU's sources, by their path under native.c_sources() (the checkout's top level, or the installed
+# package data); the FMU holds them flat in sources/, so an importer's build needs no include paths
+C_SOURCES = ("core/src/observer.c", "core/include/observer.h", "fmu/src/model.c", "fmu/src/model.h",
+             "fmu/src/fmi2_wrapper.c", "fmu/src/fmi3_wrapper.c",
+             "fmu/third_party/fmi2/fmi2Functions.h", "fmu/third_party/fmi2/fmi2FunctionTypes.h",
+             "fmu/third_party/fmi2/fmi2TypesPlatform.h", "fmu/third_party/fmi3/fmi3Functions.h",
+             "fmu/third_party/fmi3/fmi3FunctionTypes.h", "fmu/third_party/fmi3/fmi3PlatformTypes.h",
+             "fmu/third_party/LICENSE.txt")
 # hidden visibility: only the FMI functions (FMI2_Export / FMI3_Export) leave the library, so two
 # fusionkit FMUs in one process never share a symbol
 CFLAGS = ("-std=c99", "-O2", "-fPIC", "-shared", "-fvisibility=hidden")
@@ -39,6 +45,27 @@ MAX_N_BLOCKS, MAX_M_ORDERS = 8, 4
 
 class ExportError(RuntimeError):
     """The FMU could not be built: the message names what is missing or wrong."""
+
+
+def find_compiler() -> str | None:
+    """The C compiler for FMUs: ``$CC`` if set (and found), else the first of cc, gcc, clang on PATH."""
+    env = os.environ.get("CC")
+    if env:
+        found = shutil.which(env.split()[0])
+        if found:
+            return found
+    for name in ("cc", "gcc", "clang"):
+        found = shutil.which(name)
+        if found:
+            return found
+    return None
+
+
+def _sources() -> Path:
+    try:
+        return native.c_sources()
+    except native.CoreUnavailable as exc:
+        raise ExportError(str(exc)) from None
 
 
 def platform_folder(fmi_version: int) -> str:
@@ -67,8 +94,9 @@ def _token(identifier: str, md_parts: list[str]) -> str:
     h = hashlib.sha256(identifier.encode())
     for part in md_parts:
         h.update(part.encode())
+    root = _sources()
     for name in C_SOURCES:
-        h.update((CSRC / name).read_bytes())
+        h.update((root / name).read_bytes())
     return "{" + str(uuid.UUID(h.hexdigest()[:32])) + "}"
 
 
@@ -115,8 +143,9 @@ def export_fmu(estimator: str, params: Mapping[str, Any], calibration: Mapping[s
         root = Path(tmp)
         src = root / "sources"
         src.mkdir()
+        root_src = _sources()
         for name in C_SOURCES:
-            shutil.copy2(CSRC / name, src / name)
+            shutil.copy2(root_src / name, src / Path(name).name)
         (src / "fk_variables.h").write_text(header)
         if fmi_version == 3:
             (src / "buildDescription.xml").write_text(md.render_build_description(identifier))
@@ -143,4 +172,4 @@ def export_fmu(estimator: str, params: Mapping[str, Any], calibration: Mapping[s
     return output
 
 
-__all__ = ["ExportError", "compile_library", "export_fmu", "platform_folder"]
+__all__ = ["C_SOURCES", "ExportError", "compile_library", "export_fmu", "find_compiler", "platform_folder"]

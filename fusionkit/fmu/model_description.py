@@ -2,7 +2,7 @@
 ``fk_variables.h`` from the one variable description in :mod:`fusionkit.fmu.variables`.
 
 The C header carries the value-reference enum and X-macro tables (``FK_REAL_VARIABLES(X)`` and the
-Integer and Boolean ones: ``X(vr, kind, lvalue, start, "name")``), which ``csrc/model.c`` expands into
+Integer and Boolean ones: ``X(vr, kind, lvalue, start, "name")``), which ``fmu/src/model.c`` expands into
 its get/set switches and start values. Never edit a rendered file: change variables.py.
 """
 

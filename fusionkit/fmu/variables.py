@@ -2,7 +2,7 @@
 
 Every variable of the exported FMUs is listed here once: its name, causality, variability, type, value
 reference, start value, unit, description, and ``c_ref``, the C lvalue that stores it inside the
-model data (``d`` is a ``fk_model_data *``, see ``csrc/model.h``). :mod:`fusionkit.fmu.model_description`
+model data (``d`` is a ``fk_model_data *``, see ``fmu/src/model.h``). :mod:`fusionkit.fmu.model_description`
 renders the FMI 2.0 and FMI 3.0 model descriptions *and* the C header with the value-reference enum and
 the access tables from this list, so the XML and the C code cannot drift apart.
 
@@ -12,7 +12,7 @@ the FMI "structured" naming convention, 1-based). Enumerated params are Integer 
 ``gain_refresh`` 0 step, 1 every_k, 2 attitude_change. Value references are stable: they depend on the
 position in this list only, never on the estimator or the params.
 
-Semantics of a co-simulation step ``doStep(t, h)`` (see csrc/model.c): the inputs set before the call are
+Semantics of a co-simulation step ``doStep(t, h)`` (see fmu/src/model.c): the inputs set before the call are
 the sensor samples the step consumes (the Python driver's sample at the end of the step), the step size
 is ``dt = min(h, max_dt)``, and the outputs are the estimate at ``t + h``. So the Python driver's run on
 samples ``t_0, t_1, ...`` (initialised at ``t_0``) is reproduced by feeding the sample of ``t_k+1`` at the
@@ -126,7 +126,7 @@ def variables(estimator: str, params: Mapping[str, Any], calibration: Mapping[st
     """The FMU's variables, with start values from the estimator's full params and the calibration.
 
     ``params``: the estimator plugin's params with every key present (see
-    :func:`fusionkit.fmu.ccore.full_params`).
+    :func:`fusionkit.estimators.euler_arrays.full_params`).
     """
     if estimator not in ESTIMATOR_CODES:
         raise ValueError(f"estimator must be one of {', '.join(ESTIMATOR_CODES)}, got {estimator!r}")

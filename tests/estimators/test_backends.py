@@ -1,7 +1,7 @@
 """``backend: c`` of the ``ekf`` and ``bplpo`` plugins against ``backend: numpy`` (the Python reference).
 
 The C backend runs the whole driver (paper Eq. 9 with both heading ports, initial "rest" and "given",
-NaN skipping and counting, gaps, the three outputs) in the C core (fusionkit/fmu/csrc/observer.c). It
+NaN skipping and counting, gaps, the three outputs) in the C core (core/src/observer.c). It
 must equal the numpy backend within 1e-9 rad on recorded data: the simulator and a real recording
 fixture, each run through the runtime from a YAML graph, and on synthetic streams that exercise every
 input rule. Its results must not depend on the window length (the C state carries over).
@@ -20,7 +20,7 @@ import pytest
 from fusionkit.estimators._euler_common import default_params
 from fusionkit.estimators.bplpo import BPLPOEstimator
 from fusionkit.estimators.ekf import EKFEstimator
-from fusionkit.fmu import ccore
+from fusionkit import native
 from fusionkit.graph import parse_graph
 from fusionkit.node import NodeContext
 from fusionkit.plugins import Registry
@@ -31,7 +31,7 @@ TOL = 1e-9            # rad, attitude and angle innovations
 GAIN_TOL = 1e-7       # 1/s, the gain entries (up to ~10 1/s)
 FIXTURES = Path(__file__).resolve().parents[1] / "fixtures"
 
-pytestmark = pytest.mark.skipif(not ccore.available(), reason="no C compiler: the C backend cannot be built")
+pytestmark = pytest.mark.skipif(not native.available(), reason="the C core library is not built")
 
 VARIANTS = [
     ("ekf", {}),
@@ -319,19 +319,16 @@ def test_auto_is_c_when_available():
 
 
 def test_auto_without_the_library_is_numpy_with_one_warning(monkeypatch, tmp_path):
-    monkeypatch.setattr(ccore, "_lib", None)
-    monkeypatch.setattr(ccore, "_load_error", None)
-    monkeypatch.setattr(ccore, "find_compiler", lambda: None)
-    monkeypatch.setattr(ccore, "_shipped_library", lambda: None)
-    monkeypatch.setenv("FUSIONKIT_CACHE", str(tmp_path))
-    monkeypatch.delenv("FUSIONKIT_CCORE_LIB", raising=False)
-    monkeypatch.setattr(ccore.available, "_warned", False, raising=False)
+    monkeypatch.setattr(native, "_lib", None)
+    monkeypatch.setattr(native, "_load_error", None)
+    monkeypatch.setenv("FUSIONKIT_CORE_LIB", str(tmp_path / native.library_filename()))  # not there
+    monkeypatch.setattr(native.available, "_warned", False, raising=False)
     with warnings.catch_warnings(record=True) as caught:
         warnings.simplefilter("always")
         ests = [_estimator("ekf", "auto"), _estimator("bplpo", "auto"), _estimator("bplpo", "auto")]
     assert [e.backend for e in ests] == ["numpy"] * 3
     msgs = [str(w.message) for w in caught if issubclass(w.category, RuntimeWarning)]
-    assert len(msgs) == 1 and "\n" not in msgs[0] and "no C compiler" in msgs[0]
+    assert len(msgs) == 1 and "\n" not in msgs[0] and "is not built" in msgs[0]
     with pytest.raises(ValueError, match="backend 'c' requested, but the C core is unavailable"):
         _estimator("ekf", "c")
 
@@ -356,7 +353,7 @@ def test_structured_c_gain_equals_the_dense_kkt(N, M, T, e):
     import ctypes
 
     from fusionkit.math import lq
-    lib = ccore.library()
+    lib = native.library()
     dp = ctypes.POINTER(ctypes.c_double)
     rng = np.random.default_rng(N * 31 + M * 7 + e)
     F, H, B = rng.normal(size=(3, 3)), np.ascontiguousarray(rng.normal(size=(e, 3))), rng.normal(size=(3, 3))

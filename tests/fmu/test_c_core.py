@@ -1,4 +1,4 @@
-"""The C99 observer core (fusionkit/fmu/csrc/observer.c) against the Python reference, through ctypes.
+"""The C99 observer core (core/src/observer.c) against the Python reference, through ctypes.
 
 The references are independent of the C code: numpy's LAPACK solver, fusionkit.math.hybrid and
 fusionkit.math.lq for the hybrid-function machinery, and the Python estimator plugins (ekf, bplpo, run
@@ -15,7 +15,8 @@ import warnings
 import numpy as np
 import pytest
 
-from fusionkit.fmu import ccore
+from fusionkit import native
+from fusionkit.estimators import euler_arrays as ea
 from fusionkit.math import hybrid, lq
 from fusionkit.models import ahrs
 
@@ -29,7 +30,7 @@ def _p(a: np.ndarray):
 
 @pytest.fixture(scope="module")
 def lib():
-    return ccore.library()
+    return native.library()
 
 
 @pytest.fixture(scope="module")
@@ -178,8 +179,8 @@ def test_c_run_equals_python_estimator(estimator, extra, n):
     valid[n // 2] = 1.0            # an aid sample that waits for the next good gyro sample
     params = dict(initial="given", initial_attitude=[0.1, -0.1, 0.5], **extra)
     bias = [0.01, -0.02, 0.0]
-    c = ccore.run(estimator, gyro, accel, heading, valid, t, params, bias=bias)
-    p = ccore._python_run(estimator, params, t, gyro, accel, heading, valid, bias, "gps")
+    c = ea.run(estimator, gyro, accel, heading, valid, t, params, bias=bias)
+    p = ea.python_run(estimator, params, t, gyro, accel, heading, valid, bias, "gps")
     assert c.t.shape == p.t.shape == (n,)
     np.testing.assert_array_equal(c.t, p.t)
     assert np.abs(c.attitude - p.attitude).max() < TOL
@@ -196,10 +197,10 @@ def test_c_run_equals_python_estimator(estimator, extra, n):
 def test_split_run_equals_unbroken_run():
     t, gyro, accel, heading, valid = trajectory(300, seed=2)
     params = {"initial": "given", "initial_attitude": [0.0, 0.0, 0.4]}
-    whole = ccore.CoreFilter("bplpo", params).run(t, gyro, accel, heading, valid)
-    f = ccore.CoreFilter("bplpo", params)
-    a = f.run(t[:137], gyro[:137], accel[:137], heading[:137], valid[:137])
-    b = f.run(t[137:], gyro[137:], accel[137:], heading[137:], valid[137:])
+    whole = ea.run_arrays(ea.core_driver("bplpo", params), t, gyro, accel, heading, valid)
+    f = ea.core_driver("bplpo", params)
+    a = ea.run_arrays(f, t[:137], gyro[:137], accel[:137], heading[:137], valid[:137])
+    b = ea.run_arrays(f, t[137:], gyro[137:], accel[137:], heading[137:], valid[137:])
     np.testing.assert_array_equal(np.vstack([a.attitude, b.attitude]), whole.attitude)
 
 
@@ -220,7 +221,7 @@ def test_steps_equal_python_step_functions():
         r = tuple(int(i) for i in np.nonzero(rows[k])[0])
         st, _ = bplpo_step(st, StepInput(dt=0.02, omega_measured=gyro[k], bias=np.zeros(3), y=y[k], rows=r), cfg)
         xs.append(st.x)
-    f = ccore.CoreFilter("bplpo", {"mode": "sliding", "initial_attitude": [0.1, 0.0, 0.3], "initial": "given"})
+    f = ea.core_filter("bplpo", {"mode": "sliding", "initial_attitude": [0.1, 0.0, 0.3], "initial": "given"})
     out = f.steps(np.full(n, 0.02), gyro, np.zeros(3), np.where(rows, y, np.nan), rows)
     assert np.abs(out["x"] - np.array(xs)).max() < TOL
     assert np.all(out["flags"] & 4)  # refreshed every step
@@ -228,44 +229,71 @@ def test_steps_equal_python_step_functions():
 
 def test_bad_params_are_refused_with_the_reason():
     with pytest.raises(ValueError, match="n_blocks must be in \\[1, 8\\]"):
-        ccore.CoreFilter("bplpo", {"mode": "sliding", "n_blocks": 9})
+        ea.core_driver("bplpo", {"mode": "sliding", "n_blocks": 9})
     with pytest.raises(ValueError, match="estimator must be one of"):
-        ccore.run("ukf", np.zeros((2, 3)), np.zeros((2, 3)), None, None, 0.02)
-    with pytest.raises(ValueError, match="initial = 'given'"):
-        ccore.CoreFilter("ekf", {"initial": "rest"}).run([0.0], np.zeros((1, 3)), np.zeros((1, 3)))
+        ea.run("ukf", np.zeros((2, 3)), np.zeros((2, 3)), None, None, 0.02)
+    with pytest.raises(ValueError, match="gyro must have shape \\(2, 3\\)"):
+        ea.core_driver("ekf").run_arrays([0.0, 0.1], np.zeros((3, 3)), np.zeros((2, 3)))
+    with pytest.raises(ValueError, match="aid must be 'gps' or 'mag'"):
+        ea.core_driver("ekf").run_arrays([0.0], np.zeros((1, 3)), np.zeros((1, 3)), [0.0], [1.0], aid="vision")
 
 
-def test_no_compiler_falls_back_to_python_with_one_warning(monkeypatch, tmp_path):
-    monkeypatch.setattr(ccore, "_lib", None)
-    monkeypatch.setattr(ccore, "_load_error", None)
-    monkeypatch.setattr(ccore, "find_compiler", lambda: None)
-    monkeypatch.setattr(ccore, "_shipped_library", lambda: None)  # the install-built library would be found
-    monkeypatch.setenv("FUSIONKIT_CACHE", str(tmp_path))
-    monkeypatch.delenv("FUSIONKIT_CCORE_LIB", raising=False)
-    monkeypatch.setattr(ccore.available, "_warned", False, raising=False)
+def test_missing_library_falls_back_to_numpy_with_one_warning(monkeypatch, tmp_path):
+    monkeypatch.setattr(native, "_lib", None)
+    monkeypatch.setattr(native, "_load_error", None)
+    monkeypatch.setenv("FUSIONKIT_CORE_LIB", str(tmp_path / native.library_filename()))  # not there
+    monkeypatch.setattr(native.available, "_warned", False, raising=False)
     t, gyro, accel, heading, valid = trajectory(60)
     with warnings.catch_warnings(record=True) as caught:
         warnings.simplefilter("always")
-        r1 = ccore.run_ekf(gyro, accel, heading, valid, 0.02, {"initial_attitude": [0.1, -0.1, 0.5]})
-        ccore.run_ekf(gyro, accel, heading, valid, 0.02, {"initial_attitude": [0.1, -0.1, 0.5]})
+        r1 = ea.run_ekf(gyro, accel, heading, valid, 0.02, {"initial_attitude": [0.1, -0.1, 0.5]})
+        ea.run_ekf(gyro, accel, heading, valid, 0.02, {"initial_attitude": [0.1, -0.1, 0.5]})
     msgs = [str(w.message) for w in caught if issubclass(w.category, RuntimeWarning)]
-    assert len(msgs) == 1 and "no C compiler found" in msgs[0] and "\n" not in msgs[0]
-    monkeypatch.setattr(ccore, "_lib", None)
-    monkeypatch.setattr(ccore, "_load_error", None)
+    assert len(msgs) == 1 and "is not built" in msgs[0] and "pip install -e ." in msgs[0] and "\n" not in msgs[0]
+    monkeypatch.setattr(native, "_lib", None)
+    monkeypatch.setattr(native, "_load_error", None)
     monkeypatch.undo()
-    r2 = ccore.run_ekf(gyro, accel, heading, valid, 0.02, {"initial_attitude": [0.1, -0.1, 0.5]})
+    r2 = ea.run_ekf(gyro, accel, heading, valid, 0.02, {"initial_attitude": [0.1, -0.1, 0.5]})
     assert np.abs(r1.attitude - r2.attitude).max() < TOL
+
+
+def test_a_library_built_from_other_sources_is_refused(monkeypatch, tmp_path):
+    """An editable checkout whose C core changed after the build must not load the stale library."""
+    import shutil
+    src = native.c_sources()
+    fake = tmp_path / "csrc"
+    shutil.copytree(src / "core", fake / "core")
+    shutil.copytree(src / "fmu", fake / "fmu")
+    with open(fake / "core" / "src" / "observer.c", "a") as fh:
+        fh.write("\n/* edited */\n")
+    assert native.source_hash(fake) != native.source_hash()
+    monkeypatch.setattr(native, "_lib", None)
+    monkeypatch.setattr(native, "_load_error", None)
+    monkeypatch.setattr(native, "c_sources", lambda: fake)
+    with pytest.raises(native.CoreUnavailable, match="was built from other sources"):
+        native.library()
+    monkeypatch.undo()
+    monkeypatch.setattr(native, "_lib", None)
+    monkeypatch.setattr(native, "_load_error", None)
+    assert native.library().fk_source_hash().decode() == native.source_hash()
+
+
+def test_status_texts_come_from_the_core():
+    assert native.status_text(3).startswith("a linear system is singular")
+    assert native.status_text(99) == "unknown status"
 
 
 def test_two_filters_are_independent():
     t, gyro, accel, heading, valid = trajectory(200, seed=7)
-    a1 = ccore.CoreFilter("bplpo", {"initial": "given"})
-    b1 = ccore.CoreFilter("bplpo", {"initial": "given", "initial_attitude": [0.5, 0.2, -1.0]})
+    a1 = ea.core_driver("bplpo", {"initial": "given"})
+    b1 = ea.core_driver("bplpo", {"initial": "given", "initial_attitude": [0.5, 0.2, -1.0]})
     ra, rb = [], []
     for k in range(0, 200, 20):   # interleaved
-        ra.append(a1.run(t[k:k + 20], gyro[k:k + 20], accel[k:k + 20], heading[k:k + 20], valid[k:k + 20]).attitude)
-        rb.append(b1.run(t[k:k + 20], gyro[k:k + 20], accel[k:k + 20], heading[k:k + 20], valid[k:k + 20]).attitude)
-    alone = ccore.CoreFilter("bplpo", {"initial": "given"}).run(t, gyro, accel, heading, valid).attitude
+        ra.append(ea.run_arrays(a1, t[k:k + 20], gyro[k:k + 20], accel[k:k + 20], heading[k:k + 20],
+                                valid[k:k + 20]).attitude)
+        rb.append(ea.run_arrays(b1, t[k:k + 20], gyro[k:k + 20], accel[k:k + 20], heading[k:k + 20],
+                                valid[k:k + 20]).attitude)
+    alone = ea.run_arrays(ea.core_driver("bplpo", {"initial": "given"}), t, gyro, accel, heading, valid).attitude
     np.testing.assert_array_equal(np.vstack(ra), alone)
     assert np.abs(np.vstack(rb) - alone).max() > 1e-3
 
@@ -277,9 +305,9 @@ def test_throughput_report(capsys):
     rates = {}
     for name, est, extra in (("ekf", "ekf", {}), ("bplpo recursive", "bplpo", {}),
                              ("bplpo sliding N=3 M=2", "bplpo", {"mode": "sliding", "n_blocks": 3, "m_orders": 2})):
-        f = ccore.CoreFilter(est, {"initial": "given", **extra})
+        f = ea.core_driver(est, {"initial": "given", **extra})
         t0 = time.perf_counter()
-        f.run(t, gyro, accel, heading, valid)
+        f.run_arrays(t, gyro, accel, heading, valid)
         rates[name] = n / (time.perf_counter() - t0)
     with capsys.disabled():
         print("\nC core samples/s: " + ", ".join(f"{k} {v:,.0f}" for k, v in rates.items()))

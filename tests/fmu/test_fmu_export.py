@@ -2,7 +2,7 @@
 estimators through fmpy and ecospy, independence of instances, checkpoints, misuse, and the per-step time
 measured by a small C host (tests/fmu/host.c).
 
-The Python reference is the estimator plugin run on record chunks (fusionkit.fmu.ccore._python_run, the
+The Python reference is the estimator plugin run on record chunks (fusionkit.estimators.euler_arrays.python_run, the
 plugins' own driver); the calibration chain inside the FMU is checked against a numpy reimplementation
 of the design note's formulas (section 6) here.
 """
@@ -26,7 +26,8 @@ from fmpy.fmi2 import FMU2Slave  # noqa: E402
 from fmpy.fmi3 import FMU3Slave  # noqa: E402
 from fmpy.validation import validate_fmu  # noqa: E402
 
-from fusionkit.fmu import ccore  # noqa: E402
+from fusionkit.estimators import euler_arrays  # noqa: E402
+from fusionkit.fmu.export import find_compiler  # noqa: E402
 from fusionkit.fmu import model_description as md  # noqa: E402
 from fusionkit.fmu.export import ExportError, export_fmu  # noqa: E402
 from fusionkit.fmu.variables import variables  # noqa: E402
@@ -90,7 +91,7 @@ def _signals(t, gyro, accel, heading, valid, speed=10.0):
 
 def _python(case, t, gyro, accel, heading, valid, bias=None, aid="gps"):
     est, extra = CASES[case]
-    return ccore._python_run(est, {"initial": "given", "initial_attitude": X0, **extra}, t, gyro, accel, heading,
+    return euler_arrays.python_run(est, {"initial": "given", "initial_attitude": X0, **extra}, t, gyro, accel, heading,
                              valid, bias, aid)
 
 
@@ -116,7 +117,7 @@ def test_validate_fmu_reports_no_problem(build, case, fmi):
 def test_model_description_and_c_header_come_from_one_description(build, fmi):
     path = build("bplpo-recursive", fmi)
     mdesc = read_model_description(str(path))
-    vs = variables("bplpo", ccore.full_params("bplpo", {"initial": "given", "initial_attitude": X0}))
+    vs = variables("bplpo", euler_arrays.full_params("bplpo", {"initial": "given", "initial_attitude": X0}))
     got = [(v.name, v.valueReference, v.causality, v.variability) for v in mdesc.modelVariables]
     assert got == [(v.name, v.vr, v.causality, v.variability) for v in vs]
     with zipfile.ZipFile(path) as zf:
@@ -129,7 +130,7 @@ def test_model_description_and_c_header_come_from_one_description(build, fmi):
 
 @pytest.mark.slow
 def test_fmpy_compile_rebuilds_the_fmu_from_its_sources(build, tmp_path):
-    if shutil.which("cmake") is None or ccore.find_compiler() is None:
+    if shutil.which("cmake") is None or find_compiler() is None:
         pytest.skip("fmpy compile needs cmake and a C compiler")
     original = build("bplpo-recursive", 3)
     rebuilt = tmp_path / "rebuilt.fmu"
@@ -309,7 +310,7 @@ def test_heading_aid_selection_follows_paper_eq9_like_the_python_driver(build):
         mhy = m[1] * math.cos(roll) - m[2] * math.sin(roll)
         return ahrs.wrap_angle(math.atan2(-mhy, mhx))
 
-    est = BPLPOEstimator(ccore.full_params("bplpo", {"initial": "given", "initial_attitude": X0}), NodeContext("ref"))
+    est = BPLPOEstimator(euler_arrays.full_params("bplpo", {"initial": "given", "initial_attitude": X0}), NodeContext("ref"))
     ones = np.ones(n)
     out = est.process({
         "gyro": Chunk(GYRO, t, gyro), "accel": Chunk(ACCEL, t, accel),
@@ -506,7 +507,7 @@ def test_misuse_returns_an_error_and_the_process_lives(build, unzipped, fmi, cap
 
 @pytest.mark.parametrize("case", list(CASES))
 def test_c_host_times_do_step(build, tmp_path, case):
-    cc = ccore.find_compiler()
+    cc = find_compiler()
     if cc is None:
         pytest.skip("no C compiler")
     host = tmp_path / "host"

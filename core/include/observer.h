@@ -123,29 +123,6 @@ void fk_padded_gain(const fk_params *p, const fk_state *s, double out[12]);
 /* The full measurement y of the model from specific force f and heading (ahrs.measurement_vector). */
 void fk_measurement_vector(const fk_params *p, const double f[3], double heading, double y[4]);
 
-/* The estimators' driver (_euler_common.EulerEstimator) for one heading port and initial = "given",
- * over n samples. t (n,), gyro (n,3) measured rate, accel (n,3), bias (n,3) or NULL (zero),
- * heading (n,) and heading_valid (n,) or NULL (no heading aid), aid_code: the code a used heading
- * reports (1 GPS, 2 magnetometer). Outputs per sample: x (n,3), nu (n,4), norm (n,), aid (n,),
- * gain (n,12), emitted (n,) = 1 where the driver outputs a row (0 while not initialised); any may be
- * NULL. The state at return is the state after the last sample. Returns FK_OK or the first error.
- * A NaN gyro sample repeats the previous output without stepping, as the Python driver does. */
-typedef struct fk_driver {
-    int initialised;
-    double t_prev;
-    double accel[3];
-    double accel_t;          /* -inf: none */
-    double heading_t;        /* time of the last valid heading sample, -inf: none */
-    int pending;             /* 1 while a heading sample waits for its gyro step */
-    double pending_heading;  /* rad */
-} fk_driver;
-void fk_driver_init(fk_driver *d);
-int fk_run(const fk_params *p, fk_state *s, fk_workspace *w, fk_driver *d, const double x0[3],
-           double max_dt, double aid_timeout, int aid_code, long n, const double *t, const double *gyro,
-           const double *accel, const double *bias, const double *heading, const double *heading_valid,
-           double *x_out, double *nu_out, double *norm_out, double *aid_out, double *gain_out,
-           double *emitted, long *failed_at);
-
 /* n pre-resolved steps in a row (the loop of fk_step): dt (n,), omega_measured (n,3), bias (n,3),
  * y (n,4), rows (n,) bit masks. Outputs x (n,3), nu (n,4), gain (n,12) padded, flags (n,); any may
  * be NULL. Stops at the first failing step (index in *failed_at). */
@@ -233,10 +210,12 @@ int fk_drive(const fk_params *p, fk_state *s, fk_workspace *w, fk_drive_state *d
              fk_drive_out *o, long *n_rows, long counts[FK_N_COUNTS], double *failed_t);
 
 /* sizeof of the structs, for bindings that mirror them: 0 fk_params, 1 fk_state, 2 fk_workspace,
- * 3 fk_driver, 4 fk_calibration, 5 fk_drive_state, 6 fk_drive_config, 7 fk_stream, 8 fk_drive_out */
+ * (3 unused), 4 fk_calibration, 5 fk_drive_state, 6 fk_drive_config, 7 fk_stream, 8 fk_drive_out */
 size_t fk_struct_size(int which);
 /* hash of the sources this library was built from ("" when not recorded) */
 const char *fk_source_hash(void);
+/* the one text of each enum fk_status (the FMU's log messages and the Python binding's errors) */
+const char *fk_status_text(int status);
 
 /* ---- calibrations and the heading aid (FMU) ---- */
 void fk_calibrate_gyro(const fk_calibration *c, const double raw[3], double out[3]);

@@ -1188,103 +1188,6 @@ static void padded_gain(const fk_params *p, const fk_state *s, double out[12])
 /* the driver over arrays (_euler_common.EulerEstimator, one heading port, initial = "given")  */
 /* ------------------------------------------------------------------------------------------ */
 
-void fk_driver_init(fk_driver *d)
-{
-    memset(d, 0, sizeof *d);
-    d->accel_t = -INFINITY;
-    d->heading_t = -INFINITY;
-}
-
-static void emit(const fk_params *p, const fk_state *s, long k, const double nu[4], int aid, double *x_out,
-                 double *nu_out, double *norm_out, double *aid_out, double *gain_out, double *emitted)
-{
-    if (x_out) memcpy(x_out + 3 * k, s->x, sizeof(double) * 3);
-    if (nu_out) memcpy(nu_out + 4 * k, nu, sizeof(double) * 4);
-    if (norm_out) {
-        double sum = 0.0;
-        int any = 0;
-        for (int i = 0; i < 4; i++)
-            if (isfinite(nu[i])) { sum += nu[i] * nu[i]; any = 1; }
-        norm_out[k] = any ? sqrt(sum) : NAN;
-    }
-    if (aid_out) aid_out[k] = aid;
-    if (gain_out) padded_gain(p, s, gain_out + 12 * k);
-    if (emitted) emitted[k] = 1.0;
-}
-
-int fk_run(const fk_params *p, fk_state *s, fk_workspace *w, fk_driver *d, const double x0[3],
-           double max_dt, double aid_timeout, int aid_code, long n, const double *t, const double *gyro,
-           const double *accel, const double *bias, const double *heading, const double *heading_valid,
-           double *x_out, double *nu_out, double *norm_out, double *aid_out, double *gain_out,
-           double *emitted, long *failed_at)
-{
-    static const double zero[3] = {0.0, 0.0, 0.0};
-    const double nan4[4] = {NAN, NAN, NAN, NAN};
-    double bias_now[3] = {0.0, 0.0, 0.0};
-    for (long k = 0; k < n; k++) {
-        const double tk = t[k];
-        if (x_out) for (int i = 0; i < 3; i++) x_out[3 * k + i] = NAN;
-        if (nu_out) for (int i = 0; i < 4; i++) nu_out[4 * k + i] = NAN;
-        if (norm_out) norm_out[k] = NAN;
-        if (aid_out) aid_out[k] = NAN;
-        if (gain_out) for (int i = 0; i < 12; i++) gain_out[12 * k + i] = NAN;
-        if (emitted) emitted[k] = 0.0;
-        /* events at equal times: accel, heading, bias, then gyro (PRIORITY) */
-        if (all_finite(accel + 3 * k, 3)) {
-            memcpy(d->accel, accel + 3 * k, sizeof d->accel);
-            d->accel_t = tk;
-        }
-        if (heading && heading_valid) {
-            double hv = heading[k], v = heading_valid[k];
-            if (!(isfinite(v) && v < 0.5) && isfinite(hv) && isfinite(v)) {
-                /* a newer sample before the next step supersedes the older one */
-                d->pending = 1;
-                d->pending_heading = wrap_pi(hv);
-                d->heading_t = tk;
-            }
-        }
-        if (bias && all_finite(bias + 3 * k, 3)) memcpy(bias_now, bias + 3 * k, sizeof bias_now);
-        else if (!bias) memcpy(bias_now, zero, sizeof bias_now);
-        const double *wk = gyro + 3 * k;
-        if (!d->initialised) {
-            if (!all_finite(wk, 3)) continue;
-            fk_init_state(p, x0, s);
-            d->initialised = 1;
-            d->t_prev = tk;
-            d->pending = 0;   /* aid samples before initialisation are discarded */
-            emit(p, s, k, nan4, FK_AID_NONE, x_out, nu_out, norm_out, aid_out, NULL, emitted);
-            continue;   /* the completing sample's gain output is NaN: no gain yet */
-        }
-        if (!(tk > d->t_prev)) continue;
-        if (!all_finite(wk, 3)) {
-            emit(p, s, k, nan4, FK_AID_NONE, x_out, nu_out, norm_out, aid_out, gain_out, emitted);
-            continue;
-        }
-        double dt = tk - d->t_prev;
-        d->t_prev = tk;
-        if (dt > max_dt) dt = max_dt;
-        int aid = FK_AID_NONE;
-        double hd = NAN;
-        if (tk - d->heading_t <= aid_timeout && d->pending) {
-            aid = aid_code;
-            hd = d->pending_heading;
-        }
-        d->pending = 0;   /* a pending sample is used at this step or dropped */
-        int accel_ok = tk - d->accel_t <= aid_timeout;
-        double f[3], y[4], nu[4];
-        for (int i = 0; i < 3; i++) f[i] = accel_ok ? d->accel[i] : NAN;
-        measurement_vector(p, f, hd, y);
-        int rows = (accel_ok ? accel_rows(p) : 0) | (aid != FK_AID_NONE ? (1 << heading_row(p)) : 0);
-        int st = fk_step(p, s, w, dt, wk, bias_now, y, rows, nu, NULL);
-        if (st != FK_OK) {
-            if (failed_at) *failed_at = k;
-            return st;
-        }
-        emit(p, s, k, nu, aid, x_out, nu_out, norm_out, aid_out, gain_out, emitted);
-    }
-    return FK_OK;
-}
-
 /* ------------------------------------------------------------------------------------------ */
 /* the whole driver over record streams (_euler_common.EulerEstimator.process)                */
 /* ------------------------------------------------------------------------------------------ */
@@ -1544,12 +1447,23 @@ int fk_steps(const fk_params *p, fk_state *s, fk_workspace *w, long n, const dou
     return FK_OK;
 }
 
-/* set by the package build (setup.py, ccore.build_library) to a hash of observer.c and observer.h, so
- * that a stale prebuilt library is recognised; empty in an FMU build */
+/* set by the package build (CMakeLists.txt) to a hash of the core's sources (core/include/*.h, core/src/*.c),
+ * so that a stale prebuilt library is recognised; empty in an FMU build */
 #ifndef FK_SOURCE_HASH
 #define FK_SOURCE_HASH ""
 #endif
 const char *fk_source_hash(void) { return FK_SOURCE_HASH; }
+
+const char *fk_status_text(int status)
+{
+    switch (status) {
+    case FK_OK: return "ok";
+    case FK_ERR_PARAM: return "a parameter is out of range";
+    case FK_ERR_INPUT: return "an input is not finite or dt <= 0";
+    case FK_ERR_SINGULAR: return "a linear system is singular (the model is degenerate here)";
+    default: return "unknown status";
+    }
+}
 
 size_t fk_struct_size(int which)
 {
@@ -1557,7 +1471,6 @@ size_t fk_struct_size(int which)
     case 0: return sizeof(fk_params);
     case 1: return sizeof(fk_state);
     case 2: return sizeof(fk_workspace);
-    case 3: return sizeof(fk_driver);
     case 4: return sizeof(fk_calibration);
     case 5: return sizeof(fk_drive_state);
     case 6: return sizeof(fk_drive_config);

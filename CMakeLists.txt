@@ -1,0 +1,61 @@
+# The native part of fusionkit: the C99 estimator core (core/) as a plain shared library that the
+# Python fast path loads with ctypes (no CPython ABI, hence the py3-none-<platform> wheel tag, see
+# pyproject.toml), plus the C sources export-fmu compiles FMUs from (core/ and fmu/), installed as
+# package data. Driven by scikit-build-core; `cmake -S . -B build && cmake --build build` works too.
+cmake_minimum_required(VERSION 3.21)
+# LANGUAGES C: without a C compiler, configuring stops here with CMake's own error, so no wheel is
+# ever built without its library.
+project(fusionkit_native LANGUAGES C)
+
+option(FUSIONKIT_NATIVE "-O3 -march=native: a local-only build, not for copying to another machine" OFF)
+
+# The library records a hash of the core's files (the sha256 of their sha256 hex digests, sorted by file
+# name, as fusionkit/native/__init__.py's source_hash computes it), and the binding refuses a library
+# built from other sources (an editable checkout whose C files changed since `pip install -e .`).
+file(GLOB FK_CORE_SOURCES CONFIGURE_DEPENDS "${CMAKE_CURRENT_SOURCE_DIR}/core/src/*.c")
+file(GLOB FK_CORE_HEADERS CONFIGURE_DEPENDS "${CMAKE_CURRENT_SOURCE_DIR}/core/include/*.h")
+set(FK_HASHED ${FK_CORE_HEADERS} ${FK_CORE_SOURCES})
+list(SORT FK_HASHED COMPARE FILE_BASENAME)
+set(FK_CONCAT "")
+foreach(f IN LISTS FK_HASHED)
+  file(SHA256 "${f}" FK_FILE_HASH)
+  string(APPEND FK_CONCAT "${FK_FILE_HASH}")
+endforeach()
+string(SHA256 FK_SOURCE_HASH "${FK_CONCAT}")
+string(SUBSTRING "${FK_SOURCE_HASH}" 0 16 FK_SOURCE_HASH)
+
+add_library(fusionkit_core SHARED ${FK_CORE_SOURCES})
+target_include_directories(fusionkit_core PRIVATE core/include)
+target_compile_definitions(fusionkit_core PRIVATE FK_SOURCE_HASH="${FK_SOURCE_HASH}")
+# strict C99, no GNU extensions: the same dialect the FMUs are compiled in (fusionkit/fmu/export.py)
+set_target_properties(fusionkit_core PROPERTIES C_STANDARD 99 C_STANDARD_REQUIRED ON C_EXTENSIONS OFF)
+if(CMAKE_C_COMPILER_ID MATCHES "GNU|Clang")
+  # portable -O2, as the FMUs (CMake's Release default would be -O3); the wheel may be copied to any
+  # machine of its platform, so -march=native only on request
+  set(CMAKE_C_FLAGS_RELEASE "-O2")
+  if(FUSIONKIT_NATIVE)
+    target_compile_options(fusionkit_core PRIVATE -O3 -march=native)
+  endif()
+  find_library(FK_LIBM m)
+  if(FK_LIBM)
+    target_link_libraries(fusionkit_core PRIVATE ${FK_LIBM})
+  endif()
+endif()
+
+set(FK_PKG fusionkit/native)
+install(TARGETS fusionkit_core LIBRARY DESTINATION ${FK_PKG} RUNTIME DESTINATION ${FK_PKG})
+# the sources export-fmu compiles and zips into each FMU; an editable install reads them from the
+# checkout instead (fusionkit/native/__init__.py: c_sources)
+install(DIRECTORY core/ DESTINATION ${FK_PKG}/csrc/core FILES_MATCHING PATTERN "*.c" PATTERN "*.h")
+install(DIRECTORY fmu/ DESTINATION ${FK_PKG}/csrc/fmu FILES_MATCHING PATTERN "*.c" PATTERN "*.h" PATTERN "*.txt")
+
+# Editable install (`pip install -e .`): scikit-build-core's default "redirect" mode imports the Python
+# modules from the checkout and puts CMake's install tree elsewhere, where importlib.resources on
+# fusionkit.native (the checkout's folder) does not look. So an editable build also copies the
+# library next to the checkout's fusionkit/native/__init__.py, the one place the binding looks. (The
+# "inplace" mode would do it too, but runs CMake in the source root and leaves its cache files there.)
+if(SKBUILD_STATE STREQUAL "editable")
+  add_custom_command(TARGET fusionkit_core POST_BUILD
+    COMMAND ${CMAKE_COMMAND} -E copy "$<TARGET_FILE:fusionkit_core>" "${CMAKE_CURRENT_SOURCE_DIR}/${FK_PKG}/"
+    VERBATIM)
+endif()

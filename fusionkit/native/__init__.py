@@ -1,0 +1,170 @@
+"""The C99 estimator core (top-level ``core/``) as the Python fast path loads it: locating and loading the
+shared library, and where the C sources are.
+
+This package depends on numpy and the standard library only; the estimators import it, the FMU exporter
+imports it and the estimators, never the reverse. The Euler family's binding is :mod:`fusionkit.native.euler`.
+
+The library is built by the package build (CMakeLists.txt through scikit-build-core) and installed next
+to this module; nothing is compiled at import or first use. It is found through
+:mod:`importlib.resources`, under the platform's name for a shared library (``libfusionkit_core.so``,
+``.dylib``, ``fusionkit_core.dll``), or at ``$FUSIONKIT_CORE_LIB`` (a library built elsewhere, e.g. the
+``-O3 -march=native`` one of benchmarks/speed.py). The library records a hash of the core's sources; a
+library whose hash differs from the sources beside it (an editable checkout whose C files changed
+since ``pip install -e .``) is refused with the command that rebuilds it.
+"""
+
+from __future__ import annotations
+
+import ctypes
+import hashlib
+import os
+import sys
+import threading
+import warnings
+from importlib import resources
+from pathlib import Path
+
+LIBRARY_BASENAME = "fusionkit_core"
+REBUILD_HINT = "reinstall fusionkit (pip install -e . in a checkout) to build it"
+
+
+class CoreUnavailable(RuntimeError):
+    """The C core's library is missing, stale or does not load; the message says which and what to do."""
+
+
+class CCoreError(RuntimeError):
+    """The C core refused a call (bad parameter, singular system)."""
+
+
+def library_filename() -> str:
+    """The platform's file name of the core's shared library (as CMake names it)."""
+    if sys.platform == "win32":
+        return f"{LIBRARY_BASENAME}.dll"
+    if sys.platform == "darwin":
+        return f"lib{LIBRARY_BASENAME}.dylib"
+    return f"lib{LIBRARY_BASENAME}.so"
+
+
+def c_sources() -> Path:
+    """The folder holding ``core/`` and ``fmu/`` (the C sources export-fmu compiles and zips).
+
+    In an installed wheel the build put them into ``fusionkit/native/csrc`` (package data); in an
+    editable install they are the checkout's top-level ``core/`` and ``fmu/``, beside the package.
+    """
+    installed = Path(str(resources.files(__name__))) / "csrc"
+    if (installed / "core").is_dir() and (installed / "fmu").is_dir():
+        return installed
+    checkout = Path(__file__).resolve().parents[2]
+    if (checkout / "core" / "include").is_dir() and (checkout / "fmu" / "src").is_dir():
+        return checkout
+    raise CoreUnavailable(f"the C sources (core/, fmu/) are neither installed in {installed} nor in a checkout "
+                          f"at {checkout}; {REBUILD_HINT}")
+
+
+def core_files(root: Path | None = None) -> list[Path]:
+    """The core's sources in the order the build hashes them (CMakeLists.txt: sorted by file name)."""
+    core = (root or c_sources()) / "core"
+    return sorted(list((core / "include").glob("*.h")) + list((core / "src").glob("*.c")), key=lambda p: p.name)
+
+
+def source_hash(root: Path | None = None) -> str:
+    """The hash the build records in the library (``fk_source_hash``, CMakeLists.txt): the sha256 of the
+    files' sha256 hex digests, 16 hex digits."""
+    h = hashlib.sha256()
+    for f in core_files(root):
+        h.update(hashlib.sha256(f.read_bytes()).hexdigest().encode())
+    return h.hexdigest()[:16]
+
+
+def library_path() -> Path:
+    """Where the library is: ``$FUSIONKIT_CORE_LIB``, else the one installed in this package."""
+    env = os.environ.get("FUSIONKIT_CORE_LIB")
+    if env:
+        return Path(env)
+    return Path(str(resources.files(__name__) / library_filename()))
+
+
+_lock = threading.Lock()
+_lib: ctypes.CDLL | None = None
+_load_error: str | None = None
+_declarers: list = []
+
+
+def on_load(declare) -> None:
+    """Register ``declare(lib)`` (a family binding's argtypes and struct checks), run at load."""
+    _declarers.append(declare)
+    if _lib is not None:
+        declare(_lib)
+
+
+def _load() -> ctypes.CDLL:
+    path = library_path()
+    if not path.is_file():
+        raise CoreUnavailable(f"the C core library {path} is not built; {REBUILD_HINT} (it needs CMake and a C "
+                              "compiler), or use backend 'numpy'")
+    try:
+        lib = ctypes.CDLL(str(path))
+    except OSError as exc:
+        raise CoreUnavailable(f"the C core library {path} does not load ({exc}); {REBUILD_HINT}") from None
+    lib.fk_source_hash.restype = ctypes.c_char_p
+    lib.fk_status_text.restype = ctypes.c_char_p
+    lib.fk_status_text.argtypes = [ctypes.c_int]
+    built_from = lib.fk_source_hash().decode()
+    if not os.environ.get("FUSIONKIT_CORE_LIB"):
+        try:
+            expected = source_hash()
+        except CoreUnavailable:
+            expected = built_from   # no sources installed beside it: nothing to compare with
+        if built_from != expected:
+            raise CoreUnavailable(f"the C core library {path} was built from other sources (hash {built_from}, the "
+                                  f"sources here have {expected}); {REBUILD_HINT}")
+    for declare in _declarers:
+        declare(lib)
+    return lib
+
+
+def library() -> ctypes.CDLL:
+    """The loaded core; :class:`CoreUnavailable` (saying why and what to do) when it cannot be had."""
+    global _lib, _load_error
+    with _lock:
+        if _lib is not None:
+            return _lib
+        if _load_error is not None:
+            raise CoreUnavailable(_load_error)
+        try:
+            _lib = _load()
+        except CoreUnavailable as exc:
+            _load_error = str(exc)
+            raise
+        return _lib
+
+
+def unavailable_reason() -> str:
+    """Why the core cannot be loaded ("" when it can)."""
+    try:
+        library()
+        return ""
+    except CoreUnavailable as exc:
+        return str(exc)
+
+
+def available() -> bool:
+    """True when the C core is loaded or loads; warns once (one line, with the reason) when not."""
+    try:
+        library()
+        return True
+    except CoreUnavailable as exc:
+        if not getattr(available, "_warned", False):
+            available._warned = True  # type: ignore[attr-defined]
+            warnings.warn(f"fusionkit C core unavailable, using the numpy estimators: {exc}", RuntimeWarning,
+                          stacklevel=2)
+        return False
+
+
+def status_text(status: int) -> str:
+    """The core's text of a status code (enum fk_status; one table, in core/src/observer.c)."""
+    return library().fk_status_text(int(status)).decode()
+
+
+__all__ = ["CCoreError", "CoreUnavailable", "available", "c_sources", "core_files", "library", "library_filename",
+           "library_path", "on_load", "source_hash", "status_text", "unavailable_reason"]
