@@ -66,7 +66,7 @@ static void set_start_values(fk_model_data *d)
     FK_REAL_VARIABLES(SET_START)
     FK_INTEGER_VARIABLES(SET_START)
     FK_BOOLEAN_VARIABLES(SET_START)
-    d->gps_t = -INFINITY;
+    fk_drive_init(&d->drive);
     fk_init_state(&d->p, d->x0, &d->s);
 }
 
@@ -82,17 +82,58 @@ static int check_model_data(const fk_model_data *d, char *msg, size_t size)
     return 1;
 }
 
-static void update_outputs(fk_model_data *d, const double nu[4], int aid)
+/* ------------------------------------------------------------------------------------------ */
+/* the step: the core's driver (fk_drive), the one the Python estimators run                   */
+/* ------------------------------------------------------------------------------------------ */
+
+/* One row of fk_drive's outputs. */
+typedef struct {
+    double t, attitude[7], innovation[6], gain[12], dt;
+    int flags;
+} drive_row;
+
+/* Run the core's driver over the samples of one instant t: each of the five ports (accel, GPS heading,
+ * magnetometer heading, gyro bias, gyro) gets at most one sample, which the driver takes in its port
+ * order, as the Python node takes samples of equal time stamps. Returns the driver's status and the row
+ * it emitted (*emitted = 0 if none). */
+static int drive_instant(fk_instance *m, double t, const double *accel, const double gps[2], const double *mag2,
+                         const double *bias, const double *gyro, drive_row *row, int *emitted, double *failed_t)
 {
-    double sum = 0.0;
-    d->y.roll = d->s.x[0];
-    d->y.pitch = d->s.x[1];
-    d->y.heading = d->s.x[2];
-    fk_euler_to_quat(d->s.x, d->y.q);
-    d->y.aid = aid;
-    for (int i = 0; i < 4; i++)
-        if (nu && isfinite(nu[i])) sum += nu[i] * nu[i];
-    d->y.innovation_norm = sqrt(sum);
+    fk_model_data *d = &m->d;
+    const double times[1] = {t};
+    fk_stream st[FK_N_PORTS];
+    memset(st, 0, sizeof st);
+#define FK_ONE(port, values, k, valid_col)                                                           \
+    if (values) { st[port].n = 1; st[port].t = times; st[port].v = (values); st[port].stride = (k);   \
+                  st[port].col = 0; st[port].col_valid = (valid_col); }
+    FK_ONE(FK_PORT_ACCEL, accel, 3, 0)
+    FK_ONE(FK_PORT_GPS, gps, 2, 1)
+    FK_ONE(FK_PORT_MAG, mag2, 2, 1)
+    FK_ONE(FK_PORT_BIAS, bias, 3, 0)
+    FK_ONE(FK_PORT_GYRO, gyro, 3, 0)
+#undef FK_ONE
+    fk_drive_config c;
+    memset(&c, 0, sizeof c);
+    c.max_dt = d->max_dt;
+    c.aid_timeout = d->aid_timeout;
+    c.initial_rest = 0;   /* an FMU starts from initial_attitude; the host aligns */
+    memcpy(c.x0, d->x0, sizeof c.x0);
+    fk_drive_out o = {&row->t, row->attitude, row->innovation, row->gain, &row->flags, &row->dt};
+    long n_rows = 0, counts[FK_N_COUNTS] = {0};
+    int status = fk_drive(&d->p, &d->s, m->w, &d->drive, &c, st, 0, NULL, NULL, &o, &n_rows, counts, failed_t);
+    *emitted = n_rows > 0;
+    return status;
+}
+
+static void update_outputs(fk_model_data *d, const drive_row *row)
+{
+    d->y.roll = row->attitude[0];
+    d->y.pitch = row->attitude[1];
+    d->y.heading = row->attitude[2];
+    memcpy(d->y.q, row->attitude + 3, sizeof d->y.q);
+    d->y.aid = (int)row->innovation[5];
+    /* the driver's norm is NaN on a row without innovations (the initial row); an FMU output stays finite */
+    d->y.innovation_norm = isfinite(row->innovation[4]) ? row->innovation[4] : 0.0;
 }
 
 /* ------------------------------------------------------------------------------------------ */
@@ -181,10 +222,18 @@ fk_fmi_status fk_exit_initialization(fk_instance *m)
         LOG_ERROR(m, "exitInitializationMode: %s", msg);
         return FK_S_ERROR;
     }
-    fk_init_state(&m->d.p, m->d.x0, &m->d.s);
-    m->d.gps_t = -INFINITY;
+    /* the driver initialises at its first gyro sample (initial = "given"): the one of the start time */
+    drive_row row;
+    int emitted = 0;
+    double failed_t = NAN;
+    fk_drive_init(&m->d.drive);
     m->d.steps = 0;
-    update_outputs(&m->d, NULL, FK_AID_NONE);
+    int st = drive_instant(m, m->d.time, NULL, NULL, NULL, NULL, m->d.u.gyro, &row, &emitted, &failed_t);
+    if (st != FK_OK || !emitted) {
+        LOG_ERROR(m, "exitInitializationMode: the estimator did not start (%s)", fk_status_text(st));
+        return FK_S_ERROR;
+    }
+    update_outputs(&m->d, &row);
     m->state = FK_ST_STEP;
     return FK_S_OK;
 }
@@ -206,31 +255,12 @@ fk_fmi_status fk_reset(fk_instance *m)
 /* the co-simulation step                                                                      */
 /* ------------------------------------------------------------------------------------------ */
 
-/* Paper Eq. 9, as the Python driver: GPS is the selected aid while its last valid fix is recent
- * (within aid_timeout) and is used only at a step with a fresh fix; otherwise the external heading
- * aid when it has a sample, else the calibrated magnetometer heading. */
-static int select_aid(fk_model_data *d, double t_end, double *heading)
-{
-    const double min_speed = d->cal.min_gps_speed;
-    int gps_fresh = d->u.gps_valid && d->u.gps_speed >= min_speed;
-    double mh;
-    if (gps_fresh) d->gps_t = t_end;
-    if (t_end - d->gps_t <= d->aid_timeout) {
-        if (!gps_fresh) return FK_AID_NONE;
-        *heading = fk_wrap_pi(d->u.gps_course);
-        return FK_AID_GPS;
-    }
-    if (d->u.heading_aid_valid) {
-        *heading = fk_wrap_pi(d->u.heading_aid);
-        return FK_AID_MAG;
-    }
-    if (d->use_magnetometer && fk_mag_heading(&d->cal, d->u.mag, d->u.accel, &mh)) {
-        *heading = mh;
-        return FK_AID_MAG;
-    }
-    return FK_AID_NONE;
-}
-
+/* The step's inputs become the samples of the node's ports at t + h, then the core's driver runs (paper
+ * Eq. 9 and everything else as in the Python node). What the FMU adds lies before the ports, as the
+ * calibrators do in a pipeline: a GPS course counts as valid when gps_valid and gps_speed >=
+ * min_gps_speed (gps_course calibrator); the magnetometer port carries the external heading_aid when
+ * heading_aid_valid, else the calibrated, tilt-compensated magnetometer heading (tilt_heading), when
+ * use_magnetometer and the field has a horizontal part; the gyro bias port carries the calibration's. */
 fk_fmi_status fk_do_step(fk_instance *m, double t, double h)
 {
     fk_model_data *d = &m->d;
@@ -248,22 +278,29 @@ fk_fmi_status fk_do_step(fk_instance *m, double t, double h)
         return FK_S_ERROR;
     }
     const double t_end = t + h;
-    const double dt = h > d->max_dt ? d->max_dt : h;
-    double heading = NAN, y[4], nu[4];
-    fk_model_data saved_aid = *d;   /* the aid bookkeeping is restored if the step fails */
-    int aid = select_aid(d, t_end, &heading);
-    fk_measurement_vector(&d->p, d->u.accel, heading, y);
-    int rows = fk_accel_rows(&d->p) | (aid != FK_AID_NONE ? (1 << fk_heading_row(&d->p)) : 0);
-    /* fk_step subtracts the calibration's gyro bias: omega = gyro - bias */
-    int st = fk_step(&d->p, &d->s, m->w, dt, d->u.gyro, d->cal.gyro_bias, y, rows, nu, NULL);
-    if (st != FK_OK) {
-        *d = saved_aid;
+    const double gps[2] = {d->u.gps_course, (d->u.gps_valid && d->u.gps_speed >= d->cal.min_gps_speed) ? 1.0 : 0.0};
+    double mag2[2] = {NAN, 1.0}, mh;
+    const double *mag = NULL;
+    if (d->u.heading_aid_valid) {
+        mag2[0] = d->u.heading_aid;
+        mag = mag2;
+    } else if (d->use_magnetometer && fk_mag_heading(&d->cal, d->u.mag, d->u.accel, &mh)) {
+        mag2[0] = mh;
+        mag = mag2;
+    }
+    fk_model_data saved = *d;   /* restored if the step fails */
+    drive_row row;
+    int emitted = 0;
+    double failed_t = NAN;
+    int st = drive_instant(m, t_end, d->u.accel, gps, mag, d->cal.gyro_bias, d->u.gyro, &row, &emitted, &failed_t);
+    if (st != FK_OK || !emitted) {
+        *d = saved;
         LOG_ERROR(m, "doStep at t = %g s: the estimator step failed (%s); reset the FMU or restore a state", t,
-                  st == FK_ERR_SINGULAR ? "singular linear system" : "bad input");
+                  st != FK_OK ? fk_status_text(st) : "no output");
         m->state = FK_ST_ERROR;
         return FK_S_ERROR;
     }
-    update_outputs(d, nu, aid);
+    update_outputs(d, &row);
     d->time = t_end;
     d->steps++;
     return FK_S_OK;

@@ -1,5 +1,5 @@
 /*
- * The neutral model interface between the observer core (observer.h) and the FMI 2.0 / 3.0 entry points
+ * The neutral model interface between the observer core (core/include/observer.h) and the FMI 2.0 / 3.0 entry points
  * (fmi2_wrapper.c, fmi3_wrapper.c), in the manner of modelica/Reference-FMUs: the wrappers translate
  * types and callbacks; every state check, value check and the co-simulation step live here once.
  *
@@ -49,7 +49,7 @@ typedef struct fk_model_data {
         int aid;
     } y;                     /* outputs */
     double time;             /* s */
-    double gps_t;            /* s, time of the last fresh valid GPS fix (-inf: none) */
+    fk_drive_state drive;    /* the core's driver (fk_drive): input handling and Eq. 9 between steps */
     long steps;
 } fk_model_data;
 

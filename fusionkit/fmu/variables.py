@@ -16,11 +16,14 @@ Semantics of a co-simulation step ``doStep(t, h)`` (see fmu/src/model.c): the in
 the sensor samples the step consumes (the Python driver's sample at the end of the step), the step size
 is ``dt = min(h, max_dt)``, and the outputs are the estimate at ``t + h``. So the Python driver's run on
 samples ``t_0, t_1, ...`` (initialised at ``t_0``) is reproduced by feeding the sample of ``t_k+1`` at the
-communication point ``t_k``. Heading aid per step (paper Eq. 9, as the Python driver): GPS is the selected
-aid while its last fresh fix (``gps_valid`` and ``gps_speed >= min_gps_speed``) is at most ``aid_timeout``
-old, and is used only at steps with a fresh fix; otherwise the external ``heading_aid`` when
-``heading_aid_valid``, else the calibrated magnetometer heading (when ``use_magnetometer`` and the field is
-not zero). Every Real input must be finite (NaN is refused with an error), also while its valid flag is
+communication point ``t_k``. The step runs the core's driver ``fk_drive``, the one the estimator node's
+``backend: c`` runs, on the step's inputs as the node's port samples at ``t + h``: so the heading-aid
+selection (paper Eq. 9), ``aid_timeout``, ``max_dt`` and the bias handling are the node's. What the FMU adds
+lies before the ports, as calibrators do in a pipeline: ``gps_heading`` is the GPS course, valid when
+``gps_valid`` and ``gps_speed >= min_gps_speed``; ``mag_heading`` is the external ``heading_aid`` when
+``heading_aid_valid``, else the calibrated magnetometer heading (when ``use_magnetometer`` and the field
+has a horizontal part); ``gyro_bias`` is the calibration's. Every Real input must be finite (NaN is refused
+with an error), also while its valid flag is
 false.
 """
 
