@@ -2,7 +2,8 @@
 PYTHON ?= python3
 PLUGINS := plugins/fusionkit-complementary plugins/fusionkit-peers
 
-.installed: pyproject.toml $(wildcard plugins/*/pyproject.toml)
+# the C core is built by the install (CMakeLists.txt): a changed C file re-runs it
+.installed: pyproject.toml CMakeLists.txt $(wildcard core/*/*) $(wildcard plugins/*/pyproject.toml)
 	@# ecospy (an independent FMU importer used by the tests) needs Debian's libtbb12
 	@if ! ldconfig -p | grep -q 'libtbb.so.12'; then \
 	  if [ "$$(id -u)" = 0 ] && command -v apt-get >/dev/null; then \

@@ -328,6 +328,31 @@ def test_heading_aid_selection_follows_paper_eq9_like_the_python_driver(build):
     assert np.abs(np.column_stack([res["roll"], res["pitch"], res["heading"]]) - ref_x).max() < TOL
 
 
+def test_external_heading_aid_is_the_nodes_magnetometer_port(build):
+    """The FMU's heading_aid input (when heading_aid_valid) is the sample of the node's mag_heading port:
+    the same driver (fk_drive) then gives the same aid codes and attitude as the Python node."""
+    from fusionkit.estimators.bplpo import BPLPOEstimator
+    from fusionkit.node import NodeContext
+    from fusionkit.records import ACCEL, GYRO, HEADING, Chunk
+    n = 300
+    t, gyro, accel, heading, _, x = trajectory(n, seed=21)
+    aid_valid = (np.arange(n) % 5 == 0).astype(float)
+    aid_valid[0] = 0.0   # the initialising sample has no FMU counterpart (see the test above)
+    est = BPLPOEstimator(euler_arrays.full_params("bplpo", {"initial": "given", "initial_attitude": X0}), NodeContext("ref"))
+    out = est.process({
+        "gyro": Chunk(GYRO, t, gyro), "accel": Chunk(ACCEL, t, accel),
+        "mag_heading": Chunk(HEADING, t, np.column_stack([heading, aid_valid, 2 * np.ones(n)])),
+    }, t[-1] + 1.0)
+    ref_x, ref_aid = out["attitude"].values[:, :3], out["innovation"].values[:, 5]
+    sig = _signals(t, gyro, accel, heading, np.zeros(n))   # no GPS; the magnetometer inputs stay zero
+    sig = _add_fields(sig, {"heading_aid": _shift(heading), "heading_aid_valid": _shift(aid_valid) > 0.5})
+    res = fmpy.simulate_fmu(str(build("bplpo-recursive", 2)), stop_time=t[-1], step_size=DT, output_interval=DT,
+                            input=sig, output=["roll", "pitch", "heading", "aid"])
+    np.testing.assert_array_equal(res["aid"], ref_aid)
+    assert (ref_aid == 2.0).sum() >= n // 5 - 2
+    assert np.abs(np.column_stack([res["roll"], res["pitch"], res["heading"]]) - ref_x).max() < TOL
+
+
 def ahrs_rotation(x):
     from fusionkit.math.rotations import euler_to_matrix
     return euler_to_matrix(x[0], x[1], x[2])
