@@ -430,8 +430,7 @@ class EulerEstimator(Estimator):
                 return False
             roll, pitch = ahrs.accel_roll_pitch(s.accel_sum / s.accel_n)
             if s.first_heading is None:
-                self.ctx.warn(f"{self.ctx.name}: no heading aid during the {self.p['init_duration']:g} s "
-                              "initialisation; the heading starts at 0", t)
+                self._warn_no_heading(t)
                 heading = 0.0
             else:
                 heading = s.first_heading
@@ -463,8 +462,7 @@ class EulerEstimator(Estimator):
         s.t_prev = t
         if dt > self.p["max_dt"]:
             self.ctx.count("gyro.gap")
-            self.ctx.warn(f"{self.ctx.name}: gyro interval of {dt:.3f} s exceeds max_dt = "
-                          f"{self.p['max_dt']:g} s; the step uses max_dt", t)
+            self._warn_gap(t, dt)
             dt = self.p["max_dt"]
         aid, heading = self._select_aid(t)
         accel_ok = s.accel is not None and t - s.accel_t <= self.p["aid_timeout"]
@@ -475,12 +473,7 @@ class EulerEstimator(Estimator):
         self.state, info = self._step(self.state, inp)
         if info.pitch_guard:
             self.ctx.count("pitch_guard")
-            if not s.guard_warned:
-                s.guard_warned = True
-                self.ctx.warn(f"{self.ctx.name}: |pitch| = {math.degrees(abs(float(self.state.x[1]))):.2f} deg "
-                              f"exceeds {math.degrees(math.acos(self.cfg.cos_min)):.2f} deg, near +-90 deg where "
-                              f"the Euler model is singular; |cos(pitch)| is clamped to {self.cfg.cos_min:g} "
-                              "(warned once; counted as pitch_guard)", t)
+            self._warn_pitch_guard(t, float(self.state.x[1]))
         if info.ceiling:
             self.ctx.count("covariance_ceiling")
         if info.refreshed:
@@ -559,18 +552,29 @@ class EulerEstimator(Estimator):
         for k in hits.tolist() if len(hits) else ():
             f, t = int(flags[k]), float(out["t"][k])
             if f & ROW_INIT_NO_HEADING:
-                self.ctx.warn(f"{self.ctx.name}: no heading aid during the {self.p['init_duration']:g} s "
-                              "initialisation; the heading starts at 0", t)
+                self._warn_no_heading(t)
             if f & ROW_GAP:
-                self.ctx.warn(f"{self.ctx.name}: gyro interval of {float(out['dt'][k]):.3f} s exceeds max_dt = "
-                              f"{self.p['max_dt']:g} s; the step uses max_dt", t)
-            if f & FLAG_PITCH_GUARD and not s.guard_warned:
-                s.guard_warned = True
-                pitch = float(out["attitude"][k, 1])
-                self.ctx.warn(f"{self.ctx.name}: |pitch| = {math.degrees(abs(pitch)):.2f} deg "
-                              f"exceeds {math.degrees(math.acos(self.cfg.cos_min)):.2f} deg, near +-90 deg where "
-                              f"the Euler model is singular; |cos(pitch)| is clamped to {self.cfg.cos_min:g} "
-                              "(warned once; counted as pitch_guard)", t)
+                self._warn_gap(t, float(out["dt"][k]))
+            if f & FLAG_PITCH_GUARD:
+                self._warn_pitch_guard(t, float(out["attitude"][k, 1]))
+
+    # the warnings of both backends (the C driver reports them as row flags) ---------------------
+    def _warn_no_heading(self, t: float) -> None:
+        self.ctx.warn(f"{self.ctx.name}: no heading aid during the {self.p['init_duration']:g} s "
+                      "initialisation; the heading starts at 0", t)
+
+    def _warn_gap(self, t: float, dt: float) -> None:
+        self.ctx.warn(f"{self.ctx.name}: gyro interval of {dt:.3f} s exceeds max_dt = "
+                      f"{self.p['max_dt']:g} s; the step uses max_dt", t)
+
+    def _warn_pitch_guard(self, t: float, pitch: float) -> None:
+        if self._in.guard_warned:
+            return
+        self._in.guard_warned = True
+        self.ctx.warn(f"{self.ctx.name}: |pitch| = {math.degrees(abs(pitch)):.2f} deg "
+                      f"exceeds {math.degrees(math.acos(self.cfg.cos_min)):.2f} deg, near +-90 deg where "
+                      f"the Euler model is singular; |cos(pitch)| is clamped to {self.cfg.cos_min:g} "
+                      "(warned once; counted as pitch_guard)", t)
 
     def _outputs(self, rows_out: list) -> dict[str, Chunk]:
         if not rows_out:
