@@ -50,10 +50,11 @@ install(DIRECTORY core/ DESTINATION ${FK_PKG}/csrc/core FILES_MATCHING PATTERN "
 install(DIRECTORY fmu/ DESTINATION ${FK_PKG}/csrc/fmu FILES_MATCHING PATTERN "*.c" PATTERN "*.h" PATTERN "*.txt")
 
 # Editable install (`pip install -e .`): scikit-build-core's default "redirect" mode imports the Python
-# modules from the checkout and puts CMake's install tree elsewhere, where importlib.resources on
-# fusionkit.native (the checkout's folder) does not look. So an editable build also copies the
-# library next to the checkout's fusionkit/native/__init__.py, the one place the binding looks. (The
-# "inplace" mode would do it too, but runs CMake in the source root and leaves its cache files there.)
+# modules from the checkout and puts CMake's install tree into site-packages. From scikit-build-core 1.x
+# on, importlib.resources.files("fusionkit.native") spans both, so the binding finds the installed
+# library; older versions see the checkout's folder only. So an editable build also copies the library
+# next to the checkout's fusionkit/native/__init__.py (git-ignored), which every version finds. (The
+# "inplace" mode would do that too, but runs CMake in the source root and leaves its cache files there.)
 if(SKBUILD_STATE STREQUAL "editable")
   add_custom_command(TARGET fusionkit_core POST_BUILD
     COMMAND ${CMAKE_COMMAND} -E copy "$<TARGET_FILE:fusionkit_core>" "${CMAKE_CURRENT_SOURCE_DIR}/${FK_PKG}/"

@@ -45,18 +45,27 @@ def library_filename() -> str:
     return f"lib{LIBRARY_BASENAME}.so"
 
 
+def _resource(name: str) -> Path:
+    """``name`` inside this package as a file-system path. In an editable install scikit-build-core's
+    redirect makes the package a multiplexed path (checkout + install tree); its joinpath picks the
+    location that holds ``name``."""
+    return Path(os.fspath(resources.files(__name__).joinpath(name)))
+
+
 def c_sources() -> Path:
     """The folder holding ``core/`` and ``fmu/`` (the C sources export-fmu compiles and zips).
 
-    In an installed wheel the build put them into ``fusionkit/native/csrc`` (package data); in an
-    editable install they are the checkout's top-level ``core/`` and ``fmu/``, beside the package.
+    In a checkout (editable install) the top-level ``core/`` and ``fmu/`` beside the package, so that an
+    edited FMU source is exported without a reinstall; in an installed wheel the copy the build put
+    into ``fusionkit/native/csrc`` (package data).
     """
-    installed = Path(str(resources.files(__name__))) / "csrc"
+    checkout = Path(__file__).resolve().parents[2]
+    if (checkout / "CMakeLists.txt").is_file() and (checkout / "core" / "include").is_dir() \
+            and (checkout / "fmu" / "src").is_dir():
+        return checkout
+    installed = _resource("csrc")
     if (installed / "core").is_dir() and (installed / "fmu").is_dir():
         return installed
-    checkout = Path(__file__).resolve().parents[2]
-    if (checkout / "core" / "include").is_dir() and (checkout / "fmu" / "src").is_dir():
-        return checkout
     raise CoreUnavailable(f"the C sources (core/, fmu/) are neither installed in {installed} nor in a checkout "
                           f"at {checkout}; {REBUILD_HINT}")
 
@@ -81,7 +90,7 @@ def library_path() -> Path:
     env = os.environ.get("FUSIONKIT_CORE_LIB")
     if env:
         return Path(env)
-    return Path(str(resources.files(__name__) / library_filename()))
+    return _resource(library_filename())
 
 
 _lock = threading.Lock()
