@@ -2,7 +2,7 @@
 
 Every variable of the exported FMUs is listed here once: its name, causality, variability, type, value
 reference, start value, unit, description, and ``c_ref``, the C lvalue that stores it inside the
-model data (``d`` is a ``fk_model_data *``, see ``csrc/model.h``). :mod:`fusionkit.fmu.model_description`
+model data (``d`` is a ``fk_model_data *``, see ``fmu/src/model.h``). :mod:`fusionkit.fmu.model_description`
 renders the FMI 2.0 and FMI 3.0 model descriptions *and* the C header with the value-reference enum and
 the access tables from this list, so the XML and the C code cannot drift apart.
 
@@ -12,15 +12,18 @@ the FMI "structured" naming convention, 1-based). Enumerated params are Integer 
 ``gain_refresh`` 0 step, 1 every_k, 2 attitude_change. Value references are stable: they depend on the
 position in this list only, never on the estimator or the params.
 
-Semantics of a co-simulation step ``doStep(t, h)`` (see csrc/model.c): the inputs set before the call are
+Semantics of a co-simulation step ``doStep(t, h)`` (see fmu/src/model.c): the inputs set before the call are
 the sensor samples the step consumes (the Python driver's sample at the end of the step), the step size
 is ``dt = min(h, max_dt)``, and the outputs are the estimate at ``t + h``. So the Python driver's run on
 samples ``t_0, t_1, ...`` (initialised at ``t_0``) is reproduced by feeding the sample of ``t_k+1`` at the
-communication point ``t_k``. Heading aid per step (paper Eq. 9, as the Python driver): GPS is the selected
-aid while its last fresh fix (``gps_valid`` and ``gps_speed >= min_gps_speed``) is at most ``aid_timeout``
-old, and is used only at steps with a fresh fix; otherwise the external ``heading_aid`` when
-``heading_aid_valid``, else the calibrated magnetometer heading (when ``use_magnetometer`` and the field is
-not zero). Every Real input must be finite (NaN is refused with an error), also while its valid flag is
+communication point ``t_k``. The step runs the core's driver ``fk_drive``, the one the estimator node's
+``backend: c`` runs, on the step's inputs as the node's port samples at ``t + h``: so the heading-aid
+selection (paper Eq. 9), ``aid_timeout``, ``max_dt`` and the bias handling are the node's. What the FMU adds
+lies before the ports, as calibrators do in a pipeline: ``gps_heading`` is the GPS course, valid when
+``gps_valid`` and ``gps_speed >= min_gps_speed``; ``mag_heading`` is the external ``heading_aid`` when
+``heading_aid_valid``, else the calibrated magnetometer heading (when ``use_magnetometer`` and the field
+has a horizontal part); ``gyro_bias`` is the calibration's. Every Real input must be finite (NaN is refused
+with an error), also while its valid flag is
 false.
 """
 
@@ -126,7 +129,7 @@ def variables(estimator: str, params: Mapping[str, Any], calibration: Mapping[st
     """The FMU's variables, with start values from the estimator's full params and the calibration.
 
     ``params``: the estimator plugin's params with every key present (see
-    :func:`fusionkit.fmu.ccore.full_params`).
+    :func:`fusionkit.estimators.euler_arrays.full_params`).
     """
     if estimator not in ESTIMATOR_CODES:
         raise ValueError(f"estimator must be one of {', '.join(ESTIMATOR_CODES)}, got {estimator!r}")

@@ -5,7 +5,7 @@ import sys
 
 import pytest
 
-from fusionkit import cli, evaluate
+from fusionkit import cli, report as evaluate
 from fusionkit.cli import main
 
 GRAPH = """\
