@@ -120,7 +120,7 @@ def implausible_rows(rtype: str, values: np.ndarray) -> np.ndarray:
 
 
 def plausible_text(rtype: str) -> str:
-    cols, limit, unit = PLAUSIBLE[rtype]
+    _, limit, unit = PLAUSIBLE[rtype]
     return f"|value| <= {limit:g} {unit} for {rtype}"
 
 

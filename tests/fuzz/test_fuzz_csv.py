@@ -5,7 +5,6 @@ of damaged data that ends with exit 0 must say so (a counter or a warning in the
 another exception, a hang, or a silently different result.
 """
 
-import numpy as np
 from hypothesis import given, strategies as st
 
 from fusionkit.cli import main

@@ -19,9 +19,9 @@ from hypothesis import given, strategies as st
 
 pytest.importorskip("fmpy")
 
-from fmpy import read_model_description  # noqa: E402
+from fmpy import read_model_description
 
-from fusionkit.fmu.export import export_fmu  # noqa: E402
+from fusionkit.fmu.export import export_fmu
 
 WORKER = Path(__file__).with_name("fmu_worker.py")
 VERSIONS = [2, 3] if os.environ.get("FUSIONKIT_FUZZ") == "long" else [2]
