@@ -11,7 +11,7 @@ import traceback
 from pathlib import Path
 
 from . import __version__
-from .errors import EXIT_FAILED, EXIT_INTERRUPTED, EXIT_USAGE, FusionkitError, NodeRunError, exit_code
+from .errors import EXIT_FAILED, EXIT_INTERRUPTED, EXIT_USAGE, FusionkitError, NodeRunError, UsageError, exit_code
 from .graph import describe_port, load_graph
 from .node import REQUIRED
 from .plugins import Registry
@@ -155,8 +155,9 @@ def cmd_export_fmu(args) -> int:
     graph = load_graph(args.config, reg, args.set or ())
     try:
         path = export_from_graph(graph, args.node, fmi_version=args.fmi, output=Path(args.output), log=args.log)
-    except (ExportError, ValueError) as exc:
-        raise FusionkitError(f"export-fmu: {exc}") from None
+    except (ExportError, ValueError, FusionkitError) as exc:
+        # what cannot be exported (node, parameters, a log without the fitted calibrations) is a usage error
+        raise UsageError(f"export-fmu: {exc}") from None
     print(f"wrote {path}")
     return 0
 
