@@ -329,7 +329,8 @@ def _pool_pass(run_function, config, todo, run_dir, workers, broken: list[RunSpe
     # spawn, not fork: the coordinating process may hold threads (tqdm, a Dask client), and a forked
     # child of a threaded process can deadlock
     ctx = multiprocessing.get_context("spawn")
-    pool = ProcessPoolExecutor(max_workers=workers, mp_context=ctx)
+    pool = ProcessPoolExecutor(max_workers=workers, mp_context=ctx, initializer=_die_with_parent,
+                               initargs=(os.getpid(),))
     try:
         futures = {pool.submit(execute_run, run_function, config, spec, run_dir): spec for spec in todo}
         for fut in as_completed(futures):
@@ -345,6 +346,23 @@ def _pool_pass(run_function, config, todo, run_dir, workers, broken: list[RunSpe
     finally:
         # pending runs are cancelled; running ones finish (no process is left behind)
         pool.shutdown(wait=True, cancel_futures=True)
+
+
+def _die_with_parent(parent: int) -> None:
+    """Pool-worker initializer: on Linux the kernel kills the worker when the batch process dies, even by
+    SIGKILL (which runs no clean-up), so no worker keeps running its member, orphaned, holding the resource
+    tracker open."""
+    if not sys.platform.startswith("linux"):
+        return
+    import ctypes
+    import signal
+
+    try:
+        ctypes.CDLL(None, use_errno=True).prctl(1, int(signal.SIGKILL), 0, 0, 0)  # PR_SET_PDEATHSIG
+    except (OSError, AttributeError):
+        return
+    if os.getppid() != parent:  # the parent died before the request took effect
+        os._exit(1)
 
 
 def _local_results(run_function, config, todo, run_dir, workers) -> Iterator[tuple[RunSpec, dict[str, Any]]]:

@@ -1,7 +1,7 @@
 """Issue 15, batch: SIGKILL on the batch process does not leave its pool workers running.
 
-A regression test: on this machine (Python 3.11, Linux) the orphaned workers the issue reports were not
-reproduced (the workers ended with the killed parent before this branch too), so no code was added for it."""
+Without the parent-death signal the workers' fate depends on timing: run alone they often ended with
+the parent, but in a full test run on a loaded machine both outlived it (seen 2026-12-16)."""
 
 import os
 import signal
