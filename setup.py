@@ -41,7 +41,7 @@ LIB_NAME = "libfusionkit_core.so"
 # here: the isolated build environment has no numpy
 CFLAGS = ["-std=c99", "-O2", "-fPIC", "-shared"]
 NATIVE_FLAGS = ["-O3", "-march=native"]
-SOURCES = ("observer.c", "observer.h")
+SOURCES = ("observer.c", "observer.h", "quaternion.c", "quaternion.h")
 
 
 def source_hash() -> str:
@@ -77,7 +77,8 @@ def compile_core(out_dir: Path) -> Path | None:
     out_dir.mkdir(parents=True, exist_ok=True)
     fd, tmp = tempfile.mkstemp(suffix=".so", dir=out_dir)
     os.close(fd)
-    cmd = [cc, *flags, f'-DFK_SOURCE_HASH="{source_hash()}"', "-o", tmp, str(CSRC / "observer.c"), "-lm"]
+    cmd = [cc, *flags, f'-DFK_SOURCE_HASH="{source_hash()}"', "-o", tmp,
+           *(str(CSRC / name) for name in SOURCES if name.endswith(".c")), "-lm"]
     try:
         res = subprocess.run(cmd, capture_output=True, text=True, check=False)
     except OSError as exc:

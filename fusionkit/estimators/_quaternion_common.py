@@ -29,6 +29,13 @@ The magnetometer enters as a heading-only measurement and the accelerometer as a
 attitude part of each correction is projected (about NED down for the magnetometer, perpendicular to it
 for the accelerometer, :func:`project_correction`), so magnetic errors never reach roll and pitch and
 dynamic accelerations never reach the heading, even through the filter's correlations.
+
+Backends: ``backend = "numpy"`` runs the event loop below, the readable reference. ``"c"`` runs the same
+loop, detectors, updates and gains in the C99 core (:class:`fusionkit.fmu.qcore.QuaternionCore`,
+``fusionkit/fmu/csrc/quaternion.c``, which mirrors this module function by function): one call per window,
+equal to the reference within 1e-9 rad in attitude and 1e-12 rad/s in bias with identical flags and
+counters (tests/estimators/test_quaternion_c.py), and independent of the window length. ``"auto"``
+(default) takes ``"c"`` when the library is available, else ``"numpy"`` with one warning.
 """
 
 from __future__ import annotations
@@ -57,6 +64,7 @@ STATUS = diagnostics_type(
 )
 
 _DEG = math.pi / 180.0
+BACKENDS = ("auto", "numpy", "c")
 
 COMMON_PARAMS: tuple[Param, ...] = (
     Param("gravity", "float", 9.81, "m/s^2", 9.0, 10.5, doc="local gravity magnitude"),
@@ -115,6 +123,10 @@ COMMON_PARAMS: tuple[Param, ...] = (
     Param("rest_min_time", "float", 1.5, "s", 0.0, 100.0, doc="conditions held this long: rest"),
     Param("rest_gyro_noise", "float", 0.003, "rad/s/sqrt(Hz)", 1e-6, 1.0,
           doc="gyro noise density at rest (sensor white noise): the bias measurement noise at rest"),
+    Param("backend", "str", "auto", choices=BACKENDS,
+          doc="'numpy': the Python reference; 'c': the event loop over a window's samples in the C core "
+              "(fusionkit/fmu/csrc/quaternion.c; same results to 1e-9 rad, far faster); 'auto': 'c' when the "
+              "C library is available, else 'numpy' with one warning"),
 )
 
 
@@ -379,6 +391,25 @@ class QuaternionEstimator(Estimator):
         self.s = QuaternionSettings.from_params(self.p)
         self.st = CommonState()
         self.P = np.zeros((6, 6))
+        self.backend, self._core = self._resolve_backend(self.p.get("backend", "numpy"))
+
+    def _resolve_backend(self, backend: str):
+        """``("numpy", None)`` or ``("c", QuaternionCore)`` for the ``backend`` param (module docstring)."""
+        if backend == "numpy":
+            return "numpy", None
+        from ..fmu import qcore
+        if not qcore.quaternion_available():   # warns once per process, one line
+            if backend == "c":
+                raise ValueError(f"{self.ctx.name}: backend 'c' requested, but the C core is unavailable "
+                                 f"({qcore.quaternion_unavailable_reason()}); use backend 'numpy' or 'auto'")
+            return "numpy", None
+        try:
+            return "c", qcore.QuaternionCore(self.name, self.p)
+        except ValueError as exc:
+            if backend == "c":
+                raise ValueError(f"{self.ctx.name}: backend 'c': {exc}") from None
+            self.ctx.warn(f"{self.ctx.name}: backend 'auto' uses numpy: the C core refuses these params ({exc})")
+            return "numpy", None
 
     # ---- hooks for the subclasses --------------------------------------------------------------
     def predict(self, omega_hat: np.ndarray, dt: float) -> None:
@@ -400,6 +431,8 @@ class QuaternionEstimator(Estimator):
 
     # ---- event loop -----------------------------------------------------------------------------
     def process(self, inputs: Mapping[str, Chunk], t_end: float) -> dict[str, Chunk]:
+        if self._core is not None:
+            return self._process_c(inputs)
         chunks = {k: inputs[k] for k in PRIORITY if k in inputs}
         ports, rows = merge_order(chunks, PRIORITY)
         vals = {k: c.values for k, c in chunks.items()}
@@ -423,6 +456,27 @@ class QuaternionEstimator(Estimator):
         if pending:
             self._emit(out, has_mag)
         return self._outputs(out)
+
+    def _process_c(self, inputs: Mapping[str, Chunk]) -> dict[str, Chunk]:
+        """``backend = "c"``: the same event loop in one C call per window (:class:`qcore.QuaternionCore`)."""
+        chunks = {k: inputs[k] for k in PRIORITY if k in inputs}
+        in_order = all(bool(np.all(c.t[1:] >= c.t[:-1])) for c in chunks.values())
+        # the C core merges time-sorted streams itself; otherwise it follows merge_order's order
+        order = None if in_order else merge_order(chunks, PRIORITY)
+        rows, counts = self._core.drive({k: (c.t, c.values) for k, c in chunks.items()}, "mag" in chunks, order)
+        for name, n in counts.items():
+            self.ctx.count(name, n)
+        self._sync_from_c()
+        if not len(rows):
+            return self._chunks(np.empty(0), np.empty((0, 4)), np.empty((0, 3)), np.empty((0, 3)), np.empty((0, 7)))
+        return self._chunks(rows[:, 0], rows[:, 1:5], rows[:, 5:8], rows[:, 8:11], rows[:, 11:18])
+
+    def _sync_from_c(self) -> None:
+        """The numpy-side views of the state (st.q, st.b, P) follow the C state, for introspection."""
+        core = self._core
+        self.st.q = core.q
+        self.st.b = core.b
+        self.P = core.P
 
     def _on_gyro(self, t: float, w: np.ndarray) -> bool:
         st, s = self.st, self.s
@@ -552,20 +606,30 @@ class QuaternionEstimator(Estimator):
 
     def _outputs(self, out: dict[str, list]) -> dict[str, Chunk]:
         if not out["t"]:
+            return self._chunks(np.empty(0), np.empty((0, 4)), np.empty((0, 3)), np.empty((0, 3)), np.empty((0, 7)))
+        return self._chunks(np.array(out["t"]), np.array(out["q"]), np.array([x[0] for x in out["bias"]]),
+                            np.array([x[1:] for x in out["bias"]]), np.array(out["status"]))
+
+    @staticmethod
+    def _chunks(t: np.ndarray, q: np.ndarray, b: np.ndarray, var_b: np.ndarray, status: np.ndarray
+                ) -> dict[str, Chunk]:
+        """The three output chunks of the rows t (n,), q (n, 4), b (n, 3), bias variances (n, 3), status (n, 7)."""
+        if not len(t):
             return {"attitude": Chunk.empty(ATTITUDE), "bias": Chunk.empty(GYRO_BIAS), "status": Chunk.empty(STATUS)}
-        t = np.array(out["t"])
-        q = np.array(out["q"])
         q = np.where(q[:, :1] < 0, -q, q)
         eul = quat_to_euler(q)
-        b = np.array([x[0] for x in out["bias"]])
-        sig = np.sqrt(np.maximum(np.array([x[1:] for x in out["bias"]]), 0.0))
+        sig = np.sqrt(np.maximum(var_b, 0.0))
         return {
             "attitude": Chunk(ATTITUDE, t, np.column_stack([eul, q])),
             "bias": Chunk(GYRO_BIAS, t, np.column_stack([b, sig])),
-            "status": Chunk(STATUS, t, np.array(out["status"])),
+            "status": Chunk(STATUS, t, np.ascontiguousarray(status)),
         }
 
     def state_metadata(self) -> dict[str, Any]:
+        if self._core is not None:
+            m = self._core.raw_state.mag
+            return {"gyro_bias_rad_s": [float(x) for x in self._core.b], "mag_ref_norm_uT": m.ref_norm,
+                    "mag_ref_dip_rad": m.ref_dip, "mag_new_fields_accepted": int(m.accepted_new_fields)}
         st = self.st
         return {"gyro_bias_rad_s": [float(x) for x in st.b], "mag_ref_norm_uT": st.mag.ref_norm,
                 "mag_ref_dip_rad": st.mag.ref_dip, "mag_new_fields_accepted": st.mag.accepted_new_fields}

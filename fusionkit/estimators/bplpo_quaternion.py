@@ -132,6 +132,10 @@ class QuaternionBplpo(QuaternionEstimator):
             dx[:3] = project_correction(dx[:3], self.st.q, keep)
         return dx
 
+    def _sync_from_c(self) -> None:
+        super()._sync_from_c()
+        self.refreshes = int(self._core.raw_state.refreshes)
+
     def state_metadata(self) -> dict[str, Any]:
         out = super().state_metadata()
         out["gain_refreshes"] = self.refreshes

@@ -48,7 +48,7 @@ from typing import Any, Mapping
 import numpy as np
 
 CSRC = Path(__file__).with_name("csrc")
-_SOURCES = ("observer.c", "observer.h")
+_SOURCES = ("observer.c", "observer.h", "quaternion.c", "quaternion.h")
 _CFLAGS = ("-std=c99", "-O2", "-fPIC", "-shared")
 
 ESTIMATORS = ("ekf", "bplpo")
@@ -187,7 +187,8 @@ def build_library(out_dir: Path | None = None, compiler: str | None = None) -> P
     # build into a temporary name and rename, so that concurrent builders never load a partial file
     fd, tmp = tempfile.mkstemp(suffix=".so", dir=out_dir)
     os.close(fd)
-    cmd = [cc, *_CFLAGS, f'-DFK_SOURCE_HASH="{source_hash()}"', "-o", tmp, str(CSRC / "observer.c"), "-lm"]
+    cmd = [cc, *_CFLAGS, f'-DFK_SOURCE_HASH="{source_hash()}"', "-o", tmp,
+           *(str(CSRC / name) for name in _SOURCES if name.endswith(".c")), "-lm"]
     res = subprocess.run(cmd, capture_output=True, text=True)
     if res.returncode != 0:
         os.unlink(tmp)

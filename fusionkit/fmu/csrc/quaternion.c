@@ -1,0 +1,1066 @@
+/*
+ * fusionkit quaternion core (C99). See quaternion.h for the interface and the conventions; every
+ * function names the numpy reference it mirrors.
+ */
+#include "quaternion.h"
+
+#include <math.h>
+#include <stdio.h>
+#include <string.h>
+
+#define FKQ_PI 3.14159265358979323846
+#define FKQ_DEG (FKQ_PI / 180.0)
+
+#if defined(__GNUC__)
+#define FKQ_INLINE static inline __attribute__((always_inline))
+#else
+#define FKQ_INLINE static inline
+#endif
+
+/* ------------------------------------------------------------------------------------------ */
+/* fusionkit/models/quaternion.py                                                              */
+/* ------------------------------------------------------------------------------------------ */
+
+/* _exp_floats */
+FKQ_INLINE void quat_exp(double x, double y, double z, double e[4])
+{
+    const double a = sqrt(x * x + y * y + z * z);
+    const double h = 0.5 * a;
+    const double k = a < 1e-4 ? 0.5 - a * a / 48.0 : sin(h) / a;
+    e[0] = cos(h);
+    e[1] = k * x;
+    e[2] = k * y;
+    e[3] = k * z;
+}
+
+/* _mul_floats */
+FKQ_INLINE void quat_mul(const double p[4], const double q[4], double out[4])
+{
+    const double pw = p[0], px = p[1], py = p[2], pz = p[3];
+    const double qw = q[0], qx = q[1], qy = q[2], qz = q[3];
+    out[0] = pw * qw - px * qx - py * qy - pz * qz;
+    out[1] = pw * qx + px * qw + py * qz - pz * qy;
+    out[2] = pw * qy - px * qz + py * qw + pz * qx;
+    out[3] = pw * qz + px * qy - py * qx + pz * qw;
+}
+
+/* _unit, in place */
+FKQ_INLINE void quat_unit(double q[4])
+{
+    const double n = sqrt(q[0] * q[0] + q[1] * q[1] + q[2] * q[2] + q[3] * q[3]);
+    q[0] /= n;
+    q[1] /= n;
+    q[2] /= n;
+    q[3] /= n;
+}
+
+/* quat_matrix: R(q), body -> NED */
+FKQ_INLINE void quat_matrix(const double q[4], double R[9])
+{
+    const double w = q[0], x = q[1], y = q[2], z = q[3];
+    R[0] = 1 - 2 * (y * y + z * z);
+    R[1] = 2 * (x * y - w * z);
+    R[2] = 2 * (x * z + w * y);
+    R[3] = 2 * (x * y + w * z);
+    R[4] = 1 - 2 * (x * x + z * z);
+    R[5] = 2 * (y * z - w * x);
+    R[6] = 2 * (x * z - w * y);
+    R[7] = 2 * (y * z + w * x);
+    R[8] = 1 - 2 * (x * x + y * y);
+}
+
+/* NED down in body axes, R^T e_3: the attitude part of mag_heading_jacobian */
+FKQ_INLINE void down_in_body(const double q[4], double d[3])
+{
+    const double w = q[0], x = q[1], y = q[2], z = q[3];
+    d[0] = 2 * (x * z - w * y);
+    d[1] = 2 * (y * z + w * x);
+    d[2] = 1 - 2 * (x * x + y * y);
+}
+
+/* propagate: q * exp(omega_hat dt), normalised */
+static void propagate(double q[4], const double w[3], double dt)
+{
+    double e[4], out[4];
+    quat_exp(w[0] * dt, w[1] * dt, w[2] * dt, e);
+    quat_mul(q, e, out);
+    quat_unit(out);
+    memcpy(q, out, sizeof out);
+}
+
+/* transition: the blocks Phi_tt (3x3) and Phi_tb (3x3) of Phi = expm(F dt) = [[Phi_tt, Phi_tb], [0, I]] */
+static void transition(const double w[3], double dt, double Ptt[9], double Ptb[9])
+{
+    const double x = w[0] * dt, y = w[1] * dt, z = w[2] * dt;
+    const double a2 = x * x + y * y + z * z;
+    double s1, c1, c2;
+    if (a2 < 1e-12) {
+        s1 = 1.0 - a2 / 6.0;
+        c1 = 0.5 - a2 / 24.0;
+        c2 = 1.0 / 6.0 - a2 / 120.0;
+    } else {
+        const double a = sqrt(a2), sa = sin(a);
+        s1 = sa / a;
+        c1 = (1.0 - cos(a)) / a2;
+        c2 = (a - sa) / (a2 * a);
+    }
+    const double k2[9] = {x * x - a2, x * y, x * z, x * y, y * y - a2, y * z, x * z, y * z, z * z - a2};
+    const double k[9] = {0.0, -z, y, z, 0.0, -x, -y, x, 0.0};
+    for (int i = 0; i < 3; i++)
+        for (int j = 0; j < 3; j++) {
+            const double eye = i == j ? 1.0 : 0.0;
+            Ptt[3 * i + j] = eye - s1 * k[3 * i + j] + c1 * k2[3 * i + j];
+            Ptb[3 * i + j] = -dt * (eye - c1 * k[3 * i + j] + c2 * k2[3 * i + j]);
+        }
+}
+
+/* rotate_into_new_body: exp(-[omega x] dt) v, in place */
+static void rotate_into_new_body(double v[3], const double w[3], double dt)
+{
+    const double x = -w[0] * dt, y = -w[1] * dt, z = -w[2] * dt;
+    const double vx = v[0], vy = v[1], vz = v[2];
+    const double a2 = x * x + y * y + z * z;
+    double s1, c1;
+    if (a2 < 1e-12) {
+        s1 = 1.0 - a2 / 6.0;
+        c1 = 0.5 - a2 / 24.0;
+    } else {
+        const double a = sqrt(a2);
+        s1 = sin(a) / a;
+        c1 = (1.0 - cos(a)) / a2;
+    }
+    const double cx = y * vz - z * vy, cy = z * vx - x * vz, cz = x * vy - y * vx;
+    const double dx = y * cz - z * cy, dy = z * cx - x * cz, dz = x * cy - y * cx;
+    v[0] = vx + s1 * cx + c1 * dx;
+    v[1] = vy + s1 * cy + c1 * dy;
+    v[2] = vz + s1 * cz + c1 * dz;
+}
+
+/* accel_prediction: -R^T e_3 */
+FKQ_INLINE void accel_prediction(const double q[4], double h[3])
+{
+    const double w = q[0], x = q[1], y = q[2], z = q[3];
+    h[0] = -2 * (x * z - w * y);
+    h[1] = -2 * (y * z + w * x);
+    h[2] = 2 * (x * x + y * y) - 1;
+}
+
+/* the attitude block [h x] of accel_jacobian (the bias block is zero) */
+FKQ_INLINE void accel_jacobian(const double q[4], double H[9])
+{
+    double h[3];
+    accel_prediction(q, h);
+    H[0] = 0.0;   H[1] = -h[2]; H[2] = h[1];
+    H[3] = h[2];  H[4] = 0.0;   H[5] = -h[0];
+    H[6] = -h[1]; H[7] = h[0];  H[8] = 0.0;
+}
+
+/* tilt_from_accel */
+static void tilt_from_accel(const double f[3], double q[4])
+{
+    const double roll = atan2(-f[1], -f[2]);
+    const double pitch = atan2(f[0], hypot(f[1], f[2]));
+    const double cr = cos(roll / 2), sr = sin(roll / 2), cp = cos(pitch / 2), sp = sin(pitch / 2);
+    q[0] = cr * cp;
+    q[1] = sr * cp;
+    q[2] = cr * sp;
+    q[3] = -sr * sp;
+}
+
+/* rotate_about_down: exp(angle e_3) * q */
+static void rotate_about_down(double q[4], double angle)
+{
+    const double h = 0.5 * angle;
+    const double r[4] = {cos(h), 0.0, 0.0, sin(h)};
+    double out[4];
+    quat_mul(r, q, out);
+    quat_unit(out);
+    memcpy(q, out, sizeof out);
+}
+
+/* apply_correction: q * exp(dtheta), b + db */
+static void apply_correction(fkq_state *s, const double dx[6])
+{
+    double e[4], out[4];
+    quat_exp(dx[0], dx[1], dx[2], e);
+    quat_mul(s->q, e, out);
+    quat_unit(out);
+    memcpy(s->q, out, sizeof out);
+    for (int i = 0; i < 3; i++) s->b[i] = s->b[i] + dx[3 + i];
+}
+
+/* ------------------------------------------------------------------------------------------ */
+/* _quaternion_common.py: small pure functions                                                 */
+/* ------------------------------------------------------------------------------------------ */
+
+/* accel_noise_density */
+FKQ_INLINE double accel_noise_density(double f_norm, const fkq_params *p)
+{
+    const double e = (f_norm - p->gravity) / p->gravity;
+    const double a = p->accel_noise / p->gravity;
+    return a * a + e * e * p->accel_dynamic_time;
+}
+
+enum { KEEP_NONE = 0, KEEP_DOWN = 1, KEEP_TILT = 2 };
+
+/* project_correction on the attitude rows (3, k) of a row-major (., k) matrix, in place */
+static void project_correction(double *rows, int k, const double q[4], int keep)
+{
+    double d[3];
+    down_in_body(q, d);
+    for (int j = 0; j < k; j++) {
+        const double c = d[0] * rows[j] + d[1] * rows[k + j] + d[2] * rows[2 * k + j];
+        for (int i = 0; i < 3; i++) {
+            const double along = d[i] * c;
+            rows[i * k + j] = keep == KEEP_DOWN ? along : rows[i * k + j] - along;
+        }
+    }
+}
+
+/* heading_sigma */
+static double heading_sigma(const double P[36], const double q[4])
+{
+    double d[3], v = 0.0;
+    down_in_body(q, d);
+    for (int j = 0; j < 3; j++) {
+        double c = 0.0;
+        for (int i = 0; i < 3; i++) c += d[i] * P[6 * i + j];
+        v += c * d[j];
+    }
+    return sqrt(v > 0.0 ? v : 0.0);
+}
+
+/* reset_down_variance: P with the variance about NED down set to var and its correlations removed */
+static void reset_down_variance(double P[36], const double q[4], double var)
+{
+    double d[3], T[36], TP[36];
+    down_in_body(q, d);
+    for (int i = 0; i < 36; i++) T[i] = 0.0;
+    for (int i = 0; i < 6; i++) T[7 * i] = 1.0;
+    for (int i = 0; i < 3; i++)
+        for (int j = 0; j < 3; j++) T[6 * i + j] -= d[i] * d[j];
+    for (int i = 0; i < 6; i++)
+        for (int j = 0; j < 6; j++) {
+            double c = 0.0;
+            for (int k = 0; k < 6; k++) c += T[6 * i + k] * P[6 * k + j];
+            TP[6 * i + j] = c;
+        }
+    for (int i = 0; i < 6; i++)
+        for (int j = 0; j < 6; j++) {
+            double c = 0.0;
+            for (int k = 0; k < 6; k++) c += TP[6 * i + k] * T[6 * j + k];
+            P[6 * i + j] = c;
+        }
+    for (int i = 0; i < 3; i++)
+        for (int j = 0; j < 3; j++) P[6 * i + j] += var * (d[i] * d[j]);
+}
+
+/* ------------------------------------------------------------------------------------------ */
+/* RestDetector, MagDisturbanceDetector                                                        */
+/* ------------------------------------------------------------------------------------------ */
+
+/* RestDetector._step: low-pass step in place; |x - lp|^2 after the step */
+FKQ_INLINE double rest_lp_step(double lp[3], const double x[3], double a)
+{
+    double d2 = 0.0;
+    for (int i = 0; i < 3; i++) {
+        lp[i] += a * (x[i] - lp[i]);
+        const double d = x[i] - lp[i];
+        d2 += d * d;
+    }
+    return d2;
+}
+
+static void rest_update_gyro(fkq_rest *r, double t, const double w[3], double dt, const fkq_params *p)
+{
+    if (!r->have_gyro_lp) {
+        memcpy(r->gyro_lp, w, sizeof r->gyro_lp);
+        r->have_gyro_lp = 1;
+        r->last_gyro_violation = t;
+        return;
+    }
+    const double a = fmin(dt / p->rest_filter_time, 1.0);
+    const double d2 = rest_lp_step(r->gyro_lp, w, a);
+    const double *lp = r->gyro_lp;
+    if (d2 > p->rest_gyro_threshold * p->rest_gyro_threshold
+        || lp[0] * lp[0] + lp[1] * lp[1] + lp[2] * lp[2] > p->rest_max_rate * p->rest_max_rate)
+        r->last_gyro_violation = t;
+}
+
+static void rest_update_accel(fkq_rest *r, double t, const double f[3], double dt, const fkq_params *p)
+{
+    if (!r->have_accel_lp) {
+        memcpy(r->accel_lp, f, sizeof r->accel_lp);
+        r->have_accel_lp = 1;
+        r->last_accel_violation = t;
+        return;
+    }
+    if (rest_lp_step(r->accel_lp, f, fmin(dt / p->rest_filter_time, 1.0))
+        > p->rest_accel_threshold * p->rest_accel_threshold)
+        r->last_accel_violation = t;
+}
+
+static int rest_at_rest(const fkq_rest *r, double t, const fkq_params *p)
+{
+    if (!r->have_gyro_lp || !r->have_accel_lp) return 0;
+    return t - fmax(r->last_gyro_violation, r->last_accel_violation) >= p->rest_min_time;
+}
+
+FKQ_INLINE int mag_consistent(double norm, double dip, double ref_norm, double ref_dip, const fkq_params *p)
+{
+    return fabs(norm - ref_norm) <= p->mag_norm_threshold * ref_norm && fabs(dip - ref_dip) <= p->mag_dip_threshold;
+}
+
+static void mag_accept(fkq_mag_detector *m, double norm, double dip)
+{
+    m->ref_norm = norm;
+    m->ref_dip = dip;
+    m->rejection_time = 0.0;
+    m->cand_time = 0.0;
+    m->rejected = 0;
+    m->accepted_new_fields++;
+}
+
+/* MagDisturbanceDetector.update: 1 when the sample may be used for the heading */
+static int mag_update(fkq_mag_detector *m, double norm, double dip, double dt, double rate, const fkq_params *p)
+{
+    if (isnan(m->ref_norm)) {
+        m->ref_norm = norm;
+        m->ref_dip = dip;
+        m->rejected = 0;
+        return 1;
+    }
+    if (mag_consistent(norm, dip, m->ref_norm, m->ref_dip, p)) {
+        const double a = p->mag_ref_time > 0 ? fmin(dt / p->mag_ref_time, 1.0) : 1.0;
+        m->ref_norm += a * (norm - m->ref_norm);
+        m->ref_dip += a * (dip - m->ref_dip);
+        m->rejection_time = 0.0;
+        m->cand_time = 0.0;
+        m->rejected = 0;
+        return 1;
+    }
+    m->rejection_time += dt;
+    if (!isnan(m->cand_norm) && mag_consistent(norm, dip, m->cand_norm, m->cand_dip, p)) {
+        const double a = fmin(dt / fmax(p->mag_ref_time, dt), 1.0);
+        m->cand_norm += a * (norm - m->cand_norm);
+        m->cand_dip += a * (dip - m->cand_dip);
+        if (rate >= p->mag_new_field_min_rate) m->cand_time += dt;
+    } else {
+        m->cand_norm = norm;
+        m->cand_dip = dip;
+        m->cand_time = 0.0;
+    }
+    if (m->cand_time >= p->mag_new_field_time) {
+        mag_accept(m, m->cand_norm, m->cand_dip);
+        return 1;
+    }
+    if (m->rejection_time >= p->mag_max_rejection_time) {
+        mag_accept(m, norm, dip);
+        return 1;
+    }
+    m->rejected = 1;
+    return 0;
+}
+
+/* ------------------------------------------------------------------------------------------ */
+/* mekf.py                                                                                     */
+/* ------------------------------------------------------------------------------------------ */
+
+/* Mekf.predict: P <- Phi P Phi^T + Qw dt, by 3x3 blocks (Phi = [[Ptt, Ptb], [0, I]]) */
+static void mekf_predict(const fkq_workspace *w, fkq_state *s, double dt)
+{
+    double Ptt[9], Ptb[9], X[9], Y[9], Z[9];
+    transition(s->omega_hat, dt, Ptt, Ptb);
+    double *P = s->P;
+    /* P = [[A, B], [C, D]]; Phi P = [[Ptt A + Ptb C, Ptt B + Ptb D], [C, D]] */
+    for (int i = 0; i < 3; i++)
+        for (int j = 0; j < 3; j++) {
+            double x = 0.0, y = 0.0;
+            for (int k = 0; k < 3; k++) {
+                x += Ptt[3 * i + k] * P[6 * k + j] + Ptb[3 * i + k] * P[6 * (k + 3) + j];
+                y += Ptt[3 * i + k] * P[6 * k + j + 3] + Ptb[3 * i + k] * P[6 * (k + 3) + j + 3];
+            }
+            X[3 * i + j] = x;
+            Y[3 * i + j] = y;
+        }
+    /* (Phi P) Phi^T: top-left X Ptt^T + Y Ptb^T, top-right Y, bottom-left C Ptt^T + D Ptb^T */
+    for (int i = 0; i < 3; i++)
+        for (int j = 0; j < 3; j++) {
+            double z = 0.0;
+            for (int k = 0; k < 3; k++)
+                z += P[6 * (i + 3) + k] * Ptt[3 * j + k] + P[6 * (i + 3) + k + 3] * Ptb[3 * j + k];
+            Z[3 * i + j] = z;
+        }
+    for (int i = 0; i < 3; i++)
+        for (int j = 0; j < 3; j++) {
+            double a = 0.0;
+            for (int k = 0; k < 3; k++) a += X[3 * i + k] * Ptt[3 * j + k] + Y[3 * i + k] * Ptb[3 * j + k];
+            P[6 * i + j] = a;
+            P[6 * i + j + 3] = Y[3 * i + j];
+            P[6 * (i + 3) + j] = Z[3 * i + j];
+        }
+    const double qg = w->qg * dt, qb = w->qb * dt;
+    for (int i = 0; i < 3; i++) {
+        P[7 * i] += qg;
+        P[7 * (i + 3)] += qb;
+    }
+}
+
+/* inv_small: 1x1 or symmetric 3x3 (upper triangle used), written out as the reference does */
+static void inv_small(int m, const double *S, double *out)
+{
+    if (m == 1) {
+        out[0] = 1.0 / S[0];
+        return;
+    }
+    const double a = S[0], b = S[1], c = S[2], d = S[4], e = S[5], f = S[8];
+    const double A = d * f - e * e, B = c * e - b * f, C = b * e - c * d;
+    const double det = a * A + b * B + c * C;
+    const double D = a * f - c * c, E = b * c - a * e, F = a * d - b * b;
+    out[0] = A / det; out[1] = B / det; out[2] = C / det;
+    out[3] = B / det; out[4] = D / det; out[5] = E / det;
+    out[6] = C / det; out[7] = E / det; out[8] = F / det;
+}
+
+/* Mekf.correct for H = [Hb, 0] (off = 0: attitude block) or [0, Hb] (off = 3: bias block); Hb (m, 3).
+ * Updates P (Joseph's form, symmetrised) and writes the correction dx = K nu. */
+static void mekf_correct(fkq_state *s, int m, const double *Hb, int off, const double *nu, double r,
+                         double dt_meas, int keep, double dx[6])
+{
+    double *P = s->P;
+    double PHt[18], S[9], Si[9], K[18], KS[18];
+    const double R = r / dt_meas;
+    for (int i = 0; i < 6; i++)
+        for (int j = 0; j < m; j++) {
+            double c = 0.0;
+            for (int k = 0; k < 3; k++) c += P[6 * i + off + k] * Hb[3 * j + k];
+            PHt[m * i + j] = c;
+        }
+    for (int i = 0; i < m; i++)
+        for (int j = 0; j < m; j++) {
+            double c = 0.0;
+            for (int k = 0; k < 3; k++) c += Hb[3 * i + k] * PHt[m * (off + k) + j];
+            S[m * i + j] = c;
+        }
+    for (int i = 0; i < m; i++) S[(m + 1) * i] += R;
+    inv_small(m, S, Si);
+    for (int i = 0; i < 6; i++)
+        for (int j = 0; j < m; j++) {
+            double c = 0.0;
+            for (int k = 0; k < m; k++) c += PHt[m * i + k] * Si[m * k + j];
+            K[m * i + j] = c;
+        }
+    if (keep != KEEP_NONE) project_correction(K, m, s->q, keep);
+    /* (I - K H) P (I - K H)^T + K R K^T = P - K PHt^T - PHt K^T + K S K^T */
+    for (int i = 0; i < 6; i++)
+        for (int j = 0; j < m; j++) {
+            double c = 0.0;
+            for (int k = 0; k < m; k++) c += K[m * i + k] * S[m * k + j];
+            KS[m * i + j] = c;
+        }
+    double Pn[36];
+    for (int i = 0; i < 6; i++)
+        for (int j = 0; j < 6; j++) {
+            double kph = 0.0, kph_t = 0.0, ksk = 0.0;
+            for (int k = 0; k < m; k++) {
+                kph += K[m * i + k] * PHt[m * j + k];
+                kph_t += K[m * j + k] * PHt[m * i + k];
+                ksk += KS[m * i + k] * K[m * j + k];
+            }
+            Pn[6 * i + j] = P[6 * i + j] - kph - kph_t + ksk;
+        }
+    for (int i = 0; i < 6; i++)
+        for (int j = 0; j < 6; j++) P[6 * i + j] = 0.5 * (Pn[6 * i + j] + Pn[6 * j + i]);
+    for (int i = 0; i < 6; i++) {
+        double c = 0.0;
+        for (int k = 0; k < m; k++) c += K[m * i + k] * nu[k];
+        dx[i] = c;
+    }
+}
+
+/* ------------------------------------------------------------------------------------------ */
+/* lq.observer_gain, method "structured" (lq._value_matrix_structured), for the quaternion model */
+/* ------------------------------------------------------------------------------------------ */
+
+/* A^-1 B by LU with partial pivoting: A (n, n) and B (n, nrhs) overwritten, the solution in B */
+static int lu_solve(int n, double *A, int nrhs, double *B)
+{
+    for (int k = 0; k < n; k++) {
+        int piv = k;
+        double best = fabs(A[n * k + k]);
+        for (int i = k + 1; i < n; i++)
+            if (fabs(A[n * i + k]) > best) { best = fabs(A[n * i + k]); piv = i; }
+        if (best == 0.0) return FKQ_ERR_SINGULAR;
+        if (piv != k) {
+            for (int j = 0; j < n; j++) { double tmp = A[n * k + j]; A[n * k + j] = A[n * piv + j]; A[n * piv + j] = tmp; }
+            for (int j = 0; j < nrhs; j++) { double tmp = B[nrhs * k + j]; B[nrhs * k + j] = B[nrhs * piv + j]; B[nrhs * piv + j] = tmp; }
+        }
+        const double inv = 1.0 / A[n * k + k];
+        for (int i = k + 1; i < n; i++) {
+            const double f = A[n * i + k] * inv;
+            if (f == 0.0) continue;
+            for (int j = k + 1; j < n; j++) A[n * i + j] -= f * A[n * k + j];
+            for (int j = 0; j < nrhs; j++) B[nrhs * i + j] -= f * B[nrhs * k + j];
+        }
+    }
+    for (int k = n - 1; k >= 0; k--) {
+        const double inv = 1.0 / A[n * k + k];
+        for (int j = 0; j < nrhs; j++) {
+            double c = B[nrhs * k + j];
+            for (int i = k + 1; i < n; i++) c -= A[n * k + i] * B[nrhs * i + j];
+            B[nrhs * k + j] = c * inv;
+        }
+    }
+    return FKQ_OK;
+}
+
+/* GRG = H^T diag(rv)^-1 H (6x6) and HR = H^T diag(rv)^-1 (6, e) of e measurement rows H (e, 6) */
+static void measurement_weights(int e, const double *H, const double *rv, double GRG[36], double *HR)
+{
+    for (int i = 0; i < 6; i++)
+        for (int j = 0; j < e; j++) HR[e * i + j] = H[6 * j + i] * (1.0 / rv[j]);
+    for (int i = 0; i < 6; i++)
+        for (int k = 0; k < 6; k++) {
+            double c = 0.0;
+            for (int j = 0; j < e; j++) c += HR[e * i + j] * H[6 * j + k];
+            GRG[6 * i + k] = c;
+        }
+}
+
+/* _value_matrix_structured(F_model^T, GRG, W, Sigma0, N, M, T) with W = diag(qg I, qb I) and
+ * F_model = [[-[w x], -I], [0, 0]]: Sigma (6x6, symmetrised). */
+static int value_matrix_structured(const fkq_params *p, const fkq_workspace *w, const double omega[3],
+                                   const double GRG[36], const double S0[36], double T, double Sigma[36])
+{
+    enum { L = 6, L2 = 12 };
+    const int N = p->hybrid_intervals, M = p->hybrid_order;
+    const double c = 0.5 * T / N;
+    double Y[L2 * L2], Ev[L2 * L2], Od[L2 * L2], Yk[L2 * L2], tmp[L2 * L2];
+    /* Y = c [[F, -GRG], [-W, -F^T]] with F = F_model^T = [[[w x], 0], [-I, 0]] */
+    const double wx = omega[0], wy = omega[1], wz = omega[2];
+    const double Fm[36] = {0.0, wz, -wy, -1.0, 0.0, 0.0,
+                           -wz, 0.0, wx, 0.0, -1.0, 0.0,
+                           wy, -wx, 0.0, 0.0, 0.0, -1.0,
+                           0.0, 0.0, 0.0, 0.0, 0.0, 0.0,
+                           0.0, 0.0, 0.0, 0.0, 0.0, 0.0,
+                           0.0, 0.0, 0.0, 0.0, 0.0, 0.0};   /* F_model = -[[[w x], I], [0, 0]] */
+    for (int i = 0; i < L; i++)
+        for (int j = 0; j < L; j++) {
+            Y[L2 * i + j] = Fm[L * j + i] * c;                    /* F_model^T */
+            Y[L2 * i + j + L] = GRG[L * i + j] * -c;
+            Y[L2 * (i + L) + j] = (i == j ? (i < 3 ? w->qg : w->qb) : 0.0) * -c;
+            Y[L2 * (i + L) + j + L] = Fm[L * i + j] * -c;        /* -(F_model^T)^T */
+        }
+    for (int i = 0; i < L2 * L2; i++) { Od[i] = Y[i]; Ev[i] = 0.0; Yk[i] = Y[i]; }
+    for (int i = 0; i < L2; i++) Ev[(L2 + 1) * i] = 1.0;
+    for (int k = 2; k <= M; k++) {
+        for (int i = 0; i < L2; i++)
+            for (int j = 0; j < L2; j++) {
+                double a = 0.0;
+                for (int n = 0; n < L2; n++) a += Yk[L2 * i + n] * Y[L2 * n + j];
+                tmp[L2 * i + j] = a;
+            }
+        memcpy(Yk, tmp, sizeof Yk);
+        double *acc = k % 2 == 0 ? Ev : Od;
+        for (int i = 0; i < L2 * L2; i++) acc[i] = acc[i] + w->pade[k] * Yk[i];
+    }
+    /* [Np_lam, -Nm_x + Nm_lam W] [W_{n-1}; -T_n] = Np_x with W = -V, V_N = S0 */
+    double Wn[36], A[L2 * L2], B[L2 * L];
+    for (int i = 0; i < 36; i++) Wn[i] = -S0[i];
+    for (int blk = 0; blk < N; blk++) {
+        for (int i = 0; i < L2; i++) {
+            for (int j = 0; j < L; j++) {
+                A[L2 * i + j] = Ev[L2 * i + j + L] + Od[L2 * i + j + L];            /* Np[:, l:] */
+                double a = 0.0;
+                for (int n = 0; n < L; n++) a += (Ev[L2 * i + n + L] - Od[L2 * i + n + L]) * Wn[L * n + j];
+                A[L2 * i + j + L] = a + (Od[L2 * i + j] - Ev[L2 * i + j]);
+                B[L * i + j] = Ev[L2 * i + j] + Od[L2 * i + j];                    /* Np[:, :l] */
+            }
+        }
+        if (lu_solve(L2, A, L, B) != FKQ_OK) return FKQ_ERR_SINGULAR;
+        memcpy(Wn, B, sizeof Wn);   /* the first l rows */
+    }
+    for (int i = 0; i < L; i++)
+        for (int j = 0; j < L; j++) Sigma[L * i + j] = (Wn[L * i + j] + Wn[L * j + i]) * -0.5;
+    return FKQ_OK;
+}
+
+int fkq_observer_gain(const fkq_params *p, const fkq_workspace *w, const double omega_hat[3], int e,
+                      const double *H, const double *rv, const double Sigma0[36], double T, double Sigma[36],
+                      double *L)
+{
+    double GRG[36], HR[6 * 7], S0[36];
+    if (e < 1 || e > 7) return FKQ_ERR_PARAM;
+    measurement_weights(e, H, rv, GRG, HR);
+    for (int i = 0; i < 6; i++)
+        for (int j = 0; j < 6; j++) S0[6 * i + j] = 0.5 * (Sigma0[6 * i + j] + Sigma0[6 * j + i]);
+    int st = value_matrix_structured(p, w, omega_hat, GRG, S0, T, Sigma);
+    if (st != FKQ_OK) return st;
+    for (int i = 0; i < 6; i++)
+        for (int j = 0; j < e; j++) {
+            double c = 0.0;
+            for (int k = 0; k < 6; k++) c += Sigma[6 * i + k] * HR[e * k + j];
+            L[e * i + j] = c;
+        }
+    return FKQ_OK;
+}
+
+/* ------------------------------------------------------------------------------------------ */
+/* bplpo_quaternion.py                                                                         */
+/* ------------------------------------------------------------------------------------------ */
+
+static const int CHANNEL_ROWS[FKQ_N_CHANNELS] = {3, 1, 3};
+
+/* QuaternionBplpo._channel_rows: the rows (e, 6) of a channel and its noise density at a refresh */
+static int channel_rows(const fkq_workspace *w, const fkq_state *s, int channel, double *H, double *rc)
+{
+    const int e = CHANNEL_ROWS[channel];
+    for (int i = 0; i < 6 * e; i++) H[i] = 0.0;
+    if (channel == FKQ_ACCEL) {
+        double Hb[9];
+        accel_jacobian(s->q, Hb);
+        for (int i = 0; i < 3; i++)
+            for (int j = 0; j < 3; j++) H[6 * i + j] = Hb[3 * i + j];
+        *rc = w->r_accel_ref;
+    } else if (channel == FKQ_MAG) {
+        down_in_body(s->q, H);
+        *rc = w->r_mag;
+    } else {
+        for (int i = 0; i < 3; i++) H[6 * i + 3 + i] = 1.0;
+        *rc = w->r_rest;
+    }
+    return e;
+}
+
+/* QuaternionBplpo._refresh */
+static int bplpo_refresh(const fkq_params *p, const fkq_workspace *w, fkq_state *s, int active)
+{
+    double T = s->horizon > 0 ? s->horizon : (s->dt_gyro > 0 ? s->dt_gyro : 1e-3);
+    double H[7 * 6], rv[7], L[6 * 7], Sigma[36];
+    int e = 0;
+    s->active = active;
+    s->steps = 0;
+    s->horizon = 0.0;
+    if (!active) {
+        /* no measurement: a zero-weight dummy row keeps Sigma's propagation exact */
+        for (int i = 0; i < 6; i++) H[i] = 0.0;
+        rv[0] = 1.0;
+        e = 1;
+    } else {
+        for (int c = 0; c < FKQ_N_CHANNELS; c++) {
+            if (!(active & (1 << c))) continue;
+            double rc;
+            int ec = channel_rows(w, s, c, H + 6 * e, &rc);
+            for (int k = 0; k < ec; k++) rv[e + k] = rc;
+            e += ec;
+        }
+    }
+    int st = fkq_observer_gain(p, w, s->omega_hat, e, H, rv, s->P, T, Sigma, L);
+    if (st != FKQ_OK) return st;
+    for (int i = 0; i < 6; i++)
+        for (int j = 0; j < 6; j++) s->P[6 * i + j] = 0.5 * (Sigma[6 * i + j] + Sigma[6 * j + i]);
+    s->refreshes++;
+    s->gains = active;
+    double R_ref[9];
+    quat_matrix(s->q, R_ref);
+    int col = 0;
+    for (int c = 0; c < FKQ_N_CHANNELS; c++) {
+        if (!(active & (1 << c))) continue;
+        fkq_gain *g = &s->gain[c];
+        const int ec = CHANNEL_ROWS[c];
+        for (int i = 0; i < 6; i++)
+            for (int j = 0; j < ec; j++) g->L[ec * i + j] = L[e * i + col + j];
+        g->Rc = rv[col];
+        memcpy(g->R_ref, R_ref, sizeof R_ref);
+        col += ec;
+    }
+    return FKQ_OK;
+}
+
+/* QuaternionBplpo.correct: the gain of the last refresh carried along with the body rotation */
+static int bplpo_correct(const fkq_params *p, const fkq_workspace *w, fkq_state *s, int channel,
+                         const double *nu, double r, double dt_meas, int keep, double dx[6])
+{
+    if (!(s->gains & (1 << channel))) {
+        int st = bplpo_refresh(p, w, s, s->active | (1 << channel));
+        if (st != FKQ_OK) return st;
+    }
+    const fkq_gain *g = &s->gain[channel];
+    const int e = CHANNEL_ROWS[channel];
+    double R[9], Mx[9], u[3], v[6];
+    quat_matrix(s->q, R);
+    /* M = R_now^T R_ref: reference body axes -> current body axes */
+    for (int i = 0; i < 3; i++)
+        for (int j = 0; j < 3; j++)
+            Mx[3 * i + j] = R[i] * g->R_ref[j] + R[3 + i] * g->R_ref[3 + j] + R[6 + i] * g->R_ref[6 + j];
+    /* L_now nu = diag(M, M) L_ref (M^T nu); the magnetometer's residual is a scalar, not turned */
+    if (channel == FKQ_MAG) {
+        u[0] = nu[0];
+    } else {
+        for (int j = 0; j < 3; j++) u[j] = Mx[j] * nu[0] + Mx[3 + j] * nu[1] + Mx[6 + j] * nu[2];
+    }
+    for (int i = 0; i < 6; i++) {
+        double c = 0.0;
+        for (int k = 0; k < e; k++) c += g->L[e * i + k] * u[k];
+        v[i] = c;
+    }
+    const double scale = dt_meas * g->Rc / r;
+    for (int h = 0; h < 2; h++)
+        for (int i = 0; i < 3; i++)
+            dx[3 * h + i] = scale * (Mx[3 * i] * v[3 * h] + Mx[3 * i + 1] * v[3 * h + 1] + Mx[3 * i + 2] * v[3 * h + 2]);
+    if (keep != KEEP_NONE) project_correction(dx, 1, s->q, keep);
+    return FKQ_OK;
+}
+
+/* ------------------------------------------------------------------------------------------ */
+/* QuaternionEstimator: the two estimators' hooks, and the handlers                            */
+/* ------------------------------------------------------------------------------------------ */
+
+static void predict(const fkq_params *p, const fkq_workspace *w, fkq_state *s, double dt)
+{
+    if (p->estimator == FKQ_MEKF) {
+        mekf_predict(w, s, dt);
+    } else {
+        s->steps++;
+        s->horizon += dt;
+    }
+}
+
+/* correct(channel, H, nu, r, dt_meas, keep), H given as its non-zero 3-column block Hb at off */
+static int correct(const fkq_params *p, const fkq_workspace *w, fkq_state *s, int channel, const double *Hb,
+                   int off, const double *nu, double r, double dt_meas, int keep, double dx[6])
+{
+    if (p->estimator == FKQ_MEKF) {
+        mekf_correct(s, CHANNEL_ROWS[channel], Hb, off, nu, r, dt_meas, keep, dx);
+        return FKQ_OK;
+    }
+    return bplpo_correct(p, w, s, channel, nu, r, dt_meas, keep, dx);
+}
+
+static int mag_available(const fkq_params *p, const fkq_state *s, double t)
+{
+    return s->heading_initialized && (t - s->t_mag_used) <= p->mag_timeout;
+}
+
+/* on_availability (bplpo only): refresh when the channels in use change or after gain_refresh_steps */
+static void on_availability(const fkq_params *p, const fkq_workspace *w, fkq_state *s, int active)
+{
+    if (p->estimator != FKQ_BPLPO) return;
+    if (active != s->active || s->steps >= p->gain_refresh_steps) bplpo_refresh(p, w, s, active);
+}
+
+/* _interval */
+static double interval(const fkq_state *s, double t, double t_prev)
+{
+    double dt = !isnan(t_prev) ? t - t_prev : NAN;
+    if (!(dt > 0)) dt = s->dt_gyro > 0 ? s->dt_gyro : 0.01;
+    return fmin(dt, 1.0);
+}
+
+static const double I3[9] = {1, 0, 0, 0, 1, 0, 0, 0, 1};
+
+int fkq_gyro(const fkq_params *p, const fkq_workspace *w, fkq_state *s, double t, const double g[3],
+             long counts[FKQ_N_COUNTS])
+{
+    const double dt = isnan(s->t_gyro) ? 0.0 : t - s->t_gyro;
+    if (dt < 0) {
+        counts[FKQ_C_GYRO_OUT_OF_ORDER]++;
+        return 0;
+    }
+    s->t_gyro = t;
+    if (dt > 0) s->dt_gyro = dt;
+    rest_update_gyro(&s->rest, t, g, dt, p);
+    if (!s->have_q) return 0;
+    for (int i = 0; i < 3; i++) s->omega_hat[i] = g[i] - s->b[i];
+    if (dt > 0) {
+        propagate(s->q, s->omega_hat, dt);
+        /* the low-passed specific force is fixed in the navigation frame: turn it with the body */
+        if (s->have_accel_lp) rotate_into_new_body(s->accel_lp, s->omega_hat, dt);
+        predict(p, w, s, dt);
+    }
+    const int rest = rest_at_rest(&s->rest, t, p);
+    const int active = (!s->accel_gated ? 1 << FKQ_ACCEL : 0)
+                       | (mag_available(p, s, t) && !s->mag.rejected ? 1 << FKQ_MAG : 0)
+                       | (rest ? 1 << FKQ_REST : 0);
+    on_availability(p, w, s, active);
+    if (rest && dt > 0) {
+        /* at rest the gyro measures its bias: omega_m = b + n */
+        double nu[3], dx[6];
+        for (int i = 0; i < 3; i++) nu[i] = g[i] - s->b[i];
+        correct(p, w, s, FKQ_REST, I3, 3, nu, p->rest_gyro_noise * p->rest_gyro_noise, dt, KEEP_NONE, dx);
+        apply_correction(s, dx);
+    }
+    return 1;
+}
+
+/* _initialize */
+static void initialize(const fkq_params *p, fkq_state *s, const double f[3])
+{
+    double d[3];
+    tilt_from_accel(f, s->q);
+    s->have_q = 1;
+    down_in_body(s->q, d);
+    const double tilt = (5 * FKQ_DEG) * (5 * FKQ_DEG);
+    const double head = FKQ_PI * FKQ_PI - tilt;
+    for (int i = 0; i < 36; i++) s->P[i] = 0.0;
+    /* tilt known to a few degrees from one sample; heading unknown until the first magnetometer sample */
+    for (int i = 0; i < 3; i++)
+        for (int j = 0; j < 3; j++) s->P[6 * i + j] = (i == j ? tilt : 0.0) + d[i] * d[j] * head;
+    for (int i = 3; i < 6; i++) s->P[7 * i] = p->gyro_bias_sigma0 * p->gyro_bias_sigma0;
+}
+
+void fkq_accel(const fkq_params *p, const fkq_workspace *w, fkq_state *s, double t, const double f[3],
+               long counts[FKQ_N_COUNTS])
+{
+    const double dt = interval(s, t, s->t_accel);
+    s->t_accel = t;
+    rest_update_accel(&s->rest, t, f, dt, p);
+    const double fn = sqrt(f[0] * f[0] + f[1] * f[1] + f[2] * f[2]);
+    if (fn < 1e-9) {
+        counts[FKQ_C_ACCEL_ZERO]++;
+        return;
+    }
+    if (!s->have_q) {
+        initialize(p, s, f);
+        return;
+    }
+    /* every sample enters the low-pass: dropping the large ones would bias its mean */
+    if (!s->have_accel_lp || p->accel_filter_time <= 0) {
+        memcpy(s->accel_lp, f, sizeof s->accel_lp);
+        s->have_accel_lp = 1;
+    } else {
+        const double a = fmin(dt / p->accel_filter_time, 1.0);
+        for (int i = 0; i < 3; i++) s->accel_lp[i] = s->accel_lp[i] + a * (f[i] - s->accel_lp[i]);
+    }
+    const double *lp = s->accel_lp;
+    const double ln = sqrt(lp[0] * lp[0] + lp[1] * lp[1] + lp[2] * lp[2]);
+    if (fabs(ln - p->gravity) > p->accel_gate || ln < 1e-9) {
+        /* a sustained acceleration that the low-pass does not remove: no tilt update */
+        s->accel_gated = 1;
+        counts[FKQ_C_ACCEL_GATED]++;
+        return;
+    }
+    s->accel_gated = 0;
+    double y[3], h[3], nu[3], Hb[9], dx[6];
+    for (int i = 0; i < 3; i++) y[i] = lp[i] / ln;
+    accel_prediction(s->q, h);
+    const double c = h[0] * y[0] + h[1] * y[1] + h[2] * y[2];
+    s->innovation_norm = acos(fmax(-1.0, fmin(1.0, c)));
+    for (int i = 0; i < 3; i++) nu[i] = y[i] - h[i];
+    accel_jacobian(s->q, Hb);
+    correct(p, w, s, FKQ_ACCEL, Hb, 0, nu, accel_noise_density(ln, p), dt, KEEP_TILT, dx);
+    apply_correction(s, dx);
+}
+
+void fkq_mag(const fkq_params *p, const fkq_workspace *w, fkq_state *s, double t, const double m[3],
+             long counts[FKQ_N_COUNTS])
+{
+    const double dt = interval(s, t, s->t_mag);
+    s->t_mag = t;
+    if (!s->have_q) return;
+    double R[9], v[3];
+    quat_matrix(s->q, R);
+    for (int i = 0; i < 3; i++) v[i] = R[3 * i] * m[0] + R[3 * i + 1] * m[1] + R[3 * i + 2] * m[2];
+    const double hor = hypot(v[0], v[1]);
+    const double norm = hypot(hor, v[2]);
+    if (norm < 1e-9 || hor < 1e-3 * norm) {
+        counts[FKQ_C_MAG_DEGENERATE]++;
+        return;
+    }
+    const double *wh = s->omega_hat;
+    const double rate = sqrt(wh[0] * wh[0] + wh[1] * wh[1] + wh[2] * wh[2]);
+    if (!mag_update(&s->mag, norm, atan2(v[2], hor), dt, rate, p)) {
+        counts[FKQ_C_MAG_REJECTED]++;
+        return;
+    }
+    const double nu = remainder(p->declination - atan2(v[1], v[0]), 2.0 * FKQ_PI);
+    s->mag_innovation = nu;
+    s->t_mag_used = t;
+    if (!s->heading_initialized) {
+        /* the innovation is exactly the rotation about NED down that aligns the field: apply it */
+        rotate_about_down(s->q, nu);
+        s->heading_initialized = 1;
+        reset_down_variance(s->P, s->q, p->mag_noise * p->mag_noise / dt);
+        return;
+    }
+    double d[3], dx[6];
+    down_in_body(s->q, d);
+    correct(p, w, s, FKQ_MAG, d, 0, &nu, p->mag_noise * p->mag_noise, dt, KEEP_DOWN, dx);
+    apply_correction(s, dx);
+}
+
+/* _emit */
+void fkq_row(const fkq_params *p, const fkq_state *s, int has_mag, double row[FKQ_ROW])
+{
+    const double t = s->t_gyro;
+    row[0] = t;
+    memcpy(row + 1, s->q, 4 * sizeof(double));
+    memcpy(row + 5, s->b, 3 * sizeof(double));
+    row[8] = s->P[21];
+    row[9] = s->P[28];
+    row[10] = s->P[35];
+    row[11] = rest_at_rest(&s->rest, t, p);
+    row[12] = s->accel_gated;
+    row[13] = s->mag.rejected && has_mag;
+    row[14] = has_mag && mag_available(p, s, t);
+    row[15] = s->innovation_norm;
+    row[16] = s->mag_innovation;
+    row[17] = heading_sigma(s->P, s->q);
+}
+
+/* ------------------------------------------------------------------------------------------ */
+/* the driver: QuaternionEstimator.process                                                     */
+/* ------------------------------------------------------------------------------------------ */
+
+FKQ_INLINE int all_finite3(const double *v)
+{
+    return isfinite(v[0]) && isfinite(v[1]) && isfinite(v[2]);
+}
+
+int fkq_drive(const fkq_params *p, const fkq_workspace *w, fkq_state *s, const fkq_stream streams[FKQ_N_PORTS],
+              int has_mag, long n_events, const int *ev_port, const long *ev_row, double *rows, long *n_rows,
+              long counts[FKQ_N_COUNTS])
+{
+    static const int nan_count[FKQ_N_PORTS] = {FKQ_C_NAN_GYRO, FKQ_C_NAN_ACCEL, FKQ_C_NAN_MAG};
+    long pos[FKQ_N_PORTS] = {0, 0, 0}, total = 0, out = 0;
+    int pending = 0;
+    for (int k = 0; k < FKQ_N_PORTS; k++) total += streams[k].n;
+    if (ev_port) total = n_events;
+    for (long ev = 0; ev < total; ev++) {
+        int port;
+        long r;
+        if (ev_port) {
+            port = ev_port[ev];
+            r = ev_row[ev];
+        } else {
+            /* k-way merge of time-sorted streams: the earliest next sample, ties in PRIORITY order */
+            port = -1;
+            double best = INFINITY;
+            for (int k = 0; k < FKQ_N_PORTS; k++) {
+                if (pos[k] >= streams[k].n) continue;
+                const double tk = streams[k].t[pos[k]];
+                if (port < 0 || tk < best) { best = tk; port = k; }
+            }
+            r = pos[port]++;
+        }
+        const fkq_stream *st = &streams[port];
+        const double t = st->t[r];
+        const double *v = st->v + r * st->stride;
+        if (pending && t > s->t_gyro) {
+            fkq_row(p, s, has_mag, rows + FKQ_ROW * out++);
+            pending = 0;
+        }
+        if (!all_finite3(v)) {
+            counts[nan_count[port]]++;
+            continue;
+        }
+        if (port == FKQ_PORT_GYRO) pending = fkq_gyro(p, w, s, t, v, counts) || pending;
+        else if (port == FKQ_PORT_ACCEL) fkq_accel(p, w, s, t, v, counts);
+        else fkq_mag(p, w, s, t, v, counts);
+    }
+    if (pending) fkq_row(p, s, has_mag, rows + FKQ_ROW * out++);
+    *n_rows = out;
+    return FKQ_OK;
+}
+
+/* ------------------------------------------------------------------------------------------ */
+/* life cycle                                                                                  */
+/* ------------------------------------------------------------------------------------------ */
+
+void fkq_default_params(fkq_params *p)
+{
+    memset(p, 0, sizeof *p);
+    p->estimator = FKQ_MEKF;
+    p->gravity = 9.81;
+    p->gyro_noise = 0.015;
+    p->gyro_bias_noise = 1e-4;
+    p->gyro_bias_sigma0 = 0.5 * FKQ_DEG;
+    p->accel_noise = 0.5;
+    p->accel_filter_time = 2.0;
+    p->accel_dynamic_time = 0.2;
+    p->accel_gate = 1.5;
+    p->mag_noise = 0.3;
+    p->declination = 0.0;
+    p->mag_norm_threshold = 0.1;
+    p->mag_dip_threshold = 10.0 * FKQ_DEG;
+    p->mag_ref_time = 20.0;
+    p->mag_new_field_time = 20.0;
+    p->mag_new_field_min_rate = 20.0 * FKQ_DEG;
+    p->mag_max_rejection_time = 60.0;
+    p->mag_timeout = 1.0;
+    p->rest_gyro_threshold = 2.0 * FKQ_DEG;
+    p->rest_max_rate = 2.0 * FKQ_DEG;
+    p->rest_accel_threshold = 0.5;
+    p->rest_filter_time = 0.5;
+    p->rest_min_time = 1.5;
+    p->rest_gyro_noise = 0.003;
+    p->gain_refresh_steps = 8;
+    p->hybrid_order = 2;
+    p->hybrid_intervals = 1;
+}
+
+int fkq_check_params(const fkq_params *p, char *message, size_t size)
+{
+#define FKQ_REFUSE(...) do { if (message && size) snprintf(message, size, __VA_ARGS__); return FKQ_ERR_PARAM; } while (0)
+    if (p->estimator != FKQ_MEKF && p->estimator != FKQ_BPLPO) FKQ_REFUSE("estimator must be 0 (mekf) or 1 (bplpo), got %d", p->estimator);
+    if (!(p->gravity > 0)) FKQ_REFUSE("gravity must be > 0, got %g", p->gravity);
+    if (!(p->rest_filter_time > 0)) FKQ_REFUSE("rest_filter_time must be > 0, got %g", p->rest_filter_time);
+    if (!(p->mag_noise > 0)) FKQ_REFUSE("mag_noise must be > 0, got %g", p->mag_noise);
+    if (!(p->rest_gyro_noise > 0)) FKQ_REFUSE("rest_gyro_noise must be > 0, got %g", p->rest_gyro_noise);
+    if (!(p->accel_noise > 0)) FKQ_REFUSE("accel_noise must be > 0, got %g", p->accel_noise);
+    if (p->estimator == FKQ_BPLPO) {
+        if (p->gain_refresh_steps < 1) FKQ_REFUSE("gain_refresh_steps must be >= 1, got %d", p->gain_refresh_steps);
+        if (p->hybrid_order < 1 || p->hybrid_order > FKQ_MAX_M)
+            FKQ_REFUSE("hybrid_order must be in 1..%d, got %d", FKQ_MAX_M, p->hybrid_order);
+        if (p->hybrid_intervals < 1 || p->hybrid_intervals > FKQ_MAX_N)
+            FKQ_REFUSE("hybrid_intervals must be in 1..%d, got %d", FKQ_MAX_N, p->hybrid_intervals);
+    }
+#undef FKQ_REFUSE
+    if (message && size) message[0] = '\0';
+    return FKQ_OK;
+}
+
+static unsigned long long factorial(int n)
+{
+    unsigned long long f = 1;
+    for (int k = 2; k <= n; k++) f *= (unsigned long long)k;
+    return f;
+}
+
+void fkq_init_workspace(const fkq_params *p, fkq_workspace *w)
+{
+    memset(w, 0, sizeof *w);
+    const int M = p->hybrid_order < 1 ? 1 : (p->hybrid_order > FKQ_MAX_M ? FKQ_MAX_M : p->hybrid_order);
+    /* c_k 2^k = (2M - k)! M! 2^k / ((2M)! k! (M - k)!), exact integers up to M = 8 */
+    for (int k = 0; k <= M; k++)
+        w->pade[k] = (double)(factorial(2 * M - k) * factorial(M) * (1ULL << k))
+                     / (double)(factorial(2 * M) * factorial(k) * factorial(M - k));
+    w->qg = p->gyro_noise * p->gyro_noise;
+    w->qb = p->gyro_bias_noise * p->gyro_bias_noise;
+    w->r_accel_ref = accel_noise_density(p->gravity, p);
+    w->r_mag = p->mag_noise * p->mag_noise;
+    w->r_rest = p->rest_gyro_noise * p->rest_gyro_noise;
+}
+
+void fkq_init_state(fkq_state *s)
+{
+    memset(s, 0, sizeof *s);
+    s->t_gyro = s->t_accel = s->t_mag = NAN;
+    s->t_mag_used = -INFINITY;
+    s->dt_gyro = NAN;
+    s->rest.last_gyro_violation = s->rest.last_accel_violation = -INFINITY;
+    s->mag.ref_norm = s->mag.ref_dip = s->mag.cand_norm = s->mag.cand_dip = NAN;
+    s->active = 0;
+    s->gains = 0;
+}
+
+size_t fkq_struct_size(int which)
+{
+    switch (which) {
+    case 0: return sizeof(fkq_params);
+    case 1: return sizeof(fkq_state);
+    case 2: return sizeof(fkq_workspace);
+    case 3: return sizeof(fkq_stream);
+    default: return 0;
+    }
+}

@@ -1,0 +1,200 @@
+/*
+ * fusionkit quaternion core (C99): the quaternion estimator family, `mekf` (multiplicative EKF) and
+ * `bplpo` with `model: quaternion` (the dual hybrid-function observer gain), on the multiplicative
+ * error-state model of fusionkit/models/quaternion.py.
+ *
+ * It mirrors the numpy reference function by function, under the same names where sensible:
+ * fusionkit/estimators/_quaternion_common.py (the event loop, RestDetector, MagDisturbanceDetector,
+ * _on_gyro, _on_accel, _on_mag, _initialize, _emit), mekf.py (Mekf.predict, Mekf.correct, inv_small),
+ * bplpo_quaternion.py (QuaternionBplpo.on_availability, _refresh, correct) and the structured solver of
+ * fusionkit/math/lq.py (_value_matrix_structured). A change to the reference is ported here function by
+ * function; tests/estimators/test_quaternion_c.py holds the two together (attitude 1e-9 rad, bias
+ * 1e-12 rad/s, status flags identical).
+ *
+ * Memory: nothing here allocates. The caller owns one fkq_params (the settings), one fkq_state (the
+ * whole evolving state: copy it to checkpoint, restore it to resume) and one fkq_workspace (what is
+ * derived from the params once, by fkq_init_workspace, plus scratch; never checkpointed). No global
+ * state: any number of filters run side by side.
+ *
+ * Two ways in, for a Python window or an FMU's doStep alike:
+ *   - fkq_drive: the merged gyro / accel / mag streams of a window in time order (ties gyro, accel,
+ *     mag, as records.merge_order), one output row per gyro sample;
+ *   - fkq_gyro / fkq_accel / fkq_mag per sample, and fkq_row to write the row of the last gyro sample
+ *     (what fkq_drive does between events; the caller emits a row before the first event whose time is
+ *     after the pending gyro sample's, and at the end).
+ *
+ * Frames and units: NED navigation, FRD body, rad, rad/s, m/s^2, uT, s. q = [w, x, y, z] rotates body
+ * vectors into NED. Matrices are row-major.
+ */
+#ifndef FUSIONKIT_QUATERNION_H
+#define FUSIONKIT_QUATERNION_H
+
+#include <stddef.h>
+
+#ifdef __cplusplus
+extern "C" {
+#endif
+
+#define FKQ_MAX_M 8        /* hybrid_order limit (the Python param's maximum) */
+#define FKQ_MAX_N 64       /* hybrid_intervals limit */
+
+enum fkq_estimator { FKQ_MEKF = 0, FKQ_BPLPO = 1 };
+enum fkq_status { FKQ_OK = 0, FKQ_ERR_PARAM = 1, FKQ_ERR_SINGULAR = 3 };
+
+/* measurement channels (bplpo_quaternion.CHANNELS order); also the bits of fkq_state.active */
+enum fkq_channel { FKQ_ACCEL = 0, FKQ_MAG = 1, FKQ_REST = 2, FKQ_N_CHANNELS = 3 };
+
+/* The common parameters (_quaternion_common.COMMON_PARAMS) and bplpo's three, canonical units. */
+typedef struct fkq_params {
+    int estimator;                 /* FKQ_MEKF or FKQ_BPLPO */
+    double gravity;                /* m/s^2 */
+    double gyro_noise;             /* rad/s/sqrt(Hz) */
+    double gyro_bias_noise;        /* rad/s/sqrt(s) */
+    double gyro_bias_sigma0;       /* rad/s */
+    double accel_noise;            /* m/s^2/sqrt(Hz) */
+    double accel_filter_time;      /* s */
+    double accel_dynamic_time;     /* s */
+    double accel_gate;             /* m/s^2 */
+    double mag_noise;              /* rad sqrt(s) */
+    double declination;            /* rad */
+    double mag_norm_threshold;     /* relative */
+    double mag_dip_threshold;      /* rad */
+    double mag_ref_time;           /* s */
+    double mag_new_field_time;     /* s */
+    double mag_new_field_min_rate; /* rad/s */
+    double mag_max_rejection_time; /* s */
+    double mag_timeout;            /* s */
+    double rest_gyro_threshold;    /* rad/s */
+    double rest_max_rate;          /* rad/s */
+    double rest_accel_threshold;   /* m/s^2 */
+    double rest_filter_time;       /* s */
+    double rest_min_time;          /* s */
+    double rest_gyro_noise;        /* rad/s/sqrt(Hz) */
+    /* bplpo only */
+    int gain_refresh_steps;        /* gyro samples between refreshes, >= 1 */
+    int hybrid_order;              /* M, 1..FKQ_MAX_M */
+    int hybrid_intervals;          /* N, 1..FKQ_MAX_N */
+} fkq_params;
+
+/* RestDetector */
+typedef struct fkq_rest {
+    int have_gyro_lp, have_accel_lp;
+    double gyro_lp[3], accel_lp[3];
+    double last_gyro_violation, last_accel_violation;   /* s, -inf: none */
+} fkq_rest;
+
+/* MagDisturbanceDetector */
+typedef struct fkq_mag_detector {
+    double ref_norm, ref_dip;      /* uT, rad; NaN until the first sample */
+    double cand_norm, cand_dip;    /* candidate new field; NaN: none */
+    double cand_time, rejection_time;
+    int rejected;
+    long accepted_new_fields;
+} fkq_mag_detector;
+
+/* bplpo_quaternion.ChannelGain */
+typedef struct fkq_gain {
+    double L[6 * 3];   /* (6, e) row-major, e = 3 (accel, rest) or 1 (mag) */
+    double Rc;         /* noise density at the refresh */
+    double R_ref[9];   /* attitude matrix at the refresh, body -> NED */
+} fkq_gain;
+
+/* Everything that evolves: CommonState, the covariance, and the bplpo gain bookkeeping. */
+typedef struct fkq_state {
+    int have_q;                /* 0 until the first accelerometer sample */
+    double q[4];
+    double b[3];               /* rad/s */
+    double omega_hat[3];       /* rad/s */
+    int heading_initialized;
+    double t_gyro, t_accel, t_mag;   /* s, NaN: none yet */
+    double t_mag_used;               /* s, -inf: none */
+    double dt_gyro;                  /* s, NaN: none */
+    int accel_gated;
+    int have_accel_lp;
+    double accel_lp[3];              /* m/s^2, current body axes */
+    double innovation_norm, mag_innovation;
+    fkq_rest rest;
+    fkq_mag_detector mag;
+    double P[36];                    /* the filter's P or the observer's Sigma */
+    /* bplpo */
+    int active;                      /* bit mask of the channels in use at the last refresh */
+    int gains;                       /* bit mask of the channels with a gain */
+    fkq_gain gain[FKQ_N_CHANNELS];
+    long steps;
+    double horizon;                  /* s */
+    long refreshes;
+} fkq_state;
+
+/* Derived once from the params (fkq_init_workspace) and scratch; not part of the state. */
+typedef struct fkq_workspace {
+    double pade[FKQ_MAX_M + 1];   /* lq._pade_half_coefficients(M) */
+    double qg, qb;                /* gyro_noise^2, gyro_bias_noise^2 (Qw's diagonal) */
+    double r_accel_ref;           /* accel_noise_density(gravity): the accelerometer's Rc at a refresh */
+    double r_mag, r_rest;         /* mag_noise^2, rest_gyro_noise^2 */
+} fkq_workspace;
+
+/* counters (the plugin's ctx.count names in the comments) */
+enum fkq_count { FKQ_C_NAN_GYRO = 0 /* nan_gyro */, FKQ_C_NAN_ACCEL /* nan_accel */, FKQ_C_NAN_MAG /* nan_mag */,
+                 FKQ_C_GYRO_OUT_OF_ORDER /* gyro_out_of_order */, FKQ_C_ACCEL_ZERO /* accel_zero */,
+                 FKQ_C_ACCEL_GATED /* accel_gated */, FKQ_C_MAG_DEGENERATE /* mag_degenerate */,
+                 FKQ_C_MAG_REJECTED /* mag_rejected */, FKQ_N_COUNTS };
+
+/* ports, in _quaternion_common.PRIORITY order (the order of events at equal times) */
+enum fkq_port { FKQ_PORT_GYRO = 0, FKQ_PORT_ACCEL = 1, FKQ_PORT_MAG = 2, FKQ_N_PORTS = 3 };
+
+/* One output row: t, q (w x y z, as the filter holds it), b (3), P diagonal of the bias (3), and the
+ * status record (rest, accel_gated, mag_rejected, mag_available, innovation_norm, mag_innovation,
+ * heading_sigma). */
+#define FKQ_ROW 18
+
+/* One input stream: n samples at times t, row k's three values at v + k * stride. n = 0: absent. */
+typedef struct fkq_stream {
+    long n;
+    const double *t;
+    const double *v;
+    long stride;
+} fkq_stream;
+
+/* ---- life cycle ---- */
+void fkq_default_params(fkq_params *p);
+/* 0 when p is usable, else FKQ_ERR_PARAM with the reason in message. */
+int fkq_check_params(const fkq_params *p, char *message, size_t size);
+void fkq_init_workspace(const fkq_params *p, fkq_workspace *w);
+void fkq_init_state(fkq_state *s);
+
+/* ---- per sample (the handlers of QuaternionEstimator.process) ---- */
+/* Returns 1 when the sample produces an output row (the row is written by fkq_row), 0 otherwise. */
+int fkq_gyro(const fkq_params *p, const fkq_workspace *w, fkq_state *s, double t, const double g[3],
+             long counts[FKQ_N_COUNTS]);
+void fkq_accel(const fkq_params *p, const fkq_workspace *w, fkq_state *s, double t, const double f[3],
+               long counts[FKQ_N_COUNTS]);
+void fkq_mag(const fkq_params *p, const fkq_workspace *w, fkq_state *s, double t, const double m[3],
+             long counts[FKQ_N_COUNTS]);
+/* The row of the last gyro sample (FKQ_ROW values); has_mag: the magnetometer port is connected. */
+void fkq_row(const fkq_params *p, const fkq_state *s, int has_mag, double row[FKQ_ROW]);
+
+/* ---- the driver over a window ----
+ * streams: FKQ_N_PORTS streams (gyro, accel, mag). ev_port, ev_row: the event order of n_events events,
+ * or NULL to merge the time-sorted streams here (in records.merge_order's order). has_mag: the
+ * magnetometer port is connected (the status record's mag_rejected / mag_available are 0 without).
+ * rows: room for at least streams[FKQ_PORT_GYRO].n rows of FKQ_ROW; *n_rows: rows written. counts are
+ * incremented. The state carries over between calls: a run split into windows equals an unbroken one. */
+int fkq_drive(const fkq_params *p, const fkq_workspace *w, fkq_state *s, const fkq_stream streams[FKQ_N_PORTS],
+              int has_mag, long n_events, const int *ev_port, const long *ev_row, double *rows, long *n_rows,
+              long counts[FKQ_N_COUNTS]);
+
+/* ---- pieces exposed for tests ---- */
+/* Sigma (6x6) and L (6 x e) = Sigma H^T Rv^-1 of lq.observer_gain(F, H, G, Qw, diag(rv), Sigma0, T, N, M)
+ * for the quaternion model at the rate omega_hat; H (e x 6) row-major, rv (e,). */
+int fkq_observer_gain(const fkq_params *p, const fkq_workspace *w, const double omega_hat[3], int e,
+                      const double *H, const double *rv, const double Sigma0[36], double T, double Sigma[36],
+                      double *L);
+
+/* sizeof of the structs, for bindings that mirror them: 0 fkq_params, 1 fkq_state, 2 fkq_workspace,
+ * 3 fkq_stream */
+size_t fkq_struct_size(int which);
+
+#ifdef __cplusplus
+}
+#endif
+#endif

@@ -1,0 +1,271 @@
+"""ctypes binding of the quaternion core (``fusionkit/fmu/csrc/quaternion.c``): ``mekf`` and ``bplpo``
+with ``model: quaternion`` in C.
+
+This is the fast path of the quaternion estimators' ``backend: c``
+(:class:`fusionkit.estimators._quaternion_common.QuaternionEstimator`). The C core mirrors the numpy
+reference function by function; tests/estimators/test_quaternion_c.py holds the two together (attitude
+1e-9 rad, bias 1e-12 rad/s, status flags identical, counters identical).
+
+:class:`QuaternionCore` owns one filter: its params, its state (a ``fkq_state``, which :meth:`get_state`
+copies out as bytes and :meth:`set_state` restores) and its workspace. :meth:`QuaternionCore.drive` runs
+the estimator's whole event loop (``fkq_drive``) over a window's gyro, accelerometer and magnetometer
+streams and returns one output row per gyro sample. The library is the one :mod:`fusionkit.fmu.ccore`
+loads (the quaternion core is compiled into it).
+"""
+
+from __future__ import annotations
+
+import ctypes
+from typing import Any, Mapping
+
+import numpy as np
+
+from .ccore import CCoreError, available, library, unavailable_reason
+
+ESTIMATORS = ("mekf", "bplpo_quaternion")
+_ESTIMATOR_CODE = {"mekf": 0, "bplpo_quaternion": 1}
+_MAX_M, _MAX_N = 8, 64
+
+PORTS = ("gyro", "accel", "mag")
+"""The driver's input ports in the C core's order (fkq_port), which is ``_quaternion_common.PRIORITY``."""
+COUNT_NAMES = ("nan_gyro", "nan_accel", "nan_mag", "gyro_out_of_order", "accel_zero", "accel_gated",
+               "mag_degenerate", "mag_rejected")
+"""The plugin's counter names of the C core's counters (fkq_count), in order."""
+ROW = 18
+"""Values per output row: t, q (4), b (3), P diagonal of the bias (3), the status record (7)."""
+
+_FLOAT_PARAMS = ("gravity", "gyro_noise", "gyro_bias_noise", "gyro_bias_sigma0", "accel_noise", "accel_filter_time",
+                 "accel_dynamic_time", "accel_gate", "mag_noise", "declination", "mag_norm_threshold",
+                 "mag_dip_threshold", "mag_ref_time", "mag_new_field_time", "mag_new_field_min_rate",
+                 "mag_max_rejection_time", "mag_timeout", "rest_gyro_threshold", "rest_max_rate",
+                 "rest_accel_threshold", "rest_filter_time", "rest_min_time", "rest_gyro_noise")
+
+_d, _i, _l = ctypes.c_double, ctypes.c_int, ctypes.c_long
+
+
+class FkqParams(ctypes.Structure):
+    _fields_ = [("estimator", _i), *((name, _d) for name in _FLOAT_PARAMS),
+                ("gain_refresh_steps", _i), ("hybrid_order", _i), ("hybrid_intervals", _i)]
+
+
+class FkqRest(ctypes.Structure):
+    _fields_ = [("have_gyro_lp", _i), ("have_accel_lp", _i), ("gyro_lp", _d * 3), ("accel_lp", _d * 3),
+                ("last_gyro_violation", _d), ("last_accel_violation", _d)]
+
+
+class FkqMagDetector(ctypes.Structure):
+    _fields_ = [("ref_norm", _d), ("ref_dip", _d), ("cand_norm", _d), ("cand_dip", _d), ("cand_time", _d),
+                ("rejection_time", _d), ("rejected", _i), ("accepted_new_fields", _l)]
+
+
+class FkqGain(ctypes.Structure):
+    _fields_ = [("L", _d * 18), ("Rc", _d), ("R_ref", _d * 9)]
+
+
+class FkqState(ctypes.Structure):
+    _fields_ = [("have_q", _i), ("q", _d * 4), ("b", _d * 3), ("omega_hat", _d * 3), ("heading_initialized", _i),
+                ("t_gyro", _d), ("t_accel", _d), ("t_mag", _d), ("t_mag_used", _d), ("dt_gyro", _d),
+                ("accel_gated", _i), ("have_accel_lp", _i), ("accel_lp", _d * 3), ("innovation_norm", _d),
+                ("mag_innovation", _d), ("rest", FkqRest), ("mag", FkqMagDetector), ("P", _d * 36),
+                ("active", _i), ("gains", _i), ("gain", FkqGain * 3), ("steps", _l), ("horizon", _d),
+                ("refreshes", _l)]
+
+
+class FkqStream(ctypes.Structure):
+    _fields_ = [("n", _l), ("t", ctypes.c_void_p), ("v", ctypes.c_void_p), ("stride", _l)]
+
+
+_declared: set[int] = set()
+
+
+def _lib() -> ctypes.CDLL:
+    """The core library with the fkq_* functions declared (and the struct mirrors checked) once."""
+    lib = library()
+    if id(lib) in _declared:
+        return lib
+    vp = ctypes.c_void_p
+    try:
+        lib.fkq_struct_size.argtypes = [ctypes.c_int]
+    except AttributeError:
+        raise CCoreError("the C core library has no quaternion core (fkq_*): it was built without "
+                         "quaternion.c; rebuild it") from None
+    lib.fkq_struct_size.restype = ctypes.c_size_t
+    lib.fkq_check_params.argtypes = [vp, ctypes.c_char_p, ctypes.c_size_t]
+    lib.fkq_init_workspace.argtypes = [vp, vp]
+    lib.fkq_init_workspace.restype = None
+    lib.fkq_init_state.argtypes = [vp]
+    lib.fkq_init_state.restype = None
+    lib.fkq_drive.argtypes = [vp, vp, vp, vp, ctypes.c_int, _l, vp, vp, vp, vp, vp]
+    lib.fkq_observer_gain.argtypes = [vp, vp, vp, ctypes.c_int, vp, vp, vp, _d, vp, vp]
+    for name, which, cls in (("fkq_params", 0, FkqParams), ("fkq_state", 1, FkqState), ("fkq_stream", 3, FkqStream)):
+        if lib.fkq_struct_size(which) != ctypes.sizeof(cls):
+            raise CCoreError(f"struct {name} of the C core ({lib.fkq_struct_size(which)} bytes) does not match "
+                             f"its ctypes mirror ({ctypes.sizeof(cls)} bytes): update fusionkit/fmu/qcore.py")
+    _declared.add(id(lib))
+    return lib
+
+
+def quaternion_available() -> bool:
+    """True when the C core with the quaternion family can be used (warns once, like ccore, when not)."""
+    if not available():
+        return False
+    try:
+        _lib()
+        return True
+    except CCoreError:
+        return False
+
+
+def quaternion_unavailable_reason() -> str:
+    reason = unavailable_reason()
+    if reason:
+        return reason
+    try:
+        _lib()
+    except CCoreError as exc:
+        return str(exc)
+    return ""
+
+
+def make_params(estimator: str, params: Mapping[str, Any]) -> FkqParams:
+    """The C ``fkq_params`` of the estimator's full param dict; ValueError (the core's reason) when refused."""
+    if estimator not in _ESTIMATOR_CODE:
+        raise ValueError(f"estimator must be one of {', '.join(ESTIMATORS)}, got {estimator!r}")
+    p = FkqParams()
+    p.estimator = _ESTIMATOR_CODE[estimator]
+    for name in _FLOAT_PARAMS:
+        setattr(p, name, float(params[name]))
+    if estimator == "bplpo_quaternion":
+        p.gain_refresh_steps = int(params["gain_refresh_steps"])
+        p.hybrid_order = int(params["hybrid_order"])
+        p.hybrid_intervals = int(params["hybrid_intervals"])
+    else:
+        p.gain_refresh_steps, p.hybrid_order, p.hybrid_intervals = 1, 2, 1
+    msg = ctypes.create_string_buffer(256)
+    if _lib().fkq_check_params(ctypes.byref(p), msg, 256) != 0:
+        raise ValueError(f"{estimator}: {msg.value.decode()}")
+    return p
+
+
+def _addr(a: np.ndarray) -> int:
+    return a.__array_interface__["data"][0]
+
+
+class QuaternionCore:
+    """One C quaternion filter (``mekf`` or ``bplpo_quaternion``): params, state and workspace.
+
+    ``params``: the estimator's full params (defaults filled in). The state carries over between
+    :meth:`drive` calls, so a run split into windows equals an unbroken one.
+    """
+
+    def __init__(self, estimator: str, params: Mapping[str, Any]) -> None:
+        self.estimator = estimator
+        self._lib = _lib()
+        self._p = make_params(estimator, params)
+        self._s = FkqState()
+        self._w = ctypes.create_string_buffer(self._lib.fkq_struct_size(2))
+        self._lib.fkq_init_workspace(ctypes.byref(self._p), self._w)
+        self._lib.fkq_init_state(ctypes.byref(self._s))
+        self._streams = (FkqStream * 3)()
+        self._counts = (ctypes.c_long * len(COUNT_NAMES))()
+        self._counts_np = np.frombuffer(self._counts, dtype=np.int_)
+        self._n_rows = ctypes.c_long(0)
+        self._fixed = (ctypes.byref(self._p), self._w, ctypes.byref(self._s), ctypes.byref(self._streams))
+        self._tail = (ctypes.byref(self._n_rows), ctypes.byref(self._counts))
+
+    # state ---------------------------------------------------------------------------------------
+    def get_state(self) -> bytes:
+        """A copy of the whole filter state (``fkq_state``), for :meth:`set_state`."""
+        return ctypes.string_at(ctypes.addressof(self._s), ctypes.sizeof(self._s))
+
+    def set_state(self, state: bytes) -> None:
+        """Restore a state taken by :meth:`get_state` of a filter with the same params."""
+        if len(state) != ctypes.sizeof(self._s):
+            raise ValueError(f"a {self.estimator} C state has {ctypes.sizeof(self._s)} bytes, got {len(state)}")
+        ctypes.memmove(ctypes.addressof(self._s), state, len(state))
+
+    @property
+    def raw_state(self) -> FkqState:
+        """The live C state (read it; write only through :meth:`set_state`)."""
+        return self._s
+
+    @property
+    def q(self) -> np.ndarray | None:
+        return np.array(self._s.q[:]) if self._s.have_q else None
+
+    @property
+    def b(self) -> np.ndarray:
+        return np.array(self._s.b[:])
+
+    @property
+    def P(self) -> np.ndarray:
+        return np.array(self._s.P[:]).reshape(6, 6)
+
+    # the driver ----------------------------------------------------------------------------------
+    def drive(self, streams: Mapping[str, tuple[np.ndarray, np.ndarray]], has_mag: bool,
+              order: tuple[np.ndarray, np.ndarray] | None = None) -> tuple[np.ndarray, dict[str, int]]:
+        """Run the event loop over a window.
+
+        streams: port name -> (t (n,), values (n, 3)), float64; absent ports are left out. order: the
+        event order (port index into :data:`PORTS`, row) as records.merge_order gives it, or None when
+        every stream is sorted in time (the core merges them in the same order). Returns the rows
+        (k, :data:`ROW`) and the counter increments {name: n}.
+        """
+        refs = []
+        n_gyro = 0
+        for k, name in enumerate(PORTS):
+            st = self._streams[k]
+            if name not in streams or len(streams[name][0]) == 0:
+                st.n, st.t, st.v, st.stride = 0, None, None, 0
+                continue
+            t, v = streams[name]
+            t = np.ascontiguousarray(t, dtype=np.float64)
+            v = np.ascontiguousarray(v, dtype=np.float64)
+            if v.ndim != 2 or v.shape[0] != t.shape[0] or v.shape[1] < 3:
+                raise ValueError(f"port {name}: values must have shape (n, 3) with n = {t.shape[0]}, got {v.shape}")
+            refs += [t, v]
+            st.n, st.t, st.v, st.stride = t.shape[0], _addr(t), _addr(v), v.shape[1]
+            if name == "gyro":
+                n_gyro = t.shape[0]
+        rows = np.empty((n_gyro, ROW))
+        self._counts_np[:] = 0
+        if order is None:
+            ev_port = ev_row = None
+            n_events = 0
+        else:
+            ev_port = np.ascontiguousarray(order[0], dtype=np.intc)
+            ev_row = np.ascontiguousarray(order[1], dtype=np.int_)
+            n_events = ev_port.shape[0]
+        self._lib.fkq_drive(*self._fixed, int(has_mag), n_events, None if ev_port is None else _addr(ev_port),
+                            None if ev_row is None else _addr(ev_row), _addr(rows), *self._tail)
+        ctypes.memset(self._streams, 0, ctypes.sizeof(self._streams))   # no stale pointers
+        del refs
+        counts = self._counts_np
+        inc = {COUNT_NAMES[i]: int(counts[i]) for i in np.flatnonzero(counts)} if counts.any() else {}
+        return rows[:self._n_rows.value], inc
+
+
+def observer_gain(params: Mapping[str, Any], omega_hat: Any, H: Any, rv: Any, Sigma0: Any, T: float
+                  ) -> tuple[np.ndarray, np.ndarray]:
+    """``(L, Sigma)`` of the C core's observer gain for the quaternion model (``fkq_observer_gain``), to test
+    it against :func:`fusionkit.math.lq.observer_gain`. params: bplpo_quaternion's full params."""
+    lib = _lib()
+    p = make_params("bplpo_quaternion", params)
+    w = ctypes.create_string_buffer(lib.fkq_struct_size(2))
+    lib.fkq_init_workspace(ctypes.byref(p), w)
+    om = np.ascontiguousarray(omega_hat, dtype=np.float64)
+    Hm = np.ascontiguousarray(np.atleast_2d(H), dtype=np.float64)
+    e = Hm.shape[0]
+    r = np.ascontiguousarray(np.broadcast_to(np.asarray(rv, float), (e,)), dtype=np.float64)
+    S0 = np.ascontiguousarray(Sigma0, dtype=np.float64)
+    Sigma = np.empty((6, 6))
+    L = np.empty((6, e))
+    st = lib.fkq_observer_gain(ctypes.byref(p), w, _addr(om), e, _addr(Hm), _addr(r), _addr(S0), float(T),
+                               _addr(Sigma), _addr(L))
+    if st != 0:
+        raise CCoreError(f"fkq_observer_gain failed with status {st}")
+    return L, Sigma
+
+
+__all__ = ["COUNT_NAMES", "ESTIMATORS", "PORTS", "ROW", "QuaternionCore", "make_params", "observer_gain",
+           "quaternion_available", "quaternion_unavailable_reason"]
