@@ -1,0 +1,379 @@
+"""``backend: c`` of the quaternion estimators (``mekf``, ``bplpo`` with ``model: quaternion``) against
+``backend: numpy`` (the Python reference, fusionkit/estimators/_quaternion_common.py).
+
+The C core (fusionkit/fmu/csrc/quaternion.c, bound by fusionkit/fmu/qcore.py) must give the same
+outputs: attitude within 1e-9 rad, bias (and its 1-sigma) within 1e-12 rad/s, the status flags (rest,
+accel_gated, mag_rejected, mag_available) identical, the same rows at the same times, the same counters and
+warnings. On the simulated experiment (tumbling through pitch +-90 deg, rest phases, a magnet), on
+synthetic streams that exercise every input rule, on the two committed BROAD fixtures (9D and 6D), and
+(slow) on every BROAD trial in ../shared/data. A run split into windows must equal an unbroken run, and
+a state taken out of one filter and put into another must continue it exactly.
+"""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from fusionkit.estimators._quaternion_common import STATUS, default_params
+from fusionkit.estimators.bplpo_node import Bplpo
+from fusionkit.estimators.bplpo_quaternion import QuaternionBplpo
+from fusionkit.estimators.mekf import Mekf
+from fusionkit.fmu import qcore
+from fusionkit.math import lq
+from fusionkit.math import rotations as rot
+from fusionkit.models import quaternion as qm
+from fusionkit.node import NodeContext
+from fusionkit.records import ACCEL, GYRO, MAG, Chunk, merge_order
+
+from .quaternion_sim import clean_field_params, simulate
+
+ATT_TOL = 1e-9        # rad
+BIAS_TOL = 1e-12      # rad/s
+INNOV_TOL = 1e-8      # rad: innovation_norm is an acos near 0, which amplifies round-off (d acos / dc ~ 1/angle)
+FLAGS = ("rest", "accel_gated", "mag_rejected", "mag_available")
+FIXTURES = Path(__file__).resolve().parents[1] / "fixtures" / "broad"
+SHARED_BROAD = Path(__file__).resolve().parents[3] / "shared" / "data" / "broad"
+
+pytestmark = pytest.mark.skipif(not qcore.quaternion_available(),
+                                reason="no C compiler: the quaternion C core cannot be built")
+
+VARIANTS = [
+    (Mekf, {}),
+    (QuaternionBplpo, {}),
+    (QuaternionBplpo, {"gain_refresh_steps": 1}),
+    (QuaternionBplpo, {"gain_refresh_steps": 3, "hybrid_order": 3, "hybrid_intervals": 2}),
+]
+IDS = [f"{c.name}-{'-'.join(f'{k}{v}' for k, v in x.items()) or 'default'}" for c, x in VARIANTS]
+
+
+# ----------------------------------------------------------------------------------------------
+# helpers
+# ----------------------------------------------------------------------------------------------
+
+def _node(cls, backend, params=None, ctx=None, **kw):
+    p = dict(params) if params is not None else default_params(cls.params)
+    p.update(kw, backend=backend)
+    node = cls(p, ctx or NodeContext(cls.name))
+    assert backend == "auto" or node.backend == backend
+    return node
+
+
+def _windows(node, inputs: dict[str, Chunk], edges) -> dict[str, Chunk]:
+    """Feed the inputs in windows [edges[k], edges[k+1]); concatenated outputs."""
+    outs: dict[str, list] = {}
+    for a, b in zip(edges[:-1], edges[1:]):
+        window = {k: c.slice_time(a, b) if hasattr(c, "slice_time") else _cut(c, a, b) for k, c in inputs.items()}
+        for k, c in node.process(window, b).items():
+            if len(c):
+                outs.setdefault(k, []).append(c)
+    return {k: Chunk.concat(v) for k, v in outs.items()}
+
+
+def _cut(c: Chunk, a: float, b: float) -> Chunk:
+    keep = (c.t >= a) & (c.t < b)
+    return Chunk(c.rtype, c.t[keep], c.values[keep])
+
+
+def assert_same_outputs(a: dict[str, Chunk], b: dict[str, Chunk]) -> None:
+    assert set(a) == set(b) == {"attitude", "bias", "status"}
+    for port in a:
+        np.testing.assert_array_equal(a[port].t, b[port].t, err_msg=port)
+    att_a, att_b = a["attitude"], b["attitude"]
+    qa, qb = att_a.cols("qw", "qx", "qy", "qz"), att_b.cols("qw", "qx", "qy", "qz")
+    # rotation angle between the two estimates, and the Euler angles (continuous away from +-90 deg pitch)
+    dq = rot.quat_mul(qa, rot.quat_conj(qb))
+    angle = 2 * np.arctan2(np.linalg.norm(dq[:, 1:], axis=1), np.abs(dq[:, 0]))
+    assert angle.max() <= ATT_TOL, angle.max()
+    assert np.abs(qa - qb).max() <= ATT_TOL
+    bias = np.abs(a["bias"].values - b["bias"].values)
+    assert bias.max() <= BIAS_TOL, bias.max(axis=0)
+    sa, sb = a["status"], b["status"]
+    for flag in FLAGS:
+        np.testing.assert_array_equal(sa.col(flag), sb.col(flag), err_msg=flag)
+    for name in ("innovation_norm", "mag_innovation", "heading_sigma"):
+        d = np.abs(sa.col(name) - sb.col(name))
+        assert d.max() <= (INNOV_TOL if name == "innovation_norm" else ATT_TOL), (name, d.max())
+
+
+def _sim_inputs(sim, with_mag=True) -> dict[str, Chunk]:
+    inputs = {"gyro": Chunk(GYRO, sim.t, sim.gyro), "accel": Chunk(ACCEL, sim.t, sim.accel)}
+    if with_mag:
+        inputs["mag"] = Chunk(MAG, sim.t, sim.mag)
+    return inputs
+
+
+@pytest.fixture(scope="module")
+def magnet_sim():
+    return simulate(magnet_window=(14.0, 19.0))
+
+
+# ----------------------------------------------------------------------------------------------
+# the simulated experiment
+# ----------------------------------------------------------------------------------------------
+
+@pytest.mark.parametrize("with_mag", [True, False], ids=["9D", "6D"])
+@pytest.mark.parametrize("cls,extra", VARIANTS, ids=IDS)
+def test_simulated_experiment_c_equals_numpy(cls, extra, with_mag, magnet_sim):
+    """Tumbling through pitch +-90 deg at 4 rad/s, two rest phases, a magnet near the sensor for 5 s."""
+    params = clean_field_params(cls, **extra)
+    inputs = _sim_inputs(magnet_sim, with_mag)
+    edges = np.arange(0.0, 41.0, 0.5)
+    ctx_n, ctx_c = NodeContext("q"), NodeContext("q")
+    a = _windows(_node(cls, "numpy", params, ctx_n), inputs, edges)
+    b = _windows(_node(cls, "c", params, ctx_c), inputs, edges)
+    assert_same_outputs(a, b)
+    assert ctx_n.counters == ctx_c.counters and ctx_n.warnings == ctx_c.warnings
+    st = b["status"]
+    # the run exercised what it is meant to: rest, motion, and (9D) the magnet's rejection
+    assert st.col("rest").any() and not st.col("rest").all()
+    if with_mag:
+        assert ctx_c.counters.get("mag_rejected", 0) > 50 and st.col("mag_available").any()
+    else:
+        assert not st.col("mag_available").any()
+
+
+def test_bplpo_node_with_model_quaternion_c_equals_numpy(magnet_sim):
+    """The registered ``bplpo`` plugin with ``model: quaternion`` passes ``backend`` to the quaternion observer."""
+    base = {p.name: p.default for p in Bplpo.params}
+    base.update(clean_field_params(QuaternionBplpo), model="quaternion")
+    base = {k: v for k, v in base.items() if k in {p.name for p in Bplpo.params}}
+    inputs = _sim_inputs(magnet_sim)
+    outs = {}
+    for backend in ("numpy", "c"):
+        node = Bplpo({**base, "backend": backend}, NodeContext("bplpo"))
+        assert node.impl.backend == backend
+        outs[backend] = node.process(inputs, 41.0)
+    assert_same_outputs(outs["numpy"], outs["c"])
+
+
+# ----------------------------------------------------------------------------------------------
+# every input rule, on synthetic streams
+# ----------------------------------------------------------------------------------------------
+
+def synthetic_streams() -> dict[str, Chunk]:
+    """The simulation with NaN samples, a repeated and a backwards gyro time, a zero accelerometer sample,
+    a degenerate field, a tap and a sustained acceleration (gated), and the magnetometer at its own rate."""
+    sim = simulate(duration=24.0, seed=5)
+    t = sim.t.copy()
+    gyr, acc = sim.gyro.copy(), sim.accel.copy()
+    acc[300] = np.nan
+    gyr[310] = np.nan
+    acc[400] = 0.0
+    acc[1200:1203] += np.array([0.0, 40.0, 0.0])
+    sus = (t >= 15.0) & (t < 19.0)
+    R = rot.quat_to_matrix(sim.q[sus])
+    acc[sus] += np.einsum("nji,j->ni", R, np.array([3.0, 0.0, -3.0]))
+    tg = t.copy()
+    tg[500] = tg[499]              # a repeated gyro time
+    tg[800] = tg[798]              # a gyro time before the previous one
+    # magnetometer at 37 Hz, offset from the gyro clock, one NaN sample and one degenerate (vertical) field
+    tm = np.arange(0.013, t[-1], 1 / 37.0)
+    qm_ = rot.quat_normalize(np.array([np.interp(tm, t, sim.q[:, i]) for i in range(4)]).T)
+    mag = np.einsum("nji,j->ni", rot.quat_to_matrix(qm_), np.array([18.0, 1.5, 46.0]))
+    mag[100] = np.nan
+    mag[200] = 0.0
+    return {"gyro": Chunk(GYRO, tg, gyr), "accel": Chunk(ACCEL, t, acc), "mag": Chunk(MAG, tm, mag)}
+
+
+@pytest.mark.parametrize("cls,extra", VARIANTS, ids=IDS)
+def test_input_rules_c_equals_numpy(cls, extra):
+    inputs = synthetic_streams()
+    edges = np.append(np.arange(0.0, 24.0, 1.0), 25.0)
+    params = clean_field_params(cls, **extra)
+    ctx_n, ctx_c = NodeContext("q"), NodeContext("q")
+    node_n, node_c = _node(cls, "numpy", params, ctx_n), _node(cls, "c", params, ctx_c)
+    a = _windows(node_n, inputs, edges)
+    b = _windows(node_c, inputs, edges)
+    # a late window with a gyro sample older than the last one (within a window merge_order sorts)
+    late = {"gyro": Chunk(GYRO, np.array([10.0]), np.zeros((1, 3)))}
+    assert not any(len(c) for c in node_n.process(late, 26.0).values())
+    assert not any(len(c) for c in node_c.process(late, 26.0).values())
+    assert_same_outputs(a, b)
+    assert ctx_n.counters == ctx_c.counters and ctx_n.warnings == ctx_c.warnings
+    for key in ("nan_gyro", "nan_accel", "nan_mag", "gyro_out_of_order", "accel_zero", "accel_gated",
+                "mag_degenerate"):
+        assert ctx_c.counters.get(key, 0) >= 1, key
+
+
+def test_unsorted_chunk_takes_the_merge_order():
+    """A window whose gyro times go backwards is consumed in merge_order's order by both backends."""
+    inputs = synthetic_streams()
+    g = inputs["gyro"]
+    tg = g.t.copy()
+    tg[1000], tg[1001] = tg[1001], tg[1000]
+    inputs["gyro"] = Chunk(GYRO, tg, g.values)
+    chunks = {k: inputs[k] for k in ("gyro", "accel", "mag")}
+    ports, _ = merge_order(chunks, ("gyro", "accel", "mag"))
+    assert len(ports) == sum(len(c) for c in chunks.values())
+    ctx_n, ctx_c = NodeContext("q"), NodeContext("q")
+    a = _node(Mekf, "numpy", clean_field_params(Mekf), ctx_n).process(inputs, 30.0)
+    b = _node(Mekf, "c", clean_field_params(Mekf), ctx_c).process(inputs, 30.0)
+    assert_same_outputs(a, b)
+    assert ctx_n.counters == ctx_c.counters
+
+
+# ----------------------------------------------------------------------------------------------
+# windows and state
+# ----------------------------------------------------------------------------------------------
+
+@pytest.mark.parametrize("cls,extra", VARIANTS[:3], ids=IDS[:3])
+def test_c_backend_does_not_depend_on_the_window_length(cls, extra):
+    inputs = synthetic_streams()
+    params = clean_field_params(cls, **extra)
+    whole = _node(cls, "c", params).process(inputs, 30.0)
+    for step in (0.013, 0.25, 1.0, 7.3):
+        split = _windows(_node(cls, "c", params), inputs, np.append(np.arange(0.0, 24.0, step), 30.0))
+        for port in whole:
+            np.testing.assert_array_equal(split[port].t, whole[port].t)
+            np.testing.assert_array_equal(split[port].values, whole[port].values)
+
+
+@pytest.mark.parametrize("cls,extra", VARIANTS[:3], ids=IDS[:3])
+def test_state_round_trip(cls, extra, magnet_sim):
+    """get_state / set_state: a filter restored into a fresh instance continues exactly; the C state equals
+    the numpy state (q, b, covariance, detectors) at the cut."""
+    params = clean_field_params(cls, **extra)
+    inputs = _sim_inputs(magnet_sim)
+    first = {k: _cut(c, 0.0, 21.0) for k, c in inputs.items()}
+    second = {k: _cut(c, 21.0, 41.0) for k, c in inputs.items()}
+    unbroken = _node(cls, "c", params)
+    unbroken.process(first, 21.0)
+    snapshot = unbroken._core.get_state()
+    ref = unbroken.process(second, 41.0)
+    restored = _node(cls, "c", params)
+    restored._core.set_state(snapshot)
+    again = restored.process(second, 41.0)
+    for port in ref:
+        np.testing.assert_array_equal(again[port].values, ref[port].values)
+    with pytest.raises(ValueError, match="bytes"):
+        restored._core.set_state(snapshot[:-8])
+    # the C state at the cut against the numpy state at the cut
+    numpy_node = _node(cls, "numpy", params)
+    numpy_node.process(first, 21.0)
+    c_node = _node(cls, "c", params)
+    c_node.process(first, 21.0)
+    st_n, raw = numpy_node.st, c_node._core.raw_state
+    assert np.abs(np.array(raw.q[:]) - st_n.q).max() < ATT_TOL
+    assert np.abs(np.array(raw.b[:]) - st_n.b).max() < BIAS_TOL
+    assert np.abs(np.array(raw.P[:]).reshape(6, 6) - numpy_node.P).max() < 1e-12
+    assert np.abs(np.array(raw.accel_lp[:]) - st_n.accel_lp).max() < 1e-9
+    assert raw.mag.accepted_new_fields == st_n.mag.accepted_new_fields
+    assert abs(raw.mag.ref_norm - st_n.mag.ref_norm) < 1e-9 and abs(raw.mag.ref_dip - st_n.mag.ref_dip) < 1e-12
+    assert bool(raw.heading_initialized) == st_n.heading_initialized
+    assert c_node.state_metadata().keys() == numpy_node.state_metadata().keys()
+    if cls is QuaternionBplpo:
+        assert c_node.refreshes == numpy_node.refreshes > 0
+
+
+# ----------------------------------------------------------------------------------------------
+# the gain alone, and backend selection
+# ----------------------------------------------------------------------------------------------
+
+@pytest.mark.parametrize("N,M,T", [(1, 2, 0.0035), (1, 2, 0.028), (2, 3, 0.05), (3, 1, 0.2), (1, 4, 0.5)])
+@pytest.mark.parametrize("channels", [("accel",), ("accel", "mag"), ("accel", "mag", "rest"), ("rest",)])
+def test_c_gain_equals_lq_observer_gain(N, M, T, channels):
+    """fkq_observer_gain against lq.observer_gain (structured and dense KKT) for the quaternion model."""
+    rng = np.random.default_rng(N * 100 + M * 10 + len(channels))
+    params = default_params(QuaternionBplpo.params)
+    params.update(hybrid_order=M, hybrid_intervals=N)
+    q = rot.quat_normalize(rng.standard_normal(4))
+    omega = rng.standard_normal(3) * 2.0
+    rows = {"accel": (qm.accel_jacobian(q), 0.5), "mag": (qm.mag_heading_jacobian(q), 0.09),
+            "rest": (np.hstack([np.zeros((3, 3)), np.eye(3)]), 9e-6)}
+    H = np.vstack([rows[c][0] for c in channels])
+    rv = np.concatenate([np.full(rows[c][0].shape[0], rows[c][1]) for c in channels])
+    A = rng.standard_normal((6, 6))
+    Sigma0 = A @ A.T * 1e-3 + np.eye(6) * 1e-4
+    F, G = qm.error_dynamics(omega)
+    Qw = np.diag([params["gyro_noise"] ** 2] * 3 + [params["gyro_bias_noise"] ** 2] * 3)
+    L, Sigma = qcore.observer_gain(params, omega, H, rv, Sigma0, T)
+    for method in ("structured", "dense"):
+        ref = lq.observer_gain(F, H, G, Qw, np.diag(rv), Sigma0, T, N, M, method=method)
+        np.testing.assert_allclose(Sigma, ref.Sigma, rtol=1e-10, atol=1e-14 * np.abs(ref.Sigma).max())
+        np.testing.assert_allclose(L, ref.L, rtol=1e-9, atol=1e-12 * np.abs(ref.L).max())
+
+
+def test_auto_is_c_when_available_and_c_refuses_bad_params():
+    assert _node(Mekf, "auto").backend == "c"
+    assert _node(QuaternionBplpo, "auto").backend == "c"
+    assert _node(QuaternionBplpo, "numpy").backend == "numpy"
+    with pytest.raises(ValueError, match="hybrid_order"):
+        qcore.make_params("bplpo_quaternion", {**default_params(QuaternionBplpo.params), "hybrid_order": 9})
+
+
+def test_status_layout_is_the_c_row_layout():
+    """The C row's status part is the STATUS record in its field order (qcore.ROW = 11 + 7)."""
+    assert qcore.ROW == 11 + len(STATUS.fields)
+
+
+# ----------------------------------------------------------------------------------------------
+# real recordings: BROAD
+# ----------------------------------------------------------------------------------------------
+
+def _broad_inputs(path: Path, t0: float | None = None, t1: float | None = None, with_mag: bool = True):
+    from fusionkit.sources.broad import broad_sensor_to_frd, load_broad
+    d = load_broad(path)
+    t = np.arange(d["imu_gyr"].shape[0]) / float(d["sampling_rate"])
+    keep = np.ones(t.shape, bool)
+    if t0 is not None:
+        keep &= (t >= t0) & (t < t1)
+    inputs = {"gyro": Chunk(GYRO, t[keep], broad_sensor_to_frd(d["imu_gyr"][keep])),
+              "accel": Chunk(ACCEL, t[keep], broad_sensor_to_frd(d["imu_acc"][keep]))}
+    if with_mag:
+        inputs["mag"] = Chunk(MAG, t[keep], broad_sensor_to_frd(d["imu_mag"][keep]))
+    return inputs
+
+
+def _parity_on(inputs, cls, extra, window=1.0):
+    t_end = max(float(c.t[-1]) for c in inputs.values()) + window
+    edges = np.append(np.arange(float(inputs["gyro"].t[0]), t_end, window), t_end)
+    params = {**default_params(cls.params), **extra}
+    ctx_n, ctx_c = NodeContext("q"), NodeContext("q")
+    a = _windows(_node(cls, "numpy", params, ctx_n), inputs, edges)
+    b = _windows(_node(cls, "c", params, ctx_c), inputs, edges)
+    assert_same_outputs(a, b)
+    assert ctx_n.counters == ctx_c.counters and ctx_n.warnings == ctx_c.warnings
+    return b
+
+
+@pytest.mark.parametrize("with_mag", [True, False], ids=["9D", "6D"])
+@pytest.mark.parametrize("cls,extra", VARIANTS[:3], ids=IDS[:3])
+@pytest.mark.parametrize("fixture", ["01_undisturbed_slow_rotation_A_cut.mat",
+                                     "02_undisturbed_slow_rotation_B_cut.hdf5"])
+def test_broad_fixtures_c_equals_numpy(fixture, cls, extra, with_mag):
+    """The two committed BROAD cuts (286 Hz; 01: 3 s at rest, 02: rest, then hand-held rotation), with and
+    without the magnetometer."""
+    b = _parity_on(_broad_inputs(FIXTURES / fixture, with_mag=with_mag), cls, extra)
+    assert b["status"].col("rest").any()
+    if fixture.startswith("02"):
+        assert np.ptp(b["attitude"].col("roll")) > 0.1 and not b["status"].col("rest").all()
+
+
+def _shared_trials() -> list[Path]:
+    if not SHARED_BROAD.is_dir():
+        return []
+    return sorted(p for p in SHARED_BROAD.iterdir() if p.suffix in (".hdf5", ".mat"))
+
+
+CUT = 20.0   # s per cut: the numpy reference runs at about 8,000 samples/s
+
+
+@pytest.mark.slow
+@pytest.mark.skipif(not _shared_trials(), reason=f"the BROAD trials are not in {SHARED_BROAD}")
+@pytest.mark.parametrize("trial", [p.name for p in _shared_trials()] or ["none"])
+def test_every_shared_broad_trial_c_equals_numpy(trial):
+    """Every BROAD trial in ../shared/data, two cuts of 20 s each: the start (rest, then motion) and the
+    middle (motion, and the disturbances of the disturbed trials), 9D and 6D, mekf and bplpo quaternion."""
+    path = SHARED_BROAD / trial
+    from fusionkit.sources.broad import load_broad
+    n = load_broad(path)["imu_gyr"].shape[0]
+    duration = n / (2000.0 / 7.0)
+    mid = 0.5 * duration - 0.5 * CUT
+    for t0, modes in ((0.0, (True, False)), (mid, (True,))):
+        for with_mag in modes:
+            inputs = _broad_inputs(path, t0, t0 + CUT, with_mag)
+            for cls, extra in ((Mekf, {}), (QuaternionBplpo, {})):
+                _parity_on(inputs, cls, extra)
