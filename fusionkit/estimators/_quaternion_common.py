@@ -463,13 +463,13 @@ class QuaternionEstimator(Estimator):
         in_order = all(bool(np.all(c.t[1:] >= c.t[:-1])) for c in chunks.values())
         # the C core merges time-sorted streams itself; otherwise it follows merge_order's order
         order = None if in_order else merge_order(chunks, PRIORITY)
-        rows, counts = self._core.drive({k: (c.t, c.values) for k, c in chunks.items()}, "mag" in chunks, order)
+        out, counts = self._core.drive({k: (c.t, c.values) for k, c in chunks.items()}, "mag" in chunks, order)
         for name, n in counts.items():
             self.ctx.count(name, n)
         self._sync_from_c()
-        if not len(rows):
-            return self._chunks(np.empty(0), np.empty((0, 4)), np.empty((0, 3)), np.empty((0, 3)), np.empty((0, 7)))
-        return self._chunks(rows[:, 0], rows[:, 1:5], rows[:, 5:8], rows[:, 8:11], rows[:, 11:18])
+        t = out["t"]
+        return {"attitude": Chunk(ATTITUDE, t, out["attitude"]), "bias": Chunk(GYRO_BIAS, t, out["bias"]),
+                "status": Chunk(STATUS, t, out["status"])}
 
     def _sync_from_c(self) -> None:
         """The numpy-side views of the state (st.q, st.b, P) follow the C state, for introspection."""

@@ -31,8 +31,8 @@ PORTS = ("gyro", "accel", "mag")
 COUNT_NAMES = ("nan_gyro", "nan_accel", "nan_mag", "gyro_out_of_order", "accel_zero", "accel_gated",
                "mag_degenerate", "mag_rejected")
 """The plugin's counter names of the C core's counters (fkq_count), in order."""
-ROW = 18
-"""Values per output row: t, q (4), b (3), P diagonal of the bias (3), the status record (7)."""
+ATTITUDE, BIAS, STATUS = 7, 6, 7
+"""Values per output row of the attitude (roll, pitch, heading, q), bias (b, 1-sigma) and status records."""
 
 _FLOAT_PARAMS = ("gravity", "gyro_noise", "gyro_bias_noise", "gyro_bias_sigma0", "accel_noise", "accel_filter_time",
                  "accel_dynamic_time", "accel_gate", "mag_noise", "declination", "mag_norm_threshold",
@@ -75,6 +75,11 @@ class FkqStream(ctypes.Structure):
     _fields_ = [("n", _l), ("t", ctypes.c_void_p), ("v", ctypes.c_void_p), ("stride", _l)]
 
 
+class FkqOut(ctypes.Structure):
+    _fields_ = [("t", ctypes.c_void_p), ("attitude", ctypes.c_void_p), ("bias", ctypes.c_void_p),
+                ("status", ctypes.c_void_p)]
+
+
 _declared: set[int] = set()
 
 
@@ -97,7 +102,8 @@ def _lib() -> ctypes.CDLL:
     lib.fkq_init_state.restype = None
     lib.fkq_drive.argtypes = [vp, vp, vp, vp, ctypes.c_int, _l, vp, vp, vp, vp, vp]
     lib.fkq_observer_gain.argtypes = [vp, vp, vp, ctypes.c_int, vp, vp, vp, _d, vp, vp]
-    for name, which, cls in (("fkq_params", 0, FkqParams), ("fkq_state", 1, FkqState), ("fkq_stream", 3, FkqStream)):
+    for name, which, cls in (("fkq_params", 0, FkqParams), ("fkq_state", 1, FkqState), ("fkq_stream", 3, FkqStream),
+                             ("fkq_out", 4, FkqOut)):
         if lib.fkq_struct_size(which) != ctypes.sizeof(cls):
             raise CCoreError(f"struct {name} of the C core ({lib.fkq_struct_size(which)} bytes) does not match "
                              f"its ctypes mirror ({ctypes.sizeof(cls)} bytes): update fusionkit/fmu/qcore.py")
@@ -170,8 +176,9 @@ class QuaternionCore:
         self._counts = (ctypes.c_long * len(COUNT_NAMES))()
         self._counts_np = np.frombuffer(self._counts, dtype=np.int_)
         self._n_rows = ctypes.c_long(0)
+        self._out = FkqOut()
         self._fixed = (ctypes.byref(self._p), self._w, ctypes.byref(self._s), ctypes.byref(self._streams))
-        self._tail = (ctypes.byref(self._n_rows), ctypes.byref(self._counts))
+        self._tail = (ctypes.byref(self._out), ctypes.byref(self._n_rows), ctypes.byref(self._counts))
 
     # state ---------------------------------------------------------------------------------------
     def get_state(self) -> bytes:
@@ -203,13 +210,14 @@ class QuaternionCore:
 
     # the driver ----------------------------------------------------------------------------------
     def drive(self, streams: Mapping[str, tuple[np.ndarray, np.ndarray]], has_mag: bool,
-              order: tuple[np.ndarray, np.ndarray] | None = None) -> tuple[np.ndarray, dict[str, int]]:
+              order: tuple[np.ndarray, np.ndarray] | None = None) -> tuple[dict[str, np.ndarray], dict[str, int]]:
         """Run the event loop over a window.
 
         streams: port name -> (t (n,), values (n, 3)), float64; absent ports are left out. order: the
         event order (port index into :data:`PORTS`, row) as records.merge_order gives it, or None when
-        every stream is sorted in time (the core merges them in the same order). Returns the rows
-        (k, :data:`ROW`) and the counter increments {name: n}.
+        every stream is sorted in time (the core merges them in the same order). Returns the output
+        arrays ``t`` (k,), ``attitude`` (k, 7), ``bias`` (k, 6), ``status`` (k, 7) (the plugin's record
+        layouts) and the counter increments {name: n}.
         """
         refs = []
         n_gyro = 0
@@ -227,7 +235,11 @@ class QuaternionCore:
             st.n, st.t, st.v, st.stride = t.shape[0], _addr(t), _addr(v), v.shape[1]
             if name == "gyro":
                 n_gyro = t.shape[0]
-        rows = np.empty((n_gyro, ROW))
+        m = n_gyro
+        out = {"t": np.empty(m), "attitude": np.empty((m, ATTITUDE)), "bias": np.empty((m, BIAS)),
+               "status": np.empty((m, STATUS))}
+        o = self._out
+        o.t, o.attitude, o.bias, o.status = (_addr(out[k]) for k in ("t", "attitude", "bias", "status"))
         self._counts_np[:] = 0
         if order is None:
             ev_port = ev_row = None
@@ -237,12 +249,13 @@ class QuaternionCore:
             ev_row = np.ascontiguousarray(order[1], dtype=np.int_)
             n_events = ev_port.shape[0]
         self._lib.fkq_drive(*self._fixed, int(has_mag), n_events, None if ev_port is None else _addr(ev_port),
-                            None if ev_row is None else _addr(ev_row), _addr(rows), *self._tail)
+                            None if ev_row is None else _addr(ev_row), *self._tail)
         ctypes.memset(self._streams, 0, ctypes.sizeof(self._streams))   # no stale pointers
         del refs
+        k = self._n_rows.value
         counts = self._counts_np
         inc = {COUNT_NAMES[i]: int(counts[i]) for i in np.flatnonzero(counts)} if counts.any() else {}
-        return rows[:self._n_rows.value], inc
+        return ({name: a[:k] for name, a in out.items()} if k < m else out), inc
 
 
 def observer_gain(params: Mapping[str, Any], omega_hat: Any, H: Any, rv: Any, Sigma0: Any, T: float
@@ -267,5 +280,5 @@ def observer_gain(params: Mapping[str, Any], omega_hat: Any, H: Any, rv: Any, Si
     return L, Sigma
 
 
-__all__ = ["COUNT_NAMES", "ESTIMATORS", "PORTS", "ROW", "QuaternionCore", "make_params", "observer_gain",
+__all__ = ["ATTITUDE", "BIAS", "COUNT_NAMES", "ESTIMATORS", "PORTS", "STATUS", "QuaternionCore", "make_params", "observer_gain",
            "quaternion_available", "quaternion_unavailable_reason"]

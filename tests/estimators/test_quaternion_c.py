@@ -304,9 +304,11 @@ def test_auto_is_c_when_available_and_c_refuses_bad_params():
         qcore.make_params("bplpo_quaternion", {**default_params(QuaternionBplpo.params), "hybrid_order": 9})
 
 
-def test_status_layout_is_the_c_row_layout():
-    """The C row's status part is the STATUS record in its field order (qcore.ROW = 11 + 7)."""
-    assert qcore.ROW == 11 + len(STATUS.fields)
+def test_output_layouts_are_the_records():
+    """The C core writes the plugin's records directly: attitude, gyro_bias and the status record."""
+    from fusionkit.records import ATTITUDE, GYRO_BIAS
+    assert (qcore.ATTITUDE, qcore.BIAS, qcore.STATUS) == (len(ATTITUDE.fields), len(GYRO_BIAS.fields),
+                                                          len(STATUS.fields))
 
 
 # ----------------------------------------------------------------------------------------------

@@ -889,23 +889,52 @@ void fkq_mag(const fkq_params *p, const fkq_workspace *w, fkq_state *s, double t
     apply_correction(s, dx);
 }
 
-/* _emit */
-void fkq_row(const fkq_params *p, const fkq_state *s, int has_mag, double row[FKQ_ROW])
+/* rotations.wrap_pi: pi - mod(pi - a, 2 pi) with numpy's floor modulo */
+static double wrap_pi(double a)
+{
+    const double two_pi = 2.0 * FKQ_PI;
+    double r = fmod(FKQ_PI - a, two_pi);
+    if (r != 0.0) {
+        if (r < 0.0) r += two_pi;
+    } else {
+        r = 0.0;
+    }
+    return FKQ_PI - r;
+}
+
+/* _emit and _chunks: the output rows */
+void fkq_row(const fkq_params *p, const fkq_state *s, int has_mag, const fkq_out *o, long k)
 {
     const double t = s->t_gyro;
-    row[0] = t;
-    memcpy(row + 1, s->q, 4 * sizeof(double));
-    memcpy(row + 5, s->b, 3 * sizeof(double));
-    row[8] = s->P[21];
-    row[9] = s->P[28];
-    row[10] = s->P[35];
-    row[11] = rest_at_rest(&s->rest, t, p);
-    row[12] = s->accel_gated;
-    row[13] = s->mag.rejected && has_mag;
-    row[14] = has_mag && mag_available(p, s, t);
-    row[15] = s->innovation_norm;
-    row[16] = s->mag_innovation;
-    row[17] = heading_sigma(s->P, s->q);
+    if (o->t) o->t[k] = t;
+    if (o->attitude) {
+        double *a = o->attitude + FKQ_ATTITUDE * k;
+        const double sg = s->q[0] < 0 ? -1.0 : 1.0;
+        double q[4];
+        for (int i = 0; i < 4; i++) q[i] = sg * s->q[i];
+        /* quat_to_euler normalises first */
+        const double n = sqrt(q[0] * q[0] + q[1] * q[1] + q[2] * q[2] + q[3] * q[3]);
+        const double w = q[0] / n, x = q[1] / n, y = q[2] / n, z = q[3] / n;
+        a[0] = atan2(2 * (w * x + y * z), 1 - 2 * (x * x + y * y));
+        a[1] = asin(fmax(-1.0, fmin(1.0, 2 * (w * y - x * z))));
+        a[2] = wrap_pi(atan2(2 * (w * z + x * y), 1 - 2 * (y * y + z * z)));
+        memcpy(a + 3, q, sizeof q);
+    }
+    if (o->bias) {
+        double *b = o->bias + FKQ_BIAS * k;
+        memcpy(b, s->b, 3 * sizeof(double));
+        for (int i = 0; i < 3; i++) b[3 + i] = sqrt(fmax(s->P[7 * (3 + i)], 0.0));
+    }
+    if (o->status) {
+        double *r = o->status + FKQ_STATUS * k;
+        r[0] = rest_at_rest(&s->rest, t, p);
+        r[1] = s->accel_gated;
+        r[2] = s->mag.rejected && has_mag;
+        r[3] = has_mag && mag_available(p, s, t);
+        r[4] = s->innovation_norm;
+        r[5] = s->mag_innovation;
+        r[6] = heading_sigma(s->P, s->q);
+    }
 }
 
 /* ------------------------------------------------------------------------------------------ */
@@ -918,7 +947,7 @@ FKQ_INLINE int all_finite3(const double *v)
 }
 
 int fkq_drive(const fkq_params *p, const fkq_workspace *w, fkq_state *s, const fkq_stream streams[FKQ_N_PORTS],
-              int has_mag, long n_events, const int *ev_port, const long *ev_row, double *rows, long *n_rows,
+              int has_mag, long n_events, const int *ev_port, const long *ev_row, const fkq_out *o, long *n_rows,
               long counts[FKQ_N_COUNTS])
 {
     static const int nan_count[FKQ_N_PORTS] = {FKQ_C_NAN_GYRO, FKQ_C_NAN_ACCEL, FKQ_C_NAN_MAG};
@@ -947,7 +976,7 @@ int fkq_drive(const fkq_params *p, const fkq_workspace *w, fkq_state *s, const f
         const double t = st->t[r];
         const double *v = st->v + r * st->stride;
         if (pending && t > s->t_gyro) {
-            fkq_row(p, s, has_mag, rows + FKQ_ROW * out++);
+            fkq_row(p, s, has_mag, o, out++);
             pending = 0;
         }
         if (!all_finite3(v)) {
@@ -958,7 +987,7 @@ int fkq_drive(const fkq_params *p, const fkq_workspace *w, fkq_state *s, const f
         else if (port == FKQ_PORT_ACCEL) fkq_accel(p, w, s, t, v, counts);
         else fkq_mag(p, w, s, t, v, counts);
     }
-    if (pending) fkq_row(p, s, has_mag, rows + FKQ_ROW * out++);
+    if (pending) fkq_row(p, s, has_mag, o, out++);
     *n_rows = out;
     return FKQ_OK;
 }
@@ -1061,6 +1090,7 @@ size_t fkq_struct_size(int which)
     case 1: return sizeof(fkq_state);
     case 2: return sizeof(fkq_workspace);
     case 3: return sizeof(fkq_stream);
+    case 4: return sizeof(fkq_out);
     default: return 0;
     }
 }

@@ -142,10 +142,20 @@ enum fkq_count { FKQ_C_NAN_GYRO = 0 /* nan_gyro */, FKQ_C_NAN_ACCEL /* nan_accel
 /* ports, in _quaternion_common.PRIORITY order (the order of events at equal times) */
 enum fkq_port { FKQ_PORT_GYRO = 0, FKQ_PORT_ACCEL = 1, FKQ_PORT_MAG = 2, FKQ_N_PORTS = 3 };
 
-/* One output row: t, q (w x y z, as the filter holds it), b (3), P diagonal of the bias (3), and the
- * status record (rest, accel_gated, mag_rejected, mag_available, innovation_norm, mag_innovation,
- * heading_sigma). */
-#define FKQ_ROW 18
+/* The output records of the plugin, one row per gyro sample (records ATTITUDE, GYRO_BIAS and the
+ * quaternion_status diagnostics; QuaternionEstimator._chunks): t (s); attitude (7): roll, pitch, heading
+ * (rad, ZYX, rotations.quat_to_euler) and q (w x y z, sign chosen with w >= 0); bias (6): b (rad/s) and
+ * its 1-sigma (rad/s); status (7): rest, accel_gated, mag_rejected, mag_available, innovation_norm,
+ * mag_innovation, heading_sigma. Row k of each array is written at index k (a NULL array is skipped). */
+#define FKQ_ATTITUDE 7
+#define FKQ_BIAS 6
+#define FKQ_STATUS 7
+typedef struct fkq_out {
+    double *t;
+    double *attitude;
+    double *bias;
+    double *status;
+} fkq_out;
 
 /* One input stream: n samples at times t, row k's three values at v + k * stride. n = 0: absent. */
 typedef struct fkq_stream {
@@ -170,17 +180,17 @@ void fkq_accel(const fkq_params *p, const fkq_workspace *w, fkq_state *s, double
                long counts[FKQ_N_COUNTS]);
 void fkq_mag(const fkq_params *p, const fkq_workspace *w, fkq_state *s, double t, const double m[3],
              long counts[FKQ_N_COUNTS]);
-/* The row of the last gyro sample (FKQ_ROW values); has_mag: the magnetometer port is connected. */
-void fkq_row(const fkq_params *p, const fkq_state *s, int has_mag, double row[FKQ_ROW]);
+/* Row k of the outputs, for the last gyro sample; has_mag: the magnetometer port is connected. */
+void fkq_row(const fkq_params *p, const fkq_state *s, int has_mag, const fkq_out *o, long k);
 
 /* ---- the driver over a window ----
  * streams: FKQ_N_PORTS streams (gyro, accel, mag). ev_port, ev_row: the event order of n_events events,
  * or NULL to merge the time-sorted streams here (in records.merge_order's order). has_mag: the
  * magnetometer port is connected (the status record's mag_rejected / mag_available are 0 without).
- * rows: room for at least streams[FKQ_PORT_GYRO].n rows of FKQ_ROW; *n_rows: rows written. counts are
+ * o: room for at least streams[FKQ_PORT_GYRO].n rows; *n_rows: rows written. counts are
  * incremented. The state carries over between calls: a run split into windows equals an unbroken one. */
 int fkq_drive(const fkq_params *p, const fkq_workspace *w, fkq_state *s, const fkq_stream streams[FKQ_N_PORTS],
-              int has_mag, long n_events, const int *ev_port, const long *ev_row, double *rows, long *n_rows,
+              int has_mag, long n_events, const int *ev_port, const long *ev_row, const fkq_out *o, long *n_rows,
               long counts[FKQ_N_COUNTS]);
 
 /* ---- pieces exposed for tests ---- */
@@ -191,7 +201,7 @@ int fkq_observer_gain(const fkq_params *p, const fkq_workspace *w, const double 
                       double *L);
 
 /* sizeof of the structs, for bindings that mirror them: 0 fkq_params, 1 fkq_state, 2 fkq_workspace,
- * 3 fkq_stream */
+ * 3 fkq_stream, 4 fkq_out */
 size_t fkq_struct_size(int which);
 
 #ifdef __cplusplus
