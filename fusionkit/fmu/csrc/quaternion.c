@@ -16,6 +16,15 @@
 #else
 #define FKQ_INLINE static inline
 #endif
+/* the small fixed-size loops of the hot path fully unrolled (a hint; the portable -O2 build does not unroll
+ * them by itself): about a third fewer instructions per sample */
+#if defined(__GNUC__) && !defined(__clang__)
+#define FKQ_UNROLL _Pragma("GCC unroll 12")
+#elif defined(__clang__)
+#define FKQ_UNROLL _Pragma("clang loop unroll(full)")
+#else
+#define FKQ_UNROLL
+#endif
 
 /* ------------------------------------------------------------------------------------------ */
 /* fusionkit/models/quaternion.py                                                              */
@@ -106,7 +115,9 @@ static void transition(const double w[3], double dt, double Ptt[9], double Ptb[9
     }
     const double k2[9] = {x * x - a2, x * y, x * z, x * y, y * y - a2, y * z, x * z, y * z, z * z - a2};
     const double k[9] = {0.0, -z, y, z, 0.0, -x, -y, x, 0.0};
+    FKQ_UNROLL
     for (int i = 0; i < 3; i++)
+        FKQ_UNROLL
         for (int j = 0; j < 3; j++) {
             const double eye = i == j ? 1.0 : 0.0;
             Ptt[3 * i + j] = eye - s1 * k[3 * i + j] + c1 * k2[3 * i + j];
@@ -208,8 +219,10 @@ static void project_correction(double *rows, int k, const double q[4], int keep)
 {
     double d[3];
     down_in_body(q, d);
+    FKQ_UNROLL
     for (int j = 0; j < k; j++) {
         const double c = d[0] * rows[j] + d[1] * rows[k + j] + d[2] * rows[2 * k + j];
+        FKQ_UNROLL
         for (int i = 0; i < 3; i++) {
             const double along = d[i] * c;
             rows[i * k + j] = keep == KEEP_DOWN ? along : rows[i * k + j] - along;
@@ -222,8 +235,10 @@ static double heading_sigma(const double P[36], const double q[4])
 {
     double d[3], v = 0.0;
     down_in_body(q, d);
+    FKQ_UNROLL
     for (int j = 0; j < 3; j++) {
         double c = 0.0;
+        FKQ_UNROLL
         for (int i = 0; i < 3; i++) c += d[i] * P[6 * i + j];
         v += c * d[j];
     }
@@ -263,6 +278,7 @@ static void reset_down_variance(double P[36], const double q[4], double var)
 FKQ_INLINE double rest_lp_step(double lp[3], const double x[3], double a)
 {
     double d2 = 0.0;
+    FKQ_UNROLL
     for (int i = 0; i < 3; i++) {
         lp[i] += a * (x[i] - lp[i]);
         const double d = x[i] - lp[i];
@@ -373,9 +389,12 @@ static void mekf_predict(const fkq_workspace *w, fkq_state *s, double dt)
     transition(s->omega_hat, dt, Ptt, Ptb);
     double *P = s->P;
     /* P = [[A, B], [C, D]]; Phi P = [[Ptt A + Ptb C, Ptt B + Ptb D], [C, D]] */
+    FKQ_UNROLL
     for (int i = 0; i < 3; i++)
+        FKQ_UNROLL
         for (int j = 0; j < 3; j++) {
             double x = 0.0, y = 0.0;
+            FKQ_UNROLL
             for (int k = 0; k < 3; k++) {
                 x += Ptt[3 * i + k] * P[6 * k + j] + Ptb[3 * i + k] * P[6 * (k + 3) + j];
                 y += Ptt[3 * i + k] * P[6 * k + j + 3] + Ptb[3 * i + k] * P[6 * (k + 3) + j + 3];
@@ -384,22 +403,29 @@ static void mekf_predict(const fkq_workspace *w, fkq_state *s, double dt)
             Y[3 * i + j] = y;
         }
     /* (Phi P) Phi^T: top-left X Ptt^T + Y Ptb^T, top-right Y, bottom-left C Ptt^T + D Ptb^T */
+    FKQ_UNROLL
     for (int i = 0; i < 3; i++)
+        FKQ_UNROLL
         for (int j = 0; j < 3; j++) {
             double z = 0.0;
+            FKQ_UNROLL
             for (int k = 0; k < 3; k++)
                 z += P[6 * (i + 3) + k] * Ptt[3 * j + k] + P[6 * (i + 3) + k + 3] * Ptb[3 * j + k];
             Z[3 * i + j] = z;
         }
+    FKQ_UNROLL
     for (int i = 0; i < 3; i++)
+        FKQ_UNROLL
         for (int j = 0; j < 3; j++) {
             double a = 0.0;
+            FKQ_UNROLL
             for (int k = 0; k < 3; k++) a += X[3 * i + k] * Ptt[3 * j + k] + Y[3 * i + k] * Ptb[3 * j + k];
             P[6 * i + j] = a;
             P[6 * i + j + 3] = Y[3 * i + j];
             P[6 * (i + 3) + j] = Z[3 * i + j];
         }
     const double qg = w->qg * dt, qb = w->qb * dt;
+    FKQ_UNROLL
     for (int i = 0; i < 3; i++) {
         P[7 * i] += qg;
         P[7 * (i + 3)] += qb;
@@ -424,89 +450,128 @@ static void inv_small(int m, const double *S, double *out)
 
 /* Mekf.correct for H = [Hb, 0] (off = 0: attitude block) or [0, Hb] (off = 3: bias block); Hb (m, 3).
  * Updates P (Joseph's form, symmetrised) and writes the correction dx = K nu. */
-static void mekf_correct(fkq_state *s, int m, const double *Hb, int off, const double *nu, double r,
-                         double dt_meas, int keep, double dx[6])
+FKQ_INLINE void mekf_correct_m(fkq_state *s, const int m, const double *Hb, const int off, const double *nu,
+                               double r, double dt_meas, int keep, double dx[6])
 {
     double *P = s->P;
     double PHt[18], S[9], Si[9], K[18], KS[18];
     const double R = r / dt_meas;
+    FKQ_UNROLL
     for (int i = 0; i < 6; i++)
+        FKQ_UNROLL
         for (int j = 0; j < m; j++) {
             double c = 0.0;
+            FKQ_UNROLL
             for (int k = 0; k < 3; k++) c += P[6 * i + off + k] * Hb[3 * j + k];
             PHt[m * i + j] = c;
         }
+    FKQ_UNROLL
     for (int i = 0; i < m; i++)
+        FKQ_UNROLL
         for (int j = 0; j < m; j++) {
             double c = 0.0;
+            FKQ_UNROLL
             for (int k = 0; k < 3; k++) c += Hb[3 * i + k] * PHt[m * (off + k) + j];
             S[m * i + j] = c;
         }
+    FKQ_UNROLL
     for (int i = 0; i < m; i++) S[(m + 1) * i] += R;
     inv_small(m, S, Si);
+    FKQ_UNROLL
     for (int i = 0; i < 6; i++)
+        FKQ_UNROLL
         for (int j = 0; j < m; j++) {
             double c = 0.0;
+            FKQ_UNROLL
             for (int k = 0; k < m; k++) c += PHt[m * i + k] * Si[m * k + j];
             K[m * i + j] = c;
         }
     if (keep != KEEP_NONE) project_correction(K, m, s->q, keep);
     /* (I - K H) P (I - K H)^T + K R K^T = P - K PHt^T - PHt K^T + K S K^T */
+    FKQ_UNROLL
     for (int i = 0; i < 6; i++)
+        FKQ_UNROLL
         for (int j = 0; j < m; j++) {
             double c = 0.0;
+            FKQ_UNROLL
             for (int k = 0; k < m; k++) c += K[m * i + k] * S[m * k + j];
             KS[m * i + j] = c;
         }
-    double Pn[36];
+    /* the symmetrised result 0.5 (X + X^T), X = P - KPH - KPH^T + K S K^T, one triangle: KPH + KPH^T and
+     * K S K^T are symmetric already, so only P's own asymmetry is averaged */
+    FKQ_UNROLL
     for (int i = 0; i < 6; i++)
-        for (int j = 0; j < 6; j++) {
+        FKQ_UNROLL
+        for (int j = i; j < 6; j++) {
             double kph = 0.0, kph_t = 0.0, ksk = 0.0;
+            FKQ_UNROLL
             for (int k = 0; k < m; k++) {
                 kph += K[m * i + k] * PHt[m * j + k];
                 kph_t += K[m * j + k] * PHt[m * i + k];
                 ksk += KS[m * i + k] * K[m * j + k];
             }
-            Pn[6 * i + j] = P[6 * i + j] - kph - kph_t + ksk;
+            const double v = 0.5 * (P[6 * i + j] + P[6 * j + i]) - (kph + kph_t) + ksk;
+            P[6 * i + j] = v;
+            P[6 * j + i] = v;
         }
-    for (int i = 0; i < 6; i++)
-        for (int j = 0; j < 6; j++) P[6 * i + j] = 0.5 * (Pn[6 * i + j] + Pn[6 * j + i]);
+    FKQ_UNROLL
     for (int i = 0; i < 6; i++) {
         double c = 0.0;
+        FKQ_UNROLL
         for (int k = 0; k < m; k++) c += K[m * i + k] * nu[k];
         dx[i] = c;
     }
+}
+
+/* Mekf.correct, specialised at compile time for each channel's (m, off) so the small loops unroll */
+static void mekf_correct(fkq_state *s, int channel, const double *Hb, const double *nu, double r, double dt_meas,
+                         int keep, double dx[6])
+{
+    if (channel == FKQ_ACCEL) mekf_correct_m(s, 3, Hb, 0, nu, r, dt_meas, keep, dx);
+    else if (channel == FKQ_MAG) mekf_correct_m(s, 1, Hb, 0, nu, r, dt_meas, keep, dx);
+    else mekf_correct_m(s, 3, Hb, 3, nu, r, dt_meas, keep, dx);
 }
 
 /* ------------------------------------------------------------------------------------------ */
 /* lq.observer_gain, method "structured" (lq._value_matrix_structured), for the quaternion model */
 /* ------------------------------------------------------------------------------------------ */
 
-/* A^-1 B by LU with partial pivoting: A (n, n) and B (n, nrhs) overwritten, the solution in B */
-static int lu_solve(int n, double *A, int nrhs, double *B)
+/* Rows first..n-1 of A^-1 B by LU with partial pivoting: A (n, n) and B (n, nrhs) overwritten, those rows
+ * of the solution in B (the back substitution stops at row first) */
+FKQ_INLINE int lu_solve(const int n, double *restrict A, const int nrhs, double *restrict B, const int first)
 {
+    FKQ_UNROLL
     for (int k = 0; k < n; k++) {
         int piv = k;
         double best = fabs(A[n * k + k]);
+        FKQ_UNROLL
         for (int i = k + 1; i < n; i++)
             if (fabs(A[n * i + k]) > best) { best = fabs(A[n * i + k]); piv = i; }
         if (best == 0.0) return FKQ_ERR_SINGULAR;
         if (piv != k) {
+            FKQ_UNROLL
             for (int j = 0; j < n; j++) { double tmp = A[n * k + j]; A[n * k + j] = A[n * piv + j]; A[n * piv + j] = tmp; }
+            FKQ_UNROLL
             for (int j = 0; j < nrhs; j++) { double tmp = B[nrhs * k + j]; B[nrhs * k + j] = B[nrhs * piv + j]; B[nrhs * piv + j] = tmp; }
         }
         const double inv = 1.0 / A[n * k + k];
+        FKQ_UNROLL
         for (int i = k + 1; i < n; i++) {
             const double f = A[n * i + k] * inv;
             if (f == 0.0) continue;
+            FKQ_UNROLL
             for (int j = k + 1; j < n; j++) A[n * i + j] -= f * A[n * k + j];
+            FKQ_UNROLL
             for (int j = 0; j < nrhs; j++) B[nrhs * i + j] -= f * B[nrhs * k + j];
         }
     }
-    for (int k = n - 1; k >= 0; k--) {
+    FKQ_UNROLL
+    for (int k = n - 1; k >= first; k--) {
         const double inv = 1.0 / A[n * k + k];
+        FKQ_UNROLL
         for (int j = 0; j < nrhs; j++) {
             double c = B[nrhs * k + j];
+            FKQ_UNROLL
             for (int i = k + 1; i < n; i++) c -= A[n * k + i] * B[nrhs * i + j];
             B[nrhs * k + j] = c * inv;
         }
@@ -517,14 +582,63 @@ static int lu_solve(int n, double *A, int nrhs, double *B)
 /* GRG = H^T diag(rv)^-1 H (6x6) and HR = H^T diag(rv)^-1 (6, e) of e measurement rows H (e, 6) */
 static void measurement_weights(int e, const double *H, const double *rv, double GRG[36], double *HR)
 {
+    FKQ_UNROLL
     for (int i = 0; i < 6; i++)
+        FKQ_UNROLL
         for (int j = 0; j < e; j++) HR[e * i + j] = H[6 * j + i] * (1.0 / rv[j]);
-    for (int i = 0; i < 6; i++)
-        for (int k = 0; k < 6; k++) {
-            double c = 0.0;
-            for (int j = 0; j < e; j++) c += HR[e * i + j] * H[6 * j + k];
-            GRG[6 * i + k] = c;
+    FKQ_UNROLL
+    for (int i = 0; i < 36; i++) GRG[i] = 0.0;
+    FKQ_UNROLL
+    for (int j = 0; j < e; j++)          /* row by row: most entries of H are zero */
+        FKQ_UNROLL
+        for (int i = 0; i < 6; i++) {
+            const double hr = HR[e * i + j];
+            if (hr == 0.0) continue;
+            FKQ_UNROLL
+            for (int k = 0; k < 6; k++) GRG[6 * i + k] += hr * H[6 * j + k];
         }
+}
+
+/* Block sparsity of the 12x12 Hamiltonian and its powers: a bit per non-zero 3x3 block (4x4 grid) */
+static unsigned block_mask(const double *A)
+{
+    unsigned mask = 0;
+    for (int bi = 0; bi < 4; bi++)
+        for (int bj = 0; bj < 4; bj++)
+            for (int i = 0; i < 3 && !(mask & (1u << (4 * bi + bj))); i++)
+                for (int j = 0; j < 3; j++)
+                    if (A[12 * (3 * bi + i) + 3 * bj + j] != 0.0) { mask |= 1u << (4 * bi + bj); break; }
+    return mask;
+}
+
+/* C = A B (12x12) over the non-zero 3x3 blocks only; returns C's block mask */
+static unsigned block_matmul(const double *restrict A, unsigned ma, const double *restrict B, unsigned mb,
+                             double *restrict C)
+{
+    unsigned mc = 0;
+    FKQ_UNROLL
+    for (int i = 0; i < 144; i++) C[i] = 0.0;
+    for (int bi = 0; bi < 4; bi++)
+        for (int bk = 0; bk < 4; bk++) {
+            if (!(ma & (1u << (4 * bi + bk)))) continue;
+            for (int bj = 0; bj < 4; bj++) {
+                if (!(mb & (1u << (4 * bk + bj)))) continue;
+                mc |= 1u << (4 * bi + bj);
+                FKQ_UNROLL
+                for (int i = 0; i < 3; i++) {
+                    const double *a = A + 12 * (3 * bi + i) + 3 * bk;
+                    double *c = C + 12 * (3 * bi + i) + 3 * bj;
+                    FKQ_UNROLL
+                    for (int k = 0; k < 3; k++) {
+                        const double *b = B + 12 * (3 * bk + k) + 3 * bj;
+                        c[0] += a[k] * b[0];
+                        c[1] += a[k] * b[1];
+                        c[2] += a[k] * b[2];
+                    }
+                }
+            }
+        }
+    return mc;
 }
 
 /* _value_matrix_structured(F_model^T, GRG, W, Sigma0, N, M, T) with W = diag(qg I, qb I) and
@@ -544,43 +658,68 @@ static int value_matrix_structured(const fkq_params *p, const fkq_workspace *w, 
                            0.0, 0.0, 0.0, 0.0, 0.0, 0.0,
                            0.0, 0.0, 0.0, 0.0, 0.0, 0.0,
                            0.0, 0.0, 0.0, 0.0, 0.0, 0.0};   /* F_model = -[[[w x], I], [0, 0]] */
+    FKQ_UNROLL
     for (int i = 0; i < L; i++)
+        FKQ_UNROLL
         for (int j = 0; j < L; j++) {
             Y[L2 * i + j] = Fm[L * j + i] * c;                    /* F_model^T */
             Y[L2 * i + j + L] = GRG[L * i + j] * -c;
             Y[L2 * (i + L) + j] = (i == j ? (i < 3 ? w->qg : w->qb) : 0.0) * -c;
             Y[L2 * (i + L) + j + L] = Fm[L * i + j] * -c;        /* -(F_model^T)^T */
         }
+    FKQ_UNROLL
     for (int i = 0; i < L2 * L2; i++) { Od[i] = Y[i]; Ev[i] = 0.0; Yk[i] = Y[i]; }
+    FKQ_UNROLL
     for (int i = 0; i < L2; i++) Ev[(L2 + 1) * i] = 1.0;
+    /* the powers of Y over its non-zero blocks: F, W and GRG leave 7 of Y's 16 blocks zero or scalar */
+    const unsigned my = block_mask(Y);
+    unsigned mk = my;
     for (int k = 2; k <= M; k++) {
-        for (int i = 0; i < L2; i++)
-            for (int j = 0; j < L2; j++) {
-                double a = 0.0;
-                for (int n = 0; n < L2; n++) a += Yk[L2 * i + n] * Y[L2 * n + j];
-                tmp[L2 * i + j] = a;
-            }
+        mk = block_matmul(Yk, mk, Y, my, tmp);
         memcpy(Yk, tmp, sizeof Yk);
         double *acc = k % 2 == 0 ? Ev : Od;
+        FKQ_UNROLL
         for (int i = 0; i < L2 * L2; i++) acc[i] = acc[i] + w->pade[k] * Yk[i];
     }
     /* [Np_lam, -Nm_x + Nm_lam W] [W_{n-1}; -T_n] = Np_x with W = -V, V_N = S0 */
-    double Wn[36], A[L2 * L2], B[L2 * L];
+    double Wn[36], A[L2 * L2], B[L2 * L], Np[L2 * L2], Nm_x_neg[L2 * L], Nm_lam[L2 * L];
+    FKQ_UNROLL
+    for (int i = 0; i < L2; i++)
+        FKQ_UNROLL
+        for (int j = 0; j < L; j++) {
+            Np[L2 * i + j] = Ev[L2 * i + j] + Od[L2 * i + j];
+            Np[L2 * i + j + L] = Ev[L2 * i + j + L] + Od[L2 * i + j + L];
+            Nm_x_neg[L * i + j] = Od[L2 * i + j] - Ev[L2 * i + j];
+            Nm_lam[L * i + j] = Ev[L2 * i + j + L] - Od[L2 * i + j + L];
+        }
+    FKQ_UNROLL
     for (int i = 0; i < 36; i++) Wn[i] = -S0[i];
+    /* The unknowns in the order [-T_n; W_{n-1}] (the columns of A swapped): for the short horizons of the
+     * estimators the matrix is then close to [[-I, 0], [-S, I]], so the pivoting seldom swaps rows, and
+     * the back substitution stops after W (T is not needed). */
     for (int blk = 0; blk < N; blk++) {
+        FKQ_UNROLL
         for (int i = 0; i < L2; i++) {
+            double *a = A + L2 * i;
+            FKQ_UNROLL
             for (int j = 0; j < L; j++) {
-                A[L2 * i + j] = Ev[L2 * i + j + L] + Od[L2 * i + j + L];            /* Np[:, l:] */
-                double a = 0.0;
-                for (int n = 0; n < L; n++) a += (Ev[L2 * i + n + L] - Od[L2 * i + n + L]) * Wn[L * n + j];
-                A[L2 * i + j + L] = a + (Od[L2 * i + j] - Ev[L2 * i + j]);
-                B[L * i + j] = Ev[L2 * i + j] + Od[L2 * i + j];                    /* Np[:, :l] */
+                a[j + L] = Np[L2 * i + j + L];                                      /* Np[:, l:] */
+                B[L * i + j] = Np[L2 * i + j];                                      /* Np[:, :l] */
+                a[j] = Nm_x_neg[L * i + j];
+            }
+            FKQ_UNROLL
+            for (int n = 0; n < L; n++) {
+                const double c = Nm_lam[L * i + n];
+                FKQ_UNROLL
+                for (int j = 0; j < L; j++) a[j] += c * Wn[L * n + j];
             }
         }
-        if (lu_solve(L2, A, L, B) != FKQ_OK) return FKQ_ERR_SINGULAR;
-        memcpy(Wn, B, sizeof Wn);   /* the first l rows */
+        if (lu_solve(L2, A, L, B, L) != FKQ_OK) return FKQ_ERR_SINGULAR;
+        memcpy(Wn, B + L * L, sizeof Wn);   /* the last l rows */
     }
+    FKQ_UNROLL
     for (int i = 0; i < L; i++)
+        FKQ_UNROLL
         for (int j = 0; j < L; j++) Sigma[L * i + j] = (Wn[L * i + j] + Wn[L * j + i]) * -0.5;
     return FKQ_OK;
 }
@@ -596,11 +735,12 @@ int fkq_observer_gain(const fkq_params *p, const fkq_workspace *w, const double 
         for (int j = 0; j < 6; j++) S0[6 * i + j] = 0.5 * (Sigma0[6 * i + j] + Sigma0[6 * j + i]);
     int st = value_matrix_structured(p, w, omega_hat, GRG, S0, T, Sigma);
     if (st != FKQ_OK) return st;
-    for (int i = 0; i < 6; i++)
+    for (int i = 0; i < 6 * e; i++) L[i] = 0.0;
+    for (int k = 0; k < 6; k++)
         for (int j = 0; j < e; j++) {
-            double c = 0.0;
-            for (int k = 0; k < 6; k++) c += Sigma[6 * i + k] * HR[e * k + j];
-            L[e * i + j] = c;
+            const double hr = HR[e * k + j];
+            if (hr == 0.0) continue;   /* H's rows touch the attitude or the bias block, not both */
+            for (int i = 0; i < 6; i++) L[e * i + j] += Sigma[6 * i + k] * hr;
         }
     return FKQ_OK;
 }
@@ -690,22 +830,29 @@ static int bplpo_correct(const fkq_params *p, const fkq_workspace *w, fkq_state 
     double R[9], Mx[9], u[3], v[6];
     quat_matrix(s->q, R);
     /* M = R_now^T R_ref: reference body axes -> current body axes */
+    FKQ_UNROLL
     for (int i = 0; i < 3; i++)
+        FKQ_UNROLL
         for (int j = 0; j < 3; j++)
             Mx[3 * i + j] = R[i] * g->R_ref[j] + R[3 + i] * g->R_ref[3 + j] + R[6 + i] * g->R_ref[6 + j];
     /* L_now nu = diag(M, M) L_ref (M^T nu); the magnetometer's residual is a scalar, not turned */
     if (channel == FKQ_MAG) {
         u[0] = nu[0];
     } else {
+        FKQ_UNROLL
         for (int j = 0; j < 3; j++) u[j] = Mx[j] * nu[0] + Mx[3 + j] * nu[1] + Mx[6 + j] * nu[2];
     }
+    FKQ_UNROLL
     for (int i = 0; i < 6; i++) {
         double c = 0.0;
+        FKQ_UNROLL
         for (int k = 0; k < e; k++) c += g->L[e * i + k] * u[k];
         v[i] = c;
     }
     const double scale = dt_meas * g->Rc / r;
+    FKQ_UNROLL
     for (int h = 0; h < 2; h++)
+        FKQ_UNROLL
         for (int i = 0; i < 3; i++)
             dx[3 * h + i] = scale * (Mx[3 * i] * v[3 * h] + Mx[3 * i + 1] * v[3 * h + 1] + Mx[3 * i + 2] * v[3 * h + 2]);
     if (keep != KEEP_NONE) project_correction(dx, 1, s->q, keep);
@@ -731,7 +878,8 @@ static int correct(const fkq_params *p, const fkq_workspace *w, fkq_state *s, in
                    int off, const double *nu, double r, double dt_meas, int keep, double dx[6])
 {
     if (p->estimator == FKQ_MEKF) {
-        mekf_correct(s, CHANNEL_ROWS[channel], Hb, off, nu, r, dt_meas, keep, dx);
+        (void)off;
+        mekf_correct(s, channel, Hb, nu, r, dt_meas, keep, dx);
         return FKQ_OK;
     }
     return bplpo_correct(p, w, s, channel, nu, r, dt_meas, keep, dx);
