@@ -234,7 +234,7 @@ def native_throughput(n: int, repeats: int) -> dict | None:
     lib = tmp / "libfusionkit_core.so"
     flags = ["-std=c99", "-O3", "-march=native", "-fPIC", "-shared"]
     cmd = [cc, *flags, f'-DFK_SOURCE_HASH="{ccore.source_hash()}"', "-o", str(lib),
-           str(ccore.CSRC / "observer.c"), "-lm"]
+           *(str(ccore.CSRC / name) for name in ccore._SOURCES if name.endswith(".c")), "-lm"]
     subprocess.run(cmd, check=True)
     env = dict(os.environ, FUSIONKIT_CCORE_LIB=str(lib))
     out = subprocess.run([sys.executable, __file__, "--child-native", str(n), str(repeats)], env=env,
@@ -530,6 +530,11 @@ def main(argv: list[str] | None = None) -> None:
           "--no-single-thread` (its own header states its machine, load and method):", ""]
     gain_body = re.sub(r"^#", "###", gain_md, flags=re.MULTILINE)
     L += [gain_body, ""]
+    # the quaternion estimators' section is written by speed_quaternion.py: keep it
+    old = args.md.read_text() if args.md.exists() else ""
+    begin, end = "<!-- quaternion:begin -->", "<!-- quaternion:end -->"
+    if begin in old and end in old:
+        L += ["", old[old.index(begin):old.index(end) + len(end)]]
     args.md.write_text("\n".join(L))
     print(f"wrote {args.md}")
 
