@@ -600,16 +600,6 @@ static void measurement_weights(int e, const double *H, const double *rv, double
 }
 
 /* Block sparsity of the 12x12 Hamiltonian and its powers: a bit per non-zero 3x3 block (4x4 grid) */
-static unsigned block_mask(const double *A)
-{
-    unsigned mask = 0;
-    for (int bi = 0; bi < 4; bi++)
-        for (int bj = 0; bj < 4; bj++)
-            for (int i = 0; i < 3 && !(mask & (1u << (4 * bi + bj))); i++)
-                for (int j = 0; j < 3; j++)
-                    if (A[12 * (3 * bi + i) + 3 * bj + j] != 0.0) { mask |= 1u << (4 * bi + bj); break; }
-    return mask;
-}
 
 /* C = A B (12x12) over the non-zero 3x3 blocks only; returns C's block mask */
 static unsigned block_matmul(const double *restrict A, unsigned ma, const double *restrict B, unsigned mb,
@@ -649,7 +639,7 @@ static int value_matrix_structured(const fkq_params *p, const fkq_workspace *w, 
     enum { L = 6, L2 = 12 };
     const int N = p->hybrid_intervals, M = p->hybrid_order;
     const double c = 0.5 * T / N;
-    double Y[L2 * L2], Ev[L2 * L2], Od[L2 * L2], Yk[L2 * L2], tmp[L2 * L2];
+    double Y[L2 * L2], Ev[L2 * L2], OdBuf[L2 * L2], Ybuf0[L2 * L2], Ybuf1[L2 * L2];
     /* Y = c [[F, -GRG], [-W, -F^T]] with F = F_model^T = [[[w x], 0], [-I, 0]] */
     const double wx = omega[0], wy = omega[1], wz = omega[2];
     const double Fm[36] = {0.0, wz, -wy, -1.0, 0.0, 0.0,
@@ -667,16 +657,28 @@ static int value_matrix_structured(const fkq_params *p, const fkq_workspace *w, 
             Y[L2 * (i + L) + j] = (i == j ? (i < 3 ? w->qg : w->qb) : 0.0) * -c;
             Y[L2 * (i + L) + j + L] = Fm[L * i + j] * -c;        /* -(F_model^T)^T */
         }
+    /* the non-zero 3x3 blocks of Y: F's and W's always (block (bi, bj) is bit 4 bi + bj), GRG's as they are */
+    unsigned my = (1u << 0) | (1u << 4) | (1u << 8) | (1u << 10) | (1u << 11) | (1u << 13);
     FKQ_UNROLL
-    for (int i = 0; i < L2 * L2; i++) { Od[i] = Y[i]; Ev[i] = 0.0; Yk[i] = Y[i]; }
+    for (int bi = 0; bi < 2; bi++)
+        FKQ_UNROLL
+        for (int bj = 0; bj < 2; bj++)
+            for (int i = 0; i < 3; i++)
+                for (int j = 0; j < 3; j++)
+                    if (GRG[L * (3 * bi + i) + 3 * bj + j] != 0.0) my |= 1u << (4 * bi + bj + 2);
+    /* even and odd parts of the Pade polynomial in Y (g_0 = g_1 = 1), the powers over Y's non-zero blocks;
+     * Od is Y itself unless an odd power beyond the first enters (M >= 3) */
+    double *Od = M >= 3 ? memcpy(OdBuf, Y, sizeof Y) : Y;
+    FKQ_UNROLL
+    for (int i = 0; i < L2 * L2; i++) Ev[i] = 0.0;
     FKQ_UNROLL
     for (int i = 0; i < L2; i++) Ev[(L2 + 1) * i] = 1.0;
-    /* the powers of Y over its non-zero blocks: F, W and GRG leave 7 of Y's 16 blocks zero or scalar */
-    const unsigned my = block_mask(Y);
+    const double *Yk = Y;
     unsigned mk = my;
     for (int k = 2; k <= M; k++) {
-        mk = block_matmul(Yk, mk, Y, my, tmp);
-        memcpy(Yk, tmp, sizeof Yk);
+        double *next = k % 2 == 0 ? Ybuf0 : Ybuf1;
+        mk = block_matmul(Yk, mk, Y, my, next);
+        Yk = next;
         double *acc = k % 2 == 0 ? Ev : Od;
         FKQ_UNROLL
         for (int i = 0; i < L2 * L2; i++) acc[i] = acc[i] + w->pade[k] * Yk[i];
