@@ -181,9 +181,17 @@ def cli_vs_alone(path: Path, hours: float, repeats: int) -> dict:
     cfg.write_text(CLI_GRAPH.format(path=h5))
     best = None
     for _ in range(repeats):
-        wall, nodes, _ = fusionkit_cli(["run", str(cfg), "-q", "--no-log"])
+        wall, nodes, out = fusionkit_cli(["run", str(cfg), "-q", "--no-log"])
+        m = re.search(r"of data in ([0-9.]+) s", out)
         if best is None or wall < best[0]:
-            best = (wall, nodes)
+            best = (wall, nodes, float(m.group(1)) if m else None)
+    startup = []
+    for _ in range(repeats):
+        t0 = time.perf_counter()
+        subprocess.run([sys.executable, "-c", "import fusionkit.cli, fusionkit.runtime, fusionkit.sources.broad, "
+                        "fusionkit.estimators.mekf, fusionkit.fmu.qcore as q; q.quaternion_available()"],
+                       check=True, cwd=str(ROOT))
+        startup.append(time.perf_counter() - t0)
     t, _, frd, _ = trial_arrays(h5)
     alone = {}
     for label, window in (("one chunk", None), ("1 s windows", 1.0)):
@@ -195,7 +203,8 @@ def cli_vs_alone(path: Path, hours: float, repeats: int) -> dict:
             secs.append(time.perf_counter() - t0)
         alone[label] = min(secs)
     shutil.rmtree(tmp, ignore_errors=True)
-    return {"samples": n, "hours": hours, "cli_wall": best[0], "cli_node": best[1].get("mekf"), "alone": alone}
+    return {"samples": n, "hours": hours, "cli_wall": best[0], "cli_node": best[1].get("mekf"), "cli_graph": best[2],
+            "startup": min(startup), "alone": alone}
 
 
 def fmt(v: float) -> str:
@@ -241,6 +250,11 @@ def section(args, thr: dict, nat: dict | None, cli: dict | None) -> str:
                   f"| mekf [c] alone, 1 s windows | {aw:.3f} | {aw / a1:.2f} |",
                   f"| fusionkit run, wall time of the child process (start-up, HDF5 read, graph, summary) | "
                   f"{cli['cli_wall']:.3f} | {cli['cli_wall'] / a1:.2f} |"]
+        lines.append(f"| of which: interpreter start-up with fusionkit imported and the core loaded (measured "
+                     f"alone) | {cli['startup']:.3f} | {cli['startup'] / a1:.2f} |")
+        if cli["cli_graph"] is not None:
+            lines.append(f"| of which: the graph run (run summary: source read and FRD conversion, windows, "
+                         f"estimator) | {cli['cli_graph']:.3f} | {cli['cli_graph'] / a1:.2f} |")
         if cli["cli_node"] is not None:
             lines.append(f"| fusionkit run, time inside the mekf node (run summary) | {cli['cli_node']:.3f} | "
                          f"{cli['cli_node'] / a1:.2f} |")
