@@ -12,7 +12,7 @@ Every figure is measured by this script in one run on this machine:
    same run; targets (issue 11): mekf [c] and bplpo quaternion [c] >= vqf updateBatch, bplpo with the
    gain every sample >= 1,000,000 samples/s.
 2. The same C runners and vqf in a child process whose core is a local ``-O3 -march=native`` build
-   (through ``FUSIONKIT_CCORE_LIB``); the installed library is the portable ``-std=c99 -O2`` one.
+   (the CMake build's ``FUSIONKIT_NATIVE`` option, loaded through ``FUSIONKIT_CORE_LIB``); the installed library is the portable ``-std=c99 -O2`` one.
 3. ``fusionkit run`` (the CLI, a child process) of broad -> mekf (backend c) with ``--no-log`` on the
    trial tiled to ``--hours`` (BROAD-format HDF5 in a temporary folder), against the estimator alone
    on the same arrays in this process (one chunk, and 1 s windows). Target: the CLI within 1.5 x of
@@ -132,17 +132,17 @@ def throughput(path: Path, repeats: int, with_numpy: bool = True) -> dict:
 
 
 def native(path: Path, repeats: int) -> dict | None:
-    from fusionkit.fmu import ccore
-    cc = ccore.find_compiler()
-    if cc is None:
+    """Section 2: the package's own CMake build with its FUSIONKIT_NATIVE option, in a child process."""
+    from fusionkit import native as fk_native
+    if shutil.which("cmake") is None:
         return None
     tmp = Path(tempfile.mkdtemp(prefix="fk-native-q-"))
-    lib = tmp / "libfusionkit_core.so"
-    flags = ["-std=c99", "-O3", "-march=native", "-fPIC", "-shared"]
-    sources = [str(ccore.CSRC / s) for s in ccore._SOURCES if s.endswith(".c")]
-    subprocess.run([cc, *flags, f'-DFK_SOURCE_HASH="{ccore.source_hash()}"', "-o", str(lib), *sources, "-lm"],
-                   check=True)
-    env = dict(os.environ, FUSIONKIT_CCORE_LIB=str(lib))
+    subprocess.run(["cmake", "-S", str(ROOT), "-B", str(tmp), "-DCMAKE_BUILD_TYPE=Release", "-DFUSIONKIT_NATIVE=ON"],
+                   check=True, capture_output=True)
+    subprocess.run(["cmake", "--build", str(tmp)], check=True, capture_output=True)
+    lib = tmp / fk_native.library_filename()
+    flags = ["-std=c99", "-O3", "-march=native", "-fPIC"]
+    env = dict(os.environ, FUSIONKIT_CORE_LIB=str(lib))
     out = subprocess.run([sys.executable, __file__, "--child-native", str(path), str(repeats)], env=env,
                          capture_output=True, text=True, check=True)
     shutil.rmtree(tmp, ignore_errors=True)
@@ -189,7 +189,7 @@ def cli_vs_alone(path: Path, hours: float, repeats: int) -> dict:
     for _ in range(repeats):
         t0 = time.perf_counter()
         subprocess.run([sys.executable, "-c", "import fusionkit.cli, fusionkit.runtime, fusionkit.sources.broad, "
-                        "fusionkit.estimators.mekf, fusionkit.fmu.qcore as q; q.quaternion_available()"],
+                        "fusionkit.estimators.mekf, fusionkit.native.quaternion as q; q.quaternion_available()"],
                        check=True, cwd=str(ROOT))
         startup.append(time.perf_counter() - t0)
     t, _, frd, _ = trial_arrays(h5)

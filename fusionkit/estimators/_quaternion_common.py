@@ -31,8 +31,8 @@ for the accelerometer, :func:`project_correction`), so magnetic errors never rea
 dynamic accelerations never reach the heading, even through the filter's correlations.
 
 Backends: ``backend = "numpy"`` runs the event loop below, the readable reference. ``"c"`` runs the same
-loop, detectors, updates and gains in the C99 core (:class:`fusionkit.fmu.qcore.QuaternionCore`,
-``fusionkit/fmu/csrc/quaternion.c``, which mirrors this module function by function): one call per window,
+loop, detectors, updates and gains in the C99 core (:class:`fusionkit.native.quaternion.QuaternionCore`,
+``core/src/quaternion.c``, which mirrors this module function by function): one call per window,
 equal to the reference within 1e-9 rad in attitude and 1e-12 rad/s in bias with identical flags and
 counters (tests/estimators/test_quaternion_c.py), and independent of the window length. ``"auto"``
 (default) takes ``"c"`` when the library is available, else ``"numpy"`` with one warning.
@@ -48,6 +48,7 @@ import numpy as np
 
 from ..math.rotations import quat_to_euler
 from ..models import quaternion as qm
+from ..native import quaternion as native_quaternion
 from ..node import Estimator, NodeContext, Param, Port
 from ..records import ATTITUDE, GYRO_BIAS, Chunk, diagnostics_type, merge_order
 
@@ -125,7 +126,7 @@ COMMON_PARAMS: tuple[Param, ...] = (
           doc="gyro noise density at rest (sensor white noise): the bias measurement noise at rest"),
     Param("backend", "str", "auto", choices=BACKENDS,
           doc="'numpy': the Python reference; 'c': the event loop over a window's samples in the C core "
-              "(fusionkit/fmu/csrc/quaternion.c; same results to 1e-9 rad, far faster); 'auto': 'c' when the "
+              "(core/src/quaternion.c; same results to 1e-9 rad, far faster); 'auto': 'c' when the "
               "C library is available, else 'numpy' with one warning"),
 )
 
@@ -397,14 +398,13 @@ class QuaternionEstimator(Estimator):
         """``("numpy", None)`` or ``("c", QuaternionCore)`` for the ``backend`` param (module docstring)."""
         if backend == "numpy":
             return "numpy", None
-        from ..fmu import qcore
-        if not qcore.quaternion_available():   # warns once per process, one line
+        if not native_quaternion.quaternion_available():   # warns once per process, one line
             if backend == "c":
                 raise ValueError(f"{self.ctx.name}: backend 'c' requested, but the C core is unavailable "
-                                 f"({qcore.quaternion_unavailable_reason()}); use backend 'numpy' or 'auto'")
+                                 f"({native_quaternion.quaternion_unavailable_reason()}); use backend 'numpy' or 'auto'")
             return "numpy", None
         try:
-            return "c", qcore.QuaternionCore(self.name, self.p)
+            return "c", native_quaternion.QuaternionCore(self.name, self.p)
         except ValueError as exc:
             if backend == "c":
                 raise ValueError(f"{self.ctx.name}: backend 'c': {exc}") from None
@@ -458,7 +458,7 @@ class QuaternionEstimator(Estimator):
         return self._outputs(out)
 
     def _process_c(self, inputs: Mapping[str, Chunk]) -> dict[str, Chunk]:
-        """``backend = "c"``: the same event loop in one C call per window (:class:`qcore.QuaternionCore`)."""
+        """``backend = "c"``: the same event loop in one C call per window (:class:`native_quaternion.QuaternionCore`)."""
         chunks = {k: inputs[k] for k in PRIORITY if k in inputs}
         in_order = all(bool(np.all(c.t[1:] >= c.t[:-1])) for c in chunks.values())
         # the C core merges time-sorted streams itself; otherwise it follows merge_order's order

@@ -1,7 +1,7 @@
 """``backend: c`` of the quaternion estimators (``mekf``, ``bplpo`` with ``model: quaternion``) against
 ``backend: numpy`` (the Python reference, fusionkit/estimators/_quaternion_common.py).
 
-The C core (fusionkit/fmu/csrc/quaternion.c, bound by fusionkit/fmu/qcore.py) must give the same
+The C core (core/src/quaternion.c, bound by fusionkit/native/quaternion.py) must give the same
 outputs: attitude within 1e-9 rad, bias (and its 1-sigma) within 1e-12 rad/s, the status flags (rest,
 accel_gated, mag_rejected, mag_available) identical, the same rows at the same times, the same counters and
 warnings. On the simulated experiment (tumbling through pitch +-90 deg, rest phases, a magnet), on
@@ -21,7 +21,7 @@ from fusionkit.estimators._quaternion_common import STATUS, default_params
 from fusionkit.estimators.bplpo_node import Bplpo
 from fusionkit.estimators.bplpo_quaternion import QuaternionBplpo
 from fusionkit.estimators.mekf import Mekf
-from fusionkit.fmu import qcore
+from fusionkit.native import quaternion as qcore
 from fusionkit.math import lq
 from fusionkit.math import rotations as rot
 from fusionkit.models import quaternion as qm

@@ -1,5 +1,6 @@
-"""ctypes binding of the quaternion core (``fusionkit/fmu/csrc/quaternion.c``): ``mekf`` and ``bplpo``
-with ``model: quaternion`` in C.
+"""ctypes binding of the C core's quaternion family (``core/src/quaternion.c``): ``mekf`` and ``bplpo``
+with ``model: quaternion``. Depends on numpy only (the estimators import this module, never the reverse);
+the library is loaded by :mod:`fusionkit.native`.
 
 This is the fast path of the quaternion estimators' ``backend: c``
 (:class:`fusionkit.estimators._quaternion_common.QuaternionEstimator`). The C core mirrors the numpy
@@ -8,9 +9,9 @@ reference function by function; tests/estimators/test_quaternion_c.py holds the 
 
 :class:`QuaternionCore` owns one filter: its params, its state (a ``fkq_state``, which :meth:`get_state`
 copies out as bytes and :meth:`set_state` restores) and its workspace. :meth:`QuaternionCore.drive` runs
-the estimator's whole event loop (``fkq_drive``) over a window's gyro, accelerometer and magnetometer
-streams and returns one output row per gyro sample. The library is the one :mod:`fusionkit.fmu.ccore`
-loads (the quaternion core is compiled into it).
+the estimator's whole event loop (``fkq_drive``, the family's one driver) over a window's gyro,
+accelerometer and magnetometer streams and returns the three output records, one row per gyro sample.
+The structs are mirrored here; their sizes are checked against the library's ``fkq_struct_size`` at load.
 """
 
 from __future__ import annotations
@@ -20,7 +21,7 @@ from typing import Any, Mapping
 
 import numpy as np
 
-from .ccore import CCoreError, available, library, unavailable_reason
+from . import CCoreError, CoreUnavailable, available, library, on_load, unavailable_reason
 
 ESTIMATORS = ("mekf", "bplpo_quaternion")
 _ESTIMATOR_CODE = {"mekf": 0, "bplpo_quaternion": 1}
@@ -80,20 +81,12 @@ class FkqOut(ctypes.Structure):
                 ("status", ctypes.c_void_p)]
 
 
-_declared: set[int] = set()
-
-
-def _lib() -> ctypes.CDLL:
-    """The core library with the fkq_* functions declared (and the struct mirrors checked) once."""
-    lib = library()
-    if id(lib) in _declared:
-        return lib
+def _declare(lib: ctypes.CDLL) -> None:
+    """The fkq_* argtypes, and the struct mirrors checked against the library (run at load)."""
     vp = ctypes.c_void_p
-    try:
-        lib.fkq_struct_size.argtypes = [ctypes.c_int]
-    except AttributeError:
-        raise CCoreError("the C core library has no quaternion core (fkq_*): it was built without "
-                         "quaternion.c; rebuild it") from None
+    if not hasattr(lib, "fkq_struct_size"):
+        return   # a library without the quaternion core: quaternion_available() says so
+    lib.fkq_struct_size.argtypes = [ctypes.c_int]
     lib.fkq_struct_size.restype = ctypes.c_size_t
     lib.fkq_check_params.argtypes = [vp, ctypes.c_char_p, ctypes.c_size_t]
     lib.fkq_init_workspace.argtypes = [vp, vp]
@@ -106,19 +99,27 @@ def _lib() -> ctypes.CDLL:
                              ("fkq_out", 4, FkqOut)):
         if lib.fkq_struct_size(which) != ctypes.sizeof(cls):
             raise CCoreError(f"struct {name} of the C core ({lib.fkq_struct_size(which)} bytes) does not match "
-                             f"its ctypes mirror ({ctypes.sizeof(cls)} bytes): update fusionkit/fmu/qcore.py")
-    _declared.add(id(lib))
+                             f"its ctypes mirror ({ctypes.sizeof(cls)} bytes): update fusionkit/native/quaternion.py")
+
+
+on_load(_declare)
+
+
+def _lib() -> ctypes.CDLL:
+    lib = library()
+    if not hasattr(lib, "fkq_struct_size"):
+        raise CoreUnavailable("the C core library has no quaternion family (fkq_*); rebuild it")
     return lib
 
 
 def quaternion_available() -> bool:
-    """True when the C core with the quaternion family can be used (warns once, like ccore, when not)."""
+    """True when the C core with the quaternion family can be used (warns once, like native, when not)."""
     if not available():
         return False
     try:
         _lib()
         return True
-    except CCoreError:
+    except CoreUnavailable:
         return False
 
 
@@ -128,7 +129,7 @@ def quaternion_unavailable_reason() -> str:
         return reason
     try:
         _lib()
-    except CCoreError as exc:
+    except CoreUnavailable as exc:
         return str(exc)
     return ""
 
