@@ -114,7 +114,9 @@ def nav_to_ned_matrix(nav: str) -> np.ndarray:
 
 def rotate_vectors(m: np.ndarray, v) -> np.ndarray:
     """``m @ v`` for each row of ``v`` (shape (n, 3)); NaN rows stay NaN."""
-    return np.asarray(v, float) @ np.asarray(m, float).T
+    # einsum, not ``v @ m.T``: a (n, 3) x (3, 3) matmul goes to a threaded BLAS, which took 1.2 s for an hour of
+    # 286 Hz samples on a loaded 2-core machine against 0.1 s here (the same products and sums)
+    return np.einsum("ij,nj->ni", np.asarray(m, float), np.asarray(v, float))
 
 
 def convert_attitude(q, nav_to_ned: np.ndarray, data_to_frd: np.ndarray) -> np.ndarray:
