@@ -146,7 +146,7 @@ def sim_bias_check(cfg: Path, log: Path) -> str:
     takes the vehicle's turning into the bias, which the heading then carries as an offset.
     """
     import yaml
-    from fusionkit import mcaplog
+    from fusionkit import log as mcaplog
 
     p = yaml.safe_load(cfg.read_text())["nodes"]["gyro_cal"]["params"]
     start, end = (float(str(p[k]).split()[0]) for k in ("window_start", "window_end"))

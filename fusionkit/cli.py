@@ -30,13 +30,28 @@ def cmd_run(args) -> int:
     output = args.output
     if output is None and not args.no_log:
         output = Path("runs") / f"{graph.name}.mcap"
-    summary = run_graph(graph, reg, output, args.chunk, progress=not args.quiet, command=sys.argv)
+    try:
+        summary = run_graph(graph, reg, output, args.chunk, progress=not args.quiet, command=sys.argv)
+    except FusionkitError:
+        _say_partial(output)
+        raise
+    except KeyboardInterrupt:
+        _say_partial(output)
+        raise
     print(summary.text())
     if args.eval and output is not None:
         from .evaluate import eval_command
 
-        eval_command(output, windows=args.window or None, out_dir=args.eval_out, plots=not args.no_plots)
+        eval_command(summary.output, windows=args.window or None, out_dir=args.eval_out, plots=not args.no_plots)
     return 0
+
+
+def _say_partial(output) -> None:
+    from .log import partial_path
+
+    if output is not None and partial_path(output).is_file():
+        print(f"fusionkit: the log of this run is {partial_path(output)} ({output} was left as it was)",
+              file=sys.stderr)
 
 
 def cmd_rerun(args) -> int:
@@ -105,14 +120,20 @@ def cmd_plugins(args) -> int:
 
 
 def cmd_log_info(args) -> int:
-    from .mcaplog import log_info, read_metadata
+    from .log import META_RUN, channel_rows, read_log, run_status
 
-    rows = log_info(args.log)
-    meta = read_metadata(args.log)
+    contents = read_log(args.log, on_corrupt="skip" if args.skip_damaged else "raise")
+    rows = channel_rows(contents)
+    meta = contents.metadata.get(META_RUN, {})
     t0 = min((r["start"] for r in rows if r["count"]), default=math.nan)
     t1 = max((r["end"] for r in rows if r["count"]), default=math.nan)
-    print(f"{args.log}: {len(rows)} channels, {sum(r['count'] for r in rows)} messages, "
-          f"duration {t1 - t0:.3f} s" + ("" if "summary" in meta else " (no summary: the run did not finish)"))
+    print(f"{args.log}: {len(rows)} channels, {sum(r['count'] for r in rows)} messages, duration {t1 - t0:.3f} s")
+    print(f"status: {run_status(contents)}")
+    origin = (contents.metadata.get("fusionkit.log") or {}).get("time_origin")
+    if isinstance(origin, dict):
+        print(f"log time: t = 0 s is {origin.get('utc')} ({origin.get('how')})")
+    for d in contents.damage:
+        print(f"damaged: {d.text(contents.origin_ns)}")
     w = max([len(r["topic"]) for r in rows] + [5])
     print(f"{'topic'.ljust(w)}  {'type':<16} {'count':>8} {'rate Hz':>9} {'start s':>9} {'end s':>9}")
     for r in rows:
@@ -120,6 +141,15 @@ def cmd_log_info(args) -> int:
               f"{r['end']:>9.3f}")
     if "graph" in meta:
         print(f"graph: {meta['graph'].get('name')}; command: {' '.join(meta.get('command', []))}")
+    return 0
+
+
+def cmd_log_export(args) -> int:
+    from .log.export import export
+
+    out = export(args.log, args.topic, args.output, fmt=args.format,
+                 on_corrupt="skip" if args.skip_damaged else "raise")
+    print(f"wrote {out}")
     return 0
 
 
@@ -202,7 +232,15 @@ def build_parser() -> argparse.ArgumentParser:
     lsub = p.add_subparsers(dest="log_command", required=True)
     q = lsub.add_parser("info", help="channels, counts, rates, duration")
     q.add_argument("log")
+    q.add_argument("--skip-damaged", action="store_true", help="list what is readable in a log with damaged chunks")
     q.set_defaults(func=cmd_log_info)
+    q = lsub.add_parser("export", help="one stream of a log to CSV or Parquet")
+    q.add_argument("log")
+    q.add_argument("--topic", required=True, help="the stream, e.g. /mekf/attitude (see `fusionkit log info`)")
+    q.add_argument("-o", "--output", required=True, help="FILE.csv or FILE.parquet")
+    q.add_argument("--format", choices=("csv", "parquet"), help="default: from the output's suffix")
+    q.add_argument("--skip-damaged", action="store_true", help="export what is readable from a damaged log")
+    q.set_defaults(func=cmd_log_export)
 
     p = sub.add_parser("eval", help="each estimator's attitude error against the reference of a run log")
     p.add_argument("log")

@@ -550,24 +550,22 @@ def evaluate_streams(streams: Mapping[str, Chunk], graph: Mapping[str, Any] | No
 
 def evaluate_run(run_path: str | Path, windows: str | Window | Iterable[str | Window] | None = None,
                  gap_factor: float | None = None, reference_topic: str | None = None) -> EvalResult:
-    """Read an MCAP run log (``fusionkit.mcaplog``) and evaluate it with :func:`evaluate_streams`.
+    """Read an MCAP run log (``fusionkit.log``) and evaluate it with :func:`evaluate_streams`.
 
     Settings not given here are taken from the graph's optional ``evaluate:`` section as logged
     (``windows``: a spec or list of specs, ``reference``: a topic, ``gap_factor``: a number), else the
     defaults (whole run, the one "reference" port, :data:`DEFAULT_GAP_FACTOR`).
     """
-    from . import mcaplog  # imported here: the log reader is only needed when a file is read
+    from .log import META_RUN, read_log, run_status  # imported here: the log reader is only needed for a file
 
     notes = []
-    if hasattr(mcaplog, "read_log"):
-        # one pass over the file for streams and metadata (read_metadata alone decompresses it all again)
-        contents = mcaplog.read_log(str(run_path))
-        streams, graph = contents.streams, (contents.metadata.get(mcaplog.META_RUN) or {}).get("graph")
-        if contents.truncated:
-            notes.append("the log was cut short (the run did not end); evaluated up to its last complete record")
-    else:
-        streams = mcaplog.read_streams(str(run_path))
-        graph = mcaplog.read_metadata(str(run_path)).get("graph")
+    # one pass over the file for streams and metadata
+    contents = read_log(str(run_path))
+    streams, graph = contents.streams, (contents.metadata.get(META_RUN) or {}).get("graph")
+    if contents.status != "ok":
+        notes.append(f"{run_status(contents)}; evaluated what the log holds")
+    elif contents.truncated:
+        notes.append("the log was cut short (the run did not end); evaluated up to its last complete record")
     if not graph:  # a log without the graph is still evaluable, with fewer hints
         notes.append("the log has no graph metadata; every non-reference attitude channel counts as an estimator")
     settings = (graph or {}).get("evaluate") or {}

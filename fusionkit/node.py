@@ -22,6 +22,7 @@ from dataclasses import dataclass, field
 from typing import Any, ClassVar, Mapping, Sequence
 
 from .records import Chunk, RecordType
+from .timebase import TimeOrigin
 
 REQUIRED = object()
 """Sentinel default of a parameter that the config must give."""
@@ -145,6 +146,14 @@ class Source(Node):
     @property
     def exhausted(self) -> bool:
         raise NotImplementedError
+
+    def time_origin(self) -> TimeOrigin | None:
+        """The UTC time of this source's ``t = 0 s`` where the recording knows it, else None.
+
+        The stage logger writes log times as ``origin + t`` (see :mod:`fusionkit.timebase`); a source
+        that returns None is logged from the documented default epoch.
+        """
+        return None
 
 
 class Processor(Node):

@@ -26,7 +26,7 @@ import numpy as np
 from . import __version__
 from .errors import FusionkitError, NodeRunError
 from .graph import Graph, load_graph, parse_graph
-from .mcaplog import StageLogger, topic_of
+from .log import StageLogger, topic_of
 from .node import Node, NodeContext, Source
 from .plugins import Registry
 from .records import Chunk
@@ -114,10 +114,12 @@ def run_graph(graph: Graph, registry: Registry, output: str | Path | None = None
         raise FusionkitError(f"graph {graph.name!r} has no source node")
     logger = None
     if output is not None:
+        origin, origins = time_origin(sources)
         logger = StageLogger(output, {"graph": graph.as_run(), "versions": versions(registry),
                                       "command": list(command) if command is not None else sys.argv,
                                       "config": graph.path, "base_dir": str(Path(graph.base_dir).resolve()),
-                                      "overrides": graph.overrides})
+                                      "overrides": graph.overrides, "time_origins": origins},
+                             time_origin=origin)
     taps = list(taps)
     samples: dict[str, int] = {}
     last_t: dict[str, float] = {}
@@ -197,8 +199,20 @@ def run_graph(graph: Graph, registry: Registry, output: str | Path | None = None
             time.perf_counter() - started, max(0.0, min(t, t_last) - t0) if math.isfinite(t_last) else t - t0,
             status, error, {n: m for n, node in nodes.items() if (m := _fitted(node))}, node_seconds, log_seconds)
         if logger is not None:
-            logger.close(summary.as_dict() | {"output": str(output)})
+            # a run that did not end ok keeps its log under the .partial name, beside any good one
+            summary.output = logger.close(summary.as_dict() | {"output": str(output)})
     return summary
+
+
+def time_origin(sources: dict[str, Source]):
+    """The time origin of the log (the first source, in graph order, that knows it) and every source's."""
+    found = {}
+    for name, src in sources.items():
+        origin = src.time_origin()
+        if origin is not None:
+            found[name] = origin
+    first = next(iter(found.values()), None)
+    return first, {name: o.as_dict() for name, o in found.items()}
 
 
 def run_config(config: str | Path, output: str | Path | None = None, overrides: Iterable[str] = (),
@@ -214,7 +228,7 @@ def graph_from_log(log: str | Path, registry: Registry) -> Graph:
     """The graph a log was written by, rebuilt from its metadata alone (relative paths as they were resolved)."""
     import yaml
 
-    from .mcaplog import read_metadata
+    from .log import read_metadata
 
     meta = read_metadata(log)
     if "graph" not in meta:

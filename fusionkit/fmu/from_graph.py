@@ -67,7 +67,7 @@ def calibration_of(graph: Graph, node: str, log: str | Path | None = None) -> di
     """The FMU calibration (see :func:`fusionkit.fmu.variables.full_calibration`) of the estimator ``node``."""
     fitted: dict[str, dict] = {}
     if log is not None:
-        from ..mcaplog import read_metadata
+        from ..log import read_metadata
 
         fitted = read_metadata(log).get("summary", {}).get("fitted", {}) or {}
     cal: dict[str, Any] = {"use_magnetometer": False}
@@ -139,7 +139,7 @@ def export_from_graph(graph: Graph, node: str, fmi_version: int, output: Path, l
 
 
 def _first_attitude(log: str | Path, node: str) -> list[float] | None:
-    from ..mcaplog import read_streams
+    from ..log import read_streams
 
     att = read_streams(log, [f"/{node}/attitude"]).get(f"/{node}/attitude")
     if att is None or not len(att):

@@ -15,7 +15,7 @@ Records are replayed exactly as logged (the log stores floats at full precision)
 from __future__ import annotations
 
 from ..errors import ConfigError, Location
-from ..mcaplog import read_log
+from ..log import read_log
 from ..node import Param, Port
 from ..records import ACCEL, ATTITUDE, GPS, GYRO, GYRO_BIAS, HEADING, MAG, Chunk, RecordType
 from ._recorded import RecordedSource

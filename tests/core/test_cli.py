@@ -5,7 +5,7 @@ from pathlib import Path
 import numpy as np
 
 from fusionkit.cli import main
-from fusionkit.mcaplog import read_streams
+from fusionkit.log import read_streams
 
 GRAPH = """\
 name: cli

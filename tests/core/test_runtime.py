@@ -12,7 +12,7 @@ import pytest
 
 from fusionkit.errors import NodeRunError, FusionkitError
 from fusionkit.graph import parse_graph
-from fusionkit.mcaplog import read_log, read_metadata, read_streams
+from fusionkit.log import read_log, read_metadata, read_streams
 from fusionkit.runtime import run_graph
 
 GRAPH = """\
@@ -81,7 +81,9 @@ def test_node_failure_names_node_and_time_and_keeps_log(registry, tmp_path):
     with pytest.raises(NodeRunError) as info:
         run(registry, GRAPH, tmp_path, chunk=0.5, overrides=["scaled.fail_after=2.2"])
     assert info.value.node == "scaled" and "t = 2.000 s" in str(info.value)
-    out = tmp_path / "run-0.5.mcap"
+    # a failed run's log keeps the .partial name, so it never takes the place of a good log
+    assert not (tmp_path / "run-0.5.mcap").exists()
+    out = tmp_path / "run-0.5.partial.mcap"
     contents = read_log(out)
     assert not contents.truncated
     assert contents.streams["/est/attitude"].t[-1] == pytest.approx(1.99)
@@ -131,13 +133,14 @@ run_graph(g, reg, {out!r}, chunk_seconds=1.0)
 
 def test_log_of_a_killed_run_is_readable(tmp_path):
     out = tmp_path / "killed.mcap"
+    partial = tmp_path / "killed.partial.mcap"
     tests = os.path.dirname(os.path.dirname(__file__))
     proc = subprocess.Popen([sys.executable, "-c", KILLED.format(tests=tests, out=str(out))],
                             stdout=subprocess.PIPE, stderr=subprocess.PIPE)
     try:
         deadline = time.time() + 60
         # wait until several compressed chunks have reached the disk
-        while time.time() < deadline and (not out.exists() or out.stat().st_size < 700_000):
+        while time.time() < deadline and (not partial.exists() or partial.stat().st_size < 700_000):
             assert proc.poll() is None, proc.stderr.read().decode()
             time.sleep(0.1)
         os.kill(proc.pid, signal.SIGKILL)
@@ -145,8 +148,10 @@ def test_log_of_a_killed_run_is_readable(tmp_path):
     finally:
         if proc.poll() is None:
             proc.kill()
-    contents = read_log(out)
-    assert contents.truncated
+    # a killed run leaves its log, readable, under the name that says it is partial
+    assert not out.exists()
+    contents = read_log(partial)
+    assert contents.truncated and contents.status == "unfinished"
     assert contents.metadata["fusionkit"]["graph"]["nodes"]["src"]["plugin"] == "spin"
     gyro = contents.streams["/src/gyro"]
     assert len(gyro) > 1000

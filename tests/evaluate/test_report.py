@@ -50,7 +50,7 @@ def synthetic_streams(with_gps: bool = True) -> dict[str, Chunk]:
 
 
 def write_log(path, streams, graph=GRAPH):
-    from fusionkit.mcaplog import StageLogger
+    from fusionkit.log import StageLogger
 
     with StageLogger(path, {"graph": graph, "command": ["test"], "versions": {}}) as log:
         for topic, ch in streams.items():
@@ -177,7 +177,7 @@ def test_eval_command_without_reference_says_so(tmp_path):
 
 
 def test_eval_of_a_log_without_graph(tmp_path, capsys):
-    from fusionkit.mcaplog import StageLogger
+    from fusionkit.log import StageLogger
 
     path = tmp_path / "nograph.mcap"
     with StageLogger(path, None) as log:
@@ -191,7 +191,7 @@ def test_eval_of_a_log_without_graph(tmp_path, capsys):
 
 
 def test_eval_of_a_log_cut_short(tmp_path, capsys):
-    from fusionkit.mcaplog import StageLogger
+    from fusionkit.log import StageLogger
 
     full = tmp_path / "full.mcap"
     with StageLogger(full, {"graph": GRAPH}, chunk_size=4096) as log:

@@ -8,7 +8,7 @@ fmpy = pytest.importorskip("fmpy")
 from fmpy.validation import validate_fmu  # noqa: E402
 
 from fusionkit.cli import main  # noqa: E402
-from fusionkit.mcaplog import read_metadata  # noqa: E402
+from fusionkit.log import read_metadata  # noqa: E402
 
 CONFIG = Path(__file__).resolve().parents[2] / "configs" / "paper_test1.yaml"
 

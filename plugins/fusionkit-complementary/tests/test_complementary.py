@@ -2,7 +2,7 @@
 
 from fusionkit.evaluate import evaluate_streams
 from fusionkit.graph import parse_graph
-from fusionkit.mcaplog import read_streams
+from fusionkit.log import read_streams
 from fusionkit.plugins import Registry
 from fusionkit.runtime import run_graph
 

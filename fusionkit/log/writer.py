@@ -1,0 +1,398 @@
+"""The stage writer: every output port of every node as an MCAP channel, serialised a chunk at a time.
+
+Each port ``<node>.<port>`` becomes the channel ``/<node>/<port>`` with a ``ros2msg`` schema generated
+from its record type and CDR messages (see :mod:`fusionkit.log.encoding`); every attitude channel also
+gets ``/<node>/attitude_tf`` in Foxglove's ``foxglove_msgs/msg/FrameTransform`` (see
+:mod:`fusionkit.log.foxglove`). Records are staged per channel in numpy arrays that already have the
+byte layout of whole MCAP Message records, and a chunk is written once the staged bytes reach
+``chunk_size``: one ``tobytes`` per channel, one compression per chunk, nothing per record.
+
+Log time is ``origin + t`` (:mod:`fusionkit.timebase`); a record whose log time would fall before
+1970 or past the range of a ROS 2 time stamp is an error, never clamped. Every chunk carries the CRC
+of its records, the data end the CRC of the whole data section, the footer the summary's CRC.
+
+The file is written as ``<name>.partial.mcap`` beside the target and renamed to ``<name>.mcap`` only
+when it is closed after a run that ended ok: a failing, interrupted or killed run never replaces a
+good log, and leaves its own log, readable, under the ``.partial`` name.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import struct
+import zlib
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from ..errors import FusionkitError
+from ..records import ATTITUDE, Chunk, RecordType
+from ..timebase import DEFAULT_ORIGIN, TimeOrigin
+from . import encoding, foxglove
+
+META_RUN = "fusionkit"
+META_SUMMARY = "fusionkit.summary"
+META_LOG = "fusionkit.log"
+LOG_FORMAT = "fusionkit stage log 2: ros2msg schemas, cdr messages"
+MAGIC = b"\x89MCAP0\r\n"
+COMPRESSIONS = ("zstd", "lz4", "")
+# zstd level 1: the float payloads compress about as well as at level 3 and twice as fast (benchmarks/speed.md)
+DEFAULT_ZSTD_LEVEL = 1
+DEFAULT_CHUNK_SIZE = 1024 * 1024
+
+_INT32_MAX_NS = (2**31 - 1) * 1_000_000_000
+
+
+class LogWriteError(FusionkitError):
+    """The log cannot be written: a bad path, or a record whose log time is out of range."""
+
+
+def topic_of(node: str, port: str) -> str:
+    return f"/{node}/{port}"
+
+
+def partial_path(path: str | Path) -> Path:
+    """Where the log of ``path`` is written until its run ends ok: ``run.mcap`` -> ``run.partial.mcap``."""
+    p = Path(path)
+    return p.with_name(p.stem + ".partial" + p.suffix) if p.suffix else p.with_name(p.name + ".partial")
+
+
+# ---------------------------------------------------------------------------------------- MCAP records
+
+
+def _str(s: str) -> bytes:
+    b = s.encode()
+    return struct.pack("<I", len(b)) + b
+
+
+def _map(m: dict[str, str]) -> bytes:
+    body = b"".join(_str(k) + _str(v) for k, v in sorted(m.items()))
+    return struct.pack("<I", len(body)) + body
+
+
+def _record(op: int, body: bytes) -> bytes:
+    return struct.pack("<BQ", op, len(body)) + body
+
+
+class _Channel:
+    """One channel's staged records: an array with the layout of whole MCAP Message records."""
+
+    __slots__ = ("id", "topic", "rtype", "dtype", "stage", "n", "seq", "tf")
+
+    def __init__(self, cid: int, topic: str, rtype: RecordType | None, dtype: np.dtype) -> None:
+        self.id = cid
+        self.topic = topic
+        self.rtype = rtype
+        self.dtype = dtype
+        self.stage = np.empty(256, dtype)
+        self.n = 0
+        self.seq = 0
+        self.tf: _Channel | None = None
+
+
+class StageLogger:
+    """Writes a run's streams to an MCAP file; a context manager, idempotent close.
+
+    ``time_origin``: the UTC time of t = 0 s (default: the documented epoch of :mod:`fusionkit.timebase`).
+    ``compression``: "zstd" (default, at ``level``), "lz4" or "" (none). ``path`` is where the finished
+    log goes; :attr:`written` is where it is (``path``, or the ``.partial`` name for a run that did not
+    end ok).
+    """
+
+    def __init__(self, path: str | Path, metadata: dict[str, Any] | None = None,
+                 chunk_size: int = DEFAULT_CHUNK_SIZE, time_origin: TimeOrigin | None = None,
+                 compression: str = "zstd", level: int = DEFAULT_ZSTD_LEVEL, foxglove_transforms: bool = True) -> None:
+        self.path = Path(path)
+        if self.path.is_dir():
+            raise LogWriteError(f"{self.path} is a folder; give the log a file name, e.g. {self.path / 'run.mcap'}")
+        if compression not in COMPRESSIONS:
+            raise LogWriteError(f"compression {compression!r}: one of {', '.join(map(repr, COMPRESSIONS))}")
+        self.partial = partial_path(self.path)
+        try:
+            self.path.parent.mkdir(parents=True, exist_ok=True)
+            self._fh = open(self.partial, "wb")
+        except OSError as exc:
+            raise LogWriteError(f"cannot write the log {self.partial}: {exc.strerror or exc}") from None
+        self.written = self.partial
+        self.origin = time_origin or DEFAULT_ORIGIN
+        self._origin_ns = int(self.origin.unix_ns)
+        self._chunk_size = int(chunk_size)
+        self._compression = compression
+        self._compress = self._compressor(compression, level)
+        self._foxglove = foxglove_transforms
+        self._offset = 0
+        self._crc = 0
+        self._channels: dict[str, _Channel] = {}
+        self._schemas: dict[str, int] = {}
+        self._pending: list[bytes] = []  # schema and channel records for the next chunk
+        self._staged_bytes = 0
+        self._schema_records: list[bytes] = []
+        self._channel_records: list[bytes] = []
+        self._chunk_indexes: list[bytes] = []
+        self._metadata_indexes: list[bytes] = []
+        self._counts: dict[int, int] = {}
+        self._t_range: list[int] = []
+        self._chunk_count = 0
+        self.counts: dict[str, int] = {}
+        self._closed = False
+        self._write(MAGIC)
+        self._write(_record(0x01, _str("") + _str("fusionkit")))
+        self.add_metadata(META_LOG, {"format": LOG_FORMAT, "time_origin": self.origin.as_dict(),
+                                     "log_time": "origin + t (the record's own time t, s), ns since 1970 UTC",
+                                     "frames": foxglove.FRAME_CONVENTION})
+        if metadata:
+            self.add_metadata(META_RUN, metadata)
+        # the header and metadata reach the disk now, so a killed run still says what it was
+        self._fh.flush()
+
+    @staticmethod
+    def _compressor(compression: str, level: int):
+        if compression == "zstd":
+            import zstandard
+
+            return zstandard.ZstdCompressor(level=level).compress
+        if compression == "lz4":
+            import lz4.frame
+
+            return lambda data: lz4.frame.compress(data)
+        return bytes
+
+    # -- low level
+
+    def _write(self, data: bytes) -> int:
+        offset = self._offset
+        self._fh.write(data)
+        self._crc = zlib.crc32(data, self._crc)
+        self._offset += len(data)
+        return offset
+
+    def add_metadata(self, name: str, data: dict[str, Any]) -> None:
+        meta = {k: v if isinstance(v, str) else json.dumps(v, default=str) for k, v in data.items()}
+        rec = _record(0x0C, _str(name) + _map(meta))
+        offset = self._write(rec)
+        self._metadata_indexes.append(_record(0x0D, struct.pack("<QQ", offset, len(rec)) + _str(name)))
+
+    def _schema(self, name: str, data: bytes) -> int:
+        sid = self._schemas.get(name)
+        if sid is None:
+            sid = self._schemas[name] = len(self._schemas) + 1
+            rec = _record(0x03, struct.pack("<H", sid) + _str(name) + _str(encoding.SCHEMA_ENCODING)
+                          + struct.pack("<I", len(data)) + data)
+            self._schema_records.append(rec)
+            self._pending.append(rec)
+        return sid
+
+    def _new_channel(self, topic: str, schema_id: int, meta: dict[str, str], rtype: RecordType | None,
+                     dtype: np.dtype) -> _Channel:
+        cid = len(self._channels) + 1
+        rec = _record(0x04, struct.pack("<HH", cid, schema_id) + _str(topic) + _str(encoding.MESSAGE_ENCODING)
+                      + _map(meta))
+        self._channel_records.append(rec)
+        ch = _Channel(cid, topic, rtype, dtype)
+        self._pending.append(rec)
+        self._channels[topic] = ch
+        return ch
+
+    def _channel(self, topic: str, rtype: RecordType) -> _Channel:
+        ch = self._channels.get(topic)
+        if ch is not None:
+            if ch.rtype is None or ch.rtype.name != rtype.name:
+                raise ValueError(f"channel {topic} carries {ch.rtype.name if ch.rtype else 'other'!r} records, "
+                                 f"not {rtype.name!r}")
+            return ch
+        sid = self._schema(encoding.msg_type_name(rtype.name), encoding.ros2msg_schema(rtype))
+        ch = self._new_channel(topic, sid, encoding.record_type_metadata(rtype), rtype,
+                               encoding.layout_of(rtype).record)
+        if self._foxglove and rtype.name == ATTITUDE.name and rtype.columns == ATTITUDE.columns:
+            node = topic.strip("/").split("/")[0]
+            tf_dtype, block = foxglove.transform_dtype(foxglove.NAV_FRAME, foxglove.body_frame(node), True)
+            tsid = self._schema(foxglove.SCHEMA_NAME, foxglove.SCHEMA)
+            ch.tf = self._new_channel(foxglove.topic_for(topic), tsid,
+                                      {"attitude_topic": topic, "parent_frame_id": foxglove.NAV_FRAME,
+                                       "child_frame_id": foxglove.body_frame(node)}, None, tf_dtype)
+            ch.tf.stage = None  # filled from the attitude channel's records when a chunk is written
+            ch.tf.dtype = (tf_dtype, block)
+        return ch
+
+    # -- records
+
+    def log(self, topic: str, chunk: Chunk) -> None:
+        n = len(chunk)
+        if n == 0:
+            return
+        ch = self._channel(topic, chunk.rtype)
+        k = ch.n
+        if k + n > len(ch.stage):
+            grown = np.empty(max(2 * len(ch.stage), k + n), ch.dtype)
+            grown[:k] = ch.stage[:k]
+            ch.stage = grown
+        vals = ch.stage["values"]
+        vals[k:k + n, 0] = chunk.t
+        vals[k:k + n, 1:] = chunk.values
+        ch.n = k + n
+        self.counts[topic] = self.counts.get(topic, 0) + n
+        self._staged_bytes += n * ch.dtype.itemsize * (2 if ch.tf is not None else 1)
+        if self._staged_bytes >= self._chunk_size:
+            self.flush_chunk()
+
+    def _log_times(self, ch: _Channel, t: np.ndarray) -> np.ndarray:
+        ns = np.round(t * 1e9)
+        ok = np.isfinite(ns) & (ns >= -self._origin_ns) & (ns <= _INT32_MAX_NS - self._origin_ns)
+        if not ok.all():
+            i = int(np.argmin(ok))
+            raise LogWriteError(
+                f"{ch.topic}: record at t = {t[i]!r} s has no valid log time: origin {self.origin.iso()} plus t "
+                f"must lie in 1970-01-01 .. 2038-01-19 UTC (a ROS 2 time stamp); the log does not clamp times. "
+                f"Origin: {self.origin.how}")
+        return ns.astype(np.int64) + self._origin_ns
+
+    def flush_chunk(self) -> None:
+        """Write every staged record as one chunk (with its message indexes)."""
+        parts: list[bytes] = list(self._pending)
+        size = sum(map(len, parts))
+        index: dict[int, np.ndarray] = {}
+        t_min, t_max = None, None
+        for ch in self._channels.values():
+            if ch.stage is None or ch.n == 0:
+                continue
+            recs = ch.stage[:ch.n]
+            stamps = self._log_times(ch, recs["values"][:, 0])
+            for target, arr in ((ch, recs), (ch.tf, None)):
+                if target is None:
+                    continue
+                if arr is None:  # the Foxglove transform of the attitude records just staged
+                    dtype, block = target.dtype
+                    arr = np.zeros(ch.n, dtype)
+                    arr["frames"] = block
+                    arr["rotation"] = recs["values"][:, [5, 6, 7, 4]]  # t, roll, pitch, heading, qw, qx, qy, qz
+                    itemsize = dtype.itemsize
+                else:
+                    itemsize = ch.dtype.itemsize
+                n = ch.n
+                arr["op"] = 0x05
+                arr["length"] = itemsize - 9
+                arr["channel"] = target.id
+                arr["sequence"] = (target.seq + np.arange(n)) & 0xFFFFFFFF
+                arr["log_time"] = stamps
+                arr["publish_time"] = stamps
+                encoding.fill_stamp(arr, stamps)
+                target.seq += n
+                parts.append(arr.tobytes())
+                offsets = size + itemsize * np.arange(n, dtype=np.uint64)
+                index[target.id] = np.column_stack([stamps.astype(np.uint64), offsets])
+                size += itemsize * n
+                self._counts[target.id] = self._counts.get(target.id, 0) + n
+            lo, hi = int(stamps[0]), int(stamps[-1])
+            t_min = lo if t_min is None else min(t_min, lo)
+            t_max = hi if t_max is None else max(t_max, hi)
+            ch.n = 0
+        self._staged_bytes = 0
+        if not index:  # schemas and channels with no message yet wait for the next chunk
+            return
+        self._pending = []
+        self._write_chunk(b"".join(parts), t_min, t_max, index)
+
+    def _write_chunk(self, data: bytes, t_min: int, t_max: int, index: dict[int, np.ndarray]) -> None:
+        compressed = self._compress(data)
+        body = (struct.pack("<QQQI", t_min, t_max, len(data), zlib.crc32(data)) + _str(self._compression)
+                + struct.pack("<Q", len(compressed)))
+        start = self._write(struct.pack("<BQ", 0x06, len(body) + len(compressed)) + body)
+        self._write(compressed)
+        chunk_length = self._offset - start
+        index_start = self._offset
+        offsets = {}
+        for cid, recs in index.items():
+            offsets[cid] = self._offset
+            entries = recs.astype("<u8").tobytes()
+            self._write(struct.pack("<BQHI", 0x07, 6 + len(entries), cid, len(entries)) + entries)
+        offs = b"".join(struct.pack("<HQ", cid, off) for cid, off in offsets.items())
+        self._chunk_indexes.append(_record(0x08, struct.pack("<QQQQ", t_min, t_max, start, chunk_length)
+                                           + struct.pack("<I", len(offs)) + offs
+                                           + struct.pack("<Q", self._offset - index_start) + _str(self._compression)
+                                           + struct.pack("<QQ", len(compressed), len(data))))
+        self._chunk_count += 1
+        self._t_range = [t_min if not self._t_range else min(self._t_range[0], t_min),
+                         t_max if not self._t_range else max(self._t_range[1], t_max)]
+
+    def flush(self) -> None:
+        self.flush_chunk()
+        self._fh.flush()
+
+    # -- the end
+
+    def _finish(self) -> None:
+        self.flush_chunk()
+        if self._pending:  # channels registered but never written to
+            data = b"".join(self._pending)
+            compressed = self._compress(data)
+            self._write(_record(0x06, struct.pack("<QQQI", 0, 0, len(data), zlib.crc32(data))
+                                + _str(self._compression) + struct.pack("<Q", len(compressed)) + compressed))
+            self._pending = []
+        self._write(_record(0x0F, struct.pack("<I", self._crc)))
+        summary_start = self._offset
+        groups: list[tuple[int, bytes]] = []
+        counts = b"".join(struct.pack("<HQ", cid, n) for cid, n in sorted(self._counts.items()))
+        t0, t1 = self._t_range or [0, 0]
+        stats = _record(0x0B, struct.pack("<QHIIIIQQ", sum(self._counts.values()), len(self._schemas),
+                                          len(self._channels), 0, len(self._metadata_indexes), self._chunk_count,
+                                          t0, t1) + struct.pack("<I", len(counts)) + counts)
+        for op, recs in ((0x03, self._schema_records), (0x04, self._channel_records), (0x0B, [stats]),
+                         (0x08, self._chunk_indexes), (0x0D, self._metadata_indexes)):
+            if recs:
+                groups.append((op, b"".join(recs)))
+        summary = b""
+        offsets = b""
+        for op, blob in groups:
+            offsets += _record(0x0E, struct.pack("<BQQ", op, summary_start + len(summary), len(blob)))
+            summary += blob
+        summary_offset_start = summary_start + len(summary)
+        footer_head = struct.pack("<BQQQ", 0x02, 20, summary_start, summary_offset_start)
+        crc = zlib.crc32(footer_head, zlib.crc32(summary + offsets))
+        self._write(summary + offsets + footer_head + struct.pack("<I", crc) + MAGIC)
+
+    def close(self, summary: dict[str, Any] | None = None) -> Path:
+        """Finish the file; rename it to :attr:`path` unless ``summary`` says the run did not end ok.
+
+        Records that cannot be logged (a log time out of range) make the run count as failed: the
+        file is still finished, with the reason in its summary, and the error is raised when the run
+        itself had ended ok.
+        """
+        if self._closed:
+            return self.written
+        self._closed = True
+        error = None
+        try:
+            try:
+                self.flush_chunk()
+            except LogWriteError as exc:
+                error = exc
+                for ch in self._channels.values():
+                    ch.n = 0
+                summary = dict(summary or {})
+                if summary.get("status", "ok") == "ok":
+                    summary |= {"status": "failed", "error": str(exc)}
+                else:
+                    error = None  # the run's own error is the one to report
+            if summary is not None:
+                self.add_metadata(META_SUMMARY, summary)
+            self._finish()
+        finally:
+            self._fh.close()
+        if summary is None or summary.get("status", "ok") == "ok":
+            os.replace(self.partial, self.path)
+            self.written = self.path
+        if error is not None:
+            raise error
+        return self.written
+
+    def __enter__(self) -> StageLogger:
+        return self
+
+    def __exit__(self, exc_type, exc, tb) -> None:
+        if exc_type is None:
+            self.close()
+        else:
+            self.close({"status": "failed" if issubclass(exc_type, Exception) else "interrupted",
+                        "error": f"{exc_type.__name__}: {exc}"})
