@@ -12,6 +12,7 @@ documented :data:`DEFAULT_EPOCH_NS`, 2000-01-01T00:00:00Z, never 1970; the log's
 from __future__ import annotations
 
 import datetime as _dt
+import math
 from dataclasses import dataclass
 
 DEFAULT_EPOCH_NS = 946_684_800 * 1_000_000_000
@@ -40,5 +41,10 @@ DEFAULT_ORIGIN = TimeOrigin(DEFAULT_EPOCH_NS, "no source knows the recording's a
 
 
 def unix_seconds_origin(t0_unix_s: float, how: str) -> TimeOrigin:
-    """The origin of a stream whose first time ``t0_unix_s`` (s since 1970) was subtracted to start it at 0 s."""
-    return TimeOrigin(int(round(t0_unix_s * 1e9)), how)
+    """The origin of a stream whose first time ``t0_unix_s`` (s since 1970) was subtracted to start it at 0 s.
+
+    Whole seconds and the fraction are converted apart: ``t0_unix_s * 1e9`` as a float would be off by
+    up to 128 ns.
+    """
+    whole = math.floor(t0_unix_s)
+    return TimeOrigin(int(whole) * 1_000_000_000 + round((t0_unix_s - whole) * 1e9), how)

@@ -265,10 +265,12 @@ def _describe_start(head: bytes) -> str:
     if head.startswith(b"#ROSBAG"):
         return "it is a ROS 1 bag"
     try:
-        text.decode("ascii")
-        return f"it starts with the text {text.decode('ascii')!r}"
+        shown = text.decode("utf-8")
     except UnicodeDecodeError:
-        return f"it starts with the bytes {text.hex(' ')}"
+        shown = None
+    if shown is not None and all(ch.isprintable() or ch in "\t\r\n" for ch in shown):
+        return f"it starts with the text {shown!r}"
+    return f"it starts with the bytes {text.hex(' ')}"
 
 
 def _open(path: str | Path):
@@ -311,47 +313,71 @@ def _scan(path: str | Path, wanted: set[str] | None, decode_chunks: bool) -> tup
     return sink, contents
 
 
+def _footer(buf, size: int) -> tuple[int, int] | None:
+    """``(summary_start, summary_crc)`` when the file ends in a footer and the closing magic, else None."""
+    n = len(MAGIC) + 9 + 20
+    if size < len(MAGIC) + n or bytes(buf[size - len(MAGIC):size]) != MAGIC:
+        return None
+    op, length = _HEAD.unpack_from(buf, size - n)
+    if (op, length) != (0x02, 20):
+        return None
+    summary_start, _, crc = struct.unpack_from("<QQI", buf, size - n + 9)
+    return summary_start, crc
+
+
+def _summary_channels(buf, start: int, size: int, sink: _Channels) -> None:
+    """The schemas and channels the summary repeats, so a damaged first chunk does not hide every channel."""
+    p = start
+    end = size - len(MAGIC) - 29
+    try:
+        while p + 9 <= end:
+            op, length = _HEAD.unpack_from(buf, p)
+            body_end = p + 9 + length
+            if body_end > end:
+                return
+            if op == 0x03:
+                sink.schema(buf[p + 9:body_end])
+            elif op == 0x04:
+                sink.channel(buf[p + 9:body_end])
+            p = body_end
+    except (ValueError, UnicodeDecodeError, struct.error):
+        return  # a damaged summary: the chunks' own records are used
+
+
 def _scan_data(mm, size: int, sink: _Channels, contents: LogContents, decode: bool, path: str) -> None:
     u = np.frombuffer(mm, np.uint8)
     buf = memoryview(mm)
     meta = contents.metadata
+    footer = _footer(buf, size)
+    if footer is not None and footer[0]:
+        _summary_channels(buf, footer[0], size, sink)
     p = len(MAGIC)
     chunk_no = 0
-    crc_from = 0
-    data_crc = 0
-    summary_start = None
-    finished = False
+    data_end = False
 
     def other(op: int, pos: int, body) -> None:
-        nonlocal summary_start, finished
+        nonlocal data_end
         if op == 0x0C:
             c = _Cursor(body)
             name = c.str()
             meta[name] = {k: _maybe_json(v) for k, v in c.map().items()}
         elif op == 0x0F:  # data end: the CRC of every byte before it
             expect = int.from_bytes(body[:4], "little")
-            if expect and zlib.crc32(buf[crc_from:pos], data_crc) != expect:
+            # a damaged chunk fails this CRC too: it is named already
+            known = any(d.what.startswith("chunk ") for d in contents.damage)
+            if expect and not known and zlib.crc32(buf[0:pos]) != expect:
                 contents.damage.append(Damage("the data section", 0, "its CRC does not match (a metadata, "
                                               "schema or channel record outside the chunks is damaged)"))
-            summary_start = pos + 9 + len(body)
-        elif op == 0x02:  # footer: the CRC of the summary
-            c = _Cursor(body)
-            c.u64()
-            c.u64()
-            expect = c.u32()
-            if expect and summary_start is not None and zlib.crc32(buf[summary_start:pos + 9 + 16]) != expect:
-                contents.damage.append(Damage("the summary section (indexes)", summary_start,
-                                              "its CRC does not match; every chunk was read without it"))
-            finished = True
+            data_end = True
 
-    while p < size:
+    while p < size and not data_end:
         if p + 9 > size:
             contents.truncated_at = p
             break
         op, length = _HEAD.unpack_from(buf, p)
         end = p + 9 + length
-        if end > size or length > size:
-            if bytes(buf[size - len(MAGIC):size]) == MAGIC and summary_start is None:
+        if end > size:
+            if footer is not None:  # a whole file: the length field itself is damaged
                 contents.damage.append(Damage(f"a record (opcode 0x{op:02x})", p, "its length field points past "
                                               "the end of the file; the rest of the file cannot be walked"))
             else:
@@ -361,8 +387,6 @@ def _scan_data(mm, size: int, sink: _Channels, contents: LogContents, decode: bo
             chunk_no += 1
             if decode:
                 _read_chunk(u, buf, p, end, chunk_no, sink, contents, other)
-        elif op in (0x03, 0x04) and summary_start is not None:
-            pass  # the summary repeats the schemas and channels
         elif op in (0x03, 0x04, 0x05):
             try:
                 _walk_records(u, p, end, sink, other)
@@ -370,12 +394,13 @@ def _scan_data(mm, size: int, sink: _Channels, contents: LogContents, decode: bo
                 contents.damage.append(Damage(f"a record (opcode 0x{op:02x})", p, str(exc)))
         else:
             other(op, p, buf[p + 9:end])
-        if finished:
-            break
         p = end
-    if finished and bytes(buf[size - len(MAGIC):size]) != MAGIC:
-        finished = False
-    contents.truncated = not finished
+    if footer is not None and data_end:
+        start, crc = footer
+        if crc and start and zlib.crc32(buf[start:size - len(MAGIC) - 4]) != crc:
+            contents.damage.append(Damage("the summary section (indexes)", start,
+                                          "its CRC does not match; the data was read without it"))
+    contents.truncated = not (footer is not None and data_end)
     contents.chunks_read = chunk_no
 
 

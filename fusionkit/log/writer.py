@@ -238,15 +238,18 @@ class StageLogger:
             self.flush_chunk()
 
     def _log_times(self, ch: _Channel, t: np.ndarray) -> np.ndarray:
-        ns = np.round(t * 1e9)
+        # whole seconds and the fraction apart, so that UNIX-sized times keep ns resolution
+        whole = np.floor(t)
+        ns = whole * 1e9
         ok = np.isfinite(ns) & (ns >= -self._origin_ns) & (ns <= _INT32_MAX_NS - self._origin_ns)
         if not ok.all():
             i = int(np.argmin(ok))
             raise LogWriteError(
-                f"{ch.topic}: record at t = {t[i]!r} s has no valid log time: origin {self.origin.iso()} plus t "
+                f"{ch.topic}: record at t = {float(t[i])!r} s has no valid log time: origin {self.origin.iso()} plus t "
                 f"must lie in 1970-01-01 .. 2038-01-19 UTC (a ROS 2 time stamp); the log does not clamp times. "
                 f"Origin: {self.origin.how}")
-        return ns.astype(np.int64) + self._origin_ns
+        return (whole.astype(np.int64) * 1_000_000_000 + np.round((t - whole) * 1e9).astype(np.int64)
+                + self._origin_ns)
 
     def flush_chunk(self) -> None:
         """Write every staged record as one chunk (with its message indexes)."""

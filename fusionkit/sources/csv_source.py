@@ -19,6 +19,7 @@ from .. import frames
 from ..math.rotations import euler_to_quat
 from ..node import NodeContext, Param, Port
 from ..records import ACCEL, ATTITUDE, GYRO, MAG, Chunk
+from ..timebase import TimeOrigin, unix_seconds_origin
 from ._recorded import POLICY_PARAM, RecordedSource, gps_chunk, require_file, resolve_path
 from ..units import UnitError
 
@@ -97,6 +98,9 @@ class CsvSource(RecordedSource):
         Param("nav_frame", "str", "NED", choices=frames.NAV_FRAMES,
               doc="navigation frame of the reference attitude and GPS velocity"),
         Param("relative_time", "bool", True, doc="subtract the first row's time, so the stream starts at 0 s"),
+        Param("epoch_time", "bool", False,
+              doc="the time column holds UNIX time (s since 1970-01-01 UTC once in seconds): the log then "
+                  "carries the recording's date and time"),
         Param("delimiter", "str", ",", doc="the column separator"),
     )
     outputs = (
@@ -119,8 +123,14 @@ class CsvSource(RecordedSource):
         names = self._names(spec)
         data = read_csv_columns(self.path, names, self.p["delimiter"])
         t = frames.to_canonical(data[spec["t"]], unit_spec.get("t", "s"), "s", f"{self.path}, column {spec['t']!r}")
+        first = float(t[np.isfinite(t)][0]) if np.isfinite(t).any() else 0.0
+        self._origin = None
+        if self.p["epoch_time"]:
+            how = f"{self.path}, column {spec['t']!r}: UNIX time"
+            self._origin = unix_seconds_origin(first, how + ", first row") if self.p["relative_time"] else \
+                TimeOrigin(0, how)
         if self.p["relative_time"] and len(t):
-            t = t - t[np.isfinite(t)][0] if np.isfinite(t).any() else t
+            t = t - first
 
         streams: dict[str, Chunk] = {}
         for key, (canonical, rtype) in _VECTOR_STREAMS.items():
@@ -133,6 +143,9 @@ class CsvSource(RecordedSource):
             streams["gps"] = self._gps(data, spec, unit_spec, t, c)
         # the reference keeps its NaN rows (occlusions), like the other recorded sources
         self._set_streams(streams, sanitized=("gyro", "accel", "mag", "gps"))
+
+    def time_origin(self) -> TimeOrigin | None:
+        return self._origin
 
     def _check_keys(self, spec: dict, unit_spec: dict) -> None:
         unknown = set(spec) - set(_COLUMN_KEYS)

@@ -22,6 +22,7 @@ import numpy as np
 from .. import frames
 from ..node import NodeContext, Param, Port
 from ..records import ACCEL, ATTITUDE, GYRO, Chunk
+from ..timebase import TimeOrigin
 from ..units import STANDARD_GRAVITY
 from ..sim.sensors import white_noise
 from ._recorded import POLICY_PARAM, RecordedSource, gps_chunk, require_file, resolve_path
@@ -41,6 +42,11 @@ def parse_timestamps(path: Path) -> np.ndarray:
     The whole seconds and the nanoseconds are kept apart as integers, since a float of seconds since
     1970 has only about 0.2 us resolution.
     """
+    return parse_timestamps_ns(path)[0]
+
+
+def parse_timestamps_ns(path: Path) -> tuple[np.ndarray, int]:
+    """``(t, origin)``: seconds since the first line, and that line's UTC time in ns since 1970 (exact)."""
     whole, nanos = [], []
     for line_no, line in enumerate(path.read_text().splitlines(), start=1):
         s = line.strip()
@@ -59,7 +65,7 @@ def parse_timestamps(path: Path) -> np.ndarray:
         raise ValueError(f"{path}: no timestamps")
     w = np.asarray(whole, np.int64)
     n = np.asarray(nanos, np.int64)
-    return (w - w[0]).astype(float) + (n - n[0]) * 1e-9
+    return (w - w[0]).astype(float) + (n - n[0]) * 1e-9, int(w[0]) * 1_000_000_000 + int(n[0])
 
 
 def read_oxts(folder: Path) -> tuple[np.ndarray, np.ndarray]:
@@ -187,6 +193,11 @@ class KittiOxtsSource(RecordedSource):
         v_ned = np.column_stack([vn, ve, -vu]) + self.p["gps_velocity_noise"] * rng.standard_normal((len(rows), 3))
         valid = columns(v[rows], "velmode")[:, 0] > 0
         return gps_chunk(t[rows], v_ned, valid)
+
+    def time_origin(self) -> TimeOrigin:
+        # KITTI's timestamps.txt is UTC (the OXTS unit's GPS time as the dataset publishes it)
+        _, origin = parse_timestamps_ns(self.folder / "timestamps.txt")
+        return TimeOrigin(origin, f"{self.folder / 'timestamps.txt'}, first line (UTC)")
 
     def state_metadata(self) -> dict[str, Any]:
         return {"folder": str(self.folder), **({"injected": self.injected} if self.injected else {})}

@@ -15,9 +15,10 @@ Records are replayed exactly as logged (the log stores floats at full precision)
 from __future__ import annotations
 
 from ..errors import ConfigError, Location
-from ..log import read_log
+from ..log import META_LOG, read_log
 from ..node import Param, Port
 from ..records import ACCEL, ATTITUDE, GPS, GYRO, GYRO_BIAS, HEADING, MAG, Chunk, RecordType
+from ..timebase import TimeOrigin
 from ._recorded import RecordedSource
 
 _PORTS: dict[str, RecordType] = {
@@ -63,3 +64,11 @@ class McapSource(RecordedSource):
             streams[port] = Chunk(want, ch.t, ch.values)
         # a log is replayed as it was written: no policy is applied again
         self._set_streams(streams, sanitized=())
+        origin = (contents.metadata.get(META_LOG) or {}).get("time_origin")
+        self._origin = None
+        if isinstance(origin, dict) and origin.get("absolute"):
+            self._origin = TimeOrigin(int(origin["unix_ns"]), f"replayed from {self.p['path']}: {origin.get('how')}")
+
+    def time_origin(self) -> TimeOrigin | None:
+        """The replayed log's own origin where it knew the recording's absolute time."""
+        return self._origin

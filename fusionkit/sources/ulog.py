@@ -18,6 +18,7 @@ import numpy as np
 from .. import frames
 from ..node import NodeContext, Param, Port
 from ..records import ACCEL, ATTITUDE, GYRO, MAG, Chunk
+from ..timebase import TimeOrigin
 from ._recorded import POLICY_PARAM, RecordedSource, gps_chunk, require_file, resolve_path
 
 # PX4 marks a sensor_combined relative timestamp that has no sample with this value
@@ -132,6 +133,24 @@ class ULogSource(RecordedSource):
         self.ctx.warn(f"{self.path}: the log has no magnetometer topic (vehicle_magnetometer, sensor_mag or "
                       "sensor_combined.magnetometer_ga); the mag stream is empty")
         return None
+
+    def time_origin(self) -> TimeOrigin | None:
+        """UTC of t = 0 from the first GPS fix that carries a UTC time (PX4's timestamps count from boot).
+
+        The fix's UTC time minus its boot timestamp is the boot's UTC time, up to the receiver's latency
+        (tens of ms). None when the log has no such fix.
+        """
+        gps = self._topic("vehicle_gps_position")
+        if gps is None or "time_utc_usec" not in gps:
+            return None
+        utc = np.asarray(gps["time_utc_usec"], np.int64)
+        ok = np.flatnonzero(utc > 946_684_800_000_000)  # after 2000-01-01: a receiver that has no time sends 0
+        if not ok.size:
+            return None
+        k = int(ok[0])
+        origin_us = int(utc[k]) - (int(gps["timestamp"][k]) - self.t0)
+        return TimeOrigin(origin_us * 1000, f"{self.path}: vehicle_gps_position.time_utc_usec of the first fix "
+                          "with a UTC time, minus its boot timestamp")
 
     def state_metadata(self) -> dict[str, Any]:
         return {"file": str(self.path), "start_timestamp_us": self.t0}
