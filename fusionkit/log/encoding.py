@@ -32,7 +32,7 @@ SCHEMA_ENCODING = "ros2msg"
 MESSAGE_ENCODING = "cdr"
 PACKAGE = "fusionkit_msgs"
 CDR_LE_HEADER = b"\x00\x01\x00\x00"
-_CDR_LE_HEADER_U4 = int.from_bytes(CDR_LE_HEADER, "little")
+CDR_LE_HEADER_U4 = int.from_bytes(CDR_LE_HEADER, "little")
 
 # the fixed part of an MCAP Message record: opcode, record length, channel id, sequence, log and publish time
 MESSAGE_RECORD_HEAD = [("op", "<u1"), ("length", "<u8"), ("channel", "<u2"), ("sequence", "<u4"),
@@ -169,7 +169,7 @@ def layout_of(rtype: RecordType) -> FlatLayout:
 
 def fill_stamp(out: np.ndarray, log_time_ns: np.ndarray) -> None:
     """Write the CDR header and the ``builtin_interfaces/Time`` of each log time (ns since 1970) into ``out``."""
-    out["cdr_header"] = _CDR_LE_HEADER_U4
+    out["cdr_header"] = CDR_LE_HEADER_U4
     sec, nsec = np.divmod(log_time_ns, 1_000_000_000)
     out["sec"] = sec
     out["nanosec"] = nsec
@@ -186,7 +186,7 @@ def decode_flat(data: bytes | memoryview | np.ndarray, n_values: int) -> tuple[n
     if buf.size % dt.itemsize:
         raise ValueError(f"{buf.size} bytes are not a whole number of {dt.itemsize}-byte messages")
     arr = buf.view(dt)
-    if arr.size and not (arr["cdr_header"] == _CDR_LE_HEADER_U4).all():
+    if arr.size and not (arr["cdr_header"] == CDR_LE_HEADER_U4).all():
         raise ValueError("a message is not little-endian CDR (encapsulation 00 01 00 00)")
     stamps = arr["sec"].astype(np.int64) * 1_000_000_000 + arr["nanosec"].astype(np.int64)
     return stamps, np.array(arr["values"], dtype=np.float64).reshape(arr.size, n_values)

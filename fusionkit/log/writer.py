@@ -9,7 +9,9 @@ byte layout of whole MCAP Message records, and a chunk is written once the stage
 
 Log time is ``origin + t`` (:mod:`fusionkit.timebase`); a record whose log time would fall before
 1970 or past the range of a ROS 2 time stamp is an error, never clamped. Every chunk carries the CRC
-of its records, the data end the CRC of the whole data section, the footer the summary's CRC.
+of its records and the footer the summary's CRC; the CRC of the whole data section (which also covers
+the metadata records) is written with ``data_crc=True``: it is a second pass over every byte written,
+so it is off by default, as in the ``mcap`` package's writer.
 
 The file is written as ``<name>.partial.mcap`` beside the target and renamed to ``<name>.mcap`` only
 when it is closed after a run that ended ok: a failing, interrupted or killed run never replaces a
@@ -41,6 +43,8 @@ COMPRESSIONS = ("zstd", "lz4", "")
 # zstd level 1: the float payloads compress about as well as at level 3 and twice as fast (benchmarks/speed.md)
 DEFAULT_ZSTD_LEVEL = 1
 DEFAULT_CHUNK_SIZE = 1024 * 1024
+DEFAULT_BACKGROUND = False
+DEFAULT_TRANSFORM_RATE = 50.0  # Hz, Foxglove frame transforms of an attitude stream (None: one per record)
 
 _INT32_MAX_NS = (2**31 - 1) * 1_000_000_000
 
@@ -77,33 +81,62 @@ def _record(op: int, body: bytes) -> bytes:
 
 
 class _Channel:
-    """One channel's staged records: an array with the layout of whole MCAP Message records."""
+    """One channel's staged records: an array with the layout of whole MCAP Message records.
 
-    __slots__ = ("id", "topic", "rtype", "dtype", "stage", "n", "seq", "tf")
+    The fields that never change (opcode, record length, channel id, CDR header, Foxglove's frame
+    names) are written once, when the array is allocated; a flush fills in only the times and sequence.
+    """
 
-    def __init__(self, cid: int, topic: str, rtype: RecordType | None, dtype: np.dtype) -> None:
+    __slots__ = ("id", "topic", "rtype", "dtype", "stage", "values", "n", "seq", "tf", "block", "itemsize",
+                 "last_bin")
+
+    def __init__(self, cid: int, topic: str, rtype: RecordType | None, dtype: np.dtype,
+                 block: np.ndarray | None = None) -> None:
         self.id = cid
         self.topic = topic
         self.rtype = rtype
         self.dtype = dtype
-        self.stage = np.empty(256, dtype)
+        self.itemsize = dtype.itemsize
+        self.block = block
         self.n = 0
         self.seq = 0
         self.tf: _Channel | None = None
+        self.last_bin = -np.inf
+        self.stage = self.values = None
+        self.grow(1024)
+
+    def grow(self, size: int) -> None:
+        old, k = self.stage, self.n
+        stage = np.empty(size, self.dtype)
+        stage["op"] = 0x05
+        stage["length"] = self.itemsize - 9
+        stage["channel"] = self.id
+        stage["cdr_header"] = encoding.CDR_LE_HEADER_U4
+        if self.block is not None:
+            stage["frames"] = self.block
+            stage["translation"] = 0.0
+        if old is not None and k:
+            stage[:k].view(np.uint8)[:] = old[:k].view(np.uint8)
+        self.stage = stage
+        self.values = stage["values"] if self.block is None else stage["rotation"]
 
 
 class StageLogger:
     """Writes a run's streams to an MCAP file; a context manager, idempotent close.
 
     ``time_origin``: the UTC time of t = 0 s (default: the documented epoch of :mod:`fusionkit.timebase`).
-    ``compression``: "zstd" (default, at ``level``), "lz4" or "" (none). ``path`` is where the finished
+    ``compression``: "zstd" (default, at ``level``), "lz4" or "" (none). ``background``: compress and
+    write chunks in a worker thread. ``data_crc``: also the data section's CRC. ``transform_rate``: at most
+    this many Foxglove frame transforms per second of each attitude stream (None: one per record). ``path`` is where the finished
     log goes; :attr:`written` is where it is (``path``, or the ``.partial`` name for a run that did not
     end ok).
     """
 
     def __init__(self, path: str | Path, metadata: dict[str, Any] | None = None,
                  chunk_size: int = DEFAULT_CHUNK_SIZE, time_origin: TimeOrigin | None = None,
-                 compression: str = "zstd", level: int = DEFAULT_ZSTD_LEVEL, foxglove_transforms: bool = True) -> None:
+                 compression: str = "zstd", level: int = DEFAULT_ZSTD_LEVEL, foxglove_transforms: bool = True,
+                 background: bool = DEFAULT_BACKGROUND, data_crc: bool = False,
+                 transform_rate: float | None = DEFAULT_TRANSFORM_RATE) -> None:
         self.path = Path(path)
         if self.path.is_dir():
             raise LogWriteError(f"{self.path} is a folder; give the log a file name, e.g. {self.path / 'run.mcap'}")
@@ -122,12 +155,23 @@ class StageLogger:
         self._compression = compression
         self._compress = self._compressor(compression, level)
         self._foxglove = foxglove_transforms
+        self._transform_rate = transform_rate
+        # compression, CRCs and the file writes of a chunk in one worker thread (zstd and zlib release the
+        # GIL), while the nodes compute the next one; at most two chunks wait, which bounds the memory
+        self._pool = None
+        self._inflight: list = []
+        if background:
+            from concurrent.futures import ThreadPoolExecutor
+
+            self._pool = ThreadPoolExecutor(1, thread_name_prefix="fusionkit-log")
         self._offset = 0
         self._crc = 0
+        self._data_crc = data_crc
         self._channels: dict[str, _Channel] = {}
         self._schemas: dict[str, int] = {}
         self._pending: list[bytes] = []  # schema and channel records for the next chunk
         self._staged_bytes = 0
+        self._buf = np.empty(0, np.uint8)
         self._schema_records: list[bytes] = []
         self._channel_records: list[bytes] = []
         self._chunk_indexes: list[bytes] = []
@@ -135,7 +179,6 @@ class StageLogger:
         self._counts: dict[int, int] = {}
         self._t_range: list[int] = []
         self._chunk_count = 0
-        self.counts: dict[str, int] = {}
         self._closed = False
         self._write(MAGIC)
         self._write(_record(0x01, _str("") + _str("fusionkit")))
@@ -164,11 +207,13 @@ class StageLogger:
     def _write(self, data: bytes) -> int:
         offset = self._offset
         self._fh.write(data)
-        self._crc = zlib.crc32(data, self._crc)
+        if self._data_crc:
+            self._crc = zlib.crc32(data, self._crc)
         self._offset += len(data)
         return offset
 
     def add_metadata(self, name: str, data: dict[str, Any]) -> None:
+        self._drain()
         meta = {k: v if isinstance(v, str) else json.dumps(v, default=str) for k, v in data.items()}
         rec = _record(0x0C, _str(name) + _map(meta))
         offset = self._write(rec)
@@ -185,12 +230,12 @@ class StageLogger:
         return sid
 
     def _new_channel(self, topic: str, schema_id: int, meta: dict[str, str], rtype: RecordType | None,
-                     dtype: np.dtype) -> _Channel:
+                     dtype: np.dtype, block: np.ndarray | None = None) -> _Channel:
         cid = len(self._channels) + 1
         rec = _record(0x04, struct.pack("<HH", cid, schema_id) + _str(topic) + _str(encoding.MESSAGE_ENCODING)
                       + _map(meta))
         self._channel_records.append(rec)
-        ch = _Channel(cid, topic, rtype, dtype)
+        ch = _Channel(cid, topic, rtype, dtype, block)
         self._pending.append(rec)
         self._channels[topic] = ch
         return ch
@@ -211,91 +256,135 @@ class StageLogger:
             tsid = self._schema(foxglove.SCHEMA_NAME, foxglove.SCHEMA)
             ch.tf = self._new_channel(foxglove.topic_for(topic), tsid,
                                       {"attitude_topic": topic, "parent_frame_id": foxglove.NAV_FRAME,
-                                       "child_frame_id": foxglove.body_frame(node)}, None, tf_dtype)
-            ch.tf.stage = None  # filled from the attitude channel's records when a chunk is written
-            ch.tf.dtype = (tf_dtype, block)
+                                       "child_frame_id": foxglove.body_frame(node)}, None, tf_dtype, block)
         return ch
 
     # -- records
 
     def log(self, topic: str, chunk: Chunk) -> None:
-        n = len(chunk)
+        """Stage the records of ``chunk`` on ``topic`` (a copy: the caller may reuse its arrays)."""
+        t = chunk.t
+        n = t.shape[0]
         if n == 0:
             return
-        ch = self._channel(topic, chunk.rtype)
+        ch = self._channels.get(topic)
+        if ch is None or ch.rtype is not chunk.rtype:
+            ch = self._channel(topic, chunk.rtype)
         k = ch.n
         if k + n > len(ch.stage):
-            grown = np.empty(max(2 * len(ch.stage), k + n), ch.dtype)
-            grown[:k] = ch.stage[:k]
-            ch.stage = grown
-        vals = ch.stage["values"]
-        vals[k:k + n, 0] = chunk.t
+            ch.grow(max(2 * len(ch.stage), k + n))
+            if ch.tf is not None:
+                ch.tf.grow(len(ch.stage))
+        vals = ch.values
+        vals[k:k + n, 0] = t
         vals[k:k + n, 1:] = chunk.values
         ch.n = k + n
-        self.counts[topic] = self.counts.get(topic, 0) + n
-        self._staged_bytes += n * ch.dtype.itemsize * (2 if ch.tf is not None else 1)
+        self._staged_bytes += n * (ch.itemsize if ch.tf is None else ch.itemsize + ch.tf.itemsize)
         if self._staged_bytes >= self._chunk_size:
             self.flush_chunk()
 
+    @property
+    def counts(self) -> dict[str, int]:
+        """Records logged so far (staged included), per topic."""
+        return {ch.topic: ch.seq + ch.n for ch in self._channels.values() if ch.rtype is not None}
+
     def _log_times(self, ch: _Channel, t: np.ndarray) -> np.ndarray:
-        # whole seconds and the fraction apart, so that UNIX-sized times keep ns resolution
-        whole = np.floor(t)
-        ns = whole * 1e9
-        ok = np.isfinite(ns) & (ns >= -self._origin_ns) & (ns <= _INT32_MAX_NS - self._origin_ns)
-        if not ok.all():
-            i = int(np.argmin(ok))
+        """``origin + t`` in ns; an error, not a clamp, outside 1970 .. 2038 (a ROS 2 time stamp)."""
+        lo, hi = float(t.min()), float(t.max())  # NaN propagates: one check covers finiteness too
+        lo_ns, hi_ns = lo * 1e9 + self._origin_ns, hi * 1e9 + self._origin_ns
+        if not (lo_ns >= 0 and hi_ns <= _INT32_MAX_NS):
+            bad = ~(np.isfinite(t) & (t * 1e9 + self._origin_ns >= 0) & (t * 1e9 + self._origin_ns <= _INT32_MAX_NS))
+            i = int(np.argmax(bad))
             raise LogWriteError(
-                f"{ch.topic}: record at t = {float(t[i])!r} s has no valid log time: origin {self.origin.iso()} plus t "
-                f"must lie in 1970-01-01 .. 2038-01-19 UTC (a ROS 2 time stamp); the log does not clamp times. "
+                f"{ch.topic}: record at t = {float(t[i])!r} s has no valid log time: origin {self.origin.iso()} plus "
+                f"t must lie in 1970-01-01 .. 2038-01-19 UTC (a ROS 2 time stamp); the log does not clamp times. "
                 f"Origin: {self.origin.how}")
-        return (whole.astype(np.int64) * 1_000_000_000 + np.round((t - whole) * 1e9).astype(np.int64)
-                + self._origin_ns)
+        if max(abs(lo), abs(hi)) < 4e6:  # t * 1e9 < 2^52: the product itself is exact to the ns
+            ns = np.round(t * 1e9).astype(np.int64)
+        else:  # whole seconds and the fraction apart, so that UNIX-sized times keep ns resolution
+            whole = np.floor(t)
+            ns = whole.astype(np.int64) * 1_000_000_000 + np.round((t - whole) * 1e9).astype(np.int64)
+        ns += self._origin_ns
+        return ns
+
+    def _transform_rows(self, ch: _Channel, t: np.ndarray) -> np.ndarray:
+        """The rows of the staged attitude records that get a frame transform: the first in each
+        ``1 / transform_rate`` bin, so a 286 Hz estimate shows in Foxglove's 3D panel at 50 Hz for a
+        sixth of the bytes (every record, when the rate is None)."""
+        if self._transform_rate is None:
+            return np.arange(len(t))
+        bins = np.floor(t * self._transform_rate)
+        first = np.empty(len(t), bool)
+        first[0] = bins[0] > ch.tf.last_bin
+        np.not_equal(bins[1:], bins[:-1], out=first[1:])
+        ch.tf.last_bin = float(bins[-1])
+        return np.flatnonzero(first)
 
     def flush_chunk(self) -> None:
-        """Write every staged record as one chunk (with its message indexes)."""
-        parts: list[bytes] = list(self._pending)
-        size = sum(map(len, parts))
-        index: dict[int, np.ndarray] = {}
+        """Write every staged record as one chunk (with its message indexes).
+
+        The chunk's bytes are assembled in one reused buffer (no allocation per chunk: fresh pages cost
+        more than the copy), each channel's records copied in as one block.
+        """
+        live = [ch for ch in self._channels.values() if ch.rtype is not None and ch.n]
+        if not live:  # schemas and channels with no message yet wait for the next chunk
+            return
+        head = b"".join(self._pending)
+        total = len(head) + sum(ch.n * (ch.itemsize + (ch.tf.itemsize if ch.tf is not None else 0)) for ch in live)
+        if self._pool is not None:  # the worker may still compress the previous buffer
+            buf = np.empty(total, np.uint8)
+        else:
+            if self._buf.size < total:
+                self._buf = np.empty(max(total, 2 * self._buf.size), np.uint8)
+            buf = self._buf[:total]
+        buf[:len(head)] = np.frombuffer(head, np.uint8)
+        size = len(head)
+        index: dict[int, tuple[np.ndarray, int, int]] = {}
         t_min, t_max = None, None
-        for ch in self._channels.values():
-            if ch.stage is None or ch.n == 0:
-                continue
-            recs = ch.stage[:ch.n]
-            stamps = self._log_times(ch, recs["values"][:, 0])
-            for target, arr in ((ch, recs), (ch.tf, None)):
-                if target is None:
+        for ch in live:
+            n = ch.n
+            stamps = self._log_times(ch, ch.values[:n, 0])
+            sec, nsec = np.divmod(stamps, 1_000_000_000)
+            jobs = [(ch, n, stamps, sec, nsec)]
+            if ch.tf is not None:  # the Foxglove transform of the attitude records just staged
+                keep = self._transform_rows(ch, ch.values[:n, 0])
+                m = len(keep)
+                ch.tf.values[:m] = ch.values[keep][:, [5, 6, 7, 4]]  # t, roll, pitch, heading, qw, qx, qy, qz -> xyzw
+                jobs.append((ch.tf, m, stamps[keep], sec[keep], nsec[keep]))
+            for target, m, st, se, ns in jobs:
+                if m == 0:
                     continue
-                if arr is None:  # the Foxglove transform of the attitude records just staged
-                    dtype, block = target.dtype
-                    arr = np.zeros(ch.n, dtype)
-                    arr["frames"] = block
-                    arr["rotation"] = recs["values"][:, [5, 6, 7, 4]]  # t, roll, pitch, heading, qw, qx, qy, qz
-                    itemsize = dtype.itemsize
-                else:
-                    itemsize = ch.dtype.itemsize
-                n = ch.n
-                arr["op"] = 0x05
-                arr["length"] = itemsize - 9
-                arr["channel"] = target.id
-                arr["sequence"] = (target.seq + np.arange(n)) & 0xFFFFFFFF
-                arr["log_time"] = stamps
-                arr["publish_time"] = stamps
-                encoding.fill_stamp(arr, stamps)
-                target.seq += n
-                parts.append(arr.tobytes())
-                offsets = size + itemsize * np.arange(n, dtype=np.uint64)
-                index[target.id] = np.column_stack([stamps.astype(np.uint64), offsets])
-                size += itemsize * n
-                self._counts[target.id] = self._counts.get(target.id, 0) + n
+                nbytes = target.itemsize * m
+                raw = buf[size:size + nbytes]
+                raw[:] = target.stage[:m].view(np.uint8)  # as bytes: a structured copy goes field by field
+                arr = raw.view(target.dtype)
+                arr["sequence"] = np.arange(target.seq, target.seq + m, dtype=np.int64) & 0xFFFFFFFF
+                arr["log_time"] = st
+                arr["publish_time"] = st
+                arr["sec"] = se
+                arr["nanosec"] = ns
+                index[target.id] = (st, size, target.itemsize)
+                size += nbytes
+                self._counts[target.id] = self._counts.get(target.id, 0) + m
+                target.seq += m
             lo, hi = int(stamps[0]), int(stamps[-1])
             t_min = lo if t_min is None else min(t_min, lo)
             t_max = hi if t_max is None else max(t_max, hi)
             ch.n = 0
         self._staged_bytes = 0
-        if not index:  # schemas and channels with no message yet wait for the next chunk
-            return
         self._pending = []
-        self._write_chunk(b"".join(parts), t_min, t_max, index)
+        data = memoryview(buf[:size])
+        if self._pool is None:
+            self._write_chunk(data, t_min, t_max, index)
+            return
+        while len(self._inflight) >= 2:
+            self._inflight.pop(0).result()
+        self._inflight.append(self._pool.submit(self._write_chunk, data, t_min, t_max, index))
+
+    def _drain(self) -> None:
+        """Wait for the chunks still being written by the worker (and raise what failed there)."""
+        while self._inflight:
+            self._inflight.pop(0).result()
 
     def _write_chunk(self, data: bytes, t_min: int, t_max: int, index: dict[int, np.ndarray]) -> None:
         compressed = self._compress(data)
@@ -306,9 +395,12 @@ class StageLogger:
         chunk_length = self._offset - start
         index_start = self._offset
         offsets = {}
-        for cid, recs in index.items():
+        for cid, (stamps, start_at, itemsize) in index.items():
             offsets[cid] = self._offset
-            entries = recs.astype("<u8").tobytes()
+            entries = np.empty((len(stamps), 2), "<u8")
+            entries[:, 0] = stamps
+            entries[:, 1] = np.arange(start_at, start_at + itemsize * len(stamps), itemsize, dtype=np.uint64)
+            entries = entries.tobytes()
             self._write(struct.pack("<BQHI", 0x07, 6 + len(entries), cid, len(entries)) + entries)
         offs = b"".join(struct.pack("<HQ", cid, off) for cid, off in offsets.items())
         self._chunk_indexes.append(_record(0x08, struct.pack("<QQQQ", t_min, t_max, start, chunk_length)
@@ -321,19 +413,21 @@ class StageLogger:
 
     def flush(self) -> None:
         self.flush_chunk()
+        self._drain()
         self._fh.flush()
 
     # -- the end
 
     def _finish(self) -> None:
         self.flush_chunk()
+        self._drain()
         if self._pending:  # channels registered but never written to
             data = b"".join(self._pending)
             compressed = self._compress(data)
             self._write(_record(0x06, struct.pack("<QQQI", 0, 0, len(data), zlib.crc32(data))
                                 + _str(self._compression) + struct.pack("<Q", len(compressed)) + compressed))
             self._pending = []
-        self._write(_record(0x0F, struct.pack("<I", self._crc)))
+        self._write(_record(0x0F, struct.pack("<I", self._crc if self._data_crc else 0)))
         summary_start = self._offset
         groups: list[tuple[int, bytes]] = []
         counts = b"".join(struct.pack("<HQ", cid, n) for cid, n in sorted(self._counts.items()))
@@ -382,7 +476,12 @@ class StageLogger:
                 self.add_metadata(META_SUMMARY, summary)
             self._finish()
         finally:
-            self._fh.close()
+            try:
+                self._drain()
+            finally:
+                if self._pool is not None:
+                    self._pool.shutdown()
+                self._fh.close()
         if summary is None or summary.get("status", "ok") == "ok":
             os.replace(self.partial, self.path)
             self.written = self.path

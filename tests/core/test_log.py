@@ -62,7 +62,8 @@ def test_round_trip_is_bit_exact_and_the_file_is_valid_mcap(tmp_path):
     with open(path, "rb") as fh:
         reader = make_reader(fh, validate_crcs=True)
         summary = reader.get_summary()
-        assert summary.statistics.message_count == 2 * len(att) + len(gyro)
+        # the attitude at 100 Hz gets its Foxglove transforms at the default 50 Hz
+        assert summary.statistics.message_count == len(att) + len(att) // 2 + len(gyro)
         assert summary.statistics.chunk_count == len(summary.chunk_indexes) > 3
         assert sorted(ch.topic for ch in summary.channels.values()) == ["/ekf/attitude", "/ekf/attitude_tf", "/src/gyro"]
         start = DEFAULT_EPOCH_NS + 10_000_000_000
@@ -124,10 +125,11 @@ def test_column_names_that_ros_forbids_are_mapped_and_the_record_type_survives(t
     assert msgs[1][3].field_3d == 8.0 and msgs[0][0].name == "fusionkit_msgs/msg/OddType"
 
 
-def test_attitude_is_also_a_foxglove_frame_transform_ned_to_body_frd(tmp_path):
+@pytest.mark.parametrize("rate", [None, 50.0, 7.0])
+def test_attitude_is_also_a_foxglove_frame_transform_ned_to_body_frd(tmp_path, rate):
     path = tmp_path / "x.mcap"
-    att, _ = write_log(path, n=300)
-    got = []
+    att, _ = write_log(path, n=1000, transform_rate=rate)
+    got, stamps = [], []
     with open(path, "rb") as fh:
         reader = make_reader(fh, decoder_factories=[DecoderFactory()])
         for schema, channel, message, msg in reader.iter_decoded_messages(topics=["/ekf/attitude_tf"]):
@@ -136,7 +138,14 @@ def test_attitude_is_also_a_foxglove_frame_transform_ned_to_body_frd(tmp_path):
             assert (msg.translation.x, msg.translation.y, msg.translation.z) == (0.0, 0.0, 0.0)
             assert msg.timestamp.sec * 10**9 + msg.timestamp.nanosec == message.log_time
             got.append([msg.rotation.w, msg.rotation.x, msg.rotation.y, msg.rotation.z])
-    np.testing.assert_array_equal(np.array(got), att.cols("qw", "qx", "qy", "qz"))
+            stamps.append(message.log_time)
+    # each transform is the attitude record of the same time, quaternion for quaternion
+    rows = np.searchsorted(read_log(path).log_times["/ekf/attitude"], stamps)
+    np.testing.assert_array_equal(np.array(got), att.cols("qw", "qx", "qy", "qz")[rows])
+    if rate is None:
+        assert len(got) == len(att)
+    else:  # the first record of every 1/rate bin: as many transforms as bins the records touch
+        assert len(got) == len(np.unique(np.floor(att.t * rate)))
     meta = read_metadata(path)["log"]
     assert "ned" in meta["frames"] and "body_frd" in meta["frames"]
 
@@ -233,6 +242,27 @@ def test_a_file_that_is_not_mcap_is_called_that(content, expect, tmp_path):
     for read in (read_log, read_metadata):
         with pytest.raises(NotAnMcapError, match=expect):
             read(path)
+
+
+def test_the_optional_data_section_crc_guards_the_metadata(tmp_path):
+    path = tmp_path / "x.mcap"
+    write_log(path, n=300, data_crc=True)
+    with open(path, "rb") as fh:
+        list(StreamReader(fh, validate_crcs=True).records)  # the mcap package agrees with the CRC
+    data = bytearray(path.read_bytes())
+    at = data.index(b'"name": "x"')  # inside the run's metadata record, outside every chunk
+    data[at + 10] ^= 0x01
+    path.write_bytes(bytes(data))
+    with pytest.raises(CorruptLogError, match="the data section at byte 0: its CRC does not match"):
+        read_log(path)
+
+
+@pytest.mark.parametrize("background", [False, True])
+def test_chunks_written_by_the_worker_thread_are_the_same(background, tmp_path):
+    path = tmp_path / "x.mcap"
+    att, gyro = write_log(path, n=2000, background=background)
+    c = read_log(path)
+    assert c.streams["/ekf/attitude"].values.tobytes() == att.values.tobytes() and not c.damage
 
 
 def test_missing_file_and_folder(tmp_path):
