@@ -40,10 +40,10 @@ META_LOG = "fusionkit.log"
 LOG_FORMAT = "fusionkit stage log 2: ros2msg schemas, cdr messages"
 MAGIC = b"\x89MCAP0\r\n"
 COMPRESSIONS = ("zstd", "lz4", "")
-# zstd level 1: the float payloads compress about as well as at level 3 and twice as fast (benchmarks/speed.md)
-DEFAULT_ZSTD_LEVEL = 1
+# zstd's fast level -3: logs about 15 % larger than at level 1 for less compression time (benchmarks/speed.md, section 7)
+DEFAULT_ZSTD_LEVEL = -3
 DEFAULT_CHUNK_SIZE = 1024 * 1024
-DEFAULT_BACKGROUND = False
+DEFAULT_BACKGROUND = True  # compress and write in a worker thread (measured in speed.md, section 7)
 DEFAULT_TRANSFORM_RATE = 50.0  # Hz, Foxglove frame transforms of an attitude stream (None: one per record)
 
 _INT32_MAX_NS = (2**31 - 1) * 1_000_000_000
@@ -171,7 +171,8 @@ class StageLogger:
         self._schemas: dict[str, int] = {}
         self._pending: list[bytes] = []  # schema and channel records for the next chunk
         self._staged_bytes = 0
-        self._buf = np.empty(0, np.uint8)
+        self._bufs = [np.empty(0, np.uint8) for _ in range(3 if background else 1)]
+        self._turn = 0
         self._schema_records: list[bytes] = []
         self._channel_records: list[bytes] = []
         self._chunk_indexes: list[bytes] = []
@@ -331,12 +332,12 @@ class StageLogger:
             return
         head = b"".join(self._pending)
         total = len(head) + sum(ch.n * (ch.itemsize + (ch.tf.itemsize if ch.tf is not None else 0)) for ch in live)
-        if self._pool is not None:  # the worker may still compress the previous buffer
-            buf = np.empty(total, np.uint8)
-        else:
-            if self._buf.size < total:
-                self._buf = np.empty(max(total, 2 * self._buf.size), np.uint8)
-            buf = self._buf[:total]
+        # with the worker, three buffers take turns: at most two chunks are in flight (see below), so the
+        # one filled now was written out two flushes ago
+        self._turn = (self._turn + 1) % len(self._bufs)
+        if self._bufs[self._turn].size < total:
+            self._bufs[self._turn] = np.empty(max(total, 2 * self._bufs[self._turn].size), np.uint8)
+        buf = self._bufs[self._turn][:total]
         buf[:len(head)] = np.frombuffer(head, np.uint8)
         size = len(head)
         index: dict[int, tuple[np.ndarray, int, int]] = {}

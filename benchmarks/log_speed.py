@@ -1,0 +1,192 @@
+"""What logging every stage to MCAP costs, as ratios measured in one run; writes section 7 of speed.md.
+
+Three measurements, each interleaving the runs it compares (this machine is shared: its absolute
+speed moves by 2x from one minute to the next, the ratios much less):
+
+1. ``configs/paper_test1.yaml`` with the C backend, ``run_graph`` in this process: the run without a
+   log against the run that logs every port (the stage logger's defaults, then the variants that
+   chose them: zstd level, the worker thread). Wall time and process CPU time (all threads), medians.
+2. One hour at 286 Hz: a synthetic BROAD-format HDF5 trial (``speed.write_broad_hour``), graph
+   broad -> tilt_heading -> ekf [c] (``speed.MEMORY_GRAPH``) in the runtime's 1 s windows, without and
+   with the log.
+3. Throughput of that whole pipeline, logged, against the ekf [c] alone on the same samples (its
+   ``process`` on one chunk of all of them, the gyro, accel and tilt_heading's heading computed once
+   beforehand), in 1 s windows and in 60 s windows.
+
+The results replace the part of benchmarks/speed.md between the ``log-overhead`` markers (appended
+the first time), so the rest of speed.md, written by speed.py, stays as it was.
+
+Usage::
+
+    python3 benchmarks/log_speed.py                  # about 5 minutes; updates benchmarks/speed.md
+    python3 benchmarks/log_speed.py --quick --md /tmp/x.md   # a smoke test (6 minutes of data)
+"""
+
+from __future__ import annotations
+
+import argparse
+import datetime as _dt
+import functools
+import importlib.util
+import statistics
+import sys
+import tempfile
+import time
+from pathlib import Path
+
+ROOT = Path(__file__).resolve().parents[1]
+START, END = "<!-- log-overhead:start -->", "<!-- log-overhead:end -->"
+
+
+def _speed_module():
+    spec = importlib.util.spec_from_file_location("fusionkit_speed_bench", ROOT / "benchmarks" / "speed.py")
+    mod = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(mod)
+    return mod
+
+
+def timed_run(graph, registry, output, logger_kw, chunk=None) -> tuple[float, float, float]:
+    """(wall s, CPU s, log MB) of one ``run_graph``; ``logger_kw`` are the StageLogger settings used."""
+    import fusionkit.runtime as rt
+    from fusionkit.log import StageLogger
+
+    saved = rt.StageLogger
+    rt.StageLogger = functools.partial(StageLogger, **logger_kw)
+    try:
+        w0, c0 = time.perf_counter(), time.process_time()
+        summary = rt.run_graph(graph, registry, output, chunk_seconds=chunk, command=["benchmark"])
+        wall, cpu = time.perf_counter() - w0, time.process_time() - c0
+    finally:
+        rt.StageLogger = saved
+    size = summary.output.stat().st_size / 1e6 if output is not None else 0.0
+    return wall, cpu, size
+
+
+def compare(graph, registry, tmp: Path, variants: dict, rounds: int, chunk=None) -> dict[str, dict]:
+    """Interleaved rounds of every variant (None: no log); medians of wall and CPU time."""
+    res = {name: [] for name in variants}
+    for _ in range(rounds):
+        for name, kw in variants.items():
+            out = None if kw is None else tmp / "bench.mcap"
+            res[name].append(timed_run(graph, registry, out, kw or {}, chunk))
+    out = {}
+    for name, rows in res.items():
+        out[name] = {"wall": statistics.median(r[0] for r in rows), "cpu": statistics.median(r[1] for r in rows),
+                     "mb": rows[-1][2], "rounds": len(rows)}
+    return out
+
+
+def ekf_alone(graph, registry, repeats: int) -> tuple[int, float]:
+    """(samples, best s) of the ekf plugin's ``process`` on one chunk of all samples of the graph's source."""
+    from fusionkit.runtime import instantiate
+
+    nodes, _ = instantiate(graph)
+    src = nodes["imu"].read(float("inf"))
+    heading = nodes["mag_heading"].process({"mag": src["mag"], "accel": src["accel"]}, float("inf"))["heading"]
+    inputs = {"gyro": src["gyro"], "accel": src["accel"], "mag_heading": heading}
+    best = float("inf")
+    for _ in range(repeats):
+        est, _ = instantiate(graph)
+        t0 = time.perf_counter()
+        est["ekf"].process(inputs, float("inf"))
+        best = min(best, time.perf_counter() - t0)
+    return len(src["gyro"]), best
+
+
+DEFAULT = {}  # the stage logger's defaults
+PAPER_VARIANTS = {"no log": None, "log (defaults)": DEFAULT, "log, zstd level 1": {"level": 1},
+                  "log, no worker thread": {"background": False}, "log, lz4": {"compression": "lz4"}}
+
+
+def main(argv: list[str] | None = None) -> None:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--md", default=str(ROOT / "benchmarks" / "speed.md"))
+    ap.add_argument("--rounds", type=int, default=5, help="interleaved rounds on paper_test1")
+    ap.add_argument("--hour-rounds", type=int, default=2)
+    ap.add_argument("--hours", type=float, default=1.0)
+    ap.add_argument("--quick", action="store_true")
+    args = ap.parse_args(argv)
+    if args.quick:
+        args.rounds, args.hour_rounds, args.hours = 2, 1, 0.1
+    speed = _speed_module()
+    sys.path.insert(0, str(ROOT))
+    from fusionkit.graph import load_graph
+    from fusionkit.log import writer
+    from fusionkit.plugins import Registry
+
+    started = _dt.datetime.now(_dt.timezone.utc)
+    load_before = speed.load()
+    registry = Registry.load()
+    with tempfile.TemporaryDirectory(prefix="fk-logspeed-") as d:
+        tmp = Path(d)
+        paper = load_graph(ROOT / "configs" / "paper_test1.yaml", registry, ["bplpo.backend=c", "ekf.backend=c"])
+        paper_res = compare(paper, registry, tmp, PAPER_VARIANTS, args.rounds)
+        load_mid = speed.load()
+        h5 = tmp / "hour.hdf5"
+        n = speed.write_broad_hour(h5, hours=args.hours)
+        cfg = tmp / "hour.yaml"
+        cfg.write_text(speed.MEMORY_GRAPH.format(path=h5))
+        hour = load_graph(cfg, registry)
+        hour_res = compare(hour, registry, tmp, {"no log": None, "log (defaults)": DEFAULT,
+                                                 "log, no worker thread": {"background": False}}, args.hour_rounds)
+        samples, ekf_s = ekf_alone(hour, registry, 3)
+        windows = compare(hour, registry, tmp, {"60 s windows, log": DEFAULT}, args.hour_rounds, chunk=60.0)
+        load_after = speed.load()
+    finished = _dt.datetime.now(_dt.timezone.utc)
+
+    m = speed.machine()
+    L = [START, "## 7. Logging overhead (benchmarks/log_speed.py)", "",
+         f"Written by `benchmarks/log_speed.py` (command: `python3 benchmarks/log_speed.py"
+         f"{' --quick' if args.quick else ''}`), {started:%Y-%m-%d %H:%M} to {finished:%H:%M} UTC. "
+         f"Machine: {m['cpu']}, nproc {m['nproc']} (shared with other work), Python {m['python']}, numpy {m['numpy']}. "
+         f"Load (`uptime`): before `{load_before}`; after paper_test1 `{load_mid}`; after `{load_after}`.", "",
+         f"Stage logger defaults: ros2msg/CDR messages, zstd level {writer.DEFAULT_ZSTD_LEVEL}, chunks of "
+         f"{writer.DEFAULT_CHUNK_SIZE // 1024} KiB, worker thread {'on' if writer.DEFAULT_BACKGROUND else 'off'}, "
+         f"Foxglove transforms at {writer.DEFAULT_TRANSFORM_RATE:g} Hz. Times are medians of interleaved rounds; "
+         "CPU is the process's CPU time (all threads), which the machine's load moves less than the wall time.", ""]
+
+    def table(res, base="no log"):
+        b = res[base]
+        rows = ["| run | wall s | wall ratio | CPU s | CPU ratio | log MB | rounds |", "|---|---:|---:|---:|---:|---:|---:|"]
+        for name, r in res.items():
+            rows.append(f"| {name} | {r['wall']:.2f} | {r['wall'] / b['wall']:.2f} | {r['cpu']:.2f} | "
+                        f"{r['cpu'] / b['cpu']:.2f} | {r['mb']:.1f} | {r['rounds']} |")
+        return rows
+
+    L += ["### paper_test1, C backend (580 s of simulated data, 29,000 IMU samples, every port logged)", ""]
+    L += table(paper_res) + [""]
+    L += [f"### {args.hours:g} h at 286 Hz ({n:,} samples), broad -> tilt_heading -> ekf [c], 1 s windows", ""]
+    L += table(hour_res) + [""]
+    logged = hour_res["log (defaults)"]
+    alone = samples / ekf_s
+    rows = [("ekf [c] alone, one chunk", alone),
+            ("whole pipeline -> MCAP, 1 s windows", samples / logged["wall"]),
+            ("whole pipeline -> MCAP, 60 s windows", samples / windows["60 s windows, log"]["wall"])]
+    L += ["### Whole pipeline against the ekf alone (same samples)", "",
+          "| run | samples/s | ratio to ekf alone |", "|---|---:|---:|"]
+    L += [f"| {name} | {v:,.0f} | {v / alone:.3f} |" for name, v in rows] + [""]
+    pr, hr = paper_res["log (defaults)"], hour_res["log (defaults)"]
+    L += ["### Targets", "", "| target | measured | required | met |", "|---|---:|---:|:--:|"]
+    for label, value, need, le in (
+            ("paper_test1: logged / unlogged wall", pr["wall"] / paper_res["no log"]["wall"], 1.2, True),
+            ("paper_test1: logged / unlogged CPU", pr["cpu"] / paper_res["no log"]["cpu"], 1.2, True),
+            (f"{args.hours:g} h at 286 Hz: logged / unlogged wall", hr["wall"] / hour_res["no log"]["wall"], 1.2, True),
+            (f"{args.hours:g} h at 286 Hz: logged / unlogged CPU", hr["cpu"] / hour_res["no log"]["cpu"], 1.2, True),
+            ("pipeline -> MCAP (1 s windows) / ekf alone", rows[1][1] / alone, 0.5, False),
+            ("pipeline -> MCAP (60 s windows) / ekf alone", rows[2][1] / alone, 0.5, False)):
+        ok = value <= need if le else value >= need
+        L.append(f"| {label} | {value:.2f} | {'<=' if le else '>='} {need} | {'yes' if ok else 'NO'} |")
+    L += ["", END]
+    section = "\n".join(L) + "\n"
+    md = Path(args.md)
+    text = md.read_text() if md.exists() else ""
+    if START in text and END in text:
+        text = text[:text.index(START)] + section.rstrip("\n") + text[text.index(END) + len(END):]
+    else:
+        text = text.rstrip("\n") + "\n\n" + section
+    md.write_text(text)
+    print(section)
+
+
+if __name__ == "__main__":
+    main()
