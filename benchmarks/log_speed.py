@@ -93,9 +93,48 @@ def ekf_alone(graph, registry, repeats: int) -> tuple[int, float]:
     return len(src["gyro"]), best
 
 
+def byte_floor(log: Path) -> dict[str, float]:
+    """What the bytes of a log cost at least: its uncompressed size, and zstd (the default level) and
+    CRC-32 throughput measured on its own chunks (the work the writer cannot skip per byte)."""
+    import zlib
+
+    import zstandard
+    from mcap.reader import make_reader
+
+    from fusionkit.log import writer
+
+    with open(log, "rb") as fh:
+        summary = make_reader(fh).get_summary()
+        raw = sum(ci.uncompressed_size for ci in summary.chunk_indexes)
+        packed = sum(ci.compressed_size for ci in summary.chunk_indexes)
+        sample = []
+        for ci in summary.chunk_indexes[:16]:
+            fh.seek(ci.chunk_start_offset)
+            rec = fh.read(ci.chunk_length)
+            skip = 9 + 28 + 4 + len(ci.compression) + 8  # record head, times, sizes, crc, compression, length
+            sample.append(zstandard.ZstdDecompressor().decompress(rec[skip:], max_output_size=ci.uncompressed_size))
+    data = b"".join(sample)
+    comp = zstandard.ZstdCompressor(level=writer.DEFAULT_ZSTD_LEVEL)
+    t0 = time.process_time()
+    for _ in range(3):
+        for chunk in sample:
+            comp.compress(chunk)
+    zstd_rate = 3 * len(data) / (time.process_time() - t0)
+    t0 = time.process_time()
+    for _ in range(10):
+        zlib.crc32(data)
+    crc_rate = 10 * len(data) / (time.process_time() - t0)
+    return {"raw_mb": raw / 1e6, "packed_mb": packed / 1e6, "zstd_mb_s": zstd_rate / 1e6, "crc_mb_s": crc_rate / 1e6,
+            "floor_s": raw / zstd_rate + raw / crc_rate}
+
+
 DEFAULT = {}  # the stage logger's defaults
 PAPER_VARIANTS = {"no log": None, "log (defaults)": DEFAULT, "log, zstd level 1": {"level": 1},
                   "log, no worker thread": {"background": False}, "log, lz4": {"compression": "lz4"}}
+
+
+SUMMARY_CHANNELS = ("gyro", "accel", "mag", "reference", "reference_tf", "movement", "heading", "attitude",
+                    "attitude_tf", "innovation", "gain")
 
 
 def main(argv: list[str] | None = None) -> None:
@@ -129,6 +168,7 @@ def main(argv: list[str] | None = None) -> None:
         hour = load_graph(cfg, registry)
         hour_res = compare(hour, registry, tmp, {"no log": None, "log (defaults)": DEFAULT,
                                                  "log, no worker thread": {"background": False}}, args.hour_rounds)
+        floor = byte_floor(tmp / "bench.mcap")
         samples, ekf_s = ekf_alone(hour, registry, 3)
         windows = compare(hour, registry, tmp, {"60 s windows, log": DEFAULT}, args.hour_rounds, chunk=60.0)
         load_after = speed.load()
@@ -160,6 +200,7 @@ def main(argv: list[str] | None = None) -> None:
     logged = hour_res["log (defaults)"]
     alone = samples / ekf_s
     rows = [("ekf [c] alone, one chunk", alone),
+            ("whole pipeline, no log, 1 s windows", samples / hour_res["no log"]["wall"]),
             ("whole pipeline -> MCAP, 1 s windows", samples / logged["wall"]),
             ("whole pipeline -> MCAP, 60 s windows", samples / windows["60 s windows, log"]["wall"])]
     L += ["### Whole pipeline against the ekf alone (same samples)", "",
@@ -172,11 +213,19 @@ def main(argv: list[str] | None = None) -> None:
             ("paper_test1: logged / unlogged CPU", pr["cpu"] / paper_res["no log"]["cpu"], 1.2, True),
             (f"{args.hours:g} h at 286 Hz: logged / unlogged wall", hr["wall"] / hour_res["no log"]["wall"], 1.2, True),
             (f"{args.hours:g} h at 286 Hz: logged / unlogged CPU", hr["cpu"] / hour_res["no log"]["cpu"], 1.2, True),
-            ("pipeline -> MCAP (1 s windows) / ekf alone", rows[1][1] / alone, 0.5, False),
-            ("pipeline -> MCAP (60 s windows) / ekf alone", rows[2][1] / alone, 0.5, False)):
+            ("pipeline -> MCAP (1 s windows) / ekf alone", rows[2][1] / alone, 0.5, False),
+            ("pipeline -> MCAP (60 s windows) / ekf alone", rows[3][1] / alone, 0.5, False)):
         ok = value <= need if le else value >= need
         L.append(f"| {label} | {value:.2f} | {'<=' if le else '>='} {need} | {'yes' if ok else 'NO'} |")
-    L += ["", END]
+    nolog = hour_res["no log"]
+    L += ["", f"Where the hour's logging time goes: the log holds {floor['raw_mb']:,.0f} MB of MCAP records "
+          f"({floor['raw_mb'] * 1e6 / n:,.0f} bytes per sample over its {len(SUMMARY_CHANNELS)} channels) that "
+          f"compress to {floor['packed_mb']:,.0f} MB; measured here on the log's own chunks, zstd at the default "
+          f"level compresses {floor['zstd_mb_s']:,.0f} MB/s and CRC-32 runs at {floor['crc_mb_s']:,.0f} MB/s, so "
+          f"those two alone cost {floor['floor_s']:.2f} s of CPU, {floor['floor_s'] / nolog['cpu']:.0%} of the "
+          f"unlogged run's {nolog['cpu']:.2f} s, before a byte is copied or written. The whole pipeline without a "
+          f"log is already at {rows[1][1] / alone:.2f} of the ekf alone: that target is the runtime's per-window "
+          "cost, not the log's.", "", END]
     section = "\n".join(L) + "\n"
     md = Path(args.md)
     text = md.read_text() if md.exists() else ""

@@ -158,8 +158,11 @@ def execute_run(run_function: RunFunction, config: str, spec: RunSpec, run_dir: 
         rec.update(status="ok", error=None, traceback=None, metrics=report.to_jsonable(dict(metrics or {})))
     except Exception as exc:  # any failure of one run is its record, not the batch's end
         rec.update(status="failed", error=f"{type(exc).__name__}: {exc}", traceback=traceback.format_exc(), metrics={})
+    from .log import partial_path
+
     log = Path(run_dir) / f"{spec.run_id}.mcap"
-    rec["log"] = str(log) if log.exists() else None
+    # a member that failed keeps its log under the .partial name (docs/logs.md)
+    rec["log"] = next((str(p) for p in (log, partial_path(log)) if p.exists()), None)
     rec["wall_seconds"] = time.perf_counter() - started
     return rec
 
