@@ -176,6 +176,8 @@ def main(argv: list[str] | None = None) -> None:
 
     m = speed.machine()
     L = [START, "## 7. Logging overhead (benchmarks/log_speed.py)", "",
+         "The log-writing figures of sections 4 and 5, where they predate this section, were measured with the "
+         "first stage logger (one JSON message per record); this section measures the ros2msg/CDR logger.", "",
          f"Written by `benchmarks/log_speed.py` (command: `python3 benchmarks/log_speed.py"
          f"{' --quick' if args.quick else ''}`), {started:%Y-%m-%d %H:%M} to {finished:%H:%M} UTC. "
          f"Machine: {m['cpu']}, nproc {m['nproc']} (shared with other work), Python {m['python']}, numpy {m['numpy']}. "
