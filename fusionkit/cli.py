@@ -40,7 +40,7 @@ def cmd_run(args) -> int:
         raise
     print(summary.text())
     if args.eval and output is not None:
-        from .evaluate import eval_command
+        from .report import eval_command
 
         eval_command(summary.output, windows=args.window or None, out_dir=args.eval_out, plots=not args.no_plots)
     return 0
@@ -154,7 +154,7 @@ def cmd_log_export(args) -> int:
 
 
 def cmd_eval(args) -> int:
-    from .evaluate import eval_command
+    from .report import eval_command
 
     eval_command(args.log, windows=args.window or None, out_dir=args.out, plots=not args.no_plots)
     return 0
