@@ -314,7 +314,8 @@ class StageLogger:
         sixth of the bytes (every record, when the rate is None)."""
         if self._transform_rate is None:
             return np.arange(len(t))
-        bins = np.floor(t * self._transform_rate)
+        # the nudge keeps a stream at exactly the rate whole: 0.02 * k * 50 may fall a hair below k
+        bins = np.floor(t * self._transform_rate + 1e-6)
         first = np.empty(len(t), bool)
         first[0] = bins[0] > ch.tf.last_bin
         np.not_equal(bins[1:], bins[:-1], out=first[1:])

@@ -145,7 +145,15 @@ def test_attitude_is_also_a_foxglove_frame_transform_ned_to_body_frd(tmp_path, r
     if rate is None:
         assert len(got) == len(att)
     else:  # the first record of every 1/rate bin: as many transforms as bins the records touch
-        assert len(got) == len(np.unique(np.floor(att.t * rate)))
+        assert len(got) == len(np.unique(np.floor(att.t * rate + 1e-6)))
+
+
+def test_a_stream_at_the_transform_rate_keeps_every_transform(tmp_path):
+    path = tmp_path / "x.mcap"
+    t = np.arange(3000) * 0.02  # 50 Hz, as the simulator stamps it
+    with StageLogger(path, transform_rate=50.0) as log:
+        log.log("/ekf/attitude", Chunk(ATTITUDE, t, np.tile([0, 0, 0, 1.0, 0, 0, 0], (len(t), 1))))
+    assert read_log(path).channels["/ekf/attitude_tf"].count == len(t)
     meta = read_metadata(path)["log"]
     assert "ned" in meta["frames"] and "body_frd" in meta["frames"]
 
