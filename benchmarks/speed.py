@@ -530,6 +530,12 @@ def main(argv: list[str] | None = None) -> None:
           "--no-single-thread` (its own header states its machine, load and method):", ""]
     gain_body = re.sub(r"^#", "###", gain_md, flags=re.MULTILINE)
     L += [gain_body, ""]
+    # the sections other scripts write (speed_quaternion.py, log_speed.py): keep them
+    old = args.md.read_text() if args.md.exists() else ""
+    for begin, end in (("<!-- quaternion:begin -->", "<!-- quaternion:end -->"),
+                       ("<!-- log-overhead:start -->", "<!-- log-overhead:end -->")):
+        if begin in old and end in old:
+            L += ["", old[old.index(begin):old.index(end) + len(end)]]
     args.md.write_text("\n".join(L))
     print(f"wrote {args.md}")
 

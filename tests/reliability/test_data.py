@@ -5,7 +5,7 @@ import pytest
 
 from fusionkit.cli import main
 from fusionkit.errors import DataError
-from fusionkit.mcaplog import read_metadata, read_streams
+from fusionkit.log import read_metadata, read_streams
 from fusionkit.node import NodeContext
 from fusionkit.sources.csv_source import CsvSource
 
