@@ -5,7 +5,7 @@ Measures, and writes as Markdown (default ``benchmarks/accuracy.md``):
 1. The simulated tests 1 and 2 (``configs/paper_test1.yaml``, ``paper_test2.yaml``): MV and SD of the
    roll, pitch and heading error per seed (window ``55:`` as the configs say), their mean over seeds
    1..10 and the SD across seeds, in the paper's Table 3/4 layout beside the paper's published figures
-   (copied from ``../shared/design/bplpo-math.md`` section 7).
+   (as docs/bplpo-math.md section 7 gives them).
 2. The three KITTI drives (``configs/kitti.yaml``): Table 1 MEMS errors injected, 1 Hz GPS course,
    gyro bias over the first 20 s while driving; seeds 1..10 of the error generator per drive. Also the
    contamination of that bias window (the mean true OXTS rate over it), measured from the data.
@@ -50,7 +50,7 @@ ANGLES = ("roll", "pitch", "heading")
 ESTIMATORS = ("bplpo", "ekf")
 
 # The paper's Tables 3 and 4 (Keighobadi et al., ISA Transactions 2021), as copied into
-# ../shared/design/bplpo-math.md section 7: mean value / standard deviation of the error, deg.
+# docs/bplpo-math.md section 7: mean value / standard deviation of the error, deg.
 PAPER = {
     1: {"roll": (0.04, 0.89, 0.28, 1.82), "pitch": (0.06, 1.13, -0.54, 1.78), "heading": (4.54, 9.52, 4.69, 11.13)},
     2: {"roll": (0.85, 1.84, -2.25, 5.60), "pitch": (-0.09, 2.22, -1.57, 3.05), "heading": (-5.17, 6.59, -5.07, 6.57)},

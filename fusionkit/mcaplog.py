@@ -49,7 +49,7 @@ def topic_of(node: str, port: str) -> str:
 
 
 class _ChunkedWriter:
-    """A minimal MCAP writer that takes messages in bulk (the ``mcap`` package's Writer costs ~40 us a message).
+    """A minimal MCAP writer that takes messages in bulk (the ``mcap`` package's Writer has a per-message Python cost).
 
     It writes the same records as ``mcap.writer.Writer`` (built with ``mcap.records``): header; chunks of
     schemas, channels and messages, each followed by its message indexes; metadata; then data end, a

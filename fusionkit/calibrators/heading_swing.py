@@ -5,7 +5,7 @@ Over the calibration window, fit by least squares
     delta_psi = wrap(psi_gps - psi_raw) = a + b sin psi_raw + c cos psi_raw + d sin 2 psi_raw + e cos 2 psi_raw
 
 (rad), and apply psi_m = wrap(psi_raw + delta_psi(psi_raw)). PAPER ERROR 5: the paper's Eq. 16 prints
-psi_m = a + b sin psi_raw + ..., which drops psi_raw (49.9 deg RMS in simulation instead of 0.95 deg).
+psi_m = a + b sin psi_raw + ..., which drops psi_raw (docs/bplpo-math.md, section 6).
 The wrap of delta_psi to (-pi, pi] matters: near north or +-180 deg the unwrapped difference jumps by
 2 pi and ruins the fit. The constant a absorbs the magnetic declination.
 

@@ -1,7 +1,7 @@
 """Shared machinery of the Euler-angle estimators (``bplpo`` and ``ekf``): inputs, heading-aid selection,
 initialisation, outputs, and the small pieces of the per-step algorithm both filters use.
 
-Reference: /work/shared/design/bplpo-math.md, sections 1 and 5; the model is :mod:`fusionkit.models.ahrs`.
+Reference: docs/bplpo-math.md, sections 1 and 5; the model is :mod:`fusionkit.models.ahrs`.
 
 Ports (identical for both estimators)
 -------------------------------------

@@ -1,6 +1,6 @@
 """BPLPO: the block-pulse functions and Legendre polynomials observer (Keighobadi et al., ISA Trans. 2021).
 
-Plugin name ``bplpo``. Reference: /work/shared/design/bplpo-math.md, sections 4 and 5. Model:
+Plugin name ``bplpo``. Reference: docs/bplpo-math.md, sections 4 and 5. Model:
 :mod:`fusionkit.models.ahrs`; ports, heading-aid selection (paper Eq. 9), initialisation and bad-input
 handling: :mod:`fusionkit.estimators._euler_common`.
 

@@ -28,10 +28,8 @@ motion, chosen on physical grounds for MEMS IMUs on handheld or vehicle bodies:
 * magnetic disturbance: 10 % norm, 10 deg dip (VQF's thresholds), new field accepted after 20 s of
   consistency while turning, any field after 60 s of rejection.
 
-On BROAD (benchmarks/broad_quaternion.md) the time constants were what mattered: on five trials (01, 07,
-15, 21, 30), (gyro_noise, mag_noise) = (0.01, 0.05) / (0.01, 0.1) / (0.01, 0.2) / (0.015, 0.3) gave a
-mean total RMSE of 3.11 / 2.61 / 2.30 / 2.13 deg; gyro_noise alone (0.005 / 0.02 at mag_noise 0.05)
-traded heading against inclination (VQF on the same five: 2.54).
+How these defaults compare on the BROAD trials, and against VQF, is measured in
+benchmarks/broad_quaternion.md (with its command, machine and date).
 """
 
 from __future__ import annotations

@@ -1,6 +1,6 @@
 """Hybrid functions: block-pulse functions times shifted Legendre polynomials.
 
-Reference: /work/shared/design/bplpo-math.md, section 2 (Keighobadi et al., ISA Transactions 2021,
+Reference: docs/bplpo-math.md, section 2 (Keighobadi et al., ISA Transactions 2021,
 section 3.3).
 
 On ``[0, tf)`` with ``N`` blocks of width ``h = tf / N`` and ``M`` Legendre orders::

@@ -1,6 +1,6 @@
 """Finite-horizon linear-quadratic problems and observer gains by hybrid functions.
 
-Reference: /work/shared/design/bplpo-math.md, sections 3 to 5 (Keighobadi et al., ISA Transactions 2021,
+Reference: docs/bplpo-math.md, sections 3 to 5 (Keighobadi et al., ISA Transactions 2021,
 sections 3.1 to 3.6).
 
 Problem (the "1/2 convention")::
@@ -243,8 +243,8 @@ def _check_positive_definite(name: str, W: np.ndarray) -> None:
 def _kron(A: np.ndarray, B: np.ndarray) -> np.ndarray:
     """Kronecker product of two 2-D arrays by one broadcast multiply.
 
-    ``numpy.kron`` handles any dimensionality and costs ~80 us per call on small matrices here; the
-    broadcast form costs a few us, which matters for the general assembly called once per solve.
+    ``numpy.kron`` handles any dimensionality, and its generality costs call overhead that dominates on the
+    small matrices of the general assembly, called once per solve.
     """
     (r1, c1), (r2, c2) = A.shape, B.shape
     return (A[:, None, :, None] * B[None, :, None, :]).reshape(r1 * r2, c1 * c2)
@@ -486,7 +486,7 @@ def _value_matrix_constant(F: np.ndarray, G: np.ndarray, Wx: np.ndarray, Wu: np.
     KR = np.bincount(tp.flat, weights=theta[tp.param] * tp.coef, minlength=size * (size + l))
     KR = KR.reshape(size, size + l)
     R = KR[:, size:]
-    z = _solve(np.ascontiguousarray(KR[:, :size]), R)  # a strided view is 400x slower in threaded OpenBLAS
+    z = _solve(np.ascontiguousarray(KR[:, :size]), R)  # a strided view is much slower in threaded OpenBLAS
     return _value_from_solution(R, tf * Wx + S, z)
 
 
@@ -553,9 +553,8 @@ def _pade_half_coefficients(M: int) -> tuple[float, ...]:
 def _small_solve(A: np.ndarray, B: np.ndarray) -> np.ndarray:
     """``A^-1 B`` by LAPACK dgesv (LU with partial pivoting).
 
-    On a 6 x 6 system with 3 right-hand sides ``numpy.linalg.solve`` took 28 us here and dgesv 5.5 us
-    (medians, loaded 2-core machine): nearly all of it call overhead, which is what the structured
-    solver's time consists of at the AHRS sizes, not flops.
+    At the AHRS sizes (6 x 6, 3 right-hand sides) the time is call overhead, not flops, and LAPACK's
+    dgesv called directly has less of it than ``numpy.linalg.solve``.
     """
     _, _, x, info = _dgesv(A, B)
     if info != 0:
@@ -843,10 +842,8 @@ def observer_gain(
     (``method="dense"``). ``method="structured"`` (the default) skips the KKT system for constant
     ``F, H``: N solves of size 2 l (6 x 6 for the AHRS, for e = 3 or 4 alike) on the Hamiltonian
     [[F^T, -H^T Rv^-1 H], [-Gw Qw Gw^T, -F]] (module notes above ``_value_matrix_structured``), equal to
-    the dense result to round-off (1e-12 relative in tests/math/test_lq_structured.py) and faster
-    (benchmarks/gain_cost.md): at the paper's (1, 2) and (3, 2) about 1.3 times for the solver and 1.1
-    to 1.2 times for the whole call, where Python call overheads dominate both paths (the flop counts
-    differ 7 and 77 times), 2 to 60 times at large N M. Callable ``F`` or ``H`` always take the dense
+    the dense result to round-off (1e-12 relative in tests/math/test_lq_structured.py) and with far
+    fewer flops (measured times: benchmarks/gain_cost.md). Callable ``F`` or ``H`` always take the dense
     KKT path.
 
     Returns

@@ -1,6 +1,6 @@
 """The Euler-angle AHRS model: kinematics, measurement models and their Jacobians (pure functions).
 
-Reference: /work/shared/design/bplpo-math.md, section 1 (Keighobadi et al., ISA Transactions 2021,
+Reference: docs/bplpo-math.md, section 1 (Keighobadi et al., ISA Transactions 2021,
 section 2).
 
 State ``x = [phi, theta, psi]`` (roll, pitch, heading; ZYX Euler angles of the body FRD frame relative to

@@ -3,7 +3,7 @@
  * hybrid-function observer (Keighobadi et al., ISA Transactions 2021), and the sensor calibrations
  * the FMU applies before the estimator.
  *
- * Reference: /work/shared/design/bplpo-math.md (sections 2 to 6). The order of operations follows
+ * Reference: docs/bplpo-math.md (sections 2 to 6). The order of operations follows
  * the Python estimators (fusionkit/estimators/ekf.py, bplpo.py, fusionkit/math/lq.py) so that both
  * give the same estimate to 1e-9 rad; tests/fmu/test_c_core.py holds them together.
  *
