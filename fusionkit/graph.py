@@ -329,6 +329,8 @@ def parse_graph(text: str, registry: Registry, filename: str = "<config>", base_
             if q.required and q.name not in wires and q.name in port_names and q.name not in inputs_raw:
                 err(f"required input port {q.name!r} ({'/'.join(q.types)}) is not connected",
                     p + ("inputs",) if "inputs" in spec else p, name, f"inputs.{q.name}")
+        if all(q.name in values for q in info.cls.params):
+            _check_node(info, values, set(wires), set(raw_params), name, p, err)
         wiring[name] = wires
         specs[name] = NodeSpec(name, info, values, dict(raw_params), {}, loc(p))
 
@@ -349,6 +351,11 @@ def parse_graph(text: str, registry: Registry, filename: str = "<config>", base_
             if b not in outs:
                 err(f"wire {a}.{b}: node {a!r} ({specs[a].plugin.name}) has no output port {b!r} (outputs: "
                     f"{', '.join(outs) or 'none'})", pp, name, fld)
+                continue
+            active = _active_outputs(specs[a])
+            if b not in active:
+                err(f"wire {a}.{b}: node {a!r} ({specs[a].plugin.name}) does not give {b!r} with these "
+                    f"parameters (it gives: {', '.join(active) or 'nothing'})", pp, name, fld)
                 continue
             given = outs[b].types[0]
             accepted = ports[port].types
@@ -386,6 +393,31 @@ def _check_params(info: PluginInfo, raw: dict, base_dir: str, node: str, p: tupl
             else:
                 values[q.name] = q.default
     return values
+
+
+def _active_outputs(spec: NodeSpec) -> list[str]:
+    cls = spec.plugin.cls
+    if not all(q.name in spec.params for q in cls.params):
+        return [q.name for q in cls.outputs]  # its parameter errors are reported already
+    try:
+        return [q.name for q in cls.output_ports(spec.params)]
+    except Exception:  # a broken plugin hook: let the run report it, the wiring itself is declared
+        return [q.name for q in cls.outputs]
+
+
+def _check_node(info: PluginInfo, values: dict[str, Any], connected: set[str], given: set[str], node: str,
+                p: tuple, err) -> None:
+    """The plugin's own cross-parameter and port checks (:meth:`fusionkit.node.Node.check_config`)."""
+    try:
+        issues = list(info.cls.check_config(values, frozenset(connected), frozenset(given)))
+    except Exception as exc:  # a plugin's check must not turn into a traceback in front of the user
+        err(f"plugin {info.name!r} ({info.distribution}): its check_config failed: {type(exc).__name__}: {exc}",
+            p, node)
+        return
+    for fld, message in issues:
+        kind, _, key = fld.partition(".")
+        where = p + (kind, key) if kind in ("params", "inputs") and key else p
+        err(message, where, node, fld or None)
 
 
 def _topological(specs: dict[str, NodeSpec], errors: list[ConfigError], loc) -> list[str]:

@@ -19,7 +19,7 @@ from __future__ import annotations
 
 import math
 from dataclasses import dataclass, field
-from typing import Any, ClassVar, Mapping, Sequence
+from typing import AbstractSet, Any, ClassVar, Mapping, Sequence
 
 from .records import Chunk, RecordType
 
@@ -122,6 +122,25 @@ class Node:
         self.p = dict(params)
         self.ctx = ctx
 
+    @classmethod
+    def check_config(cls, params: Mapping[str, Any], connected_inputs: AbstractSet[str],
+                     given_params: AbstractSet[str]) -> list[tuple[str, str]]:
+        """Checks across parameters and ports that the per-parameter schema cannot express; run by
+        ``fusionkit validate`` (and before every run) once each parameter has passed its own checks.
+
+        params: every parameter, canonical units, defaults filled in; connected_inputs: the input ports
+        the config wires; given_params: the parameters the config writes (not defaulted).
+        Returns ``(field, message)`` pairs, ``field`` being ``"params.NAME"`` or ``"inputs.PORT"`` (the
+        error then points at that key's file and line) or ``""`` (at the node). Empty: nothing wrong.
+        """
+        return []
+
+    @classmethod
+    def output_ports(cls, params: Mapping[str, Any]) -> Sequence[Port]:
+        """The output ports a node with these parameters gives (default: all of :attr:`outputs`); a wire
+        from any other declared output is refused at validate time."""
+        return cls.outputs
+
     def state_metadata(self) -> dict[str, Any]:
         """Fitted or learnt values worth storing in the log (calibration coefficients); JSON-serialisable."""
         return {}
@@ -175,6 +194,20 @@ class Sink(Processor):
 
     def close(self) -> None:
         """Release files; called once, also when the run fails."""
+
+
+def default_params(cls: type[Node], **overrides: Any) -> dict[str, Any]:
+    """Every parameter of the plugin class ``cls`` at its default, with ``overrides`` (for tests and scripts).
+
+    The values are not checked or unit-converted (:func:`fusionkit.graph.check_param` does that for configs);
+    a required parameter without an override stays the :data:`REQUIRED` sentinel.
+    """
+    out = {p.name: p.default for p in cls.params}
+    unknown = set(overrides) - set(out)
+    if unknown:
+        raise KeyError(f"{cls.name}: unknown params {sorted(unknown)}; known: {sorted(out)}")
+    out.update(overrides)
+    return out
 
 
 KINDS = ("source", "calibrator", "estimator", "sink")

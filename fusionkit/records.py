@@ -83,7 +83,7 @@ ACCEL = RecordType(
     _fields(("fx", "m/s^2", "specific force along body x"), ("fy", "m/s^2", "specific force along body y"),
             ("fz", "m/s^2", "specific force along body z")),
     frame="body FRD",
-    doc="Specific force (acceleration minus gravity) measured by an accelerometer; about [0, 0, -9.81] at rest, level.",
+    doc="Specific force (acceleration minus gravity) measured by an accelerometer; about [0, 0, -9.80665] at rest, level.",
 )
 MAG = RecordType(
     "mag",

@@ -79,7 +79,7 @@ import numpy as np
 
 from ..math.rotations import euler_to_quat
 from ..models import ahrs
-from ..node import Estimator, NodeContext, Param, Port
+from ..node import Estimator, NodeContext, Param, Port, default_params
 from ..records import ATTITUDE, Chunk, diagnostics_type, merge_order
 from ..units import STANDARD_GRAVITY
 
@@ -588,16 +588,6 @@ class EulerEstimator(Estimator):
             "innovation": Chunk(INNOVATION, t, np.column_stack([nu, norm, aid])),
             "gain": Chunk(GAIN, t, gains),
         }
-
-
-def default_params(cls: type[EulerEstimator], **overrides: Any) -> dict[str, Any]:
-    """Every param of ``cls`` at its default, with ``overrides`` (for tests and scripts)."""
-    out = {p.name: p.default for p in cls.params}
-    unknown = set(overrides) - set(out)
-    if unknown:
-        raise KeyError(f"{cls.name}: unknown params {sorted(unknown)}; known: {sorted(out)}")
-    out.update(overrides)
-    return out
 
 
 __all__ = [

@@ -25,6 +25,12 @@ obtained (discrete Kalman update, or the dual hybrid-function construction). Eve
 * 6D mode: without a magnetometer (port not connected, no sample for ``mag_timeout``, or rejected), the
   heading is propagated by the gyro alone and ``mag_available`` is 0 in the status record.
 
+Status: per gyro sample in the ``status`` output record; events counted with ``ctx.count`` under the
+names the Euler estimators and the sources use (``<port>.<event>``): ``gyro.nan``, ``accel.nan``,
+``mag.nan`` (non-finite samples, ignored), ``gyro.out_of_order`` (a gyro time before the previous one:
+dropped), ``accel.zero`` (a zero specific force: ignored), ``accel.gated`` (tilt not updated),
+``mag.degenerate`` (a field along NED down: no heading), ``mag.rejected`` (a disturbed sample).
+
 The magnetometer enters as a heading-only measurement and the accelerometer as a tilt-only one: the
 attitude part of each correction is projected (about NED down for the magnetometer, perpendicular to it
 for the accelerometer, :func:`project_correction`), so magnetic errors never reach roll and pitch and
@@ -41,8 +47,9 @@ import numpy as np
 
 from ..math.rotations import quat_to_euler
 from ..models import quaternion as qm
-from ..node import Estimator, NodeContext, Param, Port
+from ..node import Estimator, NodeContext, Param, Port, default_params  # noqa: F401 (re-exported)
 from ..records import ATTITUDE, GYRO_BIAS, Chunk, diagnostics_type, merge_order
+from ..units import STANDARD_GRAVITY
 
 STATUS = diagnostics_type(
     "quaternion_status",
@@ -59,7 +66,7 @@ STATUS = diagnostics_type(
 _DEG = math.pi / 180.0
 
 COMMON_PARAMS: tuple[Param, ...] = (
-    Param("gravity", "float", 9.81, "m/s^2", 9.0, 10.5, doc="local gravity magnitude"),
+    Param("gravity", "float", STANDARD_GRAVITY, "m/s^2", 9.0, 10.5, doc="local gravity magnitude"),
     Param("gyro_noise", "float", 0.015, "rad/s/sqrt(Hz)", 1e-6, 1.0,
           doc="gyro rate noise density used in motion: white sensor noise plus the unmodelled scale-factor, "
               "misalignment and g-sensitivity errors that dominate at high rates (a 0.3 % scale error at "
@@ -154,10 +161,6 @@ class QuaternionSettings:
         """Qw (6, 6): spectral density of w = [n_g, n_b], (rad/s)^2/Hz and (rad/s^2)^2/Hz."""
         return np.diag([self.gyro_noise ** 2] * 3 + [self.gyro_bias_noise ** 2] * 3)
 
-
-def default_params(params: tuple[Param, ...]) -> dict[str, Any]:
-    """Every parameter at its default (for tests and benchmarks)."""
-    return {p.name: p.default for p in params}
 
 
 # ------------------------------------------------------------------------------------------------
@@ -416,7 +419,7 @@ class QuaternionEstimator(Estimator):
                 self._emit(out, has_mag)
                 pending = False
             if not finite[name][row]:
-                self.ctx.count(f"nan_{name}")
+                self.ctx.count(f"{name}.nan")
                 continue
             done = handlers[port](t, vals[name][row])
             pending = pending or bool(done)
@@ -428,7 +431,7 @@ class QuaternionEstimator(Estimator):
         st, s = self.st, self.s
         dt = 0.0 if math.isnan(st.t_gyro) else t - st.t_gyro
         if dt < 0:
-            self.ctx.count("gyro_out_of_order")
+            self.ctx.count("gyro.out_of_order")
             return False
         st.t_gyro = t
         if dt > 0:
@@ -460,7 +463,7 @@ class QuaternionEstimator(Estimator):
         fx, fy, fz = f
         fn = math.sqrt(fx * fx + fy * fy + fz * fz)
         if fn < 1e-9:
-            self.ctx.count("accel_zero")
+            self.ctx.count("accel.zero")
             return
         if st.q is None:
             self._initialize(f)
@@ -476,7 +479,7 @@ class QuaternionEstimator(Estimator):
         if abs(ln - s.gravity) > s.accel_gate or ln < 1e-9:
             # a sustained acceleration that the low-pass does not remove: no tilt update
             st.accel_gated = True
-            self.ctx.count("accel_gated")
+            self.ctx.count("accel.gated")
             return
         st.accel_gated = False
         y = st.accel_lp / ln
@@ -506,12 +509,12 @@ class QuaternionEstimator(Estimator):
         hor = math.hypot(v[0], v[1])
         norm = math.hypot(hor, v[2])
         if norm < 1e-9 or hor < 1e-3 * norm:
-            self.ctx.count("mag_degenerate")
+            self.ctx.count("mag.degenerate")
             return
         w = st.omega_hat
         rate = math.sqrt(float(w @ w))
         if not st.mag.update(norm, math.atan2(v[2], hor), dt, rate, s):
-            self.ctx.count("mag_rejected")
+            self.ctx.count("mag.rejected")
             return
         nu = math.remainder(s.declination - math.atan2(v[1], v[0]), 2.0 * math.pi)
         st.mag_innovation = nu

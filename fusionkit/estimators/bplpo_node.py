@@ -5,7 +5,9 @@ heading aids and an optional gyro-bias input); ``model: quaternion`` is the mult
 observer with gyro-bias states for any motion (:class:`~fusionkit.estimators.bplpo_quaternion.QuaternionBplpo`,
 magnetometer input). Both take their gains from the same dual hybrid-function construction
 (:func:`fusionkit.math.lq.observer_gain`). The node declares the union of the two models' parameters
-and ports, and refuses, naming the node, a port wired for the other model.
+and ports; :meth:`Bplpo.check_config` refuses at validate time, at the file and line of the key, an input
+wired or a parameter written that the chosen model does not use, and :meth:`Bplpo.output_ports` the
+outputs it does not give.
 """
 
 from __future__ import annotations
@@ -48,6 +50,33 @@ class Bplpo(Estimator):
     inputs = _union(BPLPOEstimator.inputs, QuaternionBplpo.inputs)
     outputs = _union(BPLPOEstimator.outputs, QuaternionBplpo.outputs)
     record_types = _union(BPLPOEstimator.record_types, QuaternionBplpo.record_types)
+
+    @staticmethod
+    def _impl(params: Mapping[str, Any]) -> type[BPLPOEstimator] | type[QuaternionBplpo]:
+        return QuaternionBplpo if params["model"] == "quaternion" else BPLPOEstimator
+
+    @classmethod
+    def check_config(cls, params, connected_inputs, given_params):
+        impl = cls._impl(params)
+        model = params["model"]
+        own = {p.name for p in impl.params}
+        ports = [p.name for p in impl.inputs]
+        issues = []
+        for port in sorted(set(connected_inputs) - set(ports)):
+            issues.append((f"inputs.{port}", f"input port {port!r} is not used by model {model!r} (its inputs: "
+                                             f"{', '.join(ports)})"))
+        for name in sorted(set(given_params) - own - {"model"}):
+            other = "quaternion" if impl is BPLPOEstimator else "angles/vector"
+            issues.append((f"params.{name}", f"parameter {name!r} is used only by model {other!r}, not by "
+                                             f"model {model!r}; remove it or change 'model'"))
+        for port in impl.inputs:
+            if port.required and port.name not in connected_inputs:
+                issues.append(("inputs", f"model {model!r} needs its input port {port.name!r} connected"))
+        return issues
+
+    @classmethod
+    def output_ports(cls, params):
+        return cls._impl(params).outputs
 
     def __init__(self, params: Mapping[str, Any], ctx: NodeContext) -> None:
         super().__init__(params, ctx)

@@ -19,8 +19,9 @@ import numpy as np
 from fusionkit.math import rotations as rot
 from fusionkit.node import NodeContext
 from fusionkit.records import ACCEL, GYRO, MAG, Chunk
+from fusionkit.units import STANDARD_GRAVITY
 
-G_NAV = np.array([0.0, 0.0, 9.81])
+G_NAV = np.array([0.0, 0.0, STANDARD_GRAVITY])
 M_REF = np.array([18.0, 1.5, 46.0])           # uT, NED (Berlin-like: dip about 68 deg)
 BIAS = np.array([0.02, -0.015, 0.012])        # rad/s, about 1 deg/s
 FS = 100.0
@@ -144,9 +145,9 @@ def clean_field_params(cls, **kw):
     The simulated field is clean (0.3 uT white noise on 18 uT horizontal at 100 Hz: 0.002 rad sqrt(s)),
     unlike an indoor field, for which the default is meant: a 4 s heading time constant, not 20 s.
     """
-    from fusionkit.estimators._quaternion_common import default_params
+    from fusionkit.node import default_params
 
-    p = default_params(cls.params)
+    p = default_params(cls)
     p["declination"] = DECL
     p["mag_noise"] = 0.06
     p.update(kw)

@@ -17,7 +17,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from fusionkit.estimators._euler_common import default_params
+from fusionkit.node import default_params
 from fusionkit.estimators.bplpo import BPLPOEstimator
 from fusionkit.estimators.ekf import EKFEstimator
 from fusionkit.fmu import ccore

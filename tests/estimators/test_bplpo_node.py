@@ -51,3 +51,58 @@ def test_a_port_of_the_other_model_is_refused():
     node = Bplpo(params(model="angles"), NodeContext("b"))
     with pytest.raises(ConfigError, match="node 'b'.*input port\\(s\\) mag are not used by model 'angles'"):
         node.process(still(), 10.0)
+
+
+# --- validate-time checks per model -----------------------------------------------------------------
+
+from fusionkit.errors import ConfigErrors  # noqa: E402
+from fusionkit.graph import parse_graph  # noqa: E402
+
+_SOURCE = """name: t
+nodes:
+  sim:
+    plugin: sim_vehicle
+    params: {preset: test1, seed: 1, duration: 60 s}
+  b:
+    plugin: bplpo
+"""
+
+
+def _errors(tail: str) -> list[str]:
+    with pytest.raises(ConfigErrors) as info:
+        parse_graph(_SOURCE + tail, Registry.load(), filename="g.yaml")
+    return [str(e) for e in info.value.errors]
+
+
+def test_validate_refuses_a_port_and_a_parameter_of_the_other_model_at_their_lines():
+    errs = _errors("    inputs: {gyro: sim.gyro, accel: sim.accel,\n"
+                   "             mag: sim.mag}\n"
+                   "    params:\n"
+                   "      model: angles\n"
+                   "      mag_noise: 0.2\n")
+    assert len(errs) == 2
+    assert errs[0].startswith("g.yaml:9:") and "input port 'mag' is not used by model 'angles'" in errs[0]
+    assert errs[1].startswith("g.yaml:12:") and "parameter 'mag_noise' is used only by model 'quaternion'" in errs[1]
+
+
+def test_validate_refuses_a_heading_aid_for_the_quaternion_model():
+    errs = _errors("    inputs: {gyro: sim.gyro, accel: sim.accel, gps_heading: sim.gps}\n"
+                   "    params: {model: quaternion}\n")
+    assert any("g.yaml:8:" in e and "'gps_heading' is not used by model 'quaternion'" in e for e in errs)
+
+
+def test_validate_refuses_a_wire_from_an_output_the_model_does_not_give():
+    errs = _errors("    inputs: {gyro: sim.gyro, accel: sim.accel}\n"
+                   "    params: {model: quaternion}\n"
+                   "  sink:\n"
+                   "    plugin: csv_sink\n"
+                   "    inputs: {stream: b.gain}\n    params: {path: out.csv}\n")
+    assert any("does not give 'gain'" in e for e in errs), errs
+
+
+def test_each_model_validates_with_its_own_ports_and_parameters():
+    g = parse_graph(_SOURCE + "    inputs: {gyro: sim.gyro, accel: sim.accel, mag: sim.mag}\n"
+                              "    params: {model: quaternion, mag_noise: 0.2}\n", Registry.load(), filename="g.yaml")
+    assert g.nodes["b"].params["model"] == "quaternion"
+    parse_graph(_SOURCE + "    inputs: {gyro: sim.gyro, accel: sim.accel}\n    params: {model: vector}\n",
+                Registry.load(), filename="g.yaml")

@@ -75,7 +75,7 @@ def test_magnet_is_rejected_and_heading_stays_bounded(magnet_sim):
     assert st.col("mag_rejected")[st.t > 20.0].max() == 0.0
     assert hd[t > SETTLED].max() < 5.0         # the ramp-up below the thresholds pulls a little
     assert inc[t > SETTLED].max() < 1.0
-    assert node.ctx.counters["mag_rejected"] > 0
+    assert node.ctx.counters["mag.rejected"] > 0
     # without rejection the same magnet pulls the heading far off: the test can fail
     _, out_off = run(Mekf, clean_field_params(Mekf, mag_norm_threshold=100.0, mag_dip_threshold=math.pi), magnet_sim, 0.5)
     _, (_, hd_off, _) = attitude_errors(magnet_sim, out_off)
@@ -116,11 +116,11 @@ def test_nan_taps_and_sustained_acceleration():
     node = Mekf(clean_field_params(Mekf), NodeContext("mekf"))
     out = node.process({"gyro": Chunk(GYRO, sim.t, gyr), "accel": Chunk(ACCEL, sim.t, acc),
                         "mag": Chunk(MAG, sim.t, sim.mag)}, sim.t[-1] + 1.0)
-    assert node.ctx.counters["nan_accel"] == 1 and node.ctx.counters["nan_gyro"] == 1
+    assert node.ctx.counters["accel.nan"] == 1 and node.ctx.counters["gyro.nan"] == 1
     st = out["status"]
     gated = st.col("accel_gated") > 0.5
     assert not gated[st.t < 15.0].any()                     # the tap is averaged out, not gated
-    assert gated[(st.t > 17.0) & (st.t < 19.0)].all() and node.ctx.counters["accel_gated"] > 100
+    assert gated[(st.t > 17.0) & (st.t < 19.0)].all() and node.ctx.counters["accel.gated"] > 100
     assert np.isfinite(out["attitude"].values).all()
     # one record per valid gyro sample once initialised (the first gyro sample precedes the first accel one)
     assert len(out["attitude"]) == len(sim.t) - 2
@@ -148,7 +148,7 @@ def test_magnetometer_at_its_own_rate():
 
 # ---- the pieces ----------------------------------------------------------------------------------
 
-S = QuaternionSettings.from_params(default_params(Mekf.params))
+S = QuaternionSettings.from_params(default_params(Mekf))
 
 
 def test_mekf_update_equals_textbook_kalman_update():

@@ -78,7 +78,7 @@ class ComplementaryFilter(Estimator):
             # d(down_est)/dt = down_est x omega: this rate turns down_est toward down_meas
             correction += np.cross(down_meas, down_est) / self.p["tau_tilt"]
         if not np.all(np.isfinite(w)):
-            self.ctx.count("nan_gyro")
+            self.ctx.count("gyro.nan")
             return q
         return quat_normalize(quat_mul(q, rotvec_to_quat((w + correction) * dt)))
 

@@ -36,8 +36,8 @@ import numpy as np
 from fusionkit.math.rotations import matrix_to_quat, quat_mul, quat_to_euler
 from fusionkit.node import Estimator, NodeContext, Param, Port
 from fusionkit.records import ATTITUDE, Chunk, merge_order
+from fusionkit.units import STANDARD_GRAVITY as G0
 
-G0 = 9.80665
 _SQ = math.sqrt(0.5)
 Q_ENU_TO_NED = np.array([0.0, _SQ, _SQ, 0.0])     # v_ned = [v_n, v_e, -v_u]: 180 deg about (x + y)/sqrt 2
 Q_NWU_TO_NED = np.array([0.0, 1.0, 0.0, 0.0])     # v_ned = [v_n, -v_w, -v_u]: 180 deg about x
