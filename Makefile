@@ -21,4 +21,9 @@ run: .installed
 test: .installed
 	$(PYTHON) -m pytest -q
 
-.PHONY: install run test
+# the JSON Schema the configs' modeline names, for the plugins of this repository
+schema: .installed
+	$(PYTHON) -m fusionkit schema --only fusionkit --only fusionkit-peers --only fusionkit-complementary \
+	  -o configs/fusionkit.schema.json
+
+.PHONY: install run test schema

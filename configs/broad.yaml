@@ -1,3 +1,4 @@
+# yaml-language-server: $schema=fusionkit.schema.json
 # One BROAD trial (Laidig et al., Data 6(7):72, 2021): a hand-moved IMU at 285.7 Hz with an optical
 # reference (sensor frame relative to ENU, aligned with gravity and magnetic north), turned into body
 # FRD / NED by the source. Heading aid: tilt-compensated magnetometer heading (no GPS here). The

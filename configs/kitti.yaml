@@ -1,3 +1,4 @@
+# yaml-language-server: $schema=fusionkit.schema.json
 # The paper's scenario (Keighobadi et al. 2021, section 4) on a real car: KITTI raw OXTS drive
 # 2011_09_30_drive_0033 (165 s, 10 Hz, Karlsruhe). The OXTS unit's own rates and specific force get the
 # paper's Table 1 MEMS errors (inject_errors: white gyro noise 0.05 deg/s/sqrt(Hz), turn-on gyro bias

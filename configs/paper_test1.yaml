@@ -1,3 +1,4 @@
+# yaml-language-server: $schema=fusionkit.schema.json
 # The paper's reference experiment, test 1 (Keighobadi et al. 2021, section 4 and Table 3), simulated:
 # a ground vehicle, 580 s, stationary for the first 55 s; IMU at 50 Hz, GPS at 1 Hz.
 # Calibration as in the paper: gyro on-off bias over the stationary alignment, centripetal compensation

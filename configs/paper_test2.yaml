@@ -1,3 +1,4 @@
+# yaml-language-server: $schema=fusionkit.schema.json
 # The paper's reference experiment, test 2 (Keighobadi et al. 2021, section 4 and Table 4), simulated:
 # a ground vehicle, 550 s with more manoeuvres, stationary 100 s in all (the first 40 s, then four stops); IMU at 50 Hz, GPS at 1 Hz.
 # Calibration as in the paper: gyro on-off bias over the stationary alignment, centripetal compensation

@@ -1,3 +1,4 @@
+# yaml-language-server: $schema=fusionkit.schema.json
 # A PX4 flight-controller log (github PX4/pyulog test data, sample.ulg, 69 s): sensor_combined at about
 # 248 Hz and its magnetometer at about 144 Hz, no GPS. The reference is the autopilot's own attitude
 # estimate (vehicle_attitude), not ground truth: the errors below are disagreements with it.

@@ -478,8 +478,7 @@ def batch_command(config: str | Path, inputs: str | None = None, input_param: st
     windows: evaluation windows for every run ("A:B" specs); None: the graph's ``evaluate:`` section.
     run_function: replaces the default :class:`EvalRun` (``windows`` is then unused); for tests and studies.
 
-    Prints a one-paragraph summary (and each failure) and returns the :class:`BatchResult`; failed runs
-    do not raise. Raises :class:`BatchError` (a FusionkitError and a ValueError) for a bad plan: no file
+    Returns the :class:`BatchResult` (:func:`summary_text` says it in words); failed runs do not raise. Raises :class:`BatchError` (a FusionkitError and a ValueError) for a bad plan: no file
     matches, both or neither of inputs/seeds, bad seeds, a parameter not written NODE.PARAM.
     """
     if (inputs is None) == (seeds is None):
@@ -487,12 +486,15 @@ def batch_command(config: str | Path, inputs: str | None = None, input_param: st
                          "or --seeds A..B with --seed-param NODE.PARAM")
     specs = plan_inputs(inputs, input_param) if inputs is not None else plan_seeds(seeds, seed_param)
     fn = run_function if run_function is not None else EvalRun(tuple(windows) if windows else None)
-    result = run_batch(config, specs, out_dir, fn, workers=workers, scheduler=scheduler, progress=progress)
-    print(f"batch {config}: {len(specs)} runs, {len(result.ok)} ok, {len(result.failed)} failed, "
-          f"{result.resumed} resumed; results in {result.out_dir}")
-    for rec in result.failed:
-        print(f"  failed {rec['run_id']}: {rec['error']}")
+    return run_batch(config, specs, out_dir, fn, workers=workers, scheduler=scheduler, progress=progress)
+
+
+def summary_text(config: str | Path, result: BatchResult) -> str:
+    """What ``fusionkit batch`` prints: counts, where the results are, each failure, the across-runs table."""
+    lines = [f"batch {config}: {len(result.records)} runs, {len(result.ok)} ok, {len(result.failed)} failed, "
+             f"{result.resumed} resumed; results in {result.out_dir}"]
+    lines += [f"  failed {rec['run_id']}: {rec['error']}" for rec in result.failed]
     t3 = table3_across_runs(result.aggregates)
     if t3:
-        print(t3)
-    return result
+        lines.append(t3.rstrip("\n"))
+    return "\n".join(lines)

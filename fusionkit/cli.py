@@ -1,9 +1,14 @@
-"""The `fusionkit` command: thin; it parses arguments and calls the modules that do the work."""
+"""The `fusionkit` command: thin; it parses arguments and calls the modules that do the work.
+
+Results go to stdout; diagnostics (warnings, progress, errors) to stderr through :mod:`logging`, at the
+level that ``-q`` (errors only) and ``-v``/``-vv`` (info, debug) choose.
+"""
 
 from __future__ import annotations
 
 import argparse
 import json
+import logging
 import math
 import sys
 from pathlib import Path
@@ -15,18 +20,71 @@ from .node import REQUIRED
 from .plugins import Registry
 
 
+log = logging.getLogger("fusionkit")
+
+DESCRIPTION = """\
+Attitude and heading estimation (AHRS) from IMU, magnetometer and GPS data.
+
+A pipeline is a YAML graph of plugins: sources read or simulate sensors, calibrators correct them,
+estimators (bplpo, ekf, mekf, and any installed plugin) turn them into attitude, and every stage is
+logged to an MCAP file you can open in Foxglove or evaluate against a reference."""
+
+EPILOG = """\
+getting started:
+  fusionkit configs                          the configs that ship with fusionkit
+  fusionkit run paper_test1 -o run.mcap      the paper's simulated experiment, test 1
+  fusionkit eval run.mcap                    error statistics against the simulated truth
+  fusionkit configs copy paper_test1 .       a copy to edit, then: fusionkit run paper_test1.yaml
+  fusionkit plugins bplpo                    one plugin's parameters, units, ranges and ports
+
+`fusionkit COMMAND -h` explains each command."""
+
+
+class _Formatter(logging.Formatter):
+    def format(self, record: logging.LogRecord) -> str:
+        return f"fusionkit: {record.levelname.lower()}: {record.getMessage()}"
+
+
+def _setup_logging(args) -> None:
+    level = logging.ERROR if args.quiet else (logging.WARNING, logging.INFO)[min(args.verbose, 1)]
+    if args.verbose >= 2:
+        level = logging.DEBUG
+    handler = logging.StreamHandler(sys.stderr)
+    handler.setFormatter(_Formatter())
+    root = logging.getLogger("fusionkit")
+    root.handlers[:] = [handler]
+    root.setLevel(level)
+    root.propagate = False
+    logging.captureWarnings(True)  # a plugin's warnings.warn goes the same way
+    pyw = logging.getLogger("py.warnings")
+    pyw.handlers[:] = [handler]
+    pyw.setLevel(level)
+
+
 def _registry(args) -> Registry:
     reg = Registry.load(disabled=args.disable or ())
     for err in reg.errors:
-        print(f"fusionkit: warning: {err}", file=sys.stderr)
+        log.warning("%s", err)
     return reg
+
+
+def _config(arg: str) -> Path:
+    """The graph file named on the command line: a path, or the name of a packaged config."""
+    from .packaged import packaged_configs, resolve_config
+
+    path = resolve_config(arg)
+    if not path.exists():
+        names = ", ".join(packaged_configs()) or "none"
+        raise FusionkitError(f"{arg}: no such file, and no packaged config of that name (packaged: {names}; "
+                             "`fusionkit configs` lists them)")
+    return path
 
 
 def cmd_run(args) -> int:
     from .runtime import run_graph
 
     reg = _registry(args)
-    graph = load_graph(args.config, reg, args.set or ())
+    graph = load_graph(_config(args.config), reg, args.set or ())
     output = args.output
     if output is None and not args.no_log:
         output = Path("runs") / f"{graph.name}.mcap"
@@ -35,8 +93,16 @@ def cmd_run(args) -> int:
     if args.eval and output is not None:
         from .evaluate import eval_command
 
-        eval_command(output, windows=args.window or None, out_dir=args.eval_out, plots=not args.no_plots)
+        _print_eval(eval_command(output, windows=args.window or None, out_dir=args.eval_out,
+                                 plots=not args.no_plots))
     return 0
+
+
+def _print_eval(result) -> None:
+    from .evaluate import result_markdown
+
+    print(result_markdown(result), end="")
+    print(f"\nwritten: {', '.join(str(f) for f in result.files)}")
 
 
 def cmd_rerun(args) -> int:
@@ -51,7 +117,7 @@ def cmd_rerun(args) -> int:
 
 def cmd_validate(args) -> int:
     reg = _registry(args)
-    graph = load_graph(args.config, reg, args.set or ())
+    graph = load_graph(_config(args.config), reg, args.set or ())
     print(f"{args.config}: ok ({len(graph.nodes)} nodes: {' -> '.join(graph.order)})")
     return 0
 
@@ -68,7 +134,7 @@ def cmd_plugins(args) -> int:
         try:
             info = reg.get(args.name)
         except KeyError as exc:
-            print(f"fusionkit: {exc.args[0]}", file=sys.stderr)
+            log.error("%s", exc.args[0])
             return 2
         cls = info.cls
         print(f"{info.name} ({info.kind}) from {info.distribution} {info.version}, entry point {info.entry_point}")
@@ -126,12 +192,12 @@ def cmd_log_info(args) -> int:
 def cmd_eval(args) -> int:
     from .evaluate import eval_command
 
-    eval_command(args.log, windows=args.window or None, out_dir=args.out, plots=not args.no_plots)
+    _print_eval(eval_command(args.log, windows=args.window or None, out_dir=args.out, plots=not args.no_plots))
     return 0
 
 
 def cmd_batch(args) -> int:
-    from .batch import batch_command
+    from .batch import batch_command, summary_text
 
     seeds = None
     if args.seeds:
@@ -140,10 +206,42 @@ def cmd_batch(args) -> int:
             seeds = list(range(int(a), int(b) + 1))
         except ValueError:
             raise FusionkitError(f"--seeds {args.seeds!r}: write A..B, for example 1..10") from None
-    result = batch_command(args.config, inputs=args.inputs, input_param=args.input_param, seeds=seeds,
+    result = batch_command(_config(args.config), inputs=args.inputs, input_param=args.input_param, seeds=seeds,
                            seed_param=args.seed_param, scheduler=args.scheduler, out_dir=args.out,
                            workers=args.workers, progress=not args.quiet)
+    print(summary_text(args.config, result))
     return 0 if not getattr(result, "failed", None) else 1
+
+
+def cmd_configs(args) -> int:
+    from .packaged import EXAMPLES, config_summary, copy_packaged, packaged_configs
+
+    if args.action == "copy":
+        if not args.name:
+            raise FusionkitError("configs copy: name the config to copy (`fusionkit configs` lists them)")
+        print(f"wrote {copy_packaged(args.name, args.dest)}")
+        return 0
+    if args.action not in (None, "list"):
+        raise FusionkitError(f"configs: unknown action {args.action!r}; use `fusionkit configs` or "
+                             "`fusionkit configs copy NAME [DEST]`")
+    configs = packaged_configs()
+    w = max([len(n) for n in configs] + [len(EXAMPLES)])
+    for name, f in configs.items():
+        print(f"{name.ljust(w)}  {config_summary(f)}")
+    print(f"{EXAMPLES.ljust(w)}  short scripts that use fusionkit from Python (a folder; `configs copy examples`)")
+    return 0
+
+
+def cmd_schema(args) -> int:
+    from .schema import graph_schema
+
+    text = json.dumps(graph_schema(_registry(args), args.only or None), indent=1)
+    if args.output:
+        Path(args.output).write_text(text + "\n")
+        log.info("wrote %s", args.output)
+    else:
+        print(text)
+    return 0
 
 
 def cmd_export_fmu(args) -> int:
@@ -151,7 +249,7 @@ def cmd_export_fmu(args) -> int:
     from .fmu.from_graph import export_from_graph
 
     reg = _registry(args)
-    graph = load_graph(args.config, reg, args.set or ())
+    graph = load_graph(_config(args.config), reg, args.set or ())
     try:
         path = export_from_graph(graph, args.node, fmi_version=args.fmi, output=Path(args.output), log=args.log)
     except (ExportError, ValueError) as exc:
@@ -161,58 +259,73 @@ def cmd_export_fmu(args) -> int:
 
 
 def build_parser() -> argparse.ArgumentParser:
-    ap = argparse.ArgumentParser(prog="fusionkit", description=__doc__)
+    common = argparse.ArgumentParser(add_help=False)
+    common.add_argument("-q", "--quiet", action="store_true", default=argparse.SUPPRESS,
+                        help="errors only: no progress bar, no warnings")
+    common.add_argument("-v", "--verbose", action="count", default=argparse.SUPPRESS,
+                        help="more diagnostics on stderr (-vv: debug)")
+    ap = argparse.ArgumentParser(prog="fusionkit", description=DESCRIPTION, epilog=EPILOG, parents=[common],
+                                 formatter_class=argparse.RawDescriptionHelpFormatter)
+    ap.set_defaults(quiet=False, verbose=0)
     ap.add_argument("--version", action="version", version=f"fusionkit {__version__}")
     ap.add_argument("--disable", action="append", metavar="PLUGIN",
-                    help="disable a plugin or entry point by name (repeatable)")
-    sub = ap.add_subparsers(dest="command", required=True)
+                    help="disable a plugin (by name) or an entry point (by entry-point name); repeatable; "
+                         "FUSIONKIT_DISABLE_PLUGINS=a,b does the same")
+    sub = ap.add_subparsers(dest="command", required=True, metavar="COMMAND")
+
+    def add(name, **kw):  # every command takes -q and -v too, before or after its name
+        return sub.add_parser(name, parents=[common], **kw)
+
+    config_help = "a graph file (YAML), or the name of a packaged config (`fusionkit configs`)"
 
     def with_set(p):
         p.add_argument("--set", action="append", metavar="NODE.PARAM=VALUE", help="override a parameter")
 
-    p = sub.add_parser("run", help="run a YAML graph and log every stage to MCAP")
-    p.add_argument("config")
+    p = add("run", help="run a graph and log every stage to MCAP",
+                       description="Run a graph: every node's outputs are logged to an MCAP file, and a summary "
+                                   "(records, counters, warnings per node) is printed at the end.")
+    p.add_argument("config", help=config_help)
     p.add_argument("-o", "--output", help="MCAP log (default runs/<graph name>.mcap)")
     p.add_argument("--no-log", action="store_true", help="do not write a log")
     p.add_argument("--chunk", type=float, help="window length, s (default: the graph's, or 1 s)")
-    p.add_argument("-q", "--quiet", action="store_true", help="no progress bar")
     p.add_argument("--eval", action="store_true", help="evaluate the estimators against the reference afterwards")
     p.add_argument("--eval-out", default=None, help="folder for the evaluation's tables and plots")
     p.add_argument("--window", action="append", help="evaluation window A:B in s (repeatable)")
-    p.add_argument("--no-plots", action="store_true")
+    p.add_argument("--no-plots", action="store_true", help="with --eval: tables only, no PNG plots")
     with_set(p)
     p.set_defaults(func=cmd_run)
 
-    p = sub.add_parser("rerun", help="run again the graph a log was written by, from the log's metadata alone")
+    p = add("rerun", help="run again the graph a log was written by, from the log's metadata alone")
     p.add_argument("log")
     p.add_argument("-o", "--output", required=True, help="the new MCAP log")
-    p.add_argument("-q", "--quiet", action="store_true")
     p.set_defaults(func=cmd_rerun)
 
-    p = sub.add_parser("validate", help="check a graph without running it")
-    p.add_argument("config")
+    p = add("validate", help="check a graph without running it",
+                       description="Check a graph: plugins, parameters (types, units, ranges), wiring and each "
+                                   "plugin's own rules; every problem is reported with its file and line.")
+    p.add_argument("config", help=config_help)
     with_set(p)
     p.set_defaults(func=cmd_validate)
 
-    p = sub.add_parser("plugins", help="list plugins, or describe one")
-    p.add_argument("name", nargs="?")
+    p = add("plugins", help="list the installed plugins, or describe one")
+    p.add_argument("name", nargs="?", help="a plugin name: its parameters (type, unit, default, range) and ports")
     p.set_defaults(func=cmd_plugins)
 
-    p = sub.add_parser("log", help="inspect a run log")
+    p = add("log", help="inspect a run log")
     lsub = p.add_subparsers(dest="log_command", required=True)
     q = lsub.add_parser("info", help="channels, counts, rates, duration")
     q.add_argument("log")
     q.set_defaults(func=cmd_log_info)
 
-    p = sub.add_parser("eval", help="each estimator's attitude error against the reference of a run log")
+    p = add("eval", help="each estimator's attitude error against the reference of a run log")
     p.add_argument("log")
     p.add_argument("--window", action="append", help="window A:B in s (A: or :B open), repeatable")
     p.add_argument("--out", help="folder for the CSV, JSON and PNG files")
-    p.add_argument("--no-plots", action="store_true")
+    p.add_argument("--no-plots", action="store_true", help="tables only, no PNG plots")
     p.set_defaults(func=cmd_eval)
 
-    p = sub.add_parser("batch", help="one graph over many recordings or simulator seeds")
-    p.add_argument("config")
+    p = add("batch", help="one graph over many recordings or simulator seeds")
+    p.add_argument("config", help=config_help)
     p.add_argument("--inputs", help="glob of recordings; each run sets --input-param to one file")
     p.add_argument("--input-param", help="NODE.PARAM that takes the recording's path")
     p.add_argument("--seeds", help="A..B: Monte Carlo runs, each setting --seed-param")
@@ -220,29 +333,47 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--scheduler", help="address of a Dask scheduler (default: local processes)")
     p.add_argument("--workers", type=int, help="local worker processes (default 2)")
     p.add_argument("--out", default="batch", help="output folder (resumable)")
-    p.add_argument("-q", "--quiet", action="store_true")
     p.set_defaults(func=cmd_batch)
 
-    p = sub.add_parser("export-fmu", help="export an estimator node as an FMI 2.0 or 3.0 co-simulation FMU")
-    p.add_argument("config")
+    p = add("export-fmu", help="export an estimator node as an FMI 2.0 or 3.0 co-simulation FMU")
+    p.add_argument("config", help=config_help)
     p.add_argument("--node", required=True)
     p.add_argument("--fmi", type=int, choices=(2, 3), default=2)
     p.add_argument("-o", "--output", required=True)
     p.add_argument("--log", help="a run log of this graph: the calibrations fitted in it go into the FMU")
     with_set(p)
     p.set_defaults(func=cmd_export_fmu)
+
+    p = add("configs", help="list the packaged configs, or copy one (or the examples) to edit",
+                       description="The configs that ship inside fusionkit run by name (`fusionkit run "
+                                   "paper_test1`); `copy` writes one into a folder of yours.")
+    p.add_argument("action", nargs="?", choices=("list", "copy"), help="list (default) or copy")
+    p.add_argument("name", nargs="?", help="with copy: a packaged config, or 'examples'")
+    p.add_argument("dest", nargs="?", help="with copy: the folder or file to write (default: here)")
+    p.set_defaults(func=cmd_configs)
+
+    p = add("schema", help="print the JSON Schema of the graph format (for editors)",
+                       description="A JSON Schema of the graph format generated from the installed plugins' "
+                                   "parameter and port declarations. Editors with the YAML language server "
+                                   "use it through the `# yaml-language-server: $schema=...` first line.")
+    p.add_argument("-o", "--output", help="write it to this file instead of stdout")
+    p.add_argument("--only", action="append", metavar="DISTRIBUTION",
+                   help="only the plugins of this distribution (repeatable); configs/fusionkit.schema.json is "
+                        "written with --only fusionkit --only fusionkit-peers --only fusionkit-complementary")
+    p.set_defaults(func=cmd_schema)
     return ap
 
 
 def main(argv: list[str] | None = None) -> int:
     args = build_parser().parse_args(argv)
+    _setup_logging(args)
     try:
         return args.func(args)
     except FusionkitError as exc:
-        print(f"fusionkit: error: {exc}", file=sys.stderr)
+        log.error("%s", exc)
         return 2
     except KeyboardInterrupt:
-        print("fusionkit: interrupted; the log written so far is readable", file=sys.stderr)
+        log.error("interrupted; the log written so far is readable")
         return 130
 
 

@@ -692,8 +692,7 @@ def eval_command(run_path: str | Path, windows: str | Iterable[str] | None = Non
     out_dir: the folder for the files (created); None means "<RUN>_eval" next to the log.
     plots: also write PNG plots (attitude and errors per estimator, trajectory).
 
-    Prints the Markdown tables (paper Table 3 layout, then details and BROAD metrics) to stdout, and
-    writes ``eval.md``, ``eval.csv`` (long format), ``eval.json`` and, with plots, ``attitude_<name>.png``
+    Writes ``eval.md``, ``eval.csv`` (long format), ``eval.json`` and, with plots, ``attitude_<name>.png``
     and ``trajectory.png`` (skipped with a note when the log has neither a position nor a GPS channel).
     Returns the :class:`EvalResult` (its ``files`` lists what was written). Raises
     :class:`EvaluationError` (a FusionkitError and a ValueError) when the log does not exist, has no
@@ -708,6 +707,4 @@ def eval_command(run_path: str | Path, windows: str | Iterable[str] | None = Non
     result = evaluate_run(run_path, windows)
     out = Path(out_dir) if out_dir is not None else default_eval_dir(run_path)
     report.write_eval_report(result, out, plots=plots)
-    print(result_markdown(result), end="")
-    print(f"\nwritten: {', '.join(str(f) for f in result.files)}")
     return result

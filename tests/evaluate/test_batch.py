@@ -166,7 +166,7 @@ def test_batch_command_over_recordings(tmp_path, config, capsys, monkeypatch):
     monkeypatch.chdir(tmp_path)  # relative out_dir and config: resolved before they reach the workers
     r = batch.batch_command(config.name, inputs=str(data / "*.hdf5"), input_param="imu.path", out_dir="out",
                             workers=2, progress=False, run_function=FileRun())
-    assert "3 runs, 3 ok, 0 failed" in capsys.readouterr().out
+    assert "3 runs, 3 ok, 0 failed" in batch.summary_text(config.name, r)
     assert [x["run_id"] for x in r.records] == ["t1", "t2", "t3"]
     assert [x["metrics"]["bytes"] for x in r.records] == [10, 30, 20]
     agg = {a.metric: a for a in r.aggregates}
@@ -246,7 +246,7 @@ nodes:
     out = tmp_path / "batch"
     r = batch.batch_command(cfg, seeds="3..4", seed_param="sim.seed", out_dir=out, workers=2, progress=False,
                             windows=["2:"])
-    printed = capsys.readouterr().out
+    printed = batch.summary_text(cfg, r)
     assert "2 runs, 2 ok, 0 failed" in printed and "| roll |" in printed
     assert len(r.ok) == 2, r.failed
     for rec in r.ok:

@@ -104,7 +104,7 @@ def test_trajectory_prefers_position_channel():
 def test_eval_command_on_a_logged_run(tmp_path, capsys):
     run = write_log(tmp_path / "run.mcap", synthetic_streams())
     r = ev.eval_command(run, windows=["0:10", "10:"], out_dir=tmp_path / "out")
-    out = capsys.readouterr().out
+    out = ev.result_markdown(r)
     assert "| angle | bplpo MV (deg) | bplpo SD (deg) | ekf MV (deg) | ekf SD (deg) |" in out
     assert "| roll | 0.50 | 0.00 | -0.50 | 0.00 |" in out
     assert "| heading | 2.00 | 0.00 | 0.00 | 0.00 |" in out

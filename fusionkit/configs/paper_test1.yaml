@@ -1,0 +1,1 @@
+../../configs/paper_test1.yaml

@@ -1,0 +1,1 @@
+../../configs/paper_test2.yaml
