@@ -323,10 +323,10 @@ def _local_results(run_function, config, todo, run_dir, workers) -> Iterator[tup
 
 
 def _dask_results(run_function, config, todo, run_dir, scheduler) -> Iterator[tuple[RunSpec, dict[str, Any]]]:
-    try:
-        from dask.distributed import Client, as_completed as dask_as_completed
-    except ImportError as exc:  # the optional extra "batch"
-        raise BatchError("--scheduler needs dask.distributed: pip install 'fusionkit[batch]'") from exc
+    from .optional import require
+
+    distributed = require("dask.distributed", "batch on a Dask cluster (--scheduler)")
+    Client, dask_as_completed = distributed.Client, distributed.as_completed
     client = Client(scheduler)
     try:
         futures = {}

@@ -63,3 +63,7 @@ class NodeRunError(FusionkitError):
         self.t = t
         self.cause = cause
         super().__init__(f"node {node!r} failed at t = {t:.3f} s: {type(cause).__name__}: {cause}")
+
+
+class MissingDependencyError(FusionkitError):
+    """An optional dependency that a feature needs is not installed; names the extra that installs it."""

@@ -106,6 +106,9 @@ def markdown_table(rows: Sequence[Mapping[str, Any]], columns: Sequence[str], di
 
 
 def _figure(rows: int, cols: int, size: tuple[float, float]):
+    from .optional import require
+
+    require("matplotlib", "plotting (`fusionkit eval` without --no-plots)")
     from matplotlib.backends.backend_agg import FigureCanvasAgg
     from matplotlib.figure import Figure
 

@@ -135,7 +135,7 @@ def export_fmu(estimator: str, params: Mapping[str, Any], calibration: Mapping[s
     if validate:
         try:
             from fmpy.validation import validate_fmu
-        except ImportError:
+        except ImportError:  # validation is a check of the build, not a feature: skipped without the fmu extra
             return output
         problems = validate_fmu(str(output))
         if problems:

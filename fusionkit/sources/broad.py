@@ -55,7 +55,9 @@ def load_broad(path: Path) -> dict[str, np.ndarray]:
 
 
 def _load_hdf5(path: Path) -> dict[str, np.ndarray]:
-    import h5py
+    from ..optional import require
+
+    h5py = require("h5py", "reading a BROAD trial in HDF5 (.hdf5)")
 
     with h5py.File(path, "r") as f:
         out = {}

@@ -55,7 +55,9 @@ class ULogSource(RecordedSource):
     def __init__(self, params: Mapping[str, Any], ctx: NodeContext) -> None:
         super().__init__(params, ctx)
         self.path = require_file(resolve_path(self.p["path"], ctx), "ULog file")
-        from pyulog import ULog
+        from ..optional import require
+
+        ULog = require("pyulog", "the ulog source (PX4 logs)").ULog
 
         try:
             self.ulog = ULog(str(self.path), message_name_filter_list=list(TOPICS))
