@@ -4,11 +4,20 @@ Convention: an attitude ``q`` (or matrix ``R``) rotates body-frame vectors into 
 ``v_nav = R v_body = q * v_body * conj(q)``. Euler angles are ZYX (heading psi, then pitch theta, then
 roll phi): ``R = Rz(psi) Ry(theta) Rx(phi)``. All functions accept a single rotation or a stack along the
 first axis.
+
+The conversions go through :class:`scipy.spatial.transform.Rotation` (one implementation, widely
+tested), wrapped for this module's conventions: scalar-first quaternions, any leading shape, and NaN
+rows (an occluded reference sample) passed through as NaN instead of refused. ``quat_mul`` and the other
+few lines of quaternion algebra stay here, vectorised; the per-sample scalar helpers of the estimators'
+hot loops are in :mod:`fusionkit.models.quaternion`.
 """
 
 from __future__ import annotations
 
+import warnings
+
 import numpy as np
+from scipy.spatial.transform import Rotation
 
 TWO_PI = 2.0 * np.pi
 
@@ -56,98 +65,98 @@ def quat_canonical(q):
     return np.where(q[..., :1] < 0, -q, q)
 
 
+def _rotations(q) -> tuple[Rotation, np.ndarray, tuple[int, ...]]:
+    """(Rotation of the usable rows, mask of those rows, leading shape) of quaternions (..., 4)."""
+    q = np.asarray(q, float)
+    if q.shape[-1:] != (4,):
+        raise ValueError(f"a quaternion has 4 components (w, x, y, z), not shape {q.shape}")
+    flat = q.reshape(-1, 4)
+    ok = np.isfinite(flat).all(axis=1) & (np.einsum("ij,ij->i", flat, flat) > 0)
+    return Rotation.from_quat(flat[ok][:, [1, 2, 3, 0]]), ok, q.shape[:-1]
+
+
+def _filled(values: np.ndarray, ok: np.ndarray, lead: tuple[int, ...], tail: tuple[int, ...]) -> np.ndarray:
+    out = np.full((ok.shape[0], *tail), np.nan)
+    out[ok] = values
+    return out.reshape(lead + tail)
+
+
+def _xyzw_to_wxyz(q: np.ndarray) -> np.ndarray:
+    return q[..., [3, 0, 1, 2]]
+
+
 def quat_rotate(q, v):
     """v rotated by q (body -> navigation for an attitude), shape (..., 3)."""
     return np.einsum("...ij,...j->...i", quat_to_matrix(q), np.asarray(v, float))
 
 
 def quat_to_matrix(q):
-    """Rotation matrix of a unit quaternion, shape (..., 3, 3)."""
-    w, x, y, z = np.moveaxis(quat_normalize(q), -1, 0)
-    return np.stack([
-        np.stack([1 - 2 * (y * y + z * z), 2 * (x * y - w * z), 2 * (x * z + w * y)], -1),
-        np.stack([2 * (x * y + w * z), 1 - 2 * (x * x + z * z), 2 * (y * z - w * x)], -1),
-        np.stack([2 * (x * z - w * y), 2 * (y * z + w * x), 1 - 2 * (x * x + y * y)], -1),
-    ], -2)
+    """Rotation matrix of a quaternion (normalised first), shape (..., 3, 3)."""
+    rot, ok, lead = _rotations(q)
+    return _filled(rot.as_matrix(), ok, lead, (3, 3))
 
 
 def matrix_to_quat(R):
-    """Unit quaternion (scalar >= 0) of a rotation matrix, shape (..., 4); Shepperd's stable branch choice."""
+    """Unit quaternion (scalar >= 0) of a rotation matrix, shape (..., 4)."""
     R = np.asarray(R, float)
     flat = R.reshape(-1, 3, 3)
-    out = np.empty((flat.shape[0], 4))
-    tr = np.trace(flat, axis1=1, axis2=2)
-    diag = np.stack([tr, flat[:, 0, 0], flat[:, 1, 1], flat[:, 2, 2]], -1)
-    k = np.argmax(diag, axis=1)
-    for i, (m, kk) in enumerate(zip(flat, k)):
-        if kk == 0:
-            s = 2.0 * np.sqrt(1.0 + tr[i])
-            q = [0.25 * s, (m[2, 1] - m[1, 2]) / s, (m[0, 2] - m[2, 0]) / s, (m[1, 0] - m[0, 1]) / s]
-        elif kk == 1:
-            s = 2.0 * np.sqrt(1.0 + m[0, 0] - m[1, 1] - m[2, 2])
-            q = [(m[2, 1] - m[1, 2]) / s, 0.25 * s, (m[0, 1] + m[1, 0]) / s, (m[0, 2] + m[2, 0]) / s]
-        elif kk == 2:
-            s = 2.0 * np.sqrt(1.0 + m[1, 1] - m[0, 0] - m[2, 2])
-            q = [(m[0, 2] - m[2, 0]) / s, (m[0, 1] + m[1, 0]) / s, 0.25 * s, (m[1, 2] + m[2, 1]) / s]
-        else:
-            s = 2.0 * np.sqrt(1.0 + m[2, 2] - m[0, 0] - m[1, 1])
-            q = [(m[1, 0] - m[0, 1]) / s, (m[0, 2] + m[2, 0]) / s, (m[1, 2] + m[2, 1]) / s, 0.25 * s]
-        out[i] = q
-    out = quat_canonical(quat_normalize(out))
-    return out.reshape(R.shape[:-2] + (4,))
+    ok = np.isfinite(flat).all(axis=(1, 2))
+    q = _xyzw_to_wxyz(Rotation.from_matrix(flat[ok]).as_quat()) if ok.any() else np.empty((0, 4))
+    return quat_canonical(_filled(q, ok, R.shape[:-2], (4,)))
+
+
+def _euler(roll, pitch, heading) -> tuple[Rotation, np.ndarray, tuple[int, ...]]:
+    r, p, h = np.broadcast_arrays(*(np.asarray(a, float) for a in (roll, pitch, heading)))
+    zyx = np.stack([h, p, r], axis=-1).reshape(-1, 3)
+    ok = np.isfinite(zyx).all(axis=1)
+    return Rotation.from_euler("ZYX", zyx[ok]), ok, r.shape
 
 
 def euler_to_quat(roll, pitch, heading):
     """Quaternion of ZYX Euler angles (rad), shape (..., 4)."""
-    hr, hp, hy = (0.5 * np.asarray(a, float) for a in (roll, pitch, heading))
-    cr, sr, cp, sp, cy, sy = np.cos(hr), np.sin(hr), np.cos(hp), np.sin(hp), np.cos(hy), np.sin(hy)
-    return np.stack([
-        cr * cp * cy + sr * sp * sy,
-        sr * cp * cy - cr * sp * sy,
-        cr * sp * cy + sr * cp * sy,
-        cr * cp * sy - sr * sp * cy,
-    ], axis=-1)
+    rot, ok, lead = _euler(roll, pitch, heading)
+    return _filled(_xyzw_to_wxyz(rot.as_quat()), ok, lead, (4,))
 
 
 def quat_to_euler(q):
-    """ZYX Euler angles (roll, pitch, heading) of a quaternion, rad, shape (..., 3); heading in (-pi, pi]."""
-    w, x, y, z = np.moveaxis(quat_normalize(q), -1, 0)
-    roll = np.arctan2(2 * (w * x + y * z), 1 - 2 * (x * x + y * y))
-    pitch = np.arcsin(np.clip(2 * (w * y - x * z), -1.0, 1.0))
-    heading = np.arctan2(2 * (w * z + x * y), 1 - 2 * (y * y + z * z))
-    return np.stack([roll, pitch, wrap_pi(heading)], axis=-1)
+    """ZYX Euler angles (roll, pitch, heading) of a quaternion, rad, shape (..., 3); heading in (-pi, pi].
+
+    At pitch +-90 deg (gimbal lock) roll and heading are not separable: the roll is then 0 and the
+    heading takes the whole rotation about the vertical.
+    """
+    rot, ok, lead = _rotations(q)
+    with warnings.catch_warnings():
+        warnings.filterwarnings("ignore", message="Gimbal lock detected")
+        hpr = rot.as_euler("ZYX")
+    rph = hpr[:, ::-1].copy()
+    rph[:, 2] = wrap_pi(rph[:, 2]) if len(rph) else rph[:, 2]
+    return _filled(rph, ok, lead, (3,))
 
 
 def euler_to_matrix(roll, pitch, heading):
     """Rz(heading) Ry(pitch) Rx(roll), body -> navigation, shape (..., 3, 3)."""
-    return quat_to_matrix(euler_to_quat(roll, pitch, heading))
+    rot, ok, lead = _euler(roll, pitch, heading)
+    return _filled(rot.as_matrix(), ok, lead, (3, 3))
 
 
 def rotvec_to_quat(rv):
     """Quaternion of a rotation vector (axis times angle, rad), shape (..., 4); exact for small angles too."""
     rv = np.asarray(rv, float)
-    angle = np.linalg.norm(rv, axis=-1, keepdims=True)
-    half = 0.5 * angle
-    # sin(x)/x written with np.sinc, which is exact at 0
-    k = 0.5 * np.sinc(half / np.pi)
-    return np.concatenate([np.cos(half), k * rv], axis=-1)
+    flat = rv.reshape(-1, 3)
+    ok = np.isfinite(flat).all(axis=1)
+    return _filled(_xyzw_to_wxyz(Rotation.from_rotvec(flat[ok]).as_quat()), ok, rv.shape[:-1], (4,))
 
 
 def quat_to_rotvec(q):
     """Rotation vector (rad) of a quaternion, shape (..., 3), angle in [0, pi]."""
-    q = quat_canonical(quat_normalize(q))
-    v = q[..., 1:]
-    s = np.linalg.norm(v, axis=-1, keepdims=True)
-    angle = 2.0 * np.arctan2(s, q[..., :1])
-    with np.errstate(invalid="ignore", divide="ignore"):
-        k = np.where(s > 1e-12, angle / np.where(s > 0, s, 1.0), 2.0 / np.maximum(q[..., :1], 1e-300))
-    return k * v
+    rot, ok, lead = _rotations(q)
+    return _filled(rot.as_rotvec(), ok, lead, (3,))
 
 
 def quat_angle(q):
     """Rotation angle of q, rad, in [0, pi]."""
-    q = quat_normalize(q)
-    return 2.0 * np.arccos(np.clip(np.abs(q[..., 0]), 0.0, 1.0))
+    rot, ok, lead = _rotations(q)
+    return _filled(rot.magnitude(), ok, lead, ())
 
 
 def skew(v):

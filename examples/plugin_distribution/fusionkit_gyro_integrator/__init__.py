@@ -35,7 +35,7 @@ class GyroIntegrator(Estimator):
 
     def process(self, inputs, t_end):
         gyro = inputs["gyro"]
-        rows_t, rows_v = [], []
+        rows_t, rows_q = [], []
         for t, w in zip(gyro.t, gyro.values):
             if not np.all(np.isfinite(w)):
                 self.ctx.count("gyro.nan")  # the counter names of fusionkit's own estimators
@@ -49,10 +49,11 @@ class GyroIntegrator(Estimator):
                 self.q = quat_normalize(quat_mul(self.q, rotvec_to_quat(w * dt)))
             self.t_last = t
             rows_t.append(t)
-            rows_v.append([*quat_to_euler(self.q), *self.q])
+            rows_q.append(self.q)
         if not rows_t:
             return {"attitude": Chunk.empty(ATTITUDE)}
-        return {"attitude": Chunk(ATTITUDE, np.array(rows_t), np.array(rows_v, dtype=float))}
+        q = np.array(rows_q)  # the Euler angles of the whole window in one call (scipy underneath)
+        return {"attitude": Chunk(ATTITUDE, np.array(rows_t), np.column_stack([quat_to_euler(q), q]))}
 
 
 @hookimpl
