@@ -21,9 +21,18 @@ run: .installed
 test: .installed
 	$(PYTHON) -m pytest -q
 
+# the inner loop: everything not marked slow (under a minute on an idle machine)
+test-fast: .installed
+	$(PYTHON) -m pytest -q -m "not slow"
+
+# what CI checks besides the tests: ruff's lint rules and mypy (both configured in pyproject.toml)
+lint: .installed
+	$(PYTHON) -m ruff check .
+	$(PYTHON) -m mypy
+
 # the JSON Schema the configs' modeline names, for the plugins of this repository
 schema: .installed
 	$(PYTHON) -m fusionkit schema --only fusionkit --only fusionkit-peers --only fusionkit-complementary \
 	  -o configs/fusionkit.schema.json
 
-.PHONY: install run test schema
+.PHONY: install run test test-fast lint schema

@@ -464,7 +464,7 @@ def main(argv: Sequence[str] | None = None) -> int:
     broad_trials = ["01", "24"] if args.quick else None
 
     started = time.perf_counter()
-    date = _dt.datetime.now(_dt.timezone.utc).strftime("%Y-%m-%d %H:%M UTC")
+    date = _dt.datetime.now(_dt.UTC).strftime("%Y-%m-%d %H:%M UTC")
     m = machine()
     body: list[str] = []
     walls: dict[str, float] = {}

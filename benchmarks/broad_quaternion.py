@@ -188,7 +188,7 @@ def main(argv: list[str] | None = None) -> int:
     classes = estimator_classes()
     results = {e: {} for e in args.estimators}
     timing = {e: {} for e in args.estimators}
-    started = _dt.datetime.now(_dt.timezone.utc)
+    started = _dt.datetime.now(_dt.UTC)
     for p in files:
         trial = load_trial(p)
         for e in args.estimators:

@@ -33,7 +33,7 @@ from concurrent.futures import ProcessPoolExecutor, as_completed
 from concurrent.futures.process import BrokenProcessPool
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any, Callable, Iterable, Iterator, Mapping, Sequence
+from typing import Any, Callable, Generator, Iterable, Mapping, Sequence
 
 import numpy as np
 
@@ -310,7 +310,7 @@ def _pool_pass(run_function, config, todo, run_dir, workers, broken: list[RunSpe
         pool.shutdown(wait=True, cancel_futures=True)
 
 
-def _local_results(run_function, config, todo, run_dir, workers) -> Iterator[tuple[RunSpec, dict[str, Any]]]:
+def _local_results(run_function, config, todo, run_dir, workers) -> Generator[tuple[RunSpec, dict[str, Any]], None, None]:
     """Runs in local processes. A worker that dies (a crash in native code, os._exit) breaks the whole pool,
     so the runs it took down are run again one per fresh process: only the one that kills its process fails."""
     broken: list[RunSpec] = []
@@ -322,7 +322,7 @@ def _local_results(run_function, config, todo, run_dir, workers) -> Iterator[tup
             yield spec, _failure(spec, RuntimeError("the run's worker process died (a crash or an exit in the run)"))
 
 
-def _dask_results(run_function, config, todo, run_dir, scheduler) -> Iterator[tuple[RunSpec, dict[str, Any]]]:
+def _dask_results(run_function, config, todo, run_dir, scheduler) -> Generator[tuple[RunSpec, dict[str, Any]], None, None]:
     from .optional import require
 
     distributed = require("dask.distributed", "batch on a Dask cluster (--scheduler)")
@@ -390,7 +390,7 @@ def run_batch(config: str | Path, specs: Sequence[RunSpec], out_dir: str | Path,
     todo = [s for s in specs if s.run_id not in records]
     result = BatchResult(out, [], resumed)
     bar = _progress_bar(progress, len(specs), resumed)
-    stream = None
+    stream: Generator[tuple[RunSpec, dict[str, Any]], None, None] | None = None
     try:
         if todo:
             stream = (_dask_results(fn, config, todo, str(run_dir), scheduler) if scheduler

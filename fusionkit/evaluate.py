@@ -81,7 +81,7 @@ class Window:
 WHOLE_RUN = Window()
 
 
-def parse_window(text: str) -> Window:
+def parse_window(text: str | Window) -> Window:
     """A :class:`Window` from "A:B", "A:" or ":B" (seconds after the reference's first sample)."""
     if isinstance(text, Window):
         return text

@@ -64,7 +64,7 @@ class _ChunkedWriter:
         self._parts: list[bytes] = []
         self._size = 0
         self._index: dict[int, list[np.ndarray]] = {}
-        self._t_min = None
+        self._t_min: int | None = None
         self._t_max = 0
         self.schemas: list[Schema] = []
         self.channels: list[Channel] = []
@@ -76,7 +76,7 @@ class _ChunkedWriter:
         self._fh.write(MCAP0_MAGIC)
         self._emit(Header(profile="", library="fusionkit"))
 
-    def _emit(self, record) -> int:
+    def _emit(self, record) -> tuple[int, int]:
         b = RecordBuilder()
         record.write(b)
         data = b.end()
@@ -337,7 +337,7 @@ def read_log(path: str | Path, topics: Iterable[str] | None = None) -> LogConten
             meta.setdefault("_read_error", {"error": f"{type(exc).__name__}: {exc}"})
     streams: dict[str, Chunk] = {}
     rtypes: dict[str, RecordType] = {}
-    for cid, (topic, rtype) in channels.items():
+    for topic, rtype in channels.values():
         data = rows[topic]
         cols = ["t", *rtype.columns]
         dicts = json.loads(b"[" + b",".join(data) + b"]") if data else []

@@ -73,7 +73,7 @@ class Port:
     """An input or output port. ``types``: the record-type names it takes (inputs) or gives (outputs, one)."""
 
     name: str
-    types: tuple[str, ...]
+    types: tuple[str, ...] | str  # one name may be given alone; stored as a tuple
     required: bool = True
     doc: str = ""
 

@@ -157,7 +157,7 @@ class Registry:
 
 
 def _flatten(results: list) -> list:
-    out = []
+    out: list[Any] = []
     for r in results:
         if r is None:
             continue

@@ -14,7 +14,7 @@ own through the ``fusionkit_record_types`` hook.
 from __future__ import annotations
 
 from dataclasses import dataclass
-from typing import Iterable, Mapping
+from typing import Any, Iterable, Mapping
 
 import numpy as np
 
@@ -55,7 +55,7 @@ class RecordType:
 
     def json_schema(self) -> dict:
         """JSON schema of one logged message of this type (time plus every field), for MCAP channels."""
-        props = {"t": {"type": "number", "description": "time, s"}}
+        props: dict[str, Any] = {"t": {"type": "number", "description": "time, s"}}
         for f in self.fields:
             props[f.name] = {"type": ["number", "null"], "description": f"{f.doc} [{f.unit}]".strip()}
         return {

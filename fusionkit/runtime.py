@@ -17,7 +17,6 @@ import math
 import sys
 import time
 from dataclasses import dataclass, field
-from importlib import metadata as importlib_metadata
 from pathlib import Path
 from typing import Any, Iterable
 
@@ -27,7 +26,7 @@ from . import __version__
 from .errors import FusionkitError, NodeRunError
 from .graph import Graph, load_graph, parse_graph
 from .mcaplog import StageLogger, topic_of
-from .node import Node, NodeContext, Source
+from .node import Node, NodeContext, Processor, Source
 from .plugins import Registry
 from .records import Chunk
 
@@ -142,6 +141,7 @@ def run_graph(graph: Graph, registry: Registry, output: str | Path | None = None
                 if isinstance(node, Source):
                     outs = node.read(t_end)
                 else:
+                    assert isinstance(node, Processor)  # every plugin kind is one of the two (plugins.BASES)
                     ins = {port: window[a].get(b) or Chunk.empty(_out_type(graph, a, b, registry))
                            for port, (a, b) in spec.inputs.items()}
                     outs = node.process(ins, t_end)
@@ -164,7 +164,7 @@ def run_graph(graph: Graph, registry: Registry, output: str | Path | None = None
         for name in graph.order:
             current = name
             node = nodes[name]
-            if not isinstance(node, Source):
+            if isinstance(node, Processor):
                 outs = _check_outputs(name, node, node.finish() or {}, -math.inf, math.inf, last_t)
                 for port, ch in outs.items():
                     if len(ch) and logger is not None:

@@ -123,7 +123,7 @@ def graph_schema(registry: Registry, distributions: Iterable[str] | None = None)
     infos = sorted((i for i in registry.plugins.values() if keep is None or i.distribution in keep),
                    key=lambda i: i.name)
     definitions = {f"plugin_{i.name}": plugin_node_schema(i.name, i.cls) for i in infos}
-    node = {
+    node: dict[str, Any] = {
         "type": "object",
         "required": ["plugin"],
         "additionalProperties": False,

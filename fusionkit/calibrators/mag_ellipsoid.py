@@ -242,7 +242,7 @@ class MagEllipsoid(Calibrator):
 
     def _given(self, hard: Any, soft: Any, field: Any, origin: str) -> EllipsoidFit:
         h = np.asarray(hard, float).reshape(-1)
-        w = np.asarray(soft, float).reshape(-1)
+        w: np.ndarray = np.asarray(soft, float).reshape(-1)
         if h.shape != (3,) or w.shape != (9,) or not (np.all(np.isfinite(h)) and np.all(np.isfinite(w))):
             raise CalibrationError(f"{who(self)}: hard_iron must be 3 finite numbers (uT) and soft_iron 9 "
                                    f"(row-major 3x3), got {list(h)} and {list(w)}")

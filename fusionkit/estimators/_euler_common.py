@@ -553,8 +553,8 @@ class EulerEstimator(Estimator):
         flags = out["flags"]
         s = self._in
         mask = ROW_GAP | ROW_INIT_NO_HEADING | (0 if s.guard_warned else FLAG_PITCH_GUARD)
-        hits = np.flatnonzero(flags & mask) if len(flags) else ()
-        for k in hits.tolist() if len(hits) else ():
+        hits = np.flatnonzero(flags & mask) if len(flags) else np.empty(0, dtype=np.intp)
+        for k in hits.tolist():
             f, t = int(flags[k]), float(out["t"][k])
             if f & ROW_INIT_NO_HEADING:
                 self.ctx.warn(f"{self.ctx.name}: no heading aid during the {self.p['init_duration']:g} s "

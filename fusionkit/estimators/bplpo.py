@@ -173,7 +173,8 @@ class BPLPOEstimator(EulerEstimator):
 
     name = "bplpo"
     summary = "Block-pulse functions and Legendre polynomials observer (Keighobadi et al. 2021), Euler-angle AHRS"
-    params: tuple[Param, ...] = COMMON_PARAMS + (
+    cfg: BPLPOConfig
+    params = COMMON_PARAMS + (
         Param("mode", "str", "recursive", choices=MODES,
               doc="'recursive': one hybrid-function Riccati step per refresh (horizon dt, N = 1, M = 2, "
                   "Sigma carried over); 'sliding': fixed horizon with n_blocks, m_orders and sigma0"),

@@ -12,7 +12,7 @@ outputs it does not give.
 
 from __future__ import annotations
 
-from typing import Any, Mapping
+from typing import Any, Mapping, Sequence
 
 from ..errors import ConfigError
 from ..node import Estimator, NodeContext, Param
@@ -34,7 +34,7 @@ def _params() -> tuple[Param, ...]:
     return (model, *(p for p in BPLPOEstimator.params if p.name != "model"), *quaternion_only)
 
 
-def _union(*groups):
+def _union(*groups: Sequence[Any]) -> tuple[Any, ...]:
     seen: dict[str, Any] = {}
     for group in groups:
         for item in group:

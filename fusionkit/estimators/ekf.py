@@ -37,7 +37,6 @@ from dataclasses import replace
 import numpy as np
 
 from ..models import ahrs
-from ..node import Param
 from ._euler_common import (
     COMMON_PARAMS, EulerEstimator, FilterConfig, FilterState, StepInfo, StepInput, covariance_ceiling,
     reduced_measurement, symmetrize,
@@ -80,7 +79,7 @@ class EKFEstimator(EulerEstimator):
 
     name = "ekf"
     summary = "Euler-angle extended Kalman filter (the BPLPO paper's comparator), GPS/magnetometer heading aid"
-    params: tuple[Param, ...] = COMMON_PARAMS
+    params = COMMON_PARAMS
 
     def _make_step(self):
         cfg = self.cfg

@@ -532,7 +532,7 @@ class CoreDriver:
         self._lib.fk_init_state(ctypes.byref(self._p), _dp(np.zeros(3)), ctypes.byref(self._s))
         self._streams = (FkStream * N_PORTS)()
         self._counts = (ctypes.c_long * len(COUNT_NAMES))()
-        self._counts_np = np.frombuffer(self._counts, dtype=np.int_)   # a view: no copy per window
+        self._counts_np = np.ctypeslib.as_array(self._counts)   # a view: no copy per window
         self._refs: list = []
         self._out = FkDriveOut()
         self._n_rows = ctypes.c_long(0)
@@ -586,7 +586,7 @@ class CoreDriver:
         m = n_gyro
         buf = np.empty(27 * m)
         flags = np.empty(m, dtype=np.intc)
-        out = {"t": buf[:m], "attitude": buf[m:8 * m].reshape(m, 7), "innovation": buf[8 * m:14 * m].reshape(m, 6),
+        out: dict[str, np.ndarray] = {"t": buf[:m], "attitude": buf[m:8 * m].reshape(m, 7), "innovation": buf[8 * m:14 * m].reshape(m, 6),
                "gain": buf[14 * m:26 * m].reshape(m, 12), "flags": flags, "dt": buf[26 * m:]}
         o = self._out
         base, size = _addr(buf), buf.itemsize

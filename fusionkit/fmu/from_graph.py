@@ -131,7 +131,7 @@ def export_from_graph(graph: Graph, node: str, fmi_version: int, output: Path, l
         start = _first_attitude(log, node) if log is not None else None
         if start is None:
             warnings.warn(f"node {node!r} aligns at rest; the FMU starts from initial_attitude "
-                          f"{params['initial_attitude']} (pass --log to start from the run's alignment)")
+                          f"{params['initial_attitude']} (pass --log to start from the run's alignment)", stacklevel=2)
         else:
             params["initial_attitude"] = start
         params["initial"] = "given"

@@ -9,7 +9,7 @@ its get/set switches and start values. Never edit a rendered file: change variab
 from __future__ import annotations
 
 import re
-from datetime import datetime, timezone
+from datetime import datetime, UTC
 from typing import Iterable, Sequence
 from xml.sax.saxutils import quoteattr
 
@@ -24,7 +24,7 @@ SOURCE_FILES = ("observer.c", "model.c", "fmi2_wrapper.c", "fmi3_wrapper.c")
 
 
 def _generation_stamp() -> str:
-    return datetime.now(timezone.utc).replace(microsecond=0).isoformat().replace("+00:00", "Z")
+    return datetime.now(UTC).replace(microsecond=0).isoformat().replace("+00:00", "Z")
 
 
 def _num(v: float) -> str:

@@ -69,7 +69,7 @@ def _check_horizon(name: str, value: Any) -> float:
     """Validate a horizon: a finite real number > 0."""
     if type(value) is float and 0.0 < value < math.inf:  # fast path, as in _check_count
         return value
-    if isinstance(value, bool) or not isinstance(value, Real) or not (math.isfinite(value) and value > 0):
+    if isinstance(value, bool) or not isinstance(value, Real) or not (math.isfinite(value) and float(value) > 0):
         raise ValueError(f"{name} must be a finite real number > 0, got {value!r}")
     return float(value)
 

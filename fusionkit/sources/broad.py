@@ -60,7 +60,7 @@ def _load_hdf5(path: Path) -> dict[str, np.ndarray]:
     h5py = require("h5py", "reading a BROAD trial in HDF5 (.hdf5)")
 
     with h5py.File(path, "r") as f:
-        out = {}
+        out: dict[str, Any] = {}
         for name in BROAD_FIELDS[:-1]:
             if name not in f:
                 raise KeyError(f"{path}: no dataset {name!r}; a BROAD trial has {', '.join(BROAD_FIELDS)}")
@@ -85,7 +85,7 @@ def _load_mat(path: Path) -> dict[str, np.ndarray]:
     except NotImplementedError:
         # MATLAB v7.3 files are HDF5 underneath; the shared BROAD .mat files are v5
         raise ValueError(f"{path}: a MATLAB v7.3 file; save it as v7 or use the HDF5 trial") from None
-    out = {}
+    out: dict[str, Any] = {}
     for name in BROAD_FIELDS:
         if name not in m:
             raise KeyError(f"{path}: no variable {name!r}; a BROAD trial has {', '.join(BROAD_FIELDS)}")

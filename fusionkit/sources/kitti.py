@@ -48,7 +48,7 @@ def parse_timestamps(path: Path) -> np.ndarray:
             continue
         base, _, frac = s.partition(".")
         try:
-            stamp = _dt.datetime.strptime(base, "%Y-%m-%d %H:%M:%S").replace(tzinfo=_dt.timezone.utc)
+            stamp = _dt.datetime.strptime(base, "%Y-%m-%d %H:%M:%S").replace(tzinfo=_dt.UTC)
             if frac and not frac.isdigit():
                 raise ValueError
         except ValueError:

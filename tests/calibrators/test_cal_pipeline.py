@@ -60,7 +60,7 @@ def runs(tmp_path_factory):
         streams: dict[str, list[Chunk]] = {}
         # a tap instead of the MCAP log keeps the test fast (the logger is tested elsewhere)
         summary = run_graph(g, registry, None, chunk_seconds=chunk, command=["test"],
-                            taps=[lambda topic, c: streams.setdefault(topic, []).append(c)])
+                            taps=[lambda topic, c: streams.setdefault(topic, []).append(c)])  # noqa: B023 (called in the loop)
         out[chunk] = (summary, {k: Chunk.concat(v) for k, v in streams.items()})
     return out
 

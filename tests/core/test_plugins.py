@@ -2,8 +2,6 @@
 
 from importlib.metadata import EntryPoint
 
-import pytest
-
 from fusionkit.cli import main
 from fusionkit.plugins import Registry
 

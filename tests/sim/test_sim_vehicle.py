@@ -263,5 +263,5 @@ def test_config_values_with_units_convert_through_the_param_schema():
     assert params["gps_outages"] == [10.0, 20.0] and params["mag_hard_iron"][0] == pytest.approx(6.0)
     src = SimVehicle(params, NodeContext("sim"))
     assert src.end_time() == pytest.approx(59.98)
-    for k, p in schema.items():   # every default passes its own schema
+    for p in schema.values():   # every default passes its own schema
         check_param(p, list(p.default) if isinstance(p.default, tuple) else p.default)
