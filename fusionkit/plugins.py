@@ -7,6 +7,13 @@ has a bad signature, or that registers a class with a duplicate or invalid name 
 
 Disabling: ``Registry.load(disabled=...)`` or the environment variable ``FUSIONKIT_DISABLE_PLUGINS``
 (comma-separated) takes entry-point names (``builtin-estimators``) or plugin names (``ekf``).
+
+pluggy as its documentation describes, with one difference: one :class:`pluggy.PluginManager` per
+registry holds every plugin object, a disabled entry point is ``set_blocked``, and each hook is called
+through ``subset_hook_caller`` for one plugin at a time, so that every class is attributed to the entry
+point that returned it and one plugin's failing hook does not hide the others. The entry points are
+loaded here one by one rather than with ``load_setuptools_entrypoints``, which stops at the first one
+that fails to import.
 """
 
 from __future__ import annotations
@@ -57,6 +64,7 @@ class Registry:
     record_types: dict[str, RecordType] = field(default_factory=lambda: {t.name: t for t in BUILTIN_TYPES})
     errors: list[PluginError] = field(default_factory=list)
     disabled: frozenset[str] = frozenset()
+    pm: pluggy.PluginManager = field(default_factory=lambda: _manager(), repr=False)
 
     @classmethod
     def load(cls, disabled: Iterable[str] = (), entry_points: Iterable[metadata.EntryPoint] | None = None) -> Registry:
@@ -67,6 +75,7 @@ class Registry:
         eps = list(entry_points) if entry_points is not None else list(metadata.entry_points(group=GROUP))
         for ep in sorted(eps, key=lambda e: (e.dist.name if e.dist else "", e.name)):
             if ep.name in off:
+                reg.pm.set_blocked(ep.name)
                 continue
             dist = ep.dist.name if ep.dist else "?"
             version = ep.dist.version if ep.dist else "?"
@@ -83,21 +92,35 @@ class Registry:
     def register(self, obj: Any, distribution: str = "<local>", version: str = "", entry_point: str = "<direct>") -> None:
         """Register one plugin object (a module or object with ``@hookimpl`` functions)."""
         where = f"entry point {entry_point!r} of distribution {distribution!r}"
-        pm = pluggy.PluginManager(hookspec.PROJECT)
-        pm.add_hookspecs(hookspec)
+        pm = self.pm
+        if pm.is_blocked(entry_point):
+            return
         try:
             pm.register(obj, name=entry_point)
-            pm.check_pending()
         except pluggy.PluginValidationError as exc:
             self.errors.append(PluginError(f"{where}: bad hook implementation: {exc}"))
             return
+        except ValueError as exc:  # the name or the object is registered already
+            self.errors.append(PluginError(f"{where}: {exc}"))
+            return
+        others = [p for p in pm.get_plugins() if p is not obj]
         try:
-            for rtype in _flatten(pm.hook.fusionkit_record_types()):
+            pm.check_pending()  # a hook without a specification: a misspelt name (earlier bad ones were removed)
+        except pluggy.PluginValidationError as exc:
+            pm.unregister(obj)
+            self.errors.append(PluginError(f"{where}: bad hook implementation: {exc}"))
+            return
+
+        def call(hook: str) -> list:
+            return _flatten(pm.subset_hook_caller(hook, remove_plugins=others)())
+
+        try:
+            for rtype in call("fusionkit_record_types"):
                 if not isinstance(rtype, RecordType):
                     raise PluginError(f"fusionkit_record_types returned {rtype!r}, not a RecordType")
                 self._add_record_type(rtype, where)
             for kind, hook in _KIND_HOOKS.items():
-                for plugin_cls in _flatten(getattr(pm.hook, hook)()):
+                for plugin_cls in call(hook):
                     self._add_class(kind, plugin_cls, distribution, version, entry_point, where)
         except Exception as exc:
             self.errors.append(exc if isinstance(exc, PluginError) and where in str(exc)
@@ -154,6 +177,12 @@ class Registry:
 
     def by_kind(self, kind: str) -> list[PluginInfo]:
         return sorted((p for p in self.plugins.values() if p.kind == kind), key=lambda p: p.name)
+
+
+def _manager() -> pluggy.PluginManager:
+    pm = pluggy.PluginManager(hookspec.PROJECT)
+    pm.add_hookspecs(hookspec)
+    return pm
 
 
 def _flatten(results: list) -> list:

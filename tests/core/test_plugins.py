@@ -64,3 +64,22 @@ def test_plugins_command_lists_and_describes(capsys, complementary_installed):
     assert "heading (heading, optional)" in out and "attitude (attitude)" in out
     assert main(["plugins", "complimentary"]) == 2
     assert "did you mean 'complementary'" in capsys.readouterr().err
+
+
+def test_one_plugin_manager_blocks_disabled_entry_points_and_drops_misspelt_hooks(tmp_path, monkeypatch):
+    (tmp_path / "misspelt.py").write_text(
+        "from fusionkit import hookimpl\n@hookimpl\ndef fusionkit_estimator():\n    return []\n")
+    (tmp_path / "raising.py").write_text(
+        "from fusionkit import hookimpl\n@hookimpl\ndef fusionkit_sinks():\n    raise RuntimeError('boom')\n")
+    monkeypatch.syspath_prepend(str(tmp_path))
+    builtin = [ep for ep in __import__("importlib.metadata").metadata.entry_points(group="fusionkit")
+               if ep.name in ("builtin-sources", "builtin-sinks")]
+    reg = Registry.load(disabled=["builtin-sinks"], entry_points=builtin + [_ep("misspelt", "misspelt"),
+                                                                            _ep("raising", "raising")])
+    assert reg.pm.is_blocked("builtin-sinks") and "csv_sink" not in reg.plugins
+    names = {reg.pm.get_name(p) for p in reg.pm.get_plugins()}
+    assert "builtin-sources" in names and "misspelt" not in names  # refused, and removed from the manager
+    text = "\n".join(map(str, reg.errors))
+    assert "'misspelt'" in text and "fusionkit_estimator" in text
+    assert "'raising'" in text and "RuntimeError: boom" in text
+    assert "mcap" in reg.plugins  # the sources are called on their own, unaffected by the others
