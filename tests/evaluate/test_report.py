@@ -134,7 +134,7 @@ def test_eval_command_broad_metrics_from_a_movement_channel(tmp_path, capsys):
     streams["/sim/reference"].values[600:650] = np.nan
     run = write_log(tmp_path / "broad.mcap", streams)
     r = ev.eval_command(run, out_dir=tmp_path / "o", plots=False)
-    out = capsys.readouterr().out
+    out = ev.result_markdown(r)
     b = r.for_window(ev.WHOLE_RUN)[0]
     assert r.movement_topic == "/sim/movement"
     assert b.estimator == "bplpo" and b.broad.n == 500 - 50
