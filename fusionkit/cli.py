@@ -266,7 +266,6 @@ def build_parser() -> argparse.ArgumentParser:
                         help="more diagnostics on stderr (-vv: debug)")
     ap = argparse.ArgumentParser(prog="fusionkit", description=DESCRIPTION, epilog=EPILOG, parents=[common],
                                  formatter_class=argparse.RawDescriptionHelpFormatter)
-    ap.set_defaults(quiet=False, verbose=0)
     ap.add_argument("--version", action="version", version=f"fusionkit {__version__}")
     ap.add_argument("--disable", action="append", metavar="PLUGIN",
                     help="disable a plugin (by name) or an entry point (by entry-point name); repeatable; "
@@ -366,6 +365,10 @@ def build_parser() -> argparse.ArgumentParser:
 
 def main(argv: list[str] | None = None) -> int:
     args = build_parser().parse_args(argv)
+    # -q and -v are accepted before and after the command name; their defaults are set here, not in the
+    # parsers, which share the option objects (a default set on one would reach the others)
+    args.quiet = getattr(args, "quiet", False)
+    args.verbose = getattr(args, "verbose", 0)
     _setup_logging(args)
     try:
         return args.func(args)
