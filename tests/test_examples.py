@@ -79,6 +79,7 @@ def test_fmu_cosimulation(fmi):
     assert rms < 2.0  # GPS-aided heading of a car: a broken FMU or a wrong sign gives tens of degrees
 
 
+@pytest.mark.slow
 def test_mag_calibration():
     out = run(sys.executable, str(EXAMPLES / "mag_calibration.py"))
     assert "saved to" in out

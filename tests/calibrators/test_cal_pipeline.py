@@ -65,6 +65,7 @@ def runs(tmp_path_factory):
     return out
 
 
+@pytest.mark.slow
 def test_window_length_does_not_matter(runs):
     (_, a), (_, b) = runs[0.37], runs[7.0]
     for topic in ("/bias/gyro", "/bias/bias", "/course/heading", "/centri/accel", "/iron/mag", "/tilt/heading",

@@ -129,6 +129,7 @@ run_graph(g, reg, {out!r}, chunk_seconds=1.0)
 """
 
 
+@pytest.mark.slow
 def test_log_of_a_killed_run_is_readable(tmp_path):
     out = tmp_path / "killed.mcap"
     tests = os.path.dirname(os.path.dirname(__file__))

@@ -189,6 +189,7 @@ def _yaml_params(extra: dict) -> str:
     return "".join(f", {k}: {v}" for k, v in extra.items())
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("est,extra", VARIANTS, ids=IDS)
 def test_sim_vehicle_graph_c_equals_numpy(est, extra, tmp_path):
     """The paper's simulated vehicle (rest alignment, then driving with GPS course and magnetometer)."""

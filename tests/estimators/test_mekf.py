@@ -65,6 +65,7 @@ def test_bias_converges_to_the_injected_bias(tumbling, tumbling_run):
     assert not at_rest[turning[np.searchsorted(tumbling.t, st.t)]].any()
 
 
+@pytest.mark.slow
 def test_magnet_is_rejected_and_heading_stays_bounded(magnet_sim):
     node, out = run(Mekf, clean_field_params(Mekf), magnet_sim, 0.5)
     t, (tot, hd, inc) = attitude_errors(magnet_sim, out)

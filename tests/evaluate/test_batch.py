@@ -104,6 +104,7 @@ def test_flatten_and_aggregate_hand_computed():
 # ---------------------------------------------------------------------------------- local processes
 
 
+@pytest.mark.slow
 def test_local_pool_failure_resume_and_summary(tmp_path, config):
     out = tmp_path / "out"
     specs = batch.plan_seeds("0..4", "sim.seed")
@@ -140,6 +141,7 @@ def test_local_pool_failure_resume_and_summary(tmp_path, config):
     assert r3.resumed == 0 and calls(out, "seed-0") == 2
 
 
+@pytest.mark.slow
 def test_interrupted_batch_resumes_from_what_it_finished(tmp_path, config):
     out = tmp_path / "out"
     # the first two runs of a five-run batch, as an interrupted batch would have left them
@@ -149,6 +151,7 @@ def test_interrupted_batch_resumes_from_what_it_finished(tmp_path, config):
     assert [calls(out, f"seed-{i}") for i in range(5)] == [1, 1, 1, 1, 1]
 
 
+@pytest.mark.slow
 def test_a_crashing_worker_fails_only_its_run(tmp_path, config):
     out = tmp_path / "out"
     r = batch.run_batch(config, batch.plan_seeds("0..3", "sim.seed"), out, FakeRun(crash=("seed-1",)),
@@ -158,6 +161,7 @@ def test_a_crashing_worker_fails_only_its_run(tmp_path, config):
     assert sorted(x["run_id"] for x in r.ok) == ["seed-0", "seed-2", "seed-3"]
 
 
+@pytest.mark.slow
 def test_batch_command_over_recordings(tmp_path, config, capsys, monkeypatch):
     data = tmp_path / "data"
     data.mkdir()
@@ -190,6 +194,7 @@ def test_run_batch_refuses_duplicate_ids(tmp_path, config):
 # ---------------------------------------------------------------------------------------------- Dask
 
 
+@pytest.mark.slow
 def test_dask_local_cluster(tmp_path, config):
     distributed = pytest.importorskip("dask.distributed")
     out = tmp_path / "out"
@@ -226,6 +231,7 @@ def available_estimator() -> str | None:
     return next((e for e in AID_PORT if e in known), None)
 
 
+@pytest.mark.slow
 def test_batch_command_over_seeds_with_the_real_runtime(tmp_path, capsys):
     est = available_estimator()
     if est is None:

@@ -10,6 +10,9 @@ import pytest
 
 from fusionkit import batch
 
+pytestmark = pytest.mark.slow  # end-to-end runs of several seconds each
+
+
 ROOT = Path(__file__).resolve().parents[2]
 FIXTURES = ROOT / "tests" / "fixtures" / "broad"
 SHARED = ROOT.parent / "shared" / "data" / "broad"

@@ -101,6 +101,7 @@ def test_trajectory_prefers_position_channel():
     assert report.trajectory_from_streams(synthetic_streams(with_gps=False)) is None
 
 
+@pytest.mark.slow
 def test_eval_command_on_a_logged_run(tmp_path, capsys):
     run = write_log(tmp_path / "run.mcap", synthetic_streams())
     r = ev.eval_command(run, windows=["0:10", "10:"], out_dir=tmp_path / "out")
@@ -148,6 +149,7 @@ def test_eval_command_broad_metrics_from_a_movement_channel(tmp_path, capsys):
     assert data["stats"][0]["broad"]["n"] == 450
 
 
+@pytest.mark.slow
 def test_eval_command_defaults_and_notes(tmp_path, capsys):
     graph = dict(GRAPH, evaluate={"windows": ["5:"]})
     run = write_log(tmp_path / "r2.mcap", synthetic_streams(with_gps=False), graph)

@@ -32,6 +32,8 @@ from fusionkit.fmu.export import ExportError, export_fmu  # noqa: E402
 from fusionkit.fmu.variables import variables  # noqa: E402
 from fusionkit.models import ahrs  # noqa: E402
 
+pytestmark = pytest.mark.slow  # every test builds or runs FMUs (compiles, several seconds each)
+
 TOL = 1e-9
 DT = 0.02
 X0 = [0.1, -0.1, 0.5]
@@ -127,7 +129,6 @@ def test_model_description_and_c_header_come_from_one_description(build, fmi):
     assert float(starts["initial_attitude[3]"]) == X0[2] and float(starts["q[3]"]) == 1.6e-1
 
 
-@pytest.mark.slow
 def test_fmpy_compile_rebuilds_the_fmu_from_its_sources(build, tmp_path):
     if shutil.which("cmake") is None or ccore.find_compiler() is None:
         pytest.skip("fmpy compile needs cmake and a C compiler")

@@ -21,6 +21,9 @@ from fusionkit.plugins import Registry  # noqa: E402
 
 from .test_fmu_export import CASES, X0, _python, _signals  # noqa: E402
 
+pytestmark = pytest.mark.slow  # end-to-end runs of several seconds each
+
+
 FIXTURES = Path(__file__).resolve().parents[1] / "fixtures"
 TOL = 1e-9
 

@@ -10,6 +10,9 @@ from fmpy.validation import validate_fmu  # noqa: E402
 from fusionkit.cli import main  # noqa: E402
 from fusionkit.mcaplog import read_metadata  # noqa: E402
 
+pytestmark = pytest.mark.slow  # end-to-end runs of several seconds each
+
+
 CONFIG = Path(__file__).resolve().parents[2] / "configs" / "paper_test1.yaml"
 
 

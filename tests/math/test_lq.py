@@ -126,6 +126,7 @@ def test_jacobson_lele_unconstrained():
 # LQ: time-varying, terminal cost, conventions
 # ------------------------------------------------------------------------------------------------
 
+@pytest.mark.slow
 def test_time_varying_three_state_problem_matches_riccati():
     F, G, Wx, Wu, S, x0, tf = tv_problem()
     for Sx in (np.zeros((3, 3)), S):

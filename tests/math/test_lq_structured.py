@@ -94,6 +94,7 @@ def random_observer_case(rng: np.random.Generator, l: int, e: int):
 GRID = [(N, M) for N in (1, 2, 3, 4, 6, 8) for M in (1, 2, 3, 4)]
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("N, M", GRID)
 def test_structured_equals_dense_ahrs_sizes(N, M):
     """l = 3 states, e = 3 and 4 outputs, random attitudes, rates, covariances and horizons."""

@@ -62,6 +62,7 @@ def _prefix_product(dq):
     return q
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("name", list(tr.PRESETS))
 def test_integrating_body_rates_reproduces_the_attitude(name):
     route = ROUTES[name]

@@ -1,5 +1,7 @@
 """The complementary filter, found through its entry point, tracks roll and pitch on the simulated drive."""
 
+import pytest
+
 from fusionkit.evaluate import evaluate_streams
 from fusionkit.graph import parse_graph
 from fusionkit.mcaplog import read_streams
@@ -15,6 +17,7 @@ nodes:
 """
 
 
+@pytest.mark.slow
 def test_tracks_the_simulated_drive(tmp_path):
     reg = Registry.load()
     assert reg.get("complementary").distribution == "fusionkit-complementary"
