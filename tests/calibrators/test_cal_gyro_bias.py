@@ -8,6 +8,7 @@ import pytest
 from fusionkit.calibrators._common import CalibrationError
 from fusionkit.calibrators.gyro_bias import GyroBias, MovingStats, RunningMean, bias_from_samples
 from fusionkit.records import ACCEL, GPS, GYRO
+from fusionkit.units import STANDARD_GRAVITY
 
 from ._cal_helpers import assert_same_outputs, chunk, make, run
 
@@ -83,7 +84,7 @@ def _moving_scenario(steady=False):
     else:
         rates = np.column_stack([0.1 * np.sin(2.1 * t), 0.08 * np.sin(1.3 * t + 1), 0.3 * np.sin(0.5 * t)]) * moving[:, None]
     w = rates + bias + SIGMA * rng.standard_normal((len(t), 3))
-    f = np.array([0.0, 0.0, -9.81]) + 0.01 * rng.standard_normal((len(t), 3))
+    f = np.array([0.0, 0.0, -STANDARD_GRAVITY]) + 0.01 * rng.standard_normal((len(t), 3))
     if steady:
         f[moving] += [0.0, 2.0, 0.0]
     else:

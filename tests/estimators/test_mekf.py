@@ -13,6 +13,7 @@ from fusionkit.estimators.mekf import Mekf, inv_small
 from fusionkit.math import rotations as rot
 from fusionkit.node import NodeContext
 from fusionkit.records import ACCEL, GYRO, MAG, Chunk
+from fusionkit.units import STANDARD_GRAVITY
 
 from .quaternion_sim import BIAS, SETTLED, attitude_errors, clean_field_params, errors_deg, run, simulate
 
@@ -201,7 +202,7 @@ def test_rest_detector():
     for k in range(300):
         t = k * dt
         det.update_gyro(t, 0.01 + 0.002 * rng.standard_normal(3), dt, S)
-        det.update_accel(t, np.array([0, 0, -9.81]) + 0.02 * rng.standard_normal(3), dt, S)
+        det.update_accel(t, np.array([0, 0, -STANDARD_GRAVITY]) + 0.02 * rng.standard_normal(3), dt, S)
         if t < S.rest_min_time - dt:
             assert not det.at_rest(t, S)
     assert det.at_rest(t, S)
@@ -210,7 +211,7 @@ def test_rest_detector():
     det2 = RestDetector()                                                 # a constant 5 deg/s is not rest
     for k in range(300):
         det2.update_gyro(k * dt, np.full(3, 0.05), dt, S)
-        det2.update_accel(k * dt, np.array([0, 0, -9.81]), dt, S)
+        det2.update_accel(k * dt, np.array([0, 0, -STANDARD_GRAVITY]), dt, S)
     assert not det2.at_rest(3.0, S)
 
 

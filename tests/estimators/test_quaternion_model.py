@@ -9,6 +9,7 @@ from scipy.linalg import expm
 
 from fusionkit.math import rotations as rot
 from fusionkit.models import quaternion as qm
+from fusionkit.units import STANDARD_GRAVITY
 
 RNG = np.random.default_rng(11)
 # attitudes including pitch at and near +-90 deg, where an Euler model is singular
@@ -78,8 +79,8 @@ def test_transition_equals_matrix_exponential(w):
 
 @pytest.mark.parametrize("q", ATTITUDES)
 def test_accel_prediction_is_minus_gravity_in_body(q):
-    g_body = rot.quat_rotate(rot.quat_conj(q), np.array([0.0, 0.0, 9.81]))
-    np.testing.assert_allclose(qm.accel_prediction(q), -g_body / 9.81, atol=1e-14)
+    g_body = rot.quat_rotate(rot.quat_conj(q), np.array([0.0, 0.0, STANDARD_GRAVITY]))
+    np.testing.assert_allclose(qm.accel_prediction(q), -g_body / STANDARD_GRAVITY, atol=1e-14)
     # the tilt read back from that specific force is the attitude's roll and pitch
     r, p, _ = rot.quat_to_euler(q)
     q_tilt = qm.tilt_from_accel(-g_body)
@@ -87,7 +88,7 @@ def test_accel_prediction_is_minus_gravity_in_body(q):
     if abs(abs(p) - math.pi / 2) > 1e-3:     # Euler angles are ill-conditioned at +-90 deg pitch
         rr, pp, _ = rot.quat_to_euler(q_tilt)
         assert abs(rot.wrap_pi(rr - r)) < 1e-9 and abs(pp - p) < 1e-9
-    np.testing.assert_allclose(qm.accel_prediction(qm.tilt_from_accel(-g_body)), -g_body / 9.81, atol=1e-9)
+    np.testing.assert_allclose(qm.accel_prediction(qm.tilt_from_accel(-g_body)), -g_body / STANDARD_GRAVITY, atol=1e-9)
 
 
 def central_jacobian(fun, q, eps=1e-6):

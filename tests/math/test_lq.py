@@ -21,6 +21,7 @@ from fusionkit.math.lq import (
     solve_lq,
     value_matrix,
 )
+from fusionkit.units import STANDARD_GRAVITY
 
 SQ2 = math.sqrt(2.0)
 J_INTEGRATOR = math.tanh(1.0) / 2  # x' = u
@@ -288,7 +289,7 @@ def test_observer_constant_path_is_horizon_independent_cache():
 def test_observer_sliding_mode_ahrs_sizes():
     """l = 3 states, e = 4 outputs: KKT 20 x 20 at (N, M) = (1, 2), 60 x 60 at (3, 2); gains vs KB."""
     F = np.array([[0.0, 0.3, 0.0], [-0.3, 0.0, 0.0], [0.1, 0.2, 0.0]])
-    H = np.array([[0.0, -9.81, 0.0], [9.81, 0.0, 0.0], [0.0, 0.0, 0.0], [0.0, 0.0, 1.0]])
+    H = np.array([[0.0, -STANDARD_GRAVITY, 0.0], [STANDARD_GRAVITY, 0.0, 0.0], [0.0, 0.0, 0.0], [0.0, 0.0, 1.0]])
     Gw, Qw = np.eye(3), np.diag([1.1e-3, 1.1e-3, 1.6e-1])
     Rv, Sigma0 = np.diag([0.05, 0.05, 0.05, 0.5]), 0.1 * np.eye(3)
     for (N, M, T), size in (((1, 2, 0.02), 20), ((3, 2, 1.0), 60)):

@@ -29,6 +29,7 @@ from fusionkit.math.lq import (
     riccati_reference,
     value_matrix,
 )
+from fusionkit.units import STANDARD_GRAVITY
 
 TOL = 1e-12  # structured vs dense, relative (Frobenius)
 
@@ -52,7 +53,7 @@ def ahrs_measurement(phi: float, theta: float, e: int) -> tuple[np.ndarray, np.n
     (e = 3, the paper's R)."""
     if e == 3:
         return np.eye(3), np.diag([0.9, 0.9, 0.5])
-    g = 9.81
+    g = STANDARD_GRAVITY
     H = np.array([[0.0, -g * math.cos(theta), 0.0],
                   [g * math.cos(theta) * math.cos(phi), -g * math.sin(theta) * math.sin(phi), 0.0],
                   [-g * math.cos(theta) * math.sin(phi), -g * math.sin(theta) * math.cos(phi), 0.0],

@@ -9,8 +9,9 @@ import pytest
 from fusionkit.math.rotations import quat_conj, quat_mul, quat_rotate, quat_to_euler, rotvec_to_quat
 from fusionkit.sanitize import BadRecordError
 from fusionkit.sources.broad import BroadSource, broad_quat_to_ned_frd, broad_sensor_to_frd, load_broad
+from fusionkit.units import STANDARD_GRAVITY
 
-G = 9.81
+G = STANDARD_GRAVITY
 HDF5 = "broad/02_undisturbed_slow_rotation_B_cut.hdf5"   # 38 s to 43 s of trial 02: rest, then movement from 2.07 s
 MAT = "broad/01_undisturbed_slow_rotation_A_cut.mat"     # 26 s to 29 s of trial 01: rest, 10 occluded samples
 

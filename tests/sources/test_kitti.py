@@ -8,8 +8,9 @@ from fusionkit.sanitize import BadRecordError
 from fusionkit.math.rotations import euler_to_matrix
 from fusionkit.sources.kitti import (OXTS_COLUMNS, KittiOxtsSource, gauss_markov, gps_sample_rows, parse_timestamps,
                                     read_oxts)
+from fusionkit.units import STANDARD_GRAVITY
 
-G = 9.81
+G = STANDARD_GRAVITY
 DRIVE = "kitti/2011_10_03_drive_0027_cut"   # 8 s: braking, about 1 s standing still, a right turn of ~85 deg
 COL = {n: i for i, n in enumerate(OXTS_COLUMNS)}
 

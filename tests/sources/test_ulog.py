@@ -5,6 +5,7 @@ import pytest
 
 from fusionkit.math.rotations import quat_conj, quat_mul, quat_rotate, rotvec_to_quat
 from fusionkit.sources.ulog import TOPICS, ULogSource
+from fusionkit.units import STANDARD_GRAVITY
 
 FIXTURE = "px4/sample_log_small.ulg"   # copied whole from pyulog's test data: 6.5 s on the ground
 
@@ -23,7 +24,7 @@ def gravity_check_deg(src, t0, t1):
     a, ref = src.stream("accel"), src.stream("reference")
     rows = (a.t >= t0) & (a.t < t1)
     k = np.searchsorted(ref.t, a.t[rows]).clip(0, len(ref) - 1)
-    expected = quat_rotate(quat_conj(ref.cols("qw", "qx", "qy", "qz")[k]), [0.0, 0.0, -9.81]).mean(axis=0)
+    expected = quat_rotate(quat_conj(ref.cols("qw", "qx", "qy", "qz")[k]), [0.0, 0.0, -STANDARD_GRAVITY]).mean(axis=0)
     return angle_deg(a.values[rows].mean(axis=0), expected)
 
 

@@ -9,6 +9,7 @@ from fusionkit.node import NodeContext  # noqa: E402
 from fusionkit.records import ACCEL, GYRO, MAG, Chunk  # noqa: E402
 from fusionkit_peers.estimators import (  # noqa: E402
     Q_ENU_TO_NED, Q_NWU_TO_NED, ImufusionEstimator, MadgwickEstimator, VqfEstimator, initial_attitude_ned)
+from fusionkit.units import STANDARD_GRAVITY
 
 M_NED = np.array([18.0, 0.0, 46.0])      # uT, declination 0: magnetic north is north
 CLASSES = [VqfEstimator, ImufusionEstimator, MadgwickEstimator]
@@ -19,7 +20,7 @@ def at_rest(q_true, n=3000, rate=100.0, seed=0):
     rng = np.random.default_rng(seed)
     R = rot.quat_to_matrix(q_true)
     t = np.arange(n) / rate
-    f = R.T @ np.array([0.0, 0.0, -9.81]) + 0.01 * rng.standard_normal((n, 3))
+    f = R.T @ np.array([0.0, 0.0, -STANDARD_GRAVITY]) + 0.01 * rng.standard_normal((n, 3))
     m = R.T @ M_NED + 0.1 * rng.standard_normal((n, 3))
     g = 1e-4 * rng.standard_normal((n, 3))
     return t, g, f, m
@@ -74,7 +75,7 @@ def test_window_length_does_not_change_results(cls):
         q.append(rot.quat_mul(q[-1], rot.rotvec_to_quat(w[k] * 0.01)))
     q = np.array(q)
     R = rot.quat_to_matrix(q)
-    f = np.einsum("nji,j->ni", R, np.array([0.0, 0.0, -9.81]))
+    f = np.einsum("nji,j->ni", R, np.array([0.0, 0.0, -STANDARD_GRAVITY]))
     m = np.einsum("nji,j->ni", R, M_NED)
     a = drive(cls, t, w, f, m, window=0.37)
     b = drive(cls, t, w, f, m, window=1.9)
@@ -88,7 +89,7 @@ def test_frame_turns_are_what_they_claim():
     np.testing.assert_allclose(rot.quat_rotate(Q_NWU_TO_NED, v), [1.0, -2.0, -3.0], atol=1e-15)
     q_true = rot.euler_to_quat(0.3, -1.0, 2.5)
     R = rot.quat_to_matrix(q_true)
-    q = initial_attitude_ned(R.T @ np.array([0, 0, -9.81]), R.T @ M_NED)
+    q = initial_attitude_ned(R.T @ np.array([0, 0, -STANDARD_GRAVITY]), R.T @ M_NED)
     assert rot.quat_angle(rot.quat_mul(q, rot.quat_conj(q_true))) < 1e-12
 
 
