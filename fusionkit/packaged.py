@@ -13,6 +13,7 @@ configs stay in the source tree's ``configs/``, next to the data they point to.
 from __future__ import annotations
 
 import shutil
+import tempfile
 from importlib import resources
 from importlib.resources.abc import Traversable
 from pathlib import Path
@@ -56,8 +57,13 @@ def resolve_config(arg: str | Path) -> Path:
     configs = packaged_configs()
     stem = path.name[:-5] if path.name.endswith(".yaml") else path.name
     if stem in configs:
-        with resources.as_file(configs[stem]) as real:
-            return Path(real)
+        f = configs[stem]
+        if isinstance(f, Path):  # an installed package on the file system: the file itself
+            return f
+        # a package inside a zip: a private copy (the packaged configs name no other file)
+        copy = Path(tempfile.mkdtemp(prefix="fusionkit-config-")) / f.name
+        copy.write_text(f.read_text())
+        return copy
     return path
 
 
