@@ -66,7 +66,7 @@ def test_broad_vs_vqf_on_the_fixtures(tmp_path):
     pytest.importorskip("vqf", reason="the peers plugin's vqf package is not installed")
     out = run(sys.executable, str(EXAMPLES / "broad_vs_vqf.py"), "--out", str(tmp_path))
     assert "2 runs, 2 ok, 0 failed" in out
-    assert "| mekf |" in out and "| vqf |" in out and "BROAD metrics" in out
+    assert "| mekf |" in out and "| vqf |" in out and "Rotation-distance errors" in out
 
 
 @pytest.mark.slow

@@ -20,7 +20,8 @@ def _readme_plugin_names() -> set[str]:
         if head in ("Sources", "Calibrators", "Estimators", "Sinks"):
             body = line.split(":", 1)[1]
             # plugin names are the back-quoted identifiers that are not parameter settings or paths
-            names |= {n for n in re.findall(r"`([a-z_][a-z0-9_]*)`", body)
+            # a back-quoted name right after "preset" or "model:" is a parameter value, not a plugin
+            names |= {n for n in re.findall(r"(?<!preset )`([a-z_][a-z0-9_]*)`", body)
                       if n not in ("save", "load")}
     return names
 
@@ -36,7 +37,7 @@ def test_no_file_cites_a_document_outside_the_repository():
     # data locations (../shared/data) are allowed; design documents are not (docs/ holds them)
     pattern = re.compile(r"shared/design|/work/")
     bad = []
-    for folder in ("fusionkit", "docs", "tests", "benchmarks", "configs", "examples", "plugins"):
+    for folder in ("fusionkit", "core", "fmu", "docs", "tests", "benchmarks", "configs", "examples", "plugins"):
         for path in (ROOT / folder).rglob("*"):
             if path.suffix not in (".py", ".md", ".yaml", ".c", ".h", ".toml") or "fixtures" in path.parts:
                 continue
