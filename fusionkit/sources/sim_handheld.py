@@ -34,6 +34,7 @@ from ..records import ACCEL, ATTITUDE, GYRO, GYRO_BIAS, MAG, Chunk
 from ..sim import disturbances as dist
 from ..sim import handheld as hh
 from ..sim import sensors as sn
+from ..units import STANDARD_GRAVITY
 from ._recorded import RecordedSource
 from .sim_vehicle import _rows, _times
 
@@ -156,7 +157,7 @@ class SimHandheld(RecordedSource):
         truth = hh.evaluate(self.moves, t, self.perturbation)
         gyro_spec = sn.TriadSpec(p["gyro_noise_density"], p["gyro_bias_instability"], 100.0, p["gyro_turn_on_bias"],
                                  p["gyro_scale_factor"], 0.0, 2000 * _DEG)
-        accel_spec = sn.TriadSpec(p["accel_noise_density"], 0.0, 100.0, p["accel_turn_on_bias"], 0.0, 0.0, 16 * 9.81)
+        accel_spec = sn.TriadSpec(p["accel_noise_density"], 0.0, 100.0, p["accel_turn_on_bias"], 0.0, 0.0, 16 * STANDARD_GRAVITY)
         self.gyro_errors = sn.draw_triad_errors(gyro_spec, rng["gyro_constants"])
         self.accel_errors = sn.draw_triad_errors(accel_spec, rng["accel_constants"])
         gyro, gyro_bias = sn.simulate_triad(truth.body_rate, rate, gyro_spec, self.gyro_errors, rng["gyro_drift"],

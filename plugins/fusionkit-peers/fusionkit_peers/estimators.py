@@ -99,7 +99,7 @@ class PeerEstimator(Estimator):
                 self._flush(out_t, out_q)
             v = chunks[name].values[row]
             if not np.isfinite(v).all():
-                self.ctx.count(f"nan_{name}")
+                self.ctx.count(f"{name}.nan")
                 continue
             if port == 0:
                 if self.dt is None and not math.isnan(self.t_gyro) and t > self.t_gyro:
