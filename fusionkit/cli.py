@@ -116,7 +116,8 @@ def _say_partial(output) -> None:
     from .log import partial_path
 
     if output is not None and partial_path(output).is_file():
-        log.warning("the log of this run is %s (%s was left as it was)", partial_path(output), output)
+        # part of the failure report, so shown at -q too
+        log.error("the log of this run is %s (%s was left as it was)", partial_path(output), output)
 
 
 def cmd_rerun(args) -> int:

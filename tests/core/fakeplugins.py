@@ -9,7 +9,6 @@ from fusionkit.math.rotations import euler_to_quat, quat_rotate, quat_conj, quat
 from fusionkit.node import Calibrator, Param, Port, Source
 from fusionkit.records import ACCEL, ATTITUDE, GYRO, MAG, HEADING, Chunk
 from fusionkit.sanitize import POLICIES, sanitize
-from fusionkit.units import STANDARD_GRAVITY
 
 
 class SpinSource(Source):
@@ -42,7 +41,9 @@ class SpinSource(Source):
         if p["backward_at"] >= 0:
             k = int(np.searchsorted(t, p["backward_at"]))
             tg[k] = tg[k - 1]
-        accel = np.tile([0.0, 0.0, -STANDARD_GRAVITY], (len(t), 1)) + 1e-2 * rng.standard_normal((len(t), 3))
+        # 9.81, not STANDARD_GRAVITY: the committed first-format log (tests/fixtures/logs) was written by this
+        # source, and `fusionkit rerun` of it must reproduce it exactly
+        accel = np.tile([0.0, 0.0, -9.81], (len(t), 1)) + 1e-2 * rng.standard_normal((len(t), 3))
         tm = np.arange(0.0, p["duration"], 1.0 / 37.0)
         q_m = euler_to_quat(0 * tm, 0 * tm, p["yaw_rate"] * tm)
         mag = quat_rotate(quat_conj(q_m), np.array([20.0, 0.0, 40.0]))

@@ -148,7 +148,10 @@ def test_logs_of_the_first_json_format_work_everywhere(cli, tmp_path):
     code, _, err = cli("rerun", JSON_LOG, "-o", tmp_path / "again.mcap", "-q")
     assert code == 0, err
     old, new = read_log(JSON_LOG), read_log(tmp_path / "again.mcap")
-    np.testing.assert_array_equal(old.streams["/est/attitude"].values, new.streams["/est/attitude"].values)
+    # equal to round-off, not bit for bit: the rotation helpers the estimator calls have changed
+    # implementation (scipy's Rotation) since this log was written
+    np.testing.assert_allclose(new.streams["/est/attitude"].values, old.streams["/est/attitude"].values,
+                               rtol=0, atol=1e-12)
     # and the mcap source replays it
     replay = tmp_path / "replay.yaml"
     replay.write_text(f"""nodes:
