@@ -75,7 +75,7 @@ def node_runner(estimator: str, backend: str, extra: dict, t, frd, window: float
     from fusionkit.node import NodeContext
     from fusionkit.records import ACCEL, GYRO, MAG, Chunk
     cls = Mekf if estimator == "mekf" else QuaternionBplpo
-    params = {**default_params(cls.params), **extra, "backend": backend}
+    params = {**default_params(cls), **extra, "backend": backend}
     inputs = {"gyro": Chunk(GYRO, t, frd[0]), "accel": Chunk(ACCEL, t, frd[1]), "mag": Chunk(MAG, t, frd[2])}
     if window is None:
         def run():
@@ -213,7 +213,7 @@ def fmt(v: float) -> str:
 
 def section(args, thr: dict, nat: dict | None, cli: dict | None) -> str:
     m = machine()
-    date = _dt.datetime.now(_dt.timezone.utc).strftime("%Y-%m-%d %H:%M UTC")
+    date = _dt.datetime.now(_dt.UTC).strftime("%Y-%m-%d %H:%M UTC")
     cmd = "python3 benchmarks/speed_quaternion.py " + " ".join(sys.argv[1:])
     vqf = thr["rates"]["vqf updateBatch (9D)"]
     lines = [BEGIN, "## Quaternion estimators (mekf, bplpo model: quaternion) against vqf updateBatch", "",

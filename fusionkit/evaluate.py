@@ -95,7 +95,7 @@ class Window:
 WHOLE_RUN = Window()
 
 
-def parse_window(text: str) -> Window:
+def parse_window(text: str | Window) -> Window:
     """A :class:`Window` from "A:B", "A:" or ":B" (seconds after the reference's first sample)."""
     if isinstance(text, Window):
         return text
@@ -551,7 +551,7 @@ class EvalResult:
         """Nested metrics {window: {estimator: {angle: AngleStats dict, "broad": ... }}} for batch runs."""
         out: dict[str, Any] = {}
         for s in self.stats:
-            d = {a: s.angle(a).to_dict() for a in ANGLES}
+            d: dict[str, Any] = {a: s.angle(a).to_dict() for a in ANGLES}
             if s.broad is not None:
                 d["broad"] = s.broad.to_dict()
             d["gimbal_lock_fraction"] = s.gimbal_lock

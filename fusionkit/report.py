@@ -106,6 +106,9 @@ def markdown_table(rows: Sequence[Mapping[str, Any]], columns: Sequence[str], di
 
 
 def _figure(rows: int, cols: int, size: tuple[float, float]):
+    from .optional import require
+
+    require("matplotlib", "plotting (`fusionkit eval` without --no-plots)")
     from matplotlib.backends.backend_agg import FigureCanvasAgg
     from matplotlib.figure import Figure
 
@@ -285,7 +288,7 @@ def _source_checkout() -> Path | None:
 
 def eval_command(run_path: str | Path, windows: str | Iterable[str] | None = None,
                  out_dir: str | Path | None = None, plots: bool = True) -> EvalResult:
-    """``fusionkit eval RUN.mcap [--window A:B ...] [--out DIR]``: evaluate a run log, print, write files.
+    """``fusionkit eval RUN.mcap [--window A:B ...] [--out DIR]``: evaluate a run log, write files.
 
     run_path: the MCAP log of a run (``fusionkit run``). The reference is its attitude channel on a port
     named "reference"; the estimators are the attitude channels of the non-source nodes.
@@ -295,8 +298,7 @@ def eval_command(run_path: str | Path, windows: str | Iterable[str] | None = Non
     out_dir: the folder for the files (created); None means "<RUN>_eval" next to the log.
     plots: also write PNG plots (attitude and errors per estimator, trajectory).
 
-    Prints the Markdown tables (paper Table 3 layout, then details and BROAD metrics) to stdout, and
-    writes ``eval.md``, ``eval.csv`` (long format), ``eval.json`` and, with plots, ``attitude_<name>.png``
+    Writes ``eval.md``, ``eval.csv`` (long format), ``eval.json`` and, with plots, ``attitude_<name>.png``
     and ``trajectory.png`` (skipped with a note when the log has neither a position nor a GPS channel).
     Returns the :class:`EvalResult` (its ``files`` lists what was written). Raises
     :class:`EvaluationError` (a FusionkitError and a ValueError) when the log does not exist, has no
@@ -309,6 +311,4 @@ def eval_command(run_path: str | Path, windows: str | Iterable[str] | None = Non
     result = evaluate_run(run_path, windows)
     out = Path(out_dir) if out_dir is not None else default_eval_dir(run_path)
     write_eval_report(result, out, plots=plots)
-    print(result_markdown(result), end="")
-    print(f"\nwritten to {out}: {', '.join(str(f) for f in result.files)}")
     return result

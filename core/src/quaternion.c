@@ -1150,7 +1150,7 @@ void fkq_default_params(fkq_params *p)
 {
     memset(p, 0, sizeof *p);
     p->estimator = FKQ_MEKF;
-    p->gravity = 9.81;
+    p->gravity = 9.80665; /* fusionkit.units.STANDARD_GRAVITY */
     p->gyro_noise = 0.015;
     p->gyro_bias_noise = 1e-4;
     p->gyro_bias_sigma0 = 0.5 * FKQ_DEG;

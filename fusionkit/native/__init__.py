@@ -49,7 +49,7 @@ def _resource(name: str) -> Path:
     """``name`` inside this package as a file-system path. In an editable install scikit-build-core's
     redirect makes the package a multiplexed path (checkout + install tree); its joinpath picks the
     location that holds ``name``."""
-    return Path(os.fspath(resources.files(__name__).joinpath(name)))
+    return Path(os.fspath(resources.files(__name__).joinpath(name)))  # type: ignore[call-overload]  # a path-like Traversable
 
 
 def c_sources() -> Path:

@@ -17,6 +17,7 @@ from __future__ import annotations
 
 import math
 from dataclasses import dataclass, field
+from typing import Any
 
 import numpy as np
 
@@ -92,8 +93,8 @@ def _base(moves: tuple[Move, ...], t: np.ndarray):
     axes = np.array([_unit(m.axis) for m in moves])
     ang = np.array([m.angle for m in moves])
     disp = np.array([m.displacement for m in moves], float)
-    q_start = [np.array([1.0, 0.0, 0.0, 0.0])]
-    p_start = [np.zeros(3)]
+    q_start: Any = [np.array([1.0, 0.0, 0.0, 0.0])]  # a list while it grows, then one array
+    p_start: Any = [np.zeros(3)]
     for k in range(len(moves) - 1):
         q_start.append(quat_mul(q_start[-1], rotvec_to_quat(axes[k] * ang[k])))
         p_start.append(p_start[-1] + disp[k])
@@ -209,5 +210,9 @@ def preset_moves(name: str) -> tuple[Move, ...]:
     """The moves of a preset (a key of :data:`PRESETS`)."""
     if name not in PRESETS:
         raise ValueError(f"unknown preset {name!r}; presets: {', '.join(PRESETS)}")
-    return tuple(Move(float(d), tuple(float(a) for a in ax), _D(ang), tuple(float(x) for x in disp))
-                 for d, ax, ang, disp in PRESETS[name]["moves"])
+    return tuple(Move(float(d), _vec3(ax), _D(ang), _vec3(disp)) for d, ax, ang, disp in PRESETS[name]["moves"])
+
+
+def _vec3(v) -> tuple[float, float, float]:
+    x, y, z = (float(c) for c in v)
+    return x, y, z
