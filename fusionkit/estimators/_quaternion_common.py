@@ -4,7 +4,7 @@ Both estimate the attitude ``q`` (body FRD -> NED) and the gyro bias ``b`` (rad/
 error-state model of :mod:`fusionkit.models.quaternion`; they differ only in how a correction gain is
 obtained (discrete Kalman update, or the dual hybrid-function construction). Everything else lives here:
 
-* the event loop over the ``gyro``, ``accel`` and optional ``mag`` ports in time order
+* the event loop over the ``gyro``, ``accel`` and optional ``mag`` and ``gps`` ports in time order
   (:func:`fusionkit.records.merge_order`), one output record per gyro sample, so that results do not
   depend on the window length;
 * rest detection (:class:`RestDetector`): gyro and accelerometer within thresholds of their low-pass
@@ -18,12 +18,25 @@ obtained (discrete Kalman update, or the dual hybrid-function construction). Eve
   with the magnitude error ``| |f_lp| - g |`` of what is left, because a dynamic acceleration ``a`` tilts
   the direction by up to ``|a| / g``; while ``| |f_lp| - g |`` exceeds ``accel_gate`` (a sustained
   acceleration: a vehicle speeding up, a long swing) the tilt is not updated (flag ``accel_gated``);
-* magnetic disturbances (:class:`MagDisturbanceDetector`): field norm and dip compared with their
-  learnt values; a disturbed sample is rejected (flag ``mag_rejected``); a new field that stays
-  consistent for ``mag_new_field_time`` while the body turns is accepted, and after
-  ``mag_max_rejection_time`` of rejection the current field is accepted whatever it is;
-* 6D mode: without a magnetometer (port not connected, no sample for ``mag_timeout``, or rejected), the
-  heading is propagated by the gyro alone and ``mag_available`` is 0 in the status record.
+* magnetic disturbances (:class:`MagFieldReference`), graceful, no reject/accept switch: field norm
+  and dip are compared with their learnt reference and the heading noise density grows with the
+  mismatch (:func:`mag_heading_noise_density`: a disturbance that changes the field by a fraction e
+  turns its horizontal part by about e / cos(dip), correlated over ``mag_disturbance_time``), so the
+  heading uncertainty grows while the field is disturbed and the magnetometer is never switched off;
+  the reference follows undisturbed samples (``mag_ref_time``) and moves to a disturbed field that stays
+  consistent while the body turns (``mag_new_field_time``); ``mag_trust`` in the status record is
+  mag_noise^2 / (the noise density used), 1 for a clean field, towards 0 for a disturbed one;
+* GPS (:class:`GpsAid`, optional ``gps`` port, for vehicles): the course over ground is a heading aid
+  for the body x axis above ``gps_min_speed`` (variance (gps_velocity_noise / speed)^2 +
+  gps_course_noise^2, :func:`course_variance`), and the GPS velocity gives the dynamic acceleration that
+  is removed from the specific force before the tilt update (:func:`gps_dynamic_acceleration`:
+  along-track from the speed derivative, centripetal from speed x yaw rate, vertical from the down
+  velocity's derivative); while the GPS speed exceeds gps_min_speed the body is never at rest. With GPS
+  and no magnetometer the heading comes from the first course fix; the gyro bias, a state, is observable
+  without standstill through gravity (roll, pitch axes) and the course (yaw) while the vehicle drives;
+* 6D mode: without a magnetometer or GPS course (port not connected, or no sample for ``mag_timeout`` /
+  ``gps_timeout``), the heading is propagated by the gyro alone and ``mag_available`` and
+  ``course_available`` are 0 in the status record.
 
 The magnetometer enters as a heading-only measurement and the accelerometer as a tilt-only one: the
 attitude part of each correction is projected (about NED down for the magnetometer, perpendicular to it
@@ -46,14 +59,16 @@ from ..records import ATTITUDE, GYRO_BIAS, Chunk, diagnostics_type, merge_order
 
 STATUS = diagnostics_type(
     "quaternion_status",
-    ("rest", "accel_gated", "mag_rejected", "mag_available", "innovation_norm", "mag_innovation",
-     "heading_sigma"),
+    ("rest", "accel_gated", "mag_trust", "mag_available", "course_available", "innovation_norm",
+     "mag_innovation", "heading_sigma"),
     doc="Quaternion estimator status per gyro sample: rest (1 at rest), accel_gated (1 when the last "
-        "accelerometer sample was not used: strong dynamic acceleration), mag_rejected (1 while the "
-        "magnetometer is rejected as disturbed), mag_available (0 in 6D mode: heading from the gyro alone, "
-        "drifting), innovation_norm (rad, angle between measured and predicted gravity direction at the "
-        "last accelerometer sample), mag_innovation (rad, last heading innovation), heading_sigma (rad, "
-        "1-sigma heading uncertainty about NED down).",
+        "accelerometer sample was not used: strong dynamic acceleration), mag_trust (mag_noise^2 over the "
+        "heading noise density of the last magnetometer sample: 1 for a clean field, towards 0 as the "
+        "field's norm and dip depart from the reference; 0 without magnetometer), mag_available (1 while "
+        "magnetometer samples arrive), course_available (1 while GPS course fixes are used as heading "
+        "aid), innovation_norm (rad, angle between measured and predicted gravity direction at the last "
+        "accelerometer sample), mag_innovation (rad, last magnetometer heading innovation), heading_sigma "
+        "(rad, 1-sigma heading uncertainty about NED down; both availabilities 0: gyro-only heading, drifting).",
 )
 
 _DEG = math.pi / 180.0
@@ -88,22 +103,45 @@ COMMON_PARAMS: tuple[Param, ...] = (
               "its bias estimated, holds the heading"),
     Param("declination", "float", 0.0, "rad", -math.pi, math.pi,
           doc="declination of the reference field (heading of horizontal north of the field), rad"),
-    Param("mag_norm_threshold", "float", 0.1, "", 0.0, 10.0,
-          doc="relative field-norm deviation from the learnt norm that marks a disturbance"),
-    Param("mag_dip_threshold", "float", 10.0 * _DEG, "rad", 0.0, math.pi,
-          doc="dip-angle deviation from the learnt dip that marks a disturbance"),
-    Param("mag_ref_time", "float", 20.0, "s", 0.0, 1e6,
-          doc="time constant with which the reference norm and dip follow undisturbed samples (learning rate)"),
-    Param("mag_new_field_time", "float", 20.0, "s", 0.0, 1e6,
-          doc="a disturbed field consistent for this long while turning (see mag_new_field_min_rate) is "
-              "accepted as the new reference"),
+    Param("mag_disturbance_time", "float", 30.0, "s", 0.0, 1e6,
+          doc="correlation time of a magnetic disturbance (a magnet passed by, a steel desk, a magnet on the "
+              "body: tens of seconds): a field whose norm differs from the reference by a fraction e_n and "
+              "whose dip differs by e_d turns the horizontal field by about sqrt(e_n^2 + e_d^2) / cos(dip), "
+              "which adds that squared times this time to the heading noise density (rad^2 s); 0: no "
+              "down-weighting of disturbed fields"),
+    Param("mag_norm_threshold", "float", 0.1, "", 1e-4, 10.0,
+          doc="relative norm deviation that makes two fields different (scale of the mismatch measure: "
+              "VQF's 10 %); a sample this far from the reference halves the reference's learning rate"),
+    Param("mag_dip_threshold", "float", 10.0 * _DEG, "rad", 1e-4, math.pi,
+          doc="dip deviation that makes two fields different (scale of the mismatch measure: VQF's 10 deg)"),
+    Param("mag_ref_time", "float", 20.0, "s", 1e-3, 1e6,
+          doc="time constant with which the reference norm and dip follow undisturbed samples (slower in "
+              "proportion to 1 + mismatch^2 for disturbed ones)"),
+    Param("mag_current_time", "float", 1.0, "s", 1e-3, 1e6,
+          doc="time constant of the recent field against which a sample's consistency is judged: a body "
+              "turning at mag_new_field_min_rate turns 20 deg in it, enough for the field of a magnet on the "
+              "body to change"),
+    Param("mag_new_field_time", "float", 20.0, "s", 1e-3, 1e6,
+          doc="time constant with which the reference moves to a disturbed field that stays consistent while "
+              "the body turns (a homogeneous new field: another room, a vehicle's own field)"),
     Param("mag_new_field_min_rate", "float", 20.0 * _DEG, "rad/s", 0.0, 100.0,
-          doc="only time spent turning faster than this counts towards mag_new_field_time: a field that "
-              "stays consistent while the body turns is homogeneous, not a magnet fixed to the body"),
-    Param("mag_max_rejection_time", "float", 60.0, "s", 0.0, 1e6,
-          doc="after rejecting for this long, the current field is accepted as the reference"),
+          doc="the move to a new field runs at full speed when turning at least this fast (in proportion "
+              "below): a field that stays consistent while the body turns is homogeneous, not a magnet fixed "
+              "to the body"),
     Param("mag_timeout", "float", 1.0, "s", 0.0, 1e6,
-          doc="no accepted magnetometer sample for this long: 6D mode (mag_available = 0)"),
+          doc="no magnetometer sample for this long: mag_available = 0"),
+    Param("gps_min_speed", "float", 2.0, "m/s", 0.0, 100.0,
+          doc="the GPS course is a heading aid above this ground speed (below, a velocity of 0.1 m/s noise has "
+              "no direction; the paper's threshold); above it the body is also never at rest"),
+    Param("gps_velocity_noise", "float", 0.1, "m/s", 1e-4, 100.0,
+          doc="1-sigma GPS velocity noise per horizontal component (a single-frequency receiver: 0.05 to "
+              "0.2 m/s): the course noise is this over the speed"),
+    Param("gps_course_noise", "float", 2.0 * _DEG, "rad", 0.0, math.pi,
+          doc="1-sigma difference between course over ground and the heading of body x besides velocity "
+              "noise: a car's sideslip angle and mounting misalignment (1 to 3 deg in ordinary driving)"),
+    Param("gps_timeout", "float", 2.5, "s", 0.0, 1e6,
+          doc="a GPS fix older than this is not used (course_available = 0, no dynamic-acceleration "
+              "compensation): two missed fixes at 1 Hz"),
     Param("rest_gyro_threshold", "float", 2.0 * _DEG, "rad/s", 0.0, 10.0,
           doc="rest: every gyro sample within this of its low-pass value, and the low-pass value below "
               "rest_max_rate"),
@@ -132,13 +170,18 @@ class QuaternionSettings:
     accel_gate: float
     mag_noise: float
     declination: float
+    mag_disturbance_time: float
     mag_norm_threshold: float
     mag_dip_threshold: float
     mag_ref_time: float
+    mag_current_time: float
     mag_new_field_time: float
     mag_new_field_min_rate: float
-    mag_max_rejection_time: float
     mag_timeout: float
+    gps_min_speed: float
+    gps_velocity_noise: float
+    gps_course_noise: float
+    gps_timeout: float
     rest_gyro_threshold: float
     rest_max_rate: float
     rest_accel_threshold: float
@@ -251,76 +294,152 @@ class RestDetector:
 
 
 # ------------------------------------------------------------------------------------------------
-# magnetic disturbance detection
+# magnetic disturbances: a continuous trust, no switch
 # ------------------------------------------------------------------------------------------------
 
-@dataclass
-class MagDisturbanceDetector:
-    """Learnt reference field norm (uT) and dip (rad); decides whether a magnetometer sample is used.
+def mag_mismatch2(norm: float, dip: float, ref_norm: float, ref_dip: float, s: QuaternionSettings) -> float:
+    """Squared mismatch of a field (norm uT, dip rad) with a reference, in units of the thresholds."""
+    en = (norm - ref_norm) / (s.mag_norm_threshold * ref_norm)
+    ed = (dip - ref_dip) / s.mag_dip_threshold
+    return en * en + ed * ed
 
-    A sample is consistent with a field when its norm is within mag_norm_threshold (relative) and its
-    dip within mag_dip_threshold of that field's. Consistent with the reference: used, and the reference
-    follows it with the time constant mag_ref_time. Otherwise rejected, and tracked as a candidate new
-    field; the candidate becomes the reference after mag_new_field_time of consistency spent turning
-    faster than mag_new_field_min_rate, and the current field becomes the reference after
-    mag_max_rejection_time of uninterrupted rejection.
+
+def mag_heading_noise_density(norm: float, dip: float, ref_norm: float, ref_dip: float,
+                              s: QuaternionSettings) -> float:
+    """Heading noise density (rad^2 s) of a magnetometer sample whose field differs from the reference.
+
+    A disturbance field of relative size e turns the horizontal field, of relative size cos(dip), by
+    about e / cos(dip); norm and dip measure e along the field and in its vertical plane (the horizontal
+    perpendicular part is not seen, and of the same order). As a noise correlated over
+    mag_disturbance_time this adds (e / cos(dip))^2 * mag_disturbance_time to mag_noise^2.
+    """
+    en = (norm - ref_norm) / ref_norm
+    ed = dip - ref_dip
+    c = math.cos(ref_dip)
+    return s.mag_noise ** 2 + (en * en + ed * ed) / max(c * c, 1e-2) * s.mag_disturbance_time
+
+
+@dataclass
+class MagFieldReference:
+    """Learnt reference field norm (uT) and dip (rad), a recent-field low-pass, and each sample's noise.
+
+    Per sample (:meth:`update`): the recent field (low-pass of norm and dip, mag_current_time) gives the
+    heading noise density from its mismatch with the reference (:func:`mag_heading_noise_density`); then
+    the reference moves towards the sample at the rate
+
+        dt / min(mag_ref_time, age) * clean  +  dt / mag_new_field_time * min(1, new_time / mag_new_field_time)
+
+    with clean = max(0, 1 - d_ref^2), d_ref^2 = :func:`mag_mismatch2` of the recent field against the
+    reference, age the time since the first sample (a running mean at first), and new_time the evidence
+    for a new field: it grows by dt * consistent * turning * (1 - clean), consistent = max(0, 1 - d_cur^2)
+    of the sample against the recent field, turning = min(1, |omega| / mag_new_field_min_rate), and
+    restarts at 0 when a sample is inconsistent with the recent field. Clean samples refine the
+    reference, disturbed ones do not move it (beyond one threshold of mismatch), a passing disturbance
+    barely moves it (t^2 / (2 mag_new_field_time^2) after t s of evidence: 3 % after 5 s), and a
+    disturbed field that stays the same while the body turns (homogeneous, so not a magnet on the body)
+    becomes the reference within about twice mag_new_field_time. Nothing is ever rejected: trust falls and returns continuously.
     """
 
     ref_norm: float = math.nan
     ref_dip: float = math.nan
-    cand_norm: float = math.nan
-    cand_dip: float = math.nan
-    cand_time: float = 0.0
-    rejection_time: float = 0.0
-    rejected: bool = False
-    accepted_new_fields: int = 0
+    cur_norm: float = math.nan
+    cur_dip: float = math.nan
+    age: float = 0.0            # s of samples seen: the reference is their running mean until mag_ref_time
+    new_time: float = 0.0       # s spent turning in one consistent, disturbed field (evidence for a new field)
+    trust: float = 0.0          # mag_noise^2 / noise density of the last sample
 
-    @staticmethod
-    def _consistent(norm: float, dip: float, ref_norm: float, ref_dip: float, s: QuaternionSettings) -> bool:
-        return (abs(norm - ref_norm) <= s.mag_norm_threshold * ref_norm
-                and abs(dip - ref_dip) <= s.mag_dip_threshold)
-
-    def update(self, norm: float, dip: float, dt: float, rate: float, s: QuaternionSettings) -> bool:
+    def update(self, norm: float, dip: float, dt: float, rate: float, s: QuaternionSettings) -> float:
         """Feed one sample (field norm uT, dip rad, time since the last sample s, body rate rad/s).
 
-        Returns True when the sample may be used for the heading.
+        Returns the heading noise density (rad^2 s) to use for this sample.
         """
         if math.isnan(self.ref_norm):
-            self.ref_norm, self.ref_dip = norm, dip
-            self.rejected = False
-            return True
-        if self._consistent(norm, dip, self.ref_norm, self.ref_dip, s):
-            a = min(dt / s.mag_ref_time, 1.0) if s.mag_ref_time > 0 else 1.0
-            self.ref_norm += a * (norm - self.ref_norm)
-            self.ref_dip += a * (dip - self.ref_dip)
-            self.rejection_time = 0.0
-            self.cand_time = 0.0
-            self.rejected = False
-            return True
-        self.rejection_time += dt
-        if not math.isnan(self.cand_norm) and self._consistent(norm, dip, self.cand_norm, self.cand_dip, s):
-            a = min(dt / max(s.mag_ref_time, dt), 1.0)
-            self.cand_norm += a * (norm - self.cand_norm)
-            self.cand_dip += a * (dip - self.cand_dip)
-            if rate >= s.mag_new_field_min_rate:
-                self.cand_time += dt
-        else:
-            self.cand_norm, self.cand_dip, self.cand_time = norm, dip, 0.0
-        if self.cand_time >= s.mag_new_field_time:
-            self._accept(self.cand_norm, self.cand_dip)
-            return True
-        if self.rejection_time >= s.mag_max_rejection_time:
-            self._accept(norm, dip)
-            return True
-        self.rejected = True
-        return False
+            self.ref_norm = self.cur_norm = norm
+            self.ref_dip = self.cur_dip = dip
+            self.trust = 1.0
+            return s.mag_noise ** 2
+        consistent = max(0.0, 1.0 - mag_mismatch2(norm, dip, self.cur_norm, self.cur_dip, s))
+        a_cur = min(dt / s.mag_current_time, 1.0)
+        self.cur_norm += a_cur * (norm - self.cur_norm)
+        self.cur_dip += a_cur * (dip - self.cur_dip)
+        # the recent field, not the sample, is compared: sensor noise is no disturbance
+        r = mag_heading_noise_density(self.cur_norm, self.cur_dip, self.ref_norm, self.ref_dip, s)
+        clean = max(0.0, 1.0 - mag_mismatch2(self.cur_norm, self.cur_dip, self.ref_norm, self.ref_dip, s))
+        turning = min(1.0, rate / s.mag_new_field_min_rate) if s.mag_new_field_min_rate > 0 else 1.0
+        self.age += dt
+        self.new_time = 0.0 if consistent <= 0.0 else self.new_time + dt * consistent * turning * (1.0 - clean)
+        evidence = min(1.0, self.new_time / s.mag_new_field_time)
+        a = min(dt / min(s.mag_ref_time, self.age) * clean + dt / s.mag_new_field_time * evidence, 1.0)
+        self.ref_norm += a * (norm - self.ref_norm)
+        self.ref_dip += a * (dip - self.ref_dip)
+        self.trust = s.mag_noise ** 2 / r if r > 0 else 1.0
+        return r
 
-    def _accept(self, norm: float, dip: float) -> None:
-        self.ref_norm, self.ref_dip = norm, dip
-        self.rejection_time = 0.0
-        self.cand_time = 0.0
-        self.rejected = False
-        self.accepted_new_fields += 1
+
+# ------------------------------------------------------------------------------------------------
+# GPS: course as heading aid, velocity for the dynamic acceleration
+# ------------------------------------------------------------------------------------------------
+
+def course_variance(speed: float, s: QuaternionSettings) -> float:
+    """Variance (rad^2) of the GPS course as a measurement of the heading of body x, at ground speed (m/s)."""
+    return (s.gps_velocity_noise / speed) ** 2 + s.gps_course_noise ** 2
+
+
+def body_x_heading(q: np.ndarray) -> float:
+    """Heading (rad, from north clockwise) of the body x axis of attitude q: atan2(R[1, 0], R[0, 0])."""
+    w, x, y, z = q.tolist()
+    return math.atan2(2 * (x * y + w * z), 1 - 2 * (y * y + z * z))
+
+
+def yaw_rate(q: np.ndarray, omega: np.ndarray) -> float:
+    """Rate of turn about NED down (rad/s, clockwise seen from above) of a body at attitude q, body rate omega:
+    e_3^T R(q) omega."""
+    d = qm.mag_heading_jacobian(q)[0, :3]
+    return float(d @ omega)
+
+
+def gps_dynamic_acceleration(speed: float, course: float, accel_along: float, accel_down: float,
+                             turn_rate: float) -> np.ndarray:
+    """Acceleration of a vehicle in NED (m/s^2) from its GPS velocity: along-track a_t u, centripetal
+    V dc/dt (e_3 x u) with u = (cos c, sin c, 0) the direction of travel, and the vertical a_d.
+
+    d(V u)/dt = V' u + V c' (e_3 x u), e_3 x u = (-sin c, cos c, 0); c' is the rate of turn about down.
+    """
+    cc, sc = math.cos(course), math.sin(course)
+    vc = speed * turn_rate
+    return np.array([accel_along * cc - vc * sc, accel_along * sc + vc * cc, accel_down])
+
+
+@dataclass
+class GpsAid:
+    """The last valid GPS fix, the speed derivatives between fixes, and the course carried along since."""
+
+    t_fix: float = math.nan
+    speed: float = 0.0
+    vd: float = 0.0
+    accel_along: float = 0.0     # m/s^2, speed derivative over the last fix interval
+    accel_down: float = 0.0      # m/s^2, down-velocity derivative
+    course: float = 0.0          # rad, direction of travel, turned with the gyro's yaw rate since the fix
+    t_course_used: float = -math.inf
+    course_r: float = math.nan   # noise density (rad^2 s) of the last course measurement: variance * interval
+
+    def fresh(self, t: float, s: QuaternionSettings) -> bool:
+        return not math.isnan(self.t_fix) and t - self.t_fix <= s.gps_timeout
+
+    def update(self, t: float, speed: float, vn: float, ve: float, vd: float, s: QuaternionSettings) -> None:
+        if self.fresh(t, s) and t > self.t_fix:
+            dt = t - self.t_fix
+            self.accel_along = (speed - self.speed) / dt
+            self.accel_down = (vd - self.vd) / dt
+        else:
+            self.accel_along = self.accel_down = 0.0
+        self.t_fix, self.speed, self.vd = t, speed, vd
+        if math.hypot(vn, ve) > 1e-6:
+            self.course = math.atan2(ve, vn)
+
+    def speed_at(self, t: float) -> float:
+        """Speed extrapolated from the last fix with the last speed derivative (m/s, >= 0)."""
+        return max(self.speed + self.accel_along * (t - self.t_fix), 0.0)
 
 
 # ------------------------------------------------------------------------------------------------
@@ -344,14 +463,17 @@ class CommonState:
     accel_lp: np.ndarray | None = None           # low-passed specific force, current body axes, m/s^2
     innovation_norm: float = 0.0
     mag_innovation: float = 0.0
+    mag_r: float = math.nan                      # heading noise density of the last mag sample, rad^2 s
     rest: RestDetector = field(default_factory=RestDetector)
-    mag: MagDisturbanceDetector = field(default_factory=MagDisturbanceDetector)
+    mag: MagFieldReference = field(default_factory=MagFieldReference)
+    gps: GpsAid = field(default_factory=GpsAid)
 
 
 GYRO_PORT = 0
 ACCEL_PORT = 1
 MAG_PORT = 2
-PRIORITY = ("gyro", "accel", "mag")
+GPS_PORT = 3
+PRIORITY = ("gyro", "accel", "mag", "gps")
 _H_REST = np.hstack([np.zeros((3, 3)), np.eye(3)])
 
 
@@ -366,6 +488,9 @@ class QuaternionEstimator(Estimator):
         Port("gyro", ("gyro",), doc="angular rate, body FRD, rad/s"),
         Port("accel", ("accel",), doc="specific force, body FRD, m/s^2"),
         Port("mag", ("mag",), required=False, doc="magnetic field, body FRD, uT (optional: 6D mode without)"),
+        Port("gps", ("gps",), required=False,
+             doc="GPS velocity (vehicles, optional): course as heading aid of body x, velocity for the dynamic "
+                 "acceleration; valid flag honoured"),
     )
     outputs = (
         Port("attitude", ("attitude",), doc="attitude, body FRD relative to NED, one record per gyro sample"),
@@ -387,7 +512,7 @@ class QuaternionEstimator(Estimator):
 
     def correct(self, channel: str, H: np.ndarray, nu: np.ndarray, r: float, dt_meas: float,
                 keep: str | None) -> np.ndarray:
-        """Correction dx (6,) for the innovation nu = H x + v of one channel ("accel", "mag", "rest").
+        """Correction dx (6,) for the innovation nu = H x + v of one channel ("accel", "mag", "course", "rest").
 
         r: isotropic noise density of v, (unit of nu)^2 s; dt_meas: the sample period, s, so that the
         discrete variance is r / dt_meas. keep: None, "down" or "tilt" (projection of the attitude part
@@ -408,7 +533,7 @@ class QuaternionEstimator(Estimator):
         out: dict[str, list] = {"t": [], "q": [], "bias": [], "status": []}
         pending = False
         has_mag = "mag" in chunks
-        handlers = (self._on_gyro, self._on_accel, self._on_mag)
+        handlers = (self._on_gyro, self._on_accel, self._on_mag, self._on_gps)
         for port, row in zip(ports.tolist(), rows.tolist()):
             name = PRIORITY[port]
             t = times[name][row]
@@ -416,7 +541,8 @@ class QuaternionEstimator(Estimator):
                 self._emit(out, has_mag)
                 pending = False
             if not finite[name][row]:
-                self.ctx.count(f"nan_{name}")
+                if name != "gps":            # an outage's NaN fix is no fault of the data
+                    self.ctx.count(f"nan_{name}")
                 continue
             done = handlers[port](t, vals[name][row])
             pending = pending or bool(done)
@@ -438,14 +564,17 @@ class QuaternionEstimator(Estimator):
             return False
         st.omega_hat = w - st.b
         if dt > 0:
+            if st.gps.fresh(t, s):
+                # the direction of travel turns with the vehicle between fixes
+                st.gps.course += yaw_rate(st.q, st.omega_hat) * dt
             st.q = qm.propagate(st.q, st.omega_hat, dt)
             if st.accel_lp is not None:
                 # the low-passed specific force is fixed in the navigation frame: turn it with the body
                 st.accel_lp = qm.rotate_into_new_body(st.accel_lp, st.omega_hat, dt)
             self.predict(st.omega_hat, dt)
-        rest = st.rest.at_rest(t, s)
-        self.on_availability({"accel": not st.accel_gated, "mag": self._mag_available(t) and not st.mag.rejected,
-                              "rest": rest})
+        rest = self._at_rest(t)
+        self.on_availability({"accel": not st.accel_gated, "mag": self._mag_available(t),
+                              "course": self._course_available(t), "rest": rest})
         if rest and dt > 0:
             # at rest the gyro measures its bias: omega_m = b + n
             dx = self.correct("rest", _H_REST, w - st.b, s.rest_gyro_noise ** 2, dt, None)
@@ -465,6 +594,11 @@ class QuaternionEstimator(Estimator):
         if st.q is None:
             self._initialize(f)
             return
+        if st.heading_initialized and st.gps.fresh(t, s):
+            # a vehicle's own acceleration, from the GPS velocity: what is left is gravity
+            a_nav = gps_dynamic_acceleration(st.gps.speed_at(t), st.gps.course, st.gps.accel_along,
+                                             st.gps.accel_down, yaw_rate(st.q, st.omega_hat))
+            f = f - qm.quat_matrix(st.q).T @ a_nav
         # every sample enters the low-pass: dropping the large ones would bias its mean (a body shaken
         # along a tilted axis loses more samples on one side than on the other)
         if st.accel_lp is None or s.accel_filter_time <= 0:
@@ -510,9 +644,8 @@ class QuaternionEstimator(Estimator):
             return
         w = st.omega_hat
         rate = math.sqrt(float(w @ w))
-        if not st.mag.update(norm, math.atan2(v[2], hor), dt, rate, s):
-            self.ctx.count("mag_rejected")
-            return
+        r = st.mag.update(norm, math.atan2(v[2], hor), dt, rate, s)
+        st.mag_r = r
         nu = math.remainder(s.declination - math.atan2(v[1], v[0]), 2.0 * math.pi)
         st.mag_innovation = nu
         st.t_mag_used = t
@@ -520,9 +653,30 @@ class QuaternionEstimator(Estimator):
             # the innovation is exactly the rotation about NED down that aligns the field: apply it
             st.q = qm.rotate_about_down(st.q, nu)
             st.heading_initialized = True
-            self.reset_heading_variance(s.mag_noise ** 2 / dt)
+            self.reset_heading_variance(r / dt)
             return
-        dx = self.correct("mag", qm.mag_heading_jacobian(st.q), np.array([nu]), s.mag_noise ** 2, dt, "down")
+        dx = self.correct("mag", qm.mag_heading_jacobian(st.q), np.array([nu]), r, dt, "down")
+        st.q, st.b = qm.apply_correction(st.q, st.b, dx)
+
+    def _on_gps(self, t: float, g: np.ndarray) -> None:
+        st, s = self.st, self.s
+        course, speed, vn, ve, vd, valid = g.tolist()
+        if valid < 0.5:
+            return
+        dt = self._interval(t, st.gps.t_fix)
+        st.gps.update(t, speed, vn, ve, vd, s)
+        if st.q is None or speed < s.gps_min_speed or speed <= 0:
+            return
+        nu = math.remainder(course - body_x_heading(st.q), 2.0 * math.pi)
+        var = course_variance(speed, s)
+        st.gps.t_course_used = t
+        st.gps.course_r = var * dt
+        if not st.heading_initialized:
+            st.q = qm.rotate_about_down(st.q, nu)
+            st.heading_initialized = True
+            self.reset_heading_variance(var)
+            return
+        dx = self.correct("course", qm.mag_heading_jacobian(st.q), np.array([nu]), var * dt, dt, "down")
         st.q, st.b = qm.apply_correction(st.q, st.b, dx)
 
     def reset_heading_variance(self, var: float) -> None:
@@ -539,6 +693,14 @@ class QuaternionEstimator(Estimator):
     def _mag_available(self, t: float) -> bool:
         return self.st.heading_initialized and (t - self.st.t_mag_used) <= self.s.mag_timeout
 
+    def _course_available(self, t: float) -> bool:
+        return self.st.heading_initialized and (t - self.st.gps.t_course_used) <= self.s.gps_timeout
+
+    def _at_rest(self, t: float) -> bool:
+        st = self.st
+        moving = st.gps.fresh(t, self.s) and st.gps.speed >= self.s.gps_min_speed
+        return st.rest.at_rest(t, self.s) and not moving
+
     # ---- outputs --------------------------------------------------------------------------------
     def _emit(self, out: dict[str, list], has_mag: bool) -> None:
         st = self.st
@@ -546,8 +708,9 @@ class QuaternionEstimator(Estimator):
         out["t"].append(st.t_gyro)
         out["q"].append(st.q)
         out["bias"].append((st.b, P[3, 3], P[4, 4], P[5, 5]))
-        out["status"].append((float(st.rest.at_rest(st.t_gyro, self.s)), float(st.accel_gated),
-                              float(st.mag.rejected and has_mag), float(has_mag and self._mag_available(st.t_gyro)),
+        out["status"].append((float(self._at_rest(st.t_gyro)), float(st.accel_gated),
+                              st.mag.trust if has_mag else 0.0, float(has_mag and self._mag_available(st.t_gyro)),
+                              float(self._course_available(st.t_gyro)),
                               st.innovation_norm, st.mag_innovation, heading_sigma(P, st.q)))
 
     def _outputs(self, out: dict[str, list]) -> dict[str, Chunk]:
@@ -568,4 +731,4 @@ class QuaternionEstimator(Estimator):
     def state_metadata(self) -> dict[str, Any]:
         st = self.st
         return {"gyro_bias_rad_s": [float(x) for x in st.b], "mag_ref_norm_uT": st.mag.ref_norm,
-                "mag_ref_dip_rad": st.mag.ref_dip, "mag_new_fields_accepted": st.mag.accepted_new_fields}
+                "mag_ref_dip_rad": st.mag.ref_dip}

@@ -3,7 +3,7 @@
 The correction gain comes from the dual hybrid-function construction (design note sections 3 to 5,
 :func:`fusionkit.math.lq.observer_gain`) applied to the continuous-time linearization ``F, G`` of
 :mod:`fusionkit.models.quaternion` and the measurement rows in use (accelerometer tilt: 3 rows; heading:
-1 row; at rest, the gyro as a bias measurement: 3 rows). Recursive mode: horizon ``T`` = the time since
+1 row each for the magnetometer and the GPS course; at rest, the gyro as a bias measurement: 3 rows). Recursive mode: horizon ``T`` = the time since
 the last refresh, ``N = 1``, ``M = 2``, ``Sigma0 = Sigma_k``, ``Sigma_{k+1} := result.Sigma``: one
 Riccati step by hybrid functions.
 
@@ -13,7 +13,7 @@ density ``Rc`` equals ``Sigma H^T (Rc/dt)^-1 nu``.
 
 Refresh: the gain is recomputed every ``gain_refresh_steps`` gyro samples, and at once when the set of
 measurements in use changes (rest begins or ends, the magnetometer is rejected or comes back, the
-accelerometer is gated). Between refreshes the gain is carried along with the body rotation
+accelerometer is gated, GPS course fixes start or stop). Between refreshes the gain is carried along with the body rotation
 (``L_now = diag(M, M) L_ref M^T``, ``M = R_now^T R_ref``: the gain is fixed in the navigation frame,
 where it varies slowly, not in the body frame, where it turns at the body rate) and the accelerometer
 columns are scaled by ``Rc_ref / Rc`` for the dynamic-acceleration noise of each sample.
@@ -37,7 +37,8 @@ from ..models import quaternion as qm
 from ..node import NodeContext, Param
 from ._quaternion_common import COMMON_PARAMS, QuaternionEstimator, accel_noise_density, project_correction
 
-CHANNELS = ("accel", "mag", "rest")
+CHANNELS = ("accel", "mag", "course", "rest")
+_ONE_ROW = ("mag", "course")
 
 
 @dataclass
@@ -87,7 +88,12 @@ class QuaternionBplpo(QuaternionEstimator):
         if channel == "accel":
             return qm.accel_jacobian(q), accel_noise_density(s.gravity, s)
         if channel == "mag":
-            return qm.mag_heading_jacobian(q), s.mag_noise ** 2
+            # the noise density of the last sample: a disturbed field's larger noise enters Sigma too
+            r = self.st.mag_r
+            return qm.mag_heading_jacobian(q), r if r > 0 else s.mag_noise ** 2
+        if channel == "course":
+            r = self.st.gps.course_r
+            return qm.mag_heading_jacobian(q), r if r > 0 else s.gps_course_noise ** 2 + 1e-6
         H = np.zeros((3, 6))
         H[:, 3:] = np.eye(3)
         return H, s.rest_gyro_noise ** 2
@@ -114,7 +120,7 @@ class QuaternionBplpo(QuaternionEstimator):
         R_ref = qm.quat_matrix(st.q)
         col = 0
         for c in active:
-            e = 3 if c != "mag" else 1
+            e = 1 if c in _ONE_ROW else 3
             self.gains[c] = ChannelGain(gain.L[:, col:col + e].copy(), float(Rc[col, col]), R_ref)
             col += e
 
@@ -125,7 +131,7 @@ class QuaternionBplpo(QuaternionEstimator):
         g = self.gains[channel]
         M = qm.quat_matrix(self.st.q).T @ g.R_ref          # reference body axes -> current body axes
         L = np.vstack([M @ g.L[:3], M @ g.L[3:]])
-        if channel != "mag":
+        if channel not in _ONE_ROW:
             L = L @ M.T                                     # the residual is in body axes too
         dx = (dt_meas * g.Rc / r) * (L @ nu)
         if keep is not None:

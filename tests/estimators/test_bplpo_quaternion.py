@@ -34,8 +34,8 @@ def test_tumbling_through_pitch_90_with_a_magnet(magnet_sim, magnet_run):
     assert inc[late].max() < 1.0
     assert hd[late].max() < 5.0 and np.sqrt(np.mean(hd[late] ** 2)) < 1.0
     st = out["status"]
-    assert st.col("mag_rejected")[(st.t > 14.5) & (st.t < 18.5)].mean() > 0.95
-    assert st.col("mag_rejected")[st.t < 13.5].max() == 0.0
+    assert st.col("mag_trust")[(st.t > 14.5) & (st.t < 18.5)].max() < 0.05
+    assert st.col("mag_trust")[(st.t > 2.0) & (st.t < 13.5)].min() > 0.6
     # refreshed about every gain_refresh_steps samples, plus the changes of the measurement set
     n = len(out["attitude"])
     assert n / 8 <= node.refreshes < n / 8 + 200

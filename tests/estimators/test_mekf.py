@@ -7,8 +7,8 @@ import numpy as np
 import pytest
 
 from fusionkit.estimators._quaternion_common import (
-    STATUS, MagDisturbanceDetector, QuaternionSettings, RestDetector, accel_noise_density, default_params,
-    project_correction)
+    STATUS, MagFieldReference, QuaternionSettings, RestDetector, accel_noise_density, default_params,
+    mag_heading_noise_density, project_correction)
 from fusionkit.estimators.mekf import Mekf, inv_small
 from fusionkit.math import rotations as rot
 from fusionkit.node import NodeContext
@@ -65,19 +65,24 @@ def test_bias_converges_to_the_injected_bias(tumbling, tumbling_run):
     assert not at_rest[turning[np.searchsorted(tumbling.t, st.t)]].any()
 
 
-def test_magnet_is_rejected_and_heading_stays_bounded(magnet_sim):
+def test_magnet_lowers_trust_and_heading_stays_bounded(magnet_sim):
     node, out = run(Mekf, clean_field_params(Mekf), magnet_sim, 0.5)
     t, (tot, hd, inc) = attitude_errors(magnet_sim, out)
     st = out["status"]
+    trust = st.col("mag_trust")
     strong = (st.t > 14.5) & (st.t < 18.5)
-    assert st.col("mag_rejected")[strong].mean() > 0.95
-    assert st.col("mag_rejected")[st.t < 13.5].max() == 0.0
-    assert st.col("mag_rejected")[st.t > 20.0].max() == 0.0
-    assert hd[t > SETTLED].max() < 5.0         # the ramp-up below the thresholds pulls a little
+    assert trust[strong].max() < 0.05                      # the magnet (+75 % of the field) is hardly trusted
+    assert trust[(st.t > 2.0) & (st.t < 13.5)].min() > 0.6
+    # and again once it is gone (not fully: 5 s of a homogeneous field while turning moved the reference a little)
+    late = trust[st.t > 22.0]
+    assert late.min() > 0.1 and late[-1] > 1.5 * late[0]
+    assert st.col("mag_available")[st.t > 1.0].min() == 1.0    # never switched off
+    hs = st.col("heading_sigma")
+    assert hs[(st.t > 18.0) & (st.t < 19.0)].mean() > 1.25 * hs[(st.t > 12.0) & (st.t < 13.0)].mean()
+    assert hd[t > SETTLED].max() < 5.0
     assert inc[t > SETTLED].max() < 1.0
-    assert node.ctx.counters["mag_rejected"] > 0
-    # without rejection the same magnet pulls the heading far off: the test can fail
-    _, out_off = run(Mekf, clean_field_params(Mekf, mag_norm_threshold=100.0, mag_dip_threshold=math.pi), magnet_sim, 0.5)
+    # without the down-weighting the same magnet pulls the heading far off: the test can fail
+    _, out_off = run(Mekf, clean_field_params(Mekf, mag_disturbance_time=0.0), magnet_sim, 0.5)
     _, (_, hd_off, _) = attitude_errors(magnet_sim, out_off)
     assert hd_off[t > SETTLED].max() > 10.0
 
@@ -94,7 +99,8 @@ def test_window_length_does_not_change_results():
 def test_6d_mode_flags_drifting_heading(tumbling):
     _, out = run(Mekf, clean_field_params(Mekf), tumbling, 1.0, with_mag=False)
     st = out["status"]
-    assert st.col("mag_available").max() == 0.0 and st.col("mag_rejected").max() == 0.0
+    assert st.col("mag_available").max() == 0.0 and st.col("mag_trust").max() == 0.0
+    assert st.col("course_available").max() == 0.0
     t, (tot, hd, inc) = attitude_errors(tumbling, out)
     assert inc[t > SETTLED].max() < 1.0
     # heading is not observed: its uncertainty grows while moving (it only stays put at rest)
@@ -213,32 +219,63 @@ def test_rest_detector():
     assert not det2.at_rest(3.0, S)
 
 
-def test_mag_disturbance_detector_rejects_then_accepts():
-    det = MagDisturbanceDetector()
+def test_mag_heading_noise_density_formula():
     dip = math.radians(68.0)
-    for _ in range(10):
-        assert det.update(49.0, dip, 0.01, 0.0, S)
-    # a magnet: norm +30 %
-    assert not det.update(64.0, dip, 0.01, 0.0, S) and det.rejected
-    # still and consistent: the time does not count towards a new field, only the rejection limit does
-    n = int(S.mag_max_rejection_time / 0.01) - 3
-    assert not any(det.update(64.0, dip, 0.01, 0.0, S) for _ in range(n))
-    accepted = [det.update(64.0, dip, 0.01, 0.0, S) for _ in range(5)]
-    assert any(accepted) and det.accepted_new_fields == 1 and det.ref_norm == pytest.approx(64.0)
-    # a new homogeneous field while turning is accepted after mag_new_field_time
-    det2 = MagDisturbanceDetector()
-    det2.update(49.0, dip, 0.01, 0.0, S)
-    steps = int(S.mag_new_field_time / 0.01)
-    res = [det2.update(40.0, dip - 0.3, 0.01, 1.0, S) for _ in range(steps + 2)]
-    assert not any(res[:steps - 2]) and res[-1] and det2.accepted_new_fields == 1
+    s = QuaternionSettings.from_params(default_params(Mekf.params) | {"mag_noise": 0.3, "mag_disturbance_time": 30.0})
+    assert mag_heading_noise_density(49.0, dip, 49.0, dip, s) == pytest.approx(0.09)
+    # a 10 % norm change and 5 deg of dip: (0.1^2 + 0.0873^2) / cos(68 deg)^2 * 30 s added
+    extra = (0.01 + math.radians(5.0) ** 2) / math.cos(dip) ** 2 * 30.0
+    assert mag_heading_noise_density(53.9, dip + math.radians(5.0), 49.0, dip, s) == pytest.approx(0.09 + extra)
+
+
+def test_mag_field_reference_trust_is_continuous_and_adapts():
+    dip = math.radians(68.0)
+    def learnt():
+        r = MagFieldReference()
+        for _ in range(2000):            # 20 s of a clean field: the reference is learnt
+            r.update(49.0, dip, 0.01, 0.0, S)
+        return r
+
+    ref = learnt()
+    assert ref.trust == pytest.approx(1.0)
+    # a growing disturbance: trust falls monotonically, never to a hard zero
+    trusts = []
+    for k in range(1, 11):
+        for _ in range(100):            # each level held 1 s: the recent field (1 s low-pass) follows
+            ref.update(49.0 * (1 + 0.03 * k), dip, 0.01, 0.0, S)
+        trusts.append(ref.trust)
+    assert all(a > b for a, b in zip(trusts, trusts[1:])) and 0.0 < trusts[-1] < 0.1
+    # a magnet on the body, body still: the field is consistent but the reference stays (moves by < 2 % in 20 s)
+    still = learnt()
+    for _ in range(2000):
+        still.update(64.0, dip, 0.01, 0.0, S)
+    assert abs(still.ref_norm - 49.0) < 0.3 and still.trust < 0.1
+    # a new homogeneous field while turning: the reference moves to it over about mag_new_field_time
+    new = learnt()
+    n = int(S.mag_new_field_time / 0.01)
+    for _ in range(n // 4):
+        new.update(40.0, dip - 0.1, 0.01, 1.0, S)
+    assert 49.0 - 0.05 * 9.0 < new.ref_norm < 49.0         # 5 s: a passing disturbance moves it by < 5 %
+    for _ in range(n - n // 4):
+        new.update(40.0, dip - 0.1, 0.01, 1.0, S)
+    assert 40.0 < new.ref_norm < 49.0 - 0.3 * 9.0
+    for _ in range(3 * n):
+        new.update(40.0, dip - 0.1, 0.01, 1.0, S)
+    assert new.ref_norm == pytest.approx(40.0, abs=0.5) and new.trust > 0.9
+    # a field that changes while turning (a magnet on a turning body) is not consistent: no move
+    fixed = learnt()
+    for k in range(n):
+        fixed.update(64.0 + 10.0 * math.sin(2 * math.pi * 0.5 * k * 0.01), dip, 0.01, 1.0, S)
+    assert abs(fixed.ref_norm - 49.0) < 2.0
 
 
 def test_ports_params_and_status_type():
     assert Mekf.name == "mekf"
-    assert [p.name for p in Mekf.inputs] == ["gyro", "accel", "mag"] and not Mekf.inputs[2].required
+    assert [p.name for p in Mekf.inputs] == ["gyro", "accel", "mag", "gps"]
+    assert not Mekf.inputs[2].required and not Mekf.inputs[3].required
     assert [p.name for p in Mekf.outputs] == ["attitude", "bias", "status"]
     assert STATUS in Mekf.record_types and Mekf.outputs[2].types == (STATUS.name,)
-    assert {"rest", "accel_gated", "mag_rejected", "mag_available", "innovation_norm"} <= set(STATUS.columns)
+    assert {"rest", "accel_gated", "mag_trust", "mag_available", "course_available", "innovation_norm"} <= set(STATUS.columns)
     for p in Mekf.params:
         assert p.doc and (p.default is None or p.minimum is None or p.minimum <= p.default <= p.maximum)
 
