@@ -28,10 +28,12 @@ obtained (discrete Kalman update, or the dual hybrid-function construction). Eve
   mag_noise^2 / (the noise density used), 1 for a clean field, towards 0 for a disturbed one;
 * GPS (:class:`GpsAid`, optional ``gps`` port, for vehicles): the course over ground is a heading aid
   for the body x axis above ``gps_min_speed`` (variance (gps_velocity_noise / speed)^2 +
-  gps_course_noise^2, :func:`course_variance`), and the GPS velocity gives the dynamic acceleration that
-  is removed from the specific force before the tilt update (:func:`gps_dynamic_acceleration`:
-  along-track from the speed derivative, centripetal from speed x yaw rate, vertical from the down
-  velocity's derivative); while the GPS speed exceeds gps_min_speed the body is never at rest. With GPS
+  gps_course_noise^2, :func:`course_variance`), and the GPS velocity gives the dynamic acceleration: while
+  fixes arrive (and the heading is known) the tilt is updated once per fix interval, not per sample, with
+  gravity = (mean specific force over the interval, integrated in a gyro-stabilised frame) - R^T delta v /
+  T, the interval's mean acceleration from two fixes, which holds the along-track, centripetal and
+  vertical parts exactly, with no model and no lag (noise :func:`gps_tilt_noise_density`); while the GPS
+  speed exceeds gps_min_speed the body is never at rest. With GPS
   and no magnetometer the heading comes from the first course fix; the gyro bias, a state, is observable
   without standstill through gravity (roll, pitch axes) and the course (yaw) while the vehicle drives;
 * 6D mode: without a magnetometer or GPS course (port not connected, or no sample for ``mag_timeout`` /
@@ -391,35 +393,24 @@ def body_x_heading(q: np.ndarray) -> float:
     return math.atan2(2 * (x * y + w * z), 1 - 2 * (y * y + z * z))
 
 
-def yaw_rate(q: np.ndarray, omega: np.ndarray) -> float:
-    """Rate of turn about NED down (rad/s, clockwise seen from above) of a body at attitude q, body rate omega:
-    e_3^T R(q) omega."""
-    d = qm.mag_heading_jacobian(q)[0, :3]
-    return float(d @ omega)
+def gps_tilt_noise_density(T: float, s: QuaternionSettings) -> float:
+    """Direction noise density (rad^2 s) of the gravity measured over one GPS fix interval of T s.
 
-
-def gps_dynamic_acceleration(speed: float, course: float, accel_along: float, accel_down: float,
-                             turn_rate: float) -> np.ndarray:
-    """Acceleration of a vehicle in NED (m/s^2) from its GPS velocity: along-track a_t u, centripetal
-    V dc/dt (e_3 x u) with u = (cos c, sin c, 0) the direction of travel, and the vertical a_d.
-
-    d(V u)/dt = V' u + V c' (e_3 x u), e_3 x u = (-sin c, cos c, 0); c' is the rate of turn about down.
+    The mean acceleration delta v / T carries the noise of two velocity fixes (sqrt(2) gps_velocity_noise / T
+    per axis) and the mean specific force that of the accelerometer and the vehicle's vibration
+    (accel_noise^2 / T); as a direction, over g. Times T: a density, as every channel takes it.
     """
-    cc, sc = math.cos(course), math.sin(course)
-    vc = speed * turn_rate
-    return np.array([accel_along * cc - vc * sc, accel_along * sc + vc * cc, accel_down])
+    var = (2.0 * s.gps_velocity_noise ** 2 / (T * T) + s.accel_noise ** 2 / T) / s.gravity ** 2
+    return var * T
 
 
 @dataclass
 class GpsAid:
-    """The last valid GPS fix, the speed derivatives between fixes, and the course carried along since."""
+    """The last valid GPS fix (time, speed, NED velocity) and when its course was last used."""
 
     t_fix: float = math.nan
     speed: float = 0.0
-    vd: float = 0.0
-    accel_along: float = 0.0     # m/s^2, speed derivative over the last fix interval
-    accel_down: float = 0.0      # m/s^2, down-velocity derivative
-    course: float = 0.0          # rad, direction of travel, turned with the gyro's yaw rate since the fix
+    velocity: np.ndarray = field(default_factory=lambda: np.zeros(3))   # NED, m/s
     t_course_used: float = -math.inf
     course_r: float = math.nan   # noise density (rad^2 s) of the last course measurement: variance * interval
 
@@ -427,19 +418,8 @@ class GpsAid:
         return not math.isnan(self.t_fix) and t - self.t_fix <= s.gps_timeout
 
     def update(self, t: float, speed: float, vn: float, ve: float, vd: float, s: QuaternionSettings) -> None:
-        if self.fresh(t, s) and t > self.t_fix:
-            dt = t - self.t_fix
-            self.accel_along = (speed - self.speed) / dt
-            self.accel_down = (vd - self.vd) / dt
-        else:
-            self.accel_along = self.accel_down = 0.0
-        self.t_fix, self.speed, self.vd = t, speed, vd
-        if math.hypot(vn, ve) > 1e-6:
-            self.course = math.atan2(ve, vn)
-
-    def speed_at(self, t: float) -> float:
-        """Speed extrapolated from the last fix with the last speed derivative (m/s, >= 0)."""
-        return max(self.speed + self.accel_along * (t - self.t_fix), 0.0)
+        self.t_fix, self.speed = t, speed
+        self.velocity = np.array([vn, ve, vd])
 
 
 # ------------------------------------------------------------------------------------------------
@@ -461,6 +441,8 @@ class CommonState:
     dt_gyro: float = math.nan                    # last gyro interval, s
     accel_gated: bool = False
     accel_lp: np.ndarray | None = None           # low-passed specific force, current body axes, m/s^2
+    f_sum: np.ndarray = field(default_factory=lambda: np.zeros(3))   # integral of f dt since the last GPS fix,
+    f_time: float = 0.0                          # current body axes (m/s), and its duration (s)
     innovation_norm: float = 0.0
     mag_innovation: float = 0.0
     mag_r: float = math.nan                      # heading noise density of the last mag sample, rad^2 s
@@ -564,13 +546,12 @@ class QuaternionEstimator(Estimator):
             return False
         st.omega_hat = w - st.b
         if dt > 0:
-            if st.gps.fresh(t, s):
-                # the direction of travel turns with the vehicle between fixes
-                st.gps.course += yaw_rate(st.q, st.omega_hat) * dt
             st.q = qm.propagate(st.q, st.omega_hat, dt)
             if st.accel_lp is not None:
                 # the low-passed specific force is fixed in the navigation frame: turn it with the body
                 st.accel_lp = qm.rotate_into_new_body(st.accel_lp, st.omega_hat, dt)
+            if st.f_time > 0:
+                st.f_sum = qm.rotate_into_new_body(st.f_sum, st.omega_hat, dt)
             self.predict(st.omega_hat, dt)
         rest = self._at_rest(t)
         self.on_availability({"accel": not st.accel_gated, "mag": self._mag_available(t),
@@ -595,10 +576,12 @@ class QuaternionEstimator(Estimator):
             self._initialize(f)
             return
         if st.heading_initialized and st.gps.fresh(t, s):
-            # a vehicle's own acceleration, from the GPS velocity: what is left is gravity
-            a_nav = gps_dynamic_acceleration(st.gps.speed_at(t), st.gps.course, st.gps.accel_along,
-                                             st.gps.accel_down, yaw_rate(st.q, st.omega_hat))
-            f = f - qm.quat_matrix(st.q).T @ a_nav
+            # with GPS the tilt is updated at each fix from the interval means (_gps_tilt), whose dynamic
+            # acceleration the velocity difference gives exactly, not per sample
+            st.f_sum = st.f_sum + f * dt
+            st.f_time += dt
+            st.accel_gated = False
+            return
         # every sample enters the low-pass: dropping the large ones would bias its mean (a body shaken
         # along a tilted axis loses more samples on one side than on the other)
         if st.accel_lp is None or s.accel_filter_time <= 0:
@@ -658,13 +641,34 @@ class QuaternionEstimator(Estimator):
         dx = self.correct("mag", qm.mag_heading_jacobian(st.q), np.array([nu]), r, dt, "down")
         st.q, st.b = qm.apply_correction(st.q, st.b, dx)
 
+    def _gps_tilt(self, a_nav: np.ndarray, f_mean: np.ndarray, T: float) -> None:
+        """Tilt update from one GPS fix interval of T s: the mean specific force (gyro-stabilised, current body
+        axes) minus the mean acceleration a_nav = delta v / T (NED, exact for any manoeuvre) is gravity."""
+        st, s = self.st, self.s
+        y = f_mean - qm.quat_matrix(st.q).T @ a_nav
+        ln = math.sqrt(float(y @ y))
+        if abs(ln - s.gravity) > s.accel_gate or ln < 1e-9:
+            st.accel_gated = True
+            self.ctx.count("accel_gated")
+            return
+        y = y / ln
+        h = qm.accel_prediction(st.q)
+        st.innovation_norm = math.acos(max(-1.0, min(1.0, float(h @ y))))
+        dx = self.correct("accel", qm.accel_jacobian(st.q), y - h, gps_tilt_noise_density(T, s), T, "tilt")
+        st.q, st.b = qm.apply_correction(st.q, st.b, dx)
+
     def _on_gps(self, t: float, g: np.ndarray) -> None:
         st, s = self.st, self.s
         course, speed, vn, ve, vd, valid = g.tolist()
         if valid < 0.5:
             return
         dt = self._interval(t, st.gps.t_fix)
+        v_prev, t_prev, fresh = st.gps.velocity, st.gps.t_fix, st.gps.fresh(t, s)
         st.gps.update(t, speed, vn, ve, vd, s)
+        if fresh and st.q is not None and st.f_time > 0.5 * (t - t_prev):
+            self._gps_tilt((st.gps.velocity - v_prev) / (t - t_prev), st.f_sum / st.f_time, st.f_time)
+        st.f_sum = np.zeros(3)
+        st.f_time = 0.0
         if st.q is None or speed < s.gps_min_speed or speed <= 0:
             return
         nu = math.remainder(course - body_x_heading(st.q), 2.0 * math.pi)

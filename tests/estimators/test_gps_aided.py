@@ -8,7 +8,7 @@ import numpy as np
 import pytest
 
 from fusionkit.estimators._quaternion_common import (
-    GpsAid, QuaternionSettings, body_x_heading, course_variance, default_params, gps_dynamic_acceleration, yaw_rate)
+    GpsAid, QuaternionSettings, body_x_heading, course_variance, default_params, gps_tilt_noise_density)
 from fusionkit.estimators.bplpo_quaternion import QuaternionBplpo
 from fusionkit.estimators.mekf import Mekf
 from fusionkit.math import rotations as rot
@@ -68,24 +68,11 @@ def test_without_the_course_the_heading_is_lost(drive):
 def test_dynamic_acceleration_compensation_helps_the_tilt(drive):
     _, out = run_drive(Mekf, vehicle_params(Mekf), drive)
     _, _, inc, late = _scores(drive, out)
-    # gps_timeout 0: a fix is never fresh at an accelerometer sample, so nothing is compensated; the
-    # course still aids (applied at the fix itself)
+    # gps_timeout 0: a fix is never fresh at an accelerometer sample, so the tilt is updated per sample
+    # with no dynamic acceleration removed; the course still aids (applied at the fix itself)
     _, out_off = run_drive(Mekf, vehicle_params(Mekf, gps_timeout=0.0), drive)
     _, _, inc_off, _ = _scores(drive, out_off)
     assert np.sqrt(np.mean(inc[late] ** 2)) < 0.8 * np.sqrt(np.mean(inc_off[late] ** 2))
-
-
-def test_gps_dynamic_acceleration_matches_the_route_model():
-    route = tr.Route(tuple(tr.Segment(float(d), float(v), math.radians(h)) for d, v, h in SEGMENTS))
-    t = np.arange(0.0, 60.0, 0.01)
-    m = tr.evaluate(route, t)
-    course = np.arctan2(m.velocity_ned[:, 1], m.velocity_ned[:, 0])
-    rate = np.gradient(np.unwrap(course), t)
-    a = np.array([gps_dynamic_acceleration(v, c, dv, 0.0, r) for v, c, dv, r in
-                  zip(m.speed, course, m.speed_rate, rate)])
-    sel = m.speed > 1.0
-    # the route model's own d(velocity)/dt, horizontal part
-    np.testing.assert_allclose(a[sel, :2], m.accel_ned[sel, :2], atol=0.02)
 
 
 def test_pure_pieces():
@@ -93,10 +80,11 @@ def test_pure_pieces():
     assert course_variance(10.0, s) == pytest.approx((s.gps_velocity_noise / 10.0) ** 2 + s.gps_course_noise ** 2)
     q = rot.euler_to_quat(0.1, -0.2, 2.5)
     assert body_x_heading(q) == pytest.approx(2.5)
-    # a body turning about its own z axis, pitched: rate about NED down = cos(pitch) cos(roll) * wz
-    assert yaw_rate(q, np.array([0.0, 0.0, 0.3])) == pytest.approx(0.3 * math.cos(0.1) * math.cos(-0.2))
     g = GpsAid()
-    g.update(0.0, 10.0, 10.0, 0.0, 0.0, s)
     g.update(1.0, 12.0, 0.0, 12.0, -1.0, s)
-    assert (g.accel_along, g.accel_down, g.course) == pytest.approx((2.0, -1.0, math.pi / 2))
-    assert g.speed_at(1.5) == pytest.approx(13.0) and g.fresh(3.4, s) and not g.fresh(3.6, s)
+    assert g.velocity.tolist() == [0.0, 12.0, -1.0] and g.fresh(3.4, s) and not g.fresh(3.6, s)
+    # 1 s interval: two velocity noises and the accelerometer's, as a direction, times T
+    want = (2 * s.gps_velocity_noise ** 2 + s.accel_noise ** 2) / s.gravity ** 2
+    assert gps_tilt_noise_density(1.0, s) == pytest.approx(want)
+    assert gps_tilt_noise_density(2.0, s) == pytest.approx((2 * s.gps_velocity_noise ** 2 / 4 + s.accel_noise ** 2 / 2)
+                                                           / s.gravity ** 2 * 2.0)

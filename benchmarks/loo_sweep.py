@@ -1,0 +1,474 @@
+"""Leave-one-trial-out choice of the quaternion filters' parameters, and the out-of-sample figures.
+
+Two pools, one small physical grid each (:data:`GRIDS`):
+
+* ``broad``: the BROAD trials in ../shared/data/broad (handheld IMU, magnetometer) plus the simulated
+  experiment of tests/estimators/quaternion_sim.py (a tumbling body through pitch +-90 deg with a 5 s
+  magnet, scored after its first 10 s). Score: BROAD's total RMSE (deg) over the movement mask.
+* ``kitti``: the nine KITTI drives in ../shared/data/kitti with the Table 1 errors (turn-on gyro bias
+  3 deg/s included) and a 1 Hz GPS, seeds :data:`KITTI_SEEDS`; mekf with the ``gps`` input and no
+  magnetometer, the raw gyro (no bias window). Score: heading RMSE + roll SD + pitch SD (deg) after the
+  first 60 s (drives shorter than 60 s are reported, not scored).
+
+Leave one out: for each member, the grid point with the lowest mean score over the *other* members is
+chosen, and the member is scored with it (out of sample); the in-sample figure is the best single grid
+point on all members. The sweep runs mekf; bplpo with model quaternion is run at each fold's chosen
+point. vqf (BROAD, defaults) is measured in the same run. Per-run scores are cached in
+``benchmarks/results/loo_<pool>.json`` (delete it, or pass --fresh, to re-measure); with the cache the
+script only writes the tables.
+
+Usage::
+
+    nice -n 10 python3 benchmarks/loo_sweep.py broad [--workers 2]   # writes benchmarks/broad_quaternion.md
+    nice -n 10 python3 benchmarks/loo_sweep.py kitti [--workers 2]   # writes the KITTI section of accuracy.md
+"""
+
+from __future__ import annotations
+
+import argparse
+import datetime as _dt
+import functools
+import itertools
+import json
+import math
+import platform
+import subprocess
+import sys
+import time
+from concurrent.futures import ProcessPoolExecutor
+from pathlib import Path
+
+import numpy as np
+
+ROOT = Path(__file__).resolve().parents[1]
+DATA = ROOT.parent / "shared" / "data"
+RESULTS = ROOT / "benchmarks" / "results"
+sys.path.insert(0, str(ROOT))
+sys.path.insert(0, str(ROOT / "benchmarks"))
+
+_DEG = math.pi / 180.0
+KITTI_SEEDS = (1, 2, 3)
+SIM_NAME = "sim_tumbling_magnet"
+
+# A few values per parameter, each spanning its physical range (Param docs of _quaternion_common):
+GRIDS = {
+    "broad": {
+        # tilt/heading time constants: (accel_noise/g)/gyro_noise and mag_noise/gyro_noise
+        "gyro_noise": (0.01, 0.015),
+        "mag_noise": (0.2, 0.3, 0.5),
+        # how long a magnetic disturbance lasts: a magnet passed by (seconds) .. a magnet on the body (minutes)
+        "mag_disturbance_time": (10.0, 30.0, 100.0),
+    },
+    "kitti": {
+        # a car's unmodelled rate errors are far below a hand's (slower, smaller rates)
+        "gyro_noise": (0.003, 0.015),
+        # road vibration and the residual of the GPS dynamic-acceleration model (1 Hz, 0.5 s late)
+        "accel_noise": (0.2, 0.5, 1.0),
+        # sideslip and mounting misalignment: 1 to 3 deg
+        "gps_course_noise": (1.0 * _DEG, 3.0 * _DEG),
+    },
+}
+# not swept: the datasheet figure of Table 1 (turn-on bias, 1 sigma) is the bias prior for the KITTI runs
+KITTI_FIXED = {"gyro_bias_sigma0": 3.0 * _DEG}
+
+
+def grid_points(pool: str) -> list[dict]:
+    g = GRIDS[pool]
+    return [dict(zip(g, vals)) for vals in itertools.product(*g.values())]
+
+
+def key_of(point: dict) -> str:
+    return ",".join(f"{k}={point[k]:.6g}" for k in sorted(point))
+
+
+# ------------------------------------------------------------------------------------------ members
+
+
+def broad_members() -> list[str]:
+    files = sorted(p.stem for p in (DATA / "broad").iterdir() if p.suffix in (".hdf5", ".mat"))
+    return files + [SIM_NAME]
+
+
+def kitti_members() -> list[str]:
+    return sorted(p.name for p in (DATA / "kitti").glob("*_oxts") if p.is_dir())
+
+
+@functools.lru_cache(maxsize=2)
+def _broad_trial(name: str):
+    import broad_quaternion as bq
+    path = next(p for p in (DATA / "broad").iterdir() if p.stem == name)
+    return bq.load_trial(path)
+
+
+@functools.lru_cache(maxsize=1)
+def _sim():
+    from tests.estimators.quaternion_sim import simulate
+    return simulate(magnet_window=(14.0, 19.0))
+
+
+def _classes():
+    from fusionkit.estimators.bplpo_node import Bplpo
+    from fusionkit.estimators.mekf import Mekf
+    from fusionkit_peers.estimators import VqfEstimator
+    return {"mekf": (Mekf, {}), "bplpo_quaternion": (Bplpo, {"model": "quaternion"}), "vqf": (VqfEstimator, {})}
+
+
+def score_broad(name: str, est: str, point: dict) -> dict:
+    """(total, heading, inclination) RMSE, deg, of one estimator at one grid point on one member."""
+    import broad_quaternion as bq
+    cls, base = _classes()[est]
+    t0 = time.process_time()
+    if name == SIM_NAME:
+        from tests.estimators.quaternion_sim import DECL, SETTLED, errors_deg, run
+        sim = _sim()
+        params = {p.name: p.default for p in cls.params} | base | point
+        if est != "vqf":
+            params["declination"] = DECL
+        node, out = run(cls, params, sim, 0.5)
+        a = out["attitude"]
+        idx = np.searchsorted(sim.t, a.t)
+        errs = errors_deg(a.cols("qw", "qx", "qy", "qz"), sim.q[idx])
+        sel = a.t > SETTLED
+        vals = [float(np.sqrt(np.mean(e[sel] ** 2))) for e in errs]
+    else:
+        trial = _broad_trial(name)
+        q = bq.run_node(cls, trial, 5.0, base | point)
+        vals = list(bq.rmse(trial, q))
+    return {"total": vals[0], "heading": vals[1], "inclination": vals[2], "cpu_s": time.process_time() - t0}
+
+
+@functools.lru_cache(maxsize=4)
+def _kitti_streams(name: str, seed: int):
+    from fusionkit.node import NodeContext
+    from fusionkit.sources.kitti import KittiOxtsSource
+    params = {p.name: p.default for p in KittiOxtsSource.params} | {
+        "path": str(DATA / "kitti" / name), "inject_errors": True, "gps_rate": 1.0, "seed": seed}
+    src = KittiOxtsSource(params, NodeContext("car"))
+    return {k: src.stream(k) for k in ("gyro", "accel", "gps", "reference")}
+
+
+def score_kitti(name: str, est: str, point: dict, seed: int) -> dict:
+    """Heading RMSE, roll/pitch mean and SD (deg) after 60 s, and over the whole drive, of one run."""
+    from fusionkit.math.rotations import quat_to_euler
+    from fusionkit.node import NodeContext
+    from tests.estimators.quaternion_sim import errors_deg
+    cls, base = _classes()[est]
+    st = _kitti_streams(name, seed)
+    params = {p.name: p.default for p in cls.params} | base | KITTI_FIXED | point
+    node = cls(params, NodeContext(est))
+    t0 = time.process_time()
+    outs = []
+    t_all = st["gyro"].t
+    for t_end in np.arange(t_all[0] + 1.0, t_all[-1] + 2.0, 1.0):
+        chunk = {}
+        for k in ("gyro", "accel", "gps"):
+            c = st[k]
+            a, b = np.searchsorted(c.t, [t_end - 1.0, t_end])
+            chunk[k] = c.slice(int(a), int(b))
+        out = node.process(chunk, float(t_end))
+        if len(out["attitude"]):
+            outs.append(out["attitude"])
+    from fusionkit.records import Chunk
+    att = Chunk.concat(outs)
+    ref = st["reference"]
+    idx = np.searchsorted(ref.t, att.t)
+    q_est = att.cols("qw", "qx", "qy", "qz")
+    q_ref = ref.cols("qw", "qx", "qy", "qz")[idx]
+    _, hd, inc = errors_deg(q_est, q_ref)
+    e = quat_to_euler(q_est) - quat_to_euler(q_ref)
+    e = np.degrees(np.remainder(e + np.pi, 2 * np.pi) - np.pi)
+    res = {"cpu_s": time.process_time() - t0, "duration": float(att.t[-1] - att.t[0])}
+    for tag, sel in (("all", att.t >= 0.0), ("60", att.t > 60.0)):
+        if sel.sum() < 10:
+            continue
+        res[tag] = {"heading_rmse": float(np.sqrt(np.mean(hd[sel] ** 2))),
+                    "incl_rmse": float(np.sqrt(np.mean(inc[sel] ** 2))),
+                    "roll_mean": float(e[sel, 0].mean()), "roll_sd": float(e[sel, 0].std()),
+                    "pitch_mean": float(e[sel, 1].mean()), "pitch_sd": float(e[sel, 1].std())}
+    return res
+
+
+def kitti_score(r: dict) -> float:
+    w = r["60"]
+    return w["heading_rmse"] + w["roll_sd"] + w["pitch_sd"]
+
+
+# ------------------------------------------------------------------------------------------ runner
+
+
+def _task(args):
+    pool, name, est, point, seed = args
+    if pool == "broad":
+        return args, score_broad(name, est, point)
+    return args, score_kitti(name, est, point, seed)
+
+
+class Cache:
+    def __init__(self, path: Path, fresh: bool):
+        self.path = path
+        self.data = {} if fresh or not path.exists() else json.loads(path.read_text())
+
+    @staticmethod
+    def key(name, est, point, seed) -> str:
+        return f"{name}|{est}|{key_of(point)}|{seed}"
+
+    def get(self, *k):
+        return self.data.get(self.key(*k))
+
+    def put(self, value, *k):
+        self.data[self.key(*k)] = value
+
+    def save(self):
+        self.path.parent.mkdir(parents=True, exist_ok=True)
+        self.path.write_text(json.dumps(self.data, indent=0, sort_keys=True))
+
+
+def run_all(pool: str, tasks: list[tuple], cache: Cache, workers: int) -> None:
+    todo = [t for t in tasks if cache.get(*t[1:]) is None]
+    print(f"{pool}: {len(tasks)} runs, {len(todo)} to do", flush=True)
+    if not todo:
+        return
+    # longest first, so that two workers finish together
+    with ProcessPoolExecutor(max_workers=workers) as ex:
+        for i, (args, res) in enumerate(ex.map(_task, todo)):
+            cache.put(res, *args[1:])
+            cache.save()
+            print(f"  [{i + 1}/{len(todo)}] {args[1]} {args[2]} {key_of(args[3])} seed {args[4]}: "
+                  + (f"{res['total']:.2f}" if pool == "broad" else
+                     (f"{kitti_score(res):.2f}" if "60" in res else "(short)")), flush=True)
+
+
+def loo(members: list[str], points: list[dict], score) -> dict:
+    """For each member: the grid point chosen on the others (lowest mean score) and its key."""
+    out = {}
+    for m in members:
+        others = [o for o in members if o != m]
+        best = min(points, key=lambda p: np.mean([score(o, p) for o in others]))
+        out[m] = best
+    return out
+
+
+# ------------------------------------------------------------------------------------------ reports
+
+
+def machine() -> str:
+    try:
+        for line in subprocess.run(["lscpu"], capture_output=True, text=True).stdout.splitlines():
+            if line.startswith("Model name"):
+                return line.split(":", 1)[1].strip() + f", {subprocess.run(['nproc'], capture_output=True, text=True).stdout.strip()} cores"
+    except OSError:
+        pass
+    return platform.processor() or "unknown"
+
+
+def fmt3(r: dict) -> str:
+    return f"{r['total']:.2f} / {r['heading']:.2f} / {r['inclination']:.2f}"
+
+
+def broad_report(args, cache: Cache, members, points, started) -> list[str]:
+    def get(m, est, p):
+        return cache.get(m, est, p, 0)
+
+    chosen = loo(members, points, lambda m, p: get(m, "mekf", p)["total"])
+    insample = min(points, key=lambda p: np.mean([get(m, "mekf", p)["total"] for m in members]))
+    vqf = {m: get(m, "vqf", {}) for m in members}
+    rows, agg = [], {e: [] for e in ("mekf", "bplpo_quaternion", "vqf")}
+    for m in members:
+        rm, rb = get(m, "mekf", chosen[m]), get(m, "bplpo_quaternion", chosen[m])
+        rows.append((m, rm, rb, vqf[m], chosen[m]))
+        for e, r in (("mekf", rm), ("bplpo_quaternion", rb), ("vqf", vqf[m])):
+            agg[e].append(r)
+    real = [i for i, m in enumerate(members) if m != SIM_NAME]
+
+    def mean3(rs, idx):
+        return {k: float(np.mean([rs[i][k] for i in idx])) for k in ("total", "heading", "inclination")}
+
+    lines = [
+        "# BROAD: quaternion estimators against peers, out of sample",
+        "",
+        f"Command: `nice -n 10 python3 benchmarks/loo_sweep.py broad --workers {args.workers}` "
+        f"(per-run scores cached in `benchmarks/results/loo_broad.json`)  ",
+        f"Date: {started:%Y-%m-%d %H:%M} UTC; machine: {machine()} (shared with other work); Python "
+        f"{platform.python_version()}.",
+        "",
+        "Metric (BROAD's `calculateRMSE`): q_err = q_est * inv(q_ref); total = 2 acos|w|, heading = 2 atan(|z/w|), "
+        "inclination = 2 acos(sqrt(w^2 + z^2)); RMSE over the movement samples, deg. The simulated member "
+        f"(`{SIM_NAME}`: tests/estimators/quaternion_sim.py, a body tumbling through pitch +-90 deg with a magnet for 5 s) "
+        "is scored after its first 10 s.",
+        "",
+        "**Out of sample (leave one trial out):** each row's mekf and bplpo-quaternion parameters were chosen, "
+        "from the grid below, as the point with the lowest mean total RMSE of mekf over the *other* members "
+        "(8 BROAD trials + the simulation, or the 9 BROAD trials for the simulation's own row); vqf runs at its "
+        "defaults, measured in the same run.",
+        "",
+        "| member | mekf (LOO) | bplpo quaternion (LOO) | vqf (defaults) | mekf - vqf total | chosen without it |",
+        "|---|---|---|---|---|---|",
+    ]
+    for m, rm, rb, rv, p in rows:
+        lines.append(f"| {m} | {fmt3(rm)} | {fmt3(rb)} | {fmt3(rv)} | {rm['total'] - rv['total']:+.2f} | `{key_of(p)}` |")
+    mm, mb, mv = mean3(agg["mekf"], real), mean3(agg["bplpo_quaternion"], real), mean3(agg["vqf"], real)
+    lines.append(f"| **mean of the {len(real)} BROAD trials** | **{fmt3(mm)}** | **{fmt3(mb)}** | **{fmt3(mv)}** | "
+                 f"{mm['total'] - mv['total']:+.2f} | |")
+    worst = max(rows[i][1]["total"] - rows[i][3]["total"] for i in real)
+    lines += [
+        "",
+        "Targets (out of sample, BROAD trials): mean total <= 2.0 deg: "
+        f"{'met' if mm['total'] <= 2.0 else 'missed'} ({mm['total']:.2f}); no trial more than 1 deg worse than vqf: "
+        f"{'met' if worst <= 1.0 else 'missed'} (worst {worst:+.2f}); mean inclination <= vqf's: "
+        f"{'met' if mm['inclination'] <= mv['inclination'] else 'missed'} ({mm['inclination']:.2f} vs {mv['inclination']:.2f}).",
+        "",
+        "## In sample (labelled: chosen on every member, so optimistic)",
+        "",
+        f"Best single grid point on all {len(members)} members: `{key_of(insample)}` (these are the shipped defaults "
+        "if every fold chose it too; see below).",
+        "",
+        "| member | mekf (in sample) | vqf |",
+        "|---|---|---|",
+    ]
+    ins = [get(m, "mekf", insample) for m in members]
+    for m, r in zip(members, ins):
+        lines.append(f"| {m} | {fmt3(r)} | {fmt3(vqf[m])} |")
+    lines.append(f"| **mean of the {len(real)} BROAD trials** | **{fmt3(mean3(ins, real))}** | **{fmt3(mv)}** |")
+    lines += ["", "## The grid (mekf, mean total RMSE over the 9 BROAD trials / the simulation, deg)", "",
+              "| point | BROAD mean total | simulation total |", "|---|---|---|"]
+    for p in points:
+        lines.append(f"| `{key_of(p)}` | {np.mean([get(m, 'mekf', p)['total'] for m in members if m != SIM_NAME]):.2f} | "
+                     f"{get(SIM_NAME, 'mekf', p)['total']:.2f} |")
+    cpu = {e: sum(r["cpu_s"] for r in agg[e]) for e in agg}
+    lines += ["", f"CPU time of the out-of-sample runs (s): " + ", ".join(f"{e} {v:.0f}" for e, v in cpu.items()),
+              "", "Every parameter not in the grid is at its default (fusionkit/estimators/_quaternion_common.py, "
+              "each with its physical argument in the Param doc)."]
+    return lines
+
+
+def kitti_report(args, cache: Cache, members, points, started) -> list[str]:
+    def runs(m, est, p):
+        return [cache.get(m, est, p, s) for s in KITTI_SEEDS]
+
+    scored = [m for m in members if "60" in runs(m, "mekf", points[0])[0]]
+
+    def score(m, p):
+        return float(np.mean([kitti_score(r) for r in runs(m, "mekf", p)]))
+
+    chosen = loo(scored, points, score)
+    # a drive too short to be scored is run with the point chosen on all scored drives
+    everywhere = min(points, key=lambda p: np.mean([score(m, p) for m in scored]))
+    for m in members:
+        chosen.setdefault(m, everywhere)
+    lines = [
+        "<!-- loo_sweep kitti: begin (written by benchmarks/loo_sweep.py kitti; do not edit by hand) -->",
+        "## KITTI: the GPS-aided quaternion filters, out of sample",
+        "",
+        f"Command: `nice -n 10 python3 benchmarks/loo_sweep.py kitti --workers {args.workers}` (per-run scores cached "
+        "in `benchmarks/results/loo_kitti.json`)  ",
+        f"Date: {started:%Y-%m-%d %H:%M} UTC; machine: {machine()} (shared); Python {platform.python_version()}.",
+        "",
+        "Each drive of `../shared/data/kitti` with the Table 1 errors injected by `kitti_oxts` (gyro turn-on bias "
+        "3 deg/s 1 sigma included, white noise, bias instability; accelerometer noise and turn-on bias 0.02 g), a "
+        f"1 Hz GPS (0.1 m/s velocity noise), error seeds {', '.join(map(str, KITTI_SEEDS))}. mekf and bplpo "
+        "`model: quaternion` take the raw gyro (no bias window), the accelerometer and the `gps` record (course as "
+        "heading aid above 2 m/s, GPS dynamic acceleration); no magnetometer. The gyro bias is estimated online "
+        "(prior 3 deg/s, the datasheet figure); **the accelerometer bias is not estimated**, so the roll and pitch "
+        "means carry it (0.02 g is 1.15 deg at 1 sigma) and the targets are on the SDs. Errors against the OXTS "
+        "attitude after the first 60 s (heading RMSE; roll and pitch: mean and SD of the Euler error), mean over "
+        "the seeds.",
+        "",
+        "**Out of sample (leave one drive out):** each drive's parameters were chosen as the grid point with the "
+        "lowest mean of heading RMSE + roll SD + pitch SD of mekf over the *other* drives. "
+        "2011_09_26_drive_0001 lasts 11 s: it has no 'after 60 s', is not scored, runs with the point chosen on all "
+        "scored drives, and is shown over its whole length.",
+        "",
+        "| drive | window | mekf heading RMSE | mekf roll mean / SD | mekf pitch mean / SD | bplpo-q heading RMSE | "
+        "bplpo-q roll SD / pitch SD | chosen without it |",
+        "|---|---|---|---|---|---|---|---|",
+    ]
+    agg = {"mekf": [], "bplpo_quaternion": []}
+    for m in members:
+        p = chosen[m]
+        tag = "60" if m in scored else "all"
+        rm = [r[tag] for r in runs(m, "mekf", p)]
+        rb = [r[tag] for r in runs(m, "bplpo_quaternion", p)]
+        a = {k: float(np.mean([r[k] for r in rm])) for k in rm[0]}
+        b = {k: float(np.mean([r[k] for r in rb])) for k in rb[0]}
+        if m in scored:
+            agg["mekf"].append(a)
+            agg["bplpo_quaternion"].append(b)
+        lines.append(f"| {m.replace('_oxts', '')} | {'60 s:' if tag == '60' else 'whole'} | {a['heading_rmse']:.2f} | "
+                     f"{a['roll_mean']:+.2f} / {a['roll_sd']:.2f} | {a['pitch_mean']:+.2f} / {a['pitch_sd']:.2f} | "
+                     f"{b['heading_rmse']:.2f} | {b['roll_sd']:.2f} / {b['pitch_sd']:.2f} | `{key_of(p)}` |")
+    for e in agg:
+        agg[e] = {k: float(np.mean([r[k] for r in agg[e]])) for k in agg[e][0]}
+    a, b = agg["mekf"], agg["bplpo_quaternion"]
+    lines.append(f"| **mean of the {len(scored)} scored drives** | 60 s: | **{a['heading_rmse']:.2f}** | "
+                 f"{a['roll_mean']:+.2f} / **{a['roll_sd']:.2f}** | {a['pitch_mean']:+.2f} / **{a['pitch_sd']:.2f}** | "
+                 f"**{b['heading_rmse']:.2f}** | **{b['roll_sd']:.2f} / {b['pitch_sd']:.2f}** | |")
+    worst_h = max(float(np.mean([r["60"]["heading_rmse"] for r in runs(m, "mekf", chosen[m])])) for m in scored)
+    worst_sd = max(max(float(np.mean([r["60"]["roll_sd"] for r in runs(m, "mekf", chosen[m])])),
+                       float(np.mean([r["60"]["pitch_sd"] for r in runs(m, "mekf", chosen[m])]))) for m in scored)
+    lines += [
+        "",
+        f"Targets (out of sample, mekf): heading RMSE <= 2 deg: {'met' if worst_h <= 2.0 else 'missed'} on every "
+        f"scored drive (worst {worst_h:.2f}); roll and pitch SD <= 1 deg: {'met' if worst_sd <= 1.0 else 'missed'} "
+        f"(worst {worst_sd:.2f}).",
+        "",
+        f"In sample (labelled): the best single point on all scored drives, `{key_of(everywhere)}`, gives a mean "
+        f"heading RMSE of {np.mean([np.mean([r['60']['heading_rmse'] for r in runs(m, 'mekf', everywhere)]) for m in scored]):.2f} deg "
+        "(mekf). The grid (mean over scored drives and seeds of heading RMSE + roll SD + pitch SD, deg):",
+        "",
+        "| point | score |", "|---|---|",
+    ]
+    for p in points:
+        lines.append(f"| `{key_of(p)}` | {np.mean([score(m, p) for m in scored]):.2f} |")
+    lines += ["", "<!-- loo_sweep kitti: end -->"]
+    return lines
+
+
+def main(argv=None) -> int:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("pool", choices=("broad", "kitti"))
+    ap.add_argument("--workers", type=int, default=2)
+    ap.add_argument("--fresh", action="store_true", help="ignore the cache")
+    ap.add_argument("--report-only", action="store_true", help="write the tables from the cache")
+    args = ap.parse_args(argv)
+    started = _dt.datetime.now(_dt.timezone.utc)
+    cache = Cache(RESULTS / f"loo_{args.pool}.json", args.fresh)
+    points = grid_points(args.pool)
+    if args.pool == "broad":
+        members = broad_members()
+        tasks = [("broad", m, "vqf", {}, 0) for m in members]
+        tasks += [("broad", m, "mekf", p, 0) for p in points for m in members]
+    else:
+        members = kitti_members()
+        tasks = [("kitti", m, "mekf", p, s) for p in points for m in members for s in KITTI_SEEDS]
+    if not args.report_only:
+        run_all(args.pool, tasks, cache, args.workers)
+        # bplpo quaternion at each fold's chosen point (and at the in-sample point)
+        if args.pool == "broad":
+            chosen = loo(members, points, lambda m, p: cache.get(m, "mekf", p, 0)["total"])
+            tasks = [("broad", m, "bplpo_quaternion", chosen[m], 0) for m in members]
+        else:
+            def sc(m, p):
+                return float(np.mean([kitti_score(cache.get(m, "mekf", p, s)) for s in KITTI_SEEDS]))
+            scored = [m for m in members if "60" in cache.get(m, "mekf", points[0], KITTI_SEEDS[0])]
+            chosen = loo(scored, points, sc)
+            everywhere = min(points, key=lambda p: np.mean([sc(m, p) for m in scored]))
+            tasks = [("kitti", m, "bplpo_quaternion", chosen.get(m, everywhere), s) for m in members for s in KITTI_SEEDS]
+        run_all(args.pool, tasks, cache, args.workers)
+    if args.pool == "broad":
+        (ROOT / "benchmarks" / "broad_quaternion.md").write_text("\n".join(broad_report(args, cache, members, points, started)) + "\n")
+    else:
+        md = ROOT / "benchmarks" / "accuracy.md"
+        section = "\n".join(kitti_report(args, cache, members, points, started))
+        text = md.read_text() if md.exists() else ""
+        b, e = "<!-- loo_sweep kitti: begin", "<!-- loo_sweep kitti: end -->"
+        if b in text and e in text:
+            text = text[:text.index(b)] + section + text[text.index(e) + len(e):]
+        else:
+            text = text.rstrip("\n") + "\n\n" + section + "\n"
+        md.write_text(text)
+    print("written", flush=True)
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
