@@ -53,8 +53,9 @@ SIM_NAME = "sim_tumbling_magnet"
 # A few values per parameter, each spanning its physical range (Param docs of _quaternion_common):
 GRIDS = {
     "broad": {
-        # tilt/heading time constants: (accel_noise/g)/gyro_noise and mag_noise/gyro_noise
-        "gyro_noise": (0.01, 0.015),
+        # one value: the unmodelled rate errors of a hand-moved MEMS IMU (Param doc); the time constants
+        # are then set by the two below: heading mag_noise / gyro_noise = 13, 20 or 33 s
+        "gyro_noise": (0.015,),
         "mag_noise": (0.2, 0.3, 0.5),
         # how long a magnetic disturbance lasts: a magnet passed by (seconds) .. a magnet on the body (minutes)
         "mag_disturbance_time": (10.0, 30.0, 100.0),

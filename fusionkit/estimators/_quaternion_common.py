@@ -437,6 +437,7 @@ class CommonState:
     t_gyro: float = math.nan                     # time of the last gyro / accel / mag sample, s
     t_accel: float = math.nan
     t_mag: float = math.nan
+    t_heading: float = math.nan
     t_mag_used: float = -math.inf
     dt_gyro: float = math.nan                    # last gyro interval, s
     accel_gated: bool = False
@@ -455,7 +456,8 @@ GYRO_PORT = 0
 ACCEL_PORT = 1
 MAG_PORT = 2
 GPS_PORT = 3
-PRIORITY = ("gyro", "accel", "mag", "gps")
+HEADING_PORT = 4
+PRIORITY = ("gyro", "accel", "mag", "gps", "mag_heading")
 _H_REST = np.hstack([np.zeros((3, 3)), np.eye(3)])
 
 
@@ -473,6 +475,10 @@ class QuaternionEstimator(Estimator):
         Port("gps", ("gps",), required=False,
              doc="GPS velocity (vehicles, optional): course as heading aid of body x, velocity for the dynamic "
                  "acceleration; valid flag honoured"),
+        Port("mag_heading", ("heading",), required=False,
+             doc="a heading of body x computed by another node (a calibrated, tilt-compensated magnetometer "
+                 "heading: tilt_heading, heading_swing), used like the magnetometer with noise density "
+                 "mag_noise; valid flag honoured"),
     )
     outputs = (
         Port("attitude", ("attitude",), doc="attitude, body FRD relative to NED, one record per gyro sample"),
@@ -514,8 +520,8 @@ class QuaternionEstimator(Estimator):
         times = {k: c.t.tolist() for k, c in chunks.items()}
         out: dict[str, list] = {"t": [], "q": [], "bias": [], "status": []}
         pending = False
-        has_mag = "mag" in chunks
-        handlers = (self._on_gyro, self._on_accel, self._on_mag, self._on_gps)
+        has_mag = "mag" in chunks or "mag_heading" in chunks
+        handlers = (self._on_gyro, self._on_accel, self._on_mag, self._on_gps, self._on_heading)
         for port, row in zip(ports.tolist(), rows.tolist()):
             name = PRIORITY[port]
             t = times[name][row]
@@ -523,7 +529,7 @@ class QuaternionEstimator(Estimator):
                 self._emit(out, has_mag)
                 pending = False
             if not finite[name][row]:
-                if name != "gps":            # an outage's NaN fix is no fault of the data
+                if name not in ("gps", "mag_heading"):     # an outage's NaN is no fault of the data
                     self.ctx.count(f"nan_{name}")
                 continue
             done = handlers[port](t, vals[name][row])
@@ -641,6 +647,23 @@ class QuaternionEstimator(Estimator):
         dx = self.correct("mag", qm.mag_heading_jacobian(st.q), np.array([nu]), r, dt, "down")
         st.q, st.b = qm.apply_correction(st.q, st.b, dx)
 
+    def _on_heading(self, t: float, h: np.ndarray) -> None:
+        st, s = self.st, self.s
+        heading, valid = float(h[0]), float(h[1])
+        dt = self._interval(t, st.t_heading)
+        st.t_heading = t
+        if valid < 0.5 or st.q is None:
+            return
+        nu = math.remainder(heading - body_x_heading(st.q), 2.0 * math.pi)
+        st.t_mag_used = t
+        if not st.heading_initialized:
+            st.q = qm.rotate_about_down(st.q, nu)
+            st.heading_initialized = True
+            self.reset_heading_variance(s.mag_noise ** 2 / dt)
+            return
+        dx = self.correct("mag", qm.mag_heading_jacobian(st.q), np.array([nu]), s.mag_noise ** 2, dt, "down")
+        st.q, st.b = qm.apply_correction(st.q, st.b, dx)
+
     def _gps_tilt(self, a_nav: np.ndarray, f_mean: np.ndarray, T: float) -> None:
         """Tilt update from one GPS fix interval of T s: the mean specific force (gyro-stabilised, current body
         axes) minus the mean acceleration a_nav = delta v / T (NED, exact for any manoeuvre) is gravity."""
@@ -713,7 +736,7 @@ class QuaternionEstimator(Estimator):
         out["q"].append(st.q)
         out["bias"].append((st.b, P[3, 3], P[4, 4], P[5, 5]))
         out["status"].append((float(self._at_rest(st.t_gyro)), float(st.accel_gated),
-                              st.mag.trust if has_mag else 0.0, float(has_mag and self._mag_available(st.t_gyro)),
+                              st.mag.trust, float(has_mag and self._mag_available(st.t_gyro)),
                               float(self._course_available(st.t_gyro)),
                               st.innovation_norm, st.mag_innovation, heading_sigma(P, st.q)))
 

@@ -65,6 +65,22 @@ def test_without_the_course_the_heading_is_lost(drive):
     assert np.sqrt(np.mean(hd[late] ** 2)) > 10.0
 
 
+def test_a_heading_input_aids_like_the_magnetometer(drive):
+    # a heading of body x from another node (here: the truth + 2 deg noise at 10 Hz), no GPS at all
+    rng = np.random.default_rng(5)
+    k = np.arange(0, len(drive.t), 5)
+    psi = rot.quat_to_euler(drive.q[k])[:, 2] + math.radians(2.0) * rng.standard_normal(len(k))
+    values = np.column_stack([psi, np.ones(len(k)), np.full(len(k), 2.0)])
+    values[(drive.t[k] > 80.0) & (drive.t[k] < 90.0), 1] = 0.0          # invalid for 10 s: skipped
+    # mag_noise 0.05 rad sqrt(s): this heading is far cleaner than an indoor magnetometer (2 deg at 10 Hz is
+    # 0.011 rad sqrt(s)); at the default 0.3 the car's uncompensated turns (no GPS) tilt it more
+    _, out = run_drive(Mekf, vehicle_params(Mekf, mag_noise=0.05), drive, gps=False, heading=(drive.t[k], values))
+    _, hd, _, late = _scores(drive, out)
+    assert np.sqrt(np.mean(hd[late] ** 2)) < 1.0
+    st = out["status"]
+    assert st.col("course_available").max() == 0.0 and st.col("mag_available")[st.t > 1.0].mean() > 0.9
+
+
 def test_dynamic_acceleration_compensation_helps_the_tilt(drive):
     _, out = run_drive(Mekf, vehicle_params(Mekf), drive)
     _, _, inc, late = _scores(drive, out)

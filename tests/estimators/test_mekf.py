@@ -271,7 +271,7 @@ def test_mag_field_reference_trust_is_continuous_and_adapts():
 
 def test_ports_params_and_status_type():
     assert Mekf.name == "mekf"
-    assert [p.name for p in Mekf.inputs] == ["gyro", "accel", "mag", "gps"]
+    assert [p.name for p in Mekf.inputs] == ["gyro", "accel", "mag", "gps", "mag_heading"]
     assert not Mekf.inputs[2].required and not Mekf.inputs[3].required
     assert [p.name for p in Mekf.outputs] == ["attitude", "bias", "status"]
     assert STATUS in Mekf.record_types and Mekf.outputs[2].types == (STATUS.name,)

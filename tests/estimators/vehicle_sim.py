@@ -16,7 +16,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from fusionkit.node import NodeContext
-from fusionkit.records import ACCEL, GPS, GYRO, Chunk
+from fusionkit.records import ACCEL, GPS, GYRO, HEADING, Chunk
 from fusionkit.sim import sensors as sn
 from fusionkit.sim import trajectory as tr
 from fusionkit.units import STANDARD_GRAVITY
@@ -62,16 +62,22 @@ def simulate_drive(seed: int = 1, initial_heading_deg: float = 30.0) -> Drive:
     return Drive(t, truth.quat, gyro, accel, t_gps, gps, gyro_bias, ae.turn_on_bias)
 
 
-def run_drive(cls, params, drive: Drive, window: float = 1.0):
-    """Drive a node over the simulated drive in windows (gyro, accel, gps; no magnetometer)."""
+def run_drive(cls, params, drive: Drive, window: float = 1.0, gps: bool = True, heading=None):
+    """Drive a node over the simulated drive in windows (gyro, accel, gps unless told; no magnetometer).
+
+    heading: optional (t, values (m, 3)) of a ``heading`` record stream for the ``mag_heading`` port."""
     node = cls(params, NodeContext(cls.name))
     outs: dict[str, list] = {}
     for t_end in np.arange(window, drive.t[-1] + 2 * window, window):
         a, b = np.searchsorted(drive.t, [t_end - window, t_end])
         c, d = np.searchsorted(drive.t_gps, [t_end - window, t_end])
         inputs = {"gyro": Chunk(GYRO, drive.t[a:b], drive.gyro[a:b]),
-                  "accel": Chunk(ACCEL, drive.t[a:b], drive.accel[a:b]),
-                  "gps": Chunk(GPS, drive.t_gps[c:d], drive.gps[c:d])}
+                  "accel": Chunk(ACCEL, drive.t[a:b], drive.accel[a:b])}
+        if gps:
+            inputs["gps"] = Chunk(GPS, drive.t_gps[c:d], drive.gps[c:d])
+        if heading is not None:
+            e, f = np.searchsorted(heading[0], [t_end - window, t_end])
+            inputs["mag_heading"] = Chunk(HEADING, heading[0][e:f], heading[1][e:f])
         for k, ch in node.process(inputs, float(t_end)).items():
             if len(ch):
                 outs.setdefault(k, []).append(ch)
