@@ -4,7 +4,9 @@ Runs fusionkit's ``mekf`` and ``bplpo_quaternion`` and the peers ``vqf``, ``imuf
 (plugins/fusionkit-peers) on every trial, each through its node interface (``process`` in windows), and
 scores them with the dataset's own metric (Laidig et al., Data 2021): ``q_err = q_est * inv(q_ref)``;
 total = 2 acos|w|; heading = 2 atan(|z/w|); inclination = 2 acos(sqrt(w^2 + z^2)); RMSE over the
-``movement`` samples, NaN rows ignored, degrees. Writes ``benchmarks/broad_quaternion.md``.
+``movement`` samples, NaN rows ignored, degrees: every estimator at its defaults, in sample. Writes the
+tables to ``--out`` when given; ``benchmarks/broad_quaternion.md`` itself (the out-of-sample figures) is
+written by ``benchmarks/loo_sweep.py broad``, which uses this module's loader, runner and metric.
 
 Frames: BROAD's IMU frame has z up (accelerometer about +9.81 at rest) and its reference is ENU. The
 sensor data is turned into body FRD (x, -y, -z) and the reference into FRD relative to NED; the error
@@ -14,7 +16,7 @@ three error angles unchanged (heading uses |z| only).
 Usage::
 
     nice python3 benchmarks/broad_quaternion.py [--trials 01 07 ...] [--estimators mekf vqf ...]
-                                                  [--window 5] [--out benchmarks/broad_quaternion.md]
+                                                  [--window 5] [--out /tmp/broad_defaults.md]
 """
 
 from __future__ import annotations
@@ -174,7 +176,7 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--trials", nargs="*", help="trial number prefixes (default: all in the folder)")
     ap.add_argument("--estimators", nargs="*", default=["mekf", "bplpo_quaternion", "vqf", "imufusion", "madgwick"])
     ap.add_argument("--window", type=float, default=5.0, help="window length, s")
-    ap.add_argument("--out", default=str(ROOT / "benchmarks" / "broad_quaternion.md"))
+    ap.add_argument("--out", default=None, help="write the Markdown tables here (default: print only)")
     args = ap.parse_args(argv[1:])
     if not DATA.is_dir():
         print(f"BROAD data not found at {DATA}", file=sys.stderr)
@@ -198,8 +200,9 @@ def main(argv: list[str] | None = None) -> int:
             results[e][p.stem] = rmse(trial, q)
             print(f"{p.stem:42s} {e:18s} " + " ".join(f"{v:6.2f}" for v in results[e][p.stem])
                   + f"   {timing[e][p.stem]:6.1f} s", flush=True)
-    write_report(Path(args.out), results, timing, trials, groups, ["python3", "benchmarks/broad_quaternion.py", *argv[1:]],
-                 started)
+    if args.out:
+        write_report(Path(args.out), results, timing, trials, groups,
+                     ["python3", "benchmarks/broad_quaternion.py", *argv[1:]], started)
     for e, g in group_means(results, trials, groups).items():
         print(e, {k: tuple(round(x, 2) for x in v) for k, v in g.items()})
     return 0

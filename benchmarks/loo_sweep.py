@@ -61,10 +61,12 @@ GRIDS = {
         "mag_disturbance_time": (10.0, 30.0, 100.0),
     },
     "kitti": {
-        # a car's unmodelled rate errors are far below a hand's (slower, smaller rates)
-        "gyro_noise": (0.003, 0.015),
-        # road vibration and the residual of the GPS dynamic-acceleration model (1 Hz, 0.5 s late)
-        "accel_noise": (0.2, 0.5, 1.0),
+        # a car's unmodelled rate errors are far below a hand's (slower, smaller rates): from the gyro's
+        # white noise (0.05 deg/s/sqrt(Hz) = 0.001) to the handheld default
+        "gyro_noise": (0.001, 0.003, 0.015),
+        # road vibration and what the per-fix gravity measurement leaves (velocity noise over 1 s, a body
+        # that pitches and rolls on its suspension within the interval)
+        "accel_noise": (0.5, 1.0, 2.0),
         # sideslip and mounting misalignment: 1 to 3 deg
         "gps_course_noise": (1.0 * _DEG, 3.0 * _DEG),
     },

@@ -50,6 +50,23 @@ nodes:
   ekf:
     plugin: ekf
     inputs: *aided
+  mekf_gps:
+    # The GPS-aided quaternion filter: the raw gyro (no bias window: the gyro bias is a state, estimated
+    # online while driving, observable through gravity and the course as the car turns; prior 3 deg/s,
+    # the Table 1 turn-on bias), the raw accelerometer (one gravity update per GPS fix: the interval's
+    # mean specific force minus the mean acceleration delta v / T from two fixes, which holds the
+    # along-track, centripetal and vertical parts), the GPS course as heading aid above 2 m/s (noise from
+    # the speed), no magnetometer. Vehicle parameters chosen by leave-one-drive-out cross-validation over
+    # the nine drives in ../shared/data/kitti (benchmarks/loo_sweep.py kitti); the out-of-sample figures
+    # are in benchmarks/accuracy.md. The accelerometer bias is not estimated.
+    plugin: mekf
+    inputs: &gps_aided {gyro: car.gyro, accel: car.accel, gps: car.gps}
+    params: {gyro_bias_sigma0: 3 deg/s, gyro_noise: 0.003, accel_noise: 1.0, gps_course_noise: 1 deg}
+  bplpo_q_gps:
+    plugin: bplpo
+    inputs: *gps_aided
+    params: {model: quaternion, gyro_bias_sigma0: 3 deg/s, gyro_noise: 0.003, accel_noise: 1.0, gps_course_noise: 1 deg}
 evaluate:
-  # the whole drive, and after the bias window closes (empty for the 11 s drive)
-  windows: ["0:", "20:"]
+  # the whole drive, after the bias window closes (empty for the 11 s drive), and after 60 s (the
+  # quaternion filters' targets: benchmarks/accuracy.md)
+  windows: ["0:", "20:", "60:"]

@@ -38,5 +38,16 @@ nodes:
   ekf:
     plugin: ekf
     inputs: *aided
+  mekf_gps:
+    # The GPS-aided quaternion filter beside the paper's pair: raw gyro (it estimates the bias itself, at
+    # the standstill and while driving; prior 3 deg/s, the turn-on bias of Table 1), raw accelerometer
+    # (the GPS velocity gives the dynamic acceleration: one gravity update per fix from the interval's
+    # mean specific force minus delta v / T), GPS course as heading aid above gps_min_speed, and the
+    # swing-calibrated magnetometer heading (the paper's Eq. 9 aid) for the heading at standstill.
+    # Vehicle parameters: chosen by leave-one-drive-out on the KITTI drives (benchmarks/loo_sweep.py
+    # kitti; benchmarks/accuracy.md), not on this simulation.
+    plugin: mekf
+    inputs: {gyro: sim.gyro, accel: sim.accel, gps: sim.gps, mag_heading: swing.heading}
+    params: {gyro_bias_sigma0: 3 deg/s, gyro_noise: 0.003, accel_noise: 1.0, gps_course_noise: 1 deg}
 evaluate:
   windows: ["55:"]   # after the stationary alignment, as the paper's statistics

@@ -6,13 +6,14 @@ high rates (the discrete transition is exact for a rate constant over a gyro int
 
 Per gyro sample: ``q <- q * exp((omega_m - b) dt)``, ``P <- Phi P Phi^T + Qw dt``; at rest, the gyro
 sample measures the bias. Per accelerometer sample: tilt update on the normalised specific force (noise
-grown with the dynamic acceleration, gated beyond ``accel_gate``). Per accepted magnetometer sample:
-heading-only update. Each measurement of noise density ``Rc`` (rad^2 s) taken every ``dt`` s counts as a
+grown with the dynamic acceleration, gated beyond ``accel_gate``; with GPS, one update per fix interval
+instead). Per magnetometer sample: heading-only update, its noise grown with the field's disturbance. Per
+GPS fix above ``gps_min_speed``: heading-only update of body x from the course. Each measurement of noise density ``Rc`` (rad^2 s) taken every ``dt`` s counts as a
 discrete measurement of variance ``Rc / dt``, so the filter does not depend on the sensor rates. The
 covariance update is Joseph's form, which stays exact for the projected (heading-only / tilt-only) gains.
 
-Default parameters (:data:`fusionkit.estimators._quaternion_common.COMMON_PARAMS`), one set for every
-motion, chosen on physical grounds for MEMS IMUs on handheld or vehicle bodies:
+Default parameters (:data:`fusionkit.estimators._quaternion_common.COMMON_PARAMS`, each with its
+physical argument in its doc), one set for every motion of a hand-held or body-worn MEMS IMU:
 
 * ``gyro_noise`` 0.015 rad/s/sqrt(Hz): far above a MEMS gyro's white noise (about 1e-4), because in
   motion the scale-factor, misalignment and g-sensitivity errors dominate (0.3 % at 10 rad/s is
@@ -20,18 +21,20 @@ motion, chosen on physical grounds for MEMS IMUs on handheld or vehicle bodies:
   time constant of (0.05 / 0.015) = 3.4 s (VQF's is 3 s), after the 2 s low-pass of the specific force
   in a gyro-stabilised frame (``accel_filter_time``) that removes the back-and-forth accelerations of a
   moving body;
-* ``mag_noise`` 0.3 rad sqrt(s): indoor fields are distorted by a few degrees, correlated over seconds
-  as the body moves; a heading time constant of 0.3 / 0.015 = 20 s averages them;
+* ``mag_noise`` and ``mag_disturbance_time``: chosen by leave-one-trial-out cross-validation over the
+  BROAD trials in ../shared/data/broad and the simulated tumbling body with a magnet
+  (``benchmarks/loo_sweep.py broad``; grid mag_noise 0.2 / 0.3 / 0.5 rad sqrt(s), i.e. heading time
+  constants of 13 / 20 / 33 s, and mag_disturbance_time 10 / 30 / 100 s, from a magnet passed by to one
+  carried along); the out-of-sample figures beside vqf are in benchmarks/broad_quaternion.md;
 * rest: gyro within 2 deg/s of its 0.5 s low-pass (and below 2 deg/s), accelerometer within
   0.5 m/s^2, for 1.5 s (VQF's thresholds); the bias measurement at rest uses the sensor's own white noise
   (``rest_gyro_noise`` 0.003 rad/s/sqrt(Hz));
-* magnetic disturbance: 10 % norm, 10 deg dip (VQF's thresholds), new field accepted after 20 s of
-  consistency while turning, any field after 60 s of rejection.
+* magnetic field reference: mismatch scales of 10 % norm and 10 deg dip (VQF's thresholds), reference
+  learnt over 20 s, a new homogeneous field adopted over about 20 to 40 s of consistency while turning.
 
-On BROAD (benchmarks/broad_quaternion.md) the time constants were what mattered: on five trials (01, 07,
-15, 21, 30), (gyro_noise, mag_noise) = (0.01, 0.05) / (0.01, 0.1) / (0.01, 0.2) / (0.015, 0.3) gave a
-mean total RMSE of 3.11 / 2.61 / 2.30 / 2.13 deg; gyro_noise alone (0.005 / 0.02 at mag_noise 0.05)
-traded heading against inclination (VQF on the same five: 2.54).
+Vehicles (``gps`` input): ``gps_*`` parameters, and the vehicle values of ``gyro_noise`` and
+``accel_noise`` in configs/kitti.yaml and the paper configs, were chosen by leave-one-drive-out over the
+nine KITTI drives (``benchmarks/loo_sweep.py kitti``, benchmarks/accuracy.md).
 """
 
 from __future__ import annotations
@@ -51,7 +54,8 @@ class Mekf(QuaternionEstimator):
     """Multiplicative EKF for attitude and gyro bias, with rest, dynamic-acceleration and magnetic-disturbance handling."""
 
     name = "mekf"
-    summary = "quaternion multiplicative EKF: attitude and gyro bias, any motion, magnetic disturbance rejection"
+    summary = ("quaternion multiplicative EKF: attitude and gyro bias, any motion, graded magnetic-disturbance "
+               "handling, optional GPS aiding for vehicles")
     params = COMMON_PARAMS
 
     def __init__(self, params: Mapping[str, Any], ctx: NodeContext) -> None:
