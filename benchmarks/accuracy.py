@@ -423,11 +423,11 @@ def quaternion_section() -> list[str]:
     command, machine and date stay with them)."""
     md = Path(__file__).with_name("broad_quaternion.md")
     head = ["### Quaternion estimators on the same trials", "",
-            "mekf, bplpo with model quaternion, vqf, imufusion and Madgwick, measured by "
-            "`benchmarks/broad_quaternion.py`; copied here from [broad_quaternion.md](broad_quaternion.md) "
-            "as that script wrote it:", ""]
+            "mekf and bplpo with model quaternion (parameters chosen by leave-one-trial-out cross-validation) "
+            "beside vqf, measured by `benchmarks/loo_sweep.py broad`; copied here from "
+            "[broad_quaternion.md](broad_quaternion.md) as that script wrote it:", ""]
     if not md.exists():
-        return head[:3] + ["(not run yet: `python3 benchmarks/broad_quaternion.py`)", ""]
+        return head[:3] + ["(not run yet: `python3 benchmarks/loo_sweep.py broad`)", ""]
     body = md.read_text().splitlines()
     # its title becomes a quoted block under this section's heading
     return head + ["> " + line if line else ">" for line in body[1:]] + [""]
@@ -497,7 +497,11 @@ def main(argv: Sequence[str] | None = None) -> int:
             "Error = estimate - reference, deg; roll and heading wrapped to (-180, 180]; MV = mean, SD about the "
             "mean (ddof=0) over a run's window; across seeds or trials: mean ± sample SD (ddof=1).", ""]
     md_path.parent.mkdir(parents=True, exist_ok=True)
-    md_path.write_text("\n".join(head + body))
+    # the section benchmarks/loo_sweep.py kitti wrote (its own command and date) is kept, not measured here
+    old = md_path.read_text() if md_path.exists() else ""
+    b, e = "<!-- loo_sweep kitti: begin", "<!-- loo_sweep kitti: end -->"
+    keep = [old[old.index(b):old.index(e) + len(e)], ""] if b in old and e in old else []
+    md_path.write_text("\n".join(head + body + keep))
     print(f"wrote {md_path} ({total:.0f} s)")
     return 0
 

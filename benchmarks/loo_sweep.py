@@ -410,9 +410,11 @@ def kitti_report(args, cache: Cache, members, points, started) -> list[str]:
                        float(np.mean([r["60"]["pitch_sd"] for r in runs(m, "mekf", chosen[m])]))) for m in scored)
     lines += [
         "",
-        f"Targets (out of sample, mekf): heading RMSE <= 2 deg: {'met' if worst_h <= 2.0 else 'missed'} on every "
-        f"scored drive (worst {worst_h:.2f}); roll and pitch SD <= 1 deg: {'met' if worst_sd <= 1.0 else 'missed'} "
-        f"(worst {worst_sd:.2f}).",
+        f"Targets (out of sample, mekf, on every scored drive): heading RMSE <= 2 deg: "
+        f"{'met' if worst_h <= 2.0 else 'missed'} (worst drive {worst_h:.2f}, mean {a['heading_rmse']:.2f}, "
+        f"{sum(1 for m in scored if np.mean([r['60']['heading_rmse'] for r in runs(m, 'mekf', chosen[m])]) <= 2.0)} of "
+        f"{len(scored)} drives within); roll and pitch SD <= 1 deg: {'met' if worst_sd <= 1.0 else 'missed'} "
+        f"(worst drive {worst_sd:.2f}, means {a['roll_sd']:.2f} / {a['pitch_sd']:.2f}).",
         "",
         f"In sample (labelled): the best single point on all scored drives, `{key_of(everywhere)}`, gives a mean "
         f"heading RMSE of {np.mean([np.mean([r['60']['heading_rmse'] for r in runs(m, 'mekf', everywhere)]) for m in scored]):.2f} deg "

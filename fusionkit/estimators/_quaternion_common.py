@@ -138,9 +138,10 @@ COMMON_PARAMS: tuple[Param, ...] = (
     Param("gps_velocity_noise", "float", 0.1, "m/s", 1e-4, 100.0,
           doc="1-sigma GPS velocity noise per horizontal component (a single-frequency receiver: 0.05 to "
               "0.2 m/s): the course noise is this over the speed"),
-    Param("gps_course_noise", "float", 2.0 * _DEG, "rad", 0.0, math.pi,
+    Param("gps_course_noise", "float", 1.0 * _DEG, "rad", 0.0, math.pi,
           doc="1-sigma difference between course over ground and the heading of body x besides velocity "
-              "noise: a car's sideslip angle and mounting misalignment (1 to 3 deg in ordinary driving)"),
+              "noise: a car's sideslip angle and mounting misalignment (1 to 3 deg in ordinary driving; 1 deg "
+              "chosen by every leave-one-drive-out fold on KITTI, benchmarks/accuracy.md)"),
     Param("gps_timeout", "float", 2.5, "s", 0.0, 1e6,
           doc="a GPS fix older than this is not used (course_available = 0, no dynamic-acceleration "
               "compensation): two missed fixes at 1 Hz"),
