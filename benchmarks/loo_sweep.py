@@ -322,8 +322,9 @@ def broad_report(args, cache: Cache, members, points, started) -> list[str]:
         "",
         "## In sample (labelled: chosen on every member, so optimistic)",
         "",
-        f"Best single grid point on all {len(members)} members: `{key_of(insample)}` (these are the shipped defaults "
-        "if every fold chose it too; see below).",
+        f"Best single grid point on all {len(members)} members: `{key_of(insample)}`, chosen by "
+        f"{sum(1 for m in members if chosen[m] == insample)} of the {len(members)} folds; it is what the estimators "
+        "ship as their defaults (`_quaternion_common.COMMON_PARAMS`).",
         "",
         "| member | mekf (in sample) | vqf |",
         "|---|---|---|",
@@ -360,7 +361,7 @@ def kitti_report(args, cache: Cache, members, points, started) -> list[str]:
         chosen.setdefault(m, everywhere)
     lines = [
         "<!-- loo_sweep kitti: begin (written by benchmarks/loo_sweep.py kitti; do not edit by hand) -->",
-        "## KITTI: the GPS-aided quaternion filters, out of sample",
+        "## 4. KITTI: the GPS-aided quaternion filters, out of sample",
         "",
         f"Command: `nice -n 10 python3 benchmarks/loo_sweep.py kitti --workers {args.workers}` (per-run scores cached "
         "in `benchmarks/results/loo_kitti.json`)  ",

@@ -102,15 +102,17 @@ COMMON_PARAMS: tuple[Param, ...] = (
               "iron and the distortion of indoor fields (a few degrees, changing over a metre, so correlated "
               "over seconds while the body moves); with gyro_noise it sets a heading time constant of "
               "mag_noise / gyro_noise = 20 s, which averages such distortions while the gyro, "
-              "its bias estimated, holds the heading"),
+              "its bias estimated, holds the heading. 0.3: chosen by leave-one-trial-out over BROAD and the "
+              "simulation from 0.2 / 0.3 / 0.5 (heading time constants 13 / 20 / 33 s)"),
     Param("declination", "float", 0.0, "rad", -math.pi, math.pi,
           doc="declination of the reference field (heading of horizontal north of the field), rad"),
-    Param("mag_disturbance_time", "float", 30.0, "s", 0.0, 1e6,
+    Param("mag_disturbance_time", "float", 10.0, "s", 0.0, 1e6,
           doc="correlation time of a magnetic disturbance (a magnet passed by, a steel desk, a magnet on the "
-              "body: tens of seconds): a field whose norm differs from the reference by a fraction e_n and "
+              "body: seconds to minutes): a field whose norm differs from the reference by a fraction e_n and "
               "whose dip differs by e_d turns the horizontal field by about sqrt(e_n^2 + e_d^2) / cos(dip), "
               "which adds that squared times this time to the heading noise density (rad^2 s); 0: no "
-              "down-weighting of disturbed fields"),
+              "down-weighting of disturbed fields. 10 s: chosen by leave-one-trial-out over BROAD and the "
+              "simulation from 10 / 30 / 100 s (benchmarks/broad_quaternion.md)"),
     Param("mag_norm_threshold", "float", 0.1, "", 1e-4, 10.0,
           doc="relative norm deviation that makes two fields different (scale of the mismatch measure: "
               "VQF's 10 %); a sample this far from the reference halves the reference's learning rate"),
