@@ -17,7 +17,9 @@
 # the window allows on yaw. benchmarks/accuracy.py measures that contamination per drive from the
 # OXTS rates. 20 s is a compromise between that 1/T contamination and leaving most of the drive after
 # the window; the shortest drive (2011_09_26_drive_0001, 11 s) ends inside it, so there the bias is
-# the running mean over the whole drive.
+# the running mean over the whole drive. That window is the Euler pair's (no bias state); the
+# quaternion filters below take the raw gyro and estimate the bias online, and use the GPS velocity
+# for the dynamic acceleration themselves (no centripetal node).
 name: kitti
 chunk: 1 s
 nodes:
