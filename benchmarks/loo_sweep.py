@@ -361,7 +361,7 @@ def kitti_report(args, cache: Cache, members, points, started) -> list[str]:
         chosen.setdefault(m, everywhere)
     lines = [
         "<!-- loo_sweep kitti: begin (written by benchmarks/loo_sweep.py kitti; do not edit by hand) -->",
-        "## 4. KITTI: the GPS-aided quaternion filters, out of sample",
+        "## 5. KITTI: the GPS-aided quaternion filters, out of sample",
         "",
         f"Command: `nice -n 10 python3 benchmarks/loo_sweep.py kitti --workers {args.workers}` (per-run scores cached "
         "in `benchmarks/results/loo_kitti.json`)  ",
