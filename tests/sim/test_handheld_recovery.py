@@ -24,10 +24,10 @@ pytestmark = pytest.mark.slow
 
 MEKF_FAILS = {
     ("attached_long", "heading", 180.0): (
-        "magnet attached 20 to 150 s: mekf's heading error jumps to about 115 deg at 80 s (20 s + "
-        "mag_max_rejection_time = 60 s: the disturbed field is taken as the reference), and 30 to 60 s after "
-        "the magnet comes off it is still about 65 deg (VQF: 0.4 to 0.7 deg); issue 12 asks for a field "
-        "whose trust falls continuously instead of a reject/accept switch"),
+        "magnet attached 20 to 150 s: with the continuous magnetometer trust (no reject/accept switch) mekf's "
+        "heading error stays below about 17 deg during the magnet (the reference partly adopts the magnet's "
+        "field while the body turns) and is 4.9 deg at most in [180, 211) s, 30 s after the magnet comes off, "
+        "above the bound of 3 (VQF: 0.66); measured on seed 1, 2026-12-16"),
 }
 
 
