@@ -104,3 +104,24 @@ def test_pure_pieces():
     assert gps_tilt_noise_density(1.0, s) == pytest.approx(want)
     assert gps_tilt_noise_density(2.0, s) == pytest.approx((2 * s.gps_velocity_noise ** 2 / 4 + s.accel_noise ** 2 / 2)
                                                            / s.gravity ** 2 * 2.0)
+
+
+@pytest.mark.parametrize("cls", [Mekf, QuaternionBplpo])
+def test_sim_vehicle_moving_start_heading_within_2_deg_after_60_s(cls):
+    """The same claim on sim_vehicle's preset moving_start (no standstill, 105 deg turn in 13 s, Table 1
+    errors with the turn-on bias, 1 Hz GPS), which landed on main after vehicle_sim.py was written."""
+    from fusionkit.evaluate import broad_angles
+    from fusionkit.node import NodeContext
+    from fusionkit.sources.sim_vehicle import SimVehicle
+
+    src = SimVehicle({p.name: p.default for p in SimVehicle.params} | {"preset": "moving_start", "seed": 2},
+                     NodeContext("sim"))
+    st = {k: src.stream(k) for k in ("gyro", "accel", "gps", "reference")}
+    node = cls(vehicle_params(cls), NodeContext(cls.name))
+    out = node.process({k: st[k] for k in ("gyro", "accel", "gps")}, float(st["gyro"].t[-1]) + 1.0)
+    a, ref = out["attitude"], st["reference"]
+    idx = np.searchsorted(ref.t, a.t)
+    hd = np.degrees(broad_angles(a.cols("qw", "qx", "qy", "qz"), ref.cols("qw", "qx", "qy", "qz")[idx]).heading)
+    late = a.t > 60.0
+    assert np.sqrt(np.mean(hd[late] ** 2)) < 2.0
+    assert out["status"].col("rest").max() == 0.0
