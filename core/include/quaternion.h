@@ -4,8 +4,8 @@
  * error-state model of fusionkit/models/quaternion.py.
  *
  * It mirrors the numpy reference function by function, under the same names where sensible:
- * fusionkit/estimators/_quaternion_common.py (the event loop, RestDetector, MagDisturbanceDetector,
- * _on_gyro, _on_accel, _on_mag, _initialize, _emit), mekf.py (Mekf.predict, Mekf.correct, inv_small),
+ * fusionkit/estimators/_quaternion_common.py (the event loop, RestDetector, MagFieldReference, GpsAid,
+ * _on_gyro, _on_accel, _on_mag, _on_gps, _gps_tilt, _on_heading, _initialize, _emit), mekf.py (Mekf.predict, Mekf.correct, inv_small),
  * bplpo_quaternion.py (QuaternionBplpo.on_availability, _refresh, correct) and the structured solver of
  * fusionkit/math/lq.py (_value_matrix_structured). A change to the reference is ported here function by
  * function; tests/estimators/test_quaternion_c.py holds the two together (attitude 1e-9 rad, bias
@@ -17,9 +17,9 @@
  * state: any number of filters run side by side.
  *
  * Two ways in, for a Python window or an FMU's doStep alike:
- *   - fkq_drive: the merged gyro / accel / mag streams of a window in time order (ties gyro, accel,
- *     mag, as records.merge_order), one output row per gyro sample;
- *   - fkq_gyro / fkq_accel / fkq_mag per sample, and fkq_row to write the row of the last gyro sample
+ *   - fkq_drive: the merged gyro / accel / mag / gps / mag_heading streams of a window in time order (ties
+ *     in that order, as records.merge_order), one output row per gyro sample;
+ *   - fkq_gyro / fkq_accel / fkq_mag / fkq_gps / fkq_heading per sample, and fkq_row to write the row of the last gyro sample
  *     (what fkq_drive does between events; the caller emits a row before the first event whose time is
  *     after the pending gyro sample's, and at the end).
  *
@@ -42,7 +42,7 @@ enum fkq_estimator { FKQ_MEKF = 0, FKQ_BPLPO = 1 };
 enum fkq_status { FKQ_OK = 0, FKQ_ERR_PARAM = 1, FKQ_ERR_SINGULAR = 3 };
 
 /* measurement channels (bplpo_quaternion.CHANNELS order); also the bits of fkq_state.active */
-enum fkq_channel { FKQ_ACCEL = 0, FKQ_MAG = 1, FKQ_REST = 2, FKQ_N_CHANNELS = 3 };
+enum fkq_channel { FKQ_ACCEL = 0, FKQ_MAG = 1, FKQ_COURSE = 2, FKQ_REST = 3, FKQ_N_CHANNELS = 4 };
 
 /* The common parameters (_quaternion_common.COMMON_PARAMS) and bplpo's three, canonical units. */
 typedef struct fkq_params {
@@ -57,13 +57,18 @@ typedef struct fkq_params {
     double accel_gate;             /* m/s^2 */
     double mag_noise;              /* rad sqrt(s) */
     double declination;            /* rad */
-    double mag_norm_threshold;     /* relative */
-    double mag_dip_threshold;      /* rad */
+    double mag_disturbance_time;   /* s */
+    double mag_norm_threshold;     /* relative: scale of the mismatch measure */
+    double mag_dip_threshold;      /* rad: scale of the mismatch measure */
     double mag_ref_time;           /* s */
-    double mag_new_field_time;     /* s */
+    double mag_current_time;       /* s */
+    double mag_new_field_time;     /* s, a time constant */
     double mag_new_field_min_rate; /* rad/s */
-    double mag_max_rejection_time; /* s */
     double mag_timeout;            /* s */
+    double gps_min_speed;          /* m/s */
+    double gps_velocity_noise;     /* m/s */
+    double gps_course_noise;       /* rad */
+    double gps_timeout;            /* s */
     double rest_gyro_threshold;    /* rad/s */
     double rest_max_rate;          /* rad/s */
     double rest_accel_threshold;   /* m/s^2 */
@@ -83,18 +88,27 @@ typedef struct fkq_rest {
     double last_gyro_violation, last_accel_violation;   /* s, -inf: none */
 } fkq_rest;
 
-/* MagDisturbanceDetector */
-typedef struct fkq_mag_detector {
+/* MagFieldReference */
+typedef struct fkq_mag_reference {
     double ref_norm, ref_dip;      /* uT, rad; NaN until the first sample */
-    double cand_norm, cand_dip;    /* candidate new field; NaN: none */
-    double cand_time, rejection_time;
-    int rejected;
-    long accepted_new_fields;
-} fkq_mag_detector;
+    double cur_norm, cur_dip;      /* the recent field (low-pass, mag_current_time); NaN until the first sample */
+    double age;                    /* s of samples seen */
+    double new_time;               /* s of evidence for a new field */
+    double trust;                  /* mag_noise^2 / noise density of the last sample */
+} fkq_mag_reference;
+
+/* GpsAid */
+typedef struct fkq_gps_aid {
+    double t_fix;                  /* s, NaN: none */
+    double speed;                  /* m/s */
+    double velocity[3];            /* NED, m/s */
+    double t_course_used;          /* s, -inf: none */
+    double course_r;               /* rad^2 s, NaN: none */
+} fkq_gps_aid;
 
 /* bplpo_quaternion.ChannelGain */
 typedef struct fkq_gain {
-    double L[6 * 3];   /* (6, e) row-major, e = 3 (accel, rest) or 1 (mag) */
+    double L[6 * 3];   /* (6, e) row-major, e = 3 (accel, rest) or 1 (mag, course) */
     double Rc;         /* noise density at the refresh */
     double R_ref[9];   /* attitude matrix at the refresh, body -> NED */
 } fkq_gain;
@@ -106,15 +120,19 @@ typedef struct fkq_state {
     double b[3];               /* rad/s */
     double omega_hat[3];       /* rad/s */
     int heading_initialized;
-    double t_gyro, t_accel, t_mag;   /* s, NaN: none yet */
+    double t_gyro, t_accel, t_mag, t_heading;   /* s, NaN: none yet */
     double t_mag_used;               /* s, -inf: none */
     double dt_gyro;                  /* s, NaN: none */
     int accel_gated;
     int have_accel_lp;
     double accel_lp[3];              /* m/s^2, current body axes */
+    double f_sum[3];                 /* integral of f dt since the last GPS fix, current body axes, m/s */
+    double f_time;                   /* its duration, s */
     double innovation_norm, mag_innovation;
+    double mag_r;                    /* heading noise density of the last mag sample, rad^2 s; NaN: none */
     fkq_rest rest;
-    fkq_mag_detector mag;
+    fkq_mag_reference mag;
+    fkq_gps_aid gps;
     double P[36];                    /* the filter's P or the observer's Sigma */
     /* bplpo */
     int active;                      /* bit mask of the channels in use at the last refresh */
@@ -131,25 +149,31 @@ typedef struct fkq_workspace {
     double qg, qb;                /* gyro_noise^2, gyro_bias_noise^2 (Qw's diagonal) */
     double r_accel_ref;           /* accel_noise_density(gravity): the accelerometer's Rc at a refresh */
     double r_mag, r_rest;         /* mag_noise^2, rest_gyro_noise^2 */
+    double r_course;              /* gps_course_noise^2 + 1e-6: the course's Rc before its first fix */
 } fkq_workspace;
 
 /* counters (the plugin's ctx.count names in the comments) */
 enum fkq_count { FKQ_C_NAN_GYRO = 0 /* nan_gyro */, FKQ_C_NAN_ACCEL /* nan_accel */, FKQ_C_NAN_MAG /* nan_mag */,
                  FKQ_C_GYRO_OUT_OF_ORDER /* gyro_out_of_order */, FKQ_C_ACCEL_ZERO /* accel_zero */,
-                 FKQ_C_ACCEL_GATED /* accel_gated */, FKQ_C_MAG_DEGENERATE /* mag_degenerate */,
-                 FKQ_C_MAG_REJECTED /* mag_rejected */, FKQ_N_COUNTS };
+                 FKQ_C_ACCEL_GATED /* accel_gated */, FKQ_C_MAG_DEGENERATE /* mag_degenerate */, FKQ_N_COUNTS };
 
 /* ports, in _quaternion_common.PRIORITY order (the order of events at equal times) */
-enum fkq_port { FKQ_PORT_GYRO = 0, FKQ_PORT_ACCEL = 1, FKQ_PORT_MAG = 2, FKQ_N_PORTS = 3 };
+enum fkq_port { FKQ_PORT_GYRO = 0, FKQ_PORT_ACCEL = 1, FKQ_PORT_MAG = 2, FKQ_PORT_GPS = 3, FKQ_PORT_HEADING = 4,
+                FKQ_N_PORTS = 5 };
+/* values per input row of each port (the record types): gyro, accel, mag 3; gps 6 (course, speed, vn, ve, vd,
+ * valid); heading 3 (heading, valid, source). A row with a non-finite value is skipped (counted for the
+ * first three ports, not for gps and mag_heading, whose NaN rows are outages). */
+#define FKQ_GPS_WIDTH 6
+#define FKQ_HEADING_WIDTH 3
 
 /* The output records of the plugin, one row per gyro sample (records ATTITUDE, GYRO_BIAS and the
  * quaternion_status diagnostics; QuaternionEstimator._chunks): t (s); attitude (7): roll, pitch, heading
  * (rad, ZYX, rotations.quat_to_euler) and q (w x y z, sign chosen with w >= 0); bias (6): b (rad/s) and
- * its 1-sigma (rad/s); status (7): rest, accel_gated, mag_rejected, mag_available, innovation_norm,
- * mag_innovation, heading_sigma. Row k of each array is written at index k (a NULL array is skipped). */
+ * its 1-sigma (rad/s); status (8): rest, accel_gated, mag_trust, mag_available, course_available,
+ * innovation_norm, mag_innovation, heading_sigma. Row k of each array is written at index k (a NULL array is skipped). */
 #define FKQ_ATTITUDE 7
 #define FKQ_BIAS 6
-#define FKQ_STATUS 7
+#define FKQ_STATUS 8
 typedef struct fkq_out {
     double *t;
     double *attitude;
@@ -157,7 +181,7 @@ typedef struct fkq_out {
     double *status;
 } fkq_out;
 
-/* One input stream: n samples at times t, row k's three values at v + k * stride. n = 0: absent. */
+/* One input stream: n samples at times t, row k's values (the port's width) at v + k * stride. n = 0: absent. */
 typedef struct fkq_stream {
     long n;
     const double *t;
@@ -180,13 +204,19 @@ void fkq_accel(const fkq_params *p, const fkq_workspace *w, fkq_state *s, double
                long counts[FKQ_N_COUNTS]);
 void fkq_mag(const fkq_params *p, const fkq_workspace *w, fkq_state *s, double t, const double m[3],
              long counts[FKQ_N_COUNTS]);
-/* Row k of the outputs, for the last gyro sample; has_mag: the magnetometer port is connected. */
+/* g: one gps record (course, speed, vn, ve, vd, valid); a record with a non-finite value is ignored */
+void fkq_gps(const fkq_params *p, const fkq_workspace *w, fkq_state *s, double t, const double g[FKQ_GPS_WIDTH],
+             long counts[FKQ_N_COUNTS]);
+/* h: one heading record (heading, valid, source) of the mag_heading port; a non-finite record is ignored */
+void fkq_heading(const fkq_params *p, const fkq_workspace *w, fkq_state *s, double t,
+                 const double h[FKQ_HEADING_WIDTH], long counts[FKQ_N_COUNTS]);
+/* Row k of the outputs, for the last gyro sample; has_mag: the mag or mag_heading port is connected. */
 void fkq_row(const fkq_params *p, const fkq_state *s, int has_mag, const fkq_out *o, long k);
 
 /* ---- the driver over a window ----
- * streams: FKQ_N_PORTS streams (gyro, accel, mag). ev_port, ev_row: the event order of n_events events,
- * or NULL to merge the time-sorted streams here (in records.merge_order's order). has_mag: the
- * magnetometer port is connected (the status record's mag_rejected / mag_available are 0 without).
+ * streams: FKQ_N_PORTS streams (gyro, accel, mag, gps, mag_heading). ev_port, ev_row: the event order of
+ * n_events events, or NULL to merge the time-sorted streams here (in records.merge_order's order). has_mag:
+ * the mag or mag_heading port is connected (the status record's mag_available is 0 without).
  * o: room for at least streams[FKQ_PORT_GYRO].n rows; *n_rows: rows written. counts are
  * incremented. The state carries over between calls: a run split into windows equals an unbroken one. */
 int fkq_drive(const fkq_params *p, const fkq_workspace *w, fkq_state *s, const fkq_stream streams[FKQ_N_PORTS],
@@ -195,7 +225,8 @@ int fkq_drive(const fkq_params *p, const fkq_workspace *w, fkq_state *s, const f
 
 /* ---- pieces exposed for tests ---- */
 /* Sigma (6x6) and L (6 x e) = Sigma H^T Rv^-1 of lq.observer_gain(F, H, G, Qw, diag(rv), Sigma0, T, N, M)
- * for the quaternion model at the rate omega_hat; H (e x 6) row-major, rv (e,). */
+ * for the quaternion model at the rate omega_hat; H (e x 6) row-major, rv (e,), 1 <= e <= FKQ_MAX_ROWS. */
+#define FKQ_MAX_ROWS 8
 int fkq_observer_gain(const fkq_params *p, const fkq_workspace *w, const double omega_hat[3], int e,
                       const double *H, const double *rv, const double Sigma0[36], double T, double Sigma[36],
                       double *L);

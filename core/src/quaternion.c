@@ -271,7 +271,7 @@ static void reset_down_variance(double P[36], const double q[4], double var)
 }
 
 /* ------------------------------------------------------------------------------------------ */
-/* RestDetector, MagDisturbanceDetector                                                        */
+/* RestDetector, MagFieldReference                                                             */
 /* ------------------------------------------------------------------------------------------ */
 
 /* RestDetector._step: low-pass step in place; |x - lp|^2 after the step */
@@ -322,60 +322,79 @@ static int rest_at_rest(const fkq_rest *r, double t, const fkq_params *p)
     return t - fmax(r->last_gyro_violation, r->last_accel_violation) >= p->rest_min_time;
 }
 
-FKQ_INLINE int mag_consistent(double norm, double dip, double ref_norm, double ref_dip, const fkq_params *p)
+/* mag_mismatch2: squared mismatch of a field with a reference, in units of the thresholds */
+FKQ_INLINE double mag_mismatch2(double norm, double dip, double ref_norm, double ref_dip, const fkq_params *p)
 {
-    return fabs(norm - ref_norm) <= p->mag_norm_threshold * ref_norm && fabs(dip - ref_dip) <= p->mag_dip_threshold;
+    const double en = (norm - ref_norm) / (p->mag_norm_threshold * ref_norm);
+    const double ed = (dip - ref_dip) / p->mag_dip_threshold;
+    return en * en + ed * ed;
 }
 
-static void mag_accept(fkq_mag_detector *m, double norm, double dip)
+/* mag_heading_noise_density: mag_noise^2 + (e / cos dip)^2 mag_disturbance_time */
+FKQ_INLINE double mag_heading_noise_density(double norm, double dip, double ref_norm, double ref_dip,
+                                            const fkq_params *p)
 {
-    m->ref_norm = norm;
-    m->ref_dip = dip;
-    m->rejection_time = 0.0;
-    m->cand_time = 0.0;
-    m->rejected = 0;
-    m->accepted_new_fields++;
+    const double en = (norm - ref_norm) / ref_norm;
+    const double ed = dip - ref_dip;
+    const double c = cos(ref_dip);
+    return p->mag_noise * p->mag_noise + (en * en + ed * ed) / fmax(c * c, 1e-2) * p->mag_disturbance_time;
 }
 
-/* MagDisturbanceDetector.update: 1 when the sample may be used for the heading */
-static int mag_update(fkq_mag_detector *m, double norm, double dip, double dt, double rate, const fkq_params *p)
+/* MagFieldReference.update: the heading noise density (rad^2 s) of this sample */
+static double mag_update(fkq_mag_reference *m, double norm, double dip, double dt, double rate, const fkq_params *p)
 {
+    const double r0 = p->mag_noise * p->mag_noise;
     if (isnan(m->ref_norm)) {
-        m->ref_norm = norm;
-        m->ref_dip = dip;
-        m->rejected = 0;
-        return 1;
+        m->ref_norm = m->cur_norm = norm;
+        m->ref_dip = m->cur_dip = dip;
+        m->trust = 1.0;
+        return r0;
     }
-    if (mag_consistent(norm, dip, m->ref_norm, m->ref_dip, p)) {
-        const double a = p->mag_ref_time > 0 ? fmin(dt / p->mag_ref_time, 1.0) : 1.0;
-        m->ref_norm += a * (norm - m->ref_norm);
-        m->ref_dip += a * (dip - m->ref_dip);
-        m->rejection_time = 0.0;
-        m->cand_time = 0.0;
-        m->rejected = 0;
-        return 1;
-    }
-    m->rejection_time += dt;
-    if (!isnan(m->cand_norm) && mag_consistent(norm, dip, m->cand_norm, m->cand_dip, p)) {
-        const double a = fmin(dt / fmax(p->mag_ref_time, dt), 1.0);
-        m->cand_norm += a * (norm - m->cand_norm);
-        m->cand_dip += a * (dip - m->cand_dip);
-        if (rate >= p->mag_new_field_min_rate) m->cand_time += dt;
-    } else {
-        m->cand_norm = norm;
-        m->cand_dip = dip;
-        m->cand_time = 0.0;
-    }
-    if (m->cand_time >= p->mag_new_field_time) {
-        mag_accept(m, m->cand_norm, m->cand_dip);
-        return 1;
-    }
-    if (m->rejection_time >= p->mag_max_rejection_time) {
-        mag_accept(m, norm, dip);
-        return 1;
-    }
-    m->rejected = 1;
-    return 0;
+    const double consistent = fmax(0.0, 1.0 - mag_mismatch2(norm, dip, m->cur_norm, m->cur_dip, p));
+    const double a_cur = fmin(dt / p->mag_current_time, 1.0);
+    m->cur_norm += a_cur * (norm - m->cur_norm);
+    m->cur_dip += a_cur * (dip - m->cur_dip);
+    /* the recent field, not the sample, is compared: sensor noise is no disturbance */
+    const double r = mag_heading_noise_density(m->cur_norm, m->cur_dip, m->ref_norm, m->ref_dip, p);
+    const double clean = fmax(0.0, 1.0 - mag_mismatch2(m->cur_norm, m->cur_dip, m->ref_norm, m->ref_dip, p));
+    const double turning = p->mag_new_field_min_rate > 0 ? fmin(1.0, rate / p->mag_new_field_min_rate) : 1.0;
+    m->age += dt;
+    m->new_time = consistent <= 0.0 ? 0.0 : m->new_time + dt * consistent * turning * (1.0 - clean);
+    const double evidence = fmin(1.0, m->new_time / p->mag_new_field_time);
+    const double a = fmin(dt / fmin(p->mag_ref_time, m->age) * clean + dt / p->mag_new_field_time * evidence, 1.0);
+    m->ref_norm += a * (norm - m->ref_norm);
+    m->ref_dip += a * (dip - m->ref_dip);
+    m->trust = r > 0 ? r0 / r : 1.0;
+    return r;
+}
+
+/* ------------------------------------------------------------------------------------------ */
+/* GPS: course_variance, body_x_heading, gps_tilt_noise_density, GpsAid                       */
+/* ------------------------------------------------------------------------------------------ */
+
+FKQ_INLINE double course_variance(double speed, const fkq_params *p)
+{
+    const double a = p->gps_velocity_noise / speed;
+    return a * a + p->gps_course_noise * p->gps_course_noise;
+}
+
+FKQ_INLINE double body_x_heading(const double q[4])
+{
+    const double w = q[0], x = q[1], y = q[2], z = q[3];
+    return atan2(2 * (x * y + w * z), 1 - 2 * (y * y + z * z));
+}
+
+FKQ_INLINE double gps_tilt_noise_density(double T, const fkq_params *p)
+{
+    const double var = (2.0 * (p->gps_velocity_noise * p->gps_velocity_noise) / (T * T)
+                        + p->accel_noise * p->accel_noise / T) / (p->gravity * p->gravity);
+    return var * T;
+}
+
+/* GpsAid.fresh */
+FKQ_INLINE int gps_fresh(const fkq_gps_aid *g, double t, const fkq_params *p)
+{
+    return !isnan(g->t_fix) && t - g->t_fix <= p->gps_timeout;
 }
 
 /* ------------------------------------------------------------------------------------------ */
@@ -528,7 +547,7 @@ static void mekf_correct(fkq_state *s, int channel, const double *Hb, const doub
                          int keep, double dx[6])
 {
     if (channel == FKQ_ACCEL) mekf_correct_m(s, 3, Hb, 0, nu, r, dt_meas, keep, dx);
-    else if (channel == FKQ_MAG) mekf_correct_m(s, 1, Hb, 0, nu, r, dt_meas, keep, dx);
+    else if (channel == FKQ_MAG || channel == FKQ_COURSE) mekf_correct_m(s, 1, Hb, 0, nu, r, dt_meas, keep, dx);
     else mekf_correct_m(s, 3, Hb, 3, nu, r, dt_meas, keep, dx);
 }
 
@@ -730,8 +749,8 @@ int fkq_observer_gain(const fkq_params *p, const fkq_workspace *w, const double 
                       const double *H, const double *rv, const double Sigma0[36], double T, double Sigma[36],
                       double *L)
 {
-    double GRG[36], HR[6 * 7], S0[36];
-    if (e < 1 || e > 7) return FKQ_ERR_PARAM;
+    double GRG[36], HR[6 * FKQ_MAX_ROWS], S0[36];
+    if (e < 1 || e > FKQ_MAX_ROWS) return FKQ_ERR_PARAM;
     measurement_weights(e, H, rv, GRG, HR);
     for (int i = 0; i < 6; i++)
         for (int j = 0; j < 6; j++) S0[6 * i + j] = 0.5 * (Sigma0[6 * i + j] + Sigma0[6 * j + i]);
@@ -751,7 +770,7 @@ int fkq_observer_gain(const fkq_params *p, const fkq_workspace *w, const double 
 /* bplpo_quaternion.py                                                                         */
 /* ------------------------------------------------------------------------------------------ */
 
-static const int CHANNEL_ROWS[FKQ_N_CHANNELS] = {3, 1, 3};
+static const int CHANNEL_ROWS[FKQ_N_CHANNELS] = {3, 1, 1, 3};
 
 /* QuaternionBplpo._channel_rows: the rows (e, 6) of a channel and its noise density at a refresh */
 static int channel_rows(const fkq_workspace *w, const fkq_state *s, int channel, double *H, double *rc)
@@ -765,8 +784,12 @@ static int channel_rows(const fkq_workspace *w, const fkq_state *s, int channel,
             for (int j = 0; j < 3; j++) H[6 * i + j] = Hb[3 * i + j];
         *rc = w->r_accel_ref;
     } else if (channel == FKQ_MAG) {
+        /* the noise density of the last sample: a disturbed field's larger noise enters Sigma too */
         down_in_body(s->q, H);
-        *rc = w->r_mag;
+        *rc = s->mag_r > 0 ? s->mag_r : w->r_mag;
+    } else if (channel == FKQ_COURSE) {
+        down_in_body(s->q, H);
+        *rc = s->gps.course_r > 0 ? s->gps.course_r : w->r_course;
     } else {
         for (int i = 0; i < 3; i++) H[6 * i + 3 + i] = 1.0;
         *rc = w->r_rest;
@@ -778,7 +801,7 @@ static int channel_rows(const fkq_workspace *w, const fkq_state *s, int channel,
 static int bplpo_refresh(const fkq_params *p, const fkq_workspace *w, fkq_state *s, int active)
 {
     double T = s->horizon > 0 ? s->horizon : (s->dt_gyro > 0 ? s->dt_gyro : 1e-3);
-    double H[7 * 6], rv[7], L[6 * 7], Sigma[36];
+    double H[FKQ_MAX_ROWS * 6], rv[FKQ_MAX_ROWS], L[6 * FKQ_MAX_ROWS], Sigma[36];
     int e = 0;
     s->active = active;
     s->steps = 0;
@@ -837,9 +860,10 @@ static int bplpo_correct(const fkq_params *p, const fkq_workspace *w, fkq_state 
         FKQ_UNROLL
         for (int j = 0; j < 3; j++)
             Mx[3 * i + j] = R[i] * g->R_ref[j] + R[3 + i] * g->R_ref[3 + j] + R[6 + i] * g->R_ref[6 + j];
-    /* L_now nu = diag(M, M) L_ref (M^T nu); the magnetometer's residual is a scalar, not turned */
-    if (channel == FKQ_MAG) {
+    /* L_now nu = diag(M, M) L_ref (M^T nu); a heading residual (mag, course) is a scalar, not turned */
+    if (channel == FKQ_MAG || channel == FKQ_COURSE) {
         u[0] = nu[0];
+        u[1] = u[2] = 0.0;   /* not read (e = 1) */
     } else {
         FKQ_UNROLL
         for (int j = 0; j < 3; j++) u[j] = Mx[j] * nu[0] + Mx[3 + j] * nu[1] + Mx[6 + j] * nu[2];
@@ -892,6 +916,19 @@ static int mag_available(const fkq_params *p, const fkq_state *s, double t)
     return s->heading_initialized && (t - s->t_mag_used) <= p->mag_timeout;
 }
 
+/* _course_available */
+static int course_available(const fkq_params *p, const fkq_state *s, double t)
+{
+    return s->heading_initialized && (t - s->gps.t_course_used) <= p->gps_timeout;
+}
+
+/* _at_rest: the rest detector, unless the GPS says the body moves */
+static int at_rest(const fkq_params *p, const fkq_state *s, double t)
+{
+    const int moving = gps_fresh(&s->gps, t, p) && s->gps.speed >= p->gps_min_speed;
+    return rest_at_rest(&s->rest, t, p) && !moving;
+}
+
 /* on_availability (bplpo only): refresh when the channels in use change or after gain_refresh_steps */
 static void on_availability(const fkq_params *p, const fkq_workspace *w, fkq_state *s, int active)
 {
@@ -926,11 +963,13 @@ int fkq_gyro(const fkq_params *p, const fkq_workspace *w, fkq_state *s, double t
         propagate(s->q, s->omega_hat, dt);
         /* the low-passed specific force is fixed in the navigation frame: turn it with the body */
         if (s->have_accel_lp) rotate_into_new_body(s->accel_lp, s->omega_hat, dt);
+        if (s->f_time > 0) rotate_into_new_body(s->f_sum, s->omega_hat, dt);
         predict(p, w, s, dt);
     }
-    const int rest = rest_at_rest(&s->rest, t, p);
+    const int rest = at_rest(p, s, t);
     const int active = (!s->accel_gated ? 1 << FKQ_ACCEL : 0)
-                       | (mag_available(p, s, t) && !s->mag.rejected ? 1 << FKQ_MAG : 0)
+                       | (mag_available(p, s, t) ? 1 << FKQ_MAG : 0)
+                       | (course_available(p, s, t) ? 1 << FKQ_COURSE : 0)
                        | (rest ? 1 << FKQ_REST : 0);
     on_availability(p, w, s, active);
     if (rest && dt > 0) {
@@ -972,6 +1011,14 @@ void fkq_accel(const fkq_params *p, const fkq_workspace *w, fkq_state *s, double
     }
     if (!s->have_q) {
         initialize(p, s, f);
+        return;
+    }
+    if (s->heading_initialized && gps_fresh(&s->gps, t, p)) {
+        /* with GPS the tilt is updated at each fix from the interval means (gps_tilt), whose dynamic
+         * acceleration the velocity difference gives exactly, not per sample */
+        for (int i = 0; i < 3; i++) s->f_sum[i] = s->f_sum[i] + f[i] * dt;
+        s->f_time += dt;
+        s->accel_gated = 0;
         return;
     }
     /* every sample enters the low-pass: dropping the large ones would bias its mean */
@@ -1019,10 +1066,8 @@ void fkq_mag(const fkq_params *p, const fkq_workspace *w, fkq_state *s, double t
     }
     const double *wh = s->omega_hat;
     const double rate = sqrt(wh[0] * wh[0] + wh[1] * wh[1] + wh[2] * wh[2]);
-    if (!mag_update(&s->mag, norm, atan2(v[2], hor), dt, rate, p)) {
-        counts[FKQ_C_MAG_REJECTED]++;
-        return;
-    }
+    const double r = mag_update(&s->mag, norm, atan2(v[2], hor), dt, rate, p);
+    s->mag_r = r;
     const double nu = remainder(p->declination - atan2(v[1], v[0]), 2.0 * FKQ_PI);
     s->mag_innovation = nu;
     s->t_mag_used = t;
@@ -1030,13 +1075,104 @@ void fkq_mag(const fkq_params *p, const fkq_workspace *w, fkq_state *s, double t
         /* the innovation is exactly the rotation about NED down that aligns the field: apply it */
         rotate_about_down(s->q, nu);
         s->heading_initialized = 1;
-        reset_down_variance(s->P, s->q, p->mag_noise * p->mag_noise / dt);
+        reset_down_variance(s->P, s->q, r / dt);
         return;
     }
     double d[3], dx[6];
     down_in_body(s->q, d);
-    correct(p, w, s, FKQ_MAG, d, 0, &nu, p->mag_noise * p->mag_noise, dt, KEEP_DOWN, dx);
+    correct(p, w, s, FKQ_MAG, d, 0, &nu, r, dt, KEEP_DOWN, dx);
     apply_correction(s, dx);
+}
+
+/* heading aid (course or computed heading) of body x: the first fix sets the heading, later ones correct it */
+static void heading_fix(const fkq_params *p, const fkq_workspace *w, fkq_state *s, int channel, double nu,
+                        double r, double dt, double first_var)
+{
+    if (!s->heading_initialized) {
+        rotate_about_down(s->q, nu);
+        s->heading_initialized = 1;
+        reset_down_variance(s->P, s->q, first_var);
+        return;
+    }
+    double d[3], dx[6];
+    down_in_body(s->q, d);
+    correct(p, w, s, channel, d, 0, &nu, r, dt, KEEP_DOWN, dx);
+    apply_correction(s, dx);
+}
+
+/* _on_heading */
+void fkq_heading(const fkq_params *p, const fkq_workspace *w, fkq_state *s, double t,
+                 const double h[FKQ_HEADING_WIDTH], long counts[FKQ_N_COUNTS])
+{
+    (void)counts;
+    for (int i = 0; i < FKQ_HEADING_WIDTH; i++)
+        if (!isfinite(h[i])) return;   /* as fkq_drive: an outage, not counted */
+    const double heading = h[0], valid = h[1];
+    const double dt = interval(s, t, s->t_heading);
+    s->t_heading = t;
+    if (valid < 0.5 || !s->have_q) return;
+    const double nu = remainder(heading - body_x_heading(s->q), 2.0 * FKQ_PI);
+    s->t_mag_used = t;
+    const double r = p->mag_noise * p->mag_noise;
+    heading_fix(p, w, s, FKQ_MAG, nu, r, dt, r / dt);
+}
+
+/* _gps_tilt: the mean specific force over a fix interval of T s minus the mean acceleration is gravity */
+static void gps_tilt(const fkq_params *p, const fkq_workspace *w, fkq_state *s, const double a_nav[3],
+                     const double f_mean[3], double T, long counts[FKQ_N_COUNTS])
+{
+    double R[9], y[3], h[3], nu[3], Hb[9], dx[6];
+    quat_matrix(s->q, R);
+    for (int i = 0; i < 3; i++) y[i] = f_mean[i] - (R[i] * a_nav[0] + R[3 + i] * a_nav[1] + R[6 + i] * a_nav[2]);
+    const double ln = sqrt(y[0] * y[0] + y[1] * y[1] + y[2] * y[2]);
+    if (fabs(ln - p->gravity) > p->accel_gate || ln < 1e-9) {
+        s->accel_gated = 1;
+        counts[FKQ_C_ACCEL_GATED]++;
+        return;
+    }
+    for (int i = 0; i < 3; i++) y[i] = y[i] / ln;
+    accel_prediction(s->q, h);
+    const double c = h[0] * y[0] + h[1] * y[1] + h[2] * y[2];
+    s->innovation_norm = acos(fmax(-1.0, fmin(1.0, c)));
+    for (int i = 0; i < 3; i++) nu[i] = y[i] - h[i];
+    accel_jacobian(s->q, Hb);
+    correct(p, w, s, FKQ_ACCEL, Hb, 0, nu, gps_tilt_noise_density(T, p), T, KEEP_TILT, dx);
+    apply_correction(s, dx);
+}
+
+/* _on_gps */
+void fkq_gps(const fkq_params *p, const fkq_workspace *w, fkq_state *s, double t, const double g[FKQ_GPS_WIDTH],
+             long counts[FKQ_N_COUNTS])
+{
+    for (int i = 0; i < FKQ_GPS_WIDTH; i++)
+        if (!isfinite(g[i])) return;   /* as fkq_drive: an outage, not counted */
+    const double course = g[0], speed = g[1], valid = g[5];
+    if (valid < 0.5) return;
+    fkq_gps_aid *a = &s->gps;
+    const double dt = interval(s, t, a->t_fix);
+    double v_prev[3];
+    memcpy(v_prev, a->velocity, sizeof v_prev);
+    const double t_prev = a->t_fix;
+    const int fresh = gps_fresh(a, t, p);
+    a->t_fix = t;
+    a->speed = speed;
+    memcpy(a->velocity, g + 2, sizeof a->velocity);
+    if (fresh && s->have_q && s->f_time > 0.5 * (t - t_prev)) {
+        double a_nav[3], f_mean[3];
+        for (int i = 0; i < 3; i++) {
+            a_nav[i] = (a->velocity[i] - v_prev[i]) / (t - t_prev);
+            f_mean[i] = s->f_sum[i] / s->f_time;
+        }
+        gps_tilt(p, w, s, a_nav, f_mean, s->f_time, counts);
+    }
+    s->f_sum[0] = s->f_sum[1] = s->f_sum[2] = 0.0;
+    s->f_time = 0.0;
+    if (!s->have_q || speed < p->gps_min_speed || speed <= 0) return;
+    const double nu = remainder(course - body_x_heading(s->q), 2.0 * FKQ_PI);
+    const double var = course_variance(speed, p);
+    a->t_course_used = t;
+    a->course_r = var * dt;
+    heading_fix(p, w, s, FKQ_COURSE, nu, var * dt, dt, var);
 }
 
 /* rotations.wrap_pi: pi - mod(pi - a, 2 pi) with numpy's floor modulo */
@@ -1077,13 +1213,14 @@ void fkq_row(const fkq_params *p, const fkq_state *s, int has_mag, const fkq_out
     }
     if (o->status) {
         double *r = o->status + FKQ_STATUS * k;
-        r[0] = rest_at_rest(&s->rest, t, p);
+        r[0] = at_rest(p, s, t);
         r[1] = s->accel_gated;
-        r[2] = s->mag.rejected && has_mag;
+        r[2] = s->mag.trust;
         r[3] = has_mag && mag_available(p, s, t);
-        r[4] = s->innovation_norm;
-        r[5] = s->mag_innovation;
-        r[6] = heading_sigma(s->P, s->q);
+        r[4] = course_available(p, s, t);
+        r[5] = s->innovation_norm;
+        r[6] = s->mag_innovation;
+        r[7] = heading_sigma(s->P, s->q);
     }
 }
 
@@ -1091,17 +1228,21 @@ void fkq_row(const fkq_params *p, const fkq_state *s, int has_mag, const fkq_out
 /* the driver: QuaternionEstimator.process                                                     */
 /* ------------------------------------------------------------------------------------------ */
 
-FKQ_INLINE int all_finite3(const double *v)
+FKQ_INLINE int all_finite(const double *v, int n)
 {
-    return isfinite(v[0]) && isfinite(v[1]) && isfinite(v[2]);
+    for (int i = 0; i < n; i++)
+        if (!isfinite(v[i])) return 0;
+    return 1;
 }
 
 int fkq_drive(const fkq_params *p, const fkq_workspace *w, fkq_state *s, const fkq_stream streams[FKQ_N_PORTS],
               int has_mag, long n_events, const int *ev_port, const long *ev_row, const fkq_out *o, long *n_rows,
               long counts[FKQ_N_COUNTS])
 {
-    static const int nan_count[FKQ_N_PORTS] = {FKQ_C_NAN_GYRO, FKQ_C_NAN_ACCEL, FKQ_C_NAN_MAG};
-    long pos[FKQ_N_PORTS] = {0, 0, 0}, total = 0, out = 0;
+    /* an outage's NaN gps or heading record is no fault of the data: not counted (-1) */
+    static const int nan_count[FKQ_N_PORTS] = {FKQ_C_NAN_GYRO, FKQ_C_NAN_ACCEL, FKQ_C_NAN_MAG, -1, -1};
+    static const int width[FKQ_N_PORTS] = {3, 3, 3, FKQ_GPS_WIDTH, FKQ_HEADING_WIDTH};
+    long pos[FKQ_N_PORTS] = {0, 0, 0, 0, 0}, total = 0, out = 0;
     int pending = 0;
     for (int k = 0; k < FKQ_N_PORTS; k++) total += streams[k].n;
     if (ev_port) total = n_events;
@@ -1129,13 +1270,17 @@ int fkq_drive(const fkq_params *p, const fkq_workspace *w, fkq_state *s, const f
             fkq_row(p, s, has_mag, o, out++);
             pending = 0;
         }
-        if (!all_finite3(v)) {
-            counts[nan_count[port]]++;
+        if (!all_finite(v, width[port])) {
+            if (nan_count[port] >= 0) counts[nan_count[port]]++;
             continue;
         }
-        if (port == FKQ_PORT_GYRO) pending = fkq_gyro(p, w, s, t, v, counts) || pending;
-        else if (port == FKQ_PORT_ACCEL) fkq_accel(p, w, s, t, v, counts);
-        else fkq_mag(p, w, s, t, v, counts);
+        switch (port) {
+        case FKQ_PORT_GYRO: pending = fkq_gyro(p, w, s, t, v, counts) || pending; break;
+        case FKQ_PORT_ACCEL: fkq_accel(p, w, s, t, v, counts); break;
+        case FKQ_PORT_MAG: fkq_mag(p, w, s, t, v, counts); break;
+        case FKQ_PORT_GPS: fkq_gps(p, w, s, t, v, counts); break;
+        default: fkq_heading(p, w, s, t, v, counts); break;
+        }
     }
     if (pending) fkq_row(p, s, has_mag, o, out++);
     *n_rows = out;
@@ -1160,13 +1305,18 @@ void fkq_default_params(fkq_params *p)
     p->accel_gate = 1.5;
     p->mag_noise = 0.3;
     p->declination = 0.0;
+    p->mag_disturbance_time = 10.0;
     p->mag_norm_threshold = 0.1;
     p->mag_dip_threshold = 10.0 * FKQ_DEG;
     p->mag_ref_time = 20.0;
+    p->mag_current_time = 1.0;
     p->mag_new_field_time = 20.0;
     p->mag_new_field_min_rate = 20.0 * FKQ_DEG;
-    p->mag_max_rejection_time = 60.0;
     p->mag_timeout = 1.0;
+    p->gps_min_speed = 2.0;
+    p->gps_velocity_noise = 0.1;
+    p->gps_course_noise = 1.0 * FKQ_DEG;
+    p->gps_timeout = 2.5;
     p->rest_gyro_threshold = 2.0 * FKQ_DEG;
     p->rest_max_rate = 2.0 * FKQ_DEG;
     p->rest_accel_threshold = 0.5;
@@ -1187,6 +1337,11 @@ int fkq_check_params(const fkq_params *p, char *message, size_t size)
     if (!(p->mag_noise > 0)) FKQ_REFUSE("mag_noise must be > 0, got %g", p->mag_noise);
     if (!(p->rest_gyro_noise > 0)) FKQ_REFUSE("rest_gyro_noise must be > 0, got %g", p->rest_gyro_noise);
     if (!(p->accel_noise > 0)) FKQ_REFUSE("accel_noise must be > 0, got %g", p->accel_noise);
+    if (!(p->mag_norm_threshold > 0)) FKQ_REFUSE("mag_norm_threshold must be > 0, got %g", p->mag_norm_threshold);
+    if (!(p->mag_dip_threshold > 0)) FKQ_REFUSE("mag_dip_threshold must be > 0, got %g", p->mag_dip_threshold);
+    if (!(p->mag_ref_time > 0)) FKQ_REFUSE("mag_ref_time must be > 0, got %g", p->mag_ref_time);
+    if (!(p->mag_current_time > 0)) FKQ_REFUSE("mag_current_time must be > 0, got %g", p->mag_current_time);
+    if (!(p->mag_new_field_time > 0)) FKQ_REFUSE("mag_new_field_time must be > 0, got %g", p->mag_new_field_time);
     if (p->estimator == FKQ_BPLPO) {
         if (p->gain_refresh_steps < 1) FKQ_REFUSE("gain_refresh_steps must be >= 1, got %d", p->gain_refresh_steps);
         if (p->hybrid_order < 1 || p->hybrid_order > FKQ_MAX_M)
@@ -1219,16 +1374,21 @@ void fkq_init_workspace(const fkq_params *p, fkq_workspace *w)
     w->r_accel_ref = accel_noise_density(p->gravity, p);
     w->r_mag = p->mag_noise * p->mag_noise;
     w->r_rest = p->rest_gyro_noise * p->rest_gyro_noise;
+    w->r_course = p->gps_course_noise * p->gps_course_noise + 1e-6;
 }
 
 void fkq_init_state(fkq_state *s)
 {
     memset(s, 0, sizeof *s);
-    s->t_gyro = s->t_accel = s->t_mag = NAN;
+    s->t_gyro = s->t_accel = s->t_mag = s->t_heading = NAN;
     s->t_mag_used = -INFINITY;
     s->dt_gyro = NAN;
+    s->mag_r = NAN;
     s->rest.last_gyro_violation = s->rest.last_accel_violation = -INFINITY;
-    s->mag.ref_norm = s->mag.ref_dip = s->mag.cand_norm = s->mag.cand_dip = NAN;
+    s->mag.ref_norm = s->mag.ref_dip = s->mag.cur_norm = s->mag.cur_dip = NAN;
+    s->gps.t_fix = NAN;
+    s->gps.t_course_used = -INFINITY;
+    s->gps.course_r = NAN;
     s->active = 0;
     s->gains = 0;
 }

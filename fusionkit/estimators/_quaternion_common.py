@@ -580,7 +580,8 @@ class QuaternionEstimator(Estimator):
         in_order = all(bool(np.all(c.t[1:] >= c.t[:-1])) for c in chunks.values())
         # the C core merges time-sorted streams itself; otherwise it follows merge_order's order
         order = None if in_order else merge_order(chunks, PRIORITY)
-        out, counts = self._core.drive({k: (c.t, c.values) for k, c in chunks.items()}, "mag" in chunks, order)
+        has_mag = "mag" in chunks or "mag_heading" in chunks
+        out, counts = self._core.drive({k: (c.t, c.values) for k, c in chunks.items()}, has_mag, order)
         for name, n in counts.items():
             self.ctx.count(name, n)
         self._sync_from_c()
@@ -822,7 +823,7 @@ class QuaternionEstimator(Estimator):
         if self._core is not None:
             m = self._core.raw_state.mag
             return {"gyro_bias_rad_s": [float(x) for x in self._core.b], "mag_ref_norm_uT": m.ref_norm,
-                    "mag_ref_dip_rad": m.ref_dip, "mag_new_fields_accepted": int(m.accepted_new_fields)}
+                    "mag_ref_dip_rad": m.ref_dip}
         st = self.st
         return {"gyro_bias_rad_s": [float(x) for x in st.b], "mag_ref_norm_uT": st.mag.ref_norm,
                 "mag_ref_dip_rad": st.mag.ref_dip}

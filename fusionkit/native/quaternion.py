@@ -10,7 +10,7 @@ reference function by function; tests/estimators/test_quaternion_c.py holds the 
 :class:`QuaternionCore` owns one filter: its params, its state (a ``fkq_state``, which :meth:`get_state`
 copies out as bytes and :meth:`set_state` restores) and its workspace. :meth:`QuaternionCore.drive` runs
 the estimator's whole event loop (``fkq_drive``, the family's one driver) over a window's gyro,
-accelerometer and magnetometer streams and returns the three output records, one row per gyro sample.
+accelerometer, magnetometer, GPS and heading-aid streams and returns the three output records, one row per gyro sample.
 The structs are mirrored here; their sizes are checked against the library's ``fkq_struct_size`` at load.
 """
 
@@ -27,19 +27,22 @@ ESTIMATORS = ("mekf", "bplpo_quaternion")
 _ESTIMATOR_CODE = {"mekf": 0, "bplpo_quaternion": 1}
 _MAX_M, _MAX_N = 8, 64
 
-PORTS = ("gyro", "accel", "mag")
+PORTS = ("gyro", "accel", "mag", "gps", "mag_heading")
 """The driver's input ports in the C core's order (fkq_port), which is ``_quaternion_common.PRIORITY``."""
+WIDTHS = (3, 3, 3, 6, 3)
+"""Values per input row of each port (the record types gyro, accel, mag, gps, heading)."""
 COUNT_NAMES = ("nan_gyro", "nan_accel", "nan_mag", "gyro_out_of_order", "accel_zero", "accel_gated",
-               "mag_degenerate", "mag_rejected")
+               "mag_degenerate")
 """The plugin's counter names of the C core's counters (fkq_count), in order."""
-ATTITUDE, BIAS, STATUS = 7, 6, 7
+ATTITUDE, BIAS, STATUS = 7, 6, 8
 """Values per output row of the attitude (roll, pitch, heading, q), bias (b, 1-sigma) and status records."""
 
 _FLOAT_PARAMS = ("gravity", "gyro_noise", "gyro_bias_noise", "gyro_bias_sigma0", "accel_noise", "accel_filter_time",
-                 "accel_dynamic_time", "accel_gate", "mag_noise", "declination", "mag_norm_threshold",
-                 "mag_dip_threshold", "mag_ref_time", "mag_new_field_time", "mag_new_field_min_rate",
-                 "mag_max_rejection_time", "mag_timeout", "rest_gyro_threshold", "rest_max_rate",
-                 "rest_accel_threshold", "rest_filter_time", "rest_min_time", "rest_gyro_noise")
+                 "accel_dynamic_time", "accel_gate", "mag_noise", "declination", "mag_disturbance_time",
+                 "mag_norm_threshold", "mag_dip_threshold", "mag_ref_time", "mag_current_time", "mag_new_field_time",
+                 "mag_new_field_min_rate", "mag_timeout", "gps_min_speed", "gps_velocity_noise", "gps_course_noise",
+                 "gps_timeout", "rest_gyro_threshold", "rest_max_rate", "rest_accel_threshold", "rest_filter_time",
+                 "rest_min_time", "rest_gyro_noise")
 
 _d, _i, _l = ctypes.c_double, ctypes.c_int, ctypes.c_long
 
@@ -54,9 +57,13 @@ class FkqRest(ctypes.Structure):
                 ("last_gyro_violation", _d), ("last_accel_violation", _d)]
 
 
-class FkqMagDetector(ctypes.Structure):
-    _fields_ = [("ref_norm", _d), ("ref_dip", _d), ("cand_norm", _d), ("cand_dip", _d), ("cand_time", _d),
-                ("rejection_time", _d), ("rejected", _i), ("accepted_new_fields", _l)]
+class FkqMagReference(ctypes.Structure):
+    _fields_ = [("ref_norm", _d), ("ref_dip", _d), ("cur_norm", _d), ("cur_dip", _d), ("age", _d),
+                ("new_time", _d), ("trust", _d)]
+
+
+class FkqGpsAid(ctypes.Structure):
+    _fields_ = [("t_fix", _d), ("speed", _d), ("velocity", _d * 3), ("t_course_used", _d), ("course_r", _d)]
 
 
 class FkqGain(ctypes.Structure):
@@ -65,10 +72,11 @@ class FkqGain(ctypes.Structure):
 
 class FkqState(ctypes.Structure):
     _fields_ = [("have_q", _i), ("q", _d * 4), ("b", _d * 3), ("omega_hat", _d * 3), ("heading_initialized", _i),
-                ("t_gyro", _d), ("t_accel", _d), ("t_mag", _d), ("t_mag_used", _d), ("dt_gyro", _d),
-                ("accel_gated", _i), ("have_accel_lp", _i), ("accel_lp", _d * 3), ("innovation_norm", _d),
-                ("mag_innovation", _d), ("rest", FkqRest), ("mag", FkqMagDetector), ("P", _d * 36),
-                ("active", _i), ("gains", _i), ("gain", FkqGain * 3), ("steps", _l), ("horizon", _d),
+                ("t_gyro", _d), ("t_accel", _d), ("t_mag", _d), ("t_heading", _d), ("t_mag_used", _d),
+                ("dt_gyro", _d), ("accel_gated", _i), ("have_accel_lp", _i), ("accel_lp", _d * 3),
+                ("f_sum", _d * 3), ("f_time", _d), ("innovation_norm", _d), ("mag_innovation", _d), ("mag_r", _d),
+                ("rest", FkqRest), ("mag", FkqMagReference), ("gps", FkqGpsAid), ("P", _d * 36),
+                ("active", _i), ("gains", _i), ("gain", FkqGain * 4), ("steps", _l), ("horizon", _d),
                 ("refreshes", _l)]
 
 
@@ -173,7 +181,7 @@ class QuaternionCore:
         self._w = ctypes.create_string_buffer(self._lib.fkq_struct_size(2))
         self._lib.fkq_init_workspace(ctypes.byref(self._p), self._w)
         self._lib.fkq_init_state(ctypes.byref(self._s))
-        self._streams = (FkqStream * 3)()
+        self._streams = (FkqStream * len(PORTS))()
         self._counts = (ctypes.c_long * len(COUNT_NAMES))()
         self._counts_np = np.frombuffer(self._counts, dtype=np.int_)
         self._n_rows = ctypes.c_long(0)
@@ -214,10 +222,11 @@ class QuaternionCore:
               order: tuple[np.ndarray, np.ndarray] | None = None) -> tuple[dict[str, np.ndarray], dict[str, int]]:
         """Run the event loop over a window.
 
-        streams: port name -> (t (n,), values (n, 3)), float64; absent ports are left out. order: the
+        streams: port name -> (t (n,), values (n, width)), float64, width per :data:`WIDTHS` (gps 6,
+        mag_heading 3: heading, valid, source); absent ports are left out. order: the
         event order (port index into :data:`PORTS`, row) as records.merge_order gives it, or None when
         every stream is sorted in time (the core merges them in the same order). Returns the output
-        arrays ``t`` (k,), ``attitude`` (k, 7), ``bias`` (k, 6), ``status`` (k, 7) (the plugin's record
+        arrays ``t`` (k,), ``attitude`` (k, 7), ``bias`` (k, 6), ``status`` (k, 8) (the plugin's record
         layouts) and the counter increments {name: n}.
         """
         refs = []
@@ -230,8 +239,9 @@ class QuaternionCore:
             t, v = streams[name]
             t = np.ascontiguousarray(t, dtype=np.float64)
             v = np.ascontiguousarray(v, dtype=np.float64)
-            if v.ndim != 2 or v.shape[0] != t.shape[0] or v.shape[1] < 3:
-                raise ValueError(f"port {name}: values must have shape (n, 3) with n = {t.shape[0]}, got {v.shape}")
+            if v.ndim != 2 or v.shape[0] != t.shape[0] or v.shape[1] < WIDTHS[k]:
+                raise ValueError(f"port {name}: values must have shape (n, {WIDTHS[k]}) with n = {t.shape[0]}, "
+                                 f"got {v.shape}")
             refs += [t, v]
             st.n, st.t, st.v, st.stride = t.shape[0], _addr(t), _addr(v), v.shape[1]
             if name == "gyro":
@@ -281,5 +291,5 @@ def observer_gain(params: Mapping[str, Any], omega_hat: Any, H: Any, rv: Any, Si
     return L, Sigma
 
 
-__all__ = ["ATTITUDE", "BIAS", "COUNT_NAMES", "ESTIMATORS", "PORTS", "STATUS", "QuaternionCore", "make_params", "observer_gain",
+__all__ = ["ATTITUDE", "BIAS", "COUNT_NAMES", "ESTIMATORS", "PORTS", "STATUS", "WIDTHS", "QuaternionCore", "make_params", "observer_gain",
            "quaternion_available", "quaternion_unavailable_reason"]

@@ -3,7 +3,7 @@
 
 The C core (core/src/quaternion.c, bound by fusionkit/native/quaternion.py) must give the same
 outputs: attitude within 1e-9 rad, bias (and its 1-sigma) within 1e-12 rad/s, the status flags (rest,
-accel_gated, mag_rejected, mag_available) identical, the same rows at the same times, the same counters and
+accel_gated, mag_available, course_available) identical, mag_trust within 1e-9, the same rows at the same times, the same counters and
 warnings. On the simulated experiment (tumbling through pitch +-90 deg, rest phases, a magnet), on
 synthetic streams that exercise every input rule, on the two committed BROAD fixtures (9D and 6D), and
 (slow) on every BROAD trial in ../shared/data. A run split into windows must equal an unbroken run, and
@@ -33,7 +33,7 @@ from .quaternion_sim import clean_field_params, simulate
 ATT_TOL = 1e-9        # rad
 BIAS_TOL = 1e-12      # rad/s
 INNOV_TOL = 1e-8      # rad: innovation_norm is an acos near 0, which amplifies round-off (d acos / dc ~ 1/angle)
-FLAGS = ("rest", "accel_gated", "mag_rejected", "mag_available")
+FLAGS = ("rest", "accel_gated", "mag_available", "course_available")
 FIXTURES = Path(__file__).resolve().parents[1] / "fixtures" / "broad"
 SHARED_BROAD = Path(__file__).resolve().parents[3] / "shared" / "data" / "broad"
 
@@ -93,7 +93,7 @@ def assert_same_outputs(a: dict[str, Chunk], b: dict[str, Chunk]) -> None:
     sa, sb = a["status"], b["status"]
     for flag in FLAGS:
         np.testing.assert_array_equal(sa.col(flag), sb.col(flag), err_msg=flag)
-    for name in ("innovation_norm", "mag_innovation", "heading_sigma"):
+    for name in ("mag_trust", "innovation_norm", "mag_innovation", "heading_sigma"):
         d = np.abs(sa.col(name) - sb.col(name))
         assert d.max() <= (INNOV_TOL if name == "innovation_norm" else ATT_TOL), (name, d.max())
 
@@ -127,10 +127,13 @@ def test_simulated_experiment_c_equals_numpy(cls, extra, with_mag, magnet_sim):
     assert_same_outputs(a, b)
     assert ctx_n.counters == ctx_c.counters and ctx_n.warnings == ctx_c.warnings
     st = b["status"]
-    # the run exercised what it is meant to: rest, motion, and (9D) the magnet's rejection
+    # the run exercised what it is meant to: rest, motion, and (9D) the magnet's loss of trust
     assert st.col("rest").any() and not st.col("rest").all()
     if with_mag:
-        assert ctx_c.counters.get("mag_rejected", 0) > 50 and st.col("mag_available").any()
+        magnet = (st.t >= 14.0) & (st.t < 19.0)
+        before = (st.t >= 2.0) & (st.t < 14.0)
+        assert st.col("mag_trust")[magnet].min() < 0.01 and st.col("mag_trust")[before].min() > 0.8
+        assert st.col("mag_available").any()
     else:
         assert not st.col("mag_available").any()
 
@@ -216,6 +219,92 @@ def test_unsorted_chunk_takes_the_merge_order():
 
 
 # ----------------------------------------------------------------------------------------------
+# the GPS, heading-aid and disturbed-field paths, on a simulated drive
+# ----------------------------------------------------------------------------------------------
+
+DRIVE_END = 70.0   # s of the drive: the pull-away, the first turns and the loop's start
+
+
+@pytest.fixture(scope="module")
+def drive_inputs():
+    """The simulated drive (vehicle_sim, 50 Hz IMU, 1 Hz GPS) cut to DRIVE_END, with a GPS outage (NaN rows
+    from 20 to 26 s: longer than gps_timeout) and invalid fixes (valid 0 at 40 and 41 s), a magnetometer at
+    25 Hz whose field changes to a new homogeneous one at 45 s (a disturbed field that the reference then
+    learns), and a heading aid at 10 Hz with NaN and invalid records."""
+    from fusionkit.records import GPS, HEADING
+    from .vehicle_sim import simulate_drive
+    d = simulate_drive(seed=2)
+    keep, keep_gps = d.t < DRIVE_END, d.t_gps < DRIVE_END
+    t, q = d.t[keep], d.q[keep]
+    t_gps, gps = d.t_gps[keep_gps], d.gps[keep_gps].copy()
+    gps[(t_gps >= 20.0) & (t_gps < 26.0)] = np.nan
+    gps[np.isin(t_gps, (40.0, 41.0)), 5] = 0.0
+    rng = np.random.default_rng(11)
+    tm = t[::2] + 0.003
+    field = np.where((tm >= 45.0)[:, None], np.array([14.0, 6.0, 52.0]), np.array([18.0, 1.5, 46.0]))
+    mag = np.einsum("nji,nj->ni", rot.quat_to_matrix(q[::2]), field) + 0.3 * rng.standard_normal((tm.size, 3))
+    th = t[::5] + 0.001
+    heading = rot.quat_to_euler(q[::5])[:, 2] + 0.02 * rng.standard_normal(th.size)
+    hv = np.column_stack([heading, np.ones(th.size), np.full(th.size, 2.0)])
+    hv[30:40, 1] = 0.0            # invalid records: the aid says not to use them
+    hv[60:65] = np.nan            # an outage
+    return {"gyro": Chunk(GYRO, t, d.gyro[keep]), "accel": Chunk(ACCEL, t, d.accel[keep]),
+            "gps": Chunk(GPS, t_gps, gps), "mag": Chunk(MAG, tm, mag), "mag_heading": Chunk(HEADING, th, hv)}
+
+
+DRIVE_MODES = {"gps": ("gps",), "gps-mag": ("gps", "mag"), "gps-heading": ("gps", "mag_heading"),
+               "heading": ("mag_heading",), "mag-disturbed": ("mag",)}
+
+
+@pytest.mark.parametrize("mode", list(DRIVE_MODES))
+@pytest.mark.parametrize("cls,extra", VARIANTS, ids=IDS)
+def test_drive_with_gps_and_heading_aids_c_equals_numpy(cls, extra, mode, drive_inputs):
+    """GPS with and without magnetometer, the mag_heading input, and a field that changes (a disturbed field
+    the reference then adopts): every new path, in 1 s windows."""
+    ports = ("gyro", "accel") + DRIVE_MODES[mode]
+    inputs = {k: drive_inputs[k] for k in ports}
+    params = {**default_params(cls.params), "gyro_bias_sigma0": np.radians(3.0), **extra}
+    edges = np.arange(0.0, DRIVE_END + 1.0, 1.0)
+    ctx_n, ctx_c = NodeContext("q"), NodeContext("q")
+    a = _windows(_node(cls, "numpy", params, ctx_n), inputs, edges)
+    b = _windows(_node(cls, "c", params, ctx_c), inputs, edges)
+    assert_same_outputs(a, b)
+    assert ctx_n.counters == ctx_c.counters and ctx_n.warnings == ctx_c.warnings
+    st = b["status"]
+    # the run exercised what it is meant to
+    assert not st.col("rest")[st.t > 2.0].any() or "gps" not in ports
+    if "gps" in ports:
+        course = st.col("course_available")
+        assert course.any() and not course[(st.t > 22.0) & (st.t < 25.5)].any()   # lost in the outage
+    else:
+        assert not st.col("course_available").any()
+    if "mag" in ports:
+        trust = st.col("mag_trust")
+        # the new field at 45 s is a disturbance until the reference learns it
+        assert trust[st.t < 40.0].max() > 0.9 and trust[(st.t > 46.0) & (st.t < 50.0)].max() < 0.5
+    if "mag_heading" in ports or "mag" in ports:
+        assert st.col("mag_available").any()
+    else:
+        assert not st.col("mag_available").any()
+
+
+def test_gps_state_equals_numpy(drive_inputs):
+    """The GPS bookkeeping of the C state (fix, velocity, interval integral, course noise) against numpy's."""
+    inputs = {k: _cut(drive_inputs[k], 0.0, 33.5) for k in ("gyro", "accel", "gps", "mag")}
+    params = default_params(Mekf.params)
+    n, c = _node(Mekf, "numpy", params), _node(Mekf, "c", params)
+    n.process(inputs, 33.5)
+    c.process(inputs, 33.5)
+    raw, st = c._core.raw_state, n.st
+    assert raw.gps.t_fix == st.gps.t_fix and raw.gps.speed == st.gps.speed
+    np.testing.assert_array_equal(np.array(raw.gps.velocity[:]), st.gps.velocity)
+    assert raw.gps.t_course_used == st.gps.t_course_used and abs(raw.gps.course_r - st.gps.course_r) < 1e-15
+    assert st.f_time > 0 and abs(raw.f_time - st.f_time) < 1e-12
+    assert np.abs(np.array(raw.f_sum[:]) - st.f_sum).max() < 1e-9
+    assert abs(raw.mag_r - st.mag_r) < 1e-12
+
+
+# ----------------------------------------------------------------------------------------------
 # windows and state
 # ----------------------------------------------------------------------------------------------
 
@@ -260,7 +349,9 @@ def test_state_round_trip(cls, extra, magnet_sim):
     assert np.abs(np.array(raw.b[:]) - st_n.b).max() < BIAS_TOL
     assert np.abs(np.array(raw.P[:]).reshape(6, 6) - numpy_node.P).max() < 1e-12
     assert np.abs(np.array(raw.accel_lp[:]) - st_n.accel_lp).max() < 1e-9
-    assert raw.mag.accepted_new_fields == st_n.mag.accepted_new_fields
+    for name in ("cur_norm", "age", "new_time", "trust"):
+        assert abs(getattr(raw.mag, name) - getattr(st_n.mag, name)) < 1e-9, name
+    assert abs(raw.mag.cur_dip - st_n.mag.cur_dip) < 1e-12
     assert abs(raw.mag.ref_norm - st_n.mag.ref_norm) < 1e-9 and abs(raw.mag.ref_dip - st_n.mag.ref_dip) < 1e-12
     assert bool(raw.heading_initialized) == st_n.heading_initialized
     assert c_node.state_metadata().keys() == numpy_node.state_metadata().keys()
