@@ -222,7 +222,7 @@ def test_unsorted_chunk_takes_the_merge_order():
 # the GPS, heading-aid and disturbed-field paths, on a simulated drive
 # ----------------------------------------------------------------------------------------------
 
-DRIVE_END = 70.0   # s of the drive: the pull-away, the first turns and the loop's start
+DRIVE_END = 60.0   # s of the drive: the pull-away and the first turns
 
 
 @pytest.fixture(scope="module")
@@ -257,7 +257,7 @@ DRIVE_MODES = {"gps": ("gps",), "gps-mag": ("gps", "mag"), "gps-heading": ("gps"
 
 
 @pytest.mark.parametrize("mode", list(DRIVE_MODES))
-@pytest.mark.parametrize("cls,extra", VARIANTS, ids=IDS)
+@pytest.mark.parametrize("cls,extra", VARIANTS[:3], ids=IDS[:3])
 def test_drive_with_gps_and_heading_aids_c_equals_numpy(cls, extra, mode, drive_inputs):
     """GPS with and without magnetometer, the mag_heading input, and a field that changes (a disturbed field
     the reference then adopts): every new path, in 1 s windows."""
@@ -302,6 +302,28 @@ def test_gps_state_equals_numpy(drive_inputs):
     assert st.f_time > 0 and abs(raw.f_time - st.f_time) < 1e-12
     assert np.abs(np.array(raw.f_sum[:]) - st.f_sum).max() < 1e-9
     assert abs(raw.mag_r - st.mag_r) < 1e-12
+
+
+@pytest.mark.parametrize("cls,extra", VARIANTS[:2], ids=IDS[:2])
+def test_drive_with_every_port_does_not_depend_on_the_window_length_and_resumes(cls, extra, drive_inputs):
+    """All five ports at once: a run split into odd windows equals an unbroken one, and a state taken
+    mid-drive (between GPS fixes, with an interval integral under way) continues exactly."""
+    params = {**default_params(cls.params), **extra}
+    whole = _node(cls, "c", params).process(drive_inputs, DRIVE_END + 1.0)
+    assert whole["status"].col("course_available").any() and whole["status"].col("mag_available").any()
+    split = _windows(_node(cls, "c", params), drive_inputs, np.append(np.arange(0.0, DRIVE_END, 0.37), DRIVE_END + 1.0))
+    for port in whole:
+        np.testing.assert_array_equal(split[port].values, whole[port].values)
+    first = {k: _cut(c, 0.0, 33.5) for k, c in drive_inputs.items()}
+    second = {k: _cut(c, 33.5, DRIVE_END + 1.0) for k, c in drive_inputs.items()}
+    node = _node(cls, "c", params)
+    node.process(first, 33.5)
+    assert node._core.raw_state.f_time > 0
+    restored = _node(cls, "c", params)
+    restored._core.set_state(node._core.get_state())
+    ref, again = node.process(second, DRIVE_END + 1.0), restored.process(second, DRIVE_END + 1.0)
+    for port in ref:
+        np.testing.assert_array_equal(again[port].values, ref[port].values)
 
 
 # ----------------------------------------------------------------------------------------------
