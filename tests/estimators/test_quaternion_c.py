@@ -5,7 +5,9 @@ The C core (core/src/quaternion.c, bound by fusionkit/native/quaternion.py) must
 outputs: attitude within 1e-9 rad, bias (and its 1-sigma) within 1e-12 rad/s, the status flags (rest,
 accel_gated, mag_available, course_available) identical, mag_trust within 1e-9, the same rows at the same times, the same counters and
 warnings. On the simulated experiment (tumbling through pitch +-90 deg, rest phases, a magnet), on
-synthetic streams that exercise every input rule, on the two committed BROAD fixtures (9D and 6D), and
+synthetic streams that exercise every input rule, on a simulated drive with GPS (with and without
+magnetometer, with outages and invalid fixes), the mag_heading input and a field that changes, on the two
+committed BROAD fixtures (9D and 6D), and
 (slow) on every BROAD trial in ../shared/data. A run split into windows must equal an unbroken run, and
 a state taken out of one filter and put into another must continue it exactly.
 """
