@@ -158,7 +158,12 @@ class Processor(Node):
         raise NotImplementedError
 
     def finish(self) -> dict[str, Chunk]:
-        """Called once after the last window; returns any final records (stamped in the last window)."""
+        """Called once after the last window; returns any final records (stamped in the last window).
+
+        Final records are records like any other: counted, logged, tapped and passed downstream, where
+        each node processes its inputs' final records (one more :meth:`process` call) before its own
+        ``finish``.
+        """
         return {}
 
 

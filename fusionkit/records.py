@@ -160,6 +160,16 @@ class Chunk:
         object.__setattr__(self, "values", v)
 
     @classmethod
+    def of_arrays(cls, rtype: RecordType, t: np.ndarray, values: np.ndarray) -> Chunk:
+        """A chunk of arrays that are float64, ``t`` (n,) and ``values`` (n, fields) by construction (a
+        C driver's output buffers): the checks of the constructor skipped, as hot paths need."""
+        c = object.__new__(cls)
+        object.__setattr__(c, "rtype", rtype)
+        object.__setattr__(c, "t", t)
+        object.__setattr__(c, "values", values)
+        return c
+
+    @classmethod
     def empty(cls, rtype: RecordType) -> Chunk:
         return cls(rtype, np.empty(0), np.empty((0, len(rtype.fields))))
 

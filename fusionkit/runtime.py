@@ -49,13 +49,14 @@ class RunSummary:
     fitted: dict[str, dict[str, Any]] = field(default_factory=dict)
     node_seconds: dict[str, float] = field(default_factory=dict)  # wall time inside each node's read/process
     log_seconds: float = 0.0  # wall time spent writing the log
+    realtime: dict[str, Any] | None = None  # real-time mode: windows, late windows, latency per estimator
 
     def as_dict(self) -> dict[str, Any]:
         return {"graph": self.graph, "output": str(self.output) if self.output else None, "nodes": self.nodes,
                 "samples": self.samples, "counters": self.counters, "warnings": self.warnings,
                 "wall_seconds": self.wall_seconds, "sim_seconds": self.sim_seconds, "status": self.status,
                 "error": self.error, "fitted": self.fitted, "node_seconds": self.node_seconds,
-                "log_seconds": self.log_seconds}
+                "log_seconds": self.log_seconds, "realtime": self.realtime}
 
     def text(self) -> str:
         lines = [f"graph {self.graph}: {self.status}, {len(self.nodes)} nodes, "
@@ -70,6 +71,13 @@ class RunSummary:
                 lines.append(f"  warning: {node}: {w}")
             if len(ws) > 5:
                 lines.append(f"  warning: {node}: ... {len(ws) - 5} more")
+        if self.realtime:
+            rt = self.realtime
+            lines.append(f"  real time: {rt['windows']} windows of {rt['window_s'] * 1e3:g} ms, {rt['late_windows']} "
+                         f"closed late (max lag {rt['max_lag_s'] * 1e3:.1f} ms)")
+            for node, lat in rt["latency"].items():
+                lines.append(f"  latency {node}: median {lat['median_ms']:.1f} ms, p99 {lat['p99_ms']:.1f} ms, "
+                             f"max {lat['max_ms']:.1f} ms ({lat['n']} estimates)")
         if self.error:
             lines.append(f"  error: {self.error}")
         if self.output:
@@ -100,75 +108,179 @@ def instantiate(graph: Graph) -> tuple[dict[str, Node], dict[str, NodeContext]]:
     return nodes, ctxs
 
 
+@dataclass
+class _Stage:
+    """One node as the window loop needs it, resolved once per run: no dict building per window."""
+
+    name: str
+    node: Node
+    is_source: bool
+    inputs: tuple[tuple[str, str, str, Chunk], ...]   # (port, upstream node, upstream port, empty chunk)
+    declared: dict[str, str]                         # output port -> record-type name
+    topics: dict[str, str]                           # output port -> "/node/port"
+    estimator: bool
+
+
+def _stages(graph: Graph, nodes: dict[str, Node], registry: Registry) -> list[_Stage]:
+    out = []
+    for name in graph.order:
+        node, spec = nodes[name], graph.nodes[name]
+        ins = tuple((port, a, b, Chunk.empty(_out_type(graph, a, b, registry))) for port, (a, b) in spec.inputs.items())
+        out.append(_Stage(name, node, isinstance(node, Source), ins, {p.name: p.types[0] for p in node.outputs},
+                          {p.name: topic_of(name, p.name) for p in node.outputs}, node.kind == "estimator"))
+    return out
+
+
+@dataclass
+class _Pacing:
+    """Real-time mode: the run clock (s, in the data's time base) against the host's monotonic clock."""
+
+    window: float
+    t0: float
+    m0: float = field(default_factory=time.monotonic)
+    windows: int = 0
+    late: int = 0
+    max_lag: float = 0.0
+    latencies: dict[str, list[np.ndarray]] = field(default_factory=dict)
+
+    def now(self) -> float:
+        return self.t0 + (time.monotonic() - self.m0)
+
+    def wait_until(self, t: float) -> float:
+        """Sleep until the run clock reaches ``t``; return how far past ``t`` it is (>= 0 s: the lag)."""
+        while True:
+            ahead = t - self.now()
+            if ahead <= 0:
+                return -ahead
+            time.sleep(ahead)
+
+    def stats(self) -> dict[str, Any]:
+        lat = {}
+        for node, parts in self.latencies.items():
+            v = np.concatenate(parts) * 1e3 if parts else np.empty(0)
+            if len(v):
+                lat[node] = {"n": int(len(v)), "median_ms": float(np.median(v)), "p99_ms": float(np.percentile(v, 99)),
+                             "max_ms": float(v.max())}
+        return {"window_s": self.window, "windows": self.windows, "late_windows": self.late,
+                "max_lag_s": self.max_lag, "latency": lat}
+
+
+_LATENCY_KEEP = 2_000_000   # latencies kept per node (the first ones of a very long run)
+
+
 def run_graph(graph: Graph, registry: Registry, output: str | Path | None = None, chunk_seconds: float | None = None,
               progress: bool = False, command: Iterable[str] | None = None,
-              taps: Iterable[Any] = ()) -> RunSummary:
-    """Run ``graph``; log every port to ``output`` (MCAP) if given. ``taps`` get ``tap(topic, chunk)`` calls."""
+              taps: Iterable[Any] = (), realtime: bool | None = None, window: float | None = None) -> RunSummary:
+    """Run ``graph``; log every port to ``output`` (MCAP) if given. ``taps`` get ``tap(topic, chunk)`` calls.
+
+    ``realtime``: close windows by the wall clock, ``window`` s long (default 20 ms); recorded sources are
+    paced at their recording's rate, live sources (``Source.live``) are asked what they received before
+    each window's end. None: real time when the graph has a live source. The summary's ``realtime``
+    gives the windows that closed late and each estimator's latency from a sample's time (its arrival,
+    on the run clock) to the end of the window that emitted its estimate.
+    """
     started = time.perf_counter()
-    chunk = float(chunk_seconds or graph.chunk_seconds)
-    if not chunk > 0:
-        raise FusionkitError(f"the window length must be positive, not {chunk}")
     nodes, ctxs = instantiate(graph)
     sources = {n: node for n, node in nodes.items() if isinstance(node, Source)}
     if not sources:
         raise FusionkitError(f"graph {graph.name!r} has no source node")
+    live = [n for n, s in sources.items() if getattr(s, "live", False)]
+    if realtime is None:
+        realtime = bool(live)
+    elif not realtime and live:
+        raise FusionkitError(f"source(s) {', '.join(live)} read a live device; a graph with a live source runs in "
+                             "real time (fusionkit run --realtime), since its data arrive at the wall clock's pace")
+    if realtime:
+        chunk = float(window if window is not None else (chunk_seconds or DEFAULT_WINDOW))
+    else:
+        chunk = float(chunk_seconds or graph.chunk_seconds)
+    if not chunk > 0:
+        raise FusionkitError(f"the window length must be positive, not {chunk}")
+    stages = _stages(graph, nodes, registry)
     logger = None
-    if output is not None:
-        logger = StageLogger(output, {"graph": graph.as_run(), "versions": versions(registry),
-                                      "command": list(command) if command is not None else sys.argv,
-                                      "config": graph.path, "base_dir": str(Path(graph.base_dir).resolve()),
-                                      "overrides": graph.overrides})
     taps = list(taps)
     samples: dict[str, int] = {}
     last_t: dict[str, float] = {}
-    t0 = min(s.start_time() for s in sources.values())
-    t_last = max(s.end_time() for s in sources.values())
-    bar = _progress(progress, t0, t_last)
-    t = t0
+    pacing: _Pacing | None = None
+    t = 0.0
     node_seconds = dict.fromkeys(graph.order, 0.0)
     log_seconds = 0.0
     clock = time.perf_counter
     status, error = "ok", None
     current = ""
+    bar = None
+
+    def emit(stage: _Stage, outs: dict[str, Chunk]) -> None:
+        nonlocal log_seconds
+        c0 = clock()
+        for port, ch in outs.items():
+            if len(ch):
+                topic = stage.topics[port]
+                samples[topic] = samples.get(topic, 0) + len(ch)
+                if logger is not None:
+                    logger.log(topic, ch)
+                for tap in taps:
+                    tap(topic, ch)
+        log_seconds += clock() - c0
+
+    recorded = [s for n, s in sources.items() if n not in live]
+    t0 = min((s.start_time() for s in recorded), default=0.0)
+    t_last = max((s.end_time() for s in recorded), default=math.inf) if not live else math.inf
+    if output is not None:
+        logger = StageLogger(output, {"graph": graph.as_run(), "versions": versions(registry),
+                                      "command": list(command) if command is not None else sys.argv,
+                                      "config": graph.path, "base_dir": str(Path(graph.base_dir).resolve()),
+                                      "overrides": graph.overrides, "clocks": _clocks(sources, realtime),
+                                      "realtime": {"window_s": chunk} if realtime else None})
     try:
+        if realtime:
+            pacing = _Pacing(chunk, t0)
+            for n in live:
+                current = n
+                sources[n].start(pacing.now)
+        bar = _progress(progress and not realtime, t0, t_last)
+        t = t0
         while not all(s.exhausted for s in sources.values()):
             t_end = t + chunk
+            if pacing is not None:
+                lag = pacing.wait_until(t_end)
+                pacing.windows += 1
+                if lag > chunk:   # behind by more than a window: this one takes in all that arrived
+                    pacing.late += 1
+                    pacing.max_lag = max(pacing.max_lag, lag)
+                    t_end = pacing.now()
             window: dict[str, dict[str, Chunk]] = {}
-            for name in graph.order:
-                current = name
-                node = nodes[name]
-                spec = graph.nodes[name]
+            for st in stages:
+                current = st.name
                 c0 = clock()
-                if isinstance(node, Source):
-                    outs = node.read(t_end)
+                if st.is_source:
+                    outs = st.node.read(t_end)
                 else:
-                    ins = {port: window[a].get(b) or Chunk.empty(_out_type(graph, a, b, registry))
-                           for port, (a, b) in spec.inputs.items()}
-                    outs = node.process(ins, t_end)
-                node_seconds[name] += clock() - c0
-                outs = _check_outputs(name, node, outs or {}, t, t_end, last_t)
-                c0 = clock()
-                window[name] = outs
-                for port, ch in outs.items():
-                    if len(ch):
-                        topic = topic_of(name, port)
-                        samples[topic] = samples.get(topic, 0) + len(ch)
-                        if logger is not None:
-                            logger.log(topic, ch)
-                        for tap in taps:
-                            tap(topic, ch)
-                log_seconds += clock() - c0
+                    ins = {}
+                    for port, a, b, empty in st.inputs:
+                        ch = window[a].get(b)
+                        ins[port] = empty if ch is None else ch
+                    outs = st.node.process(ins, t_end)
+                node_seconds[st.name] += clock() - c0
+                if outs:
+                    _check_outputs(st.name, st.declared, outs, t, t_end, last_t)
+                    emit(st, outs)
+                    window[st.name] = outs
+                else:
+                    window[st.name] = {}
+            if pacing is not None:
+                now = pacing.now()
+                for st in stages:
+                    if st.estimator:
+                        att = window[st.name].get("attitude")
+                        if att is not None and len(att):
+                            kept = pacing.latencies.setdefault(st.name, [])
+                            if len(kept) * chunk < _LATENCY_KEEP:
+                                kept.append(now - att.t)
             t = t_end
             if bar is not None:
                 bar.update(min(t, t_last) - bar.n - t0 if math.isfinite(t_last) else 0)
-        for name in graph.order:
-            current = name
-            node = nodes[name]
-            if not isinstance(node, Source):
-                outs = _check_outputs(name, node, node.finish() or {}, -math.inf, math.inf, last_t)
-                for port, ch in outs.items():
-                    if len(ch) and logger is not None:
-                        logger.log(topic_of(name, port), ch)
+        _finish(stages, last_t, emit, node_seconds, clock, t)
     except Exception as exc:
         if isinstance(exc, NodeRunError):
             status, error = "failed", str(exc)
@@ -182,23 +294,67 @@ def run_graph(graph: Graph, registry: Registry, output: str | Path | None = None
     finally:
         if bar is not None:
             bar.close()
-        for node in nodes.values():
+        for name, node in nodes.items():
             close = getattr(node, "close", None)
             if close is not None:
                 try:
                     close()
                 except Exception as exc:  # a failing close must not hide the run's own error
-                    ctxs[_name_of(nodes, node)].warn(f"close failed: {exc}")
+                    ctxs[name].warn(f"close failed: {exc}")
         summary = RunSummary(
             graph.name, Path(output) if output is not None else None,
             {n: graph.nodes[n].plugin.name for n in graph.order}, samples,
             {n: dict(c.counters) for n, c in ctxs.items() if c.counters},
             {n: list(c.warnings) for n, c in ctxs.items() if c.warnings},
             time.perf_counter() - started, max(0.0, min(t, t_last) - t0) if math.isfinite(t_last) else t - t0,
-            status, error, {n: m for n, node in nodes.items() if (m := _fitted(node))}, node_seconds, log_seconds)
+            status, error, {n: m for n, node in nodes.items() if (m := _fitted(node))}, node_seconds, log_seconds,
+            pacing.stats() if pacing is not None else None)
         if logger is not None:
             logger.close(summary.as_dict() | {"output": str(output)})
     return summary
+
+
+DEFAULT_WINDOW = 0.02
+"""The real-time window, s: an estimate leaves the pipeline at most this long (plus the work) after its sample."""
+
+
+def _finish(stages: list[_Stage], last_t: dict[str, float], emit, node_seconds: dict[str, float], clock,
+            t_end: float) -> None:
+    """The final pass: each node's ``finish()`` records flow downstream like a window's records.
+
+    In graph order, a processor first processes what its upstream nodes returned from ``finish()``
+    (if anything), then finishes; both parts are checked (strictly increasing after the node's earlier
+    records), counted, logged, tapped and passed on.
+    """
+    final: dict[str, dict[str, Chunk]] = {}
+    for st in stages:
+        if st.is_source:
+            final[st.name] = {}
+            continue
+        c0 = clock()
+        outs: dict[str, Chunk] = {}
+        ins = {port: final[a].get(b) or empty for port, a, b, empty in st.inputs}
+        if any(len(ch) for ch in ins.values()):
+            outs = dict(st.node.process(ins, t_end) or {})
+        last = st.node.finish() or {}
+        node_seconds[st.name] += clock() - c0
+        for port, ch in last.items():
+            outs[port] = Chunk.concat([outs[port], ch]) if port in outs and len(outs[port]) else ch
+        if outs:
+            _check_outputs(st.name, st.declared, outs, -math.inf, math.inf, last_t)
+            emit(st, outs)
+        final[st.name] = outs
+
+
+def _clocks(sources: dict[str, Source], realtime: bool) -> dict[str, str]:
+    """What each source's time stamps are (the log's clock model)."""
+    out = {}
+    for name, s in sources.items():
+        model = getattr(s, "clock_model", None)
+        out[name] = model() if callable(model) else "the recording's own time stamps, s"
+        if realtime and not getattr(s, "live", False):
+            out[name] += "; replayed at the recording's rate (run clock = host monotonic clock from the run's start)"
+    return out
 
 
 def run_config(config: str | Path, output: str | Path | None = None, overrides: Iterable[str] = (),
@@ -232,27 +388,31 @@ def _out_type(graph: Graph, node: str, port: str, registry: Registry):
     return registry.record_types[tname]
 
 
-def _check_outputs(name: str, node: Node, outs: dict[str, Chunk], t0: float, t1: float,
-                   last_t: dict[str, float]) -> dict[str, Chunk]:
-    declared = {p.name: p.types[0] for p in node.outputs}
+def _check_outputs(name: str, declared: dict[str, str], outs: dict[str, Chunk], t0: float, t1: float,
+                   last_t: dict[str, float]) -> None:
+    """Every output on a declared port, of its type, strictly increasing, inside ``[t0, t1)``, after the last."""
     for port, ch in outs.items():
-        if port not in declared:
+        tname = declared.get(port)
+        if tname is None:
             raise FusionkitError(f"node {name!r} returned records on port {port!r}, which it does not declare "
                                  f"(outputs: {', '.join(declared)})")
-        if ch.rtype.name != declared[port]:
+        if ch.rtype.name != tname:
             raise FusionkitError(f"node {name!r} returned {ch.rtype.name!r} records on port {port!r}, "
-                                 f"which declares {declared[port]!r}")
-        if len(ch) == 0:
+                                 f"which declares {tname!r}")
+        t = ch.t
+        n = t.shape[0]
+        if n == 0:
             continue
         key = f"{name}.{port}"
         prev = last_t.get(key, -math.inf)
-        if ch.t[0] < t0 or ch.t[-1] >= t1 or ch.t[0] <= prev or (len(ch) > 1 and np.any(np.diff(ch.t) <= 0)):
+        first, last = float(t[0]), float(t[-1])
+        # "not (a < b)" rather than "a >= b": NaN times fail too
+        if not (first >= t0 and last < t1 and first > prev and (n == 1 or (t[1:] > t[:-1]).all())):
             raise FusionkitError(
                 f"node {name!r}, port {port!r}: records must be strictly increasing in time and inside the window "
-                f"[{t0:.6f}, {t1:.6f}) s (after {prev:.6f}); got {ch.t[0]:.6f} .. {ch.t[-1]:.6f}. A node may not "
+                f"[{t0:.6f}, {t1:.6f}) s (after {prev:.6f}); got {first:.6f} .. {last:.6f}. A node may not "
                 "emit records stamped in the past: that would make results depend on the window length")
-        last_t[key] = float(ch.t[-1])
-    return outs
+        last_t[key] = last
 
 
 def _fitted(node: Node) -> dict[str, Any]:
@@ -260,10 +420,6 @@ def _fitted(node: Node) -> dict[str, Any]:
         return node.state_metadata() or {}
     except Exception as exc:
         return {"error": f"state_metadata failed: {exc}"}
-
-
-def _name_of(nodes: dict[str, Node], node: Node) -> str:
-    return next(n for n, v in nodes.items() if v is node)
 
 
 def _progress(enabled: bool, t0: float, t1: float):

@@ -517,24 +517,16 @@ class EulerEstimator(Estimator):
 
     def _process_c(self, inputs: Mapping[str, Chunk]) -> dict[str, Chunk]:
         """``backend = "c"``: the same driver in one C call per window (:class:`ccore.CoreDriver`)."""
-        core = self._core
-        in_order = True
-        for port, name in enumerate(PRIORITY):
-            ch = inputs.get(name)
-            if ch is None or len(ch) == 0:
-                core.set_stream(port, None, None)
-                continue
-            t = np.asarray(ch.t, float)
-            # the C core merges time-sorted streams itself; otherwise it follows merge_order's order
-            in_order = in_order and bool(np.all(t[1:] >= t[:-1]))
-            if name in ("gps_heading", "mag_heading"):
-                core.set_stream(port, t, ch.values, ch.rtype.index("heading"), ch.rtype.index("valid"))
-            else:
-                core.set_stream(port, t, ch.values)
-        out = core.drive(None if in_order else merge_order(inputs, PRIORITY))
-        for name, n in out["counts"].items():
-            self.ctx.count(name, n)
-        self._warn_c(out)
+        mask = self._warn_mask
+        out = self._core.drive_chunks(inputs, mask)
+        if out is None:
+            return {}
+        if out["counts"]:
+            for name, n in out["counts"].items():
+                self.ctx.count(name, n)
+        flags = out["flags"]
+        if flags is not None and len(flags) and (flags & mask).any():
+            self._warn_c(out)
         self._c_state_stale = True   # self.state is rebuilt from the C state when read
         if "error" in out:
             raise FloatingPointError(f"{self.ctx.name}: {out['error']}")
@@ -542,10 +534,16 @@ class EulerEstimator(Estimator):
         if not len(t):
             return {}
         return {
-            "attitude": Chunk(ATTITUDE, t, out["attitude"]),
-            "innovation": Chunk(INNOVATION, t, out["innovation"]),
-            "gain": Chunk(GAIN, t, out["gain"]),
+            "attitude": Chunk.of_arrays(ATTITUDE, t, out["attitude"]),
+            "innovation": Chunk.of_arrays(INNOVATION, t, out["innovation"]),
+            "gain": Chunk.of_arrays(GAIN, t, out["gain"]),
         }
+
+    @property
+    def _warn_mask(self) -> int:
+        """The C row flags that _warn_c turns into warnings (the pitch guard only until warned once)."""
+        from ..fmu.ccore import FLAG_PITCH_GUARD, ROW_GAP, ROW_INIT_NO_HEADING
+        return ROW_GAP | ROW_INIT_NO_HEADING | (0 if self._in.guard_warned else FLAG_PITCH_GUARD)
 
     def _warn_c(self, out: Mapping[str, Any]) -> None:
         """The numpy driver's warnings, from the C driver's row flags, in the same order."""

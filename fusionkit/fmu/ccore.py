@@ -56,6 +56,8 @@ _MODEL = {"angles": 0, "vector": 1}
 _MODE = {"recursive": 0, "sliding": 1}
 _REFRESH = {"step": 0, "every_k": 1, "attitude_change": 2}
 _AID = {"gps": 1, "mag": 2}
+_COPY_MAX = 4096    # drive_chunks copies windows up to this many samples through owned buffers
+_NOT_IN_ORDER = 4   # fk_drive_window: a stream out of time order, nothing done
 _STATUS = {1: "a parameter is out of range", 2: "an input is not finite or dt <= 0",
            3: "a linear system is singular (the model is degenerate here)"}
 
@@ -223,6 +225,8 @@ def _declare(lib: ctypes.CDLL) -> None:
     lib.fk_drive_init.restype = None
     lib.fk_drive.argtypes = [vp, vp, vp, vp, vp, vp, ctypes.c_long, vp, vp, vp, P(ctypes.c_long), vp,
                              P(ctypes.c_double)]
+    lib.fk_drive_window.argtypes = [vp, vp, vp, vp, vp, vp, vp, P(ctypes.c_long), vp, P(ctypes.c_double),
+                                    P(ctypes.c_int)]
     lib.fk_lu_solve.argtypes = [ctypes.c_int, dp, ctypes.c_int, dp, P(ctypes.c_int)]
     lib.fk_integration_matrix.argtypes = [ctypes.c_int, ctypes.c_int, ctypes.c_double, dp]
     lib.fk_integration_matrix.restype = None
@@ -535,6 +539,7 @@ class CoreDriver:
         self._counts_np = np.frombuffer(self._counts, dtype=np.int_)   # a view: no copy per window
         self._refs: list = []
         self._out = FkDriveOut()
+        self._streams_size = ctypes.sizeof(self._streams)
         self._n_rows = ctypes.c_long(0)
         self._failed = ctypes.c_double(math.nan)
         # the call's fixed arguments, converted once: per-window overhead matters at the runtime's
@@ -542,6 +547,20 @@ class CoreDriver:
         self._fixed = tuple(ctypes.byref(o) for o in (self._p, self._s)) + (self._w,) + tuple(
             ctypes.byref(o) for o in (self._d, self._c, self._streams))
         self._tail = tuple(ctypes.byref(o) for o in (self._out, self._n_rows, self._counts, self._failed))
+        # drive_chunks: its own stream table (the one set_stream fills is cleared after every drive), a
+        # numpy view of it to fill without ctypes attribute access, owned input and output buffers
+        self._streams_w = (FkStream * N_PORTS)()
+        lp64 = ctypes.sizeof(FkStream) == 40 and ctypes.sizeof(ctypes.c_long) == 8
+        self._table = np.frombuffer(self._streams_w, dtype=np.int64).reshape(N_PORTS, 5) if lp64 else None
+        self._table_cols = np.frombuffer(self._streams_w, dtype=np.intc).reshape(N_PORTS, 10)[:, 8:10] if lp64 else None
+        self._in_bufs: list = [None] * N_PORTS
+        self._out_w = FkDriveOut()
+        self._out_cap = 0
+        self._big_refs: list = []
+        self._flags_or = ctypes.c_int(0)
+        self._grow_out(256)
+        self._fixed_window = self._fixed[:5] + (ctypes.byref(self._streams_w),)
+        self._tail_window = (ctypes.byref(self._out_w),) + self._tail[1:] + (ctypes.byref(self._flags_or),)
 
     @property
     def initialised(self) -> bool:
@@ -573,6 +592,129 @@ class CoreDriver:
         st.n, st.t, st.v = t.shape[0], _addr(t), _addr(values)
         st.stride, st.col, st.col_valid = values.shape[1], col, col_valid
 
+    def drive_chunks(self, inputs: Mapping[str, Any], flag_mask: int = -1) -> dict[str, Any] | None:
+        """The plugin's per-window call: every port of ``inputs`` (``{port name: Chunk}``) driven at once
+        (``fk_drive_window``), the same result as :meth:`set_stream` per port and :meth:`drive`.
+
+        The runtime's windows hold a few hundred samples, real-time windows a handful, so the fixed cost
+        of a call decides the throughput: the samples are copied into buffers this driver owns (a copy
+        is cheaper than asking numpy for an array's address), the C side checks the time order (a port
+        out of order makes the call follow merge_order's order instead) and reports whether any row is
+        flagged, and the outputs are copied out of one owned buffer. None when no port has samples.
+        ``flags`` and ``dt`` are None unless a row has a flag of ``flag_mask`` (the ones the caller acts on).
+        """
+        if self._table is None:   # a platform whose C long is not 64-bit: the portable path
+            return self._drive_chunks_portable(inputs)
+        table = self._table
+        table[:, 0] = 0
+        given = False
+        for port, name in enumerate(PORTS):
+            ch = inputs.get(name)
+            if ch is None:
+                continue
+            n = ch.t.shape[0]
+            if not n:
+                continue
+            if n > _COPY_MAX:   # a long window: its arrays are passed as they are, not copied
+                self._big_input(port, ch)
+            else:
+                buf = self._in_bufs[port]
+                if buf is None or buf[0].shape[0] < n or buf[1].shape[1] != ch.values.shape[1]:
+                    buf = self._in_buffer(port, n, ch)
+                tb, vb = buf
+                tb[:n] = ch.t
+                vb[:n] = ch.values
+                table[port, 0] = n
+            given = True
+        if not given:
+            return None
+        m = int(table[4, 0])
+        if m > _COPY_MAX:
+            cap, ob, oflags = m, np.empty(27 * m), np.empty(m, dtype=np.intc)
+            self._point_out(ob, oflags, m)
+        else:
+            if self._out_cap < m or self._obuf_lent:
+                self._grow_out(max(m, self._out_cap))
+            cap, ob, oflags = self._out_cap, self._obuf, self._oflags
+        st = self._lib.fk_drive_window(*self._fixed_window, *self._tail_window)
+        self._big_refs = []
+        if m > _COPY_MAX:
+            self._obuf_lent = True   # the owned buffer must be pointed at again on the next short window
+        if st == _NOT_IN_ORDER:
+            from ..records import merge_order
+            return self.drive_chunks_ordered(inputs, merge_order(inputs, PORTS))
+        k = self._n_rows.value
+        own = m <= _COPY_MAX
+        res: dict[str, Any] = {"t": ob[:k], "attitude": ob[cap:cap + 7 * k].reshape(k, 7),
+                               "innovation": ob[8 * cap:8 * cap + 6 * k].reshape(k, 6),
+                               "gain": ob[14 * cap:14 * cap + 12 * k].reshape(k, 12)}
+        if own:   # views of the owned buffer would change with the next window
+            res = {name: a.copy() for name, a in res.items()}
+        if self._flags_or.value & flag_mask:
+            res["flags"], res["dt"] = oflags[:k].copy(), ob[26 * cap:26 * cap + k].copy()
+        else:
+            res["flags"] = res["dt"] = None
+        counts = self._counts_np.tolist()
+        res["counts"] = {COUNT_NAMES[i]: c for i, c in enumerate(counts) if c}
+        if st != 0:
+            res["error"] = (f"{self.estimator}: the step at t = {self._failed.value!r} s failed: "
+                            f"{_STATUS.get(st, st)}")
+        return res
+
+    def _drive_chunks_portable(self, inputs: Mapping[str, Any]) -> dict[str, Any] | None:
+        if not any(len(ch) for ch in inputs.values() if ch is not None):
+            return None
+        in_order = all(ch is None or len(ch) < 2 or bool((ch.t[1:] >= ch.t[:-1]).all()) for ch in inputs.values())
+        if in_order:
+            return self.drive_chunks_ordered(inputs, None)
+        from ..records import merge_order
+        return self.drive_chunks_ordered(inputs, merge_order(inputs, PORTS))
+
+    def drive_chunks_ordered(self, inputs: Mapping[str, Any], order) -> dict[str, Any]:
+        """:meth:`drive` over ``inputs`` in the event ``order`` (streams out of time order)."""
+        for port, name in enumerate(PORTS):
+            ch = inputs.get(name)
+            if ch is None or not len(ch):
+                self.set_stream(port, None, None)
+            elif port in (1, 2):
+                self.set_stream(port, ch.t, ch.values, ch.rtype.index("heading"), ch.rtype.index("valid"))
+            else:
+                self.set_stream(port, ch.t, ch.values)
+        return self.drive(order)
+
+    def _in_buffer(self, port: int, n: int, ch: Any) -> tuple[np.ndarray, np.ndarray]:
+        cap = max(256, 2 * n)
+        k = ch.values.shape[1]
+        buf = (np.empty(cap), np.empty((cap, k)))
+        self._in_bufs[port] = buf
+        self._table[port, 1:4] = (buf[0].ctypes.data, buf[1].ctypes.data, k)
+        if port in (1, 2):   # the heading ports: which columns hold the heading and its valid flag
+            self._table_cols[port] = (ch.rtype.index("heading"), ch.rtype.index("valid"))
+        return buf
+
+    def _big_input(self, port: int, ch: Any) -> None:
+        t = np.ascontiguousarray(ch.t)
+        v = np.ascontiguousarray(ch.values)
+        self._big_refs += [t, v]
+        self._table[port, :4] = (t.shape[0], t.ctypes.data, v.ctypes.data, v.shape[1])
+        self._in_bufs[port] = None   # the table row no longer points at the owned buffer
+        if port in (1, 2):
+            self._table_cols[port] = (ch.rtype.index("heading"), ch.rtype.index("valid"))
+
+    def _grow_out(self, m: int) -> None:
+        cap = min(max(256, 2 * m), _COPY_MAX)
+        self._obuf = np.empty(27 * cap)
+        self._oflags = np.empty(cap, dtype=np.intc)
+        self._out_cap = cap
+        self._obuf_lent = False
+        self._point_out(self._obuf, self._oflags, cap)
+
+    def _point_out(self, buf: np.ndarray, flags: np.ndarray, cap: int) -> None:
+        base = buf.ctypes.data
+        self._out_w.t, self._out_w.attitude, self._out_w.innovation, self._out_w.gain, self._out_w.dt = (
+            base, base + 8 * cap, base + 64 * cap, base + 112 * cap, base + 208 * cap)
+        self._out_w.flags = flags.ctypes.data
+
     def drive(self, order: tuple[np.ndarray, np.ndarray] | None = None) -> dict[str, Any]:
         """Run the driver over the streams set by :meth:`set_stream` (then cleared).
 
@@ -581,33 +723,30 @@ class CoreDriver:
         merges them, in the same order). Returns ``t``, ``attitude`` (k, 7), ``innovation`` (k, 6),
         ``gain`` (k, 12), ``flags`` (k,), ``dt`` (k,) and ``counts`` {counter name: increment}.
         """
-        n_gyro = int(self._streams[4].n)
+        m = int(self._streams[4].n)
         # the float outputs are contiguous blocks of one buffer: one allocation and one address per call
-        m = n_gyro
         buf = np.empty(27 * m)
         flags = np.empty(m, dtype=np.intc)
-        out = {"t": buf[:m], "attitude": buf[m:8 * m].reshape(m, 7), "innovation": buf[8 * m:14 * m].reshape(m, 6),
-               "gain": buf[14 * m:26 * m].reshape(m, 12), "flags": flags, "dt": buf[26 * m:]}
         o = self._out
-        base, size = _addr(buf), buf.itemsize
-        o.t, o.attitude, o.innovation, o.gain, o.dt = (base, base + m * size, base + 8 * m * size,
-                                                       base + 14 * m * size, base + 26 * m * size)
-        o.flags = _addr(flags)
-        self._counts_np[:] = 0
+        base = buf.ctypes.data
+        o.t, o.attitude, o.innovation, o.gain, o.dt = (base, base + 8 * m, base + 64 * m, base + 112 * m,
+                                                       base + 208 * m)
+        o.flags = flags.ctypes.data
+        counts = self._counts_np
+        counts.fill(0)
         if order is None:
-            ev_port = ev_row = None
-            n_events = 0
+            st = self._lib.fk_drive(*self._fixed, 0, None, None, *self._tail)
         else:
             ev_port = np.ascontiguousarray(order[0], dtype=np.intc)
             ev_row = np.ascontiguousarray(order[1], dtype=np.int_)
-            n_events = ev_port.shape[0]
-        st = self._lib.fk_drive(*self._fixed, n_events, None if ev_port is None else _addr(ev_port),
-                                None if ev_row is None else _addr(ev_row), *self._tail)
+            st = self._lib.fk_drive(*self._fixed, ev_port.shape[0], _addr(ev_port), _addr(ev_row), *self._tail)
         self._refs = []
-        ctypes.memset(self._streams, 0, ctypes.sizeof(self._streams))   # no stale pointers
+        ctypes.memset(self._streams, 0, self._streams_size)   # no stale pointers
         k = self._n_rows.value
-        res: dict[str, Any] = {name: a[:k] for name, a in out.items()}
-        counts = self._counts_np
+        res: dict[str, Any] = {"t": buf[:k], "attitude": buf[m:m + 7 * k].reshape(k, 7),
+                               "innovation": buf[8 * m:8 * m + 6 * k].reshape(k, 6),
+                               "gain": buf[14 * m:14 * m + 12 * k].reshape(k, 12), "flags": flags[:k],
+                               "dt": buf[26 * m:26 * m + k]}
         res["counts"] = ({COUNT_NAMES[i]: int(counts[i]) for i in np.flatnonzero(counts)} if counts.any() else {})
         if st != 0:
             res["error"] = (f"{self.estimator}: the step at t = {self._failed.value!r} s failed: "

@@ -95,6 +95,34 @@ class Scale(Calibrator):
         return {"gyro": Chunk(GYRO, ch.t, ch.values * self.p["factor"])}
 
 
+class FinalMean(Calibrator):
+    """Emits nothing while the run goes; finish() returns one record, the mean of every gyro record it
+    took, stamped at the last one's time (the contract's "final records", stamped in the last window)."""
+
+    name = "finalmean"
+    summary = "test calibrator with final records"
+    inputs = (Port("gyro", "gyro"),)
+    outputs = (Port("gyro", "gyro"),)
+
+    def __init__(self, params, ctx):
+        super().__init__(params, ctx)
+        self.seen: list[Chunk] = []
+        self.calls: list[str] = []
+
+    def process(self, inputs, t_end):
+        self.calls.append("process")
+        if len(inputs["gyro"]):
+            self.seen.append(inputs["gyro"])
+        return {}
+
+    def finish(self):
+        self.calls.append("finish")
+        if not self.seen:
+            return {}
+        ch = Chunk.concat(self.seen)
+        return {"gyro": Chunk(GYRO, ch.t[-1:], ch.values.mean(axis=0, keepdims=True))}
+
+
 @hookimpl
 def fusionkit_sources():
     return [SpinSource]
@@ -102,4 +130,4 @@ def fusionkit_sources():
 
 @hookimpl
 def fusionkit_calibrators():
-    return [Scale]
+    return [Scale, FinalMean]

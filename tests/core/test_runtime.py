@@ -152,3 +152,54 @@ def test_log_of_a_killed_run_is_readable(tmp_path):
     assert len(gyro) > 1000
     # what was read is exactly the beginning of the stream: contiguous 200 Hz timestamps from 0
     np.testing.assert_allclose(gyro.t, np.arange(len(gyro)) / 200.0, atol=1e-9)
+
+
+FINAL = """\
+name: final
+nodes:
+  src:
+    plugin: spin
+    params: {duration: 2 s}
+  mean1:
+    plugin: finalmean
+    inputs: {gyro: src.gyro}
+  mean2:
+    plugin: finalmean
+    inputs: {gyro: mean1.gyro}
+  scaled:
+    plugin: scale
+    inputs: {gyro: mean2.gyro}
+    params: {factor: 2}
+"""
+
+
+def test_finish_records_flow_downstream_counted_logged_and_tapped(registry, tmp_path, monkeypatch):
+    """What a node returns from finish() reaches the nodes downstream (which process it before their own
+    finish), and is counted, logged and tapped like any window's records."""
+    from fusionkit import runtime as rt
+
+    made = {}
+    real = rt.instantiate
+
+    def spy(graph):
+        nodes, ctxs = real(graph)
+        made.update(nodes)
+        return nodes, ctxs
+
+    monkeypatch.setattr(rt, "instantiate", spy)
+    tapped: dict[str, list] = {}
+    g = parse_graph(FINAL, registry, filename=str(tmp_path / "g.yaml"), base_dir=str(tmp_path))
+    out = tmp_path / "final.mcap"
+    summary = run_graph(g, registry, out, chunk_seconds=0.5, command=["test"],
+                        taps=[lambda topic, ch: tapped.setdefault(topic, []).append(ch)])
+    assert summary.samples["/src/gyro"] == 200
+    logged = read_streams(out)
+    mean = logged["/src/gyro"].values.mean(axis=0)
+    for topic, factor in (("/mean1/gyro", 1.0), ("/mean2/gyro", 1.0), ("/scaled/gyro", 2.0)):
+        assert summary.samples[topic] == 1, topic
+        assert len(tapped[topic]) == 1 and len(tapped[topic][0]) == 1, topic
+        np.testing.assert_allclose(logged[topic].values[0], factor * mean, rtol=1e-12)
+        assert logged[topic].t[0] == logged["/src/gyro"].t[-1]
+    # mean2 took mean1's final record in a process call before its own finish
+    assert made["mean2"].calls[-2:] == ["process", "finish"]
+    assert made["mean1"].calls[-2:] == ["process", "finish"] and made["mean1"].calls.count("process") == 4

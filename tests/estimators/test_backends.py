@@ -377,3 +377,16 @@ def test_structured_c_gain_equals_the_dense_kkt(N, M, T, e):
         np.testing.assert_allclose(Sig, ref.Sigma, rtol=1e-10, atol=1e-13)
         np.testing.assert_allclose(L, ref.L, rtol=1e-10, atol=1e-12)
     assert math.isfinite(res["fk_observer_gain"][0].sum())
+
+
+@pytest.mark.parametrize("est,extra", VARIANTS[::2], ids=IDS[::2])
+def test_c_backend_long_and_short_windows_alike(est, extra):
+    """Windows longer than the driver's owned buffers (passed as they are) between short ones (copied)
+    give the one-chunk result: the switch between the two paths loses nothing."""
+    inputs = synthetic_streams(n=14000)
+    whole = _estimator(est, "c", **extra).process(inputs, 200.0)
+    edges = np.array([0.0, 0.01, 0.02, 55.0, 55.005, 56.0, 120.0, 120.01, 121.0, 200.0])
+    split = _windows(_estimator(est, "c", **extra), inputs, edges)
+    for port in whole:
+        np.testing.assert_array_equal(split[port].t, whole[port].t)
+        np.testing.assert_array_equal(split[port].values, whole[port].values)

@@ -1584,3 +1584,22 @@ void fk_measurement_vector(const fk_params *p, const double f[3], double heading
 int fk_measurement_size(const fk_params *p) { return measurement_size(p); }
 int fk_heading_row(const fk_params *p) { return heading_row(p); }
 int fk_accel_rows(const fk_params *p) { return accel_rows(p); }
+
+int fk_drive_window(const fk_params *p, fk_state *s, fk_workspace *w, fk_drive_state *d, const fk_drive_config *c,
+                    const fk_stream streams[FK_N_PORTS], fk_drive_out *o, long *n_rows, long counts[FK_N_COUNTS],
+                    double *failed_t, int *flags_or)
+{
+    *flags_or = 0;
+    *n_rows = 0;
+    for (int k = 0; k < FK_N_PORTS; k++) {
+        const double *t = streams[k].t;
+        for (long i = 1; i < streams[k].n; i++)
+            if (!(t[i] >= t[i - 1])) return FK_NOT_IN_ORDER;   /* NaN times too: merge_order sorts them */
+    }
+    for (int i = 0; i < FK_N_COUNTS; i++) counts[i] = 0;
+    int st = fk_drive(p, s, w, d, c, streams, 0, NULL, NULL, o, n_rows, counts, failed_t);
+    int f = 0;
+    for (long i = 0; i < *n_rows; i++) f |= o->flags[i];
+    *flags_or = f;
+    return st;
+}

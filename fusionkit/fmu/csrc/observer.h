@@ -43,7 +43,8 @@ enum fk_status {
     FK_OK = 0,
     FK_ERR_PARAM = 1,    /* a parameter is out of range */
     FK_ERR_INPUT = 2,    /* an input is not finite, or dt <= 0 */
-    FK_ERR_SINGULAR = 3  /* a linear system could not be solved */
+    FK_ERR_SINGULAR = 3, /* a linear system could not be solved */
+    FK_NOT_IN_ORDER = 4  /* fk_drive_window: a stream is not in time order; nothing was done */
 };
 
 /* step flags (fk_step's *flags) */
@@ -231,6 +232,13 @@ void fk_drive_init(fk_drive_state *d);
 int fk_drive(const fk_params *p, fk_state *s, fk_workspace *w, fk_drive_state *d, const fk_drive_config *c,
              const fk_stream streams[FK_N_PORTS], long n_events, const int *ev_port, const long *ev_row,
              fk_drive_out *o, long *n_rows, long counts[FK_N_COUNTS], double *failed_t);
+/* fk_drive over time-sorted streams, with what a binding would otherwise check per window in its own
+ * language: returns FK_NOT_IN_ORDER, having done nothing, when a stream's times are not non-decreasing
+ * (the caller then passes the event order to fk_drive); counts are zeroed first; *flags_or gets the OR
+ * of the written rows' flags, so that a caller looks at the rows only when one is flagged. */
+int fk_drive_window(const fk_params *p, fk_state *s, fk_workspace *w, fk_drive_state *d, const fk_drive_config *c,
+                    const fk_stream streams[FK_N_PORTS], fk_drive_out *o, long *n_rows, long counts[FK_N_COUNTS],
+                    double *failed_t, int *flags_or);
 
 /* sizeof of the structs, for bindings that mirror them: 0 fk_params, 1 fk_state, 2 fk_workspace,
  * 3 fk_driver, 4 fk_calibration, 5 fk_drive_state, 6 fk_drive_config, 7 fk_stream, 8 fk_drive_out */
