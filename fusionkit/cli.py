@@ -30,7 +30,28 @@ def cmd_run(args) -> int:
     output = args.output
     if output is None and not args.no_log:
         output = Path("runs") / f"{graph.name}.mcap"
-    summary = run_graph(graph, reg, output, args.chunk, progress=not args.quiet, command=sys.argv)
+    window = None
+    if args.realtime is not None:
+        from .units import UnitError, parse_quantity
+
+        try:
+            window = parse_quantity(args.realtime, "s")
+        except UnitError as exc:
+            raise FusionkitError(f"--realtime {args.realtime!r}: {exc}; write a window length such as 20ms") from None
+    taps = []
+    if args.live is not None:
+        from .live import LiveServer
+
+        server = LiveServer(args.live or None)
+        taps.append(server)
+        print(f"fusionkit: serving every stage to Foxglove at {server.address} "
+              "(Foxglove app: Open connection, Foxglove WebSocket)", file=sys.stderr, flush=True)
+    try:
+        summary = run_graph(graph, reg, output, args.chunk, progress=not args.quiet, command=sys.argv, taps=taps,
+                            realtime=True if args.realtime is not None else None, window=window)
+    finally:
+        for tap in taps:
+            tap.close()
     print(summary.text())
     if args.eval and output is not None:
         from .evaluate import eval_command
@@ -180,6 +201,11 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--eval-out", default=None, help="folder for the evaluation's tables and plots")
     p.add_argument("--window", action="append", help="evaluation window A:B in s (repeatable)")
     p.add_argument("--no-plots", action="store_true")
+    p.add_argument("--realtime", nargs="?", const="20ms", metavar="WINDOW",
+                   help="close windows by the wall clock, WINDOW long (default 20ms); recorded sources are "
+                        "replayed at their recording's rate (a graph with a live source always runs so)")
+    p.add_argument("--live", nargs="?", const="", metavar="HOST:PORT",
+                   help="serve every stage to the Foxglove app over its WebSocket protocol (default 127.0.0.1:8765)")
     with_set(p)
     p.set_defaults(func=cmd_run)
 

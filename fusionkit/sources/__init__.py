@@ -12,5 +12,8 @@ def fusionkit_sources():
     from .csv_source import CsvSource
     from .kitti import KittiOxtsSource
     from .ulog import ULogSource
+    from .serial_source import SerialSource, UdpSource
+    from .nmea import NmeaSource
 
-    return [McapSource, SimVehicle, CsvSource, BroadSource, KittiOxtsSource, ULogSource]
+    return [McapSource, SimVehicle, CsvSource, BroadSource, KittiOxtsSource, ULogSource, SerialSource, UdpSource,
+            NmeaSource]
