@@ -192,7 +192,8 @@ class Chunk:
         return self.values[:, [self.rtype.index(n) for n in names]]
 
     def slice(self, start: int, stop: int) -> Chunk:
-        return Chunk(self.rtype, self.t[start:stop], self.values[start:stop])
+        # rows of a checked chunk are one: no need to check them again (sources slice once per window)
+        return Chunk.of_arrays(self.rtype, self.t[start:stop], self.values[start:stop])
 
     def split_at(self, t_end: float) -> tuple[Chunk, Chunk]:
         """The records with t < t_end, and the rest."""

@@ -200,7 +200,7 @@ def run_graph(graph: Graph, registry: Registry, output: str | Path | None = None
     logger = None
     taps = list(taps)
     samples: dict[str, int] = {}
-    last_t: dict[str, float] = {}
+    last_t: dict[tuple[str, str], float] = {}
     pacing: _Pacing | None = None
     t = 0.0
     node_seconds = dict.fromkeys(graph.order, 0.0)
@@ -214,9 +214,10 @@ def run_graph(graph: Graph, registry: Registry, output: str | Path | None = None
         nonlocal log_seconds
         c0 = clock()
         for port, ch in outs.items():
-            if len(ch):
+            n = ch.t.shape[0]
+            if n:
                 topic = stage.topics[port]
-                samples[topic] = samples.get(topic, 0) + len(ch)
+                samples[topic] = samples.get(topic, 0) + n
                 if logger is not None:
                     logger.log(topic, ch)
                 for tap in taps:
@@ -318,7 +319,7 @@ DEFAULT_WINDOW = 0.02
 """The real-time window, s: an estimate leaves the pipeline at most this long (plus the work) after its sample."""
 
 
-def _finish(stages: list[_Stage], last_t: dict[str, float], emit, node_seconds: dict[str, float], clock,
+def _finish(stages: list[_Stage], last_t: dict[tuple[str, str], float], emit, node_seconds: dict[str, float], clock,
             t_end: float) -> None:
     """The final pass: each node's ``finish()`` records flow downstream like a window's records.
 
@@ -389,8 +390,10 @@ def _out_type(graph: Graph, node: str, port: str, registry: Registry):
 
 
 def _check_outputs(name: str, declared: dict[str, str], outs: dict[str, Chunk], t0: float, t1: float,
-                   last_t: dict[str, float]) -> None:
+                   last_t: dict[tuple[str, str], float]) -> None:
     """Every output on a declared port, of its type, strictly increasing, inside ``[t0, t1)``, after the last."""
+    checked = None   # the time array already found increasing in [t0, t1) (ports of one node often share it)
+    bounds = (0.0, 0.0)
     for port, ch in outs.items():
         tname = declared.get(port)
         if tname is None:
@@ -403,15 +406,26 @@ def _check_outputs(name: str, declared: dict[str, str], outs: dict[str, Chunk], 
         n = t.shape[0]
         if n == 0:
             continue
-        key = f"{name}.{port}"
+        key = (name, port)
         prev = last_t.get(key, -math.inf)
-        first, last = float(t[0]), float(t[-1])
+        if t is not checked:
+            if n <= 32:   # a few records (real-time windows): Python floats beat numpy's call overhead
+                tl = t.tolist()
+                first, last = tl[0], tl[-1]
+                ok = first >= t0 and last < t1 and all(a < b for a, b in zip(tl, tl[1:]))
+            else:
+                first, last = float(t[0]), float(t[-1])
+                ok = first >= t0 and last < t1 and bool((t[1:] > t[:-1]).all())
+            if ok:
+                checked, bounds = t, (first, last)
+        else:
+            (first, last), ok = bounds, True
         # "not (a < b)" rather than "a >= b": NaN times fail too
-        if not (first >= t0 and last < t1 and first > prev and (n == 1 or (t[1:] > t[:-1]).all())):
+        if not (ok and first > prev):
             raise FusionkitError(
                 f"node {name!r}, port {port!r}: records must be strictly increasing in time and inside the window "
-                f"[{t0:.6f}, {t1:.6f}) s (after {prev:.6f}); got {first:.6f} .. {last:.6f}. A node may not "
-                "emit records stamped in the past: that would make results depend on the window length")
+                f"[{t0:.6f}, {t1:.6f}) s (after {prev:.6f}); got {float(t[0]):.6f} .. {float(t[-1]):.6f}. A node "
+                "may not emit records stamped in the past: that would make results depend on the window length")
         last_t[key] = last
 
 

@@ -284,6 +284,9 @@ class _Inputs:
     guard_warned: bool = False
 
 
+_WARN_FLAGS = [0, 0]   # the C row flags _warn_c reports, and the pitch guard's (set with the first C driver)
+
+
 class EulerEstimator(Estimator):
     """Base of the ``bplpo`` and ``ekf`` plugins: the input handling around a pure step function.
 
@@ -345,6 +348,7 @@ class EulerEstimator(Estimator):
                                  f"({ccore.unavailable_reason()}); use backend 'numpy' or 'auto'")
             return "numpy", None
         try:
+            _WARN_FLAGS[:] = [ccore.ROW_GAP | ccore.ROW_INIT_NO_HEADING, ccore.FLAG_PITCH_GUARD]
             return "c", ccore.CoreDriver(self.name, self.p)
         except ValueError as exc:  # params beyond the C core's compile-time limits
             if backend == "c":
@@ -542,8 +546,7 @@ class EulerEstimator(Estimator):
     @property
     def _warn_mask(self) -> int:
         """The C row flags that _warn_c turns into warnings (the pitch guard only until warned once)."""
-        from ..fmu.ccore import FLAG_PITCH_GUARD, ROW_GAP, ROW_INIT_NO_HEADING
-        return ROW_GAP | ROW_INIT_NO_HEADING | (0 if self._in.guard_warned else FLAG_PITCH_GUARD)
+        return _WARN_FLAGS[0] | (0 if self._in.guard_warned else _WARN_FLAGS[1])
 
     def _warn_c(self, out: Mapping[str, Any]) -> None:
         """The numpy driver's warnings, from the C driver's row flags, in the same order."""

@@ -101,6 +101,7 @@ class FkDriver(ctypes.Structure):
 
 N_PORTS = 5
 PORTS = ("accel", "gps_heading", "mag_heading", "gyro_bias", "gyro")
+_PORT_INDEX = {name: i for i, name in enumerate(PORTS)}
 """The driver's input ports in the C core's order (fk_port), which is ``_euler_common.PRIORITY``."""
 COUNT_NAMES = ("accel.nan", "gps_heading.nan", "gps_heading.invalid", "mag_heading.nan", "mag_heading.invalid",
                "gyro_bias.nan", "gyro.nan", "gyro.non_increasing", "gyro.gap", "pitch_guard",
@@ -608,9 +609,9 @@ class CoreDriver:
         table = self._table
         table[:, 0] = 0
         given = False
-        for port, name in enumerate(PORTS):
-            ch = inputs.get(name)
-            if ch is None:
+        for name, ch in inputs.items():
+            port = _PORT_INDEX.get(name)
+            if port is None or ch is None:
                 continue
             n = ch.t.shape[0]
             if not n:

@@ -89,10 +89,14 @@ class RecordedSource(Source):
 
     def read(self, t_end: float) -> dict[str, Chunk]:
         out = dict(self._empty)
+        cursor = self._cursor
         for port, chunk in self._streams.items():
-            start = self._cursor[port]
-            stop = max(int(np.searchsorted(chunk.t, t_end, side="left")), start)
-            self._cursor[port] = stop
+            start = cursor[port]
+            t = chunk.t
+            if start >= t.shape[0] or t[start] >= t_end:
+                continue   # nothing new on this port: its empty chunk
+            stop = int(t.searchsorted(t_end, side="left"))
+            cursor[port] = stop
             out[port] = chunk.slice(start, stop)
         return out
 
