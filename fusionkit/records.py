@@ -140,11 +140,17 @@ def diagnostics_type(name: str, columns: Iterable[str], doc: str = "", unit: str
 
 @dataclass(frozen=True, slots=True, eq=False)
 class Chunk:
-    """A run of records of one type: ``t`` shape (n,), ``values`` shape (n, len(rtype.fields)), float64."""
+    """A run of records of one type: ``t`` shape (n,), ``values`` shape (n, len(rtype.fields)), float64.
+
+    ``ordered``: the maker has established that ``t`` is strictly increasing (a source that sanitised its
+    stream, a driver that drops non-increasing samples), so the runtime checks only the window bounds
+    and the continuity with the stream's earlier records; slices keep the flag.
+    """
 
     rtype: RecordType
     t: np.ndarray
     values: np.ndarray
+    ordered: bool = False
 
     def __post_init__(self) -> None:
         t = np.asarray(self.t, dtype=np.float64).reshape(-1)
@@ -160,13 +166,14 @@ class Chunk:
         object.__setattr__(self, "values", v)
 
     @classmethod
-    def of_arrays(cls, rtype: RecordType, t: np.ndarray, values: np.ndarray) -> Chunk:
+    def of_arrays(cls, rtype: RecordType, t: np.ndarray, values: np.ndarray, ordered: bool = False) -> Chunk:
         """A chunk of arrays that are float64, ``t`` (n,) and ``values`` (n, fields) by construction (a
         C driver's output buffers): the checks of the constructor skipped, as hot paths need."""
-        c = object.__new__(cls)
-        object.__setattr__(c, "rtype", rtype)
-        object.__setattr__(c, "t", t)
-        object.__setattr__(c, "values", values)
+        c = _new(cls)
+        _SET_RTYPE(c, rtype)   # the slots' own setters: a frozen dataclass refuses plain assignment
+        _SET_T(c, t)
+        _SET_VALUES(c, values)
+        _SET_ORDERED(c, ordered)
         return c
 
     @classmethod
@@ -193,7 +200,7 @@ class Chunk:
 
     def slice(self, start: int, stop: int) -> Chunk:
         # rows of a checked chunk are one: no need to check them again (sources slice once per window)
-        return Chunk.of_arrays(self.rtype, self.t[start:stop], self.values[start:stop])
+        return Chunk.of_arrays(self.rtype, self.t[start:stop], self.values[start:stop], self.ordered)
 
     def split_at(self, t_end: float) -> tuple[Chunk, Chunk]:
         """The records with t < t_end, and the rest."""
@@ -212,6 +219,11 @@ class Chunk:
             if c.rtype.name != rtype.name:
                 raise ValueError(f"cannot concatenate {rtype.name!r} with {c.rtype.name!r}")
         return Chunk(rtype, np.concatenate([c.t for c in chunks]), np.concatenate([c.values for c in chunks]))
+
+
+_new = object.__new__
+_SET_RTYPE, _SET_T, _SET_VALUES = Chunk.rtype.__set__, Chunk.t.__set__, Chunk.values.__set__
+_SET_ORDERED = Chunk.ordered.__set__
 
 
 def merge_order(inputs: Mapping[str, Chunk], priority: Iterable[str]) -> tuple[np.ndarray, np.ndarray]:

@@ -408,7 +408,10 @@ def _check_outputs(name: str, declared: dict[str, str], outs: dict[str, Chunk], 
             continue
         key = (name, port)
         prev = last_t.get(key, -math.inf)
-        if t is not checked:
+        if ch.ordered:   # increasing by its maker's construction: the bounds and continuity remain
+            first, last = float(t[0]), float(t[n - 1])
+            ok = first >= t0 and last < t1
+        elif t is not checked:
             if n <= 32:   # a few records (real-time windows): Python floats beat numpy's call overhead
                 tl = t.tolist()
                 first, last = tl[0], tl[-1]

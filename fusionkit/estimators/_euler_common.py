@@ -537,10 +537,11 @@ class EulerEstimator(Estimator):
         t = out["t"]
         if not len(t):
             return {}
+        # the C driver steps only at a gyro time after the previous one: its rows are in time order
         return {
-            "attitude": Chunk.of_arrays(ATTITUDE, t, out["attitude"]),
-            "innovation": Chunk.of_arrays(INNOVATION, t, out["innovation"]),
-            "gain": Chunk.of_arrays(GAIN, t, out["gain"]),
+            "attitude": Chunk.of_arrays(ATTITUDE, t, out["attitude"], True),
+            "innovation": Chunk.of_arrays(INNOVATION, t, out["innovation"], True),
+            "gain": Chunk.of_arrays(GAIN, t, out["gain"], True),
         }
 
     @property

@@ -116,6 +116,11 @@ class FkStream(ctypes.Structure):
                 ("col", ctypes.c_int), ("col_valid", ctypes.c_int)]
 
 
+class FkWindowCall(ctypes.Structure):
+    _fields_ = [(name, ctypes.c_void_p) for name in ("p", "s", "w", "d", "c", "streams", "o", "n_rows", "counts",
+                                                     "failed_t", "flags_or")]
+
+
 class FkDriveConfig(ctypes.Structure):
     _fields_ = [("max_dt", ctypes.c_double), ("aid_timeout", ctypes.c_double), ("init_duration", ctypes.c_double),
                 ("initial_rest", ctypes.c_int), ("x0", ctypes.c_double * 3)]
@@ -226,6 +231,7 @@ def _declare(lib: ctypes.CDLL) -> None:
     lib.fk_drive_init.restype = None
     lib.fk_drive.argtypes = [vp, vp, vp, vp, vp, vp, ctypes.c_long, vp, vp, vp, P(ctypes.c_long), vp,
                              P(ctypes.c_double)]
+    lib.fk_drive_window_call.argtypes = [ctypes.c_void_p]
     lib.fk_drive_window.argtypes = [vp, vp, vp, vp, vp, vp, vp, P(ctypes.c_long), vp, P(ctypes.c_double),
                                     P(ctypes.c_int)]
     lib.fk_lu_solve.argtypes = [ctypes.c_int, dp, ctypes.c_int, dp, P(ctypes.c_int)]
@@ -560,8 +566,10 @@ class CoreDriver:
         self._big_refs: list = []
         self._flags_or = ctypes.c_int(0)
         self._grow_out(256)
-        self._fixed_window = self._fixed[:5] + (ctypes.byref(self._streams_w),)
-        self._tail_window = (ctypes.byref(self._out_w),) + self._tail[1:] + (ctypes.byref(self._flags_or),)
+        self._call = FkWindowCall(*(ctypes.addressof(o) for o in (
+            self._p, self._s, self._w, self._d, self._c, self._streams_w, self._out_w, self._n_rows, self._counts,
+            self._failed, self._flags_or)))
+        self._call_addr = ctypes.addressof(self._call)
 
     @property
     def initialised(self) -> bool:
@@ -637,7 +645,7 @@ class CoreDriver:
             if self._out_cap < m or self._obuf_lent:
                 self._grow_out(max(m, self._out_cap))
             cap, ob, oflags = self._out_cap, self._obuf, self._oflags
-        st = self._lib.fk_drive_window(*self._fixed_window, *self._tail_window)
+        st = self._lib.fk_drive_window_call(self._call_addr)
         self._big_refs = []
         if m > _COPY_MAX:
             self._obuf_lent = True   # the owned buffer must be pointed at again on the next short window

@@ -56,11 +56,12 @@ class RecordedSource(Source):
             t0 = min((c.t[0] for c in streams.values() if len(c)), default=0.0)
             streams = {port: c.split_at(t0 + limit)[0] for port, c in streams.items()}
         for port, chunk in streams.items():
-            self._streams[port] = (sanitize(chunk, self.p["policy"], self.ctx, port) if port in sanitized
-                                   else self._time_ordered(chunk, port))
+            c = sanitize(chunk, self.p["policy"], self.ctx, port) if port in sanitized else self._time_ordered(chunk, port)
+            self._streams[port] = Chunk.of_arrays(c.rtype, c.t, c.values, ordered=True)   # both leave t increasing
         known = {rt.name: rt for rt in (*BUILTIN_TYPES, *self.record_types)}
         self._empty = {p.name: Chunk.empty(known[p.types[0]]) for p in self.outputs}
         self._cursor = {port: 0 for port in self._streams}
+        self._unfinished = {port for port, c in self._streams.items() if len(c)}
 
     def _time_ordered(self, chunk: Chunk, port: str) -> Chunk:
         """``chunk`` without the records whose time is not finite and after every earlier one (the policy's rule)."""
@@ -98,11 +99,13 @@ class RecordedSource(Source):
             stop = int(t.searchsorted(t_end, side="left"))
             cursor[port] = stop
             out[port] = chunk.slice(start, stop)
+            if stop >= t.shape[0]:
+                self._unfinished.discard(port)
         return out
 
     @property
     def exhausted(self) -> bool:
-        return all(self._cursor[p] >= len(c) for p, c in self._streams.items())
+        return not self._unfinished
 
 
 

@@ -203,3 +203,30 @@ def test_finish_records_flow_downstream_counted_logged_and_tapped(registry, tmp_
     # mean2 took mean1's final record in a process call before its own finish
     assert made["mean2"].calls[-2:] == ["process", "finish"]
     assert made["mean1"].calls[-2:] == ["process", "finish"] and made["mean1"].calls.count("process") == 4
+
+
+def test_output_check_refuses_records_out_of_order_or_outside_the_window():
+    """The per-port check: a chunk out of order is refused; one whose maker vouches for its order
+    (``ordered``) is still held to the window's bounds and to the stream's earlier records."""
+    from fusionkit.records import GYRO, Chunk
+    from fusionkit.runtime import _check_outputs
+
+    v = np.zeros((3, 3))
+    declared = {"gyro": "gyro"}
+    for n in (3, 40):   # both the short-window and the numpy path
+        t = np.linspace(1.0, 1.5, n)
+        bad = t.copy()
+        bad[1] = bad[0]
+        vals = np.zeros((n, 3))
+        with pytest.raises(FusionkitError, match="strictly increasing"):
+            _check_outputs("n", declared, {"gyro": Chunk(GYRO, bad, vals)}, 0.0, 2.0, {})
+        last: dict = {}
+        _check_outputs("n", declared, {"gyro": Chunk(GYRO, t, vals)}, 0.0, 2.0, last)
+        with pytest.raises(FusionkitError, match="after 1.5"):   # continuity with the earlier records
+            _check_outputs("n", declared, {"gyro": Chunk(GYRO, t, vals, ordered=True)}, 0.0, 2.0, last)
+        with pytest.raises(FusionkitError, match="inside the window"):
+            _check_outputs("n", declared, {"gyro": Chunk(GYRO, t, vals, ordered=True)}, 1.2, 2.0, {})
+        with pytest.raises(FusionkitError, match="inside the window"):
+            _check_outputs("n", declared, {"gyro": Chunk(GYRO, t + 1.0, vals, ordered=True)}, 0.0, 2.0, {})
+    with pytest.raises(FusionkitError, match="does not declare"):
+        _check_outputs("n", declared, {"mag": Chunk(GYRO, np.array([1.0]), v[:1])}, 0.0, 2.0, {})

@@ -1603,3 +1603,9 @@ int fk_drive_window(const fk_params *p, fk_state *s, fk_workspace *w, fk_drive_s
     *flags_or = f;
     return st;
 }
+
+int fk_drive_window_call(const fk_window_call *a)
+{
+    return fk_drive_window(a->p, a->s, a->w, a->d, a->c, a->streams, a->o, a->n_rows, a->counts, a->failed_t,
+                           a->flags_or);
+}

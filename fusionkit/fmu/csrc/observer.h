@@ -239,6 +239,22 @@ int fk_drive(const fk_params *p, fk_state *s, fk_workspace *w, fk_drive_state *d
 int fk_drive_window(const fk_params *p, fk_state *s, fk_workspace *w, fk_drive_state *d, const fk_drive_config *c,
                     const fk_stream streams[FK_N_PORTS], fk_drive_out *o, long *n_rows, long counts[FK_N_COUNTS],
                     double *failed_t, int *flags_or);
+/* fk_drive_window with its arguments in one struct: a binding whose per-argument conversion costs
+ * microseconds (ctypes) passes one pointer per window */
+typedef struct fk_window_call {
+    const fk_params *p;
+    fk_state *s;
+    fk_workspace *w;
+    fk_drive_state *d;
+    const fk_drive_config *c;
+    const fk_stream *streams;
+    fk_drive_out *o;
+    long *n_rows;
+    long *counts;
+    double *failed_t;
+    int *flags_or;
+} fk_window_call;
+int fk_drive_window_call(const fk_window_call *a);
 
 /* sizeof of the structs, for bindings that mirror them: 0 fk_params, 1 fk_state, 2 fk_workspace,
  * 3 fk_driver, 4 fk_calibration, 5 fk_drive_state, 6 fk_drive_config, 7 fk_stream, 8 fk_drive_out */
