@@ -237,28 +237,39 @@ class LiveSource(Source):
             if not data:
                 continue
             buf += data
-            *lines, buf = buf.split(b"\n")
+            items, buf = self._split(buf)
             if len(buf) > _MAX_LINE:
                 self._event("garbage", f"{len(buf)} bytes without a line end, dropped")
                 buf = b""
-            self._take_lines(lines)
+            self._take_lines(items)
         self._close_quietly()
         with self._lock:
             self._gone = True
 
-    def _take_lines(self, lines: list[bytes]) -> None:
+    def _split(self, buf: bytes) -> tuple[list, bytes]:
+        """The complete items (lines) at the start of ``buf``, and the rest (an incomplete one)."""
+        *lines, rest = buf.split(b"\n")
+        return lines, rest
+
+    def _parse_item(self, item, t_parse: float):
+        """Records of one item :meth:`_split` gave: a text line by default."""
+        line = item.strip(b"\r \t\x00")
+        if not line:
+            return []
+        return self._parse_line(line.decode("ascii"), t_parse)
+
+    def _take_lines(self, items: list) -> None:
         recs = []
         bad = []
         t_parse = self._clock()
-        for raw in lines:
-            line = raw.strip(b"\r \t\x00")
-            if not line:
+        for item in items:
+            if isinstance(item, str):   # a framing error found while splitting
+                bad.append(item)
                 continue
             try:
-                text = line.decode("ascii")
-                recs += self._parse_line(text, t_parse)
+                recs += self._parse_item(item, t_parse)
             except (ValueError, UnicodeDecodeError) as exc:
-                bad.append(f"garbage {line[:60]!r} ({exc})")
+                bad.append(f"garbage {bytes(item)[:60]!r} ({exc})")
         with self._lock:
             # stamped and queued under the lock read() drains with: a record stamped before a drain is in
             # it, so none can reach read() stamped before a window that has closed
@@ -315,7 +326,54 @@ LINE_PARAMS = (
     _csv_param("body_frame"),
     _csv_param("body_matrix"),
     _csv_param("delimiter"),
+    Param("framing", "str", "text", choices=("text", "binary"),
+          doc="text: lines as above; binary: frames of 0xA5 0x5A, the fields as little-endian float32 (or "
+              "float64, binary_type) in the order of fields, then a CRC-16/CCITT-FALSE (little-endian) of "
+              "the values"),
+    Param("binary_type", "str", "float32", choices=("float32", "float64"), doc="binary framing: the fields' type"),
 )
+
+SYNC = b"\xa5\x5a"
+
+
+def crc16_ccitt(data: bytes) -> int:
+    """CRC-16/CCITT-FALSE (polynomial 0x1021, initial 0xFFFF, no reflection, no final XOR)."""
+    crc = 0xFFFF
+    for byte in data:
+        crc ^= byte << 8
+        for _ in range(8):
+            crc = ((crc << 1) ^ 0x1021) & 0xFFFF if crc & 0x8000 else (crc << 1) & 0xFFFF
+    return crc
+
+
+def split_frames(buf: bytes, n_fields: int, size: int) -> tuple[list, bytes]:
+    """Binary frames at the start of ``buf``: (items, rest). An item is the tuple of a frame's values, or
+    a str saying what garbage was skipped (bytes before a sync word, a frame whose CRC fails)."""
+    import struct
+
+    fmt = "<" + ("f" if size == 4 else "d") * n_fields
+    body = n_fields * size
+    frame = 2 + body + 2
+    items: list = []
+    i = 0
+    while True:
+        j = buf.find(SYNC, i)
+        if j < 0:
+            if len(buf) - i > 1:
+                items.append(f"garbage: {len(buf) - i - 1} bytes without a frame start")
+            return items, buf[-1:] if buf[-1:] == SYNC[:1] else b""
+        if j > i:
+            items.append(f"garbage: {j - i} bytes before a frame start")
+        if len(buf) - j < frame:
+            return items, buf[j:]
+        payload = buf[j + 2:j + 2 + body]
+        crc = int.from_bytes(buf[j + 2 + body:j + frame], "little")
+        if crc16_ccitt(payload) != crc:
+            items.append("garbage: a frame whose CRC does not match")
+            i = j + 1   # resynchronise on the next sync word
+            continue
+        items.append(struct.unpack(fmt, payload))
+        i = j + frame
 
 
 class LineLayout:
@@ -369,6 +427,16 @@ class LineLayout:
     @property
     def has_time(self) -> bool:
         return "t" in self.index
+
+    def from_values(self, values) -> tuple[float | None, list[float]]:
+        """(device time s or None, the field values) of one binary frame's values."""
+        row = list(values)
+        t = None
+        if self.t_scale is not None:
+            t = row[self.index["t"][0]] * self.t_scale
+            if not math.isfinite(t):
+                raise ValueError("the time field is not a number")
+        return t, row
 
     def parse(self, line: str) -> tuple[float | None, list[float]]:
         """(device time s or None, the field values); ValueError for a line that is not one."""

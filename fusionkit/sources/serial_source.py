@@ -6,6 +6,9 @@ are declared as the ``csv`` source declares them (``columns``, ``units``, ``body
 fields are NaN (a magnetometer sampled more slowly leaves its fields empty). With a time field
 (``columns.t``), records carry the board's time stamps shifted onto the run clock, else the host's
 reception time (see :mod:`fusionkit.sources._live`). A UDP datagram holds one or more lines.
+``framing: binary`` reads frames instead: the sync word 0xA5 0x5A, the fields as little-endian
+float32 (or float64) in the order of ``fields``, a CRC-16/CCITT-FALSE of the values (little-endian);
+a frame whose CRC fails is garbage, and the reader resynchronises on the next sync word.
 """
 
 from __future__ import annotations
@@ -17,7 +20,7 @@ import numpy as np
 
 from ..node import NodeContext, Param, Port
 from ..records import Chunk
-from ._live import LINE_OUTPUTS_DOC, LINE_PARAMS, LIVE_PARAMS, DeviceGone, LineLayout, LiveSource
+from ._live import LINE_OUTPUTS_DOC, LINE_PARAMS, LIVE_PARAMS, DeviceGone, LineLayout, LiveSource, split_frames
 
 _READ_TIMEOUT = 0.02   # s: how long a read waits for bytes before the reader looks at its stop flag
 
@@ -34,6 +37,17 @@ class _LineSource(LiveSource):
 
     def _parse_line(self, line: str, t_rx: float):
         t, row = self.layout.parse(line)
+        return self.layout.records(t, row)
+
+    def _split(self, buf: bytes):
+        if self.p["framing"] == "text":
+            return super()._split(buf)
+        return split_frames(buf, len(self.layout.fields), 4 if self.p["binary_type"] == "float32" else 8)
+
+    def _parse_item(self, item, t_parse: float):
+        if self.p["framing"] == "text":
+            return super()._parse_item(item, t_parse)
+        t, row = self.layout.from_values(item)
         return self.layout.records(t, row)
 
     def _to_chunks(self, port: str, t: np.ndarray, rows: list) -> Chunk:
@@ -113,6 +127,8 @@ class UdpSource(_LineSource):
             data, _ = self._sock.recvfrom(65535)
         except socket.timeout:
             return b""
+        if self.p["framing"] == "binary":
+            return data
         return data if data.endswith(b"\n") else data + b"\n"   # a datagram ends its last line
 
     def _close_device(self) -> None:

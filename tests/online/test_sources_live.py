@@ -242,3 +242,37 @@ def test_a_live_source_needs_real_time(registry, tmp_path):
     with pytest.raises(Exception) as info:
         run(registry, text, tmp_path, log=False, realtime=False)
     assert "runs in real time" in str(info.value)
+
+
+def test_binary_frames_with_crc_resynchronise_after_garbage(registry, pty_device, tmp_path):
+    import binascii
+    import struct
+
+    def frame(values, corrupt=False):
+        payload = struct.pack("<10f", *values)
+        crc = binascii.crc_hqx(payload, 0xFFFF)   # the standard library's CRC-16/CCITT-FALSE
+        if corrupt:
+            payload = payload[:-1] + bytes([payload[-1] ^ 0xFF])
+        return b"\xa5\x5a" + payload + crc.to_bytes(2, "little")
+
+    def frames():
+        for k in range(100_000):
+            v = [10.0 * k, 0.5, -0.25, 1.0, 0.0, 0.0, -1.0, 0.2, 0.0, 0.4]
+            if k % 20 == 7:
+                yield b"\x00junk\xa5"   # noise, with a false sync byte
+            yield frame(v, corrupt=(k % 20 == 13))
+
+    from fusionkit.sources._live import crc16_ccitt
+    assert crc16_ccitt(b"123456789") == 0x29B1 == binascii.crc_hqx(b"123456789", 0xFFFF)
+    board = pty_device()
+    board.play(frames(), rate=200.0, start_after=0.2)
+    summary, out = run(registry, graph({"imu": imu_node(board.port, duration="1.5 s", framing="binary")}), tmp_path)
+    gyro = read_streams(out)["/imu/gyro"]
+    assert len(gyro) > 80
+    np.testing.assert_allclose(gyro.values, np.tile(np.radians(GYRO_DEG_S), (len(gyro), 1)), rtol=1e-6)
+    # one frame in 20 fails its CRC: there the board's 10 ms spacing shows a 20 ms step
+    dt = np.diff(gyro.t)
+    skipped = int(np.sum(np.abs(dt - 0.02) < 1e-4))
+    assert abs(skipped - len(dt) / 20) <= max(3, len(dt) / 40), (skipped, len(dt))
+    assert summary.counters["imu"]["garbage"] >= 2 * skipped   # the CRC failures and the noise between frames
+    assert np.all(np.diff(gyro.t) > 0)
