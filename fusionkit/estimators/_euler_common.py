@@ -49,8 +49,8 @@ Backends
 --------
 ``backend = "numpy"`` runs the driver below in Python around the step functions of ``ekf.py`` and
 ``bplpo.py``, the readable reference. ``"c"`` runs the same driver, steps and outputs in the C99 core
-(:class:`fusionkit.fmu.ccore.CoreDriver`, ``fusionkit/fmu/csrc/observer.c``, the core the FMUs are built
-from): one call per window, equal to the reference within 1e-9 rad (tests/estimators/test_backends.py)
+(:class:`fusionkit.native.euler.CoreDriver`, ``core/src/observer.c``, whose driver ``fk_drive`` is also the
+FMUs' step): one call per window, equal to the reference within 1e-9 rad (tests/estimators/test_backends.py)
 and independent of the window length (the C state carries over). ``"auto"`` (default) takes ``"c"`` when
 the C library is available and the params are within its compile-time limits (sliding ``n_blocks`` <= 8,
 ``m_orders`` <= 4), else ``"numpy"`` with one one-line warning.
@@ -79,6 +79,8 @@ import numpy as np
 
 from ..math.rotations import euler_to_quat
 from ..models import ahrs
+from ..native import euler as native_euler
+from .. import native
 from ..node import Estimator, NodeContext, Param, Port
 from ..records import ATTITUDE, Chunk, diagnostics_type, merge_order
 from ..units import STANDARD_GRAVITY
@@ -284,9 +286,6 @@ class _Inputs:
     guard_warned: bool = False
 
 
-_WARN_FLAGS = [0, 0]   # the C row flags _warn_c reports, and the pitch guard's (set with the first C driver)
-
-
 class EulerEstimator(Estimator):
     """Base of the ``bplpo`` and ``ekf`` plugins: the input handling around a pure step function.
 
@@ -337,19 +336,18 @@ class EulerEstimator(Estimator):
         """``("numpy", None)`` or ``("c", CoreDriver)`` for the ``backend`` param (module docstring)."""
         if backend == "numpy":
             return "numpy", None
-        from ..fmu import ccore
-        if self.name not in ccore.ESTIMATORS:
+        if self.name not in native_euler.ESTIMATORS:
             if backend == "c":
-                raise ValueError(f"{self.ctx.name}: backend 'c' exists for {', '.join(ccore.ESTIMATORS)} only")
+                raise ValueError(f"{self.ctx.name}: backend 'c' exists for {', '.join(native_euler.ESTIMATORS)} only")
             return "numpy", None
-        if not ccore.available():  # warns once per process, one line
-            if backend == "c":
-                raise ValueError(f"{self.ctx.name}: backend 'c' requested, but the C core is unavailable "
-                                 f"({ccore.unavailable_reason()}); use backend 'numpy' or 'auto'")
+        if backend == "c" and native.unavailable_reason():
+            raise ValueError(f"{self.ctx.name}: backend 'c' requested, but the C core is unavailable "
+                             f"({native.unavailable_reason()}); use backend 'numpy' or 'auto'")
+        if not native.available():  # 'auto': warns once per process, one line
             return "numpy", None
         try:
-            _WARN_FLAGS[:] = [ccore.ROW_GAP | ccore.ROW_INIT_NO_HEADING, ccore.FLAG_PITCH_GUARD]
-            return "c", ccore.CoreDriver(self.name, self.p)
+            return "c", native_euler.CoreDriver(self.name, self.p, cos_min=self.cfg.cos_min,
+                                                   sigma_max=self.cfg.sigma_max)
         except ValueError as exc:  # params beyond the C core's compile-time limits
             if backend == "c":
                 raise ValueError(f"{self.ctx.name}: backend 'c': {exc}") from None
@@ -432,8 +430,7 @@ class EulerEstimator(Estimator):
                 return False
             roll, pitch = ahrs.accel_roll_pitch(s.accel_sum / s.accel_n)
             if s.first_heading is None:
-                self.ctx.warn(f"{self.ctx.name}: no heading aid during the {self.p['init_duration']:g} s "
-                              "initialisation; the heading starts at 0", t)
+                self._warn_no_heading(t)
                 heading = 0.0
             else:
                 heading = s.first_heading
@@ -465,8 +462,7 @@ class EulerEstimator(Estimator):
         s.t_prev = t
         if dt > self.p["max_dt"]:
             self.ctx.count("gyro.gap")
-            self.ctx.warn(f"{self.ctx.name}: gyro interval of {dt:.3f} s exceeds max_dt = "
-                          f"{self.p['max_dt']:g} s; the step uses max_dt", t)
+            self._warn_gap(t, dt)
             dt = self.p["max_dt"]
         aid, heading = self._select_aid(t)
         accel_ok = s.accel is not None and t - s.accel_t <= self.p["aid_timeout"]
@@ -477,12 +473,7 @@ class EulerEstimator(Estimator):
         self.state, info = self._step(self.state, inp)
         if info.pitch_guard:
             self.ctx.count("pitch_guard")
-            if not s.guard_warned:
-                s.guard_warned = True
-                self.ctx.warn(f"{self.ctx.name}: |pitch| = {math.degrees(abs(float(self.state.x[1]))):.2f} deg "
-                              f"exceeds {math.degrees(math.acos(self.cfg.cos_min)):.2f} deg, near +-90 deg where "
-                              f"the Euler model is singular; |cos(pitch)| is clamped to {self.cfg.cos_min:g} "
-                              "(warned once; counted as pitch_guard)", t)
+            self._warn_pitch_guard(t, float(self.state.x[1]))
         if info.ceiling:
             self.ctx.count("covariance_ceiling")
         if info.refreshed:
@@ -520,9 +511,12 @@ class EulerEstimator(Estimator):
         return self._outputs(rows_out)
 
     def _process_c(self, inputs: Mapping[str, Chunk]) -> dict[str, Chunk]:
-        """``backend = "c"``: the same driver in one C call per window (:class:`ccore.CoreDriver`)."""
+        """``backend = "c"``: the same driver in one C call per window (:class:`native_euler.CoreDriver`)."""
         mask = self._warn_mask
-        out = self._core.drive_chunks(inputs, mask)
+        core = self._core
+        out = core.drive_chunks(inputs, mask)
+        if out is native_euler.NOT_IN_ORDER:   # a stream out of time order: merge_order's order, as numpy's
+            out = core.drive_chunks_ordered(inputs, merge_order(inputs, PRIORITY))
         if out is None:
             return {}
         if out["counts"]:
@@ -547,11 +541,12 @@ class EulerEstimator(Estimator):
     @property
     def _warn_mask(self) -> int:
         """The C row flags that _warn_c turns into warnings (the pitch guard only until warned once)."""
-        return _WARN_FLAGS[0] | (0 if self._in.guard_warned else _WARN_FLAGS[1])
+        e = native_euler
+        return e.ROW_GAP | e.ROW_INIT_NO_HEADING | (0 if self._in.guard_warned else e.FLAG_PITCH_GUARD)
 
     def _warn_c(self, out: Mapping[str, Any]) -> None:
         """The numpy driver's warnings, from the C driver's row flags, in the same order."""
-        from ..fmu.ccore import FLAG_PITCH_GUARD, ROW_GAP, ROW_INIT_NO_HEADING
+        from ..native.euler import FLAG_PITCH_GUARD, ROW_GAP, ROW_INIT_NO_HEADING
         flags = out["flags"]
         s = self._in
         mask = ROW_GAP | ROW_INIT_NO_HEADING | (0 if s.guard_warned else FLAG_PITCH_GUARD)
@@ -559,18 +554,29 @@ class EulerEstimator(Estimator):
         for k in hits.tolist() if len(hits) else ():
             f, t = int(flags[k]), float(out["t"][k])
             if f & ROW_INIT_NO_HEADING:
-                self.ctx.warn(f"{self.ctx.name}: no heading aid during the {self.p['init_duration']:g} s "
-                              "initialisation; the heading starts at 0", t)
+                self._warn_no_heading(t)
             if f & ROW_GAP:
-                self.ctx.warn(f"{self.ctx.name}: gyro interval of {float(out['dt'][k]):.3f} s exceeds max_dt = "
-                              f"{self.p['max_dt']:g} s; the step uses max_dt", t)
-            if f & FLAG_PITCH_GUARD and not s.guard_warned:
-                s.guard_warned = True
-                pitch = float(out["attitude"][k, 1])
-                self.ctx.warn(f"{self.ctx.name}: |pitch| = {math.degrees(abs(pitch)):.2f} deg "
-                              f"exceeds {math.degrees(math.acos(self.cfg.cos_min)):.2f} deg, near +-90 deg where "
-                              f"the Euler model is singular; |cos(pitch)| is clamped to {self.cfg.cos_min:g} "
-                              "(warned once; counted as pitch_guard)", t)
+                self._warn_gap(t, float(out["dt"][k]))
+            if f & FLAG_PITCH_GUARD:
+                self._warn_pitch_guard(t, float(out["attitude"][k, 1]))
+
+    # the warnings of both backends (the C driver reports them as row flags) ---------------------
+    def _warn_no_heading(self, t: float) -> None:
+        self.ctx.warn(f"{self.ctx.name}: no heading aid during the {self.p['init_duration']:g} s "
+                      "initialisation; the heading starts at 0", t)
+
+    def _warn_gap(self, t: float, dt: float) -> None:
+        self.ctx.warn(f"{self.ctx.name}: gyro interval of {dt:.3f} s exceeds max_dt = "
+                      f"{self.p['max_dt']:g} s; the step uses max_dt", t)
+
+    def _warn_pitch_guard(self, t: float, pitch: float) -> None:
+        if self._in.guard_warned:
+            return
+        self._in.guard_warned = True
+        self.ctx.warn(f"{self.ctx.name}: |pitch| = {math.degrees(abs(pitch)):.2f} deg "
+                      f"exceeds {math.degrees(math.acos(self.cfg.cos_min)):.2f} deg, near +-90 deg where "
+                      f"the Euler model is singular; |cos(pitch)| is clamped to {self.cfg.cos_min:g} "
+                      "(warned once; counted as pitch_guard)", t)
 
     def _outputs(self, rows_out: list) -> dict[str, Chunk]:
         if not rows_out:

@@ -1,55 +1,29 @@
-"""ctypes binding of the C99 observer core (``fusionkit/fmu/csrc/observer.c``): the loop over samples in C.
+"""ctypes binding of the C core's Euler family (``core/src/observer.c``): the paper's Euler-angle pair,
+``ekf`` and ``bplpo`` with ``model: angles`` or ``vector``. Depends on numpy only (the estimators import
+this module, never the reverse); the library is loaded by :mod:`fusionkit.native`.
 
-This is the fast path for the Python estimators' ``backend: c``. The C core is the one the FMUs are
-built from; it follows :func:`fusionkit.estimators.ekf.ekf_step` and
-:func:`fusionkit.estimators.bplpo.bplpo_step` operation for operation (tests/fmu/test_c_core.py holds
-them to 1e-9 rad).
+* :class:`CoreDriver`: the estimators' whole driver (``fk_drive``, the one C driver of the family, also
+  the FMUs' step) over the five input streams of :class:`fusionkit.estimators._euler_common.EulerEstimator`
+  (paper Eq. 9 with both heading ports, ``initial`` "rest" or "given", NaN skipping and counting, gaps),
+  one call per window, the three output record arrays out; this is ``backend: c`` of ``ekf`` and
+  ``bplpo``. :meth:`CoreDriver.run_arrays` feeds it whole arrays sampled together.
+* :class:`CoreFilter`: the filter step alone (``fk_steps``) over pre-resolved steps (``dt``, measured
+  rate, bias, full measurement ``y`` and the present rows), for tests of the step.
 
-Three levels:
-
-* :class:`CoreDriver`: the plugins' whole driver (``fk_drive``) over the five input streams of
-  :class:`fusionkit.estimators._euler_common.EulerEstimator` (paper Eq. 9 with both heading ports,
-  ``initial`` "rest" or "given", NaN skipping and counting, gaps), one call per window, the three
-  output record arrays out; this is ``backend: c`` of the ``ekf`` and ``bplpo`` plugins.
-* :func:`run_ekf`, :func:`run_bplpo` (:func:`run`): the driver for one heading port and
-  ``initial = "given"`` over whole arrays sampled together: arrays in, the plugin's output rows out.
-* :class:`CoreFilter`: a C filter with its state kept between calls; :meth:`CoreFilter.run` continues
-  that driver (so a run split in two equals one unbroken run) and :meth:`CoreFilter.steps` runs
-  pre-resolved steps (``dt``, measured rate, bias, full measurement ``y`` and the present rows), which is
-  what a driver that resolves its own inputs needs.
-
-The observer gain is computed by the structured solver (``lq`` method "structured": N block solves of
-size 6 on the Hamiltonian's Pade approximant; for the recursive mode, one), the same default as the
-Python estimators; the dense KKT solver stays as ``fk_observer_gain_kkt`` for cross-checks.
-
-The shared library is the one the install built next to this module (setup.py; used when its recorded
-source hash matches the sources here), else it is built on first use with the machine's C compiler (``$CC``, else ``cc``, ``gcc``
-or ``clang``) into a cache folder (``$FUSIONKIT_CACHE`` or ``~/.cache/fusionkit``), keyed by a hash of
-the sources and the compiler, unless a prebuilt one is named by ``$FUSIONKIT_CCORE_LIB``. Without a
-compiler, :func:`available` is False, one warning is issued, and :func:`run` falls back to the Python
-estimator (same results, slower).
+The structs are mirrored here; their sizes are checked against the library's ``fk_struct_size`` at load.
+The constants the estimators own (``cos_min``, ``sigma_max``) are passed in, so this module needs none of
+them.
 """
 
 from __future__ import annotations
 
 import ctypes
-import hashlib
 import math
-import os
-import shutil
-import subprocess
-import tempfile
-import threading
-import warnings
-from dataclasses import dataclass
-from pathlib import Path
 from typing import Any, Mapping
 
 import numpy as np
 
-CSRC = Path(__file__).with_name("csrc")
-_SOURCES = ("observer.c", "observer.h")
-_CFLAGS = ("-std=c99", "-O2", "-fPIC", "-shared")
+from . import CCoreError, library as _library, on_load, status_text
 
 ESTIMATORS = ("ekf", "bplpo")
 _MODEL = {"angles": 0, "vector": 1}
@@ -58,12 +32,8 @@ _REFRESH = {"step": 0, "every_k": 1, "attitude_change": 2}
 _AID = {"gps": 1, "mag": 2}
 _COPY_MAX = 4096    # drive_chunks copies windows up to this many samples through owned buffers
 _NOT_IN_ORDER = 4   # fk_drive_window: a stream out of time order, nothing done
-_STATUS = {1: "a parameter is out of range", 2: "an input is not finite or dt <= 0",
-           3: "a linear system is singular (the model is degenerate here)"}
-
-
-class CCoreError(RuntimeError):
-    """The C core refused a call (bad parameter, singular system) or cannot be built."""
+NOT_IN_ORDER = "not in order"
+"""What :meth:`CoreDriver.drive_chunks` returns for streams out of time order (the caller orders them)."""
 
 
 # ----------------------------------------------------------------------------------------------
@@ -88,14 +58,6 @@ class FkState(ctypes.Structure):
         ("x", ctypes.c_double * 3), ("sigma", ctypes.c_double * 9), ("gain", ctypes.c_double * (3 * _MAX_E)),
         ("gain_rows", ctypes.c_int), ("gain_x", ctypes.c_double * 3), ("since_refresh_t", ctypes.c_double),
         ("since_refresh_steps", ctypes.c_long),
-    ]
-
-
-class FkDriver(ctypes.Structure):
-    _fields_ = [
-        ("initialised", ctypes.c_int), ("t_prev", ctypes.c_double), ("accel", ctypes.c_double * 3),
-        ("accel_t", ctypes.c_double), ("heading_t", ctypes.c_double), ("pending", ctypes.c_int),
-        ("pending_heading", ctypes.c_double),
     ]
 
 
@@ -143,71 +105,8 @@ class FkDriveOut(ctypes.Structure):
 
 
 # ----------------------------------------------------------------------------------------------
-# building and loading
+# loading
 # ----------------------------------------------------------------------------------------------
-
-def find_compiler() -> str | None:
-    """The C compiler: ``$CC`` if set (and found), else the first of cc, gcc, clang on PATH."""
-    env = os.environ.get("CC")
-    if env:
-        found = shutil.which(env.split()[0])
-        if found:
-            return found
-    for name in ("cc", "gcc", "clang"):
-        found = shutil.which(name)
-        if found:
-            return found
-    return None
-
-
-def source_hash() -> str:
-    """Hash of the core's sources (observer.c, observer.h), as setup.py computes it; a library records
-    the hash it was built from (``fk_source_hash``)."""
-    h = hashlib.sha256()
-    for name in _SOURCES:
-        h.update((CSRC / name).read_bytes())
-    return h.hexdigest()[:16]
-
-
-def _cache_dir() -> Path:
-    base = os.environ.get("FUSIONKIT_CACHE")
-    return Path(base) if base else Path.home() / ".cache" / "fusionkit"
-
-
-def build_library(out_dir: Path | None = None, compiler: str | None = None) -> Path:
-    """Compile the core into a shared library (cached by source hash) and return its path.
-
-    Raises :class:`CCoreError` naming what is missing when there is no compiler or the build fails.
-    """
-    cc = compiler or find_compiler()
-    if cc is None:
-        raise CCoreError("no C compiler found: set $CC or install cc, gcc or clang to build the fusionkit C core")
-    h = hashlib.sha256()
-    for name in _SOURCES:
-        h.update((CSRC / name).read_bytes())
-    h.update(cc.encode())
-    h.update(" ".join(_CFLAGS).encode())
-    out_dir = Path(out_dir) if out_dir else _cache_dir() / f"ccore-{h.hexdigest()[:16]}"
-    lib = out_dir / "libfusionkit_core.so"
-    if lib.exists():
-        return lib
-    out_dir.mkdir(parents=True, exist_ok=True)
-    # build into a temporary name and rename, so that concurrent builders never load a partial file
-    fd, tmp = tempfile.mkstemp(suffix=".so", dir=out_dir)
-    os.close(fd)
-    cmd = [cc, *_CFLAGS, f'-DFK_SOURCE_HASH="{source_hash()}"', "-o", tmp, str(CSRC / "observer.c"), "-lm"]
-    res = subprocess.run(cmd, capture_output=True, text=True)
-    if res.returncode != 0:
-        os.unlink(tmp)
-        raise CCoreError(f"building the C core failed ({' '.join(cmd)}):\n{res.stderr}")
-    os.replace(tmp, lib)
-    return lib
-
-
-_lock = threading.Lock()
-_lib: ctypes.CDLL | None = None
-_load_error: str | None = None
-
 
 def _declare(lib: ctypes.CDLL) -> None:
     P = ctypes.POINTER
@@ -218,10 +117,6 @@ def _declare(lib: ctypes.CDLL) -> None:
     lib.fk_check_params.argtypes = [vp, ctypes.c_char_p, ctypes.c_size_t]
     lib.fk_init_state.argtypes = [vp, dp, vp]
     lib.fk_init_state.restype = None
-    lib.fk_driver_init.argtypes = [vp]
-    lib.fk_driver_init.restype = None
-    lib.fk_run.argtypes = [vp, vp, vp, vp, dp, ctypes.c_double, ctypes.c_double, ctypes.c_int, ctypes.c_long,
-                           dp, dp, dp, dp, dp, dp, dp, dp, dp, dp, dp, dp, P(ctypes.c_long)]
     lib.fk_steps.argtypes = [vp, vp, vp, ctypes.c_long, dp, dp, dp, dp, P(ctypes.c_int), dp, dp, dp,
                              P(ctypes.c_int), P(ctypes.c_long)]
     lib.fk_observer_gain.argtypes = [vp, dp, dp, ctypes.c_int, dp, dp, dp, ctypes.c_double, ctypes.c_int,
@@ -239,72 +134,15 @@ def _declare(lib: ctypes.CDLL) -> None:
     lib.fk_integration_matrix.restype = None
     lib.fk_gram_diagonal.argtypes = [ctypes.c_int, ctypes.c_int, ctypes.c_double, dp]
     lib.fk_gram_diagonal.restype = None
-    for name, which, cls in (("fk_params", 0, FkParams), ("fk_state", 1, FkState), ("fk_driver", 3, FkDriver),
+    for name, which, cls in (("fk_params", 0, FkParams), ("fk_state", 1, FkState),
                              ("fk_drive_state", 5, FkDriveState), ("fk_drive_config", 6, FkDriveConfig),
                              ("fk_stream", 7, FkStream), ("fk_drive_out", 8, FkDriveOut)):
         if lib.fk_struct_size(which) != ctypes.sizeof(cls):
             raise CCoreError(f"struct {name} of the C core ({lib.fk_struct_size(which)} bytes) does not match "
-                             f"its ctypes mirror ({ctypes.sizeof(cls)} bytes): update fusionkit/fmu/ccore.py")
+                             f"its ctypes mirror ({ctypes.sizeof(cls)} bytes): update fusionkit/native/euler.py")
 
 
-def _shipped_library() -> Path | None:
-    """The library the install built next to this module (setup.py), if it matches the sources beside it.
-
-    An editable checkout whose C sources changed after ``pip install -e`` would otherwise load a stale
-    core; then the cache build takes over (its key is the source hash too).
-    """
-    shipped = Path(__file__).with_name("libfusionkit_core.so")
-    if not shipped.exists():
-        return None
-    try:
-        lib = ctypes.CDLL(str(shipped))
-        lib.fk_source_hash.restype = ctypes.c_char_p
-        built_from = lib.fk_source_hash().decode()
-    except (OSError, AttributeError):
-        return None
-    return shipped if built_from == source_hash() else None
-
-
-def library() -> ctypes.CDLL:
-    """The loaded core, built on first use; :class:`CCoreError` if that is impossible."""
-    global _lib, _load_error
-    with _lock:
-        if _lib is not None:
-            return _lib
-        if _load_error is not None:
-            raise CCoreError(_load_error)
-        try:
-            path = os.environ.get("FUSIONKIT_CCORE_LIB") or _shipped_library() or build_library()
-            lib = ctypes.CDLL(str(path))
-            _declare(lib)
-        except (CCoreError, OSError) as exc:
-            _load_error = str(exc)
-            raise CCoreError(_load_error) from exc
-        _lib = lib
-        return lib
-
-
-def unavailable_reason() -> str:
-    """The first line of why the core cannot be loaded ("" when it can)."""
-    try:
-        library()
-        return ""
-    except CCoreError as exc:
-        return str(exc).splitlines()[0]
-
-
-def available() -> bool:
-    """True when the C core can be used (built or buildable); warns once (one line) when not."""
-    try:
-        library()
-        return True
-    except CCoreError as exc:
-        if not getattr(available, "_warned", False):
-            available._warned = True  # type: ignore[attr-defined]
-            first = str(exc).splitlines()[0]
-            warnings.warn(f"fusionkit C core unavailable, using the Python estimator: {first}", RuntimeWarning,
-                          stacklevel=2)
-        return False
+on_load(_declare)
 
 
 def _addr(a: np.ndarray) -> int:
@@ -320,23 +158,6 @@ def _dp(a: np.ndarray | None):
 # params
 # ----------------------------------------------------------------------------------------------
 
-def full_params(estimator: str, params: Mapping[str, Any] | None = None) -> dict[str, Any]:
-    """The estimator plugin's params at their defaults, updated with ``params`` (unknown names refused)."""
-    cls = estimator_class(estimator)
-    from ..estimators._euler_common import default_params
-    return default_params(cls, **dict(params or {}))
-
-
-def estimator_class(estimator: str):
-    if estimator == "ekf":
-        from ..estimators.ekf import EKFEstimator
-        return EKFEstimator
-    if estimator == "bplpo":
-        from ..estimators.bplpo import BPLPOEstimator
-        return BPLPOEstimator
-    raise ValueError(f"estimator must be one of {', '.join(ESTIMATORS)}, got {estimator!r}")
-
-
 def _choice(table: Mapping[str, int], name: str, value: Any) -> int:
     try:
         return table[value]
@@ -344,10 +165,12 @@ def _choice(table: Mapping[str, int], name: str, value: Any) -> int:
         raise ValueError(f"{name} must be one of {', '.join(table)}, got {value!r}") from None
 
 
-def make_params(estimator: str, params: Mapping[str, Any]) -> FkParams:
-    """The C ``fk_params`` of a full param dict (see :func:`full_params`); checked by the core."""
-    from ..models import ahrs
-    from ..estimators._euler_common import SIGMA_MAX
+def make_params(estimator: str, params: Mapping[str, Any], cos_min: float, sigma_max: float) -> FkParams:
+    """The C ``fk_params`` of the estimator plugin's full params, checked by the core (ValueError naming
+    the param). ``cos_min``: the floor of ``|cos pitch|`` (``models.ahrs.COS_PITCH_MIN``); ``sigma_max``:
+    the covariance ceiling, rad^2 (``_euler_common.SIGMA_MAX``)."""
+    if estimator not in ESTIMATORS:
+        raise ValueError(f"estimator must be one of {', '.join(ESTIMATORS)}, got {estimator!r}")
     p = FkParams()
     p.estimator = 0 if estimator == "ekf" else 1
     p.model = _choice(_MODEL, "model", params["model"])
@@ -357,8 +180,8 @@ def make_params(estimator: str, params: Mapping[str, Any]) -> FkParams:
     p.r[:] = rr
     p.gravity = float(params["gravity"])
     p.sigma0[:] = [float(v) for v in params["sigma0"]]
-    p.cos_min = ahrs.COS_PITCH_MIN
-    p.sigma_max = SIGMA_MAX
+    p.cos_min = float(cos_min)
+    p.sigma_max = float(sigma_max)
     if estimator == "bplpo":
         p.mode = _choice(_MODE, "mode", params["mode"])
         p.n_blocks = int(params["n_blocks"])
@@ -370,7 +193,7 @@ def make_params(estimator: str, params: Mapping[str, Any]) -> FkParams:
     else:
         p.mode, p.n_blocks, p.m_orders, p.horizon, p.gain_refresh, p.refresh_k = 0, 1, 2, 1.0, 0, 1
     msg = ctypes.create_string_buffer(256)
-    if library().fk_check_params(ctypes.byref(p), msg, 256) != 0:
+    if _library().fk_check_params(ctypes.byref(p), msg, 256) != 0:
         raise ValueError(f"{estimator}: {msg.value.decode()}")
     return p
 
@@ -378,26 +201,6 @@ def make_params(estimator: str, params: Mapping[str, Any]) -> FkParams:
 # ----------------------------------------------------------------------------------------------
 # the filter
 # ----------------------------------------------------------------------------------------------
-
-@dataclass
-class CoreResult:
-    """Output rows of a run, as the estimator plugin emits them (one per emitted gyro sample).
-
-    t (k,) s; attitude (k, 7) roll, pitch, heading (rad) and quaternion; nu (k, 4) innovations, NaN where
-    absent; norm (k,); aid (k,) 0 none, 1 GPS, 2 magnetometer; gain (k, 12) row-major 3 x 4, NaN-padded.
-    """
-
-    t: np.ndarray
-    attitude: np.ndarray
-    nu: np.ndarray
-    norm: np.ndarray
-    aid: np.ndarray
-    gain: np.ndarray
-
-    @property
-    def euler(self) -> np.ndarray:
-        return self.attitude[:, :3]
-
 
 def _f64(name: str, a: Any, shape: tuple[int, ...]) -> np.ndarray:
     arr = np.ascontiguousarray(np.asarray(a, dtype=np.float64))
@@ -407,26 +210,22 @@ def _f64(name: str, a: Any, shape: tuple[int, ...]) -> np.ndarray:
 
 
 class CoreFilter:
-    """One C filter instance: params, state and driver state, continued across calls.
+    """The filter step of the C core alone (``fk_step`` in a loop), with its state kept between calls.
 
-    ``estimator``: "ekf" or "bplpo"; ``params``: the plugin's params (defaults filled in). Only
-    ``initial = "given"`` is supported by :meth:`run` (the rest-alignment belongs to the Python driver).
+    ``estimator``: "ekf" or "bplpo"; ``params``: the plugin's full params; ``cos_min``, ``sigma_max``: see
+    :func:`make_params`. The filter starts at ``params["initial_attitude"]``.
     """
 
-    def __init__(self, estimator: str, params: Mapping[str, Any] | None = None) -> None:
+    def __init__(self, estimator: str, params: Mapping[str, Any], *, cos_min: float, sigma_max: float) -> None:
         self.estimator = estimator
-        self.params = full_params(estimator, params)
-        self._lib = library()
-        self._p = make_params(estimator, self.params)
+        self.params = dict(params)
+        self._lib = _library()
+        self._p = make_params(estimator, self.params, cos_min, sigma_max)
         self._s = FkState()
-        self._d = FkDriver()
         # the workspace (about 0.8 MB) is allocated once, here; the C core never allocates
         self._w = ctypes.create_string_buffer(self._lib.fk_struct_size(2))
-        self._x0 = np.ascontiguousarray(np.asarray(self.params["initial_attitude"], float))
-        self._lib.fk_driver_init(ctypes.byref(self._d))
-        self._lib.fk_init_state(ctypes.byref(self._p), _dp(self._x0), ctypes.byref(self._s))
+        self.reset_state(self.params["initial_attitude"])
 
-    # state access ------------------------------------------------------------------------------
     @property
     def x(self) -> np.ndarray:
         """Current roll, pitch, heading, rad."""
@@ -443,44 +242,6 @@ class CoreFilter:
         self._lib.fk_init_state(ctypes.byref(self._p), _dp(x), ctypes.byref(self._s))
         if sigma is not None:
             self._s.sigma[:] = [float(v) for v in _f64("sigma", sigma, (3, 3)).ravel()]
-
-    # the driver --------------------------------------------------------------------------------
-    def run(self, t: Any, gyro: Any, accel: Any, heading: Any = None, heading_valid: Any = None,
-            bias: Any = None, aid: str = "gps") -> CoreResult:
-        """Continue the driver over samples at times ``t`` (s, (n,)); see :func:`run`."""
-        if self.params["initial"] != "given":
-            raise ValueError("the C core's driver supports initial = 'given' only; pass the initial attitude "
-                             "in initial_attitude (or use the Python estimator for 'rest')")
-        t = _f64("t", t, (np.asarray(t).size,))
-        n = t.shape[0]
-        gyro = _f64("gyro", gyro, (n, 3))
-        accel = _f64("accel", accel, (n, 3))
-        if (heading is None) != (heading_valid is None):
-            raise ValueError("give heading and heading_valid together, or neither")
-        hd = None if heading is None else _f64("heading", heading, (n,))
-        hv = None if heading_valid is None else _f64("heading_valid", np.broadcast_to(heading_valid, (n,)), (n,))
-        b = None if bias is None else _f64("bias", np.broadcast_to(np.asarray(bias, float), (n, 3)), (n, 3))
-        code = _choice(_AID, "aid", aid)
-        x = np.empty((n, 3))
-        nu = np.empty((n, 4))
-        norm = np.empty(n)
-        aid_out = np.empty(n)
-        gain = np.empty((n, 12))
-        emitted = np.empty(n)
-        failed = ctypes.c_long(-1)
-        st = self._lib.fk_run(
-            ctypes.byref(self._p), ctypes.byref(self._s), self._w, ctypes.byref(self._d), _dp(self._x0),
-            float(self.params["max_dt"]), float(self.params["aid_timeout"]), code, n, _dp(t), _dp(gyro),
-            _dp(accel), _dp(b), _dp(hd), _dp(hv), _dp(x), _dp(nu), _dp(norm), _dp(aid_out), _dp(gain),
-            _dp(emitted), ctypes.byref(failed))
-        if st != 0:
-            raise CCoreError(f"{self.estimator}: step at t = {t[failed.value]!r} s failed: {_STATUS.get(st, st)}")
-        keep = emitted == 1.0
-        from ..math.rotations import euler_to_quat
-        xe = x[keep]
-        q = euler_to_quat(xe[:, 0], xe[:, 1], xe[:, 2]) if len(xe) else np.empty((0, 4))
-        return CoreResult(t=t[keep], attitude=np.column_stack([xe, q]), nu=nu[keep], norm=norm[keep],
-                          aid=aid_out[keep], gain=gain[keep])
 
     # pre-resolved steps ------------------------------------------------------------------------
     def steps(self, dt: Any, omega_measured: Any, bias: Any, y: Any, rows: Any) -> dict[str, np.ndarray]:
@@ -511,7 +272,7 @@ class CoreFilter:
                                 _dp(b), _dp(y4), mask.ctypes.data_as(ip), _dp(x), _dp(nu), _dp(gain),
                                 flags.ctypes.data_as(ip), ctypes.byref(failed))
         if st != 0:
-            raise CCoreError(f"{self.estimator}: step {failed.value} failed: {_STATUS.get(st, st)}")
+            raise CCoreError(f"{self.estimator}: step {failed.value} failed: {status_text(st)}")
         return {"x": x, "nu": nu, "gain": gain, "flags": flags}
 
 
@@ -522,14 +283,14 @@ class CoreDriver:
     This is what ``backend: c`` of the ``ekf`` and ``bplpo`` plugins runs: the loop over a window's
     events, the heading-aid selection of paper Eq. 9 with both heading ports, ``initial = "rest"`` or
     ``"given"``, NaN skipping and counting, gaps. ``estimator``: "ekf" or "bplpo"; ``params``: the
-    plugin's full params.
+    plugin's full params; ``cos_min``, ``sigma_max``: see :func:`make_params`.
     """
 
-    def __init__(self, estimator: str, params: Mapping[str, Any]) -> None:
+    def __init__(self, estimator: str, params: Mapping[str, Any], *, cos_min: float, sigma_max: float) -> None:
         self.estimator = estimator
         self.params = dict(params)
-        self._lib = library()
-        self._p = make_params(estimator, self.params)
+        self._lib = _library()
+        self._p = make_params(estimator, self.params, cos_min, sigma_max)
         self._s = FkState()
         self._d = FkDriveState()
         self._c = FkDriveConfig()
@@ -650,8 +411,7 @@ class CoreDriver:
         if m > _COPY_MAX:
             self._obuf_lent = True   # the owned buffer must be pointed at again on the next short window
         if st == _NOT_IN_ORDER:
-            from ..records import merge_order
-            return self.drive_chunks_ordered(inputs, merge_order(inputs, PORTS))
+            return NOT_IN_ORDER
         k = self._n_rows.value
         own = m <= _COPY_MAX
         res: dict[str, Any] = {"t": ob[:k], "attitude": ob[cap:cap + 7 * k].reshape(k, 7),
@@ -667,17 +427,14 @@ class CoreDriver:
         res["counts"] = {COUNT_NAMES[i]: c for i, c in enumerate(counts) if c}
         if st != 0:
             res["error"] = (f"{self.estimator}: the step at t = {self._failed.value!r} s failed: "
-                            f"{_STATUS.get(st, st)}")
+                            f"{status_text(st)}")
         return res
 
     def _drive_chunks_portable(self, inputs: Mapping[str, Any]) -> dict[str, Any] | None:
         if not any(len(ch) for ch in inputs.values() if ch is not None):
             return None
         in_order = all(ch is None or len(ch) < 2 or bool((ch.t[1:] >= ch.t[:-1]).all()) for ch in inputs.values())
-        if in_order:
-            return self.drive_chunks_ordered(inputs, None)
-        from ..records import merge_order
-        return self.drive_chunks_ordered(inputs, merge_order(inputs, PORTS))
+        return self.drive_chunks_ordered(inputs, None) if in_order else NOT_IN_ORDER
 
     def drive_chunks_ordered(self, inputs: Mapping[str, Any], order) -> dict[str, Any]:
         """:meth:`drive` over ``inputs`` in the event ``order`` (streams out of time order)."""
@@ -759,79 +516,41 @@ class CoreDriver:
         res["counts"] = ({COUNT_NAMES[i]: int(counts[i]) for i in np.flatnonzero(counts)} if counts.any() else {})
         if st != 0:
             res["error"] = (f"{self.estimator}: the step at t = {self._failed.value!r} s failed: "
-                            f"{_STATUS.get(st, st)}")
+                            f"{status_text(st)}")
         return res
 
+    def run_arrays(self, t: Any, gyro: Any, accel: Any, heading: Any = None, heading_valid: Any = None,
+                   bias: Any = None, aid: str = "gps") -> dict[str, Any]:
+        """Continue the driver over samples taken together at times ``t`` (s, (n,), increasing): gyro (n, 3)
+        rad/s, accel (n, 3) m/s^2, heading (n,) rad with heading_valid (n,) (1 valid, 0 not) on the port
+        ``aid`` ("gps" or "mag"), or neither; bias (3,) or (n, 3) rad/s, or None. At equal times the
+        driver takes accel, heading, bias, then gyro (``PORTS``), as in a pipeline. Returns
+        :meth:`drive`'s dict; a failing step raises :class:`CCoreError`."""
+        t = np.ascontiguousarray(np.asarray(t, dtype=np.float64).reshape(-1))
+        n = t.shape[0]
 
-# ----------------------------------------------------------------------------------------------
-# one-call entry points
-# ----------------------------------------------------------------------------------------------
+        def rows(name: str, a: Any, k: int) -> np.ndarray:
+            arr = np.asarray(a, dtype=np.float64)
+            if arr.shape not in ((n, k), (k,)):
+                raise ValueError(f"{name} must have shape ({n}, {k}) (or ({k},) for every sample), got {arr.shape}")
+            return np.ascontiguousarray(np.broadcast_to(arr, (n, k)))
 
-def _times(dt_or_t: Any, n: int) -> np.ndarray:
-    a = np.asarray(dt_or_t, float)
-    if a.ndim == 0:
-        if not (math.isfinite(float(a)) and a > 0):
-            raise ValueError(f"a scalar dt must be a finite step > 0 s, got {float(a)!r}")
-        return np.arange(n) * float(a)
-    if a.shape != (n,):
-        raise ValueError(f"dt_or_t must be a scalar step (s) or n = {n} sample times (s), got shape {a.shape}")
-    return a
-
-
-def _python_run(estimator: str, params: Mapping[str, Any], t: np.ndarray, gyro: np.ndarray, accel: np.ndarray,
-                heading: Any, heading_valid: Any, bias: Any, aid: str) -> CoreResult:
-    """The same run through the Python estimator plugin (the fallback without a compiler)."""
-    from ..node import NodeContext
-    from ..records import ACCEL, GYRO, GYRO_BIAS, HEADING, Chunk
-    est = estimator_class(estimator)(full_params(estimator, {**params, "backend": "numpy"}), NodeContext(estimator))
-    inputs = {"gyro": Chunk(GYRO, t, gyro), "accel": Chunk(ACCEL, t, accel)}
-    if heading is not None:
-        hv = np.broadcast_to(np.asarray(heading_valid, float), t.shape)
-        src = np.full(t.shape, float(_AID[aid]))
-        inputs["gps_heading" if aid == "gps" else "mag_heading"] = Chunk(HEADING, t, np.column_stack([heading, hv, src]))
-    if bias is not None:
-        b = np.broadcast_to(np.asarray(bias, float), (len(t), 3))
-        inputs["gyro_bias"] = Chunk(GYRO_BIAS, t, np.column_stack([b, np.zeros_like(b)]))
-    out = est.process(inputs, float(t[-1]) + 1.0 if len(t) else 0.0)
-    if not out:
-        e = np.empty((0,))
-        return CoreResult(e, np.empty((0, 7)), np.empty((0, 4)), e, e, np.empty((0, 12)))
-    inn = out["innovation"].values
-    return CoreResult(t=out["attitude"].t, attitude=out["attitude"].values, nu=inn[:, :4], norm=inn[:, 4],
-                      aid=inn[:, 5], gain=out["gain"].values)
+        if aid not in ("gps", "mag"):
+            raise ValueError(f"aid must be 'gps' or 'mag', got {aid!r}")
+        if (heading is None) != (heading_valid is None):
+            raise ValueError("give heading and heading_valid together, or neither")
+        self.set_stream(0, t, rows("accel", accel, 3))
+        if heading is not None:
+            hd = np.column_stack([np.broadcast_to(np.asarray(heading, float), (n,)),
+                                  np.broadcast_to(np.asarray(heading_valid, float), (n,))])
+            self.set_stream(1 if aid == "gps" else 2, t, hd, 0, 1)
+        if bias is not None:
+            self.set_stream(3, t, rows("bias", bias, 3))
+        self.set_stream(4, t, rows("gyro", gyro, 3))
+        out = self.drive()
+        if "error" in out:
+            raise CCoreError(out["error"])
+        return out
 
 
-def run(estimator: str, gyro: Any, accel: Any, heading: Any, heading_valid: Any, dt_or_t: Any,
-        params: Mapping[str, Any] | None = None, *, bias: Any = None, aid: str = "gps") -> CoreResult:
-    """Run an estimator over whole arrays with the loop in C.
-
-    gyro (n, 3) measured rate, rad/s; accel (n, 3) specific force, m/s^2, at the same times; heading (n,)
-    rad and heading_valid (n,) (1 valid, 0 not) a heading aid at the same times, or both None;
-    dt_or_t: a scalar step (s) or the (n,) sample times (s); params: the plugin's params (initial =
-    "given" is implied unless given); bias: (3,) or (n, 3) gyro bias, rad/s; aid: which port the heading
-    feeds, "gps" or "mag" (its code appears in ``aid``). Returns the plugin's output rows
-    (:class:`CoreResult`). Without a compiler, warns once and runs the Python estimator instead.
-    """
-    params = dict(params or {})
-    params.setdefault("initial", "given")
-    gyro = np.asarray(gyro, float)
-    t = _times(dt_or_t, gyro.shape[0] if gyro.ndim == 2 else -1)
-    if not available():
-        return _python_run(estimator, params, t, gyro, np.asarray(accel, float), heading, heading_valid, bias, aid)
-    return CoreFilter(estimator, params).run(t, gyro, accel, heading, heading_valid, bias=bias, aid=aid)
-
-
-def run_ekf(gyro: Any, accel: Any, heading: Any, heading_valid: Any, dt_or_t: Any,
-            params: Mapping[str, Any] | None = None, **kwargs: Any) -> CoreResult:
-    """:func:`run` with the ``ekf`` estimator."""
-    return run("ekf", gyro, accel, heading, heading_valid, dt_or_t, params, **kwargs)
-
-
-def run_bplpo(gyro: Any, accel: Any, heading: Any, heading_valid: Any, dt_or_t: Any,
-              params: Mapping[str, Any] | None = None, **kwargs: Any) -> CoreResult:
-    """:func:`run` with the ``bplpo`` estimator (``mode`` "recursive" or "sliding" in params)."""
-    return run("bplpo", gyro, accel, heading, heading_valid, dt_or_t, params, **kwargs)
-
-
-__all__ = ["CCoreError", "CoreDriver", "CoreFilter", "CoreResult", "available", "build_library", "find_compiler",
-           "full_params", "library", "make_params", "run", "run_bplpo", "run_ekf"]
+__all__ = ["COUNT_NAMES", "CCoreError", "CoreDriver", "CoreFilter", "ESTIMATORS", "PORTS", "make_params"]
