@@ -208,16 +208,21 @@ class LiveSource(Source):
     def _reader(self) -> None:
         opened = False
         buf = b""
+        failing = False   # said once per run of failed opens, not every half second
         while not self._stop.is_set():
             if not opened:
                 try:
                     self._open()
                     opened = True
+                    failing = False
                     buf = b""
                 except Exception as exc:   # a device not (yet) there: tried again, never raised into the run
                     if not self.p["reconnect"]:
                         self._event("open_failed", f"cannot open: {exc}; the source ends")
                         break
+                    if not failing:
+                        failing = True
+                        self._event("open_failed", f"cannot open: {exc}; trying again every {_REOPEN_S:g} s")
                     self._stop.wait(_REOPEN_S)
                     continue
             try:

@@ -97,7 +97,11 @@ def test_ctrl_c_ends_a_live_run_cleanly_with_its_log_closed(tmp_path):
     line = b"0.5,-0.25,1.0,0.0,0.0,-1.0,0.2,0.0,0.4\n"
     t0 = time.monotonic()
     try:
-        while time.monotonic() - t0 < 6.0:   # start-up (a few s on a loaded machine), then data
+        while not out.exists() and time.monotonic() - t0 < 60 and proc.poll() is None:
+            time.sleep(0.05)   # start-up: the log is opened when the run begins
+        assert out.exists(), proc.communicate()[1] if proc.poll() is not None else "no log after 60 s"
+        t0 = time.monotonic()
+        while time.monotonic() - t0 < 2.0:   # about 2 s of data at 200 Hz
             s.sendto(line, ("127.0.0.1", port))
             time.sleep(0.005)
         proc.send_signal(signal.SIGINT)

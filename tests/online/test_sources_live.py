@@ -276,3 +276,14 @@ def test_binary_frames_with_crc_resynchronise_after_garbage(registry, pty_device
     assert abs(skipped - len(dt) / 20) <= max(3, len(dt) / 40), (skipped, len(dt))
     assert summary.counters["imu"]["garbage"] >= 2 * skipped   # the CRC failures and the noise between frames
     assert np.all(np.diff(gyro.t) > 0)
+
+
+def test_a_port_that_is_not_there_is_a_warning_once(registry, tmp_path):
+    missing = str(tmp_path / "ttyUSB9")
+    summary, _ = run(registry, graph({"imu": imu_node(missing, duration="1.2 s")}), tmp_path, log=False)
+    opened = [w for w in summary.warnings["imu"] if "cannot open" in w]
+    assert len(opened) == 1 and "trying again every 0.5 s" in opened[0] and "ttyUSB9" in opened[0]
+    t0 = time.monotonic()
+    summary, _ = run(registry, graph({"imu": imu_node(missing, duration="20 s", reconnect=False)}), tmp_path, log=False)
+    assert time.monotonic() - t0 < 5 and summary.status == "ok"
+    assert any("the source ends" in w for w in summary.warnings["imu"])
