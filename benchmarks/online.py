@@ -208,10 +208,18 @@ def main() -> int:
     ap.add_argument("--md", default=str(HERE / "online.md"))
     ap.add_argument("--quick", action="store_true")
     ap.add_argument("--baseline", help="a checkout of the tree before the change: section 1 measured there too")
+    ap.add_argument("--baseline-label", default="", help="what the baseline tree is (for the report)")
     ap.add_argument("--section", choices=("window",), help="only this section, as JSON on stdout (for --baseline)")
     args = ap.parse_args()
-    n, rounds = (20_000, 3) if args.quick else (100_000, 7)
+    n, rounds = (20_000, 3) if args.quick else (100_000, 9)
     if args.section == "window":
+        base = os.environ.get("FUSIONKIT_BASELINE")
+        if base:   # the editable install's finder would import this checkout's fusionkit, not the baseline's
+            sys.meta_path[:] = [f for f in sys.meta_path if not type(f).__module__.startswith("_editable")]
+            sys.path.insert(0, base)
+            import fusionkit
+            if not Path(fusionkit.__file__).resolve().is_relative_to(Path(base).resolve()):
+                raise SystemExit(f"the baseline run imported {fusionkit.__file__}, not the tree in {base}")
         print(json.dumps(window_cost(n, rounds)))
         return 0
 
@@ -220,7 +228,7 @@ def main() -> int:
     cost = window_cost(n, rounds)
     base = None
     if args.baseline:
-        env = dict(os.environ, PYTHONPATH=str(Path(args.baseline).resolve()))
+        env = dict(os.environ, FUSIONKIT_BASELINE=str(Path(args.baseline).resolve()))
         out = subprocess.run([sys.executable, str(Path(__file__).resolve()), "--section", "window",
                               *(["--quick"] if args.quick else [])], env=env, capture_output=True, text=True,
                              check=True)
@@ -249,12 +257,13 @@ def main() -> int:
             rate *= 2
         loads.append(("after section 3", speed.load()))
     finished = _dt.datetime.now(_dt.timezone.utc)
-    write_md(Path(args.md), started, finished, loads, cost, base, lat, windows, sustain, lat_seconds, seconds, n)
+    write_md(Path(args.md), started, finished, loads, cost, base, lat, windows, sustain, lat_seconds, seconds, n,
+             args.baseline_label)
     print(f"wrote {args.md}")
     return 0
 
 
-def write_md(path, started, finished, loads, cost, base, lat, windows, sustain, lat_seconds, seconds, n):
+def write_md(path, started, finished, loads, cost, base, lat, windows, sustain, lat_seconds, seconds, n, label=""):
     m = speed.machine()
     cmd = "python3 " + " ".join([str(Path(sys.argv[0]))] + sys.argv[1:])
     L = [f"# fusionkit online: window cost, latency, sustained rate", "",
@@ -265,7 +274,8 @@ def write_md(path, started, finished, loads, cost, base, lat, windows, sustain, 
          "## 1. The cost of a window", "",
          f"ekf [c], {n:,} samples at 100 Hz (speed.py's synthetic motion), samples/s, best of interleaved rounds. "
          "`process`: the plugin's calls as speed.py times them; `run_graph`: an in-memory source -> ekf, no log, "
-         "the whole window loop.", ""]
+         "the whole window loop." + (f" Before: {label}, measured in a child process in the same run." if base else ""),
+         ""]
     one = cost["process, one chunk"]
     head = "| runner | samples/s | share of one chunk |" + (" before: samples/s | before: share |" if base else "")
     L += [head, "|---|---:|---:|" + ("---:|---:|" if base else "")]
