@@ -26,7 +26,7 @@ import numpy as np
 from . import __version__
 from .errors import FusionkitError, NodeRunError
 from .graph import Graph, load_graph, parse_graph
-from .mcaplog import StageLogger, topic_of
+from .log import StageLogger, topic_of
 from .node import Node, NodeContext, Source
 from .plugins import Registry
 from .records import Chunk
@@ -228,11 +228,14 @@ def run_graph(graph: Graph, registry: Registry, output: str | Path | None = None
     t0 = min((s.start_time() for s in recorded), default=0.0)
     t_last = max((s.end_time() for s in recorded), default=math.inf) if not live else math.inf
     if output is not None:
+        origin, origins = time_origin(sources)
         logger = StageLogger(output, {"graph": graph.as_run(), "versions": versions(registry),
                                       "command": list(command) if command is not None else sys.argv,
                                       "config": graph.path, "base_dir": str(Path(graph.base_dir).resolve()),
-                                      "overrides": graph.overrides, "clocks": _clocks(sources, realtime),
-                                      "realtime": {"window_s": chunk} if realtime else None})
+                                      "overrides": graph.overrides, "time_origins": origins,
+                                      "clocks": _clocks(sources, realtime),
+                                      "realtime": {"window_s": chunk} if realtime else None},
+                             time_origin=origin)
     try:
         if realtime:
             pacing = _Pacing(chunk, t0)
@@ -311,7 +314,8 @@ def run_graph(graph: Graph, registry: Registry, output: str | Path | None = None
             status, error, {n: m for n, node in nodes.items() if (m := _fitted(node))}, node_seconds, log_seconds,
             pacing.stats() if pacing is not None else None)
         if logger is not None:
-            logger.close(summary.as_dict() | {"output": str(output)})
+            # a run that did not end ok keeps its log under the .partial name, beside any good one
+            summary.output = logger.close(summary.as_dict() | {"output": str(output)})
     return summary
 
 
@@ -358,6 +362,17 @@ def _clocks(sources: dict[str, Source], realtime: bool) -> dict[str, str]:
     return out
 
 
+def time_origin(sources: dict[str, Source]):
+    """The time origin of the log (the first source, in graph order, that knows it) and every source's."""
+    found = {}
+    for name, src in sources.items():
+        origin = src.time_origin()
+        if origin is not None:
+            found[name] = origin
+    first = next(iter(found.values()), None)
+    return first, {name: o.as_dict() for name, o in found.items()}
+
+
 def run_config(config: str | Path, output: str | Path | None = None, overrides: Iterable[str] = (),
                chunk_seconds: float | None = None, progress: bool = False, registry: Registry | None = None,
                disabled: Iterable[str] = (), command: Iterable[str] | None = None) -> RunSummary:
@@ -371,7 +386,7 @@ def graph_from_log(log: str | Path, registry: Registry) -> Graph:
     """The graph a log was written by, rebuilt from its metadata alone (relative paths as they were resolved)."""
     import yaml
 
-    from .mcaplog import read_metadata
+    from .log import read_metadata
 
     meta = read_metadata(log)
     if "graph" not in meta:

@@ -7,6 +7,7 @@ from ..hookspec import hookimpl
 def fusionkit_sources():
     # Imported when the hook is called, so that a plugin listing does not pay for h5py or pyulog.
     from .mcap_replay import McapSource
+    from .sim_handheld import SimHandheld
     from .sim_vehicle import SimVehicle
     from .broad import BroadSource
     from .csv_source import CsvSource
@@ -15,5 +16,5 @@ def fusionkit_sources():
     from .serial_source import SerialSource, UdpSource
     from .nmea import NmeaSource
 
-    return [McapSource, SimVehicle, CsvSource, BroadSource, KittiOxtsSource, ULogSource, SerialSource, UdpSource,
-            NmeaSource]
+    return [McapSource, SimVehicle, SimHandheld, CsvSource, BroadSource, KittiOxtsSource, ULogSource, SerialSource,
+            UdpSource, NmeaSource]
