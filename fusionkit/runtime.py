@@ -227,6 +227,12 @@ def run_graph(graph: Graph, registry: Registry, output: str | Path | None = None
     recorded = [s for n, s in sources.items() if n not in live]
     t0 = min((s.start_time() for s in recorded), default=0.0)
     t_last = max((s.end_time() for s in recorded), default=math.inf) if not live else math.inf
+    if realtime:
+        pacing = _Pacing(chunk, t0)
+        # the UTC time of the run clock's t = 0 s, which is a live source's time origin
+        wall0 = time.time_ns() - round((time.monotonic() - pacing.m0 + t0) * 1e9)
+        for n in live:
+            sources[n].anchor(wall0)
     if output is not None:
         origin, origins = time_origin(sources)
         logger = StageLogger(output, {"graph": graph.as_run(), "versions": versions(registry),
@@ -237,8 +243,7 @@ def run_graph(graph: Graph, registry: Registry, output: str | Path | None = None
                                       "realtime": {"window_s": chunk} if realtime else None},
                              time_origin=origin)
     try:
-        if realtime:
-            pacing = _Pacing(chunk, t0)
+        if pacing is not None:
             for n in live:
                 current = n
                 sources[n].start(pacing.now)

@@ -120,6 +120,18 @@ class LiveSource(Source):
                     "since the run started)")
         return f"{self.describe()}: host monotonic clock at reception, s since the run started"
 
+    def anchor(self, unix_ns: int) -> None:
+        """The UTC time (ns since 1970) of the run clock's t = 0 s, which the runtime knows before the run."""
+        self._anchor = int(unix_ns)
+
+    def time_origin(self):
+        from ..timebase import TimeOrigin
+
+        if getattr(self, "_anchor", None) is None:
+            return None
+        return TimeOrigin(self._anchor, "the host's clock (UTC) at the real-time run's start: a live source's "
+                                        "t = 0 s is the run clock's")
+
     def start(self, clock: Callable[[], float]) -> None:
         """Start the reader thread; ``clock()`` is the run clock (s)."""
         self._clock = clock
@@ -139,15 +151,7 @@ class LiveSource(Source):
             events = list(self._events)
             self._events.clear()
             last_rx = self._last_rx
-        for kind, message in events:
-            if kind == "garbage":
-                self.ctx.count("garbage")
-                if self._garbage_quoted < _WARN_QUOTES:
-                    self._garbage_quoted += 1
-                    self.ctx.warn(f"{self.describe()}: {message}", t_end)
-            else:
-                self.ctx.count(kind)
-                self.ctx.warn(f"{self.describe()}: {message}", t_end)
+        self._pass_on(events, t_end)
         for port, t, row in items:
             self._pending.setdefault(port, []).append((t, row))
         self._watch_stall(t_end, last_rx)
@@ -178,7 +182,8 @@ class LiveSource(Source):
         d = self.p.get("duration")
         if d is not None and self._t_read >= self._t_start + d:
             return True
-        return self._gone and not self._queue and not any(self._pending.values())
+        # ended, and read() has passed on everything: the records, and the warnings of why it ended
+        return self._gone and not self._queue and not self._events and not any(self._pending.values())
 
     def close(self) -> None:
         self._stop.set()
@@ -186,6 +191,20 @@ class LiveSource(Source):
             self._thread.join(timeout=2.0)
             if self._thread.is_alive():
                 self.ctx.warn(f"{self.describe()}: the reader thread did not stop within 2 s")
+        with self._lock:   # what the reader said after the last window (a run cut short by Ctrl-C or duration)
+            events = list(self._events)
+            self._events.clear()
+        self._pass_on(events, None)
+
+    def _pass_on(self, events: list, t: float | None) -> None:
+        """The reader thread's events as counters and warnings (garbage: the first few quoted)."""
+        for kind, message in events:
+            self.ctx.count(kind)
+            if kind == "garbage":
+                if self._garbage_quoted >= _WARN_QUOTES:
+                    continue
+                self._garbage_quoted += 1
+            self.ctx.warn(f"{self.describe()}: {message}", t)
 
     # -- the reader thread ---------------------------------------------------------------------
     def _event(self, kind: str, message: str) -> None:

@@ -223,6 +223,9 @@ class NmeaSource(LiveSource):
         return super().clock_model()
 
     # a log file is a recording
+    def time_origin(self):
+        return self._file.time_origin() if self._file is not None else super().time_origin()
+
     def start_time(self) -> float:
         return self._file.start_time() if self._file is not None else super().start_time()
 

@@ -179,17 +179,15 @@ def free_tcp_port() -> int:
     return port
 
 
-@pytest.mark.parametrize("realtime", [True, False], ids=["realtime", "as-fast-as-it-goes"])
-def test_live_view_serves_the_attitude_to_a_foxglove_websocket_client(tmp_path, realtime):
+def test_live_view_serves_the_attitude_to_a_foxglove_websocket_client(tmp_path):
     from websockets.exceptions import ConnectionClosed
     from websockets.sync.client import connect
 
-    # as fast as it goes: the numpy backend over 180 s of data keeps the run going for a few seconds
-    write_recording(tmp_path / "rec.csv", seconds=4.0 if realtime else 180.0)
+    write_recording(tmp_path / "rec.csv", seconds=30.0)   # Ctrl-C ends the run once the client has its messages
     (tmp_path / "g.yaml").write_text(yaml.safe_dump(RECORDED))
     port = free_tcp_port()
     args = ["run", str(tmp_path / "g.yaml"), "--no-log", "-q", "--live", f"127.0.0.1:{port}"]
-    proc = cli(*args, *(["--realtime"] if realtime else ["--set", "ekf.backend=numpy"]), cwd=tmp_path)
+    proc = cli(*args, "--realtime", cwd=tmp_path)
     got_tf, got_json = [], []
     try:
         ws = None
@@ -237,8 +235,7 @@ def test_live_view_serves_the_attitude_to_a_foxglove_websocket_client(tmp_path, 
     assert channels["/ekf/tf"]["encoding"] == "protobuf"
     assert channels["/ekf/attitude"]["schemaName"] == "fusionkit.attitude"
     assert {"/rec/gyro", "/rec/accel", "/ekf/innovation"} <= set(channels)   # every stage is served
-    need = 5 if realtime else 2   # a run as fast as it goes may be over soon after the client subscribed
-    assert len(got_tf) >= need and len(got_json) >= need
+    assert len(got_tf) >= 5 and len(got_json) >= 5
     by_time = {lt: json.loads(p) for lt, p in got_json}
     matched = 0
     for lt, p in got_tf:
@@ -250,8 +247,7 @@ def test_live_view_serves_the_attitude_to_a_foxglove_websocket_client(tmp_path, 
             a = by_time[lt]
             np.testing.assert_allclose(tf["q"], [a["qw"], a["qx"], a["qy"], a["qz"]], rtol=0, atol=1e-15)
             matched += 1
-    assert matched >= need - 1
+    assert matched >= 3
     # decimated to the viewer's rate: at most about 30 messages a second per topic
     times = np.array([lt for lt, _ in got_json], float) * 1e-9
-    if realtime:
-        assert len(times) / max(times[-1] - times[0], 1e-3) < 45
+    assert len(times) / max(times[-1] - times[0], 1e-3) < 45

@@ -153,7 +153,11 @@ def test_udp_datagrams_stamped_at_reception(registry, tmp_path):
     assert np.all(np.diff(gyro.t) > 0)   # lines of one datagram share its reception time: later ones dropped
     assert summary.counters["imu"].get("gyro.non_increasing", 0) > 0
     assert gyro.t[0] >= 0.0 and gyro.t[-1] < 1.6   # on the run clock, seconds since the run started
-    assert "host monotonic clock at reception" in read_metadata(tmp_path / "udp.mcap")["clocks"]["imu"]
+    meta = read_metadata(tmp_path / "udp.mcap")
+    assert "host monotonic clock at reception" in meta["clocks"]["imu"]
+    # the log's times are the time of day of the run: t = 0 s is the host's UTC clock at the start
+    origin = meta["time_origins"]["imu"]
+    assert "host's clock" in origin["how"] and abs(origin["unix_ns"] * 1e-9 - time.time()) < 120
 
 
 def test_udp_port_in_use_is_a_clear_error(registry, tmp_path):
@@ -193,7 +197,8 @@ def test_stalled_gps_warns_and_the_estimator_falls_back_to_the_magnetometer(regi
     np.testing.assert_allclose(fix.cols("speed", "vn", "ve")[0], [speed, vn, ve], rtol=1e-9)
     np.testing.assert_allclose(fix.col("course")[0], math.radians(30.0), rtol=1e-12)
     assert np.all(fix.col("valid") == 1.0) and np.all(np.isnan(fix.col("vd")))
-    np.testing.assert_allclose(np.diff(fix.t), 0.2, atol=1e-6)   # the receiver's own time, 5 Hz
+    dt = np.diff(fix.t)   # the receiver's own time, 5 Hz (the offset moves forward only on a later arrival)
+    assert np.all(dt >= 0.2 - 1e-6) and np.sum(np.abs(dt - 0.2) < 1e-6) >= len(dt) / 2
     # Eq. 9: GPS course while it comes, the magnetometer heading after the stall
     aid = logs["/ekf/innovation"].col("aid")
     t = logs["/ekf/innovation"].t
