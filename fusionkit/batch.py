@@ -38,7 +38,7 @@ from typing import Any, Callable, Iterable, Iterator, Mapping, Sequence
 import numpy as np
 
 from . import report
-from .errors import FusionkitError
+from .errors import FusionkitError, UsageError
 from .evaluate import ANGLES
 
 DEFAULT_WORKERS = 2
@@ -51,7 +51,7 @@ RunFunction = Callable[[str, "RunSpec", Path], Mapping[str, Any]]
 # ------------------------------------------------------------------------------------------ planning
 
 
-class BatchError(FusionkitError, ValueError):
+class BatchError(UsageError, ValueError):
     """A batch that cannot be planned or started (no file matches, bad seeds, duplicate ids)."""
 
 
@@ -138,8 +138,19 @@ class EvalRun:
         from .evaluate import evaluate_run
         from .runtime import run_config
 
+        from .plugins import Registry
+
         log = Path(run_dir) / f"{spec.run_id}.mcap"
-        run_config(config, output=log, overrides=spec.overrides, chunk_seconds=self.chunk_seconds, progress=False)
+        registry = Registry.load()
+        summary = run_config(config, output=log, overrides=spec.overrides, chunk_seconds=self.chunk_seconds,
+                             progress=False, registry=registry)
+        empty = [n for n, plugin in summary.nodes.items() if registry.plugins.get(plugin) is not None
+                 and registry.plugins[plugin].kind == "estimator"
+                 and not any(k.startswith(f"/{n}/") for k in summary.samples)]
+        if empty:
+            # an "ok" member without estimates would silently shrink the aggregate
+            raise FusionkitError(f"estimator node(s) {', '.join(map(repr, empty))} produced no records; "
+                                 f"warnings: {summary.warnings}")
         return evaluate_run(log, self.windows).metrics()
 
 
@@ -279,14 +290,40 @@ def record_path(out_dir: Path, run_id: str) -> Path:
     return Path(out_dir) / RUNS_DIR / f"{run_id}.json"
 
 
-def _finished(out_dir: Path, spec: RunSpec, digest: str) -> dict[str, Any] | None:
-    """The record of an earlier successful run of the same spec and config, or None (then it is run again)."""
+def inputs_digest(spec: RunSpec) -> str:
+    """SHA-256 over the contents of every file an override names (a folder: every file's relative path, size
+    and modification time), so that a resumed batch reruns a member whose recording changed under its name."""
+    h = hashlib.sha256()
+    for ov in spec.overrides:
+        value = ov.split("=", 1)[1] if "=" in ov else ""
+        p = Path(value).expanduser()
+        try:
+            if value and p.is_file():
+                h.update(ov.encode())
+                with open(p, "rb") as fh:
+                    for block in iter(lambda: fh.read(1 << 20), b""):
+                        h.update(block)
+            elif value and p.is_dir():
+                h.update(ov.encode())
+                for f in sorted(q for q in p.rglob("*") if q.is_file()):
+                    st = f.stat()
+                    h.update(f"{f.relative_to(p)}\0{st.st_size}\0{st.st_mtime_ns}\n".encode())
+        except OSError:
+            h.update(f"{ov}: unreadable".encode())
+    return h.hexdigest()
+
+
+def _finished(out_dir: Path, spec: RunSpec, digest: str, inputs: str | None = None) -> dict[str, Any] | None:
+    """The record of an earlier successful run of the same spec, config and input contents, or None (then it
+    is run again)."""
     p = record_path(out_dir, spec.run_id)
     try:
         rec = json.loads(p.read_text())
     except (OSError, ValueError):
         return None
     same = rec.get("overrides") == list(spec.overrides) and rec.get("config_sha256") == digest
+    if inputs is not None:
+        same = same and rec.get("inputs_sha256") == inputs
     return rec if rec.get("status") == "ok" and same else None
 
 
@@ -295,7 +332,8 @@ def _pool_pass(run_function, config, todo, run_dir, workers, broken: list[RunSpe
     # spawn, not fork: the coordinating process may hold threads (tqdm, a Dask client), and a forked
     # child of a threaded process can deadlock
     ctx = multiprocessing.get_context("spawn")
-    pool = ProcessPoolExecutor(max_workers=workers, mp_context=ctx)
+    pool = ProcessPoolExecutor(max_workers=workers, mp_context=ctx, initializer=_die_with_parent,
+                               initargs=(os.getpid(),))
     try:
         futures = {pool.submit(execute_run, run_function, config, spec, run_dir): spec for spec in todo}
         for fut in as_completed(futures):
@@ -311,6 +349,23 @@ def _pool_pass(run_function, config, todo, run_dir, workers, broken: list[RunSpe
     finally:
         # pending runs are cancelled; running ones finish (no process is left behind)
         pool.shutdown(wait=True, cancel_futures=True)
+
+
+def _die_with_parent(parent: int) -> None:
+    """Pool-worker initializer: on Linux the kernel kills the worker when the batch process dies, even by
+    SIGKILL (which runs no clean-up), so no worker keeps running its member, orphaned, holding the resource
+    tracker open."""
+    if not sys.platform.startswith("linux"):
+        return
+    import ctypes
+    import signal
+
+    try:
+        ctypes.CDLL(None, use_errno=True).prctl(1, int(signal.SIGKILL), 0, 0, 0)  # PR_SET_PDEATHSIG
+    except (OSError, AttributeError):
+        return
+    if os.getppid() != parent:  # the parent died before the request took effect
+        os._exit(1)
 
 
 def _local_results(run_function, config, todo, run_dir, workers) -> Iterator[tuple[RunSpec, dict[str, Any]]]:
@@ -330,7 +385,11 @@ def _dask_results(run_function, config, todo, run_dir, scheduler) -> Iterator[tu
         from dask.distributed import Client, as_completed as dask_as_completed
     except ImportError as exc:  # the optional extra "batch"
         raise BatchError("--scheduler needs dask.distributed: pip install 'fusionkit[batch]'") from exc
-    client = Client(scheduler)
+    _reach_scheduler(scheduler)
+    try:
+        client = Client(scheduler, timeout=SCHEDULER_TIMEOUT)
+    except (OSError, TimeoutError) as exc:
+        raise BatchError(f"--scheduler {scheduler}: cannot connect within {SCHEDULER_TIMEOUT} ({exc})") from None
     try:
         futures = {}
         for spec in todo:
@@ -349,6 +408,25 @@ def _dask_results(run_function, config, todo, run_dir, scheduler) -> Iterator[tu
             client.cancel([f for f, _ in futures.values()])
     finally:
         client.close()
+
+
+SCHEDULER_TIMEOUT = "10s"
+
+
+def _reach_scheduler(address: str, timeout: float = 5.0) -> None:
+    """Fail in seconds, with the address, when nothing listens there (Dask itself retries for 30 s)."""
+    m = re.fullmatch(r"(?:tcp://)?\[?([^\]/]+?)\]?:(\d+)/?", address.strip())
+    if not m:
+        if "://" in address and not address.startswith("tcp://"):
+            return  # another transport (tls://, inproc://, ucx://): leave it to Dask
+        raise BatchError(f"--scheduler {address!r}: write the scheduler's address as tcp://HOST:PORT "
+                         "(for example tcp://127.0.0.1:8786)")
+    try:
+        with socket.create_connection((m.group(1), int(m.group(2))), timeout=timeout):
+            pass
+    except OSError as exc:
+        raise BatchError(f"--scheduler {address}: no Dask scheduler answers there ({exc.strerror or exc}); "
+                         "start one with `dask scheduler`, or check the address") from None
 
 
 def _failure(spec: RunSpec, exc: BaseException) -> dict[str, Any]:
@@ -381,12 +459,16 @@ def run_batch(config: str | Path, specs: Sequence[RunSpec], out_dir: str | Path,
     config = str(Path(config).resolve()) if Path(config).is_file() else str(config)
     out = Path(out_dir).resolve()
     run_dir = out / RUNS_DIR
-    run_dir.mkdir(parents=True, exist_ok=True)
+    try:
+        run_dir.mkdir(parents=True, exist_ok=True)
+    except OSError as exc:
+        raise BatchError(f"--out {out_dir}: cannot create the batch folder {run_dir}: {exc.strerror}") from None
     fn = run_function if run_function is not None else EvalRun()
     digest = config_digest(config)
     records: dict[str, dict[str, Any]] = {}
+    input_digests = {spec.run_id: inputs_digest(spec) for spec in specs}
     for spec in specs:
-        done = _finished(out, spec, digest)
+        done = _finished(out, spec, digest, input_digests[spec.run_id])
         if done is not None:
             records[spec.run_id] = done
     resumed = len(records)
@@ -401,6 +483,7 @@ def run_batch(config: str | Path, specs: Sequence[RunSpec], out_dir: str | Path,
             for spec, rec in stream:
                 rec["config"] = config
                 rec["config_sha256"] = digest
+                rec["inputs_sha256"] = input_digests[spec.run_id]
                 report.write_json(record_path(out, spec.run_id), rec)
                 records[spec.run_id] = rec
                 if bar is not None:
@@ -489,6 +572,12 @@ def batch_command(config: str | Path, inputs: str | None = None, input_param: st
         raise BatchError("give either --inputs GLOB with --input-param NODE.PARAM, "
                          "or --seeds A..B with --seed-param NODE.PARAM")
     specs = plan_inputs(inputs, input_param) if inputs is not None else plan_seeds(seeds, seed_param)
+    if run_function is None and specs:
+        # a bad --seed-param or --input-param fails once, here, not once per member
+        from .graph import load_graph
+        from .plugins import Registry
+
+        load_graph(config, Registry.load(), specs[0].overrides)
     fn = run_function if run_function is not None else EvalRun(tuple(windows) if windows else None)
     result = run_batch(config, specs, out_dir, fn, workers=workers, scheduler=scheduler, progress=progress)
     print(f"batch {config}: {len(specs)} runs, {len(result.ok)} ok, {len(result.failed)} failed, "

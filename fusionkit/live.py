@@ -22,7 +22,7 @@ import math
 import time
 from typing import Any
 
-from .errors import FusionkitError
+from .errors import FusionkitError, UsageError
 from .records import ATTITUDE, Chunk
 
 DEFAULT_ADDRESS = "127.0.0.1:8765"
@@ -43,7 +43,7 @@ def parse_address(text: str | None) -> tuple[str, int]:
         if not 0 <= n <= 65535:
             raise ValueError
     except ValueError:
-        raise FusionkitError(f"--live {text!r}: the port must be a number from 0 to 65535; write HOST:PORT, "
+        raise UsageError(f"--live {text!r}: the port must be a number from 0 to 65535; write HOST:PORT, "
                              f"for example {DEFAULT_ADDRESS}") from None
     return host, n
 

@@ -199,8 +199,8 @@ class GyroBias(Calibrator):
         Param("max_bias", "float", 0.2, unit="rad/s", minimum=0.0,
               doc="mode 'given': a window mean rate above this on any axis is motion, not bias "
                   "(0.2 rad/s = 11.5 deg/s, above 3 sigma of a 3 deg/s MEMS turn-on bias)"),
-        Param("save", "path", None, nullable=True, doc="write the estimate here (JSON) when it is frozen"),
-        Param("load", "path", None, nullable=True,
+        Param("save", "path", None, nullable=True, io="write", doc="write the estimate here (JSON) when it is frozen"),
+        Param("load", "path", None, nullable=True, io="read",
               doc="use the estimate of this file from the first sample (no window is needed)"),
     )
     inputs = (Port("gyro", ("gyro",), doc="measured angular rate"),

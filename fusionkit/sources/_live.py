@@ -481,6 +481,9 @@ class LineLayout:
     def chunk(self, port: str, t: np.ndarray, rows: list) -> Chunk:
         canonical, rtype = _LINE_STREAMS[port]
         v = np.asarray(rows, float)[:, self.index[port]]
+        given = ~np.all(np.isnan(v), axis=1)   # all fields empty: this line has no sample of the stream
+        if not given.all():
+            t, v = t[given], v[given]
         v = frames.to_canonical(v, self.units.get(port, canonical), canonical, f"{self.where}, {port}")
         return Chunk(rtype, t, frames.rotate_vectors(self.m, v))
 

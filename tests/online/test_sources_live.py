@@ -81,7 +81,7 @@ def test_unplugged_board_ends_the_source_with_a_warning(registry, pty_device, tm
     assert time.monotonic() - t0 < 10   # the run ended when the board went away, long before 20 s
     assert summary.status == "ok"
     assert summary.counters["imu"]["unplugged"] == 1
-    assert any("went away" in w for w in summary.warnings["imu"])
+    assert any("went away" in w for w in summary.warnings["imu"]), summary.warnings
     assert read_metadata(out)["summary"]["status"] == "ok"   # the log is closed properly
     assert summary.samples["/imu/gyro"] > 20
 
