@@ -1,3 +1,4 @@
+# yaml-language-server: $schema=fusionkit.schema.json
 # One BROAD trial (Laidig et al., Data 6(7):72, 2021) with the estimators that suit it: fusionkit's
 # quaternion filters (mekf; bplpo with model: quaternion) and, for comparison, the peers vqf, imufusion
 # and madgwick, all fed the raw gyro, accelerometer and magnetometer of the source (body FRD, NED).

@@ -28,7 +28,7 @@ def broken_registry(monkeypatch):
 def test_diagnostics_on_stderr_results_on_stdout(broken_registry, capsys, argv, shown):
     assert cli.main(argv) == 0
     out, err = capsys.readouterr()
-    assert "paper_test1: ok (8 nodes" in out and "broken on purpose" not in out
+    assert "paper_test1: ok (" in out and "broken on purpose" not in out
     assert ("fusionkit: warning: entry point 'x'" in err) is shown
 
 

@@ -158,3 +158,81 @@ def test_log_of_a_killed_run_is_readable(tmp_path):
     assert len(gyro) > 1000
     # what was read is exactly the beginning of the stream: contiguous 200 Hz timestamps from 0
     np.testing.assert_allclose(gyro.t, np.arange(len(gyro)) / 200.0, atol=1e-9)
+
+
+FINAL = """\
+name: final
+nodes:
+  src:
+    plugin: spin
+    params: {duration: 2 s}
+  mean1:
+    plugin: finalmean
+    inputs: {gyro: src.gyro}
+  mean2:
+    plugin: finalmean
+    inputs: {gyro: mean1.gyro}
+  scaled:
+    plugin: scale
+    inputs: {gyro: mean2.gyro}
+    params: {factor: 2}
+"""
+
+
+def test_finish_records_flow_downstream_counted_logged_and_tapped(registry, tmp_path, monkeypatch):
+    """What a node returns from finish() reaches the nodes downstream (which process it before their own
+    finish), and is counted, logged and tapped like any window's records."""
+    from fusionkit import runtime as rt
+
+    made = {}
+    real = rt.instantiate
+
+    def spy(graph):
+        nodes, ctxs = real(graph)
+        made.update(nodes)
+        return nodes, ctxs
+
+    monkeypatch.setattr(rt, "instantiate", spy)
+    tapped: dict[str, list] = {}
+    g = parse_graph(FINAL, registry, filename=str(tmp_path / "g.yaml"), base_dir=str(tmp_path))
+    out = tmp_path / "final.mcap"
+    summary = run_graph(g, registry, out, chunk_seconds=0.5, command=["test"],
+                        taps=[lambda topic, ch: tapped.setdefault(topic, []).append(ch)])
+    assert summary.samples["/src/gyro"] == 200
+    logged = read_streams(out)
+    mean = logged["/src/gyro"].values.mean(axis=0)
+    for topic, factor in (("/mean1/gyro", 1.0), ("/mean2/gyro", 1.0), ("/scaled/gyro", 2.0)):
+        assert summary.samples[topic] == 1, topic
+        assert len(tapped[topic]) == 1 and len(tapped[topic][0]) == 1, topic
+        np.testing.assert_allclose(logged[topic].values[0], factor * mean, rtol=1e-12)
+        assert logged[topic].t[0] == logged["/src/gyro"].t[-1]
+    # mean2 took mean1's final record in a process call before its own finish
+    assert made["mean2"].calls[-2:] == ["process", "finish"]
+    assert made["mean1"].calls[-2:] == ["process", "finish"] and made["mean1"].calls.count("process") == 4
+
+
+def test_output_check_refuses_records_out_of_order_or_outside_the_window():
+    """The per-port check: a chunk out of order is refused; one whose maker vouches for its order
+    (``ordered``) is still held to the window's bounds and to the stream's earlier records."""
+    from fusionkit.records import GYRO, Chunk
+    from fusionkit.runtime import _check_outputs
+
+    v = np.zeros((3, 3))
+    declared = {"gyro": "gyro"}
+    for n in (3, 40):   # both the short-window and the numpy path
+        t = np.linspace(1.0, 1.5, n)
+        bad = t.copy()
+        bad[1] = bad[0]
+        vals = np.zeros((n, 3))
+        with pytest.raises(FusionkitError, match="strictly increasing"):
+            _check_outputs("n", declared, {"gyro": Chunk(GYRO, bad, vals)}, 0.0, 2.0, {})
+        last: dict = {}
+        _check_outputs("n", declared, {"gyro": Chunk(GYRO, t, vals)}, 0.0, 2.0, last)
+        with pytest.raises(FusionkitError, match="after 1.5"):   # continuity with the earlier records
+            _check_outputs("n", declared, {"gyro": Chunk(GYRO, t, vals, ordered=True)}, 0.0, 2.0, last)
+        with pytest.raises(FusionkitError, match="inside the window"):
+            _check_outputs("n", declared, {"gyro": Chunk(GYRO, t, vals, ordered=True)}, 1.2, 2.0, {})
+        with pytest.raises(FusionkitError, match="inside the window"):
+            _check_outputs("n", declared, {"gyro": Chunk(GYRO, t + 1.0, vals, ordered=True)}, 0.0, 2.0, {})
+    with pytest.raises(FusionkitError, match="does not declare"):
+        _check_outputs("n", declared, {"mag": Chunk(GYRO, np.array([1.0]), v[:1])}, 0.0, 2.0, {})
