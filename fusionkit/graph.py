@@ -435,22 +435,12 @@ def _check_params(info: PluginInfo, raw: dict, base_dir: str, node: str, p: tupl
             else:
                 values[q.name] = q.default
     if not complete:
-        return values  # the cross-checks need every parameter valid
+        return values  # an invalid value: a missing path would only repeat it
     for q in info.cls.params:
         if q.type == "path" and q.io == "read" and values.get(q.name) is not None \
                 and not Path(values[q.name]).exists():
             err(f"{values[q.name]!r} does not exist (the file this node reads)", p + ("params", q.name), node,
                 f"params.{q.name}")
-            complete = False
-    if not complete:
-        return values
-    try:
-        problems = list(info.cls.check_params(values) or ())
-    except Exception as exc:  # a plugin's own check must not crash validation
-        problems = [(None, f"check_params failed: {type(exc).__name__}: {exc}")]
-    for fld, msg in problems:
-        where = p + ("params", fld) if fld in raw else p
-        err(msg, where, node, f"params.{fld}" if fld else None)
     return values
 
 

@@ -131,12 +131,6 @@ class Node:
         self.ctx = ctx
 
     @classmethod
-    def check_params(cls, params: Mapping[str, Any]) -> list[tuple[str | None, str]]:
-        """Checks across parameters that need no data (``fusionkit validate`` runs them): a list of
-        (parameter name or None, what is wrong and what is allowed). ``params`` are canonical values."""
-        return []
-
-    @classmethod
     def check_config(cls, params: Mapping[str, Any], connected_inputs: AbstractSet[str],
                      given_params: AbstractSet[str]) -> list[tuple[str, str]]:
         """Checks across parameters and ports that the per-parameter schema cannot express; run by

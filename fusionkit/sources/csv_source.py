@@ -235,9 +235,9 @@ class CsvSource(RecordedSource):
     )
 
     @classmethod
-    def check_params(cls, params: Mapping[str, Any]) -> list[tuple[str | None, str]]:
+    def check_config(cls, params, connected_inputs, given_params):
         """Every setting that can be checked without reading the file: columns, units, frames, delimiter."""
-        return settings_problems(params)
+        return [(f"params.{fld}" if fld else "", msg) for fld, msg in settings_problems(params)]
 
     def __init__(self, params: Mapping[str, Any], ctx: NodeContext) -> None:
         super().__init__(params, ctx)

@@ -152,31 +152,32 @@ class SimVehicle(RecordedSource):
     )
 
     @classmethod
-    def check_params(cls, params: Mapping[str, Any]) -> list[tuple[str | None, str]]:
-        problems: list[tuple[str | None, str]] = []
+    def check_config(cls, params, connected_inputs, given_params):
+        """The duration against the preset's length; outage and disturbance intervals complete and in order."""
+        problems: list[tuple[str, str]] = []
         full = tr.preset_route(params["preset"]).duration
         d = params.get("duration")
         if d is not None and not 0 < d <= full:
-            problems.append(("duration", f"{d:g} s must be in (0, {full:g}] s, the length of preset "
+            problems.append(("params.duration", f"{d:g} s must be in (0, {full:g}] s, the length of preset "
                                          f"{params['preset']!r} (leave it out for the whole route)"))
         for name, width, what in (("gps_outages", 2, "start, end"), ("mag_disturbances", 3, "start, end, magnitude")):
             flat = list(params.get(name) or ())
             if len(flat) % width:
-                problems.append((name, f"a flat list of groups of {width} numbers ({what}); got {len(flat)} numbers"))
+                problems.append((f"params.{name}", f"a flat list of groups of {width} numbers ({what}); got {len(flat)} numbers"))
                 continue
             for k in range(0, len(flat), width):
                 a, b = flat[k], flat[k + 1]
                 if not a < b:
-                    problems.append((name, f"group {k // width + 1} [{a:g}, {b:g}] s: the start must be before "
+                    problems.append((f"params.{name}", f"group {k // width + 1} [{a:g}, {b:g}] s: the start must be before "
                                            "the end"))
         return problems
 
     def __init__(self, params: Mapping[str, Any], ctx: NodeContext) -> None:
         super().__init__(params, ctx)
         p = self.p
-        problems = self.check_params(p)
+        problems = self.check_config(p, frozenset(), frozenset())
         if problems:
-            raise ValueError(f"{ctx.name}: {problems[0][0]} {problems[0][1]}")
+            raise ValueError(f"{ctx.name}: {problems[0][0].removeprefix('params.')} {problems[0][1]}")
         self.route = tr.preset_route(p["preset"], grade_amplitude=p["grade_amplitude"],
                                      body_roll_per_g=p["body_roll_per_g"])
         full = self.route.duration

@@ -148,10 +148,11 @@ def test_validate_checks_column_counts_and_missing_files(write, registry, capsys
     assert main(["validate", str(cfg)]) == 2
     err = capsys.readouterr().err
     assert "params.path: '" in err and "imu.csv' does not exist" in err and "graph.yaml:5:" in err
-    assert "columns.gyro must be a list of 3 column names" not in err  # reported once the file exists
+    assert "columns.gyro must be a list of 3 column names" in err  # both problems in one pass
     (cfg.parent / "imu.csv").write_text("time,gx,gy,gz,ax,ay,az\n0,0,0,0,0,0,-9.8\n")
     assert main(["validate", str(cfg)]) == 2
-    assert "columns.gyro must be a list of 3 column names, got ['gx', 'gy']" in capsys.readouterr().err
+    err = capsys.readouterr().err
+    assert "columns.gyro must be a list of 3 column names, got ['gx', 'gy']" in err and "does not exist" not in err
 
 
 def test_a_failure_before_the_first_window_does_not_read_t_nan(write, registry, tmp_path, capsys):
