@@ -10,12 +10,14 @@ from pathlib import Path
 
 from . import __version__
 from .errors import FusionkitError
-from .graph import describe_port, load_graph
-from .node import REQUIRED
-from .plugins import Registry
+
+# Everything else is imported inside the command that needs it: `fusionkit --version` loads no numpy,
+# and `fusionkit plugins` no scipy, h5py, mcap or matplotlib (tests/test_cli_startup.py checks it).
 
 
-def _registry(args) -> Registry:
+def _registry(args):
+    from .plugins import Registry
+
     reg = Registry.load(disabled=args.disable or ())
     for err in reg.errors:
         print(f"fusionkit: warning: {err}", file=sys.stderr)
@@ -23,6 +25,7 @@ def _registry(args) -> Registry:
 
 
 def cmd_run(args) -> int:
+    from .graph import load_graph
     from .runtime import run_graph
 
     reg = _registry(args)
@@ -50,6 +53,8 @@ def cmd_rerun(args) -> int:
 
 
 def cmd_validate(args) -> int:
+    from .graph import load_graph
+
     reg = _registry(args)
     graph = load_graph(args.config, reg, args.set or ())
     print(f"{args.config}: ok ({len(graph.nodes)} nodes: {' -> '.join(graph.order)})")
@@ -57,12 +62,16 @@ def cmd_validate(args) -> int:
 
 
 def _fmt_default(p) -> str:
+    from .node import REQUIRED
+
     if p.default is REQUIRED:
         return "(required)"
     return json.dumps(p.default) if not isinstance(p.default, str) else p.default
 
 
 def cmd_plugins(args) -> int:
+    from .graph import describe_port
+
     reg = _registry(args)
     if args.name:
         try:
@@ -149,6 +158,7 @@ def cmd_batch(args) -> int:
 def cmd_export_fmu(args) -> int:
     from .fmu.export import ExportError
     from .fmu.from_graph import export_from_graph
+    from .graph import load_graph
 
     reg = _registry(args)
     graph = load_graph(args.config, reg, args.set or ())

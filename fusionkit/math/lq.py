@@ -61,8 +61,6 @@ from functools import lru_cache
 from typing import Any
 
 import numpy as np
-from scipy.integrate import solve_ivp
-from scipy.linalg.lapack import dgesv as _dgesv
 
 from .hybrid import (
     HybridBasis,
@@ -557,6 +555,8 @@ def _small_solve(A: np.ndarray, B: np.ndarray) -> np.ndarray:
     (medians, loaded 2-core machine): nearly all of it call overhead, which is what the structured
     solver's time consists of at the AHRS sizes, not flops.
     """
+    from scipy.linalg.lapack import dgesv as _dgesv  # scipy only when a gain is computed (CLI start-up)
+
     _, _, x, info = _dgesv(A, B)
     if info != 0:
         raise ValueError("the structured block system is singular (exactly, in floating point); "
@@ -926,6 +926,8 @@ def riccati_reference(
         dP = Ft.T @ P + P @ Ft + prob.Wx.at(t) - GP.T @ np.linalg.solve(prob.Wu.at(t), GP)
         return (0.5 * (dP + dP.T)).ravel()
 
+    from scipy.integrate import solve_ivp
+
     res = solve_ivp(rhs, (0.0, tf), prob.S.ravel(), method="DOP853", rtol=rtol, atol=atol)
     if not res.success:
         raise RuntimeError(f"Riccati integration failed: {res.message}")
@@ -977,6 +979,8 @@ def kalman_bucy_reference(
         HS = Ht @ Sg
         dS = Ft @ Sg + Sg @ Ft.T + W - HS.T @ np.linalg.solve(Rvm, HS)
         return (0.5 * (dS + dS.T)).ravel()
+
+    from scipy.integrate import solve_ivp
 
     res = solve_ivp(rhs, (0.0, T), (0.5 * (S0 + S0.T)).ravel(), method="DOP853", rtol=rtol, atol=atol)
     if not res.success:

@@ -36,7 +36,6 @@ import math
 from dataclasses import dataclass
 
 import numpy as np
-from scipy.signal import lfilter
 
 __all__ = [
     "TriadSpec",
@@ -115,6 +114,8 @@ def gauss_markov(n: int, dt: float, sigma: float, correlation_time: float, rng: 
         a = math.exp(-dt / correlation_time)
         drive = sigma * math.sqrt(max(0.0, 1.0 - a * a)) * w
     # x_k = a x_(k-1) + drive_k with x_(-1) = x0 / a folded in as the filter's initial state
+    from scipy.signal import lfilter  # scipy.signal costs ~1 s of import; only a simulation needs it
+
     return lfilter([1.0], [1.0, -a], drive, axis=0, zi=(a * x0)[None, :])[0]
 
 

@@ -15,7 +15,6 @@ Records are replayed exactly as logged (the log stores floats at full precision)
 from __future__ import annotations
 
 from ..errors import ConfigError, Location
-from ..mcaplog import read_log
 from ..node import Param, Port
 from ..records import ACCEL, ATTITUDE, GPS, GYRO, GYRO_BIAS, HEADING, MAG, Chunk, RecordType
 from ._recorded import RecordedSource
@@ -43,6 +42,8 @@ class McapSource(RecordedSource):
         if unknown:
             raise ConfigError(f"topics: no output port {sorted(unknown)}; ports are {', '.join(_PORTS)}",
                               Location(self.p["path"]), ctx.name, "params.topics")
+        from ..mcaplog import read_log  # the mcap package only when a log is read (CLI start-up)
+
         try:
             contents = read_log(self.p["path"], topics.values())
         except OSError as exc:
