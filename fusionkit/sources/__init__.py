@@ -13,5 +13,7 @@ def fusionkit_sources():
     from .csv_source import CsvSource
     from .kitti import KittiOxtsSource
     from .ulog import ULogSource
+    from .ros2_bag import Ros2BagSource
 
-    return [McapSource, SimVehicle, SimHandheld, CsvSource, BroadSource, KittiOxtsSource, ULogSource]
+    return [McapSource, SimVehicle, SimHandheld, CsvSource, BroadSource, KittiOxtsSource, ULogSource,
+            Ros2BagSource]
