@@ -132,6 +132,16 @@ def cmd_log_info(args) -> int:
     return 0
 
 
+def cmd_log_export(args) -> int:
+    if not args.ros2:
+        raise FusionkitError("log export: give --ros2 (the estimates as ROS 2 messages)")
+    from .ros2 import export_ros2
+
+    counts = export_ros2(args.log, args.output, frame_id=args.frame_id, topics=args.topic or None)
+    print(f"wrote {args.output}: " + ", ".join(f"{t} ({n} geometry_msgs/QuaternionStamped)" for t, n in counts.items()))
+    return 0
+
+
 def cmd_eval(args) -> int:
     from .report import eval_command
 
@@ -213,6 +223,14 @@ def build_parser() -> argparse.ArgumentParser:
     q = lsub.add_parser("info", help="channels, counts, rates, duration")
     q.add_argument("log")
     q.set_defaults(func=cmd_log_info)
+    q = lsub.add_parser("export", help="a run's estimates as ROS 2 messages (--ros2)")
+    q.add_argument("log")
+    q.add_argument("--ros2", action="store_true",
+                   help="every attitude as geometry_msgs/QuaternionStamped, base_link (FLU) relative to ENU")
+    q.add_argument("--topic", action="append", help="only this attitude topic (repeatable; default: all)")
+    q.add_argument("--frame-id", default="map", help="header.frame_id of the ENU world frame (default map)")
+    q.add_argument("-o", "--output", required=True, help="the ROS 2 MCAP bag to write")
+    q.set_defaults(func=cmd_log_export)
 
     p = sub.add_parser("eval", help="each estimator's attitude error against the reference of a run log")
     p.add_argument("log")
