@@ -1,9 +1,19 @@
-"""What every source that holds its streams in memory shares: slicing by time, the bad-record policy."""
+"""What every recorded source shares: slicing by time, the bad-record policy, reading in blocks of rows.
+
+A recording that fits in one block (``block_rows``) is converted and sanitised whole when the node is
+built. A longer one is read block by block as the windows advance (:meth:`RecordedSource._set_blocks`), so
+memory holds about two blocks whatever the recording's length; the records handed out are the same, bit
+for bit, as the whole-file reading's (tests/sources/test_windowed.py). What differs for a long recording:
+counters grow as it is read rather than all at construction, a ``fail`` policy stops the run when the bad
+record is reached (the row it names counts from the block's start), and gaps are judged against each
+block's own median interval.
+"""
 
 from __future__ import annotations
 
+import math
 from pathlib import Path
-from typing import Mapping
+from typing import Iterable, Iterator, Mapping
 
 import numpy as np
 
@@ -28,6 +38,10 @@ def require_file(path: Path, what: str) -> Path:
         raise FileNotFoundError(f"{what} {str(path)!r} does not exist")
     return path
 
+
+BLOCK_ROWS_PARAM = Param("block_rows", "int", 1 << 17, minimum=16,
+                         doc="rows read at a time from a long recording (memory holds about two blocks of "
+                             "every stream); the result does not depend on it")
 
 DURATION_PARAM = Param("duration", "float", None, unit="s", minimum=0.0, nullable=True,
                        doc="read only the first this many seconds of the recording (default: all of it)")
@@ -62,10 +76,10 @@ class RecordedSource(Source):
         self._empty = {p.name: Chunk.empty(known[p.types[0]]) for p in self.outputs}
         self._cursor = {port: 0 for port in self._streams}
 
-    def _time_ordered(self, chunk: Chunk, port: str) -> Chunk:
+    def _time_ordered(self, chunk: Chunk, port: str, last_t: float = -np.inf) -> Chunk:
         """``chunk`` without the records whose time is not finite and after every earlier one (the policy's rule)."""
         t = chunk.t
-        prev = np.maximum.accumulate(np.concatenate([[-np.inf], np.where(np.isfinite(t), t, -np.inf)]))[:-1]
+        prev = np.maximum.accumulate(np.concatenate([[last_t], np.where(np.isfinite(t), t, -np.inf)]))[:-1]
         bad = ~np.isfinite(t) | (t <= prev)
         if bad.any() and self.p.get("policy", "fail") == "fail":
             i = int(np.argmax(bad))
@@ -75,19 +89,86 @@ class RecordedSource(Source):
         self.ctx.count(f"{port}.non_increasing", int(bad.sum()))
         return Chunk(chunk.rtype, t[~bad], chunk.values[~bad])
 
+    # -- reading in blocks -----------------------------------------------------------------------
+
+    def _set_blocks(self, blocks: Iterable[Mapping[str, Chunk]], sanitized: tuple[str, ...],
+                    end_time: float = math.inf) -> None:
+        """Streams given as successive blocks of rows (converted, not yet sanitised), in recording order.
+
+        One block: :meth:`_set_streams` on it (the whole-file reading). More: kept as an iterator and read
+        as the windows need, each block sanitised with the state the previous ones left (the last time and,
+        for ``hold``, the last finite value of each column), so that the records are those of the whole file.
+        ``end_time``: the last record's time if known (for progress display), else inf.
+        """
+        self._blocks = iter(blocks)
+        first = next(self._blocks, None)
+        second = next(self._blocks, None) if first is not None else None
+        self._windowed = second is not None
+        if not self._windowed:
+            self._set_streams(first or {}, sanitized)
+            return
+        ports = set(first) | set(second)
+        unknown = ports - {p.name for p in self.outputs}
+        if unknown:
+            raise ValueError(f"{type(self).__name__}: streams {sorted(unknown)} have no output port")
+        known = {rt.name: rt for rt in (*BUILTIN_TYPES, *self.record_types)}
+        self._empty = {p.name: Chunk.empty(known[p.types[0]]) for p in self.outputs}
+        self._sanitized = sanitized
+        self._end_estimate = end_time
+        self._buf = {port: self._empty[port] for port in ports}
+        self._last_t = dict.fromkeys(ports, -np.inf)
+        self._last_row: dict[str, np.ndarray | None] = dict.fromkeys(ports)
+        self._finished: set[str] = set()
+        limit = self.p.get("duration")
+        t0 = min((c.t[0] for c in first.values() if len(c)), default=0.0)
+        self._t_limit = None if limit is None else t0 + limit
+        self._more = True
+        self._ingest(first)
+        self._ingest(second)
+
+    def _ingest(self, block: Mapping[str, Chunk]) -> None:
+        for port, chunk in block.items():
+            if port in self._finished:
+                continue
+            if self._t_limit is not None:
+                chunk, rest = chunk.split_at(self._t_limit)
+                if len(rest):
+                    self._finished.add(port)
+            if port in self._sanitized:
+                out = sanitize(chunk, self.p["policy"], self.ctx, port, last_t=self._last_t[port],
+                               last_row=self._last_row[port])
+                self._last_row[port] = _last_finite(chunk.values, self._last_row[port])
+            else:
+                out = self._time_ordered(chunk, port, self._last_t[port])
+            finite = chunk.t[np.isfinite(chunk.t)]
+            if len(finite):
+                self._last_t[port] = max(self._last_t[port], float(finite.max()))
+            buf = self._buf[port]
+            self._buf[port] = Chunk.concat([buf, out]) if len(buf) else out
+        if self._finished >= set(self._buf):
+            self._more = False
+
     def stream(self, port: str) -> Chunk:
         """The whole (converted, sanitised) stream of ``port``; empty when the recording has none."""
+        if self._windowed:
+            raise RuntimeError(f"{self.ctx.name}: the recording is read in blocks of {self.p.get('block_rows')} rows; "
+                               "it has no whole stream in memory: read() it, or raise block_rows")
         return self._streams.get(port, self._empty[port])
 
     def start_time(self) -> float:
-        ts = [c.t[0] for c in self._streams.values() if len(c)]
+        held = self._buf.values() if self._windowed else self._streams.values()
+        ts = [c.t[0] for c in held if len(c)]
         return float(min(ts)) if ts else 0.0
 
     def end_time(self) -> float:
+        if self._windowed:
+            return self._end_estimate
         ts = [c.t[-1] for c in self._streams.values() if len(c)]
         return float(max(ts)) if ts else 0.0
 
     def read(self, t_end: float) -> dict[str, Chunk]:
+        if self._windowed:
+            return self._read_blocks(t_end)
         out = dict(self._empty)
         for port, chunk in self._streams.items():
             start = self._cursor[port]
@@ -96,9 +177,43 @@ class RecordedSource(Source):
             out[port] = chunk.slice(start, stop)
         return out
 
+    def _read_blocks(self, t_end: float) -> dict[str, Chunk]:
+        # a later row with t < t_end would be dropped as not after the times already read
+        while self._more and min(self._last_t[p] for p in self._buf if p not in self._finished) < t_end:
+            block = next(self._blocks, None)
+            if block is None:
+                self._more = False
+                break
+            self._ingest(block)
+        out = dict(self._empty)
+        for port, buf in self._buf.items():
+            out[port], self._buf[port] = buf.split_at(t_end)
+        return out
+
     @property
     def exhausted(self) -> bool:
+        if self._windowed:
+            return not self._more and not any(len(c) for c in self._buf.values())
         return all(self._cursor[p] >= len(c) for p, c in self._streams.items())
+
+    _windowed = False
+
+
+def _last_finite(values: np.ndarray, prev: np.ndarray | None) -> np.ndarray:
+    """Per column, the last finite value of ``values`` (n, k), else ``prev``'s (NaN if None): hold's carry."""
+    out = np.full(values.shape[1], np.nan) if prev is None else prev.copy()
+    ok = np.isfinite(values)
+    for j in range(values.shape[1]):
+        idx = np.flatnonzero(ok[:, j])
+        if len(idx):
+            out[j] = values[idx[-1], j]
+    return out
+
+
+def row_blocks(n: int, rows: int) -> Iterator[tuple[int, int]]:
+    """``(start, stop)`` of successive blocks of ``rows`` rows covering ``range(n)``."""
+    for a in range(0, n, rows):
+        yield a, min(a + rows, n)
 
 
 

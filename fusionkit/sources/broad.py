@@ -20,7 +20,8 @@ import numpy as np
 from .. import frames
 from ..node import NodeContext, Param, Port
 from ..records import ACCEL, ATTITUDE, GYRO, MAG, Chunk, diagnostics_type
-from ._recorded import DURATION_PARAM, POLICY_PARAM, RecordedSource, require_file, resolve_path
+from ._recorded import (BLOCK_ROWS_PARAM, DURATION_PARAM, POLICY_PARAM, RecordedSource, require_file, resolve_path,
+                        row_blocks)
 
 MOVEMENT = diagnostics_type("movement", ["moving"],
                             doc="1 where BROAD evaluates errors (the movement phase of a trial), else 0")
@@ -54,6 +55,60 @@ def load_broad(path: Path) -> dict[str, np.ndarray]:
     return out
 
 
+def broad_blocks(path: Path, rows: int):
+    """``(n, sampling_rate, blocks)``: the trial's row count, rate, and an iterator of its fields in blocks of
+    ``rows`` rows (dicts as :func:`load_broad`'s without ``sampling_rate``).
+
+    An HDF5 trial is read by slices (only a block in memory); a .mat file is loaded whole (MATLAB v5
+    cannot be read in parts) and handed out in blocks. Shapes are checked first, as :func:`load_broad` does.
+    """
+    with open(path, "rb") as fh:
+        magic = fh.read(8)
+    if magic != b"\x89HDF\r\n\x1a\n":
+        d = load_broad(path)
+        n = d["imu_gyr"].shape[0]
+        return n, d["sampling_rate"], ({k: d[k][a:b] for k in BROAD_FIELDS[:-1]} for a, b in row_blocks(n, rows))
+    import h5py
+
+    f = h5py.File(path, "r")
+    try:
+        for name in BROAD_FIELDS[:-1]:
+            if name not in f:
+                raise KeyError(f"{path}: no dataset {name!r}; a BROAD trial has {', '.join(BROAD_FIELDS)}")
+        rate = _hdf5_rate(f, path)
+        n = f["imu_gyr"].shape[0] if f["imu_gyr"].ndim == 2 else -1
+        for name, width in (("imu_gyr", 3), ("imu_acc", 3), ("imu_mag", 3), ("opt_quat", 4)):
+            if f[name].shape != (n, width):
+                raise ValueError(f"{path}: field {name!r} has shape {f[name].shape}, expected ({n}, {width})")
+        mv = f["movement"]
+        if int(np.prod(mv.shape)) != n or (mv.ndim == 2 and mv.shape[1] != 1) or mv.ndim > 2:
+            raise ValueError(f"{path}: field 'movement' has shape {mv.shape}, expected ({n},) or ({n}, 1)")
+        if not (np.isfinite(rate) and rate > 0):
+            raise ValueError(f"{path}: sampling_rate {rate!r} is not a positive number of Hz")
+    except Exception:
+        f.close()
+        raise
+
+    def blocks():
+        with f:
+            for a, b in row_blocks(n, rows):
+                out = {name: np.asarray(f[name][a:b], float) for name in BROAD_FIELDS[:-1]}
+                out["movement"] = out["movement"].reshape(-1)
+                yield out
+
+    return n, rate, blocks()
+
+
+def _hdf5_rate(f, path: Path) -> float:
+    if "sampling_rate" in f.attrs:
+        rate = f.attrs["sampling_rate"]
+    elif "sampling_rate" in f:
+        rate = f["sampling_rate"][()]
+    else:
+        raise KeyError(f"{path}: no attribute 'sampling_rate' (Hz)")
+    return float(np.asarray(rate).reshape(-1)[0])
+
+
 def _load_hdf5(path: Path) -> dict[str, np.ndarray]:
     import h5py
 
@@ -63,15 +118,10 @@ def _load_hdf5(path: Path) -> dict[str, np.ndarray]:
             if name not in f:
                 raise KeyError(f"{path}: no dataset {name!r}; a BROAD trial has {', '.join(BROAD_FIELDS)}")
             out[name] = np.asarray(f[name][()])
-        if "sampling_rate" in f.attrs:
-            rate = f.attrs["sampling_rate"]
-        elif "sampling_rate" in f:
-            rate = f["sampling_rate"][()]
-        else:
-            raise KeyError(f"{path}: no attribute 'sampling_rate' (Hz)")
+        rate = _hdf5_rate(f, path)
     out = {k: v.astype(float) for k, v in out.items()}
     out["movement"] = out["movement"].reshape(-1)
-    out["sampling_rate"] = float(np.asarray(rate).reshape(-1)[0])
+    out["sampling_rate"] = rate
     return out
 
 
@@ -112,6 +162,7 @@ class BroadSource(RecordedSource):
         Param("path", "path", doc="the trial file, .hdf5 or .mat"),
         POLICY_PARAM,
         DURATION_PARAM,
+        BLOCK_ROWS_PARAM,
     )
     outputs = (
         Port("gyro", "gyro", doc="angular rate, rad/s, body FRD"),
@@ -125,18 +176,26 @@ class BroadSource(RecordedSource):
     def __init__(self, params: Mapping[str, Any], ctx: NodeContext) -> None:
         super().__init__(params, ctx)
         self.path = require_file(resolve_path(self.p["path"], ctx), "BROAD trial")
-        d = load_broad(self.path)
-        self.sampling_rate = d["sampling_rate"]
-        t = np.arange(d["imu_gyr"].shape[0]) / self.sampling_rate
-        streams = {
-            "gyro": Chunk(GYRO, t, broad_sensor_to_frd(d["imu_gyr"])),
-            "accel": Chunk(ACCEL, t, broad_sensor_to_frd(d["imu_acc"])),
-            "mag": Chunk(MAG, t, broad_sensor_to_frd(d["imu_mag"])),
-            "reference": Chunk(ATTITUDE, t, frames.attitude_values(broad_quat_to_ned_frd(d["opt_quat"]))),
-            "movement": Chunk(MOVEMENT, t, (d["movement"] != 0).astype(float)),
-        }
-        self._set_streams(streams, sanitized=("gyro", "accel", "mag"))
-        ctx.count("reference.nan_kept", int(np.isnan(streams["reference"].values[:, 3]).sum()))
+        n, self.sampling_rate, blocks = broad_blocks(self.path, self.p["block_rows"])
+        self._set_blocks(self._convert(blocks), sanitized=("gyro", "accel", "mag"),
+                         end_time=(n - 1) / self.sampling_rate if n else 0.0)
+
+    def _convert(self, blocks):
+        """Each block of raw fields as the node's streams; counts the occluded reference rows kept."""
+        start = 0
+        for d in blocks:
+            stop = start + d["imu_gyr"].shape[0]
+            t = np.arange(start, stop) / self.sampling_rate
+            start = stop
+            ref = frames.attitude_values(broad_quat_to_ned_frd(d["opt_quat"]))
+            self.ctx.count("reference.nan_kept", int(np.isnan(ref[:, 3]).sum()))
+            yield {
+                "gyro": Chunk(GYRO, t, broad_sensor_to_frd(d["imu_gyr"])),
+                "accel": Chunk(ACCEL, t, broad_sensor_to_frd(d["imu_acc"])),
+                "mag": Chunk(MAG, t, broad_sensor_to_frd(d["imu_mag"])),
+                "reference": Chunk(ATTITUDE, t, ref),
+                "movement": Chunk(MOVEMENT, t, (d["movement"] != 0).astype(float)),
+            }
 
     def state_metadata(self) -> dict[str, Any]:
         return {"file": str(self.path), "sampling_rate_hz": self.sampling_rate}

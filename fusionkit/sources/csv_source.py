@@ -1,9 +1,9 @@
 """A source reading sensor streams from a CSV file with a header row, and the base of recorded sources.
 
-:class:`RecordedSource` is the common machinery of the sources that read a whole recording at once
-(CSV, BROAD, KITTI, ULog): the streams are converted and sanitised once, when the node is built, and
-:meth:`read` hands out the records before each window's end. Because nothing depends on where the
-windows fall, the result does not depend on the window length.
+:class:`RecordedSource` is the common machinery of the recorded sources (CSV, BROAD, KITTI, ULog): the
+streams are converted and sanitised when the node is built (a long CSV or BROAD HDF5 file: block by block
+as the windows advance, see :mod:`._recorded`), and :meth:`read` hands out the records before each
+window's end. Because nothing depends on where the windows or blocks fall, neither does the result.
 """
 
 from __future__ import annotations
@@ -19,7 +19,7 @@ from .. import frames
 from ..math.rotations import euler_to_quat
 from ..node import NodeContext, Param, Port
 from ..records import ACCEL, ATTITUDE, GYRO, MAG, Chunk
-from ._recorded import POLICY_PARAM, RecordedSource, gps_chunk, require_file, resolve_path
+from ._recorded import BLOCK_ROWS_PARAM, POLICY_PARAM, RecordedSource, gps_chunk, require_file, resolve_path
 from ..units import UnitError
 
 # ---------------------------------------------------------------------------------------------------
@@ -36,6 +36,16 @@ def read_csv_columns(path: Path, names: list[str], delimiter: str = ",") -> dict
     Raises KeyError naming the file, the missing column and the columns there are, and ValueError naming
     the file, line, column and the cell that is not a number.
     """
+    blocks = list(iter_csv_blocks(path, names, delimiter))
+    return {n: np.concatenate([b[n] for b in blocks]) if blocks else np.empty(0) for n in names}
+
+
+def iter_csv_blocks(path: Path, names: list[str], delimiter: str = ",", rows: int = 1 << 17):
+    """:func:`read_csv_columns` in blocks of ``rows`` records: one dict of float arrays per block.
+
+    The header is read (and its columns checked) at the first ``next``; a file without records yields one
+    empty block.
+    """
     with open(path, newline="") as fh:
         reader = csv.reader(fh, delimiter=delimiter)
         try:
@@ -48,6 +58,7 @@ def read_csv_columns(path: Path, names: list[str], delimiter: str = ",") -> dict
                 raise KeyError(f"{path}: no column {name!r}; the header has {', '.join(header)}")
             index[name] = header.index(name)
         cols: dict[str, list[float]] = {n: [] for n in names}
+        count, yielded = 0, False
         for line_no, row in enumerate(reader, start=2):
             if not row or all(not c.strip() for c in row):
                 continue  # a blank line (often the last) is not a record
@@ -57,7 +68,12 @@ def read_csv_columns(path: Path, names: list[str], delimiter: str = ",") -> dict
                     cols[name].append(float(cell) if cell else math.nan)
                 except ValueError:
                     raise ValueError(f"{path}, line {line_no}, column {name!r}: {cell!r} is not a number") from None
-    return {n: np.asarray(v, float) for n, v in cols.items()}
+            count += 1
+            if count == rows:
+                yield {n: np.asarray(v, float) for n, v in cols.items()}
+                cols, count, yielded = {n: [] for n in names}, 0, True
+        if count or not yielded:
+            yield {n: np.asarray(v, float) for n, v in cols.items()}
 
 
 def _column_list(path: Path, key: str, value: Any, lengths: tuple[int, ...]) -> list[str]:
@@ -98,6 +114,7 @@ class CsvSource(RecordedSource):
               doc="navigation frame of the reference attitude and GPS velocity"),
         Param("relative_time", "bool", True, doc="subtract the first row's time, so the stream starts at 0 s"),
         Param("delimiter", "str", ",", doc="the column separator"),
+        BLOCK_ROWS_PARAM,
     )
     outputs = (
         Port("gyro", "gyro", required=False, doc="angular rate, rad/s, body FRD"),
@@ -117,22 +134,31 @@ class CsvSource(RecordedSource):
         c = frames.nav_to_ned_matrix(self.p["nav_frame"])
 
         names = self._names(spec)
-        data = read_csv_columns(self.path, names, self.p["delimiter"])
-        t = frames.to_canonical(data[spec["t"]], unit_spec.get("t", "s"), "s", f"{self.path}, column {spec['t']!r}")
-        if self.p["relative_time"] and len(t):
-            t = t - t[np.isfinite(t)][0] if np.isfinite(t).any() else t
-
-        streams: dict[str, Chunk] = {}
-        for key, (canonical, rtype) in _VECTOR_STREAMS.items():
-            if key in spec:
-                v = self._stream(data, spec, unit_spec, key, canonical)
-                streams[key] = Chunk(rtype, t, frames.rotate_vectors(m, v))
-        if "reference" in spec:
-            streams["reference"] = self._reference(data, spec, unit_spec, t, c, m)
-        if "gps" in spec:
-            streams["gps"] = self._gps(data, spec, unit_spec, t, c)
+        blocks = iter_csv_blocks(self.path, names, self.p["delimiter"], self.p["block_rows"])
         # the reference keeps its NaN rows (occlusions), like the other recorded sources
-        self._set_streams(streams, sanitized=("gyro", "accel", "mag", "gps"))
+        self._set_blocks(self._convert(blocks, spec, unit_spec, m, c), sanitized=("gyro", "accel", "mag", "gps"))
+
+    def _convert(self, blocks, spec, unit_spec, m, c):
+        """Each block of columns as the node's streams (relative time from the file's first finite time)."""
+        t_first = None
+        for data in blocks:
+            t = frames.to_canonical(data[spec["t"]], unit_spec.get("t", "s"), "s",
+                                    f"{self.path}, column {spec['t']!r}")
+            if self.p["relative_time"] and len(t):
+                if t_first is None and np.isfinite(t).any():
+                    t_first = t[np.isfinite(t)][0]
+                if t_first is not None:
+                    t = t - t_first
+            streams: dict[str, Chunk] = {}
+            for key, (canonical, rtype) in _VECTOR_STREAMS.items():
+                if key in spec:
+                    v = self._stream(data, spec, unit_spec, key, canonical)
+                    streams[key] = Chunk(rtype, t, frames.rotate_vectors(m, v))
+            if "reference" in spec:
+                streams["reference"] = self._reference(data, spec, unit_spec, t, c, m)
+            if "gps" in spec:
+                streams["gps"] = self._gps(data, spec, unit_spec, t, c)
+            yield streams
 
     def _check_keys(self, spec: dict, unit_spec: dict) -> None:
         unknown = set(spec) - set(_COLUMN_KEYS)

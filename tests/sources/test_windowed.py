@@ -1,0 +1,129 @@
+"""Recorded sources read in blocks of rows hand out the same records, bit for bit, as the whole-file reading."""
+
+import shutil
+
+import h5py
+import numpy as np
+import pytest
+
+from fusionkit.graph import load_graph
+from fusionkit.plugins import Registry
+from fusionkit.runtime import run_graph
+from fusionkit.sources.broad import BroadSource
+from fusionkit.sources.csv_source import CsvSource
+
+HDF5 = "broad/02_undisturbed_slow_rotation_B_cut.hdf5"   # 1429 rows
+MAT = "broad/01_undisturbed_slow_rotation_A_cut.mat"     # 857 rows, 10 occluded reference rows
+SKIP_COUNTERS = ("gaps", "warnings")  # judged per block (documented); every other counter must agree
+
+
+def same(a, b):
+    assert set(a) == set(b)
+    for port in a:
+        np.testing.assert_array_equal(a[port].t, b[port].t, err_msg=port)
+        np.testing.assert_array_equal(a[port].values, b[port].values, err_msg=port)
+
+
+def counters(src):
+    return {k: v for k, v in src.ctx.counters.items() if not k.endswith(SKIP_COUNTERS)}
+
+
+@pytest.fixture
+def broken_trial(tmp_path, fixtures_dir):
+    """The HDF5 fixture with NaN gyro rows (one across a block edge of 64 rows) and NaN mag cells."""
+    path = tmp_path / "broken.hdf5"
+    shutil.copyfile(fixtures_dir / HDF5, path)
+    with h5py.File(path, "r+") as f:
+        g, m = f["imu_gyr"][()], f["imu_mag"][()]
+        g[5:7, 1] = np.nan
+        g[62:67, :] = np.nan
+        m[127:129, 2] = np.nan
+        m[700:900, 0] = np.nan   # a hold across several blocks
+        f["imu_gyr"][...], f["imu_mag"][...] = g, m
+    return path
+
+
+@pytest.mark.parametrize("policy", ["drop", "hold"])
+@pytest.mark.parametrize("rows", [16, 64, 1000])
+def test_broad_blocks_equal_whole(make_node, drain, broken_trial, policy, rows):
+    whole = make_node(BroadSource, path=str(broken_trial), policy=policy)
+    blocks = make_node(BroadSource, path=str(broken_trial), policy=policy, block_rows=rows)
+    assert not whole._windowed and blocks._windowed
+    assert blocks.start_time() == whole.start_time() and blocks.end_time() == whole.end_time()
+    for w in (0.013, 1.0):
+        a = drain(make_node(BroadSource, path=str(broken_trial), policy=policy), w)
+        b_src = make_node(BroadSource, path=str(broken_trial), policy=policy, block_rows=rows)
+        same(a, drain(b_src, w))
+    assert counters(b_src) == counters(whole)
+    assert counters(whole)["gyro.nan" if policy == "drop" else "gyro.nan_held"] == 7
+
+
+def test_mat_trial_in_blocks_keeps_the_occlusions(make_node, drain, fixtures_dir):
+    a = drain(make_node(BroadSource, path=str(fixtures_dir / MAT)), 0.5)
+    src = make_node(BroadSource, path=str(fixtures_dir / MAT), block_rows=100)
+    b = drain(src, 0.5)
+    same(a, b)
+    assert np.isnan(b["reference"].values).all(axis=1).sum() == 10
+    assert src.ctx.counters["reference.nan_kept"] == 10
+
+
+def test_duration_in_blocks(make_node, drain, fixtures_dir):
+    a = drain(make_node(BroadSource, path=str(fixtures_dir / HDF5), duration=1.7), 0.25)
+    b = drain(make_node(BroadSource, path=str(fixtures_dir / HDF5), duration=1.7, block_rows=50), 0.25)
+    same(a, b)
+    assert a["gyro"].t[-1] < 1.7 <= a["gyro"].t[-1] + 0.004
+
+
+def test_csv_blocks_equal_whole(make_node, drain, tmp_path):
+    rng = np.random.default_rng(4)
+    n = 700
+    t = 1_700_000_000.0 + np.arange(n) * 0.01
+    t[[100, 300]] = t[[99, 250]]           # a repeated and a backward time
+    t[[320, 352]] = t[[310, 351]]          # the same at the first row of a 32-row block
+    t[401] = np.nan
+    v = rng.standard_normal((n, 9))
+    v[rng.random((n, 9)) < 0.05] = np.nan  # empty cells everywhere
+    v[::4, 6:] = v[::4, 6:]
+    v[np.arange(n) % 3 != 0, 6:] = np.nan  # a slower magnetometer
+    rows = [[("" if np.isnan(x) else repr(float(x))) for x in [ti, *vi]] for ti, vi in zip(t, v)]
+    path = tmp_path / "imu.csv"
+    path.write_text("time,gx,gy,gz,ax,ay,az,mx,my,mz\n" + "\n".join(",".join(r) for r in rows) + "\n\n")
+    cols = {"t": "time", "gyro": ["gx", "gy", "gz"], "accel": ["ax", "ay", "az"], "mag": ["mx", "my", "mz"]}
+    for policy in ("drop", "hold"):
+        kw = dict(path=str(path), columns=cols, body_frame="FLU", policy=policy, units={"gyro": "deg/s"})
+        whole = make_node(CsvSource, **kw)
+        a = drain(make_node(CsvSource, **kw), 0.07)
+        src = make_node(CsvSource, **kw, block_rows=32)
+        assert src._windowed
+        same(a, drain(src, 0.07))
+        assert counters(src) == counters(whole) and counters(whole)["gyro.non_increasing"] == 5
+
+
+def test_pipeline_result_identical_bit_for_bit(fixtures_dir, tmp_path):
+    """broad -> tilt_heading -> ekf [c]: every estimator output the same with the trial read in 64-row blocks."""
+    cfg = tmp_path / "g.yaml"
+    cfg.write_text(f"""
+name: blocks
+nodes:
+  imu: {{plugin: broad, params: {{path: {fixtures_dir / HDF5}}}}}
+  heading:
+    plugin: tilt_heading
+    inputs: {{mag: imu.mag, accel: imu.accel}}
+    params: {{tilt_from: accel, declination: 0 deg}}
+  ekf:
+    plugin: ekf
+    inputs: {{gyro: imu.gyro, accel: imu.accel, mag_heading: heading.heading}}
+    params: {{backend: c}}
+""")
+    reg = Registry.load()
+    results = []
+    for rows in (1 << 17, 64):
+        got = {}
+        run_graph(load_graph(cfg, reg, [f"imu.block_rows={rows}"]), reg, None,
+                  taps=[lambda topic, ch: got.setdefault(topic, []).append(ch)])
+        results.append({k: (np.concatenate([c.t for c in v]), np.concatenate([c.values for c in v]))
+                        for k, v in got.items()})
+    assert results[0].keys() == results[1].keys() and "/ekf/attitude" in results[0]
+    for topic, (t, v) in results[0].items():
+        np.testing.assert_array_equal(results[1][topic][0], t, err_msg=topic)
+        np.testing.assert_array_equal(results[1][topic][1], v, err_msg=topic)
