@@ -122,7 +122,8 @@ class Ros2BagSource(RecordedSource):
             streams["fix"] = fix
         if "velocity" in self.topics:
             streams["gps"] = self._velocity(msgs[self.topics["velocity"]], kinds["velocity"], fix)
-        self._set_streams(streams, sanitized=("gyro", "accel", "mag", "gps", "fix"))
+        # the fix keeps its NaN sigmas (covariance unknown) and the reference is the IMU's own: time order only
+        self._set_streams(streams, sanitized=("gyro", "accel", "mag", "gps"))
 
     # -- topics ------------------------------------------------------------------------------------
 

@@ -76,7 +76,8 @@ def test_multi_topic_bag_frames_units_time(tmp_path):
         bag.add("/gps/fix", "sensor_msgs/NavSatFix",
                 {"header": header(ns, "gps"), "status": {"status": -1 if k < 3 else 0, "service": 1},
                  "latitude": 48.1, "longitude": 11.5, "altitude": 520.0,
-                 "position_covariance": [4.0, 0, 0, 0, 9.0, 0, 0, 0, 16.0], "position_covariance_type": 2}, ns)
+                 "position_covariance": [4.0, 0, 0, 0, 9.0, 0, 0, 0, 16.0],
+                 "position_covariance_type": 0 if k == 9 else 2}, ns)  # 0: covariance unknown
         # east 1, north 2, up 0.5 m/s in ENU
         bag.add("/gps/vel", "geometry_msgs/TwistStamped",
                 {"header": header(ns + 1, "gps"), "twist": {"linear": {"x": 1.0, "y": 2.0, "z": 0.5},
@@ -95,6 +96,7 @@ def test_multi_topic_bag_frames_units_time(tmp_path):
     np.testing.assert_array_equal(v.col("valid"), [0, 0, 0] + [1] * 7)  # valid once the fix is
     assert fix.col("lat")[0] == pytest.approx(math.radians(48.1))
     assert fix.col("sigma_h")[0] == pytest.approx(math.sqrt(6.5)) and fix.col("sigma_v")[0] == 4.0
+    assert len(fix) == 10 and np.isnan(fix.col("sigma_h")[9])  # kept, its accuracy unknown
     # time: stamps minus the first, exact in integer ns
     assert src.origin_ns == T0_NS and g.t[0] == 0.0
     np.testing.assert_allclose(g.t[:3], [0.0, 0.01, 0.02], atol=1e-12)
