@@ -70,10 +70,10 @@ def _fmt_default(p) -> str:
 
 
 def cmd_plugins(args) -> int:
-    from .graph import describe_port
-
     reg = _registry(args)
     if args.name:
+        from .graph import describe_port  # (and yaml) only to describe one plugin
+
         try:
             info = reg.get(args.name)
         except KeyError as exc:
