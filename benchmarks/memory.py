@@ -48,7 +48,7 @@ def write_broad(path: Path, hours: float, rate: float = 286.0) -> int:
             ds["imu_gyr"][a:b] = w + 0.003 * rng.normal(size=(b - a, 3))
             ds["imu_acc"][a:b] = np.array([0.0, 0.0, G0]) + 0.05 * rng.normal(size=(b - a, 3))
             ds["imu_mag"][a:b] = np.array([20.0, 0.0, -40.0]) + 0.3 * rng.normal(size=(b - a, 3))
-            ds["opt_quat"][a:b] = [1.0, 0.0, 0.0, 0.0]
+            ds["opt_quat"][a:b] = np.tile([1.0, 0.0, 0.0, 0.0], (b - a, 1))  # a full array: h5py broadcasts row by row
             mv[a:b] = moving.astype(np.uint8)
     return n
 
