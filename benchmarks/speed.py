@@ -518,8 +518,9 @@ def main(argv: list[str] | None = None) -> None:
     L += ["## 5. Peak memory, one-hour recording at 286 Hz", "",
           f"A synthetic BROAD-format HDF5 trial of {mem['samples']:,} samples ({mem['hdf5_mb']:.0f} MB), graph "
           "`broad` source -> `tilt_heading` -> `ekf` (backend c), run by `python3 -m fusionkit run` in 1 s "
-          "windows. `ru_maxrss` of the child process (os.wait4). The `broad` source reads the whole "
-          f"trial at start (as every recorded source does); the MCAP log was {mem['mcap_mb']:.0f} MB.", "",
+          "windows. `ru_maxrss` of the child process (os.wait4). The `broad` source reads the trial in "
+          "blocks of `block_rows` rows (benchmarks/memory.py measures ten hours); the MCAP log was "
+          f"{mem['mcap_mb']:.0f} MB.", "",
           "| process | peak RSS MB | wall s |", "|---|---:|---:|"]
     for label, rss, wall in mem["rows"]:
         L.append(f"| {label} | {rss / 1024:.0f} | {wall:.1f} |")
