@@ -33,13 +33,28 @@ def cmd_run(args) -> int:
     output = args.output
     if output is None and not args.no_log:
         output = Path("runs") / f"{graph.name}.mcap"
-    summary = run_graph(graph, reg, output, args.chunk, progress=not args.quiet, command=sys.argv)
+    try:
+        summary = run_graph(graph, reg, output, args.chunk, progress=not args.quiet, command=sys.argv)
+    except FusionkitError:
+        _say_partial(output)
+        raise
+    except KeyboardInterrupt:
+        _say_partial(output)
+        raise
     print(summary.text())
     if args.eval and output is not None:
         from .report import eval_command
 
-        eval_command(output, windows=args.window or None, out_dir=args.eval_out, plots=not args.no_plots)
+        eval_command(summary.output, windows=args.window or None, out_dir=args.eval_out, plots=not args.no_plots)
     return 0
+
+
+def _say_partial(output) -> None:
+    from .log import partial_path
+
+    if output is not None and partial_path(output).is_file():
+        print(f"fusionkit: the log of this run is {partial_path(output)} ({output} was left as it was)",
+              file=sys.stderr)
 
 
 def cmd_rerun(args) -> int:
@@ -114,14 +129,20 @@ def cmd_plugins(args) -> int:
 
 
 def cmd_log_info(args) -> int:
-    from .mcaplog import log_info, read_metadata
+    from .log import META_RUN, channel_rows, read_log, run_status
 
-    rows = log_info(args.log)
-    meta = read_metadata(args.log)
+    contents = read_log(args.log, on_corrupt="skip" if args.skip_damaged else "raise")
+    rows = channel_rows(contents)
+    meta = contents.metadata.get(META_RUN, {})
     t0 = min((r["start"] for r in rows if r["count"]), default=math.nan)
     t1 = max((r["end"] for r in rows if r["count"]), default=math.nan)
-    print(f"{args.log}: {len(rows)} channels, {sum(r['count'] for r in rows)} messages, "
-          f"duration {t1 - t0:.3f} s" + ("" if "summary" in meta else " (no summary: the run did not finish)"))
+    print(f"{args.log}: {len(rows)} channels, {sum(r['count'] for r in rows)} messages, duration {t1 - t0:.3f} s")
+    print(f"status: {run_status(contents)}")
+    origin = (contents.metadata.get("fusionkit.log") or {}).get("time_origin")
+    if isinstance(origin, dict):
+        print(f"log time: t = 0 s is {origin.get('utc')} ({origin.get('how')})")
+    for d in contents.damage:
+        print(f"damaged: {d.text(contents.origin_ns)}")
     w = max([len(r["topic"]) for r in rows] + [5])
     print(f"{'topic'.ljust(w)}  {'type':<16} {'count':>8} {'rate Hz':>9} {'start s':>9} {'end s':>9}")
     for r in rows:
@@ -133,12 +154,21 @@ def cmd_log_info(args) -> int:
 
 
 def cmd_log_export(args) -> int:
-    if not args.ros2:
-        raise FusionkitError("log export: give --ros2 (the estimates as ROS 2 messages)")
-    from .ros2 import export_ros2
+    if args.ros2:
+        from .ros2 import export_ros2
 
-    counts = export_ros2(args.log, args.output, frame_id=args.frame_id, topics=args.topic or None)
-    print(f"wrote {args.output}: " + ", ".join(f"{t} ({n} geometry_msgs/QuaternionStamped)" for t, n in counts.items()))
+        counts = export_ros2(args.log, args.output, frame_id=args.frame_id, topics=args.topic or None)
+        print(f"wrote {args.output}: "
+              + ", ".join(f"{t} ({n} geometry_msgs/QuaternionStamped)" for t, n in counts.items()))
+        return 0
+    if not args.topic or len(args.topic) != 1:
+        raise FusionkitError("log export: give one --topic (the stream to write as CSV or Parquet), or --ros2 "
+                             "(the attitudes as ROS 2 messages)")
+    from .log.export import export
+
+    out = export(args.log, args.topic[0], args.output, fmt=args.format,
+                 on_corrupt="skip" if args.skip_damaged else "raise")
+    print(f"wrote {out}")
     return 0
 
 
@@ -222,14 +252,19 @@ def build_parser() -> argparse.ArgumentParser:
     lsub = p.add_subparsers(dest="log_command", required=True)
     q = lsub.add_parser("info", help="channels, counts, rates, duration")
     q.add_argument("log")
+    q.add_argument("--skip-damaged", action="store_true", help="list what is readable in a log with damaged chunks")
     q.set_defaults(func=cmd_log_info)
-    q = lsub.add_parser("export", help="a run's estimates as ROS 2 messages (--ros2)")
+    q = lsub.add_parser("export", help="one stream of a log to CSV or Parquet, or its attitudes as ROS 2 messages")
     q.add_argument("log")
+    q.add_argument("--topic", action="append",
+                   help="the stream, e.g. /mekf/attitude (see `fusionkit log info`); with --ros2: only these "
+                        "attitude topics (repeatable; default all)")
+    q.add_argument("-o", "--output", required=True, help="FILE.csv or FILE.parquet; with --ros2 the bag, FILE.mcap")
+    q.add_argument("--format", choices=("csv", "parquet"), help="default: from the output's suffix")
+    q.add_argument("--skip-damaged", action="store_true", help="export what is readable from a damaged log")
     q.add_argument("--ros2", action="store_true",
                    help="every attitude as geometry_msgs/QuaternionStamped, base_link (FLU) relative to ENU")
-    q.add_argument("--topic", action="append", help="only this attitude topic (repeatable; default: all)")
-    q.add_argument("--frame-id", default="map", help="header.frame_id of the ENU world frame (default map)")
-    q.add_argument("-o", "--output", required=True, help="the ROS 2 MCAP bag to write")
+    q.add_argument("--frame-id", default="map", help="with --ros2: header.frame_id of the ENU world frame")
     q.set_defaults(func=cmd_log_export)
 
     p = sub.add_parser("eval", help="each estimator's attitude error against the reference of a run log")

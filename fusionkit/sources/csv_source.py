@@ -19,6 +19,7 @@ from .. import frames
 from ..math.rotations import euler_to_quat
 from ..node import NodeContext, Param, Port
 from ..records import ACCEL, ATTITUDE, GYRO, MAG, Chunk
+from ..timebase import TimeOrigin, unix_seconds_origin
 from ._recorded import BLOCK_ROWS_PARAM, POLICY_PARAM, RecordedSource, gps_chunk, require_file, resolve_path
 from ..units import UnitError
 
@@ -113,6 +114,9 @@ class CsvSource(RecordedSource):
         Param("nav_frame", "str", "NED", choices=frames.NAV_FRAMES,
               doc="navigation frame of the reference attitude and GPS velocity"),
         Param("relative_time", "bool", True, doc="subtract the first row's time, so the stream starts at 0 s"),
+        Param("epoch_time", "bool", False,
+              doc="the time column holds UNIX time (s since 1970-01-01 UTC once in seconds): the log then "
+                  "carries the recording's date and time"),
         Param("delimiter", "str", ",", doc="the column separator"),
         BLOCK_ROWS_PARAM,
     )
@@ -135,6 +139,9 @@ class CsvSource(RecordedSource):
 
         names = self._names(spec)
         blocks = iter_csv_blocks(self.path, names, self.p["delimiter"], self.p["block_rows"])
+        self._origin = None
+        if self.p["epoch_time"] and not self.p["relative_time"]:
+            self._origin = TimeOrigin(0, f"{self.path}, column {spec['t']!r}: UNIX time")
         # the reference keeps its NaN rows (occlusions), like the other recorded sources
         self._set_blocks(self._convert(blocks, spec, unit_spec, m, c), sanitized=("gyro", "accel", "mag", "gps"))
 
@@ -146,7 +153,10 @@ class CsvSource(RecordedSource):
                                     f"{self.path}, column {spec['t']!r}")
             if self.p["relative_time"] and len(t):
                 if t_first is None and np.isfinite(t).any():
-                    t_first = t[np.isfinite(t)][0]
+                    t_first = float(t[np.isfinite(t)][0])
+                    if self.p["epoch_time"]:
+                        self._origin = unix_seconds_origin(
+                            t_first, f"{self.path}, column {spec['t']!r}: UNIX time, first row")
                 if t_first is not None:
                     t = t - t_first
             streams: dict[str, Chunk] = {}
@@ -159,6 +169,9 @@ class CsvSource(RecordedSource):
             if "gps" in spec:
                 streams["gps"] = self._gps(data, spec, unit_spec, t, c)
             yield streams
+
+    def time_origin(self) -> TimeOrigin | None:
+        return self._origin
 
     def _check_keys(self, spec: dict, unit_spec: dict) -> None:
         unknown = set(spec) - set(_COLUMN_KEYS)

@@ -17,6 +17,7 @@ from __future__ import annotations
 from ..errors import ConfigError, Location
 from ..node import Param, Port
 from ..records import ACCEL, ATTITUDE, GPS, GYRO, GYRO_BIAS, HEADING, MAG, Chunk, RecordType
+from ..timebase import TimeOrigin
 from ._recorded import RecordedSource
 
 _PORTS: dict[str, RecordType] = {
@@ -42,7 +43,7 @@ class McapSource(RecordedSource):
         if unknown:
             raise ConfigError(f"topics: no output port {sorted(unknown)}; ports are {', '.join(_PORTS)}",
                               Location(self.p["path"]), ctx.name, "params.topics")
-        from ..mcaplog import read_log  # the mcap package only when a log is read (CLI start-up)
+        from ..log import META_LOG, read_log  # the mcap package only when a log is read (CLI start-up)
 
         try:
             contents = read_log(self.p["path"], topics.values())
@@ -64,3 +65,11 @@ class McapSource(RecordedSource):
             streams[port] = Chunk(want, ch.t, ch.values)
         # a log is replayed as it was written: no policy is applied again
         self._set_streams(streams, sanitized=())
+        origin = (contents.metadata.get(META_LOG) or {}).get("time_origin")
+        self._origin = None
+        if isinstance(origin, dict) and origin.get("absolute"):
+            self._origin = TimeOrigin(int(origin["unix_ns"]), f"replayed from {self.p['path']}: {origin.get('how')}")
+
+    def time_origin(self) -> TimeOrigin | None:
+        """The replayed log's own origin where it knew the recording's absolute time."""
+        return self._origin

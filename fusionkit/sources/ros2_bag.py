@@ -40,6 +40,7 @@ from .. import frames, ros2
 from ..errors import ConfigError, Location
 from ..node import NodeContext, Param, Port
 from ..records import ACCEL, ATTITUDE, GYRO, MAG, Chunk, Field, RecordType
+from ..timebase import TimeOrigin
 from ._recorded import DURATION_PARAM, POLICY_PARAM, RecordedSource, gps_chunk, require_file, resolve_path
 
 FIX = RecordType(
@@ -275,12 +276,8 @@ class Ros2BagSource(RecordedSource):
 
     # -- Source ------------------------------------------------------------------------------------
 
-    def time_origin(self):
+    def time_origin(self) -> TimeOrigin:
         """The UTC time of t = 0 s: the first header stamp of the chosen topics."""
-        try:
-            from ..timebase import TimeOrigin
-        except ImportError:  # a fusionkit whose log has no absolute times yet
-            return None
         return TimeOrigin(self.origin_ns, f"{self.path}: first header stamp of {', '.join(self.topics.values())}")
 
     def state_metadata(self) -> dict[str, Any]:

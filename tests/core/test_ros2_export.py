@@ -10,7 +10,8 @@ from mcap_ros2.decoder import DecoderFactory
 from fusionkit import frames, ros2
 from fusionkit.cli import main
 from fusionkit.math.rotations import euler_to_quat, quat_to_matrix
-from fusionkit.mcaplog import read_streams
+from fusionkit.mcaplog import read_metadata, read_streams
+from fusionkit.timebase import DEFAULT_EPOCH_NS
 
 GRAPH = """
 name: export
@@ -50,7 +51,10 @@ def test_export_reads_back_as_the_runs_attitude(run_log, tmp_path, capsys):
     got = msgs["/ekf/attitude"]
     assert len(got) == len(att) and {s for s, _ in got} == {"geometry_msgs/msg/QuaternionStamped"}
     assert {m.header.frame_id for _, m in got} == {"map"}
-    t = np.array([ros2.stamp_ns(m.header.stamp) for _, m in got]) * 1e-9
+    # stamped at the log's time origin (the documented epoch for a simulation) plus the record's time
+    origin = read_metadata(run_log).get("log", {}).get("time_origin", {}).get("unix_ns", 0)
+    assert origin == DEFAULT_EPOCH_NS
+    t = (np.array([ros2.stamp_ns(m.header.stamp) for _, m in got]) - origin) * 1e-9
     np.testing.assert_allclose(t, att.t, atol=1e-9)
     q_ros = np.array([[m.quaternion.x, m.quaternion.y, m.quaternion.z, m.quaternion.w] for _, m in got])
     # back to NED/FRD by matrices, independent of the export's quaternion algebra:

@@ -98,7 +98,7 @@ def test_multi_topic_bag_frames_units_time(tmp_path):
     assert fix.col("sigma_h")[0] == pytest.approx(math.sqrt(6.5)) and fix.col("sigma_v")[0] == 4.0
     assert len(fix) == 10 and np.isnan(fix.col("sigma_h")[9])  # kept, its accuracy unknown
     # time: stamps minus the first, exact in integer ns
-    assert src.origin_ns == T0_NS and g.t[0] == 0.0
+    assert src.origin_ns == T0_NS and src.time_origin().unix_ns == T0_NS and g.t[0] == 0.0
     np.testing.assert_allclose(g.t[:3], [0.0, 0.01, 0.02], atol=1e-12)
     assert v.t[0] == pytest.approx(1e-9, abs=1e-15)
     meta = src.state_metadata()
