@@ -5,11 +5,13 @@ from __future__ import annotations
 import argparse
 import json
 import math
+import os
 import sys
+import traceback
 from pathlib import Path
 
 from . import __version__
-from .errors import FusionkitError
+from .errors import EXIT_FAILED, EXIT_INTERRUPTED, EXIT_USAGE, FusionkitError, NodeRunError, UsageError, exit_code
 
 # Everything else is imported inside the command that needs it: `fusionkit --version` loads no numpy,
 # and `fusionkit plugins` no scipy, h5py, mcap or matplotlib (tests/test_cli_startup.py checks it).
@@ -60,8 +62,14 @@ def _say_partial(output) -> None:
 def cmd_rerun(args) -> int:
     from .runtime import graph_from_log, run_graph
 
+    from .logtrust import check_graph_from_log, describe_graph
+    from .log import read_metadata
+
     reg = _registry(args)
     graph = graph_from_log(args.log, reg)
+    print(describe_graph(graph))
+    for concern in check_graph_from_log(graph, read_metadata(args.log), reg, args.output, confirmed=args.yes):
+        print(f"fusionkit: warning: confirmed with --yes: {concern}", file=sys.stderr)
     summary = run_graph(graph, reg, args.output, progress=not args.quiet, command=sys.argv)
     print(summary.text())
     return 0
@@ -162,7 +170,7 @@ def cmd_log_export(args) -> int:
               + ", ".join(f"{t} ({n} geometry_msgs/QuaternionStamped)" for t, n in counts.items()))
         return 0
     if not args.topic or len(args.topic) != 1:
-        raise FusionkitError("log export: give one --topic (the stream to write as CSV or Parquet), or --ros2 "
+        raise UsageError("log export: give one --topic (the stream to write as CSV or Parquet), or --ros2 "
                              "(the attitudes as ROS 2 messages)")
     from .log.export import export
 
@@ -182,14 +190,7 @@ def cmd_eval(args) -> int:
 def cmd_batch(args) -> int:
     from .batch import batch_command
 
-    seeds = None
-    if args.seeds:
-        a, _, b = args.seeds.partition("..")
-        try:
-            seeds = list(range(int(a), int(b) + 1))
-        except ValueError:
-            raise FusionkitError(f"--seeds {args.seeds!r}: write A..B, for example 1..10") from None
-    result = batch_command(args.config, inputs=args.inputs, input_param=args.input_param, seeds=seeds,
+    result = batch_command(args.config, inputs=args.inputs, input_param=args.input_param, seeds=args.seeds,
                            seed_param=args.seed_param, scheduler=args.scheduler, out_dir=args.out,
                            workers=args.workers, progress=not args.quiet)
     return 0 if not getattr(result, "failed", None) else 1
@@ -204,8 +205,9 @@ def cmd_export_fmu(args) -> int:
     graph = load_graph(args.config, reg, args.set or ())
     try:
         path = export_from_graph(graph, args.node, fmi_version=args.fmi, output=Path(args.output), log=args.log)
-    except (ExportError, ValueError) as exc:
-        raise FusionkitError(f"export-fmu: {exc}") from None
+    except (ExportError, ValueError, FusionkitError) as exc:
+        # what cannot be exported (node, parameters, a log without the fitted calibrations) is a usage error
+        raise UsageError(f"export-fmu: {exc}") from None
     print(f"wrote {path}")
     return 0
 
@@ -213,6 +215,8 @@ def cmd_export_fmu(args) -> int:
 def build_parser() -> argparse.ArgumentParser:
     ap = argparse.ArgumentParser(prog="fusionkit", description=__doc__)
     ap.add_argument("--version", action="version", version=f"fusionkit {__version__}")
+    ap.add_argument("--traceback", action="store_true",
+                    help="on an error, also print the Python traceback (file and line, also inside plugins)")
     ap.add_argument("--disable", action="append", metavar="PLUGIN",
                     help="disable a plugin or entry point by name (repeatable)")
     sub = ap.add_subparsers(dest="command", required=True)
@@ -237,6 +241,9 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("log")
     p.add_argument("-o", "--output", required=True, help="the new MCAP log")
     p.add_argument("-q", "--quiet", action="store_true")
+    p.add_argument("--yes", action="store_true",
+                   help="run even if the log's graph touches files outside the new log's folder, or names plugin "
+                        "versions that are not installed (the graph is shown first)")
     p.set_defaults(func=cmd_rerun)
 
     p = sub.add_parser("validate", help="check a graph without running it")
@@ -294,19 +301,61 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--log", help="a run log of this graph: the calibrations fitted in it go into the FMU")
     with_set(p)
     p.set_defaults(func=cmd_export_fmu)
+    # --traceback is also accepted after the command name (SUPPRESS: it does not reset the global one)
+    for parser in [*sub.choices.values(), *lsub.choices.values()]:
+        parser.add_argument("--traceback", action="store_true", default=argparse.SUPPRESS, help=argparse.SUPPRESS)
     return ap
 
 
 def main(argv: list[str] | None = None) -> int:
-    args = build_parser().parse_args(argv)
+    """Run one command; every failure ends in one ``fusionkit: error:`` line and its exit code (see
+    :func:`fusionkit.errors.exit_code`), a Python traceback only with ``--traceback``."""
+    try:
+        args = build_parser().parse_args(argv)
+    except SystemExit as exc:  # argparse: --help / --version (0) or a usage error (2)
+        return int(exc.code or 0) if not isinstance(exc.code, str) else EXIT_USAGE
+    show_tb = bool(getattr(args, "traceback", False))
     try:
         return args.func(args)
-    except FusionkitError as exc:
-        print(f"fusionkit: error: {exc}", file=sys.stderr)
-        return 2
     except KeyboardInterrupt:
         print("fusionkit: interrupted; the log written so far is readable", file=sys.stderr)
-        return 130
+        return EXIT_INTERRUPTED
+    except BrokenPipeError:
+        # the reader of our output went away (`fusionkit ... | head`): stop quietly, without a second error
+        # when Python flushes stdout at exit
+        try:
+            sys.stdout = open(os.devnull, "w")
+        except OSError:
+            pass
+        print("fusionkit: output pipe closed by the reader; output truncated", file=sys.stderr)
+        return EXIT_FAILED
+    except BaseException as exc:  # noqa: BLE001 - the one place where every failure becomes a message
+        if isinstance(exc, SystemExit):
+            raise
+        print(f"fusionkit: error: {_describe(exc, getattr(args, 'log', None))}", file=sys.stderr)
+        if show_tb:
+            traceback.print_exception(exc, file=sys.stderr)
+        elif not isinstance(exc, FusionkitError) or isinstance(exc, NodeRunError):
+            print("fusionkit: run again with --traceback to see where it was raised", file=sys.stderr)
+        return exit_code(exc)
+
+
+def _describe(exc: BaseException, log: str | None = None) -> str:
+    """One line for an exception that reached the command line; ``log``: the run log the command was given."""
+    if log and not isinstance(exc, (FusionkitError, MemoryError, OSError)):
+        # the log's bytes went through a decoder (zstd, lz4, JSON, the MCAP reader) that gave up on them
+        return (f"{log}: cannot read it as a run log: {type(exc).__name__}: {exc} (damaged, cut short, or not a "
+                "fusionkit MCAP log?)")
+    if log and isinstance(exc, FusionkitError) and Path(log).name not in str(exc):
+        return f"{log}: {exc}"
+    if isinstance(exc, FusionkitError):
+        return str(exc)
+    if isinstance(exc, MemoryError):
+        return "out of memory (a config or file much larger than expected?)"
+    if isinstance(exc, OSError) and exc.strerror:
+        where = f"{exc.filename}: " if exc.filename else ""
+        return f"{where}{exc.strerror}"
+    return f"unexpected {type(exc).__name__}: {exc} (a bug in fusionkit or a plugin; please report it)"
 
 
 if __name__ == "__main__":

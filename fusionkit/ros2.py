@@ -19,7 +19,7 @@ from typing import Any
 import numpy as np
 
 from . import frames
-from .errors import FusionkitError
+from .errors import FusionkitError, UsageError
 
 # the message definitions (fields only; constants and comments left out, they do not change the wire format)
 _DEFS = {
@@ -134,16 +134,16 @@ def export_ros2(log: str | Path, output: str | Path, frame_id: str = EXPORT_FRAM
 
     log = Path(log)
     if not log.exists():
-        raise FusionkitError(f"log export: {str(log)!r} does not exist")
+        raise UsageError(f"log export: {str(log)!r} does not exist")
     kinds = {r["topic"]: r["type"] for r in log_info(log)}
     attitude_topics = sorted(t for t, k in kinds.items() if k == "attitude")
     chosen = list(topics) if topics else attitude_topics
     wrong = [t for t in chosen if kinds.get(t) != "attitude"]
     if wrong:
-        raise FusionkitError(f"log export --ros2: {', '.join(wrong)} in {log} carry no attitude records; "
+        raise UsageError(f"log export --ros2: {', '.join(wrong)} in {log} carry no attitude records; "
                              f"attitude topics there: {', '.join(attitude_topics) or 'none'}")
     if not chosen:
-        raise FusionkitError(f"log export --ros2: {log} has no attitude stream to export")
+        raise UsageError(f"log export --ros2: {log} has no attitude stream to export")
     origin = read_metadata(log).get("log", {}).get("time_origin", {}).get("unix_ns", 0)
     streams = read_streams(log, chosen)
     counts = {}

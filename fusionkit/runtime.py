@@ -27,7 +27,7 @@ from . import __version__
 from .errors import FusionkitError, NodeRunError
 from .graph import Graph, load_graph, parse_graph
 from .log import StageLogger, topic_of
-from .node import Node, NodeContext, Source
+from .node import Estimator, Node, NodeContext, Source
 from .plugins import Registry
 from .records import Chunk
 
@@ -169,8 +169,15 @@ def run_graph(graph: Graph, registry: Registry, output: str | Path | None = None
             if not isinstance(node, Source):
                 outs = _check_outputs(name, node, node.finish() or {}, -math.inf, math.inf, last_t)
                 for port, ch in outs.items():
-                    if len(ch) and logger is not None:
-                        logger.log(topic_of(name, port), ch)
+                    if len(ch):
+                        samples[topic_of(name, port)] = samples.get(topic_of(name, port), 0) + len(ch)
+                        if logger is not None:
+                            logger.log(topic_of(name, port), ch)
+        for name in graph.order:
+            # an estimator with no output is a run nobody should trust as "ok" without a word
+            if isinstance(nodes[name], Estimator) and not any(k.startswith(f"/{name}/") for k in samples):
+                ctxs[name].warn("produced no records (its inputs were empty, or every record was dropped; see the "
+                                "sources' counters)")
     except Exception as exc:
         if isinstance(exc, NodeRunError):
             status, error = "failed", str(exc)
@@ -233,8 +240,15 @@ def graph_from_log(log: str | Path, registry: Registry) -> Graph:
     meta = read_metadata(log)
     if "graph" not in meta:
         raise FusionkitError(f"{log}: the log has no 'fusionkit' metadata with the graph it was run with")
-    text = yaml.safe_dump(meta["graph"], sort_keys=False)
-    return parse_graph(text, registry, filename=f"{log} (graph as run)", base_dir=meta.get("base_dir", "."))
+    if not isinstance(meta["graph"], dict):
+        raise FusionkitError(f"{log}: the log's 'graph' metadata is not a graph (a mapping with 'nodes')")
+    base_dir = meta.get("base_dir", ".")
+    try:
+        text = yaml.safe_dump(meta["graph"], sort_keys=False)
+    except (yaml.YAMLError, RecursionError) as exc:
+        raise FusionkitError(f"{log}: the log's 'graph' metadata cannot be read as a graph: {exc}") from None
+    return parse_graph(text, registry, filename=f"{log} (graph as run)",
+                       base_dir=base_dir if isinstance(base_dir, str) else ".")
 
 
 def _out_type(graph: Graph, node: str, port: str, registry: Registry):

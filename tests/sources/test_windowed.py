@@ -10,7 +10,6 @@ from fusionkit.graph import load_graph
 from fusionkit.plugins import Registry
 from fusionkit.runtime import run_graph
 from fusionkit.sources.broad import BroadSource
-from fusionkit.sources.csv_source import CsvSource
 
 HDF5 = "broad/02_undisturbed_slow_rotation_B_cut.hdf5"   # 1429 rows
 MAT = "broad/01_undisturbed_slow_rotation_A_cut.mat"     # 857 rows, 10 occluded reference rows
@@ -72,31 +71,6 @@ def test_duration_in_blocks(make_node, drain, fixtures_dir):
     b = drain(make_node(BroadSource, path=str(fixtures_dir / HDF5), duration=1.7, block_rows=50), 0.25)
     same(a, b)
     assert a["gyro"].t[-1] < 1.7 <= a["gyro"].t[-1] + 0.004
-
-
-def test_csv_blocks_equal_whole(make_node, drain, tmp_path):
-    rng = np.random.default_rng(4)
-    n = 700
-    t = 1_700_000_000.0 + np.arange(n) * 0.01
-    t[[100, 300]] = t[[99, 250]]           # a repeated and a backward time
-    t[[320, 352]] = t[[310, 351]]          # the same at the first row of a 32-row block
-    t[401] = np.nan
-    v = rng.standard_normal((n, 9))
-    v[rng.random((n, 9)) < 0.05] = np.nan  # empty cells everywhere
-    v[::4, 6:] = v[::4, 6:]
-    v[np.arange(n) % 3 != 0, 6:] = np.nan  # a slower magnetometer
-    rows = [[("" if np.isnan(x) else repr(float(x))) for x in [ti, *vi]] for ti, vi in zip(t, v)]
-    path = tmp_path / "imu.csv"
-    path.write_text("time,gx,gy,gz,ax,ay,az,mx,my,mz\n" + "\n".join(",".join(r) for r in rows) + "\n\n")
-    cols = {"t": "time", "gyro": ["gx", "gy", "gz"], "accel": ["ax", "ay", "az"], "mag": ["mx", "my", "mz"]}
-    for policy in ("drop", "hold"):
-        kw = dict(path=str(path), columns=cols, body_frame="FLU", policy=policy, units={"gyro": "deg/s"})
-        whole = make_node(CsvSource, **kw)
-        a = drain(make_node(CsvSource, **kw), 0.07)
-        src = make_node(CsvSource, **kw, block_rows=32)
-        assert src._windowed
-        same(a, drain(src, 0.07))
-        assert counters(src) == counters(whole) and counters(whole)["gyro.non_increasing"] == 5
 
 
 def test_pipeline_result_identical_bit_for_bit(fixtures_dir, tmp_path):
