@@ -153,7 +153,7 @@ def main(argv: list[str] | None = None) -> None:
     from fusionkit.log import writer
     from fusionkit.plugins import Registry
 
-    started = _dt.datetime.now(_dt.timezone.utc)
+    started = _dt.datetime.now(_dt.UTC)
     load_before = speed.load()
     registry = Registry.load()
     with tempfile.TemporaryDirectory(prefix="fk-logspeed-") as d:
@@ -172,7 +172,7 @@ def main(argv: list[str] | None = None) -> None:
         samples, ekf_s = ekf_alone(hour, registry, 3)
         windows = compare(hour, registry, tmp, {"60 s windows, log": DEFAULT}, args.hour_rounds, chunk=60.0)
         load_after = speed.load()
-    finished = _dt.datetime.now(_dt.timezone.utc)
+    finished = _dt.datetime.now(_dt.UTC)
 
     m = speed.machine()
     L = [START, "## 7. Logging overhead (benchmarks/log_speed.py)", "",

@@ -33,7 +33,7 @@ from concurrent.futures import ProcessPoolExecutor, as_completed
 from concurrent.futures.process import BrokenProcessPool
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any, Callable, Iterable, Iterator, Mapping, Sequence
+from typing import Any, Callable, Generator, Iterable, Mapping, Sequence
 
 import numpy as np
 
@@ -368,7 +368,7 @@ def _die_with_parent(parent: int) -> None:
         os._exit(1)
 
 
-def _local_results(run_function, config, todo, run_dir, workers) -> Iterator[tuple[RunSpec, dict[str, Any]]]:
+def _local_results(run_function, config, todo, run_dir, workers) -> Generator[tuple[RunSpec, dict[str, Any]], None, None]:
     """Runs in local processes. A worker that dies (a crash in native code, os._exit) breaks the whole pool,
     so the runs it took down are run again one per fresh process: only the one that kills its process fails."""
     broken: list[RunSpec] = []
@@ -380,11 +380,11 @@ def _local_results(run_function, config, todo, run_dir, workers) -> Iterator[tup
             yield spec, _failure(spec, RuntimeError("the run's worker process died (a crash or an exit in the run)"))
 
 
-def _dask_results(run_function, config, todo, run_dir, scheduler) -> Iterator[tuple[RunSpec, dict[str, Any]]]:
-    try:
-        from dask.distributed import Client, as_completed as dask_as_completed
-    except ImportError as exc:  # the optional extra "batch"
-        raise BatchError("--scheduler needs dask.distributed: pip install 'fusionkit[batch]'") from exc
+def _dask_results(run_function, config, todo, run_dir, scheduler) -> Generator[tuple[RunSpec, dict[str, Any]], None, None]:
+    from .optional import require
+
+    distributed = require("dask.distributed", "batch on a Dask cluster (--scheduler)")
+    Client, dask_as_completed = distributed.Client, distributed.as_completed
     _reach_scheduler(scheduler)
     try:
         client = Client(scheduler, timeout=SCHEDULER_TIMEOUT)
@@ -475,7 +475,7 @@ def run_batch(config: str | Path, specs: Sequence[RunSpec], out_dir: str | Path,
     todo = [s for s in specs if s.run_id not in records]
     result = BatchResult(out, [], resumed)
     bar = _progress_bar(progress, len(specs), resumed)
-    stream = None
+    stream: Generator[tuple[RunSpec, dict[str, Any]], None, None] | None = None
     try:
         if todo:
             stream = (_dask_results(fn, config, todo, str(run_dir), scheduler) if scheduler
@@ -564,8 +564,7 @@ def batch_command(config: str | Path, inputs: str | None = None, input_param: st
     windows: evaluation windows for every run ("A:B" specs); None: the graph's ``evaluate:`` section.
     run_function: replaces the default :class:`EvalRun` (``windows`` is then unused); for tests and studies.
 
-    Prints a one-paragraph summary (and each failure) and returns the :class:`BatchResult`; failed runs
-    do not raise. Raises :class:`BatchError` (a FusionkitError and a ValueError) for a bad plan: no file
+    Returns the :class:`BatchResult` (:func:`summary_text` says it in words); failed runs do not raise. Raises :class:`BatchError` (a FusionkitError and a ValueError) for a bad plan: no file
     matches, both or neither of inputs/seeds, bad seeds, a parameter not written NODE.PARAM.
     """
     if (inputs is None) == (seeds is None):
@@ -579,12 +578,15 @@ def batch_command(config: str | Path, inputs: str | None = None, input_param: st
 
         load_graph(config, Registry.load(), specs[0].overrides)
     fn = run_function if run_function is not None else EvalRun(tuple(windows) if windows else None)
-    result = run_batch(config, specs, out_dir, fn, workers=workers, scheduler=scheduler, progress=progress)
-    print(f"batch {config}: {len(specs)} runs, {len(result.ok)} ok, {len(result.failed)} failed, "
-          f"{result.resumed} resumed; results in {result.out_dir}")
-    for rec in result.failed:
-        print(f"  failed {rec['run_id']}: {rec['error']}")
+    return run_batch(config, specs, out_dir, fn, workers=workers, scheduler=scheduler, progress=progress)
+
+
+def summary_text(config: str | Path, result: BatchResult) -> str:
+    """What ``fusionkit batch`` prints: counts, where the results are, each failure, the across-runs table."""
+    lines = [f"batch {config}: {len(result.records)} runs, {len(result.ok)} ok, {len(result.failed)} failed, "
+             f"{result.resumed} resumed; results in {result.out_dir}"]
+    lines += [f"  failed {rec['run_id']}: {rec['error']}" for rec in result.failed]
     t3 = table3_across_runs(result.aggregates)
     if t3:
-        print(t3)
-    return result
+        lines.append(t3.rstrip("\n"))
+    return "\n".join(lines)

@@ -89,6 +89,10 @@ def exit_code(exc: BaseException) -> int:
     """The exit code the command line gives for ``exc``."""
     if isinstance(exc, KeyboardInterrupt):
         return EXIT_INTERRUPTED
-    if isinstance(exc, (ConfigError, PluginError, UsageError, SecurityError)):
+    if isinstance(exc, (ConfigError, PluginError, UsageError, SecurityError, MissingDependencyError)):
         return EXIT_USAGE
     return EXIT_FAILED
+
+
+class MissingDependencyError(FusionkitError):
+    """An optional dependency that a feature needs is not installed; names the extra that installs it."""

@@ -29,7 +29,7 @@ class TimeOrigin:
 
     def iso(self) -> str:
         sec, ns = divmod(int(self.unix_ns), 1_000_000_000)
-        stamp = _dt.datetime.fromtimestamp(sec, _dt.timezone.utc).strftime("%Y-%m-%dT%H:%M:%S")
+        stamp = _dt.datetime.fromtimestamp(sec, _dt.UTC).strftime("%Y-%m-%dT%H:%M:%S")
         return f"{stamp}.{ns:09d}Z"
 
     def as_dict(self) -> dict[str, object]:

@@ -1,7 +1,7 @@
 """Shared machinery of the Euler-angle estimators (``bplpo`` and ``ekf``): inputs, heading-aid selection,
 initialisation, outputs, and the small pieces of the per-step algorithm both filters use.
 
-Reference: /work/shared/design/bplpo-math.md, sections 1 and 5; the model is :mod:`fusionkit.models.ahrs`.
+Reference: docs/bplpo-math.md, sections 1 and 5; the model is :mod:`fusionkit.models.ahrs`.
 
 Ports (identical for both estimators)
 -------------------------------------
@@ -81,7 +81,7 @@ from ..math.rotations import euler_to_quat
 from ..models import ahrs
 from ..native import euler as native_euler
 from .. import native
-from ..node import Estimator, NodeContext, Param, Port
+from ..node import Estimator, NodeContext, Param, Port, default_params
 from ..records import ATTITUDE, Chunk, diagnostics_type, merge_order
 from ..units import STANDARD_GRAVITY
 
@@ -563,8 +563,8 @@ class EulerEstimator(Estimator):
         flags = out["flags"]
         s = self._in
         mask = ROW_GAP | ROW_INIT_NO_HEADING | (0 if s.guard_warned else FLAG_PITCH_GUARD)
-        hits = np.flatnonzero(flags & mask) if len(flags) else ()
-        for k in hits.tolist() if len(hits) else ():
+        hits = np.flatnonzero(flags & mask) if len(flags) else np.empty(0, dtype=np.intp)
+        for k in hits.tolist():
             f, t = int(flags[k]), float(out["t"][k])
             if f & ROW_INIT_NO_HEADING:
                 self._warn_no_heading(t)
@@ -606,16 +606,6 @@ class EulerEstimator(Estimator):
             "innovation": Chunk(INNOVATION, t, np.column_stack([nu, norm, aid])),
             "gain": Chunk(GAIN, t, gains),
         }
-
-
-def default_params(cls: type[EulerEstimator], **overrides: Any) -> dict[str, Any]:
-    """Every param of ``cls`` at its default, with ``overrides`` (for tests and scripts)."""
-    out = {p.name: p.default for p in cls.params}
-    unknown = set(overrides) - set(out)
-    if unknown:
-        raise KeyError(f"{cls.name}: unknown params {sorted(unknown)}; known: {sorted(out)}")
-    out.update(overrides)
-    return out
 
 
 __all__ = [

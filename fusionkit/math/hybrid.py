@@ -1,6 +1,6 @@
 """Hybrid functions: block-pulse functions times shifted Legendre polynomials.
 
-Reference: /work/shared/design/bplpo-math.md, section 2 (Keighobadi et al., ISA Transactions 2021,
+Reference: docs/bplpo-math.md, section 2 (Keighobadi et al., ISA Transactions 2021,
 section 3.3).
 
 On ``[0, tf)`` with ``N`` blocks of width ``h = tf / N`` and ``M`` Legendre orders::
@@ -69,7 +69,7 @@ def _check_horizon(name: str, value: Any) -> float:
     """Validate a horizon: a finite real number > 0."""
     if type(value) is float and 0.0 < value < math.inf:  # fast path, as in _check_count
         return value
-    if isinstance(value, bool) or not isinstance(value, Real) or not (math.isfinite(value) and value > 0):
+    if isinstance(value, bool) or not isinstance(value, Real) or not (math.isfinite(value) and float(value) > 0):
         raise ValueError(f"{name} must be a finite real number > 0, got {value!r}")
     return float(value)
 

@@ -54,7 +54,7 @@ def parse_timestamps_ns(path: Path) -> tuple[np.ndarray, int]:
             continue
         base, _, frac = s.partition(".")
         try:
-            stamp = _dt.datetime.strptime(base, "%Y-%m-%d %H:%M:%S").replace(tzinfo=_dt.timezone.utc)
+            stamp = _dt.datetime.strptime(base, "%Y-%m-%d %H:%M:%S").replace(tzinfo=_dt.UTC)
             if frac and not frac.isdigit():
                 raise ValueError
         except ValueError:

@@ -60,11 +60,12 @@ def runs(tmp_path_factory):
         streams: dict[str, list[Chunk]] = {}
         # a tap instead of the MCAP log keeps the test fast (the logger is tested elsewhere)
         summary = run_graph(g, registry, None, chunk_seconds=chunk, command=["test"],
-                            taps=[lambda topic, c: streams.setdefault(topic, []).append(c)])
+                            taps=[lambda topic, c: streams.setdefault(topic, []).append(c)])  # noqa: B023 (called in the loop)
         out[chunk] = (summary, {k: Chunk.concat(v) for k, v in streams.items()})
     return out
 
 
+@pytest.mark.slow
 def test_window_length_does_not_matter(runs):
     (_, a), (_, b) = runs[0.37], runs[7.0]
     for topic in ("/bias/gyro", "/bias/bias", "/course/heading", "/centri/accel", "/iron/mag", "/tilt/heading",

@@ -41,6 +41,8 @@ class SpinSource(Source):
         if p["backward_at"] >= 0:
             k = int(np.searchsorted(t, p["backward_at"]))
             tg[k] = tg[k - 1]
+        # 9.81, not STANDARD_GRAVITY: the committed first-format log (tests/fixtures/logs) was written by this
+        # source, and `fusionkit rerun` of it must reproduce it exactly
         accel = np.tile([0.0, 0.0, -9.81], (len(t), 1)) + 1e-2 * rng.standard_normal((len(t), 3))
         tm = np.arange(0.0, p["duration"], 1.0 / 37.0)
         q_m = euler_to_quat(0 * tm, 0 * tm, p["yaw_rate"] * tm)

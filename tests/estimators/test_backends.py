@@ -17,7 +17,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from fusionkit.estimators._euler_common import default_params
+from fusionkit.node import default_params
 from fusionkit.estimators.bplpo import BPLPOEstimator
 from fusionkit.estimators.ekf import EKFEstimator
 from fusionkit import native
@@ -189,6 +189,7 @@ def _yaml_params(extra: dict) -> str:
     return "".join(f", {k}: {v}" for k, v in extra.items())
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("est,extra", VARIANTS, ids=IDS)
 def test_sim_vehicle_graph_c_equals_numpy(est, extra, tmp_path):
     """The paper's simulated vehicle (rest alignment, then driving with GPS course and magnetometer)."""

@@ -13,6 +13,7 @@ from fusionkit.estimators.mekf import Mekf, inv_small
 from fusionkit.math import rotations as rot
 from fusionkit.node import NodeContext
 from fusionkit.records import ACCEL, GYRO, MAG, Chunk
+from fusionkit.units import STANDARD_GRAVITY
 
 from .quaternion_sim import BIAS, SETTLED, attitude_errors, clean_field_params, errors_deg, run, simulate
 
@@ -65,6 +66,7 @@ def test_bias_converges_to_the_injected_bias(tumbling, tumbling_run):
     assert not at_rest[turning[np.searchsorted(tumbling.t, st.t)]].any()
 
 
+@pytest.mark.slow
 def test_magnet_is_rejected_and_heading_stays_bounded(magnet_sim):
     node, out = run(Mekf, clean_field_params(Mekf), magnet_sim, 0.5)
     t, (tot, hd, inc) = attitude_errors(magnet_sim, out)
@@ -75,7 +77,7 @@ def test_magnet_is_rejected_and_heading_stays_bounded(magnet_sim):
     assert st.col("mag_rejected")[st.t > 20.0].max() == 0.0
     assert hd[t > SETTLED].max() < 5.0         # the ramp-up below the thresholds pulls a little
     assert inc[t > SETTLED].max() < 1.0
-    assert node.ctx.counters["mag_rejected"] > 0
+    assert node.ctx.counters["mag.rejected"] > 0
     # without rejection the same magnet pulls the heading far off: the test can fail
     _, out_off = run(Mekf, clean_field_params(Mekf, mag_norm_threshold=100.0, mag_dip_threshold=math.pi), magnet_sim, 0.5)
     _, (_, hd_off, _) = attitude_errors(magnet_sim, out_off)
@@ -116,11 +118,11 @@ def test_nan_taps_and_sustained_acceleration():
     node = Mekf(clean_field_params(Mekf), NodeContext("mekf"))
     out = node.process({"gyro": Chunk(GYRO, sim.t, gyr), "accel": Chunk(ACCEL, sim.t, acc),
                         "mag": Chunk(MAG, sim.t, sim.mag)}, sim.t[-1] + 1.0)
-    assert node.ctx.counters["nan_accel"] == 1 and node.ctx.counters["nan_gyro"] == 1
+    assert node.ctx.counters["accel.nan"] == 1 and node.ctx.counters["gyro.nan"] == 1
     st = out["status"]
     gated = st.col("accel_gated") > 0.5
     assert not gated[st.t < 15.0].any()                     # the tap is averaged out, not gated
-    assert gated[(st.t > 17.0) & (st.t < 19.0)].all() and node.ctx.counters["accel_gated"] > 100
+    assert gated[(st.t > 17.0) & (st.t < 19.0)].all() and node.ctx.counters["accel.gated"] > 100
     assert np.isfinite(out["attitude"].values).all()
     # one record per valid gyro sample once initialised (the first gyro sample precedes the first accel one)
     assert len(out["attitude"]) == len(sim.t) - 2
@@ -148,7 +150,7 @@ def test_magnetometer_at_its_own_rate():
 
 # ---- the pieces ----------------------------------------------------------------------------------
 
-S = QuaternionSettings.from_params(default_params(Mekf.params))
+S = QuaternionSettings.from_params(default_params(Mekf))
 
 
 def test_mekf_update_equals_textbook_kalman_update():
@@ -200,7 +202,7 @@ def test_rest_detector():
     for k in range(300):
         t = k * dt
         det.update_gyro(t, 0.01 + 0.002 * rng.standard_normal(3), dt, S)
-        det.update_accel(t, np.array([0, 0, -9.81]) + 0.02 * rng.standard_normal(3), dt, S)
+        det.update_accel(t, np.array([0, 0, -STANDARD_GRAVITY]) + 0.02 * rng.standard_normal(3), dt, S)
         if t < S.rest_min_time - dt:
             assert not det.at_rest(t, S)
     assert det.at_rest(t, S)
@@ -209,7 +211,7 @@ def test_rest_detector():
     det2 = RestDetector()                                                 # a constant 5 deg/s is not rest
     for k in range(300):
         det2.update_gyro(k * dt, np.full(3, 0.05), dt, S)
-        det2.update_accel(k * dt, np.array([0, 0, -9.81]), dt, S)
+        det2.update_accel(k * dt, np.array([0, 0, -STANDARD_GRAVITY]), dt, S)
     assert not det2.at_rest(3.0, S)
 
 

@@ -54,7 +54,7 @@ IDS = [f"{c.name}-{'-'.join(f'{k}{v}' for k, v in x.items()) or 'default'}" for 
 # ----------------------------------------------------------------------------------------------
 
 def _node(cls, backend, params=None, ctx=None, **kw):
-    p = dict(params) if params is not None else default_params(cls.params)
+    p = dict(params) if params is not None else default_params(cls)
     p.update(kw, backend=backend)
     node = cls(p, ctx or NodeContext(cls.name))
     assert backend == "auto" or node.backend == backend
@@ -130,7 +130,7 @@ def test_simulated_experiment_c_equals_numpy(cls, extra, with_mag, magnet_sim):
     # the run exercised what it is meant to: rest, motion, and (9D) the magnet's rejection
     assert st.col("rest").any() and not st.col("rest").all()
     if with_mag:
-        assert ctx_c.counters.get("mag_rejected", 0) > 50 and st.col("mag_available").any()
+        assert ctx_c.counters.get("mag.rejected", 0) > 50 and st.col("mag_available").any()
     else:
         assert not st.col("mag_available").any()
 
@@ -193,8 +193,8 @@ def test_input_rules_c_equals_numpy(cls, extra):
     assert not any(len(c) for c in node_c.process(late, 26.0).values())
     assert_same_outputs(a, b)
     assert ctx_n.counters == ctx_c.counters and ctx_n.warnings == ctx_c.warnings
-    for key in ("nan_gyro", "nan_accel", "nan_mag", "gyro_out_of_order", "accel_zero", "accel_gated",
-                "mag_degenerate"):
+    for key in ("gyro.nan", "accel.nan", "mag.nan", "gyro.out_of_order", "accel.zero", "accel.gated",
+                "mag.degenerate"):
         assert ctx_c.counters.get(key, 0) >= 1, key
 
 
@@ -277,7 +277,7 @@ def test_state_round_trip(cls, extra, magnet_sim):
 def test_c_gain_equals_lq_observer_gain(N, M, T, channels):
     """fkq_observer_gain against lq.observer_gain (structured and dense KKT) for the quaternion model."""
     rng = np.random.default_rng(N * 100 + M * 10 + len(channels))
-    params = default_params(QuaternionBplpo.params)
+    params = default_params(QuaternionBplpo)
     params.update(hybrid_order=M, hybrid_intervals=N)
     q = rot.quat_normalize(rng.standard_normal(4))
     omega = rng.standard_normal(3) * 2.0
@@ -301,7 +301,7 @@ def test_auto_is_c_when_available_and_c_refuses_bad_params():
     assert _node(QuaternionBplpo, "auto").backend == "c"
     assert _node(QuaternionBplpo, "numpy").backend == "numpy"
     with pytest.raises(ValueError, match="hybrid_order"):
-        qcore.make_params("bplpo_quaternion", {**default_params(QuaternionBplpo.params), "hybrid_order": 9})
+        qcore.make_params("bplpo_quaternion", {**default_params(QuaternionBplpo), "hybrid_order": 9})
 
 
 def test_output_layouts_are_the_records():
@@ -332,7 +332,7 @@ def _broad_inputs(path: Path, t0: float | None = None, t1: float | None = None, 
 def _parity_on(inputs, cls, extra, window=1.0):
     t_end = max(float(c.t[-1]) for c in inputs.values()) + window
     edges = np.append(np.arange(float(inputs["gyro"].t[0]), t_end, window), t_end)
-    params = {**default_params(cls.params), **extra}
+    params = {**default_params(cls), **extra}
     ctx_n, ctx_c = NodeContext("q"), NodeContext("q")
     a = _windows(_node(cls, "numpy", params, ctx_n), inputs, edges)
     b = _windows(_node(cls, "c", params, ctx_c), inputs, edges)

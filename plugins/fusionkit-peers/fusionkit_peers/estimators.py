@@ -36,8 +36,8 @@ import numpy as np
 from fusionkit.math.rotations import matrix_to_quat, quat_mul, quat_to_euler
 from fusionkit.node import Estimator, NodeContext, Param, Port
 from fusionkit.records import ATTITUDE, Chunk, merge_order
+from fusionkit.units import STANDARD_GRAVITY as G0
 
-G0 = 9.80665
 _SQ = math.sqrt(0.5)
 Q_ENU_TO_NED = np.array([0.0, _SQ, _SQ, 0.0])     # v_ned = [v_n, v_e, -v_u]: 180 deg about (x + y)/sqrt 2
 Q_NWU_TO_NED = np.array([0.0, 1.0, 0.0, 0.0])     # v_ned = [v_n, -v_w, -v_u]: 180 deg about x
@@ -99,7 +99,7 @@ class PeerEstimator(Estimator):
                 self._flush(out_t, out_q)
             v = chunks[name].values[row]
             if not np.isfinite(v).all():
-                self.ctx.count(f"nan_{name}")
+                self.ctx.count(f"{name}.nan")
                 continue
             if port == 0:
                 if self.dt is None and not math.isnan(self.t_gyro) and t > self.t_gyro:
