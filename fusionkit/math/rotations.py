@@ -17,7 +17,18 @@ from __future__ import annotations
 import warnings
 
 import numpy as np
-from scipy.spatial.transform import Rotation
+from typing import TYPE_CHECKING
+
+if TYPE_CHECKING:
+    from scipy.spatial.transform import Rotation
+
+
+def _R():
+    """scipy's Rotation, imported at the first conversion: a plugin listing loads no scipy (CLI start-up)."""
+    from scipy.spatial.transform import Rotation
+
+    return Rotation
+
 
 TWO_PI = 2.0 * np.pi
 
@@ -72,7 +83,7 @@ def _rotations(q) -> tuple[Rotation, np.ndarray, tuple[int, ...]]:
         raise ValueError(f"a quaternion has 4 components (w, x, y, z), not shape {q.shape}")
     flat = q.reshape(-1, 4)
     ok = np.isfinite(flat).all(axis=1) & (np.einsum("ij,ij->i", flat, flat) > 0)
-    return Rotation.from_quat(flat[ok][:, [1, 2, 3, 0]]), ok, q.shape[:-1]
+    return _R().from_quat(flat[ok][:, [1, 2, 3, 0]]), ok, q.shape[:-1]
 
 
 def _filled(values: np.ndarray, ok: np.ndarray, lead: tuple[int, ...], tail: tuple[int, ...]) -> np.ndarray:
@@ -101,7 +112,7 @@ def matrix_to_quat(R):
     R = np.asarray(R, float)
     flat = R.reshape(-1, 3, 3)
     ok = np.isfinite(flat).all(axis=(1, 2))
-    q = _xyzw_to_wxyz(Rotation.from_matrix(flat[ok]).as_quat()) if ok.any() else np.empty((0, 4))
+    q = _xyzw_to_wxyz(_R().from_matrix(flat[ok]).as_quat()) if ok.any() else np.empty((0, 4))
     return quat_canonical(_filled(q, ok, R.shape[:-2], (4,)))
 
 
@@ -109,7 +120,7 @@ def _euler(roll, pitch, heading) -> tuple[Rotation, np.ndarray, tuple[int, ...]]
     r, p, h = np.broadcast_arrays(*(np.asarray(a, float) for a in (roll, pitch, heading)))
     zyx = np.stack([h, p, r], axis=-1).reshape(-1, 3)
     ok = np.isfinite(zyx).all(axis=1)
-    return Rotation.from_euler("ZYX", zyx[ok]), ok, r.shape
+    return _R().from_euler("ZYX", zyx[ok]), ok, r.shape
 
 
 def euler_to_quat(roll, pitch, heading):
@@ -144,7 +155,7 @@ def rotvec_to_quat(rv):
     rv = np.asarray(rv, float)
     flat = rv.reshape(-1, 3)
     ok = np.isfinite(flat).all(axis=1)
-    return _filled(_xyzw_to_wxyz(Rotation.from_rotvec(flat[ok]).as_quat()), ok, rv.shape[:-1], (4,))
+    return _filled(_xyzw_to_wxyz(_R().from_rotvec(flat[ok]).as_quat()), ok, rv.shape[:-1], (4,))
 
 
 def quat_to_rotvec(q):
