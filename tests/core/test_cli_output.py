@@ -18,7 +18,7 @@ def broken_registry(monkeypatch):
         reg.errors.append(PluginError("entry point 'x' of distribution 'y': broken on purpose"))
         return reg
 
-    monkeypatch.setattr(cli.Registry, "load", load)
+    monkeypatch.setattr(Registry, "load", load)  # the class the CLI loads (imported where it is used)
 
 
 @pytest.mark.parametrize("argv,shown", [(["validate", "paper_test1"], True),
