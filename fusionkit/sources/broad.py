@@ -68,8 +68,9 @@ def broad_blocks(path: Path, rows: int):
         d = load_broad(path)
         n = d["imu_gyr"].shape[0]
         return n, d["sampling_rate"], ({k: d[k][a:b] for k in BROAD_FIELDS[:-1]} for a, b in row_blocks(n, rows))
-    import h5py
+    from ..optional import require
 
+    h5py = require("h5py", "reading a BROAD trial in HDF5 (.hdf5)")
     f = h5py.File(path, "r")
     try:
         for name in BROAD_FIELDS[:-1]:
