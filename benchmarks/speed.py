@@ -518,8 +518,9 @@ def main(argv: list[str] | None = None) -> None:
     L += ["## 5. Peak memory, one-hour recording at 286 Hz", "",
           f"A synthetic BROAD-format HDF5 trial of {mem['samples']:,} samples ({mem['hdf5_mb']:.0f} MB), graph "
           "`broad` source -> `tilt_heading` -> `ekf` (backend c), run by `python3 -m fusionkit run` in 1 s "
-          "windows. `ru_maxrss` of the child process (os.wait4). The `broad` source reads the whole "
-          f"trial at start (as every recorded source does); the MCAP log was {mem['mcap_mb']:.0f} MB.", "",
+          "windows. `ru_maxrss` of the child process (os.wait4). The `broad` source reads the trial in "
+          "blocks of `block_rows` rows (benchmarks/memory.py measures ten hours); the MCAP log was "
+          f"{mem['mcap_mb']:.0f} MB.", "",
           "| process | peak RSS MB | wall s |", "|---|---:|---:|"]
     for label, rss, wall in mem["rows"]:
         L.append(f"| {label} | {rss / 1024:.0f} | {wall:.1f} |")
@@ -530,10 +531,12 @@ def main(argv: list[str] | None = None) -> None:
           "--no-single-thread` (its own header states its machine, load and method):", ""]
     gain_body = re.sub(r"^#", "###", gain_md, flags=re.MULTILINE)
     L += [gain_body, ""]
-    # the sections other scripts write (speed_quaternion.py, log_speed.py): keep them
+    # the sections other scripts' results fill (speed_quaternion.py, log_speed.py, memory.py and
+    # cli_startup.py): keep them
     old = args.md.read_text() if args.md.exists() else ""
     for begin, end in (("<!-- quaternion:begin -->", "<!-- quaternion:end -->"),
-                       ("<!-- log-overhead:start -->", "<!-- log-overhead:end -->")):
+                       ("<!-- log-overhead:start -->", "<!-- log-overhead:end -->"),
+                       ("<!-- memory-startup:begin -->", "<!-- memory-startup:end -->")):
         if begin in old and end in old:
             L += ["", old[old.index(begin):old.index(end) + len(end)]]
     args.md.write_text("\n".join(L))

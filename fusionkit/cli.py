@@ -17,9 +17,9 @@ from pathlib import Path
 
 from . import __version__
 from .errors import EXIT_FAILED, EXIT_INTERRUPTED, EXIT_USAGE, FusionkitError, NodeRunError, UsageError, exit_code
-from .graph import describe_port, load_graph
-from .node import REQUIRED
-from .plugins import Registry
+
+# Everything else is imported inside the command that needs it: `fusionkit --version` loads no numpy,
+# and `fusionkit plugins` no scipy, h5py, mcap or matplotlib (tests/test_cli_startup.py checks it).
 
 
 log = logging.getLogger("fusionkit")
@@ -63,7 +63,9 @@ def _setup_logging(args) -> None:
     pyw.setLevel(level)
 
 
-def _registry(args) -> Registry:
+def _registry(args):
+    from .plugins import Registry
+
     reg = Registry.load(disabled=args.disable or ())
     for err in reg.errors:
         log.warning("%s", err)
@@ -83,6 +85,7 @@ def _config(arg: str) -> Path:
 
 
 def cmd_run(args) -> int:
+    from .graph import load_graph
     from .runtime import run_graph
 
     reg = _registry(args)
@@ -160,6 +163,8 @@ def cmd_rerun(args) -> int:
 
 
 def cmd_validate(args) -> int:
+    from .graph import load_graph
+
     reg = _registry(args)
     graph = load_graph(_config(args.config), reg, args.set or ())
     print(f"{args.config}: ok ({len(graph.nodes)} nodes: {' -> '.join(graph.order)})")
@@ -167,6 +172,8 @@ def cmd_validate(args) -> int:
 
 
 def _fmt_default(p) -> str:
+    from .node import REQUIRED
+
     if p.default is REQUIRED:
         return "(required)"
     return json.dumps(p.default) if not isinstance(p.default, str) else p.default
@@ -175,6 +182,8 @@ def _fmt_default(p) -> str:
 def cmd_plugins(args) -> int:
     reg = _registry(args)
     if args.name:
+        from .graph import describe_port  # (and yaml) only to describe one plugin
+
         try:
             info = reg.get(args.name)
         except KeyError as exc:
@@ -240,9 +249,19 @@ def cmd_log_info(args) -> int:
 
 
 def cmd_log_export(args) -> int:
+    if args.ros2:
+        from .ros2 import export_ros2
+
+        counts = export_ros2(args.log, args.output, frame_id=args.frame_id, topics=args.topic or None)
+        print(f"wrote {args.output}: "
+              + ", ".join(f"{t} ({n} geometry_msgs/QuaternionStamped)" for t, n in counts.items()))
+        return 0
+    if not args.topic or len(args.topic) != 1:
+        raise UsageError("log export: give one --topic (the stream to write as CSV or Parquet), or --ros2 "
+                             "(the attitudes as ROS 2 messages)")
     from .log.export import export
 
-    out = export(args.log, args.topic, args.output, fmt=args.format,
+    out = export(args.log, args.topic[0], args.output, fmt=args.format,
                  on_corrupt="skip" if args.skip_damaged else "raise")
     print(f"wrote {out}")
     return 0
@@ -299,6 +318,7 @@ def cmd_schema(args) -> int:
 def cmd_export_fmu(args) -> int:
     from .fmu.export import ExportError
     from .fmu.from_graph import export_from_graph
+    from .graph import load_graph
 
     reg = _registry(args)
     graph = load_graph(_config(args.config), reg, args.set or ())
@@ -379,12 +399,17 @@ def build_parser() -> argparse.ArgumentParser:
     q.add_argument("log")
     q.add_argument("--skip-damaged", action="store_true", help="list what is readable in a log with damaged chunks")
     q.set_defaults(func=cmd_log_info)
-    q = lsub.add_parser("export", help="one stream of a log to CSV or Parquet")
+    q = lsub.add_parser("export", help="one stream of a log to CSV or Parquet, or its attitudes as ROS 2 messages")
     q.add_argument("log")
-    q.add_argument("--topic", required=True, help="the stream, e.g. /mekf/attitude (see `fusionkit log info`)")
-    q.add_argument("-o", "--output", required=True, help="FILE.csv or FILE.parquet")
+    q.add_argument("--topic", action="append",
+                   help="the stream, e.g. /mekf/attitude (see `fusionkit log info`); with --ros2: only these "
+                        "attitude topics (repeatable; default all)")
+    q.add_argument("-o", "--output", required=True, help="FILE.csv or FILE.parquet; with --ros2 the bag, FILE.mcap")
     q.add_argument("--format", choices=("csv", "parquet"), help="default: from the output's suffix")
     q.add_argument("--skip-damaged", action="store_true", help="export what is readable from a damaged log")
+    q.add_argument("--ros2", action="store_true",
+                   help="every attitude as geometry_msgs/QuaternionStamped, base_link (FLU) relative to ENU")
+    q.add_argument("--frame-id", default="map", help="with --ros2: header.frame_id of the ENU world frame")
     q.set_defaults(func=cmd_log_export)
 
     p = add("eval", help="each estimator's attitude error against the reference of a run log")

@@ -26,7 +26,7 @@ def test_every_example_is_listed_in_the_readme_and_tested():
     readme = (EXAMPLES / "README.md").read_text()
     examples = sorted(p.name for p in EXAMPLES.iterdir() if p.name != "README.md" and not p.name.startswith((".", "__")))
     tested = {"run_from_python.py", "plugin_distribution", "broad_vs_vqf.py", "fmu_cosimulation.py",
-              "mag_calibration.py",
+              "mag_calibration.py", "ros2_bag",
               "online"}  # online/rehearse.py runs in tests/online (it needs their pseudo-terminal harness)
     assert set(examples) == tested
     for name in examples:
@@ -87,3 +87,14 @@ def test_mag_calibration():
     raw, cal = out.split("|m| = ")[1].split(" uT raw, ")
     raw_sd, cal_sd = float(raw.split("+- ")[1]), float(cal.split("+- ")[1].split(" uT")[0])
     assert cal_sd < 1.2 * raw_sd  # out of sample the calibrated field is no less constant than the raw one
+
+
+def test_ros2_bag(tmp_path):
+    bag = tmp_path / "drive.mcap"
+    run(sys.executable, str(EXAMPLES / "ros2_bag" / "make_bag.py"), str(bag))
+    cli = [sys.executable, "-m", "fusionkit"]
+    out = run(*cli, "run", str(EXAMPLES / "ros2_bag" / "graph.yaml"), "-q", "-o", str(tmp_path / "run.mcap"),
+              "--set", f"bag.path={bag}")
+    assert "ekf" in out
+    out = run(*cli, "log", "export", str(tmp_path / "run.mcap"), "--ros2", "-o", str(tmp_path / "att.mcap"))
+    assert "/ekf/attitude (2950 geometry_msgs/QuaternionStamped)" in out

@@ -13,8 +13,9 @@ def fusionkit_sources():
     from .csv_source import CsvSource
     from .kitti import KittiOxtsSource
     from .ulog import ULogSource
-    from .serial_source import SerialSource, UdpSource
     from .nmea import NmeaSource
+    from .ros2_bag import Ros2BagSource
+    from .serial_source import SerialSource, UdpSource
 
-    return [McapSource, SimVehicle, SimHandheld, CsvSource, BroadSource, KittiOxtsSource, ULogSource, SerialSource,
-            UdpSource, NmeaSource]
+    return [McapSource, SimVehicle, SimHandheld, CsvSource, BroadSource, KittiOxtsSource, ULogSource,
+            Ros2BagSource, SerialSource, UdpSource, NmeaSource]
