@@ -153,7 +153,8 @@ def cmd_export_fmu(args) -> int:
     reg = _registry(args)
     graph = load_graph(args.config, reg, args.set or ())
     try:
-        path = export_from_graph(graph, args.node, fmi_version=args.fmi, output=Path(args.output), log=args.log)
+        path = export_from_graph(graph, args.node, fmi_version=args.fmi, output=Path(args.output), log=args.log,
+                                 stop_time=args.stop_time, step_size=args.step_size)
     except (ExportError, ValueError) as exc:
         raise FusionkitError(f"export-fmu: {exc}") from None
     print(f"wrote {path}")
@@ -229,6 +230,10 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--fmi", type=int, choices=(2, 3), default=2)
     p.add_argument("-o", "--output", required=True)
     p.add_argument("--log", help="a run log of this graph: the calibrations fitted in it go into the FMU")
+    p.add_argument("--stop-time", type=float, metavar="S",
+                   help="the default experiment's stop time, s (default: the log's duration plus one step)")
+    p.add_argument("--step-size", type=float, default=0.02, metavar="S",
+                   help="the default experiment's communication step, s (default 0.02)")
     with_set(p)
     p.set_defaults(func=cmd_export_fmu)
     return ap

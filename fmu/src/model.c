@@ -12,7 +12,7 @@
 
 #include "fk_variables.h"
 
-#define FK_SNAPSHOT_MAGIC 0x464b5331u /* "FKS1" */
+#define FK_SNAPSHOT_MAGIC 0x464b5332u /* "FKS2" */
 
 const char *fk_state_name(int state)
 {
@@ -134,6 +134,45 @@ static void update_outputs(fk_model_data *d, const drive_row *row)
     d->y.aid = (int)row->innovation[5];
     /* the driver's norm is NaN on a row without innovations (the initial row); an FMU output stays finite */
     d->y.innovation_norm = isfinite(row->innovation[4]) ? row->innovation[4] : 0.0;
+    d->y.estimate_time = row->t;
+}
+
+/* An aid whose valid flag is set must have finite values (NaN is accepted only while the flag is false). */
+static int check_aids(const fk_model_data *d, char *msg, size_t size)
+{
+    if (d->u.gps_valid && !(isfinite(d->u.gps_course) && isfinite(d->u.gps_speed))) {
+        snprintf(msg, size, "gps_valid is true but gps_course = %g, gps_speed = %g (give finite values, or "
+                 "set gps_valid false)", d->u.gps_course, d->u.gps_speed);
+        return 0;
+    }
+    if (d->u.heading_aid_valid && !isfinite(d->u.heading_aid)) {
+        snprintf(msg, size, "heading_aid_valid is true but heading_aid = %g (give a finite heading, or set "
+                 "heading_aid_valid false)", d->u.heading_aid);
+        return 0;
+    }
+    return 1;
+}
+
+/* The inputs as the node's port samples stamped t (the convention of fusionkit/fmu/variables.py). What the
+ * FMU adds lies before the ports, as the calibrators do in a pipeline: a GPS course counts as valid when
+ * gps_valid and gps_speed >= min_gps_speed (gps_course calibrator); the magnetometer port carries the
+ * external heading_aid when heading_aid_valid, else the calibrated, tilt-compensated magnetometer heading
+ * (tilt_heading), when use_magnetometer and the field is finite and has a horizontal part; the gyro bias
+ * port carries the calibration's. */
+static int consume_inputs(fk_instance *m, double t, drive_row *row, int *emitted, double *failed_t)
+{
+    fk_model_data *d = &m->d;
+    const double gps[2] = {d->u.gps_course, (d->u.gps_valid && d->u.gps_speed >= d->cal.min_gps_speed) ? 1.0 : 0.0};
+    double mag2[2] = {NAN, 1.0}, mh;
+    const double *mag = NULL;
+    if (d->u.heading_aid_valid) {
+        mag2[0] = d->u.heading_aid;
+        mag = mag2;
+    } else if (d->use_magnetometer && fk_mag_heading(&d->cal, d->u.mag, d->u.accel, &mh)) {
+        mag2[0] = mh;
+        mag = mag2;
+    }
+    return drive_instant(m, t, d->u.accel, gps, mag, d->cal.gyro_bias, d->u.gyro, row, emitted, failed_t);
 }
 
 /* ------------------------------------------------------------------------------------------ */
@@ -218,22 +257,24 @@ fk_fmi_status fk_enter_initialization(fk_instance *m, double start_time)
 fk_fmi_status fk_exit_initialization(fk_instance *m)
 {
     char msg[256];
-    if (!check_model_data(&m->d, msg, sizeof msg)) {
+    if (!check_model_data(&m->d, msg, sizeof msg) || !check_aids(&m->d, msg, sizeof msg)) {
         LOG_ERROR(m, "exitInitializationMode: %s", msg);
         return FK_S_ERROR;
     }
-    /* the driver initialises at its first gyro sample (initial = "given"): the one of the start time */
+    /* the inputs set before this call are the samples of the start time; the driver initialises at their
+     * gyro sample (initial = "given") after taking the others, as the node does at its first time stamp */
     drive_row row;
     int emitted = 0;
     double failed_t = NAN;
     fk_drive_init(&m->d.drive);
     m->d.steps = 0;
-    int st = drive_instant(m, m->d.time, NULL, NULL, NULL, NULL, m->d.u.gyro, &row, &emitted, &failed_t);
+    int st = consume_inputs(m, m->d.time, &row, &emitted, &failed_t);
     if (st != FK_OK || !emitted) {
         LOG_ERROR(m, "exitInitializationMode: the estimator did not start (%s)", fk_status_text(st));
         return FK_S_ERROR;
     }
     update_outputs(&m->d, &row);
+    m->d.consumed = 1;
     m->state = FK_ST_STEP;
     return FK_S_OK;
 }
@@ -255,12 +296,11 @@ fk_fmi_status fk_reset(fk_instance *m)
 /* the co-simulation step                                                                      */
 /* ------------------------------------------------------------------------------------------ */
 
-/* The step's inputs become the samples of the node's ports at t + h, then the core's driver runs (paper
- * Eq. 9 and everything else as in the Python node). What the FMU adds lies before the ports, as the
- * calibrators do in a pipeline: a GPS course counts as valid when gps_valid and gps_speed >=
- * min_gps_speed (gps_course calibrator); the magnetometer port carries the external heading_aid when
- * heading_aid_valid, else the calibrated, tilt-compensated magnetometer heading (tilt_heading), when
- * use_magnetometer and the field has a horizontal part; the gyro bias port carries the calibration's. */
+/* doStep(t, h): the inputs set at communication point t are the sensor samples stamped t. Unless they went
+ * in already (the start time's, in exitInitializationMode), the core's driver takes them as the node's port
+ * samples at t (paper Eq. 9 and everything else as in the Python node): the driver's step from the previous
+ * samples to t, with the rate sampled at t. The outputs after the call are the estimate at t
+ * (estimate_time = t), read at communication point t + h. */
 fk_fmi_status fk_do_step(fk_instance *m, double t, double h)
 {
     fk_model_data *d = &m->d;
@@ -273,36 +313,35 @@ fk_fmi_status fk_do_step(fk_instance *m, double t, double h)
         LOG_ERROR(m, "doStep: currentCommunicationPoint %.17g differs from the FMU's time %.17g", t, d->time);
         return FK_S_ERROR;
     }
-    if (!check_model_data(d, msg, sizeof msg)) {
-        LOG_ERROR(m, "doStep: %s", msg);
+    if (!check_model_data(d, msg, sizeof msg) || !check_aids(d, msg, sizeof msg)) {
+        LOG_ERROR(m, "doStep at t = %g s: %s", t, msg);
         return FK_S_ERROR;
     }
-    const double t_end = t + h;
-    const double gps[2] = {d->u.gps_course, (d->u.gps_valid && d->u.gps_speed >= d->cal.min_gps_speed) ? 1.0 : 0.0};
-    double mag2[2] = {NAN, 1.0}, mh;
-    const double *mag = NULL;
-    if (d->u.heading_aid_valid) {
-        mag2[0] = d->u.heading_aid;
-        mag = mag2;
-    } else if (d->use_magnetometer && fk_mag_heading(&d->cal, d->u.mag, d->u.accel, &mh)) {
-        mag2[0] = mh;
-        mag = mag2;
+    if (!d->consumed) {
+        fk_model_data saved = *d;   /* restored if the step fails */
+        drive_row row;
+        int emitted = 0;
+        double failed_t = NAN;
+        int st = consume_inputs(m, t, &row, &emitted, &failed_t);
+        if (st != FK_OK || !emitted) {
+            *d = saved;
+            LOG_ERROR(m, "doStep at t = %g s: the estimator step failed (%s); reset the FMU or restore a state", t,
+                      st != FK_OK ? fk_status_text(st) : "no output");
+            m->state = FK_ST_ERROR;
+            return FK_S_ERROR;
+        }
+        update_outputs(d, &row);
+        d->steps++;
     }
-    fk_model_data saved = *d;   /* restored if the step fails */
-    drive_row row;
-    int emitted = 0;
-    double failed_t = NAN;
-    int st = drive_instant(m, t_end, d->u.accel, gps, mag, d->cal.gyro_bias, d->u.gyro, &row, &emitted, &failed_t);
-    if (st != FK_OK || !emitted) {
-        *d = saved;
-        LOG_ERROR(m, "doStep at t = %g s: the estimator step failed (%s); reset the FMU or restore a state", t,
-                  st != FK_OK ? fk_status_text(st) : "no output");
-        m->state = FK_ST_ERROR;
-        return FK_S_ERROR;
+    d->time = t + h;
+    d->consumed = 0;
+    if (h > d->max_dt) {
+        /* the driver's gap rule (the node's gyro.gap): the next samples' interval is clipped to max_dt */
+        fk_log(m, FK_S_WARNING, "logStatusWarning",
+               "doStep at t = %g s: communicationStepSize %g s is longer than max_dt = %g s; the filter "
+               "integrates the samples of t + h = %g s over max_dt only (a gap)", t, h, d->max_dt, t + h);
+        return FK_S_WARNING;
     }
-    update_outputs(d, &row);
-    d->time = t_end;
-    d->steps++;
     return FK_S_OK;
 }
 
@@ -352,6 +391,7 @@ DEFINE_GET(fk_get_boolean, int, boolean_ref, "Boolean")
 /* whether a variable of `kind` may be set in `state` */
 static int settable(fk_instance *m, const char *f, const char *name, int kind)
 {
+    if (kind == FK_AID_INPUT) kind = FK_INPUT;
     if (kind == FK_OUTPUT || kind == FK_INDEPENDENT) {
         LOG_ERROR(m, "%s: %s is %s and cannot be set", f, name, kind == FK_OUTPUT ? "an output" : "the independent variable");
         return 0;
@@ -401,7 +441,8 @@ static int settable(fk_instance *m, const char *f, const char *name, int kind)
         return FK_S_OK;                                                                            \
     }
 
-DEFINE_SET(fk_set_real, double, real_ref, "Real/Float64", isfinite(v[i]), "%g (not finite)", v[i])
+DEFINE_SET(fk_set_real, double, real_ref, "Real/Float64", isfinite(v[i]) || (kind == FK_AID_INPUT && isnan(v[i])),
+           "%g (not finite)", v[i])
 DEFINE_SET(fk_set_integer, int, integer_ref, "Integer/Int32", 1, "%d", v[i])
 DEFINE_SET(fk_set_boolean, int, boolean_ref, "Boolean", (v[i] == 0 || v[i] == 1), "%d (not 0 or 1)", v[i])
 

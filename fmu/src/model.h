@@ -28,7 +28,8 @@ typedef enum {
 } fk_fmi_state;
 
 /* variable access kinds (the tables of fk_variables.h) */
-enum { FK_FIXED = 0, FK_TUNABLE = 1, FK_INPUT = 2, FK_OUTPUT = 3, FK_INDEPENDENT = 4 };
+enum { FK_FIXED = 0, FK_TUNABLE = 1, FK_INPUT = 2, FK_OUTPUT = 3, FK_INDEPENDENT = 4,
+       FK_AID_INPUT = 5 /* an input that may be NaN: an aid value while its valid flag is false, or no magnetometer */ };
 
 /* Everything a checkpoint (get/set FMU state) saves. */
 typedef struct fk_model_data {
@@ -46,9 +47,11 @@ typedef struct fk_model_data {
     } u;                     /* inputs */
     struct {
         double roll, pitch, heading, q[4], innovation_norm;
+        double estimate_time;   /* s, the stamp of the samples the outputs belong to */
         int aid;
     } y;                     /* outputs */
     double time;             /* s */
+    int consumed;            /* the inputs of communication point `time` went into the estimate */
     fk_drive_state drive;    /* the core's driver (fk_drive): input handling and Eq. 9 between steps */
     long steps;
 } fk_model_data;

@@ -12,6 +12,7 @@ fmpy when fmpy is installed.
 from __future__ import annotations
 
 import hashlib
+import math
 import os
 import platform
 import shutil
@@ -113,7 +114,8 @@ def compile_library(sources: Path, out: Path, compiler: str | None = None) -> No
 
 
 def export_fmu(estimator: str, params: Mapping[str, Any], calibration: Mapping[str, Any] | None,
-               fmi_version: int, output: Path | str, *, validate: bool = True, step_size: float = 0.02) -> Path:
+               fmi_version: int, output: Path | str, *, validate: bool = True, step_size: float = 0.02,
+               stop_time: float | None = None) -> Path:
     """Build the FMU of ``estimator`` ("ekf" or "bplpo") and return its path.
 
     params: the estimator node's params (plugin names and canonical units; missing ones take the
@@ -123,7 +125,9 @@ def export_fmu(estimator: str, params: Mapping[str, Any], calibration: Mapping[s
     calibrations applied inside the FMU (:data:`fusionkit.fmu.variables.CALIBRATION_DEFAULTS`: gyro_bias,
     hard_iron, soft_iron, swing, min_gps_speed, use_magnetometer), or None for identity. fmi_version: 2
     or 3. output: the .fmu file to write. validate: run ``fmpy.validate_fmu`` and raise on any problem
-    (skipped if fmpy is not installed). step_size: the default experiment's step, s.
+    (skipped if fmpy is not installed). step_size: the default experiment's step, s. stop_time: the
+    default experiment's stop time, s (importers such as fmpy and fmusim stop at 1 s without one; for a
+    recording of duration D use D + step_size, the step that reports the last sample's estimate).
     """
     output = Path(output)
     if estimator not in ("ekf", "bplpo"):
@@ -135,7 +139,12 @@ def export_fmu(estimator: str, params: Mapping[str, Any], calibration: Mapping[s
     desc = f"fusionkit {estimator} attitude and heading estimator (FMI {fmi_version}.0 co-simulation)"
     provisional = [md.render_fmi2(vs, identifier, "{0}", desc, step_size, "2000-01-01T00:00:00Z")]
     token = _token(identifier + str(fmi_version), provisional)
-    xml = (md.render_fmi2 if fmi_version == 2 else md.render_fmi3)(vs, identifier, token, desc, step_size)
+    if stop_time is not None and not (math.isfinite(stop_time) and stop_time > 0.0):
+        raise ExportError(f"stop_time must be a finite time > 0 s, got {stop_time!r}")
+    if not (math.isfinite(step_size) and step_size > 0.0):
+        raise ExportError(f"step_size must be a finite time > 0 s, got {step_size!r}")
+    xml = (md.render_fmi2 if fmi_version == 2 else md.render_fmi3)(vs, identifier, token, desc, step_size,
+                                                                    stop_time=stop_time)
     header = md.render_c_header(vs, identifier, token, fmi_version)
     folder = platform_folder(fmi_version)
 

@@ -112,8 +112,13 @@ def calibration_of(graph: Graph, node: str, log: str | Path | None = None) -> di
     return cal
 
 
-def export_from_graph(graph: Graph, node: str, fmi_version: int, output: Path, log: str | Path | None = None) -> Path:
-    """Export the estimator node ``node`` of ``graph`` as an FMU (see :func:`fusionkit.fmu.export.export_fmu`)."""
+def export_from_graph(graph: Graph, node: str, fmi_version: int, output: Path, log: str | Path | None = None,
+                      stop_time: float | None = None, step_size: float = 0.02) -> Path:
+    """Export the estimator node ``node`` of ``graph`` as an FMU (see :func:`fusionkit.fmu.export.export_fmu`).
+
+    The default experiment stops at ``stop_time`` if given, else, with a log, after the run's duration (the
+    node's first to last estimate) plus one ``step_size``: the step that reports the last sample's estimate.
+    """
     if node not in graph.nodes:
         raise FusionkitError(f"the graph has no node {node!r} (nodes: {', '.join(graph.nodes)})")
     spec = graph.nodes[node]
@@ -126,22 +131,28 @@ def export_from_graph(graph: Graph, node: str, fmi_version: int, output: Path, l
 
     euler = {p.name for p in BPLPOEstimator.params} if spec.plugin.name == "bplpo" else set(spec.params)
     params = {k: v for k, v in spec.params.items() if k in euler}
+    att = _attitude(log, node) if log is not None else None
     if params.get("initial") == "rest":
         # the FMU has no alignment window: it starts where the Python estimator's alignment ended
-        start = _first_attitude(log, node) if log is not None else None
+        start = [float(x) for x in att.values[0, :3]] if att is not None else None
         if start is None:
             warnings.warn(f"node {node!r} aligns at rest; the FMU starts from initial_attitude "
                           f"{params['initial_attitude']} (pass --log to start from the run's alignment)")
         else:
             params["initial_attitude"] = start
         params["initial"] = "given"
-    return export_fmu(spec.plugin.name, params, calibration_of(graph, node, log), fmi_version, output)
+    if stop_time is None and att is not None:
+        stop_time = float(att.t[-1] - att.t[0]) + step_size
+    if stop_time is None:
+        warnings.warn("the FMU's default experiment has no stop time (importers such as fmpy stop at 1 s); "
+                      "pass --stop-time S or --log RUN.mcap")
+    return export_fmu(spec.plugin.name, params, calibration_of(graph, node, log), fmi_version, output,
+                      stop_time=stop_time, step_size=step_size)
 
 
-def _first_attitude(log: str | Path, node: str) -> list[float] | None:
+def _attitude(log: str | Path, node: str):
+    """The node's attitude records in the log (a Chunk), or None if it has none."""
     from ..mcaplog import read_streams
 
     att = read_streams(log, [f"/{node}/attitude"]).get(f"/{node}/attitude")
-    if att is None or not len(att):
-        return None
-    return [float(x) for x in att.values[0, :3]]
+    return att if att is not None and len(att) else None

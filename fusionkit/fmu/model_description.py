@@ -65,8 +65,13 @@ def _log_xml(fmi: int) -> str:
     return "\n".join(lines) + "\n"
 
 
+def _default_experiment(step_size: float, stop_time: float | None) -> str:
+    stop = "" if stop_time is None else f' stopTime="{_num(stop_time)}"'
+    return f'  <DefaultExperiment startTime="0.0"{stop} stepSize="{_num(step_size)}"/>\n'
+
+
 def render_fmi2(vs: Sequence[Variable], model_identifier: str, token: str, description: str,
-                step_size: float = 0.02, generation_time: str | None = None) -> str:
+                step_size: float = 0.02, generation_time: str | None = None, stop_time: float | None = None) -> str:
     """modelDescription.xml for FMI 2.0 co-simulation."""
     stamp = generation_time or _generation_stamp()
     out = ['<?xml version="1.0" encoding="UTF-8"?>',
@@ -79,7 +84,7 @@ def render_fmi2(vs: Sequence[Variable], model_identifier: str, token: str, descr
     out += [f'      <File name="{f}"/>' for f in SOURCE_FILES]
     out += ["    </SourceFiles>", "  </CoSimulation>"]
     text = "\n".join(out) + "\n" + _units_xml(vs) + _log_xml(2)
-    text += f'  <DefaultExperiment startTime="0.0" stepSize="{_num(step_size)}"/>\n  <ModelVariables>\n'
+    text += _default_experiment(step_size, stop_time) + "  <ModelVariables>\n"
     index = {}
     for i, v in enumerate(vs, start=1):
         index[v.vr] = i
@@ -100,7 +105,7 @@ _FMI3_TYPE = {"Real": "Float64", "Integer": "Int32", "Boolean": "Boolean"}
 
 
 def render_fmi3(vs: Sequence[Variable], model_identifier: str, token: str, description: str,
-                step_size: float = 0.02, generation_time: str | None = None) -> str:
+                step_size: float = 0.02, generation_time: str | None = None, stop_time: float | None = None) -> str:
     """modelDescription.xml for FMI 3.0 co-simulation."""
     stamp = generation_time or _generation_stamp()
     text = ('<?xml version="1.0" encoding="UTF-8"?>\n'
@@ -111,7 +116,7 @@ def render_fmi3(vs: Sequence[Variable], model_identifier: str, token: str, descr
             'canGetAndSetFMUState="true" canSerializeFMUState="true" hasEventMode="false" '
             'providesIntermediateUpdate="false" canReturnEarlyAfterIntermediateUpdate="false"/>\n')
     text += _units_xml(vs) + _log_xml(3)
-    text += f'  <DefaultExperiment startTime="0.0" stepSize="{_num(step_size)}"/>\n  <ModelVariables>\n'
+    text += _default_experiment(step_size, stop_time) + "  <ModelVariables>\n"
     for v in vs:
         unit = f" unit={quoteattr(v.unit)}" if v.unit and v.type == "Real" else ""
         text += (f"    <{_FMI3_TYPE[v.type]} name={quoteattr(v.name)} valueReference=\"{v.vr}\" "

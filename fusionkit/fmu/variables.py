@@ -12,19 +12,25 @@ the FMI "structured" naming convention, 1-based). Enumerated params are Integer 
 ``gain_refresh`` 0 step, 1 every_k, 2 attitude_change. Value references are stable: they depend on the
 position in this list only, never on the estimator or the params.
 
-Semantics of a co-simulation step ``doStep(t, h)`` (see fmu/src/model.c): the inputs set before the call are
-the sensor samples the step consumes (the Python driver's sample at the end of the step), the step size
-is ``dt = min(h, max_dt)``, and the outputs are the estimate at ``t + h``. So the Python driver's run on
-samples ``t_0, t_1, ...`` (initialised at ``t_0``) is reproduced by feeding the sample of ``t_k+1`` at the
-communication point ``t_k``. The step runs the core's driver ``fk_drive``, the one the estimator node's
-``backend: c`` runs, on the step's inputs as the node's port samples at ``t + h``: so the heading-aid
-selection (paper Eq. 9), ``aid_timeout``, ``max_dt`` and the bias handling are the node's. What the FMU adds
-lies before the ports, as calibrators do in a pipeline: ``gps_heading`` is the GPS course, valid when
-``gps_valid`` and ``gps_speed >= min_gps_speed``; ``mag_heading`` is the external ``heading_aid`` when
-``heading_aid_valid``, else the calibrated magnetometer heading (when ``use_magnetometer`` and the field
-has a horizontal part); ``gyro_bias`` is the calibration's. Every Real input must be finite (NaN is refused
-with an error), also while its valid flag is
-false.
+Input convention (what an importer's input file means; fmu/src/model.c): the inputs set at communication
+point ``t`` are the sensor samples stamped ``t``, so an input file that lists each sample at its own time
+stamp (fmpy's and fmusim's input files) reproduces the Python node's run on those samples. The inputs set
+before ``exitInitializationMode`` are the samples of the start time (the driver initialises there, with
+``initial_attitude``); ``doStep(t, h)`` takes the inputs set at ``t`` as the node's port samples stamped
+``t`` (the driver's step from the previous samples to ``t``, with the rate sampled at ``t``, as the node
+integrates), except at the start time, whose samples went in already. The outputs read at ``t + h`` are the
+estimate at ``t``, and ``estimate_time`` says so: the Python node's row of time ``T`` is the FMU's output
+whose ``estimate_time`` is ``T``, one communication step after ``T``. So stopping at ``t_last + h`` reports
+the estimate of the last sample. A ``doStep`` with ``h > max_dt`` returns a warning: the next samples'
+interval is clipped to ``max_dt`` (the node's gap rule). The step runs the core's driver ``fk_drive``, the
+one the estimator node's ``backend: c`` runs, so the heading-aid selection (paper Eq. 9), ``aid_timeout``,
+``max_dt`` and the bias handling are the node's. What the FMU adds lies before the ports, as calibrators do
+in a pipeline: ``gps_heading`` is the GPS course, valid when ``gps_valid`` and ``gps_speed >=
+min_gps_speed``; ``mag_heading`` is the external ``heading_aid`` when ``heading_aid_valid``, else the
+calibrated magnetometer heading (when ``use_magnetometer`` and the field is finite and has a horizontal
+part); ``gyro_bias`` is the calibration's. ``gyro`` and ``accel`` must be finite; ``gps_course``,
+``gps_speed`` and ``heading_aid`` may be NaN while their valid flag is false (a step with the flag true and
+a NaN value is refused), and a NaN ``mag`` means no magnetometer sample.
 """
 
 from __future__ import annotations
@@ -69,6 +75,8 @@ class Variable:
     start: float | int | bool | None
     unit: str = ""
     description: str = ""
+    nan_ok: bool = False
+    """an input that may be NaN (an aid while its valid flag is false)"""
 
     def __post_init__(self) -> None:
         if self.type not in TYPES or self.causality not in CAUSALITIES or self.variability not in VARIABILITIES:
@@ -78,6 +86,8 @@ class Variable:
     @property
     def kind(self) -> str:
         """The C access kind: FK_FIXED, FK_TUNABLE, FK_INPUT, FK_OUTPUT or FK_INDEPENDENT."""
+        if self.causality == "input" and self.nan_ok:
+            return "FK_AID_INPUT"
         if self.causality == "parameter":
             return "FK_FIXED" if self.variability == "fixed" else "FK_TUNABLE"
         return {"input": "FK_INPUT", "output": "FK_OUTPUT", "independent": "FK_INDEPENDENT"}[self.causality]
@@ -139,13 +149,13 @@ def variables(estimator: str, params: Mapping[str, Any], calibration: Mapping[st
     r = list(p["r_angles"]) + [1.0] if p["model"] == "angles" else list(p["r_vector"])
     out: list[Variable] = []
 
-    def add(name, type_, causality, variability, c_ref, start, unit="", description=""):
-        out.append(Variable(name, len(out), type_, causality, variability, c_ref, start, unit, description))
+    def add(name, type_, causality, variability, c_ref, start, unit="", description="", nan_ok=False):
+        out.append(Variable(name, len(out), type_, causality, variability, c_ref, start, unit, description, nan_ok))
 
-    def add_vec(name, n, c_base, starts, causality, variability, unit, description, type_="Real"):
+    def add_vec(name, n, c_base, starts, causality, variability, unit, description, type_="Real", nan_ok=False):
         for i in range(n):
             add(f"{name}[{i + 1}]", type_, causality, variability, f"{c_base}[{i}]", starts[i] if starts else None,
-                unit, f"{description} ({i + 1} of {n})")
+                unit, f"{description} ({i + 1} of {n})", nan_ok)
 
     add("time", "Real", "independent", "continuous", "d->time", None, "s", "simulation time")
     # the estimator (structural: fixed)
@@ -164,7 +174,8 @@ def variables(estimator: str, params: Mapping[str, Any], calibration: Mapping[st
     add_vec("initial_attitude", 3, "d->x0", _vec("initial_attitude", 3, p["initial_attitude"]), "parameter",
             "fixed", "rad", "roll, pitch, heading at the start")
     add("max_dt", "Real", "parameter", "tunable", "d->max_dt", float(p["max_dt"]), "s",
-        "longest filter step; a longer communication step is clipped to it")
+        "longest filter step; a longer communication step returns a warning, and the filter integrates the "
+        "next samples over max_dt only")
     add("aid_timeout", "Real", "parameter", "tunable", "d->aid_timeout", float(p["aid_timeout"]), "s",
         "GPS heading counts as the selected aid for this long after its last valid fix (paper Eq. 9)")
     add("mode", "Integer", "parameter", "fixed", "d->p.mode", MODE_CODES[p["mode"]] if bplpo else 0, "",
@@ -198,19 +209,25 @@ def variables(estimator: str, params: Mapping[str, Any], calibration: Mapping[st
         "GPS course is a heading at or above this ground speed")
     add("use_magnetometer", "Boolean", "parameter", "tunable", "d->use_magnetometer", cal["use_magnetometer"], "",
         "use the magnetometer heading when no GPS or external heading is selected")
-    # inputs
-    add_vec("gyro", 3, "d->u.gyro", [0.0] * 3, "input", "continuous", "rad/s", "measured body rate, FRD")
+    # inputs: the convention (module docstring) in each description, so that it travels with the FMU
+    at_t = "the sample stamped at this communication point t (the step from t takes it; the output at t + h is the estimate at t)"
+    add_vec("gyro", 3, "d->u.gyro", [0.0] * 3, "input", "continuous", "rad/s",
+            f"measured body rate, FRD, finite: {at_t}")
     add_vec("accel", 3, "d->u.accel", [0.0, 0.0, -float(p["gravity"])], "input", "continuous", "m/s2",
-            "specific force, FRD (about [0, 0, -g] at rest, level)")
-    add_vec("mag", 3, "d->u.mag", [0.0] * 3, "input", "continuous", "uT", "magnetic field, FRD (zero: no magnetometer)")
+            f"specific force, FRD (about [0, 0, -g] at rest, level), finite: {at_t}")
+    add_vec("mag", 3, "d->u.mag", [0.0] * 3, "input", "continuous", "uT",
+            f"magnetic field, FRD (zero or NaN: no magnetometer sample): {at_t}", nan_ok=True)
     add("heading_aid", "Real", "input", "continuous", "d->u.heading_aid", 0.0, "rad",
-        "external heading aid (a calibrated heading from outside), used when heading_aid_valid")
+        f"external heading aid (a calibrated heading from outside), used when heading_aid_valid; NaN allowed "
+        f"while heading_aid_valid is false: {at_t}", nan_ok=True)
     add("heading_aid_valid", "Boolean", "input", "discrete", "d->u.heading_aid_valid", False, "",
-        "true when heading_aid is a new sample for this step")
-    add("gps_course", "Real", "input", "continuous", "d->u.gps_course", 0.0, "rad", "GPS course over ground")
-    add("gps_speed", "Real", "input", "continuous", "d->u.gps_speed", 0.0, "m/s", "GPS ground speed")
+        "true when heading_aid holds a new sample stamped at this communication point t")
+    add("gps_course", "Real", "input", "continuous", "d->u.gps_course", 0.0, "rad",
+        f"GPS course over ground; NaN allowed while gps_valid is false: {at_t}", nan_ok=True)
+    add("gps_speed", "Real", "input", "continuous", "d->u.gps_speed", 0.0, "m/s",
+        f"GPS ground speed; NaN allowed while gps_valid is false: {at_t}", nan_ok=True)
     add("gps_valid", "Boolean", "input", "discrete", "d->u.gps_valid", False, "",
-        "true when the GPS course is a new valid fix for this step")
+        "true when gps_course and gps_speed hold a new valid fix stamped at this communication point t")
     # outputs
     for name, c_ref, unit, doc in (("roll", "d->y.roll", "rad", "ZYX roll"), ("pitch", "d->y.pitch", "rad", "ZYX pitch"),
                                    ("heading", "d->y.heading", "rad", "ZYX heading, (-pi, pi]"),
@@ -218,6 +235,9 @@ def variables(estimator: str, params: Mapping[str, Any], calibration: Mapping[st
                                    ("qx", "d->y.q[1]", "", "quaternion x"), ("qy", "d->y.q[2]", "", "quaternion y"),
                                    ("qz", "d->y.q[3]", "", "quaternion z")):
         add(name, "Real", "output", "discrete", c_ref, None, unit, doc)
+    add("estimate_time", "Real", "output", "discrete", "d->y.estimate_time", None, "s",
+        "time stamp of the samples the outputs belong to: the communication point whose inputs the last step "
+        "took (one step behind the time after doStep)")
     add("aid", "Integer", "output", "discrete", "d->y.aid", None, "",
         "heading aid used at the last step: 0 none, 1 GPS, 2 magnetometer (or external heading)")
     add("innovation_norm", "Real", "output", "discrete", "d->y.innovation_norm", None, "",

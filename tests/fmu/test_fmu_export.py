@@ -69,24 +69,31 @@ def build(tmp_path_factory):
     return get
 
 
-def _shift(a: np.ndarray) -> np.ndarray:
-    """The FMU's doStep(t_k, h) consumes the sample of t_k+1 (the Python driver's step at t_k+1)."""
-    return np.concatenate([a[1:], a[-1:]])
-
-
 def _signals(t, gyro, accel, heading, valid, speed=10.0):
+    """The natural input file: each sample at its own time stamp."""
     names = [f"gyro[{i + 1}]" for i in range(3)] + [f"accel[{i + 1}]" for i in range(3)]
     dtype = [("time", float)] + [(n, float) for n in names] + [("gps_course", float), ("gps_speed", float),
                                                                  ("gps_valid", bool)]
     sig = np.zeros(len(t), dtype=dtype)
     sig["time"] = t
     for i in range(3):
-        sig[f"gyro[{i + 1}]"] = _shift(gyro[:, i])
-        sig[f"accel[{i + 1}]"] = _shift(accel[:, i])
-    sig["gps_course"] = _shift(heading)
+        sig[f"gyro[{i + 1}]"] = gyro[:, i]
+        sig[f"accel[{i + 1}]"] = accel[:, i]
+    sig["gps_course"] = heading
     sig["gps_speed"] = speed
-    sig["gps_valid"] = _shift(valid) > 0.5
+    sig["gps_valid"] = valid > 0.5
     return sig
+
+
+def simulate(path, t, sig, outputs, dt=DT, **kw):
+    """fmpy's simulate_fmu over the samples t (uniform, step dt) to t[-1] + dt, the step that reports the last
+    sample's estimate; returns the n records whose estimate_time is t (the FMU's outputs at t_k + dt are
+    the estimate at t_k), for comparison with the Python rows at t."""
+    res = fmpy.simulate_fmu(str(path), start_time=0.0, stop_time=t[-1] + dt, step_size=dt, output_interval=dt,
+                            input=sig, output=["estimate_time", *outputs], **kw)
+    assert len(res) == len(t) + 1
+    np.testing.assert_array_equal(res["estimate_time"][1:], t)
+    return res[1:]
 
 
 def _python(case, t, gyro, accel, heading, valid, bias=None, aid="gps"):
@@ -145,8 +152,7 @@ def test_fmpy_compile_rebuilds_the_fmu_from_its_sources(build, tmp_path):
     assert validate_fmu(str(rebuilt)) == []
     t, gyro, accel, heading, valid, _ = trajectory(100)
     sig = _signals(t, gyro, accel, heading, valid)
-    runs = [fmpy.simulate_fmu(str(p), stop_time=t[-1], step_size=DT, output_interval=DT, input=sig,
-                              output=["roll", "pitch", "heading"]) for p in (original, rebuilt)]
+    runs = [simulate(p, t, sig, ["roll", "pitch", "heading"]) for p in (original, rebuilt)]
     for k in ("roll", "pitch", "heading"):
         np.testing.assert_array_equal(runs[0][k], runs[1][k])
 
@@ -170,9 +176,8 @@ def test_fmpy_simulation_equals_python_estimator(build, case, fmi):
     n = 300
     t, gyro, accel, heading, valid, _ = trajectory(n)
     ref = _python(case, t, gyro, accel, heading, valid)
-    res = fmpy.simulate_fmu(str(build(case, fmi)), start_time=0.0, stop_time=t[-1], step_size=DT, output_interval=DT,
-                            input=_signals(t, gyro, accel, heading, valid),
-                            output=["roll", "pitch", "heading", "qw", "qx", "qy", "qz", "aid", "innovation_norm"])
+    res = simulate(build(case, fmi), t, _signals(t, gyro, accel, heading, valid),
+                   ["roll", "pitch", "heading", "qw", "qx", "qy", "qz", "aid", "innovation_norm"])
     got = np.column_stack([res[k] for k in ("roll", "pitch", "heading", "qw", "qx", "qy", "qz")])
     assert got.shape == ref.attitude.shape == (n, 7)
     assert np.abs(got - ref.attitude).max() < TOL
@@ -182,21 +187,29 @@ def test_fmpy_simulation_equals_python_estimator(build, case, fmi):
 
 
 def _ecos_run(path, t, gyro, accel, heading, valid):
+    """ecospy as a master with the natural convention: the sample of t_k set at t_k, the estimate of t_k
+    read at t_k + dt."""
     from ecospy import EcosSimulation, EcosSimulationStructure
     ss = EcosSimulationStructure()
     ss.add_model("fk", str(path))
     sim = EcosSimulation(structure=ss, step_size=DT)
+
+    def put(k):
+        for i in range(3):
+            sim.set_real(f"fk::gyro[{i + 1}]", float(gyro[k, i]))
+            sim.set_real(f"fk::accel[{i + 1}]", float(accel[k, i]))
+        sim.set_real("fk::gps_course", float(heading[k]))
+        sim.set_real("fk::gps_speed", 10.0)
+        sim.set_bool("fk::gps_valid", bool(valid[k] > 0.5))
+
     try:
         sim.init()
-        out = [[sim.get_real(f"fk::{k}") for k in ("roll", "pitch", "heading")]]
-        for k in range(1, len(t)):
-            for i in range(3):
-                sim.set_real(f"fk::gyro[{i + 1}]", float(gyro[k, i]))
-                sim.set_real(f"fk::accel[{i + 1}]", float(accel[k, i]))
-            sim.set_real("fk::gps_course", float(heading[k]))
-            sim.set_real("fk::gps_speed", 10.0)
-            sim.set_bool("fk::gps_valid", bool(valid[k] > 0.5))
+        out = []
+        for k in range(len(t)):
+            if k:    # the start time's samples went in with the initialisation (the start values here)
+                put(k)
             sim.step(1)
+            assert sim.get_real("fk::estimate_time") == pytest.approx(t[k], abs=1e-12)
             out.append([sim.get_real(f"fk::{k}") for k in ("roll", "pitch", "heading")])
         sim.terminate()
     finally:
@@ -238,12 +251,13 @@ def test_libcosimpy_runs_the_fmi2_fmu_with_the_same_results(build):
     outs = [vr["roll"], vr["pitch"], vr["heading"]]
     ins = [vr[f"gyro[{j + 1}]"] for j in range(3)] + [vr[f"accel[{j + 1}]"] for j in range(3)] + \
           [vr["gps_course"], vr["gps_speed"]]
-    got = [list(X0)]
-    for k in range(1, n):
+    got = []
+    for k in range(n):   # the sample of t_k set at t_k, the estimate of t_k read at t_k + dt
         man.slave_real_values(i, ins, [*map(float, gyro[k]), *map(float, accel[k]), float(heading[k]), 10.0])
         man.slave_boolean_values(i, [vr["gps_valid"]], [bool(valid[k] > 0.5)])
         ex.step(1)
         got.append(obs.last_real_values(i, outs))
+        assert obs.last_real_values(i, [vr["estimate_time"]])[0] == pytest.approx(t[k], abs=1e-12)
     assert np.abs(np.array(got) - ref.euler).max() < TOL
 
 
@@ -276,9 +290,8 @@ def test_calibrations_inside_the_fmu_match_the_formulas(build):
     mag_heading = np.array([psi_m(m, f) for m, f in zip(raw, accel)])
     ref = _python("bplpo-recursive", t, gyro + bias, accel, mag_heading, np.ones(n), bias=bias, aid="mag")
     sig = _signals(t, gyro + bias, accel, np.zeros(n), np.ones(n), speed=1.0)   # GPS valid but too slow
-    sig = _add_fields(sig, {f"mag[{i + 1}]": _shift(raw[:, i]) for i in range(3)})
-    res = fmpy.simulate_fmu(str(path), start_time=0.0, stop_time=t[-1], step_size=DT, output_interval=DT, input=sig,
-                            output=["roll", "pitch", "heading", "aid"])
+    sig = _add_fields(sig, {f"mag[{i + 1}]": raw[:, i] for i in range(3)})
+    res = simulate(path, t, sig, ["roll", "pitch", "heading", "aid"])
     got = np.column_stack([res["roll"], res["pitch"], res["heading"]])
     assert np.abs(got - ref.euler).max() < TOL
     assert np.all(res["aid"][1:] == 2)
@@ -299,10 +312,7 @@ def test_heading_aid_selection_follows_paper_eq9_like_the_python_driver(build):
     mag = np.array([ahrs_rotation(a).T @ field_ned for a in x])
     speed = np.where(t < 3.0, 10.0, 0.5)    # GPS usable for 3 s, then too slow (min_gps_speed = 2)
     gps_ok = (valid > 0.5) & (speed >= 2.0)
-    # The Python driver's initialising sample (t = 0) has no FMU counterpart (the FMU's first doStep
-    # consumes the sample of t = dt), so a GPS fix there would start the GPS timeout in Python only.
-    valid[0] = 0.0
-    gps_ok[0] = False
+    assert valid[0] == 1.0   # a GPS fix at the start time, which starts the GPS timeout in both
 
     def psi(m, f):
         roll, pitch = math.atan2(-f[1], -f[2]), math.atan2(f[0], math.hypot(f[1], f[2]))
@@ -319,10 +329,9 @@ def test_heading_aid_selection_follows_paper_eq9_like_the_python_driver(build):
     }, t[-1] + 1.0)
     ref_x, ref_aid = out["attitude"].values[:, :3], out["innovation"].values[:, 5]
     sig = _signals(t, gyro, accel, heading, valid)
-    sig["gps_speed"] = _shift(speed)
-    sig = _add_fields(sig, {f"mag[{i + 1}]": _shift(mag[:, i]) for i in range(3)})
-    res = fmpy.simulate_fmu(str(build("bplpo-recursive", 3)), stop_time=t[-1], step_size=DT, output_interval=DT,
-                            input=sig, output=["roll", "pitch", "heading", "aid"])
+    sig["gps_speed"] = speed
+    sig = _add_fields(sig, {f"mag[{i + 1}]": mag[:, i] for i in range(3)})
+    res = simulate(build("bplpo-recursive", 3), t, sig, ["roll", "pitch", "heading", "aid"])
     np.testing.assert_array_equal(res["aid"], ref_aid)
     assert set(np.unique(ref_aid)) == {0.0, 1.0, 2.0}   # all three cases happened
     assert np.abs(np.column_stack([res["roll"], res["pitch"], res["heading"]]) - ref_x).max() < TOL
@@ -337,7 +346,6 @@ def test_external_heading_aid_is_the_nodes_magnetometer_port(build):
     n = 300
     t, gyro, accel, heading, _, x = trajectory(n, seed=21)
     aid_valid = (np.arange(n) % 5 == 0).astype(float)
-    aid_valid[0] = 0.0   # the initialising sample has no FMU counterpart (see the test above)
     est = BPLPOEstimator(euler_arrays.full_params("bplpo", {"initial": "given", "initial_attitude": X0}), NodeContext("ref"))
     out = est.process({
         "gyro": Chunk(GYRO, t, gyro), "accel": Chunk(ACCEL, t, accel),
@@ -345,9 +353,8 @@ def test_external_heading_aid_is_the_nodes_magnetometer_port(build):
     }, t[-1] + 1.0)
     ref_x, ref_aid = out["attitude"].values[:, :3], out["innovation"].values[:, 5]
     sig = _signals(t, gyro, accel, heading, np.zeros(n))   # no GPS; the magnetometer inputs stay zero
-    sig = _add_fields(sig, {"heading_aid": _shift(heading), "heading_aid_valid": _shift(aid_valid) > 0.5})
-    res = fmpy.simulate_fmu(str(build("bplpo-recursive", 2)), stop_time=t[-1], step_size=DT, output_interval=DT,
-                            input=sig, output=["roll", "pitch", "heading", "aid"])
+    sig = _add_fields(sig, {"heading_aid": heading, "heading_aid_valid": aid_valid > 0.5})
+    res = simulate(build("bplpo-recursive", 2), t, sig, ["roll", "pitch", "heading", "aid"])
     np.testing.assert_array_equal(res["aid"], ref_aid)
     assert (ref_aid == 2.0).sum() >= n // 5 - 2
     assert np.abs(np.column_stack([res["roll"], res["pitch"], res["heading"]]) - ref_x).max() < TOL
@@ -512,7 +519,8 @@ def test_misuse_returns_an_error_and_the_process_lives(build, unzipped, fmi, cap
     refused(lambda: f.exitInitializationMode())                                              # wrong sequence
     # the instance is still usable and the refused values did not stick
     assert dr.get_real(["gyro[1]"]) == [0.0]
-    out = dr.step([0.0, 0.0, 0.1], [0.0, 0.0, -9.80665])
+    assert dr.step([0.0, 0.0, 0.1], [0.0, 0.0, -9.80665]) == pytest.approx(X0)   # the start's samples went in
+    out = dr.step([0.0, 0.0, 0.1], [0.0, 0.0, -9.80665])   # the sample of t = DT, integrated over DT
     assert np.isfinite(out).all() and abs(out[2] - (X0[2] + 0.1 * DT)) < 1e-3
     dr.set_real(["q[1]"], [2e-3])   # a tunable parameter in step mode is fine
     dr.close()
@@ -552,3 +560,89 @@ def test_c_host_times_do_step(build, tmp_path, case):
     # the host turns at 0.1 rad/s about body z, level, for 20000 steps of 0.02 s: heading + 40 rad, wrapped
     assert abs(ahrs.wrap_angle(heading - (X0[2] + 40.0))) < 0.05 and abs(roll) < 0.05 and abs(pitch) < 0.05
     print(f"\n{case}: {res.stdout.strip()} fmu_bytes={path.stat().st_size}")
+
+
+# ----------------------------------------------------------------------------------------------
+# what an importer meets: the stop time, long steps, NaN on aids between fixes
+# ----------------------------------------------------------------------------------------------
+
+@pytest.mark.parametrize("fmi", [2, 3])
+def test_default_experiment_stops_where_the_export_says(tmp_path, fmi):
+    path = export_fmu("ekf", {"initial": "given"}, None, fmi, tmp_path / "e.fmu", validate=False, step_size=0.05,
+                      stop_time=12.5)
+    exp = read_model_description(str(path)).defaultExperiment
+    assert float(exp.stopTime) == 12.5 and float(exp.stepSize) == 0.05
+    res = fmpy.simulate_fmu(str(path), output=["heading"])   # the importer's defaults: the default experiment
+    assert res["time"][-1] == pytest.approx(12.5)
+    with pytest.raises(ExportError, match="stop_time must be a finite time > 0 s"):
+        export_fmu("ekf", {}, None, fmi, tmp_path / "x.fmu", stop_time=-1.0)
+
+
+def _raw_do_step(dr, t, h):
+    """The FMU's own doStep status (fmpy's doStep hides a warning)."""
+    from ctypes import byref
+    f = dr.fmu
+    if dr.fmi == 2:
+        return f.fmi2DoStep(f.component, t, h, 1)
+    from fmpy.fmi3 import fmi3Boolean, fmi3Float64
+    flags, last = [fmi3Boolean() for _ in range(3)], fmi3Float64()
+    return f.fmi3DoStep(f.component, t, h, fmi3Boolean(True), *map(byref, flags), byref(last))
+
+
+@pytest.mark.parametrize("fmi", [2, 3])
+def test_a_step_longer_than_max_dt_warns_and_integrates_max_dt(build, unzipped, fmi, capsys):
+    dr = Driver(build("ekf", fmi), fmi, "long", unzipped("ekf", fmi))
+    dr.init()
+    rate = [0.0, 0.0, 0.1]
+    dr.set_real([f"gyro[{i + 1}]" for i in range(3)], rate)
+    assert _raw_do_step(dr, 0.0, DT) == 0
+    assert _raw_do_step(dr, DT, 100.0) == 1        # fmi2Warning / fmi3Warning
+    assert _raw_do_step(dr, DT + 100.0, DT) == 0   # takes the samples of DT + 100 s, 100 s after the last
+    (heading,) = dr.get_real(["heading"])
+    # the sample of DT moved the heading by 0.1 rad/s * DT, the one of DT + 100 s by 0.1 rad/s * max_dt
+    max_dt = euler_arrays.full_params("ekf", {})["max_dt"]
+    assert heading == pytest.approx(X0[2] + 0.1 * (DT + max_dt), abs=1e-3)
+    assert max_dt < 1.0
+    log = capsys.readouterr().out
+    assert "communicationStepSize 100 s is longer than max_dt" in log and "over max_dt only" in log
+    dr.close()
+
+
+@pytest.mark.parametrize("fmi", [2, 3])
+def test_nan_on_an_aid_whose_valid_flag_is_false_is_accepted(build, unzipped, fmi, capsys):
+    """Between GPS fixes an importer passes NaN course and speed (and NaN heading_aid, magnetometer): the
+    run equals the one with finite placeholders there; a NaN with its valid flag true is refused."""
+    from fmpy.fmi1 import FMICallException
+    t, gyro, accel, heading, valid, _ = trajectory(120, seed=31)
+    d = unzipped("bplpo-recursive", fmi)
+    path = build("bplpo-recursive", fmi)
+    runs = []
+    for gap in (0.0, math.nan):
+        dr = Driver(path, fmi, f"nan{gap}", d)
+        dr.init()
+        out = []
+        for k in range(1, len(t)):
+            fix = valid[k] > 0.5
+            dr.set_real(["gps_course", "gps_speed", "heading_aid"] + [f"mag[{i + 1}]" for i in range(3)],
+                        [heading[k] if fix else gap, 10.0 if fix else gap] + [gap] * 4)
+            dr.fmu.setBoolean([dr.vr["gps_valid"]], [bool(fix)])
+            out.append(dr.step(gyro[k], accel[k]))
+        runs.append(np.array(out))
+        if math.isnan(gap):
+            dr.fmu.setBoolean([dr.vr["gps_valid"]], [True])
+            with pytest.raises(FMICallException):
+                dr.fmu.doStep(currentCommunicationPoint=dr.t, communicationStepSize=DT)
+            assert "gps_valid is true but gps_course = nan" in capsys.readouterr().out
+            dr.set_real(["gps_course", "gps_speed"], [0.3, 10.0])
+            dr.fmu.setBoolean([dr.vr["heading_aid_valid"]], [True])
+            with pytest.raises(FMICallException):
+                dr.fmu.doStep(currentCommunicationPoint=dr.t, communicationStepSize=DT)
+            assert "heading_aid_valid is true but heading_aid = nan" in capsys.readouterr().out
+            dr.set_real(["heading_aid"], [0.3])
+            dr.step(gyro[0], accel[0])                               # the instance lives on
+            with pytest.raises(FMICallException):
+                dr.set_real(["gyro[1]"], [math.nan])                 # the IMU inputs stay finite
+        dr.close()
+    assert np.isfinite(runs[1]).all()
+    np.testing.assert_array_equal(runs[1], runs[0])
+    assert valid[1:].sum() >= 2

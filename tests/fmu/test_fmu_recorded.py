@@ -1,7 +1,8 @@
 """The FMUs on recorded input: the simulated experiment and real recordings (committed fixtures).
 
-fmpy simulates each FMU with the recorded gyro, accelerometer and heading-aid signals; the outputs
-must equal the Python estimator's on the same input within 1e-9 rad. The FMU steps at a fixed
+fmpy simulates each FMU with the recorded gyro, accelerometer and heading-aid signals in the natural input
+file (each sample at its own time stamp); the outputs must equal the Python estimator's on the same input
+within 1e-9 rad. The FMU steps at a fixed
 communication interval, so each recording is fed to both as uniformly sampled at its nominal rate.
 """
 
@@ -19,7 +20,7 @@ from fusionkit.fmu.export import export_fmu  # noqa: E402
 from fusionkit.node import NodeContext  # noqa: E402
 from fusionkit.plugins import Registry  # noqa: E402
 
-from .test_fmu_export import CASES, X0, _python, _signals  # noqa: E402
+from .test_fmu_export import CASES, X0, _python, _signals, simulate  # noqa: E402
 
 FIXTURES = Path(__file__).resolve().parents[1] / "fixtures"
 TOL = 1e-9
@@ -94,9 +95,9 @@ def test_fmu_equals_python_estimator_on_recorded_input(fmus, recording, case, fm
     dt, gyro, accel, heading, valid = RECORDINGS[recording]()
     t = np.arange(len(gyro)) * dt
     ref = _python(case, t, gyro, accel, heading, valid)
-    res = fmpy.simulate_fmu(str(fmus(case, fmi, dt)), start_time=0.0, stop_time=t[-1], step_size=dt,
-                            output_interval=dt, input=_signals(t, gyro, accel, heading, valid),
-                            output=["roll", "pitch", "heading", "qw", "qx", "qy", "qz"])
+    # the natural input file: each sample at its own time stamp (see fusionkit/fmu/variables.py)
+    res = simulate(fmus(case, fmi, dt), t, _signals(t, gyro, accel, heading, valid),
+                   ["roll", "pitch", "heading", "qw", "qx", "qy", "qz"], dt=dt)
     got = np.column_stack([res[k] for k in ("roll", "pitch", "heading", "qw", "qx", "qy", "qz")])
     assert got.shape == ref.attitude.shape
     assert np.abs(got - ref.attitude).max() < TOL
