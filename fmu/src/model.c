@@ -313,7 +313,7 @@ fk_fmi_status fk_do_step(fk_instance *m, double t, double h)
         LOG_ERROR(m, "doStep: currentCommunicationPoint %.17g differs from the FMU's time %.17g", t, d->time);
         return FK_S_ERROR;
     }
-    if (!check_model_data(d, msg, sizeof msg) || !check_aids(d, msg, sizeof msg)) {
+    if (!check_model_data(d, msg, sizeof msg) || (!d->consumed && !check_aids(d, msg, sizeof msg))) {
         LOG_ERROR(m, "doStep at t = %g s: %s", t, msg);
         return FK_S_ERROR;
     }

@@ -30,7 +30,9 @@ min_gps_speed``; ``mag_heading`` is the external ``heading_aid`` when ``heading_
 calibrated magnetometer heading (when ``use_magnetometer`` and the field is finite and has a horizontal
 part); ``gyro_bias`` is the calibration's. ``gyro`` and ``accel`` must be finite; ``gps_course``,
 ``gps_speed`` and ``heading_aid`` may be NaN while their valid flag is false (a step with the flag true and
-a NaN value is refused), and a NaN ``mag`` means no magnetometer sample.
+a NaN value is refused), and a NaN ``mag`` means no magnetometer sample. (In an fmpy input file write a
+finite placeholder between fixes instead: fmpy interpolates Real inputs linearly, and 0 * NaN from the row
+before would turn the fix itself into NaN, which the step then refuses by name.)
 """
 
 from __future__ import annotations
