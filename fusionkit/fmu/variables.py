@@ -212,7 +212,8 @@ def variables(estimator: str, params: Mapping[str, Any], calibration: Mapping[st
     add("use_magnetometer", "Boolean", "parameter", "tunable", "d->use_magnetometer", cal["use_magnetometer"], "",
         "use the magnetometer heading when no GPS or external heading is selected")
     # inputs: the convention (module docstring) in each description, so that it travels with the FMU
-    at_t = "the sample stamped at this communication point t (the step from t takes it; the output at t + h is the estimate at t)"
+    at_t = ("the sample stamped at the communication point t where it is set (before exitInitializationMode: the "
+            "start time); doStep(t, h) takes it, and the outputs read at t + h are the estimate at t")
     add_vec("gyro", 3, "d->u.gyro", [0.0] * 3, "input", "continuous", "rad/s",
             f"measured body rate, FRD, finite: {at_t}")
     add_vec("accel", 3, "d->u.accel", [0.0, 0.0, -float(p["gravity"])], "input", "continuous", "m/s2",
