@@ -133,6 +133,10 @@ def test_model_description_and_c_header_come_from_one_description(build, fmi):
     assert enum == {v.vr: md.c_identifier(v.name) for v in vs}
     starts = {v.name: v.start for v in mdesc.modelVariables}
     assert float(starts["initial_attitude[3]"]) == X0[2] and float(starts["q[3]"]) == 1.6e-1
+    # the input convention travels with the FMU: every input's description states it
+    inputs = [v for v in mdesc.modelVariables if v.causality == "input"]
+    assert len(inputs) == 14
+    assert all("stamped at" in v.description and "communication point t" in v.description for v in inputs)
 
 
 @pytest.mark.slow
