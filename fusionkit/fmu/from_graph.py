@@ -67,7 +67,7 @@ def calibration_of(graph: Graph, node: str, log: str | Path | None = None) -> di
     """The FMU calibration (see :func:`fusionkit.fmu.variables.full_calibration`) of the estimator ``node``."""
     fitted: dict[str, dict] = {}
     if log is not None:
-        from ..mcaplog import read_metadata
+        from ..log import read_metadata
 
         fitted = read_metadata(log).get("summary", {}).get("fitted", {}) or {}
     cal: dict[str, Any] = {"use_magnetometer": False}
@@ -152,7 +152,7 @@ def export_from_graph(graph: Graph, node: str, fmi_version: int, output: Path, l
 
 def _attitude(log: str | Path, node: str):
     """The node's attitude records in the log (a Chunk), or None if it has none."""
-    from ..mcaplog import read_streams
+    from ..log import read_streams
 
     att = read_streams(log, [f"/{node}/attitude"]).get(f"/{node}/attitude")
     return att if att is not None and len(att) else None
