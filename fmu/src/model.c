@@ -57,6 +57,85 @@ fk_fmi_status fk_allowed(fk_instance *m, const char *function, int states)
 /* start values and checks                                                                     */
 /* ------------------------------------------------------------------------------------------ */
 
+#if FK_QUATERNION
+
+#define SET_START(vr, kind, lv, start, name) lv = start;
+
+static void set_start_values(fk_model_data *d)
+{
+    memset(d, 0, sizeof *d);
+    fkq_default_params(&d->qp);
+    FK_REAL_VARIABLES(SET_START)
+    FK_INTEGER_VARIABLES(SET_START)
+    FK_BOOLEAN_VARIABLES(SET_START)
+    fkq_init_state(&d->qs);
+}
+
+static int check_model_data(const fk_model_data *d, char *msg, size_t size)
+{
+    return fkq_check_params(&d->qp, msg, size) == FKQ_OK;
+}
+
+static int check_aids(const fk_model_data *d, char *msg, size_t size)
+{
+    if (d->u.mag_valid && !(isfinite(d->u.mag[0]) && isfinite(d->u.mag[1]) && isfinite(d->u.mag[2]))) {
+        snprintf(msg, size, "mag_valid is true but mag = [%g, %g, %g] (give a finite field, or set mag_valid false)",
+                 d->u.mag[0], d->u.mag[1], d->u.mag[2]);
+        return 0;
+    }
+    return 1;
+}
+
+typedef struct { double t, att[FKQ_ATTITUDE], bias[FKQ_BIAS], status[FKQ_STATUS]; } drive_row;
+
+/* The inputs as the node's port samples stamped t: the gyro (less the calibration's bias), the
+ * accelerometer (a NaN one is skipped, as the node skips it), the calibrated magnetometer when mag_valid;
+ * the family's driver (fkq_drive) takes them in the node's order at equal times (gyro, accel, mag) and
+ * writes the gyro sample's row after the others of its time, as the node does. */
+static int consume_inputs(fk_instance *m, double t, drive_row *row, int *emitted, double *failed_t)
+{
+    fk_model_data *d = &m->d;
+    double gyro[3], mag[3], dm[3];
+    const double times[1] = {t};
+    fk_calibrate_gyro(&d->cal, d->u.gyro, gyro);
+    for (int i = 0; i < 3; i++) dm[i] = d->u.mag[i] - d->cal.hard_iron[i];
+    for (int i = 0; i < 3; i++)
+        mag[i] = d->cal.soft_iron[3 * i] * dm[0] + d->cal.soft_iron[3 * i + 1] * dm[1] + d->cal.soft_iron[3 * i + 2] * dm[2];
+    fkq_stream st[FKQ_N_PORTS];
+    memset(st, 0, sizeof st);
+    st[FKQ_PORT_GYRO] = (fkq_stream){1, times, gyro, 3};
+    st[FKQ_PORT_ACCEL] = (fkq_stream){1, times, d->u.accel, 3};
+    if (d->use_magnetometer && d->u.mag_valid) st[FKQ_PORT_MAG] = (fkq_stream){1, times, mag, 3};
+    fkq_out o = {&row->t, row->att, row->bias, row->status};
+    long n_rows = 0, counts[FKQ_N_COUNTS] = {0};
+    (void)failed_t;
+    int status = fkq_drive(&d->qp, m->w, &d->qs, st, d->use_magnetometer, 0, NULL, NULL, &o, &n_rows, counts);
+    *emitted = n_rows > 0;
+    return status;
+}
+
+static void update_outputs(fk_model_data *d, const drive_row *row)
+{
+    memcpy(d->y.att, row->att, sizeof d->y.att);
+    memcpy(d->y.bias, row->bias, sizeof d->y.bias);
+    memcpy(d->y.status, row->status, sizeof d->y.status);
+    d->y.estimate_time = row->t;
+}
+
+/* the node's first row is its gyro sample after the first accelerometer sample: NaN outputs until then */
+static void start_family(fk_instance *m)
+{
+    fkq_init_workspace(&m->d.qp, m->w);
+    fkq_init_state(&m->d.qs);
+    for (int i = 0; i < FKQ_ATTITUDE; i++) m->d.y.att[i] = NAN;
+    for (int i = 0; i < FKQ_BIAS; i++) m->d.y.bias[i] = NAN;
+    for (int i = 0; i < FKQ_STATUS; i++) m->d.y.status[i] = NAN;
+    m->d.y.estimate_time = NAN;
+}
+#define ROW_REQUIRED 0
+
+#else
+
 #define SET_START(vr, kind, lv, start, name) lv = start;
 
 static void set_start_values(fk_model_data *d)
@@ -175,6 +254,11 @@ static int consume_inputs(fk_instance *m, double t, drive_row *row, int *emitted
     return drive_instant(m, t, d->u.accel, gps, mag, d->cal.gyro_bias, d->u.gyro, row, emitted, failed_t);
 }
 
+static void start_family(fk_instance *m) { fk_drive_init(&m->d.drive); }
+#define ROW_REQUIRED 1
+
+#endif
+
 /* ------------------------------------------------------------------------------------------ */
 /* life cycle                                                                                  */
 /* ------------------------------------------------------------------------------------------ */
@@ -201,7 +285,7 @@ fk_instance *fk_instantiate(const char *name, const char *token, fk_logger logge
         return NULL;
     }
     fk_instance *m = (fk_instance *)alloc(1, sizeof *m);
-    fk_workspace *w = m ? (fk_workspace *)alloc(1, sizeof *w) : NULL;
+    fk_family_workspace *w = m ? (fk_family_workspace *)alloc(1, sizeof *w) : NULL;
     if (!m || !w) {
         if (m) free_memory(m);
         LOG_ERROR(&tmp, "instantiate: out of memory (%lu bytes)", (unsigned long)(sizeof *m + sizeof *w));
@@ -266,14 +350,14 @@ fk_fmi_status fk_exit_initialization(fk_instance *m)
     drive_row row;
     int emitted = 0;
     double failed_t = NAN;
-    fk_drive_init(&m->d.drive);
+    start_family(m);
     m->d.steps = 0;
     int st = consume_inputs(m, m->d.time, &row, &emitted, &failed_t);
-    if (st != FK_OK || !emitted) {
+    if (st != FK_OK || (ROW_REQUIRED && !emitted)) {
         LOG_ERROR(m, "exitInitializationMode: the estimator did not start (%s)", fk_status_text(st));
         return FK_S_ERROR;
     }
-    update_outputs(&m->d, &row);
+    if (emitted) update_outputs(&m->d, &row);
     m->d.consumed = 1;
     m->state = FK_ST_STEP;
     return FK_S_OK;
@@ -323,18 +407,19 @@ fk_fmi_status fk_do_step(fk_instance *m, double t, double h)
         int emitted = 0;
         double failed_t = NAN;
         int st = consume_inputs(m, t, &row, &emitted, &failed_t);
-        if (st != FK_OK || !emitted) {
+        if (st != FK_OK || (ROW_REQUIRED && !emitted)) {
             *d = saved;
             LOG_ERROR(m, "doStep at t = %g s: the estimator step failed (%s); reset the FMU or restore a state", t,
                       st != FK_OK ? fk_status_text(st) : "no output");
             m->state = FK_ST_ERROR;
             return FK_S_ERROR;
         }
-        update_outputs(d, &row);
+        if (emitted) update_outputs(d, &row);
         d->steps++;
     }
     d->time = t + h;
     d->consumed = 0;
+#if !FK_QUATERNION
     if (h > d->max_dt) {
         /* the driver's gap rule (the node's gyro.gap): the next samples' interval is clipped to max_dt */
         fk_log(m, FK_S_WARNING, "logStatusWarning",
@@ -342,6 +427,7 @@ fk_fmi_status fk_do_step(fk_instance *m, double t, double h)
                "integrates the samples of t + h = %g s over max_dt only (a gap)", t, h, d->max_dt, t + h);
         return FK_S_WARNING;
     }
+#endif
     return FK_S_OK;
 }
 

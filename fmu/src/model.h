@@ -31,8 +31,35 @@ typedef enum {
 enum { FK_FIXED = 0, FK_TUNABLE = 1, FK_INPUT = 2, FK_OUTPUT = 3, FK_INDEPENDENT = 4,
        FK_AID_INPUT = 5 /* an input that may be NaN: an aid value while its valid flag is false, or no magnetometer */ };
 
+/* The estimator family of this FMU: FK_QUATERNION, set in the generated fk_variables.h (0: the Euler pair
+ * ekf / bplpo of observer.h; 1: mekf / bplpo quaternion of quaternion.h). */
+#include "fk_variables.h"
+#ifndef FK_QUATERNION
+#define FK_QUATERNION 0
+#endif
+#if FK_QUATERNION
+#include "quaternion.h"
+typedef fkq_workspace fk_family_workspace;
+#else
+typedef fk_workspace fk_family_workspace;
+#endif
+
 /* Everything a checkpoint (get/set FMU state) saves. */
 typedef struct fk_model_data {
+#if FK_QUATERNION
+    fkq_params qp;
+    fkq_state qs;
+    fk_calibration cal;      /* gyro_bias, hard_iron, soft_iron used */
+    int use_magnetometer;    /* the node's mag port is connected */
+    struct {
+        double gyro[3], accel[3], mag[3];
+        int mag_valid;
+    } u;                     /* inputs */
+    struct {
+        double att[FKQ_ATTITUDE], bias[FKQ_BIAS], status[FKQ_STATUS];
+        double estimate_time;   /* s, the stamp of the samples the outputs belong to */
+    } y;                     /* outputs */
+#else
     fk_params p;
     fk_calibration cal;
     fk_state s;
@@ -50,9 +77,10 @@ typedef struct fk_model_data {
         double estimate_time;   /* s, the stamp of the samples the outputs belong to */
         int aid;
     } y;                     /* outputs */
+    fk_drive_state drive;    /* the core's driver (fk_drive): input handling and Eq. 9 between steps */
+#endif
     double time;             /* s */
     int consumed;            /* the inputs of communication point `time` went into the estimate */
-    fk_drive_state drive;    /* the core's driver (fk_drive): input handling and Eq. 9 between steps */
     long steps;
 } fk_model_data;
 
@@ -71,7 +99,7 @@ typedef struct fk_instance {
     fk_alloc alloc;
     fk_free_fn free_memory;
     fk_model_data d;
-    fk_workspace *w;             /* allocated once at instantiation; scratch, never checkpointed */
+    fk_family_workspace *w;      /* allocated once at instantiation; derived and scratch, never checkpointed */
 } fk_instance;
 
 /* a checkpoint */

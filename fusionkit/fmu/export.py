@@ -27,11 +27,12 @@ from typing import Any, Mapping
 from .. import native
 from ..estimators.euler_arrays import full_params
 from . import model_description as md
-from .variables import full_calibration, variables
+from .variables import QUATERNION_ESTIMATORS, full_calibration, quaternion_variables, variables
 
 # an FMU's sources, by their path under native.c_sources() (the checkout's top level, or the installed
 # package data); the FMU holds them flat in sources/, so an importer's build needs no include paths
-C_SOURCES = ("core/src/observer.c", "core/include/observer.h", "fmu/src/model.c", "fmu/src/model.h",
+C_SOURCES = ("core/src/observer.c", "core/include/observer.h", "core/src/quaternion.c", "core/include/quaternion.h",
+             "fmu/src/model.c", "fmu/src/model.h",
              "fmu/src/fmi2_wrapper.c", "fmu/src/fmi3_wrapper.c",
              "fmu/third_party/fmi2/fmi2Functions.h", "fmu/third_party/fmi2/fmi2FunctionTypes.h",
              "fmu/third_party/fmi2/fmi2TypesPlatform.h", "fmu/third_party/fmi3/fmi3Functions.h",
@@ -116,7 +117,8 @@ def compile_library(sources: Path, out: Path, compiler: str | None = None) -> No
 def export_fmu(estimator: str, params: Mapping[str, Any], calibration: Mapping[str, Any] | None,
                fmi_version: int, output: Path | str, *, validate: bool = True, step_size: float = 0.02,
                stop_time: float | None = None) -> Path:
-    """Build the FMU of ``estimator`` ("ekf" or "bplpo") and return its path.
+    """Build the FMU of ``estimator`` ("ekf", "bplpo", or of the quaternion family "mekf", "bplpo_quaternion")
+    and return its path.
 
     params: the estimator node's params (plugin names and canonical units; missing ones take the
     plugin's defaults); they become the start values of the FMU's parameters. The FMU always starts from
@@ -130,11 +132,17 @@ def export_fmu(estimator: str, params: Mapping[str, Any], calibration: Mapping[s
     recording of duration D use D + step_size, the step that reports the last sample's estimate).
     """
     output = Path(output)
-    if estimator not in ("ekf", "bplpo"):
-        raise ExportError(f"estimator must be 'ekf' or 'bplpo', got {estimator!r}")
-    p = full_params(estimator, params)
-    _check(estimator, p, fmi_version)
-    vs = variables(estimator, p, full_calibration(calibration))
+    quaternion = estimator in QUATERNION_ESTIMATORS
+    if quaternion:
+        if fmi_version not in (2, 3):
+            raise ExportError(f"fmi_version must be 2 or 3, got {fmi_version!r}")
+        vs = quaternion_variables(estimator, params, calibration)
+    elif estimator in ("ekf", "bplpo"):
+        p = full_params(estimator, params)
+        _check(estimator, p, fmi_version)
+        vs = variables(estimator, p, full_calibration(calibration))
+    else:
+        raise ExportError(f"estimator must be one of ekf, bplpo, {', '.join(QUATERNION_ESTIMATORS)}, got {estimator!r}")
     identifier = f"fusionkit_{estimator}"
     desc = f"fusionkit {estimator} attitude and heading estimator (FMI {fmi_version}.0 co-simulation)"
     provisional = [md.render_fmi2(vs, identifier, "{0}", desc, step_size, "2000-01-01T00:00:00Z")]
@@ -145,7 +153,7 @@ def export_fmu(estimator: str, params: Mapping[str, Any], calibration: Mapping[s
         raise ExportError(f"step_size must be a finite time > 0 s, got {step_size!r}")
     xml = (md.render_fmi2 if fmi_version == 2 else md.render_fmi3)(vs, identifier, token, desc, step_size,
                                                                     stop_time=stop_time)
-    header = md.render_c_header(vs, identifier, token, fmi_version)
+    header = md.render_c_header(vs, identifier, token, fmi_version, quaternion)
     folder = platform_folder(fmi_version)
 
     with tempfile.TemporaryDirectory(prefix="fusionkit-fmu-") as tmp:

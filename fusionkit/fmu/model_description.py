@@ -19,7 +19,7 @@ LOG_CATEGORIES = (("logStatusError", "errors: a call refused or failed, with the
                   ("logStatusWarning", "warnings"),
                   ("logCalls", "every FMI call (verbose)"))
 
-SOURCE_FILES = ("observer.c", "model.c", "fmi2_wrapper.c", "fmi3_wrapper.c")
+SOURCE_FILES = ("observer.c", "quaternion.c", "model.c", "fmi2_wrapper.c", "fmi3_wrapper.c")
 """The C sources of an FMU (the wrapper of the other FMI version compiles to nothing)."""
 
 
@@ -159,7 +159,8 @@ def _table(vs: Iterable[Variable], macro: str) -> str:
     return f"#define {macro}(X) \\\n" + " \\\n".join(rows) + "\n" if rows else f"#define {macro}(X)\n"
 
 
-def render_c_header(vs: Sequence[Variable], model_identifier: str, token: str, fmi_version: int) -> str:
+def render_c_header(vs: Sequence[Variable], model_identifier: str, token: str, fmi_version: int,
+                    quaternion: bool = False) -> str:
     """fk_variables.h: identifiers, the value-reference enum and the access tables."""
     enum = ",\n".join(f"    FK_VR_{c_identifier(v.name)} = {v.vr}" for v in vs)
     return (
@@ -169,7 +170,8 @@ def render_c_header(vs: Sequence[Variable], model_identifier: str, token: str, f
         f'#define FK_INSTANTIATION_TOKEN "{token}"\n'
         "#ifndef FK_FMI_VERSION\n"
         f"#define FK_FMI_VERSION {int(fmi_version)}\n"
-        "#endif\n\n"
+        "#endif\n"
+        f"#define FK_QUATERNION {int(quaternion)}\n\n"
         f"enum fk_value_reference {{\n{enum}\n}};\n#define FK_N_VARIABLES {len(vs)}\n\n"
         "/* X(value reference, access kind, storage lvalue in fk_model_data *d, start, name) */\n"
         + _table([v for v in vs if v.type == "Real"], "FK_REAL_VARIABLES")

@@ -248,6 +248,106 @@ def variables(estimator: str, params: Mapping[str, Any], calibration: Mapping[st
     return tuple(out)
 
 
+QUATERNION_ESTIMATORS = {"mekf": 0, "bplpo_quaternion": 1}
+"""The quaternion family's estimators (the C core's fkq_estimator codes)."""
+QUATERNION_CALIBRATION_KEYS = ("gyro_bias", "hard_iron", "soft_iron", "use_magnetometer")
+
+
+def quaternion_full_params(estimator: str, params: Mapping[str, Any]) -> dict[str, Any]:
+    """The plugin's params with every key present (defaults filled in, unknown keys refused)."""
+    from ..estimators.bplpo_quaternion import QuaternionBplpo
+    from ..estimators.mekf import Mekf
+
+    if estimator not in QUATERNION_ESTIMATORS:
+        raise ValueError(f"estimator must be one of {', '.join(QUATERNION_ESTIMATORS)}, got {estimator!r}")
+    cls = Mekf if estimator == "mekf" else QuaternionBplpo
+    known = {p.name: p.default for p in cls.params}
+    unknown = set(params) - set(known) - {"model"}
+    if unknown:
+        raise ValueError(f"{estimator}: unknown params {sorted(unknown)}")
+    return known | {k: v for k, v in params.items() if k in known}
+
+
+def quaternion_variables(estimator: str, params: Mapping[str, Any],
+                         calibration: Mapping[str, Any] | None = None) -> tuple[Variable, ...]:
+    """The variables of a quaternion-family FMU (mekf, bplpo with model quaternion). Same input convention
+    as the Euler pair (module docstring); the ports are the node's gyro, accel and mag, the outputs its
+    attitude, bias and status records. The params are fixed (the core derives its workspace from them at
+    initialisation)."""
+    from ..native.quaternion import _FLOAT_PARAMS
+
+    p = quaternion_full_params(estimator, params)
+    given = dict(calibration or {})
+    unknown = set(given) - set(QUATERNION_CALIBRATION_KEYS)
+    if unknown:
+        raise ValueError(f"unknown calibration keys {sorted(unknown)}; known: {', '.join(QUATERNION_CALIBRATION_KEYS)}")
+    cal = full_calibration({k: v for k, v in given.items()})
+    out: list[Variable] = []
+
+    def add(name, type_, causality, variability, c_ref, start, unit="", description="", nan_ok=False):
+        out.append(Variable(name, len(out), type_, causality, variability, c_ref, start, unit, description, nan_ok))
+
+    def add_vec(name, n, c_base, starts, causality, variability, unit, description, nan_ok=False):
+        for i in range(n):
+            add(f"{name}[{i + 1}]", "Real", causality, variability, f"{c_base}[{i}]", starts[i] if starts else None,
+                unit, f"{description} ({i + 1} of {n})", nan_ok)
+
+    add("time", "Real", "independent", "continuous", "d->time", None, "s", "simulation time")
+    add("estimator", "Integer", "parameter", "fixed", "d->qp.estimator", QUATERNION_ESTIMATORS[estimator], "",
+        "0 mekf, 1 bplpo (model quaternion)")
+    from ..estimators.bplpo_quaternion import QuaternionBplpo
+    from ..estimators.mekf import Mekf
+    docs = {q.name: (q.unit, q.doc) for q in (Mekf.params + QuaternionBplpo.params)}
+    for name in _FLOAT_PARAMS:
+        unit, doc = docs[name]
+        add(name, "Real", "parameter", "fixed", f"d->qp.{name}", float(p[name]), "", f"{doc} ({unit})" if unit else doc)
+    bplpo = estimator == "bplpo_quaternion"
+    for name, default in (("gain_refresh_steps", 1), ("hybrid_order", 2), ("hybrid_intervals", 1)):
+        add(name, "Integer", "parameter", "fixed", f"d->qp.{name}", int(p[name]) if bplpo else default, "",
+            ("bplpo: " + docs[name][1]) if name in docs else "bplpo only")
+    add_vec("gyro_bias", 3, "d->cal.gyro_bias", cal["gyro_bias"], "parameter", "tunable", "rad/s",
+            "gyro bias removed before the filter (a gyro_bias calibrator's), true rate = measured - bias")
+    add_vec("hard_iron", 3, "d->cal.hard_iron", cal["hard_iron"], "parameter", "tunable", "uT",
+            "magnetometer hard iron")
+    for i in range(3):
+        for j in range(3):
+            add(f"soft_iron[{i + 1},{j + 1}]", "Real", "parameter", "tunable", f"d->cal.soft_iron[{3 * i + j}]",
+                cal["soft_iron"][3 * i + j], "", "magnetometer soft iron matrix: m = soft_iron (m_raw - hard_iron)")
+    add("use_magnetometer", "Boolean", "parameter", "fixed", "d->use_magnetometer", cal["use_magnetometer"], "",
+        "the node's mag port is connected (false: 6D mode)")
+    at_t = ("the sample stamped at the communication point t where it is set (before exitInitializationMode: the "
+            "start time); doStep(t, h) takes it, and the outputs read at t + h are the estimate at t")
+    add_vec("gyro", 3, "d->u.gyro", [0.0] * 3, "input", "continuous", "rad/s", f"measured body rate, FRD, finite: {at_t}")
+    add_vec("accel", 3, "d->u.accel", [0.0, 0.0, -float(p["gravity"])], "input", "continuous", "m/s2",
+            f"specific force, FRD; NaN: no accelerometer sample: {at_t}", nan_ok=True)
+    add_vec("mag", 3, "d->u.mag", [0.0] * 3, "input", "continuous", "uT",
+            f"magnetic field, FRD, used when mag_valid; NaN allowed while mag_valid is false: {at_t}", nan_ok=True)
+    add("mag_valid", "Boolean", "input", "discrete", "d->u.mag_valid", False, "",
+        "true when mag holds a new sample stamped at this communication point t")
+    for name, c_ref, unit, doc in (("roll", "d->y.att[0]", "rad", "ZYX roll"), ("pitch", "d->y.att[1]", "rad", "ZYX pitch"),
+                                   ("heading", "d->y.att[2]", "rad", "ZYX heading, (-pi, pi]"),
+                                   ("qw", "d->y.att[3]", "", "quaternion scalar part (body to NED, qw >= 0)"),
+                                   ("qx", "d->y.att[4]", "", "quaternion x"), ("qy", "d->y.att[5]", "", "quaternion y"),
+                                   ("qz", "d->y.att[6]", "", "quaternion z")):
+        add(name, "Real", "output", "discrete", c_ref, None, unit, doc)
+    for i in range(3):
+        add(f"bias[{i + 1}]", "Real", "output", "discrete", f"d->y.bias[{i}]", None, "rad/s", f"gyro bias estimate ({i + 1} of 3)")
+    for i in range(3):
+        add(f"bias_sigma[{i + 1}]", "Real", "output", "discrete", f"d->y.bias[{3 + i}]", None, "rad/s",
+            f"gyro bias 1-sigma ({i + 1} of 3)")
+    for k, (name, unit, doc) in enumerate((("rest", "", "1 at rest"), ("accel_gated", "", "1: the last accelerometer sample was not used"),
+                                           ("mag_rejected", "", "1 while the magnetometer is rejected as disturbed"),
+                                           ("mag_available", "", "0 in 6D mode (heading from the gyro alone)"),
+                                           ("innovation_norm", "rad", "angle between measured and predicted gravity direction"),
+                                           ("mag_innovation", "rad", "last heading innovation"),
+                                           ("heading_sigma", "rad", "1-sigma heading uncertainty"))):
+        add(name, "Real", "output", "discrete", f"d->y.status[{k}]", None, unit, doc)
+    add("estimate_time", "Real", "output", "discrete", "d->y.estimate_time", None, "s",
+        "time stamp of the samples the outputs belong to: the communication point whose inputs the last step "
+        "took (one step behind the time after doStep)")
+    return tuple(out)
+
+
 def by_name(vs: tuple[Variable, ...]) -> dict[str, Variable]:
     return {v.name: v for v in vs}
 

@@ -1,0 +1,169 @@
+"""The quaternion family's FMUs (mekf, bplpo with model quaternion; FMI 2.0 and 3.0): validation, parity with
+the Python node (numpy backend) through fmpy on the BROAD fixture with the natural input file, and loading
+and simulating in ecospy (FMI 2 and 3) and libcosimpy (FMI 2)."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+fmpy = pytest.importorskip("fmpy")
+from fmpy import read_model_description  # noqa: E402
+from fmpy.validation import validate_fmu  # noqa: E402
+
+from fusionkit.fmu.export import export_fmu  # noqa: E402
+from fusionkit.node import NodeContext  # noqa: E402
+from fusionkit.plugins import Registry  # noqa: E402
+from fusionkit.records import ACCEL, GYRO, MAG, Chunk  # noqa: E402
+
+FIXTURE = Path(__file__).resolve().parents[1] / "fixtures" / "broad" / "02_undisturbed_slow_rotation_B_cut.hdf5"
+TOL = 1e-9
+OUT = ("roll", "pitch", "heading", "qw", "qx", "qy", "qz")
+CASES = {"mekf": {}, "bplpo_quaternion": {"gain_refresh_steps": 4}}
+CAL = {"gyro_bias": [0.002, -0.001, 0.0005], "hard_iron": [1.0, -2.0, 0.5],
+       "soft_iron": [[1.02, 0.01, 0.0], [0.01, 0.98, 0.0], [0.0, 0.0, 1.01]]}
+
+
+def recording(n=None):
+    cls = Registry.load().get("broad").cls
+    src = cls({p.name: p.default for p in cls.params} | {"path": str(FIXTURE)}, NodeContext("broad"))
+    s = src.read(np.inf)
+    n = n or len(s["gyro"])
+    gyro, accel, mag = s["gyro"].values[:n], s["accel"].values[:n], s["mag"].values[:n]
+    dt = 0.0035
+    return np.arange(n) * dt, dt, gyro, accel, mag
+
+
+def python_run(est, t, gyro, accel, mag, mag_valid):
+    """The node on what the FMU's calibrations hand it: gyro less the bias, calibrated magnetometer."""
+    from fusionkit.estimators.bplpo_quaternion import QuaternionBplpo
+    from fusionkit.estimators.mekf import Mekf
+    cls = Mekf if est == "mekf" else QuaternionBplpo
+    p = {q.name: q.default for q in cls.params} | CASES[est] | {"backend": "numpy"}
+    node = cls(p, NodeContext(est))
+    soft, hard = np.asarray(CAL["soft_iron"]), np.asarray(CAL["hard_iron"])
+    m = (soft @ (mag - hard).T).T
+    keep = mag_valid > 0.5
+    out = node.process({"gyro": Chunk(GYRO, t, gyro - np.asarray(CAL["gyro_bias"])), "accel": Chunk(ACCEL, t, accel),
+                        "mag": Chunk(MAG, t[keep], m[keep])}, t[-1] + 1.0)
+    return out
+
+
+@pytest.fixture(scope="module")
+def fmus(tmp_path_factory):
+    root = tmp_path_factory.mktemp("qfmu")
+    cache = {}
+
+    def get(est, fmi):
+        if (est, fmi) not in cache:
+            cache[est, fmi] = export_fmu(est, CASES[est], CAL, fmi, root / f"{est}-{fmi}.fmu", step_size=0.0035)
+        return cache[est, fmi]
+    return get
+
+
+def _signals(t, gyro, accel, mag, mag_valid):
+    names = [f"{k}[{i + 1}]" for k in ("gyro", "accel", "mag") for i in range(3)]
+    sig = np.zeros(len(t), dtype=[("time", float)] + [(n, float) for n in names] + [("mag_valid", bool)])
+    sig["time"] = t
+    for k, a in (("gyro", gyro), ("accel", accel), ("mag", mag)):
+        for i in range(3):
+            sig[f"{k}[{i + 1}]"] = a[:, i]
+    sig["mag_valid"] = mag_valid > 0.5
+    return sig
+
+
+@pytest.mark.parametrize("fmi", [2, 3])
+@pytest.mark.parametrize("est", list(CASES))
+def test_quaternion_fmu_equals_the_python_node_in_fmpy(fmus, est, fmi):
+    t, dt, gyro, accel, mag = recording()
+    mag_valid = (np.arange(len(t)) % 3 == 0).astype(float)   # the magnetometer at a third of the IMU rate
+    path = fmus(est, fmi)
+    assert validate_fmu(str(path)) == []
+    ref = python_run(est, t, gyro, accel, mag, mag_valid)
+    res = fmpy.simulate_fmu(str(path), start_time=0.0, stop_time=t[-1] + dt, step_size=dt, output_interval=dt,
+                            input=_signals(t, gyro, accel, mag, mag_valid),
+                            output=["estimate_time", *OUT, "bias[1]", "bias[2]", "bias[3]", "rest", "mag_available"])
+    rows = res[~np.isnan(res["estimate_time"])]
+    rows = rows[np.r_[True, np.diff(rows["estimate_time"]) > 0]]   # each estimate once
+    att = ref["attitude"]
+    np.testing.assert_array_equal(rows["estimate_time"], att.t)
+    got = np.column_stack([rows[k] for k in OUT])
+    assert np.abs(got - att.values).max() < TOL
+    bias = np.column_stack([rows[f"bias[{i}]"] for i in (1, 2, 3)])
+    assert np.abs(bias - ref["bias"].values[:, :3]).max() < 1e-12
+    np.testing.assert_array_equal(rows["mag_available"], ref["status"].values[:, 3])
+    assert np.ptp(att.values[:, :3], axis=0).max() > 0.05   # the recording really moves the estimate
+
+
+def _reference(est, n=300):
+    """A recording whose start-time sample is the FMU's start values (gyro 0, accel [0, 0, -gravity], no
+    magnetometer): co-simulation masters differ in whether inputs set before the first step reach the
+    initialisation, and with these samples both ways are the same run, so parity can be exact."""
+    t, dt, gyro, accel, mag = recording(n)
+    gyro, accel = gyro.copy(), accel.copy()
+    gyro[0], accel[0] = 0.0, [0.0, 0.0, -9.81]
+    mag_valid = np.ones(len(t))
+    mag_valid[0] = 0.0
+    ref = python_run(est, t, gyro, accel, mag, mag_valid)
+    return t, gyro, accel, mag, mag_valid, ref
+
+
+@pytest.mark.parametrize("fmi", [2, 3])
+def test_ecospy_simulates_the_quaternion_fmus_like_the_node(fmus, fmi):
+    pytest.importorskip("ecospy")
+    from ecospy import EcosSimulation, EcosSimulationStructure
+    for est in CASES:
+        t, gyro, accel, mag, mag_valid, ref = _reference(est)
+        ss = EcosSimulationStructure()
+        ss.add_model("fk", str(fmus(est, fmi)))
+        sim = EcosSimulation(structure=ss, step_size=0.0035)
+        got = []
+        try:
+            sim.init()
+            for k in range(len(t)):   # the sample of t_k set at t_k, the estimate of t_k read at t_k + dt
+                for name, a in (("gyro", gyro), ("accel", accel), ("mag", mag)):
+                    for i in range(3):
+                        sim.set_real(f"fk::{name}[{i + 1}]", float(a[k, i]))
+                sim.set_bool("fk::mag_valid", bool(mag_valid[k]))
+                sim.step(1)
+                got.append([sim.get_real(f"fk::{k}") for k in ("estimate_time", *OUT)])
+            sim.terminate()
+        finally:
+            sim.free()
+            ss.free()
+        got = np.array(got)[1:]   # no estimate at the start time (the node's first row is at t_1)
+        np.testing.assert_allclose(got[:, 0], ref["attitude"].t, rtol=0, atol=1e-12)   # ecospy sums its steps
+        assert np.abs(got[:, 1:] - ref["attitude"].values).max() < TOL
+
+
+def test_libcosimpy_simulates_the_quaternion_fmi2_fmu_like_the_node(fmus):
+    pytest.importorskip("libcosimpy")
+    from libcosimpy.CosimExecution import CosimExecution
+    from libcosimpy.CosimLogging import CosimLogLevel, log_output_level
+    from libcosimpy.CosimManipulator import CosimManipulator
+    from libcosimpy.CosimObserver import CosimObserver
+    from libcosimpy.CosimSlave import CosimLocalSlave
+    log_output_level(CosimLogLevel.ERROR)
+    for est in CASES:
+        t, gyro, accel, mag, mag_valid, ref = _reference(est)
+        path = fmus(est, 2)
+        vr = {v.name: v.valueReference for v in read_model_description(str(path)).modelVariables}
+        ex = CosimExecution.from_step_size(step_size=3_500_000)   # libcosim counts nanoseconds
+        i = ex.add_local_slave(local_slave=CosimLocalSlave(fmu_path=str(path), instance_name="fk"))
+        man = CosimManipulator.create_override()
+        ex.add_manipulator(manipulator=man)
+        obs = CosimObserver.create_last_value()
+        ex.add_observer(observer=obs)
+        ins = [vr[f"{k}[{j + 1}]"] for k in ("gyro", "accel", "mag") for j in range(3)]
+        outs = [vr[k] for k in ("estimate_time", *OUT)]
+        got = []
+        for k in range(len(t)):
+            man.slave_real_values(i, ins, [*map(float, gyro[k]), *map(float, accel[k]), *map(float, mag[k])])
+            man.slave_boolean_values(i, [vr["mag_valid"]], [bool(mag_valid[k])])
+            ex.step(1)
+            got.append(obs.last_real_values(i, outs))
+        got = np.array(got)[1:]
+        np.testing.assert_allclose(got[:, 0], ref["attitude"].t, rtol=0, atol=1e-12)
+        assert np.abs(got[:, 1:] - ref["attitude"].values).max() < TOL
