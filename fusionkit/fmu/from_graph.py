@@ -122,11 +122,10 @@ def export_from_graph(graph: Graph, node: str, fmi_version: int, output: Path, l
     if node not in graph.nodes:
         raise FusionkitError(f"the graph has no node {node!r} (nodes: {', '.join(graph.nodes)})")
     spec = graph.nodes[node]
-    if spec.plugin.name not in ("bplpo", "ekf"):
-        raise FusionkitError(f"node {node!r} is a {spec.plugin.name!r}; only bplpo and ekf nodes export as FMUs")
-    if spec.params.get("model") == "quaternion":
-        raise FusionkitError(f"node {node!r}: the FMU carries the paper's Euler-angle observer; model 'quaternion' "
-                             "has no C core yet")
+    if spec.plugin.name not in ("bplpo", "ekf", "mekf"):
+        raise FusionkitError(f"node {node!r} is a {spec.plugin.name!r}; only bplpo, ekf and mekf nodes export as FMUs")
+    if spec.plugin.name == "mekf" or spec.params.get("model") == "quaternion":
+        return _export_quaternion(graph, node, fmi_version, output, log, stop_time, step_size)
     from ..estimators.bplpo import BPLPOEstimator
 
     euler = {p.name for p in BPLPOEstimator.params} if spec.plugin.name == "bplpo" else set(spec.params)
@@ -148,6 +147,54 @@ def export_from_graph(graph: Graph, node: str, fmi_version: int, output: Path, l
                       "pass --stop-time S or --log RUN.mcap")
     return export_fmu(spec.plugin.name, params, calibration_of(graph, node, log), fmi_version, output,
                       stop_time=stop_time, step_size=step_size)
+
+
+def _export_quaternion(graph: Graph, node: str, fmi_version: int, output: Path, log, stop_time, step_size) -> Path:
+    """A quaternion-family node (mekf, bplpo with model quaternion): its params, the gyro bias of a
+    gyro_bias calibrator on its gyro port and the hard and soft iron of a mag_ellipsoid on its mag port."""
+    from ..estimators.bplpo_quaternion import QuaternionBplpo
+    from ..estimators.mekf import Mekf
+
+    spec = graph.nodes[node]
+    estimator = "mekf" if spec.plugin.name == "mekf" else "bplpo_quaternion"
+    known = {p.name for p in (Mekf if estimator == "mekf" else QuaternionBplpo).params} - {"backend"}
+    params = {k: v for k, v in spec.params.items() if k in known}
+    fitted: dict[str, dict] = {}
+    if log is not None:
+        from ..log import read_metadata
+
+        fitted = read_metadata(log).get("summary", {}).get("fitted", {}) or {}
+    cal: dict[str, Any] = {"use_magnetometer": "mag" in spec.inputs}
+    for name in _chain(graph, node, "gyro"):
+        if graph.nodes[name].plugin.name != "gyro_bias":
+            raise FusionkitError(f"node {name!r}: the FMU has no counterpart of calibrator "
+                                 f"{graph.nodes[name].plugin.name!r} on the gyro path (it supports gyro_bias)")
+        bias = _fitted(name, graph, fitted, "gyro bias", givable=False).get("bias_rad_s")
+        if bias is None:
+            raise FusionkitError(f"node {name!r}: the run {log} estimated no gyro bias")
+        cal["gyro_bias"] = [float(b) for b in bias]
+    for name in _chain(graph, node, "mag"):
+        sub = graph.nodes[name]
+        if sub.plugin.name != "mag_ellipsoid":
+            raise FusionkitError(f"node {name!r}: the FMU has no counterpart of calibrator {sub.plugin.name!r} on "
+                                 "the magnetometer path (it supports mag_ellipsoid)")
+        values = _fitted(name, graph, fitted, "hard and soft iron")
+        if values and not values.get("calibrated"):
+            raise FusionkitError(f"node {name!r}: the run {log} ended before its hard and soft iron were fitted")
+        cal["hard_iron"] = list(values.get("hard_iron_uT", sub.params["hard_iron"]))
+        cal["soft_iron"] = list(np.ravel(values.get("soft_iron", sub.params["soft_iron"])))
+    if stop_time is None and log is not None:
+        # the node's first row is at its second gyro sample: the run spans its gyro input's stamps
+        from ..log import read_streams
+
+        src, port = spec.inputs["gyro"]
+        gyro = read_streams(log, [f"/{src}/{port}"]).get(f"/{src}/{port}")
+        if gyro is not None and len(gyro):
+            stop_time = float(gyro.t[-1] - gyro.t[0]) + step_size
+    if stop_time is None:
+        warnings.warn("the FMU's default experiment has no stop time (importers such as fmpy stop at 1 s); "
+                      "pass --stop-time S or --log RUN.mcap")
+    return export_fmu(estimator, params, cal, fmi_version, output, stop_time=stop_time, step_size=step_size)
 
 
 def _attitude(log: str | Path, node: str):

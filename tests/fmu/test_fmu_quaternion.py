@@ -167,3 +167,90 @@ def test_libcosimpy_simulates_the_quaternion_fmi2_fmu_like_the_node(fmus):
         got = np.array(got)[1:]
         np.testing.assert_allclose(got[:, 0], ref["attitude"].t, rtol=0, atol=1e-12)
         assert np.abs(got[:, 1:] - ref["attitude"].values).max() < TOL
+
+
+@pytest.mark.parametrize("node,fmi", [("mekf", 2), ("bplpo", 3)])
+def test_export_fmu_of_a_quaternion_node_reproduces_its_logged_run(tmp_path, node, fmi):
+    """`fusionkit export-fmu` of a graph's mekf / bplpo (model quaternion) node, fed in fmpy with the
+    recording as the natural input file, gives the attitude of the run's log within 1e-9 rad."""
+    from fusionkit.cli import main
+    from fusionkit.log import read_streams
+    config = tmp_path / "g.yaml"
+    config.write_text(f"""name: q
+chunk: 1 s
+nodes:
+  imu:
+    plugin: broad
+    params: {{path: {FIXTURE}}}
+  mekf:
+    plugin: mekf
+    inputs: {{gyro: imu.gyro, accel: imu.accel, mag: imu.mag}}
+  bplpo:
+    plugin: bplpo
+    inputs: {{gyro: imu.gyro, accel: imu.accel, mag: imu.mag}}
+    params: {{model: quaternion, gain_refresh_steps: 2}}
+""")
+    log = tmp_path / "run.mcap"
+    assert main(["run", str(config), "-o", str(log), "-q"]) == 0
+    fmu = tmp_path / f"{node}.fmu"
+    assert main(["export-fmu", str(config), "--node", node, "--fmi", str(fmi), "-o", str(fmu), "--log", str(log),
+                 "--step-size", "0.0035"]) == 0
+    s = read_streams(log, ["/imu/gyro", "/imu/accel", "/imu/mag", f"/{node}/attitude"])
+    t = s["/imu/gyro"].t
+    assert np.array_equal(s["/imu/accel"].t, t) and np.array_equal(s["/imu/mag"].t, t)
+    t0, dt = t[0], 0.0035
+    assert np.abs(np.diff(t) - dt).max() < 1e-9   # a uniform recording: the natural input file on fmpy's grid
+    sig = _signals(t - t0, s["/imu/gyro"].values, s["/imu/accel"].values, s["/imu/mag"].values, np.ones(len(t)))
+    md = read_model_description(str(fmu))
+    assert float(md.defaultExperiment.stopTime) == pytest.approx(t[-1] - t0 + dt, abs=1e-9)
+    res = fmpy.simulate_fmu(str(fmu), input=sig, output_interval=dt, output=["estimate_time", *OUT])   # stops at stopTime
+    rows = res[~np.isnan(res["estimate_time"])]
+    rows = rows[np.r_[True, np.diff(rows["estimate_time"]) > 0]]
+    att = s[f"/{node}/attitude"]
+    np.testing.assert_allclose(rows["estimate_time"] + t0, att.t, rtol=0, atol=1e-9)
+    assert np.abs(np.column_stack([rows[k] for k in OUT]) - att.values).max() < TOL
+
+
+@pytest.mark.parametrize("fmi", [2, 3])
+@pytest.mark.parametrize("est", list(CASES))
+def test_quaternion_checkpoint_restored_mid_run_continues_exactly(fmus, tmp_path, est, fmi):
+    from fmpy import extract
+    from fmpy.fmi1 import FMICallException
+    from .test_fmu_export import Driver
+    t, dt, gyro, accel, mag = recording(160)
+    path = fmus(est, fmi)
+    dr = Driver(path, fmi, "q", extract(str(path), unzipdir=str(tmp_path / "u")))
+    dr.init()
+
+    def run(ks):
+        out = []
+        for k in ks:
+            dr.set_real([f"mag[{i + 1}]" for i in range(3)], list(mag[k]))
+            dr.fmu.setBoolean([dr.vr["mag_valid"]], [True])
+            dr.set_real([f"gyro[{i + 1}]" for i in range(3)] + [f"accel[{i + 1}]" for i in range(3)],
+                        list(gyro[k]) + list(accel[k]))
+            dr.fmu.doStep(currentCommunicationPoint=dr.t, communicationStepSize=dt)
+            dr.t += dt
+            out.append(dr.get_real([*OUT, "bias[1]", "heading_sigma"]))
+        return np.array(out)
+
+    run(range(80))
+    f = dr.fmu
+    state = f.getFMUstate() if fmi == 2 else f.getFMUState()
+    blob = f.serializeFMUstate(state) if fmi == 2 else f.serializeFMUState(state)
+    t_mid = dr.t
+    unbroken = run(range(80, 160))
+    assert np.isfinite(unbroken).all()
+    (f.setFMUstate if fmi == 2 else f.setFMUState)(state)
+    dr.t = t_mid
+    np.testing.assert_array_equal(run(range(80, 160)), unbroken)
+    state2 = f.deSerializeFMUstate(blob) if fmi == 2 else f.deserializeFMUState(blob)
+    (f.setFMUstate if fmi == 2 else f.setFMUState)(state2)
+    dr.t = t_mid
+    np.testing.assert_array_equal(run(range(80, 160)), unbroken)
+    with pytest.raises(FMICallException):   # state-checked: a fixed parameter in step mode
+        dr.set_real(["gyro_noise"], [0.02])
+    with pytest.raises(FMICallException):   # a NaN field while mag_valid is true
+        dr.set_real([f"mag[{i + 1}]" for i in range(3)], [np.nan] * 3)
+        dr.fmu.doStep(currentCommunicationPoint=dr.t, communicationStepSize=dt)
+    dr.close()

@@ -56,7 +56,7 @@ def test_export_without_the_fitted_values_says_what_to_do(tmp_path, capsys):
     err = capsys.readouterr().err
     assert "node 'gyro_cal' (gyro_bias) fits its gyro bias during a run" in err and "--log RUN.mcap" in err
     assert main(["export-fmu", str(CONFIG), "--node", "swing", "-o", str(tmp_path / "x.fmu")]) == 2
-    assert "only bplpo and ekf nodes export" in capsys.readouterr().err
+    assert "only bplpo, ekf and mekf nodes export" in capsys.readouterr().err
 
 
 def test_stop_time_option_sets_the_default_experiment(short_run, tmp_path, capsys):
