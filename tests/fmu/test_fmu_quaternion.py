@@ -101,7 +101,7 @@ def _reference(est, n=300):
     """A recording whose start-time sample is the FMU's start values (gyro 0, accel [0, 0, -gravity], no
     magnetometer): co-simulation masters differ in whether inputs set before the first step reach the
     initialisation, and with these samples both ways are the same run, so parity can be exact."""
-    t, dt, gyro, accel, mag = recording(n)
+    t, _, gyro, accel, mag = recording(n)
     gyro, accel = gyro.copy(), accel.copy()
     gyro[0], accel[0] = 0.0, [0.0, 0.0, -9.81]
     mag_valid = np.ones(len(t))
@@ -216,8 +216,9 @@ nodes:
 def test_quaternion_checkpoint_restored_mid_run_continues_exactly(fmus, tmp_path, est, fmi):
     from fmpy import extract
     from fmpy.fmi1 import FMICallException
+
     from .test_fmu_export import Driver
-    t, dt, gyro, accel, mag = recording(160)
+    _, dt, gyro, accel, mag = recording(160)
     path = fmus(est, fmi)
     dr = Driver(path, fmi, "q", extract(str(path), unzipdir=str(tmp_path / "u")))
     dr.init()
