@@ -19,7 +19,7 @@ from __future__ import annotations
 
 import math
 from dataclasses import dataclass, field
-from typing import Any, ClassVar, Mapping, Sequence
+from typing import AbstractSet, Any, ClassVar, Mapping, Sequence
 
 from .records import Chunk, RecordType
 from .timebase import TimeOrigin
@@ -40,6 +40,10 @@ class Param:
     minimum, maximum: inclusive range of a number (each element of "floats").
     choices: the allowed values of a "str".
     length: the required length of a "floats" (None: any).
+    allow_inf: whether +-inf is a meaningful value of a number; without it only finite numbers pass, so an
+    open range (no maximum) means "any finite value".
+    io: for a "path": "read" (the file must exist when the graph is validated), "write" (the node writes
+    it) or "" (unknown). ``fusionkit rerun`` refuses graphs from logs whose paths leave the new log's folder.
     """
 
     name: str
@@ -52,6 +56,8 @@ class Param:
     length: int | None = None
     doc: str = ""
     nullable: bool = False
+    allow_inf: bool = False
+    io: str = ""
 
     def __post_init__(self) -> None:
         if self.type not in PARAM_TYPES:
@@ -64,9 +70,10 @@ class Param:
     def describe_range(self) -> str:
         if self.choices is not None:
             return "one of " + ", ".join(map(str, self.choices))
-        lo = "-inf" if self.minimum is None else f"{self.minimum:g}"
-        hi = "inf" if self.maximum is None else f"{self.maximum:g}"
-        return "" if self.minimum is None and self.maximum is None else f"[{lo}, {hi}]"
+        # finite numbers only unless allow_inf: an open end reads "(-inf" / "inf)"
+        lo = ("[-inf" if self.allow_inf else "(-inf") if self.minimum is None else f"[{self.minimum:g}"
+        hi = ("inf]" if self.allow_inf else "inf)") if self.maximum is None else f"{self.maximum:g}]"
+        return "" if self.minimum is None and self.maximum is None else f"{lo}, {hi}"
 
 
 @dataclass(frozen=True)
@@ -74,7 +81,7 @@ class Port:
     """An input or output port. ``types``: the record-type names it takes (inputs) or gives (outputs, one)."""
 
     name: str
-    types: tuple[str, ...]
+    types: tuple[str, ...] | str  # one name may be given alone; stored as a tuple
     required: bool = True
     doc: str = ""
 
@@ -122,6 +129,31 @@ class Node:
         """``params`` has been validated against :attr:`params` and converted to canonical units."""
         self.p = dict(params)
         self.ctx = ctx
+
+    @classmethod
+    def check_params(cls, params: Mapping[str, Any]) -> list[tuple[str | None, str]]:
+        """Checks across parameters that need no data (``fusionkit validate`` runs them): a list of
+        (parameter name or None, what is wrong and what is allowed). ``params`` are canonical values."""
+        return []
+
+    @classmethod
+    def check_config(cls, params: Mapping[str, Any], connected_inputs: AbstractSet[str],
+                     given_params: AbstractSet[str]) -> list[tuple[str, str]]:
+        """Checks across parameters and ports that the per-parameter schema cannot express; run by
+        ``fusionkit validate`` (and before every run) once each parameter has passed its own checks.
+
+        params: every parameter, canonical units, defaults filled in; connected_inputs: the input ports
+        the config wires; given_params: the parameters the config writes (not defaulted).
+        Returns ``(field, message)`` pairs, ``field`` being ``"params.NAME"`` or ``"inputs.PORT"`` (the
+        error then points at that key's file and line) or ``""`` (at the node). Empty: nothing wrong.
+        """
+        return []
+
+    @classmethod
+    def output_ports(cls, params: Mapping[str, Any]) -> Sequence[Port]:
+        """The output ports a node with these parameters gives (default: all of :attr:`outputs`); a wire
+        from any other declared output is refused at validate time."""
+        return cls.outputs
 
     def state_metadata(self) -> dict[str, Any]:
         """Fitted or learnt values worth storing in the log (calibration coefficients); JSON-serialisable."""
@@ -184,6 +216,20 @@ class Sink(Processor):
 
     def close(self) -> None:
         """Release files; called once, also when the run fails."""
+
+
+def default_params(cls: type[Node], **overrides: Any) -> dict[str, Any]:
+    """Every parameter of the plugin class ``cls`` at its default, with ``overrides`` (for tests and scripts).
+
+    The values are not checked or unit-converted (:func:`fusionkit.graph.check_param` does that for configs);
+    a required parameter without an override stays the :data:`REQUIRED` sentinel.
+    """
+    out = {p.name: p.default for p in cls.params}
+    unknown = set(overrides) - set(out)
+    if unknown:
+        raise KeyError(f"{cls.name}: unknown params {sorted(unknown)}; known: {sorted(out)}")
+    out.update(overrides)
+    return out
 
 
 KINDS = ("source", "calibrator", "estimator", "sink")

@@ -106,6 +106,9 @@ def markdown_table(rows: Sequence[Mapping[str, Any]], columns: Sequence[str], di
 
 
 def _figure(rows: int, cols: int, size: tuple[float, float]):
+    from .optional import require
+
+    require("matplotlib", "plotting (`fusionkit eval` without --no-plots)")
     from matplotlib.backends.backend_agg import FigureCanvasAgg
     from matplotlib.figure import Figure
 
@@ -264,14 +267,28 @@ def write_eval_report(result: EvalResult, out_dir: str | Path, plots: bool = Tru
 
 
 def default_eval_dir(run_path: str | Path) -> Path:
-    """Where ``fusionkit eval RUN.mcap`` writes without --out: a folder "<RUN>_eval" next to the log."""
+    """Where ``fusionkit eval RUN.mcap`` writes without --out: a folder "<RUN>_eval" next to the log, unless
+    that is a tracked part of fusionkit's own source checkout; then "runs/<RUN>_eval" there (git ignores runs/)."""
     p = Path(run_path)
-    return p.with_name(p.stem + "_eval")
+    target = p.with_name(p.stem + "_eval")
+    repo = _source_checkout()
+    if repo is not None:
+        folder = p.resolve().parent
+        ignored = [repo / d for d in ("runs", "batch")]
+        if folder.is_relative_to(repo) and not any(folder.is_relative_to(d) for d in ignored):
+            return repo / "runs" / target.name
+    return target
+
+
+def _source_checkout() -> Path | None:
+    """The root of the fusionkit git checkout this module runs from, if it runs from one."""
+    root = Path(__file__).resolve().parents[1]
+    return root if (root / ".git").exists() and (root / "pyproject.toml").exists() else None
 
 
 def eval_command(run_path: str | Path, windows: str | Iterable[str] | None = None,
                  out_dir: str | Path | None = None, plots: bool = True) -> EvalResult:
-    """``fusionkit eval RUN.mcap [--window A:B ...] [--out DIR]``: evaluate a run log, print, write files.
+    """``fusionkit eval RUN.mcap [--window A:B ...] [--out DIR]``: evaluate a run log, write files.
 
     run_path: the MCAP log of a run (``fusionkit run``). The reference is its attitude channel on a port
     named "reference"; the estimators are the attitude channels of the non-source nodes.
@@ -281,8 +298,7 @@ def eval_command(run_path: str | Path, windows: str | Iterable[str] | None = Non
     out_dir: the folder for the files (created); None means "<RUN>_eval" next to the log.
     plots: also write PNG plots (attitude and errors per estimator, trajectory).
 
-    Prints the Markdown tables (paper Table 3 layout, then details and BROAD metrics) to stdout, and
-    writes ``eval.md``, ``eval.csv`` (long format), ``eval.json`` and, with plots, ``attitude_<name>.png``
+    Writes ``eval.md``, ``eval.csv`` (long format), ``eval.json`` and, with plots, ``attitude_<name>.png``
     and ``trajectory.png`` (skipped with a note when the log has neither a position nor a GPS channel).
     Returns the :class:`EvalResult` (its ``files`` lists what was written). Raises
     :class:`EvaluationError` (a FusionkitError and a ValueError) when the log does not exist, has no
@@ -295,6 +311,4 @@ def eval_command(run_path: str | Path, windows: str | Iterable[str] | None = Non
     result = evaluate_run(run_path, windows)
     out = Path(out_dir) if out_dir is not None else default_eval_dir(run_path)
     write_eval_report(result, out, plots=plots)
-    print(result_markdown(result), end="")
-    print(f"\nwritten: {', '.join(str(f) for f in result.files)}")
     return result

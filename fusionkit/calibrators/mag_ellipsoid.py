@@ -216,8 +216,8 @@ class MagEllipsoid(Calibrator):
         Param("hard_iron", "floats", [0.0, 0.0, 0.0], unit="uT", length=3, doc="mode 'given': h"),
         Param("soft_iron", "floats", [1.0, 0.0, 0.0, 0.0, 1.0, 0.0, 0.0, 0.0, 1.0], length=9,
               doc="mode 'given': W, row-major"),
-        Param("save", "path", None, nullable=True, doc="write the calibration here (JSON) once made"),
-        Param("load", "path", None, nullable=True, doc="use the calibration of this file (overrides mode)"),
+        Param("save", "path", None, nullable=True, io="write", doc="write the calibration here (JSON) once made"),
+        Param("load", "path", None, nullable=True, io="read", doc="use the calibration of this file (overrides mode)"),
     )
     inputs = (Port("mag", ("mag",), doc="raw magnetometer"),)
     outputs = (Port("mag", ("mag",), doc="calibrated magnetometer, m_cal = W (m - h)"),
@@ -242,7 +242,7 @@ class MagEllipsoid(Calibrator):
 
     def _given(self, hard: Any, soft: Any, field: Any, origin: str) -> EllipsoidFit:
         h = np.asarray(hard, float).reshape(-1)
-        w = np.asarray(soft, float).reshape(-1)
+        w: np.ndarray = np.asarray(soft, float).reshape(-1)
         if h.shape != (3,) or w.shape != (9,) or not (np.all(np.isfinite(h)) and np.all(np.isfinite(w))):
             raise CalibrationError(f"{who(self)}: hard_iron must be 3 finite numbers (uT) and soft_iron 9 "
                                    f"(row-major 3x3), got {list(h)} and {list(w)}")

@@ -29,8 +29,8 @@ _MAX_M, _MAX_N = 8, 64
 
 PORTS = ("gyro", "accel", "mag")
 """The driver's input ports in the C core's order (fkq_port), which is ``_quaternion_common.PRIORITY``."""
-COUNT_NAMES = ("nan_gyro", "nan_accel", "nan_mag", "gyro_out_of_order", "accel_zero", "accel_gated",
-               "mag_degenerate", "mag_rejected")
+COUNT_NAMES = ("gyro.nan", "accel.nan", "mag.nan", "gyro.out_of_order", "accel.zero", "accel.gated",
+               "mag.degenerate", "mag.rejected")  # the order of the C core's counters (quaternion.h)
 """The plugin's counter names of the C core's counters (fkq_count), in order."""
 ATTITUDE, BIAS, STATUS = 7, 6, 7
 """Values per output row of the attitude (roll, pitch, heading, q), bias (b, 1-sigma) and status records."""
@@ -175,7 +175,7 @@ class QuaternionCore:
         self._lib.fkq_init_state(ctypes.byref(self._s))
         self._streams = (FkqStream * 3)()
         self._counts = (ctypes.c_long * len(COUNT_NAMES))()
-        self._counts_np = np.frombuffer(self._counts, dtype=np.int_)
+        self._counts_np = np.ctypeslib.as_array(self._counts)
         self._n_rows = ctypes.c_long(0)
         self._out = FkqOut()
         self._fixed = (ctypes.byref(self._p), self._w, ctypes.byref(self._s), ctypes.byref(self._streams))

@@ -40,7 +40,7 @@ class ULogSource(RecordedSource):
     name = "ulog"
     summary = "A PX4 ULog flight log: sensor_combined, magnetometer, GPS and the autopilot's attitude."
     params = (
-        Param("path", "path", doc="the .ulg file"),
+        Param("path", "path", io="read", doc="the .ulg file"),
         POLICY_PARAM,
         Param("instance", "int", 0, minimum=0, doc="multi-instance id of each topic to read"),
     )
@@ -56,7 +56,9 @@ class ULogSource(RecordedSource):
     def __init__(self, params: Mapping[str, Any], ctx: NodeContext) -> None:
         super().__init__(params, ctx)
         self.path = require_file(resolve_path(self.p["path"], ctx), "ULog file")
-        from pyulog import ULog
+        from ..optional import require
+
+        ULog = require("pyulog", "the ulog source (PX4 logs)").ULog
 
         try:
             self.ulog = ULog(str(self.path), message_name_filter_list=list(TOPICS))

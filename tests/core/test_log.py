@@ -77,7 +77,7 @@ def test_the_ros2_decoder_reads_every_record_without_fusionkit(tmp_path):
     att, gyro = write_log(path, n=600)
     rows = {"/ekf/attitude": [], "/src/gyro": []}
     with open(path, "rb") as fh:
-        for schema, channel, message, msg in make_reader(fh, decoder_factories=[DecoderFactory()]).iter_decoded_messages(
+        for _schema, channel, message, msg in make_reader(fh, decoder_factories=[DecoderFactory()]).iter_decoded_messages(
                 topics=list(rows)):
             cols = ["t", *(ATTITUDE if channel.topic == "/ekf/attitude" else GYRO).columns]
             rows[channel.topic].append([getattr(msg, c) for c in cols])

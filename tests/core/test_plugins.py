@@ -2,8 +2,6 @@
 
 from importlib.metadata import EntryPoint
 
-import pytest
-
 from fusionkit.cli import main
 from fusionkit.plugins import Registry
 
@@ -51,7 +49,7 @@ def test_broken_plugins_are_named_and_hide_nothing(tmp_path, monkeypatch):
     assert len(reg.errors) == 4, text
     assert "'bad_import'" in text and "broken-dist" in text and "ModuleNotFoundError" in text
     assert "'bad_signature'" in text and "bad hook implementation" in text
-    assert "'duplicate'" in text and "plugin name 'mcap' is already registered" in text
+    assert "'duplicate'" in text and "plugin name 'mcap' clashes with the built-in source" in text
     assert "'not_a_node'" in text and "not a subclass of fusionkit.node.Estimator" in text
     assert "mcap" in reg.plugins  # the good one survives
 
@@ -62,7 +60,26 @@ def test_plugins_command_lists_and_describes(capsys, complementary_installed):
     assert "complementary" in out and "estimator" in out and "fusionkit-complementary 0.1.0" in out
     assert main(["plugins", "complementary"]) == 0
     out = capsys.readouterr().out
-    assert "tau_tilt: float, unit s, default 2.0, [0.001, inf]" in out
+    assert "tau_tilt: float, unit s, default 2.0, [0.001, inf)" in out
     assert "heading (heading, optional)" in out and "attitude (attitude)" in out
     assert main(["plugins", "complimentary"]) == 2
     assert "did you mean 'complementary'" in capsys.readouterr().err
+
+
+def test_one_plugin_manager_blocks_disabled_entry_points_and_drops_misspelt_hooks(tmp_path, monkeypatch):
+    (tmp_path / "misspelt.py").write_text(
+        "from fusionkit import hookimpl\n@hookimpl\ndef fusionkit_estimator():\n    return []\n")
+    (tmp_path / "raising.py").write_text(
+        "from fusionkit import hookimpl\n@hookimpl\ndef fusionkit_sinks():\n    raise RuntimeError('boom')\n")
+    monkeypatch.syspath_prepend(str(tmp_path))
+    builtin = [ep for ep in __import__("importlib.metadata").metadata.entry_points(group="fusionkit")
+               if ep.name in ("builtin-sources", "builtin-sinks")]
+    reg = Registry.load(disabled=["builtin-sinks"], entry_points=builtin + [_ep("misspelt", "misspelt"),
+                                                                            _ep("raising", "raising")])
+    assert reg.pm.is_blocked("builtin-sinks") and "csv_sink" not in reg.plugins
+    names = {reg.pm.get_name(p) for p in reg.pm.get_plugins()}
+    assert "builtin-sources" in names and "misspelt" not in names  # refused, and removed from the manager
+    text = "\n".join(map(str, reg.errors))
+    assert "'misspelt'" in text and "fusionkit_estimator" in text
+    assert "'raising'" in text and "RuntimeError: boom" in text
+    assert "mcap" in reg.plugins  # the sources are called on their own, unaffected by the others

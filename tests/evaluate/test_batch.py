@@ -104,6 +104,7 @@ def test_flatten_and_aggregate_hand_computed():
 # ---------------------------------------------------------------------------------- local processes
 
 
+@pytest.mark.slow
 def test_local_pool_failure_resume_and_summary(tmp_path, config):
     out = tmp_path / "out"
     specs = batch.plan_seeds("0..4", "sim.seed")
@@ -140,6 +141,7 @@ def test_local_pool_failure_resume_and_summary(tmp_path, config):
     assert r3.resumed == 0 and calls(out, "seed-0") == 2
 
 
+@pytest.mark.slow
 def test_interrupted_batch_resumes_from_what_it_finished(tmp_path, config):
     out = tmp_path / "out"
     # the first two runs of a five-run batch, as an interrupted batch would have left them
@@ -149,6 +151,7 @@ def test_interrupted_batch_resumes_from_what_it_finished(tmp_path, config):
     assert [calls(out, f"seed-{i}") for i in range(5)] == [1, 1, 1, 1, 1]
 
 
+@pytest.mark.slow
 def test_a_crashing_worker_fails_only_its_run(tmp_path, config):
     out = tmp_path / "out"
     r = batch.run_batch(config, batch.plan_seeds("0..3", "sim.seed"), out, FakeRun(crash=("seed-1",)),
@@ -158,6 +161,7 @@ def test_a_crashing_worker_fails_only_its_run(tmp_path, config):
     assert sorted(x["run_id"] for x in r.ok) == ["seed-0", "seed-2", "seed-3"]
 
 
+@pytest.mark.slow
 def test_batch_command_over_recordings(tmp_path, config, capsys, monkeypatch):
     data = tmp_path / "data"
     data.mkdir()
@@ -166,7 +170,7 @@ def test_batch_command_over_recordings(tmp_path, config, capsys, monkeypatch):
     monkeypatch.chdir(tmp_path)  # relative out_dir and config: resolved before they reach the workers
     r = batch.batch_command(config.name, inputs=str(data / "*.hdf5"), input_param="imu.path", out_dir="out",
                             workers=2, progress=False, run_function=FileRun())
-    assert "3 runs, 3 ok, 0 failed" in capsys.readouterr().out
+    assert "3 runs, 3 ok, 0 failed" in batch.summary_text(config.name, r)
     assert [x["run_id"] for x in r.records] == ["t1", "t2", "t3"]
     assert [x["metrics"]["bytes"] for x in r.records] == [10, 30, 20]
     agg = {a.metric: a for a in r.aggregates}
@@ -190,6 +194,7 @@ def test_run_batch_refuses_duplicate_ids(tmp_path, config):
 # ---------------------------------------------------------------------------------------------- Dask
 
 
+@pytest.mark.slow
 def test_dask_local_cluster(tmp_path, config):
     distributed = pytest.importorskip("dask.distributed")
     out = tmp_path / "out"
@@ -226,6 +231,7 @@ def available_estimator() -> str | None:
     return next((e for e in AID_PORT if e in known), None)
 
 
+@pytest.mark.slow
 def test_batch_command_over_seeds_with_the_real_runtime(tmp_path, capsys):
     est = available_estimator()
     if est is None:
@@ -246,7 +252,7 @@ nodes:
     out = tmp_path / "batch"
     r = batch.batch_command(cfg, seeds="3..4", seed_param="sim.seed", out_dir=out, workers=2, progress=False,
                             windows=["2:"])
-    printed = capsys.readouterr().out
+    printed = batch.summary_text(cfg, r)
     assert "2 runs, 2 ok, 0 failed" in printed and "| roll |" in printed
     assert len(r.ok) == 2, r.failed
     for rec in r.ok:

@@ -101,10 +101,11 @@ def test_trajectory_prefers_position_channel():
     assert report.trajectory_from_streams(synthetic_streams(with_gps=False)) is None
 
 
+@pytest.mark.slow
 def test_eval_command_on_a_logged_run(tmp_path, capsys):
     run = write_log(tmp_path / "run.mcap", synthetic_streams())
     r = report.eval_command(run, windows=["0:10", "10:"], out_dir=tmp_path / "out")
-    out = capsys.readouterr().out
+    out = ev.result_markdown(r)
     assert "| angle | bplpo MV (deg) | bplpo SD (deg) | ekf MV (deg) | ekf SD (deg) |" in out
     assert "| roll | 0.50 | 0.00 | -0.50 | 0.00 |" in out
     assert "| heading | 2.00 | 0.00 | 0.00 | 0.00 |" in out
@@ -137,7 +138,7 @@ def test_eval_command_broad_metrics_from_a_movement_channel(tmp_path, capsys):
     streams["/sim/reference"].values[600:650] = np.nan
     run = write_log(tmp_path / "broad.mcap", streams)
     r = report.eval_command(run, out_dir=tmp_path / "o", plots=False)
-    out = capsys.readouterr().out
+    out = ev.result_markdown(r)
     b = r.for_window(ev.WHOLE_RUN)[0]
     assert r.movement_topic == "/sim/movement"
     assert b.estimator == "bplpo" and b.broad.n == 500 - 50
@@ -152,6 +153,7 @@ def test_eval_command_broad_metrics_from_a_movement_channel(tmp_path, capsys):
     assert data["stats"][0]["broad"]["n"] == 450
 
 
+@pytest.mark.slow
 def test_eval_command_defaults_and_notes(tmp_path, capsys):
     graph = dict(GRAPH, evaluate={"windows": ["5:"]})
     run = write_log(tmp_path / "r2.mcap", synthetic_streams(with_gps=False), graph)
@@ -231,7 +233,7 @@ def test_rotation_distance_for_every_source_and_gimbal_lock_marked(tmp_path, cap
     run = write_log(tmp_path / "lock.mcap", _near_lock_streams(),
                     {"name": "lock", "nodes": {"sim": GRAPH["nodes"]["sim"], "bplpo": GRAPH["nodes"]["bplpo"]}})
     r = report.eval_command(run, windows=["0:10", "10:"], out_dir=tmp_path / "o", plots=False)
-    out = capsys.readouterr().out
+    out = ev.result_markdown(r)
     level, up = r.for_window(ev.parse_window("0:10"))[0], r.for_window(ev.parse_window("10:"))[0]
     # the rotation distance is the 1 deg everywhere, gimbal lock or not (independent: the error built in)
     for s in (level, up):
