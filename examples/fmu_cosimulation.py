@@ -6,8 +6,8 @@
    core the Python estimator's ``backend: c`` also runs).
 2. A vehicle model written here, a car on level ground driving at 10 m/s through gentle S-bends, gives
    the true body rate, specific force and heading at 50 Hz, and a 1 Hz GPS course with noise.
-3. fmpy instantiates the FMU and steps it; the host sets the sensor inputs before each step and reads
-   roll, pitch and heading after it. The script prints the heading error against the model's truth.
+3. fmpy instantiates the FMU and steps it; the host sets the sensor samples of each communication point
+   t before the step from t and reads roll, pitch and heading after it: the estimate at t (estimate_time). The script prints the heading error against the model's truth.
 """
 
 from __future__ import annotations
@@ -100,23 +100,23 @@ def main() -> None:
     rng = np.random.default_rng(1)
     inputs = [vr[f"gyro[{i}]"] for i in (1, 2, 3)] + [vr[f"accel[{i}]"] for i in (1, 2, 3)]
     gps = [vr["gps_course"], vr["gps_speed"]]
-    outputs = [vr["roll"], vr["pitch"], vr["heading"]]
+    outputs = [vr["roll"], vr["pitch"], vr["heading"], vr["estimate_time"]]
     t, errors = 0.0, []
     for k in range(int(round(args.duration / DT))):
-        # the FMU's step from t to t + DT consumes the samples of t + DT
-        t_next = (k + 1) * DT
-        gyro, accel = sensors(t_next, rng)
+        # the FMU's input convention: the samples stamped t are set at communication point t; the step
+        # from t takes them, and the outputs after it are the estimate at t (estimate_time)
+        gyro, accel = sensors(t, rng)
         set_real(inputs, gyro + accel)
-        fix = (k + 1) % int(round(1.0 / DT)) == 0  # a GPS fix once a second
+        fix = k > 0 and k % int(round(1.0 / DT)) == 0  # a GPS fix once a second
         if fix:
-            s = vehicle(t_next)
+            s = vehicle(t)
             set_real(gps, [s["psi"] + math.radians(1.0) * rng.standard_normal(), s["v"]])
         set_bool([vr["gps_valid"]], [fix])
         fmu.doStep(currentCommunicationPoint=t, communicationStepSize=DT)
-        t = t_next
-        roll, pitch, heading = get_real(outputs)
-        err = math.remainder(heading - vehicle(t)["psi"], 2 * math.pi)
-        errors.append((t, roll, pitch, err))
+        t = (k + 1) * DT
+        roll, pitch, heading, t_est = get_real(outputs)
+        err = math.remainder(heading - vehicle(t_est)["psi"], 2 * math.pi)
+        errors.append((t_est, roll, pitch, err))
     fmu.terminate()
     fmu.freeInstance()
 
