@@ -131,12 +131,6 @@ class Node:
         self.ctx = ctx
 
     @classmethod
-    def check_params(cls, params: Mapping[str, Any]) -> list[tuple[str | None, str]]:
-        """Checks across parameters that need no data (``fusionkit validate`` runs them): a list of
-        (parameter name or None, what is wrong and what is allowed). ``params`` are canonical values."""
-        return []
-
-    @classmethod
     def check_config(cls, params: Mapping[str, Any], connected_inputs: AbstractSet[str],
                      given_params: AbstractSet[str]) -> list[tuple[str, str]]:
         """Checks across parameters and ports that the per-parameter schema cannot express; run by
@@ -199,7 +193,12 @@ class Processor(Node):
         raise NotImplementedError
 
     def finish(self) -> dict[str, Chunk]:
-        """Called once after the last window; returns any final records (stamped in the last window)."""
+        """Called once after the last window; returns any final records (stamped in the last window).
+
+        Final records are records like any other: counted, logged, tapped and passed downstream, where
+        each node processes its inputs' final records (one more :meth:`process` call) before its own
+        ``finish``.
+        """
         return {}
 
 

@@ -26,7 +26,8 @@ def test_every_example_is_listed_in_the_readme_and_tested():
     readme = (EXAMPLES / "README.md").read_text()
     examples = sorted(p.name for p in EXAMPLES.iterdir() if p.name != "README.md" and not p.name.startswith((".", "__")))
     tested = {"run_from_python.py", "plugin_distribution", "broad_vs_vqf.py", "fmu_cosimulation.py",
-              "mag_calibration.py"}
+              "mag_calibration.py",
+              "online"}  # online/rehearse.py runs in tests/online (it needs their pseudo-terminal harness)
     assert set(examples) == tested
     for name in examples:
         assert f"`{name}" in readme, f"examples/README.md has no line for {name}"

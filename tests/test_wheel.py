@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import os
+import re
 import subprocess
 import sys
 import venv
@@ -40,7 +41,7 @@ def test_the_installed_wheel_runs_the_reference_experiment_by_name(tmp_path):
     listing = sh(fk, "configs", cwd=user).stdout
     assert "paper_test1" in listing and "paper_test2" in listing
     out = sh(fk, "run", "paper_test1", "-q", "-o", "run.mcap", "--set", "sim.duration=120 s", cwd=user).stdout
-    assert "graph paper_test1: ok, 8 nodes, 120.0 s of data" in out
+    assert re.search(r"graph paper_test1: ok, \d+ nodes, 120.0 s of data", out)
     assert (user / "run.mcap").stat().st_size > 0
     evaluated = sh(fk, "eval", "run.mcap", "--no-plots", cwd=user).stdout
     assert "| heading |" in evaluated

@@ -527,35 +527,37 @@ class EulerEstimator(Estimator):
 
     def _process_c(self, inputs: Mapping[str, Chunk]) -> dict[str, Chunk]:
         """``backend = "c"``: the same driver in one C call per window (:class:`native_euler.CoreDriver`)."""
+        mask = self._warn_mask
         core = self._core
-        in_order = True
-        for port, name in enumerate(PRIORITY):
-            ch = inputs.get(name)
-            if ch is None or len(ch) == 0:
-                core.set_stream(port, None, None)
-                continue
-            t = np.asarray(ch.t, float)
-            # the C core merges time-sorted streams itself; otherwise it follows merge_order's order
-            in_order = in_order and bool(np.all(t[1:] >= t[:-1]))
-            if name in ("gps_heading", "mag_heading"):
-                core.set_stream(port, t, ch.values, ch.rtype.index("heading"), ch.rtype.index("valid"))
-            else:
-                core.set_stream(port, t, ch.values)
-        out = core.drive(None if in_order else merge_order(inputs, PRIORITY))
-        for name, n in out["counts"].items():
-            self.ctx.count(name, n)
-        self._warn_c(out)
+        out = core.drive_chunks(inputs, mask)
+        if out is native_euler.NOT_IN_ORDER:   # a stream out of time order: merge_order's order, as numpy's
+            out = core.drive_chunks_ordered(inputs, merge_order(inputs, PRIORITY))
+        if out is None:
+            return {}
+        if out["counts"]:
+            for name, n in out["counts"].items():
+                self.ctx.count(name, n)
+        flags = out["flags"]
+        if flags is not None and len(flags) and (flags & mask).any():
+            self._warn_c(out)
         self._c_state_stale = True   # self.state is rebuilt from the C state when read
         if "error" in out:
             raise FloatingPointError(f"{self.ctx.name}: {out['error']}")
         t = out["t"]
         if not len(t):
             return {}
+        # the C driver steps only at a gyro time after the previous one: its rows are in time order
         return {
-            "attitude": Chunk(ATTITUDE, t, out["attitude"]),
-            "innovation": Chunk(INNOVATION, t, out["innovation"]),
-            "gain": Chunk(GAIN, t, out["gain"]),
+            "attitude": Chunk.of_arrays(ATTITUDE, t, out["attitude"], True),
+            "innovation": Chunk.of_arrays(INNOVATION, t, out["innovation"], True),
+            "gain": Chunk.of_arrays(GAIN, t, out["gain"], True),
         }
+
+    @property
+    def _warn_mask(self) -> int:
+        """The C row flags that _warn_c turns into warnings (the pitch guard only until warned once)."""
+        e = native_euler
+        return e.ROW_GAP | e.ROW_INIT_NO_HEADING | (0 if self._in.guard_warned else e.FLAG_PITCH_GUARD)
 
     def _warn_c(self, out: Mapping[str, Any]) -> None:
         """The numpy driver's warnings, from the C driver's row flags, in the same order."""
