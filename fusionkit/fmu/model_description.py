@@ -19,7 +19,7 @@ LOG_CATEGORIES = (("logStatusError", "errors: a call refused or failed, with the
                   ("logStatusWarning", "warnings"),
                   ("logCalls", "every FMI call (verbose)"))
 
-SOURCE_FILES = ("observer.c", "model.c", "fmi2_wrapper.c", "fmi3_wrapper.c")
+SOURCE_FILES = ("observer.c", "quaternion.c", "model.c", "fmi2_wrapper.c", "fmi3_wrapper.c")
 """The C sources of an FMU (the wrapper of the other FMI version compiles to nothing)."""
 
 
@@ -65,8 +65,13 @@ def _log_xml(fmi: int) -> str:
     return "\n".join(lines) + "\n"
 
 
+def _default_experiment(step_size: float, stop_time: float | None) -> str:
+    stop = "" if stop_time is None else f' stopTime="{_num(stop_time)}"'
+    return f'  <DefaultExperiment startTime="0.0"{stop} stepSize="{_num(step_size)}"/>\n'
+
+
 def render_fmi2(vs: Sequence[Variable], model_identifier: str, token: str, description: str,
-                step_size: float = 0.02, generation_time: str | None = None) -> str:
+                step_size: float = 0.02, generation_time: str | None = None, stop_time: float | None = None) -> str:
     """modelDescription.xml for FMI 2.0 co-simulation."""
     stamp = generation_time or _generation_stamp()
     out = ['<?xml version="1.0" encoding="UTF-8"?>',
@@ -79,7 +84,7 @@ def render_fmi2(vs: Sequence[Variable], model_identifier: str, token: str, descr
     out += [f'      <File name="{f}"/>' for f in SOURCE_FILES]
     out += ["    </SourceFiles>", "  </CoSimulation>"]
     text = "\n".join(out) + "\n" + _units_xml(vs) + _log_xml(2)
-    text += f'  <DefaultExperiment startTime="0.0" stepSize="{_num(step_size)}"/>\n  <ModelVariables>\n'
+    text += _default_experiment(step_size, stop_time) + "  <ModelVariables>\n"
     index = {}
     for i, v in enumerate(vs, start=1):
         index[v.vr] = i
@@ -100,7 +105,7 @@ _FMI3_TYPE = {"Real": "Float64", "Integer": "Int32", "Boolean": "Boolean"}
 
 
 def render_fmi3(vs: Sequence[Variable], model_identifier: str, token: str, description: str,
-                step_size: float = 0.02, generation_time: str | None = None) -> str:
+                step_size: float = 0.02, generation_time: str | None = None, stop_time: float | None = None) -> str:
     """modelDescription.xml for FMI 3.0 co-simulation."""
     stamp = generation_time or _generation_stamp()
     text = ('<?xml version="1.0" encoding="UTF-8"?>\n'
@@ -111,7 +116,7 @@ def render_fmi3(vs: Sequence[Variable], model_identifier: str, token: str, descr
             'canGetAndSetFMUState="true" canSerializeFMUState="true" hasEventMode="false" '
             'providesIntermediateUpdate="false" canReturnEarlyAfterIntermediateUpdate="false"/>\n')
     text += _units_xml(vs) + _log_xml(3)
-    text += f'  <DefaultExperiment startTime="0.0" stepSize="{_num(step_size)}"/>\n  <ModelVariables>\n'
+    text += _default_experiment(step_size, stop_time) + "  <ModelVariables>\n"
     for v in vs:
         unit = f" unit={quoteattr(v.unit)}" if v.unit and v.type == "Real" else ""
         text += (f"    <{_FMI3_TYPE[v.type]} name={quoteattr(v.name)} valueReference=\"{v.vr}\" "
@@ -154,7 +159,8 @@ def _table(vs: Iterable[Variable], macro: str) -> str:
     return f"#define {macro}(X) \\\n" + " \\\n".join(rows) + "\n" if rows else f"#define {macro}(X)\n"
 
 
-def render_c_header(vs: Sequence[Variable], model_identifier: str, token: str, fmi_version: int) -> str:
+def render_c_header(vs: Sequence[Variable], model_identifier: str, token: str, fmi_version: int,
+                    quaternion: bool = False) -> str:
     """fk_variables.h: identifiers, the value-reference enum and the access tables."""
     enum = ",\n".join(f"    FK_VR_{c_identifier(v.name)} = {v.vr}" for v in vs)
     return (
@@ -164,7 +170,8 @@ def render_c_header(vs: Sequence[Variable], model_identifier: str, token: str, f
         f'#define FK_INSTANTIATION_TOKEN "{token}"\n'
         "#ifndef FK_FMI_VERSION\n"
         f"#define FK_FMI_VERSION {int(fmi_version)}\n"
-        "#endif\n\n"
+        "#endif\n"
+        f"#define FK_QUATERNION {int(quaternion)}\n\n"
         f"enum fk_value_reference {{\n{enum}\n}};\n#define FK_N_VARIABLES {len(vs)}\n\n"
         "/* X(value reference, access kind, storage lvalue in fk_model_data *d, start, name) */\n"
         + _table([v for v in vs if v.type == "Real"], "FK_REAL_VARIABLES")
