@@ -144,7 +144,7 @@ def export_from_graph(graph: Graph, node: str, fmi_version: int, output: Path, l
         stop_time = float(att.t[-1] - att.t[0]) + step_size
     if stop_time is None:
         warnings.warn("the FMU's default experiment has no stop time (importers such as fmpy stop at 1 s); "
-                      "pass --stop-time S or --log RUN.mcap")
+                      "pass --stop-time S or --log RUN.mcap", stacklevel=2)
     return export_fmu(spec.plugin.name, params, calibration_of(graph, node, log), fmi_version, output,
                       stop_time=stop_time, step_size=step_size)
 
@@ -193,7 +193,7 @@ def _export_quaternion(graph: Graph, node: str, fmi_version: int, output: Path, 
             stop_time = float(gyro.t[-1] - gyro.t[0]) + step_size
     if stop_time is None:
         warnings.warn("the FMU's default experiment has no stop time (importers such as fmpy stop at 1 s); "
-                      "pass --stop-time S or --log RUN.mcap")
+                      "pass --stop-time S or --log RUN.mcap", stacklevel=2)
     return export_fmu(estimator, params, cal, fmi_version, output, stop_time=stop_time, step_size=step_size)
 
 
