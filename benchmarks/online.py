@@ -156,7 +156,9 @@ def realtime_graph(source: dict) -> str:
              "ekf": {"plugin": "ekf", "inputs": {"gyro": "imu.gyro", "accel": "imu.accel"},
                      "params": {"backend": "c", "init_duration": "0.5 s"}},
              "bplpo": {"plugin": "bplpo", "inputs": {"gyro": "imu.gyro", "accel": "imu.accel"},
-                       "params": {"backend": "c", "init_duration": "0.5 s"}}}
+                       "params": {"backend": "c", "init_duration": "0.5 s"}},
+             "mekf": {"plugin": "mekf", "inputs": {"gyro": "imu.gyro", "accel": "imu.accel"},
+                      "params": {"backend": "c"}}}
     return yaml.safe_dump({"name": "online_bench", "nodes": nodes}, sort_keys=False)
 
 
@@ -198,6 +200,20 @@ def paced(rate: float, seconds: float, window: float, tmp: Path, estimators=("ek
 
 # ------------------------------------------------------------------------------------------------
 
+def sustained(estimator: str, seconds: float, tmp: Path, rate: float = 1000.0) -> list:
+    """Paced replay at rate R, doubled from ``rate`` until the run falls behind: [(R, result, kept up)]."""
+    out = []
+    while rate <= 64000:
+        r = paced(rate, seconds, 0.02, tmp, estimators=(estimator,))
+        rt = r["summary"]
+        ok = rt["late_windows"] <= 0.01 * rt["windows"] and rt["max_lag_s"] <= 0.25
+        out.append((rate, r, ok))
+        if not ok:
+            break
+        rate *= 2
+    return out
+
+
 def fmt(x: float) -> str:
     return f"{x:,.0f}"
 
@@ -209,7 +225,20 @@ def main() -> int:
     ap.add_argument("--baseline", help="a checkout of the tree before the change: section 1 measured there too")
     ap.add_argument("--baseline-label", default="", help="what the baseline tree is (for the report)")
     ap.add_argument("--section", choices=("window",), help="only this section, as JSON on stdout (for --baseline)")
+    ap.add_argument("--sustain", metavar="ESTIMATOR", choices=("ekf", "bplpo", "mekf"),
+                    help="only section 3 for this estimator [c], from 2 kHz; a Markdown table on stdout")
     args = ap.parse_args()
+    if args.sustain:
+        with tempfile.TemporaryDirectory() as d:
+            rows = sustained(args.sustain, 10.0 if args.quick else 60.0, Path(d), rate=2000.0)
+        print(f"{_dt.datetime.now(_dt.UTC):%Y-%m-%d %H:%M} UTC, load {speed.load()}")
+        print(f"| rate Hz | windows | late | max lag ms | wall s | log writing s | {args.sustain} s | kept up |")
+        print("|---:|---:|---:|---:|---:|---:|---:|---|")
+        for rate, r, ok in rows:
+            rt = r["summary"]
+            print(f"| {rate:,.0f} | {rt['windows']} | {rt['late_windows']} | {rt['max_lag_s'] * 1e3:.0f} | {r['wall']:.1f} | "
+                  f"{r['log_s']:.1f} | {r['nodes_s'].get(args.sustain, 0.0):.2f} | {'yes' if ok else 'NO'} |")
+        return 0
     n, rounds = (20_000, 3) if args.quick else (100_000, 9)
     if args.section == "window":
         base = os.environ.get("FUSIONKIT_BASELINE")
@@ -243,17 +272,8 @@ def main() -> int:
             lat[("udp", w)] = latency_udp(286.0, lat_seconds, w, tmp)
             lat[("replay", w)] = paced(286.0, lat_seconds, w, tmp)
         loads.append(("after section 2", speed.load()))
-        sustain = []
-        rate = 1000.0
         seconds = 10.0 if args.quick else 60.0
-        while rate <= 64000:
-            r = paced(rate, seconds, 0.02, tmp, estimators=("ekf",))
-            rt = r["summary"]
-            ok = rt["late_windows"] <= 0.01 * rt["windows"] and rt["max_lag_s"] <= 0.25
-            sustain.append((rate, r, ok))
-            if not ok:
-                break
-            rate *= 2
+        sustain = sustained("ekf", seconds, tmp)
         loads.append(("after section 3", speed.load()))
     finished = _dt.datetime.now(_dt.UTC)
     write_md(Path(args.md), started, finished, loads, cost, base, lat, windows, sustain, lat_seconds, seconds, n,
