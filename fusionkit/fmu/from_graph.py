@@ -143,8 +143,7 @@ def export_from_graph(graph: Graph, node: str, fmi_version: int, output: Path, l
     if stop_time is None and att is not None:
         stop_time = float(att.t[-1] - att.t[0]) + step_size
     if stop_time is None:
-        warnings.warn("the FMU's default experiment has no stop time (importers such as fmpy stop at 1 s); "
-                      "pass --stop-time S or --log RUN.mcap", stacklevel=2)
+        _warn_no_stop_time()
     return export_fmu(spec.plugin.name, params, calibration_of(graph, node, log), fmi_version, output,
                       stop_time=stop_time, step_size=step_size)
 
@@ -192,8 +191,7 @@ def _export_quaternion(graph: Graph, node: str, fmi_version: int, output: Path, 
         if gyro is not None and len(gyro):
             stop_time = float(gyro.t[-1] - gyro.t[0]) + step_size
     if stop_time is None:
-        warnings.warn("the FMU's default experiment has no stop time (importers such as fmpy stop at 1 s); "
-                      "pass --stop-time S or --log RUN.mcap", stacklevel=2)
+        _warn_no_stop_time()
     return export_fmu(estimator, params, cal, fmi_version, output, stop_time=stop_time, step_size=step_size)
 
 
@@ -203,3 +201,8 @@ def _attitude(log: str | Path, node: str):
 
     att = read_streams(log, [f"/{node}/attitude"]).get(f"/{node}/attitude")
     return att if att is not None and len(att) else None
+
+
+def _warn_no_stop_time() -> None:
+    warnings.warn("the FMU's default experiment has no stop time (importers such as fmpy stop at 1 s); "
+                  "pass --stop-time S or --log RUN.mcap", stacklevel=3)
