@@ -137,6 +137,31 @@ def full_calibration(calibration: Mapping[str, Any] | None) -> dict[str, Any]:
     return out
 
 
+class _Variables:
+    """The variables of one FMU in the order they are added: that order is their value reference."""
+
+    def __init__(self) -> None:
+        self.out: list[Variable] = []
+
+    def add(self, name, type_, causality, variability, c_ref, start, unit="", description="", nan_ok=False):
+        self.out.append(Variable(name, len(self.out), type_, causality, variability, c_ref, start, unit, description,
+                                 nan_ok))
+
+    def add_vec(self, name, n, c_base, starts, causality, variability, unit, description, type_="Real", nan_ok=False):
+        for i in range(n):
+            self.add(f"{name}[{i + 1}]", type_, causality, variability, f"{c_base}[{i}]",
+                     starts[i] if starts else None, unit, f"{description} ({i + 1} of {n})", nan_ok)
+
+    def attitude_outputs(self, c_refs: tuple[str, ...], qw_doc: str) -> None:
+        """roll, pitch, heading (rad) and the quaternion qw..qz, read from the seven C expressions ``c_refs``."""
+        names = ("roll", "pitch", "heading", "qw", "qx", "qy", "qz")
+        units = ("rad", "rad", "rad", "", "", "", "")
+        docs = ("ZYX roll", "ZYX pitch", "ZYX heading, (-pi, pi]", qw_doc, "quaternion x", "quaternion y",
+                "quaternion z")
+        for name, c_ref, unit, doc in zip(names, c_refs, units, docs, strict=True):
+            self.add(name, "Real", "output", "discrete", c_ref, None, unit, doc)
+
+
 def variables(estimator: str, params: Mapping[str, Any], calibration: Mapping[str, Any] | None = None) -> tuple[Variable, ...]:
     """The FMU's variables, with start values from the estimator's full params and the calibration.
 
@@ -149,15 +174,8 @@ def variables(estimator: str, params: Mapping[str, Any], calibration: Mapping[st
     cal = full_calibration(calibration)
     bplpo = estimator == "bplpo"
     r = list(p["r_angles"]) + [1.0] if p["model"] == "angles" else list(p["r_vector"])
-    out: list[Variable] = []
-
-    def add(name, type_, causality, variability, c_ref, start, unit="", description="", nan_ok=False):
-        out.append(Variable(name, len(out), type_, causality, variability, c_ref, start, unit, description, nan_ok))
-
-    def add_vec(name, n, c_base, starts, causality, variability, unit, description, type_="Real", nan_ok=False):
-        for i in range(n):
-            add(f"{name}[{i + 1}]", type_, causality, variability, f"{c_base}[{i}]", starts[i] if starts else None,
-                unit, f"{description} ({i + 1} of {n})", nan_ok)
+    vs = _Variables()
+    out, add, add_vec = vs.out, vs.add, vs.add_vec
 
     add("time", "Real", "independent", "continuous", "d->time", None, "s", "simulation time")
     # the estimator (structural: fixed)
@@ -232,12 +250,8 @@ def variables(estimator: str, params: Mapping[str, Any], calibration: Mapping[st
     add("gps_valid", "Boolean", "input", "discrete", "d->u.gps_valid", False, "",
         "true when gps_course and gps_speed hold a new valid fix stamped at this communication point t")
     # outputs
-    for name, c_ref, unit, doc in (("roll", "d->y.roll", "rad", "ZYX roll"), ("pitch", "d->y.pitch", "rad", "ZYX pitch"),
-                                   ("heading", "d->y.heading", "rad", "ZYX heading, (-pi, pi]"),
-                                   ("qw", "d->y.q[0]", "", "quaternion scalar part (body to NED)"),
-                                   ("qx", "d->y.q[1]", "", "quaternion x"), ("qy", "d->y.q[2]", "", "quaternion y"),
-                                   ("qz", "d->y.q[3]", "", "quaternion z")):
-        add(name, "Real", "output", "discrete", c_ref, None, unit, doc)
+    vs.attitude_outputs(("d->y.roll", "d->y.pitch", "d->y.heading", "d->y.q[0]", "d->y.q[1]", "d->y.q[2]", "d->y.q[3]"),
+                        "quaternion scalar part (body to NED)")
     add("estimate_time", "Real", "output", "discrete", "d->y.estimate_time", None, "s",
         "time stamp of the samples the outputs belong to: the communication point whose inputs the last step "
         "took (one step behind the time after doStep)")
@@ -282,15 +296,8 @@ def quaternion_variables(estimator: str, params: Mapping[str, Any],
     if unknown:
         raise ValueError(f"unknown calibration keys {sorted(unknown)}; known: {', '.join(QUATERNION_CALIBRATION_KEYS)}")
     cal = full_calibration({k: v for k, v in given.items()})
-    out: list[Variable] = []
-
-    def add(name, type_, causality, variability, c_ref, start, unit="", description="", nan_ok=False):
-        out.append(Variable(name, len(out), type_, causality, variability, c_ref, start, unit, description, nan_ok))
-
-    def add_vec(name, n, c_base, starts, causality, variability, unit, description, nan_ok=False):
-        for i in range(n):
-            add(f"{name}[{i + 1}]", "Real", causality, variability, f"{c_base}[{i}]", starts[i] if starts else None,
-                unit, f"{description} ({i + 1} of {n})", nan_ok)
+    vs = _Variables()
+    out, add, add_vec = vs.out, vs.add, vs.add_vec
 
     add("time", "Real", "independent", "continuous", "d->time", None, "s", "simulation time")
     add("estimator", "Integer", "parameter", "fixed", "d->qp.estimator", QUATERNION_ESTIMATORS[estimator], "",
@@ -324,12 +331,7 @@ def quaternion_variables(estimator: str, params: Mapping[str, Any],
             f"magnetic field, FRD, used when mag_valid; NaN allowed while mag_valid is false: {at_t}", nan_ok=True)
     add("mag_valid", "Boolean", "input", "discrete", "d->u.mag_valid", False, "",
         "true when mag holds a new sample stamped at this communication point t")
-    for name, c_ref, unit, doc in (("roll", "d->y.att[0]", "rad", "ZYX roll"), ("pitch", "d->y.att[1]", "rad", "ZYX pitch"),
-                                   ("heading", "d->y.att[2]", "rad", "ZYX heading, (-pi, pi]"),
-                                   ("qw", "d->y.att[3]", "", "quaternion scalar part (body to NED, qw >= 0)"),
-                                   ("qx", "d->y.att[4]", "", "quaternion x"), ("qy", "d->y.att[5]", "", "quaternion y"),
-                                   ("qz", "d->y.att[6]", "", "quaternion z")):
-        add(name, "Real", "output", "discrete", c_ref, None, unit, doc)
+    vs.attitude_outputs(tuple(f"d->y.att[{i}]" for i in range(7)), "quaternion scalar part (body to NED, qw >= 0)")
     for i in range(3):
         add(f"bias[{i + 1}]", "Real", "output", "discrete", f"d->y.bias[{i}]", None, "rad/s", f"gyro bias estimate ({i + 1} of 3)")
     for i in range(3):
