@@ -3,8 +3,8 @@
 The sdist must hold what the native build needs (CMakeLists.txt, core/, fmu/, LICENSE); the wheel built
 from it must carry the C library and the C sources export-fmu compiles, under the tag of a ctypes
 library without CPython ABI (py3-none-<platform>); installed into a fresh venv it must run the C
-backend and export an FMU. The venv sees the system site packages for the dependencies (numpy, scipy,
-...), which hold no fusionkit.
+backend and export an FMU. The venv borrows the dependencies (numpy, scipy, ...) from the running
+interpreter but none of its fusionkit (see fresh_venv).
 """
 
 from __future__ import annotations
@@ -23,6 +23,8 @@ import pytest
 
 from fusionkit import native
 from fusionkit.fmu.export import C_SOURCES
+
+from .fresh_venv import fresh_venv
 
 ROOT = Path(__file__).resolve().parents[1]
 
@@ -90,17 +92,17 @@ def test_the_wheel_is_py3_none_platform_with_library_and_sources(dist):
 def test_the_installed_wheel_runs_the_c_backend_and_exports_an_fmu(dist, tmp_path):
     _, wheel = dist
     venv = tmp_path / "venv"
-    base = getattr(sys, "_base_executable", sys.executable)
-    _run([base, "-m", "venv", "--system-site-packages", venv], cwd=tmp_path)
-    py = venv / "bin" / "python"
-    _run([py, "-m", "pip", "install", "-q", "--no-deps", "--no-index", wheel], cwd=tmp_path)
+    py = fresh_venv(venv)
+    _run([sys.executable, "-m", "pip", "--python", py, "install", "-q", "--no-deps", "--no-index", wheel], cwd=tmp_path)
     env = {k: v for k, v in os.environ.items() if k not in ("PYTHONPATH", "FUSIONKIT_CORE_LIB")}
     script = """
+import sysconfig
 import numpy as np, fusionkit, fusionkit.native as native
 from fusionkit.estimators import euler_arrays
-assert "site-packages" in fusionkit.__file__, fusionkit.__file__
+purelib = sysconfig.get_path("purelib")   # the venv's own site-packages, where the wheel went
+assert fusionkit.__file__.startswith(purelib), fusionkit.__file__
 lib = native.library()
-assert "site-packages" in lib._name, lib._name
+assert lib._name.startswith(purelib), lib._name
 n = 200
 t = np.arange(n) * 0.02
 gyro = np.tile([0.0, 0.0, 0.1], (n, 1))

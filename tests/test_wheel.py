@@ -6,10 +6,11 @@ import os
 import re
 import subprocess
 import sys
-import venv
 from pathlib import Path
 
 import pytest
+
+from .fresh_venv import fresh_venv
 
 ROOT = Path(__file__).resolve().parents[1]
 
@@ -27,15 +28,15 @@ def test_the_installed_wheel_runs_the_reference_experiment_by_name(tmp_path):
     dist = tmp_path / "dist"
     sh(sys.executable, "-m", "pip", "wheel", "-q", "--no-deps", "--no-build-isolation", "-w", dist, ROOT, cwd=tmp_path)
     wheel = next(dist.glob("fusionkit-*.whl"))
-    # a fresh environment outside the source tree; the dependencies come from the system site-packages
+    # a fresh environment outside the source tree that borrows the dependencies but no fusionkit
     env_dir = tmp_path / "venv"
-    venv.create(env_dir, system_site_packages=True, with_pip=False, symlinks=True)
-    python = env_dir / "bin" / "python"
+    python = fresh_venv(env_dir)
     sh(sys.executable, "-m", "pip", "--python", python, "install", "-q", "--no-deps", wheel, cwd=tmp_path)
     user = tmp_path / "user"
     user.mkdir()
-    where = sh(python, "-c", "import fusionkit; print(fusionkit.__file__)", cwd=user).stdout.strip()
-    assert where.startswith(str(env_dir)), where  # the wheel's copy, not the source tree's
+    where, purelib = sh(python, "-c", "import fusionkit, sysconfig; print(fusionkit.__file__); "
+                        "print(sysconfig.get_path('purelib'))", cwd=user).stdout.split()
+    assert where.startswith(purelib), where  # the wheel's copy, not the source tree's
     fk = env_dir / "bin" / "fusionkit"
 
     listing = sh(fk, "configs", cwd=user).stdout
