@@ -76,11 +76,30 @@ static int check_model_data(const fk_model_data *d, char *msg, size_t size)
     return fkq_check_params(&d->qp, msg, size) == FKQ_OK;
 }
 
+static int all_finite(const double *v, int n)
+{
+    for (int i = 0; i < n; i++)
+        if (!isfinite(v[i])) return 0;
+    return 1;
+}
+
+/* An input whose valid flag is set must be finite (NaN is accepted only while the flag is false). */
 static int check_aids(const fk_model_data *d, char *msg, size_t size)
 {
-    if (d->u.mag_valid && !(isfinite(d->u.mag[0]) && isfinite(d->u.mag[1]) && isfinite(d->u.mag[2]))) {
+    const double *g = d->u.gps;
+    if (d->u.mag_valid && !all_finite(d->u.mag, 3)) {
         snprintf(msg, size, "mag_valid is true but mag = [%g, %g, %g] (give a finite field, or set mag_valid false)",
                  d->u.mag[0], d->u.mag[1], d->u.mag[2]);
+        return 0;
+    }
+    if (d->u.gps_valid && !all_finite(g, FKQ_GPS_WIDTH - 1)) {
+        snprintf(msg, size, "gps_valid is true but gps_course = %g, gps_speed = %g, gps_velocity = [%g, %g, %g] "
+                 "(give a finite fix, or set gps_valid false)", g[0], g[1], g[2], g[3], g[4]);
+        return 0;
+    }
+    if (d->u.mag_heading_valid && !isfinite(d->u.mag_heading)) {
+        snprintf(msg, size, "mag_heading_valid is true but mag_heading = %g (give a finite heading, or set "
+                 "mag_heading_valid false)", d->u.mag_heading);
         return 0;
     }
     return 1;
@@ -89,27 +108,39 @@ static int check_aids(const fk_model_data *d, char *msg, size_t size)
 typedef struct { double t, att[FKQ_ATTITUDE], bias[FKQ_BIAS], status[FKQ_STATUS]; } drive_row;
 
 /* The inputs as the node's port samples stamped t: the gyro (less the calibration's bias), the
- * accelerometer (a NaN one is skipped, as the node skips it), the calibrated magnetometer when mag_valid;
- * the family's driver (fkq_drive) takes them in the node's order at equal times (gyro, accel, mag) and
- * writes the gyro sample's row after the others of its time, as the node does. */
+ * accelerometer (a NaN one is skipped, as the node skips it), the calibrated magnetometer when mag_valid, the
+ * gps record (course, speed, velocity, valid 1) when gps_valid (the node ignores an invalid fix, so no record
+ * is the same), the heading record (mag_heading, mag_heading_valid, source 2) when mag_heading is finite (an
+ * invalid record still times the heading samples, as in the node); the family's driver (fkq_drive) takes them
+ * in the node's order at equal times (gyro, accel, mag, gps, mag_heading) and writes the gyro sample's row
+ * after the others of its time, as the node does. */
 static int consume_inputs(fk_instance *m, double t, drive_row *row, int *emitted, double *failed_t)
 {
     fk_model_data *d = &m->d;
-    double gyro[3], mag[3], dm[3];
+    double gyro[3], mag[3], dm[3], gps[FKQ_GPS_WIDTH], heading[FKQ_HEADING_WIDTH];
     const double times[1] = {t};
     fk_calibrate_gyro(&d->cal, d->u.gyro, gyro);
     for (int i = 0; i < 3; i++) dm[i] = d->u.mag[i] - d->cal.hard_iron[i];
     for (int i = 0; i < 3; i++)
         mag[i] = d->cal.soft_iron[3 * i] * dm[0] + d->cal.soft_iron[3 * i + 1] * dm[1] + d->cal.soft_iron[3 * i + 2] * dm[2];
+    memcpy(gps, d->u.gps, sizeof d->u.gps);
+    gps[FKQ_GPS_WIDTH - 1] = 1.0;
+    heading[0] = d->u.mag_heading;
+    heading[1] = d->u.mag_heading_valid ? 1.0 : 0.0;
+    heading[2] = 2.0;   /* records.HEADING source: magnetometer (the driver does not read it) */
     fkq_stream st[FKQ_N_PORTS];
     memset(st, 0, sizeof st);
     st[FKQ_PORT_GYRO] = (fkq_stream){1, times, gyro, 3};
     st[FKQ_PORT_ACCEL] = (fkq_stream){1, times, d->u.accel, 3};
     if (d->use_magnetometer && d->u.mag_valid) st[FKQ_PORT_MAG] = (fkq_stream){1, times, mag, 3};
+    if (d->u.gps_valid) st[FKQ_PORT_GPS] = (fkq_stream){1, times, gps, FKQ_GPS_WIDTH};
+    if (d->use_mag_heading && isfinite(d->u.mag_heading))
+        st[FKQ_PORT_HEADING] = (fkq_stream){1, times, heading, FKQ_HEADING_WIDTH};
     fkq_out o = {&row->t, row->att, row->bias, row->status};
     long n_rows = 0, counts[FKQ_N_COUNTS] = {0};
     (void)failed_t;
-    int status = fkq_drive(&d->qp, m->w, &d->qs, st, d->use_magnetometer, 0, NULL, NULL, &o, &n_rows, counts);
+    int status = fkq_drive(&d->qp, m->w, &d->qs, st, d->use_magnetometer || d->use_mag_heading, 0, NULL, NULL, &o,
+                           &n_rows, counts);
     *emitted = n_rows > 0;
     return status;
 }

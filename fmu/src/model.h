@@ -51,9 +51,14 @@ typedef struct fk_model_data {
     fkq_state qs;
     fk_calibration cal;      /* gyro_bias, hard_iron, soft_iron used */
     int use_magnetometer;    /* the node's mag port is connected */
+    int use_mag_heading;     /* the node's mag_heading port is connected */
     struct {
         double gyro[3], accel[3], mag[3];
         int mag_valid;
+        double gps[FKQ_GPS_WIDTH - 1];   /* course, speed, vn, ve, vd: a gps record without its valid field */
+        int gps_valid;
+        double mag_heading;              /* rad; NaN: no heading record at this communication point */
+        int mag_heading_valid;           /* the heading record's valid field */
     } u;                     /* inputs */
     struct {
         double att[FKQ_ATTITUDE], bias[FKQ_BIAS], status[FKQ_STATUS];

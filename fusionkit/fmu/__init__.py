@@ -2,7 +2,8 @@
 ctypes binding of the core is :mod:`fusionkit.native`).
 
 * :func:`fusionkit.fmu.export.export_fmu`: a native FMI 2.0 or 3.0 co-simulation FMU (C only, no Python
-  inside) of the ``ekf`` or ``bplpo`` estimator with its calibrations.
+  inside) of the ``ekf`` or ``bplpo`` estimator, or of the quaternion family's ``mekf`` or ``bplpo_quaternion``
+  (with the node's gps and mag_heading ports as inputs), with its calibrations.
 * :mod:`fusionkit.fmu.variables`: the one description of the FMU's variables, from which
   :mod:`fusionkit.fmu.model_description` renders both model descriptions and the C header.
 """

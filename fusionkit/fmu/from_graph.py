@@ -149,8 +149,11 @@ def export_from_graph(graph: Graph, node: str, fmi_version: int, output: Path, l
 
 
 def _export_quaternion(graph: Graph, node: str, fmi_version: int, output: Path, log, stop_time, step_size) -> Path:
-    """A quaternion-family node (mekf, bplpo with model quaternion): its params, the gyro bias of a
-    gyro_bias calibrator on its gyro port and the hard and soft iron of a mag_ellipsoid on its mag port."""
+    """A quaternion-family node (mekf, bplpo with model quaternion): its params (the GPS ones among them), the
+    gyro bias of a gyro_bias calibrator on its gyro port, the hard and soft iron of a mag_ellipsoid on its mag
+    port, and which of its optional magnetic ports are connected. The records its gps and mag_heading ports
+    receive, whatever made them, become the FMU's gps_* and mag_heading inputs (a heading that tilt_heading
+    and heading_swing compute upstream is computed outside the FMU too)."""
     from ..estimators.bplpo_quaternion import QuaternionBplpo
     from ..estimators.mekf import Mekf
 
@@ -163,7 +166,7 @@ def _export_quaternion(graph: Graph, node: str, fmi_version: int, output: Path, 
         from ..log import read_metadata
 
         fitted = read_metadata(log).get("summary", {}).get("fitted", {}) or {}
-    cal: dict[str, Any] = {"use_magnetometer": "mag" in spec.inputs}
+    cal: dict[str, Any] = {"use_magnetometer": "mag" in spec.inputs, "use_mag_heading": "mag_heading" in spec.inputs}
     for name in _chain(graph, node, "gyro"):
         if graph.nodes[name].plugin.name != "gyro_bias":
             raise FusionkitError(f"node {name!r}: the FMU has no counterpart of calibrator "

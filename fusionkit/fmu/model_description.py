@@ -8,6 +8,7 @@ its get/set switches and start values. Never edit a rendered file: change variab
 
 from __future__ import annotations
 
+import math
 import re
 from datetime import datetime, UTC
 from typing import Iterable, Sequence
@@ -28,7 +29,8 @@ def _generation_stamp() -> str:
 
 
 def _num(v: float) -> str:
-    return repr(float(v))
+    """An xs:double: repr, except NaN (an input's "no sample" start), which XML spells NaN."""
+    return "NaN" if math.isnan(v) else repr(float(v))
 
 
 def _start_attr(v: Variable, fmi: int) -> str:
@@ -150,7 +152,7 @@ def _c_start(v: Variable) -> str:
     if v.start is None:
         return "0"
     if v.type == "Real":
-        return repr(float(v.start))
+        return "NAN" if math.isnan(v.start) else repr(float(v.start))
     return str(int(v.start))
 
 

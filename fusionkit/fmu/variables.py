@@ -264,7 +264,22 @@ def variables(estimator: str, params: Mapping[str, Any], calibration: Mapping[st
 
 QUATERNION_ESTIMATORS = {"mekf": 0, "bplpo_quaternion": 1}
 """The quaternion family's estimators (the C core's fkq_estimator codes)."""
-QUATERNION_CALIBRATION_KEYS = ("gyro_bias", "hard_iron", "soft_iron", "use_magnetometer")
+QUATERNION_CALIBRATION_KEYS = ("gyro_bias", "hard_iron", "soft_iron", "use_magnetometer", "use_mag_heading")
+"""What a quaternion FMU applies or knows beside the node's params: the gyro bias and the hard and soft iron of
+the calibrators in front of the node, and which of its optional magnetic ports are connected."""
+
+_STATUS_DOCS = {
+    "rest": "1 at rest (the gyro then measures its bias)",
+    "accel_gated": "1: the last accelerometer sample (or GPS interval) was not used for the tilt",
+    "mag_trust": "mag_noise^2 over the heading noise density of the last magnetometer sample: 1 for a clean field, "
+                 "towards 0 for a disturbed one (0 without magnetometer)",
+    "mag_available": "1 while magnetometer or mag_heading samples are used (0 in 6D mode: heading from the gyro)",
+    "course_available": "1 while GPS course fixes are used as heading aid",
+    "innovation_norm": "angle between measured and predicted gravity direction at the last tilt update",
+    "mag_innovation": "last magnetometer heading innovation",
+    "heading_sigma": "1-sigma heading uncertainty about NED down",
+}
+_STATUS_UNITS = {"innovation_norm": "rad", "mag_innovation": "rad", "heading_sigma": "rad"}
 
 
 def quaternion_full_params(estimator: str, params: Mapping[str, Any]) -> dict[str, Any]:
@@ -285,27 +300,35 @@ def quaternion_full_params(estimator: str, params: Mapping[str, Any]) -> dict[st
 def quaternion_variables(estimator: str, params: Mapping[str, Any],
                          calibration: Mapping[str, Any] | None = None) -> tuple[Variable, ...]:
     """The variables of a quaternion-family FMU (mekf, bplpo with model quaternion). Same input convention
-    as the Euler pair (module docstring); the ports are the node's gyro, accel and mag, the outputs its
-    attitude, bias and status records. The params are fixed (the core derives its workspace from them at
-    initialisation)."""
-    from ..native.quaternion import _FLOAT_PARAMS
+    as the Euler pair (module docstring): the inputs are the node's ports, each sample stamped at the
+    communication point where it is set: gyro, accel, mag (with ``mag_valid``), the gps record (course,
+    speed, NED velocity, with ``gps_valid``) and the mag_heading record (with its valid flag; NaN: no
+    record); the outputs are its attitude, bias and status records. The params are fixed (the core
+    derives its workspace from them at initialisation).
+
+    The GPS and heading inputs are ``discrete``: a record holds until the next, and an importer does not
+    interpolate it (fmpy's input file holds discrete values from their row on, so NaN between fixes is
+    harmless there; a continuous NaN would leak into the fix itself through the interpolation weights).
+    """
+    from ..estimators.bplpo_quaternion import QuaternionBplpo
+    from ..estimators.mekf import Mekf
+    from ..native.quaternion import FLOAT_PARAMS
 
     p = quaternion_full_params(estimator, params)
     given = dict(calibration or {})
     unknown = set(given) - set(QUATERNION_CALIBRATION_KEYS)
     if unknown:
         raise ValueError(f"unknown calibration keys {sorted(unknown)}; known: {', '.join(QUATERNION_CALIBRATION_KEYS)}")
-    cal = full_calibration({k: v for k, v in given.items()})
+    use_mag_heading = bool(given.pop("use_mag_heading", False))
+    cal = full_calibration(given)
     vs = _Variables()
     out, add, add_vec = vs.out, vs.add, vs.add_vec
 
     add("time", "Real", "independent", "continuous", "d->time", None, "s", "simulation time")
     add("estimator", "Integer", "parameter", "fixed", "d->qp.estimator", QUATERNION_ESTIMATORS[estimator], "",
         "0 mekf, 1 bplpo (model quaternion)")
-    from ..estimators.bplpo_quaternion import QuaternionBplpo
-    from ..estimators.mekf import Mekf
     docs = {q.name: (q.unit, q.doc) for q in (Mekf.params + QuaternionBplpo.params)}
-    for name in _FLOAT_PARAMS:
+    for name in FLOAT_PARAMS:
         unit, doc = docs[name]
         add(name, "Real", "parameter", "fixed", f"d->qp.{name}", float(p[name]), "", f"{doc} ({unit})" if unit else doc)
     bplpo = estimator == "bplpo_quaternion"
@@ -321,7 +344,9 @@ def quaternion_variables(estimator: str, params: Mapping[str, Any],
             add(f"soft_iron[{i + 1},{j + 1}]", "Real", "parameter", "tunable", f"d->cal.soft_iron[{3 * i + j}]",
                 cal["soft_iron"][3 * i + j], "", "magnetometer soft iron matrix: m = soft_iron (m_raw - hard_iron)")
     add("use_magnetometer", "Boolean", "parameter", "fixed", "d->use_magnetometer", cal["use_magnetometer"], "",
-        "the node's mag port is connected (false: 6D mode)")
+        "the node's mag port is connected (false, and use_mag_heading false: 6D mode)")
+    add("use_mag_heading", "Boolean", "parameter", "fixed", "d->use_mag_heading", use_mag_heading, "",
+        "the node's mag_heading port is connected (the mag_heading inputs are read)")
     at_t = ("the sample stamped at the communication point t where it is set (before exitInitializationMode: the "
             "start time); doStep(t, h) takes it, and the outputs read at t + h are the estimate at t")
     add_vec("gyro", 3, "d->u.gyro", [0.0] * 3, "input", "continuous", "rad/s", f"measured body rate, FRD, finite: {at_t}")
@@ -331,19 +356,35 @@ def quaternion_variables(estimator: str, params: Mapping[str, Any],
             f"magnetic field, FRD, used when mag_valid; NaN allowed while mag_valid is false: {at_t}", nan_ok=True)
     add("mag_valid", "Boolean", "input", "discrete", "d->u.mag_valid", False, "",
         "true when mag holds a new sample stamped at this communication point t")
+    fix = ("of a valid GPS fix when gps_valid is true, NaN allowed while it is false (discrete: hold it or NaN "
+           f"between fixes): {at_t}")
+    for k, (name, unit, doc) in enumerate((("gps_course", "rad", "course over ground, from north clockwise"),
+                                           ("gps_speed", "m/s", "horizontal ground speed"),
+                                           ("gps_vn", "m/s", "velocity north"), ("gps_ve", "m/s", "velocity east"),
+                                           ("gps_vd", "m/s", "velocity down"))):
+        add(name, "Real", "input", "discrete", f"d->u.gps[{k}]", 0.0, unit, f"{doc} {fix}", nan_ok=True)
+    add("gps_valid", "Boolean", "input", "discrete", "d->u.gps_valid", False, "",
+        "true when gps_course, gps_speed and gps_vn, gps_ve, gps_vd hold a valid fix stamped at this communication "
+        "point t (doStep(t, h) takes it; the node ignores invalid fixes, so false at t is no fix at t)")
+    add("mag_heading", "Real", "input", "discrete", "d->u.mag_heading", math.nan, "rad",
+        "heading of body x from north, clockwise, computed outside (the records of the node's mag_heading port, e.g. "
+        "a tilt_heading or heading_swing node's); finite: a heading record, NaN: no record (write NaN between "
+        f"records): {at_t}",
+        nan_ok=True)
+    add("mag_heading_valid", "Boolean", "input", "discrete", "d->u.mag_heading_valid", False, "",
+        "the valid flag of the mag_heading record at t: true, the heading is used (with noise density mag_noise); "
+        "false, it is not, but its time stamp still counts as the heading's last sample, as in the node")
     vs.attitude_outputs(tuple(f"d->y.att[{i}]" for i in range(7)), "quaternion scalar part (body to NED, qw >= 0)")
     for i in range(3):
         add(f"bias[{i + 1}]", "Real", "output", "discrete", f"d->y.bias[{i}]", None, "rad/s", f"gyro bias estimate ({i + 1} of 3)")
     for i in range(3):
         add(f"bias_sigma[{i + 1}]", "Real", "output", "discrete", f"d->y.bias[{3 + i}]", None, "rad/s",
             f"gyro bias 1-sigma ({i + 1} of 3)")
-    for k, (name, unit, doc) in enumerate((("rest", "", "1 at rest"), ("accel_gated", "", "1: the last accelerometer sample was not used"),
-                                           ("mag_rejected", "", "1 while the magnetometer is rejected as disturbed"),
-                                           ("mag_available", "", "0 in 6D mode (heading from the gyro alone)"),
-                                           ("innovation_norm", "rad", "angle between measured and predicted gravity direction"),
-                                           ("mag_innovation", "rad", "last heading innovation"),
-                                           ("heading_sigma", "rad", "1-sigma heading uncertainty"))):
-        add(name, "Real", "output", "discrete", f"d->y.status[{k}]", None, unit, doc)
+    # the status record's columns, in its order (the C core's fkq_row writes them so): the plugin's one record type
+    (status,) = Mekf.record_types
+    for k, name in enumerate(status.columns):
+        add(name, "Real", "output", "discrete", f"d->y.status[{k}]", None, _STATUS_UNITS.get(name, ""),
+            _STATUS_DOCS[name])
     add("estimate_time", "Real", "output", "discrete", "d->y.estimate_time", None, "s",
         "time stamp of the samples the outputs belong to: the communication point whose inputs the last step "
         "took (one step behind the time after doStep)")

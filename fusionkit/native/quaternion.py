@@ -37,18 +37,21 @@ COUNT_NAMES = ("gyro.nan", "accel.nan", "mag.nan", "gyro.out_of_order", "accel.z
 ATTITUDE, BIAS, STATUS = 7, 6, 8
 """Values per output row of the attitude (roll, pitch, heading, q), bias (b, 1-sigma) and status records."""
 
-_FLOAT_PARAMS = ("gravity", "gyro_noise", "gyro_bias_noise", "gyro_bias_sigma0", "accel_noise", "accel_filter_time",
+FLOAT_PARAMS = ("gravity", "gyro_noise", "gyro_bias_noise", "gyro_bias_sigma0", "accel_noise", "accel_filter_time",
                  "accel_dynamic_time", "accel_gate", "mag_noise", "declination", "mag_disturbance_time",
                  "mag_norm_threshold", "mag_dip_threshold", "mag_ref_time", "mag_current_time", "mag_new_field_time",
                  "mag_new_field_min_rate", "mag_timeout", "gps_min_speed", "gps_velocity_noise", "gps_course_noise",
                  "gps_timeout", "rest_gyro_threshold", "rest_max_rate", "rest_accel_threshold", "rest_filter_time",
                  "rest_min_time", "rest_gyro_noise")
+"""The quaternion family's float params, in the order of fkq_params' double fields (quaternion.h): the one list
+the ctypes mirror, make_params and the FMU's Real parameters (fusionkit.fmu.variables) are built from; the
+fields of estimators._quaternion_common.QuaternionSettings are the same names (a test holds them equal)."""
 
 _d, _i, _l = ctypes.c_double, ctypes.c_int, ctypes.c_long
 
 
 class FkqParams(ctypes.Structure):
-    _fields_ = [("estimator", _i), *((name, _d) for name in _FLOAT_PARAMS),
+    _fields_ = [("estimator", _i), *((name, _d) for name in FLOAT_PARAMS),
                 ("gain_refresh_steps", _i), ("hybrid_order", _i), ("hybrid_intervals", _i)]
 
 
@@ -148,7 +151,7 @@ def make_params(estimator: str, params: Mapping[str, Any]) -> FkqParams:
         raise ValueError(f"estimator must be one of {', '.join(ESTIMATORS)}, got {estimator!r}")
     p = FkqParams()
     p.estimator = _ESTIMATOR_CODE[estimator]
-    for name in _FLOAT_PARAMS:
+    for name in FLOAT_PARAMS:
         setattr(p, name, float(params[name]))
     if estimator == "bplpo_quaternion":
         p.gain_refresh_steps = int(params["gain_refresh_steps"])
@@ -291,5 +294,5 @@ def observer_gain(params: Mapping[str, Any], omega_hat: Any, H: Any, rv: Any, Si
     return L, Sigma
 
 
-__all__ = ["ATTITUDE", "BIAS", "COUNT_NAMES", "ESTIMATORS", "PORTS", "STATUS", "WIDTHS", "QuaternionCore", "make_params", "observer_gain",
+__all__ = ["ATTITUDE", "BIAS", "COUNT_NAMES", "ESTIMATORS", "FLOAT_PARAMS", "PORTS", "STATUS", "WIDTHS", "QuaternionCore", "make_params", "observer_gain",
            "quaternion_available", "quaternion_unavailable_reason"]

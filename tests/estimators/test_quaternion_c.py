@@ -426,6 +426,15 @@ def test_output_layouts_are_the_records():
                                                           len(STATUS.fields))
 
 
+def test_float_params_are_the_settings_and_the_params_struct():
+    """One list of the float params: the settings' fields, the plugins' params and the C struct's doubles."""
+    from fusionkit.estimators._quaternion_common import QuaternionSettings
+    assert tuple(QuaternionSettings.__dataclass_fields__) == qcore.FLOAT_PARAMS
+    assert set(qcore.FLOAT_PARAMS) <= {p.name for p in Mekf.params}
+    doubles = [name for name, kind in qcore.FkqParams._fields_ if kind is qcore.ctypes.c_double]
+    assert tuple(doubles) == qcore.FLOAT_PARAMS
+
+
 # ----------------------------------------------------------------------------------------------
 # real recordings: BROAD
 # ----------------------------------------------------------------------------------------------
