@@ -153,6 +153,13 @@ static void update_outputs(fk_model_data *d, const drive_row *row)
     d->y.estimate_time = row->t;
 }
 
+/* A row the outputs may show: finite attitude and bias. The core integrates whatever interval separates two
+ * samples (the node has no gap rule); an absurd one (a communication step of 1e79 s) overflows it. */
+static int row_ok(const drive_row *row)
+{
+    return all_finite(row->att, FKQ_ATTITUDE) && all_finite(row->bias, FKQ_BIAS);
+}
+
 /* the node's first row is its gyro sample after the first accelerometer sample: NaN outputs until then */
 static void start_family(fk_instance *m)
 {
@@ -286,6 +293,7 @@ static int consume_inputs(fk_instance *m, double t, drive_row *row, int *emitted
 }
 
 static void start_family(fk_instance *m) { fk_drive_init(&m->d.drive); }
+static int row_ok(const drive_row *row) { (void)row; return 1; }   /* the driver clips a gap to max_dt */
 #define ROW_REQUIRED 1
 
 #endif
@@ -384,8 +392,9 @@ fk_fmi_status fk_exit_initialization(fk_instance *m)
     start_family(m);
     m->d.steps = 0;
     int st = consume_inputs(m, m->d.time, &row, &emitted, &failed_t);
-    if (st != FK_OK || (ROW_REQUIRED && !emitted)) {
-        LOG_ERROR(m, "exitInitializationMode: the estimator did not start (%s)", fk_status_text(st));
+    if (st != FK_OK || (ROW_REQUIRED && !emitted) || (emitted && !row_ok(&row))) {
+        LOG_ERROR(m, "exitInitializationMode: the estimator did not start (%s)",
+                  st != FK_OK ? fk_status_text(st) : !emitted ? "no output" : "a non-finite estimate");
         return FK_S_ERROR;
     }
     if (emitted) update_outputs(&m->d, &row);
@@ -438,10 +447,12 @@ fk_fmi_status fk_do_step(fk_instance *m, double t, double h)
         int emitted = 0;
         double failed_t = NAN;
         int st = consume_inputs(m, t, &row, &emitted, &failed_t);
-        if (st != FK_OK || (ROW_REQUIRED && !emitted)) {
+        if (st != FK_OK || (ROW_REQUIRED && !emitted) || (emitted && !row_ok(&row))) {
             *d = saved;
             LOG_ERROR(m, "doStep at t = %g s: the estimator step failed (%s); reset the FMU or restore a state", t,
-                      st != FK_OK ? fk_status_text(st) : "no output");
+                      st != FK_OK ? fk_status_text(st) : !emitted ? "no output"
+                      : "the estimate is not finite: a gap since the previous samples longer than the filter can "
+                        "integrate, or inputs beyond the sensors' range");
             m->state = FK_ST_ERROR;
             return FK_S_ERROR;
         }

@@ -302,7 +302,7 @@ nodes:
 @pytest.mark.parametrize("node,fmi", [("mekf_gps", 2), ("bplpo_q_gps", 3)])
 def test_an_aid_flagged_valid_must_be_finite_and_nan_is_no_record(drive, tmp_path, node, fmi):
     """NaN GPS and heading inputs are accepted while their flags are false; a valid flag on a NaN value is
-    refused by name; a checkpoint taken before the refused step resumes the run."""
+    refused; a checkpoint taken before the refused step resumes the run; a non-finite estimate is refused."""
     _, log, fmu = drive
     path = fmu(node, fmi)
     dr = Driver(path, fmi, "q", extract(str(path), unzipdir=str(tmp_path / "u")))
@@ -319,4 +319,13 @@ def test_an_aid_flagged_valid_must_be_finite_and_nan_is_no_record(drive, tmp_pat
         (f.setFMUstate if fmi == 2 else f.setFMUState)(state)
         f.setBoolean([dr.vr[valid]], [False])
     assert np.isfinite(dr.step([0.0] * 3, [0.0, 0.0, -9.81])).all()   # the restored checkpoint runs on
+    # a gap the core cannot integrate (mekf's covariance overflows; found by tests/fuzz/test_fuzz_fmu.py) is an
+    # error, never an OK step with a NaN estimate
+    f.doStep(currentCommunicationPoint=dr.t, communicationStepSize=1e79)
+    try:
+        f.doStep(currentCommunicationPoint=dr.t + 1e79, communicationStepSize=DT)
+        refused = False
+    except FMICallException:
+        refused = True
+    assert refused if node == "mekf_gps" else (refused or np.isfinite(dr.get_real(list(OUT))).all())
     dr.close()

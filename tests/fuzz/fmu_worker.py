@@ -2,8 +2,8 @@
 
 Protocol: one JSON list of operations per line on stdin; one line "@@" + JSON list of results on stdout
 (other stdout lines are the FMU's log messages). Operations: ["setup"], ["enter_init"], ["exit_init"],
-["set", vr, value], ["get", vr], ["step", t, dt], ["reset"], ["terminate"], ["save"], ["restore"],
-["serialize"]; each sequence runs on a fresh instance, freed at its end.
+["set", vr, value], ["setb", vr, flag], ["get", vr], ["step", t, dt], ["reset"], ["terminate"], ["save"],
+["restore"], ["serialize"]; each sequence runs on a fresh instance, freed at its end.
 """
 
 import json
@@ -41,11 +41,15 @@ def run(ops, md, unzipdir, fmi, outputs):
             elif name == "set":
                 set_real([op[1]], [op[2]])
                 res = "ok"
+            elif name == "setb":
+                fmu.setBoolean([op[1]], [bool(op[2])])
+                res = "ok"
             elif name == "get":
                 res = ["value", get_real([op[1]])[0]]
             elif name == "step":
                 fmu.doStep(currentCommunicationPoint=op[1], communicationStepSize=op[2])
-                # a step that succeeded must give finite attitude outputs (never a silent NaN)
+                # a step that succeeded must give finite attitude outputs (never a silent NaN; the quaternion
+                # FMUs' are all NaN until their first row)
                 res = ["stepped", get_real(outputs)]
             elif name == "reset":
                 fmu.reset()

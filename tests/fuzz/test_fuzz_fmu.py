@@ -1,7 +1,8 @@
-"""Fuzzing an exported ekf FMU through fmpy's low-level API: random orders of FMI calls with random values
-(NaN, Inf, huge, negative steps, unknown value references), in a worker process so that a crash or a
-hang is caught. Every call returns OK or an error status; the process never dies; a step that returns
-OK gives finite outputs.
+"""Fuzzing exported FMUs (ekf, and the GPS-aided mekf with a mag_heading port) through fmpy's low-level API:
+random orders of FMI calls with random values (NaN, Inf, huge, negative steps, unknown value references,
+the Boolean inputs' valid flags), in a worker process so that a crash or a hang is caught. Every call returns
+OK or an error status; the process never dies; a step that returns OK gives finite outputs (a quaternion
+FMU's are all NaN until its first row, its second gyro sample).
 """
 
 import json
@@ -25,6 +26,8 @@ from fusionkit.fmu.export import export_fmu
 
 WORKER = Path(__file__).with_name("fmu_worker.py")
 VERSIONS = [2, 3] if os.environ.get("FUSIONKIT_FUZZ") == "long" else [2]
+CASES = [(est, fmi) for fmi in VERSIONS for est in ("ekf", "mekf")]
+CALIBRATION = {"ekf": None, "mekf": {"use_mag_heading": True}}
 
 
 class Worker:
@@ -76,14 +79,16 @@ class Worker:
             self.proc.wait(timeout=30)
 
 
-@pytest.fixture(scope="session", params=VERSIONS)
+@pytest.fixture(scope="session", params=CASES, ids=[f"{e}-fmi{f}" for e, f in CASES])
 def worker(request, tmp_path_factory):
-    fmu = export_fmu("ekf", {}, None, request.param, tmp_path_factory.mktemp("fmu") / f"ekf{request.param}.fmu",
+    est, fmi = request.param
+    fmu = export_fmu(est, {}, CALIBRATION[est], fmi, tmp_path_factory.mktemp("fmu") / f"{est}{fmi}.fmu",
                      validate=False)
     md = read_model_description(str(fmu))
     reals = [v.valueReference for v in md.modelVariables if v.type in ("Real", "Float64")]
-    w = Worker(fmu, request.param)
-    yield w, reals
+    flags = [v.valueReference for v in md.modelVariables if v.type == "Boolean" and v.causality == "input"]
+    w = Worker(fmu, fmi)
+    yield w, reals, flags, est == "mekf"
     w.close()
 
 
@@ -92,16 +97,18 @@ numbers = st.one_of(st.floats(allow_nan=True, allow_infinity=True), st.sampled_f
 
 
 @st.composite
-def sequences(draw, reals):
+def sequences(draw, reals, flags):
     vr = st.one_of(st.sampled_from(reals), st.sampled_from([99999, 2**31 - 1, 0]))
     normal = [["setup"], ["enter_init"], ["exit_init"]]
     ops = normal if draw(st.booleans()) else []
     t = 0.0
     for _ in range(draw(st.integers(1, 25))):
-        kind = draw(st.sampled_from(["set", "set", "get", "step", "step", "step", "setup", "enter_init",
+        kind = draw(st.sampled_from(["set", "set", "setb", "get", "step", "step", "step", "setup", "enter_init",
                                      "exit_init", "reset", "terminate", "save", "restore", "serialize"]))
         if kind == "set":
             ops.append(["set", draw(vr), draw(numbers)])
+        elif kind == "setb":
+            ops.append(["setb", draw(st.sampled_from(flags)), draw(st.booleans())])
         elif kind == "get":
             ops.append(["get", draw(vr)])
         elif kind == "step":
@@ -116,8 +123,8 @@ def sequences(draw, reals):
 
 @given(data=st.data())
 def test_random_fmi_call_sequences(worker, data):
-    w, reals = worker
-    ops = data.draw(sequences(reals))
+    w, reals, flags, quaternion = worker
+    ops = data.draw(sequences(reals, flags))
     results = w.run(ops)
     assert results[0] not in ("died", "hung"), (results, ops)
     assert len(results) == len(ops)
@@ -126,4 +133,5 @@ def test_random_fmi_call_sequences(worker, data):
             assert res[1] >= 2, (op, res)  # fmi2Warning would be 1; refusals are errors, not a fatal (4)
             assert res[1] != 4, (op, "fatal", ops)
         if isinstance(res, list) and res[0] == "stepped":
-            assert all(math.isfinite(x) for x in res[1]), (op, res, ops)
+            before_first_row = quaternion and all(math.isnan(x) for x in res[1])
+            assert all(math.isfinite(x) for x in res[1]) or before_first_row, (op, res, ops)
