@@ -17,6 +17,7 @@ from fmpy import extract, read_model_description  # noqa: E402
 from fmpy.fmi1 import FMICallException  # noqa: E402
 
 from fusionkit.cli import main  # noqa: E402
+from fusionkit.estimators._quaternion_common import STATUS  # noqa: E402
 from fusionkit.log import read_streams  # noqa: E402
 from fusionkit.node import NodeContext  # noqa: E402
 from fusionkit.records import ACCEL, GPS, GYRO, HEADING, Chunk  # noqa: E402
@@ -145,14 +146,18 @@ def test_gps_aided_fmu_from_the_graph_reproduces_the_logged_run_in_fmpy(drive, n
     sig = input_file(t - t[0], s["/sim/gyro"].values, s["/sim/accel"].values, (gps.t - t[0], gps.values),
                      None if heading is None else (heading.t - t[0], heading.values))
     assert float(md.defaultExperiment.stopTime) == pytest.approx(t[-1] - t[0] + DT, abs=1e-9)
-    rows = _fmpy_rows(path, sig, [*OUT, "bias[1]", "bias[2]", "bias[3]", "rest", "accel_gated", "mag_available",
-                                  "course_available"])
+    status_names = [v.name for v in md.modelVariables if v.causality == "output"][13:-1]
+    assert status_names == list(STATUS.columns)   # the status outputs are the record's columns, in order
+    rows = _fmpy_rows(path, sig, [*OUT, "bias[1]", "bias[2]", "bias[3]", *status_names])
     att, bias, status = s[f"/{node}/attitude"], s[f"/{node}/bias"], s[f"/{node}/status"]
     np.testing.assert_allclose(rows["estimate_time"] + t[0], att.t, rtol=0, atol=1e-9)
     assert np.abs(np.column_stack([rows[k] for k in OUT]) - att.values).max() < TOL
     assert np.abs(np.column_stack([rows[f"bias[{i}]"] for i in (1, 2, 3)]) - bias.values[:, :3]).max() < 1e-12
-    for k, name in ((0, "rest"), (1, "accel_gated"), (3, "mag_available"), (4, "course_available")):
-        np.testing.assert_array_equal(rows[name], status.values[:, k], err_msg=name)
+    for k, name in enumerate(status_names):   # flags identical, the rest within the attitude's tolerance
+        if name in ("rest", "accel_gated", "mag_available", "course_available"):
+            np.testing.assert_array_equal(rows[name], status.values[:, k], err_msg=name)
+        else:
+            np.testing.assert_allclose(rows[name], status.values[:, k], rtol=0, atol=TOL, err_msg=name)
     course = status.values[:, 4]
     assert course.min() == 0 and course.mean() > 0.8   # the course aids, and lapses in the outage
     assert (status.values[:, 3].max() == 1) == (node == "mekf_gps")
