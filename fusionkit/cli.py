@@ -481,17 +481,17 @@ def main(argv: list[str] | None = None) -> int:
     _setup_logging(args)
     show_tb = bool(getattr(args, "traceback", False))
     try:
-        return args.func(args)
+        code = args.func(args)
+        # a pipe's output is block-buffered: flush here, where a closed pipe is handled, not at exit
+        sys.stdout.flush()
+        return code
     except KeyboardInterrupt:
         print("fusionkit: interrupted; the log written so far is readable", file=sys.stderr)
         return EXIT_INTERRUPTED
     except BrokenPipeError:
-        # the reader of our output went away (`fusionkit ... | head`): stop quietly, without a second error
-        # when Python flushes stdout at exit
-        try:
-            sys.stdout = open(os.devnull, "w")
-        except OSError:
-            pass
+        # the reader of our output went away (`fusionkit ... | head`): stop quietly. What is left in stdout's
+        # buffer goes to /dev/null, else Python's flush at exit fails again ("Exception ignored", exit 120)
+        _stdout_to_devnull()
         print("fusionkit: output pipe closed by the reader; output truncated", file=sys.stderr)
         return EXIT_FAILED
     except BaseException as exc:  # noqa: BLE001 - the one place where every failure becomes a message
@@ -503,6 +503,18 @@ def main(argv: list[str] | None = None) -> int:
         elif not isinstance(exc, FusionkitError) or isinstance(exc, NodeRunError):
             print("fusionkit: run again with --traceback to see where it was raised", file=sys.stderr)
         return exit_code(exc)
+
+
+def _stdout_to_devnull() -> None:
+    try:
+        fd = os.open(os.devnull, os.O_WRONLY)
+        os.dup2(fd, sys.stdout.fileno())
+        os.close(fd)
+    except (OSError, ValueError, AttributeError):  # stdout is no file (a test's capture): replace the object
+        try:
+            sys.stdout = open(os.devnull, "w")
+        except OSError:
+            pass
 
 
 def _describe(exc: BaseException, log: str | None = None) -> str:
