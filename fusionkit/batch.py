@@ -25,14 +25,16 @@ import math
 import multiprocessing
 import os
 import re
+import shutil
 import socket
 import sys
+import tempfile
 import time
 import traceback
 from concurrent.futures import ProcessPoolExecutor, as_completed
 from concurrent.futures.process import BrokenProcessPool
 from dataclasses import dataclass, field
-from pathlib import Path
+from pathlib import Path, PurePosixPath
 from typing import Any, Callable, Generator, Iterable, Mapping, Sequence
 
 import numpy as np
@@ -96,7 +98,26 @@ def plan_seeds(seeds: str | int | Iterable[int], seed_param: str) -> list[RunSpe
     return [RunSpec(f"seed-{s}", (f"{seed_param}={s}",), str(s)) for s in parse_seeds(seeds)]
 
 
-def _ids_for(paths: Sequence[Path]) -> list[str]:
+_URL = re.compile(r"[A-Za-z][A-Za-z0-9+.-]*://")
+
+
+def is_url(value: str) -> bool:
+    """Whether ``value`` is an fsspec URL (``s3://``, ``memory://``, ``file://`` ...) rather than a local path."""
+    return bool(_URL.match(value))
+
+
+def _url_fs(url: str):
+    """(fsspec file system, path inside it) of ``url``."""
+    from .optional import require
+
+    fsspec = require("fsspec", "batch inputs given as URLs")
+    try:
+        return fsspec.core.url_to_fs(url)
+    except (ImportError, ValueError) as exc:  # an unknown protocol, or its package (s3fs, gcsfs) missing
+        raise BatchError(f"{url}: fsspec cannot open this URL: {exc}") from None
+
+
+def _ids_for(paths: Sequence[PurePosixPath | Path]) -> list[str]:
     """File stems when they are unique, else the paths relative to their common folder ('/' -> '__')."""
     stems = [p.stem for p in paths]
     if len(set(stems)) == len(stems):
@@ -111,11 +132,51 @@ def plan_inputs(pattern: str, input_param: str) -> list[RunSpec]:
     """One run per file or folder matching the glob ``pattern`` (``**`` recursive; a KITTI drive is a
     folder); ``input_param`` gets its absolute path."""
     _check_param(input_param, "--input-param")
+    if is_url(pattern):
+        return _plan_urls(pattern, input_param)
     paths = sorted(Path(p).resolve() for p in globmod.glob(os.path.expanduser(pattern), recursive=True)
                    if Path(p).exists())
     if not paths:
         raise BatchError(f"--inputs {pattern!r} matches no file or folder")
     return [RunSpec(rid, (f"{input_param}={p}",), str(p)) for rid, p in zip(_ids_for(paths), paths)]
+
+
+def _plan_urls(pattern: str, input_param: str) -> list[RunSpec]:
+    """:func:`plan_inputs` for an fsspec URL (``s3://bucket/trials/*.hdf5``): the overrides keep the URLs, and
+    each member fetches its input where it runs (:func:`localize`)."""
+    fs, root = _url_fs(pattern)
+    try:
+        found = fs.glob(root) if any(c in root for c in "*?[") else ([root] if fs.exists(root) else [])
+    except OSError as exc:
+        raise BatchError(f"--inputs {pattern!r}: cannot list it: {exc}") from None
+    paths = sorted(PurePosixPath(p) for p in found)
+    if not paths:
+        raise BatchError(f"--inputs {pattern!r} matches no file or folder")
+    urls = [fs.unstrip_protocol(str(p)) for p in paths]
+    return [RunSpec(rid, (f"{input_param}={u}",), u) for rid, u in zip(_ids_for(paths), urls)]
+
+
+def localize(spec: RunSpec, folder: Path) -> RunSpec:
+    """``spec`` with every override that names a URL replaced by a local path: ``file://`` by its path, any
+    other by a copy fetched into ``folder`` (a file, or a folder such as a KITTI drive, recursively)."""
+    out = []
+    for k, ov in enumerate(spec.overrides):
+        key, sep, value = ov.partition("=")
+        if sep and is_url(value):
+            fs, path = _url_fs(value)
+            protocols = (fs.protocol,) if isinstance(fs.protocol, str) else tuple(fs.protocol)
+            if "file" in protocols or "local" in protocols:
+                value = path
+            else:
+                dest = Path(folder) / f"input-{k}" / (PurePosixPath(path).name or "input")
+                dest.parent.mkdir(parents=True, exist_ok=True)
+                try:
+                    fs.get(path, str(dest), recursive=fs.isdir(path))
+                except (OSError, ValueError) as exc:
+                    raise FusionkitError(f"input {value}: cannot fetch it to {dest}: {exc}") from None
+                value = str(dest)
+        out.append(f"{key}{sep}{value}")
+    return RunSpec(spec.run_id, tuple(out), spec.label)
 
 
 # ------------------------------------------------------------------------------------------ one run
@@ -154,27 +215,147 @@ class EvalRun:
         return evaluate_run(log, self.windows).metrics()
 
 
-def execute_run(run_function: RunFunction, config: str, spec: RunSpec, run_dir: str) -> dict[str, Any]:
+MAX_RESULT_BYTES = 256 << 20
+"""The most a member's files (its log, anything else its run function wrote) may weigh when they travel back
+to the client inside the task's result (held in memory on the worker and the client)."""
+
+
+@dataclass(frozen=True)
+class ConfigCopy:
+    """The batch's graph as it travels to a worker: its path on the client and its text, for a worker that
+    cannot read that path."""
+
+    path: str
+    text: str
+    sha256: str
+
+    def usable_path(self, scratch: Path) -> str:
+        """The client's file when this worker reads the same contents there (a shared filesystem: the
+        graph's relative paths keep their meaning), else a copy written into ``scratch``."""
+        try:
+            if hashlib.sha256(Path(self.path).read_bytes()).hexdigest() == self.sha256:
+                return self.path
+        except OSError:
+            pass
+        copy = Path(scratch) / "config" / Path(self.path).name
+        copy.parent.mkdir(parents=True, exist_ok=True)
+        copy.write_text(self.text, encoding="utf-8")
+        return str(copy)
+
+
+@dataclass(frozen=True)
+class Delivery:
+    """How the files of a member that ran where the client's ``out_dir`` may not be reach it: inside the
+    result (up to ``limit`` bytes in all), or, with ``url``, written by the worker to that fsspec folder
+    (``s3://bucket/batch``: storage the workers and the client share)."""
+
+    limit: int = MAX_RESULT_BYTES
+    url: str | None = None
+
+
+def execute_run(run_function: RunFunction, config: str | ConfigCopy, spec: RunSpec, run_dir: str | None,
+                delivery: Delivery | None = None) -> dict[str, Any]:
     """Run one member and return its record; never raises for a failure of the run itself.
 
     The record: run_id, label, overrides, status ("ok" or "failed"), error, traceback, metrics,
-    wall_seconds, host, pid, log (the run's MCAP when one was written).
+    wall_seconds, host, pid, log (the run's MCAP when one was written). Inputs given as URLs are fetched
+    into a scratch folder under the worker's TMPDIR first (the run function sees local paths; the record
+    keeps the URLs). With ``delivery`` the member runs in that scratch folder, and its files come back in
+    the record's "files" ({relative path: bytes}) or go to ``delivery.url``; the scratch folder is removed.
     """
     started = time.perf_counter()
     rec: dict[str, Any] = {"run_id": spec.run_id, "label": spec.label, "overrides": list(spec.overrides),
                            "host": socket.gethostname(), "pid": os.getpid()}
+    scratch = Path(tempfile.mkdtemp(prefix=f"fusionkit-{spec.run_id}-"))
     try:
-        Path(run_dir).mkdir(parents=True, exist_ok=True)
-        metrics = run_function(config, spec, Path(run_dir))
-        rec.update(status="ok", error=None, traceback=None, metrics=report.to_jsonable(dict(metrics or {})))
-    except Exception as exc:  # any failure of one run is its record, not the batch's end
-        rec.update(status="failed", error=f"{type(exc).__name__}: {exc}", traceback=traceback.format_exc(), metrics={})
+        here = Path(run_dir) if delivery is None else scratch / "run"
+        try:
+            here.mkdir(parents=True, exist_ok=True)
+            cfg = config.usable_path(scratch) if isinstance(config, ConfigCopy) else config
+            metrics = run_function(cfg, localize(spec, scratch), here)
+            rec.update(status="ok", error=None, traceback=None, metrics=report.to_jsonable(dict(metrics or {})))
+        except Exception as exc:  # any failure of one run is its record, not the batch's end
+            rec.update(status="failed", error=f"{type(exc).__name__}: {exc}", traceback=traceback.format_exc(),
+                       metrics={})
+        rec["log"] = _log_of(here, spec.run_id)
+        if delivery is not None:
+            _deliver(rec, here, delivery)
+    finally:
+        shutil.rmtree(scratch, ignore_errors=True)
+    rec["wall_seconds"] = time.perf_counter() - started
+    return rec
+
+
+def _log_of(run_dir: Path, run_id: str) -> str | None:
     from .log import partial_path
 
-    log = Path(run_dir) / f"{spec.run_id}.mcap"
+    log = Path(run_dir) / f"{run_id}.mcap"
     # a member that failed keeps its log under the .partial name (docs/logs.md)
-    rec["log"] = next((str(p) for p in (log, partial_path(log)) if p.exists()), None)
-    rec["wall_seconds"] = time.perf_counter() - started
+    return next((str(p) for p in (log, partial_path(log)) if p.exists()), None)
+
+
+def _deliver(rec: dict[str, Any], run_dir: Path, delivery: Delivery) -> None:
+    """Put the member's files into ``rec["files"]`` or write them to ``delivery.url`` (then "log" is the URL)."""
+    files = sorted(f for f in run_dir.rglob("*") if f.is_file())
+    names = [f.relative_to(run_dir).as_posix() for f in files]
+    log = rec.pop("log")
+    log_name = Path(log).relative_to(run_dir).as_posix() if log else None
+    if delivery.url is not None:
+        base = delivery.url.rstrip("/")
+        try:
+            fs, root = _url_fs(base)
+            for f, name in zip(files, names):
+                fs.makedirs(str(PurePosixPath(root, name).parent), exist_ok=True)
+                fs.put_file(str(f), str(PurePosixPath(root, name)))
+        except (OSError, ValueError, FusionkitError) as exc:
+            _fail(rec, f"cannot write the member's files to --results {delivery.url}: {exc}")
+            rec["log"] = None
+            return
+        rec["log"] = f"{base}/{log_name}" if log_name else None
+        rec["files_at"] = [f"{base}/{n}" for n in names]
+        return
+    size = sum(f.stat().st_size for f in files)
+    if size > delivery.limit:
+        _fail(rec, f"the member's files ({', '.join(names)}) weigh {_size(size)}, more than the "
+                   f"{_size(delivery.limit)} that travel back to the client inside a result; write them "
+                   "to storage the workers share with --results URL (e.g. s3://bucket/batch or a shared folder), "
+                   "or raise the limit with --max-result-mb")
+        rec["log"] = None
+        return
+    rec["files"] = {n: f.read_bytes() for f, n in zip(files, names)}
+    rec["log"] = log_name
+
+
+def _size(n: int) -> str:
+    return f"{n / 2**20:.1f} MiB" if n >= 2**17 else f"{n:,} bytes"
+
+
+def _fail(rec: dict[str, Any], why: str) -> None:
+    """Mark a record failed after its run (the metrics stay, for the reader; the aggregate leaves it out)."""
+    earlier = f"; the run itself: {rec['error']}" if rec.get("error") else ""
+    rec.update(status="failed", error=f"BatchError: {why}{earlier}", traceback=rec.get("traceback"))
+
+
+def receive_files(rec: dict[str, Any], run_dir: Path) -> dict[str, Any]:
+    """On the client: write the files that came back inside ``rec`` into ``run_dir`` (each atomically) and
+    point "log" at the local copy; a record without files is returned as it is."""
+    files = rec.pop("files", None)
+    if files is None:
+        return rec
+    root = Path(run_dir).resolve()
+    for name, data in files.items():
+        target = (root / name).resolve()
+        if root not in target.parents:  # only our own workers send these, but a name is never a way out
+            raise BatchError(f"member {rec['run_id']}: refused a returned file outside {root}: {name!r}")
+        report.write_bytes(target, data)
+    if rec.get("log"):
+        from .log import partial_path
+
+        rec["log"] = str(root / rec["log"])
+        final = root / f"{rec['run_id']}.mcap"
+        for stale in (final, partial_path(final)):  # an earlier attempt's log, under the other name
+            if str(stale) != rec["log"] and stale.exists():
+                stale.unlink()
     return rec
 
 
@@ -296,6 +477,9 @@ def inputs_digest(spec: RunSpec) -> str:
     h = hashlib.sha256()
     for ov in spec.overrides:
         value = ov.split("=", 1)[1] if "=" in ov else ""
+        if is_url(value):
+            h.update(_url_digest(ov, value))
+            continue
         p = Path(value).expanduser()
         try:
             if value and p.is_file():
@@ -313,6 +497,25 @@ def inputs_digest(spec: RunSpec) -> str:
     return h.hexdigest()
 
 
+def _url_digest(ov: str, url: str) -> bytes:
+    """:func:`inputs_digest`'s part for a URL: a file's contents; a folder's file names, sizes and the
+    version its store reports (modification time, ETag)."""
+    h = hashlib.sha256(ov.encode())
+    fs, path = _url_fs(url)
+    try:
+        if fs.isfile(path):
+            with fs.open(path, "rb") as fh:
+                for block in iter(lambda: fh.read(1 << 20), b""):
+                    h.update(block)
+        elif fs.isdir(path):
+            for name, info in sorted(fs.find(path, detail=True).items()):
+                version = [str(info[k]) for k in ("mtime", "LastModified", "ETag", "etag", "created") if k in info]
+                h.update(f"{name}\0{info.get('size')}\0{'/'.join(version)}\n".encode())
+    except OSError:
+        h.update(b": unreadable")
+    return h.digest()
+
+
 def _finished(out_dir: Path, spec: RunSpec, digest: str, inputs: str | None = None) -> dict[str, Any] | None:
     """The record of an earlier successful run of the same spec, config and input contents, or None (then it
     is run again)."""
@@ -327,7 +530,7 @@ def _finished(out_dir: Path, spec: RunSpec, digest: str, inputs: str | None = No
     return rec if rec.get("status") == "ok" and same else None
 
 
-def _pool_pass(run_function, config, todo, run_dir, workers, broken: list[RunSpec]):
+def _pool_pass(run_function, config, todo, run_dir, workers, broken: list[RunSpec], delivery=None):
     """Run ``todo`` in one process pool, yielding (spec, record); specs lost to a dead worker go to ``broken``."""
     # spawn, not fork: the coordinating process may hold threads (tqdm, a Dask client), and a forked
     # child of a threaded process can deadlock
@@ -335,7 +538,7 @@ def _pool_pass(run_function, config, todo, run_dir, workers, broken: list[RunSpe
     pool = ProcessPoolExecutor(max_workers=workers, mp_context=ctx, initializer=_die_with_parent,
                                initargs=(os.getpid(),))
     try:
-        futures = {pool.submit(execute_run, run_function, config, spec, run_dir): spec for spec in todo}
+        futures = {pool.submit(execute_run, run_function, config, spec, run_dir, delivery): spec for spec in todo}
         for fut in as_completed(futures):
             spec = futures[fut]
             try:
@@ -368,19 +571,24 @@ def _die_with_parent(parent: int) -> None:
         os._exit(1)
 
 
-def _local_results(run_function, config, todo, run_dir, workers) -> Generator[tuple[RunSpec, dict[str, Any]], None, None]:
+def _local_results(run_function, config, todo, run_dir, workers,
+                   delivery: Delivery | None = None) -> Generator[tuple[RunSpec, dict[str, Any]], None, None]:
     """Runs in local processes. A worker that dies (a crash in native code, os._exit) breaks the whole pool,
     so the runs it took down are run again one per fresh process: only the one that kills its process fails."""
     broken: list[RunSpec] = []
-    yield from _pool_pass(run_function, config, todo, run_dir, workers, broken)
+    yield from _pool_pass(run_function, config, todo, run_dir, workers, broken, delivery)
     for spec in broken:
         again: list[RunSpec] = []
-        yield from _pool_pass(run_function, config, [spec], run_dir, 1, again)
+        yield from _pool_pass(run_function, config, [spec], run_dir, 1, again, delivery)
         if again:
             yield spec, _failure(spec, RuntimeError("the run's worker process died (a crash or an exit in the run)"))
 
 
-def _dask_results(run_function, config, todo, run_dir, scheduler) -> Generator[tuple[RunSpec, dict[str, Any]], None, None]:
+def _dask_results(run_function, config: ConfigCopy, todo, delivery: Delivery,
+                  scheduler) -> Generator[tuple[RunSpec, dict[str, Any]], None, None]:
+    """Runs on a Dask cluster. The workers need not share a filesystem with the client: the graph travels
+    as text, inputs given as URLs are fetched by the worker, and each member's files come back in its
+    result (or go to ``delivery.url``); the client writes them into out_dir."""
     from .optional import require
 
     distributed = require("dask.distributed", "batch on a Dask cluster (--scheduler)")
@@ -393,7 +601,7 @@ def _dask_results(run_function, config, todo, run_dir, scheduler) -> Generator[t
     try:
         futures = {}
         for spec in todo:
-            fut = client.submit(execute_run, run_function, config, spec, run_dir, pure=False,
+            fut = client.submit(execute_run, run_function, config, spec, None, delivery, pure=False,
                                 key=f"fusionkit-run-{spec.run_id}-{os.urandom(4).hex()}")
             futures[fut.key] = (fut, spec)
         try:
@@ -429,6 +637,13 @@ def _reach_scheduler(address: str, timeout: float = 5.0) -> None:
                          "start one with `dask scheduler`, or check the address") from None
 
 
+def _received(spec: RunSpec, rec: dict[str, Any], run_dir: Path) -> dict[str, Any]:
+    try:
+        return receive_files(rec, run_dir)
+    except (OSError, BatchError) as exc:  # the client's disk is full, or a name was refused
+        return _failure(spec, exc)
+
+
 def _failure(spec: RunSpec, exc: BaseException) -> dict[str, Any]:
     """The record of a run whose worker could not return one (it died, or its result did not travel)."""
     return {"run_id": spec.run_id, "label": spec.label, "overrides": list(spec.overrides), "status": "failed",
@@ -438,7 +653,8 @@ def _failure(spec: RunSpec, exc: BaseException) -> dict[str, Any]:
 
 def run_batch(config: str | Path, specs: Sequence[RunSpec], out_dir: str | Path,
               run_function: RunFunction | None = None, workers: int | None = None, scheduler: str | None = None,
-              progress: bool = True) -> BatchResult:
+              progress: bool = True, results: str | None = None,
+              max_result_bytes: int = MAX_RESULT_BYTES) -> BatchResult:
     """Run every spec (skipping those finished earlier in ``out_dir``), record each as it ends, aggregate.
 
     config: the YAML graph (passed to the run function as a string path).
@@ -446,8 +662,14 @@ def run_batch(config: str | Path, specs: Sequence[RunSpec], out_dir: str | Path,
     run_function: a picklable ``fn(config, spec, run_dir) -> metrics``; default :class:`EvalRun`.
     workers: local processes (default 2); ignored with ``scheduler``.
     scheduler: a Dask scheduler address ("tcp://host:8786"): runs go to that cluster instead. Its workers
-    must import fusionkit (and the run function's module) and see ``out_dir`` at the same path.
+    must import fusionkit (and the run function's module) and reach the inputs (local paths at the same
+    path, or URLs they can open); they need not see ``out_dir`` or the config: each member runs in a scratch
+    folder under the worker's TMPDIR and its files travel back to this process, which writes them.
     progress: a tqdm bar of runs done and failed (shown only when stderr is a terminal).
+    results: an fsspec folder URL (``s3://bucket/batch``, ``file:///shared/batch``): the members' files are
+    written there by the workers instead of travelling back (records and aggregates stay in ``out_dir``).
+    max_result_bytes: the most a member's files may weigh when they travel back inside its result; a member
+    above it is failed with an error that says so (never a silent loss).
     """
     ids = [s.run_id for s in specs]
     if len(set(ids)) != len(ids):
@@ -464,6 +686,11 @@ def run_batch(config: str | Path, specs: Sequence[RunSpec], out_dir: str | Path,
     except OSError as exc:
         raise BatchError(f"--out {out_dir}: cannot create the batch folder {run_dir}: {exc.strerror}") from None
     fn = run_function if run_function is not None else EvalRun()
+    if max_result_bytes < 0:
+        raise BatchError(f"the result size limit must be at least 0 bytes, not {max_result_bytes}")
+    delivery = Delivery(max_result_bytes, results) if results is not None else None
+    if results is not None:
+        _url_fs(results)  # an unknown protocol fails here, once
     digest = config_digest(config)
     records: dict[str, dict[str, Any]] = {}
     input_digests = {spec.run_id: inputs_digest(spec) for spec in specs}
@@ -478,9 +705,14 @@ def run_batch(config: str | Path, specs: Sequence[RunSpec], out_dir: str | Path,
     stream: Generator[tuple[RunSpec, dict[str, Any]], None, None] | None = None
     try:
         if todo:
-            stream = (_dask_results(fn, config, todo, str(run_dir), scheduler) if scheduler
-                      else _local_results(fn, config, todo, str(run_dir), workers or DEFAULT_WORKERS))
+            if scheduler:
+                copy = ConfigCopy(config, Path(config).read_text(encoding="utf-8") if Path(config).is_file()
+                                  else config, digest)
+                stream = _dask_results(fn, copy, todo, Delivery(max_result_bytes, results), scheduler)
+            else:
+                stream = _local_results(fn, config, todo, str(run_dir), workers or DEFAULT_WORKERS, delivery)
             for spec, rec in stream:
+                rec = _received(spec, rec, run_dir)
                 rec["config"] = config
                 rec["config_sha256"] = digest
                 rec["inputs_sha256"] = input_digests[spec.run_id]
@@ -548,11 +780,13 @@ def write_batch_summary(result: BatchResult, specs: Sequence[RunSpec]) -> list[P
 def batch_command(config: str | Path, inputs: str | None = None, input_param: str | None = None,
                   seeds: str | Iterable[int] | None = None, seed_param: str | None = None, scheduler: str | None = None,
                   out_dir: str | Path = "batch", workers: int | None = None, progress: bool = True,
-                  windows: Sequence[str] | None = None, run_function: RunFunction | None = None) -> BatchResult:
+                  windows: Sequence[str] | None = None, run_function: RunFunction | None = None,
+                  results: str | None = None, max_result_bytes: int = MAX_RESULT_BYTES) -> BatchResult:
     """``fusionkit batch CONFIG (--inputs GLOB --input-param NODE.PARAM | --seeds A..B --seed-param NODE.PARAM)``.
 
     config: the YAML graph run for every member.
-    inputs, input_param: a glob of recordings (quote it in the shell; ``**`` recurses) and the source
+    inputs, input_param: a glob of recordings (quote it in the shell; ``**`` recurses), or an fsspec URL
+    with a glob (``s3://bucket/broad/*.hdf5``; each member fetches its own), and the source
     parameter that takes each file's path, e.g. ``--inputs 'data/broad/*.hdf5' --input-param imu.path``.
     seeds, seed_param: Monte Carlo seeds "A..B" (inclusive) or a list of ints, and the parameter that
     takes each, e.g. ``--seeds 0..99 --seed-param sim.seed``. Exactly one of the two pairs must be given.
@@ -563,6 +797,7 @@ def batch_command(config: str | Path, inputs: str | None = None, input_param: st
     progress: the runs-done/failed bar (only on a terminal).
     windows: evaluation windows for every run ("A:B" specs); None: the graph's ``evaluate:`` section.
     run_function: replaces the default :class:`EvalRun` (``windows`` is then unused); for tests and studies.
+    results, max_result_bytes: see :func:`run_batch`.
 
     Returns the :class:`BatchResult` (:func:`summary_text` says it in words); failed runs do not raise. Raises :class:`BatchError` (a FusionkitError and a ValueError) for a bad plan: no file
     matches, both or neither of inputs/seeds, bad seeds, a parameter not written NODE.PARAM.
@@ -576,9 +811,11 @@ def batch_command(config: str | Path, inputs: str | None = None, input_param: st
         from .graph import load_graph
         from .plugins import Registry
 
-        load_graph(config, Registry.load(), specs[0].overrides)
+        with tempfile.TemporaryDirectory(prefix="fusionkit-check-") as scratch:
+            load_graph(config, Registry.load(), localize(specs[0], Path(scratch)).overrides)
     fn = run_function if run_function is not None else EvalRun(tuple(windows) if windows else None)
-    return run_batch(config, specs, out_dir, fn, workers=workers, scheduler=scheduler, progress=progress)
+    return run_batch(config, specs, out_dir, fn, workers=workers, scheduler=scheduler, progress=progress,
+                     results=results, max_result_bytes=max_result_bytes)
 
 
 def summary_text(config: str | Path, result: BatchResult) -> str:

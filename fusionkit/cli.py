@@ -279,7 +279,8 @@ def cmd_batch(args) -> int:
 
     result = batch_command(_config(args.config), inputs=args.inputs, input_param=args.input_param, seeds=args.seeds,
                            seed_param=args.seed_param, scheduler=args.scheduler, out_dir=args.out,
-                           workers=args.workers, progress=not args.quiet)
+                           workers=args.workers, progress=not args.quiet, results=args.results,
+                           **({} if args.max_result_mb is None else {"max_result_bytes": int(args.max_result_mb * 2**20)}))
     print(summary_text(args.config, result))
     return 0 if not getattr(result, "failed", None) else 1
 
@@ -429,6 +430,12 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--scheduler", help="address of a Dask scheduler (default: local processes)")
     p.add_argument("--workers", type=int, help="local worker processes (default 2)")
     p.add_argument("--out", default="batch", help="output folder (resumable)")
+    p.add_argument("--results", metavar="URL",
+                   help="with --scheduler: the workers write each member's log there (an fsspec folder such as "
+                        "s3://bucket/batch) instead of sending it back (default: back to --out)")
+    p.add_argument("--max-result-mb", type=float, default=None, metavar="MB",
+                   help="the most a member's log may weigh when it travels back from a worker "
+                        "(default 256, fusionkit.batch.MAX_RESULT_BYTES); a member above it fails, saying so")
     p.set_defaults(func=cmd_batch)
 
     p = add("export-fmu", help="export an estimator node as an FMI 2.0 or 3.0 co-simulation FMU")

@@ -18,6 +18,7 @@ EXTRAS: dict[str, tuple[str, str]] = {
     "pyulog": ("pyulog", "ulog"),
     "h5py": ("h5py", "hdf5"),
     "dask.distributed": ("dask[distributed]", "batch"),
+    "fsspec": ("fsspec", "batch"),
     "fmpy": ("fmpy", "fmu"),
 }
 

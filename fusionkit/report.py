@@ -46,13 +46,13 @@ def to_jsonable(obj: Any) -> Any:
     return obj
 
 
-def _replace_atomically(path: Path, write) -> Path:
+def _replace_atomically(path: Path, write, binary: bool = False) -> Path:
     """Write through a temporary file and rename it, so a reader never sees half a file (interrupted runs)."""
     path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
     tmp = path.with_name(f".{path.name}.{os.getpid()}.tmp")
     try:
-        with open(tmp, "w", newline="", encoding="utf-8") as fh:
+        with (open(tmp, "wb") if binary else open(tmp, "w", newline="", encoding="utf-8")) as fh:
             write(fh)
         os.replace(tmp, path)
     finally:
@@ -65,6 +65,11 @@ def write_json(path: str | Path, obj: Any) -> Path:
     """``obj`` as indented JSON (NaN written as null), replaced atomically."""
     text = json.dumps(to_jsonable(obj), indent=2, allow_nan=False)
     return _replace_atomically(Path(path), lambda fh: fh.write(text + "\n"))
+
+
+def write_bytes(path: str | Path, data: bytes) -> Path:
+    """A binary file (a batch member's log that travelled back from its worker), replaced atomically."""
+    return _replace_atomically(Path(path), lambda fh: fh.write(data), binary=True)
 
 
 def write_text(path: str | Path, text: str) -> Path:

@@ -17,14 +17,17 @@ from fusionkit import batch
 class FakeRun:
     """A picklable run function: metrics from the seed; fails (or kills its process) for chosen run ids.
 
-    Every call appends a line to ``run_dir/<id>.calls`` so a test can count how often a run executed.
+    Every call appends a line to ``<id>.calls`` in ``calls_dir`` (default: the run's folder) so a test can
+    count how often a run executed. On a Dask cluster the run's folder is a scratch folder whose files are
+    copied back (replacing the earlier copy), so a count across batches needs a ``calls_dir`` of its own.
     """
 
     fail: tuple[str, ...] = ()
     crash: tuple[str, ...] = ()
+    calls_dir: str | None = None
 
     def __call__(self, config, spec, run_dir):
-        with open(Path(run_dir) / f"{spec.run_id}.calls", "a") as fh:
+        with open(Path(self.calls_dir or run_dir) / f"{spec.run_id}.calls", "a") as fh:
             fh.write(f"{os.getpid()}\n")
         seed = int(spec.overrides[0].split("=", 1)[1])
         if spec.run_id in self.crash:
@@ -46,8 +49,8 @@ class FileRun:
         return {"bytes": Path(path).stat().st_size}
 
 
-def calls(out: Path, run_id: str) -> int:
-    p = out / "runs" / f"{run_id}.calls"
+def calls(out: Path, run_id: str, folder: str = "runs") -> int:
+    p = out / folder / f"{run_id}.calls"
     return len(p.read_text().splitlines()) if p.exists() else 0
 
 
@@ -198,11 +201,13 @@ def test_run_batch_refuses_duplicate_ids(tmp_path, config):
 def test_dask_local_cluster(tmp_path, config):
     distributed = pytest.importorskip("dask.distributed")
     out = tmp_path / "out"
+    (tmp_path / "calls").mkdir()
+    counted = str(tmp_path / "calls")
     specs = batch.plan_seeds("0..3", "sim.seed")
     with distributed.LocalCluster(n_workers=2, threads_per_worker=1, processes=True, host="127.0.0.1",
                                   dashboard_address=None) as cluster:
-        r = batch.run_batch(config, specs, out, FakeRun(fail=("seed-0",)), scheduler=cluster.scheduler_address,
-                            progress=False)
+        r = batch.run_batch(config, specs, out, FakeRun(fail=("seed-0",), calls_dir=counted),
+                            scheduler=cluster.scheduler_address, progress=False)
         assert [x["run_id"] for x in r.failed] == ["seed-0"]
         assert r.failed[0]["error"] == "RuntimeError: boom at seed 0"
         assert len(r.ok) == 3
@@ -211,8 +216,10 @@ def test_dask_local_cluster(tmp_path, config):
         agg = {a.metric: a for a in r.aggregates}
         assert agg["60:.est.roll.mv_deg"].mean == pytest.approx(2.0)
         assert agg["60:.est.roll.mv_deg"].sd == pytest.approx(1.0)
-        r2 = batch.run_batch(config, specs, out, FakeRun(), scheduler=cluster.scheduler_address, progress=False)
-        assert r2.resumed == 3 and len(r2.ok) == 4 and calls(out, "seed-0") == 2 and calls(out, "seed-3") == 1
+        r2 = batch.run_batch(config, specs, out, FakeRun(calls_dir=counted), scheduler=cluster.scheduler_address,
+                             progress=False)
+        assert r2.resumed == 3 and len(r2.ok) == 4
+        assert calls(tmp_path, "seed-0", "calls") == 2 and calls(tmp_path, "seed-3", "calls") == 1
 
 
 # ------------------------------------------------------------------------------- the real run function
