@@ -8,6 +8,10 @@ path, or the seed). Each run is executed by a *run function* ``fn(config, spec, 
 
 Every run ends in one JSON record ``out_dir/runs/<id>.json`` (status "ok" with its metrics, or
 "failed" with the error and traceback), written by the coordinating process the moment the run ends.
+On a Dask cluster the workers need not share a filesystem with the coordinating process: the graph
+travels with each task, inputs may be fsspec URLs that each member fetches (``s3://``, ``file://``), and
+each member runs in a scratch folder whose files come back in its result (at most
+:data:`MAX_RESULT_BYTES`) or go to a ``results`` URL; the coordinating process writes them into out_dir.
 A run that fails does not stop the others. Rerunning the same batch into the same ``out_dir`` skips
 every run whose record says "ok" for the same overrides and the same config contents (failed runs are
 run again), so an interrupted batch resumes where it stopped. When all runs are done (or the batch is
@@ -226,7 +230,7 @@ class ConfigCopy:
     cannot read that path."""
 
     path: str
-    text: str
+    data: bytes
     sha256: str
 
     def usable_path(self, scratch: Path) -> str:
@@ -239,7 +243,7 @@ class ConfigCopy:
             pass
         copy = Path(scratch) / "config" / Path(self.path).name
         copy.parent.mkdir(parents=True, exist_ok=True)
-        copy.write_text(self.text, encoding="utf-8")
+        copy.write_bytes(self.data)
         return str(copy)
 
 
@@ -706,8 +710,8 @@ def run_batch(config: str | Path, specs: Sequence[RunSpec], out_dir: str | Path,
     try:
         if todo:
             if scheduler:
-                copy = ConfigCopy(config, Path(config).read_text(encoding="utf-8") if Path(config).is_file()
-                                  else config, digest)
+                copy = ConfigCopy(config, Path(config).read_bytes() if Path(config).is_file()
+                                  else config.encode(), digest)
                 stream = _dask_results(fn, copy, todo, Delivery(max_result_bytes, results), scheduler)
             else:
                 stream = _local_results(fn, config, todo, str(run_dir), workers or DEFAULT_WORKERS, delivery)

@@ -423,7 +423,8 @@ def build_parser() -> argparse.ArgumentParser:
 
     p = add("batch", help="one graph over many recordings or simulator seeds")
     p.add_argument("config", help=config_help)
-    p.add_argument("--inputs", help="glob of recordings; each run sets --input-param to one file")
+    p.add_argument("--inputs", help="glob of recordings, local or an fsspec URL (s3://bucket/*.hdf5); each run "
+                                    "sets --input-param to one file or folder")
     p.add_argument("--input-param", help="NODE.PARAM that takes the recording's path")
     p.add_argument("--seeds", help="A..B: Monte Carlo runs, each setting --seed-param")
     p.add_argument("--seed-param", help="NODE.PARAM that takes the seed")
@@ -431,8 +432,8 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--workers", type=int, help="local worker processes (default 2)")
     p.add_argument("--out", default="batch", help="output folder (resumable)")
     p.add_argument("--results", metavar="URL",
-                   help="with --scheduler: the workers write each member's log there (an fsspec folder such as "
-                        "s3://bucket/batch) instead of sending it back (default: back to --out)")
+                   help="the workers write each member's log there (an fsspec folder such as s3://bucket/batch) "
+                        "instead of sending it back (default: the logs come back into --out)")
     p.add_argument("--max-result-mb", type=float, default=None, metavar="MB",
                    help="the most a member's log may weigh when it travels back from a worker "
                         "(default 256, fusionkit.batch.MAX_RESULT_BYTES); a member above it fails, saying so")

@@ -111,7 +111,7 @@ def test_a_file_url_is_read_in_place(tmp_path, cfg):
 
 def test_a_members_files_travel_back_and_the_client_writes_them(cfg, tmp_path):
     spec = batch.RunSpec("s1", ("sim.seed=1",))
-    copy = batch.ConfigCopy("/nonexistent/folder/g.yaml", cfg.read_text(), batch.config_digest(str(cfg)))
+    copy = batch.ConfigCopy("/nonexistent/folder/g.yaml", cfg.read_bytes(), batch.config_digest(str(cfg)))
     rec = batch.execute_run(SeeInput(log_bytes=3000), copy, spec, None, batch.Delivery(limit=10_000))
     assert rec["status"] == "ok", rec["error"]
     # the graph came as text: the member read it from its own copy
@@ -124,6 +124,16 @@ def test_a_members_files_travel_back_and_the_client_writes_them(cfg, tmp_path):
     # a returned name can never leave the run folder
     with pytest.raises(batch.BatchError, match="outside"):
         batch.receive_files({"run_id": "x", "files": {"../evil": b""}, "log": None}, runs)
+
+
+def test_the_graph_is_read_where_the_worker_sees_the_same_file(cfg, tmp_path):
+    # a shared filesystem: the client's file itself, so the graph's relative paths keep their meaning
+    same = batch.ConfigCopy(str(cfg), cfg.read_bytes(), batch.config_digest(str(cfg)))
+    assert same.usable_path(tmp_path / "scratch") == str(cfg)
+    # a different file at that path on the worker: the copy that came with the task
+    other = batch.ConfigCopy(str(cfg), b"name: other\nnodes: {}\n", "0" * 64)
+    copy = Path(other.usable_path(tmp_path / "scratch"))
+    assert copy != cfg and copy.read_bytes() == b"name: other\nnodes: {}\n"
 
 
 def test_files_above_the_limit_fail_the_member_and_say_so(cfg):
