@@ -681,6 +681,11 @@ def run_batch(config: str | Path, specs: Sequence[RunSpec], out_dir: str | Path,
         raise BatchError(f"run ids must be unique; repeated: {', '.join(dup)}")
     if workers is not None and workers < 1:
         raise BatchError(f"workers must be at least 1, not {workers}")
+    if max_result_bytes < 0:
+        raise BatchError(f"the result size limit must be at least 0 bytes, not {max_result_bytes}")
+    if results is not None:
+        _url_fs(results)  # an unknown protocol fails here, once, before anything is written
+    delivery = Delivery(max_result_bytes, results) if results is not None else None
     # absolute paths: a Dask worker's (or a spawned process') working folder need not be ours
     config = str(Path(config).resolve()) if Path(config).is_file() else str(config)
     out = Path(out_dir).resolve()
@@ -690,11 +695,6 @@ def run_batch(config: str | Path, specs: Sequence[RunSpec], out_dir: str | Path,
     except OSError as exc:
         raise BatchError(f"--out {out_dir}: cannot create the batch folder {run_dir}: {exc.strerror}") from None
     fn = run_function if run_function is not None else EvalRun()
-    if max_result_bytes < 0:
-        raise BatchError(f"the result size limit must be at least 0 bytes, not {max_result_bytes}")
-    delivery = Delivery(max_result_bytes, results) if results is not None else None
-    if results is not None:
-        _url_fs(results)  # an unknown protocol fails here, once
     digest = config_digest(config)
     records: dict[str, dict[str, Any]] = {}
     input_digests = {spec.run_id: inputs_digest(spec) for spec in specs}

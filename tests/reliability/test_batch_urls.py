@@ -157,3 +157,10 @@ def test_the_cli_default_limit_is_the_modules():
     assert batch.MAX_RESULT_BYTES == 256 << 20
     helps = {a.dest: a.help for a in cli.build_parser()._subparsers._group_actions[0].choices["batch"]._actions}
     assert "default 256," in helps["max_result_mb"]
+
+
+def test_a_bad_results_url_fails_up_front_and_writes_nothing(cfg, tmp_path):
+    with pytest.raises(batch.BatchError, match="nosuch://x: fsspec cannot open this URL"):
+        batch.run_batch(cfg, [batch.RunSpec("a", ("x.y=1",))], tmp_path / "out", SeeInput(), results="nosuch://x",
+                        progress=False)
+    assert not (tmp_path / "out").exists()
