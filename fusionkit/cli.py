@@ -275,12 +275,15 @@ def cmd_eval(args) -> int:
 
 
 def cmd_batch(args) -> int:
-    from .batch import batch_command, summary_text
+    from .batch import MAX_RESULT_BYTES, batch_command, summary_text
 
+    if args.max_result_mb is not None and not (math.isfinite(args.max_result_mb) and args.max_result_mb >= 0):
+        raise UsageError(f"--max-result-mb must be a finite number of MiB, at least 0, not {args.max_result_mb}")
+    limit = MAX_RESULT_BYTES if args.max_result_mb is None else int(args.max_result_mb * 2**20)
     result = batch_command(_config(args.config), inputs=args.inputs, input_param=args.input_param, seeds=args.seeds,
                            seed_param=args.seed_param, scheduler=args.scheduler, out_dir=args.out,
                            workers=args.workers, progress=not args.quiet, results=args.results,
-                           **({} if args.max_result_mb is None else {"max_result_bytes": int(args.max_result_mb * 2**20)}))
+                           max_result_bytes=limit)
     print(summary_text(args.config, result))
     return 0 if not getattr(result, "failed", None) else 1
 

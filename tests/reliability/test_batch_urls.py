@@ -164,3 +164,11 @@ def test_a_bad_results_url_fails_up_front_and_writes_nothing(cfg, tmp_path):
         batch.run_batch(cfg, [batch.RunSpec("a", ("x.y=1",))], tmp_path / "out", SeeInput(), results="nosuch://x",
                         progress=False)
     assert not (tmp_path / "out").exists()
+
+
+@pytest.mark.parametrize("value", ["nan", "1e400", "-1"])
+def test_a_bad_size_limit_is_a_usage_error(cfg, tmp_path, capsys, value):
+    assert cli.main(["batch", str(cfg), "--seeds", "1", "--seed-param", "sim.seed", "--out", str(tmp_path / "o"),
+                     "--max-result-mb", value, "-q"]) == 2
+    err = capsys.readouterr().err
+    assert "--max-result-mb must be a finite number of MiB, at least 0" in err and "Traceback" not in err
