@@ -226,7 +226,7 @@ to the client inside the task's result (held in memory on the worker and the cli
 
 @dataclass(frozen=True)
 class ConfigCopy:
-    """The batch's graph as it travels to a worker: its path on the client and its text, for a worker that
+    """The batch's graph as it travels to a worker: its path on the client and its bytes, for a worker that
     cannot read that path."""
 
     path: str
@@ -249,9 +249,9 @@ class ConfigCopy:
 
 @dataclass(frozen=True)
 class Delivery:
-    """How the files of a member that ran where the client's ``out_dir`` may not be reach it: inside the
-    result (up to ``limit`` bytes in all), or, with ``url``, written by the worker to that fsspec folder
-    (``s3://bucket/batch``: storage the workers and the client share)."""
+    """How a member's files reach the client when the member ran where ``out_dir`` may not be visible:
+    inside the result (up to ``limit`` bytes in all), or, with ``url``, written by the worker to that fsspec
+    folder (``s3://bucket/batch``: storage the workers and the client share)."""
 
     limit: int = MAX_RESULT_BYTES
     url: str | None = None
@@ -591,7 +591,7 @@ def _local_results(run_function, config, todo, run_dir, workers,
 def _dask_results(run_function, config: ConfigCopy, todo, delivery: Delivery,
                   scheduler) -> Generator[tuple[RunSpec, dict[str, Any]], None, None]:
     """Runs on a Dask cluster. The workers need not share a filesystem with the client: the graph travels
-    as text, inputs given as URLs are fetched by the worker, and each member's files come back in its
+    with each task, inputs given as URLs are fetched by the worker, and each member's files come back in its
     result (or go to ``delivery.url``); the client writes them into out_dir."""
     from .optional import require
 
