@@ -494,7 +494,8 @@ def main(argv: list[str] | None = None) -> int:
     try:
         code = args.func(args)
         # a pipe's output is block-buffered: flush here, where a closed pipe is handled, not at exit
-        sys.stdout.flush()
+        if sys.stdout is not None:  # None: started with stdout closed, and print() wrote nothing
+            sys.stdout.flush()
         return code
     except KeyboardInterrupt:
         print("fusionkit: interrupted; the log written so far is readable", file=sys.stderr)

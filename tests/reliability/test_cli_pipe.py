@@ -81,3 +81,10 @@ def test_a_pipe_closed_before_the_first_write(name, log):
         os.close(w)
     assert p.returncode == 1, p.stderr
     check_stderr(p.stderr, 1)
+
+
+def test_a_closed_stdout_is_not_an_error():
+    # started with no stdout at all (`>&-`): Python's sys.stdout is None and print() writes nothing
+    p = subprocess.run(["sh", "-c", f'"{sys.executable}" -m fusionkit configs >&-'], capture_output=True, text=True,
+                       env=user_env(), timeout=300)
+    assert p.returncode == 0 and p.stderr == "", p.stderr
