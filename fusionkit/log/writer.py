@@ -32,7 +32,7 @@ import numpy as np
 from ..errors import FusionkitError
 from ..records import ATTITUDE, Chunk, RecordType
 from ..timebase import DEFAULT_ORIGIN, TimeOrigin
-from . import encoding, foxglove
+from . import chunk, encoding, foxglove
 
 META_RUN = "fusionkit"
 META_SUMMARY = "fusionkit.summary"
@@ -81,44 +81,56 @@ def _record(op: int, body: bytes) -> bytes:
 
 
 class _Channel:
-    """One channel's staged records: an array with the layout of whole MCAP Message records.
+    """One channel: its staged values (the nodes' thread) and the constant bytes of its records.
 
-    The fields that never change (opcode, record length, channel id, CDR header, Foxglove's frame
-    names) are written once, when the array is allocated; a flush fills in only the times and sequence.
+    ``log`` copies each window's ``t`` and values into ``vals``, a contiguous float64 array (no
+    strided writes on the nodes' thread); a flush hands that array to the chunk builder and stages
+    into a free one. ``tmpl`` is one Message record with the fields that never change (opcode,
+    record length, channel id, CDR header, Foxglove's frame names); :mod:`fusionkit.log.chunk`
+    fills in the rest.
     """
 
-    __slots__ = ("id", "topic", "rtype", "dtype", "stage", "values", "n", "seq", "tf", "block", "itemsize",
-                 "last_bin")
+    __slots__ = ("id", "topic", "rtype", "itemsize", "tmpl", "cols", "values_at", "vals", "n", "seq", "tf",
+                 "last_bin", "free")
 
     def __init__(self, cid: int, topic: str, rtype: RecordType | None, dtype: np.dtype,
                  block: np.ndarray | None = None) -> None:
         self.id = cid
         self.topic = topic
         self.rtype = rtype
-        self.dtype = dtype
         self.itemsize = dtype.itemsize
-        self.block = block
+        rec = np.zeros(1, dtype)
+        rec["op"] = 0x05
+        rec["length"] = self.itemsize - 9
+        rec["channel"] = cid
+        rec["cdr_header"] = encoding.CDR_LE_HEADER_U4
+        if block is None:
+            self.values_at = dtype.fields["values"][1]
+            self.cols = np.arange(dtype["values"].shape[0], dtype=np.int32)
+        else:  # a Foxglove transform: the attitude's t, roll, pitch, heading, qw, qx, qy, qz -> x, y, z, w
+            rec["frames"] = block
+            self.values_at = dtype.fields["rotation"][1]
+            self.cols = np.array([5, 6, 7, 4], np.int32)
+        self.tmpl = rec.view(np.uint8).copy()
         self.n = 0
         self.seq = 0
         self.tf: _Channel | None = None
         self.last_bin = -np.inf
-        self.stage = self.values = None
-        self.grow(1024)
+        self.free: list[np.ndarray] = []  # staging arrays the builder is done with (list ops are atomic)
+        self.vals = np.empty((1024, 1 + len(rtype.fields)), np.float64) if rtype is not None else None
 
     def grow(self, size: int) -> None:
-        old, k = self.stage, self.n
-        stage = np.empty(size, self.dtype)
-        stage["op"] = 0x05
-        stage["length"] = self.itemsize - 9
-        stage["channel"] = self.id
-        stage["cdr_header"] = encoding.CDR_LE_HEADER_U4
-        if self.block is not None:
-            stage["frames"] = self.block
-            stage["translation"] = 0.0
-        if old is not None and k:
-            stage[:k].view(np.uint8)[:] = old[:k].view(np.uint8)
-        self.stage = stage
-        self.values = stage["values"] if self.block is None else stage["rotation"]
+        vals = np.empty((size, self.vals.shape[1]), np.float64)
+        vals[:self.n] = self.vals[:self.n]
+        self.vals = vals
+
+    def take_staging(self) -> np.ndarray:
+        """Hand the staged values over and stage into a free array at least as large."""
+        vals = self.vals
+        fresh = self.free.pop() if self.free else None
+        self.vals = fresh if fresh is not None and fresh.shape[0] >= vals.shape[0] else np.empty_like(vals)
+        self.n = 0
+        return vals
 
 
 class StageLogger:
@@ -172,6 +184,7 @@ class StageLogger:
         self._pending: list[bytes] = []  # schema and channel records for the next chunk
         self._staged_bytes = 0
         self._bufs = [np.empty(0, np.uint8) for _ in range(3 if background else 1)]
+        self._fill = chunk.best_fill()
         self._turn = 0
         self._schema_records: list[bytes] = []
         self._channel_records: list[bytes] = []
@@ -272,15 +285,13 @@ class StageLogger:
         if ch is None or ch.rtype is not chunk.rtype:
             ch = self._channel(topic, chunk.rtype)
         k = ch.n
-        if k + n > len(ch.stage):
-            ch.grow(max(2 * len(ch.stage), k + n))
-            if ch.tf is not None:
-                ch.tf.grow(len(ch.stage))
-        vals = ch.values
+        if k + n > ch.vals.shape[0]:
+            ch.grow(max(2 * ch.vals.shape[0], k + n))
+        vals = ch.vals
         vals[k:k + n, 0] = t
         vals[k:k + n, 1:] = chunk.values
         ch.n = k + n
-        self._staged_bytes += n * (ch.itemsize if ch.tf is None else ch.itemsize + ch.tf.itemsize)
+        self._staged_bytes += n * ch.itemsize
         if self._staged_bytes >= self._chunk_size:
             self.flush_chunk()
 
@@ -291,7 +302,8 @@ class StageLogger:
 
     def _log_times(self, ch: _Channel, t: np.ndarray) -> np.ndarray:
         """``origin + t`` in ns; an error, not a clamp, outside 1970 .. 2038 (a ROS 2 time stamp)."""
-        lo, hi = float(t.min()), float(t.max())  # NaN propagates: one check covers finiteness too
+        # NaN propagates: one check covers finiteness too (the ufuncs' reduce: t.min()'s wrapper costs more)
+        lo, hi = float(np.minimum.reduce(t)), float(np.maximum.reduce(t))
         lo_ns, hi_ns = lo * 1e9 + self._origin_ns, hi * 1e9 + self._origin_ns
         if not (lo_ns >= 0 and hi_ns <= _INT32_MAX_NS):
             bad = ~(np.isfinite(t) & (t * 1e9 + self._origin_ns >= 0) & (t * 1e9 + self._origin_ns <= _INT32_MAX_NS))
@@ -325,89 +337,101 @@ class StageLogger:
     def flush_chunk(self) -> None:
         """Write every staged record as one chunk (with its message indexes).
 
-        The chunk's bytes are assembled in one reused buffer (no allocation per chunk: fresh pages cost
-        more than the copy), each channel's records copied in as one block.
+        On this (the nodes') thread: the time check and conversion, the rows that get a Foxglove
+        transform, and the chunk's layout (:class:`~fusionkit.log.chunk.Block` per channel); the bytes
+        are filled by :func:`fusionkit.log.chunk.fill`, then compressed, checksummed and written, all in
+        the worker thread when there is one. With the C core's filler that is four calls there that
+        release the GIL (fill, compress, CRC, write), so the worker seldom waits for the nodes' thread to
+        hand the GIL back; numpy's filler takes dozens of calls per chunk, each such a hand-over, so
+        without the C core the bytes are filled here and only the rest goes to the worker
+        (benchmarks/speed.md, section 7).
         """
         live = [ch for ch in self._channels.values() if ch.rtype is not None and ch.n]
         if not live:  # schemas and channels with no message yet wait for the next chunk
             return
+        # every time checked (and converted) before any state changes: a bad one leaves the records staged
+        times = [self._log_times(ch, ch.vals[:ch.n, 0]) for ch in live]
         head = b"".join(self._pending)
-        total = len(head) + sum(ch.n * (ch.itemsize + (ch.tf.itemsize if ch.tf is not None else 0)) for ch in live)
-        # with the worker, three buffers take turns: at most two chunks are in flight (see below), so the
-        # one filled now was written out two flushes ago
-        self._turn = (self._turn + 1) % len(self._bufs)
-        if self._bufs[self._turn].size < total:
-            self._bufs[self._turn] = np.empty(max(total, 2 * self._bufs[self._turn].size), np.uint8)
-        buf = self._bufs[self._turn][:total]
-        buf[:len(head)] = np.frombuffer(head, np.uint8)
-        size = len(head)
-        index: dict[int, tuple[np.ndarray, int, int]] = {}
+        blocks = [chunk.Block(0, np.frombuffer(head, np.uint8), raw=True)] if head else []
+        heads: list[tuple[int, int, bytes]] = []  # per message index: channel id, where in the index buffer, header
+        release = []
+        size, isize = len(head), 0
         t_min, t_max = None, None
-        for ch in live:
+        for ch, stamps in zip(live, times):
             n = ch.n
-            stamps = self._log_times(ch, ch.values[:n, 0])
-            sec, nsec = np.divmod(stamps, 1_000_000_000)
-            jobs = [(ch, n, stamps, sec, nsec)]
+            vals = ch.take_staging()
+            release.append((ch, vals))
+            targets = [(ch, n, None)]
             if ch.tf is not None:  # the Foxglove transform of the attitude records just staged
-                keep = self._transform_rows(ch, ch.values[:n, 0])
-                m = len(keep)
-                ch.tf.values[:m] = ch.values[keep][:, [5, 6, 7, 4]]  # t, roll, pitch, heading, qw, qx, qy, qz -> xyzw
-                jobs.append((ch.tf, m, stamps[keep], sec[keep], nsec[keep]))
-            for target, m, st, se, ns in jobs:
+                keep = self._transform_rows(ch, vals[:n, 0])
+                targets.append((ch.tf, len(keep), keep if len(keep) < n else None))
+            for target, m, rows in targets:
                 if m == 0:
                     continue
-                nbytes = target.itemsize * m
-                raw = buf[size:size + nbytes]
-                raw[:] = target.stage[:m].view(np.uint8)  # as bytes: a structured copy goes field by field
-                arr = raw.view(target.dtype)
-                arr["sequence"] = np.arange(target.seq, target.seq + m, dtype=np.int64) & 0xFFFFFFFF
-                arr["log_time"] = st
-                arr["publish_time"] = st
-                arr["sec"] = se
-                arr["nanosec"] = ns
-                index[target.id] = (st, size, target.itemsize)
-                size += nbytes
+                blocks.append(chunk.Block(size, target.tmpl, m, vals, stamps, rows, target.cols, target.seq,
+                                          target.values_at, isize + 15))
+                heads.append((target.id, isize, struct.pack("<BQHI", 0x07, 6 + 16 * m, target.id, 16 * m)))
+                size += target.itemsize * m
+                isize += 15 + 16 * m
                 self._counts[target.id] = self._counts.get(target.id, 0) + m
                 target.seq += m
             lo, hi = int(stamps[0]), int(stamps[-1])
             t_min = lo if t_min is None else min(t_min, lo)
             t_max = hi if t_max is None else max(t_max, hi)
-            ch.n = 0
         self._staged_bytes = 0
         self._pending = []
-        data = memoryview(buf[:size])
+        index = bytearray(isize)
+        for _, at, h in heads:
+            index[at:at + 15] = h
+        # with the worker, three buffers take turns: at most two chunks are in flight (see below), so the
+        # one filled now was written out two flushes ago
+        self._turn = (self._turn + 1) % len(self._bufs)
+        if self._bufs[self._turn].size < size:
+            self._bufs[self._turn] = np.empty(max(size, 2 * self._bufs[self._turn].size), np.uint8)
+        job = (self._bufs[self._turn], size, blocks, np.frombuffer(index, np.uint8), release,
+               [(cid, at) for cid, at, _ in heads], t_min, t_max)
         if self._pool is None:
-            self._write_chunk(data, t_min, t_max, index)
+            self._build_chunk(*job)
             return
+        if self._fill is chunk.fill_numpy:
+            self._fill_job(job)
+            job = (*job[:2], [], *job[3:])
         while len(self._inflight) >= 2:
             self._inflight.pop(0).result()
-        self._inflight.append(self._pool.submit(self._write_chunk, data, t_min, t_max, index))
+        self._inflight.append(self._pool.submit(self._build_chunk, *job))
+
+    def _fill_job(self, job) -> None:
+        buf, _, blocks, index, release = job[:5]
+        self._fill(buf, index, blocks)
+        for ch, vals in release:
+            ch.free.append(vals)
 
     def _drain(self) -> None:
         """Wait for the chunks still being written by the worker (and raise what failed there)."""
         while self._inflight:
             self._inflight.pop(0).result()
 
-    def _write_chunk(self, data: bytes, t_min: int, t_max: int, index: dict[int, np.ndarray]) -> None:
+    def _build_chunk(self, buf, size, blocks, index, release, heads, t_min, t_max) -> None:
+        if blocks:
+            self._fill_job((buf, size, blocks, index, release))
+        self._write_chunk(memoryview(buf[:size]), t_min, t_max, index, heads)
+
+    def _write_chunk(self, data: memoryview, t_min: int, t_max: int, index: np.ndarray,
+                     heads: list[tuple[int, int]]) -> None:
+        """Compress, checksum and write one chunk and its message indexes (``index``: their records;
+        ``heads``: each one's channel and offset there), and note its chunk index."""
         compressed = self._compress(data)
         body = (struct.pack("<QQQI", t_min, t_max, len(data), zlib.crc32(data)) + _str(self._compression)
                 + struct.pack("<Q", len(compressed)))
-        start = self._write(struct.pack("<BQ", 0x06, len(body) + len(compressed)) + body)
-        self._write(compressed)
-        chunk_length = self._offset - start
-        index_start = self._offset
-        offsets = {}
-        for cid, (stamps, start_at, itemsize) in index.items():
-            offsets[cid] = self._offset
-            entries = np.empty((len(stamps), 2), "<u8")
-            entries[:, 0] = stamps
-            entries[:, 1] = np.arange(start_at, start_at + itemsize * len(stamps), itemsize, dtype=np.uint64)
-            entries = entries.tobytes()
-            self._write(struct.pack("<BQHI", 0x07, 6 + len(entries), cid, len(entries)) + entries)
-        offs = b"".join(struct.pack("<HQ", cid, off) for cid, off in offsets.items())
-        self._chunk_indexes.append(_record(0x08, struct.pack("<QQQQ", t_min, t_max, start, chunk_length)
+        head = struct.pack("<BQ", 0x06, len(body) + len(compressed)) + body
+        start = self._offset
+        index_start = start + len(head) + len(compressed)
+        offs = b"".join(struct.pack("<HQ", cid, index_start + at) for cid, at in heads)
+        # one write of the whole: each write releases the GIL, and getting it back can wait for the nodes' thread
+        self._write(b"".join([head, compressed, index]))
+        self._chunk_indexes.append(_record(0x08, struct.pack("<QQQQ", t_min, t_max, start, index_start - start)
                                            + struct.pack("<I", len(offs)) + offs
-                                           + struct.pack("<Q", self._offset - index_start) + _str(self._compression)
+                                           + struct.pack("<Q", len(index)) + _str(self._compression)
                                            + struct.pack("<QQ", len(compressed), len(data))))
         self._chunk_count += 1
         self._t_range = [t_min if not self._t_range else min(self._t_range[0], t_min),

@@ -1,0 +1,45 @@
+/*
+ * fusionkit stage log (C99): the bytes of an MCAP chunk's Message records and Message Index entries,
+ * filled for many records of fixed layout in one call. The numpy reference is fk_fill_blocks's twin in
+ * fusionkit/log/chunk.py (fill_numpy); tests/core/test_log_chunk.py ties them byte for byte.
+ *
+ * Not an estimator: it is in this library because the stage writer's worker thread calls it through
+ * ctypes, which releases the GIL for the whole call, so a chunk is built beside the nodes' thread
+ * (numpy's dozens of calls per chunk each hand the GIL over; see fusionkit/log/writer.py).
+ */
+#ifndef FUSIONKIT_LOGCHUNK_H
+#define FUSIONKIT_LOGCHUNK_H
+
+#include <stdint.h>
+
+/* One block: n records of one channel, back to back from `out`.
+ * Each record is `tmpl` (itemsize bytes: opcode, length, channel id, CDR header and any constant
+ * payload already in place), then: sequence (uint32 at byte 11) seq0 + i (mod 2^32), log time and
+ * publish time (uint64 at 15 and 23) stamps[r], the CDR stamp (int32 sec at 35, uint32 nanosec at 39)
+ * of stamps[r], and ncols float64 from byte values_at: vals[r * vals_stride + cols[j]], where
+ * r = rows ? rows[i] : i. index_out gets n Message Index entries (uint64 log time, uint64 offset of
+ * the record in the chunk: chunk_offset + i * itemsize), 16 bytes each; NULL for none.
+ * raw != 0: copy tmpl (itemsize bytes) once and nothing else (the chunk's schema and channel records).
+ * Every multi-byte field little endian, unaligned. */
+typedef struct fk_log_block {
+    uint8_t *out;
+    uint8_t *index_out;
+    const uint8_t *tmpl;
+    const double *vals;
+    const int64_t *stamps;
+    const int64_t *rows;
+    const int32_t *cols;
+    int64_t n;
+    int64_t itemsize;
+    int64_t seq0;
+    int64_t chunk_offset;
+    int64_t vals_stride;
+    int64_t values_at;
+    int32_t ncols;
+    int32_t raw;
+} fk_log_block;
+
+/* Fill every block; 0, or 1 for a block that does not fit its record (nothing checked further). */
+int fk_fill_blocks(const fk_log_block *blocks, int32_t nblocks);
+
+#endif

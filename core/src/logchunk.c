@@ -1,0 +1,60 @@
+/* fusionkit stage log: MCAP Message records and Message Index entries in bulk (see logchunk.h). */
+#include "logchunk.h"
+
+#include <string.h>
+
+static void put_u32(uint8_t *p, uint32_t v)
+{
+    p[0] = (uint8_t)v;
+    p[1] = (uint8_t)(v >> 8);
+    p[2] = (uint8_t)(v >> 16);
+    p[3] = (uint8_t)(v >> 24);
+}
+
+static void put_u64(uint8_t *p, uint64_t v)
+{
+    put_u32(p, (uint32_t)v);
+    put_u32(p + 4, (uint32_t)(v >> 32));
+}
+
+static void put_f64(uint8_t *p, double v)
+{
+    uint64_t bits;
+    memcpy(&bits, &v, 8); /* the bits as they are: NaN payloads, -0.0, subnormals */
+    put_u64(p, bits);
+}
+
+int fk_fill_blocks(const fk_log_block *blocks, int32_t nblocks)
+{
+    int32_t b;
+    for (b = 0; b < nblocks; ++b) {
+        const fk_log_block *k = &blocks[b];
+        int64_t i;
+        if (k->raw) {
+            memcpy(k->out, k->tmpl, (size_t)k->itemsize);
+            continue;
+        }
+        if (k->values_at < 43 || k->values_at + 8 * (int64_t)k->ncols > k->itemsize)
+            return 1;
+        for (i = 0; i < k->n; ++i) {
+            uint8_t *rec = k->out + i * k->itemsize;
+            int64_t r = k->rows ? k->rows[i] : i;
+            uint64_t ns = (uint64_t)k->stamps[r];
+            const double *v = k->vals + r * k->vals_stride;
+            int32_t j;
+            memcpy(rec, k->tmpl, (size_t)k->itemsize);
+            put_u32(rec + 11, (uint32_t)((uint64_t)(k->seq0 + i) & 0xFFFFFFFFu));
+            put_u64(rec + 15, ns);
+            put_u64(rec + 23, ns);
+            put_u32(rec + 35, (uint32_t)(ns / 1000000000u));
+            put_u32(rec + 39, (uint32_t)(ns % 1000000000u));
+            for (j = 0; j < k->ncols; ++j)
+                put_f64(rec + k->values_at + 8 * j, v[k->cols[j]]);
+            if (k->index_out) {
+                put_u64(k->index_out + 16 * i, ns);
+                put_u64(k->index_out + 16 * i + 8, (uint64_t)(k->chunk_offset + i * k->itemsize));
+            }
+        }
+    }
+    return 0;
+}

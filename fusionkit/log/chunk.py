@@ -1,0 +1,144 @@
+"""The bytes of one MCAP chunk's Message records and Message Index entries, filled block by block.
+
+A block is ``n`` records of one channel, all of one layout (see :mod:`fusionkit.log.encoding`): a
+record is a template (opcode, record length, channel id, CDR header and any constant payload, e.g. a
+Foxglove transform's frame names) with these fields filled in, little endian, unaligned:
+
+====================  ==========  ===============================================================
+bytes                 type        value of record ``i`` (``r = rows[i]``, or ``i`` without ``rows``)
+====================  ==========  ===============================================================
+11 .. 15              uint32      sequence ``seq0 + i`` (mod 2^32)
+15 .. 23, 23 .. 31    uint64      log time and publish time ``stamps[r]`` (ns since 1970)
+35 .. 39, 39 .. 43    uint32      the CDR stamp: ``stamps[r] // 10**9`` and ``stamps[r] % 10**9``
+``values_at`` ..      float64     ``vals[r, cols[j]]`` for each ``j`` (bit for bit)
+====================  ==========  ===============================================================
+
+and, in the index buffer, one 16-byte entry per record (log time, the record's offset in the chunk).
+A ``raw`` block is its template copied once (the schema and channel records a chunk starts with).
+
+Two implementations, tied byte for byte by tests/core/test_log_chunk.py: :func:`fill_numpy`, the
+reference, and the C core's ``fk_fill_blocks`` (:mod:`fusionkit.native.logchunk`), which
+:func:`fill` uses when the library loads: one ctypes call per chunk, during which the GIL is released,
+so the stage writer's worker thread builds the chunk beside the nodes' thread.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+
+SEQUENCE_AT, LOG_TIME_AT, PUBLISH_TIME_AT, SEC_AT, NANOSEC_AT, PAYLOAD_VALUES_AT = 11, 15, 23, 35, 39, 43
+
+
+@dataclass(slots=True)
+class Block:
+    """``n`` records of one layout at ``out_at`` of the chunk (entries at ``index_at`` of the index buffer)."""
+
+    out_at: int
+    tmpl: np.ndarray  # uint8, one record's constant bytes (itemsize of them)
+    n: int = 1
+    vals: np.ndarray | None = None  # float64, 2-D, C-contiguous
+    stamps: np.ndarray | None = None  # int64 ns, indexed like vals' rows
+    rows: np.ndarray | None = None  # int64 rows of vals and stamps, or None for 0 .. n-1
+    cols: np.ndarray | None = None  # int32 columns of vals, in the record's order
+    seq0: int = 0
+    values_at: int = PAYLOAD_VALUES_AT
+    index_at: int | None = None
+    raw: bool = False
+
+    @property
+    def itemsize(self) -> int:
+        return len(self.tmpl)
+
+    @property
+    def nbytes(self) -> int:
+        return self.itemsize * self.n
+
+
+def fill_numpy(buf: np.ndarray, index: np.ndarray, blocks: list[Block]) -> None:
+    """The reference: each field as a column of the block's ``(n, itemsize)`` byte matrix."""
+    for b in blocks:
+        if b.raw:
+            buf[b.out_at:b.out_at + b.itemsize] = b.tmpl
+            continue
+        n = b.n
+        rec = buf[b.out_at:b.out_at + b.nbytes].reshape(n, b.itemsize)
+        rec[:] = b.tmpl
+        r = b.rows if b.rows is not None else slice(0, n)
+        st = b.stamps[r].astype("<u8")
+
+        def put(at, arr, width):
+            rec[:, at:at + width] = np.ascontiguousarray(arr).view(np.uint8).reshape(n, width)
+
+        put(SEQUENCE_AT, ((b.seq0 + np.arange(n, dtype=np.int64)) & 0xFFFFFFFF).astype("<u4"), 4)
+        put(LOG_TIME_AT, st, 8)
+        put(PUBLISH_TIME_AT, st, 8)
+        put(SEC_AT, (st // np.uint64(10**9)).astype("<u4"), 4)
+        put(NANOSEC_AT, (st % np.uint64(10**9)).astype("<u4"), 4)
+        k = len(b.cols)
+        put(b.values_at, b.vals[r][:, b.cols].astype("<f8"), 8 * k)
+        if b.index_at is not None:
+            entries = np.empty((n, 2), "<u8")
+            entries[:, 0] = st
+            entries[:, 1] = b.out_at + b.itemsize * np.arange(n, dtype=np.uint64)
+            index[b.index_at:b.index_at + 16 * n] = entries.view(np.uint8).reshape(-1)
+
+
+def c_available() -> bool:
+    """Whether the C core's filler loads (else :func:`fill_numpy` is what :func:`best_fill` gives)."""
+    try:
+        from ..native import CoreUnavailable, library
+        from ..native import logchunk  # noqa: F401  (declares fk_fill_blocks at load)
+
+        library()
+    except (CoreUnavailable, ImportError, AttributeError, OSError):
+        return False
+    return True
+
+
+def best_fill():
+    """:func:`fill_c` when the C core loads, else :func:`fill_numpy` (the same bytes)."""
+    return fill_c if c_available() else fill_numpy
+
+
+def fill_c(buf: np.ndarray, index: np.ndarray, blocks: list[Block]) -> None:
+    """The same bytes as :func:`fill_numpy`, by ``fk_fill_blocks`` in one call (the GIL released)."""
+    from ..native import logchunk
+
+    arr = (logchunk.FkLogBlock * len(blocks))()
+    base, ibase = buf.ctypes.data, index.ctypes.data
+    for c, b in zip(arr, blocks):
+        c.out = base + b.out_at
+        c.tmpl = b.tmpl.ctypes.data
+        c.itemsize = b.itemsize
+        if b.raw:
+            c.raw, c.n = 1, 1
+            continue
+        if b.out_at + b.nbytes > buf.size or (b.index_at is not None and b.index_at + 16 * b.n > index.size):
+            raise ValueError("a block runs past its buffer")
+        c.n = b.n
+        c.vals, c.vals_stride = b.vals.ctypes.data, b.vals.shape[1]
+        c.stamps = b.stamps.ctypes.data
+        c.rows = b.rows.ctypes.data if b.rows is not None else None
+        c.cols, c.ncols = b.cols.ctypes.data, len(b.cols)
+        c.seq0, c.values_at = b.seq0, b.values_at
+        c.chunk_offset = b.out_at
+        c.index_out = ibase + b.index_at if b.index_at is not None else None
+    if logchunk.fill_blocks(arr):
+        raise ValueError("a block's values do not fit its records")
+
+
+def checked(b: Block) -> Block:
+    """``b`` with its arrays in the types and layout both fillers read (C-contiguous, int64, int32, float64)."""
+    if not b.raw:
+        b.vals = np.ascontiguousarray(b.vals, np.float64)
+        b.stamps = np.ascontiguousarray(b.stamps, np.int64)
+        b.rows = None if b.rows is None else np.ascontiguousarray(b.rows, np.int64)
+        b.cols = np.ascontiguousarray(b.cols, np.int32)
+        need = (int(b.rows.max()) + 1) if (b.rows is not None and b.n) else b.n
+        if len(b.vals) < need or len(b.stamps) < need or (b.n and int(b.cols.max()) >= b.vals.shape[1]):
+            raise ValueError("a block reads past its values")
+    b.tmpl = np.ascontiguousarray(b.tmpl, np.uint8)
+    return b
+

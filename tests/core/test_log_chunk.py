@@ -1,0 +1,165 @@
+"""The chunk filler of the stage log: the C core's fk_fill_blocks and the numpy reference write the same
+bytes, those bytes are what struct.pack says the MCAP and CDR layouts are, and a log built with either
+reads back through the `mcap` package's reader (CRCs checked) message for message as the same records
+written one by one with the `mcap` package's own Writer."""
+
+import struct
+
+import numpy as np
+import pytest
+from mcap.reader import make_reader
+from mcap.writer import CompressionType, Writer
+
+from fusionkit.log import StageLogger, chunk, encoding, foxglove, read_log
+from fusionkit.records import ATTITUDE, GYRO, Chunk
+
+needs_c = pytest.mark.skipif(not chunk.c_available(), reason="the C core library is not built here")
+
+
+def awkward(rng, n, k):
+    v = rng.standard_normal((n, k)) * 10.0 ** rng.integers(-308, 308, size=(n, k))
+    v.flat[:6] = [-0.0, np.nan, np.inf, -np.inf, 5e-324, np.float64.fromhex("0x1.fffffffffffffp+1023")]
+    v.view(np.uint64).flat[6] = 0x7FF0000000000ABC  # a NaN with a payload
+    return v
+
+
+def random_blocks(rng):
+    """A head, a record block of every row, a Foxglove-like block of chosen rows and columns, a sequence
+    that wraps past 2^32 and UNIX-sized log times."""
+    gyro = np.dtype(encoding.MESSAGE_RECORD_HEAD + encoding.STAMP + [("values", "<f8", (4,))])
+    tf_dtype, frames = foxglove.transform_dtype("ned", "ekf/body_frd", True)
+    blocks, at, iat = [], 0, 0
+    head = rng.integers(0, 256, 37, dtype=np.uint8)
+    blocks.append(chunk.Block(0, head, raw=True))
+    at += head.size
+    for dtype, k, cols, values_at, rows_wanted, seq0 in (
+            (gyro, 4, np.arange(4), gyro.fields["values"][1], False, 5),
+            (tf_dtype, 8, np.array([5, 6, 7, 4]), tf_dtype.fields["rotation"][1], True, 2**32 - 3)):
+        n = 40
+        vals = awkward(rng, n, k)
+        stamps = np.sort(rng.integers(0, 2**31 - 1, n)) * 1_000_000_000 + rng.integers(0, 10**9, n)
+        rows = np.sort(rng.choice(n, 17, replace=False)) if rows_wanted else None
+        m = 17 if rows_wanted else n
+        tmpl = rng.integers(0, 256, dtype.itemsize, dtype=np.uint8)
+        blocks.append(chunk.checked(chunk.Block(at, tmpl, m, vals, stamps, rows, cols, seq0, values_at, iat + 15)))
+        at += dtype.itemsize * m
+        iat += 15 + 16 * m
+    return blocks, at, iat
+
+
+def expected_record(b: chunk.Block, i: int) -> bytes:
+    """One record as struct.pack lays it out (the spec's byte offsets, independent of both fillers)."""
+    r = b.rows[i] if b.rows is not None else i
+    ns = int(b.stamps[r])
+    rec = bytearray(b.tmpl.tobytes())
+    struct.pack_into("<IQQ", rec, 11, (b.seq0 + i) % 2**32, ns, ns)
+    struct.pack_into("<iI", rec, 35, ns // 10**9, ns % 10**9)
+    for j, c in enumerate(b.cols):
+        rec[b.values_at + 8 * j:b.values_at + 8 * j + 8] = b.vals[r, c].tobytes()
+    return bytes(rec)
+
+
+def run(fill, blocks, size, isize):
+    buf = np.full(size + 8, 0xEE, np.uint8)  # a guard after the end: nothing written past the blocks
+    index = np.full(isize, 0xEE, np.uint8)
+    fill(buf, index, blocks)
+    assert (buf[size:] == 0xEE).all()
+    return buf[:size].tobytes(), index.tobytes()
+
+
+@pytest.mark.parametrize("seed", range(3))
+def test_the_numpy_reference_writes_the_layout_struct_pack_gives(seed):
+    blocks, size, isize = random_blocks(np.random.default_rng(seed))
+    data, index = run(chunk.fill_numpy, blocks, size, isize)
+    assert data[:37] == blocks[0].tmpl.tobytes()
+    for b in blocks[1:]:
+        for i in range(b.n):
+            assert data[b.out_at + i * b.itemsize:b.out_at + (i + 1) * b.itemsize] == expected_record(b, i)
+            r = b.rows[i] if b.rows is not None else i
+            assert index[b.index_at + 16 * i:b.index_at + 16 * i + 16] == struct.pack(
+                "<QQ", int(b.stamps[r]), b.out_at + i * b.itemsize)
+
+
+@needs_c
+@pytest.mark.parametrize("seed", range(5))
+def test_the_c_filler_writes_the_same_bytes_as_the_numpy_reference(seed):
+    blocks, size, isize = random_blocks(np.random.default_rng(seed))
+    assert run(chunk.fill_c, blocks, size, isize) == run(chunk.fill_numpy, blocks, size, isize)
+
+
+@needs_c
+def test_the_c_filler_refuses_a_block_past_its_buffer():
+    blocks, size, isize = random_blocks(np.random.default_rng(0))
+    with pytest.raises(ValueError, match="past its buffer"):
+        chunk.fill_c(np.empty(size - 1, np.uint8), np.empty(isize, np.uint8), blocks)
+
+
+def records(n=700):
+    rng = np.random.default_rng(7)
+    q = rng.standard_normal((n, 4))
+    att = Chunk(ATTITUDE, np.arange(n) / 100.0, np.column_stack([rng.standard_normal((n, 3)),
+                                                                 q / np.linalg.norm(q, axis=1, keepdims=True)]))
+    gyro = Chunk(GYRO, np.arange(n) / 100.0 + 0.005, awkward(rng, n, 3))
+    return att, gyro
+
+
+def write_stage_log(path, fill, background):
+    att, gyro = records()
+    with StageLogger(path, chunk_size=16 * 1024, background=background) as log:
+        log._fill = fill
+        for i in range(0, len(att), 50):
+            log.log("/ekf/attitude", att.slice(i, i + 50))
+            log.log("/imu/gyro", gyro.slice(i, i + 50))
+        log.close({"status": "ok"})
+    return att, gyro
+
+
+def messages(path):
+    with open(path, "rb") as fh:
+        reader = make_reader(fh, validate_crcs=True)
+        return [(ch.topic, m.sequence, m.log_time, m.publish_time, bytes(m.data))
+                for _, ch, m in reader.iter_messages(log_time_order=False)]
+
+
+@pytest.mark.parametrize("background", [False, True])
+def test_both_fillers_write_the_same_file(background, tmp_path):
+    fills = [chunk.fill_numpy] + ([chunk.fill_c] if chunk.c_available() else [])
+    files = []
+    for k, fill in enumerate(fills):
+        write_stage_log(tmp_path / f"{k}.mcap", fill, background)
+        files.append((tmp_path / f"{k}.mcap").read_bytes())
+    assert all(f == files[0] for f in files)
+    c = read_log(tmp_path / "0.mcap")
+    att, gyro = records()
+    assert c.streams["/ekf/attitude"].values.tobytes() == att.values.tobytes()
+    assert c.streams["/imu/gyro"].values.tobytes() == gyro.values.tobytes()
+
+
+def test_a_built_chunk_reads_as_the_mcap_writers_messages(tmp_path):
+    """The same messages through the mcap package's Writer (its own record-building code, one message at
+    a time): its reader, validating every CRC, gives identical messages, message indexes included."""
+    ours = tmp_path / "ours.mcap"
+    write_stage_log(ours, chunk.best_fill(), True)
+    got = messages(ours)
+    theirs = tmp_path / "theirs.mcap"
+    with open(ours, "rb") as fh:
+        summary = make_reader(fh).get_summary()
+    with open(theirs, "wb") as fh:
+        w = Writer(fh, compression=CompressionType.ZSTD)
+        w.start()
+        ids = {}
+        for cid, ch in sorted(summary.channels.items()):
+            s = summary.schemas[ch.schema_id]
+            sid = w.register_schema(s.name, s.encoding, s.data)
+            ids[ch.topic] = w.register_channel(ch.topic, ch.message_encoding, sid, dict(ch.metadata))
+        for topic, seq, log_time, publish_time, data in got:
+            w.add_message(ids[topic], log_time=log_time, data=data, publish_time=publish_time, sequence=seq)
+        w.finish()
+    assert sorted(messages(theirs)) == sorted(got)
+    # the index of every chunk finds each of its messages by log time (what Foxglove's indexed reader uses)
+    with open(ours, "rb") as fh:
+        reader = make_reader(fh, validate_crcs=True)
+        att = [m for _, ch, m in reader.iter_messages(topics=["/ekf/attitude"])]
+        tf = [m for _, ch, m in reader.iter_messages(topics=["/ekf/attitude_tf"])]
+    assert [m.sequence for m in att] == list(range(700)) and [m.sequence for m in tf] == list(range(350))
+    assert all(a.log_time == b.log_time for a, b in zip(att[::2], tf))
