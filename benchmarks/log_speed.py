@@ -5,13 +5,21 @@ speed moves by 2x from one minute to the next, the ratios much less):
 
 1. ``configs/paper_test1.yaml`` with the C backend, ``run_graph`` in this process: the run without a
    log against the run that logs every port (the stage logger's defaults, then the variants that
-   chose them: zstd level, the worker thread). Wall time and process CPU time (all threads), medians.
+   chose them: the chunk filler, the worker thread, codec and level). Wall time, process CPU time (all
+   threads) and the CPU time of the nodes' thread (the one the run waits for), medians; and, inside
+   the logger, the nodes' thread's CPU in ``log`` (staging, time conversion, chunk layout) and the
+   worker's CPU (filling, compressing, checksumming and writing the chunks).
 2. One hour at 286 Hz: a synthetic BROAD-format HDF5 trial (``speed.write_broad_hour``), graph
    broad -> tilt_heading -> ekf [c] (``speed.MEMORY_GRAPH``) in the runtime's 1 s windows, without and
-   with the log.
+   with the log; then codecs and levels measured on that log's own chunks (CPU throughput, size).
 3. Throughput of that whole pipeline, logged, against the ekf [c] alone on the same samples (its
    ``process`` on one chunk of all of them, the gyro, accel and tilt_heading's heading computed once
    beforehand), in 1 s windows and in 60 s windows.
+
+Every logged run writes a fresh file: the previous round's log is deleted before the clock starts
+(replacing a log of hundreds of MB costs the file system's unlink, which is not the logger's work).
+``--profile`` instead prints cProfile's top functions of the nodes' thread and of the worker thread for
+one logged run of the hour graph (``--hours`` of it).
 
 The results replace the part of benchmarks/speed.md between the ``log-overhead`` markers (appended
 the first time), so the rest of speed.md, written by speed.py, stays as it was.
@@ -20,6 +28,7 @@ Usage::
 
     python3 benchmarks/log_speed.py                  # about 5 minutes; updates benchmarks/speed.md
     python3 benchmarks/log_speed.py --quick --md /tmp/x.md   # a smoke test (6 minutes of data)
+    python3 benchmarks/log_speed.py --profile --hours 0.25   # where the log's time goes, per thread
 """
 
 from __future__ import annotations
@@ -45,35 +54,73 @@ def _speed_module():
     return mod
 
 
-def timed_run(graph, registry, output, logger_kw, chunk=None) -> tuple[float, float, float]:
-    """(wall s, CPU s, log MB) of one ``run_graph``; ``logger_kw`` are the StageLogger settings used."""
+class _ThreadClock:
+    """CPU time spent inside the logger: the nodes' thread in ``log`` (which flushes chunks), the worker
+    thread in ``_build_chunk`` (fill, compress, CRC, write), measured with ``time.thread_time``."""
+
+    def __init__(self) -> None:
+        self.main = self.worker = 0.0
+
+    def install(self):
+        import threading
+
+        from fusionkit.log import writer
+
+        saved = {name: getattr(writer.StageLogger, name) for name in ("log", "_build_chunk")}
+
+        def wrap(name):
+            orig = saved[name]
+
+            def timed(logger, *a, **kw):
+                c0 = time.thread_time()
+                try:
+                    return orig(logger, *a, **kw)
+                finally:
+                    dt = time.thread_time() - c0
+                    if threading.current_thread() is threading.main_thread():
+                        if name == "log":
+                            self.main += dt
+                    else:
+                        self.worker += dt
+            return timed
+
+        for name in saved:
+            setattr(writer.StageLogger, name, wrap(name))
+        return lambda: [setattr(writer.StageLogger, n, f) for n, f in saved.items()]
+
+
+def timed_run(graph, registry, output, logger_kw, chunk=None) -> dict[str, float]:
+    """Wall s, CPU s (all threads), the nodes' thread's CPU s, log MB and the logger's thread CPU of one
+    ``run_graph``; ``logger_kw`` are the StageLogger settings used."""
     import fusionkit.runtime as rt
     from fusionkit.log import StageLogger
 
+    if output is not None:
+        output.unlink(missing_ok=True)
     saved = rt.StageLogger
     rt.StageLogger = functools.partial(StageLogger, **logger_kw)
+    clock = _ThreadClock()
+    restore = clock.install()
     try:
-        w0, c0 = time.perf_counter(), time.process_time()
+        w0, c0, m0 = time.perf_counter(), time.process_time(), time.thread_time()
         summary = rt.run_graph(graph, registry, output, chunk_seconds=chunk, command=["benchmark"])
-        wall, cpu = time.perf_counter() - w0, time.process_time() - c0
+        wall, cpu, main = time.perf_counter() - w0, time.process_time() - c0, time.thread_time() - m0
     finally:
+        restore()
         rt.StageLogger = saved
     size = summary.output.stat().st_size / 1e6 if output is not None else 0.0
-    return wall, cpu, size
+    return {"wall": wall, "cpu": cpu, "main": main, "mb": size, "log_main": clock.main, "worker": clock.worker}
 
 
 def compare(graph, registry, tmp: Path, variants: dict, rounds: int, chunk=None) -> dict[str, dict]:
-    """Interleaved rounds of every variant (None: no log); medians of wall and CPU time."""
+    """Interleaved rounds of every variant (None: no log); the median of each figure."""
     res = {name: [] for name in variants}
     for _ in range(rounds):
         for name, kw in variants.items():
             out = None if kw is None else tmp / "bench.mcap"
             res[name].append(timed_run(graph, registry, out, kw or {}, chunk))
-    out = {}
-    for name, rows in res.items():
-        out[name] = {"wall": statistics.median(r[0] for r in rows), "cpu": statistics.median(r[1] for r in rows),
-                     "mb": rows[-1][2], "rounds": len(rows)}
-    return out
+    return {name: {k: statistics.median(r[k] for r in rows) for k in rows[0]} | {"rounds": len(rows)}
+            for name, rows in res.items()}
 
 
 def ekf_alone(graph, registry, repeats: int) -> tuple[int, float]:
@@ -93,44 +140,108 @@ def ekf_alone(graph, registry, repeats: int) -> tuple[int, float]:
     return len(src["gyro"]), best
 
 
-def byte_floor(log: Path) -> dict[str, float]:
-    """What the bytes of a log cost at least: its uncompressed size, and zstd (the default level) and
-    CRC-32 throughput measured on its own chunks (the work the writer cannot skip per byte)."""
-    import zlib
-
+def log_chunks(log: Path, limit: int = 24) -> tuple[list[bytes], float, float]:
+    """Up to ``limit`` of a log's chunks, decompressed (from its middle), and its uncompressed and
+    compressed chunk bytes in MB."""
     import zstandard
     from mcap.reader import make_reader
 
-    from fusionkit.log import writer
-
     with open(log, "rb") as fh:
         summary = make_reader(fh).get_summary()
-        raw = sum(ci.uncompressed_size for ci in summary.chunk_indexes)
-        packed = sum(ci.compressed_size for ci in summary.chunk_indexes)
+        cis = summary.chunk_indexes
+        raw = sum(ci.uncompressed_size for ci in cis)
+        packed = sum(ci.compressed_size for ci in cis)
         sample = []
-        for ci in summary.chunk_indexes[:16]:
+        for ci in cis[len(cis) // 2:len(cis) // 2 + limit]:
             fh.seek(ci.chunk_start_offset)
             rec = fh.read(ci.chunk_length)
             skip = 9 + 28 + 4 + len(ci.compression) + 8  # record head, times, sizes, crc, compression, length
-            sample.append(zstandard.ZstdDecompressor().decompress(rec[skip:], max_output_size=ci.uncompressed_size))
-    data = b"".join(sample)
-    comp = zstandard.ZstdCompressor(level=writer.DEFAULT_ZSTD_LEVEL)
-    t0 = time.process_time()
-    for _ in range(3):
-        for chunk in sample:
-            comp.compress(chunk)
-    zstd_rate = 3 * len(data) / (time.process_time() - t0)
-    t0 = time.process_time()
-    for _ in range(10):
-        zlib.crc32(data)
-    crc_rate = 10 * len(data) / (time.process_time() - t0)
-    return {"raw_mb": raw / 1e6, "packed_mb": packed / 1e6, "zstd_mb_s": zstd_rate / 1e6, "crc_mb_s": crc_rate / 1e6,
-            "floor_s": raw / zstd_rate + raw / crc_rate}
+            data = rec[skip:]
+            if ci.compression == "zstd":
+                data = zstandard.ZstdDecompressor().decompress(data, max_output_size=ci.uncompressed_size)
+            sample.append(data)
+    return sample, raw / 1e6, packed / 1e6
+
+
+def codec_table(sample: list[bytes]) -> list[tuple[str, float, float]]:
+    """(codec, MB/s of CPU time, compressed / raw) on the given chunks, one call per chunk as the writer
+    makes them, best of 3; CRC-32 alongside (ratio 0)."""
+    import zlib
+
+    import zstandard
+
+    codecs = [(f"zstd level {lv}", zstandard.ZstdCompressor(level=lv).compress) for lv in (-7, -5, -3, -1, 1, 3)]
+    try:
+        import lz4.frame
+
+        codecs.append(("lz4 (frame, default)", lz4.frame.compress))
+    except ImportError:
+        pass
+    codecs.append(("CRC-32 (zlib)", lambda d: b""))
+    raw = sum(len(c) for c in sample)
+    out = []
+    for name, f in codecs:
+        best = float("inf")
+        for _ in range(3):
+            t0 = time.thread_time()
+            packed = sum(len(f(c)) for c in sample) if not name.startswith("CRC") else [zlib.crc32(c) for c in sample]
+            best = min(best, time.thread_time() - t0)
+        out.append((name, raw / best / 1e6, packed / raw if isinstance(packed, int) else 0.0))
+    return out
+
+
+def profile(hours: float, top: int = 20) -> None:
+    """cProfile of one logged run of the hour graph: the nodes' thread, then the worker thread."""
+    import cProfile
+    import pstats
+    import threading
+
+    from fusionkit.graph import load_graph
+    from fusionkit.log import writer
+    from fusionkit.plugins import Registry
+    import fusionkit.runtime as rt
+
+    speed = _speed_module()
+    registry = Registry.load()
+    worker = cProfile.Profile()
+    orig = writer.StageLogger._build_chunk
+
+    def build(logger, *a):
+        if threading.current_thread() is threading.main_thread():
+            return orig(logger, *a)
+        worker.enable()
+        try:
+            return orig(logger, *a)
+        finally:
+            worker.disable()
+
+    with tempfile.TemporaryDirectory(prefix="fk-logprof-") as d:
+        tmp = Path(d)
+        n = speed.write_broad_hour(tmp / "hour.hdf5", hours=hours)
+        (tmp / "hour.yaml").write_text(speed.MEMORY_GRAPH.format(path=tmp / "hour.hdf5"))
+        graph = load_graph(tmp / "hour.yaml", registry)
+        writer.StageLogger._build_chunk = build
+        main = cProfile.Profile()
+        try:
+            main.enable()
+            summary = rt.run_graph(graph, registry, tmp / "run.mcap", command=["profile"])
+            main.disable()
+        finally:
+            writer.StageLogger._build_chunk = orig
+        print(f"{n:,} samples; log {summary.output.stat().st_size / 1e6:.1f} MB; "
+              f"log writing on the nodes' thread {summary.log_seconds:.2f} s (wall)\n\n## the nodes' thread")
+        pstats.Stats(main).sort_stats("tottime").print_stats(top)
+        print("## the worker thread")
+        pstats.Stats(worker).sort_stats("tottime").print_stats(top)
 
 
 DEFAULT = {}  # the stage logger's defaults
-PAPER_VARIANTS = {"no log": None, "log (defaults)": DEFAULT, "log, zstd level 1": {"level": 1},
-                  "log, no worker thread": {"background": False}, "log, lz4": {"compression": "lz4"}}
+PAPER_VARIANTS = {"no log": None, "log (defaults)": DEFAULT, "log, numpy filler": {"filler": "numpy"},
+                  "log, no worker thread": {"background": False}, "log, zstd level -5": {"level": -5},
+                  "log, zstd level 1": {"level": 1}, "log, lz4": {"compression": "lz4"},
+                  "log, chunks of 4 MiB": {"chunk_size": 4 << 20}}
+HOUR_VARIANTS = {"no log": None, "log (defaults)": DEFAULT, "log, numpy filler": {"filler": "numpy"},
+                 "log, no worker thread": {"background": False}}
 
 
 SUMMARY_CHANNELS = ("gyro", "accel", "mag", "reference", "reference_tf", "movement", "heading", "attitude",
@@ -141,18 +252,24 @@ def main(argv: list[str] | None = None) -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--md", default=str(ROOT / "benchmarks" / "speed.md"))
     ap.add_argument("--rounds", type=int, default=5, help="interleaved rounds on paper_test1")
-    ap.add_argument("--hour-rounds", type=int, default=2)
+    ap.add_argument("--hour-rounds", type=int, default=3)
     ap.add_argument("--hours", type=float, default=1.0)
     ap.add_argument("--quick", action="store_true")
+    ap.add_argument("--profile", action="store_true", help="cProfile of both threads for one logged run, no table")
     args = ap.parse_args(argv)
+    sys.path.insert(0, str(ROOT))
+    if args.profile:
+        profile(args.hours)
+        return
     if args.quick:
         args.rounds, args.hour_rounds, args.hours = 2, 1, 0.1
     speed = _speed_module()
-    sys.path.insert(0, str(ROOT))
     from fusionkit.graph import load_graph
+    from fusionkit.log import chunk as log_chunk
     from fusionkit.log import writer
     from fusionkit.plugins import Registry
 
+    command = "python3 " + " ".join(["benchmarks/log_speed.py"] + (argv if argv is not None else sys.argv[1:]))
     started = _dt.datetime.now(_dt.UTC)
     load_before = speed.load()
     registry = Registry.load()
@@ -166,9 +283,10 @@ def main(argv: list[str] | None = None) -> None:
         cfg = tmp / "hour.yaml"
         cfg.write_text(speed.MEMORY_GRAPH.format(path=h5))
         hour = load_graph(cfg, registry)
-        hour_res = compare(hour, registry, tmp, {"no log": None, "log (defaults)": DEFAULT,
-                                                 "log, no worker thread": {"background": False}}, args.hour_rounds)
-        floor = byte_floor(tmp / "bench.mcap")
+        hour_res = compare(hour, registry, tmp, HOUR_VARIANTS, args.hour_rounds)
+        timed_run(hour, registry, tmp / "bench.mcap", DEFAULT)  # the defaults' log, for its chunks
+        sample, raw_mb, packed_mb = log_chunks(tmp / "bench.mcap")
+        codecs = codec_table(sample)
         samples, ekf_s = ekf_alone(hour, registry, 3)
         windows = compare(hour, registry, tmp, {"60 s windows, log": DEFAULT}, args.hour_rounds, chunk=60.0)
         load_after = speed.load()
@@ -176,29 +294,41 @@ def main(argv: list[str] | None = None) -> None:
 
     m = speed.machine()
     L = [START, "## 7. Logging overhead (benchmarks/log_speed.py)", "",
-         "The log-writing figures of sections 4 and 5, where they predate this section, were measured with the "
-         "first stage logger (one JSON message per record); this section measures the ros2msg/CDR logger.", "",
-         f"Written by `benchmarks/log_speed.py` (command: `python3 benchmarks/log_speed.py"
-         f"{' --quick' if args.quick else ''}`), {started:%Y-%m-%d %H:%M} to {finished:%H:%M} UTC. "
-         f"Machine: {m['cpu']}, nproc {m['nproc']} (shared with other work), Python {m['python']}, numpy {m['numpy']}. "
-         f"Load (`uptime`): before `{load_before}`; after paper_test1 `{load_mid}`; after `{load_after}`.", "",
+         f"Written by `benchmarks/log_speed.py` (command: `{command}`), {started:%Y-%m-%d %H:%M} to "
+         f"{finished:%H:%M} UTC. Machine: {m['cpu']}, nproc {m['nproc']} (shared with other work), Python "
+         f"{m['python']}, numpy {m['numpy']}. Load (`uptime`): before `{load_before}`; after paper_test1 "
+         f"`{load_mid}`; after `{load_after}`.", "",
          f"Stage logger defaults: ros2msg/CDR messages, zstd level {writer.DEFAULT_ZSTD_LEVEL}, chunks of "
          f"{writer.DEFAULT_CHUNK_SIZE // 1024} KiB, worker thread {'on' if writer.DEFAULT_BACKGROUND else 'off'}, "
-         f"Foxglove transforms at {writer.DEFAULT_TRANSFORM_RATE:g} Hz. Times are medians of interleaved rounds; "
-         "CPU is the process's CPU time (all threads), which the machine's load moves less than the wall time.", ""]
+         f"Foxglove transforms at {writer.DEFAULT_TRANSFORM_RATE:g} Hz, chunk filler "
+         f"{'C core' if log_chunk.c_available() else 'numpy (the C core did not load)'}. Times are medians of "
+         "interleaved rounds. *CPU* is the process's CPU time (all threads); *nodes' thread* the CPU time of "
+         "the thread that runs the graph, which the run waits for (the worker's share overlaps it on the "
+         "second core); *log main* the part of it spent in the logger's `log` (staging, time conversion, "
+         "chunk layout, and the chunk's bytes too without the worker or with the numpy filler); *worker* "
+         "the worker thread's CPU time (fill, compress, CRC, write). On a loaded machine the wall ratio "
+         "moves most: two threads wait for two cores that other jobs also want.", ""]
 
     def table(res, base="no log"):
         b = res[base]
-        rows = ["| run | wall s | wall ratio | CPU s | CPU ratio | log MB | rounds |", "|---|---:|---:|---:|---:|---:|---:|"]
+        rows = ["| run | wall s | wall ratio | CPU s | CPU ratio | nodes' thread s | ratio | log main s | "
+                "worker s | log MB | rounds |", "|---|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|"]
         for name, r in res.items():
             rows.append(f"| {name} | {r['wall']:.2f} | {r['wall'] / b['wall']:.2f} | {r['cpu']:.2f} | "
-                        f"{r['cpu'] / b['cpu']:.2f} | {r['mb']:.1f} | {r['rounds']} |")
+                        f"{r['cpu'] / b['cpu']:.2f} | {r['main']:.2f} | {r['main'] / b['main']:.2f} | "
+                        f"{r['log_main']:.2f} | {r['worker']:.2f} | {r['mb']:.1f} | {r['rounds']} |")
         return rows
 
     L += ["### paper_test1, C backend (580 s of simulated data, 29,000 IMU samples, every port logged)", ""]
     L += table(paper_res) + [""]
     L += [f"### {args.hours:g} h at 286 Hz ({n:,} samples), broad -> tilt_heading -> ekf [c], 1 s windows", ""]
     L += table(hour_res) + [""]
+    L += [f"Codecs on {len(sample)} chunks of that log ({sum(map(len, sample)) / 1e6:.1f} MB uncompressed; the "
+          f"whole log: {raw_mb:,.0f} MB of chunk records, {raw_mb * 1e6 / n:,.0f} bytes per sample over its "
+          f"{len(SUMMARY_CHANNELS)} channels, {packed_mb:,.0f} MB compressed), one call per chunk, CPU time, "
+          "best of 3:", "", "| codec | MB/s | compressed / raw |", "|---|---:|---:|"]
+    L += [f"| {name} | {rate:,.0f} | {ratio:.3f} |" if ratio else f"| {name} | {rate:,.0f} | - |"
+          for name, rate, ratio in codecs] + [""]
     logged = hour_res["log (defaults)"]
     alone = samples / ekf_s
     rows = [("ekf [c] alone, one chunk", alone),
@@ -209,25 +339,21 @@ def main(argv: list[str] | None = None) -> None:
           "| run | samples/s | ratio to ekf alone |", "|---|---:|---:|"]
     L += [f"| {name} | {v:,.0f} | {v / alone:.3f} |" for name, v in rows] + [""]
     pr, hr = paper_res["log (defaults)"], hour_res["log (defaults)"]
+    pn, hn = paper_res["no log"], hour_res["no log"]
     L += ["### Targets", "", "| target | measured | required | met |", "|---|---:|---:|:--:|"]
     for label, value, need, le in (
-            ("paper_test1: logged / unlogged wall", pr["wall"] / paper_res["no log"]["wall"], 1.2, True),
-            ("paper_test1: logged / unlogged CPU", pr["cpu"] / paper_res["no log"]["cpu"], 1.2, True),
-            (f"{args.hours:g} h at 286 Hz: logged / unlogged wall", hr["wall"] / hour_res["no log"]["wall"], 1.2, True),
-            (f"{args.hours:g} h at 286 Hz: logged / unlogged CPU", hr["cpu"] / hour_res["no log"]["cpu"], 1.2, True),
+            ("paper_test1: logged / unlogged wall", pr["wall"] / pn["wall"], 1.2, True),
+            ("paper_test1: logged / unlogged nodes' thread CPU", pr["main"] / pn["main"], 1.2, True),
+            ("paper_test1: logged / unlogged CPU, all threads", pr["cpu"] / pn["cpu"], 1.2, True),
+            (f"{args.hours:g} h at 286 Hz: logged / unlogged wall", hr["wall"] / hn["wall"], 1.2, True),
+            (f"{args.hours:g} h at 286 Hz: logged / unlogged nodes' thread CPU", hr["main"] / hn["main"], 1.2, True),
+            (f"{args.hours:g} h at 286 Hz: logged / unlogged CPU, all threads", hr["cpu"] / hn["cpu"], 1.2, True),
             ("pipeline -> MCAP (1 s windows) / ekf alone", rows[2][1] / alone, 0.5, False),
             ("pipeline -> MCAP (60 s windows) / ekf alone", rows[3][1] / alone, 0.5, False)):
         ok = value <= need if le else value >= need
         L.append(f"| {label} | {value:.2f} | {'<=' if le else '>='} {need} | {'yes' if ok else 'NO'} |")
-    nolog = hour_res["no log"]
-    L += ["", f"Where the hour's logging time goes: the log holds {floor['raw_mb']:,.0f} MB of MCAP records "
-          f"({floor['raw_mb'] * 1e6 / n:,.0f} bytes per sample over its {len(SUMMARY_CHANNELS)} channels) that "
-          f"compress to {floor['packed_mb']:,.0f} MB; measured here on the log's own chunks, zstd at the default "
-          f"level compresses {floor['zstd_mb_s']:,.0f} MB/s and CRC-32 runs at {floor['crc_mb_s']:,.0f} MB/s, so "
-          f"those two alone cost {floor['floor_s']:.2f} s of CPU, {floor['floor_s'] / nolog['cpu']:.0%} of the "
-          f"unlogged run's {nolog['cpu']:.2f} s, before a byte is copied or written. The whole pipeline without a "
-          f"log is already at {rows[1][1] / alone:.2f} of the ekf alone: that target is the runtime's per-window "
-          "cost, not the log's.", "", END]
+    L += ["", f"The whole pipeline without a log runs at {rows[1][1] / alone:.2f} of the ekf alone: the rest of "
+          "that target is the runtime's per-window cost, not the log's.", "", END]
     section = "\n".join(L) + "\n"
     md = Path(args.md)
     text = md.read_text() if md.exists() else ""

@@ -19,17 +19,17 @@ Sections of the report (every figure is measured by this script, in one run, on 
    loaded through ``FUSIONKIT_CORE_LIB`` in a child process, with vqf updateBatch re-measured there).
    The installed library and the FMUs use the portable ``-std=c99 -O2``.
 4. ``fusionkit run configs/paper_test1.yaml`` (the whole CLI, a child process) with and without MCAP
-   logging, backends numpy and c: wall time and the run summary's per-node times.
-5. Peak memory (``ru_maxrss`` of the child process, from ``os.wait4``) of ``fusionkit run`` on a
-   synthetic one-hour recording at 286 Hz (BROAD-format HDF5 in a temporary folder, read by the
-   ``broad`` source, handed out in 1 s windows): source -> tilt_heading -> ekf (backend c), with and
-   without MCAP logging, and the bare interpreter with fusionkit imported for comparison.
+   logging, backends numpy and c: wall time and the run summary's per-node times. ``--cli-runs-only``
+   measures this section alone and replaces it in the existing speed.md (between its markers).
+5. (Peak memory: measured by benchmarks/memory.py, section 8; the one-hour figure this section held
+   was measured before the sources read in blocks and is gone.)
 6. The observer-gain cost table of benchmarks/gain_cost.py (run in a child process with a short budget).
 
 Usage::
 
     python3 benchmarks/speed.py                     # writes benchmarks/speed.md (about 10 minutes)
     python3 benchmarks/speed.py --quick --md /tmp/speed.md   # fewer samples and repeats, a smoke test
+    python3 benchmarks/speed.py --cli-runs-only --run-repeats 3   # section 4 alone, spliced into speed.md
 """
 
 from __future__ import annotations
@@ -336,21 +336,53 @@ nodes:
 """
 
 
-def memory_runs(tmp: Path, hours: float) -> dict:
-    h5 = tmp / "hour_286hz.hdf5"
-    n = write_broad_hour(h5, hours=hours)
-    cfg = tmp / "memory_hour.yaml"
-    cfg.write_text(MEMORY_GRAPH.format(path=h5))
-    py = sys.executable
-    base_rss, base_wall = child_maxrss([py, "-c", "import fusionkit.runtime, fusionkit.sources.broad, "
-                                        "fusionkit.estimators.ekf, fusionkit.native as c; c.library()"])
-    nolog_rss, nolog_wall = child_maxrss([py, "-m", "fusionkit", "run", str(cfg), "-q", "--no-log"])
-    log_rss, log_wall = child_maxrss([py, "-m", "fusionkit", "run", str(cfg), "-q", "-o", str(tmp / "hour.mcap")])
-    mcap_mb = (tmp / "hour.mcap").stat().st_size / 1e6
-    return {"samples": n, "hdf5_mb": h5.stat().st_size / 1e6, "mcap_mb": mcap_mb,
-            "rows": [("interpreter with fusionkit imported and the C core loaded", base_rss, base_wall),
-                     ("fusionkit run, no log", nolog_rss, nolog_wall),
-                     ("fusionkit run, MCAP log", log_rss, log_wall)]}
+CLI_BEGIN, CLI_END = "<!-- cli-runs:begin -->", "<!-- cli-runs:end -->"
+
+
+def cli_runs_section(runs: list[dict], header: str | None) -> list[str]:
+    """Section 4's lines (``header``: the machine, date and load line when measured on its own)."""
+    L = ["## 4. `fusionkit run configs/paper_test1.yaml`", "",
+         "The whole CLI in a child process (`python3 -m fusionkit run configs/paper_test1.yaml -q --set "
+         "bplpo.backend=B --set ekf.backend=B`, with `-o FILE.mcap` or `--no-log`): wall time including "
+         "start-up and imports, and the run summary's per-node times (s), best of the rounds. 580 s of "
+         "simulated data, IMU at 50 Hz (29,000 samples per estimator); the log holds every port.", ""]
+    if header:
+        L += [header, ""]
+    node_names = list(runs[0]["nodes"]) if runs else []
+    L.append("| backend | MCAP log | wall s | log writing s | " + " | ".join(node_names) + " |")
+    L.append("|---|---|---:|---:|" + "---:|" * len(node_names))
+    for r in runs:
+        cells = " | ".join(f"{r['nodes'].get(k, float('nan')):.2f}" for k in node_names)
+        lw = "-" if r["log_seconds"] is None else f"{r['log_seconds']:.2f}"
+        L.append(f"| {r['backend']} | {'yes' if r['log'] else 'no'} | {r['wall']:.2f} | {lw} | {cells} |")
+    return L
+
+
+def cli_runs_only(md: Path, repeats: int, argv: list[str] | None) -> None:
+    """Measure section 4 alone and put it in place of the one in ``md`` (or of the old, unmarked one)."""
+    started = _dt.datetime.now(_dt.UTC)
+    load0 = load()
+    tmp = Path(tempfile.mkdtemp(prefix="fk-speed-"))
+    try:
+        runs = paper_runs(tmp, repeats)
+    finally:
+        shutil.rmtree(tmp, ignore_errors=True)
+    mach = machine()
+    command = "python3 benchmarks/speed.py " + " ".join(argv if argv is not None else sys.argv[1:])
+    header = (f"Measured alone by `{command}`, {started:%Y-%m-%d %H:%M} to {_dt.datetime.now(_dt.UTC):%H:%M} UTC, "
+              f"on {mach['cpu']}, nproc {mach['nproc']} (shared), Python {mach['python']}; load (`uptime`) before "
+              f"`{load0}`, after `{load()}`. Rounds: {repeats}.")
+    section = "\n".join([CLI_BEGIN, *cli_runs_section(runs, header), CLI_END])
+    text = md.read_text()
+    if CLI_BEGIN in text and CLI_END in text:
+        text = text[:text.index(CLI_BEGIN)] + section + text[text.index(CLI_END) + len(CLI_END):]
+    else:  # the sections 4 and 5 written before the markers: both replaced
+        a = text.index("## 4. `fusionkit run configs/paper_test1.yaml`")
+        b = text.index("## 6. Observer-gain cost")
+        text = (text[:a] + section + "\n\n## 5. Peak memory\n\nSee section 8 (benchmarks/memory.py): one and ten "
+                "hours at 286 Hz.\n\n" + text[b:])
+    md.write_text(text)
+    print(section)
 
 
 def gain_cost_table(tmp: Path, budget: float) -> str:
@@ -380,7 +412,7 @@ def main(argv: list[str] | None = None) -> None:
     ap.add_argument("--repeats", type=int, default=5, help="rounds of the fast runners (best taken)")
     ap.add_argument("--slow-repeats", type=int, default=2, help="rounds of the slow (< 50k samples/s) runners")
     ap.add_argument("--run-repeats", type=int, default=1, help="rounds of each fusionkit run (best wall)")
-    ap.add_argument("--hours", type=float, default=1.0, help="length of the memory test's recording")
+    ap.add_argument("--cli-runs-only", action="store_true", help="section 4 alone, replaced in the existing --md")
     ap.add_argument("--gain-budget", type=float, default=0.05, help="gain_cost.py --budget")
     ap.add_argument("--quick", action="store_true", help="10,000 samples, 2 rounds, 0.05 h: a smoke test")
     ap.add_argument("--child-native", nargs=2, help=argparse.SUPPRESS)
@@ -390,7 +422,10 @@ def main(argv: list[str] | None = None) -> None:
         print(json.dumps(rates))
         return
     if args.quick:
-        args.samples, args.repeats, args.slow_repeats, args.hours = 10_000, 2, 1, 0.05
+        args.samples, args.repeats, args.slow_repeats = 10_000, 2, 1
+    if args.cli_runs_only:
+        cli_runs_only(args.md, args.run_repeats, argv)
+        return
 
     from fusionkit import native
     started = _dt.datetime.now(_dt.UTC)
@@ -410,9 +445,6 @@ def main(argv: list[str] | None = None) -> None:
         print("paper_test1 runs ...", flush=True)
         runs = paper_runs(tmp, args.run_repeats)
         load2 = load()
-        print("memory ...", flush=True)
-        mem = memory_runs(tmp, args.hours)
-        load3 = load()
         print("gain cost ...", flush=True)
         gain_md = gain_cost_table(tmp, args.gain_budget)
     finally:
@@ -427,7 +459,7 @@ def main(argv: list[str] | None = None) -> None:
           f"load; compare within this run). Python {mach['python']}, numpy {mach['numpy']}, {mach['platform']}.",
           f"C core: `{lib_path}` ({lib_kind}, flags `-std=c99 -O2 -fPIC`: portable).", "",
           f"Load (`uptime`): before `{load0}`; after the throughput section `{load1}`; after the runs "
-          f"`{load2}`; after the memory section `{load3}`.", ""]
+          f"`{load2}`.", ""]
 
     n = args.samples
     L += ["## 1. Throughput", "",
@@ -501,30 +533,8 @@ def main(argv: list[str] | None = None) -> None:
             L.append(f"| {name} | {fmt(v)} | {v / nr['vqf updateBatch']:.3f} |")
         L.append("")
 
-    L += ["## 4. `fusionkit run configs/paper_test1.yaml`", "",
-          "The whole CLI in a child process (`python3 -m fusionkit run configs/paper_test1.yaml -q --set "
-          "bplpo.backend=B --set ekf.backend=B`, with `-o FILE.mcap` or `--no-log`): wall time including "
-          "start-up and imports, and the run summary's per-node times (s). 580 s of simulated data, IMU at "
-          "50 Hz (29,000 samples per estimator).", ""]
-    node_names = list(runs[0]["nodes"]) if runs else []
-    L.append("| backend | MCAP log | wall s | log writing s | " + " | ".join(node_names) + " |")
-    L.append("|---|---|---:|---:|" + "---:|" * len(node_names))
-    for r in runs:
-        cells = " | ".join(f"{r['nodes'].get(k, float('nan')):.2f}" for k in node_names)
-        lw = "-" if r["log_seconds"] is None else f"{r['log_seconds']:.2f}"
-        L.append(f"| {r['backend']} | {'yes' if r['log'] else 'no'} | {r['wall']:.2f} | {lw} | {cells} |")
-    L.append("")
-
-    L += ["## 5. Peak memory, one-hour recording at 286 Hz", "",
-          f"A synthetic BROAD-format HDF5 trial of {mem['samples']:,} samples ({mem['hdf5_mb']:.0f} MB), graph "
-          "`broad` source -> `tilt_heading` -> `ekf` (backend c), run by `python3 -m fusionkit run` in 1 s "
-          "windows. `ru_maxrss` of the child process (os.wait4). The `broad` source reads the trial in "
-          "blocks of `block_rows` rows (benchmarks/memory.py measures ten hours); the MCAP log was "
-          f"{mem['mcap_mb']:.0f} MB.", "",
-          "| process | peak RSS MB | wall s |", "|---|---:|---:|"]
-    for label, rss, wall in mem["rows"]:
-        L.append(f"| {label} | {rss / 1024:.0f} | {wall:.1f} |")
-    L.append("")
+    L += [CLI_BEGIN, *cli_runs_section(runs, None), CLI_END, ""]
+    L += ["## 5. Peak memory", "", "See section 8 (benchmarks/memory.py): one and ten hours at 286 Hz.", ""]
 
     L += ["## 6. Observer-gain cost (benchmarks/gain_cost.py)", "",
           f"Run by this script as `python3 benchmarks/gain_cost.py --budget {args.gain_budget:g} "

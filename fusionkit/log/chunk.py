@@ -68,7 +68,7 @@ def fill_numpy(buf: np.ndarray, index: np.ndarray, blocks: list[Block]) -> None:
         r = b.rows if b.rows is not None else slice(0, n)
         st = b.stamps[r].astype("<u8")
 
-        def put(at, arr, width):
+        def put(at, arr, width, rec=rec, n=n):
             rec[:, at:at + width] = np.ascontiguousarray(arr).view(np.uint8).reshape(n, width)
 
         put(SEQUENCE_AT, ((b.seq0 + np.arange(n, dtype=np.int64)) & 0xFFFFFFFF).astype("<u4"), 4)

@@ -3,9 +3,10 @@
 Each port ``<node>.<port>`` becomes the channel ``/<node>/<port>`` with a ``ros2msg`` schema generated
 from its record type and CDR messages (see :mod:`fusionkit.log.encoding`); every attitude channel also
 gets ``/<node>/attitude_tf`` in Foxglove's ``foxglove_msgs/msg/FrameTransform`` (see
-:mod:`fusionkit.log.foxglove`). Records are staged per channel in numpy arrays that already have the
-byte layout of whole MCAP Message records, and a chunk is written once the staged bytes reach
-``chunk_size``: one ``tobytes`` per channel, one compression per chunk, nothing per record.
+:mod:`fusionkit.log.foxglove`). Records are staged per channel in contiguous float64 arrays, and a
+chunk is written once the staged records reach ``chunk_size``: its layout made on the nodes' thread,
+its bytes filled (:mod:`fusionkit.log.chunk`: one C call for the whole chunk, or the numpy
+reference), compressed once, checksummed and written in a worker thread; nothing per record.
 
 Log time is ``origin + t`` (:mod:`fusionkit.timebase`); a record whose log time would fall before
 1970 or past the range of a ROS 2 time stamp is an error, never clamped. Every chunk carries the CRC
@@ -40,6 +41,7 @@ META_LOG = "fusionkit.log"
 LOG_FORMAT = "fusionkit stage log 2: ros2msg schemas, cdr messages"
 MAGIC = b"\x89MCAP0\r\n"
 COMPRESSIONS = ("zstd", "lz4", "")
+FILLERS = ("auto", "c", "numpy")
 # zstd's fast level -3: logs about 15 % larger than at level 1 for less compression time (benchmarks/speed.md, section 7)
 DEFAULT_ZSTD_LEVEL = -3
 DEFAULT_CHUNK_SIZE = 1024 * 1024
@@ -139,7 +141,9 @@ class StageLogger:
     ``time_origin``: the UTC time of t = 0 s (default: the documented epoch of :mod:`fusionkit.timebase`).
     ``compression``: "zstd" (default, at ``level``), "lz4" or "" (none). ``background``: compress and
     write chunks in a worker thread. ``data_crc``: also the data section's CRC. ``transform_rate``: at most
-    this many Foxglove frame transforms per second of each attitude stream (None: one per record). ``path`` is where the finished
+    this many Foxglove frame transforms per second of each attitude stream (None: one per record).
+    ``filler``: what fills a chunk's bytes, "auto" (the C core's, when its library loads, else numpy's),
+    "c" or "numpy" (the same bytes; see :mod:`fusionkit.log.chunk`). ``path`` is where the finished
     log goes; :attr:`written` is where it is (``path``, or the ``.partial`` name for a run that did not
     end ok).
     """
@@ -148,12 +152,16 @@ class StageLogger:
                  chunk_size: int = DEFAULT_CHUNK_SIZE, time_origin: TimeOrigin | None = None,
                  compression: str = "zstd", level: int = DEFAULT_ZSTD_LEVEL, foxglove_transforms: bool = True,
                  background: bool = DEFAULT_BACKGROUND, data_crc: bool = False,
-                 transform_rate: float | None = DEFAULT_TRANSFORM_RATE) -> None:
+                 transform_rate: float | None = DEFAULT_TRANSFORM_RATE, filler: str = "auto") -> None:
         self.path = Path(path)
         if self.path.is_dir():
             raise LogWriteError(f"{self.path} is a folder; give the log a file name, e.g. {self.path / 'run.mcap'}")
         if compression not in COMPRESSIONS:
             raise LogWriteError(f"compression {compression!r}: one of {', '.join(map(repr, COMPRESSIONS))}")
+        if filler not in FILLERS:
+            raise LogWriteError(f"filler {filler!r}: one of {', '.join(map(repr, FILLERS))}")
+        if filler == "c" and not chunk.c_available():
+            raise LogWriteError("filler 'c': the C core library does not load here; use filler 'auto' or 'numpy'")
         self.partial = partial_path(self.path)
         try:
             self.path.parent.mkdir(parents=True, exist_ok=True)
@@ -184,7 +192,7 @@ class StageLogger:
         self._pending: list[bytes] = []  # schema and channel records for the next chunk
         self._staged_bytes = 0
         self._bufs = [np.empty(0, np.uint8) for _ in range(3 if background else 1)]
-        self._fill = chunk.best_fill()
+        self._fill = chunk.fill_numpy if filler == "numpy" else chunk.best_fill()
         self._turn = 0
         self._schema_records: list[bytes] = []
         self._channel_records: list[bytes] = []

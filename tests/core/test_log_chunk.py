@@ -103,10 +103,9 @@ def records(n=700):
     return att, gyro
 
 
-def write_stage_log(path, fill, background):
+def write_stage_log(path, filler, background):
     att, gyro = records()
-    with StageLogger(path, chunk_size=16 * 1024, background=background) as log:
-        log._fill = fill
+    with StageLogger(path, chunk_size=16 * 1024, background=background, filler=filler) as log:
         for i in range(0, len(att), 50):
             log.log("/ekf/attitude", att.slice(i, i + 50))
             log.log("/imu/gyro", gyro.slice(i, i + 50))
@@ -123,10 +122,10 @@ def messages(path):
 
 @pytest.mark.parametrize("background", [False, True])
 def test_both_fillers_write_the_same_file(background, tmp_path):
-    fills = [chunk.fill_numpy] + ([chunk.fill_c] if chunk.c_available() else [])
+    fillers = ["numpy"] + (["c"] if chunk.c_available() else [])
     files = []
-    for k, fill in enumerate(fills):
-        write_stage_log(tmp_path / f"{k}.mcap", fill, background)
+    for k, filler in enumerate(fillers):
+        write_stage_log(tmp_path / f"{k}.mcap", filler, background)
         files.append((tmp_path / f"{k}.mcap").read_bytes())
     assert all(f == files[0] for f in files)
     c = read_log(tmp_path / "0.mcap")
@@ -139,7 +138,7 @@ def test_a_built_chunk_reads_as_the_mcap_writers_messages(tmp_path):
     """The same messages through the mcap package's Writer (its own record-building code, one message at
     a time): its reader, validating every CRC, gives identical messages, message indexes included."""
     ours = tmp_path / "ours.mcap"
-    write_stage_log(ours, chunk.best_fill(), True)
+    write_stage_log(ours, "auto", True)
     got = messages(ours)
     theirs = tmp_path / "theirs.mcap"
     with open(ours, "rb") as fh:
@@ -148,7 +147,7 @@ def test_a_built_chunk_reads_as_the_mcap_writers_messages(tmp_path):
         w = Writer(fh, compression=CompressionType.ZSTD)
         w.start()
         ids = {}
-        for cid, ch in sorted(summary.channels.items()):
+        for _cid, ch in sorted(summary.channels.items()):
             s = summary.schemas[ch.schema_id]
             sid = w.register_schema(s.name, s.encoding, s.data)
             ids[ch.topic] = w.register_channel(ch.topic, ch.message_encoding, sid, dict(ch.metadata))
@@ -163,3 +162,10 @@ def test_a_built_chunk_reads_as_the_mcap_writers_messages(tmp_path):
         tf = [m for _, ch, m in reader.iter_messages(topics=["/ekf/attitude_tf"])]
     assert [m.sequence for m in att] == list(range(700)) and [m.sequence for m in tf] == list(range(350))
     assert all(a.log_time == b.log_time for a, b in zip(att[::2], tf))
+
+
+def test_an_unknown_filler_is_refused(tmp_path):
+    from fusionkit.log import LogWriteError
+
+    with pytest.raises(LogWriteError, match="filler 'fast': one of 'auto', 'c', 'numpy'"):
+        StageLogger(tmp_path / "x.mcap", filler="fast")
