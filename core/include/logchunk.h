@@ -19,6 +19,10 @@
  * of stamps[r], and ncols float64 from byte values_at: vals[r * vals_stride + cols[j]], where
  * r = rows ? rows[i] : i. index_out gets n Message Index entries (uint64 log time, uint64 offset of
  * the record in the chunk: chunk_offset + i * itemsize), 16 bytes each; NULL for none.
+ * make_stamps != 0 (a block without rows): first stamps[i] = origin_ns + the ns of t = vals[i * vals_stride]
+ * (column 0), rounded half to even as numpy's round: (int64) nearbyint(t * 1e9) when
+ * split == 0 (|t| < 4e6 s: the product is exact to the ns), else floor(t) whole seconds and
+ * nearbyint((t - floor(t)) * 1e9) ns apart; later blocks (its Foxglove transform) read them.
  * raw != 0: copy tmpl (itemsize bytes) once and nothing else (the chunk's schema and channel records).
  * Every multi-byte field little endian, unaligned. */
 typedef struct fk_log_block {
@@ -26,7 +30,7 @@ typedef struct fk_log_block {
     uint8_t *index_out;
     const uint8_t *tmpl;
     const double *vals;
-    const int64_t *stamps;
+    int64_t *stamps;
     const int64_t *rows;
     const int32_t *cols;
     int64_t n;
@@ -35,8 +39,11 @@ typedef struct fk_log_block {
     int64_t chunk_offset;
     int64_t vals_stride;
     int64_t values_at;
+    int64_t origin_ns;
     int32_t ncols;
     int32_t raw;
+    int32_t make_stamps;
+    int32_t split;
 } fk_log_block;
 
 /* Fill every block; 0, or 1 for a block that does not fit its record (nothing checked further). */

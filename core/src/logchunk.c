@@ -1,6 +1,7 @@
 /* fusionkit stage log: MCAP Message records and Message Index entries in bulk (see logchunk.h). */
 #include "logchunk.h"
 
+#include <math.h>
 #include <string.h>
 
 static void put_u32(uint8_t *p, uint32_t v)
@@ -36,6 +37,21 @@ int fk_fill_blocks(const fk_log_block *blocks, int32_t nblocks)
         }
         if (k->values_at < 43 || k->values_at + 8 * (int64_t)k->ncols > k->itemsize)
             return 1;
+        if (k->make_stamps) {
+            if (k->rows)
+                return 1;
+            for (i = 0; i < k->n; ++i) {
+                double t = k->vals[i * k->vals_stride];
+                int64_t ns;
+                if (!k->split) {
+                    ns = (int64_t)nearbyint(t * 1e9);
+                } else {
+                    double whole = floor(t);
+                    ns = (int64_t)whole * 1000000000 + (int64_t)nearbyint((t - whole) * 1e9);
+                }
+                k->stamps[i] = ns + k->origin_ns;
+            }
+        }
         for (i = 0; i < k->n; ++i) {
             uint8_t *rec = k->out + i * k->itemsize;
             int64_t r = k->rows ? k->rows[i] : i;

@@ -14,6 +14,8 @@ bytes                 type        value of record ``i`` (``r = rows[i]``, or ``i
 ====================  ==========  ===============================================================
 
 and, in the index buffer, one 16-byte entry per record (log time, the record's offset in the chunk).
+A block with ``make_stamps`` first writes ``stamps`` itself: :func:`log_times` of its ``t`` (column
+0 of ``vals``), which later blocks of the chunk (its Foxglove transforms) read by row.
 A ``raw`` block is its template copied once (the schema and channel records a chunk starts with).
 
 Two implementations, tied byte for byte by tests/core/test_log_chunk.py: :func:`fill_numpy`, the
@@ -46,6 +48,9 @@ class Block:
     values_at: int = PAYLOAD_VALUES_AT
     index_at: int | None = None
     raw: bool = False
+    make_stamps: bool = False  # stamps = log_times(vals[:n, 0], origin_ns, split), written first
+    origin_ns: int = 0
+    split: bool = False
 
     @property
     def itemsize(self) -> int:
@@ -56,6 +61,24 @@ class Block:
         return self.itemsize * self.n
 
 
+def needs_split(t_abs_max: float) -> bool:
+    """Whether times this large need whole seconds and the fraction apart: t * 1e9 is exact to the ns
+    only below 4e6 s (2^52 ns)."""
+    return not t_abs_max < 4e6
+
+
+def log_times(t: np.ndarray, origin_ns: int, split: bool) -> np.ndarray:
+    """``origin + t`` in ns (int64), rounded half to even; ``split`` (:func:`needs_split`) for UNIX-sized
+    times, so that they keep ns resolution."""
+    if not split:
+        ns = np.round(t * 1e9).astype(np.int64)
+    else:
+        whole = np.floor(t)
+        ns = whole.astype(np.int64) * 1_000_000_000 + np.round((t - whole) * 1e9).astype(np.int64)
+    ns += origin_ns
+    return ns
+
+
 def fill_numpy(buf: np.ndarray, index: np.ndarray, blocks: list[Block]) -> None:
     """The reference: each field as a column of the block's ``(n, itemsize)`` byte matrix."""
     for b in blocks:
@@ -63,6 +86,10 @@ def fill_numpy(buf: np.ndarray, index: np.ndarray, blocks: list[Block]) -> None:
             buf[b.out_at:b.out_at + b.itemsize] = b.tmpl
             continue
         n = b.n
+        if b.make_stamps:
+            if b.rows is not None:
+                raise ValueError("a block that makes its stamps takes every row")
+            b.stamps[:n] = log_times(b.vals[:n, 0], b.origin_ns, b.split)
         rec = buf[b.out_at:b.out_at + b.nbytes].reshape(n, b.itemsize)
         rec[:] = b.tmpl
         r = b.rows if b.rows is not None else slice(0, n)
@@ -117,16 +144,19 @@ def fill_c(buf: np.ndarray, index: np.ndarray, blocks: list[Block]) -> None:
             continue
         if b.out_at + b.nbytes > buf.size or (b.index_at is not None and b.index_at + 16 * b.n > index.size):
             raise ValueError("a block runs past its buffer")
+        if not (b.stamps.dtype == np.int64 and b.stamps.flags.c_contiguous and b.stamps.flags.writeable):
+            raise ValueError("stamps must be a writeable, C-contiguous int64 array")
         c.n = b.n
         c.vals, c.vals_stride = b.vals.ctypes.data, b.vals.shape[1]
         c.stamps = b.stamps.ctypes.data
         c.rows = b.rows.ctypes.data if b.rows is not None else None
         c.cols, c.ncols = b.cols.ctypes.data, len(b.cols)
         c.seq0, c.values_at = b.seq0, b.values_at
+        c.make_stamps, c.origin_ns, c.split = int(b.make_stamps), b.origin_ns, int(b.split)
         c.chunk_offset = b.out_at
         c.index_out = ibase + b.index_at if b.index_at is not None else None
     if logchunk.fill_blocks(arr):
-        raise ValueError("a block's values do not fit its records")
+        raise ValueError("a block's values do not fit its records, or a block that makes its stamps has rows")
 
 
 def checked(b: Block) -> Block:

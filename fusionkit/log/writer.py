@@ -308,8 +308,9 @@ class StageLogger:
         """Records logged so far (staged included), per topic."""
         return {ch.topic: ch.seq + ch.n for ch in self._channels.values() if ch.rtype is not None}
 
-    def _log_times(self, ch: _Channel, t: np.ndarray) -> np.ndarray:
-        """``origin + t`` in ns; an error, not a clamp, outside 1970 .. 2038 (a ROS 2 time stamp)."""
+    def _check_times(self, ch: _Channel, t: np.ndarray) -> bool:
+        """An error, not a clamp, when a log time ``origin + t`` falls outside 1970 .. 2038 (a ROS 2 time
+        stamp); else whether the times need seconds and fraction apart (:func:`~fusionkit.log.chunk.needs_split`)."""
         # NaN propagates: one check covers finiteness too (the ufuncs' reduce: t.min()'s wrapper costs more)
         lo, hi = float(np.minimum.reduce(t)), float(np.maximum.reduce(t))
         lo_ns, hi_ns = lo * 1e9 + self._origin_ns, hi * 1e9 + self._origin_ns
@@ -320,13 +321,7 @@ class StageLogger:
                 f"{ch.topic}: record at t = {float(t[i])!r} s has no valid log time: origin {self.origin.iso()} plus "
                 f"t must lie in 1970-01-01 .. 2038-01-19 UTC (a ROS 2 time stamp); the log does not clamp times. "
                 f"Origin: {self.origin.how}")
-        if max(abs(lo), abs(hi)) < 4e6:  # t * 1e9 < 2^52: the product itself is exact to the ns
-            ns = np.round(t * 1e9).astype(np.int64)
-        else:  # whole seconds and the fraction apart, so that UNIX-sized times keep ns resolution
-            whole = np.floor(t)
-            ns = whole.astype(np.int64) * 1_000_000_000 + np.round((t - whole) * 1e9).astype(np.int64)
-        ns += self._origin_ns
-        return ns
+        return chunk.needs_split(max(abs(lo), abs(hi)))
 
     def _transform_rows(self, ch: _Channel, t: np.ndarray) -> np.ndarray:
         """The rows of the staged attitude records that get a frame transform: the first in each
@@ -357,18 +352,20 @@ class StageLogger:
         live = [ch for ch in self._channels.values() if ch.rtype is not None and ch.n]
         if not live:  # schemas and channels with no message yet wait for the next chunk
             return
-        # every time checked (and converted) before any state changes: a bad one leaves the records staged
-        times = [self._log_times(ch, ch.vals[:ch.n, 0]) for ch in live]
+        # every time checked before any state changes: a bad one leaves the records staged
+        splits = [self._check_times(ch, ch.vals[:ch.n, 0]) for ch in live]
         head = b"".join(self._pending)
         blocks = [chunk.Block(0, np.frombuffer(head, np.uint8), raw=True)] if head else []
         heads: list[tuple[int, int, bytes]] = []  # per message index: channel id, where in the index buffer, header
         release = []
         size, isize = len(head), 0
-        t_min, t_max = None, None
-        for ch, stamps in zip(live, times):
+        stamp_arrays = []
+        for ch, split in zip(live, splits):
             n = ch.n
             vals = ch.take_staging()
             release.append((ch, vals))
+            stamps = np.empty(n, np.int64)  # origin + t in ns, written by the filler (the channel's block)
+            stamp_arrays.append(stamps)
             targets = [(ch, n, None)]
             if ch.tf is not None:  # the Foxglove transform of the attitude records just staged
                 keep = self._transform_rows(ch, vals[:n, 0])
@@ -377,15 +374,13 @@ class StageLogger:
                 if m == 0:
                     continue
                 blocks.append(chunk.Block(size, target.tmpl, m, vals, stamps, rows, target.cols, target.seq,
-                                          target.values_at, isize + 15))
+                                          target.values_at, isize + 15, make_stamps=target is ch,
+                                          origin_ns=self._origin_ns, split=split))
                 heads.append((target.id, isize, struct.pack("<BQHI", 0x07, 6 + 16 * m, target.id, 16 * m)))
                 size += target.itemsize * m
                 isize += 15 + 16 * m
                 self._counts[target.id] = self._counts.get(target.id, 0) + m
                 target.seq += m
-            lo, hi = int(stamps[0]), int(stamps[-1])
-            t_min = lo if t_min is None else min(t_min, lo)
-            t_max = hi if t_max is None else max(t_max, hi)
         self._staged_bytes = 0
         self._pending = []
         index = bytearray(isize)
@@ -397,7 +392,7 @@ class StageLogger:
         if self._bufs[self._turn].size < size:
             self._bufs[self._turn] = np.empty(max(size, 2 * self._bufs[self._turn].size), np.uint8)
         job = (self._bufs[self._turn], size, blocks, np.frombuffer(index, np.uint8), release,
-               [(cid, at) for cid, at, _ in heads], t_min, t_max)
+               [(cid, at) for cid, at, _ in heads], stamp_arrays)
         if self._pool is None:
             self._build_chunk(*job)
             return
@@ -419,9 +414,12 @@ class StageLogger:
         while self._inflight:
             self._inflight.pop(0).result()
 
-    def _build_chunk(self, buf, size, blocks, index, release, heads, t_min, t_max) -> None:
+    def _build_chunk(self, buf, size, blocks, index, release, heads, stamp_arrays) -> None:
         if blocks:
             self._fill_job((buf, size, blocks, index, release))
+        # the chunk's span: each channel's first and last log time (as the records run)
+        t_min = min(int(s[0]) for s in stamp_arrays)
+        t_max = max(int(s[-1]) for s in stamp_arrays)
         self._write_chunk(memoryview(buf[:size]), t_min, t_max, index, heads)
 
     def _write_chunk(self, data: memoryview, t_min: int, t_max: int, index: np.ndarray,

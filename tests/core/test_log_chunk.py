@@ -3,6 +3,7 @@ bytes, those bytes are what struct.pack says the MCAP and CDR layouts are, and a
 reads back through the `mcap` package's reader (CRCs checked) message for message as the same records
 written one by one with the `mcap` package's own Writer."""
 
+import math
 import struct
 
 import numpy as np
@@ -23,34 +24,57 @@ def awkward(rng, n, k):
     return v
 
 
-def random_blocks(rng):
-    """A head, a record block of every row, a Foxglove-like block of chosen rows and columns, a sequence
-    that wraps past 2^32 and UNIX-sized log times."""
+def times(rng, n, split):
+    """Stream times: within the product's exact range, or UNIX-sized (then seconds and fraction apart),
+    with a few exact halves of a ns, which round to even."""
+    t = np.sort(rng.uniform(1.7e9, 1.8e9, n) if split else rng.uniform(-50.0, 3.9e6, n))
+    if not split:
+        t[:3] = [0.0, 2.5e-9, 3.5e-9]  # 2.5 ns and 3.5 ns: ties of the ns rounding
+    return t
+
+
+def random_blocks(rng, split=False):
+    """A head; a gyro-like block that makes its stamps; an attitude-like block that makes its stamps and
+    its Foxglove-like block of chosen rows and columns, reading those stamps, with a sequence that
+    wraps past 2^32."""
     gyro = np.dtype(encoding.MESSAGE_RECORD_HEAD + encoding.STAMP + [("values", "<f8", (4,))])
-    tf_dtype, frames = foxglove.transform_dtype("ned", "ekf/body_frd", True)
-    blocks, at, iat = [], 0, 0
+    att = np.dtype(encoding.MESSAGE_RECORD_HEAD + encoding.STAMP + [("values", "<f8", (8,))])
+    tf_dtype, _ = foxglove.transform_dtype("ned", "ekf/body_frd", True)
+    origin = 0 if split else 946_684_800 * 10**9
     head = rng.integers(0, 256, 37, dtype=np.uint8)
-    blocks.append(chunk.Block(0, head, raw=True))
-    at += head.size
-    for dtype, k, cols, values_at, rows_wanted, seq0 in (
-            (gyro, 4, np.arange(4), gyro.fields["values"][1], False, 5),
-            (tf_dtype, 8, np.array([5, 6, 7, 4]), tf_dtype.fields["rotation"][1], True, 2**32 - 3)):
+    blocks, at, iat = [chunk.Block(0, head, raw=True)], head.size, 0
+
+    def add(dtype, n, vals, stamps, rows, cols, values_at, seq0, make):
+        nonlocal at, iat
+        tmpl = rng.integers(0, 256, dtype.itemsize, dtype=np.uint8)
+        blocks.append(chunk.checked(chunk.Block(at, tmpl, n, vals, stamps, rows, cols, seq0, values_at, iat + 15,
+                                                make_stamps=make, origin_ns=origin, split=split)))
+        at += dtype.itemsize * n
+        iat += 15 + 16 * n
+
+    for dtype, k in ((gyro, 4), (att, 8)):
         n = 40
         vals = awkward(rng, n, k)
-        stamps = np.sort(rng.integers(0, 2**31 - 1, n)) * 1_000_000_000 + rng.integers(0, 10**9, n)
-        rows = np.sort(rng.choice(n, 17, replace=False)) if rows_wanted else None
-        m = 17 if rows_wanted else n
-        tmpl = rng.integers(0, 256, dtype.itemsize, dtype=np.uint8)
-        blocks.append(chunk.checked(chunk.Block(at, tmpl, m, vals, stamps, rows, cols, seq0, values_at, iat + 15)))
-        at += dtype.itemsize * m
-        iat += 15 + 16 * m
+        vals[:, 0] = times(rng, n, split)
+        stamps = np.full(n, -1, np.int64)
+        add(dtype, n, vals, stamps, None, np.arange(k), dtype.fields["values"][1], 5, True)
+    rows = np.sort(rng.choice(40, 17, replace=False))
+    add(tf_dtype, 17, blocks[-1].vals, blocks[-1].stamps, rows, np.array([5, 6, 7, 4]),
+        tf_dtype.fields["rotation"][1], 2**32 - 3, False)
     return blocks, at, iat
 
 
-def expected_record(b: chunk.Block, i: int) -> bytes:
+def expected_ns(t: float, origin: int, split: bool) -> int:
+    """Python's own float arithmetic and round (half to even), not numpy's or C's."""
+    if not split:
+        return round(t * 1e9) + origin
+    whole = math.floor(t)
+    return whole * 10**9 + round((t - whole) * 1e9) + origin
+
+
+def expected_record(b: chunk.Block, i: int, ns: int) -> bytes:
     """One record as struct.pack lays it out (the spec's byte offsets, independent of both fillers)."""
     r = b.rows[i] if b.rows is not None else i
-    ns = int(b.stamps[r])
     rec = bytearray(b.tmpl.tobytes())
     struct.pack_into("<IQQ", rec, 11, (b.seq0 + i) % 2**32, ns, ns)
     struct.pack_into("<iI", rec, 35, ns // 10**9, ns % 10**9)
@@ -60,6 +84,9 @@ def expected_record(b: chunk.Block, i: int) -> bytes:
 
 
 def run(fill, blocks, size, isize):
+    for b in blocks:
+        if b.make_stamps:
+            b.stamps[:] = -1  # each filler writes them itself
     buf = np.full(size + 8, 0xEE, np.uint8)  # a guard after the end: nothing written past the blocks
     index = np.full(isize, 0xEE, np.uint8)
     fill(buf, index, blocks)
@@ -67,23 +94,27 @@ def run(fill, blocks, size, isize):
     return buf[:size].tobytes(), index.tobytes()
 
 
+@pytest.mark.parametrize("split", [False, True])
 @pytest.mark.parametrize("seed", range(3))
-def test_the_numpy_reference_writes_the_layout_struct_pack_gives(seed):
-    blocks, size, isize = random_blocks(np.random.default_rng(seed))
+def test_the_numpy_reference_writes_the_layout_struct_pack_gives(seed, split):
+    blocks, size, isize = random_blocks(np.random.default_rng(seed), split)
     data, index = run(chunk.fill_numpy, blocks, size, isize)
     assert data[:37] == blocks[0].tmpl.tobytes()
     for b in blocks[1:]:
         for i in range(b.n):
-            assert data[b.out_at + i * b.itemsize:b.out_at + (i + 1) * b.itemsize] == expected_record(b, i)
             r = b.rows[i] if b.rows is not None else i
-            assert index[b.index_at + 16 * i:b.index_at + 16 * i + 16] == struct.pack(
-                "<QQ", int(b.stamps[r]), b.out_at + i * b.itemsize)
+            ns = expected_ns(float(b.vals[r, 0]), b.origin_ns, split)
+            assert data[b.out_at + i * b.itemsize:b.out_at + (i + 1) * b.itemsize] == expected_record(b, i, ns)
+            assert index[b.index_at + 16 * i:b.index_at + 16 * i + 16] == struct.pack("<QQ", ns, b.out_at + i * b.itemsize)
+    if not split:  # the ties: 2.5 ns and 3.5 ns round to 2 and 4
+        assert [int(s) - blocks[1].origin_ns for s in blocks[1].stamps[1:3]] == [2, 4]
 
 
 @needs_c
+@pytest.mark.parametrize("split", [False, True])
 @pytest.mark.parametrize("seed", range(5))
-def test_the_c_filler_writes_the_same_bytes_as_the_numpy_reference(seed):
-    blocks, size, isize = random_blocks(np.random.default_rng(seed))
+def test_the_c_filler_writes_the_same_bytes_as_the_numpy_reference(seed, split):
+    blocks, size, isize = random_blocks(np.random.default_rng(seed), split)
     assert run(chunk.fill_c, blocks, size, isize) == run(chunk.fill_numpy, blocks, size, isize)
 
 
@@ -92,6 +123,10 @@ def test_the_c_filler_refuses_a_block_past_its_buffer():
     blocks, size, isize = random_blocks(np.random.default_rng(0))
     with pytest.raises(ValueError, match="past its buffer"):
         chunk.fill_c(np.empty(size - 1, np.uint8), np.empty(isize, np.uint8), blocks)
+    blocks[-1].make_stamps = True  # a block of chosen rows cannot make the stamps of all
+    for fill in (chunk.fill_c, chunk.fill_numpy):
+        with pytest.raises(ValueError, match="makes its stamps"):
+            fill(np.empty(size, np.uint8), np.empty(isize, np.uint8), blocks)
 
 
 def records(n=700):
