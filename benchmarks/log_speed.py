@@ -37,6 +37,7 @@ import argparse
 import datetime as _dt
 import functools
 import importlib.util
+import os
 import statistics
 import sys
 import tempfile
@@ -296,7 +297,7 @@ def main(argv: list[str] | None = None) -> None:
     L = [START, "## 7. Logging overhead (benchmarks/log_speed.py)", "",
          f"Written by `benchmarks/log_speed.py` (command: `{command}`), {started:%Y-%m-%d %H:%M} to "
          f"{finished:%H:%M} UTC. Machine: {m['cpu']}, nproc {m['nproc']} (shared with other work), Python "
-         f"{m['python']}, numpy {m['numpy']}. Load (`uptime`): before `{load_before}`; after paper_test1 "
+         f"{m['python']}, numpy {m['numpy']}, niceness {os.nice(0)}. Load (`uptime`): before `{load_before}`; after paper_test1 "
          f"`{load_mid}`; after `{load_after}`.", "",
          f"Stage logger defaults: ros2msg/CDR messages, zstd level {writer.DEFAULT_ZSTD_LEVEL}, chunks of "
          f"{writer.DEFAULT_CHUNK_SIZE // 1024} KiB, worker thread {'on' if writer.DEFAULT_BACKGROUND else 'off'}, "
