@@ -353,8 +353,17 @@ def main(argv: list[str] | None = None) -> None:
             ("pipeline -> MCAP (60 s windows) / ekf alone", rows[3][1] / alone, 0.5, False)):
         ok = value <= need if le else value >= need
         L.append(f"| {label} | {value:.2f} | {'<=' if le else '>='} {need} | {'yes' if ok else 'NO'} |")
-    L += ["", f"The whole pipeline without a log runs at {rows[1][1] / alone:.2f} of the ekf alone: the rest of "
-          "that target is the runtime's per-window cost, not the log's.", "", END]
+    rate = {name: r for name, r, _ in codecs}
+    zstd_s = raw_mb / rate[f"zstd level {writer.DEFAULT_ZSTD_LEVEL}"]
+    crc_s = raw_mb / rate["CRC-32 (zlib)"]
+    L += ["", f"Where the hour's logging time goes: {raw_mb:,.0f} MB of records, at this run's codec rates, cost "
+          f"{zstd_s:.2f} s of zstd and {crc_s:.2f} s of CRC-32 alone, {(zstd_s + crc_s) / hn['cpu']:.0%} of the "
+          f"unlogged run's {hn['cpu']:.2f} s of CPU, before a byte is filled or written; the worker took "
+          f"{hr['worker']:.2f} s in all, the nodes' thread {hr['log_main']:.2f} s in `log` and "
+          f"{hr['main'] - hn['main'] - hr['log_main']:.2f} s more outside it than without a log (its other work "
+          "slowed by the log's: caches, memory traffic, the GIL's hand-overs). The whole pipeline without a log "
+          f"runs at {rows[1][1] / alone:.2f} of the ekf alone: the rest of that target is the runtime's per-window "
+          "cost, not the log's.", "", END]
     section = "\n".join(L) + "\n"
     md = Path(args.md)
     text = md.read_text() if md.exists() else ""

@@ -340,10 +340,10 @@ class StageLogger:
     def flush_chunk(self) -> None:
         """Write every staged record as one chunk (with its message indexes).
 
-        On this (the nodes') thread: the time check and conversion, the rows that get a Foxglove
-        transform, and the chunk's layout (:class:`~fusionkit.log.chunk.Block` per channel); the bytes
-        are filled by :func:`fusionkit.log.chunk.fill`, then compressed, checksummed and written, all in
-        the worker thread when there is one. With the C core's filler that is four calls there that
+        On this (the nodes') thread: the time check, the rows that get a Foxglove transform, and the
+        chunk's layout (:class:`~fusionkit.log.chunk.Block` per channel); the bytes (log times included)
+        are filled by the filler of :mod:`fusionkit.log.chunk`, then compressed, checksummed and
+        written, all in the worker thread when there is one. With the C core's filler that is four calls there that
         release the GIL (fill, compress, CRC, write), so the worker seldom waits for the nodes' thread to
         hand the GIL back; numpy's filler takes dozens of calls per chunk, each such a hand-over, so
         without the C core the bytes are filled here and only the rest goes to the worker
@@ -417,9 +417,9 @@ class StageLogger:
     def _build_chunk(self, buf, size, blocks, index, release, heads, stamp_arrays) -> None:
         if blocks:
             self._fill_job((buf, size, blocks, index, release))
-        # the chunk's span: each channel's first and last log time (as the records run)
-        t_min = min(int(s[0]) for s in stamp_arrays)
-        t_max = max(int(s[-1]) for s in stamp_arrays)
+        # the chunk's span, which readers seek by: the least and greatest log time (a stream may step back)
+        t_min = min(int(np.minimum.reduce(s)) for s in stamp_arrays)
+        t_max = max(int(np.maximum.reduce(s)) for s in stamp_arrays)
         self._write_chunk(memoryview(buf[:size]), t_min, t_max, index, heads)
 
     def _write_chunk(self, data: memoryview, t_min: int, t_max: int, index: np.ndarray,

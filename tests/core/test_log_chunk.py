@@ -204,3 +204,17 @@ def test_an_unknown_filler_is_refused(tmp_path):
 
     with pytest.raises(LogWriteError, match="filler 'fast': one of 'auto', 'c', 'numpy'"):
         StageLogger(tmp_path / "x.mcap", filler="fast")
+
+
+def test_a_chunk_spans_its_least_and_greatest_log_time_when_a_stream_steps_back(tmp_path):
+    path = tmp_path / "x.mcap"
+    t = np.array([5.0, 6.0, 1.0, 7.0, 2.0])
+    with StageLogger(path, background=False) as log:
+        log.log("/imu/gyro", Chunk(GYRO, t, np.zeros((5, 3))))
+        log.close({"status": "ok"})
+    with open(path, "rb") as fh:
+        reader = make_reader(fh, validate_crcs=True)
+        (ci,) = reader.get_summary().chunk_indexes
+        stamps = [m.log_time for _, _, m in reader.iter_messages(log_time_order=False)]
+    assert (ci.message_start_time, ci.message_end_time) == (min(stamps), max(stamps))
+    assert read_log(path).streams["/imu/gyro"].t.tolist() == sorted(t)
