@@ -42,9 +42,10 @@ LOG_FORMAT = "fusionkit stage log 2: ros2msg schemas, cdr messages"
 MAGIC = b"\x89MCAP0\r\n"
 COMPRESSIONS = ("zstd", "lz4", "")
 FILLERS = ("auto", "c", "numpy")
-# zstd's fast level -3: logs about 15 % larger than at level 1 for less compression time (benchmarks/speed.md, section 7)
+# zstd's fast level -3: on the hour log's own chunks about a fifth larger than level 1 at 1.7x its speed, and
+# lz4 neither faster nor smaller (benchmarks/speed.md, section 7: the codec table)
 DEFAULT_ZSTD_LEVEL = -3
-DEFAULT_CHUNK_SIZE = 1024 * 1024
+DEFAULT_CHUNK_SIZE = 1024 * 1024  # 4 MiB: a tenth larger at this level, for no clear saving (speed.md, section 7)
 DEFAULT_BACKGROUND = True  # compress and write in a worker thread (measured in speed.md, section 7)
 DEFAULT_TRANSFORM_RATE = 50.0  # Hz, Foxglove frame transforms of an attitude stream (None: one per record)
 
