@@ -91,6 +91,7 @@ typedef struct fkq_rest {
 /* MagFieldReference */
 typedef struct fkq_mag_reference {
     double ref_norm, ref_dip;      /* uT, rad; NaN until the first sample */
+    double earth_norm, earth_dip;  /* uT, rad: learnt from samples clean against it alone, never a new field */
     double cur_norm, cur_dip;      /* the recent field (low-pass, mag_current_time); NaN until the first sample */
     double age;                    /* s of samples seen */
     double new_time;               /* s of evidence for a new field */

@@ -345,8 +345,8 @@ static double mag_update(fkq_mag_reference *m, double norm, double dip, double d
 {
     const double r0 = p->mag_noise * p->mag_noise;
     if (isnan(m->ref_norm)) {
-        m->ref_norm = m->cur_norm = norm;
-        m->ref_dip = m->cur_dip = dip;
+        m->ref_norm = m->cur_norm = m->earth_norm = norm;
+        m->ref_dip = m->cur_dip = m->earth_dip = dip;
         m->trust = 1.0;
         return r0;
     }
@@ -355,15 +355,26 @@ static double mag_update(fkq_mag_reference *m, double norm, double dip, double d
     m->cur_norm += a_cur * (norm - m->cur_norm);
     m->cur_dip += a_cur * (dip - m->cur_dip);
     /* the recent field, not the sample, is compared: sensor noise is no disturbance */
-    const double r = mag_heading_noise_density(m->cur_norm, m->cur_dip, m->ref_norm, m->ref_dip, p);
+    /* the field may be explained by the (adapted) reference or by the earth field: the better one counts */
+    const double r = fmin(mag_heading_noise_density(m->cur_norm, m->cur_dip, m->ref_norm, m->ref_dip, p),
+                          mag_heading_noise_density(m->cur_norm, m->cur_dip, m->earth_norm, m->earth_dip, p));
     const double clean = fmax(0.0, 1.0 - mag_mismatch2(m->cur_norm, m->cur_dip, m->ref_norm, m->ref_dip, p));
     const double turning = p->mag_new_field_min_rate > 0 ? fmin(1.0, rate / p->mag_new_field_min_rate) : 1.0;
     m->age += dt;
     m->new_time = consistent <= 0.0 ? 0.0 : m->new_time + dt * consistent * turning * (1.0 - clean);
     const double evidence = fmin(1.0, m->new_time / p->mag_new_field_time);
-    const double a = fmin(dt / fmin(p->mag_ref_time, m->age) * clean + dt / p->mag_new_field_time * evidence, 1.0);
+    const double a_ref = dt / fmin(p->mag_ref_time, m->age);
+    const double a = fmin(a_ref * clean + dt / p->mag_new_field_time * evidence, 1.0);
     m->ref_norm += a * (norm - m->ref_norm);
     m->ref_dip += a * (dip - m->ref_dip);
+    /* a recent field closer to the earth field than to the adapted reference: back to the earth field */
+    const double clean_earth = fmax(0.0, 1.0 - mag_mismatch2(m->cur_norm, m->cur_dip, m->earth_norm, m->earth_dip, p));
+    const double a_back = fmin(dt / p->mag_current_time * fmax(0.0, clean_earth - clean), 1.0);
+    m->ref_norm += a_back * (m->earth_norm - m->ref_norm);
+    m->ref_dip += a_back * (m->earth_dip - m->ref_dip);
+    const double a_earth = fmin(a_ref * clean_earth, 1.0);
+    m->earth_norm += a_earth * (norm - m->earth_norm);
+    m->earth_dip += a_earth * (dip - m->earth_dip);
     m->trust = r > 0 ? r0 / r : 1.0;
     return r;
 }

@@ -23,8 +23,9 @@ obtained (discrete Kalman update, or the dual hybrid-function construction). Eve
   mismatch (:func:`mag_heading_noise_density`: a disturbance that changes the field by a fraction e
   turns its horizontal part by about e / cos(dip), correlated over ``mag_disturbance_time``), so the
   heading uncertainty grows while the field is disturbed and the magnetometer is never switched off;
-  the reference follows undisturbed samples (``mag_ref_time``) and moves to a disturbed field that stays
-  consistent while the body turns (``mag_new_field_time``); ``mag_trust`` in the status record is
+  the reference follows undisturbed samples (``mag_ref_time``), moves to a disturbed field that stays
+  consistent while the body turns (``mag_new_field_time``), and returns to the learnt earth field within
+  ``mag_current_time`` once the recent field matches that again; ``mag_trust`` in the status record is
   mag_noise^2 / (the noise density used), 1 for a clean field, towards 0 for a disturbed one;
 * GPS (:class:`GpsAid`, optional ``gps`` port, for vehicles): the course over ground is a heading aid
   for the body x axis above ``gps_min_speed`` (variance (gps_velocity_noise / speed)^2 +
@@ -359,10 +360,21 @@ class MagFieldReference:
     barely moves it (t^2 / (2 mag_new_field_time^2) after t s of evidence: 3 % after 5 s), and a
     disturbed field that stays the same while the body turns (homogeneous, so not a magnet on the body)
     becomes the reference within about twice mag_new_field_time. Nothing is ever rejected: trust falls and returns continuously.
+
+    The earth field is remembered besides: (earth_norm, earth_dip) follow only samples clean against
+    themselves (the same rate as the clean term, never the new-field term). A disturbance that adapted the
+    reference (a magnet on a body that turned, partly taken for a new field) leaves it off the earth field
+    once the magnet comes off; the heading noise density is then the smaller of the two mismatches (the
+    field is explained by either), and the reference returns to the earth field at the rate
+    dt / mag_current_time * max(0, clean_earth - clean): the earth's norm and dip together are no
+    coincidence, so their return needs no new-field evidence (tests/sim attached_long: heading 30 s after
+    the magnet 4.9 -> 1.4 deg).
     """
 
     ref_norm: float = math.nan
     ref_dip: float = math.nan
+    earth_norm: float = math.nan   # the field learnt from samples clean against it alone (never a new field)
+    earth_dip: float = math.nan
     cur_norm: float = math.nan
     cur_dip: float = math.nan
     age: float = 0.0            # s of samples seen: the reference is their running mean until mag_ref_time
@@ -375,8 +387,8 @@ class MagFieldReference:
         Returns the heading noise density (rad^2 s) to use for this sample.
         """
         if math.isnan(self.ref_norm):
-            self.ref_norm = self.cur_norm = norm
-            self.ref_dip = self.cur_dip = dip
+            self.ref_norm = self.cur_norm = self.earth_norm = norm
+            self.ref_dip = self.cur_dip = self.earth_dip = dip
             self.trust = 1.0
             return s.mag_noise ** 2
         consistent = max(0.0, 1.0 - mag_mismatch2(norm, dip, self.cur_norm, self.cur_dip, s))
@@ -384,15 +396,28 @@ class MagFieldReference:
         self.cur_norm += a_cur * (norm - self.cur_norm)
         self.cur_dip += a_cur * (dip - self.cur_dip)
         # the recent field, not the sample, is compared: sensor noise is no disturbance
-        r = mag_heading_noise_density(self.cur_norm, self.cur_dip, self.ref_norm, self.ref_dip, s)
+        # the field may be explained by the (adapted) reference or by the earth field: the better one counts
+        r = min(mag_heading_noise_density(self.cur_norm, self.cur_dip, self.ref_norm, self.ref_dip, s),
+                mag_heading_noise_density(self.cur_norm, self.cur_dip, self.earth_norm, self.earth_dip, s))
         clean = max(0.0, 1.0 - mag_mismatch2(self.cur_norm, self.cur_dip, self.ref_norm, self.ref_dip, s))
         turning = min(1.0, rate / s.mag_new_field_min_rate) if s.mag_new_field_min_rate > 0 else 1.0
         self.age += dt
         self.new_time = 0.0 if consistent <= 0.0 else self.new_time + dt * consistent * turning * (1.0 - clean)
         evidence = min(1.0, self.new_time / s.mag_new_field_time)
-        a = min(dt / min(s.mag_ref_time, self.age) * clean + dt / s.mag_new_field_time * evidence, 1.0)
+        a_ref = dt / min(s.mag_ref_time, self.age)
+        a = min(a_ref * clean + dt / s.mag_new_field_time * evidence, 1.0)
         self.ref_norm += a * (norm - self.ref_norm)
         self.ref_dip += a * (dip - self.ref_dip)
+        # a recent field that agrees with the earth field better than with the adapted reference is the earth
+        # field again (a disturbance that happens to give the earth's norm and dip together is improbable):
+        # the reference returns to it within mag_current_time, without the new-field wait
+        clean_earth = max(0.0, 1.0 - mag_mismatch2(self.cur_norm, self.cur_dip, self.earth_norm, self.earth_dip, s))
+        a_back = min(dt / s.mag_current_time * max(0.0, clean_earth - clean), 1.0)
+        self.ref_norm += a_back * (self.earth_norm - self.ref_norm)
+        self.ref_dip += a_back * (self.earth_dip - self.ref_dip)
+        a_earth = min(a_ref * clean_earth, 1.0)
+        self.earth_norm += a_earth * (norm - self.earth_norm)
+        self.earth_dip += a_earth * (dip - self.earth_dip)
         self.trust = s.mag_noise ** 2 / r if r > 0 else 1.0
         return r
 

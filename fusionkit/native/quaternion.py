@@ -58,8 +58,8 @@ class FkqRest(ctypes.Structure):
 
 
 class FkqMagReference(ctypes.Structure):
-    _fields_ = [("ref_norm", _d), ("ref_dip", _d), ("cur_norm", _d), ("cur_dip", _d), ("age", _d),
-                ("new_time", _d), ("trust", _d)]
+    _fields_ = [("ref_norm", _d), ("ref_dip", _d), ("earth_norm", _d), ("earth_dip", _d), ("cur_norm", _d),
+                ("cur_dip", _d), ("age", _d), ("new_time", _d), ("trust", _d)]
 
 
 class FkqGpsAid(ctypes.Structure):

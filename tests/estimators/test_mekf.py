@@ -264,6 +264,16 @@ def test_mag_field_reference_trust_is_continuous_and_adapts():
     for _ in range(3 * n):
         new.update(40.0, dip - 0.1, 0.01, 1.0, S)
     assert new.ref_norm == pytest.approx(40.0, abs=0.5) and new.trust > 0.9
+    # the disturbance ends, the field is the earth's again: the reference returns to the earth field it
+    # learnt, and trust is full at once, not after another mag_new_field_time
+    assert new.earth_norm == pytest.approx(49.0, abs=0.5)    # moved only while the field changed over
+    trust = []
+    for _ in range(300):
+        new.update(49.0, dip, 0.01, 1.0, S)
+        trust.append(new.trust)
+    # the recent field (1 s low-pass) needs about 2 s to come within the thresholds of a field 18 % away
+    assert trust[50] < 0.5 < trust[200] and trust[-1] > 0.95
+    assert 45.0 < new.ref_norm < 49.0             # and the adapted reference is on its way back
     # a field that changes while turning (a magnet on a turning body) is not consistent: no move
     fixed = learnt()
     for k in range(n):

@@ -22,13 +22,10 @@ from .handheld_scenarios import CHECKS, run_scenario, worst
 
 pytestmark = pytest.mark.slow
 
-MEKF_FAILS = {
-    ("attached_long", "heading", 180.0): (
-        "magnet attached 20 to 150 s: with the continuous magnetometer trust (no reject/accept switch) mekf's "
-        "heading error stays below about 17 deg during the magnet (the reference partly adopts the magnet's "
-        "field while the body turns) and is 4.9 deg at most in [180, 211) s, 30 s after the magnet comes off, "
-        "above the bound of 3 (VQF: 0.66); measured on seed 1, 2026-12-16"),
-}
+# (scenario, quantity, start) -> reason, for checks today's mekf misses (none since the reference returns
+# to the learnt earth field as soon as the recent field matches it again: attached_long heading after 180 s
+# went from 4.9 to 1.4 deg, seed 1, 2026-12-16)
+MEKF_FAILS: dict[tuple[str, str, float], str] = {}
 
 
 @cache
