@@ -377,6 +377,7 @@ def test_state_round_trip(cls, extra, magnet_sim):
         assert abs(getattr(raw.mag, name) - getattr(st_n.mag, name)) < 1e-9, name
     assert abs(raw.mag.cur_dip - st_n.mag.cur_dip) < 1e-12
     assert abs(raw.mag.ref_norm - st_n.mag.ref_norm) < 1e-9 and abs(raw.mag.ref_dip - st_n.mag.ref_dip) < 1e-12
+    assert abs(raw.mag.earth_norm - st_n.mag.earth_norm) < 1e-9 and abs(raw.mag.earth_dip - st_n.mag.earth_dip) < 1e-12
     assert bool(raw.heading_initialized) == st_n.heading_initialized
     assert c_node.state_metadata().keys() == numpy_node.state_metadata().keys()
     if cls is QuaternionBplpo:
@@ -494,3 +495,33 @@ def test_every_shared_broad_trial_c_equals_numpy(trial):
             inputs = _broad_inputs(path, t0, t0 + CUT, with_mag)
             for cls, extra in ((Mekf, {}), (QuaternionBplpo, {})):
                 _parity_on(inputs, cls, extra)
+
+
+@pytest.mark.slow
+def test_attached_magnet_and_its_removal_c_equals_numpy():
+    """sim_handheld with a magnet on the body for 130 s (tests/sim attached_long): the reference partly adopts
+    the magnet's field while the body turns, and returns to the earth field when the magnet comes off."""
+    from fusionkit.sources.sim_handheld import SimHandheld
+    from tests.sim.handheld_scenarios import SCENARIOS
+    params = {p.name: p.default for p in SimHandheld.params} | {"seed": 1, **SCENARIOS["attached_long"]}
+    src = SimHandheld(params, NodeContext("imu"))
+    inputs = {k: src.stream(k) for k in ("gyro", "accel", "mag")}
+    edges = np.arange(0.0, src.duration + 1.0, 1.0)
+    nodes = [_node(Mekf, b) for b in ("numpy", "c")]
+    refs = []
+    outs = [dict() for _ in nodes]
+    for a, b in zip(edges[:-1], edges[1:]):
+        window = {k: _cut(c, a, b) for k, c in inputs.items()}
+        for node, out in zip(nodes, outs):
+            for k, c in node.process(window, b).items():
+                if len(c):
+                    out.setdefault(k, []).append(c)
+        refs.append((b, nodes[0].st.mag.ref_norm, nodes[0].st.mag.earth_norm))
+    a, b = ({k: Chunk.concat(v) for k, v in out.items()} for out in outs)
+    assert_same_outputs(a, b)
+    # exercised: the reference left the earth field during the magnet and came back after it
+    off = max(abs(r - e) / e for t, r, e in refs if 20.0 <= t < 150.0)
+    back = max(abs(r - e) / e for t, r, e in refs if t >= 180.0)
+    assert off > 0.05 and back < 0.02, (off, back)
+    raw = nodes[1]._core.raw_state
+    assert abs(raw.mag.earth_norm - nodes[0].st.mag.earth_norm) < 1e-9
