@@ -53,12 +53,28 @@ SIM_NAME = "sim_tumbling_magnet"
 # A few values per parameter, each spanning its physical range (Param docs of _quaternion_common):
 GRIDS = {
     "broad": {
-        # one value: the unmodelled rate errors of a hand-moved MEMS IMU (Param doc); the time constants
-        # are then set by the two below: heading mag_noise / gyro_noise = 13, 20 or 33 s
+        # one value: the unmodelled rate errors of a hand-moved MEMS IMU (Param doc; the white noise of BROAD's
+        # IMU is 1e-4, measured over the trials' initial rest); the filter's time constants are set by the
+        # ratios to it: heading mag_noise / gyro_noise = 13, 20, 33 or 53 s
         "gyro_noise": (0.015,),
-        "mag_noise": (0.2, 0.3, 0.5),
+        # (0.8, 53 s, added on 2026-12-16 after a first run chose the edge 0.5)
+        "mag_noise": (0.2, 0.3, 0.5, 0.8),
         # how long a magnetic disturbance lasts: a magnet passed by (seconds) .. a magnet on the body (minutes)
-        "mag_disturbance_time": (10.0, 30.0, 100.0),
+        # (3 s added on 2026-12-16 after a first run chose the edge 10 s)
+        "mag_disturbance_time": (3.0, 10.0, 30.0, 100.0),
+        # the tilt (benchmarks/broad_quaternion.md, notes): the tilt time constant
+        # (accel_noise / g) / gyro_noise = 1.0, 1.7, 2.4 or 3.4 s (VQF: 3 s), short enough that the scale-factor
+        # drift of minutes of fast rotation (1 deg/s at 0.3 % and 6 rad/s) cannot build up to degrees
+        # (0.15, 1.0 s, added on 2026-12-16 after a first run chose the edge 0.25)
+        "accel_noise": (0.15, 0.25, 0.35, 0.5),
+        # the gyro-stabilised low-pass: what it leaves of a hand's acceleration is its mean over the window,
+        # about delta v / accel_filter_time: a hand swung at 1 m/s (delta v up to 2 m/s) tilts a 1 s mean by up
+        # to 2 m/s^2 (12 deg), a 4 s mean by 0.5 (3 deg); against that, the window's gyro drift (scale-factor
+        # errors in fast rotation) enters the tilt with the window's lag. 1, 2 or 4 s (VQF: 3 s)
+        "accel_filter_time": (1.0, 2.0, 4.0),
+        # does a low-passed specific force whose magnitude is off g deserve less trust (0.2 s: the correlation
+        # time of a hand's dynamic acceleration) or is that magnitude error itself a poor measure (0)?
+        "accel_dynamic_time": (0.0, 0.2),
     },
     "kitti": {
         # a car's unmodelled rate errors are far below a hand's (slower, smaller rates): from the gyro's
@@ -69,10 +85,14 @@ GRIDS = {
         "accel_noise": (0.5, 1.0, 2.0),
         # sideslip and mounting misalignment: 1 to 3 deg
         "gps_course_noise": (1.0 * _DEG, 3.0 * _DEG),
+        # GPS outages: the tilt falls back to the low-passed specific force, in which a car's sustained braking
+        # and cornering stay; its magnitude error down-weights it (0.2 s) or not (0, the handheld default)
+        "accel_dynamic_time": (0.0, 0.2),
     },
 }
 # not swept: the datasheet figure of Table 1 (turn-on bias, 1 sigma) is the bias prior for the KITTI runs
 KITTI_FIXED = {"gyro_bias_sigma0": 3.0 * _DEG}
+NOTES_MARKER = "<!-- notes by hand: kept when the script rewrites the tables above -->"
 
 
 def grid_points(pool: str) -> list[dict]:
@@ -231,11 +251,14 @@ def run_all(pool: str, tasks: list[tuple], cache: Cache, workers: int) -> None:
     print(f"{pool}: {len(tasks)} runs, {len(todo)} to do", flush=True)
     if not todo:
         return
-    # longest first, so that two workers finish together
+    # member by member, in chunks: a worker loads a trial once for many grid points (lru_cache of _broad_trial)
+    todo.sort(key=lambda t: t[1])
+    chunk = max(1, min(16, len(todo) // (4 * workers)))
     with ProcessPoolExecutor(max_workers=workers) as ex:
-        for i, (args, res) in enumerate(ex.map(_task, todo)):
+        for i, (args, res) in enumerate(ex.map(_task, todo, chunksize=chunk)):
             cache.put(res, *args[1:])
-            cache.save()
+            if i % 20 == 19 or i + 1 == len(todo):
+                cache.save()
             print(f"  [{i + 1}/{len(todo)}] {args[1]} {args[2]} {key_of(args[3])} seed {args[4]}: "
                   + (f"{res['total']:.2f}" if pool == "broad" else
                      (f"{kitti_score(res):.2f}" if "60" in res else "(short)")), flush=True)
@@ -333,11 +356,31 @@ def broad_report(args, cache: Cache, members, points, started) -> list[str]:
     for m, r in zip(members, ins):
         lines.append(f"| {m} | {fmt3(r)} | {fmt3(vqf[m])} |")
     lines.append(f"| **mean of the {len(real)} BROAD trials** | **{fmt3(mean3(ins, real))}** | **{fmt3(mv)}** |")
-    lines += ["", "## The grid (mekf, mean total RMSE over the 9 BROAD trials / the simulation, deg)", "",
-              "| point | BROAD mean total | simulation total |", "|---|---|---|"]
-    for p in points:
-        lines.append(f"| `{key_of(p)}` | {np.mean([get(m, 'mekf', p)['total'] for m in members if m != SIM_NAME]):.2f} | "
+    def broad_mean(p, k):
+        return float(np.mean([get(m, "mekf", p)[k] for m in members if m != SIM_NAME]))
+
+    grid = GRIDS["broad"]
+    lines += ["", f"## The grid ({len(points)} points; mekf, in sample)", "",
+              "Values: " + "; ".join(f"`{k}` {', '.join(f'{v:g}' for v in vals)}" for k, vals in grid.items()) + ".",
+              "", "Each value's best point (the lowest BROAD mean total with that value held), mean over the 9 BROAD "
+              "trials, deg:", "",
+              "| parameter = value | best BROAD mean total / inclination | simulation total |", "|---|---|---|"]
+    for k, vals in grid.items():
+        if len(vals) < 2:
+            continue
+        for v in vals:
+            best = min((p for p in points if p[k] == v), key=lambda p: broad_mean(p, "total"))
+            lines.append(f"| `{k}={v:g}` | {broad_mean(best, 'total'):.2f} / {broad_mean(best, 'inclination'):.3f} | "
+                         f"{get(SIM_NAME, 'mekf', best)['total']:.2f} |")
+    lines += ["", "The ten best points (BROAD mean total):", "",
+              "| point | BROAD mean total / inclination | simulation total |", "|---|---|---|"]
+    for p in sorted(points, key=lambda p: broad_mean(p, "total"))[:10]:
+        lines.append(f"| `{key_of(p)}` | {broad_mean(p, 'total'):.3f} / {broad_mean(p, 'inclination'):.3f} | "
                      f"{get(SIM_NAME, 'mekf', p)['total']:.2f} |")
+    best_inc = min(points, key=lambda p: broad_mean(p, "inclination"))
+    lines += ["", f"Lowest BROAD mean inclination of any grid point (in sample): {broad_mean(best_inc, 'inclination'):.3f} "
+              f"at `{key_of(best_inc)}` (total {broad_mean(best_inc, 'total'):.2f}); vqf "
+              f"{float(np.mean([vqf[m]['inclination'] for m in members if m != SIM_NAME])):.3f}."]
     cpu = {e: sum(r["cpu_s"] for r in agg[e]) for e in agg}
     lines += ["", "CPU time of the out-of-sample runs (s): " + ", ".join(f"{e} {v:.0f}" for e, v in cpu.items()),
               "", "Every parameter not in the grid is at its default (fusionkit/estimators/_quaternion_common.py, "
@@ -461,7 +504,11 @@ def main(argv=None) -> int:
             tasks = [("kitti", m, "bplpo_quaternion", chosen.get(m, everywhere), s) for m in members for s in KITTI_SEEDS]
         run_all(args.pool, tasks, cache, args.workers)
     if args.pool == "broad":
-        (ROOT / "benchmarks" / "broad_quaternion.md").write_text("\n".join(broad_report(args, cache, members, points, started)) + "\n")
+        md = ROOT / "benchmarks" / "broad_quaternion.md"
+        # the hand-written notes below the marker stay
+        old = md.read_text() if md.exists() else ""
+        notes = old[old.index(NOTES_MARKER):] if NOTES_MARKER in old else NOTES_MARKER + "\n"
+        md.write_text("\n".join(broad_report(args, cache, members, points, started)) + "\n\n" + notes)
     else:
         md = ROOT / "benchmarks" / "accuracy.md"
         section = "\n".join(kitti_report(args, cache, members, points, started))

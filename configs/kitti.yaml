@@ -64,11 +64,11 @@ nodes:
     # are in benchmarks/accuracy.md. The accelerometer bias is not estimated.
     plugin: mekf
     inputs: &gps_aided {gyro: car.gyro, accel: car.accel, gps: car.gps}
-    params: {gyro_bias_sigma0: 3 deg/s, gyro_noise: 0.003, accel_noise: 1.0, gps_course_noise: 1 deg}
+    params: {gyro_bias_sigma0: 3 deg/s, gyro_noise: 0.003, accel_noise: 1.0, accel_dynamic_time: 0.2 s, gps_course_noise: 1 deg}
   bplpo_q_gps:
     plugin: bplpo
     inputs: *gps_aided
-    params: {model: quaternion, gyro_bias_sigma0: 3 deg/s, gyro_noise: 0.003, accel_noise: 1.0, gps_course_noise: 1 deg}
+    params: {model: quaternion, gyro_bias_sigma0: 3 deg/s, gyro_noise: 0.003, accel_noise: 1.0, accel_dynamic_time: 0.2 s, gps_course_noise: 1 deg}
 evaluate:
   # the whole drive, after the bias window closes (empty for the 11 s drive), and after 60 s (the
   # quaternion filters' targets: benchmarks/accuracy.md)

@@ -49,6 +49,6 @@ nodes:
     # kitti; benchmarks/accuracy.md), not on this simulation.
     plugin: mekf
     inputs: {gyro: sim.gyro, accel: sim.accel, gps: sim.gps, mag_heading: swing.heading}
-    params: {gyro_bias_sigma0: 3 deg/s, gyro_noise: 0.003, accel_noise: 1.0, gps_course_noise: 1 deg}
+    params: {gyro_bias_sigma0: 3 deg/s, gyro_noise: 0.003, accel_noise: 1.0, accel_dynamic_time: 0.2 s, gps_course_noise: 1 deg}
 evaluate:
   windows: ["40:"]   # after the stationary alignment, as the paper's statistics

@@ -1310,13 +1310,13 @@ void fkq_default_params(fkq_params *p)
     p->gyro_noise = 0.015;
     p->gyro_bias_noise = 1e-4;
     p->gyro_bias_sigma0 = 0.5 * FKQ_DEG;
-    p->accel_noise = 0.5;
+    p->accel_noise = 0.25;
     p->accel_filter_time = 2.0;
-    p->accel_dynamic_time = 0.2;
+    p->accel_dynamic_time = 0.0;
     p->accel_gate = 1.5;
-    p->mag_noise = 0.3;
+    p->mag_noise = 0.5;
     p->declination = 0.0;
-    p->mag_disturbance_time = 10.0;
+    p->mag_disturbance_time = 3.0;
     p->mag_norm_threshold = 0.1;
     p->mag_dip_threshold = 10.0 * FKQ_DEG;
     p->mag_ref_time = 20.0;

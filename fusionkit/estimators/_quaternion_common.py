@@ -97,39 +97,50 @@ COMMON_PARAMS: tuple[Param, ...] = (
     Param("gyro_noise", "float", 0.015, "rad/s/sqrt(Hz)", 1e-6, 1.0,
           doc="gyro rate noise density used in motion: white sensor noise plus the unmodelled scale-factor, "
               "misalignment and g-sensitivity errors that dominate at high rates (a 0.3 % scale error at "
-              "10 rad/s is 0.03 rad/s); it sets how fast the aiding sensors pull the attitude: with "
-              "accel_noise a tilt time constant of (accel_noise/g)/gyro_noise = 3.4 s"),
+              "10 rad/s is 0.03 rad/s; BROAD's IMU has a white noise of 1e-4); it sets how fast the aiding "
+              "sensors pull the attitude: with accel_noise a tilt time constant of (accel_noise/g)/gyro_noise "
+              "= 1.7 s"),
     Param("gyro_bias_noise", "float", 1e-4, "rad/s/sqrt(Hz)", 0.0, 1.0,
           doc="bias random-walk density, (rad/s)/sqrt(s): a MEMS bias wanders by about 0.1 deg/s in a minute"),
     Param("gyro_bias_sigma0", "float", 0.5 * _DEG, "rad/s", 0.0, 1.0, doc="initial 1-sigma bias uncertainty"),
-    Param("accel_noise", "float", 0.5, "m/s^2/sqrt(Hz)", 1e-4, 100.0,
-          doc="specific-force noise density seen by the tilt: sensor noise plus the usual small dynamic "
-              "accelerations of a handheld or vehicle body (about 1 m/s^2 with a 0.2 s correlation time)"),
+    Param("accel_noise", "float", 0.25, "m/s^2/sqrt(Hz)", 1e-4, 100.0,
+          doc="specific-force noise density seen by the tilt after the low-pass: sensor noise plus what the "
+              "low-pass leaves of a body's dynamic acceleration; with gyro_noise it sets the tilt time "
+              "constant (accel_noise/g)/gyro_noise = 1.7 s, short enough that the scale-factor drift of fast "
+              "rotation (about 1 deg/s at 6 rad/s) does not build up. 0.25: chosen by leave-one-trial-out over "
+              "BROAD and the simulation from 0.15 / 0.25 / 0.35 / 0.5 (1.0 / 1.7 / 2.4 / 3.4 s; "
+              "benchmarks/broad_quaternion.md)"),
     Param("accel_filter_time", "float", 2.0, "s", 0.0, 100.0,
           doc="time constant of the low-pass applied to the specific force in a gyro-stabilised frame "
               "before the tilt update (VQF's idea): the dynamic accelerations of a body that moves back and "
-              "forth average out, gravity does not; 0: raw samples"),
-    Param("accel_dynamic_time", "float", 0.2, "s", 0.0, 10.0,
-          doc="correlation time of dynamic acceleration: a magnitude error e = | |f| - g | adds "
-              "(e/g)^2 * accel_dynamic_time to the direction noise density squared"),
+              "forth average out (what is left is about delta v / this time), gravity does not, the gyro's "
+              "drift enters with this lag; 0: raw samples. 2 s: chosen by leave-one-trial-out over BROAD and "
+              "the simulation from 1 / 2 / 4 s"),
+    Param("accel_dynamic_time", "float", 0.0, "s", 0.0, 10.0,
+          doc="correlation time of dynamic acceleration: a magnitude error e = | |f| - g | of the low-passed "
+              "specific force adds (e/g)^2 * accel_dynamic_time to the direction noise density squared. 0 (off): "
+              "chosen by leave-one-trial-out over BROAD and the simulation from 0 / 0.2 s (0.2 raised the BROAD "
+              "inclination at every best point: the magnitude error is a poor measure of the direction error "
+              "the low-pass leaves, and it withholds the accelerometer in the fast motion where the gyro "
+              "drifts most)"),
     Param("accel_gate", "float", 1.5, "m/s^2", 0.0, 100.0,
           doc="no tilt update while the low-passed specific force's magnitude differs from g by more than this"),
-    Param("mag_noise", "float", 0.3, "", 1e-5, 10.0,
+    Param("mag_noise", "float", 0.5, "", 1e-5, 10.0,
           doc="heading noise density of the magnetometer, rad*sqrt(s): sensor noise plus residual soft "
               "iron and the distortion of indoor fields (a few degrees, changing over a metre, so correlated "
               "over seconds while the body moves); with gyro_noise it sets a heading time constant of "
-              "mag_noise / gyro_noise = 20 s, which averages such distortions while the gyro, "
-              "its bias estimated, holds the heading. 0.3: chosen by leave-one-trial-out over BROAD and the "
-              "simulation from 0.2 / 0.3 / 0.5 (heading time constants 13 / 20 / 33 s)"),
+              "mag_noise / gyro_noise = 33 s, which averages such distortions while the gyro, "
+              "its bias estimated, holds the heading. 0.5: chosen by leave-one-trial-out over BROAD and the "
+              "simulation from 0.2 / 0.3 / 0.5 / 0.8 (heading time constants 13 / 20 / 33 / 53 s)"),
     Param("declination", "float", 0.0, "rad", -math.pi, math.pi,
           doc="declination of the reference field (heading of horizontal north of the field), rad"),
-    Param("mag_disturbance_time", "float", 10.0, "s", 0.0, 1e6,
+    Param("mag_disturbance_time", "float", 3.0, "s", 0.0, 1e6,
           doc="correlation time of a magnetic disturbance (a magnet passed by, a steel desk, a magnet on the "
               "body: seconds to minutes): a field whose norm differs from the reference by a fraction e_n and "
               "whose dip differs by e_d turns the horizontal field by about sqrt(e_n^2 + e_d^2) / cos(dip), "
               "which adds that squared times this time to the heading noise density (rad^2 s); 0: no "
-              "down-weighting of disturbed fields. 10 s: chosen by leave-one-trial-out over BROAD and the "
-              "simulation from 10 / 30 / 100 s (benchmarks/broad_quaternion.md)"),
+              "down-weighting of disturbed fields. 3 s: chosen by leave-one-trial-out over BROAD and the "
+              "simulation from 3 / 10 / 30 / 100 s (benchmarks/broad_quaternion.md)"),
     Param("mag_norm_threshold", "float", 0.1, "", 1e-4, 10.0,
           doc="relative norm deviation that makes two fields different (scale of the mismatch measure: "
               "VQF's 10 %); a sample this far from the reference halves the reference's learning rate"),

@@ -15,17 +15,18 @@ covariance update is Joseph's form, which stays exact for the projected (heading
 Default parameters (:data:`fusionkit.estimators._quaternion_common.COMMON_PARAMS`, each with its
 physical argument in its doc), one set for every motion of a hand-held or body-worn MEMS IMU:
 
-* ``gyro_noise`` 0.015 rad/s/sqrt(Hz): far above a MEMS gyro's white noise (about 1e-4), because in
-  motion the scale-factor, misalignment and g-sensitivity errors dominate (0.3 % at 10 rad/s is
-  0.03 rad/s); with ``accel_noise`` 0.5 m/s^2/sqrt(Hz) (0.05 rad sqrt(s) in direction) it gives a tilt
-  time constant of (0.05 / 0.015) = 3.4 s (VQF's is 3 s), after the 2 s low-pass of the specific force
-  in a gyro-stabilised frame (``accel_filter_time``) that removes the back-and-forth accelerations of a
-  moving body;
-* ``mag_noise`` and ``mag_disturbance_time``: chosen by leave-one-trial-out cross-validation over the
-  BROAD trials in ../shared/data/broad and the simulated tumbling body with a magnet
-  (``benchmarks/loo_sweep.py broad``; grid mag_noise 0.2 / 0.3 / 0.5 rad sqrt(s), i.e. heading time
-  constants of 13 / 20 / 33 s, and mag_disturbance_time 10 / 30 / 100 s, from a magnet passed by to one
-  carried along); the out-of-sample figures beside vqf are in benchmarks/broad_quaternion.md;
+* ``gyro_noise`` 0.015 rad/s/sqrt(Hz): far above a MEMS gyro's white noise (1e-4 for BROAD's IMU, measured
+  over the trials' initial rest), because in motion the scale-factor, misalignment and g-sensitivity
+  errors dominate (0.3 % at 10 rad/s is 0.03 rad/s); the filter's time constants are set by the other
+  noises' ratios to it;
+* the tilt: ``accel_noise`` 0.25 m/s^2/sqrt(Hz) (0.025 rad sqrt(s) in direction), a tilt time constant of
+  0.025 / 0.015 = 1.7 s, after the 2 s low-pass of the specific force in a gyro-stabilised frame
+  (``accel_filter_time``) that removes the back-and-forth accelerations of a moving body; no extra
+  down-weighting by the low-passed force's magnitude error (``accel_dynamic_time`` 0);
+* the heading: ``mag_noise`` 0.5 (a heading time constant of 33 s) and ``mag_disturbance_time`` 3 s;
+* all five chosen by leave-one-trial-out cross-validation over the BROAD trials in ../shared/data/broad
+  and the simulated tumbling body with a magnet (``benchmarks/loo_sweep.py broad``; the grid, its
+  physical reasons and the out-of-sample figures beside vqf are in benchmarks/broad_quaternion.md);
 * rest: gyro within 2 deg/s of its 0.5 s low-pass (and below 2 deg/s), accelerometer within
   0.5 m/s^2, for 1.5 s (VQF's thresholds); the bias measurement at rest uses the sensor's own white noise
   (``rest_gyro_noise`` 0.003 rad/s/sqrt(Hz));
@@ -34,7 +35,7 @@ physical argument in its doc), one set for every motion of a hand-held or body-w
 
 How these defaults compare on the BROAD trials, and against VQF, is measured in
 benchmarks/broad_quaternion.md (with its command, machine and date).
-Vehicles (``gps`` input): ``gps_*`` parameters, and the vehicle values of ``gyro_noise`` and
+Vehicles (``gps`` input): ``gps_*`` parameters, and the vehicle values of ``gyro_noise``, ``accel_dynamic_time`` and
 ``accel_noise`` in configs/kitti.yaml and the paper configs, were chosen by leave-one-drive-out over the
 nine KITTI drives (``benchmarks/loo_sweep.py kitti``, benchmarks/accuracy.md).
 """

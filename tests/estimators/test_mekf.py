@@ -75,9 +75,10 @@ def test_magnet_lowers_trust_and_heading_stays_bounded(magnet_sim):
     strong = (st.t > 14.5) & (st.t < 18.5)
     assert trust[strong].max() < 0.05                      # the magnet (+75 % of the field) is hardly trusted
     assert trust[(st.t > 2.0) & (st.t < 13.5)].min() > 0.6
-    # and again once it is gone (not fully: 5 s of a homogeneous field while turning moved the reference a little)
+    # and again once it is gone: the recent field matches the remembered earth field (not fully: the earth
+    # field itself moved a little while the field changed)
     late = trust[st.t > 22.0]
-    assert late.min() > 0.1 and late[-1] > 1.5 * late[0]
+    assert late.min() > 0.5
     assert st.col("mag_available")[st.t > 1.0].min() == 1.0    # never switched off
     hs = st.col("heading_sigma")
     assert hs[(st.t > 18.0) & (st.t < 19.0)].mean() > 1.25 * hs[(st.t > 12.0) & (st.t < 13.0)].mean()
@@ -133,7 +134,15 @@ def test_nan_taps_and_sustained_acceleration():
     # one record per valid gyro sample once initialised (the first gyro sample precedes the first accel one)
     assert len(out["attitude"]) == len(sim.t) - 2
     _, _, inc = errors_deg(out["attitude"].cols("qw", "qx", "qy", "qz"), sim.q[np.searchsorted(sim.t, out["attitude"].t)])
-    assert inc[out["attitude"].t > SETTLED].max() < 2.0      # 1.2 s pass before the low-pass trips the gate
+    # 1.2 s pass before the low-pass trips the gate; at the handheld defaults (tilt time constant 1.7 s, no
+    # down-weighting by the magnitude error) the estimate tilts by up to 3 deg meanwhile (2.98 measured),
+    # with the vehicle setting accel_dynamic_time 0.2 s (configs/kitti.yaml) by less
+    assert inc[out["attitude"].t > SETTLED].max() < 3.5
+    node3 = Mekf(clean_field_params(Mekf, accel_dynamic_time=0.2), NodeContext("mekf"))
+    out3 = node3.process({"gyro": Chunk(GYRO, sim.t, gyr), "accel": Chunk(ACCEL, sim.t, acc),
+                          "mag": Chunk(MAG, sim.t, sim.mag)}, sim.t[-1] + 1.0)
+    _, _, inc3 = errors_deg(out3["attitude"].cols("qw", "qx", "qy", "qz"), sim.q[np.searchsorted(sim.t, out3["attitude"].t)])
+    assert inc3[out3["attitude"].t > SETTLED].max() < 0.8 * inc[out["attitude"].t > SETTLED].max()
     # without the gate the same acceleration tilts the estimate much further: the test can fail
     node2 = Mekf(clean_field_params(Mekf, accel_gate=100.0), NodeContext("mekf"))
     out2 = node2.process({"gyro": Chunk(GYRO, sim.t, gyr), "accel": Chunk(ACCEL, sim.t, acc),
@@ -231,6 +240,8 @@ def test_mag_heading_noise_density_formula():
 
 
 def test_mag_field_reference_trust_is_continuous_and_adapts():
+    # the trust bounds below are for these heading settings (not the defaults: they follow the cross-validation)
+    S = QuaternionSettings.from_params(default_params(Mekf) | {"mag_noise": 0.3, "mag_disturbance_time": 10.0})
     dip = math.radians(68.0)
     def learnt():
         r = MagFieldReference()

@@ -282,8 +282,9 @@ def test_drive_with_gps_and_heading_aids_c_equals_numpy(cls, extra, mode, drive_
         assert not st.col("course_available").any()
     if "mag" in ports:
         trust = st.col("mag_trust")
-        # the new field at 45 s is a disturbance until the reference learns it
-        assert trust[st.t < 40.0].max() > 0.9 and trust[(st.t > 46.0) & (st.t < 50.0)].max() < 0.5
+        # the new field at 45 s is a disturbance until the reference learns it (trust 0.6 to 0.85 at the
+        # default mag_disturbance_time of 3 s)
+        assert trust[st.t < 40.0].max() > 0.99 and trust[(st.t > 46.0) & (st.t < 50.0)].max() < 0.9
     if "mag_heading" in ports or "mag" in ports:
         assert st.col("mag_available").any()
     else:
