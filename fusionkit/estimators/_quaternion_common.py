@@ -23,8 +23,9 @@ obtained (discrete Kalman update, or the dual hybrid-function construction). Eve
   mismatch (:func:`mag_heading_noise_density`: a disturbance that changes the field by a fraction e
   turns its horizontal part by about e / cos(dip), correlated over ``mag_disturbance_time``), so the
   heading uncertainty grows while the field is disturbed and the magnetometer is never switched off;
-  the reference follows undisturbed samples (``mag_ref_time``) and moves to a disturbed field that stays
-  consistent while the body turns (``mag_new_field_time``); ``mag_trust`` in the status record is
+  the reference follows undisturbed samples (``mag_ref_time``), moves to a disturbed field that stays
+  consistent while the body turns (``mag_new_field_time``), and returns to the learnt earth field within
+  ``mag_current_time`` once the recent field matches that again; ``mag_trust`` in the status record is
   mag_noise^2 / (the noise density used), 1 for a clean field, towards 0 for a disturbed one;
 * GPS (:class:`GpsAid`, optional ``gps`` port, for vehicles): the course over ground is a heading aid
   for the body x axis above ``gps_min_speed`` (variance (gps_velocity_noise / speed)^2 +
@@ -96,39 +97,50 @@ COMMON_PARAMS: tuple[Param, ...] = (
     Param("gyro_noise", "float", 0.015, "rad/s/sqrt(Hz)", 1e-6, 1.0,
           doc="gyro rate noise density used in motion: white sensor noise plus the unmodelled scale-factor, "
               "misalignment and g-sensitivity errors that dominate at high rates (a 0.3 % scale error at "
-              "10 rad/s is 0.03 rad/s); it sets how fast the aiding sensors pull the attitude: with "
-              "accel_noise a tilt time constant of (accel_noise/g)/gyro_noise = 3.4 s"),
+              "10 rad/s is 0.03 rad/s; BROAD's IMU has a white noise of 1e-4); it sets how fast the aiding "
+              "sensors pull the attitude: with accel_noise a tilt time constant of (accel_noise/g)/gyro_noise "
+              "= 1.7 s"),
     Param("gyro_bias_noise", "float", 1e-4, "rad/s/sqrt(Hz)", 0.0, 1.0,
           doc="bias random-walk density, (rad/s)/sqrt(s): a MEMS bias wanders by about 0.1 deg/s in a minute"),
     Param("gyro_bias_sigma0", "float", 0.5 * _DEG, "rad/s", 0.0, 1.0, doc="initial 1-sigma bias uncertainty"),
-    Param("accel_noise", "float", 0.5, "m/s^2/sqrt(Hz)", 1e-4, 100.0,
-          doc="specific-force noise density seen by the tilt: sensor noise plus the usual small dynamic "
-              "accelerations of a handheld or vehicle body (about 1 m/s^2 with a 0.2 s correlation time)"),
+    Param("accel_noise", "float", 0.25, "m/s^2/sqrt(Hz)", 1e-4, 100.0,
+          doc="specific-force noise density seen by the tilt after the low-pass: sensor noise plus what the "
+              "low-pass leaves of a body's dynamic acceleration; with gyro_noise it sets the tilt time "
+              "constant (accel_noise/g)/gyro_noise = 1.7 s, short enough that the scale-factor drift of fast "
+              "rotation (about 1 deg/s at 6 rad/s) does not build up. 0.25: chosen by leave-one-trial-out over "
+              "BROAD and the simulation from 0.15 / 0.25 / 0.35 / 0.5 (1.0 / 1.7 / 2.4 / 3.4 s; "
+              "benchmarks/broad_quaternion.md)"),
     Param("accel_filter_time", "float", 2.0, "s", 0.0, 100.0,
           doc="time constant of the low-pass applied to the specific force in a gyro-stabilised frame "
               "before the tilt update (VQF's idea): the dynamic accelerations of a body that moves back and "
-              "forth average out, gravity does not; 0: raw samples"),
-    Param("accel_dynamic_time", "float", 0.2, "s", 0.0, 10.0,
-          doc="correlation time of dynamic acceleration: a magnitude error e = | |f| - g | adds "
-              "(e/g)^2 * accel_dynamic_time to the direction noise density squared"),
+              "forth average out (what is left is about delta v / this time), gravity does not, the gyro's "
+              "drift enters with this lag; 0: raw samples. 2 s: chosen by leave-one-trial-out over BROAD and "
+              "the simulation from 1 / 2 / 4 s"),
+    Param("accel_dynamic_time", "float", 0.0, "s", 0.0, 10.0,
+          doc="correlation time of dynamic acceleration: a magnitude error e = | |f| - g | of the low-passed "
+              "specific force adds (e/g)^2 * accel_dynamic_time to the direction noise density squared. 0 (off): "
+              "chosen by leave-one-trial-out over BROAD and the simulation from 0 / 0.2 s (0.2 raised the BROAD "
+              "inclination at every best point: the magnitude error is a poor measure of the direction error "
+              "the low-pass leaves, and it withholds the accelerometer in the fast motion where the gyro "
+              "drifts most)"),
     Param("accel_gate", "float", 1.5, "m/s^2", 0.0, 100.0,
           doc="no tilt update while the low-passed specific force's magnitude differs from g by more than this"),
-    Param("mag_noise", "float", 0.3, "", 1e-5, 10.0,
+    Param("mag_noise", "float", 0.5, "", 1e-5, 10.0,
           doc="heading noise density of the magnetometer, rad*sqrt(s): sensor noise plus residual soft "
               "iron and the distortion of indoor fields (a few degrees, changing over a metre, so correlated "
               "over seconds while the body moves); with gyro_noise it sets a heading time constant of "
-              "mag_noise / gyro_noise = 20 s, which averages such distortions while the gyro, "
-              "its bias estimated, holds the heading. 0.3: chosen by leave-one-trial-out over BROAD and the "
-              "simulation from 0.2 / 0.3 / 0.5 (heading time constants 13 / 20 / 33 s)"),
+              "mag_noise / gyro_noise = 33 s, which averages such distortions while the gyro, "
+              "its bias estimated, holds the heading. 0.5: chosen by leave-one-trial-out over BROAD and the "
+              "simulation from 0.2 / 0.3 / 0.5 / 0.8 (heading time constants 13 / 20 / 33 / 53 s)"),
     Param("declination", "float", 0.0, "rad", -math.pi, math.pi,
           doc="declination of the reference field (heading of horizontal north of the field), rad"),
-    Param("mag_disturbance_time", "float", 10.0, "s", 0.0, 1e6,
+    Param("mag_disturbance_time", "float", 3.0, "s", 0.0, 1e6,
           doc="correlation time of a magnetic disturbance (a magnet passed by, a steel desk, a magnet on the "
               "body: seconds to minutes): a field whose norm differs from the reference by a fraction e_n and "
               "whose dip differs by e_d turns the horizontal field by about sqrt(e_n^2 + e_d^2) / cos(dip), "
               "which adds that squared times this time to the heading noise density (rad^2 s); 0: no "
-              "down-weighting of disturbed fields. 10 s: chosen by leave-one-trial-out over BROAD and the "
-              "simulation from 10 / 30 / 100 s (benchmarks/broad_quaternion.md)"),
+              "down-weighting of disturbed fields. 3 s: chosen by leave-one-trial-out over BROAD and the "
+              "simulation from 3 / 10 / 30 / 100 s (benchmarks/broad_quaternion.md)"),
     Param("mag_norm_threshold", "float", 0.1, "", 1e-4, 10.0,
           doc="relative norm deviation that makes two fields different (scale of the mismatch measure: "
               "VQF's 10 %); a sample this far from the reference halves the reference's learning rate"),
@@ -359,10 +371,21 @@ class MagFieldReference:
     barely moves it (t^2 / (2 mag_new_field_time^2) after t s of evidence: 3 % after 5 s), and a
     disturbed field that stays the same while the body turns (homogeneous, so not a magnet on the body)
     becomes the reference within about twice mag_new_field_time. Nothing is ever rejected: trust falls and returns continuously.
+
+    The earth field is remembered besides: (earth_norm, earth_dip) follow only samples clean against
+    themselves (the same rate as the clean term, never the new-field term). A disturbance that adapted the
+    reference (a magnet on a body that turned, partly taken for a new field) leaves it off the earth field
+    once the magnet comes off; the heading noise density is then the smaller of the two mismatches (the
+    field is explained by either), and the reference returns to the earth field at the rate
+    dt / mag_current_time * max(0, clean_earth - clean): the earth's norm and dip together are no
+    coincidence, so their return needs no new-field evidence (tests/sim attached_long: heading 30 s after
+    the magnet 4.9 -> 1.4 deg).
     """
 
     ref_norm: float = math.nan
     ref_dip: float = math.nan
+    earth_norm: float = math.nan   # the field learnt from samples clean against it alone (never a new field)
+    earth_dip: float = math.nan
     cur_norm: float = math.nan
     cur_dip: float = math.nan
     age: float = 0.0            # s of samples seen: the reference is their running mean until mag_ref_time
@@ -375,8 +398,8 @@ class MagFieldReference:
         Returns the heading noise density (rad^2 s) to use for this sample.
         """
         if math.isnan(self.ref_norm):
-            self.ref_norm = self.cur_norm = norm
-            self.ref_dip = self.cur_dip = dip
+            self.ref_norm = self.cur_norm = self.earth_norm = norm
+            self.ref_dip = self.cur_dip = self.earth_dip = dip
             self.trust = 1.0
             return s.mag_noise ** 2
         consistent = max(0.0, 1.0 - mag_mismatch2(norm, dip, self.cur_norm, self.cur_dip, s))
@@ -384,15 +407,28 @@ class MagFieldReference:
         self.cur_norm += a_cur * (norm - self.cur_norm)
         self.cur_dip += a_cur * (dip - self.cur_dip)
         # the recent field, not the sample, is compared: sensor noise is no disturbance
-        r = mag_heading_noise_density(self.cur_norm, self.cur_dip, self.ref_norm, self.ref_dip, s)
+        # the field may be explained by the (adapted) reference or by the earth field: the better one counts
+        r = min(mag_heading_noise_density(self.cur_norm, self.cur_dip, self.ref_norm, self.ref_dip, s),
+                mag_heading_noise_density(self.cur_norm, self.cur_dip, self.earth_norm, self.earth_dip, s))
         clean = max(0.0, 1.0 - mag_mismatch2(self.cur_norm, self.cur_dip, self.ref_norm, self.ref_dip, s))
         turning = min(1.0, rate / s.mag_new_field_min_rate) if s.mag_new_field_min_rate > 0 else 1.0
         self.age += dt
         self.new_time = 0.0 if consistent <= 0.0 else self.new_time + dt * consistent * turning * (1.0 - clean)
         evidence = min(1.0, self.new_time / s.mag_new_field_time)
-        a = min(dt / min(s.mag_ref_time, self.age) * clean + dt / s.mag_new_field_time * evidence, 1.0)
+        a_ref = dt / min(s.mag_ref_time, self.age)
+        a = min(a_ref * clean + dt / s.mag_new_field_time * evidence, 1.0)
         self.ref_norm += a * (norm - self.ref_norm)
         self.ref_dip += a * (dip - self.ref_dip)
+        # a recent field that agrees with the earth field better than with the adapted reference is the earth
+        # field again (a disturbance that happens to give the earth's norm and dip together is improbable):
+        # the reference returns to it within mag_current_time, without the new-field wait
+        clean_earth = max(0.0, 1.0 - mag_mismatch2(self.cur_norm, self.cur_dip, self.earth_norm, self.earth_dip, s))
+        a_back = min(dt / s.mag_current_time * max(0.0, clean_earth - clean), 1.0)
+        self.ref_norm += a_back * (self.earth_norm - self.ref_norm)
+        self.ref_dip += a_back * (self.earth_dip - self.ref_dip)
+        a_earth = min(a_ref * clean_earth, 1.0)
+        self.earth_norm += a_earth * (norm - self.earth_norm)
+        self.earth_dip += a_earth * (dip - self.earth_dip)
         self.trust = s.mag_noise ** 2 / r if r > 0 else 1.0
         return r
 
