@@ -68,6 +68,7 @@ typedef struct fkq_params {
     double gps_min_speed;          /* m/s */
     double gps_velocity_noise;     /* m/s */
     double gps_course_noise;       /* rad */
+    double gps_lever_arm;          /* m, body x, ahead of the non-skidding point */
     double gps_timeout;            /* s */
     double rest_gyro_threshold;    /* rad/s */
     double rest_max_rate;          /* rad/s */
@@ -104,6 +105,7 @@ typedef struct fkq_gps_aid {
     double velocity[3];            /* NED, m/s */
     double t_course_used;          /* s, -inf: none */
     double course_r;               /* rad^2 s, NaN: none */
+    int seen;                      /* a GPS record (valid or not) has arrived: rest needs the GPS's word */
 } fkq_gps_aid;
 
 /* bplpo_quaternion.ChannelGain */
@@ -141,6 +143,7 @@ typedef struct fkq_state {
     long steps;
     double horizon;                  /* s */
     long refreshes;
+    double centripetal_lp;           /* low-passed |omega x v| from the gyro and the GPS speed, m/s^2 */
 } fkq_state;
 
 /* Derived once from the params (fkq_init_workspace) and scratch; not part of the state. */

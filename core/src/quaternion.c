@@ -287,7 +287,9 @@ FKQ_INLINE double rest_lp_step(double lp[3], const double x[3], double a)
     return d2;
 }
 
-static void rest_update_gyro(fkq_rest *r, double t, const double w[3], double dt, const fkq_params *p)
+/* RestDetector.update_gyro: b the bias estimate, limit = rest_max_rate + 3 sigma of the bias (rest_rate_limit) */
+static void rest_update_gyro(fkq_rest *r, double t, const double w[3], double dt, const fkq_params *p,
+                             const double b[3], double limit)
 {
     if (!r->have_gyro_lp) {
         memcpy(r->gyro_lp, w, sizeof r->gyro_lp);
@@ -298,9 +300,16 @@ static void rest_update_gyro(fkq_rest *r, double t, const double w[3], double dt
     const double a = fmin(dt / p->rest_filter_time, 1.0);
     const double d2 = rest_lp_step(r->gyro_lp, w, a);
     const double *lp = r->gyro_lp;
-    if (d2 > p->rest_gyro_threshold * p->rest_gyro_threshold
-        || lp[0] * lp[0] + lp[1] * lp[1] + lp[2] * lp[2] > p->rest_max_rate * p->rest_max_rate)
+    const double e0 = lp[0] - b[0], e1 = lp[1] - b[1], e2 = lp[2] - b[2];
+    if (d2 > p->rest_gyro_threshold * p->rest_gyro_threshold || e0 * e0 + e1 * e1 + e2 * e2 > limit * limit)
         r->last_gyro_violation = t;
+}
+
+/* rest_rate_limit: rest_max_rate plus 3 sigma of the least known bias axis */
+static double rest_rate_limit(const fkq_params *p, const double P[36])
+{
+    const double v = fmax(fmax(P[21], P[28]), P[35]);
+    return p->rest_max_rate + 3.0 * sqrt(fmax(v, 0.0));
 }
 
 static void rest_update_accel(fkq_rest *r, double t, const double f[3], double dt, const fkq_params *p)
@@ -395,6 +404,28 @@ FKQ_INLINE double gps_tilt_noise_density(double T, const fkq_params *p)
 FKQ_INLINE int gps_fresh(const fkq_gps_aid *g, double t, const fkq_params *p)
 {
     return !isnan(g->t_fix) && t - g->t_fix <= p->gps_timeout;
+}
+
+/* course_prediction: heading of body x plus the sideslip of the point gps_lever_arm ahead of the
+   non-skidding point, turning at r (the rate about NED down) */
+static double course_prediction(const double q[4], const double w_hat[3], double speed, const fkq_params *p)
+{
+    const double w = q[0], x = q[1], y = q[2], z = q[3];
+    const double r = (2 * (x * z - w * y)) * w_hat[0] + (2 * (y * z + w * x)) * w_hat[1]
+                     + (1 - 2 * (x * x + y * y)) * w_hat[2];
+    return body_x_heading(q) + asin(fmax(-1.0, fmin(1.0, r * p->gps_lever_arm / speed)));
+}
+
+/* centripetal_magnitude: |omega x v| of a vehicle moving at speed along body x */
+FKQ_INLINE double centripetal_magnitude(const double w[3], double speed)
+{
+    return speed * sqrt(w[1] * w[1] + w[2] * w[2]);
+}
+
+/* rest_speed and GpsAid.standing: a fresh fix within 3 sigma of a zero velocity's speed */
+FKQ_INLINE int gps_standing(const fkq_gps_aid *g, double t, const fkq_params *p)
+{
+    return gps_fresh(g, t, p) && g->speed <= 3.0 * p->gps_velocity_noise;
 }
 
 /* ------------------------------------------------------------------------------------------ */
@@ -881,6 +912,14 @@ static int bplpo_correct(const fkq_params *p, const fkq_workspace *w, fkq_state 
         FKQ_UNROLL
         for (int i = 0; i < 3; i++)
             dx[3 * h + i] = scale * (Mx[3 * i] * v[3 * h] + Mx[3 * i + 1] * v[3 * h + 1] + Mx[3 * i + 2] * v[3 * h + 2]);
+    if ((channel == FKQ_MAG || channel == FKQ_COURSE) && nu[0] != 0.0) {
+        /* held_measurement_factor: the continuous correction integrated over the fix interval */
+        double d[3];
+        down_in_body(s->q, d);
+        const double a = (d[0] * dx[0] + d[1] * dx[1] + d[2] * dx[2]) / nu[0];
+        const double f = a <= 1e-9 ? 1.0 : -expm1(-a) / a;
+        for (int i = 0; i < 6; i++) dx[i] *= f;
+    }
     if (keep != KEEP_NONE) project_correction(dx, 1, s->q, keep);
     return FKQ_OK;
 }
@@ -922,11 +961,12 @@ static int course_available(const fkq_params *p, const fkq_state *s, double t)
     return s->heading_initialized && (t - s->gps.t_course_used) <= p->gps_timeout;
 }
 
-/* _at_rest: the rest detector, unless the GPS says the body moves */
+/* _at_rest: the rest detector; with a GPS, only while a fresh fix says the vehicle stands (a car driving
+   straight at a constant speed passes the inertial test) */
 static int at_rest(const fkq_params *p, const fkq_state *s, double t)
 {
-    const int moving = gps_fresh(&s->gps, t, p) && s->gps.speed >= p->gps_min_speed;
-    return rest_at_rest(&s->rest, t, p) && !moving;
+    if (s->gps.seen && !gps_standing(&s->gps, t, p)) return 0;
+    return rest_at_rest(&s->rest, t, p);
 }
 
 /* on_availability (bplpo only): refresh when the channels in use change or after gain_refresh_steps */
@@ -956,7 +996,7 @@ int fkq_gyro(const fkq_params *p, const fkq_workspace *w, fkq_state *s, double t
     }
     s->t_gyro = t;
     if (dt > 0) s->dt_gyro = dt;
-    rest_update_gyro(&s->rest, t, g, dt, p);
+    rest_update_gyro(&s->rest, t, g, dt, p, s->b, rest_rate_limit(p, s->P));
     if (!s->have_q) return 0;
     for (int i = 0; i < 3; i++) s->omega_hat[i] = g[i] - s->b[i];
     if (dt > 0) {
@@ -1013,6 +1053,21 @@ void fkq_accel(const fkq_params *p, const fkq_workspace *w, fkq_state *s, double
         initialize(p, s, f);
         return;
     }
+    /* every sample enters the low-pass: dropping the large ones would bias its mean; it runs while GPS
+     * fixes arrive too, so that it is current when an outage begins */
+    if (!s->have_accel_lp || p->accel_filter_time <= 0) {
+        memcpy(s->accel_lp, f, sizeof s->accel_lp);
+        s->have_accel_lp = 1;
+    } else {
+        const double a = fmin(dt / p->accel_filter_time, 1.0);
+        for (int i = 0; i < 3; i++) s->accel_lp[i] = s->accel_lp[i] + a * (f[i] - s->accel_lp[i]);
+    }
+    /* the centripetal acceleration from the gyro and the last GPS speed, through the same low-pass */
+    {
+        const double c = centripetal_magnitude(s->omega_hat, s->gps.speed);
+        const double a = p->accel_filter_time <= 0 ? 1.0 : fmin(dt / p->accel_filter_time, 1.0);
+        s->centripetal_lp += a * (c - s->centripetal_lp);
+    }
     if (s->heading_initialized && gps_fresh(&s->gps, t, p)) {
         /* with GPS the tilt is updated at each fix from the interval means (gps_tilt), whose dynamic
          * acceleration the velocity difference gives exactly, not per sample */
@@ -1021,18 +1076,11 @@ void fkq_accel(const fkq_params *p, const fkq_workspace *w, fkq_state *s, double
         s->accel_gated = 0;
         return;
     }
-    /* every sample enters the low-pass: dropping the large ones would bias its mean */
-    if (!s->have_accel_lp || p->accel_filter_time <= 0) {
-        memcpy(s->accel_lp, f, sizeof s->accel_lp);
-        s->have_accel_lp = 1;
-    } else {
-        const double a = fmin(dt / p->accel_filter_time, 1.0);
-        for (int i = 0; i < 3; i++) s->accel_lp[i] = s->accel_lp[i] + a * (f[i] - s->accel_lp[i]);
-    }
     const double *lp = s->accel_lp;
     const double ln = sqrt(lp[0] * lp[0] + lp[1] * lp[1] + lp[2] * lp[2]);
-    if (fabs(ln - p->gravity) > p->accel_gate || ln < 1e-9) {
-        /* a sustained acceleration that the low-pass does not remove: no tilt update */
+    if (fabs(ln - p->gravity) > p->accel_gate || ln < 1e-9 || s->centripetal_lp > p->accel_gate) {
+        /* a sustained acceleration that the low-pass does not remove: no tilt update (a turn's
+         * centripetal acceleration, perpendicular to gravity, from the gyro and the last GPS speed) */
         s->accel_gated = 1;
         counts[FKQ_C_ACCEL_GATED]++;
         return;
@@ -1045,7 +1093,9 @@ void fkq_accel(const fkq_params *p, const fkq_workspace *w, fkq_state *s, double
     s->innovation_norm = acos(fmax(-1.0, fmin(1.0, c)));
     for (int i = 0; i < 3; i++) nu[i] = y[i] - h[i];
     accel_jacobian(s->q, Hb);
-    correct(p, w, s, FKQ_ACCEL, Hb, 0, nu, accel_noise_density(ln, p), dt, KEEP_TILT, dx);
+    const double e = s->centripetal_lp / p->gravity;   /* centripetal_noise_density */
+    correct(p, w, s, FKQ_ACCEL, Hb, 0, nu, accel_noise_density(ln, p) + e * e * p->accel_filter_time, dt,
+            KEEP_TILT, dx);
     apply_correction(s, dx);
 }
 
@@ -1147,8 +1197,9 @@ void fkq_gps(const fkq_params *p, const fkq_workspace *w, fkq_state *s, double t
     for (int i = 0; i < FKQ_GPS_WIDTH; i++)
         if (!isfinite(g[i])) return;   /* as fkq_drive: an outage, not counted */
     const double course = g[0], speed = g[1], valid = g[5];
-    if (valid < 0.5) return;
     fkq_gps_aid *a = &s->gps;
+    a->seen = 1;
+    if (valid < 0.5) return;
     const double dt = interval(s, t, a->t_fix);
     double v_prev[3];
     memcpy(v_prev, a->velocity, sizeof v_prev);
@@ -1168,7 +1219,7 @@ void fkq_gps(const fkq_params *p, const fkq_workspace *w, fkq_state *s, double t
     s->f_sum[0] = s->f_sum[1] = s->f_sum[2] = 0.0;
     s->f_time = 0.0;
     if (!s->have_q || speed < p->gps_min_speed || speed <= 0) return;
-    const double nu = remainder(course - body_x_heading(s->q), 2.0 * FKQ_PI);
+    const double nu = remainder(course - course_prediction(s->q, s->omega_hat, speed, p), 2.0 * FKQ_PI);
     const double var = course_variance(speed, p);
     a->t_course_used = t;
     a->course_r = var * dt;
@@ -1316,6 +1367,7 @@ void fkq_default_params(fkq_params *p)
     p->gps_min_speed = 2.0;
     p->gps_velocity_noise = 0.1;
     p->gps_course_noise = 1.0 * FKQ_DEG;
+    p->gps_lever_arm = 0.0;
     p->gps_timeout = 2.5;
     p->rest_gyro_threshold = 2.0 * FKQ_DEG;
     p->rest_max_rate = 2.0 * FKQ_DEG;

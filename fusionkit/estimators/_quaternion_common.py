@@ -8,7 +8,8 @@ obtained (discrete Kalman update, or the dual hybrid-function construction). Eve
   (:func:`fusionkit.records.merge_order`), one output record per gyro sample, so that results do not
   depend on the window length;
 * rest detection (:class:`RestDetector`): gyro and accelerometer within thresholds of their low-pass
-  values for ``rest_min_time``; at rest each gyro sample becomes a measurement of the bias
+  values for ``rest_min_time``, the low-passed rate minus the bias estimate within ``rest_max_rate`` plus
+  3 sigma of the bias (:func:`rest_rate_limit`); at rest each gyro sample becomes a measurement of the bias
   (``omega_measured = b + n``, noise density ``rest_gyro_noise``), a far stronger bias update than the
   one the filter gets in motion through the accelerometer and magnetometer;
 * dynamic acceleration: the tilt is measured on the specific force low-passed (time constant
@@ -28,12 +29,18 @@ obtained (discrete Kalman update, or the dual hybrid-function construction). Eve
   mag_noise^2 / (the noise density used), 1 for a clean field, towards 0 for a disturbed one;
 * GPS (:class:`GpsAid`, optional ``gps`` port, for vehicles): the course over ground is a heading aid
   for the body x axis above ``gps_min_speed`` (variance (gps_velocity_noise / speed)^2 +
-  gps_course_noise^2, :func:`course_variance`), and the GPS velocity gives the dynamic acceleration: while
+  gps_course_noise^2, :func:`course_variance`; predicted with the sideslip of a point ``gps_lever_arm``
+  from the rear axle, :func:`course_prediction`), and the GPS velocity gives the dynamic acceleration: while
   fixes arrive (and the heading is known) the tilt is updated once per fix interval, not per sample, with
   gravity = (mean specific force over the interval, integrated in a gyro-stabilised frame) - R^T delta v /
   T, the interval's mean acceleration from two fixes, which holds the along-track, centripetal and
-  vertical parts exactly, with no model and no lag (noise :func:`gps_tilt_noise_density`); while the GPS
-  speed exceeds gps_min_speed the body is never at rest. With GPS
+  vertical parts exactly, with no model and no lag (noise :func:`gps_tilt_noise_density`); once a GPS
+  record has arrived the body is at rest only while a fresh fix says it stands (:func:`rest_speed`),
+  since a vehicle driving straight at a constant speed passes the inertial rest test; in an outage the
+  per-sample tilt update is gated while the turn's centripetal acceleration (gyro rate times the last GPS
+  speed, low-passed like the specific force, :func:`centripetal_magnitude`) exceeds ``accel_gate``, and
+  down-weighted below it (:func:`centripetal_noise_density`): perpendicular to gravity, it hardly
+  changes the magnitude the gate otherwise tests. With GPS
   and no magnetometer the heading comes from the first course fix; the gyro bias, a state, is observable
   without standstill through gravity (roll, pitch axes) and the course (yaw) while the vehicle drives;
 * 6D mode: without a magnetometer or GPS course (port not connected, or no sample for ``mag_timeout`` /
@@ -151,15 +158,22 @@ COMMON_PARAMS: tuple[Param, ...] = (
     Param("mag_timeout", "float", 1.0, "s", 0.0, 1e6,
           doc="no magnetometer sample for this long: mag_available = 0"),
     Param("gps_min_speed", "float", 2.0, "m/s", 0.0, 100.0,
-          doc="the GPS course is a heading aid above this ground speed (below, a velocity of 0.1 m/s noise has "
-              "no direction; the paper's threshold); above it the body is also never at rest"),
+          doc="the GPS course is a heading aid above this ground speed; its noise grows as gps_velocity_noise / "
+              "speed (course_variance), so the threshold only keeps the update linear and away from a "
+              "standing receiver's noise (0.3 m/s at 3 sigma): the paper's 2 m/s, or 5 sigma of the velocity "
+              "noise (0.5 m/s, 11 deg); configs/kitti.yaml takes the leave-one-drive-out choice"),
     Param("gps_velocity_noise", "float", 0.1, "m/s", 1e-4, 100.0,
           doc="1-sigma GPS velocity noise per horizontal component (a single-frequency receiver: 0.05 to "
               "0.2 m/s): the course noise is this over the speed"),
     Param("gps_course_noise", "float", 1.0 * _DEG, "rad", 0.0, math.pi,
           doc="1-sigma difference between course over ground and the heading of body x besides velocity "
-              "noise: a car's sideslip angle and mounting misalignment (1 to 3 deg in ordinary driving; 1 deg "
-              "chosen by every leave-one-drive-out fold on KITTI, benchmarks/accuracy.md)"),
+              "noise: a car's sideslip angle and mounting misalignment (1 to 3 deg in ordinary driving; "
+              "configs/kitti.yaml takes 3 deg, the leave-one-drive-out choice, benchmarks/accuracy.md)"),
+    Param("gps_lever_arm", "float", 0.0, "m", -10.0, 10.0,
+          doc="position along body x of the point whose GPS velocity is measured (the antenna; on KITTI the "
+              "INS's reference point) ahead of the vehicle's non-skidding point (a car's rear-axle centre): "
+              "turning at r rad/s, that point moves sideways at r * gps_lever_arm, so its course leads the "
+              "heading of body x by atan(r * gps_lever_arm / speed), degrees at walking pace"),
     Param("gps_timeout", "float", 2.5, "s", 0.0, 1e6,
           doc="a GPS fix older than this is not used (course_available = 0, no dynamic-acceleration "
               "compensation): two missed fixes at 1 Hz"),
@@ -167,7 +181,8 @@ COMMON_PARAMS: tuple[Param, ...] = (
           doc="rest: every gyro sample within this of its low-pass value, and the low-pass value below "
               "rest_max_rate"),
     Param("rest_max_rate", "float", 2.0 * _DEG, "rad/s", 0.0, 10.0,
-          doc="rest: largest low-pass gyro rate (the bias it may hide)"),
+          doc="rest: largest low-pass gyro rate minus the bias estimate, beyond 3 sigma of the bias "
+              "uncertainty (:func:`rest_rate_limit`)"),
     Param("rest_accel_threshold", "float", 0.5, "m/s^2", 0.0, 100.0,
           doc="rest: every accelerometer sample within this of its low-pass value"),
     Param("rest_filter_time", "float", 0.5, "s", 1e-3, 100.0, doc="time constant of the rest low-pass filters"),
@@ -206,6 +221,7 @@ class QuaternionSettings:
     gps_min_speed: float
     gps_velocity_noise: float
     gps_course_noise: float
+    gps_lever_arm: float
     gps_timeout: float
     rest_gyro_threshold: float
     rest_max_rate: float
@@ -232,6 +248,13 @@ def accel_noise_density(f_norm: float, s: QuaternionSettings) -> float:
     """Direction noise density squared (rad^2 s) of a normalised accelerometer sample of norm f_norm (m/s^2)."""
     e = (f_norm - s.gravity) / s.gravity
     return (s.accel_noise / s.gravity) ** 2 + e * e * s.accel_dynamic_time
+
+
+def centripetal_noise_density(c_lp: float, s: QuaternionSettings) -> float:
+    """Direction noise density (rad^2 s) added by a low-passed centripetal acceleration c_lp (m/s^2) left in
+    the specific force: it turns the measured gravity by c_lp / g, an error held over the low-pass's memory."""
+    e = c_lp / s.gravity
+    return e * e * s.accel_filter_time
 
 
 def project_correction(dtheta_rows: np.ndarray, q: np.ndarray, keep: str) -> np.ndarray:
@@ -266,6 +289,15 @@ def reset_down_variance(P: np.ndarray, q: np.ndarray, var: float) -> np.ndarray:
 # rest detection
 # ------------------------------------------------------------------------------------------------
 
+def rest_rate_limit(P: np.ndarray, s: QuaternionSettings) -> float:
+    """Largest low-passed rate minus the bias estimate (rad/s) at rest: rest_max_rate, plus 3 sigma of the
+    least known bias axis (P the error covariance). A body at rest does not turn; what the gyro reads there
+    is its bias, known to that sigma: a 3 deg/s turn-on bias (Table 1) is taken for bias at a first
+    standstill, and once learnt, a vehicle that starts to turn leaves rest at rest_max_rate."""
+    v = max(P[3, 3], P[4, 4], P[5, 5])
+    return s.rest_max_rate + 3.0 * math.sqrt(max(v, 0.0))
+
+
 @dataclass
 class RestDetector:
     """Rest from gyro and accelerometer statistics over a short window (first-order low-pass filters).
@@ -290,14 +322,18 @@ class RestDetector:
             d2 += d * d
         return d2
 
-    def update_gyro(self, t: float, w, dt: float, s: QuaternionSettings) -> None:
+    def update_gyro(self, t: float, w, dt: float, s: QuaternionSettings, b=(0.0, 0.0, 0.0),
+                    limit: float | None = None) -> None:
+        """b: the bias estimate (rad/s); limit: largest |low-pass - b| at rest (:func:`rest_rate_limit`)."""
         if self.gyro_lp is None:
             self.gyro_lp = [float(c) for c in w]
             self.last_gyro_violation = t
             return
         d2 = self._step(self.gyro_lp, w, min(dt / s.rest_filter_time, 1.0))
         lp = self.gyro_lp
-        if d2 > s.rest_gyro_threshold ** 2 or lp[0] ** 2 + lp[1] ** 2 + lp[2] ** 2 > s.rest_max_rate ** 2:
+        e0, e1, e2 = lp[0] - float(b[0]), lp[1] - float(b[1]), lp[2] - float(b[2])
+        lim = s.rest_max_rate if limit is None else limit
+        if d2 > s.rest_gyro_threshold ** 2 or e0 * e0 + e1 * e1 + e2 * e2 > lim * lim:
             self.last_gyro_violation = t
 
     def update_accel(self, t: float, f, dt: float, s: QuaternionSettings) -> None:
@@ -406,10 +442,36 @@ def course_variance(speed: float, s: QuaternionSettings) -> float:
     return (s.gps_velocity_noise / speed) ** 2 + s.gps_course_noise ** 2
 
 
+def rest_speed(s: QuaternionSettings) -> float:
+    """Largest GPS speed (m/s) of a standing vehicle: 3 gps_velocity_noise. The speed of a zero velocity with
+    noise sigma per horizontal component is Rayleigh distributed and exceeds 3 sigma with probability
+    exp(-4.5) = 1.1 %."""
+    return 3.0 * s.gps_velocity_noise
+
+
 def body_x_heading(q: np.ndarray) -> float:
     """Heading (rad, from north clockwise) of the body x axis of attitude q: atan2(R[1, 0], R[0, 0])."""
     w, x, y, z = q.tolist()
     return math.atan2(2 * (x * y + w * z), 1 - 2 * (y * y + z * z))
+
+
+def centripetal_magnitude(omega_hat: np.ndarray, speed: float) -> float:
+    """|omega x v| (m/s^2) of a vehicle moving at speed (m/s) along body x while turning at omega_hat (rad/s):
+    the dynamic acceleration of a turn, which the gyro sees without lag. speed 0 (no GPS): 0."""
+    wy, wz = float(omega_hat[1]), float(omega_hat[2])
+    return speed * math.sqrt(wy * wy + wz * wz)
+
+
+def course_prediction(q: np.ndarray, omega_hat: np.ndarray, speed: float, s: QuaternionSettings) -> float:
+    """Predicted GPS course (rad) at attitude q, body rate omega_hat (rad/s) and ground speed (m/s > 0).
+
+    The heading of body x plus the sideslip of the measured point gps_lever_arm ahead of the non-skidding
+    point: its velocity is that point's, along body x, plus r * gps_lever_arm to the right, with r the rate
+    about NED down (the heading rate); of the ground speed, that sideways part is the sine of the slip.
+    """
+    w, x, y, z = q.tolist()
+    r = (2 * (x * z - w * y)) * omega_hat[0] + (2 * (y * z + w * x)) * omega_hat[1] + (1 - 2 * (x * x + y * y)) * omega_hat[2]
+    return body_x_heading(q) + math.asin(max(-1.0, min(1.0, r * s.gps_lever_arm / speed)))
 
 
 def gps_tilt_noise_density(T: float, s: QuaternionSettings) -> float:
@@ -432,6 +494,7 @@ class GpsAid:
     velocity: np.ndarray = field(default_factory=lambda: np.zeros(3))   # NED, m/s
     t_course_used: float = -math.inf
     course_r: float = math.nan   # noise density (rad^2 s) of the last course measurement: variance * interval
+    seen: bool = False           # a GPS record (valid or not) has arrived: a vehicle, rest needs the GPS's word
 
     def fresh(self, t: float, s: QuaternionSettings) -> bool:
         return not math.isnan(self.t_fix) and t - self.t_fix <= s.gps_timeout
@@ -439,6 +502,11 @@ class GpsAid:
     def update(self, t: float, speed: float, vn: float, ve: float, vd: float, s: QuaternionSettings) -> None:
         self.t_fix, self.speed = t, speed
         self.velocity = np.array([vn, ve, vd])
+
+    def standing(self, t: float, s: QuaternionSettings) -> bool:
+        """A fresh fix says the vehicle stands: speed within 3 sigma of a zero velocity's noise
+        (:func:`rest_speed`)."""
+        return self.fresh(t, s) and self.speed <= rest_speed(s)
 
 
 # ------------------------------------------------------------------------------------------------
@@ -463,6 +531,7 @@ class CommonState:
     accel_lp: np.ndarray | None = None           # low-passed specific force, current body axes, m/s^2
     f_sum: np.ndarray = field(default_factory=lambda: np.zeros(3))   # integral of f dt since the last GPS fix,
     f_time: float = 0.0                          # current body axes (m/s), and its duration (s)
+    centripetal_lp: float = 0.0                  # low-passed |omega x v| from the gyro and the GPS speed, m/s^2
     innovation_norm: float = 0.0
     mag_innovation: float = 0.0
     mag_r: float = math.nan                      # heading noise density of the last mag sample, rad^2 s
@@ -608,7 +677,7 @@ class QuaternionEstimator(Estimator):
         st.t_gyro = t
         if dt > 0:
             st.dt_gyro = dt
-        st.rest.update_gyro(t, w, dt, s)
+        st.rest.update_gyro(t, w, dt, s, st.b, rest_rate_limit(self.P, s))
         if st.q is None:
             return False
         st.omega_hat = w - st.b
@@ -642,6 +711,19 @@ class QuaternionEstimator(Estimator):
         if st.q is None:
             self._initialize(f)
             return
+        # every sample enters the low-pass: dropping the large ones would bias its mean (a body shaken
+        # along a tilted axis loses more samples on one side than on the other); it runs while GPS fixes
+        # arrive too, so that it is current when an outage begins (KITTI 2011_10_03_drive_0027: a low-pass
+        # left from a turn minutes earlier pitched the attitude by 2 deg at the first missed fix)
+        if st.accel_lp is None or s.accel_filter_time <= 0:
+            st.accel_lp = f
+        else:
+            st.accel_lp = st.accel_lp + min(dt / s.accel_filter_time, 1.0) * (f - st.accel_lp)
+        # the centripetal acceleration the gyro and the last GPS speed give, through the same low-pass
+        # (its direction stays across body x, so its magnitude low-passed is that of the low-passed vector)
+        c = centripetal_magnitude(st.omega_hat, st.gps.speed)
+        a_lp = 1.0 if s.accel_filter_time <= 0 else min(dt / s.accel_filter_time, 1.0)
+        st.centripetal_lp += a_lp * (c - st.centripetal_lp)
         if st.heading_initialized and st.gps.fresh(t, s):
             # with GPS the tilt is updated at each fix from the interval means (_gps_tilt), whose dynamic
             # acceleration the velocity difference gives exactly, not per sample
@@ -649,16 +731,12 @@ class QuaternionEstimator(Estimator):
             st.f_time += dt
             st.accel_gated = False
             return
-        # every sample enters the low-pass: dropping the large ones would bias its mean (a body shaken
-        # along a tilted axis loses more samples on one side than on the other)
-        if st.accel_lp is None or s.accel_filter_time <= 0:
-            st.accel_lp = f
-        else:
-            st.accel_lp = st.accel_lp + min(dt / s.accel_filter_time, 1.0) * (f - st.accel_lp)
         lx, ly, lz = st.accel_lp.tolist()
         ln = math.sqrt(lx * lx + ly * ly + lz * lz)
-        if abs(ln - s.gravity) > s.accel_gate or ln < 1e-9:
-            # a sustained acceleration that the low-pass does not remove: no tilt update
+        if abs(ln - s.gravity) > s.accel_gate or ln < 1e-9 or st.centripetal_lp > s.accel_gate:
+            # a sustained acceleration that the low-pass does not remove: no tilt update. A turn's
+            # centripetal acceleration is perpendicular to gravity, so the magnitude hardly shows it
+            # (4.5 m/s^2 adds 1 m/s^2): in a GPS outage the gyro and the last GPS speed measure it
             st.accel_gated = True
             self.ctx.count("accel.gated")
             return
@@ -667,7 +745,8 @@ class QuaternionEstimator(Estimator):
         h = qm.accel_prediction(st.q)
         c = float(h @ y)
         st.innovation_norm = math.acos(max(-1.0, min(1.0, c)))
-        dx = self.correct("accel", qm.accel_jacobian(st.q), y - h, accel_noise_density(ln, s), dt, "tilt")
+        r = accel_noise_density(ln, s) + centripetal_noise_density(st.centripetal_lp, s)
+        dx = self.correct("accel", qm.accel_jacobian(st.q), y - h, r, dt, "tilt")
         st.q, st.b = qm.apply_correction(st.q, st.b, dx)
 
     def _initialize(self, f: np.ndarray) -> None:
@@ -733,7 +812,7 @@ class QuaternionEstimator(Estimator):
         ln = math.sqrt(float(y @ y))
         if abs(ln - s.gravity) > s.accel_gate or ln < 1e-9:
             st.accel_gated = True
-            self.ctx.count("accel_gated")
+            self.ctx.count("accel.gated")
             return
         y = y / ln
         h = qm.accel_prediction(st.q)
@@ -744,6 +823,7 @@ class QuaternionEstimator(Estimator):
     def _on_gps(self, t: float, g: np.ndarray) -> None:
         st, s = self.st, self.s
         course, speed, vn, ve, vd, valid = g.tolist()
+        st.gps.seen = True
         if valid < 0.5:
             return
         dt = self._interval(t, st.gps.t_fix)
@@ -755,7 +835,7 @@ class QuaternionEstimator(Estimator):
         st.f_time = 0.0
         if st.q is None or speed < s.gps_min_speed or speed <= 0:
             return
-        nu = math.remainder(course - body_x_heading(st.q), 2.0 * math.pi)
+        nu = math.remainder(course - course_prediction(st.q, st.omega_hat, speed, s), 2.0 * math.pi)
         var = course_variance(speed, s)
         st.gps.t_course_used = t
         st.gps.course_r = var * dt
@@ -785,9 +865,14 @@ class QuaternionEstimator(Estimator):
         return self.st.heading_initialized and (t - self.st.gps.t_course_used) <= self.s.gps_timeout
 
     def _at_rest(self, t: float) -> bool:
+        # A vehicle driving straight at a constant speed is as still to the gyro and accelerometer as one
+        # that stands (KITTI 2011_09_29_drive_0071 at 3.7 m/s passed the rest test for seconds, and the
+        # "bias" measured there took the car's yaw rate and collapsed the heading variance): with a GPS,
+        # rest also needs a fresh fix that says the vehicle stands; during an outage it is never at rest.
         st = self.st
-        moving = st.gps.fresh(t, self.s) and st.gps.speed >= self.s.gps_min_speed
-        return st.rest.at_rest(t, self.s) and not moving
+        if st.gps.seen and not st.gps.standing(t, self.s):
+            return False
+        return st.rest.at_rest(t, self.s)
 
     # ---- outputs --------------------------------------------------------------------------------
     def _emit(self, out: dict[str, list], has_mag: bool) -> None:

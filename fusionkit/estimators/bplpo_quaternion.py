@@ -28,6 +28,7 @@ Parameters as ``mekf`` (:data:`fusionkit.estimators._quaternion_common.COMMON_PA
 
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass
 from typing import Any, Mapping
 
@@ -39,6 +40,16 @@ from ._quaternion_common import COMMON_PARAMS, QuaternionEstimator, accel_noise_
 
 CHANNELS = ("accel", "mag", "course", "rest")
 _ONE_ROW = ("mag", "course")
+
+
+def held_measurement_factor(a: float) -> float:
+    """(1 - exp(-a)) / a: the correction of a continuous observer whose heading gain over one measurement
+    interval is a (the fraction of the innovation that one Euler step dt L nu removes), integrated over the
+    interval while the innovation decays as exp(-a t / dt); over the Euler step. A 1 Hz course fix with a
+    heading sigma far above its noise has a >> 1, which the Euler step overshoots by a factor a; 1 for a -> 0."""
+    if a <= 1e-9:
+        return 1.0
+    return -math.expm1(-a) / a
 
 
 @dataclass
@@ -134,6 +145,11 @@ class QuaternionBplpo(QuaternionEstimator):
         if channel not in _ONE_ROW:
             L = L @ M.T                                     # the residual is in body axes too
         dx = (dt_meas * g.Rc / r) * (L @ nu)
+        if channel in _ONE_ROW and nu[0] != 0.0:
+            # a heading fix held over its interval (a 1 Hz course): the continuous correction, integrated
+            # while it removes the innovation it acts on, not one Euler step that can overshoot it
+            d = qm.mag_heading_jacobian(self.st.q)[0, :3]
+            dx = dx * held_measurement_factor(float(d @ dx[:3]) / float(nu[0]))
         if keep is not None:
             dx[:3] = project_correction(dx[:3], self.st.q, keep)
         return dx

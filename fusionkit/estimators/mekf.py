@@ -34,9 +34,10 @@ physical argument in its doc), one set for every motion of a hand-held or body-w
 
 How these defaults compare on the BROAD trials, and against VQF, is measured in
 benchmarks/broad_quaternion.md (with its command, machine and date).
-Vehicles (``gps`` input): ``gps_*`` parameters, and the vehicle values of ``gyro_noise`` and
-``accel_noise`` in configs/kitti.yaml and the paper configs, were chosen by leave-one-drive-out over the
-nine KITTI drives (``benchmarks/loo_sweep.py kitti``, benchmarks/accuracy.md).
+Vehicles (``gps`` input): the vehicle values of ``gyro_noise``, ``accel_noise`` and the ``gps_*``
+parameters in configs/kitti.yaml and the paper configs were chosen by leave-one-drive-out over the
+nine KITTI drives (``benchmarks/loo_sweep.py kitti``, benchmarks/accuracy.md section 5); the defaults
+here stay the handheld ones and the paper's 2 m/s course threshold.
 """
 
 from __future__ import annotations

@@ -41,7 +41,7 @@ _FLOAT_PARAMS = ("gravity", "gyro_noise", "gyro_bias_noise", "gyro_bias_sigma0",
                  "accel_dynamic_time", "accel_gate", "mag_noise", "declination", "mag_disturbance_time",
                  "mag_norm_threshold", "mag_dip_threshold", "mag_ref_time", "mag_current_time", "mag_new_field_time",
                  "mag_new_field_min_rate", "mag_timeout", "gps_min_speed", "gps_velocity_noise", "gps_course_noise",
-                 "gps_timeout", "rest_gyro_threshold", "rest_max_rate", "rest_accel_threshold", "rest_filter_time",
+                 "gps_lever_arm", "gps_timeout", "rest_gyro_threshold", "rest_max_rate", "rest_accel_threshold", "rest_filter_time",
                  "rest_min_time", "rest_gyro_noise")
 
 _d, _i, _l = ctypes.c_double, ctypes.c_int, ctypes.c_long
@@ -63,7 +63,8 @@ class FkqMagReference(ctypes.Structure):
 
 
 class FkqGpsAid(ctypes.Structure):
-    _fields_ = [("t_fix", _d), ("speed", _d), ("velocity", _d * 3), ("t_course_used", _d), ("course_r", _d)]
+    _fields_ = [("t_fix", _d), ("speed", _d), ("velocity", _d * 3), ("t_course_used", _d), ("course_r", _d),
+                ("seen", _i)]
 
 
 class FkqGain(ctypes.Structure):
@@ -77,7 +78,7 @@ class FkqState(ctypes.Structure):
                 ("f_sum", _d * 3), ("f_time", _d), ("innovation_norm", _d), ("mag_innovation", _d), ("mag_r", _d),
                 ("rest", FkqRest), ("mag", FkqMagReference), ("gps", FkqGpsAid), ("P", _d * 36),
                 ("active", _i), ("gains", _i), ("gain", FkqGain * 4), ("steps", _l), ("horizon", _d),
-                ("refreshes", _l)]
+                ("refreshes", _l), ("centripetal_lp", _d)]
 
 
 class FkqStream(ctypes.Structure):

@@ -1,0 +1,188 @@
+"""One test per cause found on the KITTI drives (benchmarks/accuracy.md section 5), each on a synthetic
+input built so that the code before the fix fails it; plus the new pure functions against independent
+values. Both estimators and both backends where the path is shared."""
+
+import math
+
+import numpy as np
+import pytest
+from scipy.integrate import solve_ivp
+
+from fusionkit.estimators._quaternion_common import (
+    QuaternionSettings, body_x_heading, centripetal_magnitude, course_prediction, default_params,
+    rest_rate_limit, rest_speed)
+from fusionkit.estimators.bplpo_quaternion import QuaternionBplpo, held_measurement_factor
+from fusionkit.estimators.mekf import Mekf
+from fusionkit.math import rotations as rot
+from fusionkit.native.quaternion import quaternion_available
+from fusionkit.node import NodeContext
+from fusionkit.records import ACCEL, GPS, GYRO, Chunk
+from fusionkit.units import STANDARD_GRAVITY
+
+G = STANDARD_GRAVITY
+RATE = 10.0
+BACKENDS = ["numpy"] + (["c"] if quaternion_available() else [])
+
+
+def _params(cls, backend, **kw):
+    return default_params(cls) | {"gyro_bias_sigma0": math.radians(3.0), "backend": backend} | kw
+
+
+def _run(cls, backend, gyro, accel, t_gps, gps, **kw):
+    t = np.arange(len(gyro)) / RATE
+    node = cls(_params(cls, backend, **kw), NodeContext(cls.name))
+    outs = []
+    for t_end in np.arange(1.0, t[-1] + 2.0, 1.0):
+        a, b = np.searchsorted(t, [t_end - 1.0, t_end])
+        c, d = np.searchsorted(t_gps, [t_end - 1.0, t_end])
+        outs.append(node.process({"gyro": Chunk(GYRO, t[a:b], gyro[a:b]), "accel": Chunk(ACCEL, t[a:b], accel[a:b]),
+                                  "gps": Chunk(GPS, t_gps[c:d], gps[c:d])}, float(t_end)))
+    return node, {k: Chunk.concat([o[k] for o in outs if len(o[k])]) for k in outs[0]}
+
+
+def _gps_rows(t_gps, speed, course=0.0, valid=1.0):
+    n = len(t_gps)
+    speed = np.broadcast_to(np.asarray(speed, float), (n,))
+    return np.column_stack([np.full(n, course), speed, speed * math.cos(course), speed * math.sin(course),
+                            np.zeros(n), np.full(n, valid)])
+
+
+@pytest.mark.parametrize("backend", BACKENDS)
+@pytest.mark.parametrize("cls", [Mekf, QuaternionBplpo])
+def test_a_car_driving_straight_in_an_outage_is_not_at_rest(cls, backend):
+    # KITTI 2011_09_29_drive_0071: at a constant 3.7 m/s with the GPS velocity lost, the gyro and the
+    # accelerometer were as quiet as at a standstill; the old test took it for rest (the GPS only vetoed
+    # rest while a fresh fix said >= gps_min_speed) and the "bias" measured there took the yaw rate
+    rng = np.random.default_rng(1)
+    n = int(40 * RATE)
+    bias = np.radians([0.5, -0.3, 1.0])
+    gyro = bias + 1e-4 * rng.standard_normal((n, 3))
+    accel = np.array([0.0, 0.0, -G]) + 0.01 * rng.standard_normal((n, 3))
+    t_gps = np.arange(0.0, 40.0, 1.0)
+    gps = _gps_rows(t_gps, 3.7)
+    gps[t_gps >= 10.0, 5] = 0.0                       # no velocity solution after 10 s (records still arrive)
+    _, out = _run(cls, backend, gyro, accel, t_gps, gps)
+    assert out["status"].col("rest").max() == 0.0
+
+
+@pytest.mark.parametrize("backend", BACKENDS)
+def test_a_standing_car_with_a_large_bias_is_at_rest_and_learns_it(backend):
+    # a standing car (fixes at 0.1 m/s) whose gyro reads a 4 deg/s turn-on bias, above rest_max_rate (2 deg/s):
+    # the rest test compares the low-passed rate minus the bias estimate with rest_max_rate + 3 sigma of
+    # the bias (3 deg/s prior), so the first standstill measures the bias; the old test (|low-pass| <
+    # rest_max_rate) never saw rest there
+    rng = np.random.default_rng(2)
+    n = int(30 * RATE)
+    bias = np.radians([3.0, -2.0, 2.5])               # 4.4 deg/s
+    gyro = bias + 1e-3 * rng.standard_normal((n, 3))
+    accel = np.array([0.0, 0.0, -G]) + 0.01 * rng.standard_normal((n, 3))
+    t_gps = np.arange(0.0, 30.0, 1.0)
+    _, out = _run(Mekf, backend, gyro, accel, t_gps, _gps_rows(t_gps, 0.1))
+    st = out["status"]
+    assert st.col("rest")[st.t > 10.0].min() == 1.0
+    b = out["bias"].cols("bx", "by", "bz")[-1]
+    assert np.all(np.abs(np.degrees(b - bias)) < 0.05)
+
+
+@pytest.mark.parametrize("backend", BACKENDS)
+def test_a_turn_in_an_outage_does_not_tilt_the_attitude(backend):
+    # KITTI 2011_10_03_drive_0042: a 20 deg/s turn at 14 m/s (4.9 m/s^2 centripetal) with the GPS velocity
+    # lost. The centripetal acceleration is perpendicular to gravity: the low-passed specific force's
+    # magnitude grows by only 1.2 m/s^2, under accel_gate, and the old per-sample tilt update leaned
+    # the attitude into the turn; the gyro and the last GPS speed measure it, and gate the update
+    rng = np.random.default_rng(3)
+    v, w = 14.0, math.radians(20.0)
+    n = int(60 * RATE)
+    t = np.arange(n) / RATE
+    turning = (t >= 30.0) & (t < 45.0)
+    rate = np.where(turning, w, 0.0)
+    gyro = np.column_stack([np.zeros(n), np.zeros(n), rate]) + 1e-4 * rng.standard_normal((n, 3))
+    # a level car, no roll: specific force = centripetal (to the right in FRD for a right turn) - gravity
+    accel = np.column_stack([np.zeros(n), v * rate, np.full(n, -G)]) + 0.01 * rng.standard_normal((n, 3))
+    t_gps = np.arange(0.0, 60.0, 1.0)
+    heading = np.cumsum(rate) / RATE
+    gps = _gps_rows(t_gps, v)
+    gps[:, 0] = np.remainder(heading[(t_gps * RATE).astype(int)], 2 * math.pi)
+    gps[:, 2], gps[:, 3] = v * np.cos(gps[:, 0]), v * np.sin(gps[:, 0])
+    gps[t_gps >= 25.0, 5] = 0.0                       # outage from 25 s, through the turn
+    _, out = _run(Mekf, backend, gyro, accel, t_gps, gps, gyro_bias_sigma0=math.radians(0.1))
+    a = out["attitude"]
+    roll = np.degrees(a.col("roll"))
+    # today's code: 1.4 deg, from the low-pass's tail after the turn (under the gate, down-weighted by
+    # centripetal_noise_density); before the fix: the attitude leaned into the turn by 20 deg and more
+    assert np.abs(roll[(a.t > 25.0) & (a.t < 60.0)]).max() < 2.0
+    st = out["status"]
+    assert st.col("accel_gated")[(st.t > 31.0) & (st.t < 44.0)].min() == 1.0
+
+
+def test_the_accelerometer_low_pass_is_current_when_an_outage_begins():
+    # KITTI 2011_10_03_drive_0027: while fixes arrived the low-pass was frozen, and the first per-sample
+    # update of an outage used the specific force of a turn minutes earlier. Here: 10 s of a 2 m/s^2
+    # lateral acceleration without GPS, then 20 s with fixes on a level straight road
+    n = int(31 * RATE)
+    t = np.arange(n) / RATE
+    gyro = np.zeros((n, 3))
+    accel = np.tile([0.0, 0.0, -G], (n, 1))
+    accel[t < 10.0, 1] = 2.0
+    t_gps = np.arange(10.0, 31.0, 1.0)
+    node, _ = _run(Mekf, "numpy", gyro, accel, t_gps, _gps_rows(t_gps, 5.0))
+    # 20 s are ten time constants: what is left is the lag of a low-pass turned at the bias error's rate
+    assert abs(node.st.accel_lp[1]) < 0.05
+
+
+def test_a_course_fix_never_overshoots_in_bplpo():
+    # bplpo applied its continuous gain as one Euler step over the 1 s fix interval: with a heading sigma
+    # far above the course noise the step removed Sigma / var times the innovation (KITTI 0071 after 40 s
+    # without a usable fix: 5 deg sigma against 3 deg noise, a gain of 3: the error came back reversed and
+    # larger). Integrated over the interval, the fraction removed is 1 - exp(-a) < 1
+    p = _params(QuaternionBplpo, "numpy")
+    node = QuaternionBplpo(p, NodeContext("b"))
+    st = node.st
+    st.q = rot.euler_to_quat(0.0, 0.0, 0.3)
+    st.heading_initialized = True
+    st.dt_gyro = 0.1
+    node.P = np.diag([1e-4, 1e-4, math.radians(20.0) ** 2, 1e-6, 1e-6, 1e-6])
+    var = math.radians(1.0) ** 2
+    st.gps.course_r = var * 1.0
+    d = np.array([0.0, 0.0, 1.0])                      # NED down in body axes, level
+    nu = 0.1
+    dx = node.correct("course", np.hstack([d, np.zeros(3)])[None, :], np.array([nu]), var * 1.0, 1.0, "down")
+    frac = float(d @ dx[:3]) / nu
+    assert 0.5 < frac < 1.0
+
+
+def test_held_measurement_factor_integrates_the_continuous_correction():
+    # x' = -(a / T) x over one interval T from x(0) = 1 (the innovation the correction acts on): the part
+    # removed is 1 - x(T); the Euler step removes a: the factor is their ratio
+    for a in (1e-6, 0.1, 1.0, 3.0, 25.0):
+        sol = solve_ivp(lambda _t, x, a=a: -a * x, (0.0, 1.0), [1.0], rtol=1e-10, atol=1e-12)
+        assert held_measurement_factor(a) == pytest.approx((1.0 - sol.y[0, -1]) / a, rel=1e-6)
+
+
+def test_course_prediction_adds_the_sideslip_of_the_measured_point():
+    # independent: the NED velocity of a point l ahead of the rear axle of a car at heading psi, speed v,
+    # turning at r about NED down, is R (v e_x + omega x l e_x); its course is atan2(east, north)
+    s = QuaternionSettings.from_params(default_params(Mekf) | {"gps_lever_arm": -0.7})
+    for roll, pitch, psi, r, v in ((0.0, 0.0, 0.4, 0.3, 2.0), (0.05, -0.03, -2.0, -0.5, 1.0), (0.1, 0.2, 3.0, 0.0, 9.0)):
+        q = rot.euler_to_quat(roll, pitch, psi)
+        R = rot.quat_to_matrix(q)
+        omega_body = R.T @ np.array([0.0, 0.0, r])      # a pure heading rate, in body axes
+        vel = R @ (np.array([v, 0.0, 0.0]) + np.cross(omega_body, [-0.7, 0.0, 0.0]))
+        # on a tilted body the point's forward speed is v; the course's ground projection:
+        want = math.atan2(vel[1], vel[0])
+        got = course_prediction(q, omega_body, math.hypot(vel[0], vel[1]), s)
+        assert math.remainder(got - want, 2 * math.pi) == pytest.approx(0.0, abs=3e-3 if roll or pitch else 1e-12)
+    assert course_prediction(q, np.zeros(3), 5.0, s) == pytest.approx(body_x_heading(q))
+
+
+def test_centripetal_magnitude_and_rest_thresholds():
+    rng = np.random.default_rng(4)
+    for _ in range(5):
+        w, v = rng.standard_normal(3), abs(rng.standard_normal()) * 10
+        assert centripetal_magnitude(w, v) == pytest.approx(np.linalg.norm(np.cross(w, [v, 0.0, 0.0])))
+    s = QuaternionSettings.from_params(default_params(Mekf))
+    # Rayleigh: P(speed > 3 sigma) = exp(-4.5) for a standing receiver
+    speeds = np.hypot(*(s.gps_velocity_noise * rng.standard_normal((2, 200000))))
+    assert np.mean(speeds > rest_speed(s)) == pytest.approx(math.exp(-4.5), rel=0.1)
+    P = np.diag([0.0] * 3 + [1e-6, 4e-6, 2.5e-5])
+    assert rest_rate_limit(P, s) == pytest.approx(s.rest_max_rate + 3.0 * 5e-3)
