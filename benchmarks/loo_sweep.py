@@ -69,10 +69,21 @@ GRIDS = {
         "accel_noise": (0.5, 1.0, 2.0),
         # sideslip and mounting misalignment: 1 to 3 deg
         "gps_course_noise": (1.0 * _DEG, 3.0 * _DEG),
+        # the slowest course used: 5 sigma of the velocity noise (its course noise sigma_v / v is then 11 deg,
+        # still a linear update; below, a standing receiver's noise speed, 3 sigma = 0.3 m/s, makes it
+        # random), or the paper's 2 m/s
+        "gps_min_speed": (0.5, 2.0),
+        # where the measured velocity's point sits along body x from the rear axle (the non-skidding
+        # point): over it, or half a metre behind it (a roof-mounted receiver or INS)
+        "gps_lever_arm": (0.0, -0.5),
     },
 }
-# not swept: the datasheet figure of Table 1 (turn-on bias, 1 sigma) is the bias prior for the KITTI runs
-KITTI_FIXED = {"gyro_bias_sigma0": 3.0 * _DEG}
+# not swept: the datasheet figure of Table 1 (turn-on bias, 1 sigma) is the bias prior for the KITTI runs;
+# a standing car has no hand tremor, so a gyro sample at rest stays within 0.5 deg/s of its low-pass
+# (4.5 sigma of Table 1's white noise at 10 Hz, 0.05 deg/s/sqrt(Hz) * sqrt(5 Hz) = 0.11 deg/s), and a car
+# that pulls away into a turn leaves rest within a few samples (with VQF's handheld 2 deg/s it stayed at
+# "rest" for 0.6 s and took the turn's first degrees for bias, KITTI 2011_09_30_drive_0027)
+KITTI_FIXED = {"gyro_bias_sigma0": 3.0 * _DEG, "rest_gyro_threshold": 0.5 * _DEG}
 
 
 def grid_points(pool: str) -> list[dict]:
@@ -141,11 +152,13 @@ def score_broad(name: str, est: str, point: dict) -> dict:
 
 
 @functools.lru_cache(maxsize=4)
-def _kitti_streams(name: str, seed: int):
+def _kitti_streams(name: str, seed: int, accel_bias: bool = True):
     from fusionkit.node import NodeContext
     from fusionkit.sources.kitti import KittiOxtsSource
     params = {p.name: p.default for p in KittiOxtsSource.params} | {
         "path": str(DATA / "kitti" / name), "inject_errors": True, "gps_rate": 1.0, "seed": seed}
+    if not accel_bias:
+        params["accel_turn_on_bias"] = 0.0
     src = KittiOxtsSource(params, NodeContext("car"))
     return {k: src.stream(k) for k in ("gyro", "accel", "gps", "reference")}
 
@@ -155,8 +168,10 @@ def score_kitti(name: str, est: str, point: dict, seed: int) -> dict:
     from fusionkit.math.rotations import quat_to_euler
     from fusionkit.node import NodeContext
     from tests.estimators.quaternion_sim import errors_deg
-    cls, base = _classes()[est]
-    st = _kitti_streams(name, seed)
+    # "mekf_no_accel_bias": mekf on the same drive and seed without the accelerometer's turn-on bias
+    # (every other error and the GPS noise drawn alike): what the unestimated bias costs
+    cls, base = _classes()[est.replace("_no_accel_bias", "")]
+    st = _kitti_streams(name, seed, not est.endswith("_no_accel_bias"))
     params = {p.name: p.default for p in cls.params} | base | KITTI_FIXED | point
     node = cls(params, NodeContext(est))
     t0 = time.process_time()
@@ -371,11 +386,14 @@ def kitti_report(args, cache: Cache, members, points, started) -> list[str]:
         "3 deg/s 1 sigma included, white noise, bias instability; accelerometer noise and turn-on bias 0.02 g), a "
         f"1 Hz GPS (0.1 m/s velocity noise), error seeds {', '.join(map(str, KITTI_SEEDS))}. mekf and bplpo "
         "`model: quaternion` take the raw gyro (no bias window), the accelerometer and the `gps` record (course as "
-        "heading aid above 2 m/s, GPS dynamic acceleration); no magnetometer. The gyro bias is estimated online "
-        "(prior 3 deg/s, the datasheet figure); **the accelerometer bias is not estimated**, so the roll and pitch "
-        "means carry it (0.02 g is 1.15 deg at 1 sigma) and the targets are on the SDs. Errors against the OXTS "
-        "attitude after the first 60 s (heading RMSE; roll and pitch: mean and SD of the Euler error), mean over "
-        "the seeds.",
+        "heading aid above `gps_min_speed`, GPS dynamic acceleration); no magnetometer. The gyro bias is estimated "
+        "online (prior 3 deg/s, the datasheet figure; rest only while a fix says the car stands, gyro within "
+        "0.5 deg/s of its low-pass); **the accelerometer bias is not estimated**, so the roll and pitch means carry "
+        "it (0.02 g is 1.15 deg at 1 sigma) and the targets are on the SDs. Errors against the OXTS attitude after "
+        "the first 60 s (heading RMSE; roll and pitch: mean and SD of the Euler error), mean over the seeds. The "
+        "last two columns: mekf at the same point on the same drive and seeds with every error but the "
+        "accelerometer's turn-on bias (what that bias costs: a body-fixed tilt error that a turn carries into the "
+        "navigation frame, and the tilt aid removes only over its time constant).",
         "",
         "**Out of sample (leave one drive out):** each drive's parameters were chosen as the grid point with the "
         "lowest mean of heading RMSE + roll SD + pitch SD of mekf over the *other* drives. "
@@ -383,29 +401,34 @@ def kitti_report(args, cache: Cache, members, points, started) -> list[str]:
         "scored drives, and is shown over its whole length.",
         "",
         "| drive | window | mekf heading RMSE | mekf roll mean / SD | mekf pitch mean / SD | bplpo-q heading RMSE | "
-        "bplpo-q roll SD / pitch SD | chosen without it |",
-        "|---|---|---|---|---|---|---|---|",
+        "bplpo-q roll SD / pitch SD | chosen without it | mekf, no accel bias: heading | roll SD / pitch SD |",
+        "|---|---|---|---|---|---|---|---|---|---|",
     ]
-    agg = {"mekf": [], "bplpo_quaternion": []}
+    agg = {"mekf": [], "bplpo_quaternion": [], "mekf_no_accel_bias": []}
     for m in members:
         p = chosen[m]
         tag = "60" if m in scored else "all"
         rm = [r[tag] for r in runs(m, "mekf", p)]
         rb = [r[tag] for r in runs(m, "bplpo_quaternion", p)]
+        rn = [r[tag] for r in runs(m, "mekf_no_accel_bias", p)]
         a = {k: float(np.mean([r[k] for r in rm])) for k in rm[0]}
         b = {k: float(np.mean([r[k] for r in rb])) for k in rb[0]}
+        c = {k: float(np.mean([r[k] for r in rn])) for k in rn[0]}
         if m in scored:
             agg["mekf"].append(a)
             agg["bplpo_quaternion"].append(b)
+            agg["mekf_no_accel_bias"].append(c)
         lines.append(f"| {m.replace('_oxts', '')} | {'60 s:' if tag == '60' else 'whole'} | {a['heading_rmse']:.2f} | "
                      f"{a['roll_mean']:+.2f} / {a['roll_sd']:.2f} | {a['pitch_mean']:+.2f} / {a['pitch_sd']:.2f} | "
-                     f"{b['heading_rmse']:.2f} | {b['roll_sd']:.2f} / {b['pitch_sd']:.2f} | `{key_of(p)}` |")
+                     f"{b['heading_rmse']:.2f} | {b['roll_sd']:.2f} / {b['pitch_sd']:.2f} | `{key_of(p)}` | "
+                     f"{c['heading_rmse']:.2f} | {c['roll_sd']:.2f} / {c['pitch_sd']:.2f} |")
     for e in agg:
         agg[e] = {k: float(np.mean([r[k] for r in agg[e]])) for k in agg[e][0]}
-    a, b = agg["mekf"], agg["bplpo_quaternion"]
+    a, b, c = agg["mekf"], agg["bplpo_quaternion"], agg["mekf_no_accel_bias"]
     lines.append(f"| **mean of the {len(scored)} scored drives** | 60 s: | **{a['heading_rmse']:.2f}** | "
                  f"{a['roll_mean']:+.2f} / **{a['roll_sd']:.2f}** | {a['pitch_mean']:+.2f} / **{a['pitch_sd']:.2f}** | "
-                 f"**{b['heading_rmse']:.2f}** | **{b['roll_sd']:.2f} / {b['pitch_sd']:.2f}** | |")
+                 f"**{b['heading_rmse']:.2f}** | **{b['roll_sd']:.2f} / {b['pitch_sd']:.2f}** | | "
+                 f"{c['heading_rmse']:.2f} | {c['roll_sd']:.2f} / {c['pitch_sd']:.2f} |")
     worst_h = max(float(np.mean([r["60"]["heading_rmse"] for r in runs(m, "mekf", chosen[m])])) for m in scored)
     worst_sd = max(max(float(np.mean([r["60"]["roll_sd"] for r in runs(m, "mekf", chosen[m])])),
                        float(np.mean([r["60"]["pitch_sd"] for r in runs(m, "mekf", chosen[m])]))) for m in scored)
@@ -445,7 +468,8 @@ def main(argv=None) -> int:
         tasks += [("broad", m, "mekf", p, 0) for p in points for m in members]
     else:
         members = kitti_members()
-        tasks = [("kitti", m, "mekf", p, s) for p in points for m in members for s in KITTI_SEEDS]
+        # drive and seed outermost: each worker loads a drive once (_kitti_streams' cache), not once per point
+        tasks = [("kitti", m, "mekf", p, s) for m in members for s in KITTI_SEEDS for p in points]
     if not args.report_only:
         run_all(args.pool, tasks, cache, args.workers)
         # bplpo quaternion at each fold's chosen point (and at the in-sample point)
@@ -458,7 +482,8 @@ def main(argv=None) -> int:
             scored = [m for m in members if "60" in cache.get(m, "mekf", points[0], KITTI_SEEDS[0])]
             chosen = loo(scored, points, sc)
             everywhere = min(points, key=lambda p: np.mean([sc(m, p) for m in scored]))
-            tasks = [("kitti", m, "bplpo_quaternion", chosen.get(m, everywhere), s) for m in members for s in KITTI_SEEDS]
+            tasks = [("kitti", m, est, chosen.get(m, everywhere), s) for m in members for s in KITTI_SEEDS
+                     for est in ("bplpo_quaternion", "mekf_no_accel_bias")]
         run_all(args.pool, tasks, cache, args.workers)
     if args.pool == "broad":
         (ROOT / "benchmarks" / "broad_quaternion.md").write_text("\n".join(broad_report(args, cache, members, points, started)) + "\n")
