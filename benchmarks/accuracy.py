@@ -217,33 +217,18 @@ def sim_section(out: Path, seeds: str, workers: int, resume: bool) -> tuple[list
 # ---------------------------------------------------------------------------------------------- KITTI
 
 
-def kitti_bias_window() -> float:
-    import yaml
-    g = yaml.safe_load((CONFIGS / "kitti.yaml").read_text())
-    end = g["nodes"]["gyro_cal"]["params"]["window_end"]
-    return float(str(end).split()[0])  # written "20 s" in the config
-
-
-def kitti_contamination(drives: Sequence[Path], window: float) -> list[str]:
-    """The mean true (OXTS) body rate over the bias window: what the window's mean adds to the bias estimate."""
+def kitti_contamination(drives: Sequence[Path]) -> list[str]:
+    """Each drive's standstills (OXTS speed < 0.1 m/s): where gyro_cal (mode detect) can measure the bias."""
     from fusionkit.sources.kitti import columns, read_oxts
 
-    rows = ["| drive | duration (s) | standstills (speed < 0.1 m/s) | mean true rate x, y, z over the bias window (deg/s) |",
-            "|---|---:|---|---|"]
+    rows = ["| drive | duration (s) | standstills (speed < 0.1 m/s) |", "|---|---:|---|"]
     for d in drives:
         t, v = read_oxts(d)
         speed = np.hypot(columns(v, "vn")[:, 0], columns(v, "ve")[:, 0])
         still = speed < 0.1
         edges = np.flatnonzero(np.diff(np.r_[0, still.astype(int), 0]))
         spans = [f"{t[a]:.1f} to {t[b - 1]:.1f} s" for a, b in zip(edges[::2], edges[1::2])]
-        w = columns(v, "wx", "wy", "wz")
-        # OXTS body FLU -> FRD: y and z change sign
-        w = w * np.array([1.0, -1.0, -1.0])
-        sel = (t - t[0]) < window
-        mr = np.degrees(w[sel].mean(axis=0))
-        rows.append(f"| {d.name} | {t[-1] - t[0]:.1f} | {', '.join(spans) or 'none'} | "
-                    + ", ".join(f2(x) for x in mr) + (f" (whole drive, {t[-1] - t[0]:.1f} s)" if t[-1] - t[0] < window else "")
-                    + " |")
+        rows.append(f"| {d.name} | {t[-1] - t[0]:.1f} | {', '.join(spans) or 'none'} |")
     return rows
 
 
@@ -251,17 +236,17 @@ def kitti_section(out: Path, seeds: str, workers: int, resume: bool) -> tuple[li
     from fusionkit.batch import RunSpec, parse_seeds, run_batch
 
     drives = sorted(p for p in (DATA / "kitti").glob("*_oxts") if p.is_dir())
-    window = kitti_bias_window()
+    window = 60.0   # the quaternion filters' target window (benchmarks/accuracy.md section 5)
     # plan_inputs (--inputs) keeps only files, and a KITTI drive is a folder: the specs are built here,
     # one per (drive, seed), with the same overrides --input-param car.path / --seed-param car.seed make
     specs = [RunSpec(f"{d.name[:21]}-seed-{s}", (f"car.path={d}", f"car.seed={s}"), f"{d.name} seed {s}")
              for d in drives for s in parse_seeds(seeds)]
-    # A comparison that isolates the bias window's share of the error: no turn-on bias injected (as if a
-    # stationary alignment like the paper's had removed it exactly) and the bias window moved past the
-    # end of every drive, so gyro_cal passes the gyro unchanged (it would otherwise subtract the window's
-    # mean true rate). Same seeds, so the noise and the bias drift are the same draws.
+    # A comparison that isolates what the missing standstill costs the Euler pair: no turn-on bias injected
+    # (as if a stationary alignment like the paper's had removed it exactly) and gyro_cal given a window past
+    # the end of every drive, so it passes the gyro unchanged. Same seeds, so the noise and the bias drift
+    # are the same draws.
     specs += [RunSpec(f"{d.name[:21]}-nobias-seed-{s}",
-                      (f"car.path={d}", f"car.seed={s}", "car.gyro_turn_on_bias=0",
+                      (f"car.path={d}", f"car.seed={s}", "car.gyro_turn_on_bias=0", "gyro_cal.mode=given",
                        "gyro_cal.window_start=100000", "gyro_cal.window_end=100001"), f"{d.name} seed {s}, no turn-on bias")
               for d in drives for s in parse_seeds(seeds)]
     t0 = time.perf_counter()
@@ -278,14 +263,15 @@ def kitti_section(out: Path, seeds: str, workers: int, resume: bool) -> tuple[li
              "Reference: the OXTS RTK-aided attitude (same unit as the rates: not independent). "
              "Heading aid: GPS course only (no magnetometer). Mean over seeds ± SD across seeds of each "
              "run's MV and SD, deg.", "",
-             f"Gyro bias: no drive starts at rest, so `gyro_cal` averages the first {window:g} s of driving. "
-             "That estimate is off by the mean true rate over the window (measured here from the OXTS rates, "
-             "body FRD), against a turn-on bias drawn with 1-sigma 3 deg/s per axis:", ""]
+             "Gyro bias: no drive starts at rest; the Euler pair (no bias state) gets its bias from `gyro_cal` "
+             "in mode detect, the mean rate over the first GPS-confirmed standstill, and runs on the raw gyro "
+             "(turn-on bias drawn with 1-sigma 3 deg/s per axis) until one, or throughout on a drive without "
+             "one. The drives' standstills (OXTS speed):", ""]
     tail = ["Rows marked \"no turn-on bias, no bias window\" rerun the same seeds with the source's "
-            "`gyro_turn_on_bias` set to 0 and the bias window moved past the drive's end (gyro passed "
-            "unchanged): the errors the filters make when only the noise and the 0.01 deg/s bias drift remain, "
-            "i.e. what the missing standstill costs.", ""]
-    lines += kitti_contamination(drives, window) + [""]
+            "`gyro_turn_on_bias` set to 0 and gyro_cal passing the gyro unchanged: the errors the filters make "
+            "when only the noise and the 0.01 deg/s bias drift remain, i.e. what the missing standstill costs. "
+            "The GPS-aided quaternion filters of the same config (bias estimated online) are in section 5.", ""]
+    lines += kitti_contamination(drives) + [""]
     summary: dict[str, Any] = {"wall_s": wall}
     for win in ("0:", f"{window:g}:"):
         lines += [f"### Window `{win}` s", "",

@@ -7,20 +7,20 @@
 # reference is the OXTS RTK-aided attitude, which comes from the same unit as the rates: not
 # independent truth. KITTI has no magnetometer: GPS course is the only heading aid.
 #
-# Gyro bias. The paper removes the turn-on bias over a 55 s stationary alignment. None of the three
-# drives here starts at rest (the car is already moving in the first sample of each; only
-# 2011_10_03_drive_0027 stands still, for about 1 s, near 56 s), so no standstill window exists.
-# Without a bias estimate the Euler filters (no bias state) face the full 3 deg/s bias, which their slow
-# tilt aid (q = 0.0011 rad^2/s^2 against R = 0.9 rad^2) turns into tens of degrees of roll and pitch
-# error. So the bias is the mean measured rate over a short window while driving: 0 to 20 s. That
-# estimate is contaminated by the mean true rate over the window (angle change / 20 s): small on roll
-# and pitch, whose angles stay within a few degrees of level on a road, and as large as a turn made in
-# the window allows on yaw. benchmarks/accuracy.py measures that contamination per drive from the
-# OXTS rates. 20 s is a compromise between that 1/T contamination and leaving most of the drive after
-# the window; the shortest drive (2011_09_26_drive_0001, 11 s) ends inside it, so there the bias is
-# the running mean over the whole drive. That window is the Euler pair's (no bias state); the
-# quaternion filters below take the raw gyro and estimate the bias online, and use the GPS velocity
-# for the dynamic acceleration themselves (no centripetal node).
+# Gyro bias. The paper removes the turn-on bias over a 55 s stationary alignment. None of the nine drives
+# here starts at rest (the car is already moving in the first sample of each), so no such window exists.
+# The quaternion filters (mekf_gps, bplpo_q_gps) need none: the bias is a state, estimated online from
+# gravity and the course while the car drives, and measured at every standstill a GPS fix confirms.
+# The paper's Euler pair (bplpo, ekf) has no bias state: it needs the bias from a standstill, so
+# gyro_cal detects one (gyro and accelerometer spread over 1 s, GPS speed at most 0.5 m/s) and freezes
+# the mean rate there. It finds one on 2011_09_26_drive_0101, 2011_09_29_drive_0071, 2011_09_30_drive_0027
+# and 0034; none on 2011_09_26_drive_0001, 2011_09_30_drive_0020, 0033 (below), 2011_10_03_drive_0027 (its
+# stop lasts about 1 s, the length of the detection window) and 0042 (seed 1, 2026-12-16). Until the first standstill, and on
+# a drive without one, the Euler pair runs on the raw gyro with the full turn-on bias (3 deg/s 1 sigma),
+# which its slow tilt aid turns into tens of degrees of roll and pitch error, and the gyro_bias
+# calibrator warns "no gyro bias was estimated". A fixed window while driving (the former
+# 0 to 20 s) took the turns made in it for bias (4.5 to 6 deg/s on yaw) and is now refused by the
+# calibrator's motion check. Use the quaternion filters on such drives.
 name: kitti
 chunk: 1 s
 nodes:
@@ -32,9 +32,10 @@ nodes:
       gps_rate: 1 Hz           # the paper's Garmin 35 GPS rate
       seed: 1
   gyro_cal:
+    # the Euler pair's bias: the first GPS-confirmed standstill (module docstring of gyro_bias)
     plugin: gyro_bias
-    inputs: {gyro: car.gyro, accel: car.accel}
-    params: {mode: given, window_start: 0 s, window_end: 20 s}
+    inputs: {gyro: car.gyro, accel: car.accel, gps: car.gps}
+    params: {mode: detect, detect_window: 1 s, max_speed: 0.5 m/s}
   accel_cal:
     # a car's lateral acceleration in turns (omega x v, with v along the body x axis of a car that
     # does not skid) would otherwise read as roll; the longitudinal dv/dt is left in, as in the paper
@@ -55,21 +56,32 @@ nodes:
     inputs: *aided
   mekf_gps:
     # The GPS-aided quaternion filter: the raw gyro (no bias window: the gyro bias is a state, estimated
-    # online while driving, observable through gravity and the course as the car turns; prior 3 deg/s,
-    # the Table 1 turn-on bias), the raw accelerometer (one gravity update per GPS fix: the interval's
-    # mean specific force minus the mean acceleration delta v / T from two fixes, which holds the
-    # along-track, centripetal and vertical parts), the GPS course as heading aid above 2 m/s (noise from
-    # the speed), no magnetometer. Vehicle parameters chosen by leave-one-drive-out cross-validation over
-    # the nine drives in ../shared/data/kitti (benchmarks/loo_sweep.py kitti); the out-of-sample figures
-    # are in benchmarks/accuracy.md. The accelerometer bias is not estimated.
+    # online while driving, observable through gravity and the course as the car turns, and measured at
+    # each standstill a GPS fix confirms; prior 3 deg/s, the Table 1 turn-on bias), the raw accelerometer
+    # (one gravity update per GPS fix: the interval's mean specific force minus the mean acceleration
+    # delta v / T from two fixes, which holds the along-track, centripetal and vertical parts; in an
+    # outage the turn's centripetal acceleration, gyro rate times the last speed, gates the per-sample
+    # update), the GPS course as heading aid, no magnetometer. The accelerometer bias is not estimated.
+    # Parameters: rest_gyro_threshold 0.5 deg/s, 4.5 sigma of Table 1's gyro white noise at 10 Hz (a
+    # standing car has no hand tremor, and one that pulls away into a turn leaves rest at once); the rest
+    # chosen by leave-one-drive-out cross-validation over the nine drives in ../shared/data/kitti
+    # (benchmarks/loo_sweep.py kitti; the out-of-sample figures are in benchmarks/accuracy.md section 5),
+    # the point 7 of the 8 folds chose: gyro_noise 0.015 rad/s/sqrt(Hz) with accel_noise 0.5 (a tilt time
+    # constant of (0.5 / g) / 0.015 = 3.4 s, which follows the body-fixed tilt error of the accelerometer
+    # bias back after each turn), gps_course_noise 3 deg (sideslip and mounting, the upper end of 1 to 3
+    # deg), gps_min_speed 0.5 m/s (5 sigma of the 0.1 m/s velocity noise: the course's own noise, 0.1 / v,
+    # is in its variance, so slow fixes count, weakly), gps_lever_arm -0.5 m (the measured velocity's point
+    # half a metre behind the rear axle: its course leads the heading by r * 0.5 / v in turns).
     plugin: mekf
     inputs: &gps_aided {gyro: car.gyro, accel: car.accel, gps: car.gps}
-    params: {gyro_bias_sigma0: 3 deg/s, gyro_noise: 0.003, accel_noise: 1.0, gps_course_noise: 1 deg}
+    params: {gyro_bias_sigma0: 3 deg/s, rest_gyro_threshold: 0.5 deg/s, gyro_noise: 0.015,
+                         accel_noise: 0.5, gps_course_noise: 3 deg, gps_min_speed: 0.5 m/s, gps_lever_arm: -0.5 m}
   bplpo_q_gps:
     plugin: bplpo
     inputs: *gps_aided
-    params: {model: quaternion, gyro_bias_sigma0: 3 deg/s, gyro_noise: 0.003, accel_noise: 1.0, gps_course_noise: 1 deg}
+    params: {model: quaternion, gyro_bias_sigma0: 3 deg/s, rest_gyro_threshold: 0.5 deg/s, gyro_noise: 0.015,
+             accel_noise: 0.5, gps_course_noise: 3 deg, gps_min_speed: 0.5 m/s, gps_lever_arm: -0.5 m}
 evaluate:
-  # the whole drive, after the bias window closes (empty for the 11 s drive), and after 60 s (the
-  # quaternion filters' targets: benchmarks/accuracy.md)
-  windows: ["0:", "20:", "60:"]
+  # the whole drive, and after 60 s (the quaternion filters' targets: benchmarks/accuracy.md section 5;
+  # empty for the 11 s drive)
+  windows: ["0:", "60:"]

@@ -46,9 +46,10 @@ nodes:
     # mean specific force minus delta v / T), GPS course as heading aid above gps_min_speed, and the
     # swing-calibrated magnetometer heading (the paper's Eq. 9 aid) for the heading at standstill.
     # Vehicle parameters: chosen by leave-one-drive-out on the KITTI drives (benchmarks/loo_sweep.py
-    # kitti; benchmarks/accuracy.md), not on this simulation.
+    # kitti; benchmarks/accuracy.md section 5; their physical arguments in configs/kitti.yaml), not on
+    # this simulation.
     plugin: mekf
     inputs: {gyro: sim.gyro, accel: sim.accel, gps: sim.gps, mag_heading: swing.heading}
-    params: {gyro_bias_sigma0: 3 deg/s, gyro_noise: 0.003, accel_noise: 1.0, gps_course_noise: 1 deg}
+    params: {gyro_bias_sigma0: 3 deg/s, rest_gyro_threshold: 0.5 deg/s, gyro_noise: 0.015, accel_noise: 0.5, gps_course_noise: 3 deg, gps_min_speed: 0.5 m/s, gps_lever_arm: -0.5 m}
 evaluate:
   windows: ["40:"]   # after the stationary alignment, as the paper's statistics
