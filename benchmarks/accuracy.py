@@ -263,7 +263,7 @@ def kitti_section(out: Path, seeds: str, workers: int, resume: bool) -> tuple[li
              "Reference: the OXTS RTK-aided attitude (same unit as the rates: not independent). "
              "Heading aid: GPS course only (no magnetometer). Mean over seeds ± SD across seeds of each "
              "run's MV and SD, deg.", "",
-             "Gyro bias: no drive starts at rest; the Euler pair (no bias state) gets its bias from `gyro_cal` "
+             "Gyro bias: only 2011_09_26_drive_0101 starts at rest; the Euler pair (no bias state) gets its bias from `gyro_cal` "
              "in mode detect, the mean rate over the first GPS-confirmed standstill, and runs on the raw gyro "
              "(turn-on bias drawn with 1-sigma 3 deg/s per axis) until one, or throughout on a drive without "
              "one. The drives' standstills (OXTS speed):", ""]

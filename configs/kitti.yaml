@@ -7,8 +7,8 @@
 # reference is the OXTS RTK-aided attitude, which comes from the same unit as the rates: not
 # independent truth. KITTI has no magnetometer: GPS course is the only heading aid.
 #
-# Gyro bias. The paper removes the turn-on bias over a 55 s stationary alignment. None of the nine drives
-# here starts at rest (the car is already moving in the first sample of each), so no such window exists.
+# Gyro bias. The paper removes the turn-on bias over a 55 s stationary alignment. Of the nine drives here
+# only 2011_09_26_drive_0101 starts at rest (8 s); the others are moving in their first sample.
 # The quaternion filters (mekf_gps, bplpo_q_gps) need none: the bias is a state, estimated online from
 # gravity and the course while the car drives, and measured at every standstill a GPS fix confirms.
 # The paper's Euler pair (bplpo, ekf) has no bias state: it needs the bias from a standstill, so
