@@ -9,11 +9,17 @@ attitude comes from the same RTK-aided unit as the rates, so it is a reference, 
 noise (density), a turn-on gyro bias, a bias instability modelled as a first-order Gauss-Markov process
 of that standard deviation, white accelerometer noise and a turn-on accelerometer bias. A ``gps``
 stream at ``gps_rate`` is derived from the INS velocities with white noise, course = atan2(ve, vn).
+
+A drive longer than ``block_rows`` samples is read block by block as the windows advance (only that block's
+data files are opened); the injected errors are drawn block by block from generators set where one draw
+over the whole drive would be, so the records are the same, bit for bit, as the whole drive read at once.
 """
 
 from __future__ import annotations
 
+import copy
 import datetime as _dt
+from dataclasses import dataclass
 from pathlib import Path
 from typing import Any, Mapping
 
@@ -25,7 +31,8 @@ from ..records import ACCEL, ATTITUDE, GYRO, Chunk
 from ..timebase import TimeOrigin
 from ..units import STANDARD_GRAVITY
 from ..sim.sensors import white_noise
-from ._recorded import POLICY_PARAM, RecordedSource, gps_chunk, require_file, resolve_path
+from ._recorded import (BLOCK_ROWS_PARAM, POLICY_PARAM, RecordedSource, gps_chunk, require_file, resolve_path,
+                        row_blocks)
 
 _DEG = np.pi / 180.0
 
@@ -70,6 +77,12 @@ def parse_timestamps_ns(path: Path) -> tuple[np.ndarray, int]:
 
 def read_oxts(folder: Path) -> tuple[np.ndarray, np.ndarray]:
     """``(t, values)`` of a drive folder: t (n,) s since the first sample, values (n, 30) as in dataformat.txt."""
+    t, files = oxts_files(folder)
+    return t, read_oxts_files(files)
+
+
+def oxts_files(folder: Path) -> tuple[np.ndarray, list[Path]]:
+    """``(t, files)``: the sample times (s since the first) and the drive's one data file per sample, in order."""
     ts_path = require_file(folder / "timestamps.txt", "KITTI timestamps file")
     data_dir = require_file(folder / "data", "KITTI OXTS data folder")
     t = parse_timestamps(ts_path)
@@ -77,6 +90,11 @@ def read_oxts(folder: Path) -> tuple[np.ndarray, np.ndarray]:
     if len(files) != len(t):
         raise ValueError(f"{folder}: {len(files)} files in data/ but {len(t)} lines in timestamps.txt; "
                          "each sample needs both")
+    return t, files
+
+
+def read_oxts_files(files: list[Path]) -> np.ndarray:
+    """The OXTS lines of ``files`` as an (n, 30) array; ValueError naming a file that is not 30 numbers."""
     rows = []
     for f in files:
         fields = f.read_text().split()
@@ -87,7 +105,7 @@ def read_oxts(folder: Path) -> tuple[np.ndarray, np.ndarray]:
             rows.append([float(x) for x in fields])
         except ValueError:
             raise ValueError(f"{f}: a value is not a number: {fields}") from None
-    return t, np.asarray(rows, float).reshape(-1, len(OXTS_COLUMNS))
+    return np.asarray(rows, float).reshape(-1, len(OXTS_COLUMNS))
 
 
 def columns(values: np.ndarray, *names: str) -> np.ndarray:
@@ -100,16 +118,32 @@ def gauss_markov(rng: np.random.Generator, t: np.ndarray, sigma: float, tau: flo
 
     Exact discretisation at the sample times: x_k = a x_{k-1} + sqrt(1 - a^2) sigma w_k, a = exp(-dt/tau).
     """
+    return gauss_markov_block(rng, rng, t, sigma, tau, dim)[0]
+
+
+def gauss_markov_block(rng0: np.random.Generator, rng: np.random.Generator, t: np.ndarray, sigma: float, tau: float,
+                       dim: int = 3, last: tuple[float, np.ndarray] | None = None) -> tuple[np.ndarray, tuple]:
+    """:func:`gauss_markov` for the samples ``t`` that follow ``last`` = (time, value) of the previous block
+    (None: the first block), and the new ``last``. ``rng0`` draws the first value, ``rng`` the driving noise,
+    so that blocks drawn in turn from generators set as one call would leave them give the same process.
+    """
     n = len(t)
     out = np.zeros((n, dim))
     if n == 0 or sigma == 0:
-        return out
-    out[0] = sigma * rng.standard_normal(dim)
-    a = np.exp(-np.diff(t) / tau)
-    w = rng.standard_normal((n - 1, dim)) * (sigma * np.sqrt(1.0 - a * a))[:, None]
-    for k in range(1, n):
-        out[k] = a[k - 1] * out[k - 1] + w[k - 1]
-    return out
+        return out, last
+    if last is None:
+        out[0] = sigma * rng0.standard_normal(dim)
+        a = np.exp(-np.diff(t) / tau)
+        first = 1
+    else:
+        a = np.exp(-np.diff(np.concatenate([[last[0]], t])) / tau)
+        first = 0
+    w = rng.standard_normal((len(a), dim)) * (sigma * np.sqrt(1.0 - a * a))[:, None]
+    prev = out[0] if last is None else last[1]
+    for k in range(first, n):
+        out[k] = a[k - first] * prev + w[k - first]
+        prev = out[k]
+    return out, (float(t[-1]), out[-1].copy())
 
 
 def gps_sample_rows(t: np.ndarray, rate: float) -> np.ndarray:
@@ -118,6 +152,37 @@ def gps_sample_rows(t: np.ndarray, rate: float) -> np.ndarray:
         return np.empty(0, np.intp)
     period = np.floor(t * rate + 1e-9).astype(np.int64)
     return np.flatnonzero(np.concatenate([[True], np.diff(period) > 0]))
+
+
+def _skip_normals(rng: np.random.Generator, n: int) -> None:
+    """Advance ``rng`` past ``n`` standard normal draws (a draw's length varies: they are drawn and dropped)."""
+    while n > 0:
+        k = min(n, 1 << 20)
+        rng.standard_normal(k)
+        n -= k
+
+
+@dataclass
+class _InjectedErrors:
+    """The MEMS errors of a drive, added block by block (the generators and the drift carry across blocks)."""
+
+    b_g: np.ndarray
+    b_a: np.ndarray
+    drift_rng: np.random.Generator
+    w_g_rng: np.random.Generator
+    w_a_rng: np.random.Generator
+    rate: float
+    p: Mapping[str, Any]
+    last: tuple | None = None
+
+    def add(self, t: np.ndarray, gyro: np.ndarray, accel: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        p = self.p
+        drift, self.last = gauss_markov_block(self.drift_rng, self.drift_rng, t, p["gyro_bias_instability"],
+                                              p["bias_correlation_time"], last=self.last)
+        # the density is one-sided, as datasheets and the simulator read it: sigma = N sqrt(rate / 2)
+        w_g = white_noise(len(t), p["gyro_noise_density"], self.rate, self.w_g_rng)
+        w_a = p["accel_noise"] * self.w_a_rng.standard_normal(accel.shape)
+        return gyro + self.b_g + drift + w_g, accel + self.b_a + w_a
 
 
 class KittiOxtsSource(RecordedSource):
@@ -146,6 +211,7 @@ class KittiOxtsSource(RecordedSource):
               doc="rate of the derived GPS stream (at most the OXTS rate; samples are picked, not interpolated)"),
         Param("gps_velocity_noise", "float", 0.1, unit="m/s", minimum=0.0,
               doc="1-sigma white noise on each GPS velocity component"),
+        BLOCK_ROWS_PARAM,
     )
     outputs = (
         Port("gyro", "gyro", doc="angular rate, rad/s, body FRD"),
@@ -157,42 +223,55 @@ class KittiOxtsSource(RecordedSource):
     def __init__(self, params: Mapping[str, Any], ctx: NodeContext) -> None:
         super().__init__(params, ctx)
         self.folder = require_file(resolve_path(self.p["path"], ctx), "KITTI drive folder")
-        t, v = read_oxts(self.folder)
-        gyro = frames.flu_to_frd(columns(v, "wx", "wy", "wz"))
-        accel = frames.flu_to_frd(columns(v, "ax", "ay", "az"))
+        t, files = oxts_files(self.folder)
         # separate generators per purpose, so that switching the errors off leaves the GPS noise unchanged
         err_rng, gps_rng = (np.random.default_rng(s) for s in np.random.SeedSequence(self.p["seed"]).spawn(2))
         self.injected: dict[str, list[float]] = {}
-        if self.p["inject_errors"]:
-            gyro, accel = self._inject(err_rng, t, gyro, accel)
-        q = frames.kitti_attitude(*columns(v, "roll", "pitch", "yaw").T)
-        streams = {
-            "gyro": Chunk(GYRO, t, gyro),
-            "accel": Chunk(ACCEL, t, accel),
-            "reference": Chunk(ATTITUDE, t, frames.attitude_values(q)),
-            "gps": self._gps(gps_rng, t, v),
-        }
-        self._set_streams(streams, sanitized=("gyro", "accel", "reference", "gps"))
+        errors = self._errors(err_rng, t) if self.p["inject_errors"] else None
+        self._set_blocks(self._blocks(t, files, errors, gps_rng), sanitized=("gyro", "accel", "reference", "gps"),
+                         end_time=float(t[-1]) if len(t) else 0.0)
 
-    def _inject(self, rng, t, gyro, accel):
-        """gyro, accel (n, 3) with the configured errors added; the drawn turn-on biases kept in ``injected``."""
+    def _blocks(self, t, files, errors, gps_rng):
+        """The drive's streams in blocks of ``block_rows`` samples, reading only that block's files."""
+        gps_rows = gps_sample_rows(t, self.p["gps_rate"])
+        for a, b in row_blocks(len(t), self.p["block_rows"]):
+            tb, v = t[a:b], read_oxts_files(files[a:b])
+            gyro = frames.flu_to_frd(columns(v, "wx", "wy", "wz"))
+            accel = frames.flu_to_frd(columns(v, "ax", "ay", "az"))
+            if errors is not None:
+                gyro, accel = errors.add(tb, gyro, accel)
+            q = frames.kitti_attitude(*columns(v, "roll", "pitch", "yaw").T)
+            rows = gps_rows[(gps_rows >= a) & (gps_rows < b)]
+            yield {
+                "gyro": Chunk(GYRO, tb, gyro),
+                "accel": Chunk(ACCEL, tb, accel),
+                "reference": Chunk(ATTITUDE, tb, frames.attitude_values(q)),
+                "gps": self._gps(gps_rng, t[rows], v[rows - a]),
+            }
+
+    def _errors(self, rng: np.random.Generator, t: np.ndarray) -> _InjectedErrors:
+        """The configured errors, drawn block by block as one draw over the drive would draw them."""
         p = self.p
         dt = float(np.median(np.diff(t))) if len(t) > 1 else 0.1
         b_g = p["gyro_turn_on_bias"] * rng.standard_normal(3)
         b_a = p["accel_turn_on_bias"] * rng.standard_normal(3)
-        drift = gauss_markov(rng, t, p["gyro_bias_instability"], p["bias_correlation_time"])
-        # the density is one-sided, as datasheets and the simulator read it: sigma = N sqrt(rate / 2)
-        w_g = white_noise(len(t), p["gyro_noise_density"], 1.0 / dt, rng)
-        w_a = p["accel_noise"] * rng.standard_normal(accel.shape)
         self.injected = {"gyro_turn_on_bias": b_g.tolist(), "accel_turn_on_bias": b_a.tolist()}
-        return gyro + b_g + drift + w_g, accel + b_a + w_a
+        # the one draw: the drift's first value and its n - 1 driving values, then the gyro's and the
+        # accelerometer's white noise (n each): each part gets a generator set where that draw begins
+        drift_rng = copy.deepcopy(rng)
+        n = len(t)
+        if n and p["gyro_bias_instability"] != 0:
+            _skip_normals(rng, 3 * n)
+        w_g_rng = copy.deepcopy(rng)
+        _skip_normals(rng, 3 * n)
+        return _InjectedErrors(b_g, b_a, drift_rng, w_g_rng, rng, 1.0 / dt, p)
 
     def _gps(self, rng, t, v) -> Chunk:
-        rows = gps_sample_rows(t, self.p["gps_rate"])
-        vn, ve, vu = columns(v[rows], "vn", "ve", "vu").T
-        v_ned = np.column_stack([vn, ve, -vu]) + self.p["gps_velocity_noise"] * rng.standard_normal((len(rows), 3))
-        valid = columns(v[rows], "velmode")[:, 0] > 0
-        return gps_chunk(t[rows], v_ned, valid)
+        """The GPS records at times ``t`` from their OXTS lines ``v``."""
+        vn, ve, vu = columns(v, "vn", "ve", "vu").T
+        v_ned = np.column_stack([vn, ve, -vu]) + self.p["gps_velocity_noise"] * rng.standard_normal((len(t), 3))
+        valid = columns(v, "velmode")[:, 0] > 0
+        return gps_chunk(t, v_ned, valid)
 
     def time_origin(self) -> TimeOrigin:
         # KITTI's timestamps.txt is UTC (the OXTS unit's GPS time as the dataset publishes it)
