@@ -126,10 +126,12 @@ class RecordedSource(Source):
         t0 = min((c.t[0] for c in first.values() if len(c)), default=0.0)
         self._t_limit = None if limit is None else t0 + limit
         self._more = True
+        self._until = -math.inf
         self._ingest(first)
         self._ingest(second)
 
     def _ingest(self, block: Mapping[str, Chunk]) -> None:
+        self._until = max(self._until, getattr(block, "until", -math.inf))
         for port, chunk in block.items():
             if port in self._finished:
                 continue
@@ -148,7 +150,7 @@ class RecordedSource(Source):
                 self._last_t[port] = max(self._last_t[port], float(finite.max()))
             buf = self._buf[port]
             self._buf[port] = Chunk.concat([buf, out]) if len(buf) else out
-        if self._finished >= set(self._buf):
+        if self._finished >= set(self._buf) or self._until == math.inf:
             self._more = False
 
     def stream(self, port: str) -> Chunk:
@@ -188,7 +190,8 @@ class RecordedSource(Source):
 
     def _read_blocks(self, t_end: float) -> dict[str, Chunk]:
         # a later row with t < t_end would be dropped as not after the times already read
-        while self._more and min(self._last_t[p] for p in self._buf if p not in self._finished) < t_end:
+        while self._more and self._until < t_end and \
+                min(self._last_t[p] for p in self._buf if p not in self._finished) < t_end:
             block = next(self._blocks, None)
             if block is None:
                 self._more = False
@@ -206,6 +209,18 @@ class RecordedSource(Source):
         return not self._unfinished
 
     _windowed = False
+
+
+class Block(dict):
+    """A block of streams (port -> Chunk) that also says ``until``: no later block has a record before it.
+
+    A source whose streams are not row-aligned (a bag's topics, each at its own rate, one of them perhaps
+    empty) gives it, so that a port with no record in a block does not make the reading run ahead.
+    """
+
+    def __init__(self, *args, until: float = -math.inf, **kw) -> None:
+        super().__init__(*args, **kw)
+        self.until = until
 
 
 def _last_finite(values: np.ndarray, prev: np.ndarray | None) -> np.ndarray:
