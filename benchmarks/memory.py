@@ -1,9 +1,12 @@
 """Peak memory of a long recording through broad -> tilt_heading -> ekf [c], with and without a log.
 
-    python benchmarks/memory.py [--hours 10] [--format broad|csv] [--skip-log] [--tmp DIR]
+    python benchmarks/memory.py [--hours 10] [--format broad|csv|ros2|kitti|ulog] [--skip-log] [--tmp DIR]
 
-Writes a synthetic BROAD-format HDF5 trial (or the same signal as CSV, ``--format csv``) (the signal of benchmarks/speed.py's one-hour trial, written
-in blocks so that the writer never holds the recording) into a temporary folder, runs
+Writes a synthetic BROAD-format HDF5 trial (or the same signal as CSV, ``--format csv``, as a ROS 2 bag of
+sensor_msgs/Imu and MagneticField, ``--format ros2``, or as a KITTI OXTS drive folder at ``--kitti-rate``
+Hz, ``--format kitti``) (the signal of benchmarks/speed.py's one-hour trial, written in blocks so that
+the writer never holds the recording) into a temporary folder; ``--format ulog`` takes the PX4 log given
+with ``--ulog`` instead (no ULog writer here). It runs
 `python -m fusionkit run` on it as a child process and reports its ru_maxrss (os.wait4) and wall time,
 beside the interpreter with the same modules imported. Nothing is kept (the folder is removed).
 """
@@ -92,12 +95,114 @@ def write_csv(path: Path, hours: float, rate: float = 286.0) -> int:
     return n
 
 
+ROS2_GRAPH = CSV_GRAPH.replace("memory_csv", "memory_ros2").replace("""    plugin: csv
+    params:
+      path: {path}
+      body_frame: FLU
+      columns: {{t: t, gyro: [gx, gy, gz], accel: [ax, ay, az], mag: [mx, my, mz]}}""", """    plugin: ros2
+    params: {{path: {path}}}""")
+
+KITTI_GRAPH = """
+name: memory_kitti
+chunk: 1 s
+nodes:
+  car:
+    plugin: kitti_oxts
+    params: {{path: {path}, inject_errors: true}}
+  course:
+    plugin: gps_course
+    inputs: {{gps: car.gps}}
+  ekf:
+    plugin: ekf
+    inputs: {{gyro: car.gyro, accel: car.accel, gps_heading: course.heading}}
+    params: {{backend: c}}
+"""
+
+ULOG_GRAPH = """
+name: memory_ulog
+chunk: 1 s
+nodes:
+  px4:
+    plugin: ulog
+    params: {{path: {path}}}
+  ekf:
+    plugin: ekf
+    inputs: {{gyro: px4.gyro, accel: px4.accel}}
+    params: {{backend: c}}
+"""
+
+
+def _signal(a: int, b: int, rate: float, rng) -> tuple[np.ndarray, ...]:
+    """Rows a..b of the benchmark's signal: t, gyro, specific force, field (z-up sensor frame)."""
+    t = np.arange(a, b) / rate
+    moving = (t > 30.0)[:, None]
+    w = np.column_stack([0.2 * np.sin(0.05 * t), 0.15 * np.cos(0.07 * t), 0.3 * np.sin(0.01 * t)]) * moving
+    return (t, w + 0.003 * rng.normal(size=(b - a, 3)), np.array([0.0, 0.0, G0]) + 0.05 * rng.normal(size=(b - a, 3)),
+            np.array([20.0, 0.0, -40.0]) + 0.3 * rng.normal(size=(b - a, 3)))
+
+
+def write_ros2(path: Path, hours: float, rate: float = 286.0) -> int:
+    """The signal as a ROS 2 bag (mcap-ros2-support's writer): /imu (sensor_msgs/Imu), /mag (MagneticField, T)."""
+    from mcap_ros2.writer import Writer
+
+    from fusionkit import ros2
+
+    n = int(round(hours * 3600.0 * rate))
+    rng = np.random.default_rng(1)
+    t0 = 1_700_000_000_000_000_000
+    cov = [0.0] * 9
+    with open(path, "wb") as fh:
+        w = Writer(fh)
+        imu = w.register_msgdef(ros2.schema_name("sensor_msgs/Imu"), ros2.msgdef("sensor_msgs/Imu"))
+        mag = w.register_msgdef(ros2.schema_name("sensor_msgs/MagneticField"), ros2.msgdef("sensor_msgs/MagneticField"))
+        for a in range(0, n, BLOCK):
+            t, g, f, m = _signal(a, min(a + BLOCK, n), rate, rng)
+            for k in range(len(t)):
+                ns = t0 + round(t[k] * 1e9)
+                head = {"stamp": ros2.ns_to_stamp(ns), "frame_id": "imu"}
+                w.write_message("/imu", imu, {
+                    "header": head, "orientation": {"x": 0, "y": 0, "z": 0, "w": 1},
+                    "orientation_covariance": [-1.0] + [0.0] * 8,
+                    "angular_velocity": dict(zip("xyz", g[k].tolist())), "angular_velocity_covariance": cov,
+                    "linear_acceleration": dict(zip("xyz", f[k].tolist())), "linear_acceleration_covariance": cov},
+                    log_time=ns, publish_time=ns)
+                w.write_message("/mag", mag, {"header": head, "magnetic_field": dict(zip("xyz", (m[k] * 1e-6).tolist())),
+                                              "magnetic_field_covariance": cov}, log_time=ns, publish_time=ns)
+        w.finish()
+    return n
+
+
+def write_kitti(folder: Path, hours: float, rate: float) -> int:
+    """The signal as a KITTI OXTS drive: timestamps.txt and one data/NNNNNNNNNN.txt of 30 values per sample."""
+    import datetime as dt
+
+    n = int(round(hours * 3600.0 * rate))
+    rng = np.random.default_rng(1)
+    (folder / "data").mkdir(parents=True)
+    start = dt.datetime(2011, 9, 26, 13, 0, 0, tzinfo=dt.UTC)
+    with open(folder / "timestamps.txt", "w") as ts:
+        for a in range(0, n, BLOCK):
+            t, g, f, _ = _signal(a, min(a + BLOCK, n), rate, rng)
+            for k in range(len(t)):
+                ts.write(f"{(start + dt.timedelta(seconds=float(t[k]))):%Y-%m-%d %H:%M:%S.%f}000\n")
+                row = np.zeros(30)
+                row[6:8] = (5.0, 0.0)        # vn, ve: a car driving north at 5 m/s
+                row[11:14] = f[k]            # ax, ay, az (FLU)
+                row[17:20] = g[k]            # wx, wy, wz
+                row[28] = 4                  # velmode: a velocity fix
+                (folder / "data" / f"{a + k:010d}.txt").write_text(" ".join(f"{x:.9g}" for x in row) + "\n")
+    return n
+
+
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     ap.add_argument("--hours", type=float, default=10.0)
     ap.add_argument("--tmp", default=None, help="folder for the temporary files (default: the system's)")
     ap.add_argument("--skip-log", action="store_true", help="only the run without a log")
-    ap.add_argument("--format", choices=("broad", "csv"), default="broad", help="the recording's file format")
+    ap.add_argument("--format", choices=("broad", "csv", "ros2", "kitti", "ulog"), default="broad",
+                    help="the recording's file format")
+    ap.add_argument("--kitti-rate", type=float, default=100.0, help="OXTS rate of --format kitti, Hz")
+    ap.add_argument("--ulog", default=None, help="the PX4 log of --format ulog")
     args = ap.parse_args()
     tmp = Path(tempfile.mkdtemp(prefix="fk_memory_", dir=args.tmp))
     try:
@@ -105,16 +210,30 @@ def main() -> None:
         if args.format == "broad":
             h5 = tmp / "long_286hz.hdf5"
             n = write_broad(h5, args.hours)
-        else:
+        elif args.format == "csv":
             h5 = tmp / "long_286hz.csv"
             n = write_csv(h5, args.hours)
-        print(f"wrote {h5} ({n:,} samples, {h5.stat().st_size / 1e6:.0f} MB) in {time.perf_counter() - t0:.0f} s",
+        elif args.format == "ros2":
+            h5 = tmp / "long_286hz.mcap"
+            n = write_ros2(h5, args.hours)
+        elif args.format == "kitti":
+            h5 = tmp / "drive_oxts"
+            n = write_kitti(h5, args.hours, args.kitti_rate)
+        else:
+            if not args.ulog:
+                raise SystemExit("--format ulog needs --ulog FILE.ulg")
+            h5 = Path(args.ulog).resolve()
+            n = 0
+        size = sum(f.stat().st_size for f in h5.rglob("*") if f.is_file()) if h5.is_dir() else h5.stat().st_size
+        print(f"wrote {h5} ({n:,} samples, {size / 1e6:.0f} MB) in {time.perf_counter() - t0:.0f} s",
               flush=True)
         cfg = tmp / "memory.yaml"
-        cfg.write_text((MEMORY_GRAPH if args.format == "broad" else CSV_GRAPH).format(path=h5))
+        graphs = {"broad": MEMORY_GRAPH, "csv": CSV_GRAPH, "ros2": ROS2_GRAPH, "kitti": KITTI_GRAPH, "ulog": ULOG_GRAPH}
+        cfg.write_text(graphs[args.format].format(path=h5))
+        module = {"csv": "csv_source", "ros2": "ros2_bag", "kitti": "kitti"}.get(args.format, args.format)
         py = sys.executable
         rows = [("interpreter with fusionkit imported and the C core loaded",
-                 *child_maxrss([py, "-c", f"import fusionkit.runtime, fusionkit.sources.{args.format.replace('csv', 'csv_source')}, "
+                 *child_maxrss([py, "-c", f"import fusionkit.runtime, fusionkit.sources.{module}, "
                                 "fusionkit.estimators.ekf, fusionkit.native as c; c.library()"]))]
         print(rows[-1], flush=True)
         rows.append(("fusionkit run, no log", *child_maxrss([py, "-m", "fusionkit", "run", str(cfg), "-q", "--no-log"])))
@@ -128,8 +247,9 @@ def main() -> None:
             print(rows[-1], flush=True)
         print(f"\n{datetime.now(UTC):%Y-%m-%d %H:%M} UTC, {platform.machine()}, nproc {os.cpu_count()}, Python "
               f"{platform.python_version()}, load average at the end {os.getloadavg()}")
-        print(f"`python benchmarks/memory.py --hours {args.hours:g} --format {args.format}`: {n:,} samples at 286 Hz "
-              f"({h5.stat().st_size / 1e6:,.0f} MB {args.format}){extra}.\n")
+        rate = args.kitti_rate if args.format == "kitti" else 286.0
+        print(f"`python benchmarks/memory.py --hours {args.hours:g} --format {args.format}`: {n:,} samples at {rate:g} Hz "
+              f"({size / 1e6:,.0f} MB {args.format}){extra}.\n")
         print("| process | peak RSS MB | wall s |\n|---|---:|---:|")
         for name, rss_kib, wall in rows:
             print(f"| {name} | {rss_kib / 1024:,.0f} | {wall:,.1f} |")
