@@ -7,6 +7,13 @@ the edge (see :mod:`fusionkit.frames` and :mod:`fusionkit.units`).
 
 __version__ = "0.1.0"
 
-from .hookspec import hookimpl  # noqa: E402  (the marker a plugin module uses)
-
 __all__ = ["__version__", "hookimpl"]
+
+
+def __getattr__(name: str):
+    # the marker a plugin module uses, imported with pluggy on first use (not by `fusionkit --version`)
+    if name == "hookimpl":
+        from .hookspec import hookimpl
+
+        return hookimpl
+    raise AttributeError(f"module 'fusionkit' has no attribute {name!r}")

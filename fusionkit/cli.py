@@ -180,6 +180,15 @@ def _fmt_default(p) -> str:
 
 
 def cmd_plugins(args) -> int:
+    keep = False
+    if not args.name:
+        from . import plugin_cache  # the listing kept from an earlier run: no plugin (nor numpy) imported
+
+        keep = plugin_cache.enabled()
+        kept = plugin_cache.load(args.disable or ()) if keep else None
+        if kept is not None:
+            sys.stdout.write(kept)
+            return 0
     reg = _registry(args)
     if args.name:
         from .graph import describe_port  # (and yaml) only to describe one plugin
@@ -215,11 +224,14 @@ def cmd_plugins(args) -> int:
             for kind in ("source", "calibrator", "estimator", "sink") for p in reg.by_kind(kind)]
     head = ("name", "kind", "distribution", "inputs", "outputs")
     widths = [max(len(r[i]) for r in rows + [head]) for i in range(4)]
-    print("  ".join(h.ljust(w) for h, w in zip(head, widths)) + "  " + head[4])
-    for r in rows:
-        print("  ".join(c.ljust(w) for c, w in zip(r, widths)) + "  " + r[4])
-    for err in reg.errors:
-        print(f"broken: {err}")
+    lines = ["  ".join(c.ljust(w) for c, w in zip(r, widths)) + "  " + r[4] for r in [head, *rows]]
+    lines += [f"broken: {err}" for err in reg.errors]
+    listing = "".join(line + "\n" for line in lines)
+    sys.stdout.write(listing)
+    if keep and not reg.errors:
+        from . import plugin_cache
+
+        plugin_cache.save(args.disable or (), listing)
     return 1 if reg.errors else 0
 
 

@@ -228,10 +228,10 @@ class KittiOxtsSource(RecordedSource):
         err_rng, gps_rng = (np.random.default_rng(s) for s in np.random.SeedSequence(self.p["seed"]).spawn(2))
         self.injected: dict[str, list[float]] = {}
         errors = self._errors(err_rng, t) if self.p["inject_errors"] else None
-        self._set_blocks(self._blocks(t, files, errors, gps_rng), sanitized=("gyro", "accel", "reference", "gps"),
+        self._set_blocks(self._drive_blocks(t, files, errors, gps_rng), sanitized=("gyro", "accel", "reference", "gps"),
                          end_time=float(t[-1]) if len(t) else 0.0)
 
-    def _blocks(self, t, files, errors, gps_rng):
+    def _drive_blocks(self, t, files, errors, gps_rng):
         """The drive's streams in blocks of ``block_rows`` samples, reading only that block's files."""
         gps_rows = gps_sample_rows(t, self.p["gps_rate"])
         for a, b in row_blocks(len(t), self.p["block_rows"]):

@@ -125,9 +125,9 @@ class Ros2BagSource(RecordedSource):
         self._kinds = {k: channels[t] for k, t in self.topics.items()}
         self._last_fix: tuple[float, float] | None = None
         self._fixes = plan.counts.get(self.topics.get("fix", ""), 0) > 0
-        self._fh = None
+        self._fh: Any = None
         # the fix keeps its NaN sigmas (covariance unknown) and the reference is the IMU's own: time order only
-        self._set_blocks(self._blocks(plan), sanitized=("gyro", "accel", "mag", "gps"),
+        self._set_blocks(self._bag_blocks(plan), sanitized=("gyro", "accel", "mag", "gps"),
                          end_time=(plan.last_ns - plan.origin_ns) * 1e-9)
 
     # -- topics ------------------------------------------------------------------------------------
@@ -208,7 +208,8 @@ class Ros2BagSource(RecordedSource):
             block_min.append(lo)
         plan = _Plan(topics=topics, rows=rows)
         # after block b, no message to come has a stamp before after[b] (the last block: nothing comes)
-        after, low = [], None
+        after: list[int | None] = []
+        low = None
         for m in reversed(block_min):
             after.append(low)
             low = m if low is None or m < low else low
@@ -227,7 +228,7 @@ class Ros2BagSource(RecordedSource):
                 plan.reordered[topic] = moved
         return plan
 
-    def _blocks(self, plan: _Plan):
+    def _bag_blocks(self, plan: _Plan):
         """The streams in header-stamp order, decoded block by block as the windows ask for them."""
         from mcap.reader import make_reader
         from mcap_ros2.decoder import DecoderFactory
@@ -250,14 +251,14 @@ class Ros2BagSource(RecordedSource):
                 ready = {t: _take_before(lst, limit) for t, lst in pending.items()}
                 if any(ready.values()):
                     given = True
-                    yield self._streams(ready, until=(limit - self.origin_ns) * 1e-9)
+                    yield self._block_of(ready, until=(limit - self.origin_ns) * 1e-9)
             if any(pending.values()) or not given:
-                yield self._streams({t: _take_before(lst, None) for t, lst in pending.items()}, until=np.inf)
+                yield self._block_of({t: _take_before(lst, None) for t, lst in pending.items()}, until=np.inf)
         finally:
             fh.close()
             self._fh = None
 
-    def _streams(self, msgs: dict[str, list], until: float) -> Block:
+    def _block_of(self, msgs: dict[str, list], until: float) -> Block:
         """The streams of the messages of each topic (in stamp order); ``until``: no record comes before it later."""
         streams = Block(until=until)
         if "imu" in self.topics:
