@@ -248,8 +248,11 @@ def main() -> None:
         print(f"\n{datetime.now(UTC):%Y-%m-%d %H:%M} UTC, {platform.machine()}, nproc {os.cpu_count()}, Python "
               f"{platform.python_version()}, load average at the end {os.getloadavg()}")
         rate = args.kitti_rate if args.format == "kitti" else 286.0
-        print(f"`python benchmarks/memory.py --hours {args.hours:g} --format {args.format}`: {n:,} samples at {rate:g} Hz "
-              f"({size / 1e6:,.0f} MB {args.format}){extra}.\n")
+        if args.format == "ulog":
+            print(f"`python benchmarks/memory.py --format ulog --ulog {h5}` ({size / 1e6:,.1f} MB){extra}.\n")
+        else:
+            print(f"`python benchmarks/memory.py --hours {args.hours:g} --format {args.format}`: {n:,} samples at "
+                  f"{rate:g} Hz ({size / 1e6:,.0f} MB {args.format}){extra}.\n")
         print("| process | peak RSS MB | wall s |\n|---|---:|---:|")
         for name, rss_kib, wall in rows:
             print(f"| {name} | {rss_kib / 1024:,.0f} | {wall:,.1f} |")
