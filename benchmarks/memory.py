@@ -194,6 +194,25 @@ def write_kitti(folder: Path, hours: float, rate: float) -> int:
     return n
 
 
+def write_ulog(src: Path, path: Path, hours: float) -> int:
+    """The PX4 log ``src`` repeated end to end (timestamps shifted by its length each time) for ``hours``,
+    with the topics the ulog source reads; pyulog's writer. Returns the sensor_combined rows."""
+    from pyulog import ULog
+
+    from fusionkit.sources.ulog import TOPICS
+
+    u = ULog(str(src), message_name_filter_list=list(TOPICS))
+    span = u.last_timestamp - u.start_timestamp + 1000
+    copies = max(1, int(np.ceil(hours * 3600e6 / span)))
+    for d in u.data_list:
+        n = len(d.data["timestamp"])
+        shift = np.repeat(np.arange(copies, dtype=np.uint64) * np.uint64(span), n)
+        d.data = {k: (np.tile(v, copies) + shift.astype(v.dtype) if k == "timestamp" else np.tile(v, copies))
+                  for k, v in d.data.items()}
+    u.write_ulog(str(path))
+    return sum(len(d.data["timestamp"]) for d in u.data_list if d.name == "sensor_combined")
+
+
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     ap.add_argument("--hours", type=float, default=10.0)
@@ -221,9 +240,9 @@ def main() -> None:
             n = write_kitti(h5, args.hours, args.kitti_rate)
         else:
             if not args.ulog:
-                raise SystemExit("--format ulog needs --ulog FILE.ulg")
-            h5 = Path(args.ulog).resolve()
-            n = 0
+                raise SystemExit("--format ulog needs --ulog FILE.ulg (repeated end to end for --hours)")
+            h5 = tmp / "long.ulg"
+            n = write_ulog(Path(args.ulog), h5, args.hours)
         size = sum(f.stat().st_size for f in h5.rglob("*") if f.is_file()) if h5.is_dir() else h5.stat().st_size
         print(f"wrote {h5} ({n:,} samples, {size / 1e6:.0f} MB) in {time.perf_counter() - t0:.0f} s",
               flush=True)
@@ -249,7 +268,8 @@ def main() -> None:
               f"{platform.python_version()}, load average at the end {os.getloadavg()}")
         rate = args.kitti_rate if args.format == "kitti" else 286.0
         if args.format == "ulog":
-            print(f"`python benchmarks/memory.py --format ulog --ulog {h5}` ({size / 1e6:,.1f} MB){extra}.\n")
+            print(f"`python benchmarks/memory.py --hours {args.hours:g} --format ulog --ulog {args.ulog}`: {n:,} "
+                  f"sensor_combined rows ({size / 1e6:,.0f} MB ulog){extra}.\n")
         else:
             print(f"`python benchmarks/memory.py --hours {args.hours:g} --format {args.format}`: {n:,} samples at "
                   f"{rate:g} Hz ({size / 1e6:,.0f} MB {args.format}){extra}.\n")
