@@ -202,6 +202,12 @@ class RecordedSource(Source):
             out[port], self._buf[port] = buf.split_at(t_end)
         return out
 
+    def close(self) -> None:
+        """Stop reading: a recording read in blocks closes its file (also when the run fails)."""
+        close = getattr(self._blocks, "close", None) if self._windowed else None
+        if close is not None:
+            close()
+
     @property
     def exhausted(self) -> bool:
         if self._windowed:

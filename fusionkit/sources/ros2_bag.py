@@ -125,7 +125,6 @@ class Ros2BagSource(RecordedSource):
         self._kinds = {k: channels[t] for k, t in self.topics.items()}
         self._last_fix: tuple[float, float] | None = None
         self._fixes = plan.counts.get(self.topics.get("fix", ""), 0) > 0
-        self._fh: Any = None
         # the fix keeps its NaN sigmas (covariance unknown) and the reference is the IMU's own: time order only
         self._set_blocks(self._bag_blocks(plan), sanitized=("gyro", "accel", "mag", "gps"),
                          end_time=(plan.last_ns - plan.origin_ns) * 1e-9)
@@ -234,7 +233,7 @@ class Ros2BagSource(RecordedSource):
         from mcap_ros2.decoder import DecoderFactory
 
         pending: dict[str, list] = {t: [] for t in plan.topics}
-        self._fh = fh = open(self.path, "rb")
+        fh = open(self.path, "rb")
         reader = make_reader(fh, decoder_factories=[DecoderFactory()])
         k, b, given = 0, 0, False
         try:
@@ -256,7 +255,6 @@ class Ros2BagSource(RecordedSource):
                 yield self._block_of({t: _take_before(lst, None) for t, lst in pending.items()}, until=np.inf)
         finally:
             fh.close()
-            self._fh = None
 
     def _block_of(self, msgs: dict[str, list], until: float) -> Block:
         """The streams of the messages of each topic (in stamp order); ``until``: no record comes before it later."""
@@ -272,10 +270,6 @@ class Ros2BagSource(RecordedSource):
         if "velocity" in self.topics:
             streams["gps"] = self._velocity(msgs[self.topics["velocity"]], self._kinds["velocity"], fix)
         return streams
-
-    def close(self) -> None:
-        if self._fh is not None:
-            self._fh.close()
 
     # -- conversions -------------------------------------------------------------------------------
 

@@ -131,3 +131,21 @@ def test_cdr_stamp_both_byte_orders():
     assert cdr_stamp_ns(b"\x00\x01\x00\x00" + struct.pack("<iI", 1_700_000_000, 123_456_789) + b"rest") == \
         1_700_000_000_123_456_789
     assert cdr_stamp_ns(b"\x00\x00\x00\x00" + struct.pack(">iI", -2, 5)) == -2_000_000_000 + 5
+
+
+def test_close_stops_the_reading_and_closes_the_file(make_node, tmp_path):
+    """The runtime calls close() at the end of every run, a failed one too: the bag's file is closed then."""
+    import gc
+
+    from fusionkit.sources.ros2_bag import Ros2BagSource
+
+    from .test_ros2_bag import imu_bag
+
+    src = make_node(Ros2BagSource, path=str(imu_bag(tmp_path, n=500).close()), block_rows=50)
+    src.read(0.5)
+    frame = src._blocks.gi_frame
+    assert frame is not None and any(getattr(v, "closed", None) is False for v in frame.f_locals.values())
+    fh = next(v for v in frame.f_locals.values() if getattr(v, "closed", None) is False)
+    src.close()
+    gc.collect()
+    assert fh.closed
