@@ -72,6 +72,8 @@ KINDS = {
     "fix": ("sensor_msgs/NavSatFix",),
 }
 MAG_T_TO_UT = 1e6
+# messages decoded before they are converted to arrays (and handed out, as far as their stamps allow)
+DECODE_STEP = 2048
 
 
 class Ros2BagSource(RecordedSource):
@@ -190,7 +192,7 @@ class Ros2BagSource(RecordedSource):
         """The first pass: header stamps only (read from the CDR bytes), per block of ``block_rows`` messages."""
         from mcap.reader import make_reader
 
-        rows = self.p["block_rows"]
+        rows = min(self.p["block_rows"], DECODE_STEP)
         stamps = {t: array("q") for t in topics}
         block_min: list[int] = []
         lo, k = None, 0
@@ -228,15 +230,18 @@ class Ros2BagSource(RecordedSource):
         return plan
 
     def _bag_blocks(self, plan: _Plan):
-        """The streams in header-stamp order, decoded block by block as the windows ask for them."""
+        """The streams in header-stamp order, decoded as the windows ask for them, in blocks of about
+        ``block_rows`` records; messages are decoded and converted ``DECODE_STEP`` at a time (a decoded
+        message is a tree of Python objects, some kB: only converted arrays are held for a whole block)."""
         from mcap.reader import make_reader
         from mcap_ros2.decoder import DecoderFactory
 
         pending: dict[str, list] = {t: [] for t in plan.topics}
-        fh = open(self.path, "rb")
-        reader = make_reader(fh, decoder_factories=[DecoderFactory()])
+        parts: list[Block] = []
+        held = 0
         k, b, given = 0, 0, False
-        try:
+        with open(self.path, "rb") as fh:
+            reader = make_reader(fh, decoder_factories=[DecoderFactory()])
             for _, channel, _, msg in reader.iter_decoded_messages(topics=plan.topics, log_time_order=True):
                 pending[channel.topic].append(msg)
                 k += 1
@@ -246,15 +251,19 @@ class Ros2BagSource(RecordedSource):
                 limit = plan.after[b]
                 b += 1
                 if limit is None:
-                    continue   # the last block: handed out below
+                    continue   # the last step: handed out below
                 ready = {t: _take_before(lst, limit) for t, lst in pending.items()}
-                if any(ready.values()):
+                n = sum(map(len, ready.values()))
+                if n:
+                    parts.append(self._block_of(ready, until=(limit - self.origin_ns) * 1e-9))
+                    held += n
+                if held >= self.p["block_rows"]:
                     given = True
-                    yield self._block_of(ready, until=(limit - self.origin_ns) * 1e-9)
-            if any(pending.values()) or not given:
-                yield self._block_of({t: _take_before(lst, None) for t, lst in pending.items()}, until=np.inf)
-        finally:
-            fh.close()
+                    yield _joined(parts)
+                    parts, held = [], 0
+            if any(pending.values()) or parts or not given:
+                parts.append(self._block_of({t: _take_before(lst, None) for t, lst in pending.items()}, until=np.inf))
+                yield _joined(parts)
 
     def _block_of(self, msgs: dict[str, list], until: float) -> Block:
         """The streams of the messages of each topic (in stamp order); ``until``: no record comes before it later."""
@@ -422,6 +431,14 @@ def cdr_stamp_ns(data: bytes) -> int:
     """
     sec, nanosec = struct.unpack_from("<iI" if data[1] & 1 else ">iI", data, 4)
     return sec * 1_000_000_000 + nanosec
+
+
+def _joined(parts: list[Block]) -> Block:
+    """Successive blocks as one (every port's records in order; ``until`` of the last)."""
+    out = Block(until=parts[-1].until)
+    for port in parts[0]:
+        out[port] = Chunk.concat([p[port] for p in parts])
+    return out
 
 
 def _take_before(msgs: list, limit: int | None) -> list:

@@ -83,9 +83,12 @@ def messy_bag(tmp_path, odometry=False, n=400):
 
 
 @pytest.mark.parametrize("odometry", [False, True])
-@pytest.mark.parametrize("rows", [16, 100])
-def test_ros2_blocks_equal_whole(make_node, drain, tmp_path, odometry, rows):
+@pytest.mark.parametrize("rows, step", [(16, 2048), (100, 2048), (100, 7)])
+def test_ros2_blocks_equal_whole(make_node, drain, tmp_path, monkeypatch, odometry, rows, step):
+    from fusionkit.sources import ros2_bag
     from fusionkit.sources.ros2_bag import Ros2BagSource
+
+    monkeypatch.setattr(ros2_bag, "DECODE_STEP", step)   # messages decoded and converted this many at a time
 
     path = str(messy_bag(tmp_path, odometry))
     whole_src = make_node(Ros2BagSource, path=path)
