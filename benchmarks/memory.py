@@ -26,7 +26,40 @@ from pathlib import Path
 import numpy as np
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
-from speed import MEMORY_GRAPH, child_maxrss  # noqa: E402  (the one-hour benchmark's graph and probe)
+from speed import MEMORY_GRAPH  # noqa: E402  (the one-hour benchmark's graph)
+
+# The child reports its own peak, VmHWM of /proc/self/status at exit: ru_maxrss (os.wait4) also counts the
+# pages of the parent it was forked from (the exec records the old image's high-water mark), so a
+# benchmark process that has just written a large recording inflated it (measured: 322 MB for an
+# interpreter that peaks at 40 MB).
+_HWM = """import atexit, os, runpy, sys
+def _hwm():
+    with open("/proc/self/status") as f:
+        kib = next(line for line in f if line.startswith("VmHWM")).split()[1]
+    with open(os.environ["FK_HWM_FILE"], "w") as out:
+        out.write(kib)
+atexit.register(_hwm)
+mode, arg, *rest = sys.argv[1:]
+sys.argv = [arg, *rest]
+if mode == "-m":
+    runpy.run_module(arg, run_name="__main__", alter_sys=True)
+else:
+    exec(compile(arg, "<benchmark>", "exec"))
+"""
+
+
+def child_peak(cmd: list[str]) -> tuple[int, float]:
+    """(peak RSS in KiB, wall s) of ``[python, -m|-c, ...]`` run as a child, measured by the child itself."""
+    import subprocess
+
+    with tempfile.NamedTemporaryFile("r", suffix=".hwm") as hwm:
+        t0 = time.perf_counter()
+        proc = subprocess.run([cmd[0], "-c", _HWM, *cmd[1:]], stdout=subprocess.DEVNULL, stderr=subprocess.PIPE,
+                              env={**os.environ, "FK_HWM_FILE": hwm.name})
+        wall = time.perf_counter() - t0
+        if proc.returncode != 0:
+            raise RuntimeError(f"{' '.join(cmd)} failed:\n{proc.stderr.decode()[-2000:]}")
+        return int(hwm.read()), wall
 
 G0 = 9.80665
 BLOCK = 1 << 18
@@ -252,15 +285,15 @@ def main() -> None:
         module = {"csv": "csv_source", "ros2": "ros2_bag", "kitti": "kitti"}.get(args.format, args.format)
         py = sys.executable
         rows = [("interpreter with fusionkit imported and the C core loaded",
-                 *child_maxrss([py, "-c", f"import fusionkit.runtime, fusionkit.sources.{module}, "
+                 *child_peak([py, "-c", f"import fusionkit.runtime, fusionkit.sources.{module}, "
                                 "fusionkit.estimators.ekf, fusionkit.native as c; c.library()"]))]
         print(rows[-1], flush=True)
-        rows.append(("fusionkit run, no log", *child_maxrss([py, "-m", "fusionkit", "run", str(cfg), "-q", "--no-log"])))
+        rows.append(("fusionkit run, no log", *child_peak([py, "-m", "fusionkit", "run", str(cfg), "-q", "--no-log"])))
         print(rows[-1], flush=True)
         extra = ""
         if not args.skip_log:
             log = tmp / "long.mcap"
-            rows.append(("fusionkit run, MCAP log", *child_maxrss([py, "-m", "fusionkit", "run", str(cfg), "-q",
+            rows.append(("fusionkit run, MCAP log", *child_peak([py, "-m", "fusionkit", "run", str(cfg), "-q",
                                                                    "-o", str(log)])))
             extra = f"; the MCAP log was {log.stat().st_size / 1e6:,.0f} MB"
             print(rows[-1], flush=True)
