@@ -19,6 +19,9 @@ from __future__ import annotations
 
 import copy
 import datetime as _dt
+import os
+from array import array
+from collections.abc import Sequence
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any, Mapping
@@ -54,24 +57,25 @@ def parse_timestamps(path: Path) -> np.ndarray:
 
 def parse_timestamps_ns(path: Path) -> tuple[np.ndarray, int]:
     """``(t, origin)``: seconds since the first line, and that line's UTC time in ns since 1970 (exact)."""
-    whole, nanos = [], []
-    for line_no, line in enumerate(path.read_text().splitlines(), start=1):
-        s = line.strip()
-        if not s:
-            continue
-        base, _, frac = s.partition(".")
-        try:
-            stamp = _dt.datetime.strptime(base, "%Y-%m-%d %H:%M:%S").replace(tzinfo=_dt.UTC)
-            if frac and not frac.isdigit():
-                raise ValueError
-        except ValueError:
-            raise ValueError(f"{path}, line {line_no}: {s!r} is not 'YYYY-mm-dd HH:MM:SS.nnnnnnnnn'") from None
-        whole.append(int(stamp.timestamp()))
-        nanos.append(int((frac + "000000000")[:9]))
+    whole, nanos = array("q"), array("q")   # 16 bytes a line, not a Python int each
+    with open(path) as fh:
+        for line_no, line in enumerate(fh, start=1):
+            s = line.strip()
+            if not s:
+                continue
+            base, _, frac = s.partition(".")
+            try:
+                stamp = _dt.datetime.strptime(base, "%Y-%m-%d %H:%M:%S").replace(tzinfo=_dt.UTC)
+                if frac and not frac.isdigit():
+                    raise ValueError
+            except ValueError:
+                raise ValueError(f"{path}, line {line_no}: {s!r} is not 'YYYY-mm-dd HH:MM:SS.nnnnnnnnn'") from None
+            whole.append(int(stamp.timestamp()))
+            nanos.append(int((frac + "000000000")[:9]))
     if not whole:
         raise ValueError(f"{path}: no timestamps")
-    w = np.asarray(whole, np.int64)
-    n = np.asarray(nanos, np.int64)
+    w = np.frombuffer(whole, np.int64)
+    n = np.frombuffer(nanos, np.int64)
     return (w - w[0]).astype(float) + (n - n[0]) * 1e-9, int(w[0]) * 1_000_000_000 + int(n[0])
 
 
@@ -81,19 +85,59 @@ def read_oxts(folder: Path) -> tuple[np.ndarray, np.ndarray]:
     return t, read_oxts_files(files)
 
 
-def oxts_files(folder: Path) -> tuple[np.ndarray, list[Path]]:
+def oxts_files(folder: Path) -> tuple[np.ndarray, Sequence[Path]]:
     """``(t, files)``: the sample times (s since the first) and the drive's one data file per sample, in order."""
     ts_path = require_file(folder / "timestamps.txt", "KITTI timestamps file")
     data_dir = require_file(folder / "data", "KITTI OXTS data folder")
     t = parse_timestamps(ts_path)
-    files = sorted(data_dir.glob("*.txt"))
+    files = _data_files(data_dir)
     if len(files) != len(t):
         raise ValueError(f"{folder}: {len(files)} files in data/ but {len(t)} lines in timestamps.txt; "
                          "each sample needs both")
     return t, files
 
 
-def read_oxts_files(files: list[Path]) -> np.ndarray:
+class _Numbered(Sequence):
+    """``data/0000000000.txt`` .. of a drive that has exactly those files: the names, without a list of them."""
+
+    def __init__(self, folder: Path, n: int) -> None:
+        self.folder, self.n = folder, n
+
+    def __len__(self) -> int:
+        return self.n
+
+    def __getitem__(self, i):
+        if isinstance(i, slice):
+            return [self.folder / f"{k:010d}.txt" for k in range(*i.indices(self.n))]
+        if not -self.n <= i < self.n:
+            raise IndexError(i)
+        return self.folder / f"{i % self.n:010d}.txt"
+
+
+def _data_files(data_dir: Path) -> Sequence[Path]:
+    """The ``*.txt`` files of ``data/`` in name order (KITTI numbers them from 0: kept as a count then)."""
+    names, seen = 0, bytearray()
+    numbered = True
+    with os.scandir(data_dir) as it:
+        for e in it:
+            if not e.name.endswith(".txt"):
+                continue
+            names += 1
+            stem = e.name[:-4]
+            if numbered and len(stem) == 10 and stem.isdigit():
+                k = int(stem)
+                if k >= len(seen):
+                    seen.extend(bytes(k + 1 - len(seen)))
+                numbered = not seen[k]
+                seen[k] = 1
+            else:
+                numbered = False
+    if numbered and names == len(seen):
+        return _Numbered(data_dir, names)
+    return sorted(data_dir.glob("*.txt"))
+
+
+def read_oxts_files(files: Sequence[Path]) -> np.ndarray:
     """The OXTS lines of ``files`` as an (n, 30) array; ValueError naming a file that is not 30 numbers."""
     rows = []
     for f in files:

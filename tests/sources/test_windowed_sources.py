@@ -152,3 +152,19 @@ def test_close_stops_the_reading_and_closes_the_file(make_node, tmp_path):
     src.close()
     gc.collect()
     assert fh.closed
+
+
+def test_kitti_data_files_without_a_list_of_paths(tmp_path):
+    from fusionkit.sources.kitti import _data_files, _Numbered
+
+    data = tmp_path / "data"
+    data.mkdir()
+    for k in range(12):
+        (data / f"{k:010d}.txt").write_text("")
+    files = _data_files(data)
+    assert isinstance(files, _Numbered) and list(files[0:12]) == sorted(data.glob("*.txt")) and files[-1] == files[11]
+    (data / "0000000013.txt").write_text("")        # a gap in the numbers: the sorted list, as before
+    assert _data_files(data) == sorted(data.glob("*.txt"))
+    (data / "0000000013.txt").unlink()
+    (data / "note.txt").write_text("")
+    assert _data_files(data) == sorted(data.glob("*.txt"))
