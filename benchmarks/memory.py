@@ -1,10 +1,10 @@
 """Peak memory of a long recording through broad -> tilt_heading -> ekf [c], with and without a log.
 
-    python benchmarks/memory.py [--hours 10] [--format broad|csv|ros2|kitti|ulog] [--skip-log] [--tmp DIR]
+    python benchmarks/memory.py [--hours 10] [--format broad|csv|ros2|kitti|ulog|mcap] [--skip-log] [--tmp DIR]
 
 Writes a synthetic BROAD-format HDF5 trial (or the same signal as CSV, ``--format csv``, as a ROS 2 bag of
-sensor_msgs/Imu and MagneticField, ``--format ros2``, or as a KITTI OXTS drive folder at ``--kitti-rate``
-Hz, ``--format kitti``) (the signal of benchmarks/speed.py's one-hour trial, written in blocks so that
+sensor_msgs/Imu and MagneticField, ``--format ros2``, as a KITTI OXTS drive folder at ``--kitti-rate``
+Hz, ``--format kitti``, or as the stage log of the broad trial's run, replayed, ``--format mcap``) (the signal of benchmarks/speed.py's one-hour trial, written in blocks so that
 the writer never holds the recording) into a temporary folder; ``--format ulog`` takes the PX4 log given
 with ``--ulog`` instead (no ULog writer here). It runs
 `python -m fusionkit run` on it as a child process and reports its ru_maxrss (os.wait4) and wall time,
@@ -165,6 +165,34 @@ nodes:
 """
 
 
+MCAP_GRAPH = """
+name: memory_mcap
+chunk: 1 s
+nodes:
+  replay:
+    plugin: mcap
+    params: {{path: {path}, topics: {{gyro: /imu/gyro, accel: /imu/accel, heading: /mag_heading/heading}}}}
+  ekf:
+    plugin: ekf
+    inputs: {{gyro: replay.gyro, accel: replay.accel, mag_heading: replay.heading}}
+    params: {{backend: c}}
+"""
+
+
+def write_mcap(tmp: Path, hours: float) -> int:
+    """A stage log to replay: the broad trial's run (broad -> tilt_heading -> ekf) logged to MCAP."""
+    import subprocess
+
+    h5 = tmp / "long_286hz.hdf5"
+    n = write_broad(h5, hours)
+    cfg = tmp / "log_it.yaml"
+    cfg.write_text(MEMORY_GRAPH.format(path=h5))
+    subprocess.run([sys.executable, "-m", "fusionkit", "run", str(cfg), "-q", "-o", str(tmp / "long.mcap")],
+                   check=True, stdout=subprocess.DEVNULL)
+    h5.unlink()
+    return n
+
+
 def _signal(a: int, b: int, rate: float, rng) -> tuple[np.ndarray, ...]:
     """Rows a..b of the benchmark's signal: t, gyro, specific force, field (z-up sensor frame)."""
     t = np.arange(a, b) / rate
@@ -251,7 +279,7 @@ def main() -> None:
     ap.add_argument("--hours", type=float, default=10.0)
     ap.add_argument("--tmp", default=None, help="folder for the temporary files (default: the system's)")
     ap.add_argument("--skip-log", action="store_true", help="only the run without a log")
-    ap.add_argument("--format", choices=("broad", "csv", "ros2", "kitti", "ulog"), default="broad",
+    ap.add_argument("--format", choices=("broad", "csv", "ros2", "kitti", "ulog", "mcap"), default="broad",
                     help="the recording's file format")
     ap.add_argument("--kitti-rate", type=float, default=100.0, help="OXTS rate of --format kitti, Hz")
     ap.add_argument("--ulog", default=None, help="the PX4 log of --format ulog")
@@ -268,6 +296,9 @@ def main() -> None:
         elif args.format == "ros2":
             h5 = tmp / "long_286hz.mcap"
             n = write_ros2(h5, args.hours)
+        elif args.format == "mcap":
+            h5 = tmp / "long.mcap"
+            n = write_mcap(tmp, args.hours)
         elif args.format == "kitti":
             h5 = tmp / "drive_oxts"
             n = write_kitti(h5, args.hours, args.kitti_rate)
@@ -280,9 +311,10 @@ def main() -> None:
         print(f"wrote {h5} ({n:,} samples, {size / 1e6:.0f} MB) in {time.perf_counter() - t0:.0f} s",
               flush=True)
         cfg = tmp / "memory.yaml"
-        graphs = {"broad": MEMORY_GRAPH, "csv": CSV_GRAPH, "ros2": ROS2_GRAPH, "kitti": KITTI_GRAPH, "ulog": ULOG_GRAPH}
+        graphs = {"broad": MEMORY_GRAPH, "csv": CSV_GRAPH, "ros2": ROS2_GRAPH, "kitti": KITTI_GRAPH, "ulog": ULOG_GRAPH,
+                  "mcap": MCAP_GRAPH}
         cfg.write_text(graphs[args.format].format(path=h5))
-        module = {"csv": "csv_source", "ros2": "ros2_bag", "kitti": "kitti"}.get(args.format, args.format)
+        module = {"csv": "csv_source", "ros2": "ros2_bag", "mcap": "mcap_replay"}.get(args.format, args.format)
         py = sys.executable
         rows = [("interpreter with fusionkit imported and the C core loaded",
                  *child_peak([py, "-c", f"import fusionkit.runtime, fusionkit.sources.{module}, "
