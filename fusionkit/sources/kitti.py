@@ -139,17 +139,17 @@ def _data_files(data_dir: Path) -> Sequence[Path]:
 
 def read_oxts_files(files: Sequence[Path]) -> np.ndarray:
     """The OXTS lines of ``files`` as an (n, 30) array; ValueError naming a file that is not 30 numbers."""
-    rows = []
-    for f in files:
+    out = np.empty((len(files), len(OXTS_COLUMNS)))   # each line into its row: no Python float kept per value
+    for i, f in enumerate(files):
         fields = f.read_text().split()
         if len(fields) != len(OXTS_COLUMNS):
             raise ValueError(f"{f}: {len(fields)} values, expected {len(OXTS_COLUMNS)} "
                              f"({', '.join(OXTS_COLUMNS)})")
         try:
-            rows.append([float(x) for x in fields])
+            out[i] = [float(x) for x in fields]
         except ValueError:
             raise ValueError(f"{f}: a value is not a number: {fields}") from None
-    return np.asarray(rows, float).reshape(-1, len(OXTS_COLUMNS))
+    return out
 
 
 def columns(values: np.ndarray, *names: str) -> np.ndarray:
