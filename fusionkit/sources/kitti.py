@@ -98,20 +98,28 @@ def oxts_files(folder: Path) -> tuple[np.ndarray, Sequence[Path]]:
 
 
 class _Numbered(Sequence):
-    """``data/0000000000.txt`` .. of a drive that has exactly those files: the names, without a list of them."""
+    """``data/0000000000.txt`` .. of a drive that has exactly those files: their paths, made one at a time as
+    they are read (a list of Path objects costs ~500 bytes a sample)."""
 
-    def __init__(self, folder: Path, n: int) -> None:
-        self.folder, self.n = folder, n
+    def __init__(self, folder: Path, n: int, start: int = 0) -> None:
+        self.folder, self.n, self.start = folder, n, start
 
     def __len__(self) -> int:
         return self.n
 
     def __getitem__(self, i):
         if isinstance(i, slice):
-            return [self.folder / f"{k:010d}.txt" for k in range(*i.indices(self.n))]
+            a, b, step = i.indices(self.n)
+            if step != 1:
+                raise ValueError("only contiguous slices")
+            return _Numbered(self.folder, max(b - a, 0), self.start + a)
         if not -self.n <= i < self.n:
             raise IndexError(i)
-        return self.folder / f"{i % self.n:010d}.txt"
+        return self.folder / f"{self.start + i % self.n:010d}.txt"
+
+    def __iter__(self):
+        for k in range(self.start, self.start + self.n):
+            yield self.folder / f"{k:010d}.txt"
 
 
 def _data_files(data_dir: Path) -> Sequence[Path]:

@@ -162,7 +162,8 @@ def test_kitti_data_files_without_a_list_of_paths(tmp_path):
     for k in range(12):
         (data / f"{k:010d}.txt").write_text("")
     files = _data_files(data)
-    assert isinstance(files, _Numbered) and list(files[0:12]) == sorted(data.glob("*.txt")) and files[-1] == files[11]
+    assert isinstance(files, _Numbered) and list(files) == sorted(data.glob("*.txt")) and files[-1] == files[11]
+    assert list(files[3:7]) == sorted(data.glob("*.txt"))[3:7] and len(files[3:7]) == 4 and files[3:7][-1] == files[6]
     (data / "0000000013.txt").write_text("")        # a gap in the numbers: the sorted list, as before
     assert _data_files(data) == sorted(data.glob("*.txt"))
     (data / "0000000013.txt").unlink()
