@@ -35,7 +35,18 @@ FKQ_INLINE void quat_exp(double x, double y, double z, double e[4])
 {
     const double a = sqrt(x * x + y * y + z * z);
     const double h = 0.5 * a;
-    const double k = a < 1e-4 ? 0.5 - a * a / 48.0 : sin(h) / a;
+    if (a < 1e-4) {
+        /* the corrections are this small: cos(h) by its series, exact to below a rounding error
+         * (h^6/720 < 3e-29), where a libm call would cost as much as the rest of the update */
+        const double h2 = h * h;
+        const double k = 0.5 - a * a / 48.0;
+        e[0] = 1.0 - h2 * (0.5 - h2 / 24.0);
+        e[1] = k * x;
+        e[2] = k * y;
+        e[3] = k * z;
+        return;
+    }
+    const double k = sin(h) / a;
     e[0] = cos(h);
     e[1] = k * x;
     e[2] = k * y;
@@ -53,14 +64,14 @@ FKQ_INLINE void quat_mul(const double p[4], const double q[4], double out[4])
     out[3] = pw * qz + px * qy - py * qx + pz * qw;
 }
 
-/* _unit, in place */
+/* _unit, in place (one division: four cost more than the rest of the function) */
 FKQ_INLINE void quat_unit(double q[4])
 {
-    const double n = sqrt(q[0] * q[0] + q[1] * q[1] + q[2] * q[2] + q[3] * q[3]);
-    q[0] /= n;
-    q[1] /= n;
-    q[2] /= n;
-    q[3] /= n;
+    const double k = 1.0 / sqrt(q[0] * q[0] + q[1] * q[1] + q[2] * q[2] + q[3] * q[3]);
+    q[0] *= k;
+    q[1] *= k;
+    q[2] *= k;
+    q[3] *= k;
 }
 
 /* quat_matrix: R(q), body -> NED */
@@ -87,32 +98,63 @@ FKQ_INLINE void down_in_body(const double q[4], double d[3])
     d[2] = 1 - 2 * (x * x + y * y);
 }
 
-/* propagate: q * exp(omega_hat dt), normalised */
-static void propagate(double q[4], const double w[3], double dt)
+/* The rotation of one gyro step, r = omega_hat dt, with what propagate, transition and
+ * rotate_into_new_body take from it: the quaternion exp(r) and the coefficients of the Rodrigues series
+ * of exp(-[r x]) and of its integral, from one sine and cosine of the half angle per step (three pairs
+ * before, one per function). */
+typedef struct rot_step {
+    double r[3];      /* omega_hat dt, rad */
+    double e[4];      /* exp(r) as a quaternion (quat_exp) */
+    double s1, c1, c2;   /* sin(a)/a, (1 - cos a)/a^2, (a - sin a)/a^3, a = |r| */
+} rot_step;
+
+static void rot_step_init(const double w[3], double dt, rot_step *st)
 {
-    double e[4], out[4];
-    quat_exp(w[0] * dt, w[1] * dt, w[2] * dt, e);
-    quat_mul(q, e, out);
+    const double x = w[0] * dt, y = w[1] * dt, z = w[2] * dt;
+    const double a2 = x * x + y * y + z * z;
+    const double a = sqrt(a2);
+    const double h = 0.5 * a;
+    double k;
+    st->r[0] = x;
+    st->r[1] = y;
+    st->r[2] = z;
+    if (a < 1e-4) {
+        /* series, exact to below a rounding error at this size (the next terms are < 1e-27) */
+        const double h2 = h * h;
+        k = 0.5 - a * a / 48.0;
+        st->e[0] = 1.0 - h2 * (0.5 - h2 / 24.0);
+        st->s1 = 1.0 - a2 * (1.0 / 6.0 - a2 / 120.0);
+        st->c1 = 0.5 - a2 * (1.0 / 24.0 - a2 / 720.0);
+        st->c2 = 1.0 / 6.0 - a2 * (1.0 / 120.0 - a2 / 5040.0);
+    } else {
+        const double sh = sin(h), ch = cos(h);
+        const double sa = 2.0 * sh * ch;          /* sin a */
+        k = sh / a;
+        st->e[0] = ch;
+        st->s1 = sa / a;
+        st->c1 = 2.0 * sh * sh / a2;              /* 1 - cos a = 2 sin^2 h, without the cancellation */
+        st->c2 = (a - sa) / (a2 * a);
+    }
+    st->e[1] = k * x;
+    st->e[2] = k * y;
+    st->e[3] = k * z;
+}
+
+/* propagate: q * exp(omega_hat dt), normalised */
+static void propagate(double q[4], const rot_step *st)
+{
+    double out[4];
+    quat_mul(q, st->e, out);
     quat_unit(out);
     memcpy(q, out, sizeof out);
 }
 
 /* transition: the blocks Phi_tt (3x3) and Phi_tb (3x3) of Phi = expm(F dt) = [[Phi_tt, Phi_tb], [0, I]] */
-static void transition(const double w[3], double dt, double Ptt[9], double Ptb[9])
+static void transition(const rot_step *st, double dt, double Ptt[9], double Ptb[9])
 {
-    const double x = w[0] * dt, y = w[1] * dt, z = w[2] * dt;
+    const double x = st->r[0], y = st->r[1], z = st->r[2];
     const double a2 = x * x + y * y + z * z;
-    double s1, c1, c2;
-    if (a2 < 1e-12) {
-        s1 = 1.0 - a2 / 6.0;
-        c1 = 0.5 - a2 / 24.0;
-        c2 = 1.0 / 6.0 - a2 / 120.0;
-    } else {
-        const double a = sqrt(a2), sa = sin(a);
-        s1 = sa / a;
-        c1 = (1.0 - cos(a)) / a2;
-        c2 = (a - sa) / (a2 * a);
-    }
+    const double s1 = st->s1, c1 = st->c1, c2 = st->c2;
     const double k2[9] = {x * x - a2, x * y, x * z, x * y, y * y - a2, y * z, x * z, y * z, z * z - a2};
     const double k[9] = {0.0, -z, y, z, 0.0, -x, -y, x, 0.0};
     FKQ_UNROLL
@@ -125,26 +167,17 @@ static void transition(const double w[3], double dt, double Ptt[9], double Ptb[9
         }
 }
 
-/* rotate_into_new_body: exp(-[omega x] dt) v, in place */
-static void rotate_into_new_body(double v[3], const double w[3], double dt)
+/* rotate_into_new_body: exp(-[omega x] dt) v = v - s1 (r x v) + c1 r x (r x v), in place */
+static void rotate_into_new_body(double v[3], const rot_step *st)
 {
-    const double x = -w[0] * dt, y = -w[1] * dt, z = -w[2] * dt;
+    const double x = st->r[0], y = st->r[1], z = st->r[2];
     const double vx = v[0], vy = v[1], vz = v[2];
-    const double a2 = x * x + y * y + z * z;
-    double s1, c1;
-    if (a2 < 1e-12) {
-        s1 = 1.0 - a2 / 6.0;
-        c1 = 0.5 - a2 / 24.0;
-    } else {
-        const double a = sqrt(a2);
-        s1 = sin(a) / a;
-        c1 = (1.0 - cos(a)) / a2;
-    }
+    const double s1 = st->s1, c1 = st->c1;
     const double cx = y * vz - z * vy, cy = z * vx - x * vz, cz = x * vy - y * vx;
     const double dx = y * cz - z * cy, dy = z * cx - x * cz, dz = x * cy - y * cx;
-    v[0] = vx + s1 * cx + c1 * dx;
-    v[1] = vy + s1 * cy + c1 * dy;
-    v[2] = vz + s1 * cz + c1 * dz;
+    v[0] = vx - s1 * cx + c1 * dx;
+    v[1] = vy - s1 * cy + c1 * dy;
+    v[2] = vz - s1 * cz + c1 * dz;
 }
 
 /* accel_prediction: -R^T e_3 */
@@ -401,13 +434,14 @@ FKQ_INLINE int gps_fresh(const fkq_gps_aid *g, double t, const fkq_params *p)
 /* mekf.py                                                                                     */
 /* ------------------------------------------------------------------------------------------ */
 
-/* Mekf.predict: P <- Phi P Phi^T + Qw dt, by 3x3 blocks (Phi = [[Ptt, Ptb], [0, I]]) */
-static void mekf_predict(const fkq_workspace *w, fkq_state *s, double dt)
+/* Mekf.predict: P <- Phi P Phi^T + Qw dt, by 3x3 blocks (Phi = [[Ptt, Ptb], [0, I]]). P is symmetric, so
+ * with P = [[A, B], [B^T, D]]: Phi P = [[X, Y], [B^T, D]] with X = Ptt A + Ptb B^T, Y = Ptt B + Ptb D, and
+ * Phi P Phi^T = [[X Ptt^T + Y Ptb^T, Y], [Y^T, D]], of whose top-left block one triangle is computed. */
+static void mekf_predict(const fkq_workspace *w, fkq_state *s, const rot_step *st, double dt)
 {
-    double Ptt[9], Ptb[9], X[9], Y[9], Z[9];
-    transition(s->omega_hat, dt, Ptt, Ptb);
+    double Ptt[9], Ptb[9], X[9], Y[9];
+    transition(st, dt, Ptt, Ptb);
     double *P = s->P;
-    /* P = [[A, B], [C, D]]; Phi P = [[Ptt A + Ptb C, Ptt B + Ptb D], [C, D]] */
     FKQ_UNROLL
     for (int i = 0; i < 3; i++)
         FKQ_UNROLL
@@ -421,27 +455,22 @@ static void mekf_predict(const fkq_workspace *w, fkq_state *s, double dt)
             X[3 * i + j] = x;
             Y[3 * i + j] = y;
         }
-    /* (Phi P) Phi^T: top-left X Ptt^T + Y Ptb^T, top-right Y, bottom-left C Ptt^T + D Ptb^T */
     FKQ_UNROLL
     for (int i = 0; i < 3; i++)
         FKQ_UNROLL
-        for (int j = 0; j < 3; j++) {
-            double z = 0.0;
+        for (int j = i; j < 3; j++) {
+            double a = 0.0;
             FKQ_UNROLL
-            for (int k = 0; k < 3; k++)
-                z += P[6 * (i + 3) + k] * Ptt[3 * j + k] + P[6 * (i + 3) + k + 3] * Ptb[3 * j + k];
-            Z[3 * i + j] = z;
+            for (int k = 0; k < 3; k++) a += X[3 * i + k] * Ptt[3 * j + k] + Y[3 * i + k] * Ptb[3 * j + k];
+            P[6 * i + j] = a;
+            P[6 * j + i] = a;
         }
     FKQ_UNROLL
     for (int i = 0; i < 3; i++)
         FKQ_UNROLL
         for (int j = 0; j < 3; j++) {
-            double a = 0.0;
-            FKQ_UNROLL
-            for (int k = 0; k < 3; k++) a += X[3 * i + k] * Ptt[3 * j + k] + Y[3 * i + k] * Ptb[3 * j + k];
-            P[6 * i + j] = a;
             P[6 * i + j + 3] = Y[3 * i + j];
-            P[6 * (i + 3) + j] = Z[3 * i + j];
+            P[6 * (j + 3) + i] = Y[3 * i + j];
         }
     const double qg = w->qg * dt, qb = w->qb * dt;
     FKQ_UNROLL
@@ -462,18 +491,26 @@ static void inv_small(int m, const double *S, double *out)
     const double A = d * f - e * e, B = c * e - b * f, C = b * e - c * d;
     const double det = a * A + b * B + c * C;
     const double D = a * f - c * c, E = b * c - a * e, F = a * d - b * b;
-    out[0] = A / det; out[1] = B / det; out[2] = C / det;
-    out[3] = B / det; out[4] = D / det; out[5] = E / det;
-    out[6] = C / det; out[7] = E / det; out[8] = F / det;
+    const double k = 1.0 / det;
+    out[0] = A * k; out[1] = B * k; out[2] = C * k;
+    out[3] = B * k; out[4] = D * k; out[5] = E * k;
+    out[6] = C * k; out[7] = E * k; out[8] = F * k;
 }
 
 /* Mekf.correct for H = [Hb, 0] (off = 0: attitude block) or [0, Hb] (off = 3: bias block); Hb (m, 3).
- * Updates P (Joseph's form, symmetrised) and writes the correction dx = K nu. */
+ * Updates P (Joseph's form, symmetrised) and writes the correction dx = K nu.
+ *
+ * The gain is K = D W, W = U S^-1, U = P H^T, S = H U + R, D = diag(Pr, I) the projection of
+ * project_correction (Pr = I - d d^T keeping the tilt, d d^T keeping the heading, I for none). With
+ * A = W U^T = U S^-1 U^T, Joseph's form (I - K H) P (I - K H)^T + K R K^T = P - D A - A D^T + D A D^T
+ * (as K S = D U), which is P - A outside the attitude block and, in it, P - A + (d^T A d) d d^T keeping
+ * the tilt, P - d g^T - g d^T + (d^T g) d d^T with g = A d keeping the heading: one symmetric 6x6
+ * product of rank m instead of the four of the dense form. */
 FKQ_INLINE void mekf_correct_m(fkq_state *s, const int m, const double *Hb, const int off, const double *nu,
                                double r, double dt_meas, int keep, double dx[6])
 {
     double *P = s->P;
-    double PHt[18], S[9], Si[9], K[18], KS[18];
+    double U[18], S[9], Si[9], W[18], A[36], d[3] = {0.0, 0.0, 0.0};
     const double R = r / dt_meas;
     FKQ_UNROLL
     for (int i = 0; i < 6; i++)
@@ -482,15 +519,15 @@ FKQ_INLINE void mekf_correct_m(fkq_state *s, const int m, const double *Hb, cons
             double c = 0.0;
             FKQ_UNROLL
             for (int k = 0; k < 3; k++) c += P[6 * i + off + k] * Hb[3 * j + k];
-            PHt[m * i + j] = c;
+            U[m * i + j] = c;
         }
     FKQ_UNROLL
     for (int i = 0; i < m; i++)
         FKQ_UNROLL
-        for (int j = 0; j < m; j++) {
+        for (int j = i; j < m; j++) {
             double c = 0.0;
             FKQ_UNROLL
-            for (int k = 0; k < 3; k++) c += Hb[3 * i + k] * PHt[m * (off + k) + j];
+            for (int k = 0; k < 3; k++) c += Hb[3 * i + k] * U[m * (off + k) + j];
             S[m * i + j] = c;
         }
     FKQ_UNROLL
@@ -502,44 +539,60 @@ FKQ_INLINE void mekf_correct_m(fkq_state *s, const int m, const double *Hb, cons
         for (int j = 0; j < m; j++) {
             double c = 0.0;
             FKQ_UNROLL
-            for (int k = 0; k < m; k++) c += PHt[m * i + k] * Si[m * k + j];
-            K[m * i + j] = c;
+            for (int k = 0; k < m; k++) c += U[m * i + k] * Si[m * k + j];
+            W[m * i + j] = c;
         }
-    if (keep != KEEP_NONE) project_correction(K, m, s->q, keep);
-    /* (I - K H) P (I - K H)^T + K R K^T = P - K PHt^T - PHt K^T + K S K^T */
-    FKQ_UNROLL
-    for (int i = 0; i < 6; i++)
-        FKQ_UNROLL
-        for (int j = 0; j < m; j++) {
-            double c = 0.0;
-            FKQ_UNROLL
-            for (int k = 0; k < m; k++) c += K[m * i + k] * S[m * k + j];
-            KS[m * i + j] = c;
-        }
-    /* the symmetrised result 0.5 (X + X^T), X = P - KPH - KPH^T + K S K^T, one triangle: KPH + KPH^T and
-     * K S K^T are symmetric already, so only P's own asymmetry is averaged */
     FKQ_UNROLL
     for (int i = 0; i < 6; i++)
         FKQ_UNROLL
         for (int j = i; j < 6; j++) {
-            double kph = 0.0, kph_t = 0.0, ksk = 0.0;
+            double c = 0.0;
             FKQ_UNROLL
-            for (int k = 0; k < m; k++) {
-                kph += K[m * i + k] * PHt[m * j + k];
-                kph_t += K[m * j + k] * PHt[m * i + k];
-                ksk += KS[m * i + k] * K[m * j + k];
-            }
-            const double v = 0.5 * (P[6 * i + j] + P[6 * j + i]) - (kph + kph_t) + ksk;
-            P[6 * i + j] = v;
-            P[6 * j + i] = v;
+            for (int k = 0; k < m; k++) c += W[m * i + k] * U[m * j + k];
+            A[6 * i + j] = c;
         }
+    /* dx = D W nu */
     FKQ_UNROLL
     for (int i = 0; i < 6; i++) {
         double c = 0.0;
         FKQ_UNROLL
-        for (int k = 0; k < m; k++) c += K[m * i + k] * nu[k];
+        for (int k = 0; k < m; k++) c += W[m * i + k] * nu[k];
         dx[i] = c;
     }
+    if (keep != KEEP_NONE) {
+        down_in_body(s->q, d);
+        project_correction(dx, 1, s->q, keep);
+    }
+    /* the bias rows and columns: P - A, symmetrised (the mean of P and P^T: only P's own asymmetry) */
+    FKQ_UNROLL
+    for (int i = 0; i < 6; i++)
+        FKQ_UNROLL
+        for (int j = i < 3 ? 3 : i; j < 6; j++) {
+            const double v = 0.5 * (P[6 * i + j] + P[6 * j + i]) - A[6 * i + j];
+            P[6 * i + j] = v;
+            P[6 * j + i] = v;
+        }
+    /* the attitude block */
+#define FKQ_A(i, j) ((i) <= (j) ? A[6 * (i) + (j)] : A[6 * (j) + (i)])
+    double g[3] = {0.0, 0.0, 0.0}, c = 0.0;
+    if (keep != KEEP_NONE) {
+        FKQ_UNROLL
+        for (int i = 0; i < 3; i++) g[i] = FKQ_A(i, 0) * d[0] + FKQ_A(i, 1) * d[1] + FKQ_A(i, 2) * d[2];
+        c = d[0] * g[0] + d[1] * g[1] + d[2] * g[2];
+    }
+    FKQ_UNROLL
+    for (int i = 0; i < 3; i++)
+        FKQ_UNROLL
+        for (int j = i; j < 3; j++) {
+            const double p_ij = 0.5 * (P[6 * i + j] + P[6 * j + i]);
+            double v;
+            if (keep == KEEP_DOWN) v = p_ij - (d[i] * g[j] + g[i] * d[j]) + c * (d[i] * d[j]);
+            else if (keep == KEEP_TILT) v = p_ij - A[6 * i + j] + c * (d[i] * d[j]);
+            else v = p_ij - A[6 * i + j];
+            P[6 * i + j] = v;
+            P[6 * j + i] = v;
+        }
+#undef FKQ_A
 }
 
 /* Mekf.correct, specialised at compile time for each channel's (m, off) so the small loops unroll */
@@ -555,44 +608,43 @@ static void mekf_correct(fkq_state *s, int channel, const double *Hb, const doub
 /* lq.observer_gain, method "structured" (lq._value_matrix_structured), for the quaternion model */
 /* ------------------------------------------------------------------------------------------ */
 
-/* Rows first..n-1 of A^-1 B by LU with partial pivoting: A (n, n) and B (n, nrhs) overwritten, those rows
- * of the solution in B (the back substitution stops at row first) */
-FKQ_INLINE int lu_solve(const int n, double *restrict A, const int nrhs, double *restrict B, const int first)
+/* The block system of _value_matrix_structured, [A | B] with A (12, 12) and B (12, 6) side by side in
+ * rows of 18: the last 6 rows of A^-1 B (the new W) by LU with partial pivoting, into X (6x6). One row
+ * operation covers A and B together, and the back substitution stops after W (T is not needed). */
+enum { LU_N = 12, LU_W = 18 };
+static int lu_solve_w(double (*restrict M)[LU_W], double X[36])
 {
     FKQ_UNROLL
-    for (int k = 0; k < n; k++) {
+    for (int k = 0; k < LU_N; k++) {
         int piv = k;
-        double best = fabs(A[n * k + k]);
+        double best = fabs(M[k][k]);
         FKQ_UNROLL
-        for (int i = k + 1; i < n; i++)
-            if (fabs(A[n * i + k]) > best) { best = fabs(A[n * i + k]); piv = i; }
+        for (int i = k + 1; i < LU_N; i++)
+            if (fabs(M[i][k]) > best) { best = fabs(M[i][k]); piv = i; }
         if (best == 0.0) return FKQ_ERR_SINGULAR;
-        if (piv != k) {
-            FKQ_UNROLL
-            for (int j = 0; j < n; j++) { double tmp = A[n * k + j]; A[n * k + j] = A[n * piv + j]; A[n * piv + j] = tmp; }
-            FKQ_UNROLL
-            for (int j = 0; j < nrhs; j++) { double tmp = B[nrhs * k + j]; B[nrhs * k + j] = B[nrhs * piv + j]; B[nrhs * piv + j] = tmp; }
-        }
-        const double inv = 1.0 / A[n * k + k];
+        if (piv != k)
+            for (int j = k; j < LU_W; j++) { const double tmp = M[k][j]; M[k][j] = M[piv][j]; M[piv][j] = tmp; }
+        const double inv = 1.0 / M[k][k];
+        const double *restrict rk = M[k];
+        /* from an even column, in pairs: column k itself, when included, is not read again */
         FKQ_UNROLL
-        for (int i = k + 1; i < n; i++) {
-            const double f = A[n * i + k] * inv;
-            if (f == 0.0) continue;
+        for (int i = k + 1; i < LU_N; i++) {
+            double *restrict ri = M[i];
+            const double f = ri[k] * inv;
             FKQ_UNROLL
-            for (int j = k + 1; j < n; j++) A[n * i + j] -= f * A[n * k + j];
-            FKQ_UNROLL
-            for (int j = 0; j < nrhs; j++) B[nrhs * i + j] -= f * B[nrhs * k + j];
+            for (int j = (k + 1) & ~1; j < LU_W; j++) ri[j] -= f * rk[j];
         }
     }
     FKQ_UNROLL
-    for (int k = n - 1; k >= first; k--) {
-        const double inv = 1.0 / A[n * k + k];
+    for (int k = LU_N - 1; k >= LU_N - 6; k--) {
+        const double inv = 1.0 / M[k][k];
+        double *xk = X + 6 * (k - (LU_N - 6));
         FKQ_UNROLL
-        for (int j = 0; j < nrhs; j++) {
-            double c = B[nrhs * k + j];
+        for (int j = 0; j < 6; j++) {
+            double c = M[k][LU_N + j];
             FKQ_UNROLL
-            for (int i = k + 1; i < n; i++) c -= A[n * k + i] * B[nrhs * i + j];
-            B[nrhs * k + j] = c * inv;
+            for (int i = k + 1; i < LU_N; i++) c -= M[k][i] * X[6 * (i - (LU_N - 6)) + j];
+            xk[j] = c * inv;
         }
     }
     return FKQ_OK;
@@ -601,15 +653,12 @@ FKQ_INLINE int lu_solve(const int n, double *restrict A, const int nrhs, double 
 /* GRG = H^T diag(rv)^-1 H (6x6) and HR = H^T diag(rv)^-1 (6, e) of e measurement rows H (e, 6) */
 static void measurement_weights(int e, const double *H, const double *rv, double GRG[36], double *HR)
 {
-    FKQ_UNROLL
+    double inv[FKQ_MAX_ROWS];
+    for (int j = 0; j < e; j++) inv[j] = 1.0 / rv[j];
     for (int i = 0; i < 6; i++)
-        FKQ_UNROLL
-        for (int j = 0; j < e; j++) HR[e * i + j] = H[6 * j + i] * (1.0 / rv[j]);
-    FKQ_UNROLL
+        for (int j = 0; j < e; j++) HR[e * i + j] = H[6 * j + i] * inv[j];
     for (int i = 0; i < 36; i++) GRG[i] = 0.0;
-    FKQ_UNROLL
     for (int j = 0; j < e; j++)          /* row by row: most entries of H are zero */
-        FKQ_UNROLL
         for (int i = 0; i < 6; i++) {
             const double hr = HR[e * i + j];
             if (hr == 0.0) continue;
@@ -650,6 +699,66 @@ static unsigned block_matmul(const double *restrict A, unsigned ma, const double
     return mc;
 }
 
+/* Y^2 of Y = c [[F, -GRG], [-W, -F^T]] (12x12, 3x3 blocks x_att, x_bias, lam_att, lam_bias) in closed form,
+ * for a block-diagonal GRG = diag(Ga, Gb) (each measurement row touches the attitude or the bias block):
+ * with K = [w x], Y / c = [[K, 0, -Ga, 0], [-I, 0, 0, -Gb], [-qg I, 0, K, I], [0, -qb I, 0, 0]], so
+ * Y^2 / c^2 = [[K^2 + qg Ga, 0, -(K Ga + Ga K), -Ga], [-K, qb Gb, Ga, 0],
+ *              [-2 qg K, -qb I, K^2 + qg Ga, K], [qb I, 0, 0, qb Gb]]:
+ * a few 3x3 products instead of sixteen (block_matmul gives the same to round-off; tests). Written as the
+ * even part of the Pade polynomial of order 2, Ev = I + g Y^2. */
+static void hamiltonian_square(const double omega[3], const double GRG[36], double qg, double qb, double c,
+                               double g, double Ev[144])
+{
+    const double wx = omega[0], wy = omega[1], wz = omega[2];
+    const double K[9] = {0.0, -wz, wy, wz, 0.0, -wx, -wy, wx, 0.0};
+    double Ga[9], Gb[9], K2[9], KG[9];
+    FKQ_UNROLL
+    for (int i = 0; i < 3; i++)
+        FKQ_UNROLL
+        for (int j = 0; j < 3; j++) {
+            Ga[3 * i + j] = GRG[6 * i + j];
+            Gb[3 * i + j] = GRG[6 * (i + 3) + j + 3];
+        }
+    /* K^2 = w w^T - |w|^2 I */
+    const double n2 = wx * wx + wy * wy + wz * wz;
+    FKQ_UNROLL
+    for (int i = 0; i < 3; i++)
+        FKQ_UNROLL
+        for (int j = 0; j < 3; j++) {
+            K2[3 * i + j] = omega[i] * omega[j] - (i == j ? n2 : 0.0);
+            double s = 0.0;
+            FKQ_UNROLL
+            for (int k = 0; k < 3; k++) s += K[3 * i + k] * Ga[3 * k + j];
+            KG[3 * i + j] = s;
+        }
+    const double c2 = c * c * g;
+    FKQ_UNROLL
+    for (int i = 0; i < 3; i++)
+        FKQ_UNROLL
+        for (int j = 0; j < 3; j++) {
+            const double eye = i == j ? 1.0 : 0.0;
+            const double a = (K2[3 * i + j] + qg * Ga[3 * i + j]) * c2;
+            double *r0 = Ev + 12 * i, *r1 = Ev + 12 * (i + 3), *r2 = Ev + 12 * (i + 6), *r3 = Ev + 12 * (i + 9);
+            /* Ga K = -(K Ga)^T for a symmetric Ga */
+            r0[j] = eye + a;
+            r0[j + 3] = 0.0;
+            r0[j + 6] = -(KG[3 * i + j] - KG[3 * j + i]) * c2;
+            r0[j + 9] = -Ga[3 * i + j] * c2;
+            r1[j] = -K[3 * i + j] * c2;
+            r1[j + 3] = eye + qb * Gb[3 * i + j] * c2;
+            r1[j + 6] = Ga[3 * i + j] * c2;
+            r1[j + 9] = 0.0;
+            r2[j] = -2.0 * qg * K[3 * i + j] * c2;
+            r2[j + 3] = -qb * eye * c2;
+            r2[j + 6] = eye + a;
+            r2[j + 9] = K[3 * i + j] * c2;
+            r3[j] = qb * eye * c2;
+            r3[j + 3] = 0.0;
+            r3[j + 6] = 0.0;
+            r3[j + 9] = eye + qb * Gb[3 * i + j] * c2;
+        }
+}
+
 /* _value_matrix_structured(F_model^T, GRG, W, Sigma0, N, M, T) with W = diag(qg I, qb I) and
  * F_model = [[-[w x], -I], [0, 0]]: Sigma (6x6, symmetrised). */
 static int value_matrix_structured(const fkq_params *p, const fkq_workspace *w, const double omega[3],
@@ -676,72 +785,73 @@ static int value_matrix_structured(const fkq_params *p, const fkq_workspace *w, 
             Y[L2 * (i + L) + j] = (i == j ? (i < 3 ? w->qg : w->qb) : 0.0) * -c;
             Y[L2 * (i + L) + j + L] = Fm[L * i + j] * -c;        /* -(F_model^T)^T */
         }
-    /* the non-zero 3x3 blocks of Y: F's and W's always (block (bi, bj) is bit 4 bi + bj), GRG's as they are */
-    unsigned my = (1u << 0) | (1u << 4) | (1u << 8) | (1u << 10) | (1u << 11) | (1u << 13);
-    FKQ_UNROLL
-    for (int bi = 0; bi < 2; bi++)
-        FKQ_UNROLL
-        for (int bj = 0; bj < 2; bj++)
-            for (int i = 0; i < 3; i++)
-                for (int j = 0; j < 3; j++)
-                    if (GRG[L * (3 * bi + i) + 3 * bj + j] != 0.0) my |= 1u << (4 * bi + bj + 2);
-    /* even and odd parts of the Pade polynomial in Y (g_0 = g_1 = 1), the powers over Y's non-zero blocks;
+    /* even and odd parts of the Pade polynomial in Y (g_0 = g_1 = 1): Ev = I + g_2 Y^2 + ..., Od = Y + ...;
      * Od is Y itself unless an odd power beyond the first enters (M >= 3) */
     double *Od = M >= 3 ? memcpy(OdBuf, Y, sizeof Y) : Y;
-    FKQ_UNROLL
-    for (int i = 0; i < L2 * L2; i++) Ev[i] = 0.0;
-    FKQ_UNROLL
-    for (int i = 0; i < L2; i++) Ev[(L2 + 1) * i] = 1.0;
-    const double *Yk = Y;
-    unsigned mk = my;
-    for (int k = 2; k <= M; k++) {
-        double *next = k % 2 == 0 ? Ybuf0 : Ybuf1;
-        mk = block_matmul(Yk, mk, Y, my, next);
-        Yk = next;
-        double *acc = k % 2 == 0 ? Ev : Od;
+    int diagonal = 1;   /* GRG block-diagonal (each row touches the attitude or the bias block): Y^2 in closed form */
+    for (int i = 0; i < 3; i++)
+        for (int j = 0; j < 3; j++)
+            if (GRG[L * i + j + 3] != 0.0 || GRG[L * (i + 3) + j] != 0.0) diagonal = 0;
+    if (M == 2 && diagonal) {
+        hamiltonian_square(omega, GRG, w->qg, w->qb, c, w->pade[2], Ev);
+    } else {
         FKQ_UNROLL
-        for (int i = 0; i < L2 * L2; i++) acc[i] = acc[i] + w->pade[k] * Yk[i];
-    }
-    /* [Np_lam, -Nm_x + Nm_lam W] [W_{n-1}; -T_n] = Np_x with W = -V, V_N = S0 */
-    double Wn[36], A[L2 * L2], B[L2 * L], Np[L2 * L2], Nm_x_neg[L2 * L], Nm_lam[L2 * L];
-    FKQ_UNROLL
-    for (int i = 0; i < L2; i++)
+        for (int i = 0; i < L2 * L2; i++) Ev[i] = 0.0;
         FKQ_UNROLL
-        for (int j = 0; j < L; j++) {
-            Np[L2 * i + j] = Ev[L2 * i + j] + Od[L2 * i + j];
-            Np[L2 * i + j + L] = Ev[L2 * i + j + L] + Od[L2 * i + j + L];
-            Nm_x_neg[L * i + j] = Od[L2 * i + j] - Ev[L2 * i + j];
-            Nm_lam[L * i + j] = Ev[L2 * i + j + L] - Od[L2 * i + j + L];
+        for (int i = 0; i < L2; i++) Ev[(L2 + 1) * i] = 1.0;
+        /* the non-zero 3x3 blocks of Y: F's and W's always (block (bi, bj) is bit 4 bi + bj), GRG's as they are */
+        unsigned my = (1u << 0) | (1u << 4) | (1u << 8) | (1u << 10) | (1u << 11) | (1u << 13);
+        for (int bi = 0; bi < 2; bi++)
+            for (int bj = 0; bj < 2; bj++)
+                for (int i = 0; i < 3; i++)
+                    for (int j = 0; j < 3; j++)
+                        if (GRG[L * (3 * bi + i) + 3 * bj + j] != 0.0) my |= 1u << (4 * bi + bj + 2);
+        unsigned mk = my;
+        const double *Yk = Y;
+        for (int k = 2; k <= M; k++) {
+            double *next = k % 2 == 0 ? Ybuf0 : Ybuf1;
+            mk = block_matmul(Yk, mk, Y, my, next);
+            Yk = next;
+            double *acc = k % 2 == 0 ? Ev : Od;
+            FKQ_UNROLL
+            for (int i = 0; i < L2 * L2; i++) acc[i] = acc[i] + w->pade[k] * Yk[i];
         }
+    }
+    /* [Np_lam, -Nm_x + Nm_lam W] [W_{n-1}; -T_n] = Np_x with W = -V, V_N = S0. The unknowns in the order
+     * [-T_n; W_{n-1}] (the columns of A swapped): for the short horizons of the estimators the matrix is
+     * then close to [[-I, 0], [-S, I]], so the pivoting seldom swaps rows. */
+    double Wn[36], Mx[LU_N][LU_W];
     FKQ_UNROLL
     for (int i = 0; i < 36; i++) Wn[i] = -S0[i];
-    /* The unknowns in the order [-T_n; W_{n-1}] (the columns of A swapped): for the short horizons of the
-     * estimators the matrix is then close to [[-I, 0], [-S, I]], so the pivoting seldom swaps rows, and
-     * the back substitution stops after W (T is not needed). */
     for (int blk = 0; blk < N; blk++) {
         FKQ_UNROLL
         for (int i = 0; i < L2; i++) {
-            double *a = A + L2 * i;
+            double *a = Mx[i];
+            const double *ev = Ev + L2 * i, *od = Od + L2 * i;
+            double acc[L], nl[L];
             FKQ_UNROLL
-            for (int j = 0; j < L; j++) {
-                a[j + L] = Np[L2 * i + j + L];                                      /* Np[:, l:] */
-                B[L * i + j] = Np[L2 * i + j];                                      /* Np[:, :l] */
-                a[j] = Nm_x_neg[L * i + j];
-            }
+            for (int j = 0; j < L; j++) nl[j] = ev[j + L] - od[j + L];                /* Nm[:, l:] */
+            FKQ_UNROLL
+            for (int j = 0; j < L; j++) acc[j] = od[j] - ev[j];                  /* -Nm[:, :l] */
             FKQ_UNROLL
             for (int n = 0; n < L; n++) {
-                const double c = Nm_lam[L * i + n];
+                const double cn = nl[n];
                 FKQ_UNROLL
-                for (int j = 0; j < L; j++) a[j] += c * Wn[L * n + j];
+                for (int j = 0; j < L; j++) acc[j] += cn * Wn[L * n + j];
+            }
+            FKQ_UNROLL
+            for (int j = 0; j < L; j++) {
+                a[j] = acc[j];
+                a[j + L] = ev[j + L] + od[j + L];                                   /* Np[:, l:] */
+                a[j + L2] = ev[j] + od[j];                                          /* Np[:, :l] */
             }
         }
-        if (lu_solve(L2, A, L, B, L) != FKQ_OK) return FKQ_ERR_SINGULAR;
-        memcpy(Wn, B + L * L, sizeof Wn);   /* the last l rows */
+        if (lu_solve_w(Mx, Wn) != FKQ_OK) return FKQ_ERR_SINGULAR;
     }
     FKQ_UNROLL
     for (int i = 0; i < L; i++)
         FKQ_UNROLL
-        for (int j = 0; j < L; j++) Sigma[L * i + j] = (Wn[L * i + j] + Wn[L * j + i]) * -0.5;
+        for (int j = i; j < L; j++) Sigma[L * i + j] = Sigma[L * j + i] = (Wn[L * i + j] + Wn[L * j + i]) * -0.5;
     return FKQ_OK;
 }
 
@@ -753,7 +863,7 @@ int fkq_observer_gain(const fkq_params *p, const fkq_workspace *w, const double 
     if (e < 1 || e > FKQ_MAX_ROWS) return FKQ_ERR_PARAM;
     measurement_weights(e, H, rv, GRG, HR);
     for (int i = 0; i < 6; i++)
-        for (int j = 0; j < 6; j++) S0[6 * i + j] = 0.5 * (Sigma0[6 * i + j] + Sigma0[6 * j + i]);
+        for (int j = i; j < 6; j++) S0[6 * i + j] = S0[6 * j + i] = 0.5 * (Sigma0[6 * i + j] + Sigma0[6 * j + i]);
     int st = value_matrix_structured(p, w, omega_hat, GRG, S0, T, Sigma);
     if (st != FKQ_OK) return st;
     for (int i = 0; i < 6 * e; i++) L[i] = 0.0;
@@ -822,8 +932,7 @@ static int bplpo_refresh(const fkq_params *p, const fkq_workspace *w, fkq_state 
     }
     int st = fkq_observer_gain(p, w, s->omega_hat, e, H, rv, s->P, T, Sigma, L);
     if (st != FKQ_OK) return st;
-    for (int i = 0; i < 6; i++)
-        for (int j = 0; j < 6; j++) s->P[6 * i + j] = 0.5 * (Sigma[6 * i + j] + Sigma[6 * j + i]);
+    memcpy(s->P, Sigma, sizeof Sigma);   /* symmetric as fkq_observer_gain returns it */
     s->refreshes++;
     s->gains = active;
     double R_ref[9];
@@ -889,10 +998,10 @@ static int bplpo_correct(const fkq_params *p, const fkq_workspace *w, fkq_state 
 /* QuaternionEstimator: the two estimators' hooks, and the handlers                            */
 /* ------------------------------------------------------------------------------------------ */
 
-static void predict(const fkq_params *p, const fkq_workspace *w, fkq_state *s, double dt)
+static void predict(const fkq_params *p, const fkq_workspace *w, fkq_state *s, const rot_step *st, double dt)
 {
     if (p->estimator == FKQ_MEKF) {
-        mekf_predict(w, s, dt);
+        mekf_predict(w, s, st, dt);
     } else {
         s->steps++;
         s->horizon += dt;
@@ -960,11 +1069,13 @@ int fkq_gyro(const fkq_params *p, const fkq_workspace *w, fkq_state *s, double t
     if (!s->have_q) return 0;
     for (int i = 0; i < 3; i++) s->omega_hat[i] = g[i] - s->b[i];
     if (dt > 0) {
-        propagate(s->q, s->omega_hat, dt);
+        rot_step st;
+        rot_step_init(s->omega_hat, dt, &st);
+        propagate(s->q, &st);
         /* the low-passed specific force is fixed in the navigation frame: turn it with the body */
-        if (s->have_accel_lp) rotate_into_new_body(s->accel_lp, s->omega_hat, dt);
-        if (s->f_time > 0) rotate_into_new_body(s->f_sum, s->omega_hat, dt);
-        predict(p, w, s, dt);
+        if (s->have_accel_lp) rotate_into_new_body(s->accel_lp, &st);
+        if (s->f_time > 0) rotate_into_new_body(s->f_sum, &st);
+        predict(p, w, s, &st, dt);
     }
     const int rest = at_rest(p, s, t);
     const int active = (!s->accel_gated ? 1 << FKQ_ACCEL : 0)
