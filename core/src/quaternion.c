@@ -26,6 +26,12 @@
 #define FKQ_UNROLL
 #endif
 
+/* fmin and fmax that the compiler inlines (at -O2 the libm ones are calls, each costing as much as the
+ * comparison around it): the same value for every pair of arguments, NaN taken as libm does (the other
+ * argument wins) */
+FKQ_INLINE double fk_fmin(double a, double b) { return a < b || b != b ? a : b; }
+FKQ_INLINE double fk_fmax(double a, double b) { return a > b || b != b ? a : b; }
+
 /* ------------------------------------------------------------------------------------------ */
 /* fusionkit/models/quaternion.py                                                              */
 /* ------------------------------------------------------------------------------------------ */
@@ -328,7 +334,7 @@ static void rest_update_gyro(fkq_rest *r, double t, const double w[3], double dt
         r->last_gyro_violation = t;
         return;
     }
-    const double a = fmin(dt / p->rest_filter_time, 1.0);
+    const double a = fk_fmin(dt / p->rest_filter_time, 1.0);
     const double d2 = rest_lp_step(r->gyro_lp, w, a);
     const double *lp = r->gyro_lp;
     if (d2 > p->rest_gyro_threshold * p->rest_gyro_threshold
@@ -344,7 +350,7 @@ static void rest_update_accel(fkq_rest *r, double t, const double f[3], double d
         r->last_accel_violation = t;
         return;
     }
-    if (rest_lp_step(r->accel_lp, f, fmin(dt / p->rest_filter_time, 1.0))
+    if (rest_lp_step(r->accel_lp, f, fk_fmin(dt / p->rest_filter_time, 1.0))
         > p->rest_accel_threshold * p->rest_accel_threshold)
         r->last_accel_violation = t;
 }
@@ -352,7 +358,7 @@ static void rest_update_accel(fkq_rest *r, double t, const double f[3], double d
 static int rest_at_rest(const fkq_rest *r, double t, const fkq_params *p)
 {
     if (!r->have_gyro_lp || !r->have_accel_lp) return 0;
-    return t - fmax(r->last_gyro_violation, r->last_accel_violation) >= p->rest_min_time;
+    return t - fk_fmax(r->last_gyro_violation, r->last_accel_violation) >= p->rest_min_time;
 }
 
 /* mag_mismatch2: squared mismatch of a field with a reference, in units of the thresholds */
@@ -439,29 +445,26 @@ FKQ_INLINE int gps_fresh(const fkq_gps_aid *g, double t, const fkq_params *p)
  * Phi P Phi^T = [[X Ptt^T + Y Ptb^T, Y], [Y^T, D]], of whose top-left block one triangle is computed. */
 static void mekf_predict(const fkq_workspace *w, fkq_state *s, const rot_step *st, double dt)
 {
-    double Ptt[9], Ptb[9], X[9], Y[9];
+    double Ptt[9], Ptb[9], XY[3][6];
     transition(st, dt, Ptt, Ptb);
     double *P = s->P;
+    /* [X, Y] = [Ptt, Ptb] P[:, :], row by row along the rows of P */
     FKQ_UNROLL
-    for (int i = 0; i < 3; i++)
+    for (int i = 0; i < 3; i++) {
         FKQ_UNROLL
-        for (int j = 0; j < 3; j++) {
-            double x = 0.0, y = 0.0;
+        for (int j = 0; j < 6; j++) XY[i][j] = 0.0;
+        FKQ_UNROLL
+        for (int k = 0; k < 3; k++)
             FKQ_UNROLL
-            for (int k = 0; k < 3; k++) {
-                x += Ptt[3 * i + k] * P[6 * k + j] + Ptb[3 * i + k] * P[6 * (k + 3) + j];
-                y += Ptt[3 * i + k] * P[6 * k + j + 3] + Ptb[3 * i + k] * P[6 * (k + 3) + j + 3];
-            }
-            X[3 * i + j] = x;
-            Y[3 * i + j] = y;
-        }
+            for (int j = 0; j < 6; j++) XY[i][j] += Ptt[3 * i + k] * P[6 * k + j] + Ptb[3 * i + k] * P[6 * (k + 3) + j];
+    }
     FKQ_UNROLL
     for (int i = 0; i < 3; i++)
         FKQ_UNROLL
         for (int j = i; j < 3; j++) {
             double a = 0.0;
             FKQ_UNROLL
-            for (int k = 0; k < 3; k++) a += X[3 * i + k] * Ptt[3 * j + k] + Y[3 * i + k] * Ptb[3 * j + k];
+            for (int k = 0; k < 3; k++) a += XY[i][k] * Ptt[3 * j + k] + XY[i][k + 3] * Ptb[3 * j + k];
             P[6 * i + j] = a;
             P[6 * j + i] = a;
         }
@@ -469,8 +472,8 @@ static void mekf_predict(const fkq_workspace *w, fkq_state *s, const rot_step *s
     for (int i = 0; i < 3; i++)
         FKQ_UNROLL
         for (int j = 0; j < 3; j++) {
-            P[6 * i + j + 3] = Y[3 * i + j];
-            P[6 * (j + 3) + i] = Y[3 * i + j];
+            P[6 * i + j + 3] = XY[i][j + 3];
+            P[6 * (j + 3) + i] = XY[i][j + 3];
         }
     const double qg = w->qg * dt, qb = w->qb * dt;
     FKQ_UNROLL
@@ -510,55 +513,58 @@ FKQ_INLINE void mekf_correct_m(fkq_state *s, const int m, const double *Hb, cons
                                double r, double dt_meas, int keep, double dx[6])
 {
     double *P = s->P;
-    double U[18], S[9], Si[9], W[18], A[36], d[3] = {0.0, 0.0, 0.0};
+    /* U and W stored transposed (m rows of 6), so that the products run along the rows of P.
+     * U^T = Hb P[off:off+3, :] (P symmetric: the rows of P are its columns) */
+    double Ut[3][6], Wt[3][6], S[9], Si[9], A[36], d[3] = {0.0, 0.0, 0.0};
     const double R = r / dt_meas;
     FKQ_UNROLL
-    for (int i = 0; i < 6; i++)
+    for (int j = 0; j < m; j++) {
         FKQ_UNROLL
-        for (int j = 0; j < m; j++) {
-            double c = 0.0;
+        for (int i = 0; i < 6; i++) Ut[j][i] = Hb[3 * j] * P[6 * off + i];
+        FKQ_UNROLL
+        for (int k = 1; k < 3; k++)
             FKQ_UNROLL
-            for (int k = 0; k < 3; k++) c += P[6 * i + off + k] * Hb[3 * j + k];
-            U[m * i + j] = c;
-        }
+            for (int i = 0; i < 6; i++) Ut[j][i] += Hb[3 * j + k] * P[6 * (off + k) + i];
+    }
     FKQ_UNROLL
     for (int i = 0; i < m; i++)
         FKQ_UNROLL
         for (int j = i; j < m; j++) {
             double c = 0.0;
             FKQ_UNROLL
-            for (int k = 0; k < 3; k++) c += Hb[3 * i + k] * U[m * (off + k) + j];
+            for (int k = 0; k < 3; k++) c += Hb[3 * i + k] * Ut[j][off + k];
             S[m * i + j] = c;
         }
     FKQ_UNROLL
     for (int i = 0; i < m; i++) S[(m + 1) * i] += R;
     inv_small(m, S, Si);
+    /* W^T = Si U^T (Si symmetric) */
     FKQ_UNROLL
-    for (int i = 0; i < 6; i++)
+    for (int j = 0; j < m; j++) {
         FKQ_UNROLL
-        for (int j = 0; j < m; j++) {
-            double c = 0.0;
-            FKQ_UNROLL
-            for (int k = 0; k < m; k++) c += U[m * i + k] * Si[m * k + j];
-            W[m * i + j] = c;
-        }
-    FKQ_UNROLL
-    for (int i = 0; i < 6; i++)
+        for (int i = 0; i < 6; i++) Wt[j][i] = Si[j] * Ut[0][i];
         FKQ_UNROLL
-        for (int j = i; j < 6; j++) {
-            double c = 0.0;
+        for (int k = 1; k < m; k++)
             FKQ_UNROLL
-            for (int k = 0; k < m; k++) c += W[m * i + k] * U[m * j + k];
-            A[6 * i + j] = c;
-        }
-    /* dx = D W nu */
+            for (int i = 0; i < 6; i++) Wt[j][i] += Si[m * k + j] * Ut[k][i];
+    }
+    /* A = W U^T, the upper triangle */
     FKQ_UNROLL
     for (int i = 0; i < 6; i++) {
-        double c = 0.0;
         FKQ_UNROLL
-        for (int k = 0; k < m; k++) c += W[m * i + k] * nu[k];
-        dx[i] = c;
+        for (int j = i; j < 6; j++) A[6 * i + j] = Wt[0][i] * Ut[0][j];
+        FKQ_UNROLL
+        for (int k = 1; k < m; k++)
+            FKQ_UNROLL
+            for (int j = i; j < 6; j++) A[6 * i + j] += Wt[k][i] * Ut[k][j];
     }
+    /* dx = D W nu */
+    FKQ_UNROLL
+    for (int i = 0; i < 6; i++) dx[i] = Wt[0][i] * nu[0];
+    FKQ_UNROLL
+    for (int k = 1; k < m; k++)
+        FKQ_UNROLL
+        for (int i = 0; i < 6; i++) dx[i] += Wt[k][i] * nu[k];
     if (keep != KEEP_NONE) {
         down_in_body(s->q, d);
         project_correction(dx, 1, s->q, keep);
@@ -650,21 +656,41 @@ static int lu_solve_w(double (*restrict M)[LU_W], double X[36])
     return FKQ_OK;
 }
 
-/* GRG = H^T diag(rv)^-1 H (6x6) and HR = H^T diag(rv)^-1 (6, e) of e measurement rows H (e, 6) */
-static void measurement_weights(int e, const double *H, const double *rv, double GRG[36], double *HR)
+/* Which block measurement row h (6) touches: 0 the attitude block only, 3 the bias block only, -1 both */
+static int row_block(const double *h)
 {
-    double inv[FKQ_MAX_ROWS];
-    for (int j = 0; j < e; j++) inv[j] = 1.0 / rv[j];
-    for (int i = 0; i < 6; i++)
-        for (int j = 0; j < e; j++) HR[e * i + j] = H[6 * j + i] * inv[j];
+    if (h[3] == 0.0 && h[4] == 0.0 && h[5] == 0.0) return 0;
+    if (h[0] == 0.0 && h[1] == 0.0 && h[2] == 0.0) return 3;
+    return -1;
+}
+
+/* GRG = H^T diag(rv)^-1 H (6x6) and HR = H^T diag(rv)^-1 (6, e) of e measurement rows H (e, 6); blk: each
+ * row's row_block. A row within one block adds to that block only (the products with its zeros are
+ * skipped; the sums run in the same order). */
+static void measurement_weights(int e, const double *H, const double *rv, const int *blk, double GRG[36],
+                                double *HR)
+{
     for (int i = 0; i < 36; i++) GRG[i] = 0.0;
-    for (int j = 0; j < e; j++)          /* row by row: most entries of H are zero */
-        for (int i = 0; i < 6; i++) {
-            const double hr = HR[e * i + j];
-            if (hr == 0.0) continue;
+    for (int j = 0; j < e; j++) {
+        const double inv = 1.0 / rv[j];
+        const double *h = H + 6 * j;
+        for (int i = 0; i < 6; i++) HR[e * i + j] = h[i] * inv;
+        if (blk[j] >= 0) {
+            const int o = blk[j];
             FKQ_UNROLL
-            for (int k = 0; k < 6; k++) GRG[6 * i + k] += hr * H[6 * j + k];
+            for (int i = 0; i < 3; i++) {
+                const double hr = HR[e * (o + i) + j];
+                FKQ_UNROLL
+                for (int k = 0; k < 3; k++) GRG[6 * (o + i) + o + k] += hr * h[o + k];
+            }
+        } else {
+            for (int i = 0; i < 6; i++) {
+                const double hr = HR[e * i + j];
+                if (hr == 0.0) continue;
+                for (int k = 0; k < 6; k++) GRG[6 * i + k] += hr * h[k];
+            }
         }
+    }
 }
 
 /* Block sparsity of the 12x12 Hamiltonian and its powers: a bit per non-zero 3x3 block (4x4 grid) */
@@ -860,19 +886,24 @@ int fkq_observer_gain(const fkq_params *p, const fkq_workspace *w, const double 
                       double *L)
 {
     double GRG[36], HR[6 * FKQ_MAX_ROWS], S0[36];
+    int blk[FKQ_MAX_ROWS];
     if (e < 1 || e > FKQ_MAX_ROWS) return FKQ_ERR_PARAM;
-    measurement_weights(e, H, rv, GRG, HR);
+    for (int j = 0; j < e; j++) blk[j] = row_block(H + 6 * j);
+    measurement_weights(e, H, rv, blk, GRG, HR);
     for (int i = 0; i < 6; i++)
         for (int j = i; j < 6; j++) S0[6 * i + j] = S0[6 * j + i] = 0.5 * (Sigma0[6 * i + j] + Sigma0[6 * j + i]);
     int st = value_matrix_structured(p, w, omega_hat, GRG, S0, T, Sigma);
     if (st != FKQ_OK) return st;
-    for (int i = 0; i < 6 * e; i++) L[i] = 0.0;
-    for (int k = 0; k < 6; k++)
-        for (int j = 0; j < e; j++) {
-            const double hr = HR[e * k + j];
-            if (hr == 0.0) continue;   /* H's rows touch the attitude or the bias block, not both */
-            for (int i = 0; i < 6; i++) L[e * i + j] += Sigma[6 * i + k] * hr;
+    /* L = Sigma HR, column by column over the block each row touches */
+    for (int j = 0; j < e; j++) {
+        const int o = blk[j] >= 0 ? blk[j] : 0, n = blk[j] >= 0 ? 3 : 6;
+        FKQ_UNROLL
+        for (int i = 0; i < 6; i++) {
+            double c = 0.0;
+            for (int k = o; k < o + n; k++) c += Sigma[6 * i + k] * HR[e * k + j];
+            L[e * i + j] = c;
         }
+    }
     return FKQ_OK;
 }
 
@@ -951,28 +982,21 @@ static int bplpo_refresh(const fkq_params *p, const fkq_workspace *w, fkq_state 
     return FKQ_OK;
 }
 
-/* QuaternionBplpo.correct: the gain of the last refresh carried along with the body rotation */
-static int bplpo_correct(const fkq_params *p, const fkq_workspace *w, fkq_state *s, int channel,
-                         const double *nu, double r, double dt_meas, int keep, double dx[6])
+/* dx = scale diag(M, M) L_ref (M^T nu), M = R_now^T R_ref, for a gain of e = 1 or 3 columns (a compile-time
+ * constant where it is called, so the small loops unroll); a heading residual (e = 1) is a scalar, not turned */
+FKQ_INLINE void bplpo_gain_step(const fkq_gain *g, const int e, const double q[4], const double *nu, double scale,
+                                double dx[6])
 {
-    if (!(s->gains & (1 << channel))) {
-        int st = bplpo_refresh(p, w, s, s->active | (1 << channel));
-        if (st != FKQ_OK) return st;
-    }
-    const fkq_gain *g = &s->gain[channel];
-    const int e = CHANNEL_ROWS[channel];
     double R[9], Mx[9], u[3], v[6];
-    quat_matrix(s->q, R);
+    quat_matrix(q, R);
     /* M = R_now^T R_ref: reference body axes -> current body axes */
     FKQ_UNROLL
     for (int i = 0; i < 3; i++)
         FKQ_UNROLL
         for (int j = 0; j < 3; j++)
             Mx[3 * i + j] = R[i] * g->R_ref[j] + R[3 + i] * g->R_ref[3 + j] + R[6 + i] * g->R_ref[6 + j];
-    /* L_now nu = diag(M, M) L_ref (M^T nu); a heading residual (mag, course) is a scalar, not turned */
-    if (channel == FKQ_MAG || channel == FKQ_COURSE) {
+    if (e == 1) {
         u[0] = nu[0];
-        u[1] = u[2] = 0.0;   /* not read (e = 1) */
     } else {
         FKQ_UNROLL
         for (int j = 0; j < 3; j++) u[j] = Mx[j] * nu[0] + Mx[3 + j] * nu[1] + Mx[6 + j] * nu[2];
@@ -984,12 +1008,24 @@ static int bplpo_correct(const fkq_params *p, const fkq_workspace *w, fkq_state 
         for (int k = 0; k < e; k++) c += g->L[e * i + k] * u[k];
         v[i] = c;
     }
-    const double scale = dt_meas * g->Rc / r;
     FKQ_UNROLL
     for (int h = 0; h < 2; h++)
         FKQ_UNROLL
         for (int i = 0; i < 3; i++)
             dx[3 * h + i] = scale * (Mx[3 * i] * v[3 * h] + Mx[3 * i + 1] * v[3 * h + 1] + Mx[3 * i + 2] * v[3 * h + 2]);
+}
+
+/* QuaternionBplpo.correct: the gain of the last refresh carried along with the body rotation */
+static int bplpo_correct(const fkq_params *p, const fkq_workspace *w, fkq_state *s, int channel,
+                         const double *nu, double r, double dt_meas, int keep, double dx[6])
+{
+    if (!(s->gains & (1 << channel))) {
+        int st = bplpo_refresh(p, w, s, s->active | (1 << channel));
+        if (st != FKQ_OK) return st;
+    }
+    const double scale = dt_meas * s->gain[channel].Rc / r;
+    if (channel == FKQ_MAG || channel == FKQ_COURSE) bplpo_gain_step(&s->gain[channel], 1, s->q, nu, scale, dx);
+    else bplpo_gain_step(&s->gain[channel], 3, s->q, nu, scale, dx);
     if (keep != KEEP_NONE) project_correction(dx, 1, s->q, keep);
     return FKQ_OK;
 }
@@ -1050,7 +1086,7 @@ static double interval(const fkq_state *s, double t, double t_prev)
 {
     double dt = !isnan(t_prev) ? t - t_prev : NAN;
     if (!(dt > 0)) dt = s->dt_gyro > 0 ? s->dt_gyro : 0.01;
-    return fmin(dt, 1.0);
+    return fk_fmin(dt, 1.0);
 }
 
 static const double I3[9] = {1, 0, 0, 0, 1, 0, 0, 0, 1};
@@ -1137,7 +1173,7 @@ void fkq_accel(const fkq_params *p, const fkq_workspace *w, fkq_state *s, double
         memcpy(s->accel_lp, f, sizeof s->accel_lp);
         s->have_accel_lp = 1;
     } else {
-        const double a = fmin(dt / p->accel_filter_time, 1.0);
+        const double a = fk_fmin(dt / p->accel_filter_time, 1.0);
         for (int i = 0; i < 3; i++) s->accel_lp[i] = s->accel_lp[i] + a * (f[i] - s->accel_lp[i]);
     }
     const double *lp = s->accel_lp;
@@ -1153,7 +1189,7 @@ void fkq_accel(const fkq_params *p, const fkq_workspace *w, fkq_state *s, double
     for (int i = 0; i < 3; i++) y[i] = lp[i] / ln;
     accel_prediction(s->q, h);
     const double c = h[0] * y[0] + h[1] * y[1] + h[2] * y[2];
-    s->innovation_norm = acos(fmax(-1.0, fmin(1.0, c)));
+    s->innovation_norm = acos(fk_fmax(-1.0, fk_fmin(1.0, c)));
     for (int i = 0; i < 3; i++) nu[i] = y[i] - h[i];
     accel_jacobian(s->q, Hb);
     correct(p, w, s, FKQ_ACCEL, Hb, 0, nu, accel_noise_density(ln, p), dt, KEEP_TILT, dx);
@@ -1290,7 +1326,9 @@ void fkq_gps(const fkq_params *p, const fkq_workspace *w, fkq_state *s, double t
 static double wrap_pi(double a)
 {
     const double two_pi = 2.0 * FKQ_PI;
-    double r = fmod(FKQ_PI - a, two_pi);
+    const double x = FKQ_PI - a;
+    /* fmod is exact, and x itself for 0 <= x < 2 pi (an atan2's angle): the call only outside */
+    double r = x >= 0.0 && x < two_pi ? x : fmod(x, two_pi);
     if (r != 0.0) {
         if (r < 0.0) r += two_pi;
     } else {
@@ -1310,17 +1348,17 @@ void fkq_row(const fkq_params *p, const fkq_state *s, int has_mag, const fkq_out
         double q[4];
         for (int i = 0; i < 4; i++) q[i] = sg * s->q[i];
         /* quat_to_euler normalises first */
-        const double n = sqrt(q[0] * q[0] + q[1] * q[1] + q[2] * q[2] + q[3] * q[3]);
-        const double w = q[0] / n, x = q[1] / n, y = q[2] / n, z = q[3] / n;
+        const double k = 1.0 / sqrt(q[0] * q[0] + q[1] * q[1] + q[2] * q[2] + q[3] * q[3]);
+        const double w = q[0] * k, x = q[1] * k, y = q[2] * k, z = q[3] * k;
         a[0] = atan2(2 * (w * x + y * z), 1 - 2 * (x * x + y * y));
-        a[1] = asin(fmax(-1.0, fmin(1.0, 2 * (w * y - x * z))));
+        a[1] = asin(fk_fmax(-1.0, fk_fmin(1.0, 2 * (w * y - x * z))));
         a[2] = wrap_pi(atan2(2 * (w * z + x * y), 1 - 2 * (y * y + z * z)));
         memcpy(a + 3, q, sizeof q);
     }
     if (o->bias) {
         double *b = o->bias + FKQ_BIAS * k;
         memcpy(b, s->b, 3 * sizeof(double));
-        for (int i = 0; i < 3; i++) b[3 + i] = sqrt(fmax(s->P[7 * (3 + i)], 0.0));
+        for (int i = 0; i < 3; i++) b[3 + i] = sqrt(fk_fmax(s->P[7 * (3 + i)], 0.0));
     }
     if (o->status) {
         double *r = o->status + FKQ_STATUS * k;
@@ -1355,7 +1393,12 @@ int fkq_drive(const fkq_params *p, const fkq_workspace *w, fkq_state *s, const f
     static const int width[FKQ_N_PORTS] = {3, 3, 3, FKQ_GPS_WIDTH, FKQ_HEADING_WIDTH};
     long pos[FKQ_N_PORTS] = {0, 0, 0, 0, 0}, total = 0, out = 0;
     int pending = 0;
-    for (int k = 0; k < FKQ_N_PORTS; k++) total += streams[k].n;
+    /* the ports with samples left, in PRIORITY order (a port leaves the list when it runs out) */
+    int live[FKQ_N_PORTS], n_live = 0;
+    for (int k = 0; k < FKQ_N_PORTS; k++) {
+        total += streams[k].n;
+        if (streams[k].n > 0) live[n_live++] = k;
+    }
     if (ev_port) total = n_events;
     for (long ev = 0; ev < total; ev++) {
         int port;
@@ -1365,14 +1408,19 @@ int fkq_drive(const fkq_params *p, const fkq_workspace *w, fkq_state *s, const f
             r = ev_row[ev];
         } else {
             /* k-way merge of time-sorted streams: the earliest next sample, ties in PRIORITY order */
-            port = -1;
-            double best = INFINITY;
-            for (int k = 0; k < FKQ_N_PORTS; k++) {
-                if (pos[k] >= streams[k].n) continue;
+            int at = 0;
+            port = live[0];
+            double best = streams[port].t[pos[port]];
+            for (int a = 1; a < n_live; a++) {
+                const int k = live[a];
                 const double tk = streams[k].t[pos[k]];
-                if (port < 0 || tk < best) { best = tk; port = k; }
+                if (tk < best) { best = tk; port = k; at = a; }
             }
             r = pos[port]++;
+            if (pos[port] >= streams[port].n) {
+                for (int a = at + 1; a < n_live; a++) live[a - 1] = live[a];
+                n_live--;
+            }
         }
         const fkq_stream *st = &streams[port];
         const double t = st->t[r];
