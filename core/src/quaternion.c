@@ -664,6 +664,25 @@ static int row_block(const double *h)
     return -1;
 }
 
+/* GRG's block at (o, o) += row j's part of it (o a constant where it is called, so the loops unroll) */
+FKQ_INLINE void add_row_block(double GRG[36], const double *HR, int e, int j, const double *h, const int o)
+{
+    FKQ_UNROLL
+    for (int i = 0; i < 3; i++) {
+        const double hr = HR[e * (o + i) + j];
+        FKQ_UNROLL
+        for (int k = 0; k < 3; k++) GRG[6 * (o + i) + o + k] += hr * h[o + k];
+    }
+}
+
+/* L's column j = Sigma[:, o:o+3] HR[o:o+3, j], for a row touching one block */
+FKQ_INLINE void gain_column(double *L, const double Sigma[36], const double *HR, int e, int j, const int o)
+{
+    const double h0 = HR[e * o + j], h1 = HR[e * (o + 1) + j], h2 = HR[e * (o + 2) + j];
+    FKQ_UNROLL
+    for (int i = 0; i < 6; i++) L[e * i + j] = Sigma[6 * i + o] * h0 + Sigma[6 * i + o + 1] * h1 + Sigma[6 * i + o + 2] * h2;
+}
+
 /* GRG = H^T diag(rv)^-1 H (6x6) and HR = H^T diag(rv)^-1 (6, e) of e measurement rows H (e, 6); blk: each
  * row's row_block. A row within one block adds to that block only (the products with its zeros are
  * skipped; the sums run in the same order). */
@@ -675,14 +694,10 @@ static void measurement_weights(int e, const double *H, const double *rv, const 
         const double inv = 1.0 / rv[j];
         const double *h = H + 6 * j;
         for (int i = 0; i < 6; i++) HR[e * i + j] = h[i] * inv;
-        if (blk[j] >= 0) {
-            const int o = blk[j];
-            FKQ_UNROLL
-            for (int i = 0; i < 3; i++) {
-                const double hr = HR[e * (o + i) + j];
-                FKQ_UNROLL
-                for (int k = 0; k < 3; k++) GRG[6 * (o + i) + o + k] += hr * h[o + k];
-            }
+        if (blk[j] == 0) {
+            add_row_block(GRG, HR, e, j, h, 0);
+        } else if (blk[j] == 3) {
+            add_row_block(GRG, HR, e, j, h, 3);
         } else {
             for (int i = 0; i < 6; i++) {
                 const double hr = HR[e * i + j];
@@ -890,18 +905,24 @@ int fkq_observer_gain(const fkq_params *p, const fkq_workspace *w, const double 
     if (e < 1 || e > FKQ_MAX_ROWS) return FKQ_ERR_PARAM;
     for (int j = 0; j < e; j++) blk[j] = row_block(H + 6 * j);
     measurement_weights(e, H, rv, blk, GRG, HR);
+    FKQ_UNROLL
     for (int i = 0; i < 6; i++)
+        FKQ_UNROLL
         for (int j = i; j < 6; j++) S0[6 * i + j] = S0[6 * j + i] = 0.5 * (Sigma0[6 * i + j] + Sigma0[6 * j + i]);
     int st = value_matrix_structured(p, w, omega_hat, GRG, S0, T, Sigma);
     if (st != FKQ_OK) return st;
     /* L = Sigma HR, column by column over the block each row touches */
     for (int j = 0; j < e; j++) {
-        const int o = blk[j] >= 0 ? blk[j] : 0, n = blk[j] >= 0 ? 3 : 6;
-        FKQ_UNROLL
-        for (int i = 0; i < 6; i++) {
-            double c = 0.0;
-            for (int k = o; k < o + n; k++) c += Sigma[6 * i + k] * HR[e * k + j];
-            L[e * i + j] = c;
+        if (blk[j] == 0) {
+            gain_column(L, Sigma, HR, e, j, 0);
+        } else if (blk[j] == 3) {
+            gain_column(L, Sigma, HR, e, j, 3);
+        } else {
+            for (int i = 0; i < 6; i++) {
+                double c = 0.0;
+                for (int k = 0; k < 6; k++) c += Sigma[6 * i + k] * HR[e * k + j];
+                L[e * i + j] = c;
+            }
         }
     }
     return FKQ_OK;
@@ -973,8 +994,14 @@ static int bplpo_refresh(const fkq_params *p, const fkq_workspace *w, fkq_state 
         if (!(active & (1 << c))) continue;
         fkq_gain *g = &s->gain[c];
         const int ec = CHANNEL_ROWS[c];
-        for (int i = 0; i < 6; i++)
-            for (int j = 0; j < ec; j++) g->L[ec * i + j] = L[e * i + col + j];
+        FKQ_UNROLL
+        for (int i = 0; i < 6; i++) {
+            g->L[ec * i] = L[e * i + col];
+            if (ec == 3) {
+                g->L[ec * i + 1] = L[e * i + col + 1];
+                g->L[ec * i + 2] = L[e * i + col + 2];
+            }
+        }
         g->Rc = rv[col];
         memcpy(g->R_ref, R_ref, sizeof R_ref);
         col += ec;
