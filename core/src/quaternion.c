@@ -26,6 +26,12 @@
 #define FKQ_UNROLL
 #endif
 
+/* fmin and fmax that the compiler inlines (at -O2 the libm ones are calls, each costing as much as the
+ * comparison around it): the same value for every pair of arguments, NaN taken as libm does (the other
+ * argument wins) */
+FKQ_INLINE double fk_fmin(double a, double b) { return a < b || b != b ? a : b; }
+FKQ_INLINE double fk_fmax(double a, double b) { return a > b || b != b ? a : b; }
+
 /* ------------------------------------------------------------------------------------------ */
 /* fusionkit/models/quaternion.py                                                              */
 /* ------------------------------------------------------------------------------------------ */
@@ -35,7 +41,18 @@ FKQ_INLINE void quat_exp(double x, double y, double z, double e[4])
 {
     const double a = sqrt(x * x + y * y + z * z);
     const double h = 0.5 * a;
-    const double k = a < 1e-4 ? 0.5 - a * a / 48.0 : sin(h) / a;
+    if (a < 1e-4) {
+        /* the corrections are this small: cos(h) by its series, exact to below a rounding error
+         * (h^6/720 < 3e-29), where a libm call would cost as much as the rest of the update */
+        const double h2 = h * h;
+        const double k = 0.5 - a * a / 48.0;
+        e[0] = 1.0 - h2 * (0.5 - h2 / 24.0);
+        e[1] = k * x;
+        e[2] = k * y;
+        e[3] = k * z;
+        return;
+    }
+    const double k = sin(h) / a;
     e[0] = cos(h);
     e[1] = k * x;
     e[2] = k * y;
@@ -53,14 +70,14 @@ FKQ_INLINE void quat_mul(const double p[4], const double q[4], double out[4])
     out[3] = pw * qz + px * qy - py * qx + pz * qw;
 }
 
-/* _unit, in place */
+/* _unit, in place (one division: four cost more than the rest of the function) */
 FKQ_INLINE void quat_unit(double q[4])
 {
-    const double n = sqrt(q[0] * q[0] + q[1] * q[1] + q[2] * q[2] + q[3] * q[3]);
-    q[0] /= n;
-    q[1] /= n;
-    q[2] /= n;
-    q[3] /= n;
+    const double k = 1.0 / sqrt(q[0] * q[0] + q[1] * q[1] + q[2] * q[2] + q[3] * q[3]);
+    q[0] *= k;
+    q[1] *= k;
+    q[2] *= k;
+    q[3] *= k;
 }
 
 /* quat_matrix: R(q), body -> NED */
@@ -87,32 +104,63 @@ FKQ_INLINE void down_in_body(const double q[4], double d[3])
     d[2] = 1 - 2 * (x * x + y * y);
 }
 
-/* propagate: q * exp(omega_hat dt), normalised */
-static void propagate(double q[4], const double w[3], double dt)
+/* The rotation of one gyro step, r = omega_hat dt, with what propagate, transition and
+ * rotate_into_new_body take from it: the quaternion exp(r) and the coefficients of the Rodrigues series
+ * of exp(-[r x]) and of its integral, from one sine and cosine of the half angle per step (three pairs
+ * before, one per function). */
+typedef struct rot_step {
+    double r[3];      /* omega_hat dt, rad */
+    double e[4];      /* exp(r) as a quaternion (quat_exp) */
+    double s1, c1, c2;   /* sin(a)/a, (1 - cos a)/a^2, (a - sin a)/a^3, a = |r| */
+} rot_step;
+
+static void rot_step_init(const double w[3], double dt, rot_step *st)
 {
-    double e[4], out[4];
-    quat_exp(w[0] * dt, w[1] * dt, w[2] * dt, e);
-    quat_mul(q, e, out);
+    const double x = w[0] * dt, y = w[1] * dt, z = w[2] * dt;
+    const double a2 = x * x + y * y + z * z;
+    const double a = sqrt(a2);
+    const double h = 0.5 * a;
+    double k;
+    st->r[0] = x;
+    st->r[1] = y;
+    st->r[2] = z;
+    if (a < 1e-4) {
+        /* series, exact to below a rounding error at this size (the next terms are < 1e-27) */
+        const double h2 = h * h;
+        k = 0.5 - a * a / 48.0;
+        st->e[0] = 1.0 - h2 * (0.5 - h2 / 24.0);
+        st->s1 = 1.0 - a2 * (1.0 / 6.0 - a2 / 120.0);
+        st->c1 = 0.5 - a2 * (1.0 / 24.0 - a2 / 720.0);
+        st->c2 = 1.0 / 6.0 - a2 * (1.0 / 120.0 - a2 / 5040.0);
+    } else {
+        const double sh = sin(h), ch = cos(h);
+        const double sa = 2.0 * sh * ch;          /* sin a */
+        k = sh / a;
+        st->e[0] = ch;
+        st->s1 = sa / a;
+        st->c1 = 2.0 * sh * sh / a2;              /* 1 - cos a = 2 sin^2 h, without the cancellation */
+        st->c2 = (a - sa) / (a2 * a);
+    }
+    st->e[1] = k * x;
+    st->e[2] = k * y;
+    st->e[3] = k * z;
+}
+
+/* propagate: q * exp(omega_hat dt), normalised */
+static void propagate(double q[4], const rot_step *st)
+{
+    double out[4];
+    quat_mul(q, st->e, out);
     quat_unit(out);
     memcpy(q, out, sizeof out);
 }
 
 /* transition: the blocks Phi_tt (3x3) and Phi_tb (3x3) of Phi = expm(F dt) = [[Phi_tt, Phi_tb], [0, I]] */
-static void transition(const double w[3], double dt, double Ptt[9], double Ptb[9])
+static void transition(const rot_step *st, double dt, double Ptt[9], double Ptb[9])
 {
-    const double x = w[0] * dt, y = w[1] * dt, z = w[2] * dt;
+    const double x = st->r[0], y = st->r[1], z = st->r[2];
     const double a2 = x * x + y * y + z * z;
-    double s1, c1, c2;
-    if (a2 < 1e-12) {
-        s1 = 1.0 - a2 / 6.0;
-        c1 = 0.5 - a2 / 24.0;
-        c2 = 1.0 / 6.0 - a2 / 120.0;
-    } else {
-        const double a = sqrt(a2), sa = sin(a);
-        s1 = sa / a;
-        c1 = (1.0 - cos(a)) / a2;
-        c2 = (a - sa) / (a2 * a);
-    }
+    const double s1 = st->s1, c1 = st->c1, c2 = st->c2;
     const double k2[9] = {x * x - a2, x * y, x * z, x * y, y * y - a2, y * z, x * z, y * z, z * z - a2};
     const double k[9] = {0.0, -z, y, z, 0.0, -x, -y, x, 0.0};
     FKQ_UNROLL
@@ -125,26 +173,17 @@ static void transition(const double w[3], double dt, double Ptt[9], double Ptb[9
         }
 }
 
-/* rotate_into_new_body: exp(-[omega x] dt) v, in place */
-static void rotate_into_new_body(double v[3], const double w[3], double dt)
+/* rotate_into_new_body: exp(-[omega x] dt) v = v - s1 (r x v) + c1 r x (r x v), in place */
+static void rotate_into_new_body(double v[3], const rot_step *st)
 {
-    const double x = -w[0] * dt, y = -w[1] * dt, z = -w[2] * dt;
+    const double x = st->r[0], y = st->r[1], z = st->r[2];
     const double vx = v[0], vy = v[1], vz = v[2];
-    const double a2 = x * x + y * y + z * z;
-    double s1, c1;
-    if (a2 < 1e-12) {
-        s1 = 1.0 - a2 / 6.0;
-        c1 = 0.5 - a2 / 24.0;
-    } else {
-        const double a = sqrt(a2);
-        s1 = sin(a) / a;
-        c1 = (1.0 - cos(a)) / a2;
-    }
+    const double s1 = st->s1, c1 = st->c1;
     const double cx = y * vz - z * vy, cy = z * vx - x * vz, cz = x * vy - y * vx;
     const double dx = y * cz - z * cy, dy = z * cx - x * cz, dz = x * cy - y * cx;
-    v[0] = vx + s1 * cx + c1 * dx;
-    v[1] = vy + s1 * cy + c1 * dy;
-    v[2] = vz + s1 * cz + c1 * dz;
+    v[0] = vx - s1 * cx + c1 * dx;
+    v[1] = vy - s1 * cy + c1 * dy;
+    v[2] = vz - s1 * cz + c1 * dz;
 }
 
 /* accel_prediction: -R^T e_3 */
@@ -297,7 +336,7 @@ static void rest_update_gyro(fkq_rest *r, double t, const double w[3], double dt
         r->last_gyro_violation = t;
         return;
     }
-    const double a = fmin(dt / p->rest_filter_time, 1.0);
+    const double a = fk_fmin(dt / p->rest_filter_time, 1.0);
     const double d2 = rest_lp_step(r->gyro_lp, w, a);
     const double *lp = r->gyro_lp;
     const double e0 = lp[0] - b[0], e1 = lp[1] - b[1], e2 = lp[2] - b[2];
@@ -320,7 +359,7 @@ static void rest_update_accel(fkq_rest *r, double t, const double f[3], double d
         r->last_accel_violation = t;
         return;
     }
-    if (rest_lp_step(r->accel_lp, f, fmin(dt / p->rest_filter_time, 1.0))
+    if (rest_lp_step(r->accel_lp, f, fk_fmin(dt / p->rest_filter_time, 1.0))
         > p->rest_accel_threshold * p->rest_accel_threshold)
         r->last_accel_violation = t;
 }
@@ -328,7 +367,7 @@ static void rest_update_accel(fkq_rest *r, double t, const double f[3], double d
 static int rest_at_rest(const fkq_rest *r, double t, const fkq_params *p)
 {
     if (!r->have_gyro_lp || !r->have_accel_lp) return 0;
-    return t - fmax(r->last_gyro_violation, r->last_accel_violation) >= p->rest_min_time;
+    return t - fk_fmax(r->last_gyro_violation, r->last_accel_violation) >= p->rest_min_time;
 }
 
 /* mag_mismatch2: squared mismatch of a field with a reference, in units of the thresholds */
@@ -443,47 +482,40 @@ FKQ_INLINE int gps_standing(const fkq_gps_aid *g, double t, const fkq_params *p)
 /* mekf.py                                                                                     */
 /* ------------------------------------------------------------------------------------------ */
 
-/* Mekf.predict: P <- Phi P Phi^T + Qw dt, by 3x3 blocks (Phi = [[Ptt, Ptb], [0, I]]) */
-static void mekf_predict(const fkq_workspace *w, fkq_state *s, double dt)
+/* Mekf.predict: P <- Phi P Phi^T + Qw dt, by 3x3 blocks (Phi = [[Ptt, Ptb], [0, I]]). P is symmetric, so
+ * with P = [[A, B], [B^T, D]]: Phi P = [[X, Y], [B^T, D]] with X = Ptt A + Ptb B^T, Y = Ptt B + Ptb D, and
+ * Phi P Phi^T = [[X Ptt^T + Y Ptb^T, Y], [Y^T, D]], of whose top-left block one triangle is computed. */
+static void mekf_predict(const fkq_workspace *w, fkq_state *s, const rot_step *st, double dt)
 {
-    double Ptt[9], Ptb[9], X[9], Y[9], Z[9];
-    transition(s->omega_hat, dt, Ptt, Ptb);
+    double Ptt[9], Ptb[9], XY[3][6];
+    transition(st, dt, Ptt, Ptb);
     double *P = s->P;
-    /* P = [[A, B], [C, D]]; Phi P = [[Ptt A + Ptb C, Ptt B + Ptb D], [C, D]] */
+    /* [X, Y] = [Ptt, Ptb] P[:, :], row by row along the rows of P */
     FKQ_UNROLL
-    for (int i = 0; i < 3; i++)
+    for (int i = 0; i < 3; i++) {
         FKQ_UNROLL
-        for (int j = 0; j < 3; j++) {
-            double x = 0.0, y = 0.0;
+        for (int j = 0; j < 6; j++) XY[i][j] = 0.0;
+        FKQ_UNROLL
+        for (int k = 0; k < 3; k++)
             FKQ_UNROLL
-            for (int k = 0; k < 3; k++) {
-                x += Ptt[3 * i + k] * P[6 * k + j] + Ptb[3 * i + k] * P[6 * (k + 3) + j];
-                y += Ptt[3 * i + k] * P[6 * k + j + 3] + Ptb[3 * i + k] * P[6 * (k + 3) + j + 3];
-            }
-            X[3 * i + j] = x;
-            Y[3 * i + j] = y;
-        }
-    /* (Phi P) Phi^T: top-left X Ptt^T + Y Ptb^T, top-right Y, bottom-left C Ptt^T + D Ptb^T */
+            for (int j = 0; j < 6; j++) XY[i][j] += Ptt[3 * i + k] * P[6 * k + j] + Ptb[3 * i + k] * P[6 * (k + 3) + j];
+    }
     FKQ_UNROLL
     for (int i = 0; i < 3; i++)
         FKQ_UNROLL
-        for (int j = 0; j < 3; j++) {
-            double z = 0.0;
-            FKQ_UNROLL
-            for (int k = 0; k < 3; k++)
-                z += P[6 * (i + 3) + k] * Ptt[3 * j + k] + P[6 * (i + 3) + k + 3] * Ptb[3 * j + k];
-            Z[3 * i + j] = z;
-        }
-    FKQ_UNROLL
-    for (int i = 0; i < 3; i++)
-        FKQ_UNROLL
-        for (int j = 0; j < 3; j++) {
+        for (int j = i; j < 3; j++) {
             double a = 0.0;
             FKQ_UNROLL
-            for (int k = 0; k < 3; k++) a += X[3 * i + k] * Ptt[3 * j + k] + Y[3 * i + k] * Ptb[3 * j + k];
+            for (int k = 0; k < 3; k++) a += XY[i][k] * Ptt[3 * j + k] + XY[i][k + 3] * Ptb[3 * j + k];
             P[6 * i + j] = a;
-            P[6 * i + j + 3] = Y[3 * i + j];
-            P[6 * (i + 3) + j] = Z[3 * i + j];
+            P[6 * j + i] = a;
+        }
+    FKQ_UNROLL
+    for (int i = 0; i < 3; i++)
+        FKQ_UNROLL
+        for (int j = 0; j < 3; j++) {
+            P[6 * i + j + 3] = XY[i][j + 3];
+            P[6 * (j + 3) + i] = XY[i][j + 3];
         }
     const double qg = w->qg * dt, qb = w->qb * dt;
     FKQ_UNROLL
@@ -504,84 +536,111 @@ static void inv_small(int m, const double *S, double *out)
     const double A = d * f - e * e, B = c * e - b * f, C = b * e - c * d;
     const double det = a * A + b * B + c * C;
     const double D = a * f - c * c, E = b * c - a * e, F = a * d - b * b;
-    out[0] = A / det; out[1] = B / det; out[2] = C / det;
-    out[3] = B / det; out[4] = D / det; out[5] = E / det;
-    out[6] = C / det; out[7] = E / det; out[8] = F / det;
+    const double k = 1.0 / det;
+    out[0] = A * k; out[1] = B * k; out[2] = C * k;
+    out[3] = B * k; out[4] = D * k; out[5] = E * k;
+    out[6] = C * k; out[7] = E * k; out[8] = F * k;
 }
 
 /* Mekf.correct for H = [Hb, 0] (off = 0: attitude block) or [0, Hb] (off = 3: bias block); Hb (m, 3).
- * Updates P (Joseph's form, symmetrised) and writes the correction dx = K nu. */
+ * Updates P (Joseph's form, symmetrised) and writes the correction dx = K nu.
+ *
+ * The gain is K = D W, W = U S^-1, U = P H^T, S = H U + R, D = diag(Pr, I) the projection of
+ * project_correction (Pr = I - d d^T keeping the tilt, d d^T keeping the heading, I for none). With
+ * A = W U^T = U S^-1 U^T, Joseph's form (I - K H) P (I - K H)^T + K R K^T = P - D A - A D^T + D A D^T
+ * (as K S = D U), which is P - A outside the attitude block and, in it, P - A + (d^T A d) d d^T keeping
+ * the tilt, P - d g^T - g d^T + (d^T g) d d^T with g = A d keeping the heading: one symmetric 6x6
+ * product of rank m instead of the four of the dense form. */
 FKQ_INLINE void mekf_correct_m(fkq_state *s, const int m, const double *Hb, const int off, const double *nu,
                                double r, double dt_meas, int keep, double dx[6])
 {
     double *P = s->P;
-    double PHt[18], S[9], Si[9], K[18], KS[18];
+    /* U and W stored transposed (m rows of 6), so that the products run along the rows of P.
+     * U^T = Hb P[off:off+3, :] (P symmetric: the rows of P are its columns) */
+    double Ut[3][6], Wt[3][6], S[9], Si[9], A[36], d[3] = {0.0, 0.0, 0.0};
     const double R = r / dt_meas;
     FKQ_UNROLL
-    for (int i = 0; i < 6; i++)
+    for (int j = 0; j < m; j++) {
         FKQ_UNROLL
-        for (int j = 0; j < m; j++) {
-            double c = 0.0;
+        for (int i = 0; i < 6; i++) Ut[j][i] = Hb[3 * j] * P[6 * off + i];
+        FKQ_UNROLL
+        for (int k = 1; k < 3; k++)
             FKQ_UNROLL
-            for (int k = 0; k < 3; k++) c += P[6 * i + off + k] * Hb[3 * j + k];
-            PHt[m * i + j] = c;
-        }
+            for (int i = 0; i < 6; i++) Ut[j][i] += Hb[3 * j + k] * P[6 * (off + k) + i];
+    }
     FKQ_UNROLL
     for (int i = 0; i < m; i++)
         FKQ_UNROLL
-        for (int j = 0; j < m; j++) {
+        for (int j = i; j < m; j++) {
             double c = 0.0;
             FKQ_UNROLL
-            for (int k = 0; k < 3; k++) c += Hb[3 * i + k] * PHt[m * (off + k) + j];
+            for (int k = 0; k < 3; k++) c += Hb[3 * i + k] * Ut[j][off + k];
             S[m * i + j] = c;
         }
     FKQ_UNROLL
     for (int i = 0; i < m; i++) S[(m + 1) * i] += R;
     inv_small(m, S, Si);
+    /* W^T = Si U^T (Si symmetric) */
+    FKQ_UNROLL
+    for (int j = 0; j < m; j++) {
+        FKQ_UNROLL
+        for (int i = 0; i < 6; i++) Wt[j][i] = Si[j] * Ut[0][i];
+        FKQ_UNROLL
+        for (int k = 1; k < m; k++)
+            FKQ_UNROLL
+            for (int i = 0; i < 6; i++) Wt[j][i] += Si[m * k + j] * Ut[k][i];
+    }
+    /* A = W U^T, the upper triangle */
+    FKQ_UNROLL
+    for (int i = 0; i < 6; i++) {
+        FKQ_UNROLL
+        for (int j = i; j < 6; j++) A[6 * i + j] = Wt[0][i] * Ut[0][j];
+        FKQ_UNROLL
+        for (int k = 1; k < m; k++)
+            FKQ_UNROLL
+            for (int j = i; j < 6; j++) A[6 * i + j] += Wt[k][i] * Ut[k][j];
+    }
+    /* dx = D W nu */
+    FKQ_UNROLL
+    for (int i = 0; i < 6; i++) dx[i] = Wt[0][i] * nu[0];
+    FKQ_UNROLL
+    for (int k = 1; k < m; k++)
+        FKQ_UNROLL
+        for (int i = 0; i < 6; i++) dx[i] += Wt[k][i] * nu[k];
+    if (keep != KEEP_NONE) {
+        down_in_body(s->q, d);
+        project_correction(dx, 1, s->q, keep);
+    }
+    /* the bias rows and columns: P - A, symmetrised (the mean of P and P^T: only P's own asymmetry) */
     FKQ_UNROLL
     for (int i = 0; i < 6; i++)
         FKQ_UNROLL
-        for (int j = 0; j < m; j++) {
-            double c = 0.0;
-            FKQ_UNROLL
-            for (int k = 0; k < m; k++) c += PHt[m * i + k] * Si[m * k + j];
-            K[m * i + j] = c;
-        }
-    if (keep != KEEP_NONE) project_correction(K, m, s->q, keep);
-    /* (I - K H) P (I - K H)^T + K R K^T = P - K PHt^T - PHt K^T + K S K^T */
-    FKQ_UNROLL
-    for (int i = 0; i < 6; i++)
-        FKQ_UNROLL
-        for (int j = 0; j < m; j++) {
-            double c = 0.0;
-            FKQ_UNROLL
-            for (int k = 0; k < m; k++) c += K[m * i + k] * S[m * k + j];
-            KS[m * i + j] = c;
-        }
-    /* the symmetrised result 0.5 (X + X^T), X = P - KPH - KPH^T + K S K^T, one triangle: KPH + KPH^T and
-     * K S K^T are symmetric already, so only P's own asymmetry is averaged */
-    FKQ_UNROLL
-    for (int i = 0; i < 6; i++)
-        FKQ_UNROLL
-        for (int j = i; j < 6; j++) {
-            double kph = 0.0, kph_t = 0.0, ksk = 0.0;
-            FKQ_UNROLL
-            for (int k = 0; k < m; k++) {
-                kph += K[m * i + k] * PHt[m * j + k];
-                kph_t += K[m * j + k] * PHt[m * i + k];
-                ksk += KS[m * i + k] * K[m * j + k];
-            }
-            const double v = 0.5 * (P[6 * i + j] + P[6 * j + i]) - (kph + kph_t) + ksk;
+        for (int j = i < 3 ? 3 : i; j < 6; j++) {
+            const double v = 0.5 * (P[6 * i + j] + P[6 * j + i]) - A[6 * i + j];
             P[6 * i + j] = v;
             P[6 * j + i] = v;
         }
-    FKQ_UNROLL
-    for (int i = 0; i < 6; i++) {
-        double c = 0.0;
+    /* the attitude block */
+#define FKQ_A(i, j) ((i) <= (j) ? A[6 * (i) + (j)] : A[6 * (j) + (i)])
+    double g[3] = {0.0, 0.0, 0.0}, c = 0.0;
+    if (keep != KEEP_NONE) {
         FKQ_UNROLL
-        for (int k = 0; k < m; k++) c += K[m * i + k] * nu[k];
-        dx[i] = c;
+        for (int i = 0; i < 3; i++) g[i] = FKQ_A(i, 0) * d[0] + FKQ_A(i, 1) * d[1] + FKQ_A(i, 2) * d[2];
+        c = d[0] * g[0] + d[1] * g[1] + d[2] * g[2];
     }
+    FKQ_UNROLL
+    for (int i = 0; i < 3; i++)
+        FKQ_UNROLL
+        for (int j = i; j < 3; j++) {
+            const double p_ij = 0.5 * (P[6 * i + j] + P[6 * j + i]);
+            double v;
+            if (keep == KEEP_DOWN) v = p_ij - (d[i] * g[j] + g[i] * d[j]) + c * (d[i] * d[j]);
+            else if (keep == KEEP_TILT) v = p_ij - A[6 * i + j] + c * (d[i] * d[j]);
+            else v = p_ij - A[6 * i + j];
+            P[6 * i + j] = v;
+            P[6 * j + i] = v;
+        }
+#undef FKQ_A
 }
 
 /* Mekf.correct, specialised at compile time for each channel's (m, off) so the small loops unroll */
@@ -597,67 +656,98 @@ static void mekf_correct(fkq_state *s, int channel, const double *Hb, const doub
 /* lq.observer_gain, method "structured" (lq._value_matrix_structured), for the quaternion model */
 /* ------------------------------------------------------------------------------------------ */
 
-/* Rows first..n-1 of A^-1 B by LU with partial pivoting: A (n, n) and B (n, nrhs) overwritten, those rows
- * of the solution in B (the back substitution stops at row first) */
-FKQ_INLINE int lu_solve(const int n, double *restrict A, const int nrhs, double *restrict B, const int first)
+/* The block system of _value_matrix_structured, [A | B] with A (12, 12) and B (12, 6) side by side in
+ * rows of 18: the last 6 rows of A^-1 B (the new W) by LU with partial pivoting, into X (6x6). One row
+ * operation covers A and B together, and the back substitution stops after W (T is not needed). */
+enum { LU_N = 12, LU_W = 18 };
+static int lu_solve_w(double (*restrict M)[LU_W], double X[36])
 {
     FKQ_UNROLL
-    for (int k = 0; k < n; k++) {
+    for (int k = 0; k < LU_N; k++) {
         int piv = k;
-        double best = fabs(A[n * k + k]);
+        double best = fabs(M[k][k]);
         FKQ_UNROLL
-        for (int i = k + 1; i < n; i++)
-            if (fabs(A[n * i + k]) > best) { best = fabs(A[n * i + k]); piv = i; }
+        for (int i = k + 1; i < LU_N; i++)
+            if (fabs(M[i][k]) > best) { best = fabs(M[i][k]); piv = i; }
         if (best == 0.0) return FKQ_ERR_SINGULAR;
-        if (piv != k) {
-            FKQ_UNROLL
-            for (int j = 0; j < n; j++) { double tmp = A[n * k + j]; A[n * k + j] = A[n * piv + j]; A[n * piv + j] = tmp; }
-            FKQ_UNROLL
-            for (int j = 0; j < nrhs; j++) { double tmp = B[nrhs * k + j]; B[nrhs * k + j] = B[nrhs * piv + j]; B[nrhs * piv + j] = tmp; }
-        }
-        const double inv = 1.0 / A[n * k + k];
+        if (piv != k)
+            for (int j = k; j < LU_W; j++) { const double tmp = M[k][j]; M[k][j] = M[piv][j]; M[piv][j] = tmp; }
+        const double inv = 1.0 / M[k][k];
+        const double *restrict rk = M[k];
+        /* from an even column, in pairs: column k itself, when included, is not read again */
         FKQ_UNROLL
-        for (int i = k + 1; i < n; i++) {
-            const double f = A[n * i + k] * inv;
-            if (f == 0.0) continue;
+        for (int i = k + 1; i < LU_N; i++) {
+            double *restrict ri = M[i];
+            const double f = ri[k] * inv;
             FKQ_UNROLL
-            for (int j = k + 1; j < n; j++) A[n * i + j] -= f * A[n * k + j];
-            FKQ_UNROLL
-            for (int j = 0; j < nrhs; j++) B[nrhs * i + j] -= f * B[nrhs * k + j];
+            for (int j = (k + 1) & ~1; j < LU_W; j++) ri[j] -= f * rk[j];
         }
     }
     FKQ_UNROLL
-    for (int k = n - 1; k >= first; k--) {
-        const double inv = 1.0 / A[n * k + k];
+    for (int k = LU_N - 1; k >= LU_N - 6; k--) {
+        const double inv = 1.0 / M[k][k];
+        double *xk = X + 6 * (k - (LU_N - 6));
         FKQ_UNROLL
-        for (int j = 0; j < nrhs; j++) {
-            double c = B[nrhs * k + j];
+        for (int j = 0; j < 6; j++) {
+            double c = M[k][LU_N + j];
             FKQ_UNROLL
-            for (int i = k + 1; i < n; i++) c -= A[n * k + i] * B[nrhs * i + j];
-            B[nrhs * k + j] = c * inv;
+            for (int i = k + 1; i < LU_N; i++) c -= M[k][i] * X[6 * (i - (LU_N - 6)) + j];
+            xk[j] = c * inv;
         }
     }
     return FKQ_OK;
 }
 
-/* GRG = H^T diag(rv)^-1 H (6x6) and HR = H^T diag(rv)^-1 (6, e) of e measurement rows H (e, 6) */
-static void measurement_weights(int e, const double *H, const double *rv, double GRG[36], double *HR)
+/* Which block measurement row h (6) touches: 0 the attitude block only, 3 the bias block only, -1 both */
+static int row_block(const double *h)
+{
+    if (h[3] == 0.0 && h[4] == 0.0 && h[5] == 0.0) return 0;
+    if (h[0] == 0.0 && h[1] == 0.0 && h[2] == 0.0) return 3;
+    return -1;
+}
+
+/* GRG's block at (o, o) += row j's part of it (o a constant where it is called, so the loops unroll) */
+FKQ_INLINE void add_row_block(double GRG[36], const double *HR, int e, int j, const double *h, const int o)
 {
     FKQ_UNROLL
-    for (int i = 0; i < 6; i++)
+    for (int i = 0; i < 3; i++) {
+        const double hr = HR[e * (o + i) + j];
         FKQ_UNROLL
-        for (int j = 0; j < e; j++) HR[e * i + j] = H[6 * j + i] * (1.0 / rv[j]);
+        for (int k = 0; k < 3; k++) GRG[6 * (o + i) + o + k] += hr * h[o + k];
+    }
+}
+
+/* L's column j = Sigma[:, o:o+3] HR[o:o+3, j], for a row touching one block */
+FKQ_INLINE void gain_column(double *L, const double Sigma[36], const double *HR, int e, int j, const int o)
+{
+    const double h0 = HR[e * o + j], h1 = HR[e * (o + 1) + j], h2 = HR[e * (o + 2) + j];
     FKQ_UNROLL
+    for (int i = 0; i < 6; i++) L[e * i + j] = Sigma[6 * i + o] * h0 + Sigma[6 * i + o + 1] * h1 + Sigma[6 * i + o + 2] * h2;
+}
+
+/* GRG = H^T diag(rv)^-1 H (6x6) and HR = H^T diag(rv)^-1 (6, e) of e measurement rows H (e, 6); blk: each
+ * row's row_block. A row within one block adds to that block only (the products with its zeros are
+ * skipped; the sums run in the same order). */
+static void measurement_weights(int e, const double *H, const double *rv, const int *blk, double GRG[36],
+                                double *HR)
+{
     for (int i = 0; i < 36; i++) GRG[i] = 0.0;
-    FKQ_UNROLL
-    for (int j = 0; j < e; j++)          /* row by row: most entries of H are zero */
-        FKQ_UNROLL
-        for (int i = 0; i < 6; i++) {
-            const double hr = HR[e * i + j];
-            if (hr == 0.0) continue;
-            FKQ_UNROLL
-            for (int k = 0; k < 6; k++) GRG[6 * i + k] += hr * H[6 * j + k];
+    for (int j = 0; j < e; j++) {
+        const double inv = 1.0 / rv[j];
+        const double *h = H + 6 * j;
+        for (int i = 0; i < 6; i++) HR[e * i + j] = h[i] * inv;
+        if (blk[j] == 0) {
+            add_row_block(GRG, HR, e, j, h, 0);
+        } else if (blk[j] == 3) {
+            add_row_block(GRG, HR, e, j, h, 3);
+        } else {
+            for (int i = 0; i < 6; i++) {
+                const double hr = HR[e * i + j];
+                if (hr == 0.0) continue;
+                for (int k = 0; k < 6; k++) GRG[6 * i + k] += hr * h[k];
+            }
         }
+    }
 }
 
 /* Block sparsity of the 12x12 Hamiltonian and its powers: a bit per non-zero 3x3 block (4x4 grid) */
@@ -692,6 +782,66 @@ static unsigned block_matmul(const double *restrict A, unsigned ma, const double
     return mc;
 }
 
+/* Y^2 of Y = c [[F, -GRG], [-W, -F^T]] (12x12, 3x3 blocks x_att, x_bias, lam_att, lam_bias) in closed form,
+ * for a block-diagonal GRG = diag(Ga, Gb) (each measurement row touches the attitude or the bias block):
+ * with K = [w x], Y / c = [[K, 0, -Ga, 0], [-I, 0, 0, -Gb], [-qg I, 0, K, I], [0, -qb I, 0, 0]], so
+ * Y^2 / c^2 = [[K^2 + qg Ga, 0, -(K Ga + Ga K), -Ga], [-K, qb Gb, Ga, 0],
+ *              [-2 qg K, -qb I, K^2 + qg Ga, K], [qb I, 0, 0, qb Gb]]:
+ * a few 3x3 products instead of sixteen (block_matmul gives the same to round-off; tests). Written as the
+ * even part of the Pade polynomial of order 2, Ev = I + g Y^2. */
+static void hamiltonian_square(const double omega[3], const double GRG[36], double qg, double qb, double c,
+                               double g, double Ev[144])
+{
+    const double wx = omega[0], wy = omega[1], wz = omega[2];
+    const double K[9] = {0.0, -wz, wy, wz, 0.0, -wx, -wy, wx, 0.0};
+    double Ga[9], Gb[9], K2[9], KG[9];
+    FKQ_UNROLL
+    for (int i = 0; i < 3; i++)
+        FKQ_UNROLL
+        for (int j = 0; j < 3; j++) {
+            Ga[3 * i + j] = GRG[6 * i + j];
+            Gb[3 * i + j] = GRG[6 * (i + 3) + j + 3];
+        }
+    /* K^2 = w w^T - |w|^2 I */
+    const double n2 = wx * wx + wy * wy + wz * wz;
+    FKQ_UNROLL
+    for (int i = 0; i < 3; i++)
+        FKQ_UNROLL
+        for (int j = 0; j < 3; j++) {
+            K2[3 * i + j] = omega[i] * omega[j] - (i == j ? n2 : 0.0);
+            double s = 0.0;
+            FKQ_UNROLL
+            for (int k = 0; k < 3; k++) s += K[3 * i + k] * Ga[3 * k + j];
+            KG[3 * i + j] = s;
+        }
+    const double c2 = c * c * g;
+    FKQ_UNROLL
+    for (int i = 0; i < 3; i++)
+        FKQ_UNROLL
+        for (int j = 0; j < 3; j++) {
+            const double eye = i == j ? 1.0 : 0.0;
+            const double a = (K2[3 * i + j] + qg * Ga[3 * i + j]) * c2;
+            double *r0 = Ev + 12 * i, *r1 = Ev + 12 * (i + 3), *r2 = Ev + 12 * (i + 6), *r3 = Ev + 12 * (i + 9);
+            /* Ga K = -(K Ga)^T for a symmetric Ga */
+            r0[j] = eye + a;
+            r0[j + 3] = 0.0;
+            r0[j + 6] = -(KG[3 * i + j] - KG[3 * j + i]) * c2;
+            r0[j + 9] = -Ga[3 * i + j] * c2;
+            r1[j] = -K[3 * i + j] * c2;
+            r1[j + 3] = eye + qb * Gb[3 * i + j] * c2;
+            r1[j + 6] = Ga[3 * i + j] * c2;
+            r1[j + 9] = 0.0;
+            r2[j] = -2.0 * qg * K[3 * i + j] * c2;
+            r2[j + 3] = -qb * eye * c2;
+            r2[j + 6] = eye + a;
+            r2[j + 9] = K[3 * i + j] * c2;
+            r3[j] = qb * eye * c2;
+            r3[j + 3] = 0.0;
+            r3[j + 6] = 0.0;
+            r3[j + 9] = eye + qb * Gb[3 * i + j] * c2;
+        }
+}
+
 /* _value_matrix_structured(F_model^T, GRG, W, Sigma0, N, M, T) with W = diag(qg I, qb I) and
  * F_model = [[-[w x], -I], [0, 0]]: Sigma (6x6, symmetrised). */
 static int value_matrix_structured(const fkq_params *p, const fkq_workspace *w, const double omega[3],
@@ -718,72 +868,73 @@ static int value_matrix_structured(const fkq_params *p, const fkq_workspace *w, 
             Y[L2 * (i + L) + j] = (i == j ? (i < 3 ? w->qg : w->qb) : 0.0) * -c;
             Y[L2 * (i + L) + j + L] = Fm[L * i + j] * -c;        /* -(F_model^T)^T */
         }
-    /* the non-zero 3x3 blocks of Y: F's and W's always (block (bi, bj) is bit 4 bi + bj), GRG's as they are */
-    unsigned my = (1u << 0) | (1u << 4) | (1u << 8) | (1u << 10) | (1u << 11) | (1u << 13);
-    FKQ_UNROLL
-    for (int bi = 0; bi < 2; bi++)
-        FKQ_UNROLL
-        for (int bj = 0; bj < 2; bj++)
-            for (int i = 0; i < 3; i++)
-                for (int j = 0; j < 3; j++)
-                    if (GRG[L * (3 * bi + i) + 3 * bj + j] != 0.0) my |= 1u << (4 * bi + bj + 2);
-    /* even and odd parts of the Pade polynomial in Y (g_0 = g_1 = 1), the powers over Y's non-zero blocks;
+    /* even and odd parts of the Pade polynomial in Y (g_0 = g_1 = 1): Ev = I + g_2 Y^2 + ..., Od = Y + ...;
      * Od is Y itself unless an odd power beyond the first enters (M >= 3) */
     double *Od = M >= 3 ? memcpy(OdBuf, Y, sizeof Y) : Y;
-    FKQ_UNROLL
-    for (int i = 0; i < L2 * L2; i++) Ev[i] = 0.0;
-    FKQ_UNROLL
-    for (int i = 0; i < L2; i++) Ev[(L2 + 1) * i] = 1.0;
-    const double *Yk = Y;
-    unsigned mk = my;
-    for (int k = 2; k <= M; k++) {
-        double *next = k % 2 == 0 ? Ybuf0 : Ybuf1;
-        mk = block_matmul(Yk, mk, Y, my, next);
-        Yk = next;
-        double *acc = k % 2 == 0 ? Ev : Od;
+    int diagonal = 1;   /* GRG block-diagonal (each row touches the attitude or the bias block): Y^2 in closed form */
+    for (int i = 0; i < 3; i++)
+        for (int j = 0; j < 3; j++)
+            if (GRG[L * i + j + 3] != 0.0 || GRG[L * (i + 3) + j] != 0.0) diagonal = 0;
+    if (M == 2 && diagonal) {
+        hamiltonian_square(omega, GRG, w->qg, w->qb, c, w->pade[2], Ev);
+    } else {
         FKQ_UNROLL
-        for (int i = 0; i < L2 * L2; i++) acc[i] = acc[i] + w->pade[k] * Yk[i];
-    }
-    /* [Np_lam, -Nm_x + Nm_lam W] [W_{n-1}; -T_n] = Np_x with W = -V, V_N = S0 */
-    double Wn[36], A[L2 * L2], B[L2 * L], Np[L2 * L2], Nm_x_neg[L2 * L], Nm_lam[L2 * L];
-    FKQ_UNROLL
-    for (int i = 0; i < L2; i++)
+        for (int i = 0; i < L2 * L2; i++) Ev[i] = 0.0;
         FKQ_UNROLL
-        for (int j = 0; j < L; j++) {
-            Np[L2 * i + j] = Ev[L2 * i + j] + Od[L2 * i + j];
-            Np[L2 * i + j + L] = Ev[L2 * i + j + L] + Od[L2 * i + j + L];
-            Nm_x_neg[L * i + j] = Od[L2 * i + j] - Ev[L2 * i + j];
-            Nm_lam[L * i + j] = Ev[L2 * i + j + L] - Od[L2 * i + j + L];
+        for (int i = 0; i < L2; i++) Ev[(L2 + 1) * i] = 1.0;
+        /* the non-zero 3x3 blocks of Y: F's and W's always (block (bi, bj) is bit 4 bi + bj), GRG's as they are */
+        unsigned my = (1u << 0) | (1u << 4) | (1u << 8) | (1u << 10) | (1u << 11) | (1u << 13);
+        for (int bi = 0; bi < 2; bi++)
+            for (int bj = 0; bj < 2; bj++)
+                for (int i = 0; i < 3; i++)
+                    for (int j = 0; j < 3; j++)
+                        if (GRG[L * (3 * bi + i) + 3 * bj + j] != 0.0) my |= 1u << (4 * bi + bj + 2);
+        unsigned mk = my;
+        const double *Yk = Y;
+        for (int k = 2; k <= M; k++) {
+            double *next = k % 2 == 0 ? Ybuf0 : Ybuf1;
+            mk = block_matmul(Yk, mk, Y, my, next);
+            Yk = next;
+            double *acc = k % 2 == 0 ? Ev : Od;
+            FKQ_UNROLL
+            for (int i = 0; i < L2 * L2; i++) acc[i] = acc[i] + w->pade[k] * Yk[i];
         }
+    }
+    /* [Np_lam, -Nm_x + Nm_lam W] [W_{n-1}; -T_n] = Np_x with W = -V, V_N = S0. The unknowns in the order
+     * [-T_n; W_{n-1}] (the columns of A swapped): for the short horizons of the estimators the matrix is
+     * then close to [[-I, 0], [-S, I]], so the pivoting seldom swaps rows. */
+    double Wn[36], Mx[LU_N][LU_W];
     FKQ_UNROLL
     for (int i = 0; i < 36; i++) Wn[i] = -S0[i];
-    /* The unknowns in the order [-T_n; W_{n-1}] (the columns of A swapped): for the short horizons of the
-     * estimators the matrix is then close to [[-I, 0], [-S, I]], so the pivoting seldom swaps rows, and
-     * the back substitution stops after W (T is not needed). */
     for (int blk = 0; blk < N; blk++) {
         FKQ_UNROLL
         for (int i = 0; i < L2; i++) {
-            double *a = A + L2 * i;
+            double *a = Mx[i];
+            const double *ev = Ev + L2 * i, *od = Od + L2 * i;
+            double acc[L], nl[L];
             FKQ_UNROLL
-            for (int j = 0; j < L; j++) {
-                a[j + L] = Np[L2 * i + j + L];                                      /* Np[:, l:] */
-                B[L * i + j] = Np[L2 * i + j];                                      /* Np[:, :l] */
-                a[j] = Nm_x_neg[L * i + j];
-            }
+            for (int j = 0; j < L; j++) nl[j] = ev[j + L] - od[j + L];                /* Nm[:, l:] */
+            FKQ_UNROLL
+            for (int j = 0; j < L; j++) acc[j] = od[j] - ev[j];                  /* -Nm[:, :l] */
             FKQ_UNROLL
             for (int n = 0; n < L; n++) {
-                const double c = Nm_lam[L * i + n];
+                const double cn = nl[n];
                 FKQ_UNROLL
-                for (int j = 0; j < L; j++) a[j] += c * Wn[L * n + j];
+                for (int j = 0; j < L; j++) acc[j] += cn * Wn[L * n + j];
+            }
+            FKQ_UNROLL
+            for (int j = 0; j < L; j++) {
+                a[j] = acc[j];
+                a[j + L] = ev[j + L] + od[j + L];                                   /* Np[:, l:] */
+                a[j + L2] = ev[j] + od[j];                                          /* Np[:, :l] */
             }
         }
-        if (lu_solve(L2, A, L, B, L) != FKQ_OK) return FKQ_ERR_SINGULAR;
-        memcpy(Wn, B + L * L, sizeof Wn);   /* the last l rows */
+        if (lu_solve_w(Mx, Wn) != FKQ_OK) return FKQ_ERR_SINGULAR;
     }
     FKQ_UNROLL
     for (int i = 0; i < L; i++)
         FKQ_UNROLL
-        for (int j = 0; j < L; j++) Sigma[L * i + j] = (Wn[L * i + j] + Wn[L * j + i]) * -0.5;
+        for (int j = i; j < L; j++) Sigma[L * i + j] = Sigma[L * j + i] = (Wn[L * i + j] + Wn[L * j + i]) * -0.5;
     return FKQ_OK;
 }
 
@@ -792,19 +943,30 @@ int fkq_observer_gain(const fkq_params *p, const fkq_workspace *w, const double 
                       double *L)
 {
     double GRG[36], HR[6 * FKQ_MAX_ROWS], S0[36];
+    int blk[FKQ_MAX_ROWS];
     if (e < 1 || e > FKQ_MAX_ROWS) return FKQ_ERR_PARAM;
-    measurement_weights(e, H, rv, GRG, HR);
+    for (int j = 0; j < e; j++) blk[j] = row_block(H + 6 * j);
+    measurement_weights(e, H, rv, blk, GRG, HR);
+    FKQ_UNROLL
     for (int i = 0; i < 6; i++)
-        for (int j = 0; j < 6; j++) S0[6 * i + j] = 0.5 * (Sigma0[6 * i + j] + Sigma0[6 * j + i]);
+        FKQ_UNROLL
+        for (int j = i; j < 6; j++) S0[6 * i + j] = S0[6 * j + i] = 0.5 * (Sigma0[6 * i + j] + Sigma0[6 * j + i]);
     int st = value_matrix_structured(p, w, omega_hat, GRG, S0, T, Sigma);
     if (st != FKQ_OK) return st;
-    for (int i = 0; i < 6 * e; i++) L[i] = 0.0;
-    for (int k = 0; k < 6; k++)
-        for (int j = 0; j < e; j++) {
-            const double hr = HR[e * k + j];
-            if (hr == 0.0) continue;   /* H's rows touch the attitude or the bias block, not both */
-            for (int i = 0; i < 6; i++) L[e * i + j] += Sigma[6 * i + k] * hr;
+    /* L = Sigma HR, column by column over the block each row touches */
+    for (int j = 0; j < e; j++) {
+        if (blk[j] == 0) {
+            gain_column(L, Sigma, HR, e, j, 0);
+        } else if (blk[j] == 3) {
+            gain_column(L, Sigma, HR, e, j, 3);
+        } else {
+            for (int i = 0; i < 6; i++) {
+                double c = 0.0;
+                for (int k = 0; k < 6; k++) c += Sigma[6 * i + k] * HR[e * k + j];
+                L[e * i + j] = c;
+            }
         }
+    }
     return FKQ_OK;
 }
 
@@ -864,8 +1026,7 @@ static int bplpo_refresh(const fkq_params *p, const fkq_workspace *w, fkq_state 
     }
     int st = fkq_observer_gain(p, w, s->omega_hat, e, H, rv, s->P, T, Sigma, L);
     if (st != FKQ_OK) return st;
-    for (int i = 0; i < 6; i++)
-        for (int j = 0; j < 6; j++) s->P[6 * i + j] = 0.5 * (Sigma[6 * i + j] + Sigma[6 * j + i]);
+    memcpy(s->P, Sigma, sizeof Sigma);   /* symmetric as fkq_observer_gain returns it */
     s->refreshes++;
     s->gains = active;
     double R_ref[9];
@@ -875,8 +1036,14 @@ static int bplpo_refresh(const fkq_params *p, const fkq_workspace *w, fkq_state 
         if (!(active & (1 << c))) continue;
         fkq_gain *g = &s->gain[c];
         const int ec = CHANNEL_ROWS[c];
-        for (int i = 0; i < 6; i++)
-            for (int j = 0; j < ec; j++) g->L[ec * i + j] = L[e * i + col + j];
+        FKQ_UNROLL
+        for (int i = 0; i < 6; i++) {
+            g->L[ec * i] = L[e * i + col];
+            if (ec == 3) {
+                g->L[ec * i + 1] = L[e * i + col + 1];
+                g->L[ec * i + 2] = L[e * i + col + 2];
+            }
+        }
         g->Rc = rv[col];
         memcpy(g->R_ref, R_ref, sizeof R_ref);
         col += ec;
@@ -884,28 +1051,21 @@ static int bplpo_refresh(const fkq_params *p, const fkq_workspace *w, fkq_state 
     return FKQ_OK;
 }
 
-/* QuaternionBplpo.correct: the gain of the last refresh carried along with the body rotation */
-static int bplpo_correct(const fkq_params *p, const fkq_workspace *w, fkq_state *s, int channel,
-                         const double *nu, double r, double dt_meas, int keep, double dx[6])
+/* dx = scale diag(M, M) L_ref (M^T nu), M = R_now^T R_ref, for a gain of e = 1 or 3 columns (a compile-time
+ * constant where it is called, so the small loops unroll); a heading residual (e = 1) is a scalar, not turned */
+FKQ_INLINE void bplpo_gain_step(const fkq_gain *g, const int e, const double q[4], const double *nu, double scale,
+                                double dx[6])
 {
-    if (!(s->gains & (1 << channel))) {
-        int st = bplpo_refresh(p, w, s, s->active | (1 << channel));
-        if (st != FKQ_OK) return st;
-    }
-    const fkq_gain *g = &s->gain[channel];
-    const int e = CHANNEL_ROWS[channel];
     double R[9], Mx[9], u[3], v[6];
-    quat_matrix(s->q, R);
+    quat_matrix(q, R);
     /* M = R_now^T R_ref: reference body axes -> current body axes */
     FKQ_UNROLL
     for (int i = 0; i < 3; i++)
         FKQ_UNROLL
         for (int j = 0; j < 3; j++)
             Mx[3 * i + j] = R[i] * g->R_ref[j] + R[3 + i] * g->R_ref[3 + j] + R[6 + i] * g->R_ref[6 + j];
-    /* L_now nu = diag(M, M) L_ref (M^T nu); a heading residual (mag, course) is a scalar, not turned */
-    if (channel == FKQ_MAG || channel == FKQ_COURSE) {
+    if (e == 1) {
         u[0] = nu[0];
-        u[1] = u[2] = 0.0;   /* not read (e = 1) */
     } else {
         FKQ_UNROLL
         for (int j = 0; j < 3; j++) u[j] = Mx[j] * nu[0] + Mx[3 + j] * nu[1] + Mx[6 + j] * nu[2];
@@ -917,12 +1077,24 @@ static int bplpo_correct(const fkq_params *p, const fkq_workspace *w, fkq_state 
         for (int k = 0; k < e; k++) c += g->L[e * i + k] * u[k];
         v[i] = c;
     }
-    const double scale = dt_meas * g->Rc / r;
     FKQ_UNROLL
     for (int h = 0; h < 2; h++)
         FKQ_UNROLL
         for (int i = 0; i < 3; i++)
             dx[3 * h + i] = scale * (Mx[3 * i] * v[3 * h] + Mx[3 * i + 1] * v[3 * h + 1] + Mx[3 * i + 2] * v[3 * h + 2]);
+}
+
+/* QuaternionBplpo.correct: the gain of the last refresh carried along with the body rotation */
+static int bplpo_correct(const fkq_params *p, const fkq_workspace *w, fkq_state *s, int channel,
+                         const double *nu, double r, double dt_meas, int keep, double dx[6])
+{
+    if (!(s->gains & (1 << channel))) {
+        int st = bplpo_refresh(p, w, s, s->active | (1 << channel));
+        if (st != FKQ_OK) return st;
+    }
+    const double scale = dt_meas * s->gain[channel].Rc / r;
+    if (channel == FKQ_MAG || channel == FKQ_COURSE) bplpo_gain_step(&s->gain[channel], 1, s->q, nu, scale, dx);
+    else bplpo_gain_step(&s->gain[channel], 3, s->q, nu, scale, dx);
     if ((channel == FKQ_MAG || channel == FKQ_COURSE) && nu[0] != 0.0) {
         /* held_measurement_factor: the continuous correction integrated over the fix interval */
         double d[3];
@@ -939,10 +1111,10 @@ static int bplpo_correct(const fkq_params *p, const fkq_workspace *w, fkq_state 
 /* QuaternionEstimator: the two estimators' hooks, and the handlers                            */
 /* ------------------------------------------------------------------------------------------ */
 
-static void predict(const fkq_params *p, const fkq_workspace *w, fkq_state *s, double dt)
+static void predict(const fkq_params *p, const fkq_workspace *w, fkq_state *s, const rot_step *st, double dt)
 {
     if (p->estimator == FKQ_MEKF) {
-        mekf_predict(w, s, dt);
+        mekf_predict(w, s, st, dt);
     } else {
         s->steps++;
         s->horizon += dt;
@@ -992,7 +1164,7 @@ static double interval(const fkq_state *s, double t, double t_prev)
 {
     double dt = !isnan(t_prev) ? t - t_prev : NAN;
     if (!(dt > 0)) dt = s->dt_gyro > 0 ? s->dt_gyro : 0.01;
-    return fmin(dt, 1.0);
+    return fk_fmin(dt, 1.0);
 }
 
 static const double I3[9] = {1, 0, 0, 0, 1, 0, 0, 0, 1};
@@ -1011,11 +1183,13 @@ int fkq_gyro(const fkq_params *p, const fkq_workspace *w, fkq_state *s, double t
     if (!s->have_q) return 0;
     for (int i = 0; i < 3; i++) s->omega_hat[i] = g[i] - s->b[i];
     if (dt > 0) {
-        propagate(s->q, s->omega_hat, dt);
+        rot_step st;
+        rot_step_init(s->omega_hat, dt, &st);
+        propagate(s->q, &st);
         /* the low-passed specific force is fixed in the navigation frame: turn it with the body */
-        if (s->have_accel_lp) rotate_into_new_body(s->accel_lp, s->omega_hat, dt);
-        if (s->f_time > 0) rotate_into_new_body(s->f_sum, s->omega_hat, dt);
-        predict(p, w, s, dt);
+        if (s->have_accel_lp) rotate_into_new_body(s->accel_lp, &st);
+        if (s->f_time > 0) rotate_into_new_body(s->f_sum, &st);
+        predict(p, w, s, &st, dt);
     }
     const int rest = at_rest(p, s, t);
     const int active = (!s->accel_gated ? 1 << FKQ_ACCEL : 0)
@@ -1101,7 +1275,7 @@ void fkq_accel(const fkq_params *p, const fkq_workspace *w, fkq_state *s, double
     for (int i = 0; i < 3; i++) y[i] = lp[i] / ln;
     accel_prediction(s->q, h);
     const double c = h[0] * y[0] + h[1] * y[1] + h[2] * y[2];
-    s->innovation_norm = acos(fmax(-1.0, fmin(1.0, c)));
+    s->innovation_norm = acos(fk_fmax(-1.0, fk_fmin(1.0, c)));
     for (int i = 0; i < 3; i++) nu[i] = y[i] - h[i];
     accel_jacobian(s->q, Hb);
     const double e = s->centripetal_lp / p->gravity;   /* centripetal_noise_density */
@@ -1241,7 +1415,9 @@ void fkq_gps(const fkq_params *p, const fkq_workspace *w, fkq_state *s, double t
 static double wrap_pi(double a)
 {
     const double two_pi = 2.0 * FKQ_PI;
-    double r = fmod(FKQ_PI - a, two_pi);
+    const double x = FKQ_PI - a;
+    /* fmod is exact, and x itself for 0 <= x < 2 pi (an atan2's angle): the call only outside */
+    double r = x >= 0.0 && x < two_pi ? x : fmod(x, two_pi);
     if (r != 0.0) {
         if (r < 0.0) r += two_pi;
     } else {
@@ -1261,17 +1437,17 @@ void fkq_row(const fkq_params *p, const fkq_state *s, int has_mag, const fkq_out
         double q[4];
         for (int i = 0; i < 4; i++) q[i] = sg * s->q[i];
         /* quat_to_euler normalises first */
-        const double n = sqrt(q[0] * q[0] + q[1] * q[1] + q[2] * q[2] + q[3] * q[3]);
-        const double w = q[0] / n, x = q[1] / n, y = q[2] / n, z = q[3] / n;
+        const double k = 1.0 / sqrt(q[0] * q[0] + q[1] * q[1] + q[2] * q[2] + q[3] * q[3]);
+        const double w = q[0] * k, x = q[1] * k, y = q[2] * k, z = q[3] * k;
         a[0] = atan2(2 * (w * x + y * z), 1 - 2 * (x * x + y * y));
-        a[1] = asin(fmax(-1.0, fmin(1.0, 2 * (w * y - x * z))));
+        a[1] = asin(fk_fmax(-1.0, fk_fmin(1.0, 2 * (w * y - x * z))));
         a[2] = wrap_pi(atan2(2 * (w * z + x * y), 1 - 2 * (y * y + z * z)));
         memcpy(a + 3, q, sizeof q);
     }
     if (o->bias) {
         double *b = o->bias + FKQ_BIAS * k;
         memcpy(b, s->b, 3 * sizeof(double));
-        for (int i = 0; i < 3; i++) b[3 + i] = sqrt(fmax(s->P[7 * (3 + i)], 0.0));
+        for (int i = 0; i < 3; i++) b[3 + i] = sqrt(fk_fmax(s->P[7 * (3 + i)], 0.0));
     }
     if (o->status) {
         double *r = o->status + FKQ_STATUS * k;
@@ -1306,7 +1482,12 @@ int fkq_drive(const fkq_params *p, const fkq_workspace *w, fkq_state *s, const f
     static const int width[FKQ_N_PORTS] = {3, 3, 3, FKQ_GPS_WIDTH, FKQ_HEADING_WIDTH};
     long pos[FKQ_N_PORTS] = {0, 0, 0, 0, 0}, total = 0, out = 0;
     int pending = 0;
-    for (int k = 0; k < FKQ_N_PORTS; k++) total += streams[k].n;
+    /* the ports with samples left, in PRIORITY order (a port leaves the list when it runs out) */
+    int live[FKQ_N_PORTS], n_live = 0;
+    for (int k = 0; k < FKQ_N_PORTS; k++) {
+        total += streams[k].n;
+        if (streams[k].n > 0) live[n_live++] = k;
+    }
     if (ev_port) total = n_events;
     for (long ev = 0; ev < total; ev++) {
         int port;
@@ -1316,14 +1497,19 @@ int fkq_drive(const fkq_params *p, const fkq_workspace *w, fkq_state *s, const f
             r = ev_row[ev];
         } else {
             /* k-way merge of time-sorted streams: the earliest next sample, ties in PRIORITY order */
-            port = -1;
-            double best = INFINITY;
-            for (int k = 0; k < FKQ_N_PORTS; k++) {
-                if (pos[k] >= streams[k].n) continue;
+            int at = 0;
+            port = live[0];
+            double best = streams[port].t[pos[port]];
+            for (int a = 1; a < n_live; a++) {
+                const int k = live[a];
                 const double tk = streams[k].t[pos[k]];
-                if (port < 0 || tk < best) { best = tk; port = k; }
+                if (tk < best) { best = tk; port = k; at = a; }
             }
             r = pos[port]++;
+            if (pos[port] >= streams[port].n) {
+                for (int a = at + 1; a < n_live; a++) live[a - 1] = live[a];
+                n_live--;
+            }
         }
         const fkq_stream *st = &streams[port];
         const double t = st->t[r];
