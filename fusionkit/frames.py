@@ -168,11 +168,17 @@ def attitude_values(q) -> np.ndarray:
     """
     q = np.asarray(q, float).reshape(-1, 4)
     ok = np.all(np.isfinite(q), axis=1)
-    out = np.full((q.shape[0], 7), np.nan)
-    if ok.any():
-        qn = quat_canonical(q[ok] / np.linalg.norm(q[ok], axis=1, keepdims=True))
-        out[ok, :3] = quat_to_euler(qn)
-        out[ok, 3:] = qn
+    every = bool(ok.all())
+    out = np.empty((q.shape[0], 7)) if every else np.full((q.shape[0], 7), np.nan)
+    if every or ok.any():
+        qok = q if every else q[ok]   # a whole block without occlusion: no masked copies
+        qn = quat_canonical(qok / np.linalg.norm(qok, axis=1, keepdims=True))
+        if every:
+            out[:, :3] = quat_to_euler(qn)
+            out[:, 3:] = qn
+        else:
+            out[ok, :3] = quat_to_euler(qn)
+            out[ok, 3:] = qn
     return out
 
 

@@ -93,10 +93,12 @@ def sanitize(chunk: Chunk, policy: str, ctx: NodeContext, stream: str, *, last_t
     else:
         ctx.count(f"{stream}.nan", int((nan_rows & ~implausible).sum()))
         keep &= ~nan_rows
-    if not keep.any():
+    n_kept = int(np.count_nonzero(keep))
+    if n_kept == 0:
         ctx.warn(f"stream {stream!r}: all {len(t)} records are bad (NaN, implausible or out of time order); "
                  "the stream is empty")
-    out = Chunk(chunk.rtype, t[keep], v[keep])
+    # every row kept (the usual case): the arrays as they are, no copy
+    out = Chunk(chunk.rtype, t, v) if n_kept == len(t) else Chunk(chunk.rtype, t[keep], v[keep])
     if len(out) > 2:
         dt = np.diff(np.concatenate([[last_t], out.t]) if np.isfinite(last_t) else out.t)
         med = float(np.median(dt))
@@ -114,9 +116,9 @@ def implausible_rows(rtype: str, values: np.ndarray) -> np.ndarray:
     if rtype not in PLAUSIBLE or values.size == 0:
         return np.zeros(len(values), bool)
     cols, limit, _ = PLAUSIBLE[rtype]
-    with np.errstate(invalid="ignore"):
-        a = np.abs(values[:, list(cols)])
-        return np.any(np.isfinite(a) & (a > limit), axis=1)
+    a = np.abs(values if cols == tuple(range(values.shape[1])) else values[:, list(cols)])
+    # NaN compares False; inf is not a finite value beyond the limit (the NaN/inf rule counts it)
+    return np.any((a > limit) & (a != np.inf), axis=1)
 
 
 def plausible_text(rtype: str) -> str:

@@ -52,12 +52,13 @@ def quat_mul(p, q):
     q = np.asarray(q, float)
     pw, px, py, pz = np.moveaxis(p, -1, 0)
     qw, qx, qy, qz = np.moveaxis(q, -1, 0)
-    return np.stack([
-        pw * qw - px * qx - py * qy - pz * qz,
-        pw * qx + px * qw + py * qz - pz * qy,
-        pw * qy - px * qz + py * qw + pz * qx,
-        pw * qz + px * qy - py * qx + pz * qw,
-    ], axis=-1)
+    out = np.empty(np.broadcast_shapes(p.shape, q.shape))
+    # written into the columns (no stack copy); each the same sum, in the same order
+    out[..., 0] = pw * qw - px * qx - py * qy - pz * qz
+    out[..., 1] = pw * qx + px * qw + py * qz - pz * qy
+    out[..., 2] = pw * qy - px * qz + py * qw + pz * qx
+    out[..., 3] = pw * qz + px * qy - py * qx + pz * qw
+    return out
 
 
 def quat_conj(q):
@@ -83,10 +84,13 @@ def _rotations(q) -> tuple[Rotation, np.ndarray, tuple[int, ...]]:
         raise ValueError(f"a quaternion has 4 components (w, x, y, z), not shape {q.shape}")
     flat = q.reshape(-1, 4)
     ok = np.isfinite(flat).all(axis=1) & (np.einsum("ij,ij->i", flat, flat) > 0)
-    return _R().from_quat(flat[ok][:, [1, 2, 3, 0]]), ok, q.shape[:-1]
+    usable = flat if ok.all() else flat[ok]
+    return _R().from_quat(usable[:, [1, 2, 3, 0]]), ok, q.shape[:-1]
 
 
 def _filled(values: np.ndarray, ok: np.ndarray, lead: tuple[int, ...], tail: tuple[int, ...]) -> np.ndarray:
+    if ok.all():   # no row to fill with NaN: ``values`` (a new array) is the result
+        return values.reshape(lead + tail)
     out = np.full((ok.shape[0], *tail), np.nan)
     out[ok] = values
     return out.reshape(lead + tail)

@@ -90,7 +90,7 @@ class RecordedSource(Source):
         self.ctx.count(f"{port}.non_increasing", int(bad.sum()))
         if bad.any():
             self.ctx.warn(describe_non_increasing(port, t, prev, bad))
-        return Chunk(chunk.rtype, t[~bad], chunk.values[~bad])
+        return Chunk(chunk.rtype, t[~bad], chunk.values[~bad]) if bad.any() else chunk
 
     # -- reading in blocks -----------------------------------------------------------------------
 
@@ -118,7 +118,10 @@ class RecordedSource(Source):
         self._empty = {p.name: Chunk.empty(known[p.types[0]]) for p in self.outputs}
         self._sanitized = sanitized
         self._end_estimate = end_time
-        self._buf = {port: self._empty[port] for port in ports}
+        # per port, the sanitised blocks not yet handed out (a list: no copy of a block per ingest), the first
+        # from row self._pos[port] on
+        self._buf: dict[str, list[Chunk]] = {port: [] for port in ports}
+        self._pos = dict.fromkeys(ports, 0)
         self._last_t = dict.fromkeys(ports, -np.inf)
         self._last_row: dict[str, np.ndarray | None] = dict.fromkeys(ports)
         self._finished: set[str] = set()
@@ -143,11 +146,16 @@ class RecordedSource(Source):
                 self._last_row[port] = _last_finite(chunk.values, self._last_row[port])
             else:
                 out = self._time_ordered(chunk, port, self._last_t[port])
-            finite = chunk.t[np.isfinite(chunk.t)]
-            if len(finite):
-                self._last_t[port] = max(self._last_t[port], float(finite.max()))
-            buf = self._buf[port]
-            self._buf[port] = Chunk.concat([buf, out]) if len(buf) else out
+            t = chunk.t
+            finite = np.isfinite(t)
+            if finite.all():
+                if len(t):
+                    self._last_t[port] = max(self._last_t[port], float(t.max()))
+            elif finite.any():
+                self._last_t[port] = max(self._last_t[port], float(t[finite].max()))
+            if len(out):
+                # both leave t strictly increasing after the stream's earlier records
+                self._buf[port].append(Chunk.of_arrays(out.rtype, out.t, out.values, ordered=True))
         if self._finished >= set(self._buf):
             self._more = False
 
@@ -159,8 +167,10 @@ class RecordedSource(Source):
         return self._streams.get(port, self._empty[port])
 
     def start_time(self) -> float:
-        held = self._buf.values() if self._windowed else self._streams.values()
-        ts = [c.t[0] for c in held if len(c)]
+        if self._windowed:
+            ts = [parts[0].t[self._pos[port]] for port, parts in self._buf.items() if parts]
+        else:
+            ts = [c.t[0] for c in self._streams.values() if len(c)]
         return float(min(ts)) if ts else 0.0
 
     def end_time(self) -> float:
@@ -195,14 +205,30 @@ class RecordedSource(Source):
                 break
             self._ingest(block)
         out = dict(self._empty)
-        for port, buf in self._buf.items():
-            out[port], self._buf[port] = buf.split_at(t_end)
+        pos = self._pos
+        for port, parts in self._buf.items():
+            pieces = []
+            while parts:
+                c, start = parts[0], pos[port]
+                stop = int(c.t.searchsorted(t_end, side="left"))
+                if stop > start:
+                    pieces.append(c.slice(start, stop))
+                if stop < c.t.shape[0]:
+                    pos[port] = max(start, stop)
+                    break
+                parts.pop(0)
+                pos[port] = 0
+            if pieces:
+                # a window across a block edge: only its own rows are copied
+                out[port] = pieces[0] if len(pieces) == 1 else Chunk.of_arrays(
+                    pieces[0].rtype, np.concatenate([c.t for c in pieces]),
+                    np.concatenate([c.values for c in pieces]), ordered=True)
         return out
 
     @property
     def exhausted(self) -> bool:
         if self._windowed:
-            return not self._more and not any(len(c) for c in self._buf.values())
+            return not self._more and not any(self._buf.values())
         return not self._unfinished
 
     _windowed = False
@@ -210,6 +236,8 @@ class RecordedSource(Source):
 
 def _last_finite(values: np.ndarray, prev: np.ndarray | None) -> np.ndarray:
     """Per column, the last finite value of ``values`` (n, k), else ``prev``'s (NaN if None): hold's carry."""
+    if len(values) and np.isfinite(values[-1]).all():
+        return values[-1].copy()
     out = np.full(values.shape[1], np.nan) if prev is None else prev.copy()
     ok = np.isfinite(values)
     for j in range(values.shape[1]):
