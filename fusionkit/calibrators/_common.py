@@ -45,12 +45,21 @@ class LatestHold:
         Uses the held record and this window's ``chunk``; then holds the chunk's last record. Rows with
         no earlier record get NaN values and t = -inf. Exact regardless of how streams were chunked.
         """
+        tq = np.asarray(t_query, float)
+        if (chunk is not None and chunk.t.shape == tq.shape and len(tq)
+                and (chunk.t is tq or np.array_equal(chunk.t, tq))
+                and (chunk.ordered or bool((tq[1:] > tq[:-1]).all()))):
+            # queried at the chunk's own strictly increasing times, as when both streams come from one IMU:
+            # each query's latest record is its own row (the general path below gives the same rows)
+            self.t = float(chunk.t[-1])
+            self.values = chunk.values[-1].copy()
+            return chunk.values, chunk.t
         if chunk is None or len(chunk) == 0:
             ts, vs = np.array([self.t]), self.values[None, :]
         else:
             ts = np.concatenate([[self.t], chunk.t])
             vs = np.vstack([self.values[None, :], chunk.values])
-        idx = np.searchsorted(ts, np.asarray(t_query, float), side="right") - 1
+        idx = np.searchsorted(ts, tq, side="right") - 1
         idx = np.maximum(idx, 0)  # index 0 is the held record (t = -inf when none), never after a query
         if chunk is not None and len(chunk):
             self.t = float(chunk.t[-1])

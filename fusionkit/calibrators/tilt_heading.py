@@ -101,7 +101,8 @@ class TiltHeading(Calibrator):
         p = self.p
         if self.tilt_port == "accel":
             roll, pitch = roll_pitch_from_specific_force(vals)
-            norm_ok = np.abs(np.linalg.norm(vals, axis=1) - p["gravity"]) <= p["accel_tolerance"]
+            # |f| as np.linalg.norm(vals, axis=1) computes it, without its per-call checks
+            norm_ok = np.abs(np.sqrt(np.add.reduce(vals * vals, axis=1)) - p["gravity"]) <= p["accel_tolerance"]
         else:
             roll, pitch = vals[:, ATTITUDE.index("roll")], vals[:, ATTITUDE.index("pitch")]
             norm_ok = np.ones(len(mag), bool)
@@ -110,9 +111,13 @@ class TiltHeading(Calibrator):
         fresh = mag.t - t_tilt <= p["max_age"]
         computable = np.isfinite(heading) & fresh
         valid = computable & norm_ok
-        self.ctx.count("no_tilt", int(np.sum(~fresh)))
-        self.ctx.count("accel_not_gravity", int(np.sum(computable & ~norm_ok)))
-        self.ctx.count("invalid", int(np.sum(~valid)))
-        heading = np.where(computable, heading, np.nan)
-        return {"heading": Chunk(HEADING, mag.t.copy(),
-                                 np.column_stack([heading, valid.astype(float), np.full(len(mag), SOURCE_MAGNETOMETER)]))}
+        n = len(mag)
+        self.ctx.count("no_tilt", n - int(np.count_nonzero(fresh)))
+        self.ctx.count("accel_not_gravity", int(np.count_nonzero(computable & ~norm_ok)))
+        self.ctx.count("invalid", n - int(np.count_nonzero(valid)))
+        out = np.empty((n, 3))
+        out[:, 0] = np.where(computable, heading, np.nan)
+        out[:, 1] = valid
+        out[:, 2] = SOURCE_MAGNETOMETER
+        # one record at each magnetometer time: in time order when the magnetometer's records are
+        return {"heading": Chunk.of_arrays(HEADING, mag.t.copy(), out, mag.ordered)}

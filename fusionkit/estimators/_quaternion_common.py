@@ -580,7 +580,7 @@ class QuaternionEstimator(Estimator):
     def _process_c(self, inputs: Mapping[str, Chunk]) -> dict[str, Chunk]:
         """``backend = "c"``: the same event loop in one C call per window (:class:`native_quaternion.QuaternionCore`)."""
         chunks = {k: inputs[k] for k in PRIORITY if k in inputs}
-        in_order = all(bool(np.all(c.t[1:] >= c.t[:-1])) for c in chunks.values())
+        in_order = all(c.ordered or bool(np.all(c.t[1:] >= c.t[:-1])) for c in chunks.values())
         # the C core merges time-sorted streams itself; otherwise it follows merge_order's order
         order = None if in_order else merge_order(chunks, PRIORITY)
         has_mag = "mag" in chunks or "mag_heading" in chunks
@@ -589,8 +589,10 @@ class QuaternionEstimator(Estimator):
             self.ctx.count(name, n)
         self._sync_from_c()
         t = out["t"]
-        return {"attitude": Chunk(ATTITUDE, t, out["attitude"]), "bias": Chunk(GYRO_BIAS, t, out["bias"]),
-                "status": Chunk(STATUS, t, out["status"])}
+        # the driver's own float64 buffers, shaped (k,) and (k, fields): no constructor checks needed
+        return {"attitude": Chunk.of_arrays(ATTITUDE, t, out["attitude"]),
+                "bias": Chunk.of_arrays(GYRO_BIAS, t, out["bias"]),
+                "status": Chunk.of_arrays(STATUS, t, out["status"])}
 
     def _sync_from_c(self) -> None:
         """The numpy-side views of the state (st.q, st.b, P) follow the C state, for introspection."""

@@ -247,10 +247,14 @@ class QuaternionCore:
             if name == "gyro":
                 n_gyro = t.shape[0]
         m = n_gyro
-        out = {"t": np.empty(m), "attitude": np.empty((m, ATTITUDE)), "bias": np.empty((m, BIAS)),
-               "status": np.empty((m, STATUS))}
+        # one allocation for the four outputs (contiguous views of it): one address to ask numpy for
+        buf = np.empty(m * (1 + ATTITUDE + BIAS + STATUS))
+        a, b, c = m, m * (1 + ATTITUDE), m * (1 + ATTITUDE + BIAS)
+        out = {"t": buf[:a], "attitude": buf[a:b].reshape(m, ATTITUDE), "bias": buf[b:c].reshape(m, BIAS),
+               "status": buf[c:].reshape(m, STATUS)}
+        base = _addr(buf)
         o = self._out
-        o.t, o.attitude, o.bias, o.status = (_addr(out[k]) for k in ("t", "attitude", "bias", "status"))
+        o.t, o.attitude, o.bias, o.status = base, base + 8 * a, base + 8 * b, base + 8 * c
         self._counts_np[:] = 0
         if order is None:
             ev_port = ev_row = None
