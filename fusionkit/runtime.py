@@ -439,10 +439,20 @@ def _check_outputs(name: str, declared: dict[str, str], outs: dict[str, Chunk], 
             continue
         key = (name, port)
         prev = last_t.get(key, -math.inf)
-        if ch.ordered:   # increasing by its maker's construction: the bounds and continuity remain
+        if t is checked:   # the time array of another port of this node, already found in order and inside
+            (first, last), ok = bounds, True
+        elif ch.ordered:
+            # ``ordered`` is set only where the maker has enforced strict increase itself (a recorded source
+            # after sanitize or its time-order filter; a C driver that steps only at a later gyro time) and is
+            # kept only by row slices; a chunk built by the constructor, as any plugin builds one, does not
+            # have it, so its order is tested below (tests/core/test_runtime.py,
+            # test_a_source_without_an_order_guarantee_is_checked). What the flag does not vouch for, the
+            # window's bounds and the continuity with the stream's earlier records, is still checked here.
             first, last = float(t[0]), float(t[n - 1])
             ok = first >= t0 and last < t1
-        elif t is not checked:
+            if ok:
+                checked, bounds = t, (first, last)
+        else:
             if n <= 32:   # a few records (real-time windows): Python floats beat numpy's call overhead
                 tl = t.tolist()
                 first, last = tl[0], tl[-1]
@@ -452,8 +462,6 @@ def _check_outputs(name: str, declared: dict[str, str], outs: dict[str, Chunk], 
                 ok = first >= t0 and last < t1 and bool((t[1:] > t[:-1]).all())
             if ok:
                 checked, bounds = t, (first, last)
-        else:
-            (first, last), ok = bounds, True
         # "not (a < b)" rather than "a >= b": NaN times fail too
         if not (ok and first > prev):
             raise FusionkitError(

@@ -184,14 +184,18 @@ class RecordedSource(Source):
             return self._read_blocks(t_end)
         out = dict(self._empty)
         cursor = self._cursor
+        shared = (None, -1, -1, None)   # (time array, start, stop, its slice): streams of one clock share it
         for port, chunk in self._streams.items():
             start = cursor[port]
             t = chunk.t
             if start >= t.shape[0] or t[start] >= t_end:
                 continue   # nothing new on this port: its empty chunk
-            stop = int(t.searchsorted(t_end, side="left"))
+            if t is not shared[0] or start != shared[1]:
+                stop = int(t.searchsorted(t_end, side="left"))
+                shared = (t, start, stop, t[start:stop])
+            stop = shared[2]
             cursor[port] = stop
-            out[port] = chunk.slice(start, stop)
+            out[port] = Chunk.of_arrays(chunk.rtype, shared[3], chunk.values[start:stop], True)
             if stop >= t.shape[0]:
                 self._unfinished.discard(port)
         return out
@@ -206,13 +210,18 @@ class RecordedSource(Source):
             self._ingest(block)
         out = dict(self._empty)
         pos = self._pos
+        shared = (None, -1, -1, None)   # (time array, start, stop, its slice): streams of one clock share it
         for port, parts in self._buf.items():
             pieces = []
             while parts:
                 c, start = parts[0], pos[port]
-                stop = int(c.t.searchsorted(t_end, side="left"))
+                if c.t is shared[0] and start == shared[1]:
+                    stop = shared[2]
+                else:
+                    stop = int(c.t.searchsorted(t_end, side="left"))
+                    shared = (c.t, start, stop, c.t[start:stop])
                 if stop > start:
-                    pieces.append(c.slice(start, stop))
+                    pieces.append(Chunk.of_arrays(c.rtype, shared[3], c.values[start:stop], True))
                 if stop < c.t.shape[0]:
                     pos[port] = max(start, stop)
                     break

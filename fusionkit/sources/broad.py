@@ -192,12 +192,14 @@ class BroadSource(RecordedSource):
             start = stop
             ref = frames.attitude_values(broad_quat_to_ned_frd(d["opt_quat"]))
             self.ctx.count("reference.nan_kept", int(np.isnan(ref[:, 3]).sum()))
+            # float64 arrays of the right shapes by construction; one time array for the five streams (so
+            # that the windows' time slices are shared too)
             yield {
-                "gyro": Chunk(GYRO, t, broad_sensor_to_frd(d["imu_gyr"])),
-                "accel": Chunk(ACCEL, t, broad_sensor_to_frd(d["imu_acc"])),
-                "mag": Chunk(MAG, t, broad_sensor_to_frd(d["imu_mag"])),
-                "reference": Chunk(ATTITUDE, t, ref),
-                "movement": Chunk(MOVEMENT, t, (d["movement"] != 0).astype(float)),
+                "gyro": Chunk.of_arrays(GYRO, t, broad_sensor_to_frd(d["imu_gyr"])),
+                "accel": Chunk.of_arrays(ACCEL, t, broad_sensor_to_frd(d["imu_acc"])),
+                "mag": Chunk.of_arrays(MAG, t, broad_sensor_to_frd(d["imu_mag"])),
+                "reference": Chunk.of_arrays(ATTITUDE, t, ref),
+                "movement": Chunk.of_arrays(MOVEMENT, t, (d["movement"] != 0).astype(float).reshape(-1, 1)),
             }
 
     def state_metadata(self) -> dict[str, Any]:

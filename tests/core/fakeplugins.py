@@ -23,6 +23,8 @@ class SpinSource(Source):
         Param("policy", "str", "drop", choices=POLICIES),
         Param("nan_every", "int", 0, minimum=0, doc="make every k-th gyro sample NaN"),
         Param("backward_at", "float", -1.0, unit="s", doc="repeat a timestamp at this time"),
+        Param("swap_accel_at", "float", -1.0, unit="s",
+              doc="swap two accel timestamps at this time (the accel stream is not sanitised: out of order)"),
     )
     outputs = (Port("gyro", "gyro"), Port("accel", "accel"), Port("mag", "mag"), Port("heading", "heading"),
                Port("reference", "attitude"))
@@ -44,13 +46,17 @@ class SpinSource(Source):
         # 9.81, not STANDARD_GRAVITY: the committed first-format log (tests/fixtures/logs) was written by this
         # source, and `fusionkit rerun` of it must reproduce it exactly
         accel = np.tile([0.0, 0.0, -9.81], (len(t), 1)) + 1e-2 * rng.standard_normal((len(t), 3))
+        ta = t.copy()
+        if p["swap_accel_at"] >= 0:
+            k = int(np.searchsorted(t, p["swap_accel_at"]))
+            ta[k], ta[k + 1] = t[k + 1], t[k]
         tm = np.arange(0.0, p["duration"], 1.0 / 37.0)
         q_m = euler_to_quat(0 * tm, 0 * tm, p["yaw_rate"] * tm)
         mag = quat_rotate(quat_conj(q_m), np.array([20.0, 0.0, 40.0]))
         q = euler_to_quat(0 * t, 0 * t, psi)
         self._streams = {
             "gyro": sanitize(Chunk(GYRO, tg, gyro), p["policy"], ctx, "gyro"),
-            "accel": Chunk(ACCEL, t, accel),
+            "accel": Chunk(ACCEL, ta, accel),
             "mag": Chunk(MAG, tm, mag),
             "heading": Chunk(HEADING, t[::10], np.column_stack([quat_to_euler(q[::10])[:, 2], np.ones(len(t[::10])),
                                                                  np.full(len(t[::10]), 2.0)])),

@@ -236,3 +236,15 @@ def test_output_check_refuses_records_out_of_order_or_outside_the_window():
             _check_outputs("n", declared, {"gyro": Chunk(GYRO, t + 1.0, vals, ordered=True)}, 0.0, 2.0, {})
     with pytest.raises(FusionkitError, match="does not declare"):
         _check_outputs("n", declared, {"mag": Chunk(GYRO, np.array([1.0]), v[:1])}, 0.0, 2.0, {})
+
+
+@pytest.mark.parametrize("chunk", [0.05, 1.0])   # windows of 5 records (the short path) and of 100
+def test_a_source_without_an_order_guarantee_is_checked(registry, tmp_path, chunk):
+    """``Chunk.ordered`` lets the runtime skip the order test only for chunks whose maker enforced the order;
+    a source that builds its chunks with the constructor (no such guarantee) and hands out two records out
+    of order is stopped with an error naming the node and the port."""
+    with pytest.raises(NodeRunError) as info:
+        run(registry, GRAPH, tmp_path, chunk=chunk, log=False, overrides=["src.swap_accel_at=2.0"])
+    msg = str(info.value)
+    assert "node 'src', port 'accel'" in msg and "strictly increasing" in msg
+

@@ -101,3 +101,21 @@ nodes:
     for topic, (t, v) in results[0].items():
         np.testing.assert_array_equal(results[1][topic][0], t, err_msg=topic)
         np.testing.assert_array_equal(results[1][topic][1], v, err_msg=topic)
+
+
+@pytest.mark.parametrize("rows", [1 << 17, 64])   # the whole file, and blocks
+def test_recorded_sources_vouch_for_their_order(make_node, broken_trial, rows):
+    """What ``Chunk.ordered`` rests on (the runtime skips its order test for such chunks): a recorded source's
+    streams come out of sanitize or its time-order filter strictly increasing, whole or in blocks, and so
+    do the windows cut from them."""
+    src = make_node(BroadSource, path=str(broken_trial), block_rows=rows)
+    last = {p.name: -np.inf for p in BroadSource.outputs}
+    t_end = 0.0
+    while not src.exhausted:
+        t_end += 0.37
+        for port, ch in src.read(t_end).items():
+            if len(ch):
+                assert ch.ordered, port
+                assert ch.t[0] > last[port] and bool(np.all(np.diff(ch.t) > 0)) and ch.t[-1] < t_end, port
+                last[port] = ch.t[-1]
+    assert all(v > 4.9 for v in last.values())   # the 1429 rows at 286 Hz: 5 s
