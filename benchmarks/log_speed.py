@@ -20,6 +20,13 @@ Usage::
 
     python3 benchmarks/log_speed.py                  # about 5 minutes; updates benchmarks/speed.md
     python3 benchmarks/log_speed.py --quick --md /tmp/x.md   # a smoke test (6 minutes of data)
+    python3 benchmarks/log_speed.py --no-log-only    # the runtime's own cost alone (section 7b, below)
+
+``--no-log-only`` measures what the runtime and the nodes cost without any log, and writes it between the
+``runtime-cost`` markers (section 7 stays as its run wrote it): the hour's pipeline without a log against
+the ekf [c] alone on the same samples, and ekf [c] fed in the runtime's 1 s windows at 100 Hz
+(``speed.fusionkit_runner`` on ``speed.make_data``, as in speed.md section 1) against one chunk, each in
+interleaved rounds, by wall and by process CPU time.
 """
 
 from __future__ import annotations
@@ -28,6 +35,7 @@ import argparse
 import datetime as _dt
 import functools
 import importlib.util
+import math
 import statistics
 import sys
 import tempfile
@@ -36,6 +44,7 @@ from pathlib import Path
 
 ROOT = Path(__file__).resolve().parents[1]
 START, END = "<!-- log-overhead:start -->", "<!-- log-overhead:end -->"
+RT_START, RT_END = "<!-- runtime-cost:start -->", "<!-- runtime-cost:end -->"
 
 
 def _speed_module():
@@ -128,6 +137,76 @@ def byte_floor(log: Path) -> dict[str, float]:
             "floor_s": raw / zstd_rate + raw / crc_rate}
 
 
+def runtime_cost(args, speed) -> str:
+    """Section 7b (``--no-log-only``): the pipeline without a log against the ekf alone, and ekf [c] in 1 s
+    windows at 100 Hz against one chunk; interleaved rounds, best wall and best CPU of each."""
+    from fusionkit.graph import load_graph
+    from fusionkit.plugins import Registry
+    from fusionkit.runtime import instantiate, run_graph
+
+    started = _dt.datetime.now(_dt.UTC)
+    load_before = speed.load()
+    registry = Registry.load()
+    t100, g100, a100 = speed.make_data(100_000)
+    one = speed.fusionkit_runner("ekf", "c", {}, t100, g100, a100)
+    win = speed.fusionkit_runner("ekf", "c", {}, t100, g100, a100, 1.0)
+    with tempfile.TemporaryDirectory(prefix="fk-rtcost-") as d:
+        h5 = Path(d) / "hour.hdf5"
+        speed.write_broad_hour(h5, hours=args.hours)
+        cfg = Path(d) / "hour.yaml"
+        cfg.write_text(speed.MEMORY_GRAPH.format(path=h5))
+        hour = load_graph(cfg, registry)
+        nodes, _ = instantiate(hour)
+        src = nodes["imu"].read(float("inf"))
+        heading = nodes["mag_heading"].process({"mag": src["mag"], "accel": src["accel"]}, float("inf"))["heading"]
+        inputs = {"gyro": src["gyro"], "accel": src["accel"], "mag_heading": heading}
+        samples = len(src["gyro"])
+        del nodes, src
+
+        def ekf_alone():
+            est, _ = instantiate(hour)
+            est["ekf"].process(inputs, float("inf"))
+
+        def pipeline():
+            run_graph(hour, registry, None, command=["benchmark"])
+
+        cases = {"ekf [c] alone, one chunk (hour)": ekf_alone, "whole pipeline, no log, 1 s windows (hour)": pipeline,
+                 "ekf [c], one chunk (100 Hz)": one, "ekf [c], 1 s windows (100 Hz)": win}
+        wall = {k: math.inf for k in cases}
+        cpu = {k: math.inf for k in cases}
+        summary = run_graph(hour, registry, None, command=["benchmark"])   # warm-up
+        for _ in range(args.hour_rounds):
+            for k, fn in cases.items():
+                w0, c0 = time.perf_counter(), time.process_time()
+                fn()
+                wall[k] = min(wall[k], time.perf_counter() - w0)
+                cpu[k] = min(cpu[k], time.process_time() - c0)
+    load_after = speed.load()
+    m = speed.machine()
+    node_s = ", ".join(f"{k} {v:.2f} s" for k, v in summary.node_seconds.items())
+    L = [RT_START, "## 7b. The runtime's own cost, without a log (benchmarks/log_speed.py --no-log-only)", "",
+         f"Command: `python3 benchmarks/log_speed.py --no-log-only{' --quick' if args.quick else ''}`, "
+         f"{started:%Y-%m-%d %H:%M} UTC. Machine: {m['cpu']}, nproc {m['nproc']} (shared with other work), Python "
+         f"{m['python']}, numpy {m['numpy']}. Load (`uptime`): before `{load_before}`; after `{load_after}`. "
+         f"Best of {args.hour_rounds} interleaved rounds each, in this process; CPU is the process's CPU time.", "",
+         f"Hour: {args.hours:g} h at 286 Hz ({samples:,} samples, synthetic BROAD-format HDF5), broad -> tilt_heading "
+         f"-> ekf [c]; the ekf alone is its `process` on one chunk of all samples (the source's streams and "
+         f"tilt_heading's headings made beforehand). Time inside each node in the warm-up run: {node_s}. "
+         "100 Hz: 100,000 samples of speed.py's synthetic motion, 6D, as in section 1.", "",
+         "| run | wall s | samples/s (wall) | CPU s | samples/s (CPU) |", "|---|---:|---:|---:|---:|"]
+    ns = {k: (samples if "hour" in k else len(t100)) for k in cases}
+    for k in cases:
+        L.append(f"| {k} | {wall[k]:.3f} | {ns[k] / wall[k]:,.0f} | {cpu[k]:.3f} | {ns[k] / cpu[k]:,.0f} |")
+    pk, ek = "whole pipeline, no log, 1 s windows (hour)", "ekf [c] alone, one chunk (hour)"
+    wk, ok = "ekf [c], 1 s windows (100 Hz)", "ekf [c], one chunk (100 Hz)"
+    L += ["", "| ratio | wall | CPU | target |", "|---|---:|---:|---|",
+          f"| pipeline without a log / ekf alone (throughput) | {wall[ek] / wall[pk]:.3f} | {cpu[ek] / cpu[pk]:.3f} | "
+          "~0.7-0.8 (so that the logged pipeline can reach 0.5) |",
+          f"| ekf [c] in 1 s windows / one chunk, 100 Hz (throughput) | {wall[ok] / wall[wk]:.3f} | "
+          f"{cpu[ok] / cpu[wk]:.3f} | >= 0.70 |", "", RT_END]
+    return "\n".join(L) + "\n"
+
+
 DEFAULT = {}  # the stage logger's defaults
 PAPER_VARIANTS = {"no log": None, "log (defaults)": DEFAULT, "log, zstd level 1": {"level": 1},
                   "log, no worker thread": {"background": False}, "log, lz4": {"compression": "lz4"}}
@@ -144,11 +223,29 @@ def main(argv: list[str] | None = None) -> None:
     ap.add_argument("--hour-rounds", type=int, default=2)
     ap.add_argument("--hours", type=float, default=1.0)
     ap.add_argument("--quick", action="store_true")
+    ap.add_argument("--no-log-only", action="store_true",
+                    help="only the runtime's own cost without a log (section 7b); section 7 is left as it is")
     args = ap.parse_args(argv)
     if args.quick:
         args.rounds, args.hour_rounds, args.hours = 2, 1, 0.1
     speed = _speed_module()
     sys.path.insert(0, str(ROOT))
+    if args.no_log_only:
+        if not any(a.startswith("--hour-rounds") for a in (argv if argv is not None else sys.argv[1:])) and not args.quick:
+            args.hour_rounds = 3
+        section = runtime_cost(args, speed)
+        md = Path(args.md)
+        text = md.read_text() if md.exists() else ""
+        if RT_START in text and RT_END in text:
+            text = text[:text.index(RT_START)] + section.rstrip("\n") + text[text.index(RT_END) + len(RT_END):]
+        elif END in text:   # right after section 7
+            i = text.index(END) + len(END)
+            text = text[:i] + "\n\n" + section.rstrip("\n") + text[i:]
+        else:
+            text = text.rstrip("\n") + "\n\n" + section
+        md.write_text(text)
+        print(section)
+        return
     from fusionkit.graph import load_graph
     from fusionkit.log import writer
     from fusionkit.plugins import Registry
@@ -162,7 +259,7 @@ def main(argv: list[str] | None = None) -> None:
         paper_res = compare(paper, registry, tmp, PAPER_VARIANTS, args.rounds)
         load_mid = speed.load()
         h5 = tmp / "hour.hdf5"
-        n = speed.write_broad_hour(h5, hours=args.hours)
+        speed.write_broad_hour(h5, hours=args.hours)
         cfg = tmp / "hour.yaml"
         cfg.write_text(speed.MEMORY_GRAPH.format(path=h5))
         hour = load_graph(cfg, registry)

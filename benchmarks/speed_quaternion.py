@@ -42,7 +42,7 @@ import numpy as np
 
 ROOT = Path(__file__).resolve().parent.parent
 sys.path.insert(0, str(ROOT / "benchmarks"))
-from speed import fusionkit_cli, load, machine  # noqa: E402  (the same machine and load lines)
+from speed import _NODE_LINE, load, machine  # noqa: E402  (the same machine and load lines)
 
 BEGIN, END = "<!-- quaternion:begin -->", "<!-- quaternion:end -->"
 DEFAULT_TRIAL = ROOT.parent / "shared" / "data" / "broad" / "02_undisturbed_slow_rotation_B.hdf5"
@@ -163,6 +163,24 @@ nodes:
 """
 
 
+# the children run as an installed package does, with its bytecode cache (the warm-up run writes it);
+# this machine's sessions set PYTHONDONTWRITEBYTECODE=1, which makes every start compile ~60 modules again
+CHILD_ENV = {k: v for k, v in os.environ.items() if k != "PYTHONDONTWRITEBYTECODE"}
+
+
+def child_cpu(cmd: list[str]) -> tuple[float, float, str]:
+    """(wall s, CPU s of the child: user + system, stdout) of one child process (os.wait4)."""
+    t0 = time.perf_counter()
+    proc = subprocess.Popen(cmd, stdout=subprocess.PIPE, stderr=subprocess.PIPE, cwd=str(ROOT), env=CHILD_ENV)
+    out = proc.stdout.read().decode()
+    err = proc.stderr.read().decode()
+    _, status, usage = os.wait4(proc.pid, 0)
+    wall = time.perf_counter() - t0
+    if os.waitstatus_to_exitcode(status) != 0:
+        raise RuntimeError(f"{' '.join(cmd)} failed:\n{err[-2000:]}")
+    return wall, usage.ru_utime + usage.ru_stime, out
+
+
 def cli_vs_alone(path: Path, hours: float, repeats: int) -> dict:
     import h5py
     from fusionkit.sources.broad import load_broad
@@ -179,32 +197,35 @@ def cli_vs_alone(path: Path, hours: float, repeats: int) -> dict:
         f.attrs["sampling_rate"] = rate
     cfg = tmp / "quaternion_hour.yaml"
     cfg.write_text(CLI_GRAPH.format(path=h5))
-    best = None
-    for _ in range(repeats):
-        wall, nodes, out = fusionkit_cli(["run", str(cfg), "-q", "--no-log"])
-        m = re.search(r"of data in ([0-9.]+) s", out)
-        if best is None or wall < best[0]:
-            best = (wall, nodes, float(m.group(1)) if m else None)
-    startup = []
-    for _ in range(repeats):
-        t0 = time.perf_counter()
-        subprocess.run([sys.executable, "-c", "import fusionkit.cli, fusionkit.runtime, fusionkit.sources.broad, "
-                        "fusionkit.estimators.mekf, fusionkit.native.quaternion as q; q.quaternion_available()"],
-                       check=True, cwd=str(ROOT))
-        startup.append(time.perf_counter() - t0)
+    run_cmd = [sys.executable, "-m", "fusionkit", "run", str(cfg), "-q", "--no-log"]
+    start_cmd = [sys.executable, "-c", "import fusionkit.cli, fusionkit.runtime, fusionkit.sources.broad, "
+                 "fusionkit.estimators.mekf, fusionkit.native.quaternion as q; q.quaternion_available()"]
+    child_cpu(run_cmd)   # warm-up: writes the bytecode cache, fills the page cache with the HDF5 file
     t, _, frd, _ = trial_arrays(h5)
-    alone = {}
-    for label, window in (("one chunk", None), ("1 s windows", 1.0)):
-        fn = node_runner("mekf", "c", {}, t, frd, window)
-        secs = []
-        for _ in range(repeats):
-            t0 = time.perf_counter()
+    runners = {"one chunk": node_runner("mekf", "c", {}, t, frd), "1 s windows": node_runner("mekf", "c", {}, t, frd, 1.0)}
+    # interleaved rounds (the machine's speed moves from minute to minute); the estimator alone runs in this
+    # process, timed by wall clock and process CPU time
+    best = None
+    startup = []
+    alone = {k: [] for k in runners}
+    alone_cpu = {k: [] for k in runners}
+    for _ in range(repeats):
+        wall, cpu, out = child_cpu(run_cmd)
+        m = re.search(r"of data in ([0-9.]+) s", out)
+        nodes = {mm.group(1): float(mm.group(4)) for line in out.splitlines() if (mm := _NODE_LINE.match(line))}
+        if best is None or wall < best[0]:
+            best = (wall, nodes, float(m.group(1)) if m else None, cpu)
+        startup.append(child_cpu(start_cmd)[:2])
+        for label, fn in runners.items():
+            w0, c0 = time.perf_counter(), time.process_time()
             fn()
-            secs.append(time.perf_counter() - t0)
-        alone[label] = min(secs)
+            alone[label].append(time.perf_counter() - w0)
+            alone_cpu[label].append(time.process_time() - c0)
     shutil.rmtree(tmp, ignore_errors=True)
-    return {"samples": n, "hours": hours, "cli_wall": best[0], "cli_node": best[1].get("mekf"), "cli_graph": best[2],
-            "startup": min(startup), "alone": alone}
+    return {"samples": n, "hours": hours, "cli_wall": best[0], "cli_cpu": best[3], "cli_node": best[1].get("mekf"),
+            "cli_graph": best[2], "startup": min(s[0] for s in startup), "startup_cpu": min(s[1] for s in startup),
+            "alone": {k: min(v) for k, v in alone.items()}, "alone_cpu": {k: min(v) for k, v in alone_cpu.items()},
+            "repeats": repeats}
 
 
 def fmt(v: float) -> str:
@@ -242,26 +263,55 @@ def section(args, thr: dict, nat: dict | None, cli: dict | None) -> str:
         for name, r in nat["rates"].items():
             lines.append(f"| {name} | {fmt(r)} | {r / nv:.3f} |")
     if cli is not None:
-        a1, aw = cli["alone"]["one chunk"], cli["alone"]["1 s windows"]
-        lines += ["", f"### 3. `fusionkit run` broad -> mekf (backend c, `--no-log`) on the trial tiled to "
-                  f"{cli['hours']:g} h ({fmt(cli['samples'])} samples), against the estimator alone", "",
-                  "| what | s | ratio to the estimator alone (one chunk) |", "|---|---:|---:|",
-                  f"| mekf [c] alone, one chunk of all samples | {a1:.3f} | 1.00 |",
-                  f"| mekf [c] alone, 1 s windows | {aw:.3f} | {aw / a1:.2f} |",
-                  f"| fusionkit run, wall time of the child process (start-up, HDF5 read, graph, summary) | "
-                  f"{cli['cli_wall']:.3f} | {cli['cli_wall'] / a1:.2f} |"]
-        lines.append(f"| of which: interpreter start-up with fusionkit imported and the core loaded (measured "
-                     f"alone) | {cli['startup']:.3f} | {cli['startup'] / a1:.2f} |")
-        if cli["cli_graph"] is not None:
-            lines.append(f"| of which: the graph run (run summary: source read and FRD conversion, windows, "
-                         f"estimator) | {cli['cli_graph']:.3f} | {cli['cli_graph'] / a1:.2f} |")
-        if cli["cli_node"] is not None:
-            lines.append(f"| fusionkit run, time inside the mekf node (run summary) | {cli['cli_node']:.3f} | "
-                         f"{cli['cli_node'] / a1:.2f} |")
-        lines += ["", f"Target: the CLI within {TARGET_CLI_RATIO} x of the estimator alone: "
-                  f"{cli['cli_wall'] / a1:.2f} x ({'met' if cli['cli_wall'] / a1 <= TARGET_CLI_RATIO else 'NOT met'})."]
+        lines += [""] + cli_lines(cli)
     lines += [END]
     return "\n".join(lines) + "\n"
+
+
+CLI_HEADER = "### 3. `fusionkit run` broad -> mekf"
+
+
+def cli_lines(cli: dict, stamp: str | None = None) -> list[str]:
+    """Section 3's lines; ``stamp`` (machine, date, command, load) when it is measured on its own."""
+    a1, aw = cli["alone"]["one chunk"], cli["alone"]["1 s windows"]
+    c1, cw = cli["alone_cpu"]["one chunk"], cli["alone_cpu"]["1 s windows"]
+    lines = [f"{CLI_HEADER} (backend c, `--no-log`) on the trial tiled to {cli['hours']:g} h "
+             f"({fmt(cli['samples'])} samples), against the estimator alone", ""]
+    if stamp:
+        lines += [stamp, ""]
+    lines += [f"Best of {cli['repeats']} interleaved rounds (the CLI a child process with its bytecode cache, as an "
+              "installed package runs; the estimator alone in the benchmark's process). CPU: the child's user + "
+              "system time, or this process's CPU time for the estimator alone; the machine's load moves it less "
+              "than the wall time.", "",
+              "| what | wall s | wall ratio to the estimator alone (one chunk) | CPU s | CPU ratio |",
+              "|---|---:|---:|---:|---:|",
+              f"| mekf [c] alone, one chunk of all samples | {a1:.3f} | 1.00 | {c1:.3f} | 1.00 |",
+              f"| mekf [c] alone, 1 s windows | {aw:.3f} | {aw / a1:.2f} | {cw:.3f} | {cw / c1:.2f} |",
+              f"| fusionkit run, the child process (start-up, HDF5 read, graph, summary) | {cli['cli_wall']:.3f} | "
+              f"{cli['cli_wall'] / a1:.2f} | {cli['cli_cpu']:.3f} | {cli['cli_cpu'] / c1:.2f} |",
+              f"| of which: interpreter start-up with fusionkit imported and the core loaded (measured alone) | "
+              f"{cli['startup']:.3f} | {cli['startup'] / a1:.2f} | {cli['startup_cpu']:.3f} | "
+              f"{cli['startup_cpu'] / c1:.2f} |"]
+    if cli["cli_graph"] is not None:
+        lines.append(f"| of which: the graph run (run summary: source read and FRD conversion, windows, estimator) | "
+                     f"{cli['cli_graph']:.3f} | {cli['cli_graph'] / a1:.2f} | | |")
+    if cli["cli_node"] is not None:
+        lines.append(f"| fusionkit run, time inside the mekf node (run summary) | {cli['cli_node']:.3f} | "
+                     f"{cli['cli_node'] / a1:.2f} | | |")
+    wr, cr = cli["cli_wall"] / a1, cli["cli_cpu"] / c1
+    lines += ["", f"Target: the CLI within {TARGET_CLI_RATIO} x of the estimator alone: {wr:.2f} x in wall time, "
+              f"{cr:.2f} x in CPU time ({'met' if max(wr, cr) <= TARGET_CLI_RATIO else 'NOT met'})."]
+    return lines
+
+
+def write_cli_only(md: Path, lines: list[str]) -> None:
+    """Replace section 3 alone inside the quaternion block (sections 1-2 stay as their run wrote them)."""
+    old = md.read_text()
+    if BEGIN not in old or END not in old or CLI_HEADER not in old[old.index(BEGIN):old.index(END)]:
+        raise SystemExit(f"speed_quaternion: {md} has no section 3 between the quaternion markers; run without --only-cli")
+    a = old.index(CLI_HEADER, old.index(BEGIN))
+    b = old.index(END, a)
+    md.write_text(old[:a] + "\n".join(lines) + "\n" + old[b:])
 
 
 def write_section(md: Path, text: str) -> None:
@@ -279,8 +329,10 @@ def main(argv: list[str] | None = None) -> None:
     ap.add_argument("--trial", type=Path, default=DEFAULT_TRIAL)
     ap.add_argument("--repeats", type=int, default=7)
     ap.add_argument("--hours", type=float, default=1.0)
-    ap.add_argument("--cli-repeats", type=int, default=2)
+    ap.add_argument("--cli-repeats", type=int, default=3)
     ap.add_argument("--quick", action="store_true", help="2 rounds, 0.05 h: a smoke test")
+    ap.add_argument("--only-cli", action="store_true",
+                    help="measure section 3 alone and replace only it in the markdown (sections 1-2 kept)")
     ap.add_argument("--child-native", nargs=2, help=argparse.SUPPRESS)
     args = ap.parse_args(argv)
     if args.child_native:
@@ -292,6 +344,17 @@ def main(argv: list[str] | None = None) -> None:
     if args.quick:
         args.repeats, args.hours, args.cli_repeats = 2, 0.05, 1
     args.load_start = load()
+    if args.only_cli:
+        cli = cli_vs_alone(args.trial, args.hours, args.cli_repeats)
+        m = machine()
+        cmd = "python3 benchmarks/speed_quaternion.py " + " ".join(sys.argv[1:])
+        stamp = (f"Measured alone (`{cmd.strip()}`): {_dt.datetime.now(_dt.UTC):%Y-%m-%d %H:%M} UTC, {m['cpu']}, "
+                 f"{m['nproc']} cores (shared with other jobs), Python {m['python']}, numpy {m['numpy']}. Load at the "
+                 f"start: `{args.load_start}`; at the end: `{load()}`.")
+        lines = cli_lines(cli, stamp)
+        write_cli_only(args.md, lines)
+        print("\n".join(lines))
+        return
     thr = throughput(args.trial, args.repeats)
     nat = native(args.trial, args.repeats)
     cli = cli_vs_alone(args.trial, args.hours, args.cli_repeats)

@@ -167,8 +167,9 @@ def attitude_values(q) -> np.ndarray:
     The quaternion is normalised and given a non-negative scalar part; rows with a NaN stay all NaN.
     """
     q = np.asarray(q, float).reshape(-1, 4)
-    ok = np.all(np.isfinite(q), axis=1)
-    every = bool(ok.all())
+    finite = np.isfinite(q)
+    every = bool(finite.all())   # over the whole array first: much faster than row by row
+    ok = np.ones(q.shape[0], bool) if every else np.all(finite, axis=1)
     out = np.empty((q.shape[0], 7)) if every else np.full((q.shape[0], 7), np.nan)
     if every or ok.any():
         qok = q if every else q[ok]   # a whole block without occlusion: no masked copies

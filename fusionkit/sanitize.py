@@ -54,10 +54,16 @@ def sanitize(chunk: Chunk, policy: str, ctx: NodeContext, stream: str, *, last_t
     if len(t) == 0:
         return chunk
     bad_t = ~np.isfinite(t)
-    prev = np.maximum.accumulate(np.concatenate([[last_t], np.where(bad_t, -np.inf, t)]))[:-1]
-    non_inc = bad_t | (t <= prev)
+    prev = None   # the running maximum of the earlier times: needed only where a row is out of order
+    if not bad_t.any() and t[0] > last_t and bool((t[1:] > t[:-1]).all()):
+        non_inc = np.zeros(len(t), bool)   # the usual case, tested in one pass: nothing out of order
+    else:
+        prev = running_previous(t, last_t)
+        non_inc = bad_t | (t <= prev)
     implausible = implausible_rows(chunk.rtype.name, v) & ~non_inc
-    nan_rows = (~np.all(np.isfinite(v), axis=1) | implausible) & ~non_inc
+    finite = np.isfinite(v)
+    # all() over the whole array first: a row-wise reduction over 3 columns is 50 times slower
+    nan_rows = (implausible if finite.all() else ~np.all(finite, axis=1) | implausible) & ~non_inc
     if policy == "fail" and (non_inc.any() or nan_rows.any()):
         i = int(np.argmax(non_inc | nan_rows))
         what = (f"timestamp {float(t[i])!r} is not after the previous {float(prev[i])!r}" if non_inc[i]
@@ -121,7 +127,13 @@ def implausible_rows(rtype: str, values: np.ndarray) -> np.ndarray:
     cols, limit, _ = PLAUSIBLE[rtype]
     a = np.abs(values if cols == tuple(range(values.shape[1])) else values[:, list(cols)])
     # NaN compares False; inf is not a finite value beyond the limit (the NaN/inf rule counts it)
-    return np.any((a > limit) & (a != np.inf), axis=1)
+    beyond = (a > limit) & (a != np.inf)
+    return np.any(beyond, axis=1) if beyond.any() else np.zeros(len(values), bool)
+
+
+def running_previous(t: np.ndarray, last_t: float = -np.inf) -> np.ndarray:
+    """For each row, the largest finite time before it (``last_t`` before the first): what it must exceed."""
+    return np.maximum.accumulate(np.concatenate([[last_t], np.where(np.isfinite(t), t, -np.inf)]))[:-1]
 
 
 def plausible_text(rtype: str) -> str:

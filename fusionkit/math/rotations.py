@@ -84,7 +84,9 @@ def _rotations(q) -> tuple[Rotation, np.ndarray, tuple[int, ...]]:
     if q.shape[-1:] != (4,):
         raise ValueError(f"a quaternion has 4 components (w, x, y, z), not shape {q.shape}")
     flat = q.reshape(-1, 4)
-    ok = np.isfinite(flat).all(axis=1) & (np.einsum("ij,ij->i", flat, flat) > 0)
+    finite = np.isfinite(flat)
+    nonzero = np.einsum("ij,ij->i", flat, flat) > 0
+    ok = nonzero if finite.all() else finite.all(axis=1) & nonzero
     usable = flat if ok.all() else flat[ok]
     return _R().from_quat(usable[:, [1, 2, 3, 0]]), ok, q.shape[:-1]
 

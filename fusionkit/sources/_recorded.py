@@ -20,7 +20,7 @@ import numpy as np
 from .. import frames
 from ..node import NodeContext, Param, Source
 from ..records import BUILTIN_TYPES, GPS, Chunk
-from ..sanitize import POLICIES, BadRecordError, describe_non_increasing, sanitize
+from ..sanitize import POLICIES, BadRecordError, describe_non_increasing, running_previous, sanitize
 
 POLICY_PARAM = Param("policy", "str", "drop", choices=POLICIES,
                      doc="bad-record policy for the sensor streams (see fusionkit.sanitize)")
@@ -80,7 +80,9 @@ class RecordedSource(Source):
     def _time_ordered(self, chunk: Chunk, port: str, last_t: float = -np.inf) -> Chunk:
         """``chunk`` without the records whose time is not finite and after every earlier one (the policy's rule)."""
         t = chunk.t
-        prev = np.maximum.accumulate(np.concatenate([[last_t], np.where(np.isfinite(t), t, -np.inf)]))[:-1]
+        if len(t) and bool(np.isfinite(t).all()) and t[0] > last_t and bool((t[1:] > t[:-1]).all()):
+            return chunk   # in order already (one pass): nothing to drop
+        prev = running_previous(t, last_t)
         bad = ~np.isfinite(t) | (t <= prev)
         if bad.any() and self.p.get("policy", "fail") == "fail":
             i = int(np.argmax(bad))
