@@ -259,7 +259,7 @@ def main(argv: list[str] | None = None) -> None:
         paper_res = compare(paper, registry, tmp, PAPER_VARIANTS, args.rounds)
         load_mid = speed.load()
         h5 = tmp / "hour.hdf5"
-        speed.write_broad_hour(h5, hours=args.hours)
+        n = speed.write_broad_hour(h5, hours=args.hours)
         cfg = tmp / "hour.yaml"
         cfg.write_text(speed.MEMORY_GRAPH.format(path=h5))
         hour = load_graph(cfg, registry)
