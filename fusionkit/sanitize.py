@@ -103,10 +103,10 @@ def sanitize(chunk: Chunk, policy: str, ctx: NodeContext, stream: str, *, last_t
     if n_kept == 0:
         ctx.warn(f"stream {stream!r}: all {len(t)} records are bad (NaN, implausible or out of time order); "
                  "the stream is empty")
-    # every row kept (the usual case): no copy
     if n_kept < len(t):
         out = Chunk(chunk.rtype, t[keep], v[keep])
-    else:   # the same arrays (the same objects: streams of one clock keep sharing their time column)
+    else:   # every row kept, the usual case: no copy, and the same objects (streams of one clock keep sharing
+        # their time array, which lets the source cut one time slice per window for all of them)
         out = chunk if v is chunk.values else Chunk(chunk.rtype, t, v)
     if len(out) > 2:
         dt = np.diff(np.concatenate([[last_t], out.t]) if np.isfinite(last_t) else out.t)
