@@ -275,11 +275,15 @@ def cmd_eval(args) -> int:
 
 
 def cmd_batch(args) -> int:
-    from .batch import batch_command, summary_text
+    from .batch import MAX_RESULT_BYTES, batch_command, summary_text
 
+    if args.max_result_mb is not None and not (math.isfinite(args.max_result_mb) and args.max_result_mb >= 0):
+        raise UsageError(f"--max-result-mb must be a finite number of MiB, at least 0, not {args.max_result_mb}")
+    limit = MAX_RESULT_BYTES if args.max_result_mb is None else int(args.max_result_mb * 2**20)
     result = batch_command(_config(args.config), inputs=args.inputs, input_param=args.input_param, seeds=args.seeds,
                            seed_param=args.seed_param, scheduler=args.scheduler, out_dir=args.out,
-                           workers=args.workers, progress=not args.quiet)
+                           workers=args.workers, progress=not args.quiet, results=args.results,
+                           max_result_bytes=limit)
     print(summary_text(args.config, result))
     return 0 if not getattr(result, "failed", None) else 1
 
@@ -422,13 +426,20 @@ def build_parser() -> argparse.ArgumentParser:
 
     p = add("batch", help="one graph over many recordings or simulator seeds")
     p.add_argument("config", help=config_help)
-    p.add_argument("--inputs", help="glob of recordings; each run sets --input-param to one file")
+    p.add_argument("--inputs", help="glob of recordings, local or an fsspec URL (s3://bucket/*.hdf5); each run "
+                                    "sets --input-param to one file or folder")
     p.add_argument("--input-param", help="NODE.PARAM that takes the recording's path")
     p.add_argument("--seeds", help="A..B: Monte Carlo runs, each setting --seed-param")
     p.add_argument("--seed-param", help="NODE.PARAM that takes the seed")
     p.add_argument("--scheduler", help="address of a Dask scheduler (default: local processes)")
     p.add_argument("--workers", type=int, help="local worker processes (default 2)")
     p.add_argument("--out", default="batch", help="output folder (resumable)")
+    p.add_argument("--results", metavar="URL",
+                   help="the workers write each member's log there (an fsspec folder such as s3://bucket/batch) "
+                        "instead of sending it back (default: the logs come back into --out)")
+    p.add_argument("--max-result-mb", type=float, default=None, metavar="MB",
+                   help="the most a member's log may weigh when it travels back from a worker "
+                        "(default 256, fusionkit.batch.MAX_RESULT_BYTES); a member above it fails, saying so")
     p.set_defaults(func=cmd_batch)
 
     p = add("export-fmu", help="export an estimator node as an FMI 2.0 or 3.0 co-simulation FMU")
@@ -481,17 +492,18 @@ def main(argv: list[str] | None = None) -> int:
     _setup_logging(args)
     show_tb = bool(getattr(args, "traceback", False))
     try:
-        return args.func(args)
+        code = args.func(args)
+        # a pipe's output is block-buffered: flush here, where a closed pipe is handled, not at exit
+        if sys.stdout is not None:  # None: started with stdout closed, and print() wrote nothing
+            sys.stdout.flush()
+        return code
     except KeyboardInterrupt:
         print("fusionkit: interrupted; the log written so far is readable", file=sys.stderr)
         return EXIT_INTERRUPTED
     except BrokenPipeError:
-        # the reader of our output went away (`fusionkit ... | head`): stop quietly, without a second error
-        # when Python flushes stdout at exit
-        try:
-            sys.stdout = open(os.devnull, "w")
-        except OSError:
-            pass
+        # the reader of our output went away (`fusionkit ... | head`): stop quietly. What is left in stdout's
+        # buffer goes to /dev/null, else Python's flush at exit fails again ("Exception ignored", exit 120)
+        _stdout_to_devnull()
         print("fusionkit: output pipe closed by the reader; output truncated", file=sys.stderr)
         return EXIT_FAILED
     except BaseException as exc:  # noqa: BLE001 - the one place where every failure becomes a message
@@ -503,6 +515,18 @@ def main(argv: list[str] | None = None) -> int:
         elif not isinstance(exc, FusionkitError) or isinstance(exc, NodeRunError):
             print("fusionkit: run again with --traceback to see where it was raised", file=sys.stderr)
         return exit_code(exc)
+
+
+def _stdout_to_devnull() -> None:
+    try:
+        fd = os.open(os.devnull, os.O_WRONLY)
+        os.dup2(fd, sys.stdout.fileno())
+        os.close(fd)
+    except (OSError, ValueError, AttributeError):  # stdout is no file (a test's capture): replace the object
+        try:
+            sys.stdout = open(os.devnull, "w")
+        except OSError:
+            pass
 
 
 def _describe(exc: BaseException, log: str | None = None) -> str:
