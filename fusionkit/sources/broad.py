@@ -122,7 +122,7 @@ def _load_hdf5(path: Path) -> dict[str, np.ndarray]:
                 raise KeyError(f"{path}: no dataset {name!r}; a BROAD trial has {', '.join(BROAD_FIELDS)}")
             out[name] = np.asarray(f[name][()])
         rate = _hdf5_rate(f, path)
-    out = {k: v.astype(float) for k, v in out.items()}
+    out = {k: np.asarray(v, float) for k, v in out.items()}   # float64 datasets are not copied again
     out["movement"] = out["movement"].reshape(-1)
     out["sampling_rate"] = rate
     return out
