@@ -20,7 +20,7 @@ import numpy as np
 from .. import frames
 from ..node import NodeContext, Param, Source
 from ..records import BUILTIN_TYPES, GPS, Chunk
-from ..sanitize import POLICIES, BadRecordError, describe_non_increasing, sanitize
+from ..sanitize import POLICIES, BadRecordError, describe_non_increasing, running_previous, sanitize
 
 POLICY_PARAM = Param("policy", "str", "drop", choices=POLICIES,
                      doc="bad-record policy for the sensor streams (see fusionkit.sanitize)")
@@ -80,7 +80,9 @@ class RecordedSource(Source):
     def _time_ordered(self, chunk: Chunk, port: str, last_t: float = -np.inf) -> Chunk:
         """``chunk`` without the records whose time is not finite and after every earlier one (the policy's rule)."""
         t = chunk.t
-        prev = np.maximum.accumulate(np.concatenate([[last_t], np.where(np.isfinite(t), t, -np.inf)]))[:-1]
+        if len(t) and bool(np.isfinite(t).all()) and t[0] > last_t and bool((t[1:] > t[:-1]).all()):
+            return chunk   # in order already (one pass): nothing to drop
+        prev = running_previous(t, last_t)
         bad = ~np.isfinite(t) | (t <= prev)
         if bad.any() and self.p.get("policy", "fail") == "fail":
             i = int(np.argmax(bad))
@@ -90,7 +92,7 @@ class RecordedSource(Source):
         self.ctx.count(f"{port}.non_increasing", int(bad.sum()))
         if bad.any():
             self.ctx.warn(describe_non_increasing(port, t, prev, bad))
-        return Chunk(chunk.rtype, t[~bad], chunk.values[~bad])
+        return Chunk(chunk.rtype, t[~bad], chunk.values[~bad]) if bad.any() else chunk
 
     # -- reading in blocks -----------------------------------------------------------------------
 
@@ -118,7 +120,10 @@ class RecordedSource(Source):
         self._empty = {p.name: Chunk.empty(known[p.types[0]]) for p in self.outputs}
         self._sanitized = sanitized
         self._end_estimate = end_time
-        self._buf = {port: self._empty[port] for port in ports}
+        # per port, the sanitised blocks not yet handed out (a list: no copy of a block per ingest), the first
+        # from row self._pos[port] on
+        self._buf: dict[str, list[Chunk]] = {port: [] for port in ports}
+        self._pos = dict.fromkeys(ports, 0)
         self._last_t = dict.fromkeys(ports, -np.inf)
         self._last_row: dict[str, np.ndarray | None] = dict.fromkeys(ports)
         self._finished: set[str] = set()
@@ -145,11 +150,16 @@ class RecordedSource(Source):
                 self._last_row[port] = _last_finite(chunk.values, self._last_row[port])
             else:
                 out = self._time_ordered(chunk, port, self._last_t[port])
-            finite = chunk.t[np.isfinite(chunk.t)]
-            if len(finite):
-                self._last_t[port] = max(self._last_t[port], float(finite.max()))
-            buf = self._buf[port]
-            self._buf[port] = Chunk.concat([buf, out]) if len(buf) else out
+            t = chunk.t
+            finite = np.isfinite(t)
+            if finite.all():
+                if len(t):
+                    self._last_t[port] = max(self._last_t[port], float(t.max()))
+            elif finite.any():
+                self._last_t[port] = max(self._last_t[port], float(t[finite].max()))
+            if len(out):
+                # both leave t strictly increasing after the stream's earlier records
+                self._buf[port].append(Chunk.of_arrays(out.rtype, out.t, out.values, ordered=True))
         if self._finished >= set(self._buf) or self._until == math.inf:
             self._more = False
 
@@ -161,8 +171,10 @@ class RecordedSource(Source):
         return self._streams.get(port, self._empty[port])
 
     def start_time(self) -> float:
-        held = self._buf.values() if self._windowed else self._streams.values()
-        ts = [c.t[0] for c in held if len(c)]
+        if self._windowed:
+            ts = [parts[0].t[self._pos[port]] for port, parts in self._buf.items() if parts]
+        else:
+            ts = [c.t[0] for c in self._streams.values() if len(c)]
         return float(min(ts)) if ts else 0.0
 
     def end_time(self) -> float:
@@ -176,14 +188,18 @@ class RecordedSource(Source):
             return self._read_blocks(t_end)
         out = dict(self._empty)
         cursor = self._cursor
+        shared = (None, -1, -1, None)   # (time array, start, stop, its slice): streams of one clock share it
         for port, chunk in self._streams.items():
             start = cursor[port]
             t = chunk.t
             if start >= t.shape[0] or t[start] >= t_end:
                 continue   # nothing new on this port: its empty chunk
-            stop = int(t.searchsorted(t_end, side="left"))
+            if t is not shared[0] or start != shared[1]:
+                stop = int(t.searchsorted(t_end, side="left"))
+                shared = (t, start, stop, t[start:stop])
+            stop = shared[2]
             cursor[port] = stop
-            out[port] = chunk.slice(start, stop)
+            out[port] = Chunk.of_arrays(chunk.rtype, shared[3], chunk.values[start:stop], True)
             if stop >= t.shape[0]:
                 self._unfinished.discard(port)
         return out
@@ -198,8 +214,29 @@ class RecordedSource(Source):
                 break
             self._ingest(block)
         out = dict(self._empty)
-        for port, buf in self._buf.items():
-            out[port], self._buf[port] = buf.split_at(t_end)
+        pos = self._pos
+        shared = (None, -1, -1, None)   # (time array, start, stop, its slice): streams of one clock share it
+        for port, parts in self._buf.items():
+            pieces = []
+            while parts:
+                c, start = parts[0], pos[port]
+                if c.t is shared[0] and start == shared[1]:
+                    stop = shared[2]
+                else:
+                    stop = int(c.t.searchsorted(t_end, side="left"))
+                    shared = (c.t, start, stop, c.t[start:stop])
+                if stop > start:
+                    pieces.append(Chunk.of_arrays(c.rtype, shared[3], c.values[start:stop], True))
+                if stop < c.t.shape[0]:
+                    pos[port] = max(start, stop)
+                    break
+                parts.pop(0)
+                pos[port] = 0
+            if pieces:
+                # a window across a block edge: only its own rows are copied
+                out[port] = pieces[0] if len(pieces) == 1 else Chunk.of_arrays(
+                    pieces[0].rtype, np.concatenate([c.t for c in pieces]),
+                    np.concatenate([c.values for c in pieces]), ordered=True)
         return out
 
     def close(self) -> None:
@@ -211,7 +248,7 @@ class RecordedSource(Source):
     @property
     def exhausted(self) -> bool:
         if self._windowed:
-            return not self._more and not any(len(c) for c in self._buf.values())
+            return not self._more and not any(self._buf.values())
         return not self._unfinished
 
     _windowed = False
@@ -231,6 +268,8 @@ class Block(dict):
 
 def _last_finite(values: np.ndarray, prev: np.ndarray | None) -> np.ndarray:
     """Per column, the last finite value of ``values`` (n, k), else ``prev``'s (NaN if None): hold's carry."""
+    if len(values) and np.isfinite(values[-1]).all():
+        return values[-1].copy()
     out = np.full(values.shape[1], np.nan) if prev is None else prev.copy()
     ok = np.isfinite(values)
     for j in range(values.shape[1]):
