@@ -188,7 +188,7 @@ class RecordedSource(Source):
             return self._read_blocks(t_end)
         out = dict(self._empty)
         cursor = self._cursor
-        shared = (None, -1, -1, None)   # (time array, start, stop, its slice): streams of one clock share it
+        shared: tuple[np.ndarray | None, int, int, np.ndarray | None] = (None, -1, -1, None)   # (time array, start, stop, its slice): streams of one clock share it
         for port, chunk in self._streams.items():
             start = cursor[port]
             t = chunk.t
@@ -215,7 +215,7 @@ class RecordedSource(Source):
             self._ingest(block)
         out = dict(self._empty)
         pos = self._pos
-        shared = (None, -1, -1, None)   # (time array, start, stop, its slice): streams of one clock share it
+        shared: tuple[np.ndarray | None, int, int, np.ndarray | None] = (None, -1, -1, None)   # (time array, start, stop, its slice): streams of one clock share it
         for port, parts in self._buf.items():
             pieces = []
             while parts:
