@@ -26,9 +26,11 @@ test: .installed
 test-fast: .installed
 	$(PYTHON) -m pytest -q -m "not slow"
 
-# what CI checks besides the tests: ruff's lint rules and mypy (both configured in pyproject.toml)
+# what CI checks besides the tests: ruff's lint rules and format, and mypy (all configured in pyproject.toml);
+# `$(PYTHON) -m ruff format .` rewrites a tree the format check refuses
 lint: .installed
 	$(PYTHON) -m ruff check .
+	$(PYTHON) -m ruff format --check .
 	$(PYTHON) -m mypy
 
 # the JSON Schema the configs' modeline names, for the plugins of this repository

@@ -76,14 +76,20 @@ def machine() -> dict[str, str]:
             model = line.split(":", 1)[1].strip()
     try:
         from importlib.metadata import version
+
         fk = version("fusionkit")
     except Exception:  # not installed as a distribution: say so rather than guess
         fk = "unknown"
     dirty = sh("git", "status", "--porcelain", "--untracked-files=no")
-    return {"cpu": model or "unknown", "nproc": sh("nproc") or str(os.cpu_count()),
-            "commit": sh("git", "rev-parse", "--short", "HEAD") or "unknown",
-            # porcelain lines are "XY path"; sh() strips the first line's leading blank, so split, not slice
-            "dirty": ", ".join(l.split(maxsplit=1)[1] for l in dirty.splitlines() if l.strip()), "fusionkit": fk, "python": sys.version.split()[0]}
+    return {
+        "cpu": model or "unknown",
+        "nproc": sh("nproc") or str(os.cpu_count()),
+        "commit": sh("git", "rev-parse", "--short", "HEAD") or "unknown",
+        # porcelain lines are "XY path"; sh() strips the first line's leading blank, so split, not slice
+        "dirty": ", ".join(l.split(maxsplit=1)[1] for l in dirty.splitlines() if l.strip()),
+        "fusionkit": fk,
+        "python": sys.version.split()[0],
+    }
 
 
 def f2(x: Any, digits: int = 2) -> str:
@@ -159,11 +165,20 @@ def sim_bias_check(cfg: Path, log: Path) -> str:
     err = np.degrees(est.values[-1, :3] - truth.values[k, :3])
     first = still[0] if still else None
     inside = first is not None and first[0] <= start and end <= first[1]
-    return (f"Gyro bias window of the config: [{start:g}, {end:g}) s; the simulator's first standstill: "
-            f"[{first[0]:g}, {first[1]:g}) s" if first else f"Gyro bias window [{start:g}, {end:g}) s") + (
-            "" if inside else " (**the window runs past the standstill**)") + (
+    return (
+        (
+            f"Gyro bias window of the config: [{start:g}, {end:g}) s; the simulator's first standstill: "
+            f"[{first[0]:g}, {first[1]:g}) s"
+            if first
+            else f"Gyro bias window [{start:g}, {end:g}) s"
+        )
+        + ("" if inside else " (**the window runs past the standstill**)")
+        + (
             f". Bias estimate minus truth at the window's end, {log.stem}: "
-            + ", ".join(f2(x, 3) for x in err) + " deg/s (x, y, z).")
+            + ", ".join(f2(x, 3) for x in err)
+            + " deg/s (x, y, z)."
+        )
+    )
 
 
 def sim_section(out: Path, seeds: str, workers: int, resume: bool) -> tuple[list[str], dict]:
@@ -174,19 +189,29 @@ def sim_section(out: Path, seeds: str, workers: int, resume: bool) -> tuple[list
     for test in (1, 2):
         cfg = CONFIGS / f"paper_test{test}.yaml"
         t0 = time.perf_counter()
-        res = batch_command(str(cfg), seeds=seeds, seed_param="sim.seed",
-                            out_dir=fresh(out / f"sim_test{test}", resume), workers=workers, progress=False)
+        res = batch_command(
+            str(cfg),
+            seeds=seeds,
+            seed_param="sim.seed",
+            out_dir=fresh(out / f"sim_test{test}", resume),
+            workers=workers,
+            progress=False,
+        )
         wall = time.perf_counter() - t0
         ok = res.ok
         windows = sorted({w for r in ok for w in (r.get("metrics") or {})})
         window = windows[0] if windows else "55:"
-        lines += [f"### Test {test}: `configs/paper_test{test}.yaml`, window `{window}` s, seeds {seeds} "
-                  f"({len(ok)} ok of {len(res.records)}; batch wall time {wall:.0f} s, {workers} workers)", "",
-                  "Ours: the mean over seeds of each run's MV and SD, ± the SD across seeds (ddof=1). "
-                  "Paper: its Table " + ("3" if test == 1 else "4") + " (one real drive, no seeds).", "",
-                  "| angle | paper BPLPO MV | paper BPLPO SD | paper EKF MV | paper EKF SD "
-                  "| ours BPLPO MV | ours BPLPO SD | ours EKF MV | ours EKF SD |",
-                  "|---|---:|---:|---:|---:|---:|---:|---:|---:|"]
+        lines += [
+            f"### Test {test}: `configs/paper_test{test}.yaml`, window `{window}` s, seeds {seeds} "
+            f"({len(ok)} ok of {len(res.records)}; batch wall time {wall:.0f} s, {workers} workers)",
+            "",
+            "Ours: the mean over seeds of each run's MV and SD, ± the SD across seeds (ddof=1). "
+            "Paper: its Table " + ("3" if test == 1 else "4") + " (one real drive, no seeds).",
+            "",
+            "| angle | paper BPLPO MV | paper BPLPO SD | paper EKF MV | paper EKF SD "
+            "| ours BPLPO MV | ours BPLPO SD | ours EKF MV | ours EKF SD |",
+            "|---|---:|---:|---:|---:|---:|---:|---:|---:|",
+        ]
         summary[f"test{test}"] = {}
         for a in ANGLES:
             p = PAPER[test][a]
@@ -198,14 +223,20 @@ def sim_section(out: Path, seeds: str, workers: int, resume: bool) -> tuple[list
                     summary[f"test{test}"][f"{est}.{a}.{stat}"] = (m, s)
             lines.append(f"| {a} | " + " | ".join(cells) + " |")
         # the per-seed RMSE as well: MV and SD alone hide which estimator is closer on the whole
-        lines += ["", "RMSE per angle, mean over seeds ± SD across seeds, deg:", "",
-                  "| angle | BPLPO RMSE | EKF RMSE | BPLPO - EKF (mean of per-seed differences) |",
-                  "|---|---:|---:|---:|"]
+        lines += [
+            "",
+            "RMSE per angle, mean over seeds ± SD across seeds, deg:",
+            "",
+            "| angle | BPLPO RMSE | EKF RMSE | BPLPO - EKF (mean of per-seed differences) |",
+            "|---|---:|---:|---:|",
+        ]
         for a in ANGLES:
             rb = [get(r["metrics"], window, "bplpo", a, "rmse_deg") for r in ok]
             re_ = [get(r["metrics"], window, "ekf", a, "rmse_deg") for r in ok]
             d = [x - y for x, y in zip(rb, re_)]
-            lines.append(f"| {a} | {pm(*mean_sd(rb)[:2])} | {pm(*mean_sd(re_)[:2])} | {pm(*mean_sd(d)[:2], digits=3)} |")
+            lines.append(
+                f"| {a} | {pm(*mean_sd(rb)[:2])} | {pm(*mean_sd(re_)[:2])} | {pm(*mean_sd(d)[:2], digits=3)} |"
+            )
         logs = [Path(r["log"]) for r in ok if r.get("log")]
         if logs:
             lines += ["", sim_bias_check(cfg, sorted(logs)[0])]
@@ -236,47 +267,75 @@ def kitti_section(out: Path, seeds: str, workers: int, resume: bool) -> tuple[li
     from fusionkit.batch import RunSpec, parse_seeds, run_batch
 
     drives = sorted(p for p in (DATA / "kitti").glob("*_oxts") if p.is_dir())
-    window = 60.0   # the quaternion filters' target window (benchmarks/accuracy.md section 5)
+    window = 60.0  # the quaternion filters' target window (benchmarks/accuracy.md section 5)
     # plan_inputs (--inputs) keeps only files, and a KITTI drive is a folder: the specs are built here,
     # one per (drive, seed), with the same overrides --input-param car.path / --seed-param car.seed make
-    specs = [RunSpec(f"{d.name[:21]}-seed-{s}", (f"car.path={d}", f"car.seed={s}"), f"{d.name} seed {s}")
-             for d in drives for s in parse_seeds(seeds)]
+    specs = [
+        RunSpec(f"{d.name[:21]}-seed-{s}", (f"car.path={d}", f"car.seed={s}"), f"{d.name} seed {s}")
+        for d in drives
+        for s in parse_seeds(seeds)
+    ]
     # A comparison that isolates what the missing standstill costs the Euler pair: no turn-on bias injected
     # (as if a stationary alignment like the paper's had removed it exactly) and gyro_cal given a window past
     # the end of every drive, so it passes the gyro unchanged. Same seeds, so the noise and the bias drift
     # are the same draws.
-    specs += [RunSpec(f"{d.name[:21]}-nobias-seed-{s}",
-                      (f"car.path={d}", f"car.seed={s}", "car.gyro_turn_on_bias=0", "gyro_cal.mode=given",
-                       "gyro_cal.window_start=100000", "gyro_cal.window_end=100001"), f"{d.name} seed {s}, no turn-on bias")
-              for d in drives for s in parse_seeds(seeds)]
+    specs += [
+        RunSpec(
+            f"{d.name[:21]}-nobias-seed-{s}",
+            (
+                f"car.path={d}",
+                f"car.seed={s}",
+                "car.gyro_turn_on_bias=0",
+                "gyro_cal.mode=given",
+                "gyro_cal.window_start=100000",
+                "gyro_cal.window_end=100001",
+            ),
+            f"{d.name} seed {s}, no turn-on bias",
+        )
+        for d in drives
+        for s in parse_seeds(seeds)
+    ]
     t0 = time.perf_counter()
     res = run_batch(str(CONFIGS / "kitti.yaml"), specs, fresh(out / "kitti", resume), workers=workers, progress=False)
     wall = time.perf_counter() - t0
     by_drive: dict[str, list[dict]] = {}
     for r in res.ok:
-        drive, _, _ = r["run_id"].partition("-nobias-seed-") if "-nobias-" in r["run_id"] else r["run_id"].partition("-seed-")
+        drive, _, _ = (
+            r["run_id"].partition("-nobias-seed-") if "-nobias-" in r["run_id"] else r["run_id"].partition("-seed-")
+        )
         key = drive + (" (no turn-on bias, no bias window)" if "-nobias-" in r["run_id"] else "")
         by_drive.setdefault(key, []).append(r["metrics"])
-    lines = ["## 2. KITTI drives, Table 1 MEMS errors injected, 1 Hz GPS course", "",
-             f"`configs/kitti.yaml` on each drive in `../shared/data/kitti`, error and GPS-noise seeds {seeds} "
-             f"per drive, and the same without the turn-on bias ({len(res.ok)} ok of {len(specs)} runs; batch wall time {wall:.0f} s, {workers} workers). "
-             "Reference: the OXTS RTK-aided attitude (same unit as the rates: not independent). "
-             "Heading aid: GPS course only (no magnetometer). Mean over seeds ± SD across seeds of each "
-             "run's MV and SD, deg.", "",
-             "Gyro bias: only 2011_09_26_drive_0101 starts at rest; the Euler pair (no bias state) gets its bias from `gyro_cal` "
-             "in mode detect, the mean rate over the first GPS-confirmed standstill, and runs on the raw gyro "
-             "(turn-on bias drawn with 1-sigma 3 deg/s per axis) until one, or throughout on a drive without "
-             "one. The drives' standstills (OXTS speed):", ""]
-    tail = ["Rows marked \"no turn-on bias, no bias window\" rerun the same seeds with the source's "
-            "`gyro_turn_on_bias` set to 0 and gyro_cal passing the gyro unchanged: the errors the filters make "
-            "when only the noise and the 0.01 deg/s bias drift remain, i.e. what the missing standstill costs. "
-            "The GPS-aided quaternion filters of the same config (bias estimated online) are in section 5.", ""]
+    lines = [
+        "## 2. KITTI drives, Table 1 MEMS errors injected, 1 Hz GPS course",
+        "",
+        f"`configs/kitti.yaml` on each drive in `../shared/data/kitti`, error and GPS-noise seeds {seeds} "
+        f"per drive, and the same without the turn-on bias ({len(res.ok)} ok of {len(specs)} runs; batch wall time {wall:.0f} s, {workers} workers). "
+        "Reference: the OXTS RTK-aided attitude (same unit as the rates: not independent). "
+        "Heading aid: GPS course only (no magnetometer). Mean over seeds ± SD across seeds of each "
+        "run's MV and SD, deg.",
+        "",
+        "Gyro bias: only 2011_09_26_drive_0101 starts at rest; the Euler pair (no bias state) gets its bias from `gyro_cal` "
+        "in mode detect, the mean rate over the first GPS-confirmed standstill, and runs on the raw gyro "
+        "(turn-on bias drawn with 1-sigma 3 deg/s per axis) until one, or throughout on a drive without "
+        "one. The drives' standstills (OXTS speed):",
+        "",
+    ]
+    tail = [
+        'Rows marked "no turn-on bias, no bias window" rerun the same seeds with the source\'s '
+        "`gyro_turn_on_bias` set to 0 and gyro_cal passing the gyro unchanged: the errors the filters make "
+        "when only the noise and the 0.01 deg/s bias drift remain, i.e. what the missing standstill costs. "
+        "The GPS-aided quaternion filters of the same config (bias estimated online) are in section 5.",
+        "",
+    ]
     lines += kitti_contamination(drives) + [""]
     summary: dict[str, Any] = {"wall_s": wall}
     for win in ("0:", f"{window:g}:"):
-        lines += [f"### Window `{win}` s", "",
-                  "| drive | estimator | roll MV | roll SD | pitch MV | pitch SD | heading MV | heading SD | heading RMSE |",
-                  "|---|---|---:|---:|---:|---:|---:|---:|---:|"]
+        lines += [
+            f"### Window `{win}` s",
+            "",
+            "| drive | estimator | roll MV | roll SD | pitch MV | pitch SD | heading MV | heading SD | heading RMSE |",
+            "|---|---|---:|---:|---:|---:|---:|---:|---:|",
+        ]
         for drive in sorted(by_drive):
             for est in ESTIMATORS:
                 cells = []
@@ -309,14 +368,17 @@ def broad_trial_facts(path: Path) -> dict[str, Any]:
     r20 = 2.0 * (x * z - w * y)
     pitch = np.degrees(np.arcsin(np.clip(np.abs(r20), 0.0, 1.0)))
     move = (d["movement"] > 0.5) & np.isfinite(pitch)
-    facts: dict[str, Any] = {f"near{int(lim)}": float(np.mean(pitch[move] > lim)) if move.any() else math.nan
-                             for lim in NEAR_VERTICAL_DEG}
+    facts: dict[str, Any] = {
+        f"near{int(lim)}": float(np.mean(pitch[move] > lim)) if move.any() else math.nan for lim in NEAR_VERTICAL_DEG
+    }
     fs = d["sampling_rate"]
     try:
         fit = fit_ellipsoid(d["imu_mag"][: int(90 * fs)], min_coverage=0.2)
-        facts["ellipsoid"] = (f"hard iron {', '.join(f2(v, 1) for v in fit.hard_iron)} uT; soft-iron diagonal "
-                              f"{', '.join(f2(v, 3) for v in np.diag(fit.soft_iron))}; residual "
-                              f"{f2(100 * fit.residual_rel, 1)} %")
+        facts["ellipsoid"] = (
+            f"hard iron {', '.join(f2(v, 1) for v in fit.hard_iron)} uT; soft-iron diagonal "
+            f"{', '.join(f2(v, 3) for v in np.diag(fit.soft_iron))}; residual "
+            f"{f2(100 * fit.residual_rel, 1)} %"
+        )
     except Exception as exc:  # the refusal is the finding
         facts["ellipsoid"] = f"fit refused: {exc}"
     return facts
@@ -352,16 +414,20 @@ def broad_section(out: Path, trials: Sequence[str] | None, workers: int, resume:
     off = {r["run_id"]: broad_off_vertical(Path(r["log"]), NEAR_VERTICAL_DEG[0]) for r in res.ok if r.get("log")}
     wall_extra = time.perf_counter() - t1
 
-    lines = ["## 3. BROAD trials: the dataset's metric", "",
-             f"`configs/broad.yaml` on {len(specs)} trials of `../shared/data/broad` ({len(res.ok)} ok; batch "
-             f"wall time {wall:.0f} s, {workers} workers; the extra analyses below {wall_extra:.0f} s). "
-             "Gyro bias over the initial rest (0 to 20 s), tilt-compensated magnetometer heading, "
-             "no magnetometer calibration (see the ellipsoid fits below), no GPS. "
-             "RMSE over the movement mask of BROAD's total, heading and inclination error "
-             "(q_err = q_est inv(q_ref)), deg, whole trial.", "",
-             "| trial | group | BPLPO total | BPLPO heading | BPLPO incl. | EKF total | EKF heading | EKF incl. "
-             f"| movement share with pitch > {NEAR_VERTICAL_DEG[0]:g} deg | > {NEAR_VERTICAL_DEG[1]:g} deg |",
-             "|---|---|---:|---:|---:|---:|---:|---:|---:|---:|"]
+    lines = [
+        "## 3. BROAD trials: the dataset's metric",
+        "",
+        f"`configs/broad.yaml` on {len(specs)} trials of `../shared/data/broad` ({len(res.ok)} ok; batch "
+        f"wall time {wall:.0f} s, {workers} workers; the extra analyses below {wall_extra:.0f} s). "
+        "Gyro bias over the initial rest (0 to 20 s), tilt-compensated magnetometer heading, "
+        "no magnetometer calibration (see the ellipsoid fits below), no GPS. "
+        "RMSE over the movement mask of BROAD's total, heading and inclination error "
+        "(q_err = q_est inv(q_ref)), deg, whole trial.",
+        "",
+        "| trial | group | BPLPO total | BPLPO heading | BPLPO incl. | EKF total | EKF heading | EKF incl. "
+        f"| movement share with pitch > {NEAR_VERTICAL_DEG[0]:g} deg | > {NEAR_VERTICAL_DEG[1]:g} deg |",
+        "|---|---|---:|---:|---:|---:|---:|---:|---:|---:|",
+    ]
     keys = ("total_rmse_deg", "heading_rmse_deg", "inclination_rmse_deg")
     per: dict[str, dict[str, float]] = {}
     for r in sorted(res.ok, key=lambda r: r["run_id"]):
@@ -371,11 +437,18 @@ def broad_section(out: Path, trials: Sequence[str] | None, workers: int, resume:
         vals = {f"{est}.{k}": get(r["metrics"], "0:", est, "broad", k) for est in ESTIMATORS for k in keys}
         per[tid] = {**vals, "group": group}
         fa = facts.get(tid, {})
-        lines.append(f"| {tid} | {group} | " + " | ".join(f2(vals[f'{e}.{k}']) for e in ESTIMATORS for k in keys)
-                     + f" | {f2(100 * fa.get('near60', math.nan), 1)} % | {f2(100 * fa.get('near80', math.nan), 1)} % |")
-    lines += ["", "Mean per group (mean of the trials' RMSEs ± SD across trials), deg:", "",
-              "| group | trials | BPLPO total | BPLPO heading | BPLPO incl. | EKF total | EKF heading | EKF incl. |",
-              "|---|---:|---:|---:|---:|---:|---:|---:|"]
+        lines.append(
+            f"| {tid} | {group} | "
+            + " | ".join(f2(vals[f"{e}.{k}"]) for e in ESTIMATORS for k in keys)
+            + f" | {f2(100 * fa.get('near60', math.nan), 1)} % | {f2(100 * fa.get('near80', math.nan), 1)} % |"
+        )
+    lines += [
+        "",
+        "Mean per group (mean of the trials' RMSEs ± SD across trials), deg:",
+        "",
+        "| group | trials | BPLPO total | BPLPO heading | BPLPO incl. | EKF total | EKF heading | EKF incl. |",
+        "|---|---:|---:|---:|---:|---:|---:|---:|",
+    ]
     summary: dict[str, Any] = {"wall_s": wall, "per_trial": per}
     for group in ("undisturbed", "disturbed", "all"):
         members = [v for v in per.values() if group == "all" or v["group"] == group]
@@ -386,18 +459,30 @@ def broad_section(out: Path, trials: Sequence[str] | None, workers: int, resume:
                 cells.append(pm(m, s))
                 summary[f"{group}.{e}.{k}"] = (m, s)
         lines.append(f"| {group} | {len(members)} | " + " | ".join(cells) + " |")
-    lines += ["", f"The Euler filters' kinematics are singular at pitch ±90 deg. The same metric over the movement "
-              f"samples whose reference |pitch| is below {NEAR_VERTICAL_DEG[0]:g} deg (the rest left out), deg:", "",
-              "| trial | BPLPO total | BPLPO heading | BPLPO incl. | EKF total | EKF heading | EKF incl. | samples kept |",
-              "|---|---:|---:|---:|---:|---:|---:|---:|"]
+    lines += [
+        "",
+        f"The Euler filters' kinematics are singular at pitch ±90 deg. The same metric over the movement "
+        f"samples whose reference |pitch| is below {NEAR_VERTICAL_DEG[0]:g} deg (the rest left out), deg:",
+        "",
+        "| trial | BPLPO total | BPLPO heading | BPLPO incl. | EKF total | EKF heading | EKF incl. | samples kept |",
+        "|---|---:|---:|---:|---:|---:|---:|---:|",
+    ]
     for tid in sorted(off):
         o = off[tid]
         n = o.get("bplpo", {}).get("n", 0)
-        lines.append(f"| {tid} | " + " | ".join(f2(o.get(e, {}).get(k, math.nan)) for e in ESTIMATORS for k in keys)
-                     + f" | {n} |")
-    lines += ["", "Magnetometer ellipsoid fit (`fit_ellipsoid`, min_coverage 0.2) over each trial's first 90 s, "
-              "which is why `configs/broad.yaml` has no `mag_ellipsoid` node:", "",
-              "| trial | result |", "|---|---|"]
+        lines.append(
+            f"| {tid} | "
+            + " | ".join(f2(o.get(e, {}).get(k, math.nan)) for e in ESTIMATORS for k in keys)
+            + f" | {n} |"
+        )
+    lines += [
+        "",
+        "Magnetometer ellipsoid fit (`fit_ellipsoid`, min_coverage 0.2) over each trial's first 90 s, "
+        "which is why `configs/broad.yaml` has no `mag_ellipsoid` node:",
+        "",
+        "| trial | result |",
+        "|---|---|",
+    ]
     for tid in sorted(facts):
         lines.append(f"| {tid} | {facts[tid]['ellipsoid'].replace('|', '/')} |")
     lines += [""] + failures(res) + [f"Per-run figures: `{res.out_dir}/summary.md`.", ""] + quaternion_section()
@@ -408,10 +493,14 @@ def quaternion_section() -> list[str]:
     """The quaternion estimators' BROAD tables, as benchmarks/broad_quaternion.py last wrote them (its own
     command, machine and date stay with them)."""
     md = Path(__file__).with_name("broad_quaternion.md")
-    head = ["### Quaternion estimators on the same trials", "",
-            "mekf and bplpo with model quaternion (parameters chosen by leave-one-trial-out cross-validation) "
-            "beside vqf, measured by `benchmarks/loo_sweep.py broad`; copied here from "
-            "[broad_quaternion.md](broad_quaternion.md) as that script wrote it:", ""]
+    head = [
+        "### Quaternion estimators on the same trials",
+        "",
+        "mekf and bplpo with model quaternion (parameters chosen by leave-one-trial-out cross-validation) "
+        "beside vqf, measured by `benchmarks/loo_sweep.py broad`; copied here from "
+        "[broad_quaternion.md](broad_quaternion.md) as that script wrote it:",
+        "",
+    ]
     if not md.exists():
         return head[:3] + ["(not run yet: `python3 benchmarks/loo_sweep.py broad`)", ""]
     body = md.read_text().splitlines()
@@ -424,14 +513,22 @@ def quaternion_section() -> list[str]:
 
 def main(argv: Sequence[str] | None = None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
-    ap.add_argument("--quick", action="store_true",
-                    help="seeds 1..2 for the simulation, seed 1 for KITTI, BROAD trials 01 and 24 only")
+    ap.add_argument(
+        "--quick",
+        action="store_true",
+        help="seeds 1..2 for the simulation, seed 1 for KITTI, BROAD trials 01 and 24 only",
+    )
     ap.add_argument("--out-dir", default="/tmp/fusionkit-accuracy", help="where every run's outputs go")
-    ap.add_argument("--md", default=None,
-                    help="the Markdown written (default benchmarks/accuracy.md; with --quick OUT_DIR/accuracy.md)")
+    ap.add_argument(
+        "--md",
+        default=None,
+        help="the Markdown written (default benchmarks/accuracy.md; with --quick OUT_DIR/accuracy.md)",
+    )
     ap.add_argument("--workers", type=int, default=2, help="local worker processes per batch")
     ap.add_argument("--sections", nargs="+", choices=("sim", "kitti", "broad"), default=["sim", "kitti", "broad"])
-    ap.add_argument("--resume", action="store_true", help="keep earlier runs in OUT_DIR (their wall time is not counted)")
+    ap.add_argument(
+        "--resume", action="store_true", help="keep earlier runs in OUT_DIR (their wall time is not counted)"
+    )
     ap.add_argument("--nice", type=int, default=10, help="lower this process' priority to at least this niceness")
     args = ap.parse_args(argv)
 
@@ -467,26 +564,36 @@ def main(argv: Sequence[str] | None = None) -> int:
         print(f"{section}: {walls[section]:.0f} s", flush=True)
     total = time.perf_counter() - started
 
-    cmd = " ".join(["python3", os.path.relpath(sys.argv[0], ROOT) if argv is None else "benchmarks/accuracy.py",
-                    *(sys.argv[1:] if argv is None else argv)])
-    head = ["# Accuracy of BPLPO and the Euler EKF: simulation, KITTI, BROAD", "",
-            f"- command: `nice -n {args.nice} {cmd}` (from the project root){' (QUICK: shortened)' if args.quick else ''}",
-            f"- machine: {m['cpu']}, {m['nproc']} cores (shared with other jobs), Python {m['python']}",
-            f"- date: {date}",
-            f"- git commit: {m['commit']}{' (at the start, tracked files with uncommitted changes: ' + m['dirty'] + ')' if m['dirty'] else ''}; "
-            f"fusionkit {m['fusionkit']}",
-            f"- run outputs: `{out}` (not in the repository)",
-            f"- wall time: {total:.0f} s in all (" + ", ".join(f"{k} {v:.0f} s" for k, v in walls.items())
-            + f"), {args.workers} worker processes per batch"
-            + ("" if not args.resume else "; RESUMED: runs finished earlier were not run again"),
-            "",
-            "Error = estimate - reference, deg; roll and heading wrapped to (-180, 180]; MV = mean, SD about the "
-            "mean (ddof=0) over a run's window; across seeds or trials: mean ± sample SD (ddof=1).", ""]
+    cmd = " ".join(
+        [
+            "python3",
+            os.path.relpath(sys.argv[0], ROOT) if argv is None else "benchmarks/accuracy.py",
+            *(sys.argv[1:] if argv is None else argv),
+        ]
+    )
+    head = [
+        "# Accuracy of BPLPO and the Euler EKF: simulation, KITTI, BROAD",
+        "",
+        f"- command: `nice -n {args.nice} {cmd}` (from the project root){' (QUICK: shortened)' if args.quick else ''}",
+        f"- machine: {m['cpu']}, {m['nproc']} cores (shared with other jobs), Python {m['python']}",
+        f"- date: {date}",
+        f"- git commit: {m['commit']}{' (at the start, tracked files with uncommitted changes: ' + m['dirty'] + ')' if m['dirty'] else ''}; "
+        f"fusionkit {m['fusionkit']}",
+        f"- run outputs: `{out}` (not in the repository)",
+        f"- wall time: {total:.0f} s in all ("
+        + ", ".join(f"{k} {v:.0f} s" for k, v in walls.items())
+        + f"), {args.workers} worker processes per batch"
+        + ("" if not args.resume else "; RESUMED: runs finished earlier were not run again"),
+        "",
+        "Error = estimate - reference, deg; roll and heading wrapped to (-180, 180]; MV = mean, SD about the "
+        "mean (ddof=0) over a run's window; across seeds or trials: mean ± sample SD (ddof=1).",
+        "",
+    ]
     md_path.parent.mkdir(parents=True, exist_ok=True)
     # the section benchmarks/loo_sweep.py kitti wrote (its own command and date) is kept, not measured here
     old = md_path.read_text() if md_path.exists() else ""
     b, e = "<!-- loo_sweep kitti: begin", "<!-- loo_sweep kitti: end -->"
-    keep = [old[old.index(b):old.index(e) + len(e)], ""] if b in old and e in old else []
+    keep = [old[old.index(b) : old.index(e) + len(e)], ""] if b in old and e in old else []
     md_path.write_text("\n".join(head + body + keep))
     print(f"wrote {md_path} ({total:.0f} s)")
     return 0

@@ -36,7 +36,7 @@ from fusionkit.runtime import run_graph
 # name -> bplpo params (ekf is always run, with the config's params)
 VARIANTS = {
     "recursive": {"mode": "recursive"},
-    "sliding": {"mode": "sliding"},                       # the paper's N = 3, M = 2, horizon 1 s
+    "sliding": {"mode": "sliding"},  # the paper's N = 3, M = 2, horizon 1 s
     "sl_N1M1": {"mode": "sliding", "n_blocks": 1, "m_orders": 1},
     "sl_N6M2": {"mode": "sliding", "n_blocks": 6, "m_orders": 2},
     "sl_N3M4": {"mode": "sliding", "n_blocks": 3, "m_orders": 4},
@@ -97,20 +97,26 @@ def run_seed(test: int, seed: int, variants: dict) -> dict:
     graph = parse_graph(yaml.safe_dump(raw), registry, str(cfg_path), str(cfg_path.parent))
     parts: dict[str, list[Chunk]] = {}
     run_graph(graph, registry, taps=[lambda topic, ch: parts.setdefault(topic, []).append(ch)])
-    streams = {tp: Chunk(chs[0].rtype, np.concatenate([c.t for c in chs]), np.vstack([c.values for c in chs]))
-               for tp, chs in parts.items()}
+    streams = {
+        tp: Chunk(chs[0].rtype, np.concatenate([c.t for c in chs]), np.vstack([c.values for c in chs]))
+        for tp, chs in parts.items()
+    }
     window = raw["evaluate"]["windows"][0]
     res = evaluate_streams(streams, raw, windows=[window])
     out: dict = {}
     start = float(window.split(":")[0])
     for s in res.stats:
-        d = {a: {"mv": s.angle(a).mv_deg, "sd": s.angle(a).sd_deg, "rmse": s.angle(a).rmse_deg} for a in ("roll", "pitch", "heading")}
+        d = {
+            a: {"mv": s.angle(a).mv_deg, "sd": s.angle(a).sd_deg, "rmse": s.angle(a).rmse_deg}
+            for a in ("roll", "pitch", "heading")
+        }
         gain = streams.get(f"/{s.estimator}/gain")
         if gain is not None:
             # L (3 x 4, row-major): the diagonal L[i, i] is how fast angle i follows its own aid row
             g = gain.values[gain.t >= start][:, [0, 5, 10]]
-            d["gain_diag_median"] = [float(np.nanmedian(g[:, i])) if np.isfinite(g[:, i]).any() else None
-                                     for i in range(3)]
+            d["gain_diag_median"] = [
+                float(np.nanmedian(g[:, i])) if np.isfinite(g[:, i]).any() else None for i in range(3)
+            ]
             inn = streams[f"/{s.estimator}/innovation"]
             aid = inn.col("aid")[np.searchsorted(inn.t, gain.t[gain.t >= start])]
             # the heading gain at the steps that used each heading aid (1 = GPS course, 2 = magnetometer)

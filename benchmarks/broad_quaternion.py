@@ -41,7 +41,7 @@ from fusionkit.node import NodeContext  # noqa: E402
 from fusionkit.records import ACCEL, GYRO, MAG, Chunk  # noqa: E402
 
 Q_ENU_TO_NED = np.array([0.0, math.sqrt(0.5), math.sqrt(0.5), 0.0])
-Q_SENSOR_TO_FRD = np.array([0.0, 1.0, 0.0, 0.0])     # 180 deg about x
+Q_SENSOR_TO_FRD = np.array([0.0, 1.0, 0.0, 0.0])  # 180 deg about x
 FLIP = np.array([1.0, -1.0, -1.0])
 
 
@@ -49,11 +49,13 @@ def load_trial(path: Path) -> dict[str, np.ndarray]:
     """One BROAD trial in fusionkit's frames: t (s), gyro, accel, mag (body FRD), q_ref (FRD -> NED), movement."""
     if path.suffix == ".mat":
         import scipy.io
+
         m = scipy.io.loadmat(path)
         get = lambda k: np.asarray(m[k], dtype=float)  # noqa: E731
         rate = float(np.asarray(m["sampling_rate"]).ravel()[0])
     else:
         import h5py
+
         f = h5py.File(path, "r")
         get = lambda k: np.asarray(f[k], dtype=float)  # noqa: E731
         rate = float(f.attrs["sampling_rate"])
@@ -61,8 +63,15 @@ def load_trial(path: Path) -> dict[str, np.ndarray]:
     movement = get("movement").ravel() > 0.5
     q_ref = quat_mul(quat_mul(Q_ENU_TO_NED, q), quat_conj(Q_SENSOR_TO_FRD))
     n = gyr.shape[0]
-    return {"t": np.arange(n) / rate, "gyro": gyr * FLIP, "accel": acc * FLIP, "mag": mag * FLIP,
-            "q_ref": q_ref, "movement": movement, "rate": rate}
+    return {
+        "t": np.arange(n) / rate,
+        "gyro": gyr * FLIP,
+        "accel": acc * FLIP,
+        "mag": mag * FLIP,
+        "q_ref": q_ref,
+        "movement": movement,
+        "rate": rate,
+    }
 
 
 def errors_deg(q_est: np.ndarray, q_ref: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
@@ -86,8 +95,14 @@ def estimator_classes() -> dict:
     from fusionkit.estimators.bplpo_node import Bplpo
     from fusionkit.estimators.mekf import Mekf
     from fusionkit_peers.estimators import ImufusionEstimator, MadgwickEstimator, VqfEstimator
-    return {"mekf": (Mekf, {}), "bplpo_quaternion": (Bplpo, {"model": "quaternion"}), "vqf": (VqfEstimator, {}),
-            "imufusion": (ImufusionEstimator, {}), "madgwick": (MadgwickEstimator, {})}
+
+    return {
+        "mekf": (Mekf, {}),
+        "bplpo_quaternion": (Bplpo, {"model": "quaternion"}),
+        "vqf": (VqfEstimator, {}),
+        "imufusion": (ImufusionEstimator, {}),
+        "madgwick": (MadgwickEstimator, {}),
+    }
 
 
 def run_node(cls, trial: dict, window: float, overrides: dict | None = None) -> np.ndarray:
@@ -101,9 +116,14 @@ def run_node(cls, trial: dict, window: float, overrides: dict | None = None) -> 
     while start < t.size:
         stop = int(np.searchsorted(t, t_end, side="left"))
         sl = slice(start, stop)
-        out = node.process({"gyro": Chunk(GYRO, t[sl], trial["gyro"][sl]),
-                            "accel": Chunk(ACCEL, t[sl], trial["accel"][sl]),
-                            "mag": Chunk(MAG, t[sl], trial["mag"][sl])}, float(t_end))
+        out = node.process(
+            {
+                "gyro": Chunk(GYRO, t[sl], trial["gyro"][sl]),
+                "accel": Chunk(ACCEL, t[sl], trial["accel"][sl]),
+                "mag": Chunk(MAG, t[sl], trial["mag"][sl]),
+            },
+            float(t_end),
+        )
         att = out.get("attitude")
         if att is not None and len(att):
             idx = np.searchsorted(t, att.t)
@@ -154,19 +174,30 @@ def write_report(path: Path, results, timing, trials, groups, argv, started) -> 
         "|---|---|---|---|---|",
     ]
     for e in ests:
-        cells = [" / ".join(f"{v:.2f}" for v in means[e][g]) if g in means[e] else "-"
-                 for g in ("all_trials", "undisturbed", "disturbed")]
+        cells = [
+            " / ".join(f"{v:.2f}" for v in means[e][g]) if g in means[e] else "-"
+            for g in ("all_trials", "undisturbed", "disturbed")
+        ]
         lines.append(f"| {e} | " + " | ".join(cells) + f" | {sum(timing[e].values()):.0f} |")
-    lines += ["", "## Per trial (total / heading / inclination RMSE, deg)", "",
-              "| trial | " + " | ".join(ests) + " |", "|---|" + "---|" * len(ests)]
+    lines += [
+        "",
+        "## Per trial (total / heading / inclination RMSE, deg)",
+        "",
+        "| trial | " + " | ".join(ests) + " |",
+        "|---|" + "---|" * len(ests),
+    ]
     for n in trials:
         lines.append(f"| {n} | " + " | ".join(" / ".join(f"{v:.2f}" for v in results[e][n]) for e in ests) + " |")
-    best = min((e for e in ests if e in ("mekf", "bplpo_quaternion")), key=lambda e: means[e]["all_trials"][0],
-               default=None)
+    best = min(
+        (e for e in ests if e in ("mekf", "bplpo_quaternion")), key=lambda e: means[e]["all_trials"][0], default=None
+    )
     if best and "vqf" in means:
         b, v = means[best]["all_trials"][0], means["vqf"]["all_trials"][0]
-        lines += ["", f"Best fusionkit estimator: `{best}`, mean total {b:.2f} deg against vqf's {v:.2f} deg in the "
-                  f"same run: {'at or below' if b <= v else 'above'} the target."]
+        lines += [
+            "",
+            f"Best fusionkit estimator: `{best}`, mean total {b:.2f} deg against vqf's {v:.2f} deg in the "
+            f"same run: {'at or below' if b <= v else 'above'} the target.",
+        ]
     path.write_text("\n".join(lines) + "\n")
 
 
@@ -198,11 +229,22 @@ def main(argv: list[str] | None = None) -> int:
             q = run_node(*classes[e][:1], trial, args.window, classes[e][1])
             timing[e][p.stem] = time.process_time() - t0
             results[e][p.stem] = rmse(trial, q)
-            print(f"{p.stem:42s} {e:18s} " + " ".join(f"{v:6.2f}" for v in results[e][p.stem])
-                  + f"   {timing[e][p.stem]:6.1f} s", flush=True)
+            print(
+                f"{p.stem:42s} {e:18s} "
+                + " ".join(f"{v:6.2f}" for v in results[e][p.stem])
+                + f"   {timing[e][p.stem]:6.1f} s",
+                flush=True,
+            )
     if args.out:
-        write_report(Path(args.out), results, timing, trials, groups,
-                     ["python3", "benchmarks/broad_quaternion.py", *argv[1:]], started)
+        write_report(
+            Path(args.out),
+            results,
+            timing,
+            trials,
+            groups,
+            ["python3", "benchmarks/broad_quaternion.py", *argv[1:]],
+            started,
+        )
     for e, g in group_means(results, trials, groups).items():
         print(e, {k: tuple(round(x, 2) for x in v) for k, v in g.items()})
     return 0

@@ -48,12 +48,17 @@ def wall(cmd: list[str], extra: dict | None = None) -> tuple[float, float]:
 
 
 def slowest_imports(n: int = 10) -> list[tuple[int, str]]:
-    r = subprocess.run([sys.executable, "-X", "importtime", "-m", "fusionkit", "plugins"],
-                       capture_output=True, text=True, check=True, env=ENV | {"FUSIONKIT_NO_PLUGIN_CACHE": "1"})
+    r = subprocess.run(
+        [sys.executable, "-X", "importtime", "-m", "fusionkit", "plugins"],
+        capture_output=True,
+        text=True,
+        check=True,
+        env=ENV | {"FUSIONKIT_NO_PLUGIN_CACHE": "1"},
+    )
     rows = []
     for line in r.stderr.splitlines():
         if line.startswith("import time:") and "|" in line:
-            _, cum, name = line[len("import time:"):].split("|")
+            _, cum, name = line[len("import time:") :].split("|")
             if cum.strip().isdigit():
                 rows.append((int(cum), name.rstrip()))
     top = [r for r in rows if not r[1].startswith("   ")]  # top-level imports only (no nesting)
@@ -70,16 +75,22 @@ def main() -> None:
     for _ in range(args.runs):
         for k, cmd in COMMANDS.items():
             times[k].append(wall(cmd, ENVS.get(k)))
-    print(f"{datetime.now(UTC):%Y-%m-%d %H:%M} UTC, {platform.processor() or platform.machine()}, "
-          f"nproc {os.cpu_count()}, Python {platform.python_version()}, load average {os.getloadavg()}")
+    print(
+        f"{datetime.now(UTC):%Y-%m-%d %H:%M} UTC, {platform.processor() or platform.machine()}, "
+        f"nproc {os.cpu_count()}, Python {platform.python_version()}, load average {os.getloadavg()}"
+    )
     print(f"`python benchmarks/cli_startup.py --runs {args.runs}`\n")
     print("| command | wall min s | wall median s | wall max s | CPU (user+sys) median s |\n|---|---:|---:|---:|---:|")
     for k, ts in times.items():
         w = [a for a, _ in ts]
-        print(f"| `{k}` | {min(w):.3f} | {statistics.median(w):.3f} | {max(w):.3f} | "
-              f"{statistics.median(b for _, b in ts):.3f} |")
-    print("\nSlowest top-level imports of `fusionkit plugins` without a kept listing (`python -X importtime`, "
-          "cumulative us):\n")
+        print(
+            f"| `{k}` | {min(w):.3f} | {statistics.median(w):.3f} | {max(w):.3f} | "
+            f"{statistics.median(b for _, b in ts):.3f} |"
+        )
+    print(
+        "\nSlowest top-level imports of `fusionkit plugins` without a kept listing (`python -X importtime`, "
+        "cumulative us):\n"
+    )
     for us, name in slowest_imports():
         print(f"- {name.strip()}: {us:,} us")
 

@@ -60,6 +60,7 @@ E_VALUES = (4, 3)
 # the AHRS problem (design note section 1), at a tilted, rotating attitude so that F is full
 # ------------------------------------------------------------------------------------------------
 
+
 def ahrs_case(e: int) -> tuple[np.ndarray, ...]:
     """(F, H, Gw, Qw, Rv, Sigma0, T_sliding): Euler-kinematics Jacobian at phi = 0.3, theta = -0.2,
     omega = (0.1, 0.4, -0.3) rad/s; `vector` (e = 4) or `angles` (e = 3) measurement model; paper Q, R."""
@@ -67,15 +68,17 @@ def ahrs_case(e: int) -> tuple[np.ndarray, ...]:
     a = w[1] * math.cos(phi) - w[2] * math.sin(phi)
     b = w[1] * math.sin(phi) + w[2] * math.cos(phi)
     c = math.cos(theta)
-    F = np.array([[a * math.tan(theta), b / c**2, 0.0],
-                  [-b, 0.0, 0.0],
-                  [a / c, b * math.sin(theta) / c**2, 0.0]])
+    F = np.array([[a * math.tan(theta), b / c**2, 0.0], [-b, 0.0, 0.0], [a / c, b * math.sin(theta) / c**2, 0.0]])
     if e == 4:
         g = 9.81
-        H = np.array([[0.0, -g * c, 0.0],
-                      [g * c * math.cos(phi), -g * math.sin(theta) * math.sin(phi), 0.0],
-                      [-g * c * math.sin(phi), -g * math.sin(theta) * math.cos(phi), 0.0],
-                      [0.0, 0.0, 1.0]])
+        H = np.array(
+            [
+                [0.0, -g * c, 0.0],
+                [g * c * math.cos(phi), -g * math.sin(theta) * math.sin(phi), 0.0],
+                [-g * c * math.sin(phi), -g * math.sin(theta) * math.cos(phi), 0.0],
+                [0.0, 0.0, 1.0],
+            ]
+        )
         Rv = np.diag([0.05, 0.05, 0.05, 0.5])
     else:
         H, Rv = np.eye(3), np.diag([0.9, 0.9, 0.5])
@@ -92,6 +95,7 @@ def horizon(N: int, M: int) -> float:
 # ------------------------------------------------------------------------------------------------
 # flop models (multiply and add counted separately; O(n^2) copies ignored)
 # ------------------------------------------------------------------------------------------------
+
 
 def kkt_size(l: int, e: int, N: int, M: int) -> int:
     return (2 * l + e) * N * M
@@ -118,6 +122,7 @@ def structured_flops(l: int, e: int, N: int, M: int) -> float:
 # ------------------------------------------------------------------------------------------------
 # timing
 # ------------------------------------------------------------------------------------------------
+
 
 def interleaved_medians(funcs: list, budget: float, min_calls: int, max_calls: int) -> list[float]:
     """Median seconds per call of each function, calling them in turn (one call each per round)."""
@@ -159,6 +164,7 @@ def rel(a: np.ndarray, b: np.ndarray) -> float:
 # main
 # ------------------------------------------------------------------------------------------------
 
+
 def measure(args: argparse.Namespace) -> list[dict]:
     rows = []
     l = L_STATES
@@ -176,22 +182,44 @@ def measure(args: argparse.Namespace) -> list[dict]:
                 gs = lq.observer_gain(F, H, Gw, Qw, Rv, Sigma0, T, N, M, method="structured")
                 data = (F, H, Gw, Qw, Rv, Sigma0, T, N, M)
                 t_full_d, t_full_s = interleaved_medians(
-                    [functools.partial(lq.observer_gain, *data, method="dense"),
-                     functools.partial(lq.observer_gain, *data, method="structured")],
-                    args.budget, args.min_calls, args.max_calls)
+                    [
+                        functools.partial(lq.observer_gain, *data, method="dense"),
+                        functools.partial(lq.observer_gain, *data, method="structured"),
+                    ],
+                    args.budget,
+                    args.min_calls,
+                    args.max_calls,
+                )
                 t_core_d, t_core_s = interleaved_medians(
-                    [functools.partial(lq._value_matrix_constant, F.T, H.T, W, Rv, Sigma0, N, M, T),
-                     functools.partial(lq._value_matrix_structured, F.T, GRG, W, Sigma0, N, M, T)],
-                    args.budget, args.min_calls, args.max_calls)
-                rows.append({
-                    "e": e, "N": N, "M": M, "T": T, "kkt": kkt_size(l, e, N, M),
-                    "flops_d": dense_flops(l, e, N, M), "flops_s": structured_flops(l, e, N, M),
-                    "full_d": t_full_d, "full_s": t_full_s, "core_d": t_core_d, "core_s": t_core_s,
-                    "diff": max(rel(gs.Sigma, gd.Sigma), rel(gs.L, gd.L)),
-                })
-                print(f"e={e} N={N} M={M}: full {t_full_d * 1e6:9.1f} / {t_full_s * 1e6:7.1f} us, "
-                      f"core {t_core_d * 1e6:9.1f} / {t_core_s * 1e6:7.1f} us, diff {rows[-1]['diff']:.1e}",
-                      file=sys.stderr)
+                    [
+                        functools.partial(lq._value_matrix_constant, F.T, H.T, W, Rv, Sigma0, N, M, T),
+                        functools.partial(lq._value_matrix_structured, F.T, GRG, W, Sigma0, N, M, T),
+                    ],
+                    args.budget,
+                    args.min_calls,
+                    args.max_calls,
+                )
+                rows.append(
+                    {
+                        "e": e,
+                        "N": N,
+                        "M": M,
+                        "T": T,
+                        "kkt": kkt_size(l, e, N, M),
+                        "flops_d": dense_flops(l, e, N, M),
+                        "flops_s": structured_flops(l, e, N, M),
+                        "full_d": t_full_d,
+                        "full_s": t_full_s,
+                        "core_d": t_core_d,
+                        "core_s": t_core_s,
+                        "diff": max(rel(gs.Sigma, gd.Sigma), rel(gs.L, gd.L)),
+                    }
+                )
+                print(
+                    f"e={e} N={N} M={M}: full {t_full_d * 1e6:9.1f} / {t_full_s * 1e6:7.1f} us, "
+                    f"core {t_core_d * 1e6:9.1f} / {t_core_s * 1e6:7.1f} us, diff {rows[-1]['diff']:.1e}",
+                    file=sys.stderr,
+                )
     return rows
 
 
@@ -201,29 +229,36 @@ def us(t: float) -> str:
 
 def table(rows: list[dict], e: int) -> list[str]:
     out = [
-        ("| N | M | KKT | dense flops | structured flops | full dense us | full structured us | full speed-up "
-         "| core dense us | core structured us | core speed-up | diff |"),
+        (
+            "| N | M | KKT | dense flops | structured flops | full dense us | full structured us | full speed-up "
+            "| core dense us | core structured us | core speed-up | diff |"
+        ),
         "|---|---|---|---|---|---|---|---|---|---|---|---|",
     ]
     for r in (r for r in rows if r["e"] == e):
         out.append(
             f"| {r['N']} | {r['M']} | {r['kkt']} | {r['flops_d']:.2g} | {r['flops_s']:.2g} "
             f"| {us(r['full_d'])} | {us(r['full_s'])} | {r['full_d'] / r['full_s']:.1f} "
-            f"| {us(r['core_d'])} | {us(r['core_s'])} | {r['core_d'] / r['core_s']:.1f} | {r['diff']:.1e} |")
+            f"| {us(r['core_d'])} | {us(r['core_s'])} | {r['core_d'] / r['core_s']:.1f} | {r['diff']:.1e} |"
+        )
     return out + [""]
 
 
 def summary(rows: list[dict]) -> list[str]:
     out = []
-    for (N, M), name in (((1, 2), "recursive mode (1, 2)"), ((3, 2), "sliding mode (3, 2)"),
-                         ((max(N_VALUES), max(M_VALUES)), f"largest ({max(N_VALUES)}, {max(M_VALUES)})")):
+    for (N, M), name in (
+        ((1, 2), "recursive mode (1, 2)"),
+        ((3, 2), "sliding mode (3, 2)"),
+        ((max(N_VALUES), max(M_VALUES)), f"largest ({max(N_VALUES)}, {max(M_VALUES)})"),
+    ):
         for e in E_VALUES:
             r = next(r for r in rows if (r["N"], r["M"], r["e"]) == (N, M, e))
             out.append(
                 f"- {name}, e = {e}: full call {us(r['full_d'])} us dense, {us(r['full_s'])} us structured "
                 f"({r['full_d'] / r['full_s']:.1f}x); core {us(r['core_d'])} us against {us(r['core_s'])} us "
                 f"({r['core_d'] / r['core_s']:.1f}x); flops {r['flops_d']:.2g} against {r['flops_s']:.2g}; "
-                f"diff {r['diff']:.1e}.")
+                f"diff {r['diff']:.1e}."
+            )
     return out + [""]
 
 
@@ -239,8 +274,10 @@ def markdown(rows: list[dict], header: dict, rows_1t: list[dict] | None) -> str:
         f"- load (`uptime`) before: {header['load_before']}",
         f"- load (`uptime`) after: {header['load_after']}",
         f"- Python {platform.python_version()}, numpy {np.__version__}, scipy {scipy.__version__}",
-        (f"- timing: median of single calls, dense and structured interleaved; budget {header['budget']} s "
-         f"per method and cell, {header['min_calls']} to {header['max_calls']} calls"),
+        (
+            f"- timing: median of single calls, dense and structured interleaved; budget {header['budget']} s "
+            f"per method and cell, {header['min_calls']} to {header['max_calls']} calls"
+        ),
         "",
         "Problem: l = 3 Euler-angle states, the `vector` (e = 4) and `angles` (e = 3) measurement models,",
         "the paper's Q and R, F and H at roll 0.3 rad, pitch -0.2 rad, rates (0.1, 0.4, -0.3) rad/s.",
@@ -269,13 +306,18 @@ def markdown(rows: list[dict], header: dict, rows_1t: list[dict] | None) -> str:
 
 def main(argv: list[str] | None = None) -> int:
     parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
-    parser.add_argument("--md", type=Path, default=Path(__file__).with_name("gain_cost.md"),
-                        help="Markdown output (default: benchmarks/gain_cost.md)")
+    parser.add_argument(
+        "--md",
+        type=Path,
+        default=Path(__file__).with_name("gain_cost.md"),
+        help="Markdown output (default: benchmarks/gain_cost.md)",
+    )
     parser.add_argument("--budget", type=float, default=0.25, help="seconds per method and cell")
     parser.add_argument("--min-calls", type=int, default=15)
     parser.add_argument("--max-calls", type=int, default=3000)
-    parser.add_argument("--no-single-thread", action="store_true",
-                        help="skip the second measurement with OPENBLAS_NUM_THREADS=1")
+    parser.add_argument(
+        "--no-single-thread", action="store_true", help="skip the second measurement with OPENBLAS_NUM_THREADS=1"
+    )
     parser.add_argument("--rows-json", type=Path, help=argparse.SUPPRESS)  # child mode: rows only
     args = parser.parse_args(argv)
     if args.rows_json is not None:
@@ -287,7 +329,9 @@ def main(argv: list[str] | None = None) -> int:
         "cores": command_output(["nproc"]),
         "start": _dt.datetime.now(_dt.UTC).strftime("%Y-%m-%d %H:%M:%S"),
         "load_before": command_output(["uptime"]),
-        "budget": args.budget, "min_calls": args.min_calls, "max_calls": args.max_calls,
+        "budget": args.budget,
+        "min_calls": args.min_calls,
+        "max_calls": args.max_calls,
         "blas_threads": os.environ.get("OPENBLAS_NUM_THREADS", "unset"),
     }
     rows = measure(args)
@@ -295,8 +339,18 @@ def main(argv: list[str] | None = None) -> int:
     if not args.no_single_thread:
         # OPENBLAS_NUM_THREADS is read when numpy loads, hence a child process
         child_json = args.md.with_suffix(".rows.json")
-        cmd = [sys.executable, __file__, "--rows-json", str(child_json), "--budget", str(args.budget),
-               "--min-calls", str(args.min_calls), "--max-calls", str(args.max_calls)]
+        cmd = [
+            sys.executable,
+            __file__,
+            "--rows-json",
+            str(child_json),
+            "--budget",
+            str(args.budget),
+            "--min-calls",
+            str(args.min_calls),
+            "--max-calls",
+            str(args.max_calls),
+        ]
         subprocess.run(cmd, check=True, env=dict(os.environ, OPENBLAS_NUM_THREADS="1"))
         rows_1t = json.loads(child_json.read_text())
         child_json.unlink()

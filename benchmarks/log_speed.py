@@ -92,6 +92,7 @@ class _ThreadClock:
                             self.main += dt
                     else:
                         self.worker += dt
+
             return timed
 
         for name in saved:
@@ -129,8 +130,10 @@ def compare(graph, registry, tmp: Path, variants: dict, rounds: int, chunk=None)
         for name, kw in variants.items():
             out = None if kw is None else tmp / "bench.mcap"
             res[name].append(timed_run(graph, registry, out, kw or {}, chunk))
-    return {name: {k: statistics.median(r[k] for r in rows) for k in rows[0]} | {"rounds": len(rows)}
-            for name, rows in res.items()}
+    return {
+        name: {k: statistics.median(r[k] for r in rows) for k in rows[0]} | {"rounds": len(rows)}
+        for name, rows in res.items()
+    }
 
 
 def ekf_alone(graph, registry, repeats: int) -> tuple[int, float]:
@@ -162,7 +165,7 @@ def log_chunks(log: Path, limit: int = 24) -> tuple[list[bytes], float, float]:
         raw = sum(ci.uncompressed_size for ci in cis)
         packed = sum(ci.compressed_size for ci in cis)
         sample = []
-        for ci in cis[len(cis) // 2:len(cis) // 2 + limit]:
+        for ci in cis[len(cis) // 2 : len(cis) // 2 + limit]:
             fh.seek(ci.chunk_start_offset)
             rec = fh.read(ci.chunk_length)
             skip = 9 + 28 + 4 + len(ci.compression) + 8  # record head, times, sizes, crc, compression, length
@@ -238,8 +241,10 @@ def profile(hours: float, top: int = 20) -> None:
             main.disable()
         finally:
             writer.StageLogger._build_chunk = orig
-        print(f"{n:,} samples; log {summary.output.stat().st_size / 1e6:.1f} MB; "
-              f"log writing on the nodes' thread {summary.log_seconds:.2f} s (wall)\n\n## the nodes' thread")
+        print(
+            f"{n:,} samples; log {summary.output.stat().st_size / 1e6:.1f} MB; "
+            f"log writing on the nodes' thread {summary.log_seconds:.2f} s (wall)\n\n## the nodes' thread"
+        )
         pstats.Stats(main).sort_stats("tottime").print_stats(top)
         print("## the worker thread")
         pstats.Stats(worker).sort_stats("tottime").print_stats(top)
@@ -278,11 +283,15 @@ def runtime_cost(args, speed) -> str:
         def pipeline():
             run_graph(hour, registry, None, command=["benchmark"])
 
-        cases = {"ekf [c] alone, one chunk (hour)": ekf_alone, "whole pipeline, no log, 1 s windows (hour)": pipeline,
-                 "ekf [c], one chunk (100 Hz)": one, "ekf [c], 1 s windows (100 Hz)": win}
+        cases = {
+            "ekf [c] alone, one chunk (hour)": ekf_alone,
+            "whole pipeline, no log, 1 s windows (hour)": pipeline,
+            "ekf [c], one chunk (100 Hz)": one,
+            "ekf [c], 1 s windows (100 Hz)": win,
+        }
         wall = {k: math.inf for k in cases}
         cpu = {k: math.inf for k in cases}
-        summary = run_graph(hour, registry, None, command=["benchmark"])   # warm-up
+        summary = run_graph(hour, registry, None, command=["benchmark"])  # warm-up
         for _ in range(args.hour_rounds):
             for k, fn in cases.items():
                 w0, c0 = time.perf_counter(), time.process_time()
@@ -292,40 +301,74 @@ def runtime_cost(args, speed) -> str:
     load_after = speed.load()
     m = speed.machine()
     node_s = ", ".join(f"{k} {v:.2f} s" for k, v in summary.node_seconds.items())
-    L = [RT_START, "## 7b. The runtime's own cost, without a log (benchmarks/log_speed.py --no-log-only)", "",
-         f"Command: `python3 benchmarks/log_speed.py --no-log-only{' --quick' if args.quick else ''}`, "
-         f"{started:%Y-%m-%d %H:%M} UTC. Machine: {m['cpu']}, nproc {m['nproc']} (shared with other work), Python "
-         f"{m['python']}, numpy {m['numpy']}. Load (`uptime`): before `{load_before}`; after `{load_after}`. "
-         f"Best of {args.hour_rounds} interleaved rounds each, in this process; CPU is the process's CPU time.", "",
-         f"Hour: {args.hours:g} h at 286 Hz ({samples:,} samples, synthetic BROAD-format HDF5), broad -> tilt_heading "
-         f"-> ekf [c]; the ekf alone is its `process` on one chunk of all samples (the source's streams and "
-         f"tilt_heading's headings made beforehand). Time inside each node in the warm-up run: {node_s}. "
-         "100 Hz: 100,000 samples of speed.py's synthetic motion, 6D, as in section 1.", "",
-         "| run | wall s | samples/s (wall) | CPU s | samples/s (CPU) |", "|---|---:|---:|---:|---:|"]
+    L = [
+        RT_START,
+        "## 7b. The runtime's own cost, without a log (benchmarks/log_speed.py --no-log-only)",
+        "",
+        f"Command: `python3 benchmarks/log_speed.py --no-log-only{' --quick' if args.quick else ''}`, "
+        f"{started:%Y-%m-%d %H:%M} UTC. Machine: {m['cpu']}, nproc {m['nproc']} (shared with other work), Python "
+        f"{m['python']}, numpy {m['numpy']}. Load (`uptime`): before `{load_before}`; after `{load_after}`. "
+        f"Best of {args.hour_rounds} interleaved rounds each, in this process; CPU is the process's CPU time.",
+        "",
+        f"Hour: {args.hours:g} h at 286 Hz ({samples:,} samples, synthetic BROAD-format HDF5), broad -> tilt_heading "
+        f"-> ekf [c]; the ekf alone is its `process` on one chunk of all samples (the source's streams and "
+        f"tilt_heading's headings made beforehand). Time inside each node in the warm-up run: {node_s}. "
+        "100 Hz: 100,000 samples of speed.py's synthetic motion, 6D, as in section 1.",
+        "",
+        "| run | wall s | samples/s (wall) | CPU s | samples/s (CPU) |",
+        "|---|---:|---:|---:|---:|",
+    ]
     ns = {k: (samples if "hour" in k else len(t100)) for k in cases}
     for k in cases:
         L.append(f"| {k} | {wall[k]:.3f} | {ns[k] / wall[k]:,.0f} | {cpu[k]:.3f} | {ns[k] / cpu[k]:,.0f} |")
     pk, ek = "whole pipeline, no log, 1 s windows (hour)", "ekf [c] alone, one chunk (hour)"
     wk, ok = "ekf [c], 1 s windows (100 Hz)", "ekf [c], one chunk (100 Hz)"
-    L += ["", "| ratio | wall | CPU | target |", "|---|---:|---:|---|",
-          f"| pipeline without a log / ekf alone (throughput) | {wall[ek] / wall[pk]:.3f} | {cpu[ek] / cpu[pk]:.3f} | "
-          "~0.7-0.8 (so that the logged pipeline can reach 0.5) |",
-          f"| ekf [c] in 1 s windows / one chunk, 100 Hz (throughput) | {wall[ok] / wall[wk]:.3f} | "
-          f"{cpu[ok] / cpu[wk]:.3f} | >= 0.70 |", "", RT_END]
+    L += [
+        "",
+        "| ratio | wall | CPU | target |",
+        "|---|---:|---:|---|",
+        f"| pipeline without a log / ekf alone (throughput) | {wall[ek] / wall[pk]:.3f} | {cpu[ek] / cpu[pk]:.3f} | "
+        "~0.7-0.8 (so that the logged pipeline can reach 0.5) |",
+        f"| ekf [c] in 1 s windows / one chunk, 100 Hz (throughput) | {wall[ok] / wall[wk]:.3f} | "
+        f"{cpu[ok] / cpu[wk]:.3f} | >= 0.70 |",
+        "",
+        RT_END,
+    ]
     return "\n".join(L) + "\n"
 
 
 DEFAULT = {}  # the stage logger's defaults
-PAPER_VARIANTS = {"no log": None, "log (defaults)": DEFAULT, "log, numpy filler": {"filler": "numpy"},
-                  "log, no worker thread": {"background": False}, "log, zstd level -5": {"level": -5},
-                  "log, zstd level 1": {"level": 1}, "log, lz4": {"compression": "lz4"},
-                  "log, chunks of 4 MiB": {"chunk_size": 4 << 20}}
-HOUR_VARIANTS = {"no log": None, "log (defaults)": DEFAULT, "log, numpy filler": {"filler": "numpy"},
-                 "log, no worker thread": {"background": False}}
+PAPER_VARIANTS = {
+    "no log": None,
+    "log (defaults)": DEFAULT,
+    "log, numpy filler": {"filler": "numpy"},
+    "log, no worker thread": {"background": False},
+    "log, zstd level -5": {"level": -5},
+    "log, zstd level 1": {"level": 1},
+    "log, lz4": {"compression": "lz4"},
+    "log, chunks of 4 MiB": {"chunk_size": 4 << 20},
+}
+HOUR_VARIANTS = {
+    "no log": None,
+    "log (defaults)": DEFAULT,
+    "log, numpy filler": {"filler": "numpy"},
+    "log, no worker thread": {"background": False},
+}
 
 
-SUMMARY_CHANNELS = ("gyro", "accel", "mag", "reference", "reference_tf", "movement", "heading", "attitude",
-                    "attitude_tf", "innovation", "gain")
+SUMMARY_CHANNELS = (
+    "gyro",
+    "accel",
+    "mag",
+    "reference",
+    "reference_tf",
+    "movement",
+    "heading",
+    "attitude",
+    "attitude_tf",
+    "innovation",
+    "gain",
+)
 
 
 def main(argv: list[str] | None = None) -> None:
@@ -335,8 +378,11 @@ def main(argv: list[str] | None = None) -> None:
     ap.add_argument("--hour-rounds", type=int, default=3)
     ap.add_argument("--hours", type=float, default=1.0)
     ap.add_argument("--quick", action="store_true")
-    ap.add_argument("--no-log-only", action="store_true",
-                    help="only the runtime's own cost without a log (section 7b); section 7 is left as it is")
+    ap.add_argument(
+        "--no-log-only",
+        action="store_true",
+        help="only the runtime's own cost without a log (section 7b); section 7 is left as it is",
+    )
     ap.add_argument("--profile", action="store_true", help="cProfile of both threads for one logged run, no table")
     args = ap.parse_args(argv)
     sys.path.insert(0, str(ROOT))
@@ -351,8 +397,8 @@ def main(argv: list[str] | None = None) -> None:
         md = Path(args.md)
         text = md.read_text() if md.exists() else ""
         if RT_START in text and RT_END in text:
-            text = text[:text.index(RT_START)] + section.rstrip("\n") + text[text.index(RT_END) + len(RT_END):]
-        elif END in text:   # right after section 7
+            text = text[: text.index(RT_START)] + section.rstrip("\n") + text[text.index(RT_END) + len(RT_END) :]
+        elif END in text:  # right after section 7
             i = text.index(END) + len(END)
             text = text[:i] + "\n\n" + section.rstrip("\n") + text[i:]
         else:
@@ -389,81 +435,111 @@ def main(argv: list[str] | None = None) -> None:
     finished = _dt.datetime.now(_dt.UTC)
 
     m = speed.machine()
-    L = [START, "## 7. Logging overhead (benchmarks/log_speed.py)", "",
-         f"Written by `benchmarks/log_speed.py` (command: `{command}`), {started:%Y-%m-%d %H:%M} to "
-         f"{finished:%H:%M} UTC. Machine: {m['cpu']}, nproc {m['nproc']} (shared with other work), Python "
-         f"{m['python']}, numpy {m['numpy']}, niceness {os.nice(0)}. Load (`uptime`): before `{load_before}`; after paper_test1 "
-         f"`{load_mid}`; after `{load_after}`.", "",
-         f"Stage logger defaults: ros2msg/CDR messages, zstd level {writer.DEFAULT_ZSTD_LEVEL}, chunks of "
-         f"{writer.DEFAULT_CHUNK_SIZE // 1024} KiB, worker thread {'on' if writer.DEFAULT_BACKGROUND else 'off'}, "
-         f"Foxglove transforms at {writer.DEFAULT_TRANSFORM_RATE:g} Hz, chunk filler "
-         f"{'C core' if log_chunk.c_available() else 'numpy (the C core did not load)'}. Times are medians of "
-         "interleaved rounds. *CPU* is the process's CPU time (all threads); *nodes' thread* the CPU time of "
-         "the thread that runs the graph, which the run waits for (the worker's share overlaps it on the "
-         "second core); *log main* the part of it spent in the logger's `log` (staging, time conversion, "
-         "chunk layout, and the chunk's bytes too without the worker or with the numpy filler); *worker* "
-         "the worker thread's CPU time (fill, compress, CRC, write). On a loaded machine the wall ratio "
-         "moves most: two threads wait for two cores that other jobs also want.", ""]
+    L = [
+        START,
+        "## 7. Logging overhead (benchmarks/log_speed.py)",
+        "",
+        f"Written by `benchmarks/log_speed.py` (command: `{command}`), {started:%Y-%m-%d %H:%M} to "
+        f"{finished:%H:%M} UTC. Machine: {m['cpu']}, nproc {m['nproc']} (shared with other work), Python "
+        f"{m['python']}, numpy {m['numpy']}, niceness {os.nice(0)}. Load (`uptime`): before `{load_before}`; after paper_test1 "
+        f"`{load_mid}`; after `{load_after}`.",
+        "",
+        f"Stage logger defaults: ros2msg/CDR messages, zstd level {writer.DEFAULT_ZSTD_LEVEL}, chunks of "
+        f"{writer.DEFAULT_CHUNK_SIZE // 1024} KiB, worker thread {'on' if writer.DEFAULT_BACKGROUND else 'off'}, "
+        f"Foxglove transforms at {writer.DEFAULT_TRANSFORM_RATE:g} Hz, chunk filler "
+        f"{'C core' if log_chunk.c_available() else 'numpy (the C core did not load)'}. Times are medians of "
+        "interleaved rounds. *CPU* is the process's CPU time (all threads); *nodes' thread* the CPU time of "
+        "the thread that runs the graph, which the run waits for (the worker's share overlaps it on the "
+        "second core); *log main* the part of it spent in the logger's `log` (staging, time conversion, "
+        "chunk layout, and the chunk's bytes too without the worker or with the numpy filler); *worker* "
+        "the worker thread's CPU time (fill, compress, CRC, write). On a loaded machine the wall ratio "
+        "moves most: two threads wait for two cores that other jobs also want.",
+        "",
+    ]
 
     def table(res, base="no log"):
         b = res[base]
-        rows = ["| run | wall s | wall ratio | CPU s | CPU ratio | nodes' thread s | ratio | log main s | "
-                "worker s | log MB | rounds |", "|---|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|"]
+        rows = [
+            "| run | wall s | wall ratio | CPU s | CPU ratio | nodes' thread s | ratio | log main s | "
+            "worker s | log MB | rounds |",
+            "|---|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|",
+        ]
         for name, r in res.items():
-            rows.append(f"| {name} | {r['wall']:.2f} | {r['wall'] / b['wall']:.2f} | {r['cpu']:.2f} | "
-                        f"{r['cpu'] / b['cpu']:.2f} | {r['main']:.2f} | {r['main'] / b['main']:.2f} | "
-                        f"{r['log_main']:.2f} | {r['worker']:.2f} | {r['mb']:.1f} | {r['rounds']} |")
+            rows.append(
+                f"| {name} | {r['wall']:.2f} | {r['wall'] / b['wall']:.2f} | {r['cpu']:.2f} | "
+                f"{r['cpu'] / b['cpu']:.2f} | {r['main']:.2f} | {r['main'] / b['main']:.2f} | "
+                f"{r['log_main']:.2f} | {r['worker']:.2f} | {r['mb']:.1f} | {r['rounds']} |"
+            )
         return rows
 
     L += ["### paper_test1, C backend (580 s of simulated data, 29,000 IMU samples, every port logged)", ""]
     L += table(paper_res) + [""]
     L += [f"### {args.hours:g} h at 286 Hz ({n:,} samples), broad -> tilt_heading -> ekf [c], 1 s windows", ""]
     L += table(hour_res) + [""]
-    L += [f"Codecs on {len(sample)} chunks of that log ({sum(map(len, sample)) / 1e6:.1f} MB uncompressed; the "
-          f"whole log: {raw_mb:,.0f} MB of chunk records, {raw_mb * 1e6 / n:,.0f} bytes per sample over its "
-          f"{len(SUMMARY_CHANNELS)} channels, {packed_mb:,.0f} MB compressed), one call per chunk, CPU time, "
-          "best of 3:", "", "| codec | MB/s | compressed / raw |", "|---|---:|---:|"]
-    L += [f"| {name} | {rate:,.0f} | {ratio:.3f} |" if ratio else f"| {name} | {rate:,.0f} | - |"
-          for name, rate, ratio in codecs] + [""]
+    L += [
+        f"Codecs on {len(sample)} chunks of that log ({sum(map(len, sample)) / 1e6:.1f} MB uncompressed; the "
+        f"whole log: {raw_mb:,.0f} MB of chunk records, {raw_mb * 1e6 / n:,.0f} bytes per sample over its "
+        f"{len(SUMMARY_CHANNELS)} channels, {packed_mb:,.0f} MB compressed), one call per chunk, CPU time, "
+        "best of 3:",
+        "",
+        "| codec | MB/s | compressed / raw |",
+        "|---|---:|---:|",
+    ]
+    L += [
+        f"| {name} | {rate:,.0f} | {ratio:.3f} |" if ratio else f"| {name} | {rate:,.0f} | - |"
+        for name, rate, ratio in codecs
+    ] + [""]
     logged = hour_res["log (defaults)"]
     alone = samples / ekf_s
-    rows = [("ekf [c] alone, one chunk", alone),
-            ("whole pipeline, no log, 1 s windows", samples / hour_res["no log"]["wall"]),
-            ("whole pipeline -> MCAP, 1 s windows", samples / logged["wall"]),
-            ("whole pipeline -> MCAP, 60 s windows", samples / windows["60 s windows, log"]["wall"])]
-    L += ["### Whole pipeline against the ekf alone (same samples)", "",
-          "| run | samples/s | ratio to ekf alone |", "|---|---:|---:|"]
+    rows = [
+        ("ekf [c] alone, one chunk", alone),
+        ("whole pipeline, no log, 1 s windows", samples / hour_res["no log"]["wall"]),
+        ("whole pipeline -> MCAP, 1 s windows", samples / logged["wall"]),
+        ("whole pipeline -> MCAP, 60 s windows", samples / windows["60 s windows, log"]["wall"]),
+    ]
+    L += [
+        "### Whole pipeline against the ekf alone (same samples)",
+        "",
+        "| run | samples/s | ratio to ekf alone |",
+        "|---|---:|---:|",
+    ]
     L += [f"| {name} | {v:,.0f} | {v / alone:.3f} |" for name, v in rows] + [""]
     pr, hr = paper_res["log (defaults)"], hour_res["log (defaults)"]
     pn, hn = paper_res["no log"], hour_res["no log"]
     L += ["### Targets", "", "| target | measured | required | met |", "|---|---:|---:|:--:|"]
     for label, value, need, le in (
-            ("paper_test1: logged / unlogged wall", pr["wall"] / pn["wall"], 1.2, True),
-            ("paper_test1: logged / unlogged nodes' thread CPU", pr["main"] / pn["main"], 1.2, True),
-            ("paper_test1: logged / unlogged CPU, all threads", pr["cpu"] / pn["cpu"], 1.2, True),
-            (f"{args.hours:g} h at 286 Hz: logged / unlogged wall", hr["wall"] / hn["wall"], 1.2, True),
-            (f"{args.hours:g} h at 286 Hz: logged / unlogged nodes' thread CPU", hr["main"] / hn["main"], 1.2, True),
-            (f"{args.hours:g} h at 286 Hz: logged / unlogged CPU, all threads", hr["cpu"] / hn["cpu"], 1.2, True),
-            ("pipeline -> MCAP (1 s windows) / ekf alone", rows[2][1] / alone, 0.5, False),
-            ("pipeline -> MCAP (60 s windows) / ekf alone", rows[3][1] / alone, 0.5, False)):
+        ("paper_test1: logged / unlogged wall", pr["wall"] / pn["wall"], 1.2, True),
+        ("paper_test1: logged / unlogged nodes' thread CPU", pr["main"] / pn["main"], 1.2, True),
+        ("paper_test1: logged / unlogged CPU, all threads", pr["cpu"] / pn["cpu"], 1.2, True),
+        (f"{args.hours:g} h at 286 Hz: logged / unlogged wall", hr["wall"] / hn["wall"], 1.2, True),
+        (f"{args.hours:g} h at 286 Hz: logged / unlogged nodes' thread CPU", hr["main"] / hn["main"], 1.2, True),
+        (f"{args.hours:g} h at 286 Hz: logged / unlogged CPU, all threads", hr["cpu"] / hn["cpu"], 1.2, True),
+        ("pipeline -> MCAP (1 s windows) / ekf alone", rows[2][1] / alone, 0.5, False),
+        ("pipeline -> MCAP (60 s windows) / ekf alone", rows[3][1] / alone, 0.5, False),
+    ):
         ok = value <= need if le else value >= need
         L.append(f"| {label} | {value:.2f} | {'<=' if le else '>='} {need} | {'yes' if ok else 'NO'} |")
     rate = {name: r for name, r, _ in codecs}
     zstd_s = raw_mb / rate[f"zstd level {writer.DEFAULT_ZSTD_LEVEL}"]
     crc_s = raw_mb / rate["CRC-32 (zlib)"]
-    L += ["", f"Where the hour's logging time goes: {raw_mb:,.0f} MB of records, at this run's codec rates, cost "
-          f"{zstd_s:.2f} s of zstd and {crc_s:.2f} s of CRC-32 alone, {(zstd_s + crc_s) / hn['cpu']:.0%} of the "
-          f"unlogged run's {hn['cpu']:.2f} s of CPU, before a byte is filled or written; the worker took "
-          f"{hr['worker']:.2f} s in all, the nodes' thread {hr['log_main']:.2f} s in `log` and "
-          f"{hr['main'] - hn['main'] - hr['log_main']:.2f} s more outside it than without a log (its other work "
-          "slowed by the log's: caches, memory traffic, the GIL's hand-overs). The whole pipeline without a log "
-          f"runs at {rows[1][1] / alone:.2f} of the ekf alone: the rest of that target is the runtime's per-window "
-          "cost, not the log's.", "", END]
+    L += [
+        "",
+        f"Where the hour's logging time goes: {raw_mb:,.0f} MB of records, at this run's codec rates, cost "
+        f"{zstd_s:.2f} s of zstd and {crc_s:.2f} s of CRC-32 alone, {(zstd_s + crc_s) / hn['cpu']:.0%} of the "
+        f"unlogged run's {hn['cpu']:.2f} s of CPU, before a byte is filled or written; the worker took "
+        f"{hr['worker']:.2f} s in all, the nodes' thread {hr['log_main']:.2f} s in `log` and "
+        f"{hr['main'] - hn['main'] - hr['log_main']:.2f} s more outside it than without a log (its other work "
+        "slowed by the log's: caches, memory traffic, the GIL's hand-overs). The whole pipeline without a log "
+        f"runs at {rows[1][1] / alone:.2f} of the ekf alone: the rest of that target is the runtime's per-window "
+        "cost, not the log's.",
+        "",
+        END,
+    ]
     section = "\n".join(L) + "\n"
     md = Path(args.md)
     text = md.read_text() if md.exists() else ""
     if START in text and END in text:
-        text = text[:text.index(START)] + section.rstrip("\n") + text[text.index(END) + len(END):]
+        text = text[: text.index(START)] + section.rstrip("\n") + text[text.index(END) + len(END) :]
     else:
         text = text.rstrip("\n") + "\n\n" + section
     md.write_text(text)

@@ -129,6 +129,7 @@ def kitti_members() -> list[str]:
 @functools.lru_cache(maxsize=2)
 def _broad_trial(name: str):
     import broad_quaternion as bq
+
     path = next(p for p in (DATA / "broad").iterdir() if p.stem == name)
     return bq.load_trial(path)
 
@@ -136,6 +137,7 @@ def _broad_trial(name: str):
 @functools.lru_cache(maxsize=1)
 def _sim():
     from tests.estimators.quaternion_sim import simulate
+
     return simulate(magnet_window=(14.0, 19.0))
 
 
@@ -143,16 +145,19 @@ def _classes():
     from fusionkit.estimators.bplpo_node import Bplpo
     from fusionkit.estimators.mekf import Mekf
     from fusionkit_peers.estimators import VqfEstimator
+
     return {"mekf": (Mekf, {}), "bplpo_quaternion": (Bplpo, {"model": "quaternion"}), "vqf": (VqfEstimator, {})}
 
 
 def score_broad(name: str, est: str, point: dict) -> dict:
     """(total, heading, inclination) RMSE, deg, of one estimator at one grid point on one member."""
     import broad_quaternion as bq
+
     cls, base = _classes()[est]
     t0 = time.process_time()
     if name == SIM_NAME:
         from tests.estimators.quaternion_sim import DECL, SETTLED, errors_deg, run
+
         sim = _sim()
         params = {p.name: p.default for p in cls.params} | base | point
         if est != "vqf":
@@ -174,8 +179,13 @@ def score_broad(name: str, est: str, point: dict) -> dict:
 def _kitti_streams(name: str, seed: int, accel_bias: bool = True):
     from fusionkit.node import NodeContext
     from fusionkit.sources.kitti import KittiOxtsSource
+
     params = {p.name: p.default for p in KittiOxtsSource.params} | {
-        "path": str(DATA / "kitti" / name), "inject_errors": True, "gps_rate": 1.0, "seed": seed}
+        "path": str(DATA / "kitti" / name),
+        "inject_errors": True,
+        "gps_rate": 1.0,
+        "seed": seed,
+    }
     if not accel_bias:
         params["accel_turn_on_bias"] = 0.0
     src = KittiOxtsSource(params, NodeContext("car"))
@@ -187,6 +197,7 @@ def score_kitti(name: str, est: str, point: dict, seed: int) -> dict:
     from fusionkit.math.rotations import quat_to_euler
     from fusionkit.node import NodeContext
     from tests.estimators.quaternion_sim import errors_deg
+
     # "mekf_no_accel_bias": mekf on the same drive and seed without the accelerometer's turn-on bias
     # (every other error and the GPS noise drawn alike): what the unestimated bias costs
     cls, base = _classes()[est.replace("_no_accel_bias", "")]
@@ -206,6 +217,7 @@ def score_kitti(name: str, est: str, point: dict, seed: int) -> dict:
         if len(out["attitude"]):
             outs.append(out["attitude"])
     from fusionkit.records import Chunk
+
     att = Chunk.concat(outs)
     ref = st["reference"]
     idx = np.searchsorted(ref.t, att.t)
@@ -218,10 +230,14 @@ def score_kitti(name: str, est: str, point: dict, seed: int) -> dict:
     for tag, sel in (("all", att.t >= 0.0), ("60", att.t > 60.0)):
         if sel.sum() < 10:
             continue
-        res[tag] = {"heading_rmse": float(np.sqrt(np.mean(hd[sel] ** 2))),
-                    "incl_rmse": float(np.sqrt(np.mean(inc[sel] ** 2))),
-                    "roll_mean": float(e[sel, 0].mean()), "roll_sd": float(e[sel, 0].std()),
-                    "pitch_mean": float(e[sel, 1].mean()), "pitch_sd": float(e[sel, 1].std())}
+        res[tag] = {
+            "heading_rmse": float(np.sqrt(np.mean(hd[sel] ** 2))),
+            "incl_rmse": float(np.sqrt(np.mean(inc[sel] ** 2))),
+            "roll_mean": float(e[sel, 0].mean()),
+            "roll_sd": float(e[sel, 0].std()),
+            "pitch_mean": float(e[sel, 1].mean()),
+            "pitch_sd": float(e[sel, 1].std()),
+        }
     return res
 
 
@@ -273,9 +289,15 @@ def run_all(pool: str, tasks: list[tuple], cache: Cache, workers: int) -> None:
             cache.put(res, *args[1:])
             if i % 20 == 19 or i + 1 == len(todo):
                 cache.save()
-            print(f"  [{i + 1}/{len(todo)}] {args[1]} {args[2]} {key_of(args[3])} seed {args[4]}: "
-                  + (f"{res['total']:.2f}" if pool == "broad" else
-                     (f"{kitti_score(res):.2f}" if "60" in res else "(short)")), flush=True)
+            print(
+                f"  [{i + 1}/{len(todo)}] {args[1]} {args[2]} {key_of(args[3])} seed {args[4]}: "
+                + (
+                    f"{res['total']:.2f}"
+                    if pool == "broad"
+                    else (f"{kitti_score(res):.2f}" if "60" in res else "(short)")
+                ),
+                flush=True,
+            )
 
 
 def loo(members: list[str], points: list[dict], score) -> dict:
@@ -295,7 +317,10 @@ def machine() -> str:
     try:
         for line in subprocess.run(["lscpu"], capture_output=True, text=True).stdout.splitlines():
             if line.startswith("Model name"):
-                return line.split(":", 1)[1].strip() + f", {subprocess.run(['nproc'], capture_output=True, text=True).stdout.strip()} cores"
+                return (
+                    line.split(":", 1)[1].strip()
+                    + f", {subprocess.run(['nproc'], capture_output=True, text=True).stdout.strip()} cores"
+                )
     except OSError:
         pass
     return platform.processor() or "unknown"
@@ -345,10 +370,14 @@ def broad_report(args, cache: Cache, members, points, started) -> list[str]:
         "|---|---|---|---|---|---|",
     ]
     for m, rm, rb, rv, p in rows:
-        lines.append(f"| {m} | {fmt3(rm)} | {fmt3(rb)} | {fmt3(rv)} | {rm['total'] - rv['total']:+.2f} | `{key_of(p)}` |")
+        lines.append(
+            f"| {m} | {fmt3(rm)} | {fmt3(rb)} | {fmt3(rv)} | {rm['total'] - rv['total']:+.2f} | `{key_of(p)}` |"
+        )
     mm, mb, mv = mean3(agg["mekf"], real), mean3(agg["bplpo_quaternion"], real), mean3(agg["vqf"], real)
-    lines.append(f"| **mean of the {len(real)} BROAD trials** | **{fmt3(mm)}** | **{fmt3(mb)}** | **{fmt3(mv)}** | "
-                 f"{mm['total'] - mv['total']:+.2f} | |")
+    lines.append(
+        f"| **mean of the {len(real)} BROAD trials** | **{fmt3(mm)}** | **{fmt3(mb)}** | **{fmt3(mv)}** | "
+        f"{mm['total'] - mv['total']:+.2f} | |"
+    )
     worst = max(rows[i][1]["total"] - rows[i][3]["total"] for i in real)
     lines += [
         "",
@@ -370,35 +399,59 @@ def broad_report(args, cache: Cache, members, points, started) -> list[str]:
     for m, r in zip(members, ins):
         lines.append(f"| {m} | {fmt3(r)} | {fmt3(vqf[m])} |")
     lines.append(f"| **mean of the {len(real)} BROAD trials** | **{fmt3(mean3(ins, real))}** | **{fmt3(mv)}** |")
+
     def broad_mean(p, k):
         return float(np.mean([get(m, "mekf", p)[k] for m in members if m != SIM_NAME]))
 
     grid = GRIDS["broad"]
-    lines += ["", f"## The grid ({len(points)} points; mekf, in sample)", "",
-              "Values: " + "; ".join(f"`{k}` {', '.join(f'{v:g}' for v in vals)}" for k, vals in grid.items()) + ".",
-              "", "Each value's best point (the lowest BROAD mean total with that value held), mean over the 9 BROAD "
-              "trials, deg:", "",
-              "| parameter = value | best BROAD mean total / inclination | simulation total |", "|---|---|---|"]
+    lines += [
+        "",
+        f"## The grid ({len(points)} points; mekf, in sample)",
+        "",
+        "Values: " + "; ".join(f"`{k}` {', '.join(f'{v:g}' for v in vals)}" for k, vals in grid.items()) + ".",
+        "",
+        "Each value's best point (the lowest BROAD mean total with that value held), mean over the 9 BROAD "
+        "trials, deg:",
+        "",
+        "| parameter = value | best BROAD mean total / inclination | simulation total |",
+        "|---|---|---|",
+    ]
     for k, vals in grid.items():
         if len(vals) < 2:
             continue
         for v in vals:
             best = min((p for p in points if p[k] == v), key=lambda p: broad_mean(p, "total"))
-            lines.append(f"| `{k}={v:g}` | {broad_mean(best, 'total'):.2f} / {broad_mean(best, 'inclination'):.3f} | "
-                         f"{get(SIM_NAME, 'mekf', best)['total']:.2f} |")
-    lines += ["", "The ten best points (BROAD mean total):", "",
-              "| point | BROAD mean total / inclination | simulation total |", "|---|---|---|"]
+            lines.append(
+                f"| `{k}={v:g}` | {broad_mean(best, 'total'):.2f} / {broad_mean(best, 'inclination'):.3f} | "
+                f"{get(SIM_NAME, 'mekf', best)['total']:.2f} |"
+            )
+    lines += [
+        "",
+        "The ten best points (BROAD mean total):",
+        "",
+        "| point | BROAD mean total / inclination | simulation total |",
+        "|---|---|---|",
+    ]
     for p in sorted(points, key=lambda p: broad_mean(p, "total"))[:10]:
-        lines.append(f"| `{key_of(p)}` | {broad_mean(p, 'total'):.3f} / {broad_mean(p, 'inclination'):.3f} | "
-                     f"{get(SIM_NAME, 'mekf', p)['total']:.2f} |")
+        lines.append(
+            f"| `{key_of(p)}` | {broad_mean(p, 'total'):.3f} / {broad_mean(p, 'inclination'):.3f} | "
+            f"{get(SIM_NAME, 'mekf', p)['total']:.2f} |"
+        )
     best_inc = min(points, key=lambda p: broad_mean(p, "inclination"))
-    lines += ["", f"Lowest BROAD mean inclination of any grid point (in sample): {broad_mean(best_inc, 'inclination'):.3f} "
-              f"at `{key_of(best_inc)}` (total {broad_mean(best_inc, 'total'):.2f}); vqf "
-              f"{float(np.mean([vqf[m]['inclination'] for m in members if m != SIM_NAME])):.3f}."]
+    lines += [
+        "",
+        f"Lowest BROAD mean inclination of any grid point (in sample): {broad_mean(best_inc, 'inclination'):.3f} "
+        f"at `{key_of(best_inc)}` (total {broad_mean(best_inc, 'total'):.2f}); vqf "
+        f"{float(np.mean([vqf[m]['inclination'] for m in members if m != SIM_NAME])):.3f}.",
+    ]
     cpu = {e: sum(r["cpu_s"] for r in agg[e]) for e in agg}
-    lines += ["", "CPU time of the out-of-sample runs (s): " + ", ".join(f"{e} {v:.0f}" for e, v in cpu.items()),
-              "", "Every parameter not in the grid is at its default (fusionkit/estimators/_quaternion_common.py, "
-              "each with its physical argument in the Param doc)."]
+    lines += [
+        "",
+        "CPU time of the out-of-sample runs (s): " + ", ".join(f"{e} {v:.0f}" for e, v in cpu.items()),
+        "",
+        "Every parameter not in the grid is at its default (fusionkit/estimators/_quaternion_common.py, "
+        "each with its physical argument in the Param doc).",
+    ]
     return lines
 
 
@@ -460,20 +513,29 @@ def kitti_report(args, cache: Cache, members, points, started) -> list[str]:
             agg["mekf"].append(a)
             agg["bplpo_quaternion"].append(b)
             agg["mekf_no_accel_bias"].append(c)
-        lines.append(f"| {m.replace('_oxts', '')} | {'60 s:' if tag == '60' else 'whole'} | {a['heading_rmse']:.2f} | "
-                     f"{a['roll_mean']:+.2f} / {a['roll_sd']:.2f} | {a['pitch_mean']:+.2f} / {a['pitch_sd']:.2f} | "
-                     f"{b['heading_rmse']:.2f} | {b['roll_sd']:.2f} / {b['pitch_sd']:.2f} | `{key_of(p)}` | "
-                     f"{c['heading_rmse']:.2f} | {c['roll_sd']:.2f} / {c['pitch_sd']:.2f} |")
+        lines.append(
+            f"| {m.replace('_oxts', '')} | {'60 s:' if tag == '60' else 'whole'} | {a['heading_rmse']:.2f} | "
+            f"{a['roll_mean']:+.2f} / {a['roll_sd']:.2f} | {a['pitch_mean']:+.2f} / {a['pitch_sd']:.2f} | "
+            f"{b['heading_rmse']:.2f} | {b['roll_sd']:.2f} / {b['pitch_sd']:.2f} | `{key_of(p)}` | "
+            f"{c['heading_rmse']:.2f} | {c['roll_sd']:.2f} / {c['pitch_sd']:.2f} |"
+        )
     for e in agg:
         agg[e] = {k: float(np.mean([r[k] for r in agg[e]])) for k in agg[e][0]}
     a, b, c = agg["mekf"], agg["bplpo_quaternion"], agg["mekf_no_accel_bias"]
-    lines.append(f"| **mean of the {len(scored)} scored drives** | 60 s: | **{a['heading_rmse']:.2f}** | "
-                 f"{a['roll_mean']:+.2f} / **{a['roll_sd']:.2f}** | {a['pitch_mean']:+.2f} / **{a['pitch_sd']:.2f}** | "
-                 f"**{b['heading_rmse']:.2f}** | **{b['roll_sd']:.2f} / {b['pitch_sd']:.2f}** | | "
-                 f"{c['heading_rmse']:.2f} | {c['roll_sd']:.2f} / {c['pitch_sd']:.2f} |")
+    lines.append(
+        f"| **mean of the {len(scored)} scored drives** | 60 s: | **{a['heading_rmse']:.2f}** | "
+        f"{a['roll_mean']:+.2f} / **{a['roll_sd']:.2f}** | {a['pitch_mean']:+.2f} / **{a['pitch_sd']:.2f}** | "
+        f"**{b['heading_rmse']:.2f}** | **{b['roll_sd']:.2f} / {b['pitch_sd']:.2f}** | | "
+        f"{c['heading_rmse']:.2f} | {c['roll_sd']:.2f} / {c['pitch_sd']:.2f} |"
+    )
     worst_h = max(float(np.mean([r["60"]["heading_rmse"] for r in runs(m, "mekf", chosen[m])])) for m in scored)
-    worst_sd = max(max(float(np.mean([r["60"]["roll_sd"] for r in runs(m, "mekf", chosen[m])])),
-                       float(np.mean([r["60"]["pitch_sd"] for r in runs(m, "mekf", chosen[m])]))) for m in scored)
+    worst_sd = max(
+        max(
+            float(np.mean([r["60"]["roll_sd"] for r in runs(m, "mekf", chosen[m])])),
+            float(np.mean([r["60"]["pitch_sd"] for r in runs(m, "mekf", chosen[m])])),
+        )
+        for m in scored
+    )
     lines += [
         "",
         f"Targets (out of sample, mekf, on every scored drive): heading RMSE <= 2 deg: "
@@ -486,7 +548,8 @@ def kitti_report(args, cache: Cache, members, points, started) -> list[str]:
         f"heading RMSE of {np.mean([np.mean([r['60']['heading_rmse'] for r in runs(m, 'mekf', everywhere)]) for m in scored]):.2f} deg "
         "(mekf). The grid (mean over scored drives and seeds of heading RMSE + roll SD + pitch SD, deg):",
         "",
-        "| point | score |", "|---|---|",
+        "| point | score |",
+        "|---|---|",
     ]
     for p in points:
         lines.append(f"| `{key_of(p)}` | {np.mean([score(m, p) for m in scored]):.2f} |")
@@ -519,19 +582,25 @@ def main(argv=None) -> int:
             chosen = loo(members, points, lambda m, p: cache.get(m, "mekf", p, 0)["total"])
             tasks = [("broad", m, "bplpo_quaternion", chosen[m], 0) for m in members]
         else:
+
             def sc(m, p):
                 return float(np.mean([kitti_score(cache.get(m, "mekf", p, s)) for s in KITTI_SEEDS]))
+
             scored = [m for m in members if "60" in cache.get(m, "mekf", points[0], KITTI_SEEDS[0])]
             chosen = loo(scored, points, sc)
             everywhere = min(points, key=lambda p: np.mean([sc(m, p) for m in scored]))
-            tasks = [("kitti", m, est, chosen.get(m, everywhere), s) for m in members for s in KITTI_SEEDS
-                     for est in ("bplpo_quaternion", "mekf_no_accel_bias")]
+            tasks = [
+                ("kitti", m, est, chosen.get(m, everywhere), s)
+                for m in members
+                for s in KITTI_SEEDS
+                for est in ("bplpo_quaternion", "mekf_no_accel_bias")
+            ]
         run_all(args.pool, tasks, cache, args.workers)
     if args.pool == "broad":
         md = ROOT / "benchmarks" / "broad_quaternion.md"
         # the hand-written notes below the marker stay
         old = md.read_text() if md.exists() else ""
-        notes = old[old.index(NOTES_MARKER):] if NOTES_MARKER in old else NOTES_MARKER + "\n"
+        notes = old[old.index(NOTES_MARKER) :] if NOTES_MARKER in old else NOTES_MARKER + "\n"
         md.write_text("\n".join(broad_report(args, cache, members, points, started)) + "\n\n" + notes)
     else:
         md = ROOT / "benchmarks" / "accuracy.md"
@@ -539,7 +608,7 @@ def main(argv=None) -> int:
         text = md.read_text() if md.exists() else ""
         b, e = "<!-- loo_sweep kitti: begin", "<!-- loo_sweep kitti: end -->"
         if b in text and e in text:
-            text = text[:text.index(b)] + section + text[text.index(e) + len(e):]
+            text = text[: text.index(b)] + section + text[text.index(e) + len(e) :]
         else:
             text = text.rstrip("\n") + "\n\n" + section + "\n"
         md.write_text(text)

@@ -54,12 +54,17 @@ def child_peak(cmd: list[str]) -> tuple[int, float]:
 
     with tempfile.NamedTemporaryFile("r", suffix=".hwm") as hwm:
         t0 = time.perf_counter()
-        proc = subprocess.run([cmd[0], "-c", _HWM, *cmd[1:]], stdout=subprocess.DEVNULL, stderr=subprocess.PIPE,
-                              env={**os.environ, "FK_HWM_FILE": hwm.name})
+        proc = subprocess.run(
+            [cmd[0], "-c", _HWM, *cmd[1:]],
+            stdout=subprocess.DEVNULL,
+            stderr=subprocess.PIPE,
+            env={**os.environ, "FK_HWM_FILE": hwm.name},
+        )
         wall = time.perf_counter() - t0
         if proc.returncode != 0:
             raise RuntimeError(f"{' '.join(cmd)} failed:\n{proc.stderr.decode()[-2000:]}")
         return int(hwm.read()), wall
+
 
 G0 = 9.80665
 BLOCK = 1 << 18
@@ -72,8 +77,10 @@ def write_broad(path: Path, hours: float, rate: float = 286.0) -> int:
     n = int(round(hours * 3600.0 * rate))
     rng = np.random.default_rng(1)
     with h5py.File(path, "w") as f:
-        ds = {name: f.create_dataset(name, (n, w), dtype="f8", chunks=(min(BLOCK, n), w))
-              for name, w in (("imu_gyr", 3), ("imu_acc", 3), ("imu_mag", 3), ("opt_quat", 4))}
+        ds = {
+            name: f.create_dataset(name, (n, w), dtype="f8", chunks=(min(BLOCK, n), w))
+            for name, w in (("imu_gyr", 3), ("imu_acc", 3), ("imu_mag", 3), ("opt_quat", 4))
+        }
         mv = f.create_dataset("movement", (n, 1), dtype="u1", chunks=(min(BLOCK, n), 1))
         f.attrs["sampling_rate"] = rate
         for a in range(0, n, BLOCK):
@@ -121,19 +128,27 @@ def write_csv(path: Path, hours: float, rate: float = 286.0) -> int:
             t = np.arange(a, b) / rate
             moving = (t > 30.0)[:, None]
             w = np.column_stack([0.2 * np.sin(0.05 * t), 0.15 * np.cos(0.07 * t), 0.3 * np.sin(0.01 * t)]) * moving
-            rows = np.column_stack([t, w + 0.003 * rng.normal(size=(b - a, 3)),
-                                    np.array([0.0, 0.0, G0]) + 0.05 * rng.normal(size=(b - a, 3)),
-                                    np.array([20.0, 0.0, -40.0]) + 0.3 * rng.normal(size=(b - a, 3))])
+            rows = np.column_stack(
+                [
+                    t,
+                    w + 0.003 * rng.normal(size=(b - a, 3)),
+                    np.array([0.0, 0.0, G0]) + 0.05 * rng.normal(size=(b - a, 3)),
+                    np.array([20.0, 0.0, -40.0]) + 0.3 * rng.normal(size=(b - a, 3)),
+                ]
+            )
             np.savetxt(fh, rows, fmt="%.9g", delimiter=",")
     return n
 
 
-ROS2_GRAPH = CSV_GRAPH.replace("memory_csv", "memory_ros2").replace("""    plugin: csv
+ROS2_GRAPH = CSV_GRAPH.replace("memory_csv", "memory_ros2").replace(
+    """    plugin: csv
     params:
       path: {path}
       body_frame: FLU
-      columns: {{t: t, gyro: [gx, gy, gz], accel: [ax, ay, az], mag: [mx, my, mz]}}""", """    plugin: ros2
-    params: {{path: {path}}}""")
+      columns: {{t: t, gyro: [gx, gy, gz], accel: [ax, ay, az], mag: [mx, my, mz]}}""",
+    """    plugin: ros2
+    params: {{path: {path}}}""",
+)
 
 KITTI_GRAPH = """
 name: memory_kitti
@@ -187,8 +202,11 @@ def write_mcap(tmp: Path, hours: float) -> int:
     n = write_broad(h5, hours)
     cfg = tmp / "log_it.yaml"
     cfg.write_text(MEMORY_GRAPH.format(path=h5))
-    subprocess.run([sys.executable, "-m", "fusionkit", "run", str(cfg), "-q", "-o", str(tmp / "long.mcap")],
-                   check=True, stdout=subprocess.DEVNULL)
+    subprocess.run(
+        [sys.executable, "-m", "fusionkit", "run", str(cfg), "-q", "-o", str(tmp / "long.mcap")],
+        check=True,
+        stdout=subprocess.DEVNULL,
+    )
     h5.unlink()
     return n
 
@@ -198,8 +216,12 @@ def _signal(a: int, b: int, rate: float, rng) -> tuple[np.ndarray, ...]:
     t = np.arange(a, b) / rate
     moving = (t > 30.0)[:, None]
     w = np.column_stack([0.2 * np.sin(0.05 * t), 0.15 * np.cos(0.07 * t), 0.3 * np.sin(0.01 * t)]) * moving
-    return (t, w + 0.003 * rng.normal(size=(b - a, 3)), np.array([0.0, 0.0, G0]) + 0.05 * rng.normal(size=(b - a, 3)),
-            np.array([20.0, 0.0, -40.0]) + 0.3 * rng.normal(size=(b - a, 3)))
+    return (
+        t,
+        w + 0.003 * rng.normal(size=(b - a, 3)),
+        np.array([0.0, 0.0, G0]) + 0.05 * rng.normal(size=(b - a, 3)),
+        np.array([20.0, 0.0, -40.0]) + 0.3 * rng.normal(size=(b - a, 3)),
+    )
 
 
 def write_ros2(path: Path, hours: float, rate: float = 286.0) -> int:
@@ -221,14 +243,32 @@ def write_ros2(path: Path, hours: float, rate: float = 286.0) -> int:
             for k in range(len(t)):
                 ns = t0 + round(t[k] * 1e9)
                 head = {"stamp": ros2.ns_to_stamp(ns), "frame_id": "imu"}
-                w.write_message("/imu", imu, {
-                    "header": head, "orientation": {"x": 0, "y": 0, "z": 0, "w": 1},
-                    "orientation_covariance": [-1.0] + [0.0] * 8,
-                    "angular_velocity": dict(zip("xyz", g[k].tolist())), "angular_velocity_covariance": cov,
-                    "linear_acceleration": dict(zip("xyz", f[k].tolist())), "linear_acceleration_covariance": cov},
-                    log_time=ns, publish_time=ns)
-                w.write_message("/mag", mag, {"header": head, "magnetic_field": dict(zip("xyz", (m[k] * 1e-6).tolist())),
-                                              "magnetic_field_covariance": cov}, log_time=ns, publish_time=ns)
+                w.write_message(
+                    "/imu",
+                    imu,
+                    {
+                        "header": head,
+                        "orientation": {"x": 0, "y": 0, "z": 0, "w": 1},
+                        "orientation_covariance": [-1.0] + [0.0] * 8,
+                        "angular_velocity": dict(zip("xyz", g[k].tolist())),
+                        "angular_velocity_covariance": cov,
+                        "linear_acceleration": dict(zip("xyz", f[k].tolist())),
+                        "linear_acceleration_covariance": cov,
+                    },
+                    log_time=ns,
+                    publish_time=ns,
+                )
+                w.write_message(
+                    "/mag",
+                    mag,
+                    {
+                        "header": head,
+                        "magnetic_field": dict(zip("xyz", (m[k] * 1e-6).tolist())),
+                        "magnetic_field_covariance": cov,
+                    },
+                    log_time=ns,
+                    publish_time=ns,
+                )
         w.finish()
     return n
 
@@ -247,10 +287,10 @@ def write_kitti(folder: Path, hours: float, rate: float) -> int:
             for k in range(len(t)):
                 ts.write(f"{(start + dt.timedelta(seconds=float(t[k]))):%Y-%m-%d %H:%M:%S.%f}000\n")
                 row = np.zeros(30)
-                row[6:8] = (5.0, 0.0)        # vn, ve: a car driving north at 5 m/s
-                row[11:14] = f[k]            # ax, ay, az (FLU)
-                row[17:20] = g[k]            # wx, wy, wz
-                row[28] = 4                  # velmode: a velocity fix
+                row[6:8] = (5.0, 0.0)  # vn, ve: a car driving north at 5 m/s
+                row[11:14] = f[k]  # ax, ay, az (FLU)
+                row[17:20] = g[k]  # wx, wy, wz
+                row[28] = 4  # velmode: a velocity fix
                 (folder / "data" / f"{a + k:010d}.txt").write_text(" ".join(f"{x:.9g}" for x in row) + "\n")
     return n
 
@@ -268,8 +308,10 @@ def write_ulog(src: Path, path: Path, hours: float) -> int:
     for d in u.data_list:
         n = len(d.data["timestamp"])
         shift = np.repeat(np.arange(copies, dtype=np.uint64) * np.uint64(span), n)
-        d.data = {k: (np.tile(v, copies) + shift.astype(v.dtype) if k == "timestamp" else np.tile(v, copies))
-                  for k, v in d.data.items()}
+        d.data = {
+            k: (np.tile(v, copies) + shift.astype(v.dtype) if k == "timestamp" else np.tile(v, copies))
+            for k, v in d.data.items()
+        }
     u.write_ulog(str(path))
     return sum(len(d.data["timestamp"]) for d in u.data_list if d.name == "sensor_combined")
 
@@ -279,8 +321,12 @@ def main() -> None:
     ap.add_argument("--hours", type=float, default=10.0)
     ap.add_argument("--tmp", default=None, help="folder for the temporary files (default: the system's)")
     ap.add_argument("--skip-log", action="store_true", help="only the run without a log")
-    ap.add_argument("--format", choices=("broad", "csv", "ros2", "kitti", "ulog", "mcap"), default="broad",
-                    help="the recording's file format")
+    ap.add_argument(
+        "--format",
+        choices=("broad", "csv", "ros2", "kitti", "ulog", "mcap"),
+        default="broad",
+        help="the recording's file format",
+    )
     ap.add_argument("--kitti-rate", type=float, default=100.0, help="OXTS rate of --format kitti, Hz")
     ap.add_argument("--ulog", default=None, help="the PX4 log of --format ulog")
     args = ap.parse_args()
@@ -308,36 +354,58 @@ def main() -> None:
             h5 = tmp / "long.ulg"
             n = write_ulog(Path(args.ulog), h5, args.hours)
         size = sum(f.stat().st_size for f in h5.rglob("*") if f.is_file()) if h5.is_dir() else h5.stat().st_size
-        print(f"wrote {h5} ({n:,} samples, {size / 1e6:.0f} MB) in {time.perf_counter() - t0:.0f} s",
-              flush=True)
+        print(f"wrote {h5} ({n:,} samples, {size / 1e6:.0f} MB) in {time.perf_counter() - t0:.0f} s", flush=True)
         cfg = tmp / "memory.yaml"
-        graphs = {"broad": MEMORY_GRAPH, "csv": CSV_GRAPH, "ros2": ROS2_GRAPH, "kitti": KITTI_GRAPH, "ulog": ULOG_GRAPH,
-                  "mcap": MCAP_GRAPH}
+        graphs = {
+            "broad": MEMORY_GRAPH,
+            "csv": CSV_GRAPH,
+            "ros2": ROS2_GRAPH,
+            "kitti": KITTI_GRAPH,
+            "ulog": ULOG_GRAPH,
+            "mcap": MCAP_GRAPH,
+        }
         cfg.write_text(graphs[args.format].format(path=h5))
         module = {"csv": "csv_source", "ros2": "ros2_bag", "mcap": "mcap_replay"}.get(args.format, args.format)
         py = sys.executable
-        rows = [("interpreter with fusionkit imported and the C core loaded",
-                 *child_peak([py, "-c", f"import fusionkit.runtime, fusionkit.sources.{module}, "
-                                "fusionkit.estimators.ekf, fusionkit.native as c; c.library()"]))]
+        rows = [
+            (
+                "interpreter with fusionkit imported and the C core loaded",
+                *child_peak(
+                    [
+                        py,
+                        "-c",
+                        f"import fusionkit.runtime, fusionkit.sources.{module}, "
+                        "fusionkit.estimators.ekf, fusionkit.native as c; c.library()",
+                    ]
+                ),
+            )
+        ]
         print(rows[-1], flush=True)
         rows.append(("fusionkit run, no log", *child_peak([py, "-m", "fusionkit", "run", str(cfg), "-q", "--no-log"])))
         print(rows[-1], flush=True)
         extra = ""
         if not args.skip_log:
             log = tmp / "long.mcap"
-            rows.append(("fusionkit run, MCAP log", *child_peak([py, "-m", "fusionkit", "run", str(cfg), "-q",
-                                                                   "-o", str(log)])))
+            rows.append(
+                ("fusionkit run, MCAP log", *child_peak([py, "-m", "fusionkit", "run", str(cfg), "-q", "-o", str(log)]))
+            )
             extra = f"; the MCAP log was {log.stat().st_size / 1e6:,.0f} MB"
             print(rows[-1], flush=True)
-        print(f"\n{datetime.now(UTC):%Y-%m-%d %H:%M} UTC, {platform.machine()}, nproc {os.cpu_count()}, Python "
-              f"{platform.python_version()}, load average at the end {os.getloadavg()}")
+        print(
+            f"\n{datetime.now(UTC):%Y-%m-%d %H:%M} UTC, {platform.machine()}, nproc {os.cpu_count()}, Python "
+            f"{platform.python_version()}, load average at the end {os.getloadavg()}"
+        )
         rate = args.kitti_rate if args.format == "kitti" else 286.0
         if args.format == "ulog":
-            print(f"`python benchmarks/memory.py --hours {args.hours:g} --format ulog --ulog {args.ulog}`: {n:,} "
-                  f"sensor_combined rows ({size / 1e6:,.0f} MB ulog){extra}.\n")
+            print(
+                f"`python benchmarks/memory.py --hours {args.hours:g} --format ulog --ulog {args.ulog}`: {n:,} "
+                f"sensor_combined rows ({size / 1e6:,.0f} MB ulog){extra}.\n"
+            )
         else:
-            print(f"`python benchmarks/memory.py --hours {args.hours:g} --format {args.format}`: {n:,} samples at "
-                  f"{rate:g} Hz ({size / 1e6:,.0f} MB {args.format}){extra}.\n")
+            print(
+                f"`python benchmarks/memory.py --hours {args.hours:g} --format {args.format}`: {n:,} samples at "
+                f"{rate:g} Hz ({size / 1e6:,.0f} MB {args.format}){extra}.\n"
+            )
         print("| process | peak RSS MB | wall s |\n|---|---:|---:|")
         for name, rss_kib, wall in rows:
             print(f"| {name} | {rss_kib / 1024:,.0f} | {wall:,.1f} |")

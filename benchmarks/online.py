@@ -48,6 +48,7 @@ import speed  # noqa: E402  (the data and the process harness)
 # an in-memory source, registered for the run
 # ------------------------------------------------------------------------------------------------
 
+
 def memory_registry(t, gyro, accel):
     from fusionkit import hookimpl
     from fusionkit.plugins import Registry
@@ -109,11 +110,15 @@ def window_cost(n: int, rounds: int) -> dict:
     def runtime(chunk):
         return lambda: run_graph(g, reg, None, chunk_seconds=chunk, command=["bench"])
 
-    runners = {"process, one chunk": one, "process, 1 s windows": win,
-               "run_graph, one window": runtime(1e7), "run_graph, 1 s windows": runtime(1.0),
-               "run_graph, 20 ms windows": runtime(0.02)}
+    runners = {
+        "process, one chunk": one,
+        "process, 1 s windows": win,
+        "run_graph, one window": runtime(1e7),
+        "run_graph, 1 s windows": runtime(1.0),
+        "run_graph, 20 ms windows": runtime(0.02),
+    }
     times = dict.fromkeys(runners, float("inf"))
-    for _ in range(rounds):   # interleaved: a change in the machine's load touches every runner alike
+    for _ in range(rounds):  # interleaved: a change in the machine's load touches every runner alike
         for name, fn in runners.items():
             times[name] = min(times[name], best(fn, 1))
     return {name: n / s for name, s in times.items()}
@@ -152,13 +157,21 @@ def free_udp_port() -> int:
 
 def realtime_graph(source: dict) -> str:
     import yaml
-    nodes = {"imu": source,
-             "ekf": {"plugin": "ekf", "inputs": {"gyro": "imu.gyro", "accel": "imu.accel"},
-                     "params": {"backend": "c", "init_duration": "0.5 s"}},
-             "bplpo": {"plugin": "bplpo", "inputs": {"gyro": "imu.gyro", "accel": "imu.accel"},
-                       "params": {"backend": "c", "init_duration": "0.5 s"}},
-             "mekf": {"plugin": "mekf", "inputs": {"gyro": "imu.gyro", "accel": "imu.accel"},
-                      "params": {"backend": "c"}}}
+
+    nodes = {
+        "imu": source,
+        "ekf": {
+            "plugin": "ekf",
+            "inputs": {"gyro": "imu.gyro", "accel": "imu.accel"},
+            "params": {"backend": "c", "init_duration": "0.5 s"},
+        },
+        "bplpo": {
+            "plugin": "bplpo",
+            "inputs": {"gyro": "imu.gyro", "accel": "imu.accel"},
+            "params": {"backend": "c", "init_duration": "0.5 s"},
+        },
+        "mekf": {"plugin": "mekf", "inputs": {"gyro": "imu.gyro", "accel": "imu.accel"}, "params": {"backend": "c"}},
+    }
     return yaml.safe_dump({"name": "online_bench", "nodes": nodes}, sort_keys=False)
 
 
@@ -168,9 +181,15 @@ def latency_udp(rate: float, seconds: float, window: float, tmp: Path) -> dict:
     from fusionkit.runtime import run_graph
 
     port = free_udp_port()
-    src = {"plugin": "udp", "params": {"port": port, "fields": "gx,gy,gz,ax,ay,az",
-                                       "columns": {"gyro": ["gx", "gy", "gz"], "accel": ["ax", "ay", "az"]},
-                                       "duration": f"{seconds} s"}}
+    src = {
+        "plugin": "udp",
+        "params": {
+            "port": port,
+            "fields": "gx,gy,gz,ax,ay,az",
+            "columns": {"gyro": ["gx", "gy", "gz"], "accel": ["ax", "ay", "az"]},
+            "duration": f"{seconds} s",
+        },
+    }
     reg = Registry.load()
     g = parse_graph(realtime_graph(src), reg, filename="bench.yaml")
     sender = subprocess.Popen([sys.executable, "-c", SENDER, str(port), str(rate), str(seconds + 1.0)])
@@ -194,11 +213,17 @@ def paced(rate: float, seconds: float, window: float, tmp: Path, estimators=("ek
     g = parse_graph(yaml.safe_dump(doc), reg, filename="bench.yaml")
     w0 = time.monotonic()
     summary = run_graph(g, reg, tmp / "paced.mcap", command=["bench"], realtime=True, window=window)
-    return {"summary": summary.realtime, "samples": n, "wall": time.monotonic() - w0, "log_s": summary.log_seconds,
-            "nodes_s": summary.node_seconds}
+    return {
+        "summary": summary.realtime,
+        "samples": n,
+        "wall": time.monotonic() - w0,
+        "log_s": summary.log_seconds,
+        "nodes_s": summary.node_seconds,
+    }
 
 
 # ------------------------------------------------------------------------------------------------
+
 
 def sustained(estimator: str, seconds: float, tmp: Path, rate: float = 1000.0) -> list:
     """Paced replay at rate R, doubled from ``rate`` until the run falls behind: [(R, result, kept up)]."""
@@ -225,8 +250,12 @@ def main() -> int:
     ap.add_argument("--baseline", help="a checkout of the tree before the change: section 1 measured there too")
     ap.add_argument("--baseline-label", default="", help="what the baseline tree is (for the report)")
     ap.add_argument("--section", choices=("window",), help="only this section, as JSON on stdout (for --baseline)")
-    ap.add_argument("--sustain", metavar="ESTIMATOR", choices=("ekf", "bplpo", "mekf"),
-                    help="only section 3 for this estimator [c], from 2 kHz; a Markdown table on stdout")
+    ap.add_argument(
+        "--sustain",
+        metavar="ESTIMATOR",
+        choices=("ekf", "bplpo", "mekf"),
+        help="only section 3 for this estimator [c], from 2 kHz; a Markdown table on stdout",
+    )
     args = ap.parse_args()
     if args.sustain:
         with tempfile.TemporaryDirectory() as d:
@@ -236,16 +265,19 @@ def main() -> int:
         print("|---:|---:|---:|---:|---:|---:|---:|---|")
         for rate, r, ok in rows:
             rt = r["summary"]
-            print(f"| {rate:,.0f} | {rt['windows']} | {rt['late_windows']} | {rt['max_lag_s'] * 1e3:.0f} | {r['wall']:.1f} | "
-                  f"{r['log_s']:.1f} | {r['nodes_s'].get(args.sustain, 0.0):.2f} | {'yes' if ok else 'NO'} |")
+            print(
+                f"| {rate:,.0f} | {rt['windows']} | {rt['late_windows']} | {rt['max_lag_s'] * 1e3:.0f} | {r['wall']:.1f} | "
+                f"{r['log_s']:.1f} | {r['nodes_s'].get(args.sustain, 0.0):.2f} | {'yes' if ok else 'NO'} |"
+            )
         return 0
     n, rounds = (20_000, 3) if args.quick else (100_000, 9)
     if args.section == "window":
         base = os.environ.get("FUSIONKIT_BASELINE")
-        if base:   # the editable install's finder would import this checkout's fusionkit, not the baseline's
+        if base:  # the editable install's finder would import this checkout's fusionkit, not the baseline's
             sys.meta_path[:] = [f for f in sys.meta_path if not type(f).__module__.startswith("_editable")]
             sys.path.insert(0, base)
             import fusionkit
+
             if not Path(fusionkit.__file__).resolve().is_relative_to(Path(base).resolve()):
                 raise SystemExit(f"the baseline run imported {fusionkit.__file__}, not the tree in {base}")
         print(json.dumps(window_cost(n, rounds)))
@@ -257,9 +289,19 @@ def main() -> int:
     base = None
     if args.baseline:
         env = dict(os.environ, FUSIONKIT_BASELINE=str(Path(args.baseline).resolve()))
-        out = subprocess.run([sys.executable, str(Path(__file__).resolve()), "--section", "window",
-                              *(["--quick"] if args.quick else [])], env=env, capture_output=True, text=True,
-                             check=True)
+        out = subprocess.run(
+            [
+                sys.executable,
+                str(Path(__file__).resolve()),
+                "--section",
+                "window",
+                *(["--quick"] if args.quick else []),
+            ],
+            env=env,
+            capture_output=True,
+            text=True,
+            check=True,
+        )
         base = json.loads(out.stdout.strip().splitlines()[-1])
     loads.append(("after section 1", speed.load()))
 
@@ -276,8 +318,21 @@ def main() -> int:
         sustain = sustained("ekf", seconds, tmp)
         loads.append(("after section 3", speed.load()))
     finished = _dt.datetime.now(_dt.UTC)
-    write_md(Path(args.md), started, finished, loads, cost, base, lat, windows, sustain, lat_seconds, seconds, n,
-             args.baseline_label)
+    write_md(
+        Path(args.md),
+        started,
+        finished,
+        loads,
+        cost,
+        base,
+        lat,
+        windows,
+        sustain,
+        lat_seconds,
+        seconds,
+        n,
+        args.baseline_label,
+    )
     print(f"wrote {args.md}")
     return 0
 
@@ -285,16 +340,23 @@ def main() -> int:
 def write_md(path, started, finished, loads, cost, base, lat, windows, sustain, lat_seconds, seconds, n, label=""):
     m = speed.machine()
     cmd = "python3 " + " ".join([str(Path(sys.argv[0]))] + sys.argv[1:])
-    L = ["# fusionkit online: window cost, latency, sustained rate", "",
-         f"Written by `benchmarks/online.py` (command: `{cmd}`), {started:%Y-%m-%d %H:%M} to {finished:%H:%M} UTC.", "",
-         f"Machine: {m['cpu']}, nproc {m['nproc']} (shared with other work: figures move with the load; compare "
-         f"within this run). Python {m['python']}, numpy {m['numpy']}, {m['platform']}.", "",
-         "Load (`uptime`): " + "; ".join(f"{k} `{v}`" for k, v in loads) + ".", "",
-         "## 1. The cost of a window", "",
-         f"ekf [c], {n:,} samples at 100 Hz (speed.py's synthetic motion), samples/s, best of interleaved rounds. "
-         "`process`: the plugin's calls as speed.py times them; `run_graph`: an in-memory source -> ekf, no log, "
-         "the whole window loop." + (f" Before: {label}, measured in a child process in the same run." if base else ""),
-         ""]
+    L = [
+        "# fusionkit online: window cost, latency, sustained rate",
+        "",
+        f"Written by `benchmarks/online.py` (command: `{cmd}`), {started:%Y-%m-%d %H:%M} to {finished:%H:%M} UTC.",
+        "",
+        f"Machine: {m['cpu']}, nproc {m['nproc']} (shared with other work: figures move with the load; compare "
+        f"within this run). Python {m['python']}, numpy {m['numpy']}, {m['platform']}.",
+        "",
+        "Load (`uptime`): " + "; ".join(f"{k} `{v}`" for k, v in loads) + ".",
+        "",
+        "## 1. The cost of a window",
+        "",
+        f"ekf [c], {n:,} samples at 100 Hz (speed.py's synthetic motion), samples/s, best of interleaved rounds. "
+        "`process`: the plugin's calls as speed.py times them; `run_graph`: an in-memory source -> ekf, no log, "
+        "the whole window loop." + (f" Before: {label}, measured in a child process in the same run." if base else ""),
+        "",
+    ]
     one = cost["process, one chunk"]
     head = "| runner | samples/s | share of one chunk |" + (" before: samples/s | before: share |" if base else "")
     L += [head, "|---|---:|---:|" + ("---:|---:|" if base else "")]
@@ -303,36 +365,55 @@ def write_md(path, started, finished, loads, cost, base, lat, windows, sustain, 
         if base:
             row += f" {fmt(base[name])} | {base[name] / base['process, one chunk']:.2f} |"
         L.append(row)
-    L += ["", "Target (issue 13 item 6): ekf [c] in the runtime's 1 s windows keeps >= 70 % of its one-chunk "
-          f"throughput: `process` in 1 s windows {cost['process, 1 s windows'] / one:.0%}, the whole `run_graph` loop "
-          f"in 1 s windows {cost['run_graph, 1 s windows'] / one:.0%}.", "",
-          "## 2. Latency in real time, 286 Hz, log on", "",
-          f"{lat_seconds:g} s per run; ekf and bplpo (recursive), backend c, both fed by the same source; the MCAP log "
-          "written. Latency: from a sample's arrival (UDP: its reception, stamped by the reader thread; replay: the "
-          "moment it comes due on the run clock) to the end of the window that emitted its estimate (after the "
-          "log and the taps). Goal: p99 <= 20 ms.", "",
-          "| source | window | estimates (ekf) | ekf median ms | ekf p99 ms | bplpo median ms | bplpo p99 ms | "
-          "late windows |", "|---|---:|---:|---:|---:|---:|---:|---:|"]
+    L += [
+        "",
+        "Target (issue 13 item 6): ekf [c] in the runtime's 1 s windows keeps >= 70 % of its one-chunk "
+        f"throughput: `process` in 1 s windows {cost['process, 1 s windows'] / one:.0%}, the whole `run_graph` loop "
+        f"in 1 s windows {cost['run_graph, 1 s windows'] / one:.0%}.",
+        "",
+        "## 2. Latency in real time, 286 Hz, log on",
+        "",
+        f"{lat_seconds:g} s per run; ekf and bplpo (recursive), backend c, both fed by the same source; the MCAP log "
+        "written. Latency: from a sample's arrival (UDP: its reception, stamped by the reader thread; replay: the "
+        "moment it comes due on the run clock) to the end of the window that emitted its estimate (after the "
+        "log and the taps). Goal: p99 <= 20 ms.",
+        "",
+        "| source | window | estimates (ekf) | ekf median ms | ekf p99 ms | bplpo median ms | bplpo p99 ms | "
+        "late windows |",
+        "|---|---:|---:|---:|---:|---:|---:|---:|",
+    ]
     for (kind, w), r in lat.items():
         rt = r["summary"]
         e, b = rt["latency"].get("ekf", {}), rt["latency"].get("bplpo", {})
-        L.append(f"| {'UDP board (sender process)' if kind == 'udp' else 'paced replay'} | {w * 1e3:g} ms | "
-                 f"{e.get('n', 0):,} | {e.get('median_ms', float('nan')):.1f} | {e.get('p99_ms', float('nan')):.1f} | "
-                 f"{b.get('median_ms', float('nan')):.1f} | {b.get('p99_ms', float('nan')):.1f} | "
-                 f"{rt['late_windows']} of {rt['windows']} |")
-    L += ["", "## 3. The highest input rate sustained for 60 s", "",
-          f"Paced replay of gyro + accel at the rate -> ekf [c] -> MCAP log, windows of 20 ms, {seconds:g} s per rate. "
-          "Falling behind: more than 1 % of windows closed over a window late, or a lag above 0.25 s. "
-          "(mekf [c] is not on main: the C quaternion backend is on branch quat-c; this is ekf [c].)", "",
-          "| rate Hz | windows | late | max lag ms | wall s | log writing s | ekf s | kept up |",
-          "|---:|---:|---:|---:|---:|---:|---:|:--:|"]
+        L.append(
+            f"| {'UDP board (sender process)' if kind == 'udp' else 'paced replay'} | {w * 1e3:g} ms | "
+            f"{e.get('n', 0):,} | {e.get('median_ms', float('nan')):.1f} | {e.get('p99_ms', float('nan')):.1f} | "
+            f"{b.get('median_ms', float('nan')):.1f} | {b.get('p99_ms', float('nan')):.1f} | "
+            f"{rt['late_windows']} of {rt['windows']} |"
+        )
+    L += [
+        "",
+        "## 3. The highest input rate sustained for 60 s",
+        "",
+        f"Paced replay of gyro + accel at the rate -> ekf [c] -> MCAP log, windows of 20 ms, {seconds:g} s per rate. "
+        "Falling behind: more than 1 % of windows closed over a window late, or a lag above 0.25 s. "
+        "(mekf [c] is not on main: the C quaternion backend is on branch quat-c; this is ekf [c].)",
+        "",
+        "| rate Hz | windows | late | max lag ms | wall s | log writing s | ekf s | kept up |",
+        "|---:|---:|---:|---:|---:|---:|---:|:--:|",
+    ]
     for rate, r, ok in sustain:
         rt = r["summary"]
-        L.append(f"| {fmt(rate)} | {rt['windows']} | {rt['late_windows']} | {rt['max_lag_s'] * 1e3:.1f} | "
-                 f"{r['wall']:.1f} | {r['log_s']:.1f} | {r['nodes_s'].get('ekf', 0.0):.2f} | {'yes' if ok else 'NO'} |")
+        L.append(
+            f"| {fmt(rate)} | {rt['windows']} | {rt['late_windows']} | {rt['max_lag_s'] * 1e3:.1f} | "
+            f"{r['wall']:.1f} | {r['log_s']:.1f} | {r['nodes_s'].get('ekf', 0.0):.2f} | {'yes' if ok else 'NO'} |"
+        )
     kept = [rate for rate, _, ok in sustain if ok]
-    L += ["", f"Highest rate kept up with: {fmt(max(kept)) + ' Hz' if kept else 'none of those tried'} "
-          f"(goal >= 2,000 Hz).", ""]
+    L += [
+        "",
+        f"Highest rate kept up with: {fmt(max(kept)) + ' Hz' if kept else 'none of those tried'} (goal >= 2,000 Hz).",
+        "",
+    ]
     path.write_text("\n".join(L))
 
 

@@ -52,15 +52,16 @@ import numpy as np
 ROOT = Path(__file__).resolve().parents[1]
 G0 = 9.80665
 RATE = 100.0
-VQF_QUOTED = 2.2e6          # samples/s, vqf updateBatch as the issue quotes it for this machine
-TARGET_RECURSIVE = 1.0e6    # samples/s
-TARGET_SLIDING = 1.0e5      # samples/s
+VQF_QUOTED = 2.2e6  # samples/s, vqf updateBatch as the issue quotes it for this machine
+TARGET_RECURSIVE = 1.0e6  # samples/s
+TARGET_SLIDING = 1.0e5  # samples/s
 TARGET_NUMPY_X_AHRS = 3.0
 
 
 # ------------------------------------------------------------------------------------------------
 # machine and load
 # ------------------------------------------------------------------------------------------------
+
 
 def machine() -> dict[str, str]:
     model = "?"
@@ -70,8 +71,13 @@ def machine() -> dict[str, str]:
         model = m.group(1).strip() if m else "?"
     except OSError:
         pass
-    return {"cpu": model, "nproc": str(os.cpu_count()), "python": platform.python_version(),
-            "numpy": np.__version__, "platform": platform.platform()}
+    return {
+        "cpu": model,
+        "nproc": str(os.cpu_count()),
+        "python": platform.python_version(),
+        "numpy": np.__version__,
+        "platform": platform.platform(),
+    }
 
 
 def load() -> str:
@@ -84,6 +90,7 @@ def load() -> str:
 # ------------------------------------------------------------------------------------------------
 # the data
 # ------------------------------------------------------------------------------------------------
+
 
 def make_data(n: int, rate: float = RATE, seed: int = 0):
     """``(t, gyro, accel)``: a smooth tumbling motion, body FRD, gyro in rad/s, specific force in m/s^2.
@@ -112,28 +119,36 @@ def to_flu(v: np.ndarray) -> np.ndarray:
 # the runners: each returns a callable doing the whole run once
 # ------------------------------------------------------------------------------------------------
 
+
 def fusionkit_runner(estimator: str, backend: str, extra: dict, t, gyro, accel, window: float | None = None):
     from fusionkit.estimators._euler_common import default_params
     from fusionkit.estimators.bplpo import BPLPOEstimator
     from fusionkit.estimators.ekf import EKFEstimator
     from fusionkit.node import NodeContext
     from fusionkit.records import ACCEL, GYRO, Chunk
+
     cls = {"ekf": EKFEstimator, "bplpo": BPLPOEstimator}[estimator]
     params = default_params(cls, backend=backend, **extra)
     g, a = Chunk(GYRO, t, gyro), Chunk(ACCEL, t, accel)
     if window is None:
+
         def run():
             cls(params, NodeContext(estimator)).process({"gyro": g, "accel": a}, float(t[-1]) + 1.0)
+
         return run
     edges = np.searchsorted(t, np.arange(0.0, float(t[-1]) + window, window))
     edges = np.append(edges, len(t))
-    pieces = [({"gyro": g.slice(i, j), "accel": a.slice(i, j)}, float(t[min(j, len(t) - 1)]))
-              for i, j in zip(edges[:-1], edges[1:]) if j > i]
+    pieces = [
+        ({"gyro": g.slice(i, j), "accel": a.slice(i, j)}, float(t[min(j, len(t) - 1)]))
+        for i, j in zip(edges[:-1], edges[1:])
+        if j > i
+    ]
 
     def run_windows():
         est = cls(params, NodeContext(estimator))
         for inputs, t_end in pieces:
             est.process(inputs, t_end)
+
     return run_windows
 
 
@@ -142,7 +157,8 @@ def peer_runners(gyro, accel, with_slow: bool = True) -> dict[str, callable]:
     out: dict[str, callable] = {}
     try:
         from vqf import VQF
-        gw, aw = g.copy(), a.copy()   # updateBatch needs writeable C-contiguous float64 arrays
+
+        gw, aw = g.copy(), a.copy()  # updateBatch needs writeable C-contiguous float64 arrays
 
         def vqf_batch():
             VQF(1.0 / RATE).updateBatch(gw, aw)
@@ -152,26 +168,30 @@ def peer_runners(gyro, accel, with_slow: bool = True) -> dict[str, callable]:
             for k in range(len(gw)):
                 v.update(gw[k], aw[k])
                 v.getQuat6D()
+
         out["vqf updateBatch"] = vqf_batch
         out["vqf update (per sample)"] = vqf_sample
     except ImportError:
         pass
     try:
         import imufusion
+
         gd, ag = np.degrees(g), a / G0
 
         def imufusion_sample():
             f = imufusion.Ahrs()
-            f.set_sample_period(1.0 / RATE)   # imufusion 1.3: the step length is a setting
+            f.set_sample_period(1.0 / RATE)  # imufusion 1.3: the step length is a setting
             for k in range(len(gd)):
                 f.update_no_magnetometer(gd[k], ag[k])
                 f.get_quaternion()
+
         out["imufusion update_no_magnetometer (per sample)"] = imufusion_sample
     except ImportError:
         pass
     if with_slow:
         try:
             import ahrs
+
             out["ahrs EKF (batch constructor)"] = lambda: ahrs.filters.EKF(gyr=g, acc=a, frequency=RATE)
             out["ahrs Madgwick (batch constructor)"] = lambda: ahrs.filters.Madgwick(gyr=g, acc=a, frequency=RATE)
         except ImportError:
@@ -183,8 +203,11 @@ FUSIONKIT_CASES = (
     # name, estimator, mode params
     ("ekf", "ekf", {}),
     ("bplpo recursive", "bplpo", {"mode": "recursive"}),
-    ("bplpo sliding N=3 M=2, gain every step", "bplpo", {"mode": "sliding", "n_blocks": 3, "m_orders": 2,
-                                                         "gain_refresh": "step"}),
+    (
+        "bplpo sliding N=3 M=2, gain every step",
+        "bplpo",
+        {"mode": "sliding", "n_blocks": 3, "m_orders": 2, "gain_refresh": "step"},
+    ),
 )
 
 
@@ -227,19 +250,28 @@ def throughput(n: int, repeats: int, slow_repeats: int, only_c: bool = False) ->
 def native_throughput(n: int, repeats: int) -> dict | None:
     """Section 3: the C backend from a -O3 -march=native build, in a child process."""
     from fusionkit import native
+
     if shutil.which("cmake") is None:
         return None
     tmp = Path(tempfile.mkdtemp(prefix="fk-native-"))
     # the package's own build description with its FUSIONKIT_NATIVE option (what FUSIONKIT_NATIVE_BUILD=1
     # pip install selects); Release: the flags a wheel build gets
-    subprocess.run(["cmake", "-S", str(ROOT), "-B", str(tmp), "-DCMAKE_BUILD_TYPE=Release", "-DFUSIONKIT_NATIVE=ON"],
-                   check=True, capture_output=True)
+    subprocess.run(
+        ["cmake", "-S", str(ROOT), "-B", str(tmp), "-DCMAKE_BUILD_TYPE=Release", "-DFUSIONKIT_NATIVE=ON"],
+        check=True,
+        capture_output=True,
+    )
     subprocess.run(["cmake", "--build", str(tmp)], check=True, capture_output=True)
     lib = tmp / native.library_filename()
     flags = ["-std=c99", "-O3", "-march=native", "-fPIC"]
     env = dict(os.environ, FUSIONKIT_CORE_LIB=str(lib))
-    out = subprocess.run([sys.executable, __file__, "--child-native", str(n), str(repeats)], env=env,
-                         capture_output=True, text=True, check=True)
+    out = subprocess.run(
+        [sys.executable, __file__, "--child-native", str(n), str(repeats)],
+        env=env,
+        capture_output=True,
+        text=True,
+        check=True,
+    )
     shutil.rmtree(tmp, ignore_errors=True)
     return {"flags": " ".join(flags), "rates": json.loads(out.stdout.strip().splitlines()[-1])}
 
@@ -254,8 +286,13 @@ _NODE_LINE = re.compile(r"^\s{2}(\S+)\s+(\S+)\s+(\d+) records\s+([0-9.]+) s")
 def fusionkit_cli(args: list[str]) -> tuple[float, dict, str]:
     """Run ``python -m fusionkit <args>`` as a child; (wall s, {node: s} from its summary, stdout)."""
     t0 = time.perf_counter()
-    proc = subprocess.Popen([sys.executable, "-m", "fusionkit", *args], stdout=subprocess.PIPE,
-                            stderr=subprocess.PIPE, text=True, cwd=str(ROOT))
+    proc = subprocess.Popen(
+        [sys.executable, "-m", "fusionkit", *args],
+        stdout=subprocess.PIPE,
+        stderr=subprocess.PIPE,
+        text=True,
+        cwd=str(ROOT),
+    )
     out, err = proc.communicate()
     wall = time.perf_counter() - t0
     if proc.returncode != 0:
@@ -285,8 +322,15 @@ def paper_runs(tmp: Path, repeats: int) -> list[dict]:
     rows = []
     for backend in ("numpy", "c"):
         for logging in (False, True):
-            args = ["run", "configs/paper_test1.yaml", "-q", "--set", f"bplpo.backend={backend}",
-                    "--set", f"ekf.backend={backend}"]
+            args = [
+                "run",
+                "configs/paper_test1.yaml",
+                "-q",
+                "--set",
+                f"bplpo.backend={backend}",
+                "--set",
+                f"ekf.backend={backend}",
+            ]
             args += ["-o", str(tmp / f"paper_{backend}.mcap")] if logging else ["--no-log"]
             best = None
             for _ in range(repeats):
@@ -294,8 +338,15 @@ def paper_runs(tmp: Path, repeats: int) -> list[dict]:
                 if best is None or wall < best[0]:
                     best = (wall, nodes, out)
             m = re.search(r"log: .*\(([0-9.]+) s writing\)", best[2])
-            rows.append({"backend": backend, "log": logging, "wall": best[0], "nodes": best[1],
-                         "log_seconds": float(m.group(1)) if m else None})
+            rows.append(
+                {
+                    "backend": backend,
+                    "log": logging,
+                    "wall": best[0],
+                    "nodes": best[1],
+                    "log_seconds": float(m.group(1)) if m else None,
+                }
+            )
     return rows
 
 
@@ -303,6 +354,7 @@ def write_broad_hour(path: Path, rate: float = 286.0, hours: float = 1.0) -> int
     """A synthetic BROAD-format HDF5 trial (sensor frame with z up, like BROAD's; rest, then slow
     rotation) of ``hours`` at ``rate`` Hz; returns the sample count."""
     import h5py
+
     n = int(round(hours * 3600.0 * rate))
     t = np.arange(n) / rate
     rng = np.random.default_rng(1)
@@ -341,11 +393,15 @@ CLI_BEGIN, CLI_END = "<!-- cli-runs:begin -->", "<!-- cli-runs:end -->"
 
 def cli_runs_section(runs: list[dict], header: str | None) -> list[str]:
     """Section 4's lines (``header``: the machine, date and load line when measured on its own)."""
-    L = ["## 4. `fusionkit run configs/paper_test1.yaml`", "",
-         "The whole CLI in a child process (`python3 -m fusionkit run configs/paper_test1.yaml -q --set "
-         "bplpo.backend=B --set ekf.backend=B`, with `-o FILE.mcap` or `--no-log`): wall time including "
-         "start-up and imports, and the run summary's per-node times (s), best of the rounds. 580 s of "
-         "simulated data, IMU at 50 Hz (29,000 samples per estimator); the log holds every port.", ""]
+    L = [
+        "## 4. `fusionkit run configs/paper_test1.yaml`",
+        "",
+        "The whole CLI in a child process (`python3 -m fusionkit run configs/paper_test1.yaml -q --set "
+        "bplpo.backend=B --set ekf.backend=B`, with `-o FILE.mcap` or `--no-log`): wall time including "
+        "start-up and imports, and the run summary's per-node times (s), best of the rounds. 580 s of "
+        "simulated data, IMU at 50 Hz (29,000 samples per estimator); the log holds every port.",
+        "",
+    ]
     if header:
         L += [header, ""]
     node_names = list(runs[0]["nodes"]) if runs else []
@@ -369,18 +425,22 @@ def cli_runs_only(md: Path, repeats: int, argv: list[str] | None) -> None:
         shutil.rmtree(tmp, ignore_errors=True)
     mach = machine()
     command = "python3 benchmarks/speed.py " + " ".join(argv if argv is not None else sys.argv[1:])
-    header = (f"Measured alone by `{command}`, {started:%Y-%m-%d %H:%M} to {_dt.datetime.now(_dt.UTC):%H:%M} UTC, "
-              f"on {mach['cpu']}, nproc {mach['nproc']} (shared), Python {mach['python']}; load (`uptime`) before "
-              f"`{load0}`, after `{load()}`. Rounds: {repeats}.")
+    header = (
+        f"Measured alone by `{command}`, {started:%Y-%m-%d %H:%M} to {_dt.datetime.now(_dt.UTC):%H:%M} UTC, "
+        f"on {mach['cpu']}, nproc {mach['nproc']} (shared), Python {mach['python']}; load (`uptime`) before "
+        f"`{load0}`, after `{load()}`. Rounds: {repeats}."
+    )
     section = "\n".join([CLI_BEGIN, *cli_runs_section(runs, header), CLI_END])
     text = md.read_text()
     if CLI_BEGIN in text and CLI_END in text:
-        text = text[:text.index(CLI_BEGIN)] + section + text[text.index(CLI_END) + len(CLI_END):]
+        text = text[: text.index(CLI_BEGIN)] + section + text[text.index(CLI_END) + len(CLI_END) :]
     else:  # the sections 4 and 5 written before the markers: both replaced
         a = text.index("## 4. `fusionkit run configs/paper_test1.yaml`")
         b = text.index("## 6. Observer-gain cost")
-        text = (text[:a] + section + "\n\n## 5. Peak memory\n\nSee section 8 (benchmarks/memory.py): one and ten "
-                "hours at 286 Hz.\n\n" + text[b:])
+        text = (
+            text[:a] + section + "\n\n## 5. Peak memory\n\nSee section 8 (benchmarks/memory.py): one and ten "
+            "hours at 286 Hz.\n\n" + text[b:]
+        )
     md.write_text(text)
     print(section)
 
@@ -390,8 +450,13 @@ def gain_cost_table(tmp: Path, budget: float) -> str:
     if not script.exists():
         return "(benchmarks/gain_cost.py does not exist here; no gain-cost table)"
     md = tmp / "gain_cost.md"
-    res = subprocess.run([sys.executable, str(script), "--budget", str(budget), "--md", str(md),
-                          "--no-single-thread"], capture_output=True, text=True, cwd=str(ROOT), check=False)
+    res = subprocess.run(
+        [sys.executable, str(script), "--budget", str(budget), "--md", str(md), "--no-single-thread"],
+        capture_output=True,
+        text=True,
+        cwd=str(ROOT),
+        check=False,
+    )
     if res.returncode != 0 or not md.exists():
         return f"(benchmarks/gain_cost.py failed: {(res.stderr.strip().splitlines() or ['?'])[-1]})"
     return md.read_text()
@@ -400,6 +465,7 @@ def gain_cost_table(tmp: Path, budget: float) -> str:
 # ------------------------------------------------------------------------------------------------
 # the report
 # ------------------------------------------------------------------------------------------------
+
 
 def fmt(v: float) -> str:
     return f"{v:,.0f}"
@@ -428,12 +494,16 @@ def main(argv: list[str] | None = None) -> None:
         return
 
     from fusionkit import native
+
     started = _dt.datetime.now(_dt.UTC)
     mach = machine()
     load0 = load()
     lib_path = native.library()._name
-    lib_kind = ("$FUSIONKIT_CORE_LIB" if os.environ.get("FUSIONKIT_CORE_LIB")
-                else "the library the package build (CMake) installed")
+    lib_kind = (
+        "$FUSIONKIT_CORE_LIB"
+        if os.environ.get("FUSIONKIT_CORE_LIB")
+        else "the library the package build (CMake) installed"
+    )
     command = "python3 " + " ".join([str(Path(sys.argv[0]))] + (argv if argv is not None else sys.argv[1:]))
     print("throughput ...", flush=True)
     rates = throughput(args.samples, args.repeats, args.slow_repeats)
@@ -452,31 +522,39 @@ def main(argv: list[str] | None = None) -> None:
     finished = _dt.datetime.now(_dt.UTC)
 
     L: list[str] = []
-    L += ["# fusionkit speed", "",
-          f"Written by `benchmarks/speed.py` (command: `{command}`), {started:%Y-%m-%d %H:%M} to "
-          f"{finished:%H:%M} UTC.", "",
-          f"Machine: {mach['cpu']}, nproc {mach['nproc']} (shared with other work: figures move with the "
-          f"load; compare within this run). Python {mach['python']}, numpy {mach['numpy']}, {mach['platform']}.",
-          f"C core: `{lib_path}` ({lib_kind}, flags `-std=c99 -O2 -fPIC`: portable).", "",
-          f"Load (`uptime`): before `{load0}`; after the throughput section `{load1}`; after the runs "
-          f"`{load2}`.", ""]
+    L += [
+        "# fusionkit speed",
+        "",
+        f"Written by `benchmarks/speed.py` (command: `{command}`), {started:%Y-%m-%d %H:%M} to {finished:%H:%M} UTC.",
+        "",
+        f"Machine: {mach['cpu']}, nproc {mach['nproc']} (shared with other work: figures move with the "
+        f"load; compare within this run). Python {mach['python']}, numpy {mach['numpy']}, {mach['platform']}.",
+        f"C core: `{lib_path}` ({lib_kind}, flags `-std=c99 -O2 -fPIC`: portable).",
+        "",
+        f"Load (`uptime`): before `{load0}`; after the throughput section `{load1}`; after the runs `{load2}`.",
+        "",
+    ]
 
     n = args.samples
-    L += ["## 1. Throughput", "",
-          f"{n:,} samples at {RATE:g} Hz of a synthetic tumbling motion, gyro and specific force only (6D), the "
-          "same arrays for every filter (converted to each peer's axes and units). fusionkit: the plugin's "
-          "`process` on one chunk of all samples (init 'rest', 1 s alignment), or fed in the runtime's 1 s "
-          "windows; outputs attitude + quaternion, innovations and gain for every sample. Best of "
-          f"{args.repeats} rounds (runners above 50,000 samples/s) or {args.slow_repeats} (below).", "",
-          "| filter | samples/s |", "|---|---:|"]
+    L += [
+        "## 1. Throughput",
+        "",
+        f"{n:,} samples at {RATE:g} Hz of a synthetic tumbling motion, gyro and specific force only (6D), the "
+        "same arrays for every filter (converted to each peer's axes and units). fusionkit: the plugin's "
+        "`process` on one chunk of all samples (init 'rest', 1 s alignment), or fed in the runtime's 1 s "
+        "windows; outputs attitude + quaternion, innovations and gain for every sample. Best of "
+        f"{args.repeats} rounds (runners above 50,000 samples/s) or {args.slow_repeats} (below).",
+        "",
+        "| filter | samples/s |",
+        "|---|---:|",
+    ]
     for name, v in sorted(rates.items(), key=lambda kv: -kv[1]):
         L.append(f"| {name} | {fmt(v)} |")
     L.append("")
 
     vqf = rates.get("vqf updateBatch")
     ahrs_ekf = rates.get("ahrs EKF (batch constructor)")
-    L += ["## 2. Targets", "",
-          "| target | measured | ratio | required | met |", "|---|---:|---:|---:|:--:|"]
+    L += ["## 2. Targets", "", "| target | measured | ratio | required | met |", "|---|---:|---:|---:|:--:|"]
 
     missed: list[tuple[str, float, float]] = []
 
@@ -502,22 +580,24 @@ def main(argv: list[str] | None = None) -> None:
     L.append("")
     why = {
         "ekf c": "the portable -O2 step is close to the floor of this model's per-sample work: the sines and "
-                 "cosines of the output quaternion's half angles (the next step reuses them for its roll and "
-                 "pitch terms), the atan2 roll and pitch of the specific force (the angles model's "
-                 "measurement), the covariance prediction and Joseph update, and the three output rows; the "
-                 "local-only native build (section 3) meets it",
+        "cosines of the output quaternion's half angles (the next step reuses them for its roll and "
+        "pitch terms), the atan2 roll and pitch of the specific force (the angles model's "
+        "measurement), the covariance prediction and Joseph update, and the three output rows; the "
+        "local-only native build (section 3) meets it",
         "numpy": "the numpy backend is the readable reference: per sample, the Python driver and dozens of "
-                 "numpy calls on 3 x 3 arrays, each costing a fixed call overhead far above its arithmetic; "
-                 "the BPLPO step also goes through lq.observer_gain's argument checks and a LAPACK solve. "
-                 "Meeting the target would need the step written in scalar Python floats, which would no "
-                 "longer be the numpy reference; the C backend is the fast path",
+        "numpy calls on 3 x 3 arrays, each costing a fixed call overhead far above its arithmetic; "
+        "the BPLPO step also goes through lq.observer_gain's argument checks and a LAPACK solve. "
+        "Meeting the target would need the step written in scalar Python floats, which would no "
+        "longer be the numpy reference; the C backend is the fast path",
     }
     if missed:
         L += ["Missed targets:", ""]
         for label, r, need in missed:
             key = "numpy" if "numpy" in label else ("ekf c" if label.startswith("ekf c") else "")
-            L.append(f"- {label}: {r:.3f} against {need:.4g}, short by {100 * (1 - r / need):.0f} %"
-                     + (f"; why: {why[key]}." if key else "."))
+            L.append(
+                f"- {label}: {r:.3f} against {need:.4g}, short by {100 * (1 - r / need):.0f} %"
+                + (f"; why: {why[key]}." if key else ".")
+            )
         L.append("")
 
     L += ["## 3. Local-only native build", ""]
@@ -525,10 +605,14 @@ def main(argv: list[str] | None = None) -> None:
         L += ["(no C compiler: not measured)", ""]
     else:
         nr = native["rates"]
-        L += [f"The same C sources built with `{native['flags']}` (not portable; never used for the FMUs "
-              "or the installed library unless `FUSIONKIT_NATIVE_BUILD=1` at install), loaded through "
-              "`FUSIONKIT_CORE_LIB` in a child process; vqf updateBatch measured again there.", "",
-              "| filter | samples/s | ratio to vqf updateBatch (same process) |", "|---|---:|---:|"]
+        L += [
+            f"The same C sources built with `{native['flags']}` (not portable; never used for the FMUs "
+            "or the installed library unless `FUSIONKIT_NATIVE_BUILD=1` at install), loaded through "
+            "`FUSIONKIT_CORE_LIB` in a child process; vqf updateBatch measured again there.",
+            "",
+            "| filter | samples/s | ratio to vqf updateBatch (same process) |",
+            "|---|---:|---:|",
+        ]
         for name, v in sorted(nr.items(), key=lambda kv: -kv[1]):
             L.append(f"| {name} | {fmt(v)} | {v / nr['vqf updateBatch']:.3f} |")
         L.append("")
@@ -536,19 +620,25 @@ def main(argv: list[str] | None = None) -> None:
     L += [CLI_BEGIN, *cli_runs_section(runs, None), CLI_END, ""]
     L += ["## 5. Peak memory", "", "See section 8 (benchmarks/memory.py): one and ten hours at 286 Hz.", ""]
 
-    L += ["## 6. Observer-gain cost (benchmarks/gain_cost.py)", "",
-          f"Run by this script as `python3 benchmarks/gain_cost.py --budget {args.gain_budget:g} "
-          "--no-single-thread` (its own header states its machine, load and method):", ""]
+    L += [
+        "## 6. Observer-gain cost (benchmarks/gain_cost.py)",
+        "",
+        f"Run by this script as `python3 benchmarks/gain_cost.py --budget {args.gain_budget:g} "
+        "--no-single-thread` (its own header states its machine, load and method):",
+        "",
+    ]
     gain_body = re.sub(r"^#", "###", gain_md, flags=re.MULTILINE)
     L += [gain_body, ""]
     # the sections other scripts' results fill (speed_quaternion.py, log_speed.py, memory.py and
     # cli_startup.py): keep them
     old = args.md.read_text() if args.md.exists() else ""
-    for begin, end in (("<!-- quaternion:begin -->", "<!-- quaternion:end -->"),
-                       ("<!-- log-overhead:start -->", "<!-- log-overhead:end -->"),
-                       ("<!-- memory-startup:begin -->", "<!-- memory-startup:end -->")):
+    for begin, end in (
+        ("<!-- quaternion:begin -->", "<!-- quaternion:end -->"),
+        ("<!-- log-overhead:start -->", "<!-- log-overhead:end -->"),
+        ("<!-- memory-startup:begin -->", "<!-- memory-startup:end -->"),
+    ):
         if begin in old and end in old:
-            L += ["", old[old.index(begin):old.index(end) + len(end)]]
+            L += ["", old[old.index(begin) : old.index(end) + len(end)]]
     args.md.write_text("\n".join(L))
     print(f"wrote {args.md}")
 

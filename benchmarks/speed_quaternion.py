@@ -46,7 +46,7 @@ from speed import _NODE_LINE, load, machine  # noqa: E402  (the same machine and
 
 BEGIN, END = "<!-- quaternion:begin -->", "<!-- quaternion:end -->"
 DEFAULT_TRIAL = ROOT.parent / "shared" / "data" / "broad" / "02_undisturbed_slow_rotation_B.hdf5"
-TARGET_REFRESH_EVERY = 1.0e6   # samples/s
+TARGET_REFRESH_EVERY = 1.0e6  # samples/s
 TARGET_CLI_RATIO = 1.5
 
 C_CASES = (
@@ -59,6 +59,7 @@ C_CASES = (
 def trial_arrays(path: Path):
     """(t, sensor-frame gyr/acc/mag for vqf, FRD gyr/acc/mag for fusionkit, rate) of a BROAD trial."""
     from fusionkit.sources.broad import broad_sensor_to_frd, load_broad
+
     d = load_broad(path)
     rate = float(d["sampling_rate"])
     n = d["imu_gyr"].shape[0]
@@ -74,33 +75,42 @@ def node_runner(estimator: str, backend: str, extra: dict, t, frd, window: float
     from fusionkit.estimators.mekf import Mekf
     from fusionkit.node import NodeContext
     from fusionkit.records import ACCEL, GYRO, MAG, Chunk
+
     cls = Mekf if estimator == "mekf" else QuaternionBplpo
     params = {**default_params(cls), **extra, "backend": backend}
     inputs = {"gyro": Chunk(GYRO, t, frd[0]), "accel": Chunk(ACCEL, t, frd[1]), "mag": Chunk(MAG, t, frd[2])}
     if window is None:
+
         def run():
             node = cls(params, NodeContext(estimator))
             assert node.backend == backend
             node.process(inputs, float(t[-1]) + 1.0)
+
         return run
     edges = np.searchsorted(t, np.arange(t[0], t[-1] + window, window))
     edges = np.append(edges, len(t))
-    windows = [{k: Chunk(c.rtype, c.t[a:b], c.values[a:b]) for k, c in inputs.items()}
-               for a, b in zip(edges[:-1], edges[1:]) if b > a]
+    windows = [
+        {k: Chunk(c.rtype, c.t[a:b], c.values[a:b]) for k, c in inputs.items()}
+        for a, b in zip(edges[:-1], edges[1:])
+        if b > a
+    ]
 
     def run_windows():
         node = cls(params, NodeContext(estimator))
         for k, w in enumerate(windows):
             node.process(w, float(t[0]) + (k + 1) * window)
+
     return run_windows
 
 
 def vqf_runner(raw, rate):
     from vqf import VQF
+
     g, a, m = (x.copy() for x in raw)
 
     def run():
         VQF(1.0 / rate).updateBatch(g, a, m)
+
     return run
 
 
@@ -126,7 +136,9 @@ def throughput(path: Path, repeats: int, with_numpy: bool = True) -> dict:
     if with_numpy:
         cut = int(20.0 * rate)
         tn, fn = t[:cut], tuple(a[:cut] for a in frd)
-        slow = {f"{label} [numpy, first 20 s]": node_runner(est, "numpy", extra, tn, fn) for label, est, extra in C_CASES}
+        slow = {
+            f"{label} [numpy, first 20 s]": node_runner(est, "numpy", extra, tn, fn) for label, est, extra in C_CASES
+        }
         rates.update(best_rates(slow, {k: cut for k in slow}, 2))
     return {"samples": n_all, "rate": rate, "rates": rates}
 
@@ -134,17 +146,26 @@ def throughput(path: Path, repeats: int, with_numpy: bool = True) -> dict:
 def native(path: Path, repeats: int) -> dict | None:
     """Section 2: the package's own CMake build with its FUSIONKIT_NATIVE option, in a child process."""
     from fusionkit import native as fk_native
+
     if shutil.which("cmake") is None:
         return None
     tmp = Path(tempfile.mkdtemp(prefix="fk-native-q-"))
-    subprocess.run(["cmake", "-S", str(ROOT), "-B", str(tmp), "-DCMAKE_BUILD_TYPE=Release", "-DFUSIONKIT_NATIVE=ON"],
-                   check=True, capture_output=True)
+    subprocess.run(
+        ["cmake", "-S", str(ROOT), "-B", str(tmp), "-DCMAKE_BUILD_TYPE=Release", "-DFUSIONKIT_NATIVE=ON"],
+        check=True,
+        capture_output=True,
+    )
     subprocess.run(["cmake", "--build", str(tmp)], check=True, capture_output=True)
     lib = tmp / fk_native.library_filename()
     flags = ["-std=c99", "-O3", "-march=native", "-fPIC"]
     env = dict(os.environ, FUSIONKIT_CORE_LIB=str(lib))
-    out = subprocess.run([sys.executable, __file__, "--child-native", str(path), str(repeats)], env=env,
-                         capture_output=True, text=True, check=True)
+    out = subprocess.run(
+        [sys.executable, __file__, "--child-native", str(path), str(repeats)],
+        env=env,
+        capture_output=True,
+        text=True,
+        check=True,
+    )
     shutil.rmtree(tmp, ignore_errors=True)
     return {"flags": " ".join(flags), **json.loads(out.stdout.strip().splitlines()[-1])}
 
@@ -184,6 +205,7 @@ def child_cpu(cmd: list[str]) -> tuple[float, float, str]:
 def cli_vs_alone(path: Path, hours: float, repeats: int) -> dict:
     import h5py
     from fusionkit.sources.broad import load_broad
+
     d = load_broad(path)
     rate = float(d["sampling_rate"])
     n = int(round(hours * 3600.0 * rate))
@@ -198,11 +220,18 @@ def cli_vs_alone(path: Path, hours: float, repeats: int) -> dict:
     cfg = tmp / "quaternion_hour.yaml"
     cfg.write_text(CLI_GRAPH.format(path=h5))
     run_cmd = [sys.executable, "-m", "fusionkit", "run", str(cfg), "-q", "--no-log"]
-    start_cmd = [sys.executable, "-c", "import fusionkit.cli, fusionkit.runtime, fusionkit.sources.broad, "
-                 "fusionkit.estimators.mekf, fusionkit.native.quaternion as q; q.quaternion_available()"]
-    child_cpu(run_cmd)   # warm-up: writes the bytecode cache, fills the page cache with the HDF5 file
+    start_cmd = [
+        sys.executable,
+        "-c",
+        "import fusionkit.cli, fusionkit.runtime, fusionkit.sources.broad, "
+        "fusionkit.estimators.mekf, fusionkit.native.quaternion as q; q.quaternion_available()",
+    ]
+    child_cpu(run_cmd)  # warm-up: writes the bytecode cache, fills the page cache with the HDF5 file
     t, _, frd, _ = trial_arrays(h5)
-    runners = {"one chunk": node_runner("mekf", "c", {}, t, frd), "1 s windows": node_runner("mekf", "c", {}, t, frd, 1.0)}
+    runners = {
+        "one chunk": node_runner("mekf", "c", {}, t, frd),
+        "1 s windows": node_runner("mekf", "c", {}, t, frd, 1.0),
+    }
     # interleaved rounds (the machine's speed moves from minute to minute); the estimator alone runs in this
     # process, timed by wall clock and process CPU time
     best = None
@@ -222,10 +251,19 @@ def cli_vs_alone(path: Path, hours: float, repeats: int) -> dict:
             alone[label].append(time.perf_counter() - w0)
             alone_cpu[label].append(time.process_time() - c0)
     shutil.rmtree(tmp, ignore_errors=True)
-    return {"samples": n, "hours": hours, "cli_wall": best[0], "cli_cpu": best[3], "cli_node": best[1].get("mekf"),
-            "cli_graph": best[2], "startup": min(s[0] for s in startup), "startup_cpu": min(s[1] for s in startup),
-            "alone": {k: min(v) for k, v in alone.items()}, "alone_cpu": {k: min(v) for k, v in alone_cpu.items()},
-            "repeats": repeats}
+    return {
+        "samples": n,
+        "hours": hours,
+        "cli_wall": best[0],
+        "cli_cpu": best[3],
+        "cli_node": best[1].get("mekf"),
+        "cli_graph": best[2],
+        "startup": min(s[0] for s in startup),
+        "startup_cpu": min(s[1] for s in startup),
+        "alone": {k: min(v) for k, v in alone.items()},
+        "alone_cpu": {k: min(v) for k, v in alone_cpu.items()},
+        "repeats": repeats,
+    }
 
 
 def fmt(v: float) -> str:
@@ -237,13 +275,20 @@ def section(args, thr: dict, nat: dict | None, cli: dict | None) -> str:
     date = _dt.datetime.now(_dt.UTC).strftime("%Y-%m-%d %H:%M UTC")
     cmd = "python3 benchmarks/speed_quaternion.py " + " ".join(sys.argv[1:])
     vqf = thr["rates"]["vqf updateBatch (9D)"]
-    lines = [BEGIN, "## Quaternion estimators (mekf, bplpo model: quaternion) against vqf updateBatch", "",
-             f"Machine: {m['cpu']}, {m['nproc']} cores (shared with other jobs), Python {m['python']}, numpy "
-             f"{m['numpy']}, {m['platform']}. Date: {date}. Command: `{cmd.strip()}`. Load at the start: "
-             f"`{args.load_start}`; at the end: `{load()}`.", "",
-             f"### 1. Throughput on BROAD {args.trial.name} ({fmt(thr['samples'])} samples, {thr['rate']:.1f} Hz, 9D), "
-             f"portable build (-std=c99 -O2), best of {args.repeats} interleaved rounds", "",
-             "| runner | samples/s | ratio to vqf updateBatch |", "|---|---:|---:|"]
+    lines = [
+        BEGIN,
+        "## Quaternion estimators (mekf, bplpo model: quaternion) against vqf updateBatch",
+        "",
+        f"Machine: {m['cpu']}, {m['nproc']} cores (shared with other jobs), Python {m['python']}, numpy "
+        f"{m['numpy']}, {m['platform']}. Date: {date}. Command: `{cmd.strip()}`. Load at the start: "
+        f"`{args.load_start}`; at the end: `{load()}`.",
+        "",
+        f"### 1. Throughput on BROAD {args.trial.name} ({fmt(thr['samples'])} samples, {thr['rate']:.1f} Hz, 9D), "
+        f"portable build (-std=c99 -O2), best of {args.repeats} interleaved rounds",
+        "",
+        "| runner | samples/s | ratio to vqf updateBatch |",
+        "|---|---:|---:|",
+    ]
     for name, r in thr["rates"].items():
         lines.append(f"| {name} | {fmt(r)} | {r / vqf:.3f} |")
     rates = thr["rates"]
@@ -251,15 +296,27 @@ def section(args, thr: dict, nat: dict | None, cli: dict | None) -> str:
 
     def target(label, value, need, unit=""):
         lines.append(f"- {label}: {value:,.3f}{unit} (target {need}{unit}): {'met' if value >= need else 'NOT met'}")
+
     target("mekf [c] / vqf updateBatch", rates["mekf [c]"] / vqf, 1.0)
-    target("bplpo quaternion [c] (default refresh) / vqf updateBatch",
-           rates["bplpo quaternion (gain every 8 samples, default) [c]"] / vqf, 1.0)
-    target("bplpo quaternion [c], gain every sample, M samples/s",
-           rates["bplpo quaternion, gain every sample [c]"] / 1e6, TARGET_REFRESH_EVERY / 1e6)
+    target(
+        "bplpo quaternion [c] (default refresh) / vqf updateBatch",
+        rates["bplpo quaternion (gain every 8 samples, default) [c]"] / vqf,
+        1.0,
+    )
+    target(
+        "bplpo quaternion [c], gain every sample, M samples/s",
+        rates["bplpo quaternion, gain every sample [c]"] / 1e6,
+        TARGET_REFRESH_EVERY / 1e6,
+    )
     if nat is not None:
         nv = nat["rates"]["vqf updateBatch (9D)"]
-        lines += ["", f"### 2. Local-only build `{nat['flags']}` (child process, vqf re-measured there)", "",
-                  "| runner | samples/s | ratio to vqf updateBatch |", "|---|---:|---:|"]
+        lines += [
+            "",
+            f"### 2. Local-only build `{nat['flags']}` (child process, vqf re-measured there)",
+            "",
+            "| runner | samples/s | ratio to vqf updateBatch |",
+            "|---|---:|---:|",
+        ]
         for name, r in nat["rates"].items():
             lines.append(f"| {name} | {fmt(r)} | {r / nv:.3f} |")
     if cli is not None:
@@ -275,40 +332,55 @@ def cli_lines(cli: dict, stamp: str | None = None) -> list[str]:
     """Section 3's lines; ``stamp`` (machine, date, command, load) when it is measured on its own."""
     a1, aw = cli["alone"]["one chunk"], cli["alone"]["1 s windows"]
     c1, cw = cli["alone_cpu"]["one chunk"], cli["alone_cpu"]["1 s windows"]
-    lines = [f"{CLI_HEADER} (backend c, `--no-log`) on the trial tiled to {cli['hours']:g} h "
-             f"({fmt(cli['samples'])} samples), against the estimator alone", ""]
+    lines = [
+        f"{CLI_HEADER} (backend c, `--no-log`) on the trial tiled to {cli['hours']:g} h "
+        f"({fmt(cli['samples'])} samples), against the estimator alone",
+        "",
+    ]
     if stamp:
         lines += [stamp, ""]
-    lines += [f"Best of {cli['repeats']} interleaved rounds (the CLI a child process with its bytecode cache, as an "
-              "installed package runs; the estimator alone in the benchmark's process). CPU: the child's user + "
-              "system time, or this process's CPU time for the estimator alone; the machine's load moves it less "
-              "than the wall time.", "",
-              "| what | wall s | wall ratio to the estimator alone (one chunk) | CPU s | CPU ratio |",
-              "|---|---:|---:|---:|---:|",
-              f"| mekf [c] alone, one chunk of all samples | {a1:.3f} | 1.00 | {c1:.3f} | 1.00 |",
-              f"| mekf [c] alone, 1 s windows | {aw:.3f} | {aw / a1:.2f} | {cw:.3f} | {cw / c1:.2f} |",
-              f"| fusionkit run, the child process (start-up, HDF5 read, graph, summary) | {cli['cli_wall']:.3f} | "
-              f"{cli['cli_wall'] / a1:.2f} | {cli['cli_cpu']:.3f} | {cli['cli_cpu'] / c1:.2f} |",
-              f"| of which: interpreter start-up with fusionkit imported and the core loaded (measured alone) | "
-              f"{cli['startup']:.3f} | {cli['startup'] / a1:.2f} | {cli['startup_cpu']:.3f} | "
-              f"{cli['startup_cpu'] / c1:.2f} |"]
+    lines += [
+        f"Best of {cli['repeats']} interleaved rounds (the CLI a child process with its bytecode cache, as an "
+        "installed package runs; the estimator alone in the benchmark's process). CPU: the child's user + "
+        "system time, or this process's CPU time for the estimator alone; the machine's load moves it less "
+        "than the wall time.",
+        "",
+        "| what | wall s | wall ratio to the estimator alone (one chunk) | CPU s | CPU ratio |",
+        "|---|---:|---:|---:|---:|",
+        f"| mekf [c] alone, one chunk of all samples | {a1:.3f} | 1.00 | {c1:.3f} | 1.00 |",
+        f"| mekf [c] alone, 1 s windows | {aw:.3f} | {aw / a1:.2f} | {cw:.3f} | {cw / c1:.2f} |",
+        f"| fusionkit run, the child process (start-up, HDF5 read, graph, summary) | {cli['cli_wall']:.3f} | "
+        f"{cli['cli_wall'] / a1:.2f} | {cli['cli_cpu']:.3f} | {cli['cli_cpu'] / c1:.2f} |",
+        f"| of which: interpreter start-up with fusionkit imported and the core loaded (measured alone) | "
+        f"{cli['startup']:.3f} | {cli['startup'] / a1:.2f} | {cli['startup_cpu']:.3f} | "
+        f"{cli['startup_cpu'] / c1:.2f} |",
+    ]
     if cli["cli_graph"] is not None:
-        lines.append(f"| of which: the graph run (run summary: source read and FRD conversion, windows, estimator) | "
-                     f"{cli['cli_graph']:.3f} | {cli['cli_graph'] / a1:.2f} | | |")
+        lines.append(
+            f"| of which: the graph run (run summary: source read and FRD conversion, windows, estimator) | "
+            f"{cli['cli_graph']:.3f} | {cli['cli_graph'] / a1:.2f} | | |"
+        )
     if cli["cli_node"] is not None:
-        lines.append(f"| fusionkit run, time inside the mekf node (run summary) | {cli['cli_node']:.3f} | "
-                     f"{cli['cli_node'] / a1:.2f} | | |")
+        lines.append(
+            f"| fusionkit run, time inside the mekf node (run summary) | {cli['cli_node']:.3f} | "
+            f"{cli['cli_node'] / a1:.2f} | | |"
+        )
     wr, cr = cli["cli_wall"] / a1, cli["cli_cpu"] / c1
-    lines += ["", f"Target: the CLI within {TARGET_CLI_RATIO} x of the estimator alone: {wr:.2f} x in wall time, "
-              f"{cr:.2f} x in CPU time ({'met' if max(wr, cr) <= TARGET_CLI_RATIO else 'NOT met'})."]
+    lines += [
+        "",
+        f"Target: the CLI within {TARGET_CLI_RATIO} x of the estimator alone: {wr:.2f} x in wall time, "
+        f"{cr:.2f} x in CPU time ({'met' if max(wr, cr) <= TARGET_CLI_RATIO else 'NOT met'}).",
+    ]
     return lines
 
 
 def write_cli_only(md: Path, lines: list[str]) -> None:
     """Replace section 3 alone inside the quaternion block (sections 1-2 stay as their run wrote them)."""
     old = md.read_text()
-    if BEGIN not in old or END not in old or CLI_HEADER not in old[old.index(BEGIN):old.index(END)]:
-        raise SystemExit(f"speed_quaternion: {md} has no section 3 between the quaternion markers; run without --only-cli")
+    if BEGIN not in old or END not in old or CLI_HEADER not in old[old.index(BEGIN) : old.index(END)]:
+        raise SystemExit(
+            f"speed_quaternion: {md} has no section 3 between the quaternion markers; run without --only-cli"
+        )
     a = old.index(CLI_HEADER, old.index(BEGIN))
     b = old.index(END, a)
     md.write_text(old[:a] + "\n".join(lines) + "\n" + old[b:])
@@ -317,7 +389,7 @@ def write_cli_only(md: Path, lines: list[str]) -> None:
 def write_section(md: Path, text: str) -> None:
     old = md.read_text() if md.exists() else ""
     if BEGIN in old and END in old:
-        new = old[:old.index(BEGIN)] + text + old[old.index(END) + len(END) + 1:]
+        new = old[: old.index(BEGIN)] + text + old[old.index(END) + len(END) + 1 :]
     else:
         new = old.rstrip("\n") + "\n\n" + text
     md.write_text(new)
@@ -331,8 +403,11 @@ def main(argv: list[str] | None = None) -> None:
     ap.add_argument("--hours", type=float, default=1.0)
     ap.add_argument("--cli-repeats", type=int, default=3)
     ap.add_argument("--quick", action="store_true", help="2 rounds, 0.05 h: a smoke test")
-    ap.add_argument("--only-cli", action="store_true",
-                    help="measure section 3 alone and replace only it in the markdown (sections 1-2 kept)")
+    ap.add_argument(
+        "--only-cli",
+        action="store_true",
+        help="measure section 3 alone and replace only it in the markdown (sections 1-2 kept)",
+    )
     ap.add_argument("--child-native", nargs=2, help=argparse.SUPPRESS)
     args = ap.parse_args(argv)
     if args.child_native:
@@ -348,9 +423,11 @@ def main(argv: list[str] | None = None) -> None:
         cli = cli_vs_alone(args.trial, args.hours, args.cli_repeats)
         m = machine()
         cmd = "python3 benchmarks/speed_quaternion.py " + " ".join(sys.argv[1:])
-        stamp = (f"Measured alone (`{cmd.strip()}`): {_dt.datetime.now(_dt.UTC):%Y-%m-%d %H:%M} UTC, {m['cpu']}, "
-                 f"{m['nproc']} cores (shared with other jobs), Python {m['python']}, numpy {m['numpy']}. Load at the "
-                 f"start: `{args.load_start}`; at the end: `{load()}`.")
+        stamp = (
+            f"Measured alone (`{cmd.strip()}`): {_dt.datetime.now(_dt.UTC):%Y-%m-%d %H:%M} UTC, {m['cpu']}, "
+            f"{m['nproc']} cores (shared with other jobs), Python {m['python']}, numpy {m['numpy']}. Load at the "
+            f"start: `{args.load_start}`; at the end: `{load()}`."
+        )
         lines = cli_lines(cli, stamp)
         write_cli_only(args.md, lines)
         print("\n".join(lines))

@@ -55,8 +55,10 @@ def main() -> None:
     args = ap.parse_args()
 
     if args.data is None and not FIXTURES.is_dir():
-        print(f"skipped: no --data folder given and no test fixtures at {FIXTURES} (an installed copy of the "
-              "examples has none; pass --data path/to/broad)")
+        print(
+            f"skipped: no --data folder given and no test fixtures at {FIXTURES} (an installed copy of the "
+            "examples has none; pass --data path/to/broad)"
+        )
         return
     folder = args.data or FIXTURES
     trials = sorted(p for p in folder.iterdir() if p.suffix in (".hdf5", ".mat"))
@@ -71,8 +73,11 @@ def main() -> None:
 
     # one run per trial (in parallel worker processes), each evaluated; resumable into the same folder
     pattern = str(folder / "[0-9]*")  # BROAD's trial files are numbered; the folder also holds LICENSE
-    print(fusionkit("batch", str(config), "--inputs", pattern, "--input-param", "imu.path",
-                    "--out", str(out / "batch"), "-q"))
+    print(
+        fusionkit(
+            "batch", str(config), "--inputs", pattern, "--input-param", "imu.path", "--out", str(out / "batch"), "-q"
+        )
+    )
     # the per-trial evaluation of one run, with its BROAD metric table
     first_log = sorted((out / "batch" / "runs").glob("*.mcap"))[-1]
     print(fusionkit("eval", str(first_log), "--no-plots", "--out", str(out / "eval")))

@@ -60,8 +60,22 @@ def export(folder: Path, fmi: int) -> Path:
     config = folder / "fmu_source.yaml"
     config.write_text(GRAPH)
     fmu = folder / f"ekf_fmi{fmi}.fmu"
-    subprocess.run([sys.executable, "-m", "fusionkit", "export-fmu", str(config), "--node", "ekf",
-                    "--fmi", str(fmi), "-o", str(fmu)], check=True)
+    subprocess.run(
+        [
+            sys.executable,
+            "-m",
+            "fusionkit",
+            "export-fmu",
+            str(config),
+            "--node",
+            "ekf",
+            "--fmi",
+            str(fmi),
+            "-o",
+            str(fmu),
+        ],
+        check=True,
+    )
     return fmu
 
 
@@ -83,8 +97,9 @@ def main() -> None:
     vr = {v.name: v.valueReference for v in md.modelVariables}
     unzipped = fmpy.extract(str(path), unzipdir=str(folder / "unzipped"))
     cls = FMU2Slave if args.fmi == 2 else FMU3Slave
-    fmu = cls(guid=md.guid, unzipDirectory=unzipped, modelIdentifier=md.coSimulation.modelIdentifier,
-              instanceName="ekf")
+    fmu = cls(
+        guid=md.guid, unzipDirectory=unzipped, modelIdentifier=md.coSimulation.modelIdentifier, instanceName="ekf"
+    )
     set_real = fmu.setReal if args.fmi == 2 else fmu.setFloat64
     get_real = fmu.getReal if args.fmi == 2 else fmu.getFloat64
     set_bool = fmu.setBoolean
@@ -123,9 +138,11 @@ def main() -> None:
     e = np.array(errors)
     late = e[:, 0] >= 20.0
     print(f"{path.name}: FMI {args.fmi}, {len(e)} steps of {DT} s")
-    print(f"after 20 s: heading error RMS {math.degrees(math.sqrt(np.mean(e[late, 3] ** 2))):.2f} deg, "
-          f"max |roll| {math.degrees(np.abs(e[late, 1]).max()):.2f} deg (the car stays level; centripetal "
-          f"acceleration is not compensated here)")
+    print(
+        f"after 20 s: heading error RMS {math.degrees(math.sqrt(np.mean(e[late, 3] ** 2))):.2f} deg, "
+        f"max |roll| {math.degrees(np.abs(e[late, 1]).max()):.2f} deg (the car stays level; centripetal "
+        f"acceleration is not compensated here)"
+    )
 
 
 if __name__ == "__main__":

@@ -26,7 +26,9 @@ from fusionkit.plugins import Registry
 from fusionkit.runtime import run_graph
 
 HERE = Path(__file__).resolve().parent
-RECORDING = HERE.parent / "tests" / "fixtures" / "broad" / "magcal" / "07_undisturbed_fast_rotation_B_20-80s_every10.hdf5"
+RECORDING = (
+    HERE.parent / "tests" / "fixtures" / "broad" / "magcal" / "07_undisturbed_fast_rotation_B_20-80s_every10.hdf5"
+)
 
 GRAPH = """\
 name: magcal
@@ -52,8 +54,10 @@ def main() -> None:
     ap.add_argument("--fit", default="6:45", help="fit window START:END in s (default: most of the cut's movement)")
     args = ap.parse_args()
     if not args.recording.exists():
-        print(f"skipped: no recording at {args.recording} (an installed copy of the examples has no test "
-              "fixtures; pass --recording path/to/a/broad/trial.hdf5)")
+        print(
+            f"skipped: no recording at {args.recording} (an installed copy of the examples has no test "
+            "fixtures; pass --recording path/to/a/broad/trial.hdf5)"
+        )
         return
     start, end = (float(x) for x in args.fit.split(":"))
     out = Path(tempfile.mkdtemp(prefix="fusionkit-magcal-"))
@@ -65,9 +69,11 @@ def main() -> None:
     fit = summary.fitted.get("magcal", {})
     print(f"fit over [{start:g}, {end:g}) s saved to {saved}")
     soft = np.array(fit["soft_iron"])
-    print(f"  hard iron {np.round(fit['hard_iron_uT'], 2).tolist()} uT, soft-iron diagonal "
-          f"{np.round(np.diag(soft), 3).tolist()}, field {fit['field_strength_uT']:.2f} uT, residual RMS "
-          f"{fit['residual_rms_uT']:.3f} uT, direction coverage {fit['coverage']:.2f}, {fit['n']} samples")
+    print(
+        f"  hard iron {np.round(fit['hard_iron_uT'], 2).tolist()} uT, soft-iron diagonal "
+        f"{np.round(np.diag(soft), 3).tolist()}, field {fit['field_strength_uT']:.2f} uT, residual RMS "
+        f"{fit['residual_rms_uT']:.3f} uT, direction coverage {fit['coverage']:.2f}, {fit['n']} samples"
+    )
 
     # run 2: a new graph that loads the saved fit and calibrates every sample
     log = out / "calibrated.mcap"
@@ -77,8 +83,10 @@ def main() -> None:
     after = raw.t >= end
     norm_raw = np.linalg.norm(raw.values[after], axis=1)
     norm_cal = np.linalg.norm(cal.values[cal.t >= end], axis=1)  # a loaded fit calibrates every sample
-    print(f"after the fit window ({after.sum()} samples): |m| = {norm_raw.mean():.2f} +- {norm_raw.std():.3f} uT raw, "
-          f"{norm_cal.mean():.2f} +- {norm_cal.std():.3f} uT calibrated")
+    print(
+        f"after the fit window ({after.sum()} samples): |m| = {norm_raw.mean():.2f} +- {norm_raw.std():.3f} uT raw, "
+        f"{norm_cal.mean():.2f} +- {norm_cal.std():.3f} uT calibrated"
+    )
 
 
 if __name__ == "__main__":

@@ -43,8 +43,10 @@ def main() -> None:
         heading_true = np.interp(att.t, truth.t, np.unwrap(truth.col("heading")))
         err = np.angle(np.exp(1j * (att.col("heading") - heading_true)))
         late = att.t >= 55.0  # after the stationary alignment
-        print(f"{name}: {len(att)} attitude records; heading error after 55 s: RMS "
-              f"{np.degrees(np.sqrt(np.mean(err[late] ** 2))):.2f} deg")
+        print(
+            f"{name}: {len(att)} attitude records; heading error after 55 s: RMS "
+            f"{np.degrees(np.sqrt(np.mean(err[late] ** 2))):.2f} deg"
+        )
 
     print(result_markdown(evaluate_run(log, ["55:"])))
 

@@ -138,8 +138,9 @@ def plan_inputs(pattern: str, input_param: str) -> list[RunSpec]:
     _check_param(input_param, "--input-param")
     if is_url(pattern):
         return _plan_urls(pattern, input_param)
-    paths = sorted(Path(p).resolve() for p in globmod.glob(os.path.expanduser(pattern), recursive=True)
-                   if Path(p).exists())
+    paths = sorted(
+        Path(p).resolve() for p in globmod.glob(os.path.expanduser(pattern), recursive=True) if Path(p).exists()
+    )
     if not paths:
         raise BatchError(f"--inputs {pattern!r} matches no file or folder")
     return [RunSpec(rid, (f"{input_param}={p}",), str(p)) for rid, p in zip(_ids_for(paths), paths)]
@@ -207,15 +208,26 @@ class EvalRun:
 
         log = Path(run_dir) / f"{spec.run_id}.mcap"
         registry = Registry.load()
-        summary = run_config(config, output=log, overrides=spec.overrides, chunk_seconds=self.chunk_seconds,
-                             progress=False, registry=registry)
-        empty = [n for n, plugin in summary.nodes.items() if registry.plugins.get(plugin) is not None
-                 and registry.plugins[plugin].kind == "estimator"
-                 and not any(k.startswith(f"/{n}/") for k in summary.samples)]
+        summary = run_config(
+            config,
+            output=log,
+            overrides=spec.overrides,
+            chunk_seconds=self.chunk_seconds,
+            progress=False,
+            registry=registry,
+        )
+        empty = [
+            n
+            for n, plugin in summary.nodes.items()
+            if registry.plugins.get(plugin) is not None
+            and registry.plugins[plugin].kind == "estimator"
+            and not any(k.startswith(f"/{n}/") for k in summary.samples)
+        ]
         if empty:
             # an "ok" member without estimates would silently shrink the aggregate
-            raise FusionkitError(f"estimator node(s) {', '.join(map(repr, empty))} produced no records; "
-                                 f"warnings: {summary.warnings}")
+            raise FusionkitError(
+                f"estimator node(s) {', '.join(map(repr, empty))} produced no records; warnings: {summary.warnings}"
+            )
         return evaluate_run(log, self.windows).metrics()
 
 
@@ -257,8 +269,13 @@ class Delivery:
     url: str | None = None
 
 
-def execute_run(run_function: RunFunction, config: str | ConfigCopy, spec: RunSpec, run_dir: str | None,
-                delivery: Delivery | None = None) -> dict[str, Any]:
+def execute_run(
+    run_function: RunFunction,
+    config: str | ConfigCopy,
+    spec: RunSpec,
+    run_dir: str | None,
+    delivery: Delivery | None = None,
+) -> dict[str, Any]:
     """Run one member and return its record; never raises for a failure of the run itself.
 
     The record: run_id, label, overrides, status ("ok" or "failed"), error, traceback, metrics,
@@ -268,8 +285,13 @@ def execute_run(run_function: RunFunction, config: str | ConfigCopy, spec: RunSp
     the record's "files" ({relative path: bytes}) or go to ``delivery.url``; the scratch folder is removed.
     """
     started = time.perf_counter()
-    rec: dict[str, Any] = {"run_id": spec.run_id, "label": spec.label, "overrides": list(spec.overrides),
-                           "host": socket.gethostname(), "pid": os.getpid()}
+    rec: dict[str, Any] = {
+        "run_id": spec.run_id,
+        "label": spec.label,
+        "overrides": list(spec.overrides),
+        "host": socket.gethostname(),
+        "pid": os.getpid(),
+    }
     scratch = Path(tempfile.mkdtemp(prefix=f"fusionkit-{spec.run_id}-"))
     try:
         here = Path(run_dir) if delivery is None else scratch / "run"
@@ -279,8 +301,9 @@ def execute_run(run_function: RunFunction, config: str | ConfigCopy, spec: RunSp
             metrics = run_function(cfg, localize(spec, scratch), here)
             rec.update(status="ok", error=None, traceback=None, metrics=report.to_jsonable(dict(metrics or {})))
         except Exception as exc:  # any failure of one run is its record, not the batch's end
-            rec.update(status="failed", error=f"{type(exc).__name__}: {exc}", traceback=traceback.format_exc(),
-                       metrics={})
+            rec.update(
+                status="failed", error=f"{type(exc).__name__}: {exc}", traceback=traceback.format_exc(), metrics={}
+            )
         rec["log"] = _log_of(here, spec.run_id)
         if delivery is not None:
             _deliver(rec, here, delivery)
@@ -320,10 +343,13 @@ def _deliver(rec: dict[str, Any], run_dir: Path, delivery: Delivery) -> None:
         return
     size = sum(f.stat().st_size for f in files)
     if size > delivery.limit:
-        _fail(rec, f"the member's files ({', '.join(names)}) weigh {_size(size)}, more than the "
-                   f"{_size(delivery.limit)} that travel back to the client inside a result; write them "
-                   "to storage the workers share with --results URL (e.g. s3://bucket/batch or a shared folder), "
-                   "or raise the limit with --max-result-mb")
+        _fail(
+            rec,
+            f"the member's files ({', '.join(names)}) weigh {_size(size)}, more than the "
+            f"{_size(delivery.limit)} that travel back to the client inside a result; write them "
+            "to storage the workers share with --results URL (e.g. s3://bucket/batch or a shared folder), "
+            "or raise the limit with --max-result-mb",
+        )
         rec["log"] = None
         return
     rec["files"] = {n: f.read_bytes() for f, n in zip(files, names)}
@@ -427,11 +453,15 @@ def table3_across_runs(aggs: Sequence[MetricAggregate], digits: int = 2) -> str:
             return "nan"
         sd = f" ± {a.sd:.{digits}f}" if math.isfinite(a.sd) else ""
         return f"{a.mean:.{digits}f}{sd}"
+
     parts = []
     for window, names in found.items():
-        parts += [f"Window {window} s: mean across runs ± SD across runs, deg", "",
-                  "| angle | " + " | ".join(f"{n} MV | {n} SD" for n in names) + " |",
-                  "|---|" + "---:|---:|" * len(names)]
+        parts += [
+            f"Window {window} s: mean across runs ± SD across runs, deg",
+            "",
+            "| angle | " + " | ".join(f"{n} MV | {n} SD" for n in names) + " |",
+            "|---|" + "---:|---:|" * len(names),
+        ]
         for angle in ANGLES:
             cells = []
             for n in names:
@@ -539,8 +569,9 @@ def _pool_pass(run_function, config, todo, run_dir, workers, broken: list[RunSpe
     # spawn, not fork: the coordinating process may hold threads (tqdm, a Dask client), and a forked
     # child of a threaded process can deadlock
     ctx = multiprocessing.get_context("spawn")
-    pool = ProcessPoolExecutor(max_workers=workers, mp_context=ctx, initializer=_die_with_parent,
-                               initargs=(os.getpid(),))
+    pool = ProcessPoolExecutor(
+        max_workers=workers, mp_context=ctx, initializer=_die_with_parent, initargs=(os.getpid(),)
+    )
     try:
         futures = {pool.submit(execute_run, run_function, config, spec, run_dir, delivery): spec for spec in todo}
         for fut in as_completed(futures):
@@ -575,8 +606,9 @@ def _die_with_parent(parent: int) -> None:
         os._exit(1)
 
 
-def _local_results(run_function, config, todo, run_dir, workers,
-                   delivery: Delivery | None = None) -> Generator[tuple[RunSpec, dict[str, Any]], None, None]:
+def _local_results(
+    run_function, config, todo, run_dir, workers, delivery: Delivery | None = None
+) -> Generator[tuple[RunSpec, dict[str, Any]], None, None]:
     """Runs in local processes. A worker that dies (a crash in native code, os._exit) breaks the whole pool,
     so the runs it took down are run again one per fresh process: only the one that kills its process fails."""
     broken: list[RunSpec] = []
@@ -588,8 +620,9 @@ def _local_results(run_function, config, todo, run_dir, workers,
             yield spec, _failure(spec, RuntimeError("the run's worker process died (a crash or an exit in the run)"))
 
 
-def _dask_results(run_function, config: ConfigCopy, todo, delivery: Delivery,
-                  scheduler) -> Generator[tuple[RunSpec, dict[str, Any]], None, None]:
+def _dask_results(
+    run_function, config: ConfigCopy, todo, delivery: Delivery, scheduler
+) -> Generator[tuple[RunSpec, dict[str, Any]], None, None]:
     """Runs on a Dask cluster. The workers need not share a filesystem with the client: the graph travels
     with each task, inputs given as URLs are fetched by the worker, and each member's files come back in its
     result (or go to ``delivery.url``); the client writes them into out_dir."""
@@ -605,8 +638,16 @@ def _dask_results(run_function, config: ConfigCopy, todo, delivery: Delivery,
     try:
         futures = {}
         for spec in todo:
-            fut = client.submit(execute_run, run_function, config, spec, None, delivery, pure=False,
-                                key=f"fusionkit-run-{spec.run_id}-{os.urandom(4).hex()}")
+            fut = client.submit(
+                execute_run,
+                run_function,
+                config,
+                spec,
+                None,
+                delivery,
+                pure=False,
+                key=f"fusionkit-run-{spec.run_id}-{os.urandom(4).hex()}",
+            )
             futures[fut.key] = (fut, spec)
         try:
             for fut in dask_as_completed([f for f, _ in futures.values()]):
@@ -631,14 +672,18 @@ def _reach_scheduler(address: str, timeout: float = 5.0) -> None:
     if not m:
         if "://" in address and not address.startswith("tcp://"):
             return  # another transport (tls://, inproc://, ucx://): leave it to Dask
-        raise BatchError(f"--scheduler {address!r}: write the scheduler's address as tcp://HOST:PORT "
-                         "(for example tcp://127.0.0.1:8786)")
+        raise BatchError(
+            f"--scheduler {address!r}: write the scheduler's address as tcp://HOST:PORT "
+            "(for example tcp://127.0.0.1:8786)"
+        )
     try:
         with socket.create_connection((m.group(1), int(m.group(2))), timeout=timeout):
             pass
     except OSError as exc:
-        raise BatchError(f"--scheduler {address}: no Dask scheduler answers there ({exc.strerror or exc}); "
-                         "start one with `dask scheduler`, or check the address") from None
+        raise BatchError(
+            f"--scheduler {address}: no Dask scheduler answers there ({exc.strerror or exc}); "
+            "start one with `dask scheduler`, or check the address"
+        ) from None
 
 
 def _received(spec: RunSpec, rec: dict[str, Any], run_dir: Path) -> dict[str, Any]:
@@ -650,15 +695,30 @@ def _received(spec: RunSpec, rec: dict[str, Any], run_dir: Path) -> dict[str, An
 
 def _failure(spec: RunSpec, exc: BaseException) -> dict[str, Any]:
     """The record of a run whose worker could not return one (it died, or its result did not travel)."""
-    return {"run_id": spec.run_id, "label": spec.label, "overrides": list(spec.overrides), "status": "failed",
-            "error": f"{type(exc).__name__}: {exc}", "traceback": "".join(traceback.format_exception(exc)),
-            "metrics": {}, "log": None, "wall_seconds": math.nan}
+    return {
+        "run_id": spec.run_id,
+        "label": spec.label,
+        "overrides": list(spec.overrides),
+        "status": "failed",
+        "error": f"{type(exc).__name__}: {exc}",
+        "traceback": "".join(traceback.format_exception(exc)),
+        "metrics": {},
+        "log": None,
+        "wall_seconds": math.nan,
+    }
 
 
-def run_batch(config: str | Path, specs: Sequence[RunSpec], out_dir: str | Path,
-              run_function: RunFunction | None = None, workers: int | None = None, scheduler: str | None = None,
-              progress: bool = True, results: str | None = None,
-              max_result_bytes: int = MAX_RESULT_BYTES) -> BatchResult:
+def run_batch(
+    config: str | Path,
+    specs: Sequence[RunSpec],
+    out_dir: str | Path,
+    run_function: RunFunction | None = None,
+    workers: int | None = None,
+    scheduler: str | None = None,
+    progress: bool = True,
+    results: str | None = None,
+    max_result_bytes: int = MAX_RESULT_BYTES,
+) -> BatchResult:
     """Run every spec (skipping those finished earlier in ``out_dir``), record each as it ends, aggregate.
 
     config: the YAML graph (passed to the run function as a string path).
@@ -710,8 +770,9 @@ def run_batch(config: str | Path, specs: Sequence[RunSpec], out_dir: str | Path,
     try:
         if todo:
             if scheduler:
-                copy = ConfigCopy(config, Path(config).read_bytes() if Path(config).is_file()
-                                  else config.encode(), digest)
+                copy = ConfigCopy(
+                    config, Path(config).read_bytes() if Path(config).is_file() else config.encode(), digest
+                )
                 stream = _dask_results(fn, copy, todo, Delivery(max_result_bytes, results), scheduler)
             else:
                 stream = _local_results(fn, config, todo, str(run_dir), workers or DEFAULT_WORKERS, delivery)
@@ -758,34 +819,67 @@ def write_batch_summary(result: BatchResult, specs: Sequence[RunSpec]) -> list[P
     rows = [{**{c: r.get(c) for c in base}, **f} for r, f in zip(result.records, flat)]
     agg_rows = [{"metric": a.metric, "mean": a.mean, "sd": a.sd, "n": a.n} for a in result.aggregates]
     pending = [s.run_id for s in specs if s.run_id not in {r["run_id"] for r in result.records}]
-    summary = {"out_dir": str(out), "planned": len(specs), "ok": len(result.ok), "failed": len(result.failed),
-               "resumed": result.resumed, "pending": pending, "interrupted": result.interrupted,
-               "sd_across_runs": "sample SD, ddof=1",
-               "runs": [{c: r.get(c) for c in (*base, "overrides", "log")} for r in result.records],
-               "aggregate": agg_rows}
-    md = [f"# Batch {out}", "",
-          f"{len(specs)} runs planned: {len(result.ok)} ok, {len(result.failed)} failed, "
-          f"{result.resumed} resumed from an earlier batch, {len(pending)} not run.", ""]
+    summary = {
+        "out_dir": str(out),
+        "planned": len(specs),
+        "ok": len(result.ok),
+        "failed": len(result.failed),
+        "resumed": result.resumed,
+        "pending": pending,
+        "interrupted": result.interrupted,
+        "sd_across_runs": "sample SD, ddof=1",
+        "runs": [{c: r.get(c) for c in (*base, "overrides", "log")} for r in result.records],
+        "aggregate": agg_rows,
+    }
+    md = [
+        f"# Batch {out}",
+        "",
+        f"{len(specs)} runs planned: {len(result.ok)} ok, {len(result.failed)} failed, "
+        f"{result.resumed} resumed from an earlier batch, {len(pending)} not run.",
+        "",
+    ]
     t3 = table3_across_runs(result.aggregates)
     if t3:
-        md += ["Error = estimate - reference; MV and SD per run, then their mean and SD across the ok runs.", "",
-               t3]
-    md += ["## Runs", "", report.markdown_table(
-        [{**r, "error": (r.get("error") or "")[:120].replace("|", "/").replace("\n", " ")} for r in rows],
-        base, digits=2), ""]
-    md += ["## Aggregate across ok runs (mean, SD with ddof=1)", "",
-           report.markdown_table(agg_rows, ("metric", "mean", "sd", "n"), digits=4), ""]
-    return [report.write_csv(out / "runs.csv", rows, (*base, *metric_cols)),
-            report.write_csv(out / "aggregate.csv", agg_rows, ("metric", "mean", "sd", "n")),
-            report.write_json(out / "summary.json", summary),
-            report.write_text(out / "summary.md", "\n".join(md))]
+        md += ["Error = estimate - reference; MV and SD per run, then their mean and SD across the ok runs.", "", t3]
+    md += [
+        "## Runs",
+        "",
+        report.markdown_table(
+            [{**r, "error": (r.get("error") or "")[:120].replace("|", "/").replace("\n", " ")} for r in rows],
+            base,
+            digits=2,
+        ),
+        "",
+    ]
+    md += [
+        "## Aggregate across ok runs (mean, SD with ddof=1)",
+        "",
+        report.markdown_table(agg_rows, ("metric", "mean", "sd", "n"), digits=4),
+        "",
+    ]
+    return [
+        report.write_csv(out / "runs.csv", rows, (*base, *metric_cols)),
+        report.write_csv(out / "aggregate.csv", agg_rows, ("metric", "mean", "sd", "n")),
+        report.write_json(out / "summary.json", summary),
+        report.write_text(out / "summary.md", "\n".join(md)),
+    ]
 
 
-def batch_command(config: str | Path, inputs: str | None = None, input_param: str | None = None,
-                  seeds: str | Iterable[int] | None = None, seed_param: str | None = None, scheduler: str | None = None,
-                  out_dir: str | Path = "batch", workers: int | None = None, progress: bool = True,
-                  windows: Sequence[str] | None = None, run_function: RunFunction | None = None,
-                  results: str | None = None, max_result_bytes: int = MAX_RESULT_BYTES) -> BatchResult:
+def batch_command(
+    config: str | Path,
+    inputs: str | None = None,
+    input_param: str | None = None,
+    seeds: str | Iterable[int] | None = None,
+    seed_param: str | None = None,
+    scheduler: str | None = None,
+    out_dir: str | Path = "batch",
+    workers: int | None = None,
+    progress: bool = True,
+    windows: Sequence[str] | None = None,
+    run_function: RunFunction | None = None,
+    results: str | None = None,
+    max_result_bytes: int = MAX_RESULT_BYTES,
+) -> BatchResult:
     """``fusionkit batch CONFIG (--inputs GLOB --input-param NODE.PARAM | --seeds A..B --seed-param NODE.PARAM)``.
 
     config: the YAML graph run for every member.
@@ -807,8 +901,9 @@ def batch_command(config: str | Path, inputs: str | None = None, input_param: st
     matches, both or neither of inputs/seeds, bad seeds, a parameter not written NODE.PARAM.
     """
     if (inputs is None) == (seeds is None):
-        raise BatchError("give either --inputs GLOB with --input-param NODE.PARAM, "
-                         "or --seeds A..B with --seed-param NODE.PARAM")
+        raise BatchError(
+            "give either --inputs GLOB with --input-param NODE.PARAM, or --seeds A..B with --seed-param NODE.PARAM"
+        )
     specs = plan_inputs(inputs, input_param) if inputs is not None else plan_seeds(seeds, seed_param)
     if run_function is None and specs:
         # a bad --seed-param or --input-param fails once, here, not once per member
@@ -818,14 +913,25 @@ def batch_command(config: str | Path, inputs: str | None = None, input_param: st
         with tempfile.TemporaryDirectory(prefix="fusionkit-check-") as scratch:
             load_graph(config, Registry.load(), localize(specs[0], Path(scratch)).overrides)
     fn = run_function if run_function is not None else EvalRun(tuple(windows) if windows else None)
-    return run_batch(config, specs, out_dir, fn, workers=workers, scheduler=scheduler, progress=progress,
-                     results=results, max_result_bytes=max_result_bytes)
+    return run_batch(
+        config,
+        specs,
+        out_dir,
+        fn,
+        workers=workers,
+        scheduler=scheduler,
+        progress=progress,
+        results=results,
+        max_result_bytes=max_result_bytes,
+    )
 
 
 def summary_text(config: str | Path, result: BatchResult) -> str:
     """What ``fusionkit batch`` prints: counts, where the results are, each failure, the across-runs table."""
-    lines = [f"batch {config}: {len(result.records)} runs, {len(result.ok)} ok, {len(result.failed)} failed, "
-             f"{result.resumed} resumed; results in {result.out_dir}"]
+    lines = [
+        f"batch {config}: {len(result.records)} runs, {len(result.ok)} ok, {len(result.failed)} failed, "
+        f"{result.resumed} resumed; results in {result.out_dir}"
+    ]
     lines += [f"  failed {rec['run_id']}: {rec['error']}" for rec in result.failed]
     t3 = table3_across_runs(result.aggregates)
     if t3:

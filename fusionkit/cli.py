@@ -79,8 +79,10 @@ def _config(arg: str) -> Path:
     path = resolve_config(arg)
     if not path.exists():
         names = ", ".join(packaged_configs()) or "none"
-        raise UsageError(f"{arg}: no such file, and no packaged config of that name (packaged: {names}; "
-                             "`fusionkit configs` lists them)")
+        raise UsageError(
+            f"{arg}: no such file, and no packaged config of that name (packaged: {names}; "
+            "`fusionkit configs` lists them)"
+        )
     return path
 
 
@@ -107,11 +109,24 @@ def cmd_run(args) -> int:
 
         server = LiveServer(args.live or None)
         taps.append(server)
-        print(f"fusionkit: serving every stage to Foxglove at {server.address} "
-              "(Foxglove app: Open connection, Foxglove WebSocket)", file=sys.stderr, flush=True)
+        print(
+            f"fusionkit: serving every stage to Foxglove at {server.address} "
+            "(Foxglove app: Open connection, Foxglove WebSocket)",
+            file=sys.stderr,
+            flush=True,
+        )
     try:
-        summary = run_graph(graph, reg, output, args.chunk, progress=not args.quiet, command=sys.argv, taps=taps,
-                            realtime=True if args.realtime is not None else None, window=window)
+        summary = run_graph(
+            graph,
+            reg,
+            output,
+            args.chunk,
+            progress=not args.quiet,
+            command=sys.argv,
+            taps=taps,
+            realtime=True if args.realtime is not None else None,
+            window=window,
+        )
     except FusionkitError:
         _say_partial(output)
         raise
@@ -125,8 +140,9 @@ def cmd_run(args) -> int:
     if args.eval and summary.output is not None:
         from .report import eval_command
 
-        _print_eval(eval_command(summary.output, windows=args.window or None, out_dir=args.eval_out,
-                                 plots=not args.no_plots))
+        _print_eval(
+            eval_command(summary.output, windows=args.window or None, out_dir=args.eval_out, plots=not args.no_plots)
+        )
     return 0
 
 
@@ -219,9 +235,17 @@ def cmd_plugins(args) -> int:
         for port in cls.outputs:
             print(f"  {describe_port(port)}" + (f": {port.doc}" if port.doc else ""))
         return 0
-    rows = [(p.name, p.kind, f"{p.distribution} {p.version}",
-             ", ".join(q.name for q in p.cls.inputs) or "-", ", ".join(q.name for q in p.cls.outputs) or "-")
-            for kind in ("source", "calibrator", "estimator", "sink") for p in reg.by_kind(kind)]
+    rows = [
+        (
+            p.name,
+            p.kind,
+            f"{p.distribution} {p.version}",
+            ", ".join(q.name for q in p.cls.inputs) or "-",
+            ", ".join(q.name for q in p.cls.outputs) or "-",
+        )
+        for kind in ("source", "calibrator", "estimator", "sink")
+        for p in reg.by_kind(kind)
+    ]
     head = ("name", "kind", "distribution", "inputs", "outputs")
     widths = [max(len(r[i]) for r in rows + [head]) for i in range(4)]
     lines = ["  ".join(c.ljust(w) for c, w in zip(r, widths)) + "  " + r[4] for r in [head, *rows]]
@@ -253,8 +277,10 @@ def cmd_log_info(args) -> int:
     w = max([len(r["topic"]) for r in rows] + [5])
     print(f"{'topic'.ljust(w)}  {'type':<16} {'count':>8} {'rate Hz':>9} {'start s':>9} {'end s':>9}")
     for r in rows:
-        print(f"{r['topic'].ljust(w)}  {r['type']:<16} {r['count']:>8} {r['rate_hz']:>9.2f} {r['start']:>9.3f} "
-              f"{r['end']:>9.3f}")
+        print(
+            f"{r['topic'].ljust(w)}  {r['type']:<16} {r['count']:>8} {r['rate_hz']:>9.2f} {r['start']:>9.3f} "
+            f"{r['end']:>9.3f}"
+        )
     if "graph" in meta:
         print(f"graph: {meta['graph'].get('name')}; command: {' '.join(meta.get('command', []))}")
     return 0
@@ -265,16 +291,21 @@ def cmd_log_export(args) -> int:
         from .ros2 import export_ros2
 
         counts = export_ros2(args.log, args.output, frame_id=args.frame_id, topics=args.topic or None)
-        print(f"wrote {args.output}: "
-              + ", ".join(f"{t} ({n} geometry_msgs/QuaternionStamped)" for t, n in counts.items()))
+        print(
+            f"wrote {args.output}: "
+            + ", ".join(f"{t} ({n} geometry_msgs/QuaternionStamped)" for t, n in counts.items())
+        )
         return 0
     if not args.topic or len(args.topic) != 1:
-        raise UsageError("log export: give one --topic (the stream to write as CSV or Parquet), or --ros2 "
-                             "(the attitudes as ROS 2 messages)")
+        raise UsageError(
+            "log export: give one --topic (the stream to write as CSV or Parquet), or --ros2 "
+            "(the attitudes as ROS 2 messages)"
+        )
     from .log.export import export
 
-    out = export(args.log, args.topic[0], args.output, fmt=args.format,
-                 on_corrupt="skip" if args.skip_damaged else "raise")
+    out = export(
+        args.log, args.topic[0], args.output, fmt=args.format, on_corrupt="skip" if args.skip_damaged else "raise"
+    )
     print(f"wrote {out}")
     return 0
 
@@ -292,10 +323,19 @@ def cmd_batch(args) -> int:
     if args.max_result_mb is not None and not (math.isfinite(args.max_result_mb) and args.max_result_mb >= 0):
         raise UsageError(f"--max-result-mb must be a finite number of MiB, at least 0, not {args.max_result_mb}")
     limit = MAX_RESULT_BYTES if args.max_result_mb is None else int(args.max_result_mb * 2**20)
-    result = batch_command(_config(args.config), inputs=args.inputs, input_param=args.input_param, seeds=args.seeds,
-                           seed_param=args.seed_param, scheduler=args.scheduler, out_dir=args.out,
-                           workers=args.workers, progress=not args.quiet, results=args.results,
-                           max_result_bytes=limit)
+    result = batch_command(
+        _config(args.config),
+        inputs=args.inputs,
+        input_param=args.input_param,
+        seeds=args.seeds,
+        seed_param=args.seed_param,
+        scheduler=args.scheduler,
+        out_dir=args.out,
+        workers=args.workers,
+        progress=not args.quiet,
+        results=args.results,
+        max_result_bytes=limit,
+    )
     print(summary_text(args.config, result))
     return 0 if not getattr(result, "failed", None) else 1
 
@@ -309,8 +349,9 @@ def cmd_configs(args) -> int:
         print(f"wrote {copy_packaged(args.name, args.dest)}")
         return 0
     if args.action not in (None, "list"):
-        raise FusionkitError(f"configs: unknown action {args.action!r}; use `fusionkit configs` or "
-                             "`fusionkit configs copy NAME [DEST]`")
+        raise FusionkitError(
+            f"configs: unknown action {args.action!r}; use `fusionkit configs` or `fusionkit configs copy NAME [DEST]`"
+        )
     configs = packaged_configs()
     w = max([len(n) for n in configs] + [len(EXAMPLES)])
     for name, f in configs.items():
@@ -339,8 +380,15 @@ def cmd_export_fmu(args) -> int:
     reg = _registry(args)
     graph = load_graph(_config(args.config), reg, args.set or ())
     try:
-        path = export_from_graph(graph, args.node, fmi_version=args.fmi, output=Path(args.output), log=args.log,
-                                 stop_time=args.stop_time, step_size=args.step_size)
+        path = export_from_graph(
+            graph,
+            args.node,
+            fmi_version=args.fmi,
+            output=Path(args.output),
+            log=args.log,
+            stop_time=args.stop_time,
+            step_size=args.step_size,
+        )
     except (ExportError, ValueError, FusionkitError) as exc:
         # what cannot be exported (node, parameters, a log without the fitted calibrations) is a usage error
         raise UsageError(f"export-fmu: {exc}") from None
@@ -350,18 +398,36 @@ def cmd_export_fmu(args) -> int:
 
 def build_parser() -> argparse.ArgumentParser:
     common = argparse.ArgumentParser(add_help=False)
-    common.add_argument("-q", "--quiet", action="store_true", default=argparse.SUPPRESS,
-                        help="errors only: no progress bar, no warnings")
-    common.add_argument("-v", "--verbose", action="count", default=argparse.SUPPRESS,
-                        help="more diagnostics on stderr (-vv: debug)")
-    ap = argparse.ArgumentParser(prog="fusionkit", description=DESCRIPTION, epilog=EPILOG, parents=[common],
-                                 formatter_class=argparse.RawDescriptionHelpFormatter)
+    common.add_argument(
+        "-q",
+        "--quiet",
+        action="store_true",
+        default=argparse.SUPPRESS,
+        help="errors only: no progress bar, no warnings",
+    )
+    common.add_argument(
+        "-v", "--verbose", action="count", default=argparse.SUPPRESS, help="more diagnostics on stderr (-vv: debug)"
+    )
+    ap = argparse.ArgumentParser(
+        prog="fusionkit",
+        description=DESCRIPTION,
+        epilog=EPILOG,
+        parents=[common],
+        formatter_class=argparse.RawDescriptionHelpFormatter,
+    )
     ap.add_argument("--version", action="version", version=f"fusionkit {__version__}")
-    ap.add_argument("--traceback", action="store_true",
-                    help="on an error, also print the Python traceback (file and line, also inside plugins)")
-    ap.add_argument("--disable", action="append", metavar="PLUGIN",
-                    help="disable a plugin (by name) or an entry point (by entry-point name); repeatable; "
-                         "FUSIONKIT_DISABLE_PLUGINS=a,b does the same")
+    ap.add_argument(
+        "--traceback",
+        action="store_true",
+        help="on an error, also print the Python traceback (file and line, also inside plugins)",
+    )
+    ap.add_argument(
+        "--disable",
+        action="append",
+        metavar="PLUGIN",
+        help="disable a plugin (by name) or an entry point (by entry-point name); repeatable; "
+        "FUSIONKIT_DISABLE_PLUGINS=a,b does the same",
+    )
     sub = ap.add_subparsers(dest="command", required=True, metavar="COMMAND")
 
     def add(name, **kw):  # every command takes -q and -v too, before or after its name
@@ -372,9 +438,12 @@ def build_parser() -> argparse.ArgumentParser:
     def with_set(p):
         p.add_argument("--set", action="append", metavar="NODE.PARAM=VALUE", help="override a parameter")
 
-    p = add("run", help="run a graph and log every stage to MCAP",
-                       description="Run a graph: every node's outputs are logged to an MCAP file, and a summary "
-                                   "(records, counters, warnings per node) is printed at the end.")
+    p = add(
+        "run",
+        help="run a graph and log every stage to MCAP",
+        description="Run a graph: every node's outputs are logged to an MCAP file, and a summary "
+        "(records, counters, warnings per node) is printed at the end.",
+    )
     p.add_argument("config", help=config_help)
     p.add_argument("-o", "--output", help="MCAP log (default runs/<graph name>.mcap)")
     p.add_argument("--no-log", action="store_true", help="do not write a log")
@@ -383,25 +452,41 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--eval-out", default=None, help="folder for the evaluation's tables and plots")
     p.add_argument("--window", action="append", help="evaluation window A:B in s (repeatable)")
     p.add_argument("--no-plots", action="store_true", help="with --eval: tables only, no PNG plots")
-    p.add_argument("--realtime", nargs="?", const="20ms", metavar="WINDOW",
-                   help="close windows by the wall clock, WINDOW long (default 20ms); recorded sources are "
-                        "replayed at their recording's rate (a graph with a live source always runs so)")
-    p.add_argument("--live", nargs="?", const="", metavar="HOST:PORT",
-                   help="serve every stage to the Foxglove app over its WebSocket protocol (default 127.0.0.1:8765)")
+    p.add_argument(
+        "--realtime",
+        nargs="?",
+        const="20ms",
+        metavar="WINDOW",
+        help="close windows by the wall clock, WINDOW long (default 20ms); recorded sources are "
+        "replayed at their recording's rate (a graph with a live source always runs so)",
+    )
+    p.add_argument(
+        "--live",
+        nargs="?",
+        const="",
+        metavar="HOST:PORT",
+        help="serve every stage to the Foxglove app over its WebSocket protocol (default 127.0.0.1:8765)",
+    )
     with_set(p)
     p.set_defaults(func=cmd_run)
 
     p = add("rerun", help="run again the graph a log was written by, from the log's metadata alone")
     p.add_argument("log")
     p.add_argument("-o", "--output", required=True, help="the new MCAP log")
-    p.add_argument("--yes", action="store_true",
-                   help="run even if the log's graph touches files outside the new log's folder, or names plugin "
-                        "versions that are not installed (the graph is shown first)")
+    p.add_argument(
+        "--yes",
+        action="store_true",
+        help="run even if the log's graph touches files outside the new log's folder, or names plugin "
+        "versions that are not installed (the graph is shown first)",
+    )
     p.set_defaults(func=cmd_rerun)
 
-    p = add("validate", help="check a graph without running it",
-                       description="Check a graph: plugins, parameters (types, units, ranges), wiring and each "
-                                   "plugin's own rules; every problem is reported with its file and line.")
+    p = add(
+        "validate",
+        help="check a graph without running it",
+        description="Check a graph: plugins, parameters (types, units, ranges), wiring and each "
+        "plugin's own rules; every problem is reported with its file and line.",
+    )
     p.add_argument("config", help=config_help)
     with_set(p)
     p.set_defaults(func=cmd_validate)
@@ -418,14 +503,20 @@ def build_parser() -> argparse.ArgumentParser:
     q.set_defaults(func=cmd_log_info)
     q = lsub.add_parser("export", help="one stream of a log to CSV or Parquet, or its attitudes as ROS 2 messages")
     q.add_argument("log")
-    q.add_argument("--topic", action="append",
-                   help="the stream, e.g. /mekf/attitude (see `fusionkit log info`); with --ros2: only these "
-                        "attitude topics (repeatable; default all)")
+    q.add_argument(
+        "--topic",
+        action="append",
+        help="the stream, e.g. /mekf/attitude (see `fusionkit log info`); with --ros2: only these "
+        "attitude topics (repeatable; default all)",
+    )
     q.add_argument("-o", "--output", required=True, help="FILE.csv or FILE.parquet; with --ros2 the bag, FILE.mcap")
     q.add_argument("--format", choices=("csv", "parquet"), help="default: from the output's suffix")
     q.add_argument("--skip-damaged", action="store_true", help="export what is readable from a damaged log")
-    q.add_argument("--ros2", action="store_true",
-                   help="every attitude as geometry_msgs/QuaternionStamped, base_link (FLU) relative to ENU")
+    q.add_argument(
+        "--ros2",
+        action="store_true",
+        help="every attitude as geometry_msgs/QuaternionStamped, base_link (FLU) relative to ENU",
+    )
     q.add_argument("--frame-id", default="map", help="with --ros2: header.frame_id of the ENU world frame")
     q.set_defaults(func=cmd_log_export)
 
@@ -438,20 +529,31 @@ def build_parser() -> argparse.ArgumentParser:
 
     p = add("batch", help="one graph over many recordings or simulator seeds")
     p.add_argument("config", help=config_help)
-    p.add_argument("--inputs", help="glob of recordings, local or an fsspec URL (s3://bucket/*.hdf5); each run "
-                                    "sets --input-param to one file or folder")
+    p.add_argument(
+        "--inputs",
+        help="glob of recordings, local or an fsspec URL (s3://bucket/*.hdf5); each run "
+        "sets --input-param to one file or folder",
+    )
     p.add_argument("--input-param", help="NODE.PARAM that takes the recording's path")
     p.add_argument("--seeds", help="A..B: Monte Carlo runs, each setting --seed-param")
     p.add_argument("--seed-param", help="NODE.PARAM that takes the seed")
     p.add_argument("--scheduler", help="address of a Dask scheduler (default: local processes)")
     p.add_argument("--workers", type=int, help="local worker processes (default 2)")
     p.add_argument("--out", default="batch", help="output folder (resumable)")
-    p.add_argument("--results", metavar="URL",
-                   help="the workers write each member's log there (an fsspec folder such as s3://bucket/batch) "
-                        "instead of sending it back (default: the logs come back into --out)")
-    p.add_argument("--max-result-mb", type=float, default=None, metavar="MB",
-                   help="the most a member's log may weigh when it travels back from a worker "
-                        "(default 256, fusionkit.batch.MAX_RESULT_BYTES); a member above it fails, saying so")
+    p.add_argument(
+        "--results",
+        metavar="URL",
+        help="the workers write each member's log there (an fsspec folder such as s3://bucket/batch) "
+        "instead of sending it back (default: the logs come back into --out)",
+    )
+    p.add_argument(
+        "--max-result-mb",
+        type=float,
+        default=None,
+        metavar="MB",
+        help="the most a member's log may weigh when it travels back from a worker "
+        "(default 256, fusionkit.batch.MAX_RESULT_BYTES); a member above it fails, saying so",
+    )
     p.set_defaults(func=cmd_batch)
 
     p = add("export-fmu", help="export an estimator node as an FMI 2.0 or 3.0 co-simulation FMU")
@@ -460,29 +562,48 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--fmi", type=int, choices=(2, 3), default=2)
     p.add_argument("-o", "--output", required=True)
     p.add_argument("--log", help="a run log of this graph: the calibrations fitted in it go into the FMU")
-    p.add_argument("--stop-time", type=float, metavar="S",
-                   help="the default experiment's stop time, s (default: the log's duration plus one step)")
-    p.add_argument("--step-size", type=float, default=0.02, metavar="S",
-                   help="the default experiment's communication step, s (default 0.02)")
+    p.add_argument(
+        "--stop-time",
+        type=float,
+        metavar="S",
+        help="the default experiment's stop time, s (default: the log's duration plus one step)",
+    )
+    p.add_argument(
+        "--step-size",
+        type=float,
+        default=0.02,
+        metavar="S",
+        help="the default experiment's communication step, s (default 0.02)",
+    )
     with_set(p)
     p.set_defaults(func=cmd_export_fmu)
 
-    p = add("configs", help="list the packaged configs, or copy one (or the examples) to edit",
-                       description="The configs that ship inside fusionkit run by name (`fusionkit run "
-                                   "paper_test1`); `copy` writes one into a folder of yours.")
+    p = add(
+        "configs",
+        help="list the packaged configs, or copy one (or the examples) to edit",
+        description="The configs that ship inside fusionkit run by name (`fusionkit run "
+        "paper_test1`); `copy` writes one into a folder of yours.",
+    )
     p.add_argument("action", nargs="?", choices=("list", "copy"), help="list (default) or copy")
     p.add_argument("name", nargs="?", help="with copy: a packaged config, or 'examples'")
     p.add_argument("dest", nargs="?", help="with copy: the folder or file to write (default: here)")
     p.set_defaults(func=cmd_configs)
 
-    p = add("schema", help="print the JSON Schema of the graph format (for editors)",
-                       description="A JSON Schema of the graph format generated from the installed plugins' "
-                                   "parameter and port declarations. Editors with the YAML language server "
-                                   "use it through the `# yaml-language-server: $schema=...` first line.")
+    p = add(
+        "schema",
+        help="print the JSON Schema of the graph format (for editors)",
+        description="A JSON Schema of the graph format generated from the installed plugins' "
+        "parameter and port declarations. Editors with the YAML language server "
+        "use it through the `# yaml-language-server: $schema=...` first line.",
+    )
     p.add_argument("-o", "--output", help="write it to this file instead of stdout")
-    p.add_argument("--only", action="append", metavar="DISTRIBUTION",
-                   help="only the plugins of this distribution (repeatable); configs/fusionkit.schema.json is "
-                        "written with --only fusionkit --only fusionkit-peers --only fusionkit-complementary")
+    p.add_argument(
+        "--only",
+        action="append",
+        metavar="DISTRIBUTION",
+        help="only the plugins of this distribution (repeatable); configs/fusionkit.schema.json is "
+        "written with --only fusionkit --only fusionkit-peers --only fusionkit-complementary",
+    )
     p.set_defaults(func=cmd_schema)
     # --traceback is also accepted after the command name (SUPPRESS: it does not reset the global one)
     for parser in [*sub.choices.values(), *lsub.choices.values()]:
@@ -545,8 +666,10 @@ def _describe(exc: BaseException, log: str | None = None) -> str:
     """One line for an exception that reached the command line; ``log``: the run log the command was given."""
     if log and not isinstance(exc, (FusionkitError, MemoryError, OSError)):
         # the log's bytes went through a decoder (zstd, lz4, JSON, the MCAP reader) that gave up on them
-        return (f"{log}: cannot read it as a run log: {type(exc).__name__}: {exc} (damaged, cut short, or not a "
-                "fusionkit MCAP log?)")
+        return (
+            f"{log}: cannot read it as a run log: {type(exc).__name__}: {exc} (damaged, cut short, or not a "
+            "fusionkit MCAP log?)"
+        )
     if log and isinstance(exc, FusionkitError) and Path(log).name not in str(exc):
         return f"{log}: {exc}"
     if isinstance(exc, FusionkitError):

@@ -25,8 +25,9 @@ class Location:
 class ConfigError(FusionkitError):
     """A graph that cannot be run: malformed YAML, unknown plugin, bad wiring, bad parameter."""
 
-    def __init__(self, message: str, location: Location | None = None, node: str | None = None,
-                 field: str | None = None) -> None:
+    def __init__(
+        self, message: str, location: Location | None = None, node: str | None = None, field: str | None = None
+    ) -> None:
         self.location = location or Location()
         self.node = node
         self.field = field

@@ -49,8 +49,9 @@ from .records import Chunk
 
 ANGLES = ("roll", "pitch", "heading")
 QUAT_COLUMNS = ("qw", "qx", "qy", "qz")
-ERROR_DEFINITION = ("error = estimate - reference, deg; roll and heading errors wrapped to (-180, 180]; "
-                    "SD about the mean (ddof=0)")
+ERROR_DEFINITION = (
+    "error = estimate - reference, deg; roll and heading errors wrapped to (-180, 180]; SD about the mean (ddof=0)"
+)
 
 
 class EvaluationError(FusionkitError, ValueError):
@@ -82,8 +83,10 @@ class Window:
     @property
     def label(self) -> str:
         """The window as written on the command line, e.g. "60:" or "0:55"."""
+
         def fmt(x: float) -> str:
             return "" if math.isinf(x) else f"{x:g}"
+
         return f"{fmt(self.start) if self.start != 0.0 else '0'}:{fmt(self.stop)}"
 
     def contains(self, t_rel: np.ndarray) -> np.ndarray:
@@ -101,14 +104,16 @@ def parse_window(text: str | Window) -> Window:
         return text
     parts = str(text).strip().split(":")
     if len(parts) != 2:
-        raise EvaluationError(f"window {text!r}: write START:STOP in seconds, e.g. '60:' or '0:55' "
-                              "(either may be empty)")
+        raise EvaluationError(
+            f"window {text!r}: write START:STOP in seconds, e.g. '60:' or '0:55' (either may be empty)"
+        )
     try:
         start = float(parts[0]) if parts[0].strip() else 0.0
         stop = float(parts[1]) if parts[1].strip() else math.inf
     except ValueError:
-        raise EvaluationError(f"window {text!r}: START and STOP must be numbers of seconds, "
-                              "e.g. '60:' or '0:55'") from None
+        raise EvaluationError(
+            f"window {text!r}: START and STOP must be numbers of seconds, e.g. '60:' or '0:55'"
+        ) from None
     return Window(start, stop)
 
 
@@ -136,8 +141,13 @@ class AngleStats:
     n: int
 
     def to_dict(self) -> dict[str, float]:
-        return {"mv_deg": self.mv_deg, "sd_deg": self.sd_deg, "rmse_deg": self.rmse_deg,
-                "max_abs_deg": self.max_abs_deg, "n": self.n}
+        return {
+            "mv_deg": self.mv_deg,
+            "sd_deg": self.sd_deg,
+            "rmse_deg": self.rmse_deg,
+            "max_abs_deg": self.max_abs_deg,
+            "n": self.n,
+        }
 
 
 def angle_stats(error_rad: np.ndarray) -> AngleStats:
@@ -200,8 +210,9 @@ class AlignedReference:
     valid: np.ndarray
 
 
-def align_reference(t_ref: np.ndarray, q_ref: np.ndarray, t_query: np.ndarray,
-                    gap_factor: float = DEFAULT_GAP_FACTOR) -> AlignedReference:
+def align_reference(
+    t_ref: np.ndarray, q_ref: np.ndarray, t_query: np.ndarray, gap_factor: float = DEFAULT_GAP_FACTOR
+) -> AlignedReference:
     """Interpolate reference quaternions onto ``t_query`` by slerp, masking NaN rows, gaps and the outside.
 
     A query time equal to a reference timestamp (within a millionth of the median interval) takes that
@@ -311,8 +322,12 @@ class BroadMetrics:
     n: int
 
     def to_dict(self) -> dict[str, float]:
-        return {"total_rmse_deg": self.total_rmse_deg, "heading_rmse_deg": self.heading_rmse_deg,
-                "inclination_rmse_deg": self.inclination_rmse_deg, "n": self.n}
+        return {
+            "total_rmse_deg": self.total_rmse_deg,
+            "heading_rmse_deg": self.heading_rmse_deg,
+            "inclination_rmse_deg": self.inclination_rmse_deg,
+            "n": self.n,
+        }
 
 
 def _rmse_deg(x_rad: np.ndarray) -> float:
@@ -362,8 +377,14 @@ class AttitudeComparison:
     moving: np.ndarray | None = None
 
 
-def compare_attitude(estimate: Chunk, reference: Chunk, name: str = "", topic: str = "",
-                     movement: Chunk | None = None, gap_factor: float = DEFAULT_GAP_FACTOR) -> AttitudeComparison:
+def compare_attitude(
+    estimate: Chunk,
+    reference: Chunk,
+    name: str = "",
+    topic: str = "",
+    movement: Chunk | None = None,
+    gap_factor: float = DEFAULT_GAP_FACTOR,
+) -> AttitudeComparison:
     """Align the reference (and the movement flag) onto the estimate's timestamps and form the errors.
 
     The estimate's own roll, pitch and heading fields are judged (they are what an estimator reports);
@@ -433,8 +454,9 @@ def window_stats(cmp: AttitudeComparison, window: Window = WHOLE_RUN, t0: float 
         broad = broad_metrics(cmp.q_est[in_win], cmp.q_ref[in_win], cmp.moving[in_win])
     else:
         broad = broad_metrics(cmp.q_est[sel], cmp.q_ref[sel])
-    return EstimatorStats(cmp.name, cmp.topic, window, per[0], per[1], per[2], broad,
-                          gimbal_lock_fraction(cmp.reference[sel, 1]))
+    return EstimatorStats(
+        cmp.name, cmp.topic, window, per[0], per[1], per[2], broad, gimbal_lock_fraction(cmp.reference[sel, 1])
+    )
 
 
 def gimbal_lock_fraction(pitch_rad: np.ndarray, margin_deg: float = GIMBAL_LOCK_MARGIN_DEG) -> float:
@@ -470,8 +492,9 @@ def source_nodes(graph: Mapping[str, Any] | None) -> set[str]:
     return {name for name, node in (graph.get("nodes") or {}).items() if not (node or {}).get("inputs")}
 
 
-def find_roles(streams: Mapping[str, Chunk], graph: Mapping[str, Any] | None = None,
-               reference_topic: str | None = None) -> StreamRoles:
+def find_roles(
+    streams: Mapping[str, Chunk], graph: Mapping[str, Any] | None = None, reference_topic: str | None = None
+) -> StreamRoles:
     """Find the reference (port "reference"), the estimator attitudes and the movement channel of a log.
 
     Estimators are the "attitude" channels of nodes that are not sources (per the graph as run; without
@@ -482,16 +505,21 @@ def find_roles(streams: Mapping[str, Chunk], graph: Mapping[str, Any] | None = N
     if reference_topic is None:
         refs = sorted(tp for tp in attitude if topic_parts(tp)[1] == "reference")
         if not refs:
-            raise EvaluationError(f"no reference: the log has no attitude channel on a port named 'reference' "
-                             f"(attitude channels: {', '.join(sorted(attitude)) or 'none'})")
+            raise EvaluationError(
+                f"no reference: the log has no attitude channel on a port named 'reference' "
+                f"(attitude channels: {', '.join(sorted(attitude)) or 'none'})"
+            )
         if len(refs) > 1:
             raise EvaluationError(f"several reference channels ({', '.join(refs)}); choose one with reference_topic")
         reference_topic = refs[0]
     elif reference_topic not in attitude:
         raise EvaluationError(f"reference {reference_topic!r} is not an attitude channel of the log")
     sources = source_nodes(graph)
-    candidates = sorted(tp for tp in attitude if tp != reference_topic and topic_parts(tp)[1] != "reference"
-                        and topic_parts(tp)[0] not in sources)
+    candidates = sorted(
+        tp
+        for tp in attitude
+        if tp != reference_topic and topic_parts(tp)[1] != "reference" and topic_parts(tp)[0] not in sources
+    )
     per_node: dict[str, int] = {}
     for tp in candidates:
         per_node[topic_parts(tp)[0]] = per_node.get(topic_parts(tp)[0], 0) + 1
@@ -559,10 +587,14 @@ class EvalResult:
         return out
 
 
-def evaluate_streams(streams: Mapping[str, Chunk], graph: Mapping[str, Any] | None = None,
-                     windows: str | Window | Iterable[str | Window] | None = None,
-                     gap_factor: float = DEFAULT_GAP_FACTOR, reference_topic: str | None = None,
-                     run_path: str | None = None) -> EvalResult:
+def evaluate_streams(
+    streams: Mapping[str, Chunk],
+    graph: Mapping[str, Any] | None = None,
+    windows: str | Window | Iterable[str | Window] | None = None,
+    gap_factor: float = DEFAULT_GAP_FACTOR,
+    reference_topic: str | None = None,
+    run_path: str | None = None,
+) -> EvalResult:
     """Evaluate every estimator of a set of streams (topic -> Chunk) against the reference."""
     wins = parse_windows(windows)
     roles = find_roles(streams, graph, reference_topic)
@@ -573,8 +605,10 @@ def evaluate_streams(streams: Mapping[str, Chunk], graph: Mapping[str, Any] | No
     notes: list[str] = []
     if not roles.estimators:
         notes.append("no estimator attitude channel in the log")
-    comparisons = {name: compare_attitude(streams[tp], ref, name, tp, movement, gap_factor)
-                   for name, tp in roles.estimators.items()}
+    comparisons = {
+        name: compare_attitude(streams[tp], ref, name, tp, movement, gap_factor)
+        for name, tp in roles.estimators.items()
+    }
     stats = []
     for w in wins:
         for name, cmp in comparisons.items():
@@ -585,8 +619,12 @@ def evaluate_streams(streams: Mapping[str, Chunk], graph: Mapping[str, Any] | No
     return EvalResult(run_path, roles.reference, roles.movement, t0, wins, stats, comparisons, streams, notes=notes)
 
 
-def evaluate_run(run_path: str | Path, windows: str | Window | Iterable[str | Window] | None = None,
-                 gap_factor: float | None = None, reference_topic: str | None = None) -> EvalResult:
+def evaluate_run(
+    run_path: str | Path,
+    windows: str | Window | Iterable[str | Window] | None = None,
+    gap_factor: float | None = None,
+    reference_topic: str | None = None,
+) -> EvalResult:
     """Read an MCAP run log (``fusionkit.log``) and evaluate it with :func:`evaluate_streams`.
 
     Settings not given here are taken from the graph's optional ``evaluate:`` section as logged
@@ -644,9 +682,11 @@ def gimbal_lock_note(stats: Sequence[EstimatorStats]) -> str:
     share = max((s.gimbal_lock for s in stats), default=0.0)
     if share <= 0.0:
         return ""
-    return (f"{GIMBAL_MARK}: the reference pitch is within {GIMBAL_LOCK_MARGIN_DEG:g} deg of +-90 deg on "
-            f"{100.0 * share:.1f} % of this window's samples, where roll and heading are ill-defined: their "
-            "Euler errors there mean little; judge by the rotation-distance errors.")
+    return (
+        f"{GIMBAL_MARK}: the reference pitch is within {GIMBAL_LOCK_MARGIN_DEG:g} deg of +-90 deg on "
+        f"{100.0 * share:.1f} % of this window's samples, where roll and heading are ill-defined: their "
+        "Euler errors there mean little; judge by the rotation-distance errors."
+    )
 
 
 def table3_markdown(stats: Sequence[EstimatorStats], digits: int = 2) -> str:
@@ -668,13 +708,17 @@ def table3_markdown(stats: Sequence[EstimatorStats], digits: int = 2) -> str:
 
 def detail_markdown(stats: Sequence[EstimatorStats], digits: int = 2) -> str:
     """One row per estimator and angle: MV, SD, RMSE, max |error| (deg) and the sample count."""
-    rows = ["| estimator | angle | MV (deg) | SD (deg) | RMSE (deg) | max abs (deg) | n |",
-            "|---|---|---:|---:|---:|---:|---:|"]
+    rows = [
+        "| estimator | angle | MV (deg) | SD (deg) | RMSE (deg) | max abs (deg) | n |",
+        "|---|---|---:|---:|---:|---:|---:|",
+    ]
     for s in stats:
         for a in ANGLES:
             st = s.angle(a)
-            rows.append(f"| {s.estimator} | {_angle_label(a, [s])} | {_fmt(st.mv_deg, digits)} | {_fmt(st.sd_deg, digits)} | "
-                        f"{_fmt(st.rmse_deg, digits)} | {_fmt(st.max_abs_deg, digits)} | {st.n} |")
+            rows.append(
+                f"| {s.estimator} | {_angle_label(a, [s])} | {_fmt(st.mv_deg, digits)} | {_fmt(st.sd_deg, digits)} | "
+                f"{_fmt(st.rmse_deg, digits)} | {_fmt(st.max_abs_deg, digits)} | {st.n} |"
+            )
     return "\n".join(rows)
 
 
@@ -683,20 +727,27 @@ def broad_markdown(stats: Sequence[EstimatorStats], digits: int = 2) -> str:
     with_broad = [s for s in stats if s.broad is not None]
     if not with_broad:
         return ""
-    rows = ["| estimator | total RMSE (deg) | heading RMSE (deg) | inclination RMSE (deg) | n |",
-            "|---|---:|---:|---:|---:|"]
+    rows = [
+        "| estimator | total RMSE (deg) | heading RMSE (deg) | inclination RMSE (deg) | n |",
+        "|---|---:|---:|---:|---:|",
+    ]
     for s in with_broad:
         b = s.broad
-        rows.append(f"| {s.estimator} | {_fmt(b.total_rmse_deg, digits)} | {_fmt(b.heading_rmse_deg, digits)} | "
-                    f"{_fmt(b.inclination_rmse_deg, digits)} | {b.n} |")
+        rows.append(
+            f"| {s.estimator} | {_fmt(b.total_rmse_deg, digits)} | {_fmt(b.heading_rmse_deg, digits)} | "
+            f"{_fmt(b.inclination_rmse_deg, digits)} | {b.n} |"
+        )
     return "\n".join(rows)
 
 
 def result_markdown(result: EvalResult) -> str:
     """The whole evaluation as Markdown: per window, Table 3 layout, details and rotation-distance errors."""
-    parts = [f"# Attitude errors{f' of {result.run_path}' if result.run_path else ''}", "",
-             f"Reference: `{result.reference_topic}`. {ERROR_DEFINITION}. Windows in s after the reference's "
-             f"first sample (t0 = {result.t0:.3f} s)."]
+    parts = [
+        f"# Attitude errors{f' of {result.run_path}' if result.run_path else ''}",
+        "",
+        f"Reference: `{result.reference_topic}`. {ERROR_DEFINITION}. Windows in s after the reference's "
+        f"first sample (t0 = {result.t0:.3f} s).",
+    ]
     for w in result.windows:
         stats = result.for_window(w)
         parts += ["", f"## Window {w.label} s", "", table3_markdown(stats), "", detail_markdown(stats)]
@@ -705,8 +756,11 @@ def result_markdown(result: EvalResult) -> str:
             parts += ["", note]
         b = broad_markdown(stats)
         if b:
-            over = (f"the samples the movement channel `{result.movement_topic}` marks as moving"
-                    if result.movement_topic else "every aligned sample of the window")
+            over = (
+                f"the samples the movement channel `{result.movement_topic}` marks as moving"
+                if result.movement_topic
+                else "every aligned sample of the window"
+            )
             parts += ["", f"Rotation-distance errors (BROAD's definitions, over {over}):", "", b]
     if result.notes:
         parts += ["", "Notes:", ""] + [f"- {n}" for n in result.notes]
@@ -719,17 +773,52 @@ def stats_rows(stats: Iterable[EstimatorStats]) -> list[dict[str, Any]]:
     for s in stats:
         for a in ANGLES:
             st = s.angle(a)
-            rows.append({"window": s.window.label, "estimator": s.estimator, "metric": "error", "angle": a,
-                         "mv_deg": st.mv_deg, "sd_deg": st.sd_deg, "rmse_deg": st.rmse_deg,
-                         "max_abs_deg": st.max_abs_deg, "n": st.n, "gimbal_lock_fraction": s.gimbal_lock})
+            rows.append(
+                {
+                    "window": s.window.label,
+                    "estimator": s.estimator,
+                    "metric": "error",
+                    "angle": a,
+                    "mv_deg": st.mv_deg,
+                    "sd_deg": st.sd_deg,
+                    "rmse_deg": st.rmse_deg,
+                    "max_abs_deg": st.max_abs_deg,
+                    "n": st.n,
+                    "gimbal_lock_fraction": s.gimbal_lock,
+                }
+            )
         if s.broad is not None:
-            for a, v in (("total", s.broad.total_rmse_deg), ("heading", s.broad.heading_rmse_deg),
-                         ("inclination", s.broad.inclination_rmse_deg)):
-                rows.append({"window": s.window.label, "estimator": s.estimator, "metric": "broad", "angle": a,
-                             "mv_deg": None, "sd_deg": None, "rmse_deg": v, "max_abs_deg": None, "n": s.broad.n,
-                             "gimbal_lock_fraction": None})
+            for a, v in (
+                ("total", s.broad.total_rmse_deg),
+                ("heading", s.broad.heading_rmse_deg),
+                ("inclination", s.broad.inclination_rmse_deg),
+            ):
+                rows.append(
+                    {
+                        "window": s.window.label,
+                        "estimator": s.estimator,
+                        "metric": "broad",
+                        "angle": a,
+                        "mv_deg": None,
+                        "sd_deg": None,
+                        "rmse_deg": v,
+                        "max_abs_deg": None,
+                        "n": s.broad.n,
+                        "gimbal_lock_fraction": None,
+                    }
+                )
     return rows
 
 
-STATS_COLUMNS = ("window", "estimator", "metric", "angle", "mv_deg", "sd_deg", "rmse_deg", "max_abs_deg", "n",
-                 "gimbal_lock_fraction")
+STATS_COLUMNS = (
+    "window",
+    "estimator",
+    "metric",
+    "angle",
+    "mv_deg",
+    "sd_deg",
+    "rmse_deg",
+    "max_abs_deg",
+    "n",
+    "gimbal_lock_fraction",
+)

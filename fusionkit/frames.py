@@ -42,9 +42,12 @@ NAV_FRAMES = ("NED", "ENU")
 
 # direction of a data axis labelled by a letter, expressed in FRD
 _AXIS_LETTERS = {
-    "F": (1.0, 0.0, 0.0), "B": (-1.0, 0.0, 0.0),
-    "R": (0.0, 1.0, 0.0), "L": (0.0, -1.0, 0.0),
-    "D": (0.0, 0.0, 1.0), "U": (0.0, 0.0, -1.0),
+    "F": (1.0, 0.0, 0.0),
+    "B": (-1.0, 0.0, 0.0),
+    "R": (0.0, 1.0, 0.0),
+    "L": (0.0, -1.0, 0.0),
+    "D": (0.0, 0.0, 1.0),
+    "U": (0.0, 0.0, -1.0),
 }
 
 
@@ -83,8 +86,10 @@ def body_axes_to_frd(frame: str) -> np.ndarray:
     """
     name = str(frame).strip().upper()
     if len(name) != 3 or any(c not in _AXIS_LETTERS for c in name):
-        raise FrameError(f"body frame {frame!r}: give three letters from F, B, R, L, U, D naming the "
-                         "directions of the data's x, y, z axes (for example FRD, FLU, RFU), or a 3x3 matrix")
+        raise FrameError(
+            f"body frame {frame!r}: give three letters from F, B, R, L, U, D naming the "
+            "directions of the data's x, y, z axes (for example FRD, FLU, RFU), or a 3x3 matrix"
+        )
     m = np.column_stack([_AXIS_LETTERS[c] for c in name])
     return check_rotation_matrix(m, f"body frame {frame!r}")
 
@@ -98,8 +103,10 @@ def check_rotation_matrix(m, what: str = "matrix") -> np.ndarray:
     if not np.allclose(a @ a.T, np.eye(3), atol=1e-6):
         raise FrameError(f"{what}: {a.tolist()} is not orthonormal (rows must be unit and perpendicular)")
     if np.linalg.det(a) < 0:
-        raise FrameError(f"{what}: {a.tolist()} is left-handed (determinant -1); a rotation is needed, since "
-                         "angular rates do not convert correctly through a reflection")
+        raise FrameError(
+            f"{what}: {a.tolist()} is left-handed (determinant -1); a rotation is needed, since "
+            "angular rates do not convert correctly through a reflection"
+        )
     return a
 
 
@@ -168,11 +175,11 @@ def attitude_values(q) -> np.ndarray:
     """
     q = np.asarray(q, float).reshape(-1, 4)
     finite = np.isfinite(q)
-    every = bool(finite.all())   # over the whole array first: much faster than row by row
+    every = bool(finite.all())  # over the whole array first: much faster than row by row
     ok = np.ones(q.shape[0], bool) if every else np.all(finite, axis=1)
     out = np.empty((q.shape[0], 7)) if every else np.full((q.shape[0], 7), np.nan)
     if every or ok.any():
-        qok = q if every else q[ok]   # a whole block without occlusion: no masked copies
+        qok = q if every else q[ok]  # a whole block without occlusion: no masked copies
         qn = quat_canonical(qok / np.linalg.norm(qok, axis=1, keepdims=True))
         if every:
             out[:, :3] = quat_to_euler(qn)

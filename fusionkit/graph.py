@@ -67,9 +67,14 @@ class Graph:
         return {
             "name": self.name,
             "chunk": self.chunk_seconds,
-            "nodes": {n: {"plugin": s.plugin.name, "params": s.raw_params,
-                          "inputs": {p: f"{a}.{b}" for p, (a, b) in s.inputs.items()}}
-                      for n, s in self.nodes.items()},
+            "nodes": {
+                n: {
+                    "plugin": s.plugin.name,
+                    "params": s.raw_params,
+                    "inputs": {p: f"{a}.{b}" for p, (a, b) in s.inputs.items()},
+                }
+                for n, s in self.nodes.items()
+            },
             **({"evaluate": self.raw["evaluate"]} if "evaluate" in self.raw else {}),
         }
 
@@ -118,8 +123,9 @@ def load_yaml(text: str, filename: str = "<config>", max_nodes: int = MAX_YAML_N
     except yaml.reader.ReaderError as exc:
         line = text.count("\n", 0, exc.position) + 1
         col = exc.position - (text.rfind("\n", 0, exc.position) + 1) + 1
-        raise ConfigError(f"malformed YAML: {exc.reason} {exc.character!r} (a binary file?)",
-                          Location(filename, line, col)) from None
+        raise ConfigError(
+            f"malformed YAML: {exc.reason} {exc.character!r} (a binary file?)", Location(filename, line, col)
+        ) from None
     except yaml.YAMLError as exc:
         raise ConfigError(f"malformed YAML: {exc}", Location(filename)) from None
     except RecursionError:
@@ -133,8 +139,11 @@ def _construct(loader: yaml.SafeLoader, node: yaml.Node, path: tuple, marks: _Ma
     here = Location(marks.filename, node.start_mark.line + 1, node.start_mark.column + 1)
     budget.left -= 1
     if budget.left < 0:
-        raise ConfigError(f"the YAML expands to more than {MAX_YAML_NODES:,} values (aliases of aliases: an alias "
-                          "bomb?); a graph needs a few hundred. Refused here, while expanding", here)
+        raise ConfigError(
+            f"the YAML expands to more than {MAX_YAML_NODES:,} values (aliases of aliases: an alias "
+            "bomb?); a graph needs a few hundred. Refused here, while expanding",
+            here,
+        )
     marks.marks[path] = here
     plain = {yaml.MappingNode: "tag:yaml.org,2002:map", yaml.SequenceNode: "tag:yaml.org,2002:seq"}
     if type(node) in plain and node.tag != plain[type(node)]:
@@ -164,8 +173,10 @@ def decode_text(data: bytes, filename: str) -> str:
     except UnicodeDecodeError as exc:
         line = data[: exc.start].count(b"\n") + 1
         col = exc.start - (data.rfind(b"\n", 0, exc.start) + 1) + 1
-        raise ConfigError(f"the file is not UTF-8 text (byte 0x{data[exc.start]:02x}); save it as UTF-8",
-                          Location(filename, line, col)) from None
+        raise ConfigError(
+            f"the file is not UTF-8 text (byte 0x{data[exc.start]:02x}); save it as UTF-8",
+            Location(filename, line, col),
+        ) from None
 
 
 # --------------------------------------------------------------------------------------- parameters
@@ -260,8 +271,9 @@ def parse_override(text: str) -> tuple[str, str, Any]:
     try:
         value = load_yaml(val, f"<command line: --set {text}>")[0] if val.strip() else None
     except ConfigError as exc:
-        raise ConfigError(f"--set {text!r}: the value is not valid YAML: {exc.message}",
-                          Location("<command line>")) from None
+        raise ConfigError(
+            f"--set {text!r}: the value is not valid YAML: {exc.message}", Location("<command line>")
+        ) from None
     return node, param, value
 
 
@@ -276,8 +288,9 @@ def load_graph(path: str | Path, registry: Registry, overrides: Iterable[str] = 
     return parse_graph(text, registry, filename=str(path), base_dir=str(path.parent.resolve()), overrides=overrides)
 
 
-def parse_graph(text: str, registry: Registry, filename: str = "<config>", base_dir: str = ".",
-                overrides: Iterable[str] = ()) -> Graph:
+def parse_graph(
+    text: str, registry: Registry, filename: str = "<config>", base_dir: str = ".", overrides: Iterable[str] = ()
+) -> Graph:
     """Parse and validate a graph; all problems found are reported together (ConfigErrors)."""
     data, marks = load_yaml(text, filename)
     errors: list[ConfigError] = []
@@ -293,8 +306,9 @@ def parse_graph(text: str, registry: Registry, filename: str = "<config>", base_
             err(f"unknown top-level key {k!r}; allowed: {', '.join(TOP_KEYS)}", (k,))
     nodes_raw = data.get("nodes")
     if not isinstance(nodes_raw, dict) or not nodes_raw:
-        raise ConfigErrors(errors + [ConfigError("'nodes' must be a non-empty mapping of node names to nodes",
-                                                 loc(("nodes",)))])
+        raise ConfigErrors(
+            errors + [ConfigError("'nodes' must be a non-empty mapping of node names to nodes", loc(("nodes",)))]
+        )
     chunk = 1.0
     if "chunk" in data:
         try:
@@ -310,8 +324,11 @@ def parse_graph(text: str, registry: Registry, filename: str = "<config>", base_
     for text_ov in override_list:
         node, param, value = parse_override(text_ov)
         if node not in nodes_raw:
-            errors.append(ConfigError(f"--set {text_ov!r}: no node {node!r} in the graph "
-                                      f"(nodes: {', '.join(nodes_raw)})", cmdline))
+            errors.append(
+                ConfigError(
+                    f"--set {text_ov!r}: no node {node!r} in the graph (nodes: {', '.join(nodes_raw)})", cmdline
+                )
+            )
             continue
         spec = nodes_raw[node] if isinstance(nodes_raw[node], dict) else {}
         params = spec.setdefault("params", {}) or {}
@@ -357,8 +374,13 @@ def parse_graph(text: str, registry: Registry, filename: str = "<config>", base_
             if port not in port_names:
                 close = difflib.get_close_matches(str(port), port_names, n=1)
                 hint = f"; did you mean {close[0]!r}?" if close else ""
-                err(f"plugin {info.name!r} has no input port {port!r}{hint} (inputs: "
-                    f"{', '.join(port_names) or 'none'})", pp, name, f"inputs.{port}")
+                err(
+                    f"plugin {info.name!r} has no input port {port!r}{hint} (inputs: "
+                    f"{', '.join(port_names) or 'none'})",
+                    pp,
+                    name,
+                    f"inputs.{port}",
+                )
                 continue
             if not isinstance(src, str) or src.count(".") != 1:
                 err(f"wire {src!r}: write the source as 'node.port'", pp, name, f"inputs.{port}")
@@ -367,8 +389,12 @@ def parse_graph(text: str, registry: Registry, filename: str = "<config>", base_
             wires[port] = (a, b, pp)
         for q in info.cls.inputs:
             if q.required and q.name not in wires and q.name in port_names and q.name not in inputs_raw:
-                err(f"required input port {q.name!r} ({'/'.join(q.types)}) is not connected",
-                    p + ("inputs",) if "inputs" in spec else p, name, f"inputs.{q.name}")
+                err(
+                    f"required input port {q.name!r} ({'/'.join(q.types)}) is not connected",
+                    p + ("inputs",) if "inputs" in spec else p,
+                    name,
+                    f"inputs.{q.name}",
+                )
         if all(q.name in values for q in info.cls.params):
             _check_node(info, values, set(wires), set(raw_params), name, p, err)
         wiring[name] = wires
@@ -389,27 +415,49 @@ def parse_graph(text: str, registry: Registry, filename: str = "<config>", base_
                 continue
             outs = {q.name: q for q in specs[a].plugin.cls.outputs}
             if b not in outs:
-                err(f"wire {a}.{b}: node {a!r} ({specs[a].plugin.name}) has no output port {b!r} (outputs: "
-                    f"{', '.join(outs) or 'none'})", pp, name, fld)
+                err(
+                    f"wire {a}.{b}: node {a!r} ({specs[a].plugin.name}) has no output port {b!r} (outputs: "
+                    f"{', '.join(outs) or 'none'})",
+                    pp,
+                    name,
+                    fld,
+                )
                 continue
             active = _active_outputs(specs[a])
             if b not in active:
-                err(f"wire {a}.{b}: node {a!r} ({specs[a].plugin.name}) does not give {b!r} with these "
-                    f"parameters (it gives: {', '.join(active) or 'nothing'})", pp, name, fld)
+                err(
+                    f"wire {a}.{b}: node {a!r} ({specs[a].plugin.name}) does not give {b!r} with these "
+                    f"parameters (it gives: {', '.join(active) or 'nothing'})",
+                    pp,
+                    name,
+                    fld,
+                )
                 continue
             given = outs[b].types[0]
             accepted = ports[port].types
             if ANY not in accepted and given not in accepted:
-                err(f"input port {port!r} takes {'/'.join(accepted)} records, but {a}.{b} gives {given!r}",
-                    pp, name, fld)
+                err(
+                    f"input port {port!r} takes {'/'.join(accepted)} records, but {a}.{b} gives {given!r}",
+                    pp,
+                    name,
+                    fld,
+                )
                 continue
             spec.inputs[port] = (a, b)
 
     order = _topological(specs, errors, loc)
     if errors:
         raise ConfigErrors(errors)
-    return Graph(filename, str(data.get("name") or Path(filename).stem), specs, order, chunk, data,
-                 base_dir=base_dir, overrides=override_list)
+    return Graph(
+        filename,
+        str(data.get("name") or Path(filename).stem),
+        specs,
+        order,
+        chunk,
+        data,
+        base_dir=base_dir,
+        overrides=override_list,
+    )
 
 
 def _check_params(info: PluginInfo, raw: dict, base_dir: str, node: str, p: tuple, err) -> dict[str, Any]:
@@ -419,8 +467,12 @@ def _check_params(info: PluginInfo, raw: dict, base_dir: str, node: str, p: tupl
         if k not in schema:
             close = difflib.get_close_matches(str(k), list(schema), n=1)
             hint = f"; did you mean {close[0]!r}?" if close else ""
-            err(f"plugin {info.name!r} has no parameter {k!r}{hint} (parameters: {', '.join(schema) or 'none'})",
-                p + ("params", k), node, f"params.{k}")
+            err(
+                f"plugin {info.name!r} has no parameter {k!r}{hint} (parameters: {', '.join(schema) or 'none'})",
+                p + ("params", k),
+                node,
+                f"params.{k}",
+            )
             continue
         try:
             values[k] = check_param(schema[k], v, base_dir)
@@ -437,10 +489,13 @@ def _check_params(info: PluginInfo, raw: dict, base_dir: str, node: str, p: tupl
     if not complete:
         return values  # an invalid value: a missing path would only repeat it
     for q in info.cls.params:
-        if q.type == "path" and q.io == "read" and values.get(q.name) is not None \
-                and not Path(values[q.name]).exists():
-            err(f"{values[q.name]!r} does not exist (the file this node reads)", p + ("params", q.name), node,
-                f"params.{q.name}")
+        if q.type == "path" and q.io == "read" and values.get(q.name) is not None and not Path(values[q.name]).exists():
+            err(
+                f"{values[q.name]!r} does not exist (the file this node reads)",
+                p + ("params", q.name),
+                node,
+                f"params.{q.name}",
+            )
     return values
 
 
@@ -454,14 +509,16 @@ def _active_outputs(spec: NodeSpec) -> list[str]:
         return [q.name for q in cls.outputs]
 
 
-def _check_node(info: PluginInfo, values: dict[str, Any], connected: set[str], given: set[str], node: str,
-                p: tuple, err) -> None:
+def _check_node(
+    info: PluginInfo, values: dict[str, Any], connected: set[str], given: set[str], node: str, p: tuple, err
+) -> None:
     """The plugin's own cross-parameter and port checks (:meth:`fusionkit.node.Node.check_config`)."""
     try:
         issues = list(info.cls.check_config(values, frozenset(connected), frozenset(given)))
     except Exception as exc:  # a plugin's check must not turn into a traceback in front of the user
-        err(f"plugin {info.name!r} ({info.distribution}): its check_config failed: {type(exc).__name__}: {exc}",
-            p, node)
+        err(
+            f"plugin {info.name!r} ({info.distribution}): its check_config failed: {type(exc).__name__}: {exc}", p, node
+        )
         return
     for fld, message in issues:
         kind, _, key = fld.partition(".")
@@ -479,9 +536,14 @@ def _topological(specs: dict[str, NodeSpec], errors: list[ConfigError], loc) -> 
         ready = [n for n in remaining if deps[n] <= done]
         if not ready:
             cycle = _find_cycle(deps, remaining)
-            errors.append(ConfigError(f"the graph has a cycle: {' -> '.join(cycle)}; a node cannot depend on its "
-                                      "own output (feed back through a calibrator's saved file instead)",
-                                      loc(("nodes", cycle[0])), cycle[0]))
+            errors.append(
+                ConfigError(
+                    f"the graph has a cycle: {' -> '.join(cycle)}; a node cannot depend on its "
+                    "own output (feed back through a calibrator's saved file instead)",
+                    loc(("nodes", cycle[0])),
+                    cycle[0],
+                )
+            )
             return order
         for n in ready:
             order.append(n)
@@ -498,7 +560,7 @@ def _find_cycle(deps: dict[str, set[str]], nodes: list[str]) -> list[str]:
     while True:
         nxt = next(d for d in sorted(deps[cur]) if d in nodes)
         if nxt in seen:
-            return path[seen[nxt]:] + [nxt]
+            return path[seen[nxt] :] + [nxt]
         seen[nxt] = len(path)
         path.append(nxt)
         cur = nxt

@@ -26,7 +26,7 @@ from .errors import FusionkitError, UsageError
 from .records import ATTITUDE, Chunk
 
 DEFAULT_ADDRESS = "127.0.0.1:8765"
-DEFAULT_RATE = 30.0   # messages per second and topic
+DEFAULT_RATE = 30.0  # messages per second and topic
 
 
 def parse_address(text: str | None) -> tuple[str, int]:
@@ -43,8 +43,10 @@ def parse_address(text: str | None) -> tuple[str, int]:
         if not 0 <= n <= 65535:
             raise ValueError
     except ValueError:
-        raise UsageError(f"--live {text!r}: the port must be a number from 0 to 65535; write HOST:PORT, "
-                             f"for example {DEFAULT_ADDRESS}") from None
+        raise UsageError(
+            f"--live {text!r}: the port must be a number from 0 to 65535; write HOST:PORT, "
+            f"for example {DEFAULT_ADDRESS}"
+        ) from None
     return host, n
 
 
@@ -59,7 +61,7 @@ class LiveServer:
         self._ctx = foxglove.Context()
         try:
             self.server = foxglove.start_server(name=name, host=self.host, port=port, context=self._ctx)
-        except Exception as exc:   # the port in use, an address not on this machine
+        except Exception as exc:  # the port in use, an address not on this machine
             raise FusionkitError(f"--live: cannot serve on {self.host}:{port}: {exc}") from None
         self.port = self.server.port
         self._channels: dict[str, Any] = {}
@@ -97,10 +99,14 @@ class LiveServer:
     def _json_channel(self, topic: str, chunk: Chunk):
         import foxglove
 
-        schema = foxglove.Schema(name=f"fusionkit.{chunk.rtype.name}", encoding="jsonschema",
-                                 data=json.dumps(chunk.rtype.json_schema()).encode())
-        return foxglove.Channel(topic, schema=schema, message_encoding="json", context=self._ctx,
-                                metadata={"record_type": chunk.rtype.name})
+        schema = foxglove.Schema(
+            name=f"fusionkit.{chunk.rtype.name}",
+            encoding="jsonschema",
+            data=json.dumps(chunk.rtype.json_schema()).encode(),
+        )
+        return foxglove.Channel(
+            topic, schema=schema, message_encoding="json", context=self._ctx, metadata={"record_type": chunk.rtype.name}
+        )
 
     def _transform(self, topic: str, row, stamp: int) -> None:
         from foxglove.channels import FrameTransformChannel
@@ -115,15 +121,22 @@ class LiveServer:
         if ch is None:
             ch = self._tf[tf_topic] = FrameTransformChannel(tf_topic, context=self._ctx)
         sec, nsec = divmod(stamp, 1_000_000_000)
-        ch.log(FrameTransform(timestamp=Timestamp(sec=sec, nsec=nsec), parent_frame_id="ned",
-                              child_frame_id=f"{node}/body_frd", translation=Vector3(x=0.0, y=0.0, z=0.0),
-                              rotation=Quaternion(x=q[1], y=q[2], z=q[3], w=q[0])), log_time=stamp)
+        ch.log(
+            FrameTransform(
+                timestamp=Timestamp(sec=sec, nsec=nsec),
+                parent_frame_id="ned",
+                child_frame_id=f"{node}/body_frd",
+                translation=Vector3(x=0.0, y=0.0, z=0.0),
+                rotation=Quaternion(x=q[1], y=q[2], z=q[3], w=q[0]),
+            ),
+            log_time=stamp,
+        )
         self.sent[tf_topic] = self.sent.get(tf_topic, 0) + 1
 
     def close(self) -> None:
         for ch in (*self._channels.values(), *self._tf.values()):
             try:
                 ch.close()
-            except Exception:   # a channel already gone with its server
+            except Exception:  # a channel already gone with its server
                 pass
         self.server.stop()

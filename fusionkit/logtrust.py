@@ -30,8 +30,11 @@ def describe_graph(graph: Graph) -> str:
         info = spec.plugin
         params = ", ".join(f"{k}={v!r}" for k, v in spec.raw_params.items())
         wires = ", ".join(f"{p}<-{a}.{b}" for p, (a, b) in spec.inputs.items())
-        lines.append(f"  {name}: {info.name} ({info.kind}, {info.distribution} {info.version})"
-                     + (f" params {params}" if params else "") + (f" inputs {wires}" if wires else ""))
+        lines.append(
+            f"  {name}: {info.name} ({info.kind}, {info.distribution} {info.version})"
+            + (f" params {params}" if params else "")
+            + (f" inputs {wires}" if wires else "")
+        )
     return "\n".join(lines)
 
 
@@ -54,24 +57,33 @@ def concerns(graph: Graph, metadata: dict[str, Any], registry: Registry, new_log
             p = Path(value).resolve()
             verb = {"read": "reads", "write": "writes"}.get(q.io, "uses")
             if folder is None or not p.is_relative_to(folder):
-                out.append(f"node {name!r} ({info.name}) {verb} the file {str(p)!r} (params.{q.name}), outside "
-                           f"the new log's folder {str(folder) if folder else '(none)'}")
+                out.append(
+                    f"node {name!r} ({info.name}) {verb} the file {str(p)!r} (params.{q.name}), outside "
+                    f"the new log's folder {str(folder) if folder else '(none)'}"
+                )
         logged = versions.get(info.distribution)
         if logged is None:
-            out.append(f"node {name!r}: plugin {info.name!r} is from distribution {info.distribution!r} "
-                       f"{info.version}, which the log does not name (it was run with another plugin)")
+            out.append(
+                f"node {name!r}: plugin {info.name!r} is from distribution {info.distribution!r} "
+                f"{info.version}, which the log does not name (it was run with another plugin)"
+            )
         elif str(logged) != str(info.version):
-            out.append(f"node {name!r}: plugin {info.name!r} is installed as {info.distribution!r} {info.version}, "
-                       f"the log was run with {logged}")
+            out.append(
+                f"node {name!r}: plugin {info.name!r} is installed as {info.distribution!r} {info.version}, "
+                f"the log was run with {logged}"
+            )
     return out
 
 
-def check_graph_from_log(graph: Graph, metadata: dict[str, Any], registry: Registry, new_log: str | Path | None,
-                         confirmed: bool) -> list[str]:
+def check_graph_from_log(
+    graph: Graph, metadata: dict[str, Any], registry: Registry, new_log: str | Path | None, confirmed: bool
+) -> list[str]:
     """Raise SecurityError listing :func:`concerns` unless there are none or ``confirmed``; returns them."""
     found = concerns(graph, metadata, registry, new_log)
     if found and not confirmed:
-        raise SecurityError("the graph in this log needs your confirmation before it runs:\n  - "
-                            + "\n  - ".join(found)
-                            + "\nCheck the graph above; rerun with --yes to run it anyway.")
+        raise SecurityError(
+            "the graph in this log needs your confirmation before it runs:\n  - "
+            + "\n  - ".join(found)
+            + "\nCheck the graph above; rerun with --yes to run it anyway."
+        )
     return found

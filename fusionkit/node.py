@@ -131,8 +131,9 @@ class Node:
         self.ctx = ctx
 
     @classmethod
-    def check_config(cls, params: Mapping[str, Any], connected_inputs: AbstractSet[str],
-                     given_params: AbstractSet[str]) -> list[tuple[str, str]]:
+    def check_config(
+        cls, params: Mapping[str, Any], connected_inputs: AbstractSet[str], given_params: AbstractSet[str]
+    ) -> list[tuple[str, str]]:
         """Checks across parameters and ports that the per-parameter schema cannot express; run by
         ``fusionkit validate`` (and before every run) once each parameter has passed its own checks.
 

@@ -31,4 +31,5 @@ def require(module: str, feature: str) -> ModuleType:
         dist, extra = EXTRAS[module]
         raise MissingDependencyError(
             f"{feature} needs the Python package {dist!r}, which is not installed ({exc}); install it with "
-            f"`pip install 'fusionkit[{extra}]'` (or 'fusionkit[all]' for every optional feature)") from None
+            f"`pip install 'fusionkit[{extra}]'` (or 'fusionkit[all]' for every optional feature)"
+        ) from None

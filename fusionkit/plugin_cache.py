@@ -82,17 +82,29 @@ def environment_key(disabled: Iterable[str] = ()) -> str:
     for p in sys.path:
         try:
             with os.scandir(p or ".") as it:
-                dists.append((p, sorted((e.name, e.stat().st_mtime_ns) for e in it
-                                        if e.name.endswith((".dist-info", ".egg-info", ".egg-link", ".pth")))))
+                dists.append(
+                    (
+                        p,
+                        sorted(
+                            (e.name, e.stat().st_mtime_ns)
+                            for e in it
+                            if e.name.endswith((".dist-info", ".egg-info", ".egg-link", ".pth"))
+                        ),
+                    )
+                )
         except OSError:
             dists.append((p, []))
-    parts = {"python": sys.version, "sys_path": dists, "disabled": sorted(disabled),
-             "env": os.environ.get("FUSIONKIT_DISABLE_PLUGINS", "")}
+    parts = {
+        "python": sys.version,
+        "sys_path": dists,
+        "disabled": sorted(disabled),
+        "env": os.environ.get("FUSIONKIT_DISABLE_PLUGINS", ""),
+    }
     return json.dumps(parts, sort_keys=True)
 
 
 def _file(key: str) -> Path:
-    return cache_dir() / f"plugins-{zlib.crc32(key.encode()):08x}.json"   # the whole key is checked inside
+    return cache_dir() / f"plugins-{zlib.crc32(key.encode()):08x}.json"  # the whole key is checked inside
 
 
 def load(disabled: Iterable[str] = ()) -> str | None:

@@ -74,8 +74,9 @@ class Registry:
         reg = cls(disabled=off)
         eps = list(entry_points) if entry_points is not None else list(metadata.entry_points(group=GROUP))
         # fusionkit's own entry points first: a third-party plugin can never take a built-in's name
-        for ep in sorted(eps, key=lambda e: (not _is_builtin(e.dist.name if e.dist else ""),
-                                             e.dist.name if e.dist else "", e.name)):
+        for ep in sorted(
+            eps, key=lambda e: (not _is_builtin(e.dist.name if e.dist else ""), e.dist.name if e.dist else "", e.name)
+        ):
             if ep.name in off:
                 reg.pm.set_blocked(ep.name)
                 continue
@@ -84,14 +85,19 @@ class Registry:
             try:
                 obj = ep.load()
             except Exception as exc:  # any import-time failure of a third-party module
-                reg.errors.append(PluginError(
-                    f"plugin entry point {ep.name!r} = {ep.value!r} of distribution {dist!r} {version} failed to "
-                    f"import: {type(exc).__name__}: {exc}"))
+                reg.errors.append(
+                    PluginError(
+                        f"plugin entry point {ep.name!r} = {ep.value!r} of distribution {dist!r} {version} failed to "
+                        f"import: {type(exc).__name__}: {exc}"
+                    )
+                )
                 continue
             reg.register(obj, distribution=dist, version=version, entry_point=ep.name)
         return reg
 
-    def register(self, obj: Any, distribution: str = "<local>", version: str = "", entry_point: str = "<direct>") -> None:
+    def register(
+        self, obj: Any, distribution: str = "<local>", version: str = "", entry_point: str = "<direct>"
+    ) -> None:
         """Register one plugin object (a module or object with ``@hookimpl`` functions)."""
         where = f"entry point {entry_point!r} of distribution {distribution!r}"
         pm = self.pm
@@ -125,8 +131,11 @@ class Registry:
                 for plugin_cls in call(hook):
                     self._add_class(kind, plugin_cls, distribution, version, entry_point, where)
         except Exception as exc:
-            self.errors.append(exc if isinstance(exc, PluginError) and where in str(exc)
-                               else PluginError(f"{where}: {type(exc).__name__}: {exc}"))
+            self.errors.append(
+                exc
+                if isinstance(exc, PluginError) and where in str(exc)
+                else PluginError(f"{where}: {type(exc).__name__}: {exc}")
+            )
 
     def _add_record_type(self, rtype: RecordType, where: str) -> None:
         known = self.record_types.get(rtype.name)
@@ -137,8 +146,12 @@ class Registry:
     def _add_class(self, kind: str, plugin_cls: Any, dist: str, version: str, ep: str, where: str) -> None:
         base = BASES[kind]
         if not (isinstance(plugin_cls, type) and issubclass(plugin_cls, base)):
-            self.errors.append(PluginError(f"{where}: {plugin_cls!r} returned by the {kind} hook is not a "
-                                           f"subclass of fusionkit.node.{base.__name__}"))
+            self.errors.append(
+                PluginError(
+                    f"{where}: {plugin_cls!r} returned by the {kind} hook is not a "
+                    f"subclass of fusionkit.node.{base.__name__}"
+                )
+            )
             return
         name = plugin_cls.name
         problem = _schema_problem(plugin_cls)
@@ -151,19 +164,26 @@ class Registry:
             other = self.plugins[name]
             if _is_builtin(dist) and not _is_builtin(other.distribution):
                 # registered directly in the other order: the built-in still wins
-                self.errors.append(PluginError(
-                    f"entry point {other.entry_point!r} of distribution {other.distribution!r} {other.version}: "
-                    f"plugin name {name!r} clashes with the built-in {kind} of distribution {dist!r}; the "
-                    f"built-in is used and {other.distribution!r}'s plugin is ignored (it must be renamed)"))
+                self.errors.append(
+                    PluginError(
+                        f"entry point {other.entry_point!r} of distribution {other.distribution!r} {other.version}: "
+                        f"plugin name {name!r} clashes with the built-in {kind} of distribution {dist!r}; the "
+                        f"built-in is used and {other.distribution!r}'s plugin is ignored (it must be renamed)"
+                    )
+                )
                 del self.plugins[name]
             else:
                 if _is_builtin(other.distribution):
-                    what = (f"clashes with the built-in {other.kind} of distribution {other.distribution!r}; the "
-                            f"built-in is used and this plugin of {dist!r} {version} is ignored (it must be renamed)")
+                    what = (
+                        f"clashes with the built-in {other.kind} of distribution {other.distribution!r}; the "
+                        f"built-in is used and this plugin of {dist!r} {version} is ignored (it must be renamed)"
+                    )
                 else:
-                    what = (f"is already registered by entry point {other.entry_point!r} of distribution "
-                            f"{other.distribution!r} {other.version}; the one from {other.distribution!r} is used "
-                            f"and this registration from {dist!r} is ignored")
+                    what = (
+                        f"is already registered by entry point {other.entry_point!r} of distribution "
+                        f"{other.distribution!r} {other.version}; the one from {other.distribution!r} is used "
+                        f"and this registration from {dist!r} is ignored"
+                    )
                 self.errors.append(PluginError(f"{where}: plugin name {name!r} {what}"))
                 return
         for rtype in plugin_cls.record_types:
@@ -187,8 +207,10 @@ class Registry:
         broken = [str(e) for e in self.errors if repr(name) in str(e)]
         if broken:
             return f"plugin {name!r} failed to load: {broken[0]}"
-        return (f"unknown plugin {name!r}{hint} (known: {', '.join(sorted(self.plugins)) or 'none'}; "
-                "`fusionkit plugins` lists them)")
+        return (
+            f"unknown plugin {name!r}{hint} (known: {', '.join(sorted(self.plugins)) or 'none'}; "
+            "`fusionkit plugins` lists them)"
+        )
 
     def by_kind(self, kind: str) -> list[PluginInfo]:
         return sorted((p for p in self.plugins.values() if p.kind == kind), key=lambda p: p.name)
@@ -199,6 +221,8 @@ BUILTIN_DISTRIBUTION = "fusionkit"
 
 def _is_builtin(distribution: str) -> bool:
     return distribution == BUILTIN_DISTRIBUTION
+
+
 def _manager() -> pluggy.PluginManager:
     pm = pluggy.PluginManager(hookspec.PROJECT)
     pm.add_hookspecs(hookspec)

@@ -73,15 +73,21 @@ def _fields(*spec: tuple[str, str, str]) -> tuple[Field, ...]:
 
 GYRO = RecordType(
     "gyro",
-    _fields(("wx", "rad/s", "rate about body x (forward)"), ("wy", "rad/s", "rate about body y (right)"),
-            ("wz", "rad/s", "rate about body z (down)")),
+    _fields(
+        ("wx", "rad/s", "rate about body x (forward)"),
+        ("wy", "rad/s", "rate about body y (right)"),
+        ("wz", "rad/s", "rate about body z (down)"),
+    ),
     frame="body FRD",
     doc="Angular rate of the body relative to inertial space, measured by a gyroscope.",
 )
 ACCEL = RecordType(
     "accel",
-    _fields(("fx", "m/s^2", "specific force along body x"), ("fy", "m/s^2", "specific force along body y"),
-            ("fz", "m/s^2", "specific force along body z")),
+    _fields(
+        ("fx", "m/s^2", "specific force along body x"),
+        ("fy", "m/s^2", "specific force along body y"),
+        ("fz", "m/s^2", "specific force along body z"),
+    ),
     frame="body FRD",
     doc="Specific force (acceleration minus gravity) measured by an accelerometer; about [0, 0, -9.80665] at rest, level.",
 )
@@ -93,36 +99,52 @@ MAG = RecordType(
 )
 GPS = RecordType(
     "gps",
-    _fields(("course", "rad", "course over ground from north, clockwise, in [0, 2 pi)"),
-            ("speed", "m/s", "horizontal ground speed"), ("vn", "m/s", "velocity north"),
-            ("ve", "m/s", "velocity east"), ("vd", "m/s", "velocity down"),
-            ("valid", "", "1 when the fix is valid, 0 during an outage")),
+    _fields(
+        ("course", "rad", "course over ground from north, clockwise, in [0, 2 pi)"),
+        ("speed", "m/s", "horizontal ground speed"),
+        ("vn", "m/s", "velocity north"),
+        ("ve", "m/s", "velocity east"),
+        ("vd", "m/s", "velocity down"),
+        ("valid", "", "1 when the fix is valid, 0 during an outage"),
+    ),
     frame="NED",
     doc="GPS velocity solution: course, speed and NED velocity.",
 )
 HEADING = RecordType(
     "heading",
-    _fields(("heading", "rad", "heading of body x from north, clockwise, wrapped to (-pi, pi]"),
-            ("valid", "", "1 when this heading may be used"),
-            ("source", "", "0 none, 1 GPS course, 2 magnetometer")),
+    _fields(
+        ("heading", "rad", "heading of body x from north, clockwise, wrapped to (-pi, pi]"),
+        ("valid", "", "1 when this heading may be used"),
+        ("source", "", "0 none, 1 GPS course, 2 magnetometer"),
+    ),
     frame="NED",
     doc="A heading aid for an estimator.",
 )
 ATTITUDE = RecordType(
     "attitude",
-    _fields(("roll", "rad", "ZYX Euler roll"), ("pitch", "rad", "ZYX Euler pitch"),
-            ("heading", "rad", "ZYX Euler yaw from north, wrapped to (-pi, pi]"),
-            ("qw", "", "quaternion scalar part"), ("qx", "", "quaternion x"), ("qy", "", "quaternion y"),
-            ("qz", "", "quaternion z")),
+    _fields(
+        ("roll", "rad", "ZYX Euler roll"),
+        ("pitch", "rad", "ZYX Euler pitch"),
+        ("heading", "rad", "ZYX Euler yaw from north, wrapped to (-pi, pi]"),
+        ("qw", "", "quaternion scalar part"),
+        ("qx", "", "quaternion x"),
+        ("qy", "", "quaternion y"),
+        ("qz", "", "quaternion z"),
+    ),
     frame="body FRD relative to NED",
     doc="Orientation of the body frame relative to the navigation frame; quaternion scalar first, Hamilton, "
-        "rotating body vectors into NED.",
+    "rotating body vectors into NED.",
 )
 GYRO_BIAS = RecordType(
     "gyro_bias",
-    _fields(("bx", "rad/s", "bias about body x"), ("by", "rad/s", "bias about body y"), ("bz", "rad/s", "bias about body z"),
-            ("sx", "rad/s", "1-sigma uncertainty of bx"), ("sy", "rad/s", "1-sigma uncertainty of by"),
-            ("sz", "rad/s", "1-sigma uncertainty of bz")),
+    _fields(
+        ("bx", "rad/s", "bias about body x"),
+        ("by", "rad/s", "bias about body y"),
+        ("bz", "rad/s", "bias about body z"),
+        ("sx", "rad/s", "1-sigma uncertainty of bx"),
+        ("sy", "rad/s", "1-sigma uncertainty of by"),
+        ("sz", "rad/s", "1-sigma uncertainty of bz"),
+    ),
     frame="body FRD",
     doc="Gyro bias estimate (true rate = measured rate - bias) and its uncertainty.",
 )
@@ -170,7 +192,7 @@ class Chunk:
         """A chunk of arrays that are float64, ``t`` (n,) and ``values`` (n, fields) by construction (a
         C driver's output buffers): the checks of the constructor skipped, as hot paths need."""
         c = _new(cls)
-        _SET_RTYPE(c, rtype)   # the slots' own setters: a frozen dataclass refuses plain assignment
+        _SET_RTYPE(c, rtype)  # the slots' own setters: a frozen dataclass refuses plain assignment
         _SET_T(c, t)
         _SET_VALUES(c, values)
         _SET_ORDERED(c, ordered)
@@ -186,8 +208,13 @@ class Chunk:
         if missing:
             raise KeyError(f"record type {rtype.name!r} needs columns {sorted(missing)}")
         t = np.asarray(t, dtype=np.float64)
-        return cls(rtype, t, np.column_stack([np.broadcast_to(np.asarray(columns[c], float), t.shape) for c in rtype.columns])
-                   if len(t) else np.empty((0, len(rtype.fields))))
+        return cls(
+            rtype,
+            t,
+            np.column_stack([np.broadcast_to(np.asarray(columns[c], float), t.shape) for c in rtype.columns])
+            if len(t)
+            else np.empty((0, len(rtype.fields))),
+        )
 
     def __len__(self) -> int:
         return self.t.shape[0]

@@ -18,8 +18,17 @@ from typing import Any, Iterable, Mapping, Sequence
 
 import numpy as np
 
-from .evaluate import (ANGLES, STATS_COLUMNS, AttitudeComparison, EvalResult, EvaluationError, evaluate_run,
-                       result_markdown, stats_rows, topic_parts)
+from .evaluate import (
+    ANGLES,
+    STATS_COLUMNS,
+    AttitudeComparison,
+    EvalResult,
+    EvaluationError,
+    evaluate_run,
+    result_markdown,
+    stats_rows,
+    topic_parts,
+)
 from .records import Chunk
 
 # ------------------------------------------------------------------------------------------- writers
@@ -52,7 +61,7 @@ def _replace_atomically(path: Path, write, binary: bool = False) -> Path:
     path.parent.mkdir(parents=True, exist_ok=True)
     tmp = path.with_name(f".{path.name}.{os.getpid()}.tmp")
     try:
-        with (open(tmp, "wb") if binary else open(tmp, "w", newline="", encoding="utf-8")) as fh:
+        with open(tmp, "wb") if binary else open(tmp, "w", newline="", encoding="utf-8") as fh:
             write(fh)
         os.replace(tmp, path)
     finally:
@@ -91,17 +100,20 @@ def write_csv(path: str | Path, rows: Iterable[Mapping[str, Any]], columns: Sequ
         w.writerow(columns)
         for r in rows:
             w.writerow([cell(r.get(c)) for c in columns])
+
     return _replace_atomically(Path(path), write)
 
 
 def markdown_table(rows: Sequence[Mapping[str, Any]], columns: Sequence[str], digits: int = 3) -> str:
     """A generic Markdown table of rows (floats with ``digits`` decimals, NaN/None as "nan"/"")."""
+
     def cell(v: Any) -> str:
         if v is None:
             return ""
         if isinstance(v, (float, np.floating)):
             return f"{v:.{digits}f}" if math.isfinite(v) else "nan"
         return str(v)
+
     out = ["| " + " | ".join(columns) + " |", "|" + "---|" * len(columns)]
     out += ["| " + " | ".join(cell(r.get(c)) for c in columns) + " |" for r in rows]
     return "\n".join(out)
@@ -291,8 +303,12 @@ def _source_checkout() -> Path | None:
     return root if (root / ".git").exists() and (root / "pyproject.toml").exists() else None
 
 
-def eval_command(run_path: str | Path, windows: str | Iterable[str] | None = None,
-                 out_dir: str | Path | None = None, plots: bool = True) -> EvalResult:
+def eval_command(
+    run_path: str | Path,
+    windows: str | Iterable[str] | None = None,
+    out_dir: str | Path | None = None,
+    plots: bool = True,
+) -> EvalResult:
     """``fusionkit eval RUN.mcap [--window A:B ...] [--out DIR]``: evaluate a run log, write files.
 
     run_path: the MCAP log of a run (``fusionkit run``). The reference is its attitude channel on a port
@@ -310,8 +326,9 @@ def eval_command(run_path: str | Path, windows: str | Iterable[str] | None = Non
     reference channel, or a window is malformed.
     """
     if not Path(run_path).is_file():
-        raise EvaluationError(f"run log {str(run_path)!r} does not exist "
-                              "(write one with `fusionkit run CONFIG -o RUN.mcap`)")
+        raise EvaluationError(
+            f"run log {str(run_path)!r} does not exist (write one with `fusionkit run CONFIG -o RUN.mcap`)"
+        )
 
     result = evaluate_run(run_path, windows)
     out = Path(out_dir) if out_dir is not None else default_eval_dir(run_path)

@@ -35,17 +35,17 @@ _DEFS = {
     "geometry_msgs/TwistStamped": "std_msgs/Header header\ngeometry_msgs/Twist twist",
     "geometry_msgs/QuaternionStamped": "std_msgs/Header header\ngeometry_msgs/Quaternion quaternion",
     "nav_msgs/Odometry": "std_msgs/Header header\nstring child_frame_id\ngeometry_msgs/PoseWithCovariance pose\n"
-                         "geometry_msgs/TwistWithCovariance twist",
+    "geometry_msgs/TwistWithCovariance twist",
     "sensor_msgs/Imu": "std_msgs/Header header\ngeometry_msgs/Quaternion orientation\n"
-                       "float64[9] orientation_covariance\ngeometry_msgs/Vector3 angular_velocity\n"
-                       "float64[9] angular_velocity_covariance\ngeometry_msgs/Vector3 linear_acceleration\n"
-                       "float64[9] linear_acceleration_covariance",
+    "float64[9] orientation_covariance\ngeometry_msgs/Vector3 angular_velocity\n"
+    "float64[9] angular_velocity_covariance\ngeometry_msgs/Vector3 linear_acceleration\n"
+    "float64[9] linear_acceleration_covariance",
     "sensor_msgs/MagneticField": "std_msgs/Header header\ngeometry_msgs/Vector3 magnetic_field\n"
-                                 "float64[9] magnetic_field_covariance",
+    "float64[9] magnetic_field_covariance",
     "sensor_msgs/NavSatStatus": "int8 status\nuint16 service",
     "sensor_msgs/NavSatFix": "std_msgs/Header header\nsensor_msgs/NavSatStatus status\nfloat64 latitude\n"
-                             "float64 longitude\nfloat64 altitude\nfloat64[9] position_covariance\n"
-                             "uint8 position_covariance_type",
+    "float64 longitude\nfloat64 altitude\nfloat64[9] position_covariance\n"
+    "uint8 position_covariance_type",
 }
 _SEPARATOR = "=" * 80
 
@@ -85,7 +85,7 @@ def stamp_ns(stamp: Any) -> int:
 def ns_to_stamp(ns: int) -> dict[str, int]:
     """Integer ns since 1970 as a ``builtin_interfaces/Time`` (``sec``, ``nanosec`` in [0, 1e9))."""
     sec, nsec = divmod(int(ns), 1_000_000_000)
-    if not -2**31 <= sec < 2**31:
+    if not -(2**31) <= sec < 2**31:
         raise FusionkitError(f"time {ns} ns is outside what a ROS 2 stamp holds (int32 seconds since 1970)")
     return {"sec": sec, "nanosec": nsec}
 
@@ -93,8 +93,10 @@ def ns_to_stamp(ns: int) -> dict[str, int]:
 # ---------------------------------------------------------------------------------------------------
 # frames: ROS xyzw quaternions of FLU relative to ENU <-> fusionkit wxyz of FRD relative to NED
 
-def ros_quat_to_ned_frd(xyzw: np.ndarray, nav_to_ned: np.ndarray = frames.ENU_TO_NED,
-                        body_to_frd: np.ndarray = frames.FLU_TO_FRD) -> np.ndarray:
+
+def ros_quat_to_ned_frd(
+    xyzw: np.ndarray, nav_to_ned: np.ndarray = frames.ENU_TO_NED, body_to_frd: np.ndarray = frames.FLU_TO_FRD
+) -> np.ndarray:
     """ROS orientations (n, 4) as x, y, z, w of a body frame relative to a world frame, as FRD relative to NED."""
     q = np.asarray(xyzw, float).reshape(-1, 4)
     return frames.convert_attitude(q[:, [3, 0, 1, 2]], nav_to_ned, body_to_frd)
@@ -120,8 +122,9 @@ EXPORT_FRAME_ID = "map"
 Each QuaternionStamped is the body (``base_link``, FLU) relative to that frame, x, y, z, w."""
 
 
-def export_ros2(log: str | Path, output: str | Path, frame_id: str = EXPORT_FRAME_ID,
-                topics: list[str] | None = None) -> dict[str, int]:
+def export_ros2(
+    log: str | Path, output: str | Path, frame_id: str = EXPORT_FRAME_ID, topics: list[str] | None = None
+) -> dict[str, int]:
     """Write every attitude stream of a run log (or the chosen topics) into a ROS 2 MCAP bag.
 
     Each fusionkit topic ``/<node>/<port>`` becomes the same topic of ``geometry_msgs/msg/QuaternionStamped``,
@@ -140,8 +143,10 @@ def export_ros2(log: str | Path, output: str | Path, frame_id: str = EXPORT_FRAM
     chosen = list(topics) if topics else attitude_topics
     wrong = [t for t in chosen if kinds.get(t) != "attitude"]
     if wrong:
-        raise UsageError(f"log export --ros2: {', '.join(wrong)} in {log} carry no attitude records; "
-                             f"attitude topics there: {', '.join(attitude_topics) or 'none'}")
+        raise UsageError(
+            f"log export --ros2: {', '.join(wrong)} in {log} carry no attitude records; "
+            f"attitude topics there: {', '.join(attitude_topics) or 'none'}"
+        )
     if not chosen:
         raise UsageError(f"log export --ros2: {log} has no attitude stream to export")
     origin = read_metadata(log).get("log", {}).get("time_origin", {}).get("unix_ns", 0)
@@ -150,8 +155,9 @@ def export_ros2(log: str | Path, output: str | Path, frame_id: str = EXPORT_FRAM
     output = Path(output)
     with open(output, "wb") as fh:
         w = Writer(fh)
-        schema = w.register_msgdef(schema_name("geometry_msgs/QuaternionStamped"),
-                                   msgdef("geometry_msgs/QuaternionStamped"))
+        schema = w.register_msgdef(
+            schema_name("geometry_msgs/QuaternionStamped"), msgdef("geometry_msgs/QuaternionStamped")
+        )
         for topic in chosen:
             ch = streams[topic]
             q = ch.cols("qw", "qx", "qy", "qz")
@@ -159,13 +165,25 @@ def export_ros2(log: str | Path, output: str | Path, frame_id: str = EXPORT_FRAM
             ros_q = ned_frd_to_ros_quat(q[ok])
             for t, (x, y, z, qw) in zip(ch.t[ok], ros_q):
                 ns = int(origin) + _seconds_to_ns(t)
-                w.write_message(topic, schema, {"header": {"stamp": ns_to_stamp(ns), "frame_id": frame_id},
-                                                "quaternion": {"x": x, "y": y, "z": z, "w": qw}},
-                                log_time=max(ns, 0), publish_time=max(ns, 0))
+                w.write_message(
+                    topic,
+                    schema,
+                    {
+                        "header": {"stamp": ns_to_stamp(ns), "frame_id": frame_id},
+                        "quaternion": {"x": x, "y": y, "z": z, "w": qw},
+                    },
+                    log_time=max(ns, 0),
+                    publish_time=max(ns, 0),
+                )
             counts[topic] = int(ok.sum())
-        w.add_metadata("fusionkit.ros2_export", {"source_log": str(log), "frame_id": frame_id,
-                                                 "convention": "QuaternionStamped: base_link (FLU) relative to "
-                                                               f"{frame_id} (ENU), x y z w; REP-103"})
+        w.add_metadata(
+            "fusionkit.ros2_export",
+            {
+                "source_log": str(log),
+                "frame_id": frame_id,
+                "convention": f"QuaternionStamped: base_link (FLU) relative to {frame_id} (ENU), x y z w; REP-103",
+            },
+        )
         w.finish()
     return counts
 

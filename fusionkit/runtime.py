@@ -51,15 +51,28 @@ class RunSummary:
     realtime: dict[str, Any] | None = None  # real-time mode: windows, late windows, latency per estimator
 
     def as_dict(self) -> dict[str, Any]:
-        return {"graph": self.graph, "output": str(self.output) if self.output else None, "nodes": self.nodes,
-                "samples": self.samples, "counters": self.counters, "warnings": self.warnings,
-                "wall_seconds": self.wall_seconds, "sim_seconds": self.sim_seconds, "status": self.status,
-                "error": self.error, "fitted": self.fitted, "node_seconds": self.node_seconds,
-                "log_seconds": self.log_seconds, "realtime": self.realtime}
+        return {
+            "graph": self.graph,
+            "output": str(self.output) if self.output else None,
+            "nodes": self.nodes,
+            "samples": self.samples,
+            "counters": self.counters,
+            "warnings": self.warnings,
+            "wall_seconds": self.wall_seconds,
+            "sim_seconds": self.sim_seconds,
+            "status": self.status,
+            "error": self.error,
+            "fitted": self.fitted,
+            "node_seconds": self.node_seconds,
+            "log_seconds": self.log_seconds,
+            "realtime": self.realtime,
+        }
 
     def text(self) -> str:
-        lines = [f"graph {self.graph}: {self.status}, {len(self.nodes)} nodes, "
-                 f"{self.sim_seconds:.1f} s of data in {self.wall_seconds:.2f} s"]
+        lines = [
+            f"graph {self.graph}: {self.status}, {len(self.nodes)} nodes, "
+            f"{self.sim_seconds:.1f} s of data in {self.wall_seconds:.2f} s"
+        ]
         for node, plugin in self.nodes.items():
             n = sum(v for k, v in self.samples.items() if k.startswith(f"/{node}/"))
             extra = ", ".join(f"{k} {v}" for k, v in sorted(self.counters.get(node, {}).items()))
@@ -72,11 +85,15 @@ class RunSummary:
                 lines.append(f"  warning: {node}: ... {len(ws) - 5} more")
         if self.realtime:
             rt = self.realtime
-            lines.append(f"  real time: {rt['windows']} windows of {rt['window_s'] * 1e3:g} ms, {rt['late_windows']} "
-                         f"closed late (max lag {rt['max_lag_s'] * 1e3:.1f} ms)")
+            lines.append(
+                f"  real time: {rt['windows']} windows of {rt['window_s'] * 1e3:g} ms, {rt['late_windows']} "
+                f"closed late (max lag {rt['max_lag_s'] * 1e3:.1f} ms)"
+            )
             for node, lat in rt["latency"].items():
-                lines.append(f"  latency {node}: median {lat['median_ms']:.1f} ms, p99 {lat['p99_ms']:.1f} ms, "
-                             f"max {lat['max_ms']:.1f} ms ({lat['n']} estimates)")
+                lines.append(
+                    f"  latency {node}: median {lat['median_ms']:.1f} ms, p99 {lat['p99_ms']:.1f} ms, "
+                    f"max {lat['max_ms']:.1f} ms ({lat['n']} estimates)"
+                )
         if self.error:
             lines.append(f"  error: {self.error}")
         if self.output:
@@ -114,9 +131,9 @@ class _Stage:
     name: str
     node: Node
     is_source: bool
-    inputs: tuple[tuple[str, str, str, Chunk], ...]   # (port, upstream node, upstream port, empty chunk)
-    declared: dict[str, str]                         # output port -> record-type name
-    topics: dict[str, str]                           # output port -> "/node/port"
+    inputs: tuple[tuple[str, str, str, Chunk], ...]  # (port, upstream node, upstream port, empty chunk)
+    declared: dict[str, str]  # output port -> record-type name
+    topics: dict[str, str]  # output port -> "/node/port"
     estimator: bool
 
 
@@ -125,8 +142,17 @@ def _stages(graph: Graph, nodes: dict[str, Node], registry: Registry) -> list[_S
     for name in graph.order:
         node, spec = nodes[name], graph.nodes[name]
         ins = tuple((port, a, b, Chunk.empty(_out_type(graph, a, b, registry))) for port, (a, b) in spec.inputs.items())
-        out.append(_Stage(name, node, isinstance(node, Source), ins, {p.name: p.types[0] for p in node.outputs},
-                          {p.name: topic_of(name, p.name) for p in node.outputs}, node.kind == "estimator"))
+        out.append(
+            _Stage(
+                name,
+                node,
+                isinstance(node, Source),
+                ins,
+                {p.name: p.types[0] for p in node.outputs},
+                {p.name: topic_of(name, p.name) for p in node.outputs},
+                node.kind == "estimator",
+            )
+        )
     return out
 
 
@@ -158,18 +184,35 @@ class _Pacing:
         for node, parts in self.latencies.items():
             v = np.concatenate(parts) * 1e3 if parts else np.empty(0)
             if len(v):
-                lat[node] = {"n": int(len(v)), "median_ms": float(np.median(v)), "p99_ms": float(np.percentile(v, 99)),
-                             "max_ms": float(v.max())}
-        return {"window_s": self.window, "windows": self.windows, "late_windows": self.late,
-                "max_lag_s": self.max_lag, "latency": lat}
+                lat[node] = {
+                    "n": int(len(v)),
+                    "median_ms": float(np.median(v)),
+                    "p99_ms": float(np.percentile(v, 99)),
+                    "max_ms": float(v.max()),
+                }
+        return {
+            "window_s": self.window,
+            "windows": self.windows,
+            "late_windows": self.late,
+            "max_lag_s": self.max_lag,
+            "latency": lat,
+        }
 
 
-_LATENCY_KEEP = 2_000_000   # latencies kept per node (the first ones of a very long run)
+_LATENCY_KEEP = 2_000_000  # latencies kept per node (the first ones of a very long run)
 
 
-def run_graph(graph: Graph, registry: Registry, output: str | Path | None = None, chunk_seconds: float | None = None,
-              progress: bool = False, command: Iterable[str] | None = None,
-              taps: Iterable[Any] = (), realtime: bool | None = None, window: float | None = None) -> RunSummary:
+def run_graph(
+    graph: Graph,
+    registry: Registry,
+    output: str | Path | None = None,
+    chunk_seconds: float | None = None,
+    progress: bool = False,
+    command: Iterable[str] | None = None,
+    taps: Iterable[Any] = (),
+    realtime: bool | None = None,
+    window: float | None = None,
+) -> RunSummary:
     """Run ``graph``; log every port to ``output`` (MCAP) if given. ``taps`` get ``tap(topic, chunk)`` calls.
 
     ``realtime``: close windows by the wall clock, ``window`` s long (default 20 ms); recorded sources are
@@ -187,8 +230,10 @@ def run_graph(graph: Graph, registry: Registry, output: str | Path | None = None
     if realtime is None:
         realtime = bool(live)
     elif not realtime and live:
-        raise FusionkitError(f"source(s) {', '.join(live)} read a live device; a graph with a live source runs in "
-                             "real time (fusionkit run --realtime), since its data arrive at the wall clock's pace")
+        raise FusionkitError(
+            f"source(s) {', '.join(live)} read a live device; a graph with a live source runs in "
+            "real time (fusionkit run --realtime), since its data arrive at the wall clock's pace"
+        )
     if realtime:
         chunk = float(window if window is not None else (chunk_seconds or DEFAULT_WINDOW))
     else:
@@ -234,13 +279,21 @@ def run_graph(graph: Graph, registry: Registry, output: str | Path | None = None
             sources[n].anchor(wall0)
     if output is not None:
         origin, origins = time_origin(sources)
-        logger = StageLogger(output, {"graph": graph.as_run(), "versions": versions(registry),
-                                      "command": list(command) if command is not None else sys.argv,
-                                      "config": graph.path, "base_dir": str(Path(graph.base_dir).resolve()),
-                                      "overrides": graph.overrides, "time_origins": origins,
-                                      "clocks": _clocks(sources, realtime),
-                                      "realtime": {"window_s": chunk} if realtime else None},
-                             time_origin=origin)
+        logger = StageLogger(
+            output,
+            {
+                "graph": graph.as_run(),
+                "versions": versions(registry),
+                "command": list(command) if command is not None else sys.argv,
+                "config": graph.path,
+                "base_dir": str(Path(graph.base_dir).resolve()),
+                "overrides": graph.overrides,
+                "time_origins": origins,
+                "clocks": _clocks(sources, realtime),
+                "realtime": {"window_s": chunk} if realtime else None,
+            },
+            time_origin=origin,
+        )
     try:
         if pacing is not None:
             for n in live:
@@ -253,7 +306,7 @@ def run_graph(graph: Graph, registry: Registry, output: str | Path | None = None
             if pacing is not None:
                 lag = pacing.wait_until(t_end)
                 pacing.windows += 1
-                if lag > chunk:   # behind by more than a window: this one takes in all that arrived
+                if lag > chunk:  # behind by more than a window: this one takes in all that arrived
                     pacing.late += 1
                     pacing.max_lag = max(pacing.max_lag, lag)
                     t_end = pacing.now()
@@ -292,8 +345,10 @@ def run_graph(graph: Graph, registry: Registry, output: str | Path | None = None
         for name in graph.order:
             # an estimator with no output is a run nobody should trust as "ok" without a word
             if isinstance(nodes[name], Estimator) and not any(k.startswith(f"/{name}/") for k in samples):
-                ctxs[name].warn("produced no records (its inputs were empty, or every record was dropped; see the "
-                                "sources' counters)")
+                ctxs[name].warn(
+                    "produced no records (its inputs were empty, or every record was dropped; see the "
+                    "sources' counters)"
+                )
     except Exception as exc:
         if isinstance(exc, NodeRunError):
             status, error = "failed", str(exc)
@@ -315,13 +370,21 @@ def run_graph(graph: Graph, registry: Registry, output: str | Path | None = None
                 except Exception as exc:  # a failing close must not hide the run's own error
                     ctxs[name].warn(f"close failed: {exc}")
         summary = RunSummary(
-            graph.name, Path(output) if output is not None else None,
-            {n: graph.nodes[n].plugin.name for n in graph.order}, samples,
+            graph.name,
+            Path(output) if output is not None else None,
+            {n: graph.nodes[n].plugin.name for n in graph.order},
+            samples,
             {n: dict(c.counters) for n, c in ctxs.items() if c.counters},
             {n: list(c.warnings) for n, c in ctxs.items() if c.warnings},
-            time.perf_counter() - started, max(0.0, min(t, t_last) - t0) if math.isfinite(t_last) else t - t0,
-            status, error, {n: m for n, node in nodes.items() if (m := _fitted(node))}, node_seconds, log_seconds,
-            pacing.stats() if pacing is not None else None)
+            time.perf_counter() - started,
+            max(0.0, min(t, t_last) - t0) if math.isfinite(t_last) else t - t0,
+            status,
+            error,
+            {n: m for n, node in nodes.items() if (m := _fitted(node))},
+            node_seconds,
+            log_seconds,
+            pacing.stats() if pacing is not None else None,
+        )
         if logger is not None:
             # a run that did not end ok keeps its log under the .partial name, beside any good one
             summary.output = logger.close(summary.as_dict() | {"output": str(output)})
@@ -332,8 +395,14 @@ DEFAULT_WINDOW = 0.02
 """The real-time window, s: an estimate leaves the pipeline at most this long (plus the work) after its sample."""
 
 
-def _finish(stages: list[_Stage], last_t: dict[tuple[str, str], float], emit, node_seconds: dict[str, float], clock,
-            t_end: float) -> None:
+def _finish(
+    stages: list[_Stage],
+    last_t: dict[tuple[str, str], float],
+    emit,
+    node_seconds: dict[str, float],
+    clock,
+    t_end: float,
+) -> None:
     """The final pass: each node's ``finish()`` records flow downstream like a window's records.
 
     In graph order, a processor first processes what its upstream nodes returned from ``finish()``
@@ -382,9 +451,16 @@ def time_origin(sources: dict[str, Source]):
     return first, {name: o.as_dict() for name, o in found.items()}
 
 
-def run_config(config: str | Path, output: str | Path | None = None, overrides: Iterable[str] = (),
-               chunk_seconds: float | None = None, progress: bool = False, registry: Registry | None = None,
-               disabled: Iterable[str] = (), command: Iterable[str] | None = None) -> RunSummary:
+def run_config(
+    config: str | Path,
+    output: str | Path | None = None,
+    overrides: Iterable[str] = (),
+    chunk_seconds: float | None = None,
+    progress: bool = False,
+    registry: Registry | None = None,
+    disabled: Iterable[str] = (),
+    command: Iterable[str] | None = None,
+) -> RunSummary:
     """Load, validate and run a YAML graph file; see :func:`run_graph`."""
     registry = registry or Registry.load(disabled=disabled)
     graph = load_graph(config, registry, overrides)
@@ -407,8 +483,9 @@ def graph_from_log(log: str | Path, registry: Registry) -> Graph:
         text = yaml.safe_dump(meta["graph"], sort_keys=False)
     except (yaml.YAMLError, RecursionError) as exc:
         raise FusionkitError(f"{log}: the log's 'graph' metadata cannot be read as a graph: {exc}") from None
-    return parse_graph(text, registry, filename=f"{log} (graph as run)",
-                       base_dir=base_dir if isinstance(base_dir, str) else ".")
+    return parse_graph(
+        text, registry, filename=f"{log} (graph as run)", base_dir=base_dir if isinstance(base_dir, str) else "."
+    )
 
 
 def _out_type(graph: Graph, node: str, port: str, registry: Registry):
@@ -420,26 +497,35 @@ def _out_type(graph: Graph, node: str, port: str, registry: Registry):
     return registry.record_types[tname]
 
 
-def _check_outputs(name: str, declared: dict[str, str], outs: dict[str, Chunk], t0: float, t1: float,
-                   last_t: dict[tuple[str, str], float]) -> None:
+def _check_outputs(
+    name: str,
+    declared: dict[str, str],
+    outs: dict[str, Chunk],
+    t0: float,
+    t1: float,
+    last_t: dict[tuple[str, str], float],
+) -> None:
     """Every output on a declared port, of its type, strictly increasing, inside ``[t0, t1)``, after the last."""
-    checked = None   # the time array already found increasing in [t0, t1) (ports of one node often share it)
+    checked = None  # the time array already found increasing in [t0, t1) (ports of one node often share it)
     bounds = (0.0, 0.0)
     for port, ch in outs.items():
         tname = declared.get(port)
         if tname is None:
-            raise FusionkitError(f"node {name!r} returned records on port {port!r}, which it does not declare "
-                                 f"(outputs: {', '.join(declared)})")
+            raise FusionkitError(
+                f"node {name!r} returned records on port {port!r}, which it does not declare "
+                f"(outputs: {', '.join(declared)})"
+            )
         if ch.rtype.name != tname:
-            raise FusionkitError(f"node {name!r} returned {ch.rtype.name!r} records on port {port!r}, "
-                                 f"which declares {tname!r}")
+            raise FusionkitError(
+                f"node {name!r} returned {ch.rtype.name!r} records on port {port!r}, which declares {tname!r}"
+            )
         t = ch.t
         n = t.shape[0]
         if n == 0:
             continue
         key = (name, port)
         prev = last_t.get(key, -math.inf)
-        if t is checked:   # the time array of another port of this node, already found in order and inside
+        if t is checked:  # the time array of another port of this node, already found in order and inside
             (first, last), ok = bounds, True
         elif ch.ordered:
             # ``ordered`` is set only where the maker has enforced strict increase itself (a recorded source
@@ -453,7 +539,7 @@ def _check_outputs(name: str, declared: dict[str, str], outs: dict[str, Chunk], 
             if ok:
                 checked, bounds = t, (first, last)
         else:
-            if n <= 32:   # a few records (real-time windows): Python floats beat numpy's call overhead
+            if n <= 32:  # a few records (real-time windows): Python floats beat numpy's call overhead
                 tl = t.tolist()
                 first, last = tl[0], tl[-1]
                 ok = first >= t0 and last < t1 and all(a < b for a, b in zip(tl, tl[1:]))
@@ -467,7 +553,8 @@ def _check_outputs(name: str, declared: dict[str, str], outs: dict[str, Chunk], 
             raise FusionkitError(
                 f"node {name!r}, port {port!r}: records must be strictly increasing in time and inside the window "
                 f"[{t0:.6f}, {t1:.6f}) s (after {prev:.6f}); got {float(t[0]):.6f} .. {float(t[-1]):.6f}. A node "
-                "may not emit records stamped in the past: that would make results depend on the window length")
+                "may not emit records stamped in the past: that would make results depend on the window length"
+            )
         last_t[key] = last
 
 
@@ -483,4 +570,10 @@ def _progress(enabled: bool, t0: float, t1: float):
         return None
     from tqdm import tqdm
 
-    return tqdm(total=t1 - t0, unit="s", unit_scale=False, desc="run", bar_format="{l_bar}{bar}| {n:.0f}/{total:.0f} s [{elapsed}<{remaining}]")
+    return tqdm(
+        total=t1 - t0,
+        unit="s",
+        unit_scale=False,
+        desc="run",
+        bar_format="{l_bar}{bar}| {n:.0f}/{total:.0f} s [{elapsed}<{remaining}]",
+    )

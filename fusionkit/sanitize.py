@@ -41,8 +41,16 @@ class BadRecordError(ValueError):
     """A bad record met under the ``fail`` policy."""
 
 
-def sanitize(chunk: Chunk, policy: str, ctx: NodeContext, stream: str, *, last_t: float = -np.inf,
-             last_row: np.ndarray | None = None, gap_factor: float = 5.0) -> Chunk:
+def sanitize(
+    chunk: Chunk,
+    policy: str,
+    ctx: NodeContext,
+    stream: str,
+    *,
+    last_t: float = -np.inf,
+    last_row: np.ndarray | None = None,
+    gap_factor: float = 5.0,
+) -> Chunk:
     """Apply ``policy`` to ``chunk`` (the records after ``last_t``/``last_row`` of the same stream).
 
     Counters (per stream): ``<stream>.nan``, ``<stream>.nan_held``, ``<stream>.non_increasing``,
@@ -54,9 +62,9 @@ def sanitize(chunk: Chunk, policy: str, ctx: NodeContext, stream: str, *, last_t
     if len(t) == 0:
         return chunk
     bad_t = ~np.isfinite(t)
-    prev = None   # the running maximum of the earlier times: needed only where a row is out of order
+    prev = None  # the running maximum of the earlier times: needed only where a row is out of order
     if not bad_t.any() and t[0] > last_t and bool((t[1:] > t[:-1]).all()):
-        non_inc = np.zeros(len(t), bool)   # the usual case, tested in one pass: nothing out of order
+        non_inc = np.zeros(len(t), bool)  # the usual case, tested in one pass: nothing out of order
     else:
         prev = running_previous(t, last_t)
         non_inc = bad_t | (t <= prev)
@@ -66,20 +74,28 @@ def sanitize(chunk: Chunk, policy: str, ctx: NodeContext, stream: str, *, last_t
     nan_rows = (implausible if finite.all() else ~np.all(finite, axis=1) | implausible) & ~non_inc
     if policy == "fail" and (non_inc.any() or nan_rows.any()):
         i = int(np.argmax(non_inc | nan_rows))
-        what = (f"timestamp {float(t[i])!r} is not after the previous {float(prev[i])!r}" if non_inc[i]
-                else f"implausible value {v[i].tolist()} ({plausible_text(chunk.rtype.name)})" if implausible[i]
-                else f"non-finite value {v[i].tolist()}")
-        raise BadRecordError(f"{ctx.name}: stream {stream!r}, row {i} (t={t[i]:.6f} s): {what}; "
-                             "set the source's policy to 'drop' or 'hold' to accept such records")
+        what = (
+            f"timestamp {float(t[i])!r} is not after the previous {float(prev[i])!r}"
+            if non_inc[i]
+            else f"implausible value {v[i].tolist()} ({plausible_text(chunk.rtype.name)})"
+            if implausible[i]
+            else f"non-finite value {v[i].tolist()}"
+        )
+        raise BadRecordError(
+            f"{ctx.name}: stream {stream!r}, row {i} (t={t[i]:.6f} s): {what}; "
+            "set the source's policy to 'drop' or 'hold' to accept such records"
+        )
     ctx.count(f"{stream}.non_increasing", int(non_inc.sum()))
     if non_inc.any():
         ctx.warn(describe_non_increasing(stream, t, prev, non_inc))
     if implausible.any():
         i = int(np.argmax(implausible))
         ctx.count(f"{stream}.implausible", int(implausible.sum()))
-        ctx.warn(f"stream {stream!r}: {int(implausible.sum())} record(s) beyond the plausibility limit "
-                 f"({plausible_text(chunk.rtype.name)}), the first at row {i} (t = {t[i]:.3f} s): "
-                 f"{v[i].tolist()}; treated as bad records (policy {policy!r})")
+        ctx.warn(
+            f"stream {stream!r}: {int(implausible.sum())} record(s) beyond the plausibility limit "
+            f"({plausible_text(chunk.rtype.name)}), the first at row {i} (t = {t[i]:.3f} s): "
+            f"{v[i].tolist()}; treated as bad records (policy {policy!r})"
+        )
         v = v.copy()
         v[implausible] = np.nan
     keep = ~non_inc
@@ -101,11 +117,13 @@ def sanitize(chunk: Chunk, policy: str, ctx: NodeContext, stream: str, *, last_t
         keep &= ~nan_rows
     n_kept = int(np.count_nonzero(keep))
     if n_kept == 0:
-        ctx.warn(f"stream {stream!r}: all {len(t)} records are bad (NaN, implausible or out of time order); "
-                 "the stream is empty")
+        ctx.warn(
+            f"stream {stream!r}: all {len(t)} records are bad (NaN, implausible or out of time order); "
+            "the stream is empty"
+        )
     if n_kept < len(t):
         out = Chunk(chunk.rtype, t[keep], v[keep])
-    else:   # every row kept, the usual case: no copy, and the same objects (streams of one clock keep sharing
+    else:  # every row kept, the usual case: no copy, and the same objects (streams of one clock keep sharing
         # their time array, which lets the source cut one time slice per window for all of them)
         out = chunk if v is chunk.values else Chunk(chunk.rtype, t, v)
     if len(out) > 2:
@@ -115,8 +133,9 @@ def sanitize(chunk: Chunk, policy: str, ctx: NodeContext, stream: str, *, last_t
         if gaps.any():
             ctx.count(f"{stream}.gaps", int(gaps.sum()))
             k = int(np.argmax(gaps))
-            ctx.warn(f"stream {stream!r}: {int(gaps.sum())} gap(s), the first of {dt[k]:.3f} s "
-                     f"(median interval {med:.4f} s)")
+            ctx.warn(
+                f"stream {stream!r}: {int(gaps.sum())} gap(s), the first of {dt[k]:.3f} s (median interval {med:.4f} s)"
+            )
     return out
 
 
@@ -148,6 +167,10 @@ def describe_non_increasing(stream: str, t: np.ndarray, prev: np.ndarray, bad: n
     i = int(np.argmax(back))
     n = int(bad.sum())
     if back[i] > 0:
-        return (f"stream {stream!r}: {n} row(s) dropped whose time is not after an earlier one; the largest "
-                f"backward jump is {back[i]:.3f} s at row {i} (t = {t[i]:.3f} s after {prev[i]:.3f} s)")
-    return f"stream {stream!r}: {n} row(s) dropped with a repeated or non-finite time (first at row {int(np.argmax(bad))})"
+        return (
+            f"stream {stream!r}: {n} row(s) dropped whose time is not after an earlier one; the largest "
+            f"backward jump is {back[i]:.3f} s at row {i} (t = {t[i]:.3f} s after {prev[i]:.3f} s)"
+        )
+    return (
+        f"stream {stream!r}: {n} row(s) dropped with a repeated or non-finite time (first at row {int(np.argmax(bad))})"
+    )

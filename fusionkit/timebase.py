@@ -36,8 +36,11 @@ class TimeOrigin:
         return {"unix_ns": int(self.unix_ns), "utc": self.iso(), "how": self.how, "absolute": self.absolute}
 
 
-DEFAULT_ORIGIN = TimeOrigin(DEFAULT_EPOCH_NS, "no source knows the recording's absolute time: t = 0 s is logged "
-                            "as the fixed epoch 2000-01-01T00:00:00Z", absolute=False)
+DEFAULT_ORIGIN = TimeOrigin(
+    DEFAULT_EPOCH_NS,
+    "no source knows the recording's absolute time: t = 0 s is logged as the fixed epoch 2000-01-01T00:00:00Z",
+    absolute=False,
+)
 
 
 def unix_seconds_origin(t0_unix_s: float, how: str) -> TimeOrigin:

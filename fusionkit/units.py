@@ -18,31 +18,60 @@ _DEG = math.pi / 180.0
 # unit -> (canonical unit, factor): value_canonical = value * factor
 _TABLE: dict[str, tuple[str, float]] = {
     # angle
-    "rad": ("rad", 1.0), "deg": ("rad", _DEG), "mrad": ("rad", 1e-3),
+    "rad": ("rad", 1.0),
+    "deg": ("rad", _DEG),
+    "mrad": ("rad", 1e-3),
     # angular rate
-    "rad/s": ("rad/s", 1.0), "deg/s": ("rad/s", _DEG), "deg/h": ("rad/s", _DEG / 3600.0),
+    "rad/s": ("rad/s", 1.0),
+    "deg/s": ("rad/s", _DEG),
+    "deg/h": ("rad/s", _DEG / 3600.0),
     "rpm": ("rad/s", 2 * math.pi / 60.0),
     # angular rate noise density and angle random walk
-    "rad/s/sqrt(Hz)": ("rad/s/sqrt(Hz)", 1.0), "deg/s/sqrt(Hz)": ("rad/s/sqrt(Hz)", _DEG),
+    "rad/s/sqrt(Hz)": ("rad/s/sqrt(Hz)", 1.0),
+    "deg/s/sqrt(Hz)": ("rad/s/sqrt(Hz)", _DEG),
     "deg/sqrt(h)": ("rad/s/sqrt(Hz)", _DEG / 60.0),
     # specific force
-    "m/s^2": ("m/s^2", 1.0), "g": ("m/s^2", STANDARD_GRAVITY), "mg": ("m/s^2", 1e-3 * STANDARD_GRAVITY),
-    "m/s^2/sqrt(Hz)": ("m/s^2/sqrt(Hz)", 1.0), "mg/sqrt(Hz)": ("m/s^2/sqrt(Hz)", 1e-3 * STANDARD_GRAVITY),
+    "m/s^2": ("m/s^2", 1.0),
+    "g": ("m/s^2", STANDARD_GRAVITY),
+    "mg": ("m/s^2", 1e-3 * STANDARD_GRAVITY),
+    "m/s^2/sqrt(Hz)": ("m/s^2/sqrt(Hz)", 1.0),
+    "mg/sqrt(Hz)": ("m/s^2/sqrt(Hz)", 1e-3 * STANDARD_GRAVITY),
     # magnetic flux density
-    "uT": ("uT", 1.0), "nT": ("uT", 1e-3), "mT": ("uT", 1e3), "T": ("uT", 1e6),
-    "gauss": ("uT", 100.0), "G": ("uT", 100.0), "mG": ("uT", 0.1),
+    "uT": ("uT", 1.0),
+    "nT": ("uT", 1e-3),
+    "mT": ("uT", 1e3),
+    "T": ("uT", 1e6),
+    "gauss": ("uT", 100.0),
+    "G": ("uT", 100.0),
+    "mG": ("uT", 0.1),
     # time, frequency
-    "s": ("s", 1.0), "ms": ("s", 1e-3), "us": ("s", 1e-6), "min": ("s", 60.0), "h": ("s", 3600.0),
-    "Hz": ("Hz", 1.0), "kHz": ("Hz", 1e3),
+    "s": ("s", 1.0),
+    "ms": ("s", 1e-3),
+    "us": ("s", 1e-6),
+    "min": ("s", 60.0),
+    "h": ("s", 3600.0),
+    "Hz": ("Hz", 1.0),
+    "kHz": ("Hz", 1e3),
     # length, speed
-    "m": ("m", 1.0), "km": ("m", 1e3), "cm": ("m", 1e-2),
-    "m/s": ("m/s", 1.0), "km/h": ("m/s", 1 / 3.6), "kn": ("m/s", 1852 / 3600.0),
+    "m": ("m", 1.0),
+    "km": ("m", 1e3),
+    "cm": ("m", 1e-2),
+    "m/s": ("m/s", 1.0),
+    "km/h": ("m/s", 1 / 3.6),
+    "kn": ("m/s", 1852 / 3600.0),
     # covariances (squared units)
-    "rad^2": ("rad^2", 1.0), "deg^2": ("rad^2", _DEG**2),
-    "rad^2/s^2": ("rad^2/s^2", 1.0), "(rad/s)^2": ("rad^2/s^2", 1.0), "(deg/s)^2": ("rad^2/s^2", _DEG**2),
-    "(m/s^2)^2": ("(m/s^2)^2", 1.0), "uT^2": ("uT^2", 1.0),
+    "rad^2": ("rad^2", 1.0),
+    "deg^2": ("rad^2", _DEG**2),
+    "rad^2/s^2": ("rad^2/s^2", 1.0),
+    "(rad/s)^2": ("rad^2/s^2", 1.0),
+    "(deg/s)^2": ("rad^2/s^2", _DEG**2),
+    "(m/s^2)^2": ("(m/s^2)^2", 1.0),
+    "uT^2": ("uT^2", 1.0),
     # dimensionless
-    "": ("", 1.0), "1": ("", 1.0), "%": ("", 1e-2), "ppm": ("", 1e-6),
+    "": ("", 1.0),
+    "1": ("", 1.0),
+    "%": ("", 1e-2),
+    "ppm": ("", 1e-6),
 }
 
 CANONICAL_UNITS = frozenset(c for c, _ in _TABLE.values())
@@ -62,12 +91,16 @@ def units_for(canonical: str) -> list[str]:
 def factor(unit: str, canonical: str) -> float:
     """The factor that takes a value in ``unit`` to ``canonical``; UnitError if they do not match."""
     if unit not in _TABLE:
-        raise UnitError(f"unknown unit {unit!r}; for {canonical or 'a dimensionless value'} use one of: "
-                        f"{', '.join(units_for(canonical)) or '(no unit)'}")
+        raise UnitError(
+            f"unknown unit {unit!r}; for {canonical or 'a dimensionless value'} use one of: "
+            f"{', '.join(units_for(canonical)) or '(no unit)'}"
+        )
     target, f = _TABLE[unit]
     if target != canonical:
-        raise UnitError(f"unit {unit!r} is a {target or 'dimensionless'} unit, but a value in "
-                        f"{canonical or 'no unit'} is needed; allowed: {', '.join(units_for(canonical)) or '(no unit)'}")
+        raise UnitError(
+            f"unit {unit!r} is a {target or 'dimensionless'} unit, but a value in "
+            f"{canonical or 'no unit'} is needed; allowed: {', '.join(units_for(canonical)) or '(no unit)'}"
+        )
     return f
 
 
@@ -85,7 +118,9 @@ def parse_quantity(value: object, canonical: str) -> float:
     if isinstance(value, str):
         m = _QUANTITY.match(value)
         if m is None:
-            raise UnitError(f"cannot read {value!r} as a quantity; write a number, or '<number> <unit>' "
-                            f"such as '1.5 {(units_for(canonical) or [''])[0]}'")
+            raise UnitError(
+                f"cannot read {value!r} as a quantity; write a number, or '<number> <unit>' "
+                f"such as '1.5 {(units_for(canonical) or [''])[0]}'"
+            )
         return convert(float(m.group(1)), m.group(2), canonical)
     raise UnitError(f"expected a number in {canonical or 'no unit'} or a '<number> <unit>' string, got {value!r}")

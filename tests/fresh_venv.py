@@ -29,16 +29,19 @@ def fresh_venv(path: Path) -> Path:
     """Create the venv at ``path`` and return its python."""
     venv.create(path, with_pip=False, symlinks=True)
     python = path / "bin" / "python"
-    purelib = subprocess.run([str(python), "-c", "import sysconfig; print(sysconfig.get_path('purelib'))"],
-                             capture_output=True, text=True, check=True).stdout.strip()
+    purelib = subprocess.run(
+        [str(python), "-c", "import sysconfig; print(sysconfig.get_path('purelib'))"],
+        capture_output=True,
+        text=True,
+        check=True,
+    ).stdout.strip()
     deps = path / "borrowed"
     deps.mkdir()
     for site_dir in _parent_site_dirs():
         for entry in site_dir.iterdir():
             link = deps / entry.name
-            if not _leave_out(entry.name) and not link.exists():   # the first site dir wins, as on sys.path
+            if not _leave_out(entry.name) and not link.exists():  # the first site dir wins, as on sys.path
                 link.symlink_to(entry)
     # a path listed in a .pth is added to sys.path; the .pth files inside it are not run
     Path(purelib, "borrowed.pth").write_text(f"{deps}\n")
     return python
-

@@ -25,8 +25,9 @@ print(json.dumps({{"rc": rc, "modules": sorted({{m.split('.')[0] for m in sys.mo
 
 
 def _loaded(argv):
-    out = subprocess.run([sys.executable, "-c", _PROBE.format(argv=argv)], capture_output=True, text=True,
-                         timeout=300, check=True)
+    out = subprocess.run(
+        [sys.executable, "-c", _PROBE.format(argv=argv)], capture_output=True, text=True, timeout=300, check=True
+    )
     return json.loads(out.stdout.strip().splitlines()[-1])
 
 
@@ -42,7 +43,6 @@ def test_version_imports_no_numpy():
     assert "numpy" not in _loaded(["--version"])["modules"]
 
 
-
 _LISTING = """
 import contextlib, io, json, sys
 from fusionkit.cli import main
@@ -54,8 +54,9 @@ print(json.dumps({"rc": rc, "out": buf.getvalue(), "modules": sorted(sys.modules
 
 
 def _plugins_child(env):
-    out = subprocess.run([sys.executable, "-c", _LISTING], capture_output=True, text=True, timeout=300, check=True,
-                         env=env)
+    out = subprocess.run(
+        [sys.executable, "-c", _LISTING], capture_output=True, text=True, timeout=300, check=True, env=env
+    )
     return json.loads(out.stdout.strip().splitlines()[-1])
 
 
@@ -82,9 +83,9 @@ def test_an_edited_plugin_file_or_a_broken_listing_is_made_anew(tmp_path, monkey
     monkeypatch.setattr(plugin_cache, "_package_roots", lambda value: [str(plugin)])
     plugin_cache.save((), "the listing\n")
     assert plugin_cache.load(()) == "the listing\n"
-    assert plugin_cache.load(("ekf",)) is None            # other plugins disabled: another listing
+    assert plugin_cache.load(("ekf",)) is None  # other plugins disabled: another listing
     st = (plugin / "mod.py").stat()
     os.utime(plugin / "mod.py", ns=(st.st_atime_ns, st.st_mtime_ns + 1_000_000))
-    assert plugin_cache.load(()) is None                  # edited: made anew
+    assert plugin_cache.load(()) is None  # edited: made anew
     (plugin / "new.py").write_text("")
     assert plugin_cache.load(()) is None

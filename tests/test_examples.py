@@ -16,18 +16,32 @@ TIMEOUT = 300  # s: a bound against a hang, not a timing test
 
 
 def run(*args: str, env: dict[str, str] | None = None, cwd: Path | None = None) -> str:
-    res = subprocess.run([*args], capture_output=True, text=True, timeout=TIMEOUT, cwd=cwd,
-                         env={**os.environ, "MPLBACKEND": "Agg", **(env or {})})
+    res = subprocess.run(
+        [*args],
+        capture_output=True,
+        text=True,
+        timeout=TIMEOUT,
+        cwd=cwd,
+        env={**os.environ, "MPLBACKEND": "Agg", **(env or {})},
+    )
     assert res.returncode == 0, f"{' '.join(args)} exited {res.returncode}:\n{res.stdout}\n{res.stderr}"
     return res.stdout
 
 
 def test_every_example_is_listed_in_the_readme_and_tested():
     readme = (EXAMPLES / "README.md").read_text()
-    examples = sorted(p.name for p in EXAMPLES.iterdir() if p.name != "README.md" and not p.name.startswith((".", "__")))
-    tested = {"run_from_python.py", "plugin_distribution", "broad_vs_vqf.py", "fmu_cosimulation.py",
-              "mag_calibration.py", "ros2_bag",
-              "online"}  # online/rehearse.py runs in tests/online (it needs their pseudo-terminal harness)
+    examples = sorted(
+        p.name for p in EXAMPLES.iterdir() if p.name != "README.md" and not p.name.startswith((".", "__"))
+    )
+    tested = {
+        "run_from_python.py",
+        "plugin_distribution",
+        "broad_vs_vqf.py",
+        "fmu_cosimulation.py",
+        "mag_calibration.py",
+        "ros2_bag",
+        "online",
+    }  # online/rehearse.py runs in tests/online (it needs their pseudo-terminal harness)
     assert set(examples) == tested
     for name in examples:
         assert f"`{name}" in readme, f"examples/README.md has no line for {name}"
@@ -48,8 +62,18 @@ def test_plugin_distribution_is_installed_and_listed(tmp_path):
     src = tmp_path / "src"
     shutil.copytree(EXAMPLES / "plugin_distribution", src)
     target = tmp_path / "site"
-    run(sys.executable, "-m", "pip", "install", "-q", "--no-deps", "--no-build-isolation", "--target",
-        str(target), str(src))
+    run(
+        sys.executable,
+        "-m",
+        "pip",
+        "install",
+        "-q",
+        "--no-deps",
+        "--no-build-isolation",
+        "--target",
+        str(target),
+        str(src),
+    )
     env = {"PYTHONPATH": os.pathsep.join([str(target), os.environ.get("PYTHONPATH", "")])}
     listing = run(sys.executable, "-m", "fusionkit", "plugins", env=env)
     row = next(line for line in listing.splitlines() if line.startswith("gyro_integrator "))
@@ -57,8 +81,12 @@ def test_plugin_distribution_is_installed_and_listed(tmp_path):
     out = run(sys.executable, "-m", "fusionkit", "run", str(src / "graph.yaml"), "--no-log", "-q", env=env)
     assert "graph gyro_integrator: ok" in out and "dead_reckoning gyro_integrator" in out
     # without the distribution the plugin is not there, and the graph says so
-    res = subprocess.run([sys.executable, "-m", "fusionkit", "validate", str(src / "graph.yaml")],
-                         capture_output=True, text=True, timeout=TIMEOUT)
+    res = subprocess.run(
+        [sys.executable, "-m", "fusionkit", "validate", str(src / "graph.yaml")],
+        capture_output=True,
+        text=True,
+        timeout=TIMEOUT,
+    )
     assert res.returncode == 2 and "unknown plugin 'gyro_integrator'" in res.stderr
 
 
@@ -93,8 +121,16 @@ def test_ros2_bag(tmp_path):
     bag = tmp_path / "drive.mcap"
     run(sys.executable, str(EXAMPLES / "ros2_bag" / "make_bag.py"), str(bag))
     cli = [sys.executable, "-m", "fusionkit"]
-    out = run(*cli, "run", str(EXAMPLES / "ros2_bag" / "graph.yaml"), "-q", "-o", str(tmp_path / "run.mcap"),
-              "--set", f"bag.path={bag}")
+    out = run(
+        *cli,
+        "run",
+        str(EXAMPLES / "ros2_bag" / "graph.yaml"),
+        "-q",
+        "-o",
+        str(tmp_path / "run.mcap"),
+        "--set",
+        f"bag.path={bag}",
+    )
     assert "ekf" in out
     out = run(*cli, "log", "export", str(tmp_path / "run.mcap"), "--ros2", "-o", str(tmp_path / "att.mcap"))
     assert "/ekf/attitude (2950 geometry_msgs/QuaternionStamped)" in out

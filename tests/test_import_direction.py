@@ -18,18 +18,23 @@ def _imports(path: Path) -> set[str]:
         if isinstance(node, ast.Import):
             out |= {a.name for a in node.names}
         elif isinstance(node, ast.ImportFrom):
-            base = package[:len(package) - node.level + 1] if node.level else []
+            base = package[: len(package) - node.level + 1] if node.level else []
             mod = ".".join(base + ([node.module] if node.module else []))
             out.add(mod)
-            if not node.module:   # from .. import native
+            if not node.module:  # from .. import native
                 out |= {f"{mod}.{a.name}" for a in node.names}
     return out
 
 
 def test_native_depends_on_numpy_and_the_standard_library_only():
     for path in (PKG / "native").glob("*.py"):
-        foreign = {m for m in _imports(path) if m.split(".")[0] not in sys.stdlib_module_names
-                   and m.split(".")[0] != "numpy" and not m.startswith("fusionkit.native")}
+        foreign = {
+            m
+            for m in _imports(path)
+            if m.split(".")[0] not in sys.stdlib_module_names
+            and m.split(".")[0] != "numpy"
+            and not m.startswith("fusionkit.native")
+        }
         assert not foreign, f"{path.name} imports {sorted(foreign)}"
 
 

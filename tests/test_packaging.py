@@ -61,8 +61,9 @@ def dist(tmp_path_factory):
     _run([sys.executable, "-m", "build", "--sdist", "--no-isolation", "--outdir", out, ROOT], cwd=out)
     (sdist,) = out.glob("fusionkit-*.tar.gz")
     wheels = out / "wheels"
-    _run([sys.executable, "-m", "pip", "wheel", "--no-build-isolation", "--no-deps", "-q", "-w", wheels, sdist],
-         cwd=out)
+    _run(
+        [sys.executable, "-m", "pip", "wheel", "--no-build-isolation", "--no-deps", "-q", "-w", wheels, sdist], cwd=out
+    )
     (wheel,) = wheels.glob("fusionkit-*.whl")
     return sdist, wheel
 
@@ -71,8 +72,16 @@ def test_the_sdist_holds_what_the_build_needs(dist):
     sdist, _ = dist
     with tarfile.open(sdist) as tf:
         names = {n.split("/", 1)[1] for n in tf.getnames() if "/" in n}
-    need = {"CMakeLists.txt", "LICENSE", "pyproject.toml", "core/src/observer.c", "core/include/observer.h",
-            "fmu/third_party/LICENSE.txt", "fusionkit/native/__init__.py", *C_SOURCES}
+    need = {
+        "CMakeLists.txt",
+        "LICENSE",
+        "pyproject.toml",
+        "core/src/observer.c",
+        "core/include/observer.h",
+        "fmu/third_party/LICENSE.txt",
+        "fusionkit/native/__init__.py",
+        *C_SOURCES,
+    }
     assert need <= names, sorted(need - names)
     # no build products of the checkout (an editable install's library) ride along
     assert not [n for n in names if n.endswith((".so", ".dylib", ".dll"))]
@@ -117,9 +126,12 @@ print("ok", lib._name)
     assert res.stdout.startswith("ok")
     (tmp_path / "graph.yaml").write_text(GRAPH)
     fmu = tmp_path / "bplpo.fmu"
-    _run([venv / "bin" / "fusionkit", "export-fmu", "graph.yaml", "--node", "bplpo", "--fmi", "2", "-o", fmu],
-         cwd=tmp_path, env=env)
+    _run(
+        [venv / "bin" / "fusionkit", "export-fmu", "graph.yaml", "--node", "bplpo", "--fmi", "2", "-o", fmu],
+        cwd=tmp_path,
+        env=env,
+    )
     with zipfile.ZipFile(fmu) as zf:
         names = set(zf.namelist())
     assert "binaries/linux64/fusionkit_bplpo.so" in names and "sources/observer.c" in names
-    assert "sources/LICENSE.txt" in names   # the FMI headers travel with their licence
+    assert "sources/LICENSE.txt" in names  # the FMI headers travel with their licence

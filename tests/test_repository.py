@@ -21,8 +21,7 @@ def _readme_plugin_names() -> set[str]:
             body = line.split(":", 1)[1]
             # plugin names are the back-quoted identifiers that are not parameter settings or paths
             # a back-quoted name right after "preset" or "model:" is a parameter value, not a plugin
-            names |= {n for n in re.findall(r"(?<!preset )`([a-z_][a-z0-9_]*)`", body)
-                      if n not in ("save", "load")}
+            names |= {n for n in re.findall(r"(?<!preset )`([a-z_][a-z0-9_]*)`", body) if n not in ("save", "load")}
     return names
 
 

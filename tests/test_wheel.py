@@ -17,8 +17,14 @@ ROOT = Path(__file__).resolve().parents[1]
 
 def sh(*args, cwd: Path, timeout: float = 600) -> subprocess.CompletedProcess:
     env = {k: v for k, v in os.environ.items() if k not in ("PYTHONPATH", "VIRTUAL_ENV")}
-    res = subprocess.run([str(a) for a in args], cwd=cwd, capture_output=True, text=True, timeout=timeout,
-                         env={**env, "MPLBACKEND": "Agg"})
+    res = subprocess.run(
+        [str(a) for a in args],
+        cwd=cwd,
+        capture_output=True,
+        text=True,
+        timeout=timeout,
+        env={**env, "MPLBACKEND": "Agg"},
+    )
     assert res.returncode == 0, f"{' '.join(map(str, args))} exited {res.returncode}:\n{res.stdout}\n{res.stderr}"
     return res
 
@@ -34,8 +40,12 @@ def test_the_installed_wheel_runs_the_reference_experiment_by_name(tmp_path):
     sh(sys.executable, "-m", "pip", "--python", python, "install", "-q", "--no-deps", wheel, cwd=tmp_path)
     user = tmp_path / "user"
     user.mkdir()
-    where, purelib = sh(python, "-c", "import fusionkit, sysconfig; print(fusionkit.__file__); "
-                        "print(sysconfig.get_path('purelib'))", cwd=user).stdout.split()
+    where, purelib = sh(
+        python,
+        "-c",
+        "import fusionkit, sysconfig; print(fusionkit.__file__); print(sysconfig.get_path('purelib'))",
+        cwd=user,
+    ).stdout.split()
     assert where.startswith(purelib), where  # the wheel's copy, not the source tree's
     fk = env_dir / "bin" / "fusionkit"
 

@@ -49,8 +49,10 @@ def board_lines(s, start: float) -> list[tuple[float, bytes]]:
     out = []
     for k, t in enumerate(g.t):
         mx, my, mz = m.values[k] if k < len(m) else (math.nan,) * 3
-        line = (f"{(t - start) * 1e3:.1f},{deg[k, 0]:.6f},{deg[k, 1]:.6f},{deg[k, 2]:.6f},"
-                f"{acc[k, 0]:.6f},{acc[k, 1]:.6f},{acc[k, 2]:.6f},{mx:.4f},{my:.4f},{mz:.4f}\r\n")
+        line = (
+            f"{(t - start) * 1e3:.1f},{deg[k, 0]:.6f},{deg[k, 1]:.6f},{deg[k, 2]:.6f},"
+            f"{acc[k, 0]:.6f},{acc[k, 1]:.6f},{acc[k, 2]:.6f},{mx:.4f},{my:.4f},{mz:.4f}\r\n"
+        )
         out.append((t - start, line.encode()))
     return out
 
@@ -68,9 +70,16 @@ def gps_sentences(s, start: float) -> list[tuple[float, bytes]]:
         mm, ss = divmod(rem, 60.0)
         hms = f"{int(hh):02d}{int(mm):02d}{ss:05.2f}"
         status, q = ("A", 1) if valid > 0.5 else ("V", 0)
-        out.append((t - start, nmea(f"GPRMC,{hms},{status},4807.038,N,01131.000,E,{speed / 0.514444:.2f},"
-                                    f"{math.degrees(course):.2f},230394,,") +
-                    nmea(f"GPGGA,{hms},4807.038,N,01131.000,E,{q},08,0.9,545.4,M,46.9,M,,")))
+        out.append(
+            (
+                t - start,
+                nmea(
+                    f"GPRMC,{hms},{status},4807.038,N,01131.000,E,{speed / 0.514444:.2f},"
+                    f"{math.degrees(course):.2f},230394,,"
+                )
+                + nmea(f"GPGGA,{hms},4807.038,N,01131.000,E,{q},08,0.9,545.4,M,46.9,M,,"),
+            )
+        )
     return out
 
 
@@ -97,17 +106,35 @@ def main() -> int:
     board, gps = os.openpty(), os.openpty()
     for _, slave in (board, gps):
         tty.setraw(slave)
-    cmd = [sys.executable, "-m", "fusionkit", "run", str(ROOT / "configs" / "online.yaml"), "--realtime", "-q",
-           "-o", args.output, "--set", f"imu.port={os.ttyname(board[1])}", "--set", f"gps.port={os.ttyname(gps[1])}",
-           "--set", f"imu.duration={args.seconds} s", "--set", f"gps.duration={args.seconds} s"]
+    cmd = [
+        sys.executable,
+        "-m",
+        "fusionkit",
+        "run",
+        str(ROOT / "configs" / "online.yaml"),
+        "--realtime",
+        "-q",
+        "-o",
+        args.output,
+        "--set",
+        f"imu.port={os.ttyname(board[1])}",
+        "--set",
+        f"gps.port={os.ttyname(gps[1])}",
+        "--set",
+        f"imu.duration={args.seconds} s",
+        "--set",
+        f"gps.duration={args.seconds} s",
+    ]
     if args.live is not None:
         cmd += ["--live", args.live] if args.live else ["--live"]
     proc = subprocess.Popen(cmd)
-    time.sleep(2.0)   # fusionkit starts (imports, opens the ports) before the devices begin to talk
+    time.sleep(2.0)  # fusionkit starts (imports, opens the ports) before the devices begin to talk
     stop = threading.Event()
     t0 = time.monotonic()
-    threads = [threading.Thread(target=play, args=(board[0], board_lines(s, args.start), t0, stop), daemon=True),
-               threading.Thread(target=play, args=(gps[0], gps_sentences(s, args.start), t0, stop), daemon=True)]
+    threads = [
+        threading.Thread(target=play, args=(board[0], board_lines(s, args.start), t0, stop), daemon=True),
+        threading.Thread(target=play, args=(gps[0], gps_sentences(s, args.start), t0, stop), daemon=True),
+    ]
     for th in threads:
         th.start()
     try:

@@ -30,8 +30,12 @@ def main(out: Path) -> None:
     with open(out, "wb") as fh:
         w = Writer(fh)
         imu_s = w.register_msgdef(ros2.schema_name("sensor_msgs/Imu"), ros2.msgdef("sensor_msgs/Imu"))
-        mag_s = w.register_msgdef(ros2.schema_name("sensor_msgs/MagneticField"), ros2.msgdef("sensor_msgs/MagneticField"))
-        vel_s = w.register_msgdef(ros2.schema_name("geometry_msgs/TwistStamped"), ros2.msgdef("geometry_msgs/TwistStamped"))
+        mag_s = w.register_msgdef(
+            ros2.schema_name("sensor_msgs/MagneticField"), ros2.msgdef("sensor_msgs/MagneticField")
+        )
+        vel_s = w.register_msgdef(
+            ros2.schema_name("geometry_msgs/TwistStamped"), ros2.msgdef("geometry_msgs/TwistStamped")
+        )
 
         def header(t):
             ns = T0_NS + round(t * 1e9)
@@ -44,21 +48,44 @@ def main(out: Path) -> None:
         q_ros = ros2.ned_frd_to_ros_quat(ref.cols("qw", "qx", "qy", "qz"))
         for t, wv, fv, q in zip(gyro.t, w_flu, f_flu, q_ros):
             ns, h = header(t)
-            w.write_message("/imu/data", imu_s, {
-                "header": h, "orientation": dict(zip("xyzw", q)),
-                "orientation_covariance": [1e-8, 0, 0, 0, 1e-8, 0, 0, 0, 1e-8],
-                "angular_velocity": dict(zip("xyz", wv)), "angular_velocity_covariance": cov,
-                "linear_acceleration": dict(zip("xyz", fv)), "linear_acceleration_covariance": cov}, ns, ns)
+            w.write_message(
+                "/imu/data",
+                imu_s,
+                {
+                    "header": h,
+                    "orientation": dict(zip("xyzw", q)),
+                    "orientation_covariance": [1e-8, 0, 0, 0, 1e-8, 0, 0, 0, 1e-8],
+                    "angular_velocity": dict(zip("xyz", wv)),
+                    "angular_velocity_covariance": cov,
+                    "linear_acceleration": dict(zip("xyz", fv)),
+                    "linear_acceleration_covariance": cov,
+                },
+                ns,
+                ns,
+            )
         if mag is not None and len(mag):
             for t, b in zip(mag.t, frames.frd_to_flu(mag.values) * 1e-6):  # uT -> T
                 ns, h = header(t)
-                w.write_message("/imu/mag", mag_s, {"header": h, "magnetic_field": dict(zip("xyz", b)),
-                                                    "magnetic_field_covariance": [0.0] * 9}, ns, ns)
+                w.write_message(
+                    "/imu/mag",
+                    mag_s,
+                    {"header": h, "magnetic_field": dict(zip("xyz", b)), "magnetic_field_covariance": [0.0] * 9},
+                    ns,
+                    ns,
+                )
         v_enu = frames.ned_to_enu(gps.cols("vn", "ve", "vd"))
         for t, v in zip(gps.t, v_enu):
             ns, h = header(t)
-            w.write_message("/gps/vel", vel_s, {"header": {**h, "frame_id": "gps"}, "twist": {
-                "linear": dict(zip("xyz", v)), "angular": {"x": 0, "y": 0, "z": 0}}}, ns, ns)
+            w.write_message(
+                "/gps/vel",
+                vel_s,
+                {
+                    "header": {**h, "frame_id": "gps"},
+                    "twist": {"linear": dict(zip("xyz", v)), "angular": {"x": 0, "y": 0, "z": 0}},
+                },
+                ns,
+                ns,
+            )
         w.finish()
     print(f"wrote {out}: {len(gyro)} Imu, {len(mag) if mag is not None else 0} MagneticField, {len(gps)} TwistStamped")
 

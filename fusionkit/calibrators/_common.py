@@ -46,9 +46,13 @@ class LatestHold:
         no earlier record get NaN values and t = -inf. Exact regardless of how streams were chunked.
         """
         tq = np.asarray(t_query, float)
-        if (chunk is not None and chunk.t.shape == tq.shape and len(tq)
-                and (chunk.t is tq or np.array_equal(chunk.t, tq))
-                and (chunk.ordered or bool((tq[1:] > tq[:-1]).all()))):
+        if (
+            chunk is not None
+            and chunk.t.shape == tq.shape
+            and len(tq)
+            and (chunk.t is tq or np.array_equal(chunk.t, tq))
+            and (chunk.ordered or bool((tq[1:] > tq[:-1]).all()))
+        ):
             # queried at the chunk's own strictly increasing times, as when both streams come from one IMU:
             # each query's latest record is its own row (the general path below gives the same rows)
             self.t = float(chunk.t[-1])

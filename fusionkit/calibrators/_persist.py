@@ -44,8 +44,9 @@ def _from_json(value: Any) -> Any:
     return math.nan if value is None else value
 
 
-def save_calibration(path: str, calibrator: str, node: str, values: Mapping[str, tuple[Any, str]],
-                     info: Mapping[str, Any] | None = None) -> None:
+def save_calibration(
+    path: str, calibrator: str, node: str, values: Mapping[str, tuple[Any, str]], info: Mapping[str, Any] | None = None
+) -> None:
     """Write ``values`` (name -> (value, unit)) as the calibration of ``calibrator`` made by ``node``.
 
     The file is written to a temporary name and renamed, so a reader never sees half a file.
@@ -53,7 +54,10 @@ def save_calibration(path: str, calibrator: str, node: str, values: Mapping[str,
     from .. import __version__
 
     doc = {
-        "format": FORMAT, "version": VERSION, "calibrator": calibrator, "node": node,
+        "format": FORMAT,
+        "version": VERSION,
+        "calibrator": calibrator,
+        "node": node,
         "fusionkit_version": __version__,
         "values": {k: {"value": _to_json(v), "unit": u} for k, (v, u) in values.items()},
         "info": _to_json(dict(info or {})) if info else {},
@@ -79,14 +83,17 @@ def load_calibration(path: str, calibrator: str, node: str, expected: Mapping[st
     except (OSError, json.JSONDecodeError) as exc:
         raise CalibrationError(f"{where} cannot be read as JSON: {exc}") from None
     if not isinstance(doc, dict) or doc.get("format") != FORMAT:
-        raise CalibrationError(f"{where} is not a fusionkit calibration file (no \"format\": \"{FORMAT}\")")
+        raise CalibrationError(f'{where} is not a fusionkit calibration file (no "format": "{FORMAT}")')
     if doc.get("calibrator") != calibrator:
-        raise CalibrationError(f"{where} holds a {doc.get('calibrator')!r} calibration (made by node "
-                               f"{doc.get('node')!r}), not a {calibrator!r} one; load a file saved by a "
-                               f"{calibrator!r} node")
+        raise CalibrationError(
+            f"{where} holds a {doc.get('calibrator')!r} calibration (made by node "
+            f"{doc.get('node')!r}), not a {calibrator!r} one; load a file saved by a "
+            f"{calibrator!r} node"
+        )
     if not isinstance(doc.get("version"), int) or doc["version"] > VERSION:
-        raise CalibrationError(f"{where} has format version {doc.get('version')!r}; this fusionkit reads "
-                               f"versions up to {VERSION}")
+        raise CalibrationError(
+            f"{where} has format version {doc.get('version')!r}; this fusionkit reads versions up to {VERSION}"
+        )
     values = doc.get("values", {})
     out: dict[str, Any] = {}
     for name, unit in expected.items():

@@ -67,18 +67,31 @@ class Centripetal(Calibrator):
     name = "centripetal"
     summary = "removes the centripetal acceleration omega x v from the accelerometer using GPS velocity"
     params = (
-        Param("velocity_from", "str", "speed", choices=("speed", "attitude"),
-              doc="v_b = [GPS speed, 0, 0], or R^T v_ned with the attitude input"),
+        Param(
+            "velocity_from",
+            "str",
+            "speed",
+            choices=("speed", "attitude"),
+            doc="v_b = [GPS speed, 0, 0], or R^T v_ned with the attitude input",
+        ),
         Param("longitudinal", "bool", False, doc="also remove [dv/dt, 0, 0] from the differenced GPS speed"),
         Param("max_gps_age", "float", 1.5, unit="s", minimum=0.0, doc="GPS record may be at most this old"),
         Param("max_gyro_age", "float", 0.1, unit="s", minimum=0.0, doc="gyro sample may be at most this old"),
-        Param("max_attitude_age", "float", 0.1, unit="s", minimum=0.0,
-              doc="attitude record may be at most this old (velocity_from 'attitude')"),
+        Param(
+            "max_attitude_age",
+            "float",
+            0.1,
+            unit="s",
+            minimum=0.0,
+            doc="attitude record may be at most this old (velocity_from 'attitude')",
+        ),
     )
-    inputs = (Port("accel", ("accel",), doc="specific force, body FRD"),
-              Port("gyro", ("gyro",), doc="angular rate, bias-corrected, body FRD"),
-              Port("gps", ("gps",), doc="GPS speed or NED velocity"),
-              Port("attitude", ("attitude",), required=False, doc="attitude (velocity_from 'attitude')"))
+    inputs = (
+        Port("accel", ("accel",), doc="specific force, body FRD"),
+        Port("gyro", ("gyro",), doc="angular rate, bias-corrected, body FRD"),
+        Port("gps", ("gps",), doc="GPS speed or NED velocity"),
+        Port("attitude", ("attitude",), required=False, doc="attitude (velocity_from 'attitude')"),
+    )
     outputs = (Port("accel", ("accel",), doc="specific force with omega x v_b removed"),)
 
     def __init__(self, params: Mapping[str, Any], ctx: NodeContext) -> None:
@@ -100,7 +113,9 @@ class Centripetal(Calibrator):
                 if math.isfinite(self.deriv.t) and gps.t[k] > self.deriv.t:
                     dvdt[k] = (speed[k] - self.deriv.speed) / (gps.t[k] - self.deriv.t)
                 self.deriv = _GpsDerivative(float(gps.t[k]), float(speed[k]))
-        return Chunk(_GPS_EXTENDED, gps.t, np.column_stack([gps.cols("speed", "vn", "ve", "vd"), valid.astype(float), dvdt]))
+        return Chunk(
+            _GPS_EXTENDED, gps.t, np.column_stack([gps.cols("speed", "vn", "ve", "vd"), valid.astype(float), dvdt])
+        )
 
     def process(self, inputs: Mapping[str, Chunk], t_end: float) -> dict[str, Chunk]:
         p = self.p
@@ -112,13 +127,17 @@ class Centripetal(Calibrator):
         t = accel.t
         w, tw = self.gyro_hold.lookup(inputs.get("gyro"), t)
         g, tg = self.gps_hold.lookup(self._gps_rows(gps) if gps is not None and len(gps) else None, t)
-        ok = (np.all(np.isfinite(w), axis=1) & (t - tw <= p["max_gyro_age"]) & (g[:, 4] == 1.0)
-              & (t - tg <= p["max_gps_age"]))
+        ok = (
+            np.all(np.isfinite(w), axis=1)
+            & (t - tw <= p["max_gyro_age"])
+            & (g[:, 4] == 1.0)
+            & (t - tg <= p["max_gps_age"])
+        )
         if p["velocity_from"] == "speed":
             v_b = body_velocity_from_speed(g[:, 0])
         else:
             a, ta = self.att_hold.lookup(att, t)
-            q = a[:, ATTITUDE.index("qw"):ATTITUDE.index("qz") + 1]
+            q = a[:, ATTITUDE.index("qw") : ATTITUDE.index("qz") + 1]
             ok &= np.all(np.isfinite(q), axis=1) & (t - ta <= p["max_attitude_age"])
             q = np.where(np.isfinite(q), q, [1.0, 0.0, 0.0, 0.0])
             v_b = body_velocity_from_attitude(q, g[:, 1:4])

@@ -49,10 +49,22 @@ class GpsCourse(Calibrator):
     name = "gps_course"
     summary = "GPS course over ground as a heading aid, valid above a minimum speed"
     params = (
-        Param("min_speed", "float", 2.0, unit="m/s", minimum=0.0,
-              doc="course is a valid heading only at or above this ground speed"),
-        Param("outage", "float", 3.0, unit="s", minimum=0.0,
-              doc="a gap between GPS records longer than this is warned about as an outage"),
+        Param(
+            "min_speed",
+            "float",
+            2.0,
+            unit="m/s",
+            minimum=0.0,
+            doc="course is a valid heading only at or above this ground speed",
+        ),
+        Param(
+            "outage",
+            "float",
+            3.0,
+            unit="s",
+            minimum=0.0,
+            doc="a gap between GPS records longer than this is warned about as an outage",
+        ),
     )
     inputs = (Port("gps", ("gps",), doc="GPS velocity solution"),)
     outputs = (Port("heading", ("heading",), doc="heading from course; valid = 1 only when usable"),)
@@ -66,8 +78,11 @@ class GpsCourse(Calibrator):
         if math.isfinite(s.last_t) and t_next - s.last_t > self.p["outage"] and not s.outage_warned:
             s.outage_warned = True
             self.ctx.count("outages")
-            self.ctx.warn(f"GPS outage: no record since t={s.last_t:.3f} s (more than outage="
-                          f"{self.p['outage']:g} s); heading falls back to other aids", s.last_t + self.p["outage"])
+            self.ctx.warn(
+                f"GPS outage: no record since t={s.last_t:.3f} s (more than outage="
+                f"{self.p['outage']:g} s); heading falls back to other aids",
+                s.last_t + self.p["outage"],
+            )
 
     def process(self, inputs: Mapping[str, Chunk], t_end: float) -> dict[str, Chunk]:
         gps = inputs.get("gps")

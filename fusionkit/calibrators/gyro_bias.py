@@ -146,27 +146,27 @@ def _differs(a: list[float], b: list[float], limit: float) -> bool:
 
 @dataclass
 class _State:
-    estimate: list[float] | None = None     # rad/s
-    sigma: list[float] | None = None        # rad/s
+    estimate: list[float] | None = None  # rad/s
+    sigma: list[float] | None = None  # rad/s
     n: int = 0
-    origin: str = ""                        # "window", "standstill", "file"
-    acc: RunningMean | None = None          # the estimate being accumulated
-    adopted: bool = False                   # acc feeds the output estimate
-    frozen: bool = False                    # given mode: the window has closed
+    origin: str = ""  # "window", "standstill", "file"
+    acc: RunningMean | None = None  # the estimate being accumulated
+    adopted: bool = False  # acc feeds the output estimate
+    frozen: bool = False  # given mode: the window has closed
     in_still: bool = False
-    rejected: bool = False                  # this standstill was taken for steady motion
-    previous: tuple | None = None           # (estimate, sigma, n, origin) before this standstill was adopted
+    rejected: bool = False  # this standstill was taken for steady motion
+    previous: tuple | None = None  # (estimate, sigma, n, origin) before this standstill was adopted
     still_start: float = math.nan
     t_first: float = math.nan
-    dirty: bool = False                     # changed since last saved
+    dirty: bool = False  # changed since last saved
     gyro_stats: MovingStats | None = None
     accel_stats: MovingStats | None = None
-    gps_t: float = -math.inf                # latest valid GPS record: time (s) and speed (m/s)
+    gps_t: float = -math.inf  # latest valid GPS record: time (s) and speed (m/s)
     gps_speed: float = math.nan
     window_accel: RunningMean | None = None  # given mode: accelerometer samples inside the window
-    window_gps_max: float = -math.inf        # given mode: largest valid GPS speed inside the window, m/s
-    checked: bool = False                    # given mode: the motion check has run
-    motion: dict | None = None               # what the motion check measured
+    window_gps_max: float = -math.inf  # given mode: largest valid GPS speed inside the window, m/s
+    checked: bool = False  # given mode: the motion check has run
+    motion: dict | None = None  # what the motion check measured
 
 
 class GyroBias(Calibrator):
@@ -176,53 +176,113 @@ class GyroBias(Calibrator):
     name = "gyro_bias"
     summary = "gyro bias from a given or detected stationary period (running mean, then frozen)"
     params = (
-        Param("mode", "str", "given", choices=("given", "detect"),
-              doc="'given': the stationary window is [window_start, window_end); 'detect': from statistics"),
+        Param(
+            "mode",
+            "str",
+            "given",
+            choices=("given", "detect"),
+            doc="'given': the stationary window is [window_start, window_end); 'detect': from statistics",
+        ),
         Param("window_start", "float", 0.0, unit="s", doc="start of the stationary window (mode 'given')"),
         Param("window_end", "float", 10.0, unit="s", doc="end of the stationary window (mode 'given')"),
         Param("detect_window", "float", 1.0, unit="s", minimum=1e-3, doc="moving window of the detector"),
-        Param("gyro_std_max", "float", 0.01, unit="rad/s", minimum=0.0,
-              doc="stationary when every gyro axis' std over the moving window is at most this"),
-        Param("accel_std_max", "float", 0.1, unit="m/s^2", minimum=0.0,
-              doc="and every accelerometer axis' std (if connected) is at most this"),
-        Param("reestimate", "bool", False,
-              doc="mode 'detect': re-estimate at every later standstill lasting min_still"),
-        Param("min_still", "float", 2.0, unit="s", minimum=0.0,
-              doc="a later standstill replaces the estimate once it has lasted this long"),
-        Param("max_bias_change", "float", 0.002, unit="rad/s", minimum=0.0,
-              doc="a later standstill differing from the estimate by more (any axis) is steady motion: ignored"),
-        Param("max_speed", "float", 0.5, unit="m/s", minimum=0.0,
-              doc="with GPS connected: stationary only when the latest valid GPS speed is at most this"),
-        Param("motion_check", "str", "error", choices=("error", "warn", "off"),
-              doc="mode 'given': when the window shows motion (gyro or accelerometer spread, mean rate, GPS "
-                  "speed): stop with an error, warn and keep the estimate, or do not check"),
-        Param("max_bias", "float", 0.2, unit="rad/s", minimum=0.0,
-              doc="mode 'given': a window mean rate above this on any axis is motion, not bias "
-                  "(0.2 rad/s = 11.5 deg/s, above 3 sigma of a 3 deg/s MEMS turn-on bias)"),
+        Param(
+            "gyro_std_max",
+            "float",
+            0.01,
+            unit="rad/s",
+            minimum=0.0,
+            doc="stationary when every gyro axis' std over the moving window is at most this",
+        ),
+        Param(
+            "accel_std_max",
+            "float",
+            0.1,
+            unit="m/s^2",
+            minimum=0.0,
+            doc="and every accelerometer axis' std (if connected) is at most this",
+        ),
+        Param(
+            "reestimate", "bool", False, doc="mode 'detect': re-estimate at every later standstill lasting min_still"
+        ),
+        Param(
+            "min_still",
+            "float",
+            2.0,
+            unit="s",
+            minimum=0.0,
+            doc="a later standstill replaces the estimate once it has lasted this long",
+        ),
+        Param(
+            "max_bias_change",
+            "float",
+            0.002,
+            unit="rad/s",
+            minimum=0.0,
+            doc="a later standstill differing from the estimate by more (any axis) is steady motion: ignored",
+        ),
+        Param(
+            "max_speed",
+            "float",
+            0.5,
+            unit="m/s",
+            minimum=0.0,
+            doc="with GPS connected: stationary only when the latest valid GPS speed is at most this",
+        ),
+        Param(
+            "motion_check",
+            "str",
+            "error",
+            choices=("error", "warn", "off"),
+            doc="mode 'given': when the window shows motion (gyro or accelerometer spread, mean rate, GPS "
+            "speed): stop with an error, warn and keep the estimate, or do not check",
+        ),
+        Param(
+            "max_bias",
+            "float",
+            0.2,
+            unit="rad/s",
+            minimum=0.0,
+            doc="mode 'given': a window mean rate above this on any axis is motion, not bias "
+            "(0.2 rad/s = 11.5 deg/s, above 3 sigma of a 3 deg/s MEMS turn-on bias)",
+        ),
         Param("save", "path", None, nullable=True, io="write", doc="write the estimate here (JSON) when it is frozen"),
-        Param("load", "path", None, nullable=True, io="read",
-              doc="use the estimate of this file from the first sample (no window is needed)"),
+        Param(
+            "load",
+            "path",
+            None,
+            nullable=True,
+            io="read",
+            doc="use the estimate of this file from the first sample (no window is needed)",
+        ),
     )
-    inputs = (Port("gyro", ("gyro",), doc="measured angular rate"),
-              Port("accel", ("accel",), required=False, doc="specific force, for standstill detection"),
-              Port("gps", ("gps",), required=False, doc="GPS speed, for standstill detection"))
-    outputs = (Port("gyro", ("gyro",), doc="rate corrected: measured - bias"),
-               Port("bias", ("gyro_bias",), doc="bias estimate and its 1-sigma uncertainty"))
+    inputs = (
+        Port("gyro", ("gyro",), doc="measured angular rate"),
+        Port("accel", ("accel",), required=False, doc="specific force, for standstill detection"),
+        Port("gps", ("gps",), required=False, doc="GPS speed, for standstill detection"),
+    )
+    outputs = (
+        Port("gyro", ("gyro",), doc="rate corrected: measured - bias"),
+        Port("bias", ("gyro_bias",), doc="bias estimate and its 1-sigma uncertainty"),
+    )
 
     def __init__(self, params: Mapping[str, Any], ctx: NodeContext) -> None:
         super().__init__(params, ctx)
         p = self.p
         if p["mode"] == "given" and not p["window_end"] > p["window_start"]:
-            raise CalibrationError(f"{who(self)}: window_end={p['window_end']:g} s must be after "
-                                   f"window_start={p['window_start']:g} s")
+            raise CalibrationError(
+                f"{who(self)}: window_end={p['window_end']:g} s must be after window_start={p['window_start']:g} s"
+            )
         self.state = _State(gyro_stats=MovingStats(p["detect_window"]), accel_stats=MovingStats(p["detect_window"]))
         path = resolve_path(self, p["load"])
         if path is not None:
             v = load_calibration(path, self.name, ctx.name, _SAVED_UNITS)
             bias, sigma = np.asarray(v["bias"], float), np.asarray(v["sigma"], float)
             if bias.shape != (3,) or sigma.shape != (3,) or not np.all(np.isfinite(bias)):
-                raise CalibrationError(f"{who(self)}: {path!r} must hold a finite 3-vector 'bias' and a "
-                                       f"3-vector 'sigma', got {v['bias']!r}, {v['sigma']!r}")
+                raise CalibrationError(
+                    f"{who(self)}: {path!r} must hold a finite 3-vector 'bias' and a "
+                    f"3-vector 'sigma', got {v['bias']!r}, {v['sigma']!r}"
+                )
             s = self.state
             s.estimate, s.sigma, s.n, s.origin, s.frozen = bias.tolist(), sigma.tolist(), int(v["n"]), "file", True
 
@@ -243,9 +303,13 @@ class GyroBias(Calibrator):
         path = resolve_path(self, self.p["save"])
         if path is None or s.estimate is None:
             return
-        save_calibration(path, self.name, self.ctx.name,
-                         {"bias": (s.estimate, "rad/s"), "sigma": (s.sigma, "rad/s"), "n": (s.n, "")},
-                         info={"origin": s.origin, "sigma_is": "std/sqrt(n), ddof=1"})
+        save_calibration(
+            path,
+            self.name,
+            self.ctx.name,
+            {"bias": (s.estimate, "rad/s"), "sigma": (s.sigma, "rad/s"), "n": (s.n, "")},
+            info={"origin": s.origin, "sigma_is": "std/sqrt(n), ddof=1"},
+        )
         s.dirty = False
 
     def _in_window(self, t: float) -> bool:
@@ -264,34 +328,48 @@ class GyroBias(Calibrator):
         found = []
         k = max(range(3), key=lambda i: g_std[i])
         if g_std[k] > p["gyro_std_max"]:
-            found.append(f"gyro std {math.degrees(g_std[k]):.2f} deg/s on axis {'xyz'[k]} (gyro_std_max = "
-                         f"{math.degrees(p['gyro_std_max']):.2f} deg/s)")
+            found.append(
+                f"gyro std {math.degrees(g_std[k]):.2f} deg/s on axis {'xyz'[k]} (gyro_std_max = "
+                f"{math.degrees(p['gyro_std_max']):.2f} deg/s)"
+            )
         k = max(range(3), key=lambda i: abs(acc.mean[i]))
         if abs(acc.mean[k]) > p["max_bias"]:
-            found.append(f"mean rate {math.degrees(acc.mean[k]):.2f} deg/s on axis {'xyz'[k]} (max_bias = "
-                         f"{math.degrees(p['max_bias']):.2f} deg/s)")
+            found.append(
+                f"mean rate {math.degrees(acc.mean[k]):.2f} deg/s on axis {'xyz'[k]} (max_bias = "
+                f"{math.degrees(p['max_bias']):.2f} deg/s)"
+            )
         a = s.window_accel
-        a_std = ([math.sqrt(max(m, 0.0) / (a.n - 1)) for m in a.m2] if a is not None and a.n > 1 else None)
+        a_std = [math.sqrt(max(m, 0.0) / (a.n - 1)) for m in a.m2] if a is not None and a.n > 1 else None
         if a_std is not None:
             k = max(range(3), key=lambda i: a_std[i])
             if a_std[k] > p["accel_std_max"]:
-                found.append(f"accelerometer std {a_std[k]:.3g} m/s^2 on axis {'xyz'[k]} (accel_std_max = "
-                             f"{p['accel_std_max']:g} m/s^2)")
+                found.append(
+                    f"accelerometer std {a_std[k]:.3g} m/s^2 on axis {'xyz'[k]} (accel_std_max = "
+                    f"{p['accel_std_max']:g} m/s^2)"
+                )
         if s.window_gps_max > p["max_speed"]:
             found.append(f"GPS speed up to {s.window_gps_max:.2f} m/s (max_speed = {p['max_speed']:g} m/s)")
-        s.motion = {"moving": bool(found), "gyro_std_rad_s": g_std, "gyro_mean_rad_s": list(acc.mean),
-                    "accel_std_m_s2": a_std,
-                    "gps_speed_max_m_s": s.window_gps_max if math.isfinite(s.window_gps_max) else None}
+        s.motion = {
+            "moving": bool(found),
+            "gyro_std_rad_s": g_std,
+            "gyro_mean_rad_s": list(acc.mean),
+            "accel_std_m_s2": a_std,
+            "gps_speed_max_m_s": s.window_gps_max if math.isfinite(s.window_gps_max) else None,
+        }
         if not found:
             return
         mean = ", ".join(f"{math.degrees(x):.2f}" for x in acc.mean)
-        what = (f"{who(self)}: the bias window [{p['window_start']:g}, {p['window_end']:g}) s is not a "
-                f"standstill: {'; '.join(found)}. Its mean rate ({mean}) deg/s (x, y, z) would be taken for "
-                "gyro bias, motion included")
+        what = (
+            f"{who(self)}: the bias window [{p['window_start']:g}, {p['window_end']:g}) s is not a "
+            f"standstill: {'; '.join(found)}. Its mean rate ({mean}) deg/s (x, y, z) would be taken for "
+            "gyro bias, motion included"
+        )
         if p["motion_check"] == "error":
-            raise CalibrationError(what + ". Give a window in which the sensor stands still (window_start, "
-                                          "window_end), use mode 'detect', or set motion_check: warn to keep "
-                                          "this estimate anyway.")
+            raise CalibrationError(
+                what + ". Give a window in which the sensor stands still (window_start, "
+                "window_end), use mode 'detect', or set motion_check: warn to keep "
+                "this estimate anyway."
+            )
         self.ctx.count("window_motion")
         self.ctx.warn(what + " (motion_check = warn: the estimate is kept)")
 
@@ -320,9 +398,13 @@ class GyroBias(Calibrator):
             s.gyro_stats.push(t, v)
         s.accel_stats.prune(t)
         gps_ok = not (t - s.gps_t <= _GPS_MAX_AGE) or s.gps_speed <= p["max_speed"]
-        still = (finite and gps_ok and t - s.t_first >= p["detect_window"]
-                 and s.gyro_stats.max_std() <= p["gyro_std_max"]
-                 and (not use_accel or s.accel_stats.max_std() <= p["accel_std_max"]))
+        still = (
+            finite
+            and gps_ok
+            and t - s.t_first >= p["detect_window"]
+            and s.gyro_stats.max_std() <= p["gyro_std_max"]
+            and (not use_accel or s.accel_stats.max_std() <= p["accel_std_max"])
+        )
         if still and not s.in_still:
             s.in_still, s.still_start = True, t
             s.acc = RunningMean()
@@ -409,17 +491,23 @@ class GyroBias(Calibrator):
             if s.estimate is not None:
                 bias[k] = s.estimate
                 sigma[k] = s.sigma
-        out = {"gyro": Chunk(GYRO, gyro.t.copy(), gyro.values - bias),
-               "bias": Chunk(GYRO_BIAS, gyro.t.copy(), np.hstack([bias, sigma]))}
+        out = {
+            "gyro": Chunk(GYRO, gyro.t.copy(), gyro.values - bias),
+            "bias": Chunk(GYRO_BIAS, gyro.t.copy(), np.hstack([bias, sigma])),
+        }
         return out
 
     def finish(self) -> dict[str, Chunk]:
-        self._check_motion()   # a run that ended inside the window
+        self._check_motion()  # a run that ended inside the window
         if self.state.estimate is None:
-            self.ctx.warn("no gyro bias was estimated: " + (
-                f"no gyro sample fell in [{self.p['window_start']:g}, {self.p['window_end']:g}) s"
-                if self.p["mode"] == "given" else "no standstill was detected (raise gyro_std_max or "
-                                                  "accel_std_max, or use mode 'given')"))
+            self.ctx.warn(
+                "no gyro bias was estimated: "
+                + (
+                    f"no gyro sample fell in [{self.p['window_start']:g}, {self.p['window_end']:g}) s"
+                    if self.p["mode"] == "given"
+                    else "no standstill was detected (raise gyro_std_max or accel_std_max, or use mode 'given')"
+                )
+            )
         elif self.state.dirty:
             self._save()
         return {}
@@ -428,6 +516,11 @@ class GyroBias(Calibrator):
         s = self.state
         if s.estimate is None:
             return {"bias_rad_s": None}
-        return {"bias_rad_s": list(s.estimate), "sigma_rad_s": [x if math.isfinite(x) else None for x in s.sigma],
-                "n": s.n, "origin": s.origin, "sigma_is": "std/sqrt(n), ddof=1",
-                **({"window_motion": s.motion} if s.motion is not None else {})}
+        return {
+            "bias_rad_s": list(s.estimate),
+            "sigma_rad_s": [x if math.isfinite(x) else None for x in s.sigma],
+            "n": s.n,
+            "origin": s.origin,
+            "sigma_is": "std/sqrt(n), ddof=1",
+            **({"window_motion": s.motion} if s.motion is not None else {}),
+        }

@@ -61,11 +61,11 @@ def apply_swing(coefficients: np.ndarray, psi_raw: np.ndarray) -> np.ndarray:
 
 @dataclass(frozen=True)
 class SwingFit:
-    coefficients: np.ndarray   # (5,) a..e, rad
-    condition: float           # condition number of the column-normalised design matrix
-    n: int                     # equations
-    rms_before: float          # rad, RMS of wrap(psi_gps - psi_raw)
-    rms_after: float           # rad, RMS of wrap(psi_gps - psi_m)
+    coefficients: np.ndarray  # (5,) a..e, rad
+    condition: float  # condition number of the column-normalised design matrix
+    n: int  # equations
+    rms_before: float  # rad, RMS of wrap(psi_gps - psi_raw)
+    rms_after: float  # rad, RMS of wrap(psi_gps - psi_m)
 
 
 def design_condition(psi_raw: np.ndarray) -> float:
@@ -99,16 +99,18 @@ def fit_swing_table(psi_raw: np.ndarray, psi_gps: np.ndarray, ridge: float = 0.0
     else:
         coef = np.linalg.lstsq(a, delta, rcond=None)[0]
     after = np.asarray(wrap_pi(delta - a @ coef), float)
-    return SwingFit(coef, design_condition(psi_raw), n, float(np.sqrt(np.mean(delta**2))),
-                    float(np.sqrt(np.mean(after**2))))
+    return SwingFit(
+        coef, design_condition(psi_raw), n, float(np.sqrt(np.mean(delta**2))), float(np.sqrt(np.mean(after**2)))
+    )
 
 
 SWING_TABLE = diagnostics_type(
-    "swing_table", (*COEFFICIENT_NAMES, "fitted", "condition", "n", "rms_before", "rms_after", "window_start",
-                    "window_end"),
+    "swing_table",
+    (*COEFFICIENT_NAMES, "fitted", "condition", "n", "rms_before", "rms_after", "window_start", "window_end"),
     doc="Heading swing table delta_psi = a + b sin psi + c cos psi + d sin 2psi + e cos 2psi: a..e (rad); "
-        "fitted (1 fitted, 0 refused, 2 given or loaded); design condition number; equations; RMS of the "
-        "GPS-minus-heading error before and after (rad); window (s).")
+    "fitted (1 fitted, 0 refused, 2 given or loaded); design condition number; equations; RMS of the "
+    "GPS-minus-heading error before and after (rad); window (s).",
+)
 
 
 @dataclass
@@ -116,12 +118,12 @@ class _State:
     coefficients: np.ndarray | None = None
     origin: str = ""
     window_start: float = math.nan
-    fit_time: float = math.nan          # headings at or after this time are calibrated
-    closed: bool = False                # the window has been used (fitted or refused)
+    fit_time: float = math.nan  # headings at or after this time are calibrated
+    closed: bool = False  # the window has been used (fitted or refused)
     raw: list[float] = field(default_factory=list)
     gps: list[float] = field(default_factory=list)
     fit: SwingFit | None = None
-    report: np.ndarray | None = None    # diagnostics row not emitted yet
+    report: np.ndarray | None = None  # diagnostics row not emitted yet
     report_t: float = math.nan
 
 
@@ -134,25 +136,52 @@ class HeadingSwing(Calibrator):
     summary = "five-term heading swing table fitted against GPS course (paper Eq. 13 to 15)"
     params = (
         Param("mode", "str", "fit", choices=("fit", "given"), doc="'fit' against GPS, or 'given' coefficients"),
-        Param("coefficients", "floats", [0.0, 0.0, 0.0, 0.0, 0.0], unit="rad", length=5,
-              doc="mode 'given': a, b, c, d, e"),
-        Param("window", "float", 5.0, unit="s", minimum=0.0,
-              doc="calibration window length from the first valid GPS course (the paper's 5 s)"),
+        Param(
+            "coefficients", "floats", [0.0, 0.0, 0.0, 0.0, 0.0], unit="rad", length=5, doc="mode 'given': a, b, c, d, e"
+        ),
+        Param(
+            "window",
+            "float",
+            5.0,
+            unit="s",
+            minimum=0.0,
+            doc="calibration window length from the first valid GPS course (the paper's 5 s)",
+        ),
         Param("min_speed", "float", 2.0, unit="m/s", minimum=0.0, doc="GPS course is used at or above this speed"),
-        Param("max_pair_age", "float", 0.5, unit="s", minimum=0.0,
-              doc="the raw heading paired with a GPS record may be at most this old"),
-        Param("max_condition", "float", 20.0, minimum=1.0,
-              doc="refuse a fit whose column-normalised design condition number is larger"),
+        Param(
+            "max_pair_age",
+            "float",
+            0.5,
+            unit="s",
+            minimum=0.0,
+            doc="the raw heading paired with a GPS record may be at most this old",
+        ),
+        Param(
+            "max_condition",
+            "float",
+            20.0,
+            minimum=1.0,
+            doc="refuse a fit whose column-normalised design condition number is larger",
+        ),
         Param("ridge", "float", 0.0, minimum=0.0, doc="ridge weight on b..e (0: plain least squares)"),
-        Param("before_fit", "str", "raw", choices=("raw", "invalid"),
-              doc="before (or without) a table: pass the raw heading valid as it came, or flagged invalid"),
+        Param(
+            "before_fit",
+            "str",
+            "raw",
+            choices=("raw", "invalid"),
+            doc="before (or without) a table: pass the raw heading valid as it came, or flagged invalid",
+        ),
         Param("save", "path", None, nullable=True, io="write", doc="write the coefficients here (JSON) once fitted"),
         Param("load", "path", None, nullable=True, io="read", doc="use the coefficients of this file (overrides mode)"),
     )
-    inputs = (Port("heading", ("heading",), doc="raw magnetometer heading (tilt_heading)"),
-              Port("gps", ("gps",), required=False, doc="GPS course and speed (mode 'fit')"))
-    outputs = (Port("heading", ("heading",), doc="calibrated heading psi_raw + delta_psi(psi_raw)"),
-               Port("table", ("swing_table",), doc="the table, once"))
+    inputs = (
+        Port("heading", ("heading",), doc="raw magnetometer heading (tilt_heading)"),
+        Port("gps", ("gps",), required=False, doc="GPS course and speed (mode 'fit')"),
+    )
+    outputs = (
+        Port("heading", ("heading",), doc="calibrated heading psi_raw + delta_psi(psi_raw)"),
+        Port("table", ("swing_table",), doc="the table, once"),
+    )
     record_types = (SWING_TABLE,)
 
     def __init__(self, params: Mapping[str, Any], ctx: NodeContext) -> None:
@@ -169,7 +198,9 @@ class HeadingSwing(Calibrator):
 
     def _set_given(self, coef: np.ndarray, origin: str, where: str) -> None:
         if coef.shape != (5,) or not np.all(np.isfinite(coef)):
-            raise CalibrationError(f"{who(self)}: {where} must be 5 finite coefficients a..e (rad), got {coef.tolist()}")
+            raise CalibrationError(
+                f"{who(self)}: {where} must be 5 finite coefficients a..e (rad), got {coef.tolist()}"
+            )
         s = self.state
         s.coefficients, s.origin, s.fit_time, s.closed = coef, origin, -math.inf, True
         s.report = np.concatenate([coef, [2.0, math.nan, 0, math.nan, math.nan, math.nan, math.nan]])
@@ -191,24 +222,39 @@ class HeadingSwing(Calibrator):
             s.fit = fit_swing_table(raw, gps, p["ridge"])
             s.coefficients, s.origin = s.fit.coefficients, "fit"
             f = s.fit
-            s.report = np.concatenate([f.coefficients, [1.0, f.condition, f.n, f.rms_before, f.rms_after,
-                                                         s.window_start, s.fit_time]])
+            s.report = np.concatenate(
+                [f.coefficients, [1.0, f.condition, f.n, f.rms_before, f.rms_after, s.window_start, s.fit_time]]
+            )
             path = resolve_path(self, p["save"])
             if path is not None:
-                save_calibration(path, self.name, self.ctx.name, {"coefficients": (f.coefficients, "rad")},
-                                 info={"condition": f.condition, "n": f.n, "rms_before_rad": f.rms_before,
-                                       "rms_after_rad": f.rms_after, "window_s": [s.window_start, s.fit_time],
-                                       "model": "psi_m = psi_raw + a + b sin psi_raw + c cos psi_raw + "
-                                                "d sin 2 psi_raw + e cos 2 psi_raw"})
+                save_calibration(
+                    path,
+                    self.name,
+                    self.ctx.name,
+                    {"coefficients": (f.coefficients, "rad")},
+                    info={
+                        "condition": f.condition,
+                        "n": f.n,
+                        "rms_before_rad": f.rms_before,
+                        "rms_after_rad": f.rms_after,
+                        "window_s": [s.window_start, s.fit_time],
+                        "model": "psi_m = psi_raw + a + b sin psi_raw + c cos psi_raw + "
+                        "d sin 2 psi_raw + e cos 2 psi_raw",
+                    },
+                )
         else:
             self.ctx.count("fit_refused")
             spread = math.degrees(float(np.ptp(np.unwrap(raw)))) if len(raw) else 0.0
-            self.ctx.warn(f"{who(self)}: swing table not fitted over the window {window}: {refuse} (raw headings "
-                          f"span {spread:.1f} deg). Set 'window' longer so the GPS sees the vehicle in several "
-                          f"headings (turns), or set 'ridge' > 0, or use mode 'given' / 'load'; the heading "
-                          f"goes on uncalibrated (before_fit={p['before_fit']!r})", s.fit_time)
-            s.report = np.concatenate([np.full(5, math.nan), [0.0, cond, len(raw), math.nan, math.nan,
-                                                              s.window_start, s.fit_time]])
+            self.ctx.warn(
+                f"{who(self)}: swing table not fitted over the window {window}: {refuse} (raw headings "
+                f"span {spread:.1f} deg). Set 'window' longer so the GPS sees the vehicle in several "
+                f"headings (turns), or set 'ridge' > 0, or use mode 'given' / 'load'; the heading "
+                f"goes on uncalibrated (before_fit={p['before_fit']!r})",
+                s.fit_time,
+            )
+            s.report = np.concatenate(
+                [np.full(5, math.nan), [0.0, cond, len(raw), math.nan, math.nan, s.window_start, s.fit_time]]
+            )
         s.report_t = s.fit_time
         s.raw, s.gps = [], []
 
@@ -217,8 +263,10 @@ class HeadingSwing(Calibrator):
         head = inputs.get("heading") or Chunk.empty(HEADING)
         gps = inputs.get("gps")
         if "gps" not in inputs and not s.closed:
-            raise CalibrationError(f"{who(self)}: mode 'fit' needs the 'gps' input connected; connect it, or use "
-                                   "mode 'given' with coefficients, or 'load' a saved table")
+            raise CalibrationError(
+                f"{who(self)}: mode 'fit' needs the 'gps' input connected; connect it, or use "
+                "mode 'given' with coefficients, or 'load' a saved table"
+            )
         if not s.closed and gps is not None and len(gps):
             # the latest raw heading at or before each GPS time, including this window's headings
             vals, t_head = self.hold.lookup(head, gps.t)
@@ -262,10 +310,15 @@ class HeadingSwing(Calibrator):
 
     def finish(self) -> dict[str, Chunk]:
         if not self.state.closed:
-            self.ctx.warn(f"{who(self)}: the run ended before the swing calibration window closed"
-                          + ("" if math.isfinite(self.state.window_start) else
-                             f" (no GPS record with a valid fix and speed >= {self.p['min_speed']:g} m/s)")
-                          + "; the heading was not calibrated")
+            self.ctx.warn(
+                f"{who(self)}: the run ended before the swing calibration window closed"
+                + (
+                    ""
+                    if math.isfinite(self.state.window_start)
+                    else f" (no GPS record with a valid fix and speed >= {self.p['min_speed']:g} m/s)"
+                )
+                + "; the heading was not calibrated"
+            )
         return {}
 
     def state_metadata(self) -> dict[str, Any]:
@@ -274,6 +327,11 @@ class HeadingSwing(Calibrator):
         if s.coefficients is not None:
             md["coefficients_rad"] = dict(zip(COEFFICIENT_NAMES, map(float, s.coefficients)))
         if s.fit is not None:
-            md.update(condition=s.fit.condition, n=s.fit.n, rms_before_rad=s.fit.rms_before,
-                      rms_after_rad=s.fit.rms_after, window_s=[s.window_start, s.fit_time])
+            md.update(
+                condition=s.fit.condition,
+                n=s.fit.n,
+                rms_before_rad=s.fit.rms_before,
+                rms_after_rad=s.fit.rms_after,
+                window_s=[s.window_start, s.fit_time],
+            )
         return md

@@ -49,14 +49,14 @@ class EllipsoidFitError(CalibrationError):
 class EllipsoidFit:
     """A fitted magnetometer calibration: m_cal = soft_iron @ (m - hard_iron)."""
 
-    hard_iron: np.ndarray       # (3,) uT
-    soft_iron: np.ndarray       # (3, 3) symmetric positive definite, unitless
-    field_strength: float       # uT, |m_cal| on the ellipsoid
-    residual_rms: float         # uT, RMS of |m_cal| - B over the window
-    residual_rel: float         # residual_rms / B
-    coverage: float             # sqrt(lambda_min / lambda_max) of the sample covariance, in [0, 1]
-    n: int                      # samples used
-    sphere_fraction: float = float("nan")   # fraction of 12 equal-area direction cells visited
+    hard_iron: np.ndarray  # (3,) uT
+    soft_iron: np.ndarray  # (3, 3) symmetric positive definite, unitless
+    field_strength: float  # uT, |m_cal| on the ellipsoid
+    residual_rms: float  # uT, RMS of |m_cal| - B over the window
+    residual_rel: float  # residual_rms / B
+    coverage: float  # sqrt(lambda_min / lambda_max) of the sample covariance, in [0, 1]
+    n: int  # samples used
+    sphere_fraction: float = float("nan")  # fraction of 12 equal-area direction cells visited
 
 
 def direction_coverage(m: np.ndarray) -> float:
@@ -111,7 +111,9 @@ def fit_quadric_ellipsoid(m: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     if not s > 0:
         raise EllipsoidFitError("all samples are equal", m.shape[0], 0.0)
     x, y, z = ((m - c0) / s).T
-    design = np.column_stack([x * x, y * y, z * z, 2 * y * z, 2 * x * z, 2 * x * y, 2 * x, 2 * y, 2 * z, np.ones_like(x)])
+    design = np.column_stack(
+        [x * x, y * y, z * z, 2 * y * z, 2 * x * z, 2 * x * y, 2 * x, 2 * y, 2 * z, np.ones_like(x)]
+    )
     v = np.linalg.svd(design, full_matrices=False)[2][-1]
     a_mat = np.array([[v[0], v[5], v[4]], [v[5], v[1], v[3]], [v[4], v[3], v[2]]])
     g = v[6:9]
@@ -123,8 +125,11 @@ def fit_quadric_ellipsoid(m: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     q = a_mat / k if k != 0 else a_mat * np.nan
     lam = np.linalg.eigvalsh(q) if np.all(np.isfinite(q)) else np.array([np.nan])
     if not np.all(lam > 0):
-        raise EllipsoidFitError(f"the fitted quadric is not an ellipsoid (eigenvalues {np.round(lam, 6).tolist()})",
-                                m.shape[0], direction_coverage(m))
+        raise EllipsoidFitError(
+            f"the fitted quadric is not an ellipsoid (eigenvalues {np.round(lam, 6).tolist()})",
+            m.shape[0],
+            direction_coverage(m),
+        )
     return c0 + s * centre, q / s**2
 
 
@@ -148,8 +153,13 @@ def _refine(m: np.ndarray, h: np.ndarray, w: np.ndarray, b: float) -> tuple[np.n
     return unpack(sol.x) if sol.success and np.sum(resid(sol.x) ** 2) <= np.sum(resid(p0) ** 2) else (h, w)
 
 
-def fit_ellipsoid(m: np.ndarray, field_strength: float | None = None, refine: bool = True,
-                  min_samples: int = 10, min_coverage: float = 0.0) -> EllipsoidFit:
+def fit_ellipsoid(
+    m: np.ndarray,
+    field_strength: float | None = None,
+    refine: bool = True,
+    min_samples: int = 10,
+    min_coverage: float = 0.0,
+) -> EllipsoidFit:
     """Hard and soft iron from samples ``m`` (n, 3), uT; see the module docstring.
 
     ``field_strength`` (uT): the magnitude the calibrated field is scaled to; None: the geometric mean
@@ -181,11 +191,32 @@ def fit_ellipsoid(m: np.ndarray, field_strength: float | None = None, refine: bo
 
 MAG_CALIBRATION = diagnostics_type(
     "mag_calibration",
-    ("hx", "hy", "hz", "w11", "w12", "w13", "w21", "w22", "w23", "w31", "w32", "w33", "field_strength",
-     "residual_rms", "residual_rel", "coverage", "sphere_fraction", "n", "fit_start", "fit_end"),
+    (
+        "hx",
+        "hy",
+        "hz",
+        "w11",
+        "w12",
+        "w13",
+        "w21",
+        "w22",
+        "w23",
+        "w31",
+        "w32",
+        "w33",
+        "field_strength",
+        "residual_rms",
+        "residual_rel",
+        "coverage",
+        "sphere_fraction",
+        "n",
+        "fit_start",
+        "fit_end",
+    ),
     doc="Magnetometer calibration m_cal = W (m - h): hard iron h (uT), soft iron W (row-major, unitless), "
-        "field strength (uT), residual RMS of |m_cal| - B (uT) and relative, coverage (unitless), samples "
-        "used, fit window (s); sphere_fraction of 12 direction cells visited; NaN where not fitted (mode 'given' or loaded).")
+    "field strength (uT), residual RMS of |m_cal| - B (uT) and relative, coverage (unitless), samples "
+    "used, fit window (s); sphere_fraction of 12 direction cells visited; NaN where not fitted (mode 'given' or loaded).",
+)
 
 
 @dataclass
@@ -203,25 +234,50 @@ class MagEllipsoid(Calibrator):
     name = "mag_ellipsoid"
     summary = "magnetometer hard- and soft-iron calibration by an ellipsoid fit"
     params = (
-        Param("mode", "str", "fit", choices=("fit", "given"),
-              doc="'fit': fit over [fit_start, fit_end); 'given': use hard_iron and soft_iron"),
+        Param(
+            "mode",
+            "str",
+            "fit",
+            choices=("fit", "given"),
+            doc="'fit': fit over [fit_start, fit_end); 'given': use hard_iron and soft_iron",
+        ),
         Param("fit_start", "float", 0.0, unit="s", doc="start of the fit window"),
         Param("fit_end", "float", 60.0, unit="s", doc="end of the fit window; calibrated output starts here"),
-        Param("field_strength", "float", None, unit="uT", minimum=0.0, nullable=True,
-              doc="magnitude of the calibrated field; default: geometric mean of the fitted semi-axes"),
-        Param("min_coverage", "float", 0.2, minimum=0.0, maximum=1.0,
-              doc="refuse a window whose direction coverage sqrt(lambda_min/lambda_max) is lower"),
+        Param(
+            "field_strength",
+            "float",
+            None,
+            unit="uT",
+            minimum=0.0,
+            nullable=True,
+            doc="magnitude of the calibrated field; default: geometric mean of the fitted semi-axes",
+        ),
+        Param(
+            "min_coverage",
+            "float",
+            0.2,
+            minimum=0.0,
+            maximum=1.0,
+            doc="refuse a window whose direction coverage sqrt(lambda_min/lambda_max) is lower",
+        ),
         Param("min_samples", "int", 50, minimum=10, doc="refuse a window with fewer finite samples"),
         Param("refine", "bool", True, doc="refine the algebraic fit on the geometric residual"),
         Param("hard_iron", "floats", [0.0, 0.0, 0.0], unit="uT", length=3, doc="mode 'given': h"),
-        Param("soft_iron", "floats", [1.0, 0.0, 0.0, 0.0, 1.0, 0.0, 0.0, 0.0, 1.0], length=9,
-              doc="mode 'given': W, row-major"),
+        Param(
+            "soft_iron",
+            "floats",
+            [1.0, 0.0, 0.0, 0.0, 1.0, 0.0, 0.0, 0.0, 1.0],
+            length=9,
+            doc="mode 'given': W, row-major",
+        ),
         Param("save", "path", None, nullable=True, io="write", doc="write the calibration here (JSON) once made"),
         Param("load", "path", None, nullable=True, io="read", doc="use the calibration of this file (overrides mode)"),
     )
     inputs = (Port("mag", ("mag",), doc="raw magnetometer"),)
-    outputs = (Port("mag", ("mag",), doc="calibrated magnetometer, m_cal = W (m - h)"),
-               Port("calibration", ("mag_calibration",), doc="the calibration and its quality, once"))
+    outputs = (
+        Port("mag", ("mag",), doc="calibrated magnetometer, m_cal = W (m - h)"),
+        Port("calibration", ("mag_calibration",), doc="the calibration and its quality, once"),
+    )
     record_types = (MAG_CALIBRATION,)
 
     def __init__(self, params: Mapping[str, Any], ctx: NodeContext) -> None:
@@ -236,16 +292,19 @@ class MagEllipsoid(Calibrator):
             self.state.fit = self._given(p["hard_iron"], p["soft_iron"], p["field_strength"], "param")
         else:
             if not p["fit_end"] > p["fit_start"]:
-                raise CalibrationError(f"{who(self)}: fit_end={p['fit_end']:g} s must be after "
-                                       f"fit_start={p['fit_start']:g} s")
+                raise CalibrationError(
+                    f"{who(self)}: fit_end={p['fit_end']:g} s must be after fit_start={p['fit_start']:g} s"
+                )
             self.state.samples = []
 
     def _given(self, hard: Any, soft: Any, field: Any, origin: str) -> EllipsoidFit:
         h = np.asarray(hard, float).reshape(-1)
         w: np.ndarray = np.asarray(soft, float).reshape(-1)
         if h.shape != (3,) or w.shape != (9,) or not (np.all(np.isfinite(h)) and np.all(np.isfinite(w))):
-            raise CalibrationError(f"{who(self)}: hard_iron must be 3 finite numbers (uT) and soft_iron 9 "
-                                   f"(row-major 3x3), got {list(h)} and {list(w)}")
+            raise CalibrationError(
+                f"{who(self)}: hard_iron must be 3 finite numbers (uT) and soft_iron 9 "
+                f"(row-major 3x3), got {list(h)} and {list(w)}"
+            )
         w = w.reshape(3, 3)
         if abs(np.linalg.det(w)) < 1e-12:
             raise CalibrationError(f"{who(self)}: soft_iron {w.tolist()} is singular; it must be invertible")
@@ -265,31 +324,60 @@ class MagEllipsoid(Calibrator):
                 f"coverage {exc.coverage:.3g}, min_coverage={p['min_coverage']:g}, min_samples={p['min_samples']}). "
                 "A 3-D calibration needs the sensor turned through many directions (roll and pitch, not only "
                 "yaw): choose a window with more rotation, load a saved calibration with 'load', or use mode "
-                "'given' with identity soft iron and rely on heading_swing for the heading error") from None
+                "'given' with identity soft iron and rely on heading_swing for the heading error"
+            ) from None
         s.samples, s.origin = None, "fit"
         self.ctx.count("fit_samples", s.fit.n)
         if s.fit.residual_rel > 0.05:
-            self.ctx.warn(f"ellipsoid fit over {window}: residual RMS {s.fit.residual_rms:.3g} uT is "
-                          f"{100 * s.fit.residual_rel:.1f} % of the field; check for disturbances in the window")
+            self.ctx.warn(
+                f"ellipsoid fit over {window}: residual RMS {s.fit.residual_rms:.3g} uT is "
+                f"{100 * s.fit.residual_rel:.1f} % of the field; check for disturbances in the window"
+            )
         path = resolve_path(self, p["save"])
         if path is not None:
             f = s.fit
-            save_calibration(path, self.name, self.ctx.name,
-                             {"hard_iron": (f.hard_iron, "uT"), "soft_iron": (f.soft_iron.reshape(-1), ""),
-                              "field_strength": (f.field_strength, "uT")},
-                             info={"residual_rms_uT": f.residual_rms, "residual_rel": f.residual_rel,
-                                   "coverage": f.coverage, "sphere_fraction": f.sphere_fraction, "n": f.n,
-                                   "fit_start_s": p["fit_start"],
-                                   "fit_end_s": p["fit_end"], "soft_iron_layout": "row-major, m_cal = W (m - h)"})
+            save_calibration(
+                path,
+                self.name,
+                self.ctx.name,
+                {
+                    "hard_iron": (f.hard_iron, "uT"),
+                    "soft_iron": (f.soft_iron.reshape(-1), ""),
+                    "field_strength": (f.field_strength, "uT"),
+                },
+                info={
+                    "residual_rms_uT": f.residual_rms,
+                    "residual_rel": f.residual_rel,
+                    "coverage": f.coverage,
+                    "sphere_fraction": f.sphere_fraction,
+                    "n": f.n,
+                    "fit_start_s": p["fit_start"],
+                    "fit_end_s": p["fit_end"],
+                    "soft_iron_layout": "row-major, m_cal = W (m - h)",
+                },
+            )
 
     def _report(self, t: float) -> Chunk:
         f = self.state.fit
         assert f is not None
         self.state.reported = True
         fitted = self.state.origin == "fit"
-        row = np.concatenate([f.hard_iron, f.soft_iron.reshape(-1),
-                              [f.field_strength, f.residual_rms, f.residual_rel, f.coverage, f.sphere_fraction, f.n,
-                               self.p["fit_start"] if fitted else math.nan, self.p["fit_end"] if fitted else math.nan]])
+        row = np.concatenate(
+            [
+                f.hard_iron,
+                f.soft_iron.reshape(-1),
+                [
+                    f.field_strength,
+                    f.residual_rms,
+                    f.residual_rel,
+                    f.coverage,
+                    f.sphere_fraction,
+                    f.n,
+                    self.p["fit_start"] if fitted else math.nan,
+                    self.p["fit_end"] if fitted else math.nan,
+                ],
+            ]
+        )
         return Chunk(MAG_CALIBRATION, np.array([t]), row[None, :])
 
     def process(self, inputs: Mapping[str, Chunk], t_end: float) -> dict[str, Chunk]:
@@ -311,13 +399,17 @@ class MagEllipsoid(Calibrator):
         if s.fit is not None and len(mag):
             use = mag.t >= p["fit_end"] if s.origin == "fit" else np.ones(len(mag), bool)
             if use.any():
-                out["mag"] = Chunk(MAG, mag.t[use], apply_calibration(mag.values[use], s.fit.hard_iron, s.fit.soft_iron))
+                out["mag"] = Chunk(
+                    MAG, mag.t[use], apply_calibration(mag.values[use], s.fit.hard_iron, s.fit.soft_iron)
+                )
         return out
 
     def finish(self) -> dict[str, Chunk]:
         if self.state.fit is None:
-            self.ctx.warn(f"the run ended before fit_end={self.p['fit_end']:g} s: no magnetometer calibration "
-                          "was made and no calibrated magnetometer was output")
+            self.ctx.warn(
+                f"the run ended before fit_end={self.p['fit_end']:g} s: no magnetometer calibration "
+                "was made and no calibrated magnetometer was output"
+            )
         return {}
 
     def state_metadata(self) -> dict[str, Any]:
@@ -325,7 +417,15 @@ class MagEllipsoid(Calibrator):
         if f is None:
             return {"calibrated": False}
         fin = lambda x: float(x) if math.isfinite(x) else None  # noqa: E731
-        return {"calibrated": True, "origin": self.state.origin, "hard_iron_uT": f.hard_iron.tolist(),
-                "soft_iron": f.soft_iron.tolist(), "field_strength_uT": fin(f.field_strength),
-                "residual_rms_uT": fin(f.residual_rms), "residual_rel": fin(f.residual_rel),
-                "coverage": fin(f.coverage), "sphere_fraction": fin(f.sphere_fraction), "n": f.n}
+        return {
+            "calibrated": True,
+            "origin": self.state.origin,
+            "hard_iron_uT": f.hard_iron.tolist(),
+            "soft_iron": f.soft_iron.tolist(),
+            "field_strength_uT": fin(f.field_strength),
+            "residual_rms_uT": fin(f.residual_rms),
+            "residual_rel": fin(f.residual_rel),
+            "coverage": fin(f.coverage),
+            "sphere_fraction": fin(f.sphere_fraction),
+            "n": f.n,
+        }

@@ -67,18 +67,38 @@ class TiltHeading(Calibrator):
     name = "tilt_heading"
     summary = "tilt-compensated magnetometer heading (paper Eq. 10 to 12)"
     params = (
-        Param("tilt_from", "str", "accel", choices=("accel", "attitude"),
-              doc="roll and pitch from the accelerometer (levelling) or from an attitude input"),
-        Param("declination", "float", 0.0, unit="rad", minimum=-math.pi, maximum=math.pi,
-              doc="magnetic declination, east positive, added to the heading"),
+        Param(
+            "tilt_from",
+            "str",
+            "accel",
+            choices=("accel", "attitude"),
+            doc="roll and pitch from the accelerometer (levelling) or from an attitude input",
+        ),
+        Param(
+            "declination",
+            "float",
+            0.0,
+            unit="rad",
+            minimum=-math.pi,
+            maximum=math.pi,
+            doc="magnetic declination, east positive, added to the heading",
+        ),
         Param("gravity", "float", STANDARD_GRAVITY, unit="m/s^2", minimum=0.0, doc="local gravity"),
-        Param("accel_tolerance", "float", 0.5, unit="m/s^2", minimum=0.0,
-              doc="valid only when | |f| - gravity | is at most this"),
+        Param(
+            "accel_tolerance",
+            "float",
+            0.5,
+            unit="m/s^2",
+            minimum=0.0,
+            doc="valid only when | |f| - gravity | is at most this",
+        ),
         Param("max_age", "float", 0.5, unit="s", minimum=0.0, doc="the tilt record may be at most this old"),
     )
-    inputs = (Port("mag", ("mag",), doc="calibrated magnetometer, body FRD"),
-              Port("accel", ("accel",), required=False, doc="specific force, body FRD (tilt_from 'accel')"),
-              Port("attitude", ("attitude",), required=False, doc="roll and pitch (tilt_from 'attitude')"))
+    inputs = (
+        Port("mag", ("mag",), doc="calibrated magnetometer, body FRD"),
+        Port("accel", ("accel",), required=False, doc="specific force, body FRD (tilt_from 'accel')"),
+        Port("attitude", ("attitude",), required=False, doc="roll and pitch (tilt_from 'attitude')"),
+    )
     outputs = (Port("heading", ("heading",), doc="magnetic heading psi_raw + declination, source 2"),)
 
     def __init__(self, params: Mapping[str, Any], ctx: NodeContext) -> None:
@@ -92,8 +112,10 @@ class TiltHeading(Calibrator):
         tilt = inputs.get(self.tilt_port)
         if self.tilt_port not in inputs:
             from ._common import CalibrationError, who
-            raise CalibrationError(f"{who(self)}: tilt_from={self.tilt_port!r} needs its "
-                                   f"{self.tilt_port!r} input connected")
+
+            raise CalibrationError(
+                f"{who(self)}: tilt_from={self.tilt_port!r} needs its {self.tilt_port!r} input connected"
+            )
         if mag is None or len(mag) == 0:
             self.hold.lookup(tilt, np.empty(0))
             return {}

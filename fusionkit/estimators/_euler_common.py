@@ -92,15 +92,17 @@ SIGMA_MAX = 10.0
 the covariance finite where the Euler model is singular or a state is unobservable for long."""
 
 INNOVATION = diagnostics_type(
-    "euler_innovation", ("nu0", "nu1", "nu2", "nu3", "norm", "aid"),
+    "euler_innovation",
+    ("nu0", "nu1", "nu2", "nu3", "norm", "aid"),
     doc="Innovations y - h(x) of an Euler-angle estimator, NaN where a row was absent (angles model: roll, "
-        "pitch, heading in rad; vector model: specific force x, y, z in m/s^2 and heading in rad); norm of "
-        "the present ones; aid: 0 none, 1 GPS, 2 magnetometer.",
+    "pitch, heading in rad; vector model: specific force x, y, z in m/s^2 and heading in rad); norm of "
+    "the present ones; aid: 0 none, 1 GPS, 2 magnetometer.",
 )
 GAIN = diagnostics_type(
-    "euler_gain", tuple(f"g{i}{j}" for i in range(3) for j in range(4)),
+    "euler_gain",
+    tuple(f"g{i}{j}" for i in range(3) for j in range(4)),
     doc="Continuous-time observer gain L (1/s; rows roll, pitch, heading; columns the measurement rows), "
-        "row-major, NaN-padded to 3 x 4. For a discrete filter: K / dt.",
+    "row-major, NaN-padded to 3 x 4. For a discrete filter: K / dt.",
 )
 
 # at equal times the aids and the accelerometer come before the gyro: a step uses the samples "at or
@@ -111,6 +113,7 @@ PRIORITY = ("accel", "gps_heading", "mag_heading", "gyro_bias", "gyro")
 # ----------------------------------------------------------------------------------------------
 # the per-step pieces (pure functions)
 # ----------------------------------------------------------------------------------------------
+
 
 @dataclass(frozen=True)
 class FilterConfig:
@@ -164,10 +167,12 @@ def pitch_guard_message(node: str, pitch_after: float, cos_min: float) -> str:
     guard used and calls the reported pitch what it is, instead of claiming that it exceeds the limit.
     """
     limit = math.degrees(math.acos(cos_min))
-    return (f"{node}: the pitch came within {90.0 - limit:.2f} deg of +-90 deg (|pitch| > {limit:.2f} deg, "
-            f"|cos(pitch)| < {cos_min:g}), where the Euler model is singular; |cos(pitch)| was clamped to "
-            f"{cos_min:g} in that step (|pitch| after the step: {math.degrees(abs(pitch_after)):.2f} deg; "
-            "warned once; counted as pitch_guard)")
+    return (
+        f"{node}: the pitch came within {90.0 - limit:.2f} deg of +-90 deg (|pitch| > {limit:.2f} deg, "
+        f"|cos(pitch)| < {cos_min:g}), where the Euler model is singular; |cos(pitch)| was clamped to "
+        f"{cos_min:g} in that step (|pitch| after the step: {math.degrees(abs(pitch_after)):.2f} deg; "
+        "warned once; counted as pitch_guard)"
+    )
 
 
 def reduced_measurement(cfg: FilterConfig, x: np.ndarray, inp: StepInput):
@@ -222,45 +227,121 @@ R_VECTOR_DEFAULT = (86.55, 86.55, 86.55, 0.5)
 BACKENDS = ("auto", "numpy", "c")
 
 COMMON_PARAMS: tuple[Param, ...] = (
-    Param("model", "str", "angles", choices=ahrs.MODELS,
-          doc="measurement model: 'angles' (roll and pitch from the accelerometer, heading; 3 rows, the "
-              "paper's R) or 'vector' (specific force and heading; 4 rows)"),
-    Param("q", "floats", [1.1e-3, 1.1e-3, 1.6e-1], unit="rad^2/s^2", minimum=0.0, length=3,
-          doc="gyro (process) noise per body axis, entering the kinematics through its input matrix B(x) "
-              "(Gw = B, Qw = diag(q)); the paper's Q"),
-    Param("r_angles", "floats", [0.9, 0.9, 0.5], unit="rad^2", minimum=1e-12, length=3,
-          doc="measurement noise of the angles model (roll, pitch, heading); the paper's R"),
-    Param("r_vector", "floats", list(R_VECTOR_DEFAULT), unit="", minimum=1e-12, length=4,
-          doc="measurement noise of the vector model: specific force x, y, z in (m/s^2)^2, heading in rad^2 "
-              "(mixed units, hence no unit). Defaults: a tilt error d changes f_x or f_y by g d, so "
-              "g^2 * 0.9 = 86.55 (m/s^2)^2 weighs tilt as the paper's angles R = 0.9 rad^2 does near level "
-              "(f_z, second order in tilt, gets the same); heading 0.5 rad^2 as the paper"),
-    Param("gravity", "float", STANDARD_GRAVITY, unit="m/s^2", minimum=1.0, maximum=20.0,
-          doc="gravity magnitude of the vector model"),
-    Param("initial", "str", "rest", choices=("rest", "given"),
-          doc="'rest': roll and pitch from the mean accelerometer over init_duration, heading from the "
-              "first heading aid; 'given': initial_attitude"),
-    Param("initial_attitude", "floats", [0.0, 0.0, 0.0], unit="rad", length=3,
-          doc="roll, pitch, heading at the first gyro sample when initial = 'given'"),
-    Param("init_duration", "float", 1.0, unit="s", minimum=0.0, maximum=600.0,
-          doc="length of the rest window for initial = 'rest'; nothing is output until it has passed"),
-    Param("sigma0", "floats", [1e-2, 1e-2, 2.5e-1], unit="rad^2", minimum=0.0, length=3,
-          doc="initial error covariance (diagonal) of roll, pitch, heading; in bplpo sliding mode the fixed "
-              "covariance at the start of every horizon"),
-    Param("aid_timeout", "float", 1.5, unit="s", minimum=0.0,
-          doc="a heading aid (or accelerometer sample) older than this is no longer 'recent' (paper Eq. 9)"),
-    Param("max_dt", "float", 0.5, unit="s", minimum=1e-6,
-          doc="longest step the filter takes; a longer gyro interval is counted as a gap and clipped"),
-    Param("backend", "str", "auto", choices=BACKENDS,
-          doc="'numpy': the Python reference; 'c': the loop over a window's samples in the C core (same "
-              "results to 1e-9 rad, far faster); 'auto': 'c' when the C library is available, else 'numpy' "
-              "with one warning"),
+    Param(
+        "model",
+        "str",
+        "angles",
+        choices=ahrs.MODELS,
+        doc="measurement model: 'angles' (roll and pitch from the accelerometer, heading; 3 rows, the "
+        "paper's R) or 'vector' (specific force and heading; 4 rows)",
+    ),
+    Param(
+        "q",
+        "floats",
+        [1.1e-3, 1.1e-3, 1.6e-1],
+        unit="rad^2/s^2",
+        minimum=0.0,
+        length=3,
+        doc="gyro (process) noise per body axis, entering the kinematics through its input matrix B(x) "
+        "(Gw = B, Qw = diag(q)); the paper's Q",
+    ),
+    Param(
+        "r_angles",
+        "floats",
+        [0.9, 0.9, 0.5],
+        unit="rad^2",
+        minimum=1e-12,
+        length=3,
+        doc="measurement noise of the angles model (roll, pitch, heading); the paper's R",
+    ),
+    Param(
+        "r_vector",
+        "floats",
+        list(R_VECTOR_DEFAULT),
+        unit="",
+        minimum=1e-12,
+        length=4,
+        doc="measurement noise of the vector model: specific force x, y, z in (m/s^2)^2, heading in rad^2 "
+        "(mixed units, hence no unit). Defaults: a tilt error d changes f_x or f_y by g d, so "
+        "g^2 * 0.9 = 86.55 (m/s^2)^2 weighs tilt as the paper's angles R = 0.9 rad^2 does near level "
+        "(f_z, second order in tilt, gets the same); heading 0.5 rad^2 as the paper",
+    ),
+    Param(
+        "gravity",
+        "float",
+        STANDARD_GRAVITY,
+        unit="m/s^2",
+        minimum=1.0,
+        maximum=20.0,
+        doc="gravity magnitude of the vector model",
+    ),
+    Param(
+        "initial",
+        "str",
+        "rest",
+        choices=("rest", "given"),
+        doc="'rest': roll and pitch from the mean accelerometer over init_duration, heading from the "
+        "first heading aid; 'given': initial_attitude",
+    ),
+    Param(
+        "initial_attitude",
+        "floats",
+        [0.0, 0.0, 0.0],
+        unit="rad",
+        length=3,
+        doc="roll, pitch, heading at the first gyro sample when initial = 'given'",
+    ),
+    Param(
+        "init_duration",
+        "float",
+        1.0,
+        unit="s",
+        minimum=0.0,
+        maximum=600.0,
+        doc="length of the rest window for initial = 'rest'; nothing is output until it has passed",
+    ),
+    Param(
+        "sigma0",
+        "floats",
+        [1e-2, 1e-2, 2.5e-1],
+        unit="rad^2",
+        minimum=0.0,
+        length=3,
+        doc="initial error covariance (diagonal) of roll, pitch, heading; in bplpo sliding mode the fixed "
+        "covariance at the start of every horizon",
+    ),
+    Param(
+        "aid_timeout",
+        "float",
+        1.5,
+        unit="s",
+        minimum=0.0,
+        doc="a heading aid (or accelerometer sample) older than this is no longer 'recent' (paper Eq. 9)",
+    ),
+    Param(
+        "max_dt",
+        "float",
+        0.5,
+        unit="s",
+        minimum=1e-6,
+        doc="longest step the filter takes; a longer gyro interval is counted as a gap and clipped",
+    ),
+    Param(
+        "backend",
+        "str",
+        "auto",
+        choices=BACKENDS,
+        doc="'numpy': the Python reference; 'c': the loop over a window's samples in the C core (same "
+        "results to 1e-9 rad, far faster); 'auto': 'c' when the C library is available, else 'numpy' "
+        "with one warning",
+    ),
 )
 
 
 # ----------------------------------------------------------------------------------------------
 # the driver
 # ----------------------------------------------------------------------------------------------
+
 
 @dataclass
 class FilterState:
@@ -286,11 +367,11 @@ class FilterState:
 class _Inputs:
     """The driver's view of the input streams between steps."""
 
-    t_prev: float | None = None            # last processed gyro time, s
-    accel: np.ndarray | None = None        # latest valid specific force, m/s^2
+    t_prev: float | None = None  # last processed gyro time, s
+    accel: np.ndarray | None = None  # latest valid specific force, m/s^2
     accel_t: float = -math.inf
     bias: np.ndarray = field(default_factory=lambda: np.zeros(3))
-    pending: dict[str, float] = field(default_factory=dict)     # port -> unused heading sample, rad
+    pending: dict[str, float] = field(default_factory=dict)  # port -> unused heading sample, rad
     last_valid_t: dict[str, float] = field(default_factory=dict)  # port -> time of last valid sample, s
     # initialisation
     initialised: bool = False
@@ -327,15 +408,20 @@ class EulerEstimator(Estimator):
         p = self.p
         for param in self.params:
             if param.name not in p:
-                raise KeyError(f"{ctx.name}: parameter {param.name!r} is missing (the runtime fills defaults; "
-                               f"when constructing {type(self).__name__} directly, pass every parameter)")
+                raise KeyError(
+                    f"{ctx.name}: parameter {param.name!r} is missing (the runtime fills defaults; "
+                    f"when constructing {type(self).__name__} directly, pass every parameter)"
+                )
             if param.choices is not None and p[param.name] not in param.choices:
-                raise ValueError(f"{ctx.name}: parameter {param.name!r} = {p[param.name]!r} is not one of "
-                                 f"{', '.join(map(repr, param.choices))}")
+                raise ValueError(
+                    f"{ctx.name}: parameter {param.name!r} = {p[param.name]!r} is not one of "
+                    f"{', '.join(map(repr, param.choices))}"
+                )
         model = p["model"]
         r = p["r_angles"] if model == "angles" else p["r_vector"]
-        self.cfg = FilterConfig(model=model, q=np.asarray(p["q"], float), r=np.asarray(r, float),
-                                gravity=float(p["gravity"]))
+        self.cfg = FilterConfig(
+            model=model, q=np.asarray(p["q"], float), r=np.asarray(r, float), gravity=float(p["gravity"])
+        )
         self.sigma0 = np.diag(np.asarray(p["sigma0"], float))
         self.e_full = ahrs.measurement_size(model)
         self.accel_rows = (0, 1) if model == "angles" else (0, 1, 2)
@@ -356,13 +442,16 @@ class EulerEstimator(Estimator):
                 raise ValueError(f"{self.ctx.name}: backend 'c' exists for {', '.join(native_euler.ESTIMATORS)} only")
             return "numpy", None
         if backend == "c" and native.unavailable_reason():
-            raise ValueError(f"{self.ctx.name}: backend 'c' requested, but the C core is unavailable "
-                             f"({native.unavailable_reason()}); use backend 'numpy' or 'auto'")
+            raise ValueError(
+                f"{self.ctx.name}: backend 'c' requested, but the C core is unavailable "
+                f"({native.unavailable_reason()}); use backend 'numpy' or 'auto'"
+            )
         if not native.available():  # 'auto': warns once per process, one line
             return "numpy", None
         try:
-            return "c", native_euler.CoreDriver(self.name, self.p, cos_min=self.cfg.cos_min,
-                                                   sigma_max=self.cfg.sigma_max)
+            return "c", native_euler.CoreDriver(
+                self.name, self.p, cos_min=self.cfg.cos_min, sigma_max=self.cfg.sigma_max
+            )
         except ValueError as exc:  # params beyond the C core's compile-time limits
             if backend == "c":
                 raise ValueError(f"{self.ctx.name}: backend 'c': {exc}") from None
@@ -494,7 +583,7 @@ class EulerEstimator(Estimator):
         if info.refreshed:
             self.ctx.count("gain_refreshes")
         nu = np.full(4, np.nan)
-        nu[:self.e_full] = info.nu
+        nu[: self.e_full] = info.nu
         rows_out.append((t, self.state.x, nu, aid, self._gain_out()))
 
     def _gain_out(self) -> np.ndarray:
@@ -530,7 +619,7 @@ class EulerEstimator(Estimator):
         mask = self._warn_mask
         core = self._core
         out = core.drive_chunks(inputs, mask)
-        if out is native_euler.NOT_IN_ORDER:   # a stream out of time order: merge_order's order, as numpy's
+        if out is native_euler.NOT_IN_ORDER:  # a stream out of time order: merge_order's order, as numpy's
             out = core.drive_chunks_ordered(inputs, merge_order(inputs, PRIORITY))
         if out is None:
             return {}
@@ -540,7 +629,7 @@ class EulerEstimator(Estimator):
         flags = out["flags"]
         if flags is not None and len(flags) and (flags & mask).any():
             self._warn_c(out)
-        self._c_state_stale = True   # self.state is rebuilt from the C state when read
+        self._c_state_stale = True  # self.state is rebuilt from the C state when read
         if "error" in out:
             raise FloatingPointError(f"{self.ctx.name}: {out['error']}")
         t = out["t"]
@@ -562,6 +651,7 @@ class EulerEstimator(Estimator):
     def _warn_c(self, out: Mapping[str, Any]) -> None:
         """The numpy driver's warnings, from the C driver's row flags, in the same order."""
         from ..native.euler import FLAG_PITCH_GUARD, ROW_GAP, ROW_INIT_NO_HEADING
+
         flags = out["flags"]
         s = self._in
         mask = ROW_GAP | ROW_INIT_NO_HEADING | (0 if s.guard_warned else FLAG_PITCH_GUARD)
@@ -577,12 +667,18 @@ class EulerEstimator(Estimator):
 
     # the warnings of both backends (the C driver reports them as row flags) ---------------------
     def _warn_no_heading(self, t: float) -> None:
-        self.ctx.warn(f"{self.ctx.name}: no heading aid during the {self.p['init_duration']:g} s "
-                      "initialisation; the heading starts at 0", t)
+        self.ctx.warn(
+            f"{self.ctx.name}: no heading aid during the {self.p['init_duration']:g} s "
+            "initialisation; the heading starts at 0",
+            t,
+        )
 
     def _warn_gap(self, t: float, dt: float) -> None:
-        self.ctx.warn(f"{self.ctx.name}: gyro interval of {dt:.3f} s exceeds max_dt = "
-                      f"{self.p['max_dt']:g} s; the step uses max_dt", t)
+        self.ctx.warn(
+            f"{self.ctx.name}: gyro interval of {dt:.3f} s exceeds max_dt = "
+            f"{self.p['max_dt']:g} s; the step uses max_dt",
+            t,
+        )
 
     def _warn_pitch_guard(self, t: float, pitch: float) -> None:
         if self._in.guard_warned:
@@ -611,7 +707,22 @@ class EulerEstimator(Estimator):
 
 
 __all__ = [
-    "AID_GPS", "AID_MAG", "AID_NONE", "BACKENDS", "COMMON_PARAMS", "EulerEstimator", "FilterConfig", "FilterState",
-    "GAIN", "INNOVATION", "SIGMA_MAX", "StepInfo", "StepInput", "covariance_ceiling", "default_params",
-    "pad_gain", "reduced_measurement", "symmetrize",
+    "AID_GPS",
+    "AID_MAG",
+    "AID_NONE",
+    "BACKENDS",
+    "COMMON_PARAMS",
+    "EulerEstimator",
+    "FilterConfig",
+    "FilterState",
+    "GAIN",
+    "INNOVATION",
+    "SIGMA_MAX",
+    "StepInfo",
+    "StepInput",
+    "covariance_ceiling",
+    "default_params",
+    "pad_gain",
+    "reduced_measurement",
+    "symmetrize",
 ]

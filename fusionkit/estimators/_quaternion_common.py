@@ -84,16 +84,24 @@ from ..units import STANDARD_GRAVITY
 
 STATUS = diagnostics_type(
     "quaternion_status",
-    ("rest", "accel_gated", "mag_trust", "mag_available", "course_available", "innovation_norm",
-     "mag_innovation", "heading_sigma"),
+    (
+        "rest",
+        "accel_gated",
+        "mag_trust",
+        "mag_available",
+        "course_available",
+        "innovation_norm",
+        "mag_innovation",
+        "heading_sigma",
+    ),
     doc="Quaternion estimator status per gyro sample: rest (1 at rest), accel_gated (1 when the last "
-        "accelerometer sample was not used: strong dynamic acceleration), mag_trust (mag_noise^2 over the "
-        "heading noise density of the last magnetometer sample: 1 for a clean field, towards 0 as the "
-        "field's norm and dip depart from the reference; 0 without magnetometer), mag_available (1 while "
-        "magnetometer samples arrive), course_available (1 while GPS course fixes are used as heading "
-        "aid), innovation_norm (rad, angle between measured and predicted gravity direction at the last "
-        "accelerometer sample), mag_innovation (rad, last magnetometer heading innovation), heading_sigma "
-        "(rad, 1-sigma heading uncertainty about NED down; both availabilities 0: gyro-only heading, drifting).",
+    "accelerometer sample was not used: strong dynamic acceleration), mag_trust (mag_noise^2 over the "
+    "heading noise density of the last magnetometer sample: 1 for a clean field, towards 0 as the "
+    "field's norm and dip depart from the reference; 0 without magnetometer), mag_available (1 while "
+    "magnetometer samples arrive), course_available (1 while GPS course fixes are used as heading "
+    "aid), innovation_norm (rad, angle between measured and predicted gravity direction at the last "
+    "accelerometer sample), mag_innovation (rad, last magnetometer heading innovation), heading_sigma "
+    "(rad, 1-sigma heading uncertainty about NED down; both availabilities 0: gyro-only heading, drifting).",
 )
 
 _DEG = math.pi / 180.0
@@ -101,110 +109,281 @@ BACKENDS = ("auto", "numpy", "c")
 
 COMMON_PARAMS: tuple[Param, ...] = (
     Param("gravity", "float", STANDARD_GRAVITY, "m/s^2", 9.0, 10.5, doc="local gravity magnitude"),
-    Param("gyro_noise", "float", 0.015, "rad/s/sqrt(Hz)", 1e-6, 1.0,
-          doc="gyro rate noise density used in motion: white sensor noise plus the unmodelled scale-factor, "
-              "misalignment and g-sensitivity errors that dominate at high rates (a 0.3 % scale error at "
-              "10 rad/s is 0.03 rad/s; BROAD's IMU has a white noise of 1e-4); it sets how fast the aiding "
-              "sensors pull the attitude: with accel_noise a tilt time constant of (accel_noise/g)/gyro_noise "
-              "= 1.7 s"),
-    Param("gyro_bias_noise", "float", 1e-4, "rad/s/sqrt(Hz)", 0.0, 1.0,
-          doc="bias random-walk density, (rad/s)/sqrt(s): a MEMS bias wanders by about 0.1 deg/s in a minute"),
+    Param(
+        "gyro_noise",
+        "float",
+        0.015,
+        "rad/s/sqrt(Hz)",
+        1e-6,
+        1.0,
+        doc="gyro rate noise density used in motion: white sensor noise plus the unmodelled scale-factor, "
+        "misalignment and g-sensitivity errors that dominate at high rates (a 0.3 % scale error at "
+        "10 rad/s is 0.03 rad/s; BROAD's IMU has a white noise of 1e-4); it sets how fast the aiding "
+        "sensors pull the attitude: with accel_noise a tilt time constant of (accel_noise/g)/gyro_noise "
+        "= 1.7 s",
+    ),
+    Param(
+        "gyro_bias_noise",
+        "float",
+        1e-4,
+        "rad/s/sqrt(Hz)",
+        0.0,
+        1.0,
+        doc="bias random-walk density, (rad/s)/sqrt(s): a MEMS bias wanders by about 0.1 deg/s in a minute",
+    ),
     Param("gyro_bias_sigma0", "float", 0.5 * _DEG, "rad/s", 0.0, 1.0, doc="initial 1-sigma bias uncertainty"),
-    Param("accel_noise", "float", 0.25, "m/s^2/sqrt(Hz)", 1e-4, 100.0,
-          doc="specific-force noise density seen by the tilt after the low-pass: sensor noise plus what the "
-              "low-pass leaves of a body's dynamic acceleration; with gyro_noise it sets the tilt time "
-              "constant (accel_noise/g)/gyro_noise = 1.7 s, short enough that the scale-factor drift of fast "
-              "rotation (about 1 deg/s at 6 rad/s) does not build up. 0.25: chosen by leave-one-trial-out over "
-              "BROAD and the simulation from 0.15 / 0.25 / 0.35 / 0.5 (1.0 / 1.7 / 2.4 / 3.4 s; "
-              "benchmarks/broad_quaternion.md)"),
-    Param("accel_filter_time", "float", 2.0, "s", 0.0, 100.0,
-          doc="time constant of the low-pass applied to the specific force in a gyro-stabilised frame "
-              "before the tilt update (VQF's idea): the dynamic accelerations of a body that moves back and "
-              "forth average out (what is left is about delta v / this time), gravity does not, the gyro's "
-              "drift enters with this lag; 0: raw samples. 2 s: chosen by leave-one-trial-out over BROAD and "
-              "the simulation from 1 / 2 / 4 s"),
-    Param("accel_dynamic_time", "float", 0.0, "s", 0.0, 10.0,
-          doc="correlation time of dynamic acceleration: a magnitude error e = | |f| - g | of the low-passed "
-              "specific force adds (e/g)^2 * accel_dynamic_time to the direction noise density squared. 0 (off): "
-              "chosen by leave-one-trial-out over BROAD and the simulation from 0 / 0.2 s (0.2 raised the BROAD "
-              "inclination at every best point: the magnitude error is a poor measure of the direction error "
-              "the low-pass leaves, and it withholds the accelerometer in the fast motion where the gyro "
-              "drifts most)"),
-    Param("accel_gate", "float", 1.5, "m/s^2", 0.0, 100.0,
-          doc="no tilt update while the low-passed specific force's magnitude differs from g by more than this"),
-    Param("mag_noise", "float", 0.5, "", 1e-5, 10.0,
-          doc="heading noise density of the magnetometer, rad*sqrt(s): sensor noise plus residual soft "
-              "iron and the distortion of indoor fields (a few degrees, changing over a metre, so correlated "
-              "over seconds while the body moves); with gyro_noise it sets a heading time constant of "
-              "mag_noise / gyro_noise = 33 s, which averages such distortions while the gyro, "
-              "its bias estimated, holds the heading. 0.5: chosen by leave-one-trial-out over BROAD and the "
-              "simulation from 0.2 / 0.3 / 0.5 / 0.8 (heading time constants 13 / 20 / 33 / 53 s)"),
-    Param("declination", "float", 0.0, "rad", -math.pi, math.pi,
-          doc="declination of the reference field (heading of horizontal north of the field), rad"),
-    Param("mag_disturbance_time", "float", 3.0, "s", 0.0, 1e6,
-          doc="correlation time of a magnetic disturbance (a magnet passed by, a steel desk, a magnet on the "
-              "body: seconds to minutes): a field whose norm differs from the reference by a fraction e_n and "
-              "whose dip differs by e_d turns the horizontal field by about sqrt(e_n^2 + e_d^2) / cos(dip), "
-              "which adds that squared times this time to the heading noise density (rad^2 s); 0: no "
-              "down-weighting of disturbed fields. 3 s: chosen by leave-one-trial-out over BROAD and the "
-              "simulation from 3 / 10 / 30 / 100 s (benchmarks/broad_quaternion.md)"),
-    Param("mag_norm_threshold", "float", 0.1, "", 1e-4, 10.0,
-          doc="relative norm deviation that makes two fields different (scale of the mismatch measure: "
-              "VQF's 10 %); a sample this far from the reference halves the reference's learning rate"),
-    Param("mag_dip_threshold", "float", 10.0 * _DEG, "rad", 1e-4, math.pi,
-          doc="dip deviation that makes two fields different (scale of the mismatch measure: VQF's 10 deg)"),
-    Param("mag_ref_time", "float", 20.0, "s", 1e-3, 1e6,
-          doc="time constant with which the reference norm and dip follow undisturbed samples (slower in "
-              "proportion to 1 + mismatch^2 for disturbed ones)"),
-    Param("mag_current_time", "float", 1.0, "s", 1e-3, 1e6,
-          doc="time constant of the recent field against which a sample's consistency is judged: a body "
-              "turning at mag_new_field_min_rate turns 20 deg in it, enough for the field of a magnet on the "
-              "body to change"),
-    Param("mag_new_field_time", "float", 20.0, "s", 1e-3, 1e6,
-          doc="time constant with which the reference moves to a disturbed field that stays consistent while "
-              "the body turns (a homogeneous new field: another room, a vehicle's own field)"),
-    Param("mag_new_field_min_rate", "float", 20.0 * _DEG, "rad/s", 0.0, 100.0,
-          doc="the move to a new field runs at full speed when turning at least this fast (in proportion "
-              "below): a field that stays consistent while the body turns is homogeneous, not a magnet fixed "
-              "to the body"),
-    Param("mag_timeout", "float", 1.0, "s", 0.0, 1e6,
-          doc="no magnetometer sample for this long: mag_available = 0"),
-    Param("gps_min_speed", "float", 2.0, "m/s", 0.0, 100.0,
-          doc="the GPS course is a heading aid above this ground speed; its noise grows as gps_velocity_noise / "
-              "speed (course_variance), so the threshold only keeps the update linear and away from a "
-              "standing receiver's noise (0.3 m/s at 3 sigma): the paper's 2 m/s, or 5 sigma of the velocity "
-              "noise (0.5 m/s, 11 deg); configs/kitti.yaml takes the leave-one-drive-out choice"),
-    Param("gps_velocity_noise", "float", 0.1, "m/s", 1e-4, 100.0,
-          doc="1-sigma GPS velocity noise per horizontal component (a single-frequency receiver: 0.05 to "
-              "0.2 m/s): the course noise is this over the speed"),
-    Param("gps_course_noise", "float", 1.0 * _DEG, "rad", 0.0, math.pi,
-          doc="1-sigma difference between course over ground and the heading of body x besides velocity "
-              "noise: a car's sideslip angle and mounting misalignment (1 to 3 deg in ordinary driving; "
-              "configs/kitti.yaml takes 3 deg, the leave-one-drive-out choice, benchmarks/accuracy.md)"),
-    Param("gps_lever_arm", "float", 0.0, "m", -10.0, 10.0,
-          doc="position along body x of the point whose GPS velocity is measured (the antenna; on KITTI the "
-              "INS's reference point) ahead of the vehicle's non-skidding point (a car's rear-axle centre): "
-              "turning at r rad/s, that point moves sideways at r * gps_lever_arm, so its course leads the "
-              "heading of body x by atan(r * gps_lever_arm / speed), degrees at walking pace"),
-    Param("gps_timeout", "float", 2.5, "s", 0.0, 1e6,
-          doc="a GPS fix older than this is not used (course_available = 0, no dynamic-acceleration "
-              "compensation): two missed fixes at 1 Hz"),
-    Param("rest_gyro_threshold", "float", 2.0 * _DEG, "rad/s", 0.0, 10.0,
-          doc="rest: every gyro sample within this of its low-pass value, and the low-pass value below "
-              "rest_max_rate"),
-    Param("rest_max_rate", "float", 2.0 * _DEG, "rad/s", 0.0, 10.0,
-          doc="rest: largest low-pass gyro rate minus the bias estimate, beyond 3 sigma of the bias "
-              "uncertainty (:func:`rest_rate_limit`)"),
-    Param("rest_accel_threshold", "float", 0.5, "m/s^2", 0.0, 100.0,
-          doc="rest: every accelerometer sample within this of its low-pass value"),
+    Param(
+        "accel_noise",
+        "float",
+        0.25,
+        "m/s^2/sqrt(Hz)",
+        1e-4,
+        100.0,
+        doc="specific-force noise density seen by the tilt after the low-pass: sensor noise plus what the "
+        "low-pass leaves of a body's dynamic acceleration; with gyro_noise it sets the tilt time "
+        "constant (accel_noise/g)/gyro_noise = 1.7 s, short enough that the scale-factor drift of fast "
+        "rotation (about 1 deg/s at 6 rad/s) does not build up. 0.25: chosen by leave-one-trial-out over "
+        "BROAD and the simulation from 0.15 / 0.25 / 0.35 / 0.5 (1.0 / 1.7 / 2.4 / 3.4 s; "
+        "benchmarks/broad_quaternion.md)",
+    ),
+    Param(
+        "accel_filter_time",
+        "float",
+        2.0,
+        "s",
+        0.0,
+        100.0,
+        doc="time constant of the low-pass applied to the specific force in a gyro-stabilised frame "
+        "before the tilt update (VQF's idea): the dynamic accelerations of a body that moves back and "
+        "forth average out (what is left is about delta v / this time), gravity does not, the gyro's "
+        "drift enters with this lag; 0: raw samples. 2 s: chosen by leave-one-trial-out over BROAD and "
+        "the simulation from 1 / 2 / 4 s",
+    ),
+    Param(
+        "accel_dynamic_time",
+        "float",
+        0.0,
+        "s",
+        0.0,
+        10.0,
+        doc="correlation time of dynamic acceleration: a magnitude error e = | |f| - g | of the low-passed "
+        "specific force adds (e/g)^2 * accel_dynamic_time to the direction noise density squared. 0 (off): "
+        "chosen by leave-one-trial-out over BROAD and the simulation from 0 / 0.2 s (0.2 raised the BROAD "
+        "inclination at every best point: the magnitude error is a poor measure of the direction error "
+        "the low-pass leaves, and it withholds the accelerometer in the fast motion where the gyro "
+        "drifts most)",
+    ),
+    Param(
+        "accel_gate",
+        "float",
+        1.5,
+        "m/s^2",
+        0.0,
+        100.0,
+        doc="no tilt update while the low-passed specific force's magnitude differs from g by more than this",
+    ),
+    Param(
+        "mag_noise",
+        "float",
+        0.5,
+        "",
+        1e-5,
+        10.0,
+        doc="heading noise density of the magnetometer, rad*sqrt(s): sensor noise plus residual soft "
+        "iron and the distortion of indoor fields (a few degrees, changing over a metre, so correlated "
+        "over seconds while the body moves); with gyro_noise it sets a heading time constant of "
+        "mag_noise / gyro_noise = 33 s, which averages such distortions while the gyro, "
+        "its bias estimated, holds the heading. 0.5: chosen by leave-one-trial-out over BROAD and the "
+        "simulation from 0.2 / 0.3 / 0.5 / 0.8 (heading time constants 13 / 20 / 33 / 53 s)",
+    ),
+    Param(
+        "declination",
+        "float",
+        0.0,
+        "rad",
+        -math.pi,
+        math.pi,
+        doc="declination of the reference field (heading of horizontal north of the field), rad",
+    ),
+    Param(
+        "mag_disturbance_time",
+        "float",
+        3.0,
+        "s",
+        0.0,
+        1e6,
+        doc="correlation time of a magnetic disturbance (a magnet passed by, a steel desk, a magnet on the "
+        "body: seconds to minutes): a field whose norm differs from the reference by a fraction e_n and "
+        "whose dip differs by e_d turns the horizontal field by about sqrt(e_n^2 + e_d^2) / cos(dip), "
+        "which adds that squared times this time to the heading noise density (rad^2 s); 0: no "
+        "down-weighting of disturbed fields. 3 s: chosen by leave-one-trial-out over BROAD and the "
+        "simulation from 3 / 10 / 30 / 100 s (benchmarks/broad_quaternion.md)",
+    ),
+    Param(
+        "mag_norm_threshold",
+        "float",
+        0.1,
+        "",
+        1e-4,
+        10.0,
+        doc="relative norm deviation that makes two fields different (scale of the mismatch measure: "
+        "VQF's 10 %); a sample this far from the reference halves the reference's learning rate",
+    ),
+    Param(
+        "mag_dip_threshold",
+        "float",
+        10.0 * _DEG,
+        "rad",
+        1e-4,
+        math.pi,
+        doc="dip deviation that makes two fields different (scale of the mismatch measure: VQF's 10 deg)",
+    ),
+    Param(
+        "mag_ref_time",
+        "float",
+        20.0,
+        "s",
+        1e-3,
+        1e6,
+        doc="time constant with which the reference norm and dip follow undisturbed samples (slower in "
+        "proportion to 1 + mismatch^2 for disturbed ones)",
+    ),
+    Param(
+        "mag_current_time",
+        "float",
+        1.0,
+        "s",
+        1e-3,
+        1e6,
+        doc="time constant of the recent field against which a sample's consistency is judged: a body "
+        "turning at mag_new_field_min_rate turns 20 deg in it, enough for the field of a magnet on the "
+        "body to change",
+    ),
+    Param(
+        "mag_new_field_time",
+        "float",
+        20.0,
+        "s",
+        1e-3,
+        1e6,
+        doc="time constant with which the reference moves to a disturbed field that stays consistent while "
+        "the body turns (a homogeneous new field: another room, a vehicle's own field)",
+    ),
+    Param(
+        "mag_new_field_min_rate",
+        "float",
+        20.0 * _DEG,
+        "rad/s",
+        0.0,
+        100.0,
+        doc="the move to a new field runs at full speed when turning at least this fast (in proportion "
+        "below): a field that stays consistent while the body turns is homogeneous, not a magnet fixed "
+        "to the body",
+    ),
+    Param("mag_timeout", "float", 1.0, "s", 0.0, 1e6, doc="no magnetometer sample for this long: mag_available = 0"),
+    Param(
+        "gps_min_speed",
+        "float",
+        2.0,
+        "m/s",
+        0.0,
+        100.0,
+        doc="the GPS course is a heading aid above this ground speed; its noise grows as gps_velocity_noise / "
+        "speed (course_variance), so the threshold only keeps the update linear and away from a "
+        "standing receiver's noise (0.3 m/s at 3 sigma): the paper's 2 m/s, or 5 sigma of the velocity "
+        "noise (0.5 m/s, 11 deg); configs/kitti.yaml takes the leave-one-drive-out choice",
+    ),
+    Param(
+        "gps_velocity_noise",
+        "float",
+        0.1,
+        "m/s",
+        1e-4,
+        100.0,
+        doc="1-sigma GPS velocity noise per horizontal component (a single-frequency receiver: 0.05 to "
+        "0.2 m/s): the course noise is this over the speed",
+    ),
+    Param(
+        "gps_course_noise",
+        "float",
+        1.0 * _DEG,
+        "rad",
+        0.0,
+        math.pi,
+        doc="1-sigma difference between course over ground and the heading of body x besides velocity "
+        "noise: a car's sideslip angle and mounting misalignment (1 to 3 deg in ordinary driving; "
+        "configs/kitti.yaml takes 3 deg, the leave-one-drive-out choice, benchmarks/accuracy.md)",
+    ),
+    Param(
+        "gps_lever_arm",
+        "float",
+        0.0,
+        "m",
+        -10.0,
+        10.0,
+        doc="position along body x of the point whose GPS velocity is measured (the antenna; on KITTI the "
+        "INS's reference point) ahead of the vehicle's non-skidding point (a car's rear-axle centre): "
+        "turning at r rad/s, that point moves sideways at r * gps_lever_arm, so its course leads the "
+        "heading of body x by atan(r * gps_lever_arm / speed), degrees at walking pace",
+    ),
+    Param(
+        "gps_timeout",
+        "float",
+        2.5,
+        "s",
+        0.0,
+        1e6,
+        doc="a GPS fix older than this is not used (course_available = 0, no dynamic-acceleration "
+        "compensation): two missed fixes at 1 Hz",
+    ),
+    Param(
+        "rest_gyro_threshold",
+        "float",
+        2.0 * _DEG,
+        "rad/s",
+        0.0,
+        10.0,
+        doc="rest: every gyro sample within this of its low-pass value, and the low-pass value below rest_max_rate",
+    ),
+    Param(
+        "rest_max_rate",
+        "float",
+        2.0 * _DEG,
+        "rad/s",
+        0.0,
+        10.0,
+        doc="rest: largest low-pass gyro rate minus the bias estimate, beyond 3 sigma of the bias "
+        "uncertainty (:func:`rest_rate_limit`)",
+    ),
+    Param(
+        "rest_accel_threshold",
+        "float",
+        0.5,
+        "m/s^2",
+        0.0,
+        100.0,
+        doc="rest: every accelerometer sample within this of its low-pass value",
+    ),
     Param("rest_filter_time", "float", 0.5, "s", 1e-3, 100.0, doc="time constant of the rest low-pass filters"),
     Param("rest_min_time", "float", 1.5, "s", 0.0, 100.0, doc="conditions held this long: rest"),
-    Param("rest_gyro_noise", "float", 0.003, "rad/s/sqrt(Hz)", 1e-6, 1.0,
-          doc="gyro noise density at rest (sensor white noise): the bias measurement noise at rest"),
-    Param("backend", "str", "auto", choices=BACKENDS,
-          doc="'numpy': the Python reference; 'c': the event loop over a window's samples in the C core "
-              "(core/src/quaternion.c; same results to 1e-9 rad, far faster); 'auto': 'c' when the "
-              "C library is available, else 'numpy' with one warning"),
+    Param(
+        "rest_gyro_noise",
+        "float",
+        0.003,
+        "rad/s/sqrt(Hz)",
+        1e-6,
+        1.0,
+        doc="gyro noise density at rest (sensor white noise): the bias measurement noise at rest",
+    ),
+    Param(
+        "backend",
+        "str",
+        "auto",
+        choices=BACKENDS,
+        doc="'numpy': the Python reference; 'c': the event loop over a window's samples in the C core "
+        "(core/src/quaternion.c; same results to 1e-9 rad, far faster); 'auto': 'c' when the "
+        "C library is available, else 'numpy' with one warning",
+    ),
 )
 
 
@@ -248,13 +427,13 @@ class QuaternionSettings:
 
     def process_noise(self) -> np.ndarray:
         """Qw (6, 6): spectral density of w = [n_g, n_b], (rad/s)^2/Hz and (rad/s^2)^2/Hz."""
-        return np.diag([self.gyro_noise ** 2] * 3 + [self.gyro_bias_noise ** 2] * 3)
-
+        return np.diag([self.gyro_noise**2] * 3 + [self.gyro_bias_noise**2] * 3)
 
 
 # ------------------------------------------------------------------------------------------------
 # small pure functions
 # ------------------------------------------------------------------------------------------------
+
 
 def accel_noise_density(f_norm: float, s: QuaternionSettings) -> float:
     """Direction noise density squared (rad^2 s) of a normalised accelerometer sample of norm f_norm (m/s^2)."""
@@ -276,7 +455,7 @@ def project_correction(dtheta_rows: np.ndarray, q: np.ndarray, keep: str) -> np.
     keep="tilt": the rotation about NED down is removed (accelerometer: roll and pitch only).
     """
     w, x, y, z = q.tolist()
-    d = np.array([2 * (x * z - w * y), 2 * (y * z + w * x), 1 - 2 * (x * x + y * y)])   # R^T e_3
+    d = np.array([2 * (x * z - w * y), 2 * (y * z + w * x), 1 - 2 * (x * x + y * y)])  # R^T e_3
     along = np.multiply.outer(d, d @ dtheta_rows)
     return along if keep == "down" else dtheta_rows - along
 
@@ -300,6 +479,7 @@ def reset_down_variance(P: np.ndarray, q: np.ndarray, var: float) -> np.ndarray:
 # ------------------------------------------------------------------------------------------------
 # rest detection
 # ------------------------------------------------------------------------------------------------
+
 
 def rest_rate_limit(P: np.ndarray, s: QuaternionSettings) -> float:
     """Largest low-passed rate minus the bias estimate (rad/s) at rest: rest_max_rate, plus 3 sigma of the
@@ -334,8 +514,9 @@ class RestDetector:
             d2 += d * d
         return d2
 
-    def update_gyro(self, t: float, w, dt: float, s: QuaternionSettings, b=(0.0, 0.0, 0.0),
-                    limit: float | None = None) -> None:
+    def update_gyro(
+        self, t: float, w, dt: float, s: QuaternionSettings, b=(0.0, 0.0, 0.0), limit: float | None = None
+    ) -> None:
         """b: the bias estimate (rad/s); limit: largest |low-pass - b| at rest (:func:`rest_rate_limit`)."""
         if self.gyro_lp is None:
             self.gyro_lp = [float(c) for c in w]
@@ -345,7 +526,7 @@ class RestDetector:
         lp = self.gyro_lp
         e0, e1, e2 = lp[0] - float(b[0]), lp[1] - float(b[1]), lp[2] - float(b[2])
         lim = s.rest_max_rate if limit is None else limit
-        if d2 > s.rest_gyro_threshold ** 2 or e0 * e0 + e1 * e1 + e2 * e2 > lim * lim:
+        if d2 > s.rest_gyro_threshold**2 or e0 * e0 + e1 * e1 + e2 * e2 > lim * lim:
             self.last_gyro_violation = t
 
     def update_accel(self, t: float, f, dt: float, s: QuaternionSettings) -> None:
@@ -353,7 +534,7 @@ class RestDetector:
             self.accel_lp = [float(c) for c in f]
             self.last_accel_violation = t
             return
-        if self._step(self.accel_lp, f, min(dt / s.rest_filter_time, 1.0)) > s.rest_accel_threshold ** 2:
+        if self._step(self.accel_lp, f, min(dt / s.rest_filter_time, 1.0)) > s.rest_accel_threshold**2:
             self.last_accel_violation = t
 
     def at_rest(self, t: float, s: QuaternionSettings) -> bool:
@@ -366,6 +547,7 @@ class RestDetector:
 # magnetic disturbances: a continuous trust, no switch
 # ------------------------------------------------------------------------------------------------
 
+
 def mag_mismatch2(norm: float, dip: float, ref_norm: float, ref_dip: float, s: QuaternionSettings) -> float:
     """Squared mismatch of a field (norm uT, dip rad) with a reference, in units of the thresholds."""
     en = (norm - ref_norm) / (s.mag_norm_threshold * ref_norm)
@@ -373,8 +555,7 @@ def mag_mismatch2(norm: float, dip: float, ref_norm: float, ref_dip: float, s: Q
     return en * en + ed * ed
 
 
-def mag_heading_noise_density(norm: float, dip: float, ref_norm: float, ref_dip: float,
-                              s: QuaternionSettings) -> float:
+def mag_heading_noise_density(norm: float, dip: float, ref_norm: float, ref_dip: float, s: QuaternionSettings) -> float:
     """Heading noise density (rad^2 s) of a magnetometer sample whose field differs from the reference.
 
     A disturbance field of relative size e turns the horizontal field, of relative size cos(dip), by
@@ -385,7 +566,7 @@ def mag_heading_noise_density(norm: float, dip: float, ref_norm: float, ref_dip:
     en = (norm - ref_norm) / ref_norm
     ed = dip - ref_dip
     c = math.cos(ref_dip)
-    return s.mag_noise ** 2 + (en * en + ed * ed) / max(c * c, 1e-2) * s.mag_disturbance_time
+    return s.mag_noise**2 + (en * en + ed * ed) / max(c * c, 1e-2) * s.mag_disturbance_time
 
 
 @dataclass
@@ -420,13 +601,13 @@ class MagFieldReference:
 
     ref_norm: float = math.nan
     ref_dip: float = math.nan
-    earth_norm: float = math.nan   # the field learnt from samples clean against it alone (never a new field)
+    earth_norm: float = math.nan  # the field learnt from samples clean against it alone (never a new field)
     earth_dip: float = math.nan
     cur_norm: float = math.nan
     cur_dip: float = math.nan
-    age: float = 0.0            # s of samples seen: the reference is their running mean until mag_ref_time
-    new_time: float = 0.0       # s spent turning in one consistent, disturbed field (evidence for a new field)
-    trust: float = 0.0          # mag_noise^2 / noise density of the last sample
+    age: float = 0.0  # s of samples seen: the reference is their running mean until mag_ref_time
+    new_time: float = 0.0  # s spent turning in one consistent, disturbed field (evidence for a new field)
+    trust: float = 0.0  # mag_noise^2 / noise density of the last sample
 
     def update(self, norm: float, dip: float, dt: float, rate: float, s: QuaternionSettings) -> float:
         """Feed one sample (field norm uT, dip rad, time since the last sample s, body rate rad/s).
@@ -437,15 +618,17 @@ class MagFieldReference:
             self.ref_norm = self.cur_norm = self.earth_norm = norm
             self.ref_dip = self.cur_dip = self.earth_dip = dip
             self.trust = 1.0
-            return s.mag_noise ** 2
+            return s.mag_noise**2
         consistent = max(0.0, 1.0 - mag_mismatch2(norm, dip, self.cur_norm, self.cur_dip, s))
         a_cur = min(dt / s.mag_current_time, 1.0)
         self.cur_norm += a_cur * (norm - self.cur_norm)
         self.cur_dip += a_cur * (dip - self.cur_dip)
         # the recent field, not the sample, is compared: sensor noise is no disturbance
         # the field may be explained by the (adapted) reference or by the earth field: the better one counts
-        r = min(mag_heading_noise_density(self.cur_norm, self.cur_dip, self.ref_norm, self.ref_dip, s),
-                mag_heading_noise_density(self.cur_norm, self.cur_dip, self.earth_norm, self.earth_dip, s))
+        r = min(
+            mag_heading_noise_density(self.cur_norm, self.cur_dip, self.ref_norm, self.ref_dip, s),
+            mag_heading_noise_density(self.cur_norm, self.cur_dip, self.earth_norm, self.earth_dip, s),
+        )
         clean = max(0.0, 1.0 - mag_mismatch2(self.cur_norm, self.cur_dip, self.ref_norm, self.ref_dip, s))
         turning = min(1.0, rate / s.mag_new_field_min_rate) if s.mag_new_field_min_rate > 0 else 1.0
         self.age += dt
@@ -465,7 +648,7 @@ class MagFieldReference:
         a_earth = min(a_ref * clean_earth, 1.0)
         self.earth_norm += a_earth * (norm - self.earth_norm)
         self.earth_dip += a_earth * (dip - self.earth_dip)
-        self.trust = s.mag_noise ** 2 / r if r > 0 else 1.0
+        self.trust = s.mag_noise**2 / r if r > 0 else 1.0
         return r
 
 
@@ -473,9 +656,10 @@ class MagFieldReference:
 # GPS: course as heading aid, velocity for the dynamic acceleration
 # ------------------------------------------------------------------------------------------------
 
+
 def course_variance(speed: float, s: QuaternionSettings) -> float:
     """Variance (rad^2) of the GPS course as a measurement of the heading of body x, at ground speed (m/s)."""
-    return (s.gps_velocity_noise / speed) ** 2 + s.gps_course_noise ** 2
+    return (s.gps_velocity_noise / speed) ** 2 + s.gps_course_noise**2
 
 
 def rest_speed(s: QuaternionSettings) -> float:
@@ -506,7 +690,11 @@ def course_prediction(q: np.ndarray, omega_hat: np.ndarray, speed: float, s: Qua
     about NED down (the heading rate); of the ground speed, that sideways part is the sine of the slip.
     """
     w, x, y, z = q.tolist()
-    r = (2 * (x * z - w * y)) * omega_hat[0] + (2 * (y * z + w * x)) * omega_hat[1] + (1 - 2 * (x * x + y * y)) * omega_hat[2]
+    r = (
+        (2 * (x * z - w * y)) * omega_hat[0]
+        + (2 * (y * z + w * x)) * omega_hat[1]
+        + (1 - 2 * (x * x + y * y)) * omega_hat[2]
+    )
     return body_x_heading(q) + math.asin(max(-1.0, min(1.0, r * s.gps_lever_arm / speed)))
 
 
@@ -517,7 +705,7 @@ def gps_tilt_noise_density(T: float, s: QuaternionSettings) -> float:
     per axis) and the mean specific force that of the accelerometer and the vehicle's vibration
     (accel_noise^2 / T); as a direction, over g. Times T: a density, as every channel takes it.
     """
-    var = (2.0 * s.gps_velocity_noise ** 2 / (T * T) + s.accel_noise ** 2 / T) / s.gravity ** 2
+    var = (2.0 * s.gps_velocity_noise**2 / (T * T) + s.accel_noise**2 / T) / s.gravity**2
     return var * T
 
 
@@ -527,10 +715,10 @@ class GpsAid:
 
     t_fix: float = math.nan
     speed: float = 0.0
-    velocity: np.ndarray = field(default_factory=lambda: np.zeros(3))   # NED, m/s
+    velocity: np.ndarray = field(default_factory=lambda: np.zeros(3))  # NED, m/s
     t_course_used: float = -math.inf
-    course_r: float = math.nan   # noise density (rad^2 s) of the last course measurement: variance * interval
-    seen: bool = False           # a GPS record (valid or not) has arrived: a vehicle, rest needs the GPS's word
+    course_r: float = math.nan  # noise density (rad^2 s) of the last course measurement: variance * interval
+    seen: bool = False  # a GPS record (valid or not) has arrived: a vehicle, rest needs the GPS's word
 
     def fresh(self, t: float, s: QuaternionSettings) -> bool:
         return not math.isnan(self.t_fix) and t - self.t_fix <= s.gps_timeout
@@ -549,28 +737,29 @@ class GpsAid:
 # the estimator base
 # ------------------------------------------------------------------------------------------------
 
+
 @dataclass
 class CommonState:
     """Nominal state and the bookkeeping every quaternion estimator keeps across windows."""
 
-    q: np.ndarray | None = None                 # attitude, body FRD -> NED; None until the first accel sample
-    b: np.ndarray = field(default_factory=lambda: np.zeros(3))   # gyro bias, rad/s
+    q: np.ndarray | None = None  # attitude, body FRD -> NED; None until the first accel sample
+    b: np.ndarray = field(default_factory=lambda: np.zeros(3))  # gyro bias, rad/s
     omega_hat: np.ndarray = field(default_factory=lambda: np.zeros(3))
     heading_initialized: bool = False
-    t_gyro: float = math.nan                     # time of the last gyro / accel / mag sample, s
+    t_gyro: float = math.nan  # time of the last gyro / accel / mag sample, s
     t_accel: float = math.nan
     t_mag: float = math.nan
     t_heading: float = math.nan
     t_mag_used: float = -math.inf
-    dt_gyro: float = math.nan                    # last gyro interval, s
+    dt_gyro: float = math.nan  # last gyro interval, s
     accel_gated: bool = False
-    accel_lp: np.ndarray | None = None           # low-passed specific force, current body axes, m/s^2
-    f_sum: np.ndarray = field(default_factory=lambda: np.zeros(3))   # integral of f dt since the last GPS fix,
-    f_time: float = 0.0                          # current body axes (m/s), and its duration (s)
-    centripetal_lp: float = 0.0                  # low-passed |omega x v| from the gyro and the GPS speed, m/s^2
+    accel_lp: np.ndarray | None = None  # low-passed specific force, current body axes, m/s^2
+    f_sum: np.ndarray = field(default_factory=lambda: np.zeros(3))  # integral of f dt since the last GPS fix,
+    f_time: float = 0.0  # current body axes (m/s), and its duration (s)
+    centripetal_lp: float = 0.0  # low-passed |omega x v| from the gyro and the GPS speed, m/s^2
     innovation_norm: float = 0.0
     mag_innovation: float = 0.0
-    mag_r: float = math.nan                      # heading noise density of the last mag sample, rad^2 s
+    mag_r: float = math.nan  # heading noise density of the last mag sample, rad^2 s
     rest: RestDetector = field(default_factory=RestDetector)
     mag: MagFieldReference = field(default_factory=MagFieldReference)
     gps: GpsAid = field(default_factory=GpsAid)
@@ -596,13 +785,21 @@ class QuaternionEstimator(Estimator):
         Port("gyro", ("gyro",), doc="angular rate, body FRD, rad/s"),
         Port("accel", ("accel",), doc="specific force, body FRD, m/s^2"),
         Port("mag", ("mag",), required=False, doc="magnetic field, body FRD, uT (optional: 6D mode without)"),
-        Port("gps", ("gps",), required=False,
-             doc="GPS velocity (vehicles, optional): course as heading aid of body x, velocity for the dynamic "
-                 "acceleration; valid flag honoured"),
-        Port("mag_heading", ("heading",), required=False,
-             doc="a heading of body x computed by another node (a calibrated, tilt-compensated magnetometer "
-                 "heading: tilt_heading, heading_swing), used like the magnetometer with noise density "
-                 "mag_noise; valid flag honoured"),
+        Port(
+            "gps",
+            ("gps",),
+            required=False,
+            doc="GPS velocity (vehicles, optional): course as heading aid of body x, velocity for the dynamic "
+            "acceleration; valid flag honoured",
+        ),
+        Port(
+            "mag_heading",
+            ("heading",),
+            required=False,
+            doc="a heading of body x computed by another node (a calibrated, tilt-compensated magnetometer "
+            "heading: tilt_heading, heading_swing), used like the magnetometer with noise density "
+            "mag_noise; valid flag honoured",
+        ),
     )
     outputs = (
         Port("attitude", ("attitude",), doc="attitude, body FRD relative to NED, one record per gyro sample"),
@@ -622,10 +819,12 @@ class QuaternionEstimator(Estimator):
         """``("numpy", None)`` or ``("c", QuaternionCore)`` for the ``backend`` param (module docstring)."""
         if backend == "numpy":
             return "numpy", None
-        if not native_quaternion.quaternion_available():   # warns once per process, one line
+        if not native_quaternion.quaternion_available():  # warns once per process, one line
             if backend == "c":
-                raise ValueError(f"{self.ctx.name}: backend 'c' requested, but the C core is unavailable "
-                                 f"({native_quaternion.quaternion_unavailable_reason()}); use backend 'numpy' or 'auto'")
+                raise ValueError(
+                    f"{self.ctx.name}: backend 'c' requested, but the C core is unavailable "
+                    f"({native_quaternion.quaternion_unavailable_reason()}); use backend 'numpy' or 'auto'"
+                )
             return "numpy", None
         try:
             return "c", native_quaternion.QuaternionCore(self.name, self.p)
@@ -640,8 +839,9 @@ class QuaternionEstimator(Estimator):
         """Propagate the covariance over dt s at the bias-corrected rate (the nominal state is done here)."""
         raise NotImplementedError
 
-    def correct(self, channel: str, H: np.ndarray, nu: np.ndarray, r: float, dt_meas: float,
-                keep: str | None) -> np.ndarray:
+    def correct(
+        self, channel: str, H: np.ndarray, nu: np.ndarray, r: float, dt_meas: float, keep: str | None
+    ) -> np.ndarray:
         """Correction dx (6,) for the innovation nu = H x + v of one channel ("accel", "mag", "course", "rest").
 
         r: isotropic noise density of v, (unit of nu)^2 s; dt_meas: the sample period, s, so that the
@@ -673,7 +873,7 @@ class QuaternionEstimator(Estimator):
                 self._emit(out, has_mag)
                 pending = False
             if not finite[name][row]:
-                if name not in ("gps", "mag_heading"):     # an outage's NaN is no fault of the data
+                if name not in ("gps", "mag_heading"):  # an outage's NaN is no fault of the data
                     self.ctx.count(f"{name}.nan")
                 continue
             done = handlers[port](t, vals[name][row])
@@ -695,9 +895,11 @@ class QuaternionEstimator(Estimator):
         self._sync_from_c()
         t = out["t"]
         # the driver's own float64 buffers, shaped (k,) and (k, fields): no constructor checks needed
-        return {"attitude": Chunk.of_arrays(ATTITUDE, t, out["attitude"]),
-                "bias": Chunk.of_arrays(GYRO_BIAS, t, out["bias"]),
-                "status": Chunk.of_arrays(STATUS, t, out["status"])}
+        return {
+            "attitude": Chunk.of_arrays(ATTITUDE, t, out["attitude"]),
+            "bias": Chunk.of_arrays(GYRO_BIAS, t, out["bias"]),
+            "status": Chunk.of_arrays(STATUS, t, out["status"]),
+        }
 
     def _sync_from_c(self) -> None:
         """The numpy-side views of the state (st.q, st.b, P) follow the C state, for introspection."""
@@ -728,11 +930,17 @@ class QuaternionEstimator(Estimator):
                 st.f_sum = qm.rotate_into_new_body(st.f_sum, st.omega_hat, dt)
             self.predict(st.omega_hat, dt)
         rest = self._at_rest(t)
-        self.on_availability({"accel": not st.accel_gated, "mag": self._mag_available(t),
-                              "course": self._course_available(t), "rest": rest})
+        self.on_availability(
+            {
+                "accel": not st.accel_gated,
+                "mag": self._mag_available(t),
+                "course": self._course_available(t),
+                "rest": rest,
+            }
+        )
         if rest and dt > 0:
             # at rest the gyro measures its bias: omega_m = b + n
-            dx = self.correct("rest", _H_REST, w - st.b, s.rest_gyro_noise ** 2, dt, None)
+            dx = self.correct("rest", _H_REST, w - st.b, s.rest_gyro_noise**2, dt, None)
             st.q, st.b = qm.apply_correction(st.q, st.b, dx)
         return True
 
@@ -790,11 +998,11 @@ class QuaternionEstimator(Estimator):
     def _initialize(self, f: np.ndarray) -> None:
         st = self.st
         st.q = qm.tilt_from_accel(f)
-        d = qm.mag_heading_jacobian(st.q)[0, :3]   # NED down in body axes
+        d = qm.mag_heading_jacobian(st.q)[0, :3]  # NED down in body axes
         P = np.zeros((6, 6))
         # tilt known to a few degrees from one sample; heading unknown until the first magnetometer sample
-        P[:3, :3] = np.eye(3) * (5 * _DEG) ** 2 + np.outer(d, d) * (math.pi ** 2 - (5 * _DEG) ** 2)
-        P[3:, 3:] = np.eye(3) * self.s.gyro_bias_sigma0 ** 2
+        P[:3, :3] = np.eye(3) * (5 * _DEG) ** 2 + np.outer(d, d) * (math.pi**2 - (5 * _DEG) ** 2)
+        P[3:, 3:] = np.eye(3) * self.s.gyro_bias_sigma0**2
         self.P = P
 
     def _on_mag(self, t: float, m: np.ndarray) -> None:
@@ -837,9 +1045,9 @@ class QuaternionEstimator(Estimator):
         if not st.heading_initialized:
             st.q = qm.rotate_about_down(st.q, nu)
             st.heading_initialized = True
-            self.reset_heading_variance(s.mag_noise ** 2 / dt)
+            self.reset_heading_variance(s.mag_noise**2 / dt)
             return
-        dx = self.correct("mag", qm.mag_heading_jacobian(st.q), np.array([nu]), s.mag_noise ** 2, dt, "down")
+        dx = self.correct("mag", qm.mag_heading_jacobian(st.q), np.array([nu]), s.mag_noise**2, dt, "down")
         st.q, st.b = qm.apply_correction(st.q, st.b, dx)
 
     def _gps_tilt(self, a_nav: np.ndarray, f_mean: np.ndarray, T: float) -> None:
@@ -919,20 +1127,32 @@ class QuaternionEstimator(Estimator):
         out["t"].append(st.t_gyro)
         out["q"].append(st.q)
         out["bias"].append((st.b, P[3, 3], P[4, 4], P[5, 5]))
-        out["status"].append((float(self._at_rest(st.t_gyro)), float(st.accel_gated),
-                              st.mag.trust, float(has_mag and self._mag_available(st.t_gyro)),
-                              float(self._course_available(st.t_gyro)),
-                              st.innovation_norm, st.mag_innovation, heading_sigma(P, st.q)))
+        out["status"].append(
+            (
+                float(self._at_rest(st.t_gyro)),
+                float(st.accel_gated),
+                st.mag.trust,
+                float(has_mag and self._mag_available(st.t_gyro)),
+                float(self._course_available(st.t_gyro)),
+                st.innovation_norm,
+                st.mag_innovation,
+                heading_sigma(P, st.q),
+            )
+        )
 
     def _outputs(self, out: dict[str, list]) -> dict[str, Chunk]:
         if not out["t"]:
             return self._chunks(np.empty(0), np.empty((0, 4)), np.empty((0, 3)), np.empty((0, 3)), np.empty((0, 7)))
-        return self._chunks(np.array(out["t"]), np.array(out["q"]), np.array([x[0] for x in out["bias"]]),
-                            np.array([x[1:] for x in out["bias"]]), np.array(out["status"]))
+        return self._chunks(
+            np.array(out["t"]),
+            np.array(out["q"]),
+            np.array([x[0] for x in out["bias"]]),
+            np.array([x[1:] for x in out["bias"]]),
+            np.array(out["status"]),
+        )
 
     @staticmethod
-    def _chunks(t: np.ndarray, q: np.ndarray, b: np.ndarray, var_b: np.ndarray, status: np.ndarray
-                ) -> dict[str, Chunk]:
+    def _chunks(t: np.ndarray, q: np.ndarray, b: np.ndarray, var_b: np.ndarray, status: np.ndarray) -> dict[str, Chunk]:
         """The three output chunks of the rows t (n,), q (n, 4), b (n, 3), bias variances (n, 3), status (n, 7)."""
         if not len(t):
             return {"attitude": Chunk.empty(ATTITUDE), "bias": Chunk.empty(GYRO_BIAS), "status": Chunk.empty(STATUS)}
@@ -948,8 +1168,14 @@ class QuaternionEstimator(Estimator):
     def state_metadata(self) -> dict[str, Any]:
         if self._core is not None:
             m = self._core.raw_state.mag
-            return {"gyro_bias_rad_s": [float(x) for x in self._core.b], "mag_ref_norm_uT": m.ref_norm,
-                    "mag_ref_dip_rad": m.ref_dip}
+            return {
+                "gyro_bias_rad_s": [float(x) for x in self._core.b],
+                "mag_ref_norm_uT": m.ref_norm,
+                "mag_ref_dip_rad": m.ref_dip,
+            }
         st = self.st
-        return {"gyro_bias_rad_s": [float(x) for x in st.b], "mag_ref_norm_uT": st.mag.ref_norm,
-                "mag_ref_dip_rad": st.mag.ref_dip}
+        return {
+            "gyro_bias_rad_s": [float(x) for x in st.b],
+            "mag_ref_norm_uT": st.mag.ref_norm,
+            "mag_ref_dip_rad": st.mag.ref_dip,
+        }

@@ -63,8 +63,15 @@ from ..math.lq import observer_gain
 from ..models import ahrs
 from ..node import NodeContext, Param
 from ._euler_common import (
-    COMMON_PARAMS, EulerEstimator, FilterConfig, FilterState, StepInfo, StepInput, covariance_ceiling,
-    reduced_measurement, symmetrize,
+    COMMON_PARAMS,
+    EulerEstimator,
+    FilterConfig,
+    FilterState,
+    StepInfo,
+    StepInput,
+    covariance_ceiling,
+    reduced_measurement,
+    symmetrize,
 )
 
 MODES = ("recursive", "sliding")
@@ -102,8 +109,9 @@ def _measurement_rows(cfg: BPLPOConfig, x: np.ndarray, rows: tuple[int, ...]) ->
     return ahrs.measurement_jacobian(cfg.model, x, cfg.gravity)[list(rows)], np.diag(cfg.r[list(rows)])
 
 
-def riccati_step(F: np.ndarray, H: np.ndarray, B: np.ndarray, q: np.ndarray, Rv: np.ndarray,
-                 sigma: np.ndarray, T: float) -> tuple[np.ndarray, np.ndarray]:
+def riccati_step(
+    F: np.ndarray, H: np.ndarray, B: np.ndarray, q: np.ndarray, Rv: np.ndarray, sigma: np.ndarray, T: float
+) -> tuple[np.ndarray, np.ndarray]:
     """``(L, Sigma(T))``: one hybrid-function (N = 1, M = 2) step of the filter Riccati equation from
     ``Sigma(0) = sigma`` over ``T`` seconds, and the gain ``L = Sigma(T) H^T Rv^-1`` (1/s).
 
@@ -132,9 +140,9 @@ def bplpo_step(state: FilterState, inp: StepInput, cfg: BPLPOConfig) -> tuple[Fi
     dt = inp.dt
     x = state.x
     rows = tuple(inp.rows)
-    omega = inp.omega_measured - inp.bias                                   # 1
+    omega = inp.omega_measured - inp.bias  # 1
     guard = ahrs.guarded_cos(float(x[1]), cfg.cos_min)[1]
-    t_acc = state.since_refresh_t + dt                                      # 2
+    t_acc = state.since_refresh_t + dt  # 2
     ceiling = False
     refreshed = refresh_due(state, rows, cfg)
     if refreshed:
@@ -156,12 +164,13 @@ def bplpo_step(state: FilterState, inp: StepInput, cfg: BPLPOConfig) -> tuple[Fi
             L = g.L
             sigma = symmetrize(g.Sigma)
         L = L if rows else np.zeros((3, 0))
-        state = replace(state, sigma=sigma, gain=L, gain_rows=rows, gain_x=x.copy(),
-                        since_refresh_t=0.0, since_refresh_steps=0)
+        state = replace(
+            state, sigma=sigma, gain=L, gain_rows=rows, gain_x=x.copy(), since_refresh_t=0.0, since_refresh_steps=0
+        )
     else:
         state = replace(state, since_refresh_t=t_acc, since_refresh_steps=state.since_refresh_steps + 1)
-    nu, _, _, nu_full = reduced_measurement(cfg, x, inp)                    # 3
-    x_dot = ahrs.kinematics(x, omega, cfg.cos_min)                          # 4
+    nu, _, _, nu_full = reduced_measurement(cfg, x, inp)  # 3
+    x_dot = ahrs.kinematics(x, omega, cfg.cos_min)  # 4
     if rows:
         x_dot = x_dot + state.gain @ nu
     x_new = ahrs.normalize_euler(x + dt * x_dot)
@@ -175,31 +184,75 @@ class BPLPOEstimator(EulerEstimator):
     summary = "Block-pulse functions and Legendre polynomials observer (Keighobadi et al. 2021), Euler-angle AHRS"
     cfg: BPLPOConfig
     params = COMMON_PARAMS + (
-        Param("mode", "str", "recursive", choices=MODES,
-              doc="'recursive': one hybrid-function Riccati step per refresh (horizon dt, N = 1, M = 2, "
-                  "Sigma carried over); 'sliding': fixed horizon with n_blocks, m_orders and sigma0"),
-        Param("n_blocks", "int", 3, minimum=1, maximum=64,
-              doc="block-pulse count N of the sliding horizon (the paper: 3); unused in recursive mode"),
-        Param("m_orders", "int", 2, minimum=1, maximum=8,
-              doc="Legendre orders M per block of the sliding horizon (the paper: 2); unused in recursive mode"),
-        Param("horizon", "float", 1.0, unit="s", minimum=1e-3, maximum=600.0,
-              doc="dual horizon T_h of the sliding mode (a few filter time constants)"),
-        Param("gain_refresh", "str", "step", choices=REFRESH,
-              doc="when the gain is recomputed: every step, every refresh_k steps, or when an Euler angle "
-                  "moved more than refresh_threshold (always when the measurement rows change)"),
+        Param(
+            "mode",
+            "str",
+            "recursive",
+            choices=MODES,
+            doc="'recursive': one hybrid-function Riccati step per refresh (horizon dt, N = 1, M = 2, "
+            "Sigma carried over); 'sliding': fixed horizon with n_blocks, m_orders and sigma0",
+        ),
+        Param(
+            "n_blocks",
+            "int",
+            3,
+            minimum=1,
+            maximum=64,
+            doc="block-pulse count N of the sliding horizon (the paper: 3); unused in recursive mode",
+        ),
+        Param(
+            "m_orders",
+            "int",
+            2,
+            minimum=1,
+            maximum=8,
+            doc="Legendre orders M per block of the sliding horizon (the paper: 2); unused in recursive mode",
+        ),
+        Param(
+            "horizon",
+            "float",
+            1.0,
+            unit="s",
+            minimum=1e-3,
+            maximum=600.0,
+            doc="dual horizon T_h of the sliding mode (a few filter time constants)",
+        ),
+        Param(
+            "gain_refresh",
+            "str",
+            "step",
+            choices=REFRESH,
+            doc="when the gain is recomputed: every step, every refresh_k steps, or when an Euler angle "
+            "moved more than refresh_threshold (always when the measurement rows change)",
+        ),
         Param("refresh_k", "int", 10, minimum=1, doc="steps between refreshes for gain_refresh = 'every_k'"),
-        Param("refresh_threshold", "float", float(np.deg2rad(1.0)), unit="rad", minimum=0.0,
-              doc="attitude change that triggers a refresh for gain_refresh = 'attitude_change'"),
+        Param(
+            "refresh_threshold",
+            "float",
+            float(np.deg2rad(1.0)),
+            unit="rad",
+            minimum=0.0,
+            doc="attitude change that triggers a refresh for gain_refresh = 'attitude_change'",
+        ),
     )
 
     def __init__(self, params, ctx: NodeContext) -> None:
         super().__init__(params, ctx)
         p = self.p
-        self.cfg = BPLPOConfig(model=self.cfg.model, q=self.cfg.q, r=self.cfg.r, gravity=self.cfg.gravity,
-                               mode=p["mode"], n_blocks=int(p["n_blocks"]), m_orders=int(p["m_orders"]),
-                               horizon=float(p["horizon"]), gain_refresh=p["gain_refresh"],
-                               refresh_k=int(p["refresh_k"]), refresh_threshold=float(p["refresh_threshold"]),
-                               sigma0=self.sigma0.copy())
+        self.cfg = BPLPOConfig(
+            model=self.cfg.model,
+            q=self.cfg.q,
+            r=self.cfg.r,
+            gravity=self.cfg.gravity,
+            mode=p["mode"],
+            n_blocks=int(p["n_blocks"]),
+            m_orders=int(p["m_orders"]),
+            horizon=float(p["horizon"]),
+            gain_refresh=p["gain_refresh"],
+            refresh_k=int(p["refresh_k"]),
+            refresh_threshold=float(p["refresh_threshold"]),
+            sigma0=self.sigma0.copy(),
+        )
         self._step = self._make_step()
 
     def _make_step(self):

@@ -25,12 +25,30 @@ _MODEL = _EULER["model"]
 
 
 def _params() -> tuple[Param, ...]:
-    model = Param("model", "str", _MODEL.default, choices=(*_MODEL.choices, "quaternion"),
-                  doc=_MODEL.doc + "; 'quaternion': error-state quaternion with gyro-bias states (any motion, "
-                      "magnetometer input; the parameters below marked [quaternion])")
-    quaternion_only = tuple(Param(p.name, p.type, p.default, p.unit, p.minimum, p.maximum, p.choices, p.length,
-                                  f"[quaternion] {p.doc}", p.nullable)
-                            for p in QuaternionBplpo.params if p.name not in _EULER)
+    model = Param(
+        "model",
+        "str",
+        _MODEL.default,
+        choices=(*_MODEL.choices, "quaternion"),
+        doc=_MODEL.doc + "; 'quaternion': error-state quaternion with gyro-bias states (any motion, "
+        "magnetometer input; the parameters below marked [quaternion])",
+    )
+    quaternion_only = tuple(
+        Param(
+            p.name,
+            p.type,
+            p.default,
+            p.unit,
+            p.minimum,
+            p.maximum,
+            p.choices,
+            p.length,
+            f"[quaternion] {p.doc}",
+            p.nullable,
+        )
+        for p in QuaternionBplpo.params
+        if p.name not in _EULER
+    )
     return (model, *(p for p in BPLPOEstimator.params if p.name != "model"), *quaternion_only)
 
 
@@ -44,8 +62,10 @@ def _union(*groups: Sequence[Any]) -> tuple[Any, ...]:
 
 class Bplpo(Estimator):
     name = "bplpo"
-    summary = ("Block-pulse functions and Legendre polynomials observer (Keighobadi et al. 2021): the paper's "
-               "Euler-angle model, or a quaternion model with gyro-bias states")
+    summary = (
+        "Block-pulse functions and Legendre polynomials observer (Keighobadi et al. 2021): the paper's "
+        "Euler-angle model, or a quaternion model with gyro-bias states"
+    )
     params = _params()
     inputs = _union(BPLPOEstimator.inputs, QuaternionBplpo.inputs)
     outputs = _union(BPLPOEstimator.outputs, QuaternionBplpo.outputs)
@@ -63,12 +83,21 @@ class Bplpo(Estimator):
         ports = [p.name for p in impl.inputs]
         issues = []
         for port in sorted(set(connected_inputs) - set(ports)):
-            issues.append((f"inputs.{port}", f"input port {port!r} is not used by model {model!r} (its inputs: "
-                                             f"{', '.join(ports)})"))
+            issues.append(
+                (
+                    f"inputs.{port}",
+                    f"input port {port!r} is not used by model {model!r} (its inputs: {', '.join(ports)})",
+                )
+            )
         for name in sorted(set(given_params) - own - {"model"}):
             other = "quaternion" if impl is BPLPOEstimator else "angles/vector"
-            issues.append((f"params.{name}", f"parameter {name!r} is used only by model {other!r}, not by "
-                                             f"model {model!r}; remove it or change 'model'"))
+            issues.append(
+                (
+                    f"params.{name}",
+                    f"parameter {name!r} is used only by model {other!r}, not by "
+                    f"model {model!r}; remove it or change 'model'",
+                )
+            )
         for port in impl.inputs:
             if port.required and port.name not in connected_inputs:
                 issues.append(("inputs", f"model {model!r} needs its input port {port.name!r} connected"))
@@ -90,8 +119,11 @@ class Bplpo(Estimator):
         if not self._checked:
             wrong = sorted(set(inputs) - self._ports)
             if wrong:
-                raise ConfigError(f"input port(s) {', '.join(wrong)} are not used by model {self.p['model']!r} "
-                                  f"(it takes {', '.join(sorted(self._ports))})", node=self.ctx.name)
+                raise ConfigError(
+                    f"input port(s) {', '.join(wrong)} are not used by model {self.p['model']!r} "
+                    f"(it takes {', '.join(sorted(self._ports))})",
+                    node=self.ctx.name,
+                )
             self._checked = True
         return self.impl.process(inputs, t_end)
 

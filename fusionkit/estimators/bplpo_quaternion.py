@@ -56,9 +56,9 @@ def held_measurement_factor(a: float) -> float:
 class ChannelGain:
     """The gain columns of one measurement channel at the last refresh."""
 
-    L: np.ndarray          # (6, e_channel)
-    Rc: float              # noise density at the refresh, rad^2 s (isotropic)
-    R_ref: np.ndarray      # attitude matrix at the refresh, body -> NED
+    L: np.ndarray  # (6, e_channel)
+    Rc: float  # noise density at the refresh, rad^2 s (isotropic)
+    R_ref: np.ndarray  # attitude matrix at the refresh, body -> NED
 
 
 class QuaternionBplpo(QuaternionEstimator):
@@ -67,8 +67,15 @@ class QuaternionBplpo(QuaternionEstimator):
     name = "bplpo_quaternion"
     summary = "BPLPO observer on the quaternion error-state model: attitude and gyro bias, any motion"
     params = COMMON_PARAMS + (
-        Param("gain_refresh_steps", "int", 8, "", 1, 10000,
-              doc="gyro samples between gain refreshes (also refreshed when the measurements in use change)"),
+        Param(
+            "gain_refresh_steps",
+            "int",
+            8,
+            "",
+            1,
+            10000,
+            doc="gyro samples between gain refreshes (also refreshed when the measurements in use change)",
+        ),
         Param("hybrid_order", "int", 2, "", 1, 8, doc="M: Legendre order of the hybrid functions"),
         Param("hybrid_intervals", "int", 1, "", 1, 64, doc="N: block-pulse intervals over the horizon"),
     )
@@ -76,6 +83,7 @@ class QuaternionBplpo(QuaternionEstimator):
     def __init__(self, params: Mapping[str, Any], ctx: NodeContext) -> None:
         super().__init__(params, ctx)
         from ..math.lq import observer_gain
+
         self._observer_gain = observer_gain
         self.Qc = self.s.process_noise()
         self.gains: dict[str, ChannelGain] = {}
@@ -101,13 +109,13 @@ class QuaternionBplpo(QuaternionEstimator):
         if channel == "mag":
             # the noise density of the last sample: a disturbed field's larger noise enters Sigma too
             r = self.st.mag_r
-            return qm.mag_heading_jacobian(q), r if r > 0 else s.mag_noise ** 2
+            return qm.mag_heading_jacobian(q), r if r > 0 else s.mag_noise**2
         if channel == "course":
             r = self.st.gps.course_r
-            return qm.mag_heading_jacobian(q), r if r > 0 else s.gps_course_noise ** 2 + 1e-6
+            return qm.mag_heading_jacobian(q), r if r > 0 else s.gps_course_noise**2 + 1e-6
         H = np.zeros((3, 6))
         H[:, 3:] = np.eye(3)
-        return H, s.rest_gyro_noise ** 2
+        return H, s.rest_gyro_noise**2
 
     def _refresh(self, active: tuple[str, ...]) -> None:
         st = self.st
@@ -123,8 +131,9 @@ class QuaternionBplpo(QuaternionEstimator):
             rows = [self._channel_rows(c) for c in active]
             H = np.vstack([r[0] for r in rows])
             Rc = np.diag(np.concatenate([np.full(r[0].shape[0], r[1]) for r in rows]))
-        gain = self._observer_gain(F, H, G, self.Qc, Rc, self.P, T, int(self.p["hybrid_intervals"]),
-                                   int(self.p["hybrid_order"]))
+        gain = self._observer_gain(
+            F, H, G, self.Qc, Rc, self.P, T, int(self.p["hybrid_intervals"]), int(self.p["hybrid_order"])
+        )
         self.P = 0.5 * (gain.Sigma + gain.Sigma.T)
         self.refreshes += 1
         self.gains = {}
@@ -132,18 +141,19 @@ class QuaternionBplpo(QuaternionEstimator):
         col = 0
         for c in active:
             e = 1 if c in _ONE_ROW else 3
-            self.gains[c] = ChannelGain(gain.L[:, col:col + e].copy(), float(Rc[col, col]), R_ref)
+            self.gains[c] = ChannelGain(gain.L[:, col : col + e].copy(), float(Rc[col, col]), R_ref)
             col += e
 
-    def correct(self, channel: str, H: np.ndarray, nu: np.ndarray, r: float, dt_meas: float,
-                keep: str | None) -> np.ndarray:
+    def correct(
+        self, channel: str, H: np.ndarray, nu: np.ndarray, r: float, dt_meas: float, keep: str | None
+    ) -> np.ndarray:
         if channel not in self.gains:
             self._refresh(tuple(c for c in CHANNELS if c in self.active or c == channel))
         g = self.gains[channel]
-        M = qm.quat_matrix(self.st.q).T @ g.R_ref          # reference body axes -> current body axes
+        M = qm.quat_matrix(self.st.q).T @ g.R_ref  # reference body axes -> current body axes
         L = np.vstack([M @ g.L[:3], M @ g.L[3:]])
         if channel not in _ONE_ROW:
-            L = L @ M.T                                     # the residual is in body axes too
+            L = L @ M.T  # the residual is in body axes too
         dx = (dt_meas * g.Rc / r) * (L @ nu)
         if channel in _ONE_ROW and nu[0] != 0.0:
             # a heading fix held over its interval (a 1 Hz course): the continuous correction, integrated

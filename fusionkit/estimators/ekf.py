@@ -38,8 +38,15 @@ import numpy as np
 
 from ..models import ahrs
 from ._euler_common import (
-    COMMON_PARAMS, EulerEstimator, FilterConfig, FilterState, StepInfo, StepInput, covariance_ceiling,
-    reduced_measurement, symmetrize,
+    COMMON_PARAMS,
+    EulerEstimator,
+    FilterConfig,
+    FilterState,
+    StepInfo,
+    StepInput,
+    covariance_ceiling,
+    reduced_measurement,
+    symmetrize,
 )
 
 _I3 = np.eye(3)
@@ -49,15 +56,15 @@ def ekf_step(state: FilterState, inp: StepInput, cfg: FilterConfig) -> tuple[Fil
     """One EKF step (module docstring, steps 1 to 7). Pure: ``state`` is not modified."""
     dt = inp.dt
     x = state.x
-    omega = inp.omega_measured - inp.bias                                   # 1
-    F = ahrs.kinematics_jacobian(x, omega, cfg.cos_min)                     # 2
+    omega = inp.omega_measured - inp.bias  # 1
+    F = ahrs.kinematics_jacobian(x, omega, cfg.cos_min)  # 2
     B = ahrs.input_matrix(x, cfg.cos_min)
     guard = ahrs.guarded_cos(float(x[1]), cfg.cos_min)[1]
     x_pred = ahrs.normalize_euler(x + dt * ahrs.kinematics(x, omega, cfg.cos_min))  # 3
-    Fd = _I3 + dt * F                                                       # 4
+    Fd = _I3 + dt * F  # 4
     P = Fd @ state.sigma @ Fd.T + dt * ((B * cfg.q[None, :]) @ B.T)
-    nu, H, r, nu_full = reduced_measurement(cfg, x_pred, inp)              # 5
-    if len(inp.rows):                                                       # 6
+    nu, H, r, nu_full = reduced_measurement(cfg, x_pred, inp)  # 5
+    if len(inp.rows):  # 6
         Rd = np.diag(r / dt)
         S = H @ P @ H.T + Rd
         K = np.linalg.solve(S, H @ P).T
@@ -68,9 +75,17 @@ def ekf_step(state: FilterState, inp: StepInput, cfg: FilterConfig) -> tuple[Fil
     else:
         x_new = x_pred
         gain = np.zeros((3, 0))
-    P, ceiling = covariance_ceiling(symmetrize(P), cfg.sigma_max)          # 7
-    new = replace(state, x=x_new, sigma=P, gain=gain, gain_rows=tuple(inp.rows), gain_x=x_new,
-                  since_refresh_t=0.0, since_refresh_steps=0)
+    P, ceiling = covariance_ceiling(symmetrize(P), cfg.sigma_max)  # 7
+    new = replace(
+        state,
+        x=x_new,
+        sigma=P,
+        gain=gain,
+        gain_rows=tuple(inp.rows),
+        gain_x=x_new,
+        since_refresh_t=0.0,
+        since_refresh_steps=0,
+    )
     return new, StepInfo(nu=nu_full, pitch_guard=guard, ceiling=ceiling, refreshed=True)
 
 

@@ -25,9 +25,11 @@ def estimator_class(estimator: str):
     """The plugin class of ``estimator`` ("ekf" or "bplpo")."""
     if estimator == "ekf":
         from .ekf import EKFEstimator
+
         return EKFEstimator
     if estimator == "bplpo":
         from .bplpo import BPLPOEstimator
+
         return BPLPOEstimator
     raise ValueError(f"estimator must be one of {', '.join(ESTIMATORS)}, got {estimator!r}")
 
@@ -39,14 +41,16 @@ def full_params(estimator: str, params: Mapping[str, Any] | None = None) -> dict
 
 def core_driver(estimator: str, params: Mapping[str, Any] | None = None) -> native_euler.CoreDriver:
     """The C driver of ``estimator`` with the plugin's params (defaults filled in)."""
-    return native_euler.CoreDriver(estimator, full_params(estimator, params), cos_min=ahrs.COS_PITCH_MIN,
-                                   sigma_max=SIGMA_MAX)
+    return native_euler.CoreDriver(
+        estimator, full_params(estimator, params), cos_min=ahrs.COS_PITCH_MIN, sigma_max=SIGMA_MAX
+    )
 
 
 def core_filter(estimator: str, params: Mapping[str, Any] | None = None) -> native_euler.CoreFilter:
     """The C filter step of ``estimator`` with the plugin's params (defaults filled in)."""
-    return native_euler.CoreFilter(estimator, full_params(estimator, params), cos_min=ahrs.COS_PITCH_MIN,
-                                   sigma_max=SIGMA_MAX)
+    return native_euler.CoreFilter(
+        estimator, full_params(estimator, params), cos_min=ahrs.COS_PITCH_MIN, sigma_max=SIGMA_MAX
+    )
 
 
 @dataclass
@@ -82,21 +86,34 @@ def _times(dt_or_t: Any, n: int) -> np.ndarray:
 
 def _result(out: Mapping[str, Any]) -> CoreResult:
     inn = out["innovation"]
-    return CoreResult(t=out["t"], attitude=out["attitude"], nu=inn[:, :4], norm=inn[:, 4], aid=inn[:, 5],
-                      gain=out["gain"])
+    return CoreResult(
+        t=out["t"], attitude=out["attitude"], nu=inn[:, :4], norm=inn[:, 4], aid=inn[:, 5], gain=out["gain"]
+    )
 
 
-def python_run(estimator: str, params: Mapping[str, Any], t: np.ndarray, gyro: np.ndarray, accel: np.ndarray,
-               heading: Any, heading_valid: Any, bias: Any, aid: str) -> CoreResult:
+def python_run(
+    estimator: str,
+    params: Mapping[str, Any],
+    t: np.ndarray,
+    gyro: np.ndarray,
+    accel: np.ndarray,
+    heading: Any,
+    heading_valid: Any,
+    bias: Any,
+    aid: str,
+) -> CoreResult:
     """The run of :func:`run` through the numpy estimator plugin on record chunks (the reference)."""
     from ..node import NodeContext
     from ..records import ACCEL, GYRO, GYRO_BIAS, HEADING, Chunk
+
     est = estimator_class(estimator)(full_params(estimator, {**params, "backend": "numpy"}), NodeContext(estimator))
     inputs = {"gyro": Chunk(GYRO, t, gyro), "accel": Chunk(ACCEL, t, accel)}
     if heading is not None:
         hv = np.broadcast_to(np.asarray(heading_valid, float), t.shape)
         src = np.full(t.shape, 1.0 if aid == "gps" else 2.0)
-        inputs["gps_heading" if aid == "gps" else "mag_heading"] = Chunk(HEADING, t, np.column_stack([heading, hv, src]))
+        inputs["gps_heading" if aid == "gps" else "mag_heading"] = Chunk(
+            HEADING, t, np.column_stack([heading, hv, src])
+        )
     if bias is not None:
         b = np.broadcast_to(np.asarray(bias, float), (len(t), 3))
         inputs["gyro_bias"] = Chunk(GYRO_BIAS, t, np.column_stack([b, np.zeros_like(b)]))
@@ -105,12 +122,28 @@ def python_run(estimator: str, params: Mapping[str, Any], t: np.ndarray, gyro: n
         e = np.empty((0,))
         return CoreResult(e, np.empty((0, 7)), np.empty((0, 4)), e, e, np.empty((0, 12)))
     inn = out["innovation"].values
-    return CoreResult(t=out["attitude"].t, attitude=out["attitude"].values, nu=inn[:, :4], norm=inn[:, 4],
-                      aid=inn[:, 5], gain=out["gain"].values)
+    return CoreResult(
+        t=out["attitude"].t,
+        attitude=out["attitude"].values,
+        nu=inn[:, :4],
+        norm=inn[:, 4],
+        aid=inn[:, 5],
+        gain=out["gain"].values,
+    )
 
 
-def run(estimator: str, gyro: Any, accel: Any, heading: Any, heading_valid: Any, dt_or_t: Any,
-        params: Mapping[str, Any] | None = None, *, bias: Any = None, aid: str = "gps") -> CoreResult:
+def run(
+    estimator: str,
+    gyro: Any,
+    accel: Any,
+    heading: Any,
+    heading_valid: Any,
+    dt_or_t: Any,
+    params: Mapping[str, Any] | None = None,
+    *,
+    bias: Any = None,
+    aid: str = "gps",
+) -> CoreResult:
     """Run an estimator over whole arrays with the loop in C (the plugin's driver, ``fk_drive``).
 
     gyro (n, 3) measured rate, rad/s; accel (n, 3) specific force, m/s^2, at the same times; heading (n,)
@@ -131,23 +164,56 @@ def run(estimator: str, gyro: Any, accel: Any, heading: Any, heading_valid: Any,
     return _result(core_driver(estimator, params).run_arrays(t, gyro, accel, heading, heading_valid, bias, aid))
 
 
-def run_arrays(driver: native_euler.CoreDriver, t: Any, gyro: Any, accel: Any, heading: Any = None,
-               heading_valid: Any = None, bias: Any = None, aid: str = "gps") -> CoreResult:
+def run_arrays(
+    driver: native_euler.CoreDriver,
+    t: Any,
+    gyro: Any,
+    accel: Any,
+    heading: Any = None,
+    heading_valid: Any = None,
+    bias: Any = None,
+    aid: str = "gps",
+) -> CoreResult:
     """Continue ``driver`` (:func:`core_driver`) over arrays, as :func:`run` (a run split in two equals one)."""
     return _result(driver.run_arrays(t, gyro, accel, heading, heading_valid, bias, aid))
 
 
-def run_ekf(gyro: Any, accel: Any, heading: Any, heading_valid: Any, dt_or_t: Any,
-            params: Mapping[str, Any] | None = None, **kwargs: Any) -> CoreResult:
+def run_ekf(
+    gyro: Any,
+    accel: Any,
+    heading: Any,
+    heading_valid: Any,
+    dt_or_t: Any,
+    params: Mapping[str, Any] | None = None,
+    **kwargs: Any,
+) -> CoreResult:
     """:func:`run` with the ``ekf`` estimator."""
     return run("ekf", gyro, accel, heading, heading_valid, dt_or_t, params, **kwargs)
 
 
-def run_bplpo(gyro: Any, accel: Any, heading: Any, heading_valid: Any, dt_or_t: Any,
-              params: Mapping[str, Any] | None = None, **kwargs: Any) -> CoreResult:
+def run_bplpo(
+    gyro: Any,
+    accel: Any,
+    heading: Any,
+    heading_valid: Any,
+    dt_or_t: Any,
+    params: Mapping[str, Any] | None = None,
+    **kwargs: Any,
+) -> CoreResult:
     """:func:`run` with the ``bplpo`` estimator (``mode`` "recursive" or "sliding" in params)."""
     return run("bplpo", gyro, accel, heading, heading_valid, dt_or_t, params, **kwargs)
 
 
-__all__ = ["CoreResult", "ESTIMATORS", "core_driver", "core_filter", "estimator_class", "full_params",
-           "python_run", "run", "run_arrays", "run_bplpo", "run_ekf"]
+__all__ = [
+    "CoreResult",
+    "ESTIMATORS",
+    "core_driver",
+    "core_filter",
+    "estimator_class",
+    "full_params",
+    "python_run",
+    "run",
+    "run_arrays",
+    "run_bplpo",
+    "run_ekf",
+]

@@ -58,8 +58,10 @@ class Mekf(QuaternionEstimator):
     """Multiplicative EKF for attitude and gyro bias, with rest, dynamic-acceleration and magnetic-disturbance handling."""
 
     name = "mekf"
-    summary = ("quaternion multiplicative EKF: attitude and gyro bias, any motion, graded magnetic-disturbance "
-               "handling, optional GPS aiding for vehicles")
+    summary = (
+        "quaternion multiplicative EKF: attitude and gyro bias, any motion, graded magnetic-disturbance "
+        "handling, optional GPS aiding for vehicles"
+    )
     params = COMMON_PARAMS
 
     def __init__(self, params: Mapping[str, Any], ctx: NodeContext) -> None:
@@ -71,14 +73,15 @@ class Mekf(QuaternionEstimator):
         # G Qw G^T = Qw (G = diag(-I, I)); first order in dt is ample at gyro rates
         self.P = Phi @ self.P @ Phi.T + self.Qc * dt
 
-    def correct(self, channel: str, H: np.ndarray, nu: np.ndarray, r: float, dt_meas: float,
-                keep: str | None) -> np.ndarray:
-        R = r / dt_meas                                    # discrete variance of one sample
+    def correct(
+        self, channel: str, H: np.ndarray, nu: np.ndarray, r: float, dt_meas: float, keep: str | None
+    ) -> np.ndarray:
+        R = r / dt_meas  # discrete variance of one sample
         P = self.P
-        PHt = P @ H.T                                      # (6, m)
+        PHt = P @ H.T  # (6, m)
         S = H @ PHt
         m = S.shape[0]
-        S.flat[::m + 1] += R
+        S.flat[:: m + 1] += R
         K = PHt @ inv_small(S)
         if keep is not None:
             K[:3] = project_correction(K[:3], self.st.q, keep)

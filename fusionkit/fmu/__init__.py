@@ -16,4 +16,5 @@ __all__ = ["export_fmu"]
 def export_fmu(*args, **kwargs):
     """See :func:`fusionkit.fmu.export.export_fmu` (imported lazily: fmpy is needed only to validate)."""
     from .export import export_fmu as _export_fmu
+
     return _export_fmu(*args, **kwargs)

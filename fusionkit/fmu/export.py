@@ -31,13 +31,23 @@ from .variables import QUATERNION_ESTIMATORS, full_calibration, quaternion_varia
 
 # an FMU's sources, by their path under native.c_sources() (the checkout's top level, or the installed
 # package data); the FMU holds them flat in sources/, so an importer's build needs no include paths
-C_SOURCES = ("core/src/observer.c", "core/include/observer.h", "core/src/quaternion.c", "core/include/quaternion.h",
-             "fmu/src/model.c", "fmu/src/model.h",
-             "fmu/src/fmi2_wrapper.c", "fmu/src/fmi3_wrapper.c",
-             "fmu/third_party/fmi2/fmi2Functions.h", "fmu/third_party/fmi2/fmi2FunctionTypes.h",
-             "fmu/third_party/fmi2/fmi2TypesPlatform.h", "fmu/third_party/fmi3/fmi3Functions.h",
-             "fmu/third_party/fmi3/fmi3FunctionTypes.h", "fmu/third_party/fmi3/fmi3PlatformTypes.h",
-             "fmu/third_party/LICENSE.txt")
+C_SOURCES = (
+    "core/src/observer.c",
+    "core/include/observer.h",
+    "core/src/quaternion.c",
+    "core/include/quaternion.h",
+    "fmu/src/model.c",
+    "fmu/src/model.h",
+    "fmu/src/fmi2_wrapper.c",
+    "fmu/src/fmi3_wrapper.c",
+    "fmu/third_party/fmi2/fmi2Functions.h",
+    "fmu/third_party/fmi2/fmi2FunctionTypes.h",
+    "fmu/third_party/fmi2/fmi2TypesPlatform.h",
+    "fmu/third_party/fmi3/fmi3Functions.h",
+    "fmu/third_party/fmi3/fmi3FunctionTypes.h",
+    "fmu/third_party/fmi3/fmi3PlatformTypes.h",
+    "fmu/third_party/LICENSE.txt",
+)
 # hidden visibility: only the FMI functions (FMI2_Export / FMI3_Export) leave the library, so two
 # fusionkit FMUs in one process never share a symbol
 CFLAGS = ("-std=c99", "-O2", "-fPIC", "-shared", "-fvisibility=hidden")
@@ -114,9 +124,17 @@ def compile_library(sources: Path, out: Path, compiler: str | None = None) -> No
         raise ExportError(f"compiling the FMU failed:\n{' '.join(cmd)}\n{res.stderr}")
 
 
-def export_fmu(estimator: str, params: Mapping[str, Any], calibration: Mapping[str, Any] | None,
-               fmi_version: int, output: Path | str, *, validate: bool = True, step_size: float = 0.02,
-               stop_time: float | None = None) -> Path:
+def export_fmu(
+    estimator: str,
+    params: Mapping[str, Any],
+    calibration: Mapping[str, Any] | None,
+    fmi_version: int,
+    output: Path | str,
+    *,
+    validate: bool = True,
+    step_size: float = 0.02,
+    stop_time: float | None = None,
+) -> Path:
     """Build the FMU of ``estimator`` ("ekf", "bplpo", or of the quaternion family "mekf", "bplpo_quaternion")
     and return its path.
 
@@ -151,8 +169,9 @@ def export_fmu(estimator: str, params: Mapping[str, Any], calibration: Mapping[s
         raise ExportError(f"stop_time must be a finite time > 0 s, got {stop_time!r}")
     if not (math.isfinite(step_size) and step_size > 0.0):
         raise ExportError(f"step_size must be a finite time > 0 s, got {step_size!r}")
-    xml = (md.render_fmi2 if fmi_version == 2 else md.render_fmi3)(vs, identifier, token, desc, step_size,
-                                                                    stop_time=stop_time)
+    xml = (md.render_fmi2 if fmi_version == 2 else md.render_fmi3)(
+        vs, identifier, token, desc, step_size, stop_time=stop_time
+    )
     header = md.render_c_header(vs, identifier, token, fmi_version, quaternion)
     folder = platform_folder(fmi_version)
 

@@ -52,9 +52,11 @@ def _fitted(name: str, graph: Graph, fitted: dict[str, dict], what: str, givable
         return node.state_metadata()
     if givable and spec.params.get("mode") == "given":
         return {}
-    raise FusionkitError(f"node {name!r} ({spec.plugin.name}) fits its {what} during a run; export with "
-                         "--log RUN.mcap (a log of a run of this graph), or give the calibrator a 'load' file"
-                         + (" or mode: given" if givable else ""))
+    raise FusionkitError(
+        f"node {name!r} ({spec.plugin.name}) fits its {what} during a run; export with "
+        "--log RUN.mcap (a log of a run of this graph), or give the calibrator a 'load' file"
+        + (" or mode: given" if givable else "")
+    )
 
 
 def _context(name: str):
@@ -94,9 +96,11 @@ def calibration_of(graph: Graph, node: str, log: str | Path | None = None) -> di
             cal["swing"] = list(coeff.values()) if coeff else list(spec.params["coefficients"])
         elif plugin == "tilt_heading":
             if spec.params.get("tilt_from", "accel") != "accel" or spec.params.get("declination", 0.0):
-                raise FusionkitError(f"node {name!r}: the FMU levels with the accelerometer and has no declination "
-                                     "term (the swing table's constant absorbs it); set tilt_from: accel, "
-                                     "declination: 0")
+                raise FusionkitError(
+                    f"node {name!r}: the FMU levels with the accelerometer and has no declination "
+                    "term (the swing table's constant absorbs it); set tilt_from: accel, "
+                    "declination: 0"
+                )
         elif plugin == "mag_ellipsoid":
             values = _fitted(name, graph, fitted, "hard and soft iron")
             if values and not values.get("calibrated"):
@@ -104,16 +108,25 @@ def calibration_of(graph: Graph, node: str, log: str | Path | None = None) -> di
             cal["hard_iron"] = list(values.get("hard_iron_uT", spec.params["hard_iron"]))
             cal["soft_iron"] = list(np.ravel(values.get("soft_iron", spec.params["soft_iron"])))
         else:
-            raise FusionkitError(f"node {name!r}: the FMU has no counterpart of calibrator {plugin!r} on the "
-                                 "magnetometer heading path (it supports mag_ellipsoid, tilt_heading, heading_swing)")
+            raise FusionkitError(
+                f"node {name!r}: the FMU has no counterpart of calibrator {plugin!r} on the "
+                "magnetometer heading path (it supports mag_ellipsoid, tilt_heading, heading_swing)"
+            )
     for name in _chain(graph, node, "gps_heading"):
         if graph.nodes[name].plugin.name == "gps_course":
             cal["min_gps_speed"] = float(graph.nodes[name].params["min_speed"])
     return cal
 
 
-def export_from_graph(graph: Graph, node: str, fmi_version: int, output: Path, log: str | Path | None = None,
-                      stop_time: float | None = None, step_size: float = 0.02) -> Path:
+def export_from_graph(
+    graph: Graph,
+    node: str,
+    fmi_version: int,
+    output: Path,
+    log: str | Path | None = None,
+    stop_time: float | None = None,
+    step_size: float = 0.02,
+) -> Path:
     """Export the estimator node ``node`` of ``graph`` as an FMU (see :func:`fusionkit.fmu.export.export_fmu`).
 
     The default experiment stops at ``stop_time`` if given, else, with a log, after the run's duration (the
@@ -135,8 +148,11 @@ def export_from_graph(graph: Graph, node: str, fmi_version: int, output: Path, l
         # the FMU has no alignment window: it starts where the Python estimator's alignment ended
         start = [float(x) for x in att.values[0, :3]] if att is not None else None
         if start is None:
-            warnings.warn(f"node {node!r} aligns at rest; the FMU starts from initial_attitude "
-                          f"{params['initial_attitude']} (pass --log to start from the run's alignment)", stacklevel=2)
+            warnings.warn(
+                f"node {node!r} aligns at rest; the FMU starts from initial_attitude "
+                f"{params['initial_attitude']} (pass --log to start from the run's alignment)",
+                stacklevel=2,
+            )
         else:
             params["initial_attitude"] = start
         params["initial"] = "given"
@@ -144,8 +160,15 @@ def export_from_graph(graph: Graph, node: str, fmi_version: int, output: Path, l
         stop_time = float(att.t[-1] - att.t[0]) + step_size
     if stop_time is None:
         _warn_no_stop_time()
-    return export_fmu(spec.plugin.name, params, calibration_of(graph, node, log), fmi_version, output,
-                      stop_time=stop_time, step_size=step_size)
+    return export_fmu(
+        spec.plugin.name,
+        params,
+        calibration_of(graph, node, log),
+        fmi_version,
+        output,
+        stop_time=stop_time,
+        step_size=step_size,
+    )
 
 
 def _export_quaternion(graph: Graph, node: str, fmi_version: int, output: Path, log, stop_time, step_size) -> Path:
@@ -169,8 +192,10 @@ def _export_quaternion(graph: Graph, node: str, fmi_version: int, output: Path, 
     cal: dict[str, Any] = {"use_magnetometer": "mag" in spec.inputs, "use_mag_heading": "mag_heading" in spec.inputs}
     for name in _chain(graph, node, "gyro"):
         if graph.nodes[name].plugin.name != "gyro_bias":
-            raise FusionkitError(f"node {name!r}: the FMU has no counterpart of calibrator "
-                                 f"{graph.nodes[name].plugin.name!r} on the gyro path (it supports gyro_bias)")
+            raise FusionkitError(
+                f"node {name!r}: the FMU has no counterpart of calibrator "
+                f"{graph.nodes[name].plugin.name!r} on the gyro path (it supports gyro_bias)"
+            )
         bias = _fitted(name, graph, fitted, "gyro bias", givable=False).get("bias_rad_s")
         if bias is None:
             raise FusionkitError(f"node {name!r}: the run {log} estimated no gyro bias")
@@ -178,8 +203,10 @@ def _export_quaternion(graph: Graph, node: str, fmi_version: int, output: Path, 
     for name in _chain(graph, node, "mag"):
         sub = graph.nodes[name]
         if sub.plugin.name != "mag_ellipsoid":
-            raise FusionkitError(f"node {name!r}: the FMU has no counterpart of calibrator {sub.plugin.name!r} on "
-                                 "the magnetometer path (it supports mag_ellipsoid)")
+            raise FusionkitError(
+                f"node {name!r}: the FMU has no counterpart of calibrator {sub.plugin.name!r} on "
+                "the magnetometer path (it supports mag_ellipsoid)"
+            )
         values = _fitted(name, graph, fitted, "hard and soft iron")
         if values and not values.get("calibrated"):
             raise FusionkitError(f"node {name!r}: the run {log} ended before its hard and soft iron were fitted")
@@ -207,5 +234,8 @@ def _attitude(log: str | Path, node: str):
 
 
 def _warn_no_stop_time() -> None:
-    warnings.warn("the FMU's default experiment has no stop time (importers such as fmpy stop at 1 s); "
-                  "pass --stop-time S or --log RUN.mcap", stacklevel=3)
+    warnings.warn(
+        "the FMU's default experiment has no stop time (importers such as fmpy stop at 1 s); "
+        "pass --stop-time S or --log RUN.mcap",
+        stacklevel=3,
+    )

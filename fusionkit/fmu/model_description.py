@@ -16,9 +16,11 @@ from xml.sax.saxutils import quoteattr
 
 from .variables import UNITS, Variable
 
-LOG_CATEGORIES = (("logStatusError", "errors: a call refused or failed, with the reason"),
-                  ("logStatusWarning", "warnings"),
-                  ("logCalls", "every FMI call (verbose)"))
+LOG_CATEGORIES = (
+    ("logStatusError", "errors: a call refused or failed, with the reason"),
+    ("logStatusWarning", "warnings"),
+    ("logCalls", "every FMI call (verbose)"),
+)
 
 SOURCE_FILES = ("observer.c", "quaternion.c", "model.c", "fmi2_wrapper.c", "fmi3_wrapper.c")
 """The C sources of an FMU (the wrapper of the other FMI version compiles to nothing)."""
@@ -54,7 +56,7 @@ def _units_xml(vs: Sequence[Variable], indent: str = "  ") -> str:
         attrs = " ".join(f'{k}="{int(e)}"' for k, e in exps.items())
         if factor is not None:
             attrs += f' factor="{_num(factor)}"'
-        lines.append(f'{indent}  <Unit name={quoteattr(name)}><BaseUnit {attrs}/></Unit>')
+        lines.append(f"{indent}  <Unit name={quoteattr(name)}><BaseUnit {attrs}/></Unit>")
     lines.append(f"{indent}</UnitDefinitions>")
     return "\n".join(lines) + "\n"
 
@@ -72,17 +74,26 @@ def _default_experiment(step_size: float, stop_time: float | None) -> str:
     return f'  <DefaultExperiment startTime="0.0"{stop} stepSize="{_num(step_size)}"/>\n'
 
 
-def render_fmi2(vs: Sequence[Variable], model_identifier: str, token: str, description: str,
-                step_size: float = 0.02, generation_time: str | None = None, stop_time: float | None = None) -> str:
+def render_fmi2(
+    vs: Sequence[Variable],
+    model_identifier: str,
+    token: str,
+    description: str,
+    step_size: float = 0.02,
+    generation_time: str | None = None,
+    stop_time: float | None = None,
+) -> str:
     """modelDescription.xml for FMI 2.0 co-simulation."""
     stamp = generation_time or _generation_stamp()
-    out = ['<?xml version="1.0" encoding="UTF-8"?>',
-           f'<fmiModelDescription fmiVersion="2.0" modelName={quoteattr(model_identifier)} guid={quoteattr(token)} '
-           f'description={quoteattr(description)} generationTool="fusionkit" generationDateAndTime="{stamp}" '
-           f'variableNamingConvention="structured" numberOfEventIndicators="0">',
-           f'  <CoSimulation modelIdentifier={quoteattr(model_identifier)} canHandleVariableCommunicationStepSize="true" '
-           'canGetAndSetFMUstate="true" canSerializeFMUstate="true" canNotUseMemoryManagementFunctions="false">',
-           "    <SourceFiles>"]
+    out = [
+        '<?xml version="1.0" encoding="UTF-8"?>',
+        f'<fmiModelDescription fmiVersion="2.0" modelName={quoteattr(model_identifier)} guid={quoteattr(token)} '
+        f'description={quoteattr(description)} generationTool="fusionkit" generationDateAndTime="{stamp}" '
+        f'variableNamingConvention="structured" numberOfEventIndicators="0">',
+        f'  <CoSimulation modelIdentifier={quoteattr(model_identifier)} canHandleVariableCommunicationStepSize="true" '
+        'canGetAndSetFMUstate="true" canSerializeFMUstate="true" canNotUseMemoryManagementFunctions="false">',
+        "    <SourceFiles>",
+    ]
     out += [f'      <File name="{f}"/>' for f in SOURCE_FILES]
     out += ["    </SourceFiles>", "  </CoSimulation>"]
     text = "\n".join(out) + "\n" + _units_xml(vs) + _log_xml(2)
@@ -91,9 +102,11 @@ def render_fmi2(vs: Sequence[Variable], model_identifier: str, token: str, descr
     for i, v in enumerate(vs, start=1):
         index[v.vr] = i
         unit = f" unit={quoteattr(v.unit)}" if v.unit and v.type == "Real" else ""
-        text += (f"    <!-- index {i} -->\n    <ScalarVariable name={quoteattr(v.name)} valueReference=\"{v.vr}\" "
-                 f"causality=\"{v.causality}\" variability=\"{v.variability}\" description={quoteattr(v.description)}>"
-                 f"<{v.type}{unit}{_start_attr(v, 2)}/></ScalarVariable>\n")
+        text += (
+            f'    <!-- index {i} -->\n    <ScalarVariable name={quoteattr(v.name)} valueReference="{v.vr}" '
+            f'causality="{v.causality}" variability="{v.variability}" description={quoteattr(v.description)}>'
+            f"<{v.type}{unit}{_start_attr(v, 2)}/></ScalarVariable>\n"
+        )
     text += "  </ModelVariables>\n  <ModelStructure>\n    <Outputs>\n"
     outputs = [v for v in vs if v.causality == "output"]
     text += "".join(f'      <Unknown index="{index[v.vr]}"/>\n' for v in outputs)
@@ -106,24 +119,35 @@ def render_fmi2(vs: Sequence[Variable], model_identifier: str, token: str, descr
 _FMI3_TYPE = {"Real": "Float64", "Integer": "Int32", "Boolean": "Boolean"}
 
 
-def render_fmi3(vs: Sequence[Variable], model_identifier: str, token: str, description: str,
-                step_size: float = 0.02, generation_time: str | None = None, stop_time: float | None = None) -> str:
+def render_fmi3(
+    vs: Sequence[Variable],
+    model_identifier: str,
+    token: str,
+    description: str,
+    step_size: float = 0.02,
+    generation_time: str | None = None,
+    stop_time: float | None = None,
+) -> str:
     """modelDescription.xml for FMI 3.0 co-simulation."""
     stamp = generation_time or _generation_stamp()
-    text = ('<?xml version="1.0" encoding="UTF-8"?>\n'
-            f'<fmiModelDescription fmiVersion="3.0" modelName={quoteattr(model_identifier)} '
-            f'instantiationToken={quoteattr(token)} description={quoteattr(description)} generationTool="fusionkit" '
-            f'generationDateAndTime="{stamp}" variableNamingConvention="structured">\n'
-            f'  <CoSimulation modelIdentifier={quoteattr(model_identifier)} canHandleVariableCommunicationStepSize="true" '
-            'canGetAndSetFMUState="true" canSerializeFMUState="true" hasEventMode="false" '
-            'providesIntermediateUpdate="false" canReturnEarlyAfterIntermediateUpdate="false"/>\n')
+    text = (
+        '<?xml version="1.0" encoding="UTF-8"?>\n'
+        f'<fmiModelDescription fmiVersion="3.0" modelName={quoteattr(model_identifier)} '
+        f'instantiationToken={quoteattr(token)} description={quoteattr(description)} generationTool="fusionkit" '
+        f'generationDateAndTime="{stamp}" variableNamingConvention="structured">\n'
+        f'  <CoSimulation modelIdentifier={quoteattr(model_identifier)} canHandleVariableCommunicationStepSize="true" '
+        'canGetAndSetFMUState="true" canSerializeFMUState="true" hasEventMode="false" '
+        'providesIntermediateUpdate="false" canReturnEarlyAfterIntermediateUpdate="false"/>\n'
+    )
     text += _units_xml(vs) + _log_xml(3)
     text += _default_experiment(step_size, stop_time) + "  <ModelVariables>\n"
     for v in vs:
         unit = f" unit={quoteattr(v.unit)}" if v.unit and v.type == "Real" else ""
-        text += (f"    <{_FMI3_TYPE[v.type]} name={quoteattr(v.name)} valueReference=\"{v.vr}\" "
-                 f"causality=\"{v.causality}\" variability=\"{v.variability}\" description={quoteattr(v.description)}"
-                 f"{unit}{_start_attr(v, 3)}/>\n")
+        text += (
+            f'    <{_FMI3_TYPE[v.type]} name={quoteattr(v.name)} valueReference="{v.vr}" '
+            f'causality="{v.causality}" variability="{v.variability}" description={quoteattr(v.description)}'
+            f"{unit}{_start_attr(v, 3)}/>\n"
+        )
     text += "  </ModelVariables>\n  <ModelStructure>\n"
     outputs = [v for v in vs if v.causality == "output"]
     text += "".join(f'    <Output valueReference="{v.vr}"/>\n' for v in outputs)
@@ -137,10 +161,12 @@ def render_build_description(model_identifier: str) -> str:
 
     The FMI version switch (FK_FMI_VERSION) is in the rendered fk_variables.h, so no definitions are needed."""
     files = "".join(f'      <SourceFile name="{f}"/>\n' for f in SOURCE_FILES)
-    return ('<?xml version="1.0" encoding="UTF-8"?>\n<fmiBuildDescription fmiVersion="3.0">\n'
-            f'  <BuildConfiguration modelIdentifier={quoteattr(model_identifier)}>\n'
-            f'    <SourceFileSet language="C99">\n'
-            f'{files}    </SourceFileSet>\n  </BuildConfiguration>\n</fmiBuildDescription>\n')
+    return (
+        '<?xml version="1.0" encoding="UTF-8"?>\n<fmiBuildDescription fmiVersion="3.0">\n'
+        f"  <BuildConfiguration modelIdentifier={quoteattr(model_identifier)}>\n"
+        f'    <SourceFileSet language="C99">\n'
+        f"{files}    </SourceFileSet>\n  </BuildConfiguration>\n</fmiBuildDescription>\n"
+    )
 
 
 def c_identifier(name: str) -> str:
@@ -161,8 +187,9 @@ def _table(vs: Iterable[Variable], macro: str) -> str:
     return f"#define {macro}(X) \\\n" + " \\\n".join(rows) + "\n" if rows else f"#define {macro}(X)\n"
 
 
-def render_c_header(vs: Sequence[Variable], model_identifier: str, token: str, fmi_version: int,
-                    quaternion: bool = False) -> str:
+def render_c_header(
+    vs: Sequence[Variable], model_identifier: str, token: str, fmi_version: int, quaternion: bool = False
+) -> str:
     """fk_variables.h: identifiers, the value-reference enum and the access tables."""
     enum = ",\n".join(f"    FK_VR_{c_identifier(v.name)} = {v.vr}" for v in vs)
     return (
@@ -183,5 +210,12 @@ def render_c_header(vs: Sequence[Variable], model_identifier: str, token: str, f
     )
 
 
-__all__ = ["LOG_CATEGORIES", "SOURCE_FILES", "c_identifier", "render_build_description", "render_c_header",
-           "render_fmi2", "render_fmi3"]
+__all__ = [
+    "LOG_CATEGORIES",
+    "SOURCE_FILES",
+    "c_identifier",
+    "render_build_description",
+    "render_c_header",
+    "render_fmi2",
+    "render_fmi3",
+]

@@ -7,10 +7,40 @@
 - :mod:`.export`: one channel to CSV or Parquet (``fusionkit log export``).
 """
 
-from .reader import (ChannelInfo, CorruptLogError, Damage, LogContents, LogReadError, NotAnMcapError, channel_rows,
-                     log_info, read_log, read_metadata, read_streams, run_status)
-from .writer import (META_LOG, META_RUN, META_SUMMARY, LogWriteError, StageLogger, partial_path, topic_of)
+from .reader import (
+    ChannelInfo,
+    CorruptLogError,
+    Damage,
+    LogContents,
+    LogReadError,
+    NotAnMcapError,
+    channel_rows,
+    log_info,
+    read_log,
+    read_metadata,
+    read_streams,
+    run_status,
+)
+from .writer import META_LOG, META_RUN, META_SUMMARY, LogWriteError, StageLogger, partial_path, topic_of
 
-__all__ = ["ChannelInfo", "CorruptLogError", "Damage", "LogContents", "LogReadError", "LogWriteError", "META_LOG",
-           "META_RUN", "META_SUMMARY", "NotAnMcapError", "StageLogger", "channel_rows", "log_info", "partial_path",
-           "read_log", "read_metadata", "read_streams", "run_status", "topic_of"]
+__all__ = [
+    "ChannelInfo",
+    "CorruptLogError",
+    "Damage",
+    "LogContents",
+    "LogReadError",
+    "LogWriteError",
+    "META_LOG",
+    "META_RUN",
+    "META_SUMMARY",
+    "NotAnMcapError",
+    "StageLogger",
+    "channel_rows",
+    "log_info",
+    "partial_path",
+    "read_log",
+    "read_metadata",
+    "read_streams",
+    "run_status",
+    "topic_of",
+]

@@ -83,20 +83,20 @@ def fill_numpy(buf: np.ndarray, index: np.ndarray, blocks: list[Block]) -> None:
     """The reference: each field as a column of the block's ``(n, itemsize)`` byte matrix."""
     for b in blocks:
         if b.raw:
-            buf[b.out_at:b.out_at + b.itemsize] = b.tmpl
+            buf[b.out_at : b.out_at + b.itemsize] = b.tmpl
             continue
         n = b.n
         if b.make_stamps:
             if b.rows is not None:
                 raise ValueError("a block that makes its stamps takes every row")
             b.stamps[:n] = log_times(b.vals[:n, 0], b.origin_ns, b.split)
-        rec = buf[b.out_at:b.out_at + b.nbytes].reshape(n, b.itemsize)
+        rec = buf[b.out_at : b.out_at + b.nbytes].reshape(n, b.itemsize)
         rec[:] = b.tmpl
         r = b.rows if b.rows is not None else slice(0, n)
         st = b.stamps[r].astype("<u8")
 
         def put(at, arr, width, rec=rec, n=n):
-            rec[:, at:at + width] = np.ascontiguousarray(arr).view(np.uint8).reshape(n, width)
+            rec[:, at : at + width] = np.ascontiguousarray(arr).view(np.uint8).reshape(n, width)
 
         put(SEQUENCE_AT, ((b.seq0 + np.arange(n, dtype=np.int64)) & 0xFFFFFFFF).astype("<u4"), 4)
         put(LOG_TIME_AT, st, 8)
@@ -109,7 +109,7 @@ def fill_numpy(buf: np.ndarray, index: np.ndarray, blocks: list[Block]) -> None:
             entries = np.empty((n, 2), "<u8")
             entries[:, 0] = st
             entries[:, 1] = b.out_at + b.itemsize * np.arange(n, dtype=np.uint64)
-            index[b.index_at:b.index_at + 16 * n] = entries.view(np.uint8).reshape(-1)
+            index[b.index_at : b.index_at + 16 * n] = entries.view(np.uint8).reshape(-1)
 
 
 def c_available() -> bool:
@@ -171,4 +171,3 @@ def checked(b: Block) -> Block:
             raise ValueError("a block reads past its values")
     b.tmpl = np.ascontiguousarray(b.tmpl, np.uint8)
     return b
-

@@ -35,8 +35,14 @@ CDR_LE_HEADER = b"\x00\x01\x00\x00"
 CDR_LE_HEADER_U4 = int.from_bytes(CDR_LE_HEADER, "little")
 
 # the fixed part of an MCAP Message record: opcode, record length, channel id, sequence, log and publish time
-MESSAGE_RECORD_HEAD = [("op", "<u1"), ("length", "<u8"), ("channel", "<u2"), ("sequence", "<u4"),
-                       ("log_time", "<u8"), ("publish_time", "<u8")]
+MESSAGE_RECORD_HEAD = [
+    ("op", "<u1"),
+    ("length", "<u8"),
+    ("channel", "<u2"),
+    ("sequence", "<u4"),
+    ("log_time", "<u8"),
+    ("publish_time", "<u8"),
+]
 MESSAGE_RECORD_HEAD_SIZE = 31
 STAMP = [("cdr_header", "<u4"), ("sec", "<i4"), ("nanosec", "<u4")]
 
@@ -94,8 +100,12 @@ def ros2msg_schema(rtype: RecordType) -> bytes:
 
 def record_type_metadata(rtype: RecordType) -> dict[str, str]:
     """The channel metadata that carries the fusionkit record type itself (names as the nodes use them)."""
-    return {"record_type": rtype.name, "fields": json.dumps([[f.name, f.unit, f.doc] for f in rtype.fields]),
-            "frame": rtype.frame, "doc": rtype.doc}
+    return {
+        "record_type": rtype.name,
+        "fields": json.dumps([[f.name, f.unit, f.doc] for f in rtype.fields]),
+        "frame": rtype.frame,
+        "doc": rtype.doc,
+    }
 
 
 def record_type_from_metadata(meta: dict[str, str]) -> RecordType | None:

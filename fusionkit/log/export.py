@@ -51,11 +51,21 @@ def write_parquet(stream: Stream, out: Path) -> None:
     except ImportError:
         raise ExportError("Parquet export needs pyarrow: pip install 'fusionkit[parquet]'") from None
     ch = stream.chunk
-    fields = [pa.field("t", pa.float64(), metadata={"unit": "s", "doc": "time in the stream's own time base"}),
-              pa.field("log_time_ns", pa.int64(), metadata={"unit": "ns", "doc": "UTC, ns since 1970"})]
+    fields = [
+        pa.field("t", pa.float64(), metadata={"unit": "s", "doc": "time in the stream's own time base"}),
+        pa.field("log_time_ns", pa.int64(), metadata={"unit": "ns", "doc": "UTC, ns since 1970"}),
+    ]
     fields += [pa.field(f.name, pa.float64(), metadata={"unit": f.unit, "doc": f.doc}) for f in ch.rtype.fields]
-    schema = pa.schema(fields, metadata={"topic": stream.topic, "record_type": ch.rtype.name, "doc": ch.rtype.doc,
-                                         "frame": ch.rtype.frame, "time_origin_utc": str(stream.origin.get("utc", ""))})
+    schema = pa.schema(
+        fields,
+        metadata={
+            "topic": stream.topic,
+            "record_type": ch.rtype.name,
+            "doc": ch.rtype.doc,
+            "frame": ch.rtype.frame,
+            "time_origin_utc": str(stream.origin.get("utc", "")),
+        },
+    )
     arrays = [pa.array(ch.t), pa.array(stream.log_time_ns.astype(np.int64))]
     arrays += [pa.array(ch.values[:, i]) for i in range(ch.values.shape[1])]
     pq.write_table(pa.Table.from_arrays(arrays, schema=schema), out)
@@ -75,9 +85,11 @@ def format_for(output: Path, fmt: str | None) -> str:
     for name, (suffix, _) in EXPORTERS.items():
         if output.suffix.lower() == suffix:
             return name
-    raise ExportError(f"{output}: cannot tell the format from the suffix {output.suffix!r}; give --format "
-                      f"({', '.join(EXPORTERS)}) or a file ending in "
-                      f"{', '.join(s for s, _ in EXPORTERS.values())}")
+    raise ExportError(
+        f"{output}: cannot tell the format from the suffix {output.suffix!r}; give --format "
+        f"({', '.join(EXPORTERS)}) or a file ending in "
+        f"{', '.join(s for s, _ in EXPORTERS.values())}"
+    )
 
 
 def stream_of(contents: LogContents, topic: str, path: str | Path) -> Stream:
@@ -91,8 +103,7 @@ def stream_of(contents: LogContents, topic: str, path: str | Path) -> Stream:
     return Stream(topic, contents.streams[topic], contents.log_times[topic], origin if isinstance(origin, dict) else {})
 
 
-def export(log: str | Path, topic: str, output: str | Path, fmt: str | None = None,
-           on_corrupt: str = "raise") -> Path:
+def export(log: str | Path, topic: str, output: str | Path, fmt: str | None = None, on_corrupt: str = "raise") -> Path:
     """Write the stream ``topic`` of ``log`` to ``output`` in format ``fmt`` (default: from its suffix)."""
     out = Path(output)
     name = format_for(out, fmt)

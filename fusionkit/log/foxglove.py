@@ -20,8 +20,10 @@ from .encoding import MESSAGE_RECORD_HEAD, STAMP
 SCHEMA_NAME = "foxglove_msgs/msg/FrameTransform"
 NAV_FRAME = "ned"
 BODY_FRAME_SUFFIX = "body_frd"
-FRAME_CONVENTION = ("navigation frame 'ned' (x north, y east, z down); body frames '<node>/body_frd' "
-                    "(x forward, y right, z down); quaternions rotate body vectors into NED")
+FRAME_CONVENTION = (
+    "navigation frame 'ned' (x north, y east, z down); body frames '<node>/body_frd' "
+    "(x forward, y right, z down); quaternions rotate body vectors into NED"
+)
 
 _SEP = "=" * 80
 SCHEMA = f"""\
@@ -71,8 +73,11 @@ def _frames_block(parent: str, child: str) -> bytes:
 
 def transform_dtype(parent: str, child: str, with_record_head: bool) -> tuple[np.dtype, np.ndarray]:
     block = np.frombuffer(_frames_block(parent, child), np.uint8)
-    fields = (MESSAGE_RECORD_HEAD if with_record_head else []) + STAMP + [
-        ("frames", "u1", (block.size,)), ("translation", "<f8", (3,)), ("rotation", "<f8", (4,))]
+    fields = (
+        (MESSAGE_RECORD_HEAD if with_record_head else [])
+        + STAMP
+        + [("frames", "u1", (block.size,)), ("translation", "<f8", (3,)), ("rotation", "<f8", (4,))]
+    )
     return np.dtype(fields), block
 
 

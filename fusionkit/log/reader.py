@@ -100,7 +100,7 @@ class LogContents:
 
     @property
     def status(self) -> str:
-        """"ok", "failed", "interrupted" from the run's summary, or "unfinished" when the log has none."""
+        """ "ok", "failed", "interrupted" from the run's summary, or "unfinished" when the log has none."""
         summary = self.metadata.get(META_SUMMARY)
         return str(summary.get("status", "ok")) if summary else "unfinished"
 
@@ -115,24 +115,24 @@ class _Cursor:
         self.b, self.p = b, p
 
     def u16(self) -> int:
-        v = int.from_bytes(self.b[self.p:self.p + 2], "little")
+        v = int.from_bytes(self.b[self.p : self.p + 2], "little")
         self.p += 2
         return v
 
     def u32(self) -> int:
-        v = int.from_bytes(self.b[self.p:self.p + 4], "little")
+        v = int.from_bytes(self.b[self.p : self.p + 4], "little")
         self.p += 4
         return v
 
     def u64(self) -> int:
-        v = int.from_bytes(self.b[self.p:self.p + 8], "little")
+        v = int.from_bytes(self.b[self.p : self.p + 8], "little")
         self.p += 8
         return v
 
     def raw(self, n: int) -> bytes:
         if self.p + n > len(self.b):
             raise ValueError("a field runs past the end of its record")
-        v = bytes(self.b[self.p:self.p + n])
+        v = bytes(self.b[self.p : self.p + n])
         self.p += n
         return v
 
@@ -199,11 +199,11 @@ def _run_length(u: np.ndarray, p: int, size: int, end: int) -> int:
     limit = (end - p) // size
     if limit <= 1:
         return 1
-    head = u[p:p + 11]
+    head = u[p : p + 11]
     k, step = 1, 16
     while k < limit:
         m = min(limit, k + step)
-        rows = u[p + k * size:p + m * size].reshape(m - k, size)[:, :11]
+        rows = u[p + k * size : p + m * size].reshape(m - k, size)[:, :11]
         bad = np.flatnonzero((rows != head).any(axis=1))
         if bad.size:
             return k + int(bad[0])
@@ -225,16 +225,16 @@ def _walk_records(u: np.ndarray, start: int, end: int, sink: _Channels, on_other
         if op == 0x05:
             size = 9 + length
             k = _run_length(u, p, size, end)
-            cid = int.from_bytes(buf[p + 9:p + 11], "little")
-            sink.messages(cid, u[p:p + k * size].reshape(k, size), size)
+            cid = int.from_bytes(buf[p + 9 : p + 11], "little")
+            sink.messages(cid, u[p : p + k * size].reshape(k, size), size)
             p += k * size
             continue
         if op == 0x03:
-            sink.schema(buf[p + 9:body_end])
+            sink.schema(buf[p + 9 : body_end])
         elif op == 0x04:
-            sink.channel(buf[p + 9:body_end])
+            sink.channel(buf[p + 9 : body_end])
         else:
-            on_other(op, p, buf[p + 9:body_end])
+            on_other(op, p, buf[p + 9 : body_end])
         p = body_end
 
 
@@ -279,8 +279,9 @@ def _open(path: str | Path):
         raise LogReadError(f"{p}: no such file; give the path of a run log (.mcap)")
     if p.is_dir():
         hint = sorted(p.glob("*.mcap"))[:3]
-        raise LogReadError(f"{p} is a folder, not a log" + (f"; logs in it: {', '.join(h.name for h in hint)}"
-                                                             if hint else ""))
+        raise LogReadError(
+            f"{p} is a folder, not a log" + (f"; logs in it: {', '.join(h.name for h in hint)}" if hint else "")
+        )
     try:
         fh = open(p, "rb")
     except OSError as exc:
@@ -295,13 +296,17 @@ def _scan(path: str | Path, wanted: set[str] | None, decode_chunks: bool) -> tup
     with _open(path) as fh:
         size = Path(path).stat().st_size
         if size == 0:
-            raise NotAnMcapError(f"{path} is empty (0 bytes): not an MCAP log. A fusionkit run writes its "
-                                 "header and metadata first, so even a run killed at once leaves more than this")
+            raise NotAnMcapError(
+                f"{path} is empty (0 bytes): not an MCAP log. A fusionkit run writes its "
+                "header and metadata first, so even a run killed at once leaves more than this"
+            )
         head = fh.read(len(MAGIC))
         if head != MAGIC:
             fh.seek(0)
-            raise NotAnMcapError(f"{path} is not an MCAP file: {_describe_start(fh.read(16))} (an MCAP file "
-                                 "starts with the bytes 89 4d 43 41 50 30 0d 0a)")
+            raise NotAnMcapError(
+                f"{path} is not an MCAP file: {_describe_start(fh.read(16))} (an MCAP file "
+                "starts with the bytes 89 4d 43 41 50 30 0d 0a)"
+            )
         mm = mmap.mmap(fh.fileno(), 0, access=mmap.ACCESS_READ)
     try:
         _scan_data(mm, size, sink, contents, decode_chunks, str(path))
@@ -316,7 +321,7 @@ def _scan(path: str | Path, wanted: set[str] | None, decode_chunks: bool) -> tup
 def _footer(buf, size: int) -> tuple[int, int] | None:
     """``(summary_start, summary_crc)`` when the file ends in a footer and the closing magic, else None."""
     n = len(MAGIC) + 9 + 20
-    if size < len(MAGIC) + n or bytes(buf[size - len(MAGIC):size]) != MAGIC:
+    if size < len(MAGIC) + n or bytes(buf[size - len(MAGIC) : size]) != MAGIC:
         return None
     op, length = _HEAD.unpack_from(buf, size - n)
     if (op, length) != (0x02, 20):
@@ -336,9 +341,9 @@ def _summary_channels(buf, start: int, size: int, sink: _Channels) -> None:
             if body_end > end:
                 return
             if op == 0x03:
-                sink.schema(buf[p + 9:body_end])
+                sink.schema(buf[p + 9 : body_end])
             elif op == 0x04:
-                sink.channel(buf[p + 9:body_end])
+                sink.channel(buf[p + 9 : body_end])
             p = body_end
     except (ValueError, UnicodeDecodeError, struct.error):
         return  # a damaged summary: the chunks' own records are used
@@ -366,8 +371,13 @@ def _scan_data(mm, size: int, sink: _Channels, contents: LogContents, decode: bo
             # a damaged chunk fails this CRC too: it is named already
             known = any(d.what.startswith("chunk ") for d in contents.damage)
             if expect and not known and zlib.crc32(buf[0:pos]) != expect:
-                contents.damage.append(Damage("the data section", 0, "its CRC does not match (a metadata, "
-                                              "schema or channel record outside the chunks is damaged)"))
+                contents.damage.append(
+                    Damage(
+                        "the data section",
+                        0,
+                        "its CRC does not match (a metadata, schema or channel record outside the chunks is damaged)",
+                    )
+                )
             data_end = True
 
     while p < size and not data_end:
@@ -378,8 +388,13 @@ def _scan_data(mm, size: int, sink: _Channels, contents: LogContents, decode: bo
         end = p + 9 + length
         if end > size:
             if footer is not None:  # a whole file: the length field itself is damaged
-                contents.damage.append(Damage(f"a record (opcode 0x{op:02x})", p, "its length field points past "
-                                              "the end of the file; the rest of the file cannot be walked"))
+                contents.damage.append(
+                    Damage(
+                        f"a record (opcode 0x{op:02x})",
+                        p,
+                        "its length field points past the end of the file; the rest of the file cannot be walked",
+                    )
+                )
             else:
                 contents.truncated_at = p
             break
@@ -393,13 +408,14 @@ def _scan_data(mm, size: int, sink: _Channels, contents: LogContents, decode: bo
             except ValueError as exc:
                 contents.damage.append(Damage(f"a record (opcode 0x{op:02x})", p, str(exc)))
         else:
-            other(op, p, buf[p + 9:end])
+            other(op, p, buf[p + 9 : end])
         p = end
     if footer is not None and data_end:
         start, crc = footer
-        if crc and start and zlib.crc32(buf[start:size - len(MAGIC) - 4]) != crc:
-            contents.damage.append(Damage("the summary section (indexes)", start,
-                                          "its CRC does not match; the data was read without it"))
+        if crc and start and zlib.crc32(buf[start : size - len(MAGIC) - 4]) != crc:
+            contents.damage.append(
+                Damage("the summary section (indexes)", start, "its CRC does not match; the data was read without it")
+            )
     contents.truncated = not (footer is not None and data_end)
     contents.chunks_read = chunk_no
 
@@ -412,13 +428,14 @@ def _read_chunk(u, buf, p: int, end: int, chunk_no: int, sink: _Channels, conten
         n = c.u64()
         if c.p + n > end:
             raise ValueError("its records field runs past the chunk's end")
-        data = _decompress(compression, bytes(buf[c.p:c.p + n]), usize)
+        data = _decompress(compression, bytes(buf[c.p : c.p + n]), usize)
     except Exception as exc:  # zstd/lz4 raise their own types on damaged frames
         contents.damage.append(Damage(f"chunk {chunk_no}", p, f"cannot be decompressed ({exc})", t0, t1))
         return
     if len(data) != usize:
-        contents.damage.append(Damage(f"chunk {chunk_no}", p, f"holds {len(data)} bytes, its header says {usize}",
-                                      t0, t1))
+        contents.damage.append(
+            Damage(f"chunk {chunk_no}", p, f"holds {len(data)} bytes, its header says {usize}", t0, t1)
+        )
         return
     if crc and zlib.crc32(data) != crc:
         contents.damage.append(Damage(f"chunk {chunk_no}", p, "its CRC does not match (the data is damaged)", t0, t1))
@@ -447,9 +464,9 @@ def _json_record_type(name: str, schema: dict) -> RecordType:
         if col == "t":
             continue
         desc = props.get(col, {}).get("description", "")
-        unit = desc[desc.rfind("[") + 1:-1] if desc.endswith("]") and "[" in desc else ""
+        unit = desc[desc.rfind("[") + 1 : -1] if desc.endswith("]") and "[" in desc else ""
         fields.append(Field(col, unit, desc))
-    rname = name[len("fusionkit."):] if name.startswith("fusionkit.") else name
+    rname = name[len("fusionkit.") :] if name.startswith("fusionkit.") else name
     return RecordType(rname, tuple(fields), doc=schema.get("description", ""))
 
 
@@ -494,8 +511,10 @@ def _decode(sink: _Channels, contents: LogContents) -> None:
             want = encoding.FlatLayout(n_values).payload_size
             bad = [b.shape[1] for b in blocks if b.shape[1] != want]
             if bad:
-                raise LogReadError(f"channel {info.topic}: messages of {bad[0]} bytes, but its schema {info.schema} "
-                                   f"makes {want}-byte messages; the log is not a fusionkit stage log")
+                raise LogReadError(
+                    f"channel {info.topic}: messages of {bad[0]} bytes, but its schema {info.schema} "
+                    f"makes {want}-byte messages; the log is not a fusionkit stage log"
+                )
             flat = np.concatenate([b.reshape(-1) for b in blocks]) if blocks else np.empty(0, np.uint8)
             _, arr = encoding.decode_flat(flat, n_values)
             t, values = arr[:, 0], arr[:, 1:]
@@ -533,9 +552,11 @@ def corruption_message(path: str | Path, contents: LogContents) -> str:
     lines = [f"{path} is damaged:"] + [f"  {d.text(origin)}" for d in contents.damage]
     n_bad = sum(d.what.startswith("chunk ") for d in contents.damage)
     readable = sum(len(c) for c in contents.streams.values())
-    lines.append(f"  still readable: {contents.chunks_read - n_bad} of {contents.chunks_read} chunks, "
-                 f"{readable} records in {len(contents.streams)} streams, and the metadata"
-                 + (" (the run's summary included)" if META_SUMMARY in contents.metadata else ""))
+    lines.append(
+        f"  still readable: {contents.chunks_read - n_bad} of {contents.chunks_read} chunks, "
+        f"{readable} records in {len(contents.streams)} streams, and the metadata"
+        + (" (the run's summary included)" if META_SUMMARY in contents.metadata else "")
+    )
     lines.append("  (`fusionkit log info --skip-damaged` and read_log(..., on_corrupt='skip') read the rest)")
     return "\n".join(lines)
 
@@ -562,8 +583,10 @@ def run_status(contents: LogContents) -> str:
     """One line on how the run ended, from its summary (or the lack of one)."""
     summary = contents.metadata.get(META_SUMMARY)
     if summary is None:
-        return ("the run did not finish: the log was cut short, it has no summary (the process was killed or "
-                "crashed); read up to its last complete chunk")
+        return (
+            "the run did not finish: the log was cut short, it has no summary (the process was killed or "
+            "crashed); read up to its last complete chunk"
+        )
     status = summary.get("status", "ok")
     if status == "ok":
         return "the run finished ok"

@@ -93,11 +93,25 @@ class _Channel:
     fills in the rest.
     """
 
-    __slots__ = ("id", "topic", "rtype", "itemsize", "tmpl", "cols", "values_at", "vals", "n", "seq", "tf",
-                 "last_bin", "free")
+    __slots__ = (
+        "id",
+        "topic",
+        "rtype",
+        "itemsize",
+        "tmpl",
+        "cols",
+        "values_at",
+        "vals",
+        "n",
+        "seq",
+        "tf",
+        "last_bin",
+        "free",
+    )
 
-    def __init__(self, cid: int, topic: str, rtype: RecordType | None, dtype: np.dtype,
-                 block: np.ndarray | None = None) -> None:
+    def __init__(
+        self, cid: int, topic: str, rtype: RecordType | None, dtype: np.dtype, block: np.ndarray | None = None
+    ) -> None:
         self.id = cid
         self.topic = topic
         self.rtype = rtype
@@ -124,7 +138,7 @@ class _Channel:
 
     def grow(self, size: int) -> None:
         vals = np.empty((size, self.vals.shape[1]), np.float64)
-        vals[:self.n] = self.vals[:self.n]
+        vals[: self.n] = self.vals[: self.n]
         self.vals = vals
 
     def take_staging(self) -> np.ndarray:
@@ -149,11 +163,20 @@ class StageLogger:
     end ok).
     """
 
-    def __init__(self, path: str | Path, metadata: dict[str, Any] | None = None,
-                 chunk_size: int = DEFAULT_CHUNK_SIZE, time_origin: TimeOrigin | None = None,
-                 compression: str = "zstd", level: int = DEFAULT_ZSTD_LEVEL, foxglove_transforms: bool = True,
-                 background: bool = DEFAULT_BACKGROUND, data_crc: bool = False,
-                 transform_rate: float | None = DEFAULT_TRANSFORM_RATE, filler: str = "auto") -> None:
+    def __init__(
+        self,
+        path: str | Path,
+        metadata: dict[str, Any] | None = None,
+        chunk_size: int = DEFAULT_CHUNK_SIZE,
+        time_origin: TimeOrigin | None = None,
+        compression: str = "zstd",
+        level: int = DEFAULT_ZSTD_LEVEL,
+        foxglove_transforms: bool = True,
+        background: bool = DEFAULT_BACKGROUND,
+        data_crc: bool = False,
+        transform_rate: float | None = DEFAULT_TRANSFORM_RATE,
+        filler: str = "auto",
+    ) -> None:
         self.path = Path(path)
         if self.path.is_dir():
             raise LogWriteError(f"{self.path} is a folder; give the log a file name, e.g. {self.path / 'run.mcap'}")
@@ -205,9 +228,15 @@ class StageLogger:
         self._closed = False
         self._write(MAGIC)
         self._write(_record(0x01, _str("") + _str("fusionkit")))
-        self.add_metadata(META_LOG, {"format": LOG_FORMAT, "time_origin": self.origin.as_dict(),
-                                     "log_time": "origin + t (the record's own time t, s), ns since 1970 UTC",
-                                     "frames": foxglove.FRAME_CONVENTION})
+        self.add_metadata(
+            META_LOG,
+            {
+                "format": LOG_FORMAT,
+                "time_origin": self.origin.as_dict(),
+                "log_time": "origin + t (the record's own time t, s), ns since 1970 UTC",
+                "frames": foxglove.FRAME_CONVENTION,
+            },
+        )
         if metadata:
             self.add_metadata(META_RUN, metadata)
         # the header and metadata reach the disk now, so a killed run still says what it was
@@ -246,17 +275,31 @@ class StageLogger:
         sid = self._schemas.get(name)
         if sid is None:
             sid = self._schemas[name] = len(self._schemas) + 1
-            rec = _record(0x03, struct.pack("<H", sid) + _str(name) + _str(encoding.SCHEMA_ENCODING)
-                          + struct.pack("<I", len(data)) + data)
+            rec = _record(
+                0x03,
+                struct.pack("<H", sid)
+                + _str(name)
+                + _str(encoding.SCHEMA_ENCODING)
+                + struct.pack("<I", len(data))
+                + data,
+            )
             self._schema_records.append(rec)
             self._pending.append(rec)
         return sid
 
-    def _new_channel(self, topic: str, schema_id: int, meta: dict[str, str], rtype: RecordType | None,
-                     dtype: np.dtype, block: np.ndarray | None = None) -> _Channel:
+    def _new_channel(
+        self,
+        topic: str,
+        schema_id: int,
+        meta: dict[str, str],
+        rtype: RecordType | None,
+        dtype: np.dtype,
+        block: np.ndarray | None = None,
+    ) -> _Channel:
         cid = len(self._channels) + 1
-        rec = _record(0x04, struct.pack("<HH", cid, schema_id) + _str(topic) + _str(encoding.MESSAGE_ENCODING)
-                      + _map(meta))
+        rec = _record(
+            0x04, struct.pack("<HH", cid, schema_id) + _str(topic) + _str(encoding.MESSAGE_ENCODING) + _map(meta)
+        )
         self._channel_records.append(rec)
         ch = _Channel(cid, topic, rtype, dtype, block)
         self._pending.append(rec)
@@ -267,19 +310,30 @@ class StageLogger:
         ch = self._channels.get(topic)
         if ch is not None:
             if ch.rtype is None or ch.rtype.name != rtype.name:
-                raise ValueError(f"channel {topic} carries {ch.rtype.name if ch.rtype else 'other'!r} records, "
-                                 f"not {rtype.name!r}")
+                raise ValueError(
+                    f"channel {topic} carries {ch.rtype.name if ch.rtype else 'other'!r} records, not {rtype.name!r}"
+                )
             return ch
         sid = self._schema(encoding.msg_type_name(rtype.name), encoding.ros2msg_schema(rtype))
-        ch = self._new_channel(topic, sid, encoding.record_type_metadata(rtype), rtype,
-                               encoding.layout_of(rtype).record)
+        ch = self._new_channel(
+            topic, sid, encoding.record_type_metadata(rtype), rtype, encoding.layout_of(rtype).record
+        )
         if self._foxglove and rtype.name == ATTITUDE.name and rtype.columns == ATTITUDE.columns:
             node = topic.strip("/").split("/")[0]
             tf_dtype, block = foxglove.transform_dtype(foxglove.NAV_FRAME, foxglove.body_frame(node), True)
             tsid = self._schema(foxglove.SCHEMA_NAME, foxglove.SCHEMA)
-            ch.tf = self._new_channel(foxglove.topic_for(topic), tsid,
-                                      {"attitude_topic": topic, "parent_frame_id": foxglove.NAV_FRAME,
-                                       "child_frame_id": foxglove.body_frame(node)}, None, tf_dtype, block)
+            ch.tf = self._new_channel(
+                foxglove.topic_for(topic),
+                tsid,
+                {
+                    "attitude_topic": topic,
+                    "parent_frame_id": foxglove.NAV_FRAME,
+                    "child_frame_id": foxglove.body_frame(node),
+                },
+                None,
+                tf_dtype,
+                block,
+            )
         return ch
 
     # -- records
@@ -297,8 +351,8 @@ class StageLogger:
         if k + n > ch.vals.shape[0]:
             ch.grow(max(2 * ch.vals.shape[0], k + n))
         vals = ch.vals
-        vals[k:k + n, 0] = t
-        vals[k:k + n, 1:] = chunk.values
+        vals[k : k + n, 0] = t
+        vals[k : k + n, 1:] = chunk.values
         ch.n = k + n
         self._staged_bytes += n * ch.itemsize
         if self._staged_bytes >= self._chunk_size:
@@ -321,7 +375,8 @@ class StageLogger:
             raise LogWriteError(
                 f"{ch.topic}: record at t = {float(t[i])!r} s has no valid log time: origin {self.origin.iso()} plus "
                 f"t must lie in 1970-01-01 .. 2038-01-19 UTC (a ROS 2 time stamp); the log does not clamp times. "
-                f"Origin: {self.origin.how}")
+                f"Origin: {self.origin.how}"
+            )
         return chunk.needs_split(max(abs(lo), abs(hi)))
 
     def _transform_rows(self, ch: _Channel, t: np.ndarray) -> np.ndarray:
@@ -354,7 +409,7 @@ class StageLogger:
         if not live:  # schemas and channels with no message yet wait for the next chunk
             return
         # every time checked before any state changes: a bad one leaves the records staged
-        splits = [self._check_times(ch, ch.vals[:ch.n, 0]) for ch in live]
+        splits = [self._check_times(ch, ch.vals[: ch.n, 0]) for ch in live]
         head = b"".join(self._pending)
         blocks = [chunk.Block(0, np.frombuffer(head, np.uint8), raw=True)] if head else []
         heads: list[tuple[int, int, bytes]] = []  # per message index: channel id, where in the index buffer, header
@@ -374,9 +429,23 @@ class StageLogger:
             for target, m, rows in targets:
                 if m == 0:
                     continue
-                blocks.append(chunk.Block(size, target.tmpl, m, vals, stamps, rows, target.cols, target.seq,
-                                          target.values_at, isize + 15, make_stamps=target is ch,
-                                          origin_ns=self._origin_ns, split=split))
+                blocks.append(
+                    chunk.Block(
+                        size,
+                        target.tmpl,
+                        m,
+                        vals,
+                        stamps,
+                        rows,
+                        target.cols,
+                        target.seq,
+                        target.values_at,
+                        isize + 15,
+                        make_stamps=target is ch,
+                        origin_ns=self._origin_ns,
+                        split=split,
+                    )
+                )
                 heads.append((target.id, isize, struct.pack("<BQHI", 0x07, 6 + 16 * m, target.id, 16 * m)))
                 size += target.itemsize * m
                 isize += 15 + 16 * m
@@ -386,14 +455,21 @@ class StageLogger:
         self._pending = []
         index = bytearray(isize)
         for _, at, h in heads:
-            index[at:at + 15] = h
+            index[at : at + 15] = h
         # with the worker, three buffers take turns: at most two chunks are in flight (see below), so the
         # one filled now was written out two flushes ago
         self._turn = (self._turn + 1) % len(self._bufs)
         if self._bufs[self._turn].size < size:
             self._bufs[self._turn] = np.empty(max(size, 2 * self._bufs[self._turn].size), np.uint8)
-        job = (self._bufs[self._turn], size, blocks, np.frombuffer(index, np.uint8), release,
-               [(cid, at) for cid, at, _ in heads], stamp_arrays)
+        job = (
+            self._bufs[self._turn],
+            size,
+            blocks,
+            np.frombuffer(index, np.uint8),
+            release,
+            [(cid, at) for cid, at, _ in heads],
+            stamp_arrays,
+        )
         if self._pool is None:
             self._build_chunk(*job)
             return
@@ -423,26 +499,39 @@ class StageLogger:
         t_max = max(int(np.maximum.reduce(s)) for s in stamp_arrays)
         self._write_chunk(memoryview(buf[:size]), t_min, t_max, index, heads)
 
-    def _write_chunk(self, data: memoryview, t_min: int, t_max: int, index: np.ndarray,
-                     heads: list[tuple[int, int]]) -> None:
+    def _write_chunk(
+        self, data: memoryview, t_min: int, t_max: int, index: np.ndarray, heads: list[tuple[int, int]]
+    ) -> None:
         """Compress, checksum and write one chunk and its message indexes (``index``: their records;
         ``heads``: each one's channel and offset there), and note its chunk index."""
         compressed = self._compress(data)
-        body = (struct.pack("<QQQI", t_min, t_max, len(data), zlib.crc32(data)) + _str(self._compression)
-                + struct.pack("<Q", len(compressed)))
+        body = (
+            struct.pack("<QQQI", t_min, t_max, len(data), zlib.crc32(data))
+            + _str(self._compression)
+            + struct.pack("<Q", len(compressed))
+        )
         head = struct.pack("<BQ", 0x06, len(body) + len(compressed)) + body
         start = self._offset
         index_start = start + len(head) + len(compressed)
         offs = b"".join(struct.pack("<HQ", cid, index_start + at) for cid, at in heads)
         # one write of the whole: each write releases the GIL, and getting it back can wait for the nodes' thread
         self._write(b"".join([head, compressed, index]))
-        self._chunk_indexes.append(_record(0x08, struct.pack("<QQQQ", t_min, t_max, start, index_start - start)
-                                           + struct.pack("<I", len(offs)) + offs
-                                           + struct.pack("<Q", len(index)) + _str(self._compression)
-                                           + struct.pack("<QQ", len(compressed), len(data))))
+        self._chunk_indexes.append(
+            _record(
+                0x08,
+                struct.pack("<QQQQ", t_min, t_max, start, index_start - start)
+                + struct.pack("<I", len(offs))
+                + offs
+                + struct.pack("<Q", len(index))
+                + _str(self._compression)
+                + struct.pack("<QQ", len(compressed), len(data)),
+            )
+        )
         self._chunk_count += 1
-        self._t_range = [t_min if not self._t_range else min(self._t_range[0], t_min),
-                         t_max if not self._t_range else max(self._t_range[1], t_max)]
+        self._t_range = [
+            t_min if not self._t_range else min(self._t_range[0], t_min),
+            t_max if not self._t_range else max(self._t_range[1], t_max),
+        ]
 
     def flush(self) -> None:
         self.flush_chunk()
@@ -457,19 +546,44 @@ class StageLogger:
         if self._pending:  # channels registered but never written to
             data = b"".join(self._pending)
             compressed = self._compress(data)
-            self._write(_record(0x06, struct.pack("<QQQI", 0, 0, len(data), zlib.crc32(data))
-                                + _str(self._compression) + struct.pack("<Q", len(compressed)) + compressed))
+            self._write(
+                _record(
+                    0x06,
+                    struct.pack("<QQQI", 0, 0, len(data), zlib.crc32(data))
+                    + _str(self._compression)
+                    + struct.pack("<Q", len(compressed))
+                    + compressed,
+                )
+            )
             self._pending = []
         self._write(_record(0x0F, struct.pack("<I", self._crc if self._data_crc else 0)))
         summary_start = self._offset
         groups: list[tuple[int, bytes]] = []
         counts = b"".join(struct.pack("<HQ", cid, n) for cid, n in sorted(self._counts.items()))
         t0, t1 = self._t_range or [0, 0]
-        stats = _record(0x0B, struct.pack("<QHIIIIQQ", sum(self._counts.values()), len(self._schemas),
-                                          len(self._channels), 0, len(self._metadata_indexes), self._chunk_count,
-                                          t0, t1) + struct.pack("<I", len(counts)) + counts)
-        for op, recs in ((0x03, self._schema_records), (0x04, self._channel_records), (0x0B, [stats]),
-                         (0x08, self._chunk_indexes), (0x0D, self._metadata_indexes)):
+        stats = _record(
+            0x0B,
+            struct.pack(
+                "<QHIIIIQQ",
+                sum(self._counts.values()),
+                len(self._schemas),
+                len(self._channels),
+                0,
+                len(self._metadata_indexes),
+                self._chunk_count,
+                t0,
+                t1,
+            )
+            + struct.pack("<I", len(counts))
+            + counts,
+        )
+        for op, recs in (
+            (0x03, self._schema_records),
+            (0x04, self._channel_records),
+            (0x0B, [stats]),
+            (0x08, self._chunk_indexes),
+            (0x0D, self._metadata_indexes),
+        ):
             if recs:
                 groups.append((op, b"".join(recs)))
         summary = b""
@@ -529,5 +643,9 @@ class StageLogger:
         if exc_type is None:
             self.close()
         else:
-            self.close({"status": "failed" if issubclass(exc_type, Exception) else "interrupted",
-                        "error": f"{exc_type.__name__}: {exc}"})
+            self.close(
+                {
+                    "status": "failed" if issubclass(exc_type, Exception) else "interrupted",
+                    "error": f"{exc_type.__name__}: {exc}",
+                }
+            )

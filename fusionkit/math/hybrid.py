@@ -56,6 +56,7 @@ _DEFAULT_EXTRA_QUAD = 16
 # argument checks
 # ----------------------------------------------------------------------------------------------
 
+
 def _check_count(name: str, value: Any) -> int:
     """Validate a block count / order: a true integer >= 1 (bools rejected)."""
     if type(value) is int and value >= 1:  # fast path (called every estimator step); bool is not int here
@@ -87,6 +88,7 @@ def _readonly(a: np.ndarray) -> np.ndarray:
 # ----------------------------------------------------------------------------------------------
 # the basis
 # ----------------------------------------------------------------------------------------------
+
 
 def basis(t: float | np.ndarray, N: int, M: int, tf: float) -> np.ndarray:
     """Hybrid basis vector ``b(t)``.
@@ -143,6 +145,7 @@ def evaluate(coeffs: np.ndarray, t: float | np.ndarray, N: int, M: int, tf: floa
 # ----------------------------------------------------------------------------------------------
 # operational matrices
 # ----------------------------------------------------------------------------------------------
+
 
 def _integration_block(M: int, h: float) -> np.ndarray:
     """Diagonal block E (M x M) of the integration matrix for block width h.
@@ -243,9 +246,7 @@ def product_matrix(c: np.ndarray, N: int, M: int) -> np.ndarray:
     return _block_diag(_product_blocks(c, N, M))
 
 
-def project(
-    f: Callable[[float], Any], N: int, M: int, tf: float, n_quad: int | None = None
-) -> np.ndarray:
+def project(f: Callable[[float], Any], N: int, M: int, tf: float, n_quad: int | None = None) -> np.ndarray:
     """Coefficients of ``f`` on the hybrid basis (``L2`` projection).
 
     ``c_nm = (2m + 1)/2 * integral_-1^1 f(t(tau)) P_m(tau) d tau`` on each block, by ``n_quad``-point
@@ -284,6 +285,7 @@ def project(
 # ----------------------------------------------------------------------------------------------
 # cached bundle
 # ----------------------------------------------------------------------------------------------
+
 
 @dataclass(frozen=True)
 class HybridBasis:

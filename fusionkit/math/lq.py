@@ -91,6 +91,7 @@ MatrixArg = np.ndarray | float | Callable[[float], Any]
 # argument handling
 # ----------------------------------------------------------------------------------------------
 
+
 def _as_matrix(name: str, value: Any) -> np.ndarray:
     """Constant 2-D float array (a scalar becomes 1 x 1); ValueError naming ``name`` otherwise."""
     try:
@@ -155,6 +156,7 @@ def _symmetrised(func: Callable[[float], Any], name: str) -> Callable[[float], n
     def sym(t: float) -> np.ndarray:
         m = _as_matrix(f"{name}(t={t!r})", func(t))
         return 0.5 * (m + m.T)
+
     return sym
 
 
@@ -238,6 +240,7 @@ def _check_positive_definite(name: str, W: np.ndarray) -> None:
 # KKT assembly
 # ----------------------------------------------------------------------------------------------
 
+
 def _kron(A: np.ndarray, B: np.ndarray) -> np.ndarray:
     """Kronecker product of two 2-D arrays by one broadcast multiply.
 
@@ -253,15 +256,15 @@ class _Structure:
     """Pieces that depend only on ``(N, M, tf, l)``: cached, read-only."""
 
     hb: HybridBasis
-    Pi: np.ndarray       # (l n, l n)  I_l kron P^T
-    Dm: np.ndarray       # (l n, l)    I_l kron d1   (D = Dm x0)
-    Wt: np.ndarray       # (l, l n)    I_l kron end_row   (x(tf) = x0 + Wt a)
-    PLPT: np.ndarray     # (n, n)      P L_M P^T      (Pi^T (W kron L) Pi = W kron PLPT)
-    PLd1: np.ndarray     # (n, 1)      P L_M d1       (Pi^T (W kron L) Dm = W kron PLd1)
-    d1col: np.ndarray    # (n, 1)
-    wwT: np.ndarray      # (n, n)      end_row end_row^T
-    wcol: np.ndarray     # (n, 1)
-    I_n: np.ndarray      # (n, n)
+    Pi: np.ndarray  # (l n, l n)  I_l kron P^T
+    Dm: np.ndarray  # (l n, l)    I_l kron d1   (D = Dm x0)
+    Wt: np.ndarray  # (l, l n)    I_l kron end_row   (x(tf) = x0 + Wt a)
+    PLPT: np.ndarray  # (n, n)      P L_M P^T      (Pi^T (W kron L) Pi = W kron PLPT)
+    PLd1: np.ndarray  # (n, 1)      P L_M d1       (Pi^T (W kron L) Dm = W kron PLd1)
+    d1col: np.ndarray  # (n, 1)
+    wwT: np.ndarray  # (n, n)      end_row end_row^T
+    wcol: np.ndarray  # (n, 1)
+    I_n: np.ndarray  # (n, n)
 
 
 @lru_cache(maxsize=128)
@@ -339,8 +342,8 @@ def _assemble(prob: _Problem, hb: HybridBasis, with_gram: bool = True, identity:
 
     # dynamics: A = F~ Pi - I, F~ D = (F~ Dm) x0
     if F.func is None:
-        FPi = _kron(F.const, hb.PT)          # (F kron I)(I kron P^T)
-        FDm = _kron(F.const, st.d1col)       # (F kron I)(I kron d1)
+        FPi = _kron(F.const, hb.PT)  # (F kron I)(I kron P^T)
+        FDm = _kron(F.const, st.d1col)  # (F kron I)(I kron d1)
     else:
         Ft = _multiplication_operator(F.coefficients(hb), hb)
         FPi = Ft @ st.Pi
@@ -354,7 +357,7 @@ def _assemble(prob: _Problem, hb: HybridBasis, with_gram: bool = True, identity:
         Qb = _kron(Wx.const, hb.L) if with_gram else None
         PiQPi = _kron(Wx.const, st.PLPT)
         PiQDm = _kron(Wx.const, st.PLd1)
-        R0 = hb.tf * Wx.const + S             # Dm^T (Wx kron L) Dm = Wx d1^T L d1 = tf Wx
+        R0 = hb.tf * Wx.const + S  # Dm^T (Wx kron L) Dm = Wx d1^T L d1 = tf Wx
     else:
         Qb = _weight_operator(Wx.coefficients(hb), hb)
         Qb = 0.5 * (Qb + Qb.T)  # symmetric in exact arithmetic; remove round-off
@@ -376,14 +379,14 @@ def _assemble(prob: _Problem, hb: HybridBasis, with_gram: bool = True, identity:
     size = 2 * ln + qn
     K = np.zeros((size, size))
     K[:ln, :ln] = PiQPi + WSW
-    K[:ln, ln + qn:] = A.T
-    K[ln:ln + qn, ln:ln + qn] = Rb
-    K[ln:ln + qn, ln + qn:] = B.T
-    K[ln + qn:, :ln] = A
-    K[ln + qn:, ln:ln + qn] = B
+    K[:ln, ln + qn :] = A.T
+    K[ln : ln + qn, ln : ln + qn] = Rb
+    K[ln : ln + qn, ln + qn :] = B.T
+    K[ln + qn :, :ln] = A
+    K[ln + qn :, ln : ln + qn] = B
     R = np.zeros((size, l))
     R[:ln] = -(PiQDm + WS)
-    R[ln + qn:] = -FDm
+    R[ln + qn :] = -FDm
     return _KKT(K=K, R=R, R0=R0, Qb=Qb, Rb=Rb if with_gram else None)
 
 
@@ -391,9 +394,7 @@ def _solve(K: np.ndarray, rhs: np.ndarray) -> np.ndarray:
     try:
         return np.linalg.solve(K, rhs)
     except np.linalg.LinAlgError as exc:
-        raise ValueError(
-            "the hybrid-function KKT system is singular; check that Wu is positive definite"
-        ) from exc
+        raise ValueError("the hybrid-function KKT system is singular; check that Wu is positive definite") from exc
 
 
 def _value_from_solution(kkt_R: np.ndarray, R0: np.ndarray, z: np.ndarray) -> np.ndarray:
@@ -443,11 +444,16 @@ def _template(N: int, M: int, l: int, q: int) -> _Template:
     def assembled(theta: np.ndarray, identity: float) -> np.ndarray:
         mats, k = [], 0
         for r, c in shapes:
-            mats.append(theta[k:k + r * c].reshape(r, c))
+            mats.append(theta[k : k + r * c].reshape(r, c))
             k += r * c
         F, G, Wx, Wu, S = mats
-        prob = _Problem(_Coef("F", F, None, (l, l)), _Coef("G", G, None, (l, q)),
-                        _Coef("Wx", Wx, None, (l, l)), _Coef("Wu", Wu, None, (q, q)), S)
+        prob = _Problem(
+            _Coef("F", F, None, (l, l)),
+            _Coef("G", G, None, (l, q)),
+            _Coef("Wx", Wx, None, (l, l)),
+            _Coef("Wu", Wu, None, (q, q)),
+            S,
+        )
         kkt = _assemble(prob, hb, with_gram=False, identity=identity)
         return np.hstack([kkt.K, kkt.R]).ravel()
 
@@ -471,15 +477,15 @@ def _template(N: int, M: int, l: int, q: int) -> _Template:
     )
 
 
-def _value_matrix_constant(F: np.ndarray, G: np.ndarray, Wx: np.ndarray, Wu: np.ndarray, S: np.ndarray,
-                           N: int, M: int, tf: float) -> np.ndarray:
+def _value_matrix_constant(
+    F: np.ndarray, G: np.ndarray, Wx: np.ndarray, Wu: np.ndarray, S: np.ndarray, N: int, M: int, tf: float
+) -> np.ndarray:
     """Value matrix for constant (already symmetrised) data: cached template, one scatter, one solve."""
     l, q = G.shape
     tp = _template(N, M, l, q)
     h = tf / N
     # the normalised problem (time-scaling note above); R0 = N (h Wx) + S = tf Wx + S
-    theta = np.concatenate([(h * F).ravel(), (h * G).ravel(), (h * Wx).ravel(), (h * Wu).ravel(), S.ravel(),
-                            (1.0,)])
+    theta = np.concatenate([(h * F).ravel(), (h * G).ravel(), (h * Wx).ravel(), (h * Wu).ravel(), S.ravel(), (1.0,)])
     size = tp.size
     KR = np.bincount(tp.flat, weights=theta[tp.param] * tp.coef, minlength=size * (size + l))
     KR = KR.reshape(size, size + l)
@@ -558,13 +564,16 @@ def _small_solve(A: np.ndarray, B: np.ndarray) -> np.ndarray:
 
     _, _, x, info = _dgesv(A, B)
     if info != 0:
-        raise ValueError("the structured block system is singular (exactly, in floating point); "
-                         "check that Wu is positive definite, or use method='dense'")
+        raise ValueError(
+            "the structured block system is singular (exactly, in floating point); "
+            "check that Wu is positive definite, or use method='dense'"
+        )
     return x
 
 
-def _value_matrix_structured(F: np.ndarray, GRG: np.ndarray, Wx: np.ndarray, S: np.ndarray,
-                             N: int, M: int, tf: float) -> np.ndarray:
+def _value_matrix_structured(
+    F: np.ndarray, GRG: np.ndarray, Wx: np.ndarray, S: np.ndarray, N: int, M: int, tf: float
+) -> np.ndarray:
     """Value matrix ``P_hf`` of the constant-coefficient problem without the KKT system.
 
     Equal (to round-off) to the dense KKT solution of the same hybrid-function problem; derivation in
@@ -617,7 +626,7 @@ def _value_matrix_structured(F: np.ndarray, GRG: np.ndarray, Wx: np.ndarray, S: 
         else:
             Od = Od + g[k] * Yk
     Np = Ev + Od
-    Nm_x_neg = Od[:, :l] - Ev[:, :l]   # -Nm[:, :l]
+    Nm_x_neg = Od[:, :l] - Ev[:, :l]  # -Nm[:, :l]
     Nm_lam = Ev[:, l:] - Od[:, l:]  # Nm[:, l:]
     # The block system [Np_lam, -(Nm_x + Nm_lam V)] [V_{n-1}; T_n] = -Np_x is solved for the negated
     # unknowns, [Np_lam, -Nm_x + Nm_lam W] [W_{n-1}; -T_n] = Np_x with W = -V, so that no block needs
@@ -651,6 +660,7 @@ def _identity(n: int) -> np.ndarray:
 # ----------------------------------------------------------------------------------------------
 # public LQ API
 # ----------------------------------------------------------------------------------------------
+
 
 @dataclass(frozen=True)
 class LQSolution:
@@ -706,9 +716,9 @@ def solve_lq(
     z = _solve(kkt.K, kkt.R @ x0v)
     l, q, n = prob.l, prob.q, hb.size
     st = _structure(hb, l)
-    a, U = z[:l * n], z[l * n:(l + q) * n]
-    X = st.Pi @ a + st.Dm @ x0v          # X = (I kron P^T) a + x0 kron d1
-    x_tf = x0v + st.Wt @ a               # exact endpoint (PAPER ERROR 2)
+    a, U = z[: l * n], z[l * n : (l + q) * n]
+    X = st.Pi @ a + st.Dm @ x0v  # X = (I kron P^T) a + x0 kron d1
+    x_tf = x0v + st.Wt @ a  # exact endpoint (PAPER ERROR 2)
     # the cost evaluated explicitly (not through the value-matrix identity) so the two can be compared
     J = 0.5 * float(X @ kkt.Qb @ X + U @ kkt.Rb @ U + x_tf @ prob.S @ x_tf)
     return LQSolution(J=J, X=X.reshape(l, n), U=U.reshape(q, n), a=a.reshape(l, n), x_tf=x_tf, basis=hb)
@@ -728,8 +738,16 @@ def _value_matrix(prob: _Problem, hb: HybridBasis, method: str = "dense") -> np.
 
 
 def value_matrix(
-    F: MatrixArg, G: MatrixArg, Wx: MatrixArg, Wu: MatrixArg, S: Any, tf: float, N: int, M: int,
-    *, method: str = "structured",
+    F: MatrixArg,
+    G: MatrixArg,
+    Wx: MatrixArg,
+    Wu: MatrixArg,
+    S: Any,
+    tf: float,
+    N: int,
+    M: int,
+    *,
+    method: str = "structured",
 ) -> np.ndarray:
     """Value matrix ``P_hf`` (``l x l``, symmetric) with optimal ``J = 1/2 x0^T P_hf x0``.
 
@@ -756,8 +774,16 @@ def _gain(prob: _Problem, P_hf: np.ndarray) -> np.ndarray:
 
 
 def feedback_gain(
-    F: MatrixArg, G: MatrixArg, Wx: MatrixArg, Wu: MatrixArg, S: Any, tf: float, N: int, M: int,
-    *, method: str = "structured",
+    F: MatrixArg,
+    G: MatrixArg,
+    Wx: MatrixArg,
+    Wu: MatrixArg,
+    S: Any,
+    tf: float,
+    N: int,
+    M: int,
+    *,
+    method: str = "structured",
 ) -> tuple[np.ndarray, np.ndarray]:
     """Optimal feedback gain at ``t = 0`` and value matrix: ``(K0, P_hf)``.
 
@@ -775,6 +801,7 @@ def feedback_gain(
 # observer gain (dual problem with time reversal)
 # ----------------------------------------------------------------------------------------------
 
+
 @dataclass(frozen=True)
 class ObserverGain:
     """Observer gain at the end of the horizon.
@@ -789,8 +816,10 @@ class ObserverGain:
 
 def _reversed_transpose(func: Callable[[float], Any], T: float, name: str) -> Callable[[float], np.ndarray]:
     """``tau -> func(T - tau)^T``: the dual problem runs backward in time."""
+
     def dual(tau: float) -> np.ndarray:
         return _as_matrix(f"{name}(t={T - tau!r})", func(T - tau)).T
+
     return dual
 
 
@@ -814,8 +843,17 @@ def _observer_weights(Gw: Any, Qw: Any, Rv: Any, Sigma0: Any, l: int, e: int) ->
 
 
 def observer_gain(
-    F: MatrixArg, H: MatrixArg, Gw: Any, Qw: Any, Rv: Any, Sigma0: Any, T: float, N: int, M: int,
-    *, method: str = "structured",
+    F: MatrixArg,
+    H: MatrixArg,
+    Gw: Any,
+    Qw: Any,
+    Rv: Any,
+    Sigma0: Any,
+    T: float,
+    N: int,
+    M: int,
+    *,
+    method: str = "structured",
 ) -> ObserverGain:
     """Continuous observer (Kalman-Bucy) gain at time ``T`` by the dual hybrid-function LQ problem.
 
@@ -872,10 +910,8 @@ def observer_gain(
         # dense: cached template, one scatter, one solve
         Sigma = _value_matrix_constant(F0.T, HT.T, W, Rs, S0, N, M, T)
     else:
-        Fd = (_Coef("F", None, _reversed_transpose(F, T, "F"), (l, l)) if callable(F)
-              else _Coef("F", F0.T, None, (l, l)))
-        Hd = (_Coef("H", None, _reversed_transpose(H, T, "H"), (l, e)) if callable(H)
-              else _Coef("H", HT.T, None, (l, e)))
+        Fd = _Coef("F", None, _reversed_transpose(F, T, "F"), (l, l)) if callable(F) else _Coef("F", F0.T, None, (l, l))
+        Hd = _Coef("H", None, _reversed_transpose(H, T, "H"), (l, e)) if callable(H) else _Coef("H", HT.T, None, (l, e))
         prob = _Problem(Fd, Hd, _Coef("Wx", W, None, (l, l)), _Coef("Wu", Rs, None, (e, e)), S0)
         Sigma = _value_matrix(prob, hybrid_basis(N, M, T))
     return ObserverGain(L=Sigma @ (HT.T @ Rinv), Sigma=Sigma)  # L = Sigma H(T)^T Rv^-1
@@ -884,6 +920,7 @@ def observer_gain(
 # ----------------------------------------------------------------------------------------------
 # independent references (Riccati ODEs)
 # ----------------------------------------------------------------------------------------------
+
 
 @dataclass(frozen=True)
 class RiccatiReference:

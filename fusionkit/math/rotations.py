@@ -92,7 +92,7 @@ def _rotations(q) -> tuple[Rotation, np.ndarray, tuple[int, ...]]:
 
 
 def _filled(values: np.ndarray, ok: np.ndarray, lead: tuple[int, ...], tail: tuple[int, ...]) -> np.ndarray:
-    if ok.all():   # no row to fill with NaN: ``values`` (a new array) is the result
+    if ok.all():  # no row to fill with NaN: ``values`` (a new array) is the result
         return values.reshape(lead + tail)
     out = np.full((ok.shape[0], *tail), np.nan)
     out[ok] = values

@@ -102,6 +102,7 @@ def normalize_euler(x: np.ndarray) -> np.ndarray:
 # kinematics
 # ----------------------------------------------------------------------------------------------
 
+
 def kinematics(x: np.ndarray, omega: np.ndarray, cos_min: float = COS_PITCH_MIN) -> np.ndarray:
     """Euler-angle rates ``x' = f(x, omega)`` (paper Eq. 4), rad/s.
 
@@ -131,11 +132,13 @@ def kinematics_jacobian(x: np.ndarray, omega: np.ndarray, cos_min: float = COS_P
     a = wy * cp - wz * sp
     b = wy * sp + wz * cp
     ct2 = ct * ct
-    return np.array([
-        [a * st / ct, b / ct2, 0.0],
-        [-b, 0.0, 0.0],
-        [a / ct, b * st / ct2, 0.0],
-    ])
+    return np.array(
+        [
+            [a * st / ct, b / ct2, 0.0],
+            [-b, 0.0, 0.0],
+            [a / ct, b * st / ct2, 0.0],
+        ]
+    )
 
 
 def input_matrix(x: np.ndarray, cos_min: float = COS_PITCH_MIN) -> np.ndarray:
@@ -146,11 +149,13 @@ def input_matrix(x: np.ndarray, cos_min: float = COS_PITCH_MIN) -> np.ndarray:
     sp, cp = math.sin(x[0]), math.cos(x[0])
     st = math.sin(x[1])
     ct, _ = guarded_cos(x[1], cos_min)
-    return np.array([
-        [1.0, sp * st / ct, cp * st / ct],
-        [0.0, cp, -sp],
-        [0.0, sp / ct, cp / ct],
-    ])
+    return np.array(
+        [
+            [1.0, sp * st / ct, cp * st / ct],
+            [0.0, cp, -sp],
+            [0.0, sp / ct, cp / ct],
+        ]
+    )
 
 
 def body_rate_from_euler_rates(x: np.ndarray, x_dot: np.ndarray) -> np.ndarray:
@@ -168,6 +173,7 @@ def body_rate_from_euler_rates(x: np.ndarray, x_dot: np.ndarray) -> np.ndarray:
 # ----------------------------------------------------------------------------------------------
 # measurement models
 # ----------------------------------------------------------------------------------------------
+
 
 def gravity_body(x: np.ndarray, g: float = STANDARD_GRAVITY) -> np.ndarray:
     """The gravity vector in body axes, m/s^2 (the paper's first three entries of h):
@@ -239,22 +245,24 @@ def measurement_model(model: str, x: np.ndarray, g: float = STANDARD_GRAVITY) ->
 def measurement_jacobian(model: str, x: np.ndarray, g: float = STANDARD_GRAVITY) -> np.ndarray:
     """``H = d h / d x``, all rows: ``angles`` 3 x 3 identity; ``vector`` 4 x 3::
 
-        [[0,                   g cos theta,          0],
-         [-g cos theta cos phi, g sin theta sin phi, 0],
-         [g cos theta sin phi,  g sin theta cos phi, 0],
-         [0,                    0,                   1]]
+    [[0,                   g cos theta,          0],
+     [-g cos theta cos phi, g sin theta sin phi, 0],
+     [g cos theta sin phi,  g sin theta cos phi, 0],
+     [0,                    0,                   1]]
     """
     if model == "angles":
         return np.eye(3)
     if model == "vector":
         sp, cp = math.sin(x[0]), math.cos(x[0])
         st, ct = math.sin(x[1]), math.cos(x[1])
-        return np.array([
-            [0.0, g * ct, 0.0],
-            [-g * ct * cp, g * st * sp, 0.0],
-            [g * ct * sp, g * st * cp, 0.0],
-            [0.0, 0.0, 1.0],
-        ])
+        return np.array(
+            [
+                [0.0, g * ct, 0.0],
+                [-g * ct * cp, g * st * sp, 0.0],
+                [g * ct * sp, g * st * cp, 0.0],
+                [0.0, 0.0, 1.0],
+            ]
+        )
     raise ValueError(f"measurement model {model!r} is not one of {', '.join(MODELS)}")
 
 

@@ -48,11 +48,13 @@ DOWN = np.array([0.0, 0.0, 1.0])
 def quat_matrix(q: np.ndarray) -> np.ndarray:
     """Rotation matrix R(q), body FRD -> NED, of a unit quaternion (4,) (written out for speed)."""
     w, x, y, z = _floats(q)
-    return np.array([
-        [1 - 2 * (y * y + z * z), 2 * (x * y - w * z), 2 * (x * z + w * y)],
-        [2 * (x * y + w * z), 1 - 2 * (x * x + z * z), 2 * (y * z - w * x)],
-        [2 * (x * z - w * y), 2 * (y * z + w * x), 1 - 2 * (x * x + y * y)],
-    ])
+    return np.array(
+        [
+            [1 - 2 * (y * y + z * z), 2 * (x * y - w * z), 2 * (x * z + w * y)],
+            [2 * (x * y + w * z), 1 - 2 * (x * x + z * z), 2 * (y * z - w * x)],
+            [2 * (x * z - w * y), 2 * (y * z + w * x), 1 - 2 * (x * x + y * y)],
+        ]
+    )
 
 
 def quat_exp(rv: np.ndarray) -> np.ndarray:
@@ -75,8 +77,12 @@ def _exp_floats(x: float, y: float, z: float) -> tuple[float, float, float, floa
 def _mul_floats(p, q) -> tuple[float, float, float, float]:
     pw, px, py, pz = p
     qw, qx, qy, qz = q
-    return (pw * qw - px * qx - py * qy - pz * qz, pw * qx + px * qw + py * qz - pz * qy,
-            pw * qy - px * qz + py * qw + pz * qx, pw * qz + px * qy - py * qx + pz * qw)
+    return (
+        pw * qw - px * qx - py * qy - pz * qz,
+        pw * qx + px * qw + py * qz - pz * qy,
+        pw * qy - px * qz + py * qw + pz * qx,
+        pw * qz + px * qy - py * qx + pz * qw,
+    )
 
 
 def _unit(q) -> np.ndarray:
@@ -140,8 +146,11 @@ def transition(omega_hat: np.ndarray, dt: float) -> np.ndarray:
     # K = [v x], K^2 = v v^T - |v|^2 I
     k2 = ((x * x - a2, x * y, x * z), (x * y, y * y - a2, y * z), (x * z, y * z, z * z - a2))
     k = ((0.0, -z, y), (z, 0.0, -x), (-y, x, 0.0))
-    rows = [[(i == j) - s1 * k[i][j] + c1 * k2[i][j] for j in range(3)]
-            + [-dt * ((i == j) - c1 * k[i][j] + c2 * k2[i][j]) for j in range(3)] for i in range(3)]
+    rows = [
+        [(i == j) - s1 * k[i][j] + c1 * k2[i][j] for j in range(3)]
+        + [-dt * ((i == j) - c1 * k[i][j] + c2 * k2[i][j]) for j in range(3)]
+        for i in range(3)
+    ]
     return np.array(rows + _LOWER_ROWS)
 
 
@@ -160,8 +169,8 @@ def rotate_into_new_body(v: np.ndarray, omega_hat: np.ndarray, dt: float) -> np.
     else:
         a = math.sqrt(a2)
         s1, c1 = math.sin(a) / a, (1.0 - math.cos(a)) / a2
-    cx, cy, cz = y * vz - z * vy, z * vx - x * vz, x * vy - y * vx          # r x v
-    dx, dy, dz = y * cz - z * cy, z * cx - x * cz, x * cy - y * cx          # r x (r x v)
+    cx, cy, cz = y * vz - z * vy, z * vx - x * vz, x * vy - y * vx  # r x v
+    dx, dy, dz = y * cz - z * cy, z * cx - x * cz, x * cy - y * cx  # r x (r x v)
     return np.array([vx + s1 * cx + c1 * dx, vy + s1 * cy + c1 * dy, vz + s1 * cz + c1 * dz])
 
 

@@ -60,14 +60,19 @@ def c_sources() -> Path:
     into ``fusionkit/native/csrc`` (package data).
     """
     checkout = Path(__file__).resolve().parents[2]
-    if (checkout / "CMakeLists.txt").is_file() and (checkout / "core" / "include").is_dir() \
-            and (checkout / "fmu" / "src").is_dir():
+    if (
+        (checkout / "CMakeLists.txt").is_file()
+        and (checkout / "core" / "include").is_dir()
+        and (checkout / "fmu" / "src").is_dir()
+    ):
         return checkout
     installed = _resource("csrc")
     if (installed / "core").is_dir() and (installed / "fmu").is_dir():
         return installed
-    raise CoreUnavailable(f"the C sources (core/, fmu/) are neither installed in {installed} nor in a checkout "
-                          f"at {checkout}; {REBUILD_HINT}")
+    raise CoreUnavailable(
+        f"the C sources (core/, fmu/) are neither installed in {installed} nor in a checkout "
+        f"at {checkout}; {REBUILD_HINT}"
+    )
 
 
 def core_files(root: Path | None = None) -> list[Path]:
@@ -109,8 +114,10 @@ def on_load(declare) -> None:
 def _load() -> ctypes.CDLL:
     path = library_path()
     if not path.is_file():
-        raise CoreUnavailable(f"the C core library {path} is not built; {REBUILD_HINT} (it needs CMake and a C "
-                              "compiler), or use backend 'numpy'")
+        raise CoreUnavailable(
+            f"the C core library {path} is not built; {REBUILD_HINT} (it needs CMake and a C "
+            "compiler), or use backend 'numpy'"
+        )
     try:
         lib = ctypes.CDLL(str(path))
     except OSError as exc:
@@ -123,10 +130,12 @@ def _load() -> ctypes.CDLL:
         try:
             expected = source_hash()
         except CoreUnavailable:
-            expected = built_from   # no sources installed beside it: nothing to compare with
+            expected = built_from  # no sources installed beside it: nothing to compare with
         if built_from != expected:
-            raise CoreUnavailable(f"the C core library {path} was built from other sources (hash {built_from}, the "
-                                  f"sources here have {expected}); {REBUILD_HINT}")
+            raise CoreUnavailable(
+                f"the C core library {path} was built from other sources (hash {built_from}, the "
+                f"sources here have {expected}); {REBUILD_HINT}"
+            )
     for declare in _declarers:
         declare(lib)
     return lib
@@ -165,8 +174,9 @@ def available() -> bool:
     except CoreUnavailable as exc:
         if not getattr(available, "_warned", False):
             available._warned = True  # type: ignore[attr-defined]
-            warnings.warn(f"fusionkit C core unavailable, using the numpy estimators: {exc}", RuntimeWarning,
-                          stacklevel=2)
+            warnings.warn(
+                f"fusionkit C core unavailable, using the numpy estimators: {exc}", RuntimeWarning, stacklevel=2
+            )
         return False
 
 
@@ -175,5 +185,17 @@ def status_text(status: int) -> str:
     return library().fk_status_text(int(status)).decode()
 
 
-__all__ = ["CCoreError", "CoreUnavailable", "available", "c_sources", "core_files", "library", "library_filename",
-           "library_path", "on_load", "source_hash", "status_text", "unavailable_reason"]
+__all__ = [
+    "CCoreError",
+    "CoreUnavailable",
+    "available",
+    "c_sources",
+    "core_files",
+    "library",
+    "library_filename",
+    "library_path",
+    "on_load",
+    "source_hash",
+    "status_text",
+    "unavailable_reason",
+]

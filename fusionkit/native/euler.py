@@ -30,8 +30,8 @@ _MODEL = {"angles": 0, "vector": 1}
 _MODE = {"recursive": 0, "sliding": 1}
 _REFRESH = {"step": 0, "every_k": 1, "attitude_change": 2}
 _AID = {"gps": 1, "mag": 2}
-_COPY_MAX = 4096    # drive_chunks copies windows up to this many samples through owned buffers
-_NOT_IN_ORDER = 4   # fk_drive_window: a stream out of time order, nothing done
+_COPY_MAX = 4096  # drive_chunks copies windows up to this many samples through owned buffers
+_NOT_IN_ORDER = 4  # fk_drive_window: a stream out of time order, nothing done
 NOT_IN_ORDER = "not in order"
 """What :meth:`CoreDriver.drive_chunks` returns for streams out of time order (the caller orders them)."""
 
@@ -45,18 +45,32 @@ _MAX_N, _MAX_M, _MAX_E = 8, 4, 4
 
 class FkParams(ctypes.Structure):
     _fields_ = [
-        ("estimator", ctypes.c_int), ("model", ctypes.c_int), ("q", ctypes.c_double * 3),
-        ("r", ctypes.c_double * _MAX_E), ("gravity", ctypes.c_double), ("sigma0", ctypes.c_double * 3),
-        ("cos_min", ctypes.c_double), ("sigma_max", ctypes.c_double), ("mode", ctypes.c_int),
-        ("n_blocks", ctypes.c_int), ("m_orders", ctypes.c_int), ("horizon", ctypes.c_double),
-        ("gain_refresh", ctypes.c_int), ("refresh_k", ctypes.c_int), ("refresh_threshold", ctypes.c_double),
+        ("estimator", ctypes.c_int),
+        ("model", ctypes.c_int),
+        ("q", ctypes.c_double * 3),
+        ("r", ctypes.c_double * _MAX_E),
+        ("gravity", ctypes.c_double),
+        ("sigma0", ctypes.c_double * 3),
+        ("cos_min", ctypes.c_double),
+        ("sigma_max", ctypes.c_double),
+        ("mode", ctypes.c_int),
+        ("n_blocks", ctypes.c_int),
+        ("m_orders", ctypes.c_int),
+        ("horizon", ctypes.c_double),
+        ("gain_refresh", ctypes.c_int),
+        ("refresh_k", ctypes.c_int),
+        ("refresh_threshold", ctypes.c_double),
     ]
 
 
 class FkState(ctypes.Structure):
     _fields_ = [
-        ("x", ctypes.c_double * 3), ("sigma", ctypes.c_double * 9), ("gain", ctypes.c_double * (3 * _MAX_E)),
-        ("gain_rows", ctypes.c_int), ("gain_x", ctypes.c_double * 3), ("since_refresh_t", ctypes.c_double),
+        ("x", ctypes.c_double * 3),
+        ("sigma", ctypes.c_double * 9),
+        ("gain", ctypes.c_double * (3 * _MAX_E)),
+        ("gain_rows", ctypes.c_int),
+        ("gain_x", ctypes.c_double * 3),
+        ("since_refresh_t", ctypes.c_double),
         ("since_refresh_steps", ctypes.c_long),
     ]
 
@@ -65,48 +79,90 @@ N_PORTS = 5
 PORTS = ("accel", "gps_heading", "mag_heading", "gyro_bias", "gyro")
 _PORT_INDEX = {name: i for i, name in enumerate(PORTS)}
 """The driver's input ports in the C core's order (fk_port), which is ``_euler_common.PRIORITY``."""
-COUNT_NAMES = ("accel.nan", "gps_heading.nan", "gps_heading.invalid", "mag_heading.nan", "mag_heading.invalid",
-               "gyro_bias.nan", "gyro.nan", "gyro.non_increasing", "gyro.gap", "pitch_guard",
-               "covariance_ceiling", "gain_refreshes")
+COUNT_NAMES = (
+    "accel.nan",
+    "gps_heading.nan",
+    "gps_heading.invalid",
+    "mag_heading.nan",
+    "mag_heading.invalid",
+    "gyro_bias.nan",
+    "gyro.nan",
+    "gyro.non_increasing",
+    "gyro.gap",
+    "pitch_guard",
+    "covariance_ceiling",
+    "gain_refreshes",
+)
 """The plugin's counter names of the C core's counters (fk_count), in order."""
 FLAG_PITCH_GUARD, FLAG_CEILING, FLAG_REFRESHED = 1, 2, 4
 ROW_GAP, ROW_INIT, ROW_INIT_NO_HEADING = 8, 16, 32
 
 
 class FkStream(ctypes.Structure):
-    _fields_ = [("n", ctypes.c_long), ("t", ctypes.c_void_p), ("v", ctypes.c_void_p), ("stride", ctypes.c_long),
-                ("col", ctypes.c_int), ("col_valid", ctypes.c_int)]
+    _fields_ = [
+        ("n", ctypes.c_long),
+        ("t", ctypes.c_void_p),
+        ("v", ctypes.c_void_p),
+        ("stride", ctypes.c_long),
+        ("col", ctypes.c_int),
+        ("col_valid", ctypes.c_int),
+    ]
 
 
 class FkWindowCall(ctypes.Structure):
-    _fields_ = [(name, ctypes.c_void_p) for name in ("p", "s", "w", "d", "c", "streams", "o", "n_rows", "counts",
-                                                     "failed_t", "flags_or")]
+    _fields_ = [
+        (name, ctypes.c_void_p)
+        for name in ("p", "s", "w", "d", "c", "streams", "o", "n_rows", "counts", "failed_t", "flags_or")
+    ]
 
 
 class FkDriveConfig(ctypes.Structure):
-    _fields_ = [("max_dt", ctypes.c_double), ("aid_timeout", ctypes.c_double), ("init_duration", ctypes.c_double),
-                ("initial_rest", ctypes.c_int), ("x0", ctypes.c_double * 3)]
+    _fields_ = [
+        ("max_dt", ctypes.c_double),
+        ("aid_timeout", ctypes.c_double),
+        ("init_duration", ctypes.c_double),
+        ("initial_rest", ctypes.c_int),
+        ("x0", ctypes.c_double * 3),
+    ]
 
 
 class FkDriveState(ctypes.Structure):
     _fields_ = [
-        ("initialised", ctypes.c_int), ("t_prev", ctypes.c_double), ("have_accel", ctypes.c_int),
-        ("accel", ctypes.c_double * 3), ("accel_t", ctypes.c_double), ("bias", ctypes.c_double * 3),
-        ("pending", ctypes.c_int * 2), ("pending_heading", ctypes.c_double * 2),
-        ("last_valid_t", ctypes.c_double * 2), ("have_first_accel", ctypes.c_int), ("first_accel_t", ctypes.c_double),
-        ("accel_sum", ctypes.c_double * 3), ("accel_n", ctypes.c_long), ("have_first_heading", ctypes.c_int),
-        ("first_heading", ctypes.c_double), ("have_trig", ctypes.c_int), ("trig", ctypes.c_double * 4),
+        ("initialised", ctypes.c_int),
+        ("t_prev", ctypes.c_double),
+        ("have_accel", ctypes.c_int),
+        ("accel", ctypes.c_double * 3),
+        ("accel_t", ctypes.c_double),
+        ("bias", ctypes.c_double * 3),
+        ("pending", ctypes.c_int * 2),
+        ("pending_heading", ctypes.c_double * 2),
+        ("last_valid_t", ctypes.c_double * 2),
+        ("have_first_accel", ctypes.c_int),
+        ("first_accel_t", ctypes.c_double),
+        ("accel_sum", ctypes.c_double * 3),
+        ("accel_n", ctypes.c_long),
+        ("have_first_heading", ctypes.c_int),
+        ("first_heading", ctypes.c_double),
+        ("have_trig", ctypes.c_int),
+        ("trig", ctypes.c_double * 4),
     ]
 
 
 class FkDriveOut(ctypes.Structure):
-    _fields_ = [("t", ctypes.c_void_p), ("attitude", ctypes.c_void_p), ("innovation", ctypes.c_void_p),
-                ("gain", ctypes.c_void_p), ("flags", ctypes.c_void_p), ("dt", ctypes.c_void_p)]
+    _fields_ = [
+        ("t", ctypes.c_void_p),
+        ("attitude", ctypes.c_void_p),
+        ("innovation", ctypes.c_void_p),
+        ("gain", ctypes.c_void_p),
+        ("flags", ctypes.c_void_p),
+        ("dt", ctypes.c_void_p),
+    ]
 
 
 # ----------------------------------------------------------------------------------------------
 # loading
 # ----------------------------------------------------------------------------------------------
+
 
 def _declare(lib: ctypes.CDLL) -> None:
     P = ctypes.POINTER
@@ -117,29 +173,86 @@ def _declare(lib: ctypes.CDLL) -> None:
     lib.fk_check_params.argtypes = [vp, ctypes.c_char_p, ctypes.c_size_t]
     lib.fk_init_state.argtypes = [vp, dp, vp]
     lib.fk_init_state.restype = None
-    lib.fk_steps.argtypes = [vp, vp, vp, ctypes.c_long, dp, dp, dp, dp, P(ctypes.c_int), dp, dp, dp,
-                             P(ctypes.c_int), P(ctypes.c_long)]
-    lib.fk_observer_gain.argtypes = [vp, dp, dp, ctypes.c_int, dp, dp, dp, ctypes.c_double, ctypes.c_int,
-                                     ctypes.c_int, dp, dp]
+    lib.fk_steps.argtypes = [
+        vp,
+        vp,
+        vp,
+        ctypes.c_long,
+        dp,
+        dp,
+        dp,
+        dp,
+        P(ctypes.c_int),
+        dp,
+        dp,
+        dp,
+        P(ctypes.c_int),
+        P(ctypes.c_long),
+    ]
+    lib.fk_observer_gain.argtypes = [
+        vp,
+        dp,
+        dp,
+        ctypes.c_int,
+        dp,
+        dp,
+        dp,
+        ctypes.c_double,
+        ctypes.c_int,
+        ctypes.c_int,
+        dp,
+        dp,
+    ]
     lib.fk_observer_gain_kkt.argtypes = lib.fk_observer_gain.argtypes
     lib.fk_drive_init.argtypes = [vp]
     lib.fk_drive_init.restype = None
-    lib.fk_drive.argtypes = [vp, vp, vp, vp, vp, vp, ctypes.c_long, vp, vp, vp, P(ctypes.c_long), vp,
-                             P(ctypes.c_double)]
+    lib.fk_drive.argtypes = [
+        vp,
+        vp,
+        vp,
+        vp,
+        vp,
+        vp,
+        ctypes.c_long,
+        vp,
+        vp,
+        vp,
+        P(ctypes.c_long),
+        vp,
+        P(ctypes.c_double),
+    ]
     lib.fk_drive_window_call.argtypes = [ctypes.c_void_p]
-    lib.fk_drive_window.argtypes = [vp, vp, vp, vp, vp, vp, vp, P(ctypes.c_long), vp, P(ctypes.c_double),
-                                    P(ctypes.c_int)]
+    lib.fk_drive_window.argtypes = [
+        vp,
+        vp,
+        vp,
+        vp,
+        vp,
+        vp,
+        vp,
+        P(ctypes.c_long),
+        vp,
+        P(ctypes.c_double),
+        P(ctypes.c_int),
+    ]
     lib.fk_lu_solve.argtypes = [ctypes.c_int, dp, ctypes.c_int, dp, P(ctypes.c_int)]
     lib.fk_integration_matrix.argtypes = [ctypes.c_int, ctypes.c_int, ctypes.c_double, dp]
     lib.fk_integration_matrix.restype = None
     lib.fk_gram_diagonal.argtypes = [ctypes.c_int, ctypes.c_int, ctypes.c_double, dp]
     lib.fk_gram_diagonal.restype = None
-    for name, which, cls in (("fk_params", 0, FkParams), ("fk_state", 1, FkState),
-                             ("fk_drive_state", 5, FkDriveState), ("fk_drive_config", 6, FkDriveConfig),
-                             ("fk_stream", 7, FkStream), ("fk_drive_out", 8, FkDriveOut)):
+    for name, which, cls in (
+        ("fk_params", 0, FkParams),
+        ("fk_state", 1, FkState),
+        ("fk_drive_state", 5, FkDriveState),
+        ("fk_drive_config", 6, FkDriveConfig),
+        ("fk_stream", 7, FkStream),
+        ("fk_drive_out", 8, FkDriveOut),
+    ):
         if lib.fk_struct_size(which) != ctypes.sizeof(cls):
-            raise CCoreError(f"struct {name} of the C core ({lib.fk_struct_size(which)} bytes) does not match "
-                             f"its ctypes mirror ({ctypes.sizeof(cls)} bytes): update fusionkit/native/euler.py")
+            raise CCoreError(
+                f"struct {name} of the C core ({lib.fk_struct_size(which)} bytes) does not match "
+                f"its ctypes mirror ({ctypes.sizeof(cls)} bytes): update fusionkit/native/euler.py"
+            )
 
 
 on_load(_declare)
@@ -157,6 +270,7 @@ def _dp(a: np.ndarray | None):
 # ----------------------------------------------------------------------------------------------
 # params
 # ----------------------------------------------------------------------------------------------
+
 
 def _choice(table: Mapping[str, int], name: str, value: Any) -> int:
     try:
@@ -201,6 +315,7 @@ def make_params(estimator: str, params: Mapping[str, Any], cos_min: float, sigma
 # ----------------------------------------------------------------------------------------------
 # the filter
 # ----------------------------------------------------------------------------------------------
+
 
 def _f64(name: str, a: Any, shape: tuple[int, ...]) -> np.ndarray:
     arr = np.ascontiguousarray(np.asarray(a, dtype=np.float64))
@@ -260,7 +375,7 @@ class CoreFilter:
         if yy.ndim != 2 or yy.shape[0] != n or yy.shape[1] not in (3, 4) or rr.shape != yy.shape:
             raise ValueError(f"y and rows must have shape (n, e_full) with n = {n}, got {yy.shape} and {rr.shape}")
         y4 = np.full((n, 4), np.nan)
-        y4[:, :yy.shape[1]] = yy
+        y4[:, : yy.shape[1]] = yy
         mask = np.ascontiguousarray((rr * (1 << np.arange(rr.shape[1]))).sum(axis=1), dtype=np.intc)
         x = np.empty((n, 3))
         nu = np.empty((n, 4))
@@ -268,9 +383,22 @@ class CoreFilter:
         flags = np.empty(n, dtype=np.intc)
         failed = ctypes.c_long(-1)
         ip = ctypes.POINTER(ctypes.c_int)
-        st = self._lib.fk_steps(ctypes.byref(self._p), ctypes.byref(self._s), self._w, n, _dp(dt), _dp(om),
-                                _dp(b), _dp(y4), mask.ctypes.data_as(ip), _dp(x), _dp(nu), _dp(gain),
-                                flags.ctypes.data_as(ip), ctypes.byref(failed))
+        st = self._lib.fk_steps(
+            ctypes.byref(self._p),
+            ctypes.byref(self._s),
+            self._w,
+            n,
+            _dp(dt),
+            _dp(om),
+            _dp(b),
+            _dp(y4),
+            mask.ctypes.data_as(ip),
+            _dp(x),
+            _dp(nu),
+            _dp(gain),
+            flags.ctypes.data_as(ip),
+            ctypes.byref(failed),
+        )
         if st != 0:
             raise CCoreError(f"{self.estimator}: step {failed.value} failed: {status_text(st)}")
         return {"x": x, "nu": nu, "gain": gain, "flags": flags}
@@ -304,7 +432,7 @@ class CoreDriver:
         self._lib.fk_init_state(ctypes.byref(self._p), _dp(np.zeros(3)), ctypes.byref(self._s))
         self._streams = (FkStream * N_PORTS)()
         self._counts = (ctypes.c_long * len(COUNT_NAMES))()
-        self._counts_np = np.ctypeslib.as_array(self._counts)   # a view: no copy per window
+        self._counts_np = np.ctypeslib.as_array(self._counts)  # a view: no copy per window
         self._refs: list = []
         self._out = FkDriveOut()
         self._streams_size = ctypes.sizeof(self._streams)
@@ -312,8 +440,11 @@ class CoreDriver:
         self._failed = ctypes.c_double(math.nan)
         # the call's fixed arguments, converted once: per-window overhead matters at the runtime's
         # 1 s windows (a few hundred samples per call)
-        self._fixed = tuple(ctypes.byref(o) for o in (self._p, self._s)) + (self._w,) + tuple(
-            ctypes.byref(o) for o in (self._d, self._c, self._streams))
+        self._fixed = (
+            tuple(ctypes.byref(o) for o in (self._p, self._s))
+            + (self._w,)
+            + tuple(ctypes.byref(o) for o in (self._d, self._c, self._streams))
+        )
         self._tail = tuple(ctypes.byref(o) for o in (self._out, self._n_rows, self._counts, self._failed))
         # drive_chunks: its own stream table (the one set_stream fills is cleared after every drive), a
         # numpy view of it to fill without ctypes attribute access, owned input and output buffers
@@ -327,9 +458,24 @@ class CoreDriver:
         self._big_refs: list = []
         self._flags_or = ctypes.c_int(0)
         self._grow_out(256)
-        self._call = FkWindowCall(*(ctypes.addressof(o) for o in (
-            self._p, self._s, self._w, self._d, self._c, self._streams_w, self._out_w, self._n_rows, self._counts,
-            self._failed, self._flags_or)))
+        self._call = FkWindowCall(
+            *(
+                ctypes.addressof(o)
+                for o in (
+                    self._p,
+                    self._s,
+                    self._w,
+                    self._d,
+                    self._c,
+                    self._streams_w,
+                    self._out_w,
+                    self._n_rows,
+                    self._counts,
+                    self._failed,
+                    self._flags_or,
+                )
+            )
+        )
         self._call_addr = ctypes.addressof(self._call)
 
     @property
@@ -342,12 +488,19 @@ class CoreDriver:
         s = self._s
         rows = None if s.gain_rows < 0 else tuple(i for i in range(4) if s.gain_rows & (1 << i))
         e = len(rows) if rows else 0
-        return {"x": np.array(s.x[:]), "sigma": np.array(s.sigma[:]).reshape(3, 3),
-                "gain": np.array(s.gain[:3 * e]).reshape(3, e), "gain_rows": rows, "gain_x": np.array(s.gain_x[:]),
-                "since_refresh_t": float(s.since_refresh_t), "since_refresh_steps": int(s.since_refresh_steps)}
+        return {
+            "x": np.array(s.x[:]),
+            "sigma": np.array(s.sigma[:]).reshape(3, 3),
+            "gain": np.array(s.gain[: 3 * e]).reshape(3, e),
+            "gain_rows": rows,
+            "gain_x": np.array(s.gain_x[:]),
+            "since_refresh_t": float(s.since_refresh_t),
+            "since_refresh_steps": int(s.since_refresh_steps),
+        }
 
-    def set_stream(self, port: int, t: np.ndarray | None, values: np.ndarray | None, col: int = 0,
-                   col_valid: int = 0) -> None:
+    def set_stream(
+        self, port: int, t: np.ndarray | None, values: np.ndarray | None, col: int = 0, col_valid: int = 0
+    ) -> None:
         """Give port ``port`` (index into :data:`PORTS`) its samples for the next :meth:`drive`:
         ``t`` (n,) float64 and ``values`` (n, k) float64 C-contiguous (None: no samples)."""
         st = self._streams[port]
@@ -373,7 +526,7 @@ class CoreDriver:
         flagged, and the outputs are copied out of one owned buffer. None when no port has samples.
         ``flags`` and ``dt`` are None unless a row has a flag of ``flag_mask`` (the ones the caller acts on).
         """
-        if self._table is None:   # a platform whose C long is not 64-bit: the portable path
+        if self._table is None:  # a platform whose C long is not 64-bit: the portable path
             return self._drive_chunks_portable(inputs)
         table = self._table
         table[:, 0] = 0
@@ -385,7 +538,7 @@ class CoreDriver:
             n = ch.t.shape[0]
             if not n:
                 continue
-            if n > _COPY_MAX:   # a long window: its arrays are passed as they are, not copied
+            if n > _COPY_MAX:  # a long window: its arrays are passed as they are, not copied
                 self._big_input(port, ch)
             else:
                 buf = self._in_bufs[port]
@@ -409,25 +562,27 @@ class CoreDriver:
         st = self._lib.fk_drive_window_call(self._call_addr)
         self._big_refs = []
         if m > _COPY_MAX:
-            self._obuf_lent = True   # the owned buffer must be pointed at again on the next short window
+            self._obuf_lent = True  # the owned buffer must be pointed at again on the next short window
         if st == _NOT_IN_ORDER:
             return NOT_IN_ORDER
         k = self._n_rows.value
         own = m <= _COPY_MAX
-        res: dict[str, Any] = {"t": ob[:k], "attitude": ob[cap:cap + 7 * k].reshape(k, 7),
-                               "innovation": ob[8 * cap:8 * cap + 6 * k].reshape(k, 6),
-                               "gain": ob[14 * cap:14 * cap + 12 * k].reshape(k, 12)}
-        if own:   # views of the owned buffer would change with the next window
+        res: dict[str, Any] = {
+            "t": ob[:k],
+            "attitude": ob[cap : cap + 7 * k].reshape(k, 7),
+            "innovation": ob[8 * cap : 8 * cap + 6 * k].reshape(k, 6),
+            "gain": ob[14 * cap : 14 * cap + 12 * k].reshape(k, 12),
+        }
+        if own:  # views of the owned buffer would change with the next window
             res = {name: a.copy() for name, a in res.items()}
         if self._flags_or.value & flag_mask:
-            res["flags"], res["dt"] = oflags[:k].copy(), ob[26 * cap:26 * cap + k].copy()
+            res["flags"], res["dt"] = oflags[:k].copy(), ob[26 * cap : 26 * cap + k].copy()
         else:
             res["flags"] = res["dt"] = None
         counts = self._counts_np.tolist()
         res["counts"] = {COUNT_NAMES[i]: c for i, c in enumerate(counts) if c}
         if st != 0:
-            res["error"] = (f"{self.estimator}: the step at t = {self._failed.value!r} s failed: "
-                            f"{status_text(st)}")
+            res["error"] = f"{self.estimator}: the step at t = {self._failed.value!r} s failed: {status_text(st)}"
         return res
 
     def _drive_chunks_portable(self, inputs: Mapping[str, Any]) -> dict[str, Any] | None:
@@ -454,7 +609,7 @@ class CoreDriver:
         buf = (np.empty(cap), np.empty((cap, k)))
         self._in_bufs[port] = buf
         self._table[port, 1:4] = (buf[0].ctypes.data, buf[1].ctypes.data, k)
-        if port in (1, 2):   # the heading ports: which columns hold the heading and its valid flag
+        if port in (1, 2):  # the heading ports: which columns hold the heading and its valid flag
             self._table_cols[port] = (ch.rtype.index("heading"), ch.rtype.index("valid"))
         return buf
 
@@ -463,7 +618,7 @@ class CoreDriver:
         v = np.ascontiguousarray(ch.values)
         self._big_refs += [t, v]
         self._table[port, :4] = (t.shape[0], t.ctypes.data, v.ctypes.data, v.shape[1])
-        self._in_bufs[port] = None   # the table row no longer points at the owned buffer
+        self._in_bufs[port] = None  # the table row no longer points at the owned buffer
         if port in (1, 2):
             self._table_cols[port] = (ch.rtype.index("heading"), ch.rtype.index("valid"))
 
@@ -478,7 +633,12 @@ class CoreDriver:
     def _point_out(self, buf: np.ndarray, flags: np.ndarray, cap: int) -> None:
         base = buf.ctypes.data
         self._out_w.t, self._out_w.attitude, self._out_w.innovation, self._out_w.gain, self._out_w.dt = (
-            base, base + 8 * cap, base + 64 * cap, base + 112 * cap, base + 208 * cap)
+            base,
+            base + 8 * cap,
+            base + 64 * cap,
+            base + 112 * cap,
+            base + 208 * cap,
+        )
         self._out_w.flags = flags.ctypes.data
 
     def drive(self, order: tuple[np.ndarray, np.ndarray] | None = None) -> dict[str, Any]:
@@ -495,8 +655,13 @@ class CoreDriver:
         flags = np.empty(m, dtype=np.intc)
         o = self._out
         base = buf.ctypes.data
-        o.t, o.attitude, o.innovation, o.gain, o.dt = (base, base + 8 * m, base + 64 * m, base + 112 * m,
-                                                       base + 208 * m)
+        o.t, o.attitude, o.innovation, o.gain, o.dt = (
+            base,
+            base + 8 * m,
+            base + 64 * m,
+            base + 112 * m,
+            base + 208 * m,
+        )
         o.flags = flags.ctypes.data
         counts = self._counts_np
         counts.fill(0)
@@ -507,20 +672,31 @@ class CoreDriver:
             ev_row = np.ascontiguousarray(order[1], dtype=np.int_)
             st = self._lib.fk_drive(*self._fixed, ev_port.shape[0], _addr(ev_port), _addr(ev_row), *self._tail)
         self._refs = []
-        ctypes.memset(self._streams, 0, self._streams_size)   # no stale pointers
+        ctypes.memset(self._streams, 0, self._streams_size)  # no stale pointers
         k = self._n_rows.value
-        res: dict[str, Any] = {"t": buf[:k], "attitude": buf[m:m + 7 * k].reshape(k, 7),
-                               "innovation": buf[8 * m:8 * m + 6 * k].reshape(k, 6),
-                               "gain": buf[14 * m:14 * m + 12 * k].reshape(k, 12), "flags": flags[:k],
-                               "dt": buf[26 * m:26 * m + k]}
-        res["counts"] = ({COUNT_NAMES[i]: int(counts[i]) for i in np.flatnonzero(counts)} if counts.any() else {})
+        res: dict[str, Any] = {
+            "t": buf[:k],
+            "attitude": buf[m : m + 7 * k].reshape(k, 7),
+            "innovation": buf[8 * m : 8 * m + 6 * k].reshape(k, 6),
+            "gain": buf[14 * m : 14 * m + 12 * k].reshape(k, 12),
+            "flags": flags[:k],
+            "dt": buf[26 * m : 26 * m + k],
+        }
+        res["counts"] = {COUNT_NAMES[i]: int(counts[i]) for i in np.flatnonzero(counts)} if counts.any() else {}
         if st != 0:
-            res["error"] = (f"{self.estimator}: the step at t = {self._failed.value!r} s failed: "
-                            f"{status_text(st)}")
+            res["error"] = f"{self.estimator}: the step at t = {self._failed.value!r} s failed: {status_text(st)}"
         return res
 
-    def run_arrays(self, t: Any, gyro: Any, accel: Any, heading: Any = None, heading_valid: Any = None,
-                   bias: Any = None, aid: str = "gps") -> dict[str, Any]:
+    def run_arrays(
+        self,
+        t: Any,
+        gyro: Any,
+        accel: Any,
+        heading: Any = None,
+        heading_valid: Any = None,
+        bias: Any = None,
+        aid: str = "gps",
+    ) -> dict[str, Any]:
         """Continue the driver over samples taken together at times ``t`` (s, (n,), increasing): gyro (n, 3)
         rad/s, accel (n, 3) m/s^2, heading (n,) rad with heading_valid (n,) (1 valid, 0 not) on the port
         ``aid`` ("gps" or "mag"), or neither; bias (3,) or (n, 3) rad/s, or None. At equal times the
@@ -541,8 +717,12 @@ class CoreDriver:
             raise ValueError("give heading and heading_valid together, or neither")
         self.set_stream(0, t, rows("accel", accel, 3))
         if heading is not None:
-            hd = np.column_stack([np.broadcast_to(np.asarray(heading, float), (n,)),
-                                  np.broadcast_to(np.asarray(heading_valid, float), (n,))])
+            hd = np.column_stack(
+                [
+                    np.broadcast_to(np.asarray(heading, float), (n,)),
+                    np.broadcast_to(np.asarray(heading_valid, float), (n,)),
+                ]
+            )
             self.set_stream(1 if aid == "gps" else 2, t, hd, 0, 1)
         if bias is not None:
             self.set_stream(3, t, rows("bias", bias, 3))

@@ -13,12 +13,26 @@ from . import library as _library, on_load
 
 
 class FkLogBlock(ctypes.Structure):
-    _fields_ = [("out", ctypes.c_void_p), ("index_out", ctypes.c_void_p), ("tmpl", ctypes.c_void_p),
-                ("vals", ctypes.c_void_p), ("stamps", ctypes.c_void_p), ("rows", ctypes.c_void_p),
-                ("cols", ctypes.c_void_p), ("n", ctypes.c_int64), ("itemsize", ctypes.c_int64),
-                ("seq0", ctypes.c_int64), ("chunk_offset", ctypes.c_int64), ("vals_stride", ctypes.c_int64),
-                ("values_at", ctypes.c_int64), ("origin_ns", ctypes.c_int64), ("ncols", ctypes.c_int32),
-                ("raw", ctypes.c_int32), ("make_stamps", ctypes.c_int32), ("split", ctypes.c_int32)]
+    _fields_ = [
+        ("out", ctypes.c_void_p),
+        ("index_out", ctypes.c_void_p),
+        ("tmpl", ctypes.c_void_p),
+        ("vals", ctypes.c_void_p),
+        ("stamps", ctypes.c_void_p),
+        ("rows", ctypes.c_void_p),
+        ("cols", ctypes.c_void_p),
+        ("n", ctypes.c_int64),
+        ("itemsize", ctypes.c_int64),
+        ("seq0", ctypes.c_int64),
+        ("chunk_offset", ctypes.c_int64),
+        ("vals_stride", ctypes.c_int64),
+        ("values_at", ctypes.c_int64),
+        ("origin_ns", ctypes.c_int64),
+        ("ncols", ctypes.c_int32),
+        ("raw", ctypes.c_int32),
+        ("make_stamps", ctypes.c_int32),
+        ("split", ctypes.c_int32),
+    ]
 
 
 def _declare(lib: ctypes.CDLL) -> None:

@@ -31,18 +31,50 @@ PORTS = ("gyro", "accel", "mag", "gps", "mag_heading")
 """The driver's input ports in the C core's order (fkq_port), which is ``_quaternion_common.PRIORITY``."""
 WIDTHS = (3, 3, 3, 6, 3)
 """Values per input row of each port (the record types gyro, accel, mag, gps, heading)."""
-COUNT_NAMES = ("gyro.nan", "accel.nan", "mag.nan", "gyro.out_of_order", "accel.zero", "accel.gated",
-               "mag.degenerate")  # the order of the C core's counters (quaternion.h)
+COUNT_NAMES = (
+    "gyro.nan",
+    "accel.nan",
+    "mag.nan",
+    "gyro.out_of_order",
+    "accel.zero",
+    "accel.gated",
+    "mag.degenerate",
+)  # the order of the C core's counters (quaternion.h)
 """The plugin's counter names of the C core's counters (fkq_count), in order."""
 ATTITUDE, BIAS, STATUS = 7, 6, 8
 """Values per output row of the attitude (roll, pitch, heading, q), bias (b, 1-sigma) and status records."""
 
-FLOAT_PARAMS = ("gravity", "gyro_noise", "gyro_bias_noise", "gyro_bias_sigma0", "accel_noise", "accel_filter_time",
-                 "accel_dynamic_time", "accel_gate", "mag_noise", "declination", "mag_disturbance_time",
-                 "mag_norm_threshold", "mag_dip_threshold", "mag_ref_time", "mag_current_time", "mag_new_field_time",
-                 "mag_new_field_min_rate", "mag_timeout", "gps_min_speed", "gps_velocity_noise", "gps_course_noise",
-                 "gps_lever_arm", "gps_timeout", "rest_gyro_threshold", "rest_max_rate", "rest_accel_threshold", "rest_filter_time",
-                 "rest_min_time", "rest_gyro_noise")
+FLOAT_PARAMS = (
+    "gravity",
+    "gyro_noise",
+    "gyro_bias_noise",
+    "gyro_bias_sigma0",
+    "accel_noise",
+    "accel_filter_time",
+    "accel_dynamic_time",
+    "accel_gate",
+    "mag_noise",
+    "declination",
+    "mag_disturbance_time",
+    "mag_norm_threshold",
+    "mag_dip_threshold",
+    "mag_ref_time",
+    "mag_current_time",
+    "mag_new_field_time",
+    "mag_new_field_min_rate",
+    "mag_timeout",
+    "gps_min_speed",
+    "gps_velocity_noise",
+    "gps_course_noise",
+    "gps_lever_arm",
+    "gps_timeout",
+    "rest_gyro_threshold",
+    "rest_max_rate",
+    "rest_accel_threshold",
+    "rest_filter_time",
+    "rest_min_time",
+    "rest_gyro_noise",
+)
 """The quaternion family's float params, in the order of fkq_params' double fields (quaternion.h): the one list
 the ctypes mirror, make_params and the FMU's Real parameters (fusionkit.fmu.variables) are built from; the
 fields of estimators._quaternion_common.QuaternionSettings are the same names (a test holds them equal)."""
@@ -51,23 +83,49 @@ _d, _i, _l = ctypes.c_double, ctypes.c_int, ctypes.c_long
 
 
 class FkqParams(ctypes.Structure):
-    _fields_ = [("estimator", _i), *((name, _d) for name in FLOAT_PARAMS),
-                ("gain_refresh_steps", _i), ("hybrid_order", _i), ("hybrid_intervals", _i)]
+    _fields_ = [
+        ("estimator", _i),
+        *((name, _d) for name in FLOAT_PARAMS),
+        ("gain_refresh_steps", _i),
+        ("hybrid_order", _i),
+        ("hybrid_intervals", _i),
+    ]
 
 
 class FkqRest(ctypes.Structure):
-    _fields_ = [("have_gyro_lp", _i), ("have_accel_lp", _i), ("gyro_lp", _d * 3), ("accel_lp", _d * 3),
-                ("last_gyro_violation", _d), ("last_accel_violation", _d)]
+    _fields_ = [
+        ("have_gyro_lp", _i),
+        ("have_accel_lp", _i),
+        ("gyro_lp", _d * 3),
+        ("accel_lp", _d * 3),
+        ("last_gyro_violation", _d),
+        ("last_accel_violation", _d),
+    ]
 
 
 class FkqMagReference(ctypes.Structure):
-    _fields_ = [("ref_norm", _d), ("ref_dip", _d), ("earth_norm", _d), ("earth_dip", _d), ("cur_norm", _d),
-                ("cur_dip", _d), ("age", _d), ("new_time", _d), ("trust", _d)]
+    _fields_ = [
+        ("ref_norm", _d),
+        ("ref_dip", _d),
+        ("earth_norm", _d),
+        ("earth_dip", _d),
+        ("cur_norm", _d),
+        ("cur_dip", _d),
+        ("age", _d),
+        ("new_time", _d),
+        ("trust", _d),
+    ]
 
 
 class FkqGpsAid(ctypes.Structure):
-    _fields_ = [("t_fix", _d), ("speed", _d), ("velocity", _d * 3), ("t_course_used", _d), ("course_r", _d),
-                ("seen", _i)]
+    _fields_ = [
+        ("t_fix", _d),
+        ("speed", _d),
+        ("velocity", _d * 3),
+        ("t_course_used", _d),
+        ("course_r", _d),
+        ("seen", _i),
+    ]
 
 
 class FkqGain(ctypes.Structure):
@@ -75,13 +133,38 @@ class FkqGain(ctypes.Structure):
 
 
 class FkqState(ctypes.Structure):
-    _fields_ = [("have_q", _i), ("q", _d * 4), ("b", _d * 3), ("omega_hat", _d * 3), ("heading_initialized", _i),
-                ("t_gyro", _d), ("t_accel", _d), ("t_mag", _d), ("t_heading", _d), ("t_mag_used", _d),
-                ("dt_gyro", _d), ("accel_gated", _i), ("have_accel_lp", _i), ("accel_lp", _d * 3),
-                ("f_sum", _d * 3), ("f_time", _d), ("innovation_norm", _d), ("mag_innovation", _d), ("mag_r", _d),
-                ("rest", FkqRest), ("mag", FkqMagReference), ("gps", FkqGpsAid), ("P", _d * 36),
-                ("active", _i), ("gains", _i), ("gain", FkqGain * 4), ("steps", _l), ("horizon", _d),
-                ("refreshes", _l), ("centripetal_lp", _d)]
+    _fields_ = [
+        ("have_q", _i),
+        ("q", _d * 4),
+        ("b", _d * 3),
+        ("omega_hat", _d * 3),
+        ("heading_initialized", _i),
+        ("t_gyro", _d),
+        ("t_accel", _d),
+        ("t_mag", _d),
+        ("t_heading", _d),
+        ("t_mag_used", _d),
+        ("dt_gyro", _d),
+        ("accel_gated", _i),
+        ("have_accel_lp", _i),
+        ("accel_lp", _d * 3),
+        ("f_sum", _d * 3),
+        ("f_time", _d),
+        ("innovation_norm", _d),
+        ("mag_innovation", _d),
+        ("mag_r", _d),
+        ("rest", FkqRest),
+        ("mag", FkqMagReference),
+        ("gps", FkqGpsAid),
+        ("P", _d * 36),
+        ("active", _i),
+        ("gains", _i),
+        ("gain", FkqGain * 4),
+        ("steps", _l),
+        ("horizon", _d),
+        ("refreshes", _l),
+        ("centripetal_lp", _d),
+    ]
 
 
 class FkqStream(ctypes.Structure):
@@ -89,15 +172,19 @@ class FkqStream(ctypes.Structure):
 
 
 class FkqOut(ctypes.Structure):
-    _fields_ = [("t", ctypes.c_void_p), ("attitude", ctypes.c_void_p), ("bias", ctypes.c_void_p),
-                ("status", ctypes.c_void_p)]
+    _fields_ = [
+        ("t", ctypes.c_void_p),
+        ("attitude", ctypes.c_void_p),
+        ("bias", ctypes.c_void_p),
+        ("status", ctypes.c_void_p),
+    ]
 
 
 def _declare(lib: ctypes.CDLL) -> None:
     """The fkq_* argtypes, and the struct mirrors checked against the library (run at load)."""
     vp = ctypes.c_void_p
     if not hasattr(lib, "fkq_struct_size"):
-        return   # a library without the quaternion core: quaternion_available() says so
+        return  # a library without the quaternion core: quaternion_available() says so
     lib.fkq_struct_size.argtypes = [ctypes.c_int]
     lib.fkq_struct_size.restype = ctypes.c_size_t
     lib.fkq_check_params.argtypes = [vp, ctypes.c_char_p, ctypes.c_size_t]
@@ -107,11 +194,17 @@ def _declare(lib: ctypes.CDLL) -> None:
     lib.fkq_init_state.restype = None
     lib.fkq_drive.argtypes = [vp, vp, vp, vp, ctypes.c_int, _l, vp, vp, vp, vp, vp]
     lib.fkq_observer_gain.argtypes = [vp, vp, vp, ctypes.c_int, vp, vp, vp, _d, vp, vp]
-    for name, which, cls in (("fkq_params", 0, FkqParams), ("fkq_state", 1, FkqState), ("fkq_stream", 3, FkqStream),
-                             ("fkq_out", 4, FkqOut)):
+    for name, which, cls in (
+        ("fkq_params", 0, FkqParams),
+        ("fkq_state", 1, FkqState),
+        ("fkq_stream", 3, FkqStream),
+        ("fkq_out", 4, FkqOut),
+    ):
         if lib.fkq_struct_size(which) != ctypes.sizeof(cls):
-            raise CCoreError(f"struct {name} of the C core ({lib.fkq_struct_size(which)} bytes) does not match "
-                             f"its ctypes mirror ({ctypes.sizeof(cls)} bytes): update fusionkit/native/quaternion.py")
+            raise CCoreError(
+                f"struct {name} of the C core ({lib.fkq_struct_size(which)} bytes) does not match "
+                f"its ctypes mirror ({ctypes.sizeof(cls)} bytes): update fusionkit/native/quaternion.py"
+            )
 
 
 on_load(_declare)
@@ -222,8 +315,12 @@ class QuaternionCore:
         return np.array(self._s.P[:]).reshape(6, 6)
 
     # the driver ----------------------------------------------------------------------------------
-    def drive(self, streams: Mapping[str, tuple[np.ndarray, np.ndarray]], has_mag: bool,
-              order: tuple[np.ndarray, np.ndarray] | None = None) -> tuple[dict[str, np.ndarray], dict[str, int]]:
+    def drive(
+        self,
+        streams: Mapping[str, tuple[np.ndarray, np.ndarray]],
+        has_mag: bool,
+        order: tuple[np.ndarray, np.ndarray] | None = None,
+    ) -> tuple[dict[str, np.ndarray], dict[str, int]]:
         """Run the event loop over a window.
 
         streams: port name -> (t (n,), values (n, width)), float64, width per :data:`WIDTHS` (gps 6,
@@ -244,8 +341,9 @@ class QuaternionCore:
             t = np.ascontiguousarray(t, dtype=np.float64)
             v = np.ascontiguousarray(v, dtype=np.float64)
             if v.ndim != 2 or v.shape[0] != t.shape[0] or v.shape[1] < WIDTHS[k]:
-                raise ValueError(f"port {name}: values must have shape (n, {WIDTHS[k]}) with n = {t.shape[0]}, "
-                                 f"got {v.shape}")
+                raise ValueError(
+                    f"port {name}: values must have shape (n, {WIDTHS[k]}) with n = {t.shape[0]}, got {v.shape}"
+                )
             refs += [t, v]
             st.n, st.t, st.v, st.stride = t.shape[0], _addr(t), _addr(v), v.shape[1]
             if name == "gyro":
@@ -254,8 +352,12 @@ class QuaternionCore:
         # one allocation for the four outputs (contiguous views of it): one address to ask numpy for
         buf = np.empty(m * (1 + ATTITUDE + BIAS + STATUS))
         a, b, c = m, m * (1 + ATTITUDE), m * (1 + ATTITUDE + BIAS)
-        out = {"t": buf[:a], "attitude": buf[a:b].reshape(m, ATTITUDE), "bias": buf[b:c].reshape(m, BIAS),
-               "status": buf[c:].reshape(m, STATUS)}
+        out = {
+            "t": buf[:a],
+            "attitude": buf[a:b].reshape(m, ATTITUDE),
+            "bias": buf[b:c].reshape(m, BIAS),
+            "status": buf[c:].reshape(m, STATUS),
+        }
         base = _addr(buf)
         o = self._out
         o.t, o.attitude, o.bias, o.status = base, base + 8 * a, base + 8 * b, base + 8 * c
@@ -267,9 +369,15 @@ class QuaternionCore:
             ev_port = np.ascontiguousarray(order[0], dtype=np.intc)
             ev_row = np.ascontiguousarray(order[1], dtype=np.int_)
             n_events = ev_port.shape[0]
-        self._lib.fkq_drive(*self._fixed, int(has_mag), n_events, None if ev_port is None else _addr(ev_port),
-                            None if ev_row is None else _addr(ev_row), *self._tail)
-        ctypes.memset(self._streams, 0, ctypes.sizeof(self._streams))   # no stale pointers
+        self._lib.fkq_drive(
+            *self._fixed,
+            int(has_mag),
+            n_events,
+            None if ev_port is None else _addr(ev_port),
+            None if ev_row is None else _addr(ev_row),
+            *self._tail,
+        )
+        ctypes.memset(self._streams, 0, ctypes.sizeof(self._streams))  # no stale pointers
         del refs
         k = self._n_rows.value
         counts = self._counts_np
@@ -277,8 +385,9 @@ class QuaternionCore:
         return ({name: a[:k] for name, a in out.items()} if k < m else out), inc
 
 
-def observer_gain(params: Mapping[str, Any], omega_hat: Any, H: Any, rv: Any, Sigma0: Any, T: float
-                  ) -> tuple[np.ndarray, np.ndarray]:
+def observer_gain(
+    params: Mapping[str, Any], omega_hat: Any, H: Any, rv: Any, Sigma0: Any, T: float
+) -> tuple[np.ndarray, np.ndarray]:
     """``(L, Sigma)`` of the C core's observer gain for the quaternion model (``fkq_observer_gain``), to test
     it against :func:`fusionkit.math.lq.observer_gain`. params: bplpo_quaternion's full params."""
     lib = _lib()
@@ -292,12 +401,26 @@ def observer_gain(params: Mapping[str, Any], omega_hat: Any, H: Any, rv: Any, Si
     S0 = np.ascontiguousarray(Sigma0, dtype=np.float64)
     Sigma = np.empty((6, 6))
     L = np.empty((6, e))
-    st = lib.fkq_observer_gain(ctypes.byref(p), w, _addr(om), e, _addr(Hm), _addr(r), _addr(S0), float(T),
-                               _addr(Sigma), _addr(L))
+    st = lib.fkq_observer_gain(
+        ctypes.byref(p), w, _addr(om), e, _addr(Hm), _addr(r), _addr(S0), float(T), _addr(Sigma), _addr(L)
+    )
     if st != 0:
         raise CCoreError(f"fkq_observer_gain failed with status {st}")
     return L, Sigma
 
 
-__all__ = ["ATTITUDE", "BIAS", "COUNT_NAMES", "ESTIMATORS", "FLOAT_PARAMS", "PORTS", "STATUS", "WIDTHS", "QuaternionCore", "make_params", "observer_gain",
-           "quaternion_available", "quaternion_unavailable_reason"]
+__all__ = [
+    "ATTITUDE",
+    "BIAS",
+    "COUNT_NAMES",
+    "ESTIMATORS",
+    "FLOAT_PARAMS",
+    "PORTS",
+    "STATUS",
+    "WIDTHS",
+    "QuaternionCore",
+    "make_params",
+    "observer_gain",
+    "quaternion_available",
+    "quaternion_unavailable_reason",
+]

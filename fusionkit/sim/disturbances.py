@@ -99,8 +99,9 @@ def envelope(t: np.ndarray, start: float, end: float, ramp: float) -> tuple[np.n
     return e, de, dde
 
 
-def vibration_profile(t: np.ndarray, frequency: float, phase: float, start: float, end: float,
-                      ramp: float) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+def vibration_profile(
+    t: np.ndarray, frequency: float, phase: float, start: float, end: float, ramp: float
+) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """``x = E(t) sin(2 pi f t + phase) / (2 pi f)^2`` with its first and second time derivatives.
 
     Scaled by an acceleration amplitude ``A`` (m/s^2) as a displacement, its second derivative is

@@ -117,28 +117,30 @@ def _perturbation(pert: Perturbation, t: np.ndarray):
     d, dd, ddd = np.zeros((n, 3)), np.zeros((n, 3)), np.zeros((n, 3))
     for (tk, a_peak, w_peak), e_push, e_knock in zip(pert.taps, pert.tap_directions, pert.tap_axes):
         g, dg, ddg = ds.tap_profile(t, tk, pert.tap_width)
-        amp = -a_peak * pert.tap_width**2            # displacement amplitude whose g'' peaks at +a_peak
+        amp = -a_peak * pert.tap_width**2  # displacement amplitude whose g'' peaks at +a_peak
         d += amp * g[:, None] * e_push
         dd += amp * dg[:, None] * e_push
         ddd += amp * ddg[:, None] * e_push
-        ang = w_peak * pert.tap_width * math.exp(0.5)   # angle amplitude whose rate peaks at w_peak
+        ang = w_peak * pert.tap_width * math.exp(0.5)  # angle amplitude whose rate peaks at w_peak
         rot += ang * g[:, None] * e_knock
         drot += ang * dg[:, None] * e_knock
     start, end = pert.vibration_interval
-    for (f, a_amp, w_amp), e_push, e_rot, ph in zip(pert.vibration, pert.vibration_directions,
-                                                    pert.vibration_axes, pert.vibration_phases):
+    for (f, a_amp, w_amp), e_push, e_rot, ph in zip(
+        pert.vibration, pert.vibration_directions, pert.vibration_axes, pert.vibration_phases
+    ):
         x, dx, ddx = ds.vibration_profile(t, f, ph, start, end, pert.vibration_ramp)
         d += a_amp * x[:, None] * e_push
         dd += a_amp * dx[:, None] * e_push
         ddd += a_amp * ddx[:, None] * e_push
-        k = w_amp * 2.0 * math.pi * f                  # angle = w_amp 2 pi f x: rate amplitude w_amp
+        k = w_amp * 2.0 * math.pi * f  # angle = w_amp 2 pi f x: rate amplitude w_amp
         rot += k * x[:, None] * e_rot
         drot += k * dx[:, None] * e_rot
     return rot, drot, d, dd, ddd
 
 
-def evaluate(moves: tuple[Move, ...], t: np.ndarray, perturbation: Perturbation | None = None,
-             gravity: float = STANDARD_GRAVITY) -> HandheldMotion:
+def evaluate(
+    moves: tuple[Move, ...], t: np.ndarray, perturbation: Perturbation | None = None, gravity: float = STANDARD_GRAVITY
+) -> HandheldMotion:
     """The true motion at times ``t`` (s); after the last move the body holds still."""
     t = np.asarray(t, float).reshape(-1)
     q, w, pos, vel, acc = _base(moves, t)
@@ -173,35 +175,42 @@ _D = math.radians
 
 # (duration s, body axis, angle deg, displacement NED m)
 _ALL_ATTITUDES = (
-    (10, _Z, 0, (0, 0, 0)),                # at rest: the filters initialise and learn the gyro bias
-    (8, _Z, 360, (0, 0, 0)),               # every heading, level
-    (4, _Y, 88, (0, 0, 0)),                # nose up to pitch 88 deg
-    (6, _X, 180, (0, 0, 0)),               # about the (nearly vertical) body x: in gimbal lock's region
-    (4, _Y, 88, (0, 0, 0)),                # over the top: level and upside down
-    (6, _X, 180, (0, 0, 0)),               # upright again
-    (4, _Y, -90, (0, 0, 0)),               # nose down: pitch -90 deg
+    (10, _Z, 0, (0, 0, 0)),  # at rest: the filters initialise and learn the gyro bias
+    (8, _Z, 360, (0, 0, 0)),  # every heading, level
+    (4, _Y, 88, (0, 0, 0)),  # nose up to pitch 88 deg
+    (6, _X, 180, (0, 0, 0)),  # about the (nearly vertical) body x: in gimbal lock's region
+    (4, _Y, 88, (0, 0, 0)),  # over the top: level and upside down
+    (6, _X, 180, (0, 0, 0)),  # upright again
+    (4, _Y, -90, (0, 0, 0)),  # nose down: pitch -90 deg
     (2, _Z, 0, (0, 0, 0)),
     (4, _Y, 90, (0, 0, 0)),
-    (6, _X, 180, (0, 0, 0)),               # upside down
+    (6, _X, 180, (0, 0, 0)),  # upside down
     (3, _Z, 0, (0, 0, 0)),
-    (6, _X, 180, (0, 0, 0)),               # and back
-    (5, (1, 1, 0), 120, (0, 0, 0)),        # an oblique axis
+    (6, _X, 180, (0, 0, 0)),  # and back
+    (5, (1, 1, 0), 120, (0, 0, 0)),  # an oblique axis
     (5, (1, 1, 0), -120, (0, 0, 0)),
-    (10, _Z, -180, (2.0, 0, 0)),           # walk 2 m north while turning (past magnets placed there)
-    (10, _Z, 180, (-2.0, 0, 0)),           # and back
+    (10, _Z, -180, (2.0, 0, 0)),  # walk 2 m north while turning (past magnets placed there)
+    (10, _Z, 180, (-2.0, 0, 0)),  # and back
     (4, _Z, 0, (0, 0, 0)),
 )
 # slow swings about the vertical with some tilt, back to level after each: the heading keeps changing,
 # so a field that turns with the body is told from a homogeneous one, and a heading error shows
-_SWING = ((5, _Z, 120, (0, 0, 0)), (3, _X, 30, (0, 0, 0)), (3, _X, -30, (0, 0, 0)), (5, _Z, -200, (0, 0, 0)),
-          (3, _Y, 25, (0, 0, 0)), (3, _Y, -25, (0, 0, 0)), (4, _Z, 80, (0, 0, 0)))
+_SWING = (
+    (5, _Z, 120, (0, 0, 0)),
+    (3, _X, 30, (0, 0, 0)),
+    (3, _X, -30, (0, 0, 0)),
+    (5, _Z, -200, (0, 0, 0)),
+    (3, _Y, 25, (0, 0, 0)),
+    (3, _Y, -25, (0, 0, 0)),
+    (4, _Z, 80, (0, 0, 0)),
+)
 _SWINGS = _SWING * 4
 
 PRESETS: dict[str, dict] = {
     "all_attitudes": {
         "moves": _ALL_ATTITUDES + _SWINGS + ((10, _Z, 0, (0, 0, 0)),),
         "doc": "211 s: rest 10 s, every heading, pitch to +88 and -90 deg, over the top, upside down, an oblique "
-               "axis, a 2 m walk north and back while turning, 104 s of swings about the vertical, rest 10 s",
+        "axis, a 2 m walk north and back while turning, 104 s of swings about the vertical, rest 10 s",
     },
 }
 

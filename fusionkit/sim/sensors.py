@@ -61,6 +61,7 @@ __all__ = [
 # inertial triads
 # ----------------------------------------------------------------------------------------------
 
+
 @dataclass(frozen=True)
 class TriadSpec:
     """Error figures of a three-axis inertial sensor, in its canonical unit U (rad/s or m/s^2).
@@ -93,8 +94,11 @@ def draw_triad_errors(spec: TriadSpec, rng: np.random.Generator) -> TriadErrors:
     """Draw the per-run constants of a triad (always the same number of draws, in the same order)."""
     z = rng.standard_normal((2, 3))
     sign = np.where(rng.random(3) < 0.5, -1.0, 1.0)
-    return TriadErrors(turn_on_bias=spec.turn_on_bias * z[0], scale_factor=spec.scale_factor * z[1],
-                       nonlinearity=sign * spec.nonlinearity / spec.full_scale)
+    return TriadErrors(
+        turn_on_bias=spec.turn_on_bias * z[0],
+        scale_factor=spec.scale_factor * z[1],
+        nonlinearity=sign * spec.nonlinearity / spec.full_scale,
+    )
 
 
 def gauss_markov(n: int, dt: float, sigma: float, correlation_time: float, rng: np.random.Generator) -> np.ndarray:
@@ -125,16 +129,23 @@ def white_noise(n: int, density: float, rate: float, rng: np.random.Generator) -
     return density * math.sqrt(0.5 * rate) * rng.standard_normal((n, 3))
 
 
-def apply_triad(true: np.ndarray, errors: TriadErrors, drift: np.ndarray, noise: np.ndarray,
-                full_scale: float) -> np.ndarray:
+def apply_triad(
+    true: np.ndarray, errors: TriadErrors, drift: np.ndarray, noise: np.ndarray, full_scale: float
+) -> np.ndarray:
     """The measured values (n, 3) from the true ones (n, 3) and the error terms (see the module doc)."""
     true = np.asarray(true, float)
     raw = (1.0 + errors.scale_factor) * true + errors.nonlinearity * true**2 + errors.turn_on_bias + drift + noise
     return np.clip(raw, -full_scale, full_scale)
 
 
-def simulate_triad(true: np.ndarray, rate: float, spec: TriadSpec, errors: TriadErrors,
-                   drift_rng: np.random.Generator, noise_rng: np.random.Generator) -> tuple[np.ndarray, np.ndarray]:
+def simulate_triad(
+    true: np.ndarray,
+    rate: float,
+    spec: TriadSpec,
+    errors: TriadErrors,
+    drift_rng: np.random.Generator,
+    noise_rng: np.random.Generator,
+) -> tuple[np.ndarray, np.ndarray]:
     """Measured values (n, 3) of a triad sampled at rate Hz, and its true additive bias (n, 3)."""
     n = len(true)
     drift = gauss_markov(n, 1.0 / rate, spec.bias_instability, spec.bias_correlation_time, drift_rng)
@@ -146,6 +157,7 @@ def simulate_triad(true: np.ndarray, rate: float, spec: TriadSpec, errors: Triad
 # Allan deviation
 # ----------------------------------------------------------------------------------------------
 
+
 def allan_deviation(x: np.ndarray, rate: float, m: np.ndarray | None = None) -> tuple[np.ndarray, np.ndarray]:
     """Overlapping Allan deviation of a rate signal ``x`` (shape (n,) or (n, k)) sampled at rate Hz.
 
@@ -156,7 +168,9 @@ def allan_deviation(x: np.ndarray, rate: float, m: np.ndarray | None = None) -> 
     x = np.asarray(x, float)
     n = x.shape[0]
     if m is None:
-        m = np.unique(np.round(np.logspace(0, np.log10(max(1, n // 4)), 10 * max(1, int(np.log10(max(n, 10)))))).astype(int))
+        m = np.unique(
+            np.round(np.logspace(0, np.log10(max(1, n // 4)), 10 * max(1, int(np.log10(max(n, 10)))))).astype(int)
+        )
     m = np.asarray(m, int)
     if m.min() < 1 or 2 * m.max() >= n + 1:
         raise ValueError(f"cluster sizes must be in [1, {n // 2}] samples for {n} samples, got {m.min()}..{m.max()}")
@@ -164,7 +178,7 @@ def allan_deviation(x: np.ndarray, rate: float, m: np.ndarray | None = None) -> 
     theta = np.concatenate([np.zeros((1,) + x.shape[1:]), np.cumsum(x, axis=0)]) * dt
     out = []
     for mm in m:
-        d = theta[2 * mm:] - 2.0 * theta[mm:-mm] + theta[:-2 * mm]
+        d = theta[2 * mm :] - 2.0 * theta[mm:-mm] + theta[: -2 * mm]
         tau = mm * dt
         out.append(np.sqrt(np.mean(d * d, axis=0) / (2.0 * tau * tau)))
     return m * dt, np.array(out)
@@ -188,6 +202,7 @@ def gauss_markov_adev(tau: np.ndarray, sigma: float, correlation_time: float) ->
 # ----------------------------------------------------------------------------------------------
 # magnetometer
 # ----------------------------------------------------------------------------------------------
+
 
 def earth_field_ned(magnitude: float, inclination: float, declination: float) -> np.ndarray:
     """The Earth's field in NED, uT: magnitude uT, inclination (dip, positive down) and declination
@@ -216,8 +231,14 @@ def disturbance_field(t: np.ndarray, intervals: np.ndarray, directions: np.ndarr
     return out
 
 
-def magnetometer(dcm: np.ndarray, field_ned: np.ndarray, soft_iron: np.ndarray, hard_iron: np.ndarray,
-                 noise: np.ndarray, full_scale: float) -> np.ndarray:
+def magnetometer(
+    dcm: np.ndarray,
+    field_ned: np.ndarray,
+    soft_iron: np.ndarray,
+    hard_iron: np.ndarray,
+    noise: np.ndarray,
+    full_scale: float,
+) -> np.ndarray:
     """Measured field (n, 3) in body FRD, uT: ``clip(S R^T m_ned + h + noise)``.
 
     dcm: (n, 3, 3) body to NED. field_ned: (3,) or (n, 3) uT (Earth field plus disturbances). soft_iron S:
@@ -231,6 +252,7 @@ def magnetometer(dcm: np.ndarray, field_ned: np.ndarray, soft_iron: np.ndarray, 
 # ----------------------------------------------------------------------------------------------
 # GPS
 # ----------------------------------------------------------------------------------------------
+
 
 @dataclass(frozen=True)
 class GpsFix:
@@ -252,8 +274,15 @@ def outage_mask(t: np.ndarray, outages: np.ndarray) -> np.ndarray:
     return out
 
 
-def gps_fix(velocity_ned: np.ndarray, t: np.ndarray, horizontal_noise: float, vertical_noise: float,
-            outages: np.ndarray, fill: str, rng: np.random.Generator) -> GpsFix:
+def gps_fix(
+    velocity_ned: np.ndarray,
+    t: np.ndarray,
+    horizontal_noise: float,
+    vertical_noise: float,
+    outages: np.ndarray,
+    fill: str,
+    rng: np.random.Generator,
+) -> GpsFix:
     """GPS fixes from the true NED velocity (n, 3) m/s at times t (s).
 
     Noise: white, 1 sigma ``horizontal_noise`` on north and east and ``vertical_noise`` on down (m/s).
@@ -280,5 +309,4 @@ def gps_fix(velocity_ned: np.ndarray, t: np.ndarray, horizontal_noise: float, ve
         raise ValueError(f"outage fill {fill!r} is not one of nan, hold")
     # course lies in [0, 2 pi); mod can return 2 pi exactly for -0.0-ish inputs
     values[:, 0] = np.where(values[:, 0] >= 2.0 * np.pi, 0.0, values[:, 0])
-    return GpsFix(course=values[:, 0], speed=values[:, 1], velocity_ned=values[:, 2:5],
-                  valid=(~lost).astype(float))
+    return GpsFix(course=values[:, 0], speed=values[:, 1], velocity_ned=values[:, 2:5], valid=(~lost).astype(float))

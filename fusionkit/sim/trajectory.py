@@ -221,25 +221,42 @@ def evaluate(route: Route, t: np.ndarray) -> TrueMotion:
     phi_dot = -k_roll * (v_dot * psi_dot + v * psi_ddot)
 
     sphi, cphi, sth, cth, spsi, cpsi = np.sin(phi), np.cos(phi), np.sin(theta), np.cos(theta), np.sin(psi), np.cos(psi)
-    body_rate = np.column_stack([
-        phi_dot - psi_dot * sth,
-        theta_dot * cphi + psi_dot * sphi * cth,
-        psi_dot * cphi * cth - theta_dot * sphi,
-    ])
+    body_rate = np.column_stack(
+        [
+            phi_dot - psi_dot * sth,
+            theta_dot * cphi + psi_dot * sphi * cth,
+            psi_dot * cphi * cth - theta_dot * sphi,
+        ]
+    )
     u = np.column_stack([cth * cpsi, cth * spsi, -sth])  # body x in NED
-    du = np.column_stack([-sth * cpsi * theta_dot - cth * spsi * psi_dot,
-                          -sth * spsi * theta_dot + cth * cpsi * psi_dot,
-                          -cth * theta_dot])
+    du = np.column_stack(
+        [
+            -sth * cpsi * theta_dot - cth * spsi * psi_dot,
+            -sth * spsi * theta_dot + cth * cpsi * psi_dot,
+            -cth * theta_dot,
+        ]
+    )
     velocity = v[:, None] * u
     accel = v_dot[:, None] * u + v[:, None] * du
     dcm = euler_to_matrix(phi, theta, psi)
     g_ned = np.array([0.0, 0.0, route.gravity])
     specific_force = np.einsum("nji,nj->ni", dcm, accel - g_ned)  # R^T (a - g)
     return TrueMotion(
-        t=t, roll=phi, pitch=theta, heading=np.asarray(wrap_pi(psi)).reshape(-1), heading_unwrapped=psi,
-        euler_rate=np.column_stack([phi_dot, theta_dot, psi_dot]), body_rate=body_rate, speed=v,
-        speed_rate=v_dot, distance=distance, velocity_ned=velocity, accel_ned=accel,
-        specific_force=specific_force, quat=euler_to_quat(phi, theta, psi), dcm=dcm,
+        t=t,
+        roll=phi,
+        pitch=theta,
+        heading=np.asarray(wrap_pi(psi)).reshape(-1),
+        heading_unwrapped=psi,
+        euler_rate=np.column_stack([phi_dot, theta_dot, psi_dot]),
+        body_rate=body_rate,
+        speed=v,
+        speed_rate=v_dot,
+        distance=distance,
+        velocity_ned=velocity,
+        accel_ned=accel,
+        specific_force=specific_force,
+        quat=euler_to_quat(phi, theta, psi),
+        dcm=dcm,
     )
 
 
@@ -266,59 +283,143 @@ def _deg(d: float) -> float:
 # loop each, so that every heading is visited (the magnetometer's swing calibration needs it).
 # (duration s, speed at the end m/s, heading change deg)
 _TEST1 = (
-    (55, 0, 0),        # alignment: stationary for the first 55 s
-    (12, 8, 0), (20, 8, 0), (8, 8, 90), (15, 12, 0), (30, 12, 0), (8, 5, 0), (8, 5, -90),
-    (10, 10, 0), (40, 10, 0), (10, 0, 0),
-    (20, 0, 0),        # traffic light
-    (10, 7, 0), (30, 7, 360),   # an interchange loop: every heading once
-    (15, 12, 0), (80, 12, 0), (10, 12, -45), (40, 12, 0), (8, 6, 0), (10, 6, 135),
-    (15, 10, 0), (40, 10, 0), (8, 6, 0), (14, 6, -180), (12, 11, 0), (35, 11, 0), (10, 0, 0),
-    (7, 0, 0),         # parked at the end
+    (55, 0, 0),  # alignment: stationary for the first 55 s
+    (12, 8, 0),
+    (20, 8, 0),
+    (8, 8, 90),
+    (15, 12, 0),
+    (30, 12, 0),
+    (8, 5, 0),
+    (8, 5, -90),
+    (10, 10, 0),
+    (40, 10, 0),
+    (10, 0, 0),
+    (20, 0, 0),  # traffic light
+    (10, 7, 0),
+    (30, 7, 360),  # an interchange loop: every heading once
+    (15, 12, 0),
+    (80, 12, 0),
+    (10, 12, -45),
+    (40, 12, 0),
+    (8, 6, 0),
+    (10, 6, 135),
+    (15, 10, 0),
+    (40, 10, 0),
+    (8, 6, 0),
+    (14, 6, -180),
+    (12, 11, 0),
+    (35, 11, 0),
+    (10, 0, 0),
+    (7, 0, 0),  # parked at the end
 )
 _TEST2 = (
-    (40, 0, 0),        # alignment
-    (10, 7, 0), (8, 7, -90), (10, 11, 0), (25, 11, 0), (7, 7, 0), (7, 7, 90), (8, 0, 0),
-    (20, 0, 0),        # stop
-    (8, 6, 0), (6, 6, 90), (8, 9, 0), (8, 9, -60), (8, 9, 60), (10, 5, 0), (10, 5, -180),
-    (8, 10, 0), (6, 10, 30), (6, 10, -30), (6, 10, 30), (6, 10, -30), (8, 0, 0),
-    (15, 0, 0),        # stop
-    (8, 6, 0), (26, 6, -360),   # a tight roundabout taken full circle, left
-    (8, 10, 0), (12, 10, 0), (7, 6, 0), (6, 6, 90), (6, 6, -90), (8, 12, 0), (36, 12, 0),
+    (40, 0, 0),  # alignment
+    (10, 7, 0),
+    (8, 7, -90),
+    (10, 11, 0),
+    (25, 11, 0),
+    (7, 7, 0),
+    (7, 7, 90),
+    (8, 0, 0),
+    (20, 0, 0),  # stop
+    (8, 6, 0),
+    (6, 6, 90),
+    (8, 9, 0),
+    (8, 9, -60),
+    (8, 9, 60),
+    (10, 5, 0),
+    (10, 5, -180),
+    (8, 10, 0),
+    (6, 10, 30),
+    (6, 10, -30),
+    (6, 10, 30),
+    (6, 10, -30),
+    (8, 0, 0),
+    (15, 0, 0),  # stop
+    (8, 6, 0),
+    (26, 6, -360),  # a tight roundabout taken full circle, left
+    (8, 10, 0),
+    (12, 10, 0),
+    (7, 6, 0),
+    (6, 6, 90),
+    (6, 6, -90),
+    (8, 12, 0),
+    (36, 12, 0),
     (10, 0, 0),
-    (15, 0, 0),        # stop
-    (8, 7, 0), (8, 7, 120), (8, 10, 0), (6, 10, -45), (6, 10, 45), (10, 10, 0), (6, 6, 0),
-    (14, 6, 270), (10, 11, 0), (15, 11, 0), (6, 6, 0), (6, 6, -90), (10, 10, 0), (28, 10, 0), (9, 0, 0),
-    (10, 0, 0),        # parked at the end
+    (15, 0, 0),  # stop
+    (8, 7, 0),
+    (8, 7, 120),
+    (8, 10, 0),
+    (6, 10, -45),
+    (6, 10, 45),
+    (10, 10, 0),
+    (6, 6, 0),
+    (14, 6, 270),
+    (10, 11, 0),
+    (15, 11, 0),
+    (6, 6, 0),
+    (6, 6, -90),
+    (10, 10, 0),
+    (28, 10, 0),
+    (9, 0, 0),
+    (10, 0, 0),  # parked at the end
 )
 
 # A drive without standstill, like the KITTI drives: moving at 8 m/s in the first sample, a right turn of
 # 105 deg within the first 20 s, then urban driving with slow-downs but no stop, and a loop so that
 # every heading is visited. (duration s, speed at the end m/s, heading change deg)
 _MOVING_START = (
-    (5, 9, 0), (8, 9, 105), (7, 11, 0),          # the turn: 105 deg between 5 and 13 s
-    (30, 11, 0), (8, 5, 0), (8, 5, -90), (10, 10, 0), (40, 10, 0),
-    (8, 6, 0), (30, 6, 360),                     # a loop: every heading once
-    (10, 12, 0), (60, 12, 0), (8, 6, 0), (10, 6, -135), (10, 10, 0), (40, 10, 0),
-    (8, 4, 0), (8, 4, 90), (10, 9, 0), (30, 9, 0),
+    (5, 9, 0),
+    (8, 9, 105),
+    (7, 11, 0),  # the turn: 105 deg between 5 and 13 s
+    (30, 11, 0),
+    (8, 5, 0),
+    (8, 5, -90),
+    (10, 10, 0),
+    (40, 10, 0),
+    (8, 6, 0),
+    (30, 6, 360),  # a loop: every heading once
+    (10, 12, 0),
+    (60, 12, 0),
+    (8, 6, 0),
+    (10, 6, -135),
+    (10, 10, 0),
+    (40, 10, 0),
+    (8, 4, 0),
+    (8, 4, 90),
+    (10, 9, 0),
+    (30, 9, 0),
 )
 
 PRESETS: dict[str, dict] = {
-    "test1": {"segments": _TEST1, "initial_heading": 30.0,
-              "doc": "paper test 1: 580 s, stationary for the first 55 s"},
-    "test2": {"segments": _TEST2, "initial_heading": 200.0,
-              "doc": "paper test 2: 550 s, many manoeuvres, stationary about 100 s in total"},
-    "moving_start": {"segments": _MOVING_START, "initial_heading": 250.0, "initial_speed": 8.0,
-                     "doc": "a drive with no standstill (348 s): moving at 8 m/s from the first sample, "
-                            "a 105 deg right turn in its first 13 s, as the KITTI drives"},
+    "test1": {"segments": _TEST1, "initial_heading": 30.0, "doc": "paper test 1: 580 s, stationary for the first 55 s"},
+    "test2": {
+        "segments": _TEST2,
+        "initial_heading": 200.0,
+        "doc": "paper test 2: 550 s, many manoeuvres, stationary about 100 s in total",
+    },
+    "moving_start": {
+        "segments": _MOVING_START,
+        "initial_heading": 250.0,
+        "initial_speed": 8.0,
+        "doc": "a drive with no standstill (348 s): moving at 8 m/s from the first sample, "
+        "a 105 deg right turn in its first 13 s, as the KITTI drives",
+    },
 }
 
 
-def preset_route(name: str, *, grade_amplitude: float = math.radians(2.0),
-                 body_roll_per_g: float = math.radians(4.0)) -> Route:
+def preset_route(
+    name: str, *, grade_amplitude: float = math.radians(2.0), body_roll_per_g: float = math.radians(4.0)
+) -> Route:
     """The route of a preset (a key of :data:`PRESETS`); grade_amplitude and body_roll_per_g in rad."""
     if name not in PRESETS:
         raise ValueError(f"unknown preset {name!r}; presets: {', '.join(PRESETS)}")
     p = PRESETS[name]
     segs = tuple(Segment(float(d), float(v), _deg(h)) for d, v, h in p["segments"])
-    return Route(segs, initial_heading=_deg(p["initial_heading"]), grade_amplitude=grade_amplitude,
-                 body_roll_per_g=body_roll_per_g, initial_speed=float(p.get("initial_speed", 0.0)))
+    return Route(
+        segs,
+        initial_heading=_deg(p["initial_heading"]),
+        grade_amplitude=grade_amplitude,
+        body_roll_per_g=body_roll_per_g,
+        initial_speed=float(p.get("initial_speed", 0.0)),
+    )

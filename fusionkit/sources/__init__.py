@@ -17,5 +17,16 @@ def fusionkit_sources():
     from .ros2_bag import Ros2BagSource
     from .serial_source import SerialSource, UdpSource
 
-    return [McapSource, SimVehicle, SimHandheld, CsvSource, BroadSource, KittiOxtsSource, ULogSource,
-            Ros2BagSource, SerialSource, UdpSource, NmeaSource]
+    return [
+        McapSource,
+        SimVehicle,
+        SimHandheld,
+        CsvSource,
+        BroadSource,
+        KittiOxtsSource,
+        ULogSource,
+        Ros2BagSource,
+        SerialSource,
+        UdpSource,
+        NmeaSource,
+    ]

@@ -39,21 +39,38 @@ from ..sanitize import sanitize
 from ._recorded import POLICY_PARAM
 
 LIVE_PARAMS = (
-    Param("duration", "float", None, unit="s", minimum=0.0, nullable=True,
-          doc="end the source after this long (default: run until Ctrl-C)"),
-    Param("stall_timeout", "float", 1.0, unit="s", minimum=0.01,
-          doc="warn when the device has sent nothing for this long"),
-    Param("reconnect", "bool", True,
-          doc="reopen a device that went away (unplugged) every 0.5 s; off: the source ends with a warning"),
-    Param("queue_size", "int", 100_000, minimum=16,
-          doc="records waiting for the runtime at most; more are dropped and counted (overflow)"),
+    Param(
+        "duration",
+        "float",
+        None,
+        unit="s",
+        minimum=0.0,
+        nullable=True,
+        doc="end the source after this long (default: run until Ctrl-C)",
+    ),
+    Param(
+        "stall_timeout", "float", 1.0, unit="s", minimum=0.01, doc="warn when the device has sent nothing for this long"
+    ),
+    Param(
+        "reconnect",
+        "bool",
+        True,
+        doc="reopen a device that went away (unplugged) every 0.5 s; off: the source ends with a warning",
+    ),
+    Param(
+        "queue_size",
+        "int",
+        100_000,
+        minimum=16,
+        doc="records waiting for the runtime at most; more are dropped and counted (overflow)",
+    ),
     POLICY_PARAM,
 )
 
-_MAX_LINE = 4096          # bytes without a newline before the buffer is called garbage
+_MAX_LINE = 4096  # bytes without a newline before the buffer is called garbage
 _REOPEN_S = 0.5
-_WARN_QUOTES = 3          # garbage lines quoted in warnings
-_JUMP_S = 1.0             # a device time this far ahead of its reception is a clock jump
+_WARN_QUOTES = 3  # garbage lines quoted in warnings
+_JUMP_S = 1.0  # a device time this far ahead of its reception is a clock jump
 
 
 class DeviceGone(Exception):
@@ -65,22 +82,22 @@ class LiveSource(Source):
     :meth:`_parse_line` (one line -> records), :meth:`_to_chunks` and :meth:`describe`."""
 
     live = True
-    time_source = "host"     # or "device" (subclasses set it from their params)
-    sanitized_ports: tuple[str, ...] | None = None   # ports the bad-record policy applies to (None: all)
+    time_source = "host"  # or "device" (subclasses set it from their params)
+    sanitized_ports: tuple[str, ...] | None = None  # ports the bad-record policy applies to (None: all)
 
     def __init__(self, params: Mapping[str, Any], ctx: NodeContext) -> None:
         super().__init__(params, ctx)
         self._lock = threading.Lock()
         self._queue: deque = deque()
-        self._events: deque = deque()           # (kind, message) from the reader thread, for ctx.warn
+        self._events: deque = deque()  # (kind, message) from the reader thread, for ctx.warn
         self._stop = threading.Event()
         self._thread: threading.Thread | None = None
         self._clock: Callable[[], float] = time.monotonic
         self._t_start = 0.0
-        self._offset = -math.inf                # device -> run clock
-        self._last_rx = None                    # run-clock time of the last line received
+        self._offset = -math.inf  # device -> run clock
+        self._last_rx = None  # run-clock time of the last line received
         self._stalled = False
-        self._gone = False                      # the reader ended (device gone without reconnect, or EOF)
+        self._gone = False  # the reader ended (device gone without reconnect, or EOF)
         self._ended_at: float | None = None
         self._pending: dict[str, list] = {}
         self._last_t: dict[str, float] = {}
@@ -115,9 +132,11 @@ class LiveSource(Source):
     # -- the runtime interface -----------------------------------------------------------------
     def clock_model(self) -> str:
         if self.time_source == "device":
-            return (f"{self.describe()}: the device's time stamps, s, plus an offset onto the run clock (the "
-                    "largest reception time - device time seen so far; run clock = host monotonic clock, s "
-                    "since the run started)")
+            return (
+                f"{self.describe()}: the device's time stamps, s, plus an offset onto the run clock (the "
+                "largest reception time - device time seen so far; run clock = host monotonic clock, s "
+                "since the run started)"
+            )
         return f"{self.describe()}: host monotonic clock at reception, s since the run started"
 
     def anchor(self, unix_ns: int) -> None:
@@ -129,8 +148,10 @@ class LiveSource(Source):
 
         if getattr(self, "_anchor", None) is None:
             return None
-        return TimeOrigin(self._anchor, "the host's clock (UTC) at the real-time run's start: a live source's "
-                                        "t = 0 s is the run clock's")
+        return TimeOrigin(
+            self._anchor,
+            "the host's clock (UTC) at the real-time run's start: a live source's t = 0 s is the run clock's",
+        )
 
     def start(self, clock: Callable[[], float]) -> None:
         """Start the reader thread; ``clock()`` is the run clock (s)."""
@@ -167,7 +188,7 @@ class LiveSource(Source):
             last = self._last_t.get(port, -math.inf)
             if self.sanitized_ports is None or port in self.sanitized_ports:
                 ch = sanitize(ch, self.p["policy"], self.ctx, port, last_t=last, last_row=self._last_row.get(port))
-            else:   # NaN fields are data here; only the time order is enforced
+            else:  # NaN fields are data here; only the time order is enforced
                 keep = ch.t > np.maximum.accumulate(np.concatenate([[last], ch.t[:-1]]))
                 self.ctx.count(f"{port}.non_increasing", int((~keep).sum()))
                 ch = Chunk(ch.rtype, ch.t[keep], ch.values[keep])
@@ -191,7 +212,7 @@ class LiveSource(Source):
             self._thread.join(timeout=2.0)
             if self._thread.is_alive():
                 self.ctx.warn(f"{self.describe()}: the reader thread did not stop within 2 s")
-        with self._lock:   # what the reader said after the last window (a run cut short by Ctrl-C or duration)
+        with self._lock:  # what the reader said after the last window (a run cut short by Ctrl-C or duration)
             events = list(self._events)
             self._events.clear()
         self._pass_on(events, None)
@@ -218,8 +239,11 @@ class LiveSource(Source):
         if not self._stalled and quiet > self.p["stall_timeout"] and not self._gone:
             self._stalled = True
             self.ctx.count("stalls")
-            self.ctx.warn(f"{self.describe()}: nothing received for {quiet:.1f} s (stalled, or unplugged); "
-                          "the estimators go on without it", t_end)
+            self.ctx.warn(
+                f"{self.describe()}: nothing received for {quiet:.1f} s (stalled, or unplugged); "
+                "the estimators go on without it",
+                t_end,
+            )
         elif self._stalled and quiet <= self.p["stall_timeout"]:
             self._stalled = False
             self.ctx.warn(f"{self.describe()}: receiving again", t_end)
@@ -227,7 +251,7 @@ class LiveSource(Source):
     def _reader(self) -> None:
         opened = False
         buf = b""
-        failing = False   # said once per run of failed opens, not every half second
+        failing = False  # said once per run of failed opens, not every half second
         while not self._stop.is_set():
             if not opened:
                 try:
@@ -235,7 +259,7 @@ class LiveSource(Source):
                     opened = True
                     failing = False
                     buf = b""
-                except Exception as exc:   # a device not (yet) there: tried again, never raised into the run
+                except Exception as exc:  # a device not (yet) there: tried again, never raised into the run
                     if not self.p["reconnect"]:
                         self._event("open_failed", f"cannot open: {exc}; the source ends")
                         break
@@ -246,7 +270,7 @@ class LiveSource(Source):
                     continue
             try:
                 data = self._read_bytes()
-            except Exception as exc:   # unplugged: pyserial's SerialException, OSError (EIO), DeviceGone
+            except Exception as exc:  # unplugged: pyserial's SerialException, OSError (EIO), DeviceGone
                 self._close_quietly()
                 opened = False
                 if self.p["reconnect"]:
@@ -255,7 +279,7 @@ class LiveSource(Source):
                     continue
                 self._event("unplugged", f"the device went away ({exc}); the source ends")
                 break
-            if data is None:   # the end of a file
+            if data is None:  # the end of a file
                 self._event("ended", "end of input")
                 break
             if not data:
@@ -287,7 +311,7 @@ class LiveSource(Source):
         bad = []
         t_parse = self._clock()
         for item in items:
-            if isinstance(item, str):   # a framing error found while splitting
+            if isinstance(item, str):  # a framing error found while splitting
                 bad.append(item)
                 continue
             try:
@@ -306,14 +330,24 @@ class LiveSource(Source):
                     # the offset: the largest reception - device time so far, so t >= the reception time
                     self._offset = max(self._offset, t_rx - t_dev)
                     t = t_dev + self._offset
-                    if t > t_rx + _JUMP_S:   # the device's clock leapt ahead (a reset, a new day): re-anchor
+                    if t > t_rx + _JUMP_S:  # the device's clock leapt ahead (a reset, a new day): re-anchor
                         self._offset = t_rx - t_dev
                         t = t_rx
-                        self._events.append(("clock_jumps", f"the device's clock jumped ahead by {t - t_rx:.3f} s "
-                                                            "or more; its offset onto the run clock is set again"))
+                        self._events.append(
+                            (
+                                "clock_jumps",
+                                f"the device's clock jumped ahead by {t - t_rx:.3f} s "
+                                "or more; its offset onto the run clock is set again",
+                            )
+                        )
                 if len(self._queue) >= self.p["queue_size"]:
-                    self._events.append(("overflow", f"the queue is full ({self.p['queue_size']} records): "
-                                                     "the run is falling behind; a record was dropped"))
+                    self._events.append(
+                        (
+                            "overflow",
+                            f"the queue is full ({self.p['queue_size']} records): "
+                            "the run is falling behind; a record was dropped",
+                        )
+                    )
                     continue
                 self._queue.append((port, t, row))
             for message in bad:
@@ -322,7 +356,7 @@ class LiveSource(Source):
     def _close_quietly(self) -> None:
         try:
             self._close_device()
-        except Exception:   # closing a device that is already gone
+        except Exception:  # closing a device that is already gone
             pass
 
 
@@ -337,23 +371,36 @@ _LINE_UNIT_KEYS = {"t": "s", "gyro": "rad/s", "accel": "m/s^2", "mag": "uT"}
 def _csv_param(name: str) -> Param:
     """The csv source's declaration of ``name``: the line protocol declares units and frames alike."""
     from .csv_source import CsvSource
+
     return next(p for p in CsvSource.params if p.name == name)
 
 
 LINE_PARAMS = (
-    Param("fields", "str", doc="the names of a line's fields in order, comma-separated, as a CSV header "
-                               "(for example 't_ms,gx,gy,gz,ax,ay,az,mx,my,mz')"),
-    Param("columns", "mapping",
-          doc="which fields give each stream, as the csv source's columns: t (one name; optional: without "
-              "it, lines are stamped at reception), gyro / accel / mag (3 names each, data-frame x, y, z)"),
+    Param(
+        "fields",
+        "str",
+        doc="the names of a line's fields in order, comma-separated, as a CSV header "
+        "(for example 't_ms,gx,gy,gz,ax,ay,az,mx,my,mz')",
+    ),
+    Param(
+        "columns",
+        "mapping",
+        doc="which fields give each stream, as the csv source's columns: t (one name; optional: without "
+        "it, lines are stamped at reception), gyro / accel / mag (3 names each, data-frame x, y, z)",
+    ),
     _csv_param("units"),
     _csv_param("body_frame"),
     _csv_param("body_matrix"),
     _csv_param("delimiter"),
-    Param("framing", "str", "text", choices=("text", "binary"),
-          doc="text: lines as above; binary: frames of 0xA5 0x5A, the fields as little-endian float32 (or "
-              "float64, binary_type) in the order of fields, then a CRC-16/CCITT-FALSE (little-endian) of "
-              "the values"),
+    Param(
+        "framing",
+        "str",
+        "text",
+        choices=("text", "binary"),
+        doc="text: lines as above; binary: frames of 0xA5 0x5A, the fields as little-endian float32 (or "
+        "float64, binary_type) in the order of fields, then a CRC-16/CCITT-FALSE (little-endian) of "
+        "the values",
+    ),
     Param("binary_type", "str", "float32", choices=("float32", "float64"), doc="binary framing: the fields' type"),
 )
 
@@ -390,11 +437,11 @@ def split_frames(buf: bytes, n_fields: int, size: int) -> tuple[list, bytes]:
             items.append(f"garbage: {j - i} bytes before a frame start")
         if len(buf) - j < frame:
             return items, buf[j:]
-        payload = buf[j + 2:j + 2 + body]
-        crc = int.from_bytes(buf[j + 2 + body:j + frame], "little")
+        payload = buf[j + 2 : j + 2 + body]
+        crc = int.from_bytes(buf[j + 2 + body : j + frame], "little")
         if crc16_ccitt(payload) != crc:
             items.append("garbage: a frame whose CRC does not match")
-            i = j + 1   # resynchronise on the next sync word
+            i = j + 1  # resynchronise on the next sync word
             continue
         items.append(struct.unpack(fmt, payload))
         i = j + frame
@@ -421,7 +468,9 @@ class LineLayout:
             raise ValueError(f"{where}: columns names no stream; give at least one of gyro, accel, mag")
         unknown = set(units) - set(_LINE_UNIT_KEYS)
         if unknown:
-            raise ValueError(f"{where}: units has unknown key(s) {sorted(unknown)}; allowed: {', '.join(_LINE_UNIT_KEYS)}")
+            raise ValueError(
+                f"{where}: units has unknown key(s) {sorted(unknown)}; allowed: {', '.join(_LINE_UNIT_KEYS)}"
+            )
         self.index: dict[str, list[int]] = {}
         for key, value in spec.items():
             names = [value] if key == "t" else value
@@ -429,13 +478,17 @@ class LineLayout:
                 raise ValueError(f"{where}: columns.{key} must be a list of 3 field names, got {value!r}")
             missing = [n for n in names if str(n) not in self.fields]
             if missing:
-                raise ValueError(f"{where}: columns.{key} names {missing}, which are not among the fields "
-                                 f"{', '.join(self.fields)}")
+                raise ValueError(
+                    f"{where}: columns.{key} names {missing}, which are not among the fields {', '.join(self.fields)}"
+                )
             self.index[key] = [self.fields.index(str(n)) for n in names]
         self.units = units
         # the unit conversions, checked now (a wrong unit is a config error, not garbage at run time)
-        self.t_scale = float(frames.to_canonical(np.array([1.0]), units.get("t", "s"), "s", f"{where}, field t")[0]) \
-            if "t" in spec else None
+        self.t_scale = (
+            float(frames.to_canonical(np.array([1.0]), units.get("t", "s"), "s", f"{where}, field t")[0])
+            if "t" in spec
+            else None
+        )
         for key, (canonical, _) in _LINE_STREAMS.items():
             if key in spec:
                 frames.to_canonical(np.zeros((1, 3)), units.get(key, canonical), canonical, f"{where}, {key}")
@@ -481,12 +534,15 @@ class LineLayout:
     def chunk(self, port: str, t: np.ndarray, rows: list) -> Chunk:
         canonical, rtype = _LINE_STREAMS[port]
         v = np.asarray(rows, float)[:, self.index[port]]
-        given = ~np.all(np.isnan(v), axis=1)   # all fields empty: this line has no sample of the stream
+        given = ~np.all(np.isnan(v), axis=1)  # all fields empty: this line has no sample of the stream
         if not given.all():
             t, v = t[given], v[given]
         v = frames.to_canonical(v, self.units.get(port, canonical), canonical, f"{self.where}, {port}")
         return Chunk(rtype, t, frames.rotate_vectors(self.m, v))
 
 
-LINE_OUTPUTS_DOC = {"gyro": "angular rate, rad/s, body FRD", "accel": "specific force, m/s^2, body FRD",
-                    "mag": "magnetic flux density, uT, body FRD"}
+LINE_OUTPUTS_DOC = {
+    "gyro": "angular rate, rad/s, body FRD",
+    "accel": "specific force, m/s^2, body FRD",
+    "mag": "magnetic flux density, uT, body FRD",
+}

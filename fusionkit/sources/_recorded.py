@@ -22,8 +22,9 @@ from ..node import NodeContext, Param, Source
 from ..records import BUILTIN_TYPES, GPS, Chunk
 from ..sanitize import POLICIES, BadRecordError, describe_non_increasing, running_previous, sanitize
 
-POLICY_PARAM = Param("policy", "str", "drop", choices=POLICIES,
-                     doc="bad-record policy for the sensor streams (see fusionkit.sanitize)")
+POLICY_PARAM = Param(
+    "policy", "str", "drop", choices=POLICIES, doc="bad-record policy for the sensor streams (see fusionkit.sanitize)"
+)
 
 
 def resolve_path(path: str, ctx: NodeContext) -> Path:
@@ -39,12 +40,24 @@ def require_file(path: Path, what: str) -> Path:
     return path
 
 
-BLOCK_ROWS_PARAM = Param("block_rows", "int", 1 << 17, minimum=16,
-                         doc="rows read at a time from a long recording (memory holds about two blocks of "
-                             "every stream); the result does not depend on it")
+BLOCK_ROWS_PARAM = Param(
+    "block_rows",
+    "int",
+    1 << 17,
+    minimum=16,
+    doc="rows read at a time from a long recording (memory holds about two blocks of "
+    "every stream); the result does not depend on it",
+)
 
-DURATION_PARAM = Param("duration", "float", None, unit="s", minimum=0.0, nullable=True,
-                       doc="read only the first this many seconds of the recording (default: all of it)")
+DURATION_PARAM = Param(
+    "duration",
+    "float",
+    None,
+    unit="s",
+    minimum=0.0,
+    nullable=True,
+    doc="read only the first this many seconds of the recording (default: all of it)",
+)
 
 
 class RecordedSource(Source):
@@ -70,8 +83,12 @@ class RecordedSource(Source):
             t0 = min((c.t[0] for c in streams.values() if len(c)), default=0.0)
             streams = {port: c.split_at(t0 + limit)[0] for port, c in streams.items()}
         for port, chunk in streams.items():
-            c = sanitize(chunk, self.p["policy"], self.ctx, port) if port in sanitized else self._time_ordered(chunk, port)
-            self._streams[port] = Chunk.of_arrays(c.rtype, c.t, c.values, ordered=True)   # both leave t increasing
+            c = (
+                sanitize(chunk, self.p["policy"], self.ctx, port)
+                if port in sanitized
+                else self._time_ordered(chunk, port)
+            )
+            self._streams[port] = Chunk.of_arrays(c.rtype, c.t, c.values, ordered=True)  # both leave t increasing
         known = {rt.name: rt for rt in (*BUILTIN_TYPES, *self.record_types)}
         self._empty = {p.name: Chunk.empty(known[p.types[0]]) for p in self.outputs}
         self._cursor = {port: 0 for port in self._streams}
@@ -81,14 +98,16 @@ class RecordedSource(Source):
         """``chunk`` without the records whose time is not finite and after every earlier one (the policy's rule)."""
         t = chunk.t
         if len(t) and bool(np.isfinite(t).all()) and t[0] > last_t and bool((t[1:] > t[:-1]).all()):
-            return chunk   # in order already (one pass): nothing to drop
+            return chunk  # in order already (one pass): nothing to drop
         prev = running_previous(t, last_t)
         bad = ~np.isfinite(t) | (t <= prev)
         if bad.any() and self.p.get("policy", "fail") == "fail":
             i = int(np.argmax(bad))
-            raise BadRecordError(f"{self.ctx.name}: stream {port!r}, row {i}: timestamp {float(t[i])!r} is not after "
-                                 f"the previous {float(prev[i])!r}; set the source's policy to 'drop' or 'hold' "
-                                 "to accept such records")
+            raise BadRecordError(
+                f"{self.ctx.name}: stream {port!r}, row {i}: timestamp {float(t[i])!r} is not after "
+                f"the previous {float(prev[i])!r}; set the source's policy to 'drop' or 'hold' "
+                "to accept such records"
+            )
         self.ctx.count(f"{port}.non_increasing", int(bad.sum()))
         if bad.any():
             self.ctx.warn(describe_non_increasing(port, t, prev, bad))
@@ -96,8 +115,9 @@ class RecordedSource(Source):
 
     # -- reading in blocks -----------------------------------------------------------------------
 
-    def _set_blocks(self, blocks: Iterable[Mapping[str, Chunk]], sanitized: tuple[str, ...],
-                    end_time: float = math.inf) -> None:
+    def _set_blocks(
+        self, blocks: Iterable[Mapping[str, Chunk]], sanitized: tuple[str, ...], end_time: float = math.inf
+    ) -> None:
         """Streams given as successive blocks of rows (converted, not yet sanitised), in recording order.
 
         One block: :meth:`_set_streams` on it (the whole-file reading). More: kept as an iterator and read
@@ -145,8 +165,9 @@ class RecordedSource(Source):
                 if len(rest):
                     self._finished.add(port)
             if port in self._sanitized:
-                out = sanitize(chunk, self.p["policy"], self.ctx, port, last_t=self._last_t[port],
-                               last_row=self._last_row[port])
+                out = sanitize(
+                    chunk, self.p["policy"], self.ctx, port, last_t=self._last_t[port], last_row=self._last_row[port]
+                )
                 self._last_row[port] = _last_finite(chunk.values, self._last_row[port])
             else:
                 out = self._time_ordered(chunk, port, self._last_t[port])
@@ -166,8 +187,10 @@ class RecordedSource(Source):
     def stream(self, port: str) -> Chunk:
         """The whole (converted, sanitised) stream of ``port``; empty when the recording has none."""
         if self._windowed:
-            raise RuntimeError(f"{self.ctx.name}: the recording is read in blocks of {self.p.get('block_rows')} rows; "
-                               "it has no whole stream in memory: read() it, or raise block_rows")
+            raise RuntimeError(
+                f"{self.ctx.name}: the recording is read in blocks of {self.p.get('block_rows')} rows; "
+                "it has no whole stream in memory: read() it, or raise block_rows"
+            )
         return self._streams.get(port, self._empty[port])
 
     def start_time(self) -> float:
@@ -188,12 +211,17 @@ class RecordedSource(Source):
             return self._read_blocks(t_end)
         out = dict(self._empty)
         cursor = self._cursor
-        shared: tuple[np.ndarray | None, int, int, np.ndarray | None] = (None, -1, -1, None)   # (time array, start, stop, its slice): streams of one clock share it
+        shared: tuple[np.ndarray | None, int, int, np.ndarray | None] = (
+            None,
+            -1,
+            -1,
+            None,
+        )  # (time array, start, stop, its slice): streams of one clock share it
         for port, chunk in self._streams.items():
             start = cursor[port]
             t = chunk.t
             if start >= t.shape[0] or t[start] >= t_end:
-                continue   # nothing new on this port: its empty chunk
+                continue  # nothing new on this port: its empty chunk
             if t is not shared[0] or start != shared[1]:
                 stop = int(t.searchsorted(t_end, side="left"))
                 shared = (t, start, stop, t[start:stop])
@@ -206,8 +234,11 @@ class RecordedSource(Source):
 
     def _read_blocks(self, t_end: float) -> dict[str, Chunk]:
         # a later row with t < t_end would be dropped as not after the times already read
-        while self._more and self._until < t_end and \
-                min(self._last_t[p] for p in self._buf if p not in self._finished) < t_end:
+        while (
+            self._more
+            and self._until < t_end
+            and min(self._last_t[p] for p in self._buf if p not in self._finished) < t_end
+        ):
             block = next(self._blocks, None)
             if block is None:
                 self._more = False
@@ -215,7 +246,12 @@ class RecordedSource(Source):
             self._ingest(block)
         out = dict(self._empty)
         pos = self._pos
-        shared: tuple[np.ndarray | None, int, int, np.ndarray | None] = (None, -1, -1, None)   # (time array, start, stop, its slice): streams of one clock share it
+        shared: tuple[np.ndarray | None, int, int, np.ndarray | None] = (
+            None,
+            -1,
+            -1,
+            None,
+        )  # (time array, start, stop, its slice): streams of one clock share it
         for port, parts in self._buf.items():
             pieces = []
             while parts:
@@ -234,9 +270,16 @@ class RecordedSource(Source):
                 pos[port] = 0
             if pieces:
                 # a window across a block edge: only its own rows are copied
-                out[port] = pieces[0] if len(pieces) == 1 else Chunk.of_arrays(
-                    pieces[0].rtype, np.concatenate([c.t for c in pieces]),
-                    np.concatenate([c.values for c in pieces]), ordered=True)
+                out[port] = (
+                    pieces[0]
+                    if len(pieces) == 1
+                    else Chunk.of_arrays(
+                        pieces[0].rtype,
+                        np.concatenate([c.t for c in pieces]),
+                        np.concatenate([c.values for c in pieces]),
+                        ordered=True,
+                    )
+                )
         return out
 
     def close(self) -> None:
@@ -283,7 +326,6 @@ def row_blocks(n: int, rows: int) -> Iterator[tuple[int, int]]:
     """``(start, stop)`` of successive blocks of ``rows`` rows covering ``range(n)``."""
     for a in range(0, n, rows):
         yield a, min(a + rows, n)
-
 
 
 def gps_chunk(t: np.ndarray, v_ned: np.ndarray, valid: np.ndarray) -> Chunk:

@@ -20,11 +20,19 @@ import numpy as np
 from .. import frames
 from ..node import NodeContext, Param, Port
 from ..records import ACCEL, ATTITUDE, GYRO, MAG, Chunk, diagnostics_type
-from ._recorded import (BLOCK_ROWS_PARAM, DURATION_PARAM, POLICY_PARAM, RecordedSource, require_file, resolve_path,
-                        row_blocks)
+from ._recorded import (
+    BLOCK_ROWS_PARAM,
+    DURATION_PARAM,
+    POLICY_PARAM,
+    RecordedSource,
+    require_file,
+    resolve_path,
+    row_blocks,
+)
 
-MOVEMENT = diagnostics_type("movement", ["moving"],
-                            doc="1 where BROAD evaluates errors (the movement phase of a trial), else 0")
+MOVEMENT = diagnostics_type(
+    "movement", ["moving"], doc="1 where BROAD evaluates errors (the movement phase of a trial), else 0"
+)
 
 # v_frd = SENSOR_TO_FRD v_s: 180 deg about the sensor's x axis takes z-up to z-down
 SENSOR_TO_FRD = frames.FLU_TO_FRD
@@ -122,7 +130,7 @@ def _load_hdf5(path: Path) -> dict[str, np.ndarray]:
                 raise KeyError(f"{path}: no dataset {name!r}; a BROAD trial has {', '.join(BROAD_FIELDS)}")
             out[name] = np.asarray(f[name][()])
         rate = _hdf5_rate(f, path)
-    out = {k: np.asarray(v, float) for k, v in out.items()}   # float64 datasets are not copied again
+    out = {k: np.asarray(v, float) for k, v in out.items()}  # float64 datasets are not copied again
     out["movement"] = out["movement"].reshape(-1)
     out["sampling_rate"] = rate
     return out
@@ -180,8 +188,11 @@ class BroadSource(RecordedSource):
         super().__init__(params, ctx)
         self.path = require_file(resolve_path(self.p["path"], ctx), "BROAD trial")
         n, self.sampling_rate, blocks = broad_blocks(self.path, self.p["block_rows"])
-        self._set_blocks(self._convert(blocks), sanitized=("gyro", "accel", "mag"),
-                         end_time=(n - 1) / self.sampling_rate if n else 0.0)
+        self._set_blocks(
+            self._convert(blocks),
+            sanitized=("gyro", "accel", "mag"),
+            end_time=(n - 1) / self.sampling_rate if n else 0.0,
+        )
 
     def _convert(self, blocks):
         """Each block of raw fields as the node's streams; counts the occluded reference rows kept."""

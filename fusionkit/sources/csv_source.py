@@ -56,9 +56,12 @@ def read_csv_columns(path: Path, names: list[str], delimiter: str = ",", strict:
     blocks = list(iter_csv_columns(path, names, delimiter, strict, rows=1 << 62))
     if len(blocks) == 1:
         return blocks[0]
-    return CsvColumns({k: np.concatenate([b.values[k] for b in blocks]) for k in names},
-                      {k: np.concatenate([b.empty[k] for b in blocks]) for k in names},
-                      [s for b in blocks for s in b.skipped], sum(b.rows for b in blocks))
+    return CsvColumns(
+        {k: np.concatenate([b.values[k] for b in blocks]) for k in names},
+        {k: np.concatenate([b.empty[k] for b in blocks]) for k in names},
+        [s for b in blocks for s in b.skipped],
+        sum(b.rows for b in blocks),
+    )
 
 
 class _Lines:
@@ -75,32 +78,34 @@ class _Lines:
         bom = head.startswith(codecs.BOM_UTF8)
         self.head = head[3:] if bom else head
         self.offset = 3 if bom else 0  # file offset of the next byte to decode
-        self.newlines = 0      # b"\n" before it
-        self.line_no = 0       # lines handed out
+        self.newlines = 0  # b"\n" before it
+        self.line_no = 0  # lines handed out
         self.last_nonblank = 0  # 1-based number of the last non-blank line handed out
-        self.cut = False       # the file's last line has no line break (known once done)
+        self.cut = False  # the file's last line has no line break (known once done)
         self.done = False
 
     def _text(self, raw: bytes, final: bool) -> str:
-        pending = self.decoder.getstate()[0]   # an unfinished character from the previous block
+        pending = self.decoder.getstate()[0]  # an unfinished character from the previous block
         try:
             text = self.decoder.decode(raw, final)
         except UnicodeDecodeError as exc:
             data = pending + raw
-            line = self.newlines + data[:exc.start].count(b"\n") + 1
-            raise DataError(f"{self.path}, line {line}: not UTF-8 text (byte 0x{data[exc.start]:02x} at offset "
-                            f"{self.offset - len(pending) + exc.start}); a CSV file must be UTF-8 (or ASCII) "
-                            "text") from None
+            line = self.newlines + data[: exc.start].count(b"\n") + 1
+            raise DataError(
+                f"{self.path}, line {line}: not UTF-8 text (byte 0x{data[exc.start]:02x} at offset "
+                f"{self.offset - len(pending) + exc.start}); a CSV file must be UTF-8 (or ASCII) "
+                "text"
+            ) from None
         self.offset += len(raw)
         self.newlines += raw.count(b"\n")
         return text
 
     def __iter__(self):
         carry = ""
-        head = memoryview(self.head)   # the bytes read already (for the binary check), then the file's
+        head = memoryview(self.head)  # the bytes read already (for the binary check), then the file's
         while True:
             raw = bytes(head[:CSV_BLOCK_BYTES]) if len(head) else self.fh.read(CSV_BLOCK_BYTES)
-            head = head[len(raw):]
+            head = head[len(raw) :]
             final = not raw
             pieces = (carry + self._text(raw, final)).splitlines(keepends=True)
             carry = "" if final or not pieces else pieces.pop()
@@ -115,8 +120,9 @@ class _Lines:
                 return
 
 
-def iter_csv_columns(path: Path, names: list[str], delimiter: str = ",", strict: bool = False,
-                     rows: int = 1 << 17) -> Iterator[CsvColumns]:
+def iter_csv_columns(
+    path: Path, names: list[str], delimiter: str = ",", strict: bool = False, rows: int = 1 << 17
+) -> Iterator[CsvColumns]:
     """The named columns of a CSV file with a header row in blocks of ``rows`` data rows, read as needed.
 
     A row with more or fewer cells than the header, and a last line without a line break (a file cut
@@ -156,15 +162,17 @@ def _parse_csv(path, lines: _Lines, names, delimiter, strict, rows) -> Iterator[
     empty: dict[str, list[bool]] = {n: [] for n in names}
     skipped: list[str] = []
     total = 0
-    pending: list[tuple[int, list[str]]] = []   # rows that may still turn out to be the file's last line
+    pending: list[tuple[int, list[str]]] = []  # rows that may still turn out to be the file's last line
 
     def take(line_no: int, row: list[str]) -> None:
         problem = None
         if len(row) != len(header):
             problem = f"line {line_no} has {len(row)} cells, the header {len(header)}"
         elif lines.done and lines.cut and line_no == lines.last_nonblank:
-            problem = (f"line {line_no}, the last, has no line break at its end: the file looks cut off "
-                       "while it was written, so its last value may be incomplete")
+            problem = (
+                f"line {line_no}, the last, has no line break at its end: the file looks cut off "
+                "while it was written, so its last value may be incomplete"
+            )
         if problem:
             if strict:
                 raise DataError(f"{path}: {problem} (policy 'fail'; 'drop' or 'hold' skip such lines)")
@@ -180,8 +188,12 @@ def _parse_csv(path, lines: _Lines, names, delimiter, strict, rows) -> Iterator[
 
     def block() -> CsvColumns:
         nonlocal cols, empty, skipped
-        out = CsvColumns({k: np.asarray(v, float) for k, v in cols.items()},
-                         {k: np.asarray(v, bool) for k, v in empty.items()}, skipped, len(cols[names[0]]) if names else 0)
+        out = CsvColumns(
+            {k: np.asarray(v, float) for k, v in cols.items()},
+            {k: np.asarray(v, bool) for k, v in empty.items()},
+            skipped,
+            len(cols[names[0]]) if names else 0,
+        )
         cols, empty, skipped = {n: [] for n in names}, {n: [] for n in names}, []
         return out
 
@@ -200,8 +212,10 @@ def _parse_csv(path, lines: _Lines, names, delimiter, strict, rows) -> Iterator[
     last = block()
     total += last.rows
     if total == 0:
-        raise DataError(f"{path}: no data rows after the header" + (f" ({len(last.skipped)} line(s) skipped: "
-                                                                    f"{last.skipped[0]})" if last.skipped else ""))
+        raise DataError(
+            f"{path}: no data rows after the header"
+            + (f" ({len(last.skipped)} line(s) skipped: {last.skipped[0]})" if last.skipped else "")
+        )
     yield last
 
 
@@ -231,10 +245,18 @@ def _settings_problems(p: Mapping[str, Any]) -> list[tuple[str | None, str, type
         out.append(("columns", "columns names no stream; give at least one of gyro, accel, mag, reference, gps"))
     for key, lengths in _LENGTHS.items():
         value = spec.get(key)
-        if key in spec and (isinstance(value, str) or not isinstance(value, (list, tuple))
-                            or len(value) not in lengths or not all(isinstance(v, (str, int)) for v in value)):
-            out.append(("columns", f"columns.{key} must be a list of {' or '.join(map(str, lengths))} column "
-                                   f"names, got {value!r}"))
+        if key in spec and (
+            isinstance(value, str)
+            or not isinstance(value, (list, tuple))
+            or len(value) not in lengths
+            or not all(isinstance(v, (str, int)) for v in value)
+        ):
+            out.append(
+                (
+                    "columns",
+                    f"columns.{key} must be a list of {' or '.join(map(str, lengths))} column names, got {value!r}",
+                )
+            )
     if "gps_valid" in spec and not isinstance(spec["gps_valid"], (str, int)):
         out.append(("columns", f"columns.gps_valid must be one column name, got {spec['gps_valid']!r}"))
     unknown = set(unit_spec) - set(_UNIT_KEYS)
@@ -244,8 +266,10 @@ def _settings_problems(p: Mapping[str, Any]) -> list[tuple[str | None, str, type
         if key not in _UNIT_KEYS:
             continue
         if key == "reference" and len(spec.get("reference") or ()) == 4 and unit not in ("", "rad"):
-            out.append(("units", f"units.reference {unit!r} applies to Euler angles; a quaternion (4 columns) "
-                                 "has no unit"), UnitError)
+            out.append(
+                ("units", f"units.reference {unit!r} applies to Euler angles; a quaternion (4 columns) has no unit"),
+                UnitError,
+            )
             continue
         try:
             convert(1.0, str(unit), _UNIT_KEYS[key])
@@ -262,9 +286,14 @@ def _settings_problems(p: Mapping[str, Any]) -> list[tuple[str | None, str, type
         except frames.FrameError as exc:
             out.append(("body_frame", str(exc)), frames.FrameError)
     d = p.get("delimiter", ",")
-    if not isinstance(d, str) or len(d) != 1 or d in "\"\r\n":
-        out.append(("delimiter", f"{d!r}: one character other than a quote or line break, such as ',' ';' or "
-                                 "'\\t' (write \"\\t\" in YAML for a tab)"))
+    if not isinstance(d, str) or len(d) != 1 or d in '"\r\n':
+        out.append(
+            (
+                "delimiter",
+                f"{d!r}: one character other than a quote or line break, such as ',' ';' or "
+                "'\\t' (write \"\\t\" in YAML for a tab)",
+            )
+        )
     return out
 
 
@@ -297,24 +326,50 @@ class CsvSource(RecordedSource):
     params = (
         Param("path", "path", io="read", doc="the CSV file; a header row names the columns"),
         POLICY_PARAM,
-        Param("columns", "mapping",
-              doc="which columns give each stream: t (one name), gyro / accel / mag (3 names, data-frame "
-                  "x, y, z), reference (4 names qw, qx, qy, qz of the data frame relative to nav_frame, or "
-                  "3 names roll, pitch, yaw: ZYX Euler angles of the same), gps (3 names: velocity along "
-                  "nav_frame's x, y, z), gps_valid (one name, 0/1; optional)"),
-        Param("units", "mapping", {},
-              doc="unit of each stream when not canonical: t (s, ms, us), gyro (rad/s, deg/s), accel "
-                  "(m/s^2, g, mg), mag (uT, gauss, nT), reference (rad, deg; Euler angles only), gps (m/s)"),
-        Param("body_frame", "str", "FRD",
-              doc="the data's body axes: three letters from F, B, R, L, U, D (FRD, FLU, RFU, ...)"),
-        Param("body_matrix", "floats", None, length=9, nullable=True,
-              doc="instead of body_frame: the rows of the 3x3 rotation M with v_frd = M v_data"),
-        Param("nav_frame", "str", "NED", choices=frames.NAV_FRAMES,
-              doc="navigation frame of the reference attitude and GPS velocity"),
+        Param(
+            "columns",
+            "mapping",
+            doc="which columns give each stream: t (one name), gyro / accel / mag (3 names, data-frame "
+            "x, y, z), reference (4 names qw, qx, qy, qz of the data frame relative to nav_frame, or "
+            "3 names roll, pitch, yaw: ZYX Euler angles of the same), gps (3 names: velocity along "
+            "nav_frame's x, y, z), gps_valid (one name, 0/1; optional)",
+        ),
+        Param(
+            "units",
+            "mapping",
+            {},
+            doc="unit of each stream when not canonical: t (s, ms, us), gyro (rad/s, deg/s), accel "
+            "(m/s^2, g, mg), mag (uT, gauss, nT), reference (rad, deg; Euler angles only), gps (m/s)",
+        ),
+        Param(
+            "body_frame",
+            "str",
+            "FRD",
+            doc="the data's body axes: three letters from F, B, R, L, U, D (FRD, FLU, RFU, ...)",
+        ),
+        Param(
+            "body_matrix",
+            "floats",
+            None,
+            length=9,
+            nullable=True,
+            doc="instead of body_frame: the rows of the 3x3 rotation M with v_frd = M v_data",
+        ),
+        Param(
+            "nav_frame",
+            "str",
+            "NED",
+            choices=frames.NAV_FRAMES,
+            doc="navigation frame of the reference attitude and GPS velocity",
+        ),
         Param("relative_time", "bool", True, doc="subtract the first row's time, so the stream starts at 0 s"),
-        Param("epoch_time", "bool", False,
-              doc="the time column holds UNIX time (s since 1970-01-01 UTC once in seconds): the log then "
-                  "carries the recording's date and time"),
+        Param(
+            "epoch_time",
+            "bool",
+            False,
+            doc="the time column holds UNIX time (s since 1970-01-01 UTC once in seconds): the log then "
+            "carries the recording's date and time",
+        ),
         Param("delimiter", "str", ",", doc="the column separator"),
         BLOCK_ROWS_PARAM,
     )
@@ -346,8 +401,9 @@ class CsvSource(RecordedSource):
         self._spec, self._units, self._m, self._c = spec, unit_spec, m, c
         self._origin: TimeOrigin | None = None
         self._first: float | None = None
-        blocks = iter_csv_columns(self.path, _names(spec), self.p["delimiter"], strict=self.p["policy"] == "fail",
-                                  rows=self.p["block_rows"])
+        blocks = iter_csv_columns(
+            self.path, _names(spec), self.p["delimiter"], strict=self.p["policy"] == "fail", rows=self.p["block_rows"]
+        )
         # the reference keeps its NaN rows (occlusions), like the other recorded sources
         self._set_blocks(self._convert(blocks), sanitized=("gyro", "accel", "mag", "gps"))
 
@@ -356,7 +412,7 @@ class CsvSource(RecordedSource):
         spec, ctx = self._spec, self.ctx
         said = False
         seen = dict.fromkeys((k for k in ("gyro", "accel", "mag", "gps") if k in spec), False)
-        waiting: list[CsvColumns] = []   # blocks before the first finite time (which relative_time subtracts)
+        waiting: list[CsvColumns] = []  # blocks before the first finite time (which relative_time subtracts)
         block = next(blocks)
         while block is not None:
             following = next(blocks, None)
@@ -367,8 +423,9 @@ class CsvSource(RecordedSource):
                 ctx.warn(f"{self.path}: {n} line(s) skipped, the first: {block.skipped[0]}")
                 said = True
             if self._first is None:
-                t = frames.to_canonical(block.values[spec["t"]], self._units.get("t", "s"), "s",
-                                        f"{self.path}, column {spec['t']!r}")
+                t = frames.to_canonical(
+                    block.values[spec["t"]], self._units.get("t", "s"), "s", f"{self.path}, column {spec['t']!r}"
+                )
                 if np.isfinite(t).any() or following is None:
                     self._start(float(t[np.isfinite(t)][0]) if np.isfinite(t).any() else 0.0)
                 else:
@@ -377,7 +434,7 @@ class CsvSource(RecordedSource):
                     continue
             streams = [self._streams_of(b, seen) for b in (*waiting, block)]
             waiting = []
-            if following is None:   # the whole file is read: what the whole-file reading said at the start
+            if following is None:  # the whole file is read: what the whole-file reading said at the start
                 for key, any_value in seen.items():
                     if not any_value:
                         cols = ", ".join(str(n) for n in spec[key])
@@ -391,8 +448,9 @@ class CsvSource(RecordedSource):
         self._first = first
         if self.p["epoch_time"]:
             how = f"{self.path}, column {spec['t']!r}: UNIX time"
-            self._origin = unix_seconds_origin(first, how + ", first row") if self.p["relative_time"] else \
-                TimeOrigin(0, how)
+            self._origin = (
+                unix_seconds_origin(first, how + ", first row") if self.p["relative_time"] else TimeOrigin(0, how)
+            )
 
     def _streams_of(self, table: CsvColumns, seen: dict[str, bool]) -> dict[str, Chunk]:
         """The streams of one block of rows: converted into canonical units and frames, absent samples left out."""
@@ -436,20 +494,24 @@ class CsvSource(RecordedSource):
         """The columns of stream ``key`` as an (n, k) array in ``canonical`` units (not yet rotated)."""
         cols = [str(n) for n in spec[key]]
         v = np.column_stack([data[n] for n in cols])
-        return frames.to_canonical(v, unit_spec.get(key, canonical), canonical,
-                                   f"{self.path}, columns {', '.join(cols)} ({key})")
+        return frames.to_canonical(
+            v, unit_spec.get(key, canonical), canonical, f"{self.path}, columns {', '.join(cols)} ({key})"
+        )
 
     def _reference(self, data, spec, unit_spec, t, c, m) -> Chunk:
         cols = [str(n) for n in spec["reference"]]
         v = np.column_stack([data[n] for n in cols])
         if len(cols) == 4:
             if unit_spec.get("reference", "") not in ("", "rad"):
-                raise UnitError(f"{self.path}: units.reference {unit_spec['reference']!r} applies to Euler angles; "
-                                "a quaternion (4 columns) has no unit")
+                raise UnitError(
+                    f"{self.path}: units.reference {unit_spec['reference']!r} applies to Euler angles; "
+                    "a quaternion (4 columns) has no unit"
+                )
             q = v
         else:
-            v = frames.to_canonical(v, unit_spec.get("reference", "rad"), "rad",
-                                    f"{self.path}, columns {', '.join(cols)} (reference)")
+            v = frames.to_canonical(
+                v, unit_spec.get("reference", "rad"), "rad", f"{self.path}, columns {', '.join(cols)} (reference)"
+            )
             q = euler_to_quat(v[:, 0], v[:, 1], v[:, 2])
         return Chunk(ATTITUDE, t, frames.attitude_values(frames.convert_attitude(q, c, m)))
 

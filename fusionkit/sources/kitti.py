@@ -34,15 +34,43 @@ from ..records import ACCEL, ATTITUDE, GYRO, Chunk
 from ..timebase import TimeOrigin
 from ..units import STANDARD_GRAVITY
 from ..sim.sensors import white_noise
-from ._recorded import (BLOCK_ROWS_PARAM, POLICY_PARAM, RecordedSource, gps_chunk, require_file, resolve_path,
-                        row_blocks)
+from ._recorded import BLOCK_ROWS_PARAM, POLICY_PARAM, RecordedSource, gps_chunk, require_file, resolve_path, row_blocks
 
 _DEG = np.pi / 180.0
 
 # columns of an OXTS line (dataformat.txt), 0-based
-OXTS_COLUMNS = ("lat", "lon", "alt", "roll", "pitch", "yaw", "vn", "ve", "vf", "vl", "vu", "ax", "ay", "az",
-                "af", "al", "au", "wx", "wy", "wz", "wf", "wl", "wu", "pos_accuracy", "vel_accuracy",
-                "navstat", "numsats", "posmode", "velmode", "orimode")
+OXTS_COLUMNS = (
+    "lat",
+    "lon",
+    "alt",
+    "roll",
+    "pitch",
+    "yaw",
+    "vn",
+    "ve",
+    "vf",
+    "vl",
+    "vu",
+    "ax",
+    "ay",
+    "az",
+    "af",
+    "al",
+    "au",
+    "wx",
+    "wy",
+    "wz",
+    "wf",
+    "wl",
+    "wu",
+    "pos_accuracy",
+    "vel_accuracy",
+    "navstat",
+    "numsats",
+    "posmode",
+    "velmode",
+    "orimode",
+)
 _COL = {name: i for i, name in enumerate(OXTS_COLUMNS)}
 
 
@@ -57,7 +85,7 @@ def parse_timestamps(path: Path) -> np.ndarray:
 
 def parse_timestamps_ns(path: Path) -> tuple[np.ndarray, int]:
     """``(t, origin)``: seconds since the first line, and that line's UTC time in ns since 1970 (exact)."""
-    whole, nanos = array("q"), array("q")   # 16 bytes a line, not a Python int each
+    whole, nanos = array("q"), array("q")  # 16 bytes a line, not a Python int each
     with open(path) as fh:
         for line_no, line in enumerate(fh, start=1):
             s = line.strip()
@@ -92,8 +120,9 @@ def oxts_files(folder: Path) -> tuple[np.ndarray, Sequence[Path]]:
     t = parse_timestamps(ts_path)
     files = _data_files(data_dir)
     if len(files) != len(t):
-        raise ValueError(f"{folder}: {len(files)} files in data/ but {len(t)} lines in timestamps.txt; "
-                         "each sample needs both")
+        raise ValueError(
+            f"{folder}: {len(files)} files in data/ but {len(t)} lines in timestamps.txt; each sample needs both"
+        )
     return t, files
 
 
@@ -147,12 +176,11 @@ def _data_files(data_dir: Path) -> Sequence[Path]:
 
 def read_oxts_files(files: Sequence[Path]) -> np.ndarray:
     """The OXTS lines of ``files`` as an (n, 30) array; ValueError naming a file that is not 30 numbers."""
-    out = np.empty((len(files), len(OXTS_COLUMNS)))   # each line into its row: no Python float kept per value
+    out = np.empty((len(files), len(OXTS_COLUMNS)))  # each line into its row: no Python float kept per value
     for i, f in enumerate(files):
         fields = f.read_text().split()
         if len(fields) != len(OXTS_COLUMNS):
-            raise ValueError(f"{f}: {len(fields)} values, expected {len(OXTS_COLUMNS)} "
-                             f"({', '.join(OXTS_COLUMNS)})")
+            raise ValueError(f"{f}: {len(fields)} values, expected {len(OXTS_COLUMNS)} ({', '.join(OXTS_COLUMNS)})")
         try:
             out[i] = [float(x) for x in fields]
         except ValueError:
@@ -173,8 +201,15 @@ def gauss_markov(rng: np.random.Generator, t: np.ndarray, sigma: float, tau: flo
     return gauss_markov_block(rng, rng, t, sigma, tau, dim)[0]
 
 
-def gauss_markov_block(rng0: np.random.Generator, rng: np.random.Generator, t: np.ndarray, sigma: float, tau: float,
-                       dim: int = 3, last: tuple[float, np.ndarray] | None = None) -> tuple[np.ndarray, tuple]:
+def gauss_markov_block(
+    rng0: np.random.Generator,
+    rng: np.random.Generator,
+    t: np.ndarray,
+    sigma: float,
+    tau: float,
+    dim: int = 3,
+    last: tuple[float, np.ndarray] | None = None,
+) -> tuple[np.ndarray, tuple]:
     """:func:`gauss_markov` for the samples ``t`` that follow ``last`` = (time, value) of the previous block
     (None: the first block), and the new ``last``. ``rng0`` draws the first value, ``rng`` the driving noise,
     so that blocks drawn in turn from generators set as one call would leave them give the same process.
@@ -229,8 +264,9 @@ class _InjectedErrors:
 
     def add(self, t: np.ndarray, gyro: np.ndarray, accel: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         p = self.p
-        drift, self.last = gauss_markov_block(self.drift_rng, self.drift_rng, t, p["gyro_bias_instability"],
-                                              p["bias_correlation_time"], last=self.last)
+        drift, self.last = gauss_markov_block(
+            self.drift_rng, self.drift_rng, t, p["gyro_bias_instability"], p["bias_correlation_time"], last=self.last
+        )
         # the density is one-sided, as datasheets and the simulator read it: sigma = N sqrt(rate / 2)
         w_g = white_noise(len(t), p["gyro_noise_density"], self.rate, self.w_g_rng)
         w_a = p["accel_noise"] * self.w_a_rng.standard_normal(accel.shape)
@@ -241,35 +277,90 @@ class KittiOxtsSource(RecordedSource):
     """A KITTI raw OXTS drive: gyro and accel in body FRD, the OXTS attitude as reference, a derived GPS."""
 
     name = "kitti_oxts"
-    summary = "A KITTI raw OXTS drive folder: IMU streams, INS attitude reference, 1 Hz GPS course; optional MEMS errors."
+    summary = (
+        "A KITTI raw OXTS drive folder: IMU streams, INS attitude reference, 1 Hz GPS course; optional MEMS errors."
+    )
     params = (
         Param("path", "path", io="read", doc="the drive folder holding timestamps.txt and data/"),
         POLICY_PARAM,
         Param("inject_errors", "bool", False, doc="add the MEMS-grade sensor errors below"),
         Param("seed", "int", 0, doc="seed of the error and GPS noise generator"),
-        Param("gyro_noise_density", "float", 0.05 * _DEG, unit="rad/s/sqrt(Hz)", minimum=0.0,
-              doc="white gyro noise density, one-sided as datasheets give it (Table 1: 0.05 deg/s/sqrt(Hz))"),
-        Param("gyro_turn_on_bias", "float", 3.0 * _DEG, unit="rad/s", minimum=0.0,
-              doc="1-sigma constant gyro bias per axis, drawn once (Table 1: 3 deg/s)"),
-        Param("gyro_bias_instability", "float", 0.01 * _DEG, unit="rad/s", minimum=0.0,
-              doc="1-sigma of the Gauss-Markov gyro bias drift (Table 1: 0.01 deg/s)"),
-        Param("bias_correlation_time", "float", 100.0, unit="s", minimum=1e-3,
-              doc="time constant of the Gauss-Markov bias drift"),
-        Param("accel_noise", "float", 0.01, unit="m/s^2", minimum=0.0,
-              doc="1-sigma white accelerometer noise per sample (Table 1: 0.01 m/s^2)"),
-        Param("accel_turn_on_bias", "float", 0.02 * STANDARD_GRAVITY, unit="m/s^2", minimum=0.0,
-              doc="1-sigma constant accelerometer bias per axis (Table 1: 0.02 g)"),
-        Param("gps_rate", "float", 1.0, unit="Hz", minimum=1e-3, maximum=100.0,
-              doc="rate of the derived GPS stream (at most the OXTS rate; samples are picked, not interpolated)"),
-        Param("gps_velocity_noise", "float", 0.1, unit="m/s", minimum=0.0,
-              doc="1-sigma white noise on each GPS velocity component"),
+        Param(
+            "gyro_noise_density",
+            "float",
+            0.05 * _DEG,
+            unit="rad/s/sqrt(Hz)",
+            minimum=0.0,
+            doc="white gyro noise density, one-sided as datasheets give it (Table 1: 0.05 deg/s/sqrt(Hz))",
+        ),
+        Param(
+            "gyro_turn_on_bias",
+            "float",
+            3.0 * _DEG,
+            unit="rad/s",
+            minimum=0.0,
+            doc="1-sigma constant gyro bias per axis, drawn once (Table 1: 3 deg/s)",
+        ),
+        Param(
+            "gyro_bias_instability",
+            "float",
+            0.01 * _DEG,
+            unit="rad/s",
+            minimum=0.0,
+            doc="1-sigma of the Gauss-Markov gyro bias drift (Table 1: 0.01 deg/s)",
+        ),
+        Param(
+            "bias_correlation_time",
+            "float",
+            100.0,
+            unit="s",
+            minimum=1e-3,
+            doc="time constant of the Gauss-Markov bias drift",
+        ),
+        Param(
+            "accel_noise",
+            "float",
+            0.01,
+            unit="m/s^2",
+            minimum=0.0,
+            doc="1-sigma white accelerometer noise per sample (Table 1: 0.01 m/s^2)",
+        ),
+        Param(
+            "accel_turn_on_bias",
+            "float",
+            0.02 * STANDARD_GRAVITY,
+            unit="m/s^2",
+            minimum=0.0,
+            doc="1-sigma constant accelerometer bias per axis (Table 1: 0.02 g)",
+        ),
+        Param(
+            "gps_rate",
+            "float",
+            1.0,
+            unit="Hz",
+            minimum=1e-3,
+            maximum=100.0,
+            doc="rate of the derived GPS stream (at most the OXTS rate; samples are picked, not interpolated)",
+        ),
+        Param(
+            "gps_velocity_noise",
+            "float",
+            0.1,
+            unit="m/s",
+            minimum=0.0,
+            doc="1-sigma white noise on each GPS velocity component",
+        ),
         BLOCK_ROWS_PARAM,
     )
     outputs = (
         Port("gyro", "gyro", doc="angular rate, rad/s, body FRD"),
         Port("accel", "accel", doc="specific force, m/s^2, body FRD"),
         Port("reference", "attitude", doc="OXTS attitude, body FRD relative to NED"),
-        Port("gps", "gps", doc="GPS velocity (NED), course and speed at gps_rate; valid where the receiver had a velocity fix"),
+        Port(
+            "gps",
+            "gps",
+            doc="GPS velocity (NED), course and speed at gps_rate; valid where the receiver had a velocity fix",
+        ),
     )
 
     def __init__(self, params: Mapping[str, Any], ctx: NodeContext) -> None:
@@ -280,8 +371,11 @@ class KittiOxtsSource(RecordedSource):
         err_rng, gps_rng = (np.random.default_rng(s) for s in np.random.SeedSequence(self.p["seed"]).spawn(2))
         self.injected: dict[str, list[float]] = {}
         errors = self._errors(err_rng, t) if self.p["inject_errors"] else None
-        self._set_blocks(self._drive_blocks(t, files, errors, gps_rng), sanitized=("gyro", "accel", "reference", "gps"),
-                         end_time=float(t[-1]) if len(t) else 0.0)
+        self._set_blocks(
+            self._drive_blocks(t, files, errors, gps_rng),
+            sanitized=("gyro", "accel", "reference", "gps"),
+            end_time=float(t[-1]) if len(t) else 0.0,
+        )
 
     def _drive_blocks(self, t, files, errors, gps_rng):
         """The drive's streams in blocks of ``block_rows`` samples, reading only that block's files."""

@@ -30,13 +30,16 @@ from ..records import GPS, Chunk, Field, RecordType
 from ._live import LIVE_PARAMS, LiveSource
 from ._recorded import RecordedSource, require_file, resolve_path
 
-KNOT = 1852.0 / 3600.0   # m/s
+KNOT = 1852.0 / 3600.0  # m/s
 
 FIX = RecordType(
     "gps_fix",
-    (Field("quality", "", "GGA fix quality: 0 none, 1 GPS, 2 DGPS, 4 RTK fixed, 5 RTK float, 6 dead reckoning"),
-     Field("satellites", "", "satellites in use"), Field("hdop", "", "horizontal dilution of precision"),
-     Field("altitude", "m", "altitude above mean sea level")),
+    (
+        Field("quality", "", "GGA fix quality: 0 none, 1 GPS, 2 DGPS, 4 RTK fixed, 5 RTK float, 6 dead reckoning"),
+        Field("satellites", "", "satellites in use"),
+        Field("hdop", "", "horizontal dilution of precision"),
+        Field("altitude", "m", "altitude above mean sea level"),
+    ),
     doc="GPS fix quality from NMEA GGA sentences.",
 )
 
@@ -68,7 +71,7 @@ class SentenceReader:
         self.gga_quality: float | None = None
         self.gga_t: float | None = None
         self.vtg_t: float | None = None
-        self.rmc_seen_at = -math.inf   # reception time of the last RMC
+        self.rmc_seen_at = -math.inf  # reception time of the last RMC
         self.ignored = 0
         self.untimed = 0
 
@@ -79,7 +82,7 @@ class SentenceReader:
         if t is None:
             return None
         sod = _seconds_of_day(t)
-        if sod < self.last_sod - 43200.0:   # past midnight
+        if sod < self.last_sod - 43200.0:  # past midnight
             self.day_wraps += 1
         self.last_sod = sod
         return sod + 86400.0 * self.day_wraps
@@ -125,7 +128,7 @@ class SentenceReader:
 
     def _vtg(self, msg, t_rx: float):
         if t_rx - self.rmc_seen_at < _NO_RMC_S:
-            return []   # RMC gives this fix already
+            return []  # RMC gives this fix already
         if self.gga_t is None or self.gga_t == self.vtg_t:
             self.untimed += 1
             return []
@@ -176,9 +179,10 @@ class _NmeaRecording(RecordedSource):
         ctx.count("untimed", reader.untimed)
         self.reader = reader
         t0 = min((r[0][0] for r in recs.values() if r), default=0.0) if self.p["relative_time"] else 0.0
-        streams = {port: _chunk(port, np.array([x[0] for x in r]) - t0, [x[1] for x in r])
-                   for port, r in recs.items() if r}
-        self._set_streams(streams, sanitized=())   # NaN course (standing still) and vd are data, not errors
+        streams = {
+            port: _chunk(port, np.array([x[0] for x in r]) - t0, [x[1] for x in r]) for port, r in recs.items() if r
+        }
+        self._set_streams(streams, sanitized=())  # NaN course (standing still) and vd are data, not errors
 
 
 class NmeaSource(LiveSource):
@@ -190,8 +194,13 @@ class NmeaSource(LiveSource):
         Param("port", "str", None, nullable=True, doc="the serial device of the receiver (live); or give path"),
         Param("path", "path", None, nullable=True, doc="a recorded NMEA log file (one sentence per line)"),
         Param("baudrate", "int", 4800, minimum=50, doc="4800 is NMEA 0183's standard rate"),
-        Param("time_source", "str", "device", choices=("device", "host"),
-              doc="live: the sentences' UTC time shifted onto the run clock, or the reception time"),
+        Param(
+            "time_source",
+            "str",
+            "device",
+            choices=("device", "host"),
+            doc="live: the sentences' UTC time shifted onto the run clock, or the reception time",
+        ),
         Param("relative_time", "bool", True, doc="log file: subtract the first sentence's time"),
         *LIVE_PARAMS,
     )
@@ -201,7 +210,9 @@ class NmeaSource(LiveSource):
     def __init__(self, params: Mapping[str, Any], ctx: NodeContext) -> None:
         super().__init__(params, ctx)
         if (self.p["port"] is None) == (self.p["path"] is None):
-            raise ValueError(f"node {ctx.name!r}: give exactly one of port (a live receiver) or path (an NMEA log file)")
+            raise ValueError(
+                f"node {ctx.name!r}: give exactly one of port (a live receiver) or path (an NMEA log file)"
+            )
         self._file = None
         if self.p["path"] is not None:
             self.live = False
@@ -219,7 +230,9 @@ class NmeaSource(LiveSource):
 
     def clock_model(self) -> str:
         if self._file is not None:
-            return f"{self.describe()}: the sentences' UTC time, s" + (" from the first" if self.p["relative_time"] else "")
+            return f"{self.describe()}: the sentences' UTC time, s" + (
+                " from the first" if self.p["relative_time"] else ""
+            )
         return super().clock_model()
 
     # a log file is a recording

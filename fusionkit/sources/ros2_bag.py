@@ -49,18 +49,34 @@ from ..errors import ConfigError, Location
 from ..node import NodeContext, Param, Port
 from ..records import ACCEL, ATTITUDE, GYRO, MAG, Chunk, Field, RecordType
 from ..timebase import TimeOrigin
-from ._recorded import (BLOCK_ROWS_PARAM, DURATION_PARAM, POLICY_PARAM, Block, RecordedSource, gps_chunk, require_file,
-                        resolve_path)
+from ._recorded import (
+    BLOCK_ROWS_PARAM,
+    DURATION_PARAM,
+    POLICY_PARAM,
+    Block,
+    RecordedSource,
+    gps_chunk,
+    require_file,
+    resolve_path,
+)
 
 FIX = RecordType(
     "navsat_fix",
-    tuple(Field(*f) for f in (
-        ("lat", "rad", "latitude, WGS 84"), ("lon", "rad", "longitude, WGS 84"),
-        ("alt", "m", "altitude above the WGS 84 ellipsoid"),
-        ("status", "", "sensor_msgs/NavSatStatus: -1 no fix, 0 fix, 1 SBAS, 2 GBAS"),
-        ("sigma_h", "m", "1-sigma horizontal position (sqrt of the mean of the east and north variances); "
-                         "NaN when unknown"),
-        ("sigma_v", "m", "1-sigma vertical position; NaN when unknown"))),
+    tuple(
+        Field(*f)
+        for f in (
+            ("lat", "rad", "latitude, WGS 84"),
+            ("lon", "rad", "longitude, WGS 84"),
+            ("alt", "m", "altitude above the WGS 84 ellipsoid"),
+            ("status", "", "sensor_msgs/NavSatStatus: -1 no fix, 0 fix, 1 SBAS, 2 GBAS"),
+            (
+                "sigma_h",
+                "m",
+                "1-sigma horizontal position (sqrt of the mean of the east and north variances); NaN when unknown",
+            ),
+            ("sigma_v", "m", "1-sigma vertical position; NaN when unknown"),
+        )
+    ),
     frame="WGS 84",
     doc="A GNSS position fix (sensor_msgs/NavSatFix).",
 )
@@ -83,11 +99,15 @@ class Ros2BagSource(RecordedSource):
     summary = "A ROS 2 bag (MCAP): sensor_msgs Imu, MagneticField, NavSatFix, TwistStamped/Odometry velocity."
     params = (
         Param("path", "path", doc="the bag's .mcap file"),
-        Param("topics", "mapping", {},
-              doc="topic of each kind: imu (sensor_msgs/Imu), mag (sensor_msgs/MagneticField), velocity "
-                  "(geometry_msgs/TwistStamped or nav_msgs/Odometry), fix (sensor_msgs/NavSatFix); a kind not "
-                  "given takes the bag's only topic of its type (an error lists them when there are several), "
-                  "or is left out when there is none; null leaves it out"),
+        Param(
+            "topics",
+            "mapping",
+            {},
+            doc="topic of each kind: imu (sensor_msgs/Imu), mag (sensor_msgs/MagneticField), velocity "
+            "(geometry_msgs/TwistStamped or nav_msgs/Odometry), fix (sensor_msgs/NavSatFix); a kind not "
+            "given takes the bag's only topic of its type (an error lists them when there are several), "
+            "or is left out when there is none; null leaves it out",
+        ),
         Param("body_frame", "str", "FLU", doc="the body axes of the bag's data (REP-103: FLU)"),
         Param("nav_frame", "str", "ENU", choices=frames.NAV_FRAMES, doc="the bag's world frame (REP-103: ENU)"),
         POLICY_PARAM,
@@ -98,8 +118,12 @@ class Ros2BagSource(RecordedSource):
         Port("gyro", "gyro", required=False, doc="angular rate, rad/s, body FRD"),
         Port("accel", "accel", required=False, doc="specific force, m/s^2, body FRD"),
         Port("mag", "mag", required=False, doc="magnetic flux density, uT, body FRD"),
-        Port("reference", "attitude", required=False,
-             doc="the IMU message's own orientation, body FRD relative to NED (when the bag provides it)"),
+        Port(
+            "reference",
+            "attitude",
+            required=False,
+            doc="the IMU message's own orientation, body FRD relative to NED (when the bag provides it)",
+        ),
         Port("gps", "gps", required=False, doc="velocity, NED, m/s, with course and speed"),
         Port("fix", "navsat_fix", required=False, doc="GNSS position fix"),
     )
@@ -117,8 +141,9 @@ class Ros2BagSource(RecordedSource):
         self.topics = self._choose(channels)
         plan = self._plan(sorted(set(self.topics.values())))
         if plan.origin_ns is None:
-            raise ConfigError(f"the chosen topics {self.topics} hold no message", Location(str(self.path)),
-                              ctx.name, "params.topics")
+            raise ConfigError(
+                f"the chosen topics {self.topics} hold no message", Location(str(self.path)), ctx.name, "params.topics"
+            )
         self.origin_ns = plan.origin_ns
         for topic, n in plan.reordered.items():
             ctx.count(f"{topic}.reordered", n)
@@ -128,8 +153,11 @@ class Ros2BagSource(RecordedSource):
         self._last_fix: tuple[float, float] | None = None
         self._fixes = plan.counts.get(self.topics.get("fix", ""), 0) > 0
         # the fix keeps its NaN sigmas (covariance unknown) and the reference is the IMU's own: time order only
-        self._set_blocks(self._bag_blocks(plan), sanitized=("gyro", "accel", "mag", "gps"),
-                         end_time=(plan.last_ns - plan.origin_ns) * 1e-9)
+        self._set_blocks(
+            self._bag_blocks(plan),
+            sanitized=("gyro", "accel", "mag", "gps"),
+            end_time=(plan.last_ns - plan.origin_ns) * 1e-9,
+        )
 
     # -- topics ------------------------------------------------------------------------------------
 
@@ -143,22 +171,33 @@ class Ros2BagSource(RecordedSource):
                 reader = make_reader(fh)
                 summary = reader.get_summary()
                 if summary is not None:
-                    return {ch.topic: ros2.short_name(summary.schemas[ch.schema_id].name)
-                            for ch in summary.channels.values() if ch.schema_id in summary.schemas}
+                    return {
+                        ch.topic: ros2.short_name(summary.schemas[ch.schema_id].name)
+                        for ch in summary.channels.values()
+                        if ch.schema_id in summary.schemas
+                    }
                 out: dict[str, str] = {}  # a bag cut short has no summary: read its channels from the messages
                 for schema, channel, _ in reader.iter_messages():
                     out.setdefault(channel.topic, ros2.short_name(schema.name) if schema else "")
                 return out
         except (McapError, EOFError, ValueError, OSError) as exc:
-            raise ConfigError(f"not a readable MCAP file ({type(exc).__name__}: {exc})", Location(str(self.path)),
-                              self.ctx.name, "params.path") from None
+            raise ConfigError(
+                f"not a readable MCAP file ({type(exc).__name__}: {exc})",
+                Location(str(self.path)),
+                self.ctx.name,
+                "params.path",
+            ) from None
 
     def _choose(self, channels: dict[str, str]) -> dict[str, str]:
         given = dict(self.p["topics"] or {})
         unknown = set(given) - set(KINDS)
         if unknown:
-            raise ConfigError(f"topics has unknown kind(s) {sorted(unknown)}; kinds: {', '.join(KINDS)}",
-                              Location(str(self.path)), self.ctx.name, "params.topics")
+            raise ConfigError(
+                f"topics has unknown kind(s) {sorted(unknown)}; kinds: {', '.join(KINDS)}",
+                Location(str(self.path)),
+                self.ctx.name,
+                "params.topics",
+            )
         listing = ", ".join(f"{t} ({k})" for t, k in sorted(channels.items())) or "none"
         chosen = {}
         for kind, types in KINDS.items():
@@ -167,25 +206,40 @@ class Ros2BagSource(RecordedSource):
                 if topic is None:
                     continue
                 if topic not in channels:
-                    raise ConfigError(f"topics.{kind}: the bag has no topic {topic!r}; its topics: {listing}",
-                                      Location(str(self.path)), self.ctx.name, f"params.topics.{kind}")
+                    raise ConfigError(
+                        f"topics.{kind}: the bag has no topic {topic!r}; its topics: {listing}",
+                        Location(str(self.path)),
+                        self.ctx.name,
+                        f"params.topics.{kind}",
+                    )
                 if channels[topic] not in types:
-                    raise ConfigError(f"topics.{kind}: {topic!r} carries {channels[topic]}, not "
-                                      f"{' or '.join(types)}", Location(str(self.path)), self.ctx.name,
-                                      f"params.topics.{kind}")
+                    raise ConfigError(
+                        f"topics.{kind}: {topic!r} carries {channels[topic]}, not {' or '.join(types)}",
+                        Location(str(self.path)),
+                        self.ctx.name,
+                        f"params.topics.{kind}",
+                    )
                 chosen[kind] = topic
                 continue
             candidates = sorted(t for t, k in channels.items() if k in types)
             if len(candidates) > 1:
-                raise ConfigError(f"the bag has {len(candidates)} {' / '.join(types)} topics "
-                                  f"({', '.join(candidates)}); choose one with topics.{kind}",
-                                  Location(str(self.path)), self.ctx.name, "params.topics")
+                raise ConfigError(
+                    f"the bag has {len(candidates)} {' / '.join(types)} topics "
+                    f"({', '.join(candidates)}); choose one with topics.{kind}",
+                    Location(str(self.path)),
+                    self.ctx.name,
+                    "params.topics",
+                )
             if candidates:
                 chosen[kind] = candidates[0]
         if not chosen:
-            raise ConfigError(f"the bag has none of the message types this source reads "
-                              f"({', '.join(t for ts in KINDS.values() for t in ts)}); its topics: {listing}",
-                              Location(str(self.path)), self.ctx.name, "params.path")
+            raise ConfigError(
+                f"the bag has none of the message types this source reads "
+                f"({', '.join(t for ts in KINDS.values() for t in ts)}); its topics: {listing}",
+                Location(str(self.path)),
+                self.ctx.name,
+                "params.path",
+            )
         return chosen
 
     def _plan(self, topics: list[str]) -> _Plan:
@@ -251,7 +305,7 @@ class Ros2BagSource(RecordedSource):
                 limit = plan.after[b]
                 b += 1
                 if limit is None:
-                    continue   # the last step: handed out below
+                    continue  # the last step: handed out below
                 ready = {t: _take_before(lst, limit) for t, lst in pending.items()}
                 n = sum(map(len, ready.values()))
                 if n:
@@ -287,8 +341,9 @@ class Ros2BagSource(RecordedSource):
         return np.array([ros2.stamp_ns(m.header.stamp) - self.origin_ns for m in msgs], np.int64) * 1e-9
 
     def _frames_of(self, kind: str, msgs: list, attr: str = "frame_id") -> None:
-        self._frame_sets.setdefault(kind, set()).update(getattr(m, attr) if attr != "frame_id" else m.header.frame_id
-                                                        for m in msgs)
+        self._frame_sets.setdefault(kind, set()).update(
+            getattr(m, attr) if attr != "frame_id" else m.header.frame_id for m in msgs
+        )
 
     def _body_cov(self, key: str, covs: np.ndarray, scale: float, t: np.ndarray, m: np.ndarray | None = None) -> None:
         """Add a stream's covariances (n, 9 in the bag's frame and unit) to what the metadata will report."""
@@ -301,10 +356,11 @@ class Ros2BagSource(RecordedSource):
         self._frames_of("imu", msgs)
         t = self._t(msgs)
         w = np.array([[m.angular_velocity.x, m.angular_velocity.y, m.angular_velocity.z] for m in msgs], float)
-        f = np.array([[m.linear_acceleration.x, m.linear_acceleration.y, m.linear_acceleration.z] for m in msgs],
-                     float)
-        out = {"gyro": Chunk(GYRO, t, frames.rotate_vectors(self.m_body, w.reshape(-1, 3))),
-               "accel": Chunk(ACCEL, t, frames.rotate_vectors(self.m_body, f.reshape(-1, 3)))}
+        f = np.array([[m.linear_acceleration.x, m.linear_acceleration.y, m.linear_acceleration.z] for m in msgs], float)
+        out = {
+            "gyro": Chunk(GYRO, t, frames.rotate_vectors(self.m_body, w.reshape(-1, 3))),
+            "accel": Chunk(ACCEL, t, frames.rotate_vectors(self.m_body, f.reshape(-1, 3))),
+        }
         self._body_cov("gyro", np.array([m.angular_velocity_covariance for m in msgs], float), 1.0, t)
         self._body_cov("accel", np.array([m.linear_acceleration_covariance for m in msgs], float), 1.0, t)
         oc = np.array([m.orientation_covariance for m in msgs], float).reshape(-1, 9)
@@ -342,15 +398,27 @@ class Ros2BagSource(RecordedSource):
         self._frames_of("velocity", msgs)
         t = self._t(msgs)
         if kind == "nav_msgs/Odometry":
-            v_body = np.array([[m.twist.twist.linear.x, m.twist.twist.linear.y, m.twist.twist.linear.z]
-                               for m in msgs], float).reshape(-1, 3)
-            q = np.array([[m.pose.pose.orientation.w, m.pose.pose.orientation.x, m.pose.pose.orientation.y,
-                           m.pose.pose.orientation.z] for m in msgs], float).reshape(-1, 4)
+            v_body = np.array(
+                [[m.twist.twist.linear.x, m.twist.twist.linear.y, m.twist.twist.linear.z] for m in msgs], float
+            ).reshape(-1, 3)
+            q = np.array(
+                [
+                    [
+                        m.pose.pose.orientation.w,
+                        m.pose.pose.orientation.x,
+                        m.pose.pose.orientation.y,
+                        m.pose.pose.orientation.z,
+                    ]
+                    for m in msgs
+                ],
+                float,
+            ).reshape(-1, 4)
             v_world = odometry_world_velocity(q, v_body)
             self._frames_of("velocity_child", msgs, "child_frame_id")
         else:
-            v_world = np.array([[m.twist.linear.x, m.twist.linear.y, m.twist.linear.z] for m in msgs],
-                               float).reshape(-1, 3)
+            v_world = np.array([[m.twist.linear.x, m.twist.linear.y, m.twist.linear.z] for m in msgs], float).reshape(
+                -1, 3
+            )
         v_ned = frames.rotate_vectors(self.c_nav, v_world)
         valid = np.ones(len(t))
         if fix is not None and self._fixes:
@@ -381,8 +449,13 @@ class Ros2BagSource(RecordedSource):
         return TimeOrigin(self.origin_ns, f"{self.path}: first header stamp of {', '.join(self.topics.values())}")
 
     def state_metadata(self) -> dict[str, Any]:
-        return {"file": str(self.path), "topics": self.topics, "frame_ids": self.frame_ids,
-                "time_origin_unix_ns": self.origin_ns, "covariance": self.covariance}
+        return {
+            "file": str(self.path),
+            "topics": self.topics,
+            "frame_ids": self.frame_ids,
+            "time_origin_unix_ns": self.origin_ns,
+            "covariance": self.covariance,
+        }
 
 
 def odometry_world_velocity(q_world_body_wxyz: np.ndarray, v_body: np.ndarray) -> np.ndarray:
@@ -404,8 +477,9 @@ def covariance_summary(covs: np.ndarray, m: np.ndarray, scale: float, t: np.ndar
     return covariance_summary_of_counts(covs, counts, m, scale, dts[:, 0], dt_counts, len(t))
 
 
-def covariance_summary_of_counts(covs: np.ndarray, counts: np.ndarray, m: np.ndarray, scale: float,
-                                 dts: np.ndarray, dt_counts: np.ndarray, n_t: int) -> dict[str, Any]:
+def covariance_summary_of_counts(
+    covs: np.ndarray, counts: np.ndarray, m: np.ndarray, scale: float, dts: np.ndarray, dt_counts: np.ndarray, n_t: int
+) -> dict[str, Any]:
     """:func:`covariance_summary` from the distinct covariance rows and sample intervals with their counts."""
     given = (covs[:, 0] != -1.0) & np.any(covs != 0.0, axis=1)
     if not given.any():
@@ -413,8 +487,13 @@ def covariance_summary_of_counts(covs: np.ndarray, counts: np.ndarray, m: np.nda
     c = ros2.rotate_covariance(m, covs[given].reshape(-1, 3, 3)) * scale
     med = weighted_median(c.reshape(-1, 9), counts[given]).reshape(3, 3)
     sigma = np.sqrt(np.clip(np.diag(med), 0.0, None))
-    out = {"provided": True, "matrix": med.tolist(), "sigma": sigma.tolist(),
-           "varies": bool(np.ptp(c, axis=0).max() > 0), "messages_with_covariance": int(counts[given].sum())}
+    out = {
+        "provided": True,
+        "matrix": med.tolist(),
+        "sigma": sigma.tolist(),
+        "varies": bool(np.ptp(c, axis=0).max() > 0),
+        "messages_with_covariance": int(counts[given].sum()),
+    }
     if n_t > 2:
         dt = float(weighted_median(dts[:, None], dt_counts)[0])
         if dt > 0:
@@ -498,8 +577,9 @@ class _CovarianceAccumulator:
         self.last_t = float(t[-1])
 
     def summary(self) -> dict[str, Any]:
-        return covariance_summary_of_counts(self.covs, self.cov_counts, self.m, self.scale, self.dts, self.dt_counts,
-                                            self.n)
+        return covariance_summary_of_counts(
+            self.covs, self.cov_counts, self.m, self.scale, self.dts, self.dt_counts, self.n
+        )
 
 
 def _merge_counts(rows: np.ndarray, counts: np.ndarray, new: np.ndarray) -> tuple[np.ndarray, np.ndarray]:

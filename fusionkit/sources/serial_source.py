@@ -22,7 +22,7 @@ from ..node import NodeContext, Param, Port
 from ..records import Chunk
 from ._live import LINE_OUTPUTS_DOC, LINE_PARAMS, LIVE_PARAMS, DeviceGone, LineLayout, LiveSource, split_frames
 
-_READ_TIMEOUT = 0.02   # s: how long a read waits for bytes before the reader looks at its stop flag
+_READ_TIMEOUT = 0.02  # s: how long a read waits for bytes before the reader looks at its stop flag
 
 _OUTPUTS = tuple(Port(k, k, required=False, doc=d) for k, d in LINE_OUTPUTS_DOC.items())
 
@@ -62,7 +62,8 @@ class SerialSource(_LineSource):
     params = (
         Param("port", "str", doc="the serial device (/dev/ttyUSB0, COM3) or a pyserial URL (socket://host:port)"),
         Param("baudrate", "int", 115200, minimum=50),
-        *LINE_PARAMS, *LIVE_PARAMS,
+        *LINE_PARAMS,
+        *LIVE_PARAMS,
     )
 
     def describe(self) -> str:
@@ -93,7 +94,8 @@ class UdpSource(_LineSource):
     params = (
         Param("host", "str", "127.0.0.1", doc="the address to listen on (0.0.0.0: every interface)"),
         Param("port", "int", minimum=1, maximum=65535, doc="the UDP port to listen on"),
-        *LINE_PARAMS, *LIVE_PARAMS,
+        *LINE_PARAMS,
+        *LIVE_PARAMS,
     )
 
     def __init__(self, params: Mapping[str, Any], ctx: NodeContext) -> None:
@@ -111,8 +113,9 @@ class UdpSource(_LineSource):
             s.bind((self.p["host"], self.p["port"]))
         except OSError as exc:
             s.close()
-            raise ValueError(f"node {self.ctx.name!r}: cannot listen on UDP {self.p['host']}:{self.p['port']}: "
-                             f"{exc.strerror or exc}") from None
+            raise ValueError(
+                f"node {self.ctx.name!r}: cannot listen on UDP {self.p['host']}:{self.p['port']}: {exc.strerror or exc}"
+            ) from None
         s.settimeout(_READ_TIMEOUT)
         return s
 
@@ -129,7 +132,7 @@ class UdpSource(_LineSource):
             return b""
         if self.p["framing"] == "binary":
             return data
-        return data if data.endswith(b"\n") else data + b"\n"   # a datagram ends its last line
+        return data if data.endswith(b"\n") else data + b"\n"  # a datagram ends its last line
 
     def _close_device(self) -> None:
         if self._sock is not None:

@@ -38,8 +38,17 @@ from ..units import STANDARD_GRAVITY
 from ._recorded import RecordedSource
 from .sim_vehicle import _rows, _times
 
-STREAMS = ("gyro_constants", "gyro_drift", "gyro_noise", "accel_constants", "accel_drift", "accel_noise",
-           "mag_noise", "taps", "vibration")
+STREAMS = (
+    "gyro_constants",
+    "gyro_drift",
+    "gyro_noise",
+    "accel_constants",
+    "accel_drift",
+    "accel_noise",
+    "mag_noise",
+    "taps",
+    "vibration",
+)
 
 _DEG = math.pi / 180.0
 
@@ -48,51 +57,144 @@ class SimHandheld(RecordedSource):
     """Seeded handheld IMU with magnetometer, turned through every attitude, with BROAD's disturbances."""
 
     name = "sim_handheld"
-    summary = ("simulated handheld IMU through every attitude (pitch +-90 deg) with BROAD's disturbances: "
-               "attached and stationary magnets, taps, vibration")
+    summary = (
+        "simulated handheld IMU through every attitude (pitch +-90 deg) with BROAD's disturbances: "
+        "attached and stationary magnets, taps, vibration"
+    )
     params = (
         Param("preset", "str", "all_attitudes", choices=tuple(hh.PRESETS), doc=hh.PRESETS["all_attitudes"]["doc"]),
-        Param("duration", "float", None, unit="s", minimum=0.0, nullable=True,
-              doc="run length, at most the preset's; empty: the preset's whole length"),
+        Param(
+            "duration",
+            "float",
+            None,
+            unit="s",
+            minimum=0.0,
+            nullable=True,
+            doc="run length, at most the preset's; empty: the preset's whole length",
+        ),
         Param("seed", "int", 0, minimum=0, doc="seed of every random draw"),
-        Param("imu_rate", "float", 100.0, unit="Hz", minimum=1.0, maximum=4000.0, doc="gyro, accelerometer and magnetometer rate"),
+        Param(
+            "imu_rate",
+            "float",
+            100.0,
+            unit="Hz",
+            minimum=1.0,
+            maximum=4000.0,
+            doc="gyro, accelerometer and magnetometer rate",
+        ),
         # sensors
-        Param("gyro_noise_density", "float", 0.01 * _DEG, unit="rad/s/sqrt(Hz)", minimum=0.0, doc="white rate noise, one-sided density"),
-        Param("gyro_turn_on_bias", "float", 0.3 * _DEG, unit="rad/s", minimum=0.0, doc="turn-on bias, 1 sigma per axis"),
+        Param(
+            "gyro_noise_density",
+            "float",
+            0.01 * _DEG,
+            unit="rad/s/sqrt(Hz)",
+            minimum=0.0,
+            doc="white rate noise, one-sided density",
+        ),
+        Param(
+            "gyro_turn_on_bias", "float", 0.3 * _DEG, unit="rad/s", minimum=0.0, doc="turn-on bias, 1 sigma per axis"
+        ),
         Param("gyro_bias_instability", "float", 0.005 * _DEG, unit="rad/s", minimum=0.0, doc="Gauss-Markov 1 sigma"),
-        Param("gyro_scale_factor", "float", 0.0, unit="", minimum=0.0, maximum=0.5, doc="scale-factor error, 1 sigma per axis"),
-        Param("accel_noise_density", "float", 1e-3, unit="m/s^2/sqrt(Hz)", minimum=0.0, doc="white noise, one-sided density"),
+        Param(
+            "gyro_scale_factor",
+            "float",
+            0.0,
+            unit="",
+            minimum=0.0,
+            maximum=0.5,
+            doc="scale-factor error, 1 sigma per axis",
+        ),
+        Param(
+            "accel_noise_density",
+            "float",
+            1e-3,
+            unit="m/s^2/sqrt(Hz)",
+            minimum=0.0,
+            doc="white noise, one-sided density",
+        ),
         Param("accel_turn_on_bias", "float", 0.02, unit="m/s^2", minimum=0.0, doc="turn-on bias, 1 sigma per axis"),
         Param("mag_field", "float", 49.8, unit="uT", minimum=0.0, doc="Earth field magnitude"),
-        Param("mag_inclination", "float", 67.9 * _DEG, unit="rad", minimum=-math.pi / 2, maximum=math.pi / 2,
-              doc="field inclination (dip), positive down"),
-        Param("mag_declination", "float", 0.0, unit="rad", minimum=-math.pi, maximum=math.pi,
-              doc="declination, east of true north (0: headings against magnetic north, as the peers assume)"),
+        Param(
+            "mag_inclination",
+            "float",
+            67.9 * _DEG,
+            unit="rad",
+            minimum=-math.pi / 2,
+            maximum=math.pi / 2,
+            doc="field inclination (dip), positive down",
+        ),
+        Param(
+            "mag_declination",
+            "float",
+            0.0,
+            unit="rad",
+            minimum=-math.pi,
+            maximum=math.pi,
+            doc="declination, east of true north (0: headings against magnetic north, as the peers assume)",
+        ),
         Param("mag_hard_iron", "floats", (0.0, 0.0, 0.0), unit="uT", length=3, doc="hard-iron offset, body FRD"),
-        Param("mag_soft_iron", "floats", (1.0, 0.0, 0.0, 0.0, 1.0, 0.0, 0.0, 0.0, 1.0), unit="", length=9,
-              doc="soft-iron matrix S, row-major (measured = S m_body + hard iron)"),
+        Param(
+            "mag_soft_iron",
+            "floats",
+            (1.0, 0.0, 0.0, 0.0, 1.0, 0.0, 0.0, 0.0, 1.0),
+            unit="",
+            length=9,
+            doc="soft-iron matrix S, row-major (measured = S m_body + hard iron)",
+        ),
         Param("mag_noise", "float", 0.3, unit="uT", minimum=0.0, doc="white noise, per-sample 1 sigma"),
         # (a) a magnet fixed to the body
-        Param("attached_moment", "floats", (0.0, 0.0, 0.0), unit="A m^2", length=3,
-              doc="dipole moment of a magnet fixed to the body, body FRD (0.02 A m^2 at 5 cm: about 30 uT)"),
-        Param("attached_offset", "floats", (0.05, 0.0, 0.0), unit="m", length=3,
-              doc="where that magnet sits, body FRD, from the sensor"),
-        Param("attached_soft_iron", "floats", (0.0,) * 9, unit="", length=9,
-              doc="soft-iron change that comes with it (added to S while attached), row-major"),
-        Param("attached_interval", "floats", (), unit="s",
-              doc="start, end: when the magnet is attached; empty: never"),
+        Param(
+            "attached_moment",
+            "floats",
+            (0.0, 0.0, 0.0),
+            unit="A m^2",
+            length=3,
+            doc="dipole moment of a magnet fixed to the body, body FRD (0.02 A m^2 at 5 cm: about 30 uT)",
+        ),
+        Param(
+            "attached_offset",
+            "floats",
+            (0.05, 0.0, 0.0),
+            unit="m",
+            length=3,
+            doc="where that magnet sits, body FRD, from the sensor",
+        ),
+        Param(
+            "attached_soft_iron",
+            "floats",
+            (0.0,) * 9,
+            unit="",
+            length=9,
+            doc="soft-iron change that comes with it (added to S while attached), row-major",
+        ),
+        Param("attached_interval", "floats", (), unit="s", doc="start, end: when the magnet is attached; empty: never"),
         # (b) stationary magnets
-        Param("magnets", "floats", (), unit="",
-              doc="stationary magnets: flat list of sextuples north, east, down (m, from the start point), "
-                  "moment north, east, down (A m^2)"),
+        Param(
+            "magnets",
+            "floats",
+            (),
+            unit="",
+            doc="stationary magnets: flat list of sextuples north, east, down (m, from the start point), "
+            "moment north, east, down (A m^2)",
+        ),
         # (c) tapping and vibration
-        Param("taps", "floats", (), unit="",
-              doc="taps: flat list of triples time (s), peak acceleration (m/s^2), peak rate (rad/s); "
-                  "random push and knock directions"),
+        Param(
+            "taps",
+            "floats",
+            (),
+            unit="",
+            doc="taps: flat list of triples time (s), peak acceleration (m/s^2), peak rate (rad/s); "
+            "random push and knock directions",
+        ),
         Param("tap_width", "float", 0.01, unit="s", minimum=1e-4, maximum=1.0, doc="Gaussian width of a tap"),
-        Param("vibration", "floats", (), unit="",
-              doc="vibration: flat list of triples frequency (Hz), acceleration amplitude (m/s^2), rate "
-                  "amplitude (rad/s); random directions and phases"),
+        Param(
+            "vibration",
+            "floats",
+            (),
+            unit="",
+            doc="vibration: flat list of triples frequency (Hz), acceleration amplitude (m/s^2), rate "
+            "amplitude (rad/s); random directions and phases",
+        ),
         Param("vibration_interval", "floats", (), unit="s", doc="start, end of the vibration"),
     )
     outputs = (
@@ -110,8 +212,9 @@ class SimHandheld(RecordedSource):
         full = float(sum(m.duration for m in self.moves))
         duration = full if p["duration"] is None else float(p["duration"])
         if not 0 < duration <= full:
-            raise ValueError(f"{ctx.name}: duration {duration:g} s must be in (0, {full:g}] s, the length of preset "
-                             f"{p['preset']!r}")
+            raise ValueError(
+                f"{ctx.name}: duration {duration:g} s must be in (0, {full:g}] s, the length of preset {p['preset']!r}"
+            )
         self.duration = duration
         self.attached_interval = self._interval("attached_interval")
         self.vibration_interval = self._interval("vibration_interval")
@@ -143,11 +246,16 @@ class SimHandheld(RecordedSource):
         rng_t, rng_v = self._rngs["taps"], self._rngs["vibration"]
         nt, nv = len(self.taps), len(self.vibration)
         return hh.Perturbation(
-            taps=self.taps, tap_directions=sn.random_unit_vectors(nt, rng_t),
-            tap_axes=sn.random_unit_vectors(nt, rng_t), tap_width=float(self.p["tap_width"]),
-            vibration=self.vibration, vibration_directions=sn.random_unit_vectors(nv, rng_v),
-            vibration_axes=sn.random_unit_vectors(nv, rng_v), vibration_phases=rng_v.uniform(0, 2 * np.pi, nv),
-            vibration_interval=self.vibration_interval or (0.0, 0.0))
+            taps=self.taps,
+            tap_directions=sn.random_unit_vectors(nt, rng_t),
+            tap_axes=sn.random_unit_vectors(nt, rng_t),
+            tap_width=float(self.p["tap_width"]),
+            vibration=self.vibration,
+            vibration_directions=sn.random_unit_vectors(nv, rng_v),
+            vibration_axes=sn.random_unit_vectors(nv, rng_v),
+            vibration_phases=rng_v.uniform(0, 2 * np.pi, nv),
+            vibration_interval=self.vibration_interval or (0.0, 0.0),
+        )
 
     def _generate(self) -> dict[str, Chunk]:
         p, rng = self.p, self._rngs
@@ -155,15 +263,26 @@ class SimHandheld(RecordedSource):
         t = _times(self.duration, rate)
         self.perturbation = self._perturbation()
         truth = hh.evaluate(self.moves, t, self.perturbation)
-        gyro_spec = sn.TriadSpec(p["gyro_noise_density"], p["gyro_bias_instability"], 100.0, p["gyro_turn_on_bias"],
-                                 p["gyro_scale_factor"], 0.0, 2000 * _DEG)
-        accel_spec = sn.TriadSpec(p["accel_noise_density"], 0.0, 100.0, p["accel_turn_on_bias"], 0.0, 0.0, 16 * STANDARD_GRAVITY)
+        gyro_spec = sn.TriadSpec(
+            p["gyro_noise_density"],
+            p["gyro_bias_instability"],
+            100.0,
+            p["gyro_turn_on_bias"],
+            p["gyro_scale_factor"],
+            0.0,
+            2000 * _DEG,
+        )
+        accel_spec = sn.TriadSpec(
+            p["accel_noise_density"], 0.0, 100.0, p["accel_turn_on_bias"], 0.0, 0.0, 16 * STANDARD_GRAVITY
+        )
         self.gyro_errors = sn.draw_triad_errors(gyro_spec, rng["gyro_constants"])
         self.accel_errors = sn.draw_triad_errors(accel_spec, rng["accel_constants"])
-        gyro, gyro_bias = sn.simulate_triad(truth.body_rate, rate, gyro_spec, self.gyro_errors, rng["gyro_drift"],
-                                            rng["gyro_noise"])
-        accel, _ = sn.simulate_triad(truth.specific_force, rate, accel_spec, self.accel_errors, rng["accel_drift"],
-                                     rng["accel_noise"])
+        gyro, gyro_bias = sn.simulate_triad(
+            truth.body_rate, rate, gyro_spec, self.gyro_errors, rng["gyro_drift"], rng["gyro_noise"]
+        )
+        accel, _ = sn.simulate_triad(
+            truth.specific_force, rate, accel_spec, self.accel_errors, rng["accel_drift"], rng["accel_noise"]
+        )
         self.truth = truth
         self.field_ned = sn.earth_field_ned(p["mag_field"], p["mag_inclination"], p["mag_declination"])
         self.mag_parts = self.magnetic_parts(truth)
@@ -189,8 +308,11 @@ class SimHandheld(RecordedSource):
         soft = np.asarray(p["mag_soft_iron"], float).reshape(3, 3)
         hard = np.asarray(p["mag_hard_iron"], float).reshape(3)
         earth = np.einsum("nji,j->ni", truth.dcm, self.field_ned)
-        ned = (dist.dipoles_field(self.magnets[:, :3], self.magnets[:, 3:], truth.position) if len(self.magnets)
-               else np.zeros((n, 3)))
+        ned = (
+            dist.dipoles_field(self.magnets[:, :3], self.magnets[:, 3:], truth.position)
+            if len(self.magnets)
+            else np.zeros((n, 3))
+        )
         stationary = np.einsum("nji,nj->ni", truth.dcm, ned)
         on = np.zeros(n, bool)
         if self.attached_interval is not None:
@@ -208,11 +330,14 @@ class SimHandheld(RecordedSource):
             "preset": self.p["preset"],
             "duration_s": self.duration,
             "seed": int(self.p["seed"]),
-            "rest_intervals_s": [[a, min(b, self.duration)] for a, b in hh.rest_intervals(self.moves) if a < self.duration],
+            "rest_intervals_s": [
+                [a, min(b, self.duration)] for a, b in hh.rest_intervals(self.moves) if a < self.duration
+            ],
             "mag_field_ned_uT": self.field_ned.tolist(),
             "attached_interval_s": list(self.attached_interval) if self.attached_interval else None,
-            "attached_field_body_uT": dist.dipole_field(np.asarray(self.p["attached_moment"], float),
-                                                        -np.asarray(self.p["attached_offset"], float)).tolist(),
+            "attached_field_body_uT": dist.dipole_field(
+                np.asarray(self.p["attached_moment"], float), -np.asarray(self.p["attached_offset"], float)
+            ).tolist(),
             "magnets": self.magnets.tolist(),
             "taps": self.taps.tolist(),
             "vibration": self.vibration.tolist(),

@@ -57,8 +57,17 @@ from ._recorded import RecordedSource
 EARTH_RATE = 7.292115e-5  # rad/s, WGS 84
 
 # One random stream per purpose, by position in this tuple: append new ones, never reorder.
-STREAMS = ("gyro_constants", "gyro_drift", "gyro_noise", "accel_constants", "accel_drift", "accel_noise",
-           "mag_noise", "mag_disturbance", "gps_noise")
+STREAMS = (
+    "gyro_constants",
+    "gyro_drift",
+    "gyro_noise",
+    "accel_constants",
+    "accel_drift",
+    "accel_noise",
+    "mag_noise",
+    "mag_disturbance",
+    "gps_noise",
+)
 
 _DEG = math.pi / 180.0
 _G = STANDARD_GRAVITY
@@ -85,62 +94,189 @@ class SimVehicle(RecordedSource):
     name = "sim_vehicle"
     summary = "simulated ground vehicle of the paper's experiment (ADIS16407 IMU, HMC1022 magnetometer, Garmin 35 GPS)"
     params = (
-        Param("preset", "str", "test1", choices=tuple(tr.PRESETS),
-              doc="route: test1 (580 s, stationary for the first 55 s), test2 (550 s, many manoeuvres, about 100 s "
-                  "stationary) or moving_start (348 s, no standstill: moving from the first sample, a 105 deg "
-                  "turn in the first 13 s, as the KITTI drives)"),
-        Param("duration", "float", None, unit="s", minimum=0.0, nullable=True,
-              doc="run length, at most the preset's; empty: the preset's whole length"),
+        Param(
+            "preset",
+            "str",
+            "test1",
+            choices=tuple(tr.PRESETS),
+            doc="route: test1 (580 s, stationary for the first 55 s), test2 (550 s, many manoeuvres, about 100 s "
+            "stationary) or moving_start (348 s, no standstill: moving from the first sample, a 105 deg "
+            "turn in the first 13 s, as the KITTI drives)",
+        ),
+        Param(
+            "duration",
+            "float",
+            None,
+            unit="s",
+            minimum=0.0,
+            nullable=True,
+            doc="run length, at most the preset's; empty: the preset's whole length",
+        ),
         Param("seed", "int", 0, minimum=0, doc="seed of every random draw"),
-        Param("imu_rate", "float", 50.0, unit="Hz", minimum=1.0, maximum=4000.0, doc="gyro and accelerometer sample rate"),
+        Param(
+            "imu_rate", "float", 50.0, unit="Hz", minimum=1.0, maximum=4000.0, doc="gyro and accelerometer sample rate"
+        ),
         Param("mag_rate", "float", 50.0, unit="Hz", minimum=0.1, maximum=4000.0, doc="magnetometer sample rate"),
         Param("gps_rate", "float", 1.0, unit="Hz", minimum=0.1, maximum=100.0, doc="GPS fix rate"),
         # trajectory
-        Param("grade_amplitude", "float", 2.0 * _DEG, unit="rad", minimum=0.0, maximum=0.3,
-              doc="largest road grade, which is the vehicle's pitch"),
-        Param("body_roll_per_g", "float", 4.0 * _DEG, unit="rad", minimum=0.0, maximum=0.3,
-              doc="suspension roll angle per g of lateral acceleration"),
+        Param(
+            "grade_amplitude",
+            "float",
+            2.0 * _DEG,
+            unit="rad",
+            minimum=0.0,
+            maximum=0.3,
+            doc="largest road grade, which is the vehicle's pitch",
+        ),
+        Param(
+            "body_roll_per_g",
+            "float",
+            4.0 * _DEG,
+            unit="rad",
+            minimum=0.0,
+            maximum=0.3,
+            doc="suspension roll angle per g of lateral acceleration",
+        ),
         # gyroscope (ADIS16407, paper Table 1)
-        Param("gyro_noise_density", "float", 0.05 * _DEG, unit="rad/s/sqrt(Hz)", minimum=0.0,
-              doc="white rate noise density, one-sided as datasheets give it (per-sample sigma = density sqrt(imu_rate/2))"),
-        Param("gyro_bias_instability", "float", 0.01 * _DEG, unit="rad/s", minimum=0.0,
-              doc="in-run bias: Gauss-Markov steady-state 1 sigma"),
-        Param("gyro_bias_correlation_time", "float", 100.0, unit="s", minimum=1e-3, doc="Gauss-Markov correlation time"),
-        Param("gyro_turn_on_bias", "float", 3.0 * _DEG, unit="rad/s", minimum=0.0, doc="turn-on bias, 1 sigma per axis"),
-        Param("gyro_scale_factor", "float", 0.005, unit="", minimum=0.0, maximum=0.5, doc="scale-factor error, 1 sigma per axis"),
-        Param("gyro_nonlinearity", "float", 0.001, unit="", minimum=0.0, maximum=0.5, doc="nonlinearity, fraction of full scale"),
+        Param(
+            "gyro_noise_density",
+            "float",
+            0.05 * _DEG,
+            unit="rad/s/sqrt(Hz)",
+            minimum=0.0,
+            doc="white rate noise density, one-sided as datasheets give it (per-sample sigma = density sqrt(imu_rate/2))",
+        ),
+        Param(
+            "gyro_bias_instability",
+            "float",
+            0.01 * _DEG,
+            unit="rad/s",
+            minimum=0.0,
+            doc="in-run bias: Gauss-Markov steady-state 1 sigma",
+        ),
+        Param(
+            "gyro_bias_correlation_time", "float", 100.0, unit="s", minimum=1e-3, doc="Gauss-Markov correlation time"
+        ),
+        Param(
+            "gyro_turn_on_bias", "float", 3.0 * _DEG, unit="rad/s", minimum=0.0, doc="turn-on bias, 1 sigma per axis"
+        ),
+        Param(
+            "gyro_scale_factor",
+            "float",
+            0.005,
+            unit="",
+            minimum=0.0,
+            maximum=0.5,
+            doc="scale-factor error, 1 sigma per axis",
+        ),
+        Param(
+            "gyro_nonlinearity",
+            "float",
+            0.001,
+            unit="",
+            minimum=0.0,
+            maximum=0.5,
+            doc="nonlinearity, fraction of full scale",
+        ),
         Param("gyro_range", "float", 150.0 * _DEG, unit="rad/s", minimum=1e-3, doc="saturation, +-"),
         Param("earth_rate", "bool", False, doc="add the Earth's rotation rate to the gyro"),
-        Param("latitude", "float", 35.7 * _DEG, unit="rad", minimum=-math.pi / 2, maximum=math.pi / 2,
-              doc="latitude, for the Earth rate"),
+        Param(
+            "latitude",
+            "float",
+            35.7 * _DEG,
+            unit="rad",
+            minimum=-math.pi / 2,
+            maximum=math.pi / 2,
+            doc="latitude, for the Earth rate",
+        ),
         # accelerometer (ADIS16407, paper Table 1)
-        Param("accel_noise", "float", 0.01, unit="m/s^2", minimum=0.0, doc="white noise, per-sample 1 sigma at imu_rate"),
-        Param("accel_bias_instability", "float", 0.05, unit="m/s^2", minimum=0.0,
-              doc="in-run bias (as the paper prints it): Gauss-Markov steady-state 1 sigma"),
-        Param("accel_bias_correlation_time", "float", 100.0, unit="s", minimum=1e-3, doc="Gauss-Markov correlation time"),
-        Param("accel_turn_on_bias", "float", 0.02 * _G, unit="m/s^2", minimum=0.0, doc="turn-on bias, 1 sigma per axis"),
-        Param("accel_scale_factor", "float", 0.005, unit="", minimum=0.0, maximum=0.5, doc="scale-factor error, 1 sigma per axis"),
-        Param("accel_nonlinearity", "float", 0.002, unit="", minimum=0.0, maximum=0.5, doc="nonlinearity, fraction of full scale"),
+        Param(
+            "accel_noise", "float", 0.01, unit="m/s^2", minimum=0.0, doc="white noise, per-sample 1 sigma at imu_rate"
+        ),
+        Param(
+            "accel_bias_instability",
+            "float",
+            0.05,
+            unit="m/s^2",
+            minimum=0.0,
+            doc="in-run bias (as the paper prints it): Gauss-Markov steady-state 1 sigma",
+        ),
+        Param(
+            "accel_bias_correlation_time", "float", 100.0, unit="s", minimum=1e-3, doc="Gauss-Markov correlation time"
+        ),
+        Param(
+            "accel_turn_on_bias", "float", 0.02 * _G, unit="m/s^2", minimum=0.0, doc="turn-on bias, 1 sigma per axis"
+        ),
+        Param(
+            "accel_scale_factor",
+            "float",
+            0.005,
+            unit="",
+            minimum=0.0,
+            maximum=0.5,
+            doc="scale-factor error, 1 sigma per axis",
+        ),
+        Param(
+            "accel_nonlinearity",
+            "float",
+            0.002,
+            unit="",
+            minimum=0.0,
+            maximum=0.5,
+            doc="nonlinearity, fraction of full scale",
+        ),
         Param("accel_range", "float", 18.0 * _G, unit="m/s^2", minimum=1e-3, doc="saturation, +-"),
         # magnetometer (HMC1022 class)
         Param("mag_field", "float", 47.0, unit="uT", minimum=0.0, doc="Earth field magnitude"),
-        Param("mag_inclination", "float", 55.0 * _DEG, unit="rad", minimum=-math.pi / 2, maximum=math.pi / 2,
-              doc="field inclination (dip), positive down"),
-        Param("mag_declination", "float", 5.0 * _DEG, unit="rad", minimum=-math.pi, maximum=math.pi,
-              doc="declination, east of true north"),
+        Param(
+            "mag_inclination",
+            "float",
+            55.0 * _DEG,
+            unit="rad",
+            minimum=-math.pi / 2,
+            maximum=math.pi / 2,
+            doc="field inclination (dip), positive down",
+        ),
+        Param(
+            "mag_declination",
+            "float",
+            5.0 * _DEG,
+            unit="rad",
+            minimum=-math.pi,
+            maximum=math.pi,
+            doc="declination, east of true north",
+        ),
         Param("mag_hard_iron", "floats", (6.0, -4.0, 2.5), unit="uT", length=3, doc="hard-iron offset, body FRD"),
-        Param("mag_soft_iron", "floats", (1.04, 0.02, -0.01, 0.02, 0.97, 0.015, -0.01, 0.015, 1.01), unit="", length=9,
-              doc="soft-iron matrix S, row-major (measured = S m_body + hard iron)"),
+        Param(
+            "mag_soft_iron",
+            "floats",
+            (1.04, 0.02, -0.01, 0.02, 0.97, 0.015, -0.01, 0.015, 1.01),
+            unit="",
+            length=9,
+            doc="soft-iron matrix S, row-major (measured = S m_body + hard iron)",
+        ),
         Param("mag_noise", "float", 0.1, unit="uT", minimum=0.0, doc="white noise, per-sample 1 sigma"),
         Param("mag_range", "float", 200.0, unit="uT", minimum=1e-3, doc="saturation, +-"),
-        Param("mag_disturbances", "floats", (), unit="",
-              doc="local disturbances: flat list of triples start s, end s, magnitude uT (random NED direction)"),
+        Param(
+            "mag_disturbances",
+            "floats",
+            (),
+            unit="",
+            doc="local disturbances: flat list of triples start s, end s, magnitude uT (random NED direction)",
+        ),
         # GPS (Garmin 35 class)
-        Param("gps_velocity_noise", "float", 0.1, unit="m/s", minimum=0.0, doc="north and east velocity noise, 1 sigma"),
+        Param(
+            "gps_velocity_noise", "float", 0.1, unit="m/s", minimum=0.0, doc="north and east velocity noise, 1 sigma"
+        ),
         Param("gps_vertical_velocity_noise", "float", 0.2, unit="m/s", minimum=0.0, doc="down velocity noise, 1 sigma"),
         Param("gps_outages", "floats", (), unit="s", minimum=0.0, doc="outages: flat list of pairs start, end"),
-        Param("gps_outage_fill", "str", "nan", choices=("nan", "hold"),
-              doc="values during an outage (valid = 0 either way): NaN, or the last valid fix held"),
+        Param(
+            "gps_outage_fill",
+            "str",
+            "nan",
+            choices=("nan", "hold"),
+            doc="values during an outage (valid = 0 either way): NaN, or the last valid fix held",
+        ),
     )
     outputs = (
         Port("gyro", "gyro", doc="measured angular rate, body FRD"),
@@ -158,18 +294,26 @@ class SimVehicle(RecordedSource):
         full = tr.preset_route(params["preset"]).duration
         d = params.get("duration")
         if d is not None and not 0 < d <= full:
-            problems.append(("params.duration", f"{d:g} s must be in (0, {full:g}] s, the length of preset "
-                                         f"{params['preset']!r} (leave it out for the whole route)"))
+            problems.append(
+                (
+                    "params.duration",
+                    f"{d:g} s must be in (0, {full:g}] s, the length of preset "
+                    f"{params['preset']!r} (leave it out for the whole route)",
+                )
+            )
         for name, width, what in (("gps_outages", 2, "start, end"), ("mag_disturbances", 3, "start, end, magnitude")):
             flat = list(params.get(name) or ())
             if len(flat) % width:
-                problems.append((f"params.{name}", f"a flat list of groups of {width} numbers ({what}); got {len(flat)} numbers"))
+                problems.append(
+                    (f"params.{name}", f"a flat list of groups of {width} numbers ({what}); got {len(flat)} numbers")
+                )
                 continue
             for k in range(0, len(flat), width):
                 a, b = flat[k], flat[k + 1]
                 if not a < b:
-                    problems.append((f"params.{name}", f"group {k // width + 1} [{a:g}, {b:g}] s: the start must be before "
-                                           "the end"))
+                    problems.append(
+                        (f"params.{name}", f"group {k // width + 1} [{a:g}, {b:g}] s: the start must be before the end")
+                    )
         return problems
 
     def __init__(self, params: Mapping[str, Any], ctx: NodeContext) -> None:
@@ -178,15 +322,19 @@ class SimVehicle(RecordedSource):
         problems = self.check_config(p, frozenset(), frozenset())
         if problems:
             raise ValueError(f"{ctx.name}: {problems[0][0].removeprefix('params.')} {problems[0][1]}")
-        self.route = tr.preset_route(p["preset"], grade_amplitude=p["grade_amplitude"],
-                                     body_roll_per_g=p["body_roll_per_g"])
+        self.route = tr.preset_route(
+            p["preset"], grade_amplitude=p["grade_amplitude"], body_roll_per_g=p["body_roll_per_g"]
+        )
         full = self.route.duration
         duration = full if p["duration"] is None else float(p["duration"])
         if not 0 < duration <= full:
-            raise ValueError(f"{ctx.name}: duration {duration:g} s must be in (0, {full:g}] s, the length of preset "
-                             f"{p['preset']!r}")
+            raise ValueError(
+                f"{ctx.name}: duration {duration:g} s must be in (0, {full:g}] s, the length of preset {p['preset']!r}"
+            )
         self.duration = duration
-        self._rngs = dict(zip(STREAMS, (np.random.default_rng(s) for s in np.random.SeedSequence(p["seed"]).spawn(len(STREAMS)))))
+        self._rngs = dict(
+            zip(STREAMS, (np.random.default_rng(s) for s in np.random.SeedSequence(p["seed"]).spawn(len(STREAMS))))
+        )
         # simulated streams are clean by construction: no bad-record policy to apply
         self._set_streams(self._generate(), sanitized=())
         for chunk in self._streams.values():
@@ -198,10 +346,15 @@ class SimVehicle(RecordedSource):
 
     def _triad_spec(self, prefix: str, noise_density: float) -> sn.TriadSpec:
         p = self.p
-        return sn.TriadSpec(noise_density=noise_density, bias_instability=p[f"{prefix}_bias_instability"],
-                            bias_correlation_time=p[f"{prefix}_bias_correlation_time"],
-                            turn_on_bias=p[f"{prefix}_turn_on_bias"], scale_factor=p[f"{prefix}_scale_factor"],
-                            nonlinearity=p[f"{prefix}_nonlinearity"], full_scale=p[f"{prefix}_range"])
+        return sn.TriadSpec(
+            noise_density=noise_density,
+            bias_instability=p[f"{prefix}_bias_instability"],
+            bias_correlation_time=p[f"{prefix}_bias_correlation_time"],
+            turn_on_bias=p[f"{prefix}_turn_on_bias"],
+            scale_factor=p[f"{prefix}_scale_factor"],
+            nonlinearity=p[f"{prefix}_nonlinearity"],
+            full_scale=p[f"{prefix}_range"],
+        )
 
     def _generate(self) -> dict[str, Chunk]:
         p, rng = self.p, self._rngs
@@ -219,10 +372,12 @@ class SimVehicle(RecordedSource):
             lat = p["latitude"]
             w_ie = EARTH_RATE * np.array([math.cos(lat), 0.0, -math.sin(lat)])
             rate_true = rate_true + np.einsum("nji,j->ni", truth.dcm, w_ie)
-        gyro, gyro_bias = sn.simulate_triad(rate_true, rate, gyro_spec, self.gyro_errors,
-                                            rng["gyro_drift"], rng["gyro_noise"])
-        accel, _ = sn.simulate_triad(truth.specific_force, rate, accel_spec, self.accel_errors,
-                                     rng["accel_drift"], rng["accel_noise"])
+        gyro, gyro_bias = sn.simulate_triad(
+            rate_true, rate, gyro_spec, self.gyro_errors, rng["gyro_drift"], rng["gyro_noise"]
+        )
+        accel, _ = sn.simulate_triad(
+            truth.specific_force, rate, accel_spec, self.accel_errors, rng["accel_drift"], rng["accel_noise"]
+        )
 
         t_mag = _times(self.duration, p["mag_rate"])
         truth_mag = truth if np.array_equal(t_mag, t_imu) else tr.evaluate(self.route, t_mag)
@@ -238,8 +393,15 @@ class SimVehicle(RecordedSource):
         t_gps = _times(self.duration, p["gps_rate"])
         truth_gps = tr.evaluate(self.route, t_gps)
         self.outages = _rows(p["gps_outages"], 2, "gps_outages")
-        fix = sn.gps_fix(truth_gps.velocity_ned, t_gps, p["gps_velocity_noise"], p["gps_vertical_velocity_noise"],
-                         self.outages, p["gps_outage_fill"], rng["gps_noise"])
+        fix = sn.gps_fix(
+            truth_gps.velocity_ned,
+            t_gps,
+            p["gps_velocity_noise"],
+            p["gps_vertical_velocity_noise"],
+            self.outages,
+            p["gps_outage_fill"],
+            rng["gps_noise"],
+        )
 
         self.truth = truth
         return {
@@ -248,8 +410,13 @@ class SimVehicle(RecordedSource):
             "mag": Chunk(MAG, t_mag, mag),
             "gps": Chunk(GPS, t_gps, np.column_stack([fix.course, fix.speed, fix.velocity_ned, fix.valid])),
             # the quaternion of the record's own Euler angles (heading wrapped), so the two always agree
-            "reference": Chunk(ATTITUDE, t_imu, np.column_stack([truth.roll, truth.pitch, truth.heading,
-                                                                 euler_to_quat(truth.roll, truth.pitch, truth.heading)])),
+            "reference": Chunk(
+                ATTITUDE,
+                t_imu,
+                np.column_stack(
+                    [truth.roll, truth.pitch, truth.heading, euler_to_quat(truth.roll, truth.pitch, truth.heading)]
+                ),
+            ),
             "truth_bias": Chunk(GYRO_BIAS, t_imu, np.column_stack([gyro_bias, np.zeros_like(gyro_bias)])),
         }
 
@@ -259,8 +426,9 @@ class SimVehicle(RecordedSource):
             "preset": self.p["preset"],
             "duration_s": self.duration,
             "seed": int(self.p["seed"]),
-            "stationary_intervals_s": [[a, min(b, self.duration)] for a, b in tr.stationary_intervals(self.route)
-                                       if a < self.duration],
+            "stationary_intervals_s": [
+                [a, min(b, self.duration)] for a, b in tr.stationary_intervals(self.route) if a < self.duration
+            ],
             "mag_hard_iron_uT": self.hard_iron.tolist(),
             "mag_soft_iron": self.soft_iron.tolist(),
             "mag_field_ned_uT": self.field_ned.tolist(),

@@ -47,8 +47,12 @@ class ULogSource(RecordedSource):
     outputs = (
         Port("gyro", "gyro", doc="angular rate, rad/s, body FRD (sensor_combined)"),
         Port("accel", "accel", doc="specific force, m/s^2, body FRD (sensor_combined)"),
-        Port("mag", "mag", required=False,
-             doc="magnetic flux density, uT, body FRD (vehicle_magnetometer, else sensor_mag, else sensor_combined)"),
+        Port(
+            "mag",
+            "mag",
+            required=False,
+            doc="magnetic flux density, uT, body FRD (vehicle_magnetometer, else sensor_mag, else sensor_combined)",
+        ),
         Port("gps", "gps", required=False, doc="GPS velocity NED, course, speed (vehicle_gps_position)"),
         Port("reference", "attitude", required=False, doc="PX4 EKF2 attitude, FRD relative to NED (vehicle_attitude)"),
     )
@@ -104,22 +108,30 @@ class ULogSource(RecordedSource):
             if d.name == name and d.multi_id == self.p["instance"]:
                 return d.data
         if warn:
-            self.ctx.warn(f"{self.path}: the log has no topic {name!r} (instance {self.p['instance']}); "
-                          f"its stream is empty")
+            self.ctx.warn(
+                f"{self.path}: the log has no topic {name!r} (instance {self.p['instance']}); its stream is empty"
+            )
         return None
 
     def _mag(self, sc: Mapping[str, np.ndarray] | None) -> Chunk | None:
         """The magnetometer in uT, from vehicle_magnetometer, sensor_mag or (older logs) sensor_combined."""
         vm = self._topic("vehicle_magnetometer", warn=False)
         if vm is not None:
-            return Chunk(MAG, self._seconds(vm["timestamp"]), frames.to_canonical(
-                vector_fields(vm, "magnetometer_ga"), "gauss", "uT", f"{self.path}, vehicle_magnetometer"))
+            return Chunk(
+                MAG,
+                self._seconds(vm["timestamp"]),
+                frames.to_canonical(
+                    vector_fields(vm, "magnetometer_ga"), "gauss", "uT", f"{self.path}, vehicle_magnetometer"
+                ),
+            )
         sm = self._topic("sensor_mag", warn=False)
         if sm is not None:
             # sensor_mag is in the FRD board frame, before calibration and the board rotation: a fallback
             # for logs without vehicle_magnetometer
             xyz = np.column_stack([sm[k].astype(float) for k in "xyz"])
-            return Chunk(MAG, self._seconds(sm["timestamp"]), frames.to_canonical(xyz, "gauss", "uT", f"{self.path}, sensor_mag"))
+            return Chunk(
+                MAG, self._seconds(sm["timestamp"]), frames.to_canonical(xyz, "gauss", "uT", f"{self.path}, sensor_mag")
+            )
         if sc is not None and "magnetometer_ga[0]" in sc:
             # older logs carry the magnetometer in sensor_combined, repeating a sample in every message until
             # a new one arrives: the sample time (timestamp + relative) identifies a sample, keep its first copy
@@ -130,10 +142,17 @@ class ULogSource(RecordedSource):
             _, first = np.unique(t_us, return_index=True)
             first = np.sort(first[t_us[first] >= 0])
             self.ctx.count("mag.repeated_samples_removed", len(t_us) - len(first))
-            return Chunk(MAG, self._seconds(t_us[first]), frames.to_canonical(
-                vector_fields(sc, "magnetometer_ga")[first], "gauss", "uT", f"{self.path}, sensor_combined"))
-        self.ctx.warn(f"{self.path}: the log has no magnetometer topic (vehicle_magnetometer, sensor_mag or "
-                      "sensor_combined.magnetometer_ga); the mag stream is empty")
+            return Chunk(
+                MAG,
+                self._seconds(t_us[first]),
+                frames.to_canonical(
+                    vector_fields(sc, "magnetometer_ga")[first], "gauss", "uT", f"{self.path}, sensor_combined"
+                ),
+            )
+        self.ctx.warn(
+            f"{self.path}: the log has no magnetometer topic (vehicle_magnetometer, sensor_mag or "
+            "sensor_combined.magnetometer_ga); the mag stream is empty"
+        )
         return None
 
     def time_origin(self) -> TimeOrigin | None:
@@ -151,8 +170,11 @@ class ULogSource(RecordedSource):
             return None
         k = int(ok[0])
         origin_us = int(utc[k]) - (int(gps["timestamp"][k]) - self.t0)
-        return TimeOrigin(origin_us * 1000, f"{self.path}: vehicle_gps_position.time_utc_usec of the first fix "
-                          "with a UTC time, minus its boot timestamp")
+        return TimeOrigin(
+            origin_us * 1000,
+            f"{self.path}: vehicle_gps_position.time_utc_usec of the first fix "
+            "with a UTC time, minus its boot timestamp",
+        )
 
     def state_metadata(self) -> dict[str, Any]:
         return {"file": str(self.path), "start_timestamp_us": self.t0}

@@ -61,8 +61,12 @@ def test_attitude_mode_banked_and_pitched():
     q = matrix_to_quat(r)
     att = np.column_stack([quat_to_euler(q), q])
     np.testing.assert_allclose(body_velocity_from_attitude(q, v_ned), np.tile(v_b, (n, 1)), atol=1e-12)
-    inputs = {"accel": chunk(ACCEL, t, f), "gyro": chunk(GYRO, t, np.tile(omega, (n, 1))),
-              "gps": gps_records(t, np.hypot(v_ned[:, 0], v_ned[:, 1]), v_ned), "attitude": chunk(ATTITUDE, t, att)}
+    inputs = {
+        "accel": chunk(ACCEL, t, f),
+        "gyro": chunk(GYRO, t, np.tile(omega, (n, 1))),
+        "gps": gps_records(t, np.hypot(v_ned[:, 0], v_ned[:, 1]), v_ned),
+        "attitude": chunk(ATTITUDE, t, att),
+    }
     out = run(make(Centripetal, velocity_from="attitude"), inputs, 0.0, n / RATE, 0.37)
     np.testing.assert_allclose(out["accel"].values, -np.einsum("nji,j->ni", r, [0.0, 0.0, G]), atol=1e-10)
 
@@ -70,21 +74,25 @@ def test_attitude_mode_banked_and_pitched():
 def test_attitude_mode_needs_attitude_input():
     t, _, f, w, gps = steady_turn(2.0)
     with pytest.raises(CalibrationError, match="needs the 'attitude' input"):
-        make(Centripetal, velocity_from="attitude").process({"accel": chunk(ACCEL, t, f), "gyro": chunk(GYRO, t, w),
-                                                             "gps": gps}, 2.0)
+        make(Centripetal, velocity_from="attitude").process(
+            {"accel": chunk(ACCEL, t, f), "gyro": chunk(GYRO, t, w), "gps": gps}, 2.0
+        )
 
 
 def test_longitudinal_term_from_differenced_speed():
-    a = 1.5   # m/s^2, straight and level
+    a = 1.5  # m/s^2, straight and level
     t = np.arange(int(10 * RATE)) / RATE
     tg = np.arange(0.0, 10.0, 1.0)
     speed = 2.0 + a * tg
     f = np.tile([a, 0.0, -G], (len(t), 1))
-    inputs = {"accel": chunk(ACCEL, t, f), "gyro": chunk(GYRO, t, np.zeros((len(t), 3))),
-              "gps": gps_records(tg, speed, np.column_stack([speed, 0 * tg, 0 * tg]))}
+    inputs = {
+        "accel": chunk(ACCEL, t, f),
+        "gyro": chunk(GYRO, t, np.zeros((len(t), 3))),
+        "gps": gps_records(tg, speed, np.column_stack([speed, 0 * tg, 0 * tg])),
+    }
     node = make(Centripetal, longitudinal=True)
     out = run(node, inputs, 0.0, 10.0)["accel"]
-    later = t >= 1.0   # the derivative needs two GPS records
+    later = t >= 1.0  # the derivative needs two GPS records
     np.testing.assert_allclose(out.values[later], np.tile([0.0, 0.0, -G], (later.sum(), 1)), atol=1e-12)
     np.testing.assert_array_equal(out.values[~later], f[~later])
     assert node.ctx.counters["uncorrected"] == np.sum(~later)
@@ -114,5 +122,7 @@ def test_does_not_depend_on_window_length():
     f = f + 0.01 * rng.standard_normal(f.shape)
     w = w + 0.001 * rng.standard_normal(w.shape)
     inputs = {"accel": chunk(ACCEL, t, f), "gyro": chunk(GYRO, t[::2], w[::2]), "gps": gps}
-    assert_same_outputs(run(make(Centripetal, longitudinal=True), inputs, 0.0, 20.0),
-                        run(make(Centripetal, longitudinal=True), inputs, 0.0, 20.0, 0.37))
+    assert_same_outputs(
+        run(make(Centripetal, longitudinal=True), inputs, 0.0, 20.0),
+        run(make(Centripetal, longitudinal=True), inputs, 0.0, 20.0, 0.37),
+    )

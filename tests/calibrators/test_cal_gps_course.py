@@ -11,13 +11,21 @@ from ._cal_helpers import assert_same_outputs, chunk, make, run
 def gps(t, course, speed, valid):
     t = np.asarray(t, float)
     course, speed = np.asarray(course, float), np.asarray(speed, float)
-    return chunk(GPS, t, np.column_stack([course, speed, speed * np.cos(course), speed * np.sin(course),
-                                          0 * t, np.asarray(valid, float)]))
+    return chunk(
+        GPS,
+        t,
+        np.column_stack(
+            [course, speed, speed * np.cos(course), speed * np.sin(course), 0 * t, np.asarray(valid, float)]
+        ),
+    )
 
 
 def test_course_to_heading_wraps_and_falls_back_to_velocity():
-    h = course_to_heading(np.array([0.0, np.pi, 1.5 * np.pi, 2 * np.pi - 1e-3, np.nan]),
-                          np.array([1, 1, 1, 1, -1.0]), np.array([0, 0, 0, 0, -1.0]))
+    h = course_to_heading(
+        np.array([0.0, np.pi, 1.5 * np.pi, 2 * np.pi - 1e-3, np.nan]),
+        np.array([1, 1, 1, 1, -1.0]),
+        np.array([0, 0, 0, 0, -1.0]),
+    )
     np.testing.assert_allclose(h, [0.0, np.pi, -0.5 * np.pi, -1e-3, -0.75 * np.pi], atol=1e-12)
 
 

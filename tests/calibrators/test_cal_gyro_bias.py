@@ -13,8 +13,8 @@ from fusionkit.units import STANDARD_GRAVITY
 from ._cal_helpers import assert_same_outputs, chunk, make, run
 
 RATE = 50.0
-B1 = np.array([0.02, -0.035, 0.05])   # rad/s (about 1 to 3 deg/s, as the paper's initial bias)
-SIGMA = 0.004                          # rad/s per sample, white
+B1 = np.array([0.02, -0.035, 0.05])  # rad/s (about 1 to 3 deg/s, as the paper's initial bias)
+SIGMA = 0.004  # rad/s per sample, white
 
 
 def stationary_gyro(t0, t1, bias, seed=0):
@@ -82,7 +82,10 @@ def _moving_scenario(steady=False):
     if steady:
         rates = np.tile([0.0, 0.0, 0.2], (len(t), 1)) * moving[:, None]
     else:
-        rates = np.column_stack([0.1 * np.sin(2.1 * t), 0.08 * np.sin(1.3 * t + 1), 0.3 * np.sin(0.5 * t)]) * moving[:, None]
+        rates = (
+            np.column_stack([0.1 * np.sin(2.1 * t), 0.08 * np.sin(1.3 * t + 1), 0.3 * np.sin(0.5 * t)])
+            * moving[:, None]
+        )
     w = rates + bias + SIGMA * rng.standard_normal((len(t), 3))
     f = np.array([0.0, 0.0, -STANDARD_GRAVITY]) + 0.01 * rng.standard_normal((len(t), 3))
     if steady:
@@ -124,7 +127,7 @@ def test_steady_turn_is_not_taken_for_a_standstill():
     bias = run(node, inputs, 0.0, 55.0, 0.37)["bias"].values[:, :3]
     at = lambda s: bias[np.searchsorted(t, s)]  # noqa: E731
     assert node.ctx.counters["standstills"] == 3 and node.ctx.counters["standstills_rejected"] == 1
-    np.testing.assert_array_equal(at(39.9), at(21.0))     # the turn's 0.2 rad/s never entered the bias
+    np.testing.assert_array_equal(at(39.9), at(21.0))  # the turn's 0.2 rad/s never entered the bias
     assert np.all(np.abs(at(54.9) - b2) < 2 * 5 * SIGMA / np.sqrt(15 * RATE))
     # with GPS speed connected the turn is not even a candidate
     tg = np.arange(0.0, 55.0, 1.0)
@@ -163,7 +166,7 @@ def test_save_load_round_trip(tmp_path):
     assert doc["calibrator"] == "gyro_bias" and doc["values"]["bias"]["unit"] == "rad/s"
     b = make(GyroBias, window_start=100.0, window_end=200.0, load=str(path))
     out = run(b, {"gyro": chunk(GYRO, t, w)}, 0.0, 20.0)
-    np.testing.assert_array_equal(out["bias"].values[0, :3], a.state.estimate)   # from the first sample
+    np.testing.assert_array_equal(out["bias"].values[0, :3], a.state.estimate)  # from the first sample
     np.testing.assert_array_equal(out["bias"].values[0, 3:], a.state.sigma)
 
 

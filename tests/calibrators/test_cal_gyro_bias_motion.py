@@ -55,9 +55,10 @@ def test_a_window_with_a_turn_stops_the_run_naming_node_window_and_rate():
     msg = str(err.value)
     assert "node 'gyro_cal' (gyro_bias)" in msg and "[55, 105) s is not a standstill" in msg
     assert "gyro std" in msg and "deg/s on axis z" in msg and "GPS speed up to" in msg
-    assert "motion_check: warn" in msg and "mode 'detect'" in msg   # says what to do
+    assert "motion_check: warn" in msg and "mode 'detect'" in msg  # says what to do
     # the measured yaw std is that of the true rate (independent: the simulator's truth over the window)
     from fusionkit.sim import trajectory as tr
+
     t = np.arange(int(55 * RATE), int(105 * RATE)) / RATE
     truth = tr.evaluate(tr.preset_route("test1"), t)
     std_z = math.degrees(np.std(truth.body_rate[:, 2], ddof=1))
@@ -113,8 +114,18 @@ def test_steady_turn_is_caught_by_the_mean_rate():
 def test_gps_speed_in_the_window_is_motion():
     t, w, f = _still(0.0, 20.0)
     tg = np.arange(0.0, 20.0, 1.0)
-    gps = Chunk.from_columns(GPS, tg, {"course": 0 * tg, "speed": np.where(tg < 4, 0.0, 6.0), "vn": 0 * tg,
-                                       "ve": 0 * tg, "vd": 0 * tg, "valid": np.ones_like(tg)})
+    gps = Chunk.from_columns(
+        GPS,
+        tg,
+        {
+            "course": 0 * tg,
+            "speed": np.where(tg < 4, 0.0, 6.0),
+            "vn": 0 * tg,
+            "ve": 0 * tg,
+            "vd": 0 * tg,
+            "valid": np.ones_like(tg),
+        },
+    )
     node = make(GyroBias, mode="given", window_start=0.0, window_end=10.0, motion_check="warn")
     out = run(node, {"gyro": chunk(GYRO, t, w), "accel": chunk(ACCEL, t, f), "gps": gps}, 0.0, 20.0, 1.0)
     assert node.ctx.counters["window_motion"] == 1
@@ -126,7 +137,7 @@ def test_gps_speed_in_the_window_is_motion():
 
 def test_run_ending_inside_the_window_is_checked_too():
     t, w, _ = _still(0.0, 6.0)
-    w[t > 3.0, 2] += 0.2 * np.sin(2.0 * t[t > 3.0])   # starts turning at 3 s
+    w[t > 3.0, 2] += 0.2 * np.sin(2.0 * t[t > 3.0])  # starts turning at 3 s
     node = make(GyroBias, mode="given", window_start=0.0, window_end=20.0)
     with pytest.raises(CalibrationError, match=r"\[0, 20\) s is not a standstill"):
         run(node, {"gyro": chunk(GYRO, t, w)}, 0.0, 6.0)
@@ -138,7 +149,7 @@ def test_still_window_passes_and_off_skips():
     run(node, {"gyro": chunk(GYRO, t, w), "accel": chunk(ACCEL, t, f)}, 0.0, 20.0, 1.0)
     m = node.state_metadata()["window_motion"]
     assert m["moving"] is False and not node.ctx.warnings
-    assert max(m["gyro_std_rad_s"]) == pytest.approx(0.004, rel=0.1)      # the white noise put in
+    assert max(m["gyro_std_rad_s"]) == pytest.approx(0.004, rel=0.1)  # the white noise put in
     t2, w2, _ = _still(0.0, 20.0, bias=(0.0, 0.0, 0.3))
     off = make(GyroBias, mode="given", window_start=0.0, window_end=10.0, motion_check="off")
     run(off, {"gyro": chunk(GYRO, t2, w2)}, 0.0, 20.0, 1.0)

@@ -7,13 +7,19 @@ import pytest
 
 from fusionkit.calibrators._common import CalibrationError
 from fusionkit.calibrators.heading_swing import (
-    HeadingSwing, apply_swing, design_condition, fit_swing_table, swing_basis, swing_correction)
+    HeadingSwing,
+    apply_swing,
+    design_condition,
+    fit_swing_table,
+    swing_basis,
+    swing_correction,
+)
 from fusionkit.math.rotations import wrap_2pi, wrap_pi
 from fusionkit.records import GPS, HEADING
 
 from ._cal_helpers import assert_same_outputs, chunk, make, run
 
-PAPER_TEST_1 = np.array([0.1385, -0.0275, 0.3608, 0.3573, -0.1172])   # rad, doc section 6
+PAPER_TEST_1 = np.array([0.1385, -0.0275, 0.3608, 0.3573, -0.1172])  # rad, doc section 6
 PAPER_TEST_2 = np.array([0.0219, 0.0950, -0.0479, 0.0220, -0.0238])
 COEF = np.array([0.05, 0.08, -0.12, 0.03, 0.06])
 
@@ -28,7 +34,7 @@ def test_basis_and_correction():
 
 def test_fit_recovers_coefficients_noise_free_and_noisy():
     psi_raw = wrap_pi(np.random.default_rng(1).uniform(-np.pi, np.pi, 200))
-    psi_gps = wrap_2pi(psi_raw + swing_correction(COEF, psi_raw))   # GPS course is in [0, 2 pi)
+    psi_gps = wrap_2pi(psi_raw + swing_correction(COEF, psi_raw))  # GPS course is in [0, 2 pi)
     fit = fit_swing_table(psi_raw, psi_gps)
     np.testing.assert_allclose(fit.coefficients, COEF, atol=1e-13)
     assert fit.rms_after < 1e-13 and fit.n == 200 and fit.condition < 2.0
@@ -80,7 +86,7 @@ def drive(t_end=60.0, yaw_rate=0.3, speed_start=3.0, coef=COEF, head_rate=10.0):
     raw = wrap_pi(yaw_rate * th - 2.5)
     heading = np.column_stack([raw, np.ones_like(raw), np.full_like(raw, 2.0)])
     tg = np.arange(0.05, t_end, 1.0)
-    raw_g = wrap_pi(yaw_rate * (np.floor(tg * head_rate) / head_rate) - 2.5)   # latest raw heading at or before
+    raw_g = wrap_pi(yaw_rate * (np.floor(tg * head_rate) / head_rate) - 2.5)  # latest raw heading at or before
     course = wrap_2pi(raw_g + swing_correction(coef, raw_g))
     speed = np.where(tg >= speed_start, 8.0, 0.5)
     gps = np.column_stack([course, speed, speed * np.cos(course), speed * np.sin(course), 0 * tg, np.ones_like(tg)])
@@ -91,15 +97,16 @@ def test_node_fits_then_calibrates():
     inputs = drive()
     node = make(HeadingSwing, window=20.0)
     out = run(node, inputs, 0.0, 60.0, 0.37)
-    t0 = 3.05   # first GPS at or above min_speed
+    t0 = 3.05  # first GPS at or above min_speed
     np.testing.assert_allclose(node.state.coefficients, COEF, atol=1e-9)
     assert node.state.window_start == pytest.approx(t0) and node.state.fit_time == pytest.approx(t0 + 20.0)
     h, raw = out["heading"], inputs["heading"].col("heading")
     after = h.t >= t0 + 20.0
-    np.testing.assert_array_equal(h.col("heading")[~after], raw[~after])    # raw before the table
+    np.testing.assert_array_equal(h.col("heading")[~after], raw[~after])  # raw before the table
     assert np.all(h.col("valid") == 1)
-    np.testing.assert_allclose(wrap_pi(h.col("heading")[after] - (raw[after] + swing_correction(COEF, raw[after]))),
-                               0.0, atol=1e-9)
+    np.testing.assert_allclose(
+        wrap_pi(h.col("heading")[after] - (raw[after] + swing_correction(COEF, raw[after]))), 0.0, atol=1e-9
+    )
     table = out["table"]
     assert len(table) == 1 and table.t[0] == pytest.approx(t0 + 20.0) and table.col("fitted")[0] == 1
     np.testing.assert_allclose(table.values[0, :5], node.state.coefficients)
@@ -109,12 +116,14 @@ def test_node_fits_then_calibrates():
 
 def test_node_does_not_depend_on_window_length():
     inputs = drive()
-    assert_same_outputs(run(make(HeadingSwing, window=20.0), inputs, 0.0, 60.0),
-                        run(make(HeadingSwing, window=20.0), inputs, 0.0, 60.0, 0.37))
+    assert_same_outputs(
+        run(make(HeadingSwing, window=20.0), inputs, 0.0, 60.0),
+        run(make(HeadingSwing, window=20.0), inputs, 0.0, 60.0, 0.37),
+    )
 
 
 def test_ill_conditioned_window_is_refused_and_heading_stays_raw():
-    inputs = drive(yaw_rate=0.01)                     # nearly straight for the paper's 5 s window
+    inputs = drive(yaw_rate=0.01)  # nearly straight for the paper's 5 s window
     node = make(HeadingSwing, name="swing", window=5.0, before_fit="invalid")
     out = run(node, inputs, 0.0, 30.0, 1.0)
     assert node.state.coefficients is None and node.ctx.counters["fit_refused"] == 1

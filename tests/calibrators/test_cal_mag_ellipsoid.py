@@ -7,17 +7,27 @@ import pytest
 
 from fusionkit.calibrators._common import CalibrationError
 from fusionkit.calibrators.mag_ellipsoid import (
-    EllipsoidFitError, MagEllipsoid, apply_calibration, direction_coverage, fit_ellipsoid, sphere_fraction)
+    EllipsoidFitError,
+    MagEllipsoid,
+    apply_calibration,
+    direction_coverage,
+    fit_ellipsoid,
+    sphere_fraction,
+)
 from fusionkit.math.rotations import euler_to_matrix
 from fusionkit.records import MAG
 
 from ._cal_helpers import assert_same_outputs, chunk, make, run
 
-B = 48.0                                            # uT
-HARD = np.array([12.0, -30.0, 7.5])                 # uT
-SOFT_DISTORTION = np.array([[1.15, 0.08, -0.04],    # symmetric: m = S m_true + h
-                            [0.08, 0.92, 0.06],
-                            [-0.04, 0.06, 1.03]])
+B = 48.0  # uT
+HARD = np.array([12.0, -30.0, 7.5])  # uT
+SOFT_DISTORTION = np.array(
+    [
+        [1.15, 0.08, -0.04],  # symmetric: m = S m_true + h
+        [0.08, 0.92, 0.06],
+        [-0.04, 0.06, 1.03],
+    ]
+)
 
 
 def sphere_directions(n, seed=0):
@@ -41,11 +51,13 @@ def test_noise_free_fit_is_exact():
 
 def test_general_soft_iron_is_recovered_up_to_rotation():
     rot = euler_to_matrix(0.3, -0.2, 1.1)
-    s = rot @ SOFT_DISTORTION   # not symmetric: a rotation the fit cannot observe
+    s = rot @ SOFT_DISTORTION  # not symmetric: a rotation the fit cannot observe
     m = distorted(300, s=s)
     fit = fit_ellipsoid(m, field_strength=B)
     np.testing.assert_allclose(fit.hard_iron, HARD, atol=1e-9)
-    np.testing.assert_allclose(np.linalg.norm(apply_calibration(m, fit.hard_iron, fit.soft_iron), axis=1), B, rtol=1e-12)
+    np.testing.assert_allclose(
+        np.linalg.norm(apply_calibration(m, fit.hard_iron, fit.soft_iron), axis=1), B, rtol=1e-12
+    )
     w = fit.soft_iron
     np.testing.assert_allclose(w.T @ w, np.linalg.inv(s @ s.T), atol=1e-12)
     np.testing.assert_allclose(w, w.T, atol=1e-14)
@@ -100,8 +112,15 @@ def test_degenerate_window_refused_with_a_useful_message():
     with pytest.raises(CalibrationError) as info:
         run(node, {"mag": chunk(MAG, t, m)}, 0.0, 50.0)
     msg = str(info.value)
-    for part in ("node 'magcal' (mag_ellipsoid)", "[0, 30) s", "coverage", "min_coverage=0.2", "'load'",
-                 "heading_swing", "more rotation"):
+    for part in (
+        "node 'magcal' (mag_ellipsoid)",
+        "[0, 30) s",
+        "coverage",
+        "min_coverage=0.2",
+        "'load'",
+        "heading_swing",
+        "more rotation",
+    ):
         assert part in msg, part
 
 
@@ -139,8 +158,10 @@ def test_node_outputs_only_after_fit_end_and_reports_once():
 def test_node_does_not_depend_on_window_length():
     t, m = tumbling()
     inputs = {"mag": chunk(MAG, t, m)}
-    assert_same_outputs(run(make(MagEllipsoid, fit_end=30.0), inputs, 0.0, 60.0),
-                        run(make(MagEllipsoid, fit_end=30.0), inputs, 0.0, 60.0, 0.37))
+    assert_same_outputs(
+        run(make(MagEllipsoid, fit_end=30.0), inputs, 0.0, 60.0),
+        run(make(MagEllipsoid, fit_end=30.0), inputs, 0.0, 60.0, 0.37),
+    )
 
 
 def test_given_mode_applies_params_from_the_start():

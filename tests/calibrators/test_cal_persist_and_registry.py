@@ -13,9 +13,14 @@ NAMES = {"gyro_bias", "mag_ellipsoid", "tilt_heading", "heading_swing", "centrip
 
 def test_round_trip_with_units_and_nonfinite(tmp_path):
     path = tmp_path / "sub" / "cal.json"
-    save_calibration(str(path), "gyro_bias", "gb",
-                     {"bias": ([0.1, -0.2, 0.3], "rad/s"), "sigma": ([math.inf, 1e-4, 2e-4], "rad/s")}, info={"n": 10})
-    doc = json.loads(path.read_text())   # strict JSON: no NaN or Infinity literals
+    save_calibration(
+        str(path),
+        "gyro_bias",
+        "gb",
+        {"bias": ([0.1, -0.2, 0.3], "rad/s"), "sigma": ([math.inf, 1e-4, 2e-4], "rad/s")},
+        info={"n": 10},
+    )
+    doc = json.loads(path.read_text())  # strict JSON: no NaN or Infinity literals
     assert doc["format"] == FORMAT and doc["version"] == 1 and doc["node"] == "gb"
     assert doc["values"]["sigma"]["value"][0] is None
     v = load_calibration(str(path), "gyro_bias", "gb2", {"bias": "rad/s", "sigma": "rad/s"})

@@ -59,8 +59,14 @@ def runs(tmp_path_factory):
         g = parse_graph(graph_text(), registry, filename=str(tmp / "g.yaml"), base_dir=str(tmp))
         streams: dict[str, list[Chunk]] = {}
         # a tap instead of the MCAP log keeps the test fast (the logger is tested elsewhere)
-        summary = run_graph(g, registry, None, chunk_seconds=chunk, command=["test"],
-                            taps=[lambda topic, c: streams.setdefault(topic, []).append(c)])  # noqa: B023 (called in the loop)
+        summary = run_graph(
+            g,
+            registry,
+            None,
+            chunk_seconds=chunk,
+            command=["test"],
+            taps=[lambda topic, c: streams.setdefault(topic, []).append(c)],  # noqa: B023 (called in the loop)
+        )
         out[chunk] = (summary, {k: Chunk.concat(v) for k, v in streams.items()})
     return out
 
@@ -68,8 +74,17 @@ def runs(tmp_path_factory):
 @pytest.mark.slow
 def test_window_length_does_not_matter(runs):
     (_, a), (_, b) = runs[0.37], runs[7.0]
-    for topic in ("/bias/gyro", "/bias/bias", "/course/heading", "/centri/accel", "/iron/mag", "/tilt/heading",
-                  "/swing/heading", "/swing/table", "/iron/calibration"):
+    for topic in (
+        "/bias/gyro",
+        "/bias/bias",
+        "/course/heading",
+        "/centri/accel",
+        "/iron/mag",
+        "/tilt/heading",
+        "/swing/heading",
+        "/swing/table",
+        "/iron/calibration",
+    ):
         np.testing.assert_array_equal(a[topic].t, b[topic].t, err_msg=topic)
         np.testing.assert_array_equal(a[topic].values, b[topic].values, err_msg=topic)
 

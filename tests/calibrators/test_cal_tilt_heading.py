@@ -4,20 +4,24 @@ import numpy as np
 import pytest
 
 from fusionkit.calibrators.tilt_heading import (
-    TiltHeading, horizontal_field, roll_pitch_from_specific_force, tilt_compensated_heading)
+    TiltHeading,
+    horizontal_field,
+    roll_pitch_from_specific_force,
+    tilt_compensated_heading,
+)
 from fusionkit.math.rotations import euler_to_matrix, euler_to_quat, wrap_pi
 from fusionkit.records import ACCEL, ATTITUDE, MAG
 
 from ._cal_helpers import assert_same_outputs, chunk, make, run
 
 G = 9.80665
-B_NED = np.array([21.0, 0.0, 42.0])   # uT, magnetic north, dip about 63 deg
+B_NED = np.array([21.0, 0.0, 42.0])  # uT, magnetic north, dip about 63 deg
 
 
 def at_rest(roll, pitch, heading):
     """Specific force and field in body FRD of a body at rest with these ZYX angles (rad)."""
     r = euler_to_matrix(roll, pitch, heading)
-    f = np.einsum("...ji,j->...i", r, np.array([0.0, 0.0, -G]))   # f = -g_body = R^T [0, 0, -g]
+    f = np.einsum("...ji,j->...i", r, np.array([0.0, 0.0, -G]))  # f = -g_body = R^T [0, 0, -g]
     m = np.einsum("...ji,j->...i", r, B_NED)
     return f, m
 
@@ -85,7 +89,7 @@ def _stream(n=400, rate=50.0, roll=0.35, pitch=-0.2):
 
 def test_node_heading_valid_and_source():
     t, heading, f, m = _stream()
-    f[100:110] *= 1.3          # not gravity alone: heading computed but invalid
+    f[100:110] *= 1.3  # not gravity alone: heading computed but invalid
     node = make(TiltHeading, declination=np.radians(4.0))
     out = run(node, {"mag": chunk(MAG, t, m), "accel": chunk(ACCEL, t, f)}, 0.0, 8.0, 0.37)["heading"]
     np.testing.assert_allclose(wrap_pi(out.col("heading") - heading - np.radians(4.0)), 0.0, atol=1e-9)
@@ -110,8 +114,12 @@ def test_tilt_from_attitude():
     roll, pitch = np.full(len(t), 0.35), np.full(len(t), -0.2)
     q = euler_to_quat(roll, pitch, heading)
     att = np.column_stack([roll, pitch, heading, q])
-    out = run(make(TiltHeading, tilt_from="attitude"), {"mag": chunk(MAG, t, m), "attitude": chunk(ATTITUDE, t, att)},
-              0.0, 8.0)["heading"]
+    out = run(
+        make(TiltHeading, tilt_from="attitude"),
+        {"mag": chunk(MAG, t, m), "attitude": chunk(ATTITUDE, t, att)},
+        0.0,
+        8.0,
+    )["heading"]
     np.testing.assert_allclose(wrap_pi(out.col("heading") - heading), 0.0, atol=1e-9)
     assert np.all(out.col("valid") == 1)
 

@@ -15,8 +15,18 @@ def complementary_installed():
     try:
         import fusionkit_complementary  # noqa: F401
     except ImportError:
-        subprocess.run([sys.executable, "-m", "pip", "install", "-q", "--no-deps",
-                        str(ROOT / "plugins" / "fusionkit-complementary")], check=True)
+        subprocess.run(
+            [
+                sys.executable,
+                "-m",
+                "pip",
+                "install",
+                "-q",
+                "--no-deps",
+                str(ROOT / "plugins" / "fusionkit-complementary"),
+            ],
+            check=True,
+        )
     return True
 
 
@@ -36,4 +46,5 @@ def write(tmp_path):
         p = tmp_path / name
         p.write_text(text)
         return p
+
     return _write

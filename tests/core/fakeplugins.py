@@ -23,11 +23,21 @@ class SpinSource(Source):
         Param("policy", "str", "drop", choices=POLICIES),
         Param("nan_every", "int", 0, minimum=0, doc="make every k-th gyro sample NaN"),
         Param("backward_at", "float", -1.0, unit="s", doc="repeat a timestamp at this time"),
-        Param("swap_accel_at", "float", -1.0, unit="s",
-              doc="swap two accel timestamps at this time (the accel stream is not sanitised: out of order)"),
+        Param(
+            "swap_accel_at",
+            "float",
+            -1.0,
+            unit="s",
+            doc="swap two accel timestamps at this time (the accel stream is not sanitised: out of order)",
+        ),
     )
-    outputs = (Port("gyro", "gyro"), Port("accel", "accel"), Port("mag", "mag"), Port("heading", "heading"),
-               Port("reference", "attitude"))
+    outputs = (
+        Port("gyro", "gyro"),
+        Port("accel", "accel"),
+        Port("mag", "mag"),
+        Port("heading", "heading"),
+        Port("reference", "attitude"),
+    )
 
     def __init__(self, params, ctx):
         super().__init__(params, ctx)
@@ -58,8 +68,11 @@ class SpinSource(Source):
             "gyro": sanitize(Chunk(GYRO, tg, gyro), p["policy"], ctx, "gyro"),
             "accel": Chunk(ACCEL, ta, accel),
             "mag": Chunk(MAG, tm, mag),
-            "heading": Chunk(HEADING, t[::10], np.column_stack([quat_to_euler(q[::10])[:, 2], np.ones(len(t[::10])),
-                                                                 np.full(len(t[::10]), 2.0)])),
+            "heading": Chunk(
+                HEADING,
+                t[::10],
+                np.column_stack([quat_to_euler(q[::10])[:, 2], np.ones(len(t[::10])), np.full(len(t[::10]), 2.0)]),
+            ),
             "reference": Chunk(ATTITUDE, t, np.column_stack([quat_to_euler(q), q])),
         }
         self._pos = dict.fromkeys(self._streams, 0)
@@ -88,9 +101,11 @@ class Scale(Calibrator):
 
     name = "scale"
     summary = "test calibrator"
-    params = (Param("factor", "float", 1.0, minimum=-10, maximum=10),
-              Param("fail_after", "float", -1.0, unit="s"),
-              Param("emit_late", "bool", False))
+    params = (
+        Param("factor", "float", 1.0, minimum=-10, maximum=10),
+        Param("fail_after", "float", -1.0, unit="s"),
+        Param("emit_late", "bool", False),
+    )
     inputs = (Port("gyro", "gyro"),)
     outputs = (Port("gyro", "gyro"),)
 

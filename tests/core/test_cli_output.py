@@ -21,10 +21,15 @@ def broken_registry(monkeypatch):
     monkeypatch.setattr(Registry, "load", load)  # the class the CLI loads (imported where it is used)
 
 
-@pytest.mark.parametrize("argv,shown", [(["validate", "paper_test1"], True),
-                                        (["-q", "validate", "paper_test1"], False),
-                                        (["validate", "-q", "paper_test1"], False),
-                                        (["-v", "validate", "paper_test1"], True)])
+@pytest.mark.parametrize(
+    "argv,shown",
+    [
+        (["validate", "paper_test1"], True),
+        (["-q", "validate", "paper_test1"], False),
+        (["validate", "-q", "paper_test1"], False),
+        (["-v", "validate", "paper_test1"], True),
+    ],
+)
 def test_diagnostics_on_stderr_results_on_stdout(broken_registry, capsys, argv, shown):
     assert cli.main(argv) == 0
     out, err = capsys.readouterr()

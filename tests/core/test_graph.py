@@ -78,12 +78,15 @@ nodes:
     assert "cycle: a -> b -> a" in msg and "g.yaml:3:" in msg
 
 
-@pytest.mark.parametrize("value,expect", [
-    ("fast", "cannot read 'fast' as a quantity"),
-    ("2 m", "unit 'm' is a m unit, but a value in s is needed"),
-    ("-1 s", "out of range [0.1, inf) s"),
-    ("[1, 2]", "expected a number"),
-])
+@pytest.mark.parametrize(
+    "value,expect",
+    [
+        ("fast", "cannot read 'fast' as a quantity"),
+        ("2 m", "unit 'm' is a m unit, but a value in s is needed"),
+        ("-1 s", "out of range [0.1, inf) s"),
+        ("[1, 2]", "expected a number"),
+    ],
+)
 def test_bad_parameter_type_unit_range(registry, value, expect):
     msg = errors_of(GOOD.replace("duration: 2 s", f"duration: {value}"), registry)
     assert "g.yaml:5:" in msg and "node 'src'" in msg and "params.duration" in msg and expect in msg

@@ -9,8 +9,15 @@ from mcap.reader import make_reader
 from mcap.stream_reader import StreamReader
 from mcap_ros2.decoder import DecoderFactory
 
-from fusionkit.log import (CorruptLogError, LogReadError, LogWriteError, NotAnMcapError, StageLogger, read_log,
-                           read_metadata)
+from fusionkit.log import (
+    CorruptLogError,
+    LogReadError,
+    LogWriteError,
+    NotAnMcapError,
+    StageLogger,
+    read_log,
+    read_metadata,
+)
 from fusionkit.log import encoding, foxglove
 from fusionkit.plugins import Registry
 from fusionkit.records import ATTITUDE, BUILTIN_TYPES, GYRO, Chunk, Field, RecordType
@@ -37,7 +44,9 @@ def quaternions(rng, n):
 
 def write_log(path, n=3000, chunk_size=32 * 1024, origin=None, **kw):
     rng = np.random.default_rng(1)
-    att = Chunk(ATTITUDE, np.arange(n) / 100.0 - 2.5, np.column_stack([rng.standard_normal((n, 3)), quaternions(rng, n)]))
+    att = Chunk(
+        ATTITUDE, np.arange(n) / 100.0 - 2.5, np.column_stack([rng.standard_normal((n, 3)), quaternions(rng, n)])
+    )
     gyro = Chunk(GYRO, np.arange(0, n, 2) / 100.0, awkward_values(rng, n // 2, 3))
     with StageLogger(path, {"graph": {"name": "x"}}, chunk_size=chunk_size, time_origin=origin, **kw) as log:
         for i in range(0, n, 64):
@@ -65,9 +74,15 @@ def test_round_trip_is_bit_exact_and_the_file_is_valid_mcap(tmp_path):
         # the attitude at 100 Hz gets its Foxglove transforms at the default 50 Hz
         assert summary.statistics.message_count == len(att) + len(att) // 2 + len(gyro)
         assert summary.statistics.chunk_count == len(summary.chunk_indexes) > 3
-        assert sorted(ch.topic for ch in summary.channels.values()) == ["/ekf/attitude", "/ekf/attitude_tf", "/src/gyro"]
+        assert sorted(ch.topic for ch in summary.channels.values()) == [
+            "/ekf/attitude",
+            "/ekf/attitude_tf",
+            "/src/gyro",
+        ]
         start = DEFAULT_EPOCH_NS + 10_000_000_000
-        window = list(reader.iter_messages(topics=["/src/gyro"], starting_at=start, ending_before=start + 1_000_000_000))
+        window = list(
+            reader.iter_messages(topics=["/src/gyro"], starting_at=start, ending_before=start + 1_000_000_000)
+        )
         assert len(window) == 50
         assert [m.name for m in reader.iter_metadata()] == ["fusionkit.log", "fusionkit", "fusionkit.summary"]
 
@@ -77,8 +92,9 @@ def test_the_ros2_decoder_reads_every_record_without_fusionkit(tmp_path):
     att, gyro = write_log(path, n=600)
     rows = {"/ekf/attitude": [], "/src/gyro": []}
     with open(path, "rb") as fh:
-        for _schema, channel, message, msg in make_reader(fh, decoder_factories=[DecoderFactory()]).iter_decoded_messages(
-                topics=list(rows)):
+        for _schema, channel, message, msg in make_reader(
+            fh, decoder_factories=[DecoderFactory()]
+        ).iter_decoded_messages(topics=list(rows)):
             cols = ["t", *(ATTITUDE if channel.topic == "/ekf/attitude" else GYRO).columns]
             rows[channel.topic].append([getattr(msg, c) for c in cols])
             assert msg.stamp.sec * 10**9 + msg.stamp.nanosec == message.log_time
@@ -162,8 +178,11 @@ def test_the_foxglove_schema_matches_foxglove_sdk_fields():
     """The field names and order of the hand-written ros2msg schema are Foxglove's own (foxglove-sdk)."""
     foxglove_messages = pytest.importorskip("foxglove.messages")
     ft = foxglove_messages.FrameTransform(parent_frame_id="ned", child_frame_id="b")
-    lines = [ln.split()[1] for ln in foxglove.SCHEMA.decode().split("=" * 80)[0].splitlines()
-             if ln and not ln.startswith("#")]
+    lines = [
+        ln.split()[1]
+        for ln in foxglove.SCHEMA.decode().split("=" * 80)[0].splitlines()
+        if ln and not ln.startswith("#")
+    ]
     assert lines == ["timestamp", "parent_frame_id", "child_frame_id", "translation", "rotation"]
     shown = repr(ft)
     assert [shown.index(f"{name}=") for name in lines] == sorted(shown.index(f"{name}=") for name in lines)
@@ -175,7 +194,9 @@ def test_log_time_is_origin_plus_t_and_never_clamped(tmp_path):
     att, _ = write_log(path, n=200)
     c = read_log(path)
     assert att.t[0] < 0
-    np.testing.assert_array_equal(c.log_times["/ekf/attitude"], DEFAULT_EPOCH_NS + np.round(att.t * 1e9).astype(np.int64))
+    np.testing.assert_array_equal(
+        c.log_times["/ekf/attitude"], DEFAULT_EPOCH_NS + np.round(att.t * 1e9).astype(np.int64)
+    )
     origin = read_metadata(path)["log"]["time_origin"]
     assert origin["utc"] == "2000-01-01T00:00:00.000000000Z" and origin["absolute"] is False
     # a known origin: log time is the recording's UTC
@@ -238,12 +259,16 @@ def test_a_damaged_compressed_chunk_and_summary(tmp_path):
         read_log(path2)
 
 
-@pytest.mark.parametrize("content, expect", [
-    (b"", "is empty"),
-    (b"t,wx,wy,wz\n0,1,2,3\n", "is not an MCAP file: it starts with the text 't,wx,wy,wz"),
-    (bytes(range(256)) * 10, "is not an MCAP file: it starts with the bytes 00 01 02"),
-    (b'{"graph": 1}', "is not an MCAP file: it starts like JSON"),
-], ids=["empty", "csv", "garbage", "json"])
+@pytest.mark.parametrize(
+    "content, expect",
+    [
+        (b"", "is empty"),
+        (b"t,wx,wy,wz\n0,1,2,3\n", "is not an MCAP file: it starts with the text 't,wx,wy,wz"),
+        (bytes(range(256)) * 10, "is not an MCAP file: it starts with the bytes 00 01 02"),
+        (b'{"graph": 1}', "is not an MCAP file: it starts like JSON"),
+    ],
+    ids=["empty", "csv", "garbage", "json"],
+)
 def test_a_file_that_is_not_mcap_is_called_that(content, expect, tmp_path):
     path = tmp_path / "renamed.mcap"
     path.write_bytes(content)
@@ -286,13 +311,13 @@ def test_a_log_cut_anywhere_reads_its_complete_chunks(tmp_path):
     data = path.read_bytes()
     for frac in (0.3, 0.77, 0.999):
         cut = tmp_path / "cut.mcap"
-        cut.write_bytes(data[:int(len(data) * frac)])
+        cut.write_bytes(data[: int(len(data) * frac)])
         c = read_log(cut)
         assert c.truncated and not c.damage
         # the summary is written last, just before the data end: a cut in the indexes keeps it
         assert c.status == ("ok" if frac > 0.99 else "unfinished")
         got = c.streams["/ekf/attitude"]
-        np.testing.assert_array_equal(got.values, att.values[:len(got)])
+        np.testing.assert_array_equal(got.values, att.values[: len(got)])
 
 
 def test_messages_written_one_by_one_by_the_mcap_writer_are_read(tmp_path):

@@ -47,8 +47,25 @@ def random_blocks(rng, split=False):
     def add(dtype, n, vals, stamps, rows, cols, values_at, seq0, make):
         nonlocal at, iat
         tmpl = rng.integers(0, 256, dtype.itemsize, dtype=np.uint8)
-        blocks.append(chunk.checked(chunk.Block(at, tmpl, n, vals, stamps, rows, cols, seq0, values_at, iat + 15,
-                                                make_stamps=make, origin_ns=origin, split=split)))
+        blocks.append(
+            chunk.checked(
+                chunk.Block(
+                    at,
+                    tmpl,
+                    n,
+                    vals,
+                    stamps,
+                    rows,
+                    cols,
+                    seq0,
+                    values_at,
+                    iat + 15,
+                    make_stamps=make,
+                    origin_ns=origin,
+                    split=split,
+                )
+            )
+        )
         at += dtype.itemsize * n
         iat += 15 + 16 * n
 
@@ -59,8 +76,17 @@ def random_blocks(rng, split=False):
         stamps = np.full(n, -1, np.int64)
         add(dtype, n, vals, stamps, None, np.arange(k), dtype.fields["values"][1], 5, True)
     rows = np.sort(rng.choice(40, 17, replace=False))
-    add(tf_dtype, 17, blocks[-1].vals, blocks[-1].stamps, rows, np.array([5, 6, 7, 4]),
-        tf_dtype.fields["rotation"][1], 2**32 - 3, False)
+    add(
+        tf_dtype,
+        17,
+        blocks[-1].vals,
+        blocks[-1].stamps,
+        rows,
+        np.array([5, 6, 7, 4]),
+        tf_dtype.fields["rotation"][1],
+        2**32 - 3,
+        False,
+    )
     return blocks, at, iat
 
 
@@ -79,7 +105,7 @@ def expected_record(b: chunk.Block, i: int, ns: int) -> bytes:
     struct.pack_into("<IQQ", rec, 11, (b.seq0 + i) % 2**32, ns, ns)
     struct.pack_into("<iI", rec, 35, ns // 10**9, ns % 10**9)
     for j, c in enumerate(b.cols):
-        rec[b.values_at + 8 * j:b.values_at + 8 * j + 8] = b.vals[r, c].tobytes()
+        rec[b.values_at + 8 * j : b.values_at + 8 * j + 8] = b.vals[r, c].tobytes()
     return bytes(rec)
 
 
@@ -104,8 +130,10 @@ def test_the_numpy_reference_writes_the_layout_struct_pack_gives(seed, split):
         for i in range(b.n):
             r = b.rows[i] if b.rows is not None else i
             ns = expected_ns(float(b.vals[r, 0]), b.origin_ns, split)
-            assert data[b.out_at + i * b.itemsize:b.out_at + (i + 1) * b.itemsize] == expected_record(b, i, ns)
-            assert index[b.index_at + 16 * i:b.index_at + 16 * i + 16] == struct.pack("<QQ", ns, b.out_at + i * b.itemsize)
+            assert data[b.out_at + i * b.itemsize : b.out_at + (i + 1) * b.itemsize] == expected_record(b, i, ns)
+            assert index[b.index_at + 16 * i : b.index_at + 16 * i + 16] == struct.pack(
+                "<QQ", ns, b.out_at + i * b.itemsize
+            )
     if not split:  # the ties: 2.5 ns and 3.5 ns round to 2 and 4
         assert [int(s) - blocks[1].origin_ns for s in blocks[1].stamps[1:3]] == [2, 4]
 
@@ -132,8 +160,11 @@ def test_the_c_filler_refuses_a_block_past_its_buffer():
 def records(n=700):
     rng = np.random.default_rng(7)
     q = rng.standard_normal((n, 4))
-    att = Chunk(ATTITUDE, np.arange(n) / 100.0, np.column_stack([rng.standard_normal((n, 3)),
-                                                                 q / np.linalg.norm(q, axis=1, keepdims=True)]))
+    att = Chunk(
+        ATTITUDE,
+        np.arange(n) / 100.0,
+        np.column_stack([rng.standard_normal((n, 3)), q / np.linalg.norm(q, axis=1, keepdims=True)]),
+    )
     gyro = Chunk(GYRO, np.arange(n) / 100.0 + 0.005, awkward(rng, n, 3))
     return att, gyro
 
@@ -151,8 +182,10 @@ def write_stage_log(path, filler, background):
 def messages(path):
     with open(path, "rb") as fh:
         reader = make_reader(fh, validate_crcs=True)
-        return [(ch.topic, m.sequence, m.log_time, m.publish_time, bytes(m.data))
-                for _, ch, m in reader.iter_messages(log_time_order=False)]
+        return [
+            (ch.topic, m.sequence, m.log_time, m.publish_time, bytes(m.data))
+            for _, ch, m in reader.iter_messages(log_time_order=False)
+        ]
 
 
 @pytest.mark.parametrize("background", [False, True])

@@ -38,6 +38,7 @@ def cli(registry, monkeypatch, capsys):
         code = main([str(a) for a in argv])
         out = capsys.readouterr()
         return code, out.out, out.err
+
     return run
 
 
@@ -61,9 +62,11 @@ def test_a_failing_run_never_replaces_a_good_log(cli, write, tmp_path):
     assert code == 0 and "the run failed" in text
 
 
-@pytest.mark.parametrize("content, expect", [
-    (b"", "is empty"), (b"garbage\n" * 100, "is not an MCAP file"), (b"\x89MCAP0\r\n", "0 channels")],
-    ids=["empty", "garbage", "magic-only"])
+@pytest.mark.parametrize(
+    "content, expect",
+    [(b"", "is empty"), (b"garbage\n" * 100, "is not an MCAP file"), (b"\x89MCAP0\r\n", "0 channels")],
+    ids=["empty", "garbage", "magic-only"],
+)
 def test_foreign_empty_and_renamed_files_get_clear_errors(cli, tmp_path, content, expect):
     bad = tmp_path / "renamed.mcap"
     bad.write_bytes(content)
@@ -150,8 +153,9 @@ def test_logs_of_the_first_json_format_work_everywhere(cli, tmp_path):
     old, new = read_log(JSON_LOG), read_log(tmp_path / "again.mcap")
     # equal to round-off, not bit for bit: the rotation helpers the estimator calls have changed
     # implementation (scipy's Rotation) since this log was written
-    np.testing.assert_allclose(new.streams["/est/attitude"].values, old.streams["/est/attitude"].values,
-                               rtol=0, atol=1e-12)
+    np.testing.assert_allclose(
+        new.streams["/est/attitude"].values, old.streams["/est/attitude"].values, rtol=0, atol=1e-12
+    )
     # and the mcap source replays it
     replay = tmp_path / "replay.yaml"
     replay.write_text(f"""nodes:
@@ -201,8 +205,10 @@ def test_a_csv_of_unix_times_is_logged_at_those_times(cli, tmp_path):
     rows = ["time,gx,gy,gz"] + [f"{t0 + 0.01 * i!r},0.1,0.0,0.0" for i in range(100)]
     data.write_text("\n".join(rows) + "\n")
     cfg = tmp_path / "c.yaml"
-    cfg.write_text(f"nodes:\n  src: {{plugin: csv, params: {{path: {data}, epoch_time: true, "
-                   "columns: {t: time, gyro: [gx, gy, gz]}}}\n")
+    cfg.write_text(
+        f"nodes:\n  src: {{plugin: csv, params: {{path: {data}, epoch_time: true, "
+        "columns: {t: time, gyro: [gx, gy, gz]}}}\n"
+    )
     out = tmp_path / "c.mcap"
     code, _, err = cli("run", cfg, "-o", out, "-q")
     assert code == 0, err

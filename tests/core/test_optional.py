@@ -47,10 +47,13 @@ def test_broad_hdf5_without_h5py_but_mat_still_reads(monkeypatch):
     hide(monkeypatch, "h5py")
     cls = Registry.load().get("broad").cls
     with pytest.raises(MissingDependencyError, match=r"HDF5 .*fusionkit\[hdf5\]"):
-        cls(default_params(cls, path=str(FIXTURES / "broad" / "02_undisturbed_slow_rotation_B_cut.hdf5")),
-            NodeContext("imu"))
-    cls(default_params(cls, path=str(FIXTURES / "broad" / "01_undisturbed_slow_rotation_A_cut.mat")),
-        NodeContext("imu"))
+        cls(
+            default_params(cls, path=str(FIXTURES / "broad" / "02_undisturbed_slow_rotation_B_cut.hdf5")),
+            NodeContext("imu"),
+        )
+    cls(
+        default_params(cls, path=str(FIXTURES / "broad" / "01_undisturbed_slow_rotation_A_cut.mat")), NodeContext("imu")
+    )
 
 
 def test_batch_scheduler_without_dask(monkeypatch):
@@ -64,7 +67,9 @@ def test_batch_scheduler_without_dask(monkeypatch):
 def test_the_cli_says_it_without_a_traceback(monkeypatch, tmp_path, capsys):
     hide(monkeypatch, "pyulog")
     cfg = tmp_path / "g.yaml"
-    cfg.write_text(f"nodes:\n  log:\n    plugin: ulog\n    params: {{path: {FIXTURES / 'px4' / 'sample_log_small.ulg'}}}\n")
+    cfg.write_text(
+        f"nodes:\n  log:\n    plugin: ulog\n    params: {{path: {FIXTURES / 'px4' / 'sample_log_small.ulg'}}}\n"
+    )
     assert main(["run", str(cfg), "--no-log", "-q"]) == 2
     err = capsys.readouterr().err
     assert "fusionkit[ulog]" in err and "Traceback" not in err

@@ -34,15 +34,21 @@ def _ep(name, value):
 def test_broken_plugins_are_named_and_hide_nothing(tmp_path, monkeypatch):
     (tmp_path / "bad_import.py").write_text("import does_not_exist\n")
     (tmp_path / "bad_signature.py").write_text(
-        "from fusionkit import hookimpl\n@hookimpl\ndef fusionkit_sources(unexpected):\n    return []\n")
+        "from fusionkit import hookimpl\n@hookimpl\ndef fusionkit_sources(unexpected):\n    return []\n"
+    )
     (tmp_path / "duplicate.py").write_text(
         "from fusionkit import hookimpl\nfrom fusionkit.sources.mcap_replay import McapSource\n"
-        "class Again(McapSource):\n    pass\n@hookimpl\ndef fusionkit_sources():\n    return [Again]\n")
+        "class Again(McapSource):\n    pass\n@hookimpl\ndef fusionkit_sources():\n    return [Again]\n"
+    )
     (tmp_path / "not_a_node.py").write_text(
-        "from fusionkit import hookimpl\n@hookimpl\ndef fusionkit_estimators():\n    return [dict]\n")
+        "from fusionkit import hookimpl\n@hookimpl\ndef fusionkit_estimators():\n    return [dict]\n"
+    )
     monkeypatch.syspath_prepend(str(tmp_path))
-    good = [ep for ep in __import__("importlib.metadata").metadata.entry_points(group="fusionkit")
-            if ep.name == "builtin-sources"]
+    good = [
+        ep
+        for ep in __import__("importlib.metadata").metadata.entry_points(group="fusionkit")
+        if ep.name == "builtin-sources"
+    ]
     eps = good + [_ep(n, n) for n in ("bad_import", "bad_signature", "duplicate", "not_a_node")]
     reg = Registry.load(entry_points=eps)
     text = "\n".join(map(str, reg.errors))
@@ -68,14 +74,20 @@ def test_plugins_command_lists_and_describes(capsys, complementary_installed):
 
 def test_one_plugin_manager_blocks_disabled_entry_points_and_drops_misspelt_hooks(tmp_path, monkeypatch):
     (tmp_path / "misspelt.py").write_text(
-        "from fusionkit import hookimpl\n@hookimpl\ndef fusionkit_estimator():\n    return []\n")
+        "from fusionkit import hookimpl\n@hookimpl\ndef fusionkit_estimator():\n    return []\n"
+    )
     (tmp_path / "raising.py").write_text(
-        "from fusionkit import hookimpl\n@hookimpl\ndef fusionkit_sinks():\n    raise RuntimeError('boom')\n")
+        "from fusionkit import hookimpl\n@hookimpl\ndef fusionkit_sinks():\n    raise RuntimeError('boom')\n"
+    )
     monkeypatch.syspath_prepend(str(tmp_path))
-    builtin = [ep for ep in __import__("importlib.metadata").metadata.entry_points(group="fusionkit")
-               if ep.name in ("builtin-sources", "builtin-sinks")]
-    reg = Registry.load(disabled=["builtin-sinks"], entry_points=builtin + [_ep("misspelt", "misspelt"),
-                                                                            _ep("raising", "raising")])
+    builtin = [
+        ep
+        for ep in __import__("importlib.metadata").metadata.entry_points(group="fusionkit")
+        if ep.name in ("builtin-sources", "builtin-sinks")
+    ]
+    reg = Registry.load(
+        disabled=["builtin-sinks"], entry_points=builtin + [_ep("misspelt", "misspelt"), _ep("raising", "raising")]
+    )
     assert reg.pm.is_blocked("builtin-sinks") and "csv_sink" not in reg.plugins
     names = {reg.pm.get_name(p) for p in reg.pm.get_plugins()}
     assert "builtin-sources" in names and "misspelt" not in names  # refused, and removed from the manager

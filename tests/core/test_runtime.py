@@ -50,8 +50,15 @@ def test_results_do_not_depend_on_chunk_size(registry, tmp_path):
 def test_every_port_logged_with_metadata(registry, tmp_path):
     summary, out = run(registry, GRAPH, tmp_path)
     contents = read_log(out)
-    assert set(contents.streams) == {"/src/gyro", "/src/accel", "/src/mag", "/src/heading", "/src/reference",
-                                     "/scaled/gyro", "/est/attitude"}
+    assert set(contents.streams) == {
+        "/src/gyro",
+        "/src/accel",
+        "/src/mag",
+        "/src/heading",
+        "/src/reference",
+        "/scaled/gyro",
+        "/est/attitude",
+    }
     assert not contents.truncated
     meta = read_metadata(out)
     assert meta["graph"]["nodes"]["est"]["plugin"] == "complementary"
@@ -67,8 +74,7 @@ def test_every_port_logged_with_metadata(registry, tmp_path):
 
 
 def test_bad_records_counted_by_policy(registry, tmp_path):
-    summary, _ = run(registry, GRAPH, tmp_path, log=False,
-                     overrides=["src.nan_every=50", "src.backward_at=3.01"])
+    summary, _ = run(registry, GRAPH, tmp_path, log=False, overrides=["src.nan_every=50", "src.backward_at=3.01"])
     c = summary.counters["src"]
     assert c["gyro.nan"] == 12 and c["gyro.non_increasing"] == 1
     assert summary.samples["/src/gyro"] == 600 - 12 - 1
@@ -136,8 +142,9 @@ def test_log_of_a_killed_run_is_readable(tmp_path):
     out = tmp_path / "killed.mcap"
     partial = tmp_path / "killed.partial.mcap"
     tests = os.path.dirname(os.path.dirname(__file__))
-    proc = subprocess.Popen([sys.executable, "-c", KILLED.format(tests=tests, out=str(out))],
-                            stdout=subprocess.PIPE, stderr=subprocess.PIPE)
+    proc = subprocess.Popen(
+        [sys.executable, "-c", KILLED.format(tests=tests, out=str(out))], stdout=subprocess.PIPE, stderr=subprocess.PIPE
+    )
     try:
         deadline = time.time() + 60
         # wait until several compressed chunks have reached the disk
@@ -196,8 +203,14 @@ def test_finish_records_flow_downstream_counted_logged_and_tapped(registry, tmp_
     tapped: dict[str, list] = {}
     g = parse_graph(FINAL, registry, filename=str(tmp_path / "g.yaml"), base_dir=str(tmp_path))
     out = tmp_path / "final.mcap"
-    summary = run_graph(g, registry, out, chunk_seconds=0.5, command=["test"],
-                        taps=[lambda topic, ch: tapped.setdefault(topic, []).append(ch)])
+    summary = run_graph(
+        g,
+        registry,
+        out,
+        chunk_seconds=0.5,
+        command=["test"],
+        taps=[lambda topic, ch: tapped.setdefault(topic, []).append(ch)],
+    )
     assert summary.samples["/src/gyro"] == 200
     logged = read_streams(out)
     mean = logged["/src/gyro"].values.mean(axis=0)
@@ -219,7 +232,7 @@ def test_output_check_refuses_records_out_of_order_or_outside_the_window():
 
     v = np.zeros((3, 3))
     declared = {"gyro": "gyro"}
-    for n in (3, 40):   # both the short-window and the numpy path
+    for n in (3, 40):  # both the short-window and the numpy path
         t = np.linspace(1.0, 1.5, n)
         bad = t.copy()
         bad[1] = bad[0]
@@ -228,7 +241,7 @@ def test_output_check_refuses_records_out_of_order_or_outside_the_window():
             _check_outputs("n", declared, {"gyro": Chunk(GYRO, bad, vals)}, 0.0, 2.0, {})
         last: dict = {}
         _check_outputs("n", declared, {"gyro": Chunk(GYRO, t, vals)}, 0.0, 2.0, last)
-        with pytest.raises(FusionkitError, match="after 1.5"):   # continuity with the earlier records
+        with pytest.raises(FusionkitError, match="after 1.5"):  # continuity with the earlier records
             _check_outputs("n", declared, {"gyro": Chunk(GYRO, t, vals, ordered=True)}, 0.0, 2.0, last)
         with pytest.raises(FusionkitError, match="inside the window"):
             _check_outputs("n", declared, {"gyro": Chunk(GYRO, t, vals, ordered=True)}, 1.2, 2.0, {})
@@ -238,7 +251,7 @@ def test_output_check_refuses_records_out_of_order_or_outside_the_window():
         _check_outputs("n", declared, {"mag": Chunk(GYRO, np.array([1.0]), v[:1])}, 0.0, 2.0, {})
 
 
-@pytest.mark.parametrize("chunk", [0.05, 1.0])   # windows of 5 records (the short path) and of 100
+@pytest.mark.parametrize("chunk", [0.05, 1.0])  # windows of 5 records (the short path) and of 100
 def test_a_source_without_an_order_guarantee_is_checked(registry, tmp_path, chunk):
     """``Chunk.ordered`` lets the runtime skip the order test only for chunks whose maker enforced the order;
     a source that builds its chunks with the constructor (no such guarantee) and hands out two records out
@@ -247,4 +260,3 @@ def test_a_source_without_an_order_guarantee_is_checked(registry, tmp_path, chun
         run(registry, GRAPH, tmp_path, chunk=chunk, log=False, overrides=["src.swap_accel_at=2.0"])
     msg = str(info.value)
     assert "node 'src', port 'accel'" in msg and "strictly increasing" in msg
-

@@ -46,9 +46,16 @@ def test_the_schema_refuses_what_validate_refuses(schema):
     def msgs(doc):
         return [e.message for e in v.iter_errors(doc)]
 
-    ok = {"nodes": {"sim": {"plugin": "sim_vehicle", "params": {"preset": "test1", "duration": "20 s"}},
-                    "b": {"plugin": "bplpo", "inputs": {"gyro": "sim.gyro", "accel": "sim.accel"},
-                          "params": {"mode": "sliding", "horizon": 2.0}}}}
+    ok = {
+        "nodes": {
+            "sim": {"plugin": "sim_vehicle", "params": {"preset": "test1", "duration": "20 s"}},
+            "b": {
+                "plugin": "bplpo",
+                "inputs": {"gyro": "sim.gyro", "accel": "sim.accel"},
+                "params": {"mode": "sliding", "horizon": 2.0},
+            },
+        }
+    }
     assert msgs(ok) == []
     assert any("'nope' is not one of" in m for m in msgs({"nodes": {"x": {"plugin": "nope"}}}))
     bad = json.loads(json.dumps(ok))
@@ -82,14 +89,17 @@ def test_schema_command_writes_the_schema(tmp_path, capsys, complementary_instal
     out = tmp_path / "s.json"
     assert main(["schema", "-o", str(out)]) == 0
     data = json.loads(out.read_text())
-    assert "bplpo" in data["properties"]["nodes"]["additionalProperties"]["$ref"] or \
-        "bplpo" in data["definitions"]["node"]["properties"]["plugin"]["enum"]
+    assert (
+        "bplpo" in data["properties"]["nodes"]["additionalProperties"]["$ref"]
+        or "bplpo" in data["definitions"]["node"]["properties"]["plugin"]["enum"]
+    )
     assert main(["schema", "--only", "fusionkit"]) == 0
     only = json.loads(capsys.readouterr().out)
     assert "vqf" not in only["definitions"]["node"]["properties"]["plugin"]["enum"]
 
 
 # --- packaged configs --------------------------------------------------------------------------------
+
 
 def test_the_simulated_configs_are_packaged_and_are_the_top_level_files():
     configs = packaged_configs()

@@ -34,8 +34,13 @@ from fusionkit.records import ACCEL as _ACCEL, GYRO as _GYRO, HEADING as _HEADIN
 
 _G = 9.80665
 _DEG = math.pi / 180.0
-_TURNS = ((15.0, 6.0, math.pi / 2), (28.0, 8.0, -math.pi / 2), (40.0, 5.0, math.pi / 3),
-          (52.0, 10.0, math.pi), (68.0, 6.0, -math.pi / 2))
+_TURNS = (
+    (15.0, 6.0, math.pi / 2),
+    (28.0, 8.0, -math.pi / 2),
+    (40.0, 5.0, math.pi / 3),
+    (52.0, 10.0, math.pi),
+    (68.0, 6.0, -math.pi / 2),
+)
 
 
 def _smooth_step(u):
@@ -74,9 +79,9 @@ def euler_body_rate(x, xd):
     """omega = E(x)^-1 x' for ZYX Euler angles, (n, 3) rad/s, body FRD."""
     sp, cp = np.sin(x[:, 0]), np.cos(x[:, 0])
     st, ct = np.sin(x[:, 1]), np.cos(x[:, 1])
-    return np.column_stack([xd[:, 0] - xd[:, 2] * st,
-                            xd[:, 1] * cp + xd[:, 2] * ct * sp,
-                            -xd[:, 1] * sp + xd[:, 2] * ct * cp])
+    return np.column_stack(
+        [xd[:, 0] - xd[:, 2] * st, xd[:, 1] * cp + xd[:, 2] * ct * sp, -xd[:, 1] * sp + xd[:, 2] * ct * cp]
+    )
 
 
 def rest_specific_force(x, g: float = _G):
@@ -97,9 +102,16 @@ class Drive:
         return self.chunks["gyro"].t
 
 
-def make_drive(duration: float = 80.0, dt: float = 0.02, seed: int = 1, dt_jitter: float = 0.0,
-               gyro_noise: float = 0.05 * _DEG * math.sqrt(50.0), accel_noise: float = 0.05,
-               mag_noise: float = 2.0 * _DEG, gps_noise: float = 0.5 * _DEG) -> Drive:
+def make_drive(
+    duration: float = 80.0,
+    dt: float = 0.02,
+    seed: int = 1,
+    dt_jitter: float = 0.0,
+    gyro_noise: float = 0.05 * _DEG * math.sqrt(50.0),
+    accel_noise: float = 0.05,
+    mag_noise: float = 2.0 * _DEG,
+    gps_noise: float = 0.5 * _DEG,
+) -> Drive:
     """The drive above; ``dt_jitter`` makes the gyro intervals uniform in ``dt * [1 - j, 1 + j]``."""
     rng = np.random.default_rng(seed)
     n = int(round(duration / dt))
@@ -111,12 +123,22 @@ def make_drive(duration: float = 80.0, dt: float = 0.02, seed: int = 1, dt_jitte
     accel = rest_specific_force(x) + accel_noise * rng.standard_normal((n, 3))
     t_mag = np.arange(0.005, t[-1], 0.1)
     xmag, _, _ = drive_truth(t_mag)
-    mag = np.column_stack([_wrap_pi(xmag[:, 2] + mag_noise * rng.standard_normal(t_mag.size)),
-                           np.ones(t_mag.size), np.full(t_mag.size, 2.0)])
+    mag = np.column_stack(
+        [
+            _wrap_pi(xmag[:, 2] + mag_noise * rng.standard_normal(t_mag.size)),
+            np.ones(t_mag.size),
+            np.full(t_mag.size, 2.0),
+        ]
+    )
     t_gps = np.arange(0.013, t[-1], 1.0)
     xgps, _, v = drive_truth(t_gps)
-    gps = np.column_stack([_wrap_pi(xgps[:, 2] + gps_noise * rng.standard_normal(t_gps.size)),
-                           (v > 2.0).astype(float), np.ones(t_gps.size)])
+    gps = np.column_stack(
+        [
+            _wrap_pi(xgps[:, 2] + gps_noise * rng.standard_normal(t_gps.size)),
+            (v > 2.0).astype(float),
+            np.ones(t_gps.size),
+        ]
+    )
     chunks = {
         "gyro": _Chunk(_GYRO, t, gyro),
         "accel": _Chunk(_ACCEL, t, accel),
@@ -197,8 +219,13 @@ def pitch_over(top_deg: float, dt: float = 0.02, rate: float = 0.5, side_rates=(
     q = np.array(q[1:])
     f = np.einsum("nji,j->ni", quat_to_matrix(q), np.array([0.0, 0.0, -9.80665]))
     eul = quat_to_euler(q)
-    ch = {"gyro": _Chunk(_GYRO, t, w), "accel": _Chunk(_ACCEL, t, f),
-          "mag_heading": _Chunk(_HEADING, t[::5], np.column_stack([eul[::5, 2], np.ones(t[::5].size), np.full(t[::5].size, 2.0)]))}
+    ch = {
+        "gyro": _Chunk(_GYRO, t, w),
+        "accel": _Chunk(_ACCEL, t, f),
+        "mag_heading": _Chunk(
+            _HEADING, t[::5], np.column_stack([eul[::5, 2], np.ones(t[::5].size), np.full(t[::5].size, 2.0)])
+        ),
+    }
     return ch, q
 
 
@@ -211,6 +238,16 @@ def drive() -> Drive:
 def tools():
     """The drive helpers, for the test modules (a fixture rather than ``import conftest``, which is
     ambiguous when several test folders have a conftest)."""
-    return _Namespace(make_drive=make_drive, params_for=params_for, run_windows=run_windows,
-                      errors=drive_errors, rms_after=rms_after, truth=drive_truth, body_rate=euler_body_rate,
-                      specific_force=rest_specific_force, pitch_over=pitch_over, DEG=_DEG, G=_G)
+    return _Namespace(
+        make_drive=make_drive,
+        params_for=params_for,
+        run_windows=run_windows,
+        errors=drive_errors,
+        rms_after=rms_after,
+        truth=drive_truth,
+        body_rate=euler_body_rate,
+        specific_force=rest_specific_force,
+        pitch_over=pitch_over,
+        DEG=_DEG,
+        G=_G,
+    )

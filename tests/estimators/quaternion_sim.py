@@ -22,22 +22,22 @@ from fusionkit.records import ACCEL, GYRO, MAG, Chunk
 from fusionkit.units import STANDARD_GRAVITY
 
 G_NAV = np.array([0.0, 0.0, STANDARD_GRAVITY])
-M_REF = np.array([18.0, 1.5, 46.0])           # uT, NED (Berlin-like: dip about 68 deg)
-BIAS = np.array([0.02, -0.015, 0.012])        # rad/s, about 1 deg/s
+M_REF = np.array([18.0, 1.5, 46.0])  # uT, NED (Berlin-like: dip about 68 deg)
+BIAS = np.array([0.02, -0.015, 0.012])  # rad/s, about 1 deg/s
 FS = 100.0
-GYRO_NOISE = 0.0005                           # rad/s/sqrt(Hz), 0.03 deg/s/sqrt(Hz)
-SUB = 10                                      # fine steps per sensor sample
+GYRO_NOISE = 0.0005  # rad/s/sqrt(Hz), 0.03 deg/s/sqrt(Hz)
+SUB = 10  # fine steps per sensor sample
 
 
 @dataclass
 class Sim:
-    t: np.ndarray            # (n,) s
-    q: np.ndarray            # (n, 4) truth, body FRD -> NED
+    t: np.ndarray  # (n,) s
+    q: np.ndarray  # (n, 4) truth, body FRD -> NED
     gyro: np.ndarray
     accel: np.ndarray
     mag: np.ndarray
-    moving: np.ndarray       # (n,) bool
-    magnet: np.ndarray       # (n,) bool, magnet near the sensor
+    moving: np.ndarray  # (n,) bool
+    magnet: np.ndarray  # (n,) bool, magnet near the sensor
 
 
 def _smooth(rng, t, n_terms, f_lo, f_hi, amp):
@@ -53,8 +53,12 @@ def _mul(p, q):
     """Hamilton product of two quaternions given as lists (the fine integration loop is long)."""
     pw, px, py, pz = p
     qw, qx, qy, qz = q
-    return [pw * qw - px * qx - py * qy - pz * qz, pw * qx + px * qw + py * qz - pz * qy,
-            pw * qy - px * qz + py * qw + pz * qx, pw * qz + px * qy - py * qx + pz * qw]
+    return [
+        pw * qw - px * qx - py * qy - pz * qz,
+        pw * qx + px * qw + py * qz - pz * qy,
+        pw * qy - px * qz + py * qw + pz * qx,
+        pw * qz + px * qy - py * qx + pz * qw,
+    ]
 
 
 def simulate(duration=40.0, seed=3, magnet_window=None, rest=((0.0, 8.0), (24.0, 28.0)), loop=(4.0, 3.0)) -> Sim:
@@ -62,10 +66,15 @@ def simulate(duration=40.0, seed=3, magnet_window=None, rest=((0.0, 8.0), (24.0,
     n = int(duration * FS)
     tf = np.arange(n * SUB) / (FS * SUB)
     w = _smooth(rng, tf, 6, 0.05, 0.4, np.array([2.0, 3.0, 2.0]))
-    w[:, 1] += 1.2 * np.sin(2 * np.pi * 0.07 * tf)          # sweeps pitch through +-90 deg
+    w[:, 1] += 1.2 * np.sin(2 * np.pi * 0.07 * tf)  # sweeps pitch through +-90 deg
     # smooth ramps into and out of rest (1 s), exactly zero rate at rest
-    env = np.clip(np.minimum.reduce([np.ones_like(tf)] + [np.maximum(np.abs(tf - (a + b) / 2) - (b - a) / 2, 0.0)
-                                                          for a, b in rest]), 0.0, 1.0)
+    env = np.clip(
+        np.minimum.reduce(
+            [np.ones_like(tf)] + [np.maximum(np.abs(tf - (a + b) / 2) - (b - a) / 2, 0.0) for a, b in rest]
+        ),
+        0.0,
+        1.0,
+    )
     w *= env[:, None]
     if loop is not None:
         # a full turn about body y, with body y level: pitch passes exactly through +90 and -90 deg
@@ -84,7 +93,7 @@ def simulate(duration=40.0, seed=3, magnet_window=None, rest=((0.0, 8.0), (24.0,
     q = rot.quat_normalize(np.array(q))
     idx = np.arange(n) * SUB
     # the gyro sample at t_k is the mean rate over (t_{k-1}, t_k], which is what the filters integrate
-    w_mean = np.vstack([w[:SUB].mean(0)[None], w[:n * SUB].reshape(n, SUB, 3).mean(1)[:-1]])
+    w_mean = np.vstack([w[:SUB].mean(0)[None], w[: n * SUB].reshape(n, SUB, 3).mean(1)[:-1]])
     t = tf[idx]
     qs = q[idx]
     R = rot.quat_to_matrix(qs)
@@ -131,12 +140,12 @@ def errors_deg(q_est: np.ndarray, q_ref: np.ndarray):
     w, z = np.abs(e[:, 0]), e[:, 3]
     total = 2 * np.arccos(np.clip(w, 0, 1))
     heading = 2 * np.arctan(np.abs(z / np.maximum(w, 1e-300)))
-    incl = 2 * np.arccos(np.clip(np.sqrt(e[:, 0] ** 2 + z ** 2), 0, 1))
+    incl = 2 * np.arccos(np.clip(np.sqrt(e[:, 0] ** 2 + z**2), 0, 1))
     return np.degrees(total), np.degrees(heading), np.degrees(incl)
 
 
 DECL = float(np.arctan2(M_REF[1], M_REF[0]))  # rad: the declination of M_REF
-SETTLED = 10.0      # s: rest (4 s) and the loop (3 s) are over
+SETTLED = 10.0  # s: rest (4 s) and the loop (3 s) are over
 
 
 def clean_field_params(cls, **kw):

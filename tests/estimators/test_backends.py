@@ -27,8 +27,8 @@ from fusionkit.plugins import Registry
 from fusionkit.records import ACCEL, GYRO, GYRO_BIAS, HEADING, Chunk
 from fusionkit.runtime import run_graph
 
-TOL = 1e-9            # rad, attitude and angle innovations
-GAIN_TOL = 1e-7       # 1/s, the gain entries (up to ~10 1/s)
+TOL = 1e-9  # rad, attitude and angle innovations
+GAIN_TOL = 1e-7  # 1/s, the gain entries (up to ~10 1/s)
 FIXTURES = Path(__file__).resolve().parents[1] / "fixtures"
 
 pytestmark = pytest.mark.skipif(not native.available(), reason="the C core library is not built")
@@ -49,6 +49,7 @@ CLASSES = {"ekf": EKFEstimator, "bplpo": BPLPOEstimator}
 # ----------------------------------------------------------------------------------------------
 # helpers
 # ----------------------------------------------------------------------------------------------
+
 
 def _collect(summary_taps: dict, node: str) -> dict[str, Chunk]:
     return {key[1]: Chunk.concat(chs) for key, chs in summary_taps.items() if key[0] == node and chs}
@@ -111,10 +112,16 @@ def synthetic_streams(n: int = 3000, rate: float = 100.0, seed: int = 0, bad: bo
     rng = np.random.default_rng(seed)
     t = np.arange(n) / rate
     move = np.clip(t - 2.0, 0.0, None)
-    x = np.column_stack([0.3 * np.sin(0.5 * move), 0.25 * np.sin(0.3 * move + 0.2) * (move > 0),
-                         np.unwrap(2.8 * np.sin(0.15 * move) + 0.4)])
+    x = np.column_stack(
+        [
+            0.3 * np.sin(0.5 * move),
+            0.25 * np.sin(0.3 * move + 0.2) * (move > 0),
+            np.unwrap(2.8 * np.sin(0.15 * move) + 0.4),
+        ]
+    )
     xd = np.gradient(x, 1.0 / rate, axis=0)
     from fusionkit.models import ahrs
+
     gyro = np.array([ahrs.body_rate_from_euler_rates(a, b) for a, b in zip(x, xd)]) + 0.01 * rng.normal(size=(n, 3))
     accel = np.array([ahrs.specific_force_at_rest(a) for a in x]) + 0.05 * rng.normal(size=(n, 3))
     keep_accel = ~((t >= 20.0) & (t < 22.0))
@@ -123,8 +130,8 @@ def synthetic_streams(n: int = 3000, rate: float = 100.0, seed: int = 0, bad: bo
         gyro[400] = np.nan
         gyro[401, 1] = np.inf
         accel[500] = np.nan
-        tg[700] = tg[699]                         # not after the previous one: dropped
-        tg[900:] += 0.7                           # a gap longer than max_dt = 0.5 s
+        tg[700] = tg[699]  # not after the previous one: dropped
+        tg[900:] += 0.7  # a gap longer than max_dt = 0.5 s
     t_acc = tg[keep_accel]
     gps_idx = np.arange(0, n, int(rate))
     gps_idx = gps_idx[(t[gps_idx] < 12.0) | (t[gps_idx] >= 18.0)]
@@ -199,7 +206,7 @@ def test_sim_vehicle_graph_c_equals_numpy(est, extra, tmp_path):
     assert summary.counters.get("est_numpy", {}) == summary.counters.get("est_c", {})
     assert summary.warnings.get("est_numpy", []) == summary.warnings.get("est_c", [])
     aid = a["innovation"].col("aid")
-    assert (aid == 1).sum() > 10 and (aid == 2).sum() > 10   # both heading ports were used (Eq. 9)
+    assert (aid == 1).sum() > 10 and (aid == 2).sum() > 10  # both heading ports were used (Eq. 9)
 
 
 BROAD_GRAPH = """
@@ -233,12 +240,13 @@ def test_broad_recording_c_equals_numpy(est, extra, tmp_path):
     assert_same_outputs(a, b)
     assert summary.counters.get("est_numpy", {}) == summary.counters.get("est_c", {})
     assert summary.warnings.get("est_numpy", []) == summary.warnings.get("est_c", [])
-    assert np.ptp(a["attitude"].col("roll")) > 0.1   # the filter followed a real motion
+    assert np.ptp(a["attitude"].col("roll")) > 0.1  # the filter followed a real motion
 
 
 # ----------------------------------------------------------------------------------------------
 # every input rule, on synthetic streams
 # ----------------------------------------------------------------------------------------------
+
 
 @pytest.mark.parametrize("initial", ["rest", "given"])
 @pytest.mark.parametrize("est,extra", VARIANTS, ids=IDS)
@@ -253,8 +261,17 @@ def test_input_rules_c_equals_numpy(est, extra, initial):
     assert_same_outputs(a, b)
     assert ctx_n.counters == ctx_c.counters
     assert ctx_n.warnings == ctx_c.warnings
-    for key in ("gyro.nan", "gyro.non_increasing", "gyro.gap", "accel.nan", "gps_heading.nan",
-                "gps_heading.invalid", "mag_heading.nan", "mag_heading.invalid", "gyro_bias.nan"):
+    for key in (
+        "gyro.nan",
+        "gyro.non_increasing",
+        "gyro.gap",
+        "accel.nan",
+        "gps_heading.nan",
+        "gps_heading.invalid",
+        "mag_heading.nan",
+        "mag_heading.invalid",
+        "gyro_bias.nan",
+    ):
         assert ctx_c.counters.get(key, 0) >= 1, key
     aid = b["innovation"].col("aid")
     assert (aid == 1).sum() >= 10 and (aid == 2).sum() >= 10
@@ -288,6 +305,7 @@ def test_unsorted_chunk_takes_the_merge_order():
 # window-length independence of the C backend
 # ----------------------------------------------------------------------------------------------
 
+
 @pytest.mark.parametrize("est,extra", VARIANTS, ids=IDS)
 def test_c_backend_does_not_depend_on_the_window_length(est, extra):
     inputs = synthetic_streams()
@@ -313,6 +331,7 @@ def test_c_backend_state_is_exposed_as_filter_state():
 # ----------------------------------------------------------------------------------------------
 # backend selection
 # ----------------------------------------------------------------------------------------------
+
 
 def test_auto_is_c_when_available():
     assert _estimator("ekf", "auto").backend == "c"
@@ -346,14 +365,17 @@ def test_params_beyond_the_c_limits():
 # the C gain solvers
 # ----------------------------------------------------------------------------------------------
 
-@pytest.mark.parametrize("N,M,T,e", [(1, 2, 0.01, 4), (1, 2, 0.0035, 3), (3, 2, 1.0, 4), (3, 2, 1.0, 3),
-                                     (8, 4, 2.0, 2), (1, 1, 0.5, 1)])
+
+@pytest.mark.parametrize(
+    "N,M,T,e", [(1, 2, 0.01, 4), (1, 2, 0.0035, 3), (3, 2, 1.0, 4), (3, 2, 1.0, 3), (8, 4, 2.0, 2), (1, 1, 0.5, 1)]
+)
 def test_structured_c_gain_equals_the_dense_kkt(N, M, T, e):
     """fk_observer_gain (structured: N solves of 6 x 6) against fk_observer_gain_kkt (the dense KKT
     system) and lq's dense method: the same hybrid-function problem."""
     import ctypes
 
     from fusionkit.math import lq
+
     lib = native.library()
     dp = ctypes.POINTER(ctypes.c_double)
     rng = np.random.default_rng(N * 31 + M * 7 + e)
@@ -366,9 +388,20 @@ def test_structured_c_gain_equals_the_dense_kkt(N, M, T, e):
     res = {}
     for fn in ("fk_observer_gain", "fk_observer_gain_kkt"):
         L, Sig = np.zeros((3, e)), np.zeros((3, 3))
-        assert getattr(lib, fn)(ws, *(a.ctypes.data_as(dp) for a in (F, H)), e,
-                                *(a.ctypes.data_as(dp) for a in (W, Rv, S0)), T, N, M,
-                                L.ctypes.data_as(dp), Sig.ctypes.data_as(dp)) == 0
+        assert (
+            getattr(lib, fn)(
+                ws,
+                *(a.ctypes.data_as(dp) for a in (F, H)),
+                e,
+                *(a.ctypes.data_as(dp) for a in (W, Rv, S0)),
+                T,
+                N,
+                M,
+                L.ctypes.data_as(dp),
+                Sig.ctypes.data_as(dp),
+            )
+            == 0
+        )
         res[fn] = (L, Sig)
     ref = lq.observer_gain(F, H, B, np.diag(q), Rv, S0, T, N, M, method="dense")
     for L, Sig in res.values():

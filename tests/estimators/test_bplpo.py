@@ -22,8 +22,9 @@ R_VECTOR = np.array([86.55, 86.55, 86.55, 0.5])
 
 
 def config(model="angles", **kw):
-    return BPLPOConfig(model=model, q=Q, r=R_ANGLES if model == "angles" else R_VECTOR,
-                       sigma0=np.diag([1e-2, 1e-2, 2.5e-1]), **kw)
+    return BPLPOConfig(
+        model=model, q=Q, r=R_ANGLES if model == "angles" else R_VECTOR, sigma0=np.diag([1e-2, 1e-2, 2.5e-1]), **kw
+    )
 
 
 def step_input(model, x_true, omega, dt=0.02, rows=None):
@@ -36,6 +37,7 @@ def step_input(model, x_true, omega, dt=0.02, rows=None):
 # ----------------------------------------------------------------------------------------------
 # one step against independent references
 # ----------------------------------------------------------------------------------------------
+
 
 @pytest.mark.parametrize("model", ["angles", "vector"])
 def test_recursive_step_is_one_kalman_bucy_step_with_dt(model):
@@ -56,7 +58,7 @@ def test_recursive_step_is_one_kalman_bucy_step_with_dt(model):
     np.testing.assert_allclose(info.nu, nu, rtol=1e-15)
     expected = x + inp.dt * (ahrs.kinematics(x, omega) + ref.L @ nu)
     np.testing.assert_allclose(new.x, expected, rtol=1e-9, atol=1e-12)
-    assert x[0] == 0.2 and sigma[0, 0] == 0.02                        # pure: inputs unchanged
+    assert x[0] == 0.2 and sigma[0, 0] == 0.02  # pure: inputs unchanged
 
 
 def test_time_scaling_equals_the_direct_horizon():
@@ -76,8 +78,15 @@ def test_sliding_gain_matches_kalman_bucy_over_the_horizon(N, M, rtol):
     cfg = config("angles", mode="sliding", n_blocks=N, m_orders=M, horizon=1.0)
     x, omega = np.array([0.1, 0.05, 0.4]), np.array([0.02, -0.05, 0.2])
     new, _ = bplpo_step(FilterState(x=x, sigma=np.eye(3)), step_input("angles", x, omega), cfg)
-    ref = kalman_bucy_reference(ahrs.kinematics_jacobian(x, omega), np.eye(3), ahrs.input_matrix(x),
-                                np.diag(Q), np.diag(R_ANGLES), cfg.sigma0, 1.0)
+    ref = kalman_bucy_reference(
+        ahrs.kinematics_jacobian(x, omega),
+        np.eye(3),
+        ahrs.input_matrix(x),
+        np.diag(Q),
+        np.diag(R_ANGLES),
+        cfg.sigma0,
+        1.0,
+    )
     np.testing.assert_allclose(new.gain, ref.L, rtol=rtol)
 
 
@@ -88,7 +97,7 @@ def test_recursive_gain_reaches_the_continuous_steady_state():
     cfg = config("angles")
     st = FilterState(x=np.zeros(3), sigma=np.diag([1e-2, 1e-2, 2.5e-1]))
     inp = step_input("angles", np.zeros(3), np.zeros(3), dt=0.1)
-    for _ in range(1500):          # 150 s, 10 time constants of the slowest covariance
+    for _ in range(1500):  # 150 s, 10 time constants of the slowest covariance
         st, _ = bplpo_step(st, inp, cfg)
     np.testing.assert_allclose(np.diag(st.gain), np.sqrt(Q / R_ANGLES), rtol=1e-4)
     np.testing.assert_allclose(st.gain - np.diag(np.diag(st.gain)), 0.0, atol=1e-12)
@@ -121,13 +130,29 @@ def test_reduced_measurement_without_heading():
     inp = step_input("vector", x, np.zeros(3), rows=(0, 1, 2))
     new, info = bplpo_step(FilterState(x=x, sigma=np.diag([0.01, 0.01, 0.2])), inp, cfg)
     assert new.gain.shape == (3, 3) and new.gain_rows == (0, 1, 2) and np.isnan(info.nu[3])
-    ref = kalman_bucy_reference(np.zeros((3, 3)), ahrs.measurement_jacobian("vector", x)[:3], ahrs.input_matrix(x),
-                                np.diag(Q), np.diag(R_VECTOR[:3]), np.diag([0.01, 0.01, 0.2]), inp.dt)
+    ref = kalman_bucy_reference(
+        np.zeros((3, 3)),
+        ahrs.measurement_jacobian("vector", x)[:3],
+        ahrs.input_matrix(x),
+        np.diag(Q),
+        np.diag(R_VECTOR[:3]),
+        np.diag([0.01, 0.01, 0.2]),
+        inp.dt,
+    )
     np.testing.assert_allclose(new.gain, ref.L, rtol=1e-8, atol=1e-14)
     # no row at all: the covariance still grows by the same solver, no correction
-    none, info = bplpo_step(FilterState(x=x, sigma=np.diag([0.01, 0.01, 0.2])), step_input("vector", x, np.zeros(3), rows=()), cfg)
-    ref = kalman_bucy_reference(np.zeros((3, 3)), np.zeros((1, 3)), ahrs.input_matrix(x), np.diag(Q), np.eye(1),
-                                np.diag([0.01, 0.01, 0.2]), inp.dt)
+    none, info = bplpo_step(
+        FilterState(x=x, sigma=np.diag([0.01, 0.01, 0.2])), step_input("vector", x, np.zeros(3), rows=()), cfg
+    )
+    ref = kalman_bucy_reference(
+        np.zeros((3, 3)),
+        np.zeros((1, 3)),
+        ahrs.input_matrix(x),
+        np.diag(Q),
+        np.eye(1),
+        np.diag([0.01, 0.01, 0.2]),
+        inp.dt,
+    )
     np.testing.assert_allclose(none.sigma, ref.Sigma, rtol=1e-9)
     np.testing.assert_array_equal(none.x, ahrs.normalize_euler(x))
     assert np.all(np.isnan(info.nu))
@@ -161,12 +186,15 @@ def test_kkt_sizes():
 # the plugin on the synthetic drive
 # ----------------------------------------------------------------------------------------------
 
+
 @pytest.fixture(scope="module")
 def wrong_heading_runs(drive, tools):
     x0 = list(drive.truth[0] + np.array([0.0, 0.0, 30.0 * DEG]))
     out = {}
     for cls in (BPLPOEstimator, EKFEstimator):
-        out[cls.name] = tools.run_windows(cls, tools.params_for(cls, initial="given", initial_attitude=x0), drive.chunks)
+        out[cls.name] = tools.run_windows(
+            cls, tools.params_for(cls, initial="given", initial_attitude=x0), drive.chunks
+        )
     return out
 
 
@@ -181,7 +209,7 @@ def test_recursive_converges_and_is_within_10_percent_of_the_ekf(wrong_heading_r
     assert np.all(np.abs(rms_b - rms_e) <= 0.1 * rms_e), (np.rad2deg(rms_b), np.rad2deg(rms_e))
     assert b_ctx.counters["gain_refreshes"] == len(drive.t) - 1
     g = b_out["gain"].values
-    assert np.all(np.isfinite(g[1:, [0, 1, 4, 5, 8, 9]]))              # accelerometer columns, every step
+    assert np.all(np.isfinite(g[1:, [0, 1, 4, 5, 8, 9]]))  # accelerometer columns, every step
 
 
 def test_sliding_mode_tracks_with_finite_gains(tools):
@@ -202,8 +230,9 @@ def test_sliding_mode_tracks_with_finite_gains(tools):
 def test_gain_refresh_policies(refresh, k, tools):
     drive = tools.make_drive(duration=20.0, seed=22)
     x0 = list(drive.truth[0])
-    base, base_ctx = tools.run_windows(BPLPOEstimator, tools.params_for(BPLPOEstimator, initial="given", initial_attitude=x0),
-                                       drive.chunks)
+    base, base_ctx = tools.run_windows(
+        BPLPOEstimator, tools.params_for(BPLPOEstimator, initial="given", initial_attitude=x0), drive.chunks
+    )
     p = tools.params_for(BPLPOEstimator, initial="given", initial_attitude=x0, gain_refresh=refresh)
     out, ctx = tools.run_windows(BPLPOEstimator, p, drive.chunks)
     n_steps = len(drive.t) - 1
@@ -218,8 +247,14 @@ def test_gain_refresh_policies(refresh, k, tools):
     assert np.all(np.abs(rms - rms0) < 0.05 * rms0), (np.rad2deg(rms), np.rad2deg(rms0))
 
 
-@pytest.mark.parametrize("params", [{"mode": "sliding"}, {"gain_refresh": "attitude_change"},
-                                    {"gain_refresh": "every_k", "refresh_k": 7, "model": "vector"}])
+@pytest.mark.parametrize(
+    "params",
+    [
+        {"mode": "sliding"},
+        {"gain_refresh": "attitude_change"},
+        {"gain_refresh": "every_k", "refresh_k": 7, "model": "vector"},
+    ],
+)
 def test_window_length_does_not_change_results(params, tools):
     drive = tools.make_drive(duration=15.0, seed=23)
     p = tools.params_for(BPLPOEstimator, **params)
@@ -233,7 +268,7 @@ def test_window_length_does_not_change_results(params, tools):
 @pytest.mark.parametrize("mode", ["recursive", "sliding"])
 @pytest.mark.parametrize("top", [90.0, 100.0])
 def test_pitch_near_90_never_gives_nan(mode, top, tools):
-    ch, q = tools.pitch_over(top)   # the same manoeuvre as for the EKF
+    ch, q = tools.pitch_over(top)  # the same manoeuvre as for the EKF
     p = tools.params_for(BPLPOEstimator, mode=mode, initial="given", initial_attitude=[0.0, 0.0, 0.3])
     out, ctx = tools.run_windows(BPLPOEstimator, p, ch, window=0.37)
     assert np.all(np.isfinite(out["attitude"].values))
@@ -246,8 +281,11 @@ def test_median_step_time_is_reported(tools, capsys):
     throughput of the whole node (input handling included), for each estimator and mode. Printed for
     the record; the bound only catches a pathological slowdown such as a cache miss per step."""
     drive = tools.make_drive(duration=6.0, seed=24, dt_jitter=0.3)
-    cases = [("ekf", EKFEstimator, {}), ("bplpo recursive", BPLPOEstimator, {}),
-             ("bplpo sliding", BPLPOEstimator, {"mode": "sliding"})]
+    cases = [
+        ("ekf", EKFEstimator, {}),
+        ("bplpo recursive", BPLPOEstimator, {}),
+        ("bplpo sliding", BPLPOEstimator, {"mode": "sliding"}),
+    ]
     lines = []
     for label, cls, kw in cases:
         node = cls(tools.params_for(cls, initial="given", **kw), NodeContext(label))
@@ -267,8 +305,10 @@ def test_median_step_time_is_reported(tools, capsys):
             st, _ = step(st, inp, cfg)
             times.append(time.perf_counter() - t1)
         med = float(np.median(times))
-        lines.append(f"{label}: median {med * 1e6:.0f} us per step (pure step), {per_row * 1e6:.0f} us per gyro "
-                     f"sample (node, with input handling)")
+        lines.append(
+            f"{label}: median {med * 1e6:.0f} us per step (pure step), {per_row * 1e6:.0f} us per gyro "
+            f"sample (node, with input handling)"
+        )
         assert med < 0.02 and np.all(np.isfinite(st.x))
     with capsys.disabled():
         print("\n" + "\n".join(lines))

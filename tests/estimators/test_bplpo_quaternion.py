@@ -1,7 +1,6 @@
 """``bplpo_quaternion``: the BPLPO observer (dual hybrid-function gains) on the quaternion error-state model,
 on the simulated tumbling body of quaternion_sim.py, and its gain against an independent Riccati solution."""
 
-
 import numpy as np
 import pytest
 from scipy.integrate import solve_ivp
@@ -14,6 +13,7 @@ from fusionkit.models import quaternion as qm
 from fusionkit.node import NodeContext
 
 from .quaternion_sim import BIAS, SETTLED, attitude_errors, clean_field_params, run, simulate
+
 
 @pytest.fixture(scope="module")
 def magnet_sim():
@@ -73,6 +73,7 @@ def riccati(F, H, W, Rc, S0, T):
     def f(_, s):
         S = s.reshape(F.shape)
         return (F @ S + S @ F.T + W - S @ H.T @ Ri @ H @ S).ravel()
+
     return solve_ivp(f, (0.0, T), S0.ravel(), rtol=1e-12, atol=1e-16, method="DOP853").y[:, -1].reshape(F.shape)
 
 
@@ -80,8 +81,8 @@ def riccati(F, H, W, Rc, S0, T):
 def test_gain_refresh_is_one_riccati_step(steps):
     node = QuaternionBplpo(clean_field_params(QuaternionBplpo, gain_refresh_steps=steps), NodeContext("b"))
     st = node.st
-    st.q = rot.euler_to_quat(0.4, 1.45, -2.0)           # near pitch 90 deg: no singularity here
-    st.omega_hat = np.array([3.0, -10.0, 5.0])            # fast rotation
+    st.q = rot.euler_to_quat(0.4, 1.45, -2.0)  # near pitch 90 deg: no singularity here
+    st.omega_hat = np.array([3.0, -10.0, 5.0])  # fast rotation
     st.dt_gyro = 1 / 285.7
     rng = np.random.default_rng(5)
     A = rng.normal(size=(6, 6))
@@ -92,7 +93,7 @@ def test_gain_refresh_is_one_riccati_step(steps):
     F, G = qm.error_dynamics(st.omega_hat)
     H = np.vstack([qm.accel_jacobian(st.q), qm.mag_heading_jacobian(st.q)])
     s = node.s
-    Rc = np.diag([accel_noise_density(s.gravity, s)] * 3 + [s.mag_noise ** 2])
+    Rc = np.diag([accel_noise_density(s.gravity, s)] * 3 + [s.mag_noise**2])
     W = G @ s.process_noise() @ G.T
     Sigma = riccati(F, H, W, Rc, P0, steps * st.dt_gyro)
     # N = 1, M = 2 is O(h^4) accurate: 1e-9 relative over one 3.5 ms step, 2e-6 over eight at 11 rad/s
@@ -114,10 +115,13 @@ def test_gain_is_carried_with_the_body_rotation():
     node.horizon = 0.01
     node._refresh(("accel",))
     tilt_err_nav = np.array([0.01, -0.02, 0.0])
-    q1 = qm.propagate(st.q, np.array([2.0, 0.0, 0.0]), 0.5)   # a 57 deg turn about body x (a roll)
+    q1 = qm.propagate(st.q, np.array([2.0, 0.0, 0.0]), 0.5)  # a 57 deg turn about body x (a roll)
     st.q = q1
-    y = qm.accel_prediction(qm.apply_correction(q1, np.zeros(3), np.concatenate(
-        [rot.quat_rotate(rot.quat_conj(q1), tilt_err_nav), np.zeros(3)]))[0])
+    y = qm.accel_prediction(
+        qm.apply_correction(
+            q1, np.zeros(3), np.concatenate([rot.quat_rotate(rot.quat_conj(q1), tilt_err_nav), np.zeros(3)])
+        )[0]
+    )
     H = qm.accel_jacobian(q1)
     r = accel_noise_density(node.s.gravity, node.s)
     dx = node.correct("accel", H, y - qm.accel_prediction(q1), r, 0.01, "tilt")

@@ -7,7 +7,13 @@ import numpy as np
 import pytest
 
 from fusionkit.estimators._euler_common import (
-    AID_GPS, AID_MAG, AID_NONE, FilterConfig, FilterState, StepInput, covariance_ceiling,
+    AID_GPS,
+    AID_MAG,
+    AID_NONE,
+    FilterConfig,
+    FilterState,
+    StepInput,
+    covariance_ceiling,
 )
 from fusionkit.estimators.bplpo import BPLPOEstimator
 from fusionkit.estimators.ekf import EKFEstimator, ekf_step
@@ -30,7 +36,7 @@ def test_converges_from_30_deg_heading_error_and_tracks(ekf_wrong_heading, drive
     out, ctx = ekf_wrong_heading
     t, err = tools.errors(out["attitude"], drive)
     assert abs(err[0, 2]) == pytest.approx(30 * DEG, abs=1e-9)
-    assert len(out["attitude"]) == len(drive.t)   # "given": a row from the first gyro sample on
+    assert len(out["attitude"]) == len(drive.t)  # "given": a row from the first gyro sample on
     rms = tools.rms_after(out["attitude"], drive, 35.0)
     assert np.all(rms < [0.6 * DEG, 0.6 * DEG, 1.5 * DEG]), np.rad2deg(rms)
     late = t >= 35.0
@@ -90,7 +96,7 @@ def test_magnetometer_takes_over_after_gps_timeout(tools):
     last_gps_step = drive.t[np.searchsorted(drive.t, last_gps)]
     assert aid[t == last_gps_step] == AID_GPS
     assert np.all(aid[(t > last_gps_step) & (t <= last_gps + 1.5)] == AID_NONE)
-    after = (t > last_gps + 1.5)
+    after = t > last_gps + 1.5
     assert set(aid[after]) == {AID_NONE, AID_MAG}
     # every magnetometer sample whose first gyro step comes after the timeout is used, once
     mag_t = drive.chunks["mag_heading"].t
@@ -104,7 +110,7 @@ def test_magnetometer_takes_over_after_gps_timeout(tools):
 def test_no_heading_aid_predicts_heading_only(cls, tools):
     drive = tools.make_drive(duration=20.0, seed=13)
     chunks = {k: drive.chunks[k] for k in ("gyro", "accel")}
-    out, ctx = tools.run_windows(cls, tools.params_for(cls), chunks)   # rest initialisation, no aid
+    out, ctx = tools.run_windows(cls, tools.params_for(cls), chunks)  # rest initialisation, no aid
     assert any("no heading aid" in w for w in ctx.warnings)
     att, inn, gain = out["attitude"], out["innovation"], out["gain"]
     assert np.all(np.isfinite(att.values))
@@ -114,8 +120,8 @@ def test_no_heading_aid_predicts_heading_only(cls, tools):
     # heading starts at 0 and only integrates the gyro; roll and pitch are still tracked
     assert att.col("heading")[0] == 0.0
     _, err = tools.errors(att, drive)
-    dpsi = np.unwrap(att.col("heading")) - np.unwrap(drive.truth[len(drive.t) - len(att):, 2])
-    assert np.max(np.abs(dpsi - dpsi[0])) < 2 * DEG           # gyro-only heading drift over 20 s
+    dpsi = np.unwrap(att.col("heading")) - np.unwrap(drive.truth[len(drive.t) - len(att) :, 2])
+    assert np.max(np.abs(dpsi - dpsi[0])) < 2 * DEG  # gyro-only heading drift over 20 s
     assert np.sqrt(np.mean(err[:, :2] ** 2)) < 1.0 * DEG
 
 
@@ -140,14 +146,20 @@ def test_nan_inputs_are_skipped_and_counted(cls, tools):
     ch["gyro"].values[[100, 101, 500], 1] = np.nan
     ch["accel"].values[[10, 200, 201, 202, 700], 2] = np.nan
     ch["mag_heading"].values[[3, 40], 0] = np.nan
-    ch["gps_heading"].values[12, 0] = np.nan          # flagged valid (moving), but NaN
+    ch["gps_heading"].values[12, 0] = np.nan  # flagged valid (moving), but NaN
     bias = Chunk(GYRO_BIAS, [0.0, 5.0, 10.0], [[0, 0, 0, 0, 0, 0], [np.nan, 0, 0, 0, 0, 0], [0, 0, 0, 0, 0, 0]])
     ch["gyro_bias"] = bias
     out, ctx = tools.run_windows(cls, tools.params_for(cls, initial="given", initial_attitude=list(drive.truth[0])), ch)
     c = ctx.counters
-    assert (c["gyro.nan"], c["accel.nan"], c["mag_heading.nan"], c["gps_heading.nan"], c["gyro_bias.nan"]) == (3, 5, 2, 1, 1)
+    assert (c["gyro.nan"], c["accel.nan"], c["mag_heading.nan"], c["gps_heading.nan"], c["gyro_bias.nan"]) == (
+        3,
+        5,
+        2,
+        1,
+        1,
+    )
     for port in ("attitude", "innovation"):
-        assert len(out[port]) == len(drive.t)       # one row per gyro sample, NaN ones included
+        assert len(out[port]) == len(drive.t)  # one row per gyro sample, NaN ones included
     assert np.all(np.isfinite(out["attitude"].values))
     # a skipped gyro sample repeats the previous attitude
     att = out["attitude"].values
@@ -161,8 +173,9 @@ def test_variable_dt(cls, tools):
     drive = tools.make_drive(duration=20.0, dt=0.02, dt_jitter=0.5, seed=2)
     dts = np.diff(drive.t)
     assert dts.min() < 0.012 and dts.max() > 0.028
-    out, ctx = tools.run_windows(cls, tools.params_for(cls, initial="given", initial_attitude=list(drive.truth[0])),
-                                 drive.chunks, window=0.37)
+    out, ctx = tools.run_windows(
+        cls, tools.params_for(cls, initial="given", initial_attitude=list(drive.truth[0])), drive.chunks, window=0.37
+    )
     rms = tools.rms_after(out["attitude"], drive, 0.0)
     assert np.all(rms < [0.6 * DEG, 0.6 * DEG, 1.5 * DEG]), np.rad2deg(rms)
     assert "gyro.gap" not in ctx.counters
@@ -199,7 +212,7 @@ def test_gyro_bias_sign(tools):
     drift = lambda att: np.unwrap(att.col("heading"))[-1] - np.unwrap(ref["attitude"].col("heading"))[-1]
     none, wrong = drift(run(bz, None)), drift(run(bz, -bz))
     span = gy.t[-1] - gy.t[0]
-    assert none == pytest.approx(0.02 * span, rel=0.05)        # measured = true + bias: heading runs ahead
+    assert none == pytest.approx(0.02 * span, rel=0.05)  # measured = true + bias: heading runs ahead
     assert wrong == pytest.approx(2 * none, rel=0.02)
 
 
@@ -222,13 +235,13 @@ def test_pitch_near_90_never_gives_nan(top, model, tools):
     p = tools.params_for(EKFEstimator, model=model, initial="given", initial_attitude=[0.0, 0.0, 0.3])
     out, ctx = tools.run_windows(EKFEstimator, p, ch, window=0.37)
     assert np.all(np.isfinite(out["attitude"].values))
-    assert np.all(np.isfinite(out["innovation"].cols("nu0", "nu1")[1:]))    # accelerometer rows, every step
+    assert np.all(np.isfinite(out["innovation"].cols("nu0", "nu1")[1:]))  # accelerometer rows, every step
     assert np.all(np.isfinite(out["gain"].values.reshape(-1, 3, 4)[1:, :, :2]))
     guard_deg = math.degrees(math.acos(ahrs.COS_PITCH_MIN))
     if top >= 90.0:
         assert ctx.counters.get("pitch_guard", 0) > 0
-        assert sum("singular" in w for w in ctx.warnings) == 1   # warned once
-    else:   # 89.95 deg in 0.57 deg steps stops short of the guard: Euler rates of 1/cos(89.4 deg) stay finite
+        assert sum("singular" in w for w in ctx.warnings) == 1  # warned once
+    else:  # 89.95 deg in 0.57 deg steps stops short of the guard: Euler rates of 1/cos(89.4 deg) stay finite
         assert np.max(np.abs(out["attitude"].col("pitch"))) < math.radians(guard_deg)
     err = np.rad2deg(quat_angle(quat_mul(quat_conj(q), out["attitude"].cols("qw", "qx", "qy", "qz"))))
     assert err[-1] < 5.0
@@ -251,7 +264,7 @@ def test_ekf_step_matches_scalar_kalman_filter():
     np.testing.assert_allclose(np.diag(new.sigma), (1 - K) * Pp, rtol=1e-12)
     np.testing.assert_allclose(np.diag(new.gain), K / dt, rtol=1e-13)
     np.testing.assert_allclose(info.nu, y, rtol=1e-15)
-    assert st.x[0] == 0.0 and st.sigma[0, 0] == 0.01            # pure: the input state is unchanged
+    assert st.x[0] == 0.0 and st.sigma[0, 0] == 0.01  # pure: the input state is unchanged
 
 
 def test_ekf_gain_tends_to_the_continuous_steady_state():
@@ -262,10 +275,10 @@ def test_ekf_gain_tends_to_the_continuous_steady_state():
     st = FilterState(x=np.zeros(3), sigma=np.diag([0.01, 0.01, 0.25]))
     dt = 0.02
     inp = StepInput(dt=dt, omega_measured=np.zeros(3), bias=np.zeros(3), y=np.zeros(3), rows=(0, 1, 2))
-    for _ in range(5000):   # 100 s: 7 time constants of the slowest covariance
+    for _ in range(5000):  # 100 s: 7 time constants of the slowest covariance
         st, _ = ekf_step(st, inp, cfg)
     L = np.sqrt(q / r)
-    assert np.all(np.abs(np.diag(st.gain) / L - 1.0) < 1e-3 + L * dt)   # O(L dt) discretisation
+    assert np.all(np.abs(np.diag(st.gain) / L - 1.0) < 1e-3 + L * dt)  # O(L dt) discretisation
 
 
 def test_covariance_ceiling_scales_by_congruence():
@@ -286,5 +299,7 @@ def test_ports_params_and_record_types():
         assert [p.name for p in cls.outputs] == ["attitude", "innovation", "gain"]
         assert {t.name for t in cls.record_types} == {"euler_innovation", "euler_gain"}
         names = {p.name: p for p in cls.params}
-        assert names["q"].unit == "rad^2/s^2" and names["r_angles"].unit == "rad^2" and names["aid_timeout"].default == 1.5
+        assert (
+            names["q"].unit == "rad^2/s^2" and names["r_angles"].unit == "rad^2" and names["aid_timeout"].default == 1.5
+        )
     assert EKFEstimator.name == "ekf" and BPLPOEstimator.name == "bplpo"

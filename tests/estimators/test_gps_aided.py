@@ -8,7 +8,13 @@ import numpy as np
 import pytest
 
 from fusionkit.estimators._quaternion_common import (
-    GpsAid, QuaternionSettings, body_x_heading, course_variance, default_params, gps_tilt_noise_density)
+    GpsAid,
+    QuaternionSettings,
+    body_x_heading,
+    course_variance,
+    default_params,
+    gps_tilt_noise_density,
+)
 from fusionkit.estimators.bplpo_quaternion import QuaternionBplpo
 from fusionkit.estimators.mekf import Mekf
 from fusionkit.math import rotations as rot
@@ -41,7 +47,7 @@ def test_drive_never_stops_and_turns_early(drive):
     heading = rot.quat_to_euler(drive.q)[:, 2]
     turn = np.degrees(np.unwrap(heading))
     assert abs(turn[drive.t < 20.0].max() - turn[drive.t < 20.0].min()) > 80.0
-    assert np.degrees(np.abs(drive.gyro_bias[0])).max() > 2.0          # seed 2 draws a 3.2 deg/s bias
+    assert np.degrees(np.abs(drive.gyro_bias[0])).max() > 2.0  # seed 2 draws a 3.2 deg/s bias
 
 
 @pytest.mark.parametrize("cls", [Mekf, QuaternionBplpo])
@@ -49,7 +55,7 @@ def test_heading_within_2_deg_after_60_s_and_bias_learnt(drive, cls):
     node, out = run_drive(cls, vehicle_params(cls), drive)
     t, hd, inc, late = _scores(drive, out)
     assert np.sqrt(np.mean(hd[late] ** 2)) < 2.0
-    assert np.sqrt(np.mean(inc[late] ** 2)) < 3.0       # the 0.02 g accelerometer bias is not estimated
+    assert np.sqrt(np.mean(inc[late] ** 2)) < 3.0  # the 0.02 g accelerometer bias is not estimated
     b = out["bias"].cols("bx", "by", "bz")[-1]
     assert np.all(np.abs(np.degrees(b - drive.gyro_bias[-1])) < 0.2)
     st = out["status"]
@@ -70,7 +76,7 @@ def test_a_heading_input_aids_like_the_magnetometer(drive):
     k = np.arange(0, len(drive.t), 5)
     psi = rot.quat_to_euler(drive.q[k])[:, 2] + math.radians(2.0) * rng.standard_normal(len(k))
     values = np.column_stack([psi, np.ones(len(k)), np.full(len(k), 2.0)])
-    values[(drive.t[k] > 80.0) & (drive.t[k] < 90.0), 1] = 0.0          # invalid for 10 s: skipped
+    values[(drive.t[k] > 80.0) & (drive.t[k] < 90.0), 1] = 0.0  # invalid for 10 s: skipped
     # mag_noise 0.05 rad sqrt(s): this heading is far cleaner than an indoor magnetometer (2 deg at 10 Hz is
     # 0.011 rad sqrt(s)); at the default 0.3 the car's uncompensated turns (no GPS) tilt it more
     _, out = run_drive(Mekf, vehicle_params(Mekf, mag_noise=0.05), drive, gps=False, heading=(drive.t[k], values))
@@ -92,17 +98,18 @@ def test_dynamic_acceleration_compensation_helps_the_tilt(drive):
 
 def test_pure_pieces():
     s = QuaternionSettings.from_params(default_params(Mekf))
-    assert course_variance(10.0, s) == pytest.approx((s.gps_velocity_noise / 10.0) ** 2 + s.gps_course_noise ** 2)
+    assert course_variance(10.0, s) == pytest.approx((s.gps_velocity_noise / 10.0) ** 2 + s.gps_course_noise**2)
     q = rot.euler_to_quat(0.1, -0.2, 2.5)
     assert body_x_heading(q) == pytest.approx(2.5)
     g = GpsAid()
     g.update(1.0, 12.0, 0.0, 12.0, -1.0, s)
     assert g.velocity.tolist() == [0.0, 12.0, -1.0] and g.fresh(3.4, s) and not g.fresh(3.6, s)
     # 1 s interval: two velocity noises and the accelerometer's, as a direction, times T
-    want = (2 * s.gps_velocity_noise ** 2 + s.accel_noise ** 2) / s.gravity ** 2
+    want = (2 * s.gps_velocity_noise**2 + s.accel_noise**2) / s.gravity**2
     assert gps_tilt_noise_density(1.0, s) == pytest.approx(want)
-    assert gps_tilt_noise_density(2.0, s) == pytest.approx((2 * s.gps_velocity_noise ** 2 / 4 + s.accel_noise ** 2 / 2)
-                                                           / s.gravity ** 2 * 2.0)
+    assert gps_tilt_noise_density(2.0, s) == pytest.approx(
+        (2 * s.gps_velocity_noise**2 / 4 + s.accel_noise**2 / 2) / s.gravity**2 * 2.0
+    )
 
 
 @pytest.mark.parametrize("cls", [Mekf, QuaternionBplpo])
@@ -113,8 +120,9 @@ def test_sim_vehicle_moving_start_heading_within_2_deg_after_60_s(cls):
     from fusionkit.node import NodeContext
     from fusionkit.sources.sim_vehicle import SimVehicle
 
-    src = SimVehicle({p.name: p.default for p in SimVehicle.params} | {"preset": "moving_start", "seed": 2},
-                     NodeContext("sim"))
+    src = SimVehicle(
+        {p.name: p.default for p in SimVehicle.params} | {"preset": "moving_start", "seed": 2}, NodeContext("sim")
+    )
     st = {k: src.stream(k) for k in ("gyro", "accel", "gps", "reference")}
     node = cls(vehicle_params(cls), NodeContext(cls.name))
     out = node.process({k: st[k] for k in ("gyro", "accel", "gps")}, float(st["gyro"].t[-1]) + 1.0)

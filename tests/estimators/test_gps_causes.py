@@ -9,8 +9,14 @@ import pytest
 from scipy.integrate import solve_ivp
 
 from fusionkit.estimators._quaternion_common import (
-    QuaternionSettings, body_x_heading, centripetal_magnitude, course_prediction, default_params,
-    rest_rate_limit, rest_speed)
+    QuaternionSettings,
+    body_x_heading,
+    centripetal_magnitude,
+    course_prediction,
+    default_params,
+    rest_rate_limit,
+    rest_speed,
+)
 from fusionkit.estimators.bplpo_quaternion import QuaternionBplpo, held_measurement_factor
 from fusionkit.estimators.mekf import Mekf
 from fusionkit.math import rotations as rot
@@ -35,16 +41,25 @@ def _run(cls, backend, gyro, accel, t_gps, gps, **kw):
     for t_end in np.arange(1.0, t[-1] + 2.0, 1.0):
         a, b = np.searchsorted(t, [t_end - 1.0, t_end])
         c, d = np.searchsorted(t_gps, [t_end - 1.0, t_end])
-        outs.append(node.process({"gyro": Chunk(GYRO, t[a:b], gyro[a:b]), "accel": Chunk(ACCEL, t[a:b], accel[a:b]),
-                                  "gps": Chunk(GPS, t_gps[c:d], gps[c:d])}, float(t_end)))
+        outs.append(
+            node.process(
+                {
+                    "gyro": Chunk(GYRO, t[a:b], gyro[a:b]),
+                    "accel": Chunk(ACCEL, t[a:b], accel[a:b]),
+                    "gps": Chunk(GPS, t_gps[c:d], gps[c:d]),
+                },
+                float(t_end),
+            )
+        )
     return node, {k: Chunk.concat([o[k] for o in outs if len(o[k])]) for k in outs[0]}
 
 
 def _gps_rows(t_gps, speed, course=0.0, valid=1.0):
     n = len(t_gps)
     speed = np.broadcast_to(np.asarray(speed, float), (n,))
-    return np.column_stack([np.full(n, course), speed, speed * math.cos(course), speed * math.sin(course),
-                            np.zeros(n), np.full(n, valid)])
+    return np.column_stack(
+        [np.full(n, course), speed, speed * math.cos(course), speed * math.sin(course), np.zeros(n), np.full(n, valid)]
+    )
 
 
 @pytest.mark.parametrize("backend", BACKENDS)
@@ -60,7 +75,7 @@ def test_a_car_driving_straight_in_an_outage_is_not_at_rest(cls, backend):
     accel = np.array([0.0, 0.0, -G]) + 0.01 * rng.standard_normal((n, 3))
     t_gps = np.arange(0.0, 40.0, 1.0)
     gps = _gps_rows(t_gps, 3.7)
-    gps[t_gps >= 10.0, 5] = 0.0                       # no velocity solution after 10 s (records still arrive)
+    gps[t_gps >= 10.0, 5] = 0.0  # no velocity solution after 10 s (records still arrive)
     _, out = _run(cls, backend, gyro, accel, t_gps, gps)
     assert out["status"].col("rest").max() == 0.0
 
@@ -73,7 +88,7 @@ def test_a_standing_car_with_a_large_bias_is_at_rest_and_learns_it(backend):
     # rest_max_rate) never saw rest there
     rng = np.random.default_rng(2)
     n = int(30 * RATE)
-    bias = np.radians([3.0, -2.0, 2.5])               # 4.4 deg/s
+    bias = np.radians([3.0, -2.0, 2.5])  # 4.4 deg/s
     gyro = bias + 1e-3 * rng.standard_normal((n, 3))
     accel = np.array([0.0, 0.0, -G]) + 0.01 * rng.standard_normal((n, 3))
     t_gps = np.arange(0.0, 30.0, 1.0)
@@ -104,7 +119,7 @@ def test_a_turn_in_an_outage_does_not_tilt_the_attitude(backend):
     gps = _gps_rows(t_gps, v)
     gps[:, 0] = np.remainder(heading[(t_gps * RATE).astype(int)], 2 * math.pi)
     gps[:, 2], gps[:, 3] = v * np.cos(gps[:, 0]), v * np.sin(gps[:, 0])
-    gps[t_gps >= 25.0, 5] = 0.0                       # outage from 25 s, through the turn
+    gps[t_gps >= 25.0, 5] = 0.0  # outage from 25 s, through the turn
     _, out = _run(Mekf, backend, gyro, accel, t_gps, gps, gyro_bias_sigma0=math.radians(0.1))
     a = out["attitude"]
     roll = np.degrees(a.col("roll"))
@@ -144,7 +159,7 @@ def test_a_course_fix_never_overshoots_in_bplpo():
     node.P = np.diag([1e-4, 1e-4, math.radians(20.0) ** 2, 1e-6, 1e-6, 1e-6])
     var = math.radians(1.0) ** 2
     st.gps.course_r = var * 1.0
-    d = np.array([0.0, 0.0, 1.0])                      # NED down in body axes, level
+    d = np.array([0.0, 0.0, 1.0])  # NED down in body axes, level
     nu = 0.1
     dx = node.correct("course", np.hstack([d, np.zeros(3)])[None, :], np.array([nu]), var * 1.0, 1.0, "down")
     frac = float(d @ dx[:3]) / nu
@@ -163,10 +178,14 @@ def test_course_prediction_adds_the_sideslip_of_the_measured_point():
     # independent: the NED velocity of a point l ahead of the rear axle of a car at heading psi, speed v,
     # turning at r about NED down, is R (v e_x + omega x l e_x); its course is atan2(east, north)
     s = QuaternionSettings.from_params(default_params(Mekf) | {"gps_lever_arm": -0.7})
-    for roll, pitch, psi, r, v in ((0.0, 0.0, 0.4, 0.3, 2.0), (0.05, -0.03, -2.0, -0.5, 1.0), (0.1, 0.2, 3.0, 0.0, 9.0)):
+    for roll, pitch, psi, r, v in (
+        (0.0, 0.0, 0.4, 0.3, 2.0),
+        (0.05, -0.03, -2.0, -0.5, 1.0),
+        (0.1, 0.2, 3.0, 0.0, 9.0),
+    ):
         q = rot.euler_to_quat(roll, pitch, psi)
         R = rot.quat_to_matrix(q)
-        omega_body = R.T @ np.array([0.0, 0.0, r])      # a pure heading rate, in body axes
+        omega_body = R.T @ np.array([0.0, 0.0, r])  # a pure heading rate, in body axes
         vel = R @ (np.array([v, 0.0, 0.0]) + np.cross(omega_body, [-0.7, 0.0, 0.0]))
         # on a tilted body the point's forward speed is v; the course's ground projection:
         want = math.atan2(vel[1], vel[0])

@@ -7,8 +7,15 @@ import numpy as np
 import pytest
 
 from fusionkit.estimators._quaternion_common import (
-    STATUS, MagFieldReference, QuaternionSettings, RestDetector, accel_noise_density, default_params,
-    mag_heading_noise_density, project_correction)
+    STATUS,
+    MagFieldReference,
+    QuaternionSettings,
+    RestDetector,
+    accel_noise_density,
+    default_params,
+    mag_heading_noise_density,
+    project_correction,
+)
 from fusionkit.estimators.mekf import Mekf, inv_small
 from fusionkit.math import rotations as rot
 from fusionkit.node import NodeContext
@@ -16,6 +23,7 @@ from fusionkit.records import ACCEL, GYRO, MAG, Chunk
 from fusionkit.units import STANDARD_GRAVITY
 
 from .quaternion_sim import BIAS, SETTLED, attitude_errors, clean_field_params, errors_deg, run, simulate
+
 
 @pytest.fixture(scope="module")
 def tumbling():
@@ -54,7 +62,7 @@ def test_bias_converges_to_the_injected_bias(tumbling, tumbling_run):
     node, out = tumbling_run
     b = out["bias"]
     err = np.degrees(b.cols("bx", "by", "bz")[-1] - BIAS)
-    assert np.all(np.abs(err) < 0.1), err                   # deg/s, injected 0.7 to 1.1 deg/s
+    assert np.all(np.abs(err) < 0.1), err  # deg/s, injected 0.7 to 1.1 deg/s
     sig = np.degrees(b.cols("sx", "sy", "sz")[-1])
     assert np.all(sig < 0.2) and np.all(np.abs(err) < 3 * sig + 0.02)
     st = out["status"]
@@ -62,7 +70,7 @@ def test_bias_converges_to_the_injected_bias(tumbling, tumbling_run):
     # rest is found in both rest phases (after the low-pass settles and rest_min_time) and never while moving
     assert at_rest[(st.t > 2.0) & (st.t < 3.9)].all()
     assert at_rest[(st.t > 27.5) & (st.t < 27.95)].all()
-    turning = np.linalg.norm(tumbling.gyro - BIAS, axis=1) > 0.1        # rad/s, true rate
+    turning = np.linalg.norm(tumbling.gyro - BIAS, axis=1) > 0.1  # rad/s, true rate
     assert not at_rest[turning[np.searchsorted(tumbling.t, st.t)]].any()
 
 
@@ -73,13 +81,13 @@ def test_magnet_lowers_trust_and_heading_stays_bounded(magnet_sim):
     st = out["status"]
     trust = st.col("mag_trust")
     strong = (st.t > 14.5) & (st.t < 18.5)
-    assert trust[strong].max() < 0.05                      # the magnet (+75 % of the field) is hardly trusted
+    assert trust[strong].max() < 0.05  # the magnet (+75 % of the field) is hardly trusted
     assert trust[(st.t > 2.0) & (st.t < 13.5)].min() > 0.6
     # and again once it is gone: the recent field matches the remembered earth field (not fully: the earth
     # field itself moved a little while the field changed)
     late = trust[st.t > 22.0]
     assert late.min() > 0.5
-    assert st.col("mag_available")[st.t > 1.0].min() == 1.0    # never switched off
+    assert st.col("mag_available")[st.t > 1.0].min() == 1.0  # never switched off
     hs = st.col("heading_sigma")
     assert hs[(st.t > 18.0) & (st.t < 19.0)].mean() > 1.25 * hs[(st.t > 12.0) & (st.t < 13.0)].mean()
     assert hd[t > SETTLED].max() < 5.0
@@ -108,7 +116,7 @@ def test_6d_mode_flags_drifting_heading(tumbling):
     assert inc[t > SETTLED].max() < 1.0
     # heading is not observed: its uncertainty grows while moving (it only stays put at rest)
     hs = st.col("heading_sigma")
-    assert hs[-1] > 1.0            # rad: initialised as unknown
+    assert hs[-1] > 1.0  # rad: initialised as unknown
 
 
 def test_nan_taps_and_sustained_acceleration():
@@ -117,47 +125,67 @@ def test_nan_taps_and_sustained_acceleration():
     gyr = sim.gyro.copy()
     acc[300] = np.nan
     gyr[310] = np.nan
-    acc[1200:1203] += np.array([0.0, 40.0, 0.0])            # a tap: 4 g for 30 ms
+    acc[1200:1203] += np.array([0.0, 40.0, 0.0])  # a tap: 4 g for 30 ms
     # a sustained acceleration of 4.2 m/s^2 (3 north, 3 up) for 4 s, seen in body axes
     sus = (sim.t >= 15.0) & (sim.t < 19.0)
     R = rot.quat_to_matrix(sim.q[sus])
     acc[sus] += np.einsum("nji,j->ni", R, np.array([3.0, 0.0, -3.0]))
     node = Mekf(clean_field_params(Mekf), NodeContext("mekf"))
-    out = node.process({"gyro": Chunk(GYRO, sim.t, gyr), "accel": Chunk(ACCEL, sim.t, acc),
-                        "mag": Chunk(MAG, sim.t, sim.mag)}, sim.t[-1] + 1.0)
+    out = node.process(
+        {"gyro": Chunk(GYRO, sim.t, gyr), "accel": Chunk(ACCEL, sim.t, acc), "mag": Chunk(MAG, sim.t, sim.mag)},
+        sim.t[-1] + 1.0,
+    )
     assert node.ctx.counters["accel.nan"] == 1 and node.ctx.counters["gyro.nan"] == 1
     st = out["status"]
     gated = st.col("accel_gated") > 0.5
-    assert not gated[st.t < 15.0].any()                     # the tap is averaged out, not gated
+    assert not gated[st.t < 15.0].any()  # the tap is averaged out, not gated
     assert gated[(st.t > 17.0) & (st.t < 19.0)].all() and node.ctx.counters["accel.gated"] > 100
     assert np.isfinite(out["attitude"].values).all()
     # one record per valid gyro sample once initialised (the first gyro sample precedes the first accel one)
     assert len(out["attitude"]) == len(sim.t) - 2
-    _, _, inc = errors_deg(out["attitude"].cols("qw", "qx", "qy", "qz"), sim.q[np.searchsorted(sim.t, out["attitude"].t)])
+    _, _, inc = errors_deg(
+        out["attitude"].cols("qw", "qx", "qy", "qz"), sim.q[np.searchsorted(sim.t, out["attitude"].t)]
+    )
     # 1.2 s pass before the low-pass trips the gate; at the handheld defaults (tilt time constant 1.7 s, no
     # down-weighting by the magnitude error) the estimate tilts by up to 3 deg meanwhile (2.98 measured),
     # with the vehicle setting accel_dynamic_time 0.2 s (configs/kitti.yaml) by less
     assert inc[out["attitude"].t > SETTLED].max() < 3.5
     node3 = Mekf(clean_field_params(Mekf, accel_dynamic_time=0.2), NodeContext("mekf"))
-    out3 = node3.process({"gyro": Chunk(GYRO, sim.t, gyr), "accel": Chunk(ACCEL, sim.t, acc),
-                          "mag": Chunk(MAG, sim.t, sim.mag)}, sim.t[-1] + 1.0)
-    _, _, inc3 = errors_deg(out3["attitude"].cols("qw", "qx", "qy", "qz"), sim.q[np.searchsorted(sim.t, out3["attitude"].t)])
+    out3 = node3.process(
+        {"gyro": Chunk(GYRO, sim.t, gyr), "accel": Chunk(ACCEL, sim.t, acc), "mag": Chunk(MAG, sim.t, sim.mag)},
+        sim.t[-1] + 1.0,
+    )
+    _, _, inc3 = errors_deg(
+        out3["attitude"].cols("qw", "qx", "qy", "qz"), sim.q[np.searchsorted(sim.t, out3["attitude"].t)]
+    )
     assert inc3[out3["attitude"].t > SETTLED].max() < 0.8 * inc[out["attitude"].t > SETTLED].max()
     # without the gate the same acceleration tilts the estimate much further: the test can fail
     node2 = Mekf(clean_field_params(Mekf, accel_gate=100.0), NodeContext("mekf"))
-    out2 = node2.process({"gyro": Chunk(GYRO, sim.t, gyr), "accel": Chunk(ACCEL, sim.t, acc),
-                          "mag": Chunk(MAG, sim.t, sim.mag)}, sim.t[-1] + 1.0)
-    _, _, inc2 = errors_deg(out2["attitude"].cols("qw", "qx", "qy", "qz"), sim.q[np.searchsorted(sim.t, out2["attitude"].t)])
+    out2 = node2.process(
+        {"gyro": Chunk(GYRO, sim.t, gyr), "accel": Chunk(ACCEL, sim.t, acc), "mag": Chunk(MAG, sim.t, sim.mag)},
+        sim.t[-1] + 1.0,
+    )
+    _, _, inc2 = errors_deg(
+        out2["attitude"].cols("qw", "qx", "qy", "qz"), sim.q[np.searchsorted(sim.t, out2["attitude"].t)]
+    )
     assert inc2[out2["attitude"].t > SETTLED].max() > 2 * inc[out["attitude"].t > SETTLED].max()
 
 
 def test_magnetometer_at_its_own_rate():
     sim = simulate(duration=20.0)
     node = Mekf(clean_field_params(Mekf), NodeContext("mekf"))
-    sl = slice(None, None, 4)                               # 25 Hz magnetometer
-    out = node.process({"gyro": Chunk(GYRO, sim.t, sim.gyro), "accel": Chunk(ACCEL, sim.t, sim.accel),
-                        "mag": Chunk(MAG, sim.t[sl] + 0.003, sim.mag[sl])}, sim.t[-1] + 1.0)
-    _, hd, inc = errors_deg(out["attitude"].cols("qw", "qx", "qy", "qz"), sim.q[np.searchsorted(sim.t, out["attitude"].t)])
+    sl = slice(None, None, 4)  # 25 Hz magnetometer
+    out = node.process(
+        {
+            "gyro": Chunk(GYRO, sim.t, sim.gyro),
+            "accel": Chunk(ACCEL, sim.t, sim.accel),
+            "mag": Chunk(MAG, sim.t[sl] + 0.003, sim.mag[sl]),
+        },
+        sim.t[-1] + 1.0,
+    )
+    _, hd, inc = errors_deg(
+        out["attitude"].cols("qw", "qx", "qy", "qz"), sim.q[np.searchsorted(sim.t, out["attitude"].t)]
+    )
     late = out["attitude"].t > SETTLED
     assert np.sqrt(np.mean(hd[late] ** 2)) < 1.5 and inc[late].max() < 1.0
     assert out["status"].col("mag_available")[late].min() == 1.0
@@ -207,7 +235,9 @@ def test_projection_splits_heading_and_tilt():
 def test_accel_noise_grows_with_dynamic_acceleration():
     base = accel_noise_density(S.gravity, S)
     assert base == pytest.approx((S.accel_noise / S.gravity) ** 2)
-    assert accel_noise_density(S.gravity + 2.0, S) == pytest.approx(base + (2.0 / S.gravity) ** 2 * S.accel_dynamic_time)
+    assert accel_noise_density(S.gravity + 2.0, S) == pytest.approx(
+        base + (2.0 / S.gravity) ** 2 * S.accel_dynamic_time
+    )
 
 
 def test_rest_detector():
@@ -221,9 +251,9 @@ def test_rest_detector():
         if t < S.rest_min_time - dt:
             assert not det.at_rest(t, S)
     assert det.at_rest(t, S)
-    det.update_gyro(t + dt, np.array([0.3, 0.0, 0.0]), dt, S)          # a turn of 17 deg/s
+    det.update_gyro(t + dt, np.array([0.3, 0.0, 0.0]), dt, S)  # a turn of 17 deg/s
     assert not det.at_rest(t + dt, S)
-    det2 = RestDetector()                                                 # a constant 5 deg/s is not rest
+    det2 = RestDetector()  # a constant 5 deg/s is not rest
     for k in range(300):
         det2.update_gyro(k * dt, np.full(3, 0.05), dt, S)
         det2.update_accel(k * dt, np.array([0, 0, -STANDARD_GRAVITY]), dt, S)
@@ -243,9 +273,10 @@ def test_mag_field_reference_trust_is_continuous_and_adapts():
     # the trust bounds below are for these heading settings (not the defaults: they follow the cross-validation)
     S = QuaternionSettings.from_params(default_params(Mekf) | {"mag_noise": 0.3, "mag_disturbance_time": 10.0})
     dip = math.radians(68.0)
+
     def learnt():
         r = MagFieldReference()
-        for _ in range(2000):            # 20 s of a clean field: the reference is learnt
+        for _ in range(2000):  # 20 s of a clean field: the reference is learnt
             r.update(49.0, dip, 0.01, 0.0, S)
         return r
 
@@ -254,7 +285,7 @@ def test_mag_field_reference_trust_is_continuous_and_adapts():
     # a growing disturbance: trust falls monotonically, never to a hard zero
     trusts = []
     for k in range(1, 11):
-        for _ in range(100):            # each level held 1 s: the recent field (1 s low-pass) follows
+        for _ in range(100):  # each level held 1 s: the recent field (1 s low-pass) follows
             ref.update(49.0 * (1 + 0.03 * k), dip, 0.01, 0.0, S)
         trusts.append(ref.trust)
     assert all(a > b for a, b in zip(trusts, trusts[1:])) and 0.0 < trusts[-1] < 0.1
@@ -268,7 +299,7 @@ def test_mag_field_reference_trust_is_continuous_and_adapts():
     n = int(S.mag_new_field_time / 0.01)
     for _ in range(n // 4):
         new.update(40.0, dip - 0.1, 0.01, 1.0, S)
-    assert 49.0 - 0.05 * 9.0 < new.ref_norm < 49.0         # 5 s: a passing disturbance moves it by < 5 %
+    assert 49.0 - 0.05 * 9.0 < new.ref_norm < 49.0  # 5 s: a passing disturbance moves it by < 5 %
     for _ in range(n - n // 4):
         new.update(40.0, dip - 0.1, 0.01, 1.0, S)
     assert 40.0 < new.ref_norm < 49.0 - 0.3 * 9.0
@@ -277,14 +308,14 @@ def test_mag_field_reference_trust_is_continuous_and_adapts():
     assert new.ref_norm == pytest.approx(40.0, abs=0.5) and new.trust > 0.9
     # the disturbance ends, the field is the earth's again: the reference returns to the earth field it
     # learnt, and trust is full at once, not after another mag_new_field_time
-    assert new.earth_norm == pytest.approx(49.0, abs=0.5)    # moved only while the field changed over
+    assert new.earth_norm == pytest.approx(49.0, abs=0.5)  # moved only while the field changed over
     trust = []
     for _ in range(300):
         new.update(49.0, dip, 0.01, 1.0, S)
         trust.append(new.trust)
     # the recent field (1 s low-pass) needs about 2 s to come within the thresholds of a field 18 % away
     assert trust[50] < 0.5 < trust[200] and trust[-1] > 0.95
-    assert 45.0 < new.ref_norm < 49.0             # and the adapted reference is on its way back
+    assert 45.0 < new.ref_norm < 49.0  # and the adapted reference is on its way back
     # a field that changes while turning (a magnet on a turning body) is not consistent: no move
     fixed = learnt()
     for k in range(n):
@@ -298,12 +329,15 @@ def test_ports_params_and_status_type():
     assert not Mekf.inputs[2].required and not Mekf.inputs[3].required
     assert [p.name for p in Mekf.outputs] == ["attitude", "bias", "status"]
     assert STATUS in Mekf.record_types and Mekf.outputs[2].types == (STATUS.name,)
-    assert {"rest", "accel_gated", "mag_trust", "mag_available", "course_available", "innovation_norm"} <= set(STATUS.columns)
+    assert {"rest", "accel_gated", "mag_trust", "mag_available", "course_available", "innovation_norm"} <= set(
+        STATUS.columns
+    )
     for p in Mekf.params:
         assert p.doc and (p.default is None or p.minimum is None or p.minimum <= p.default <= p.maximum)
 
 
 def test_registered_through_the_hook():
     from fusionkit.estimators import fusionkit_estimators
+
     names = {c.name for c in fusionkit_estimators()}
     assert {"mekf", "bplpo"} <= names

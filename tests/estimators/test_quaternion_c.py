@@ -32,15 +32,16 @@ from fusionkit.records import ACCEL, GYRO, MAG, Chunk, merge_order
 
 from .quaternion_sim import clean_field_params, simulate
 
-ATT_TOL = 1e-9        # rad
-BIAS_TOL = 1e-12      # rad/s
-INNOV_TOL = 1e-8      # rad: innovation_norm is an acos near 0, which amplifies round-off (d acos / dc ~ 1/angle)
+ATT_TOL = 1e-9  # rad
+BIAS_TOL = 1e-12  # rad/s
+INNOV_TOL = 1e-8  # rad: innovation_norm is an acos near 0, which amplifies round-off (d acos / dc ~ 1/angle)
 FLAGS = ("rest", "accel_gated", "mag_available", "course_available")
 FIXTURES = Path(__file__).resolve().parents[1] / "fixtures" / "broad"
 SHARED_BROAD = Path(__file__).resolve().parents[3] / "shared" / "data" / "broad"
 
-pytestmark = pytest.mark.skipif(not qcore.quaternion_available(),
-                                reason="no C compiler: the quaternion C core cannot be built")
+pytestmark = pytest.mark.skipif(
+    not qcore.quaternion_available(), reason="no C compiler: the quaternion C core cannot be built"
+)
 
 VARIANTS = [
     (Mekf, {}),
@@ -54,6 +55,7 @@ IDS = [f"{c.name}-{'-'.join(f'{k}{v}' for k, v in x.items()) or 'default'}" for 
 # ----------------------------------------------------------------------------------------------
 # helpers
 # ----------------------------------------------------------------------------------------------
+
 
 def _node(cls, backend, params=None, ctx=None, **kw):
     p = dict(params) if params is not None else default_params(cls)
@@ -116,6 +118,7 @@ def magnet_sim():
 # the simulated experiment
 # ----------------------------------------------------------------------------------------------
 
+
 @pytest.mark.parametrize("with_mag", [True, False], ids=["9D", "6D"])
 @pytest.mark.parametrize("cls,extra", VARIANTS, ids=IDS)
 def test_simulated_experiment_c_equals_numpy(cls, extra, with_mag, magnet_sim):
@@ -158,6 +161,7 @@ def test_bplpo_node_with_model_quaternion_c_equals_numpy(magnet_sim):
 # every input rule, on synthetic streams
 # ----------------------------------------------------------------------------------------------
 
+
 def synthetic_streams() -> dict[str, Chunk]:
     """The simulation with NaN samples, a repeated and a backwards gyro time, a zero accelerometer sample,
     a degenerate field, a tap and a sustained acceleration (gated), and the magnetometer at its own rate."""
@@ -172,8 +176,8 @@ def synthetic_streams() -> dict[str, Chunk]:
     R = rot.quat_to_matrix(sim.q[sus])
     acc[sus] += np.einsum("nji,j->ni", R, np.array([3.0, 0.0, -3.0]))
     tg = t.copy()
-    tg[500] = tg[499]              # a repeated gyro time
-    tg[800] = tg[798]              # a gyro time before the previous one
+    tg[500] = tg[499]  # a repeated gyro time
+    tg[800] = tg[798]  # a gyro time before the previous one
     # magnetometer at 37 Hz, offset from the gyro clock, one NaN sample and one degenerate (vertical) field
     tm = np.arange(0.013, t[-1], 1 / 37.0)
     qm_ = rot.quat_normalize(np.array([np.interp(tm, t, sim.q[:, i]) for i in range(4)]).T)
@@ -198,8 +202,7 @@ def test_input_rules_c_equals_numpy(cls, extra):
     assert not any(len(c) for c in node_c.process(late, 26.0).values())
     assert_same_outputs(a, b)
     assert ctx_n.counters == ctx_c.counters and ctx_n.warnings == ctx_c.warnings
-    for key in ("gyro.nan", "accel.nan", "mag.nan", "gyro.out_of_order", "accel.zero", "accel.gated",
-                "mag.degenerate"):
+    for key in ("gyro.nan", "accel.nan", "mag.nan", "gyro.out_of_order", "accel.zero", "accel.gated", "mag.degenerate"):
         assert ctx_c.counters.get(key, 0) >= 1, key
 
 
@@ -224,7 +227,7 @@ def test_unsorted_chunk_takes_the_merge_order():
 # the GPS, heading-aid and disturbed-field paths, on a simulated drive
 # ----------------------------------------------------------------------------------------------
 
-DRIVE_END = 60.0   # s of the drive: the pull-away and the first turns
+DRIVE_END = 60.0  # s of the drive: the pull-away and the first turns
 
 
 @pytest.fixture(scope="module")
@@ -235,6 +238,7 @@ def drive_inputs():
     learns), and a heading aid at 10 Hz with NaN and invalid records."""
     from fusionkit.records import GPS, HEADING
     from .vehicle_sim import simulate_drive
+
     d = simulate_drive(seed=2)
     keep, keep_gps = d.t < DRIVE_END, d.t_gps < DRIVE_END
     t, q = d.t[keep], d.q[keep]
@@ -248,14 +252,24 @@ def drive_inputs():
     th = t[::5] + 0.001
     heading = rot.quat_to_euler(q[::5])[:, 2] + 0.02 * rng.standard_normal(th.size)
     hv = np.column_stack([heading, np.ones(th.size), np.full(th.size, 2.0)])
-    hv[30:40, 1] = 0.0            # invalid records: the aid says not to use them
-    hv[60:65] = np.nan            # an outage
-    return {"gyro": Chunk(GYRO, t, d.gyro[keep]), "accel": Chunk(ACCEL, t, d.accel[keep]),
-            "gps": Chunk(GPS, t_gps, gps), "mag": Chunk(MAG, tm, mag), "mag_heading": Chunk(HEADING, th, hv)}
+    hv[30:40, 1] = 0.0  # invalid records: the aid says not to use them
+    hv[60:65] = np.nan  # an outage
+    return {
+        "gyro": Chunk(GYRO, t, d.gyro[keep]),
+        "accel": Chunk(ACCEL, t, d.accel[keep]),
+        "gps": Chunk(GPS, t_gps, gps),
+        "mag": Chunk(MAG, tm, mag),
+        "mag_heading": Chunk(HEADING, th, hv),
+    }
 
 
-DRIVE_MODES = {"gps": ("gps",), "gps-mag": ("gps", "mag"), "gps-heading": ("gps", "mag_heading"),
-               "heading": ("mag_heading",), "mag-disturbed": ("mag",)}
+DRIVE_MODES = {
+    "gps": ("gps",),
+    "gps-mag": ("gps", "mag"),
+    "gps-heading": ("gps", "mag_heading"),
+    "heading": ("mag_heading",),
+    "mag-disturbed": ("mag",),
+}
 
 
 @pytest.mark.parametrize("mode", list(DRIVE_MODES))
@@ -277,7 +291,7 @@ def test_drive_with_gps_and_heading_aids_c_equals_numpy(cls, extra, mode, drive_
     assert not st.col("rest")[st.t > 2.0].any() or "gps" not in ports
     if "gps" in ports:
         course = st.col("course_available")
-        assert course.any() and not course[(st.t > 22.0) & (st.t < 25.5)].any()   # lost in the outage
+        assert course.any() and not course[(st.t > 22.0) & (st.t < 25.5)].any()  # lost in the outage
     else:
         assert not st.col("course_available").any()
     if "mag" in ports:
@@ -332,6 +346,7 @@ def test_drive_with_every_port_does_not_depend_on_the_window_length_and_resumes(
 # ----------------------------------------------------------------------------------------------
 # windows and state
 # ----------------------------------------------------------------------------------------------
+
 
 @pytest.mark.parametrize("cls,extra", VARIANTS[:3], ids=IDS[:3])
 def test_c_backend_does_not_depend_on_the_window_length(cls, extra):
@@ -389,6 +404,7 @@ def test_state_round_trip(cls, extra, magnet_sim):
 # the gain alone, and backend selection
 # ----------------------------------------------------------------------------------------------
 
+
 @pytest.mark.parametrize("N,M,T", [(1, 2, 0.0035), (1, 2, 0.028), (2, 3, 0.05), (3, 1, 0.2), (1, 4, 0.5)])
 @pytest.mark.parametrize("channels", [("accel",), ("accel", "mag"), ("accel", "mag", "rest"), ("rest",)])
 def test_c_gain_equals_lq_observer_gain(N, M, T, channels):
@@ -398,8 +414,11 @@ def test_c_gain_equals_lq_observer_gain(N, M, T, channels):
     params.update(hybrid_order=M, hybrid_intervals=N)
     q = rot.quat_normalize(rng.standard_normal(4))
     omega = rng.standard_normal(3) * 2.0
-    rows = {"accel": (qm.accel_jacobian(q), 0.5), "mag": (qm.mag_heading_jacobian(q), 0.09),
-            "rest": (np.hstack([np.zeros((3, 3)), np.eye(3)]), 9e-6)}
+    rows = {
+        "accel": (qm.accel_jacobian(q), 0.5),
+        "mag": (qm.mag_heading_jacobian(q), 0.09),
+        "rest": (np.hstack([np.zeros((3, 3)), np.eye(3)]), 9e-6),
+    }
     H = np.vstack([rows[c][0] for c in channels])
     rv = np.concatenate([np.full(rows[c][0].shape[0], rows[c][1]) for c in channels])
     A = rng.standard_normal((6, 6))
@@ -424,13 +443,18 @@ def test_auto_is_c_when_available_and_c_refuses_bad_params():
 def test_output_layouts_are_the_records():
     """The C core writes the plugin's records directly: attitude, gyro_bias and the status record."""
     from fusionkit.records import ATTITUDE, GYRO_BIAS
-    assert (qcore.ATTITUDE, qcore.BIAS, qcore.STATUS) == (len(ATTITUDE.fields), len(GYRO_BIAS.fields),
-                                                          len(STATUS.fields))
+
+    assert (qcore.ATTITUDE, qcore.BIAS, qcore.STATUS) == (
+        len(ATTITUDE.fields),
+        len(GYRO_BIAS.fields),
+        len(STATUS.fields),
+    )
 
 
 def test_float_params_are_the_settings_and_the_params_struct():
     """One list of the float params: the settings' fields, the plugins' params and the C struct's doubles."""
     from fusionkit.estimators._quaternion_common import QuaternionSettings
+
     assert tuple(QuaternionSettings.__dataclass_fields__) == qcore.FLOAT_PARAMS
     assert set(qcore.FLOAT_PARAMS) <= {p.name for p in Mekf.params}
     doubles = [name for name, kind in qcore.FkqParams._fields_ if kind is qcore.ctypes.c_double]
@@ -441,15 +465,19 @@ def test_float_params_are_the_settings_and_the_params_struct():
 # real recordings: BROAD
 # ----------------------------------------------------------------------------------------------
 
+
 def _broad_inputs(path: Path, t0: float | None = None, t1: float | None = None, with_mag: bool = True):
     from fusionkit.sources.broad import broad_sensor_to_frd, load_broad
+
     d = load_broad(path)
     t = np.arange(d["imu_gyr"].shape[0]) / float(d["sampling_rate"])
     keep = np.ones(t.shape, bool)
     if t0 is not None:
         keep &= (t >= t0) & (t < t1)
-    inputs = {"gyro": Chunk(GYRO, t[keep], broad_sensor_to_frd(d["imu_gyr"][keep])),
-              "accel": Chunk(ACCEL, t[keep], broad_sensor_to_frd(d["imu_acc"][keep]))}
+    inputs = {
+        "gyro": Chunk(GYRO, t[keep], broad_sensor_to_frd(d["imu_gyr"][keep])),
+        "accel": Chunk(ACCEL, t[keep], broad_sensor_to_frd(d["imu_acc"][keep])),
+    }
     if with_mag:
         inputs["mag"] = Chunk(MAG, t[keep], broad_sensor_to_frd(d["imu_mag"][keep]))
     return inputs
@@ -469,8 +497,9 @@ def _parity_on(inputs, cls, extra, window=1.0):
 
 @pytest.mark.parametrize("with_mag", [True, False], ids=["9D", "6D"])
 @pytest.mark.parametrize("cls,extra", VARIANTS[:3], ids=IDS[:3])
-@pytest.mark.parametrize("fixture", ["01_undisturbed_slow_rotation_A_cut.mat",
-                                     "02_undisturbed_slow_rotation_B_cut.hdf5"])
+@pytest.mark.parametrize(
+    "fixture", ["01_undisturbed_slow_rotation_A_cut.mat", "02_undisturbed_slow_rotation_B_cut.hdf5"]
+)
 def test_broad_fixtures_c_equals_numpy(fixture, cls, extra, with_mag):
     """The two committed BROAD cuts (286 Hz; 01: 3 s at rest, 02: rest, then hand-held rotation), with and
     without the magnetometer."""
@@ -486,7 +515,7 @@ def _shared_trials() -> list[Path]:
     return sorted(p for p in SHARED_BROAD.iterdir() if p.suffix in (".hdf5", ".mat"))
 
 
-CUT = 20.0   # s per cut: the numpy reference runs at about 8,000 samples/s
+CUT = 20.0  # s per cut: the numpy reference runs at about 8,000 samples/s
 
 
 @pytest.mark.slow
@@ -497,6 +526,7 @@ def test_every_shared_broad_trial_c_equals_numpy(trial):
     middle (motion, and the disturbances of the disturbed trials), 9D and 6D, mekf and bplpo quaternion."""
     path = SHARED_BROAD / trial
     from fusionkit.sources.broad import load_broad
+
     n = load_broad(path)["imu_gyr"].shape[0]
     duration = n / (2000.0 / 7.0)
     mid = 0.5 * duration - 0.5 * CUT
@@ -513,6 +543,7 @@ def test_attached_magnet_and_its_removal_c_equals_numpy():
     the magnet's field while the body turns, and returns to the earth field when the magnet comes off."""
     from fusionkit.sources.sim_handheld import SimHandheld
     from tests.sim.handheld_scenarios import SCENARIOS
+
     params = {p.name: p.default for p in SimHandheld.params} | {"seed": 1, **SCENARIOS["attached_long"]}
     src = SimHandheld(params, NodeContext("imu"))
     inputs = {k: src.stream(k) for k in ("gyro", "accel", "mag")}

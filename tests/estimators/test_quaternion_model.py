@@ -13,9 +13,17 @@ from fusionkit.units import STANDARD_GRAVITY
 
 RNG = np.random.default_rng(11)
 # attitudes including pitch at and near +-90 deg, where an Euler model is singular
-ATTITUDES = [rot.euler_to_quat(r, p, h) for r, p, h in
-             [(0.3, -0.2, 1.0), (1.2, 1.5707963, -2.0), (-2.5, -1.5707963, 0.4), (0.0, 0.0, 0.0),
-              (2.9, 1.4, 3.0), (-0.7, -1.55, -1.2)]]
+ATTITUDES = [
+    rot.euler_to_quat(r, p, h)
+    for r, p, h in [
+        (0.3, -0.2, 1.0),
+        (1.2, 1.5707963, -2.0),
+        (-2.5, -1.5707963, 0.4),
+        (0.0, 0.0, 0.0),
+        (2.9, 1.4, 3.0),
+        (-0.7, -1.55, -1.2),
+    ]
+]
 
 
 def err_state(q_nom, b_nom, q_true, b_true):
@@ -33,13 +41,14 @@ def test_quat_matrix_and_exp_match_rotations(q):
 
 def test_propagate_is_exact_for_constant_rate():
     q0 = ATTITUDES[0]
-    w = np.array([25.0, -3.0, 4.0])          # 1450 deg/s
+    w = np.array([25.0, -3.0, 4.0])  # 1450 deg/s
     q = q0
-    for _ in range(100):                     # 100 small steps equal one large one at a constant rate
+    for _ in range(100):  # 100 small steps equal one large one at a constant rate
         q = qm.propagate(q, w, 1e-4)
     np.testing.assert_allclose(rot.quat_canonical(q), rot.quat_canonical(qm.propagate(q0, w, 1e-2)), atol=1e-12)
-    np.testing.assert_allclose(rot.quat_canonical(q), rot.quat_canonical(rot.quat_mul(q0, rot.rotvec_to_quat(w * 1e-2))),
-                               atol=1e-12)
+    np.testing.assert_allclose(
+        rot.quat_canonical(q), rot.quat_canonical(rot.quat_mul(q0, rot.rotvec_to_quat(w * 1e-2))), atol=1e-12
+    )
 
 
 @pytest.mark.parametrize("q", ATTITUDES[:3])
@@ -84,8 +93,8 @@ def test_accel_prediction_is_minus_gravity_in_body(q):
     # the tilt read back from that specific force is the attitude's roll and pitch
     r, p, _ = rot.quat_to_euler(q)
     q_tilt = qm.tilt_from_accel(-g_body)
-    assert abs(q_tilt[3] * q_tilt[0] + q_tilt[1] * q_tilt[2]) < 1e-12       # ZYX heading 0
-    if abs(abs(p) - math.pi / 2) > 1e-3:     # Euler angles are ill-conditioned at +-90 deg pitch
+    assert abs(q_tilt[3] * q_tilt[0] + q_tilt[1] * q_tilt[2]) < 1e-12  # ZYX heading 0
+    if abs(abs(p) - math.pi / 2) > 1e-3:  # Euler angles are ill-conditioned at +-90 deg pitch
         rr, pp, _ = rot.quat_to_euler(q_tilt)
         assert abs(rot.wrap_pi(rr - r)) < 1e-9 and abs(pp - p) < 1e-9
     np.testing.assert_allclose(qm.accel_prediction(qm.tilt_from_accel(-g_body)), -g_body / STANDARD_GRAVITY, atol=1e-9)

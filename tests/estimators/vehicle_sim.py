@@ -27,25 +27,41 @@ GPS_RATE = 1.0
 
 # (duration s, speed at the end m/s, heading change deg): moving from the first second, a right turn
 # between 5 and 15 s, then turns of both signs and a full loop, never below 4 m/s after the start
-SEGMENTS = ((3, 8, 0), (2, 8, 0), (10, 8, 90), (15, 12, 0), (8, 6, -90), (12, 10, 0), (20, 7, 360),
-            (15, 12, 0), (10, 12, -45), (20, 12, 0), (8, 6, 135), (15, 10, 0), (8, 5, -180), (20, 11, 0))
+SEGMENTS = (
+    (3, 8, 0),
+    (2, 8, 0),
+    (10, 8, 90),
+    (15, 12, 0),
+    (8, 6, -90),
+    (12, 10, 0),
+    (20, 7, 360),
+    (15, 12, 0),
+    (10, 12, -45),
+    (20, 12, 0),
+    (8, 6, 135),
+    (15, 10, 0),
+    (8, 5, -180),
+    (20, 11, 0),
+)
 
 
 @dataclass
 class Drive:
     t: np.ndarray
-    q: np.ndarray            # true attitude (n, 4), body FRD -> NED
+    q: np.ndarray  # true attitude (n, 4), body FRD -> NED
     gyro: np.ndarray
     accel: np.ndarray
     t_gps: np.ndarray
-    gps: np.ndarray          # (m, 6): course, speed, vn, ve, vd, valid
-    gyro_bias: np.ndarray    # true additive gyro bias (n, 3)
-    accel_bias: np.ndarray   # turn-on accelerometer bias (3,)
+    gps: np.ndarray  # (m, 6): course, speed, vn, ve, vd, valid
+    gyro_bias: np.ndarray  # true additive gyro bias (n, 3)
+    accel_bias: np.ndarray  # turn-on accelerometer bias (3,)
 
 
 def simulate_drive(seed: int = 1, initial_heading_deg: float = 30.0) -> Drive:
-    route = tr.Route(tuple(tr.Segment(float(d), float(v), math.radians(h)) for d, v, h in SEGMENTS),
-                     initial_heading=math.radians(initial_heading_deg))
+    route = tr.Route(
+        tuple(tr.Segment(float(d), float(v), math.radians(h)) for d, v, h in SEGMENTS),
+        initial_heading=math.radians(initial_heading_deg),
+    )
     rngs = [np.random.default_rng(s) for s in np.random.SeedSequence(seed).spawn(7)]
     t = np.arange(int(route.duration * IMU_RATE)) / IMU_RATE
     truth = tr.evaluate(route, t)
@@ -71,8 +87,10 @@ def run_drive(cls, params, drive: Drive, window: float = 1.0, gps: bool = True, 
     for t_end in np.arange(window, drive.t[-1] + 2 * window, window):
         a, b = np.searchsorted(drive.t, [t_end - window, t_end])
         c, d = np.searchsorted(drive.t_gps, [t_end - window, t_end])
-        inputs = {"gyro": Chunk(GYRO, drive.t[a:b], drive.gyro[a:b]),
-                  "accel": Chunk(ACCEL, drive.t[a:b], drive.accel[a:b])}
+        inputs = {
+            "gyro": Chunk(GYRO, drive.t[a:b], drive.gyro[a:b]),
+            "accel": Chunk(ACCEL, drive.t[a:b], drive.accel[a:b]),
+        }
         if gps:
             inputs["gps"] = Chunk(GPS, drive.t_gps[c:d], drive.gps[c:d])
         if heading is not None:

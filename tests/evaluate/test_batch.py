@@ -34,8 +34,14 @@ class FakeRun:
             os._exit(3)
         if spec.run_id in self.fail:
             raise RuntimeError(f"boom at seed {seed}")
-        return {"60:": {"est": {"roll": {"mv_deg": float(seed), "sd_deg": 2.0 * seed},
-                                "heading": {"mv_deg": None, "sd_deg": 1.0}}}}
+        return {
+            "60:": {
+                "est": {
+                    "roll": {"mv_deg": float(seed), "sd_deg": 2.0 * seed},
+                    "heading": {"mv_deg": None, "sd_deg": 1.0},
+                }
+            }
+        }
 
 
 @dataclass(frozen=True)
@@ -93,9 +99,11 @@ def test_plan_inputs_ids_and_absolute_paths(tmp_path):
 
 
 def test_flatten_and_aggregate_hand_computed():
-    recs = [{"status": "ok", "metrics": {"w": {"x": 1.0, "y": None, "name": "skip"}}},
-            {"status": "ok", "metrics": {"w": {"x": 3.0, "y": 4.0}}},
-            {"status": "failed", "metrics": {"w": {"x": 100.0}}}]
+    recs = [
+        {"status": "ok", "metrics": {"w": {"x": 1.0, "y": None, "name": "skip"}}},
+        {"status": "ok", "metrics": {"w": {"x": 3.0, "y": 4.0}}},
+        {"status": "failed", "metrics": {"w": {"x": 100.0}}},
+    ]
     assert batch.flatten_metrics(recs[0]["metrics"])["w.x"] == 1.0
     assert math.isnan(batch.flatten_metrics(recs[0]["metrics"])["w.y"])
     agg = {a.metric: a for a in batch.aggregate(recs)}
@@ -157,8 +165,9 @@ def test_interrupted_batch_resumes_from_what_it_finished(tmp_path, config):
 @pytest.mark.slow
 def test_a_crashing_worker_fails_only_its_run(tmp_path, config):
     out = tmp_path / "out"
-    r = batch.run_batch(config, batch.plan_seeds("0..3", "sim.seed"), out, FakeRun(crash=("seed-1",)),
-                        workers=2, progress=False)
+    r = batch.run_batch(
+        config, batch.plan_seeds("0..3", "sim.seed"), out, FakeRun(crash=("seed-1",)), workers=2, progress=False
+    )
     assert [x["run_id"] for x in r.failed] == ["seed-1"]
     assert "process died" in r.failed[0]["error"]
     assert sorted(x["run_id"] for x in r.ok) == ["seed-0", "seed-2", "seed-3"]
@@ -171,8 +180,15 @@ def test_batch_command_over_recordings(tmp_path, config, capsys, monkeypatch):
     for name, size in (("t1.hdf5", 10), ("t2.hdf5", 30), ("t3.hdf5", 20), ("skip.txt", 99)):
         (data / name).write_bytes(b"x" * size)
     monkeypatch.chdir(tmp_path)  # relative out_dir and config: resolved before they reach the workers
-    r = batch.batch_command(config.name, inputs=str(data / "*.hdf5"), input_param="imu.path", out_dir="out",
-                            workers=2, progress=False, run_function=FileRun())
+    r = batch.batch_command(
+        config.name,
+        inputs=str(data / "*.hdf5"),
+        input_param="imu.path",
+        out_dir="out",
+        workers=2,
+        progress=False,
+        run_function=FileRun(),
+    )
     assert "3 runs, 3 ok, 0 failed" in batch.summary_text(config.name, r)
     assert [x["run_id"] for x in r.records] == ["t1", "t2", "t3"]
     assert [x["metrics"]["bytes"] for x in r.records] == [10, 30, 20]
@@ -204,10 +220,17 @@ def test_dask_local_cluster(tmp_path, config):
     (tmp_path / "calls").mkdir()
     counted = str(tmp_path / "calls")
     specs = batch.plan_seeds("0..3", "sim.seed")
-    with distributed.LocalCluster(n_workers=2, threads_per_worker=1, processes=True, host="127.0.0.1",
-                                  dashboard_address=None) as cluster:
-        r = batch.run_batch(config, specs, out, FakeRun(fail=("seed-0",), calls_dir=counted),
-                            scheduler=cluster.scheduler_address, progress=False)
+    with distributed.LocalCluster(
+        n_workers=2, threads_per_worker=1, processes=True, host="127.0.0.1", dashboard_address=None
+    ) as cluster:
+        r = batch.run_batch(
+            config,
+            specs,
+            out,
+            FakeRun(fail=("seed-0",), calls_dir=counted),
+            scheduler=cluster.scheduler_address,
+            progress=False,
+        )
         assert [x["run_id"] for x in r.failed] == ["seed-0"]
         assert r.failed[0]["error"] == "RuntimeError: boom at seed 0"
         assert len(r.ok) == 3
@@ -216,8 +239,9 @@ def test_dask_local_cluster(tmp_path, config):
         agg = {a.metric: a for a in r.aggregates}
         assert agg["60:.est.roll.mv_deg"].mean == pytest.approx(2.0)
         assert agg["60:.est.roll.mv_deg"].sd == pytest.approx(1.0)
-        r2 = batch.run_batch(config, specs, out, FakeRun(calls_dir=counted), scheduler=cluster.scheduler_address,
-                             progress=False)
+        r2 = batch.run_batch(
+            config, specs, out, FakeRun(calls_dir=counted), scheduler=cluster.scheduler_address, progress=False
+        )
         assert r2.resumed == 3 and len(r2.ok) == 4
         assert calls(tmp_path, "seed-0", "calls") == 2 and calls(tmp_path, "seed-3", "calls") == 1
 
@@ -257,8 +281,9 @@ nodes:
     inputs: {{gyro: sim.gyro, accel: sim.accel, {AID_PORT[est]}: course.heading}}
 """)
     out = tmp_path / "batch"
-    r = batch.batch_command(cfg, seeds="3..4", seed_param="sim.seed", out_dir=out, workers=2, progress=False,
-                            windows=["2:"])
+    r = batch.batch_command(
+        cfg, seeds="3..4", seed_param="sim.seed", out_dir=out, workers=2, progress=False, windows=["2:"]
+    )
     printed = batch.summary_text(cfg, r)
     assert "2 runs, 2 ok, 0 failed" in printed and "| roll |" in printed
     assert len(r.ok) == 2, r.failed
@@ -279,7 +304,8 @@ nodes:
     assert again["2:"]["est"]["pitch"]["sd_deg"] == pytest.approx(r.ok[0]["metrics"]["2:"]["est"]["pitch"]["sd_deg"])
 
     # a bad override is a failed run with the runtime's error, and the others still finish
-    r = batch.run_batch(cfg, [batch.RunSpec("bad", ("sim.seed=-5",)), *batch.plan_seeds("3", "sim.seed")],
-                        out, progress=False)
+    r = batch.run_batch(
+        cfg, [batch.RunSpec("bad", ("sim.seed=-5",)), *batch.plan_seeds("3", "sim.seed")], out, progress=False
+    )
     assert [x["run_id"] for x in r.failed] == ["bad"] and "seed" in r.failed[0]["error"]
     assert r.resumed == 1 and len(r.ok) == 1

@@ -70,15 +70,23 @@ def test_broad_batch_on_a_dask_local_cluster(setup, tmp_path):
     n = len(trials())
     if not SHARED.is_dir():
         pytest.skip(f"{SHARED} is absent: the nine-trial batch runs where the shared data is")
-    with distributed.LocalCluster(n_workers=2, threads_per_worker=1, processes=True, host="127.0.0.1",
-                                  dashboard_address=None) as cluster:
-        result = batch.batch_command(cfg, inputs=pattern, input_param="imu.path", out_dir=tmp_path / "dask",
-                                     scheduler=cluster.scheduler_address, progress=False)
+    with distributed.LocalCluster(
+        n_workers=2, threads_per_worker=1, processes=True, host="127.0.0.1", dashboard_address=None
+    ) as cluster:
+        result = batch.batch_command(
+            cfg,
+            inputs=pattern,
+            input_param="imu.path",
+            out_dir=tmp_path / "dask",
+            scheduler=cluster.scheduler_address,
+            progress=False,
+        )
     check(result, n)
 
 
 def test_broad_batch_on_the_local_process_pool(setup, tmp_path):
     cfg, pattern = setup
-    result = batch.batch_command(cfg, inputs=pattern, input_param="imu.path", out_dir=tmp_path / "pool",
-                                 workers=2, progress=False)
+    result = batch.batch_command(
+        cfg, inputs=pattern, input_param="imu.path", out_dir=tmp_path / "pool", workers=2, progress=False
+    )
     check(result, len(trials()))

@@ -23,10 +23,14 @@ def attitude_chunk(t, roll, pitch, heading) -> Chunk:
     return Chunk(ATTITUDE, t, np.column_stack([r, p, h, euler_to_quat(r, p, h)]))
 
 
-GRAPH = {"name": "synthetic", "nodes": {
-    "sim": {"plugin": "sim_vehicle", "params": {}, "inputs": {}},
-    "bplpo": {"plugin": "bplpo", "params": {}, "inputs": {"gyro": "sim.gyro"}},
-    "ekf": {"plugin": "ekf", "params": {}, "inputs": {"gyro": "sim.gyro"}}}}
+GRAPH = {
+    "name": "synthetic",
+    "nodes": {
+        "sim": {"plugin": "sim_vehicle", "params": {}, "inputs": {}},
+        "bplpo": {"plugin": "bplpo", "params": {}, "inputs": {"gyro": "sim.gyro"}},
+        "ekf": {"plugin": "ekf", "params": {}, "inputs": {"gyro": "sim.gyro"}},
+    },
+}
 
 
 def synthetic_streams(with_gps: bool = True) -> dict[str, Chunk]:
@@ -44,8 +48,9 @@ def synthetic_streams(with_gps: bool = True) -> dict[str, Chunk]:
         ve = np.where(tg < 10, 0.0, 5.0)
         valid = np.ones_like(tg)
         valid[7] = 0.0
-        streams["/sim/gps"] = Chunk.from_columns(GPS, tg, {"course": 0 * tg, "speed": np.hypot(vn, ve), "vn": vn,
-                                                           "ve": ve, "vd": 0 * tg, "valid": valid})
+        streams["/sim/gps"] = Chunk.from_columns(
+            GPS, tg, {"course": 0 * tg, "speed": np.hypot(vn, ve), "vn": vn, "ve": ve, "vd": 0 * tg, "valid": valid}
+        )
     return streams
 
 
@@ -59,10 +64,20 @@ def write_log(path, streams, graph=GRAPH):
 
 
 def test_to_jsonable_and_writers(tmp_path):
-    obj = {"a": np.float64(1.5), "b": float("nan"), "c": [np.int64(3), np.inf], "d": np.array([1.0, np.nan]),
-           "w": ev.Window(1.0, 2.0)}
-    assert report.to_jsonable(obj) == {"a": 1.5, "b": None, "c": [3, None], "d": [1.0, None],
-                                       "w": {"start": 1.0, "stop": 2.0}}
+    obj = {
+        "a": np.float64(1.5),
+        "b": float("nan"),
+        "c": [np.int64(3), np.inf],
+        "d": np.array([1.0, np.nan]),
+        "w": ev.Window(1.0, 2.0),
+    }
+    assert report.to_jsonable(obj) == {
+        "a": 1.5,
+        "b": None,
+        "c": [3, None],
+        "d": [1.0, None],
+        "w": {"start": 1.0, "stop": 2.0},
+    }
     p = report.write_json(tmp_path / "x.json", obj)
     assert json.loads(p.read_text())["b"] is None
     q = report.write_csv(tmp_path / "x.csv", [{"k": "a", "v": 0.1}, {"k": "b", "v": float("nan")}], ("k", "v"))
@@ -80,8 +95,9 @@ def test_break_wraps():
 
 def test_integrate_velocity_trapezoid_skips_invalid():
     t = np.array([0.0, 1.0, 2.0, 3.0])
-    t_out, n, e = report.integrate_velocity(t, np.array([0.0, 2.0, 99.0, 2.0]), np.array([1.0, 1.0, 1.0, 1.0]),
-                                            valid=np.array([1, 1, 0, 1]))
+    t_out, n, e = report.integrate_velocity(
+        t, np.array([0.0, 2.0, 99.0, 2.0]), np.array([1.0, 1.0, 1.0, 1.0]), valid=np.array([1, 1, 0, 1])
+    )
     # kept fixes at 0, 1, 3 s: north 0, (0+2)/2 = 1, 1 + 2 * (2+2)/2 = 5; east at 1 m/s
     assert t_out.tolist() == [0.0, 1.0, 3.0]
     assert n.tolist() == pytest.approx([0.0, 1.0, 5.0])
@@ -125,8 +141,11 @@ def test_eval_command_on_a_logged_run(tmp_path, capsys):
     assert len(rows) == 2 * 2 * (3 + 3)
     assert {x["metric"] for x in rows} == {"error", "broad"}
     assert "Rotation-distance errors (BROAD's definitions, over every aligned sample of the window)" in out
-    assert float(next(x for x in rows if x["window"] == "0:10" and x["estimator"] == "bplpo"
-                      and x["angle"] == "heading")["mv_deg"]) == pytest.approx(2.0)
+    assert float(
+        next(x for x in rows if x["window"] == "0:10" and x["estimator"] == "bplpo" and x["angle"] == "heading")[
+            "mv_deg"
+        ]
+    ) == pytest.approx(2.0)
 
 
 def test_eval_command_broad_metrics_from_a_movement_channel(tmp_path, capsys):
@@ -147,8 +166,10 @@ def test_eval_command_broad_metrics_from_a_movement_channel(tmp_path, capsys):
     assert b.broad.heading_rmse_deg == pytest.approx(2.0, abs=0.02)
     assert b.broad.inclination_rmse_deg == pytest.approx(0.5, abs=0.02)
     assert b.roll.n == 1000 - 50
-    assert ("Rotation-distance errors (BROAD's definitions, over the samples the movement channel "
-            "`/sim/movement` marks as moving)") in out
+    assert (
+        "Rotation-distance errors (BROAD's definitions, over the samples the movement channel "
+        "`/sim/movement` marks as moving)"
+    ) in out
     data = json.loads((tmp_path / "o" / "eval.json").read_text())
     assert data["stats"][0]["broad"]["n"] == 450
 
@@ -219,7 +240,7 @@ def _near_lock_streams():
     from fusionkit.math.rotations import quat_mul, quat_to_euler
 
     t = np.arange(0.0, 20.0, 0.02)
-    pitch = D(89.0) * np.sin(np.pi * t / 20.0) ** 2 * (t >= 10.0)   # level for 0-10 s, then up to 89 deg
+    pitch = D(89.0) * np.sin(np.pi * t / 20.0) ** 2 * (t >= 10.0)  # level for 0-10 s, then up to 89 deg
     q_ref = euler_to_quat(0.0 * t, pitch, np.full_like(t, D(30.0)))
     q_err = np.tile([math.cos(D(0.5)), 0.0, 0.0, math.sin(D(0.5))], (len(t), 1))  # 1 deg about body z
     q_est = quat_mul(q_ref, q_err)
@@ -230,8 +251,11 @@ def _near_lock_streams():
 
 
 def test_rotation_distance_for_every_source_and_gimbal_lock_marked(tmp_path, capsys):
-    run = write_log(tmp_path / "lock.mcap", _near_lock_streams(),
-                    {"name": "lock", "nodes": {"sim": GRAPH["nodes"]["sim"], "bplpo": GRAPH["nodes"]["bplpo"]}})
+    run = write_log(
+        tmp_path / "lock.mcap",
+        _near_lock_streams(),
+        {"name": "lock", "nodes": {"sim": GRAPH["nodes"]["sim"], "bplpo": GRAPH["nodes"]["bplpo"]}},
+    )
     r = report.eval_command(run, windows=["0:10", "10:"], out_dir=tmp_path / "o", plots=False)
     out = ev.result_markdown(r)
     level, up = r.for_window(ev.parse_window("0:10"))[0], r.for_window(ev.parse_window("10:"))[0]
@@ -272,7 +296,7 @@ def test_evaluate_does_not_import_report():
 
     tree = ast.parse(inspect.getsource(ev))
     imported = set()
-    for node in ast.walk(tree):   # function-level imports too
+    for node in ast.walk(tree):  # function-level imports too
         if isinstance(node, ast.ImportFrom):
             imported.add((node.module or "") + ":" + ",".join(a.name for a in node.names))
         elif isinstance(node, ast.Import):

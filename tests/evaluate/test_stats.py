@@ -34,7 +34,7 @@ def test_angle_stats_hand_computed():
     assert s.max_abs_deg == pytest.approx(3.0)
     assert s.n == 4
     # population SD: RMSE^2 = MV^2 + SD^2 exactly
-    assert s.rmse_deg ** 2 == pytest.approx(s.mv_deg ** 2 + s.sd_deg ** 2)
+    assert s.rmse_deg**2 == pytest.approx(s.mv_deg**2 + s.sd_deg**2)
 
 
 def test_angle_stats_ignores_nan_and_empty_is_nan():
@@ -47,8 +47,9 @@ def test_angle_stats_ignores_nan_and_empty_is_nan():
 
 def test_heading_error_wraps_estimate_minus_reference():
     # estimate 179 deg, reference -179 deg: estimate minus reference is -2 deg, not 358
-    err = ev.attitude_errors(np.radians([[0.0, 0.0, 179.0], [0, 0, -179.0]]),
-                             np.radians([[0.0, 0.0, -179.0], [0, 0, 179.0]]))
+    err = ev.attitude_errors(
+        np.radians([[0.0, 0.0, 179.0], [0, 0, -179.0]]), np.radians([[0.0, 0.0, -179.0], [0, 0, 179.0]])
+    )
     assert np.degrees(err[:, 2]) == pytest.approx([-2.0, 2.0])
     # roll wraps the same way; pitch is a plain difference
     err = ev.attitude_errors(np.radians([[-179.5, 10.0, 0.0]]), np.radians([[179.5, -5.0, 0.0]]))
@@ -122,9 +123,11 @@ def test_align_reference_different_rates_analytic_motion():
     # interpolating the quaternion over 10 ms of this motion errs by far less than 1e-3 deg
     assert np.degrees(cmp.reference - np.column_stack([r, p, h])) == pytest.approx(np.zeros((t_est.size, 3)), abs=1e-3)
     s = ev.window_stats(cmp)
-    assert (s.roll.mv_deg, s.pitch.mv_deg, s.heading.mv_deg) == (pytest.approx(0.5, abs=1e-3),
-                                                                 pytest.approx(-0.25, abs=1e-3),
-                                                                 pytest.approx(1.0, abs=1e-3))
+    assert (s.roll.mv_deg, s.pitch.mv_deg, s.heading.mv_deg) == (
+        pytest.approx(0.5, abs=1e-3),
+        pytest.approx(-0.25, abs=1e-3),
+        pytest.approx(1.0, abs=1e-3),
+    )
     assert s.heading.sd_deg < 1e-3 and s.heading.n == t_est.size
     # componentwise interpolation of heading would have made errors of ~180 deg at the wrap
     assert s.heading.max_abs_deg < 1.001
@@ -140,8 +143,8 @@ def test_align_reference_outside_range_is_invalid():
 def test_masked_reference_nan_rows_and_gaps():
     t_ref = np.arange(0.0, 3.0, 0.1)  # 30 rows, median interval 0.1 s
     q_ref = euler_to_quat(0 * t_ref, 0 * t_ref, 0.1 * t_ref)
-    q_ref[10] = np.nan                               # one NaN row at t = 1.0
-    keep = ~((t_ref > 1.95) & (t_ref < 2.55))        # rows 2.0 .. 2.5 missing: a 0.7 s gap from 1.9 to 2.6
+    q_ref[10] = np.nan  # one NaN row at t = 1.0
+    keep = ~((t_ref > 1.95) & (t_ref < 2.55))  # rows 2.0 .. 2.5 missing: a 0.7 s gap from 1.9 to 2.6
     t_ref, q_ref = t_ref[keep], q_ref[keep]
     t_q = np.array([0.95, 1.0, 1.05, 1.1, 1.15, 1.9, 2.2, 2.6, 2.65])
     a = ev.align_reference(t_ref, q_ref, t_q, gap_factor=3.0)
@@ -165,8 +168,9 @@ def test_masked_reference_excluded_from_statistics():
 
 
 def test_align_previous_holds_the_last_sample():
-    v, ok = ev.align_previous(np.array([1.0, 2.0, 3.0]), np.array([0.0, 1.0, 0.0]),
-                              np.array([0.5, 1.0, 1.5, 2.99, 3.0, 9.0]))
+    v, ok = ev.align_previous(
+        np.array([1.0, 2.0, 3.0]), np.array([0.0, 1.0, 0.0]), np.array([0.5, 1.0, 1.5, 2.99, 3.0, 9.0])
+    )
     assert ok.tolist() == [False, True, True, True, True, True]
     assert v[1:].tolist() == [0.0, 0.0, 1.0, 0.0, 0.0]
 
@@ -199,8 +203,8 @@ def test_broad_angles_invariant_under_enu_ned_and_sensor_frd():
     rng = np.random.default_rng(1)
     q_ref = rotvec_to_quat(rng.normal(size=(20, 3)))
     q_est = quat_mul(rotvec_to_quat(0.3 * rng.normal(size=(20, 3))), q_ref)
-    c = np.array([0.0, math.sqrt(0.5), math.sqrt(0.5), 0.0])   # ENU -> NED: 180 deg about (1, 1, 0)/sqrt 2
-    s = rotvec_to_quat(np.array([0.4, -1.1, 0.7]))              # some sensor -> FRD rotation
+    c = np.array([0.0, math.sqrt(0.5), math.sqrt(0.5), 0.0])  # ENU -> NED: 180 deg about (1, 1, 0)/sqrt 2
+    s = rotvec_to_quat(np.array([0.4, -1.1, 0.7]))  # some sensor -> FRD rotation
     a = ev.broad_angles(q_est, q_ref)
     b = ev.broad_angles(quat_mul(quat_mul(c, q_est), s), quat_mul(quat_mul(c, q_ref), s))
     for x, y in ((a.total, b.total), (a.heading, b.heading), (a.inclination, b.inclination)):
@@ -211,7 +215,7 @@ def test_broad_metrics_rmse_over_movement_ignores_nan():
     q_ref = np.tile(euler_to_quat(0.0, 0.0, 0.0), (5, 1))
     q_est = np.stack([rotvec_to_quat(np.array([0.0, 0.0, D(a)])) for a in (10.0, 20.0, 90.0, 5.0, 0.0)])
     q_est[3] = np.nan
-    moving = np.array([1, 1, 0, 1, 1], float)   # the 90 deg sample is not moving, the NaN row is ignored
+    moving = np.array([1, 1, 0, 1, 1], float)  # the 90 deg sample is not moving, the NaN row is ignored
     m = ev.broad_metrics(q_est, q_ref, moving)
     # heading errors 10, 20, 0 over three samples: sqrt(500 / 3)
     assert m.n == 3
@@ -229,14 +233,18 @@ def synthetic_streams():
     ref = attitude_chunk(t, 0.0, 0.0, D(10.0))
     streams = {
         "/sim/reference": ref,
-        "/sim/attitude": attitude_chunk(t, D(9.0), 0.0, 0.0),   # a source's own attitude: not an estimator
+        "/sim/attitude": attitude_chunk(t, D(9.0), 0.0, 0.0),  # a source's own attitude: not an estimator
         "/bplpo/attitude": attitude_chunk(t[::2], D(1.0), 0.0, D(12.0)),
         "/ekf/attitude": attitude_chunk(t[::5], D(-1.0), D(2.0), D(10.0)),
         "/sim/movement": Chunk(MOVEMENT, np.array([0.0, 5.0]), np.array([[0.0], [1.0]])),
     }
-    graph = {"nodes": {"sim": {"plugin": "sim", "params": {}, "inputs": {}},
-                       "bplpo": {"plugin": "bplpo", "params": {}, "inputs": {"gyro": "sim.gyro"}},
-                       "ekf": {"plugin": "ekf", "params": {}, "inputs": {"gyro": "sim.gyro"}}}}
+    graph = {
+        "nodes": {
+            "sim": {"plugin": "sim", "params": {}, "inputs": {}},
+            "bplpo": {"plugin": "bplpo", "params": {}, "inputs": {"gyro": "sim.gyro"}},
+            "ekf": {"plugin": "ekf", "params": {}, "inputs": {"gyro": "sim.gyro"}},
+        }
+    }
     return streams, graph
 
 

@@ -56,6 +56,7 @@ def trajectory(n: int, dt: float = 0.02, seed: int = 0, gps_every: int = 50):
 # the small pieces
 # ----------------------------------------------------------------------------------------------
 
+
 def test_lu_solve_matches_numpy_with_pivoting(lib):
     rng = np.random.default_rng(3)
     for n in (2, 5, 20, 60):
@@ -87,8 +88,9 @@ def test_operational_matrices_match_hybrid(lib, N, M, tf):
 
 
 @pytest.mark.parametrize("diagonal_rv", [True, False], ids=["reduced-kkt", "full-kkt"])
-@pytest.mark.parametrize("N,M,T,e", [(1, 2, 0.02, 4), (1, 2, 0.02, 1), (3, 2, 1.0, 4), (3, 2, 1.0, 3),
-                                     (8, 3, 0.5, 2), (2, 4, 2.0, 3)])
+@pytest.mark.parametrize(
+    "N,M,T,e", [(1, 2, 0.02, 4), (1, 2, 0.02, 1), (3, 2, 1.0, 4), (3, 2, 1.0, 3), (8, 3, 0.5, 2), (2, 4, 2.0, 3)]
+)
 def test_observer_gain_matches_lq(lib, workspace, N, M, T, e, diagonal_rv):
     """Diagonal Rv takes the path that eliminates the U block first; a full Rv the whole KKT system."""
     rng = np.random.default_rng(N * 100 + M * 10 + e)
@@ -104,8 +106,9 @@ def test_observer_gain_matches_lq(lib, workspace, N, M, T, e, diagonal_rv):
     S0 = np.diag([0.1, 0.2, 0.3])
     L = np.zeros((3, e))
     Sigma = np.zeros((3, 3))
-    st = lib.fk_observer_gain(workspace, _p(F), _p(np.ascontiguousarray(H)), e, _p(W), _p(Rv), _p(S0), T, N, M,
-                              _p(L), _p(Sigma))
+    st = lib.fk_observer_gain(
+        workspace, _p(F), _p(np.ascontiguousarray(H)), e, _p(W), _p(Rv), _p(S0), T, N, M, _p(L), _p(Sigma)
+    )
     assert st == 0
     ref = lq.observer_gain(F, H, B, np.diag(q), Rv, S0, T, N, M)
     np.testing.assert_allclose(L, ref.L, rtol=1e-11, atol=1e-13)
@@ -117,8 +120,12 @@ def test_observer_gain_rejects_sizes_beyond_the_compile_time_maxima(lib, workspa
     H = np.eye(3)
     L = np.zeros((3, 3))
     S = np.zeros((3, 3))
-    assert lib.fk_observer_gain(workspace, _p(F), _p(H), 3, _p(np.eye(3)), _p(np.eye(3)), _p(np.eye(3)), 1.0, 9, 2,
-                                _p(L), _p(S)) == 1
+    assert (
+        lib.fk_observer_gain(
+            workspace, _p(F), _p(H), 3, _p(np.eye(3)), _p(np.eye(3)), _p(np.eye(3)), 1.0, 9, 2, _p(L), _p(S)
+        )
+        == 1
+    )
 
 
 def test_magnetometer_heading_matches_the_formulas(lib):
@@ -127,8 +134,13 @@ def test_magnetometer_heading_matches_the_formulas(lib):
     rng = np.random.default_rng(5)
 
     class Cal(ctypes.Structure):
-        _fields_ = [("gyro_bias", ctypes.c_double * 3), ("hard_iron", ctypes.c_double * 3),
-                    ("soft_iron", ctypes.c_double * 9), ("swing", ctypes.c_double * 5), ("min_gps_speed", ctypes.c_double)]
+        _fields_ = [
+            ("gyro_bias", ctypes.c_double * 3),
+            ("hard_iron", ctypes.c_double * 3),
+            ("soft_iron", ctypes.c_double * 9),
+            ("swing", ctypes.c_double * 5),
+            ("min_gps_speed", ctypes.c_double),
+        ]
 
     assert ctypes.sizeof(Cal) == lib.fk_struct_size(4)
     cal = Cal()
@@ -152,7 +164,9 @@ def test_magnetometer_heading_matches_the_formulas(lib):
         psi = raw + a + b * math.sin(raw) + c * math.cos(raw) + d * math.sin(2 * raw) + e * math.cos(2 * raw)
         assert abs(ahrs.wrap_angle(out.value - psi)) < 1e-12
     zero = np.zeros(3)
-    assert lib.fk_mag_heading(ctypes.byref(cal), _p(hard.copy()), _p(np.array([0.0, 0.0, -9.8])), ctypes.byref(out)) == 0
+    assert (
+        lib.fk_mag_heading(ctypes.byref(cal), _p(hard.copy()), _p(np.array([0.0, 0.0, -9.8])), ctypes.byref(out)) == 0
+    )
     assert zero.sum() == 0.0
 
 
@@ -171,12 +185,14 @@ CONFIGS = [
 ]
 
 
-@pytest.mark.parametrize("estimator,extra,n", CONFIGS, ids=[f"{c[0]}-{'-'.join(map(str, c[1].values())) or 'default'}" for c in CONFIGS])
+@pytest.mark.parametrize(
+    "estimator,extra,n", CONFIGS, ids=[f"{c[0]}-{'-'.join(map(str, c[1].values())) or 'default'}" for c in CONFIGS]
+)
 def test_c_run_equals_python_estimator(estimator, extra, n):
     t, gyro, accel, heading, valid = trajectory(n)
-    gyro[n // 2] = np.nan          # the driver repeats the output and does not step
-    accel[n // 3] = np.nan         # the previous sample stays in use
-    valid[n // 2] = 1.0            # an aid sample that waits for the next good gyro sample
+    gyro[n // 2] = np.nan  # the driver repeats the output and does not step
+    accel[n // 3] = np.nan  # the previous sample stays in use
+    valid[n // 2] = 1.0  # an aid sample that waits for the next good gyro sample
     params = dict(initial="given", initial_attitude=[0.1, -0.1, 0.5], **extra)
     bias = [0.01, -0.02, 0.0]
     c = ea.run(estimator, gyro, accel, heading, valid, t, params, bias=bias)
@@ -207,14 +223,20 @@ def test_split_run_equals_unbroken_run():
 def test_steps_equal_python_step_functions():
     from fusionkit.estimators._euler_common import FilterState, StepInput
     from fusionkit.estimators.bplpo import BPLPOConfig, bplpo_step
+
     t, gyro, accel, heading, valid = trajectory(200, seed=4)
     n = len(t)
-    cfg = BPLPOConfig(model="angles", q=np.array([1.1e-3, 1.1e-3, 1.6e-1]), r=np.array([0.9, 0.9, 0.5]),
-                      mode="sliding", sigma0=np.diag([1e-2, 1e-2, 2.5e-1]))
+    cfg = BPLPOConfig(
+        model="angles",
+        q=np.array([1.1e-3, 1.1e-3, 1.6e-1]),
+        r=np.array([0.9, 0.9, 0.5]),
+        mode="sliding",
+        sigma0=np.diag([1e-2, 1e-2, 2.5e-1]),
+    )
     y = np.array([ahrs.measurement_vector("angles", f, h) for f, h in zip(accel, heading)])
     rows = np.ones((n, 3), bool)
     rows[:, 2] = valid > 0.5
-    rows[50:60, :2] = False   # accelerometer lapse: a zero-row step when no heading either
+    rows[50:60, :2] = False  # accelerometer lapse: a zero-row step when no heading either
     st = FilterState(x=np.array([0.1, 0.0, 0.3]), sigma=np.diag([1e-2, 1e-2, 2.5e-1]), gain_x=np.array([0.1, 0.0, 0.3]))
     xs = []
     for k in range(n):
@@ -260,6 +282,7 @@ def test_missing_library_falls_back_to_numpy_with_one_warning(monkeypatch, tmp_p
 def test_a_library_built_from_other_sources_is_refused(monkeypatch, tmp_path):
     """An editable checkout whose C core changed after the build must not load the stale library."""
     import shutil
+
     src = native.c_sources()
     fake = tmp_path / "csrc"
     shutil.copytree(src / "core", fake / "core")
@@ -288,11 +311,17 @@ def test_two_filters_are_independent():
     a1 = ea.core_driver("bplpo", {"initial": "given"})
     b1 = ea.core_driver("bplpo", {"initial": "given", "initial_attitude": [0.5, 0.2, -1.0]})
     ra, rb = [], []
-    for k in range(0, 200, 20):   # interleaved
-        ra.append(ea.run_arrays(a1, t[k:k + 20], gyro[k:k + 20], accel[k:k + 20], heading[k:k + 20],
-                                valid[k:k + 20]).attitude)
-        rb.append(ea.run_arrays(b1, t[k:k + 20], gyro[k:k + 20], accel[k:k + 20], heading[k:k + 20],
-                                valid[k:k + 20]).attitude)
+    for k in range(0, 200, 20):  # interleaved
+        ra.append(
+            ea.run_arrays(
+                a1, t[k : k + 20], gyro[k : k + 20], accel[k : k + 20], heading[k : k + 20], valid[k : k + 20]
+            ).attitude
+        )
+        rb.append(
+            ea.run_arrays(
+                b1, t[k : k + 20], gyro[k : k + 20], accel[k : k + 20], heading[k : k + 20], valid[k : k + 20]
+            ).attitude
+        )
     alone = ea.run_arrays(ea.core_driver("bplpo", {"initial": "given"}), t, gyro, accel, heading, valid).attitude
     np.testing.assert_array_equal(np.vstack(ra), alone)
     assert np.abs(np.vstack(rb) - alone).max() > 1e-3
@@ -303,8 +332,11 @@ def test_throughput_report(capsys):
     n = 5000
     t, gyro, accel, heading, valid = trajectory(n, seed=1)
     rates = {}
-    for name, est, extra in (("ekf", "ekf", {}), ("bplpo recursive", "bplpo", {}),
-                             ("bplpo sliding N=3 M=2", "bplpo", {"mode": "sliding", "n_blocks": 3, "m_orders": 2})):
+    for name, est, extra in (
+        ("ekf", "ekf", {}),
+        ("bplpo recursive", "bplpo", {}),
+        ("bplpo sliding N=3 M=2", "bplpo", {"mode": "sliding", "n_blocks": 3, "m_orders": 2}),
+    ):
         f = ea.core_driver(est, {"initial": "given", **extra})
         t0 = time.perf_counter()
         f.run_arrays(t, gyro, accel, heading, valid)

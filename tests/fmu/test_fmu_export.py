@@ -64,8 +64,14 @@ def build(tmp_path_factory):
         if key not in cache:
             est, extra = CASES[case]
             # validated by test_validate_fmu_reports_no_problem (not twice here)
-            cache[key] = export_fmu(est, {"initial": "given", "initial_attitude": X0, **extra}, calibration, fmi,
-                                    root / f"{case}{tag}-fmi{fmi}.fmu", validate=False)
+            cache[key] = export_fmu(
+                est,
+                {"initial": "given", "initial_attitude": X0, **extra},
+                calibration,
+                fmi,
+                root / f"{case}{tag}-fmi{fmi}.fmu",
+                validate=False,
+            )
         return cache[key]
 
     return get
@@ -74,8 +80,11 @@ def build(tmp_path_factory):
 def _signals(t, gyro, accel, heading, valid, speed=10.0):
     """The natural input file: each sample at its own time stamp."""
     names = [f"gyro[{i + 1}]" for i in range(3)] + [f"accel[{i + 1}]" for i in range(3)]
-    dtype = [("time", float)] + [(n, float) for n in names] + [("gps_course", float), ("gps_speed", float),
-                                                                 ("gps_valid", bool)]
+    dtype = (
+        [("time", float)]
+        + [(n, float) for n in names]
+        + [("gps_course", float), ("gps_speed", float), ("gps_valid", bool)]
+    )
     sig = np.zeros(len(t), dtype=dtype)
     sig["time"] = t
     for i in range(3):
@@ -91,8 +100,16 @@ def simulate(path, t, sig, outputs, dt=DT, **kw):
     """fmpy's simulate_fmu over the samples t (uniform, step dt) to t[-1] + dt, the step that reports the last
     sample's estimate; returns the n records whose estimate_time is t (the FMU's outputs at t_k + dt are
     the estimate at t_k), for comparison with the Python rows at t."""
-    res = fmpy.simulate_fmu(str(path), start_time=0.0, stop_time=t[-1] + dt, step_size=dt, output_interval=dt,
-                            input=sig, output=["estimate_time", *outputs], **kw)
+    res = fmpy.simulate_fmu(
+        str(path),
+        start_time=0.0,
+        stop_time=t[-1] + dt,
+        step_size=dt,
+        output_interval=dt,
+        input=sig,
+        output=["estimate_time", *outputs],
+        **kw,
+    )
     assert len(res) == len(t) + 1
     np.testing.assert_array_equal(res["estimate_time"][1:], t)
     return res[1:]
@@ -100,13 +117,15 @@ def simulate(path, t, sig, outputs, dt=DT, **kw):
 
 def _python(case, t, gyro, accel, heading, valid, bias=None, aid="gps"):
     est, extra = CASES[case]
-    return euler_arrays.python_run(est, {"initial": "given", "initial_attitude": X0, **extra}, t, gyro, accel, heading,
-                             valid, bias, aid)
+    return euler_arrays.python_run(
+        est, {"initial": "given", "initial_attitude": X0, **extra}, t, gyro, accel, heading, valid, bias, aid
+    )
 
 
 # ----------------------------------------------------------------------------------------------
 # validation and the one description
 # ----------------------------------------------------------------------------------------------
+
 
 @pytest.mark.parametrize("fmi", [2, 3])
 @pytest.mark.parametrize("case", list(CASES))
@@ -149,11 +168,12 @@ def test_fmpy_compile_rebuilds_the_fmu_from_its_sources(build, tmp_path):
     shutil.copy(original, rebuilt)
     with zipfile.ZipFile(rebuilt) as zf:
         before = zf.read("binaries/x86_64-linux/fusionkit_bplpo.so")
-    res = subprocess.run([sys.executable, "-m", "fmpy.cli", "compile", str(rebuilt)], capture_output=True, text=True,
-                         timeout=120)
+    res = subprocess.run(
+        [sys.executable, "-m", "fmpy.cli", "compile", str(rebuilt)], capture_output=True, text=True, timeout=120
+    )
     assert res.returncode == 0, res.stdout + res.stderr
     with zipfile.ZipFile(rebuilt) as zf:
-        assert zf.read("binaries/x86_64-linux/fusionkit_bplpo.so") != before   # really rebuilt
+        assert zf.read("binaries/x86_64-linux/fusionkit_bplpo.so") != before  # really rebuilt
     assert validate_fmu(str(rebuilt)) == []
     t, gyro, accel, heading, valid, _ = trajectory(100)
     sig = _signals(t, gyro, accel, heading, valid)
@@ -175,14 +195,19 @@ def test_export_refuses_what_the_c_core_cannot_do(tmp_path):
 # parity with the Python estimators
 # ----------------------------------------------------------------------------------------------
 
+
 @pytest.mark.parametrize("fmi", [2, 3])
 @pytest.mark.parametrize("case", list(CASES))
 def test_fmpy_simulation_equals_python_estimator(build, case, fmi):
     n = 300
     t, gyro, accel, heading, valid, _ = trajectory(n)
     ref = _python(case, t, gyro, accel, heading, valid)
-    res = simulate(build(case, fmi), t, _signals(t, gyro, accel, heading, valid),
-                   ["roll", "pitch", "heading", "qw", "qx", "qy", "qz", "aid", "innovation_norm"])
+    res = simulate(
+        build(case, fmi),
+        t,
+        _signals(t, gyro, accel, heading, valid),
+        ["roll", "pitch", "heading", "qw", "qx", "qy", "qz", "aid", "innovation_norm"],
+    )
     got = np.column_stack([res[k] for k in ("roll", "pitch", "heading", "qw", "qx", "qy", "qz")])
     assert got.shape == ref.attitude.shape == (n, 7)
     assert np.abs(got - ref.attitude).max() < TOL
@@ -195,6 +220,7 @@ def _ecos_run(path, t, gyro, accel, heading, valid):
     """ecospy as a master with the natural convention: the sample of t_k set at t_k, the estimate of t_k
     read at t_k + dt."""
     from ecospy import EcosSimulation, EcosSimulationStructure
+
     ss = EcosSimulationStructure()
     ss.add_model("fk", str(path))
     sim = EcosSimulation(structure=ss, step_size=DT)
@@ -211,7 +237,7 @@ def _ecos_run(path, t, gyro, accel, heading, valid):
         sim.init()
         out = []
         for k in range(len(t)):
-            if k:    # the start time's samples went in with the initialisation (the start values here)
+            if k:  # the start time's samples went in with the initialisation (the start values here)
                 put(k)
             sim.step(1)
             assert sim.get_real("fk::estimate_time") == pytest.approx(t[k], abs=1e-12)
@@ -241,23 +267,27 @@ def test_libcosimpy_runs_the_fmi2_fmu_with_the_same_results(build):
     from libcosimpy.CosimManipulator import CosimManipulator
     from libcosimpy.CosimObserver import CosimObserver
     from libcosimpy.CosimSlave import CosimLocalSlave
+
     log_output_level(CosimLogLevel.ERROR)
     n = 150
     t, gyro, accel, heading, valid, _ = trajectory(n, seed=4)
     path = build("bplpo-sliding", 2)
     vr = {v.name: v.valueReference for v in read_model_description(str(path)).modelVariables}
     ref = _python("bplpo-sliding", t, gyro, accel, heading, valid)
-    ex = CosimExecution.from_step_size(step_size=int(round(DT * 1e9)))   # libcosim counts nanoseconds
+    ex = CosimExecution.from_step_size(step_size=int(round(DT * 1e9)))  # libcosim counts nanoseconds
     i = ex.add_local_slave(local_slave=CosimLocalSlave(fmu_path=str(path), instance_name="fk"))
     man = CosimManipulator.create_override()
     ex.add_manipulator(manipulator=man)
     obs = CosimObserver.create_last_value()
     ex.add_observer(observer=obs)
     outs = [vr["roll"], vr["pitch"], vr["heading"]]
-    ins = [vr[f"gyro[{j + 1}]"] for j in range(3)] + [vr[f"accel[{j + 1}]"] for j in range(3)] + \
-          [vr["gps_course"], vr["gps_speed"]]
+    ins = (
+        [vr[f"gyro[{j + 1}]"] for j in range(3)]
+        + [vr[f"accel[{j + 1}]"] for j in range(3)]
+        + [vr["gps_course"], vr["gps_speed"]]
+    )
     got = []
-    for k in range(n):   # the sample of t_k set at t_k, the estimate of t_k read at t_k + dt
+    for k in range(n):  # the sample of t_k set at t_k, the estimate of t_k read at t_k + dt
         man.slave_real_values(i, ins, [*map(float, gyro[k]), *map(float, accel[k]), float(heading[k]), 10.0])
         man.slave_boolean_values(i, [vr["gps_valid"]], [bool(valid[k] > 0.5)])
         ex.step(1)
@@ -294,7 +324,7 @@ def test_calibrations_inside_the_fmu_match_the_formulas(build):
 
     mag_heading = np.array([psi_m(m, f) for m, f in zip(raw, accel)])
     ref = _python("bplpo-recursive", t, gyro + bias, accel, mag_heading, np.ones(n), bias=bias, aid="mag")
-    sig = _signals(t, gyro + bias, accel, np.zeros(n), np.ones(n), speed=1.0)   # GPS valid but too slow
+    sig = _signals(t, gyro + bias, accel, np.zeros(n), np.ones(n), speed=1.0)  # GPS valid but too slow
     sig = _add_fields(sig, {f"mag[{i + 1}]": raw[:, i] for i in range(3)})
     res = simulate(path, t, sig, ["roll", "pitch", "heading", "aid"])
     got = np.column_stack([res["roll"], res["pitch"], res["heading"]])
@@ -311,13 +341,14 @@ def test_heading_aid_selection_follows_paper_eq9_like_the_python_driver(build):
     from fusionkit.estimators.bplpo import BPLPOEstimator
     from fusionkit.node import NodeContext
     from fusionkit.records import ACCEL, GYRO, HEADING, Chunk
+
     n = 400
     t, gyro, accel, heading, valid, x = trajectory(n, seed=12)
     field_ned = np.array([20.0, 0.0, 45.0])
     mag = np.array([ahrs_rotation(a).T @ field_ned for a in x])
-    speed = np.where(t < 3.0, 10.0, 0.5)    # GPS usable for 3 s, then too slow (min_gps_speed = 2)
+    speed = np.where(t < 3.0, 10.0, 0.5)  # GPS usable for 3 s, then too slow (min_gps_speed = 2)
     gps_ok = (valid > 0.5) & (speed >= 2.0)
-    assert valid[0] == 1.0   # a GPS fix at the start time, which starts the GPS timeout in both
+    assert valid[0] == 1.0  # a GPS fix at the start time, which starts the GPS timeout in both
 
     def psi(m, f):
         roll, pitch = math.atan2(-f[1], -f[2]), math.atan2(f[0], math.hypot(f[1], f[2]))
@@ -325,20 +356,28 @@ def test_heading_aid_selection_follows_paper_eq9_like_the_python_driver(build):
         mhy = m[1] * math.cos(roll) - m[2] * math.sin(roll)
         return ahrs.wrap_angle(math.atan2(-mhy, mhx))
 
-    est = BPLPOEstimator(euler_arrays.full_params("bplpo", {"initial": "given", "initial_attitude": X0}), NodeContext("ref"))
+    est = BPLPOEstimator(
+        euler_arrays.full_params("bplpo", {"initial": "given", "initial_attitude": X0}), NodeContext("ref")
+    )
     ones = np.ones(n)
-    out = est.process({
-        "gyro": Chunk(GYRO, t, gyro), "accel": Chunk(ACCEL, t, accel),
-        "gps_heading": Chunk(HEADING, t, np.column_stack([heading, gps_ok.astype(float), ones])),
-        "mag_heading": Chunk(HEADING, t, np.column_stack([[psi(m, f) for m, f in zip(mag, accel)], ones, 2 * ones])),
-    }, t[-1] + 1.0)
+    out = est.process(
+        {
+            "gyro": Chunk(GYRO, t, gyro),
+            "accel": Chunk(ACCEL, t, accel),
+            "gps_heading": Chunk(HEADING, t, np.column_stack([heading, gps_ok.astype(float), ones])),
+            "mag_heading": Chunk(
+                HEADING, t, np.column_stack([[psi(m, f) for m, f in zip(mag, accel)], ones, 2 * ones])
+            ),
+        },
+        t[-1] + 1.0,
+    )
     ref_x, ref_aid = out["attitude"].values[:, :3], out["innovation"].values[:, 5]
     sig = _signals(t, gyro, accel, heading, valid)
     sig["gps_speed"] = speed
     sig = _add_fields(sig, {f"mag[{i + 1}]": mag[:, i] for i in range(3)})
     res = simulate(build("bplpo-recursive", 3), t, sig, ["roll", "pitch", "heading", "aid"])
     np.testing.assert_array_equal(res["aid"], ref_aid)
-    assert set(np.unique(ref_aid)) == {0.0, 1.0, 2.0}   # all three cases happened
+    assert set(np.unique(ref_aid)) == {0.0, 1.0, 2.0}  # all three cases happened
     assert np.abs(np.column_stack([res["roll"], res["pitch"], res["heading"]]) - ref_x).max() < TOL
 
 
@@ -348,16 +387,23 @@ def test_external_heading_aid_is_the_nodes_magnetometer_port(build):
     from fusionkit.estimators.bplpo import BPLPOEstimator
     from fusionkit.node import NodeContext
     from fusionkit.records import ACCEL, GYRO, HEADING, Chunk
+
     n = 300
     t, gyro, accel, heading, _, x = trajectory(n, seed=21)
     aid_valid = (np.arange(n) % 5 == 0).astype(float)
-    est = BPLPOEstimator(euler_arrays.full_params("bplpo", {"initial": "given", "initial_attitude": X0}), NodeContext("ref"))
-    out = est.process({
-        "gyro": Chunk(GYRO, t, gyro), "accel": Chunk(ACCEL, t, accel),
-        "mag_heading": Chunk(HEADING, t, np.column_stack([heading, aid_valid, 2 * np.ones(n)])),
-    }, t[-1] + 1.0)
+    est = BPLPOEstimator(
+        euler_arrays.full_params("bplpo", {"initial": "given", "initial_attitude": X0}), NodeContext("ref")
+    )
+    out = est.process(
+        {
+            "gyro": Chunk(GYRO, t, gyro),
+            "accel": Chunk(ACCEL, t, accel),
+            "mag_heading": Chunk(HEADING, t, np.column_stack([heading, aid_valid, 2 * np.ones(n)])),
+        },
+        t[-1] + 1.0,
+    )
     ref_x, ref_aid = out["attitude"].values[:, :3], out["innovation"].values[:, 5]
-    sig = _signals(t, gyro, accel, heading, np.zeros(n))   # no GPS; the magnetometer inputs stay zero
+    sig = _signals(t, gyro, accel, heading, np.zeros(n))  # no GPS; the magnetometer inputs stay zero
     sig = _add_fields(sig, {"heading_aid": heading, "heading_aid_valid": aid_valid > 0.5})
     res = simulate(build("bplpo-recursive", 2), t, sig, ["roll", "pitch", "heading", "aid"])
     np.testing.assert_array_equal(res["aid"], ref_aid)
@@ -367,6 +413,7 @@ def test_external_heading_aid_is_the_nodes_magnetometer_port(build):
 
 def ahrs_rotation(x):
     from fusionkit.math.rotations import euler_to_matrix
+
     return euler_to_matrix(x[0], x[1], x[2])
 
 
@@ -384,6 +431,7 @@ def _add_fields(sig, columns):
 # instances, checkpoints, misuse (through fmpy's low-level classes)
 # ----------------------------------------------------------------------------------------------
 
+
 class Driver:
     """A thin co-simulation master for one instance."""
 
@@ -392,8 +440,12 @@ class Driver:
         self.fmi = fmi
         self.vr = {v.name: v.valueReference for v in self.md.modelVariables}
         cls = FMU2Slave if fmi == 2 else FMU3Slave
-        self.fmu = cls(guid=self.md.guid, unzipDirectory=unzipdir, modelIdentifier=self.md.coSimulation.modelIdentifier,
-                       instanceName=name)
+        self.fmu = cls(
+            guid=self.md.guid,
+            unzipDirectory=unzipdir,
+            modelIdentifier=self.md.coSimulation.modelIdentifier,
+            instanceName=name,
+        )
         self.fmu.instantiate()
         self.t = 0.0
 
@@ -416,8 +468,9 @@ class Driver:
         return (self.fmu.getReal if self.fmi == 2 else self.fmu.getFloat64)(vrs)
 
     def step(self, gyro, accel):
-        self.set_real([f"gyro[{i + 1}]" for i in range(3)] + [f"accel[{i + 1}]" for i in range(3)],
-                      list(gyro) + list(accel))
+        self.set_real(
+            [f"gyro[{i + 1}]" for i in range(3)] + [f"accel[{i + 1}]" for i in range(3)], list(gyro) + list(accel)
+        )
         self.fmu.doStep(currentCommunicationPoint=self.t, communicationStepSize=DT)
         self.t += DT
         return self.get_real(["roll", "pitch", "heading"])
@@ -431,6 +484,7 @@ class Driver:
 def unzipped(build, tmp_path):
     def get(case, fmi):
         return extract(str(build(case, fmi)), unzipdir=str(tmp_path / f"{case}-{fmi}"))
+
     return get
 
 
@@ -443,7 +497,7 @@ def test_two_instances_in_one_process_are_independent(build, unzipped, fmi):
     a.init()
     b.init({"initial_attitude[1]": 0.4, "initial_attitude[3]": -1.0})
     ra, rb = [], []
-    for k in range(1, len(t)):   # interleaved, b gets different inputs
+    for k in range(1, len(t)):  # interleaved, b gets different inputs
         ra.append(a.step(gyro[k], accel[k]))
         rb.append(b.step(-gyro[k], accel[k]))
     a.close()
@@ -490,14 +544,19 @@ def test_checkpoint_restored_mid_run_continues_exactly(build, unzipped, case, fm
 @pytest.mark.parametrize("fmi", [2, 3])
 def test_misuse_returns_an_error_and_the_process_lives(build, unzipped, fmi, capsys):
     from fmpy.fmi1 import FMICallException
+
     path = build("ekf", fmi)
     dr = Driver.__new__(Driver)
     dr.md = read_model_description(str(path))
     dr.fmi = fmi
     dr.vr = {v.name: v.valueReference for v in dr.md.modelVariables}
     cls = FMU2Slave if fmi == 2 else FMU3Slave
-    dr.fmu = cls(guid=dr.md.guid, unzipDirectory=unzipped("ekf", fmi), modelIdentifier=dr.md.coSimulation.modelIdentifier,
-                 instanceName="misuse")
+    dr.fmu = cls(
+        guid=dr.md.guid,
+        unzipDirectory=unzipped("ekf", fmi),
+        modelIdentifier=dr.md.coSimulation.modelIdentifier,
+        instanceName="misuse",
+    )
     if fmi == 2:
         dr.fmu.instantiate(callbacks=None)
     else:
@@ -508,40 +567,47 @@ def test_misuse_returns_an_error_and_the_process_lives(build, unzipped, fmi, cap
     def refused(call):
         with pytest.raises(FMICallException) as exc:
             call()
-        assert exc.value.status >= 3   # fmi2Error / fmi3Error
+        assert exc.value.status >= 3  # fmi2Error / fmi3Error
 
-    refused(lambda: f.doStep(currentCommunicationPoint=0.0, communicationStepSize=DT))   # before initialization
-    refused(lambda: dr.set_real(["roll"], [1.0]))                                            # an output
-    refused(lambda: (f.setReal if fmi == 2 else f.setFloat64)([99999], [1.0]))             # no such value reference
-    refused(lambda: dr.set_real(["gyro[1]"], [math.nan]))                                    # NaN input
-    refused(lambda: dr.set_real(["q[1]"], [-1.0]))                                           # out of range
+    refused(lambda: f.doStep(currentCommunicationPoint=0.0, communicationStepSize=DT))  # before initialization
+    refused(lambda: dr.set_real(["roll"], [1.0]))  # an output
+    refused(lambda: (f.setReal if fmi == 2 else f.setFloat64)([99999], [1.0]))  # no such value reference
+    refused(lambda: dr.set_real(["gyro[1]"], [math.nan]))  # NaN input
+    refused(lambda: dr.set_real(["q[1]"], [-1.0]))  # out of range
     dr.init()
     refused(lambda: (f.getReal if fmi == 2 else f.getFloat64)([424242]))
-    refused(lambda: dr.set_real(["sigma0[1]"], [0.5]))                                       # fixed, in step mode
+    refused(lambda: dr.set_real(["sigma0[1]"], [0.5]))  # fixed, in step mode
     refused(lambda: dr.set_real(["accel[3]"], [math.inf]))
-    refused(lambda: f.doStep(currentCommunicationPoint=5.0, communicationStepSize=DT))       # wrong time
-    refused(lambda: f.doStep(currentCommunicationPoint=0.0, communicationStepSize=-DT))      # bad step
-    refused(lambda: f.exitInitializationMode())                                              # wrong sequence
+    refused(lambda: f.doStep(currentCommunicationPoint=5.0, communicationStepSize=DT))  # wrong time
+    refused(lambda: f.doStep(currentCommunicationPoint=0.0, communicationStepSize=-DT))  # bad step
+    refused(lambda: f.exitInitializationMode())  # wrong sequence
     # the instance is still usable and the refused values did not stick
     assert dr.get_real(["gyro[1]"]) == [0.0]
-    assert dr.step([0.0, 0.0, 0.1], [0.0, 0.0, -9.80665]) == pytest.approx(X0)   # the start's samples went in
-    out = dr.step([0.0, 0.0, 0.1], [0.0, 0.0, -9.80665])   # the sample of t = DT, integrated over DT
+    assert dr.step([0.0, 0.0, 0.1], [0.0, 0.0, -9.80665]) == pytest.approx(X0)  # the start's samples went in
+    out = dr.step([0.0, 0.0, 0.1], [0.0, 0.0, -9.80665])  # the sample of t = DT, integrated over DT
     assert np.isfinite(out).all() and abs(out[2] - (X0[2] + 0.1 * DT)) < 1e-3
-    dr.set_real(["q[1]"], [2e-3])   # a tunable parameter in step mode is fine
+    dr.set_real(["q[1]"], [2e-3])  # a tunable parameter in step mode is fine
     dr.close()
     # every refusal was logged with its reason (fmpy's default logger prints them)
     log = capsys.readouterr().out
-    for reason in ("DoStep is not allowed in state Instantiated", "roll is an output and cannot be set",
-                   "99999 is not the value reference", "nan (not finite) of gyro[1] is refused",
-                   "q[1] must be finite and >= 0", "fixed parameter) cannot be set in state StepMode",
-                   "differs from the FMU's time", "communicationStepSize must be finite and > 0",
-                   "ExitInitializationMode is not allowed in state StepMode"):
+    for reason in (
+        "DoStep is not allowed in state Instantiated",
+        "roll is an output and cannot be set",
+        "99999 is not the value reference",
+        "nan (not finite) of gyro[1] is refused",
+        "q[1] must be finite and >= 0",
+        "fixed parameter) cannot be set in state StepMode",
+        "differs from the FMU's time",
+        "communicationStepSize must be finite and > 0",
+        "ExitInitializationMode is not allowed in state StepMode",
+    ):
         assert reason in log, reason
 
 
 # ----------------------------------------------------------------------------------------------
 # the C host: per-step time
 # ----------------------------------------------------------------------------------------------
+
 
 @pytest.mark.parametrize("case", list(CASES))
 def test_c_host_times_do_step(build, tmp_path, case):
@@ -556,8 +622,12 @@ def test_c_host_times_do_step(build, tmp_path, case):
     vr = {v.name: v.valueReference for v in mdesc.modelVariables}
     lib = Path(d) / "binaries" / "linux64" / f"{mdesc.coSimulation.modelIdentifier}.so"
     names = [f"gyro[{i}]" for i in (1, 2, 3)] + [f"accel[{i}]" for i in (1, 2, 3)] + ["roll", "pitch", "heading"]
-    res = subprocess.run([str(host), str(lib), mdesc.guid, "20000", *[str(vr[n]) for n in names]],
-                         capture_output=True, text=True, timeout=60)
+    res = subprocess.run(
+        [str(host), str(lib), mdesc.guid, "20000", *[str(vr[n]) for n in names]],
+        capture_output=True,
+        text=True,
+        timeout=60,
+    )
     assert res.returncode == 0, res.stderr
     m = re.search(r"us_per_step=([0-9.]+)", res.stdout)
     assert m, res.stdout
@@ -571,13 +641,15 @@ def test_c_host_times_do_step(build, tmp_path, case):
 # what an importer meets: the stop time, long steps, NaN on aids between fixes
 # ----------------------------------------------------------------------------------------------
 
+
 @pytest.mark.parametrize("fmi", [2, 3])
 def test_default_experiment_stops_where_the_export_says(tmp_path, fmi):
-    path = export_fmu("ekf", {"initial": "given"}, None, fmi, tmp_path / "e.fmu", validate=False, step_size=0.05,
-                      stop_time=12.5)
+    path = export_fmu(
+        "ekf", {"initial": "given"}, None, fmi, tmp_path / "e.fmu", validate=False, step_size=0.05, stop_time=12.5
+    )
     exp = read_model_description(str(path)).defaultExperiment
     assert float(exp.stopTime) == 12.5 and float(exp.stepSize) == 0.05
-    res = fmpy.simulate_fmu(str(path), output=["heading"])   # the importer's defaults: the default experiment
+    res = fmpy.simulate_fmu(str(path), output=["heading"])  # the importer's defaults: the default experiment
     assert res["time"][-1] == pytest.approx(12.5)
     with pytest.raises(ExportError, match="stop_time must be a finite time > 0 s"):
         export_fmu("ekf", {}, None, fmi, tmp_path / "x.fmu", stop_time=-1.0)
@@ -586,10 +658,12 @@ def test_default_experiment_stops_where_the_export_says(tmp_path, fmi):
 def _raw_do_step(dr, t, h):
     """The FMU's own doStep status (fmpy's doStep hides a warning)."""
     from ctypes import byref
+
     f = dr.fmu
     if dr.fmi == 2:
         return f.fmi2DoStep(f.component, t, h, 1)
     from fmpy.fmi3 import fmi3Boolean, fmi3Float64
+
     flags, last = [fmi3Boolean() for _ in range(3)], fmi3Float64()
     return f.fmi3DoStep(f.component, t, h, fmi3Boolean(True), *map(byref, flags), byref(last))
 
@@ -601,8 +675,8 @@ def test_a_step_longer_than_max_dt_warns_and_integrates_max_dt(build, unzipped, 
     rate = [0.0, 0.0, 0.1]
     dr.set_real([f"gyro[{i + 1}]" for i in range(3)], rate)
     assert _raw_do_step(dr, 0.0, DT) == 0
-    assert _raw_do_step(dr, DT, 100.0) == 1        # fmi2Warning / fmi3Warning
-    assert _raw_do_step(dr, DT + 100.0, DT) == 0   # takes the samples of DT + 100 s, 100 s after the last
+    assert _raw_do_step(dr, DT, 100.0) == 1  # fmi2Warning / fmi3Warning
+    assert _raw_do_step(dr, DT + 100.0, DT) == 0  # takes the samples of DT + 100 s, 100 s after the last
     (heading,) = dr.get_real(["heading"])
     # the sample of DT moved the heading by 0.1 rad/s * DT, the one of DT + 100 s by 0.1 rad/s * max_dt
     max_dt = euler_arrays.full_params("ekf", {})["max_dt"]
@@ -618,6 +692,7 @@ def test_nan_on_an_aid_whose_valid_flag_is_false_is_accepted(build, unzipped, fm
     """Between GPS fixes an importer passes NaN course and speed (and NaN heading_aid, magnetometer): the
     run equals the one with finite placeholders there; a NaN with its valid flag true is refused."""
     from fmpy.fmi1 import FMICallException
+
     t, gyro, accel, heading, valid, _ = trajectory(120, seed=31)
     d = unzipped("bplpo-recursive", fmi)
     path = build("bplpo-recursive", fmi)
@@ -628,8 +703,10 @@ def test_nan_on_an_aid_whose_valid_flag_is_false_is_accepted(build, unzipped, fm
         out = []
         for k in range(1, len(t)):
             fix = valid[k] > 0.5
-            dr.set_real(["gps_course", "gps_speed", "heading_aid"] + [f"mag[{i + 1}]" for i in range(3)],
-                        [heading[k] if fix else gap, 10.0 if fix else gap] + [gap] * 4)
+            dr.set_real(
+                ["gps_course", "gps_speed", "heading_aid"] + [f"mag[{i + 1}]" for i in range(3)],
+                [heading[k] if fix else gap, 10.0 if fix else gap] + [gap] * 4,
+            )
             dr.fmu.setBoolean([dr.vr["gps_valid"]], [bool(fix)])
             out.append(dr.step(gyro[k], accel[k]))
         runs.append(np.array(out))
@@ -644,9 +721,9 @@ def test_nan_on_an_aid_whose_valid_flag_is_false_is_accepted(build, unzipped, fm
                 dr.fmu.doStep(currentCommunicationPoint=dr.t, communicationStepSize=DT)
             assert "heading_aid_valid is true but heading_aid = nan" in capsys.readouterr().out
             dr.set_real(["heading_aid"], [0.3])
-            dr.step(gyro[0], accel[0])                               # the instance lives on
+            dr.step(gyro[0], accel[0])  # the instance lives on
             with pytest.raises(FMICallException):
-                dr.set_real(["gyro[1]"], [math.nan])                 # the IMU inputs stay finite
+                dr.set_real(["gyro[1]"], [math.nan])  # the IMU inputs stay finite
         dr.close()
     assert np.isfinite(runs[1]).all()
     np.testing.assert_array_equal(runs[1], runs[0])

@@ -22,8 +22,11 @@ FIXTURE = Path(__file__).resolve().parents[1] / "fixtures" / "broad" / "02_undis
 TOL = 1e-9
 OUT = ("roll", "pitch", "heading", "qw", "qx", "qy", "qz")
 CASES = {"mekf": {}, "bplpo_quaternion": {"gain_refresh_steps": 4}}
-CAL = {"gyro_bias": [0.002, -0.001, 0.0005], "hard_iron": [1.0, -2.0, 0.5],
-       "soft_iron": [[1.02, 0.01, 0.0], [0.01, 0.98, 0.0], [0.0, 0.0, 1.01]]}
+CAL = {
+    "gyro_bias": [0.002, -0.001, 0.0005],
+    "hard_iron": [1.0, -2.0, 0.5],
+    "soft_iron": [[1.02, 0.01, 0.0], [0.01, 0.98, 0.0], [0.0, 0.0, 1.01]],
+}
 
 
 def recording(n=None):
@@ -40,14 +43,21 @@ def python_run(est, t, gyro, accel, mag, mag_valid):
     """The node on what the FMU's calibrations hand it: gyro less the bias, calibrated magnetometer."""
     from fusionkit.estimators.bplpo_quaternion import QuaternionBplpo
     from fusionkit.estimators.mekf import Mekf
+
     cls = Mekf if est == "mekf" else QuaternionBplpo
     p = {q.name: q.default for q in cls.params} | CASES[est] | {"backend": "numpy"}
     node = cls(p, NodeContext(est))
     soft, hard = np.asarray(CAL["soft_iron"]), np.asarray(CAL["hard_iron"])
     m = (soft @ (mag - hard).T).T
     keep = mag_valid > 0.5
-    out = node.process({"gyro": Chunk(GYRO, t, gyro - np.asarray(CAL["gyro_bias"])), "accel": Chunk(ACCEL, t, accel),
-                        "mag": Chunk(MAG, t[keep], m[keep])}, t[-1] + 1.0)
+    out = node.process(
+        {
+            "gyro": Chunk(GYRO, t, gyro - np.asarray(CAL["gyro_bias"])),
+            "accel": Chunk(ACCEL, t, accel),
+            "mag": Chunk(MAG, t[keep], m[keep]),
+        },
+        t[-1] + 1.0,
+    )
     return out
 
 
@@ -60,6 +70,7 @@ def fmus(tmp_path_factory):
         if (est, fmi) not in cache:
             cache[est, fmi] = export_fmu(est, CASES[est], CAL, fmi, root / f"{est}-{fmi}.fmu", step_size=0.0035)
         return cache[est, fmi]
+
     return get
 
 
@@ -78,15 +89,21 @@ def _signals(t, gyro, accel, mag, mag_valid):
 @pytest.mark.parametrize("est", list(CASES))
 def test_quaternion_fmu_equals_the_python_node_in_fmpy(fmus, est, fmi):
     t, dt, gyro, accel, mag = recording()
-    mag_valid = (np.arange(len(t)) % 3 == 0).astype(float)   # the magnetometer at a third of the IMU rate
+    mag_valid = (np.arange(len(t)) % 3 == 0).astype(float)  # the magnetometer at a third of the IMU rate
     path = fmus(est, fmi)
     assert validate_fmu(str(path)) == []
     ref = python_run(est, t, gyro, accel, mag, mag_valid)
-    res = fmpy.simulate_fmu(str(path), start_time=0.0, stop_time=t[-1] + dt, step_size=dt, output_interval=dt,
-                            input=_signals(t, gyro, accel, mag, mag_valid),
-                            output=["estimate_time", *OUT, "bias[1]", "bias[2]", "bias[3]", "rest", "mag_available"])
+    res = fmpy.simulate_fmu(
+        str(path),
+        start_time=0.0,
+        stop_time=t[-1] + dt,
+        step_size=dt,
+        output_interval=dt,
+        input=_signals(t, gyro, accel, mag, mag_valid),
+        output=["estimate_time", *OUT, "bias[1]", "bias[2]", "bias[3]", "rest", "mag_available"],
+    )
     rows = res[~np.isnan(res["estimate_time"])]
-    rows = rows[np.r_[True, np.diff(rows["estimate_time"]) > 0]]   # each estimate once
+    rows = rows[np.r_[True, np.diff(rows["estimate_time"]) > 0]]  # each estimate once
     att = ref["attitude"]
     np.testing.assert_array_equal(rows["estimate_time"], att.t)
     got = np.column_stack([rows[k] for k in OUT])
@@ -94,7 +111,7 @@ def test_quaternion_fmu_equals_the_python_node_in_fmpy(fmus, est, fmi):
     bias = np.column_stack([rows[f"bias[{i}]"] for i in (1, 2, 3)])
     assert np.abs(bias - ref["bias"].values[:, :3]).max() < 1e-12
     np.testing.assert_array_equal(rows["mag_available"], ref["status"].values[:, 3])
-    assert np.ptp(att.values[:, :3], axis=0).max() > 0.05   # the recording really moves the estimate
+    assert np.ptp(att.values[:, :3], axis=0).max() > 0.05  # the recording really moves the estimate
 
 
 def _reference(est, n=300):
@@ -114,6 +131,7 @@ def _reference(est, n=300):
 def test_ecospy_simulates_the_quaternion_fmus_like_the_node(fmus, fmi):
     pytest.importorskip("ecospy")
     from ecospy import EcosSimulation, EcosSimulationStructure
+
     for est in CASES:
         t, gyro, accel, mag, mag_valid, ref = _reference(est)
         ss = EcosSimulationStructure()
@@ -122,7 +140,7 @@ def test_ecospy_simulates_the_quaternion_fmus_like_the_node(fmus, fmi):
         got = []
         try:
             sim.init()
-            for k in range(len(t)):   # the sample of t_k set at t_k, the estimate of t_k read at t_k + dt
+            for k in range(len(t)):  # the sample of t_k set at t_k, the estimate of t_k read at t_k + dt
                 for name, a in (("gyro", gyro), ("accel", accel), ("mag", mag)):
                     for i in range(3):
                         sim.set_real(f"fk::{name}[{i + 1}]", float(a[k, i]))
@@ -133,8 +151,8 @@ def test_ecospy_simulates_the_quaternion_fmus_like_the_node(fmus, fmi):
         finally:
             sim.free()
             ss.free()
-        got = np.array(got)[1:]   # no estimate at the start time (the node's first row is at t_1)
-        np.testing.assert_allclose(got[:, 0], ref["attitude"].t, rtol=0, atol=1e-12)   # ecospy sums its steps
+        got = np.array(got)[1:]  # no estimate at the start time (the node's first row is at t_1)
+        np.testing.assert_allclose(got[:, 0], ref["attitude"].t, rtol=0, atol=1e-12)  # ecospy sums its steps
         assert np.abs(got[:, 1:] - ref["attitude"].values).max() < TOL
 
 
@@ -145,12 +163,13 @@ def test_libcosimpy_simulates_the_quaternion_fmi2_fmu_like_the_node(fmus):
     from libcosimpy.CosimManipulator import CosimManipulator
     from libcosimpy.CosimObserver import CosimObserver
     from libcosimpy.CosimSlave import CosimLocalSlave
+
     log_output_level(CosimLogLevel.ERROR)
     for est in CASES:
         t, gyro, accel, mag, mag_valid, ref = _reference(est)
         path = fmus(est, 2)
         vr = {v.name: v.valueReference for v in read_model_description(str(path)).modelVariables}
-        ex = CosimExecution.from_step_size(step_size=3_500_000)   # libcosim counts nanoseconds
+        ex = CosimExecution.from_step_size(step_size=3_500_000)  # libcosim counts nanoseconds
         i = ex.add_local_slave(local_slave=CosimLocalSlave(fmu_path=str(path), instance_name="fk"))
         man = CosimManipulator.create_override()
         ex.add_manipulator(manipulator=man)
@@ -175,6 +194,7 @@ def test_export_fmu_of_a_quaternion_node_reproduces_its_logged_run(tmp_path, nod
     recording as the natural input file, gives the attitude of the run's log within 1e-9 rad."""
     from fusionkit.cli import main
     from fusionkit.log import read_streams
+
     config = tmp_path / "g.yaml"
     config.write_text(f"""name: q
 chunk: 1 s
@@ -193,17 +213,36 @@ nodes:
     log = tmp_path / "run.mcap"
     assert main(["run", str(config), "-o", str(log), "-q"]) == 0
     fmu = tmp_path / f"{node}.fmu"
-    assert main(["export-fmu", str(config), "--node", node, "--fmi", str(fmi), "-o", str(fmu), "--log", str(log),
-                 "--step-size", "0.0035"]) == 0
+    assert (
+        main(
+            [
+                "export-fmu",
+                str(config),
+                "--node",
+                node,
+                "--fmi",
+                str(fmi),
+                "-o",
+                str(fmu),
+                "--log",
+                str(log),
+                "--step-size",
+                "0.0035",
+            ]
+        )
+        == 0
+    )
     s = read_streams(log, ["/imu/gyro", "/imu/accel", "/imu/mag", f"/{node}/attitude"])
     t = s["/imu/gyro"].t
     assert np.array_equal(s["/imu/accel"].t, t) and np.array_equal(s["/imu/mag"].t, t)
     t0, dt = t[0], 0.0035
-    assert np.abs(np.diff(t) - dt).max() < 1e-9   # a uniform recording: the natural input file on fmpy's grid
+    assert np.abs(np.diff(t) - dt).max() < 1e-9  # a uniform recording: the natural input file on fmpy's grid
     sig = _signals(t - t0, s["/imu/gyro"].values, s["/imu/accel"].values, s["/imu/mag"].values, np.ones(len(t)))
     md = read_model_description(str(fmu))
     assert float(md.defaultExperiment.stopTime) == pytest.approx(t[-1] - t0 + dt, abs=1e-9)
-    res = fmpy.simulate_fmu(str(fmu), input=sig, output_interval=dt, output=["estimate_time", *OUT])   # stops at stopTime
+    res = fmpy.simulate_fmu(
+        str(fmu), input=sig, output_interval=dt, output=["estimate_time", *OUT]
+    )  # stops at stopTime
     rows = res[~np.isnan(res["estimate_time"])]
     rows = rows[np.r_[True, np.diff(rows["estimate_time"]) > 0]]
     att = s[f"/{node}/attitude"]
@@ -218,6 +257,7 @@ def test_quaternion_checkpoint_restored_mid_run_continues_exactly(fmus, tmp_path
     from fmpy.fmi1 import FMICallException
 
     from .test_fmu_export import Driver
+
     _, dt, gyro, accel, mag = recording(160)
     path = fmus(est, fmi)
     dr = Driver(path, fmi, "q", extract(str(path), unzipdir=str(tmp_path / "u")))
@@ -228,8 +268,10 @@ def test_quaternion_checkpoint_restored_mid_run_continues_exactly(fmus, tmp_path
         for k in ks:
             dr.set_real([f"mag[{i + 1}]" for i in range(3)], list(mag[k]))
             dr.fmu.setBoolean([dr.vr["mag_valid"]], [True])
-            dr.set_real([f"gyro[{i + 1}]" for i in range(3)] + [f"accel[{i + 1}]" for i in range(3)],
-                        list(gyro[k]) + list(accel[k]))
+            dr.set_real(
+                [f"gyro[{i + 1}]" for i in range(3)] + [f"accel[{i + 1}]" for i in range(3)],
+                list(gyro[k]) + list(accel[k]),
+            )
             dr.fmu.doStep(currentCommunicationPoint=dr.t, communicationStepSize=dt)
             dr.t += dt
             out.append(dr.get_real([*OUT, "bias[1]", "heading_sigma"]))
@@ -249,9 +291,9 @@ def test_quaternion_checkpoint_restored_mid_run_continues_exactly(fmus, tmp_path
     (f.setFMUstate if fmi == 2 else f.setFMUState)(state2)
     dr.t = t_mid
     np.testing.assert_array_equal(run(range(80, 160)), unbroken)
-    with pytest.raises(FMICallException):   # state-checked: a fixed parameter in step mode
+    with pytest.raises(FMICallException):  # state-checked: a fixed parameter in step mode
         dr.set_real(["gyro_noise"], [0.02])
-    with pytest.raises(FMICallException):   # a NaN field while mag_valid is true
+    with pytest.raises(FMICallException):  # a NaN field while mag_valid is true
         dr.set_real([f"mag[{i + 1}]" for i in range(3)], [np.nan] * 3)
         dr.fmu.doStep(currentCommunicationPoint=dr.t, communicationStepSize=dt)
     dr.close()

@@ -24,7 +24,7 @@ from fusionkit.records import ACCEL, GPS, GYRO, HEADING, Chunk  # noqa: E402
 
 from .test_fmu_export import Driver  # noqa: E402
 
-pytestmark = pytest.mark.slow   # each export compiles the C core (about 10 s on a shared machine)
+pytestmark = pytest.mark.slow  # each export compiles the C core (about 10 s on a shared machine)
 
 TOL = 1e-9
 OUT = ("roll", "pitch", "heading", "qw", "qx", "qy", "qz")
@@ -34,12 +34,21 @@ KITTI = Path(__file__).resolve().parents[1] / "fixtures" / "kitti" / "2011_10_03
 # Non-default GPS params, to see them carried into the FMU. The timeouts lie between the 50 Hz sample
 # times: a timeout on the grid makes `t - t_used <= timeout` a tie, which an importer's own time grid
 # (fmpy's n * h, not the source's k / rate) may break either way by one ulp.
-GPS_PARAMS = {"gps_min_speed": 2.5, "gps_velocity_noise": 0.12, "gps_course_noise": 0.02, "gps_timeout": 2.51,
-              "mag_timeout": 1.01}
-NODE_PARAMS = {   # the graph's nodes' params, which the FMU must carry (and the node runs below use)
+GPS_PARAMS = {
+    "gps_min_speed": 2.5,
+    "gps_velocity_noise": 0.12,
+    "gps_course_noise": 0.02,
+    "gps_timeout": 2.51,
+    "mag_timeout": 1.01,
+}
+NODE_PARAMS = {  # the graph's nodes' params, which the FMU must carry (and the node runs below use)
     "mekf_gps": {"gyro_bias_sigma0": float(np.deg2rad(3.0)), "gyro_noise": 0.003, "accel_noise": 1.0, **GPS_PARAMS},
-    "bplpo_q_gps": {"gain_refresh_steps": 3, "gyro_bias_sigma0": float(np.deg2rad(3.0)), "gyro_noise": 0.003,
-                    **GPS_PARAMS},
+    "bplpo_q_gps": {
+        "gain_refresh_steps": 3,
+        "gyro_bias_sigma0": float(np.deg2rad(3.0)),
+        "gyro_noise": 0.003,
+        **GPS_PARAMS,
+    },
 }
 GRAPH = """name: drive
 chunk: 1 s
@@ -66,8 +75,9 @@ def drive(tmp_path_factory):
     """The graph, its run's log and the exported FMUs (built once per (node, fmi))."""
     root = tmp_path_factory.mktemp("drive")
     config = root / "drive.yaml"
-    config.write_text(GRAPH.format(**{node: ", ".join(f"{k}: {v!r}" for k, v in p.items())
-                                      for node, p in NODE_PARAMS.items()}))
+    config.write_text(
+        GRAPH.format(**{node: ", ".join(f"{k}: {v!r}" for k, v in p.items()) for node, p in NODE_PARAMS.items()})
+    )
     log = root / "run.mcap"
     assert main(["run", str(config), "-o", str(log), "-q"]) == 0
     cache: dict = {}
@@ -75,16 +85,41 @@ def drive(tmp_path_factory):
     def fmu(node, fmi):
         if (node, fmi) not in cache:
             path = root / f"{node}-{fmi}.fmu"
-            assert main(["export-fmu", str(config), "--node", node, "--fmi", str(fmi), "-o", str(path),
-                         "--log", str(log), "--step-size", str(DT)]) == 0
+            assert (
+                main(
+                    [
+                        "export-fmu",
+                        str(config),
+                        "--node",
+                        node,
+                        "--fmi",
+                        str(fmi),
+                        "-o",
+                        str(path),
+                        "--log",
+                        str(log),
+                        "--step-size",
+                        str(DT),
+                    ]
+                )
+                == 0
+            )
             cache[node, fmi] = path
         return cache[node, fmi]
+
     return config, log, fmu
 
 
 def _streams(log, node):
-    names = ["/sim/gyro", "/sim/accel", "/sim/gps", "/head/heading", f"/{node}/attitude", f"/{node}/bias",
-             f"/{node}/status"]
+    names = [
+        "/sim/gyro",
+        "/sim/accel",
+        "/sim/gps",
+        "/head/heading",
+        f"/{node}/attitude",
+        f"/{node}/bias",
+        f"/{node}/status",
+    ]
     return read_streams(log, names)
 
 
@@ -92,8 +127,10 @@ def input_file(t, gyro, accel, gps=None, heading=None):
     """fmpy's input signals on the sample times t: gyro and accel at every row; a gps record (valid ones
     only) and a heading record on the row of its stamp, NaN (flags false) between."""
     names = [f"{k}[{i + 1}]" for k in ("gyro", "accel") for i in range(3)] + [*GPS_INPUTS, "mag_heading"]
-    sig = np.zeros(len(t), dtype=[("time", float)] + [(n, float) for n in names]
-                   + [("gps_valid", bool), ("mag_heading_valid", bool)])
+    sig = np.zeros(
+        len(t),
+        dtype=[("time", float)] + [(n, float) for n in names] + [("gps_valid", bool), ("mag_heading_valid", bool)],
+    )
     sig["time"] = t
     for k, a in (("gyro", gyro), ("accel", accel)):
         for i in range(3):
@@ -122,7 +159,7 @@ def _rows_of(t, stamps):
 def _fmpy_rows(path, sig, outputs):
     res = fmpy.simulate_fmu(str(path), input=sig, output_interval=DT, output=["estimate_time", *outputs])
     rows = res[~np.isnan(res["estimate_time"])]
-    return rows[np.r_[True, np.diff(rows["estimate_time"]) > 0]]   # each estimate once
+    return rows[np.r_[True, np.diff(rows["estimate_time"]) > 0]]  # each estimate once
 
 
 @pytest.mark.parametrize("node,fmi", [("mekf_gps", 2), ("bplpo_q_gps", 3)])
@@ -131,7 +168,7 @@ def test_gps_aided_fmu_from_the_graph_reproduces_the_logged_run_in_fmpy(drive, n
     path = fmu(node, fmi)
     md = read_model_description(str(path))
     starts = {v.name: v.start for v in md.modelVariables}
-    for k, v in NODE_PARAMS[node].items():   # the node's params, its GPS ones among them, carried
+    for k, v in NODE_PARAMS[node].items():  # the node's params, its GPS ones among them, carried
         assert float(starts[k]) == v, k
     assert starts["use_mag_heading"] == ("true" if node == "mekf_gps" else "false")
     assert starts["use_magnetometer"] == "false"
@@ -143,31 +180,37 @@ def test_gps_aided_fmu_from_the_graph_reproduces_the_logged_run_in_fmpy(drive, n
     heading = s["/head/heading"] if node == "mekf_gps" else None
     if heading is not None:
         assert (heading.values[:, 1] < 0.5).sum() > 20, "invalid heading records (accelerating) reach the node"
-    sig = input_file(t - t[0], s["/sim/gyro"].values, s["/sim/accel"].values, (gps.t - t[0], gps.values),
-                     None if heading is None else (heading.t - t[0], heading.values))
+    sig = input_file(
+        t - t[0],
+        s["/sim/gyro"].values,
+        s["/sim/accel"].values,
+        (gps.t - t[0], gps.values),
+        None if heading is None else (heading.t - t[0], heading.values),
+    )
     assert float(md.defaultExperiment.stopTime) == pytest.approx(t[-1] - t[0] + DT, abs=1e-9)
     status_names = [v.name for v in md.modelVariables if v.causality == "output"][13:-1]
-    assert status_names == list(STATUS.columns)   # the status outputs are the record's columns, in order
+    assert status_names == list(STATUS.columns)  # the status outputs are the record's columns, in order
     rows = _fmpy_rows(path, sig, [*OUT, "bias[1]", "bias[2]", "bias[3]", *status_names])
     att, bias, status = s[f"/{node}/attitude"], s[f"/{node}/bias"], s[f"/{node}/status"]
     np.testing.assert_allclose(rows["estimate_time"] + t[0], att.t, rtol=0, atol=1e-9)
     assert np.abs(np.column_stack([rows[k] for k in OUT]) - att.values).max() < TOL
     assert np.abs(np.column_stack([rows[f"bias[{i}]"] for i in (1, 2, 3)]) - bias.values[:, :3]).max() < 1e-12
-    for k, name in enumerate(status_names):   # flags identical, the rest within the attitude's tolerance
+    for k, name in enumerate(status_names):  # flags identical, the rest within the attitude's tolerance
         if name in ("rest", "accel_gated", "mag_available", "course_available"):
             np.testing.assert_array_equal(rows[name], status.values[:, k], err_msg=name)
         else:
             np.testing.assert_allclose(rows[name], status.values[:, k], rtol=0, atol=TOL, err_msg=name)
     course = status.values[:, 4]
-    assert course.min() == 0 and course.mean() > 0.8   # the course aids, and lapses in the outage
+    assert course.min() == 0 and course.mean() > 0.8  # the course aids, and lapses in the outage
     assert (status.values[:, 3].max() == 1) == (node == "mekf_gps")
-    assert np.ptp(np.unwrap(att.values[:, 2])) > 1.0   # the drive turns
+    assert np.ptp(np.unwrap(att.values[:, 2])) > 1.0  # the drive turns
 
 
 def _node_run(est, t, gyro, accel, gps, heading):
     """The node itself (numpy reference) on the given records."""
     from fusionkit.estimators.bplpo_quaternion import QuaternionBplpo
     from fusionkit.estimators.mekf import Mekf
+
     cls = Mekf if est == "mekf_gps" else QuaternionBplpo
     node = cls({q.name: q.default for q in cls.params} | NODE_PARAMS[est] | {"backend": "numpy"}, NodeContext(est))
     inputs = {"gyro": Chunk(GYRO, t, gyro), "accel": Chunk(ACCEL, t, accel), "gps": Chunk(GPS, *gps)}
@@ -201,6 +244,7 @@ _SIG_BOOLS = ("gps_valid", "mag_heading_valid")
 def test_ecospy_simulates_the_gps_aided_fmus_like_the_node(drive, node, fmi):
     pytest.importorskip("ecospy")
     from ecospy import EcosSimulation, EcosSimulationStructure
+
     _, log, fmu = drive
     sig, ref = _master_case(log, node)
     ss = EcosSimulationStructure()
@@ -209,7 +253,7 @@ def test_ecospy_simulates_the_gps_aided_fmus_like_the_node(drive, node, fmi):
     got = []
     try:
         sim.init()
-        for row in sig:   # the sample of t_k set at t_k, the estimate of t_k read at t_k + dt
+        for row in sig:  # the sample of t_k set at t_k, the estimate of t_k read at t_k + dt
             for name in _SIG_REALS:
                 sim.set_real(f"fk::{name}", float(row[name]))
             for name in _SIG_BOOLS:
@@ -220,7 +264,7 @@ def test_ecospy_simulates_the_gps_aided_fmus_like_the_node(drive, node, fmi):
     finally:
         sim.free()
         ss.free()
-    got = np.array(got)[1:]   # no estimate at the start time (the node's first row is at t_1)
+    got = np.array(got)[1:]  # no estimate at the start time (the node's first row is at t_1)
     np.testing.assert_allclose(got[:, 0], ref.t, rtol=0, atol=1e-9)
     assert np.abs(got[:, 1:] - ref.values).max() < TOL
 
@@ -232,12 +276,13 @@ def test_libcosimpy_simulates_the_gps_aided_fmi2_fmu_like_the_node(drive):
     from libcosimpy.CosimManipulator import CosimManipulator
     from libcosimpy.CosimObserver import CosimObserver
     from libcosimpy.CosimSlave import CosimLocalSlave
+
     log_output_level(CosimLogLevel.ERROR)
     _, log, fmu = drive
     sig, ref = _master_case(log, "mekf_gps")
     path = fmu("mekf_gps", 2)
     vr = {v.name: v.valueReference for v in read_model_description(str(path)).modelVariables}
-    ex = CosimExecution.from_step_size(step_size=int(round(DT * 1e9)))   # libcosim counts nanoseconds
+    ex = CosimExecution.from_step_size(step_size=int(round(DT * 1e9)))  # libcosim counts nanoseconds
     i = ex.add_local_slave(local_slave=CosimLocalSlave(fmu_path=str(path), instance_name="fk"))
     man = CosimManipulator.create_override()
     ex.add_manipulator(manipulator=man)
@@ -273,11 +318,12 @@ nodes:
     log = tmp_path / "run.mcap"
     assert main(["run", str(config), "-o", str(log), "-q"]) == 0
     path = tmp_path / "k.fmu"
-    assert main(["export-fmu", str(config), "--node", "mekf_gps", "--fmi", "3", "-o", str(path),
-                 "--log", str(log)]) == 0
+    assert (
+        main(["export-fmu", str(config), "--node", "mekf_gps", "--fmi", "3", "-o", str(path), "--log", str(log)]) == 0
+    )
     s = read_streams(log, ["/car/gyro", "/car/accel", "/car/gps", "/mekf_gps/attitude", "/mekf_gps/bias"])
     t = s["/car/gyro"].t
-    assert np.array_equal(s["/car/accel"].t, t) and np.ptp(np.diff(t)) > 5e-3   # irregular stamps
+    assert np.array_equal(s["/car/accel"].t, t) and np.ptp(np.diff(t)) > 5e-3  # irregular stamps
     gps = s["/car/gps"]
     sig = input_file(t - t[0], s["/car/gyro"].values, s["/car/accel"].values, (gps.t - t[0], gps.values))
     assert sig["gps_valid"].sum() >= 5
@@ -286,8 +332,9 @@ nodes:
     def set_inputs(row):
         dr.set_real(list(_SIG_REALS), [float(row[n]) for n in _SIG_REALS])
         dr.fmu.setBoolean([dr.vr[n] for n in _SIG_BOOLS], [bool(row[n]) for n in _SIG_BOOLS])
+
     dr.fmu.enterInitializationMode(startTime=0.0)
-    set_inputs(sig[0])   # the start time's samples go in at exitInitializationMode
+    set_inputs(sig[0])  # the start time's samples go in at exitInitializationMode
     dr.fmu.exitInitializationMode()
     got = []
     for k, row in enumerate(sig):
@@ -296,7 +343,7 @@ nodes:
         h = sig["time"][k + 1] - row["time"] if k + 1 < len(sig) else 0.1
         dr.fmu.doStep(currentCommunicationPoint=float(row["time"]), communicationStepSize=float(h))
         got.append(dr.get_real(["estimate_time", *OUT, "bias[1]", "bias[2]", "bias[3]"]))
-    got = np.array(got)[1:]   # no estimate at the start time (the node's first row is at t_1)
+    got = np.array(got)[1:]  # no estimate at the start time (the node's first row is at t_1)
     dr.close()
     att = s["/mekf_gps/attitude"]
     np.testing.assert_allclose(got[:, 0] + t[0], att.t, rtol=0, atol=1e-9)
@@ -313,7 +360,7 @@ def test_an_aid_flagged_valid_must_be_finite_and_nan_is_no_record(drive, tmp_pat
     dr = Driver(path, fmi, "q", extract(str(path), unzipdir=str(tmp_path / "u")))
     dr.init()
     dr.set_real(list(GPS_INPUTS) + ["mag_heading"], [np.nan] * 6)
-    dr.step([0.0] * 3, [0.0, 0.0, -9.81])   # the start time's (its inputs went in at initialisation)
+    dr.step([0.0] * 3, [0.0, 0.0, -9.81])  # the start time's (its inputs went in at initialisation)
     assert np.isfinite(dr.step([0.0] * 3, [0.0, 0.0, -9.81])).all()
     f = dr.fmu
     state = f.getFMUstate() if fmi == 2 else f.getFMUState()
@@ -323,7 +370,7 @@ def test_an_aid_flagged_valid_must_be_finite_and_nan_is_no_record(drive, tmp_pat
             dr.step([0.0] * 3, [0.0, 0.0, -9.81])
         (f.setFMUstate if fmi == 2 else f.setFMUState)(state)
         f.setBoolean([dr.vr[valid]], [False])
-    assert np.isfinite(dr.step([0.0] * 3, [0.0, 0.0, -9.81])).all()   # the restored checkpoint runs on
+    assert np.isfinite(dr.step([0.0] * 3, [0.0, 0.0, -9.81])).all()  # the restored checkpoint runs on
     # a gap the core cannot integrate (mekf's covariance overflows; found by tests/fuzz/test_fuzz_fmu.py) is an
     # error, never an OK step with a NaN estimate
     f.doStep(currentCommunicationPoint=dr.t, communicationStepSize=1e79)

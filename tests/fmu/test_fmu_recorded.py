@@ -82,8 +82,15 @@ def fmus(tmp_path_factory):
     def get(case, fmi, dt):
         if (case, fmi, dt) not in cache:
             est, extra = CASES[case]
-            cache[case, fmi, dt] = export_fmu(est, {"initial": "given", "initial_attitude": X0, **extra}, None, fmi,
-                                              root / f"{case}-{fmi}-{dt}.fmu", validate=False, step_size=dt)
+            cache[case, fmi, dt] = export_fmu(
+                est,
+                {"initial": "given", "initial_attitude": X0, **extra},
+                None,
+                fmi,
+                root / f"{case}-{fmi}-{dt}.fmu",
+                validate=False,
+                step_size=dt,
+            )
         return cache[case, fmi, dt]
 
     return get
@@ -99,8 +106,13 @@ def test_fmu_equals_python_estimator_on_recorded_input(fmus, recording, case, fm
     t = np.arange(len(gyro)) * dt
     ref = _python(case, t, gyro, accel, heading, valid)
     # the natural input file: each sample at its own time stamp (see fusionkit/fmu/variables.py)
-    res = simulate(fmus(case, fmi, dt), t, _signals(t, gyro, accel, heading, valid),
-                   ["roll", "pitch", "heading", "qw", "qx", "qy", "qz"], dt=dt)
+    res = simulate(
+        fmus(case, fmi, dt),
+        t,
+        _signals(t, gyro, accel, heading, valid),
+        ["roll", "pitch", "heading", "qw", "qx", "qy", "qz"],
+        dt=dt,
+    )
     got = np.column_stack([res[k] for k in ("roll", "pitch", "heading", "qw", "qx", "qy", "qz")])
     assert got.shape == ref.attitude.shape
     assert np.abs(got - ref.attitude).max() < TOL

@@ -19,8 +19,10 @@ CONFIG = Path(__file__).resolve().parents[2] / "configs" / "paper_test1.yaml"
 @pytest.fixture(scope="module")
 def short_run(tmp_path_factory):
     out = tmp_path_factory.mktemp("run") / "run.mcap"
-    assert main(["run", str(CONFIG), "-o", str(out), "-q", "--set", "sim.duration=400",
-                 "--set", "bplpo.mode=sliding"]) == 0
+    assert (
+        main(["run", str(CONFIG), "-o", str(out), "-q", "--set", "sim.duration=400", "--set", "bplpo.mode=sliding"])
+        == 0
+    )
     return out
 
 
@@ -32,8 +34,27 @@ def starts(fmu):
 @pytest.mark.parametrize("fmi", ["2", "3"])
 def test_export_takes_tuned_params_and_fitted_calibrations(short_run, tmp_path, fmi, capsys):
     fmu = tmp_path / "bplpo.fmu"
-    assert main(["export-fmu", str(CONFIG), "--node", "bplpo", "--fmi", fmi, "-o", str(fmu), "--log", str(short_run),
-                 "--set", "bplpo.mode=sliding", "--set", "bplpo.horizon=2 s"]) == 0
+    assert (
+        main(
+            [
+                "export-fmu",
+                str(CONFIG),
+                "--node",
+                "bplpo",
+                "--fmi",
+                fmi,
+                "-o",
+                str(fmu),
+                "--log",
+                str(short_run),
+                "--set",
+                "bplpo.mode=sliding",
+                "--set",
+                "bplpo.horizon=2 s",
+            ]
+        )
+        == 0
+    )
     assert validate_fmu(str(fmu)) == []
     s = starts(fmu)
     fitted = read_metadata(short_run)["summary"]["fitted"]
@@ -64,7 +85,24 @@ def test_export_without_the_fitted_values_says_what_to_do(tmp_path, capsys):
 
 def test_stop_time_option_sets_the_default_experiment(short_run, tmp_path, capsys):
     fmu = tmp_path / "ekf.fmu"
-    assert main(["export-fmu", str(CONFIG), "--node", "ekf", "-o", str(fmu), "--log", str(short_run),
-                 "--stop-time", "30", "--step-size", "0.01"]) == 0
+    assert (
+        main(
+            [
+                "export-fmu",
+                str(CONFIG),
+                "--node",
+                "ekf",
+                "-o",
+                str(fmu),
+                "--log",
+                str(short_run),
+                "--stop-time",
+                "30",
+                "--step-size",
+                "0.01",
+            ]
+        )
+        == 0
+    )
     exp = fmpy.read_model_description(str(fmu)).defaultExperiment
     assert float(exp.stopTime) == 30.0 and float(exp.stepSize) == 0.01

@@ -15,8 +15,9 @@ from hypothesis import HealthCheck, settings
 from ..core.conftest import complementary_installed, registry, write  # noqa: F401  (shared fixtures)
 
 _COMMON = dict(deadline=None, suppress_health_check=list(HealthCheck), database=None, print_blob=True)
-settings.register_profile("ci", max_examples=int(os.environ.get("FUSIONKIT_FUZZ_EXAMPLES", "25")),
-                          derandomize=True, **_COMMON)
+settings.register_profile(
+    "ci", max_examples=int(os.environ.get("FUSIONKIT_FUZZ_EXAMPLES", "25")), derandomize=True, **_COMMON
+)
 settings.register_profile("long", max_examples=int(os.environ.get("FUSIONKIT_FUZZ_EXAMPLES", "1000")), **_COMMON)
 settings.load_profile(os.environ.get("FUSIONKIT_FUZZ", "ci"))
 

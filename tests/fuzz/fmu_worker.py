@@ -18,8 +18,9 @@ from fmpy.fmi3 import FMU3Slave
 
 def run(ops, md, unzipdir, fmi, outputs):
     cls = FMU2Slave if fmi == 2 else FMU3Slave
-    fmu = cls(guid=md.guid, unzipDirectory=unzipdir, modelIdentifier=md.coSimulation.modelIdentifier,
-              instanceName="fuzz")
+    fmu = cls(
+        guid=md.guid, unzipDirectory=unzipdir, modelIdentifier=md.coSimulation.modelIdentifier, instanceName="fuzz"
+    )
     fmu.instantiate()
     set_real = fmu.setReal if fmi == 2 else fmu.setFloat64
     get_real = fmu.getReal if fmi == 2 else fmu.getFloat64

@@ -40,8 +40,9 @@ class Worker:
     def start(self):
         # stderr to a file: a pipe nobody reads fills up and blocks the worker
         self.err = tempfile.TemporaryFile("w+")
-        self.proc = subprocess.Popen(self.args, stdin=subprocess.PIPE, stdout=subprocess.PIPE, stderr=self.err,
-                                     text=True, bufsize=1)
+        self.proc = subprocess.Popen(
+            self.args, stdin=subprocess.PIPE, stdout=subprocess.PIPE, stderr=self.err, text=True, bufsize=1
+        )
         self.lines: queue.Queue = queue.Queue()
         threading.Thread(target=self._pump, args=(self.proc.stdout, self.lines), daemon=True).start()
 
@@ -82,8 +83,7 @@ class Worker:
 @pytest.fixture(scope="session", params=CASES, ids=[f"{e}-fmi{f}" for e, f in CASES])
 def worker(request, tmp_path_factory):
     est, fmi = request.param
-    fmu = export_fmu(est, {}, CALIBRATION[est], fmi, tmp_path_factory.mktemp("fmu") / f"{est}{fmi}.fmu",
-                     validate=False)
+    fmu = export_fmu(est, {}, CALIBRATION[est], fmi, tmp_path_factory.mktemp("fmu") / f"{est}{fmi}.fmu", validate=False)
     md = read_model_description(str(fmu))
     reals = [v.valueReference for v in md.modelVariables if v.type in ("Real", "Float64")]
     flags = [v.valueReference for v in md.modelVariables if v.type == "Boolean" and v.causality == "input"]
@@ -92,8 +92,10 @@ def worker(request, tmp_path_factory):
     w.close()
 
 
-numbers = st.one_of(st.floats(allow_nan=True, allow_infinity=True), st.sampled_from([0.0, 0.02, -0.02, 1e300, -1e300,
-                                                                                      9.81, 1e-300, 5e-324]))
+numbers = st.one_of(
+    st.floats(allow_nan=True, allow_infinity=True),
+    st.sampled_from([0.0, 0.02, -0.02, 1e300, -1e300, 9.81, 1e-300, 5e-324]),
+)
 
 
 @st.composite
@@ -103,8 +105,27 @@ def sequences(draw, reals, flags):
     ops = normal if draw(st.booleans()) else []
     t = 0.0
     for _ in range(draw(st.integers(1, 25))):
-        kind = draw(st.sampled_from(["set", "set", "setb", "get", "step", "step", "step", "setup", "enter_init",
-                                     "exit_init", "reset", "terminate", "save", "restore", "serialize"]))
+        kind = draw(
+            st.sampled_from(
+                [
+                    "set",
+                    "set",
+                    "setb",
+                    "get",
+                    "step",
+                    "step",
+                    "step",
+                    "setup",
+                    "enter_init",
+                    "exit_init",
+                    "reset",
+                    "terminate",
+                    "save",
+                    "restore",
+                    "serialize",
+                ]
+            )
+        )
         if kind == "set":
             ops.append(["set", draw(vr), draw(numbers)])
         elif kind == "setb":

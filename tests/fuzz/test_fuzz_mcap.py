@@ -58,8 +58,10 @@ def test_damaged_logs(tmp_path_factory, capsys, good_log, data, command):
             i = data.draw(st.integers(0, len(blob) - 1))
             blob[i] ^= 1 << data.draw(st.integers(0, 7))
     elif how == "foreign":
-        blob = bytearray(data.draw(st.sampled_from([b"", b"\x89MCAP0\r\n", GRAPH.encode(), b"PK\x03\x04" + bytes(64)]))
-                         + data.draw(st.binary(max_size=200)))
+        blob = bytearray(
+            data.draw(st.sampled_from([b"", b"\x89MCAP0\r\n", GRAPH.encode(), b"PK\x03\x04" + bytes(64)]))
+            + data.draw(st.binary(max_size=200))
+        )
     else:
         i = data.draw(st.integers(0, len(blob) - 1))
         blob = blob[:i] + bytearray(data.draw(st.binary(min_size=1, max_size=64))) + blob[i:]
@@ -77,18 +79,26 @@ def crafted(path, meta):
         w.finish()
 
 
-json_values = st.recursive(st.one_of(st.none(), st.booleans(), st.integers(), st.floats(allow_nan=False),
-                                     st.text(max_size=10)),
-                           lambda kids: st.one_of(st.lists(kids, max_size=3), st.dictionaries(st.text(max_size=5), kids,
-                                                                                              max_size=3)),
-                           max_leaves=6)
+json_values = st.recursive(
+    st.one_of(st.none(), st.booleans(), st.integers(), st.floats(allow_nan=False), st.text(max_size=10)),
+    lambda kids: st.one_of(st.lists(kids, max_size=3), st.dictionaries(st.text(max_size=5), kids, max_size=3)),
+    max_leaves=6,
+)
 
 
 @st.composite
 def crafted_graphs(draw):
     """A graph a log's author might write: real plugins, file paths inside and outside, odd values."""
-    where = st.sampled_from(["{new}/x.csv", "{new}/sub/../y.json", "{out}/x.csv", "../outside/z.csv", "/proc/self/x",
-                             "{out}/../outside/w.json"])
+    where = st.sampled_from(
+        [
+            "{new}/x.csv",
+            "{new}/sub/../y.json",
+            "{out}/x.csv",
+            "../outside/z.csv",
+            "/proc/self/x",
+            "{out}/../outside/w.json",
+        ]
+    )
     nodes = {"sim": {"plugin": "sim_vehicle", "params": {"preset": "test1", "duration": 2.0}, "inputs": {}}}
     for k in range(draw(st.integers(0, 3))):
         kind = draw(st.sampled_from(["sink", "cal", "src", "junk"]))
@@ -96,10 +106,16 @@ def crafted_graphs(draw):
             nodes[f"n{k}"] = {"plugin": "csv_sink", "params": {"path": draw(where)}, "inputs": {"stream": "sim.gyro"}}
         elif kind == "cal":
             key = draw(st.sampled_from(["save", "load"]))
-            nodes[f"n{k}"] = {"plugin": "gyro_bias", "params": {key: draw(where), "mode": "given"},
-                              "inputs": {"gyro": "sim.gyro", "accel": "sim.accel"}}
+            nodes[f"n{k}"] = {
+                "plugin": "gyro_bias",
+                "params": {key: draw(where), "mode": "given"},
+                "inputs": {"gyro": "sim.gyro", "accel": "sim.accel"},
+            }
         elif kind == "src":
-            nodes[f"n{k}"] = {"plugin": "csv", "params": {"path": draw(where), "columns": {"t": "t", "gyro": ["a", "b", "c"]}}}
+            nodes[f"n{k}"] = {
+                "plugin": "csv",
+                "params": {"path": draw(where), "columns": {"t": "t", "gyro": ["a", "b", "c"]}},
+            }
         else:
             nodes[f"n{k}"] = draw(json_values)
     graph = {"name": draw(st.text(max_size=8)), "nodes": nodes}
@@ -118,9 +134,14 @@ def test_crafted_metadata_cannot_escape_the_new_logs_folder(tmp_path_factory, ca
     out.mkdir()
     (root / "outside").mkdir()
     text = json.dumps(graph).replace("{new}", str(new)).replace("{out}", str(out))
-    meta = {"graph": text, "versions": versions, "command": ["fusionkit", "run"],
-            "base_dir": base_dir.replace("{new}", str(new)).replace("{out}", str(out))
-            if isinstance(base_dir, str) else base_dir}
+    meta = {
+        "graph": text,
+        "versions": versions,
+        "command": ["fusionkit", "run"],
+        "base_dir": base_dir.replace("{new}", str(new)).replace("{out}", str(out))
+        if isinstance(base_dir, str)
+        else base_dir,
+    }
     log = out / "crafted.mcap"
     crafted(log, meta)
     new.mkdir()

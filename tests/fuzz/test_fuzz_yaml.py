@@ -16,10 +16,21 @@ BASE = {
     "name": "fuzz",
     "chunk": "1 s",
     "nodes": {
-        "sim": {"plugin": "sim_vehicle", "params": {"preset": "test1", "duration": "20 s", "seed": 1,
-                                                     "gyro_noise_density": 0.001, "gps_outages": [10, 20]}},
-        "cal": {"plugin": "gyro_bias", "inputs": {"gyro": "sim.gyro", "accel": "sim.accel"},
-                "params": {"mode": "given", "window_start": "0 s", "window_end": "10 s"}},
+        "sim": {
+            "plugin": "sim_vehicle",
+            "params": {
+                "preset": "test1",
+                "duration": "20 s",
+                "seed": 1,
+                "gyro_noise_density": 0.001,
+                "gps_outages": [10, 20],
+            },
+        },
+        "cal": {
+            "plugin": "gyro_bias",
+            "inputs": {"gyro": "sim.gyro", "accel": "sim.accel"},
+            "params": {"mode": "given", "window_start": "0 s", "window_end": "10 s"},
+        },
         "course": {"plugin": "gps_course", "inputs": {"gps": "sim.gps"}, "params": {"min_speed": "2 m/s"}},
         "ekf": {"plugin": "ekf", "inputs": {"gyro": "cal.gyro", "accel": "sim.accel", "gps_heading": "course.heading"}},
     },
@@ -28,14 +39,19 @@ BASE = {
 
 UNITS = ["s", "ms", "Hz", "rad", "deg", "rad/s", "deg/s", "m/s", "m/s^2", "g", "uT", "gauss", "parsecs", "", "s s"]
 scalars = st.one_of(
-    st.none(), st.booleans(), st.integers(-10**12, 10**12),
-    st.floats(allow_nan=True, allow_infinity=True), st.text(max_size=12),
+    st.none(),
+    st.booleans(),
+    st.integers(-(10**12), 10**12),
+    st.floats(allow_nan=True, allow_infinity=True),
+    st.text(max_size=12),
     st.builds(lambda x, u: f"{x} {u}", st.floats(allow_nan=True, allow_infinity=True), st.sampled_from(UNITS)),
     st.sampled_from([".inf", "-.inf", ".nan", "1e400", "~", "!!str 3", "[", "{a: 1", "*undefined"]),
 )
-values = st.recursive(scalars, lambda kids: st.one_of(st.lists(kids, max_size=4),
-                                                       st.dictionaries(st.text(max_size=6), kids, max_size=3)),
-                      max_leaves=8)
+values = st.recursive(
+    scalars,
+    lambda kids: st.one_of(st.lists(kids, max_size=4), st.dictionaries(st.text(max_size=6), kids, max_size=3)),
+    max_leaves=8,
+)
 
 
 def _paths(tree, prefix=()):
@@ -71,8 +87,24 @@ def mutated(draw):
     if draw(st.booleans()):
         lines = text.splitlines()
         i = draw(st.integers(0, max(0, len(lines) - 1)))
-        lines.insert(i, draw(st.sampled_from(["  &a x", "*a", "x: *a", "!!python/object:os.system", "\t- 1",
-                                               "nodes: &n {a: *n}", "? [1]\n: 2", "<<: *a", "%YAML 1.1"])))
+        lines.insert(
+            i,
+            draw(
+                st.sampled_from(
+                    [
+                        "  &a x",
+                        "*a",
+                        "x: *a",
+                        "!!python/object:os.system",
+                        "\t- 1",
+                        "nodes: &n {a: *n}",
+                        "? [1]\n: 2",
+                        "<<: *a",
+                        "%YAML 1.1",
+                    ]
+                )
+            ),
+        )
         text = "\n".join(lines)
     return text
 

@@ -32,6 +32,7 @@ CASES = [(1, 1, 1.0), (1, 2, 0.02), (3, 2, 1.0), (2, 3, 2.5), (4, 4, 0.7), (3, 5
 # independent references
 # ------------------------------------------------------------------------------------------------
 
+
 def ref_basis(t: float, N: int, M: int, tf: float) -> np.ndarray:
     """b(t) straight from the definition, with the right end counted in the last block."""
     h = tf / N
@@ -77,11 +78,20 @@ def ref_gram(N: int, M: int, tf: float) -> np.ndarray:
 # argument checks
 # ------------------------------------------------------------------------------------------------
 
+
 @pytest.mark.parametrize(
     "args, name",
-    [((0, 2, 1.0), "N"), ((2, 0, 1.0), "M"), ((2.5, 2, 1.0), "N"), ((True, 2, 1.0), "N"),
-     ((2, 2, 0.0), "tf"), ((2, 2, -1.0), "tf"), ((2, 2, math.nan), "tf"), ((2, 2, math.inf), "tf"),
-     ((2, 2, "1"), "tf")],
+    [
+        ((0, 2, 1.0), "N"),
+        ((2, 0, 1.0), "M"),
+        ((2.5, 2, 1.0), "N"),
+        ((True, 2, 1.0), "N"),
+        ((2, 2, 0.0), "tf"),
+        ((2, 2, -1.0), "tf"),
+        ((2, 2, math.nan), "tf"),
+        ((2, 2, math.inf), "tf"),
+        ((2, 2, "1"), "tf"),
+    ],
 )
 def test_arguments_are_validated_with_name_and_value(args, name):
     for fn in (integration_matrix, gram_matrix, HybridBasis, hybrid_basis):
@@ -110,6 +120,7 @@ def test_basis_rejects_times_outside_horizon_and_bad_shapes():
 # basis
 # ------------------------------------------------------------------------------------------------
 
+
 @pytest.mark.parametrize("N, M, tf", CASES)
 def test_basis_matches_definition_scalar_and_vectorised(N, M, tf):
     rng = np.random.default_rng(N * 10 + M)
@@ -135,6 +146,7 @@ def test_basis_block_major_order():
 # integration matrix
 # ------------------------------------------------------------------------------------------------
 
+
 @pytest.mark.parametrize("N, M, tf", CASES)
 def test_integration_matrix_equals_galerkin_projection(N, M, tf):
     t, w = gauss_nodes(N, tf)
@@ -149,12 +161,11 @@ def test_integration_matrix_diagonal_factor_is_tf_over_2N_not_paper_tf_over_N():
     N, M, tf = 4, 3, 2.0
     P = integration_matrix(N, M, tf)
     h = tf / N
-    np.testing.assert_allclose(P[:3, :3], h / 2 * np.array([[1, 1, 0], [-1 / 3, 0, 1 / 3], [0, -1 / 5, 0]]),
-                               atol=1e-15)
+    np.testing.assert_allclose(P[:3, :3], h / 2 * np.array([[1, 1, 0], [-1 / 3, 0, 1 / 3], [0, -1 / 5, 0]]), atol=1e-15)
     # H = (tf/N) e1 e1^T on every block above the diagonal, zero below
     for i in range(N):
         for j in range(N):
-            blk = P[i * M:(i + 1) * M, j * M:(j + 1) * M]
+            blk = P[i * M : (i + 1) * M, j * M : (j + 1) * M]
             if j > i:
                 expected = np.zeros((M, M))
                 expected[0, 0] = h
@@ -209,7 +220,7 @@ def _paper_P(N: int, M: int, tf: float) -> np.ndarray:
     """The integration matrix as printed (E with tf/N, i.e. twice ours); H unchanged."""
     P = integration_matrix(N, M, tf).copy()
     for n in range(N):
-        P[n * M:(n + 1) * M, n * M:(n + 1) * M] *= 2.0
+        P[n * M : (n + 1) * M, n * M : (n + 1) * M] *= 2.0
     return P
 
 
@@ -235,8 +246,7 @@ def test_decay_ode_fails_with_the_paper_factor():
     assert abs(x_end_ok - math.exp(-1)) < 1e-5
     # refining does not rescue it: first order at best, for any M
     for M in (2, 3):
-        errs = [abs(_solve_decay(_paper_P(N, M, 1.0), hybrid_basis(N, M, 1.0))[0] - math.exp(-1))
-                for N in (6, 12)]
+        errs = [abs(_solve_decay(_paper_P(N, M, 1.0), hybrid_basis(N, M, 1.0))[0] - math.exp(-1)) for N in (6, 12)]
         assert errs[1] > 1e-2
         assert math.log2(errs[0] / errs[1]) < 1.2
 
@@ -244,6 +254,7 @@ def test_decay_ode_fails_with_the_paper_factor():
 # ------------------------------------------------------------------------------------------------
 # Gram and product matrices
 # ------------------------------------------------------------------------------------------------
+
 
 @pytest.mark.parametrize("N, M, tf", CASES)
 def test_gram_matrix(N, M, tf):
@@ -293,6 +304,7 @@ def test_product_coefficients_of_a_product_of_polynomials():
 # projection and the cached bundle
 # ------------------------------------------------------------------------------------------------
 
+
 def test_project_scalar_vector_and_matrix_valued():
     N, M, tf = 3, 3, 1.2
     poly = np.polynomial.Polynomial([1.0, -2.0, 0.5])  # degree M-1: represented exactly
@@ -310,8 +322,7 @@ def test_project_scalar_vector_and_matrix_valued():
     np.testing.assert_allclose(evaluate(cm, 0.5, N, M, tf), [[1, 0.5], [0.25, 2]], atol=1e-12)
 
     # a smooth non-polynomial f: the projection error is the truncation error, small and converging
-    e = [np.max(np.abs(evaluate(project(np.exp, n, 3, 1.0), t / tf, n, 3, 1.0) - np.exp(t / tf)))
-         for n in (2, 4)]
+    e = [np.max(np.abs(evaluate(project(np.exp, n, 3, 1.0), t / tf, n, 3, 1.0) - np.exp(t / tf))) for n in (2, 4)]
     assert e[1] < e[0] / 6 and e[1] < 1e-3  # pointwise O(h^M): about 8 per halving at M = 3
 
     with pytest.raises(ValueError, match="f must return values of one shape"):

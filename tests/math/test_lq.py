@@ -32,12 +32,14 @@ J_DECAY = math.sinh(SQ2) / (2 * (SQ2 * math.cosh(SQ2) + math.sinh(SQ2)))  # x' =
 # model problems
 # ------------------------------------------------------------------------------------------------
 
+
 def tv_problem():
     """A three-state, two-input time-varying problem (every coefficient depends on t) with S != 0."""
+
     def F(t):
-        return np.array([[0.0, 1.0, 0.0],
-                         [-1.0 - 0.5 * np.sin(t), -0.2, 0.3 * t],
-                         [0.1, 0.0, -0.5 + 0.2 * np.cos(2 * t)]])
+        return np.array(
+            [[0.0, 1.0, 0.0], [-1.0 - 0.5 * np.sin(t), -0.2, 0.3 * t], [0.1, 0.0, -0.5 + 0.2 * np.cos(2 * t)]]
+        )
 
     def G(t):
         return np.array([[0.0, 0.0], [1.0, 0.2 * t], [0.0, 1.0 + 0.1 * np.sin(t)]])
@@ -53,6 +55,7 @@ def tv_problem():
 
 def tv_observer_model():
     """Time-varying 3-state, 2-output observer model."""
+
     def F(t):
         return np.array([[-0.5, 1.0 + 0.5 * np.sin(2 * t), 0.0], [-1.0, -0.3, 0.4 * np.cos(t)], [0.2 * t, 0.0, -0.8]])
 
@@ -73,6 +76,7 @@ def rel(a, b) -> float:
 # ------------------------------------------------------------------------------------------------
 # references
 # ------------------------------------------------------------------------------------------------
+
 
 def test_riccati_reference_reproduces_closed_forms():
     assert riccati_reference(0.0, 1.0, 1.0, 1.0, 0.0, 1.0, x0=1.0).J == pytest.approx(J_INTEGRATOR, abs=1e-12)
@@ -95,6 +99,7 @@ def test_kalman_bucy_reference_scalar_closed_form():
 # ------------------------------------------------------------------------------------------------
 # LQ: literature values
 # ------------------------------------------------------------------------------------------------
+
 
 def test_integrator_problem_value_and_trajectory():
     sol = solve_lq(0.0, 1.0, 1.0, 1.0, 0.0, 1.0, 1.0, 8, 3)
@@ -126,6 +131,7 @@ def test_jacobson_lele_unconstrained():
 # ------------------------------------------------------------------------------------------------
 # LQ: time-varying, terminal cost, conventions
 # ------------------------------------------------------------------------------------------------
+
 
 @pytest.mark.slow
 def test_time_varying_three_state_problem_matches_riccati():
@@ -187,14 +193,24 @@ def test_state_coefficients_use_P_transpose():
     np.testing.assert_allclose(hb.PT @ a + 1.0 * hb.d1, X_expected, atol=1e-13)
     assert np.max(np.abs(hb.P @ a + hb.d1 - X_expected)) > 0.1
     # and the solver's output satisfies the same relation
-    sol = solve_lq(np.array([[0.0, 1.0], [-1.0, 0.0]]), np.array([[0.0], [1.0]]), np.eye(2), 1.0,
-                   np.zeros((2, 2)), [1.0, 2.0], tf, N, M)
+    sol = solve_lq(
+        np.array([[0.0, 1.0], [-1.0, 0.0]]),
+        np.array([[0.0], [1.0]]),
+        np.eye(2),
+        1.0,
+        np.zeros((2, 2)),
+        [1.0, 2.0],
+        tf,
+        N,
+        M,
+    )
     np.testing.assert_allclose(sol.X, sol.a @ hb.P + np.outer([1.0, 2.0], hb.d1), atol=1e-14)
 
 
 # ------------------------------------------------------------------------------------------------
 # LQ: convergence and gains
 # ------------------------------------------------------------------------------------------------
+
 
 @pytest.mark.parametrize("M, table_N3, table_N8", [(1, 7.4e-4, 1.0e-4), (2, 2.8e-6, 5.4e-8), (3, 4.4e-9, 1.2e-11)])
 def test_convergence_order_and_table(M, table_N3, table_N8):
@@ -220,6 +236,7 @@ def test_gain_from_value_matrix_beats_reading_u0():
 # ------------------------------------------------------------------------------------------------
 # observer gain
 # ------------------------------------------------------------------------------------------------
+
 
 def test_observer_gain_time_varying_matches_kalman_bucy():
     F, H, Gw, Qw, Rv, Sigma0 = tv_observer_model()
@@ -304,6 +321,7 @@ def test_observer_sliding_mode_ahrs_sizes():
 # argument checks
 # ------------------------------------------------------------------------------------------------
 
+
 @pytest.mark.parametrize(
     "kwargs, match",
     [
@@ -324,8 +342,17 @@ def test_observer_sliding_mode_ahrs_sizes():
     ],
 )
 def test_solve_lq_argument_errors(kwargs, match):
-    args = {"F": np.zeros((2, 2)), "G": np.ones((2, 1)), "Wx": np.eye(2), "Wu": 1.0, "S": np.zeros((2, 2)),
-            "x0": [1.0, 0.0], "tf": 1.0, "N": 2, "M": 2}
+    args = {
+        "F": np.zeros((2, 2)),
+        "G": np.ones((2, 1)),
+        "Wx": np.eye(2),
+        "Wu": 1.0,
+        "S": np.zeros((2, 2)),
+        "x0": [1.0, 0.0],
+        "tf": 1.0,
+        "N": 2,
+        "M": 2,
+    }
     args.update(kwargs)
     with pytest.raises(ValueError, match=match):
         solve_lq(**args)
@@ -344,8 +371,17 @@ def test_solve_lq_argument_errors(kwargs, match):
     ],
 )
 def test_observer_gain_argument_errors(kwargs, match):
-    args = {"F": np.zeros((3, 3)), "H": np.ones((2, 3)), "Gw": np.eye(3), "Qw": np.eye(3), "Rv": np.eye(2),
-            "Sigma0": np.eye(3), "T": 0.1, "N": 1, "M": 2}
+    args = {
+        "F": np.zeros((3, 3)),
+        "H": np.ones((2, 3)),
+        "Gw": np.eye(3),
+        "Qw": np.eye(3),
+        "Rv": np.eye(2),
+        "Sigma0": np.eye(3),
+        "T": 0.1,
+        "N": 1,
+        "M": 2,
+    }
     args.update(kwargs)
     with pytest.raises(ValueError, match=match):
         observer_gain(**args)

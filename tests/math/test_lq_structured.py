@@ -43,9 +43,7 @@ def ahrs_jacobian(phi: float, theta: float, w: np.ndarray) -> np.ndarray:
     a = w[1] * math.cos(phi) - w[2] * math.sin(phi)
     b = w[1] * math.sin(phi) + w[2] * math.cos(phi)
     c = math.cos(theta)
-    return np.array([[a * math.tan(theta), b / c**2, 0.0],
-                     [-b, 0.0, 0.0],
-                     [a / c, b * math.sin(theta) / c**2, 0.0]])
+    return np.array([[a * math.tan(theta), b / c**2, 0.0], [-b, 0.0, 0.0], [a / c, b * math.sin(theta) / c**2, 0.0]])
 
 
 def ahrs_measurement(phi: float, theta: float, e: int) -> tuple[np.ndarray, np.ndarray]:
@@ -54,10 +52,14 @@ def ahrs_measurement(phi: float, theta: float, e: int) -> tuple[np.ndarray, np.n
     if e == 3:
         return np.eye(3), np.diag([0.9, 0.9, 0.5])
     g = STANDARD_GRAVITY
-    H = np.array([[0.0, -g * math.cos(theta), 0.0],
-                  [g * math.cos(theta) * math.cos(phi), -g * math.sin(theta) * math.sin(phi), 0.0],
-                  [-g * math.cos(theta) * math.sin(phi), -g * math.sin(theta) * math.cos(phi), 0.0],
-                  [0.0, 0.0, 1.0]])
+    H = np.array(
+        [
+            [0.0, -g * math.cos(theta), 0.0],
+            [g * math.cos(theta) * math.cos(phi), -g * math.sin(theta) * math.sin(phi), 0.0],
+            [-g * math.cos(theta) * math.sin(phi), -g * math.sin(theta) * math.cos(phi), 0.0],
+            [0.0, 0.0, 1.0],
+        ]
+    )
     return H, np.diag([0.05, 0.05, 0.05, 0.5])
 
 
@@ -175,6 +177,7 @@ def test_dense_method_uses_the_horizon_independent_template():
 
 def test_time_varying_data_take_the_dense_path_under_either_method():
     """The structured solver needs constant F, H; callables are solved by the general KKT assembly."""
+
     def F(t):
         return np.array([[-0.5, 1.0 + 0.5 * np.sin(2 * t), 0.0], [-1.0, -0.3, 0.4 * np.cos(t)], [0.2 * t, 0.0, -0.8]])
 
@@ -203,6 +206,7 @@ def test_method_must_be_known(bad):
 # ------------------------------------------------------------------------------------------------
 # against the continuous references (independent of the hybrid-function machinery)
 # ------------------------------------------------------------------------------------------------
+
 
 def test_structured_matches_kalman_bucy_and_converges_at_order_2M():
     rng = np.random.default_rng(21)
@@ -258,6 +262,7 @@ def test_structured_recursive_mode_tracks_kalman_bucy():
 # ------------------------------------------------------------------------------------------------
 # the derivation's steps
 # ------------------------------------------------------------------------------------------------
+
 
 @pytest.mark.parametrize("M", [1, 2, 3, 4])
 def test_pade_coefficients(M):

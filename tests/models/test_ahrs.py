@@ -106,8 +106,11 @@ def test_heading_residual_is_wrapped():
     y = np.array([0.0, 0.0, 179.0 * DEG])
     nu = ahrs.innovation("angles", y, np.array([0.0, 0.0, -179.0 * DEG]))
     assert nu[2] == pytest.approx(-2.0 * DEG, abs=1e-12)
-    nu = ahrs.innovation("vector", np.array([0, 0, -G, 179.0 * DEG]),
-                         ahrs.measurement_model("vector", np.array([0.0, 0.0, -179.0 * DEG])))
+    nu = ahrs.innovation(
+        "vector",
+        np.array([0, 0, -G, 179.0 * DEG]),
+        ahrs.measurement_model("vector", np.array([0.0, 0.0, -179.0 * DEG])),
+    )
     assert nu[3] == pytest.approx(-2.0 * DEG, abs=1e-12)
     # the roll residual of the angles model is an angle too (upside down: +-180 deg)
     nu = ahrs.innovation("angles", np.array([179.0 * DEG, 0, 0]), np.array([-179.0 * DEG, 0, 0]))

@@ -26,8 +26,14 @@ class PtyDevice:
         self._thread: threading.Thread | None = None
         self.written = 0
 
-    def play(self, lines, rate: float, start_after: float = 0.0, unplug_after: float | None = None,
-             stop_after: float | None = None) -> None:
+    def play(
+        self,
+        lines,
+        rate: float,
+        start_after: float = 0.0,
+        unplug_after: float | None = None,
+        stop_after: float | None = None,
+    ) -> None:
         """Write ``lines`` (an iterable of bytes) at ``rate`` per second from a thread."""
 
         def run():
@@ -41,7 +47,7 @@ class PtyDevice:
                     self.unplug()
                     return
                 if stop_after is not None and el >= stop_after:
-                    return   # the device stays connected but sends nothing more (stalled)
+                    return  # the device stays connected but sends nothing more (stalled)
                 try:
                     os.write(self.master, line)
                 except OSError:

@@ -6,10 +6,11 @@ import math
 from functools import reduce
 
 IMU_FIELDS = "t_ms,gx,gy,gz,ax,ay,az,mx,my,mz"
-IMU_PARAMS = {"fields": IMU_FIELDS,
-              "columns": {"t": "t_ms", "gyro": ["gx", "gy", "gz"], "accel": ["ax", "ay", "az"],
-                          "mag": ["mx", "my", "mz"]},
-              "units": {"t": "ms", "gyro": "deg/s", "accel": "g", "mag": "gauss"}}
+IMU_PARAMS = {
+    "fields": IMU_FIELDS,
+    "columns": {"t": "t_ms", "gyro": ["gx", "gy", "gz"], "accel": ["ax", "ay", "az"], "mag": ["mx", "my", "mz"]},
+    "units": {"t": "ms", "gyro": "deg/s", "accel": "g", "mag": "gauss"},
+}
 GYRO_DEG_S = (0.5, -0.25, 1.0)
 
 
@@ -34,13 +35,21 @@ def hms(t: float) -> str:
     return f"{int(h):02d}{int(m):02d}{s:05.2f}"
 
 
-def gps_epochs(rate: float = 5.0, n: int = 100_000, t0: float = 12 * 3600.0 + 34 * 60.0, speed_kn: float = 10.0,
-               course_deg: float = 30.0, quality: int = 1):
+def gps_epochs(
+    rate: float = 5.0,
+    n: int = 100_000,
+    t0: float = 12 * 3600.0 + 34 * 60.0,
+    speed_kn: float = 10.0,
+    course_deg: float = 30.0,
+    quality: int = 1,
+):
     """RMC then GGA per fix, at ``rate``; a receiver moving at ``speed_kn`` knots on ``course_deg``."""
     for k in range(n):
         t = hms(t0 + k / rate)
-        yield (nmea(f"GPRMC,{t},A,4807.038,N,01131.000,E,{speed_kn:.1f},{course_deg:.1f},230394,003.1,W")
-               + nmea(f"GPGGA,{t},4807.038,N,01131.000,E,{quality},08,0.9,545.4,M,46.9,M,,"))
+        yield (
+            nmea(f"GPRMC,{t},A,4807.038,N,01131.000,E,{speed_kn:.1f},{course_deg:.1f},230394,003.1,W")
+            + nmea(f"GPGGA,{t},4807.038,N,01131.000,E,{quality},08,0.9,545.4,M,46.9,M,,")
+        )
 
 
 KNOT = 1852.0 / 3600.0

@@ -6,8 +6,10 @@ from fusionkit.cli import main
 
 
 def graph(tmp_path):
-    g = {"name": "cli_rt", "nodes": {"sim": {"plugin": "sim_vehicle",
-                                             "params": {"preset": "test1", "duration": "1 s", "seed": 3}}}}
+    g = {
+        "name": "cli_rt",
+        "nodes": {"sim": {"plugin": "sim_vehicle", "params": {"preset": "test1", "duration": "1 s", "seed": 3}}},
+    }
     p = tmp_path / "g.yaml"
     p.write_text(yaml.safe_dump(g))
     return p

@@ -41,10 +41,18 @@ def write_recording(path: Path, seconds: float = 2.0, rate: float = 100.0) -> No
 RECORDED = {
     "name": "replay",
     "nodes": {
-        "rec": {"plugin": "csv", "params": {"path": "rec.csv", "columns": {
-            "t": "t", "gyro": ["gx", "gy", "gz"], "accel": ["ax", "ay", "az"]}}},
-        "ekf": {"plugin": "ekf", "inputs": {"gyro": "rec.gyro", "accel": "rec.accel"},
-                "params": {"backend": "c", "init_duration": "0.2 s"}},
+        "rec": {
+            "plugin": "csv",
+            "params": {
+                "path": "rec.csv",
+                "columns": {"t": "t", "gyro": ["gx", "gy", "gz"], "accel": ["ax", "ay", "az"]},
+            },
+        },
+        "ekf": {
+            "plugin": "ekf",
+            "inputs": {"gyro": "rec.gyro", "accel": "rec.accel"},
+            "params": {"backend": "c", "init_duration": "0.2 s"},
+        },
     },
 }
 
@@ -56,10 +64,10 @@ def test_paced_replay_gives_the_batch_estimates_at_the_recordings_rate(registry,
     t0 = time.monotonic()
     rt = run_graph(g, registry, tmp_path / "rt.mcap", command=["test"], realtime=True, window=0.02)
     wall = time.monotonic() - t0
-    assert wall >= 1.45   # paced: 1.5 s of data take 1.5 s
+    assert wall >= 1.45  # paced: 1.5 s of data take 1.5 s
     a = read_streams(tmp_path / "batch.mcap")["/ekf/attitude"]
     b = read_streams(tmp_path / "rt.mcap")["/ekf/attitude"]
-    np.testing.assert_array_equal(a.t, b.t)          # the window length does not change the result
+    np.testing.assert_array_equal(a.t, b.t)  # the window length does not change the result
     np.testing.assert_array_equal(a.values, b.values)
     assert batch.realtime is None
     info = rt.realtime
@@ -75,19 +83,35 @@ def test_paced_replay_gives_the_batch_estimates_at_the_recordings_rate(registry,
 
 def cli(*args, **kw):
     env = dict(os.environ, PYTHONUNBUFFERED="1")
-    return subprocess.Popen([sys.executable, "-m", "fusionkit", *args], stdout=subprocess.PIPE,
-                            stderr=subprocess.PIPE, text=True, env=env, **kw)
+    return subprocess.Popen(
+        [sys.executable, "-m", "fusionkit", *args],
+        stdout=subprocess.PIPE,
+        stderr=subprocess.PIPE,
+        text=True,
+        env=env,
+        **kw,
+    )
 
 
 def test_ctrl_c_ends_a_live_run_cleanly_with_its_log_closed(tmp_path):
     port = free_udp_port()
-    params = dict(IMU_PARAMS, fields=IMU_PARAMS["fields"].replace("t_ms,", ""),
-                  columns={k: v for k, v in IMU_PARAMS["columns"].items() if k != "t"},
-                  units={k: v for k, v in IMU_PARAMS["units"].items() if k != "t"})
-    g = {"name": "udp_live", "nodes": {
-        "imu": {"plugin": "udp", "params": {"port": port, **params}},
-        "ekf": {"plugin": "ekf", "inputs": {"gyro": "imu.gyro", "accel": "imu.accel"},
-                "params": {"init_duration": "0.2 s"}}}}
+    params = dict(
+        IMU_PARAMS,
+        fields=IMU_PARAMS["fields"].replace("t_ms,", ""),
+        columns={k: v for k, v in IMU_PARAMS["columns"].items() if k != "t"},
+        units={k: v for k, v in IMU_PARAMS["units"].items() if k != "t"},
+    )
+    g = {
+        "name": "udp_live",
+        "nodes": {
+            "imu": {"plugin": "udp", "params": {"port": port, **params}},
+            "ekf": {
+                "plugin": "ekf",
+                "inputs": {"gyro": "imu.gyro", "accel": "imu.accel"},
+                "params": {"init_duration": "0.2 s"},
+            },
+        },
+    }
     (tmp_path / "g.yaml").write_text(yaml.safe_dump(g))
     out = tmp_path / "live.mcap"
     proc = cli("run", str(tmp_path / "g.yaml"), "-o", str(out), "--realtime", "10ms", "-q", cwd=tmp_path)
@@ -96,11 +120,12 @@ def test_ctrl_c_ends_a_live_run_cleanly_with_its_log_closed(tmp_path):
     t0 = time.monotonic()
     try:
         from fusionkit.log import partial_path
+
         while not partial_path(out).exists() and time.monotonic() - t0 < 60 and proc.poll() is None:
-            time.sleep(0.05)   # start-up: the log is opened (under its .partial name) when the run begins
+            time.sleep(0.05)  # start-up: the log is opened (under its .partial name) when the run begins
         assert partial_path(out).exists(), proc.communicate()[1] if proc.poll() is not None else "no log after 60 s"
         t0 = time.monotonic()
-        while time.monotonic() - t0 < 2.0:   # about 2 s of data at 200 Hz
+        while time.monotonic() - t0 < 2.0:  # about 2 s of data at 200 Hz
             s.sendto(line, ("127.0.0.1", port))
             time.sleep(0.005)
         proc.send_signal(signal.SIGINT)
@@ -112,7 +137,8 @@ def test_ctrl_c_ends_a_live_run_cleanly_with_its_log_closed(tmp_path):
     assert proc.returncode == 130, stderr
     assert "Traceback" not in stderr and "interrupted" in stderr
     from fusionkit.log import partial_path
-    kept = partial_path(out)   # a run that did not end ok keeps its log under the .partial name
+
+    kept = partial_path(out)  # a run that did not end ok keeps its log under the .partial name
     meta = read_metadata(kept)
     assert meta["summary"]["status"] == "interrupted"
     assert len(read_streams(kept)["/ekf/attitude"]) > 20
@@ -121,6 +147,7 @@ def test_ctrl_c_ends_a_live_run_cleanly_with_its_log_closed(tmp_path):
 # ------------------------------------------------------------------------------------------------
 # the live view: a WebSocket client as the Foxglove app is one
 # ------------------------------------------------------------------------------------------------
+
 
 def _varint(b: bytes, i: int) -> tuple[int, int]:
     shift = value = 0
@@ -148,7 +175,7 @@ def decode_protobuf(b: bytes) -> dict[int, list]:
             i += 8
         elif wire == 2:
             n, i = _varint(b, i)
-            v = b[i:i + n]
+            v = b[i : i + n]
             i += n
         elif wire == 5:
             v = struct.unpack_from("<f", b, i)[0]
@@ -165,8 +192,13 @@ def decode_frame_transform(b: bytes) -> dict:
     f = decode_protobuf(b)
     ts = decode_protobuf(f[1][0]) if 1 in f else {}
     rot = decode_protobuf(f[5][0])
-    return {"sec": ts.get(1, [0])[0], "nsec": ts.get(2, [0])[0], "parent": f[2][0].decode(),
-            "child": f[3][0].decode(), "q": [rot.get(k, [0.0])[0] for k in (4, 1, 2, 3)]}
+    return {
+        "sec": ts.get(1, [0])[0],
+        "nsec": ts.get(2, [0])[0],
+        "parent": f[2][0].decode(),
+        "child": f[3][0].decode(),
+        "q": [rot.get(k, [0.0])[0] for k in (4, 1, 2, 3)],
+    }
 
 
 def free_tcp_port() -> int:
@@ -181,7 +213,7 @@ def test_live_view_serves_the_attitude_to_a_foxglove_websocket_client(tmp_path):
     from websockets.exceptions import ConnectionClosed
     from websockets.sync.client import connect
 
-    write_recording(tmp_path / "rec.csv", seconds=30.0)   # Ctrl-C ends the run once the client has its messages
+    write_recording(tmp_path / "rec.csv", seconds=30.0)  # Ctrl-C ends the run once the client has its messages
     (tmp_path / "g.yaml").write_text(yaml.safe_dump(RECORDED))
     port = free_tcp_port()
     args = ["run", str(tmp_path / "g.yaml"), "--no-log", "-q", "--live", f"127.0.0.1:{port}"]
@@ -206,7 +238,7 @@ def test_live_view_serves_the_attitude_to_a_foxglove_websocket_client(tmp_path):
                     msg = ws.recv(timeout=1.0)
                 except TimeoutError:
                     continue
-                except ConnectionClosed:   # the run ended, and its server with it
+                except ConnectionClosed:  # the run ended, and its server with it
                     break
                 if isinstance(msg, str):
                     d = json.loads(msg)
@@ -214,9 +246,17 @@ def test_live_view_serves_the_attitude_to_a_foxglove_websocket_client(tmp_path):
                         for c in d["channels"]:
                             channels[c["topic"]] = c
                     if not subscribed and {"/ekf/tf", "/ekf/attitude"} <= set(channels):
-                        ws.send(json.dumps({"op": "subscribe", "subscriptions": [
-                            {"id": 1, "channelId": channels["/ekf/tf"]["id"]},
-                            {"id": 2, "channelId": channels["/ekf/attitude"]["id"]}]}))
+                        ws.send(
+                            json.dumps(
+                                {
+                                    "op": "subscribe",
+                                    "subscriptions": [
+                                        {"id": 1, "channelId": channels["/ekf/tf"]["id"]},
+                                        {"id": 2, "channelId": channels["/ekf/attitude"]["id"]},
+                                    ],
+                                }
+                            )
+                        )
                         subscribed = True
                     continue
                 op, sub, log_time = struct.unpack_from("<BIQ", msg)
@@ -232,7 +272,7 @@ def test_live_view_serves_the_attitude_to_a_foxglove_websocket_client(tmp_path):
     assert channels["/ekf/tf"]["schemaName"] == "foxglove.FrameTransform"
     assert channels["/ekf/tf"]["encoding"] == "protobuf"
     assert channels["/ekf/attitude"]["schemaName"] == "fusionkit.attitude"
-    assert {"/rec/gyro", "/rec/accel", "/ekf/innovation"} <= set(channels)   # every stage is served
+    assert {"/rec/gyro", "/rec/accel", "/ekf/innovation"} <= set(channels)  # every stage is served
     assert len(got_tf) >= 5 and len(got_json) >= 5
     by_time = {lt: json.loads(p) for lt, p in got_json}
     matched = 0
@@ -241,7 +281,7 @@ def test_live_view_serves_the_attitude_to_a_foxglove_websocket_client(tmp_path):
         assert tf["parent"] == "ned" and tf["child"] == "ekf/body_frd"
         assert tf["sec"] * 1_000_000_000 + tf["nsec"] == lt
         assert math.isclose(sum(x * x for x in tf["q"]), 1.0, rel_tol=1e-9)
-        if lt in by_time:   # the same record on both topics: the same rotation
+        if lt in by_time:  # the same record on both topics: the same rotation
             a = by_time[lt]
             np.testing.assert_allclose(tf["q"], [a["qw"], a["qx"], a["qy"], a["qz"]], rtol=0, atol=1e-15)
             matched += 1

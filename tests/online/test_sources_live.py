@@ -43,9 +43,16 @@ def imu_node(port: str, **extra) -> dict:
 def test_serial_board_on_a_pty_feeds_the_ekf(registry, pty_device, tmp_path):
     board = pty_device()
     board.play(imu_lines(), rate=100.0, start_after=0.3)
-    text = graph({"imu": imu_node(board.port),
-                  "ekf": {"plugin": "ekf", "inputs": {"gyro": "imu.gyro", "accel": "imu.accel"},
-                          "params": {"init_duration": "0.3 s"}}})
+    text = graph(
+        {
+            "imu": imu_node(board.port),
+            "ekf": {
+                "plugin": "ekf",
+                "inputs": {"gyro": "imu.gyro", "accel": "imu.accel"},
+                "params": {"init_duration": "0.3 s"},
+            },
+        }
+    )
     summary, out = run(registry, text, tmp_path)
     assert summary.status == "ok"
     logs = read_streams(out)
@@ -63,7 +70,7 @@ def test_serial_board_on_a_pty_feeds_the_ekf(registry, pty_device, tmp_path):
     dt = np.diff(gyro.t)
     assert np.all(dt >= 0.01 - 1e-9) and np.mean(np.abs(dt - 0.01) < 1e-9) > 0.75
     att = logs["/ekf/attitude"]
-    assert len(att) > 50 and np.all(np.abs(att.values[:, :2]) < 0.05)   # level
+    assert len(att) > 50 and np.all(np.abs(att.values[:, :2]) < 0.05)  # level
     meta = read_metadata(out)
     assert "device's time stamps" in meta["clocks"]["imu"]
     rt = summary.realtime
@@ -73,16 +80,23 @@ def test_serial_board_on_a_pty_feeds_the_ekf(registry, pty_device, tmp_path):
 def test_unplugged_board_ends_the_source_with_a_warning(registry, pty_device, tmp_path):
     board = pty_device()
     board.play(imu_lines(), rate=100.0, start_after=0.2, unplug_after=0.8)
-    text = graph({"imu": imu_node(board.port, reconnect=False, duration="20 s"),
-                  "ekf": {"plugin": "ekf", "inputs": {"gyro": "imu.gyro", "accel": "imu.accel"},
-                          "params": {"init_duration": "0.2 s"}}})
+    text = graph(
+        {
+            "imu": imu_node(board.port, reconnect=False, duration="20 s"),
+            "ekf": {
+                "plugin": "ekf",
+                "inputs": {"gyro": "imu.gyro", "accel": "imu.accel"},
+                "params": {"init_duration": "0.2 s"},
+            },
+        }
+    )
     t0 = time.monotonic()
     summary, out = run(registry, text, tmp_path)
-    assert time.monotonic() - t0 < 10   # the run ended when the board went away, long before 20 s
+    assert time.monotonic() - t0 < 10  # the run ended when the board went away, long before 20 s
     assert summary.status == "ok"
     assert summary.counters["imu"]["unplugged"] == 1
     assert any("went away" in w for w in summary.warnings["imu"]), summary.warnings
-    assert read_metadata(out)["summary"]["status"] == "ok"   # the log is closed properly
+    assert read_metadata(out)["summary"]["status"] == "ok"  # the log is closed properly
     assert summary.samples["/imu/gyro"] > 20
 
 
@@ -123,9 +137,12 @@ def test_garbage_is_counted_and_quoted_never_raised(registry, pty_device, tmp_pa
 
 def test_udp_datagrams_stamped_at_reception(registry, tmp_path):
     port = free_udp_port()
-    params = dict(IMU_PARAMS, fields=IMU_PARAMS["fields"].replace("t_ms,", ""),
-                  columns={k: v for k, v in IMU_PARAMS["columns"].items() if k != "t"},
-                  units={k: v for k, v in IMU_PARAMS["units"].items() if k != "t"})
+    params = dict(
+        IMU_PARAMS,
+        fields=IMU_PARAMS["fields"].replace("t_ms,", ""),
+        columns={k: v for k, v in IMU_PARAMS["columns"].items() if k != "t"},
+        units={k: v for k, v in IMU_PARAMS["units"].items() if k != "t"},
+    )
     text = graph({"imu": {"plugin": "udp", "params": {"port": port, **params, "duration": "1.5 s"}}})
     g = parse_graph(text, registry, filename=str(tmp_path / "g.yaml"), base_dir=str(tmp_path))
     stop = threading.Event()
@@ -150,9 +167,9 @@ def test_udp_datagrams_stamped_at_reception(registry, tmp_path):
         th.join()
     gyro = read_streams(tmp_path / "udp.mcap")["/imu/gyro"]
     assert len(gyro) > 60
-    assert np.all(np.diff(gyro.t) > 0)   # lines of one datagram share its reception time: later ones dropped
+    assert np.all(np.diff(gyro.t) > 0)  # lines of one datagram share its reception time: later ones dropped
     assert summary.counters["imu"].get("gyro.non_increasing", 0) > 0
-    assert gyro.t[0] >= 0.0 and gyro.t[-1] < 1.6   # on the run clock, seconds since the run started
+    assert gyro.t[0] >= 0.0 and gyro.t[-1] < 1.6  # on the run clock, seconds since the run started
     meta = read_metadata(tmp_path / "udp.mcap")
     assert "host monotonic clock at reception" in meta["clocks"]["imu"]
     # the log's times are the time of day of the run: t = 0 s is the host's UTC clock at the start
@@ -177,15 +194,24 @@ def test_stalled_gps_warns_and_the_estimator_falls_back_to_the_magnetometer(regi
     board, gps = pty_device(), pty_device()
     board.play(imu_lines(), rate=100.0, start_after=0.2)
     gps.play(gps_epochs(rate=5.0), rate=5.0, start_after=0.2, stop_after=1.0)
-    text = graph({
-        "imu": imu_node(board.port, duration="3 s"),
-        "gps": {"plugin": "nmea", "params": {"port": gps.port, "duration": "3 s", "stall_timeout": "0.5 s"}},
-        "course": {"plugin": "gps_course", "inputs": {"gps": "gps.gps"}, "params": {"min_speed": "2 m/s"}},
-        "mag_heading": {"plugin": "tilt_heading", "inputs": {"mag": "imu.mag", "accel": "imu.accel"}},
-        "ekf": {"plugin": "ekf", "inputs": {"gyro": "imu.gyro", "accel": "imu.accel", "gps_heading": "course.heading",
-                                            "mag_heading": "mag_heading.heading"},
-                "params": {"init_duration": "0.3 s", "aid_timeout": "0.5 s"}},
-    })
+    text = graph(
+        {
+            "imu": imu_node(board.port, duration="3 s"),
+            "gps": {"plugin": "nmea", "params": {"port": gps.port, "duration": "3 s", "stall_timeout": "0.5 s"}},
+            "course": {"plugin": "gps_course", "inputs": {"gps": "gps.gps"}, "params": {"min_speed": "2 m/s"}},
+            "mag_heading": {"plugin": "tilt_heading", "inputs": {"mag": "imu.mag", "accel": "imu.accel"}},
+            "ekf": {
+                "plugin": "ekf",
+                "inputs": {
+                    "gyro": "imu.gyro",
+                    "accel": "imu.accel",
+                    "gps_heading": "course.heading",
+                    "mag_heading": "mag_heading.heading",
+                },
+                "params": {"init_duration": "0.3 s", "aid_timeout": "0.5 s"},
+            },
+        }
+    )
     summary, out = run(registry, text, tmp_path)
     assert summary.status == "ok"
     assert summary.counters["gps"]["stalls"] == 1
@@ -197,14 +223,14 @@ def test_stalled_gps_warns_and_the_estimator_falls_back_to_the_magnetometer(regi
     np.testing.assert_allclose(fix.cols("speed", "vn", "ve")[0], [speed, vn, ve], rtol=1e-9)
     np.testing.assert_allclose(fix.col("course")[0], math.radians(30.0), rtol=1e-12)
     assert np.all(fix.col("valid") == 1.0) and np.all(np.isnan(fix.col("vd")))
-    dt = np.diff(fix.t)   # the receiver's own time, 5 Hz (the offset moves forward only on a later arrival)
+    dt = np.diff(fix.t)  # the receiver's own time, 5 Hz (the offset moves forward only on a later arrival)
     assert np.all(dt >= 0.2 - 1e-6) and np.sum(np.abs(dt - 0.2) < 1e-6) >= len(dt) / 2
     # Eq. 9: GPS course while it comes, the magnetometer heading after the stall
     aid = logs["/ekf/innovation"].col("aid")
     t = logs["/ekf/innovation"].t
     t_gps_end = fix.t[-1]
     assert np.any(aid[t < t_gps_end] == 1.0)
-    after = aid[t > t_gps_end + 0.6]   # past aid_timeout: the magnetometer (25 Hz) aids, GPS no more
+    after = aid[t > t_gps_end + 0.6]  # past aid_timeout: the magnetometer (25 Hz) aids, GPS no more
     assert len(after) > 50 and not np.any(after == 1.0) and np.sum(after == 2.0) >= len(after) / 4 - 2
 
 
@@ -212,13 +238,20 @@ def test_nmea_log_file_as_a_recording(registry, tmp_path):
     lines = list(gps_epochs(rate=1.0, n=5, speed_kn=4.0, course_deg=350.0))
     rmc, gga = lines[2].split(b"\r\n")[:2]
     bad_checksum = rmc[:-2] + (b"00" if rmc[-2:] != b"00" else b"11") + b"\r\n" + gga + b"\r\n"
-    body = (lines[0] + lines[1] + b"not nmea at all\r\n" + bad_checksum + lines[3]
-            + nmea("GPGSV,1,1,01,01,40,083,46") + lines[4])
+    body = (
+        lines[0]
+        + lines[1]
+        + b"not nmea at all\r\n"
+        + bad_checksum
+        + lines[3]
+        + nmea("GPGSV,1,1,01,01,40,083,46")
+        + lines[4]
+    )
     (tmp_path / "gps.nmea").write_bytes(body)
     text = graph({"gps": {"plugin": "nmea", "params": {"path": "gps.nmea"}}})
     summary, out = run(registry, text, tmp_path)
     gps = read_streams(out)["/gps/gps"]
-    np.testing.assert_allclose(gps.t, [0.0, 1.0, 3.0, 4.0])   # the epoch with a bad RMC checksum is gone
+    np.testing.assert_allclose(gps.t, [0.0, 1.0, 3.0, 4.0])  # the epoch with a bad RMC checksum is gone
     speed, vn, ve = expected_velocity(4.0, 350.0)
     np.testing.assert_allclose(gps.cols("speed", "vn", "ve"), np.tile([speed, vn, ve], (4, 1)), rtol=1e-9)
     fix = read_streams(out)["/gps/fix"]
@@ -230,8 +263,9 @@ def test_nmea_log_file_as_a_recording(registry, tmp_path):
 
 
 def test_nmea_vtg_only_receiver_and_no_fix(registry, tmp_path):
-    gga = [nmea(f"GPGGA,1200{k:02d}.00,4807.038,N,01131.000,E,{q},05,1.5,10.0,M,0.0,M,,")
-           for k, q in enumerate((1, 1, 0))]
+    gga = [
+        nmea(f"GPGGA,1200{k:02d}.00,4807.038,N,01131.000,E,{q},05,1.5,10.0,M,0.0,M,,") for k, q in enumerate((1, 1, 0))
+    ]
     vtg = nmea("GPVTG,090.0,T,,M,2.0,N,3.7,K")
     (tmp_path / "v.nmea").write_bytes(b"".join(g + vtg for g in gga))
     summary, out = run(registry, graph({"gps": {"plugin": "nmea", "params": {"path": "v.nmea"}}}), tmp_path)
@@ -239,7 +273,7 @@ def test_nmea_vtg_only_receiver_and_no_fix(registry, tmp_path):
     np.testing.assert_allclose(gps.t, [0.0, 1.0, 2.0])
     np.testing.assert_allclose(gps.col("speed"), 2.0 * 1852 / 3600)
     np.testing.assert_allclose(gps.col("course"), math.pi / 2)
-    np.testing.assert_array_equal(gps.col("valid"), [1.0, 1.0, 0.0])   # GGA quality 0: no fix
+    np.testing.assert_array_equal(gps.col("valid"), [1.0, 1.0, 0.0])  # GGA quality 0: no fix
 
 
 def test_a_live_source_needs_real_time(registry, tmp_path):
@@ -255,7 +289,7 @@ def test_binary_frames_with_crc_resynchronise_after_garbage(registry, pty_device
 
     def frame(values, corrupt=False):
         payload = struct.pack("<10f", *values)
-        crc = binascii.crc_hqx(payload, 0xFFFF)   # the standard library's CRC-16/CCITT-FALSE
+        crc = binascii.crc_hqx(payload, 0xFFFF)  # the standard library's CRC-16/CCITT-FALSE
         if corrupt:
             payload = payload[:-1] + bytes([payload[-1] ^ 0xFF])
         return b"\xa5\x5a" + payload + crc.to_bytes(2, "little")
@@ -264,10 +298,11 @@ def test_binary_frames_with_crc_resynchronise_after_garbage(registry, pty_device
         for k in range(100_000):
             v = [10.0 * k, 0.5, -0.25, 1.0, 0.0, 0.0, -1.0, 0.2, 0.0, 0.4]
             if k % 20 == 7:
-                yield b"\x00junk\xa5"   # noise, with a false sync byte
+                yield b"\x00junk\xa5"  # noise, with a false sync byte
             yield frame(v, corrupt=(k % 20 == 13))
 
     from fusionkit.sources._live import crc16_ccitt
+
     assert crc16_ccitt(b"123456789") == 0x29B1 == binascii.crc_hqx(b"123456789", 0xFFFF)
     board = pty_device()
     board.play(frames(), rate=200.0, start_after=0.2)
@@ -279,7 +314,7 @@ def test_binary_frames_with_crc_resynchronise_after_garbage(registry, pty_device
     dt = np.diff(gyro.t)
     skipped = int(np.sum(np.abs(dt - 0.02) < 1e-4))
     assert abs(skipped - len(dt) / 20) <= max(3, len(dt) / 40), (skipped, len(dt))
-    assert summary.counters["imu"]["garbage"] >= 2 * skipped   # the CRC failures and the noise between frames
+    assert summary.counters["imu"]["garbage"] >= 2 * skipped  # the CRC failures and the noise between frames
     assert np.all(np.diff(gyro.t) > 0)
 
 

@@ -36,8 +36,15 @@ class SeeInput:
 def memory_root():
     root = f"/fk-{uuid.uuid4().hex}"
     fs = fsspec.filesystem("memory")
-    fs.pipe({f"{root}/a.csv": b"t\n0\n", f"{root}/b.csv": b"t\n0\n1\n", f"{root}/notes.txt": b"-",
-             f"{root}/drive/oxts/1.txt": b"1", f"{root}/drive/oxts/2.txt": b"22"})
+    fs.pipe(
+        {
+            f"{root}/a.csv": b"t\n0\n",
+            f"{root}/b.csv": b"t\n0\n1\n",
+            f"{root}/notes.txt": b"-",
+            f"{root}/drive/oxts/1.txt": b"1",
+            f"{root}/drive/oxts/2.txt": b"22",
+        }
+    )
     yield root
     fs.rm(root, recursive=True)
 
@@ -140,7 +147,10 @@ def test_files_above_the_limit_fail_the_member_and_say_so(cfg):
     spec = batch.RunSpec("big", ("sim.seed=1",))
     rec = batch.execute_run(SeeInput(log_bytes=5000), str(cfg), spec, None, batch.Delivery(limit=4096))
     assert rec["status"] == "failed" and "files" not in rec and rec["log"] is None
-    assert "(big.mcap, extra.txt) weigh 5,003 bytes, more than the 4,096 bytes" in rec["error"] and "--results URL" in rec["error"]
+    assert (
+        "(big.mcap, extra.txt) weigh 5,003 bytes, more than the 4,096 bytes" in rec["error"]
+        and "--results URL" in rec["error"]
+    )
     assert "--max-result-mb" in rec["error"]
 
 
@@ -161,14 +171,31 @@ def test_the_cli_default_limit_is_the_modules():
 
 def test_a_bad_results_url_fails_up_front_and_writes_nothing(cfg, tmp_path):
     with pytest.raises(batch.BatchError, match="nosuch://x: fsspec cannot open this URL"):
-        batch.run_batch(cfg, [batch.RunSpec("a", ("x.y=1",))], tmp_path / "out", SeeInput(), results="nosuch://x",
-                        progress=False)
+        batch.run_batch(
+            cfg, [batch.RunSpec("a", ("x.y=1",))], tmp_path / "out", SeeInput(), results="nosuch://x", progress=False
+        )
     assert not (tmp_path / "out").exists()
 
 
 @pytest.mark.parametrize("value", ["nan", "1e400", "-1"])
 def test_a_bad_size_limit_is_a_usage_error(cfg, tmp_path, capsys, value):
-    assert cli.main(["batch", str(cfg), "--seeds", "1", "--seed-param", "sim.seed", "--out", str(tmp_path / "o"),
-                     "--max-result-mb", value, "-q"]) == 2
+    assert (
+        cli.main(
+            [
+                "batch",
+                str(cfg),
+                "--seeds",
+                "1",
+                "--seed-param",
+                "sim.seed",
+                "--out",
+                str(tmp_path / "o"),
+                "--max-result-mb",
+                value,
+                "-q",
+            ]
+        )
+        == 2
+    )
     err = capsys.readouterr().err
     assert "--max-result-mb must be a finite number of MiB, at least 0" in err and "Traceback" not in err

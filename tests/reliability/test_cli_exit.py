@@ -22,23 +22,29 @@ def cfg(write):
 
 
 def test_exit_codes_are_distinct(cfg, write, tmp_path, capsys, monkeypatch):
-    assert main(["validate", str(cfg)]) == 0                                       # ok
+    assert main(["validate", str(cfg)]) == 0  # ok
     assert main(["validate", str(write("nodes: {a: {plugin: nope}}", "bad.yaml"))]) == 2  # configuration
-    assert main(["run"]) == 2                                                      # usage (argparse)
+    assert main(["run"]) == 2  # usage (argparse)
     (tmp_path / "empty.csv").write_text("t,gx,gy,gz\n")
-    data = write("nodes:\n  imu: {plugin: csv, params: {path: empty.csv, columns: {t: t, gyro: [gx, gy, gz]}}}\n"
-                 "  ekf: {plugin: ekf, inputs: {gyro: imu.gyro, accel: imu.gyro}}\n", "data.yaml")
+    data = write(
+        "nodes:\n  imu: {plugin: csv, params: {path: empty.csv, columns: {t: t, gyro: [gx, gy, gz]}}}\n"
+        "  ekf: {plugin: ekf, inputs: {gyro: imu.gyro, accel: imu.gyro}}\n",
+        "data.yaml",
+    )
     assert main(["validate", str(data)]) == 2  # a gyro wired into an accel port
-    data.write_text(data.read_text().replace("accel: imu.gyro", "accel: imu.accel").replace(
-        "[gx, gy, gz]}", "[gx, gy, gz], accel: [gx, gy, gz]}"))
-    assert main(["run", str(data), "--no-log", "-q"]) == 1                         # a run that failed
+    data.write_text(
+        data.read_text()
+        .replace("accel: imu.gyro", "accel: imu.accel")
+        .replace("[gx, gy, gz]}", "[gx, gy, gz], accel: [gx, gy, gz]}")
+    )
+    assert main(["run", str(data), "--no-log", "-q"]) == 1  # a run that failed
     assert "no data rows after the header" in capsys.readouterr().err
 
     def interrupted(args):
         raise KeyboardInterrupt
 
     monkeypatch.setattr(cli, "cmd_validate", interrupted)
-    assert main(["validate", str(cfg)]) == 130                                     # interrupted
+    assert main(["validate", str(cfg)]) == 130  # interrupted
 
 
 def test_a_bug_is_one_line_and_exit_1(cfg, capsys, monkeypatch):
@@ -91,12 +97,29 @@ def test_reversed_seeds_and_a_bad_seed_param_fail_once_up_front(cfg, tmp_path, c
 
 
 def test_a_member_without_estimates_is_not_ok(write, tmp_path, capsys):
-    (tmp_path / "nan.csv").write_text("t,gx,gy,gz,ax,ay,az\n" + "".join(
-        f"{k * 0.02:.2f},nan,nan,nan,0,0,-9.8\n" for k in range(100)))
-    g = write("nodes:\n  imu: {plugin: csv, params: {path: nan.csv, columns: {t: t, gyro: [gx, gy, gz], "
-              "accel: [ax, ay, az]}}}\n  ekf: {plugin: ekf, inputs: {gyro: imu.gyro, accel: imu.accel}}\n", "m.yaml")
-    code = main(["batch", str(g), "--inputs", str(tmp_path / "nan.csv"), "--input-param", "imu.path",
-                 "--out", str(tmp_path / "b"), "-q", "--workers", "1"])
+    (tmp_path / "nan.csv").write_text(
+        "t,gx,gy,gz,ax,ay,az\n" + "".join(f"{k * 0.02:.2f},nan,nan,nan,0,0,-9.8\n" for k in range(100))
+    )
+    g = write(
+        "nodes:\n  imu: {plugin: csv, params: {path: nan.csv, columns: {t: t, gyro: [gx, gy, gz], "
+        "accel: [ax, ay, az]}}}\n  ekf: {plugin: ekf, inputs: {gyro: imu.gyro, accel: imu.accel}}\n",
+        "m.yaml",
+    )
+    code = main(
+        [
+            "batch",
+            str(g),
+            "--inputs",
+            str(tmp_path / "nan.csv"),
+            "--input-param",
+            "imu.path",
+            "--out",
+            str(tmp_path / "b"),
+            "-q",
+            "--workers",
+            "1",
+        ]
+    )
     out = capsys.readouterr().out
     assert code == 1 and "0 ok, 1 failed" in out and "'ekf' produced no records" in out
 

@@ -33,8 +33,12 @@ def log(tmp_path_factory):
     d = tmp_path_factory.mktemp("pipe")
     (d / "g.yaml").write_text(GRAPH)
     out = d / "g.mcap"
-    subprocess.run([sys.executable, "-m", "fusionkit", "run", str(d / "g.yaml"), "-o", str(out), "-q"],
-                   check=True, env=user_env(), timeout=300)
+    subprocess.run(
+        [sys.executable, "-m", "fusionkit", "run", str(d / "g.yaml"), "-o", str(out), "-q"],
+        check=True,
+        env=user_env(),
+        timeout=300,
+    )
     return out
 
 
@@ -75,8 +79,14 @@ def test_a_pipe_closed_before_the_first_write(name, log):
     r, w = os.pipe()
     os.close(r)
     try:
-        p = subprocess.run([sys.executable, "-m", "fusionkit", *COMMANDS[name](log)], stdout=w,
-                           stderr=subprocess.PIPE, text=True, env=user_env(), timeout=300)
+        p = subprocess.run(
+            [sys.executable, "-m", "fusionkit", *COMMANDS[name](log)],
+            stdout=w,
+            stderr=subprocess.PIPE,
+            text=True,
+            env=user_env(),
+            timeout=300,
+        )
     finally:
         os.close(w)
     assert p.returncode == 1, p.stderr
@@ -85,6 +95,11 @@ def test_a_pipe_closed_before_the_first_write(name, log):
 
 def test_a_closed_stdout_is_not_an_error():
     # started with no stdout at all (`>&-`): Python's sys.stdout is None and print() writes nothing
-    p = subprocess.run(["sh", "-c", f'"{sys.executable}" -m fusionkit configs >&-'], capture_output=True, text=True,
-                       env=user_env(), timeout=300)
+    p = subprocess.run(
+        ["sh", "-c", f'"{sys.executable}" -m fusionkit configs >&-'],
+        capture_output=True,
+        text=True,
+        env=user_env(),
+        timeout=300,
+    )
     assert p.returncode == 0 and p.stderr == "", p.stderr

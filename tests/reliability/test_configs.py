@@ -43,7 +43,8 @@ def impostor(tmp_path, monkeypatch):
         "from fusionkit import hookimpl\nfrom fusionkit.node import Estimator, Port\n"
         "class Ekf(Estimator):\n    name = 'ekf'\n    summary = 'not the real one'\n"
         "    inputs = (Port('gyro', 'gyro'),)\n    outputs = (Port('attitude', 'attitude'),)\n"
-        "@hookimpl\ndef fusionkit_estimators():\n    return [Ekf]\n")
+        "@hookimpl\ndef fusionkit_estimators():\n    return [Ekf]\n"
+    )
     monkeypatch.syspath_prepend(str(tmp_path))
     # "aaa-" sorts before "fusionkit": discovery order alone would let it register first
     return _ep("impostor", "impostor_ekf", "aaa-impostor")
@@ -54,8 +55,10 @@ def test_a_third_party_plugin_cannot_take_a_builtin_name(impostor):
     assert reg.get("ekf").distribution == "fusionkit"
     text = "\n".join(map(str, reg.errors))
     assert "'aaa-impostor'" in text and "'fusionkit'" in text and "clashes with the built-in estimator" in text
-    graph = load_graph(ROOT / "configs" / "paper_test1.yaml", Registry.load(entry_points=[
-        impostor, *metadata.entry_points(group="fusionkit")]))
+    graph = load_graph(
+        ROOT / "configs" / "paper_test1.yaml",
+        Registry.load(entry_points=[impostor, *metadata.entry_points(group="fusionkit")]),
+    )
     assert graph.nodes["ekf"].plugin.distribution == "fusionkit"
 
 
@@ -90,13 +93,16 @@ def test_non_utf8_yaml_names_the_file_and_line(write, registry, tmp_path, capsys
     assert main(["validate", str(p)]) == 2 and "Traceback" not in capsys.readouterr().err
 
 
-@pytest.mark.parametrize("params, words", [
-    ("gyro_noise_density: .inf", r"params.gyro_noise_density: inf is infinite; a finite number"),
-    ("gyro_range: 1e400 rad/s", r"params.gyro_range: '1e400 rad/s' is infinite"),
-    ("gps_outages: [300, 200]", r"params.gps_outages: group 1 \[300, 200\] s: the start must be before the end"),
-    ("gps_outages: [10, 20, 30]", r"params.gps_outages: a flat list of groups of 2 numbers"),
-    ("mag_disturbances: [50, 40, 3]", r"params.mag_disturbances: group 1 \[50, 40\] s"),
-])
+@pytest.mark.parametrize(
+    "params, words",
+    [
+        ("gyro_noise_density: .inf", r"params.gyro_noise_density: inf is infinite; a finite number"),
+        ("gyro_range: 1e400 rad/s", r"params.gyro_range: '1e400 rad/s' is infinite"),
+        ("gps_outages: [300, 200]", r"params.gps_outages: group 1 \[300, 200\] s: the start must be before the end"),
+        ("gps_outages: [10, 20, 30]", r"params.gps_outages: a flat list of groups of 2 numbers"),
+        ("mag_disturbances: [50, 40, 3]", r"params.mag_disturbances: group 1 \[50, 40\] s"),
+    ],
+)
 def test_values_without_physical_meaning_are_refused(registry, params, words):
     with pytest.raises(ConfigError, match=r"<config>:5:\d+: node 'sim', " + words):
         parse_graph(SIM.replace("PARAMS", params), registry)
@@ -121,15 +127,18 @@ nodes:
 """
 
 
-@pytest.mark.parametrize("extra, words", [
-    ("units: {gyro: deg/sec}", r"params.units: units.gyro: unknown unit 'deg/sec'"),
-    ("units: {gyros: deg/s}", r"params.units: unknown key\(s\) \['gyros'\]"),
-    ("body_frame: FLD", r"params.body_frame: body frame 'FLD'.*left-handed"),
-    ("body_frame: XYZ", r"params.body_frame: body frame 'XYZ': give three letters"),
-    ("body_matrix: [1, 0, 0, 0, 1, 0, 0, 0, 2]", r"params.body_matrix: .*not orthonormal"),
-    ("delimiter: ';;'", r"params.delimiter: ';;': one character"),
-    ("{}", None),
-])
+@pytest.mark.parametrize(
+    "extra, words",
+    [
+        ("units: {gyro: deg/sec}", r"params.units: units.gyro: unknown unit 'deg/sec'"),
+        ("units: {gyros: deg/s}", r"params.units: unknown key\(s\) \['gyros'\]"),
+        ("body_frame: FLD", r"params.body_frame: body frame 'FLD'.*left-handed"),
+        ("body_frame: XYZ", r"params.body_frame: body frame 'XYZ': give three letters"),
+        ("body_matrix: [1, 0, 0, 0, 1, 0, 0, 0, 2]", r"params.body_matrix: .*not orthonormal"),
+        ("delimiter: ';;'", r"params.delimiter: ';;': one character"),
+        ("{}", None),
+    ],
+)
 def test_validate_checks_csv_settings_without_reading_data(write, registry, tmp_path, extra, words, capsys):
     (tmp_path / "imu.csv").write_text("time,gx,gy,gz,ax,ay,az\n0,0,0,0,0,0,-9.8\n")
     text = CSV_GRAPH.replace("EXTRA", extra) if extra != "{}" else CSV_GRAPH.replace("      EXTRA\n", "")
@@ -186,8 +195,11 @@ def test_traceback_shows_the_plugins_file_and_line(write, tmp_path, capsys, monk
     err = capsys.readouterr().err
     assert "node 'boom' failed at t = 1.000 s: RuntimeError: deliberate failure" in err
     assert "Traceback" not in err and "--traceback" in err
-    for argv in (["--traceback", "run", str(cfg), "--no-log", "-q"], ["run", str(cfg), "--no-log", "-q", "--traceback"]):
+    for argv in (
+        ["--traceback", "run", str(cfg), "--no-log", "-q"],
+        ["run", str(cfg), "--no-log", "-q", "--traceback"],
+    ):
         assert main(argv) == 1
         err = capsys.readouterr().err
-        assert "Traceback (most recent call last)" in err and "fakeplugins.py\", line" in err
+        assert "Traceback (most recent call last)" in err and 'fakeplugins.py", line' in err
         assert 'raise RuntimeError("deliberate failure")' in err

@@ -37,7 +37,7 @@ nodes:
 """
 
 # the worker's preload: the client's folder does not exist for this process
-INVISIBLE = textwrap.dedent('''
+INVISIBLE = textwrap.dedent("""
     import os, sys
 
     FORBIDDEN = os.path.realpath(os.environ["FK_FORBIDDEN"]) + os.sep
@@ -63,17 +63,22 @@ INVISIBLE = textwrap.dedent('''
                 raise PermissionError(13, "the client's folder is not visible on this worker", p)
 
     sys.addaudithook(hook)
-''')
+""")
 
 
 def write_recording(path: Path, seed: int, n: int = 400) -> None:
     """A level device at rest, FRD/NED, 100 Hz: gyro and accel noise from ``seed``, reference attitude identity."""
     rng = np.random.default_rng(seed)
     t = np.arange(n) * 0.01
-    rows = np.column_stack([t, rng.normal(0, 0.01, (n, 3)), np.array([0, 0, -9.81]) + rng.normal(0, 0.05, (n, 3)),
-                            np.tile([1.0, 0, 0, 0], (n, 1))])
-    path.write_text("t,gx,gy,gz,ax,ay,az,qw,qx,qy,qz\n"
-                    + "".join(",".join(f"{v:.6f}" for v in r) + "\n" for r in rows))
+    rows = np.column_stack(
+        [
+            t,
+            rng.normal(0, 0.01, (n, 3)),
+            np.array([0, 0, -9.81]) + rng.normal(0, 0.05, (n, 3)),
+            np.tile([1.0, 0, 0, 0], (n, 1)),
+        ]
+    )
+    path.write_text("t,gx,gy,gz,ax,ay,az,qw,qx,qy,qz\n" + "".join(",".join(f"{v:.6f}" for v in r) + "\n" for r in rows))
 
 
 @pytest.fixture(scope="module")
@@ -88,9 +93,23 @@ def site(tmp_path_factory):
         write_recording(store / f"rec{k}.csv", k)
     (root / "invisible.py").write_text(INVISIBLE)
     port = free_port()
-    procs = [subprocess.Popen([sys.executable, "-m", "distributed.cli.dask_scheduler", "--host", "127.0.0.1",
-                               "--port", str(port), "--no-dashboard"], cwd=root,
-                              stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)]
+    procs = [
+        subprocess.Popen(
+            [
+                sys.executable,
+                "-m",
+                "distributed.cli.dask_scheduler",
+                "--host",
+                "127.0.0.1",
+                "--port",
+                str(port),
+                "--no-dashboard",
+            ],
+            cwd=root,
+            stdout=subprocess.DEVNULL,
+            stderr=subprocess.DEVNULL,
+        )
+    ]
     workers = []
     try:
         wait_port(port, 90)
@@ -98,20 +117,47 @@ def site(tmp_path_factory):
             w = root / f"w{k}"
             for sub in ("home", "tmp", "dask"):
                 (w / sub).mkdir(parents=True)
-            env = {**os.environ, "HOME": str(w / "home"), "TMPDIR": str(w / "tmp"),
-                   "FK_FORBIDDEN": str(client), "FK_VIOLATIONS": str(w / "violations.txt")}
-            procs.append(subprocess.Popen(
-                [sys.executable, "-m", "distributed.cli.dask_worker", f"tcp://127.0.0.1:{port}", "--no-nanny",
-                 "--nthreads", "1", "--no-dashboard", "--local-directory", str(w / "dask"),
-                 "--preload", str(root / "invisible.py")],
-                cwd=w, env=env, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL))
+            env = {
+                **os.environ,
+                "HOME": str(w / "home"),
+                "TMPDIR": str(w / "tmp"),
+                "FK_FORBIDDEN": str(client),
+                "FK_VIOLATIONS": str(w / "violations.txt"),
+            }
+            procs.append(
+                subprocess.Popen(
+                    [
+                        sys.executable,
+                        "-m",
+                        "distributed.cli.dask_worker",
+                        f"tcp://127.0.0.1:{port}",
+                        "--no-nanny",
+                        "--nthreads",
+                        "1",
+                        "--no-dashboard",
+                        "--local-directory",
+                        str(w / "dask"),
+                        "--preload",
+                        str(root / "invisible.py"),
+                    ],
+                    cwd=w,
+                    env=env,
+                    stdout=subprocess.DEVNULL,
+                    stderr=subprocess.DEVNULL,
+                )
+            )
             workers.append(w)
         from distributed import Client
 
         with Client(f"tcp://127.0.0.1:{port}", timeout="60s") as c:
             c.wait_for_workers(2, timeout=90)
-        yield {"address": f"tcp://127.0.0.1:{port}", "client": client, "store": store, "workers": workers,
-               "pids": {p.pid for p in procs[1:]}}
+        yield {
+            "address": f"tcp://127.0.0.1:{port}",
+            "client": client,
+            "store": store,
+            "workers": workers,
+            "pids": {p.pid for p in procs[1:]},
+        }
     finally:
         for p in reversed(procs):
             if p.poll() is None:
@@ -121,8 +167,21 @@ def site(tmp_path_factory):
 
 def batch(site, out: str, *extra: str, scheduler: bool = True) -> tuple[subprocess.CompletedProcess, dict]:
     """``fusionkit batch`` as a user runs it, from the client's folder; returns the process and each record."""
-    cmd = [sys.executable, "-m", "fusionkit", "batch", "g.yaml", "--inputs", f"file://{site['store']}/*.csv",
-           "--input-param", "imu.path", "--out", out, "-q", *extra]
+    cmd = [
+        sys.executable,
+        "-m",
+        "fusionkit",
+        "batch",
+        "g.yaml",
+        "--inputs",
+        f"file://{site['store']}/*.csv",
+        "--input-param",
+        "imu.path",
+        "--out",
+        out,
+        "-q",
+        *extra,
+    ]
     if scheduler:
         cmd += ["--scheduler", site["address"]]
     p = subprocess.run(cmd, cwd=site["client"], capture_output=True, text=True, timeout=600)
@@ -137,8 +196,12 @@ def worker_traces(site) -> tuple[list[str], list[Path]]:
     for w in site["workers"]:
         v = w / "violations.txt"
         tried += v.read_text().splitlines() if v.exists() else []
-    left = [f for w in site["workers"] for f in w.rglob("*")
-            if f.suffix in (".mcap", ".json", ".csv", ".yaml") or f.name.startswith("fusionkit-")]
+    left = [
+        f
+        for w in site["workers"]
+        for f in w.rglob("*")
+        if f.suffix in (".mcap", ".json", ".csv", ".yaml") or f.name.startswith("fusionkit-")
+    ]
     return tried, left
 
 
@@ -164,7 +227,9 @@ def test_the_workers_never_see_out_dir_and_the_results_equal_a_local_run(site):
     p, local = batch(site, "local", scheduler=False)
     assert p.returncode == 0, p.stderr
     assert {k: r["metrics"] for k, r in local.items()} == {k: r["metrics"] for k, r in remote.items()}
-    assert (site["client"] / "out" / "aggregate.csv").read_text() == (site["client"] / "local" / "aggregate.csv").read_text()
+    assert (site["client"] / "out" / "aggregate.csv").read_text() == (
+        site["client"] / "local" / "aggregate.csv"
+    ).read_text()
 
     # resume: nothing changed, nothing runs; a recording changed under its name runs again
     p, again = batch(site, "out")

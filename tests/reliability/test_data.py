@@ -10,8 +10,13 @@ from fusionkit.node import NodeContext
 from fusionkit.sources.csv_source import CsvSource
 
 HEADER = "time,gx,gy,gz,ax,ay,az,mx,my,mz,vn,ve,vd"
-COLUMNS = {"t": "time", "gyro": ["gx", "gy", "gz"], "accel": ["ax", "ay", "az"], "mag": ["mx", "my", "mz"],
-           "gps": ["vn", "ve", "vd"]}
+COLUMNS = {
+    "t": "time",
+    "gyro": ["gx", "gy", "gz"],
+    "accel": ["ax", "ay", "az"],
+    "mag": ["mx", "my", "mz"],
+    "gps": ["vn", "ve", "vd"],
+}
 GRAPH = """\
 nodes:
   imu:
@@ -57,7 +62,7 @@ def run(tmp_path, capsys, policy="drop"):
 
 def test_a_cut_last_line_is_not_read_as_a_value(tmp_path):
     lines = rows(1.0)
-    lines[-1] = lines[-1][: -2] + "5.0,0.0,0.00"  # the writer was killed in "0.00983"
+    lines[-1] = lines[-1][:-2] + "5.0,0.0,0.00"  # the writer was killed in "0.00983"
     src = source(write(tmp_path, lines, end=""))
     assert len(src.stream("gyro")) == 49 and src.ctx.counters["csv.skipped_lines"] == 1
     assert "line 51, the last, has no line break at its end: the file looks cut off" in src.ctx.warnings[0]
@@ -127,10 +132,12 @@ def test_a_backward_time_jump_is_a_warning_with_its_size(tmp_path, capsys):
     lines = rows(120.0)
     # at 100 s the clock jumps back to 50 s: the 50 s that follow repeat earlier times
     t = np.arange(len(lines)) / 50.0
-    lines = [f"{(tk if tk < 100 else tk - 50):.4f}{ln[ln.index(','):]}" for tk, ln in zip(t, lines)]
+    lines = [f"{(tk if tk < 100 else tk - 50):.4f}{ln[ln.index(',') :]}" for tk, ln in zip(t, lines)]
     write(tmp_path, lines)
     code, out, err, _ = run(tmp_path, capsys)
     assert code == 0, err
     assert "gyro.non_increasing 1000" in out and "gps.non_increasing 20" in out
-    assert ("warning: imu: stream 'gyro': 1000 row(s) dropped whose time is not after an earlier one; the "
-            "largest backward jump is 49.980 s at row 5000 (t = 50.000 s after 99.980 s)") in out
+    assert (
+        "warning: imu: stream 'gyro': 1000 row(s) dropped whose time is not after an earlier one; the "
+        "largest backward jump is 49.980 s at row 5000 (t = 50.000 s after 99.980 s)"
+    ) in out

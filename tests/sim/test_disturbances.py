@@ -13,11 +13,11 @@ RNG = np.random.default_rng(7)
 
 def test_dipole_on_axis_and_equatorial_values():
     # independent textbook values: on the axis B = mu0/(4 pi) 2 m / r^3, on the equator -mu0/(4 pi) m / r^3
-    m, r = 0.02, 0.05                       # A m^2, m
-    mu = 1e-7 * 1e6                         # mu0/(4 pi) in uT m / A: 1e-7 T m / A
+    m, r = 0.02, 0.05  # A m^2, m
+    mu = 1e-7 * 1e6  # mu0/(4 pi) in uT m / A: 1e-7 T m / A
     np.testing.assert_allclose(ds.dipole_field([m, 0, 0], [r, 0, 0]), [mu * 2 * m / r**3, 0, 0], rtol=1e-14)
     np.testing.assert_allclose(ds.dipole_field([m, 0, 0], [0, 0, -r]), [-mu * m / r**3, 0, 0], rtol=1e-14)
-    assert mu * 2 * m / r**3 == pytest.approx(32.0)     # 0.02 A m^2 at 5 cm on its axis: 32 uT
+    assert mu * 2 * m / r**3 == pytest.approx(32.0)  # 0.02 A m^2 at 5 cm on its axis: 32 uT
 
 
 def test_dipole_is_minus_the_gradient_of_its_scalar_potential():
@@ -55,7 +55,7 @@ def test_tap_profile_derivatives_and_it_comes_back():
     np.testing.assert_allclose(ddg, _fd(lambda x: ds.tap_profile(x, 1.0, 0.01)[1], t, h), atol=1e-5 * np.abs(ddg).max())
     assert ddg[1000] == pytest.approx(-1 / 0.01**2)
     assert np.abs(dg).max() == pytest.approx(math.exp(-0.5) / 0.01, rel=1e-4)
-    assert g[0] < 1e-20 and g[-1] < 1e-20 and abs(dg[0]) < 1e-15        # no drift after the tap
+    assert g[0] < 1e-20 and g[-1] < 1e-20 and abs(dg[0]) < 1e-15  # no drift after the tap
 
 
 def test_envelope_and_vibration_derivatives():
@@ -67,10 +67,12 @@ def test_envelope_and_vibration_derivatives():
     np.testing.assert_allclose(dde, _fd(lambda x: ds.envelope(x, 0.0, 6.0, 0.5)[1], t, h), atol=1e-3)
     assert np.all(e[(t >= 0.5) & (t <= 5.5)] == 1.0) and np.all(e[(t < 0) | (t > 6)] == 0.0)
     _, dx, ddx = ds.vibration_profile(t, 25.0, 0.3, 0.0, 6.0, 0.5)
-    np.testing.assert_allclose(dx, _fd(lambda s: ds.vibration_profile(s, 25.0, 0.3, 0.0, 6.0, 0.5)[0], t, 1e-7),
-                               atol=1e-6 * np.abs(dx).max())
-    np.testing.assert_allclose(ddx, _fd(lambda s: ds.vibration_profile(s, 25.0, 0.3, 0.0, 6.0, 0.5)[1], t, 1e-7),
-                               atol=1e-5 * np.abs(ddx).max())
+    np.testing.assert_allclose(
+        dx, _fd(lambda s: ds.vibration_profile(s, 25.0, 0.3, 0.0, 6.0, 0.5)[0], t, 1e-7), atol=1e-6 * np.abs(dx).max()
+    )
+    np.testing.assert_allclose(
+        ddx, _fd(lambda s: ds.vibration_profile(s, 25.0, 0.3, 0.0, 6.0, 0.5)[1], t, 1e-7), atol=1e-5 * np.abs(ddx).max()
+    )
     plateau = (t >= 0.5) & (t <= 5.5)
     np.testing.assert_allclose(ddx[plateau], -np.sin(2 * np.pi * 25 * t[plateau] + 0.3), atol=1e-12)
 
@@ -81,7 +83,9 @@ def test_right_jacobian_gives_the_body_rate_of_exp():
     for scale in (1e-6, 0.3, 2.5):
         phi0, dphi = RNG.normal(size=3) * scale, RNG.normal(size=3)
         r = quat_to_matrix(rotvec_to_quat(phi0))
-        dr = (quat_to_matrix(rotvec_to_quat(phi0 + h * dphi)) - quat_to_matrix(rotvec_to_quat(phi0 - h * dphi))) / (2 * h)
+        dr = (quat_to_matrix(rotvec_to_quat(phi0 + h * dphi)) - quat_to_matrix(rotvec_to_quat(phi0 - h * dphi))) / (
+            2 * h
+        )
         wx = r.T @ dr
         w = np.array([wx[2, 1], wx[0, 2], wx[1, 0]])
         np.testing.assert_allclose(ds.right_jacobian(phi0)[0] @ dphi, w, atol=1e-8)

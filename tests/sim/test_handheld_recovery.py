@@ -40,13 +40,16 @@ def _cases(estimator: str):
             reason = MEKF_FAILS.get((scenario, quantity, start)) if estimator == "mekf" else None
             if reason:
                 marks.append(pytest.mark.xfail(strict=True, reason=reason))
-            yield pytest.param(scenario, quantity, start, end, bound, marks=marks,
-                               id=f"{scenario}-{quantity}-{start:g}-{end:g}")
+            yield pytest.param(
+                scenario, quantity, start, end, bound, marks=marks, id=f"{scenario}-{quantity}-{start:g}-{end:g}"
+            )
 
 
 def _check(estimator, scenario, quantity, start, end, bound):
     got = worst(errors(scenario, estimator), quantity, start, end)
-    assert got <= bound, f"{estimator} on {scenario}: {quantity} error up to {got:.2f} deg in [{start:g}, {end:g}) s > {bound:g}"
+    assert got <= bound, (
+        f"{estimator} on {scenario}: {quantity} error up to {got:.2f} deg in [{start:g}, {end:g}) s > {bound:g}"
+    )
 
 
 @pytest.mark.parametrize("scenario, quantity, start, end, bound", list(_cases("mekf")))

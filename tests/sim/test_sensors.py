@@ -11,8 +11,15 @@ from fusionkit.math.rotations import euler_to_matrix, wrap_pi
 from fusionkit.sim import sensors as sn
 
 D = math.pi / 180
-ADIS_GYRO = sn.TriadSpec(noise_density=0.05 * D, bias_instability=0.01 * D, bias_correlation_time=100.0,
-                         turn_on_bias=3 * D, scale_factor=0.005, nonlinearity=0.001, full_scale=150 * D)
+ADIS_GYRO = sn.TriadSpec(
+    noise_density=0.05 * D,
+    bias_instability=0.01 * D,
+    bias_correlation_time=100.0,
+    turn_on_bias=3 * D,
+    scale_factor=0.005,
+    nonlinearity=0.001,
+    full_scale=150 * D,
+)
 
 
 def _no_errors():
@@ -66,14 +73,15 @@ def gyro_at_rest():
     """4000 s of an ADIS16407-class gyro at rest, 50 Hz."""
     rate = 50.0
     errors = sn.draw_triad_errors(ADIS_GYRO, np.random.default_rng(2))
-    meas, bias = sn.simulate_triad(np.zeros((200_000, 3)), rate, ADIS_GYRO, errors,
-                                   np.random.default_rng(3), np.random.default_rng(4))
+    meas, bias = sn.simulate_triad(
+        np.zeros((200_000, 3)), rate, ADIS_GYRO, errors, np.random.default_rng(3), np.random.default_rng(4)
+    )
     return rate, meas, bias, errors
 
 
 def test_gyro_noise_density_and_allan_deviation(gyro_at_rest):
     rate, meas, _, _ = gyro_at_rest
-    f, psd = welch(meas, fs=rate, nperseg=1024, axis=0)   # one-sided PSD, (rad/s)^2/Hz
+    f, psd = welch(meas, fs=rate, nperseg=1024, axis=0)  # one-sided PSD, (rad/s)^2/Hz
     band = (f > 1.0) & (f < 20.0)
     density = np.sqrt(psd[band].mean(axis=0))
     # the brief asks for 20 %; 200 000 samples resolve it to about 1 %
@@ -87,9 +95,11 @@ def test_gyro_noise_density_and_allan_deviation(gyro_at_rest):
 def test_gyro_allan_curve_matches_white_plus_gauss_markov(gyro_at_rest):
     rate, meas, _, _ = gyro_at_rest
     tau, adev = sn.allan_deviation(meas, rate, m=np.array([5, 50, 500, 5000, 20_000]))
-    model = np.sqrt(ADIS_GYRO.noise_density**2 / (2 * tau)
-                    + sn.gauss_markov_adev(tau, ADIS_GYRO.bias_instability, ADIS_GYRO.bias_correlation_time) ** 2)
-    pooled = np.sqrt((adev**2).mean(axis=1))   # three axes pooled
+    model = np.sqrt(
+        ADIS_GYRO.noise_density**2 / (2 * tau)
+        + sn.gauss_markov_adev(tau, ADIS_GYRO.bias_instability, ADIS_GYRO.bias_correlation_time) ** 2
+    )
+    pooled = np.sqrt((adev**2).mean(axis=1))  # three axes pooled
     np.testing.assert_allclose(pooled, model, rtol=0.2)
     # bias instability: the Allan floor is of the configured order (about 0.65 of the Gauss-Markov sigma here)
     tau, adev = sn.allan_deviation(meas, rate, m=np.unique(np.logspace(0, np.log10(20_000), 40).astype(int)))
@@ -118,16 +128,27 @@ def test_turn_on_bias_and_scale_factor_draws_have_the_configured_spread():
 
 
 def test_apply_triad_terms_and_saturation():
-    errors = sn.TriadErrors(turn_on_bias=np.array([0.01, -0.02, 0.03]), scale_factor=np.array([0.01, 0.0, -0.02]),
-                            nonlinearity=np.array([0.001, -0.002, 0.0]) / (150 * D))
+    errors = sn.TriadErrors(
+        turn_on_bias=np.array([0.01, -0.02, 0.03]),
+        scale_factor=np.array([0.01, 0.0, -0.02]),
+        nonlinearity=np.array([0.001, -0.002, 0.0]) / (150 * D),
+    )
     true = np.array([[1.0, -0.5, 0.2]])
     out = sn.apply_triad(true, errors, np.zeros((1, 3)), np.zeros((1, 3)), 150 * D)
     expected = [1.01 * 1.0 + 0.001 / (150 * D) + 0.01, -0.5 - 0.002 / (150 * D) * 0.25 - 0.02, 0.98 * 0.2 + 0.03]
     np.testing.assert_allclose(out[0], expected, rtol=1e-14)
     # the nonlinearity reaches its percentage of full scale at full scale
     full = np.array([[150 * D, 0.0, 0.0]])
-    err = sn.apply_triad(full, sn.TriadErrors(np.zeros(3), np.zeros(3), np.array([0.001, 0, 0]) / (150 * D)),
-                         np.zeros((1, 3)), np.zeros((1, 3)), 1e9)[0, 0] - 150 * D
+    err = (
+        sn.apply_triad(
+            full,
+            sn.TriadErrors(np.zeros(3), np.zeros(3), np.array([0.001, 0, 0]) / (150 * D)),
+            np.zeros((1, 3)),
+            np.zeros((1, 3)),
+            1e9,
+        )[0, 0]
+        - 150 * D
+    )
     assert err == pytest.approx(0.001 * 150 * D, rel=1e-12)
     # saturation at +-150 deg/s
     big = np.array([[200 * D, -400 * D, 149 * D]])

@@ -13,8 +13,14 @@ from fusionkit.sim import handheld as hh
 from fusionkit.sources.sim_handheld import SimHandheld
 
 G = 9.80665
-CLEAN = dict(gyro_noise_density=0.0, gyro_turn_on_bias=0.0, gyro_bias_instability=0.0, accel_noise_density=0.0,
-             accel_turn_on_bias=0.0, mag_noise=0.0)
+CLEAN = dict(
+    gyro_noise_density=0.0,
+    gyro_turn_on_bias=0.0,
+    gyro_bias_instability=0.0,
+    accel_noise_density=0.0,
+    accel_turn_on_bias=0.0,
+    mag_noise=0.0,
+)
 TAPS = [30.0, 30.0, 2.0, 31.5, 40.0, 3.0, 60.0, 25.0, 1.0]
 VIB = [25.0, 5.0, 0.5, 40.0, 3.0, 0.3]
 
@@ -39,10 +45,10 @@ def perturbed():
 def test_every_attitude_is_visited():
     m = hh.evaluate(hh.preset_moves("all_attitudes"), np.arange(0.0, 211.0, 0.01))
     pitch, roll, heading = np.degrees(m.euler[:, 1]), np.degrees(m.euler[:, 0]), np.degrees(m.euler[:, 2])
-    assert pitch.max() > 87.9 and pitch.min() < -89.99          # both gimbal-lock regions
-    assert np.abs(roll[np.abs(pitch) < 45]).max() > 179          # upside down
+    assert pitch.max() > 87.9 and pitch.min() < -89.99  # both gimbal-lock regions
+    assert np.abs(roll[np.abs(pitch) < 45]).max() > 179  # upside down
     assert set(np.floor((heading[np.abs(pitch) < 45] + 180) / 15).astype(int)) >= set(range(24))
-    np.testing.assert_allclose(m.position[-1], 0.0, atol=1e-12)                   # back where it started
+    np.testing.assert_allclose(m.position[-1], 0.0, atol=1e-12)  # back where it started
     assert m.position[:, 0].max() == pytest.approx(2.0)
 
 
@@ -77,8 +83,13 @@ def test_sensors_without_errors_read_the_truth(perturbed):
 
 def test_attached_magnet_field_turns_with_the_body():
     moment, offset = np.array([0.02, 0.01, -0.01]), np.array([0.05, 0.0, 0.0])
-    src = make(attached_moment=moment.tolist(), attached_offset=offset.tolist(), attached_interval=[20.0, 60.0],
-               attached_soft_iron=[0.1, 0, 0, 0, 0.05, 0, 0, 0, -0.05], **CLEAN)
+    src = make(
+        attached_moment=moment.tolist(),
+        attached_offset=offset.tolist(),
+        attached_interval=[20.0, 60.0],
+        attached_soft_iron=[0.1, 0, 0, 0, 0.05, 0, 0, 0, -0.05],
+        **CLEAN,
+    )
     s = streams(src)
     t, mag = s["mag"].t, s["mag"].values
     earth = np.einsum("nji,j->ni", src.truth.dcm, src.field_ned)
@@ -93,7 +104,7 @@ def test_attached_magnet_field_turns_with_the_body():
     # constant in the body frame, so in NED it turns with the body: over the tour it points everywhere
     b_ned = np.einsum("nij,nj->ni", src.truth.dcm[on], b)
     u = b_ned / np.linalg.norm(b_ned, axis=1, keepdims=True)
-    assert (u @ u[0]).min() < -0.5          # at some time it points more than 120 deg away from where it began
+    assert (u @ u[0]).min() < -0.5  # at some time it points more than 120 deg away from where it began
     assert src.state_metadata()["attached_interval_s"] == [20.0, 60.0]
 
 
@@ -117,10 +128,10 @@ def test_stationary_magnets_field_depends_on_position_only():
     tour = (s["mag"].t > 10.0) & (s["mag"].t < 73.0)
     np.testing.assert_allclose(extra_ned[tour], np.broadcast_to(extra_ned[tour][0], extra_ned[tour].shape), atol=1e-9)
     start = s["mag"].t < 10.0
-    mid = (s["mag"].t > 73.0) & (s["mag"].t < 93.0)          # the walk past the magnets
+    mid = (s["mag"].t > 73.0) & (s["mag"].t < 93.0)  # the walk past the magnets
     walk = np.linalg.norm(extra_ned[mid], axis=1)
     assert walk.max() > 10.0 > 20 * np.linalg.norm(extra_ned[start], axis=1).max()
-    assert walk.max() - walk.min() > 10.0      # it varies in space, along the walk
+    assert walk.max() - walk.min() > 10.0  # it varies in space, along the walk
 
 
 def test_seeded_and_disturbances_leave_the_sensor_noise_alone():

@@ -16,10 +16,21 @@ from fusionkit.sources.sim_vehicle import SimVehicle
 
 D = math.pi / 180
 G = 9.80665
-CLEAN = dict(gyro_noise_density=0.0, gyro_bias_instability=0.0, gyro_turn_on_bias=0.0, gyro_scale_factor=0.0,
-             gyro_nonlinearity=0.0, accel_noise=0.0, accel_bias_instability=0.0, accel_turn_on_bias=0.0,
-             accel_scale_factor=0.0, accel_nonlinearity=0.0, mag_noise=0.0, gps_velocity_noise=0.0,
-             gps_vertical_velocity_noise=0.0)
+CLEAN = dict(
+    gyro_noise_density=0.0,
+    gyro_bias_instability=0.0,
+    gyro_turn_on_bias=0.0,
+    gyro_scale_factor=0.0,
+    gyro_nonlinearity=0.0,
+    accel_noise=0.0,
+    accel_bias_instability=0.0,
+    accel_turn_on_bias=0.0,
+    accel_scale_factor=0.0,
+    accel_nonlinearity=0.0,
+    mag_noise=0.0,
+    gps_velocity_noise=0.0,
+    gps_vertical_velocity_noise=0.0,
+)
 
 
 def make(**overrides) -> SimVehicle:
@@ -43,14 +54,21 @@ def test1():
 def test_declares_a_source_with_typed_ports():
     assert issubclass(SimVehicle, Source) and SimVehicle.name == "sim_vehicle"
     types = {p.name: p.types for p in SimVehicle.outputs}
-    assert types == {"gyro": ("gyro",), "accel": ("accel",), "mag": ("mag",), "gps": ("gps",),
-                     "reference": ("attitude",), "truth_bias": ("gyro_bias",)}
+    assert types == {
+        "gyro": ("gyro",),
+        "accel": ("accel",),
+        "mag": ("mag",),
+        "gps": ("gps",),
+        "reference": ("attitude",),
+        "truth_bias": ("gyro_bias",),
+    }
     assert all(p.doc for p in SimVehicle.params)
 
 
 def test_registered_by_the_builtin_sources_hook():
     pytest.importorskip("fusionkit.sources.mcap_replay")
     from fusionkit.sources import fusionkit_sources
+
     assert SimVehicle in fusionkit_sources()
 
 
@@ -60,8 +78,14 @@ def test_full_preset_generates_quickly_and_has_the_rates_and_types(test1):
     elapsed = time.perf_counter() - t0
     assert elapsed < 1.5, f"generation took {elapsed:.2f} s"
     src, out = test1
-    assert {k: c.rtype for k, c in out.items()} == {"gyro": GYRO, "accel": ACCEL, "mag": MAG, "gps": GPS,
-                                                    "reference": ATTITUDE, "truth_bias": GYRO_BIAS}
+    assert {k: c.rtype for k, c in out.items()} == {
+        "gyro": GYRO,
+        "accel": ACCEL,
+        "mag": MAG,
+        "gps": GPS,
+        "reference": ATTITUDE,
+        "truth_bias": GYRO_BIAS,
+    }
     assert len(out["gyro"]) == 29000 and len(out["mag"]) == 29000 and len(out["gps"]) == 580
     np.testing.assert_array_equal(out["gyro"].t, np.arange(29000) / 50.0)
     np.testing.assert_array_equal(out["gps"].t, np.arange(580.0))
@@ -105,7 +129,7 @@ def test_same_seed_same_output_different_seed_different(test1):
         np.testing.assert_array_equal(a[port].values, b[port].values)
     for port in ("gyro", "accel", "mag", "gps", "truth_bias"):
         assert not np.allclose(a[port].values, c[port].values, equal_nan=True)
-    np.testing.assert_array_equal(a["reference"].values, c["reference"].values)   # the route is the route
+    np.testing.assert_array_equal(a["reference"].values, c["reference"].values)  # the route is the route
 
 
 def test_each_sensor_draws_from_its_own_stream(test1):
@@ -147,8 +171,9 @@ def test_reference_is_the_true_attitude_and_bias_truth_has_zero_uncertainty(test
     bias = out["truth_bias"]
     np.testing.assert_array_equal(bias.cols("sx", "sy", "sz"), 0.0)
     meta = src.state_metadata()
-    np.testing.assert_allclose(bias.cols("bx", "by", "bz").mean(axis=0), meta["gyro_turn_on_bias_rad_s"],
-                               atol=4 * 0.01 * D)
+    np.testing.assert_allclose(
+        bias.cols("bx", "by", "bz").mean(axis=0), meta["gyro_turn_on_bias_rad_s"], atol=4 * 0.01 * D
+    )
     # at rest (first 55 s) the gyro reads the bias plus noise: its mean matches the true bias's mean
     still = out["gyro"].t < 55.0
     err = out["gyro"].values[still].mean(axis=0) - bias.cols("bx", "by", "bz")[still].mean(axis=0)
@@ -156,8 +181,13 @@ def test_reference_is_the_true_attitude_and_bias_truth_has_zero_uncertainty(test
 
 
 def test_clean_sensors_read_the_truth_exactly():
-    src = make(preset="test2", duration=200.0, mag_hard_iron=[0.0, 0.0, 0.0],
-               mag_soft_iron=[1, 0, 0, 0, 1, 0, 0, 0, 1], **CLEAN)
+    src = make(
+        preset="test2",
+        duration=200.0,
+        mag_hard_iron=[0.0, 0.0, 0.0],
+        mag_soft_iron=[1, 0, 0, 0, 1, 0, 0, 0, 1],
+        **CLEAN,
+    )
     out = read_all(src)
     np.testing.assert_allclose(out["gyro"].values, src.truth.body_rate, rtol=1e-15, atol=1e-18)
     np.testing.assert_allclose(out["accel"].values, src.truth.specific_force, rtol=1e-15, atol=1e-15)
@@ -179,7 +209,7 @@ def test_magnetometer_carries_the_metadata_hard_and_soft_iron():
     m_body = np.einsum("nji,j->ni", src.truth.dcm, meta["mag_field_ned_uT"])
     np.testing.assert_allclose(out["mag"].values, m_body @ S.T + h, atol=1e-12)
     assert meta["mag_declination_rad"] == pytest.approx(5 * D)
-    json.dumps(meta)   # serialisable
+    json.dumps(meta)  # serialisable
 
 
 def test_magnetic_disturbance_adds_its_magnitude_in_its_interval():
@@ -224,8 +254,10 @@ def test_gyro_saturates_at_its_range():
     wz = read_all(src)["gyro"].col("wz")
     assert np.abs(src.truth.body_rate[:, 2]).max() > 20 * D
     assert np.abs(wz).max() == pytest.approx(10 * D, rel=1e-15)
-    np.testing.assert_array_equal(wz[np.abs(src.truth.body_rate[:, 2]) > 10 * D],
-                                  10 * D * np.sign(src.truth.body_rate[np.abs(src.truth.body_rate[:, 2]) > 10 * D, 2]))
+    np.testing.assert_array_equal(
+        wz[np.abs(src.truth.body_rate[:, 2]) > 10 * D],
+        10 * D * np.sign(src.truth.body_rate[np.abs(src.truth.body_rate[:, 2]) > 10 * D, 2]),
+    )
 
 
 def test_earth_rate_is_added_when_asked():
@@ -251,10 +283,19 @@ def test_other_rates_and_read_only_chunks(test1):
 
 def test_config_values_with_units_convert_through_the_param_schema():
     from fusionkit.graph import check_param
+
     schema = {p.name: p for p in SimVehicle.params}
-    given = {"gyro_noise_density": "0.05 deg/s/sqrt(Hz)", "gyro_turn_on_bias": "3 deg/s", "accel_turn_on_bias": "0.02 g",
-             "accel_range": "18 g", "mag_field": "0.47 gauss", "mag_inclination": "55 deg", "duration": "1 min",
-             "gps_outages": ["10 s", 20], "mag_hard_iron": ["60 mG", 0, 0]}
+    given = {
+        "gyro_noise_density": "0.05 deg/s/sqrt(Hz)",
+        "gyro_turn_on_bias": "3 deg/s",
+        "accel_turn_on_bias": "0.02 g",
+        "accel_range": "18 g",
+        "mag_field": "0.47 gauss",
+        "mag_inclination": "55 deg",
+        "duration": "1 min",
+        "gps_outages": ["10 s", 20],
+        "mag_hard_iron": ["60 mG", 0, 0],
+    }
     params = {p.name: p.default for p in SimVehicle.params}
     params.update({k: check_param(schema[k], v) for k, v in given.items()})
     assert params["gyro_noise_density"] == pytest.approx(0.05 * D)
@@ -263,5 +304,5 @@ def test_config_values_with_units_convert_through_the_param_schema():
     assert params["gps_outages"] == [10.0, 20.0] and params["mag_hard_iron"][0] == pytest.approx(6.0)
     src = SimVehicle(params, NodeContext("sim"))
     assert src.end_time() == pytest.approx(59.98)
-    for p in schema.values():   # every default passes its own schema
+    for p in schema.values():  # every default passes its own schema
         check_param(p, list(p.default) if isinstance(p.default, tuple) else p.default)

@@ -77,7 +77,9 @@ def test_integrating_body_rates_reproduces_the_attitude(name):
     err = np.linalg.norm(quat_to_rotvec(quat_mul(quat_conj(truth.quat[1:]), q)), axis=1)
     assert err.max() < 1e-6, f"attitude drift {err.max():.2e} rad"
     # and the integration is not trivially satisfied: the vehicle did turn a lot
-    assert abs(truth.heading_unwrapped[-1] - truth.heading_unwrapped[0]) + np.abs(truth.euler_rate[:, 2]).sum() / rate > 10
+    assert (
+        abs(truth.heading_unwrapped[-1] - truth.heading_unwrapped[0]) + np.abs(truth.euler_rate[:, 2]).sum() / rate > 10
+    )
 
 
 @pytest.mark.parametrize("name", list(tr.PRESETS))
@@ -114,8 +116,11 @@ def test_steady_turn_has_the_centripetal_specific_force():
     assert phi == pytest.approx(-math.radians(4.0) / G * 10.0 * psi_dot, rel=1e-12)  # leans outwards (left)
     # centripetal acceleration v psi' to the right in the horizontal plane; the body is rolled by phi
     a_c = 10.0 * psi_dot
-    np.testing.assert_allclose(m.specific_force[0], [0.0, a_c * math.cos(phi) - G * math.sin(phi),
-                                                     -a_c * math.sin(phi) - G * math.cos(phi)], atol=1e-12)
+    np.testing.assert_allclose(
+        m.specific_force[0],
+        [0.0, a_c * math.cos(phi) - G * math.sin(phi), -a_c * math.sin(phi) - G * math.cos(phi)],
+        atol=1e-12,
+    )
 
 
 @pytest.mark.parametrize("name, duration, first_stop", [("test1", 580.0, 55.0), ("test2", 550.0, 40.0)])
@@ -147,11 +152,11 @@ def test_every_heading_is_visited_while_moving_and_the_motion_is_plausible(name)
     assert set(bins) == set(range(24))
     turns = np.diff(np.sign(m.euler_rate[np.abs(m.euler_rate[:, 2]) > 0.05, 2]))
     assert np.any(turns != 0), "needs both left and right turns"
-    assert np.abs(m.speed * m.euler_rate[:, 2]).max() < 4.0       # lateral acceleration, m/s^2
-    assert np.abs(m.speed_rate).max() < 2.5                        # longitudinal, m/s^2
+    assert np.abs(m.speed * m.euler_rate[:, 2]).max() < 4.0  # lateral acceleration, m/s^2
+    assert np.abs(m.speed_rate).max() < 2.5  # longitudinal, m/s^2
     assert np.degrees(np.abs(m.roll).max()) < 3.0
     assert np.abs(m.pitch).max() <= route.grade_amplitude + 1e-15
-    assert m.speed.max() < 20.0                                    # urban
+    assert m.speed.max() < 20.0  # urban
 
 
 def test_route_refuses_a_turn_on_the_spot_and_keeps_going_after_its_end():
@@ -179,9 +184,9 @@ def test_moving_start_has_no_standstill_and_turns_early_like_kitti():
     route = ROUTES["moving_start"]
     assert tr.stationary_intervals(route) == []
     m = tr.evaluate(route, np.arange(0.0, route.duration, 0.02))
-    assert m.speed[0] == 8.0 and m.speed.min() >= 4.0          # moving in the first sample, never stopping
+    assert m.speed[0] == 8.0 and m.speed.min() >= 4.0  # moving in the first sample, never stopping
     turn = np.degrees(m.heading_unwrapped[np.searchsorted(m.t, 20.0)] - m.heading_unwrapped[0])
-    assert 90.0 <= turn <= 120.0                                # the KITTI drives: 90 to 124 deg in 20 s
+    assert 90.0 <= turn <= 120.0  # the KITTI drives: 90 to 124 deg in 20 s
     # the distance integrates the speed from the initial speed (trapezoid on the 0.02 s grid)
     dist = np.concatenate([[0.0], np.cumsum(0.5 * (m.speed[1:] + m.speed[:-1]) * 0.02)])
     np.testing.assert_allclose(m.distance, dist, atol=1e-3)

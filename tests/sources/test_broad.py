@@ -12,8 +12,8 @@ from fusionkit.sources.broad import BroadSource, broad_quat_to_ned_frd, broad_se
 from fusionkit.units import STANDARD_GRAVITY
 
 G = STANDARD_GRAVITY
-HDF5 = "broad/02_undisturbed_slow_rotation_B_cut.hdf5"   # 38 s to 43 s of trial 02: rest, then movement from 2.07 s
-MAT = "broad/01_undisturbed_slow_rotation_A_cut.mat"     # 26 s to 29 s of trial 01: rest, 10 occluded samples
+HDF5 = "broad/02_undisturbed_slow_rotation_B_cut.hdf5"  # 38 s to 43 s of trial 02: rest, then movement from 2.07 s
+MAT = "broad/01_undisturbed_slow_rotation_A_cut.mat"  # 26 s to 29 s of trial 01: rest, 10 occluded samples
 
 
 def broad_errors_deg(q_est, q_ref):
@@ -47,7 +47,7 @@ def trial(make_node, fixtures_dir):
 def test_streams_times_and_types(trial):
     gyro = trial.stream("gyro")
     assert len(gyro) == 1429
-    np.testing.assert_allclose(np.diff(gyro.t), 7 / 2000, rtol=1e-9)   # 2000/7 Hz
+    np.testing.assert_allclose(np.diff(gyro.t), 7 / 2000, rtol=1e-9)  # 2000/7 Hz
     assert trial.stream("movement").rtype.columns == ("moving",)
     assert set(np.unique(trial.stream("movement").values)) == {0.0, 1.0}
     assert trial.record_types[0].name == "movement"
@@ -58,7 +58,7 @@ def test_streams_times_and_types(trial):
 
 def test_read_window_independent(make_node, fixtures_dir, window_check):
     out = window_check(lambda: make_node(BroadSource, path=str(fixtures_dir / MAT)))
-    assert np.isnan(out["reference"].values).any()   # NaN rows survive the windows too
+    assert np.isnan(out["reference"].values).any()  # NaN rows survive the windows too
 
 
 def test_sensor_frame_to_frd_known_rotation():
@@ -74,7 +74,7 @@ def test_sensor_frame_to_frd_known_rotation():
 
 def test_at_rest_specific_force_is_minus_g_when_level(trial):
     still = trial.stream("movement").values[:, 0] == 0
-    still[int(1.8 * 2000 / 7):] = False   # the first 1.8 s, before the movement phase starts
+    still[int(1.8 * 2000 / 7) :] = False  # the first 1.8 s, before the movement phase starts
     ref = trial.stream("reference")
     rpy = ref.cols("roll", "pitch")[still]
     assert np.all(np.abs(np.degrees(rpy)) < 2.0), "the reference says the IMU lies about level"
@@ -96,8 +96,8 @@ def gyro_vs_reference(src, t0, duration=1.0):
     gyro, ref = src.stream("gyro"), src.stream("reference")
     i0, i1 = np.searchsorted(gyro.t, [t0, t0 + duration])
     q_ref = ref.cols("qw", "qx", "qy", "qz")
-    assert np.isfinite(q_ref[i0:i1 + 1]).all(), "pick a stretch where the markers are visible"
-    t, w = gyro.t[i0:i1 + 1], gyro.values[i0:i1 + 1]
+    assert np.isfinite(q_ref[i0 : i1 + 1]).all(), "pick a stretch where the markers are visible"
+    t, w = gyro.t[i0 : i1 + 1], gyro.values[i0 : i1 + 1]
     q_int = integrate_body_rates(q_ref[i0], t, w)
     q_wrong = integrate_body_rates(q_ref[i0], t, broad_sensor_to_frd(w))
     return rotation_deg(q_ref[i0], q_ref[i1]), rotation_deg(q_int, q_ref[i1]), rotation_deg(q_wrong, q_ref[i1])
@@ -118,7 +118,7 @@ def test_error_metric_invariant_under_conversion():
     q_est = quat_mul(rotvec_to_quat(rng.uniform(-0.2, 0.2, (40, 3))), q_ref)
     before = broad_errors_deg(q_est, q_ref)
     after = broad_errors_deg(broad_quat_to_ned_frd(q_est), broad_quat_to_ned_frd(q_ref))
-    assert before[:, 1].max() > 1 and before[:, 2].max() > 1   # both parts are exercised
+    assert before[:, 1].max() > 1 and before[:, 2].max() > 1  # both parts are exercised
     np.testing.assert_allclose(after, before, atol=1e-9)
 
 
@@ -127,7 +127,7 @@ def test_mat_file_shapes_and_reference_nan_kept(make_node, fixtures_dir):
     n = len(src.stream("gyro"))
     assert n == len(src.stream("reference")) == len(src.stream("movement")) == 857
     nan_rows = np.isnan(src.stream("reference").values).all(axis=1)
-    assert nan_rows.sum() == 10   # the occlusion at 27.12 s is kept, not dropped or held
+    assert nan_rows.sum() == 10  # the occlusion at 27.12 s is kept, not dropped or held
     assert src.ctx.counters["reference.nan_kept"] == 10
     assert not any(k.startswith("reference.") and k != "reference.nan_kept" for k in src.ctx.counters)
     # at rest in trial 01 too
@@ -187,7 +187,7 @@ def test_shared_trials(make_node, shared_data, name):
     results = []
     for t0 in np.linspace(moving_t[0] + 5, moving_t[-1] - 5, 12):
         i0, i1 = np.searchsorted(src.stream("gyro").t, [t0, t0 + 1.0])
-        if np.isfinite(ref[i0:i1 + 1]).all():
+        if np.isfinite(ref[i0 : i1 + 1]).all():
             results.append(gyro_vs_reference(src, t0))
     moved, err, wrong = np.array(results).T
     assert len(results) >= 6 and np.median(moved) > 20

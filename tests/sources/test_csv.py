@@ -14,8 +14,9 @@ IMU_COLUMNS = {"t": "time", "gyro": ["gx", "gy", "gz"], "accel": ["ax", "ay", "a
 
 
 def write_csv(path, header, rows):
-    lines = [",".join(header)] + [",".join("" if (isinstance(v, float) and np.isnan(v)) else repr(v) for v in r)
-                                  for r in rows]
+    lines = [",".join(header)] + [
+        ",".join("" if (isinstance(v, float) and np.isnan(v)) else repr(v) for v in r) for r in rows
+    ]
     path.write_text("\n".join(lines) + "\n")
     return path
 
@@ -30,10 +31,16 @@ def imu_csv(tmp_path, gyro, accel, mag, t=None, name="imu.csv"):
 def test_device_at_rest_flu_in_deg_g_gauss(make_node, tmp_path):
     # level at rest in a FLU frame, turning at 10 deg/s to the left (about up), field 0.2 G north, 0.4 G down
     n = 5
-    path = imu_csv(tmp_path, np.tile([0.0, 0.0, 10.0], (n, 1)), np.tile([0.0, 0.0, 1.0], (n, 1)),
-                   np.tile([0.2, 0.0, -0.4], (n, 1)))
-    src = make_node(CsvSource, path=str(path), columns=IMU_COLUMNS, body_frame="FLU",
-                    units={"gyro": "deg/s", "accel": "g", "mag": "gauss"})
+    path = imu_csv(
+        tmp_path, np.tile([0.0, 0.0, 10.0], (n, 1)), np.tile([0.0, 0.0, 1.0], (n, 1)), np.tile([0.2, 0.0, -0.4], (n, 1))
+    )
+    src = make_node(
+        CsvSource,
+        path=str(path),
+        columns=IMU_COLUMNS,
+        body_frame="FLU",
+        units={"gyro": "deg/s", "accel": "g", "mag": "gauss"},
+    )
     np.testing.assert_allclose(src.stream("accel").values, np.tile([0, 0, -STANDARD_GRAVITY], (n, 1)))
     np.testing.assert_allclose(src.stream("gyro").values, np.tile([0, 0, -np.radians(10)], (n, 1)))
     np.testing.assert_allclose(src.stream("mag").values, np.tile([20.0, 0.0, 40.0], (n, 1)))
@@ -53,14 +60,15 @@ def test_known_rotation_rfu_and_explicit_matrix_agree(make_node, tmp_path):
 
 
 def test_reference_quaternion_and_euler_in_enu(make_node, tmp_path):
-    rpy = np.array([[0.1, -0.2, 0.3], [0.0, 0.0, np.pi / 2], [0.0, 0.0, 0.0]])   # FLU relative to ENU
+    rpy = np.array([[0.1, -0.2, 0.3], [0.0, 0.0, np.pi / 2], [0.0, 0.0, 0.0]])  # FLU relative to ENU
     q = euler_to_quat(*rpy.T)
     header = ["t", "qw", "qx", "qy", "qz", "roll", "pitch", "yaw"]
     path = write_csv(tmp_path / "ref.csv", header, np.column_stack([[0.0, 1.0, 2.0], q, np.degrees(rpy)]).tolist())
     common = dict(path=str(path), body_frame="FLU", nav_frame="ENU")
     by_q = make_node(CsvSource, columns={"t": "t", "reference": ["qw", "qx", "qy", "qz"]}, **common).stream("reference")
-    by_e = make_node(CsvSource, columns={"t": "t", "reference": ["roll", "pitch", "yaw"]}, units={"reference": "deg"},
-                     **common).stream("reference")
+    by_e = make_node(
+        CsvSource, columns={"t": "t", "reference": ["roll", "pitch", "yaw"]}, units={"reference": "deg"}, **common
+    ).stream("reference")
     expected = frames.enu_flu_to_ned_frd(q)
     np.testing.assert_allclose(by_q.cols("qw", "qx", "qy", "qz"), expected, atol=1e-12)
     np.testing.assert_allclose(by_e.values, by_q.values, atol=1e-12)
@@ -70,9 +78,12 @@ def test_reference_quaternion_and_euler_in_enu(make_node, tmp_path):
 
 
 def test_gps_velocity_from_enu(make_node, tmp_path):
-    path = write_csv(tmp_path / "gps.csv", ["t", "ve", "vn", "vu", "fix"], [[0.0, 3.0, 4.0, 1.0, 1], [1.0, -1.0, 0.0, 0.0, 0]])
-    gps = make_node(CsvSource, path=str(path), nav_frame="ENU",
-                    columns={"t": "t", "gps": ["ve", "vn", "vu"], "gps_valid": "fix"}).stream("gps")
+    path = write_csv(
+        tmp_path / "gps.csv", ["t", "ve", "vn", "vu", "fix"], [[0.0, 3.0, 4.0, 1.0, 1], [1.0, -1.0, 0.0, 0.0, 0]]
+    )
+    gps = make_node(
+        CsvSource, path=str(path), nav_frame="ENU", columns={"t": "t", "gps": ["ve", "vn", "vu"], "gps_valid": "fix"}
+    ).stream("gps")
     np.testing.assert_allclose(gps.cols("vn", "ve", "vd"), [[4.0, 3.0, -1.0], [0.0, -1.0, 0.0]])
     np.testing.assert_allclose(gps.col("course"), [np.arctan2(3, 4), 1.5 * np.pi])
     np.testing.assert_allclose(gps.col("speed"), [5.0, 1.0])
@@ -101,10 +112,19 @@ def kitti_as_csv(kitti_folder, path):
 def test_same_streams_as_the_kitti_source(make_node, tmp_path, fixtures_dir):
     folder = fixtures_dir / "kitti" / "2011_10_03_drive_0027_cut"
     path = kitti_as_csv(folder, tmp_path / "kitti.csv")
-    csv_src = make_node(CsvSource, path=str(path), body_frame="FLU", nav_frame="ENU",
-                        columns={"t": "t", "gyro": ["wx", "wy", "wz"], "accel": ["ax", "ay", "az"],
-                                 "reference": ["roll", "pitch", "yaw"]},
-                        units={"gyro": "deg/s", "reference": "deg"})
+    csv_src = make_node(
+        CsvSource,
+        path=str(path),
+        body_frame="FLU",
+        nav_frame="ENU",
+        columns={
+            "t": "t",
+            "gyro": ["wx", "wy", "wz"],
+            "accel": ["ax", "ay", "az"],
+            "reference": ["roll", "pitch", "yaw"],
+        },
+        units={"gyro": "deg/s", "reference": "deg"},
+    )
     kitti = make_node(KittiOxtsSource, path=str(folder))
     for port in ("gyro", "accel", "reference"):
         np.testing.assert_allclose(csv_src.stream(port).t, kitti.stream(port).t, atol=1e-12)
@@ -114,8 +134,8 @@ def test_same_streams_as_the_kitti_source(make_node, tmp_path, fixtures_dir):
 def test_empty_cells_are_absent_samples_and_partial_rows_follow_the_policy(make_node, tmp_path, window_check):
     n = 10
     mag = np.full((n, 3), np.nan)
-    mag[::3] = [10.0, 0.0, 40.0]   # a slower magnetometer leaves most cells empty: absent samples
-    mag[6, 1] = np.nan             # one row with one empty cell of three: a bad record
+    mag[::3] = [10.0, 0.0, 40.0]  # a slower magnetometer leaves most cells empty: absent samples
+    mag[6, 1] = np.nan  # one row with one empty cell of three: a bad record
     path = imu_csv(tmp_path, np.zeros((n, 3)), np.tile([0, 0, -9.8], (n, 1)), mag)
     drop = make_node(CsvSource, path=str(path), columns=IMU_COLUMNS)
     assert len(drop.stream("mag")) == 3 and len(drop.stream("gyro")) == n
@@ -131,17 +151,39 @@ def test_empty_cells_are_absent_samples_and_partial_rows_follow_the_policy(make_
     assert len(out["mag"]) == 4 and len(out["reference"]) == 0
 
 
-@pytest.mark.parametrize("params, error, words", [
-    ({"columns": {"t": "time", "gyro": ["gx", "gy", "gq"]}}, KeyError, r"imu.csv: no column 'gq'; the header has time, gx"),
-    ({"columns": {"t": "time", "gyro": ["gx", "gy"]}}, ValueError, r"columns.gyro must be a list of 3"),
-    ({"columns": {"t": "time", "gyros": ["gx", "gy", "gz"]}}, ValueError, r"unknown key\(s\) \['gyros'\]; allowed: t, gyro"),
-    ({"columns": {"gyro": ["gx", "gy", "gz"]}}, ValueError, r"columns.t .* is required"),
-    ({"columns": IMU_COLUMNS, "units": {"gyro": "deg/sec"}}, UnitError,
-     r"imu.csv: units.gyro: unknown unit 'deg/sec'.*deg/s"),
-    ({"columns": IMU_COLUMNS, "units": {"mag": "g"}}, UnitError, r"imu.csv: units.mag: .*'g' is a m/s\^2 unit.*gauss"),
-    ({"columns": IMU_COLUMNS, "body_frame": "FLD"}, frames.FrameError, r"imu.csv: body frame 'FLD'.*left-handed"),
-    ({"columns": IMU_COLUMNS, "body_matrix": [1, 0, 0, 0, 1, 0, 0, 0, -1]}, frames.FrameError, r"body_matrix.*left-handed"),
-])
+@pytest.mark.parametrize(
+    "params, error, words",
+    [
+        (
+            {"columns": {"t": "time", "gyro": ["gx", "gy", "gq"]}},
+            KeyError,
+            r"imu.csv: no column 'gq'; the header has time, gx",
+        ),
+        ({"columns": {"t": "time", "gyro": ["gx", "gy"]}}, ValueError, r"columns.gyro must be a list of 3"),
+        (
+            {"columns": {"t": "time", "gyros": ["gx", "gy", "gz"]}},
+            ValueError,
+            r"unknown key\(s\) \['gyros'\]; allowed: t, gyro",
+        ),
+        ({"columns": {"gyro": ["gx", "gy", "gz"]}}, ValueError, r"columns.t .* is required"),
+        (
+            {"columns": IMU_COLUMNS, "units": {"gyro": "deg/sec"}},
+            UnitError,
+            r"imu.csv: units.gyro: unknown unit 'deg/sec'.*deg/s",
+        ),
+        (
+            {"columns": IMU_COLUMNS, "units": {"mag": "g"}},
+            UnitError,
+            r"imu.csv: units.mag: .*'g' is a m/s\^2 unit.*gauss",
+        ),
+        ({"columns": IMU_COLUMNS, "body_frame": "FLD"}, frames.FrameError, r"imu.csv: body frame 'FLD'.*left-handed"),
+        (
+            {"columns": IMU_COLUMNS, "body_matrix": [1, 0, 0, 0, 1, 0, 0, 0, -1]},
+            frames.FrameError,
+            r"body_matrix.*left-handed",
+        ),
+    ],
+)
 def test_errors_name_file_column_and_allowed(make_node, tmp_path, params, error, words):
     path = imu_csv(tmp_path, np.zeros((2, 3)), np.zeros((2, 3)), np.zeros((2, 3)))
     with pytest.raises(error, match=words):
@@ -169,12 +211,13 @@ def test_relative_path_resolved_against_base_dir(tmp_path):
 
 def test_reference_keeps_nan_rows_but_not_backward_times(make_node, tmp_path):
     q = [[1.0, 0, 0, 0], [np.nan] * 4, [1.0, 0, 0, 0], [1.0, 0, 0, 0]]
-    path = write_csv(tmp_path / "ref.csv", ["t", "qw", "qx", "qy", "qz"],
-                     [[t, *row] for t, row in zip([0.0, 0.1, 0.2, 0.15], q)])
+    path = write_csv(
+        tmp_path / "ref.csv", ["t", "qw", "qx", "qy", "qz"], [[t, *row] for t, row in zip([0.0, 0.1, 0.2, 0.15], q)]
+    )
     columns = {"t": "t", "reference": ["qw", "qx", "qy", "qz"]}
     ref = make_node(CsvSource, path=str(path), columns=columns, policy="drop")
     np.testing.assert_allclose(ref.stream("reference").t, [0.0, 0.1, 0.2])
-    assert np.isnan(ref.stream("reference").values[1]).all()   # an occlusion stays for the evaluation to mask
+    assert np.isnan(ref.stream("reference").values[1]).all()  # an occlusion stays for the evaluation to mask
     assert ref.ctx.counters == {"reference.non_increasing": 1, "warnings": 1}
     assert "backward jump is 0.050 s at row 3" in ref.ctx.warnings[0]
     with pytest.raises(BadRecordError, match=r"'reference', row 3: timestamp 0.15"):

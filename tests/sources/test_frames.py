@@ -38,20 +38,24 @@ def test_flu_to_frd_basis_vectors_and_gravity_at_rest():
     np.testing.assert_array_equal(frames.frd_to_flu(frames.flu_to_frd(v)), v)
 
 
-@pytest.mark.parametrize("name, data_axis_dirs", [
-    ("FRD", [[1, 0, 0], [0, 1, 0], [0, 0, 1]]),
-    ("FLU", [[1, 0, 0], [0, -1, 0], [0, 0, -1]]),
-    ("RFU", [[0, 1, 0], [1, 0, 0], [0, 0, -1]]),   # x right, y forward, z up
-    ("LBU", [[0, -1, 0], [-1, 0, 0], [0, 0, -1]]),
-])
+@pytest.mark.parametrize(
+    "name, data_axis_dirs",
+    [
+        ("FRD", [[1, 0, 0], [0, 1, 0], [0, 0, 1]]),
+        ("FLU", [[1, 0, 0], [0, -1, 0], [0, 0, -1]]),
+        ("RFU", [[0, 1, 0], [1, 0, 0], [0, 0, -1]]),  # x right, y forward, z up
+        ("LBU", [[0, -1, 0], [-1, 0, 0], [0, 0, -1]]),
+    ],
+)
 def test_body_axes_to_frd(name, data_axis_dirs):
     m = frames.body_axes_to_frd(name)
     for i, expected in enumerate(data_axis_dirs):
         np.testing.assert_array_equal(m @ np.eye(3)[i], expected)
 
 
-@pytest.mark.parametrize("bad, words", [("FLD", "left-handed"), ("FFD", "orthonormal"), ("XYZ", "three letters"),
-                                        ("FR", "three letters")])
+@pytest.mark.parametrize(
+    "bad, words", [("FLD", "left-handed"), ("FFD", "orthonormal"), ("XYZ", "three letters"), ("FR", "three letters")]
+)
 def test_body_axes_refused(bad, words):
     with pytest.raises(frames.FrameError, match=words):
         frames.body_axes_to_frd(bad)
@@ -92,8 +96,17 @@ def test_enu_flu_attitude_at_rest_and_known_yaw():
         np.testing.assert_allclose(r.T @ [0, 0, -G], [0, 0, -G], atol=1e-12)
 
 
-@pytest.mark.parametrize("yaw, heading", [(0.0, np.pi / 2), (np.pi / 2, 0.0), (np.pi, -np.pi / 2),
-                                          (-np.pi / 2, np.pi), (np.pi / 4, np.pi / 4), (-3 * np.pi / 4, -3 * np.pi / 4)])
+@pytest.mark.parametrize(
+    "yaw, heading",
+    [
+        (0.0, np.pi / 2),
+        (np.pi / 2, 0.0),
+        (np.pi, -np.pi / 2),
+        (-np.pi / 2, np.pi),
+        (np.pi / 4, np.pi / 4),
+        (-3 * np.pi / 4, -3 * np.pi / 4),
+    ],
+)
 def test_enu_yaw_to_ned_heading(yaw, heading):
     # e.g. ENU yaw -135 deg (south-west) is heading 225 deg, wrapped to -135 deg
     assert frames.enu_yaw_to_ned_heading(yaw) == pytest.approx(wrap_pi(heading), abs=1e-12)
@@ -104,7 +117,7 @@ def test_kitti_attitude_matches_the_ned_euler_angles():
     roll, pitch, yaw = RNG.uniform(-0.5, 0.5, 30), RNG.uniform(-0.5, 0.5, 30), RNG.uniform(-np.pi, np.pi, 30)
     rpy = quat_to_euler(frames.kitti_attitude(roll, pitch, yaw))
     np.testing.assert_allclose(rpy[:, 0], roll, atol=1e-12)
-    np.testing.assert_allclose(rpy[:, 1], -pitch, atol=1e-12)   # OXTS pitch is positive front down
+    np.testing.assert_allclose(rpy[:, 1], -pitch, atol=1e-12)  # OXTS pitch is positive front down
     np.testing.assert_allclose(wrap_pi(rpy[:, 2] - frames.enu_yaw_to_ned_heading(yaw)), 0, atol=1e-12)
 
 
@@ -117,8 +130,9 @@ def test_kitti_attitude_sign_conventions_of_dataformat():
     assert (r @ [0, 1, 0])[2] == pytest.approx(np.sin(0.2))
 
 
-@pytest.mark.parametrize("vn, ve, course", [(1, 0, 0), (0, 1, np.pi / 2), (-1, 0, np.pi), (0, -1, 1.5 * np.pi),
-                                            (1, -1e-9, 2 * np.pi - 1e-9)])
+@pytest.mark.parametrize(
+    "vn, ve, course", [(1, 0, 0), (0, 1, np.pi / 2), (-1, 0, np.pi), (0, -1, 1.5 * np.pi), (1, -1e-9, 2 * np.pi - 1e-9)]
+)
 def test_course_from_velocity(vn, ve, course):
     c = frames.course_from_velocity(vn, ve)
     assert 0 <= c < 2 * np.pi
@@ -130,8 +144,8 @@ def test_attitude_values_keeps_nan_rows_and_normalises():
     v = frames.attitude_values(q)
     np.testing.assert_allclose(v[0], [0, 0, 0, 1, 0, 0, 0])
     assert np.isnan(v[1]).all()
-    np.testing.assert_allclose(v[2, 3:], [np.cos(0.5), 0, 0, np.sin(0.5)])   # sign made scalar-positive
-    assert v[2, 2] == pytest.approx(1.0)   # heading 2 * 0.5 rad
+    np.testing.assert_allclose(v[2, 3:], [np.cos(0.5), 0, 0, np.sin(0.5)])  # sign made scalar-positive
+    assert v[2, 2] == pytest.approx(1.0)  # heading 2 * 0.5 rad
 
 
 def test_to_canonical_units_and_error_message():

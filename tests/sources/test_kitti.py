@@ -6,12 +6,18 @@ import pytest
 from fusionkit.math.rotations import quat_conj, quat_mul, quat_rotate, rotvec_to_quat
 from fusionkit.sanitize import BadRecordError
 from fusionkit.math.rotations import euler_to_matrix
-from fusionkit.sources.kitti import (OXTS_COLUMNS, KittiOxtsSource, gauss_markov, gps_sample_rows, parse_timestamps,
-                                    read_oxts)
+from fusionkit.sources.kitti import (
+    OXTS_COLUMNS,
+    KittiOxtsSource,
+    gauss_markov,
+    gps_sample_rows,
+    parse_timestamps,
+    read_oxts,
+)
 from fusionkit.units import STANDARD_GRAVITY
 
 G = STANDARD_GRAVITY
-DRIVE = "kitti/2011_10_03_drive_0027_cut"   # 8 s: braking, about 1 s standing still, a right turn of ~85 deg
+DRIVE = "kitti/2011_10_03_drive_0027_cut"  # 8 s: braking, about 1 s standing still, a right turn of ~85 deg
 COL = {n: i for i, n in enumerate(OXTS_COLUMNS)}
 
 
@@ -76,7 +82,7 @@ def test_at_rest_specific_force_is_minus_g(drive):
     q = drive.stream("reference").cols("qw", "qx", "qy", "qz")[still]
     expected = quat_rotate(quat_conj(q), [0.0, 0.0, -G]).mean(axis=0)
     assert np.degrees(np.arccos(f @ expected / np.linalg.norm(f) / np.linalg.norm(expected))) < 2.0
-    assert drive.stream("gps").col("speed").min() < 0.3   # the derived GPS sees the stop too
+    assert drive.stream("gps").col("speed").min() < 0.3  # the derived GPS sees the stop too
 
 
 def test_synthetic_still_car_level_and_tilted(make_node, tmp_path):
@@ -106,7 +112,7 @@ def test_rates_integrate_to_attitude_change(drive):
     g, ref = drive.stream("gyro"), drive.stream("reference")
     q = ref.cols("qw", "qx", "qy", "qz")
     i0, i1 = 35, 65
-    w_mid = 0.5 * (g.values[i0:i1] + g.values[i0 + 1:i1 + 1])
+    w_mid = 0.5 * (g.values[i0:i1] + g.values[i0 + 1 : i1 + 1])
     for name, sign, ok in (("FRD", 1.0, True), ("FLU left unconverted", np.array([1.0, -1.0, -1.0]), False)):
         qi = q[i0]
         for k in range(i0, i1):
@@ -118,7 +124,7 @@ def test_rates_integrate_to_attitude_change(drive):
 
 def test_gps_at_1hz_course_from_velocity(drive):
     gps = drive.stream("gps")
-    assert len(gps) == 9   # 8.19 s: one fix per second
+    assert len(gps) == 9  # 8.19 s: one fix per second
     assert np.all(np.diff(gps.t) > 0.8) and np.all(np.diff(gps.t) < 1.2)
     c = gps.col("course")
     assert np.all((c >= 0) & (c < 2 * np.pi))
@@ -135,7 +141,7 @@ def test_gps_at_1hz_course_from_velocity(drive):
 def test_gps_velocity_ned_and_noise(make_node, tmp_path):
     rows = still_rows(50)
     rows[:, COL["vn"]], rows[:, COL["ve"]], rows[:, COL["vu"]] = 3.0, -4.0, 1.0
-    rows[20:, COL["velmode"]] = 0   # the receiver lost its velocity fix
+    rows[20:, COL["velmode"]] = 0  # the receiver lost its velocity fix
     d = write_drive(tmp_path / "d", rows)
     exact = make_node(KittiOxtsSource, path=str(d), gps_velocity_noise=0.0, gps_rate=2.0).stream("gps")
     assert len(exact) == 10
@@ -157,18 +163,33 @@ def test_gps_sample_rows_picks_first_sample_of_each_period():
 
 def test_injected_errors_statistics_and_seed(make_node, tmp_path):
     d = write_drive(tmp_path / "d", still_rows(2000))
-    zero = {"gyro_noise_density": 0.0, "gyro_turn_on_bias": 0.0, "gyro_bias_instability": 0.0,
-            "accel_noise": 0.0, "accel_turn_on_bias": 0.0}
+    zero = {
+        "gyro_noise_density": 0.0,
+        "gyro_turn_on_bias": 0.0,
+        "gyro_bias_instability": 0.0,
+        "accel_noise": 0.0,
+        "accel_turn_on_bias": 0.0,
+    }
     clean = make_node(KittiOxtsSource, path=str(d)).stream("gyro").values
     np.testing.assert_array_equal(clean, 0.0)
     # white gyro noise, one-sided density: per-sample sigma = 0.05 deg/s/sqrt(Hz) * sqrt(10 Hz / 2)
-    noise = make_node(KittiOxtsSource, path=str(d), inject_errors=True,
-                      **{**zero, "gyro_noise_density": np.radians(0.05)}).stream("gyro").values
+    noise = (
+        make_node(KittiOxtsSource, path=str(d), inject_errors=True, **{**zero, "gyro_noise_density": np.radians(0.05)})
+        .stream("gyro")
+        .values
+    )
     assert noise.std(axis=0) == pytest.approx(np.full(3, np.radians(0.05) * np.sqrt(5)), rel=0.06)
     # turn-on biases: constant over the run, the same for the same seed and reported in the metadata
-    runs = [make_node(KittiOxtsSource, path=str(d), inject_errors=True, seed=s,
-                      **{**zero, "gyro_turn_on_bias": np.radians(3.0), "accel_turn_on_bias": 0.02 * 9.80665})
-            for s in (1, 1, 2)]
+    runs = [
+        make_node(
+            KittiOxtsSource,
+            path=str(d),
+            inject_errors=True,
+            seed=s,
+            **{**zero, "gyro_turn_on_bias": np.radians(3.0), "accel_turn_on_bias": 0.02 * 9.80665},
+        )
+        for s in (1, 1, 2)
+    ]
     g = runs[0].stream("gyro").values
     np.testing.assert_allclose(g, np.tile(g[0], (2000, 1)))
     np.testing.assert_allclose(g[0], runs[0].state_metadata()["injected"]["gyro_turn_on_bias"])
@@ -178,7 +199,11 @@ def test_injected_errors_statistics_and_seed(make_node, tmp_path):
     np.testing.assert_allclose(a, np.tile(a[0], (2000, 1)), atol=1e-12)
     assert 0 < np.abs(a[0]).max() < 5 * 0.02 * 9.80665
     # accelerometer white noise, per sample
-    acc = make_node(KittiOxtsSource, path=str(d), inject_errors=True, **{**zero, "accel_noise": 0.01}).stream("accel").values
+    acc = (
+        make_node(KittiOxtsSource, path=str(d), inject_errors=True, **{**zero, "accel_noise": 0.01})
+        .stream("accel")
+        .values
+    )
     assert (acc - [0, 0, -G]).std(axis=0) == pytest.approx(np.full(3, 0.01), rel=0.06)
 
 

@@ -23,9 +23,15 @@ def header(ns, frame="imu_link"):
 
 def imu_msg(ns, w=(0, 0, 0), f=(0, 0, G), q_xyzw=(0, 0, 0, 1), q_cov=None, w_cov=NOCOV, f_cov=NOCOV):
     q_cov = [-1.0] + [0.0] * 8 if q_cov is None else q_cov
-    return {"header": header(ns), "orientation": dict(zip("xyzw", q_xyzw)), "orientation_covariance": q_cov,
-            "angular_velocity": dict(zip("xyz", w)), "angular_velocity_covariance": w_cov,
-            "linear_acceleration": dict(zip("xyz", f)), "linear_acceleration_covariance": f_cov}
+    return {
+        "header": header(ns),
+        "orientation": dict(zip("xyzw", q_xyzw)),
+        "orientation_covariance": q_cov,
+        "angular_velocity": dict(zip("xyz", w)),
+        "angular_velocity_covariance": w_cov,
+        "linear_acceleration": dict(zip("xyz", f)),
+        "linear_acceleration_covariance": f_cov,
+    }
 
 
 class Bag:
@@ -70,18 +76,40 @@ def test_multi_topic_bag_frames_units_time(tmp_path):
     bag = imu_bag(tmp_path, w=(0.1, 0.2, 0.3), f=(0.5, -0.25, G))
     for k in range(10):
         ns = T0_NS + k * 100_000_000
-        bag.add("/imu/mag", "sensor_msgs/MagneticField",
-                {"header": header(ns), "magnetic_field": {"x": 2e-5, "y": -1e-5, "z": -4e-5},
-                 "magnetic_field_covariance": NOCOV}, ns)
-        bag.add("/gps/fix", "sensor_msgs/NavSatFix",
-                {"header": header(ns, "gps"), "status": {"status": -1 if k < 3 else 0, "service": 1},
-                 "latitude": 48.1, "longitude": 11.5, "altitude": 520.0,
-                 "position_covariance": [4.0, 0, 0, 0, 9.0, 0, 0, 0, 16.0],
-                 "position_covariance_type": 0 if k == 9 else 2}, ns)  # 0: covariance unknown
+        bag.add(
+            "/imu/mag",
+            "sensor_msgs/MagneticField",
+            {
+                "header": header(ns),
+                "magnetic_field": {"x": 2e-5, "y": -1e-5, "z": -4e-5},
+                "magnetic_field_covariance": NOCOV,
+            },
+            ns,
+        )
+        bag.add(
+            "/gps/fix",
+            "sensor_msgs/NavSatFix",
+            {
+                "header": header(ns, "gps"),
+                "status": {"status": -1 if k < 3 else 0, "service": 1},
+                "latitude": 48.1,
+                "longitude": 11.5,
+                "altitude": 520.0,
+                "position_covariance": [4.0, 0, 0, 0, 9.0, 0, 0, 0, 16.0],
+                "position_covariance_type": 0 if k == 9 else 2,
+            },
+            ns,
+        )  # 0: covariance unknown
         # east 1, north 2, up 0.5 m/s in ENU
-        bag.add("/gps/vel", "geometry_msgs/TwistStamped",
-                {"header": header(ns + 1, "gps"), "twist": {"linear": {"x": 1.0, "y": 2.0, "z": 0.5},
-                                                             "angular": {"x": 0, "y": 0, "z": 0}}}, ns)
+        bag.add(
+            "/gps/vel",
+            "geometry_msgs/TwistStamped",
+            {
+                "header": header(ns + 1, "gps"),
+                "twist": {"linear": {"x": 1.0, "y": 2.0, "z": 0.5}, "angular": {"x": 0, "y": 0, "z": 0}},
+            },
+            ns,
+        )
     src = source(bag.close())
     assert src.topics == {"imu": "/imu/data", "mag": "/imu/mag", "velocity": "/gps/vel", "fix": "/gps/fix"}
     g, a, m, v, fix = (src.stream(p) for p in ("gyro", "accel", "mag", "gps", "fix"))
@@ -128,8 +156,11 @@ def test_two_imus_need_a_choice(tmp_path):
     for k in range(20):
         bag.add("/imu_b/data", "sensor_msgs/Imu", imu_msg(T0_NS + k * 5_000_000, w=(2.0, 0, 0)), T0_NS + k)
     path = bag.close()
-    with pytest.raises(ConfigError, match=r"2 sensor_msgs/Imu topics \(/imu_a/data, /imu_b/data\); choose one "
-                                          r"with topics.imu"):
+    with pytest.raises(
+        ConfigError,
+        match=r"2 sensor_msgs/Imu topics \(/imu_a/data, /imu_b/data\); choose one "
+        r"with topics.imu",
+    ):
         source(path)
     b = source(path, topics={"imu": "/imu_b/data"})
     assert len(b.stream("gyro")) == 20 and np.all(b.stream("gyro").col("wx") == 2.0)
@@ -140,24 +171,30 @@ def test_orientation_enu_flu_against_known_rotations(tmp_path):
     and the converted attitude turns the converted specific force into NED gravity's reaction."""
     roll, pitch, yaw = math.radians(20.0), math.radians(-35.0), math.radians(30.0)
     r_enu_flu = euler_to_matrix(roll, pitch, yaw)  # Rz(yaw) Ry(pitch) Rx(roll), independent of ros2.py
-    f_flu = r_enu_flu.T @ np.array([0.0, 0.0, G])    # at rest: specific force = up, seen in the body
+    f_flu = r_enu_flu.T @ np.array([0.0, 0.0, G])  # at rest: specific force = up, seen in the body
     # the quaternion of r_enu_flu from its matrix by hand (x, y, z, w), no fusionkit conversion involved
     w = 0.5 * math.sqrt(1 + np.trace(r_enu_flu))
-    q_xyzw = [(r_enu_flu[2, 1] - r_enu_flu[1, 2]) / (4 * w), (r_enu_flu[0, 2] - r_enu_flu[2, 0]) / (4 * w),
-              (r_enu_flu[1, 0] - r_enu_flu[0, 1]) / (4 * w), w]
+    q_xyzw = [
+        (r_enu_flu[2, 1] - r_enu_flu[1, 2]) / (4 * w),
+        (r_enu_flu[0, 2] - r_enu_flu[2, 0]) / (4 * w),
+        (r_enu_flu[1, 0] - r_enu_flu[0, 1]) / (4 * w),
+        w,
+    ]
     bag = Bag(tmp_path / "att.mcap")
     for k in range(5):
-        bag.add("/imu", "sensor_msgs/Imu", imu_msg(T0_NS + k * 10_000_000, f=f_flu, q_xyzw=q_xyzw,
-                                                  q_cov=[1e-4, 0, 0, 0, 2e-4, 0, 0, 0, 9e-4]), T0_NS)
+        bag.add(
+            "/imu",
+            "sensor_msgs/Imu",
+            imu_msg(T0_NS + k * 10_000_000, f=f_flu, q_xyzw=q_xyzw, q_cov=[1e-4, 0, 0, 0, 2e-4, 0, 0, 0, 9e-4]),
+            T0_NS,
+        )
     src = source(bag.close())
     ref = src.stream("reference")
-    np.testing.assert_allclose(ref.cols("roll", "pitch", "heading")[0], [roll, -pitch, math.pi / 2 - yaw],
-                               atol=1e-12)
+    np.testing.assert_allclose(ref.cols("roll", "pitch", "heading")[0], [roll, -pitch, math.pi / 2 - yaw], atol=1e-12)
     q = ref.cols("qw", "qx", "qy", "qz")[0]
     np.testing.assert_allclose(quat_rotate(q, src.stream("accel").values[0]), [0, 0, -G], atol=1e-12)
     # orientation covariance about ENU x, y, z -> NED (north = ENU y): diag (2e-4, 1e-4, 9e-4)
-    np.testing.assert_allclose(np.diag(src.state_metadata()["covariance"]["reference"]["matrix"]),
-                               [2e-4, 1e-4, 9e-4])
+    np.testing.assert_allclose(np.diag(src.state_metadata()["covariance"]["reference"]["matrix"]), [2e-4, 1e-4, 9e-4])
     assert np.allclose(quat_to_matrix(q), [[0, 1, 0], [1, 0, 0], [0, 0, -1]] @ r_enu_flu @ np.diag([1, -1, -1]))
 
 
@@ -167,12 +204,23 @@ def test_odometry_velocity_is_turned_into_the_world(tmp_path):
     s = math.sqrt(0.5)
     for k in range(4):
         ns = T0_NS + k * 50_000_000
-        bag.add("/odom", "nav_msgs/Odometry",
-                {"header": header(ns, "odom"), "child_frame_id": "base_link",
-                 "pose": {"pose": {"position": {"x": 0, "y": 0, "z": 0}, "orientation": {"x": 0, "y": 0, "z": s, "w": s}},
-                          "covariance": [0.0] * 36},
-                 "twist": {"twist": {"linear": {"x": 3.0, "y": 1.0, "z": 0}, "angular": {"x": 0, "y": 0, "z": 0}},
-                           "covariance": [0.0] * 36}}, ns)
+        bag.add(
+            "/odom",
+            "nav_msgs/Odometry",
+            {
+                "header": header(ns, "odom"),
+                "child_frame_id": "base_link",
+                "pose": {
+                    "pose": {"position": {"x": 0, "y": 0, "z": 0}, "orientation": {"x": 0, "y": 0, "z": s, "w": s}},
+                    "covariance": [0.0] * 36,
+                },
+                "twist": {
+                    "twist": {"linear": {"x": 3.0, "y": 1.0, "z": 0}, "angular": {"x": 0, "y": 0, "z": 0}},
+                    "covariance": [0.0] * 36,
+                },
+            },
+            ns,
+        )
     v = source(bag.close()).stream("gps")
     # forward = north, left = west: NED (3, -1, 0)
     np.testing.assert_allclose(v.cols("vn", "ve", "vd")[0], [3.0, -1.0, 0.0], atol=1e-12)
@@ -183,9 +231,16 @@ def test_covariances_converted_and_reported(tmp_path):
     w_cov = [1e-4, 5e-5, 0, 5e-5, 2e-4, 0, 0, 0, 3e-4]
     bag = imu_bag(tmp_path, n=101, rate=200.0, w_cov=w_cov, f_cov=[-1.0] + [0.0] * 8)
     for k in range(5):
-        bag.add("/mag", "sensor_msgs/MagneticField",
-                {"header": header(T0_NS + k), "magnetic_field": {"x": 2e-5, "y": 0, "z": 0},
-                 "magnetic_field_covariance": [1e-14, 0, 0, 0, 1e-14, 0, 0, 0, 4e-14]}, T0_NS + k)
+        bag.add(
+            "/mag",
+            "sensor_msgs/MagneticField",
+            {
+                "header": header(T0_NS + k),
+                "magnetic_field": {"x": 2e-5, "y": 0, "z": 0},
+                "magnetic_field_covariance": [1e-14, 0, 0, 0, 1e-14, 0, 0, 0, 4e-14],
+            },
+            T0_NS + k,
+        )
     cov = source(bag.close()).state_metadata()["covariance"]
     g = np.array(cov["gyro"]["matrix"])
     # FLU -> FRD flips y and z: the xy term changes sign, the diagonal stays
@@ -200,7 +255,7 @@ def test_covariances_converted_and_reported(tmp_path):
 def test_gaps_and_reordered_stamps(tmp_path):
     bag = Bag(tmp_path / "gap.mcap")
     ks = list(range(50)) + list(range(150, 200))  # 100 Hz with a 1 s hole
-    ks[10], ks[11] = ks[11], ks[10]                # two messages received out of order
+    ks[10], ks[11] = ks[11], ks[10]  # two messages received out of order
     for i, k in enumerate(ks):  # received (log time) in the order written
         bag.add("/imu", "sensor_msgs/Imu", imu_msg(T0_NS + k * 10_000_000), T0_NS + i * 10_000_000)
     src = source(bag.close())

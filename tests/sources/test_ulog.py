@@ -7,7 +7,7 @@ from fusionkit.math.rotations import quat_conj, quat_mul, quat_rotate, rotvec_to
 from fusionkit.sources.ulog import TOPICS, ULogSource
 from fusionkit.units import STANDARD_GRAVITY
 
-FIXTURE = "px4/sample_log_small.ulg"   # copied whole from pyulog's test data: 6.5 s on the ground
+FIXTURE = "px4/sample_log_small.ulg"  # copied whole from pyulog's test data: 6.5 s on the ground
 
 
 def rotation_deg(q_a, q_b):
@@ -51,8 +51,11 @@ def small():
 
 
 def test_fixture_streams_rates_and_times(small):
-    rates = {port: (len(c) - 1) / (c.t[-1] - c.t[0]) for port in ("gyro", "accel", "mag", "gps", "reference")
-             for c in [small.stream(port)]}
+    rates = {
+        port: (len(c) - 1) / (c.t[-1] - c.t[0])
+        for port in ("gyro", "accel", "mag", "gps", "reference")
+        for c in [small.stream(port)]
+    }
     assert rates["gyro"] == pytest.approx(200, rel=0.05) and rates["accel"] == pytest.approx(200, rel=0.05)
     assert rates["mag"] == pytest.approx(49, rel=0.05)
     assert rates["gps"] == pytest.approx(5, rel=0.05)
@@ -65,13 +68,13 @@ def test_fixture_streams_rates_and_times(small):
 def test_fixture_at_rest_accel_and_attitude_agree(small):
     f = small.stream("accel").values.mean(axis=0)
     assert np.linalg.norm(f) == pytest.approx(9.7, abs=0.2)
-    assert f[2] < -9.5   # already FRD: z down, so the reaction to gravity reads negative
+    assert f[2] < -9.5  # already FRD: z down, so the reaction to gravity reads negative
     assert gravity_check_deg(small, 0.0, 7.0) < 1.0
 
 
 def test_fixture_mag_in_microtesla_and_gps(small):
     norm = np.linalg.norm(small.stream("mag").values, axis=1)
-    assert 25 < norm.mean() < 65   # the Earth's field in uT (the log has gauss: about 0.45)
+    assert 25 < norm.mean() < 65  # the Earth's field in uT (the log has gauss: about 0.45)
     gps = small.stream("gps")
     np.testing.assert_allclose(gps.col("course"), np.mod(np.arctan2(gps.col("ve"), gps.col("vn")), 2 * np.pi))
     np.testing.assert_allclose(gps.col("speed"), np.hypot(gps.col("vn"), gps.col("ve")))
@@ -140,7 +143,7 @@ def test_shared_sample_gyro_integrates_to_ekf_attitude(sample):
     # the log starts with a few seconds of hand-held rotation, then stands still
     for t0 in (2.0, 3.0, 5.0):
         moved, err = gyro_vs_reference_deg(sample, t0)
-        _, wrong = gyro_vs_reference_deg(sample, t0, sign=np.array([1.0, -1.0, -1.0]))   # as if FLU
+        _, wrong = gyro_vs_reference_deg(sample, t0, sign=np.array([1.0, -1.0, -1.0]))  # as if FLU
         assert moved > 7 and err < 0.6 and wrong > 5, (t0, moved, err, wrong)
 
 
@@ -158,4 +161,4 @@ def test_shared_sample_mag_steady_in_ned_while_rotating(sample):
     ned = quat_rotate(ref.cols("qw", "qx", "qy", "qz")[k], mag.values[rows])
     body = mag.values[rows]
     assert np.abs(ned.std(axis=0)).max() < 0.5 * np.abs(body.std(axis=0)).max()
-    assert ned.mean(axis=0)[2] > 20   # the northern hemisphere's field points down, as NED says
+    assert ned.mean(axis=0)[2] > 20  # the northern hemisphere's field points down, as NED says

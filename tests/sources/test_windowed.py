@@ -11,8 +11,8 @@ from fusionkit.plugins import Registry
 from fusionkit.runtime import run_graph
 from fusionkit.sources.broad import BroadSource
 
-HDF5 = "broad/02_undisturbed_slow_rotation_B_cut.hdf5"   # 1429 rows
-MAT = "broad/01_undisturbed_slow_rotation_A_cut.mat"     # 857 rows, 10 occluded reference rows
+HDF5 = "broad/02_undisturbed_slow_rotation_B_cut.hdf5"  # 1429 rows
+MAT = "broad/01_undisturbed_slow_rotation_A_cut.mat"  # 857 rows, 10 occluded reference rows
 SKIP_COUNTERS = ("gaps", "warnings")  # judged per block (documented); every other counter must agree
 
 
@@ -37,7 +37,7 @@ def broken_trial(tmp_path, fixtures_dir):
         g[5:7, 1] = np.nan
         g[62:67, :] = np.nan
         m[127:129, 2] = np.nan
-        m[700:900, 0] = np.nan   # a hold across several blocks
+        m[700:900, 0] = np.nan  # a hold across several blocks
         f["imu_gyr"][...], f["imu_mag"][...] = g, m
     return path
 
@@ -93,17 +93,22 @@ nodes:
     results = []
     for rows in (1 << 17, 64):
         got = {}
-        run_graph(load_graph(cfg, reg, [f"imu.block_rows={rows}"]), reg, None,
-                  taps=[lambda topic, ch, got=got: got.setdefault(topic, []).append(ch)])
-        results.append({k: (np.concatenate([c.t for c in v]), np.concatenate([c.values for c in v]))
-                        for k, v in got.items()})
+        run_graph(
+            load_graph(cfg, reg, [f"imu.block_rows={rows}"]),
+            reg,
+            None,
+            taps=[lambda topic, ch, got=got: got.setdefault(topic, []).append(ch)],
+        )
+        results.append(
+            {k: (np.concatenate([c.t for c in v]), np.concatenate([c.values for c in v])) for k, v in got.items()}
+        )
     assert results[0].keys() == results[1].keys() and "/ekf/attitude" in results[0]
     for topic, (t, v) in results[0].items():
         np.testing.assert_array_equal(results[1][topic][0], t, err_msg=topic)
         np.testing.assert_array_equal(results[1][topic][1], v, err_msg=topic)
 
 
-@pytest.mark.parametrize("rows", [1 << 17, 64])   # the whole file, and blocks
+@pytest.mark.parametrize("rows", [1 << 17, 64])  # the whole file, and blocks
 def test_recorded_sources_vouch_for_their_order(make_node, broken_trial, rows):
     """What ``Chunk.ordered`` rests on (the runtime skips its order test for such chunks): a recorded source's
     streams come out of sanitize or its time-order filter strictly increasing, whole or in blocks, and so
@@ -118,4 +123,4 @@ def test_recorded_sources_vouch_for_their_order(make_node, broken_trial, rows):
                 assert ch.ordered, port
                 assert ch.t[0] > last[port] and bool(np.all(np.diff(ch.t) > 0)) and ch.t[-1] < t_end, port
                 last[port] = ch.t[-1]
-    assert all(v > 4.9 for v in last.values())   # the 1429 rows at 286 Hz: 5 s
+    assert all(v > 4.9 for v in last.values())  # the 1429 rows at 286 Hz: 5 s

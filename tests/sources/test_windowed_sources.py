@@ -12,7 +12,7 @@ from fusionkit.sources.kitti import KittiOxtsSource
 from .test_windowed import SKIP_COUNTERS
 
 WINDOWS = (1.0, 7.3, 1e9)
-DRIVE = "kitti/2011_10_03_drive_0027_cut"   # 80 samples
+DRIVE = "kitti/2011_10_03_drive_0027_cut"  # 80 samples
 
 
 def same(a, b):
@@ -26,8 +26,10 @@ def counters(src):
     return {k: v for k, v in src.ctx.counters.items() if not k.endswith(SKIP_COUNTERS)}
 
 
-@pytest.mark.parametrize("params", [{}, {"inject_errors": True, "seed": 3, "gps_rate": 2.0},
-                                    {"inject_errors": True, "gyro_bias_instability": 0.0}])
+@pytest.mark.parametrize(
+    "params",
+    [{}, {"inject_errors": True, "seed": 3, "gps_rate": 2.0}, {"inject_errors": True, "gyro_bias_instability": 0.0}],
+)
 @pytest.mark.parametrize("rows", [16, 7])
 def test_kitti_blocks_equal_whole(make_node, drain, fixtures_dir, params, rows):
     path = str(fixtures_dir / DRIVE)
@@ -43,6 +45,7 @@ def test_kitti_blocks_equal_whole(make_node, drain, fixtures_dir, params, rows):
 
 # -- ROS 2 bags ------------------------------------------------------------------------------------
 
+
 def messy_bag(tmp_path, odometry=False, n=400):
     """IMU at 100 Hz (stamps running up to 35 ms behind the bag's order, orientation in part, covariances that
     change), mag at 20 Hz, a fix at 2 Hz that starts late and loses its fix, velocity at 10 Hz."""
@@ -56,29 +59,70 @@ def messy_bag(tmp_path, odometry=False, n=400):
         late = int(rng.integers(0, 4)) * 11_000_000 if k % 9 == 0 else 0
         w_cov = [1e-4 * (1 + (k // 150)), 0, 0, 0, 2e-4, 0, 0, 0, 3e-4]
         q_cov = [0.01] + [0.0] * 8 if 100 <= k < 250 else None
-        bag.add("/imu", "sensor_msgs/Imu", imu_msg(log - late, w=rng.normal(0, 0.1, 3).tolist(), w_cov=w_cov,
-                                                   q_xyzw=(0, 0, s, s), q_cov=q_cov), log)
+        bag.add(
+            "/imu",
+            "sensor_msgs/Imu",
+            imu_msg(log - late, w=rng.normal(0, 0.1, 3).tolist(), w_cov=w_cov, q_xyzw=(0, 0, s, s), q_cov=q_cov),
+            log,
+        )
         if k % 5 == 2:
-            bag.add("/mag", "sensor_msgs/MagneticField",
-                    {"header": header(log + 3), "magnetic_field": {"x": 2e-5, "y": -1e-5 * k / n, "z": -4e-5},
-                     "magnetic_field_covariance": [1e-14, 0, 0, 0, 1e-14, 0, 0, 0, 4e-14]}, log + 5)
+            bag.add(
+                "/mag",
+                "sensor_msgs/MagneticField",
+                {
+                    "header": header(log + 3),
+                    "magnetic_field": {"x": 2e-5, "y": -1e-5 * k / n, "z": -4e-5},
+                    "magnetic_field_covariance": [1e-14, 0, 0, 0, 1e-14, 0, 0, 0, 4e-14],
+                },
+                log + 5,
+            )
         if k % 50 == 7 and k > 60:
-            bag.add("/fix", "sensor_msgs/NavSatFix",
-                    {"header": header(log, "gps"), "status": {"status": -1 if 200 < k < 300 else 0, "service": 1},
-                     "latitude": 48.1, "longitude": 11.5, "altitude": 520.0,
-                     "position_covariance": [4.0, 0, 0, 0, 9.0, 0, 0, 0, 16.0], "position_covariance_type": 2}, log)
+            bag.add(
+                "/fix",
+                "sensor_msgs/NavSatFix",
+                {
+                    "header": header(log, "gps"),
+                    "status": {"status": -1 if 200 < k < 300 else 0, "service": 1},
+                    "latitude": 48.1,
+                    "longitude": 11.5,
+                    "altitude": 520.0,
+                    "position_covariance": [4.0, 0, 0, 0, 9.0, 0, 0, 0, 16.0],
+                    "position_covariance_type": 2,
+                },
+                log,
+            )
         if k % 10 == 4:
             if odometry:
-                bag.add("/vel", "nav_msgs/Odometry",
-                        {"header": header(log, "odom"), "child_frame_id": "base_link",
-                         "pose": {"pose": {"position": {"x": 0, "y": 0, "z": 0},
-                                           "orientation": {"x": 0, "y": 0, "z": s, "w": s}}, "covariance": [0.0] * 36},
-                         "twist": {"twist": {"linear": {"x": 3.0, "y": 1.0, "z": 0}, "angular": {"x": 0, "y": 0, "z": 0}},
-                                   "covariance": [0.0] * 36}}, log)
+                bag.add(
+                    "/vel",
+                    "nav_msgs/Odometry",
+                    {
+                        "header": header(log, "odom"),
+                        "child_frame_id": "base_link",
+                        "pose": {
+                            "pose": {
+                                "position": {"x": 0, "y": 0, "z": 0},
+                                "orientation": {"x": 0, "y": 0, "z": s, "w": s},
+                            },
+                            "covariance": [0.0] * 36,
+                        },
+                        "twist": {
+                            "twist": {"linear": {"x": 3.0, "y": 1.0, "z": 0}, "angular": {"x": 0, "y": 0, "z": 0}},
+                            "covariance": [0.0] * 36,
+                        },
+                    },
+                    log,
+                )
             else:
-                bag.add("/vel", "geometry_msgs/TwistStamped",
-                        {"header": header(log + 1, "gps"), "twist": {"linear": {"x": 1.0, "y": 2.0, "z": 0.5},
-                                                                      "angular": {"x": 0, "y": 0, "z": 0}}}, log)
+                bag.add(
+                    "/vel",
+                    "geometry_msgs/TwistStamped",
+                    {
+                        "header": header(log + 1, "gps"),
+                        "twist": {"linear": {"x": 1.0, "y": 2.0, "z": 0.5}, "angular": {"x": 0, "y": 0, "z": 0}},
+                    },
+                    log,
+                )
     return bag.close()
 
 
@@ -88,7 +132,7 @@ def test_ros2_blocks_equal_whole(make_node, drain, tmp_path, monkeypatch, odomet
     from fusionkit.sources import ros2_bag
     from fusionkit.sources.ros2_bag import Ros2BagSource
 
-    monkeypatch.setattr(ros2_bag, "DECODE_STEP", step)   # messages decoded and converted this many at a time
+    monkeypatch.setattr(ros2_bag, "DECODE_STEP", step)  # messages decoded and converted this many at a time
 
     path = str(messy_bag(tmp_path, odometry))
     whole_src = make_node(Ros2BagSource, path=path)
@@ -120,7 +164,7 @@ def test_weighted_median_is_numpys_median():
 
     rng = np.random.default_rng(2)
     for n in (1, 2, 3, 10, 101):
-        rows = rng.integers(0, 4, (n, 3)).astype(float) * 0.1   # few distinct values, many repeats
+        rows = rng.integers(0, 4, (n, 3)).astype(float) * 0.1  # few distinct values, many repeats
         uniq, inverse = np.unique(rows, axis=0, return_inverse=True)
         counts = np.bincount(inverse.reshape(-1))
         np.testing.assert_array_equal(weighted_median(uniq, counts), np.median(rows, axis=0))
@@ -131,8 +175,10 @@ def test_cdr_stamp_both_byte_orders():
 
     from fusionkit.sources.ros2_bag import cdr_stamp_ns
 
-    assert cdr_stamp_ns(b"\x00\x01\x00\x00" + struct.pack("<iI", 1_700_000_000, 123_456_789) + b"rest") == \
-        1_700_000_000_123_456_789
+    assert (
+        cdr_stamp_ns(b"\x00\x01\x00\x00" + struct.pack("<iI", 1_700_000_000, 123_456_789) + b"rest")
+        == 1_700_000_000_123_456_789
+    )
     assert cdr_stamp_ns(b"\x00\x00\x00\x00" + struct.pack(">iI", -2, 5)) == -2_000_000_000 + 5
 
 
@@ -164,7 +210,7 @@ def test_kitti_data_files_without_a_list_of_paths(tmp_path):
     files = _data_files(data)
     assert isinstance(files, _Numbered) and list(files) == sorted(data.glob("*.txt")) and files[-1] == files[11]
     assert list(files[3:7]) == sorted(data.glob("*.txt"))[3:7] and len(files[3:7]) == 4 and files[3:7][-1] == files[6]
-    (data / "0000000013.txt").write_text("")        # a gap in the numbers: the sorted list, as before
+    (data / "0000000013.txt").write_text("")  # a gap in the numbers: the sorted list, as before
     assert _data_files(data) == sorted(data.glob("*.txt"))
     (data / "0000000013.txt").unlink()
     (data / "note.txt").write_text("")

@@ -27,8 +27,9 @@ def test_quat_round_trips():
 def test_quat_mul_composes_like_matrices():
     q1 = r.euler_to_quat(*EULER[:10].T)
     q2 = r.euler_to_quat(*EULER[10:20].T)
-    np.testing.assert_allclose(r.quat_to_matrix(r.quat_mul(q1, q2)),
-                               r.quat_to_matrix(q1) @ r.quat_to_matrix(q2), atol=1e-12)
+    np.testing.assert_allclose(
+        r.quat_to_matrix(r.quat_mul(q1, q2)), r.quat_to_matrix(q1) @ r.quat_to_matrix(q2), atol=1e-12
+    )
 
 
 def test_rotvec_round_trip_and_small_angle():
@@ -67,8 +68,9 @@ def _rx(a):
 def test_euler_convention_against_elementary_rotations_written_out():
     # independent of scipy: R = Rz(heading) Ry(pitch) Rx(roll), body -> NED
     for roll, pitch, heading in EULER[:10]:
-        np.testing.assert_allclose(r.euler_to_matrix(roll, pitch, heading), _rz(heading) @ _ry(pitch) @ _rx(roll),
-                                   atol=1e-12)
+        np.testing.assert_allclose(
+            r.euler_to_matrix(roll, pitch, heading), _rz(heading) @ _ry(pitch) @ _rx(roll), atol=1e-12
+        )
 
 
 def test_the_hand_written_algebra_matches_scipy():
@@ -90,8 +92,9 @@ def test_the_per_sample_scalar_helpers_match_scipy():
         np.testing.assert_allclose(qm.quat_matrix(q), ref.as_matrix(), atol=1e-12)
         np.testing.assert_allclose(qm.quat_exp(rv)[[1, 2, 3, 0]], Rotation.from_rotvec(rv).as_quat(), atol=1e-12)
         p = qm.quat_exp(rv)
-        np.testing.assert_allclose(r.quat_to_matrix(qm.quat_mul1(q, p)),
-                                   (ref * Rotation.from_rotvec(rv)).as_matrix(), atol=1e-12)
+        np.testing.assert_allclose(
+            r.quat_to_matrix(qm.quat_mul1(q, p)), (ref * Rotation.from_rotvec(rv)).as_matrix(), atol=1e-12
+        )
     np.testing.assert_allclose(qm.quat_exp(np.array([1e-9, 0.0, 0.0])), [1.0, 5e-10, 0.0, 0.0], atol=1e-18)
 
 

@@ -21,8 +21,14 @@ class GyroIntegrator(Estimator):
     name = "gyro_integrator"
     summary = "Attitude from gyro integration alone (no aiding: drifts with the gyro bias)"
     params = (
-        Param("initial_attitude", "floats", [0.0, 0.0, 0.0], unit="rad", length=3,
-              doc="roll, pitch, heading at the first gyro sample"),
+        Param(
+            "initial_attitude",
+            "floats",
+            [0.0, 0.0, 0.0],
+            unit="rad",
+            length=3,
+            doc="roll, pitch, heading at the first gyro sample",
+        ),
     )
     inputs = (Port("gyro", "gyro", doc="angular rate, body FRD, rad/s"),)
     outputs = (Port("attitude", ATTITUDE.name, doc="roll, pitch, heading and quaternion at each gyro time"),)

@@ -82,7 +82,6 @@ class ComplementaryFilter(Estimator):
             return q
         return quat_normalize(quat_mul(q, rotvec_to_quat((w + correction) * dt)))
 
-
     def _heading_update(self, heading, t):
         """Turn about NED down by the share of the heading error that one aid interval earns."""
         share = 1.0 if self.t_aid is None else min(1.0, (t - self.t_aid) / self.p["tau_heading"])

@@ -39,8 +39,8 @@ from fusionkit.records import ATTITUDE, Chunk, merge_order
 from fusionkit.units import STANDARD_GRAVITY as G0
 
 _SQ = math.sqrt(0.5)
-Q_ENU_TO_NED = np.array([0.0, _SQ, _SQ, 0.0])     # v_ned = [v_n, v_e, -v_u]: 180 deg about (x + y)/sqrt 2
-Q_NWU_TO_NED = np.array([0.0, 1.0, 0.0, 0.0])     # v_ned = [v_n, -v_w, -v_u]: 180 deg about x
+Q_ENU_TO_NED = np.array([0.0, _SQ, _SQ, 0.0])  # v_ned = [v_n, v_e, -v_u]: 180 deg about (x + y)/sqrt 2
+Q_NWU_TO_NED = np.array([0.0, 1.0, 0.0, 0.0])  # v_ned = [v_n, -v_w, -v_u]: 180 deg about x
 PRIORITY = ("gyro", "accel", "mag")
 
 
@@ -57,7 +57,7 @@ def initial_attitude_ned(f: np.ndarray, m: np.ndarray | None) -> np.ndarray:
         east = np.cross(down, m)
     east /= np.linalg.norm(east)
     north = np.cross(east, down)
-    return matrix_to_quat(np.vstack([north, east, down]))   # rows: NED axes in body coordinates
+    return matrix_to_quat(np.vstack([north, east, down]))  # rows: NED axes in body coordinates
 
 
 class PeerEstimator(Estimator):
@@ -70,8 +70,16 @@ class PeerEstimator(Estimator):
     )
     outputs = (Port("attitude", ("attitude",), doc="body FRD relative to NED, one record per gyro sample"),)
     params = (
-        Param("sample_period", "float", None, "s", 1e-5, 10.0, nullable=True,
-              doc="gyro sample period; null: the interval between the first two gyro samples"),
+        Param(
+            "sample_period",
+            "float",
+            None,
+            "s",
+            1e-5,
+            10.0,
+            nullable=True,
+            doc="gyro sample period; null: the interval between the first two gyro samples",
+        ),
     )
 
     def __init__(self, params: Mapping[str, Any], ctx: NodeContext) -> None:
@@ -79,7 +87,7 @@ class PeerEstimator(Estimator):
         self.dt: float | None = self.p.get("sample_period")
         self.t_gyro = math.nan
         self.gyro: np.ndarray | None = None
-        self.accel: np.ndarray | None = None      # samples since the last step (None: none new)
+        self.accel: np.ndarray | None = None  # samples since the last step (None: none new)
         self.mag: np.ndarray | None = None
         self.has_mag = False
 
@@ -144,6 +152,7 @@ class VqfEstimator(PeerEstimator):
     def step(self, gyro, accel, mag, dt):
         if self.vqf is None:
             from vqf import VQF
+
             self.vqf = VQF(dt)
         v = self.vqf
         v.updateGyr(np.ascontiguousarray(gyro, dtype=float))
@@ -168,6 +177,7 @@ class ImufusionEstimator(PeerEstimator):
 
     def step(self, gyro, accel, mag, dt):
         import imufusion
+
         if self.ahrs is None:
             rate = 1.0 / dt
             self.ahrs = imufusion.Ahrs()
@@ -215,6 +225,7 @@ class MadgwickEstimator(PeerEstimator):
     def step(self, gyro, accel, mag, dt):
         if self.filter is None:
             from ahrs.filters import Madgwick
+
             self.filter = Madgwick(Dt=dt) if not self.has_mag else Madgwick(Dt=dt, gain=0.041)
         if accel is not None:
             self.accel_last = accel

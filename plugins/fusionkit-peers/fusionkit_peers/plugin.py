@@ -7,4 +7,5 @@ from fusionkit.hookspec import hookimpl
 def fusionkit_estimators():
     # imported here so that listing plugins does not import vqf, imufusion and ahrs
     from .estimators import ImufusionEstimator, MadgwickEstimator, VqfEstimator
+
     return [VqfEstimator, ImufusionEstimator, MadgwickEstimator]

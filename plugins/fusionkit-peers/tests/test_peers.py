@@ -8,10 +8,16 @@ from fusionkit.math import rotations as rot  # noqa: E402
 from fusionkit.node import NodeContext  # noqa: E402
 from fusionkit.records import ACCEL, GYRO, MAG, Chunk  # noqa: E402
 from fusionkit_peers.estimators import (  # noqa: E402
-    Q_ENU_TO_NED, Q_NWU_TO_NED, ImufusionEstimator, MadgwickEstimator, VqfEstimator, initial_attitude_ned)
+    Q_ENU_TO_NED,
+    Q_NWU_TO_NED,
+    ImufusionEstimator,
+    MadgwickEstimator,
+    VqfEstimator,
+    initial_attitude_ned,
+)
 from fusionkit.units import STANDARD_GRAVITY
 
-M_NED = np.array([18.0, 0.0, 46.0])      # uT, declination 0: magnetic north is north
+M_NED = np.array([18.0, 0.0, 46.0])  # uT, declination 0: magnetic north is north
 CLASSES = [VqfEstimator, ImufusionEstimator, MadgwickEstimator]
 ATTITUDES = [(0.0, 0.0, 0.0), (0.4, -0.3, 2.0), (-2.5, 0.7, -1.0), (1.0, 1.2, 0.5)]
 
@@ -59,7 +65,7 @@ def test_6d_mode_gets_the_tilt(cls):
     q_true = rot.euler_to_quat(0.4, -0.3, 2.0)
     t, g, f, _ = at_rest(q_true)
     q = drive(cls, t, g, f, None).cols("qw", "qx", "qy", "qz")[-1]
-    e = rot.quat_mul(q, rot.quat_conj(q_true))                   # heading free: compare the tilt only
+    e = rot.quat_mul(q, rot.quat_conj(q_true))  # heading free: compare the tilt only
     incl = 2 * np.arccos(np.clip(np.sqrt(e[0] ** 2 + e[3] ** 2), 0, 1))
     assert np.degrees(incl) < 0.5
 
@@ -95,6 +101,7 @@ def test_frame_turns_are_what_they_claim():
 
 def test_plugin_hook_lists_the_three():
     from fusionkit_peers.plugin import fusionkit_estimators
+
     classes = fusionkit_estimators()
     assert [c.name for c in classes] == ["vqf", "imufusion", "madgwick"]
     for c in classes:
