@@ -9,21 +9,10 @@ import pytest
 
 from fusionkit.sources.kitti import KittiOxtsSource
 
-from .test_windowed import SKIP_COUNTERS
+from .test_windowed import counters, same
 
 WINDOWS = (1.0, 7.3, 1e9)
 DRIVE = "kitti/2011_10_03_drive_0027_cut"  # 80 samples
-
-
-def same(a, b):
-    assert set(a) == set(b)
-    for port in a:
-        np.testing.assert_array_equal(a[port].t, b[port].t, err_msg=port)
-        np.testing.assert_array_equal(a[port].values, b[port].values, err_msg=port)
-
-
-def counters(src):
-    return {k: v for k, v in src.ctx.counters.items() if not k.endswith(SKIP_COUNTERS)}
 
 
 @pytest.mark.parametrize(
