@@ -110,6 +110,13 @@ UNITS: dict[str, dict[str, float]] = {
 }
 
 
+# every input's description ends with this, so that the convention travels with the FMU
+INPUT_CONVENTION = (
+    "the sample stamped at the communication point t where it is set (before exitInitializationMode: the "
+    "start time); doStep(t, h) takes it, and the outputs read at t + h are the estimate at t"
+)
+
+
 def _vec(name: str, n: int, values: Any) -> list[float]:
     arr = np.asarray(values, dtype=float).reshape(-1)
     if arr.shape != (n,) or not np.all(np.isfinite(arr)):
@@ -411,10 +418,7 @@ def variables(
         "use the magnetometer heading when no GPS or external heading is selected",
     )
     # inputs: the convention (module docstring) in each description, so that it travels with the FMU
-    at_t = (
-        "the sample stamped at the communication point t where it is set (before exitInitializationMode: the "
-        "start time); doStep(t, h) takes it, and the outputs read at t + h are the estimate at t"
-    )
+    at_t = INPUT_CONVENTION
     add_vec(
         "gyro", 3, "d->u.gyro", [0.0] * 3, "input", "continuous", "rad/s", f"measured body rate, FRD, finite: {at_t}"
     )
@@ -667,10 +671,7 @@ def quaternion_variables(
         "",
         "the node's mag_heading port is connected (the mag_heading inputs are read)",
     )
-    at_t = (
-        "the sample stamped at the communication point t where it is set (before exitInitializationMode: the "
-        "start time); doStep(t, h) takes it, and the outputs read at t + h are the estimate at t"
-    )
+    at_t = INPUT_CONVENTION
     add_vec(
         "gyro", 3, "d->u.gyro", [0.0] * 3, "input", "continuous", "rad/s", f"measured body rate, FRD, finite: {at_t}"
     )

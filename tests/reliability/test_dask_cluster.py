@@ -7,6 +7,7 @@ import socket
 import subprocess
 import sys
 import time
+from pathlib import Path
 
 import pytest
 
@@ -41,59 +42,83 @@ def wait_port(port: int, timeout: float) -> None:
     raise TimeoutError(f"nothing listens on {port}")
 
 
-@pytest.fixture
-def cluster(tmp_path):
+def start_scheduler(cwd: Path) -> tuple[subprocess.Popen, int]:
+    """A `dask scheduler` on 127.0.0.1 at a free port, started from ``cwd``; returns once it listens."""
     port = free_port()
-    procs = [
-        subprocess.Popen(
-            [
-                sys.executable,
-                "-m",
-                "distributed.cli.dask_scheduler",
-                "--host",
-                "127.0.0.1",
-                "--port",
-                str(port),
-                "--no-dashboard",
-            ],
-            cwd=tmp_path,
-            stdout=subprocess.DEVNULL,
-            stderr=subprocess.DEVNULL,
-        )
-    ]
+    proc = subprocess.Popen(
+        [
+            sys.executable,
+            "-m",
+            "distributed.cli.dask_scheduler",
+            "--host",
+            "127.0.0.1",
+            "--port",
+            str(port),
+            "--no-dashboard",
+        ],
+        cwd=cwd,
+        stdout=subprocess.DEVNULL,
+        stderr=subprocess.DEVNULL,
+    )
     try:
         wait_port(port, 90)
-        for k in range(2):
-            (tmp_path / f"w{k}").mkdir()
-            procs.append(
-                subprocess.Popen(
-                    [
-                        sys.executable,
-                        "-m",
-                        "distributed.cli.dask_worker",
-                        f"tcp://127.0.0.1:{port}",
-                        "--no-nanny",
-                        "--nthreads",
-                        "1",
-                        "--no-dashboard",
-                        "--local-directory",
-                        str(tmp_path / f"w{k}"),
-                    ],
-                    cwd=tmp_path / f"w{k}",
-                    stdout=subprocess.DEVNULL,
-                    stderr=subprocess.DEVNULL,
-                )
-            )
-        from distributed import Client
+    except BaseException:
+        proc.kill()
+        proc.wait()
+        raise
+    return proc, port
 
-        with Client(f"tcp://127.0.0.1:{port}", timeout="60s") as c:
-            c.wait_for_workers(2, timeout=90)
+
+def start_worker(port: int, cwd: Path, local_dir: Path, *extra: str, env=None) -> subprocess.Popen:
+    """A one-thread `dask worker` without a nanny (SIGKILL ends it for good), attached to ``port``."""
+    return subprocess.Popen(
+        [
+            sys.executable,
+            "-m",
+            "distributed.cli.dask_worker",
+            f"tcp://127.0.0.1:{port}",
+            "--no-nanny",
+            "--nthreads",
+            "1",
+            "--no-dashboard",
+            "--local-directory",
+            str(local_dir),
+            *extra,
+        ],
+        cwd=cwd,
+        env=env,
+        stdout=subprocess.DEVNULL,
+        stderr=subprocess.DEVNULL,
+    )
+
+
+def wait_for_workers(port: int, n: int) -> None:
+    from distributed import Client
+
+    with Client(f"tcp://127.0.0.1:{port}", timeout="60s") as c:
+        c.wait_for_workers(n, timeout=90)
+
+
+def kill_all(procs: list[subprocess.Popen]) -> None:
+    for p in reversed(procs):
+        if p.poll() is None:
+            p.send_signal(signal.SIGKILL)
+        p.wait()
+
+
+@pytest.fixture
+def cluster(tmp_path):
+    scheduler, port = start_scheduler(tmp_path)
+    procs = [scheduler]
+    try:
+        for k in range(2):
+            w = tmp_path / f"w{k}"
+            w.mkdir()
+            procs.append(start_worker(port, w, w))
+        wait_for_workers(port, 2)
         yield f"tcp://127.0.0.1:{port}", procs[1:]
     finally:
-        for p in reversed(procs):
-            if p.poll() is None:
-                p.send_signal(signal.SIGKILL)
-            p.wait()
+        kill_all(procs)
 
 
 def test_a_worker_killed_mid_batch_loses_nothing(tmp_path, cluster):
@@ -114,6 +139,10 @@ def test_a_worker_killed_mid_batch_loses_nothing(tmp_path, cluster):
     killer.start()
     r = batch.run_batch(cfg, specs, out, scheduler=address, progress=False)
     killer.join(timeout=5)
+    try:  # SIGKILL is delivered at once, but the process is reaped a moment later (seen under load)
+        workers[0].wait(timeout=10)
+    except subprocess.TimeoutExpired:
+        pass
     assert workers[0].poll() is not None, "the worker was not killed during the batch"
     assert len(r.ok) + len(r.failed) == len(specs)
     # a member lost with the killed worker is recorded as failed, never silently missing; a rerun resumes it

@@ -10,7 +10,6 @@ the client, resume on the inputs' contents, and fail clearly (never lose silentl
 
 import json
 import os
-import signal
 import subprocess
 import sys
 import textwrap
@@ -22,7 +21,7 @@ import pytest
 pytest.importorskip("distributed")
 pytest.importorskip("fsspec")
 
-from .test_dask_cluster import free_port, wait_port  # noqa: E402
+from .test_dask_cluster import kill_all, start_scheduler, start_worker, wait_for_workers  # noqa: E402
 
 pytestmark = pytest.mark.slow
 
@@ -92,27 +91,10 @@ def site(tmp_path_factory):
     for k in range(3):
         write_recording(store / f"rec{k}.csv", k)
     (root / "invisible.py").write_text(INVISIBLE)
-    port = free_port()
-    procs = [
-        subprocess.Popen(
-            [
-                sys.executable,
-                "-m",
-                "distributed.cli.dask_scheduler",
-                "--host",
-                "127.0.0.1",
-                "--port",
-                str(port),
-                "--no-dashboard",
-            ],
-            cwd=root,
-            stdout=subprocess.DEVNULL,
-            stderr=subprocess.DEVNULL,
-        )
-    ]
+    scheduler, port = start_scheduler(root)
+    procs = [scheduler]
     workers = []
     try:
-        wait_port(port, 90)
         for k in range(2):
             w = root / f"w{k}"
             for sub in ("home", "tmp", "dask"):
@@ -124,33 +106,9 @@ def site(tmp_path_factory):
                 "FK_FORBIDDEN": str(client),
                 "FK_VIOLATIONS": str(w / "violations.txt"),
             }
-            procs.append(
-                subprocess.Popen(
-                    [
-                        sys.executable,
-                        "-m",
-                        "distributed.cli.dask_worker",
-                        f"tcp://127.0.0.1:{port}",
-                        "--no-nanny",
-                        "--nthreads",
-                        "1",
-                        "--no-dashboard",
-                        "--local-directory",
-                        str(w / "dask"),
-                        "--preload",
-                        str(root / "invisible.py"),
-                    ],
-                    cwd=w,
-                    env=env,
-                    stdout=subprocess.DEVNULL,
-                    stderr=subprocess.DEVNULL,
-                )
-            )
+            procs.append(start_worker(port, w, w / "dask", "--preload", str(root / "invisible.py"), env=env))
             workers.append(w)
-        from distributed import Client
-
-        with Client(f"tcp://127.0.0.1:{port}", timeout="60s") as c:
-            c.wait_for_workers(2, timeout=90)
+        wait_for_workers(port, 2)
         yield {
             "address": f"tcp://127.0.0.1:{port}",
             "client": client,
@@ -159,10 +117,7 @@ def site(tmp_path_factory):
             "pids": {p.pid for p in procs[1:]},
         }
     finally:
-        for p in reversed(procs):
-            if p.poll() is None:
-                p.send_signal(signal.SIGKILL)
-            p.wait()
+        kill_all(procs)
 
 
 def batch(site, out: str, *extra: str, scheduler: bool = True) -> tuple[subprocess.CompletedProcess, dict]:
