@@ -235,6 +235,10 @@ int fkq_observer_gain(const fkq_params *p, const fkq_workspace *w, const double 
                       const double *H, const double *rv, const double Sigma0[36], double T, double Sigma[36],
                       double *L);
 
+/* The inline replacements of libm of the per-sample path, for tests against libm: which = 0 atan2(a, b),
+ * 1 asin(a), 2 acos(a), 3 cos(a) (|a| <= pi/2, a dip angle), 4 remainder(a, 2 pi); NaN for another which. */
+double fkq_libm(int which, double a, double b);
+
 /* sizeof of the structs, for bindings that mirror them: 0 fkq_params, 1 fkq_state, 2 fkq_workspace,
  * 3 fkq_stream, 4 fkq_out */
 size_t fkq_struct_size(int which);

@@ -32,6 +32,86 @@
 FKQ_INLINE double fk_fmin(double a, double b) { return a < b || b != b ? a : b; }
 FKQ_INLINE double fk_fmax(double a, double b) { return a > b || b != b ? a : b; }
 
+/* Inline replacements of the libm functions of the per-sample path (dip and heading of the field, the
+ * output row's Euler angles, the innovation angle, the cosine of the dip): at -O2 a libm atan2 is a call of
+ * about 140 instructions, and six of them per sample were a sixth of the filter's time. Each agrees with
+ * libm to a few units in the last place (tests/estimators/test_quaternion_libm.py holds them to it), far
+ * inside the parity tolerances. Only finite arguments take the fast path; the rest goes to libm. */
+
+/* atan(u) = u + u^3 P(u^2) on |u| <= tan(pi/8): P fitted at the Chebyshev nodes for the relative error
+ * of atan, computed with mpmath at 50 digits; the fit's error is 1.4e-18 relative, below an ulp */
+FKQ_INLINE double atan_core(double u)
+{
+    const double s = u * u;
+    double p = -1.78877799256644657637e-2;
+    p = p * s + 3.80455489285658373572e-2;
+    p = p * s - 5.03849989453699450307e-2;
+    p = p * s + 5.84769632316560699509e-2;
+    p = p * s - 6.66307522958664922485e-2;
+    p = p * s + 7.69205743998845676677e-2;
+    p = p * s - 9.09089758541469540179e-2;
+    p = p * s + 1.11111107767594476053e-1;
+    p = p * s - 1.42857142800440266609e-1;
+    p = p * s + 1.99999999999518141405e-1;
+    p = p * s - 3.33333333333331899248e-1;
+    return u + u * s * p;
+}
+
+/* atan2(y, x) */
+FKQ_INLINE double fk_atan2(double y, double x)
+{
+    const double ax = fabs(x), ay = fabs(y);
+    const int swap = ay > ax;
+    const double num = swap ? ax : ay, den = swap ? ay : ax;
+    if (!(den > 0.0 && den <= 1.7976931348623157e308)) return atan2(y, x);   /* zeros, infinities, NaN */
+    double r;
+    if (num > 0.41421356237309503 * den) {
+        /* atan(z) = pi/4 + atan((z - 1) / (z + 1)), z = num / den in (tan(pi/8), 1] */
+        r = FKQ_PI / 4 + (atan_core((num - den) / (num + den)) + 3.061616997868383e-17);   /* pi/4's rounding */
+    } else {
+        r = atan_core(num / den);
+    }
+    /* pi/2 and pi as their double plus the rest (6.1e-17, 1.2e-16): a rounding less on small results */
+    if (swap) r = FKQ_PI / 2 - (r - 6.123233995736766e-17);
+    if (x < 0.0) r = FKQ_PI - (r - 1.2246467991473532e-16);
+    return signbit(y) ? -r : r;
+}
+
+/* asin(x) and acos(x) on [-1, 1] through atan2: 1 - |x| is exact near |x| = 1, where they are steep */
+FKQ_INLINE double fk_asin(double x) { return fk_atan2(x, sqrt((1.0 - x) * (1.0 + x))); }
+FKQ_INLINE double fk_acos(double x) { return fk_atan2(sqrt((1.0 - x) * (1.0 + x)), x); }
+
+/* cos(x) for |x| <= pi/2 (a dip angle) by its Taylor series to x^22 (the rest is below 1e-19), libm beyond */
+FKQ_INLINE double fk_cos_dip(double x)
+{
+    if (!(fabs(x) <= FKQ_PI / 2)) return cos(x);
+    const double s = x * x;
+    double c = -8.89679139245057328675e-22;
+    c = c * s + 4.11031762331216485848e-19;
+    c = c * s - 1.56192069685862264622e-16;
+    c = c * s + 4.77947733238738529744e-14;
+    c = c * s - 1.14707455977297247139e-11;
+    c = c * s + 2.08767569878680989792e-9;
+    c = c * s - 2.75573192239858906526e-7;
+    c = c * s + 2.48015873015873015873e-5;
+    c = c * s - 1.38888888888888888889e-3;
+    c = c * s + 4.16666666666666666667e-2;
+    c = c * s - 0.5;
+    return c * s + 1.0;
+}
+
+/* remainder(a, 2 pi), bit for bit: for |a| < 2 pi the quotient is -1, 0 or 1 and a -+ 2 pi is exact
+ * (Sterbenz) and not zero (remainder's zero would have a's sign), the tie |a| = pi to the even quotient 0,
+ * as remainder rounds */
+FKQ_INLINE double fk_remainder_2pi(double a)
+{
+    const double two_pi = 2.0 * FKQ_PI;
+    if (!(fabs(a) < two_pi)) return remainder(a, two_pi);
+    if (a > FKQ_PI) return a - two_pi;
+    if (a < -FKQ_PI) return a + two_pi;
+    return a;
+}
+
 /* ------------------------------------------------------------------------------------------ */
 /* fusionkit/models/quaternion.py                                                              */
 /* ------------------------------------------------------------------------------------------ */
@@ -307,6 +387,10 @@ static void reset_down_variance(double P[36], const double q[4], double var)
         }
     for (int i = 0; i < 3; i++)
         for (int j = 0; j < 3; j++) P[6 * i + j] += var * (d[i] * d[j]);
+    /* T P T^T is symmetric up to round-off; made exactly so here (the mean the reference's next correction
+     * takes), so that the corrections may read one triangle of P (mekf_correct_m) */
+    for (int i = 0; i < 6; i++)
+        for (int j = i + 1; j < 6; j++) P[6 * i + j] = P[6 * j + i] = 0.5 * (P[6 * i + j] + P[6 * j + i]);
 }
 
 /* ------------------------------------------------------------------------------------------ */
@@ -347,8 +431,8 @@ static void rest_update_gyro(fkq_rest *r, double t, const double w[3], double dt
 /* rest_rate_limit: rest_max_rate plus 3 sigma of the least known bias axis */
 static double rest_rate_limit(const fkq_params *p, const double P[36])
 {
-    const double v = fmax(fmax(P[21], P[28]), P[35]);
-    return p->rest_max_rate + 3.0 * sqrt(fmax(v, 0.0));
+    const double v = fk_fmax(fk_fmax(P[21], P[28]), P[35]);
+    return p->rest_max_rate + 3.0 * sqrt(fk_fmax(v, 0.0));
 }
 
 static void rest_update_accel(fkq_rest *r, double t, const double f[3], double dt, const fkq_params *p)
@@ -384,8 +468,8 @@ FKQ_INLINE double mag_heading_noise_density(double norm, double dip, double ref_
 {
     const double en = (norm - ref_norm) / ref_norm;
     const double ed = dip - ref_dip;
-    const double c = cos(ref_dip);
-    return p->mag_noise * p->mag_noise + (en * en + ed * ed) / fmax(c * c, 1e-2) * p->mag_disturbance_time;
+    const double c = fk_cos_dip(ref_dip);
+    return p->mag_noise * p->mag_noise + (en * en + ed * ed) / fk_fmax(c * c, 1e-2) * p->mag_disturbance_time;
 }
 
 /* MagFieldReference.update: the heading noise density (rad^2 s) of this sample */
@@ -398,29 +482,29 @@ static double mag_update(fkq_mag_reference *m, double norm, double dip, double d
         m->trust = 1.0;
         return r0;
     }
-    const double consistent = fmax(0.0, 1.0 - mag_mismatch2(norm, dip, m->cur_norm, m->cur_dip, p));
-    const double a_cur = fmin(dt / p->mag_current_time, 1.0);
+    const double consistent = fk_fmax(0.0, 1.0 - mag_mismatch2(norm, dip, m->cur_norm, m->cur_dip, p));
+    const double a_cur = fk_fmin(dt / p->mag_current_time, 1.0);
     m->cur_norm += a_cur * (norm - m->cur_norm);
     m->cur_dip += a_cur * (dip - m->cur_dip);
     /* the recent field, not the sample, is compared: sensor noise is no disturbance */
     /* the field may be explained by the (adapted) reference or by the earth field: the better one counts */
-    const double r = fmin(mag_heading_noise_density(m->cur_norm, m->cur_dip, m->ref_norm, m->ref_dip, p),
+    const double r = fk_fmin(mag_heading_noise_density(m->cur_norm, m->cur_dip, m->ref_norm, m->ref_dip, p),
                           mag_heading_noise_density(m->cur_norm, m->cur_dip, m->earth_norm, m->earth_dip, p));
-    const double clean = fmax(0.0, 1.0 - mag_mismatch2(m->cur_norm, m->cur_dip, m->ref_norm, m->ref_dip, p));
-    const double turning = p->mag_new_field_min_rate > 0 ? fmin(1.0, rate / p->mag_new_field_min_rate) : 1.0;
+    const double clean = fk_fmax(0.0, 1.0 - mag_mismatch2(m->cur_norm, m->cur_dip, m->ref_norm, m->ref_dip, p));
+    const double turning = p->mag_new_field_min_rate > 0 ? fk_fmin(1.0, rate / p->mag_new_field_min_rate) : 1.0;
     m->age += dt;
     m->new_time = consistent <= 0.0 ? 0.0 : m->new_time + dt * consistent * turning * (1.0 - clean);
-    const double evidence = fmin(1.0, m->new_time / p->mag_new_field_time);
-    const double a_ref = dt / fmin(p->mag_ref_time, m->age);
-    const double a = fmin(a_ref * clean + dt / p->mag_new_field_time * evidence, 1.0);
+    const double evidence = fk_fmin(1.0, m->new_time / p->mag_new_field_time);
+    const double a_ref = dt / fk_fmin(p->mag_ref_time, m->age);
+    const double a = fk_fmin(a_ref * clean + dt / p->mag_new_field_time * evidence, 1.0);
     m->ref_norm += a * (norm - m->ref_norm);
     m->ref_dip += a * (dip - m->ref_dip);
     /* a recent field closer to the earth field than to the adapted reference: back to the earth field */
-    const double clean_earth = fmax(0.0, 1.0 - mag_mismatch2(m->cur_norm, m->cur_dip, m->earth_norm, m->earth_dip, p));
-    const double a_back = fmin(dt / p->mag_current_time * fmax(0.0, clean_earth - clean), 1.0);
+    const double clean_earth = fk_fmax(0.0, 1.0 - mag_mismatch2(m->cur_norm, m->cur_dip, m->earth_norm, m->earth_dip, p));
+    const double a_back = fk_fmin(dt / p->mag_current_time * fk_fmax(0.0, clean_earth - clean), 1.0);
     m->ref_norm += a_back * (m->earth_norm - m->ref_norm);
     m->ref_dip += a_back * (m->earth_dip - m->ref_dip);
-    const double a_earth = fmin(a_ref * clean_earth, 1.0);
+    const double a_earth = fk_fmin(a_ref * clean_earth, 1.0);
     m->earth_norm += a_earth * (norm - m->earth_norm);
     m->earth_dip += a_earth * (dip - m->earth_dip);
     m->trust = r > 0 ? r0 / r : 1.0;
@@ -551,30 +635,37 @@ static void inv_small(int m, const double *S, double *out)
  * (as K S = D U), which is P - A outside the attitude block and, in it, P - A + (d^T A d) d d^T keeping
  * the tilt, P - d g^T - g d^T + (d^T g) d d^T with g = A d keeping the heading: one symmetric 6x6
  * product of rank m instead of the four of the dense form. */
-FKQ_INLINE void mekf_correct_m(fkq_state *s, const int m, const double *Hb, const int off, const double *nu,
-                               double r, double dt_meas, int keep, double dx[6])
+FKQ_INLINE void mekf_correct_m(fkq_state *s, const int m, const double *Hb, const int off, const int skew,
+                               const double *nu, double r, double dt_meas, int keep, double dx[6])
 {
     double *P = s->P;
     /* U and W stored transposed (m rows of 6), so that the products run along the rows of P.
      * U^T = Hb P[off:off+3, :] (P symmetric: the rows of P are its columns) */
     double Ut[3][6], Wt[3][6], S[9], Si[9], A[36], d[3] = {0.0, 0.0, 0.0};
     const double R = r / dt_meas;
+    /* skew: Hb = [h x] (accel_jacobian), zero on its diagonal; those products (0 * x added to a sum,
+     * which leaves it as it is) are skipped */
     FKQ_UNROLL
     for (int j = 0; j < m; j++) {
+        const int k0 = skew && j == 0 ? 1 : 0;
         FKQ_UNROLL
-        for (int i = 0; i < 6; i++) Ut[j][i] = Hb[3 * j] * P[6 * off + i];
+        for (int i = 0; i < 6; i++) Ut[j][i] = Hb[3 * j + k0] * P[6 * (off + k0) + i];
         FKQ_UNROLL
-        for (int k = 1; k < 3; k++)
+        for (int k = k0 + 1; k < 3; k++) {
+            if (skew && k == j) continue;
             FKQ_UNROLL
             for (int i = 0; i < 6; i++) Ut[j][i] += Hb[3 * j + k] * P[6 * (off + k) + i];
+        }
     }
     FKQ_UNROLL
     for (int i = 0; i < m; i++)
         FKQ_UNROLL
         for (int j = i; j < m; j++) {
-            double c = 0.0;
+            const int k0 = skew && i == 0 ? 1 : 0;
+            double c = Hb[3 * i + k0] * Ut[j][off + k0];
             FKQ_UNROLL
-            for (int k = 0; k < 3; k++) c += Hb[3 * i + k] * Ut[j][off + k];
+            for (int k = k0 + 1; k < 3; k++)
+                if (!(skew && k == i)) c += Hb[3 * i + k] * Ut[j][off + k];
             S[m * i + j] = c;
         }
     FKQ_UNROLL
@@ -611,12 +702,13 @@ FKQ_INLINE void mekf_correct_m(fkq_state *s, const int m, const double *Hb, cons
         down_in_body(s->q, d);
         project_correction(dx, 1, s->q, keep);
     }
-    /* the bias rows and columns: P - A, symmetrised (the mean of P and P^T: only P's own asymmetry) */
+    /* the bias rows and columns: P - A. The reference symmetrises P here (the mean of P and P^T); P is kept
+     * exactly symmetric (every writer of P writes both triangles alike), so the upper triangle is that mean */
     FKQ_UNROLL
     for (int i = 0; i < 6; i++)
         FKQ_UNROLL
         for (int j = i < 3 ? 3 : i; j < 6; j++) {
-            const double v = 0.5 * (P[6 * i + j] + P[6 * j + i]) - A[6 * i + j];
+            const double v = P[6 * i + j] - A[6 * i + j];
             P[6 * i + j] = v;
             P[6 * j + i] = v;
         }
@@ -632,7 +724,7 @@ FKQ_INLINE void mekf_correct_m(fkq_state *s, const int m, const double *Hb, cons
     for (int i = 0; i < 3; i++)
         FKQ_UNROLL
         for (int j = i; j < 3; j++) {
-            const double p_ij = 0.5 * (P[6 * i + j] + P[6 * j + i]);
+            const double p_ij = P[6 * i + j];
             double v;
             if (keep == KEEP_DOWN) v = p_ij - (d[i] * g[j] + g[i] * d[j]) + c * (d[i] * d[j]);
             else if (keep == KEEP_TILT) v = p_ij - A[6 * i + j] + c * (d[i] * d[j]);
@@ -647,9 +739,9 @@ FKQ_INLINE void mekf_correct_m(fkq_state *s, const int m, const double *Hb, cons
 static void mekf_correct(fkq_state *s, int channel, const double *Hb, const double *nu, double r, double dt_meas,
                          int keep, double dx[6])
 {
-    if (channel == FKQ_ACCEL) mekf_correct_m(s, 3, Hb, 0, nu, r, dt_meas, keep, dx);
-    else if (channel == FKQ_MAG || channel == FKQ_COURSE) mekf_correct_m(s, 1, Hb, 0, nu, r, dt_meas, keep, dx);
-    else mekf_correct_m(s, 3, Hb, 3, nu, r, dt_meas, keep, dx);
+    if (channel == FKQ_ACCEL) mekf_correct_m(s, 3, Hb, 0, 1, nu, r, dt_meas, keep, dx);
+    else if (channel == FKQ_MAG || channel == FKQ_COURSE) mekf_correct_m(s, 1, Hb, 0, 0, nu, r, dt_meas, keep, dx);
+    else mekf_correct_m(s, 3, Hb, 3, 0, nu, r, dt_meas, keep, dx);
 }
 
 /* ------------------------------------------------------------------------------------------ */
@@ -1244,13 +1336,13 @@ void fkq_accel(const fkq_params *p, const fkq_workspace *w, fkq_state *s, double
         memcpy(s->accel_lp, f, sizeof s->accel_lp);
         s->have_accel_lp = 1;
     } else {
-        const double a = fmin(dt / p->accel_filter_time, 1.0);
+        const double a = fk_fmin(dt / p->accel_filter_time, 1.0);
         for (int i = 0; i < 3; i++) s->accel_lp[i] = s->accel_lp[i] + a * (f[i] - s->accel_lp[i]);
     }
     /* the centripetal acceleration from the gyro and the last GPS speed, through the same low-pass */
     {
         const double c = centripetal_magnitude(s->omega_hat, s->gps.speed);
-        const double a = p->accel_filter_time <= 0 ? 1.0 : fmin(dt / p->accel_filter_time, 1.0);
+        const double a = p->accel_filter_time <= 0 ? 1.0 : fk_fmin(dt / p->accel_filter_time, 1.0);
         s->centripetal_lp += a * (c - s->centripetal_lp);
     }
     if (s->heading_initialized && gps_fresh(&s->gps, t, p)) {
@@ -1275,7 +1367,7 @@ void fkq_accel(const fkq_params *p, const fkq_workspace *w, fkq_state *s, double
     for (int i = 0; i < 3; i++) y[i] = lp[i] / ln;
     accel_prediction(s->q, h);
     const double c = h[0] * y[0] + h[1] * y[1] + h[2] * y[2];
-    s->innovation_norm = acos(fk_fmax(-1.0, fk_fmin(1.0, c)));
+    s->innovation_norm = fk_acos(fk_fmax(-1.0, fk_fmin(1.0, c)));
     for (int i = 0; i < 3; i++) nu[i] = y[i] - h[i];
     accel_jacobian(s->q, Hb);
     const double e = s->centripetal_lp / p->gravity;   /* centripetal_noise_density */
@@ -1293,17 +1385,19 @@ void fkq_mag(const fkq_params *p, const fkq_workspace *w, fkq_state *s, double t
     double R[9], v[3];
     quat_matrix(s->q, R);
     for (int i = 0; i < 3; i++) v[i] = R[3 * i] * m[0] + R[3 * i + 1] * m[1] + R[3 * i + 2] * m[2];
-    const double hor = hypot(v[0], v[1]);
-    const double norm = hypot(hor, v[2]);
+    /* a field in uT: the squares neither overflow nor underflow (the reference's hypot guards against that) */
+    const double h2 = v[0] * v[0] + v[1] * v[1];
+    const double hor = sqrt(h2);
+    const double norm = sqrt(h2 + v[2] * v[2]);
     if (norm < 1e-9 || hor < 1e-3 * norm) {
         counts[FKQ_C_MAG_DEGENERATE]++;
         return;
     }
     const double *wh = s->omega_hat;
     const double rate = sqrt(wh[0] * wh[0] + wh[1] * wh[1] + wh[2] * wh[2]);
-    const double r = mag_update(&s->mag, norm, atan2(v[2], hor), dt, rate, p);
+    const double r = mag_update(&s->mag, norm, fk_atan2(v[2], hor), dt, rate, p);
     s->mag_r = r;
-    const double nu = remainder(p->declination - atan2(v[1], v[0]), 2.0 * FKQ_PI);
+    const double nu = fk_remainder_2pi(p->declination - fk_atan2(v[1], v[0]));
     s->mag_innovation = nu;
     s->t_mag_used = t;
     if (!s->heading_initialized) {
@@ -1439,9 +1533,9 @@ void fkq_row(const fkq_params *p, const fkq_state *s, int has_mag, const fkq_out
         /* quat_to_euler normalises first */
         const double k = 1.0 / sqrt(q[0] * q[0] + q[1] * q[1] + q[2] * q[2] + q[3] * q[3]);
         const double w = q[0] * k, x = q[1] * k, y = q[2] * k, z = q[3] * k;
-        a[0] = atan2(2 * (w * x + y * z), 1 - 2 * (x * x + y * y));
-        a[1] = asin(fk_fmax(-1.0, fk_fmin(1.0, 2 * (w * y - x * z))));
-        a[2] = wrap_pi(atan2(2 * (w * z + x * y), 1 - 2 * (y * y + z * z)));
+        a[0] = fk_atan2(2 * (w * x + y * z), 1 - 2 * (x * x + y * y));
+        a[1] = fk_asin(fk_fmax(-1.0, fk_fmin(1.0, 2 * (w * y - x * z))));
+        a[2] = wrap_pi(fk_atan2(2 * (w * z + x * y), 1 - 2 * (y * y + z * z)));
         memcpy(a + 3, q, sizeof q);
     }
     if (o->bias) {
@@ -1473,13 +1567,53 @@ FKQ_INLINE int all_finite(const double *v, int n)
     return 1;
 }
 
+/* an outage's NaN gps or heading record is no fault of the data: not counted (-1) */
+static const int nan_count[FKQ_N_PORTS] = {FKQ_C_NAN_GYRO, FKQ_C_NAN_ACCEL, FKQ_C_NAN_MAG, -1, -1};
+static const int port_width[FKQ_N_PORTS] = {3, 3, 3, FKQ_GPS_WIDTH, FKQ_HEADING_WIDTH};
+
+/* One event of the driver (the body of QuaternionEstimator.process's loop): the pending gyro sample's row
+ * first when this event is later, then the sample's handler. */
+FKQ_INLINE void drive_event(const fkq_params *p, const fkq_workspace *w, fkq_state *s, int port, double t,
+                            const double *v, int has_mag, const fkq_out *o, long *out, int *pending,
+                            long counts[FKQ_N_COUNTS])
+{
+    if (*pending && t > s->t_gyro) {
+        fkq_row(p, s, has_mag, o, (*out)++);
+        *pending = 0;
+    }
+    if (!all_finite(v, port_width[port])) {
+        if (nan_count[port] >= 0) counts[nan_count[port]]++;
+        return;
+    }
+    switch (port) {
+    case FKQ_PORT_GYRO: *pending = fkq_gyro(p, w, s, t, v, counts) || *pending; break;
+    case FKQ_PORT_ACCEL: fkq_accel(p, w, s, t, v, counts); break;
+    case FKQ_PORT_MAG: fkq_mag(p, w, s, t, v, counts); break;
+    case FKQ_PORT_GPS: fkq_gps(p, w, s, t, v, counts); break;
+    default: fkq_heading(p, w, s, t, v, counts); break;
+    }
+}
+
+/* Whether the n_live streams share one strictly increasing time base (the same n and the same times, as an
+ * IMU's gyro, accelerometer and magnetometer chunks of one source do): then the merge's order is sample by
+ * sample, each in PRIORITY order, and needs no search. Equal times within a stream would interleave
+ * differently (a tie goes to the earlier port), so they take the general merge. */
+static int lock_step(const fkq_stream streams[FKQ_N_PORTS], const int *live, int n_live)
+{
+    const fkq_stream *a = &streams[live[0]];
+    for (int k = 1; k < n_live; k++) {
+        const fkq_stream *b = &streams[live[k]];
+        if (b->n != a->n || (b->t != a->t && memcmp(b->t, a->t, (size_t)a->n * sizeof *a->t) != 0)) return 0;
+    }
+    for (long i = 1; i < a->n; i++)
+        if (!(a->t[i] > a->t[i - 1])) return 0;
+    return 1;
+}
+
 int fkq_drive(const fkq_params *p, const fkq_workspace *w, fkq_state *s, const fkq_stream streams[FKQ_N_PORTS],
               int has_mag, long n_events, const int *ev_port, const long *ev_row, const fkq_out *o, long *n_rows,
               long counts[FKQ_N_COUNTS])
 {
-    /* an outage's NaN gps or heading record is no fault of the data: not counted (-1) */
-    static const int nan_count[FKQ_N_PORTS] = {FKQ_C_NAN_GYRO, FKQ_C_NAN_ACCEL, FKQ_C_NAN_MAG, -1, -1};
-    static const int width[FKQ_N_PORTS] = {3, 3, 3, FKQ_GPS_WIDTH, FKQ_HEADING_WIDTH};
     long pos[FKQ_N_PORTS] = {0, 0, 0, 0, 0}, total = 0, out = 0;
     int pending = 0;
     /* the ports with samples left, in PRIORITY order (a port leaves the list when it runs out) */
@@ -1488,46 +1622,37 @@ int fkq_drive(const fkq_params *p, const fkq_workspace *w, fkq_state *s, const f
         total += streams[k].n;
         if (streams[k].n > 0) live[n_live++] = k;
     }
-    if (ev_port) total = n_events;
-    for (long ev = 0; ev < total; ev++) {
-        int port;
-        long r;
-        if (ev_port) {
-            port = ev_port[ev];
-            r = ev_row[ev];
-        } else {
+    if (ev_port) {
+        for (long ev = 0; ev < n_events; ev++) {
+            const fkq_stream *st = &streams[ev_port[ev]];
+            const long r = ev_row[ev];
+            drive_event(p, w, s, ev_port[ev], st->t[r], st->v + r * st->stride, has_mag, o, &out, &pending, counts);
+        }
+    } else if (n_live > 0 && lock_step(streams, live, n_live)) {
+        const long n = streams[live[0]].n;
+        const double *t = streams[live[0]].t;
+        for (long i = 0; i < n; i++)
+            for (int a = 0; a < n_live; a++) {
+                const fkq_stream *st = &streams[live[a]];
+                drive_event(p, w, s, live[a], t[i], st->v + i * st->stride, has_mag, o, &out, &pending, counts);
+            }
+    } else {
+        for (long ev = 0; ev < total; ev++) {
             /* k-way merge of time-sorted streams: the earliest next sample, ties in PRIORITY order */
-            int at = 0;
-            port = live[0];
+            int at = 0, port = live[0];
             double best = streams[port].t[pos[port]];
             for (int a = 1; a < n_live; a++) {
                 const int k = live[a];
                 const double tk = streams[k].t[pos[k]];
                 if (tk < best) { best = tk; port = k; at = a; }
             }
-            r = pos[port]++;
+            const long r = pos[port]++;
             if (pos[port] >= streams[port].n) {
                 for (int a = at + 1; a < n_live; a++) live[a - 1] = live[a];
                 n_live--;
             }
-        }
-        const fkq_stream *st = &streams[port];
-        const double t = st->t[r];
-        const double *v = st->v + r * st->stride;
-        if (pending && t > s->t_gyro) {
-            fkq_row(p, s, has_mag, o, out++);
-            pending = 0;
-        }
-        if (!all_finite(v, width[port])) {
-            if (nan_count[port] >= 0) counts[nan_count[port]]++;
-            continue;
-        }
-        switch (port) {
-        case FKQ_PORT_GYRO: pending = fkq_gyro(p, w, s, t, v, counts) || pending; break;
-        case FKQ_PORT_ACCEL: fkq_accel(p, w, s, t, v, counts); break;
-        case FKQ_PORT_MAG: fkq_mag(p, w, s, t, v, counts); break;
-        case FKQ_PORT_GPS: fkq_gps(p, w, s, t, v, counts); break;
-        default: fkq_heading(p, w, s, t, v, counts); break;
+            const fkq_stream *st = &streams[port];
+            drive_event(p, w, s, port, st->t[r], st->v + r * st->stride, has_mag, o, &out, &pending, counts);
         }
     }
     if (pending) fkq_row(p, s, has_mag, o, out++);
@@ -1640,6 +1765,18 @@ void fkq_init_state(fkq_state *s)
     s->gps.course_r = NAN;
     s->active = 0;
     s->gains = 0;
+}
+
+double fkq_libm(int which, double a, double b)
+{
+    switch (which) {
+    case 0: return fk_atan2(a, b);
+    case 1: return fk_asin(a);
+    case 2: return fk_acos(a);
+    case 3: return fk_cos_dip(a);
+    case 4: return fk_remainder_2pi(a);
+    default: return NAN;
+    }
 }
 
 size_t fkq_struct_size(int which)

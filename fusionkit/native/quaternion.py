@@ -194,6 +194,8 @@ def _declare(lib: ctypes.CDLL) -> None:
     lib.fkq_init_state.restype = None
     lib.fkq_drive.argtypes = [vp, vp, vp, vp, ctypes.c_int, _l, vp, vp, vp, vp, vp]
     lib.fkq_observer_gain.argtypes = [vp, vp, vp, ctypes.c_int, vp, vp, vp, _d, vp, vp]
+    lib.fkq_libm.argtypes = [ctypes.c_int, _d, _d]
+    lib.fkq_libm.restype = _d
     for name, which, cls in (
         ("fkq_params", 0, FkqParams),
         ("fkq_state", 1, FkqState),
@@ -409,6 +411,15 @@ def observer_gain(
     return L, Sigma
 
 
+LIBM = ("atan2", "asin", "acos", "cos_dip", "remainder_2pi")
+"""The C core's inline replacements of libm functions (``fkq_libm``'s ``which``), for tests against libm."""
+
+
+def libm(name: str, a: float, b: float = 0.0) -> float:
+    """The C core's inline ``name`` (one of :data:`LIBM`) at ``a`` (``atan2``: ``atan2(a, b)``)."""
+    return float(_lib().fkq_libm(LIBM.index(name), float(a), float(b)))
+
+
 __all__ = [
     "ATTITUDE",
     "BIAS",
@@ -418,7 +429,9 @@ __all__ = [
     "PORTS",
     "STATUS",
     "WIDTHS",
+    "LIBM",
     "QuaternionCore",
+    "libm",
     "make_params",
     "observer_gain",
     "quaternion_available",
