@@ -57,6 +57,13 @@ fk_fmi_status fk_allowed(fk_instance *m, const char *function, int states)
 /* start values and checks                                                                     */
 /* ------------------------------------------------------------------------------------------ */
 
+static int check_max_dt(const fk_model_data *d, char *msg, size_t size)
+{
+    if (isfinite(d->max_dt) && d->max_dt > 0.0) return 1;
+    snprintf(msg, size, "max_dt must be > 0 s, got %g", d->max_dt);
+    return 0;
+}
+
 #if FK_QUATERNION
 
 #define SET_START(vr, kind, lv, start, name) lv = start;
@@ -73,7 +80,7 @@ static void set_start_values(fk_model_data *d)
 
 static int check_model_data(const fk_model_data *d, char *msg, size_t size)
 {
-    return fkq_check_params(&d->qp, msg, size) == FKQ_OK;
+    return fkq_check_params(&d->qp, msg, size) == FKQ_OK && check_max_dt(d, msg, size);
 }
 
 static int all_finite(const double *v, int n)
@@ -171,6 +178,10 @@ static void start_family(fk_instance *m)
     m->d.y.estimate_time = NAN;
 }
 #define ROW_REQUIRED 0
+/* what a communication step longer than max_dt does to the next samples (fk_do_step's warning): the node
+ * has no gap rule, so neither has the FMU */
+#define GAP_CONSEQUENCE "the filter integrates the samples of t + h = %g s over the whole step, as the node does " \
+                        "(the gyro's rate at t + h held over it; the attitude and its covariance drift over a gap)"
 
 #else
 
@@ -190,7 +201,7 @@ static void set_start_values(fk_model_data *d)
 static int check_model_data(const fk_model_data *d, char *msg, size_t size)
 {
     if (fk_check_params(&d->p, msg, size) != FK_OK) return 0;
-    if (!(isfinite(d->max_dt) && d->max_dt > 0.0)) { snprintf(msg, size, "max_dt must be > 0 s, got %g", d->max_dt); return 0; }
+    if (!check_max_dt(d, msg, size)) return 0;
     if (!(isfinite(d->aid_timeout) && d->aid_timeout >= 0.0)) { snprintf(msg, size, "aid_timeout must be >= 0 s, got %g", d->aid_timeout); return 0; }
     if (!(isfinite(d->cal.min_gps_speed) && d->cal.min_gps_speed >= 0.0)) {
         snprintf(msg, size, "min_gps_speed must be >= 0 m/s, got %g", d->cal.min_gps_speed);
@@ -295,6 +306,7 @@ static int consume_inputs(fk_instance *m, double t, drive_row *row, int *emitted
 static void start_family(fk_instance *m) { fk_drive_init(&m->d.drive); }
 static int row_ok(const drive_row *row) { (void)row; return 1; }   /* the driver clips a gap to max_dt */
 #define ROW_REQUIRED 1
+#define GAP_CONSEQUENCE "the filter integrates the samples of t + h = %g s over max_dt only (a gap)"
 
 #endif
 
@@ -461,15 +473,14 @@ fk_fmi_status fk_do_step(fk_instance *m, double t, double h)
     }
     d->time = t + h;
     d->consumed = 0;
-#if !FK_QUATERNION
     if (h > d->max_dt) {
-        /* the driver's gap rule (the node's gyro.gap): the next samples' interval is clipped to max_dt */
+        /* the step is done; the warning says what the next samples' interval becomes (GAP_CONSEQUENCE: the
+         * Euler driver's gap rule clips it to max_dt, the node's gyro.gap; the quaternion family integrates it) */
         fk_log(m, FK_S_WARNING, "logStatusWarning",
-               "doStep at t = %g s: communicationStepSize %g s is longer than max_dt = %g s; the filter "
-               "integrates the samples of t + h = %g s over max_dt only (a gap)", t, h, d->max_dt, t + h);
+               "doStep at t = %g s: communicationStepSize %g s is longer than max_dt = %g s; " GAP_CONSEQUENCE, t, h,
+               d->max_dt, t + h);
         return FK_S_WARNING;
     }
-#endif
     return FK_S_OK;
 }
 

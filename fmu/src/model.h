@@ -69,7 +69,6 @@ typedef struct fk_model_data {
     fk_calibration cal;
     fk_state s;
     double x0[3];            /* rad, initial roll, pitch, heading */
-    double max_dt;           /* s */
     double aid_timeout;      /* s */
     int use_magnetometer;
     struct {
@@ -84,6 +83,7 @@ typedef struct fk_model_data {
     } y;                     /* outputs */
     fk_drive_state drive;    /* the core's driver (fk_drive): input handling and Eq. 9 between steps */
 #endif
+    double max_dt;           /* s: a longer communication step returns a warning (fk_do_step) */
     double time;             /* s */
     int consumed;            /* the inputs of communication point `time` went into the estimate */
     long steps;

@@ -22,7 +22,8 @@ integrates), except at the start time, whose samples went in already. The output
 estimate at ``t``, and ``estimate_time`` says so: the Python node's row of time ``T`` is the FMU's output
 whose ``estimate_time`` is ``T``, one communication step after ``T``. So stopping at ``t_last + h`` reports
 the estimate of the last sample. A ``doStep`` with ``h > max_dt`` returns a warning: the next samples'
-interval is clipped to ``max_dt`` (the node's gap rule). The step runs the core's driver ``fk_drive``, the
+interval is clipped to ``max_dt`` (the node's gap rule; the quaternion family's node has none, so its FMUs
+warn and integrate the whole step). The step runs the core's driver ``fk_drive``, the
 one the estimator node's ``backend: c`` runs, so the heading-aid selection (paper Eq. 9), ``aid_timeout``,
 ``max_dt`` and the bias handling are the node's. What the FMU adds lies before the ports, as calibrators do
 in a pipeline: ``gps_heading`` is the GPS course, valid when ``gps_valid`` and ``gps_speed >=
@@ -542,6 +543,10 @@ QUATERNION_CALIBRATION_KEYS = ("gyro_bias", "hard_iron", "soft_iron", "use_magne
 """What a quaternion FMU applies or knows beside the node's params: the gyro bias and the hard and soft iron of
 the calibrators in front of the node, and which of its optional magnetic ports are connected."""
 
+QUATERNION_MAX_DT = 0.5
+"""s, the quaternion FMUs' ``max_dt`` start value (the Euler node's default ``max_dt``): the node has no such
+param, so it only decides when a communication step warns (an importer may set it)."""
+
 _STATUS_DOCS = {
     "rest": "1 at rest (the gyro then measures its bias)",
     "accel_gated": "1: the last accelerometer sample (or GPS interval) was not used for the tilt",
@@ -580,6 +585,10 @@ def quaternion_variables(
     speed, NED velocity, with ``gps_valid``) and the mag_heading record (with its valid flag; NaN: no
     record); the outputs are its attitude, bias and status records. The params are fixed (the core
     derives its workspace from them at initialisation).
+
+    ``max_dt`` (tunable, :data:`QUATERNION_MAX_DT`): a ``doStep`` longer than it returns a warning and logs
+    why; unlike the Euler pair's, the step is not clipped (the node has no gap rule, and the FMU gives the
+    node's output), so the samples after a gap are integrated over the whole step.
 
     The GPS and heading inputs are ``discrete``: a record holds until the next, and an importer does not
     interpolate it (fmpy's input file holds discrete values from their row on, so NaN between fixes is
@@ -670,6 +679,17 @@ def quaternion_variables(
         use_mag_heading,
         "",
         "the node's mag_heading port is connected (the mag_heading inputs are read)",
+    )
+    add(
+        "max_dt",
+        "Real",
+        "parameter",
+        "tunable",
+        "d->max_dt",
+        QUATERNION_MAX_DT,
+        "s",
+        "longest expected communication step; a longer one returns a warning, and the filter integrates the "
+        "next samples over the whole step, as the node does (it has no gap rule)",
     )
     at_t = INPUT_CONVENTION
     add_vec(

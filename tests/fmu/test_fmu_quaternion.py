@@ -297,3 +297,43 @@ def test_quaternion_checkpoint_restored_mid_run_continues_exactly(fmus, tmp_path
         dr.set_real([f"mag[{i + 1}]" for i in range(3)], [np.nan] * 3)
         dr.fmu.doStep(currentCommunicationPoint=dr.t, communicationStepSize=dt)
     dr.close()
+
+
+@pytest.mark.parametrize("fmi", [2, 3])
+@pytest.mark.parametrize("est", list(CASES))
+def test_a_step_longer_than_max_dt_warns_and_integrates_it_as_the_node(fmus, tmp_path, est, fmi, capsys):
+    """A 2 s gap in the recording (longer than max_dt = 0.5 s): the doStep that spans it returns fmi2Warning /
+    fmi3Warning and logs why; the next samples are integrated over the whole gap, as the node integrates
+    them, so the outputs stay the node's within 1e-9 rad (the quaternion node has no gap rule to follow)."""
+    from fmpy import extract
+
+    from fusionkit.fmu.variables import QUATERNION_MAX_DT
+
+    from .test_fmu_export import Driver, _raw_do_step
+
+    t, gyro, accel, mag, mag_valid, _ = _reference(est, n=120)
+    gap = 2.0
+    assert gap > QUATERNION_MAX_DT
+    t = np.where(np.arange(len(t)) >= 60, t + gap, t)
+    ref = python_run(est, t, gyro, accel, mag, mag_valid)
+    path = fmus(est, fmi)
+    dr = Driver(path, fmi, "gap", extract(str(path), unzipdir=str(tmp_path / "u")))
+    dr.init()
+    steps = np.append(np.diff(t), t[1] - t[0])
+    status, got = [], []
+    for k in range(len(t)):
+        dr.set_real(
+            [f"{n}[{i + 1}]" for n in ("gyro", "accel", "mag") for i in range(3)],
+            [*gyro[k], *accel[k], *mag[k]],
+        )
+        dr.fmu.setBoolean([dr.vr["mag_valid"]], [bool(mag_valid[k])])
+        status.append(_raw_do_step(dr, float(t[k]), float(steps[k])))
+        got.append(dr.get_real(["estimate_time", *OUT]))
+    dr.close()
+    assert [k for k, s in enumerate(status) if s != 0] == [59] and status[59] == 1  # fmi2Warning / fmi3Warning
+    log = capsys.readouterr().out
+    assert f"communicationStepSize {steps[59]:g} s is longer than max_dt = 0.5 s" in log
+    assert "over the whole step, as the node does" in log
+    got = np.array(got)[1:]  # no estimate at the start time (the node's first row is at t_1)
+    np.testing.assert_array_equal(got[:, 0], ref["attitude"].t)
+    assert np.abs(got[:, 1:] - ref["attitude"].values).max() < TOL
