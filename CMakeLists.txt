@@ -30,9 +30,13 @@ target_compile_definitions(fusionkit_core PRIVATE FK_SOURCE_HASH="${FK_SOURCE_HA
 # strict C99, no GNU extensions: the same dialect the FMUs are compiled in (fusionkit/fmu/export.py)
 set_target_properties(fusionkit_core PROPERTIES C_STANDARD 99 C_STANDARD_REQUIRED ON C_EXTENSIONS OFF)
 if(CMAKE_C_COMPILER_ID MATCHES "GNU|Clang")
-  # portable -O2, as the FMUs (CMake's Release default would be -O3); the wheel may be copied to any
-  # machine of its platform, so -march=native only on request
-  set(CMAKE_C_FLAGS_RELEASE "-O2")
+  # the FMUs' flags (fusionkit/fmu/export.py: CFLAGS), portable: the wheel may be copied to any machine of
+  # its platform, so -march=native only on request. None changes a result: -fno-math-errno lets sqrt be
+  # the instruction (no errno to set for a negative argument, which the core never takes);
+  # -ffp-contract=off keeps a * b + c two roundings where the target has FMA (clang contracts by default),
+  # as numpy computes it, for the parity tests
+  set(CMAKE_C_FLAGS_RELEASE "-O3")
+  target_compile_options(fusionkit_core PRIVATE -fno-math-errno -ffp-contract=off)
   if(FUSIONKIT_NATIVE)
     target_compile_options(fusionkit_core PRIVATE -O3 -march=native)
   endif()

@@ -17,7 +17,7 @@ Sections of the report (every figure is measured by this script, in one run, on 
    >= 3 x ahrs EKF.
 3. The C backend in a local-only ``-O3 -march=native`` build (built here by CMakeLists.txt with -DFUSIONKIT_NATIVE=ON into a temporary folder and
    loaded through ``FUSIONKIT_CORE_LIB`` in a child process, with vqf updateBatch re-measured there).
-   The installed library and the FMUs use the portable ``-std=c99 -O2``.
+   The installed library and the FMUs use the portable flags of fusionkit.fmu.export.CFLAGS.
 4. ``fusionkit run configs/paper_test1.yaml`` (the whole CLI, a child process) with and without MCAP
    logging, backends numpy and c: wall time and the run summary's per-node times. ``--cli-runs-only``
    measures this section alone and replaces it in the existing speed.md (between its markers).
@@ -521,6 +521,9 @@ def main(argv: list[str] | None = None) -> None:
         shutil.rmtree(tmp, ignore_errors=True)
     finished = _dt.datetime.now(_dt.UTC)
 
+    from fusionkit.fmu.export import CFLAGS
+
+    portable = " ".join(f for f in CFLAGS if f not in ("-shared", "-fvisibility=hidden"))
     L: list[str] = []
     L += [
         "# fusionkit speed",
@@ -529,7 +532,7 @@ def main(argv: list[str] | None = None) -> None:
         "",
         f"Machine: {mach['cpu']}, nproc {mach['nproc']} (shared with other work: figures move with the "
         f"load; compare within this run). Python {mach['python']}, numpy {mach['numpy']}, {mach['platform']}.",
-        f"C core: `{lib_path}` ({lib_kind}, flags `-std=c99 -O2 -fPIC`: portable).",
+        f"C core: `{lib_path}` ({lib_kind}, flags `{portable}`: portable).",
         "",
         f"Load (`uptime`): before `{load0}`; after the throughput section `{load1}`; after the runs `{load2}`.",
         "",

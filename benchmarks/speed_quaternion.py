@@ -12,7 +12,8 @@ Every figure is measured by this script in one run on this machine:
    same run; targets (issue 11): mekf [c] and bplpo quaternion [c] >= vqf updateBatch, bplpo with the
    gain every sample >= 1,000,000 samples/s.
 2. The same C runners and vqf in a child process whose core is a local ``-O3 -march=native`` build
-   (the CMake build's ``FUSIONKIT_NATIVE`` option, loaded through ``FUSIONKIT_CORE_LIB``); the installed library is the portable ``-std=c99 -O2`` one.
+   (the CMake build's ``FUSIONKIT_NATIVE`` option, loaded through ``FUSIONKIT_CORE_LIB``); the installed
+   library is the portable build, with the FMUs' flags (:func:`portable_flags`).
 3. ``fusionkit run`` (the CLI, a child process) of broad -> mekf (backend c) with ``--no-log`` on the
    trial tiled to ``--hours`` (BROAD-format HDF5 in a temporary folder), against the estimator alone
    on the same arrays in this process (one chunk, and 1 s windows). Target: the CLI within 1.5 x of
@@ -54,6 +55,13 @@ C_CASES = (
     ("bplpo quaternion (gain every 8 samples, default)", "bplpo_quaternion", {}),
     ("bplpo quaternion, gain every sample", "bplpo_quaternion", {"gain_refresh_steps": 1}),
 )
+
+
+def portable_flags() -> str:
+    """The portable build's flags: the FMUs' (fusionkit.fmu.export.CFLAGS), which CMakeLists.txt uses too."""
+    from fusionkit.fmu.export import CFLAGS
+
+    return " ".join(f for f in CFLAGS if f not in ("-fPIC", "-shared", "-fvisibility=hidden"))
 
 
 def trial_arrays(path: Path):
@@ -284,7 +292,7 @@ def section(args, thr: dict, nat: dict | None, cli: dict | None) -> str:
         f"`{args.load_start}`; at the end: `{load()}`.",
         "",
         f"### 1. Throughput on BROAD {args.trial.name} ({fmt(thr['samples'])} samples, {thr['rate']:.1f} Hz, 9D), "
-        f"portable build (-std=c99 -O2), best of {args.repeats} interleaved rounds",
+        f"portable build ({portable_flags()}), best of {args.repeats} interleaved rounds",
         "",
         "| runner | samples/s | ratio to vqf updateBatch |",
         "|---|---:|---:|",

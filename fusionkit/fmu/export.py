@@ -48,9 +48,10 @@ C_SOURCES = (
     "fmu/third_party/fmi3/fmi3PlatformTypes.h",
     "fmu/third_party/LICENSE.txt",
 )
-# hidden visibility: only the FMI functions (FMI2_Export / FMI3_Export) leave the library, so two
-# fusionkit FMUs in one process never share a symbol
-CFLAGS = ("-std=c99", "-O2", "-fPIC", "-shared", "-fvisibility=hidden")
+# the library's optimisation flags (CMakeLists.txt, which says why each leaves every result as it is), so
+# that an FMU computes what the Python fast path does; hidden visibility: only the FMI functions
+# (FMI2_Export / FMI3_Export) leave the library, so two fusionkit FMUs in one process never share a symbol
+CFLAGS = ("-std=c99", "-O3", "-fno-math-errno", "-ffp-contract=off", "-fPIC", "-shared", "-fvisibility=hidden")
 
 MAX_N_BLOCKS, MAX_M_ORDERS = 8, 4
 
