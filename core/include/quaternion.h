@@ -39,7 +39,7 @@ extern "C" {
 #define FKQ_MAX_N 64       /* hybrid_intervals limit */
 
 enum fkq_estimator { FKQ_MEKF = 0, FKQ_BPLPO = 1 };
-enum fkq_status { FKQ_OK = 0, FKQ_ERR_PARAM = 1, FKQ_ERR_SINGULAR = 3 };
+enum fkq_status { FKQ_OK = 0, FKQ_ERR_PARAM = 1, FKQ_ERR_SINGULAR = 3, FKQ_ERR_UNSORTED = 4 };
 
 /* measurement channels (bplpo_quaternion.CHANNELS order); also the bits of fkq_state.active */
 enum fkq_channel { FKQ_ACCEL = 0, FKQ_MAG = 1, FKQ_COURSE = 2, FKQ_REST = 3, FKQ_N_CHANNELS = 4 };
@@ -219,7 +219,9 @@ void fkq_row(const fkq_params *p, const fkq_state *s, int has_mag, const fkq_out
 
 /* ---- the driver over a window ----
  * streams: FKQ_N_PORTS streams (gyro, accel, mag, gps, mag_heading). ev_port, ev_row: the event order of
- * n_events events, or NULL to merge the time-sorted streams here (in records.merge_order's order). has_mag:
+ * n_events events, or NULL to merge the time-sorted streams here (in records.merge_order's order); then a
+ * stream whose times decrease (or are NaN) is refused with FKQ_ERR_UNSORTED before any event, the state
+ * untouched (the caller passes merge_order's order instead). has_mag:
  * the mag or mag_heading port is connected (the status record's mag_available is 0 without).
  * o: room for at least streams[FKQ_PORT_GYRO].n rows; *n_rows: rows written. counts are
  * incremented. The state carries over between calls: a run split into windows equals an unbroken one. */
@@ -236,7 +238,8 @@ int fkq_observer_gain(const fkq_params *p, const fkq_workspace *w, const double 
                       double *L);
 
 /* The inline replacements of libm of the per-sample path, for tests against libm: which = 0 atan2(a, b),
- * 1 asin(a), 2 acos(a), 3 cos(a) (|a| <= pi/2, a dip angle), 4 remainder(a, 2 pi); NaN for another which. */
+ * 1 asin(a), 2 acos(a), 3 cos(a) (|a| <= pi/2, a dip angle), 4 remainder(a, 2 pi), 5 sin(a) and 6 cos(a) of a
+ * half step angle |a| <= 0.05 rad (NaN beyond); NaN for another which. */
 double fkq_libm(int which, double a, double b);
 
 /* sizeof of the structs, for bindings that mirror them: 0 fkq_params, 1 fkq_state, 2 fkq_workspace,

@@ -100,6 +100,17 @@ FKQ_INLINE double fk_cos_dip(double x)
     return c * s + 1.0;
 }
 
+/* sin and cos of a half step angle, |h| <= 0.05 rad (|omega| dt <= 0.1 rad, 29 rad/s at 286 Hz), by their
+ * Taylor series (what is left out is below 3e-21 relative): libm's sincos costs as much as the rest of
+ * the rotation step */
+#define FKQ_SINCOS_SMALL 0.05
+FKQ_INLINE void sincos_small(double h, double *sh, double *ch)
+{
+    const double h2 = h * h;
+    *sh = h + h * h2 * (-1.0 / 6 + h2 * (1.0 / 120 + h2 * (-1.0 / 5040 + h2 * (1.0 / 362880))));
+    *ch = 1.0 + h2 * (-0.5 + h2 * (1.0 / 24 + h2 * (-1.0 / 720 + h2 * (1.0 / 40320 - h2 * (1.0 / 3628800)))));
+}
+
 /* remainder(a, 2 pi), bit for bit: for |a| < 2 pi the quotient is -1, 0 or 1 and a -+ 2 pi is exact
  * (Sterbenz) and not zero (remainder's zero would have a's sign), the tie |a| = pi to the even quotient 0,
  * as remainder rounds */
@@ -213,7 +224,13 @@ static void rot_step_init(const double w[3], double dt, rot_step *st)
         st->c1 = 0.5 - a2 * (1.0 / 24.0 - a2 / 720.0);
         st->c2 = 1.0 / 6.0 - a2 * (1.0 / 120.0 - a2 / 5040.0);
     } else {
-        const double sh = sin(h), ch = cos(h);
+        double sh, ch;
+        if (h <= FKQ_SINCOS_SMALL) {
+            sincos_small(h, &sh, &ch);
+        } else {
+            sh = sin(h);
+            ch = cos(h);
+        }
         const double sa = 2.0 * sh * ch;          /* sin a */
         k = sh / a;
         st->e[0] = ch;
@@ -1594,6 +1611,17 @@ FKQ_INLINE void drive_event(const fkq_params *p, const fkq_workspace *w, fkq_sta
     }
 }
 
+/* Whether every stream's times are sorted (non-decreasing; NaN is not), as the merge needs them */
+static int sorted(const fkq_stream streams[FKQ_N_PORTS], const int *live, int n_live)
+{
+    for (int k = 0; k < n_live; k++) {
+        const fkq_stream *a = &streams[live[k]];
+        for (long i = 1; i < a->n; i++)
+            if (!(a->t[i] >= a->t[i - 1])) return 0;
+    }
+    return 1;
+}
+
 /* Whether the n_live streams share one strictly increasing time base (the same n and the same times, as an
  * IMU's gyro, accelerometer and magnetometer chunks of one source do): then the merge's order is sample by
  * sample, each in PRIORITY order, and needs no search. Equal times within a stream would interleave
@@ -1621,6 +1649,10 @@ int fkq_drive(const fkq_params *p, const fkq_workspace *w, fkq_state *s, const f
     for (int k = 0; k < FKQ_N_PORTS; k++) {
         total += streams[k].n;
         if (streams[k].n > 0) live[n_live++] = k;
+    }
+    if (!ev_port && !sorted(streams, live, n_live)) {
+        *n_rows = 0;
+        return FKQ_ERR_UNSORTED;
     }
     if (ev_port) {
         for (long ev = 0; ev < n_events; ev++) {
@@ -1775,6 +1807,13 @@ double fkq_libm(int which, double a, double b)
     case 2: return fk_acos(a);
     case 3: return fk_cos_dip(a);
     case 4: return fk_remainder_2pi(a);
+    case 5:
+    case 6: {
+        double sh, ch;
+        if (!(fabs(a) <= FKQ_SINCOS_SMALL)) return NAN;
+        sincos_small(a, &sh, &ch);
+        return which == 5 ? sh : ch;
+    }
     default: return NAN;
     }
 }

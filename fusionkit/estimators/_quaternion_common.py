@@ -885,11 +885,15 @@ class QuaternionEstimator(Estimator):
     def _process_c(self, inputs: Mapping[str, Chunk]) -> dict[str, Chunk]:
         """``backend = "c"``: the same event loop in one C call per window (:class:`native_quaternion.QuaternionCore`)."""
         chunks = {k: inputs[k] for k in PRIORITY if k in inputs}
-        in_order = all(c.ordered or bool(np.all(c.t[1:] >= c.t[:-1])) for c in chunks.values())
-        # the C core merges time-sorted streams itself; otherwise it follows merge_order's order
-        order = None if in_order else merge_order(chunks, PRIORITY)
         has_mag = "mag" in chunks or "mag_heading" in chunks
-        out, counts = self._core.drive({k: (c.t, c.values) for k, c in chunks.items()}, has_mag, order)
+        streams = {k: (c.t, c.values) for k, c in chunks.items()}
+        # the C core merges time-sorted streams itself (and checks that they are); otherwise it follows
+        # merge_order's order
+        done = self._core.drive(streams, has_mag)
+        if done is None:
+            done = self._core.drive(streams, has_mag, merge_order(chunks, PRIORITY))
+            assert done is not None
+        out, counts = done
         for name, n in counts.items():
             self.ctx.count(name, n)
         self._sync_from_c()
@@ -902,11 +906,9 @@ class QuaternionEstimator(Estimator):
         }
 
     def _sync_from_c(self) -> None:
-        """The numpy-side views of the state (st.q, st.b, P) follow the C state, for introspection."""
-        core = self._core
-        self.st.q = core.q
-        self.st.b = core.b
-        self.P = core.P
+        """The numpy-side views of the state (st.q, st.b, P) follow the C state, for introspection (read-only
+        views of it: no copies per window)."""
+        self.st.q, self.st.b, self.P = self._core.live_views()
 
     def _on_gyro(self, t: float, w: np.ndarray) -> bool:
         st, s = self.st, self.s

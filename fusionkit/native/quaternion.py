@@ -26,6 +26,7 @@ from . import CCoreError, CoreUnavailable, available, library, on_load, unavaila
 ESTIMATORS = ("mekf", "bplpo_quaternion")
 _ESTIMATOR_CODE = {"mekf": 0, "bplpo_quaternion": 1}
 _MAX_M, _MAX_N = 8, 64
+_ERR_UNSORTED = 4  # fkq_status FKQ_ERR_UNSORTED: fkq_drive refused streams that are not sorted in time
 
 PORTS = ("gyro", "accel", "mag", "gps", "mag_heading")
 """The driver's input ports in the C core's order (fkq_port), which is ``_quaternion_common.PRIORITY``."""
@@ -283,9 +284,15 @@ class QuaternionCore:
         self._streams = (FkqStream * len(PORTS))()
         self._counts = (ctypes.c_long * len(COUNT_NAMES))()
         self._counts_np = np.ctypeslib.as_array(self._counts)
+        self._no_counts = bytes(ctypes.sizeof(self._counts))
         self._n_rows = ctypes.c_long(0)
         self._out = FkqOut()
         self._fixed = (ctypes.byref(self._p), self._w, ctypes.byref(self._s), ctypes.byref(self._streams))
+        views = [np.ctypeslib.as_array(a) for a in (self._s.q, self._s.b, self._s.P)]
+        views[2] = views[2].reshape(6, 6)
+        for v in views:
+            v.flags.writeable = False
+        self._views = tuple(views)
         self._tail = (ctypes.byref(self._out), ctypes.byref(self._n_rows), ctypes.byref(self._counts))
 
     # state ---------------------------------------------------------------------------------------
@@ -303,6 +310,12 @@ class QuaternionCore:
     def raw_state(self) -> FkqState:
         """The live C state (read it; write only through :meth:`set_state`)."""
         return self._s
+
+    def live_views(self) -> tuple[np.ndarray | None, np.ndarray, np.ndarray]:
+        """Read-only numpy views of the live state's q (None before the first accelerometer sample), b and P
+        (6, 6): they follow the filter without a copy per window (the :attr:`q`, :attr:`b`, :attr:`P` copies
+        do not)."""
+        return (self._views[0] if self._s.have_q else None), self._views[1], self._views[2]
 
     @property
     def q(self) -> np.ndarray | None:
@@ -322,24 +335,27 @@ class QuaternionCore:
         streams: Mapping[str, tuple[np.ndarray, np.ndarray]],
         has_mag: bool,
         order: tuple[np.ndarray, np.ndarray] | None = None,
-    ) -> tuple[dict[str, np.ndarray], dict[str, int]]:
+    ) -> tuple[dict[str, np.ndarray], dict[str, int]] | None:
         """Run the event loop over a window.
 
         streams: port name -> (t (n,), values (n, width)), float64, width per :data:`WIDTHS` (gps 6,
         mag_heading 3: heading, valid, source); absent ports are left out. order: the
-        event order (port index into :data:`PORTS`, row) as records.merge_order gives it, or None when
-        every stream is sorted in time (the core merges them in the same order). Returns the output
-        arrays ``t`` (k,), ``attitude`` (k, 7), ``bias`` (k, 6), ``status`` (k, 8) (the plugin's record
-        layouts) and the counter increments {name: n}.
+        event order (port index into :data:`PORTS`, row) as records.merge_order gives it, or None to let
+        the core merge the streams by time (in the same order). Returns the output arrays ``t`` (k,),
+        ``attitude`` (k, 7), ``bias`` (k, 6), ``status`` (k, 8) (the plugin's record layouts) and the
+        counter increments {name: n}; or None, with the state untouched, when ``order`` is None and a
+        stream's times decrease (or are NaN): the caller then passes merge_order's order.
         """
         refs = []
         n_gyro = 0
+        sts = self._streams
         for k, name in enumerate(PORTS):
-            st = self._streams[k]
-            if name not in streams or len(streams[name][0]) == 0:
-                st.n, st.t, st.v, st.stride = 0, None, None, 0
+            st = sts[k]
+            pair = streams.get(name)
+            if pair is None or len(pair[0]) == 0:
+                st.n = 0
                 continue
-            t, v = streams[name]
+            t, v = pair
             t = np.ascontiguousarray(t, dtype=np.float64)
             v = np.ascontiguousarray(v, dtype=np.float64)
             if v.ndim != 2 or v.shape[0] != t.shape[0] or v.shape[1] < WIDTHS[k]:
@@ -348,43 +364,38 @@ class QuaternionCore:
                 )
             refs += [t, v]
             st.n, st.t, st.v, st.stride = t.shape[0], _addr(t), _addr(v), v.shape[1]
-            if name == "gyro":
+            if k == 0:
                 n_gyro = t.shape[0]
         m = n_gyro
         # one allocation for the four outputs (contiguous views of it): one address to ask numpy for
-        buf = np.empty(m * (1 + ATTITUDE + BIAS + STATUS))
         a, b, c = m, m * (1 + ATTITUDE), m * (1 + ATTITUDE + BIAS)
-        out = {
-            "t": buf[:a],
-            "attitude": buf[a:b].reshape(m, ATTITUDE),
-            "bias": buf[b:c].reshape(m, BIAS),
-            "status": buf[c:].reshape(m, STATUS),
-        }
-        base = _addr(buf)
+        buf = np.empty(c + m * STATUS)
         o = self._out
-        o.t, o.attitude, o.bias, o.status = base, base + 8 * a, base + 8 * b, base + 8 * c
-        self._counts_np[:] = 0
+        o.t = base = _addr(buf)
+        o.attitude, o.bias, o.status = base + 8 * a, base + 8 * b, base + 8 * c
+        self._counts_np.fill(0)
         if order is None:
-            ev_port = ev_row = None
-            n_events = 0
+            ev = (0, None, None)
         else:
             ev_port = np.ascontiguousarray(order[0], dtype=np.intc)
             ev_row = np.ascontiguousarray(order[1], dtype=np.int_)
-            n_events = ev_port.shape[0]
-        self._lib.fkq_drive(
-            *self._fixed,
-            int(has_mag),
-            n_events,
-            None if ev_port is None else _addr(ev_port),
-            None if ev_row is None else _addr(ev_row),
-            *self._tail,
-        )
-        ctypes.memset(self._streams, 0, ctypes.sizeof(self._streams))  # no stale pointers
+            refs += [ev_port, ev_row]
+            ev = (ev_port.shape[0], _addr(ev_port), _addr(ev_row))
+        status = self._lib.fkq_drive(*self._fixed, int(has_mag), *ev, *self._tail)
+        ctypes.memset(sts, 0, ctypes.sizeof(sts))  # no stale pointers
         del refs
+        if status == _ERR_UNSORTED:
+            return None
         k = self._n_rows.value
-        counts = self._counts_np
-        inc = {COUNT_NAMES[i]: int(counts[i]) for i in np.flatnonzero(counts)} if counts.any() else {}
-        return ({name: a[:k] for name, a in out.items()} if k < m else out), inc
+        out = {
+            "t": buf[:k],
+            "attitude": buf[a : a + ATTITUDE * k].reshape(k, ATTITUDE),
+            "bias": buf[b : b + BIAS * k].reshape(k, BIAS),
+            "status": buf[c : c + STATUS * k].reshape(k, STATUS),
+        }
+        counts = bytes(self._counts)  # the cheapest test for all zero (numpy's any costs more than the rest)
+        inc = {} if counts == self._no_counts else {n: int(c) for n, c in zip(COUNT_NAMES, self._counts) if c}
+        return out, inc
 
 
 def observer_gain(
@@ -411,7 +422,7 @@ def observer_gain(
     return L, Sigma
 
 
-LIBM = ("atan2", "asin", "acos", "cos_dip", "remainder_2pi")
+LIBM = ("atan2", "asin", "acos", "cos_dip", "remainder_2pi", "sin_half_step", "cos_half_step")
 """The C core's inline replacements of libm functions (``fkq_libm``'s ``which``), for tests against libm."""
 
 

@@ -1,5 +1,6 @@
 """The quaternion C core's inline replacements of libm (core/src/quaternion.c: fk_atan2, fk_asin, fk_acos,
-fk_cos_dip, fk_remainder_2pi) against independent values: mpmath at 40 digits and Python's math (libm).
+fk_cos_dip, fk_remainder_2pi, sincos_small) against independent values: mpmath at 40 digits and Python's
+math (libm).
 
 They replace libm calls on the per-sample path (the field's dip and heading, the output row's Euler angles,
 the innovation angle), so they must agree with the functions the numpy reference calls to a few units in
@@ -48,8 +49,21 @@ def test_atan2_within_two_and_a_half_ulps_everywhere():
 
 
 def test_atan2_special_values_are_libms():
-    for y, x in [(0.0, 0.0), (-0.0, 0.0), (0.0, -0.0), (-0.0, -0.0), (0.0, -1.0), (-0.0, -1.0), (0.0, 2.0),
-                 (-0.0, 2.0), (1.0, 0.0), (-1.0, -0.0), (math.inf, 1.0), (1.0, -math.inf), (math.inf, math.inf)]:
+    for y, x in [
+        (0.0, 0.0),
+        (-0.0, 0.0),
+        (0.0, -0.0),
+        (-0.0, -0.0),
+        (0.0, -1.0),
+        (-0.0, -1.0),
+        (0.0, 2.0),
+        (-0.0, 2.0),
+        (1.0, 0.0),
+        (-1.0, -0.0),
+        (math.inf, 1.0),
+        (1.0, -math.inf),
+        (math.inf, math.inf),
+    ]:
         got, want = qcore.libm("atan2", y, x), math.atan2(y, x)
         assert got == want and math.copysign(1, got) == math.copysign(1, want), (y, x, got, want)
     assert math.isnan(qcore.libm("atan2", math.nan, 1.0)) and math.isnan(qcore.libm("atan2", 1.0, math.nan))
@@ -83,3 +97,13 @@ def test_remainder_2pi_is_libms_bit_for_bit():
         got, want = qcore.libm("remainder_2pi", x), math.remainder(x, two_pi)
         assert got == want and math.copysign(1, got) == math.copysign(1, want), (x, got, want)
     assert qcore.libm("remainder_2pi", 1e6) == math.remainder(1e6, two_pi)
+
+
+@pytest.mark.parametrize("name,ref", [("sin_half_step", "sin"), ("cos_half_step", "cos")])
+def test_sine_and_cosine_of_a_half_step_within_an_ulp(name, ref):
+    """rot_step_init's series for |h| <= 0.05 rad (a gyro step of up to 0.1 rad) in place of libm's sincos."""
+    rng = np.random.default_rng(4)
+    hs = np.concatenate([rng.uniform(-0.05, 0.05, 4000), [0.05, -0.05, 5e-5, 1e-9, 0.0, 0.0312]])
+    worst = max(ulps(qcore.libm(name, h), getattr(mpmath, ref)(mpmath.mpf(h))) for h in hs if h != 0.0)
+    assert worst <= 1.0, worst
+    assert math.isnan(qcore.libm(name, 0.051))  # beyond the series' range: never taken there
