@@ -350,11 +350,10 @@ FKQ_INLINE double accel_noise_density(double f_norm, const fkq_params *p)
 
 enum { KEEP_NONE = 0, KEEP_DOWN = 1, KEEP_TILT = 2 };
 
-/* project_correction on the attitude rows (3, k) of a row-major (., k) matrix, in place */
-static void project_correction(double *rows, int k, const double q[4], int keep)
+/* project_correction on the attitude rows (3, k) of a row-major (., k) matrix, in place, with d = NED down
+ * in body axes (down_in_body) */
+FKQ_INLINE void project_along(double *rows, const int k, const double d[3], const int keep)
 {
-    double d[3];
-    down_in_body(q, d);
     FKQ_UNROLL
     for (int j = 0; j < k; j++) {
         const double c = d[0] * rows[j] + d[1] * rows[k + j] + d[2] * rows[2 * k + j];
@@ -364,6 +363,14 @@ static void project_correction(double *rows, int k, const double q[4], int keep)
             rows[i * k + j] = keep == KEEP_DOWN ? along : rows[i * k + j] - along;
         }
     }
+}
+
+/* project_correction */
+static void project_correction(double *rows, int k, const double q[4], int keep)
+{
+    double d[3];
+    down_in_body(q, d);
+    project_along(rows, k, d, keep);
 }
 
 /* heading_sigma */
@@ -653,7 +660,7 @@ static void inv_small(int m, const double *S, double *out)
  * the tilt, P - d g^T - g d^T + (d^T g) d d^T with g = A d keeping the heading: one symmetric 6x6
  * product of rank m instead of the four of the dense form. */
 FKQ_INLINE void mekf_correct_m(fkq_state *s, const int m, const double *Hb, const int off, const int skew,
-                               const double *nu, double r, double dt_meas, int keep, double dx[6])
+                               const double *nu, double r, double dt_meas, const int keep, double dx[6])
 {
     double *P = s->P;
     /* U and W stored transposed (m rows of 6), so that the products run along the rows of P.
@@ -717,7 +724,7 @@ FKQ_INLINE void mekf_correct_m(fkq_state *s, const int m, const double *Hb, cons
         for (int i = 0; i < 6; i++) dx[i] += Wt[k][i] * nu[k];
     if (keep != KEEP_NONE) {
         down_in_body(s->q, d);
-        project_correction(dx, 1, s->q, keep);
+        project_along(dx, 1, d, keep);
     }
     /* the bias rows and columns: P - A. The reference symmetrises P here (the mean of P and P^T); P is kept
      * exactly symmetric (every writer of P writes both triangles alike), so the upper triangle is that mean */
@@ -752,11 +759,16 @@ FKQ_INLINE void mekf_correct_m(fkq_state *s, const int m, const double *Hb, cons
 #undef FKQ_A
 }
 
-/* Mekf.correct, specialised at compile time for each channel's (m, off) so the small loops unroll */
+/* Mekf.correct, specialised at compile time for each channel's (m, off) and its callers' projection (the
+ * accelerometer keeps the tilt, the heading aids the heading, the rest measurement all) so the small loops
+ * unroll and the projection's branches go */
 static void mekf_correct(fkq_state *s, int channel, const double *Hb, const double *nu, double r, double dt_meas,
                          int keep, double dx[6])
 {
-    if (channel == FKQ_ACCEL) mekf_correct_m(s, 3, Hb, 0, 1, nu, r, dt_meas, keep, dx);
+    if (channel == FKQ_ACCEL && keep == KEEP_TILT) mekf_correct_m(s, 3, Hb, 0, 1, nu, r, dt_meas, KEEP_TILT, dx);
+    else if (channel == FKQ_ACCEL) mekf_correct_m(s, 3, Hb, 0, 1, nu, r, dt_meas, keep, dx);
+    else if ((channel == FKQ_MAG || channel == FKQ_COURSE) && keep == KEEP_DOWN)
+        mekf_correct_m(s, 1, Hb, 0, 0, nu, r, dt_meas, KEEP_DOWN, dx);
     else if (channel == FKQ_MAG || channel == FKQ_COURSE) mekf_correct_m(s, 1, Hb, 0, 0, nu, r, dt_meas, keep, dx);
     else mekf_correct_m(s, 3, Hb, 3, 0, nu, r, dt_meas, keep, dx);
 }
