@@ -213,7 +213,9 @@ def test_live_view_serves_the_attitude_to_a_foxglove_websocket_client(tmp_path):
     from websockets.exceptions import ConnectionClosed
     from websockets.sync.client import connect
 
-    write_recording(tmp_path / "rec.csv", seconds=30.0)  # Ctrl-C ends the run once the client has its messages
+    # 300 s, so that a run slowed by a loaded machine is still going when the client subscribes; Ctrl-C
+    # ends it once the client has its messages
+    write_recording(tmp_path / "rec.csv", seconds=300.0)
     (tmp_path / "g.yaml").write_text(yaml.safe_dump(RECORDED))
     port = free_tcp_port()
     args = ["run", str(tmp_path / "g.yaml"), "--no-log", "-q", "--live", f"127.0.0.1:{port}"]
@@ -231,7 +233,17 @@ def test_live_view_serves_the_attitude_to_a_foxglove_websocket_client(tmp_path):
         with ws:
             assert ws.subprotocol == "foxglove.sdk.v1"
             channels: dict[str, dict] = {}
-            subscribed = False
+            wanted = {"/ekf/tf": got_tf, "/ekf/attitude": got_json}
+            into: dict[int, list] = {}  # subscription id -> where its messages go
+
+            def subscribe(topics) -> None:
+                subs = []
+                for topic in topics:
+                    sid = len(into) + 1
+                    into[sid] = wanted[topic]
+                    subs.append({"id": sid, "channelId": channels[topic]["id"]})
+                ws.send(json.dumps({"op": "subscribe", "subscriptions": subs}))
+
             t0 = time.monotonic()
             while time.monotonic() - t0 < 30 and (len(got_tf) < 5 or len(got_json) < 5):
                 try:
@@ -245,24 +257,19 @@ def test_live_view_serves_the_attitude_to_a_foxglove_websocket_client(tmp_path):
                     if d["op"] == "advertise":
                         for c in d["channels"]:
                             channels[c["topic"]] = c
-                    if not subscribed and {"/ekf/tf", "/ekf/attitude"} <= set(channels):
-                        ws.send(
-                            json.dumps(
-                                {
-                                    "op": "subscribe",
-                                    "subscriptions": [
-                                        {"id": 1, "channelId": channels["/ekf/tf"]["id"]},
-                                        {"id": 2, "channelId": channels["/ekf/attitude"]["id"]},
-                                    ],
-                                }
-                            )
-                        )
-                        subscribed = True
+                    if not into and set(wanted) <= set(channels):
+                        subscribe(wanted)
+                    if d["op"] == "status" and "Unknown channel" in d["message"]:
+                        # foxglove-sdk 0.30 can advertise a channel a moment before it accepts
+                        # subscriptions to it (about one run in three here): subscribe again
+                        unknown = int(d["message"].rsplit(":", 1)[1])
+                        time.sleep(0.1)
+                        subscribe([t for t in wanted if channels[t]["id"] == unknown])
                     continue
                 op, sub, log_time = struct.unpack_from("<BIQ", msg)
                 assert op == 1
                 payload = msg[13:]
-                (got_tf if sub == 1 else got_json).append((log_time, payload))
+                into[sub].append((log_time, payload))
     finally:
         proc.send_signal(signal.SIGINT)
         try:
