@@ -105,9 +105,9 @@ def cmd_run(args) -> int:
             raise UsageError(f"--realtime {args.realtime!r}: {exc}; write a window length such as 20ms") from None
     taps = []
     if args.live is not None:
-        from .live import LiveServer
+        from .live import LiveServer, declared_topics
 
-        server = LiveServer(args.live or None)
+        server = LiveServer(args.live or None, topics=declared_topics(graph, reg))
         taps.append(server)
         print(
             f"fusionkit: serving every stage to Foxglove at {server.address} "

@@ -20,10 +20,11 @@ from __future__ import annotations
 import json
 import math
 import time
+from collections.abc import Iterable
 from typing import Any
 
 from .errors import FusionkitError, UsageError
-from .records import ATTITUDE, Chunk
+from .records import ATTITUDE, Chunk, RecordType
 
 DEFAULT_ADDRESS = "127.0.0.1:8765"
 DEFAULT_RATE = 30.0  # messages per second and topic
@@ -50,22 +51,50 @@ def parse_address(text: str | None) -> tuple[str, int]:
     return host, n
 
 
-class LiveServer:
-    """A runtime tap serving every stage to Foxglove (see the module docstring); ``close()`` stops it."""
+def declared_topics(graph, registry) -> list[tuple[str, RecordType]]:
+    """Every output port of ``graph`` whose record type is known before the run, as (topic, type)."""
+    topics = []
+    for name, spec in graph.nodes.items():
+        for port in spec.plugin.cls.output_ports(spec.params):
+            rtype = registry.record_types.get(port.types[0])
+            if rtype is not None:
+                topics.append((f"/{name}/{port.name}", rtype))
+    return topics
 
-    def __init__(self, address: str | None = None, rate: float = DEFAULT_RATE, name: str = "fusionkit") -> None:
+
+class LiveServer:
+    """A runtime tap serving every stage to Foxglove (see the module docstring); ``close()`` stops it.
+
+    ``topics``: the (topic, record type) pairs known before the run. Their channels are made before the
+    server starts, so a client is told of them all on connecting: foxglove-sdk 0.30 can advertise a channel
+    made while a client is connected a moment before it accepts subscriptions to it, and an app that
+    subscribes at once then gets "Unknown channel ID" and no messages. Other topics (diagnostics, whose
+    columns the run decides) get their channel at their first record.
+    """
+
+    def __init__(
+        self,
+        address: str | None = None,
+        rate: float = DEFAULT_RATE,
+        name: str = "fusionkit",
+        topics: Iterable[tuple[str, RecordType]] = (),
+    ) -> None:
         import foxglove
 
         self.host, port = parse_address(address)
         self.rate = float(rate)
         self._ctx = foxglove.Context()
+        self._channels: dict[str, Any] = {}
+        self._tf: dict[str, Any] = {}
+        for topic, rtype in topics:
+            self._channels[topic] = self._json_channel(topic, rtype)
+            if rtype.name == ATTITUDE.name:
+                self._tf_channel(topic)
         try:
             self.server = foxglove.start_server(name=name, host=self.host, port=port, context=self._ctx)
         except Exception as exc:  # the port in use, an address not on this machine
             raise FusionkitError(f"--live: cannot serve on {self.host}:{port}: {exc}") from None
         self.port = self.server.port
-        self._channels: dict[str, Any] = {}
-        self._tf: dict[str, Any] = {}
         self._due: dict[str, float] = {}
         self._epoch = time.time()
         self.sent: dict[str, int] = {}
@@ -87,7 +116,7 @@ class LiveServer:
         stamp = int(round((self._epoch + t) * 1e9)) if math.isfinite(t) else time.time_ns()
         ch = self._channels.get(topic)
         if ch is None:
-            ch = self._channels[topic] = self._json_channel(topic, chunk)
+            ch = self._channels[topic] = self._json_channel(topic, chunk.rtype)
         msg = {"t": t}
         for name, v in zip(chunk.rtype.columns, row.tolist()):
             msg[name] = v if math.isfinite(v) else None
@@ -96,30 +125,33 @@ class LiveServer:
         if chunk.rtype.name == ATTITUDE.name:
             self._transform(topic, row, stamp)
 
-    def _json_channel(self, topic: str, chunk: Chunk):
+    def _json_channel(self, topic: str, rtype: RecordType):
         import foxglove
 
         schema = foxglove.Schema(
-            name=f"fusionkit.{chunk.rtype.name}",
-            encoding="jsonschema",
-            data=json.dumps(chunk.rtype.json_schema()).encode(),
+            name=f"fusionkit.{rtype.name}", encoding="jsonschema", data=json.dumps(rtype.json_schema()).encode()
         )
         return foxglove.Channel(
-            topic, schema=schema, message_encoding="json", context=self._ctx, metadata={"record_type": chunk.rtype.name}
+            topic, schema=schema, message_encoding="json", context=self._ctx, metadata={"record_type": rtype.name}
         )
 
-    def _transform(self, topic: str, row, stamp: int) -> None:
+    def _tf_channel(self, topic: str):
         from foxglove.channels import FrameTransformChannel
+
+        tf_topic = f"/{topic.strip('/').split('/')[0]}/tf"
+        ch = self._tf.get(tf_topic)
+        if ch is None:
+            ch = self._tf[tf_topic] = FrameTransformChannel(tf_topic, context=self._ctx)
+        return tf_topic, ch
+
+    def _transform(self, topic: str, row, stamp: int) -> None:
         from foxglove.messages import FrameTransform, Quaternion, Timestamp, Vector3
 
         node = topic.strip("/").split("/")[0]
         q = [float(row[ATTITUDE.index(c)]) for c in ("qw", "qx", "qy", "qz")]
         if not all(map(math.isfinite, q)):
             return
-        tf_topic = f"/{node}/tf"
-        ch = self._tf.get(tf_topic)
-        if ch is None:
-            ch = self._tf[tf_topic] = FrameTransformChannel(tf_topic, context=self._ctx)
+        tf_topic, ch = self._tf_channel(topic)
         sec, nsec = divmod(stamp, 1_000_000_000)
         ch.log(
             FrameTransform(

@@ -233,17 +233,7 @@ def test_live_view_serves_the_attitude_to_a_foxglove_websocket_client(tmp_path):
         with ws:
             assert ws.subprotocol == "foxglove.sdk.v1"
             channels: dict[str, dict] = {}
-            wanted = {"/ekf/tf": got_tf, "/ekf/attitude": got_json}
-            into: dict[int, list] = {}  # subscription id -> where its messages go
-
-            def subscribe(topics) -> None:
-                subs = []
-                for topic in topics:
-                    sid = len(into) + 1
-                    into[sid] = wanted[topic]
-                    subs.append({"id": sid, "channelId": channels[topic]["id"]})
-                ws.send(json.dumps({"op": "subscribe", "subscriptions": subs}))
-
+            subscribed = False
             t0 = time.monotonic()
             while time.monotonic() - t0 < 30 and (len(got_tf) < 5 or len(got_json) < 5):
                 try:
@@ -257,19 +247,24 @@ def test_live_view_serves_the_attitude_to_a_foxglove_websocket_client(tmp_path):
                     if d["op"] == "advertise":
                         for c in d["channels"]:
                             channels[c["topic"]] = c
-                    if not into and set(wanted) <= set(channels):
-                        subscribe(wanted)
-                    if d["op"] == "status" and "Unknown channel" in d["message"]:
-                        # foxglove-sdk 0.30 can advertise a channel a moment before it accepts
-                        # subscriptions to it (about one run in three here): subscribe again
-                        unknown = int(d["message"].rsplit(":", 1)[1])
-                        time.sleep(0.1)
-                        subscribe([t for t in wanted if channels[t]["id"] == unknown])
+                    if not subscribed and {"/ekf/tf", "/ekf/attitude"} <= set(channels):
+                        ws.send(
+                            json.dumps(
+                                {
+                                    "op": "subscribe",
+                                    "subscriptions": [
+                                        {"id": 1, "channelId": channels["/ekf/tf"]["id"]},
+                                        {"id": 2, "channelId": channels["/ekf/attitude"]["id"]},
+                                    ],
+                                }
+                            )
+                        )
+                        subscribed = True
                     continue
                 op, sub, log_time = struct.unpack_from("<BIQ", msg)
                 assert op == 1
                 payload = msg[13:]
-                into[sub].append((log_time, payload))
+                (got_tf if sub == 1 else got_json).append((log_time, payload))
     finally:
         proc.send_signal(signal.SIGINT)
         try:
