@@ -8,7 +8,8 @@ Every figure is measured by this script in one run on this machine:
    expects it) and the fusionkit nodes' ``process`` with ``backend: c`` on one chunk of all samples and
    in the runtime's 1 s windows: mekf, bplpo quaternion with its default gain refresh (every 8 gyro
    samples) and with the gain refreshed every sample (``gain_refresh_steps: 1``). Best of ``--repeats``
-   interleaved rounds. The numpy backends on the trial's first 20 s (best of 2). Ratios to vqf in the
+   interleaved rounds, by this process's CPU time (the targets are checked on it; the wall time beside
+   it). The numpy backends on the trial's first 20 s (best of 2). Ratios to vqf in the
    same run; targets (issue 11): mekf [c] and bplpo quaternion [c] >= vqf updateBatch, bplpo with the
    gain every sample >= 1,000,000 samples/s.
 2. The same C runners and vqf in a child process whose core is a local ``-O3 -march=native`` build
@@ -122,14 +123,19 @@ def vqf_runner(raw, rate):
     return run
 
 
-def best_rates(runners: dict, n: dict, repeats: int) -> dict[str, float]:
-    best = {k: 0.0 for k in runners}
+def best_rates(runners: dict, n: dict, repeats: int) -> tuple[dict[str, float], dict[str, float]]:
+    """Best samples/s of each runner over interleaved rounds, by this process's CPU time and by wall time.
+    Every runner is single-threaded in this process, so its CPU time is its own work; on a shared machine a
+    busy neighbour stretches the wall time (the process waits for a core) far more than the CPU time."""
+    cpu, wall = {k: 0.0 for k in runners}, {k: 0.0 for k in runners}
     for _ in range(repeats):
         for name, fn in runners.items():
-            t0 = time.perf_counter()
+            c0, w0 = time.process_time(), time.perf_counter()
             fn()
-            best[name] = max(best[name], n[name] / (time.perf_counter() - t0))
-    return best
+            c1, w1 = time.process_time(), time.perf_counter()
+            cpu[name] = max(cpu[name], n[name] / max(c1 - c0, 1e-9))
+            wall[name] = max(wall[name], n[name] / (w1 - w0))
+    return cpu, wall
 
 
 def throughput(path: Path, repeats: int, with_numpy: bool = True) -> dict:
@@ -140,15 +146,17 @@ def throughput(path: Path, repeats: int, with_numpy: bool = True) -> dict:
         runners[f"{label} [c]"] = node_runner(est, "c", extra, t, frd)
         runners[f"{label} [c, 1 s windows]"] = node_runner(est, "c", extra, t, frd, 1.0)
         n[f"{label} [c]"] = n[f"{label} [c, 1 s windows]"] = n_all
-    rates = best_rates(runners, n, repeats)
+    rates, wall = best_rates(runners, n, repeats)
     if with_numpy:
         cut = int(20.0 * rate)
         tn, fn = t[:cut], tuple(a[:cut] for a in frd)
         slow = {
             f"{label} [numpy, first 20 s]": node_runner(est, "numpy", extra, tn, fn) for label, est, extra in C_CASES
         }
-        rates.update(best_rates(slow, {k: cut for k in slow}, 2))
-    return {"samples": n_all, "rate": rate, "rates": rates}
+        r_cpu, r_wall = best_rates(slow, {k: cut for k in slow}, 2)
+        rates.update(r_cpu)
+        wall.update(r_wall)
+    return {"samples": n_all, "rate": rate, "rates": rates, "wall": wall}
 
 
 def native(path: Path, repeats: int) -> dict | None:
@@ -165,7 +173,7 @@ def native(path: Path, repeats: int) -> dict | None:
     )
     subprocess.run(["cmake", "--build", str(tmp)], check=True, capture_output=True)
     lib = tmp / fk_native.library_filename()
-    flags = ["-std=c99", "-O3", "-march=native", "-fPIC"]
+    flags = [*portable_flags().split(), "-march=native", "-fPIC"]
     env = dict(os.environ, FUSIONKIT_CORE_LIB=str(lib))
     out = subprocess.run(
         [sys.executable, __file__, "--child-native", str(path), str(repeats)],
@@ -294,11 +302,17 @@ def section(args, thr: dict, nat: dict | None, cli: dict | None) -> str:
         f"### 1. Throughput on BROAD {args.trial.name} ({fmt(thr['samples'])} samples, {thr['rate']:.1f} Hz, 9D), "
         f"portable build ({portable_flags()}), best of {args.repeats} interleaved rounds",
         "",
-        "| runner | samples/s | ratio to vqf updateBatch |",
-        "|---|---:|---:|",
+        "Samples/s by the process's CPU time (the targets below are checked on it: each runner is "
+        "single-threaded, and a loaded machine stretches the wall time of whichever runner it happens to "
+        "interrupt) and, beside it, by wall time.",
+        "",
+        "| runner | samples/s (CPU) | ratio to vqf updateBatch | samples/s (wall) | ratio (wall) |",
+        "|---|---:|---:|---:|---:|",
     ]
+    vqf_wall = thr["wall"]["vqf updateBatch (9D)"]
     for name, r in thr["rates"].items():
-        lines.append(f"| {name} | {fmt(r)} | {r / vqf:.3f} |")
+        w = thr["wall"][name]
+        lines.append(f"| {name} | {fmt(r)} | {r / vqf:.3f} | {fmt(w)} | {w / vqf_wall:.3f} |")
     rates = thr["rates"]
     lines += ["", "Targets (issue 11), this run:", ""]
 
@@ -317,16 +331,17 @@ def section(args, thr: dict, nat: dict | None, cli: dict | None) -> str:
         TARGET_REFRESH_EVERY / 1e6,
     )
     if nat is not None:
-        nv = nat["rates"]["vqf updateBatch (9D)"]
+        nv, nw = nat["rates"]["vqf updateBatch (9D)"], nat["wall"]["vqf updateBatch (9D)"]
         lines += [
             "",
             f"### 2. Local-only build `{nat['flags']}` (child process, vqf re-measured there)",
             "",
-            "| runner | samples/s | ratio to vqf updateBatch |",
-            "|---|---:|---:|",
+            "| runner | samples/s (CPU) | ratio to vqf updateBatch | samples/s (wall) | ratio (wall) |",
+            "|---|---:|---:|---:|---:|",
         ]
         for name, r in nat["rates"].items():
-            lines.append(f"| {name} | {fmt(r)} | {r / nv:.3f} |")
+            w = nat["wall"][name]
+            lines.append(f"| {name} | {fmt(r)} | {r / nv:.3f} | {fmt(w)} | {w / nw:.3f} |")
     if cli is not None:
         lines += [""] + cli_lines(cli)
     lines += [END]
@@ -420,7 +435,7 @@ def main(argv: list[str] | None = None) -> None:
     args = ap.parse_args(argv)
     if args.child_native:
         res = throughput(Path(args.child_native[0]), int(args.child_native[1]), with_numpy=False)
-        print(json.dumps({"rates": res["rates"]}))
+        print(json.dumps({"rates": res["rates"], "wall": res["wall"]}))
         return
     if not args.trial.exists():
         sys.exit(f"speed_quaternion: the BROAD trial {args.trial} does not exist (see ../shared/data/README.md)")
