@@ -33,10 +33,11 @@ FKQ_INLINE double fk_fmin(double a, double b) { return a < b || b != b ? a : b; 
 FKQ_INLINE double fk_fmax(double a, double b) { return a > b || b != b ? a : b; }
 
 /* Inline replacements of the libm functions of the per-sample path (dip and heading of the field, the
- * output row's Euler angles, the innovation angle, the cosine of the dip): at -O2 a libm atan2 is a call of
- * about 140 instructions, and six of them per sample were a sixth of the filter's time. Each agrees with
- * libm to a few units in the last place (tests/estimators/test_quaternion_libm.py holds them to it), far
- * inside the parity tolerances. Only finite arguments take the fast path; the rest goes to libm. */
+ * output row's Euler angles, the innovation angle, the cosine of the dip): a libm atan2 is a call of about
+ * 140 instructions, and these calls were 17% of the instructions per sample (callgrind, mekf on BROAD 02).
+ * Each agrees with the true value to 2.5 units in the last place at most (tests/estimators/
+ * test_quaternion_libm.py holds them to it), far inside the parity tolerances. Only finite arguments take
+ * the fast path; the rest goes to libm. */
 
 /* atan(u) = u + u^3 P(u^2) on |u| <= tan(pi/8): P fitted at the Chebyshev nodes for the relative error
  * of atan, computed with mpmath at 50 digits; the fit's error is 1.4e-18 relative, below an ulp */
