@@ -374,6 +374,7 @@ class QuaternionCore:
         o.t = base = _addr(buf)
         o.attitude, o.bias, o.status = base + 8 * a, base + 8 * b, base + 8 * c
         self._counts_np.fill(0)
+        ev: tuple[int, int | None, int | None]
         if order is None:
             ev = (0, None, None)
         else:
