@@ -70,6 +70,7 @@ typedef struct fkq_params {
     double gps_course_noise;       /* rad */
     double gps_lever_arm;          /* m, body x, ahead of the non-skidding point */
     double gps_timeout;            /* s */
+    double gps_course_gate;        /* chi-square (1 dof) of a course innovation over its predicted variance */
     double rest_gyro_threshold;    /* rad/s */
     double rest_max_rate;          /* rad/s */
     double rest_accel_threshold;   /* m/s^2 */
@@ -159,14 +160,16 @@ typedef struct fkq_workspace {
 /* counters (the plugin's ctx.count names in the comments) */
 enum fkq_count { FKQ_C_NAN_GYRO = 0 /* nan_gyro */, FKQ_C_NAN_ACCEL /* nan_accel */, FKQ_C_NAN_MAG /* nan_mag */,
                  FKQ_C_GYRO_OUT_OF_ORDER /* gyro_out_of_order */, FKQ_C_ACCEL_ZERO /* accel_zero */,
-                 FKQ_C_ACCEL_GATED /* accel_gated */, FKQ_C_MAG_DEGENERATE /* mag_degenerate */, FKQ_N_COUNTS };
+                 FKQ_C_ACCEL_GATED /* accel_gated */, FKQ_C_MAG_DEGENERATE /* mag_degenerate */,
+                 FKQ_C_COURSE_REJECTED /* gps.course_rejected */, FKQ_N_COUNTS };
 
 /* ports, in _quaternion_common.PRIORITY order (the order of events at equal times) */
 enum fkq_port { FKQ_PORT_GYRO = 0, FKQ_PORT_ACCEL = 1, FKQ_PORT_MAG = 2, FKQ_PORT_GPS = 3, FKQ_PORT_HEADING = 4,
                 FKQ_N_PORTS = 5 };
 /* values per input row of each port (the record types): gyro, accel, mag 3; gps 6 (course, speed, vn, ve, vd,
  * valid); heading 3 (heading, valid, source). A row with a non-finite value is skipped (counted for the
- * first three ports, not for gps and mag_heading, whose NaN rows are outages). */
+ * first three ports, not for gps and mag_heading, whose NaN rows are outages); a gps row needs only speed,
+ * vn, ve and valid finite (_quaternion_common.GPS_REQUIRED): an NMEA fix has no vd, a standing one no course. */
 #define FKQ_GPS_WIDTH 6
 #define FKQ_HEADING_WIDTH 3
 
@@ -208,7 +211,8 @@ void fkq_accel(const fkq_params *p, const fkq_workspace *w, fkq_state *s, double
                long counts[FKQ_N_COUNTS]);
 void fkq_mag(const fkq_params *p, const fkq_workspace *w, fkq_state *s, double t, const double m[3],
              long counts[FKQ_N_COUNTS]);
-/* g: one gps record (course, speed, vn, ve, vd, valid); a record with a non-finite value is ignored */
+/* g: one gps record (course, speed, vn, ve, vd, valid); ignored unless speed, vn, ve, valid are finite (course
+ * NaN: no heading aid; vd NaN: vertical acceleration taken as 0, _quaternion_common.gps_acceleration) */
 void fkq_gps(const fkq_params *p, const fkq_workspace *w, fkq_state *s, double t, const double g[FKQ_GPS_WIDTH],
              long counts[FKQ_N_COUNTS]);
 /* h: one heading record (heading, valid, source) of the mag_heading port; a non-finite record is ignored */

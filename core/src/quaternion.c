@@ -1375,12 +1375,17 @@ static void gps_tilt(const fkq_params *p, const fkq_workspace *w, fkq_state *s, 
     apply_correction(s, dx);
 }
 
+/* gps_usable: speed, vn, ve and valid finite (GPS_REQUIRED) */
+FKQ_INLINE int gps_usable(const double g[FKQ_GPS_WIDTH])
+{
+    return isfinite(g[1]) && isfinite(g[2]) && isfinite(g[3]) && isfinite(g[5]);
+}
+
 /* _on_gps */
 void fkq_gps(const fkq_params *p, const fkq_workspace *w, fkq_state *s, double t, const double g[FKQ_GPS_WIDTH],
              long counts[FKQ_N_COUNTS])
 {
-    for (int i = 0; i < FKQ_GPS_WIDTH; i++)
-        if (!isfinite(g[i])) return;   /* as fkq_drive: an outage, not counted */
+    if (!gps_usable(g)) return;   /* as fkq_drive: an outage, not counted */
     const double course = g[0], speed = g[1], valid = g[5];
     fkq_gps_aid *a = &s->gps;
     a->seen = 1;
@@ -1399,13 +1404,22 @@ void fkq_gps(const fkq_params *p, const fkq_workspace *w, fkq_state *s, double t
             a_nav[i] = (a->velocity[i] - v_prev[i]) / (t - t_prev);
             f_mean[i] = s->f_sum[i] / s->f_time;
         }
+        if (!isfinite(a_nav[2])) a_nav[2] = 0.0;   /* gps_acceleration: vd unknown, along gravity */
         gps_tilt(p, w, s, a_nav, f_mean, s->f_time, counts);
     }
     s->f_sum[0] = s->f_sum[1] = s->f_sum[2] = 0.0;
     s->f_time = 0.0;
-    if (!s->have_q || speed < p->gps_min_speed || speed <= 0) return;
+    if (!s->have_q || speed < p->gps_min_speed || speed <= 0 || !isfinite(course)) return;
     const double nu = remainder(course - course_prediction(s->q, s->omega_hat, speed, p), 2.0 * FKQ_PI);
     const double var = course_variance(speed, p);
+    if (s->heading_initialized) {
+        /* course_gated: a reversing vehicle (or a bad fix) reports no heading of body x */
+        const double hs = heading_sigma(s->P, s->q);
+        if (nu * nu > p->gps_course_gate * (hs * hs + var)) {
+            counts[FKQ_C_COURSE_REJECTED]++;
+            return;
+        }
+    }
     a->t_course_used = t;
     a->course_r = var * dt;
     heading_fix(p, w, s, FKQ_COURSE, nu, var * dt, dt, var);
@@ -1518,7 +1532,7 @@ int fkq_drive(const fkq_params *p, const fkq_workspace *w, fkq_state *s, const f
             fkq_row(p, s, has_mag, o, out++);
             pending = 0;
         }
-        if (!all_finite(v, width[port])) {
+        if (port == FKQ_PORT_GPS ? !gps_usable(v) : !all_finite(v, width[port])) {
             if (nan_count[port] >= 0) counts[nan_count[port]]++;
             continue;
         }
@@ -1566,6 +1580,7 @@ void fkq_default_params(fkq_params *p)
     p->gps_course_noise = 1.0 * FKQ_DEG;
     p->gps_lever_arm = 0.0;
     p->gps_timeout = 2.5;
+    p->gps_course_gate = 25.0;
     p->rest_gyro_threshold = 2.0 * FKQ_DEG;
     p->rest_max_rate = 2.0 * FKQ_DEG;
     p->rest_accel_threshold = 0.5;
@@ -1591,6 +1606,7 @@ int fkq_check_params(const fkq_params *p, char *message, size_t size)
     if (!(p->mag_ref_time > 0)) FKQ_REFUSE("mag_ref_time must be > 0, got %g", p->mag_ref_time);
     if (!(p->mag_current_time > 0)) FKQ_REFUSE("mag_current_time must be > 0, got %g", p->mag_current_time);
     if (!(p->mag_new_field_time > 0)) FKQ_REFUSE("mag_new_field_time must be > 0, got %g", p->mag_new_field_time);
+    if (!(p->gps_course_gate > 0)) FKQ_REFUSE("gps_course_gate must be > 0, got %g", p->gps_course_gate);
     if (p->estimator == FKQ_BPLPO) {
         if (p->gain_refresh_steps < 1) FKQ_REFUSE("gain_refresh_steps must be >= 1, got %d", p->gain_refresh_steps);
         if (p->hybrid_order < 1 || p->hybrid_order > FKQ_MAX_M)

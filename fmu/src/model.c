@@ -92,9 +92,12 @@ static int check_aids(const fk_model_data *d, char *msg, size_t size)
                  d->u.mag[0], d->u.mag[1], d->u.mag[2]);
         return 0;
     }
-    if (d->u.gps_valid && !all_finite(g, FKQ_GPS_WIDTH - 1)) {
-        snprintf(msg, size, "gps_valid is true but gps_course = %g, gps_speed = %g, gps_velocity = [%g, %g, %g] "
-                 "(give a finite fix, or set gps_valid false)", g[0], g[1], g[2], g[3], g[4]);
+    /* as the node (GPS_REQUIRED): speed and the horizontal velocity; the course may be NaN (a standing
+     * receiver has none) and so may gps_vd (NMEA gives no vertical velocity) */
+    if (d->u.gps_valid && !all_finite(g + 1, 3)) {
+        snprintf(msg, size, "gps_valid is true but gps_speed = %g, gps_vn = %g, gps_ve = %g (give a finite "
+                 "speed and horizontal velocity, or set gps_valid false; gps_course and gps_vd may be NaN: "
+                 "no course, no vertical velocity)", g[1], g[2], g[3]);
         return 0;
     }
     if (d->u.mag_heading_valid && !isfinite(d->u.mag_heading)) {

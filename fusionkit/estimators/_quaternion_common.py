@@ -337,6 +337,19 @@ COMMON_PARAMS: tuple[Param, ...] = (
         "compensation): two missed fixes at 1 Hz",
     ),
     Param(
+        "gps_course_gate",
+        "float",
+        25.0,
+        "",
+        1.0,
+        1e12,
+        doc="chi-square gate (1 degree of freedom) of a course fix: a fix whose squared innovation exceeds this "
+        "times its predicted variance (heading variance + course_variance) is rejected and counted "
+        "(gps.course_rejected). A reversing vehicle above gps_min_speed reports a course 180 deg off its "
+        "heading. 25 (5 sigma): a consistent fix is rejected with probability 6e-7, and a heading sigma "
+        "below 36 deg rejects a reversal; 1e12: no gate",
+    ),
+    Param(
         "rest_gyro_threshold",
         "float",
         2.0 * _DEG,
@@ -414,6 +427,7 @@ class QuaternionSettings:
     gps_course_noise: float
     gps_lever_arm: float
     gps_timeout: float
+    gps_course_gate: float
     rest_gyro_threshold: float
     rest_max_rate: float
     rest_accel_threshold: float
@@ -669,6 +683,42 @@ def rest_speed(s: QuaternionSettings) -> float:
     return 3.0 * s.gps_velocity_noise
 
 
+GPS_REQUIRED = (1, 2, 3, 5)
+"""Columns of a gps record (course, speed, vn, ve, vd, valid) that must be finite for the record to be used:
+speed, the horizontal velocity and valid. The course may be NaN (a standing receiver has none) and so may vd
+(NMEA's RMC and VTG give no vertical velocity): :func:`gps_acceleration`."""
+
+COURSE_REJECTED_WARNING = (
+    "{node}: GPS course fixes rejected by the innovation gate (gps_course_gate): a course far from the heading, "
+    "as a reversing vehicle reports; counted as gps.course_rejected"
+)
+"""The warning (once per node) when a course fix is rejected, numpy and C backends alike."""
+
+
+def gps_usable(g) -> bool:
+    """A gps record can be used: the columns of :data:`GPS_REQUIRED` are finite."""
+    return all(math.isfinite(g[i]) for i in GPS_REQUIRED)
+
+
+def gps_acceleration(v: np.ndarray, v_prev: np.ndarray, T: float) -> np.ndarray:
+    """Mean NED acceleration (m/s^2) over T s between two fixes' velocities (NED, m/s).
+
+    An unknown vertical velocity (NaN in either fix, as from NMEA) gives a vertical acceleration of 0: an
+    error there lies along gravity, so it changes the measured gravity's magnitude, not its direction, to
+    first order (a 0.5 m/s^2 error tilts it by 0.5 / g times the tilt, about 0.05 deg at 1 deg); a road
+    vehicle's vertical acceleration over a fix interval is a grade change, tenths of m/s^2."""
+    a = (v - v_prev) / T
+    if not math.isfinite(a[2]):
+        a[2] = 0.0
+    return a
+
+
+def course_gated(nu: float, heading_var: float, course_var: float, s: QuaternionSettings) -> bool:
+    """The course innovation nu (rad) fails the chi-square gate: nu^2 > gps_course_gate * (the heading variance
+    of the state + the course's variance), rad^2."""
+    return nu * nu > s.gps_course_gate * (heading_var + course_var)
+
+
 def body_x_heading(q: np.ndarray) -> float:
     """Heading (rad, from north clockwise) of the body x axis of attitude q: atan2(R[1, 0], R[0, 0])."""
     w, x, y, z = q.tolist()
@@ -860,7 +910,10 @@ class QuaternionEstimator(Estimator):
         chunks = {k: inputs[k] for k in PRIORITY if k in inputs}
         ports, rows = merge_order(chunks, PRIORITY)
         vals = {k: c.values for k, c in chunks.items()}
-        finite = {k: np.isfinite(c.values).all(axis=1).tolist() for k, c in chunks.items()}
+        finite = {
+            k: (np.isfinite(c.values[:, GPS_REQUIRED]) if k == "gps" else np.isfinite(c.values)).all(axis=1).tolist()
+            for k, c in chunks.items()
+        }
         times = {k: c.t.tolist() for k, c in chunks.items()}
         out: dict[str, list] = {"t": [], "q": [], "bias": [], "status": []}
         pending = False
@@ -892,6 +945,8 @@ class QuaternionEstimator(Estimator):
         out, counts = self._core.drive({k: (c.t, c.values) for k, c in chunks.items()}, has_mag, order)
         for name, n in counts.items():
             self.ctx.count(name, n)
+        if "gps.course_rejected" in counts:
+            self._warn_course_rejected()
         self._sync_from_c()
         t = out["t"]
         # the driver's own float64 buffers, shaped (k,) and (k, fields): no constructor checks needed
@@ -1076,13 +1131,18 @@ class QuaternionEstimator(Estimator):
         v_prev, t_prev, fresh = st.gps.velocity, st.gps.t_fix, st.gps.fresh(t, s)
         st.gps.update(t, speed, vn, ve, vd, s)
         if fresh and st.q is not None and st.f_time > 0.5 * (t - t_prev):
-            self._gps_tilt((st.gps.velocity - v_prev) / (t - t_prev), st.f_sum / st.f_time, st.f_time)
+            self._gps_tilt(gps_acceleration(st.gps.velocity, v_prev, t - t_prev), st.f_sum / st.f_time, st.f_time)
         st.f_sum = np.zeros(3)
         st.f_time = 0.0
-        if st.q is None or speed < s.gps_min_speed or speed <= 0:
+        if st.q is None or speed < s.gps_min_speed or speed <= 0 or not math.isfinite(course):
             return
         nu = math.remainder(course - course_prediction(st.q, st.omega_hat, speed, s), 2.0 * math.pi)
         var = course_variance(speed, s)
+        if st.heading_initialized and course_gated(nu, heading_sigma(self.P, st.q) ** 2, var, s):
+            # a reversing vehicle (or a bad fix): its course is not the heading of body x
+            self.ctx.count("gps.course_rejected")
+            self._warn_course_rejected()
+            return
         st.gps.t_course_used = t
         st.gps.course_r = var * dt
         if not st.heading_initialized:
@@ -1092,6 +1152,11 @@ class QuaternionEstimator(Estimator):
             return
         dx = self.correct("course", qm.mag_heading_jacobian(st.q), np.array([nu]), var * dt, dt, "down")
         st.q, st.b = qm.apply_correction(st.q, st.b, dx)
+
+    def _warn_course_rejected(self) -> None:
+        if not getattr(self, "_course_rejected_warned", False):
+            self._course_rejected_warned = True
+            self.ctx.warn(COURSE_REJECTED_WARNING.format(node=self.ctx.name))
 
     def reset_heading_variance(self, var: float) -> None:
         """Set the variance about NED down to var (rad^2), removing its correlations (first heading fix)."""

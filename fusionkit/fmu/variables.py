@@ -713,11 +713,11 @@ def quaternion_variables(
     )
     for k, (name, unit, doc) in enumerate(
         (
-            ("gps_course", "rad", "course over ground, from north clockwise"),
+            ("gps_course", "rad", "course over ground, from north clockwise (NaN: none, as at a standstill)"),
             ("gps_speed", "m/s", "horizontal ground speed"),
             ("gps_vn", "m/s", "velocity north"),
             ("gps_ve", "m/s", "velocity east"),
-            ("gps_vd", "m/s", "velocity down"),
+            ("gps_vd", "m/s", "velocity down (NaN: unknown, as from NMEA; its acceleration is taken as 0)"),
         )
     ):
         add(name, "Real", "input", "discrete", f"d->u.gps[{k}]", 0.0, unit, f"{doc} {fix}", nan_ok=True)

@@ -39,6 +39,7 @@ COUNT_NAMES = (
     "accel.zero",
     "accel.gated",
     "mag.degenerate",
+    "gps.course_rejected",
 )  # the order of the C core's counters (quaternion.h)
 """The plugin's counter names of the C core's counters (fkq_count), in order."""
 ATTITUDE, BIAS, STATUS = 7, 6, 8
@@ -68,6 +69,7 @@ FLOAT_PARAMS = (
     "gps_course_noise",
     "gps_lever_arm",
     "gps_timeout",
+    "gps_course_gate",
     "rest_gyro_threshold",
     "rest_max_rate",
     "rest_accel_threshold",
