@@ -71,6 +71,8 @@ typedef struct fkq_params {
     double gps_lever_arm;          /* m, body x, ahead of the non-skidding point */
     double gps_timeout;            /* s */
     double gps_course_gate;        /* chi-square (1 dof) of a course innovation over its predicted variance */
+    double accel_bias_sigma0;      /* m/s^2; 0: the accelerometer bias is not estimated (mekf only) */
+    double accel_bias_noise;       /* m/s^2/sqrt(s) */
     double rest_gyro_threshold;    /* rad/s */
     double rest_max_rate;          /* rad/s */
     double rest_accel_threshold;   /* m/s^2 */
@@ -146,6 +148,12 @@ typedef struct fkq_state {
     double horizon;                  /* s */
     long refreshes;
     double centripetal_lp;           /* low-passed |omega x v| from the gyro and the GPS speed, m/s^2 */
+    /* mekf's accelerometer bias (accel_bias_sigma0 > 0, from the first GPS record on): the error state
+     * [dtheta, db, dba]'s covariance is [[P, Pba], [Pba^T, Pbb]] */
+    int ba_active;
+    double ba[3];                    /* m/s^2, body */
+    double Pba[18];                  /* (6, 3) */
+    double Pbb[9];                   /* (3, 3) */
 } fkq_state;
 
 /* Derived once from the params (fkq_init_workspace) and scratch; not part of the state. */

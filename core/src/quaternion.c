@@ -1111,26 +1111,168 @@ static int bplpo_correct(const fkq_params *p, const fkq_workspace *w, fkq_state 
 /* QuaternionEstimator: the two estimators' hooks, and the handlers                            */
 /* ------------------------------------------------------------------------------------------ */
 
+static void ba_predict(const fkq_params *p, fkq_state *s, const rot_step *st, double dt);
+
 static void predict(const fkq_params *p, const fkq_workspace *w, fkq_state *s, const rot_step *st, double dt)
 {
     if (p->estimator == FKQ_MEKF) {
         mekf_predict(w, s, st, dt);
+        if (s->ba_active) ba_predict(p, s, st, dt);
     } else {
         s->steps++;
         s->horizon += dt;
     }
 }
 
+/* Mekf.start_accel_bias */
+static void ba_start(const fkq_params *p, fkq_state *s)
+{
+    s->ba_active = 1;
+    for (int i = 0; i < 18; i++) s->Pba[i] = 0.0;
+    for (int i = 0; i < 9; i++) s->Pbb[i] = i % 4 == 0 ? p->accel_bias_sigma0 * p->accel_bias_sigma0 : 0.0;
+}
+
+/* Mekf.predict's accelerometer-bias blocks: Pba <- Phi Pba (the bias does not enter the attitude's
+ * dynamics), Pbb + qa dt */
+static void ba_predict(const fkq_params *p, fkq_state *s, const rot_step *st, double dt)
+{
+    double Ptt[9], Ptb[9], top[9];
+    transition(st, dt, Ptt, Ptb);
+    for (int i = 0; i < 3; i++)
+        for (int j = 0; j < 3; j++) {
+            double c = 0.0;
+            for (int k = 0; k < 3; k++) c += Ptt[3 * i + k] * s->Pba[3 * k + j] + Ptb[3 * i + k] * s->Pba[3 * (3 + k) + j];
+            top[3 * i + j] = c;
+        }
+    memcpy(s->Pba, top, sizeof top);
+    const double qa = p->accel_bias_noise * p->accel_bias_noise * dt;
+    for (int i = 0; i < 3; i++) s->Pbb[4 * i] += qa;
+}
+
+/* Mekf.reset_heading_variance's accelerometer-bias part: the cross covariance loses the down direction */
+static void ba_reset_down(fkq_state *s)
+{
+    double d[3];
+    down_in_body(s->q, d);
+    for (int j = 0; j < 3; j++) {
+        const double c = d[0] * s->Pba[j] + d[1] * s->Pba[3 + j] + d[2] * s->Pba[6 + j];
+        for (int i = 0; i < 3; i++) s->Pba[3 * i + j] -= d[i] * c;
+    }
+}
+
+/* Mekf._correct_augmented: the update on the 9-state covariance [[P, Pba], [Pba^T, Pbb]] for
+ * H = [H6, Ha] (Ha NULL: 0), dense (only while the accelerometer bias is estimated); dx (9,) */
+static void mekf_correct_aug(fkq_state *s, int m, const double *Hb, int off, const double *Ha, const double *nu,
+                             double r, double dt_meas, int keep, double dx[9])
+{
+    double P9[81], H9[27], PHt[27], S[9], Si[9], K[27], KS[27];
+    for (int i = 0; i < 6; i++)
+        for (int j = 0; j < 6; j++) P9[9 * i + j] = s->P[6 * i + j];
+    for (int i = 0; i < 6; i++)
+        for (int j = 0; j < 3; j++) P9[9 * i + 6 + j] = P9[9 * (6 + j) + i] = s->Pba[3 * i + j];
+    for (int i = 0; i < 3; i++)
+        for (int j = 0; j < 3; j++) P9[9 * (6 + i) + 6 + j] = s->Pbb[3 * i + j];
+    for (int i = 0; i < 27; i++) H9[i] = 0.0;
+    for (int j = 0; j < m; j++)
+        for (int k = 0; k < 3; k++) {
+            H9[9 * j + off + k] = Hb[3 * j + k];
+            if (Ha) H9[9 * j + 6 + k] = Ha[3 * j + k];
+        }
+    for (int i = 0; i < 9; i++)   /* PHt (9, m) */
+        for (int j = 0; j < m; j++) {
+            double c = 0.0;
+            for (int k = 0; k < 9; k++) c += P9[9 * i + k] * H9[9 * j + k];
+            PHt[m * i + j] = c;
+        }
+    for (int i = 0; i < m; i++)
+        for (int j = 0; j < m; j++) {
+            double c = 0.0;
+            for (int k = 0; k < 9; k++) c += H9[9 * i + k] * PHt[m * k + j];
+            S[m * i + j] = c;
+        }
+    for (int i = 0; i < m; i++) S[(m + 1) * i] += r / dt_meas;
+    inv_small(m, S, Si);
+    for (int i = 0; i < 9; i++)   /* K = PHt Si (9, m) */
+        for (int j = 0; j < m; j++) {
+            double c = 0.0;
+            for (int k = 0; k < m; k++) c += PHt[m * i + k] * Si[m * k + j];
+            K[m * i + j] = c;
+        }
+    if (keep != KEEP_NONE) project_correction(K, m, s->q, keep);
+    for (int i = 0; i < 9; i++)   /* K S (9, m) */
+        for (int j = 0; j < m; j++) {
+            double c = 0.0;
+            for (int k = 0; k < m; k++) c += K[m * i + k] * S[m * k + j];
+            KS[m * i + j] = c;
+        }
+    /* P - K PHt^T - PHt K^T + K S K^T, symmetrised */
+    double out[81];
+    for (int i = 0; i < 9; i++)
+        for (int j = 0; j < 9; j++) {
+            double kph = 0.0, kph_t = 0.0, ksk = 0.0;
+            for (int k = 0; k < m; k++) {
+                kph += K[m * i + k] * PHt[m * j + k];
+                kph_t += K[m * j + k] * PHt[m * i + k];
+                ksk += KS[m * i + k] * K[m * j + k];
+            }
+            out[9 * i + j] = P9[9 * i + j] - kph - kph_t + ksk;
+        }
+    for (int i = 0; i < 9; i++)
+        for (int j = 0; j < 9; j++) P9[9 * i + j] = 0.5 * (out[9 * i + j] + out[9 * j + i]);
+    for (int i = 0; i < 6; i++)
+        for (int j = 0; j < 6; j++) s->P[6 * i + j] = P9[9 * i + j];
+    for (int i = 0; i < 6; i++)
+        for (int j = 0; j < 3; j++) s->Pba[3 * i + j] = P9[9 * i + 6 + j];
+    for (int i = 0; i < 3; i++)
+        for (int j = 0; j < 3; j++) s->Pbb[3 * i + j] = P9[9 * (6 + i) + 6 + j];
+    for (int i = 0; i < 9; i++) {
+        double c = 0.0;
+        for (int k = 0; k < m; k++) c += K[m * i + k] * nu[k];
+        dx[i] = c;
+    }
+}
+
+/* the rows of a channel (m, Hb at off) */
+FKQ_INLINE int channel_m(int channel)
+{
+    return channel == FKQ_MAG || channel == FKQ_COURSE ? 1 : 3;
+}
+
+/* correct with the accelerometer-bias rows Ha (m, 3; NULL: 0): while the bias is estimated (mekf) the update
+ * runs on the 9 states, and the bias's part of the correction is applied here (the caller applies dx (6,),
+ * as apply_correction does with the first six of Mekf's dx (9,)) */
+static int correct_ba(const fkq_params *p, const fkq_workspace *w, fkq_state *s, int channel, const double *Hb,
+                      int off, const double *Ha, const double *nu, double r, double dt_meas, int keep, double dx[6]);
+
 /* correct(channel, H, nu, r, dt_meas, keep), H given as its non-zero 3-column block Hb at off */
 static int correct(const fkq_params *p, const fkq_workspace *w, fkq_state *s, int channel, const double *Hb,
                    int off, const double *nu, double r, double dt_meas, int keep, double dx[6])
 {
+    if (s->ba_active) return correct_ba(p, w, s, channel, Hb, off, NULL, nu, r, dt_meas, keep, dx);
     if (p->estimator == FKQ_MEKF) {
         (void)off;
         mekf_correct(s, channel, Hb, nu, r, dt_meas, keep, dx);
         return FKQ_OK;
     }
     return bplpo_correct(p, w, s, channel, nu, r, dt_meas, keep, dx);
+}
+
+static int correct_ba(const fkq_params *p, const fkq_workspace *w, fkq_state *s, int channel, const double *Hb,
+                      int off, const double *Ha, const double *nu, double r, double dt_meas, int keep, double dx[6])
+{
+    if (!s->ba_active) return correct(p, w, s, channel, Hb, off, nu, r, dt_meas, keep, dx);
+    double dx9[9];
+    mekf_correct_aug(s, channel_m(channel), Hb, off, Ha, nu, r, dt_meas, keep, dx9);
+    memcpy(dx, dx9, 6 * sizeof(double));
+    for (int i = 0; i < 3; i++) s->ba[i] += dx9[6 + i];
+    return FKQ_OK;
+}
+
+/* accel_bias_jacobian: (I - y y^T) / norm */
+static void accel_bias_jacobian(const double y[3], double norm, double Ha[9])
+{
+    for (int i = 0; i < 3; i++)
+        for (int j = 0; j < 3; j++) Ha[3 * i + j] = ((i == j ? 1.0 : 0.0) - y[i] * y[j]) / norm;
 }
 
 static int mag_available(const fkq_params *p, const fkq_state *s, double t)
@@ -1238,6 +1380,11 @@ void fkq_accel(const fkq_params *p, const fkq_workspace *w, fkq_state *s, double
         initialize(p, s, f);
         return;
     }
+    double fb[3];
+    if (s->ba_active) {   /* the bias estimate removed at the source, as the gyro's (omega_hat) */
+        for (int i = 0; i < 3; i++) fb[i] = f[i] - s->ba[i];
+        f = fb;
+    }
     /* every sample enters the low-pass: dropping the large ones would bias its mean; it runs while GPS
      * fixes arrive too, so that it is current when an outage begins */
     if (!s->have_accel_lp || p->accel_filter_time <= 0) {
@@ -1279,8 +1426,10 @@ void fkq_accel(const fkq_params *p, const fkq_workspace *w, fkq_state *s, double
     for (int i = 0; i < 3; i++) nu[i] = y[i] - h[i];
     accel_jacobian(s->q, Hb);
     const double e = s->centripetal_lp / p->gravity;   /* centripetal_noise_density */
-    correct(p, w, s, FKQ_ACCEL, Hb, 0, nu, accel_noise_density(ln, p) + e * e * p->accel_filter_time, dt,
-            KEEP_TILT, dx);
+    double Ha[9];
+    if (s->ba_active) accel_bias_jacobian(y, ln, Ha);
+    correct_ba(p, w, s, FKQ_ACCEL, Hb, 0, s->ba_active ? Ha : NULL, nu,
+               accel_noise_density(ln, p) + e * e * p->accel_filter_time, dt, KEEP_TILT, dx);
     apply_correction(s, dx);
 }
 
@@ -1327,6 +1476,7 @@ static void heading_fix(const fkq_params *p, const fkq_workspace *w, fkq_state *
         rotate_about_down(s->q, nu);
         s->heading_initialized = 1;
         reset_down_variance(s->P, s->q, first_var);
+        if (s->ba_active) ba_reset_down(s);
         return;
     }
     double d[3], dx[6];
@@ -1371,7 +1521,10 @@ static void gps_tilt(const fkq_params *p, const fkq_workspace *w, fkq_state *s, 
     s->innovation_norm = acos(fmax(-1.0, fmin(1.0, c)));
     for (int i = 0; i < 3; i++) nu[i] = y[i] - h[i];
     accel_jacobian(s->q, Hb);
-    correct(p, w, s, FKQ_ACCEL, Hb, 0, nu, gps_tilt_noise_density(T, p), T, KEEP_TILT, dx);
+    double Ha[9];
+    if (s->ba_active) accel_bias_jacobian(y, ln, Ha);
+    correct_ba(p, w, s, FKQ_ACCEL, Hb, 0, s->ba_active ? Ha : NULL, nu, gps_tilt_noise_density(T, p), T, KEEP_TILT,
+               dx);
     apply_correction(s, dx);
 }
 
@@ -1389,6 +1542,8 @@ void fkq_gps(const fkq_params *p, const fkq_workspace *w, fkq_state *s, double t
     const double course = g[0], speed = g[1], valid = g[5];
     fkq_gps_aid *a = &s->gps;
     a->seen = 1;
+    /* a vehicle: its GPS velocity makes the accelerometer bias observable (accel_bias_sigma0) */
+    if (!s->ba_active && p->accel_bias_sigma0 > 0) ba_start(p, s);
     if (valid < 0.5) return;
     const double dt = interval(s, t, a->t_fix);
     double v_prev[3];
@@ -1581,6 +1736,8 @@ void fkq_default_params(fkq_params *p)
     p->gps_lever_arm = 0.0;
     p->gps_timeout = 2.5;
     p->gps_course_gate = 25.0;
+    p->accel_bias_sigma0 = 0.0;
+    p->accel_bias_noise = 1e-4;
     p->rest_gyro_threshold = 2.0 * FKQ_DEG;
     p->rest_max_rate = 2.0 * FKQ_DEG;
     p->rest_accel_threshold = 0.5;
@@ -1607,6 +1764,11 @@ int fkq_check_params(const fkq_params *p, char *message, size_t size)
     if (!(p->mag_current_time > 0)) FKQ_REFUSE("mag_current_time must be > 0, got %g", p->mag_current_time);
     if (!(p->mag_new_field_time > 0)) FKQ_REFUSE("mag_new_field_time must be > 0, got %g", p->mag_new_field_time);
     if (!(p->gps_course_gate > 0)) FKQ_REFUSE("gps_course_gate must be > 0, got %g", p->gps_course_gate);
+    if (!(p->accel_bias_sigma0 >= 0)) FKQ_REFUSE("accel_bias_sigma0 must be >= 0, got %g", p->accel_bias_sigma0);
+    if (!(p->accel_bias_noise >= 0)) FKQ_REFUSE("accel_bias_noise must be >= 0, got %g", p->accel_bias_noise);
+    if (p->estimator == FKQ_BPLPO && p->accel_bias_sigma0 > 0)
+        FKQ_REFUSE("accel_bias_sigma0 = %g: bplpo model quaternion does not estimate the accelerometer bias "
+                   "(set it to 0, or use mekf)", p->accel_bias_sigma0);
     if (p->estimator == FKQ_BPLPO) {
         if (p->gain_refresh_steps < 1) FKQ_REFUSE("gain_refresh_steps must be >= 1, got %d", p->gain_refresh_steps);
         if (p->hybrid_order < 1 || p->hybrid_order > FKQ_MAX_M)

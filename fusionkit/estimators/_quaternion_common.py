@@ -350,6 +350,29 @@ COMMON_PARAMS: tuple[Param, ...] = (
         "below 36 deg rejects a reversal; 1e12: no gate",
     ),
     Param(
+        "accel_bias_sigma0",
+        "float",
+        0.0,
+        "m/s^2",
+        0.0,
+        10.0,
+        doc="initial 1-sigma of the accelerometer bias (body axes), estimated by mekf once a GPS record has "
+        "arrived (the error state gains three body-fixed states, observable through the GPS velocity's "
+        "dynamic acceleration and through turns, which rotate a body-fixed error against the navigation "
+        "frame's tilt); 0 (default): not estimated. A MEMS turn-on bias: 0.02 g = 0.196 m/s^2 (the paper's "
+        "Table 1, configs/kitti.yaml). Not in bplpo model quaternion (refused)",
+    ),
+    Param(
+        "accel_bias_noise",
+        "float",
+        1e-4,
+        "m/s^2/sqrt(s)",
+        0.0,
+        1.0,
+        doc="random-walk density of the estimated accelerometer bias: 1e-4 drifts 2.4e-3 m/s^2 (0.25 mg) in "
+        "10 min, a MEMS accelerometer's in-run bias stability (ADIS16407 class: 0.2 mg)",
+    ),
+    Param(
         "rest_gyro_threshold",
         "float",
         2.0 * _DEG,
@@ -428,6 +451,8 @@ class QuaternionSettings:
     gps_lever_arm: float
     gps_timeout: float
     gps_course_gate: float
+    accel_bias_sigma0: float
+    accel_bias_noise: float
     rest_gyro_threshold: float
     rest_max_rate: float
     rest_accel_threshold: float
@@ -713,6 +738,13 @@ def gps_acceleration(v: np.ndarray, v_prev: np.ndarray, T: float) -> np.ndarray:
     return a
 
 
+def accel_bias_jacobian(y: np.ndarray, norm: float) -> np.ndarray:
+    """Ha (3, 3): d y / d ba of the normalised y = (f - ba_hat) / norm in the accelerometer-bias error ba (the
+    true bias minus ba_hat, body axes): (I - y y^T) / norm; what is left of the bias along y changes the
+    magnitude only."""
+    return (np.eye(3) - np.outer(y, y)) / norm
+
+
 def course_gated(nu: float, heading_var: float, course_var: float, s: QuaternionSettings) -> bool:
     """The course innovation nu (rad) fails the chi-square gate: nu^2 > gps_course_gate * (the heading variance
     of the state + the course's variance), rad^2."""
@@ -810,6 +842,8 @@ class CommonState:
     innovation_norm: float = 0.0
     mag_innovation: float = 0.0
     mag_r: float = math.nan  # heading noise density of the last mag sample, rad^2 s
+    ba: np.ndarray = field(default_factory=lambda: np.zeros(3))  # accelerometer bias, body, m/s^2
+    ba_active: bool = False  # ba is estimated (accel_bias_sigma0 > 0 and a GPS record has arrived)
     rest: RestDetector = field(default_factory=RestDetector)
     mag: MagFieldReference = field(default_factory=MagFieldReference)
     gps: GpsAid = field(default_factory=GpsAid)
@@ -890,14 +924,27 @@ class QuaternionEstimator(Estimator):
         raise NotImplementedError
 
     def correct(
-        self, channel: str, H: np.ndarray, nu: np.ndarray, r: float, dt_meas: float, keep: str | None
+        self,
+        channel: str,
+        H: np.ndarray,
+        nu: np.ndarray,
+        r: float,
+        dt_meas: float,
+        keep: str | None,
+        Ha: np.ndarray | None = None,
     ) -> np.ndarray:
         """Correction dx (6,) for the innovation nu = H x + v of one channel ("accel", "mag", "course", "rest").
 
         r: isotropic noise density of v, (unit of nu)^2 s; dt_meas: the sample period, s, so that the
         discrete variance is r / dt_meas. keep: None, "down" or "tilt" (projection of the attitude part
         of the correction, :func:`project_correction`). Updates self.P; the caller updates the nominal state.
+        While the accelerometer bias is estimated (st.ba_active): Ha (m, 3), the measurement's Jacobian in
+        the accelerometer-bias error (None: 0), and dx (9,) holds its correction last.
         """
+        raise NotImplementedError
+
+    def start_accel_bias(self) -> None:
+        """The accelerometer-bias states begin (mekf): prior accel_bias_sigma0, uncorrelated."""
         raise NotImplementedError
 
     def on_availability(self, available: dict[str, bool]) -> None:
@@ -996,7 +1043,7 @@ class QuaternionEstimator(Estimator):
         if rest and dt > 0:
             # at rest the gyro measures its bias: omega_m = b + n
             dx = self.correct("rest", _H_REST, w - st.b, s.rest_gyro_noise**2, dt, None)
-            st.q, st.b = qm.apply_correction(st.q, st.b, dx)
+            self._apply(dx)
         return True
 
     def _on_accel(self, t: float, f: np.ndarray) -> None:
@@ -1012,6 +1059,8 @@ class QuaternionEstimator(Estimator):
         if st.q is None:
             self._initialize(f)
             return
+        if st.ba_active:
+            f = f - st.ba  # the bias estimate removed at the source, as the gyro's (omega_hat)
         # every sample enters the low-pass: dropping the large ones would bias its mean (a body shaken
         # along a tilted axis loses more samples on one side than on the other); it runs while GPS fixes
         # arrive too, so that it is current when an outage begins (KITTI 2011_10_03_drive_0027: a low-pass
@@ -1047,8 +1096,9 @@ class QuaternionEstimator(Estimator):
         c = float(h @ y)
         st.innovation_norm = math.acos(max(-1.0, min(1.0, c)))
         r = accel_noise_density(ln, s) + centripetal_noise_density(st.centripetal_lp, s)
-        dx = self.correct("accel", qm.accel_jacobian(st.q), y - h, r, dt, "tilt")
-        st.q, st.b = qm.apply_correction(st.q, st.b, dx)
+        Ha = accel_bias_jacobian(y, ln) if st.ba_active else None
+        dx = self.correct("accel", qm.accel_jacobian(st.q), y - h, r, dt, "tilt", Ha)
+        self._apply(dx)
 
     def _initialize(self, f: np.ndarray) -> None:
         st = self.st
@@ -1086,7 +1136,7 @@ class QuaternionEstimator(Estimator):
             self.reset_heading_variance(r / dt)
             return
         dx = self.correct("mag", qm.mag_heading_jacobian(st.q), np.array([nu]), r, dt, "down")
-        st.q, st.b = qm.apply_correction(st.q, st.b, dx)
+        self._apply(dx)
 
     def _on_heading(self, t: float, h: np.ndarray) -> None:
         st, s = self.st, self.s
@@ -1103,7 +1153,7 @@ class QuaternionEstimator(Estimator):
             self.reset_heading_variance(s.mag_noise**2 / dt)
             return
         dx = self.correct("mag", qm.mag_heading_jacobian(st.q), np.array([nu]), s.mag_noise**2, dt, "down")
-        st.q, st.b = qm.apply_correction(st.q, st.b, dx)
+        self._apply(dx)
 
     def _gps_tilt(self, a_nav: np.ndarray, f_mean: np.ndarray, T: float) -> None:
         """Tilt update from one GPS fix interval of T s: the mean specific force (gyro-stabilised, current body
@@ -1118,13 +1168,18 @@ class QuaternionEstimator(Estimator):
         y = y / ln
         h = qm.accel_prediction(st.q)
         st.innovation_norm = math.acos(max(-1.0, min(1.0, float(h @ y))))
-        dx = self.correct("accel", qm.accel_jacobian(st.q), y - h, gps_tilt_noise_density(T, s), T, "tilt")
-        st.q, st.b = qm.apply_correction(st.q, st.b, dx)
+        Ha = accel_bias_jacobian(y, ln) if st.ba_active else None
+        dx = self.correct("accel", qm.accel_jacobian(st.q), y - h, gps_tilt_noise_density(T, s), T, "tilt", Ha)
+        self._apply(dx)
 
     def _on_gps(self, t: float, g: np.ndarray) -> None:
         st, s = self.st, self.s
         course, speed, vn, ve, vd, valid = g.tolist()
         st.gps.seen = True
+        if not st.ba_active and s.accel_bias_sigma0 > 0:
+            # a vehicle: its GPS velocity makes the accelerometer bias observable (accel_bias_sigma0)
+            st.ba_active = True
+            self.start_accel_bias()
         if valid < 0.5:
             return
         dt = self._interval(t, st.gps.t_fix)
@@ -1151,7 +1206,16 @@ class QuaternionEstimator(Estimator):
             self.reset_heading_variance(var)
             return
         dx = self.correct("course", qm.mag_heading_jacobian(st.q), np.array([nu]), var * dt, dt, "down")
-        st.q, st.b = qm.apply_correction(st.q, st.b, dx)
+        self._apply(dx)
+
+    def _apply(self, dx: np.ndarray) -> None:
+        """The nominal state corrected by dx (6,), or (9,) while the accelerometer bias is estimated."""
+        st = self.st
+        if len(dx) > 6:
+            st.q, st.b = qm.apply_correction(st.q, st.b, dx[:6])
+            st.ba = st.ba + dx[6:]
+        else:
+            st.q, st.b = qm.apply_correction(st.q, st.b, dx)
 
     def _warn_course_rejected(self) -> None:
         if not getattr(self, "_course_rejected_warned", False):
@@ -1235,12 +1299,14 @@ class QuaternionEstimator(Estimator):
             m = self._core.raw_state.mag
             return {
                 "gyro_bias_rad_s": [float(x) for x in self._core.b],
+                "accel_bias_m_s2": [float(x) for x in self._core.raw_state.ba],
                 "mag_ref_norm_uT": m.ref_norm,
                 "mag_ref_dip_rad": m.ref_dip,
             }
         st = self.st
         return {
             "gyro_bias_rad_s": [float(x) for x in st.b],
+            "accel_bias_m_s2": [float(x) for x in st.ba],
             "mag_ref_norm_uT": st.mag.ref_norm,
             "mag_ref_dip_rad": st.mag.ref_dip,
         }

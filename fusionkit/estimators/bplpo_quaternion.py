@@ -82,6 +82,12 @@ class QuaternionBplpo(QuaternionEstimator):
 
     def __init__(self, params: Mapping[str, Any], ctx: NodeContext) -> None:
         super().__init__(params, ctx)
+        if self.s.accel_bias_sigma0 > 0:
+            raise ValueError(
+                f"{ctx.name}: accel_bias_sigma0 = {self.s.accel_bias_sigma0:g} m/s^2, but bplpo model quaternion "
+                "does not estimate the accelerometer bias (its gains are for the 6 states of attitude and gyro "
+                "bias): set accel_bias_sigma0 to 0, or use plugin mekf"
+            )
         from ..math.lq import observer_gain
 
         self._observer_gain = observer_gain

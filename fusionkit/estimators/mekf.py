@@ -72,10 +72,33 @@ class Mekf(QuaternionEstimator):
         Phi = qm.transition(omega_hat, dt)
         # G Qw G^T = Qw (G = diag(-I, I)); first order in dt is ample at gyro rates
         self.P = Phi @ self.P @ Phi.T + self.Qc * dt
+        if self.st.ba_active:
+            # the accelerometer bias does not enter the attitude's dynamics: its block only random-walks
+            self.Pba = Phi @ self.Pba
+            self.Pbb = self.Pbb + np.eye(3) * (self.s.accel_bias_noise**2 * dt)
+
+    def start_accel_bias(self) -> None:
+        self.Pba = np.zeros((6, 3))  # cross covariance of [dtheta, db] with the accelerometer-bias error
+        self.Pbb = np.eye(3) * self.s.accel_bias_sigma0**2
+
+    def reset_heading_variance(self, var: float) -> None:
+        super().reset_heading_variance(var)
+        if self.st.ba_active:
+            d = qm.mag_heading_jacobian(self.st.q)[0, :3]
+            self.Pba[:3] -= np.outer(d, d @ self.Pba[:3])
 
     def correct(
-        self, channel: str, H: np.ndarray, nu: np.ndarray, r: float, dt_meas: float, keep: str | None
+        self,
+        channel: str,
+        H: np.ndarray,
+        nu: np.ndarray,
+        r: float,
+        dt_meas: float,
+        keep: str | None,
+        Ha: np.ndarray | None = None,
     ) -> np.ndarray:
+        if self.st.ba_active:
+            return self._correct_augmented(H, nu, r, dt_meas, keep, Ha)
         R = r / dt_meas  # discrete variance of one sample
         P = self.P
         PHt = P @ H.T  # (6, m)
@@ -89,6 +112,26 @@ class Mekf(QuaternionEstimator):
         KPH = K @ PHt.T
         P = P - KPH - KPH.T + K @ S @ K.T
         self.P = 0.5 * (P + P.T)
+        return K @ nu
+
+    def _correct_augmented(
+        self, H: np.ndarray, nu: np.ndarray, r: float, dt_meas: float, keep: str | None, Ha: np.ndarray | None
+    ) -> np.ndarray:
+        """correct over the error state [dtheta, db, dba] (9): the same update on the 9 x 9 covariance
+        [[P, Pba], [Pba^T, Pbb]], H extended by Ha (0 for the channels that do not see the accelerometer)."""
+        P9 = np.block([[self.P, self.Pba], [self.Pba.T, self.Pbb]])
+        H9 = np.hstack([H, np.zeros((H.shape[0], 3)) if Ha is None else Ha])
+        PHt = P9 @ H9.T
+        S = H9 @ PHt
+        m = S.shape[0]
+        S.flat[:: m + 1] += r / dt_meas
+        K = PHt @ inv_small(S)
+        if keep is not None:
+            K[:3] = project_correction(K[:3], self.st.q, keep)
+        KPH = K @ PHt.T
+        P9 = P9 - KPH - KPH.T + K @ S @ K.T
+        P9 = 0.5 * (P9 + P9.T)
+        self.P, self.Pba, self.Pbb = P9[:6, :6].copy(), P9[:6, 6:].copy(), P9[6:, 6:].copy()
         return K @ nu
 
 

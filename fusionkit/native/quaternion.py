@@ -70,6 +70,8 @@ FLOAT_PARAMS = (
     "gps_lever_arm",
     "gps_timeout",
     "gps_course_gate",
+    "accel_bias_sigma0",
+    "accel_bias_noise",
     "rest_gyro_threshold",
     "rest_max_rate",
     "rest_accel_threshold",
@@ -166,6 +168,10 @@ class FkqState(ctypes.Structure):
         ("horizon", _d),
         ("refreshes", _l),
         ("centripetal_lp", _d),
+        ("ba_active", _i),
+        ("ba", _d * 3),
+        ("Pba", _d * 18),
+        ("Pbb", _d * 9),
     ]
 
 

@@ -566,3 +566,57 @@ def test_attached_magnet_and_its_removal_c_equals_numpy():
     assert off > 0.05 and back < 0.02, (off, back)
     raw = nodes[1]._core.raw_state
     assert abs(raw.mag.earth_norm - nodes[0].st.mag.earth_norm) < 1e-9
+
+
+# ----------------------------------------------------------------------------------------------
+# mekf's accelerometer bias (accel_bias_sigma0 > 0, GPS mode)
+# ----------------------------------------------------------------------------------------------
+
+
+def _accel_bias_same(n, c):
+    raw, st = c._core.raw_state, n.st
+    assert bool(raw.ba_active) == st.ba_active
+    if st.ba_active:
+        assert np.abs(np.array(raw.ba[:]) - st.ba).max() <= 1e-12
+        assert np.abs(np.array(raw.Pbb[:]).reshape(3, 3) - n.Pbb).max() <= 1e-12
+        assert np.abs(np.array(raw.Pba[:]).reshape(6, 3) - n.Pba).max() <= 1e-12
+
+
+@pytest.mark.parametrize("mode", ["gps", "gps-mag", "gps-heading", "heading"])
+def test_drive_with_the_accel_bias_c_equals_numpy(mode, drive_inputs):
+    """The 9-state update of every channel (accel per sample in the outage and per fix, course, mag,
+    heading aid, rest) and the bias's predict, in 1 s windows; without GPS the bias is not estimated."""
+    inputs = {k: drive_inputs[k] for k in ("gyro", "accel") + DRIVE_MODES[mode]}
+    params = {**default_params(Mekf), "gyro_bias_sigma0": np.radians(3.0), "accel_bias_sigma0": 0.196}
+    edges = np.arange(0.0, DRIVE_END + 1.0, 1.0)
+    ctx_n, ctx_c = NodeContext("q"), NodeContext("q")
+    n, c = _node(Mekf, "numpy", params, ctx_n), _node(Mekf, "c", params, ctx_c)
+    assert_same_outputs(_windows(n, inputs, edges), _windows(c, inputs, edges))
+    assert ctx_n.counters == ctx_c.counters
+    _accel_bias_same(n, c)
+    assert n.st.ba_active == ("gps" in inputs)
+
+
+KITTI_CUT = Path(__file__).resolve().parents[1] / "fixtures" / "kitti" / "2011_10_03_drive_0027_cut"
+KITTI_SHARED = Path(__file__).resolve().parents[2] / ".." / "shared" / "data" / "kitti" / "2011_09_29_drive_0071_oxts"
+
+
+@pytest.mark.parametrize("folder", [KITTI_CUT, KITTI_SHARED], ids=["fixture-cut", "shared-0071"])
+def test_kitti_drive_with_the_accel_bias_c_equals_numpy(folder):
+    """A real GPS drive (KITTI OXTS with the Table 1 errors, 1 Hz GPS; the configs/kitti.yaml filter)."""
+    if not folder.is_dir():
+        pytest.skip(f"{folder} is absent (../shared/data/kitti is not on this machine)")
+    from fusionkit.sources.kitti import KittiOxtsSource
+
+    src_p = default_params(KittiOxtsSource) | {"path": str(folder), "inject_errors": True, "gps_rate": 1.0, "seed": 2}
+    src = KittiOxtsSource(src_p, NodeContext("car"))
+    inputs = {k: src.stream(k) for k in ("gyro", "accel", "gps")}
+    params = {**default_params(Mekf), "gyro_bias_sigma0": np.radians(3.0), "rest_gyro_threshold": np.radians(0.5)}
+    params |= {"accel_noise": 0.5, "gps_course_noise": np.radians(3.0), "gps_min_speed": 0.5, "gps_lever_arm": -0.5}
+    params |= {"accel_dynamic_time": 0.2, "accel_bias_sigma0": 0.196}
+    end = float(inputs["gyro"].t[-1]) + 1.0
+    edges = np.arange(float(inputs["gyro"].t[0]), end + 1.0, 1.0)
+    n, c = _node(Mekf, "numpy", params), _node(Mekf, "c", params)
+    assert_same_outputs(_windows(n, inputs, edges), _windows(c, inputs, edges))
+    _accel_bias_same(n, c)
+    assert n.st.ba_active and np.abs(n.st.ba).max() > 0.01
