@@ -151,7 +151,14 @@ class QuaternionBplpo(QuaternionEstimator):
             col += e
 
     def correct(
-        self, channel: str, H: np.ndarray, nu: np.ndarray, r: float, dt_meas: float, keep: str | None
+        self,
+        channel: str,
+        H: np.ndarray,
+        nu: np.ndarray,
+        r: float,
+        dt_meas: float,
+        keep: str | None,
+        Ha: np.ndarray | None = None,  # always None: no accelerometer-bias states here (refused in __init__)
     ) -> np.ndarray:
         if channel not in self.gains:
             self._refresh(tuple(c for c in CHANNELS if c in self.active or c == channel))
