@@ -101,7 +101,18 @@ GRIDS = {
 # "rest" for 0.6 s and took the turn's first degrees for bias, KITTI 2011_09_30_drive_0027)
 # accel_dynamic_time 0.2 s: in GPS outages a car's sustained braking and cornering stay in the low-passed
 # specific force; its magnitude error down-weights it (every fold chose 0.2 over the handheld 0 when it was swept)
-KITTI_FIXED = {"gyro_bias_sigma0": 3.0 * _DEG, "rest_gyro_threshold": 0.5 * _DEG, "accel_dynamic_time": 0.2}
+# accel_bias_sigma0 0.02 g: Table 1's accelerometer turn-on bias (1 sigma), the prior of mekf's accelerometer-bias
+# states (bplpo model quaternion has none: run with 0); gps_course_gate (25, 5 sigma) and accel_bias_noise
+# (1e-4 m/s^2/sqrt(s)) at their defaults
+KITTI_FIXED = {
+    "gyro_bias_sigma0": 3.0 * _DEG,
+    "rest_gyro_threshold": 0.5 * _DEG,
+    "accel_dynamic_time": 0.2,
+    "accel_bias_sigma0": 0.02 * 9.80665,
+}
+# The per-run cache's key holds this tag and KITTI_FIXED: entries of older code or other fixed values are never
+# reused (change the tag whenever the filter's GPS path changes what it computes)
+KITTI_CODE = "gps-v4:accel-bias-states,outage-considers-it,course-gate,vd-optional"
 NOTES_MARKER = "<!-- notes by hand: kept when the script rewrites the tables above -->"
 
 
@@ -199,10 +210,13 @@ def score_kitti(name: str, est: str, point: dict, seed: int) -> dict:
     from tests.estimators.quaternion_sim import errors_deg
 
     # "mekf_no_accel_bias": mekf on the same drive and seed without the accelerometer's turn-on bias
-    # (every other error and the GPS noise drawn alike): what the unestimated bias costs
-    cls, base = _classes()[est.replace("_no_accel_bias", "")]
+    # (every other error and the GPS noise drawn alike): what the bias still costs; "mekf_no_ba_state": mekf
+    # without its accelerometer-bias states (accel_bias_sigma0 0), the filter before they were added
+    cls, base = _classes()[est.replace("_no_accel_bias", "").replace("_no_ba_state", "")]
     st = _kitti_streams(name, seed, not est.endswith("_no_accel_bias"))
     params = {p.name: p.default for p in cls.params} | base | KITTI_FIXED | point
+    if est.startswith("bplpo") or est.endswith("_no_ba_state"):
+        params["accel_bias_sigma0"] = 0.0
     node = cls(params, NodeContext(est))
     t0 = time.process_time()
     outs = []
@@ -226,7 +240,11 @@ def score_kitti(name: str, est: str, point: dict, seed: int) -> dict:
     _, hd, inc = errors_deg(q_est, q_ref)
     e = quat_to_euler(q_est) - quat_to_euler(q_ref)
     e = np.degrees(np.remainder(e + np.pi, 2 * np.pi) - np.pi)
-    res = {"cpu_s": time.process_time() - t0, "duration": float(att.t[-1] - att.t[0])}
+    res = {
+        "cpu_s": time.process_time() - t0,
+        "duration": float(att.t[-1] - att.t[0]),
+        "course_rejected": int(node.ctx.counters.get("gps.course_rejected", 0)),
+    }
     for tag, sel in (("all", att.t >= 0.0), ("60", att.t > 60.0)):
         if sel.sum() < 10:
             continue
@@ -257,13 +275,13 @@ def _task(args):
 
 
 class Cache:
-    def __init__(self, path: Path, fresh: bool):
+    def __init__(self, path: Path, fresh: bool, tag: str = ""):
         self.path = path
+        self.tag = tag  # appended to every key: what else the runs depend on (KITTI: the code and fixed values)
         self.data = {} if fresh or not path.exists() else json.loads(path.read_text())
 
-    @staticmethod
-    def key(name, est, point, seed) -> str:
-        return f"{name}|{est}|{key_of(point)}|{seed}"
+    def key(self, name, est, point, seed) -> str:
+        return f"{name}|{est}|{key_of(point)}|{seed}{self.tag}"
 
     def get(self, *k):
         return self.data.get(self.key(*k))
@@ -272,6 +290,8 @@ class Cache:
         self.data[self.key(*k)] = value
 
     def save(self):
+        if self.tag:  # entries of older code or other fixed values are dropped, never reused
+            self.data = {k: v for k, v in self.data.items() if k.endswith(self.tag)}
         self.path.parent.mkdir(parents=True, exist_ok=True)
         self.path.write_text(json.dumps(self.data, indent=0, sort_keys=True))
 
@@ -481,14 +501,15 @@ def kitti_report(args, cache: Cache, members, points, started) -> list[str]:
         "3 deg/s 1 sigma included, white noise, bias instability; accelerometer noise and turn-on bias 0.02 g), a "
         f"1 Hz GPS (0.1 m/s velocity noise), error seeds {', '.join(map(str, KITTI_SEEDS))}. mekf and bplpo "
         "`model: quaternion` take the raw gyro (no bias window), the accelerometer and the `gps` record (course as "
-        "heading aid above `gps_min_speed`, GPS dynamic acceleration); no magnetometer. The gyro bias is estimated "
-        "online (prior 3 deg/s, the datasheet figure; rest only while a fix says the car stands, gyro within "
-        "0.5 deg/s of its low-pass); **the accelerometer bias is not estimated**, so the roll and pitch means carry "
-        "it (0.02 g is 1.15 deg at 1 sigma) and the targets are on the SDs. Errors against the OXTS attitude after "
-        "the first 60 s (heading RMSE; roll and pitch: mean and SD of the Euler error), mean over the seeds. The "
-        "last two columns: mekf at the same point on the same drive and seeds with every error but the "
-        "accelerometer's turn-on bias (what that bias costs: a body-fixed tilt error that a turn carries into the "
-        "navigation frame, and the tilt aid removes only over its time constant).",
+        "heading aid above `gps_min_speed`, a course more than 5 sigma off rejected, GPS dynamic acceleration); no "
+        "magnetometer. The gyro bias is estimated online (prior 3 deg/s, the datasheet figure; rest only while a fix "
+        "says the car stands, gyro within 0.5 deg/s of its low-pass); **mekf also estimates the accelerometer bias** "
+        "(three body-fixed states, prior 0.02 g, Table 1's turn-on figure, observable through the GPS velocity and "
+        "the turns); bplpo-q does not (it has no such states), so its roll and pitch means carry the bias (0.02 g is "
+        "1.15 deg at 1 sigma). Errors against the OXTS attitude after the first 60 s (heading RMSE; roll and pitch: "
+        "mean and SD of the Euler error), mean over the seeds. Last columns, at the same point on the same drive "
+        "and seeds: mekf without its accelerometer-bias states (the filter before they were added: what they buy), "
+        "and mekf on the drive without the injected accelerometer turn-on bias (what the bias still costs).",
         "",
         "**Out of sample (leave one drive out):** each drive's parameters were chosen as the grid point with the "
         "lowest mean of heading RMSE + roll SD + pitch SD of mekf over the *other* drives. "
@@ -496,36 +517,44 @@ def kitti_report(args, cache: Cache, members, points, started) -> list[str]:
         "scored drives, and is shown over its whole length.",
         "",
         "| drive | window | mekf heading RMSE | mekf roll mean / SD | mekf pitch mean / SD | bplpo-q heading RMSE | "
-        "bplpo-q roll SD / pitch SD | chosen without it | mekf, no accel bias: heading | roll SD / pitch SD |",
-        "|---|---|---|---|---|---|---|---|---|---|",
+        "bplpo-q roll SD / pitch SD | chosen without it | mekf without bias states: heading | roll mean / SD | "
+        "pitch mean / SD | no accel bias injected: heading | roll SD / pitch SD |",
+        "|---|---|---|---|---|---|---|---|---|---|---|---|---|",
     ]
-    agg = {"mekf": [], "bplpo_quaternion": [], "mekf_no_accel_bias": []}
+    agg = {"mekf": [], "bplpo_quaternion": [], "mekf_no_accel_bias": [], "mekf_no_ba_state": []}
     for m in members:
         p = chosen[m]
         tag = "60" if m in scored else "all"
         rm = [r[tag] for r in runs(m, "mekf", p)]
         rb = [r[tag] for r in runs(m, "bplpo_quaternion", p)]
         rn = [r[tag] for r in runs(m, "mekf_no_accel_bias", p)]
+        rs = [r[tag] for r in runs(m, "mekf_no_ba_state", p)]
         a = {k: float(np.mean([r[k] for r in rm])) for k in rm[0]}
         b = {k: float(np.mean([r[k] for r in rb])) for k in rb[0]}
         c = {k: float(np.mean([r[k] for r in rn])) for k in rn[0]}
+        d = {k: float(np.mean([r[k] for r in rs])) for k in rs[0]}
         if m in scored:
             agg["mekf"].append(a)
             agg["bplpo_quaternion"].append(b)
             agg["mekf_no_accel_bias"].append(c)
+            agg["mekf_no_ba_state"].append(d)
         lines.append(
             f"| {m.replace('_oxts', '')} | {'60 s:' if tag == '60' else 'whole'} | {a['heading_rmse']:.2f} | "
             f"{a['roll_mean']:+.2f} / {a['roll_sd']:.2f} | {a['pitch_mean']:+.2f} / {a['pitch_sd']:.2f} | "
             f"{b['heading_rmse']:.2f} | {b['roll_sd']:.2f} / {b['pitch_sd']:.2f} | `{key_of(p)}` | "
+            f"{d['heading_rmse']:.2f} | {d['roll_mean']:+.2f} / {d['roll_sd']:.2f} | "
+            f"{d['pitch_mean']:+.2f} / {d['pitch_sd']:.2f} | "
             f"{c['heading_rmse']:.2f} | {c['roll_sd']:.2f} / {c['pitch_sd']:.2f} |"
         )
     for e in agg:
         agg[e] = {k: float(np.mean([r[k] for r in agg[e]])) for k in agg[e][0]}
-    a, b, c = agg["mekf"], agg["bplpo_quaternion"], agg["mekf_no_accel_bias"]
+    a, b, c, d = agg["mekf"], agg["bplpo_quaternion"], agg["mekf_no_accel_bias"], agg["mekf_no_ba_state"]
     lines.append(
         f"| **mean of the {len(scored)} scored drives** | 60 s: | **{a['heading_rmse']:.2f}** | "
         f"{a['roll_mean']:+.2f} / **{a['roll_sd']:.2f}** | {a['pitch_mean']:+.2f} / **{a['pitch_sd']:.2f}** | "
         f"**{b['heading_rmse']:.2f}** | **{b['roll_sd']:.2f} / {b['pitch_sd']:.2f}** | | "
+        f"{d['heading_rmse']:.2f} | {d['roll_mean']:+.2f} / {d['roll_sd']:.2f} | "
+        f"{d['pitch_mean']:+.2f} / {d['pitch_sd']:.2f} | "
         f"{c['heading_rmse']:.2f} | {c['roll_sd']:.2f} / {c['pitch_sd']:.2f} |"
     )
     worst_h = max(float(np.mean([r["60"]["heading_rmse"] for r in runs(m, "mekf", chosen[m])])) for m in scored)
@@ -565,7 +594,8 @@ def main(argv=None) -> int:
     ap.add_argument("--report-only", action="store_true", help="write the tables from the cache")
     args = ap.parse_args(argv)
     started = _dt.datetime.now(_dt.UTC)
-    cache = Cache(RESULTS / f"loo_{args.pool}.json", args.fresh)
+    tag = "" if args.pool == "broad" else f"|{KITTI_CODE}|{key_of(KITTI_FIXED)}"
+    cache = Cache(RESULTS / f"loo_{args.pool}.json", args.fresh, tag)
     points = grid_points(args.pool)
     if args.pool == "broad":
         members = broad_members()
@@ -593,7 +623,7 @@ def main(argv=None) -> int:
                 ("kitti", m, est, chosen.get(m, everywhere), s)
                 for m in members
                 for s in KITTI_SEEDS
-                for est in ("bplpo_quaternion", "mekf_no_accel_bias")
+                for est in ("bplpo_quaternion", "mekf_no_accel_bias", "mekf_no_ba_state")
             ]
         run_all(args.pool, tasks, cache, args.workers)
     if args.pool == "broad":

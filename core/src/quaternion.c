@@ -1162,8 +1162,8 @@ static void ba_reset_down(fkq_state *s)
 
 /* Mekf._correct_augmented: the update on the 9-state covariance [[P, Pba], [Pba^T, Pbb]] for
  * H = [H6, Ha] (Ha NULL: 0), dense (only while the accelerometer bias is estimated); dx (9,) */
-static void mekf_correct_aug(fkq_state *s, int m, const double *Hb, int off, const double *Ha, const double *nu,
-                             double r, double dt_meas, int keep, double dx[9])
+static void mekf_correct_aug(fkq_state *s, int m, const double *Hb, int off, const double *Ha, int consider,
+                             const double *nu, double r, double dt_meas, int keep, double dx[9])
 {
     double P9[81], H9[27], PHt[27], S[9], Si[9], K[27], KS[27];
     for (int i = 0; i < 6; i++)
@@ -1199,6 +1199,8 @@ static void mekf_correct_aug(fkq_state *s, int m, const double *Hb, int off, con
             K[m * i + j] = c;
         }
     if (keep != KEEP_NONE) project_correction(K, m, s->q, keep);
+    if (consider)   /* the bias's uncertainty enters, the bias is not corrected (a Schmidt update) */
+        for (int i = 6 * m; i < 9 * m; i++) K[i] = 0.0;
     for (int i = 0; i < 9; i++)   /* K S (9, m) */
         for (int j = 0; j < m; j++) {
             double c = 0.0;
@@ -1242,13 +1244,14 @@ FKQ_INLINE int channel_m(int channel)
  * runs on the 9 states, and the bias's part of the correction is applied here (the caller applies dx (6,),
  * as apply_correction does with the first six of Mekf's dx (9,)) */
 static int correct_ba(const fkq_params *p, const fkq_workspace *w, fkq_state *s, int channel, const double *Hb,
-                      int off, const double *Ha, const double *nu, double r, double dt_meas, int keep, double dx[6]);
+                      int off, const double *Ha, int consider, const double *nu, double r, double dt_meas, int keep,
+                      double dx[6]);
 
 /* correct(channel, H, nu, r, dt_meas, keep), H given as its non-zero 3-column block Hb at off */
 static int correct(const fkq_params *p, const fkq_workspace *w, fkq_state *s, int channel, const double *Hb,
                    int off, const double *nu, double r, double dt_meas, int keep, double dx[6])
 {
-    if (s->ba_active) return correct_ba(p, w, s, channel, Hb, off, NULL, nu, r, dt_meas, keep, dx);
+    if (s->ba_active) return correct_ba(p, w, s, channel, Hb, off, NULL, 0, nu, r, dt_meas, keep, dx);
     if (p->estimator == FKQ_MEKF) {
         (void)off;
         mekf_correct(s, channel, Hb, nu, r, dt_meas, keep, dx);
@@ -1258,11 +1261,12 @@ static int correct(const fkq_params *p, const fkq_workspace *w, fkq_state *s, in
 }
 
 static int correct_ba(const fkq_params *p, const fkq_workspace *w, fkq_state *s, int channel, const double *Hb,
-                      int off, const double *Ha, const double *nu, double r, double dt_meas, int keep, double dx[6])
+                      int off, const double *Ha, int consider, const double *nu, double r, double dt_meas, int keep,
+                      double dx[6])
 {
     if (!s->ba_active) return correct(p, w, s, channel, Hb, off, nu, r, dt_meas, keep, dx);
     double dx9[9];
-    mekf_correct_aug(s, channel_m(channel), Hb, off, Ha, nu, r, dt_meas, keep, dx9);
+    mekf_correct_aug(s, channel_m(channel), Hb, off, Ha, consider, nu, r, dt_meas, keep, dx9);
     memcpy(dx, dx9, 6 * sizeof(double));
     for (int i = 0; i < 3; i++) s->ba[i] += dx9[6 + i];
     return FKQ_OK;
@@ -1428,7 +1432,9 @@ void fkq_accel(const fkq_params *p, const fkq_workspace *w, fkq_state *s, double
     const double e = s->centripetal_lp / p->gravity;   /* centripetal_noise_density */
     double Ha[9];
     if (s->ba_active) accel_bias_jacobian(y, ln, Ha);
-    correct_ba(p, w, s, FKQ_ACCEL, Hb, 0, s->ba_active ? Ha : NULL, nu,
+    /* in an outage the dynamic acceleration is unknown, and a long turn's centripetal acceleration is fixed in
+     * the body like a bias: the bias is only considered here, learnt from the per-fix gravity (gps_tilt) */
+    correct_ba(p, w, s, FKQ_ACCEL, Hb, 0, s->ba_active ? Ha : NULL, s->ba_active, nu,
                accel_noise_density(ln, p) + e * e * p->accel_filter_time, dt, KEEP_TILT, dx);
     apply_correction(s, dx);
 }
@@ -1523,8 +1529,8 @@ static void gps_tilt(const fkq_params *p, const fkq_workspace *w, fkq_state *s, 
     accel_jacobian(s->q, Hb);
     double Ha[9];
     if (s->ba_active) accel_bias_jacobian(y, ln, Ha);
-    correct_ba(p, w, s, FKQ_ACCEL, Hb, 0, s->ba_active ? Ha : NULL, nu, gps_tilt_noise_density(T, p), T, KEEP_TILT,
-               dx);
+    correct_ba(p, w, s, FKQ_ACCEL, Hb, 0, s->ba_active ? Ha : NULL, 0, nu, gps_tilt_noise_density(T, p), T,
+               KEEP_TILT, dx);
     apply_correction(s, dx);
 }
 

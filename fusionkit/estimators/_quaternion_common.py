@@ -932,6 +932,7 @@ class QuaternionEstimator(Estimator):
         dt_meas: float,
         keep: str | None,
         Ha: np.ndarray | None = None,
+        consider: bool = False,
     ) -> np.ndarray:
         """Correction dx (6,) for the innovation nu = H x + v of one channel ("accel", "mag", "course", "rest").
 
@@ -939,7 +940,8 @@ class QuaternionEstimator(Estimator):
         discrete variance is r / dt_meas. keep: None, "down" or "tilt" (projection of the attitude part
         of the correction, :func:`project_correction`). Updates self.P; the caller updates the nominal state.
         While the accelerometer bias is estimated (st.ba_active): Ha (m, 3), the measurement's Jacobian in
-        the accelerometer-bias error (None: 0), and dx (9,) holds its correction last.
+        the accelerometer-bias error (None: 0), and dx (9,) holds its correction last; consider: the bias's
+        uncertainty enters the update, the bias itself is not corrected (its gain rows 0: a Schmidt update).
         """
         raise NotImplementedError
 
@@ -1096,8 +1098,11 @@ class QuaternionEstimator(Estimator):
         c = float(h @ y)
         st.innovation_norm = math.acos(max(-1.0, min(1.0, c)))
         r = accel_noise_density(ln, s) + centripetal_noise_density(st.centripetal_lp, s)
+        # in an outage the dynamic acceleration is unknown, and a long turn's centripetal acceleration is fixed in
+        # the body like a bias (KITTI 2011_10_03_drive_0042, 92 to 112 s): the bias is only considered here,
+        # learnt from the per-fix gravity (_gps_tilt), whose dynamic acceleration the GPS velocity gives
         Ha = accel_bias_jacobian(y, ln) if st.ba_active else None
-        dx = self.correct("accel", qm.accel_jacobian(st.q), y - h, r, dt, "tilt", Ha)
+        dx = self.correct("accel", qm.accel_jacobian(st.q), y - h, r, dt, "tilt", Ha, consider=st.ba_active)
         self._apply(dx)
 
     def _initialize(self, f: np.ndarray) -> None:

@@ -158,7 +158,8 @@ class QuaternionBplpo(QuaternionEstimator):
         r: float,
         dt_meas: float,
         keep: str | None,
-        Ha: np.ndarray | None = None,  # always None: no accelerometer-bias states here (refused in __init__)
+        Ha: np.ndarray | None = None,  # always None / False: no accelerometer-bias states here (refused in __init__)
+        consider: bool = False,
     ) -> np.ndarray:
         if channel not in self.gains:
             self._refresh(tuple(c for c in CHANNELS if c in self.active or c == channel))

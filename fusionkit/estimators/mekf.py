@@ -96,9 +96,10 @@ class Mekf(QuaternionEstimator):
         dt_meas: float,
         keep: str | None,
         Ha: np.ndarray | None = None,
+        consider: bool = False,
     ) -> np.ndarray:
         if self.st.ba_active:
-            return self._correct_augmented(H, nu, r, dt_meas, keep, Ha)
+            return self._correct_augmented(H, nu, r, dt_meas, keep, Ha, consider)
         R = r / dt_meas  # discrete variance of one sample
         P = self.P
         PHt = P @ H.T  # (6, m)
@@ -115,10 +116,18 @@ class Mekf(QuaternionEstimator):
         return K @ nu
 
     def _correct_augmented(
-        self, H: np.ndarray, nu: np.ndarray, r: float, dt_meas: float, keep: str | None, Ha: np.ndarray | None
+        self,
+        H: np.ndarray,
+        nu: np.ndarray,
+        r: float,
+        dt_meas: float,
+        keep: str | None,
+        Ha: np.ndarray | None,
+        consider: bool = False,
     ) -> np.ndarray:
         """correct over the error state [dtheta, db, dba] (9): the same update on the 9 x 9 covariance
-        [[P, Pba], [Pba^T, Pbb]], H extended by Ha (0 for the channels that do not see the accelerometer)."""
+        [[P, Pba], [Pba^T, Pbb]], H extended by Ha (0 for the channels that do not see the accelerometer);
+        consider: the bias's gain rows are 0 (Joseph's form keeps the covariance exact for that gain)."""
         P9 = np.block([[self.P, self.Pba], [self.Pba.T, self.Pbb]])
         H9 = np.hstack([H, np.zeros((H.shape[0], 3)) if Ha is None else Ha])
         PHt = P9 @ H9.T
@@ -128,6 +137,8 @@ class Mekf(QuaternionEstimator):
         K = PHt @ inv_small(S)
         if keep is not None:
             K[:3] = project_correction(K[:3], self.st.q, keep)
+        if consider:
+            K[6:] = 0.0
         KPH = K @ PHt.T
         P9 = P9 - KPH - KPH.T + K @ S @ K.T
         P9 = 0.5 * (P9 + P9.T)

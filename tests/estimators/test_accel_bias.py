@@ -14,6 +14,7 @@ from fusionkit.estimators.mekf import Mekf
 from fusionkit.math.rotations import quat_to_euler
 from fusionkit.native.quaternion import quaternion_available
 from fusionkit.node import NodeContext
+from fusionkit.records import ACCEL, GPS, GYRO, Chunk
 from fusionkit.units import STANDARD_GRAVITY
 
 from .vehicle_sim import run_drive, simulate_drive
@@ -116,3 +117,26 @@ def test_bplpo_quaternion_refuses_an_accel_bias(backend):
     params = default_params(QuaternionBplpo) | {"backend": backend, "accel_bias_sigma0": 0.1}
     with pytest.raises(ValueError, match="accel_bias_sigma0"):
         QuaternionBplpo(params, NodeContext("bq"))
+
+
+@pytest.mark.parametrize("backend", ["numpy"] + (["c"] if quaternion_available() else []))
+def test_in_an_outage_the_bias_is_only_considered(backend):
+    # without GPS velocity the dynamic acceleration is unknown (a long turn's centripetal acceleration is fixed
+    # in the body like a bias): the per-sample tilt updates of an outage leave the bias estimate as it was
+    d = simulate_drive(seed=1)
+    d.gps[d.t_gps >= 40.0] = np.nan
+    node = Mekf(_params(backend), NodeContext("m"))
+
+    seen = {}
+    for t0, t_end in ((0.0, 38.0), (38.0, 45.0), (45.0, 70.0)):
+        a, b = np.searchsorted(d.t, [t0, t_end])
+        c, e = np.searchsorted(d.t_gps, [t0, t_end])
+        window = {
+            "gyro": Chunk(GYRO, d.t[a:b], d.gyro[a:b]),
+            "accel": Chunk(ACCEL, d.t[a:b], d.accel[a:b]),
+            "gps": Chunk(GPS, d.t_gps[c:e], d.gps[c:e]),
+        }
+        node.process(window, t_end)
+        seen[t_end] = _bias_and_sigma(node)[0]
+    assert np.abs(seen[45.0] - seen[38.0]).max() > 1e-4  # the last fixes (38, 39 s) still taught it
+    np.testing.assert_array_equal(seen[70.0], seen[45.0])
