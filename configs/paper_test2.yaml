@@ -47,9 +47,10 @@ nodes:
     # swing-calibrated magnetometer heading (the paper's Eq. 9 aid) for the heading at standstill.
     # Vehicle parameters: chosen by leave-one-drive-out on the KITTI drives (benchmarks/loo_sweep.py
     # kitti; benchmarks/accuracy.md section 5; their physical arguments in configs/kitti.yaml), not on
-    # this simulation.
+    # this simulation. It estimates the accelerometer bias too (accel_bias_sigma0 0.02 g, Table 1's turn-on
+    # figure, the prior, not tuned).
     plugin: mekf
     inputs: {gyro: sim.gyro, accel: sim.accel, gps: sim.gps, mag_heading: swing.heading}
-    params: {gyro_bias_sigma0: 3 deg/s, rest_gyro_threshold: 0.5 deg/s, gyro_noise: 0.015, accel_noise: 0.5, gps_course_noise: 3 deg, gps_min_speed: 0.5 m/s, gps_lever_arm: -0.5 m, accel_dynamic_time: 0.2 s}
+    params: {gyro_bias_sigma0: 3 deg/s, rest_gyro_threshold: 0.5 deg/s, gyro_noise: 0.015, accel_noise: 0.5, gps_course_noise: 3 deg, gps_min_speed: 0.5 m/s, gps_lever_arm: -0.5 m, accel_dynamic_time: 0.2 s, accel_bias_sigma0: 0.02 g}
 evaluate:
   windows: ["40:"]   # after the stationary alignment, as the paper's statistics
