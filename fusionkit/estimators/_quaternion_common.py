@@ -43,7 +43,17 @@ obtained (discrete Kalman update, or the dual hybrid-function construction). Eve
   down-weighted below it (:func:`centripetal_noise_density`): perpendicular to gravity, it hardly
   changes the magnitude the gate otherwise tests. With GPS
   and no magnetometer the heading comes from the first course fix; the gyro bias, a state, is observable
-  without standstill through gravity (roll, pitch axes) and the course (yaw) while the vehicle drives;
+  without standstill through gravity (roll, pitch axes) and the course (yaw) while the vehicle drives.
+  A course fix whose innovation fails a chi-square gate (:func:`course_gated`, ``gps_course_gate``: a
+  reversing vehicle reports a course 180 deg off) is rejected, counted (``gps.course_rejected``) and warned
+  of once (:data:`COURSE_REJECTED_WARNING`). A record needs only speed, vn, ve and valid finite
+  (:data:`GPS_REQUIRED`): NMEA's RMC / VTG give no vd (vertical acceleration then 0,
+  :func:`gps_acceleration`) and a standing receiver no course (no heading aid);
+* accelerometer bias (``mekf`` only, ``accel_bias_sigma0`` > 0, from the first GPS record on): three
+  body-fixed error states, their covariance and cross covariance kept beside the 6 x 6 P (the handheld
+  path runs unchanged); the bias estimate is removed from every accelerometer sample, learnt from the
+  per-fix gravity (:func:`accel_bias_jacobian`; observable as the vehicle turns, which rotates a body-fixed
+  error against the tilt) and only considered (its gain rows 0) by the per-sample updates of an outage;
 * 6D mode: without a magnetometer or GPS course (port not connected, or no sample for ``mag_timeout`` /
   ``gps_timeout``), the heading is propagated by the gyro alone and ``mag_available`` and
   ``course_available`` are 0 in the status record.
@@ -52,7 +62,8 @@ Status: per gyro sample in the ``status`` output record; events counted with ``c
 names the Euler estimators and the sources use (``<port>.<event>``): ``gyro.nan``, ``accel.nan``,
 ``mag.nan`` (non-finite samples, ignored), ``gyro.out_of_order`` (a gyro time before the previous one:
 dropped), ``accel.zero`` (a zero specific force: ignored), ``accel.gated`` (tilt not updated),
-``mag.degenerate`` (a field along NED down: no heading), ``mag.rejected`` (a disturbed sample).
+``mag.degenerate`` (a field along NED down: no heading), ``mag.rejected`` (a disturbed sample),
+``gps.course_rejected`` (a course fix beyond the innovation gate).
 
 The magnetometer enters as a heading-only measurement and the accelerometer as a tilt-only one: the
 attitude part of each correction is projected (about NED down for the magnetometer, perpendicular to it

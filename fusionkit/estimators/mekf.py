@@ -38,7 +38,10 @@ benchmarks/broad_quaternion.md (with its command, machine and date).
 Vehicles (``gps`` input): the vehicle values of ``gyro_noise``, ``accel_noise``, ``accel_dynamic_time`` and the ``gps_*``
 parameters in configs/kitti.yaml and the paper configs were chosen by leave-one-drive-out over the
 nine KITTI drives (``benchmarks/loo_sweep.py kitti``, benchmarks/accuracy.md section 5); the defaults
-here stay the handheld ones and the paper's 2 m/s course threshold.
+here stay the handheld ones and the paper's 2 m/s course threshold. With ``accel_bias_sigma0`` > 0 and a GPS,
+the error state grows to ``[delta_theta, delta_b, delta_ba]`` (the accelerometer bias, body axes): the
+covariance is ``[[P, Pba], [Pba^T, Pbb]]``, ``Pba <- Phi Pba`` and ``Pbb`` a random walk
+(``accel_bias_noise``) in the prediction, every update on the 9 states (:meth:`Mekf._correct_augmented`).
 """
 
 from __future__ import annotations
