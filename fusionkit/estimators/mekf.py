@@ -70,6 +70,9 @@ class Mekf(QuaternionEstimator):
     def __init__(self, params: Mapping[str, Any], ctx: NodeContext) -> None:
         super().__init__(params, ctx)
         self.Qc = self.s.process_noise()
+        # the accelerometer-bias blocks of the covariance (start_accel_bias; used while st.ba_active)
+        self.Pba: np.ndarray = np.zeros((6, 3))
+        self.Pbb: np.ndarray = np.zeros((3, 3))
 
     def predict(self, omega_hat: np.ndarray, dt: float) -> None:
         Phi = qm.transition(omega_hat, dt)
