@@ -371,6 +371,12 @@ def test_an_aid_flagged_valid_must_be_finite_and_nan_is_no_record(drive, tmp_pat
         (f.setFMUstate if fmi == 2 else f.setFMUState)(state)
         f.setBoolean([dr.vr[valid]], [False])
     assert np.isfinite(dr.step([0.0] * 3, [0.0, 0.0, -9.81])).all()  # the restored checkpoint runs on
+    # a fix without vertical velocity (NMEA's RMC / VTG) is accepted, and its course aids the heading
+    dr.set_real(list(GPS_INPUTS), [0.3, 5.0, 5.0 * np.cos(0.3), 5.0 * np.sin(0.3), np.nan])
+    f.setBoolean([dr.vr["gps_valid"]], [True])
+    assert np.isfinite(dr.step([0.0] * 3, [0.0, 0.0, -9.81])).all()
+    assert dr.get_real(["course_available"])[0] == 1.0
+    f.setBoolean([dr.vr["gps_valid"]], [False])
     # a gap the core cannot integrate (mekf's covariance overflows; found by tests/fuzz/test_fuzz_fmu.py) is an
     # error, never an OK step with a NaN estimate
     f.doStep(currentCommunicationPoint=dr.t, communicationStepSize=1e79)
