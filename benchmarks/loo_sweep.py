@@ -112,7 +112,7 @@ KITTI_FIXED = {
 }
 # The per-run cache's key holds this tag and KITTI_FIXED: entries of older code or other fixed values are never
 # reused (change the tag whenever the filter's GPS path changes what it computes)
-KITTI_CODE = "gps-v4:accel-bias-states,outage-considers-it,course-gate,vd-optional"
+KITTI_CODE = "gps-v5:accel-bias-states,outage-considers-it,reversal-gate,vd-optional"
 NOTES_MARKER = "<!-- notes by hand: kept when the script rewrites the tables above -->"
 
 
@@ -501,7 +501,7 @@ def kitti_report(args, cache: Cache, members, points, started) -> list[str]:
         "3 deg/s 1 sigma included, white noise, bias instability; accelerometer noise and turn-on bias 0.02 g), a "
         f"1 Hz GPS (0.1 m/s velocity noise), error seeds {', '.join(map(str, KITTI_SEEDS))}. mekf and bplpo "
         "`model: quaternion` take the raw gyro (no bias window), the accelerometer and the `gps` record (course as "
-        "heading aid above `gps_min_speed`, a course more than 5 sigma off rejected, GPS dynamic acceleration); no "
+        "heading aid above `gps_min_speed`, a course that fits a reversing car (5 sigma) rejected, GPS dynamic acceleration); no "
         "magnetometer. The gyro bias is estimated online (prior 3 deg/s, the datasheet figure; rest only while a fix "
         "says the car stands, gyro within 0.5 deg/s of its low-pass); **mekf also estimates the accelerometer bias** "
         "(three body-fixed states, prior 0.02 g, Table 1's turn-on figure, observable through the GPS velocity and "

@@ -61,8 +61,8 @@ nodes:
     # (one gravity update per GPS fix: the interval's mean specific force minus the mean acceleration
     # delta v / T from two fixes, which holds the along-track, centripetal and vertical parts; in an
     # outage the turn's centripetal acceleration, gyro rate times the last speed, gates the per-sample
-    # update), the GPS course as heading aid (a course more than 5 sigma off the heading, as a reversing car
-    # reports, is rejected: gps_course_gate 25), no magnetometer. The accelerometer bias is estimated (three
+    # update), the GPS course as heading aid (a course 180 deg off the heading within 5 sigma, as a reversing
+    # car reports, is rejected: gps_course_gate 25), no magnetometer. The accelerometer bias is estimated (three
     # body-fixed states from the first GPS record on, prior accel_bias_sigma0 0.02 g, Table 1's turn-on bias
     # at 1 sigma, not swept): observable through the per-fix gravity while the car turns, which rotates a
     # body-fixed error against the tilt; in an outage it is only considered. bplpo_q_gps has no such states.
@@ -70,24 +70,26 @@ nodes:
     # standing car has no hand tremor, and one that pulls away into a turn leaves rest at once); the rest
     # chosen by leave-one-drive-out cross-validation over the nine drives in ../shared/data/kitti
     # (benchmarks/loo_sweep.py kitti; the out-of-sample figures are in benchmarks/accuracy.md section 5),
-    # the point 6 of the 8 folds chose (the best on all scored drives): gyro_noise 0.015 rad/s/sqrt(Hz) with
-    # accel_noise 0.5 (a tilt time constant of (0.5 / g) / 0.015 = 3.4 s, which follows the body-fixed tilt
-    # error of the accelerometer bias back after each turn), gps_course_noise 3 deg (sideslip and mounting, the upper end of 1 to 3
-    # deg), gps_min_speed 0.5 m/s (5 sigma of the 0.1 m/s velocity noise: the course's own noise, 0.1 / v,
+    # the best point on all scored drives (3 of the 8 folds chose it, 3 the earlier gyro_noise 0.015 with
+    # course noise 3 deg, 1.88 against 1.90 deg of score on all): gyro_noise 0.003 rad/s/sqrt(Hz) (3 times
+    # Table 1's white gyro noise: a car's rates are small, so are its scale-factor errors) with accel_noise
+    # 0.5 (a tilt time constant of (0.5 / g) / 0.003 = 17 s, which averages a car's braking and cornering; with
+    # the accelerometer bias estimated the tilt need not chase the bias's body-fixed error after each turn),
+    # gps_course_noise 1 deg (sideslip and mounting, the lower end of 1 to 3 deg), gps_min_speed 0.5 m/s (5 sigma of the 0.1 m/s velocity noise: the course's own noise, 0.1 / v,
     # is in its variance, so slow fixes count, weakly), gps_lever_arm -0.5 m (the measured velocity's point
     # half a metre behind the rear axle: its course leads the heading by r * 0.5 / v in turns),
     # accel_dynamic_time 0.2 s (in an outage the car's sustained braking and cornering stay in the low-passed
     # specific force: its magnitude error down-weights it; every fold chose 0.2 over the handheld 0 when swept).
     plugin: mekf
     inputs: &gps_aided {gyro: car.gyro, accel: car.accel, gps: car.gps}
-    params: {gyro_bias_sigma0: 3 deg/s, rest_gyro_threshold: 0.5 deg/s, gyro_noise: 0.015,
-             accel_noise: 0.5, gps_course_noise: 3 deg, gps_min_speed: 0.5 m/s, gps_lever_arm: -0.5 m,
+    params: {gyro_bias_sigma0: 3 deg/s, rest_gyro_threshold: 0.5 deg/s, gyro_noise: 0.003,
+             accel_noise: 0.5, gps_course_noise: 1 deg, gps_min_speed: 0.5 m/s, gps_lever_arm: -0.5 m,
              accel_dynamic_time: 0.2 s, accel_bias_sigma0: 0.02 g}
   bplpo_q_gps:
     plugin: bplpo
     inputs: *gps_aided
-    params: {model: quaternion, gyro_bias_sigma0: 3 deg/s, rest_gyro_threshold: 0.5 deg/s, gyro_noise: 0.015,
-             accel_noise: 0.5, gps_course_noise: 3 deg, gps_min_speed: 0.5 m/s, gps_lever_arm: -0.5 m,
+    params: {model: quaternion, gyro_bias_sigma0: 3 deg/s, rest_gyro_threshold: 0.5 deg/s, gyro_noise: 0.003,
+             accel_noise: 0.5, gps_course_noise: 1 deg, gps_min_speed: 0.5 m/s, gps_lever_arm: -0.5 m,
              accel_dynamic_time: 0.2 s}
 evaluate:
   # the whole drive, and after 60 s (the quaternion filters' targets: benchmarks/accuracy.md section 5;

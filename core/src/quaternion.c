@@ -1574,9 +1574,10 @@ void fkq_gps(const fkq_params *p, const fkq_workspace *w, fkq_state *s, double t
     const double nu = remainder(course - course_prediction(s->q, s->omega_hat, speed, p), 2.0 * FKQ_PI);
     const double var = course_variance(speed, p);
     if (s->heading_initialized) {
-        /* course_gated: a reversing vehicle (or a bad fix) reports no heading of body x */
+        /* course_gated: a reversing vehicle reports a course 180 deg off the heading of body x */
         const double hs = heading_sigma(s->P, s->q);
-        if (nu * nu > p->gps_course_gate * (hs * hs + var)) {
+        const double lim = p->gps_course_gate * (hs * hs + var), back = FKQ_PI - fabs(nu);
+        if (nu * nu > lim && back * back <= lim) {
             counts[FKQ_C_COURSE_REJECTED]++;
             return;
         }

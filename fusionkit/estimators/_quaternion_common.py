@@ -44,8 +44,8 @@ obtained (discrete Kalman update, or the dual hybrid-function construction). Eve
   changes the magnitude the gate otherwise tests. With GPS
   and no magnetometer the heading comes from the first course fix; the gyro bias, a state, is observable
   without standstill through gravity (roll, pitch axes) and the course (yaw) while the vehicle drives.
-  A course fix whose innovation fails a chi-square gate (:func:`course_gated`, ``gps_course_gate``: a
-  reversing vehicle reports a course 180 deg off) is rejected, counted (``gps.course_rejected``) and warned
+  A course fix whose innovation fails a chi-square gate while the reversed heading passes it
+  (:func:`course_gated`, ``gps_course_gate``: a reversing vehicle reports a course 180 deg off) is rejected, counted (``gps.course_rejected``) and warned
   of once (:data:`COURSE_REJECTED_WARNING`). A record needs only speed, vn, ve and valid finite
   (:data:`GPS_REQUIRED`): NMEA's RMC / VTG give no vd (vertical acceleration then 0,
   :func:`gps_acceleration`) and a standing receiver no course (no heading aid);
@@ -323,7 +323,7 @@ COMMON_PARAMS: tuple[Param, ...] = (
         math.pi,
         doc="1-sigma difference between course over ground and the heading of body x besides velocity "
         "noise: a car's sideslip angle and mounting misalignment (1 to 3 deg in ordinary driving; "
-        "configs/kitti.yaml takes 3 deg, the leave-one-drive-out choice, benchmarks/accuracy.md)",
+        "configs/kitti.yaml takes 1 deg, the leave-one-drive-out choice, benchmarks/accuracy.md)",
     ),
     Param(
         "gps_lever_arm",
@@ -354,11 +354,14 @@ COMMON_PARAMS: tuple[Param, ...] = (
         "",
         1.0,
         1e12,
-        doc="chi-square gate (1 degree of freedom) of a course fix: a fix whose squared innovation exceeds this "
-        "times its predicted variance (heading variance + course_variance) is rejected and counted "
-        "(gps.course_rejected). A reversing vehicle above gps_min_speed reports a course 180 deg off its "
-        "heading. 25 (5 sigma): a consistent fix is rejected with probability 6e-7, and a heading sigma "
-        "below 36 deg rejects a reversal; 1e12: no gate",
+        doc="chi-square gate (1 degree of freedom) of a course fix against a reversing vehicle, which reports "
+        "a course 180 deg off its heading: a fix whose squared innovation exceeds this times its predicted "
+        "variance (heading variance + course_variance) while its innovation from the reversed heading "
+        "passes the same gate is rejected and counted (gps.course_rejected); a fix that fits neither is "
+        "used (the heading is what is wrong: a gate on it alone would lock a confident, wrong filter out "
+        "of its only heading aid, as it did on KITTI 2011_10_03_drive_0027 at gyro_noise 0.003). 25 "
+        "(5 sigma): a consistent fix is rejected with probability 6e-7, and a heading sigma below 36 deg "
+        "rejects a reversal; 1e12: no gate",
     ),
     Param(
         "accel_bias_sigma0",
@@ -725,8 +728,8 @@ speed, the horizontal velocity and valid. The course may be NaN (a standing rece
 (NMEA's RMC and VTG give no vertical velocity): :func:`gps_acceleration`."""
 
 COURSE_REJECTED_WARNING = (
-    "{node}: GPS course fixes rejected by the innovation gate (gps_course_gate): a course far from the heading, "
-    "as a reversing vehicle reports; counted as gps.course_rejected"
+    "{node}: GPS course fixes rejected by the innovation gate (gps_course_gate): a course 180 deg off the "
+    "heading, as a reversing vehicle reports; counted as gps.course_rejected"
 )
 """The warning (once per node) when a course fix is rejected, numpy and C backends alike."""
 
@@ -757,9 +760,12 @@ def accel_bias_jacobian(y: np.ndarray, norm: float) -> np.ndarray:
 
 
 def course_gated(nu: float, heading_var: float, course_var: float, s: QuaternionSettings) -> bool:
-    """The course innovation nu (rad) fails the chi-square gate: nu^2 > gps_course_gate * (the heading variance
-    of the state + the course's variance), rad^2."""
-    return nu * nu > s.gps_course_gate * (heading_var + course_var)
+    """The course fix of innovation nu (rad, in [-pi, pi]) is a reversing vehicle's: it fails the chi-square
+    gate, nu^2 > gps_course_gate * (the heading variance of the state + the course's variance), rad^2, and the
+    innovation from the reversed heading, pi - |nu|, passes it."""
+    lim = s.gps_course_gate * (heading_var + course_var)
+    back = math.pi - abs(nu)
+    return nu * nu > lim and back * back <= lim
 
 
 def body_x_heading(q: np.ndarray) -> float:
@@ -1210,7 +1216,7 @@ class QuaternionEstimator(Estimator):
         nu = math.remainder(course - course_prediction(st.q, st.omega_hat, speed, s), 2.0 * math.pi)
         var = course_variance(speed, s)
         if st.heading_initialized and course_gated(nu, heading_sigma(self.P, st.q) ** 2, var, s):
-            # a reversing vehicle (or a bad fix): its course is not the heading of body x
+            # a reversing vehicle: its course is not the heading of body x
             self.ctx.count("gps.course_rejected")
             self._warn_course_rejected()
             return

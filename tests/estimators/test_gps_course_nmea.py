@@ -85,9 +85,14 @@ def test_course_gate_is_a_chi_square_test_on_the_innovation():
     assert s.gps_course_gate == 25.0
     var_h, var_c = math.radians(2.0) ** 2, math.radians(3.0) ** 2
     sigma = math.sqrt(var_h + var_c)
-    assert not course_gated(4.99 * sigma, var_h, var_c, s)
-    assert course_gated(5.01 * sigma, var_h, var_c, s)
     assert course_gated(math.pi, var_h, var_c, s)  # a reversing car: 180 deg off
+    assert course_gated(-math.pi + 4.99 * sigma, var_h, var_c, s)  # within the gate of the reversed heading
+    assert not course_gated(math.pi - 5.01 * sigma, var_h, var_c, s)  # fits neither: used
+    assert not course_gated(4.99 * sigma, var_h, var_c, s)  # a consistent fix
+    # a confident filter wrong by 20 deg: the fix fits neither heading, and is used (no lock-out)
+    assert not course_gated(math.radians(20.0), math.radians(0.5) ** 2, var_c, s)
+    # a heading as uncertain as the reversal itself: nothing is rejected
+    assert not course_gated(math.pi, 0.5, var_c, s)
 
 
 # ---- a car that reverses ---------------------------------------------------------------------------------
@@ -126,6 +131,28 @@ def test_a_reversing_car_s_course_is_rejected_by_the_gate(cls, backend):
     ctx_off, off = _run(cls, backend, *drive, **kw, gps_course_gate=1e12)
     assert np.abs(np.degrees(off["attitude"].col("heading"))).max() > 45.0
     assert "gps.course_rejected" not in ctx_off.counters
+
+
+@pytest.mark.parametrize("cls", [Mekf, QuaternionBplpo])
+@pytest.mark.parametrize("backend", BACKENDS)
+def test_a_confident_wrong_heading_is_not_locked_out_by_the_gate(cls, backend):
+    # a 15 deg yaw step the gyro did not see (as KITTI's interpolated packet gaps give) in a filter whose
+    # heading sigma is below a degree: every later course fix is far beyond 5 sigma of the heading, none is
+    # a reversal, and the course pulls the heading back
+    t, gyro, accel, t_gps, gps = _reversing_drive()
+    fwd = t_gps < 18.0
+    gyro = gyro.copy()
+    gyro[int(10.0 * RATE), 2] += math.radians(15.0) * RATE
+    kw = {"gps_min_speed": 0.5, "gps_course_noise": math.radians(1.0), "gyro_noise": 0.001}
+    ctx, out = _run(cls, backend, t[t < 18.0], gyro[t < 18.0], accel[t < 18.0], t_gps[fwd], gps[fwd], **kw)
+    heading = np.degrees(out["attitude"].col("heading"))
+    at = out["attitude"].t
+    assert abs(heading[np.searchsorted(at, 10.2)]) > 10.0  # the step happened
+    assert np.degrees(out["status"].col("heading_sigma")[np.searchsorted(at, 9.9)]) < 1.5  # 15 deg: > 8 sigma
+    # pulled back within seconds (locked out it would stay 15 deg off); the gyro bias took part of the step
+    # for bias, which the following fixes work off
+    assert np.abs(heading[at > 14.0]).max() < 5.0
+    assert "gps.course_rejected" not in ctx.counters
 
 
 @pytest.mark.skipif(not quaternion_available(), reason="the C core is not built")
