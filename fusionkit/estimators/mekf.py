@@ -38,7 +38,10 @@ benchmarks/broad_quaternion.md (with its command, machine and date).
 Vehicles (``gps`` input): the vehicle values of ``gyro_noise``, ``accel_noise``, ``accel_dynamic_time`` and the ``gps_*``
 parameters in configs/kitti.yaml and the paper configs were chosen by leave-one-drive-out over the
 nine KITTI drives (``benchmarks/loo_sweep.py kitti``, benchmarks/accuracy.md section 5); the defaults
-here stay the handheld ones and the paper's 2 m/s course threshold.
+here stay the handheld ones and the paper's 2 m/s course threshold. With ``accel_bias_sigma0`` > 0 and a GPS,
+the error state grows to ``[delta_theta, delta_b, delta_ba]`` (the accelerometer bias, body axes): the
+covariance is ``[[P, Pba], [Pba^T, Pbb]]``, ``Pba <- Phi Pba`` and ``Pbb`` a random walk
+(``accel_bias_noise``) in the prediction, every update on the 9 states (:meth:`Mekf._correct_augmented`).
 """
 
 from __future__ import annotations
@@ -67,15 +70,42 @@ class Mekf(QuaternionEstimator):
     def __init__(self, params: Mapping[str, Any], ctx: NodeContext) -> None:
         super().__init__(params, ctx)
         self.Qc = self.s.process_noise()
+        # the accelerometer-bias blocks of the covariance (start_accel_bias; used while st.ba_active)
+        self.Pba: np.ndarray = np.zeros((6, 3))
+        self.Pbb: np.ndarray = np.zeros((3, 3))
 
     def predict(self, omega_hat: np.ndarray, dt: float) -> None:
         Phi = qm.transition(omega_hat, dt)
         # G Qw G^T = Qw (G = diag(-I, I)); first order in dt is ample at gyro rates
         self.P = Phi @ self.P @ Phi.T + self.Qc * dt
+        if self.st.ba_active:
+            # the accelerometer bias does not enter the attitude's dynamics: its block only random-walks
+            self.Pba = Phi @ self.Pba
+            self.Pbb = self.Pbb + np.eye(3) * (self.s.accel_bias_noise**2 * dt)
+
+    def start_accel_bias(self) -> None:
+        self.Pba = np.zeros((6, 3))  # cross covariance of [dtheta, db] with the accelerometer-bias error
+        self.Pbb = np.eye(3) * self.s.accel_bias_sigma0**2
+
+    def reset_heading_variance(self, var: float) -> None:
+        super().reset_heading_variance(var)
+        if self.st.ba_active:
+            d = qm.mag_heading_jacobian(self.st.q)[0, :3]
+            self.Pba[:3] -= np.outer(d, d @ self.Pba[:3])
 
     def correct(
-        self, channel: str, H: np.ndarray, nu: np.ndarray, r: float, dt_meas: float, keep: str | None
+        self,
+        channel: str,
+        H: np.ndarray,
+        nu: np.ndarray,
+        r: float,
+        dt_meas: float,
+        keep: str | None,
+        Ha: np.ndarray | None = None,
+        consider: bool = False,
     ) -> np.ndarray:
+        if self.st.ba_active:
+            return self._correct_augmented(H, nu, r, dt_meas, keep, Ha, consider)
         R = r / dt_meas  # discrete variance of one sample
         P = self.P
         PHt = P @ H.T  # (6, m)
@@ -89,6 +119,36 @@ class Mekf(QuaternionEstimator):
         KPH = K @ PHt.T
         P = P - KPH - KPH.T + K @ S @ K.T
         self.P = 0.5 * (P + P.T)
+        return K @ nu
+
+    def _correct_augmented(
+        self,
+        H: np.ndarray,
+        nu: np.ndarray,
+        r: float,
+        dt_meas: float,
+        keep: str | None,
+        Ha: np.ndarray | None,
+        consider: bool = False,
+    ) -> np.ndarray:
+        """correct over the error state [dtheta, db, dba] (9): the same update on the 9 x 9 covariance
+        [[P, Pba], [Pba^T, Pbb]], H extended by Ha (0 for the channels that do not see the accelerometer);
+        consider: the bias's gain rows are 0 (Joseph's form keeps the covariance exact for that gain)."""
+        P9 = np.block([[self.P, self.Pba], [self.Pba.T, self.Pbb]])
+        H9 = np.hstack([H, np.zeros((H.shape[0], 3)) if Ha is None else Ha])
+        PHt = P9 @ H9.T
+        S = H9 @ PHt
+        m = S.shape[0]
+        S.flat[:: m + 1] += r / dt_meas
+        K = PHt @ inv_small(S)
+        if keep is not None:
+            K[:3] = project_correction(K[:3], self.st.q, keep)
+        if consider:
+            K[6:] = 0.0
+        KPH = K @ PHt.T
+        P9 = P9 - KPH - KPH.T + K @ S @ K.T
+        P9 = 0.5 * (P9 + P9.T)
+        self.P, self.Pba, self.Pbb = P9[:6, :6].copy(), P9[:6, 6:].copy(), P9[6:, 6:].copy()
         return K @ nu
 
 
