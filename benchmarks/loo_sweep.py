@@ -14,7 +14,8 @@ Leave one out: for each member, the grid point with the lowest mean score over t
 chosen, and the member is scored with it (out of sample); the in-sample figure is the best single grid
 point on all members. The sweep runs mekf; bplpo with model quaternion is run at each fold's chosen
 point. vqf (BROAD, defaults) is measured in the same run. Per-run scores are cached in
-``benchmarks/results/loo_<pool>.json`` (delete it, or pass --fresh, to re-measure); with the cache the
+``benchmarks/results/loo_<pool>.json`` under a fingerprint of the code (runs of other code are dropped, not
+reused; pass --fresh to re-measure anyway); with the cache the
 script only writes the tables.
 
 Usage::
@@ -57,6 +58,10 @@ GRIDS = {
         # IMU is 1e-4, measured over the trials' initial rest); the filter's time constants are set by the
         # ratios to it: heading mag_noise / gyro_noise = 13, 20, 33 or 53 s
         "gyro_noise": (0.015,),
+        # the rate-proportional part (scale factor and misalignment, sigma_E 0.1-1 %, held for tau 0.5-4 s a hand
+        # keeps its rotation axis: k = sigma_E sqrt(tau), 0.0007-0.02 sqrt(s)) or none (added on 2026-12-16; the
+        # values after an in-sample probe on the 9 trials: benchmarks/broad_quaternion.md, notes)
+        "gyro_scale_noise": (0.0, 0.002, 0.005, 0.01),
         # (0.8, 53 s, added on 2026-12-16 after a first run chose the edge 0.5)
         "mag_noise": (0.2, 0.3, 0.5, 0.8),
         # how long a magnetic disturbance lasts: a magnet passed by (seconds) .. a magnet on the body (minutes)
@@ -256,10 +261,53 @@ def _task(args):
     return args, score_kitti(name, est, point, seed)
 
 
+def code_fingerprint(pool: str) -> str:
+    """A hash of what the code computes, not of its text: mekf and bplpo quaternion (C backend, the sweep's)
+    run on the simulated tumbling body with its magnet at the defaults and the pool's first and last grid points, their
+    attitude and bias rounded to 1e-9, with vqf's version. A change to the filters (or to a default the grid
+    does not set) changes it, so cached scores of older code are not reused; a changed comment, or a shipped
+    default that the grid sets anyway, does not."""
+    import hashlib
+
+    import vqf
+
+    from tests.estimators.quaternion_sim import run
+
+    sim = _sim()
+    h = hashlib.sha256(f"{pool}|vqf {getattr(vqf, '__version__', '?')}".encode())
+    points = grid_points(pool)
+    for est, point in itertools.product(("mekf", "bplpo_quaternion"), (points[0], points[-1])):
+        cls, base = _classes()[est]
+        params = {p.name: p.default for p in cls.params} | base | (KITTI_FIXED if pool == "kitti" else {}) | point
+        params["backend"] = "c"
+        _, out = run(cls, params, sim, 0.5)
+        for port in ("attitude", "bias"):
+            h.update(np.round(out[port].values, 9).tobytes())
+    return h.hexdigest()[:16]
+
+
 class Cache:
-    def __init__(self, path: Path, fresh: bool):
+    """Per-run scores, in a file that names the code that computed them (:func:`code_fingerprint`): runs of
+    other code are dropped, with a message, never reused."""
+
+    def __init__(self, path: Path, fresh: bool, fingerprint: str):
         self.path = path
-        self.data = {} if fresh or not path.exists() else json.loads(path.read_text())
+        self.fingerprint = fingerprint
+        raw = {} if fresh or not path.exists() else json.loads(path.read_text())
+        # files from before the fingerprint held the runs at the top level
+        runs = raw.get("runs", raw) if "fingerprint" in raw else raw
+        self.stale = 0
+        if raw.get("fingerprint") == fingerprint:
+            self.data = dict(runs)
+        else:
+            self.data = {}
+            self.stale = len(runs)
+            if runs:
+                print(
+                    f"{path.name}: {len(runs)} cached runs were computed by other code (fingerprint "
+                    f"{raw.get('fingerprint', 'none')}, now {fingerprint}): ignored, re-measuring",
+                    flush=True,
+                )
 
     @staticmethod
     def key(name, est, point, seed) -> str:
@@ -273,7 +321,9 @@ class Cache:
 
     def save(self):
         self.path.parent.mkdir(parents=True, exist_ok=True)
-        self.path.write_text(json.dumps(self.data, indent=0, sort_keys=True))
+        self.path.write_text(
+            json.dumps({"fingerprint": self.fingerprint, "runs": self.data}, indent=0, sort_keys=True)
+        )
 
 
 def run_all(pool: str, tasks: list[tuple], cache: Cache, workers: int) -> None:
@@ -565,7 +615,10 @@ def main(argv=None) -> int:
     ap.add_argument("--report-only", action="store_true", help="write the tables from the cache")
     args = ap.parse_args(argv)
     started = _dt.datetime.now(_dt.UTC)
-    cache = Cache(RESULTS / f"loo_{args.pool}.json", args.fresh)
+    cache = Cache(RESULTS / f"loo_{args.pool}.json", args.fresh, code_fingerprint(args.pool))
+    if args.report_only and not cache.data:
+        print("--report-only: no cached runs of this code; run without it to measure them", flush=True)
+        return 2
     points = grid_points(args.pool)
     if args.pool == "broad":
         members = broad_members()

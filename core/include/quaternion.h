@@ -49,6 +49,7 @@ typedef struct fkq_params {
     int estimator;                 /* FKQ_MEKF or FKQ_BPLPO */
     double gravity;                /* m/s^2 */
     double gyro_noise;             /* rad/s/sqrt(Hz) */
+    double gyro_scale_noise;       /* sqrt(s): rate noise density sqrt(gyro_noise^2 + (this |omega|)^2) */
     double gyro_bias_noise;        /* rad/s/sqrt(s) */
     double gyro_bias_sigma0;       /* rad/s */
     double accel_noise;            /* m/s^2/sqrt(Hz) */
@@ -150,7 +151,8 @@ typedef struct fkq_state {
 /* Derived once from the params (fkq_init_workspace) and scratch; not part of the state. */
 typedef struct fkq_workspace {
     double pade[FKQ_MAX_M + 1];   /* lq._pade_half_coefficients(M) */
-    double qg, qb;                /* gyro_noise^2, gyro_bias_noise^2 (Qw's diagonal) */
+    double qg, qb;                /* gyro_noise^2, gyro_bias_noise^2 (Qw's diagonal at rest) */
+    double qk;                    /* gyro_scale_noise^2: Qw's rate part is qg + qk |omega|^2 */
     double r_accel_ref;           /* accel_noise_density(gravity): the accelerometer's Rc at a refresh */
     double r_mag, r_rest;         /* mag_noise^2, rest_gyro_noise^2 */
     double r_course;              /* gps_course_noise^2 + 1e-6: the course's Rc before its first fix */

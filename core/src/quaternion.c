@@ -482,6 +482,13 @@ FKQ_INLINE int gps_standing(const fkq_gps_aid *g, double t, const fkq_params *p)
 /* mekf.py                                                                                     */
 /* ------------------------------------------------------------------------------------------ */
 
+/* gyro_noise_density: gyro_noise^2 + gyro_scale_noise^2 |omega|^2, the rate part of Qw at the body rate */
+FKQ_INLINE double gyro_noise_density(const fkq_workspace *w, const double omega[3])
+{
+    if (!(w->qk > 0.0)) return w->qg;
+    return w->qg + w->qk * (omega[0] * omega[0] + omega[1] * omega[1] + omega[2] * omega[2]);
+}
+
 /* Mekf.predict: P <- Phi P Phi^T + Qw dt, by 3x3 blocks (Phi = [[Ptt, Ptb], [0, I]]). P is symmetric, so
  * with P = [[A, B], [B^T, D]]: Phi P = [[X, Y], [B^T, D]] with X = Ptt A + Ptb B^T, Y = Ptt B + Ptb D, and
  * Phi P Phi^T = [[X Ptt^T + Y Ptb^T, Y], [Y^T, D]], of whose top-left block one triangle is computed. */
@@ -517,7 +524,7 @@ static void mekf_predict(const fkq_workspace *w, fkq_state *s, const rot_step *s
             P[6 * i + j + 3] = XY[i][j + 3];
             P[6 * (j + 3) + i] = XY[i][j + 3];
         }
-    const double qg = w->qg * dt, qb = w->qb * dt;
+    const double qg = gyro_noise_density(w, s->omega_hat) * dt, qb = w->qb * dt;
     FKQ_UNROLL
     for (int i = 0; i < 3; i++) {
         P[7 * i] += qg;
@@ -853,6 +860,7 @@ static int value_matrix_structured(const fkq_params *p, const fkq_workspace *w, 
     double Y[L2 * L2], Ev[L2 * L2], OdBuf[L2 * L2], Ybuf0[L2 * L2], Ybuf1[L2 * L2];
     /* Y = c [[F, -GRG], [-W, -F^T]] with F = F_model^T = [[[w x], 0], [-I, 0]] */
     const double wx = omega[0], wy = omega[1], wz = omega[2];
+    const double qg = gyro_noise_density(w, omega);   /* the rate part at the refresh's rate, like F */
     const double Fm[36] = {0.0, wz, -wy, -1.0, 0.0, 0.0,
                            -wz, 0.0, wx, 0.0, -1.0, 0.0,
                            wy, -wx, 0.0, 0.0, 0.0, -1.0,
@@ -865,7 +873,7 @@ static int value_matrix_structured(const fkq_params *p, const fkq_workspace *w, 
         for (int j = 0; j < L; j++) {
             Y[L2 * i + j] = Fm[L * j + i] * c;                    /* F_model^T */
             Y[L2 * i + j + L] = GRG[L * i + j] * -c;
-            Y[L2 * (i + L) + j] = (i == j ? (i < 3 ? w->qg : w->qb) : 0.0) * -c;
+            Y[L2 * (i + L) + j] = (i == j ? (i < 3 ? qg : w->qb) : 0.0) * -c;
             Y[L2 * (i + L) + j + L] = Fm[L * i + j] * -c;        /* -(F_model^T)^T */
         }
     /* even and odd parts of the Pade polynomial in Y (g_0 = g_1 = 1): Ev = I + g_2 Y^2 + ..., Od = Y + ...;
@@ -876,7 +884,7 @@ static int value_matrix_structured(const fkq_params *p, const fkq_workspace *w, 
         for (int j = 0; j < 3; j++)
             if (GRG[L * i + j + 3] != 0.0 || GRG[L * (i + 3) + j] != 0.0) diagonal = 0;
     if (M == 2 && diagonal) {
-        hamiltonian_square(omega, GRG, w->qg, w->qb, c, w->pade[2], Ev);
+        hamiltonian_square(omega, GRG, qg, w->qb, c, w->pade[2], Ev);
     } else {
         FKQ_UNROLL
         for (int i = 0; i < L2 * L2; i++) Ev[i] = 0.0;
@@ -1545,6 +1553,7 @@ void fkq_default_params(fkq_params *p)
     p->estimator = FKQ_MEKF;
     p->gravity = 9.80665; /* fusionkit.units.STANDARD_GRAVITY */
     p->gyro_noise = 0.015;
+    p->gyro_scale_noise = 0.0;
     p->gyro_bias_noise = 1e-4;
     p->gyro_bias_sigma0 = 0.5 * FKQ_DEG;
     p->accel_noise = 0.25;
@@ -1582,6 +1591,8 @@ int fkq_check_params(const fkq_params *p, char *message, size_t size)
 #define FKQ_REFUSE(...) do { if (message && size) snprintf(message, size, __VA_ARGS__); return FKQ_ERR_PARAM; } while (0)
     if (p->estimator != FKQ_MEKF && p->estimator != FKQ_BPLPO) FKQ_REFUSE("estimator must be 0 (mekf) or 1 (bplpo), got %d", p->estimator);
     if (!(p->gravity > 0)) FKQ_REFUSE("gravity must be > 0, got %g", p->gravity);
+    if (!(p->gyro_scale_noise >= 0 && p->gyro_scale_noise < INFINITY))
+        FKQ_REFUSE("gyro_scale_noise must be finite and >= 0, got %g", p->gyro_scale_noise);
     if (!(p->rest_filter_time > 0)) FKQ_REFUSE("rest_filter_time must be > 0, got %g", p->rest_filter_time);
     if (!(p->mag_noise > 0)) FKQ_REFUSE("mag_noise must be > 0, got %g", p->mag_noise);
     if (!(p->rest_gyro_noise > 0)) FKQ_REFUSE("rest_gyro_noise must be > 0, got %g", p->rest_gyro_noise);
@@ -1620,6 +1631,7 @@ void fkq_init_workspace(const fkq_params *p, fkq_workspace *w)
                      / (double)(factorial(2 * M) * factorial(k) * factorial(M - k));
     w->qg = p->gyro_noise * p->gyro_noise;
     w->qb = p->gyro_bias_noise * p->gyro_bias_noise;
+    w->qk = p->gyro_scale_noise * p->gyro_scale_noise;
     w->r_accel_ref = accel_noise_density(p->gravity, p);
     w->r_mag = p->mag_noise * p->mag_noise;
     w->r_rest = p->rest_gyro_noise * p->rest_gyro_noise;

@@ -123,6 +123,22 @@ COMMON_PARAMS: tuple[Param, ...] = (
         "= 1.7 s",
     ),
     Param(
+        "gyro_scale_noise",
+        "float",
+        0.0,
+        "sqrt(s)",
+        0.0,
+        1.0,
+        doc="rate-proportional gyro noise k: in motion the rate noise density is sqrt(gyro_noise^2 + (k |omega|)^2) "
+        "on every axis (:func:`gyro_noise_density`). A MEMS gyro's scale-factor and misalignment errors "
+        "(0.1 to 1 %, each entry of the error matrix E in omega_m = (I + E) omega) give an error E omega "
+        "of 1-sigma sigma_E |omega| on each axis, which white noise alone does not model; held for the time "
+        "tau a hand keeps its rotation axis, it counts as a density sigma_E^2 tau: k = sigma_E sqrt(tau), "
+        "0.003 to 0.03 sqrt(s) (0.3 % and 1 s: 0.003; 1 % and 4 s: 0.02). It shortens the tilt and heading "
+        "time constants only while the body turns fast, where the gyro drifts most, and keeps the long "
+        "averaging of the slow moments; 0: off",
+    ),
+    Param(
         "gyro_bias_noise",
         "float",
         1e-4,
@@ -393,6 +409,7 @@ class QuaternionSettings:
 
     gravity: float
     gyro_noise: float
+    gyro_scale_noise: float
     gyro_bias_noise: float
     gyro_bias_sigma0: float
     accel_noise: float
@@ -425,14 +442,24 @@ class QuaternionSettings:
     def from_params(cls, p: Mapping[str, Any]) -> QuaternionSettings:
         return cls(**{name: float(p[name]) for name in cls.__dataclass_fields__})
 
-    def process_noise(self) -> np.ndarray:
-        """Qw (6, 6): spectral density of w = [n_g, n_b], (rad/s)^2/Hz and (rad/s^2)^2/Hz."""
-        return np.diag([self.gyro_noise**2] * 3 + [self.gyro_bias_noise**2] * 3)
+    def process_noise(self, omega_hat=(0.0, 0.0, 0.0)) -> np.ndarray:
+        """Qw (6, 6) at the body rate omega_hat (rad/s): spectral density of w = [n_g, n_b], (rad/s)^2/Hz and
+        (rad/s^2)^2/Hz; the rate part is :func:`gyro_noise_density`."""
+        return np.diag([gyro_noise_density(omega_hat, self)] * 3 + [self.gyro_bias_noise**2] * 3)
 
 
 # ------------------------------------------------------------------------------------------------
 # small pure functions
 # ------------------------------------------------------------------------------------------------
+
+
+def gyro_noise_density(omega_hat, s: QuaternionSettings) -> float:
+    """Rate noise density squared ((rad/s)^2/Hz, per axis) at the body rate omega_hat (rad/s): the white part
+    gyro_noise^2 plus the scale-factor and misalignment part (gyro_scale_noise |omega_hat|)^2. With E's
+    entries independent, E omega has the same variance sigma_E^2 |omega|^2 on every axis, so the noise stays
+    isotropic (and the BPLPO gain, carried with the body rotation, stays valid)."""
+    w0, w1, w2 = float(omega_hat[0]), float(omega_hat[1]), float(omega_hat[2])
+    return s.gyro_noise**2 + s.gyro_scale_noise**2 * (w0 * w0 + w1 * w1 + w2 * w2)
 
 
 def accel_noise_density(f_norm: float, s: QuaternionSettings) -> float:

@@ -131,8 +131,10 @@ class QuaternionBplpo(QuaternionEstimator):
             rows = [self._channel_rows(c) for c in active]
             H = np.vstack([r[0] for r in rows])
             Rc = np.diag(np.concatenate([np.full(r[0].shape[0], r[1]) for r in rows]))
+        # the rate part of the gyro noise at the refresh's rate, like F (held over the horizon)
+        Qc = self.s.process_noise(st.omega_hat) if self.s.gyro_scale_noise > 0.0 else self.Qc
         gain = self._observer_gain(
-            F, H, G, self.Qc, Rc, self.P, T, int(self.p["hybrid_intervals"]), int(self.p["hybrid_order"])
+            F, H, G, Qc, Rc, self.P, T, int(self.p["hybrid_intervals"]), int(self.p["hybrid_order"])
         )
         self.P = 0.5 * (gain.Sigma + gain.Sigma.T)
         self.refreshes += 1

@@ -49,7 +49,7 @@ import numpy as np
 
 from ..models import quaternion as qm
 from ..node import NodeContext
-from ._quaternion_common import COMMON_PARAMS, QuaternionEstimator, project_correction
+from ._quaternion_common import COMMON_PARAMS, QuaternionEstimator, gyro_noise_density, project_correction
 
 _I6 = np.eye(6)
 
@@ -70,8 +70,12 @@ class Mekf(QuaternionEstimator):
 
     def predict(self, omega_hat: np.ndarray, dt: float) -> None:
         Phi = qm.transition(omega_hat, dt)
-        # G Qw G^T = Qw (G = diag(-I, I)); first order in dt is ample at gyro rates
-        self.P = Phi @ self.P @ Phi.T + self.Qc * dt
+        # G Qw G^T = Qw (G = diag(-I, I)); first order in dt is ample at gyro rates; the rate part of the
+        # gyro noise at this sample's rate (gyro_scale_noise)
+        P = Phi @ self.P @ Phi.T + self.Qc * dt
+        if self.s.gyro_scale_noise > 0.0:
+            P[(0, 1, 2), (0, 1, 2)] += (gyro_noise_density(omega_hat, self.s) - self.s.gyro_noise**2) * dt
+        self.P = P
 
     def correct(
         self, channel: str, H: np.ndarray, nu: np.ndarray, r: float, dt_meas: float, keep: str | None

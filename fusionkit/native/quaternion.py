@@ -47,6 +47,7 @@ ATTITUDE, BIAS, STATUS = 7, 6, 8
 FLOAT_PARAMS = (
     "gravity",
     "gyro_noise",
+    "gyro_scale_noise",
     "gyro_bias_noise",
     "gyro_bias_sigma0",
     "accel_noise",
