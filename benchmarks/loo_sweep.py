@@ -77,9 +77,10 @@ GRIDS = {
         # to 2 m/s^2 (12 deg), a 4 s mean by 0.5 (3 deg); against that, the window's gyro drift (scale-factor
         # errors in fast rotation) enters the tilt with the window's lag. 1, 2 or 4 s (VQF: 3 s)
         "accel_filter_time": (1.0, 2.0, 4.0),
-        # does a low-passed specific force whose magnitude is off g deserve less trust (0.2 s: the correlation
-        # time of a hand's dynamic acceleration) or is that magnitude error itself a poor measure (0)?
-        "accel_dynamic_time": (0.0, 0.2),
+        # accel_dynamic_time (does a low-passed specific force whose magnitude is off g deserve less trust?) is
+        # held at 0 since 2026-12-16: the sweep of 0 / 0.2 s had every fold choose 0 (the magnitude error is a
+        # poor measure of the direction error the low-pass leaves), and a shared machine had no time for both
+        "accel_dynamic_time": (0.0,),
     },
     "kitti": {
         # a car's unmodelled rate errors are far below a hand's (slower, smaller rates): from the gyro's
@@ -261,12 +262,35 @@ def _task(args):
     return args, score_kitti(name, est, point, seed)
 
 
+# the fingerprint's run sets every grid parameter to these (fixed, not the grid's values, so that neither a new
+# grid value nor a changed shipped default of a swept parameter makes the cache stale)
+FINGERPRINT_POINTS = {
+    "broad": {
+        "gyro_noise": 0.015,
+        "gyro_scale_noise": 0.005,
+        "mag_noise": 0.5,
+        "mag_disturbance_time": 10.0,
+        "accel_noise": 0.35,
+        "accel_filter_time": 2.0,
+        "accel_dynamic_time": 0.2,
+    },
+    "kitti": {
+        "gyro_noise": 0.003,
+        "accel_noise": 1.0,
+        "gps_course_noise": 3.0 * _DEG,
+        "gps_min_speed": 0.5,
+        "gps_lever_arm": -0.5,
+    },
+}
+
+
 def code_fingerprint(pool: str) -> str:
     """A hash of what the code computes, not of its text: mekf and bplpo quaternion (C backend, the sweep's)
-    run on the simulated tumbling body with its magnet at the defaults and the pool's first and last grid points, their
+    run on the simulated tumbling body with its magnet at the defaults with the grid's parameters at :data:`FINGERPRINT_POINTS`, their
     attitude and bias rounded to 1e-9, with vqf's version. A change to the filters (or to a default the grid
     does not set) changes it, so cached scores of older code are not reused; a changed comment, or a shipped
-    default that the grid sets anyway, does not."""
+    default that the grid sets anyway, does not. The simulated body has no GPS: for the kitti pool a change
+    confined to the GPS paths is not seen, and needs --fresh."""
     import hashlib
 
     import vqf
@@ -275,8 +299,8 @@ def code_fingerprint(pool: str) -> str:
 
     sim = _sim()
     h = hashlib.sha256(f"{pool}|vqf {getattr(vqf, '__version__', '?')}".encode())
-    points = grid_points(pool)
-    for est, point in itertools.product(("mekf", "bplpo_quaternion"), (points[0], points[-1])):
+    for est in ("mekf", "bplpo_quaternion"):
+        point = FINGERPRINT_POINTS[pool]
         cls, base = _classes()[est]
         params = {p.name: p.default for p in cls.params} | base | (KITTI_FIXED if pool == "kitti" else {}) | point
         params["backend"] = "c"
@@ -321,9 +345,10 @@ class Cache:
 
     def save(self):
         self.path.parent.mkdir(parents=True, exist_ok=True)
-        self.path.write_text(
-            json.dumps({"fingerprint": self.fingerprint, "runs": self.data}, indent=0, sort_keys=True)
-        )
+        # written aside and renamed: a sweep stopped while saving leaves the last complete file
+        tmp = self.path.with_suffix(".tmp")
+        tmp.write_text(json.dumps({"fingerprint": self.fingerprint, "runs": self.data}, indent=0, sort_keys=True))
+        tmp.replace(self.path)
 
 
 def run_all(pool: str, tasks: list[tuple], cache: Cache, workers: int) -> None:

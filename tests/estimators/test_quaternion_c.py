@@ -48,6 +48,9 @@ VARIANTS = [
     (QuaternionBplpo, {}),
     (QuaternionBplpo, {"gain_refresh_steps": 1}),
     (QuaternionBplpo, {"gain_refresh_steps": 3, "hybrid_order": 3, "hybrid_intervals": 2}),
+    # the rate-proportional gyro noise (in Mekf.predict, and in the BPLPO value matrix at each refresh)
+    (Mekf, {"gyro_scale_noise": 0.01}),
+    (QuaternionBplpo, {"gyro_scale_noise": 0.01}),
 ]
 IDS = [f"{c.name}-{'-'.join(f'{k}{v}' for k, v in x.items()) or 'default'}" for c, x in VARIANTS]
 
@@ -424,7 +427,10 @@ def test_c_gain_equals_lq_observer_gain(N, M, T, channels):
     A = rng.standard_normal((6, 6))
     Sigma0 = A @ A.T * 1e-3 + np.eye(6) * 1e-4
     F, G = qm.error_dynamics(omega)
-    Qw = np.diag([params["gyro_noise"] ** 2] * 3 + [params["gyro_bias_noise"] ** 2] * 3)
+    # with the rate-proportional part: its density at this rate, written out here (not process_noise)
+    params["gyro_scale_noise"] = 0.01
+    qg = params["gyro_noise"] ** 2 + (0.01 * np.linalg.norm(omega)) ** 2
+    Qw = np.diag([qg] * 3 + [params["gyro_bias_noise"] ** 2] * 3)
     L, Sigma = qcore.observer_gain(params, omega, H, rv, Sigma0, T)
     for method in ("structured", "dense"):
         ref = lq.observer_gain(F, H, G, Qw, np.diag(rv), Sigma0, T, N, M, method=method)
@@ -523,17 +529,22 @@ CUT = 20.0  # s per cut: the numpy reference runs at about 8,000 samples/s
 @pytest.mark.parametrize("trial", [p.name for p in _shared_trials()] or ["none"])
 def test_every_shared_broad_trial_c_equals_numpy(trial):
     """Every BROAD trial in ../shared/data, two cuts of 20 s each: the start (rest, then motion) and the
-    middle (motion, and the disturbances of the disturbed trials), 9D and 6D, mekf and bplpo quaternion."""
+    middle (motion, and the disturbances of the disturbed trials), 9D and 6D, mekf and bplpo quaternion; the
+    middle also with the rate-proportional gyro noise (gyro_scale_noise)."""
     path = SHARED_BROAD / trial
     from fusionkit.sources.broad import load_broad
 
     n = load_broad(path)["imu_gyr"].shape[0]
     duration = n / (2000.0 / 7.0)
     mid = 0.5 * duration - 0.5 * CUT
-    for t0, modes in ((0.0, (True, False)), (mid, (True,))):
+    k = {"gyro_scale_noise": 0.01}  # the rate-proportional gyro noise on, whatever the default
+    for t0, modes, variants in (
+        (0.0, (True, False), ((Mekf, {}), (QuaternionBplpo, {}))),
+        (mid, (True,), ((Mekf, {}), (QuaternionBplpo, {}), (Mekf, k), (QuaternionBplpo, k))),
+    ):
         for with_mag in modes:
             inputs = _broad_inputs(path, t0, t0 + CUT, with_mag)
-            for cls, extra in ((Mekf, {}), (QuaternionBplpo, {})):
+            for cls, extra in variants:
                 _parity_on(inputs, cls, extra)
 
 
