@@ -107,7 +107,14 @@ GRIDS = {
 # "rest" for 0.6 s and took the turn's first degrees for bias, KITTI 2011_09_30_drive_0027)
 # accel_dynamic_time 0.2 s: in GPS outages a car's sustained braking and cornering stay in the low-passed
 # specific force; its magnitude error down-weights it (every fold chose 0.2 over the handheld 0 when it was swept)
-KITTI_FIXED = {"gyro_bias_sigma0": 3.0 * _DEG, "rest_gyro_threshold": 0.5 * _DEG, "accel_dynamic_time": 0.2}
+# gyro_scale_noise 0: a car turns at a fraction of a rad/s, where the rate-proportional part is far below the
+# vehicle's gyro_noise (and the KITTI grid was swept without it)
+KITTI_FIXED = {
+    "gyro_bias_sigma0": 3.0 * _DEG,
+    "rest_gyro_threshold": 0.5 * _DEG,
+    "accel_dynamic_time": 0.2,
+    "gyro_scale_noise": 0.0,
+}
 NOTES_MARKER = "<!-- notes by hand: kept when the script rewrites the tables above -->"
 
 
@@ -385,6 +392,31 @@ def loo(members: list[str], points: list[dict], score) -> dict:
     return out
 
 
+NESTED_PARAM = {"broad": "gyro_scale_noise"}
+"""The parameter chosen one level out (:func:`nested_choice`): its value by what its sub-grid is worth out of
+sample, not by its best point, because a free extra parameter made the single-level choice unstable."""
+
+
+def nested_choice(pool: list[str], points: list[dict], score, param: str) -> dict:
+    """The point chosen on the members ``pool``: param's value with the lowest leave-one-out score over pool
+    (each of pool's members scored at the best point of that value's sub-grid on the rest of pool), then the
+    best point of that sub-grid on all of pool."""
+
+    def worth(v):
+        sub = [p for p in points if p[param] == v]
+        ch = loo(pool, sub, score)
+        return float(np.mean([score(i, ch[i]) for i in pool]))
+
+    v = min(sorted({p[param] for p in points}), key=worth)
+    sub = [p for p in points if p[param] == v]
+    return min(sub, key=lambda p: np.mean([score(o, p) for o in pool]))
+
+
+def nested_loo(members: list[str], points: list[dict], score, param: str) -> dict:
+    """For each member: the point :func:`nested_choice` makes on the others (leave one out, two levels)."""
+    return {m: nested_choice([o for o in members if o != m], points, score, param) for m in members}
+
+
 # ------------------------------------------------------------------------------------------ reports
 
 
@@ -409,8 +441,17 @@ def broad_report(args, cache: Cache, members, points, started) -> list[str]:
     def get(m, est, p):
         return cache.get(m, est, p, 0)
 
-    chosen = loo(members, points, lambda m, p: get(m, "mekf", p)["total"])
-    insample = min(points, key=lambda p: np.mean([get(m, "mekf", p)["total"] for m in members]))
+    def total(m, p):
+        return get(m, "mekf", p)["total"]
+
+    flat = loo(members, points, total)
+    chosen = nested_loo(members, points, total, NESTED_PARAM["broad"])
+    from fusionkit.estimators.mekf import Mekf
+
+    defaults = {p.name: p.default for p in Mekf.params}
+    shipped = {k: defaults[k] for k in GRIDS["broad"]}
+    insample = nested_choice(members, points, total, NESTED_PARAM["broad"])
+    best_single = min(points, key=lambda p: np.mean([total(m, p) for m in members]))
     vqf = {m: get(m, "vqf", {}) for m in members}
     rows, agg = [], {e: [] for e in ("mekf", "bplpo_quaternion", "vqf")}
     for m in members:
@@ -436,10 +477,12 @@ def broad_report(args, cache: Cache, members, points, started) -> list[str]:
         f"(`{SIM_NAME}`: tests/estimators/quaternion_sim.py, a body tumbling through pitch +-90 deg with a magnet for 5 s) "
         "is scored after its first 10 s.",
         "",
-        "**Out of sample (leave one trial out):** each row's mekf and bplpo-quaternion parameters were chosen, "
-        "from the grid below, as the point with the lowest mean total RMSE of mekf over the *other* members "
-        "(8 BROAD trials + the simulation, or the 9 BROAD trials for the simulation's own row); vqf runs at its "
-        "defaults, measured in the same run.",
+        "**Out of sample (leave one trial out, two levels):** each row's mekf and bplpo-quaternion parameters "
+        "were chosen from the grid below on the *other* members only (8 BROAD trials + the simulation, or the 9 "
+        f"BROAD trials for the simulation's own row): first `{NESTED_PARAM['broad']}`, the value whose sub-grid "
+        "scores best in a leave-one-out over those members (each of them scored at the point with the lowest mean "
+        "total RMSE of mekf on the rest), then, with that value, the point with the lowest mean total RMSE of "
+        "mekf over those members (`nested_choice`); vqf runs at its defaults, measured in the same run.",
         "",
         "| member | mekf (LOO) | bplpo quaternion (LOO) | vqf (defaults) | mekf - vqf total | chosen without it |",
         "|---|---|---|---|---|---|",
@@ -461,11 +504,28 @@ def broad_report(args, cache: Cache, members, points, started) -> list[str]:
         f"{'met' if worst <= 1.0 else 'missed'} (worst {worst:+.2f}); mean inclination <= vqf's: "
         f"{'met' if mm['inclination'] <= mv['inclination'] else 'missed'} ({mm['inclination']:.2f} vs {mv['inclination']:.2f}).",
         "",
+    ]
+    fr = [get(m, "mekf", flat[m]) for m in members]
+    fb = [get(m, "bplpo_quaternion", flat[m]) for m in members]
+    lines += [
+        "Single level, for comparison (the protocol of the previous runs: each fold's point is the one with the "
+        "lowest mean total over the other members, every parameter at once): mekf "
+        f"{fmt3(mean3(fr, real))}, bplpo quaternion {fmt3(mean3(fb, real))} (mean of the {len(real)} BROAD "
+        f"trials); worst trial against vqf {max(fr[i]['total'] - vqf[members[i]]['total'] for i in real):+.2f}. "
+        "Per member, mekf: "
+        + "; ".join(f"{m[:2] if m != SIM_NAME else 'sim'} {fmt3(r)}" for m, r in zip(members, fr))
+        + ".",
+        "",
         "## In sample (labelled: chosen on every member, so optimistic)",
         "",
-        f"Best single grid point on all {len(members)} members: `{key_of(insample)}`, chosen by "
-        f"{sum(1 for m in members if chosen[m] == insample)} of the {len(members)} folds; it is what the estimators "
-        "ship as their defaults (`_quaternion_common.COMMON_PARAMS`).",
+        f"The same two-level choice made on all {len(members)} members: `{key_of(insample)}`, chosen by "
+        f"{sum(1 for m in members if chosen[m] == insample)} of the {len(members)} folds (the best single "
+        f"grid point on all members: `{key_of(best_single)}`); "
+        + (
+            "it is what the estimators ship as their defaults (`_quaternion_common.COMMON_PARAMS`)."
+            if shipped == insample
+            else f"the estimators ship `{key_of(shipped)}` (`_quaternion_common.COMMON_PARAMS`; the notes say why)."
+        ),
         "",
         "| member | mekf (in sample) | vqf |",
         "|---|---|---|",
@@ -518,6 +578,32 @@ def broad_report(args, cache: Cache, members, points, started) -> list[str]:
         f"Lowest BROAD mean inclination of any grid point (in sample): {broad_mean(best_inc, 'inclination'):.3f} "
         f"at `{key_of(best_inc)}` (total {broad_mean(best_inc, 'total'):.2f}); vqf "
         f"{float(np.mean([vqf[m]['inclination'] for m in members if m != SIM_NAME])):.3f}.",
+    ]
+    # what each parameter's freedom is worth out of sample: the same leave-one-out with one value held
+    def loo_means(sub, crit="total"):
+        ch = loo(members, sub, lambda m, p: get(m, "mekf", p)[crit])
+        return {k: float(np.mean([get(m, "mekf", ch[m])[k] for m in members if m != SIM_NAME])) for k in agg_keys}
+
+    agg_keys = ("total", "heading", "inclination")
+    lines += [
+        "",
+        "Out of sample with one parameter held at one value (the same leave-one-out over the rest of the grid; "
+        "mekf, mean of the 9 BROAD trials, total / heading / inclination, deg):",
+        "",
+        "| held | mekf (LOO) |",
+        "|---|---|",
+    ]
+    for k, vals in grid.items():
+        if len(vals) < 2:
+            continue
+        for v in vals:
+            r = loo_means([p for p in points if p[k] == v])
+            lines.append(f"| `{k}={v:g}` | {r['total']:.2f} / {r['heading']:.2f} / {r['inclination']:.3f} |")
+    r = loo_means(points, "inclination")
+    lines += [
+        "",
+        "Not the protocol, for comparison: the same leave-one-out choosing each fold's point by the lowest mean "
+        f"*inclination* instead of total: {r['total']:.2f} / {r['heading']:.2f} / {r['inclination']:.3f}.",
     ]
     cpu = {e: sum(r["cpu_s"] for r in agg[e]) for e in agg}
     lines += [
@@ -657,8 +743,13 @@ def main(argv=None) -> int:
         run_all(args.pool, tasks, cache, args.workers)
         # bplpo quaternion at each fold's chosen point (and at the in-sample point)
         if args.pool == "broad":
-            chosen = loo(members, points, lambda m, p: cache.get(m, "mekf", p, 0)["total"])
-            tasks = [("broad", m, "bplpo_quaternion", chosen[m], 0) for m in members]
+
+            def total(m, p):
+                return cache.get(m, "mekf", p, 0)["total"]
+
+            flat = loo(members, points, total)
+            nested = nested_loo(members, points, total, NESTED_PARAM["broad"])
+            tasks = [("broad", m, "bplpo_quaternion", ch[m], 0) for ch in (nested, flat) for m in members]
         else:
 
             def sc(m, p):

@@ -73,18 +73,20 @@ nodes:
     # is in its variance, so slow fixes count, weakly), gps_lever_arm -0.5 m (the measured velocity's point
     # half a metre behind the rear axle: its course leads the heading by r * 0.5 / v in turns),
     # accel_dynamic_time 0.2 s (in an outage the car's sustained braking and cornering stay in the low-passed
-    # specific force: its magnitude error down-weights it; every fold chose 0.2 over the handheld 0 when swept).
+    # specific force: its magnitude error down-weights it; every fold chose 0.2 over the handheld 0 when swept),
+    # gyro_scale_noise 0 (a car turns at a fraction of a rad/s: the handheld rate-proportional part is not needed,
+    # and the KITTI grid was swept without it).
     plugin: mekf
     inputs: &gps_aided {gyro: car.gyro, accel: car.accel, gps: car.gps}
     params: {gyro_bias_sigma0: 3 deg/s, rest_gyro_threshold: 0.5 deg/s, gyro_noise: 0.015,
                          accel_noise: 0.5, gps_course_noise: 3 deg, gps_min_speed: 0.5 m/s, gps_lever_arm: -0.5 m,
-             accel_dynamic_time: 0.2 s}
+             accel_dynamic_time: 0.2 s, gyro_scale_noise: 0}
   bplpo_q_gps:
     plugin: bplpo
     inputs: *gps_aided
     params: {model: quaternion, gyro_bias_sigma0: 3 deg/s, rest_gyro_threshold: 0.5 deg/s, gyro_noise: 0.015,
              accel_noise: 0.5, gps_course_noise: 3 deg, gps_min_speed: 0.5 m/s, gps_lever_arm: -0.5 m,
-             accel_dynamic_time: 0.2 s}
+             accel_dynamic_time: 0.2 s, gyro_scale_noise: 0}
 evaluate:
   # the whole drive, and after 60 s (the quaternion filters' targets: benchmarks/accuracy.md section 5;
   # empty for the 11 s drive)
