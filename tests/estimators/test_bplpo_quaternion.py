@@ -94,7 +94,8 @@ def test_gain_refresh_is_one_riccati_step(steps):
     H = np.vstack([qm.accel_jacobian(st.q), qm.mag_heading_jacobian(st.q)])
     s = node.s
     Rc = np.diag([accel_noise_density(s.gravity, s)] * 3 + [s.mag_noise**2])
-    W = G @ s.process_noise() @ G.T
+    W = G @ s.process_noise(st.omega_hat) @ G.T  # with the rate-proportional part at this rate
+    assert s.gyro_scale_noise > 0 and W[0, 0] > 2 * s.gyro_noise**2
     Sigma = riccati(F, H, W, Rc, P0, steps * st.dt_gyro)
     # N = 1, M = 2 is O(h^4) accurate: 1e-9 relative over one 3.5 ms step, 2e-6 over eight at 11 rad/s
     assert np.abs(node.P - Sigma).max() < (1e-8 if steps == 1 else 1e-5) * np.abs(Sigma).max()
