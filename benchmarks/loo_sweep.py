@@ -392,6 +392,20 @@ def loo(members: list[str], points: list[dict], score) -> dict:
     return out
 
 
+# Upper limits of the points a default may come from: the simulated disturbance-recovery requirements (issue 12,
+# item 2) fail beyond them, measured on the shipped code: mag_noise 0.8 (a heading time constant of 53 s) leaves
+# mekf's heading after the sim_handheld disturbances at 2.47-3.51 deg against bounds of 2-3 that VQF meets
+# (tests/sim/test_handheld_recovery.py), mag_disturbance_time 10 s leaves the trust after the simulated magnet at
+# 0.29 against 0.5 (tests/estimators/test_mekf.py). The grid still runs the other values (the tables show them).
+ADMISSIBLE = {"broad": {"mag_noise": 0.5, "mag_disturbance_time": 3.0}}
+
+
+def admissible(pool: str, points: list[dict]) -> list[dict]:
+    """The grid points within :data:`ADMISSIBLE`'s limits."""
+    lim = ADMISSIBLE.get(pool, {})
+    return [p for p in points if all(p[k] <= v for k, v in lim.items())]
+
+
 NESTED_PARAM = {"broad": "gyro_scale_noise"}
 """The parameter chosen one level out (:func:`nested_choice`): its value by what its sub-grid is worth out of
 sample, not by its best point, because a free extra parameter made the single-level choice unstable."""
@@ -444,14 +458,15 @@ def broad_report(args, cache: Cache, members, points, started) -> list[str]:
     def total(m, p):
         return get(m, "mekf", p)["total"]
 
-    flat = loo(members, points, total)
-    chosen = nested_loo(members, points, total, NESTED_PARAM["broad"])
+    allowed = admissible("broad", points)
+    flat = loo(members, allowed, total)
+    chosen = nested_loo(members, allowed, total, NESTED_PARAM["broad"])
     from fusionkit.estimators.mekf import Mekf
 
     defaults = {p.name: p.default for p in Mekf.params}
     shipped = {k: defaults[k] for k in GRIDS["broad"]}
-    insample = nested_choice(members, points, total, NESTED_PARAM["broad"])
-    best_single = min(points, key=lambda p: np.mean([total(m, p) for m in members]))
+    insample = nested_choice(members, allowed, total, NESTED_PARAM["broad"])
+    best_single = min(allowed, key=lambda p: np.mean([total(m, p) for m in members]))
     vqf = {m: get(m, "vqf", {}) for m in members}
     rows, agg = [], {e: [] for e in ("mekf", "bplpo_quaternion", "vqf")}
     for m in members:
@@ -482,7 +497,10 @@ def broad_report(args, cache: Cache, members, points, started) -> list[str]:
         f"BROAD trials for the simulation's own row): first `{NESTED_PARAM['broad']}`, the value whose sub-grid "
         "scores best in a leave-one-out over those members (each of them scored at the point with the lowest mean "
         "total RMSE of mekf on the rest), then, with that value, the point with the lowest mean total RMSE of "
-        "mekf over those members (`nested_choice`); vqf runs at its defaults, measured in the same run.",
+        "mekf over those members (`nested_choice`); only points within "
+        + ", ".join(f"`{k} <= {v:g}`" for k, v in ADMISSIBLE["broad"].items())
+        + " are chosen (`ADMISSIBLE`: beyond them mekf fails the simulated disturbance-recovery tests); vqf runs at "
+        "its defaults, measured in the same run.",
         "",
         "| member | mekf (LOO) | bplpo quaternion (LOO) | vqf (defaults) | mekf - vqf total | chosen without it |",
         "|---|---|---|---|---|---|",
@@ -587,7 +605,8 @@ def broad_report(args, cache: Cache, members, points, started) -> list[str]:
     agg_keys = ("total", "heading", "inclination")
     lines += [
         "",
-        "Out of sample with one parameter held at one value (the same leave-one-out over the rest of the grid; "
+        "Out of sample with one parameter held at one value (the same single-level leave-one-out over the rest of "
+        "the admissible grid; "
         "mekf, mean of the 9 BROAD trials, total / heading / inclination, deg):",
         "",
         "| held | mekf (LOO) |",
@@ -597,9 +616,12 @@ def broad_report(args, cache: Cache, members, points, started) -> list[str]:
         if len(vals) < 2:
             continue
         for v in vals:
-            r = loo_means([p for p in points if p[k] == v])
+            sub = [p for p in allowed if p[k] == v]
+            if not sub:  # beyond ADMISSIBLE
+                continue
+            r = loo_means(sub)
             lines.append(f"| `{k}={v:g}` | {r['total']:.2f} / {r['heading']:.2f} / {r['inclination']:.3f} |")
-    r = loo_means(points, "inclination")
+    r = loo_means(allowed, "inclination")
     lines += [
         "",
         "Not the protocol, for comparison: the same leave-one-out choosing each fold's point by the lowest mean "
@@ -747,8 +769,9 @@ def main(argv=None) -> int:
             def total(m, p):
                 return cache.get(m, "mekf", p, 0)["total"]
 
-            flat = loo(members, points, total)
-            nested = nested_loo(members, points, total, NESTED_PARAM["broad"])
+            allowed = admissible("broad", points)
+            flat = loo(members, allowed, total)
+            nested = nested_loo(members, allowed, total, NESTED_PARAM["broad"])
             tasks = [("broad", m, "bplpo_quaternion", ch[m], 0) for ch in (nested, flat) for m in members]
         else:
 

@@ -120,12 +120,12 @@ COMMON_PARAMS: tuple[Param, ...] = (
         "misalignment and g-sensitivity errors that dominate at high rates (a 0.3 % scale error at "
         "10 rad/s is 0.03 rad/s; BROAD's IMU has a white noise of 1e-4); it sets how fast the aiding "
         "sensors pull the attitude: with accel_noise a tilt time constant of (accel_noise/g)/gyro_noise "
-        "= 2.4 s at low rates (shorter in fast rotation: gyro_scale_noise)",
+        "= 1.7 s at low rates (shorter in fast rotation: gyro_scale_noise)",
     ),
     Param(
         "gyro_scale_noise",
         "float",
-        0.005,
+        0.002,
         "sqrt(s)",
         0.0,
         1.0,
@@ -134,9 +134,9 @@ COMMON_PARAMS: tuple[Param, ...] = (
         "(0.1 to 1 %, each entry of the error matrix E in omega_m = (I + E) omega) give an error E omega "
         "of 1-sigma sigma_E |omega| on each axis, which white noise alone does not model; held for the time "
         "tau a hand keeps its rotation axis, it counts as a density sigma_E^2 tau: k = sigma_E sqrt(tau), "
-        "0.0007 to 0.02 sqrt(s) (0.5 % and 1 s: 0.005). It shortens the tilt and heading time "
+        "0.0007 to 0.02 sqrt(s) (0.2 % and 1 s: 0.002). It shortens the tilt and heading time "
         "constants only while the body turns fast, where the gyro drifts most, and keeps the long averaging of "
-        "the slow moments (at 3 rad/s, 0.005 doubles the noise variance over gyro_noise^2); 0: off. 0.005: "
+        "the slow moments (0.002 doubles the noise variance over gyro_noise^2 at 7.5 rad/s); 0: off. 0.002: "
         "chosen by a two-level leave-one-trial-out over BROAD and the simulation from 0 / 0.002 / 0.005 / 0.01 "
         "(benchmarks/broad_quaternion.md); vehicles (configs/kitti.yaml) run with 0",
     ),
@@ -153,16 +153,15 @@ COMMON_PARAMS: tuple[Param, ...] = (
     Param(
         "accel_noise",
         "float",
-        0.35,
+        0.25,
         "m/s^2/sqrt(Hz)",
         1e-4,
         100.0,
         doc="specific-force noise density seen by the tilt after the low-pass: sensor noise plus what the "
         "low-pass leaves of a body's dynamic acceleration; with gyro_noise it sets the tilt time "
-        "constant (accel_noise/g)/gyro_noise = 2.4 s at low rates, shortened in fast rotation by "
-        "gyro_scale_noise, so that the scale-factor drift there (about 1 deg/s at 6 rad/s) does not build up. "
-        "0.35: chosen by leave-one-trial-out over BROAD and the simulation from 0.15 / 0.25 / 0.35 / 0.5 "
-        "(1.0 / 1.7 / 2.4 / 3.4 s; "
+        "constant (accel_noise/g)/gyro_noise = 1.7 s, short enough that the scale-factor drift of fast "
+        "rotation (about 1 deg/s at 6 rad/s) does not build up. 0.25: chosen by leave-one-trial-out over "
+        "BROAD and the simulation from 0.15 / 0.25 / 0.35 / 0.5 (1.0 / 1.7 / 2.4 / 3.4 s; "
         "benchmarks/broad_quaternion.md)",
     ),
     Param(
@@ -204,15 +203,15 @@ COMMON_PARAMS: tuple[Param, ...] = (
     Param(
         "mag_noise",
         "float",
-        0.8,
+        0.5,
         "",
         1e-5,
         10.0,
         doc="heading noise density of the magnetometer, rad*sqrt(s): sensor noise plus residual soft "
         "iron and the distortion of indoor fields (a few degrees, changing over a metre, so correlated "
         "over seconds while the body moves); with gyro_noise it sets a heading time constant of "
-        "mag_noise / gyro_noise = 53 s at low rates, which averages such distortions while the gyro, "
-        "its bias estimated, holds the heading. 0.8: chosen by leave-one-trial-out over BROAD and the "
+        "mag_noise / gyro_noise = 33 s, which averages such distortions while the gyro, "
+        "its bias estimated, holds the heading. 0.5: chosen by leave-one-trial-out over BROAD and the "
         "simulation from 0.2 / 0.3 / 0.5 / 0.8 (heading time constants 13 / 20 / 33 / 53 s)",
     ),
     Param(
@@ -227,7 +226,7 @@ COMMON_PARAMS: tuple[Param, ...] = (
     Param(
         "mag_disturbance_time",
         "float",
-        10.0,
+        3.0,
         "s",
         0.0,
         1e6,
@@ -235,7 +234,7 @@ COMMON_PARAMS: tuple[Param, ...] = (
         "body: seconds to minutes): a field whose norm differs from the reference by a fraction e_n and "
         "whose dip differs by e_d turns the horizontal field by about sqrt(e_n^2 + e_d^2) / cos(dip), "
         "which adds that squared times this time to the heading noise density (rad^2 s); 0: no "
-        "down-weighting of disturbed fields. 10 s: chosen by leave-one-trial-out over BROAD and the "
+        "down-weighting of disturbed fields. 3 s: chosen by leave-one-trial-out over BROAD and the "
         "simulation from 3 / 10 / 30 / 100 s (benchmarks/broad_quaternion.md)",
     ),
     Param(

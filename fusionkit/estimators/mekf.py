@@ -19,19 +19,19 @@ physical argument in its doc), one set for every motion of a hand-held or body-w
   over the trials' initial rest), because in motion the scale-factor, misalignment and g-sensitivity
   errors dominate (0.3 % at 10 rad/s is 0.03 rad/s); the filter's time constants are set by the other
   noises' ratios to it;
-* the tilt: ``accel_noise`` 0.35 m/s^2/sqrt(Hz) (0.036 rad sqrt(s) in direction), a tilt time constant of
-  0.036 / 0.015 = 2.4 s at low rates, after the 2 s low-pass of the specific force in a gyro-stabilised frame
+* the tilt: ``accel_noise`` 0.25 m/s^2/sqrt(Hz) (0.025 rad sqrt(s) in direction), a tilt time constant of
+  0.025 / 0.015 = 1.7 s, after the 2 s low-pass of the specific force in a gyro-stabilised frame
   (``accel_filter_time``) that removes the back-and-forth accelerations of a moving body; no extra
   down-weighting by the low-passed force's magnitude error (``accel_dynamic_time`` 0);
-* the gyro's scale-factor and misalignment errors: ``gyro_scale_noise`` 0.005 sqrt(s), a rate noise density
-  sqrt(gyro_noise^2 + (0.005 |omega|)^2) (0.5 % held for 1 s), which shortens both time constants while the
-  body turns fast (at 3 rad/s the noise variance doubles: tilt 1.7 s, heading 38 s);
-* the heading: ``mag_noise`` 0.8 (a heading time constant of 53 s at low rates) and ``mag_disturbance_time``
-  10 s;
+* the gyro's scale-factor and misalignment errors: ``gyro_scale_noise`` 0.002 sqrt(s), a rate noise density
+  sqrt(gyro_noise^2 + (0.002 |omega|)^2) (0.2 % held for 1 s), which shortens both time constants while the
+  body turns fast (at 7.5 rad/s the noise variance doubles: tilt 1.2 s, heading 24 s);
+* the heading: ``mag_noise`` 0.5 (a heading time constant of 33 s at low rates) and ``mag_disturbance_time``
+  3 s;
 * all six chosen by leave-one-trial-out cross-validation over the BROAD trials in ../shared/data/broad
   and the simulated tumbling body with a magnet (``benchmarks/loo_sweep.py broad``, ``gyro_scale_noise``
-  one level out; the grid, its physical reasons and the out-of-sample figures beside vqf are in
-  benchmarks/broad_quaternion.md);
+  one level out, among the points that pass the simulated disturbance-recovery tests; the grid, its
+  physical reasons and the out-of-sample figures beside vqf are in benchmarks/broad_quaternion.md);
 * rest: gyro within 2 deg/s of its 0.5 s low-pass (and below 2 deg/s), accelerometer within
   0.5 m/s^2, for 1.5 s (VQF's thresholds); the bias measurement at rest uses the sensor's own white noise
   (``rest_gyro_noise`` 0.003 rad/s/sqrt(Hz));
