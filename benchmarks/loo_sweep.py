@@ -597,6 +597,7 @@ def broad_report(args, cache: Cache, members, points, started) -> list[str]:
         f"at `{key_of(best_inc)}` (total {broad_mean(best_inc, 'total'):.2f}); vqf "
         f"{float(np.mean([vqf[m]['inclination'] for m in members if m != SIM_NAME])):.3f}.",
     ]
+
     # what each parameter's freedom is worth out of sample: the same leave-one-out with one value held
     def loo_means(sub, crit="total"):
         ch = loo(members, sub, lambda m, p: get(m, "mekf", p)[crit])
