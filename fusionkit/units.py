@@ -50,6 +50,7 @@ _TABLE: dict[str, tuple[str, float]] = {
     "us": ("s", 1e-6),
     "min": ("s", 60.0),
     "h": ("s", 3600.0),
+    "sqrt(s)": ("sqrt(s)", 1.0),  # a relative error held over a time: gyro_scale_noise
     "Hz": ("Hz", 1.0),
     "kHz": ("Hz", 1e3),
     # length, speed

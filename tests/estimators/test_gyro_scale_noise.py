@@ -19,6 +19,7 @@ import math
 import numpy as np
 import pytest
 
+from fusionkit import units
 from fusionkit.estimators._quaternion_common import QuaternionSettings, default_params, gyro_noise_density
 from fusionkit.estimators.bplpo_quaternion import QuaternionBplpo
 from fusionkit.estimators.mekf import Mekf
@@ -120,6 +121,7 @@ def test_isotropic_covariance_grows_by_the_rate_dependent_density(k):
 
 def test_the_parameter_reaches_the_c_core_and_a_negative_value_is_refused():
     assert "gyro_scale_noise" in qcore.FLOAT_PARAMS
+    assert units.parse_quantity("0.004 sqrt(s)", "sqrt(s)") == 0.004  # a config may name its unit
     if not qcore.quaternion_available():
         pytest.skip("no C compiler: the quaternion C core cannot be built")
     p = qcore.make_params("mekf", default_params(Mekf) | {"gyro_scale_noise": 0.003})
