@@ -14,7 +14,8 @@ Leave one out: for each member, the grid point with the lowest mean score over t
 chosen, and the member is scored with it (out of sample); the in-sample figure is the best single grid
 point on all members. The sweep runs mekf; bplpo with model quaternion is run at each fold's chosen
 point. vqf (BROAD, defaults) is measured in the same run. Per-run scores are cached in
-``benchmarks/results/loo_<pool>.json`` (delete it, or pass --fresh, to re-measure); with the cache the
+``benchmarks/results/loo_<pool>.json`` under a fingerprint of the code (runs of other code are dropped, not
+reused; pass --fresh to re-measure anyway); with the cache the
 script only writes the tables.
 
 Usage::
@@ -57,6 +58,10 @@ GRIDS = {
         # IMU is 1e-4, measured over the trials' initial rest); the filter's time constants are set by the
         # ratios to it: heading mag_noise / gyro_noise = 13, 20, 33 or 53 s
         "gyro_noise": (0.015,),
+        # the rate-proportional part (scale factor and misalignment, sigma_E 0.1-1 %, held for tau 0.5-4 s a hand
+        # keeps its rotation axis: k = sigma_E sqrt(tau), 0.0007-0.02 sqrt(s)) or none (added on 2026-12-16; the
+        # values after an in-sample probe on the 9 trials: benchmarks/broad_quaternion.md, notes)
+        "gyro_scale_noise": (0.0, 0.002, 0.005, 0.01),
         # (0.8, 53 s, added on 2026-12-16 after a first run chose the edge 0.5)
         "mag_noise": (0.2, 0.3, 0.5, 0.8),
         # how long a magnetic disturbance lasts: a magnet passed by (seconds) .. a magnet on the body (minutes)
@@ -72,9 +77,10 @@ GRIDS = {
         # to 2 m/s^2 (12 deg), a 4 s mean by 0.5 (3 deg); against that, the window's gyro drift (scale-factor
         # errors in fast rotation) enters the tilt with the window's lag. 1, 2 or 4 s (VQF: 3 s)
         "accel_filter_time": (1.0, 2.0, 4.0),
-        # does a low-passed specific force whose magnitude is off g deserve less trust (0.2 s: the correlation
-        # time of a hand's dynamic acceleration) or is that magnitude error itself a poor measure (0)?
-        "accel_dynamic_time": (0.0, 0.2),
+        # accel_dynamic_time (does a low-passed specific force whose magnitude is off g deserve less trust?) is
+        # held at 0 since 2026-12-16: the sweep of 0 / 0.2 s had every fold choose 0 (the magnitude error is a
+        # poor measure of the direction error the low-pass leaves), and a shared machine had no time for both
+        "accel_dynamic_time": (0.0,),
     },
     "kitti": {
         # a car's unmodelled rate errors are far below a hand's (slower, smaller rates): from the gyro's
@@ -104,14 +110,17 @@ GRIDS = {
 # accel_bias_sigma0 0.02 g: Table 1's accelerometer turn-on bias (1 sigma), the prior of mekf's accelerometer-bias
 # states (bplpo model quaternion has none: run with 0); gps_course_gate (25, 5 sigma) and accel_bias_noise
 # (1e-4 m/s^2/sqrt(s)) at their defaults
+# gyro_scale_noise 0: a car turns at a fraction of a rad/s, where the rate-proportional part is far below the
+# vehicle's gyro_noise (and the KITTI grid was swept without it)
 KITTI_FIXED = {
     "gyro_bias_sigma0": 3.0 * _DEG,
     "rest_gyro_threshold": 0.5 * _DEG,
     "accel_dynamic_time": 0.2,
     "accel_bias_sigma0": 0.02 * 9.80665,
+    "gyro_scale_noise": 0.0,
 }
 # The per-run cache's key holds this tag and KITTI_FIXED: entries of older code or other fixed values are never
-# reused (change the tag whenever the filter's GPS path changes what it computes)
+# reused (change the tag whenever the filter's GPS path changes what it computes: code_fingerprint does not see it)
 KITTI_CODE = "gps-v5:accel-bias-states,outage-considers-it,reversal-gate,vd-optional"
 NOTES_MARKER = "<!-- notes by hand: kept when the script rewrites the tables above -->"
 
@@ -274,11 +283,77 @@ def _task(args):
     return args, score_kitti(name, est, point, seed)
 
 
+# the fingerprint's run sets every grid parameter to these (fixed, not the grid's values, so that neither a new
+# grid value nor a changed shipped default of a swept parameter makes the cache stale)
+FINGERPRINT_POINTS = {
+    "broad": {
+        "gyro_noise": 0.015,
+        "gyro_scale_noise": 0.005,
+        "mag_noise": 0.5,
+        "mag_disturbance_time": 10.0,
+        "accel_noise": 0.35,
+        "accel_filter_time": 2.0,
+        "accel_dynamic_time": 0.2,
+    },
+    "kitti": {
+        "gyro_noise": 0.003,
+        "accel_noise": 1.0,
+        "gps_course_noise": 3.0 * _DEG,
+        "gps_min_speed": 0.5,
+        "gps_lever_arm": -0.5,
+    },
+}
+
+
+def code_fingerprint(pool: str) -> str:
+    """A hash of what the code computes, not of its text: mekf and bplpo quaternion (C backend, the sweep's)
+    run on the simulated tumbling body with its magnet at the defaults with the grid's parameters at :data:`FINGERPRINT_POINTS`, their
+    attitude and bias rounded to 1e-9, with vqf's version. A change to the filters (or to a default the grid
+    does not set) changes it, so cached scores of older code are not reused; a changed comment, or a shipped
+    default that the grid sets anyway, does not. The simulated body has no GPS: for the kitti pool a change
+    confined to the GPS paths is not seen, and needs --fresh."""
+    import hashlib
+
+    import vqf
+
+    from tests.estimators.quaternion_sim import run
+
+    sim = _sim()
+    h = hashlib.sha256(f"{pool}|vqf {getattr(vqf, '__version__', '?')}".encode())
+    for est in ("mekf", "bplpo_quaternion"):
+        point = FINGERPRINT_POINTS[pool]
+        cls, base = _classes()[est]
+        params = {p.name: p.default for p in cls.params} | base | (KITTI_FIXED if pool == "kitti" else {}) | point
+        params["backend"] = "c"
+        _, out = run(cls, params, sim, 0.5)
+        for port in ("attitude", "bias"):
+            h.update(np.round(out[port].values, 9).tobytes())
+    return h.hexdigest()[:16]
+
+
 class Cache:
-    def __init__(self, path: Path, fresh: bool, tag: str = ""):
+    """Per-run scores, in a file that names the code that computed them (:func:`code_fingerprint`): runs of
+    other code are dropped, with a message, never reused."""
+
+    def __init__(self, path: Path, fresh: bool, fingerprint: str, tag: str = ""):
         self.path = path
-        self.tag = tag  # appended to every key: what else the runs depend on (KITTI: the code and fixed values)
-        self.data = {} if fresh or not path.exists() else json.loads(path.read_text())
+        self.fingerprint = fingerprint
+        self.tag = tag  # appended to every key: what else the runs depend on (KITTI: the GPS code, fixed values)
+        raw = {} if fresh or not path.exists() else json.loads(path.read_text())
+        # files from before the fingerprint held the runs at the top level
+        runs = raw.get("runs", raw) if "fingerprint" in raw else raw
+        self.stale = 0
+        if raw.get("fingerprint") == fingerprint:
+            self.data = dict(runs)
+        else:
+            self.data = {}
+            self.stale = len(runs)
+            if runs:
+                print(
+                    f"{path.name}: {len(runs)} cached runs were computed by other code (fingerprint "
+                    f"{raw.get('fingerprint', 'none')}, now {fingerprint}): ignored, re-measuring",
+                    flush=True,
+                )
 
     def key(self, name, est, point, seed) -> str:
         return f"{name}|{est}|{key_of(point)}|{seed}{self.tag}"
@@ -293,7 +368,10 @@ class Cache:
         if self.tag:  # entries of older code or other fixed values are dropped, never reused
             self.data = {k: v for k, v in self.data.items() if k.endswith(self.tag)}
         self.path.parent.mkdir(parents=True, exist_ok=True)
-        self.path.write_text(json.dumps(self.data, indent=0, sort_keys=True))
+        # written aside and renamed: a sweep stopped while saving leaves the last complete file
+        tmp = self.path.with_suffix(".tmp")
+        tmp.write_text(json.dumps({"fingerprint": self.fingerprint, "runs": self.data}, indent=0, sort_keys=True))
+        tmp.replace(self.path)
 
 
 def run_all(pool: str, tasks: list[tuple], cache: Cache, workers: int) -> None:
@@ -330,6 +408,45 @@ def loo(members: list[str], points: list[dict], score) -> dict:
     return out
 
 
+# Upper limits of the points a default may come from: the simulated disturbance-recovery requirements (issue 12,
+# item 2) fail beyond them, measured on the shipped code: mag_noise 0.8 (a heading time constant of 53 s) leaves
+# mekf's heading after the sim_handheld disturbances at 2.47-3.51 deg against bounds of 2-3 that VQF meets
+# (tests/sim/test_handheld_recovery.py), mag_disturbance_time 10 s leaves the trust after the simulated magnet at
+# 0.29 against 0.5 (tests/estimators/test_mekf.py). The grid still runs the other values (the tables show them).
+ADMISSIBLE = {"broad": {"mag_noise": 0.5, "mag_disturbance_time": 3.0}}
+
+
+def admissible(pool: str, points: list[dict]) -> list[dict]:
+    """The grid points within :data:`ADMISSIBLE`'s limits."""
+    lim = ADMISSIBLE.get(pool, {})
+    return [p for p in points if all(p[k] <= v for k, v in lim.items())]
+
+
+NESTED_PARAM = {"broad": "gyro_scale_noise"}
+"""The parameter chosen one level out (:func:`nested_choice`): its value by what its sub-grid is worth out of
+sample, not by its best point, because a free extra parameter made the single-level choice unstable."""
+
+
+def nested_choice(pool: list[str], points: list[dict], score, param: str) -> dict:
+    """The point chosen on the members ``pool``: param's value with the lowest leave-one-out score over pool
+    (each of pool's members scored at the best point of that value's sub-grid on the rest of pool), then the
+    best point of that sub-grid on all of pool."""
+
+    def worth(v):
+        sub = [p for p in points if p[param] == v]
+        ch = loo(pool, sub, score)
+        return float(np.mean([score(i, ch[i]) for i in pool]))
+
+    v = min(sorted({p[param] for p in points}), key=worth)
+    sub = [p for p in points if p[param] == v]
+    return min(sub, key=lambda p: np.mean([score(o, p) for o in pool]))
+
+
+def nested_loo(members: list[str], points: list[dict], score, param: str) -> dict:
+    """For each member: the point :func:`nested_choice` makes on the others (leave one out, two levels)."""
+    return {m: nested_choice([o for o in members if o != m], points, score, param) for m in members}
+
+
 # ------------------------------------------------------------------------------------------ reports
 
 
@@ -354,8 +471,18 @@ def broad_report(args, cache: Cache, members, points, started) -> list[str]:
     def get(m, est, p):
         return cache.get(m, est, p, 0)
 
-    chosen = loo(members, points, lambda m, p: get(m, "mekf", p)["total"])
-    insample = min(points, key=lambda p: np.mean([get(m, "mekf", p)["total"] for m in members]))
+    def total(m, p):
+        return get(m, "mekf", p)["total"]
+
+    allowed = admissible("broad", points)
+    flat = loo(members, allowed, total)
+    chosen = nested_loo(members, allowed, total, NESTED_PARAM["broad"])
+    from fusionkit.estimators.mekf import Mekf
+
+    defaults = {p.name: p.default for p in Mekf.params}
+    shipped = {k: defaults[k] for k in GRIDS["broad"]}
+    insample = nested_choice(members, allowed, total, NESTED_PARAM["broad"])
+    best_single = min(allowed, key=lambda p: np.mean([total(m, p) for m in members]))
     vqf = {m: get(m, "vqf", {}) for m in members}
     rows, agg = [], {e: [] for e in ("mekf", "bplpo_quaternion", "vqf")}
     for m in members:
@@ -381,10 +508,15 @@ def broad_report(args, cache: Cache, members, points, started) -> list[str]:
         f"(`{SIM_NAME}`: tests/estimators/quaternion_sim.py, a body tumbling through pitch +-90 deg with a magnet for 5 s) "
         "is scored after its first 10 s.",
         "",
-        "**Out of sample (leave one trial out):** each row's mekf and bplpo-quaternion parameters were chosen, "
-        "from the grid below, as the point with the lowest mean total RMSE of mekf over the *other* members "
-        "(8 BROAD trials + the simulation, or the 9 BROAD trials for the simulation's own row); vqf runs at its "
-        "defaults, measured in the same run.",
+        "**Out of sample (leave one trial out, two levels):** each row's mekf and bplpo-quaternion parameters "
+        "were chosen from the grid below on the *other* members only (8 BROAD trials + the simulation, or the 9 "
+        f"BROAD trials for the simulation's own row): first `{NESTED_PARAM['broad']}`, the value whose sub-grid "
+        "scores best in a leave-one-out over those members (each of them scored at the point with the lowest mean "
+        "total RMSE of mekf on the rest), then, with that value, the point with the lowest mean total RMSE of "
+        "mekf over those members (`nested_choice`); only points within "
+        + ", ".join(f"`{k} <= {v:g}`" for k, v in ADMISSIBLE["broad"].items())
+        + " are chosen (`ADMISSIBLE`: beyond them mekf fails the simulated disturbance-recovery tests); vqf runs at "
+        "its defaults, measured in the same run.",
         "",
         "| member | mekf (LOO) | bplpo quaternion (LOO) | vqf (defaults) | mekf - vqf total | chosen without it |",
         "|---|---|---|---|---|---|",
@@ -406,11 +538,28 @@ def broad_report(args, cache: Cache, members, points, started) -> list[str]:
         f"{'met' if worst <= 1.0 else 'missed'} (worst {worst:+.2f}); mean inclination <= vqf's: "
         f"{'met' if mm['inclination'] <= mv['inclination'] else 'missed'} ({mm['inclination']:.2f} vs {mv['inclination']:.2f}).",
         "",
+    ]
+    fr = [get(m, "mekf", flat[m]) for m in members]
+    fb = [get(m, "bplpo_quaternion", flat[m]) for m in members]
+    lines += [
+        "Single level, for comparison (the protocol of the previous runs: each fold's point is the one with the "
+        "lowest mean total over the other members, every parameter at once): mekf "
+        f"{fmt3(mean3(fr, real))}, bplpo quaternion {fmt3(mean3(fb, real))} (mean of the {len(real)} BROAD "
+        f"trials); worst trial against vqf {max(fr[i]['total'] - vqf[members[i]]['total'] for i in real):+.2f}. "
+        "Per member, mekf: "
+        + "; ".join(f"{m[:2] if m != SIM_NAME else 'sim'} {fmt3(r)}" for m, r in zip(members, fr))
+        + ".",
+        "",
         "## In sample (labelled: chosen on every member, so optimistic)",
         "",
-        f"Best single grid point on all {len(members)} members: `{key_of(insample)}`, chosen by "
-        f"{sum(1 for m in members if chosen[m] == insample)} of the {len(members)} folds; it is what the estimators "
-        "ship as their defaults (`_quaternion_common.COMMON_PARAMS`).",
+        f"The same two-level choice made on all {len(members)} members: `{key_of(insample)}`, chosen by "
+        f"{sum(1 for m in members if chosen[m] == insample)} of the {len(members)} folds (the best single "
+        f"grid point on all members: `{key_of(best_single)}`); "
+        + (
+            "it is what the estimators ship as their defaults (`_quaternion_common.COMMON_PARAMS`)."
+            if shipped == insample
+            else f"the estimators ship `{key_of(shipped)}` (`_quaternion_common.COMMON_PARAMS`; the notes say why)."
+        ),
         "",
         "| member | mekf (in sample) | vqf |",
         "|---|---|---|",
@@ -463,6 +612,37 @@ def broad_report(args, cache: Cache, members, points, started) -> list[str]:
         f"Lowest BROAD mean inclination of any grid point (in sample): {broad_mean(best_inc, 'inclination'):.3f} "
         f"at `{key_of(best_inc)}` (total {broad_mean(best_inc, 'total'):.2f}); vqf "
         f"{float(np.mean([vqf[m]['inclination'] for m in members if m != SIM_NAME])):.3f}.",
+    ]
+
+    # what each parameter's freedom is worth out of sample: the same leave-one-out with one value held
+    def loo_means(sub, crit="total"):
+        ch = loo(members, sub, lambda m, p: get(m, "mekf", p)[crit])
+        return {k: float(np.mean([get(m, "mekf", ch[m])[k] for m in members if m != SIM_NAME])) for k in agg_keys}
+
+    agg_keys = ("total", "heading", "inclination")
+    lines += [
+        "",
+        "Out of sample with one parameter held at one value (the same single-level leave-one-out over the rest of "
+        "the admissible grid; "
+        "mekf, mean of the 9 BROAD trials, total / heading / inclination, deg):",
+        "",
+        "| held | mekf (LOO) |",
+        "|---|---|",
+    ]
+    for k, vals in grid.items():
+        if len(vals) < 2:
+            continue
+        for v in vals:
+            sub = [p for p in allowed if p[k] == v]
+            if not sub:  # beyond ADMISSIBLE
+                continue
+            r = loo_means(sub)
+            lines.append(f"| `{k}={v:g}` | {r['total']:.2f} / {r['heading']:.2f} / {r['inclination']:.3f} |")
+    r = loo_means(allowed, "inclination")
+    lines += [
+        "",
+        "Not the protocol, for comparison: the same leave-one-out choosing each fold's point by the lowest mean "
+        f"*inclination* instead of total: {r['total']:.2f} / {r['heading']:.2f} / {r['inclination']:.3f}.",
     ]
     cpu = {e: sum(r["cpu_s"] for r in agg[e]) for e in agg}
     lines += [
@@ -595,7 +775,10 @@ def main(argv=None) -> int:
     args = ap.parse_args(argv)
     started = _dt.datetime.now(_dt.UTC)
     tag = "" if args.pool == "broad" else f"|{KITTI_CODE}|{key_of(KITTI_FIXED)}"
-    cache = Cache(RESULTS / f"loo_{args.pool}.json", args.fresh, tag)
+    cache = Cache(RESULTS / f"loo_{args.pool}.json", args.fresh, code_fingerprint(args.pool), tag)
+    if args.report_only and not cache.data:
+        print("--report-only: no cached runs of this code; run without it to measure them", flush=True)
+        return 2
     points = grid_points(args.pool)
     if args.pool == "broad":
         members = broad_members()
@@ -609,8 +792,14 @@ def main(argv=None) -> int:
         run_all(args.pool, tasks, cache, args.workers)
         # bplpo quaternion at each fold's chosen point (and at the in-sample point)
         if args.pool == "broad":
-            chosen = loo(members, points, lambda m, p: cache.get(m, "mekf", p, 0)["total"])
-            tasks = [("broad", m, "bplpo_quaternion", chosen[m], 0) for m in members]
+
+            def total(m, p):
+                return cache.get(m, "mekf", p, 0)["total"]
+
+            allowed = admissible("broad", points)
+            flat = loo(members, allowed, total)
+            nested = nested_loo(members, allowed, total, NESTED_PARAM["broad"])
+            tasks = [("broad", m, "bplpo_quaternion", ch[m], 0) for ch in (nested, flat) for m in members]
         else:
 
             def sc(m, p):

@@ -23,9 +23,14 @@ physical argument in its doc), one set for every motion of a hand-held or body-w
   0.025 / 0.015 = 1.7 s, after the 2 s low-pass of the specific force in a gyro-stabilised frame
   (``accel_filter_time``) that removes the back-and-forth accelerations of a moving body; no extra
   down-weighting by the low-passed force's magnitude error (``accel_dynamic_time`` 0);
-* the heading: ``mag_noise`` 0.5 (a heading time constant of 33 s) and ``mag_disturbance_time`` 3 s;
-* all five chosen by leave-one-trial-out cross-validation over the BROAD trials in ../shared/data/broad
-  and the simulated tumbling body with a magnet (``benchmarks/loo_sweep.py broad``; the grid, its
+* the gyro's scale-factor and misalignment errors: ``gyro_scale_noise`` 0.002 sqrt(s), a rate noise density
+  sqrt(gyro_noise^2 + (0.002 |omega|)^2) (0.2 % held for 1 s), which shortens both time constants while the
+  body turns fast (at 7.5 rad/s the noise variance doubles: tilt 1.2 s, heading 24 s);
+* the heading: ``mag_noise`` 0.5 (a heading time constant of 33 s at low rates) and ``mag_disturbance_time``
+  3 s;
+* all six chosen by leave-one-trial-out cross-validation over the BROAD trials in ../shared/data/broad
+  and the simulated tumbling body with a magnet (``benchmarks/loo_sweep.py broad``, ``gyro_scale_noise``
+  one level out, among the points that pass the simulated disturbance-recovery tests; the grid, its
   physical reasons and the out-of-sample figures beside vqf are in benchmarks/broad_quaternion.md);
 * rest: gyro within 2 deg/s of its 0.5 s low-pass (and below 2 deg/s), accelerometer within
   0.5 m/s^2, for 1.5 s (VQF's thresholds); the bias measurement at rest uses the sensor's own white noise
@@ -52,7 +57,7 @@ import numpy as np
 
 from ..models import quaternion as qm
 from ..node import NodeContext
-from ._quaternion_common import COMMON_PARAMS, QuaternionEstimator, project_correction
+from ._quaternion_common import COMMON_PARAMS, QuaternionEstimator, gyro_noise_density, project_correction
 
 _I6 = np.eye(6)
 
@@ -76,8 +81,12 @@ class Mekf(QuaternionEstimator):
 
     def predict(self, omega_hat: np.ndarray, dt: float) -> None:
         Phi = qm.transition(omega_hat, dt)
-        # G Qw G^T = Qw (G = diag(-I, I)); first order in dt is ample at gyro rates
-        self.P = Phi @ self.P @ Phi.T + self.Qc * dt
+        # G Qw G^T = Qw (G = diag(-I, I)); first order in dt is ample at gyro rates; the rate part of the
+        # gyro noise at this sample's rate (gyro_scale_noise)
+        P = Phi @ self.P @ Phi.T + self.Qc * dt
+        if self.s.gyro_scale_noise > 0.0:
+            P[(0, 1, 2), (0, 1, 2)] += (gyro_noise_density(omega_hat, self.s) - self.s.gyro_noise**2) * dt
+        self.P = P
         if self.st.ba_active:
             # the accelerometer bias does not enter the attitude's dynamics: its block only random-walks
             self.Pba = Phi @ self.Pba
