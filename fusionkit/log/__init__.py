@@ -3,12 +3,13 @@
 - :mod:`.encoding`: ros2msg schemas generated from the record types, CDR messages as numpy layouts.
 - :mod:`.foxglove`: each attitude also as ``foxglove_msgs/msg/FrameTransform`` (NED -> body FRD).
 - :mod:`.writer`: :class:`StageLogger`, chunk-at-a-time serialisation, CRCs, the ``.partial`` file.
-- :mod:`.reader`: :func:`read_log` and friends, CRC validation, clear errors for damaged or foreign files.
+- :mod:`.reader`: :func:`read_log` and friends, :class:`ChunkWalker` (a chunk at a time), CRC validation, clear errors for damaged or foreign files.
 - :mod:`.export`: one channel to CSV or Parquet (``fusionkit log export``).
 """
 
 from .reader import (
     ChannelInfo,
+    ChunkWalker,
     CorruptLogError,
     Damage,
     LogContents,
@@ -25,6 +26,7 @@ from .writer import META_LOG, META_RUN, META_SUMMARY, LogWriteError, StageLogger
 
 __all__ = [
     "ChannelInfo",
+    "ChunkWalker",
     "CorruptLogError",
     "Damage",
     "LogContents",

@@ -10,18 +10,23 @@ CRCs where the writer gave them. A damaged chunk is named (number, byte offset, 
 :class:`CorruptLogError` that also says what is still readable; ``on_corrupt="skip"`` reads the rest.
 A file cut short (a killed run) is read up to its last complete record (``truncated``). A file that is
 not MCAP at all, or is empty, is called that (:class:`NotAnMcapError`).
+
+The file is read by offset (``os.pread``), never mapped: mapped pages that were read count in the
+process's resident memory, so a mapped 5 GB log read through would hold 5 GB. :func:`read_log` reads
+every chunk; :class:`ChunkWalker` reads one chunk at a time in log-time order (the ``mcap`` replay
+source), so its memory does not grow with the log.
 """
 
 from __future__ import annotations
 
 import json
 import math
-import mmap
+import os
 import struct
 import zlib
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any, Iterable
+from typing import Any, Iterable, Iterator
 
 import numpy as np
 
@@ -158,6 +163,8 @@ class _Channels:
         self.keep: dict[int, bool] = {}
         self.payloads: dict[int, list] = {}
         self.stamps: dict[int, list[np.ndarray]] = {}
+        self.collect = True  # False: only the schemas, channels and counts (a first look for the channels)
+        self.strict = True  # False: messages on a channel not declared (yet) are passed over
 
     def schema(self, body) -> None:
         c = _Cursor(body)
@@ -182,15 +189,18 @@ class _Channels:
         """``block``: (k, size) uint8 rows, each a whole Message record of channel ``cid``."""
         info = self.info.get(cid)
         if info is None:
+            if not self.strict:
+                return
             raise ValueError(f"a message on channel {cid}, which no Channel record declared before it")
         k = len(block)
         stamps = np.ascontiguousarray(block[:, 15:23]).view("<u8").reshape(k)
-        self.stamps[cid].append(stamps)
         if info.first_log_time is None:
             info.first_log_time = int(stamps[0])
         info.last_log_time = int(stamps[-1])
         info.count += k
-        if self.keep[cid]:
+        # only the chosen channels' stamps are kept: 8 bytes a message of every channel grew with the log
+        if self.keep[cid] and self.collect:
+            self.stamps[cid].append(stamps)
             self.payloads[cid].append(block[:, 31:size])
 
 
@@ -289,73 +299,119 @@ def _open(path: str | Path):
     return fh
 
 
-def _scan(path: str | Path, wanted: set[str] | None, decode_chunks: bool) -> tuple[_Channels, LogContents]:
-    meta: dict[str, dict[str, Any]] = {}
-    contents = LogContents({}, meta)
-    sink = _Channels(wanted)
-    with _open(path) as fh:
-        size = Path(path).stat().st_size
+class _File:
+    """A log read by offset: what is read is a copy the caller drops, so memory holds only what is in use."""
+
+    __slots__ = ("fh", "fd", "size")
+
+    def __init__(self, fh, size: int) -> None:
+        self.fh, self.fd, self.size = fh, fh.fileno(), size
+
+    def read(self, offset: int, n: int) -> bytes:
+        return os.pread(self.fd, max(0, min(n, self.size - offset)), offset)
+
+    def crc(self, start: int, end: int, step: int = 1 << 20) -> int:
+        crc = 0
+        for a in range(start, end, step):
+            crc = zlib.crc32(self.read(a, min(step, end - a)), crc)
+        return crc
+
+
+def _open_mcap(path: str | Path) -> _File:
+    """The log opened for reading, after the checks that it is one (not empty, the MCAP magic)."""
+    fh = _open(path)
+    try:
+        size = os.fstat(fh.fileno()).st_size
         if size == 0:
             raise NotAnMcapError(
                 f"{path} is empty (0 bytes): not an MCAP log. A fusionkit run writes its "
                 "header and metadata first, so even a run killed at once leaves more than this"
             )
-        head = fh.read(len(MAGIC))
-        if head != MAGIC:
-            fh.seek(0)
+        head = fh.read(16)
+        if head[: len(MAGIC)] != MAGIC:
             raise NotAnMcapError(
-                f"{path} is not an MCAP file: {_describe_start(fh.read(16))} (an MCAP file "
+                f"{path} is not an MCAP file: {_describe_start(head)} (an MCAP file "
                 "starts with the bytes 89 4d 43 41 50 30 0d 0a)"
             )
-        mm = mmap.mmap(fh.fileno(), 0, access=mmap.ACCESS_READ)
-    try:
-        _scan_data(mm, size, sink, contents, decode_chunks, str(path))
-    finally:
-        try:
-            mm.close()
-        except BufferError:  # views are still alive: they copy what they need first
-            pass
+    except BaseException:
+        fh.close()
+        raise
+    return _File(fh, size)
+
+
+def _scan(path: str | Path, wanted: set[str] | None, decode_chunks: bool) -> tuple[_Channels, LogContents]:
+    meta: dict[str, dict[str, Any]] = {}
+    contents = LogContents({}, meta)
+    sink = _Channels(wanted)
+    f = _open_mcap(path)
+    with f.fh:
+        _scan_data(f, sink, contents, decode_chunks, str(path))
     return sink, contents
 
 
-def _footer(buf, size: int) -> tuple[int, int] | None:
+@dataclass(frozen=True)
+class _ChunkRef:
+    """Where a chunk record lies (``offset`` .. ``end``), its number in the file (from 1) and its log-time span."""
+
+    offset: int
+    end: int
+    number: int
+    start_ns: int
+    end_ns: int
+
+
+def _footer(f: _File) -> tuple[int, int] | None:
     """``(summary_start, summary_crc)`` when the file ends in a footer and the closing magic, else None."""
+    size = f.size
     n = len(MAGIC) + 9 + 20
-    if size < len(MAGIC) + n or bytes(buf[size - len(MAGIC) : size]) != MAGIC:
+    if size < len(MAGIC) + n:
         return None
-    op, length = _HEAD.unpack_from(buf, size - n)
+    tail = f.read(size - n, n)
+    if tail[-len(MAGIC) :] != MAGIC:
+        return None
+    op, length = _HEAD.unpack_from(tail, 0)
     if (op, length) != (0x02, 20):
         return None
-    summary_start, _, crc = struct.unpack_from("<QQI", buf, size - n + 9)
+    summary_start, _, crc = struct.unpack_from("<QQI", tail, 9)
     return summary_start, crc
 
 
-def _summary_channels(buf, start: int, size: int, sink: _Channels) -> None:
+def _summary_channels(summary: bytes, sink: _Channels) -> None:
     """The schemas and channels the summary repeats, so a damaged first chunk does not hide every channel."""
-    p = start
-    end = size - len(MAGIC) - 29
+    p = 0
+    end = len(summary)
     try:
         while p + 9 <= end:
-            op, length = _HEAD.unpack_from(buf, p)
+            op, length = _HEAD.unpack_from(summary, p)
             body_end = p + 9 + length
             if body_end > end:
                 return
             if op == 0x03:
-                sink.schema(buf[p + 9 : body_end])
+                sink.schema(summary[p + 9 : body_end])
             elif op == 0x04:
-                sink.channel(buf[p + 9 : body_end])
+                sink.channel(summary[p + 9 : body_end])
             p = body_end
     except (ValueError, UnicodeDecodeError, struct.error):
         return  # a damaged summary: the chunks' own records are used
 
 
-def _scan_data(mm, size: int, sink: _Channels, contents: LogContents, decode: bool, path: str) -> None:
-    u = np.frombuffer(mm, np.uint8)
-    buf = memoryview(mm)
+def _scan_data(
+    f: _File,
+    sink: _Channels,
+    contents: LogContents,
+    decode: bool,
+    path: str,
+    chunks: list[_ChunkRef] | None = None,
+) -> None:
+    """The file's top-level records in file order: metadata, schemas and channels, messages outside chunks,
+    and each chunk, read at once (``decode``) or listed in ``chunks`` for reading later."""
+    size = f.size
     meta = contents.metadata
-    footer = _footer(buf, size)
-    if footer is not None and footer[0]:
-        _summary_channels(buf, footer[0], size, sink)
+    footer = _footer(f)
+    summary = b""
+    if footer is not None and len(MAGIC) <= footer[0] < size:
+        summary = f.read(footer[0], size - footer[0] - len(MAGIC) - 4)  # up to the footer's CRC
+        _summary_channels(summary[: max(0, len(summary) - 25)], sink)  # without the footer
     p = len(MAGIC)
     chunk_no = 0
     data_end = False
@@ -370,7 +426,7 @@ def _scan_data(mm, size: int, sink: _Channels, contents: LogContents, decode: bo
             expect = int.from_bytes(body[:4], "little")
             # a damaged chunk fails this CRC too: it is named already
             known = any(d.what.startswith("chunk ") for d in contents.damage)
-            if expect and not known and zlib.crc32(buf[0:pos]) != expect:
+            if expect and not known and f.crc(0, pos) != expect:
                 contents.damage.append(
                     Damage(
                         "the data section",
@@ -384,7 +440,7 @@ def _scan_data(mm, size: int, sink: _Channels, contents: LogContents, decode: bo
         if p + 9 > size:
             contents.truncated_at = p
             break
-        op, length = _HEAD.unpack_from(buf, p)
+        op, length = _HEAD.unpack(f.read(p, 9))
         end = p + 9 + length
         if end > size:
             if footer is not None:  # a whole file: the length field itself is damaged
@@ -401,18 +457,21 @@ def _scan_data(mm, size: int, sink: _Channels, contents: LogContents, decode: bo
         if op == 0x06:
             chunk_no += 1
             if decode:
-                _read_chunk(u, buf, p, end, chunk_no, sink, contents, other)
+                _read_chunk(f.read(p, end - p), p, chunk_no, sink, contents, other)
+            elif chunks is not None:
+                t0, t1 = struct.unpack_from("<QQ", f.read(p + 9, 16)) if length >= 16 else (0, 0)
+                chunks.append(_ChunkRef(p, end, chunk_no, t0, t1))
         elif op in (0x03, 0x04, 0x05):
             try:
-                _walk_records(u, p, end, sink, other)
+                _walk_records(np.frombuffer(f.read(p, end - p), np.uint8), 0, end - p, sink, other)
             except ValueError as exc:
                 contents.damage.append(Damage(f"a record (opcode 0x{op:02x})", p, str(exc)))
-        else:
-            other(op, p, buf[p + 9 : end])
+        elif op in (0x0C, 0x0F):
+            other(op, p, f.read(p + 9, length))
         p = end
     if footer is not None and data_end:
         start, crc = footer
-        if crc and start and zlib.crc32(buf[start : size - len(MAGIC) - 4]) != crc:
+        if crc and start and zlib.crc32(summary) != crc:
             contents.damage.append(
                 Damage("the summary section (indexes)", start, "its CRC does not match; the data was read without it")
             )
@@ -420,15 +479,17 @@ def _scan_data(mm, size: int, sink: _Channels, contents: LogContents, decode: bo
     contents.chunks_read = chunk_no
 
 
-def _read_chunk(u, buf, p: int, end: int, chunk_no: int, sink: _Channels, contents: LogContents, other) -> None:
-    c = _Cursor(buf, p + 9)
+def _read_chunk(rec: bytes, p: int, chunk_no: int, sink: _Channels, contents: LogContents, other) -> None:
+    """The records of one chunk (``rec``: the whole Chunk record, found at byte ``p`` of the file) into ``sink``."""
+    c = _Cursor(rec, 9)
+    end = len(rec)
     t0, t1, usize, crc = c.u64(), c.u64(), c.u64(), c.u32()
     try:
         compression = c.str()
         n = c.u64()
         if c.p + n > end:
             raise ValueError("its records field runs past the chunk's end")
-        data = _decompress(compression, bytes(buf[c.p : c.p + n]), usize)
+        data = _decompress(compression, bytes(rec[c.p : c.p + n]), usize)
     except Exception as exc:  # zstd/lz4 raise their own types on damaged frames
         contents.damage.append(Damage(f"chunk {chunk_no}", p, f"cannot be decompressed ({exc})", t0, t1))
         return
@@ -494,35 +555,47 @@ def _record_type_of(info: ChannelInfo, schema: tuple[str, str, bytes]) -> Record
     return None
 
 
+def _decode_channel(sink: _Channels, cid: int) -> tuple[RecordType, np.ndarray, np.ndarray, np.ndarray] | None:
+    """``(record type, t, values, log times)`` of the messages of channel ``cid`` collected so far (taken
+    out of ``sink``), in time order; None for a channel that is not chosen or not a fusionkit record type."""
+    info = sink.info[cid]
+    if not sink.keep[cid]:
+        return None
+    schema = next((s for sid, s in sink.schemas.items() if s[0] == info.schema), ("", "", b""))
+    rtype = _record_type_of(info, schema)
+    if rtype is None:
+        return None
+    blocks, sink.payloads[cid] = sink.payloads[cid], []
+    stamp_blocks, sink.stamps[cid] = sink.stamps[cid], []
+    if info.encoding == "json":
+        t, values = _decode_json(blocks, rtype)
+    else:
+        n_values = 1 + len(rtype.fields)
+        want = encoding.FlatLayout(n_values).payload_size
+        bad = [b.shape[1] for b in blocks if b.shape[1] != want]
+        if bad:
+            raise LogReadError(
+                f"channel {info.topic}: messages of {bad[0]} bytes, but its schema {info.schema} "
+                f"makes {want}-byte messages; the log is not a fusionkit stage log"
+            )
+        flat = np.concatenate([b.reshape(-1) for b in blocks]) if blocks else np.empty(0, np.uint8)
+        _, arr = encoding.decode_flat(flat, n_values)
+        t, values = arr[:, 0], arr[:, 1:]
+    stamps = np.concatenate(stamp_blocks) if stamp_blocks else np.empty(0, np.uint64)
+    # chunks may hold a channel's records in any order among themselves; streams run forward in time
+    if len(t) > 1 and np.any(np.diff(t) <= 0):
+        order = np.argsort(t, kind="stable")
+        t, values, stamps = t[order], values[order], stamps[order]
+    return rtype, t, values, stamps
+
+
 def _decode(sink: _Channels, contents: LogContents) -> None:
     for cid, info in sink.info.items():
         contents.channels[info.topic] = info
-        if not sink.keep[cid]:
+        got = _decode_channel(sink, cid)
+        if got is None:
             continue
-        schema = next((s for sid, s in sink.schemas.items() if s[0] == info.schema), ("", "", b""))
-        rtype = _record_type_of(info, schema)
-        if rtype is None:
-            continue
-        blocks = sink.payloads[cid]
-        if info.encoding == "json":
-            t, values = _decode_json(blocks, rtype)
-        else:
-            n_values = 1 + len(rtype.fields)
-            want = encoding.FlatLayout(n_values).payload_size
-            bad = [b.shape[1] for b in blocks if b.shape[1] != want]
-            if bad:
-                raise LogReadError(
-                    f"channel {info.topic}: messages of {bad[0]} bytes, but its schema {info.schema} "
-                    f"makes {want}-byte messages; the log is not a fusionkit stage log"
-                )
-            flat = np.concatenate([b.reshape(-1) for b in blocks]) if blocks else np.empty(0, np.uint8)
-            _, arr = encoding.decode_flat(flat, n_values)
-            t, values = arr[:, 0], arr[:, 1:]
-        stamps = np.concatenate(sink.stamps[cid]) if sink.stamps[cid] else np.empty(0, np.uint64)
-        # chunks may hold a channel's records in any order among themselves; streams run forward in time
-        if len(t) > 1 and np.any(np.diff(t) <= 0):
-            order = np.argsort(t, kind="stable")
-            t, values, stamps = t[order], values[order], stamps[order]
+        rtype, t, values, stamps = got
         contents.streams[info.topic] = Chunk(rtype, t, values)
         contents.record_types[info.topic] = rtype
         contents.log_times[info.topic] = stamps
@@ -545,6 +618,199 @@ def read_log(path: str | Path, topics: Iterable[str] | None = None, on_corrupt: 
     if contents.damage and on_corrupt == "raise":
         raise CorruptLogError(corruption_message(path, contents), contents)
     return contents
+
+
+class ChunkWalker:
+    """The chosen channels of a log, read one chunk at a time in log-time order (the ``mcap`` replay source).
+
+    At construction the file's top-level records are walked (only the headers of chunks are read): the
+    metadata, the chunks' byte ranges and log-time spans, and the channels (the summary repeats them; a
+    log cut short without one has its chunks read ahead until every chosen channel is found, nothing
+    kept). :meth:`batches` then reads the chunks in the order of their first log time: after each, every
+    record of a chosen channel whose log time comes before the next chunk's first is final and handed
+    out, the rest (chunks whose spans overlap) waits, so memory holds a chunk and the overlap, not the log.
+    Each batch's records are in ``t`` order, stamped like the whole reading's (:func:`read_log`); the
+    concatenated batches are its streams, bit for bit.
+
+    Damage: what the top-level walk finds (a length field, the data section's or the summary's CRC)
+    raises at construction, as :func:`read_log` would; a damaged chunk raises when it is reached (after
+    the batches before it), naming it and what was read, or, with ``on_corrupt="skip"``, is listed in
+    ``contents.damage`` and passed over. A log with messages outside chunks (no fusionkit log) has no
+    chunk spans to go by and is read whole, as one batch.
+    """
+
+    def __init__(self, path: str | Path, topics: Iterable[str], on_corrupt: str = "raise") -> None:
+        if on_corrupt not in ("raise", "skip"):
+            raise ValueError(f"on_corrupt={on_corrupt!r}: 'raise' or 'skip'")
+        self.path = path
+        self.on_corrupt = on_corrupt
+        self.sink = _Channels(set(topics))
+        self.contents = LogContents({}, {})
+        self._refs: list[_ChunkRef] = []
+        self._f: _File | None = _open_mcap(path)
+        self._whole: LogContents | None = None
+        try:
+            _scan_data(self._f, self.sink, self.contents, False, str(path), chunks=self._refs)
+            if any(self.sink.payloads.values()):  # messages outside chunks: no spans to go by
+                self.close()
+                self._whole = read_log(path, self.sink.wanted, on_corrupt)
+                self.contents = self._whole
+                return
+            self._check_data_section()
+            self._raise_on_damage(0)
+            self._find_channels()
+            # chunks are read out of file order where their spans overlap, so a channel may be used before
+            # the chunk that declares it is read: every chosen channel is known by now, the others are passed over
+            self.sink.strict = False
+        except BaseException:
+            self.close()
+            raise
+
+    def _check_data_section(self) -> None:
+        """A data-section CRC that fails: a damaged chunk fails it too, and is then named instead."""
+        if not any(d.what == "the data section" for d in self.contents.damage):
+            return
+        probe = LogContents({}, {})
+        self.sink.collect = False
+        try:
+            for ref in self._refs:
+                _read_chunk(self._read_bytes(ref), ref.offset, ref.number, self.sink, probe, _ignore)
+        finally:
+            self.sink.collect = True
+        if probe.damage:
+            self.contents.damage = [d for d in self.contents.damage if d.what != "the data section"] + probe.damage
+
+    def _find_channels(self) -> None:
+        wanted = self.sink.wanted or set()
+        if not wanted - {i.topic for i in self.sink.info.values()}:
+            return
+        self.sink.collect = False
+        try:
+            for ref in self._refs:
+                self._read(ref)
+                if not wanted - {i.topic for i in self.sink.info.values()}:
+                    break
+        finally:
+            self.sink.collect = True
+
+    def _read(self, ref: _ChunkRef, read_before: int = 0) -> bool:
+        """One chunk's records into the sink; False (or CorruptLogError) when it is damaged."""
+        before = len(self.contents.damage)
+        _read_chunk(self._read_bytes(ref), ref.offset, ref.number, self.sink, self.contents, _ignore)
+        if len(self.contents.damage) == before:
+            return True
+        self._raise_on_damage(read_before)
+        return False
+
+    def _read_bytes(self, ref: _ChunkRef) -> bytes:
+        return self._f.read(ref.offset, ref.end - ref.offset)
+
+    def _raise_on_damage(self, chunks_before: int) -> None:
+        if not self.contents.damage or self.on_corrupt != "raise":
+            return
+        origin = self.contents.origin_ns
+        lines = [f"{self.path} is damaged:"] + [f"  {d.text(origin)}" for d in self.contents.damage]
+        lines.append(
+            f"  {len(self._refs)} chunks in all; the damage is found as the chunks are read"
+            + (f" (this one after {chunks_before} read before it)" if chunks_before else "")
+        )
+        lines.append("  (`fusionkit log info --skip-damaged` and read_log(..., on_corrupt='skip') read the rest)")
+        raise CorruptLogError("\n".join(lines), self.contents)
+
+    # -- what the log holds
+
+    @property
+    def truncated(self) -> bool:
+        return self.contents.truncated
+
+    @property
+    def metadata(self) -> dict[str, dict[str, Any]]:
+        return self.contents.metadata
+
+    def topics(self) -> dict[str, RecordType | None]:
+        """Every channel's topic, with its fusionkit record type (None: another schema, not replayable)."""
+        if self._whole is not None:
+            return {t: self._whole.record_types.get(t) for t in self._whole.channels}
+        out = {}
+        for info in self.sink.info.values():
+            schema = next((s for s in self.sink.schemas.values() if s[0] == info.schema), ("", "", b""))
+            out[info.topic] = _record_type_of(info, schema)
+        return out
+
+    @property
+    def end_ns(self) -> int | None:
+        """The greatest log time of any chunk (None without chunks)."""
+        return max((r.end_ns for r in self._refs), default=None)
+
+    def t_before(self, log_time_ns: int | None) -> float:
+        """A time ``t`` before that of every record whose log time is at least ``log_time_ns``: inf for None,
+        -inf when the log's log times are not fusionkit's ``origin + t`` (a log of another tool)."""
+        if log_time_ns is None:
+            return math.inf
+        meta = self.contents.metadata
+        if META_LOG not in meta and META_RUN not in meta:
+            return -math.inf
+        origin = self.contents.origin_ns
+        if META_LOG not in meta and log_time_ns <= 0:
+            return -math.inf  # the first format clamped negative times to a log time of 0
+        # 1 ms below: t was rounded to the ns, and the division rounds too
+        return (log_time_ns - origin - 1_000_000) / 1e9
+
+    def batches(self) -> Iterator[tuple[int | None, dict[str, tuple[Chunk, np.ndarray]]]]:
+        """``(bound, {topic: (records, log times)})`` per chunk read: every chosen record with a log time
+        before ``bound`` (None: the last batch, everything left) not handed out before."""
+        if self._whole is not None:
+            yield None, {t: (c, self._whole.log_times[t]) for t, c in self._whole.streams.items()}
+            return
+        refs = sorted(self._refs, key=lambda r: (r.start_ns, r.offset))
+        pending: dict[int, list[tuple[np.ndarray, np.ndarray, np.ndarray, int]]] = {}
+        types: dict[int, RecordType] = {}
+        try:
+            for i, ref in enumerate(refs):
+                if self._read(ref, i):
+                    for cid in list(self.sink.info):
+                        got = _decode_channel(self.sink, cid)
+                        if got is not None:
+                            types[cid] = got[0]
+                            number = np.full(len(got[1]), ref.number, np.int64)
+                            pending.setdefault(cid, []).append((got[1], got[2], got[3], number))
+                bound = refs[i + 1].start_ns if i + 1 < len(refs) else None
+                yield (
+                    bound,
+                    {self.sink.info[cid].topic: _take(types[cid], parts, bound) for cid, parts in pending.items()},
+                )
+            if not refs:
+                yield None, {}
+        finally:
+            self.close()
+
+    def close(self) -> None:
+        if self._f is not None:
+            self._f.fh.close()
+            self._f = None
+
+
+def _ignore(op: int, pos: int, body) -> None:
+    """Records other than messages inside a chunk (none are expected there) when chunks are walked again."""
+
+
+def _take(rtype: RecordType, parts: list, bound: int | None) -> tuple[Chunk, np.ndarray]:
+    """The records of ``parts`` (t, values, log times, chunk number) with log time before ``bound``, in t
+    order (ties in file order, as the whole reading's stable sort leaves them); ``parts`` keeps the rest."""
+    if not parts:
+        return Chunk.empty(rtype), np.empty(0, np.uint64)
+    t, values, stamps, number = (np.concatenate(col) if len(parts) > 1 else col[0] for col in zip(*parts))
+    parts.clear()
+    if bound is not None:
+        later = stamps >= np.uint64(bound)
+        if later.any():
+            parts.append((t[later], values[later], stamps[later], number[later]))
+            keep = ~later
+            t, values, stamps, number = t[keep], values[keep], stamps[keep], number[keep]
+    if len(t) > 1 and np.any(np.diff(t) <= 0):
+        order = np.lexsort((number, t))
+        t, values, stamps = t[order], values[order], stamps[order]
+    return Chunk(rtype, t, values), stamps
 
 
 def corruption_message(path: str | Path, contents: LogContents) -> str:

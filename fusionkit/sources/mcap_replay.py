@@ -10,15 +10,22 @@ For example, rerun the estimators on the calibrated streams of an earlier run::
 
 Each output port takes the channel named in ``topics``; the channel's record type must be the port's.
 Records are replayed exactly as logged (the log stores floats at full precision).
+
+The log is read a chunk at a time as the windows advance (:class:`fusionkit.log.ChunkWalker`), so memory
+holds about one chunk and the window, whatever the log's length; a log of one chunk is read whole. A
+damaged chunk stops the run when it is reached, naming it (the chunks before it were replayed).
 """
 
 from __future__ import annotations
+
+import math
+from typing import Iterator
 
 from ..errors import ConfigError, Location
 from ..node import Param, Port
 from ..records import ACCEL, ATTITUDE, GPS, GYRO, GYRO_BIAS, HEADING, MAG, Chunk, RecordType
 from ..timebase import TimeOrigin
-from ._recorded import RecordedSource
+from ._recorded import Block, RecordedSource
 
 _PORTS: dict[str, RecordType] = {
     "gyro": GYRO,
@@ -56,38 +63,63 @@ class McapSource(RecordedSource):
                 ctx.name,
                 "params.topics",
             )
-        from ..log import META_LOG, read_log  # the mcap package only when a log is read (CLI start-up)
+        from ..log import META_LOG, ChunkWalker  # the mcap package only when a log is read (CLI start-up)
 
         try:
-            contents = read_log(self.p["path"], topics.values())
+            walker = ChunkWalker(self.p["path"], topics.values())
         except OSError as exc:
             raise ConfigError(
                 f"cannot read the log: {exc.strerror}", Location(self.p["path"]), ctx.name, "params.path"
             ) from None
-        if contents.truncated:
+        try:
+            self._check_topics(walker, topics)
+        except BaseException:
+            walker.close()
+            raise
+        if walker.truncated:
             ctx.warn(f"{self.p['path']} was cut short; replaying up to its last complete chunk")
-        streams = {}
-        for port, topic in topics.items():
-            if topic not in contents.streams:
-                raise ConfigError(
-                    f"the log has no channel {topic!r}", Location(self.p["path"]), ctx.name, f"params.topics.{port}"
-                )
-            ch = contents.streams[topic]
-            want = _PORTS[port]
-            if ch.rtype.name != want.name:
-                raise ConfigError(
-                    f"channel {topic!r} carries {ch.rtype.name!r} records, port {port!r} takes {want.name!r}",
-                    Location(self.p["path"]),
-                    ctx.name,
-                    f"params.topics.{port}",
-                )
-            streams[port] = Chunk(want, ch.t, ch.values)
-        # a log is replayed as it was written: no policy is applied again
-        self._set_streams(streams, sanitized=())
-        origin = (contents.metadata.get(META_LOG) or {}).get("time_origin")
+        origin = (walker.metadata.get(META_LOG) or {}).get("time_origin")
         self._origin = None
         if isinstance(origin, dict) and origin.get("absolute"):
             self._origin = TimeOrigin(int(origin["unix_ns"]), f"replayed from {self.p['path']}: {origin.get('how')}")
+        end_ns = walker.end_ns
+        end = math.inf if end_ns is None else walker.t_before(end_ns + 2_000_000)
+        # a log is replayed as it was written: no policy is applied again
+        self._set_blocks(
+            self._blocks_of(walker, topics), sanitized=(), end_time=end if math.isfinite(end) else math.inf
+        )
+
+    def _check_topics(self, walker, topics: dict[str, str]) -> None:
+        known = walker.topics()
+        for port, topic in topics.items():
+            rtype = known.get(topic)
+            if rtype is None:
+                raise ConfigError(
+                    f"the log has no channel {topic!r}",
+                    Location(self.p["path"]),
+                    self.ctx.name,
+                    f"params.topics.{port}",
+                )
+            want = _PORTS[port]
+            if rtype.name != want.name:
+                raise ConfigError(
+                    f"channel {topic!r} carries {rtype.name!r} records, port {port!r} takes {want.name!r}",
+                    Location(self.p["path"]),
+                    self.ctx.name,
+                    f"params.topics.{port}",
+                )
+
+    @staticmethod
+    def _blocks_of(walker, topics: dict[str, str]) -> Iterator[Block]:
+        """One block per chunk read: every port (empty when the chunk had none of its records), and the time
+        before which no later block has a record."""
+        for bound, streams in walker.batches():
+            block = Block(until=walker.t_before(bound))
+            for port, topic in topics.items():
+                got = streams.get(topic)
+                want = _PORTS[port]
+                block[port] = Chunk.empty(want) if got is None else Chunk(want, got[0].t, got[0].values)
+            yield block
 
     def time_origin(self) -> TimeOrigin | None:
         """The replayed log's own origin where it knew the recording's absolute time."""

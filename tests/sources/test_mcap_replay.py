@@ -1,0 +1,60 @@
+"""The `mcap` replay source reads its log a chunk at a time: the same records as the whole log, whatever the
+window, with chunks that overlap; a damaged chunk stops the run with an error naming it."""
+
+import pytest
+
+from fusionkit.log import read_log
+from fusionkit.sources.mcap_replay import McapSource
+
+from ..core.test_log_walker import lagging_log
+from .test_windowed import same
+
+TOPICS = {"gyro": "/a/gyro", "reference": "/b/attitude"}
+
+
+@pytest.mark.parametrize("window", [0.013, 1.0, 7.3, 1e9])
+def test_replay_in_chunks_equals_the_whole_log(make_node, drain, tmp_path, window):
+    path = lagging_log(tmp_path / "lag.mcap")
+    whole = read_log(path)
+    src = make_node(McapSource, path=str(path), topics=TOPICS)
+    assert src._windowed
+    got = drain(src, window)
+    same({p: whole.streams[t] for p, t in TOPICS.items()}, {p: got[p] for p in TOPICS})
+    assert all(len(got[p]) == 0 for p in got if p not in TOPICS)
+    assert src.ctx.counters.get("gyro.non_increasing", 0) == 0
+
+
+def test_the_chunks_are_read_as_the_windows_advance(make_node, tmp_path):
+    path = lagging_log(tmp_path / "lag.mcap", n=6000)
+    src = make_node(McapSource, path=str(path), topics=TOPICS)
+    src.read(src.start_time() + 1.0)
+    held = sum(len(c) for parts in src._buf.values() for c in parts)
+    assert held < 1500  # 3 s of lag at 100 Hz on two ports and a chunk or two, not the 12,000 records
+
+
+def test_a_log_of_one_chunk_is_read_whole(make_node, tmp_path):
+    path = lagging_log(tmp_path / "one.mcap", n=200, chunk_size=1 << 24)
+    src = make_node(McapSource, path=str(path), topics=TOPICS)
+    assert not src._windowed and len(src.stream("gyro")) == 200
+
+
+def test_a_damaged_chunk_stops_the_run_naming_it(tmp_path, capsys):
+    from fusionkit.cli import main
+    from fusionkit.log import ChunkWalker
+
+    path = lagging_log(tmp_path / "lag.mcap", compression="")
+    w = ChunkWalker(path, ["/a/gyro"])
+    victim = w._refs[len(w._refs) // 2]
+    w.close()
+    data = bytearray(path.read_bytes())
+    data[victim.offset + 300] ^= 0x04
+    path.write_bytes(bytes(data))
+    cfg = tmp_path / "replay.yaml"
+    cfg.write_text(
+        f"nodes:\n  log: {{plugin: mcap, params: {{path: {path}, topics: {{gyro: /a/gyro}}}}}}\n"
+        "  sink: {plugin: csv_sink, inputs: {stream: log.gyro}, params: {path: out.csv}}\n"
+    )
+    code = main(["run", str(cfg), "-q", "--no-log"])
+    err = capsys.readouterr().err
+    assert code != 0 and "Traceback" not in err
+    assert f"chunk {victim.number} at byte {victim.offset}" in err and "CRC does not match" in err and "lag.mcap" in err
