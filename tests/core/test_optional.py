@@ -36,11 +36,12 @@ def test_plots_without_matplotlib(monkeypatch):
         report._figure(1, 1, (2.0, 2.0))
 
 
-def test_ulog_source_without_pyulog(monkeypatch):
+def test_the_ulog_source_reads_without_pyulog(monkeypatch):
+    """It has its own reader of the data section (pyulog holds a whole log in memory)."""
     hide(monkeypatch, "pyulog")
     cls = Registry.load().get("ulog").cls
-    with pytest.raises(MissingDependencyError, match=r"the ulog source .*fusionkit\[ulog\]"):
-        cls(default_params(cls, path=str(FIXTURES / "px4" / "sample_log_small.ulg")), NodeContext("log"))
+    src = cls(default_params(cls, path=str(FIXTURES / "px4" / "sample_log_small.ulg")), NodeContext("log"))
+    assert len(src.stream("gyro")) > 1000
 
 
 def test_broad_hdf5_without_h5py_but_mat_still_reads(monkeypatch):
@@ -65,11 +66,10 @@ def test_batch_scheduler_without_dask(monkeypatch):
 
 
 def test_the_cli_says_it_without_a_traceback(monkeypatch, tmp_path, capsys):
-    hide(monkeypatch, "pyulog")
+    hide(monkeypatch, "h5py")
     cfg = tmp_path / "g.yaml"
-    cfg.write_text(
-        f"nodes:\n  log:\n    plugin: ulog\n    params: {{path: {FIXTURES / 'px4' / 'sample_log_small.ulg'}}}\n"
-    )
+    trial = FIXTURES / "broad" / "02_undisturbed_slow_rotation_B_cut.hdf5"
+    cfg.write_text(f"nodes:\n  imu:\n    plugin: broad\n    params: {{path: {trial}}}\n")
     assert main(["run", str(cfg), "--no-log", "-q"]) == 2
     err = capsys.readouterr().err
-    assert "fusionkit[ulog]" in err and "Traceback" not in err
+    assert "fusionkit[hdf5]" in err and "Traceback" not in err
