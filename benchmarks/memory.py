@@ -5,8 +5,8 @@
 Writes a synthetic BROAD-format HDF5 trial (or the same signal as CSV, ``--format csv``, as a ROS 2 bag of
 sensor_msgs/Imu and MagneticField, ``--format ros2``, as a KITTI OXTS drive folder at ``--kitti-rate``
 Hz, ``--format kitti``, or as the stage log of the broad trial's run, replayed, ``--format mcap``) (the signal of benchmarks/speed.py's one-hour trial, written in blocks so that
-the writer never holds the recording) into a temporary folder; ``--format ulog`` takes the PX4 log given
-with ``--ulog`` instead (no ULog writer here). It runs
+the writer never holds the recording) into a temporary folder; ``--format ulog`` repeats the PX4 log given
+with ``--ulog`` end to end instead (its data messages, copied with shifted timestamps). It runs
 `python -m fusionkit run` on it as a child process and reports its ru_maxrss (os.wait4) and wall time,
 beside the interpreter with the same modules imported. Nothing is kept (the folder is removed).
 """
@@ -296,24 +296,49 @@ def write_kitti(folder: Path, hours: float, rate: float) -> int:
 
 
 def write_ulog(src: Path, path: Path, hours: float) -> int:
-    """The PX4 log ``src`` repeated end to end (timestamps shifted by its length each time) for ``hours``,
-    with the topics the ulog source reads; pyulog's writer. Returns the sensor_combined rows."""
-    from pyulog import ULog
-
+    """The PX4 log ``src`` repeated end to end for ``hours`` (timestamps shifted by its length each time), with
+    the topics the ulog source reads: its header and definitions, their subscriptions, then its data
+    messages of those topics copy after copy, each copy's bytes made at once (the writer never holds more
+    than one copy). Returns the sensor_combined rows."""
+    from fusionkit.sources._ulog import ULogData, topic_dtype
     from fusionkit.sources.ulog import TOPICS
 
-    u = ULog(str(src), message_name_filter_list=list(TOPICS))
-    span = u.last_timestamp - u.start_timestamp + 1000
+    reader = ULogData(src, TOPICS, None)
+    data = src.read_bytes()
+    adds, messages, stamp_at, combined, blob_size = [], [], [], 0, 0
+    subs: dict[int, tuple[str, int]] = {}  # msg_id -> (topic, timestamp offset in the message)
+    p = reader.data_start
+    while p + 3 <= len(data):
+        size, typ = int.from_bytes(data[p : p + 2], "little"), data[p + 2]
+        msg = data[p : p + 3 + size]
+        if len(msg) < 3 + size:
+            break
+        if typ == ord("A"):
+            name = msg[6:].decode()
+            if name in TOPICS:
+                offset = topic_dtype(reader.formats, name).fields["timestamp"][1]
+                subs[int.from_bytes(msg[4:6], "little")] = (name, offset)
+                adds.append(msg)
+        elif typ == ord("D") and int.from_bytes(msg[3:5], "little") in subs:
+            name, off = subs[int.from_bytes(msg[3:5], "little")]
+            stamp_at.append(blob_size + 5 + off)  # header (3), msg_id (2), then the fields
+            messages.append(msg)
+            blob_size += len(msg)
+            combined += name == "sensor_combined"
+        p += 3 + size
+    blob = np.frombuffer(b"".join(messages), np.uint8)
+    at = np.asarray(stamp_at, np.int64)[:, None] + np.arange(8)
+    stamps = np.ascontiguousarray(blob[at]).view("<u8").reshape(-1)
+    span = int(stamps.max()) - reader.start_timestamp + 1000
     copies = max(1, int(np.ceil(hours * 3600e6 / span)))
-    for d in u.data_list:
-        n = len(d.data["timestamp"])
-        shift = np.repeat(np.arange(copies, dtype=np.uint64) * np.uint64(span), n)
-        d.data = {
-            k: (np.tile(v, copies) + shift.astype(v.dtype) if k == "timestamp" else np.tile(v, copies))
-            for k, v in d.data.items()
-        }
-    u.write_ulog(str(path))
-    return sum(len(d.data["timestamp"]) for d in u.data_list if d.name == "sensor_combined")
+    with open(path, "wb") as fh:
+        fh.write(data[: reader.data_start])
+        fh.write(b"".join(adds))
+        out = blob.copy()
+        for k in range(copies):
+            out[at] = (stamps + np.uint64(k * span)).view(np.uint8).reshape(-1, 8)
+            fh.write(out.tobytes())
+    return combined * copies
 
 
 def main() -> None:

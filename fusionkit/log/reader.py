@@ -12,7 +12,7 @@ A file cut short (a killed run) is read up to its last complete record (``trunca
 not MCAP at all, or is empty, is called that (:class:`NotAnMcapError`).
 
 The file is read by offset (``os.pread``), never mapped: mapped pages that were read count in the
-process's resident memory, so a mapped 5 GB log read through would hold 5 GB. :func:`read_log` reads
+process's resident memory as long as the mapping lives. :func:`read_log` reads
 every chunk; :class:`ChunkWalker` reads one chunk at a time in log-time order (the ``mcap`` replay
 source), so its memory does not grow with the log.
 """

@@ -13,6 +13,9 @@ What pyulog does with damage is done here too: a data message whose size is not 
 skipped; a file cut short ends with its last whole message; a corrupted header (type 0, size 0 or more
 than 10,000 bytes) is stepped over one byte at a time, to the next sync sequence while the file has one;
 data appended after a crash (flag bits) is read segment by segment, each with its own subscriptions.
+Two differences, in logs PX4 does not write: a msg_id subscribed a second time keeps the rows read
+before (pyulog drops them), and a topic found in two segments of appended data is one array here (two
+datasets in pyulog).
 tests/sources/test_ulog_blocks.py compares the two on the PX4 logs and on logs written, cut and damaged
 by the test.
 """

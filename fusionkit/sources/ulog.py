@@ -83,7 +83,7 @@ class ULogSource(RecordedSource):
 
         try:
             self.ulog = ULogData(self.path, TOPICS, self.p["instance"])
-        except ULogError as e:
+        except (ULogError, OSError) as e:
             raise ValueError(f"{self.path}: cannot be read as a ULog file: {e}") from None
         self.t0 = int(self.ulog.start_timestamp)
         self._survey()
@@ -99,7 +99,7 @@ class ULogSource(RecordedSource):
             )
         self._last_mag_us: int | None = None
         end = (self._end_us - self.t0) * 1e-6 if self._end_us is not None else 0.0
-        self._set_blocks(self._blocks(), sanitized=SANITIZED, end_time=end)
+        self._set_blocks(self._converted_blocks(), sanitized=SANITIZED, end_time=end)
 
     # -- the first pass: what the log holds
 
@@ -126,7 +126,7 @@ class ULogSource(RecordedSource):
                     k = int(ok[0])
                     self._utc_fix = (int(gps["time_utc_usec"][k]), int(gps["timestamp"][k]))
         self._present = present
-        self._mag_from = next((n for n in ("vehicle_magnetometer", "sensor_mag") if n in present), None)
+        self._mag_from: str | None = next((n for n in ("vehicle_magnetometer", "sensor_mag") if n in present), None)
         if self._mag_from is None and mag_in_combined:
             self._mag_from = "sensor_combined"
         # no later block has a record before this (us): the least earliest time of the blocks after each
@@ -151,7 +151,7 @@ class ULogSource(RecordedSource):
 
     # -- the second pass: the streams, block by block
 
-    def _blocks(self) -> Iterator[Block]:
+    def _converted_blocks(self) -> Iterator[Block]:
         for k, block in enumerate(self.ulog.blocks(self.p["block_rows"])):
             until = self._until_us[k]
             streams = self._convert(block)

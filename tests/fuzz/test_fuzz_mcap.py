@@ -152,3 +152,44 @@ def test_crafted_metadata_cannot_escape_the_new_logs_folder(tmp_path_factory, ca
     if not yes:
         touched = [p for p in (root / "outside").rglob("*")] + [p for p in out.rglob("*") if p != log]
         assert not touched, (touched, err)
+
+
+@pytest.fixture(scope="module")
+def chunked_log(tmp_path_factory):
+    """A log of many small chunks whose spans overlap (the replay source reads it chunk by chunk)."""
+    from ..core.test_log_walker import lagging_log
+
+    return lagging_log(tmp_path_factory.mktemp("chunked") / "lag.mcap", n=1500, chunk_size=4096).read_bytes()
+
+
+REPLAY = """\
+nodes:
+  log: {{plugin: mcap, params: {{path: {log}, topics: {{gyro: /a/gyro, reference: /b/attitude}}}}}}
+  sink: {{plugin: csv_sink, inputs: {{stream: log.gyro}}, params: {{path: {out}}}}}
+"""
+
+
+@given(data=st.data())
+def test_damaged_logs_replayed_chunk_by_chunk(tmp_path_factory, capsys, chunked_log, data):
+    blob = bytearray(chunked_log)
+    how = data.draw(st.sampled_from(["truncate", "flip", "splice"]))
+    if how == "truncate":
+        blob = blob[: data.draw(st.integers(0, len(blob) - 1))]
+    elif how == "flip":
+        for _ in range(data.draw(st.integers(1, 8))):
+            i = data.draw(st.integers(0, len(blob) - 1))
+            blob[i] ^= 1 << data.draw(st.integers(0, 7))
+    else:
+        i = data.draw(st.integers(0, len(blob) - 1))
+        blob = blob[:i] + bytearray(data.draw(st.binary(min_size=1, max_size=64))) + blob[i:]
+    folder = tmp_path_factory.mktemp("r")
+    log = folder / "run.mcap"
+    log.write_bytes(bytes(blob))
+    cfg = folder / "replay.yaml"
+    cfg.write_text(REPLAY.format(log=log, out=folder / "out.csv"))
+    code = main(["run", str(cfg), "--no-log", "-q"])
+    _, err = capsys.readouterr()
+    assert code in (0, 1, 2), (how, code, err)
+    assert "Traceback" not in err and "unexpected" not in err, (how, err)
+    if code:
+        assert err.startswith("fusionkit: error: ") and (log.name in err or "node '" in err), (how, err)
