@@ -1,6 +1,7 @@
 """The `mcap` replay source reads its log a chunk at a time: the same records as the whole log, whatever the
 window, with chunks that overlap; a damaged chunk stops the run with an error naming it."""
 
+import numpy as np
 import pytest
 
 from fusionkit.log import read_log
@@ -58,3 +59,23 @@ def test_a_damaged_chunk_stops_the_run_naming_it(tmp_path, capsys):
     err = capsys.readouterr().err
     assert code != 0 and "Traceback" not in err
     assert f"chunk {victim.number} at byte {victim.offset}" in err and "CRC does not match" in err and "lag.mcap" in err
+
+
+def test_a_graph_replays_a_log_of_many_chunks_bit_for_bit(tmp_path):
+    from fusionkit.graph import parse_graph
+    from fusionkit.plugins import Registry
+    from fusionkit.runtime import run_graph
+
+    path = lagging_log(tmp_path / "lag.mcap")
+    reg = Registry.load()
+    g = parse_graph(
+        f"nodes:\n  log: {{plugin: mcap, params: {{path: {path}, topics: {{gyro: /a/gyro, reference: /b/attitude}}}}}}\n",
+        reg,
+        filename="replay.yaml",
+    )
+    out = tmp_path / "again.mcap"
+    run_graph(g, reg, out, chunk_seconds=0.7)
+    a, b = read_log(path).streams, read_log(out).streams
+    for topic_a, topic_b in (("/a/gyro", "/log/gyro"), ("/b/attitude", "/log/reference")):
+        np.testing.assert_array_equal(a[topic_a].t, b[topic_b].t)
+        assert a[topic_a].values.tobytes() == b[topic_b].values.tobytes()
