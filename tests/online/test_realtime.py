@@ -213,7 +213,9 @@ def test_live_view_serves_the_attitude_to_a_foxglove_websocket_client(tmp_path):
     from websockets.exceptions import ConnectionClosed
     from websockets.sync.client import connect
 
-    write_recording(tmp_path / "rec.csv", seconds=30.0)  # Ctrl-C ends the run once the client has its messages
+    # 300 s, so that a run slowed by a loaded machine is still going when the client subscribes; Ctrl-C
+    # ends it once the client has its messages
+    write_recording(tmp_path / "rec.csv", seconds=300.0)
     (tmp_path / "g.yaml").write_text(yaml.safe_dump(RECORDED))
     port = free_tcp_port()
     args = ["run", str(tmp_path / "g.yaml"), "--no-log", "-q", "--live", f"127.0.0.1:{port}"]
