@@ -82,12 +82,9 @@ class McapSource(RecordedSource):
         self._origin = None
         if isinstance(origin, dict) and origin.get("absolute"):
             self._origin = TimeOrigin(int(origin["unix_ns"]), f"replayed from {self.p['path']}: {origin.get('how')}")
-        end_ns = walker.end_ns
-        end = math.inf if end_ns is None else walker.t_before(end_ns + 2_000_000)
+        self._walker = walker
         # a log is replayed as it was written: no policy is applied again
-        self._set_blocks(
-            self._blocks_of(walker, topics), sanitized=(), end_time=end if math.isfinite(end) else math.inf
-        )
+        self._set_blocks(self._blocks_of(walker, topics), sanitized=(), end_time=math.inf)
 
     def _check_topics(self, walker, topics: dict[str, str]) -> None:
         known = walker.topics()
@@ -120,6 +117,14 @@ class McapSource(RecordedSource):
                 want = _PORTS[port]
                 block[port] = Chunk.empty(want) if got is None else Chunk(want, got[0].t, got[0].values)
             yield block
+
+    def end_time(self) -> float:
+        """For progress: the log's last log time as t, once the chunks read agree with its time origin."""
+        if not self._windowed:
+            return super().end_time()
+        end_ns = self._walker.end_ns
+        end = -math.inf if end_ns is None else self._walker.t_before(end_ns + 2_000_000)
+        return end if math.isfinite(end) else math.inf
 
     def time_origin(self) -> TimeOrigin | None:
         """The replayed log's own origin where it knew the recording's absolute time."""

@@ -5,6 +5,7 @@ import numpy as np
 import pytest
 
 from fusionkit.log import read_log
+from fusionkit.records import Chunk
 from fusionkit.sources.mcap_replay import McapSource
 
 from ..core.test_log_walker import lagging_log
@@ -79,3 +80,26 @@ def test_a_graph_replays_a_log_of_many_chunks_bit_for_bit(tmp_path):
     for topic_a, topic_b in (("/a/gyro", "/log/gyro"), ("/b/attitude", "/log/reference")):
         np.testing.assert_array_equal(a[topic_a].t, b[topic_b].t)
         assert a[topic_a].values.tobytes() == b[topic_b].values.tobytes()
+
+
+def test_a_damaged_time_origin_in_the_metadata_is_not_trusted(make_node, tmp_path):
+    """No CRC guards the metadata by default: an origin that the records contradict must not make the source
+    wait for times it will never reach (found by the fuzz test: the run went on for 10^9 empty windows)."""
+    path = lagging_log(tmp_path / "lag.mcap")
+    data = path.read_bytes()
+    assert data.count(b'"unix_ns": 946684800000000000') == 1
+    path.write_bytes(data.replace(b'"unix_ns": 946684800000000000', b'"unix_ns": 146684800000000000'))
+    whole = read_log(path)
+    assert whole.origin_ns == 146684800000000000
+    src = make_node(McapSource, path=str(path), topics=TOPICS)
+    assert src._windowed and src.end_time() == np.inf  # not the log's end at the wrong origin
+    got, t = {p: [] for p in TOPICS}, src.start_time()
+    for _ in range(1000):
+        if src.exhausted:
+            break
+        t += 1.0
+        for port, chunk in src.read(t).items():
+            if port in got:
+                got[port].append(chunk)
+    assert src.exhausted
+    same({p: whole.streams[t] for p, t in TOPICS.items()}, {p: Chunk.concat(c) for p, c in got.items()})
