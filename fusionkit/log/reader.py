@@ -649,7 +649,8 @@ class ChunkWalker:
         self._refs: list[_ChunkRef] = []
         self._f: _File | None = _open_mcap(path)
         self._whole: LogContents | None = None
-        self._times_follow_origin = True  # every record read so far has log time origin + t
+        # every record read so far has log time origin + t, and lies in its chunk's span (t_before relies on both)
+        self._bounds_hold = True
         try:
             _scan_data(self._f, self.sink, self.contents, False, str(path), chunks=self._refs)
             if any(self.sink.payloads.values()):  # messages outside chunks: no spans to go by
@@ -746,11 +747,12 @@ class ChunkWalker:
     def t_before(self, log_time_ns: int | None) -> float:
         """A time ``t`` before that of every record whose log time is at least ``log_time_ns``: inf for None,
         -inf when the log's log times are not fusionkit's ``origin + t`` (a log of another tool), or a
-        record read so far has another (the metadata, which no CRC guards by default, may be damaged)."""
+        record read so far has another (the metadata, which no CRC guards by default, may be damaged) or
+        lies outside its chunk's span."""
         if log_time_ns is None:
             return math.inf
         meta = self.contents.metadata
-        if not self._times_follow_origin or (META_LOG not in meta and META_RUN not in meta):
+        if not self._bounds_hold or (META_LOG not in meta and META_RUN not in meta):
             return -math.inf
         origin = self.contents.origin_ns
         if META_LOG not in meta and log_time_ns <= 0:
@@ -773,7 +775,7 @@ class ChunkWalker:
                     for cid in list(self.sink.info):
                         got = _decode_channel(self.sink, cid)
                         if got is not None:
-                            self._check_times(got[1], got[3])
+                            self._check_times(got[1], got[3], ref)
                             types[cid] = got[0]
                             number = np.full(len(got[1]), ref.number, np.int64)
                             pending.setdefault(cid, []).append((got[1], got[2], got[3], number))
@@ -787,11 +789,13 @@ class ChunkWalker:
         finally:
             self.close()
 
-    def _check_times(self, t: np.ndarray, stamps: np.ndarray) -> None:
-        """Whether these records' log times are origin + t (within 1 ms), as :meth:`t_before` assumes."""
-        if self._times_follow_origin and len(t):
+    def _check_times(self, t: np.ndarray, stamps: np.ndarray, ref: _ChunkRef) -> None:
+        """Whether these records' log times are origin + t (within 1 ms) and within the span their chunk's
+        header gives (which its CRC does not cover), as :meth:`t_before` assumes."""
+        if self._bounds_hold and len(t):
             off = (stamps.astype(np.int64) - self.contents.origin_ns) / 1e9 - t
-            self._times_follow_origin = bool(np.all(np.abs(off) <= 1e-3))
+            inside = int(stamps.min()) >= ref.start_ns and int(stamps.max()) <= ref.end_ns
+            self._bounds_hold = inside and bool(np.all(np.abs(off) <= 1e-3))
 
     def close(self) -> None:
         if self._f is not None:

@@ -178,3 +178,22 @@ def test_errors_of_the_whole_reading_are_kept(tmp_path):
     junk.write_bytes(b"")
     with pytest.raises(NotAnMcapError, match="is empty"):
         ChunkWalker(junk, ["/a/gyro"])
+
+
+def test_a_chunk_span_its_records_contradict_ends_the_promises(tmp_path):
+    """A chunk header's span is outside its CRC: once a chunk's records fall outside it, t_before says -inf."""
+    import struct
+
+    path = lagging_log(tmp_path / "lag.mcap")
+    w = ChunkWalker(path, ["/a/gyro"])
+    victim = w._refs[4]
+    w.close()
+    data = bytearray(path.read_bytes())
+    struct.pack_into("<Q", data, victim.offset + 9, victim.start_ns + 2_000_000_000)  # starts 2 s later
+    path.write_bytes(bytes(data))
+    w = ChunkWalker(path, ["/a/gyro", "/b/attitude"])  # /b/attitude's records lie before the new span
+    seen = []
+    for bound, _ in w.batches():
+        seen.append(w.t_before(bound))
+    assert np.isfinite(seen[0]) and seen[-2] == -np.inf
+    assert len(read_log(path).streams["/a/gyro"]) == 4000  # the whole reading does not go by spans
