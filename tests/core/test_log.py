@@ -24,6 +24,9 @@ from fusionkit.records import ATTITUDE, BUILTIN_TYPES, GYRO, Chunk, Field, Recor
 from fusionkit.timebase import DEFAULT_EPOCH_NS, TimeOrigin
 
 FIXTURE = Path(__file__).resolve().parents[1] / "fixtures" / "logs" / "json_format_v1.mcap"
+# written by the stage log 2 writer (CDR messages that start with a builtin_interfaces/Time stamp), from
+# v2_fixture_streams() in 4 chunks of 8 KiB, attitude and gyro logged in turn 50 and 25 records at a time
+V2_FIXTURE = FIXTURE.with_name("cdr_stamped_v2.mcap")
 
 
 def awkward_values(rng, n, k):
@@ -357,6 +360,30 @@ def test_the_json_logs_of_the_first_format_are_still_read():
     assert np.isfinite(att.values).all() and np.all(np.diff(att.t) > 0)
     assert set(c.streams) >= {"/src/gyro", "/src/accel", "/src/reference", "/est/attitude"}
     assert read_metadata(FIXTURE)["summary"]["status"] == "ok"
+
+
+def v2_fixture_streams():
+    """The records tests/fixtures/logs/cdr_stamped_v2.mcap holds (do not change: the file was written from them)."""
+    rng = np.random.default_rng(7)
+    n = 300
+    att = Chunk(
+        ATTITUDE, np.arange(n) / 100.0 - 0.5, np.column_stack([rng.standard_normal((n, 3)), quaternions(rng, n)])
+    )
+    gyro = Chunk(GYRO, np.arange(0, n, 2) / 100.0, awkward_values(rng, n // 2, 3))
+    return att, gyro
+
+
+def test_the_cdr_logs_with_a_stamp_field_of_format_2_are_still_read_bit_exact():
+    c = read_log(V2_FIXTURE)
+    assert c.metadata["fusionkit.log"]["format"].startswith("fusionkit stage log 2")
+    assert c.status == "ok" and not c.damage and c.chunks_read == 4
+    att, gyro = v2_fixture_streams()
+    for topic, want in (("/ekf/attitude", att), ("/src/gyro", gyro)):
+        got = c.streams[topic]
+        assert got.rtype.columns == want.rtype.columns
+        assert got.t.tobytes() == want.t.tobytes() and got.values.tobytes() == want.values.tobytes()
+        assert np.array_equal(c.log_times[topic], np.round(want.t * 1e9).astype(np.int64) + DEFAULT_EPOCH_NS)
+    assert c.channels["/ekf/attitude_tf"].count == 150
 
 
 def test_the_mcap_aliases_stay_importable():
