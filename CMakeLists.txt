@@ -1,7 +1,8 @@
 # The native part of fusionkit: the C99 estimator core (core/) as a plain shared library that the
 # Python fast path loads with ctypes (no CPython ABI, hence the py3-none-<platform> wheel tag, see
 # pyproject.toml), plus the C sources export-fmu compiles FMUs from (core/ and fmu/), installed as
-# package data. Driven by scikit-build-core; `cmake -S . -B build && cmake --build build` works too.
+# package data; and, a room of its own, the stage log's chunk filler (native/log/) as a second library
+# that fusionkit/log/_native.py loads. Driven by scikit-build-core; `cmake -S . -B build && cmake --build build` works too.
 cmake_minimum_required(VERSION 3.21)
 # LANGUAGES C: without a C compiler, configuring stops here with CMake's own error, so no wheel is
 # ever built without its library.
@@ -12,17 +13,23 @@ option(FUSIONKIT_NATIVE "-O3 -march=native: a local-only build, not for copying 
 # The library records a hash of the core's files (the sha256 of their sha256 hex digests, sorted by file
 # name, as fusionkit/native/__init__.py's source_hash computes it), and the binding refuses a library
 # built from other sources (an editable checkout whose C files changed since `pip install -e .`).
+function(fk_source_hash out root)
+  file(GLOB sources CONFIGURE_DEPENDS "${root}/src/*.c")
+  file(GLOB headers CONFIGURE_DEPENDS "${root}/include/*.h")
+  set(hashed ${headers} ${sources})
+  list(SORT hashed COMPARE FILE_BASENAME)
+  set(concat "")
+  foreach(f IN LISTS hashed)
+    file(SHA256 "${f}" file_hash)
+    string(APPEND concat "${file_hash}")
+  endforeach()
+  string(SHA256 digest "${concat}")
+  string(SUBSTRING "${digest}" 0 16 digest)
+  set(${out} "${digest}" PARENT_SCOPE)
+endfunction()
+
 file(GLOB FK_CORE_SOURCES CONFIGURE_DEPENDS "${CMAKE_CURRENT_SOURCE_DIR}/core/src/*.c")
-file(GLOB FK_CORE_HEADERS CONFIGURE_DEPENDS "${CMAKE_CURRENT_SOURCE_DIR}/core/include/*.h")
-set(FK_HASHED ${FK_CORE_HEADERS} ${FK_CORE_SOURCES})
-list(SORT FK_HASHED COMPARE FILE_BASENAME)
-set(FK_CONCAT "")
-foreach(f IN LISTS FK_HASHED)
-  file(SHA256 "${f}" FK_FILE_HASH)
-  string(APPEND FK_CONCAT "${FK_FILE_HASH}")
-endforeach()
-string(SHA256 FK_SOURCE_HASH "${FK_CONCAT}")
-string(SUBSTRING "${FK_SOURCE_HASH}" 0 16 FK_SOURCE_HASH)
+fk_source_hash(FK_SOURCE_HASH "${CMAKE_CURRENT_SOURCE_DIR}/core")
 
 add_library(fusionkit_core SHARED ${FK_CORE_SOURCES})
 target_include_directories(fusionkit_core PRIVATE core/include)
@@ -42,8 +49,26 @@ if(CMAKE_C_COMPILER_ID MATCHES "GNU|Clang")
   endif()
 endif()
 
+# the stage log's chunk filler: no estimator code, and the estimator core none of its code; the same
+# hash check as the core's (fusionkit/log/_native.py: source_hash)
+file(GLOB FK_LOG_SOURCES CONFIGURE_DEPENDS "${CMAKE_CURRENT_SOURCE_DIR}/native/log/src/*.c")
+fk_source_hash(FK_LOG_SOURCE_HASH "${CMAKE_CURRENT_SOURCE_DIR}/native/log")
+add_library(fusionkit_log SHARED ${FK_LOG_SOURCES})
+target_include_directories(fusionkit_log PRIVATE native/log/include)
+target_compile_definitions(fusionkit_log PRIVATE FK_LOG_SOURCE_HASH="${FK_LOG_SOURCE_HASH}")
+set_target_properties(fusionkit_log PROPERTIES C_STANDARD 99 C_STANDARD_REQUIRED ON C_EXTENSIONS OFF)
+if(CMAKE_C_COMPILER_ID MATCHES "GNU|Clang")
+  if(FUSIONKIT_NATIVE)
+    target_compile_options(fusionkit_log PRIVATE -O3 -march=native)
+  endif()
+  if(FK_LIBM)
+    target_link_libraries(fusionkit_log PRIVATE ${FK_LIBM})
+  endif()
+endif()
+
 set(FK_PKG fusionkit/native)
 install(TARGETS fusionkit_core LIBRARY DESTINATION ${FK_PKG} RUNTIME DESTINATION ${FK_PKG})
+install(TARGETS fusionkit_log LIBRARY DESTINATION fusionkit/log RUNTIME DESTINATION fusionkit/log)
 # the sources export-fmu compiles and zips into each FMU; an editable install reads them from the
 # checkout instead (fusionkit/native/__init__.py: c_sources)
 install(DIRECTORY core/ DESTINATION ${FK_PKG}/csrc/core FILES_MATCHING PATTERN "*.c" PATTERN "*.h")
@@ -58,5 +83,8 @@ install(DIRECTORY fmu/ DESTINATION ${FK_PKG}/csrc/fmu FILES_MATCHING PATTERN "*.
 if(SKBUILD_STATE STREQUAL "editable")
   add_custom_command(TARGET fusionkit_core POST_BUILD
     COMMAND ${CMAKE_COMMAND} -E copy "$<TARGET_FILE:fusionkit_core>" "${CMAKE_CURRENT_SOURCE_DIR}/${FK_PKG}/"
+    VERBATIM)
+  add_custom_command(TARGET fusionkit_log POST_BUILD
+    COMMAND ${CMAKE_COMMAND} -E copy "$<TARGET_FILE:fusionkit_log>" "${CMAKE_CURRENT_SOURCE_DIR}/fusionkit/log/"
     VERBATIM)
 endif()

@@ -23,6 +23,7 @@ import pytest
 
 from fusionkit import native
 from fusionkit.fmu.export import C_SOURCES
+from fusionkit.log import _native as log_native
 
 from .fresh_venv import fresh_venv
 
@@ -78,6 +79,8 @@ def test_the_sdist_holds_what_the_build_needs(dist):
         "pyproject.toml",
         "core/src/observer.c",
         "core/include/observer.h",
+        "native/log/src/logchunk.c",
+        "native/log/include/logchunk.h",
         "fmu/third_party/LICENSE.txt",
         "fusionkit/native/__init__.py",
         *C_SOURCES,
@@ -94,6 +97,7 @@ def test_the_wheel_is_py3_none_platform_with_library_and_sources(dist):
     with zipfile.ZipFile(wheel) as zf:
         names = set(zf.namelist())
     assert f"fusionkit/native/{native.library_filename()}" in names
+    assert f"fusionkit/log/{log_native.library_filename()}" in names  # the stage log's own library
     missing = [s for s in C_SOURCES if f"fusionkit/native/csrc/{s}" not in names]
     assert not missing, missing
 
@@ -103,7 +107,7 @@ def test_the_installed_wheel_runs_the_c_backend_and_exports_an_fmu(dist, tmp_pat
     venv = tmp_path / "venv"
     py = fresh_venv(venv)
     _run([sys.executable, "-m", "pip", "--python", py, "install", "-q", "--no-deps", "--no-index", wheel], cwd=tmp_path)
-    env = {k: v for k, v in os.environ.items() if k not in ("PYTHONPATH", "FUSIONKIT_CORE_LIB")}
+    env = {k: v for k, v in os.environ.items() if k not in ("PYTHONPATH", "FUSIONKIT_CORE_LIB", "FUSIONKIT_LOG_LIB")}
     script = """
 import sysconfig
 import numpy as np, fusionkit, fusionkit.native as native
@@ -120,6 +124,8 @@ c = euler_arrays.run("bplpo", gyro, accel, None, None, t, {"backend": "c"})
 p = euler_arrays.python_run("bplpo", {"initial": "given"}, t, gyro, accel, None, None, None, "gps")
 assert abs(c.attitude - p.attitude).max() < 1e-9
 assert abs(c.attitude[-1, 2] - 0.1 * t[-1]) < 1e-6
+from fusionkit.log import _native as log_native, chunk
+assert chunk.c_available() and log_native.library()._name.startswith(purelib)
 print("ok", lib._name)
 """
     res = _run([py, "-c", script], cwd=tmp_path, env=env)

@@ -9,7 +9,8 @@ bytes                 type        value of record ``i`` (``r = rows[i]``, or ``i
 ====================  ==========  ===============================================================
 11 .. 15              uint32      sequence ``seq0 + i`` (mod 2^32)
 15 .. 23, 23 .. 31    uint64      log time and publish time ``stamps[r]`` (ns since 1970)
-35 .. 39, 39 .. 43    uint32      the CDR stamp: ``stamps[r] // 10**9`` and ``stamps[r] % 10**9``
+``stamp_at`` .. + 8   2 x uint32  when ``stamp_at``: a ``builtin_interfaces/Time``, ``stamps[r] // 10**9``
+                                  and ``stamps[r] % 10**9`` (a Foxglove transform's ``timestamp``)
 ``values_at`` ..      float64     ``vals[r, cols[j]]`` for each ``j`` (bit for bit)
 ====================  ==========  ===============================================================
 
@@ -19,8 +20,8 @@ A block with ``make_stamps`` first writes ``stamps`` itself: :func:`log_times` o
 A ``raw`` block is its template copied once (the schema and channel records a chunk starts with).
 
 Two implementations, tied byte for byte by tests/core/test_log_chunk.py: :func:`fill_numpy`, the
-reference, and the C core's ``fk_fill_blocks`` (:mod:`fusionkit.native.logchunk`), which
-:func:`fill` uses when the library loads: one ctypes call per chunk, during which the GIL is released,
+reference, and ``fk_fill_blocks`` of the log's own C library (``native/log/``, bound in
+:mod:`fusionkit.log._native`), which :func:`best_fill` gives when the library loads: one ctypes call per chunk, during which the GIL is released,
 so the stage writer's worker thread builds the chunk beside the nodes' thread.
 """
 
@@ -30,7 +31,8 @@ from dataclasses import dataclass
 
 import numpy as np
 
-SEQUENCE_AT, LOG_TIME_AT, PUBLISH_TIME_AT, SEC_AT, NANOSEC_AT, PAYLOAD_VALUES_AT = 11, 15, 23, 35, 39, 43
+SEQUENCE_AT, LOG_TIME_AT, PUBLISH_TIME_AT = 11, 15, 23
+PAYLOAD_AT = 35  # after the record head (31 bytes) and the CDR encapsulation (4)
 
 
 @dataclass(slots=True)
@@ -45,8 +47,9 @@ class Block:
     rows: np.ndarray | None = None  # int64 rows of vals and stamps, or None for 0 .. n-1
     cols: np.ndarray | None = None  # int32 columns of vals, in the record's order
     seq0: int = 0
-    values_at: int = PAYLOAD_VALUES_AT
+    values_at: int = PAYLOAD_AT
     index_at: int | None = None
+    stamp_at: int = 0  # where a builtin_interfaces/Time of the log time goes (0: none)
     raw: bool = False
     make_stamps: bool = False  # stamps = log_times(vals[:n, 0], origin_ns, split), written first
     origin_ns: int = 0
@@ -101,8 +104,9 @@ def fill_numpy(buf: np.ndarray, index: np.ndarray, blocks: list[Block]) -> None:
         put(SEQUENCE_AT, ((b.seq0 + np.arange(n, dtype=np.int64)) & 0xFFFFFFFF).astype("<u4"), 4)
         put(LOG_TIME_AT, st, 8)
         put(PUBLISH_TIME_AT, st, 8)
-        put(SEC_AT, (st // np.uint64(10**9)).astype("<u4"), 4)
-        put(NANOSEC_AT, (st % np.uint64(10**9)).astype("<u4"), 4)
+        if b.stamp_at:
+            put(b.stamp_at, (st // np.uint64(10**9)).astype("<u4"), 4)
+            put(b.stamp_at + 4, (st % np.uint64(10**9)).astype("<u4"), 4)
         k = len(b.cols)
         put(b.values_at, b.vals[r][:, b.cols].astype("<f8"), 8 * k)
         if b.index_at is not None:
@@ -113,27 +117,26 @@ def fill_numpy(buf: np.ndarray, index: np.ndarray, blocks: list[Block]) -> None:
 
 
 def c_available() -> bool:
-    """Whether the C core's filler loads (else :func:`fill_numpy` is what :func:`best_fill` gives)."""
-    try:
-        from ..native import CoreUnavailable, library
-        from ..native import logchunk  # noqa: F401  (declares fk_fill_blocks at load)
+    """Whether the log's C filler loads (else :func:`fill_numpy` is what :func:`best_fill` gives)."""
+    from . import _native
 
-        library()
-    except (CoreUnavailable, ImportError, AttributeError, OSError):
+    try:
+        _native.library()
+    except (_native.LogLibraryUnavailable, AttributeError, OSError):
         return False
     return True
 
 
 def best_fill():
-    """:func:`fill_c` when the C core loads, else :func:`fill_numpy` (the same bytes)."""
+    """:func:`fill_c` when the log's C library loads, else :func:`fill_numpy` (the same bytes)."""
     return fill_c if c_available() else fill_numpy
 
 
 def fill_c(buf: np.ndarray, index: np.ndarray, blocks: list[Block]) -> None:
     """The same bytes as :func:`fill_numpy`, by ``fk_fill_blocks`` in one call (the GIL released)."""
-    from ..native import logchunk
+    from . import _native
 
-    arr = (logchunk.FkLogBlock * len(blocks))()
+    arr = (_native.FkLogBlock * len(blocks))()
     base, ibase = buf.ctypes.data, index.ctypes.data
     for c, b in zip(arr, blocks):
         c.out = base + b.out_at
@@ -151,11 +154,11 @@ def fill_c(buf: np.ndarray, index: np.ndarray, blocks: list[Block]) -> None:
         c.stamps = b.stamps.ctypes.data
         c.rows = b.rows.ctypes.data if b.rows is not None else None
         c.cols, c.ncols = b.cols.ctypes.data, len(b.cols)
-        c.seq0, c.values_at = b.seq0, b.values_at
+        c.seq0, c.values_at, c.stamp_at = b.seq0, b.values_at, b.stamp_at
         c.make_stamps, c.origin_ns, c.split = int(b.make_stamps), b.origin_ns, int(b.split)
         c.chunk_offset = b.out_at
         c.index_out = ibase + b.index_at if b.index_at is not None else None
-    if logchunk.fill_blocks(arr):
+    if _native.fill_blocks(arr):
         raise ValueError("a block's values do not fit its records, or a block that makes its stamps has rows")
 
 

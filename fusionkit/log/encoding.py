@@ -8,14 +8,18 @@ decoder (mcap-ros2-support) read it without fusionkit.
 
 One message of record type ``attitude`` (schema ``fusionkit_msgs/msg/Attitude``)::
 
-    builtin_interfaces/Time stamp   # the log time: the recording's absolute time (see fusionkit.log.timebase)
     float64 t                       # s, the stream's own time (bit for bit as the nodes saw it)
     float64 roll                    # rad: ZYX Euler roll
     ...
 
-CDR (little endian, encapsulation ``00 01 00 00``): after the 4-byte header, ``stamp`` is an int32 and a
-uint32 (8 bytes), then every float64 is already 8-aligned, so there is no padding anywhere: a message
-is ``12 + 8 * (1 + fields)`` bytes. Non-finite values (NaN, inf) travel as they are.
+CDR (little endian, encapsulation ``00 01 00 00``): after the 4-byte header every float64 is already
+8-aligned, so there is no padding anywhere: a message is ``4 + 8 * (1 + fields)`` bytes. Non-finite
+values (NaN, inf) travel as they are. The log time (the MCAP record's ``log_time``, ``origin + t``) is
+the message's time; Foxglove plots by it.
+
+Logs of the stage log 2 format (until 2026-12-16) began each message with a ``builtin_interfaces/Time
+stamp``, a copy of the log time (12 bytes after the header instead of 4): :func:`channel_decoder` reads
+both, and the JSON messages of the first format.
 """
 
 from __future__ import annotations
@@ -44,7 +48,9 @@ MESSAGE_RECORD_HEAD = [
     ("publish_time", "<u8"),
 ]
 MESSAGE_RECORD_HEAD_SIZE = 31
-STAMP = [("cdr_header", "<u4"), ("sec", "<i4"), ("nanosec", "<u4")]
+CDR_HEAD = [("cdr_header", "<u4")]
+STAMP = CDR_HEAD + [("sec", "<i4"), ("nanosec", "<u4")]  # a header and a builtin_interfaces/Time (FrameTransform)
+STAMP_FIELD = "builtin_interfaces/Time stamp"  # the first field of the stage log 2 format's messages
 
 _ROS_FIELD = re.compile(r"[a-z](?:[a-z0-9]|_(?!_))*(?<!_)")
 _RESERVED = {"stamp", "t"}
@@ -89,8 +95,7 @@ def ros2msg_schema(rtype: RecordType) -> bytes:
         lines.append(f"# {_comment(rtype.doc)}")
     if rtype.frame:
         lines.append(f"# frame: {rtype.frame} (navigation frame NED, body frame FRD)")
-    lines.append("builtin_interfaces/Time stamp  # log time: the recording's absolute time (UTC)")
-    lines.append("float64 t  # [s] time in the stream's own time base")
+    lines.append("float64 t  # [s] time in the stream's own time base (the log time is origin + t, UTC)")
     for f, name in zip(rtype.fields, ros_field_names(rtype.columns)):
         unit = f" [{f.unit}]" if f.unit else ""
         doc = f" {_comment(f.doc)}" if f.doc else ""
@@ -119,13 +124,10 @@ def record_type_from_metadata(meta: dict[str, str]) -> RecordType | None:
 _LINE = re.compile(r"^\s*(\S+)\s+([A-Za-z_][A-Za-z0-9_]*)\s*(?:#\s*(?:\[([^\]]*)\])?\s*(.*))?$")
 
 
-def record_type_from_schema(name: str, text: str) -> RecordType | None:
-    """A record type read back from a flat ``stamp, t, float64...`` schema (a log written without the metadata).
-
-    None when the schema is not of that shape (a foreign message type).
-    """
-    fields = []
-    seen = []
+def flat_schema(name: str, text: str) -> tuple[RecordType, bool] | None:
+    """A record type read back from a flat ``[stamp,] t, float64...`` schema, and whether it has the stamp
+    (the stage log 2 layout). None when the schema is not of that shape (a foreign message type)."""
+    decls = []
     for raw in text.splitlines():
         if raw.startswith("====="):
             break
@@ -134,69 +136,147 @@ def record_type_from_schema(name: str, text: str) -> RecordType | None:
         m = _LINE.match(raw)
         if m is None:
             return None
-        typ, fname, unit, doc = m.groups()
-        seen.append((typ, fname))
-        if len(seen) == 1:
-            if (typ, fname) != ("builtin_interfaces/Time", "stamp"):
-                return None
-            continue
-        if typ != "float64":
-            return None
-        if len(seen) == 2:
-            if fname != "t":
-                return None
-            continue
-        fields.append(Field(fname, unit or "", (doc or "").strip()))
-    if len(seen) < 2:
+        decls.append(m.groups())
+    stamped = bool(decls) and decls[0][:2] == ("builtin_interfaces/Time", "stamp")
+    decls = decls[1:] if stamped else decls
+    if not decls or decls[0][:2] != ("float64", "t") or any(typ != "float64" for typ, *_ in decls):
         return None
+    fields = tuple(Field(fname, unit or "", (doc or "").strip()) for _, fname, unit, doc in decls[1:])
     base = name.rsplit("/", 1)[-1]
     rname = re.sub(r"(?<!^)(?=[A-Z])", "_", base).lower()
-    return RecordType(rname, tuple(fields))
+    return RecordType(rname, fields), stamped
+
+
+def record_type_from_schema(name: str, text: str) -> RecordType | None:
+    """The record type of a flat schema (see :func:`flat_schema`), None for a foreign message type."""
+    got = flat_schema(name, text)
+    return got[0] if got is not None else None
 
 
 @dataclass(frozen=True)
 class FlatLayout:
-    """The numpy layouts of one record type: a message payload, and a whole MCAP Message record."""
+    """The numpy layouts of one record type: a message payload, and a whole MCAP Message record.
+
+    ``stamped``: the stage log 2 layout, a ``builtin_interfaces/Time`` before ``t`` (read, no longer written).
+    """
 
     n_values: int  # t plus the fields
+    stamped: bool = False
+
+    @property
+    def _head(self) -> list:
+        return STAMP if self.stamped else CDR_HEAD
 
     @property
     def payload(self) -> np.dtype:
-        return np.dtype(STAMP + [("values", "<f8", (self.n_values,))])
+        return np.dtype(self._head + [("values", "<f8", (self.n_values,))])
 
     @property
     def record(self) -> np.dtype:
-        return np.dtype(MESSAGE_RECORD_HEAD + STAMP + [("values", "<f8", (self.n_values,))])
+        return np.dtype(MESSAGE_RECORD_HEAD + self._head + [("values", "<f8", (self.n_values,))])
 
     @property
     def payload_size(self) -> int:
-        return 12 + 8 * self.n_values
+        return (12 if self.stamped else 4) + 8 * self.n_values
 
 
 def layout_of(rtype: RecordType) -> FlatLayout:
     return FlatLayout(1 + len(rtype.fields))
 
 
-def fill_stamp(out: np.ndarray, log_time_ns: np.ndarray) -> None:
-    """Write the CDR header and the ``builtin_interfaces/Time`` of each log time (ns since 1970) into ``out``."""
-    out["cdr_header"] = CDR_LE_HEADER_U4
-    sec, nsec = np.divmod(log_time_ns, 1_000_000_000)
-    out["sec"] = sec
-    out["nanosec"] = nsec
-
-
-def decode_flat(data: bytes | memoryview | np.ndarray, n_values: int) -> tuple[np.ndarray, np.ndarray]:
-    """``(log_time_ns, values)`` of concatenated flat messages; values (n, n_values) with t first.
+def decode_flat(data: bytes | memoryview | np.ndarray, layout: FlatLayout | int) -> np.ndarray:
+    """``values`` (n, n_values), t first, of concatenated flat messages of ``layout`` (an int: the
+    stage log 2 layout with that many values).
 
     Raises ValueError when the bytes are not a whole number of messages of this layout or a message is
     not little-endian CDR.
     """
-    dt = FlatLayout(n_values).payload
-    buf = np.frombuffer(data, dtype=np.uint8) if not isinstance(data, np.ndarray) else data
+    if isinstance(layout, int):
+        layout = FlatLayout(layout, stamped=True)
+    dt = layout.payload
+    buf = np.frombuffer(data, dtype=np.uint8) if not isinstance(data, np.ndarray) else data.reshape(-1)
     if buf.size % dt.itemsize:
         raise ValueError(f"{buf.size} bytes are not a whole number of {dt.itemsize}-byte messages")
     arr = buf.view(dt)
     if arr.size and not (arr["cdr_header"] == CDR_LE_HEADER_U4).all():
         raise ValueError("a message is not little-endian CDR (encapsulation 00 01 00 00)")
-    stamps = arr["sec"].astype(np.int64) * 1_000_000_000 + arr["nanosec"].astype(np.int64)
-    return stamps, np.array(arr["values"], dtype=np.float64).reshape(arr.size, n_values)
+    return np.array(arr["values"], dtype=np.float64).reshape(arr.size, layout.n_values)
+
+
+# ------------------------------------------------------------------------------ decoding a channel
+
+
+@dataclass(frozen=True)
+class ChannelDecoder:
+    """How one channel's messages become records: its record type and ``decode(payloads) -> (t, values)``.
+
+    ``payloads``: the channel's message payloads (the bytes after the Message record's 31-byte head),
+    as a list of ``(k, size)`` uint8 arrays (k messages of one size each, as the reader cuts them from a
+    chunk) in log order. The whole of a channel or any part of it (a chunk's worth) decodes alike.
+    """
+
+    rtype: RecordType
+    message_encoding: str
+    layout: FlatLayout | None = None  # None: JSON
+
+    @property
+    def payload_size(self) -> int | None:
+        """Every message's size in bytes (CDR), None for JSON (sizes vary)."""
+        return self.layout.payload_size if self.layout is not None else None
+
+    def decode(self, payloads: list[np.ndarray], topic: str = "") -> tuple[np.ndarray, np.ndarray]:
+        if self.layout is None:
+            return _decode_json(payloads, self.rtype)
+        want = self.layout.payload_size
+        bad = [b.shape[1] for b in payloads if b.ndim != 2 or b.shape[1] != want]
+        if bad:
+            raise ValueError(
+                f"channel {topic}: messages of {bad[0]} bytes, but its schema makes {want}-byte messages; "
+                "the log is not a fusionkit stage log"
+            )
+        flat = np.concatenate([b.reshape(-1) for b in payloads]) if payloads else np.empty(0, np.uint8)
+        arr = decode_flat(flat, self.layout)
+        return arr[:, 0], arr[:, 1:]
+
+
+def channel_decoder(
+    message_encoding: str, schema_name: str, schema_encoding: str, schema_data: bytes, metadata: dict[str, str]
+) -> ChannelDecoder | None:
+    """The decoder of a channel of any format fusionkit has written (JSON, CDR with or without the stamp),
+    None for a channel that is not a fusionkit record stream (Foxglove's transforms, foreign types)."""
+    if message_encoding == "json" and schema_encoding == "jsonschema" and schema_name.startswith("fusionkit."):
+        return ChannelDecoder(_json_record_type(schema_name, json.loads(schema_data)), "json")
+    if message_encoding != MESSAGE_ENCODING or schema_encoding != SCHEMA_ENCODING:
+        return None
+    flat = flat_schema(schema_name, schema_data.decode(errors="replace"))
+    if flat is None:
+        return None
+    rt = record_type_from_metadata(metadata) or flat[0]
+    if len(rt.fields) != len(flat[0].fields):
+        return None
+    return ChannelDecoder(rt, MESSAGE_ENCODING, FlatLayout(1 + len(rt.fields), stamped=flat[1]))
+
+
+def _json_record_type(name: str, schema: dict) -> RecordType:
+    props = schema.get("properties", {})
+    fields = []
+    for col in schema.get("required", [c for c in props if c != "t"]):
+        if col == "t":
+            continue
+        desc = props.get(col, {}).get("description", "")
+        unit = desc[desc.rfind("[") + 1 : -1] if desc.endswith("]") and "[" in desc else ""
+        fields.append(Field(col, unit, desc))
+    rname = name[len("fusionkit.") :] if name.startswith("fusionkit.") else name
+    return RecordType(rname, tuple(fields), doc=schema.get("description", ""))
+
+
+def _decode_json(rows: list[np.ndarray], rtype: RecordType) -> tuple[np.ndarray, np.ndarray]:
+    data = [r.tobytes() for block in rows for r in block]
+    cols = ["t", *rtype.columns]
+    dicts = json.loads(b"[" + b",".join(data) + b"]") if data else []
+    if all(list(d) == cols for d in dicts):  # fusionkit's own messages: keys in schema order
+        values = [list(d.values()) for d in dicts]
+    else:
+        values = [[d.get(c) for c in cols] for d in dicts]
+    arr = np.array(values, dtype=np.float64).reshape(len(dicts), len(cols))  # a logged null becomes NaN
+    return arr[:, 0], arr[:, 1:]

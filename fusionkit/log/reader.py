@@ -26,8 +26,8 @@ from typing import Any, Iterable
 import numpy as np
 
 from ..errors import FusionkitError
-from ..records import Chunk, Field, RecordType
-from . import encoding, foxglove
+from ..records import Chunk, RecordType
+from . import encoding
 from .writer import MAGIC, META_LOG, META_RUN, META_SUMMARY
 
 _U64 = struct.Struct("<Q")
@@ -457,67 +457,20 @@ def _maybe_json(v: str) -> Any:
 # ---------------------------------------------------------------------------------------- decoding
 
 
-def _json_record_type(name: str, schema: dict) -> RecordType:
-    props = schema.get("properties", {})
-    fields = []
-    for col in schema.get("required", [c for c in props if c != "t"]):
-        if col == "t":
-            continue
-        desc = props.get(col, {}).get("description", "")
-        unit = desc[desc.rfind("[") + 1 : -1] if desc.endswith("]") and "[" in desc else ""
-        fields.append(Field(col, unit, desc))
-    rname = name[len("fusionkit.") :] if name.startswith("fusionkit.") else name
-    return RecordType(rname, tuple(fields), doc=schema.get("description", ""))
-
-
-def _decode_json(rows: list[np.ndarray], rtype: RecordType) -> tuple[np.ndarray, np.ndarray]:
-    data = [r.tobytes() for block in rows for r in block]
-    cols = ["t", *rtype.columns]
-    dicts = json.loads(b"[" + b",".join(data) + b"]") if data else []
-    if all(list(d) == cols for d in dicts):  # fusionkit's own messages: keys in schema order
-        values = [list(d.values()) for d in dicts]
-    else:
-        values = [[d.get(c) for c in cols] for d in dicts]
-    arr = np.array(values, dtype=np.float64).reshape(len(dicts), len(cols))  # a logged null becomes NaN
-    return arr[:, 0], arr[:, 1:]
-
-
-def _record_type_of(info: ChannelInfo, schema: tuple[str, str, bytes]) -> RecordType | None:
-    name, enc, data = schema
-    if info.encoding == "json" and enc == "jsonschema" and name.startswith("fusionkit."):
-        return _json_record_type(name, json.loads(data))
-    if info.encoding == encoding.MESSAGE_ENCODING and enc == encoding.SCHEMA_ENCODING:
-        if name == foxglove.SCHEMA_NAME:
-            return None
-        rt = encoding.record_type_from_metadata(info.metadata)
-        return rt if rt is not None else encoding.record_type_from_schema(name, data.decode(errors="replace"))
-    return None
-
-
 def _decode(sink: _Channels, contents: LogContents) -> None:
     for cid, info in sink.info.items():
         contents.channels[info.topic] = info
         if not sink.keep[cid]:
             continue
-        schema = next((s for sid, s in sink.schemas.items() if s[0] == info.schema), ("", "", b""))
-        rtype = _record_type_of(info, schema)
-        if rtype is None:
+        _, enc, data = next((s for sid, s in sink.schemas.items() if s[0] == info.schema), ("", "", b""))
+        decoder = encoding.channel_decoder(info.encoding, info.schema, enc, data, info.metadata)
+        if decoder is None:
             continue
-        blocks = sink.payloads[cid]
-        if info.encoding == "json":
-            t, values = _decode_json(blocks, rtype)
-        else:
-            n_values = 1 + len(rtype.fields)
-            want = encoding.FlatLayout(n_values).payload_size
-            bad = [b.shape[1] for b in blocks if b.shape[1] != want]
-            if bad:
-                raise LogReadError(
-                    f"channel {info.topic}: messages of {bad[0]} bytes, but its schema {info.schema} "
-                    f"makes {want}-byte messages; the log is not a fusionkit stage log"
-                )
-            flat = np.concatenate([b.reshape(-1) for b in blocks]) if blocks else np.empty(0, np.uint8)
-            _, arr = encoding.decode_flat(flat, n_values)
-            t, values = arr[:, 0], arr[:, 1:]
+        try:
+            t, values = decoder.decode(sink.payloads[cid], info.topic)
+        except ValueError as exc:
+            raise LogReadError(str(exc)) from None
+        rtype = decoder.rtype
         stamps = np.concatenate(sink.stamps[cid]) if sink.stamps[cid] else np.empty(0, np.uint64)
         # chunks may hold a channel's records in any order among themselves; streams run forward in time
         if len(t) > 1 and np.any(np.diff(t) <= 0):

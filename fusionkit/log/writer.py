@@ -38,7 +38,7 @@ from . import chunk, encoding, foxglove
 META_RUN = "fusionkit"
 META_SUMMARY = "fusionkit.summary"
 META_LOG = "fusionkit.log"
-LOG_FORMAT = "fusionkit stage log 2: ros2msg schemas, cdr messages"
+LOG_FORMAT = "fusionkit stage log 3: ros2msg schemas, cdr messages (t and the fields; the log time is origin + t)"
 MAGIC = b"\x89MCAP0\r\n"
 COMPRESSIONS = ("zstd", "lz4", "")
 FILLERS = ("auto", "c", "numpy")
@@ -101,6 +101,7 @@ class _Channel:
         "tmpl",
         "cols",
         "values_at",
+        "stamp_at",
         "vals",
         "n",
         "seq",
@@ -123,10 +124,12 @@ class _Channel:
         rec["cdr_header"] = encoding.CDR_LE_HEADER_U4
         if block is None:
             self.values_at = dtype.fields["values"][1]
+            self.stamp_at = 0
             self.cols = np.arange(dtype["values"].shape[0], dtype=np.int32)
         else:  # a Foxglove transform: the attitude's t, roll, pitch, heading, qw, qx, qy, qz -> x, y, z, w
             rec["frames"] = block
             self.values_at = dtype.fields["rotation"][1]
+            self.stamp_at = dtype.fields["sec"][1]
             self.cols = np.array([5, 6, 7, 4], np.int32)
         self.tmpl = rec.view(np.uint8).copy()
         self.n = 0
@@ -441,6 +444,7 @@ class StageLogger:
                         target.seq,
                         target.values_at,
                         isize + 15,
+                        stamp_at=target.stamp_at,
                         make_stamps=target is ch,
                         origin_ns=self._origin_ns,
                         split=split,

@@ -100,7 +100,8 @@ def test_the_ros2_decoder_reads_every_record_without_fusionkit(tmp_path):
         ).iter_decoded_messages(topics=list(rows)):
             cols = ["t", *(ATTITUDE if channel.topic == "/ekf/attitude" else GYRO).columns]
             rows[channel.topic].append([getattr(msg, c) for c in cols])
-            assert msg.stamp.sec * 10**9 + msg.stamp.nanosec == message.log_time
+            # no stamp field: the message's time is its log time, origin + t rounded to the ns
+            assert not hasattr(msg, "stamp") and message.log_time == DEFAULT_EPOCH_NS + round(msg.t * 1e9)
     for topic, ch in (("/ekf/attitude", att), ("/src/gyro", gyro)):
         got = np.array(rows[topic])
         assert got.tobytes() == np.column_stack([ch.t, ch.values]).tobytes()
@@ -342,8 +343,8 @@ def test_messages_written_one_by_one_by_the_mcap_writer_are_read(tmp_path):
         for i in range(50):
             for topic, ch, lay in (("/g/gyro", gyro, lay_g), ("/a/attitude", att, lay_a)):
                 rec = np.zeros(1, lay)
+                rec["cdr_header"] = encoding.CDR_LE_HEADER_U4
                 rec["values"][0] = [ch.t[i], *ch.values[i]]
-                encoding.fill_stamp(rec, np.array([int(ch.t[i] * 1e9)]))
                 w.add_message(ids[topic], log_time=int(ch.t[i] * 1e9), data=rec.tobytes(), publish_time=0)
         w.finish()
     c = read_log(path)

@@ -36,15 +36,15 @@ def times(rng, n, split):
 def random_blocks(rng, split=False):
     """A head; a gyro-like block that makes its stamps; an attitude-like block that makes its stamps and
     its Foxglove-like block of chosen rows and columns, reading those stamps, with a sequence that
-    wraps past 2^32."""
-    gyro = np.dtype(encoding.MESSAGE_RECORD_HEAD + encoding.STAMP + [("values", "<f8", (4,))])
-    att = np.dtype(encoding.MESSAGE_RECORD_HEAD + encoding.STAMP + [("values", "<f8", (8,))])
+    wraps past 2^32 and a builtin_interfaces/Time of its log time (the record blocks have none)."""
+    gyro = encoding.FlatLayout(4).record
+    att = encoding.FlatLayout(8).record
     tf_dtype, _ = foxglove.transform_dtype("ned", "ekf/body_frd", True)
     origin = 0 if split else 946_684_800 * 10**9
     head = rng.integers(0, 256, 37, dtype=np.uint8)
     blocks, at, iat = [chunk.Block(0, head, raw=True)], head.size, 0
 
-    def add(dtype, n, vals, stamps, rows, cols, values_at, seq0, make):
+    def add(dtype, n, vals, stamps, rows, cols, values_at, seq0, make, stamp_at=0):
         nonlocal at, iat
         tmpl = rng.integers(0, 256, dtype.itemsize, dtype=np.uint8)
         blocks.append(
@@ -60,6 +60,7 @@ def random_blocks(rng, split=False):
                     seq0,
                     values_at,
                     iat + 15,
+                    stamp_at=stamp_at,
                     make_stamps=make,
                     origin_ns=origin,
                     split=split,
@@ -86,6 +87,7 @@ def random_blocks(rng, split=False):
         tf_dtype.fields["rotation"][1],
         2**32 - 3,
         False,
+        tf_dtype.fields["sec"][1],
     )
     return blocks, at, iat
 
@@ -103,7 +105,8 @@ def expected_record(b: chunk.Block, i: int, ns: int) -> bytes:
     r = b.rows[i] if b.rows is not None else i
     rec = bytearray(b.tmpl.tobytes())
     struct.pack_into("<IQQ", rec, 11, (b.seq0 + i) % 2**32, ns, ns)
-    struct.pack_into("<iI", rec, 35, ns // 10**9, ns % 10**9)
+    if b.stamp_at:
+        struct.pack_into("<iI", rec, b.stamp_at, ns // 10**9, ns % 10**9)
     for j, c in enumerate(b.cols):
         rec[b.values_at + 8 * j : b.values_at + 8 * j + 8] = b.vals[r, c].tobytes()
     return bytes(rec)
@@ -251,3 +254,28 @@ def test_a_chunk_spans_its_least_and_greatest_log_time_when_a_stream_steps_back(
         stamps = [m.log_time for _, _, m in reader.iter_messages(log_time_order=False)]
     assert (ci.message_start_time, ci.message_end_time) == (min(stamps), max(stamps))
     assert read_log(path).streams["/imu/gyro"].t.tolist() == sorted(t)
+
+
+@needs_c
+def test_the_log_filler_is_a_library_of_its_own_apart_from_the_estimator_core(tmp_path):
+    """native/log builds libfusionkit_log with its own source hash; the estimator core holds none of it."""
+    import ctypes
+    import shutil
+
+    from fusionkit import native
+    from fusionkit.log import _native
+
+    lib = _native.library()
+    assert _native.library_path().name == _native.library_filename() != native.library_filename()
+    root = _native.sources_root()
+    if root is not None:  # a checkout: the hash the library records is that of the sources beside it
+        assert lib.fk_log_source_hash().decode() == _native.source_hash(root)
+        copy = tmp_path / "log"
+        shutil.copytree(root, copy)
+        (copy / "src" / "logchunk.c").write_text((root / "src" / "logchunk.c").read_text() + "\n/* edited */\n")
+        assert _native.source_hash(copy) != _native.source_hash(root)  # an edit makes the library stale
+    assert not hasattr(lib, "fk_source_hash")  # no estimator symbol in the log's library
+    if native.available():
+        core = ctypes.CDLL(str(native.library_path()))
+        assert not hasattr(core, "fk_fill_blocks")  # and no log code in the estimator core
+    assert not any(p.name.startswith("logchunk") for p in native.core_files())

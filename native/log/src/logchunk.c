@@ -35,7 +35,10 @@ int fk_fill_blocks(const fk_log_block *blocks, int32_t nblocks)
             memcpy(k->out, k->tmpl, (size_t)k->itemsize);
             continue;
         }
-        if (k->values_at < 43 || k->values_at + 8 * (int64_t)k->ncols > k->itemsize)
+        /* past the record head (31 bytes) and the CDR encapsulation (4) */
+        if (k->values_at < 35 || k->values_at + 8 * (int64_t)k->ncols > k->itemsize)
+            return 1;
+        if (k->stamp_at && (k->stamp_at < 35 || k->stamp_at + 8 > k->itemsize))
             return 1;
         if (k->make_stamps) {
             if (k->rows)
@@ -62,8 +65,10 @@ int fk_fill_blocks(const fk_log_block *blocks, int32_t nblocks)
             put_u32(rec + 11, (uint32_t)((uint64_t)(k->seq0 + i) & 0xFFFFFFFFu));
             put_u64(rec + 15, ns);
             put_u64(rec + 23, ns);
-            put_u32(rec + 35, (uint32_t)(ns / 1000000000u));
-            put_u32(rec + 39, (uint32_t)(ns % 1000000000u));
+            if (k->stamp_at) {
+                put_u32(rec + k->stamp_at, (uint32_t)(ns / 1000000000u));
+                put_u32(rec + k->stamp_at + 4, (uint32_t)(ns % 1000000000u));
+            }
             for (j = 0; j < k->ncols; ++j)
                 put_f64(rec + k->values_at + 8 * j, v[k->cols[j]]);
             if (k->index_out) {
@@ -74,3 +79,8 @@ int fk_fill_blocks(const fk_log_block *blocks, int32_t nblocks)
     }
     return 0;
 }
+
+#ifndef FK_LOG_SOURCE_HASH
+#define FK_LOG_SOURCE_HASH ""
+#endif
+const char *fk_log_source_hash(void) { return FK_LOG_SOURCE_HASH; }

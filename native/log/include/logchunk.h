@@ -3,9 +3,9 @@
  * filled for many records of fixed layout in one call. The numpy reference is fk_fill_blocks's twin in
  * fusionkit/log/chunk.py (fill_numpy); tests/core/test_log_chunk.py ties them byte for byte.
  *
- * Not an estimator: it is in this library because the stage writer's worker thread calls it through
- * ctypes, which releases the GIL for the whole call, so a chunk is built beside the nodes' thread
- * (numpy's dozens of calls per chunk each hand the GIL over; see fusionkit/log/writer.py).
+ * Its own library (libfusionkit_log, CMake target fusionkit_log), not part of the estimator core: the
+ * stage writer's worker thread calls it through ctypes (fusionkit/log/_native.py), which releases the
+ * GIL for the whole call, so a chunk is built beside the nodes' thread.
  */
 #ifndef FUSIONKIT_LOGCHUNK_H
 #define FUSIONKIT_LOGCHUNK_H
@@ -15,10 +15,11 @@
 /* One block: n records of one channel, back to back from `out`.
  * Each record is `tmpl` (itemsize bytes: opcode, length, channel id, CDR header and any constant
  * payload already in place), then: sequence (uint32 at byte 11) seq0 + i (mod 2^32), log time and
- * publish time (uint64 at 15 and 23) stamps[r], the CDR stamp (int32 sec at 35, uint32 nanosec at 39)
- * of stamps[r], and ncols float64 from byte values_at: vals[r * vals_stride + cols[j]], where
- * r = rows ? rows[i] : i. index_out gets n Message Index entries (uint64 log time, uint64 offset of
- * the record in the chunk: chunk_offset + i * itemsize), 16 bytes each; NULL for none.
+ * publish time (uint64 at 15 and 23) stamps[r], when stamp_at != 0 a builtin_interfaces/Time of
+ * stamps[r] (uint32 sec at stamp_at, uint32 nanosec at stamp_at + 4), and ncols float64 from byte
+ * values_at: vals[r * vals_stride + cols[j]], where r = rows ? rows[i] : i. index_out gets n Message
+ * Index entries (uint64 log time, uint64 offset of the record in the chunk: chunk_offset + i * itemsize),
+ * 16 bytes each; NULL for none.
  * make_stamps != 0 (a block without rows): first stamps[i] = origin_ns + the ns of t = vals[i * vals_stride]
  * (column 0), rounded half to even as numpy's round: (int64) nearbyint(t * 1e9) when
  * split == 0 (|t| < 4e6 s: the product is exact to the ns), else floor(t) whole seconds and
@@ -39,6 +40,7 @@ typedef struct fk_log_block {
     int64_t chunk_offset;
     int64_t vals_stride;
     int64_t values_at;
+    int64_t stamp_at;
     int64_t origin_ns;
     int32_t ncols;
     int32_t raw;
@@ -46,7 +48,10 @@ typedef struct fk_log_block {
     int32_t split;
 } fk_log_block;
 
-/* Fill every block; 0, or 1 for a block that does not fit its record (nothing checked further). */
+/* Fill every block; 0, or 1 for a block whose fields do not fit its record (nothing checked further). */
 int fk_fill_blocks(const fk_log_block *blocks, int32_t nblocks);
+
+/* The hash of the sources this library was built from (CMakeLists.txt: FK_LOG_SOURCE_HASH). */
+const char *fk_log_source_hash(void);
 
 #endif
