@@ -176,6 +176,105 @@ def log_chunks(log: Path, limit: int = 24) -> tuple[list[bytes], float, float]:
     return sample, raw / 1e6, packed / 1e6
 
 
+def worker_split(graph, registry, output: Path) -> dict[str, float]:
+    """One logged run with the defaults, the worker's CPU time per step (``time.thread_time`` around the
+    filler, the compressor, the CRC and the file write) and the nodes' thread's in ``log``."""
+    import threading
+    import types
+    import zlib
+
+    import fusionkit.runtime as rt
+    from fusionkit.log import writer
+
+    acc = dict.fromkeys(("fill", "compress", "crc", "write", "log"), 0.0)
+
+    def timed(name, f):
+        def g(*a, **kw):
+            c0 = time.thread_time()
+            try:
+                return f(*a, **kw)
+            finally:
+                if name == "log" or threading.current_thread() is not threading.main_thread():
+                    acc[name] += time.thread_time() - c0
+
+        return g
+
+    saved_init, saved_log, saved_zlib = writer.StageLogger.__init__, writer.StageLogger.log, writer.zlib
+
+    def init(logger, *a, **kw):
+        saved_init(logger, *a, **kw)
+        logger._compress, logger._fill = timed("compress", logger._compress), timed("fill", logger._fill)
+        logger._write = timed("write", logger._write)
+
+    writer.StageLogger.__init__, writer.StageLogger.log = init, timed("log", saved_log)
+    writer.zlib = types.SimpleNamespace(crc32=timed("crc", zlib.crc32))
+    try:
+        output.unlink(missing_ok=True)
+        rt.run_graph(graph, registry, output, command=["benchmark"])
+    finally:
+        writer.StageLogger.__init__, writer.StageLogger.log, writer.zlib = saved_init, saved_log, saved_zlib
+    return acc
+
+
+def bytes_per_sample(log: Path, samples: int) -> list[tuple[str, float]]:
+    """What the log's bytes are, per IMU sample: the parts of the chunks' Message records (counted from
+    the summary's message counts and each channel's fixed message layout), the message indexes, the
+    compressed chunks and the file; and, computed from the same counts, what one message per node and
+    sample (the ports of a node that share their times in one wider message) would weigh."""
+    import json
+
+    from mcap.reader import make_reader
+
+    from fusionkit.log import foxglove
+
+    with open(log, "rb") as fh:
+        summary = make_reader(fh).get_summary()
+    counts = summary.statistics.channel_message_counts
+    head = cdr = t = fields = tf = 0
+    node_rows: dict[str, int] = {}
+    node_fields: dict[str, int] = {}
+    for cid, ch in summary.channels.items():
+        m = counts.get(cid, 0)
+        head += 31 * m
+        cdr += 4 * m
+        if ch.metadata.get("fields"):
+            k = len(json.loads(ch.metadata["fields"]))
+            t += 8 * m
+            fields += 8 * k * m
+            node = ch.topic.strip("/").split("/")[0]
+            node_rows[node] = max(node_rows.get(node, 0), m)
+            node_fields[node] = node_fields.get(node, 0) + k
+        else:  # a Foxglove transform: stamp, frame names, translation, rotation after the encapsulation
+            node = ch.metadata.get("child_frame_id", "x/body_frd").split("/")[0]
+            tf += (foxglove.transform_dtype(foxglove.NAV_FRAME, foxglove.body_frame(node), False)[0].itemsize - 4) * m
+            node_rows.setdefault("_tf", 0)
+            node_rows["_tf"] += m
+    index = sum(ci.message_index_length for ci in summary.chunk_indexes)
+    packed = sum(ci.compressed_size for ci in summary.chunk_indexes)
+    records = head + cdr + t + fields + tf
+    tf_msgs = node_rows.pop("_tf", 0)
+    # a node's message: record head, encapsulation, one t, every port's fields; the transforms stay as they are
+    grouped = sum((31 + 4 + 8 + 8 * node_fields[nd]) * m for nd, m in node_rows.items()) + tf_msgs * (31 + 4) + tf
+    grouped_index = 16 * (sum(node_rows.values()) + tf_msgs)
+    per = 1.0 / samples
+    return [
+        ("Message record heads (opcode, length, channel, sequence, log and publish time: 31 bytes)", head * per),
+        ("CDR encapsulation (4 bytes a message)", cdr * per),
+        ("`t` of each record message", t * per),
+        ("the fields", fields * per),
+        ("Foxglove transforms' payload", tf * per),
+        ("**chunk records, uncompressed**", records * per),
+        ("message indexes (16 bytes a message, uncompressed, beside the chunks)", index * per),
+        ("chunks, compressed", packed * per),
+        ("**the file**", log.stat().st_size * per),
+        (
+            "computed: chunk records with one message per node and sample (the ports' fields side by side)",
+            grouped * per,
+        ),
+        ("computed: their message indexes", grouped_index * per),
+    ]
+
+
 def codec_table(sample: list[bytes]) -> list[tuple[str, float, float]]:
     """(codec, MB/s of CPU time, compressed / raw) on the given chunks, one call per chunk as the writer
     makes them, best of 3; CRC-32 alongside (ratio 0)."""
@@ -204,7 +303,9 @@ def codec_table(sample: list[bytes]) -> list[tuple[str, float, float]]:
 
 
 def profile(hours: float, top: int = 20) -> None:
-    """cProfile of one logged run of the hour graph: the nodes' thread, then the worker thread."""
+    """cProfile of one logged run of the hour graph: the nodes' thread, then the worker thread, each by its
+    own CPU time (``time.thread_time``: a wall clock would count the waits for the GIL after each call
+    that released it as that call's time)."""
     import cProfile
     import pstats
     import threading
@@ -216,7 +317,7 @@ def profile(hours: float, top: int = 20) -> None:
 
     speed = _speed_module()
     registry = Registry.load()
-    worker = cProfile.Profile()
+    worker = cProfile.Profile(time.thread_time)
     orig = writer.StageLogger._build_chunk
 
     def build(logger, *a):
@@ -234,7 +335,7 @@ def profile(hours: float, top: int = 20) -> None:
         (tmp / "hour.yaml").write_text(speed.MEMORY_GRAPH.format(path=tmp / "hour.hdf5"))
         graph = load_graph(tmp / "hour.yaml", registry)
         writer.StageLogger._build_chunk = build
-        main = cProfile.Profile()
+        main = cProfile.Profile(time.thread_time)
         try:
             main.enable()
             summary = rt.run_graph(graph, registry, tmp / "run.mcap", command=["profile"])
@@ -426,7 +527,8 @@ def main(argv: list[str] | None = None) -> None:
         cfg.write_text(speed.MEMORY_GRAPH.format(path=h5))
         hour = load_graph(cfg, registry)
         hour_res = compare(hour, registry, tmp, HOUR_VARIANTS, args.hour_rounds)
-        timed_run(hour, registry, tmp / "bench.mcap", DEFAULT)  # the defaults' log, for its chunks
+        split = worker_split(hour, registry, tmp / "bench.mcap")  # the defaults' log, for its chunks too
+        parts = bytes_per_sample(tmp / "bench.mcap", n)
         sample, raw_mb, packed_mb = log_chunks(tmp / "bench.mcap")
         codecs = codec_table(sample)
         samples, ekf_s = ekf_alone(hour, registry, 3)
@@ -488,6 +590,31 @@ def main(argv: list[str] | None = None) -> None:
     L += [
         f"| {name} | {rate:,.0f} | {ratio:.3f} |" if ratio else f"| {name} | {rate:,.0f} | - |"
         for name, rate, ratio in codecs
+    ] + [""]
+    L += [
+        f"That log's bytes per IMU sample ({n:,} samples; the computed rows are arithmetic on the same message "
+        "counts, not a log written that way):",
+        "",
+        "| part | bytes / sample |",
+        "|---|---:|",
+    ]
+    L += [f"| {name} | {v:,.0f} |" for name, v in parts] + [""]
+    L += [
+        "Where the worker's CPU time goes, in one more logged run of the hour with the defaults "
+        "(`time.thread_time` around each step; the nodes' thread's time in `log` for comparison):",
+        "",
+        "| step | CPU s |",
+        "|---|---:|",
+    ]
+    L += [
+        f"| {name} | {split[key]:.2f} |"
+        for key, name in (
+            ("fill", "fill (C, `fk_fill_blocks`)"),
+            ("compress", f"compress (zstd level {writer.DEFAULT_ZSTD_LEVEL})"),
+            ("crc", "CRC-32 of each chunk's records (zlib)"),
+            ("write", "write (file, one call a chunk)"),
+            ("log", "nodes' thread: `log` (staging, chunk layout)"),
+        )
     ] + [""]
     logged = hour_res["log (defaults)"]
     alone = samples / ekf_s
