@@ -290,13 +290,22 @@ def codec_table(sample: list[bytes]) -> list[tuple[str, float, float]]:
     except ImportError:
         pass
     codecs.append(("CRC-32 (zlib)", lambda d: b""))
+    from fusionkit.log import _native, chunk
+
+    if chunk.c_available() and _native.crc32_accelerated():
+        codecs.append(("CRC-32 (the log's library, carry-less multiplication)", lambda d: b""))
     raw = sum(len(c) for c in sample)
     out = []
     for name, f in codecs:
         best = float("inf")
         for _ in range(3):
             t0 = time.thread_time()
-            packed = sum(len(f(c)) for c in sample) if not name.startswith("CRC") else [zlib.crc32(c) for c in sample]
+            if name == "CRC-32 (zlib)":
+                packed = [zlib.crc32(c) for c in sample]
+            elif name.startswith("CRC"):
+                packed = [_native.crc32(c) for c in sample]
+            else:
+                packed = sum(len(f(c)) for c in sample)
             best = min(best, time.thread_time() - t0)
         out.append((name, raw / best / 1e6, packed / raw if isinstance(packed, int) else 0.0))
     return out
@@ -609,9 +618,9 @@ def main(argv: list[str] | None = None) -> None:
     L += [
         f"| {name} | {split[key]:.2f} |"
         for key, name in (
-            ("fill", "fill (C, `fk_fill_blocks`)"),
+            ("fill", "fill (C, `fk_fill_chunk`: the records and, carry-less, their CRC-32)"),
             ("compress", f"compress (zstd level {writer.DEFAULT_ZSTD_LEVEL})"),
-            ("crc", "CRC-32 of each chunk's records (zlib)"),
+            ("crc", "CRC-32 by zlib (where the filler gave none)"),
             ("write", "write (file, one call a chunk)"),
             ("log", "nodes' thread: `log` (staging, chunk layout)"),
         )
@@ -648,11 +657,12 @@ def main(argv: list[str] | None = None) -> None:
         L.append(f"| {label} | {value:.2f} | {'<=' if le else '>='} {need} | {'yes' if ok else 'NO'} |")
     rate = {name: r for name, r, _ in codecs}
     zstd_s = raw_mb / rate[f"zstd level {writer.DEFAULT_ZSTD_LEVEL}"]
-    crc_s = raw_mb / rate["CRC-32 (zlib)"]
+    crc_name = next((k for k in rate if k.startswith("CRC-32 (the log")), "CRC-32 (zlib)")
+    crc_s = raw_mb / rate[crc_name]
     L += [
         "",
         f"Where the hour's logging time goes: {raw_mb:,.0f} MB of records, at this run's codec rates, cost "
-        f"{zstd_s:.2f} s of zstd and {crc_s:.2f} s of CRC-32 alone, {(zstd_s + crc_s) / hn['cpu']:.0%} of the "
+        f"{zstd_s:.2f} s of zstd and {crc_s:.2f} s of CRC-32 ({crc_name[8:-1]}) alone, {(zstd_s + crc_s) / hn['cpu']:.0%} of the "
         f"unlogged run's {hn['cpu']:.2f} s of CPU, before a byte is filled or written; the worker took "
         f"{hr['worker']:.2f} s in all, the nodes' thread {hr['log_main']:.2f} s in `log` and "
         f"{hr['main'] - hn['main'] - hr['log_main']:.2f} s more outside it than without a log (its other work "

@@ -112,6 +112,17 @@ def _load() -> ctypes.CDLL:
             )
     lib.fk_fill_blocks.restype = ctypes.c_int
     lib.fk_fill_blocks.argtypes = [ctypes.POINTER(FkLogBlock), ctypes.c_int32]
+    lib.fk_fill_chunk.restype = ctypes.c_int
+    lib.fk_fill_chunk.argtypes = [
+        ctypes.POINTER(FkLogBlock),
+        ctypes.c_int32,
+        ctypes.c_void_p,
+        ctypes.c_int64,
+        ctypes.POINTER(ctypes.c_uint32),
+    ]
+    lib.fk_log_crc32.restype = ctypes.c_uint32
+    lib.fk_log_crc32.argtypes = [ctypes.c_uint32, ctypes.c_void_p, ctypes.c_int64]
+    lib.fk_log_crc32_accelerated.restype = ctypes.c_int
     return lib
 
 
@@ -131,6 +142,25 @@ def library() -> ctypes.CDLL:
         return _lib
 
 
-def fill_blocks(blocks: ctypes.Array) -> int:
-    """Run ``fk_fill_blocks`` over a ctypes array of :class:`FkLogBlock` (0: done, 1: a block does not fit)."""
-    return library().fk_fill_blocks(blocks, len(blocks))
+def fill_blocks(blocks: ctypes.Array, data: int = 0, size: int = 0, crc: bool = False) -> tuple[int, int | None]:
+    """Run ``fk_fill_blocks`` over a ctypes array of :class:`FkLogBlock`; with ``crc``, in the same call the
+    CRC-32 of the ``size`` bytes at address ``data`` (the chunk just filled). ``(status, crc or None)``,
+    status 0: done, 1: a block does not fit."""
+    if not crc:
+        return library().fk_fill_blocks(blocks, len(blocks)), None
+    out = ctypes.c_uint32()
+    status = library().fk_fill_chunk(blocks, len(blocks), data, size, ctypes.byref(out))
+    return status, out.value
+
+
+def crc32_accelerated() -> bool:
+    """Whether :func:`crc32` multiplies carry-less (faster than zlib's crc32; else use zlib's)."""
+    return bool(library().fk_log_crc32_accelerated())
+
+
+def crc32(data, crc: int = 0) -> int:
+    """``zlib.crc32(data, crc)`` by the library (``data``: a C-contiguous buffer)."""
+    import numpy as np
+
+    buf = np.frombuffer(data, np.uint8)
+    return int(library().fk_log_crc32(crc, buf.ctypes.data, buf.size))

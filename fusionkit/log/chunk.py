@@ -21,8 +21,11 @@ A ``raw`` block is its template copied once (the schema and channel records a ch
 
 Two implementations, tied byte for byte by tests/core/test_log_chunk.py: :func:`fill_numpy`, the
 reference, and ``fk_fill_blocks`` of the log's own C library (``native/log/``, bound in
-:mod:`fusionkit.log._native`), which :func:`best_fill` gives when the library loads: one ctypes call per chunk, during which the GIL is released,
-so the stage writer's worker thread builds the chunk beside the nodes' thread.
+:mod:`fusionkit.log._native`), which :func:`best_fill` gives when the library loads: one ctypes call
+per chunk, during which the GIL is released, so the stage writer's worker thread builds the chunk
+beside the nodes' thread. Asked for it (``crc_size``), that call also returns the CRC-32 of the
+chunk's first ``crc_size`` bytes, by carry-less multiplication (``native/log/src/crc32.c``, several
+times zlib's speed), when the CPU has it; otherwise both fillers return None and the writer uses zlib.
 """
 
 from __future__ import annotations
@@ -82,8 +85,8 @@ def log_times(t: np.ndarray, origin_ns: int, split: bool) -> np.ndarray:
     return ns
 
 
-def fill_numpy(buf: np.ndarray, index: np.ndarray, blocks: list[Block]) -> None:
-    """The reference: each field as a column of the block's ``(n, itemsize)`` byte matrix."""
+def fill_numpy(buf: np.ndarray, index: np.ndarray, blocks: list[Block], crc_size: int | None = None) -> None:
+    """The reference: each field as a column of the block's ``(n, itemsize)`` byte matrix (no CRC: None)."""
     for b in blocks:
         if b.raw:
             buf[b.out_at : b.out_at + b.itemsize] = b.tmpl
@@ -132,10 +135,13 @@ def best_fill():
     return fill_c if c_available() else fill_numpy
 
 
-def fill_c(buf: np.ndarray, index: np.ndarray, blocks: list[Block]) -> None:
-    """The same bytes as :func:`fill_numpy`, by ``fk_fill_blocks`` in one call (the GIL released)."""
+def fill_c(buf: np.ndarray, index: np.ndarray, blocks: list[Block], crc_size: int | None = None) -> int | None:
+    """The same bytes as :func:`fill_numpy`, by ``fk_fill_blocks`` in one call (the GIL released); with
+    ``crc_size``, and a CPU that multiplies carry-less, the CRC-32 of ``buf[:crc_size]`` from the same call."""
     from . import _native
 
+    if crc_size is not None and not 0 <= crc_size <= buf.size:
+        raise ValueError("the CRC's span runs past the buffer")
     arr = (_native.FkLogBlock * len(blocks))()
     base, ibase = buf.ctypes.data, index.ctypes.data
     for c, b in zip(arr, blocks):
@@ -158,8 +164,11 @@ def fill_c(buf: np.ndarray, index: np.ndarray, blocks: list[Block]) -> None:
         c.make_stamps, c.origin_ns, c.split = int(b.make_stamps), b.origin_ns, int(b.split)
         c.chunk_offset = b.out_at
         c.index_out = ibase + b.index_at if b.index_at is not None else None
-    if _native.fill_blocks(arr):
+    crc = crc_size is not None and _native.crc32_accelerated()
+    status, value = _native.fill_blocks(arr, base, crc_size or 0, crc)
+    if status:
         raise ValueError("a block's values do not fit its records, or a block that makes its stamps has rows")
+    return value
 
 
 def checked(b: Block) -> Block:

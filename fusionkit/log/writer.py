@@ -484,11 +484,13 @@ class StageLogger:
             self._inflight.pop(0).result()
         self._inflight.append(self._pool.submit(self._build_chunk, *job))
 
-    def _fill_job(self, job) -> None:
-        buf, _, blocks, index, release = job[:5]
-        self._fill(buf, index, blocks)
+    def _fill_job(self, job) -> int | None:
+        """Fill the chunk's bytes; their CRC when the filler computed it on the way (else None)."""
+        buf, size, blocks, index, release = job[:5]
+        crc = self._fill(buf, index, blocks, crc_size=size)
         for ch, vals in release:
             ch.free.append(vals)
+        return crc
 
     def _drain(self) -> None:
         """Wait for the chunks still being written by the worker (and raise what failed there)."""
@@ -496,21 +498,26 @@ class StageLogger:
             self._inflight.pop(0).result()
 
     def _build_chunk(self, buf, size, blocks, index, release, heads, stamp_arrays) -> None:
-        if blocks:
-            self._fill_job((buf, size, blocks, index, release))
+        crc = self._fill_job((buf, size, blocks, index, release)) if blocks else None
         # the chunk's span, which readers seek by: the least and greatest log time (a stream may step back)
         t_min = min(int(np.minimum.reduce(s)) for s in stamp_arrays)
         t_max = max(int(np.maximum.reduce(s)) for s in stamp_arrays)
-        self._write_chunk(memoryview(buf[:size]), t_min, t_max, index, heads)
+        self._write_chunk(memoryview(buf[:size]), t_min, t_max, index, heads, crc)
 
     def _write_chunk(
-        self, data: memoryview, t_min: int, t_max: int, index: np.ndarray, heads: list[tuple[int, int]]
+        self,
+        data: memoryview,
+        t_min: int,
+        t_max: int,
+        index: np.ndarray,
+        heads: list[tuple[int, int]],
+        crc: int | None = None,
     ) -> None:
-        """Compress, checksum and write one chunk and its message indexes (``index``: their records;
-        ``heads``: each one's channel and offset there), and note its chunk index."""
+        """Compress, checksum (unless the filler gave ``crc``) and write one chunk and its message indexes
+        (``index``: their records; ``heads``: each one's channel and offset there), and note its chunk index."""
         compressed = self._compress(data)
         body = (
-            struct.pack("<QQQI", t_min, t_max, len(data), zlib.crc32(data))
+            struct.pack("<QQQI", t_min, t_max, len(data), zlib.crc32(data) if crc is None else crc)
             + _str(self._compression)
             + struct.pack("<Q", len(compressed))
         )

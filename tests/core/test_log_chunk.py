@@ -279,3 +279,60 @@ def test_the_log_filler_is_a_library_of_its_own_apart_from_the_estimator_core(tm
         core = ctypes.CDLL(str(native.library_path()))
         assert not hasattr(core, "fk_fill_blocks")  # and no log code in the estimator core
     assert not any(p.name.startswith("logchunk") for p in native.core_files())
+
+
+def _x_pow_mod_p(e: int) -> int:
+    """x^e mod the CRC-32 polynomial, by shifts (GF(2) arithmetic, independent of both CRCs)."""
+    r = 1
+    for _ in range(e):
+        r <<= 1
+        if r >> 32:
+            r ^= 0x104C11DB7
+    return r
+
+
+def test_the_carry_less_crc_constants_are_x_to_the_power_mod_p_bit_reversed():
+    from fusionkit.log import _native
+
+    root = _native.sources_root()
+    if root is None:
+        pytest.skip("the C sources are not beside this install")
+    text = (root / "src" / "crc32.c").read_text()
+    for d in (127, 191, 511, 575):
+        k = int(f"{_x_pow_mod_p(d):064b}"[::-1], 2)
+        assert f"#define K{d} 0x{k:016x}ull" in text
+
+
+@needs_c
+def test_the_log_crc_is_zlibs_crc32_at_every_length_offset_and_start():
+    import zlib
+
+    from fusionkit.log import _native
+
+    rng = np.random.default_rng(5)
+    data = rng.integers(0, 256, 5000, dtype=np.uint8)
+    for n in [*range(0, 260), 1024, 4095, 4096, 4097]:
+        off = int(rng.integers(0, 16))
+        part = data[off : off + n]
+        start = int(rng.integers(0, 2**32))
+        assert _native.crc32(part, start) == zlib.crc32(part.tobytes(), start), (n, off)
+
+
+@needs_c
+@pytest.mark.parametrize("split", [False, True])
+def test_the_c_filler_returns_the_crc_of_the_chunk_it_filled(split):
+    import zlib
+
+    from fusionkit.log import _native
+
+    blocks, size, isize = random_blocks(np.random.default_rng(9), split)
+    buf = np.zeros(size + 64, np.uint8)
+    index = np.zeros(isize, np.uint8)
+    crc = chunk.fill_c(buf, index, blocks, crc_size=size)
+    if not _native.crc32_accelerated():
+        assert crc is None  # the writer uses zlib's then
+    else:
+        assert crc == zlib.crc32(buf[:size].tobytes())
+    assert chunk.fill_numpy(buf, index, blocks, crc_size=size) is None
+    with pytest.raises(ValueError, match="past the buffer"):
+        chunk.fill_c(buf, index, blocks, crc_size=buf.size + 1)

@@ -51,6 +51,15 @@ typedef struct fk_log_block {
 /* Fill every block; 0, or 1 for a block whose fields do not fit its record (nothing checked further). */
 int fk_fill_blocks(const fk_log_block *blocks, int32_t nblocks);
 
+/* fk_fill_blocks, then (crc != NULL) *crc = fk_log_crc32(0, data, size): a chunk's records and their
+ * checksum in one call, so the caller's thread hands the GIL over once for both. */
+int fk_fill_chunk(const fk_log_block *blocks, int32_t nblocks, const uint8_t *data, int64_t size, uint32_t *crc);
+
+/* CRC-32 as zlib's crc32(data, crc) computes it (MCAP's chunk checksum); carry-less multiplication where the
+ * CPU has it (fk_log_crc32_accelerated() != 0), else a byte-wise table (slower than zlib: use zlib then). */
+uint32_t fk_log_crc32(uint32_t crc, const uint8_t *data, int64_t size);
+int fk_log_crc32_accelerated(void);
+
 /* The hash of the sources this library was built from (CMakeLists.txt: FK_LOG_SOURCE_HASH). */
 const char *fk_log_source_hash(void);
 

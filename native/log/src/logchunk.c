@@ -80,6 +80,14 @@ int fk_fill_blocks(const fk_log_block *blocks, int32_t nblocks)
     return 0;
 }
 
+int fk_fill_chunk(const fk_log_block *blocks, int32_t nblocks, const uint8_t *data, int64_t size, uint32_t *crc)
+{
+    int status = fk_fill_blocks(blocks, nblocks);
+    if (status == 0 && crc)
+        *crc = fk_log_crc32(0, data, size);
+    return status;
+}
+
 #ifndef FK_LOG_SOURCE_HASH
 #define FK_LOG_SOURCE_HASH ""
 #endif
