@@ -463,6 +463,8 @@ HOUR_VARIANTS = {
     "log (defaults)": DEFAULT,
     "log, numpy filler": {"filler": "numpy"},
     "log, no worker thread": {"background": False},
+    "log, zstd level -5": {"level": -5},
+    "log, chunks of 4 MiB": {"chunk_size": 4 << 20},
 }
 
 
