@@ -13,6 +13,9 @@ from fusionkit.timebase import DEFAULT_EPOCH_NS
 
 FIXTURES = Path(__file__).resolve().parents[1] / "fixtures"
 JSON_LOG = FIXTURES / "logs" / "json_format_v1.mcap"
+# `fusionkit run` of a sim -> tilt_heading -> ekf graph (3 s), by the stage log 2 writer (CDR messages
+# beginning with a builtin_interfaces/Time stamp), at commit c7b5788
+V2_LOG = FIXTURES / "logs" / "cdr_stamped_v2_run.mcap"
 
 GRAPH = """\
 name: spin
@@ -166,6 +169,40 @@ def test_logs_of_the_first_json_format_work_everywhere(cli, tmp_path):
     assert code == 0, err
     got = read_log(tmp_path / "replayed.mcap").streams["/log/gyro"]
     assert got.values.tobytes() == old.streams["/src/gyro"].values.tobytes()
+
+
+def test_logs_of_the_stamped_cdr_format_2_work_everywhere(cli, tmp_path):
+    old = read_log(V2_LOG)
+    assert old.metadata["fusionkit.log"]["format"].startswith("fusionkit stage log 2")
+    code, text, _ = cli("log", "info", V2_LOG)
+    assert code == 0 and "/ekf/attitude" in text and "finished ok" in text
+    code, text, _ = cli("eval", V2_LOG, "--no-plots", "--out", tmp_path / "ev")
+    assert code == 0 and "ekf" in text
+    code, _, _ = cli("log", "export", V2_LOG, "--topic", "/sim/gyro", "-o", tmp_path / "g.csv")
+    assert code == 0
+    exported = np.loadtxt(tmp_path / "g.csv", delimiter=",", skiprows=1)
+    assert exported[:, 2:].tobytes() == old.streams["/sim/gyro"].values.tobytes()
+    # rerun rebuilds the graph from the log's metadata and writes a format 3 log of the same records
+    code, _, err = cli("rerun", V2_LOG, "-o", tmp_path / "again.mcap", "-q")
+    assert code == 0, err
+    new = read_log(tmp_path / "again.mcap")
+    assert new.metadata["fusionkit.log"]["format"].startswith("fusionkit stage log 3")
+    for topic in ("/sim/gyro", "/mag_heading/heading"):
+        assert new.streams[topic].values.tobytes() == old.streams[topic].values.tobytes()
+        assert np.array_equal(new.log_times[topic], old.log_times[topic])
+    np.testing.assert_allclose(
+        new.streams["/ekf/attitude"].values, old.streams["/ekf/attitude"].values, rtol=0, atol=1e-12
+    )
+    # and the mcap source replays it
+    replay = tmp_path / "replay.yaml"
+    replay.write_text(f"""nodes:
+  log: {{plugin: mcap, params: {{path: {V2_LOG}, topics: {{gyro: /sim/gyro, accel: /sim/accel}}}}}}
+  est: {{plugin: complementary, inputs: {{gyro: log.gyro, accel: log.accel}}}}
+""")
+    code, _, err = cli("run", replay, "-o", tmp_path / "replayed.mcap", "-q")
+    assert code == 0, err
+    got = read_log(tmp_path / "replayed.mcap").streams["/log/gyro"]
+    assert got.values.tobytes() == old.streams["/sim/gyro"].values.tobytes()
 
 
 def test_log_time_is_the_recordings_utc_where_the_source_knows_it(cli, tmp_path):
