@@ -38,7 +38,7 @@ from . import chunk, encoding, foxglove
 META_RUN = "fusionkit"
 META_SUMMARY = "fusionkit.summary"
 META_LOG = "fusionkit.log"
-LOG_FORMAT = "fusionkit stage log 2: ros2msg schemas, cdr messages"
+LOG_FORMAT = "fusionkit stage log 3: ros2msg schemas, cdr messages (t and the fields; the log time is origin + t)"
 MAGIC = b"\x89MCAP0\r\n"
 COMPRESSIONS = ("zstd", "lz4", "")
 FILLERS = ("auto", "c", "numpy")
@@ -101,6 +101,7 @@ class _Channel:
         "tmpl",
         "cols",
         "values_at",
+        "stamp_at",
         "vals",
         "n",
         "seq",
@@ -123,10 +124,12 @@ class _Channel:
         rec["cdr_header"] = encoding.CDR_LE_HEADER_U4
         if block is None:
             self.values_at = dtype.fields["values"][1]
+            self.stamp_at = 0
             self.cols = np.arange(dtype["values"].shape[0], dtype=np.int32)
         else:  # a Foxglove transform: the attitude's t, roll, pitch, heading, qw, qx, qy, qz -> x, y, z, w
             rec["frames"] = block
             self.values_at = dtype.fields["rotation"][1]
+            self.stamp_at = dtype.fields["sec"][1]
             self.cols = np.array([5, 6, 7, 4], np.int32)
         self.tmpl = rec.view(np.uint8).copy()
         self.n = 0
@@ -441,6 +444,7 @@ class StageLogger:
                         target.seq,
                         target.values_at,
                         isize + 15,
+                        stamp_at=target.stamp_at,
                         make_stamps=target is ch,
                         origin_ns=self._origin_ns,
                         split=split,
@@ -480,11 +484,13 @@ class StageLogger:
             self._inflight.pop(0).result()
         self._inflight.append(self._pool.submit(self._build_chunk, *job))
 
-    def _fill_job(self, job) -> None:
-        buf, _, blocks, index, release = job[:5]
-        self._fill(buf, index, blocks)
+    def _fill_job(self, job) -> int | None:
+        """Fill the chunk's bytes; their CRC when the filler computed it on the way (else None)."""
+        buf, size, blocks, index, release = job[:5]
+        crc = self._fill(buf, index, blocks, crc_size=size)
         for ch, vals in release:
             ch.free.append(vals)
+        return crc
 
     def _drain(self) -> None:
         """Wait for the chunks still being written by the worker (and raise what failed there)."""
@@ -492,21 +498,26 @@ class StageLogger:
             self._inflight.pop(0).result()
 
     def _build_chunk(self, buf, size, blocks, index, release, heads, stamp_arrays) -> None:
-        if blocks:
-            self._fill_job((buf, size, blocks, index, release))
+        crc = self._fill_job((buf, size, blocks, index, release)) if blocks else None
         # the chunk's span, which readers seek by: the least and greatest log time (a stream may step back)
         t_min = min(int(np.minimum.reduce(s)) for s in stamp_arrays)
         t_max = max(int(np.maximum.reduce(s)) for s in stamp_arrays)
-        self._write_chunk(memoryview(buf[:size]), t_min, t_max, index, heads)
+        self._write_chunk(memoryview(buf[:size]), t_min, t_max, index, heads, crc)
 
     def _write_chunk(
-        self, data: memoryview, t_min: int, t_max: int, index: np.ndarray, heads: list[tuple[int, int]]
+        self,
+        data: memoryview,
+        t_min: int,
+        t_max: int,
+        index: np.ndarray,
+        heads: list[tuple[int, int]],
+        crc: int | None = None,
     ) -> None:
-        """Compress, checksum and write one chunk and its message indexes (``index``: their records;
-        ``heads``: each one's channel and offset there), and note its chunk index."""
+        """Compress, checksum (unless the filler gave ``crc``) and write one chunk and its message indexes
+        (``index``: their records; ``heads``: each one's channel and offset there), and note its chunk index."""
         compressed = self._compress(data)
         body = (
-            struct.pack("<QQQI", t_min, t_max, len(data), zlib.crc32(data))
+            struct.pack("<QQQI", t_min, t_max, len(data), zlib.crc32(data) if crc is None else crc)
             + _str(self._compression)
             + struct.pack("<Q", len(compressed))
         )

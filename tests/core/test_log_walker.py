@@ -160,9 +160,9 @@ def test_foreign_and_first_format_logs(tmp_path):
             for k, cid in enumerate(ids):
                 rec = np.zeros(1, lay)
                 t = i * 0.01 - 0.5 * k
+                rec["cdr_header"] = encoding.CDR_LE_HEADER_U4
                 rec["values"][0] = [t, *rng.standard_normal(3)]
                 stamp = 10**9 + int(t * 1e9)
-                encoding.fill_stamp(rec, np.array([stamp]))
                 w.add_message(cid, log_time=stamp, data=rec.tobytes(), publish_time=0)
         w.finish()
     walker, _ = same_as_whole(path, ["/g/gyro", "/h/gyro"])
