@@ -121,9 +121,45 @@ def nav_to_ned_matrix(nav: str) -> np.ndarray:
 
 def rotate_vectors(m: np.ndarray, v) -> np.ndarray:
     """``m @ v`` for each row of ``v`` (shape (n, 3)); NaN rows stay NaN."""
+    m = np.asarray(m, float)
+    v = np.asarray(v, float)
+    perm = _signed_permutation(m)
+    if perm is not None and v.ndim == 2 and v.shape[1] == 3:
+        return _permute_signs(perm, v)
     # einsum, not ``v @ m.T``: a (n, 3) x (3, 3) matmul goes to a threaded BLAS, which took 1.2 s for an hour of
     # 286 Hz samples on a loaded 2-core machine against 0.1 s here (the same products and sums)
-    return np.einsum("ij,nj->ni", np.asarray(m, float), np.asarray(v, float))
+    return np.einsum("ij,nj->ni", m, v)
+
+
+def _signed_permutation(m: np.ndarray) -> tuple[tuple[int, float], ...] | None:
+    """Per row of a 3 x 3 ``m``, (the column of its one nonzero entry, that entry +-1); None if ``m`` is not so."""
+    if m.shape != (3, 3):
+        return None
+    out = []
+    for row in m:
+        nz = np.flatnonzero(row)
+        if len(nz) != 1 or abs(row[nz[0]]) != 1.0:
+            return None
+        out.append((int(nz[0]), float(row[nz[0]])))
+    return tuple(out) if sorted(j for j, _ in out) == [0, 1, 2] else None
+
+
+def _permute_signs(perm: tuple[tuple[int, float], ...], v: np.ndarray) -> np.ndarray:
+    """:func:`rotate_vectors` by a signed permutation (the frame changes between ENU/NED, FLU/FRD, z up/down),
+    with einsum's result bit for bit at a third of its time: einsum sums ``+0 + m_i0 v_0 + m_i1 v_1 + m_i2
+    v_2``, so a -0 comes out +0, and a NaN or inf in one column makes the row's other columns NaN (0 * inf).
+    (Only the sign bit of a NaN may differ, which no comparison, sanitize or log reader sees.)"""
+    out = np.empty(v.shape)
+    for i, (j, sign) in enumerate(perm):
+        np.multiply(v[:, j], sign, out=out[:, i])
+    out += 0.0
+    finite = np.isfinite(v)
+    if not finite.all():
+        bad = ~finite
+        for i, (j, _) in enumerate(perm):
+            others = bad[:, [k for k in range(3) if k != j]].any(axis=1)
+            out[others, i] = np.nan
+    return out
 
 
 def convert_attitude(q, nav_to_ned: np.ndarray, data_to_frd: np.ndarray) -> np.ndarray:

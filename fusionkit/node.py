@@ -21,6 +21,8 @@ import math
 from dataclasses import dataclass, field
 from typing import AbstractSet, Any, ClassVar, Mapping, Sequence
 
+import numpy as np
+
 from .records import Chunk, RecordType
 from .timebase import TimeOrigin
 
@@ -92,13 +94,25 @@ class Port:
 
 @dataclass
 class NodeContext:
-    """What the runtime gives a node: its name, counters for the run summary, warnings, and the config's folder."""
+    """What the runtime gives a node: its name, counters for the run summary, warnings, the config's folder,
+    and which of its outputs the run reads.
+
+    ``consumed``: the output ports whose values somebody reads in this run (wired to another node, logged or
+    tapped); None, the default, means all of them. A node may skip computing the values of a port not in it,
+    but it still returns that port's records with their true times, the values being :func:`uncomputed`
+    (so the run summary's record counts and the node's counters stay what a full run reports).
+    """
 
     name: str
     base_dir: str = "."
     counters: dict[str, int] = field(default_factory=dict)
     warnings: list[str] = field(default_factory=list)
     max_warnings: int = 20
+    consumed: frozenset[str] | None = None
+
+    def wants(self, port: str) -> bool:
+        """Whether anything in this run reads the values of output ``port`` (see ``consumed``)."""
+        return self.consumed is None or port in self.consumed
 
     def count(self, key: str, n: int = 1) -> None:
         """Add ``n`` to the counter ``key`` (for example "nan_dropped"); counters appear in the summary and log."""
@@ -111,6 +125,14 @@ class NodeContext:
         if len(self.warnings) < self.max_warnings:
             self.warnings.append(text)
         self.count("warnings")
+
+
+def uncomputed(n: int, width: int) -> np.ndarray:
+    """Values (n, width) of records nobody reads (see :attr:`NodeContext.consumed`): NaN, read-only, no memory."""
+    return np.broadcast_to(_NAN, (n, width))
+
+
+_NAN = np.float64(np.nan)
 
 
 class Node:

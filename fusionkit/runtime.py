@@ -108,12 +108,17 @@ def versions(registry: Registry) -> dict[str, str]:
     return out
 
 
-def instantiate(graph: Graph) -> tuple[dict[str, Node], dict[str, NodeContext]]:
+def instantiate(
+    graph: Graph, consumed: dict[str, frozenset[str]] | None = None
+) -> tuple[dict[str, Node], dict[str, NodeContext]]:
+    """The graph's nodes and their contexts; ``consumed``: per node, the output ports the run reads (None: all)."""
     nodes: dict[str, Node] = {}
     ctxs: dict[str, NodeContext] = {}
     for name in graph.order:
         spec = graph.nodes[name]
-        ctx = NodeContext(name, base_dir=graph.base_dir)
+        ctx = NodeContext(
+            name, base_dir=graph.base_dir, consumed=None if consumed is None else consumed.get(name, frozenset())
+        )
         try:
             nodes[name] = spec.plugin.cls(spec.params, ctx)
         except FusionkitError:
@@ -222,7 +227,9 @@ def run_graph(
     on the run clock) to the end of the window that emitted its estimate.
     """
     started = time.perf_counter()
-    nodes, ctxs = instantiate(graph)
+    taps = list(taps)
+    # without a log or a tap, only the wired ports are read: the others' values need not be computed
+    nodes, ctxs = instantiate(graph, None if output is not None or taps else consumed_ports(graph))
     sources = {n: node for n, node in nodes.items() if isinstance(node, Source)}
     if not sources:
         raise FusionkitError(f"graph {graph.name!r} has no source node")
@@ -242,7 +249,6 @@ def run_graph(
         raise FusionkitError(f"the window length must be positive, not {chunk}")
     stages = _stages(graph, nodes, registry)
     logger = None
-    taps = list(taps)
     samples: dict[str, int] = {}
     last_t: dict[tuple[str, str], float] = {}
     pacing: _Pacing | None = None
@@ -427,6 +433,15 @@ def _finish(
             _check_outputs(st.name, st.declared, outs, -math.inf, math.inf, last_t)
             emit(st, outs)
         final[st.name] = outs
+
+
+def consumed_ports(graph: Graph) -> dict[str, frozenset[str]]:
+    """Per node, its output ports that another node's input is wired to."""
+    wired: dict[str, set[str]] = {name: set() for name in graph.order}
+    for spec in graph.nodes.values():
+        for a, b in spec.inputs.values():
+            wired[a].add(b)
+    return {name: frozenset(ports) for name, ports in wired.items()}
 
 
 def _clocks(sources: dict[str, Source], realtime: bool) -> dict[str, str]:

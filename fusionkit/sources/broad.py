@@ -18,7 +18,7 @@ from typing import Any, Mapping
 import numpy as np
 
 from .. import frames
-from ..node import NodeContext, Param, Port
+from ..node import NodeContext, Param, Port, uncomputed
 from ..records import ACCEL, ATTITUDE, GYRO, MAG, Chunk, diagnostics_type
 from ._recorded import (
     BLOCK_ROWS_PARAM,
@@ -63,19 +63,20 @@ def load_broad(path: Path) -> dict[str, np.ndarray]:
     return out
 
 
-def broad_blocks(path: Path, rows: int):
-    """``(n, sampling_rate, blocks)``: the trial's row count, rate, and an iterator of its fields in blocks of
-    ``rows`` rows (dicts as :func:`load_broad`'s without ``sampling_rate``).
+def broad_blocks(path: Path, rows: int, fields: tuple[str, ...] = BROAD_FIELDS[:-1]):
+    """``(n, sampling_rate, blocks)``: the trial's row count, rate, and an iterator of its ``fields`` in blocks
+    of ``rows`` rows (dicts as :func:`load_broad`'s without ``sampling_rate``).
 
-    An HDF5 trial is read by slices (only a block in memory); a .mat file is loaded whole (MATLAB v5
-    cannot be read in parts) and handed out in blocks. Shapes are checked first, as :func:`load_broad` does.
+    An HDF5 trial is read by slices (only a block in memory, and only the fields asked for); a .mat file is
+    loaded whole (MATLAB v5 cannot be read in parts) and handed out in blocks. Every field's shape is checked
+    first, as :func:`load_broad` does.
     """
     with open(path, "rb") as fh:
         magic = fh.read(8)
     if magic != b"\x89HDF\r\n\x1a\n":
         d = load_broad(path)
         n = d["imu_gyr"].shape[0]
-        return n, d["sampling_rate"], ({k: d[k][a:b] for k in BROAD_FIELDS[:-1]} for a, b in row_blocks(n, rows))
+        return n, d["sampling_rate"], ({k: d[k][a:b] for k in fields} for a, b in row_blocks(n, rows))
     from ..optional import require
 
     h5py = require("h5py", "reading a BROAD trial in HDF5 (.hdf5)")
@@ -101,8 +102,9 @@ def broad_blocks(path: Path, rows: int):
     def blocks():
         with f:
             for a, b in row_blocks(n, rows):
-                out = {name: np.asarray(f[name][a:b], float) for name in BROAD_FIELDS[:-1]}
-                out["movement"] = out["movement"].reshape(-1)
+                out = {name: np.asarray(f[name][a:b], float) for name in fields}
+                if "movement" in out:
+                    out["movement"] = out["movement"].reshape(-1)
                 yield out
 
     return n, rate, blocks()
@@ -164,6 +166,22 @@ def broad_quat_to_ned_frd(q_enu_sensor) -> np.ndarray:
     return frames.convert_attitude(q_enu_sensor, frames.ENU_TO_NED, SENSOR_TO_FRD)
 
 
+def occluded_rows(q: np.ndarray) -> np.ndarray:
+    """Rows of ``opt_quat`` (n, 4) that are no attitude: a NaN or inf, or a zero (or underflowing) norm."""
+    s = np.einsum("ij,ij->i", q, q)
+    return ~((s > 0.0) & (s < np.inf))
+
+
+def reference_values(q: np.ndarray, occluded: np.ndarray) -> np.ndarray:
+    """ATTITUDE rows of BROAD ``opt_quat`` (n, 4); the ``occluded`` rows (:func:`occluded_rows`) all NaN."""
+    if not occluded.any():
+        return frames.attitude_values(broad_quat_to_ned_frd(q))
+    ref = np.full((q.shape[0], 7), np.nan)
+    # each row converted on its own: the others as the whole block's conversion gives them, bit for bit
+    ref[~occluded] = frames.attitude_values(broad_quat_to_ned_frd(q[~occluded]))
+    return ref
+
+
 class BroadSource(RecordedSource):
     """One BROAD trial: gyro, accel, mag in body FRD, the optical reference and the movement flag."""
 
@@ -187,7 +205,9 @@ class BroadSource(RecordedSource):
     def __init__(self, params: Mapping[str, Any], ctx: NodeContext) -> None:
         super().__init__(params, ctx)
         self.path = require_file(resolve_path(self.p["path"], ctx), "BROAD trial")
-        n, self.sampling_rate, blocks = broad_blocks(self.path, self.p["block_rows"])
+        # the movement flag is read only when something reads it; the reference always (its NaN rows are counted)
+        fields = tuple(f for f in BROAD_FIELDS[:-1] if f != "movement" or ctx.wants("movement"))
+        n, self.sampling_rate, blocks = broad_blocks(self.path, self.p["block_rows"], fields)
         self._set_blocks(
             self._convert(blocks),
             sanitized=("gyro", "accel", "mag"),
@@ -195,22 +215,33 @@ class BroadSource(RecordedSource):
         )
 
     def _convert(self, blocks):
-        """Each block of raw fields as the node's streams; counts the occluded reference rows kept."""
+        """Each block of raw fields as the node's streams; counts the occluded reference rows kept.
+
+        The reference and the movement flag, which no estimator reads, are converted only when the run reads
+        them (a log, a tap, a wire; :attr:`NodeContext.consumed`); otherwise their records keep their times
+        and counts, with uncomputed values. The sensor streams are always converted: they are sanitised,
+        which counts what it drops.
+        """
         start = 0
+        want_ref, want_mv = self.ctx.wants("reference"), self.ctx.wants("movement")
         for d in blocks:
-            stop = start + d["imu_gyr"].shape[0]
-            t = np.arange(start, stop) / self.sampling_rate
-            start = stop
-            ref = frames.attitude_values(broad_quat_to_ned_frd(d["opt_quat"]))
-            self.ctx.count("reference.nan_kept", int(np.isnan(ref[:, 3]).sum()))
+            n = d["imu_gyr"].shape[0]
+            t = np.arange(start, start + n) / self.sampling_rate
+            start += n
+            occluded = occluded_rows(d["opt_quat"])
+            self.ctx.count("reference.nan_kept", int(np.count_nonzero(occluded)))
             # float64 arrays of the right shapes by construction; one time array for the five streams (so
             # that the windows' time slices are shared too)
             yield {
                 "gyro": Chunk.of_arrays(GYRO, t, broad_sensor_to_frd(d["imu_gyr"])),
                 "accel": Chunk.of_arrays(ACCEL, t, broad_sensor_to_frd(d["imu_acc"])),
                 "mag": Chunk.of_arrays(MAG, t, broad_sensor_to_frd(d["imu_mag"])),
-                "reference": Chunk.of_arrays(ATTITUDE, t, ref),
-                "movement": Chunk.of_arrays(MOVEMENT, t, (d["movement"] != 0).astype(float).reshape(-1, 1)),
+                "reference": Chunk.of_arrays(
+                    ATTITUDE, t, reference_values(d["opt_quat"], occluded) if want_ref else uncomputed(n, 7)
+                ),
+                "movement": Chunk.of_arrays(
+                    MOVEMENT, t, (d["movement"] != 0).astype(float).reshape(-1, 1) if want_mv else uncomputed(n, 1)
+                ),
             }
 
     def state_metadata(self) -> dict[str, Any]:

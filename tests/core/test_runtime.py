@@ -194,8 +194,8 @@ def test_finish_records_flow_downstream_counted_logged_and_tapped(registry, tmp_
     made = {}
     real = rt.instantiate
 
-    def spy(graph):
-        nodes, ctxs = real(graph)
+    def spy(graph, *args):
+        nodes, ctxs = real(graph, *args)
         made.update(nodes)
         return nodes, ctxs
 

@@ -193,3 +193,80 @@ def test_shared_trials(make_node, shared_data, name):
     assert len(results) >= 6 and np.median(moved) > 20
     assert err.max() < 2.0, f"errors {np.round(err, 2)} deg over rotations {np.round(moved, 1)} deg"
     assert np.median(wrong) > 5 * np.median(err)
+
+
+def test_occluded_rows_are_the_rows_the_conversion_makes_nan():
+    from fusionkit import frames
+    from fusionkit.sources.broad import occluded_rows, reference_values
+
+    rng = np.random.default_rng(3)
+    q = rng.normal(size=(40, 4))
+    q[3, 1] = np.nan
+    q[7] = 0.0  # no attitude at all
+    q[11, 0] = np.inf
+    q[15] = [-0.0, 0.0, -0.0, 0.0]
+    q[19] = 1e-170  # a norm that underflows: the normalisation divides by zero
+    bad = occluded_rows(q)
+    assert np.flatnonzero(bad).tolist() == [3, 7, 11, 15, 19]
+    ref = reference_values(q, bad)
+    assert np.isnan(ref[bad]).all() and np.isfinite(ref[~bad]).all()
+    # every other row as the plain conversion gives it, bit for bit
+    with np.errstate(divide="ignore", invalid="ignore"):
+        plain = frames.attitude_values(broad_quat_to_ned_frd(q))
+    np.testing.assert_array_equal(ref[~bad], plain[~bad])
+    assert np.isnan(plain[[3, 7, 11, 15]]).all()  # the conversion makes those NaN itself
+    assert not np.isfinite(plain[19, 3])  # and this one inf: the reference had no attitude there either
+
+
+def _run_broad(path, tmp_path, log, extra=""):
+    from fusionkit.graph import parse_graph
+    from fusionkit.plugins import Registry
+    from fusionkit.runtime import run_graph
+
+    registry = Registry.load()
+    text = (
+        "name: b\nnodes:\n  imu:\n    plugin: broad\n"
+        f"    params: {{path: {path}, block_rows: 300}}\n"
+        "  gyro_out:\n    plugin: csv_sink\n    inputs: {stream: imu.gyro}\n    params: {path: gyro.csv}\n" + extra
+    )
+    g = parse_graph(text, registry, filename="b.yaml", base_dir=str(tmp_path))
+    seen = {}
+
+    def keep(topic, ch):
+        seen.setdefault(topic, []).append(ch.values.copy())
+
+    summary = run_graph(g, registry, tmp_path / "b.mcap" if log else None, taps=[keep] if log else ())
+    return summary, seen, (tmp_path / "gyro.csv").read_bytes()
+
+
+@pytest.mark.parametrize("fixture", [HDF5, MAT])
+def test_streams_nothing_reads_are_counted_but_not_converted(fixtures_dir, tmp_path, monkeypatch, fixture):
+    """Without a log or tap, the reference and the movement flag are not converted, yet the summary reports
+    the same record counts and counters, and the consumer gets the same records, as in a logged run."""
+    import fusionkit.sources.broad as broad
+
+    calls = []
+    real = broad.reference_values
+    monkeypatch.setattr(broad, "reference_values", lambda *a: calls.append(1) or real(*a))
+    logged, seen, gyro_logged = _run_broad(fixtures_dir / fixture, tmp_path, log=True)
+    assert calls, "a logged run converts the reference"
+    calls.clear()
+    unlogged, _, gyro = _run_broad(fixtures_dir / fixture, tmp_path, log=False)
+    assert not calls, "nothing reads the reference: it is not converted"
+    assert gyro == gyro_logged
+    assert unlogged.samples == logged.samples and "/imu/reference" in unlogged.samples
+    assert unlogged.counters == logged.counters
+    assert unlogged.warnings == logged.warnings
+    if fixture == MAT:
+        assert unlogged.counters["imu"]["reference.nan_kept"] == 10
+    # a node wired to the reference gets it converted, as the logged run had it
+    _run_broad(
+        fixtures_dir / fixture,
+        tmp_path,
+        log=False,
+        extra="  ref_out:\n    plugin: csv_sink\n    inputs: {stream: imu.reference}\n    params: {path: ref.csv}\n",
+    )
+    assert calls
+    np.testing.assert_array_equal(
+        np.loadtxt(tmp_path / "ref.csv", delimiter=",", skiprows=1)[:, 1:], np.concatenate(seen["/imu/reference"])
+    )

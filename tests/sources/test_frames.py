@@ -156,3 +156,33 @@ def test_to_canonical_units_and_error_message():
         frames.to_canonical([1.0], "furlong", "rad/s", "data.csv, column gx")
     with pytest.raises(UnitError, match=r"'g' is a m/s\^2 unit"):
         frames.to_canonical([1.0], "g", "rad/s", "data.csv")
+
+
+@pytest.mark.parametrize(
+    "m",
+    [frames.FLU_TO_FRD, frames.ENU_TO_NED, np.eye(3), -np.eye(3), [[0, 0, 1], [-1, 0, 0], [0, -1, 0]]],
+    ids=["flu_frd", "enu_ned", "identity", "minus", "cycle"],
+)
+def test_rotate_vectors_by_a_signed_permutation_equals_einsum(m):
+    """The fast path for the frame changes gives einsum's products and sums, -0 and NaN included."""
+    rng = np.random.default_rng(7)
+    specials = np.array([0.0, -0.0, np.nan, np.inf, -np.inf, 1.0, -1.0, 5e-324, -5e-324, 1e308, -1e308])
+    m = np.asarray(m, float)
+    assert frames._signed_permutation(m) is not None
+    for _ in range(50):
+        v = rng.normal(size=(300, 3))
+        mask = rng.random(v.shape) < 0.3
+        v[mask] = rng.choice(specials, size=int(mask.sum()))
+        got = frames.rotate_vectors(m, v)
+        want = np.einsum("ij,nj->ni", m, v)
+        same_bits = got.view(np.int64) == want.view(np.int64)
+        assert (same_bits | (np.isnan(got) & np.isnan(want))).all()
+
+
+def test_rotate_vectors_general_matrix_unchanged():
+    m = frames.check_rotation_matrix(
+        np.array([[0.36, 0.48, -0.8], [-0.8, 0.6, 0.0], [0.48, 0.64, 0.6]]), "m"
+    )  # not a permutation: einsum
+    assert frames._signed_permutation(m) is None
+    v = np.random.default_rng(1).normal(size=(10, 3))
+    np.testing.assert_array_equal(frames.rotate_vectors(m, v), np.einsum("ij,nj->ni", m, v))
