@@ -68,6 +68,9 @@ def sanitize(
     else:
         prev = running_previous(t, last_t)
         non_inc = bad_t | (t <= prev)
+    if prev is None and _clean(chunk.rtype.name, v):
+        # the usual case: in time order, every value finite and plausible, so nothing to count or drop
+        return _count_gaps(chunk, ctx, stream, last_t, gap_factor)
     implausible = implausible_rows(chunk.rtype.name, v) & ~non_inc
     finite = np.isfinite(v)
     # all() over the whole array first: a row-wise reduction over 3 columns is 50 times slower
@@ -126,6 +129,10 @@ def sanitize(
     else:  # every row kept, the usual case: no copy, and the same objects (streams of one clock keep sharing
         # their time array, which lets the source cut one time slice per window for all of them)
         out = chunk if v is chunk.values else Chunk(chunk.rtype, t, v)
+    return _count_gaps(out, ctx, stream, last_t, gap_factor)
+
+
+def _count_gaps(out: Chunk, ctx: NodeContext, stream: str, last_t: float, gap_factor: float) -> Chunk:
     if len(out) > 2:
         dt = np.diff(np.concatenate([[last_t], out.t]) if np.isfinite(last_t) else out.t)
         med = float(np.median(dt))
@@ -137,6 +144,20 @@ def sanitize(
                 f"stream {stream!r}: {int(gaps.sum())} gap(s), the first of {dt[k]:.3f} s (median interval {med:.4f} s)"
             )
     return out
+
+
+def _clean(rtype: str, values: np.ndarray) -> bool:
+    """Whether every value is finite and (where :data:`PLAUSIBLE` checks every column) plausible, in two
+    passes without a temporary: a NaN makes both comparisons false, an inf the limit's."""
+    if values.size == 0:
+        return True
+    spec = PLAUSIBLE.get(rtype)
+    if spec is None:
+        return bool(np.isfinite(values).all())
+    cols, limit, _ = spec
+    if cols != tuple(range(values.shape[1])):
+        return False  # some columns unchecked (a GPS's valid flag, course): the full test
+    return bool(values.min() >= -limit) and bool(values.max() <= limit)
 
 
 def implausible_rows(rtype: str, values: np.ndarray) -> np.ndarray:

@@ -183,6 +183,8 @@ class RecordedSource(Source):
                 self._buf[port].append(Chunk.of_arrays(out.rtype, out.t, out.values, ordered=True))
         if self._finished >= set(self._buf) or self._until == math.inf:
             self._more = False
+        # how far every unfinished stream has been read: the windows before it need no further block
+        self._read_until = min((self._last_t[p] for p in self._buf if p not in self._finished), default=math.inf)
 
     def stream(self, port: str) -> Chunk:
         """The whole (converted, sanitised) stream of ``port``; empty when the recording has none."""
@@ -234,11 +236,7 @@ class RecordedSource(Source):
 
     def _read_blocks(self, t_end: float) -> dict[str, Chunk]:
         # a later row with t < t_end would be dropped as not after the times already read
-        while (
-            self._more
-            and self._until < t_end
-            and min(self._last_t[p] for p in self._buf if p not in self._finished) < t_end
-        ):
+        while self._more and self._until < t_end and self._read_until < t_end:
             block = next(self._blocks, None)
             if block is None:
                 self._more = False
@@ -246,34 +244,42 @@ class RecordedSource(Source):
             self._ingest(block)
         out = dict(self._empty)
         pos = self._pos
-        shared: tuple[np.ndarray | None, int, int, np.ndarray | None] = (
-            None,
-            -1,
-            -1,
-            None,
-        )  # (time array, start, stop, its slice): streams of one clock share it
+        of_arrays = Chunk.of_arrays
+        # (time array, start, stop, its slice): streams of one clock share it, so it is cut once per window
+        shared_t, shared_start, shared_stop, shared_slice = None, -1, -1, None
         for port, parts in self._buf.items():
-            pieces = []
-            while parts:
-                c, start = parts[0], pos[port]
-                if c.t is shared[0] and start == shared[1]:
-                    stop = shared[2]
-                else:
-                    stop = int(c.t.searchsorted(t_end, side="left"))
-                    shared = (c.t, start, stop, c.t[start:stop])
+            if not parts:
+                continue
+            c, start = parts[0], pos[port]
+            t = c.t
+            if t is shared_t and start == shared_start:
+                stop = shared_stop
+            else:
+                stop = int(t.searchsorted(t_end, side="left"))
+                shared_t, shared_start, shared_stop, shared_slice = t, start, stop, t[start:stop]
+            if stop < t.shape[0]:  # the usual case: the window ends inside the first block
                 if stop > start:
-                    pieces.append(Chunk.of_arrays(c.rtype, shared[3], c.values[start:stop], True))
+                    out[port] = of_arrays(c.rtype, shared_slice, c.values[start:stop], True)
+                    pos[port] = stop
+                continue
+            pieces = [of_arrays(c.rtype, shared_slice, c.values[start:], True)] if t.shape[0] > start else []
+            parts.pop(0)
+            pos[port] = 0
+            while parts:  # a window across a block edge
+                c = parts[0]
+                stop = int(c.t.searchsorted(t_end, side="left"))
+                if stop:
+                    pieces.append(of_arrays(c.rtype, c.t[:stop], c.values[:stop], True))
                 if stop < c.t.shape[0]:
-                    pos[port] = max(start, stop)
+                    pos[port] = stop
                     break
                 parts.pop(0)
-                pos[port] = 0
             if pieces:
-                # a window across a block edge: only its own rows are copied
+                # only the window's own rows are copied
                 out[port] = (
                     pieces[0]
                     if len(pieces) == 1
-                    else Chunk.of_arrays(
+                    else of_arrays(
                         pieces[0].rtype,
                         np.concatenate([c.t for c in pieces]),
                         np.concatenate([c.values for c in pieces]),
