@@ -73,15 +73,21 @@ class Registry:
         off = frozenset(disabled) | frozenset(s.strip() for s in env.split(",") if s.strip())
         reg = cls(disabled=off)
         eps = list(entry_points) if entry_points is not None else list(metadata.entry_points(group=GROUP))
+        # a distribution's name and version parse its METADATA file (with the email package) at every read:
+        # read once per distribution, not four times per entry point
+        dists: dict[int, tuple[str, str]] = {}
+        for e in eps:
+            if e.dist is not None and id(e.dist) not in dists:
+                dists[id(e.dist)] = (e.dist.name, e.dist.version)
         # fusionkit's own entry points first: a third-party plugin can never take a built-in's name
-        for ep in sorted(
-            eps, key=lambda e: (not _is_builtin(e.dist.name if e.dist else ""), e.dist.name if e.dist else "", e.name)
-        ):
+        def dist_name(e: metadata.EntryPoint) -> str:
+            return dists[id(e.dist)][0] if e.dist is not None else ""
+
+        for ep in sorted(eps, key=lambda e: (not _is_builtin(dist_name(e)), dist_name(e), e.name)):
             if ep.name in off:
                 reg.pm.set_blocked(ep.name)
                 continue
-            dist = ep.dist.name if ep.dist else "?"
-            version = ep.dist.version if ep.dist else "?"
+            dist, version = dists[id(ep.dist)] if ep.dist is not None else ("?", "?")
             try:
                 obj = ep.load()
             except Exception as exc:  # any import-time failure of a third-party module

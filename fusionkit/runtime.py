@@ -260,6 +260,14 @@ def run_graph(
     current = ""
     bar = None
 
+    def count(stage: _Stage, outs: dict[str, Chunk]) -> None:
+        """``emit`` without a log and a tap: the records are only counted (no clock read for log time)."""
+        for port, ch in outs.items():
+            n = ch.t.shape[0]
+            if n:
+                topic = stage.topics[port]
+                samples[topic] = samples.get(topic, 0) + n
+
     def emit(stage: _Stage, outs: dict[str, Chunk]) -> None:
         nonlocal log_seconds
         c0 = clock()
@@ -300,6 +308,7 @@ def run_graph(
             },
             time_origin=origin,
         )
+    hand_on = emit if logger is not None or taps else count
     try:
         if pacing is not None:
             for n in live:
@@ -331,7 +340,7 @@ def run_graph(
                 node_seconds[st.name] += clock() - c0
                 if outs:
                     _check_outputs(st.name, st.declared, outs, t, t_end, last_t)
-                    emit(st, outs)
+                    hand_on(st, outs)
                     window[st.name] = outs
                 else:
                     window[st.name] = {}
@@ -347,7 +356,7 @@ def run_graph(
             t = t_end
             if bar is not None:
                 bar.update(min(t, t_last) - bar.n - t0 if math.isfinite(t_last) else 0)
-        _finish(stages, last_t, emit, node_seconds, clock, t)
+        _finish(stages, last_t, hand_on, node_seconds, clock, t)
         for name in graph.order:
             # an estimator with no output is a run nobody should trust as "ok" without a word
             if isinstance(nodes[name], Estimator) and not any(k.startswith(f"/{name}/") for k in samples):
