@@ -23,7 +23,7 @@ from typing import Any, Mapping
 
 import numpy as np
 
-from ..math.rotations import wrap_2pi, wrap_pi
+from ..math.rotations import TWO_PI, wrap_pi
 from ..node import Calibrator, NodeContext, Param, Port
 from ..records import ACCEL, ATTITUDE, HEADING, Chunk
 from ..units import STANDARD_GRAVITY
@@ -51,7 +51,10 @@ def horizontal_field(m: np.ndarray, roll: np.ndarray, pitch: np.ndarray) -> tupl
 def tilt_compensated_heading(m: np.ndarray, roll: np.ndarray, pitch: np.ndarray) -> np.ndarray:
     """psi_raw (rad, [0, 2 pi), magnetic north, clockwise) = atan2(-M_h_y, M_h_x) mod 2 pi."""
     mhx, mhy = horizontal_field(m, roll, pitch)
-    return np.asarray(wrap_2pi(np.arctan2(-mhy, mhx)), float)
+    psi = np.arctan2(-mhy, mhx)
+    # wrap_2pi on atan2's [-pi, pi], bit for bit (np.mod adds 2 pi to a negative angle and turns -0 into +0),
+    # without np.mod's division
+    return np.asarray(psi + np.where(psi < 0.0, TWO_PI, 0.0), float)
 
 
 class TiltHeading(Calibrator):
@@ -123,8 +126,15 @@ class TiltHeading(Calibrator):
         p = self.p
         if self.tilt_port == "accel":
             roll, pitch = roll_pitch_from_specific_force(vals)
-            # |f| as np.linalg.norm(vals, axis=1) computes it, without its per-call checks
-            norm_ok = np.abs(np.sqrt(np.add.reduce(vals * vals, axis=1)) - p["gravity"]) <= p["accel_tolerance"]
+            # |f| with the products and sums of np.linalg.norm(vals, axis=1), (x^2 + y^2) + z^2, without its
+            # per-call checks nor a row-wise reduction (five times slower on three columns)
+            fx, fy, fz = vals[:, 0], vals[:, 1], vals[:, 2]
+            f2 = fx * fx
+            f2 += fy * fy
+            f2 += fz * fz
+            np.sqrt(f2, out=f2)
+            f2 -= p["gravity"]
+            norm_ok = np.abs(f2, out=f2) <= p["accel_tolerance"]
         else:
             roll, pitch = vals[:, ATTITUDE.index("roll")], vals[:, ATTITUDE.index("pitch")]
             norm_ok = np.ones(len(mag), bool)

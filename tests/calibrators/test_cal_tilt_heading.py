@@ -128,3 +128,37 @@ def test_node_does_not_depend_on_window_length():
     t, _, f, m = _stream()
     inputs = {"mag": chunk(MAG, t, m), "accel": chunk(ACCEL, t[::2], f[::2])}
     assert_same_outputs(run(make(TiltHeading), inputs, 0.0, 8.0), run(make(TiltHeading), inputs, 0.0, 8.0, 0.37))
+
+
+def _plain(f, m, decl, gravity=G, tol=0.5):
+    """The heading and the |f| test written as plainly as the module's docstring states them."""
+    fx, fy, fz = f[:, 0], f[:, 1], f[:, 2]
+    roll, pitch = np.arctan2(-fy, -fz), np.arctan2(fx, np.hypot(fy, fz))
+    norm_ok = np.abs(np.linalg.norm(f, axis=1) - gravity) <= tol
+    mx, my, mz = m[:, 0], m[:, 1], m[:, 2]
+    sp, cp, st, ct = np.sin(roll), np.cos(roll), np.sin(pitch), np.cos(pitch)
+    mhx, mhy = mx * ct + my * st * sp + mz * cp * st, my * cp - mz * sp
+    return wrap_pi(np.mod(np.arctan2(-mhy, mhx), 2 * np.pi) + decl), norm_ok
+
+
+@pytest.mark.parametrize("decl", [0.0, 0.3, -3.0])
+def test_heading_bit_for_bit_the_plain_formula(decl):
+    """The node's arithmetic (no np.mod, no row-wise norm) gives the plain formula's bits, -0, NaN and inf included."""
+    rng = np.random.default_rng(11)
+    for _ in range(40):
+        n = int(rng.integers(1, 400))
+        f = np.array([0.0, 0.0, -G]) + rng.normal(size=(n, 3)) * rng.choice([0.05, 3.0, 30.0], size=(n, 1))
+        m = B_NED + rng.normal(size=(n, 3)) * rng.choice([0.3, 30.0], size=(n, 1))
+        bad = rng.random(f.shape) < 0.02
+        f[bad] = rng.choice([0.0, -0.0, np.nan, np.inf, -np.inf], size=int(bad.sum()))
+        m[rng.random(m.shape) < 0.02] = -0.0
+        t = np.arange(n) * 0.01
+        node = make(TiltHeading, declination=decl)
+        with np.errstate(invalid="ignore"):
+            out = node.process({"mag": chunk(MAG, t, m), "accel": chunk(ACCEL, t, f)}, t[-1] + 1)["heading"].values
+            want, norm_ok = _plain(f, m, decl)
+        got = out[:, 0]
+        computable = np.isfinite(want)
+        assert np.array_equal(np.isnan(got), ~computable)
+        assert (got[computable].view(np.int64) == want[computable].view(np.int64)).all()
+        np.testing.assert_array_equal(out[:, 1], (computable & norm_ok).astype(float))
