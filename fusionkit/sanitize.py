@@ -21,6 +21,8 @@ full-scale ranges, so they only catch corrupt data, never a fast but real motion
 
 from __future__ import annotations
 
+import math
+
 import numpy as np
 
 from .node import NodeContext
@@ -135,7 +137,7 @@ def sanitize(
 def _count_gaps(out: Chunk, ctx: NodeContext, stream: str, last_t: float, gap_factor: float) -> Chunk:
     if len(out) > 2:
         dt = np.diff(np.concatenate([[last_t], out.t]) if np.isfinite(last_t) else out.t)
-        med = float(np.median(dt))
+        med = median(dt)
         gaps = dt > gap_factor * med if med > 0 else np.zeros(dt.shape, bool)
         if gaps.any():
             ctx.count(f"{stream}.gaps", int(gaps.sum()))
@@ -144,6 +146,18 @@ def _count_gaps(out: Chunk, ctx: NodeContext, stream: str, last_t: float, gap_fa
                 f"stream {stream!r}: {int(gaps.sum())} gap(s), the first of {dt[k]:.3f} s (median interval {med:.4f} s)"
             )
     return out
+
+
+def median(x: np.ndarray) -> float:
+    """``float(np.median(x))`` of a non-empty 1-D array, bit for bit, without the NaN check through
+    ``np.ma`` that makes np.median import numpy.ma (10 to 25 ms of a run's start) on its first call."""
+    n = x.shape[0]
+    k = n // 2
+    part = np.partition(x, [k - 1, k, -1] if n % 2 == 0 else [k, -1])  # as np.median partitions: NaN last
+    if np.isnan(part[n - 1]):
+        return math.nan
+    # np.median's mean of the middle one or two: a sum from +0 (so -0 comes out +0), divided by the count
+    return float(0.0 + part[k]) if n % 2 else float((0.0 + part[k - 1] + part[k]) / 2.0)
 
 
 def _clean(rtype: str, values: np.ndarray) -> bool:

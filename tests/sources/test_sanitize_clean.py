@@ -35,3 +35,15 @@ def test_a_clean_block_comes_back_as_it_was_with_its_gaps_counted(policy):
     assert out is ch
     assert ctx.counters == {"gyro.gaps": 1, "warnings": 1}
     assert "1 gap(s), the first of 4.010 s" in ctx.warnings[0]
+
+
+def test_median_is_numpys():
+    rng = np.random.default_rng(2)
+    for n in list(range(1, 12)) + [1000, 1001]:
+        for _ in range(20):
+            x = rng.choice([0.01, 0.02, 0.0035, 5.0, -0.0, 0.0], size=n) if rng.random() < 0.5 else rng.normal(size=n)
+            if rng.random() < 0.2:
+                x[rng.integers(n)] = np.nan
+            want = float(np.median(x))
+            got = sz.median(x)
+            assert (np.isnan(want) and np.isnan(got)) or np.float64(got).view(np.int64) == np.float64(want).view(np.int64)
