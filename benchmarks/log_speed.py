@@ -253,6 +253,8 @@ def profile(hours: float, top: int = 20) -> None:
 def runtime_cost(args, speed) -> str:
     """Section 7b (``--no-log-only``): the pipeline without a log against the ekf alone, and ekf [c] in 1 s
     windows at 100 Hz against one chunk; interleaved rounds, best wall and best CPU of each."""
+    import numpy as np
+
     from fusionkit.graph import load_graph
     from fusionkit.plugins import Registry
     from fusionkit.runtime import instantiate, run_graph
@@ -280,11 +282,28 @@ def runtime_cost(args, speed) -> str:
             est, _ = instantiate(hour)
             est["ekf"].process(inputs, float("inf"))
 
+        # the same samples in the runtime's 1 s windows: on a loaded machine the one-chunk run (outputs of
+        # hundreds of MB) slows down more than any windowed run, which flatters the ratio to it
+        t_all = inputs["gyro"].t
+        edges = np.searchsorted(t_all, np.arange(float(t_all[0]), float(t_all[-1]) + 1.0, 1.0))
+        edges = np.append(edges, len(t_all))
+        windows = [
+            ({k: c.slice(i, j) for k, c in inputs.items()}, float(t_all[min(j, len(t_all) - 1)]))
+            for i, j in zip(edges[:-1], edges[1:])
+            if j > i
+        ]
+
+        def ekf_windows():
+            est, _ = instantiate(hour)
+            for ins, t_end in windows:
+                est["ekf"].process(ins, t_end)
+
         def pipeline():
             run_graph(hour, registry, None, command=["benchmark"])
 
         cases = {
             "ekf [c] alone, one chunk (hour)": ekf_alone,
+            "ekf [c] alone, 1 s windows (hour)": ekf_windows,
             "whole pipeline, no log, 1 s windows (hour)": pipeline,
             "ekf [c], one chunk (100 Hz)": one,
             "ekf [c], 1 s windows (100 Hz)": win,
@@ -322,6 +341,7 @@ def runtime_cost(args, speed) -> str:
     for k in cases:
         L.append(f"| {k} | {wall[k]:.3f} | {ns[k] / wall[k]:,.0f} | {cpu[k]:.3f} | {ns[k] / cpu[k]:,.0f} |")
     pk, ek = "whole pipeline, no log, 1 s windows (hour)", "ekf [c] alone, one chunk (hour)"
+    ewk = "ekf [c] alone, 1 s windows (hour)"
     wk, ok = "ekf [c], 1 s windows (100 Hz)", "ekf [c], one chunk (100 Hz)"
     L += [
         "",
@@ -329,6 +349,8 @@ def runtime_cost(args, speed) -> str:
         "|---|---:|---:|---|",
         f"| pipeline without a log / ekf alone (throughput) | {wall[ek] / wall[pk]:.3f} | {cpu[ek] / cpu[pk]:.3f} | "
         "~0.7-0.8 (so that the logged pipeline can reach 0.5) |",
+        f"| pipeline without a log / ekf alone in 1 s windows (throughput) | {wall[ewk] / wall[pk]:.3f} | "
+        f"{cpu[ewk] / cpu[pk]:.3f} | (the same, against a denominator that the load moves less) |",
         f"| ekf [c] in 1 s windows / one chunk, 100 Hz (throughput) | {wall[ok] / wall[wk]:.3f} | "
         f"{cpu[ok] / cpu[wk]:.3f} | >= 0.70 |",
         "",

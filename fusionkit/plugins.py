@@ -79,6 +79,7 @@ class Registry:
         for e in eps:
             if e.dist is not None and id(e.dist) not in dists:
                 dists[id(e.dist)] = (e.dist.name, e.dist.version)
+
         # fusionkit's own entry points first: a third-party plugin can never take a built-in's name
         def dist_name(e: metadata.EntryPoint) -> str:
             return dists[id(e.dist)][0] if e.dist is not None else ""

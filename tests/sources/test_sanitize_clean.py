@@ -46,4 +46,7 @@ def test_median_is_numpys():
                 x[rng.integers(n)] = np.nan
             want = float(np.median(x))
             got = sz.median(x)
-            assert (np.isnan(want) and np.isnan(got)) or np.float64(got).view(np.int64) == np.float64(want).view(np.int64)
+            assert (np.isnan(want) and np.isnan(got)) or np.float64(got).view(np.int64) == np.float64(want).view(
+                np.int64
+            )
+
