@@ -49,4 +49,3 @@ def test_median_is_numpys():
             assert (np.isnan(want) and np.isnan(got)) or np.float64(got).view(np.int64) == np.float64(want).view(
                 np.int64
             )
-
