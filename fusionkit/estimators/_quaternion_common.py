@@ -43,7 +43,17 @@ obtained (discrete Kalman update, or the dual hybrid-function construction). Eve
   down-weighted below it (:func:`centripetal_noise_density`): perpendicular to gravity, it hardly
   changes the magnitude the gate otherwise tests. With GPS
   and no magnetometer the heading comes from the first course fix; the gyro bias, a state, is observable
-  without standstill through gravity (roll, pitch axes) and the course (yaw) while the vehicle drives;
+  without standstill through gravity (roll, pitch axes) and the course (yaw) while the vehicle drives.
+  A course fix whose innovation fails a chi-square gate while the reversed heading passes it
+  (:func:`course_gated`, ``gps_course_gate``: a reversing vehicle reports a course 180 deg off) is rejected, counted (``gps.course_rejected``) and warned
+  of once (:data:`COURSE_REJECTED_WARNING`). A record needs only speed, vn, ve and valid finite
+  (:data:`GPS_REQUIRED`): NMEA's RMC / VTG give no vd (vertical acceleration then 0,
+  :func:`gps_acceleration`) and a standing receiver no course (no heading aid);
+* accelerometer bias (``mekf`` only, ``accel_bias_sigma0`` > 0, from the first GPS record on): three
+  body-fixed error states, their covariance and cross covariance kept beside the 6 x 6 P (the handheld
+  path runs unchanged); the bias estimate is removed from every accelerometer sample, learnt from the
+  per-fix gravity (:func:`accel_bias_jacobian`; observable as the vehicle turns, which rotates a body-fixed
+  error against the tilt) and only considered (its gain rows 0) by the per-sample updates of an outage;
 * 6D mode: without a magnetometer or GPS course (port not connected, or no sample for ``mag_timeout`` /
   ``gps_timeout``), the heading is propagated by the gyro alone and ``mag_available`` and
   ``course_available`` are 0 in the status record.
@@ -52,7 +62,8 @@ Status: per gyro sample in the ``status`` output record; events counted with ``c
 names the Euler estimators and the sources use (``<port>.<event>``): ``gyro.nan``, ``accel.nan``,
 ``mag.nan`` (non-finite samples, ignored), ``gyro.out_of_order`` (a gyro time before the previous one:
 dropped), ``accel.zero`` (a zero specific force: ignored), ``accel.gated`` (tilt not updated),
-``mag.degenerate`` (a field along NED down: no heading), ``mag.rejected`` (a disturbed sample).
+``mag.degenerate`` (a field along NED down: no heading), ``mag.rejected`` (a disturbed sample),
+``gps.course_rejected`` (a course fix beyond the innovation gate).
 
 The magnetometer enters as a heading-only measurement and the accelerometer as a tilt-only one: the
 attitude part of each correction is projected (about NED down for the magnetometer, perpendicular to it
@@ -312,7 +323,7 @@ COMMON_PARAMS: tuple[Param, ...] = (
         math.pi,
         doc="1-sigma difference between course over ground and the heading of body x besides velocity "
         "noise: a car's sideslip angle and mounting misalignment (1 to 3 deg in ordinary driving; "
-        "configs/kitti.yaml takes 3 deg, the leave-one-drive-out choice, benchmarks/accuracy.md)",
+        "configs/kitti.yaml takes 1 deg, the leave-one-drive-out choice, benchmarks/accuracy.md)",
     ),
     Param(
         "gps_lever_arm",
@@ -335,6 +346,45 @@ COMMON_PARAMS: tuple[Param, ...] = (
         1e6,
         doc="a GPS fix older than this is not used (course_available = 0, no dynamic-acceleration "
         "compensation): two missed fixes at 1 Hz",
+    ),
+    Param(
+        "gps_course_gate",
+        "float",
+        25.0,
+        "",
+        1.0,
+        1e12,
+        doc="chi-square gate (1 degree of freedom) of a course fix against a reversing vehicle, which reports "
+        "a course 180 deg off its heading: a fix whose squared innovation exceeds this times its predicted "
+        "variance (heading variance + course_variance) while its innovation from the reversed heading "
+        "passes the same gate is rejected and counted (gps.course_rejected); a fix that fits neither is "
+        "used (the heading is what is wrong: a gate on it alone would lock a confident, wrong filter out "
+        "of its only heading aid, as it did on KITTI 2011_10_03_drive_0027 at gyro_noise 0.003). 25 "
+        "(5 sigma): a consistent fix is rejected with probability 6e-7, and a heading sigma below 36 deg "
+        "rejects a reversal; 1e12: no gate",
+    ),
+    Param(
+        "accel_bias_sigma0",
+        "float",
+        0.0,
+        "m/s^2",
+        0.0,
+        10.0,
+        doc="initial 1-sigma of the accelerometer bias (body axes), estimated by mekf once a GPS record has "
+        "arrived (the error state gains three body-fixed states, observable through the GPS velocity's "
+        "dynamic acceleration and through turns, which rotate a body-fixed error against the navigation "
+        "frame's tilt); 0 (default): not estimated. A MEMS turn-on bias: 0.02 g = 0.196 m/s^2 (the paper's "
+        "Table 1, configs/kitti.yaml). Not in bplpo model quaternion (refused)",
+    ),
+    Param(
+        "accel_bias_noise",
+        "float",
+        1e-4,
+        "m/s^2/sqrt(s)",
+        0.0,
+        1.0,
+        doc="random-walk density of the estimated accelerometer bias: 1e-4 drifts 2.4e-3 m/s^2 (0.25 mg) in "
+        "10 min, a MEMS accelerometer's in-run bias stability (ADIS16407 class: 0.2 mg)",
     ),
     Param(
         "rest_gyro_threshold",
@@ -414,6 +464,9 @@ class QuaternionSettings:
     gps_course_noise: float
     gps_lever_arm: float
     gps_timeout: float
+    gps_course_gate: float
+    accel_bias_sigma0: float
+    accel_bias_noise: float
     rest_gyro_threshold: float
     rest_max_rate: float
     rest_accel_threshold: float
@@ -669,6 +722,52 @@ def rest_speed(s: QuaternionSettings) -> float:
     return 3.0 * s.gps_velocity_noise
 
 
+GPS_REQUIRED = (1, 2, 3, 5)
+"""Columns of a gps record (course, speed, vn, ve, vd, valid) that must be finite for the record to be used:
+speed, the horizontal velocity and valid. The course may be NaN (a standing receiver has none) and so may vd
+(NMEA's RMC and VTG give no vertical velocity): :func:`gps_acceleration`."""
+
+COURSE_REJECTED_WARNING = (
+    "{node}: GPS course fixes rejected by the innovation gate (gps_course_gate): a course 180 deg off the "
+    "heading, as a reversing vehicle reports; counted as gps.course_rejected"
+)
+"""The warning (once per node) when a course fix is rejected, numpy and C backends alike."""
+
+
+def gps_usable(g) -> bool:
+    """A gps record can be used: the columns of :data:`GPS_REQUIRED` are finite."""
+    return all(math.isfinite(g[i]) for i in GPS_REQUIRED)
+
+
+def gps_acceleration(v: np.ndarray, v_prev: np.ndarray, T: float) -> np.ndarray:
+    """Mean NED acceleration (m/s^2) over T s between two fixes' velocities (NED, m/s).
+
+    An unknown vertical velocity (NaN in either fix, as from NMEA) gives a vertical acceleration of 0: an
+    error there lies along gravity, so it changes the measured gravity's magnitude, not its direction, to
+    first order (a 0.5 m/s^2 error tilts it by 0.5 / g times the tilt, about 0.05 deg at 1 deg); a road
+    vehicle's vertical acceleration over a fix interval is a grade change, tenths of m/s^2."""
+    a = (v - v_prev) / T
+    if not math.isfinite(a[2]):
+        a[2] = 0.0
+    return a
+
+
+def accel_bias_jacobian(y: np.ndarray, norm: float) -> np.ndarray:
+    """Ha (3, 3): d y / d ba of the normalised y = (f - ba_hat) / norm in the accelerometer-bias error ba (the
+    true bias minus ba_hat, body axes): (I - y y^T) / norm; what is left of the bias along y changes the
+    magnitude only."""
+    return (np.eye(3) - np.outer(y, y)) / norm
+
+
+def course_gated(nu: float, heading_var: float, course_var: float, s: QuaternionSettings) -> bool:
+    """The course fix of innovation nu (rad, in [-pi, pi]) is a reversing vehicle's: it fails the chi-square
+    gate, nu^2 > gps_course_gate * (the heading variance of the state + the course's variance), rad^2, and the
+    innovation from the reversed heading, pi - |nu|, passes it."""
+    lim = s.gps_course_gate * (heading_var + course_var)
+    back = math.pi - abs(nu)
+    return nu * nu > lim and back * back <= lim
+
+
 def body_x_heading(q: np.ndarray) -> float:
     """Heading (rad, from north clockwise) of the body x axis of attitude q: atan2(R[1, 0], R[0, 0])."""
     w, x, y, z = q.tolist()
@@ -760,6 +859,8 @@ class CommonState:
     innovation_norm: float = 0.0
     mag_innovation: float = 0.0
     mag_r: float = math.nan  # heading noise density of the last mag sample, rad^2 s
+    ba: np.ndarray = field(default_factory=lambda: np.zeros(3))  # accelerometer bias, body, m/s^2
+    ba_active: bool = False  # ba is estimated (accel_bias_sigma0 > 0 and a GPS record has arrived)
     rest: RestDetector = field(default_factory=RestDetector)
     mag: MagFieldReference = field(default_factory=MagFieldReference)
     gps: GpsAid = field(default_factory=GpsAid)
@@ -840,14 +941,29 @@ class QuaternionEstimator(Estimator):
         raise NotImplementedError
 
     def correct(
-        self, channel: str, H: np.ndarray, nu: np.ndarray, r: float, dt_meas: float, keep: str | None
+        self,
+        channel: str,
+        H: np.ndarray,
+        nu: np.ndarray,
+        r: float,
+        dt_meas: float,
+        keep: str | None,
+        Ha: np.ndarray | None = None,
+        consider: bool = False,
     ) -> np.ndarray:
         """Correction dx (6,) for the innovation nu = H x + v of one channel ("accel", "mag", "course", "rest").
 
         r: isotropic noise density of v, (unit of nu)^2 s; dt_meas: the sample period, s, so that the
         discrete variance is r / dt_meas. keep: None, "down" or "tilt" (projection of the attitude part
         of the correction, :func:`project_correction`). Updates self.P; the caller updates the nominal state.
+        While the accelerometer bias is estimated (st.ba_active): Ha (m, 3), the measurement's Jacobian in
+        the accelerometer-bias error (None: 0), and dx (9,) holds its correction last; consider: the bias's
+        uncertainty enters the update, the bias itself is not corrected (its gain rows 0: a Schmidt update).
         """
+        raise NotImplementedError
+
+    def start_accel_bias(self) -> None:
+        """The accelerometer-bias states begin (mekf): prior accel_bias_sigma0, uncorrelated."""
         raise NotImplementedError
 
     def on_availability(self, available: dict[str, bool]) -> None:
@@ -860,7 +976,10 @@ class QuaternionEstimator(Estimator):
         chunks = {k: inputs[k] for k in PRIORITY if k in inputs}
         ports, rows = merge_order(chunks, PRIORITY)
         vals = {k: c.values for k, c in chunks.items()}
-        finite = {k: np.isfinite(c.values).all(axis=1).tolist() for k, c in chunks.items()}
+        finite = {
+            k: (np.isfinite(c.values[:, GPS_REQUIRED]) if k == "gps" else np.isfinite(c.values)).all(axis=1).tolist()
+            for k, c in chunks.items()
+        }
         times = {k: c.t.tolist() for k, c in chunks.items()}
         out: dict[str, list] = {"t": [], "q": [], "bias": [], "status": []}
         pending = False
@@ -896,6 +1015,8 @@ class QuaternionEstimator(Estimator):
         out, counts = done
         for name, n in counts.items():
             self.ctx.count(name, n)
+        if "gps.course_rejected" in counts:
+            self._warn_course_rejected()
         self._sync_from_c()
         t = out["t"]
         # the driver's own float64 buffers, shaped (k,) and (k, fields): no constructor checks needed
@@ -943,7 +1064,7 @@ class QuaternionEstimator(Estimator):
         if rest and dt > 0:
             # at rest the gyro measures its bias: omega_m = b + n
             dx = self.correct("rest", _H_REST, w - st.b, s.rest_gyro_noise**2, dt, None)
-            st.q, st.b = qm.apply_correction(st.q, st.b, dx)
+            self._apply(dx)
         return True
 
     def _on_accel(self, t: float, f: np.ndarray) -> None:
@@ -959,6 +1080,8 @@ class QuaternionEstimator(Estimator):
         if st.q is None:
             self._initialize(f)
             return
+        if st.ba_active:
+            f = f - st.ba  # the bias estimate removed at the source, as the gyro's (omega_hat)
         # every sample enters the low-pass: dropping the large ones would bias its mean (a body shaken
         # along a tilted axis loses more samples on one side than on the other); it runs while GPS fixes
         # arrive too, so that it is current when an outage begins (KITTI 2011_10_03_drive_0027: a low-pass
@@ -994,8 +1117,12 @@ class QuaternionEstimator(Estimator):
         c = float(h @ y)
         st.innovation_norm = math.acos(max(-1.0, min(1.0, c)))
         r = accel_noise_density(ln, s) + centripetal_noise_density(st.centripetal_lp, s)
-        dx = self.correct("accel", qm.accel_jacobian(st.q), y - h, r, dt, "tilt")
-        st.q, st.b = qm.apply_correction(st.q, st.b, dx)
+        # in an outage the dynamic acceleration is unknown, and a long turn's centripetal acceleration is fixed in
+        # the body like a bias (KITTI 2011_10_03_drive_0042, 92 to 112 s): the bias is only considered here,
+        # learnt from the per-fix gravity (_gps_tilt), whose dynamic acceleration the GPS velocity gives
+        Ha = accel_bias_jacobian(y, ln) if st.ba_active else None
+        dx = self.correct("accel", qm.accel_jacobian(st.q), y - h, r, dt, "tilt", Ha, consider=st.ba_active)
+        self._apply(dx)
 
     def _initialize(self, f: np.ndarray) -> None:
         st = self.st
@@ -1033,7 +1160,7 @@ class QuaternionEstimator(Estimator):
             self.reset_heading_variance(r / dt)
             return
         dx = self.correct("mag", qm.mag_heading_jacobian(st.q), np.array([nu]), r, dt, "down")
-        st.q, st.b = qm.apply_correction(st.q, st.b, dx)
+        self._apply(dx)
 
     def _on_heading(self, t: float, h: np.ndarray) -> None:
         st, s = self.st, self.s
@@ -1050,7 +1177,7 @@ class QuaternionEstimator(Estimator):
             self.reset_heading_variance(s.mag_noise**2 / dt)
             return
         dx = self.correct("mag", qm.mag_heading_jacobian(st.q), np.array([nu]), s.mag_noise**2, dt, "down")
-        st.q, st.b = qm.apply_correction(st.q, st.b, dx)
+        self._apply(dx)
 
     def _gps_tilt(self, a_nav: np.ndarray, f_mean: np.ndarray, T: float) -> None:
         """Tilt update from one GPS fix interval of T s: the mean specific force (gyro-stabilised, current body
@@ -1065,26 +1192,36 @@ class QuaternionEstimator(Estimator):
         y = y / ln
         h = qm.accel_prediction(st.q)
         st.innovation_norm = math.acos(max(-1.0, min(1.0, float(h @ y))))
-        dx = self.correct("accel", qm.accel_jacobian(st.q), y - h, gps_tilt_noise_density(T, s), T, "tilt")
-        st.q, st.b = qm.apply_correction(st.q, st.b, dx)
+        Ha = accel_bias_jacobian(y, ln) if st.ba_active else None
+        dx = self.correct("accel", qm.accel_jacobian(st.q), y - h, gps_tilt_noise_density(T, s), T, "tilt", Ha)
+        self._apply(dx)
 
     def _on_gps(self, t: float, g: np.ndarray) -> None:
         st, s = self.st, self.s
         course, speed, vn, ve, vd, valid = g.tolist()
         st.gps.seen = True
+        if not st.ba_active and s.accel_bias_sigma0 > 0:
+            # a vehicle: its GPS velocity makes the accelerometer bias observable (accel_bias_sigma0)
+            st.ba_active = True
+            self.start_accel_bias()
         if valid < 0.5:
             return
         dt = self._interval(t, st.gps.t_fix)
         v_prev, t_prev, fresh = st.gps.velocity, st.gps.t_fix, st.gps.fresh(t, s)
         st.gps.update(t, speed, vn, ve, vd, s)
         if fresh and st.q is not None and st.f_time > 0.5 * (t - t_prev):
-            self._gps_tilt((st.gps.velocity - v_prev) / (t - t_prev), st.f_sum / st.f_time, st.f_time)
+            self._gps_tilt(gps_acceleration(st.gps.velocity, v_prev, t - t_prev), st.f_sum / st.f_time, st.f_time)
         st.f_sum = np.zeros(3)
         st.f_time = 0.0
-        if st.q is None or speed < s.gps_min_speed or speed <= 0:
+        if st.q is None or speed < s.gps_min_speed or speed <= 0 or not math.isfinite(course):
             return
         nu = math.remainder(course - course_prediction(st.q, st.omega_hat, speed, s), 2.0 * math.pi)
         var = course_variance(speed, s)
+        if st.heading_initialized and course_gated(nu, heading_sigma(self.P, st.q) ** 2, var, s):
+            # a reversing vehicle: its course is not the heading of body x
+            self.ctx.count("gps.course_rejected")
+            self._warn_course_rejected()
+            return
         st.gps.t_course_used = t
         st.gps.course_r = var * dt
         if not st.heading_initialized:
@@ -1093,7 +1230,21 @@ class QuaternionEstimator(Estimator):
             self.reset_heading_variance(var)
             return
         dx = self.correct("course", qm.mag_heading_jacobian(st.q), np.array([nu]), var * dt, dt, "down")
-        st.q, st.b = qm.apply_correction(st.q, st.b, dx)
+        self._apply(dx)
+
+    def _apply(self, dx: np.ndarray) -> None:
+        """The nominal state corrected by dx (6,), or (9,) while the accelerometer bias is estimated."""
+        st = self.st
+        if len(dx) > 6:
+            st.q, st.b = qm.apply_correction(st.q, st.b, dx[:6])
+            st.ba = st.ba + dx[6:]
+        else:
+            st.q, st.b = qm.apply_correction(st.q, st.b, dx)
+
+    def _warn_course_rejected(self) -> None:
+        if not getattr(self, "_course_rejected_warned", False):
+            self._course_rejected_warned = True
+            self.ctx.warn(COURSE_REJECTED_WARNING.format(node=self.ctx.name))
 
     def reset_heading_variance(self, var: float) -> None:
         """Set the variance about NED down to var (rad^2), removing its correlations (first heading fix)."""
@@ -1172,12 +1323,14 @@ class QuaternionEstimator(Estimator):
             m = self._core.raw_state.mag
             return {
                 "gyro_bias_rad_s": [float(x) for x in self._core.b],
+                "accel_bias_m_s2": [float(x) for x in self._core.raw_state.ba],
                 "mag_ref_norm_uT": m.ref_norm,
                 "mag_ref_dip_rad": m.ref_dip,
             }
         st = self.st
         return {
             "gyro_bias_rad_s": [float(x) for x in st.b],
+            "accel_bias_m_s2": [float(x) for x in st.ba],
             "mag_ref_norm_uT": st.mag.ref_norm,
             "mag_ref_dip_rad": st.mag.ref_dip,
         }

@@ -40,6 +40,7 @@ COUNT_NAMES = (
     "accel.zero",
     "accel.gated",
     "mag.degenerate",
+    "gps.course_rejected",
 )  # the order of the C core's counters (quaternion.h)
 """The plugin's counter names of the C core's counters (fkq_count), in order."""
 ATTITUDE, BIAS, STATUS = 7, 6, 8
@@ -69,6 +70,9 @@ FLOAT_PARAMS = (
     "gps_course_noise",
     "gps_lever_arm",
     "gps_timeout",
+    "gps_course_gate",
+    "accel_bias_sigma0",
+    "accel_bias_noise",
     "rest_gyro_threshold",
     "rest_max_rate",
     "rest_accel_threshold",
@@ -165,6 +169,10 @@ class FkqState(ctypes.Structure):
         ("horizon", _d),
         ("refreshes", _l),
         ("centripetal_lp", _d),
+        ("ba_active", _i),
+        ("ba", _d * 3),
+        ("Pba", _d * 18),
+        ("Pbb", _d * 9),
     ]
 
 
