@@ -108,12 +108,17 @@ def versions(registry: Registry) -> dict[str, str]:
     return out
 
 
-def instantiate(graph: Graph) -> tuple[dict[str, Node], dict[str, NodeContext]]:
+def instantiate(
+    graph: Graph, consumed: dict[str, frozenset[str]] | None = None
+) -> tuple[dict[str, Node], dict[str, NodeContext]]:
+    """The graph's nodes and their contexts; ``consumed``: per node, the output ports the run reads (None: all)."""
     nodes: dict[str, Node] = {}
     ctxs: dict[str, NodeContext] = {}
     for name in graph.order:
         spec = graph.nodes[name]
-        ctx = NodeContext(name, base_dir=graph.base_dir)
+        ctx = NodeContext(
+            name, base_dir=graph.base_dir, consumed=None if consumed is None else consumed.get(name, frozenset())
+        )
         try:
             nodes[name] = spec.plugin.cls(spec.params, ctx)
         except FusionkitError:
@@ -222,7 +227,9 @@ def run_graph(
     on the run clock) to the end of the window that emitted its estimate.
     """
     started = time.perf_counter()
-    nodes, ctxs = instantiate(graph)
+    taps = list(taps)
+    # without a log or a tap, only the wired ports are read: the others' values need not be computed
+    nodes, ctxs = instantiate(graph, None if output is not None or taps else consumed_ports(graph))
     sources = {n: node for n, node in nodes.items() if isinstance(node, Source)}
     if not sources:
         raise FusionkitError(f"graph {graph.name!r} has no source node")
@@ -242,7 +249,6 @@ def run_graph(
         raise FusionkitError(f"the window length must be positive, not {chunk}")
     stages = _stages(graph, nodes, registry)
     logger = None
-    taps = list(taps)
     samples: dict[str, int] = {}
     last_t: dict[tuple[str, str], float] = {}
     pacing: _Pacing | None = None
@@ -253,6 +259,14 @@ def run_graph(
     status, error = "ok", None
     current = ""
     bar = None
+
+    def count(stage: _Stage, outs: dict[str, Chunk]) -> None:
+        """``emit`` without a log and a tap: the records are only counted (no clock read for log time)."""
+        for port, ch in outs.items():
+            n = ch.t.shape[0]
+            if n:
+                topic = stage.topics[port]
+                samples[topic] = samples.get(topic, 0) + n
 
     def emit(stage: _Stage, outs: dict[str, Chunk]) -> None:
         nonlocal log_seconds
@@ -294,6 +308,7 @@ def run_graph(
             },
             time_origin=origin,
         )
+    hand_on = emit if logger is not None or taps else count
     try:
         if pacing is not None:
             for n in live:
@@ -325,7 +340,7 @@ def run_graph(
                 node_seconds[st.name] += clock() - c0
                 if outs:
                     _check_outputs(st.name, st.declared, outs, t, t_end, last_t)
-                    emit(st, outs)
+                    hand_on(st, outs)
                     window[st.name] = outs
                 else:
                     window[st.name] = {}
@@ -341,7 +356,7 @@ def run_graph(
             t = t_end
             if bar is not None:
                 bar.update(min(t, t_last) - bar.n - t0 if math.isfinite(t_last) else 0)
-        _finish(stages, last_t, emit, node_seconds, clock, t)
+        _finish(stages, last_t, hand_on, node_seconds, clock, t)
         for name in graph.order:
             # an estimator with no output is a run nobody should trust as "ok" without a word
             if isinstance(nodes[name], Estimator) and not any(k.startswith(f"/{name}/") for k in samples):
@@ -427,6 +442,15 @@ def _finish(
             _check_outputs(st.name, st.declared, outs, -math.inf, math.inf, last_t)
             emit(st, outs)
         final[st.name] = outs
+
+
+def consumed_ports(graph: Graph) -> dict[str, frozenset[str]]:
+    """Per node, its output ports that another node's input is wired to."""
+    wired: dict[str, set[str]] = {name: set() for name in graph.order}
+    for spec in graph.nodes.values():
+        for a, b in spec.inputs.values():
+            wired[a].add(b)
+    return {name: frozenset(ports) for name, ports in wired.items()}
 
 
 def _clocks(sources: dict[str, Source], realtime: bool) -> dict[str, str]:

@@ -21,6 +21,8 @@ full-scale ranges, so they only catch corrupt data, never a fast but real motion
 
 from __future__ import annotations
 
+import math
+
 import numpy as np
 
 from .node import NodeContext
@@ -68,6 +70,9 @@ def sanitize(
     else:
         prev = running_previous(t, last_t)
         non_inc = bad_t | (t <= prev)
+    if prev is None and _clean(chunk.rtype.name, v):
+        # the usual case: in time order, every value finite and plausible, so nothing to count or drop
+        return _count_gaps(chunk, ctx, stream, last_t, gap_factor)
     implausible = implausible_rows(chunk.rtype.name, v) & ~non_inc
     finite = np.isfinite(v)
     # all() over the whole array first: a row-wise reduction over 3 columns is 50 times slower
@@ -126,9 +131,13 @@ def sanitize(
     else:  # every row kept, the usual case: no copy, and the same objects (streams of one clock keep sharing
         # their time array, which lets the source cut one time slice per window for all of them)
         out = chunk if v is chunk.values else Chunk(chunk.rtype, t, v)
+    return _count_gaps(out, ctx, stream, last_t, gap_factor)
+
+
+def _count_gaps(out: Chunk, ctx: NodeContext, stream: str, last_t: float, gap_factor: float) -> Chunk:
     if len(out) > 2:
         dt = np.diff(np.concatenate([[last_t], out.t]) if np.isfinite(last_t) else out.t)
-        med = float(np.median(dt))
+        med = median(dt)
         gaps = dt > gap_factor * med if med > 0 else np.zeros(dt.shape, bool)
         if gaps.any():
             ctx.count(f"{stream}.gaps", int(gaps.sum()))
@@ -137,6 +146,32 @@ def sanitize(
                 f"stream {stream!r}: {int(gaps.sum())} gap(s), the first of {dt[k]:.3f} s (median interval {med:.4f} s)"
             )
     return out
+
+
+def median(x: np.ndarray) -> float:
+    """``float(np.median(x))`` of a non-empty 1-D array, bit for bit, without the NaN check through
+    ``np.ma`` that makes np.median import numpy.ma (10 to 25 ms of a run's start) on its first call."""
+    n = x.shape[0]
+    k = n // 2
+    part = np.partition(x, [k - 1, k, -1] if n % 2 == 0 else [k, -1])  # as np.median partitions: NaN last
+    if np.isnan(part[n - 1]):
+        return math.nan
+    # np.median's mean of the middle one or two: a sum from +0 (so -0 comes out +0), divided by the count
+    return float(0.0 + part[k]) if n % 2 else float((0.0 + part[k - 1] + part[k]) / 2.0)
+
+
+def _clean(rtype: str, values: np.ndarray) -> bool:
+    """Whether every value is finite and (where :data:`PLAUSIBLE` checks every column) plausible, in two
+    passes without a temporary: a NaN makes both comparisons false, an inf the limit's."""
+    if values.size == 0:
+        return True
+    spec = PLAUSIBLE.get(rtype)
+    if spec is None:
+        return bool(np.isfinite(values).all())
+    cols, limit, _ = spec
+    if cols != tuple(range(values.shape[1])):
+        return False  # some columns unchecked (a GPS's valid flag, course): the full test
+    return bool(values.min() >= -limit) and bool(values.max() <= limit)
 
 
 def implausible_rows(rtype: str, values: np.ndarray) -> np.ndarray:
