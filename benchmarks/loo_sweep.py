@@ -324,6 +324,8 @@ def code_fingerprint(pool: str) -> str:
         point = FINGERPRINT_POINTS[pool]
         cls, base = _classes()[est]
         params = {p.name: p.default for p in cls.params} | base | (KITTI_FIXED if pool == "kitti" else {}) | point
+        if est.startswith("bplpo"):  # as score_kitti: bplpo model quaternion has no accelerometer-bias states
+            params["accel_bias_sigma0"] = 0.0
         params["backend"] = "c"
         _, out = run(cls, params, sim, 0.5)
         for port in ("attitude", "bias"):
