@@ -633,15 +633,11 @@ def main(argv: list[str] | None = None) -> None:
     gain_body = re.sub(r"^#", "###", gain_md, flags=re.MULTILINE)
     L += [gain_body, ""]
     # the sections other scripts' results fill (speed_quaternion.py, log_speed.py, memory.py and
-    # cli_startup.py): keep them
+    # cli_startup.py) follow this script's, with notes by hand between them: keep all of it
     old = args.md.read_text() if args.md.exists() else ""
-    for begin, end in (
-        ("<!-- quaternion:begin -->", "<!-- quaternion:end -->"),
-        ("<!-- log-overhead:start -->", "<!-- log-overhead:end -->"),
-        ("<!-- memory-startup:begin -->", "<!-- memory-startup:end -->"),
-    ):
-        if begin in old and end in old:
-            L += ["", old[old.index(begin) : old.index(end) + len(end)]]
+    begin, end = "<!-- quaternion:begin -->", "<!-- memory-startup:end -->"
+    if begin in old and end in old:
+        L += ["", old[old.index(begin) : old.index(end) + len(end)]]
     args.md.write_text("\n".join(L))
     print(f"wrote {args.md}")
 
