@@ -441,7 +441,9 @@ COMMON_PARAMS: tuple[Param, ...] = (
         "rad/s/sqrt(Hz)",
         1e-6,
         1.0,
-        doc="gyro noise density at rest (sensor white noise): the bias measurement noise at rest",
+        doc="noise density of the gyro bias measurement at rest: 30 times the white noise of a MEMS gyro "
+        "(BROAD's IMU: 1e-4), because a body the rest detector accepts may still turn by up to its "
+        "thresholds (rest_gyro_threshold)",
     ),
     Param(
         "backend",

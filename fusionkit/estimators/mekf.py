@@ -33,8 +33,9 @@ physical argument in its doc), one set for every motion of a hand-held or body-w
   one level out, among the points that pass the simulated disturbance-recovery tests; the grid, its
   physical reasons and the out-of-sample figures beside vqf are in benchmarks/broad_quaternion.md);
 * rest: gyro within 2 deg/s of its 0.5 s low-pass (and below 2 deg/s), accelerometer within
-  0.5 m/s^2, for 1.5 s (VQF's thresholds); the bias measurement at rest uses the sensor's own white noise
-  (``rest_gyro_noise`` 0.003 rad/s/sqrt(Hz));
+  0.5 m/s^2, for 1.5 s (VQF's thresholds); the bias measurement at rest has a noise density of
+  ``rest_gyro_noise`` 0.003 rad/s/sqrt(Hz), 30 times BROAD's white gyro noise (1e-4), because a body taken for
+  at rest may still turn within the rest thresholds;
 * magnetic field reference: mismatch scales of 10 % norm and 10 deg dip (VQF's thresholds), reference
   learnt over 20 s, a new homogeneous field adopted over about 20 to 40 s of consistency while turning.
 
