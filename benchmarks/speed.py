@@ -451,7 +451,7 @@ def gain_cost_table(tmp: Path, budget: float) -> str:
         return "(benchmarks/gain_cost.py does not exist here; no gain-cost table)"
     md = tmp / "gain_cost.md"
     res = subprocess.run(
-        [sys.executable, str(script), "--budget", str(budget), "--md", str(md), "--no-single-thread"],
+        [sys.executable, "benchmarks/gain_cost.py", "--budget", str(budget), "--md", str(md), "--no-single-thread"],
         capture_output=True,
         text=True,
         cwd=str(ROOT),
@@ -459,7 +459,8 @@ def gain_cost_table(tmp: Path, budget: float) -> str:
     )
     if res.returncode != 0 or not md.exists():
         return f"(benchmarks/gain_cost.py failed: {(res.stderr.strip().splitlines() or ['?'])[-1]})"
-    return md.read_text()
+    # the report names no path outside the repository: the table's own file is this run's temporary one
+    return md.read_text().replace(f" --md {md}", "")
 
 
 # ------------------------------------------------------------------------------------------------
@@ -498,7 +499,11 @@ def main(argv: list[str] | None = None) -> None:
     started = _dt.datetime.now(_dt.UTC)
     mach = machine()
     load0 = load()
-    lib_path = native.library()._name
+    lib_path = Path(native.library()._name)
+    if not os.environ.get("FUSIONKIT_CORE_LIB"):  # where it sits in the installed package, not on this machine
+        parts = lib_path.parts
+        if "fusionkit" in parts:
+            lib_path = Path(*parts[len(parts) - 1 - parts[::-1].index("fusionkit") :])
     lib_kind = (
         "$FUSIONKIT_CORE_LIB"
         if os.environ.get("FUSIONKIT_CORE_LIB")
