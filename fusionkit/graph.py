@@ -25,7 +25,7 @@ import difflib
 import math
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any, Iterable
+from typing import Any, Iterable, Sequence
 
 import yaml
 
@@ -499,14 +499,20 @@ def _check_params(info: PluginInfo, raw: dict, base_dir: str, node: str, p: tupl
     return values
 
 
-def _active_outputs(spec: NodeSpec) -> list[str]:
+def active_output_ports(spec: NodeSpec) -> Sequence[Port]:
+    """The output ports the node gives with its parameters (``output_ports``), or every declared one when
+    its parameters are in error (reported already) or the plugin's hook fails (the run reports that)."""
     cls = spec.plugin.cls
     if not all(q.name in spec.params for q in cls.params):
-        return [q.name for q in cls.outputs]  # its parameter errors are reported already
+        return cls.outputs
     try:
-        return [q.name for q in cls.output_ports(spec.params)]
+        return cls.output_ports(spec.params)
     except Exception:  # a broken plugin hook: let the run report it, the wiring itself is declared
-        return [q.name for q in cls.outputs]
+        return cls.outputs
+
+
+def _active_outputs(spec: NodeSpec) -> list[str]:
+    return [q.name for q in active_output_ports(spec)]
 
 
 def _check_node(

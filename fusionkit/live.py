@@ -53,9 +53,11 @@ def parse_address(text: str | None) -> tuple[str, int]:
 
 def declared_topics(graph, registry) -> list[tuple[str, RecordType]]:
     """Every output port of ``graph`` whose record type is known before the run, as (topic, type)."""
+    from .graph import active_output_ports
+
     topics = []
     for name, spec in graph.nodes.items():
-        for port in spec.plugin.cls.output_ports(spec.params):
+        for port in active_output_ports(spec):
             rtype = registry.record_types.get(port.types[0])
             if rtype is not None:
                 topics.append((f"/{name}/{port.name}", rtype))
