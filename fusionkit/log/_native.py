@@ -23,6 +23,8 @@ import threading
 from importlib import resources
 from pathlib import Path
 
+import numpy as np
+
 LIBRARY_BASENAME = "fusionkit_log"
 REBUILD_HINT = "reinstall fusionkit (pip install -e . in a checkout) to build it"
 
@@ -52,7 +54,13 @@ class FkLogBlock(ctypes.Structure):
         ("raw", ctypes.c_int32),
         ("make_stamps", ctypes.c_int32),
         ("split", ctypes.c_int32),
+        ("t", ctypes.c_void_p),
+        ("t_at", ctypes.c_int64),
     ]
+
+
+# the same structs as a numpy dtype (ctypes' offsets and padding): fill_c builds a chunk's blocks in one array
+BLOCK_DTYPE = np.dtype(FkLogBlock)
 
 
 def library_filename() -> str:
@@ -111,10 +119,10 @@ def _load() -> ctypes.CDLL:
                 f"{root} has {expected}); {REBUILD_HINT}"
             )
     lib.fk_fill_blocks.restype = ctypes.c_int
-    lib.fk_fill_blocks.argtypes = [ctypes.POINTER(FkLogBlock), ctypes.c_int32]
+    lib.fk_fill_blocks.argtypes = [ctypes.c_void_p, ctypes.c_int32]
     lib.fk_fill_chunk.restype = ctypes.c_int
     lib.fk_fill_chunk.argtypes = [
-        ctypes.POINTER(FkLogBlock),
+        ctypes.c_void_p,
         ctypes.c_int32,
         ctypes.c_void_p,
         ctypes.c_int64,
@@ -142,14 +150,23 @@ def library() -> ctypes.CDLL:
         return _lib
 
 
-def fill_blocks(blocks: ctypes.Array, data: int = 0, size: int = 0, crc: bool = False) -> tuple[int, int | None]:
-    """Run ``fk_fill_blocks`` over a ctypes array of :class:`FkLogBlock`; with ``crc``, in the same call the
+def fill_blocks(blocks, nblocks: int, data: int = 0, size: int = 0, crc: bool = False) -> tuple[int, int | None]:
+    """Run ``fk_fill_blocks`` over the first ``nblocks`` structs of ``blocks`` (a numpy array of
+    :data:`BLOCK_DTYPE`, or a ctypes array of :class:`FkLogBlock`); with ``crc``, in the same call the
     CRC-32 of the ``size`` bytes at address ``data`` (the chunk just filled). ``(status, crc or None)``,
     status 0: done, 1: a block does not fit."""
+    if isinstance(blocks, np.ndarray):
+        if blocks.dtype != BLOCK_DTYPE or not blocks.flags.c_contiguous or not 0 <= nblocks <= blocks.size:
+            raise ValueError("blocks: a C-contiguous array of BLOCK_DTYPE with at least nblocks structs")
+        ptr = blocks.ctypes.data  # (its __array_interface__ describes the 21 fields first: slower)
+    else:
+        if not 0 <= nblocks <= len(blocks):
+            raise ValueError("blocks: fewer structs than nblocks")
+        ptr = ctypes.addressof(blocks)
     if not crc:
-        return library().fk_fill_blocks(blocks, len(blocks)), None
+        return library().fk_fill_blocks(ptr, nblocks), None
     out = ctypes.c_uint32()
-    status = library().fk_fill_chunk(blocks, len(blocks), data, size, ctypes.byref(out))
+    status = library().fk_fill_chunk(ptr, nblocks, data, size, ctypes.byref(out))
     return status, out.value
 
 
@@ -160,7 +177,5 @@ def crc32_accelerated() -> bool:
 
 def crc32(data, crc: int = 0) -> int:
     """``zlib.crc32(data, crc)`` by the library (``data``: a C-contiguous buffer)."""
-    import numpy as np
-
     buf = np.frombuffer(data, np.uint8)
     return int(library().fk_log_crc32(crc, buf.ctypes.data, buf.size))

@@ -11,12 +11,14 @@ bytes                 type        value of record ``i`` (``r = rows[i]``, or ``i
 15 .. 23, 23 .. 31    uint64      log time and publish time ``stamps[r]`` (ns since 1970)
 ``stamp_at`` .. + 8   2 x uint32  when ``stamp_at``: a ``builtin_interfaces/Time``, ``stamps[r] // 10**9``
                                   and ``stamps[r] % 10**9`` (a Foxglove transform's ``timestamp``)
+``t_at`` .. + 8       float64     when ``t_at``: ``t[r]`` (a fusionkit message's own time, bit for bit)
 ``values_at`` ..      float64     ``vals[r, cols[j]]`` for each ``j`` (bit for bit)
 ====================  ==========  ===============================================================
 
 and, in the index buffer, one 16-byte entry per record (log time, the record's offset in the chunk).
-A block with ``make_stamps`` first writes ``stamps`` itself: :func:`log_times` of its ``t`` (column
-0 of ``vals``), which later blocks of the chunk (its Foxglove transforms) read by row.
+A block with ``make_stamps`` first writes ``stamps`` itself: :func:`log_times` of its ``t`` (the block's
+``t`` array, the times the stage writer stages apart from the values; without one, column 0 of ``vals``),
+which later blocks of the chunk (its Foxglove transforms) read by row.
 A ``raw`` block is its template copied once (the schema and channel records a chunk starts with).
 
 Two implementations, tied byte for byte by tests/core/test_log_chunk.py: :func:`fill_numpy`, the
@@ -54,9 +56,11 @@ class Block:
     index_at: int | None = None
     stamp_at: int = 0  # where a builtin_interfaces/Time of the log time goes (0: none)
     raw: bool = False
-    make_stamps: bool = False  # stamps = log_times(vals[:n, 0], origin_ns, split), written first
+    make_stamps: bool = False  # stamps = log_times(t[:n] or vals[:n, 0], origin_ns, split), written first
     origin_ns: int = 0
     split: bool = False
+    t: np.ndarray | None = None  # float64 (n,), C-contiguous: the times make_stamps reads (None: vals[:, 0])
+    t_at: int = 0  # where t[r] goes as a float64 (0: nowhere)
 
     @property
     def itemsize(self) -> int:
@@ -95,7 +99,7 @@ def fill_numpy(buf: np.ndarray, index: np.ndarray, blocks: list[Block], crc_size
         if b.make_stamps:
             if b.rows is not None:
                 raise ValueError("a block that makes its stamps takes every row")
-            b.stamps[:n] = log_times(b.vals[:n, 0], b.origin_ns, b.split)
+            b.stamps[:n] = log_times(b.vals[:n, 0] if b.t is None else b.t[:n], b.origin_ns, b.split)
         rec = buf[b.out_at : b.out_at + b.nbytes].reshape(n, b.itemsize)
         rec[:] = b.tmpl
         r = b.rows if b.rows is not None else slice(0, n)
@@ -110,6 +114,8 @@ def fill_numpy(buf: np.ndarray, index: np.ndarray, blocks: list[Block], crc_size
         if b.stamp_at:
             put(b.stamp_at, (st // np.uint64(10**9)).astype("<u4"), 4)
             put(b.stamp_at + 4, (st % np.uint64(10**9)).astype("<u4"), 4)
+        if b.t_at:
+            put(b.t_at, b.t[r].astype("<f8"), 8)
         k = len(b.cols)
         put(b.values_at, b.vals[r][:, b.cols].astype("<f8"), 8 * k)
         if b.index_at is not None:
@@ -135,37 +141,73 @@ def best_fill():
     return fill_c if c_available() else fill_numpy
 
 
+def _addr(a: np.ndarray) -> int:
+    return a.__array_interface__["data"][0]
+
+
+_NO_BLOCK = (0,) * 21
+
+
 def fill_c(buf: np.ndarray, index: np.ndarray, blocks: list[Block], crc_size: int | None = None) -> int | None:
     """The same bytes as :func:`fill_numpy`, by ``fk_fill_blocks`` in one call (the GIL released); with
-    ``crc_size``, and a CPU that multiplies carry-less, the CRC-32 of ``buf[:crc_size]`` from the same call."""
+    ``crc_size``, and a CPU that multiplies carry-less, the CRC-32 of ``buf[:crc_size]`` from the same call.
+
+    The blocks reach C as one numpy array of ``FkLogBlock`` structs built from a tuple per block (a
+    fraction of the Python time that setting each ctypes field takes: the stage writer's worker runs
+    this with the GIL held, beside the nodes' thread)."""
     from . import _native
 
     if crc_size is not None and not 0 <= crc_size <= buf.size:
         raise ValueError("the CRC's span runs past the buffer")
-    arr = (_native.FkLogBlock * len(blocks))()
-    base, ibase = buf.ctypes.data, index.ctypes.data
-    for c, b in zip(arr, blocks):
-        c.out = base + b.out_at
-        c.tmpl = b.tmpl.ctypes.data
-        c.itemsize = b.itemsize
+    base, ibase = _addr(buf), _addr(index)
+    bsize, isize = buf.size, index.size
+    rows = []
+    for b in blocks:
+        tmpl = b.tmpl
+        itemsize = len(tmpl)
         if b.raw:
-            c.raw, c.n = 1, 1
+            if b.out_at + itemsize > bsize:
+                raise ValueError("a block runs past its buffer")
+            rows.append((base + b.out_at, 0, _addr(tmpl), 0, 0, 0, 0, 1, itemsize, *_NO_BLOCK[:7], 1, 0, 0, 0, 0))
             continue
-        if b.out_at + b.nbytes > buf.size or (b.index_at is not None and b.index_at + 16 * b.n > index.size):
+        n, stamps, t = b.n, b.stamps, b.t
+        if b.out_at + itemsize * n > bsize or (b.index_at is not None and b.index_at + 16 * n > isize):
             raise ValueError("a block runs past its buffer")
-        if not (b.stamps.dtype == np.int64 and b.stamps.flags.c_contiguous and b.stamps.flags.writeable):
+        if not (stamps.dtype == np.int64 and stamps.flags.c_contiguous and stamps.flags.writeable):
             raise ValueError("stamps must be a writeable, C-contiguous int64 array")
-        c.n = b.n
-        c.vals, c.vals_stride = b.vals.ctypes.data, b.vals.shape[1]
-        c.stamps = b.stamps.ctypes.data
-        c.rows = b.rows.ctypes.data if b.rows is not None else None
-        c.cols, c.ncols = b.cols.ctypes.data, len(b.cols)
-        c.seq0, c.values_at, c.stamp_at = b.seq0, b.values_at, b.stamp_at
-        c.make_stamps, c.origin_ns, c.split = int(b.make_stamps), b.origin_ns, int(b.split)
-        c.chunk_offset = b.out_at
-        c.index_out = ibase + b.index_at if b.index_at is not None else None
+        if t is not None and not (t.dtype == np.float64 and t.flags.c_contiguous and t.size >= n):
+            raise ValueError("t must be a C-contiguous float64 array of at least n times")
+        if b.t_at and t is None:
+            raise ValueError("a block that writes t at t_at needs its t")
+        vals = b.vals
+        rows.append(
+            (
+                base + b.out_at,
+                ibase + b.index_at if b.index_at is not None else 0,
+                _addr(tmpl),
+                _addr(vals),
+                _addr(stamps),
+                _addr(b.rows) if b.rows is not None else 0,
+                _addr(b.cols),
+                n,
+                itemsize,
+                b.seq0,
+                b.out_at,
+                vals.shape[1],
+                b.values_at,
+                b.stamp_at,
+                b.origin_ns,
+                len(b.cols),
+                0,
+                int(b.make_stamps),
+                int(b.split),
+                _addr(t) if t is not None else 0,
+                b.t_at,
+            )
+        )
+    arr = np.array(rows or [_NO_BLOCK], _native.BLOCK_DTYPE)
     crc = crc_size is not None and _native.crc32_accelerated()
-    status, value = _native.fill_blocks(arr, base, crc_size or 0, crc)
+    status, value = _native.fill_blocks(arr, len(rows), base, crc_size or 0, crc)
     if status:
         raise ValueError("a block's values do not fit its records, or a block that makes its stamps has rows")
     return value
@@ -178,8 +220,10 @@ def checked(b: Block) -> Block:
         b.stamps = np.ascontiguousarray(b.stamps, np.int64)
         b.rows = None if b.rows is None else np.ascontiguousarray(b.rows, np.int64)
         b.cols = np.ascontiguousarray(b.cols, np.int32)
+        b.t = None if b.t is None else np.ascontiguousarray(b.t, np.float64)
         need = (int(b.rows.max()) + 1) if (b.rows is not None and b.n) else b.n
-        if len(b.vals) < need or len(b.stamps) < need or (b.n and int(b.cols.max()) >= b.vals.shape[1]):
+        short = len(b.vals) < need or len(b.stamps) < need or (b.t is not None and len(b.t) < b.n)
+        if short or (b.n and int(b.cols.max()) >= b.vals.shape[1]):
             raise ValueError("a block reads past its values")
     b.tmpl = np.ascontiguousarray(b.tmpl, np.uint8)
     return b

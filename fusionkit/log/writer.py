@@ -3,10 +3,11 @@
 Each port ``<node>.<port>`` becomes the channel ``/<node>/<port>`` with a ``ros2msg`` schema generated
 from its record type and CDR messages (see :mod:`fusionkit.log.encoding`); every attitude channel also
 gets ``/<node>/attitude_tf`` in Foxglove's ``foxglove_msgs/msg/FrameTransform`` (see
-:mod:`fusionkit.log.foxglove`). Records are staged per channel in contiguous float64 arrays, and a
-chunk is written once the staged records reach ``chunk_size``: its layout made on the nodes' thread,
-its bytes filled (:mod:`fusionkit.log.chunk`: one C call for the whole chunk, or the numpy
-reference), compressed once, checksummed and written in a worker thread; nothing per record.
+:mod:`fusionkit.log.foxglove`). Records are staged per channel in contiguous float64 arrays (times and
+values apart), and a chunk is written once the staged records reach ``chunk_size``: the nodes' thread
+checks its log times and hands the staging arrays over; a worker thread lays the chunk out, fills its
+bytes (:mod:`fusionkit.log.chunk`: one C call for the whole chunk, or the numpy reference), compresses
+it if asked, checksums it and writes it with its message indexes in one ``writev``; nothing per record.
 
 Log time is ``origin + t`` (:mod:`fusionkit.timebase`); a record whose log time would fall before
 1970 or past the range of a ROS 2 time stamp is an error, never clamped. Every chunk carries the CRC
@@ -21,6 +22,7 @@ good log, and leaves its own log, readable, under the ``.partial`` name.
 
 from __future__ import annotations
 
+import functools
 import json
 import os
 import struct
@@ -50,6 +52,7 @@ DEFAULT_BACKGROUND = True  # compress and write in a worker thread (measured in 
 DEFAULT_TRANSFORM_RATE = 50.0  # Hz, Foxglove frame transforms of an attitude stream (None: one per record)
 
 _INT32_MAX_NS = (2**31 - 1) * 1_000_000_000
+_WRITEV = hasattr(os, "writev")
 
 
 class LogWriteError(FusionkitError):
@@ -84,13 +87,15 @@ def _record(op: int, body: bytes) -> bytes:
 
 
 class _Channel:
-    """One channel: its staged values (the nodes' thread) and the constant bytes of its records.
+    """One channel: its staged records (the nodes' thread) and the constant bytes of its records.
 
-    ``log`` copies each window's ``t`` and values into ``vals``, a contiguous float64 array (no
-    strided writes on the nodes' thread); a flush hands that array to the chunk builder and stages
-    into a free one. ``tmpl`` is one Message record with the fields that never change (opcode,
-    record length, channel id, CDR header, Foxglove's frame names); :mod:`fusionkit.log.chunk`
-    fills in the rest.
+    ``log`` copies each window's ``t`` into ``t`` and its values into ``vals``, two contiguous float64
+    arrays (two memcpy-like copies: a copy into the columns of a wider array is a strided loop, twice as
+    slow); a flush hands both to the chunk builder and stages into a free pair. ``tmpl`` is one
+    Message record with the fields that never change (opcode, record length, channel id, CDR header,
+    Foxglove's frame names); :mod:`fusionkit.log.chunk` fills in the rest. ``seq`` and ``last_bin``
+    belong to the chunk builder (the worker thread, chunk after chunk); ``handed`` counts the records
+    handed to it (the nodes' thread).
     """
 
     __slots__ = (
@@ -102,8 +107,10 @@ class _Channel:
         "cols",
         "values_at",
         "stamp_at",
+        "t",
         "vals",
         "n",
+        "handed",
         "seq",
         "tf",
         "last_bin",
@@ -125,32 +132,40 @@ class _Channel:
         if block is None:
             self.values_at = dtype.fields["values"][1]
             self.stamp_at = 0
-            self.cols = np.arange(dtype["values"].shape[0], dtype=np.int32)
-        else:  # a Foxglove transform: the attitude's t, roll, pitch, heading, qw, qx, qy, qz -> x, y, z, w
+            self.cols = np.arange(dtype["values"].shape[0] - 1, dtype=np.int32)  # t is staged apart
+        else:  # a Foxglove transform: the attitude's roll, pitch, heading, qw, qx, qy, qz -> x, y, z, w
             rec["frames"] = block
             self.values_at = dtype.fields["rotation"][1]
             self.stamp_at = dtype.fields["sec"][1]
-            self.cols = np.array([5, 6, 7, 4], np.int32)
+            self.cols = np.array([4, 5, 6, 3], np.int32)
         self.tmpl = rec.view(np.uint8).copy()
         self.n = 0
         self.seq = 0
+        self.handed = 0
         self.tf: _Channel | None = None
         self.last_bin = -np.inf
-        self.free: list[np.ndarray] = []  # staging arrays the builder is done with (list ops are atomic)
-        self.vals = np.empty((1024, 1 + len(rtype.fields)), np.float64) if rtype is not None else None
+        # staging pairs (t, vals) the builder is done with (list ops are atomic)
+        self.free: list[tuple[np.ndarray, np.ndarray]] = []
+        self.t = np.empty(1024, np.float64) if rtype is not None else None
+        self.vals = np.empty((1024, len(rtype.fields)), np.float64) if rtype is not None else None
 
     def grow(self, size: int) -> None:
-        vals = np.empty((size, self.vals.shape[1]), np.float64)
+        t, vals = np.empty(size, np.float64), np.empty((size, self.vals.shape[1]), np.float64)
+        t[: self.n] = self.t[: self.n]
         vals[: self.n] = self.vals[: self.n]
-        self.vals = vals
+        self.t, self.vals = t, vals
 
-    def take_staging(self) -> np.ndarray:
-        """Hand the staged values over and stage into a free array at least as large."""
-        vals = self.vals
+    def take_staging(self) -> tuple[np.ndarray, np.ndarray]:
+        """Hand the staged times and values over and stage into a free pair at least as large."""
+        t, vals = self.t, self.vals
         fresh = self.free.pop() if self.free else None
-        self.vals = fresh if fresh is not None and fresh.shape[0] >= vals.shape[0] else np.empty_like(vals)
+        if fresh is not None and fresh[0].shape[0] >= t.shape[0]:
+            self.t, self.vals = fresh
+        else:
+            self.t, self.vals = np.empty_like(t), np.empty_like(vals)
+        self.handed += self.n
         self.n = 0
-        return vals
+        return t, vals
 
 
 class StageLogger:
@@ -192,7 +207,9 @@ class StageLogger:
         self.partial = partial_path(self.path)
         try:
             self.path.parent.mkdir(parents=True, exist_ok=True)
-            self._fh = open(self.partial, "wb")
+            # unbuffered: every write is a few large ones (a chunk with its indexes in one writev), and
+            # what was written is in the file at once, for a run that gets killed
+            self._fh = open(self.partial, "wb", buffering=0)
         except OSError as exc:
             raise LogWriteError(f"cannot write the log {self.partial}: {exc.strerror or exc}") from None
         self.written = self.partial
@@ -218,9 +235,8 @@ class StageLogger:
         self._schemas: dict[str, int] = {}
         self._pending: list[bytes] = []  # schema and channel records for the next chunk
         self._staged_bytes = 0
-        self._bufs = [np.empty(0, np.uint8) for _ in range(3 if background else 1)]
+        self._buf = np.empty(0, np.uint8)  # the chunk builder's (one chunk at a time)
         self._fill = chunk.fill_numpy if filler == "numpy" else chunk.best_fill()
-        self._turn = 0
         self._schema_records: list[bytes] = []
         self._channel_records: list[bytes] = []
         self._chunk_indexes: list[bytes] = []
@@ -255,16 +271,30 @@ class StageLogger:
             import lz4.frame
 
             return lambda data: lz4.frame.compress(data)
-        return bytes
+        return lambda data: data  # no copy: the chunk's buffer is written as it is
 
     # -- low level
 
-    def _write(self, data: bytes) -> int:
+    def _write(self, *parts) -> int:
+        """Append ``parts`` (bytes-like) to the file in one system call where the OS has ``writev`` (it
+        releases the GIL once, and nothing is copied to join them); the offset where they start."""
         offset = self._offset
-        self._fh.write(data)
+        views = [memoryview(p).cast("B") for p in parts]
+        total = sum(v.nbytes for v in views)
+        fd = self._fh.fileno()
+        done = os.writev(fd, views) if _WRITEV else self._fh.write(b"".join(views))
+        while done < total:  # a short write: the rest
+            rest, skip = [], done
+            for v in views:
+                if skip < v.nbytes:
+                    rest.append(v[skip:])
+                skip = max(0, skip - v.nbytes)
+            views, total = rest, total - done
+            done = os.writev(fd, views) if _WRITEV else self._fh.write(b"".join(views))
         if self._data_crc:
-            self._crc = zlib.crc32(data, self._crc)
-        self._offset += len(data)
+            for v in parts:
+                self._crc = zlib.crc32(v, self._crc)
+        self._offset += sum(memoryview(p).nbytes for p in parts)
         return offset
 
     def add_metadata(self, name: str, data: dict[str, Any]) -> None:
@@ -351,12 +381,12 @@ class StageLogger:
         if ch is None or ch.rtype is not chunk.rtype:
             ch = self._channel(topic, chunk.rtype)
         k = ch.n
-        if k + n > ch.vals.shape[0]:
-            ch.grow(max(2 * ch.vals.shape[0], k + n))
-        vals = ch.vals
-        vals[k : k + n, 0] = t
-        vals[k : k + n, 1:] = chunk.values
-        ch.n = k + n
+        m = k + n
+        if m > ch.t.shape[0]:
+            ch.grow(max(2 * ch.t.shape[0], m))
+        ch.t[k:m] = t
+        ch.vals[k:m] = chunk.values
+        ch.n = m
         self._staged_bytes += n * ch.itemsize
         if self._staged_bytes >= self._chunk_size:
             self.flush_chunk()
@@ -364,7 +394,7 @@ class StageLogger:
     @property
     def counts(self) -> dict[str, int]:
         """Records logged so far (staged included), per topic."""
-        return {ch.topic: ch.seq + ch.n for ch in self._channels.values() if ch.rtype is not None}
+        return {ch.topic: ch.handed + ch.n for ch in self._channels.values() if ch.rtype is not None}
 
     def _check_times(self, ch: _Channel, t: np.ndarray) -> bool:
         """An error, not a clamp, when a log time ``origin + t`` falls outside 1970 .. 2038 (a ROS 2 time
@@ -399,97 +429,119 @@ class StageLogger:
     def flush_chunk(self) -> None:
         """Write every staged record as one chunk (with its message indexes).
 
-        On this (the nodes') thread: the time check, the rows that get a Foxglove transform, and the
-        chunk's layout (:class:`~fusionkit.log.chunk.Block` per channel); the bytes (log times included)
-        are filled by the filler of :mod:`fusionkit.log.chunk`, then compressed, checksummed and
-        written, all in the worker thread when there is one. With the C core's filler that is four calls there that
-        release the GIL (fill, compress, CRC, write), so the worker seldom waits for the nodes' thread to
-        hand the GIL back; numpy's filler takes dozens of calls per chunk, each such a hand-over, so
-        without the C core the bytes are filled here and only the rest goes to the worker
-        (benchmarks/speed.md, section 7).
+        On this (the nodes') thread only the time check (so that a bad time is raised here, with the
+        records still staged) and the hand-over of each channel's staging arrays; the rest is the chunk
+        builder's (:meth:`_build_chunk`), in the worker thread when there is one: the rows that get a
+        Foxglove transform, the chunk's layout (:class:`~fusionkit.log.chunk.Block` per channel), its
+        bytes (log times included) by the filler of :mod:`fusionkit.log.chunk`, compression, checksum
+        and write. With the C core's filler that is three calls there that release the GIL (fill and
+        CRC, compress, write), so the worker seldom waits for the nodes' thread to hand the GIL back;
+        numpy's filler takes dozens of calls per chunk, each such a hand-over, so without the C core
+        the layout and the bytes are made here and only the rest goes to the worker (benchmarks/speed.md,
+        section 7).
         """
         live = [ch for ch in self._channels.values() if ch.rtype is not None and ch.n]
         if not live:  # schemas and channels with no message yet wait for the next chunk
             return
         # every time checked before any state changes: a bad one leaves the records staged
-        splits = [self._check_times(ch, ch.vals[: ch.n, 0]) for ch in live]
+        splits = [self._check_times(ch, ch.t[: ch.n]) for ch in live]
         head = b"".join(self._pending)
+        self._pending = []
+        staged = []
+        for ch, split in zip(live, splits):
+            n = ch.n
+            staged.append((ch, n, *ch.take_staging(), split))
+        self._staged_bytes = 0
+        if self._pool is None:
+            self._build_chunk(head, staged)
+            return
+        if self._fill is chunk.fill_numpy:
+            job = self._layout(head, staged)
+            buf = np.empty(job[0], np.uint8)  # a buffer of its own: the worker may still be writing the last
+            crc = self._fill_job(buf, job)
+            submit = functools.partial(self._write_built, buf, job, crc)
+        else:
+            submit = functools.partial(self._build_chunk, head, staged)
+        while len(self._inflight) >= 2:
+            self._inflight.pop(0).result()
+        self._inflight.append(self._pool.submit(submit))
+
+    def _layout(self, head: bytes, staged: list) -> tuple:
+        """The chunk of ``staged`` records (channel, count, t, values, split) after the records in ``head``:
+        its size, blocks, message index buffer, index heads (channel id, offset), the staging arrays to
+        free and the log-time arrays the filler writes. Sequence numbers, message counts and the
+        transform bins advance here, so chunks are laid out one after the other, in order."""
         blocks = [chunk.Block(0, np.frombuffer(head, np.uint8), raw=True)] if head else []
-        heads: list[tuple[int, int, bytes]] = []  # per message index: channel id, where in the index buffer, header
+        heads: list[tuple[int, int]] = []  # per message index: channel id, where in the index buffer
+        index_heads: list[bytes] = []
         release = []
         size, isize = len(head), 0
         stamp_arrays = []
-        for ch, split in zip(live, splits):
-            n = ch.n
-            vals = ch.take_staging()
-            release.append((ch, vals))
+        counts = self._counts
+        origin_ns = self._origin_ns
+        for ch, n, t, vals, split in staged:
+            release.append((ch, t, vals))
             stamps = np.empty(n, np.int64)  # origin + t in ns, written by the filler (the channel's block)
             stamp_arrays.append(stamps)
-            targets = [(ch, n, None)]
-            if ch.tf is not None:  # the Foxglove transform of the attitude records just staged
-                keep = self._transform_rows(ch, vals[:n, 0])
-                targets.append((ch.tf, len(keep), keep if len(keep) < n else None))
-            for target, m, rows in targets:
-                if m == 0:
-                    continue
-                blocks.append(
-                    chunk.Block(
-                        size,
-                        target.tmpl,
-                        m,
-                        vals,
-                        stamps,
-                        rows,
-                        target.cols,
-                        target.seq,
-                        target.values_at,
-                        isize + 15,
-                        stamp_at=target.stamp_at,
-                        make_stamps=target is ch,
-                        origin_ns=self._origin_ns,
-                        split=split,
-                    )
+            blocks.append(
+                chunk.Block(
+                    size,
+                    ch.tmpl,
+                    n,
+                    vals,
+                    stamps,
+                    None,
+                    ch.cols,
+                    ch.seq,
+                    ch.values_at + 8,
+                    isize + 15,
+                    make_stamps=True,
+                    origin_ns=origin_ns,
+                    split=split,
+                    t=t,
+                    t_at=ch.values_at,
                 )
-                heads.append((target.id, isize, struct.pack("<BQHI", 0x07, 6 + 16 * m, target.id, 16 * m)))
+            )
+            targets = [(ch, n)]
+            tf = ch.tf
+            if tf is not None:  # the Foxglove transform of the attitude records just staged
+                keep = self._transform_rows(ch, t[:n])
+                m = len(keep)
+                if m:
+                    blocks.append(
+                        chunk.Block(
+                            size + ch.itemsize * n,
+                            tf.tmpl,
+                            m,
+                            vals,
+                            stamps,
+                            keep if m < n else None,
+                            tf.cols,
+                            tf.seq,
+                            tf.values_at,
+                            isize + 15 + 15 + 16 * n,
+                            stamp_at=tf.stamp_at,
+                        )
+                    )
+                    targets.append((tf, m))
+            for target, m in targets:
+                heads.append((target.id, isize))
+                index_heads.append(struct.pack("<BQHI", 0x07, 6 + 16 * m, target.id, 16 * m))
                 size += target.itemsize * m
                 isize += 15 + 16 * m
-                self._counts[target.id] = self._counts.get(target.id, 0) + m
+                counts[target.id] = counts.get(target.id, 0) + m
                 target.seq += m
-        self._staged_bytes = 0
-        self._pending = []
-        index = bytearray(isize)
-        for _, at, h in heads:
-            index[at : at + 15] = h
-        # with the worker, three buffers take turns: at most two chunks are in flight (see below), so the
-        # one filled now was written out two flushes ago
-        self._turn = (self._turn + 1) % len(self._bufs)
-        if self._bufs[self._turn].size < size:
-            self._bufs[self._turn] = np.empty(max(size, 2 * self._bufs[self._turn].size), np.uint8)
-        job = (
-            self._bufs[self._turn],
-            size,
-            blocks,
-            np.frombuffer(index, np.uint8),
-            release,
-            [(cid, at) for cid, at, _ in heads],
-            stamp_arrays,
-        )
-        if self._pool is None:
-            self._build_chunk(*job)
-            return
-        if self._fill is chunk.fill_numpy:
-            self._fill_job(job)
-            job = (*job[:2], [], *job[3:])
-        while len(self._inflight) >= 2:
-            self._inflight.pop(0).result()
-        self._inflight.append(self._pool.submit(self._build_chunk, *job))
+        index = np.empty(isize, np.uint8)
+        for (_, at), h in zip(heads, index_heads):
+            index[at : at + 15] = np.frombuffer(h, np.uint8)
+        return size, blocks, index, heads, release, stamp_arrays
 
-    def _fill_job(self, job) -> int | None:
-        """Fill the chunk's bytes; their CRC when the filler computed it on the way (else None)."""
-        buf, size, blocks, index, release = job[:5]
+    def _fill_job(self, buf: np.ndarray, job: tuple) -> int | None:
+        """Fill the chunk's bytes into ``buf``; their CRC when the filler computed it on the way (else None)."""
+        size, blocks, index, _, release, _ = job
         crc = self._fill(buf, index, blocks, crc_size=size)
-        for ch, vals in release:
-            ch.free.append(vals)
+        for ch, t, vals in release:
+            ch.free.append((t, vals))
         return crc
 
     def _drain(self) -> None:
@@ -497,8 +549,18 @@ class StageLogger:
         while self._inflight:
             self._inflight.pop(0).result()
 
-    def _build_chunk(self, buf, size, blocks, index, release, heads, stamp_arrays) -> None:
-        crc = self._fill_job((buf, size, blocks, index, release)) if blocks else None
+    def _build_chunk(self, head: bytes, staged: list) -> None:
+        """Lay out, fill, compress, checksum and write one chunk (the worker's job, or the nodes' thread's
+        without a worker); one buffer serves every chunk, since one chunk at a time is built here."""
+        job = self._layout(head, staged)
+        if self._buf.size < job[0]:
+            self._buf = np.empty(max(job[0], 2 * self._buf.size), np.uint8)
+        buf = self._buf
+        crc = self._fill_job(buf, job)
+        self._write_built(buf, job, crc)
+
+    def _write_built(self, buf: np.ndarray, job: tuple, crc: int | None) -> None:
+        size, _, index, heads, _, stamp_arrays = job
         # the chunk's span, which readers seek by: the least and greatest log time (a stream may step back)
         t_min = min(int(np.minimum.reduce(s)) for s in stamp_arrays)
         t_max = max(int(np.maximum.reduce(s)) for s in stamp_arrays)
@@ -525,8 +587,8 @@ class StageLogger:
         start = self._offset
         index_start = start + len(head) + len(compressed)
         offs = b"".join(struct.pack("<HQ", cid, index_start + at) for cid, at in heads)
-        # one write of the whole: each write releases the GIL, and getting it back can wait for the nodes' thread
-        self._write(b"".join([head, compressed, index]))
+        # one write of the three: each write releases the GIL, and getting it back can wait for the nodes' thread
+        self._write(head, compressed, index)
         self._chunk_indexes.append(
             _record(
                 0x08,

@@ -149,6 +149,62 @@ def test_the_c_filler_writes_the_same_bytes_as_the_numpy_reference(seed, split):
     assert run(chunk.fill_c, blocks, size, isize) == run(chunk.fill_numpy, blocks, size, isize)
 
 
+def times_apart(blocks):
+    """The same blocks as the stage writer stages them: each record block's times in an array of their own
+    (``t``, written at ``t_at``, where column 0 of the values was) and its values without them; the
+    Foxglove-like block reads the attitude's values by columns one less."""
+    out, apart = [], None
+    for b in blocks:
+        if b.raw:
+            out.append(b)
+        elif b.make_stamps:
+            apart = np.ascontiguousarray(b.vals[:, 1:])
+            t = np.ascontiguousarray(b.vals[:, 0])
+            kw = dict(make_stamps=True, origin_ns=b.origin_ns, split=b.split, t=t, t_at=b.values_at)
+            cols = b.cols[1:] - 1
+            out.append(
+                chunk.Block(
+                    b.out_at, b.tmpl, b.n, apart, b.stamps, None, cols, b.seq0, b.values_at + 8, b.index_at, **kw
+                )
+            )
+        else:
+            out.append(
+                chunk.Block(
+                    b.out_at,
+                    b.tmpl,
+                    b.n,
+                    apart,
+                    b.stamps,
+                    b.rows,
+                    b.cols - 1,
+                    b.seq0,
+                    b.values_at,
+                    b.index_at,
+                    stamp_at=b.stamp_at,
+                )
+            )
+    return [chunk.checked(b) for b in out]
+
+
+@pytest.mark.parametrize("split", [False, True])
+@pytest.mark.parametrize("seed", range(3))
+def test_times_staged_apart_from_the_values_give_the_same_bytes(seed, split):
+    blocks, size, isize = random_blocks(np.random.default_rng(seed), split)
+    want = run(chunk.fill_numpy, blocks, size, isize)
+    fills = [chunk.fill_numpy] + ([chunk.fill_c] if chunk.c_available() else [])
+    for fill in fills:
+        assert run(fill, times_apart(blocks), size, isize) == want
+
+
+@needs_c
+def test_a_block_that_writes_t_needs_its_t():
+    blocks, size, isize = random_blocks(np.random.default_rng(0))
+    apart = times_apart(blocks)
+    apart[1].t = None
+    with pytest.raises(ValueError, match="needs its t"):
+        chunk.fill_c(np.empty(size, np.uint8), np.empty(isize, np.uint8), apart)
+
+
 @needs_c
 def test_the_c_filler_refuses_a_block_past_its_buffer():
     blocks, size, isize = random_blocks(np.random.default_rng(0))

@@ -20,10 +20,11 @@
  * values_at: vals[r * vals_stride + cols[j]], where r = rows ? rows[i] : i. index_out gets n Message
  * Index entries (uint64 log time, uint64 offset of the record in the chunk: chunk_offset + i * itemsize),
  * 16 bytes each; NULL for none.
- * make_stamps != 0 (a block without rows): first stamps[i] = origin_ns + the ns of t = vals[i * vals_stride]
- * (column 0), rounded half to even as numpy's round: (int64) nearbyint(t * 1e9) when
+ * make_stamps != 0 (a block without rows): first stamps[i] = origin_ns + the ns of t = t[i] (when `t` is
+ * not NULL: the times staged apart from the values), else vals[i * vals_stride] (column 0), rounded half to even as numpy's round: (int64) nearbyint(t * 1e9) when
  * split == 0 (|t| < 4e6 s: the product is exact to the ns), else floor(t) whole seconds and
  * nearbyint((t - floor(t)) * 1e9) ns apart; later blocks (its Foxglove transform) read them.
+ * t_at != 0 (with t): the float64 t[r] at byte t_at too (a fusionkit message's first field, its t).
  * raw != 0: copy tmpl (itemsize bytes) once and nothing else (the chunk's schema and channel records).
  * Every multi-byte field little endian, unaligned. */
 typedef struct fk_log_block {
@@ -46,6 +47,8 @@ typedef struct fk_log_block {
     int32_t raw;
     int32_t make_stamps;
     int32_t split;
+    const double *t;
+    int64_t t_at;
 } fk_log_block;
 
 /* Fill every block; 0, or 1 for a block whose fields do not fit its record (nothing checked further). */

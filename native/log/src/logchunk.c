@@ -40,11 +40,13 @@ int fk_fill_blocks(const fk_log_block *blocks, int32_t nblocks)
             return 1;
         if (k->stamp_at && (k->stamp_at < 35 || k->stamp_at + 8 > k->itemsize))
             return 1;
+        if (k->t_at && (!k->t || k->t_at < 35 || k->t_at + 8 > k->itemsize))
+            return 1;
         if (k->make_stamps) {
             if (k->rows)
                 return 1;
             for (i = 0; i < k->n; ++i) {
-                double t = k->vals[i * k->vals_stride];
+                double t = k->t ? k->t[i] : k->vals[i * k->vals_stride];
                 int64_t ns;
                 if (!k->split) {
                     ns = (int64_t)nearbyint(t * 1e9);
@@ -69,6 +71,8 @@ int fk_fill_blocks(const fk_log_block *blocks, int32_t nblocks)
                 put_u32(rec + k->stamp_at, (uint32_t)(ns / 1000000000u));
                 put_u32(rec + k->stamp_at + 4, (uint32_t)(ns % 1000000000u));
             }
+            if (k->t_at)
+                put_f64(rec + k->t_at, k->t[r]);
             for (j = 0; j < k->ncols; ++j)
                 put_f64(rec + k->values_at + 8 * j, v[k->cols[j]]);
             if (k->index_out) {
