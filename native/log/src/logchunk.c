@@ -25,8 +25,17 @@ static void put_f64(uint8_t *p, double v)
     put_u64(p, bits);
 }
 
+static int little_endian(void)
+{
+    const uint16_t one = 1;
+    uint8_t first;
+    memcpy(&first, &one, 1);
+    return first == 1;
+}
+
 int fk_fill_blocks(const fk_log_block *blocks, int32_t nblocks)
 {
+    const int le = little_endian();
     int32_t b;
     for (b = 0; b < nblocks; ++b) {
         const fk_log_block *k = &blocks[b];
@@ -57,13 +66,25 @@ int fk_fill_blocks(const fk_log_block *blocks, int32_t nblocks)
                 k->stamps[i] = ns + k->origin_ns;
             }
         }
+        /* on a little-endian host, values of consecutive columns are the record's bytes as they are: one
+         * memcpy a record (the stage writer's record blocks: every column, in order, no rows) */
+        int32_t run = le && k->ncols > 0 && !k->rows;
+        for (i = 1; run && i < k->ncols; ++i)
+            run = k->cols[i] == k->cols[0] + i;
+        /* the template's bytes past the record head and the CDR encapsulation (35) are copied only where the
+         * fields do not cover them all (a record block's t and values do; a Foxglove transform's frames not) */
+        int64_t first = k->t_at ? k->t_at : k->values_at;
+        int64_t covered = (k->t_at ? k->t_at + 8 == k->values_at : 1) && first == 35 &&
+                          k->values_at + 8 * (int64_t)k->ncols == k->itemsize;
         for (i = 0; i < k->n; ++i) {
             uint8_t *rec = k->out + i * k->itemsize;
             int64_t r = k->rows ? k->rows[i] : i;
             uint64_t ns = (uint64_t)k->stamps[r];
             const double *v = k->vals + r * k->vals_stride;
             int32_t j;
-            memcpy(rec, k->tmpl, (size_t)k->itemsize);
+            memcpy(rec, k->tmpl, 35);
+            if (!covered)
+                memcpy(rec + 35, k->tmpl + 35, (size_t)(k->itemsize - 35));
             put_u32(rec + 11, (uint32_t)((uint64_t)(k->seq0 + i) & 0xFFFFFFFFu));
             put_u64(rec + 15, ns);
             put_u64(rec + 23, ns);
@@ -73,8 +94,11 @@ int fk_fill_blocks(const fk_log_block *blocks, int32_t nblocks)
             }
             if (k->t_at)
                 put_f64(rec + k->t_at, k->t[r]);
-            for (j = 0; j < k->ncols; ++j)
-                put_f64(rec + k->values_at + 8 * j, v[k->cols[j]]);
+            if (run)
+                memcpy(rec + k->values_at, v + k->cols[0], 8 * (size_t)k->ncols);
+            else
+                for (j = 0; j < k->ncols; ++j)
+                    put_f64(rec + k->values_at + 8 * j, v[k->cols[j]]);
             if (k->index_out) {
                 put_u64(k->index_out + 16 * i, ns);
                 put_u64(k->index_out + 16 * i + 8, (uint64_t)(k->chunk_offset + i * k->itemsize));
