@@ -7,7 +7,7 @@ speed moves by 2x from one minute to the next, the ratios much less):
    log against the run that logs every port (the stage logger's defaults, then the variants that
    chose them: the chunk filler, the worker thread, codec and level). Wall time, process CPU time (all
    threads) and the CPU time of the nodes' thread (the one the run waits for), medians; and, inside
-   the logger, the nodes' thread's CPU in ``log`` (staging, time conversion, chunk layout) and the
+   the logger, the nodes' thread's CPU in ``log`` (staging, each chunk's time check and hand-over) and the
    worker's CPU (filling, compressing, checksumming and writing the chunks).
 2. One hour at 286 Hz: a synthetic BROAD-format HDF5 trial (``speed.write_broad_hour``), graph
    broad -> tilt_heading -> ekf [c] (``speed.MEMORY_GRAPH``) in the runtime's 1 s windows, without and
@@ -66,7 +66,7 @@ def _speed_module():
 
 class _ThreadClock:
     """CPU time spent inside the logger: the nodes' thread in ``log`` (which flushes chunks), the worker
-    thread in ``_build_chunk`` (fill, compress, CRC, write), measured with ``time.thread_time``."""
+    thread in ``_build_chunk`` (layout, fill, compress, CRC, write), measured with ``time.thread_time``."""
 
     def __init__(self) -> None:
         self.main = self.worker = 0.0
@@ -100,6 +100,20 @@ class _ThreadClock:
         return lambda: [setattr(writer.StageLogger, n, f) for n, f in saved.items()]
 
 
+class _NullLogger:
+    """A stage logger that writes nothing: with it the runtime computes every port (as for a log) and hands
+    each window to ``log``, which returns at once; ``output`` is never created."""
+
+    def __init__(self, path, *a, **kw) -> None:
+        self.written = Path(path)
+
+    def log(self, topic, chunk) -> None:
+        return None
+
+    def close(self, summary=None):
+        return self.written
+
+
 def timed_run(graph, registry, output, logger_kw, chunk=None) -> dict[str, float]:
     """Wall s, CPU s (all threads), the nodes' thread's CPU s, log MB and the logger's thread CPU of one
     ``run_graph``; ``logger_kw`` are the StageLogger settings used."""
@@ -109,7 +123,9 @@ def timed_run(graph, registry, output, logger_kw, chunk=None) -> dict[str, float
     if output is not None:
         output.unlink(missing_ok=True)
     saved = rt.StageLogger
-    rt.StageLogger = functools.partial(StageLogger, **logger_kw)
+    logger_kw = dict(logger_kw)
+    cls = _NullLogger if logger_kw.pop("_null", False) else StageLogger
+    rt.StageLogger = functools.partial(cls, **logger_kw)
     clock = _ThreadClock()
     restore = clock.install()
     try:
@@ -119,7 +135,7 @@ def timed_run(graph, registry, output, logger_kw, chunk=None) -> dict[str, float
     finally:
         restore()
         rt.StageLogger = saved
-    size = summary.output.stat().st_size / 1e6 if output is not None else 0.0
+    size = summary.output.stat().st_size / 1e6 if output is not None and summary.output.exists() else 0.0
     return {"wall": wall, "cpu": cpu, "main": main, "mb": size, "log_main": clock.main, "worker": clock.worker}
 
 
@@ -186,7 +202,7 @@ def worker_split(graph, registry, output: Path) -> dict[str, float]:
     import fusionkit.runtime as rt
     from fusionkit.log import writer
 
-    acc = dict.fromkeys(("fill", "compress", "crc", "write", "log"), 0.0)
+    acc = dict.fromkeys(("layout", "fill", "compress", "crc", "write", "log"), 0.0)
 
     def timed(name, f):
         def g(*a, **kw):
@@ -204,7 +220,7 @@ def worker_split(graph, registry, output: Path) -> dict[str, float]:
     def init(logger, *a, **kw):
         saved_init(logger, *a, **kw)
         logger._compress, logger._fill = timed("compress", logger._compress), timed("fill", logger._fill)
-        logger._write = timed("write", logger._write)
+        logger._write, logger._layout = timed("write", logger._write), timed("layout", logger._layout)
 
     writer.StageLogger.__init__, writer.StageLogger.log = init, timed("log", saved_log)
     writer.zlib = types.SimpleNamespace(crc32=timed("crc", zlib.crc32))
@@ -275,6 +291,14 @@ def bytes_per_sample(log: Path, samples: int) -> list[tuple[str, float]]:
     ]
 
 
+def codec_name(compression: str) -> str:
+    from fusionkit.log import writer
+
+    if compression == "zstd":
+        return f"zstd level {writer.DEFAULT_ZSTD_LEVEL}"
+    return compression or "no compression"
+
+
 def codec_table(sample: list[bytes]) -> list[tuple[str, float, float]]:
     """(codec, MB/s of CPU time, compressed / raw) on the given chunks, one call per chunk as the writer
     makes them, best of 3; CRC-32 alongside (ratio 0)."""
@@ -282,7 +306,8 @@ def codec_table(sample: list[bytes]) -> list[tuple[str, float, float]]:
 
     import zstandard
 
-    codecs = [(f"zstd level {lv}", zstandard.ZstdCompressor(level=lv).compress) for lv in (-7, -5, -3, -1, 1, 3)]
+    levels = (-50, -20, -7, -5, -3, -1, 1, 3)
+    codecs = [(f"zstd level {lv}", zstandard.ZstdCompressor(level=lv).compress) for lv in levels]
     try:
         import lz4.frame
 
@@ -470,22 +495,28 @@ def runtime_cost(args, speed) -> str:
 
 
 DEFAULT = {}  # the stage logger's defaults
+NULL = {"_null": True}  # a logger whose log() does nothing: what computing every port costs the graph
 PAPER_VARIANTS = {
     "no log": None,
+    "every port computed, none logged": NULL,
     "log (defaults)": DEFAULT,
     "log, numpy filler": {"filler": "numpy"},
     "log, no worker thread": {"background": False},
-    "log, zstd level -5": {"level": -5},
-    "log, zstd level 1": {"level": 1},
+    "log, zstd level -3": {"compression": "zstd", "level": -3},
+    "log, zstd level -20": {"compression": "zstd", "level": -20},
     "log, lz4": {"compression": "lz4"},
     "log, chunks of 4 MiB": {"chunk_size": 4 << 20},
 }
 HOUR_VARIANTS = {
     "no log": None,
+    "every port computed, none logged": NULL,
     "log (defaults)": DEFAULT,
     "log, numpy filler": {"filler": "numpy"},
     "log, no worker thread": {"background": False},
-    "log, zstd level -5": {"level": -5},
+    "log, zstd level -3": {"compression": "zstd", "level": -3},
+    "log, zstd level -5": {"compression": "zstd", "level": -5},
+    "log, zstd level -20": {"compression": "zstd", "level": -20},
+    "log, lz4": {"compression": "lz4"},
     "log, chunks of 4 MiB": {"chunk_size": 4 << 20},
 }
 
@@ -579,15 +610,17 @@ def main(argv: list[str] | None = None) -> None:
         f"{m['python']}, numpy {m['numpy']}, niceness {os.nice(0)}. Load (`uptime`): before `{load_before}`; after paper_test1 "
         f"`{load_mid}`; after `{load_after}`.",
         "",
-        f"Stage logger defaults: ros2msg/CDR messages, zstd level {writer.DEFAULT_ZSTD_LEVEL}, chunks of "
+        f"Stage logger defaults: ros2msg/CDR messages, {codec_name(writer.DEFAULT_COMPRESSION)}, chunks of "
         f"{writer.DEFAULT_CHUNK_SIZE // 1024} KiB, worker thread {'on' if writer.DEFAULT_BACKGROUND else 'off'}, "
         f"Foxglove transforms at {writer.DEFAULT_TRANSFORM_RATE:g} Hz, chunk filler "
         f"{'C core' if log_chunk.c_available() else 'numpy (the C core did not load)'}. Times are medians of "
         "interleaved rounds. *CPU* is the process's CPU time (all threads); *nodes' thread* the CPU time of "
         "the thread that runs the graph, which the run waits for (the worker's share overlaps it on the "
-        "second core); *log main* the part of it spent in the logger's `log` (staging, time conversion, "
-        "chunk layout, and the chunk's bytes too without the worker or with the numpy filler); *worker* "
-        "the worker thread's CPU time (fill, compress, CRC, write). On a loaded machine the wall ratio "
+        "second core); *log main* the part of it spent in the logger's `log` (staging, each chunk's time "
+        "check and hand-over, and the chunk's layout and bytes too without the worker or with the numpy "
+        "filler); *every port computed, none logged*: a logger that drops every window, so the graph computes "
+        "the ports only a log reads (without a log only the wired ones); *worker* "
+        "the worker thread's CPU time (layout, fill, compress, CRC, write). On a loaded machine the wall ratio "
         "moves most: two threads wait for two cores that other jobs also want.",
         "",
     ]
@@ -642,11 +675,12 @@ def main(argv: list[str] | None = None) -> None:
     L += [
         f"| {name} | {split[key]:.2f} |"
         for key, name in (
+            ("layout", "layout (the blocks of each chunk, its message index heads, the Foxglove rows)"),
             ("fill", "fill (C, `fk_fill_chunk`: the records and, carry-less, their CRC-32)"),
-            ("compress", f"compress (zstd level {writer.DEFAULT_ZSTD_LEVEL})"),
+            ("compress", f"compress ({codec_name(writer.DEFAULT_COMPRESSION)})"),
             ("crc", "CRC-32 by zlib (where the filler gave none)"),
             ("write", "write (file, one call a chunk)"),
-            ("log", "nodes' thread: `log` (staging, chunk layout)"),
+            ("log", "nodes' thread: `log` (staging, the time check and hand-over of each chunk)"),
         )
     ] + [""]
     logged = hour_res["log (defaults)"]
@@ -665,6 +699,7 @@ def main(argv: list[str] | None = None) -> None:
     ]
     L += [f"| {name} | {v:,.0f} | {v / alone:.3f} |" for name, v in rows] + [""]
     pr, hr = paper_res["log (defaults)"], hour_res["log (defaults)"]
+    nl = hour_res["every port computed, none logged"]
     pn, hn = paper_res["no log"], hour_res["no log"]
     L += ["### Targets", "", "| target | measured | required | met |", "|---|---:|---:|:--:|"]
     for label, value, need, le in (
@@ -685,12 +720,15 @@ def main(argv: list[str] | None = None) -> None:
     crc_s = raw_mb / rate[crc_name]
     L += [
         "",
-        f"Where the hour's logging time goes: {raw_mb:,.0f} MB of records, at this run's codec rates, cost "
-        f"{zstd_s:.2f} s of zstd and {crc_s:.2f} s of CRC-32 ({crc_name[8:-1]}) alone, {(zstd_s + crc_s) / hn['cpu']:.0%} of the "
-        f"unlogged run's {hn['cpu']:.2f} s of CPU, before a byte is filled or written; the worker took "
-        f"{hr['worker']:.2f} s in all, the nodes' thread {hr['log_main']:.2f} s in `log` and "
-        f"{hr['main'] - hn['main'] - hr['log_main']:.2f} s more outside it than without a log (its other work "
-        "slowed by the log's: caches, memory traffic, the GIL's hand-overs). The whole pipeline without a log "
+        f"Where the hour's logging time goes: {raw_mb:,.0f} MB of records, at this run's codec rates, would cost "
+        f"{zstd_s:.2f} s of zstd level {writer.DEFAULT_ZSTD_LEVEL} ({zstd_s / hn['cpu']:.0%} of the unlogged run's "
+        f"{hn['cpu']:.2f} s of CPU) and cost {crc_s:.2f} s of CRC-32 ({crc_name[8:-1]}); with the defaults "
+        f"({codec_name(writer.DEFAULT_COMPRESSION)}) the worker took {hr['worker']:.2f} s in all, the nodes' thread "
+        f"{hr['log_main']:.2f} s in `log` and {hr['main'] - hn['main'] - hr['log_main']:.2f} s more outside it than "
+        f"without a log, of which {nl['main'] - hn['main']:.2f} s are the graph computing every port for the log "
+        "(the row 'every port computed, none logged': without a log only the wired ports are computed) and the "
+        "rest its other work slowed by the log's (caches, memory traffic, the GIL's hand-overs). The whole "
+        "pipeline without a log "
         f"runs at {rows[1][1] / alone:.2f} of the ekf alone: the rest of that target is the runtime's per-window "
         "cost, not the log's.",
         "",

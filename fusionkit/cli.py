@@ -96,6 +96,14 @@ def cmd_run(args) -> int:
     if output is None and not args.no_log:
         output = Path("runs") / f"{graph.name}.mcap"
     window = None
+    log_options = None
+    if args.log_compression is not None:
+        from .log.writer import LogWriteError, compression_options
+
+        try:
+            log_options = compression_options(args.log_compression)
+        except LogWriteError as exc:
+            raise UsageError(f"--log-compression: {exc}") from None
     if args.realtime is not None:
         from .units import UnitError, parse_quantity
 
@@ -126,6 +134,7 @@ def cmd_run(args) -> int:
             taps=taps,
             realtime=True if args.realtime is not None else None,
             window=window,
+            log_options=log_options,
         )
     except FusionkitError:
         _say_partial(output)
@@ -447,6 +456,13 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("config", help=config_help)
     p.add_argument("-o", "--output", help="MCAP log (default runs/<graph name>.mcap)")
     p.add_argument("--no-log", action="store_true", help="do not write a log")
+    p.add_argument(
+        "--log-compression",
+        default=None,
+        metavar="CODEC",
+        help="compress the log's chunks: none (the default: the fastest, about 1.8x the size of zstd's), lz4, "
+        "zstd (level -3) or zstd:LEVEL (docs/logs.md: the sizes and costs)",
+    )
     p.add_argument("--chunk", type=float, help="window length, s (default: the graph's, or 1 s)")
     p.add_argument("--eval", action="store_true", help="evaluate the estimators against the reference afterwards")
     p.add_argument("--eval-out", default=None, help="folder for the evaluation's tables and plots")

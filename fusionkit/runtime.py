@@ -217,8 +217,10 @@ def run_graph(
     taps: Iterable[Any] = (),
     realtime: bool | None = None,
     window: float | None = None,
+    log_options: dict[str, Any] | None = None,
 ) -> RunSummary:
     """Run ``graph``; log every port to ``output`` (MCAP) if given. ``taps`` get ``tap(topic, chunk)`` calls.
+    ``log_options``: further settings of the :class:`~fusionkit.log.StageLogger` (e.g. ``compression``).
 
     ``realtime``: close windows by the wall clock, ``window`` s long (default 20 ms); recorded sources are
     paced at their recording's rate, live sources (``Source.live``) are asked what they received before
@@ -307,6 +309,7 @@ def run_graph(
                 "realtime": {"window_s": chunk} if realtime else None,
             },
             time_origin=origin,
+            **(log_options or {}),
         )
     hand_on = emit if logger is not None or taps else count
     try:

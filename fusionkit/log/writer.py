@@ -44,8 +44,14 @@ LOG_FORMAT = "fusionkit stage log 3: ros2msg schemas, cdr messages (t and the fi
 MAGIC = b"\x89MCAP0\r\n"
 COMPRESSIONS = ("zstd", "lz4", "")
 FILLERS = ("auto", "c", "numpy")
-# zstd's fast level -3: on the hour log's own chunks about a fifth larger than level 1 at 1.7x its speed, and
-# lz4 neither faster nor smaller (benchmarks/speed.md, section 7: the codec table)
+# no compression by default: on the hour at 286 Hz zstd's level -3 was the worker's largest cost (1.2 s of its 2.3 s,
+# more than the whole unlogged run's 1.04 s of CPU) for a file 0.55 times the size; the issue's target is the
+# run's speed (logging at most 20 % over the unlogged run), and Foxglove and the mcap readers read uncompressed
+# chunks as they are. compression="zstd" (CLI: --log-compression zstd) when the file's size matters more
+# (benchmarks/speed.md, section 7: the runs and the codec table; docs/logs.md: the sizes)
+DEFAULT_COMPRESSION = ""
+# zstd's fast level -3 when zstd is asked for: on the hour log's own chunks about a fifth larger than level 1 at 1.7x
+# its speed, and lz4 neither faster nor smaller (benchmarks/speed.md, section 7: the codec table)
 DEFAULT_ZSTD_LEVEL = -3
 DEFAULT_CHUNK_SIZE = 1024 * 1024  # 4 MiB: a tenth larger at this level, for no clear saving (speed.md, section 7)
 DEFAULT_BACKGROUND = True  # compress and write in a worker thread (measured in speed.md, section 7)
@@ -61,6 +67,28 @@ class LogWriteError(FusionkitError):
 
 def topic_of(node: str, port: str) -> str:
     return f"/{node}/{port}"
+
+
+def compression_options(text: str) -> dict[str, Any]:
+    """The stage logger's ``compression`` (and ``level``) of the CLI's ``--log-compression TEXT``: ``none``,
+    ``lz4``, ``zstd`` (level -3) or ``zstd:LEVEL`` (an integer, e.g. ``zstd:3``; negative levels are zstd's
+    fast ones)."""
+    name, _, level = text.strip().lower().partition(":")
+    if name in ("none", "") and not level:
+        return {"compression": ""}
+    if name == "lz4" and not level:
+        return {"compression": "lz4"}
+    if name == "zstd":
+        if not level:
+            return {"compression": "zstd"}
+        try:
+            value = int(level)
+        except ValueError:
+            value = None
+        if value is not None and -(2**17) <= value <= 22:
+            return {"compression": "zstd", "level": value}
+        raise LogWriteError(f"log compression {text!r}: zstd's level is an integer from -131072 to 22, e.g. zstd:3")
+    raise LogWriteError(f"log compression {text!r}: one of none, lz4, zstd or zstd:LEVEL (e.g. zstd:3)")
 
 
 def partial_path(path: str | Path) -> Path:
@@ -172,7 +200,8 @@ class StageLogger:
     """Writes a run's streams to an MCAP file; a context manager, idempotent close.
 
     ``time_origin``: the UTC time of t = 0 s (default: the documented epoch of :mod:`fusionkit.timebase`).
-    ``compression``: "zstd" (default, at ``level``), "lz4" or "" (none). ``background``: compress and
+    ``compression``: "" (none, the default: see DEFAULT_COMPRESSION), "zstd" (at ``level``) or "lz4";
+    :func:`compression_options` reads the CLI's spelling of them. ``background``: compress and
     write chunks in a worker thread. ``data_crc``: also the data section's CRC. ``transform_rate``: at most
     this many Foxglove frame transforms per second of each attitude stream (None: one per record).
     ``filler``: what fills a chunk's bytes, "auto" (the C core's, when its library loads, else numpy's),
@@ -187,7 +216,7 @@ class StageLogger:
         metadata: dict[str, Any] | None = None,
         chunk_size: int = DEFAULT_CHUNK_SIZE,
         time_origin: TimeOrigin | None = None,
-        compression: str = "zstd",
+        compression: str = DEFAULT_COMPRESSION,
         level: int = DEFAULT_ZSTD_LEVEL,
         foxglove_transforms: bool = True,
         background: bool = DEFAULT_BACKGROUND,

@@ -247,7 +247,7 @@ def test_a_damaged_chunk_is_named_with_what_is_still_readable(tmp_path):
 
 def test_a_damaged_compressed_chunk_and_summary(tmp_path):
     path = tmp_path / "x.mcap"
-    write_log(path, n=3000)
+    write_log(path, n=3000, compression="zstd")  # the default writes its chunks uncompressed
     offsets = chunk_offsets(path)
     data = bytearray(path.read_bytes())
     data[offsets[1] + 300] ^= 0xFF

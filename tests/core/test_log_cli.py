@@ -252,3 +252,45 @@ def test_a_csv_of_unix_times_is_logged_at_those_times(cli, tmp_path):
     c = read_log(out)
     assert c.streams["/src/gyro"].t[0] == 0.0
     assert c.log_times["/src/gyro"][0] == 1_700_000_000_250_000_000
+
+
+def chunk_compressions(path):
+    from mcap.reader import make_reader
+
+    with open(path, "rb") as fh:
+        return {c.compression for c in make_reader(fh).get_summary().chunk_indexes}
+
+
+def test_the_log_is_uncompressed_unless_run_is_asked_to_compress(cli, write, tmp_path):
+    cfg = write(GRAPH)
+    logs = {}
+    for flag in (None, "none", "lz4", "zstd", "zstd:5", "ZSTD:-20"):
+        out = tmp_path / f"{flag or 'default'}.mcap".replace(":", "_")
+        code, _, err = cli("run", cfg, "-o", out, "-q", *(["--log-compression", flag] if flag else []))
+        assert code == 0, err
+        logs[flag] = out
+    assert chunk_compressions(logs[None]) == chunk_compressions(logs["none"]) == {""}
+    assert chunk_compressions(logs["lz4"]) == {"lz4"}
+    assert all(chunk_compressions(logs[f]) == {"zstd"} for f in ("zstd", "zstd:5", "ZSTD:-20"))
+    assert logs["zstd:5"].stat().st_size < logs["ZSTD:-20"].stat().st_size < logs[None].stat().st_size
+    want = read_log(logs[None]).streams
+    for path in logs.values():  # bit for bit the same records, whatever the codec
+        got = read_log(path).streams
+        assert got.keys() == want.keys()
+        for topic, ch in want.items():
+            assert got[topic].t.tobytes() == ch.t.tobytes() and got[topic].values.tobytes() == ch.values.tobytes()
+
+
+@pytest.mark.parametrize(
+    "flag, expect",
+    [
+        ("gzip", "one of none, lz4, zstd or zstd:LEVEL"),
+        ("zstd:fast", "zstd's level is an integer from -131072 to 22"),
+        ("zstd:23", "zstd's level is an integer"),
+        ("lz4:3", "one of none, lz4, zstd"),
+    ],
+)
+def test_a_log_compression_that_does_not_exist_is_a_usage_error(cli, write, tmp_path, flag, expect):
+    code, _, err = cli("run", write(GRAPH), "-o", tmp_path / "x.mcap", "-q", "--log-compression", flag)
+    assert code != 0 and f"--log-compression: log compression {flag!r}: " in err and expect in err
+    assert "Traceback" not in err and not (tmp_path / "x.mcap").exists()
