@@ -374,6 +374,19 @@ def v2_fixture_streams():
     return att, gyro
 
 
+def ros2_decoded(path, topic, columns):
+    """A topic's ``t`` and fields as mcap-ros2-support decodes them from the file's own ros2msg schemas: a
+    decoder that shares no code with fusionkit's."""
+    from mcap.reader import make_reader
+    from mcap_ros2.decoder import DecoderFactory
+
+    with open(path, "rb") as f:
+        msgs = [
+            m for _s, _c, _m, m in make_reader(f, decoder_factories=[DecoderFactory()]).iter_decoded_messages([topic])
+        ]
+    return np.array([m.t for m in msgs]), np.array([[getattr(m, c) for c in columns] for m in msgs])
+
+
 def test_the_cdr_logs_with_a_stamp_field_of_format_2_are_still_read_bit_exact():
     c = read_log(V2_FIXTURE)
     assert c.metadata["fusionkit.log"]["format"].startswith("fusionkit stage log 2")
@@ -382,7 +395,15 @@ def test_the_cdr_logs_with_a_stamp_field_of_format_2_are_still_read_bit_exact():
     for topic, want in (("/ekf/attitude", att), ("/src/gyro", gyro)):
         got = c.streams[topic]
         assert got.rtype.columns == want.rtype.columns
-        assert got.t.tobytes() == want.t.tobytes() and got.values.tobytes() == want.values.tobytes()
+        t, values = ros2_decoded(V2_FIXTURE, topic, got.rtype.columns)
+        assert got.t.tobytes() == t.tobytes() and got.values.tobytes() == values.tobytes()
+        # The file holds the arrays as the machine that wrote it computed them; numpy's float power is not
+        # correctly rounded and differs between CPUs by an ulp or two (AVX-512 or not), so the arrays
+        # recomputed here are the same numbers only to within a few ulps.
+        assert got.t.tobytes() == want.t.tobytes()
+        assert np.array_equal(np.isnan(got.values), np.isnan(want.values))
+        assert np.allclose(got.values, want.values, rtol=1e-15, atol=0.0, equal_nan=True)
+        assert np.array_equal(np.signbit(got.values), np.signbit(want.values))
         assert np.array_equal(c.log_times[topic], np.round(want.t * 1e9).astype(np.int64) + DEFAULT_EPOCH_NS)
     assert c.channels["/ekf/attitude_tf"].count == 150
 
