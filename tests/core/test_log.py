@@ -1,6 +1,7 @@
 """The stage log: a binary encoding that the mcap ROS 2 decoder reads without fusionkit, bit-exact round
 trips, Foxglove frame transforms, absolute log times, CRCs, and clear errors for damaged or foreign files."""
 
+import os
 from pathlib import Path
 
 import numpy as np
@@ -300,6 +301,26 @@ def test_chunks_written_by_the_worker_thread_are_the_same(background, tmp_path):
     att, gyro = write_log(path, n=2000, background=background)
     c = read_log(path)
     assert c.streams["/ekf/attitude"].values.tobytes() == att.values.tobytes() and not c.damage
+
+
+@pytest.mark.skipif(not hasattr(os, "writev"), reason="the writer joins the parts where the OS has no writev")
+def test_short_writes_are_completed(tmp_path, monkeypatch):
+    """A chunk, its head and its message indexes go out in one writev; one that writes only part of them
+    (a signal, a nearly full disk) is followed by the rest, so the file is byte for byte the same."""
+    from fusionkit.log import writer
+
+    write_log(tmp_path / "whole.mcap", n=2000)
+    real, calls = os.writev, []
+
+    def short(fd, bufs):
+        first = memoryview(bufs[0]).cast("B")
+        calls.append(len(bufs))
+        return real(fd, [first[: max(1, len(first) // 2)]])  # at most half of the first part
+
+    monkeypatch.setattr(writer.os, "writev", short)
+    write_log(tmp_path / "short.mcap", n=2000)
+    assert max(calls) == 3  # a chunk with its head and indexes, in one call
+    assert (tmp_path / "short.mcap").read_bytes() == (tmp_path / "whole.mcap").read_bytes()
 
 
 def test_missing_file_and_folder(tmp_path):
