@@ -51,6 +51,7 @@ import sys
 import tempfile
 import time
 from pathlib import Path
+from typing import Any
 
 ROOT = Path(__file__).resolve().parents[1]
 START, END = "<!-- log-overhead:start -->", "<!-- log-overhead:end -->"
@@ -336,6 +337,76 @@ def codec_table(sample: list[bytes]) -> list[tuple[str, float, float]]:
     return out
 
 
+def gil_table(sample: list[bytes], tmp: Path, seconds: float = 0.3) -> list[tuple[str, float]]:
+    """Whether each of the worker's byte-crunching calls releases the GIL: how fast a pure-Python loop runs
+    on another thread while the call repeats (on these chunks), against the same loop while that thread
+    sleeps, best of 3. A call that holds the GIL leaves the loop about nothing (ratio near 0); one that
+    releases it leaves the loop its core (near 1 on a free core, less on a loaded machine)."""
+    import threading
+
+    import zstandard
+
+    from fusionkit.log import _native, chunk
+
+    data = b"".join(sample)
+    out = tmp / "gil.bin"
+    steps: list[tuple[str, Any]] = []
+    if chunk.c_available():
+        steps.append(
+            (
+                "a ctypes call into the log's library (fk_log_crc32; fk_fill_chunk is called alike)",
+                lambda: _native.crc32(data),
+            )
+        )
+    steps.append((f"zstd level {-3} compress", lambda: zstandard.ZstdCompressor(level=-3).compress(data)))
+    try:
+        import lz4.frame
+
+        steps.append(("lz4 frame compress", lambda: lz4.frame.compress(data)))
+    except ImportError:
+        pass
+
+    def write():
+        with open(out, "wb", buffering=0) as fh:
+            os.writev(fh.fileno(), [data])
+
+    if hasattr(os, "writev"):
+        steps.append(("os.writev of the chunks to a file", write))
+    ints = [(i * 2654435761) % 2**30 for i in range(300_000)]
+    steps.append(("for scale: a C call that holds the GIL (`sorted` of 300,000 ints)", lambda: sorted(ints)))
+
+    def loop_rate(busy) -> float:
+        stop = threading.Event()
+        th = threading.Thread(target=busy, args=(stop,))
+        th.start()
+        n, t0 = 0, time.perf_counter()
+        while time.perf_counter() - t0 < seconds:
+            for _ in range(1000):
+                n += 1
+        rate = n / (time.perf_counter() - t0)
+        stop.set()
+        th.join()
+        return rate
+
+    def sleeper(stop):
+        stop.wait()
+
+    rows = []
+    for name, step in steps:
+
+        def busy(stop, step=step):
+            while not stop.is_set():
+                step()
+
+        best = 0.0
+        for _ in range(3):
+            idle = loop_rate(sleeper)
+            best = max(best, loop_rate(busy) / idle)
+        rows.append((name, best))
+    out.unlink(missing_ok=True)
+    return rows
+
+
 def profile(hours: float, top: int = 20) -> None:
     """cProfile of one logged run of the hour graph: the nodes' thread, then the worker thread, each by its
     own CPU time (``time.thread_time``: a wall clock would count the waits for the GIL after each call
@@ -595,6 +666,7 @@ def main(argv: list[str] | None = None) -> None:
         parts = bytes_per_sample(tmp / "bench.mcap", n)
         sample, raw_mb, packed_mb = log_chunks(tmp / "bench.mcap")
         codecs = codec_table(sample)
+        gil = gil_table(sample, tmp)
         samples, ekf_s = ekf_alone(hour, registry, 3)
         windows = compare(hour, registry, tmp, {"60 s windows, log": DEFAULT}, args.hour_rounds, chunk=60.0)
         load_after = speed.load()
@@ -665,6 +737,15 @@ def main(argv: list[str] | None = None) -> None:
         "|---|---:|",
     ]
     L += [f"| {name} | {v:,.0f} |" for name, v in parts] + [""]
+    L += [
+        "Whether the worker's byte-crunching calls release the GIL (on the same chunks): the speed of a pure-Python "
+        "loop on another thread while the call repeats, against that loop while the other thread sleeps, best of "
+        "3 (near 0: the call holds the GIL; near 1 on a free core: it releases it):",
+        "",
+        "| call | loop speed while it runs / alone |",
+        "|---|---:|",
+    ]
+    L += [f"| {name} | {ratio:.2f} |" for name, ratio in gil] + [""]
     L += [
         "Where the worker's CPU time goes, in one more logged run of the hour with the defaults "
         "(`time.thread_time` around each step; the nodes' thread's time in `log` for comparison):",
