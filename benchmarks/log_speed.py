@@ -242,7 +242,7 @@ def bytes_per_sample(log: Path, samples: int) -> list[tuple[str, float]]:
 
     from mcap.reader import make_reader
 
-    from fusionkit.log import foxglove
+    from fusionkit.log import foxglove, writer
 
     with open(log, "rb") as fh:
         summary = make_reader(fh).get_summary()
@@ -282,7 +282,7 @@ def bytes_per_sample(log: Path, samples: int) -> list[tuple[str, float]]:
         ("Foxglove transforms' payload", tf * per),
         ("**chunk records, uncompressed**", records * per),
         ("message indexes (16 bytes a message, uncompressed, beside the chunks)", index * per),
-        ("chunks, compressed", packed * per),
+        (f"chunks as written ({codec_name(writer.DEFAULT_COMPRESSION)})", packed * per),
         ("**the file**", log.stat().st_size * per),
         (
             "computed: chunk records with one message per node and sample (the ports' fields side by side)",
@@ -719,7 +719,8 @@ def main(argv: list[str] | None = None) -> None:
     L += [
         f"Codecs on {len(sample)} chunks of that log ({sum(map(len, sample)) / 1e6:.1f} MB uncompressed; the "
         f"whole log: {raw_mb:,.0f} MB of chunk records, {raw_mb * 1e6 / n:,.0f} bytes per sample over its "
-        f"{len(SUMMARY_CHANNELS)} channels, {packed_mb:,.0f} MB compressed), one call per chunk, CPU time, "
+        f"{len(SUMMARY_CHANNELS)} channels, {packed_mb:,.0f} MB as written with the defaults' "
+        f"{codec_name(writer.DEFAULT_COMPRESSION)}), one call per chunk, CPU time, "
         "best of 3:",
         "",
         "| codec | MB/s | compressed / raw |",
