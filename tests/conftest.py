@@ -15,3 +15,17 @@ def _plugin_cache_dir(tmp_path_factory):
         os.environ.pop("FUSIONKIT_CACHE_DIR", None)
     else:
         os.environ["FUSIONKIT_CACHE_DIR"] = old
+
+
+@pytest.fixture
+def ecospy():
+    """The ecospy FMU importer, or a skip that says what is missing: its native library needs Debian's
+    libtbb12 (``make`` installs it when run as root), and without it the import fails with an OSError that
+    ``pytest.importorskip`` does not catch."""
+    try:
+        import ecospy
+    except ImportError as e:
+        pytest.skip(f"ecospy is not installed ({e})")
+    except OSError as e:
+        pytest.skip(f"ecospy's native library does not load ({e}); install Debian's libtbb12")
+    return ecospy

@@ -250,8 +250,7 @@ def _ecos_run(path, t, gyro, accel, heading, valid):
 
 
 @pytest.mark.parametrize("fmi", [2, 3])
-def test_ecospy_runs_the_fmu_with_the_same_results(build, fmi):
-    pytest.importorskip("ecospy")
+def test_ecospy_runs_the_fmu_with_the_same_results(build, fmi, ecospy):
     n = 150
     t, gyro, accel, heading, valid, _ = trajectory(n, seed=3)
     for case in ("bplpo-recursive", "ekf"):

@@ -128,8 +128,7 @@ def _reference(est, n=300):
 
 
 @pytest.mark.parametrize("fmi", [2, 3])
-def test_ecospy_simulates_the_quaternion_fmus_like_the_node(fmus, fmi):
-    pytest.importorskip("ecospy")
+def test_ecospy_simulates_the_quaternion_fmus_like_the_node(fmus, fmi, ecospy):
     from ecospy import EcosSimulation, EcosSimulationStructure
 
     for est in CASES:

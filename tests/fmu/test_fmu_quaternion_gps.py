@@ -241,8 +241,7 @@ _SIG_BOOLS = ("gps_valid", "mag_heading_valid")
 
 
 @pytest.mark.parametrize("node,fmi", [("mekf_gps", 2), ("bplpo_q_gps", 3)])
-def test_ecospy_simulates_the_gps_aided_fmus_like_the_node(drive, node, fmi):
-    pytest.importorskip("ecospy")
+def test_ecospy_simulates_the_gps_aided_fmus_like_the_node(drive, node, fmi, ecospy):
     from ecospy import EcosSimulation, EcosSimulationStructure
 
     _, log, fmu = drive
