@@ -147,8 +147,9 @@ def test_log_of_a_killed_run_is_readable(tmp_path):
     )
     try:
         deadline = time.time() + 60
-        # wait until several compressed chunks have reached the disk
-        while time.time() < deadline and (not partial.exists() or partial.stat().st_size < 700_000):
+        # wait until several chunks have reached the disk (about 1.2 MB each, uncompressed with their message
+        # indexes: a file of 700 kB could still be in the middle of writing the first)
+        while time.time() < deadline and (not partial.exists() or partial.stat().st_size < 3_000_000):
             assert proc.poll() is None, proc.stderr.read().decode()
             time.sleep(0.1)
         os.kill(proc.pid, signal.SIGKILL)
