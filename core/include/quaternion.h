@@ -37,6 +37,7 @@ extern "C" {
 
 #define FKQ_MAX_M 8        /* hybrid_order limit (the Python param's maximum) */
 #define FKQ_MAX_N 64       /* hybrid_intervals limit */
+#define FKQ_LEVEL_MAX_ITERATIONS 50   /* level_to_gravity: most fixed-point steps (LEVEL_MAX_ITERATIONS) */
 
 enum fkq_estimator { FKQ_MEKF = 0, FKQ_BPLPO = 1 };
 enum fkq_status { FKQ_OK = 0, FKQ_ERR_PARAM = 1, FKQ_ERR_SINGULAR = 3, FKQ_ERR_UNSORTED = 4 };
@@ -155,6 +156,7 @@ typedef struct fkq_state {
     double ba[3];                    /* m/s^2, body */
     double Pba[18];                  /* (6, 3) */
     double Pbb[9];                   /* (3, 3) */
+    int tilt_leveled;                /* the tilt has been set from a GPS fix interval's gravity (gps_tilt) */
 } fkq_state;
 
 /* Derived once from the params (fkq_init_workspace) and scratch; not part of the state. */

@@ -1640,11 +1640,95 @@ void fkq_heading(const fkq_params *p, const fkq_workspace *w, fkq_state *s, doub
     heading_fix(p, w, s, FKQ_MAG, nu, r, dt, r / dt);
 }
 
+/* level_to_gravity: q rotated so that its predicted gravity direction is y = f_mean - R(q)^T a_nav, normalised,
+ * by fixed-point steps q <- q exp(angle(h, y) (y x h) / |y x h|), each followed by the rotation about NED down
+ * that restores the heading of body x; returns |y| */
+static double level_to_gravity(double q[4], const double f_mean[3], const double a_nav[3])
+{
+    double ln = 0.0;
+    const double psi = body_x_heading(q);
+    for (int it = 0; it < FKQ_LEVEL_MAX_ITERATIONS; it++) {
+        double R[9], y[3], h[3], e[4], out[4];
+        quat_matrix(q, R);
+        for (int i = 0; i < 3; i++) y[i] = f_mean[i] - (R[i] * a_nav[0] + R[3 + i] * a_nav[1] + R[6 + i] * a_nav[2]);
+        ln = sqrt(y[0] * y[0] + y[1] * y[1] + y[2] * y[2]);
+        if (ln < 1e-9) break;
+        for (int i = 0; i < 3; i++) y[i] = y[i] / ln;
+        accel_prediction(q, h);
+        const double cx = y[1] * h[2] - y[2] * h[1], cy = y[2] * h[0] - y[0] * h[2], cz = y[0] * h[1] - y[1] * h[0];
+        const double sn = sqrt(cx * cx + cy * cy + cz * cz);
+        const double angle = atan2(sn, h[0] * y[0] + h[1] * y[1] + h[2] * y[2]);
+        if (sn < 1e-300 || angle < 1e-12) break;
+        const double k = angle / sn;
+        quat_exp(k * cx, k * cy, k * cz, e);
+        quat_mul(q, e, out);
+        quat_unit(out);
+        memcpy(q, out, sizeof out);
+        /* the heading of body x stays (the course set it) */
+        rotate_about_down(q, remainder(psi - body_x_heading(q), 2.0 * FKQ_PI));
+    }
+    return ln;
+}
+
+/* reset_tilt_variance: the attitude variance about the two horizontal axes set to var, their correlations
+ * removed (T P T^T with T = diag(d d^T, I), plus var (I - d d^T)); with the accelerometer bias, the tilt rows
+ * of Pba go too */
+static void reset_tilt_variance(fkq_state *s, double var)
+{
+    double d[3], T[36], TP[36];
+    double *P = s->P;
+    down_in_body(s->q, d);
+    for (int i = 0; i < 36; i++) T[i] = 0.0;
+    for (int i = 3; i < 6; i++) T[7 * i] = 1.0;
+    for (int i = 0; i < 3; i++)
+        for (int j = 0; j < 3; j++) T[6 * i + j] = d[i] * d[j];
+    for (int i = 0; i < 6; i++)
+        for (int j = 0; j < 6; j++) {
+            double c = 0.0;
+            for (int k = 0; k < 6; k++) c += T[6 * i + k] * P[6 * k + j];
+            TP[6 * i + j] = c;
+        }
+    for (int i = 0; i < 6; i++)
+        for (int j = 0; j < 6; j++) {
+            double c = 0.0;
+            for (int k = 0; k < 6; k++) c += TP[6 * i + k] * T[6 * j + k];
+            P[6 * i + j] = c;
+        }
+    for (int i = 0; i < 3; i++)
+        for (int j = 0; j < 3; j++) P[6 * i + j] += var * ((i == j ? 1.0 : 0.0) - d[i] * d[j]);
+    for (int i = 0; i < 6; i++)
+        for (int j = i + 1; j < 6; j++) P[6 * i + j] = P[6 * j + i] = 0.5 * (P[6 * i + j] + P[6 * j + i]);
+    if (s->ba_active)
+        for (int j = 0; j < 3; j++) {
+            const double c = d[0] * s->Pba[j] + d[1] * s->Pba[3 + j] + d[2] * s->Pba[6 + j];
+            for (int i = 0; i < 3; i++) s->Pba[3 * i + j] = d[i] * c;
+        }
+}
+
 /* _gps_tilt: the mean specific force over a fix interval of T s minus the mean acceleration is gravity */
 static void gps_tilt(const fkq_params *p, const fkq_workspace *w, fkq_state *s, const double a_nav[3],
                      const double f_mean[3], double T, long counts[FKQ_N_COUNTS])
 {
     double R[9], y[3], h[3], nu[3], Hb[9], dx[6];
+    if (!s->tilt_leveled) {
+        /* the first gravity measured with the vehicle's acceleration removed sets the tilt (the first
+         * accelerometer sample's tilt holds a moving vehicle's acceleration) */
+        double q[4], h0[3], h1[3];
+        memcpy(q, s->q, sizeof q);
+        const double l0 = level_to_gravity(q, f_mean, a_nav);
+        if (fabs(l0 - p->gravity) > p->accel_gate || l0 < 1e-9) {
+            s->accel_gated = 1;
+            counts[FKQ_C_ACCEL_GATED]++;
+            return;
+        }
+        accel_prediction(s->q, h0);
+        accel_prediction(q, h1);
+        s->innovation_norm = acos(fmax(-1.0, fmin(1.0, h0[0] * h1[0] + h0[1] * h1[1] + h0[2] * h1[2])));
+        memcpy(s->q, q, sizeof q);
+        s->tilt_leveled = 1;
+        reset_tilt_variance(s, gps_tilt_noise_density(T, p) / T);
+        return;
+    }
     quat_matrix(s->q, R);
     for (int i = 0; i < 3; i++) y[i] = f_mean[i] - (R[i] * a_nav[0] + R[3 + i] * a_nav[1] + R[6 + i] * a_nav[2]);
     const double ln = sqrt(y[0] * y[0] + y[1] * y[1] + y[2] * y[2]);

@@ -839,6 +839,58 @@ def gps_tilt_noise_density(T: float, s: QuaternionSettings) -> float:
     return var * T
 
 
+LEVEL_MAX_ITERATIONS = 50
+"""Most fixed-point steps of :func:`level_to_gravity` (each shrinks the tilt error by about |a| / g)."""
+
+
+def level_to_gravity(q: np.ndarray, f_mean: np.ndarray, a_nav: np.ndarray) -> tuple[np.ndarray, float]:
+    """``(q', |y|)``: q rotated about a body axis so that its predicted gravity direction is y = f_mean - R(q')^T
+    a_nav, normalised, the gravity that one GPS fix interval measures (:meth:`QuaternionEstimator._gps_tilt`).
+
+    y depends on the tilt through R(q')^T a_nav, so the rotation is found by fixed-point steps, each the
+    smallest rotation q <- q exp(dtheta) that takes the predicted direction h = accel_prediction(q) onto y
+    (dtheta = angle(h, y) (y x h) / |y x h|: accel_jacobian's first order, made exact) followed by the rotation
+    about NED down that restores the heading of body x (set by the course; the first rotation changes it to
+    second order, which R^T a_nav would turn into a tilt error), until a step is below 1e-12 rad; each step
+    shrinks the tilt error by about |a_nav| / g (0.45 for a car's 4.4 m/s^2 in a turn).
+    """
+    ln = 0.0
+    psi = body_x_heading(q)
+    for _ in range(LEVEL_MAX_ITERATIONS):
+        R = qm.quat_matrix(q)
+        y = f_mean - R.T @ a_nav
+        ln = math.sqrt(float(y @ y))
+        if ln < 1e-9:
+            break
+        y = y / ln
+        h = qm.accel_prediction(q)
+        cx, cy, cz = (
+            float(y[1] * h[2] - y[2] * h[1]),
+            float(y[2] * h[0] - y[0] * h[2]),
+            float(y[0] * h[1] - y[1] * h[0]),
+        )
+        sn = math.sqrt(cx * cx + cy * cy + cz * cz)
+        angle = math.atan2(sn, float(h @ y))
+        if sn < 1e-300 or angle < 1e-12:
+            break
+        k = angle / sn
+        q = qm._unit(qm._mul_floats(qm._floats(q), qm._exp_floats(k * cx, k * cy, k * cz)))
+        # the heading of body x stays (the course set it): the rotation's second-order heading change undone
+        q = qm.rotate_about_down(q, math.remainder(psi - body_x_heading(q), 2.0 * math.pi))
+    return q, ln
+
+
+def reset_tilt_variance(P: np.ndarray, q: np.ndarray, var: float) -> np.ndarray:
+    """P with the attitude variance about the two horizontal axes set to var (rad^2) each and their
+    correlations removed; the heading part (about NED down) and the bias block are kept."""
+    d = qm.mag_heading_jacobian(q)[0, :3]
+    T = np.eye(6)
+    T[:3, :3] = np.outer(d, d)
+    out = T @ P @ T.T
+    out[:3, :3] += var * (np.eye(3) - np.outer(d, d))
+    return 0.5 * (out + out.T)
+
+
 @dataclass
 class GpsAid:
     """The last valid GPS fix (time, speed, NED velocity) and when its course was last used."""
@@ -892,6 +944,7 @@ class CommonState:
     mag_r: float = math.nan  # heading noise density of the last mag sample, rad^2 s
     ba: np.ndarray = field(default_factory=lambda: np.zeros(3))  # accelerometer bias, body, m/s^2
     ba_active: bool = False  # ba is estimated (accel_bias_sigma0 > 0 and a GPS record has arrived)
+    tilt_leveled: bool = False  # the tilt has been set from a GPS fix interval's gravity (_gps_tilt)
     rest: RestDetector = field(default_factory=RestDetector)
     mag: MagFieldReference = field(default_factory=MagFieldReference)
     gps: GpsAid = field(default_factory=GpsAid)
@@ -1214,6 +1267,26 @@ class QuaternionEstimator(Estimator):
         """Tilt update from one GPS fix interval of T s: the mean specific force (gyro-stabilised, current body
         axes) minus the mean acceleration a_nav = delta v / T (NED, exact for any manoeuvre) is gravity."""
         st, s = self.st, self.s
+        if not st.tilt_leveled:
+            # The first gravity measured with the vehicle's acceleration removed sets the tilt. Until now it
+            # came from one accelerometer sample (_initialize), which is gravity only on a body that does not
+            # accelerate: KITTI 2011_10_03_drive_0042 starts in a 26 deg/s turn at 10 m/s, 4.4 m/s^2 of
+            # centripetal acceleration, a roll error of 23 deg, and the first fix's innovation of 26 deg
+            # (8 sigma of the measurement) went through a linear update: 4 deg of tilt stayed, and the
+            # accelerometer-bias states took 0.14 m/s^2 on body x for it, held on a straight road.
+            q, ln = level_to_gravity(st.q, f_mean, a_nav)
+            if abs(ln - s.gravity) > s.accel_gate or ln < 1e-9:
+                st.accel_gated = True
+                self.ctx.count("accel.gated")
+                return
+            st.innovation_norm = math.acos(
+                max(-1.0, min(1.0, float(qm.accel_prediction(st.q) @ qm.accel_prediction(q))))
+            )
+            st.q = q
+            st.tilt_leveled = True
+            # the tilt is now as good as this one measurement (its discrete variance), uncorrelated with the rest
+            self.reset_tilt_variance(gps_tilt_noise_density(T, s) / T)
+            return
         y = f_mean - qm.quat_matrix(st.q).T @ a_nav
         ln = math.sqrt(float(y @ y))
         if abs(ln - s.gravity) > s.accel_gate or ln < 1e-9:
@@ -1280,6 +1353,11 @@ class QuaternionEstimator(Estimator):
     def reset_heading_variance(self, var: float) -> None:
         """Set the variance about NED down to var (rad^2), removing its correlations (first heading fix)."""
         self.P = reset_down_variance(self.P, self.st.q, var)
+
+    def reset_tilt_variance(self, var: float) -> None:
+        """Set the variance about each horizontal axis to var (rad^2), removing their correlations (the tilt
+        set from the first GPS fix interval's gravity)."""
+        self.P = reset_tilt_variance(self.P, self.st.q, var)
 
     def _interval(self, t: float, t_prev: float) -> float:
         """Sample period of a measurement (s): the time since its previous sample, or the gyro's."""

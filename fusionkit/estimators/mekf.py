@@ -103,6 +103,13 @@ class Mekf(QuaternionEstimator):
             d = qm.mag_heading_jacobian(self.st.q)[0, :3]
             self.Pba[:3] -= np.outer(d, d @ self.Pba[:3])
 
+    def reset_tilt_variance(self, var: float) -> None:
+        super().reset_tilt_variance(var)
+        if self.st.ba_active:
+            # the tilt's cross covariance with the accelerometer bias goes too (only the heading's is kept)
+            d = qm.mag_heading_jacobian(self.st.q)[0, :3]
+            self.Pba[:3] = np.outer(d, d @ self.Pba[:3])
+
     def correct(
         self,
         channel: str,

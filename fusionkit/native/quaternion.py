@@ -174,6 +174,7 @@ class FkqState(ctypes.Structure):
         ("ba", _d * 3),
         ("Pba", _d * 18),
         ("Pbb", _d * 9),
+        ("tilt_leveled", _i),
     ]
 
 

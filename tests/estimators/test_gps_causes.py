@@ -2,6 +2,7 @@
 input built so that the code before the fix fails it; plus the new pure functions against independent
 values. Both estimators and both backends where the path is shared."""
 
+import dataclasses
 import math
 
 import numpy as np
@@ -14,16 +15,21 @@ from fusionkit.estimators._quaternion_common import (
     centripetal_magnitude,
     course_prediction,
     default_params,
+    level_to_gravity,
+    reset_tilt_variance,
     rest_rate_limit,
     rest_speed,
 )
 from fusionkit.estimators.bplpo_quaternion import QuaternionBplpo, held_measurement_factor
 from fusionkit.estimators.mekf import Mekf
 from fusionkit.math import rotations as rot
+from fusionkit.models import quaternion as qm
 from fusionkit.native.quaternion import quaternion_available
 from fusionkit.node import NodeContext
 from fusionkit.records import ACCEL, GPS, GYRO, Chunk
 from fusionkit.units import STANDARD_GRAVITY
+
+from .vehicle_sim import run_drive, simulate_drive
 
 G = STANDARD_GRAVITY
 RATE = 10.0
@@ -205,3 +211,73 @@ def test_centripetal_magnitude_and_rest_thresholds():
     assert np.mean(speeds > rest_speed(s)) == pytest.approx(math.exp(-4.5), rel=0.1)
     P = np.diag([0.0] * 3 + [1e-6, 4e-6, 2.5e-5])
     assert rest_rate_limit(P, s) == pytest.approx(s.rest_max_rate + 3.0 * 5e-3)
+
+
+def _mid_turn_drive(seed):
+    """The simulated car (vehicle_sim) at 10 m/s in a 100 deg turn over 6 s, its data cut at the turn's middle
+    (29 deg/s, 5 m/s^2 of centripetal acceleration in the first sample), then 60 s straight; the
+    accelerometer's turn-on bias taken out (there is none to learn)."""
+    d = simulate_drive(seed=seed, segments=((4, 10, 0), (6, 10, 100), (60, 20, 0)), initial_speed=10.0)
+    t0 = 7.0
+    k, j = d.t >= t0 - 1e-9, d.t_gps >= t0 - 1e-9
+    return dataclasses.replace(
+        d,
+        t=d.t[k] - t0,
+        q=d.q[k],
+        gyro=d.gyro[k],
+        accel=d.accel[k] - d.accel_bias,
+        gyro_bias=d.gyro_bias[k],
+        t_gps=d.t_gps[j] - t0,
+        gps=d.gps[j],
+        accel_bias=np.zeros(3),
+    )
+
+
+@pytest.mark.parametrize("backend", BACKENDS)
+def test_a_drive_that_starts_in_a_turn_is_levelled_by_the_first_fix_interval(backend):
+    # KITTI 2011_10_03_drive_0042 starts in a 26 deg/s turn at 10 m/s: the first sample's tilt was 23 deg off,
+    # the first GPS fix interval's gravity went through a linear update, and the accelerometer-bias states took
+    # 0.14 m/s^2 for the tilt it left (also with no bias injected). Here (the code before: x or y bias estimates
+    # of 0.16 to 0.34 m/s^2, roll RMSE 1.4 to 1.5 deg after 10 s) the tilt is set from that gravity.
+    for seed in (1, 2, 3):
+        d = _mid_turn_drive(seed)
+        assert abs(math.degrees(d.gyro[0, 2])) > 25.0
+        params = _params(Mekf, backend, gps_min_speed=0.5, accel_noise=0.5, accel_dynamic_time=0.2, gyro_noise=0.003)
+        params |= {"accel_bias_sigma0": 0.02 * G, "gyro_scale_noise": 0.0}
+        node, out = run_drive(Mekf, params, d)
+        ba = np.array(node._core.raw_state.ba[:]) if node._core is not None else node.st.ba
+        assert np.abs(ba[:2]).max() < 0.15, (seed, ba)
+        att = out["attitude"]
+        e = np.degrees(att.values[:, :2] - rot.quat_to_euler(d.q[np.searchsorted(d.t, att.t)])[:, :2])
+        rms = np.sqrt(np.mean(e[att.t > 10.0] ** 2, axis=0))
+        assert (rms < 0.6).all(), (seed, rms)
+
+
+def test_level_to_gravity_is_the_fixed_point_and_reset_tilt_variance_keeps_the_heading():
+    rng = np.random.default_rng(3)
+    for _ in range(20):
+        # a vehicle's attitude and acceleration (4.4 m/s^2 horizontal, 0.5 vertical), the heading known (the
+        # course), the tilt 25 deg off
+        roll, pitch, heading = rng.normal(size=3) * np.array([0.05, 0.05, 2.0])
+        q_true = rot.euler_to_quat(roll, pitch, heading)
+        q = rot.euler_to_quat(roll + rng.choice([-1, 1]) * math.radians(25.0), pitch + rng.normal() * 0.1, heading)
+        a_nav = np.array([*(4.4 * rng.normal(size=2) / math.sqrt(2)), 0.5 * rng.normal()])
+        f = qm.quat_matrix(q_true).T @ (a_nav - np.array([0.0, 0.0, G]))  # specific force of q_true
+        q1, ln = level_to_gravity(q, f, a_nav)
+        y = f - qm.quat_matrix(q1).T @ a_nav
+        np.testing.assert_allclose(qm.accel_prediction(q1), y / np.linalg.norm(y), atol=1e-10)
+        assert ln == pytest.approx(np.linalg.norm(y), rel=1e-9)
+        # the tilt found is the true one up to what the small heading change of the levelling rotation leaves
+        # in R^T a_nav (the linear update left 4 deg of such an error on KITTI)
+        e = math.degrees(math.acos(min(1.0, float(qm.accel_prediction(q1) @ qm.accel_prediction(q_true)))))
+        assert e < 0.5, e
+    P = np.diag([1e-2, 2e-2, 3e-2, 1e-6, 2e-6, 3e-6])
+    P[0, 3] = P[3, 0] = 1e-4
+    q = qm.normalized(np.array([1.0, 0.1, -0.2, 0.3]))
+    d = qm.mag_heading_jacobian(q)[0, :3]
+    out = reset_tilt_variance(P, q, 4e-4)
+    assert d @ out[:3, :3] @ d == pytest.approx(d @ P[:3, :3] @ d, rel=1e-12)
+    for u in np.linalg.svd(np.eye(3) - np.outer(d, d))[0][:, :2].T:
+        assert u @ out[:3, :3] @ u == pytest.approx(4e-4, rel=1e-9)
+        np.testing.assert_allclose(u @ out[:3, 3:], 0.0, atol=1e-15)
+    np.testing.assert_allclose(out[3:, 3:], P[3:, 3:], atol=1e-18)

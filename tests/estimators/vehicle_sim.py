@@ -57,10 +57,14 @@ class Drive:
     accel_bias: np.ndarray  # turn-on accelerometer bias (3,)
 
 
-def simulate_drive(seed: int = 1, initial_heading_deg: float = 30.0) -> Drive:
+def simulate_drive(
+    seed: int = 1, initial_heading_deg: float = 30.0, segments=SEGMENTS, initial_speed: float = 0.0
+) -> Drive:
+    """The drive of :data:`SEGMENTS` (or of ``segments``, starting at ``initial_speed`` m/s)."""
     route = tr.Route(
-        tuple(tr.Segment(float(d), float(v), math.radians(h)) for d, v, h in SEGMENTS),
+        tuple(tr.Segment(float(d), float(v), math.radians(h)) for d, v, h in segments),
         initial_heading=math.radians(initial_heading_deg),
+        initial_speed=float(initial_speed),
     )
     rngs = [np.random.default_rng(s) for s in np.random.SeedSequence(seed).spawn(7)]
     t = np.arange(int(route.duration * IMU_RATE)) / IMU_RATE
