@@ -121,7 +121,7 @@ KITTI_FIXED = {
 }
 # The per-run cache's key holds this tag and KITTI_FIXED: entries of older code or other fixed values are never
 # reused (change the tag whenever the filter's GPS path changes what it computes: code_fingerprint does not see it)
-KITTI_CODE = "gps-v5:accel-bias-states,outage-considers-it,reversal-gate,vd-optional"
+KITTI_CODE = "gps-v6:accel-bias-states,outage-considers-it,reversal-gate,vd-optional,first-fix-levels-tilt"
 NOTES_MARKER = "<!-- notes by hand: kept when the script rewrites the tables above -->"
 
 

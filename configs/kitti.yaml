@@ -70,8 +70,8 @@ nodes:
     # standing car has no hand tremor, and one that pulls away into a turn leaves rest at once); the rest
     # chosen by leave-one-drive-out cross-validation over the nine drives in ../shared/data/kitti
     # (benchmarks/loo_sweep.py kitti; the out-of-sample figures are in benchmarks/accuracy.md section 5),
-    # the best point on all scored drives (3 of the 8 folds chose it, 3 the earlier gyro_noise 0.015 with
-    # course noise 3 deg, 1.88 against 1.90 deg of score on all): gyro_noise 0.003 rad/s/sqrt(Hz) (3 times
+    # the best point on all scored drives (4 of the 8 folds chose it, 3 gyro_noise 0.015 with course noise
+    # 3 deg, 1.80 against 1.83 deg of score on all; re-measured 2026-12-25): gyro_noise 0.003 rad/s/sqrt(Hz) (3 times
     # Table 1's white gyro noise: a car's rates are small, so are its scale-factor errors) with accel_noise
     # 0.5 (a tilt time constant of (0.5 / g) / 0.003 = 17 s, which averages a car's braking and cornering; with
     # the accelerometer bias estimated the tilt need not chase the bias's body-fixed error after each turn),
