@@ -253,6 +253,22 @@ def test_a_drive_that_starts_in_a_turn_is_levelled_by_the_first_fix_interval(bac
         assert (rms < 0.6).all(), (seed, rms)
 
 
+@pytest.mark.skipif(not quaternion_available(), reason="the C core is not built")
+def test_the_levelling_is_the_same_in_numpy_and_c():
+    d = _mid_turn_drive(1)
+    params = _params(Mekf, "numpy", gps_min_speed=0.5, accel_noise=0.5, accel_dynamic_time=0.2, gyro_noise=0.003)
+    params |= {"accel_bias_sigma0": 0.02 * G, "gyro_scale_noise": 0.0}
+    n_np, o_np = run_drive(Mekf, params, d)
+    n_c, o_c = run_drive(Mekf, params | {"backend": "c"}, d)
+    q_np, q_c = o_np["attitude"].cols("qw", "qx", "qy", "qz"), o_c["attitude"].cols("qw", "qx", "qy", "qz")
+    # the rotation between the two attitudes, every sample: twice the vector part of q_np^-1 q_c (arccos of
+    # their dot product cannot resolve 1e-9 rad)
+    angle = 2.0 * np.linalg.norm(rot.quat_mul(rot.quat_conj(q_np), q_c)[:, 1:], axis=1)
+    assert angle.max() < 1e-9, angle.max()
+    assert n_np.st.tilt_leveled and n_c._core.raw_state.tilt_leveled
+    np.testing.assert_allclose(np.array(n_c._core.raw_state.ba[:]), n_np.st.ba, atol=1e-9)
+
+
 def test_level_to_gravity_is_the_fixed_point_and_reset_tilt_variance_keeps_the_heading():
     rng = np.random.default_rng(3)
     for _ in range(20):
