@@ -35,7 +35,10 @@ obtained (discrete Kalman update, or the dual hybrid-function construction). Eve
   fixes arrive (and the heading is known) the tilt is updated once per fix interval, not per sample, with
   gravity = (mean specific force over the interval, integrated in a gyro-stabilised frame) - R^T delta v /
   T, the interval's mean acceleration from two fixes, which holds the along-track, centripetal and
-  vertical parts exactly, with no model and no lag (noise :func:`gps_tilt_noise_density`); once a GPS
+  vertical parts exactly, with no model and no lag (noise :func:`gps_tilt_noise_density`); the first such
+  gravity sets the tilt (:func:`level_to_gravity`, the tilt covariance reset to its variance,
+  :func:`reset_tilt_variance`), since the first accelerometer sample's tilt holds a moving vehicle's
+  acceleration (tens of degrees in a turn, too far for a linear update); once a GPS
   record has arrived the body is at rest only while a fresh fix says it stands (:func:`rest_speed`),
   since a vehicle driving straight at a constant speed passes the inertial rest test; in an outage the
   per-sample tilt update is gated while the turn's centripetal acceleration (gyro rate times the last GPS

@@ -7,7 +7,7 @@ high rates (the discrete transition is exact for a rate constant over a gyro int
 Per gyro sample: ``q <- q * exp((omega_m - b) dt)``, ``P <- Phi P Phi^T + Qw dt``; at rest, the gyro
 sample measures the bias. Per accelerometer sample: tilt update on the normalised specific force (noise
 grown with the dynamic acceleration, gated beyond ``accel_gate``; with GPS, one update per fix interval
-instead). Per magnetometer sample: heading-only update, its noise grown with the field's disturbance. Per
+instead, the first of which sets the tilt). Per magnetometer sample: heading-only update, its noise grown with the field's disturbance. Per
 GPS fix above ``gps_min_speed``: heading-only update of body x from the course. Each measurement of noise density ``Rc`` (rad^2 s) taken every ``dt`` s counts as a
 discrete measurement of variance ``Rc / dt``, so the filter does not depend on the sensor rates. The
 covariance update is Joseph's form, which stays exact for the projected (heading-only / tilt-only) gains.
