@@ -192,7 +192,7 @@ def cmd_gaps(args) -> None:
     point = POINT | args.point
     for seed in args.seeds:
         r = run_traced(name, seed, point)
-        t, e = r["t"], r["err"][:, 2]
+        t, e, tilt = r["t"], r["err"][:, 2], r["err"][:, :2]
         sel, keep = t > 60.0, t > 60.0
         for g in groups:
             a, b = t_o[g[0]], t_o[g[-1]]
@@ -205,8 +205,9 @@ def cmd_gaps(args) -> None:
             if max(abs(w0), abs(w1)) > 10:
                 keep = keep & ~((t >= a) & (t < b + 40.0))
         print(
-            f"seed {seed}: heading RMSE after 60 s {np.sqrt(np.mean(e[sel] ** 2)):.2f} deg, without the 40 s after the "
-            f"stretches in turns (> 10 deg/s at an end) {np.sqrt(np.mean(e[keep] ** 2)):.2f}"
+            f"seed {seed}: after 60 s heading RMSE {np.sqrt(np.mean(e[sel] ** 2)):.2f} deg, roll / pitch SD "
+            f"{tilt[sel, 0].std():.2f} / {tilt[sel, 1].std():.2f}; without the 40 s after the stretches in turns "
+            f"(> 10 deg/s at an end) {np.sqrt(np.mean(e[keep] ** 2)):.2f}, {tilt[keep, 0].std():.2f} / {tilt[keep, 1].std():.2f}"
         )
 
 
