@@ -112,16 +112,20 @@ GRIDS = {
 # (1e-4 m/s^2/sqrt(s)) at their defaults
 # gyro_scale_noise 0: a car turns at a fraction of a rad/s, where the rate-proportional part is far below the
 # vehicle's gyro_noise (and the KITTI grid was swept without it)
+# gyro_gap_noise 0.35 rad/s/sqrt(s) (20 deg/s/sqrt(s)): over a stretch of lost packets (KITTI's interpolated rows,
+# dropped by the source) a car's yaw rate may go anywhere a driver takes it, from straight into a 30 deg/s turn
+# within about 2 s; 10 deg of heading at 1 sigma over a 1.5 s gap (the Param doc)
 KITTI_FIXED = {
     "gyro_bias_sigma0": 3.0 * _DEG,
     "rest_gyro_threshold": 0.5 * _DEG,
     "accel_dynamic_time": 0.2,
     "accel_bias_sigma0": 0.02 * 9.80665,
     "gyro_scale_noise": 0.0,
+    "gyro_gap_noise": 20.0 * _DEG,
 }
 # The per-run cache's key holds this tag and KITTI_FIXED: entries of older code or other fixed values are never
 # reused (change the tag whenever the filter's GPS path changes what it computes: code_fingerprint does not see it)
-KITTI_CODE = "gps-v6:accel-bias-states,outage-considers-it,reversal-gate,vd-optional,first-fix-levels-tilt"
+KITTI_CODE = "gps-v7:accel-bias-states,outage-considers-it,reversal-gate,vd-optional,first-fix-levels-tilt,gaps-dropped"
 NOTES_MARKER = "<!-- notes by hand: kept when the script rewrites the tables above -->"
 
 
@@ -205,6 +209,8 @@ def _kitti_streams(name: str, seed: int, accel_bias: bool = True):
         "inject_errors": True,
         "gps_rate": 1.0,
         "seed": seed,
+        # the rows KITTI filled in for lost packets are not measurements: a gap, which gyro_gap_noise models
+        "interpolated_rows": "drop",
     }
     if not accel_bias:
         params["accel_turn_on_bias"] = 0.0

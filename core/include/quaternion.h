@@ -37,6 +37,7 @@ extern "C" {
 
 #define FKQ_MAX_M 8        /* hybrid_order limit (the Python param's maximum) */
 #define FKQ_MAX_N 64       /* hybrid_intervals limit */
+#define FKQ_GAP_FACTOR 3.0   /* a gyro interval over this many times the previous one: a gap (GAP_FACTOR) */
 #define FKQ_LEVEL_MAX_ITERATIONS 50   /* level_to_gravity: most fixed-point steps (LEVEL_MAX_ITERATIONS) */
 
 enum fkq_estimator { FKQ_MEKF = 0, FKQ_BPLPO = 1 };
@@ -81,6 +82,7 @@ typedef struct fkq_params {
     double rest_filter_time;       /* s */
     double rest_min_time;          /* s */
     double rest_gyro_noise;        /* rad/s/sqrt(Hz) */
+    double gyro_gap_noise;         /* rad/s/sqrt(s); 0: no model of an unmeasured gyro stretch */
     /* bplpo only */
     int gain_refresh_steps;        /* gyro samples between refreshes, >= 1 */
     int hybrid_order;              /* M, 1..FKQ_MAX_M */
@@ -173,7 +175,7 @@ typedef struct fkq_workspace {
 enum fkq_count { FKQ_C_NAN_GYRO = 0 /* nan_gyro */, FKQ_C_NAN_ACCEL /* nan_accel */, FKQ_C_NAN_MAG /* nan_mag */,
                  FKQ_C_GYRO_OUT_OF_ORDER /* gyro_out_of_order */, FKQ_C_ACCEL_ZERO /* accel_zero */,
                  FKQ_C_ACCEL_GATED /* accel_gated */, FKQ_C_MAG_DEGENERATE /* mag_degenerate */,
-                 FKQ_C_COURSE_REJECTED /* gps.course_rejected */, FKQ_N_COUNTS };
+                 FKQ_C_COURSE_REJECTED /* gps.course_rejected */, FKQ_C_GYRO_GAP /* gyro.gap */, FKQ_N_COUNTS };
 
 /* ports, in _quaternion_common.PRIORITY order (the order of events at equal times) */
 enum fkq_port { FKQ_PORT_GYRO = 0, FKQ_PORT_ACCEL = 1, FKQ_PORT_MAG = 2, FKQ_PORT_GPS = 3, FKQ_PORT_HEADING = 4,

@@ -1454,18 +1454,31 @@ int fkq_gyro(const fkq_params *p, const fkq_workspace *w, fkq_state *s, double t
         return 0;
     }
     s->t_gyro = t;
+    const double prev_dt = s->dt_gyro;   /* NaN before the second sample: no gap */
     if (dt > 0) s->dt_gyro = dt;
     rest_update_gyro(&s->rest, t, g, dt, p, s->b, rest_rate_limit(p, s->P));
     if (!s->have_q) return 0;
+    double w_prev[3];
+    memcpy(w_prev, s->omega_hat, sizeof w_prev);
     for (int i = 0; i < 3; i++) s->omega_hat[i] = g[i] - s->b[i];
     if (dt > 0) {
+        /* an unmeasured stretch (gyro_gap_noise): the mean of the rates at its ends; the variance of what the
+         * rate did in between added after the prediction */
+        const int gap = p->gyro_gap_noise > 0 && dt > FKQ_GAP_FACTOR * prev_dt;
+        double w_step[3];
+        for (int i = 0; i < 3; i++) w_step[i] = gap ? 0.5 * (w_prev[i] + s->omega_hat[i]) : s->omega_hat[i];
         rot_step st;
-        rot_step_init(s->omega_hat, dt, &st);
+        rot_step_init(w_step, dt, &st);
         propagate(s->q, &st);
         /* the low-passed specific force is fixed in the navigation frame: turn it with the body */
         if (s->have_accel_lp) rotate_into_new_body(s->accel_lp, &st);
         if (s->f_time > 0) rotate_into_new_body(s->f_sum, &st);
         predict(p, w, s, &st, dt);
+        if (gap) {
+            counts[FKQ_C_GYRO_GAP]++;
+            const double add = p->gyro_gap_noise * p->gyro_gap_noise * dt * dt * dt / 12.0;
+            for (int i = 0; i < 3; i++) s->P[7 * i] += add;
+        }
     }
     const int rest = at_rest(p, s, t);
     const int active = (!s->accel_gated ? 1 << FKQ_ACCEL : 0)
@@ -2014,6 +2027,7 @@ void fkq_default_params(fkq_params *p)
     p->rest_filter_time = 0.5;
     p->rest_min_time = 1.5;
     p->rest_gyro_noise = 0.003;
+    p->gyro_gap_noise = 0.0;
     p->gain_refresh_steps = 8;
     p->hybrid_order = 2;
     p->hybrid_intervals = 1;
@@ -2029,6 +2043,8 @@ int fkq_check_params(const fkq_params *p, char *message, size_t size)
     if (!(p->rest_filter_time > 0)) FKQ_REFUSE("rest_filter_time must be > 0, got %g", p->rest_filter_time);
     if (!(p->mag_noise > 0)) FKQ_REFUSE("mag_noise must be > 0, got %g", p->mag_noise);
     if (!(p->rest_gyro_noise > 0)) FKQ_REFUSE("rest_gyro_noise must be > 0, got %g", p->rest_gyro_noise);
+    if (!(p->gyro_gap_noise >= 0 && isfinite(p->gyro_gap_noise)))
+        FKQ_REFUSE("gyro_gap_noise must be finite and >= 0, got %g", p->gyro_gap_noise);
     if (!(p->accel_noise > 0)) FKQ_REFUSE("accel_noise must be > 0, got %g", p->accel_noise);
     if (!(p->mag_norm_threshold > 0)) FKQ_REFUSE("mag_norm_threshold must be > 0, got %g", p->mag_norm_threshold);
     if (!(p->mag_dip_threshold > 0)) FKQ_REFUSE("mag_dip_threshold must be > 0, got %g", p->mag_dip_threshold);

@@ -449,6 +449,20 @@ COMMON_PARAMS: tuple[Param, ...] = (
         "thresholds (rest_gyro_threshold)",
     ),
     Param(
+        "gyro_gap_noise",
+        "float",
+        0.0,
+        "rad/s/sqrt(s)",
+        0.0,
+        100.0,
+        doc="an unmeasured stretch of the gyro (an interval over 3 times the previous one: lost packets): the "
+        "attitude is propagated over it with the mean of the rates at its ends, and its variance grows by "
+        "gyro_gap_noise^2 T^3 / 12 per axis, the integral over the T s of a rate that random-walks with this "
+        "density between the two measured ends (a Brownian bridge). 0 (default): no gap model, the new "
+        "sample's rate over the interval as for any other. A car: 0.35 (20 deg/s/sqrt(s): a driver takes it "
+        "from straight into a 30 deg/s turn within about 2 s; over a 1.5 s gap 10 deg at 1 sigma)",
+    ),
+    Param(
         "backend",
         "str",
         "auto",
@@ -497,6 +511,7 @@ class QuaternionSettings:
     rest_filter_time: float
     rest_min_time: float
     rest_gyro_noise: float
+    gyro_gap_noise: float
 
     @classmethod
     def from_params(cls, p: Mapping[str, Any]) -> QuaternionSettings:
@@ -953,6 +968,9 @@ class CommonState:
     gps: GpsAid = field(default_factory=GpsAid)
 
 
+GAP_FACTOR = 3.0
+"""A gyro interval over this many times the previous one is an unmeasured stretch (gyro_gap_noise)."""
+
 GYRO_PORT = 0
 ACCEL_PORT = 1
 MAG_PORT = 2
@@ -1125,20 +1143,29 @@ class QuaternionEstimator(Estimator):
             self.ctx.count("gyro.out_of_order")
             return False
         st.t_gyro = t
+        prev_dt = st.dt_gyro  # NaN before the second sample: no gap
         if dt > 0:
             st.dt_gyro = dt
         st.rest.update_gyro(t, w, dt, s, st.b, rest_rate_limit(self.P, s))
         if st.q is None:
             return False
+        w_prev = st.omega_hat
         st.omega_hat = w - st.b
         if dt > 0:
-            st.q = qm.propagate(st.q, st.omega_hat, dt)
+            # an unmeasured stretch (gyro_gap_noise): the mean of the rates at its ends, the variance of what
+            # the rate did in between added after the prediction
+            gap = s.gyro_gap_noise > 0 and dt > GAP_FACTOR * prev_dt
+            w_step = 0.5 * (w_prev + st.omega_hat) if gap else st.omega_hat
+            st.q = qm.propagate(st.q, w_step, dt)
             if st.accel_lp is not None:
                 # the low-passed specific force is fixed in the navigation frame: turn it with the body
-                st.accel_lp = qm.rotate_into_new_body(st.accel_lp, st.omega_hat, dt)
+                st.accel_lp = qm.rotate_into_new_body(st.accel_lp, w_step, dt)
             if st.f_time > 0:
-                st.f_sum = qm.rotate_into_new_body(st.f_sum, st.omega_hat, dt)
-            self.predict(st.omega_hat, dt)
+                st.f_sum = qm.rotate_into_new_body(st.f_sum, w_step, dt)
+            self.predict(w_step, dt)
+            if gap:
+                self.ctx.count("gyro.gap")
+                self.P[(0, 1, 2), (0, 1, 2)] += s.gyro_gap_noise**2 * dt**3 / 12.0
         rest = self._at_rest(t)
         self.on_availability(
             {

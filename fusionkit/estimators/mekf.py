@@ -86,7 +86,8 @@ class Mekf(QuaternionEstimator):
         # gyro noise at this sample's rate (gyro_scale_noise)
         P = Phi @ self.P @ Phi.T + self.Qc * dt
         if self.s.gyro_scale_noise > 0.0:
-            P[(0, 1, 2), (0, 1, 2)] += (gyro_noise_density(omega_hat, self.s) - self.s.gyro_noise**2) * dt
+            # at the sample's measured rate (the propagation's omega_hat differs over a gap: gyro_gap_noise)
+            P[(0, 1, 2), (0, 1, 2)] += (gyro_noise_density(self.st.omega_hat, self.s) - self.s.gyro_noise**2) * dt
         self.P = P
         if self.st.ba_active:
             # the accelerometer bias does not enter the attitude's dynamics: its block only random-walks

@@ -41,6 +41,7 @@ COUNT_NAMES = (
     "accel.gated",
     "mag.degenerate",
     "gps.course_rejected",
+    "gyro.gap",
 )  # the order of the C core's counters (quaternion.h)
 """The plugin's counter names of the C core's counters (fkq_count), in order."""
 ATTITUDE, BIAS, STATUS = 7, 6, 8
@@ -80,6 +81,7 @@ FLOAT_PARAMS = (
     "rest_filter_time",
     "rest_min_time",
     "rest_gyro_noise",
+    "gyro_gap_noise",
 )
 """The quaternion family's float params, in the order of fkq_params' double fields (quaternion.h): the one list
 the ctypes mirror, make_params and the FMU's Real parameters (fusionkit.fmu.variables) are built from; the

@@ -193,6 +193,12 @@ def columns(values: np.ndarray, *names: str) -> np.ndarray:
     return values[:, [_COL[n] for n in names]]
 
 
+def interpolated_rows(values: np.ndarray) -> np.ndarray:
+    """(n,) bool: the rows of ``values`` (n, 30) that KITTI filled in for lost OXTS packets, whose position,
+    velocity and orientation modes are all -1 (the other values linearly interpolated)."""
+    return (columns(values, "posmode", "velmode", "orimode") == -1).all(axis=1)
+
+
 def gauss_markov(rng: np.random.Generator, t: np.ndarray, sigma: float, tau: float, dim: int = 3) -> np.ndarray:
     """A stationary first-order Gauss-Markov process (n, dim) of standard deviation ``sigma``, time constant ``tau`` s.
 
@@ -350,6 +356,16 @@ class KittiOxtsSource(RecordedSource):
             minimum=0.0,
             doc="1-sigma white noise on each GPS velocity component",
         ),
+        Param(
+            "interpolated_rows",
+            "str",
+            "keep",
+            choices=("keep", "drop"),
+            doc="the rows KITTI filled in for lost packets (position, velocity and orientation modes -1: the rates, "
+            "specific force and attitude linearly interpolated, not measured): 'keep' them as published, or "
+            "'drop' them from the gyro, accel and reference streams (a gap, which an estimator can treat as "
+            "unmeasured: gyro_gap_noise of the quaternion filters); the injected errors are drawn as for 'keep'",
+        ),
         BLOCK_ROWS_PARAM,
     )
     outputs = (
@@ -388,10 +404,14 @@ class KittiOxtsSource(RecordedSource):
                 gyro, accel = errors.add(tb, gyro, accel)
             q = frames.kitti_attitude(*columns(v, "roll", "pitch", "yaw").T)
             rows = gps_rows[(gps_rows >= a) & (gps_rows < b)]
+            ref = frames.attitude_values(q)
+            if self.p["interpolated_rows"] == "drop":
+                keep = ~interpolated_rows(v)
+                tb, gyro, accel, ref = tb[keep], gyro[keep], accel[keep], ref[keep]
             yield {
                 "gyro": Chunk(GYRO, tb, gyro),
                 "accel": Chunk(ACCEL, tb, accel),
-                "reference": Chunk(ATTITUDE, tb, frames.attitude_values(q)),
+                "reference": Chunk(ATTITUDE, tb, ref),
                 "gps": self._gps(gps_rng, t[rows], v[rows - a]),
             }
 

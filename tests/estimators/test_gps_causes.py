@@ -297,3 +297,55 @@ def test_level_to_gravity_is_the_fixed_point_and_reset_tilt_variance_keeps_the_h
         assert u @ out[:3, :3] @ u == pytest.approx(4e-4, rel=1e-9)
         np.testing.assert_allclose(u @ out[:3, 3:], 0.0, atol=1e-15)
     np.testing.assert_allclose(out[3:, 3:], P[3:, 3:], atol=1e-18)
+
+
+def _gap_drive(seed, a=8.0, b=9.5):
+    """The simulated drive (vehicle_sim) with no gyro or accelerometer sample and no valid GPS fix from a to b s,
+    inside its first right turn while the rate grows from 10 to 16 deg/s (KITTI's lost packets, dropped)."""
+    d = simulate_drive(seed=seed)
+    keep = ~((d.t > a) & (d.t < b))
+    gps = d.gps.copy()
+    gps[(d.t_gps > a) & (d.t_gps < b), 5] = 0.0
+    return dataclasses.replace(
+        d, t=d.t[keep], q=d.q[keep], gyro=d.gyro[keep], accel=d.accel[keep], gyro_bias=d.gyro_bias[keep], gps=gps
+    )
+
+
+def _heading_error_deg(d, out):
+    att = out["attitude"]
+    e = att.values[:, 2] - rot.quat_to_euler(d.q[np.searchsorted(d.t, att.t)])[:, 2]
+    return att.t, np.degrees(np.remainder(e + np.pi, 2 * np.pi) - np.pi)
+
+
+@pytest.mark.parametrize("backend", BACKENDS)
+def test_a_gap_in_a_turn_is_propagated_with_the_mean_rate_and_its_uncertainty(backend):
+    # KITTI 2011_10_03_drive_0027: nine stretches of lost packets (1.3 to 1.5 s), four in turns; the heading
+    # error jumped by 3 to 11 deg across them while the heading sigma stayed at 0.9 deg, and lasted 30 to 45 s.
+    # With gyro_gap_noise 0 (the code before) the 1.5 s gap here leaves 3.5 to 3.7 deg, corrected slowly.
+    params = _params(Mekf, backend, gps_min_speed=0.5, accel_noise=0.5, accel_dynamic_time=0.2, gyro_noise=0.003)
+    params |= {"accel_bias_sigma0": 0.02 * G, "gyro_scale_noise": 0.0}
+    for seed in (1, 2, 3):
+        d = _gap_drive(seed)
+        node, out = run_drive(Mekf, params | {"gyro_gap_noise": math.radians(20.0)}, d)
+        t, e = _heading_error_deg(d, out)
+        after = (t > 9.5) & (t < 29.5)
+        assert np.abs(e[after]).max() < 1.5, (seed, np.abs(e[after]).max())
+        assert np.sqrt(np.mean(e[after] ** 2)) < 0.5
+        assert node.ctx.counters.get("gyro.gap") == 1
+        off_node, off = run_drive(Mekf, params, d)
+        t, e = _heading_error_deg(d, off)
+        assert np.abs(e[(t > 9.5) & (t < 10.0)]).max() > 3.0  # the gap's error, there without the model
+        assert "gyro.gap" not in off_node.ctx.counters
+
+
+@pytest.mark.skipif(not quaternion_available(), reason="the C core is not built")
+def test_the_gap_model_is_the_same_in_numpy_and_c():
+    d = _gap_drive(1)
+    params = _params(Mekf, "numpy", gps_min_speed=0.5, accel_noise=0.5, accel_dynamic_time=0.2, gyro_noise=0.003)
+    params |= {"accel_bias_sigma0": 0.02 * G, "gyro_scale_noise": 0.002, "gyro_gap_noise": math.radians(20.0)}
+    _, o_np = run_drive(Mekf, params, d)
+    _, o_c = run_drive(Mekf, params | {"backend": "c"}, d)
+    q_np, q_c = o_np["attitude"].cols("qw", "qx", "qy", "qz"), o_c["attitude"].cols("qw", "qx", "qy", "qz")
+    angle = 2.0 * np.linalg.norm(rot.quat_mul(rot.quat_conj(q_np), q_c)[:, 1:], axis=1)
+    assert angle.max() < 1e-9, angle.max()
+    np.testing.assert_allclose(o_c["bias"].values, o_np["bias"].values, atol=1e-12)

@@ -207,6 +207,27 @@ def test_injected_errors_statistics_and_seed(make_node, tmp_path):
     assert (acc - [0, 0, -G]).std(axis=0) == pytest.approx(np.full(3, 0.01), rel=0.06)
 
 
+def test_interpolated_rows_dropped_on_request(make_node, tmp_path):
+    # KITTI fills lost packets by interpolation and marks the rows with position, velocity and orientation
+    # modes -1 (2011_10_03_drive_0027: nine stretches of 1.3 to 1.5 s); 'drop' leaves a gap in the gyro, accel
+    # and reference streams there, the other rows (and their injected errors) as with 'keep'
+    rows = still_rows(60)
+    rows[:, COL["wz"]] = np.linspace(0.0, 0.5, 60)
+    rows[20:35, COL["posmode"]] = rows[20:35, COL["velmode"]] = rows[20:35, COL["orimode"]] = -1
+    rows[40, COL["velmode"]] = -1  # one mode alone: an outage of the velocity, not a filled row
+    d = write_drive(tmp_path / "d", rows)
+    kw = {"path": str(d), "inject_errors": True, "seed": 3}
+    keep, drop = make_node(KittiOxtsSource, **kw), make_node(KittiOxtsSource, **kw, interpolated_rows="drop")
+    mask = np.ones(60, bool)
+    mask[20:35] = False
+    for name in ("gyro", "accel", "reference"):
+        a, b = keep.stream(name), drop.stream(name)
+        assert len(a) == 60 and len(b) == 45
+        np.testing.assert_array_equal(b.t, a.t[mask])
+        np.testing.assert_array_equal(b.values, a.values[mask])
+    np.testing.assert_array_equal(drop.stream("gps").values, keep.stream("gps").values)
+
+
 def test_gauss_markov_sigma_and_correlation():
     rng = np.random.default_rng(0)
     t = np.arange(20000) * 0.1
