@@ -18,6 +18,7 @@ Usage::
     python3 benchmarks/kitti_diag.py trace 2011_10_03_drive_0042 --seed 1 --from 0 --to 12
     python3 benchmarks/kitti_diag.py oxts
     python3 benchmarks/kitti_diag.py gaps 2011_10_03_drive_0027 --point gps_course_noise=0.0523599
+    python3 benchmarks/kitti_diag.py gaps 2011_10_03_drive_0027 --rows keep --point gyro_gap_noise=0  # before
 """
 
 from __future__ import annotations
@@ -41,22 +42,24 @@ from fusionkit.models import quaternion as qm  # noqa: E402
 from fusionkit.sources.kitti import columns, gps_sample_rows, read_oxts  # noqa: E402
 
 G = 9.80665
-# the in-sample point of the 2026-12-25 sweep (benchmarks/accuracy.md section 5)
-POINT = {"accel_noise": 0.5, "gps_course_noise": math.radians(1.0), "gps_lever_arm": -0.5, "gps_min_speed": 0.5}
-POINT["gyro_noise"] = 0.003
+# the in-sample point of the 2026-12-25 09:22 sweep (benchmarks/accuracy.md section 5)
+POINT = {"accel_noise": 0.5, "gps_course_noise": math.radians(3.0), "gps_lever_arm": -0.5, "gps_min_speed": 0.5}
+POINT["gyro_noise"] = 0.001
 
 
 def _drive(name: str) -> str:
     return name if name.endswith("_oxts") else name + "_oxts"
 
 
-def run_traced(name: str, seed: int, point: dict, accel_bias: bool = True) -> dict:
-    """mekf (numpy) over the drive in 1 s windows as loo_sweep scores it, with every correction recorded."""
+def run_traced(name: str, seed: int, point: dict, accel_bias: bool = True, rows: str = "drop") -> dict:
+    """mekf (numpy) over the drive in 1 s windows as loo_sweep scores it, with every correction recorded; rows:
+    the source's interpolated_rows (loo_sweep drops them; "keep" with gyro_gap_noise=0 is the code before the gap
+    model)."""
     from fusionkit.estimators.mekf import Mekf
     from fusionkit.node import NodeContext
     from fusionkit.records import Chunk
 
-    st = L._kitti_streams(_drive(name), seed, accel_bias)
+    st = L._kitti_streams(_drive(name), seed, accel_bias, rows)
     params = {p.name: p.default for p in Mekf.params} | L.KITTI_FIXED | point | {"backend": "numpy"}
     node = Mekf(params, NodeContext("mekf"))
     corr: list = []
@@ -103,7 +106,7 @@ def run_traced(name: str, seed: int, point: dict, accel_bias: bool = True) -> di
 
 
 def cmd_trace(args) -> None:
-    r = run_traced(args.drive, args.seed, POINT | args.point, not args.no_accel_bias)
+    r = run_traced(args.drive, args.seed, POINT | args.point, not args.no_accel_bias, args.rows)
     t, e, g, gy = r["t"], r["err"], r["streams"]["gps"], r["streams"]["gyro"]
     sel = t > 60.0
     if sel.any():
@@ -191,7 +194,7 @@ def cmd_gaps(args) -> None:
     groups = [g for g in np.split(idx, np.flatnonzero(np.diff(idx) > 1) + 1) if len(g)]
     point = POINT | args.point
     for seed in args.seeds:
-        r = run_traced(name, seed, point)
+        r = run_traced(name, seed, point, rows=args.rows)
         t, e, tilt = r["t"], r["err"][:, 2], r["err"][:, :2]
         sel, keep = t > 60.0, t > 60.0
         for g in groups:
@@ -227,8 +230,9 @@ def main(argv=None) -> int:
     tr.add_argument("--from", dest="t0", type=float, default=0.0)
     tr.add_argument("--to", dest="t1", type=float, default=math.inf)
     tr.add_argument("--step", type=float, default=1.0)
+    for p in (tr, gp := sub.add_parser("gaps")):
+        p.add_argument("--rows", choices=("drop", "keep"), default="drop", help="the source's interpolated_rows")
     sub.add_parser("oxts")
-    gp = sub.add_parser("gaps")
     gp.add_argument("drive")
     gp.add_argument("--point", type=_kv, nargs="*", default=[])
     gp.add_argument("--seeds", type=int, nargs="*", default=[1, 2, 3])

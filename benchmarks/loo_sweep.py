@@ -7,7 +7,8 @@ Two pools, one small physical grid each (:data:`GRIDS`):
   magnet, scored after its first 10 s). Score: BROAD's total RMSE (deg) over the movement mask.
 * ``kitti``: the nine KITTI drives in ../shared/data/kitti with the Table 1 errors (turn-on gyro bias
   3 deg/s included) and a 1 Hz GPS, seeds :data:`KITTI_SEEDS`; mekf with the ``gps`` input and no
-  magnetometer, the raw gyro (no bias window). Score: heading RMSE + roll SD + pitch SD (deg) after the
+  magnetometer, the raw gyro (no bias window), KITTI's lost-packet rows dropped (a gap: gyro_gap_noise). Score:
+  heading RMSE + roll SD + pitch SD (deg) after the
   first 60 s (drives shorter than 60 s are reported, not scored).
 
 Leave one out: for each member, the grid point with the lowest mean score over the *other* members is
@@ -200,7 +201,7 @@ def score_broad(name: str, est: str, point: dict) -> dict:
 
 
 @functools.lru_cache(maxsize=4)
-def _kitti_streams(name: str, seed: int, accel_bias: bool = True):
+def _kitti_streams(name: str, seed: int, accel_bias: bool = True, interpolated_rows: str = "drop"):
     from fusionkit.node import NodeContext
     from fusionkit.sources.kitti import KittiOxtsSource
 
@@ -210,7 +211,7 @@ def _kitti_streams(name: str, seed: int, accel_bias: bool = True):
         "gps_rate": 1.0,
         "seed": seed,
         # the rows KITTI filled in for lost packets are not measurements: a gap, which gyro_gap_noise models
-        "interpolated_rows": "drop",
+        "interpolated_rows": interpolated_rows,
     }
     if not accel_bias:
         params["accel_turn_on_bias"] = 0.0
@@ -687,7 +688,9 @@ def kitti_report(args, cache: Cache, members, points, started) -> list[str]:
         "",
         "Each drive of `../shared/data/kitti` with the Table 1 errors injected by `kitti_oxts` (gyro turn-on bias "
         "3 deg/s 1 sigma included, white noise, bias instability; accelerometer noise and turn-on bias 0.02 g), a "
-        f"1 Hz GPS (0.1 m/s velocity noise), error seeds {', '.join(map(str, KITTI_SEEDS))}. mekf and bplpo "
+        f"1 Hz GPS (0.1 m/s velocity noise), error seeds {', '.join(map(str, KITTI_SEEDS))}; the rows KITTI filled "
+        "in for lost packets dropped (`interpolated_rows: drop`), a gap in the streams that the filters' "
+        "`gyro_gap_noise` (20 deg/s/sqrt(s), fixed) models. mekf and bplpo "
         "`model: quaternion` take the raw gyro (no bias window), the accelerometer and the `gps` record (course as "
         "heading aid above `gps_min_speed`, a course that fits a reversing car (5 sigma) rejected, GPS dynamic acceleration); no "
         "magnetometer. The gyro bias is estimated online (prior 3 deg/s, the datasheet figure; rest only while a fix "

@@ -70,29 +70,33 @@ nodes:
     # standing car has no hand tremor, and one that pulls away into a turn leaves rest at once); the rest
     # chosen by leave-one-drive-out cross-validation over the nine drives in ../shared/data/kitti
     # (benchmarks/loo_sweep.py kitti; the out-of-sample figures are in benchmarks/accuracy.md section 5),
-    # the best point on all scored drives (4 of the 8 folds chose it, 3 gyro_noise 0.015 with course noise
-    # 3 deg, 1.80 against 1.83 deg of score on all; re-measured 2026-12-25): gyro_noise 0.003 rad/s/sqrt(Hz) (3 times
-    # Table 1's white gyro noise: a car's rates are small, so are its scale-factor errors) with accel_noise
-    # 0.5 (a tilt time constant of (0.5 / g) / 0.003 = 17 s, which averages a car's braking and cornering; with
+    # the best point on all scored drives (2026-12-25 09:22 run: 4 of the 8 folds chose it, 3 gyro_noise 0.003
+    # with the same course noise, 1.54 deg of score on all either way): gyro_noise 0.001 rad/s/sqrt(Hz)
+    # (Table 1's white gyro noise: a car's rates are small, so are its scale-factor errors) with accel_noise
+    # 0.5 (a tilt time constant of (0.5 / g) / 0.001 = 51 s, which averages a car's braking and cornering; with
     # the accelerometer bias estimated the tilt need not chase the bias's body-fixed error after each turn),
-    # gps_course_noise 1 deg (sideslip and mounting, the lower end of 1 to 3 deg), gps_min_speed 0.5 m/s (5 sigma of the 0.1 m/s velocity noise: the course's own noise, 0.1 / v,
+    # gps_course_noise 3 deg (sideslip and mounting, the upper end of 1 to 3 deg), gps_min_speed 0.5 m/s (5 sigma of the 0.1 m/s velocity noise: the course's own noise, 0.1 / v,
     # is in its variance, so slow fixes count, weakly), gps_lever_arm -0.5 m (the measured velocity's point
     # half a metre behind the rear axle: its course leads the heading by r * 0.5 / v in turns),
     # accel_dynamic_time 0.2 s (in an outage the car's sustained braking and cornering stay in the low-passed
     # specific force: its magnitude error down-weights it; every fold chose 0.2 over the handheld 0 when swept),
     # gyro_scale_noise 0 (a car turns at a fraction of a rad/s: the handheld rate-proportional part is not needed,
-    # and the KITTI grid was swept without it).
+    # and the KITTI grid was swept without it), gyro_gap_noise 0.35 rad/s/sqrt(s) (20 deg/s/sqrt(s), fixed, not
+    # swept: over a stretch of lost packets a car's rate may go wherever a driver takes it, from straight into a
+    # 30 deg/s turn within about 2 s). The gap model acts on gaps in the gyro stream: section 5 ran the source
+    # with interpolated_rows: drop; this config keeps the rows as published (car, above: the paper's Euler
+    # pair of section 2 was measured so), where the filters take KITTI's interpolated rates as measured ones.
     plugin: mekf
     inputs: &gps_aided {gyro: car.gyro, accel: car.accel, gps: car.gps}
-    params: {gyro_bias_sigma0: 3 deg/s, rest_gyro_threshold: 0.5 deg/s, gyro_noise: 0.003,
-             accel_noise: 0.5, gps_course_noise: 1 deg, gps_min_speed: 0.5 m/s, gps_lever_arm: -0.5 m,
-             accel_dynamic_time: 0.2 s, accel_bias_sigma0: 0.02 g, gyro_scale_noise: 0}
+    params: {gyro_bias_sigma0: 3 deg/s, rest_gyro_threshold: 0.5 deg/s, gyro_noise: 0.001,
+             accel_noise: 0.5, gps_course_noise: 3 deg, gps_min_speed: 0.5 m/s, gps_lever_arm: -0.5 m,
+             accel_dynamic_time: 0.2 s, accel_bias_sigma0: 0.02 g, gyro_scale_noise: 0, gyro_gap_noise: 0.35}
   bplpo_q_gps:
     plugin: bplpo
     inputs: *gps_aided
-    params: {model: quaternion, gyro_bias_sigma0: 3 deg/s, rest_gyro_threshold: 0.5 deg/s, gyro_noise: 0.003,
-             accel_noise: 0.5, gps_course_noise: 1 deg, gps_min_speed: 0.5 m/s, gps_lever_arm: -0.5 m,
-             accel_dynamic_time: 0.2 s, gyro_scale_noise: 0}
+    params: {model: quaternion, gyro_bias_sigma0: 3 deg/s, rest_gyro_threshold: 0.5 deg/s, gyro_noise: 0.001,
+             accel_noise: 0.5, gps_course_noise: 3 deg, gps_min_speed: 0.5 m/s, gps_lever_arm: -0.5 m,
+             accel_dynamic_time: 0.2 s, gyro_scale_noise: 0, gyro_gap_noise: 0.35}
 evaluate:
   # the whole drive, and after 60 s (the quaternion filters' targets: benchmarks/accuracy.md section 5;
   # empty for the 11 s drive)
