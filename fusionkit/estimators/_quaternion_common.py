@@ -158,7 +158,7 @@ COMMON_PARAMS: tuple[Param, ...] = (
         "rad/s/sqrt(Hz)",
         0.0,
         1.0,
-        doc="bias random-walk density, (rad/s)/sqrt(s): a MEMS bias wanders by about 0.1 deg/s in a minute",
+        doc="bias random-walk density, (rad/s)/sqrt(s): at the default 1e-4 the bias may wander by 0.044 deg/s (1 sigma) in a minute (1e-4 x sqrt(60 s))",
     ),
     Param("gyro_bias_sigma0", "float", 0.5 * _DEG, "rad/s", 0.0, 1.0, doc="initial 1-sigma bias uncertainty"),
     Param(
