@@ -10,6 +10,10 @@ noise (density), a turn-on gyro bias, a bias instability modelled as a first-ord
 of that standard deviation, white accelerometer noise and a turn-on accelerometer bias. A ``gps``
 stream at ``gps_rate`` is derived from the INS velocities with white noise, course = atan2(ve, vn).
 
+KITTI fills lost OXTS packets by linear interpolation and marks those rows with position, velocity and
+orientation modes -1: ``interpolated_rows: drop`` leaves them out of the gyro, accel and reference streams (a gap
+an estimator can model as unmeasured), ``keep`` (the default) publishes them as the dataset does.
+
 A drive longer than ``block_rows`` samples is read block by block as the windows advance (only that block's
 data files are opened); the injected errors are drawn block by block from generators set where one draw
 over the whole drive would be, so the records are the same, bit for bit, as the whole drive read at once.
