@@ -502,7 +502,8 @@ def graph_from_log(log: str | Path, registry: Registry) -> Graph:
 
     meta = read_metadata(log)
     if "graph" not in meta:
-        raise FusionkitError(f"{log}: the log has no 'fusionkit' metadata with the graph it was run with")
+        damage = "; it is damaged: " + "; ".join(meta["damage"]) if meta.get("damage") else ""
+        raise FusionkitError(f"{log}: the log has no 'fusionkit' metadata with the graph it was run with{damage}")
     if not isinstance(meta["graph"], dict):
         raise FusionkitError(f"{log}: the log's 'graph' metadata is not a graph (a mapping with 'nodes')")
     base_dir = meta.get("base_dir", ".")

@@ -142,7 +142,10 @@ class _Cursor:
         return v
 
     def str(self) -> str:
-        return self.raw(self.u32()).decode()
+        try:
+            return self.raw(self.u32()).decode()
+        except UnicodeDecodeError as exc:
+            raise ValueError(f"a string field is not UTF-8 text ({exc.reason} at its byte {exc.start})") from None
 
     def map(self) -> dict[str, str]:
         end = self.p + self.u32()
@@ -468,7 +471,10 @@ def _scan_data(
             except ValueError as exc:
                 contents.damage.append(Damage(f"a record (opcode 0x{op:02x})", p, str(exc)))
         elif op in (0x0C, 0x0F):
-            other(op, p, f.read(p + 9, length))
+            try:
+                other(op, p, f.read(p + 9, length))
+            except ValueError as exc:  # no CRC of its own: the data end's CRC names it too
+                contents.damage.append(Damage(f"a metadata record (opcode 0x{op:02x})", p, str(exc)))
         p = end
     if footer is not None and data_end:
         start, crc = footer
@@ -810,7 +816,8 @@ def read_streams(path: str | Path, topics: Iterable[str] | None = None) -> dict[
 
 def read_metadata(path: str | Path) -> dict[str, Any]:
     """The run's metadata: "graph" (as run), "command", "versions", "log" (format, time origin, frames),
-    and "summary" when the run ended. Chunks are not decompressed."""
+    "summary" when the run ended, and "damage" (one line per damaged part) when the walk met any. Chunks are
+    not decompressed."""
     _, contents = _scan(path, set(), decode_chunks=False)
     meta = contents.metadata
     out = dict(meta.get(META_RUN, {}))
@@ -818,6 +825,8 @@ def read_metadata(path: str | Path) -> dict[str, Any]:
         out["summary"] = meta[META_SUMMARY]
     if META_LOG in meta:
         out["log"] = meta[META_LOG]
+    if contents.damage:
+        out["damage"] = [f"{d.what} at byte {d.offset}: {d.detail}" for d in contents.damage]
     return out
 
 

@@ -71,6 +71,17 @@ def test_damaged_logs(tmp_path_factory, capsys, good_log, data, command):
     call(command, log, folder, capsys)
 
 
+def test_a_metadata_string_that_is_not_utf8_is_named_as_damage(tmp_path, capsys, good_log):
+    """Found by the fuzzer: two bytes of a cut UTF-8 sequence spliced into the log's format string (metadata
+    records carry no CRC of their own) escaped as a bare UnicodeDecodeError."""
+    i = good_log.index(b"fusionkit stage log") + 5
+    log = tmp_path / "run.mcap"
+    log.write_bytes(good_log[:i] + b"\xe0\xa0" + good_log[i:])
+    for command in COMMANDS:
+        code, _, err = call(command, log, tmp_path, capsys)
+        assert code and "a metadata record (opcode 0x0c) at byte" in err and "not UTF-8 text" in err, (command, err)
+
+
 def crafted(path, meta):
     with open(path, "wb") as fh:
         w = Writer(fh)
