@@ -196,6 +196,16 @@ class Source(Node):
     def exhausted(self) -> bool:
         raise NotImplementedError
 
+    def next_time(self) -> float | None:
+        """The time of the next record ``read`` would return (math.inf when none is left), or None if unknown.
+
+        The runtime asks it after a window in which no source had a record, and jumps over the windows
+        before the earliest answer instead of stepping through them one by one (a recording with a
+        stamp far ahead of the others, a long pause). None (the default, and a live source's answer): every
+        window is stepped.
+        """
+        return None
+
     def time_origin(self) -> TimeOrigin | None:
         """The UTC time of this source's ``t = 0 s`` where the recording knows it, else None.
 

@@ -316,8 +316,20 @@ def run_graph(
                 sources[n].start(pacing.now)
         bar = _progress(progress and not realtime, t0, t_last)
         t = t0
-        while not all(s.exhausted for s in sources.values()):
+        source_list = list(sources.values())
+        quiet = False  # the last window had no source record: the next may be far ahead (see _next_record)
+        while not all(s.exhausted for s in source_list):
             t_end = t + chunk
+            if quiet and pacing is None:
+                # jump over the windows that no source has a record in: this window runs up to the end of the
+                # window holding the next record, as one longer window would (the results do not depend on the
+                # window length). One stamp far ahead (a damaged ULog payload) is then one window, not 1e9.
+                nxt = _next_record(source_list)
+                if nxt is not None and nxt >= t_end and math.isfinite(nxt):
+                    t_end = t + (math.floor((nxt - t) / chunk) + 1) * chunk
+                    while t_end <= nxt:  # rounding
+                        t_end += chunk
+            quiet = pacing is None
             if pacing is not None:
                 lag = pacing.wait_until(t_end)
                 pacing.windows += 1
@@ -331,6 +343,11 @@ def run_graph(
                 c0 = clock()
                 if st.is_source:
                     outs = st.node.read(t_end)
+                    if quiet:
+                        for ch in outs.values():
+                            if ch.t.shape[0]:
+                                quiet = False
+                                break
                 else:
                     ins = {}
                     for port, a, b, empty in st.inputs:
@@ -404,6 +421,17 @@ def run_graph(
             # a run that did not end ok keeps its log under the .partial name, beside any good one
             summary.output = logger.close(summary.as_dict() | {"output": str(output)})
     return summary
+
+
+def _next_record(sources: list[Source]) -> float | None:
+    """The earliest next record time of all ``sources`` (inf: none left), or None when one cannot tell."""
+    out = math.inf
+    for s in sources:
+        nxt = s.next_time()
+        if nxt is None:
+            return None
+        out = min(out, nxt)
+    return out
 
 
 DEFAULT_WINDOW = 0.02

@@ -52,11 +52,15 @@ def sanitize(
     last_t: float = -np.inf,
     last_row: np.ndarray | None = None,
     gap_factor: float = 5.0,
+    later_t: float = np.inf,
+    ahead_out: list[np.ndarray] | None = None,
 ) -> Chunk:
     """Apply ``policy`` to ``chunk`` (the records after ``last_t``/``last_row`` of the same stream).
 
     Counters (per stream): ``<stream>.nan``, ``<stream>.nan_held``, ``<stream>.non_increasing``,
-    ``<stream>.gaps``.
+    ``<stream>.time_ahead`` (:func:`ahead_rows`, with ``later_t`` the first time of the stream's next
+    block), ``<stream>.gaps``. ``ahead_out``: a list that gets the mask of the rows dropped as ahead, if any
+    (a reader in blocks leaves them out of the last time the next block must follow).
     """
     if policy not in POLICIES:
         raise ValueError(f"policy {policy!r} is not one of {', '.join(POLICIES)}")
@@ -65,18 +69,37 @@ def sanitize(
         return chunk
     bad_t = ~np.isfinite(t)
     prev = None  # the running maximum of the earlier times: needed only where a row is out of order
-    if not bad_t.any() and t[0] > last_t and bool((t[1:] > t[:-1]).all()):
+    ahead = None
+    if not bad_t.any() and t[0] > last_t and t[-1] < later_t and bool((t[1:] > t[:-1]).all()):
         non_inc = np.zeros(len(t), bool)  # the usual case, tested in one pass: nothing out of order
     else:
-        prev = running_previous(t, last_t)
+        found = ahead_rows(t, last_t, later_t, gap_factor)
+        if found is not None:
+            ahead, text = found
+            if policy == "fail":
+                raise BadRecordError(
+                    f"{ctx.name}: stream {stream!r}, {text}; set the source's policy to 'drop' or 'hold' to "
+                    "drop such records"
+                )
+            if ahead_out is not None:
+                ahead_out.append(ahead)
+            ctx.count(f"{stream}.time_ahead", int(ahead.sum()))
+            ctx.warn(
+                f"stream {stream!r}: {int(ahead.sum())} record(s) stamped far ahead of the recording around "
+                f"them, dropped (a damaged timestamp); the first at {text}"
+            )
+        prev = running_previous(t if ahead is None else np.where(ahead, -np.inf, t), last_t)
         non_inc = bad_t | (t <= prev)
+        if ahead is not None:
+            non_inc &= ~ahead  # counted apart; removed below with the non-increasing rows
     if prev is None and _clean(chunk.rtype.name, v):
         # the usual case: in time order, every value finite and plausible, so nothing to count or drop
         return _count_gaps(chunk, ctx, stream, last_t, gap_factor)
-    implausible = implausible_rows(chunk.rtype.name, v) & ~non_inc
+    out_of_order = non_inc if ahead is None else non_inc | ahead  # the rows no value can make good
+    implausible = implausible_rows(chunk.rtype.name, v) & ~out_of_order
     finite = np.isfinite(v)
     # all() over the whole array first: a row-wise reduction over 3 columns is 50 times slower
-    nan_rows = (implausible if finite.all() else ~np.all(finite, axis=1) | implausible) & ~non_inc
+    nan_rows = (implausible if finite.all() else ~np.all(finite, axis=1) | implausible) & ~out_of_order
     if policy == "fail" and (non_inc.any() or nan_rows.any()):
         i = int(np.argmax(non_inc | nan_rows))
         what = (
@@ -103,7 +126,7 @@ def sanitize(
         )
         v = v.copy()
         v[implausible] = np.nan
-    keep = ~non_inc
+    keep = ~out_of_order
     if policy == "hold" and nan_rows.any():
         held = v.copy()
         start = last_row if last_row is not None else np.full(v.shape[1], np.nan)
@@ -142,8 +165,11 @@ def _count_gaps(out: Chunk, ctx: NodeContext, stream: str, last_t: float, gap_fa
         if gaps.any():
             ctx.count(f"{stream}.gaps", int(gaps.sum()))
             k = int(np.argmax(gaps))
+            row = k if np.isfinite(last_t) else k + 1  # the record after the gap
+            before = float(out.t[row - 1]) if row else float(last_t)
             ctx.warn(
-                f"stream {stream!r}: {int(gaps.sum())} gap(s), the first of {dt[k]:.3f} s (median interval {med:.4f} s)"
+                f"stream {stream!r}: {int(gaps.sum())} gap(s), the first of {dt[k]:.3f} s, from the record at "
+                f"t = {before:.6f} s to the one at t = {float(out.t[row]):.6f} s (median interval {med:.4f} s)"
             )
     return out
 
@@ -183,6 +209,66 @@ def implausible_rows(rtype: str, values: np.ndarray) -> np.ndarray:
     # NaN compares False; inf is not a finite value beyond the limit (the NaN/inf rule counts it)
     beyond = (a > limit) & (a != np.inf)
     return np.any(beyond, axis=1) if beyond.any() else np.zeros(len(values), bool)
+
+
+def ahead_rows(
+    t: np.ndarray, last_t: float = -np.inf, later_t: float = np.inf, gap_factor: float = 5.0
+) -> tuple[np.ndarray, str] | None:
+    """Rows stamped far ahead of the records around them (a damaged timestamp), and a sentence naming the first.
+
+    Such a run of rows is entered by a forward jump and left by a backward jump, both longer than the gap
+    limit (``gap_factor`` times the median interval, as gaps are judged), and every row of it lies more than
+    the limit after the record that follows it. ``last_t``: the stream's last earlier time; ``later_t``: the
+    first time of its next block (a run at the end of this one ends there). The non-increasing rule alone
+    would keep the run and drop every record after it (up to the run's time: a whole recording, for one
+    stamp at 1e12 s); these rows are the ones out of place. None when there are none (the usual case).
+    """
+    idx = np.flatnonzero(np.isfinite(t))
+    if len(idx) < 2:
+        return None
+    tf = t[idx]
+    head = math.isfinite(last_t)
+    ext = np.concatenate([[last_t], tf] if head else [tf]) if head else tf
+    if math.isfinite(later_t):
+        ext = np.concatenate([ext, [later_t]])
+    d = np.diff(ext)
+    med = median(d)
+    if not med > 0:
+        return None
+    limit = gap_factor * med
+    back = np.flatnonzero(d < -limit)  # ext[k + 1] is far before ext[k]
+    if not len(back):
+        return None
+    fwd = np.flatnonzero(d > limit)
+    off = 1 if head else 0  # ext index of t[idx[0]]
+    mask = np.zeros(len(t), bool)
+    first = None
+    events = sorted([(int(k), 1) for k in fwd] + [(int(k), -1) for k in back])
+    open_runs: list[int] = []
+    for k, kind in events:
+        if kind > 0:
+            open_runs.append(k + 1)  # the run's first ext index
+            continue
+        if not open_runs:
+            continue
+        a = open_runs.pop()
+        run = ext[a : k + 1]
+        if a < off or not (run.min() > ext[k + 1] + limit):
+            continue
+        rows = idx[a - off : k + 1 - off]
+        mask[rows] = True
+        if first is None or rows[0] < first[0]:
+            first = (int(rows[0]), float(ext[a]), float(ext[a - 1]), float(ext[k + 1]), len(rows))
+    if first is None:
+        return None
+    i, ti, before, after, n = first
+    text = (
+        f"row {i}{'' if n == 1 else f' (the first of {n} in a row)'}: timestamp {ti!r} s, {ti - before:.6g} s after "
+        f"the record before it (t = {before:.6g} s) and more than the gap limit ({gap_factor:g} x the median "
+        f"interval {med:.4g} s = {limit:.4g} s) after the record that follows {'it' if n == 1 else 'them'} "
+        f"(t = {after:.6g} s)"
+    )
+    return mask, text
 
 
 def running_previous(t: np.ndarray, last_t: float = -np.inf) -> np.ndarray:

@@ -2,8 +2,10 @@
 
 A recording that fits in one block (``block_rows``) is converted and sanitised whole when the node is
 built. A longer one is read block by block as the windows advance (:meth:`RecordedSource._set_blocks`), so
-memory holds about two blocks whatever the recording's length; the records handed out are the same, bit
-for bit, as the whole-file reading's (tests/sources/test_windowed.py). What differs for a long recording:
+memory holds two or three blocks whatever the recording's length (a block is sanitised once the next one
+is read, so that a stamp far ahead at its end is told from a real jump); the records handed out are the
+same, bit for bit, as the whole-file reading's (tests/sources/test_windowed.py). What differs for a long
+recording:
 counters grow as it is read rather than all at construction, a ``fail`` policy stops the run when the bad
 record is reached (the row it names counts from the block's start), and gaps are judged against each
 block's own median interval.
@@ -20,7 +22,7 @@ import numpy as np
 from .. import frames
 from ..node import NodeContext, Param, Source
 from ..records import BUILTIN_TYPES, GPS, Chunk
-from ..sanitize import POLICIES, BadRecordError, describe_non_increasing, running_previous, sanitize
+from ..sanitize import POLICIES, BadRecordError, ahead_rows, describe_non_increasing, running_previous, sanitize
 
 POLICY_PARAM = Param(
     "policy", "str", "drop", choices=POLICIES, doc="bad-record policy for the sensor streams (see fusionkit.sanitize)"
@@ -94,14 +96,41 @@ class RecordedSource(Source):
         self._cursor = {port: 0 for port in self._streams}
         self._unfinished = {port for port, c in self._streams.items() if len(c)}
 
-    def _time_ordered(self, chunk: Chunk, port: str, last_t: float = -np.inf) -> Chunk:
-        """``chunk`` without the records whose time is not finite and after every earlier one (the policy's rule)."""
+    def _time_ordered(
+        self,
+        chunk: Chunk,
+        port: str,
+        last_t: float = -np.inf,
+        later_t: float = np.inf,
+        ahead_out: list[np.ndarray] | None = None,
+    ) -> Chunk:
+        """``chunk`` without the records whose time is not finite and after every earlier one (the policy's rule),
+        nor those stamped far ahead of the records around them (:func:`fusionkit.sanitize.ahead_rows`)."""
         t = chunk.t
-        if len(t) and bool(np.isfinite(t).all()) and t[0] > last_t and bool((t[1:] > t[:-1]).all()):
+        if len(t) and bool(np.isfinite(t).all()) and t[0] > last_t and t[-1] < later_t and bool((t[1:] > t[:-1]).all()):
             return chunk  # in order already (one pass): nothing to drop
-        prev = running_previous(t, last_t)
+        policy = self.p.get("policy", "fail")
+        found = ahead_rows(t, last_t, later_t)
+        ahead = None
+        if found is not None:
+            ahead, text = found
+            if policy == "fail":
+                raise BadRecordError(
+                    f"{self.ctx.name}: stream {port!r}, {text}; set the source's policy to 'drop' or 'hold' to "
+                    "drop such records"
+                )
+            if ahead_out is not None:
+                ahead_out.append(ahead)
+            self.ctx.count(f"{port}.time_ahead", int(ahead.sum()))
+            self.ctx.warn(
+                f"stream {port!r}: {int(ahead.sum())} record(s) stamped far ahead of the recording around them, "
+                f"dropped (a damaged timestamp); the first at {text}"
+            )
+        prev = running_previous(t if ahead is None else np.where(ahead, -np.inf, t), last_t)
         bad = ~np.isfinite(t) | (t <= prev)
-        if bad.any() and self.p.get("policy", "fail") == "fail":
+        if ahead is not None:
+            bad &= ~ahead
+        if bad.any() and policy == "fail":
             i = int(np.argmax(bad))
             raise BadRecordError(
                 f"{self.ctx.name}: stream {port!r}, row {i}: timestamp {float(t[i])!r} is not after "
@@ -111,7 +140,8 @@ class RecordedSource(Source):
         self.ctx.count(f"{port}.non_increasing", int(bad.sum()))
         if bad.any():
             self.ctx.warn(describe_non_increasing(port, t, prev, bad))
-        return Chunk(chunk.rtype, t[~bad], chunk.values[~bad]) if bad.any() else chunk
+        drop = bad if ahead is None else bad | ahead
+        return Chunk(chunk.rtype, t[~drop], chunk.values[~drop]) if drop.any() else chunk
 
     # -- reading in blocks -----------------------------------------------------------------------
 
@@ -152,10 +182,22 @@ class RecordedSource(Source):
         self._t_limit = None if limit is None else t0 + limit
         self._more = True
         self._until = -math.inf
-        self._ingest(first)
-        self._ingest(second)
+        # a block is sanitised once the next one has been read: a stamp far ahead at a block's end is told
+        # from a real jump by the record that follows it (fusionkit.sanitize.ahead_rows)
+        self._pending: Mapping[str, Chunk] | None = second
+        self._ingest(first, second)
 
-    def _ingest(self, block: Mapping[str, Chunk]) -> None:
+    def _read_block(self) -> None:
+        """Sanitise the block read last (knowing the one after it) and read the next."""
+        block = next(self._blocks, None)
+        pending, self._pending = self._pending, block
+        if pending is not None:
+            self._ingest(pending, block)
+        if block is None:
+            self._more = False
+
+    def _ingest(self, block: Mapping[str, Chunk], after: Mapping[str, Chunk] | None = None) -> None:
+        """Sanitise ``block`` into the buffers; ``after``: the next block (None: this is the last)."""
         self._until = max(self._until, getattr(block, "until", -math.inf))
         for port, chunk in block.items():
             if port in self._finished:
@@ -164,14 +206,26 @@ class RecordedSource(Source):
                 chunk, rest = chunk.split_at(self._t_limit)
                 if len(rest):
                     self._finished.add(port)
+            nxt = after.get(port) if after is not None else None
+            later = float(nxt.t[0]) if nxt is not None and nxt.t.shape[0] and math.isfinite(nxt.t[0]) else math.inf
+            ahead: list[np.ndarray] = []
             if port in self._sanitized:
                 out = sanitize(
-                    chunk, self.p["policy"], self.ctx, port, last_t=self._last_t[port], last_row=self._last_row[port]
+                    chunk,
+                    self.p["policy"],
+                    self.ctx,
+                    port,
+                    last_t=self._last_t[port],
+                    last_row=self._last_row[port],
+                    later_t=later,
+                    ahead_out=ahead,
                 )
                 self._last_row[port] = _last_finite(chunk.values, self._last_row[port])
             else:
-                out = self._time_ordered(chunk, port, self._last_t[port])
+                out = self._time_ordered(chunk, port, self._last_t[port], later, ahead)
             t = chunk.t
+            if ahead:  # a damaged stamp far ahead is no time the next records must follow
+                t = np.where(ahead[0], -np.inf, t)
             finite = np.isfinite(t)
             if finite.all():
                 if len(t):
@@ -234,14 +288,27 @@ class RecordedSource(Source):
                 self._unfinished.discard(port)
         return out
 
+    def next_time(self) -> float:
+        """The time of the next record :meth:`read` returns; inf when none is left (reads blocks as needed)."""
+        if not self._windowed:
+            cursor = self._cursor
+            return min(
+                (float(c.t[cursor[port]]) for port, c in self._streams.items() if cursor[port] < c.t.shape[0]),
+                default=math.inf,
+            )
+        while True:
+            nxt = min(
+                (float(parts[0].t[self._pos[port]]) for port, parts in self._buf.items() if parts), default=math.inf
+            )
+            # as in _read_blocks: no unread block can hold a record before nxt once every stream is read up to it
+            if not (self._more and self._until < nxt and self._read_until < nxt):
+                return nxt
+            self._read_block()
+
     def _read_blocks(self, t_end: float) -> dict[str, Chunk]:
         # a later row with t < t_end would be dropped as not after the times already read
         while self._more and self._until < t_end and self._read_until < t_end:
-            block = next(self._blocks, None)
-            if block is None:
-                self._more = False
-                break
-            self._ingest(block)
+            self._read_block()
         out = dict(self._empty)
         pos = self._pos
         of_arrays = Chunk.of_arrays

@@ -259,6 +259,9 @@ class NmeaSource(LiveSource):
     def exhausted(self) -> bool:
         return self._file.exhausted if self._file is not None else super().exhausted
 
+    def next_time(self) -> float | None:
+        return self._file.next_time() if self._file is not None else None
+
     # live
     sanitized_ports = ()
 
