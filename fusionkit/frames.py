@@ -149,9 +149,14 @@ def _permute_signs(perm: tuple[tuple[int, float], ...], v: np.ndarray) -> np.nda
     with einsum's result bit for bit at a third of its time: einsum sums ``+0 + m_i0 v_0 + m_i1 v_1 + m_i2
     v_2``, so a -0 comes out +0, and a NaN or inf in one column makes the row's other columns NaN (0 * inf).
     (Only the sign bit of a NaN may differ, which no comparison, sanitize or log reader sees.)"""
-    out = np.empty(v.shape)
-    for i, (j, sign) in enumerate(perm):
-        np.multiply(v[:, j], sign, out=out[:, i])
+    if tuple(j for j, _ in perm) == (0, 1, 2) and v.flags.c_contiguous and v.shape[0] <= _PATTERN_ROWS:
+        # a diagonal (FLU <-> FRD, z up <-> down): one pass over the flat rows with a sign per element, not
+        # three strided column passes (about 3 times faster on (n, 3) rows)
+        out = np.multiply(v.reshape(-1), _sign_pattern(tuple(s for _, s in perm), v.shape[0])).reshape(v.shape)
+    else:
+        out = np.empty(v.shape)
+        for i, (j, sign) in enumerate(perm):
+            np.multiply(v[:, j], sign, out=out[:, i])
     out += 0.0
     finite = np.isfinite(v)
     if not finite.all():
@@ -160,6 +165,20 @@ def _permute_signs(perm: tuple[tuple[int, float], ...], v: np.ndarray) -> np.nda
             others = bad[:, [k for k in range(3) if k != j]].any(axis=1)
             out[others, i] = np.nan
     return out
+
+
+_PATTERN: dict[tuple[float, ...], np.ndarray] = {}
+_PATTERN_ROWS = 1 << 18  # a block's rows (block_rows is 1 << 17 by default); longer arrays take the column passes
+
+
+def _sign_pattern(signs: tuple[float, ...], n: int) -> np.ndarray:
+    """``signs`` repeated for ``n`` rows, flat (read-only); the longest asked for is kept per sign triple."""
+    kept = _PATTERN.get(signs)
+    if kept is None or kept.shape[0] < 3 * n:
+        kept = np.tile(np.asarray(signs, float), n)
+        kept.flags.writeable = False
+        _PATTERN[signs] = kept
+    return kept[: 3 * n]
 
 
 def convert_attitude(q, nav_to_ned: np.ndarray, data_to_frd: np.ndarray) -> np.ndarray:

@@ -25,7 +25,6 @@ import numpy as np
 from . import __version__
 from .errors import FusionkitError, NodeRunError
 from .graph import Graph, load_graph, parse_graph
-from .log import StageLogger, topic_of
 from .node import Estimator, Node, NodeContext, Source
 from .plugins import Registry
 from .records import Chunk
@@ -154,7 +153,7 @@ def _stages(graph: Graph, nodes: dict[str, Node], registry: Registry) -> list[_S
                 isinstance(node, Source),
                 ins,
                 {p.name: p.types[0] for p in node.outputs},
-                {p.name: topic_of(name, p.name) for p in node.outputs},
+                {p.name: f"/{name}/{p.name}" for p in node.outputs},  # fusionkit.log.topic_of's names
                 node.kind == "estimator",
             )
         )
@@ -250,7 +249,7 @@ def run_graph(
     stages = _stages(graph, nodes, registry)
     logger = None
     samples: dict[str, int] = {}
-    last_t: dict[tuple[str, str], float] = {}
+    last_t: dict[Any, float] = {}  # "/node/port" -> the time of its last record
     pacing: _Pacing | None = None
     t = 0.0
     node_seconds = dict.fromkeys(graph.order, 0.0)
@@ -292,6 +291,8 @@ def run_graph(
         for n in live:
             sources[n].anchor(wall0)
     if output is not None:
+        from .log import StageLogger  # a run without a log does not import the logger (nor mcap)
+
         origin, origins = time_origin(sources)
         logger = StageLogger(
             output,
@@ -309,6 +310,7 @@ def run_graph(
             time_origin=origin,
         )
     hand_on = emit if logger is not None or taps else count
+    counted = samples if hand_on is count else None  # counted by the output check itself
     try:
         if pacing is not None:
             for n in live:
@@ -356,8 +358,9 @@ def run_graph(
                     outs = st.node.process(ins, t_end)
                 node_seconds[st.name] += clock() - c0
                 if outs:
-                    _check_outputs(st.name, st.declared, outs, t, t_end, last_t)
-                    hand_on(st, outs)
+                    _check_outputs(st.name, st.declared, outs, t, t_end, last_t, st.topics, counted)
+                    if counted is None:
+                        hand_on(st, outs)
                     window[st.name] = outs
                 else:
                     window[st.name] = {}
@@ -440,7 +443,7 @@ DEFAULT_WINDOW = 0.02
 
 def _finish(
     stages: list[_Stage],
-    last_t: dict[tuple[str, str], float],
+    last_t: dict[Any, float],
     emit,
     node_seconds: dict[str, float],
     clock,
@@ -467,7 +470,7 @@ def _finish(
         for port, ch in last.items():
             outs[port] = Chunk.concat([outs[port], ch]) if port in outs and len(outs[port]) else ch
         if outs:
-            _check_outputs(st.name, st.declared, outs, -math.inf, math.inf, last_t)
+            _check_outputs(st.name, st.declared, outs, -math.inf, math.inf, last_t, st.topics)
             emit(st, outs)
         final[st.name] = outs
 
@@ -555,9 +558,16 @@ def _check_outputs(
     outs: dict[str, Chunk],
     t0: float,
     t1: float,
-    last_t: dict[tuple[str, str], float],
+    last_t: dict[Any, float],
+    topics: dict[str, str] | None = None,
+    samples: dict[str, int] | None = None,
 ) -> None:
-    """Every output on a declared port, of its type, strictly increasing, inside ``[t0, t1)``, after the last."""
+    """Every output on a declared port, of its type, strictly increasing, inside ``[t0, t1)``, after the last.
+
+    ``last_t`` is keyed by the port's topic (``topics``: port -> "/node/port") or, without ``topics``, by
+    ``(node, port)``. ``samples``: the records are also counted there per topic (a run with neither log nor
+    tap has nothing else to do with them).
+    """
     checked = None  # the time array already found increasing in [t0, t1) (ports of one node often share it)
     bounds = (0.0, 0.0)
     for port, ch in outs.items():
@@ -575,7 +585,9 @@ def _check_outputs(
         n = t.shape[0]
         if n == 0:
             continue
-        key = (name, port)
+        key = (name, port) if topics is None else topics[port]
+        if samples is not None:
+            samples[key] = samples.get(key, 0) + n  # type: ignore[index]  # topics given with samples
         prev = last_t.get(key, -math.inf)
         if t is checked:  # the time array of another port of this node, already found in order and inside
             (first, last), ok = bounds, True

@@ -54,13 +54,15 @@ def sanitize(
     gap_factor: float = 5.0,
     later_t: float = np.inf,
     ahead_out: list[np.ndarray] | None = None,
+    gap_memo: dict | None = None,
 ) -> Chunk:
     """Apply ``policy`` to ``chunk`` (the records after ``last_t``/``last_row`` of the same stream).
 
     Counters (per stream): ``<stream>.nan``, ``<stream>.nan_held``, ``<stream>.non_increasing``,
     ``<stream>.time_ahead`` (:func:`ahead_rows`, with ``later_t`` the first time of the stream's next
     block), ``<stream>.gaps``. ``ahead_out``: a list that gets the mask of the rows dropped as ahead, if any
-    (a reader in blocks leaves them out of the last time the next block must follow).
+    (a reader in blocks leaves them out of the last time the next block must follow). ``gap_memo``: a dict
+    shared by the streams of one block, so that streams sharing one time array judge its gaps once.
     """
     if policy not in POLICIES:
         raise ValueError(f"policy {policy!r} is not one of {', '.join(POLICIES)}")
@@ -94,7 +96,7 @@ def sanitize(
             non_inc &= ~ahead  # counted apart; removed below with the non-increasing rows
     if prev is None and _clean(chunk.rtype.name, v):
         # the usual case: in time order, every value finite and plausible, so nothing to count or drop
-        return _count_gaps(chunk, ctx, stream, last_t, gap_factor)
+        return _count_gaps(chunk, ctx, stream, last_t, gap_factor, gap_memo)
     out_of_order = non_inc if ahead is None else non_inc | ahead  # the rows no value can make good
     implausible = implausible_rows(chunk.rtype.name, v) & ~out_of_order
     finite = np.isfinite(v)
@@ -154,14 +156,23 @@ def sanitize(
     else:  # every row kept, the usual case: no copy, and the same objects (streams of one clock keep sharing
         # their time array, which lets the source cut one time slice per window for all of them)
         out = chunk if v is chunk.values else Chunk(chunk.rtype, t, v)
-    return _count_gaps(out, ctx, stream, last_t, gap_factor)
+    return _count_gaps(out, ctx, stream, last_t, gap_factor, gap_memo)
 
 
-def _count_gaps(out: Chunk, ctx: NodeContext, stream: str, last_t: float, gap_factor: float) -> Chunk:
+def _count_gaps(
+    out: Chunk, ctx: NodeContext, stream: str, last_t: float, gap_factor: float, memo: dict | None = None
+) -> Chunk:
     if len(out) > 2:
-        dt = np.diff(np.concatenate([[last_t], out.t]) if np.isfinite(last_t) else out.t)
-        med = median(dt)
-        gaps = dt > gap_factor * med if med > 0 else np.zeros(dt.shape, bool)
+        t = out.t
+        kept = memo.get(id(t)) if memo is not None else None
+        if kept is not None and kept[0] is t and kept[1] == last_t and kept[2] == gap_factor:
+            dt, med, gaps = kept[3:]  # another stream of the same clock: the same time array
+        else:
+            dt = np.diff(np.concatenate([[last_t], t]) if np.isfinite(last_t) else t)
+            med = median(dt)
+            gaps = dt > gap_factor * med if med > 0 else np.zeros(dt.shape, bool)
+            if memo is not None:
+                memo[id(t)] = (t, last_t, gap_factor, dt, med, gaps)  # t kept: its id is not reused meanwhile
         if gaps.any():
             ctx.count(f"{stream}.gaps", int(gaps.sum()))
             k = int(np.argmax(gaps))

@@ -84,9 +84,10 @@ class RecordedSource(Source):
         if limit is not None:
             t0 = min((c.t[0] for c in streams.values() if len(c)), default=0.0)
             streams = {port: c.split_at(t0 + limit)[0] for port, c in streams.items()}
+        memo: dict = {}  # streams of one clock share their gap test
         for port, chunk in streams.items():
             c = (
-                sanitize(chunk, self.p["policy"], self.ctx, port)
+                sanitize(chunk, self.p["policy"], self.ctx, port, gap_memo=memo)
                 if port in sanitized
                 else self._time_ordered(chunk, port)
             )
@@ -199,6 +200,7 @@ class RecordedSource(Source):
     def _ingest(self, block: Mapping[str, Chunk], after: Mapping[str, Chunk] | None = None) -> None:
         """Sanitise ``block`` into the buffers; ``after``: the next block (None: this is the last)."""
         self._until = max(self._until, getattr(block, "until", -math.inf))
+        memo: dict = {}  # streams of one clock share their gap test
         for port, chunk in block.items():
             if port in self._finished:
                 continue
@@ -219,6 +221,7 @@ class RecordedSource(Source):
                     last_row=self._last_row[port],
                     later_t=later,
                     ahead_out=ahead,
+                    gap_memo=memo,
                 )
                 self._last_row[port] = _last_finite(chunk.values, self._last_row[port])
             else:
