@@ -63,10 +63,10 @@ def _setup_logging(args) -> None:
     pyw.setLevel(level)
 
 
-def _registry(args):
+def _registry(args, lazy: bool = False):
     from .plugins import Registry
 
-    reg = Registry.load(disabled=args.disable or ())
+    reg = Registry.load(disabled=args.disable or (), lazy=lazy)
     for err in reg.errors:
         log.warning("%s", err)
     return reg
@@ -90,7 +90,7 @@ def cmd_run(args) -> int:
     from .graph import load_graph
     from .runtime import run_graph
 
-    reg = _registry(args)
+    reg = _registry(args, lazy=True)  # imports only the plugins the graph names
     graph = load_graph(_config(args.config), reg, args.set or ())
     output = args.output
     if output is None and not args.no_log:
@@ -107,6 +107,7 @@ def cmd_run(args) -> int:
     if args.live is not None:
         from .live import LiveServer, declared_topics
 
+        reg.load_all()  # every record type a declared port may name
         server = LiveServer(args.live or None, topics=declared_topics(graph, reg))
         taps.append(server)
         print(

@@ -57,3 +57,18 @@ def fusionkit_estimators() -> list[type[Estimator]]:
 @hookspec
 def fusionkit_sinks() -> list[type[Sink]]:
     """Sink classes: nodes that consume streams and write them somewhere (files, reports)."""
+
+
+def load_manifest(manifest: dict[str, str]) -> list[type]:
+    """The classes of a built-in package's manifest (plugin name -> ``"module:class"``), imported in its order.
+
+    fusionkit's own entry-point packages list their classes so (``LAZY_PLUGINS``): their hooks return them
+    all, and :meth:`fusionkit.plugins.Registry.load` with ``lazy=True`` imports only those a graph names.
+    """
+    from importlib import import_module
+
+    out = []
+    for target in manifest.values():
+        module, _, attr = target.partition(":")
+        out.append(getattr(import_module(module), attr))
+    return out

@@ -27,6 +27,7 @@ from typing import Any, Iterable
 import pluggy
 
 from . import hookspec
+from .hookspec import load_manifest
 from .errors import PluginError
 from .node import BASES, KINDS, Node, Param, Port
 from .records import ANY, BUILTIN_TYPES, RecordType
@@ -65,10 +66,23 @@ class Registry:
     errors: list[PluginError] = field(default_factory=list)
     disabled: frozenset[str] = frozenset()
     pm: pluggy.PluginManager = field(default_factory=lambda: _manager(), repr=False)
+    # lazy=True: fusionkit's own plugins not imported yet, name -> (kind, "module:class", dist, version, entry point)
+    lazy: dict[str, tuple[str, str, str, str, str]] = field(default_factory=dict)
 
     @classmethod
-    def load(cls, disabled: Iterable[str] = (), entry_points: Iterable[metadata.EntryPoint] | None = None) -> Registry:
-        """Discover the entry points of the group ``fusionkit`` and register their hook implementations."""
+    def load(
+        cls,
+        disabled: Iterable[str] = (),
+        entry_points: Iterable[metadata.EntryPoint] | None = None,
+        lazy: bool = False,
+    ) -> Registry:
+        """Discover the entry points of the group ``fusionkit`` and register their hook implementations.
+
+        ``lazy``: fusionkit's own entry points are registered from their packages' ``LAZY_PLUGINS`` lists
+        (name -> class) without importing the classes; :meth:`get` imports one when it is asked for. A run
+        so imports the modules of the plugins its graph names only (``fusionkit run``); third-party entry
+        points load as always. Every listing and schema command loads everything.
+        """
         env = os.environ.get("FUSIONKIT_DISABLE_PLUGINS", "")
         off = frozenset(disabled) | frozenset(s.strip() for s in env.split(",") if s.strip())
         reg = cls(disabled=off)
@@ -91,6 +105,7 @@ class Registry:
             dist, version = dists[id(ep.dist)] if ep.dist is not None else ("?", "?")
             try:
                 obj = ep.load()
+                manifest = getattr(obj, "LAZY_PLUGINS", None) if lazy and _is_builtin(dist) else None
             except Exception as exc:  # any import-time failure of a third-party module
                 reg.errors.append(
                     PluginError(
@@ -99,8 +114,37 @@ class Registry:
                     )
                 )
                 continue
+            if manifest is not None:
+                kind, entries = manifest
+                for name, target in entries.items():
+                    reg.lazy.setdefault(name, (kind, target, dist, version, ep.name))
+                continue
             reg.register(obj, distribution=dist, version=version, entry_point=ep.name)
         return reg
+
+    def _load_lazy(self, name: str) -> None:
+        """Import and register the built-in plugin ``name`` of :attr:`lazy` (a failure is a load error)."""
+        kind, target, dist, version, ep = self.lazy.pop(name)
+        if name in self.disabled:
+            return
+        where = f"entry point {ep!r} of distribution {dist!r}"
+        try:
+            plugin_cls = load_manifest({name: target})[0]
+        except Exception as exc:
+            self.errors.append(
+                PluginError(f"{where}: plugin {name!r} ({target}) failed to import: {type(exc).__name__}: {exc}")
+            )
+            return
+        got = getattr(plugin_cls, "name", None)
+        if got != name:
+            self.errors.append(PluginError(f"{where}: {target} is named {got!r}, not {name!r}"))
+            return
+        self._add_class(kind, plugin_cls, dist, version, ep, where)
+
+    def load_all(self) -> None:
+        """Import every plugin :meth:`load` with ``lazy=True`` left for later."""
+        for name in list(self.lazy):
+            self._load_lazy(name)
 
     def register(
         self, obj: Any, distribution: str = "<local>", version: str = "", entry_point: str = "<direct>"
@@ -167,6 +211,15 @@ class Registry:
             return
         if name in self.disabled:
             return
+        if name in self.lazy and not _is_builtin(dist):  # a built-in not imported yet: it still wins
+            bkind, _, bdist, _, _ = self.lazy[name]
+            self.errors.append(
+                PluginError(
+                    f"{where}: plugin name {name!r} clashes with the built-in {bkind} of distribution {bdist!r}; the "
+                    f"built-in is used and this plugin of {dist!r} {version} is ignored (it must be renamed)"
+                )
+            )
+            return
         if name in self.plugins:
             other = self.plugins[name]
             if _is_builtin(dist) and not _is_builtin(other.distribution):
@@ -204,10 +257,14 @@ class Registry:
     def get(self, name: str) -> PluginInfo:
         if name in self.plugins:
             return self.plugins[name]
+        if name in self.lazy:
+            self._load_lazy(name)
+            if name in self.plugins:
+                return self.plugins[name]
         raise KeyError(self.unknown_message(name))
 
     def unknown_message(self, name: str) -> str:
-        close = difflib.get_close_matches(name, list(self.plugins), n=3, cutoff=0.5)
+        close = difflib.get_close_matches(name, [*self.plugins, *self.lazy], n=3, cutoff=0.5)
         hint = f"; did you mean {', '.join(repr(c) for c in close)}?" if close else ""
         if name in self.disabled:
             return f"plugin {name!r} is disabled (FUSIONKIT_DISABLE_PLUGINS or --disable)"
@@ -215,11 +272,12 @@ class Registry:
         if broken:
             return f"plugin {name!r} failed to load: {broken[0]}"
         return (
-            f"unknown plugin {name!r}{hint} (known: {', '.join(sorted(self.plugins)) or 'none'}; "
+            f"unknown plugin {name!r}{hint} (known: {', '.join(sorted([*self.plugins, *self.lazy])) or 'none'}; "
             "`fusionkit plugins` lists them)"
         )
 
     def by_kind(self, kind: str) -> list[PluginInfo]:
+        self.load_all()
         return sorted((p for p in self.plugins.values() if p.kind == kind), key=lambda p: p.name)
 
 

@@ -549,6 +549,8 @@ def _out_type(graph: Graph, node: str, port: str, registry: Registry):
     for rt in cls.record_types:
         if rt.name == tname:
             return rt
+    if tname not in registry.record_types:
+        registry.load_all()  # a type another plugin defines, which a lazy registry has not imported yet
     return registry.record_types[tname]
 
 

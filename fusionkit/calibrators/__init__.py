@@ -10,17 +10,23 @@
 Each calibrator's fitted values can be saved and loaded (params ``save``, ``load``; see ``_persist``).
 """
 
-from ..hookspec import hookimpl
+from ..hookspec import hookimpl, load_manifest
+
+# plugin name -> "module:class", in listing order (see fusionkit.sources.LAZY_PLUGINS)
+LAZY_PLUGINS = (
+    "calibrator",
+    {
+        "gyro_bias": "fusionkit.calibrators.gyro_bias:GyroBias",
+        "mag_ellipsoid": "fusionkit.calibrators.mag_ellipsoid:MagEllipsoid",
+        "tilt_heading": "fusionkit.calibrators.tilt_heading:TiltHeading",
+        "heading_swing": "fusionkit.calibrators.heading_swing:HeadingSwing",
+        "centripetal": "fusionkit.calibrators.centripetal:Centripetal",
+        "gps_course": "fusionkit.calibrators.gps_course:GpsCourse",
+    },
+)
 
 
 @hookimpl
 def fusionkit_calibrators():
     # imported here, not at module import, so that listing plugins stays cheap
-    from .centripetal import Centripetal
-    from .gps_course import GpsCourse
-    from .gyro_bias import GyroBias
-    from .heading_swing import HeadingSwing
-    from .mag_ellipsoid import MagEllipsoid
-    from .tilt_heading import TiltHeading
-
-    return [GyroBias, MagEllipsoid, TiltHeading, HeadingSwing, Centripetal, GpsCourse]
+    return load_manifest(LAZY_PLUGINS[1])

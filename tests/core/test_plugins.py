@@ -95,3 +95,87 @@ def test_one_plugin_manager_blocks_disabled_entry_points_and_drops_misspelt_hook
     assert "'misspelt'" in text and "fusionkit_estimator" in text
     assert "'raising'" in text and "RuntimeError: boom" in text
     assert "mcap" in reg.plugins  # the sources are called on their own, unaffected by the others
+
+
+def test_lazy_lists_are_the_hooks_classes():
+    """Each built-in package's LAZY_PLUGINS is what its hook returns, in order, each class of that kind."""
+    import fusionkit.calibrators
+    import fusionkit.estimators
+    import fusionkit.sinks
+    import fusionkit.sources
+
+    for pkg, hook in (
+        (fusionkit.sources, "fusionkit_sources"),
+        (fusionkit.calibrators, "fusionkit_calibrators"),
+        (fusionkit.estimators, "fusionkit_estimators"),
+        (fusionkit.sinks, "fusionkit_sinks"),
+    ):
+        kind, entries = pkg.LAZY_PLUGINS
+        classes = getattr(pkg, hook)()
+        assert [c.name for c in classes] == list(entries), pkg.__name__
+        assert all(c.kind == kind for c in classes), pkg.__name__
+        assert hook == f"fusionkit_{kind}s"
+
+
+def test_a_lazy_registry_imports_a_plugin_when_asked_and_still_knows_the_others(complementary_installed):
+    full, lazy = Registry.load(), Registry.load(lazy=True)
+    assert "broad" not in lazy.plugins and "broad" in lazy.lazy
+    assert "complementary" in lazy.plugins  # third-party entry points load as always
+    broad = lazy.get("broad")
+    assert broad == full.get("broad") and "broad" in lazy.plugins and "broad" not in lazy.lazy
+    assert lazy.record_types["movement"] is full.record_types["movement"]  # its record types come with it
+    msg = lazy.unknown_message("brod")
+    assert "did you mean 'broad'" in msg and "mekf" in msg and "sim_handheld" in msg
+    assert "disabled" in Registry.load(disabled=["mekf"], lazy=True).unknown_message("mekf")
+    lazy.load_all()
+    assert set(lazy.plugins) == set(full.plugins) and not lazy.lazy and not lazy.errors
+
+
+def test_a_lazy_registry_still_refuses_a_third_party_plugin_with_a_builtin_name(tmp_path, monkeypatch):
+    (tmp_path / "impostor.py").write_text(
+        "from fusionkit import hookimpl\nfrom fusionkit.sources.mcap_replay import McapSource\n"
+        "class Again(McapSource):\n    pass\n@hookimpl\ndef fusionkit_sources():\n    return [Again]\n"
+    )
+    monkeypatch.syspath_prepend(str(tmp_path))
+    good = [
+        ep
+        for ep in __import__("importlib.metadata").metadata.entry_points(group="fusionkit")
+        if ep.name == "builtin-sources"
+    ]
+    reg = Registry.load(entry_points=good + [_ep("impostor", "impostor")], lazy=True)
+    assert "plugin name 'mcap' clashes with the built-in source" in "\n".join(map(str, reg.errors))
+    assert reg.get("mcap").distribution == "fusionkit" and reg.get("mcap").cls.__name__ == "McapSource"
+
+
+def test_run_imports_only_the_plugins_its_graph_names(tmp_path):
+    """`fusionkit run` of csv -> mekf imports neither the other sources, nor a calibrator, nor bplpo/ekf."""
+    import subprocess
+    import sys
+
+    (tmp_path / "imu.csv").write_text(
+        "time,gx,gy,gz,ax,ay,az,mx,my,mz\n" + "".join(f"{k * 0.01},0,0,0,0,0,-9.81,20,0,40\n" for k in range(50))
+    )
+    (tmp_path / "g.yaml").write_text(
+        "nodes:\n  imu:\n    plugin: csv\n    params: {path: imu.csv, columns: {t: time, gyro: [gx, gy, gz], "
+        "accel: [ax, ay, az], mag: [mx, my, mz]}}\n  mekf: {plugin: mekf, inputs: {gyro: imu.gyro, "
+        "accel: imu.accel, mag: imu.mag}}\n"
+    )
+    code = (
+        "import sys\nfrom fusionkit.cli import main\n"
+        f"assert main(['run', {str(tmp_path / 'g.yaml')!r}, '--no-log', '-q']) == 0\n"
+        "print(' '.join(sorted(m for m in sys.modules if m.startswith('fusionkit.'))))\n"
+    )
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True).stdout
+    mods = set(out.split("\n")[-2].split())
+    assert {"fusionkit.sources.csv_source", "fusionkit.estimators.mekf"} <= mods, mods
+    for absent in (
+        "fusionkit.sources.sim_handheld",
+        "fusionkit.sources.ros2_bag",
+        "fusionkit.sources.mcap_replay",
+        "fusionkit.calibrators.gyro_bias",
+        "fusionkit.estimators.bplpo_node",
+        "fusionkit.estimators.ekf",
+        "fusionkit.sinks.csv_sink",
+        "fusionkit.log",
+    ):
+        assert absent not in mods, absent
