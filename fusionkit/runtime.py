@@ -4,7 +4,10 @@ The runtime cuts time into windows ``[t, t + chunk)``. In each window it asks ev
 records before the window's end, then calls every other node, in topological order, with all records of
 the window on each of its connected inputs. Nodes therefore see only the past, and each sees its inputs
 complete up to the window's end, so with nodes that keep their state across calls the result does not
-depend on the window length (tested). Streams move as columnar :class:`~fusionkit.records.Chunk` objects.
+depend on the window length (tested). After a window in which no source had a record, the next one runs
+up to the end of the window holding the next record any source has (``Source.next_time``): a long pause, or
+a stamp far ahead that a source kept, costs one window rather than one per ``chunk`` of it. Streams move as
+columnar :class:`~fusionkit.records.Chunk` objects.
 
 Every output port is logged to MCAP as ``/<node>/<port>`` when a log path is given. A failure in a node
 stops the run with :class:`~fusionkit.errors.NodeRunError` naming the node and the time; the log written

@@ -36,6 +36,53 @@ class CCoreError(RuntimeError):
     """The C core refused a call (bad parameter, singular system)."""
 
 
+def _data_offset() -> int | None:
+    """Where an ndarray object keeps its data pointer, checked on a few arrays; None if not found there.
+
+    numpy's ``PyArrayObject_fields`` starts with the object header and then ``char *data``; compiled
+    extensions built against older numpy read it there (``PyArray_DATA``), so numpy keeps that layout.
+    It is checked here all the same, against ``__array_interface__``, on arrays of several kinds.
+    """
+    import numpy as np
+
+    offset = object.__basicsize__  # the header: reference count and type (16 bytes on a 64-bit CPython)
+    base = np.arange(64.0)
+    samples = [base, base[3:40], base.reshape(8, 8)[2:], np.empty(0), np.zeros((5, 3))[1:], np.ones(7, np.intc)]
+    for a in samples:
+        if ctypes.c_void_p.from_address(id(a) + offset).value != (a.__array_interface__["data"][0] or None):
+            return None
+    return offset
+
+
+def address_reader():
+    """A function giving the address of an ndarray's data, as ``a.__array_interface__["data"][0]`` does, in a
+    fraction of its time (the drivers ask for seven addresses per window, and building that dict of shape,
+    strides and type string cost more than the rest of a window's C call).
+
+    It reads the pointer where numpy keeps it in the array object (:func:`_data_offset`, checked once);
+    an array of a subclass, or a numpy whose layout the check does not find, goes through
+    ``__array_interface__``.
+    """
+    import numpy as np
+
+    offset = _data_offset()
+    ndarray = np.ndarray
+    from_address = ctypes.c_void_p.from_address
+
+    def slow(a) -> int:
+        return a.__array_interface__["data"][0]
+
+    if offset is None:
+        return slow
+
+    def fast(a) -> int:
+        if type(a) is ndarray:
+            return from_address(id(a) + offset).value or 0
+        return a.__array_interface__["data"][0]
+
+    return fast
+
+
 def library_filename() -> str:
     """The platform's file name of the core's shared library (as CMake names it)."""
     if sys.platform == "win32":

@@ -23,7 +23,7 @@ from typing import Any, Mapping
 
 import numpy as np
 
-from . import CCoreError, library as _library, on_load, status_text
+from . import CCoreError, address_reader, library as _library, on_load, status_text
 
 ESTIMATORS = ("ekf", "bplpo")
 _MODEL = {"angles": 0, "vector": 1}
@@ -258,9 +258,8 @@ def _declare(lib: ctypes.CDLL) -> None:
 on_load(_declare)
 
 
-def _addr(a: np.ndarray) -> int:
-    """The data address of a C-contiguous array (cheaper than ``a.ctypes.data``, which builds an object)."""
-    return a.__array_interface__["data"][0]
+# the data address of a C-contiguous array (a.__array_interface__["data"][0], a tenth of its cost)
+_addr = address_reader()
 
 
 def _dp(a: np.ndarray | None):

@@ -21,7 +21,7 @@ from typing import Any, Mapping
 
 import numpy as np
 
-from . import CCoreError, CoreUnavailable, available, library, on_load, unavailable_reason
+from . import CCoreError, CoreUnavailable, address_reader, available, library, on_load, unavailable_reason
 
 ESTIMATORS = ("mekf", "bplpo_quaternion")
 _ESTIMATOR_CODE = {"mekf": 0, "bplpo_quaternion": 1}
@@ -271,8 +271,8 @@ def make_params(estimator: str, params: Mapping[str, Any]) -> FkqParams:
     return p
 
 
-def _addr(a: np.ndarray) -> int:
-    return a.__array_interface__["data"][0]
+# the data address of a C-contiguous array (a.__array_interface__["data"][0], a tenth of its cost)
+_addr = address_reader()
 
 
 class QuaternionCore:
