@@ -592,7 +592,7 @@ def _check_outputs(
             continue
         key = (name, port) if topics is None else topics[port]
         if samples is not None:
-            samples[key] = samples.get(key, 0) + n  # type: ignore[index]  # topics given with samples
+            samples[key] = samples.get(key, 0) + n  # key is the topic here: samples comes with topics
         prev = last_t.get(key, -math.inf)
         if t is checked:  # the time array of another port of this node, already found in order and inside
             (first, last), ok = bounds, True
