@@ -7,7 +7,8 @@ Two pools, one small physical grid each (:data:`GRIDS`):
   magnet, scored after its first 10 s). Score: BROAD's total RMSE (deg) over the movement mask.
 * ``kitti``: the nine KITTI drives in ../shared/data/kitti with the Table 1 errors (turn-on gyro bias
   3 deg/s included) and a 1 Hz GPS, seeds :data:`KITTI_SEEDS`; mekf with the ``gps`` input and no
-  magnetometer, the raw gyro (no bias window). Score: heading RMSE + roll SD + pitch SD (deg) after the
+  magnetometer, the raw gyro (no bias window), KITTI's lost-packet rows dropped (a gap: gyro_gap_noise). Score:
+  heading RMSE + roll SD + pitch SD (deg) after the
   first 60 s (drives shorter than 60 s are reported, not scored).
 
 Leave one out: for each member, the grid point with the lowest mean score over the *other* members is
@@ -112,16 +113,20 @@ GRIDS = {
 # (1e-4 m/s^2/sqrt(s)) at their defaults
 # gyro_scale_noise 0: a car turns at a fraction of a rad/s, where the rate-proportional part is far below the
 # vehicle's gyro_noise (and the KITTI grid was swept without it)
+# gyro_gap_noise 0.35 rad/s/sqrt(s) (20 deg/s/sqrt(s)): over a stretch of lost packets (KITTI's interpolated rows,
+# dropped by the source) a car's yaw rate may go anywhere a driver takes it, from straight into a 30 deg/s turn
+# within about 2 s; 10 deg of heading at 1 sigma over a 1.5 s gap (the Param doc)
 KITTI_FIXED = {
     "gyro_bias_sigma0": 3.0 * _DEG,
     "rest_gyro_threshold": 0.5 * _DEG,
     "accel_dynamic_time": 0.2,
     "accel_bias_sigma0": 0.02 * 9.80665,
     "gyro_scale_noise": 0.0,
+    "gyro_gap_noise": 20.0 * _DEG,
 }
 # The per-run cache's key holds this tag and KITTI_FIXED: entries of older code or other fixed values are never
 # reused (change the tag whenever the filter's GPS path changes what it computes: code_fingerprint does not see it)
-KITTI_CODE = "gps-v5:accel-bias-states,outage-considers-it,reversal-gate,vd-optional"
+KITTI_CODE = "gps-v7:accel-bias-states,outage-considers-it,reversal-gate,vd-optional,first-fix-levels-tilt,gaps-dropped"
 NOTES_MARKER = "<!-- notes by hand: kept when the script rewrites the tables above -->"
 
 
@@ -196,7 +201,7 @@ def score_broad(name: str, est: str, point: dict) -> dict:
 
 
 @functools.lru_cache(maxsize=4)
-def _kitti_streams(name: str, seed: int, accel_bias: bool = True):
+def _kitti_streams(name: str, seed: int, accel_bias: bool = True, interpolated_rows: str = "drop"):
     from fusionkit.node import NodeContext
     from fusionkit.sources.kitti import KittiOxtsSource
 
@@ -205,6 +210,8 @@ def _kitti_streams(name: str, seed: int, accel_bias: bool = True):
         "inject_errors": True,
         "gps_rate": 1.0,
         "seed": seed,
+        # the rows KITTI filled in for lost packets are not measurements: a gap, which gyro_gap_noise models
+        "interpolated_rows": interpolated_rows,
     }
     if not accel_bias:
         params["accel_turn_on_bias"] = 0.0
@@ -681,7 +688,9 @@ def kitti_report(args, cache: Cache, members, points, started) -> list[str]:
         "",
         "Each drive of `../shared/data/kitti` with the Table 1 errors injected by `kitti_oxts` (gyro turn-on bias "
         "3 deg/s 1 sigma included, white noise, bias instability; accelerometer noise and turn-on bias 0.02 g), a "
-        f"1 Hz GPS (0.1 m/s velocity noise), error seeds {', '.join(map(str, KITTI_SEEDS))}. mekf and bplpo "
+        f"1 Hz GPS (0.1 m/s velocity noise), error seeds {', '.join(map(str, KITTI_SEEDS))}; the rows KITTI filled "
+        "in for lost packets dropped (`interpolated_rows: drop`), a gap in the streams that the filters' "
+        "`gyro_gap_noise` (20 deg/s/sqrt(s), fixed) models. mekf and bplpo "
         "`model: quaternion` take the raw gyro (no bias window), the accelerometer and the `gps` record (course as "
         "heading aid above `gps_min_speed`, a course that fits a reversing car (5 sigma) rejected, GPS dynamic acceleration); no "
         "magnetometer. The gyro bias is estimated online (prior 3 deg/s, the datasheet figure; rest only while a fix "

@@ -7,7 +7,7 @@ high rates (the discrete transition is exact for a rate constant over a gyro int
 Per gyro sample: ``q <- q * exp((omega_m - b) dt)``, ``P <- Phi P Phi^T + Qw dt``; at rest, the gyro
 sample measures the bias. Per accelerometer sample: tilt update on the normalised specific force (noise
 grown with the dynamic acceleration, gated beyond ``accel_gate``; with GPS, one update per fix interval
-instead). Per magnetometer sample: heading-only update, its noise grown with the field's disturbance. Per
+instead, the first of which sets the tilt). Per magnetometer sample: heading-only update, its noise grown with the field's disturbance. Per
 GPS fix above ``gps_min_speed``: heading-only update of body x from the course. Each measurement of noise density ``Rc`` (rad^2 s) taken every ``dt`` s counts as a
 discrete measurement of variance ``Rc / dt``, so the filter does not depend on the sensor rates. The
 covariance update is Joseph's form, which stays exact for the projected (heading-only / tilt-only) gains.
@@ -86,7 +86,8 @@ class Mekf(QuaternionEstimator):
         # gyro noise at this sample's rate (gyro_scale_noise)
         P = Phi @ self.P @ Phi.T + self.Qc * dt
         if self.s.gyro_scale_noise > 0.0:
-            P[(0, 1, 2), (0, 1, 2)] += (gyro_noise_density(omega_hat, self.s) - self.s.gyro_noise**2) * dt
+            # at the sample's measured rate (the propagation's omega_hat differs over a gap: gyro_gap_noise)
+            P[(0, 1, 2), (0, 1, 2)] += (gyro_noise_density(self.st.omega_hat, self.s) - self.s.gyro_noise**2) * dt
         self.P = P
         if self.st.ba_active:
             # the accelerometer bias does not enter the attitude's dynamics: its block only random-walks
@@ -102,6 +103,13 @@ class Mekf(QuaternionEstimator):
         if self.st.ba_active:
             d = qm.mag_heading_jacobian(self.st.q)[0, :3]
             self.Pba[:3] -= np.outer(d, d @ self.Pba[:3])
+
+    def reset_tilt_variance(self, var: float) -> None:
+        super().reset_tilt_variance(var)
+        if self.st.ba_active:
+            # the tilt's cross covariance with the accelerometer bias goes too (only the heading's is kept)
+            d = qm.mag_heading_jacobian(self.st.q)[0, :3]
+            self.Pba[:3] = np.outer(d, d @ self.Pba[:3])
 
     def correct(
         self,
