@@ -63,10 +63,11 @@ def _setup_logging(args) -> None:
     pyw.setLevel(level)
 
 
-def _registry(args, lazy: bool = False):
+def _registry(args):
+    """The plugins; ``args.lazy_plugins`` (set by ``run``): fusionkit's own imported only when a graph names them."""
     from .plugins import Registry
 
-    reg = Registry.load(disabled=args.disable or (), lazy=lazy)
+    reg = Registry.load(disabled=args.disable or (), lazy=getattr(args, "lazy_plugins", False))
     for err in reg.errors:
         log.warning("%s", err)
     return reg
@@ -90,7 +91,8 @@ def cmd_run(args) -> int:
     from .graph import load_graph
     from .runtime import run_graph
 
-    reg = _registry(args, lazy=True)  # imports only the plugins the graph names
+    args.lazy_plugins = True  # import only the plugins the graph names
+    reg = _registry(args)
     graph = load_graph(_config(args.config), reg, args.set or ())
     output = args.output
     if output is None and not args.no_log:
