@@ -64,9 +64,10 @@ def _setup_logging(args) -> None:
 
 
 def _registry(args):
+    """The plugins; ``args.lazy_plugins`` (set by ``run``): fusionkit's own imported only when a graph names them."""
     from .plugins import Registry
 
-    reg = Registry.load(disabled=args.disable or ())
+    reg = Registry.load(disabled=args.disable or (), lazy=getattr(args, "lazy_plugins", False))
     for err in reg.errors:
         log.warning("%s", err)
     return reg
@@ -90,6 +91,7 @@ def cmd_run(args) -> int:
     from .graph import load_graph
     from .runtime import run_graph
 
+    args.lazy_plugins = True  # import only the plugins the graph names
     reg = _registry(args)
     graph = load_graph(_config(args.config), reg, args.set or ())
     output = args.output
@@ -115,6 +117,7 @@ def cmd_run(args) -> int:
     if args.live is not None:
         from .live import LiveServer, declared_topics
 
+        reg.load_all()  # every record type a declared port may name
         server = LiveServer(args.live or None, topics=declared_topics(graph, reg))
         taps.append(server)
         print(
