@@ -145,7 +145,9 @@ class _Cursor:
         try:
             return self.raw(self.u32()).decode()
         except UnicodeDecodeError as exc:
-            raise ValueError(f"a string field is not UTF-8 text ({exc.reason} at its byte {exc.start})") from None
+            raise ValueError(
+                f"a string field is not UTF-8 text (a cut or invalid byte sequence at its byte {exc.start})"
+            ) from None
 
     def map(self) -> dict[str, str]:
         end = self.p + self.u32()
