@@ -44,6 +44,11 @@ if(CMAKE_C_COMPILER_ID MATCHES "GNU|Clang")
   # as numpy computes it, for the parity tests
   set(CMAKE_C_FLAGS_RELEASE "-O3")
   target_compile_options(fusionkit_core PRIVATE -fno-math-errno -ffp-contract=off)
+  # the quaternion observer gain's block solve in an AVX2 and a baseline clone, chosen at load time by the
+  # CPU (an ifunc: GNU/Linux on x86-64 only); the same bits either way (core/src/quaternion.c: FKQ_GAIN_CLONES)
+  if(CMAKE_SYSTEM_NAME STREQUAL "Linux" AND CMAKE_SYSTEM_PROCESSOR MATCHES "^(x86_64|AMD64|amd64)$")
+    target_compile_definitions(fusionkit_core PRIVATE FKQ_DISPATCH_AVX2=1)
+  endif()
   if(FUSIONKIT_NATIVE)
     target_compile_options(fusionkit_core PRIVATE -O3 -march=native)
   endif()

@@ -26,6 +26,19 @@
 #define FKQ_UNROLL
 #endif
 
+/* The observer gain's block solve (value_matrix_structured, with the 12x12 LU inlined into it) compiled twice where the
+ * package build asks for it (CMakeLists.txt defines FKQ_DISPATCH_AVX2 for GCC and Clang on x86-64 Linux): an
+ * AVX2 clone and the baseline one, chosen once at load time by the CPU (an ifunc), so the library stays
+ * portable. Without FMA contraction (-ffp-contract=off) and with the same operations in the same order, the
+ * two clones give the same bits (the AVX2 clone does two or four lanes per instruction where the baseline does
+ * one or two; the attitude of a BROAD 02 run is identical to the last bit); with the gain refreshed every sample
+ * on BROAD 02 the solve takes 4,081 instead of 6,315 instructions per refresh (callgrind, this file's fkq_drive). */
+#if defined(FKQ_DISPATCH_AVX2) && defined(__GNUC__) && defined(__x86_64__)
+#define FKQ_GAIN_CLONES __attribute__((target_clones("avx2", "default")))
+#else
+#define FKQ_GAIN_CLONES
+#endif
+
 /* fmin and fmax that the compiler inlines (at -O2 the libm ones are calls, each costing as much as the
  * comparison around it): the same value for every pair of arguments, NaN taken as libm does (the other
  * argument wins) */
@@ -789,7 +802,7 @@ static void mekf_correct(fkq_state *s, int channel, const double *Hb, const doub
  * rows of 18: the last 6 rows of A^-1 B (the new W) by LU with partial pivoting, into X (6x6). One row
  * operation covers A and B together, and the back substitution stops after W (T is not needed). */
 enum { LU_N = 12, LU_W = 18 };
-static int lu_solve_w(double (*restrict M)[LU_W], double X[36])
+FKQ_INLINE int lu_solve_w(double (*restrict M)[LU_W], double X[36])
 {
     FKQ_UNROLL
     for (int k = 0; k < LU_N; k++) {
@@ -918,7 +931,7 @@ static unsigned block_matmul(const double *restrict A, unsigned ma, const double
  *              [-2 qg K, -qb I, K^2 + qg Ga, K], [qb I, 0, 0, qb Gb]]:
  * a few 3x3 products instead of sixteen (block_matmul gives the same to round-off; tests). Written as the
  * even part of the Pade polynomial of order 2, Ev = I + g Y^2. */
-static void hamiltonian_square(const double omega[3], const double GRG[36], double qg, double qb, double c,
+FKQ_INLINE void hamiltonian_square(const double omega[3], const double GRG[36], double qg, double qb, double c,
                                double g, double Ev[144])
 {
     const double wx = omega[0], wy = omega[1], wz = omega[2];
@@ -973,6 +986,7 @@ static void hamiltonian_square(const double omega[3], const double GRG[36], doub
 
 /* _value_matrix_structured(F_model^T, GRG, W, Sigma0, N, M, T) with W = diag(qg I, qb I) and
  * F_model = [[-[w x], -I], [0, 0]]: Sigma (6x6, symmetrised). */
+FKQ_GAIN_CLONES
 static int value_matrix_structured(const fkq_params *p, const fkq_workspace *w, const double omega[3],
                                    const double GRG[36], const double S0[36], double T, double Sigma[36])
 {
