@@ -1120,77 +1120,80 @@ int fkq_observer_gain(const fkq_params *p, const fkq_workspace *w, const double 
 
 static const int CHANNEL_ROWS[FKQ_N_CHANNELS] = {3, 1, 1, 3};
 
-/* QuaternionBplpo._channel_rows: the rows (e, 6) of a channel and its noise density at a refresh */
-static int channel_rows(const fkq_workspace *w, const fkq_state *s, int channel, double *H, double *rc)
+/* QuaternionBplpo._channel_rows' noise density of a channel at a refresh */
+static double channel_rc(const fkq_workspace *w, const fkq_state *s, int channel)
 {
-    const int e = CHANNEL_ROWS[channel];
-    for (int i = 0; i < 6 * e; i++) H[i] = 0.0;
-    if (channel == FKQ_ACCEL) {
-        double Hb[9];
-        accel_jacobian(s->q, Hb);
-        for (int i = 0; i < 3; i++)
-            for (int j = 0; j < 3; j++) H[6 * i + j] = Hb[3 * i + j];
-        *rc = w->r_accel_ref;
-    } else if (channel == FKQ_MAG) {
-        /* the noise density of the last sample: a disturbed field's larger noise enters Sigma too */
-        down_in_body(s->q, H);
-        *rc = s->mag_r > 0 ? s->mag_r : w->r_mag;
-    } else if (channel == FKQ_COURSE) {
-        down_in_body(s->q, H);
-        *rc = s->gps.course_r > 0 ? s->gps.course_r : w->r_course;
-    } else {
-        for (int i = 0; i < 3; i++) H[6 * i + 3 + i] = 1.0;
-        *rc = w->r_rest;
-    }
-    return e;
+    if (channel == FKQ_ACCEL) return w->r_accel_ref;
+    /* the noise density of the last sample: a disturbed field's larger noise enters Sigma too */
+    if (channel == FKQ_MAG) return s->mag_r > 0 ? s->mag_r : w->r_mag;
+    if (channel == FKQ_COURSE) return s->gps.course_r > 0 ? s->gps.course_r : w->r_course;
+    return w->r_rest;
 }
 
-/* QuaternionBplpo._refresh */
+/* QuaternionBplpo._refresh. The rows of the channels (_channel_rows) are not stacked into an H as
+ * lq.observer_gain takes them (fkq_observer_gain does that, for the tests); each channel adds its part of
+ * GRG = H^T Rv^-1 H and forms its gain columns L = Sigma H^T Rv^-1 from its block in closed form: the
+ * accelerometer's rows [[h x], 0] give (|h|^2 I - h h^T) / r on the attitude block and the columns
+ * (h x Sigma[i, 0:3]) / r; a heading row [d^T, 0] (d = NED down in body axes) d d^T / r and Sigma[:, 0:3] d / r;
+ * the rest rows [0, I] I / r on the bias block and Sigma[:, 3:6] / r. The same sums as the stacked H's to
+ * round-off (tests/estimators/test_quaternion_c.py against numpy). No channel: GRG = 0 (the reference's
+ * zero-weight dummy row). */
 static int bplpo_refresh(const fkq_params *p, const fkq_workspace *w, fkq_state *s, int active)
 {
     double T = s->horizon > 0 ? s->horizon : (s->dt_gyro > 0 ? s->dt_gyro : 1e-3);
-    double H[FKQ_MAX_ROWS * 6], rv[FKQ_MAX_ROWS], L[6 * FKQ_MAX_ROWS], Sigma[36];
-    int e = 0;
+    double GRG[36], Sigma[36], rc[FKQ_N_CHANNELS], h[3] = {0.0, 0.0, 0.0}, d[3] = {0.0, 0.0, 0.0};
+    for (int i = 0; i < 36; i++) GRG[i] = 0.0;
+    for (int c = 0; c < FKQ_N_CHANNELS; c++) rc[c] = active & (1 << c) ? channel_rc(w, s, c) : 1.0;
+    if (active & (1 << FKQ_ACCEL)) {
+        accel_prediction(s->q, h);
+        const double inv = 1.0 / rc[FKQ_ACCEL], n2 = h[0] * h[0] + h[1] * h[1] + h[2] * h[2];
+        for (int i = 0; i < 3; i++)
+            for (int j = 0; j < 3; j++) GRG[6 * i + j] += ((i == j ? n2 : 0.0) - h[i] * h[j]) * inv;
+    }
+    if (active & ((1 << FKQ_MAG) | (1 << FKQ_COURSE))) down_in_body(s->q, d);
+    for (int c = FKQ_MAG; c <= FKQ_COURSE; c++) {
+        if (!(active & (1 << c))) continue;
+        const double inv = 1.0 / rc[c];
+        for (int i = 0; i < 3; i++)
+            for (int j = 0; j < 3; j++) GRG[6 * i + j] += d[i] * inv * d[j];
+    }
+    if (active & (1 << FKQ_REST)) {
+        const double inv = 1.0 / rc[FKQ_REST];
+        for (int i = 3; i < 6; i++) GRG[7 * i] += inv;
+    }
+    /* s->P is symmetric (every refresh stores a symmetric Sigma; _initialize and reset_down_variance write
+     * symmetric ones), so it goes in as it is, without fkq_observer_gain's symmetrisation */
+    int st = value_matrix_structured(p, w, s->omega_hat, GRG, s->P, T, Sigma);
+    if (st != FKQ_OK) return st;
     s->active = active;
     s->steps = 0;
     s->horizon = 0.0;
-    if (!active) {
-        /* no measurement: a zero-weight dummy row keeps Sigma's propagation exact */
-        for (int i = 0; i < 6; i++) H[i] = 0.0;
-        rv[0] = 1.0;
-        e = 1;
-    } else {
-        for (int c = 0; c < FKQ_N_CHANNELS; c++) {
-            if (!(active & (1 << c))) continue;
-            double rc;
-            int ec = channel_rows(w, s, c, H + 6 * e, &rc);
-            for (int k = 0; k < ec; k++) rv[e + k] = rc;
-            e += ec;
-        }
-    }
-    int st = fkq_observer_gain(p, w, s->omega_hat, e, H, rv, s->P, T, Sigma, L);
-    if (st != FKQ_OK) return st;
-    memcpy(s->P, Sigma, sizeof Sigma);   /* symmetric as fkq_observer_gain returns it */
+    memcpy(s->P, Sigma, sizeof Sigma);   /* symmetric as value_matrix_structured returns it */
     s->refreshes++;
     s->gains = active;
     double R_ref[9];
     quat_matrix(s->q, R_ref);
-    int col = 0;
     for (int c = 0; c < FKQ_N_CHANNELS; c++) {
         if (!(active & (1 << c))) continue;
         fkq_gain *g = &s->gain[c];
-        const int ec = CHANNEL_ROWS[c];
-        FKQ_UNROLL
+        const double inv = 1.0 / rc[c];
         for (int i = 0; i < 6; i++) {
-            g->L[ec * i] = L[e * i + col];
-            if (ec == 3) {
-                g->L[ec * i + 1] = L[e * i + col + 1];
-                g->L[ec * i + 2] = L[e * i + col + 2];
+            const double *si = Sigma + 6 * i;
+            double *l = g->L + CHANNEL_ROWS[c] * i;
+            if (c == FKQ_ACCEL) {
+                l[0] = (h[1] * si[2] - h[2] * si[1]) * inv;
+                l[1] = (h[2] * si[0] - h[0] * si[2]) * inv;
+                l[2] = (h[0] * si[1] - h[1] * si[0]) * inv;
+            } else if (c == FKQ_REST) {
+                l[0] = si[3] * inv;
+                l[1] = si[4] * inv;
+                l[2] = si[5] * inv;
+            } else {
+                l[0] = (si[0] * d[0] + si[1] * d[1] + si[2] * d[2]) * inv;
             }
         }
-        g->Rc = rv[col];
+        g->Rc = rc[c];
         memcpy(g->R_ref, R_ref, sizeof R_ref);
-        col += ec;
     }
     return FKQ_OK;
 }
