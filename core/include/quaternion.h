@@ -148,6 +148,8 @@ typedef struct fkq_state {
     long steps;
     double horizon;                  /* s */
     long refreshes;
+    long gain_singular;              /* refreshes refused: the gain's block system singular or its result not
+                                      * finite (the gains, Sigma and the horizon kept; plugin count gain.singular) */
     double centripetal_lp;           /* low-passed |omega x v| from the gyro and the GPS speed, m/s^2 */
     /* mekf's accelerometer bias (accel_bias_sigma0 > 0, from the first GPS record on): the error state
      * [dtheta, db, dba]'s covariance is [[P, Pba], [Pba^T, Pbb]] */

@@ -1164,7 +1164,20 @@ static int bplpo_refresh(const fkq_params *p, const fkq_workspace *w, fkq_state 
     /* s->P is symmetric (every refresh stores a symmetric Sigma; _initialize and reset_down_variance write
      * symmetric ones), so it goes in as it is, without fkq_observer_gain's symmetrisation */
     int st = value_matrix_structured(p, w, s->omega_hat, GRG, s->P, T, Sigma);
-    if (st != FKQ_OK) return st;
+    if (st == FKQ_OK) {
+        /* a non-finite Sigma (an overflow from an extreme input) is refused like a singular system */
+        /* x * 0 is 0 for a finite x and NaN for inf or NaN: four independent sums of them (a cheap test) */
+        double z[4] = {0.0, 0.0, 0.0, 0.0};
+        for (int i = 0; i < 36; i += 4)
+            for (int k = 0; k < 4; k++) z[k] += Sigma[i + k] * 0.0;
+        if ((z[0] + z[1]) + (z[2] + z[3]) != 0.0) st = FKQ_ERR_SINGULAR;
+    }
+    if (st != FKQ_OK) {
+        /* _refresh: nothing changes (gains, Sigma, the channels in use, the horizon), so the next sample tries
+         * again over the longer horizon; counted (the plugin's gain.singular and its warning) */
+        s->gain_singular++;
+        return st;
+    }
     s->active = active;
     s->steps = 0;
     s->horizon = 0.0;
@@ -1237,7 +1250,11 @@ static int bplpo_correct(const fkq_params *p, const fkq_workspace *w, fkq_state 
 {
     if (!(s->gains & (1 << channel))) {
         int st = bplpo_refresh(p, w, s, s->active | (1 << channel));
-        if (st != FKQ_OK) return st;
+        if (st != FKQ_OK) {
+            /* no gain for this channel (the refresh was refused and counted): no correction */
+            for (int i = 0; i < 6; i++) dx[i] = 0.0;
+            return st;
+        }
     }
     const double scale = dt_meas * s->gain[channel].Rc / r;
     if (channel == FKQ_MAG || channel == FKQ_COURSE) bplpo_gain_step(&s->gain[channel], 1, s->q, nu, scale, dx);
@@ -1449,7 +1466,9 @@ static int at_rest(const fkq_params *p, const fkq_state *s, double t)
 static void on_availability(const fkq_params *p, const fkq_workspace *w, fkq_state *s, int active)
 {
     if (p->estimator != FKQ_BPLPO) return;
-    if (active != s->active || s->steps >= p->gain_refresh_steps) bplpo_refresh(p, w, s, active);
+    /* a refused refresh is counted in s->gain_singular (reported by the plugin as gain.singular, warned once),
+     * the same as one refused inside bplpo_correct */
+    if (active != s->active || s->steps >= p->gain_refresh_steps) (void)bplpo_refresh(p, w, s, active);
 }
 
 /* _interval */

@@ -18,6 +18,11 @@ accelerometer is gated, GPS course fixes start or stop). Between refreshes the g
 where it varies slowly, not in the body frame, where it turns at the body rate) and the accelerometer
 columns are scaled by ``Rc_ref / Rc`` for the dynamic-acceleration noise of each sample.
 
+A refresh whose block system is singular or whose gain is not finite (an extreme input: a gyro sample far
+beyond any sensor's range) is refused: the last gains and ``Sigma`` stay, the next gyro sample tries again over
+the longer horizon, and a channel without a gain applies no correction; counted as ``gain.singular`` and warned
+once (:data:`GAIN_SINGULAR_WARNING`), numpy and C backends alike.
+
 The projections of the attitude corrections (heading only for the magnetometer, tilt only for the
 accelerometer) are applied to each correction as in ``mekf``; ``Sigma`` is the covariance of the
 unprojected observer (an approximation the outputs' 1-sigma values inherit).
@@ -40,6 +45,13 @@ from ._quaternion_common import COMMON_PARAMS, QuaternionEstimator, accel_noise_
 
 CHANNELS = ("accel", "mag", "course", "rest")
 _ONE_ROW = ("mag", "course")
+
+GAIN_SINGULAR_WARNING = (
+    "{node}: a gain refresh was refused: the observer's block system is singular or its solution is not finite "
+    "(an extreme input, such as a gyro sample far beyond any sensor's range); the last gain and Sigma were kept "
+    "and the refresh is tried again at the next gyro sample; counted as gain.singular"
+)
+"""The warning (once per node) when a gain refresh is refused, numpy and C backends alike."""
 
 
 def held_measurement_factor(a: float) -> float:
@@ -97,6 +109,7 @@ class QuaternionBplpo(QuaternionEstimator):
         self.steps = 0
         self.horizon = 0.0
         self.refreshes = 0
+        self.gain_singular = 0  # refused refreshes (counted as gain.singular)
 
     def predict(self, omega_hat: np.ndarray, dt: float) -> None:
         # Sigma is propagated by the hybrid-function step at each refresh, over the whole horizon
@@ -124,12 +137,13 @@ class QuaternionBplpo(QuaternionEstimator):
         return H, s.rest_gyro_noise**2
 
     def _refresh(self, active: tuple[str, ...]) -> None:
+        """The gains of the channels ``active`` and Sigma one hybrid-function step on. A refresh whose block
+        system is singular or whose result is not finite changes nothing (gains, Sigma, the channels in use,
+        the horizon: the next gyro sample tries again over the longer horizon); it is counted as
+        ``gain.singular`` and warned once (:data:`GAIN_SINGULAR_WARNING`), as the C core does."""
         st = self.st
         T = self.horizon if self.horizon > 0 else (st.dt_gyro if st.dt_gyro > 0 else 1e-3)
         F, G = qm.error_dynamics(st.omega_hat)
-        self.active = active
-        self.steps = 0
-        self.horizon = 0.0
         if not active:
             # no measurement: one Riccati step with a zero-weight dummy row keeps Sigma's propagation exact
             H, Rc = np.zeros((1, 6)), np.array([[1.0]])
@@ -139,9 +153,22 @@ class QuaternionBplpo(QuaternionEstimator):
             Rc = np.diag(np.concatenate([np.full(r[0].shape[0], r[1]) for r in rows]))
         # the rate part of the gyro noise at the refresh's rate, like F (held over the horizon)
         Qc = self.s.process_noise(st.omega_hat) if self.s.gyro_scale_noise > 0.0 else self.Qc
-        gain = self._observer_gain(
-            F, H, G, Qc, Rc, self.P, T, int(self.p["hybrid_intervals"]), int(self.p["hybrid_order"])
-        )
+        try:
+            with np.errstate(all="ignore"):  # an overflow is refused below, not warned by numpy
+                gain = self._observer_gain(
+                    F, H, G, Qc, Rc, self.P, T, int(self.p["hybrid_intervals"]), int(self.p["hybrid_order"])
+                )
+            refused = not (np.isfinite(gain.Sigma).all() and np.isfinite(gain.L).all())
+        except ValueError as exc:  # a zero pivot of the block system, or a non-finite input (Sigma, F, H)
+            if "singular" not in str(exc) and "finite" not in str(exc):
+                raise
+            refused = True
+        if refused:
+            self._count_gain_singular(1)
+            return
+        self.active = active
+        self.steps = 0
+        self.horizon = 0.0
         self.P = 0.5 * (gain.Sigma + gain.Sigma.T)
         self.refreshes += 1
         self.gains = {}
@@ -165,6 +192,8 @@ class QuaternionBplpo(QuaternionEstimator):
     ) -> np.ndarray:
         if channel not in self.gains:
             self._refresh(tuple(c for c in CHANNELS if c in self.active or c == channel))
+            if channel not in self.gains:  # the refresh was refused (counted): no correction
+                return np.zeros(6)
         g = self.gains[channel]
         M = qm.quat_matrix(self.st.q).T @ g.R_ref  # reference body axes -> current body axes
         L = np.vstack([M @ g.L[:3], M @ g.L[3:]])
@@ -180,9 +209,20 @@ class QuaternionBplpo(QuaternionEstimator):
             dx[:3] = project_correction(dx[:3], self.st.q, keep)
         return dx
 
+    def _count_gain_singular(self, n: int) -> None:
+        self.gain_singular += n
+        self.ctx.count("gain.singular", n)
+        if not getattr(self, "_gain_singular_warned", False):
+            self._gain_singular_warned = True
+            self.ctx.warn(GAIN_SINGULAR_WARNING.format(node=self.ctx.name))
+
     def _sync_from_c(self) -> None:
         super()._sync_from_c()
-        self.refreshes = int(self._core.raw_state.refreshes)
+        raw = self._core.raw_state
+        self.refreshes = int(raw.refreshes)
+        refused = int(raw.gain_singular) - self.gain_singular
+        if refused > 0:  # the C core's refused refreshes of this window
+            self._count_gain_singular(refused)
 
     def state_metadata(self) -> dict[str, Any]:
         out = super().state_metadata()

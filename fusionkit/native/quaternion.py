@@ -169,6 +169,7 @@ class FkqState(ctypes.Structure):
         ("steps", _l),
         ("horizon", _d),
         ("refreshes", _l),
+        ("gain_singular", _l),
         ("centripetal_lp", _d),
         ("ba_active", _i),
         ("ba", _d * 3),

@@ -631,3 +631,49 @@ def test_kitti_drive_with_the_accel_bias_c_equals_numpy(folder):
     assert_same_outputs(_windows(n, inputs, edges), _windows(c, inputs, edges))
     _accel_bias_same(n, c)
     assert n.st.ba_active and np.abs(n.st.ba).max() > 0.01
+
+
+# ----------------------------------------------------------------------------------------------
+# a refused gain refresh
+# ----------------------------------------------------------------------------------------------
+
+
+@pytest.mark.filterwarnings("ignore:overflow encountered:RuntimeWarning")  # the rest detector's |w|^2
+def test_refused_gain_refresh_is_counted_and_warned_the_same_in_numpy_and_c(magnet_sim):
+    """A gyro sample far beyond any sensor's range (|omega| dt = 5e153 rad, finite, so the attitude stays
+    finite) at a scheduled refresh (every 8 samples, horizon 8 dt): the Hamiltonian's square overflows, the
+    gain is not finite and the refresh is refused. Both backends count it as gain.singular, warn once with
+    the text defined once (bplpo_quaternion.GAIN_SINGULAR_WARNING), keep the last gain and Sigma, and go on
+    (the C core dropped it silently before, and a correction without a gain applied an unset dx)."""
+    from fusionkit.estimators.bplpo_quaternion import GAIN_SINGULAR_WARNING
+
+    params = clean_field_params(QuaternionBplpo)
+    inputs = _sim_inputs(magnet_sim)
+    t = magnet_sim.t
+    # the gyro sample at which the numpy node's next scheduled refresh falls, after 10 s (in motion)
+    probe = _node(QuaternionBplpo, "numpy", params)
+    k = int(np.searchsorted(t, 10.0))
+    probe.process({n: _cut(c, 0.0, t[k]) for n, c in inputs.items()}, float(t[k]))
+    while probe.steps != params["gain_refresh_steps"] - 1:
+        probe.process({n: _cut(c, t[k], t[k + 1]) for n, c in inputs.items()}, float(t[k + 1]))
+        k += 1
+    gyro = magnet_sim.gyro.copy()
+    gyro[k] = [5e153 / (t[k] - t[k - 1]), 0.0, 0.0]
+    bad = {**inputs, "gyro": Chunk(GYRO, t, gyro)}
+    ctxs, outs, nodes = {}, {}, {}
+    for backend in ("numpy", "c"):
+        ctxs[backend] = NodeContext("q")
+        nodes[backend] = _node(QuaternionBplpo, backend, params, ctxs[backend])
+        outs[backend] = _windows(nodes[backend], bad, np.arange(0.0, 41.0, 0.5))
+    ctx_n, ctx_c = ctxs["numpy"], ctxs["c"]
+    assert ctx_n.counters.get("gain.singular", 0) >= 1
+    assert ctx_n.counters == ctx_c.counters and ctx_n.warnings == ctx_c.warnings
+    assert ctx_c.warnings.count(GAIN_SINGULAR_WARNING.format(node="q")) == 1
+    assert nodes["c"].gain_singular == nodes["numpy"].gain_singular == ctx_c.counters["gain.singular"]
+    for out in outs.values():
+        for port in ("attitude", "bias", "status"):
+            assert np.isfinite(out[port].values).all(), port
+    # up to the bad sample the two runs are the unbroken ones; after it the filter goes on with the kept gain
+    before = {p: _cut(c, 0.0, t[k]) for p, c in outs["c"].items()}
+    assert_same_outputs({p: _cut(c, 0.0, t[k]) for p, c in outs["numpy"].items()}, before)
+    assert nodes["c"].refreshes == nodes["numpy"].refreshes > 0
