@@ -35,7 +35,10 @@ obtained (discrete Kalman update, or the dual hybrid-function construction). Eve
   fixes arrive (and the heading is known) the tilt is updated once per fix interval, not per sample, with
   gravity = (mean specific force over the interval, integrated in a gyro-stabilised frame) - R^T delta v /
   T, the interval's mean acceleration from two fixes, which holds the along-track, centripetal and
-  vertical parts exactly, with no model and no lag (noise :func:`gps_tilt_noise_density`); once a GPS
+  vertical parts exactly, with no model and no lag (noise :func:`gps_tilt_noise_density`); the first such
+  gravity sets the tilt (:func:`level_to_gravity`, the tilt covariance reset to its variance,
+  :func:`reset_tilt_variance`), since the first accelerometer sample's tilt holds a moving vehicle's
+  acceleration (tens of degrees in a turn, too far for a linear update); once a GPS
   record has arrived the body is at rest only while a fresh fix says it stands (:func:`rest_speed`),
   since a vehicle driving straight at a constant speed passes the inertial rest test; in an outage the
   per-sample tilt update is gated while the turn's centripetal acceleration (gyro rate times the last GPS
@@ -158,7 +161,7 @@ COMMON_PARAMS: tuple[Param, ...] = (
         "rad/s/sqrt(Hz)",
         0.0,
         1.0,
-        doc="bias random-walk density, (rad/s)/sqrt(s): a MEMS bias wanders by about 0.1 deg/s in a minute",
+        doc="bias random-walk density, (rad/s)/sqrt(s): at the default 1e-4 the bias may wander by 0.044 deg/s (1 sigma) in a minute (1e-4 x sqrt(60 s))",
     ),
     Param("gyro_bias_sigma0", "float", 0.5 * _DEG, "rad/s", 0.0, 1.0, doc="initial 1-sigma bias uncertainty"),
     Param(
@@ -446,6 +449,20 @@ COMMON_PARAMS: tuple[Param, ...] = (
         "thresholds (rest_gyro_threshold)",
     ),
     Param(
+        "gyro_gap_noise",
+        "float",
+        0.0,
+        "rad/s/sqrt(s)",
+        0.0,
+        100.0,
+        doc="an unmeasured stretch of the gyro (an interval over 3 times the previous one: lost packets): the "
+        "attitude is propagated over it with the mean of the rates at its ends, and its variance grows by "
+        "gyro_gap_noise^2 T^3 / 12 per axis, the integral over the T s of a rate that random-walks with this "
+        "density between the two measured ends (a Brownian bridge). 0 (default): no gap model, the new "
+        "sample's rate over the interval as for any other. A car: 0.35 (20 deg/s/sqrt(s): a driver takes it "
+        "from straight into a 30 deg/s turn within about 2 s; over a 1.5 s gap 10 deg at 1 sigma)",
+    ),
+    Param(
         "backend",
         "str",
         "auto",
@@ -494,6 +511,7 @@ class QuaternionSettings:
     rest_filter_time: float
     rest_min_time: float
     rest_gyro_noise: float
+    gyro_gap_noise: float
 
     @classmethod
     def from_params(cls, p: Mapping[str, Any]) -> QuaternionSettings:
@@ -839,6 +857,58 @@ def gps_tilt_noise_density(T: float, s: QuaternionSettings) -> float:
     return var * T
 
 
+LEVEL_MAX_ITERATIONS = 50
+"""Most fixed-point steps of :func:`level_to_gravity` (each shrinks the tilt error by about |a| / g)."""
+
+
+def level_to_gravity(q: np.ndarray, f_mean: np.ndarray, a_nav: np.ndarray) -> tuple[np.ndarray, float]:
+    """``(q', |y|)``: q rotated about a body axis so that its predicted gravity direction is y = f_mean - R(q')^T
+    a_nav, normalised, the gravity that one GPS fix interval measures (:meth:`QuaternionEstimator._gps_tilt`).
+
+    y depends on the tilt through R(q')^T a_nav, so the rotation is found by fixed-point steps, each the
+    smallest rotation q <- q exp(dtheta) that takes the predicted direction h = accel_prediction(q) onto y
+    (dtheta = angle(h, y) (y x h) / |y x h|: accel_jacobian's first order, made exact) followed by the rotation
+    about NED down that restores the heading of body x (set by the course; the first rotation changes it to
+    second order, which R^T a_nav would turn into a tilt error), until a step is below 1e-12 rad; each step
+    shrinks the tilt error by about |a_nav| / g (0.45 for a car's 4.4 m/s^2 in a turn).
+    """
+    ln = 0.0
+    psi = body_x_heading(q)
+    for _ in range(LEVEL_MAX_ITERATIONS):
+        R = qm.quat_matrix(q)
+        y = f_mean - R.T @ a_nav
+        ln = math.sqrt(float(y @ y))
+        if ln < 1e-9:
+            break
+        y = y / ln
+        h = qm.accel_prediction(q)
+        cx, cy, cz = (
+            float(y[1] * h[2] - y[2] * h[1]),
+            float(y[2] * h[0] - y[0] * h[2]),
+            float(y[0] * h[1] - y[1] * h[0]),
+        )
+        sn = math.sqrt(cx * cx + cy * cy + cz * cz)
+        angle = math.atan2(sn, float(h @ y))
+        if sn < 1e-300 or angle < 1e-12:
+            break
+        k = angle / sn
+        q = qm._unit(qm._mul_floats(qm._floats(q), qm._exp_floats(k * cx, k * cy, k * cz)))
+        # the heading of body x stays (the course set it): the rotation's second-order heading change undone
+        q = qm.rotate_about_down(q, math.remainder(psi - body_x_heading(q), 2.0 * math.pi))
+    return q, ln
+
+
+def reset_tilt_variance(P: np.ndarray, q: np.ndarray, var: float) -> np.ndarray:
+    """P with the attitude variance about the two horizontal axes set to var (rad^2) each and their
+    correlations removed; the heading part (about NED down) and the bias block are kept."""
+    d = qm.mag_heading_jacobian(q)[0, :3]
+    T = np.eye(6)
+    T[:3, :3] = np.outer(d, d)
+    out = T @ P @ T.T
+    out[:3, :3] += var * (np.eye(3) - np.outer(d, d))
+    return 0.5 * (out + out.T)
+
+
 @dataclass
 class GpsAid:
     """The last valid GPS fix (time, speed, NED velocity) and when its course was last used."""
@@ -892,10 +962,14 @@ class CommonState:
     mag_r: float = math.nan  # heading noise density of the last mag sample, rad^2 s
     ba: np.ndarray = field(default_factory=lambda: np.zeros(3))  # accelerometer bias, body, m/s^2
     ba_active: bool = False  # ba is estimated (accel_bias_sigma0 > 0 and a GPS record has arrived)
+    tilt_leveled: bool = False  # the tilt has been set from a GPS fix interval's gravity (_gps_tilt)
     rest: RestDetector = field(default_factory=RestDetector)
     mag: MagFieldReference = field(default_factory=MagFieldReference)
     gps: GpsAid = field(default_factory=GpsAid)
 
+
+GAP_FACTOR = 3.0
+"""A gyro interval over this many times the previous one is an unmeasured stretch (gyro_gap_noise)."""
 
 GYRO_PORT = 0
 ACCEL_PORT = 1
@@ -1069,20 +1143,29 @@ class QuaternionEstimator(Estimator):
             self.ctx.count("gyro.out_of_order")
             return False
         st.t_gyro = t
+        prev_dt = st.dt_gyro  # NaN before the second sample: no gap
         if dt > 0:
             st.dt_gyro = dt
         st.rest.update_gyro(t, w, dt, s, st.b, rest_rate_limit(self.P, s))
         if st.q is None:
             return False
+        w_prev = st.omega_hat
         st.omega_hat = w - st.b
         if dt > 0:
-            st.q = qm.propagate(st.q, st.omega_hat, dt)
+            # an unmeasured stretch (gyro_gap_noise): the mean of the rates at its ends, the variance of what
+            # the rate did in between added after the prediction
+            gap = s.gyro_gap_noise > 0 and dt > GAP_FACTOR * prev_dt
+            w_step = 0.5 * (w_prev + st.omega_hat) if gap else st.omega_hat
+            st.q = qm.propagate(st.q, w_step, dt)
             if st.accel_lp is not None:
                 # the low-passed specific force is fixed in the navigation frame: turn it with the body
-                st.accel_lp = qm.rotate_into_new_body(st.accel_lp, st.omega_hat, dt)
+                st.accel_lp = qm.rotate_into_new_body(st.accel_lp, w_step, dt)
             if st.f_time > 0:
-                st.f_sum = qm.rotate_into_new_body(st.f_sum, st.omega_hat, dt)
-            self.predict(st.omega_hat, dt)
+                st.f_sum = qm.rotate_into_new_body(st.f_sum, w_step, dt)
+            self.predict(w_step, dt)
+            if gap:
+                self.ctx.count("gyro.gap")
+                self.P[(0, 1, 2), (0, 1, 2)] += s.gyro_gap_noise**2 * dt**3 / 12.0
         rest = self._at_rest(t)
         self.on_availability(
             {
@@ -1214,6 +1297,26 @@ class QuaternionEstimator(Estimator):
         """Tilt update from one GPS fix interval of T s: the mean specific force (gyro-stabilised, current body
         axes) minus the mean acceleration a_nav = delta v / T (NED, exact for any manoeuvre) is gravity."""
         st, s = self.st, self.s
+        if not st.tilt_leveled:
+            # The first gravity measured with the vehicle's acceleration removed sets the tilt. Until now it
+            # came from one accelerometer sample (_initialize), which is gravity only on a body that does not
+            # accelerate: KITTI 2011_10_03_drive_0042 starts in a 26 deg/s turn at 10 m/s, 4.4 m/s^2 of
+            # centripetal acceleration, a roll error of 23 deg, and the first fix's innovation of 26 deg
+            # (8 sigma of the measurement) went through a linear update: 4 deg of tilt stayed, and the
+            # accelerometer-bias states took 0.14 m/s^2 on body x for it, held on a straight road.
+            q, ln = level_to_gravity(st.q, f_mean, a_nav)
+            if abs(ln - s.gravity) > s.accel_gate or ln < 1e-9:
+                st.accel_gated = True
+                self.ctx.count("accel.gated")
+                return
+            st.innovation_norm = math.acos(
+                max(-1.0, min(1.0, float(qm.accel_prediction(st.q) @ qm.accel_prediction(q))))
+            )
+            st.q = q
+            st.tilt_leveled = True
+            # the tilt is now as good as this one measurement (its discrete variance), uncorrelated with the rest
+            self.reset_tilt_variance(gps_tilt_noise_density(T, s) / T)
+            return
         y = f_mean - qm.quat_matrix(st.q).T @ a_nav
         ln = math.sqrt(float(y @ y))
         if abs(ln - s.gravity) > s.accel_gate or ln < 1e-9:
@@ -1280,6 +1383,11 @@ class QuaternionEstimator(Estimator):
     def reset_heading_variance(self, var: float) -> None:
         """Set the variance about NED down to var (rad^2), removing its correlations (first heading fix)."""
         self.P = reset_down_variance(self.P, self.st.q, var)
+
+    def reset_tilt_variance(self, var: float) -> None:
+        """Set the variance about each horizontal axis to var (rad^2), removing their correlations (the tilt
+        set from the first GPS fix interval's gravity)."""
+        self.P = reset_tilt_variance(self.P, self.st.q, var)
 
     def _interval(self, t: float, t_prev: float) -> float:
         """Sample period of a measurement (s): the time since its previous sample, or the gyro's."""

@@ -2,6 +2,7 @@
 input built so that the code before the fix fails it; plus the new pure functions against independent
 values. Both estimators and both backends where the path is shared."""
 
+import dataclasses
 import math
 
 import numpy as np
@@ -14,16 +15,21 @@ from fusionkit.estimators._quaternion_common import (
     centripetal_magnitude,
     course_prediction,
     default_params,
+    level_to_gravity,
+    reset_tilt_variance,
     rest_rate_limit,
     rest_speed,
 )
 from fusionkit.estimators.bplpo_quaternion import QuaternionBplpo, held_measurement_factor
 from fusionkit.estimators.mekf import Mekf
 from fusionkit.math import rotations as rot
+from fusionkit.models import quaternion as qm
 from fusionkit.native.quaternion import quaternion_available
 from fusionkit.node import NodeContext
 from fusionkit.records import ACCEL, GPS, GYRO, Chunk
 from fusionkit.units import STANDARD_GRAVITY
+
+from .vehicle_sim import run_drive, simulate_drive
 
 G = STANDARD_GRAVITY
 RATE = 10.0
@@ -205,3 +211,141 @@ def test_centripetal_magnitude_and_rest_thresholds():
     assert np.mean(speeds > rest_speed(s)) == pytest.approx(math.exp(-4.5), rel=0.1)
     P = np.diag([0.0] * 3 + [1e-6, 4e-6, 2.5e-5])
     assert rest_rate_limit(P, s) == pytest.approx(s.rest_max_rate + 3.0 * 5e-3)
+
+
+def _mid_turn_drive(seed):
+    """The simulated car (vehicle_sim) at 10 m/s in a 100 deg turn over 6 s, its data cut at the turn's middle
+    (29 deg/s, 5 m/s^2 of centripetal acceleration in the first sample), then 60 s straight; the
+    accelerometer's turn-on bias taken out (there is none to learn)."""
+    d = simulate_drive(seed=seed, segments=((4, 10, 0), (6, 10, 100), (60, 20, 0)), initial_speed=10.0)
+    t0 = 7.0
+    k, j = d.t >= t0 - 1e-9, d.t_gps >= t0 - 1e-9
+    return dataclasses.replace(
+        d,
+        t=d.t[k] - t0,
+        q=d.q[k],
+        gyro=d.gyro[k],
+        accel=d.accel[k] - d.accel_bias,
+        gyro_bias=d.gyro_bias[k],
+        t_gps=d.t_gps[j] - t0,
+        gps=d.gps[j],
+        accel_bias=np.zeros(3),
+    )
+
+
+@pytest.mark.parametrize("backend", BACKENDS)
+def test_a_drive_that_starts_in_a_turn_is_levelled_by_the_first_fix_interval(backend):
+    # KITTI 2011_10_03_drive_0042 starts in a 26 deg/s turn at 10 m/s: the first sample's tilt was 23 deg off,
+    # the first GPS fix interval's gravity went through a linear update, and the accelerometer-bias states took
+    # 0.14 m/s^2 for the tilt it left (also with no bias injected). Here (the code before: x or y bias estimates
+    # of 0.16 to 0.34 m/s^2, roll RMSE 1.4 to 1.5 deg after 10 s) the tilt is set from that gravity.
+    for seed in (1, 2, 3):
+        d = _mid_turn_drive(seed)
+        assert abs(math.degrees(d.gyro[0, 2])) > 25.0
+        params = _params(Mekf, backend, gps_min_speed=0.5, accel_noise=0.5, accel_dynamic_time=0.2, gyro_noise=0.003)
+        params |= {"accel_bias_sigma0": 0.02 * G, "gyro_scale_noise": 0.0}
+        node, out = run_drive(Mekf, params, d)
+        ba = np.array(node._core.raw_state.ba[:]) if node._core is not None else node.st.ba
+        assert np.abs(ba[:2]).max() < 0.15, (seed, ba)
+        att = out["attitude"]
+        e = np.degrees(att.values[:, :2] - rot.quat_to_euler(d.q[np.searchsorted(d.t, att.t)])[:, :2])
+        rms = np.sqrt(np.mean(e[att.t > 10.0] ** 2, axis=0))
+        assert (rms < 0.6).all(), (seed, rms)
+
+
+@pytest.mark.skipif(not quaternion_available(), reason="the C core is not built")
+def test_the_levelling_is_the_same_in_numpy_and_c():
+    d = _mid_turn_drive(1)
+    params = _params(Mekf, "numpy", gps_min_speed=0.5, accel_noise=0.5, accel_dynamic_time=0.2, gyro_noise=0.003)
+    params |= {"accel_bias_sigma0": 0.02 * G, "gyro_scale_noise": 0.0}
+    n_np, o_np = run_drive(Mekf, params, d)
+    n_c, o_c = run_drive(Mekf, params | {"backend": "c"}, d)
+    q_np, q_c = o_np["attitude"].cols("qw", "qx", "qy", "qz"), o_c["attitude"].cols("qw", "qx", "qy", "qz")
+    # the rotation between the two attitudes, every sample: twice the vector part of q_np^-1 q_c (arccos of
+    # their dot product cannot resolve 1e-9 rad)
+    angle = 2.0 * np.linalg.norm(rot.quat_mul(rot.quat_conj(q_np), q_c)[:, 1:], axis=1)
+    assert angle.max() < 1e-9, angle.max()
+    assert n_np.st.tilt_leveled and n_c._core.raw_state.tilt_leveled
+    np.testing.assert_allclose(np.array(n_c._core.raw_state.ba[:]), n_np.st.ba, atol=1e-9)
+
+
+def test_level_to_gravity_is_the_fixed_point_and_reset_tilt_variance_keeps_the_heading():
+    rng = np.random.default_rng(3)
+    for _ in range(20):
+        # a vehicle's attitude and acceleration (4.4 m/s^2 horizontal, 0.5 vertical), the heading known (the
+        # course), the tilt 25 deg off
+        roll, pitch, heading = rng.normal(size=3) * np.array([0.05, 0.05, 2.0])
+        q_true = rot.euler_to_quat(roll, pitch, heading)
+        q = rot.euler_to_quat(roll + rng.choice([-1, 1]) * math.radians(25.0), pitch + rng.normal() * 0.1, heading)
+        a_nav = np.array([*(4.4 * rng.normal(size=2) / math.sqrt(2)), 0.5 * rng.normal()])
+        f = qm.quat_matrix(q_true).T @ (a_nav - np.array([0.0, 0.0, G]))  # specific force of q_true
+        q1, ln = level_to_gravity(q, f, a_nav)
+        y = f - qm.quat_matrix(q1).T @ a_nav
+        np.testing.assert_allclose(qm.accel_prediction(q1), y / np.linalg.norm(y), atol=1e-10)
+        assert ln == pytest.approx(np.linalg.norm(y), rel=1e-9)
+        # the tilt found is the true one up to what the small heading change of the levelling rotation leaves
+        # in R^T a_nav (the linear update left 4 deg of such an error on KITTI)
+        e = math.degrees(math.acos(min(1.0, float(qm.accel_prediction(q1) @ qm.accel_prediction(q_true)))))
+        assert e < 0.5, e
+    P = np.diag([1e-2, 2e-2, 3e-2, 1e-6, 2e-6, 3e-6])
+    P[0, 3] = P[3, 0] = 1e-4
+    q = qm.normalized(np.array([1.0, 0.1, -0.2, 0.3]))
+    d = qm.mag_heading_jacobian(q)[0, :3]
+    out = reset_tilt_variance(P, q, 4e-4)
+    assert d @ out[:3, :3] @ d == pytest.approx(d @ P[:3, :3] @ d, rel=1e-12)
+    for u in np.linalg.svd(np.eye(3) - np.outer(d, d))[0][:, :2].T:
+        assert u @ out[:3, :3] @ u == pytest.approx(4e-4, rel=1e-9)
+        np.testing.assert_allclose(u @ out[:3, 3:], 0.0, atol=1e-15)
+    np.testing.assert_allclose(out[3:, 3:], P[3:, 3:], atol=1e-18)
+
+
+def _gap_drive(seed, a=8.0, b=9.5):
+    """The simulated drive (vehicle_sim) with no gyro or accelerometer sample and no valid GPS fix from a to b s,
+    inside its first right turn while the rate grows from 10 to 16 deg/s (KITTI's lost packets, dropped)."""
+    d = simulate_drive(seed=seed)
+    keep = ~((d.t > a) & (d.t < b))
+    gps = d.gps.copy()
+    gps[(d.t_gps > a) & (d.t_gps < b), 5] = 0.0
+    return dataclasses.replace(
+        d, t=d.t[keep], q=d.q[keep], gyro=d.gyro[keep], accel=d.accel[keep], gyro_bias=d.gyro_bias[keep], gps=gps
+    )
+
+
+def _heading_error_deg(d, out):
+    att = out["attitude"]
+    e = att.values[:, 2] - rot.quat_to_euler(d.q[np.searchsorted(d.t, att.t)])[:, 2]
+    return att.t, np.degrees(np.remainder(e + np.pi, 2 * np.pi) - np.pi)
+
+
+@pytest.mark.parametrize("backend", BACKENDS)
+def test_a_gap_in_a_turn_is_propagated_with_the_mean_rate_and_its_uncertainty(backend):
+    # KITTI 2011_10_03_drive_0027: nine stretches of lost packets (1.3 to 1.5 s), four in turns; the heading
+    # error jumped by 3 to 11 deg across them while the heading sigma stayed at 0.9 deg, and lasted 30 to 45 s.
+    # With gyro_gap_noise 0 (the code before) the 1.5 s gap here leaves 3.5 to 3.7 deg, corrected slowly.
+    params = _params(Mekf, backend, gps_min_speed=0.5, accel_noise=0.5, accel_dynamic_time=0.2, gyro_noise=0.003)
+    params |= {"accel_bias_sigma0": 0.02 * G, "gyro_scale_noise": 0.0}
+    for seed in (1, 2, 3):
+        d = _gap_drive(seed)
+        node, out = run_drive(Mekf, params | {"gyro_gap_noise": math.radians(20.0)}, d)
+        t, e = _heading_error_deg(d, out)
+        after = (t > 9.5) & (t < 29.5)
+        assert np.abs(e[after]).max() < 1.5, (seed, np.abs(e[after]).max())
+        assert np.sqrt(np.mean(e[after] ** 2)) < 0.5
+        assert node.ctx.counters.get("gyro.gap") == 1
+        off_node, off = run_drive(Mekf, params, d)
+        t, e = _heading_error_deg(d, off)
+        assert np.abs(e[(t > 9.5) & (t < 10.0)]).max() > 3.0  # the gap's error, there without the model
+        assert "gyro.gap" not in off_node.ctx.counters
+
+
+@pytest.mark.skipif(not quaternion_available(), reason="the C core is not built")
+def test_the_gap_model_is_the_same_in_numpy_and_c():
+    d = _gap_drive(1)
+    params = _params(Mekf, "numpy", gps_min_speed=0.5, accel_noise=0.5, accel_dynamic_time=0.2, gyro_noise=0.003)
+    params |= {"accel_bias_sigma0": 0.02 * G, "gyro_scale_noise": 0.002, "gyro_gap_noise": math.radians(20.0)}
+    _, o_np = run_drive(Mekf, params, d)
+    _, o_c = run_drive(Mekf, params | {"backend": "c"}, d)
+    q_np, q_c = o_np["attitude"].cols("qw", "qx", "qy", "qz"), o_c["attitude"].cols("qw", "qx", "qy", "qz")
+    angle = 2.0 * np.linalg.norm(rot.quat_mul(rot.quat_conj(q_np), q_c)[:, 1:], axis=1)
+    assert angle.max() < 1e-9, angle.max()
+    np.testing.assert_allclose(o_c["bias"].values, o_np["bias"].values, atol=1e-12)
