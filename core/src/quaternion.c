@@ -32,7 +32,8 @@
  * portable. Without FMA contraction (-ffp-contract=off) and with the same operations in the same order, the
  * two clones give the same bits (the AVX2 clone does two or four lanes per instruction where the baseline does
  * one or two; the attitude of a BROAD 02 run is identical to the last bit); with the gain refreshed every sample
- * on BROAD 02 the solve takes 4,081 instead of 6,315 instructions per refresh (callgrind, this file's fkq_drive). */
+ * on BROAD 02 the solve takes 4,081 instead of 6,315 instructions per refresh (benchmarks/callgrind_quaternion.py,
+ * with and without --no-dispatch). */
 #if defined(FKQ_DISPATCH_AVX2) && defined(__GNUC__) && defined(__x86_64__)
 #define FKQ_GAIN_CLONES __attribute__((target_clones("avx2", "default")))
 #else
