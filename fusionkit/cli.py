@@ -64,9 +64,10 @@ def _setup_logging(args) -> None:
 
 
 def _registry(args):
+    """The plugins; ``args.lazy_plugins`` (set by ``run``): fusionkit's own imported only when a graph names them."""
     from .plugins import Registry
 
-    reg = Registry.load(disabled=args.disable or ())
+    reg = Registry.load(disabled=args.disable or (), lazy=getattr(args, "lazy_plugins", False))
     for err in reg.errors:
         log.warning("%s", err)
     return reg
@@ -90,12 +91,21 @@ def cmd_run(args) -> int:
     from .graph import load_graph
     from .runtime import run_graph
 
+    args.lazy_plugins = True  # import only the plugins the graph names
     reg = _registry(args)
     graph = load_graph(_config(args.config), reg, args.set or ())
     output = args.output
     if output is None and not args.no_log:
         output = Path("runs") / f"{graph.name}.mcap"
     window = None
+    log_options = None
+    if args.log_compression is not None:
+        from .log.writer import LogWriteError, compression_options
+
+        try:
+            log_options = compression_options(args.log_compression)
+        except LogWriteError as exc:
+            raise UsageError(f"--log-compression: {exc}") from None
     if args.realtime is not None:
         from .units import UnitError, parse_quantity
 
@@ -107,6 +117,7 @@ def cmd_run(args) -> int:
     if args.live is not None:
         from .live import LiveServer, declared_topics
 
+        reg.load_all()  # every record type a declared port may name
         server = LiveServer(args.live or None, topics=declared_topics(graph, reg))
         taps.append(server)
         print(
@@ -126,6 +137,7 @@ def cmd_run(args) -> int:
             taps=taps,
             realtime=True if args.realtime is not None else None,
             window=window,
+            log_options=log_options,
         )
     except FusionkitError:
         _say_partial(output)
@@ -447,6 +459,13 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("config", help=config_help)
     p.add_argument("-o", "--output", help="MCAP log (default runs/<graph name>.mcap)")
     p.add_argument("--no-log", action="store_true", help="do not write a log")
+    p.add_argument(
+        "--log-compression",
+        default=None,
+        metavar="CODEC",
+        help="compress the log's chunks: none (the default: the fastest, about 1.8x the size of zstd's), lz4, "
+        "zstd (level -3) or zstd:LEVEL (docs/logs.md: the sizes and costs)",
+    )
     p.add_argument("--chunk", type=float, help="window length, s (default: the graph's, or 1 s)")
     p.add_argument("--eval", action="store_true", help="evaluate the estimators against the reference afterwards")
     p.add_argument("--eval-out", default=None, help="folder for the evaluation's tables and plots")
