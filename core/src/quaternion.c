@@ -26,6 +26,20 @@
 #define FKQ_UNROLL
 #endif
 
+/* The observer gain's block solve (value_matrix_structured, with the 12x12 LU inlined into it) compiled twice where the
+ * package build asks for it (CMakeLists.txt defines FKQ_DISPATCH_AVX2 for GCC and Clang on x86-64 Linux): an
+ * AVX2 clone and the baseline one, chosen once at load time by the CPU (an ifunc), so the library stays
+ * portable. Without FMA contraction (-ffp-contract=off) and with the same operations in the same order, the
+ * two clones give the same bits (the AVX2 clone does two or four lanes per instruction where the baseline does
+ * one or two; the attitude of a BROAD 02 run is identical to the last bit); with the gain refreshed every sample
+ * on BROAD 02 the solve takes 4,081 instead of 6,315 instructions per refresh (benchmarks/callgrind_quaternion.py,
+ * with and without --no-dispatch). */
+#if defined(FKQ_DISPATCH_AVX2) && defined(__GNUC__) && defined(__x86_64__)
+#define FKQ_GAIN_CLONES __attribute__((target_clones("avx2", "default")))
+#else
+#define FKQ_GAIN_CLONES
+#endif
+
 /* fmin and fmax that the compiler inlines (at -O2 the libm ones are calls, each costing as much as the
  * comparison around it): the same value for every pair of arguments, NaN taken as libm does (the other
  * argument wins) */
@@ -789,7 +803,7 @@ static void mekf_correct(fkq_state *s, int channel, const double *Hb, const doub
  * rows of 18: the last 6 rows of A^-1 B (the new W) by LU with partial pivoting, into X (6x6). One row
  * operation covers A and B together, and the back substitution stops after W (T is not needed). */
 enum { LU_N = 12, LU_W = 18 };
-static int lu_solve_w(double (*restrict M)[LU_W], double X[36])
+FKQ_INLINE int lu_solve_w(double (*restrict M)[LU_W], double X[36])
 {
     FKQ_UNROLL
     for (int k = 0; k < LU_N; k++) {
@@ -918,7 +932,7 @@ static unsigned block_matmul(const double *restrict A, unsigned ma, const double
  *              [-2 qg K, -qb I, K^2 + qg Ga, K], [qb I, 0, 0, qb Gb]]:
  * a few 3x3 products instead of sixteen (block_matmul gives the same to round-off; tests). Written as the
  * even part of the Pade polynomial of order 2, Ev = I + g Y^2. */
-static void hamiltonian_square(const double omega[3], const double GRG[36], double qg, double qb, double c,
+FKQ_INLINE void hamiltonian_square(const double omega[3], const double GRG[36], double qg, double qb, double c,
                                double g, double Ev[144])
 {
     const double wx = omega[0], wy = omega[1], wz = omega[2];
@@ -973,6 +987,7 @@ static void hamiltonian_square(const double omega[3], const double GRG[36], doub
 
 /* _value_matrix_structured(F_model^T, GRG, W, Sigma0, N, M, T) with W = diag(qg I, qb I) and
  * F_model = [[-[w x], -I], [0, 0]]: Sigma (6x6, symmetrised). */
+FKQ_GAIN_CLONES
 static int value_matrix_structured(const fkq_params *p, const fkq_workspace *w, const double omega[3],
                                    const double GRG[36], const double S0[36], double T, double Sigma[36])
 {
@@ -1106,77 +1121,93 @@ int fkq_observer_gain(const fkq_params *p, const fkq_workspace *w, const double 
 
 static const int CHANNEL_ROWS[FKQ_N_CHANNELS] = {3, 1, 1, 3};
 
-/* QuaternionBplpo._channel_rows: the rows (e, 6) of a channel and its noise density at a refresh */
-static int channel_rows(const fkq_workspace *w, const fkq_state *s, int channel, double *H, double *rc)
+/* QuaternionBplpo._channel_rows' noise density of a channel at a refresh */
+static double channel_rc(const fkq_workspace *w, const fkq_state *s, int channel)
 {
-    const int e = CHANNEL_ROWS[channel];
-    for (int i = 0; i < 6 * e; i++) H[i] = 0.0;
-    if (channel == FKQ_ACCEL) {
-        double Hb[9];
-        accel_jacobian(s->q, Hb);
-        for (int i = 0; i < 3; i++)
-            for (int j = 0; j < 3; j++) H[6 * i + j] = Hb[3 * i + j];
-        *rc = w->r_accel_ref;
-    } else if (channel == FKQ_MAG) {
-        /* the noise density of the last sample: a disturbed field's larger noise enters Sigma too */
-        down_in_body(s->q, H);
-        *rc = s->mag_r > 0 ? s->mag_r : w->r_mag;
-    } else if (channel == FKQ_COURSE) {
-        down_in_body(s->q, H);
-        *rc = s->gps.course_r > 0 ? s->gps.course_r : w->r_course;
-    } else {
-        for (int i = 0; i < 3; i++) H[6 * i + 3 + i] = 1.0;
-        *rc = w->r_rest;
-    }
-    return e;
+    if (channel == FKQ_ACCEL) return w->r_accel_ref;
+    /* the noise density of the last sample: a disturbed field's larger noise enters Sigma too */
+    if (channel == FKQ_MAG) return s->mag_r > 0 ? s->mag_r : w->r_mag;
+    if (channel == FKQ_COURSE) return s->gps.course_r > 0 ? s->gps.course_r : w->r_course;
+    return w->r_rest;
 }
 
-/* QuaternionBplpo._refresh */
+/* QuaternionBplpo._refresh. The rows of the channels (_channel_rows) are not stacked into an H as
+ * lq.observer_gain takes them (fkq_observer_gain does that, for the tests); each channel adds its part of
+ * GRG = H^T Rv^-1 H and forms its gain columns L = Sigma H^T Rv^-1 from its block in closed form: the
+ * accelerometer's rows [[h x], 0] give (|h|^2 I - h h^T) / r on the attitude block and the columns
+ * (h x Sigma[i, 0:3]) / r; a heading row [d^T, 0] (d = NED down in body axes) d d^T / r and Sigma[:, 0:3] d / r;
+ * the rest rows [0, I] I / r on the bias block and Sigma[:, 3:6] / r. The same sums as the stacked H's to
+ * round-off (tests/estimators/test_quaternion_c.py against numpy). No channel: GRG = 0 (the reference's
+ * zero-weight dummy row). */
 static int bplpo_refresh(const fkq_params *p, const fkq_workspace *w, fkq_state *s, int active)
 {
     double T = s->horizon > 0 ? s->horizon : (s->dt_gyro > 0 ? s->dt_gyro : 1e-3);
-    double H[FKQ_MAX_ROWS * 6], rv[FKQ_MAX_ROWS], L[6 * FKQ_MAX_ROWS], Sigma[36];
-    int e = 0;
+    double GRG[36], Sigma[36], rc[FKQ_N_CHANNELS], h[3] = {0.0, 0.0, 0.0}, d[3] = {0.0, 0.0, 0.0};
+    for (int i = 0; i < 36; i++) GRG[i] = 0.0;
+    for (int c = 0; c < FKQ_N_CHANNELS; c++) rc[c] = active & (1 << c) ? channel_rc(w, s, c) : 1.0;
+    if (active & (1 << FKQ_ACCEL)) {
+        accel_prediction(s->q, h);
+        const double inv = 1.0 / rc[FKQ_ACCEL], n2 = h[0] * h[0] + h[1] * h[1] + h[2] * h[2];
+        for (int i = 0; i < 3; i++)
+            for (int j = 0; j < 3; j++) GRG[6 * i + j] += ((i == j ? n2 : 0.0) - h[i] * h[j]) * inv;
+    }
+    if (active & ((1 << FKQ_MAG) | (1 << FKQ_COURSE))) down_in_body(s->q, d);
+    for (int c = FKQ_MAG; c <= FKQ_COURSE; c++) {
+        if (!(active & (1 << c))) continue;
+        const double inv = 1.0 / rc[c];
+        for (int i = 0; i < 3; i++)
+            for (int j = 0; j < 3; j++) GRG[6 * i + j] += d[i] * inv * d[j];
+    }
+    if (active & (1 << FKQ_REST)) {
+        const double inv = 1.0 / rc[FKQ_REST];
+        for (int i = 3; i < 6; i++) GRG[7 * i] += inv;
+    }
+    /* s->P is symmetric (every refresh stores a symmetric Sigma; _initialize and reset_down_variance write
+     * symmetric ones), so it goes in as it is, without fkq_observer_gain's symmetrisation */
+    int st = value_matrix_structured(p, w, s->omega_hat, GRG, s->P, T, Sigma);
+    if (st == FKQ_OK) {
+        /* a non-finite Sigma (an overflow from an extreme input) is refused like a singular system */
+        /* x * 0 is 0 for a finite x and NaN for inf or NaN: four independent sums of them (a cheap test) */
+        double z[4] = {0.0, 0.0, 0.0, 0.0};
+        for (int i = 0; i < 36; i += 4)
+            for (int k = 0; k < 4; k++) z[k] += Sigma[i + k] * 0.0;
+        if ((z[0] + z[1]) + (z[2] + z[3]) != 0.0) st = FKQ_ERR_SINGULAR;
+    }
+    if (st != FKQ_OK) {
+        /* _refresh: nothing changes (gains, Sigma, the channels in use, the horizon), so the next sample tries
+         * again over the longer horizon; counted (the plugin's gain.singular and its warning) */
+        s->gain_singular++;
+        return st;
+    }
     s->active = active;
     s->steps = 0;
     s->horizon = 0.0;
-    if (!active) {
-        /* no measurement: a zero-weight dummy row keeps Sigma's propagation exact */
-        for (int i = 0; i < 6; i++) H[i] = 0.0;
-        rv[0] = 1.0;
-        e = 1;
-    } else {
-        for (int c = 0; c < FKQ_N_CHANNELS; c++) {
-            if (!(active & (1 << c))) continue;
-            double rc;
-            int ec = channel_rows(w, s, c, H + 6 * e, &rc);
-            for (int k = 0; k < ec; k++) rv[e + k] = rc;
-            e += ec;
-        }
-    }
-    int st = fkq_observer_gain(p, w, s->omega_hat, e, H, rv, s->P, T, Sigma, L);
-    if (st != FKQ_OK) return st;
-    memcpy(s->P, Sigma, sizeof Sigma);   /* symmetric as fkq_observer_gain returns it */
+    memcpy(s->P, Sigma, sizeof Sigma);   /* symmetric as value_matrix_structured returns it */
     s->refreshes++;
     s->gains = active;
     double R_ref[9];
     quat_matrix(s->q, R_ref);
-    int col = 0;
     for (int c = 0; c < FKQ_N_CHANNELS; c++) {
         if (!(active & (1 << c))) continue;
         fkq_gain *g = &s->gain[c];
-        const int ec = CHANNEL_ROWS[c];
-        FKQ_UNROLL
+        const double inv = 1.0 / rc[c];
         for (int i = 0; i < 6; i++) {
-            g->L[ec * i] = L[e * i + col];
-            if (ec == 3) {
-                g->L[ec * i + 1] = L[e * i + col + 1];
-                g->L[ec * i + 2] = L[e * i + col + 2];
+            const double *si = Sigma + 6 * i;
+            double *l = g->L + CHANNEL_ROWS[c] * i;
+            if (c == FKQ_ACCEL) {
+                l[0] = (h[1] * si[2] - h[2] * si[1]) * inv;
+                l[1] = (h[2] * si[0] - h[0] * si[2]) * inv;
+                l[2] = (h[0] * si[1] - h[1] * si[0]) * inv;
+            } else if (c == FKQ_REST) {
+                l[0] = si[3] * inv;
+                l[1] = si[4] * inv;
+                l[2] = si[5] * inv;
+            } else {
+                l[0] = (si[0] * d[0] + si[1] * d[1] + si[2] * d[2]) * inv;
             }
         }
-        g->Rc = rv[col];
+        g->Rc = rc[c];
         memcpy(g->R_ref, R_ref, sizeof R_ref);
-        col += ec;
     }
     return FKQ_OK;
 }
@@ -1220,7 +1251,11 @@ static int bplpo_correct(const fkq_params *p, const fkq_workspace *w, fkq_state 
 {
     if (!(s->gains & (1 << channel))) {
         int st = bplpo_refresh(p, w, s, s->active | (1 << channel));
-        if (st != FKQ_OK) return st;
+        if (st != FKQ_OK) {
+            /* no gain for this channel (the refresh was refused and counted): no correction */
+            for (int i = 0; i < 6; i++) dx[i] = 0.0;
+            return st;
+        }
     }
     const double scale = dt_meas * s->gain[channel].Rc / r;
     if (channel == FKQ_MAG || channel == FKQ_COURSE) bplpo_gain_step(&s->gain[channel], 1, s->q, nu, scale, dx);
@@ -1432,7 +1467,9 @@ static int at_rest(const fkq_params *p, const fkq_state *s, double t)
 static void on_availability(const fkq_params *p, const fkq_workspace *w, fkq_state *s, int active)
 {
     if (p->estimator != FKQ_BPLPO) return;
-    if (active != s->active || s->steps >= p->gain_refresh_steps) bplpo_refresh(p, w, s, active);
+    /* a refused refresh is counted in s->gain_singular (reported by the plugin as gain.singular, warned once),
+     * the same as one refused inside bplpo_correct */
+    if (active != s->active || s->steps >= p->gain_refresh_steps) (void)bplpo_refresh(p, w, s, active);
 }
 
 /* _interval */
