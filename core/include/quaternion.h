@@ -140,10 +140,12 @@ typedef struct fkq_state {
     fkq_rest rest;
     fkq_mag_reference mag;
     fkq_gps_aid gps;
-    double P[36];                    /* the filter's P or the observer's Sigma */
-    /* bplpo */
+    /* bplpo (these two before P: they fill gps's tail padding, and P's offset is then a multiple of 16, so
+     * that the core's loads and stores of pairs of P never straddle a cache line where the state is
+     * allocated on 16 bytes, as malloc does) */
     int active;                      /* bit mask of the channels in use at the last refresh */
     int gains;                       /* bit mask of the channels with a gain */
+    double P[36];                    /* the filter's P or the observer's Sigma */
     fkq_gain gain[FKQ_N_CHANNELS];
     long steps;
     double horizon;                  /* s */

@@ -26,6 +26,37 @@
 #define FKQ_UNROLL
 #endif
 
+/* Pairs of doubles for the covariance's rows (6 = 3 pairs): GCC's and Clang's vector extension, which each
+ * target compiles to its 2-lane instructions (SSE2 on x86-64, NEON on aarch64); plain C elsewhere (or with
+ * -DFKQ_SCALAR). Each lane is the same IEEE operation as the scalar code (no contraction,
+ * -ffp-contract=off), so both give the same bits (tests/estimators/test_quaternion_c.py builds the core with
+ * FKQ_SCALAR and compares). The portable flags know only the baseline instructions: without these the
+ * compiler leaves the small matrix products scalar. */
+#if (defined(__GNUC__) || defined(__clang__)) && !defined(FKQ_SCALAR)
+typedef double fkv2 __attribute__((vector_size(16)));
+FKQ_INLINE fkv2 v2_ld(const double *p) { fkv2 v; memcpy(&v, p, sizeof v); return v; }
+FKQ_INLINE void v2_st(double *p, fkv2 v) { memcpy(p, &v, sizeof v); }
+FKQ_INLINE fkv2 v2_1(double a) { const fkv2 v = {a, a}; return v; }
+FKQ_INLINE fkv2 v2_add(fkv2 a, fkv2 b) { return a + b; }
+FKQ_INLINE fkv2 v2_sub(fkv2 a, fkv2 b) { return a - b; }
+FKQ_INLINE fkv2 v2_mul(fkv2 a, fkv2 b) { return a * b; }
+FKQ_INLINE double v2_lo(fkv2 v) { return v[0]; }
+FKQ_INLINE double v2_hi(fkv2 v) { return v[1]; }
+FKQ_INLINE fkv2 v2_make(double lo, double hi) { const fkv2 v = {lo, hi}; return v; }
+#else
+typedef struct fkv2 { double lo, hi; } fkv2;
+FKQ_INLINE fkv2 v2_ld(const double *p) { fkv2 v; v.lo = p[0]; v.hi = p[1]; return v; }
+FKQ_INLINE void v2_st(double *p, fkv2 v) { p[0] = v.lo; p[1] = v.hi; }
+FKQ_INLINE fkv2 v2_1(double a) { fkv2 v; v.lo = v.hi = a; return v; }
+FKQ_INLINE fkv2 v2_add(fkv2 a, fkv2 b) { a.lo = a.lo + b.lo; a.hi = a.hi + b.hi; return a; }
+FKQ_INLINE fkv2 v2_sub(fkv2 a, fkv2 b) { a.lo = a.lo - b.lo; a.hi = a.hi - b.hi; return a; }
+FKQ_INLINE fkv2 v2_mul(fkv2 a, fkv2 b) { a.lo = a.lo * b.lo; a.hi = a.hi * b.hi; return a; }
+FKQ_INLINE double v2_lo(fkv2 v) { return v.lo; }
+FKQ_INLINE double v2_hi(fkv2 v) { return v.hi; }
+FKQ_INLINE fkv2 v2_make(double lo, double hi) { fkv2 v; v.lo = lo; v.hi = hi; return v; }
+#endif
+FKQ_INLINE double v2_lane(fkv2 v, const int l) { return l ? v2_hi(v) : v2_lo(v); }
+
 /* fmin and fmax that the compiler inlines (at -O2 the libm ones are calls, each costing as much as the
  * comparison around it): the same value for every pair of arguments, NaN taken as libm does (the other
  * argument wins) */
@@ -598,47 +629,71 @@ FKQ_INLINE double gyro_noise_density(const fkq_workspace *w, const double omega[
     return w->qg + w->qk * (omega[0] * omega[0] + omega[1] * omega[1] + omega[2] * omega[2]);
 }
 
+/* the bias block of the rest measurement, H = [0, I] */
+static const double I3[9] = {1, 0, 0, 0, 1, 0, 0, 0, 1};
+
 /* Mekf.predict: P <- Phi P Phi^T + Qw dt, by 3x3 blocks (Phi = [[Ptt, Ptb], [0, I]]). P is symmetric, so
  * with P = [[A, B], [B^T, D]]: Phi P = [[X, Y], [B^T, D]] with X = Ptt A + Ptb B^T, Y = Ptt B + Ptb D, and
  * Phi P Phi^T = [[X Ptt^T + Y Ptb^T, Y], [Y^T, D]], of whose top-left block one triangle is computed. */
 static void mekf_predict(const fkq_workspace *w, fkq_state *s, const rot_step *st, double dt)
 {
-    double Ptt[9], Ptb[9], XY[3][6];
+    double Ptt[9], Ptb[9];
     transition(st, dt, Ptt, Ptb);
     double *P = s->P;
-    /* [X, Y] = [Ptt, Ptb] P[:, :], row by row along the rows of P */
+    /* [X, Y] = [Ptt, Ptb] P[:, :], row by row along the rows of P, in pairs: XY[i] = (X_i0, X_i1),
+     * (X_i2, Y_i0), (Y_i1, Y_i2) */
+    fkv2 XY[3][3];
     FKQ_UNROLL
     for (int i = 0; i < 3; i++) {
         FKQ_UNROLL
-        for (int j = 0; j < 6; j++) XY[i][j] = 0.0;
+        for (int q = 0; q < 3; q++) XY[i][q] = v2_1(0.0);
         FKQ_UNROLL
-        for (int k = 0; k < 3; k++)
+        for (int k = 0; k < 3; k++) {
+            const fkv2 a = v2_1(Ptt[3 * i + k]), b = v2_1(Ptb[3 * i + k]);
             FKQ_UNROLL
-            for (int j = 0; j < 6; j++) XY[i][j] += Ptt[3 * i + k] * P[6 * k + j] + Ptb[3 * i + k] * P[6 * (k + 3) + j];
+            for (int q = 0; q < 3; q++)
+                XY[i][q] = v2_add(XY[i][q], v2_add(v2_mul(a, v2_ld(P + 6 * k + 2 * q)),
+                                                   v2_mul(b, v2_ld(P + 6 * (k + 3) + 2 * q))));
+        }
     }
+    double X[3][3], Y[3][3];
+    FKQ_UNROLL
+    for (int i = 0; i < 3; i++) {
+        X[i][0] = v2_lo(XY[i][0]);
+        X[i][1] = v2_hi(XY[i][0]);
+        X[i][2] = v2_lo(XY[i][1]);
+        Y[i][0] = v2_hi(XY[i][1]);
+        Y[i][1] = v2_lo(XY[i][2]);
+        Y[i][2] = v2_hi(XY[i][2]);
+    }
+    /* the top-left block's upper triangle, X Ptt^T + Y Ptb^T, plus Qw's rate part */
+    const double qg = gyro_noise_density(w, s->omega_hat) * dt, qb = w->qb * dt;
+    double A[3][3];
     FKQ_UNROLL
     for (int i = 0; i < 3; i++)
         FKQ_UNROLL
         for (int j = i; j < 3; j++) {
             double a = 0.0;
             FKQ_UNROLL
-            for (int k = 0; k < 3; k++) a += XY[i][k] * Ptt[3 * j + k] + XY[i][k + 3] * Ptb[3 * j + k];
-            P[6 * i + j] = a;
-            P[6 * j + i] = a;
+            for (int k = 0; k < 3; k++) a += X[i][k] * Ptt[3 * j + k] + Y[i][k] * Ptb[3 * j + k];
+            A[i][j] = i == j ? a + qg : a;
         }
-    FKQ_UNROLL
-    for (int i = 0; i < 3; i++)
-        FKQ_UNROLL
-        for (int j = 0; j < 3; j++) {
-            P[6 * i + j + 3] = XY[i][j + 3];
-            P[6 * (j + 3) + i] = XY[i][j + 3];
-        }
-    const double qg = gyro_noise_density(w, s->omega_hat) * dt, qb = w->qb * dt;
+    /* P written in whole pairs (see sym_update): rows 0..2 [A, Y], rows 3..5 [Y^T, D + qb I] */
     FKQ_UNROLL
     for (int i = 0; i < 3; i++) {
-        P[7 * i] += qg;
-        P[7 * (i + 3)] += qb;
+        const double a0 = i == 0 ? A[0][0] : A[0][i], a1 = i <= 1 ? A[i][1] : A[1][2];
+        v2_st(P + 6 * i, v2_make(a0, a1));
+        v2_st(P + 6 * i + 2, v2_make(A[i < 2 ? i : 2][2], Y[i][0]));
+        v2_st(P + 6 * i + 4, XY[i][2]);
     }
+    v2_st(P + 18, v2_make(Y[0][0], Y[1][0]));
+    v2_st(P + 20, v2_make(Y[2][0], P[21] + qb));
+    v2_st(P + 24, v2_make(Y[0][1], Y[1][1]));
+    v2_st(P + 26, v2_make(Y[2][1], P[27]));
+    v2_st(P + 28, v2_make(P[28] + qb, P[29]));
+    v2_st(P + 30, v2_make(Y[0][2], Y[1][2]));
+    v2_st(P + 32, v2_make(Y[2][2], P[33]));
+    v2_st(P + 34, v2_make(P[34], P[35] + qb));
 }
 
 /* inv_small: 1x1 or symmetric 3x3 (upper triangle used), written out as the reference does */
@@ -767,17 +822,193 @@ FKQ_INLINE void mekf_correct_m(fkq_state *s, const int m, const double *Hb, cons
 #undef FKQ_A
 }
 
+/* u = P[:, off:off+3] g, along the rows off..off+2 of P (P symmetric), in pairs */
+FKQ_INLINE void rows_times(const double P[36], const int off, const double g[3], double u[6])
+{
+    const fkv2 g0 = v2_1(g[0]), g1 = v2_1(g[1]), g2 = v2_1(g[2]);
+    FKQ_UNROLL
+    for (int j = 0; j < 6; j += 2)
+        v2_st(u + j, v2_add(v2_add(v2_mul(v2_ld(P + 6 * off + j), g0), v2_mul(v2_ld(P + 6 * (off + 1) + j), g1)),
+                            v2_mul(v2_ld(P + 6 * (off + 2) + j), g2)));
+}
+
+/* P <- P - sum_t x_t y_t^T for n terms (1..3, a constant where it is called) whose sum is symmetric: the upper
+ * triangle computed in pairs along the rows, and P written whole, row by row in pairs, the pairs left of
+ * the diagonal from the upper triangle's (P stays exactly symmetric). Written in whole pairs: a pair read
+ * back soon after two separate halves were written waits for them to reach the cache (no store
+ * forwarding), which cost more than the arithmetic. */
+FKQ_INLINE void sym_update(double P[36], const int n, const double x[][6], const double y[][6])
+{
+    fkv2 U[6][3];
+    FKQ_UNROLL
+    for (int i = 0; i < 6; i++) {
+        fkv2 xi[3];
+        FKQ_UNROLL
+        for (int t = 0; t < n; t++) xi[t] = v2_1(x[t][i]);
+        /* from the pair holding the diagonal (a lane left of it is computed and not used) */
+        FKQ_UNROLL
+        for (int q = i / 2; q < 3; q++) {
+            fkv2 acc = v2_mul(xi[0], v2_ld(y[0] + 2 * q));
+            FKQ_UNROLL
+            for (int t = 1; t < n; t++) acc = v2_add(acc, v2_mul(xi[t], v2_ld(y[t] + 2 * q)));
+            U[i][q] = v2_sub(v2_ld(P + 6 * i + 2 * q), acc);
+        }
+    }
+    FKQ_UNROLL
+    for (int i = 0; i < 6; i++)
+        FKQ_UNROLL
+        for (int q = 0; q < 3; q++) {
+            fkv2 v;
+            if (q < i / 2) v = v2_make(v2_lane(U[2 * q][i / 2], i & 1), v2_lane(U[2 * q + 1][i / 2], i & 1));
+            else if (q == i / 2 && (i & 1)) v = v2_make(v2_hi(U[i - 1][q]), v2_hi(U[i][q]));
+            else v = U[i][q];
+            v2_st(P + 6 * i + 2 * q, v);
+        }
+}
+
+/* Mekf.correct for the tilt update of the accelerometer (and of gps_tilt): H = [[h x], 0], h = -d the predicted
+ * direction of the specific force (a unit vector), R = r / dt_meas times I3, the correction projected to keep
+ * the tilt (Pr = I - d d^T = I - h h^T).
+ *
+ * Written as two sequential scalar updates; the reference's 3-row block update (mekf.py, Mekf.correct) is
+ * the same update, for two reasons (tests/estimators/test_quaternion_c.py: test_tilt_update_* checks it on
+ * random P and attitudes against the reference, and test_sequential_block_equivalence the algebra in numpy):
+ *  1. the measurement's component along h carries no information: h^T [h x] = 0, and the noise R I3 is
+ *     isotropic, so in an orthonormal basis (b1, b2, h) the third row is noise alone, independent of the
+ *     other two; the update is that of the rows g_i = b_i^T [h x] = (b_i x h)^T with innovations b_i . nu
+ *     and the noise R I2 (S is block-diagonal in that basis, and P H^T h = -P [h x] h = 0: the third
+ *     column of the gain is 0);
+ *  2. with a diagonal R, the block update of those two rows is the sequential update by one row and then
+ *     the other (the Kalman update's covariance reduction A = U S^-1 U^T and its correction W nu are
+ *     u1 u1^T / s1 + u2' u2'^T / s2 and the sequential corrections, u2' = P1 g2 the second row's P H^T after
+ *     the first update). The projection (Joseph's form of mekf_correct_m) acts on A and W nu only, so it is
+ *     applied to their sums: P - A + (h^T A h) h h^T in the attitude block, P - A elsewhere.
+ * About 250 floating-point operations instead of 600 for the 3x3 block with its inverse. */
+static void mekf_correct_tilt(fkq_state *s, const double h[3], const double nu[3], double R, double dx[6])
+{
+    double *P = s->P;
+    /* b1, b2: an orthonormal basis of the plane normal to the unit h (Duff et al., "Building an orthonormal
+     * basis, revisited", JCGT 2017): no square root, one division by |sg + h_z| >= 1 */
+    const double sg = h[2] < 0.0 ? -1.0 : 1.0;
+    const double a = -1.0 / (sg + h[2]);
+    const double bb = h[0] * h[1] * a;
+    const double b1[3] = {1.0 + sg * h[0] * h[0] * a, sg * bb, -sg * h[0]};
+    const double b2[3] = {bb, sg + h[1] * h[1] * a, -h[1]};
+    const double g1[3] = {b1[1] * h[2] - b1[2] * h[1], b1[2] * h[0] - b1[0] * h[2], b1[0] * h[1] - b1[1] * h[0]};
+    const double g2[3] = {b2[1] * h[2] - b2[2] * h[1], b2[2] * h[0] - b2[0] * h[2], b2[0] * h[1] - b2[1] * h[0]};
+    const double n1 = b1[0] * nu[0] + b1[1] * nu[1] + b1[2] * nu[2];
+    const double n2 = b2[0] * nu[0] + b2[1] * nu[1] + b2[2] * nu[2];
+    /* u_i = P g_i */
+    double u1[6], u2[6];
+    rows_times(P, 0, g1, u1);
+    rows_times(P, 0, g2, u2);
+    const double k1 = 1.0 / (g1[0] * u1[0] + g1[1] * u1[1] + g1[2] * u1[2] + R);
+    const double f = (g2[0] * u1[0] + g2[1] * u1[1] + g2[2] * u1[2]) * k1;
+    FKQ_UNROLL
+    for (int i = 0; i < 6; i++) u2[i] -= f * u1[i];
+    const double k2 = 1.0 / (g2[0] * u2[0] + g2[1] * u2[1] + g2[2] * u2[2] + R);
+    /* the optimal correction, then projected to keep the tilt */
+    const double e1 = n1 * k1;
+    FKQ_UNROLL
+    for (int i = 0; i < 6; i++) dx[i] = u1[i] * e1;
+    const double e2 = (n2 - (g2[0] * dx[0] + g2[1] * dx[1] + g2[2] * dx[2])) * k2;
+    FKQ_UNROLL
+    for (int i = 0; i < 6; i++) dx[i] += u2[i] * e2;
+    const double along = h[0] * dx[0] + h[1] * dx[1] + h[2] * dx[2];
+    FKQ_UNROLL
+    for (int i = 0; i < 3; i++) dx[i] -= h[i] * along;
+    /* P - A + (h^T A h) h h^T (the last term in the attitude block only) */
+    const double a1 = h[0] * u1[0] + h[1] * u1[1] + h[2] * u1[2];
+    const double a2 = h[0] * u2[0] + h[1] * u2[1] + h[2] * u2[2];
+    const double c = a1 * a1 * k1 + a2 * a2 * k2;
+    double x[3][6], y[3][6];
+    FKQ_UNROLL
+    for (int i = 0; i < 6; i++) {
+        x[0][i] = u1[i] * k1;
+        y[0][i] = u1[i];
+        x[1][i] = u2[i] * k2;
+        y[1][i] = u2[i];
+        x[2][i] = i < 3 ? -c * h[i] : 0.0;
+        y[2][i] = i < 3 ? h[i] : 0.0;
+    }
+    sym_update(P, 3, x, y);
+}
+
+/* Mekf.correct for a heading update (magnetometer, course, computed heading): H = [d^T, 0], d = NED down in
+ * body axes, one row, the correction projected to keep the heading (Pr = d d^T). mekf_correct_m's algebra
+ * for m = 1 written out: with u = P H^T, a = d . u[:3], k = 1 / (a + R), A = k u u^T, g = A d = a k u[:3] and
+ * d^T g = a^2 k, the attitude block P - d g^T - g d^T + (d^T g) d d^T is P - a k (d w^T + w d^T) with
+ * w = u[:3] - (a / 2) d; P - A elsewhere; the correction d (a k nu) on the attitude, k nu u[3:] on the bias. */
+static void mekf_correct_heading(fkq_state *s, const double d[3], double nu, double R, double dx[6])
+{
+    double *P = s->P, u[6];
+    rows_times(P, 0, d, u);
+    const double a = d[0] * u[0] + d[1] * u[1] + d[2] * u[2];
+    const double k = 1.0 / (a + R);
+    const double e = nu * k, ak = a * k;
+    FKQ_UNROLL
+    for (int i = 0; i < 3; i++) {
+        dx[i] = d[i] * (ak * nu);
+        dx[3 + i] = u[3 + i] * e;
+    }
+    /* P - k u u^T + k z z^T, z = (I - D) u = (u[:3] - a d, 0): Joseph's P - D A - A D^T + D A D^T is
+     * P - A + (I - D) A (I - D) */
+    double x[2][6], y[2][6];
+    FKQ_UNROLL
+    for (int i = 0; i < 6; i++) {
+        const double z = i < 3 ? u[i] - a * d[i] : 0.0;
+        x[0][i] = u[i] * k;
+        y[0][i] = u[i];
+        x[1][i] = -(z * k);
+        y[1][i] = z;
+    }
+    sym_update(P, 2, x, y);
+}
+
+/* Mekf.correct for the bias measurement at rest: H = [0, I], R = r / dt_meas times I3, no projection. With a
+ * diagonal R the block update is the sequential update by its three rows (the Kalman update's reduction
+ * A = U S^-1 U^T and correction are the sums of the rows' sequential ones: the same reason as
+ * mekf_correct_tilt's second), and each row's P H^T is a column of P: no product, no 3x3 inverse. */
+static void mekf_correct_rest(fkq_state *s, const double nu[3], double R, double dx[6])
+{
+    double *P = s->P, u[3][6], x[3][6], k[3];
+    for (int i = 0; i < 6; i++) dx[i] = 0.0;
+    FKQ_UNROLL
+    for (int t = 0; t < 3; t++) {
+        /* u_t = P_{t-1} e_{3+t}: P's row 3 + t less the earlier rows' reductions */
+        FKQ_UNROLL
+        for (int i = 0; i < 6; i++) u[t][i] = P[6 * (3 + t) + i];
+        FKQ_UNROLL
+        for (int r = 0; r < t; r++) {
+            const double f = x[r][3 + t];
+            FKQ_UNROLL
+            for (int i = 0; i < 6; i++) u[t][i] -= u[r][i] * f;
+        }
+        k[t] = 1.0 / (u[t][3 + t] + R);
+        const double e = (nu[t] - dx[3 + t]) * k[t];
+        FKQ_UNROLL
+        for (int i = 0; i < 6; i++) {
+            dx[i] += u[t][i] * e;
+            x[t][i] = u[t][i] * k[t];
+        }
+    }
+    sym_update(P, 3, x, u);
+}
+
 /* Mekf.correct, specialised at compile time for each channel's (m, off) and its callers' projection (the
  * accelerometer keeps the tilt, the heading aids the heading, the rest measurement all) so the small loops
- * unroll and the projection's branches go */
+ * unroll and the projection's branches go; the tilt and the heading updates in their own forms above */
 static void mekf_correct(fkq_state *s, int channel, const double *Hb, const double *nu, double r, double dt_meas,
                          int keep, double dx[6])
 {
-    if (channel == FKQ_ACCEL && keep == KEEP_TILT) mekf_correct_m(s, 3, Hb, 0, 1, nu, r, dt_meas, KEEP_TILT, dx);
-    else if (channel == FKQ_ACCEL) mekf_correct_m(s, 3, Hb, 0, 1, nu, r, dt_meas, keep, dx);
+    if (channel == FKQ_ACCEL && keep == KEEP_TILT) {
+        const double h[3] = {Hb[7], Hb[2], Hb[3]};   /* Hb = [h x] */
+        mekf_correct_tilt(s, h, nu, r / dt_meas, dx);
+    } else if (channel == FKQ_ACCEL) mekf_correct_m(s, 3, Hb, 0, 1, nu, r, dt_meas, keep, dx);
     else if ((channel == FKQ_MAG || channel == FKQ_COURSE) && keep == KEEP_DOWN)
-        mekf_correct_m(s, 1, Hb, 0, 0, nu, r, dt_meas, KEEP_DOWN, dx);
+        mekf_correct_heading(s, Hb, nu[0], r / dt_meas, dx);
     else if (channel == FKQ_MAG || channel == FKQ_COURSE) mekf_correct_m(s, 1, Hb, 0, 0, nu, r, dt_meas, keep, dx);
+    else if (channel == FKQ_REST && keep == KEEP_NONE && Hb == I3) mekf_correct_rest(s, nu, r / dt_meas, dx);
     else mekf_correct_m(s, 3, Hb, 3, 0, nu, r, dt_meas, keep, dx);
 }
 
@@ -1442,8 +1673,6 @@ static double interval(const fkq_state *s, double t, double t_prev)
     if (!(dt > 0)) dt = s->dt_gyro > 0 ? s->dt_gyro : 0.01;
     return fk_fmin(dt, 1.0);
 }
-
-static const double I3[9] = {1, 0, 0, 0, 1, 0, 0, 0, 1};
 
 int fkq_gyro(const fkq_params *p, const fkq_workspace *w, fkq_state *s, double t, const double g[3],
              long counts[FKQ_N_COUNTS])
