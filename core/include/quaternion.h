@@ -167,6 +167,10 @@ typedef struct fkq_workspace {
     double r_accel_ref;           /* accel_noise_density(gravity): the accelerometer's Rc at a refresh */
     double r_mag, r_rest;         /* mag_noise^2, rest_gyro_noise^2 */
     double r_course;              /* gps_course_noise^2 + 1e-6: the course's Rc before its first fix */
+    /* the reciprocals of parameters the per-sample path divides by, and (accel_noise / gravity)^2 */
+    double inv_gravity, accel_a2, inv_accel_filter_time, inv_rest_filter_time;
+    double inv_mag_current_time, inv_mag_new_field_time, inv_mag_new_field_min_rate;
+    double inv_mag_norm_threshold, inv_mag_dip_threshold;
 } fkq_workspace;
 
 /* counters (the plugin's ctx.count names in the comments) */
@@ -253,9 +257,17 @@ int fkq_observer_gain(const fkq_params *p, const fkq_workspace *w, const double 
                       const double *H, const double *rv, const double Sigma0[36], double T, double Sigma[36],
                       double *L);
 
+/* Mekf.correct of the C core for one channel's update on the attitude q and the covariance P (6x6, symmetric,
+ * updated in place), for tests against the reference: channel FKQ_ACCEL (the tilt update, H = [accel_jacobian(q),
+ * 0], nu (3)), FKQ_MAG or FKQ_COURSE (the heading update, H = [d^T, 0], nu (1)), FKQ_REST (the bias at rest,
+ * H = [0, I], nu (3)); the measurement noise r / dt; dx (6) the correction. FKQ_ERR_PARAM for another channel. */
+int fkq_mekf_correct(const double q[4], double P[36], int channel, const double *nu, double r, double dt,
+                     double dx[6]);
+
 /* The inline replacements of libm of the per-sample path, for tests against libm: which = 0 atan2(a, b),
  * 1 asin(a), 2 acos(a), 3 cos(a) (|a| <= pi/2, a dip angle), 4 remainder(a, 2 pi), 5 sin(a) and 6 cos(a) of a
- * half step angle |a| <= 0.05 rad (NaN beyond); NaN for another which. */
+ * half step angle |a| <= 0.05 rad (NaN beyond), 7 1 / sqrt(a) (a quaternion's squared norm, by its series
+ * near 1); NaN for another which. */
 double fkq_libm(int which, double a, double b);
 
 /* sizeof of the structs, for bindings that mirror them: 0 fkq_params, 1 fkq_state, 2 fkq_workspace,

@@ -75,17 +75,17 @@ FKQ_INLINE double fk_fmax(double a, double b) { return a > b || b != b ? a : b; 
 FKQ_INLINE double atan_core(double u)
 {
     const double s = u * u;
-    double p = -1.78877799256644657637e-2;
-    p = p * s + 3.80455489285658373572e-2;
-    p = p * s - 5.03849989453699450307e-2;
-    p = p * s + 5.84769632316560699509e-2;
-    p = p * s - 6.66307522958664922485e-2;
-    p = p * s + 7.69205743998845676677e-2;
-    p = p * s - 9.09089758541469540179e-2;
-    p = p * s + 1.11111107767594476053e-1;
-    p = p * s - 1.42857142800440266609e-1;
-    p = p * s + 1.99999999999518141405e-1;
-    p = p * s - 3.33333333333331899248e-1;
+    /* P by Estrin's scheme (pairs, then powers s^2, s^4, s^8): a chain of 6 operations instead of Horner's 22,
+     * on the path from one sample to the next; u s P is below 0.08 u, so P's rounding, like Horner's, stays
+     * below a tenth of an ulp of the result */
+    const double s2 = s * s, s4 = s2 * s2, s8 = s4 * s4;
+    const double q0 = -3.33333333333331899248e-1 + 1.99999999999518141405e-1 * s;
+    const double q1 = -1.42857142800440266609e-1 + 1.11111107767594476053e-1 * s;
+    const double q2 = -9.09089758541469540179e-2 + 7.69205743998845676677e-2 * s;
+    const double q3 = -6.66307522958664922485e-2 + 5.84769632316560699509e-2 * s;
+    const double q4 = -5.03849989453699450307e-2 + 3.80455489285658373572e-2 * s;
+    const double q5 = -1.78877799256644657637e-2;
+    const double p = (q0 + q1 * s2) + (q2 + q3 * s2) * s4 + (q4 + q5 * s2) * s8;
     return u + u * s * p;
 }
 
@@ -118,18 +118,16 @@ FKQ_INLINE double fk_cos_dip(double x)
 {
     if (!(fabs(x) <= FKQ_PI / 2)) return cos(x);
     const double s = x * x;
-    double c = -8.89679139245057328675e-22;
-    c = c * s + 4.11031762331216485848e-19;
-    c = c * s - 1.56192069685862264622e-16;
-    c = c * s + 4.77947733238738529744e-14;
-    c = c * s - 1.14707455977297247139e-11;
-    c = c * s + 2.08767569878680989792e-9;
-    c = c * s - 2.75573192239858906526e-7;
-    c = c * s + 2.48015873015873015873e-5;
-    c = c * s - 1.38888888888888888889e-3;
-    c = c * s + 4.16666666666666666667e-2;
-    c = c * s - 0.5;
-    return c * s + 1.0;
+    /* the series in s = x^2 by Estrin's scheme below its two leading terms (as atan_core): the terms from
+     * s^2 on are below 0.26 at |x| <= pi/2, their rounding below 0.07 ulp of the result... */
+    const double s2 = s * s, s4 = s2 * s2, s8 = s4 * s4;
+    const double q0 = 4.16666666666666666667e-2 - 1.38888888888888888889e-3 * s;
+    const double q1 = 2.48015873015873015873e-5 - 2.75573192239858906526e-7 * s;
+    const double q2 = 2.08767569878680989792e-9 - 1.14707455977297247139e-11 * s;
+    const double q3 = 4.77947733238738529744e-14 - 1.56192069685862264622e-16 * s;
+    const double q4 = 4.11031762331216485848e-19 - 8.89679139245057328675e-22 * s;
+    const double c = (q0 + q1 * s2) + (q2 + q3 * s2) * s4 + q4 * s8;
+    return (c * s2 - 0.5 * s) + 1.0;
 }
 
 /* sin and cos of a half step angle, |h| <= 0.05 rad (|omega| dt <= 0.1 rad, 29 rad/s at 286 Hz), by their
@@ -162,19 +160,21 @@ FKQ_INLINE double fk_remainder_2pi(double a)
 /* _exp_floats */
 FKQ_INLINE void quat_exp(double x, double y, double z, double e[4])
 {
-    const double a = sqrt(x * x + y * y + z * z);
-    const double h = 0.5 * a;
-    if (a < 1e-4) {
-        /* the corrections are this small: cos(h) by its series, exact to below a rounding error
-         * (h^6/720 < 3e-29), where a libm call would cost as much as the rest of the update */
-        const double h2 = h * h;
-        const double k = 0.5 - a * a / 48.0;
-        e[0] = 1.0 - h2 * (0.5 - h2 / 24.0);
+    const double a2 = x * x + y * y + z * z;
+    if (a2 < 1e-8) {
+        /* the corrections are this small (a < 1e-4): cos(h) by its series, exact to below a rounding error
+         * (h^6/720 < 3e-29), where a libm call would cost as much as the rest of the update; from a^2, no
+         * square root */
+        const double h2 = 0.25 * a2;
+        const double k = 0.5 - a2 * (1.0 / 48.0);
+        e[0] = 1.0 - h2 * (0.5 - h2 * (1.0 / 24.0));
         e[1] = k * x;
         e[2] = k * y;
         e[3] = k * z;
         return;
     }
+    const double a = sqrt(a2);
+    const double h = 0.5 * a;
     const double k = sin(h) / a;
     e[0] = cos(h);
     e[1] = k * x;
@@ -194,9 +194,19 @@ FKQ_INLINE void quat_mul(const double p[4], const double q[4], double out[4])
 }
 
 /* _unit, in place (one division: four cost more than the rest of the function) */
+/* 1 / sqrt(n) for the squared norm n of a quaternion: near 1 (every product of unit quaternions, the
+ * normalisations of the per-sample path) by 1 - e/2 + 3 e^2/8, e = n - 1 exact, whose error 5 |e|^3 / 16 is
+ * below 3.2e-19 for |e| < 1e-6: a square root and a division less on the path from one sample to the next */
+FKQ_INLINE double inv_norm(double n)
+{
+    const double e = n - 1.0;
+    if (fabs(e) < 1e-6) return 1.0 - e * (0.5 - 0.375 * e);
+    return 1.0 / sqrt(n);
+}
+
 FKQ_INLINE void quat_unit(double q[4])
 {
-    const double k = 1.0 / sqrt(q[0] * q[0] + q[1] * q[1] + q[2] * q[2] + q[3] * q[3]);
+    const double k = inv_norm(q[0] * q[0] + q[1] * q[1] + q[2] * q[2] + q[3] * q[3]);
     q[0] *= k;
     q[1] *= k;
     q[2] *= k;
@@ -250,11 +260,11 @@ static void rot_step_init(const double w[3], double dt, rot_step *st)
     if (a < 1e-4) {
         /* series, exact to below a rounding error at this size (the next terms are < 1e-27) */
         const double h2 = h * h;
-        k = 0.5 - a * a / 48.0;
-        st->e[0] = 1.0 - h2 * (0.5 - h2 / 24.0);
-        st->s1 = 1.0 - a2 * (1.0 / 6.0 - a2 / 120.0);
-        st->c1 = 0.5 - a2 * (1.0 / 24.0 - a2 / 720.0);
-        st->c2 = 1.0 / 6.0 - a2 * (1.0 / 120.0 - a2 / 5040.0);
+        k = 0.5 - a2 * (1.0 / 48.0);
+        st->e[0] = 1.0 - h2 * (0.5 - h2 * (1.0 / 24.0));
+        st->s1 = 1.0 - a2 * (1.0 / 6.0 - a2 * (1.0 / 120.0));
+        st->c1 = 0.5 - a2 * (1.0 / 24.0 - a2 * (1.0 / 720.0));
+        st->c2 = 1.0 / 6.0 - a2 * (1.0 / 120.0 - a2 * (1.0 / 5040.0));
     } else {
         double sh, ch;
         if (h <= FKQ_SINCOS_SMALL) {
@@ -264,11 +274,12 @@ static void rot_step_init(const double w[3], double dt, rot_step *st)
             ch = cos(h);
         }
         const double sa = 2.0 * sh * ch;          /* sin a */
-        k = sh / a;
+        const double ia = 1.0 / a, ia2 = ia * ia; /* one division for the four */
+        k = sh * ia;
         st->e[0] = ch;
-        st->s1 = sa / a;
-        st->c1 = 2.0 * sh * sh / a2;              /* 1 - cos a = 2 sin^2 h, without the cancellation */
-        st->c2 = (a - sa) / (a2 * a);
+        st->s1 = sa * ia;
+        st->c1 = 2.0 * sh * sh * ia2;             /* 1 - cos a = 2 sin^2 h, without the cancellation */
+        st->c2 = (a - sa) * (ia2 * ia);
     }
     st->e[1] = k * x;
     st->e[2] = k * y;
@@ -285,21 +296,33 @@ static void propagate(double q[4], const rot_step *st)
 }
 
 /* transition: the blocks Phi_tt (3x3) and Phi_tb (3x3) of Phi = expm(F dt) = [[Phi_tt, Phi_tb], [0, I]] */
-static void transition(const rot_step *st, double dt, double Ptt[9], double Ptb[9])
+FKQ_INLINE void transition(const rot_step *st, double dt, double Ptt[9], double Ptb[9])
 {
     const double x = st->r[0], y = st->r[1], z = st->r[2];
     const double a2 = x * x + y * y + z * z;
     const double s1 = st->s1, c1 = st->c1, c2 = st->c2;
-    const double k2[9] = {x * x - a2, x * y, x * z, x * y, y * y - a2, y * z, x * z, y * z, z * z - a2};
-    const double k[9] = {0.0, -z, y, z, 0.0, -x, -y, x, 0.0};
-    FKQ_UNROLL
-    for (int i = 0; i < 3; i++)
-        FKQ_UNROLL
-        for (int j = 0; j < 3; j++) {
-            const double eye = i == j ? 1.0 : 0.0;
-            Ptt[3 * i + j] = eye - s1 * k[3 * i + j] + c1 * k2[3 * i + j];
-            Ptb[3 * i + j] = -dt * (eye - c1 * k[3 * i + j] + c2 * k2[3 * i + j]);
-        }
+    /* I - s1 K + c1 K^2 and -dt (I - c1 K + c2 K^2) with K = [r x], K^2 = r r^T - a^2 I, entry by entry: the
+     * same sums as the matrix expressions without their products with K's zeros (which the compiler must
+     * keep: 0 * s1 is -0 for a negative s1) */
+    const double xx = x * x - a2, yy = y * y - a2, zz = z * z - a2, xy = x * y, xz = x * z, yz = y * z;
+    Ptt[0] = 1.0 + c1 * xx;
+    Ptt[1] = s1 * z + c1 * xy;
+    Ptt[2] = c1 * xz - s1 * y;
+    Ptt[3] = c1 * xy - s1 * z;
+    Ptt[4] = 1.0 + c1 * yy;
+    Ptt[5] = s1 * x + c1 * yz;
+    Ptt[6] = s1 * y + c1 * xz;
+    Ptt[7] = c1 * yz - s1 * x;
+    Ptt[8] = 1.0 + c1 * zz;
+    Ptb[0] = -dt * (1.0 + c2 * xx);
+    Ptb[1] = -dt * (c1 * z + c2 * xy);
+    Ptb[2] = -dt * (c2 * xz - c1 * y);
+    Ptb[3] = -dt * (c2 * xy - c1 * z);
+    Ptb[4] = -dt * (1.0 + c2 * yy);
+    Ptb[5] = -dt * (c1 * x + c2 * yz);
+    Ptb[6] = -dt * (c1 * y + c2 * xz);
+    Ptb[7] = -dt * (c2 * yz - c1 * x);
+    Ptb[8] = -dt * (1.0 + c2 * zz);
 }
 
 /* rotate_into_new_body: exp(-[omega x] dt) v = v - s1 (r x v) + c1 r x (r x v), in place */
@@ -380,6 +403,13 @@ FKQ_INLINE double accel_noise_density(double f_norm, const fkq_params *p)
     return a * a + e * e * p->accel_dynamic_time;
 }
 
+/* accel_noise_density with the workspace's 1 / gravity and (accel_noise / gravity)^2 */
+FKQ_INLINE double accel_noise_density_w(double f_norm, const fkq_params *p, const fkq_workspace *w)
+{
+    const double e = (f_norm - p->gravity) * w->inv_gravity;
+    return w->accel_a2 + e * e * p->accel_dynamic_time;
+}
+
 enum { KEEP_NONE = 0, KEEP_DOWN = 1, KEEP_TILT = 2 };
 
 /* project_correction on the attitude rows (3, k) of a row-major (., k) matrix, in place, with d = NED down
@@ -408,15 +438,11 @@ static void project_correction(double *rows, int k, const double q[4], int keep)
 /* heading_sigma */
 static double heading_sigma(const double P[36], const double q[4])
 {
-    double d[3], v = 0.0;
+    double d[3];
     down_in_body(q, d);
-    FKQ_UNROLL
-    for (int j = 0; j < 3; j++) {
-        double c = 0.0;
-        FKQ_UNROLL
-        for (int i = 0; i < 3; i++) c += d[i] * P[6 * i + j];
-        v += c * d[j];
-    }
+    /* d^T P d over the upper triangle of the symmetric attitude block */
+    const double v = d[0] * d[0] * P[0] + d[1] * d[1] * P[7] + d[2] * d[2] * P[14]
+                     + 2.0 * (d[0] * d[1] * P[1] + d[0] * d[2] * P[2] + d[1] * d[2] * P[8]);
     return sqrt(v > 0.0 ? v : 0.0);
 }
 
@@ -468,7 +494,7 @@ FKQ_INLINE double rest_lp_step(double lp[3], const double x[3], double a)
 
 /* RestDetector.update_gyro: b the bias estimate, limit = rest_max_rate + 3 sigma of the bias (rest_rate_limit) */
 static void rest_update_gyro(fkq_rest *r, double t, const double w[3], double dt, const fkq_params *p,
-                             const double b[3], double limit)
+                             const fkq_workspace *ws, const double b[3], double limit)
 {
     if (!r->have_gyro_lp) {
         memcpy(r->gyro_lp, w, sizeof r->gyro_lp);
@@ -476,7 +502,7 @@ static void rest_update_gyro(fkq_rest *r, double t, const double w[3], double dt
         r->last_gyro_violation = t;
         return;
     }
-    const double a = fk_fmin(dt / p->rest_filter_time, 1.0);
+    const double a = fk_fmin(dt * ws->inv_rest_filter_time, 1.0);
     const double d2 = rest_lp_step(r->gyro_lp, w, a);
     const double *lp = r->gyro_lp;
     const double e0 = lp[0] - b[0], e1 = lp[1] - b[1], e2 = lp[2] - b[2];
@@ -491,7 +517,8 @@ static double rest_rate_limit(const fkq_params *p, const double P[36])
     return p->rest_max_rate + 3.0 * sqrt(fk_fmax(v, 0.0));
 }
 
-static void rest_update_accel(fkq_rest *r, double t, const double f[3], double dt, const fkq_params *p)
+static void rest_update_accel(fkq_rest *r, double t, const double f[3], double dt, const fkq_params *p,
+                              const fkq_workspace *w)
 {
     if (!r->have_accel_lp) {
         memcpy(r->accel_lp, f, sizeof r->accel_lp);
@@ -499,7 +526,7 @@ static void rest_update_accel(fkq_rest *r, double t, const double f[3], double d
         r->last_accel_violation = t;
         return;
     }
-    if (rest_lp_step(r->accel_lp, f, fk_fmin(dt / p->rest_filter_time, 1.0))
+    if (rest_lp_step(r->accel_lp, f, fk_fmin(dt * w->inv_rest_filter_time, 1.0))
         > p->rest_accel_threshold * p->rest_accel_threshold)
         r->last_accel_violation = t;
 }
@@ -510,54 +537,53 @@ static int rest_at_rest(const fkq_rest *r, double t, const fkq_params *p)
     return t - fk_fmax(r->last_gyro_violation, r->last_accel_violation) >= p->rest_min_time;
 }
 
-/* mag_mismatch2: squared mismatch of a field with a reference, in units of the thresholds */
-FKQ_INLINE double mag_mismatch2(double norm, double dip, double ref_norm, double ref_dip, const fkq_params *p)
+/* MagFieldReference.update: the heading noise density (rad^2 s) of this sample. The reference's
+ * mag_mismatch2 ((norm - ref) / (mag_norm_threshold ref))^2 + ((dip - ref_dip) / mag_dip_threshold)^2 and
+ * mag_heading_noise_density mag_noise^2 + ((norm - ref) / ref)^2 + (dip - ref_dip)^2) / max(cos^2 ref_dip, 1e-2)
+ * mag_disturbance_time written out: the parameters' reciprocals from the workspace, one reciprocal of each
+ * reference's norm, the recent field's differences to the two references computed once for both measures,
+ * and the smaller of the two noise densities chosen before its one division (min(X1 / D1, X2 / D2) by
+ * X1 D2 <= X2 D1, D > 0): six divisions instead of seventeen, the same values to rounding */
+static double mag_update(fkq_mag_reference *m, double norm, double dip, double dt, double rate, const fkq_params *p,
+                         const fkq_workspace *w)
 {
-    const double en = (norm - ref_norm) / (p->mag_norm_threshold * ref_norm);
-    const double ed = (dip - ref_dip) / p->mag_dip_threshold;
-    return en * en + ed * ed;
-}
-
-/* mag_heading_noise_density: mag_noise^2 + (e / cos dip)^2 mag_disturbance_time */
-FKQ_INLINE double mag_heading_noise_density(double norm, double dip, double ref_norm, double ref_dip,
-                                            const fkq_params *p)
-{
-    const double en = (norm - ref_norm) / ref_norm;
-    const double ed = dip - ref_dip;
-    const double c = fk_cos_dip(ref_dip);
-    return p->mag_noise * p->mag_noise + (en * en + ed * ed) / fk_fmax(c * c, 1e-2) * p->mag_disturbance_time;
-}
-
-/* MagFieldReference.update: the heading noise density (rad^2 s) of this sample */
-static double mag_update(fkq_mag_reference *m, double norm, double dip, double dt, double rate, const fkq_params *p)
-{
-    const double r0 = p->mag_noise * p->mag_noise;
+    const double r0 = w->r_mag;
     if (isnan(m->ref_norm)) {
         m->ref_norm = m->cur_norm = m->earth_norm = norm;
         m->ref_dip = m->cur_dip = m->earth_dip = dip;
         m->trust = 1.0;
         return r0;
     }
-    const double consistent = fk_fmax(0.0, 1.0 - mag_mismatch2(norm, dip, m->cur_norm, m->cur_dip, p));
-    const double a_cur = fk_fmin(dt / p->mag_current_time, 1.0);
+    const double in = w->inv_mag_norm_threshold, id = w->inv_mag_dip_threshold;
+    const double ic = 1.0 / m->cur_norm;
+    const double en0 = (norm - m->cur_norm) * ic * in, ed0 = (dip - m->cur_dip) * id;
+    const double consistent = fk_fmax(0.0, 1.0 - (en0 * en0 + ed0 * ed0));
+    const double dtc = dt * w->inv_mag_current_time;
+    const double a_cur = fk_fmin(dtc, 1.0);
     m->cur_norm += a_cur * (norm - m->cur_norm);
     m->cur_dip += a_cur * (dip - m->cur_dip);
     /* the recent field, not the sample, is compared: sensor noise is no disturbance */
     /* the field may be explained by the (adapted) reference or by the earth field: the better one counts */
-    const double r = fk_fmin(mag_heading_noise_density(m->cur_norm, m->cur_dip, m->ref_norm, m->ref_dip, p),
-                          mag_heading_noise_density(m->cur_norm, m->cur_dip, m->earth_norm, m->earth_dip, p));
-    const double clean = fk_fmax(0.0, 1.0 - mag_mismatch2(m->cur_norm, m->cur_dip, m->ref_norm, m->ref_dip, p));
-    const double turning = p->mag_new_field_min_rate > 0 ? fk_fmin(1.0, rate / p->mag_new_field_min_rate) : 1.0;
+    const double nr = (m->cur_norm - m->ref_norm) / m->ref_norm, dr = m->cur_dip - m->ref_dip;
+    const double ne = (m->cur_norm - m->earth_norm) / m->earth_norm, de = m->cur_dip - m->earth_dip;
+    const double cr = fk_cos_dip(m->ref_dip), ce = fk_cos_dip(m->earth_dip);
+    const double x1 = nr * nr + dr * dr, d1 = fk_fmax(cr * cr, 1e-2);
+    const double x2 = ne * ne + de * de, d2 = fk_fmax(ce * ce, 1e-2);
+    const double r = r0 + (x1 * d2 <= x2 * d1 ? x1 / d1 : x2 / d2) * p->mag_disturbance_time;
+    const double enr = nr * in, edr = dr * id;
+    const double clean = fk_fmax(0.0, 1.0 - (enr * enr + edr * edr));
+    const double turning = p->mag_new_field_min_rate > 0 ? fk_fmin(1.0, rate * w->inv_mag_new_field_min_rate) : 1.0;
     m->age += dt;
     m->new_time = consistent <= 0.0 ? 0.0 : m->new_time + dt * consistent * turning * (1.0 - clean);
-    const double evidence = fk_fmin(1.0, m->new_time / p->mag_new_field_time);
+    const double evidence = fk_fmin(1.0, m->new_time * w->inv_mag_new_field_time);
     const double a_ref = dt / fk_fmin(p->mag_ref_time, m->age);
-    const double a = fk_fmin(a_ref * clean + dt / p->mag_new_field_time * evidence, 1.0);
+    const double a = fk_fmin(a_ref * clean + dt * w->inv_mag_new_field_time * evidence, 1.0);
     m->ref_norm += a * (norm - m->ref_norm);
     m->ref_dip += a * (dip - m->ref_dip);
     /* a recent field closer to the earth field than to the adapted reference: back to the earth field */
-    const double clean_earth = fk_fmax(0.0, 1.0 - mag_mismatch2(m->cur_norm, m->cur_dip, m->earth_norm, m->earth_dip, p));
-    const double a_back = fk_fmin(dt / p->mag_current_time * fk_fmax(0.0, clean_earth - clean), 1.0);
+    const double ene = ne * in, ede = de * id;
+    const double clean_earth = fk_fmax(0.0, 1.0 - (ene * ene + ede * ede));
+    const double a_back = fk_fmin(dtc * fk_fmax(0.0, clean_earth - clean), 1.0);
     m->ref_norm += a_back * (m->earth_norm - m->ref_norm);
     m->ref_dip += a_back * (m->earth_dip - m->ref_dip);
     const double a_earth = fk_fmin(a_ref * clean_earth, 1.0);
@@ -832,12 +858,13 @@ FKQ_INLINE void rows_times(const double P[36], const int off, const double g[3],
                             v2_mul(v2_ld(P + 6 * (off + 2) + j), g2)));
 }
 
-/* P <- P - sum_t x_t y_t^T for n terms (1..3, a constant where it is called) whose sum is symmetric: the upper
+/* P <- P - sum_t x_t y_t^T for n terms (1..3, a constant where it is called) whose sum is symmetric (att: the
+ * last term is zero outside the attitude block, x_t and y_t zero beyond their first three, and skipped there): the upper
  * triangle computed in pairs along the rows, and P written whole, row by row in pairs, the pairs left of
  * the diagonal from the upper triangle's (P stays exactly symmetric). Written in whole pairs: a pair read
  * back soon after two separate halves were written waits for them to reach the cache (no store
  * forwarding), which cost more than the arithmetic. */
-FKQ_INLINE void sym_update(double P[36], const int n, const double x[][6], const double y[][6])
+FKQ_INLINE void sym_update(double P[36], const int n, const int att, const double x[][6], const double y[][6])
 {
     fkv2 U[6][3];
     FKQ_UNROLL
@@ -850,7 +877,8 @@ FKQ_INLINE void sym_update(double P[36], const int n, const double x[][6], const
         for (int q = i / 2; q < 3; q++) {
             fkv2 acc = v2_mul(xi[0], v2_ld(y[0] + 2 * q));
             FKQ_UNROLL
-            for (int t = 1; t < n; t++) acc = v2_add(acc, v2_mul(xi[t], v2_ld(y[t] + 2 * q)));
+            for (int t = 1; t < n; t++)
+                if (!(att && t == n - 1 && (i >= 3 || q == 2))) acc = v2_add(acc, v2_mul(xi[t], v2_ld(y[t] + 2 * q)));
             U[i][q] = v2_sub(v2_ld(P + 6 * i + 2 * q), acc);
         }
     }
@@ -870,68 +898,72 @@ FKQ_INLINE void sym_update(double P[36], const int n, const double x[][6], const
  * direction of the specific force (a unit vector), R = r / dt_meas times I3, the correction projected to keep
  * the tilt (Pr = I - d d^T = I - h h^T).
  *
- * Written as two sequential scalar updates; the reference's 3-row block update (mekf.py, Mekf.correct) is
- * the same update, for two reasons (tests/estimators/test_quaternion_c.py: test_tilt_update_* checks it on
- * random P and attitudes against the reference, and test_sequential_block_equivalence the algebra in numpy):
- *  1. the measurement's component along h carries no information: h^T [h x] = 0, and the noise R I3 is
- *     isotropic, so in an orthonormal basis (b1, b2, h) the third row is noise alone, independent of the
- *     other two; the update is that of the rows g_i = b_i^T [h x] = (b_i x h)^T with innovations b_i . nu
- *     and the noise R I2 (S is block-diagonal in that basis, and P H^T h = -P [h x] h = 0: the third
- *     column of the gain is 0);
- *  2. with a diagonal R, the block update of those two rows is the sequential update by one row and then
- *     the other (the Kalman update's covariance reduction A = U S^-1 U^T and its correction W nu are
- *     u1 u1^T / s1 + u2' u2'^T / s2 and the sequential corrections, u2' = P1 g2 the second row's P H^T after
- *     the first update). The projection (Joseph's form of mekf_correct_m) acts on A and W nu only, so it is
- *     applied to their sums: P - A + (h^T A h) h h^T in the attitude block, P - A elsewhere.
- * About 250 floating-point operations instead of 600 for the 3x3 block with its inverse. */
-static void mekf_correct_tilt(fkq_state *s, const double h[3], const double nu[3], double R, double dx[6])
+ * Written as the update by two rows; the reference's 3-row block update (mekf.py, Mekf.correct) is the same
+ * update: the measurement's component along h carries no information (h^T [h x] = 0) and the noise R I3 is
+ * isotropic, so in an orthonormal basis (b1, b2, h) of body axes the third row is noise alone, independent
+ * of the other two (S is block-diagonal in that basis, and the gain's third column P [h x]^T h is 0). The
+ * other two rows are b_i^T [h x] = (b_i x h)^T, that is -b2^T and b1^T for a right-handed basis (b1 x b2 = h),
+ * with the innovations b_i . nu; their noise is R I2. The projection (Joseph's form, as mekf_correct_m) acts
+ * on the reduction A = U S^-1 U^T and the correction W nu only, so the 2-row ones take the 3-row ones' place:
+ * P - A + (h^T A h) h h^T in the attitude block, P - A elsewhere, dx = D W nu.
+ * tests/estimators/test_quaternion_c.py holds it to the reference on random P and attitudes
+ * (test_tilt_update_matches_block_update) and checks the algebra in numpy (test_tilt_update_two_rows). A 2x2
+ * S instead of a 3x3: about 200 floating-point operations instead of 600, one division instead of four. */
+static int mekf_correct_tilt(fkq_state *s, const double h[3], const double nu[3], double r, double dt, double dx[6])
 {
     double *P = s->P;
-    /* b1, b2: an orthonormal basis of the plane normal to the unit h (Duff et al., "Building an orthonormal
-     * basis, revisited", JCGT 2017): no square root, one division by |sg + h_z| >= 1 */
+    /* b1, b2: a right-handed orthonormal basis of the plane normal to the unit h (Duff et al., "Building an
+     * orthonormal basis, revisited", JCGT 2017): no square root, one division by |sg + h_z| >= 1 */
     const double sg = h[2] < 0.0 ? -1.0 : 1.0;
     const double a = -1.0 / (sg + h[2]);
     const double bb = h[0] * h[1] * a;
     const double b1[3] = {1.0 + sg * h[0] * h[0] * a, sg * bb, -sg * h[0]};
     const double b2[3] = {bb, sg + h[1] * h[1] * a, -h[1]};
-    const double g1[3] = {b1[1] * h[2] - b1[2] * h[1], b1[2] * h[0] - b1[0] * h[2], b1[0] * h[1] - b1[1] * h[0]};
-    const double g2[3] = {b2[1] * h[2] - b2[2] * h[1], b2[2] * h[0] - b2[0] * h[2], b2[0] * h[1] - b2[1] * h[0]};
-    const double n1 = b1[0] * nu[0] + b1[1] * nu[1] + b1[2] * nu[2];
+    /* the rows -b2, b1 with the innovations b1 . nu, b2 . nu: as rows b2, b1 with -b1 . nu, b2 . nu */
+    const double n1 = -(b1[0] * nu[0] + b1[1] * nu[1] + b1[2] * nu[2]);
     const double n2 = b2[0] * nu[0] + b2[1] * nu[1] + b2[2] * nu[2];
-    /* u_i = P g_i */
+    /* U = P H^T = [u1, u2], S = H U + (r / dt) I2 = S' / dt with S' = dt H U + r I2: S^-1 = dt S'^-1, one
+     * division */
     double u1[6], u2[6];
-    rows_times(P, 0, g1, u1);
-    rows_times(P, 0, g2, u2);
-    const double k1 = 1.0 / (g1[0] * u1[0] + g1[1] * u1[1] + g1[2] * u1[2] + R);
-    const double f = (g2[0] * u1[0] + g2[1] * u1[1] + g2[2] * u1[2]) * k1;
-    FKQ_UNROLL
-    for (int i = 0; i < 6; i++) u2[i] -= f * u1[i];
-    const double k2 = 1.0 / (g2[0] * u2[0] + g2[1] * u2[1] + g2[2] * u2[2] + R);
-    /* the optimal correction, then projected to keep the tilt */
-    const double e1 = n1 * k1;
-    FKQ_UNROLL
-    for (int i = 0; i < 6; i++) dx[i] = u1[i] * e1;
-    const double e2 = (n2 - (g2[0] * dx[0] + g2[1] * dx[1] + g2[2] * dx[2])) * k2;
-    FKQ_UNROLL
-    for (int i = 0; i < 6; i++) dx[i] += u2[i] * e2;
+    rows_times(P, 0, b2, u1);
+    rows_times(P, 0, b1, u2);
+    const double s11 = (b2[0] * u1[0] + b2[1] * u1[1] + b2[2] * u1[2]) * dt + r;
+    const double s12 = (b1[0] * u1[0] + b1[1] * u1[1] + b1[2] * u1[2]) * dt;
+    const double s22 = (b1[0] * u2[0] + b1[1] * u2[1] + b1[2] * u2[2]) * dt + r;
+    const double det = s11 * s22 - s12 * s12;
+    /* a covariance so large that S's determinant overflows (a gap the filter cannot integrate): the 3x3 block
+     * form, whose inverse turns it into NaN as the reference's does (the caller sees a non-finite estimate) */
+    if (!(det > 0.0 && det <= 1.7976931348623157e308)) return 0;
+    const double id = dt / det;
+    const double i11 = s22 * id, i12 = -s12 * id, i22 = s11 * id;
+    /* W = U S^-1 = [w1, w2]; dx = D W nu; A = W U^T */
+    double x[3][6], y[3][6];
+    memcpy(y[0], u1, sizeof u1);
+    memcpy(y[1], u2, sizeof u2);
+    {
+        const fkv2 I11 = v2_1(i11), I12 = v2_1(i12), I22 = v2_1(i22), N1 = v2_1(n1), N2 = v2_1(n2);
+        FKQ_UNROLL
+        for (int j = 0; j < 6; j += 2) {
+            const fkv2 p1 = v2_ld(u1 + j), p2 = v2_ld(u2 + j);
+            const fkv2 w1 = v2_add(v2_mul(p1, I11), v2_mul(p2, I12)), w2 = v2_add(v2_mul(p1, I12), v2_mul(p2, I22));
+            v2_st(x[0] + j, w1);
+            v2_st(x[1] + j, w2);
+            v2_st(dx + j, v2_add(v2_mul(w1, N1), v2_mul(w2, N2)));
+        }
+    }
     const double along = h[0] * dx[0] + h[1] * dx[1] + h[2] * dx[2];
     FKQ_UNROLL
     for (int i = 0; i < 3; i++) dx[i] -= h[i] * along;
     /* P - A + (h^T A h) h h^T (the last term in the attitude block only) */
-    const double a1 = h[0] * u1[0] + h[1] * u1[1] + h[2] * u1[2];
-    const double a2 = h[0] * u2[0] + h[1] * u2[1] + h[2] * u2[2];
-    const double c = a1 * a1 * k1 + a2 * a2 * k2;
-    double x[3][6], y[3][6];
+    const double c = (h[0] * x[0][0] + h[1] * x[0][1] + h[2] * x[0][2]) * (h[0] * u1[0] + h[1] * u1[1] + h[2] * u1[2])
+                     + (h[0] * x[1][0] + h[1] * x[1][1] + h[2] * x[1][2]) * (h[0] * u2[0] + h[1] * u2[1] + h[2] * u2[2]);
     FKQ_UNROLL
     for (int i = 0; i < 6; i++) {
-        x[0][i] = u1[i] * k1;
-        y[0][i] = u1[i];
-        x[1][i] = u2[i] * k2;
-        y[1][i] = u2[i];
         x[2][i] = i < 3 ? -c * h[i] : 0.0;
         y[2][i] = i < 3 ? h[i] : 0.0;
     }
-    sym_update(P, 3, x, y);
+    sym_update(P, 3, 1, x, y);
+    return 1;
 }
 
 /* Mekf.correct for a heading update (magnetometer, course, computed heading): H = [d^T, 0], d = NED down in
@@ -939,12 +971,12 @@ static void mekf_correct_tilt(fkq_state *s, const double h[3], const double nu[3
  * for m = 1 written out: with u = P H^T, a = d . u[:3], k = 1 / (a + R), A = k u u^T, g = A d = a k u[:3] and
  * d^T g = a^2 k, the attitude block P - d g^T - g d^T + (d^T g) d d^T is P - a k (d w^T + w d^T) with
  * w = u[:3] - (a / 2) d; P - A elsewhere; the correction d (a k nu) on the attitude, k nu u[3:] on the bias. */
-static void mekf_correct_heading(fkq_state *s, const double d[3], double nu, double R, double dx[6])
+static void mekf_correct_heading(fkq_state *s, const double d[3], double nu, double r, double dt, double dx[6])
 {
     double *P = s->P, u[6];
     rows_times(P, 0, d, u);
     const double a = d[0] * u[0] + d[1] * u[1] + d[2] * u[2];
-    const double k = 1.0 / (a + R);
+    const double k = dt / (a * dt + r);   /* 1 / (a + r / dt) */
     const double e = nu * k, ak = a * k;
     FKQ_UNROLL
     for (int i = 0; i < 3; i++) {
@@ -962,14 +994,14 @@ static void mekf_correct_heading(fkq_state *s, const double d[3], double nu, dou
         x[1][i] = -(z * k);
         y[1][i] = z;
     }
-    sym_update(P, 2, x, y);
+    sym_update(P, 2, 1, x, y);
 }
 
 /* Mekf.correct for the bias measurement at rest: H = [0, I], R = r / dt_meas times I3, no projection. With a
  * diagonal R the block update is the sequential update by its three rows (the Kalman update's reduction
  * A = U S^-1 U^T and correction are the sums of the rows' sequential ones: the same reason as
  * mekf_correct_tilt's second), and each row's P H^T is a column of P: no product, no 3x3 inverse. */
-static void mekf_correct_rest(fkq_state *s, const double nu[3], double R, double dx[6])
+static void mekf_correct_rest(fkq_state *s, const double nu[3], double r, double dt, double dx[6])
 {
     double *P = s->P, u[3][6], x[3][6], k[3];
     for (int i = 0; i < 6; i++) dx[i] = 0.0;
@@ -984,7 +1016,7 @@ static void mekf_correct_rest(fkq_state *s, const double nu[3], double R, double
             FKQ_UNROLL
             for (int i = 0; i < 6; i++) u[t][i] -= u[r][i] * f;
         }
-        k[t] = 1.0 / (u[t][3 + t] + R);
+        k[t] = dt / (u[t][3 + t] * dt + r);   /* 1 / (u + r / dt) */
         const double e = (nu[t] - dx[3 + t]) * k[t];
         FKQ_UNROLL
         for (int i = 0; i < 6; i++) {
@@ -992,7 +1024,7 @@ static void mekf_correct_rest(fkq_state *s, const double nu[3], double R, double
             x[t][i] = u[t][i] * k[t];
         }
     }
-    sym_update(P, 3, x, u);
+    sym_update(P, 3, 0, x, u);
 }
 
 /* Mekf.correct, specialised at compile time for each channel's (m, off) and its callers' projection (the
@@ -1003,12 +1035,12 @@ static void mekf_correct(fkq_state *s, int channel, const double *Hb, const doub
 {
     if (channel == FKQ_ACCEL && keep == KEEP_TILT) {
         const double h[3] = {Hb[7], Hb[2], Hb[3]};   /* Hb = [h x] */
-        mekf_correct_tilt(s, h, nu, r / dt_meas, dx);
+        if (!mekf_correct_tilt(s, h, nu, r, dt_meas, dx)) mekf_correct_m(s, 3, Hb, 0, 1, nu, r, dt_meas, KEEP_TILT, dx);
     } else if (channel == FKQ_ACCEL) mekf_correct_m(s, 3, Hb, 0, 1, nu, r, dt_meas, keep, dx);
     else if ((channel == FKQ_MAG || channel == FKQ_COURSE) && keep == KEEP_DOWN)
-        mekf_correct_heading(s, Hb, nu[0], r / dt_meas, dx);
+        mekf_correct_heading(s, Hb, nu[0], r, dt_meas, dx);
     else if (channel == FKQ_MAG || channel == FKQ_COURSE) mekf_correct_m(s, 1, Hb, 0, 0, nu, r, dt_meas, keep, dx);
-    else if (channel == FKQ_REST && keep == KEEP_NONE && Hb == I3) mekf_correct_rest(s, nu, r / dt_meas, dx);
+    else if (channel == FKQ_REST && keep == KEEP_NONE && Hb == I3) mekf_correct_rest(s, nu, r, dt_meas, dx);
     else mekf_correct_m(s, 3, Hb, 3, 0, nu, r, dt_meas, keep, dx);
 }
 
@@ -1684,7 +1716,7 @@ int fkq_gyro(const fkq_params *p, const fkq_workspace *w, fkq_state *s, double t
     }
     s->t_gyro = t;
     if (dt > 0) s->dt_gyro = dt;
-    rest_update_gyro(&s->rest, t, g, dt, p, s->b, rest_rate_limit(p, s->P));
+    rest_update_gyro(&s->rest, t, g, dt, p, w, s->b, rest_rate_limit(p, s->P));
     if (!s->have_q) return 0;
     for (int i = 0; i < 3; i++) s->omega_hat[i] = g[i] - s->b[i];
     if (dt > 0) {
@@ -1733,9 +1765,9 @@ void fkq_accel(const fkq_params *p, const fkq_workspace *w, fkq_state *s, double
 {
     const double dt = interval(s, t, s->t_accel);
     s->t_accel = t;
-    rest_update_accel(&s->rest, t, f, dt, p);
-    const double fn = sqrt(f[0] * f[0] + f[1] * f[1] + f[2] * f[2]);
-    if (fn < 1e-9) {
+    rest_update_accel(&s->rest, t, f, dt, p, w);
+    /* |f| < 1e-9, compared squared (no square root) */
+    if (f[0] * f[0] + f[1] * f[1] + f[2] * f[2] < 1e-18) {
         counts[FKQ_C_ACCEL_ZERO]++;
         return;
     }
@@ -1750,18 +1782,17 @@ void fkq_accel(const fkq_params *p, const fkq_workspace *w, fkq_state *s, double
     }
     /* every sample enters the low-pass: dropping the large ones would bias its mean; it runs while GPS
      * fixes arrive too, so that it is current when an outage begins */
+    const double a_lp = p->accel_filter_time <= 0 ? 1.0 : fk_fmin(dt * w->inv_accel_filter_time, 1.0);
     if (!s->have_accel_lp || p->accel_filter_time <= 0) {
         memcpy(s->accel_lp, f, sizeof s->accel_lp);
         s->have_accel_lp = 1;
     } else {
-        const double a = fk_fmin(dt / p->accel_filter_time, 1.0);
-        for (int i = 0; i < 3; i++) s->accel_lp[i] = s->accel_lp[i] + a * (f[i] - s->accel_lp[i]);
+        for (int i = 0; i < 3; i++) s->accel_lp[i] = s->accel_lp[i] + a_lp * (f[i] - s->accel_lp[i]);
     }
     /* the centripetal acceleration from the gyro and the last GPS speed, through the same low-pass */
     {
         const double c = centripetal_magnitude(s->omega_hat, s->gps.speed);
-        const double a = p->accel_filter_time <= 0 ? 1.0 : fk_fmin(dt / p->accel_filter_time, 1.0);
-        s->centripetal_lp += a * (c - s->centripetal_lp);
+        s->centripetal_lp += a_lp * (c - s->centripetal_lp);
     }
     if (s->heading_initialized && gps_fresh(&s->gps, t, p)) {
         /* with GPS the tilt is updated at each fix from the interval means (gps_tilt), whose dynamic
@@ -1782,19 +1813,20 @@ void fkq_accel(const fkq_params *p, const fkq_workspace *w, fkq_state *s, double
     }
     s->accel_gated = 0;
     double y[3], h[3], nu[3], Hb[9], dx[6];
-    for (int i = 0; i < 3; i++) y[i] = lp[i] / ln;
+    const double iln = 1.0 / ln;
+    for (int i = 0; i < 3; i++) y[i] = lp[i] * iln;
     accel_prediction(s->q, h);
     const double c = h[0] * y[0] + h[1] * y[1] + h[2] * y[2];
     s->innovation_norm = fk_acos(fk_fmax(-1.0, fk_fmin(1.0, c)));
     for (int i = 0; i < 3; i++) nu[i] = y[i] - h[i];
     accel_jacobian(s->q, Hb);
-    const double e = s->centripetal_lp / p->gravity;   /* centripetal_noise_density */
+    const double e = s->centripetal_lp * w->inv_gravity;   /* centripetal_noise_density */
     double Ha[9];
     if (s->ba_active) accel_bias_jacobian(y, ln, Ha);
     /* in an outage the dynamic acceleration is unknown, and a long turn's centripetal acceleration is fixed in
      * the body like a bias: the bias is only considered here, learnt from the per-fix gravity (gps_tilt) */
     correct_ba(p, w, s, FKQ_ACCEL, Hb, 0, s->ba_active ? Ha : NULL, s->ba_active, nu,
-               accel_noise_density(ln, p) + e * e * p->accel_filter_time, dt, KEEP_TILT, dx);
+               accel_noise_density_w(ln, p, w) + e * e * p->accel_filter_time, dt, KEEP_TILT, dx);
     apply_correction(s, dx);
 }
 
@@ -1817,7 +1849,7 @@ void fkq_mag(const fkq_params *p, const fkq_workspace *w, fkq_state *s, double t
     }
     const double *wh = s->omega_hat;
     const double rate = sqrt(wh[0] * wh[0] + wh[1] * wh[1] + wh[2] * wh[2]);
-    const double r = mag_update(&s->mag, norm, fk_atan2(v[2], hor), dt, rate, p);
+    const double r = mag_update(&s->mag, norm, fk_atan2(v[2], hor), dt, rate, p, w);
     s->mag_r = r;
     const double nu = fk_remainder_2pi(p->declination - fk_atan2(v[1], v[0]));
     s->mag_innovation = nu;
@@ -1974,7 +2006,7 @@ void fkq_row(const fkq_params *p, const fkq_state *s, int has_mag, const fkq_out
         double q[4];
         for (int i = 0; i < 4; i++) q[i] = sg * s->q[i];
         /* quat_to_euler normalises first */
-        const double k = 1.0 / sqrt(q[0] * q[0] + q[1] * q[1] + q[2] * q[2] + q[3] * q[3]);
+        const double k = inv_norm(q[0] * q[0] + q[1] * q[1] + q[2] * q[2] + q[3] * q[3]);
         const double w = q[0] * k, x = q[1] * k, y = q[2] * k, z = q[3] * k;
         a[0] = fk_atan2(2 * (w * x + y * z), 1 - 2 * (x * x + y * y));
         a[1] = fk_asin(fk_fmax(-1.0, fk_fmin(1.0, 2 * (w * y - x * z))));
@@ -2089,6 +2121,18 @@ int fkq_drive(const fkq_params *p, const fkq_workspace *w, fkq_state *s, const f
     } else if (n_live > 0 && lock_step(streams, live, n_live)) {
         const long n = streams[live[0]].n;
         const double *t = streams[live[0]].t;
+        const fkq_stream *sg = &streams[FKQ_PORT_GYRO], *sa = &streams[FKQ_PORT_ACCEL], *sm = &streams[FKQ_PORT_MAG];
+        if (n_live >= 2 && n_live <= 3 && live[0] == FKQ_PORT_GYRO && live[1] == FKQ_PORT_ACCEL
+            && (n_live == 2 || live[2] == FKQ_PORT_MAG)) {
+            /* an IMU's 9D or 6D streams: the same loop with the ports known, so that each event's handler
+             * is called directly */
+            for (long i = 0; i < n; i++) {
+                drive_event(p, w, s, FKQ_PORT_GYRO, t[i], sg->v + i * sg->stride, has_mag, o, &out, &pending, counts);
+                drive_event(p, w, s, FKQ_PORT_ACCEL, t[i], sa->v + i * sa->stride, has_mag, o, &out, &pending, counts);
+                if (n_live == 3)
+                    drive_event(p, w, s, FKQ_PORT_MAG, t[i], sm->v + i * sm->stride, has_mag, o, &out, &pending, counts);
+            }
+        } else
         for (long i = 0; i < n; i++)
             for (int a = 0; a < n_live; a++) {
                 const fkq_stream *st = &streams[live[a]];
@@ -2217,6 +2261,17 @@ void fkq_init_workspace(const fkq_params *p, fkq_workspace *w)
     w->qb = p->gyro_bias_noise * p->gyro_bias_noise;
     w->qk = p->gyro_scale_noise * p->gyro_scale_noise;
     w->r_accel_ref = accel_noise_density(p->gravity, p);
+    /* the reciprocals of the per-sample path (a product in place of a division; 0 for a parameter that is
+     * not usable, whose path is not taken) */
+    w->inv_gravity = 1.0 / p->gravity;
+    w->accel_a2 = (p->accel_noise / p->gravity) * (p->accel_noise / p->gravity);
+    w->inv_accel_filter_time = p->accel_filter_time > 0 ? 1.0 / p->accel_filter_time : 0.0;
+    w->inv_rest_filter_time = p->rest_filter_time > 0 ? 1.0 / p->rest_filter_time : 0.0;
+    w->inv_mag_current_time = p->mag_current_time > 0 ? 1.0 / p->mag_current_time : 0.0;
+    w->inv_mag_new_field_time = p->mag_new_field_time > 0 ? 1.0 / p->mag_new_field_time : 0.0;
+    w->inv_mag_new_field_min_rate = p->mag_new_field_min_rate > 0 ? 1.0 / p->mag_new_field_min_rate : 0.0;
+    w->inv_mag_norm_threshold = p->mag_norm_threshold > 0 ? 1.0 / p->mag_norm_threshold : 0.0;
+    w->inv_mag_dip_threshold = p->mag_dip_threshold > 0 ? 1.0 / p->mag_dip_threshold : 0.0;
     w->r_mag = p->mag_noise * p->mag_noise;
     w->r_rest = p->rest_gyro_noise * p->rest_gyro_noise;
     w->r_course = p->gps_course_noise * p->gps_course_noise + 1e-6;
@@ -2238,6 +2293,31 @@ void fkq_init_state(fkq_state *s)
     s->gains = 0;
 }
 
+int fkq_mekf_correct(const double q[4], double P[36], int channel, const double *nu, double r, double dt,
+                     double dx[6])
+{
+    static const fkq_state zero;
+    fkq_state s = zero;
+    double Hb[9];
+    int keep;
+    memcpy(s.q, q, sizeof s.q);
+    memcpy(s.P, P, sizeof s.P);
+    if (channel == FKQ_ACCEL) {
+        accel_jacobian(q, Hb);
+        keep = KEEP_TILT;
+    } else if (channel == FKQ_MAG || channel == FKQ_COURSE) {
+        down_in_body(q, Hb);
+        keep = KEEP_DOWN;
+    } else if (channel == FKQ_REST) {
+        keep = KEEP_NONE;
+    } else {
+        return FKQ_ERR_PARAM;
+    }
+    mekf_correct(&s, channel, channel == FKQ_REST ? I3 : Hb, nu, r, dt, keep, dx);
+    memcpy(P, s.P, sizeof s.P);
+    return FKQ_OK;
+}
+
 double fkq_libm(int which, double a, double b)
 {
     switch (which) {
@@ -2253,6 +2333,7 @@ double fkq_libm(int which, double a, double b)
         sincos_small(a, &sh, &ch);
         return which == 5 ? sh : ch;
     }
+    case 7: return inv_norm(a);
     default: return NAN;
     }
 }

@@ -116,6 +116,11 @@ class Mekf(QuaternionEstimator):
     ) -> np.ndarray:
         if self.st.ba_active:
             return self._correct_augmented(H, nu, r, dt_meas, keep, Ha, consider)
+        # The readable block update. The C core (core/src/quaternion.c) computes the same update in cheaper
+        # forms: the accelerometer's 3 rows [h x] as the 2 rows normal to h (the row along h, h^T [h x] = 0,
+        # is noise alone, and R I3 is isotropic), the bias at rest as 3 sequential scalar updates (R is
+        # diagonal), the heading update's Joseph form as P - k u u^T + k z z^T (z = (I - D) u);
+        # tests/estimators/test_mekf_c_updates.py checks the algebra and holds the two to round-off.
         R = r / dt_meas  # discrete variance of one sample
         P = self.P
         PHt = P @ H.T  # (6, m)

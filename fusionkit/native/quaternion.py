@@ -198,6 +198,8 @@ def _declare(lib: ctypes.CDLL) -> None:
     lib.fkq_struct_size.argtypes = [ctypes.c_int]
     lib.fkq_struct_size.restype = ctypes.c_size_t
     lib.fkq_check_params.argtypes = [vp, ctypes.c_char_p, ctypes.c_size_t]
+    if hasattr(lib, "fkq_mekf_correct"):  # a test entry point (mekf_correct); absent from older builds
+        lib.fkq_mekf_correct.argtypes = [vp, vp, ctypes.c_int, vp, _d, _d, vp]
     lib.fkq_init_workspace.argtypes = [vp, vp]
     lib.fkq_init_workspace.restype = None
     lib.fkq_init_state.argtypes = [vp]
@@ -432,7 +434,28 @@ def observer_gain(
     return L, Sigma
 
 
-LIBM = ("atan2", "asin", "acos", "cos_dip", "remainder_2pi", "sin_half_step", "cos_half_step")
+CHANNELS = ("accel", "mag", "course", "rest")
+"""The measurement channels in the C core's order (fkq_channel), as bplpo_quaternion.CHANNELS."""
+
+
+def mekf_correct(q: Any, P: Any, channel: str, nu: Any, r: float, dt: float) -> tuple[np.ndarray, np.ndarray]:
+    """``(P, dx)`` after the C core's mekf update of one channel (``fkq_mekf_correct``: "accel" the tilt
+    update, "mag" and "course" the heading update, "rest" the bias at rest) on the attitude q and the
+    covariance P (6, 6) with the noise r / dt, to test it against :meth:`fusionkit.estimators.mekf.Mekf.correct`."""
+    lib = _lib()
+    qa = np.ascontiguousarray(q, dtype=np.float64)
+    Pa = np.array(P, dtype=np.float64, order="C")  # a copy: the core updates it in place
+    nua = np.ascontiguousarray(np.atleast_1d(nu), dtype=np.float64)
+    if qa.shape != (4,) or Pa.shape != (6, 6) or channel not in CHANNELS:
+        raise ValueError(f"q (4,), P (6, 6) and a channel of {CHANNELS}, got {qa.shape}, {Pa.shape}, {channel!r}")
+    dx = np.empty(6)
+    st = lib.fkq_mekf_correct(_addr(qa), _addr(Pa), CHANNELS.index(channel), _addr(nua), float(r), float(dt), _addr(dx))
+    if st != 0:
+        raise CCoreError(f"fkq_mekf_correct failed with status {st}")
+    return Pa, dx
+
+
+LIBM = ("atan2", "asin", "acos", "cos_dip", "remainder_2pi", "sin_half_step", "cos_half_step", "inv_sqrt")
 """The C core's inline replacements of libm functions (``fkq_libm``'s ``which``), for tests against libm."""
 
 
@@ -451,9 +474,11 @@ __all__ = [
     "STATUS",
     "WIDTHS",
     "LIBM",
+    "CHANNELS",
     "QuaternionCore",
     "libm",
     "make_params",
+    "mekf_correct",
     "observer_gain",
     "quaternion_available",
     "quaternion_unavailable_reason",

@@ -107,3 +107,14 @@ def test_sine_and_cosine_of_a_half_step_within_an_ulp(name, ref):
     worst = max(ulps(qcore.libm(name, h), getattr(mpmath, ref)(mpmath.mpf(h))) for h in hs if h != 0.0)
     assert worst <= 1.0, worst
     assert math.isnan(qcore.libm(name, 0.051))  # beyond the series' range: never taken there
+
+
+def test_inverse_square_root_of_a_squared_norm_within_an_ulp():
+    """quat_unit's and the output row's 1 / sqrt(n) of a quaternion's squared norm: 1 - e/2 + 3 e^2/8 for
+    n = 1 + e, |e| < 1e-6 (every normalisation of the per-sample path), libm's square root beyond."""
+    rng = np.random.default_rng(5)
+    ns = np.concatenate([1.0 + rng.uniform(-1e-6, 1e-6, 3000), 1.0 + 10.0 ** -rng.uniform(6, 16, 500)])
+    ns = np.concatenate([ns, 1.0 - 10.0 ** -rng.uniform(6, 16, 500), [1.0, 1 + 0.999e-6, 1 - 0.999e-6, 0.5, 2.0, 1e-3]])
+    worst = max(ulps(qcore.libm("inv_sqrt", n), 1 / mpmath.sqrt(mpmath.mpf(n))) for n in ns)
+    assert worst <= 1.0, worst
+    assert qcore.libm("inv_sqrt", 1.0) == 1.0
