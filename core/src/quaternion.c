@@ -1715,18 +1715,31 @@ int fkq_gyro(const fkq_params *p, const fkq_workspace *w, fkq_state *s, double t
         return 0;
     }
     s->t_gyro = t;
+    const double prev_dt = s->dt_gyro;   /* NaN before the second sample: no gap */
     if (dt > 0) s->dt_gyro = dt;
     rest_update_gyro(&s->rest, t, g, dt, p, w, s->b, rest_rate_limit(p, s->P));
     if (!s->have_q) return 0;
+    double w_prev[3];
+    memcpy(w_prev, s->omega_hat, sizeof w_prev);
     for (int i = 0; i < 3; i++) s->omega_hat[i] = g[i] - s->b[i];
     if (dt > 0) {
+        /* an unmeasured stretch (gyro_gap_noise): the mean of the rates at its ends; the variance of what the
+         * rate did in between added after the prediction */
+        const int gap = p->gyro_gap_noise > 0 && dt > FKQ_GAP_FACTOR * prev_dt;
+        double w_step[3];
+        for (int i = 0; i < 3; i++) w_step[i] = gap ? 0.5 * (w_prev[i] + s->omega_hat[i]) : s->omega_hat[i];
         rot_step st;
-        rot_step_init(s->omega_hat, dt, &st);
+        rot_step_init(w_step, dt, &st);
         propagate(s->q, &st);
         /* the low-passed specific force is fixed in the navigation frame: turn it with the body */
         if (s->have_accel_lp) rotate_into_new_body(s->accel_lp, &st);
         if (s->f_time > 0) rotate_into_new_body(s->f_sum, &st);
         predict(p, w, s, &st, dt);
+        if (gap) {
+            counts[FKQ_C_GYRO_GAP]++;
+            const double add = p->gyro_gap_noise * p->gyro_gap_noise * dt * dt * dt / 12.0;
+            for (int i = 0; i < 3; i++) s->P[7 * i] += add;
+        }
     }
     const int rest = at_rest(p, s, t);
     const int active = (!s->accel_gated ? 1 << FKQ_ACCEL : 0)
@@ -1901,11 +1914,95 @@ void fkq_heading(const fkq_params *p, const fkq_workspace *w, fkq_state *s, doub
     heading_fix(p, w, s, FKQ_MAG, nu, r, dt, r / dt);
 }
 
+/* level_to_gravity: q rotated so that its predicted gravity direction is y = f_mean - R(q)^T a_nav, normalised,
+ * by fixed-point steps q <- q exp(angle(h, y) (y x h) / |y x h|), each followed by the rotation about NED down
+ * that restores the heading of body x; returns |y| */
+static double level_to_gravity(double q[4], const double f_mean[3], const double a_nav[3])
+{
+    double ln = 0.0;
+    const double psi = body_x_heading(q);
+    for (int it = 0; it < FKQ_LEVEL_MAX_ITERATIONS; it++) {
+        double R[9], y[3], h[3], e[4], out[4];
+        quat_matrix(q, R);
+        for (int i = 0; i < 3; i++) y[i] = f_mean[i] - (R[i] * a_nav[0] + R[3 + i] * a_nav[1] + R[6 + i] * a_nav[2]);
+        ln = sqrt(y[0] * y[0] + y[1] * y[1] + y[2] * y[2]);
+        if (ln < 1e-9) break;
+        for (int i = 0; i < 3; i++) y[i] = y[i] / ln;
+        accel_prediction(q, h);
+        const double cx = y[1] * h[2] - y[2] * h[1], cy = y[2] * h[0] - y[0] * h[2], cz = y[0] * h[1] - y[1] * h[0];
+        const double sn = sqrt(cx * cx + cy * cy + cz * cz);
+        const double angle = atan2(sn, h[0] * y[0] + h[1] * y[1] + h[2] * y[2]);
+        if (sn < 1e-300 || angle < 1e-12) break;
+        const double k = angle / sn;
+        quat_exp(k * cx, k * cy, k * cz, e);
+        quat_mul(q, e, out);
+        quat_unit(out);
+        memcpy(q, out, sizeof out);
+        /* the heading of body x stays (the course set it) */
+        rotate_about_down(q, remainder(psi - body_x_heading(q), 2.0 * FKQ_PI));
+    }
+    return ln;
+}
+
+/* reset_tilt_variance: the attitude variance about the two horizontal axes set to var, their correlations
+ * removed (T P T^T with T = diag(d d^T, I), plus var (I - d d^T)); with the accelerometer bias, the tilt rows
+ * of Pba go too */
+static void reset_tilt_variance(fkq_state *s, double var)
+{
+    double d[3], T[36], TP[36];
+    double *P = s->P;
+    down_in_body(s->q, d);
+    for (int i = 0; i < 36; i++) T[i] = 0.0;
+    for (int i = 3; i < 6; i++) T[7 * i] = 1.0;
+    for (int i = 0; i < 3; i++)
+        for (int j = 0; j < 3; j++) T[6 * i + j] = d[i] * d[j];
+    for (int i = 0; i < 6; i++)
+        for (int j = 0; j < 6; j++) {
+            double c = 0.0;
+            for (int k = 0; k < 6; k++) c += T[6 * i + k] * P[6 * k + j];
+            TP[6 * i + j] = c;
+        }
+    for (int i = 0; i < 6; i++)
+        for (int j = 0; j < 6; j++) {
+            double c = 0.0;
+            for (int k = 0; k < 6; k++) c += TP[6 * i + k] * T[6 * j + k];
+            P[6 * i + j] = c;
+        }
+    for (int i = 0; i < 3; i++)
+        for (int j = 0; j < 3; j++) P[6 * i + j] += var * ((i == j ? 1.0 : 0.0) - d[i] * d[j]);
+    for (int i = 0; i < 6; i++)
+        for (int j = i + 1; j < 6; j++) P[6 * i + j] = P[6 * j + i] = 0.5 * (P[6 * i + j] + P[6 * j + i]);
+    if (s->ba_active)
+        for (int j = 0; j < 3; j++) {
+            const double c = d[0] * s->Pba[j] + d[1] * s->Pba[3 + j] + d[2] * s->Pba[6 + j];
+            for (int i = 0; i < 3; i++) s->Pba[3 * i + j] = d[i] * c;
+        }
+}
+
 /* _gps_tilt: the mean specific force over a fix interval of T s minus the mean acceleration is gravity */
 static void gps_tilt(const fkq_params *p, const fkq_workspace *w, fkq_state *s, const double a_nav[3],
                      const double f_mean[3], double T, long counts[FKQ_N_COUNTS])
 {
     double R[9], y[3], h[3], nu[3], Hb[9], dx[6];
+    if (!s->tilt_leveled) {
+        /* the first gravity measured with the vehicle's acceleration removed sets the tilt (the first
+         * accelerometer sample's tilt holds a moving vehicle's acceleration) */
+        double q[4], h0[3], h1[3];
+        memcpy(q, s->q, sizeof q);
+        const double l0 = level_to_gravity(q, f_mean, a_nav);
+        if (fabs(l0 - p->gravity) > p->accel_gate || l0 < 1e-9) {
+            s->accel_gated = 1;
+            counts[FKQ_C_ACCEL_GATED]++;
+            return;
+        }
+        accel_prediction(s->q, h0);
+        accel_prediction(q, h1);
+        s->innovation_norm = acos(fmax(-1.0, fmin(1.0, h0[0] * h1[0] + h0[1] * h1[1] + h0[2] * h1[2])));
+        memcpy(s->q, q, sizeof q);
+        s->tilt_leveled = 1;
+        reset_tilt_variance(s, gps_tilt_noise_density(T, p) / T);
+        return;
+    }
     quat_matrix(s->q, R);
     for (int i = 0; i < 3; i++) y[i] = f_mean[i] - (R[i] * a_nav[0] + R[3 + i] * a_nav[1] + R[6 + i] * a_nav[2]);
     const double ln = sqrt(y[0] * y[0] + y[1] * y[1] + y[2] * y[2]);
@@ -2203,6 +2300,7 @@ void fkq_default_params(fkq_params *p)
     p->rest_filter_time = 0.5;
     p->rest_min_time = 1.5;
     p->rest_gyro_noise = 0.003;
+    p->gyro_gap_noise = 0.0;
     p->gain_refresh_steps = 8;
     p->hybrid_order = 2;
     p->hybrid_intervals = 1;
@@ -2218,6 +2316,8 @@ int fkq_check_params(const fkq_params *p, char *message, size_t size)
     if (!(p->rest_filter_time > 0)) FKQ_REFUSE("rest_filter_time must be > 0, got %g", p->rest_filter_time);
     if (!(p->mag_noise > 0)) FKQ_REFUSE("mag_noise must be > 0, got %g", p->mag_noise);
     if (!(p->rest_gyro_noise > 0)) FKQ_REFUSE("rest_gyro_noise must be > 0, got %g", p->rest_gyro_noise);
+    if (!(p->gyro_gap_noise >= 0 && isfinite(p->gyro_gap_noise)))
+        FKQ_REFUSE("gyro_gap_noise must be finite and >= 0, got %g", p->gyro_gap_noise);
     if (!(p->accel_noise > 0)) FKQ_REFUSE("accel_noise must be > 0, got %g", p->accel_noise);
     if (!(p->mag_norm_threshold > 0)) FKQ_REFUSE("mag_norm_threshold must be > 0, got %g", p->mag_norm_threshold);
     if (!(p->mag_dip_threshold > 0)) FKQ_REFUSE("mag_dip_threshold must be > 0, got %g", p->mag_dip_threshold);
