@@ -33,7 +33,11 @@ OMEGA = np.array([1.0, -2.0, 1.5])  # rad/s, about a tilted axis
 
 def _mekf(**kw) -> Mekf:
     p = default_params(Mekf) | {"backend": "numpy"} | kw
-    return Mekf(p, NodeContext("mekf"))
+    node = Mekf(p, NodeContext("mekf"))
+    # predict's rate-dependent noise is at the sample's measured rate, st.omega_hat, which the gyro handler
+    # sets before it predicts (it differs from the propagation's rate only over a gap: gyro_gap_noise)
+    node.st.omega_hat = OMEGA.copy()
+    return node
 
 
 def _qmul(p: np.ndarray, q: np.ndarray) -> np.ndarray:
