@@ -4,7 +4,10 @@ The runtime cuts time into windows ``[t, t + chunk)``. In each window it asks ev
 records before the window's end, then calls every other node, in topological order, with all records of
 the window on each of its connected inputs. Nodes therefore see only the past, and each sees its inputs
 complete up to the window's end, so with nodes that keep their state across calls the result does not
-depend on the window length (tested). Streams move as columnar :class:`~fusionkit.records.Chunk` objects.
+depend on the window length (tested). After a window in which no source had a record, the next one runs
+up to the end of the window holding the next record any source has (``Source.next_time``): a long pause, or
+a stamp far ahead that a source kept, costs one window rather than one per ``chunk`` of it. Streams move as
+columnar :class:`~fusionkit.records.Chunk` objects.
 
 Every output port is logged to MCAP as ``/<node>/<port>`` when a log path is given. A failure in a node
 stops the run with :class:`~fusionkit.errors.NodeRunError` naming the node and the time; the log written
@@ -25,7 +28,6 @@ import numpy as np
 from . import __version__
 from .errors import FusionkitError, NodeRunError
 from .graph import Graph, load_graph, parse_graph
-from .log import StageLogger, topic_of
 from .node import Estimator, Node, NodeContext, Source
 from .plugins import Registry
 from .records import Chunk
@@ -154,7 +156,7 @@ def _stages(graph: Graph, nodes: dict[str, Node], registry: Registry) -> list[_S
                 isinstance(node, Source),
                 ins,
                 {p.name: p.types[0] for p in node.outputs},
-                {p.name: topic_of(name, p.name) for p in node.outputs},
+                {p.name: f"/{name}/{p.name}" for p in node.outputs},  # fusionkit.log.topic_of's names
                 node.kind == "estimator",
             )
         )
@@ -252,7 +254,7 @@ def run_graph(
     stages = _stages(graph, nodes, registry)
     logger = None
     samples: dict[str, int] = {}
-    last_t: dict[tuple[str, str], float] = {}
+    last_t: dict[Any, float] = {}  # "/node/port" -> the time of its last record
     pacing: _Pacing | None = None
     t = 0.0
     node_seconds = dict.fromkeys(graph.order, 0.0)
@@ -294,6 +296,8 @@ def run_graph(
         for n in live:
             sources[n].anchor(wall0)
     if output is not None:
+        from .log import StageLogger  # a run without a log does not import the logger (nor mcap)
+
         origin, origins = time_origin(sources)
         logger = StageLogger(
             output,
@@ -312,6 +316,7 @@ def run_graph(
             **(log_options or {}),
         )
     hand_on = emit if logger is not None or taps else count
+    counted = samples if hand_on is count else None  # counted by the output check itself
     try:
         if pacing is not None:
             for n in live:
@@ -319,8 +324,20 @@ def run_graph(
                 sources[n].start(pacing.now)
         bar = _progress(progress and not realtime, t0, t_last)
         t = t0
-        while not all(s.exhausted for s in sources.values()):
+        source_list = list(sources.values())
+        quiet = False  # the last window had no source record: the next may be far ahead (see _next_record)
+        while not all(s.exhausted for s in source_list):
             t_end = t + chunk
+            if quiet and pacing is None:
+                # jump over the windows that no source has a record in: this window runs up to the end of the
+                # window holding the next record, as one longer window would (the results do not depend on the
+                # window length). One stamp far ahead (a damaged ULog payload) is then one window, not 1e9.
+                nxt = _next_record(source_list)
+                if nxt is not None and nxt >= t_end and math.isfinite(nxt):
+                    t_end = t + (math.floor((nxt - t) / chunk) + 1) * chunk
+                    while t_end <= nxt:  # rounding
+                        t_end += chunk
+            quiet = pacing is None
             if pacing is not None:
                 lag = pacing.wait_until(t_end)
                 pacing.windows += 1
@@ -334,6 +351,11 @@ def run_graph(
                 c0 = clock()
                 if st.is_source:
                     outs = st.node.read(t_end)
+                    if quiet:
+                        for ch in outs.values():
+                            if ch.t.shape[0]:
+                                quiet = False
+                                break
                 else:
                     ins = {}
                     for port, a, b, empty in st.inputs:
@@ -342,8 +364,9 @@ def run_graph(
                     outs = st.node.process(ins, t_end)
                 node_seconds[st.name] += clock() - c0
                 if outs:
-                    _check_outputs(st.name, st.declared, outs, t, t_end, last_t)
-                    hand_on(st, outs)
+                    _check_outputs(st.name, st.declared, outs, t, t_end, last_t, st.topics, counted)
+                    if counted is None:
+                        hand_on(st, outs)
                     window[st.name] = outs
                 else:
                     window[st.name] = {}
@@ -409,13 +432,24 @@ def run_graph(
     return summary
 
 
+def _next_record(sources: list[Source]) -> float | None:
+    """The earliest next record time of all ``sources`` (inf: none left), or None when one cannot tell."""
+    out = math.inf
+    for s in sources:
+        nxt = s.next_time()
+        if nxt is None:
+            return None
+        out = min(out, nxt)
+    return out
+
+
 DEFAULT_WINDOW = 0.02
 """The real-time window, s: an estimate leaves the pipeline at most this long (plus the work) after its sample."""
 
 
 def _finish(
     stages: list[_Stage],
-    last_t: dict[tuple[str, str], float],
+    last_t: dict[Any, float],
     emit,
     node_seconds: dict[str, float],
     clock,
@@ -442,7 +476,7 @@ def _finish(
         for port, ch in last.items():
             outs[port] = Chunk.concat([outs[port], ch]) if port in outs and len(outs[port]) else ch
         if outs:
-            _check_outputs(st.name, st.declared, outs, -math.inf, math.inf, last_t)
+            _check_outputs(st.name, st.declared, outs, -math.inf, math.inf, last_t, st.topics)
             emit(st, outs)
         final[st.name] = outs
 
@@ -502,7 +536,8 @@ def graph_from_log(log: str | Path, registry: Registry) -> Graph:
 
     meta = read_metadata(log)
     if "graph" not in meta:
-        raise FusionkitError(f"{log}: the log has no 'fusionkit' metadata with the graph it was run with")
+        damage = "; it is damaged: " + "; ".join(meta["damage"]) if meta.get("damage") else ""
+        raise FusionkitError(f"{log}: the log has no 'fusionkit' metadata with the graph it was run with{damage}")
     if not isinstance(meta["graph"], dict):
         raise FusionkitError(f"{log}: the log's 'graph' metadata is not a graph (a mapping with 'nodes')")
     base_dir = meta.get("base_dir", ".")
@@ -521,6 +556,8 @@ def _out_type(graph: Graph, node: str, port: str, registry: Registry):
     for rt in cls.record_types:
         if rt.name == tname:
             return rt
+    if tname not in registry.record_types:
+        registry.load_all()  # a type another plugin defines, which a lazy registry has not imported yet
     return registry.record_types[tname]
 
 
@@ -530,9 +567,16 @@ def _check_outputs(
     outs: dict[str, Chunk],
     t0: float,
     t1: float,
-    last_t: dict[tuple[str, str], float],
+    last_t: dict[Any, float],
+    topics: dict[str, str] | None = None,
+    samples: dict[str, int] | None = None,
 ) -> None:
-    """Every output on a declared port, of its type, strictly increasing, inside ``[t0, t1)``, after the last."""
+    """Every output on a declared port, of its type, strictly increasing, inside ``[t0, t1)``, after the last.
+
+    ``last_t`` is keyed by the port's topic (``topics``: port -> "/node/port") or, without ``topics``, by
+    ``(node, port)``. ``samples``: the records are also counted there per topic (a run with neither log nor
+    tap has nothing else to do with them).
+    """
     checked = None  # the time array already found increasing in [t0, t1) (ports of one node often share it)
     bounds = (0.0, 0.0)
     for port, ch in outs.items():
@@ -550,7 +594,9 @@ def _check_outputs(
         n = t.shape[0]
         if n == 0:
             continue
-        key = (name, port)
+        key = (name, port) if topics is None else topics[port]
+        if samples is not None:
+            samples[key] = samples.get(key, 0) + n  # key is the topic here: samples comes with topics
         prev = last_t.get(key, -math.inf)
         if t is checked:  # the time array of another port of this node, already found in order and inside
             (first, last), ok = bounds, True
