@@ -40,6 +40,37 @@
 #define FKQ_GAIN_CLONES
 #endif
 
+/* Pairs of doubles for the covariance's rows (6 = 3 pairs): GCC's and Clang's vector extension, which each
+ * target compiles to its 2-lane instructions (SSE2 on x86-64, NEON on aarch64); plain C elsewhere (or with
+ * -DFKQ_SCALAR). Each lane is the same IEEE operation as the scalar code (no contraction,
+ * -ffp-contract=off), so both give the same bits (tests/estimators/test_quaternion_c.py builds the core with
+ * FKQ_SCALAR and compares). The portable flags know only the baseline instructions: without these the
+ * compiler leaves the small matrix products scalar. */
+#if (defined(__GNUC__) || defined(__clang__)) && !defined(FKQ_SCALAR)
+typedef double fkv2 __attribute__((vector_size(16)));
+FKQ_INLINE fkv2 v2_ld(const double *p) { fkv2 v; memcpy(&v, p, sizeof v); return v; }
+FKQ_INLINE void v2_st(double *p, fkv2 v) { memcpy(p, &v, sizeof v); }
+FKQ_INLINE fkv2 v2_1(double a) { const fkv2 v = {a, a}; return v; }
+FKQ_INLINE fkv2 v2_add(fkv2 a, fkv2 b) { return a + b; }
+FKQ_INLINE fkv2 v2_sub(fkv2 a, fkv2 b) { return a - b; }
+FKQ_INLINE fkv2 v2_mul(fkv2 a, fkv2 b) { return a * b; }
+FKQ_INLINE double v2_lo(fkv2 v) { return v[0]; }
+FKQ_INLINE double v2_hi(fkv2 v) { return v[1]; }
+FKQ_INLINE fkv2 v2_make(double lo, double hi) { const fkv2 v = {lo, hi}; return v; }
+#else
+typedef struct fkv2 { double lo, hi; } fkv2;
+FKQ_INLINE fkv2 v2_ld(const double *p) { fkv2 v; v.lo = p[0]; v.hi = p[1]; return v; }
+FKQ_INLINE void v2_st(double *p, fkv2 v) { p[0] = v.lo; p[1] = v.hi; }
+FKQ_INLINE fkv2 v2_1(double a) { fkv2 v; v.lo = v.hi = a; return v; }
+FKQ_INLINE fkv2 v2_add(fkv2 a, fkv2 b) { a.lo = a.lo + b.lo; a.hi = a.hi + b.hi; return a; }
+FKQ_INLINE fkv2 v2_sub(fkv2 a, fkv2 b) { a.lo = a.lo - b.lo; a.hi = a.hi - b.hi; return a; }
+FKQ_INLINE fkv2 v2_mul(fkv2 a, fkv2 b) { a.lo = a.lo * b.lo; a.hi = a.hi * b.hi; return a; }
+FKQ_INLINE double v2_lo(fkv2 v) { return v.lo; }
+FKQ_INLINE double v2_hi(fkv2 v) { return v.hi; }
+FKQ_INLINE fkv2 v2_make(double lo, double hi) { fkv2 v; v.lo = lo; v.hi = hi; return v; }
+#endif
+FKQ_INLINE double v2_lane(fkv2 v, const int l) { return l ? v2_hi(v) : v2_lo(v); }
+
 /* fmin and fmax that the compiler inlines (at -O2 the libm ones are calls, each costing as much as the
  * comparison around it): the same value for every pair of arguments, NaN taken as libm does (the other
  * argument wins) */
@@ -58,17 +89,17 @@ FKQ_INLINE double fk_fmax(double a, double b) { return a > b || b != b ? a : b; 
 FKQ_INLINE double atan_core(double u)
 {
     const double s = u * u;
-    double p = -1.78877799256644657637e-2;
-    p = p * s + 3.80455489285658373572e-2;
-    p = p * s - 5.03849989453699450307e-2;
-    p = p * s + 5.84769632316560699509e-2;
-    p = p * s - 6.66307522958664922485e-2;
-    p = p * s + 7.69205743998845676677e-2;
-    p = p * s - 9.09089758541469540179e-2;
-    p = p * s + 1.11111107767594476053e-1;
-    p = p * s - 1.42857142800440266609e-1;
-    p = p * s + 1.99999999999518141405e-1;
-    p = p * s - 3.33333333333331899248e-1;
+    /* P by Estrin's scheme (pairs, then powers s^2, s^4, s^8): a chain of 6 operations instead of Horner's 22,
+     * on the path from one sample to the next; u s P is below 0.08 u, so P's rounding, like Horner's, stays
+     * below a tenth of an ulp of the result */
+    const double s2 = s * s, s4 = s2 * s2, s8 = s4 * s4;
+    const double q0 = -3.33333333333331899248e-1 + 1.99999999999518141405e-1 * s;
+    const double q1 = -1.42857142800440266609e-1 + 1.11111107767594476053e-1 * s;
+    const double q2 = -9.09089758541469540179e-2 + 7.69205743998845676677e-2 * s;
+    const double q3 = -6.66307522958664922485e-2 + 5.84769632316560699509e-2 * s;
+    const double q4 = -5.03849989453699450307e-2 + 3.80455489285658373572e-2 * s;
+    const double q5 = -1.78877799256644657637e-2;
+    const double p = (q0 + q1 * s2) + (q2 + q3 * s2) * s4 + (q4 + q5 * s2) * s8;
     return u + u * s * p;
 }
 
@@ -101,18 +132,16 @@ FKQ_INLINE double fk_cos_dip(double x)
 {
     if (!(fabs(x) <= FKQ_PI / 2)) return cos(x);
     const double s = x * x;
-    double c = -8.89679139245057328675e-22;
-    c = c * s + 4.11031762331216485848e-19;
-    c = c * s - 1.56192069685862264622e-16;
-    c = c * s + 4.77947733238738529744e-14;
-    c = c * s - 1.14707455977297247139e-11;
-    c = c * s + 2.08767569878680989792e-9;
-    c = c * s - 2.75573192239858906526e-7;
-    c = c * s + 2.48015873015873015873e-5;
-    c = c * s - 1.38888888888888888889e-3;
-    c = c * s + 4.16666666666666666667e-2;
-    c = c * s - 0.5;
-    return c * s + 1.0;
+    /* the series in s = x^2 by Estrin's scheme below its two leading terms (as atan_core): the terms from
+     * s^2 on are below 0.26 at |x| <= pi/2, their rounding below 0.07 ulp of the result... */
+    const double s2 = s * s, s4 = s2 * s2, s8 = s4 * s4;
+    const double q0 = 4.16666666666666666667e-2 - 1.38888888888888888889e-3 * s;
+    const double q1 = 2.48015873015873015873e-5 - 2.75573192239858906526e-7 * s;
+    const double q2 = 2.08767569878680989792e-9 - 1.14707455977297247139e-11 * s;
+    const double q3 = 4.77947733238738529744e-14 - 1.56192069685862264622e-16 * s;
+    const double q4 = 4.11031762331216485848e-19 - 8.89679139245057328675e-22 * s;
+    const double c = (q0 + q1 * s2) + (q2 + q3 * s2) * s4 + q4 * s8;
+    return (c * s2 - 0.5 * s) + 1.0;
 }
 
 /* sin and cos of a half step angle, |h| <= 0.05 rad (|omega| dt <= 0.1 rad, 29 rad/s at 286 Hz), by their
@@ -145,19 +174,21 @@ FKQ_INLINE double fk_remainder_2pi(double a)
 /* _exp_floats */
 FKQ_INLINE void quat_exp(double x, double y, double z, double e[4])
 {
-    const double a = sqrt(x * x + y * y + z * z);
-    const double h = 0.5 * a;
-    if (a < 1e-4) {
-        /* the corrections are this small: cos(h) by its series, exact to below a rounding error
-         * (h^6/720 < 3e-29), where a libm call would cost as much as the rest of the update */
-        const double h2 = h * h;
-        const double k = 0.5 - a * a / 48.0;
-        e[0] = 1.0 - h2 * (0.5 - h2 / 24.0);
+    const double a2 = x * x + y * y + z * z;
+    if (a2 < 1e-8) {
+        /* the corrections are this small (a < 1e-4): cos(h) by its series, exact to below a rounding error
+         * (h^6/720 < 3e-29), where a libm call would cost as much as the rest of the update; from a^2, no
+         * square root */
+        const double h2 = 0.25 * a2;
+        const double k = 0.5 - a2 * (1.0 / 48.0);
+        e[0] = 1.0 - h2 * (0.5 - h2 * (1.0 / 24.0));
         e[1] = k * x;
         e[2] = k * y;
         e[3] = k * z;
         return;
     }
+    const double a = sqrt(a2);
+    const double h = 0.5 * a;
     const double k = sin(h) / a;
     e[0] = cos(h);
     e[1] = k * x;
@@ -177,9 +208,19 @@ FKQ_INLINE void quat_mul(const double p[4], const double q[4], double out[4])
 }
 
 /* _unit, in place (one division: four cost more than the rest of the function) */
+/* 1 / sqrt(n) for the squared norm n of a quaternion: near 1 (every product of unit quaternions, the
+ * normalisations of the per-sample path) by 1 - e/2 + 3 e^2/8, e = n - 1 exact, whose error 5 |e|^3 / 16 is
+ * below 3.2e-19 for |e| < 1e-6: a square root and a division less on the path from one sample to the next */
+FKQ_INLINE double inv_norm(double n)
+{
+    const double e = n - 1.0;
+    if (fabs(e) < 1e-6) return 1.0 - e * (0.5 - 0.375 * e);
+    return 1.0 / sqrt(n);
+}
+
 FKQ_INLINE void quat_unit(double q[4])
 {
-    const double k = 1.0 / sqrt(q[0] * q[0] + q[1] * q[1] + q[2] * q[2] + q[3] * q[3]);
+    const double k = inv_norm(q[0] * q[0] + q[1] * q[1] + q[2] * q[2] + q[3] * q[3]);
     q[0] *= k;
     q[1] *= k;
     q[2] *= k;
@@ -233,11 +274,11 @@ static void rot_step_init(const double w[3], double dt, rot_step *st)
     if (a < 1e-4) {
         /* series, exact to below a rounding error at this size (the next terms are < 1e-27) */
         const double h2 = h * h;
-        k = 0.5 - a * a / 48.0;
-        st->e[0] = 1.0 - h2 * (0.5 - h2 / 24.0);
-        st->s1 = 1.0 - a2 * (1.0 / 6.0 - a2 / 120.0);
-        st->c1 = 0.5 - a2 * (1.0 / 24.0 - a2 / 720.0);
-        st->c2 = 1.0 / 6.0 - a2 * (1.0 / 120.0 - a2 / 5040.0);
+        k = 0.5 - a2 * (1.0 / 48.0);
+        st->e[0] = 1.0 - h2 * (0.5 - h2 * (1.0 / 24.0));
+        st->s1 = 1.0 - a2 * (1.0 / 6.0 - a2 * (1.0 / 120.0));
+        st->c1 = 0.5 - a2 * (1.0 / 24.0 - a2 * (1.0 / 720.0));
+        st->c2 = 1.0 / 6.0 - a2 * (1.0 / 120.0 - a2 * (1.0 / 5040.0));
     } else {
         double sh, ch;
         if (h <= FKQ_SINCOS_SMALL) {
@@ -247,11 +288,12 @@ static void rot_step_init(const double w[3], double dt, rot_step *st)
             ch = cos(h);
         }
         const double sa = 2.0 * sh * ch;          /* sin a */
-        k = sh / a;
+        const double ia = 1.0 / a, ia2 = ia * ia; /* one division for the four */
+        k = sh * ia;
         st->e[0] = ch;
-        st->s1 = sa / a;
-        st->c1 = 2.0 * sh * sh / a2;              /* 1 - cos a = 2 sin^2 h, without the cancellation */
-        st->c2 = (a - sa) / (a2 * a);
+        st->s1 = sa * ia;
+        st->c1 = 2.0 * sh * sh * ia2;             /* 1 - cos a = 2 sin^2 h, without the cancellation */
+        st->c2 = (a - sa) * (ia2 * ia);
     }
     st->e[1] = k * x;
     st->e[2] = k * y;
@@ -268,21 +310,33 @@ static void propagate(double q[4], const rot_step *st)
 }
 
 /* transition: the blocks Phi_tt (3x3) and Phi_tb (3x3) of Phi = expm(F dt) = [[Phi_tt, Phi_tb], [0, I]] */
-static void transition(const rot_step *st, double dt, double Ptt[9], double Ptb[9])
+FKQ_INLINE void transition(const rot_step *st, double dt, double Ptt[9], double Ptb[9])
 {
     const double x = st->r[0], y = st->r[1], z = st->r[2];
     const double a2 = x * x + y * y + z * z;
     const double s1 = st->s1, c1 = st->c1, c2 = st->c2;
-    const double k2[9] = {x * x - a2, x * y, x * z, x * y, y * y - a2, y * z, x * z, y * z, z * z - a2};
-    const double k[9] = {0.0, -z, y, z, 0.0, -x, -y, x, 0.0};
-    FKQ_UNROLL
-    for (int i = 0; i < 3; i++)
-        FKQ_UNROLL
-        for (int j = 0; j < 3; j++) {
-            const double eye = i == j ? 1.0 : 0.0;
-            Ptt[3 * i + j] = eye - s1 * k[3 * i + j] + c1 * k2[3 * i + j];
-            Ptb[3 * i + j] = -dt * (eye - c1 * k[3 * i + j] + c2 * k2[3 * i + j]);
-        }
+    /* I - s1 K + c1 K^2 and -dt (I - c1 K + c2 K^2) with K = [r x], K^2 = r r^T - a^2 I, entry by entry: the
+     * same sums as the matrix expressions without their products with K's zeros (which the compiler must
+     * keep: 0 * s1 is -0 for a negative s1) */
+    const double xx = x * x - a2, yy = y * y - a2, zz = z * z - a2, xy = x * y, xz = x * z, yz = y * z;
+    Ptt[0] = 1.0 + c1 * xx;
+    Ptt[1] = s1 * z + c1 * xy;
+    Ptt[2] = c1 * xz - s1 * y;
+    Ptt[3] = c1 * xy - s1 * z;
+    Ptt[4] = 1.0 + c1 * yy;
+    Ptt[5] = s1 * x + c1 * yz;
+    Ptt[6] = s1 * y + c1 * xz;
+    Ptt[7] = c1 * yz - s1 * x;
+    Ptt[8] = 1.0 + c1 * zz;
+    Ptb[0] = -dt * (1.0 + c2 * xx);
+    Ptb[1] = -dt * (c1 * z + c2 * xy);
+    Ptb[2] = -dt * (c2 * xz - c1 * y);
+    Ptb[3] = -dt * (c2 * xy - c1 * z);
+    Ptb[4] = -dt * (1.0 + c2 * yy);
+    Ptb[5] = -dt * (c1 * x + c2 * yz);
+    Ptb[6] = -dt * (c1 * y + c2 * xz);
+    Ptb[7] = -dt * (c2 * yz - c1 * x);
+    Ptb[8] = -dt * (1.0 + c2 * zz);
 }
 
 /* rotate_into_new_body: exp(-[omega x] dt) v = v - s1 (r x v) + c1 r x (r x v), in place */
@@ -363,6 +417,13 @@ FKQ_INLINE double accel_noise_density(double f_norm, const fkq_params *p)
     return a * a + e * e * p->accel_dynamic_time;
 }
 
+/* accel_noise_density with the workspace's 1 / gravity and (accel_noise / gravity)^2 */
+FKQ_INLINE double accel_noise_density_w(double f_norm, const fkq_params *p, const fkq_workspace *w)
+{
+    const double e = (f_norm - p->gravity) * w->inv_gravity;
+    return w->accel_a2 + e * e * p->accel_dynamic_time;
+}
+
 enum { KEEP_NONE = 0, KEEP_DOWN = 1, KEEP_TILT = 2 };
 
 /* project_correction on the attitude rows (3, k) of a row-major (., k) matrix, in place, with d = NED down
@@ -391,15 +452,11 @@ static void project_correction(double *rows, int k, const double q[4], int keep)
 /* heading_sigma */
 static double heading_sigma(const double P[36], const double q[4])
 {
-    double d[3], v = 0.0;
+    double d[3];
     down_in_body(q, d);
-    FKQ_UNROLL
-    for (int j = 0; j < 3; j++) {
-        double c = 0.0;
-        FKQ_UNROLL
-        for (int i = 0; i < 3; i++) c += d[i] * P[6 * i + j];
-        v += c * d[j];
-    }
+    /* d^T P d over the upper triangle of the symmetric attitude block */
+    const double v = d[0] * d[0] * P[0] + d[1] * d[1] * P[7] + d[2] * d[2] * P[14]
+                     + 2.0 * (d[0] * d[1] * P[1] + d[0] * d[2] * P[2] + d[1] * d[2] * P[8]);
     return sqrt(v > 0.0 ? v : 0.0);
 }
 
@@ -451,7 +508,7 @@ FKQ_INLINE double rest_lp_step(double lp[3], const double x[3], double a)
 
 /* RestDetector.update_gyro: b the bias estimate, limit = rest_max_rate + 3 sigma of the bias (rest_rate_limit) */
 static void rest_update_gyro(fkq_rest *r, double t, const double w[3], double dt, const fkq_params *p,
-                             const double b[3], double limit)
+                             const fkq_workspace *ws, const double b[3], double limit)
 {
     if (!r->have_gyro_lp) {
         memcpy(r->gyro_lp, w, sizeof r->gyro_lp);
@@ -459,7 +516,7 @@ static void rest_update_gyro(fkq_rest *r, double t, const double w[3], double dt
         r->last_gyro_violation = t;
         return;
     }
-    const double a = fk_fmin(dt / p->rest_filter_time, 1.0);
+    const double a = fk_fmin(dt * ws->inv_rest_filter_time, 1.0);
     const double d2 = rest_lp_step(r->gyro_lp, w, a);
     const double *lp = r->gyro_lp;
     const double e0 = lp[0] - b[0], e1 = lp[1] - b[1], e2 = lp[2] - b[2];
@@ -474,7 +531,8 @@ static double rest_rate_limit(const fkq_params *p, const double P[36])
     return p->rest_max_rate + 3.0 * sqrt(fk_fmax(v, 0.0));
 }
 
-static void rest_update_accel(fkq_rest *r, double t, const double f[3], double dt, const fkq_params *p)
+static void rest_update_accel(fkq_rest *r, double t, const double f[3], double dt, const fkq_params *p,
+                              const fkq_workspace *w)
 {
     if (!r->have_accel_lp) {
         memcpy(r->accel_lp, f, sizeof r->accel_lp);
@@ -482,7 +540,7 @@ static void rest_update_accel(fkq_rest *r, double t, const double f[3], double d
         r->last_accel_violation = t;
         return;
     }
-    if (rest_lp_step(r->accel_lp, f, fk_fmin(dt / p->rest_filter_time, 1.0))
+    if (rest_lp_step(r->accel_lp, f, fk_fmin(dt * w->inv_rest_filter_time, 1.0))
         > p->rest_accel_threshold * p->rest_accel_threshold)
         r->last_accel_violation = t;
 }
@@ -493,54 +551,53 @@ static int rest_at_rest(const fkq_rest *r, double t, const fkq_params *p)
     return t - fk_fmax(r->last_gyro_violation, r->last_accel_violation) >= p->rest_min_time;
 }
 
-/* mag_mismatch2: squared mismatch of a field with a reference, in units of the thresholds */
-FKQ_INLINE double mag_mismatch2(double norm, double dip, double ref_norm, double ref_dip, const fkq_params *p)
+/* MagFieldReference.update: the heading noise density (rad^2 s) of this sample. The reference's
+ * mag_mismatch2 ((norm - ref) / (mag_norm_threshold ref))^2 + ((dip - ref_dip) / mag_dip_threshold)^2 and
+ * mag_heading_noise_density mag_noise^2 + ((norm - ref) / ref)^2 + (dip - ref_dip)^2) / max(cos^2 ref_dip, 1e-2)
+ * mag_disturbance_time written out: the parameters' reciprocals from the workspace, one reciprocal of each
+ * reference's norm, the recent field's differences to the two references computed once for both measures,
+ * and the smaller of the two noise densities chosen before its one division (min(X1 / D1, X2 / D2) by
+ * X1 D2 <= X2 D1, D > 0): six divisions instead of seventeen, the same values to rounding */
+static double mag_update(fkq_mag_reference *m, double norm, double dip, double dt, double rate, const fkq_params *p,
+                         const fkq_workspace *w)
 {
-    const double en = (norm - ref_norm) / (p->mag_norm_threshold * ref_norm);
-    const double ed = (dip - ref_dip) / p->mag_dip_threshold;
-    return en * en + ed * ed;
-}
-
-/* mag_heading_noise_density: mag_noise^2 + (e / cos dip)^2 mag_disturbance_time */
-FKQ_INLINE double mag_heading_noise_density(double norm, double dip, double ref_norm, double ref_dip,
-                                            const fkq_params *p)
-{
-    const double en = (norm - ref_norm) / ref_norm;
-    const double ed = dip - ref_dip;
-    const double c = fk_cos_dip(ref_dip);
-    return p->mag_noise * p->mag_noise + (en * en + ed * ed) / fk_fmax(c * c, 1e-2) * p->mag_disturbance_time;
-}
-
-/* MagFieldReference.update: the heading noise density (rad^2 s) of this sample */
-static double mag_update(fkq_mag_reference *m, double norm, double dip, double dt, double rate, const fkq_params *p)
-{
-    const double r0 = p->mag_noise * p->mag_noise;
+    const double r0 = w->r_mag;
     if (isnan(m->ref_norm)) {
         m->ref_norm = m->cur_norm = m->earth_norm = norm;
         m->ref_dip = m->cur_dip = m->earth_dip = dip;
         m->trust = 1.0;
         return r0;
     }
-    const double consistent = fk_fmax(0.0, 1.0 - mag_mismatch2(norm, dip, m->cur_norm, m->cur_dip, p));
-    const double a_cur = fk_fmin(dt / p->mag_current_time, 1.0);
+    const double in = w->inv_mag_norm_threshold, id = w->inv_mag_dip_threshold;
+    const double ic = 1.0 / m->cur_norm;
+    const double en0 = (norm - m->cur_norm) * ic * in, ed0 = (dip - m->cur_dip) * id;
+    const double consistent = fk_fmax(0.0, 1.0 - (en0 * en0 + ed0 * ed0));
+    const double dtc = dt * w->inv_mag_current_time;
+    const double a_cur = fk_fmin(dtc, 1.0);
     m->cur_norm += a_cur * (norm - m->cur_norm);
     m->cur_dip += a_cur * (dip - m->cur_dip);
     /* the recent field, not the sample, is compared: sensor noise is no disturbance */
     /* the field may be explained by the (adapted) reference or by the earth field: the better one counts */
-    const double r = fk_fmin(mag_heading_noise_density(m->cur_norm, m->cur_dip, m->ref_norm, m->ref_dip, p),
-                          mag_heading_noise_density(m->cur_norm, m->cur_dip, m->earth_norm, m->earth_dip, p));
-    const double clean = fk_fmax(0.0, 1.0 - mag_mismatch2(m->cur_norm, m->cur_dip, m->ref_norm, m->ref_dip, p));
-    const double turning = p->mag_new_field_min_rate > 0 ? fk_fmin(1.0, rate / p->mag_new_field_min_rate) : 1.0;
+    const double nr = (m->cur_norm - m->ref_norm) / m->ref_norm, dr = m->cur_dip - m->ref_dip;
+    const double ne = (m->cur_norm - m->earth_norm) / m->earth_norm, de = m->cur_dip - m->earth_dip;
+    const double cr = fk_cos_dip(m->ref_dip), ce = fk_cos_dip(m->earth_dip);
+    const double x1 = nr * nr + dr * dr, d1 = fk_fmax(cr * cr, 1e-2);
+    const double x2 = ne * ne + de * de, d2 = fk_fmax(ce * ce, 1e-2);
+    const double r = r0 + (x1 * d2 <= x2 * d1 ? x1 / d1 : x2 / d2) * p->mag_disturbance_time;
+    const double enr = nr * in, edr = dr * id;
+    const double clean = fk_fmax(0.0, 1.0 - (enr * enr + edr * edr));
+    const double turning = p->mag_new_field_min_rate > 0 ? fk_fmin(1.0, rate * w->inv_mag_new_field_min_rate) : 1.0;
     m->age += dt;
     m->new_time = consistent <= 0.0 ? 0.0 : m->new_time + dt * consistent * turning * (1.0 - clean);
-    const double evidence = fk_fmin(1.0, m->new_time / p->mag_new_field_time);
+    const double evidence = fk_fmin(1.0, m->new_time * w->inv_mag_new_field_time);
     const double a_ref = dt / fk_fmin(p->mag_ref_time, m->age);
-    const double a = fk_fmin(a_ref * clean + dt / p->mag_new_field_time * evidence, 1.0);
+    const double a = fk_fmin(a_ref * clean + dt * w->inv_mag_new_field_time * evidence, 1.0);
     m->ref_norm += a * (norm - m->ref_norm);
     m->ref_dip += a * (dip - m->ref_dip);
     /* a recent field closer to the earth field than to the adapted reference: back to the earth field */
-    const double clean_earth = fk_fmax(0.0, 1.0 - mag_mismatch2(m->cur_norm, m->cur_dip, m->earth_norm, m->earth_dip, p));
-    const double a_back = fk_fmin(dt / p->mag_current_time * fk_fmax(0.0, clean_earth - clean), 1.0);
+    const double ene = ne * in, ede = de * id;
+    const double clean_earth = fk_fmax(0.0, 1.0 - (ene * ene + ede * ede));
+    const double a_back = fk_fmin(dtc * fk_fmax(0.0, clean_earth - clean), 1.0);
     m->ref_norm += a_back * (m->earth_norm - m->ref_norm);
     m->ref_dip += a_back * (m->earth_dip - m->ref_dip);
     const double a_earth = fk_fmin(a_ref * clean_earth, 1.0);
@@ -612,47 +669,71 @@ FKQ_INLINE double gyro_noise_density(const fkq_workspace *w, const double omega[
     return w->qg + w->qk * (omega[0] * omega[0] + omega[1] * omega[1] + omega[2] * omega[2]);
 }
 
+/* the bias block of the rest measurement, H = [0, I] */
+static const double I3[9] = {1, 0, 0, 0, 1, 0, 0, 0, 1};
+
 /* Mekf.predict: P <- Phi P Phi^T + Qw dt, by 3x3 blocks (Phi = [[Ptt, Ptb], [0, I]]). P is symmetric, so
  * with P = [[A, B], [B^T, D]]: Phi P = [[X, Y], [B^T, D]] with X = Ptt A + Ptb B^T, Y = Ptt B + Ptb D, and
  * Phi P Phi^T = [[X Ptt^T + Y Ptb^T, Y], [Y^T, D]], of whose top-left block one triangle is computed. */
 static void mekf_predict(const fkq_workspace *w, fkq_state *s, const rot_step *st, double dt)
 {
-    double Ptt[9], Ptb[9], XY[3][6];
+    double Ptt[9], Ptb[9];
     transition(st, dt, Ptt, Ptb);
     double *P = s->P;
-    /* [X, Y] = [Ptt, Ptb] P[:, :], row by row along the rows of P */
+    /* [X, Y] = [Ptt, Ptb] P[:, :], row by row along the rows of P, in pairs: XY[i] = (X_i0, X_i1),
+     * (X_i2, Y_i0), (Y_i1, Y_i2) */
+    fkv2 XY[3][3];
     FKQ_UNROLL
     for (int i = 0; i < 3; i++) {
         FKQ_UNROLL
-        for (int j = 0; j < 6; j++) XY[i][j] = 0.0;
+        for (int q = 0; q < 3; q++) XY[i][q] = v2_1(0.0);
         FKQ_UNROLL
-        for (int k = 0; k < 3; k++)
+        for (int k = 0; k < 3; k++) {
+            const fkv2 a = v2_1(Ptt[3 * i + k]), b = v2_1(Ptb[3 * i + k]);
             FKQ_UNROLL
-            for (int j = 0; j < 6; j++) XY[i][j] += Ptt[3 * i + k] * P[6 * k + j] + Ptb[3 * i + k] * P[6 * (k + 3) + j];
+            for (int q = 0; q < 3; q++)
+                XY[i][q] = v2_add(XY[i][q], v2_add(v2_mul(a, v2_ld(P + 6 * k + 2 * q)),
+                                                   v2_mul(b, v2_ld(P + 6 * (k + 3) + 2 * q))));
+        }
     }
+    double X[3][3], Y[3][3];
+    FKQ_UNROLL
+    for (int i = 0; i < 3; i++) {
+        X[i][0] = v2_lo(XY[i][0]);
+        X[i][1] = v2_hi(XY[i][0]);
+        X[i][2] = v2_lo(XY[i][1]);
+        Y[i][0] = v2_hi(XY[i][1]);
+        Y[i][1] = v2_lo(XY[i][2]);
+        Y[i][2] = v2_hi(XY[i][2]);
+    }
+    /* the top-left block's upper triangle, X Ptt^T + Y Ptb^T, plus Qw's rate part */
+    const double qg = gyro_noise_density(w, s->omega_hat) * dt, qb = w->qb * dt;
+    double A[3][3];
     FKQ_UNROLL
     for (int i = 0; i < 3; i++)
         FKQ_UNROLL
         for (int j = i; j < 3; j++) {
             double a = 0.0;
             FKQ_UNROLL
-            for (int k = 0; k < 3; k++) a += XY[i][k] * Ptt[3 * j + k] + XY[i][k + 3] * Ptb[3 * j + k];
-            P[6 * i + j] = a;
-            P[6 * j + i] = a;
+            for (int k = 0; k < 3; k++) a += X[i][k] * Ptt[3 * j + k] + Y[i][k] * Ptb[3 * j + k];
+            A[i][j] = i == j ? a + qg : a;
         }
-    FKQ_UNROLL
-    for (int i = 0; i < 3; i++)
-        FKQ_UNROLL
-        for (int j = 0; j < 3; j++) {
-            P[6 * i + j + 3] = XY[i][j + 3];
-            P[6 * (j + 3) + i] = XY[i][j + 3];
-        }
-    const double qg = gyro_noise_density(w, s->omega_hat) * dt, qb = w->qb * dt;
+    /* P written in whole pairs (see sym_update): rows 0..2 [A, Y], rows 3..5 [Y^T, D + qb I] */
     FKQ_UNROLL
     for (int i = 0; i < 3; i++) {
-        P[7 * i] += qg;
-        P[7 * (i + 3)] += qb;
+        const double a0 = i == 0 ? A[0][0] : A[0][i], a1 = i <= 1 ? A[i][1] : A[1][2];
+        v2_st(P + 6 * i, v2_make(a0, a1));
+        v2_st(P + 6 * i + 2, v2_make(A[i < 2 ? i : 2][2], Y[i][0]));
+        v2_st(P + 6 * i + 4, XY[i][2]);
     }
+    v2_st(P + 18, v2_make(Y[0][0], Y[1][0]));
+    v2_st(P + 20, v2_make(Y[2][0], P[21] + qb));
+    v2_st(P + 24, v2_make(Y[0][1], Y[1][1]));
+    v2_st(P + 26, v2_make(Y[2][1], P[27]));
+    v2_st(P + 28, v2_make(P[28] + qb, P[29]));
+    v2_st(P + 30, v2_make(Y[0][2], Y[1][2]));
+    v2_st(P + 32, v2_make(Y[2][2], P[33]));
+    v2_st(P + 34, v2_make(P[34], P[35] + qb));
 }
 
 /* inv_small: 1x1 or symmetric 3x3 (upper triangle used), written out as the reference does */
@@ -781,17 +862,199 @@ FKQ_INLINE void mekf_correct_m(fkq_state *s, const int m, const double *Hb, cons
 #undef FKQ_A
 }
 
+/* u = P[:, off:off+3] g, along the rows off..off+2 of P (P symmetric), in pairs */
+FKQ_INLINE void rows_times(const double P[36], const int off, const double g[3], double u[6])
+{
+    const fkv2 g0 = v2_1(g[0]), g1 = v2_1(g[1]), g2 = v2_1(g[2]);
+    FKQ_UNROLL
+    for (int j = 0; j < 6; j += 2)
+        v2_st(u + j, v2_add(v2_add(v2_mul(v2_ld(P + 6 * off + j), g0), v2_mul(v2_ld(P + 6 * (off + 1) + j), g1)),
+                            v2_mul(v2_ld(P + 6 * (off + 2) + j), g2)));
+}
+
+/* P <- P - sum_t x_t y_t^T for n terms (1..3, a constant where it is called) whose sum is symmetric (att: the
+ * last term is zero outside the attitude block, x_t and y_t zero beyond their first three, and skipped there): the upper
+ * triangle computed in pairs along the rows, and P written whole, row by row in pairs, the pairs left of
+ * the diagonal from the upper triangle's (P stays exactly symmetric). Written in whole pairs: a pair read
+ * back soon after two separate halves were written waits for them to reach the cache (no store
+ * forwarding), which cost more than the arithmetic. */
+FKQ_INLINE void sym_update(double P[36], const int n, const int att, const double x[][6], const double y[][6])
+{
+    fkv2 U[6][3];
+    FKQ_UNROLL
+    for (int i = 0; i < 6; i++) {
+        fkv2 xi[3];
+        FKQ_UNROLL
+        for (int t = 0; t < n; t++) xi[t] = v2_1(x[t][i]);
+        /* from the pair holding the diagonal (a lane left of it is computed and not used) */
+        FKQ_UNROLL
+        for (int q = i / 2; q < 3; q++) {
+            fkv2 acc = v2_mul(xi[0], v2_ld(y[0] + 2 * q));
+            FKQ_UNROLL
+            for (int t = 1; t < n; t++)
+                if (!(att && t == n - 1 && (i >= 3 || q == 2))) acc = v2_add(acc, v2_mul(xi[t], v2_ld(y[t] + 2 * q)));
+            U[i][q] = v2_sub(v2_ld(P + 6 * i + 2 * q), acc);
+        }
+    }
+    FKQ_UNROLL
+    for (int i = 0; i < 6; i++)
+        FKQ_UNROLL
+        for (int q = 0; q < 3; q++) {
+            fkv2 v;
+            if (q < i / 2) v = v2_make(v2_lane(U[2 * q][i / 2], i & 1), v2_lane(U[2 * q + 1][i / 2], i & 1));
+            else if (q == i / 2 && (i & 1)) v = v2_make(v2_hi(U[i - 1][q]), v2_hi(U[i][q]));
+            else v = U[i][q];
+            v2_st(P + 6 * i + 2 * q, v);
+        }
+}
+
+/* Mekf.correct for the tilt update of the accelerometer (and of gps_tilt): H = [[h x], 0], h = -d the predicted
+ * direction of the specific force (a unit vector), R = r / dt_meas times I3, the correction projected to keep
+ * the tilt (Pr = I - d d^T = I - h h^T).
+ *
+ * Written as the update by two rows; the reference's 3-row block update (mekf.py, Mekf.correct) is the same
+ * update: the measurement's component along h carries no information (h^T [h x] = 0) and the noise R I3 is
+ * isotropic, so in an orthonormal basis (b1, b2, h) of body axes the third row is noise alone, independent
+ * of the other two (S is block-diagonal in that basis, and the gain's third column P [h x]^T h is 0). The
+ * other two rows are b_i^T [h x] = (b_i x h)^T, that is -b2^T and b1^T for a right-handed basis (b1 x b2 = h),
+ * with the innovations b_i . nu; their noise is R I2. The projection (Joseph's form, as mekf_correct_m) acts
+ * on the reduction A = U S^-1 U^T and the correction W nu only, so the 2-row ones take the 3-row ones' place:
+ * P - A + (h^T A h) h h^T in the attitude block, P - A elsewhere, dx = D W nu.
+ * tests/estimators/test_quaternion_c.py holds it to the reference on random P and attitudes
+ * (test_tilt_update_matches_block_update) and checks the algebra in numpy (test_tilt_update_two_rows). A 2x2
+ * S instead of a 3x3: about 200 floating-point operations instead of 600, one division instead of four. */
+static int mekf_correct_tilt(fkq_state *s, const double h[3], const double nu[3], double r, double dt, double dx[6])
+{
+    double *P = s->P;
+    /* b1, b2: a right-handed orthonormal basis of the plane normal to the unit h (Duff et al., "Building an
+     * orthonormal basis, revisited", JCGT 2017): no square root, one division by |sg + h_z| >= 1 */
+    const double sg = h[2] < 0.0 ? -1.0 : 1.0;
+    const double a = -1.0 / (sg + h[2]);
+    const double bb = h[0] * h[1] * a;
+    const double b1[3] = {1.0 + sg * h[0] * h[0] * a, sg * bb, -sg * h[0]};
+    const double b2[3] = {bb, sg + h[1] * h[1] * a, -h[1]};
+    /* the rows -b2, b1 with the innovations b1 . nu, b2 . nu: as rows b2, b1 with -b1 . nu, b2 . nu */
+    const double n1 = -(b1[0] * nu[0] + b1[1] * nu[1] + b1[2] * nu[2]);
+    const double n2 = b2[0] * nu[0] + b2[1] * nu[1] + b2[2] * nu[2];
+    /* U = P H^T = [u1, u2], S = H U + (r / dt) I2 = S' / dt with S' = dt H U + r I2: S^-1 = dt S'^-1, one
+     * division */
+    double u1[6], u2[6];
+    rows_times(P, 0, b2, u1);
+    rows_times(P, 0, b1, u2);
+    const double s11 = (b2[0] * u1[0] + b2[1] * u1[1] + b2[2] * u1[2]) * dt + r;
+    const double s12 = (b1[0] * u1[0] + b1[1] * u1[1] + b1[2] * u1[2]) * dt;
+    const double s22 = (b1[0] * u2[0] + b1[1] * u2[1] + b1[2] * u2[2]) * dt + r;
+    const double det = s11 * s22 - s12 * s12;
+    /* a covariance so large that S's determinant overflows (a gap the filter cannot integrate): the 3x3 block
+     * form, whose inverse turns it into NaN as the reference's does (the caller sees a non-finite estimate) */
+    if (!(det > 0.0 && det <= 1.7976931348623157e308)) return 0;
+    const double id = dt / det;
+    const double i11 = s22 * id, i12 = -s12 * id, i22 = s11 * id;
+    /* W = U S^-1 = [w1, w2]; dx = D W nu; A = W U^T */
+    double x[3][6], y[3][6];
+    memcpy(y[0], u1, sizeof u1);
+    memcpy(y[1], u2, sizeof u2);
+    {
+        const fkv2 I11 = v2_1(i11), I12 = v2_1(i12), I22 = v2_1(i22), N1 = v2_1(n1), N2 = v2_1(n2);
+        FKQ_UNROLL
+        for (int j = 0; j < 6; j += 2) {
+            const fkv2 p1 = v2_ld(u1 + j), p2 = v2_ld(u2 + j);
+            const fkv2 w1 = v2_add(v2_mul(p1, I11), v2_mul(p2, I12)), w2 = v2_add(v2_mul(p1, I12), v2_mul(p2, I22));
+            v2_st(x[0] + j, w1);
+            v2_st(x[1] + j, w2);
+            v2_st(dx + j, v2_add(v2_mul(w1, N1), v2_mul(w2, N2)));
+        }
+    }
+    const double along = h[0] * dx[0] + h[1] * dx[1] + h[2] * dx[2];
+    FKQ_UNROLL
+    for (int i = 0; i < 3; i++) dx[i] -= h[i] * along;
+    /* P - A + (h^T A h) h h^T (the last term in the attitude block only) */
+    const double c = (h[0] * x[0][0] + h[1] * x[0][1] + h[2] * x[0][2]) * (h[0] * u1[0] + h[1] * u1[1] + h[2] * u1[2])
+                     + (h[0] * x[1][0] + h[1] * x[1][1] + h[2] * x[1][2]) * (h[0] * u2[0] + h[1] * u2[1] + h[2] * u2[2]);
+    FKQ_UNROLL
+    for (int i = 0; i < 6; i++) {
+        x[2][i] = i < 3 ? -c * h[i] : 0.0;
+        y[2][i] = i < 3 ? h[i] : 0.0;
+    }
+    sym_update(P, 3, 1, x, y);
+    return 1;
+}
+
+/* Mekf.correct for a heading update (magnetometer, course, computed heading): H = [d^T, 0], d = NED down in
+ * body axes, one row, the correction projected to keep the heading (Pr = d d^T). mekf_correct_m's algebra
+ * for m = 1 written out: with u = P H^T, a = d . u[:3], k = 1 / (a + R), A = k u u^T, g = A d = a k u[:3] and
+ * d^T g = a^2 k, the attitude block P - d g^T - g d^T + (d^T g) d d^T is P - a k (d w^T + w d^T) with
+ * w = u[:3] - (a / 2) d; P - A elsewhere; the correction d (a k nu) on the attitude, k nu u[3:] on the bias. */
+static void mekf_correct_heading(fkq_state *s, const double d[3], double nu, double r, double dt, double dx[6])
+{
+    double *P = s->P, u[6];
+    rows_times(P, 0, d, u);
+    const double a = d[0] * u[0] + d[1] * u[1] + d[2] * u[2];
+    const double k = dt / (a * dt + r);   /* 1 / (a + r / dt) */
+    const double e = nu * k, ak = a * k;
+    FKQ_UNROLL
+    for (int i = 0; i < 3; i++) {
+        dx[i] = d[i] * (ak * nu);
+        dx[3 + i] = u[3 + i] * e;
+    }
+    /* P - k u u^T + k z z^T, z = (I - D) u = (u[:3] - a d, 0): Joseph's P - D A - A D^T + D A D^T is
+     * P - A + (I - D) A (I - D) */
+    double x[2][6], y[2][6];
+    FKQ_UNROLL
+    for (int i = 0; i < 6; i++) {
+        const double z = i < 3 ? u[i] - a * d[i] : 0.0;
+        x[0][i] = u[i] * k;
+        y[0][i] = u[i];
+        x[1][i] = -(z * k);
+        y[1][i] = z;
+    }
+    sym_update(P, 2, 1, x, y);
+}
+
+/* Mekf.correct for the bias measurement at rest: H = [0, I], R = r / dt_meas times I3, no projection. With a
+ * diagonal R the block update is the sequential update by its three rows (the Kalman update's reduction
+ * A = U S^-1 U^T and correction are the sums of the rows' sequential ones: the same reason as
+ * mekf_correct_tilt's second), and each row's P H^T is a column of P: no product, no 3x3 inverse. */
+static void mekf_correct_rest(fkq_state *s, const double nu[3], double r, double dt, double dx[6])
+{
+    double *P = s->P, u[3][6], x[3][6], k[3];
+    for (int i = 0; i < 6; i++) dx[i] = 0.0;
+    FKQ_UNROLL
+    for (int t = 0; t < 3; t++) {
+        /* u_t = P_{t-1} e_{3+t}: P's row 3 + t less the earlier rows' reductions */
+        FKQ_UNROLL
+        for (int i = 0; i < 6; i++) u[t][i] = P[6 * (3 + t) + i];
+        FKQ_UNROLL
+        for (int r = 0; r < t; r++) {
+            const double f = x[r][3 + t];
+            FKQ_UNROLL
+            for (int i = 0; i < 6; i++) u[t][i] -= u[r][i] * f;
+        }
+        k[t] = dt / (u[t][3 + t] * dt + r);   /* 1 / (u + r / dt) */
+        const double e = (nu[t] - dx[3 + t]) * k[t];
+        FKQ_UNROLL
+        for (int i = 0; i < 6; i++) {
+            dx[i] += u[t][i] * e;
+            x[t][i] = u[t][i] * k[t];
+        }
+    }
+    sym_update(P, 3, 0, x, u);
+}
+
 /* Mekf.correct, specialised at compile time for each channel's (m, off) and its callers' projection (the
  * accelerometer keeps the tilt, the heading aids the heading, the rest measurement all) so the small loops
- * unroll and the projection's branches go */
+ * unroll and the projection's branches go; the tilt and the heading updates in their own forms above */
 static void mekf_correct(fkq_state *s, int channel, const double *Hb, const double *nu, double r, double dt_meas,
                          int keep, double dx[6])
 {
-    if (channel == FKQ_ACCEL && keep == KEEP_TILT) mekf_correct_m(s, 3, Hb, 0, 1, nu, r, dt_meas, KEEP_TILT, dx);
-    else if (channel == FKQ_ACCEL) mekf_correct_m(s, 3, Hb, 0, 1, nu, r, dt_meas, keep, dx);
+    if (channel == FKQ_ACCEL && keep == KEEP_TILT) {
+        const double h[3] = {Hb[7], Hb[2], Hb[3]};   /* Hb = [h x] */
+        if (!mekf_correct_tilt(s, h, nu, r, dt_meas, dx)) mekf_correct_m(s, 3, Hb, 0, 1, nu, r, dt_meas, KEEP_TILT, dx);
+    } else if (channel == FKQ_ACCEL) mekf_correct_m(s, 3, Hb, 0, 1, nu, r, dt_meas, keep, dx);
     else if ((channel == FKQ_MAG || channel == FKQ_COURSE) && keep == KEEP_DOWN)
-        mekf_correct_m(s, 1, Hb, 0, 0, nu, r, dt_meas, KEEP_DOWN, dx);
+        mekf_correct_heading(s, Hb, nu[0], r, dt_meas, dx);
     else if (channel == FKQ_MAG || channel == FKQ_COURSE) mekf_correct_m(s, 1, Hb, 0, 0, nu, r, dt_meas, keep, dx);
+    else if (channel == FKQ_REST && keep == KEEP_NONE && Hb == I3) mekf_correct_rest(s, nu, r, dt_meas, dx);
     else mekf_correct_m(s, 3, Hb, 3, 0, nu, r, dt_meas, keep, dx);
 }
 
@@ -1480,8 +1743,6 @@ static double interval(const fkq_state *s, double t, double t_prev)
     return fk_fmin(dt, 1.0);
 }
 
-static const double I3[9] = {1, 0, 0, 0, 1, 0, 0, 0, 1};
-
 int fkq_gyro(const fkq_params *p, const fkq_workspace *w, fkq_state *s, double t, const double g[3],
              long counts[FKQ_N_COUNTS])
 {
@@ -1493,7 +1754,7 @@ int fkq_gyro(const fkq_params *p, const fkq_workspace *w, fkq_state *s, double t
     s->t_gyro = t;
     const double prev_dt = s->dt_gyro;   /* NaN before the second sample: no gap */
     if (dt > 0) s->dt_gyro = dt;
-    rest_update_gyro(&s->rest, t, g, dt, p, s->b, rest_rate_limit(p, s->P));
+    rest_update_gyro(&s->rest, t, g, dt, p, w, s->b, rest_rate_limit(p, s->P));
     if (!s->have_q) return 0;
     double w_prev[3];
     memcpy(w_prev, s->omega_hat, sizeof w_prev);
@@ -1554,9 +1815,9 @@ void fkq_accel(const fkq_params *p, const fkq_workspace *w, fkq_state *s, double
 {
     const double dt = interval(s, t, s->t_accel);
     s->t_accel = t;
-    rest_update_accel(&s->rest, t, f, dt, p);
-    const double fn = sqrt(f[0] * f[0] + f[1] * f[1] + f[2] * f[2]);
-    if (fn < 1e-9) {
+    rest_update_accel(&s->rest, t, f, dt, p, w);
+    /* |f| < 1e-9, compared squared (no square root) */
+    if (f[0] * f[0] + f[1] * f[1] + f[2] * f[2] < 1e-18) {
         counts[FKQ_C_ACCEL_ZERO]++;
         return;
     }
@@ -1571,18 +1832,17 @@ void fkq_accel(const fkq_params *p, const fkq_workspace *w, fkq_state *s, double
     }
     /* every sample enters the low-pass: dropping the large ones would bias its mean; it runs while GPS
      * fixes arrive too, so that it is current when an outage begins */
+    const double a_lp = p->accel_filter_time <= 0 ? 1.0 : fk_fmin(dt * w->inv_accel_filter_time, 1.0);
     if (!s->have_accel_lp || p->accel_filter_time <= 0) {
         memcpy(s->accel_lp, f, sizeof s->accel_lp);
         s->have_accel_lp = 1;
     } else {
-        const double a = fk_fmin(dt / p->accel_filter_time, 1.0);
-        for (int i = 0; i < 3; i++) s->accel_lp[i] = s->accel_lp[i] + a * (f[i] - s->accel_lp[i]);
+        for (int i = 0; i < 3; i++) s->accel_lp[i] = s->accel_lp[i] + a_lp * (f[i] - s->accel_lp[i]);
     }
     /* the centripetal acceleration from the gyro and the last GPS speed, through the same low-pass */
     {
         const double c = centripetal_magnitude(s->omega_hat, s->gps.speed);
-        const double a = p->accel_filter_time <= 0 ? 1.0 : fk_fmin(dt / p->accel_filter_time, 1.0);
-        s->centripetal_lp += a * (c - s->centripetal_lp);
+        s->centripetal_lp += a_lp * (c - s->centripetal_lp);
     }
     if (s->heading_initialized && gps_fresh(&s->gps, t, p)) {
         /* with GPS the tilt is updated at each fix from the interval means (gps_tilt), whose dynamic
@@ -1603,19 +1863,20 @@ void fkq_accel(const fkq_params *p, const fkq_workspace *w, fkq_state *s, double
     }
     s->accel_gated = 0;
     double y[3], h[3], nu[3], Hb[9], dx[6];
-    for (int i = 0; i < 3; i++) y[i] = lp[i] / ln;
+    const double iln = 1.0 / ln;
+    for (int i = 0; i < 3; i++) y[i] = lp[i] * iln;
     accel_prediction(s->q, h);
     const double c = h[0] * y[0] + h[1] * y[1] + h[2] * y[2];
     s->innovation_norm = fk_acos(fk_fmax(-1.0, fk_fmin(1.0, c)));
     for (int i = 0; i < 3; i++) nu[i] = y[i] - h[i];
     accel_jacobian(s->q, Hb);
-    const double e = s->centripetal_lp / p->gravity;   /* centripetal_noise_density */
+    const double e = s->centripetal_lp * w->inv_gravity;   /* centripetal_noise_density */
     double Ha[9];
     if (s->ba_active) accel_bias_jacobian(y, ln, Ha);
     /* in an outage the dynamic acceleration is unknown, and a long turn's centripetal acceleration is fixed in
      * the body like a bias: the bias is only considered here, learnt from the per-fix gravity (gps_tilt) */
     correct_ba(p, w, s, FKQ_ACCEL, Hb, 0, s->ba_active ? Ha : NULL, s->ba_active, nu,
-               accel_noise_density(ln, p) + e * e * p->accel_filter_time, dt, KEEP_TILT, dx);
+               accel_noise_density_w(ln, p, w) + e * e * p->accel_filter_time, dt, KEEP_TILT, dx);
     apply_correction(s, dx);
 }
 
@@ -1638,7 +1899,7 @@ void fkq_mag(const fkq_params *p, const fkq_workspace *w, fkq_state *s, double t
     }
     const double *wh = s->omega_hat;
     const double rate = sqrt(wh[0] * wh[0] + wh[1] * wh[1] + wh[2] * wh[2]);
-    const double r = mag_update(&s->mag, norm, fk_atan2(v[2], hor), dt, rate, p);
+    const double r = mag_update(&s->mag, norm, fk_atan2(v[2], hor), dt, rate, p, w);
     s->mag_r = r;
     const double nu = fk_remainder_2pi(p->declination - fk_atan2(v[1], v[0]));
     s->mag_innovation = nu;
@@ -1879,7 +2140,7 @@ void fkq_row(const fkq_params *p, const fkq_state *s, int has_mag, const fkq_out
         double q[4];
         for (int i = 0; i < 4; i++) q[i] = sg * s->q[i];
         /* quat_to_euler normalises first */
-        const double k = 1.0 / sqrt(q[0] * q[0] + q[1] * q[1] + q[2] * q[2] + q[3] * q[3]);
+        const double k = inv_norm(q[0] * q[0] + q[1] * q[1] + q[2] * q[2] + q[3] * q[3]);
         const double w = q[0] * k, x = q[1] * k, y = q[2] * k, z = q[3] * k;
         a[0] = fk_atan2(2 * (w * x + y * z), 1 - 2 * (x * x + y * y));
         a[1] = fk_asin(fk_fmax(-1.0, fk_fmin(1.0, 2 * (w * y - x * z))));
@@ -1994,6 +2255,18 @@ int fkq_drive(const fkq_params *p, const fkq_workspace *w, fkq_state *s, const f
     } else if (n_live > 0 && lock_step(streams, live, n_live)) {
         const long n = streams[live[0]].n;
         const double *t = streams[live[0]].t;
+        const fkq_stream *sg = &streams[FKQ_PORT_GYRO], *sa = &streams[FKQ_PORT_ACCEL], *sm = &streams[FKQ_PORT_MAG];
+        if (n_live >= 2 && n_live <= 3 && live[0] == FKQ_PORT_GYRO && live[1] == FKQ_PORT_ACCEL
+            && (n_live == 2 || live[2] == FKQ_PORT_MAG)) {
+            /* an IMU's 9D or 6D streams: the same loop with the ports known, so that each event's handler
+             * is called directly */
+            for (long i = 0; i < n; i++) {
+                drive_event(p, w, s, FKQ_PORT_GYRO, t[i], sg->v + i * sg->stride, has_mag, o, &out, &pending, counts);
+                drive_event(p, w, s, FKQ_PORT_ACCEL, t[i], sa->v + i * sa->stride, has_mag, o, &out, &pending, counts);
+                if (n_live == 3)
+                    drive_event(p, w, s, FKQ_PORT_MAG, t[i], sm->v + i * sm->stride, has_mag, o, &out, &pending, counts);
+            }
+        } else
         for (long i = 0; i < n; i++)
             for (int a = 0; a < n_live; a++) {
                 const fkq_stream *st = &streams[live[a]];
@@ -2125,6 +2398,17 @@ void fkq_init_workspace(const fkq_params *p, fkq_workspace *w)
     w->qb = p->gyro_bias_noise * p->gyro_bias_noise;
     w->qk = p->gyro_scale_noise * p->gyro_scale_noise;
     w->r_accel_ref = accel_noise_density(p->gravity, p);
+    /* the reciprocals of the per-sample path (a product in place of a division; 0 for a parameter that is
+     * not usable, whose path is not taken) */
+    w->inv_gravity = 1.0 / p->gravity;
+    w->accel_a2 = (p->accel_noise / p->gravity) * (p->accel_noise / p->gravity);
+    w->inv_accel_filter_time = p->accel_filter_time > 0 ? 1.0 / p->accel_filter_time : 0.0;
+    w->inv_rest_filter_time = p->rest_filter_time > 0 ? 1.0 / p->rest_filter_time : 0.0;
+    w->inv_mag_current_time = p->mag_current_time > 0 ? 1.0 / p->mag_current_time : 0.0;
+    w->inv_mag_new_field_time = p->mag_new_field_time > 0 ? 1.0 / p->mag_new_field_time : 0.0;
+    w->inv_mag_new_field_min_rate = p->mag_new_field_min_rate > 0 ? 1.0 / p->mag_new_field_min_rate : 0.0;
+    w->inv_mag_norm_threshold = p->mag_norm_threshold > 0 ? 1.0 / p->mag_norm_threshold : 0.0;
+    w->inv_mag_dip_threshold = p->mag_dip_threshold > 0 ? 1.0 / p->mag_dip_threshold : 0.0;
     w->r_mag = p->mag_noise * p->mag_noise;
     w->r_rest = p->rest_gyro_noise * p->rest_gyro_noise;
     w->r_course = p->gps_course_noise * p->gps_course_noise + 1e-6;
@@ -2146,6 +2430,31 @@ void fkq_init_state(fkq_state *s)
     s->gains = 0;
 }
 
+int fkq_mekf_correct(const double q[4], double P[36], int channel, const double *nu, double r, double dt,
+                     double dx[6])
+{
+    static const fkq_state zero;
+    fkq_state s = zero;
+    double Hb[9];
+    int keep;
+    memcpy(s.q, q, sizeof s.q);
+    memcpy(s.P, P, sizeof s.P);
+    if (channel == FKQ_ACCEL) {
+        accel_jacobian(q, Hb);
+        keep = KEEP_TILT;
+    } else if (channel == FKQ_MAG || channel == FKQ_COURSE) {
+        down_in_body(q, Hb);
+        keep = KEEP_DOWN;
+    } else if (channel == FKQ_REST) {
+        keep = KEEP_NONE;
+    } else {
+        return FKQ_ERR_PARAM;
+    }
+    mekf_correct(&s, channel, channel == FKQ_REST ? I3 : Hb, nu, r, dt, keep, dx);
+    memcpy(P, s.P, sizeof s.P);
+    return FKQ_OK;
+}
+
 double fkq_libm(int which, double a, double b)
 {
     switch (which) {
@@ -2161,6 +2470,7 @@ double fkq_libm(int which, double a, double b)
         sincos_small(a, &sh, &ch);
         return which == 5 ? sh : ch;
     }
+    case 7: return inv_norm(a);
     default: return NAN;
     }
 }
