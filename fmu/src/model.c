@@ -12,7 +12,10 @@
 
 #include "fk_variables.h"
 
-#define FK_SNAPSHOT_MAGIC 0x464b5332u /* "FKS2" */
+/* The serialized state's marker: change it whenever fkq_state, fk_state or this file's snapshot struct changes layout,
+ * so that a state serialized by an FMU of an older build is refused ("not a state of this FMU") instead of
+ * read with its fields shifted ("FKS3": fkq_state moved its covariance to a 16-byte boundary, 2026-12-25) */
+#define FK_SNAPSHOT_MAGIC 0x464b5333u /* "FKS3" */
 
 const char *fk_state_name(int state)
 {
