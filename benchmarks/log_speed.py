@@ -118,15 +118,18 @@ class _NullLogger:
 def timed_run(graph, registry, output, logger_kw, chunk=None) -> dict[str, float]:
     """Wall s, CPU s (all threads), the nodes' thread's CPU s, log MB and the logger's thread CPU of one
     ``run_graph``; ``logger_kw`` are the StageLogger settings used."""
+    import fusionkit.log as fl
     import fusionkit.runtime as rt
     from fusionkit.log import StageLogger
 
     if output is not None:
         output.unlink(missing_ok=True)
-    saved = rt.StageLogger
+    # run_graph imports the logger when it opens a log (a run without one imports none): the module's name is
+    # what it finds then
+    saved = fl.StageLogger
     logger_kw = dict(logger_kw)
     cls = _NullLogger if logger_kw.pop("_null", False) else StageLogger
-    rt.StageLogger = functools.partial(cls, **logger_kw)
+    fl.StageLogger = functools.partial(cls, **logger_kw)
     clock = _ThreadClock()
     restore = clock.install()
     try:
@@ -135,7 +138,7 @@ def timed_run(graph, registry, output, logger_kw, chunk=None) -> dict[str, float
         wall, cpu, main = time.perf_counter() - w0, time.process_time() - c0, time.thread_time() - m0
     finally:
         restore()
-        rt.StageLogger = saved
+        fl.StageLogger = saved
     size = summary.output.stat().st_size / 1e6 if output is not None and summary.output.exists() else 0.0
     return {"wall": wall, "cpu": cpu, "main": main, "mb": size, "log_main": clock.main, "worker": clock.worker}
 
