@@ -28,6 +28,9 @@ import numpy as np
 from .node import NodeContext
 from .records import Chunk
 
+# an interval over this many times the stream's median interval is a gap (counted, warned about)
+GAP_FACTOR = 5.0
+
 POLICIES = ("drop", "hold", "fail")
 
 PLAUSIBLE: dict[str, tuple[tuple[int, ...], float, str]] = {
@@ -51,7 +54,7 @@ def sanitize(
     *,
     last_t: float = -np.inf,
     last_row: np.ndarray | None = None,
-    gap_factor: float = 5.0,
+    gap_factor: float = GAP_FACTOR,
     later_t: float = np.inf,
     ahead_out: list[np.ndarray] | None = None,
     gap_memo: dict | None = None,
@@ -75,21 +78,7 @@ def sanitize(
     if not bad_t.any() and t[0] > last_t and t[-1] < later_t and bool((t[1:] > t[:-1]).all()):
         non_inc = np.zeros(len(t), bool)  # the usual case, tested in one pass: nothing out of order
     else:
-        found = ahead_rows(t, last_t, later_t, gap_factor)
-        if found is not None:
-            ahead, text = found
-            if policy == "fail":
-                raise BadRecordError(
-                    f"{ctx.name}: stream {stream!r}, {text}; set the source's policy to 'drop' or 'hold' to "
-                    "drop such records"
-                )
-            if ahead_out is not None:
-                ahead_out.append(ahead)
-            ctx.count(f"{stream}.time_ahead", int(ahead.sum()))
-            ctx.warn(
-                f"stream {stream!r}: {int(ahead.sum())} record(s) stamped far ahead of the recording around "
-                f"them, dropped (a damaged timestamp); the first at {text}"
-            )
+        ahead = drop_ahead(t, last_t, later_t, gap_factor, policy, ctx, stream, ahead_out)
         prev = running_previous(t if ahead is None else np.where(ahead, -np.inf, t), last_t)
         non_inc = bad_t | (t <= prev)
         if ahead is not None:
@@ -222,8 +211,39 @@ def implausible_rows(rtype: str, values: np.ndarray) -> np.ndarray:
     return np.any(beyond, axis=1) if beyond.any() else np.zeros(len(values), bool)
 
 
+def drop_ahead(
+    t: np.ndarray,
+    last_t: float,
+    later_t: float,
+    gap_factor: float,
+    policy: str,
+    ctx: NodeContext,
+    stream: str,
+    ahead_out: list[np.ndarray] | None,
+) -> np.ndarray | None:
+    """The mask of the rows of ``t`` stamped far ahead (:func:`ahead_rows`), or None: counted as
+    ``<stream>.time_ahead`` and warned about on ``ctx``, appended to ``ahead_out``; under policy 'fail' an
+    error instead."""
+    found = ahead_rows(t, last_t, later_t, gap_factor)
+    if found is None:
+        return None
+    ahead, text = found
+    if policy == "fail":
+        raise BadRecordError(
+            f"{ctx.name}: stream {stream!r}, {text}; set the source's policy to 'drop' or 'hold' to drop such records"
+        )
+    if ahead_out is not None:
+        ahead_out.append(ahead)
+    ctx.count(f"{stream}.time_ahead", int(ahead.sum()))
+    ctx.warn(
+        f"stream {stream!r}: {int(ahead.sum())} record(s) stamped far ahead of the recording around them, dropped "
+        f"(a damaged timestamp); the first at {text}"
+    )
+    return ahead
+
+
 def ahead_rows(
-    t: np.ndarray, last_t: float = -np.inf, later_t: float = np.inf, gap_factor: float = 5.0
+    t: np.ndarray, last_t: float = -np.inf, later_t: float = np.inf, gap_factor: float = GAP_FACTOR
 ) -> tuple[np.ndarray, str] | None:
     """Rows stamped far ahead of the records around them (a damaged timestamp), and a sentence naming the first.
 

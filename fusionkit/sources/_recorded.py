@@ -22,7 +22,15 @@ import numpy as np
 from .. import frames
 from ..node import NodeContext, Param, Source
 from ..records import BUILTIN_TYPES, GPS, Chunk
-from ..sanitize import POLICIES, BadRecordError, ahead_rows, describe_non_increasing, running_previous, sanitize
+from ..sanitize import (
+    GAP_FACTOR,
+    POLICIES,
+    BadRecordError,
+    describe_non_increasing,
+    drop_ahead,
+    running_previous,
+    sanitize,
+)
 
 POLICY_PARAM = Param(
     "policy", "str", "drop", choices=POLICIES, doc="bad-record policy for the sensor streams (see fusionkit.sanitize)"
@@ -111,22 +119,7 @@ class RecordedSource(Source):
         if len(t) and bool(np.isfinite(t).all()) and t[0] > last_t and t[-1] < later_t and bool((t[1:] > t[:-1]).all()):
             return chunk  # in order already (one pass): nothing to drop
         policy = self.p.get("policy", "fail")
-        found = ahead_rows(t, last_t, later_t)
-        ahead = None
-        if found is not None:
-            ahead, text = found
-            if policy == "fail":
-                raise BadRecordError(
-                    f"{self.ctx.name}: stream {port!r}, {text}; set the source's policy to 'drop' or 'hold' to "
-                    "drop such records"
-                )
-            if ahead_out is not None:
-                ahead_out.append(ahead)
-            self.ctx.count(f"{port}.time_ahead", int(ahead.sum()))
-            self.ctx.warn(
-                f"stream {port!r}: {int(ahead.sum())} record(s) stamped far ahead of the recording around them, "
-                f"dropped (a damaged timestamp); the first at {text}"
-            )
+        ahead = drop_ahead(t, last_t, later_t, GAP_FACTOR, policy, self.ctx, port, ahead_out)
         prev = running_previous(t if ahead is None else np.where(ahead, -np.inf, t), last_t)
         bad = ~np.isfinite(t) | (t <= prev)
         if ahead is not None:
