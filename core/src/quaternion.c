@@ -460,15 +460,15 @@ static double heading_sigma(const double P[36], const double q[4])
     return sqrt(v > 0.0 ? v : 0.0);
 }
 
-/* reset_down_variance: P with the variance about NED down set to var and its correlations removed */
-static void reset_down_variance(double P[36], const double q[4], double var)
+/* P = T P T^T + diag(add, 0) with T = diag(A, I): the attitude block's projections (reset_down_variance,
+ * reset_tilt_variance) */
+static void reproject_attitude(double P[36], const double A[9], const double add[9])
 {
-    double d[3], T[36], TP[36];
-    down_in_body(q, d);
+    double T[36], TP[36];
     for (int i = 0; i < 36; i++) T[i] = 0.0;
-    for (int i = 0; i < 6; i++) T[7 * i] = 1.0;
+    for (int i = 3; i < 6; i++) T[7 * i] = 1.0;
     for (int i = 0; i < 3; i++)
-        for (int j = 0; j < 3; j++) T[6 * i + j] -= d[i] * d[j];
+        for (int j = 0; j < 3; j++) T[6 * i + j] = A[3 * i + j];
     for (int i = 0; i < 6; i++)
         for (int j = 0; j < 6; j++) {
             double c = 0.0;
@@ -482,11 +482,25 @@ static void reset_down_variance(double P[36], const double q[4], double var)
             P[6 * i + j] = c;
         }
     for (int i = 0; i < 3; i++)
-        for (int j = 0; j < 3; j++) P[6 * i + j] += var * (d[i] * d[j]);
+        for (int j = 0; j < 3; j++) P[6 * i + j] += add[3 * i + j];
     /* T P T^T is symmetric up to round-off; made exactly so here (the mean the reference's next correction
      * takes), so that the corrections may read one triangle of P (mekf_correct_m) */
     for (int i = 0; i < 6; i++)
         for (int j = i + 1; j < 6; j++) P[6 * i + j] = P[6 * j + i] = 0.5 * (P[6 * i + j] + P[6 * j + i]);
+}
+
+/* reset_down_variance: P with the variance about NED down set to var and its correlations removed
+ * (A = I - d d^T, plus var d d^T) */
+static void reset_down_variance(double P[36], const double q[4], double var)
+{
+    double d[3], A[9], add[9];
+    down_in_body(q, d);
+    for (int i = 0; i < 3; i++)
+        for (int j = 0; j < 3; j++) {
+            A[3 * i + j] = (i == j ? 1.0 : 0.0) - d[i] * d[j];
+            add[3 * i + j] = var * (d[i] * d[j]);
+        }
+    reproject_attitude(P, A, add);
 }
 
 /* ------------------------------------------------------------------------------------------ */
@@ -1986,29 +2000,14 @@ static double level_to_gravity(double q[4], const double f_mean[3], const double
  * of Pba go too */
 static void reset_tilt_variance(fkq_state *s, double var)
 {
-    double d[3], T[36], TP[36];
-    double *P = s->P;
+    double d[3], A[9], add[9];
     down_in_body(s->q, d);
-    for (int i = 0; i < 36; i++) T[i] = 0.0;
-    for (int i = 3; i < 6; i++) T[7 * i] = 1.0;
     for (int i = 0; i < 3; i++)
-        for (int j = 0; j < 3; j++) T[6 * i + j] = d[i] * d[j];
-    for (int i = 0; i < 6; i++)
-        for (int j = 0; j < 6; j++) {
-            double c = 0.0;
-            for (int k = 0; k < 6; k++) c += T[6 * i + k] * P[6 * k + j];
-            TP[6 * i + j] = c;
+        for (int j = 0; j < 3; j++) {
+            A[3 * i + j] = d[i] * d[j];
+            add[3 * i + j] = var * ((i == j ? 1.0 : 0.0) - d[i] * d[j]);
         }
-    for (int i = 0; i < 6; i++)
-        for (int j = 0; j < 6; j++) {
-            double c = 0.0;
-            for (int k = 0; k < 6; k++) c += TP[6 * i + k] * T[6 * j + k];
-            P[6 * i + j] = c;
-        }
-    for (int i = 0; i < 3; i++)
-        for (int j = 0; j < 3; j++) P[6 * i + j] += var * ((i == j ? 1.0 : 0.0) - d[i] * d[j]);
-    for (int i = 0; i < 6; i++)
-        for (int j = i + 1; j < 6; j++) P[6 * i + j] = P[6 * j + i] = 0.5 * (P[6 * i + j] + P[6 * j + i]);
+    reproject_attitude(s->P, A, add);
     if (s->ba_active)
         for (int j = 0; j < 3; j++) {
             const double c = d[0] * s->Pba[j] + d[1] * s->Pba[3 + j] + d[2] * s->Pba[6 + j];
