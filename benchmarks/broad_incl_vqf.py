@@ -45,27 +45,17 @@ DATA = ROOT.parent / "shared" / "data" / "broad"
 
 def run_mekf(trial: dict, overrides: dict | None = None, window: float = 5.0) -> dict[str, np.ndarray]:
     """mekf over a trial in windows: q (n, 4), bias b (n, 3) and status (n, 8) at every gyro sample (NaN before)."""
+    import broad_quaternion as bq
+
     from fusionkit.estimators.mekf import Mekf
     from fusionkit.node import NodeContext
-    from fusionkit.records import ACCEL, GYRO, MAG, Chunk
 
     params = {p.name: p.default for p in Mekf.params} | dict(overrides or {})
     node = Mekf(params, NodeContext("mekf"))
     t = trial["t"]
     n = t.size
     out = {"q": np.full((n, 4), np.nan), "b": np.full((n, 3), np.nan), "status": np.full((n, 8), np.nan)}
-    start, t_end = 0, t[0] + window
-    while start < n:
-        stop = int(np.searchsorted(t, t_end, side="left"))
-        sl = slice(start, stop)
-        res = node.process(
-            {
-                "gyro": Chunk(GYRO, t[sl], trial["gyro"][sl]),
-                "accel": Chunk(ACCEL, t[sl], trial["accel"][sl]),
-                "mag": Chunk(MAG, t[sl], trial["mag"][sl]),
-            },
-            float(t_end),
-        )
+    for res in bq.drive_windows(node, trial, window):
         att = res.get("attitude")
         if att is not None and len(att):
             idx = np.searchsorted(t, att.t)
@@ -73,7 +63,6 @@ def run_mekf(trial: dict, overrides: dict | None = None, window: float = 5.0) ->
             out["b"][idx] = res["bias"].values[:, :3]
             st = res["status"].values
             out["status"][idx, : st.shape[1]] = st
-        start, t_end = stop, t_end + window
     return out
 
 

@@ -111,12 +111,23 @@ def run_node(cls, trial: dict, window: float, overrides: dict | None = None) -> 
     node = cls(params, NodeContext(cls.name))
     t = trial["t"]
     q = np.full((t.size, 4), np.nan)
+    for out in drive_windows(node, trial, window):
+        att = out.get("attitude")
+        if att is not None and len(att):
+            q[np.searchsorted(t, att.t)] = att.cols("qw", "qx", "qy", "qz")
+    return q
+
+
+def drive_windows(node, trial: dict, window: float):
+    """``node.process`` over a trial's gyro, accelerometer and magnetometer in windows of ``window`` s, as the
+    runtime calls it; yields each window's outputs."""
+    t = trial["t"]
     start = 0
     t_end = t[0] + window
     while start < t.size:
         stop = int(np.searchsorted(t, t_end, side="left"))
         sl = slice(start, stop)
-        out = node.process(
+        yield node.process(
             {
                 "gyro": Chunk(GYRO, t[sl], trial["gyro"][sl]),
                 "accel": Chunk(ACCEL, t[sl], trial["accel"][sl]),
@@ -124,12 +135,7 @@ def run_node(cls, trial: dict, window: float, overrides: dict | None = None) -> 
             },
             float(t_end),
         )
-        att = out.get("attitude")
-        if att is not None and len(att):
-            idx = np.searchsorted(t, att.t)
-            q[idx] = att.cols("qw", "qx", "qy", "qz")
         start, t_end = stop, t_end + window
-    return q
 
 
 def group_means(results: dict, trials: list[str], groups: dict[str, list[str]]) -> dict:

@@ -80,14 +80,8 @@ def run_traced(name: str, seed: int, point: dict, accel_bias: bool = True, rows:
 
     node.correct, node._emit = traced_correct, traced_emit  # type: ignore[method-assign]
     outs: dict[str, list] = {"attitude": [], "bias": [], "status": []}
-    t_all = st["gyro"].t
-    for t_end in np.arange(t_all[0] + 1.0, t_all[-1] + 2.0, 1.0):
-        chunk = {}
-        for k in ("gyro", "accel", "gps"):
-            c = st[k]
-            a, b = np.searchsorted(c.t, [t_end - 1.0, t_end])
-            chunk[k] = c.slice(int(a), int(b))
-        for k, v in node.process(chunk, float(t_end)).items():
+    for chunk, t_end in L.kitti_windows(st):
+        for k, v in node.process(chunk, t_end).items():
             if len(v):
                 outs[k].append(v)
     res = {k: Chunk.concat(v) for k, v in outs.items()}

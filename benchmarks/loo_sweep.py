@@ -219,6 +219,18 @@ def _kitti_streams(name: str, seed: int, accel_bias: bool = True, interpolated_r
     return {k: src.stream(k) for k in ("gyro", "accel", "gps", "reference")}
 
 
+def kitti_windows(st: dict):
+    """A drive's gyro, accelerometer and gps streams in the runtime's 1 s windows: (inputs, window end)."""
+    t_all = st["gyro"].t
+    for t_end in np.arange(t_all[0] + 1.0, t_all[-1] + 2.0, 1.0):
+        chunk = {}
+        for k in ("gyro", "accel", "gps"):
+            c = st[k]
+            a, b = np.searchsorted(c.t, [t_end - 1.0, t_end])
+            chunk[k] = c.slice(int(a), int(b))
+        yield chunk, float(t_end)
+
+
 def score_kitti(name: str, est: str, point: dict, seed: int) -> dict:
     """Heading RMSE, roll/pitch mean and SD (deg) after 60 s, and over the whole drive, of one run."""
     from fusionkit.math.rotations import quat_to_euler
@@ -236,14 +248,8 @@ def score_kitti(name: str, est: str, point: dict, seed: int) -> dict:
     node = cls(params, NodeContext(est))
     t0 = time.process_time()
     outs = []
-    t_all = st["gyro"].t
-    for t_end in np.arange(t_all[0] + 1.0, t_all[-1] + 2.0, 1.0):
-        chunk = {}
-        for k in ("gyro", "accel", "gps"):
-            c = st[k]
-            a, b = np.searchsorted(c.t, [t_end - 1.0, t_end])
-            chunk[k] = c.slice(int(a), int(b))
-        out = node.process(chunk, float(t_end))
+    for chunk, t_end in kitti_windows(st):
+        out = node.process(chunk, t_end)
         if len(out["attitude"]):
             outs.append(out["attitude"])
     from fusionkit.records import Chunk
