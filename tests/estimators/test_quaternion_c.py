@@ -14,6 +14,7 @@ a state taken out of one filter and put into another must continue it exactly.
 
 from __future__ import annotations
 
+import functools
 from pathlib import Path
 
 import numpy as np
@@ -472,10 +473,19 @@ def test_float_params_are_the_settings_and_the_params_struct():
 # ----------------------------------------------------------------------------------------------
 
 
-def _broad_inputs(path: Path, t0: float | None = None, t1: float | None = None, with_mag: bool = True):
-    from fusionkit.sources.broad import broad_sensor_to_frd, load_broad
+@functools.lru_cache(maxsize=1)
+def _load_broad(path: Path) -> dict:
+    """A BROAD trial, read once for the several cuts and modes a test takes from it (the loaded arrays are
+    only read: the cuts below copy them)."""
+    from fusionkit.sources.broad import load_broad
 
-    d = load_broad(path)
+    return load_broad(path)
+
+
+def _broad_inputs(path: Path, t0: float | None = None, t1: float | None = None, with_mag: bool = True):
+    from fusionkit.sources.broad import broad_sensor_to_frd
+
+    d = _load_broad(path)
     t = np.arange(d["imu_gyr"].shape[0]) / float(d["sampling_rate"])
     keep = np.ones(t.shape, bool)
     if t0 is not None:
@@ -532,9 +542,7 @@ def test_every_shared_broad_trial_c_equals_numpy(trial):
     middle (motion, and the disturbances of the disturbed trials), 9D and 6D, mekf and bplpo quaternion; the
     middle also with the rate-proportional gyro noise (gyro_scale_noise)."""
     path = SHARED_BROAD / trial
-    from fusionkit.sources.broad import load_broad
-
-    n = load_broad(path)["imu_gyr"].shape[0]
+    n = _load_broad(path)["imu_gyr"].shape[0]
     duration = n / (2000.0 / 7.0)
     mid = 0.5 * duration - 0.5 * CUT
     k = {"gyro_scale_noise": 0.01}  # the rate-proportional gyro noise on, whatever the default

@@ -55,24 +55,14 @@ def trajectory(n: int, seed: int = 0, gps_every: int = 50):
 
 
 @pytest.fixture(scope="module")
-def build(tmp_path_factory):
-    root = tmp_path_factory.mktemp("fmus")
-    cache: dict = {}
+def build(fmu_build):
+    """The FMU of a case, built once per session (tests/conftest.py's fmu_build, which test_fmu_recorded's
+    FMI 2 builds at the same step share)."""
 
-    def get(case: str, fmi: int, calibration=None, tag: str = "") -> Path:
-        key = (case, fmi, tag)
-        if key not in cache:
-            est, extra = CASES[case]
-            # validated by test_validate_fmu_reports_no_problem (not twice here)
-            cache[key] = export_fmu(
-                est,
-                {"initial": "given", "initial_attitude": X0, **extra},
-                calibration,
-                fmi,
-                root / f"{case}{tag}-fmi{fmi}.fmu",
-                validate=False,
-            )
-        return cache[key]
+    def get(case: str, fmi: int, calibration=None) -> Path:
+        est, extra = CASES[case]
+        # validated by test_validate_fmu_reports_no_problem (not twice here)
+        return fmu_build(est, {"initial": "given", "initial_attitude": X0, **extra}, calibration, fmi, validate=False)
 
     return get
 
@@ -310,7 +300,7 @@ def test_calibrations_inside_the_fmu_match_the_formulas(build):
     body = np.array([ahrs_rotation(a).T @ field_ned for a in x])
     raw = np.linalg.solve(soft, body.T).T + hard + 0.05 * rng.normal(size=(n, 3))
     cal = {"gyro_bias": bias, "hard_iron": hard, "soft_iron": soft, "swing": swing, "min_gps_speed": 3.0}
-    path = build("bplpo-recursive", 2, calibration=cal, tag="-cal")
+    path = build("bplpo-recursive", 2, calibration=cal)
 
     def psi_m(m_raw, f):
         m = soft @ (m_raw - hard)

@@ -13,7 +13,6 @@ fmpy = pytest.importorskip("fmpy")
 from fmpy import read_model_description  # noqa: E402
 from fmpy.validation import validate_fmu  # noqa: E402
 
-from fusionkit.fmu.export import export_fmu  # noqa: E402
 from fusionkit.node import NodeContext  # noqa: E402
 from fusionkit.plugins import Registry  # noqa: E402
 from fusionkit.records import ACCEL, GYRO, MAG, Chunk  # noqa: E402
@@ -62,14 +61,11 @@ def python_run(est, t, gyro, accel, mag, mag_valid):
 
 
 @pytest.fixture(scope="module")
-def fmus(tmp_path_factory):
-    root = tmp_path_factory.mktemp("qfmu")
-    cache = {}
+def fmus(fmu_build):
+    """The FMU of an estimator, built once per session (tests/conftest.py's fmu_build)."""
 
     def get(est, fmi):
-        if (est, fmi) not in cache:
-            cache[est, fmi] = export_fmu(est, CASES[est], CAL, fmi, root / f"{est}-{fmi}.fmu", step_size=0.0035)
-        return cache[est, fmi]
+        return fmu_build(est, CASES[est], CAL, fmi, step_size=0.0035)
 
     return get
 

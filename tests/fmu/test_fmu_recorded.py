@@ -16,7 +16,6 @@ import pytest
 fmpy = pytest.importorskip("fmpy")
 
 from fusionkit.calibrators.tilt_heading import roll_pitch_from_specific_force, tilt_compensated_heading  # noqa: E402
-from fusionkit.fmu.export import export_fmu  # noqa: E402
 from fusionkit.node import NodeContext  # noqa: E402
 from fusionkit.plugins import Registry  # noqa: E402
 
@@ -75,23 +74,15 @@ RECORDINGS = {"sim_vehicle": sim_recording, "kitti_fixture": kitti_recording, "b
 
 
 @pytest.fixture(scope="module")
-def fmus(tmp_path_factory):
-    root = tmp_path_factory.mktemp("recorded")
-    cache = {}
+def fmus(fmu_build):
+    """The FMU of a case at the recording's step, built once per session (tests/conftest.py's fmu_build): the
+    FMI 2 builds at 0.02 s are test_fmu_export's."""
 
     def get(case, fmi, dt):
-        if (case, fmi, dt) not in cache:
-            est, extra = CASES[case]
-            cache[case, fmi, dt] = export_fmu(
-                est,
-                {"initial": "given", "initial_attitude": X0, **extra},
-                None,
-                fmi,
-                root / f"{case}-{fmi}-{dt}.fmu",
-                validate=False,
-                step_size=dt,
-            )
-        return cache[case, fmi, dt]
+        est, extra = CASES[case]
+        return fmu_build(
+            est, {"initial": "given", "initial_attitude": X0, **extra}, None, fmi, validate=False, step_size=dt
+        )
 
     return get
 

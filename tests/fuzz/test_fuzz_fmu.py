@@ -22,7 +22,6 @@ pytest.importorskip("fmpy")
 
 from fmpy import read_model_description
 
-from fusionkit.fmu.export import export_fmu
 
 WORKER = Path(__file__).with_name("fmu_worker.py")
 VERSIONS = [2, 3] if os.environ.get("FUSIONKIT_FUZZ") == "long" else [2]
@@ -81,9 +80,9 @@ class Worker:
 
 
 @pytest.fixture(scope="session", params=CASES, ids=[f"{e}-fmi{f}" for e, f in CASES])
-def worker(request, tmp_path_factory):
+def worker(request, fmu_build):
     est, fmi = request.param
-    fmu = export_fmu(est, {}, CALIBRATION[est], fmi, tmp_path_factory.mktemp("fmu") / f"{est}{fmi}.fmu", validate=False)
+    fmu = fmu_build(est, {}, CALIBRATION[est], fmi, validate=False)
     md = read_model_description(str(fmu))
     reals = [v.valueReference for v in md.modelVariables if v.type in ("Real", "Float64")]
     flags = [v.valueReference for v in md.modelVariables if v.type == "Boolean" and v.causality == "input"]
