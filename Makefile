@@ -19,8 +19,10 @@ install: .installed
 run: .installed
 	$(PYTHON) -m fusionkit run configs/paper_test1.yaml -o runs/paper_test1.mcap --eval --eval-out runs/paper_test1
 
+# the whole suite on every core (pytest-xdist; the test extra): one worker per core, each test file on one
+# worker so that a module's fixtures (FMU builds, reference runs, the sdist and wheel) are built once
 test: .installed
-	$(PYTHON) -m pytest -q
+	$(PYTHON) -m pytest -q -n auto --dist loadfile
 
 # the inner loop: everything not marked slow (under a minute on an idle machine)
 test-fast: .installed
