@@ -8,6 +8,7 @@ communication interval, so each recording is fed to both as uniformly sampled at
 
 from __future__ import annotations
 
+import functools
 from pathlib import Path
 
 import numpy as np
@@ -87,13 +88,25 @@ def fmus(fmu_build):
     return get
 
 
+@functools.cache
+def _read(recording):
+    return RECORDINGS[recording]()
+
+
+def _recorded(recording):
+    """A recording read once per session for the three estimator cases that run on it (the sim_vehicle
+    drive takes seconds to generate); each test gets its own copies of the arrays."""
+    dt, *arrays = _read(recording)
+    return (dt, *(a.copy() for a in arrays))
+
+
 # FMI 3 on the BROAD recording, FMI 2 on the others (the two versions wrap one model source)
 RUNS = [(r, c, 3 if r == "broad_fixture" else 2) for r in RECORDINGS for c in CASES]
 
 
 @pytest.mark.parametrize("recording,case,fmi", RUNS)
 def test_fmu_equals_python_estimator_on_recorded_input(fmus, recording, case, fmi):
-    dt, gyro, accel, heading, valid = RECORDINGS[recording]()
+    dt, gyro, accel, heading, valid = _recorded(recording)
     t = np.arange(len(gyro)) * dt
     ref = _python(case, t, gyro, accel, heading, valid)
     # the natural input file: each sample at its own time stamp (see fusionkit/fmu/variables.py)
