@@ -382,6 +382,12 @@ class _Inputs:
     guard_warned: bool = False
 
 
+_NOT_IN_ORDER = native_euler.NOT_IN_ORDER
+_MASK = native_euler.ROW_GAP | native_euler.ROW_INIT_NO_HEADING | native_euler.FLAG_PITCH_GUARD
+_MASK_GUARDED = native_euler.ROW_GAP | native_euler.ROW_INIT_NO_HEADING  # the pitch guard warned once already
+_of_arrays = Chunk.of_arrays
+
+
 class EulerEstimator(Estimator):
     """Base of the ``bplpo`` and ``ekf`` plugins: the input handling around a pure step function.
 
@@ -616,16 +622,18 @@ class EulerEstimator(Estimator):
 
     def _process_c(self, inputs: Mapping[str, Chunk]) -> dict[str, Chunk]:
         """``backend = "c"``: the same driver in one C call per window (:class:`native_euler.CoreDriver`)."""
-        mask = self._warn_mask
+        mask = _MASK_GUARDED if self._in.guard_warned else _MASK
         core = self._core
         out = core.drive_chunks(inputs, mask)
-        if out is native_euler.NOT_IN_ORDER:  # a stream out of time order: merge_order's order, as numpy's
+        if out is _NOT_IN_ORDER:  # a stream out of time order: merge_order's order, as numpy's
             out = core.drive_chunks_ordered(inputs, merge_order(inputs, PRIORITY))
         if out is None:
             return {}
-        if out["counts"]:
-            for name, n in out["counts"].items():
-                self.ctx.count(name, n)
+        counts = out["counts"]
+        if counts:
+            counters = self.ctx.counters  # NodeContext.count's sum, without a call per counter
+            for name, n in counts.items():
+                counters[name] = counters.get(name, 0) + n
         flags = out["flags"]
         if flags is not None and len(flags) and (flags & mask).any():
             self._warn_c(out)
@@ -633,20 +641,19 @@ class EulerEstimator(Estimator):
         if "error" in out:
             raise FloatingPointError(f"{self.ctx.name}: {out['error']}")
         t = out["t"]
-        if not len(t):
+        if not t.shape[0]:
             return {}
         # the C driver steps only at a gyro time after the previous one: its rows are in time order
         return {
-            "attitude": Chunk.of_arrays(ATTITUDE, t, out["attitude"], True),
-            "innovation": Chunk.of_arrays(INNOVATION, t, out["innovation"], True),
-            "gain": Chunk.of_arrays(GAIN, t, out["gain"], True),
+            "attitude": _of_arrays(ATTITUDE, t, out["attitude"], True),
+            "innovation": _of_arrays(INNOVATION, t, out["innovation"], True),
+            "gain": _of_arrays(GAIN, t, out["gain"], True),
         }
 
     @property
     def _warn_mask(self) -> int:
         """The C row flags that _warn_c turns into warnings (the pitch guard only until warned once)."""
-        e = native_euler
-        return e.ROW_GAP | e.ROW_INIT_NO_HEADING | (0 if self._in.guard_warned else e.FLAG_PITCH_GUARD)
+        return _MASK_GUARDED if self._in.guard_warned else _MASK
 
     def _warn_c(self, out: Mapping[str, Any]) -> None:
         """The numpy driver's warnings, from the C driver's row flags, in the same order."""

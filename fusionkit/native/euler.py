@@ -19,6 +19,7 @@ from __future__ import annotations
 
 import ctypes
 import math
+from itertools import compress
 from typing import Any, Mapping
 
 import numpy as np
@@ -262,6 +263,12 @@ on_load(_declare)
 _addr = address_reader()
 
 
+def _slots(obj: Any, fmt: str) -> memoryview:
+    """The bytes of the ctypes object ``obj`` as a flat memoryview of ``fmt`` ("q", "i", "Q") items: an item
+    is set in a fraction of the time of a ctypes field or a numpy element."""
+    return memoryview(obj).cast("B").cast(fmt)
+
+
 def _dp(a: np.ndarray | None):
     return None if a is None else a.ctypes.data_as(ctypes.POINTER(ctypes.c_double))
 
@@ -445,18 +452,21 @@ class CoreDriver:
             + tuple(ctypes.byref(o) for o in (self._d, self._c, self._streams))
         )
         self._tail = tuple(ctypes.byref(o) for o in (self._out, self._n_rows, self._counts, self._failed))
-        # drive_chunks: its own stream table (the one set_stream fills is cleared after every drive), a
-        # numpy view of it to fill without ctypes attribute access, owned input and output buffers
+        # drive_chunks: its own stream table (the one set_stream fills is cleared after every drive), written
+        # through an int64 view of its slots without ctypes attribute access, owned input buffers, and the
+        # pointers of its output struct, written through a uint64 view
         self._streams_w = (FkStream * N_PORTS)()
         lp64 = ctypes.sizeof(FkStream) == 40 and ctypes.sizeof(ctypes.c_long) == 8
-        self._table = np.frombuffer(self._streams_w, dtype=np.int64).reshape(N_PORTS, 5) if lp64 else None
-        self._table_cols = np.frombuffer(self._streams_w, dtype=np.intc).reshape(N_PORTS, 10)[:, 8:10] if lp64 else None
+        self._tab = _slots(self._streams_w, "q") if lp64 else None
+        self._cols = _slots(self._streams_w, "i") if lp64 else None
+        self._given: tuple[int, ...] = ()  # the ports whose row count the last call set
         self._in_bufs: list = [None] * N_PORTS
         self._out_w = FkDriveOut()
-        self._out_cap = 0
+        self._outp = _slots(self._out_w, "Q")  # t, attitude, innovation, gain, flags, dt
+        self._flag_cap = 0
         self._big_refs: list = []
         self._flags_or = ctypes.c_int(0)
-        self._grow_out(256)
+        self._grow_flags(256)
         self._call = FkWindowCall(
             *(
                 ctypes.addressof(o)
@@ -520,66 +530,69 @@ class CoreDriver:
 
         The runtime's windows hold a few hundred samples, real-time windows a handful, so the fixed cost
         of a call decides the throughput: the samples are copied into buffers this driver owns (a copy
-        is cheaper than asking numpy for an array's address), the C side checks the time order (a port
-        out of order makes the call follow merge_order's order instead) and reports whether any row is
-        flagged, and the outputs are copied out of one owned buffer. None when no port has samples.
+        is cheaper than asking numpy whether an array is contiguous and where it is), the C side checks
+        the time order (a port out of order makes the call follow merge_order's order instead) and
+        reports whether any row is flagged, and the outputs are written into one new buffer per call,
+        which the returned arrays are views of (nothing copied out). None when no port has samples.
         ``flags`` and ``dt`` are None unless a row has a flag of ``flag_mask`` (the ones the caller acts on).
         """
-        if self._table is None:  # a platform whose C long is not 64-bit: the portable path
+        tab = self._tab
+        if tab is None:  # a platform whose C long is not 64-bit: the portable path
             return self._drive_chunks_portable(inputs)
-        table = self._table
-        table[:, 0] = 0
-        given = False
+        for port in self._given:  # the ports of the last call: no samples unless given again
+            tab[5 * port] = 0
+        given = []
+        m = 0
         for name, ch in inputs.items():
             port = _PORT_INDEX.get(name)
             if port is None or ch is None:
                 continue
-            n = ch.t.shape[0]
+            t = ch.t
+            n = t.shape[0]
             if not n:
                 continue
             if n > _COPY_MAX:  # a long window: its arrays are passed as they are, not copied
                 self._big_input(port, ch)
             else:
+                v = ch.values
                 buf = self._in_bufs[port]
-                if buf is None or buf[0].shape[0] < n or buf[1].shape[1] != ch.values.shape[1]:
+                if buf is None or buf[0].shape[0] < n or buf[1].shape[1] != v.shape[1]:
                     buf = self._in_buffer(port, n, ch)
-                tb, vb = buf
-                tb[:n] = ch.t
-                vb[:n] = ch.values
-                table[port, 0] = n
-            given = True
+                buf[0][:n] = t
+                buf[1][:n] = v
+                tab[5 * port] = n
+            given.append(port)
+            if port == 4:
+                m = n
+        self._given = tuple(given)
         if not given:
             return None
-        m = int(table[4, 0])
-        if m > _COPY_MAX:
-            cap, ob, oflags = m, np.empty(27 * m), np.empty(m, dtype=np.intc)
-            self._point_out(ob, oflags, m)
-        else:
-            if self._out_cap < m or self._obuf_lent:
-                self._grow_out(max(m, self._out_cap))
-            cap, ob, oflags = self._out_cap, self._obuf, self._oflags
+        # the float outputs are blocks of one new buffer (t, attitude, innovation, gain, dt for m rows)
+        buf = np.empty(27 * m)
+        base = _addr(buf)
+        out = self._outp
+        out[0], out[1], out[2], out[3], out[5] = base, base + 8 * m, base + 64 * m, base + 112 * m, base + 208 * m
+        if m > self._flag_cap:
+            self._grow_flags(m)
         st = self._lib.fk_drive_window_call(self._call_addr)
-        self._big_refs = []
-        if m > _COPY_MAX:
-            self._obuf_lent = True  # the owned buffer must be pointed at again on the next short window
+        if self._big_refs:
+            self._big_refs = []
         if st == _NOT_IN_ORDER:
             return NOT_IN_ORDER
         k = self._n_rows.value
-        own = m <= _COPY_MAX
         res: dict[str, Any] = {
-            "t": ob[:k],
-            "attitude": ob[cap : cap + 7 * k].reshape(k, 7),
-            "innovation": ob[8 * cap : 8 * cap + 6 * k].reshape(k, 6),
-            "gain": ob[14 * cap : 14 * cap + 12 * k].reshape(k, 12),
+            "t": buf[:k],
+            "attitude": buf[m : m + 7 * k].reshape(k, 7),
+            "innovation": buf[8 * m : 8 * m + 6 * k].reshape(k, 6),
+            "gain": buf[14 * m : 14 * m + 12 * k].reshape(k, 12),
         }
-        if own:  # views of the owned buffer would change with the next window
-            res = {name: a.copy() for name, a in res.items()}
         if self._flags_or.value & flag_mask:
-            res["flags"], res["dt"] = oflags[:k].copy(), ob[26 * cap : 26 * cap + k].copy()
+            res["flags"], res["dt"] = self._oflags[:k].copy(), buf[26 * m : 26 * m + k]
         else:
             res["flags"] = res["dt"] = None
         counts = self._counts_np.tolist()
-        res["counts"] = {COUNT_NAMES[i]: c for i, c in enumerate(counts) if c}
+        # the nonzero counters by name, iterated in C (a comprehension over the twelve cost more than the rest)
+        res["counts"] = dict(zip(compress(COUNT_NAMES, counts), filter(None, counts)))
         if st != 0:
             res["error"] = f"{self.estimator}: the step at t = {self._failed.value!r} s failed: {status_text(st)}"
         return res
@@ -607,38 +620,33 @@ class CoreDriver:
         k = ch.values.shape[1]
         buf = (np.empty(cap), np.empty((cap, k)))
         self._in_bufs[port] = buf
-        self._table[port, 1:4] = (buf[0].ctypes.data, buf[1].ctypes.data, k)
+        tab = self._tab
+        tab[5 * port + 1], tab[5 * port + 2], tab[5 * port + 3] = buf[0].ctypes.data, buf[1].ctypes.data, k
         if port in (1, 2):  # the heading ports: which columns hold the heading and its valid flag
-            self._table_cols[port] = (ch.rtype.index("heading"), ch.rtype.index("valid"))
+            self._cols[10 * port + 8], self._cols[10 * port + 9] = ch.rtype.index("heading"), ch.rtype.index("valid")
         return buf
 
     def _big_input(self, port: int, ch: Any) -> None:
         t = np.ascontiguousarray(ch.t)
         v = np.ascontiguousarray(ch.values)
         self._big_refs += [t, v]
-        self._table[port, :4] = (t.shape[0], t.ctypes.data, v.ctypes.data, v.shape[1])
+        tab = self._tab
+        tab[5 * port], tab[5 * port + 1], tab[5 * port + 2], tab[5 * port + 3] = (
+            t.shape[0],
+            t.ctypes.data,
+            v.ctypes.data,
+            v.shape[1],
+        )
         self._in_bufs[port] = None  # the table row no longer points at the owned buffer
         if port in (1, 2):
-            self._table_cols[port] = (ch.rtype.index("heading"), ch.rtype.index("valid"))
+            self._cols[10 * port + 8], self._cols[10 * port + 9] = ch.rtype.index("heading"), ch.rtype.index("valid")
 
-    def _grow_out(self, m: int) -> None:
-        cap = min(max(256, 2 * m), _COPY_MAX)
-        self._obuf = np.empty(27 * cap)
+    def _grow_flags(self, m: int) -> None:
+        """The flags output: a buffer this driver owns (copied out only when a row is flagged)."""
+        cap = max(256, 2 * m) if m <= _COPY_MAX else m
         self._oflags = np.empty(cap, dtype=np.intc)
-        self._out_cap = cap
-        self._obuf_lent = False
-        self._point_out(self._obuf, self._oflags, cap)
-
-    def _point_out(self, buf: np.ndarray, flags: np.ndarray, cap: int) -> None:
-        base = buf.ctypes.data
-        self._out_w.t, self._out_w.attitude, self._out_w.innovation, self._out_w.gain, self._out_w.dt = (
-            base,
-            base + 8 * cap,
-            base + 64 * cap,
-            base + 112 * cap,
-            base + 208 * cap,
-        )
-        self._out_w.flags = flags.ctypes.data
+        self._flag_cap = cap
+        self._outp[4] = self._oflags.ctypes.data
 
     def drive(self, order: tuple[np.ndarray, np.ndarray] | None = None) -> dict[str, Any]:
         """Run the driver over the streams set by :meth:`set_stream` (then cleared).
