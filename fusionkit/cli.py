@@ -669,6 +669,18 @@ def main(argv: list[str] | None = None) -> int:
         return exit_code(exc)
 
 
+def console() -> int:
+    """The ``fusionkit`` program (the console script and ``python -m fusionkit``): :func:`main`, then the
+    process ends. The objects still alive are frozen first: the interpreter's finalization would otherwise
+    run the cyclic collector over all of them, about a twentieth of a short run's instructions (callgrind)
+    for garbage the process's exit frees anyway. (Not in :func:`main`, which tests call in-process.)"""
+    import gc
+
+    code = main()
+    gc.freeze()
+    return code
+
+
 def _stdout_to_devnull() -> None:
     try:
         fd = os.open(os.devnull, os.O_WRONLY)
