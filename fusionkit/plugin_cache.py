@@ -133,3 +133,79 @@ def save(disabled: Iterable[str], listing: str) -> None:
         os.replace(tmp, path)
     except OSError:
         pass
+
+
+# -- the entry points, for a run --------------------------------------------------------------------------
+
+_EP_PATTERN = r"(?P<module>[\w.]+)\s*(:\s*(?P<attr>[\w.]+)\s*)?((?P<extras>\[.*\])\s*)?$"  # importlib.metadata's
+
+
+class _Dist:
+    """What the registry reads of an entry point's distribution: its name and version."""
+
+    __slots__ = ("name", "version")
+
+    def __init__(self, name: str, version: str) -> None:
+        self.name, self.version = name, version
+
+
+class KeptEntryPoint:
+    """An entry point as kept in the entry-point file: what :meth:`fusionkit.plugins.Registry.load` reads of an
+    :class:`importlib.metadata.EntryPoint` (``name``, ``value``, ``group``, ``dist``, ``load()``, which imports
+    the target as importlib.metadata does)."""
+
+    __slots__ = ("name", "value", "group", "dist")
+
+    def __init__(self, name: str, value: str, group: str, dist: _Dist | None) -> None:
+        self.name, self.value, self.group, self.dist = name, value, group, dist
+
+    def load(self):
+        import importlib
+        import re
+
+        m = re.match(_EP_PATTERN, self.value)
+        if m is None:
+            raise ValueError(f"entry point {self.name!r}: {self.value!r} is not 'module:attribute'")
+        obj = importlib.import_module(m.group("module"))
+        for part in filter(None, (m.group("attr") or "").split(".")):
+            obj = getattr(obj, part)
+        return obj
+
+
+def entry_points(group: str = GROUP) -> list:
+    """The entry points of ``group``: kept in a file found again by :func:`environment_key` (the distributions
+    on ``sys.path``, whose ``*.dist-info`` hold the entry points), so that a run neither imports
+    :mod:`importlib.metadata` (and the email package it parses METADATA with) nor reads every distribution's
+    entry points: about 60M of a short run's 880M instructions (callgrind). Made with importlib.metadata
+    and kept when the file is missing, stale or unreadable; ``FUSIONKIT_NO_PLUGIN_CACHE=1`` turns it off."""
+    key = environment_key(()) if enabled() else ""
+    path = cache_dir() / f"entry-points-{zlib.crc32((group + key).encode()):08x}.json" if key else None
+    if path is not None:
+        try:
+            data = json.loads(path.read_text())
+            if data["key"] == key and data["group"] == group:
+                dists: dict[tuple[str, str], _Dist] = {}
+                out = []
+                for name, value, dist_name, version in data["entry_points"]:
+                    dist = (
+                        None if dist_name is None else dists.setdefault((dist_name, version), _Dist(dist_name, version))
+                    )
+                    out.append(KeptEntryPoint(str(name), str(value), group, dist))
+                return out
+        except (OSError, ValueError, KeyError, TypeError):
+            pass
+    from importlib import metadata
+
+    eps = list(metadata.entry_points(group=group))
+    if path is not None:
+        rows = [
+            [e.name, e.value, e.dist.name, e.dist.version] if e.dist else [e.name, e.value, None, None] for e in eps
+        ]
+        try:
+            path.parent.mkdir(parents=True, exist_ok=True)
+            tmp = path.with_suffix(f".{os.getpid()}.tmp")
+            tmp.write_text(json.dumps({"key": key, "group": group, "entry_points": rows}))
+            os.replace(tmp, path)
+        except OSError:
+            pass
+    return eps

@@ -21,16 +21,18 @@ from __future__ import annotations
 import difflib
 import os
 from dataclasses import dataclass, field
-from importlib import metadata
-from typing import Any, Iterable
+from typing import TYPE_CHECKING, Any, Iterable
 
 import pluggy
 
-from . import hookspec
+from . import hookspec, plugin_cache
 from .hookspec import load_manifest
 from .errors import PluginError
 from .node import BASES, KINDS, Node, Param, Port
 from .records import ANY, BUILTIN_TYPES, RecordType
+
+if TYPE_CHECKING:
+    from importlib import metadata
 
 GROUP = "fusionkit"
 _KIND_HOOKS = {
@@ -86,7 +88,8 @@ class Registry:
         env = os.environ.get("FUSIONKIT_DISABLE_PLUGINS", "")
         off = frozenset(disabled) | frozenset(s.strip() for s in env.split(",") if s.strip())
         reg = cls(disabled=off)
-        eps = list(entry_points) if entry_points is not None else list(metadata.entry_points(group=GROUP))
+        # kept between runs (plugin_cache.entry_points): importlib.metadata is imported only when they change
+        eps = list(entry_points) if entry_points is not None else plugin_cache.entry_points(GROUP)
         # a distribution's name and version parse its METADATA file (with the email package) at every read:
         # read once per distribution, not four times per entry point
         dists: dict[int, tuple[str, str]] = {}

@@ -89,3 +89,52 @@ def test_an_edited_plugin_file_or_a_broken_listing_is_made_anew(tmp_path, monkey
     assert plugin_cache.load(()) is None  # edited: made anew
     (plugin / "new.py").write_text("")
     assert plugin_cache.load(()) is None
+
+
+def test_kept_entry_points_are_importlib_metadata_s_and_made_anew_when_a_distribution_changes(tmp_path, monkeypatch):
+    from importlib import metadata
+
+    from fusionkit import plugin_cache
+
+    monkeypatch.setenv("FUSIONKIT_CACHE_DIR", str(tmp_path / "cache"))
+    site = tmp_path / "site"
+    site.mkdir()
+    monkeypatch.syspath_prepend(str(site))
+
+    def rows(eps):
+        return sorted((e.name, e.value, e.group, e.dist.name, e.dist.version) for e in eps)
+
+    made = plugin_cache.entry_points()  # no file yet: importlib.metadata's own
+    assert len(list((tmp_path / "cache").glob("entry-points-*.json"))) == 1
+    kept = plugin_cache.entry_points()
+    assert all(isinstance(e, plugin_cache.KeptEntryPoint) for e in kept)
+    assert rows(kept) == rows(made) == rows(metadata.entry_points(group="fusionkit"))
+    assert {e.name: e.load() for e in kept} == {e.name: e.load() for e in made}
+    # a distribution installed on sys.path: its entry points are found, not the kept list
+    dist = site / "fk_probe-1.0.dist-info"
+    dist.mkdir()
+    (dist / "METADATA").write_text("Metadata-Version: 2.1\nName: fk-probe\nVersion: 1.0\n")
+    (dist / "entry_points.txt").write_text("[fusionkit]\nprobe = fusionkit.hookspec\n")
+    again = plugin_cache.entry_points()
+    assert ("probe", "fusionkit.hookspec", "fusionkit", "fk-probe", "1.0") in rows(again)
+    assert rows(plugin_cache.entry_points()) == rows(again)
+
+
+def test_a_run_with_kept_entry_points_imports_no_importlib_metadata(tmp_path):
+    probe = (
+        "import sys, json\n"
+        "from fusionkit.plugins import Registry\n"
+        "reg = Registry.load(lazy=True)\n"
+        "print(json.dumps({'metadata': 'importlib.metadata' in sys.modules, 'n': len(reg.plugins) + len(reg.lazy)}))\n"
+    )
+    env = {**os.environ, "FUSIONKIT_CACHE_DIR": str(tmp_path)}
+
+    def child():
+        out = subprocess.run(
+            [sys.executable, "-c", probe], capture_output=True, text=True, timeout=300, check=True, env=env
+        )
+        return json.loads(out.stdout.strip().splitlines()[-1])
+
+    first, again = child(), child()
+    assert first["metadata"] and not again["metadata"]
+    assert first["n"] == again["n"] > 0
