@@ -83,6 +83,7 @@ typedef struct fkq_params {
     double rest_min_time;          /* s */
     double rest_gyro_noise;        /* rad/s/sqrt(Hz) */
     double gyro_gap_noise;         /* rad/s/sqrt(s); 0: no model of an unmeasured gyro stretch */
+    double gps_velocity_correlation_time; /* s; 0: white GPS velocity error (course_variance) */
     /* bplpo only */
     int gain_refresh_steps;        /* gyro samples between refreshes, >= 1 */
     int hybrid_order;              /* M, 1..FKQ_MAX_M */

@@ -625,10 +625,18 @@ static double mag_update(fkq_mag_reference *m, double norm, double dip, double d
 /* GPS: course_variance, body_x_heading, gps_tilt_noise_density, GpsAid                       */
 /* ------------------------------------------------------------------------------------------ */
 
-FKQ_INLINE double course_variance(double speed, const fkq_params *p)
+/* course_variance: the velocity part inflated by (1 + a) / (1 - a), a = exp(-dt / tau), for a velocity error
+   correlated over tau = gps_velocity_correlation_time (0: white) */
+FKQ_INLINE double course_variance(double speed, double dt, const fkq_params *p)
 {
     const double a = p->gps_velocity_noise / speed;
-    return a * a + p->gps_course_noise * p->gps_course_noise;
+    double v2 = a * a;
+    const double tau = p->gps_velocity_correlation_time;
+    if (tau > 0.0) {
+        const double c = exp(-dt / tau);
+        v2 *= (1.0 + c) / (1.0 - c);
+    }
+    return v2 + p->gps_course_noise * p->gps_course_noise;
 }
 
 FKQ_INLINE double body_x_heading(const double q[4])
@@ -2098,7 +2106,7 @@ void fkq_gps(const fkq_params *p, const fkq_workspace *w, fkq_state *s, double t
     s->f_time = 0.0;
     if (!s->have_q || speed < p->gps_min_speed || speed <= 0 || !isfinite(course)) return;
     const double nu = remainder(course - course_prediction(s->q, s->omega_hat, speed, p), 2.0 * FKQ_PI);
-    const double var = course_variance(speed, p);
+    const double var = course_variance(speed, dt, p);
     if (s->heading_initialized) {
         /* course_gated: a reversing vehicle reports a course 180 deg off the heading of body x */
         const double hs = heading_sigma(s->P, s->q);
@@ -2337,6 +2345,7 @@ void fkq_default_params(fkq_params *p)
     p->rest_min_time = 1.5;
     p->rest_gyro_noise = 0.003;
     p->gyro_gap_noise = 0.0;
+    p->gps_velocity_correlation_time = 0.0;
     p->gain_refresh_steps = 8;
     p->hybrid_order = 2;
     p->hybrid_intervals = 1;
@@ -2354,6 +2363,8 @@ int fkq_check_params(const fkq_params *p, char *message, size_t size)
     if (!(p->rest_gyro_noise > 0)) FKQ_REFUSE("rest_gyro_noise must be > 0, got %g", p->rest_gyro_noise);
     if (!(p->gyro_gap_noise >= 0 && isfinite(p->gyro_gap_noise)))
         FKQ_REFUSE("gyro_gap_noise must be finite and >= 0, got %g", p->gyro_gap_noise);
+    if (!(p->gps_velocity_correlation_time >= 0 && isfinite(p->gps_velocity_correlation_time)))
+        FKQ_REFUSE("gps_velocity_correlation_time must be finite and >= 0, got %g", p->gps_velocity_correlation_time);
     if (!(p->accel_noise > 0)) FKQ_REFUSE("accel_noise must be > 0, got %g", p->accel_noise);
     if (!(p->mag_norm_threshold > 0)) FKQ_REFUSE("mag_norm_threshold must be > 0, got %g", p->mag_norm_threshold);
     if (!(p->mag_dip_threshold > 0)) FKQ_REFUSE("mag_dip_threshold must be > 0, got %g", p->mag_dip_threshold);

@@ -30,7 +30,8 @@ obtained (discrete Kalman update, or the dual hybrid-function construction). Eve
   mag_noise^2 / (the noise density used), 1 for a clean field, towards 0 for a disturbed one;
 * GPS (:class:`GpsAid`, optional ``gps`` port, for vehicles): the course over ground is a heading aid
   for the body x axis above ``gps_min_speed`` (variance (gps_velocity_noise / speed)^2 +
-  gps_course_noise^2, :func:`course_variance`; predicted with the sideslip of a point ``gps_lever_arm``
+  gps_course_noise^2, the first part inflated when the velocity error is correlated over
+  ``gps_velocity_correlation_time``, :func:`course_variance`; predicted with the sideslip of a point ``gps_lever_arm``
   from the rear axle, :func:`course_prediction`), and the GPS velocity gives the dynamic acceleration: while
   fixes arrive (and the heading is known) the tilt is updated once per fix interval, not per sample, with
   gravity = (mean specific force over the interval, integrated in a gyro-stabilised frame) - R^T delta v /
@@ -463,6 +464,22 @@ COMMON_PARAMS: tuple[Param, ...] = (
         "from straight into a 30 deg/s turn within about 2 s; over a 1.5 s gap 10 deg at 1 sigma)",
     ),
     Param(
+        "gps_velocity_correlation_time",
+        "float",
+        0.0,
+        "s",
+        0.0,
+        1e4,
+        doc="correlation time tau of the GPS velocity error (a first-order Gauss-Markov process of standard "
+        "deviation gps_velocity_noise: a receiver's tracking loops and navigation filter, multipath that lasts "
+        "while the scene does, an INS's velocity after an outage). Fixes dt s apart within tau repeat much of "
+        "one error, so their velocity part of the course variance is taken as (1 + a) / (1 - a) times the "
+        "white one, a = exp(-dt / tau), dt the fix interval as the update uses it (at most 1 s): then N "
+        "fixes carry the information of their mean under that error, N dt / (2 tau) independent fixes, not N "
+        "(course_variance). It matters at low speed, where the velocity part (gps_velocity_noise / speed)^2 "
+        "dominates. 0 (default): white, independent fixes",
+    ),
+    Param(
         "backend",
         "str",
         "auto",
@@ -512,6 +529,7 @@ class QuaternionSettings:
     rest_min_time: float
     rest_gyro_noise: float
     gyro_gap_noise: float
+    gps_velocity_correlation_time: float
 
     @classmethod
     def from_params(cls, p: Mapping[str, Any]) -> QuaternionSettings:
@@ -759,9 +777,22 @@ class MagFieldReference:
 # ------------------------------------------------------------------------------------------------
 
 
-def course_variance(speed: float, s: QuaternionSettings) -> float:
-    """Variance (rad^2) of the GPS course as a measurement of the heading of body x, at ground speed (m/s)."""
-    return (s.gps_velocity_noise / speed) ** 2 + s.gps_course_noise**2
+def course_variance(speed: float, s: QuaternionSettings, dt: float = 1.0) -> float:
+    """Variance (rad^2) of the GPS course as a measurement of the heading of body x, at ground speed (m/s), for
+    a fix dt s after the previous one (s > 0, as the update takes it).
+
+    The velocity part (gps_velocity_noise / speed)^2 is inflated by (1 + a) / (1 - a), a = exp(-dt / tau), when
+    the velocity error is correlated over tau = gps_velocity_correlation_time: the variance of the mean of N
+    samples of a first-order Gauss-Markov process is (1 + a) / (1 - a) / N times the process's (N >> 1), so
+    white fixes of the inflated variance carry the information the correlated ones have. tau 0: white (factor
+    1). dt much smaller than tau: the density var * dt tends to 2 tau (gps_velocity_noise / speed)^2.
+    """
+    v2 = (s.gps_velocity_noise / speed) ** 2
+    tau = s.gps_velocity_correlation_time
+    if tau > 0.0:
+        a = math.exp(-dt / tau)
+        v2 *= (1.0 + a) / (1.0 - a)
+    return v2 + s.gps_course_noise**2
 
 
 def rest_speed(s: QuaternionSettings) -> float:
@@ -1350,7 +1381,7 @@ class QuaternionEstimator(Estimator):
         if st.q is None or speed < s.gps_min_speed or speed <= 0 or not math.isfinite(course):
             return
         nu = math.remainder(course - course_prediction(st.q, st.omega_hat, speed, s), 2.0 * math.pi)
-        var = course_variance(speed, s)
+        var = course_variance(speed, s, dt)
         if st.heading_initialized and course_gated(nu, heading_sigma(self.P, st.q) ** 2, var, s):
             # a reversing vehicle: its course is not the heading of body x
             self.ctx.count("gps.course_rejected")

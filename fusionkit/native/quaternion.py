@@ -82,6 +82,7 @@ FLOAT_PARAMS = (
     "rest_min_time",
     "rest_gyro_noise",
     "gyro_gap_noise",
+    "gps_velocity_correlation_time",
 )
 """The quaternion family's float params, in the order of fkq_params' double fields (quaternion.h): the one list
 the ctypes mirror, make_params and the FMU's Real parameters (fusionkit.fmu.variables) are built from; the

@@ -14,6 +14,7 @@ from fusionkit.estimators._quaternion_common import (
     body_x_heading,
     centripetal_magnitude,
     course_prediction,
+    course_variance,
     default_params,
     level_to_gravity,
     reset_tilt_variance,
@@ -345,6 +346,76 @@ def test_the_gap_model_is_the_same_in_numpy_and_c():
     params |= {"accel_bias_sigma0": 0.02 * G, "gyro_scale_noise": 0.002, "gyro_gap_noise": math.radians(20.0)}
     _, o_np = run_drive(Mekf, params, d)
     _, o_c = run_drive(Mekf, params | {"backend": "c"}, d)
+    q_np, q_c = o_np["attitude"].cols("qw", "qx", "qy", "qz"), o_c["attitude"].cols("qw", "qx", "qy", "qz")
+    angle = 2.0 * np.linalg.norm(rot.quat_mul(rot.quat_conj(q_np), q_c)[:, 1:], axis=1)
+    assert angle.max() < 1e-9, angle.max()
+    np.testing.assert_allclose(o_c["bias"].values, o_np["bias"].values, atol=1e-12)
+
+
+def _crawl(seed, tau=5.0, sigma=0.1):
+    """A straight car at 10 m/s for 20 s, then crawling at 1.3 m/s to 80 s (KITTI 2011_09_29_drive_0071, 53 to 64 s),
+    whose GPS velocity error is a first-order Gauss-Markov process (tau s, sigma m/s per horizontal axis) and no
+    white part: at 1.3 m/s 0.1 m/s is 4.4 deg of course, wandering over tau."""
+    rng = np.random.default_rng(seed)
+    n = int(80.0 * RATE)
+    gyro = np.radians([0.2, -0.1, 0.3]) + math.radians(0.05) * math.sqrt(RATE / 2) * rng.standard_normal((n, 3))
+    accel = np.array([0.0, 0.0, -G]) + 0.01 * rng.standard_normal((n, 3))
+    t_gps = np.arange(0.0, 80.0, 1.0)
+    a = math.exp(-1.0 / tau)
+    e = np.zeros((len(t_gps), 2))
+    e[0] = sigma * rng.standard_normal(2)
+    for k in range(1, len(t_gps)):
+        e[k] = a * e[k - 1] + sigma * math.sqrt(1 - a * a) * rng.standard_normal(2)
+    vn, ve = np.where(t_gps < 20.0, 10.0, 1.3) + e[:, 0], e[:, 1]
+    gps = np.column_stack([np.arctan2(ve, vn), np.hypot(vn, ve), vn, ve, np.zeros_like(vn), np.ones_like(vn)])
+    return gyro, accel, t_gps, gps
+
+
+def _crawl_heading_rmse(backend, seed, tau):
+    node, out = _run(
+        Mekf,
+        backend,
+        *_crawl(seed),
+        gps_min_speed=0.5,
+        gyro_noise=0.003,
+        gps_course_noise=math.radians(1.0),
+        gps_velocity_correlation_time=tau,
+    )
+    att = out["attitude"]
+    sel = att.t > 25.0
+    return float(np.sqrt(np.mean(np.degrees(att.values[sel, 2]) ** 2)))  # the true heading is 0
+
+
+@pytest.mark.parametrize("backend", BACKENDS)
+def test_a_correlated_velocity_error_at_crawling_speed_is_not_averaged_as_white(backend):
+    # KITTI 2011_09_29_drive_0071: 11 course fixes at 1.1 to 2.1 m/s read +3 deg above the reference yaw on
+    # average, an error of the (INS) velocity that lasts for seconds; the white model took each fix as new
+    # information and the heading followed them to +3.7 deg. With gps_velocity_correlation_time the fixes
+    # within a correlation time count about as one: the gyro's heading keeps more weight at a crawl.
+    white = [_crawl_heading_rmse(backend, seed, 0.0) for seed in range(1, 7)]
+    correlated = [_crawl_heading_rmse(backend, seed, 5.0) for seed in range(1, 7)]
+    assert all(c < w for c, w in zip(correlated, white)), (white, correlated)
+    assert np.mean(correlated) < 0.8 * np.mean(white), (white, correlated)
+
+
+def test_course_variance_inflates_the_velocity_part_of_a_correlated_error():
+    s = QuaternionSettings.from_params(default_params(Mekf) | {"gps_velocity_correlation_time": 5.0})
+    a = math.exp(-1.0 / 5.0)
+    v2 = (s.gps_velocity_noise / 2.0) ** 2
+    assert course_variance(2.0, s, 1.0) == pytest.approx(v2 * (1 + a) / (1 - a) + s.gps_course_noise**2, rel=1e-14)
+    # dt << tau: the noise density var * dt tends to 2 tau v2 (the Gauss-Markov process's white-noise limit)
+    assert course_variance(2.0, s, 1e-3) * 1e-3 == pytest.approx(2.0 * 5.0 * v2, rel=1e-3)
+    white = dataclasses.replace(s, gps_velocity_correlation_time=0.0)
+    assert course_variance(2.0, white, 0.3) == pytest.approx(v2 + s.gps_course_noise**2, rel=1e-15)
+
+
+@pytest.mark.skipif(not quaternion_available(), reason="the C core is not built")
+def test_the_correlated_course_variance_is_the_same_in_numpy_and_c():
+    gyro, accel, t_gps, gps = _crawl(1)
+    kw = {"gps_min_speed": 0.5, "gps_course_noise": math.radians(1.0), "gps_velocity_correlation_time": 5.0}
+    kw |= {"accel_bias_sigma0": 0.02 * G}
+    _, o_np = _run(Mekf, "numpy", gyro, accel, t_gps, gps, **kw)
+    _, o_c = _run(Mekf, "c", gyro, accel, t_gps, gps, **kw)
     q_np, q_c = o_np["attitude"].cols("qw", "qx", "qy", "qz"), o_c["attitude"].cols("qw", "qx", "qy", "qz")
     angle = 2.0 * np.linalg.norm(rot.quat_mul(rot.quat_conj(q_np), q_c)[:, 1:], axis=1)
     assert angle.max() < 1e-9, angle.max()
