@@ -12,6 +12,12 @@ Not scores: the scores are loo_sweep.py's. Three views:
   residual's regression on omega^2 v (rectangle sums, the filter's, and the trapezoid rule).
 * ``gaps``: the rows KITTI filled by interpolation (position, velocity or orientation mode -1), the rates at
   their ends, and the heading-error change of mekf across each.
+* ``course``: the OXTS data itself at the 1 Hz GPS rows in ``--from``..``--to``: speed, the lateral velocity vl
+  (body left), the course atan2(ve, vn) minus the OXTS heading (what the derived GPS course carries before its
+  white noise), yaw rate, velocity mode, the unit's own velocity accuracy, satellites.
+* ``tilt``: mekf's roll and pitch SD after 60 s split at ``--outage`` s, and how well a tilt error fixed in the
+  navigation frame at that time, turned by the reference heading's change, predicts the error after it
+  (``--until``): whether the tilt is gyro-propagated there; with and without the accelerometer turn-on bias.
 
 Usage::
 
@@ -19,6 +25,8 @@ Usage::
     python3 benchmarks/kitti_diag.py oxts
     python3 benchmarks/kitti_diag.py gaps 2011_10_03_drive_0027 --point gps_course_noise=0.0523599
     python3 benchmarks/kitti_diag.py gaps 2011_10_03_drive_0027 --rows keep --point gyro_gap_noise=0  # before
+    python3 benchmarks/kitti_diag.py course 2011_09_29_drive_0071 --from 45 --to 80
+    python3 benchmarks/kitti_diag.py tilt 2011_10_03_drive_0042 --point gps_course_noise=0.0174533
 """
 
 from __future__ import annotations
@@ -42,9 +50,10 @@ from fusionkit.models import quaternion as qm  # noqa: E402
 from fusionkit.sources.kitti import columns, gps_sample_rows, read_oxts  # noqa: E402
 
 G = 9.80665
-# the in-sample point of the 2026-12-25 09:22 sweep (benchmarks/accuracy.md section 5)
+# the in-sample point of the 2026-12-25 11:58 sweep (benchmarks/accuracy.md section 5); the notes before it were
+# traced with gps_velocity_correlation_time 0 (--point gps_velocity_correlation_time=0)
 POINT = {"accel_noise": 0.5, "gps_course_noise": math.radians(3.0), "gps_lever_arm": -0.5, "gps_min_speed": 0.5}
-POINT["gyro_noise"] = 0.001
+POINT |= {"gyro_noise": 0.001, "gps_velocity_correlation_time": 5.0}
 
 
 def _drive(name: str) -> str:
@@ -208,6 +217,50 @@ def cmd_gaps(args) -> None:
         )
 
 
+def cmd_course(args) -> None:
+    t, v = read_oxts(L.DATA / "kitti" / _drive(args.drive))
+    vn, ve, yaw, vf, vl, wz, vacc, nsat, velmode = columns(
+        v, "vn", "ve", "yaw", "vf", "vl", "wz", "vel_accuracy", "numsats", "velmode"
+    ).T
+    print("     t  speed     vl  course-heading  yaw_rate  velmode  vel_accuracy  sats   (deg, m/s, deg/s)")
+    for i in gps_sample_rows(t, 1.0):
+        if not args.t0 <= t[i] <= args.t1:
+            continue
+        sp = math.hypot(vn[i], ve[i])
+        # OXTS yaw is ENU (from east, anticlockwise): the NED heading is pi/2 - yaw
+        d = math.degrees(math.remainder(math.atan2(ve[i], vn[i]) - (math.pi / 2 - yaw[i]), 2 * math.pi))
+        print(
+            f"{t[i]:6.2f} {sp:6.2f} {vl[i]:+6.3f} {d if sp > 0.3 else math.nan:+15.2f} {math.degrees(wz[i]):+9.2f}"
+            f" {velmode[i]:8.0f} {vacc[i]:13.3f} {nsat[i]:5.0f}"
+        )
+
+
+def cmd_tilt(args) -> None:
+    point = POINT | args.point
+    for seed in args.seeds:
+        for bias in (True, False):
+            r = run_traced(args.drive, seed, point, accel_bias=bias)
+            t, e = r["t"], r["err"]
+            ref = r["streams"]["reference"]
+            yaw = np.unwrap(quat_to_euler(ref.cols("qw", "qx", "qy", "qz"))[:, 2])[np.searchsorted(ref.t, t)]
+            s60, i0 = t > 60.0, int(np.searchsorted(t, args.outage))
+            pre, post = s60 & (t < args.outage), t >= args.outage
+            dpsi = yaw - yaw[i0]
+            # a tilt error fixed in NED, seen as roll / pitch (about body x / y) after the heading turned by dpsi
+            pr = np.cos(dpsi) * e[i0, 0] + np.sin(dpsi) * e[i0, 1]
+            pp = -np.sin(dpsi) * e[i0, 0] + np.cos(dpsi) * e[i0, 1]
+            k = post & (t < args.until)
+            print(
+                f"seed {seed}, accel bias {'injected' if bias else 'none'}: roll / pitch SD after 60 s "
+                f"{e[s60, 0].std():.2f} / {e[s60, 1].std():.2f}; 60-{args.outage:g} s {e[pre, 0].std():.2f} / "
+                f"{e[pre, 1].std():.2f} (mean {e[pre, 0].mean():+.2f} / {e[pre, 1].mean():+.2f}); {args.outage:g} s-end "
+                f"{e[post, 0].std():.2f} / {e[post, 1].std():.2f}, heading turned up to {math.degrees(np.abs(dpsi[post]).max()):.0f} deg; "
+                f"the NED-fixed error of {args.outage:g} s predicts {args.outage:g}-{args.until:g} s to "
+                f"{np.sqrt(np.mean((pr[k] - e[k, 0]) ** 2)):.2f} / {np.sqrt(np.mean((pp[k] - e[k, 1]) ** 2)):.2f} deg RMS; "
+                f"accel bias estimate at the end {np.round(r['rows'][-1][:3], 3)} m/s^2"
+            )
+
+
 def _kv(s: str) -> tuple[str, float]:
     k, _, val = s.partition("=")
     return k, float(val)
@@ -227,13 +280,23 @@ def main(argv=None) -> int:
     for p in (tr, gp := sub.add_parser("gaps")):
         p.add_argument("--rows", choices=("drop", "keep"), default="drop", help="the source's interpolated_rows")
     sub.add_parser("oxts")
+    co = sub.add_parser("course")
+    co.add_argument("drive")
+    co.add_argument("--from", dest="t0", type=float, default=0.0)
+    co.add_argument("--to", dest="t1", type=float, default=math.inf)
+    ti = sub.add_parser("tilt")
+    ti.add_argument("drive")
+    ti.add_argument("--point", type=_kv, nargs="*", default=[])
+    ti.add_argument("--seeds", type=int, nargs="*", default=[1, 2, 3])
+    ti.add_argument("--outage", type=float, default=91.5, help="where the stretch to examine begins, s")
+    ti.add_argument("--until", type=float, default=116.0, help="end of the prediction's check, s")
     gp.add_argument("drive")
     gp.add_argument("--point", type=_kv, nargs="*", default=[])
     gp.add_argument("--seeds", type=int, nargs="*", default=[1, 2, 3])
     args = ap.parse_args(argv)
     if hasattr(args, "point"):
         args.point = dict(args.point)
-    {"trace": cmd_trace, "oxts": cmd_oxts, "gaps": cmd_gaps}[args.cmd](args)
+    {"trace": cmd_trace, "oxts": cmd_oxts, "gaps": cmd_gaps, "course": cmd_course, "tilt": cmd_tilt}[args.cmd](args)
     return 0
 
 

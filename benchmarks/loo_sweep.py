@@ -99,6 +99,11 @@ GRIDS = {
         # where the measured velocity's point sits along body x from the rear axle (the non-skidding
         # point): over it, or half a metre behind it (a roof-mounted receiver or INS)
         "gps_lever_arm": (0.0, -0.5),
+        # the GPS velocity error's correlation time: white (independent fixes), or a few seconds (a receiver's
+        # tracking loops and navigation filter, multipath that lasts while the scene does; KITTI's "GPS" is the
+        # RT3003's INS velocity, whose error after an outage decays with its filter): then fixes within it
+        # count as about one (course_variance); it matters at crawling speed, where velocity dominates
+        "gps_velocity_correlation_time": (0.0, 5.0),
     },
 }
 # not swept: the datasheet figure of Table 1 (turn-on bias, 1 sigma) is the bias prior for the KITTI runs;
@@ -126,7 +131,10 @@ KITTI_FIXED = {
 }
 # The per-run cache's key holds this tag and KITTI_FIXED: entries of older code or other fixed values are never
 # reused (change the tag whenever the filter's GPS path changes what it computes: code_fingerprint does not see it)
-KITTI_CODE = "gps-v7:accel-bias-states,outage-considers-it,reversal-gate,vd-optional,first-fix-levels-tilt,gaps-dropped"
+KITTI_CODE = (
+    "gps-v8:accel-bias-states,outage-considers-it,reversal-gate,vd-optional,first-fix-levels-tilt,gaps-dropped,"
+    "velocity-correlation"
+)
 NOTES_MARKER = "<!-- notes by hand: kept when the script rewrites the tables above -->"
 
 
@@ -314,6 +322,7 @@ FINGERPRINT_POINTS = {
         "gps_course_noise": 3.0 * _DEG,
         "gps_min_speed": 0.5,
         "gps_lever_arm": -0.5,
+        "gps_velocity_correlation_time": 5.0,
     },
 }
 
@@ -698,7 +707,9 @@ def kitti_report(args, cache: Cache, members, points, started) -> list[str]:
         "in for lost packets dropped (`interpolated_rows: drop`), a gap in the streams that the filters' "
         "`gyro_gap_noise` (20 deg/s/sqrt(s), fixed) models. mekf and bplpo "
         "`model: quaternion` take the raw gyro (no bias window), the accelerometer and the `gps` record (course as "
-        "heading aid above `gps_min_speed`, a course that fits a reversing car (5 sigma) rejected, GPS dynamic acceleration); no "
+        "heading aid above `gps_min_speed`, its velocity part inflated for a velocity error correlated over "
+        "`gps_velocity_correlation_time` (0 or 5 s, swept), a course that fits a reversing car (5 sigma) rejected, "
+        "GPS dynamic acceleration); no "
         "magnetometer. The gyro bias is estimated online (prior 3 deg/s, the datasheet figure; rest only while a fix "
         "says the car stands, gyro within 0.5 deg/s of its low-pass); **mekf also estimates the accelerometer bias** "
         "(three body-fixed states, prior 0.02 g, Table 1's turn-on figure, observable through the GPS velocity and "

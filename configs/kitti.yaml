@@ -70,8 +70,8 @@ nodes:
     # standing car has no hand tremor, and one that pulls away into a turn leaves rest at once); the rest
     # chosen by leave-one-drive-out cross-validation over the nine drives in ../shared/data/kitti
     # (benchmarks/loo_sweep.py kitti; the out-of-sample figures are in benchmarks/accuracy.md section 5),
-    # the best point on all scored drives (2026-12-25 09:22 run: 4 of the 8 folds chose it, 3 gyro_noise 0.003
-    # with the same course noise, 1.54 deg of score on all either way): gyro_noise 0.001 rad/s/sqrt(Hz)
+    # the best point on all scored drives (2026-12-25 11:58 run: 7 of the 8 folds chose it, 1 course noise 1 deg,
+    # 1.46 deg of score on all): gyro_noise 0.001 rad/s/sqrt(Hz)
     # (Table 1's white gyro noise: a car's rates are small, so are its scale-factor errors) with accel_noise
     # 0.5 (a tilt time constant of (0.5 / g) / 0.001 = 51 s, which averages a car's braking and cornering; with
     # the accelerometer bias estimated the tilt need not chase the bias's body-fixed error after each turn),
@@ -83,20 +83,25 @@ nodes:
     # gyro_scale_noise 0 (a car turns at a fraction of a rad/s: the handheld rate-proportional part is not needed,
     # and the KITTI grid was swept without it), gyro_gap_noise 0.35 rad/s/sqrt(s) (20 deg/s/sqrt(s), fixed, not
     # swept: over a stretch of lost packets a car's rate may go wherever a driver takes it, from straight into a
-    # 30 deg/s turn within about 2 s). The gap model acts on gaps in the gyro stream: section 5 ran the source
+    # 30 deg/s turn within about 2 s), gps_velocity_correlation_time 5 s (in the grid since the 2026-12-25 11:58 run: every
+    # fold chose it over 0: the GPS velocity error lasts seconds (a receiver's tracking loops and navigation filter,
+    # multipath; KITTI's "GPS" is the INS's velocity), so fixes within it count as about one, which matters at a
+    # crawl, where the course is mostly velocity noise). The gap model acts on gaps in the gyro stream: section 5 ran the source
     # with interpolated_rows: drop; this config keeps the rows as published (car, above: the paper's Euler
     # pair of section 2 was measured so), where the filters take KITTI's interpolated rates as measured ones.
     plugin: mekf
     inputs: &gps_aided {gyro: car.gyro, accel: car.accel, gps: car.gps}
     params: {gyro_bias_sigma0: 3 deg/s, rest_gyro_threshold: 0.5 deg/s, gyro_noise: 0.001,
              accel_noise: 0.5, gps_course_noise: 3 deg, gps_min_speed: 0.5 m/s, gps_lever_arm: -0.5 m,
-             accel_dynamic_time: 0.2 s, accel_bias_sigma0: 0.02 g, gyro_scale_noise: 0, gyro_gap_noise: 0.35}
+             accel_dynamic_time: 0.2 s, accel_bias_sigma0: 0.02 g, gyro_scale_noise: 0, gyro_gap_noise: 0.35,
+             gps_velocity_correlation_time: 5 s}
   bplpo_q_gps:
     plugin: bplpo
     inputs: *gps_aided
     params: {model: quaternion, gyro_bias_sigma0: 3 deg/s, rest_gyro_threshold: 0.5 deg/s, gyro_noise: 0.001,
              accel_noise: 0.5, gps_course_noise: 3 deg, gps_min_speed: 0.5 m/s, gps_lever_arm: -0.5 m,
-             accel_dynamic_time: 0.2 s, gyro_scale_noise: 0, gyro_gap_noise: 0.35}
+             accel_dynamic_time: 0.2 s, gyro_scale_noise: 0, gyro_gap_noise: 0.35,
+             gps_velocity_correlation_time: 5 s}
 evaluate:
   # the whole drive, and after 60 s (the quaternion filters' targets: benchmarks/accuracy.md section 5;
   # empty for the 11 s drive)

@@ -51,6 +51,6 @@ nodes:
     # figure, the prior, not tuned).
     plugin: mekf
     inputs: {gyro: sim.gyro, accel: sim.accel, gps: sim.gps, mag_heading: swing.heading}
-    params: {gyro_bias_sigma0: 3 deg/s, rest_gyro_threshold: 0.5 deg/s, gyro_noise: 0.001, accel_noise: 0.5, gps_course_noise: 3 deg, gps_min_speed: 0.5 m/s, gps_lever_arm: -0.5 m, accel_dynamic_time: 0.2 s, accel_bias_sigma0: 0.02 g, gyro_scale_noise: 0, gyro_gap_noise: 0.35}
+    params: {gyro_bias_sigma0: 3 deg/s, rest_gyro_threshold: 0.5 deg/s, gyro_noise: 0.001, accel_noise: 0.5, gps_course_noise: 3 deg, gps_min_speed: 0.5 m/s, gps_lever_arm: -0.5 m, accel_dynamic_time: 0.2 s, accel_bias_sigma0: 0.02 g, gyro_scale_noise: 0, gyro_gap_noise: 0.35, gps_velocity_correlation_time: 5 s}
 evaluate:
   windows: ["55:"]   # after the stationary alignment, as the paper's statistics
