@@ -40,6 +40,7 @@ GPS_PARAMS = {
     "gps_course_noise": 0.02,
     "gps_timeout": 2.51,
     "mag_timeout": 1.01,
+    "gps_velocity_correlation_time": 3.0,
 }
 NODE_PARAMS = {  # the graph's nodes' params, which the FMU must carry (and the node runs below use)
     "mekf_gps": {"gyro_bias_sigma0": float(np.deg2rad(3.0)), "gyro_noise": 0.003, "accel_noise": 1.0, **GPS_PARAMS},
