@@ -1202,15 +1202,19 @@ static unsigned block_matmul(const double *restrict A, unsigned ma, const double
     return mc;
 }
 
-/* Y^2 of Y = c [[F, -GRG], [-W, -F^T]] (12x12, 3x3 blocks x_att, x_bias, lam_att, lam_bias) in closed form,
- * for a block-diagonal GRG = diag(Ga, Gb) (each measurement row touches the attitude or the bias block):
- * with K = [w x], Y / c = [[K, 0, -Ga, 0], [-I, 0, 0, -Gb], [-qg I, 0, K, I], [0, -qb I, 0, 0]], so
- * Y^2 / c^2 = [[K^2 + qg Ga, 0, -(K Ga + Ga K), -Ga], [-K, qb Gb, Ga, 0],
- *              [-2 qg K, -qb I, K^2 + qg Ga, K], [qb I, 0, 0, qb Gb]]:
- * a few 3x3 products instead of sixteen (block_matmul gives the same to round-off; tests). Written as the
- * even part of the Pade polynomial of order 2, Ev = I + g Y^2. */
-FKQ_INLINE void hamiltonian_square(const double omega[3], const double GRG[36], double qg, double qb, double c,
-                               double g, double Ev[144])
+/* The block system's matrices for M = 2 in closed form, for a block-diagonal GRG = diag(Ga, Gb) (each measurement
+ * row touches the attitude or the bias block). In 3x3 blocks (x_att, x_bias, lam_att, lam_bias), with K = [w x],
+ *   Y / c = [[K, 0, -Ga, 0], [-I, 0, 0, -Gb], [-qg I, 0, K, I], [0, -qb I, 0, 0]],
+ *   Y^2 / c^2 = [[K^2 + qg Ga, 0, -(K Ga + Ga K), -Ga], [-K, qb Gb, Ga, 0],
+ *                [-2 qg K, -qb I, K^2 + qg Ga, K], [qb I, 0, 0, qb Gb]]
+ * (a few 3x3 products instead of a 12x12 one; block_matmul gives the same to round-off, tests), so the even part
+ * of the Pade polynomial is Ev = I + g Y^2 and the odd part Od = Y. Written straight into what the block solve
+ * reads, without Y and Ev as 12x12 arrays: Np = Ev + Od into the block system's columns 6 to 17 (Np[:, 6:], then
+ * Np[:, :6]), -Nm[:, :6] = Od - Ev and Nm[:, 6:] = Ev - Od, each entry the same sum of the same rounded Ev and Od entries as the generic path
+ * (a structural zero of Y or Ev is written as 0.0, which changes at most the sign of a zero). */
+FKQ_INLINE void pade2_closed_form(const double omega[3], const double GRG[36], double qg, double qb, double c,
+                                  double g, double (*restrict TM)[LU_W], double (*restrict NMX)[6],
+                                  double (*restrict NML)[6])
 {
     const double wx = omega[0], wy = omega[1], wz = omega[2];
     const double K[9] = {0.0, -wz, wy, wz, 0.0, -wx, -wy, wx, 0.0};
@@ -1241,25 +1245,107 @@ FKQ_INLINE void hamiltonian_square(const double omega[3], const double GRG[36], 
         for (int j = 0; j < 3; j++) {
             const double eye = i == j ? 1.0 : 0.0;
             const double a = (K2[3 * i + j] + qg * Ga[3 * i + j]) * c2;
-            double *r0 = Ev + 12 * i, *r1 = Ev + 12 * (i + 3), *r2 = Ev + 12 * (i + 6), *r3 = Ev + 12 * (i + 9);
-            /* Ga K = -(K Ga)^T for a symmetric Ga */
-            r0[j] = eye + a;
-            r0[j + 3] = 0.0;
-            r0[j + 6] = -(KG[3 * i + j] - KG[3 * j + i]) * c2;
-            r0[j + 9] = -Ga[3 * i + j] * c2;
-            r1[j] = -K[3 * i + j] * c2;
-            r1[j + 3] = eye + qb * Gb[3 * i + j] * c2;
-            r1[j + 6] = Ga[3 * i + j] * c2;
-            r1[j + 9] = 0.0;
-            r2[j] = -2.0 * qg * K[3 * i + j] * c2;
-            r2[j + 3] = -qb * eye * c2;
-            r2[j + 6] = eye + a;
-            r2[j + 9] = K[3 * i + j] * c2;
-            r3[j] = qb * eye * c2;
-            r3[j + 3] = 0.0;
-            r3[j + 6] = 0.0;
-            r3[j + 9] = eye + qb * Gb[3 * i + j] * c2;
+            /* Ev's blocks (row block r, column block b) as e_rb, Od = Y's as y_rb; Y's entries as the generic
+             * path forms them: F_model^T c, GRG (-c), W (-c), -(F_model^T)^T (-c) */
+            const double k = K[3 * i + j];
+            const double e00 = eye + a, e02 = -(KG[3 * i + j] - KG[3 * j + i]) * c2, e03 = -Ga[3 * i + j] * c2;
+            const double e10 = -k * c2, e11 = eye + qb * Gb[3 * i + j] * c2, e12 = Ga[3 * i + j] * c2;
+            const double e20 = -2.0 * qg * k * c2, e21 = -qb * eye * c2, e22 = eye + a, e23 = k * c2;
+            const double e30 = qb * eye * c2, e33 = eye + qb * Gb[3 * i + j] * c2;
+            const double y00 = k * c, y02 = GRG[6 * i + j] * -c, y10 = -eye * c, y13 = GRG[6 * (i + 3) + j + 3] * -c;
+            const double y20 = (eye * qg) * -c, y22 = -k * -c, y23 = -eye * -c, y31 = (eye * qb) * -c;
+            const int r0 = i, r1 = i + 3, r2 = i + 6, r3 = i + 9;
+            /* Np = Ev + Od */
+            TM[r0][j + 12] = e00 + y00;     TM[r0][j + 15] = 0.0;        TM[r0][j + 6] = e02 + y02; TM[r0][j + 9] = e03;
+            TM[r1][j + 12] = e10 + y10;     TM[r1][j + 15] = e11;        TM[r1][j + 6] = e12;       TM[r1][j + 9] = y13;
+            TM[r2][j + 12] = e20 + y20;     TM[r2][j + 15] = e21;        TM[r2][j + 6] = e22 + y22; TM[r2][j + 9] = e23 + y23;
+            TM[r3][j + 12] = e30;           TM[r3][j + 15] = y31;        TM[r3][j + 6] = 0.0;       TM[r3][j + 9] = e33;
+            /* -Nm[:, :6] = Od - Ev */
+            NMX[r0][j] = y00 - e00;    NMX[r0][j + 3] = 0.0;
+            NMX[r1][j] = y10 - e10;    NMX[r1][j + 3] = -e11;
+            NMX[r2][j] = y20 - e20;    NMX[r2][j + 3] = -e21;
+            NMX[r3][j] = -e30;         NMX[r3][j + 3] = y31;
+            /* Nm[:, 6:] = Ev - Od */
+            NML[r0][j] = e02 - y02;    NML[r0][j + 3] = e03;
+            NML[r1][j] = e12;          NML[r1][j + 3] = -y13;
+            NML[r2][j] = e22 - y22;    NML[r2][j + 3] = e23 - y23;
+            NML[r3][j] = 0.0;          NML[r3][j + 3] = e33;
         }
+}
+
+/* The block system's matrices for any M and GRG (the general case of pade2_closed_form): Y = c [[F, -GRG], [-W,
+ * -F^T]] with F = F_model^T = [[[w x], 0], [-I, 0]], its even and odd Pade parts by block_matmul over Y's
+ * non-zero 3x3 blocks, and from them TM's columns 6 to 17, NMX = -Nm[:, :6] and NML = Nm[:, 6:] */
+static void pade_generic(const fkq_workspace *w, const double omega[3], const double GRG[36], double qg, double c,
+                         int M, double (*restrict TM)[LU_W], double (*restrict NMX)[6], double (*restrict NML)[6])
+{
+    enum { L = 6, L2 = 12 };
+    double Y[L2 * L2], Ev[L2 * L2], OdBuf[L2 * L2], Ybuf0[L2 * L2], Ybuf1[L2 * L2];
+    const double wx = omega[0], wy = omega[1], wz = omega[2];
+    const double Fm[36] = {0.0, wz, -wy, -1.0, 0.0, 0.0,
+                           -wz, 0.0, wx, 0.0, -1.0, 0.0,
+                           wy, -wx, 0.0, 0.0, 0.0, -1.0,
+                           0.0, 0.0, 0.0, 0.0, 0.0, 0.0,
+                           0.0, 0.0, 0.0, 0.0, 0.0, 0.0,
+                           0.0, 0.0, 0.0, 0.0, 0.0, 0.0};   /* F_model = -[[[w x], I], [0, 0]] */
+    for (int i = 0; i < L; i++)
+        for (int j = 0; j < L; j++) {
+            Y[L2 * i + j] = Fm[L * j + i] * c;                    /* F_model^T */
+            Y[L2 * i + j + L] = GRG[L * i + j] * -c;
+            Y[L2 * (i + L) + j] = (i == j ? (i < 3 ? qg : w->qb) : 0.0) * -c;
+            Y[L2 * (i + L) + j + L] = Fm[L * i + j] * -c;        /* -(F_model^T)^T */
+        }
+    /* even and odd parts of the Pade polynomial in Y (g_0 = g_1 = 1): Ev = I + g_2 Y^2 + ..., Od = Y + ...;
+     * Od is Y itself unless an odd power beyond the first enters (M >= 3) */
+    double *Od = M >= 3 ? memcpy(OdBuf, Y, sizeof Y) : Y;
+    for (int i = 0; i < L2 * L2; i++) Ev[i] = 0.0;
+    for (int i = 0; i < L2; i++) Ev[(L2 + 1) * i] = 1.0;
+    /* the non-zero 3x3 blocks of Y: F's and W's always (block (bi, bj) is bit 4 bi + bj), GRG's as they are */
+    unsigned my = (1u << 0) | (1u << 4) | (1u << 8) | (1u << 10) | (1u << 11) | (1u << 13);
+    for (int bi = 0; bi < 2; bi++)
+        for (int bj = 0; bj < 2; bj++)
+            for (int i = 0; i < 3; i++)
+                for (int j = 0; j < 3; j++)
+                    if (GRG[L * (3 * bi + i) + 3 * bj + j] != 0.0) my |= 1u << (4 * bi + bj + 2);
+    unsigned mk = my;
+    const double *Yk = Y;
+    for (int k = 2; k <= M; k++) {
+        double *next = k % 2 == 0 ? Ybuf0 : Ybuf1;
+        mk = block_matmul(Yk, mk, Y, my, next);
+        Yk = next;
+        double *acc = k % 2 == 0 ? Ev : Od;
+        for (int i = 0; i < L2 * L2; i++) acc[i] = acc[i] + w->pade[k] * Yk[i];
+    }
+    for (int i = 0; i < L2; i++) {
+        const double *ev = Ev + L2 * i, *od = Od + L2 * i;
+        for (int j = 0; j < L; j++) {
+            NML[i][j] = ev[j + L] - od[j + L];   /* Nm[:, l:] */
+            NMX[i][j] = od[j] - ev[j];           /* -Nm[:, :l] */
+            TM[i][j + L] = ev[j + L] + od[j + L];  /* Np[:, l:] */
+            TM[i][j + L2] = ev[j] + od[j];         /* Np[:, :l] */
+        }
+    }
+}
+
+/* Columns 0 to 5 of a block's system: -Nm[:, :l] + Nm[:, l:] W */
+FKQ_INLINE void block_columns(double (*restrict Mx)[LU_W], const double (*restrict NMX)[6],
+                              const double (*restrict NML)[6], const double *restrict Wn)
+{
+    FKQ_UNROLL
+    for (int i = 0; i < LU_N; i++) {
+        double *restrict a = Mx[i];
+        double acc[6];
+        FKQ_UNROLL
+        for (int j = 0; j < 6; j++) acc[j] = NMX[i][j];
+        FKQ_UNROLL
+        for (int n = 0; n < 6; n++) {
+            const double cn = NML[i][n];
+            FKQ_UNROLL
+            for (int j = 0; j < 6; j++) acc[j] += cn * Wn[6 * n + j];
+        }
+        FKQ_UNROLL
+        for (int j = 0; j < 6; j++) a[j] = acc[j];
+    }
 }
 
 /* _value_matrix_structured(F_model^T, GRG, W, Sigma0, N, M, T) with W = diag(qg I, qb I) and
@@ -1271,87 +1357,33 @@ static int value_matrix_structured(const fkq_params *p, const fkq_workspace *w, 
     enum { L = 6, L2 = 12 };
     const int N = p->hybrid_intervals, M = p->hybrid_order;
     const double c = 0.5 * T / N;
-    double Y[L2 * L2], Ev[L2 * L2], OdBuf[L2 * L2], Ybuf0[L2 * L2], Ybuf1[L2 * L2];
-    /* Y = c [[F, -GRG], [-W, -F^T]] with F = F_model^T = [[[w x], 0], [-I, 0]] */
-    const double wx = omega[0], wy = omega[1], wz = omega[2];
     const double qg = gyro_noise_density(w, omega);   /* the rate part at the refresh's rate, like F */
-    const double Fm[36] = {0.0, wz, -wy, -1.0, 0.0, 0.0,
-                           -wz, 0.0, wx, 0.0, -1.0, 0.0,
-                           wy, -wx, 0.0, 0.0, 0.0, -1.0,
-                           0.0, 0.0, 0.0, 0.0, 0.0, 0.0,
-                           0.0, 0.0, 0.0, 0.0, 0.0, 0.0,
-                           0.0, 0.0, 0.0, 0.0, 0.0, 0.0};   /* F_model = -[[[w x], I], [0, 0]] */
-    FKQ_UNROLL
-    for (int i = 0; i < L; i++)
-        FKQ_UNROLL
-        for (int j = 0; j < L; j++) {
-            Y[L2 * i + j] = Fm[L * j + i] * c;                    /* F_model^T */
-            Y[L2 * i + j + L] = GRG[L * i + j] * -c;
-            Y[L2 * (i + L) + j] = (i == j ? (i < 3 ? qg : w->qb) : 0.0) * -c;
-            Y[L2 * (i + L) + j + L] = Fm[L * i + j] * -c;        /* -(F_model^T)^T */
-        }
-    /* even and odd parts of the Pade polynomial in Y (g_0 = g_1 = 1): Ev = I + g_2 Y^2 + ..., Od = Y + ...;
-     * Od is Y itself unless an odd power beyond the first enters (M >= 3) */
-    double *Od = M >= 3 ? memcpy(OdBuf, Y, sizeof Y) : Y;
-    int diagonal = 1;   /* GRG block-diagonal (each row touches the attitude or the bias block): Y^2 in closed form */
+    /* TM: the block system's constant columns (Np[:, l:] and Np[:, :l], columns 6 to 17 of Mx below);
+     * NMX = -Nm[:, :l] and NML = Nm[:, l:], from which each block forms columns 0 to 5 */
+    double TM[LU_N][LU_W], NMX[LU_N][L], NML[LU_N][L];
+    int diagonal = 1;   /* GRG block-diagonal (each row touches the attitude or the bias block): M = 2 in closed form */
     for (int i = 0; i < 3; i++)
         for (int j = 0; j < 3; j++)
             if (GRG[L * i + j + 3] != 0.0 || GRG[L * (i + 3) + j] != 0.0) diagonal = 0;
-    if (M == 2 && diagonal) {
-        hamiltonian_square(omega, GRG, qg, w->qb, c, w->pade[2], Ev);
-    } else {
-        FKQ_UNROLL
-        for (int i = 0; i < L2 * L2; i++) Ev[i] = 0.0;
-        FKQ_UNROLL
-        for (int i = 0; i < L2; i++) Ev[(L2 + 1) * i] = 1.0;
-        /* the non-zero 3x3 blocks of Y: F's and W's always (block (bi, bj) is bit 4 bi + bj), GRG's as they are */
-        unsigned my = (1u << 0) | (1u << 4) | (1u << 8) | (1u << 10) | (1u << 11) | (1u << 13);
-        for (int bi = 0; bi < 2; bi++)
-            for (int bj = 0; bj < 2; bj++)
-                for (int i = 0; i < 3; i++)
-                    for (int j = 0; j < 3; j++)
-                        if (GRG[L * (3 * bi + i) + 3 * bj + j] != 0.0) my |= 1u << (4 * bi + bj + 2);
-        unsigned mk = my;
-        const double *Yk = Y;
-        for (int k = 2; k <= M; k++) {
-            double *next = k % 2 == 0 ? Ybuf0 : Ybuf1;
-            mk = block_matmul(Yk, mk, Y, my, next);
-            Yk = next;
-            double *acc = k % 2 == 0 ? Ev : Od;
-            FKQ_UNROLL
-            for (int i = 0; i < L2 * L2; i++) acc[i] = acc[i] + w->pade[k] * Yk[i];
-        }
-    }
+    if (M == 2 && diagonal) pade2_closed_form(omega, GRG, qg, w->qb, c, w->pade[2], TM, NMX, NML);
+    else pade_generic(w, omega, GRG, qg, c, M, TM, NMX, NML);
     /* [Np_lam, -Nm_x + Nm_lam W] [W_{n-1}; -T_n] = Np_x with W = -V, V_N = S0. The unknowns in the order
      * [-T_n; W_{n-1}] (the columns of A swapped): for the short horizons of the estimators the matrix is
-     * then close to [[-I, 0], [-S, I]], so the pivoting seldom swaps rows. */
-    double Wn[36], Mx[LU_N][LU_W];
+     * then close to [[-I, 0], [-S, I]], so the pivoting seldom swaps rows. With one interval (the default)
+     * TM is the block system itself; with more, each block starts from a copy of it. */
+    double Wn[36];
     FKQ_UNROLL
     for (int i = 0; i < 36; i++) Wn[i] = -S0[i];
-    for (int blk = 0; blk < N; blk++) {
-        FKQ_UNROLL
-        for (int i = 0; i < L2; i++) {
-            double *a = Mx[i];
-            const double *ev = Ev + L2 * i, *od = Od + L2 * i;
-            double acc[L], nl[L];
-            FKQ_UNROLL
-            for (int j = 0; j < L; j++) nl[j] = ev[j + L] - od[j + L];                /* Nm[:, l:] */
-            FKQ_UNROLL
-            for (int j = 0; j < L; j++) acc[j] = od[j] - ev[j];                  /* -Nm[:, :l] */
-            FKQ_UNROLL
-            for (int n = 0; n < L; n++) {
-                const double cn = nl[n];
-                FKQ_UNROLL
-                for (int j = 0; j < L; j++) acc[j] += cn * Wn[L * n + j];
-            }
-            FKQ_UNROLL
-            for (int j = 0; j < L; j++) {
-                a[j] = acc[j];
-                a[j + L] = ev[j + L] + od[j + L];                                   /* Np[:, l:] */
-                a[j + L2] = ev[j] + od[j];                                          /* Np[:, :l] */
-            }
+    if (N == 1) {
+        block_columns(TM, NMX, NML, Wn);
+        if (lu_solve_w(TM, Wn) != FKQ_OK) return FKQ_ERR_SINGULAR;
+    } else {
+        for (int blk = 0; blk < N; blk++) {
+            double Mx[LU_N][LU_W];
+            memcpy(Mx, TM, sizeof Mx);
+            block_columns(Mx, NMX, NML, Wn);
+            if (lu_solve_w(Mx, Wn) != FKQ_OK) return FKQ_ERR_SINGULAR;
         }
-        if (lu_solve_w(Mx, Wn) != FKQ_OK) return FKQ_ERR_SINGULAR;
     }
     FKQ_UNROLL
     for (int i = 0; i < L; i++)
