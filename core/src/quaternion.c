@@ -32,8 +32,8 @@
  * portable. Without FMA contraction (-ffp-contract=off) and with the same operations in the same order, the
  * two clones give the same bits (the AVX2 clone does two or four lanes per instruction where the baseline does
  * one or two; the attitude of a BROAD 02 run is identical to the last bit); with the gain refreshed every sample
- * on BROAD 02 the solve takes 4,081 instead of 6,315 instructions per refresh (benchmarks/callgrind_quaternion.py,
- * with and without --no-dispatch). */
+ * on BROAD 02 the solve takes 3,756 instead of 5,807 instructions per refresh (benchmarks/callgrind_quaternion.py,
+ * with and without --no-dispatch; 4,081 and 6,315 before pade2_closed_form). */
 #if defined(FKQ_DISPATCH_AVX2) && defined(__GNUC__) && defined(__x86_64__)
 #define FKQ_GAIN_CLONES __attribute__((target_clones("avx2", "default")))
 #else
@@ -1328,8 +1328,8 @@ static void pade_generic(const fkq_workspace *w, const double omega[3], const do
 }
 
 /* Columns 0 to 5 of a block's system: -Nm[:, :l] + Nm[:, l:] W */
-FKQ_INLINE void block_columns(double (*restrict Mx)[LU_W], const double (*restrict NMX)[6],
-                              const double (*restrict NML)[6], const double *restrict Wn)
+FKQ_INLINE void block_columns(double (*restrict Mx)[LU_W], double (*restrict NMX)[6], double (*restrict NML)[6],
+                              const double *restrict Wn)
 {
     FKQ_UNROLL
     for (int i = 0; i < LU_N; i++) {

@@ -409,9 +409,14 @@ def test_state_round_trip(cls, extra, magnet_sim):
 
 
 @pytest.mark.parametrize("N,M,T", [(1, 2, 0.0035), (1, 2, 0.028), (2, 3, 0.05), (3, 1, 0.2), (1, 4, 0.5)])
-@pytest.mark.parametrize("channels", [("accel",), ("accel", "mag"), ("accel", "mag", "rest"), ("rest",)])
+@pytest.mark.parametrize(
+    "channels", [("accel",), ("accel", "mag"), ("accel", "mag", "rest"), ("rest",), ("accel", "mixed")]
+)
 def test_c_gain_equals_lq_observer_gain(N, M, T, channels):
-    """fkq_observer_gain against lq.observer_gain (structured and dense KKT) for the quaternion model."""
+    """fkq_observer_gain against lq.observer_gain (structured and dense KKT) for the quaternion model.
+
+    A block-diagonal H^T Rv^-1 H at M = 2 takes the C core's closed form (pade2_closed_form), anything else its
+    general Pade path (pade_generic): "mixed" is a random row touching the attitude and the bias block."""
     rng = np.random.default_rng(N * 100 + M * 10 + len(channels))
     params = default_params(QuaternionBplpo)
     params.update(hybrid_order=M, hybrid_intervals=N)
@@ -421,6 +426,7 @@ def test_c_gain_equals_lq_observer_gain(N, M, T, channels):
         "accel": (qm.accel_jacobian(q), 0.5),
         "mag": (qm.mag_heading_jacobian(q), 0.09),
         "rest": (np.hstack([np.zeros((3, 3)), np.eye(3)]), 9e-6),
+        "mixed": (rng.standard_normal((1, 6)), 0.3),
     }
     H = np.vstack([rows[c][0] for c in channels])
     rv = np.concatenate([np.full(rows[c][0].shape[0], rows[c][1]) for c in channels])
