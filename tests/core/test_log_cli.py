@@ -16,6 +16,9 @@ JSON_LOG = FIXTURES / "logs" / "json_format_v1.mcap"
 # `fusionkit run` of a sim -> tilt_heading -> ekf graph (3 s), by the stage log 2 writer (CDR messages
 # beginning with a builtin_interfaces/Time stamp), at commit c7b5788
 V2_LOG = FIXTURES / "logs" / "cdr_stamped_v2_run.mcap"
+# the same graph (sim -> tilt_heading -> ekf [numpy], 3 s) run by the stage log 3 writer (one CDR message per port
+# and record, zstd level 3 chunks) at commit feed72b, before the stage log 4 writer replaced it
+V3_LOG = FIXTURES / "logs" / "cdr_v3_run.mcap"
 
 GRAPH = """\
 name: spin
@@ -197,6 +200,39 @@ def test_logs_of_the_stamped_cdr_format_2_work_everywhere(cli, tmp_path):
     replay = tmp_path / "replay.yaml"
     replay.write_text(f"""nodes:
   log: {{plugin: mcap, params: {{path: {V2_LOG}, topics: {{gyro: /sim/gyro, accel: /sim/accel}}}}}}
+  est: {{plugin: complementary, inputs: {{gyro: log.gyro, accel: log.accel}}}}
+""")
+    code, _, err = cli("run", replay, "-o", tmp_path / "replayed.mcap", "-q")
+    assert code == 0, err
+    got = read_log(tmp_path / "replayed.mcap").streams["/log/gyro"]
+    assert got.values.tobytes() == old.streams["/sim/gyro"].values.tobytes()
+
+
+def test_logs_of_the_per_port_cdr_format_3_work_everywhere(cli, tmp_path):
+    old = read_log(V3_LOG)
+    assert old.metadata["fusionkit.log"]["format"].startswith("fusionkit stage log 3")
+    assert old.status == "ok" and not old.damage
+    code, text, _ = cli("log", "info", V3_LOG)
+    assert code == 0 and "/ekf/attitude" in text and "/sim/gps" in text and "finished ok" in text
+    code, text, _ = cli("eval", V3_LOG, "--no-plots", "--out", tmp_path / "ev")
+    assert code == 0 and "ekf" in text
+    code, _, _ = cli("log", "export", V3_LOG, "--topic", "/sim/gyro", "-o", tmp_path / "g.csv")
+    assert code == 0
+    exported = np.loadtxt(tmp_path / "g.csv", delimiter=",", skiprows=1)
+    assert exported[:, 2:].tobytes() == old.streams["/sim/gyro"].values.tobytes()
+    # rerun rebuilds the graph from the log's metadata and writes today's format with the same records
+    code, _, err = cli("rerun", V3_LOG, "-o", tmp_path / "again.mcap", "-q")
+    assert code == 0, err
+    new = read_log(tmp_path / "again.mcap")
+    assert set(new.streams) == set(old.streams)
+    for topic in old.streams:
+        assert new.streams[topic].t.tobytes() == old.streams[topic].t.tobytes(), topic
+        assert new.streams[topic].values.tobytes() == old.streams[topic].values.tobytes(), topic
+        assert np.array_equal(new.log_times[topic], old.log_times[topic])
+    # and the mcap source replays it
+    replay = tmp_path / "replay.yaml"
+    replay.write_text(f"""nodes:
+  log: {{plugin: mcap, params: {{path: {V3_LOG}, topics: {{gyro: /sim/gyro, accel: /sim/accel}}}}}}
   est: {{plugin: complementary, inputs: {{gyro: log.gyro, accel: log.accel}}}}
 """)
     code, _, err = cli("run", replay, "-o", tmp_path / "replayed.mcap", "-q")
