@@ -56,6 +56,7 @@ class FkLogBlock(ctypes.Structure):
         ("split", ctypes.c_int32),
         ("t", ctypes.c_void_p),
         ("t_at", ctypes.c_int64),
+        ("rest_filled", ctypes.c_int64),
     ]
 
 
@@ -158,7 +159,7 @@ def fill_blocks(blocks, nblocks: int, data: int = 0, size: int = 0, crc: bool = 
     if isinstance(blocks, np.ndarray):
         if blocks.dtype != BLOCK_DTYPE or not blocks.flags.c_contiguous or not 0 <= nblocks <= blocks.size:
             raise ValueError("blocks: a C-contiguous array of BLOCK_DTYPE with at least nblocks structs")
-        ptr = blocks.ctypes.data  # (its __array_interface__ describes the 21 fields first: slower)
+        ptr = blocks.ctypes.data  # (its __array_interface__ describes the 22 fields first: slower)
     else:
         if not 0 <= nblocks <= len(blocks):
             raise ValueError("blocks: fewer structs than nblocks")

@@ -20,6 +20,10 @@ A block with ``make_stamps`` first writes ``stamps`` itself: :func:`log_times` o
 ``t`` array, the times the stage writer stages apart from the values; without one, column 0 of ``vals``),
 which later blocks of the chunk (its Foxglove transforms) read by row.
 A ``raw`` block is its template copied once (the schema and channel records a chunk starts with).
+A ``values_only`` block writes only its values (``vals[r, cols[j]]`` from ``values_at``) into ``n`` records
+of its template's size that an earlier block of the chunk wrote: the further ports of a stage log 4 node
+message, whose first port's block (``rest_filled``: the template's bytes past its own fields are left to
+those blocks) wrote the head, the times and the index entries.
 
 Two implementations, tied byte for byte by tests/core/test_log_chunk.py: :func:`fill_numpy`, the
 reference, and ``fk_fill_blocks`` of the log's own C library (``native/log/``, bound in
@@ -61,6 +65,8 @@ class Block:
     split: bool = False
     t: np.ndarray | None = None  # float64 (n,), C-contiguous: the times make_stamps reads (None: vals[:, 0])
     t_at: int = 0  # where t[r] goes as a float64 (0: nowhere)
+    values_only: bool = False  # only vals[r, cols] at values_at, into records an earlier block wrote
+    rest_filled: bool = False  # the template's bytes past this block's fields are filled by values-only blocks
 
     @property
     def itemsize(self) -> int:
@@ -96,6 +102,14 @@ def fill_numpy(buf: np.ndarray, index: np.ndarray, blocks: list[Block], crc_size
             buf[b.out_at : b.out_at + b.itemsize] = b.tmpl
             continue
         n = b.n
+        if b.values_only:
+            rec = buf[b.out_at : b.out_at + b.nbytes].reshape(n, b.itemsize)
+            k = len(b.cols)
+            r = b.rows if b.rows is not None else slice(0, n)
+            rec[:, b.values_at : b.values_at + 8 * k] = (
+                np.ascontiguousarray(b.vals[r][:, b.cols].astype("<f8")).view(np.uint8).reshape(n, 8 * k)
+            )
+            continue
         if b.make_stamps:
             if b.rows is not None:
                 raise ValueError("a block that makes its stamps takes every row")
@@ -145,7 +159,7 @@ def _addr(a: np.ndarray) -> int:
     return a.__array_interface__["data"][0]
 
 
-_NO_BLOCK = (0,) * 21
+_NO_BLOCK = (0,) * 22
 
 
 def fill_c(buf: np.ndarray, index: np.ndarray, blocks: list[Block], crc_size: int | None = None) -> int | None:
@@ -168,11 +182,40 @@ def fill_c(buf: np.ndarray, index: np.ndarray, blocks: list[Block], crc_size: in
         if b.raw:
             if b.out_at + itemsize > bsize:
                 raise ValueError("a block runs past its buffer")
-            rows.append((base + b.out_at, 0, _addr(tmpl), 0, 0, 0, 0, 1, itemsize, *_NO_BLOCK[:7], 1, 0, 0, 0, 0))
+            rows.append((base + b.out_at, 0, _addr(tmpl), 0, 0, 0, 0, 1, itemsize, *_NO_BLOCK[:7], 1, 0, 0, 0, 0, 0))
             continue
         n, stamps, t = b.n, b.stamps, b.t
         if b.out_at + itemsize * n > bsize or (b.index_at is not None and b.index_at + 16 * n > isize):
             raise ValueError("a block runs past its buffer")
+        if b.values_only:
+            vals = b.vals
+            rows.append(
+                (
+                    base + b.out_at,
+                    0,
+                    _addr(tmpl),
+                    _addr(vals),
+                    0,
+                    _addr(b.rows) if b.rows is not None else 0,
+                    _addr(b.cols),
+                    n,
+                    itemsize,
+                    0,
+                    b.out_at,
+                    vals.shape[1],
+                    b.values_at,
+                    0,
+                    0,
+                    len(b.cols),
+                    2,
+                    0,
+                    0,
+                    0,
+                    0,
+                    0,
+                )
+            )
+            continue
         if not (stamps.dtype == np.int64 and stamps.flags.c_contiguous and stamps.flags.writeable):
             raise ValueError("stamps must be a writeable, C-contiguous int64 array")
         if t is not None and not (t.dtype == np.float64 and t.flags.c_contiguous and t.size >= n):
@@ -203,6 +246,7 @@ def fill_c(buf: np.ndarray, index: np.ndarray, blocks: list[Block], crc_size: in
                 int(b.split),
                 _addr(t) if t is not None else 0,
                 b.t_at,
+                int(b.rest_filled),
             )
         )
     arr = np.array(rows or [_NO_BLOCK], _native.BLOCK_DTYPE)
@@ -215,7 +259,14 @@ def fill_c(buf: np.ndarray, index: np.ndarray, blocks: list[Block], crc_size: in
 
 def checked(b: Block) -> Block:
     """``b`` with its arrays in the types and layout both fillers read (C-contiguous, int64, int32, float64)."""
-    if not b.raw:
+    if b.values_only:
+        b.vals = np.ascontiguousarray(b.vals, np.float64)
+        b.rows = None if b.rows is None else np.ascontiguousarray(b.rows, np.int64)
+        b.cols = np.ascontiguousarray(b.cols, np.int32)
+        need = (int(b.rows.max()) + 1) if (b.rows is not None and b.n) else b.n
+        if len(b.vals) < need or (b.n and int(b.cols.max()) >= b.vals.shape[1]):
+            raise ValueError("a block reads past its values")
+    elif not b.raw:
         b.vals = np.ascontiguousarray(b.vals, np.float64)
         b.stamps = np.ascontiguousarray(b.stamps, np.int64)
         b.rows = None if b.rows is None else np.ascontiguousarray(b.rows, np.int64)

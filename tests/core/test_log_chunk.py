@@ -196,6 +196,47 @@ def test_times_staged_apart_from_the_values_give_the_same_bytes(seed, split):
         assert run(fill, times_apart(blocks), size, isize) == want
 
 
+@pytest.mark.parametrize("seed", range(3))
+def test_a_node_message_of_several_ports_gives_the_bytes_of_one_block_over_their_values_side_by_side(seed):
+    """Stage log 4: a first port's block (its head, t, fields and index entries, the template's rest left to
+    the others) and values-only blocks of the further ports (their own arrays, chosen columns, one with rows)
+    write what one block of the same template over the ports' values side by side writes."""
+    rng = np.random.default_rng(seed)
+    n, widths = 37, (3, 4, 1)
+    ports = [awkward(rng, n, k) for k in widths]
+    t = times(rng, n, False)
+    total = sum(widths)
+    dtype = encoding.FlatLayout(1 + total).record
+    tmpl = rng.integers(0, 256, dtype.itemsize, dtype=np.uint8)
+    head = rng.integers(0, 256, 11, dtype=np.uint8)
+    at = dtype.fields["values"][1]
+    kw = dict(make_stamps=True, origin_ns=946_684_800 * 10**9, t=t, t_at=at)
+    one = [
+        chunk.Block(0, head, raw=True),
+        chunk.checked(
+            chunk.Block(
+                11, tmpl, n, np.hstack(ports), np.empty(n, np.int64), None, np.arange(total), 9, at + 8, 0, **kw
+            )
+        ),
+    ]
+    # the second port's values with their columns reversed in a wider array, the third's from rows of a longer one
+    wide = np.hstack([ports[1][:, ::-1], rng.standard_normal((n, 2))])
+    longer = np.vstack([rng.standard_normal((5, 1)), ports[2]])
+    apart = [
+        chunk.Block(0, head, raw=True),
+        chunk.Block(11, tmpl, n, ports[0], np.empty(n, np.int64), None, np.arange(3), 9, at + 8, 0, rest_filled=True, **kw),
+        chunk.Block(11, tmpl, n, wide, None, None, np.array([3, 2, 1, 0]), values_at=at + 8 + 24, values_only=True),
+        chunk.Block(
+            11, tmpl, n, longer, None, np.arange(5, 5 + n), np.array([0]), values_at=at + 8 + 56, values_only=True
+        ),
+    ]
+    apart = [apart[0]] + [chunk.checked(b) for b in apart[1:]]
+    size, isize = 11 + n * dtype.itemsize, 15 + 16 * n
+    want = run(chunk.fill_numpy, one, size, isize)
+    for fill in [chunk.fill_numpy] + ([chunk.fill_c] if chunk.c_available() else []):
+        assert run(fill, apart, size, isize) == want
+
+
 @needs_c
 def test_a_block_that_writes_t_needs_its_t():
     blocks, size, isize = random_blocks(np.random.default_rng(0))

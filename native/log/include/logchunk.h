@@ -25,7 +25,12 @@
  * split == 0 (|t| < 4e6 s: the product is exact to the ns), else floor(t) whole seconds and
  * nearbyint((t - floor(t)) * 1e9) ns apart; later blocks (its Foxglove transform) read them.
  * t_at != 0 (with t): the float64 t[r] at byte t_at too (a fusionkit message's first field, its t).
- * raw != 0: copy tmpl (itemsize bytes) once and nothing else (the chunk's schema and channel records).
+ * raw == 1: copy tmpl (itemsize bytes) once and nothing else (the chunk's schema and channel records).
+ * raw == 2 ("values only"): into the n records of itemsize bytes from `out` that an earlier block of the call
+ * wrote, only the ncols float64 from byte values_at (vals as above); no template, time, sequence or index
+ * (a further port's fields in a stage log 4 node message, after the block of its first port).
+ * rest_filled != 0 (a record block): the template's bytes past its fields are not copied, because the
+ * values-only blocks that follow fill them (a node message's further ports).
  * Every multi-byte field little endian, unaligned. */
 typedef struct fk_log_block {
     uint8_t *out;
@@ -49,6 +54,7 @@ typedef struct fk_log_block {
     int32_t split;
     const double *t;
     int64_t t_at;
+    int64_t rest_filled;
 } fk_log_block;
 
 /* Fill every block; 0, or 1 for a block whose fields do not fit its record (nothing checked further). */

@@ -40,10 +40,30 @@ int fk_fill_blocks(const fk_log_block *blocks, int32_t nblocks)
     for (b = 0; b < nblocks; ++b) {
         const fk_log_block *k = &blocks[b];
         int64_t i;
-        if (k->raw) {
+        if (k->raw == 1) {
             memcpy(k->out, k->tmpl, (size_t)k->itemsize);
             continue;
         }
+        if (k->raw == 2) { /* values only, into records an earlier block wrote */
+            if (k->values_at < 35 || k->values_at + 8 * (int64_t)k->ncols > k->itemsize)
+                return 1;
+            int32_t vrun = le && k->ncols > 0;
+            for (i = 1; vrun && i < k->ncols; ++i)
+                vrun = k->cols[i] == k->cols[0] + i;
+            for (i = 0; i < k->n; ++i) {
+                uint8_t *at = k->out + i * k->itemsize + k->values_at;
+                const double *v = k->vals + (k->rows ? k->rows[i] : i) * k->vals_stride;
+                int32_t j;
+                if (vrun)
+                    memcpy(at, v + k->cols[0], 8 * (size_t)k->ncols);
+                else
+                    for (j = 0; j < k->ncols; ++j)
+                        put_f64(at + 8 * j, v[k->cols[j]]);
+            }
+            continue;
+        }
+        if (k->raw)
+            return 1;
         /* past the record head (31 bytes) and the CDR encapsulation (4) */
         if (k->values_at < 35 || k->values_at + 8 * (int64_t)k->ncols > k->itemsize)
             return 1;
@@ -74,8 +94,9 @@ int fk_fill_blocks(const fk_log_block *blocks, int32_t nblocks)
         /* the template's bytes past the record head and the CDR encapsulation (35) are copied only where the
          * fields do not cover them all (a record block's t and values do; a Foxglove transform's frames not) */
         int64_t first = k->t_at ? k->t_at : k->values_at;
-        int64_t covered = (k->t_at ? k->t_at + 8 == k->values_at : 1) && first == 35 &&
-                          k->values_at + 8 * (int64_t)k->ncols == k->itemsize;
+        int64_t covered = k->rest_filled ||
+                          ((k->t_at ? k->t_at + 8 == k->values_at : 1) && first == 35 &&
+                           k->values_at + 8 * (int64_t)k->ncols == k->itemsize);
         for (i = 0; i < k->n; ++i) {
             uint8_t *rec = k->out + i * k->itemsize;
             int64_t r = k->rows ? k->rows[i] : i;
