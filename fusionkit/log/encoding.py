@@ -103,6 +103,82 @@ def ros2msg_schema(rtype: RecordType) -> bytes:
     return ("\n".join(lines) + "\n").encode()
 
 
+def node_msg_type_name(node: str) -> str:
+    """``mag_heading`` -> ``fusionkit_msgs/msg/MagHeadingNode``: the type of a node message (stage log 4)."""
+    return msg_type_name(f"{node}_node")
+
+
+def node_field_names(ports: list[tuple[str, str, RecordType]]) -> tuple[str, ...]:
+    """The fields of a node message after ``t``: ``<port>_<field>`` for each port's fields in order, as ROS 2
+    field names (see :func:`ros_field_names`)."""
+    return ros_field_names(tuple(f"{port}_{col}" for port, _, rt in ports for col in rt.columns))
+
+
+def node_schema(node: str, ports: list[tuple[str, str, RecordType]]) -> bytes:
+    """The ``ros2msg`` definition of node ``node``'s message (stage log 4): ``t``, then every port's fields
+    (``(port, topic, record type)`` each, in order) side by side, each with its port, unit and meaning."""
+    lines = [
+        f"# {node_msg_type_name(node)}: the records of node {node!r} on ports "
+        + ", ".join(f"{port} ({rt.name})" for port, _, rt in ports)
+        + ", which share their times: one message per time; generated from the ports' record types",
+        "# frames: navigation frame NED, body frame FRD",
+        "float64 t  # [s] time in the stream's own time base (the log time is origin + t, UTC)",
+    ]
+    names = iter(node_field_names(ports))
+    for _port, topic, rt in ports:
+        for f in rt.fields:
+            unit = f" [{f.unit}]" if f.unit else ""
+            doc = f" {_comment(f.doc)}" if f.doc else ""
+            lines.append(f"float64 {next(names)}  #{unit} {topic} {f.name}:{doc}".rstrip(":"))
+    return ("\n".join(lines) + "\n").encode()
+
+
+def node_metadata(node: str, ports: list[tuple[str, str, RecordType]]) -> dict[str, str]:
+    """The channel metadata of a node message: the node, and per port (in field order) its name, topic and
+    fusionkit record type, which the readers split the message by."""
+    return {
+        "node": node,
+        "ports": json.dumps(
+            [
+                {
+                    "port": port,
+                    "topic": topic,
+                    "record_type": rt.name,
+                    "fields": [[f.name, f.unit, f.doc] for f in rt.fields],
+                    "frame": rt.frame,
+                    "doc": rt.doc,
+                }
+                for port, topic, rt in ports
+            ]
+        ),
+    }
+
+
+def node_ports_from_metadata(meta: dict[str, str]) -> list[tuple[str, RecordType]] | None:
+    """``(topic, record type)`` of each port of a node message, in field order; None when the metadata does
+    not say (a damaged or foreign channel)."""
+    try:
+        ports = json.loads(meta["ports"])
+        out = []
+        for p in ports:
+            rt = record_type_from_metadata(
+                {
+                    "record_type": str(p["record_type"]),
+                    "fields": json.dumps(p["fields"]),
+                    "frame": str(p.get("frame", "")),
+                    "doc": str(p.get("doc", "")),
+                }
+            )
+            topic = p["topic"]
+            if rt is None or not isinstance(topic, str) or not topic:
+                return None
+            out.append((topic, rt))
+    except (KeyError, ValueError, TypeError, AttributeError):
+        return None
+    topics = [t for t, _ in out]
+    return out if out and len(set(topics)) == len(topics) else None
+
+
 def record_type_metadata(rtype: RecordType) -> dict[str, str]:
     """The channel metadata that carries the fusionkit record type itself (names as the nodes use them)."""
     return {
@@ -218,6 +294,8 @@ class ChannelDecoder:
     rtype: RecordType
     message_encoding: str
     layout: FlatLayout | None = None  # None: JSON
+    # a node message (stage log 4): per port its topic, record type and columns of the decoded values
+    ports: tuple[tuple[str, RecordType, int, int], ...] | None = None
 
     @property
     def payload_size(self) -> int | None:
@@ -240,10 +318,16 @@ class ChannelDecoder:
 
 
 def channel_decoder(
-    message_encoding: str, schema_name: str, schema_encoding: str, schema_data: bytes, metadata: dict[str, str]
+    message_encoding: str,
+    schema_name: str,
+    schema_encoding: str,
+    schema_data: bytes,
+    metadata: dict[str, str],
+    version: int = 3,
 ) -> ChannelDecoder | None:
-    """The decoder of a channel of any format fusionkit has written (JSON, CDR with or without the stamp),
-    None for a channel that is not a fusionkit record stream (Foxglove's transforms, foreign types)."""
+    """The decoder of a channel of any format fusionkit has written (JSON, CDR with or without the stamp, and
+    from ``version`` 4 on the node messages, whose metadata names their ports), None for a channel that is not
+    a fusionkit record stream (Foxglove's transforms, foreign types)."""
     if message_encoding == "json" and schema_encoding == "jsonschema" and schema_name.startswith("fusionkit."):
         return ChannelDecoder(_json_record_type(schema_name, json.loads(schema_data)), "json")
     if message_encoding != MESSAGE_ENCODING or schema_encoding != SCHEMA_ENCODING:
@@ -251,6 +335,21 @@ def channel_decoder(
     flat = flat_schema(schema_name, schema_data.decode(errors="replace"))
     if flat is None:
         return None
+    if version >= 4 and "ports" in metadata:
+        ports = node_ports_from_metadata(metadata)
+        if ports is None or flat[1]:
+            return None
+        fields: list[Field] = []
+        spans: list[tuple[str, RecordType, int, int]] = []
+        at = 0
+        for topic, rt in ports:
+            fields.extend(rt.fields)
+            spans.append((topic, rt, at, at + len(rt.fields)))
+            at += len(rt.fields)
+        if at != len(flat[0].fields):
+            return None
+        wide = RecordType(flat[0].name, tuple(fields), doc=str(metadata.get("node", "")))
+        return ChannelDecoder(wide, MESSAGE_ENCODING, FlatLayout(1 + at), tuple(spans))
     rt = record_type_from_metadata(metadata) or flat[0]
     if len(rt.fields) != len(flat[0].fields):
         return None

@@ -169,6 +169,12 @@ class _Channels:
         self.payloads: dict[int, list] = {}
         self.stamps: dict[int, list[np.ndarray]] = {}
         self.decoders: dict[int, encoding.ChannelDecoder | None] = {}
+        # where each collected block lies: (chunk number << 24) + its place among the chunk's blocks (log order)
+        self.positions: dict[int, list[int]] = {}
+        self.chunk_no = 0
+        self.block_no = 0
+        self.port_topics: dict[int, list[str]] = {}  # a node message's port topics (stage log 4)
+        self.version = 3  # the log's format (log_version), set once its metadata is read
         self.collect = True  # False: only the schemas, channels and counts (a first look for the channels)
         self.strict = True  # False: messages on a channel not declared (yet) are passed over
 
@@ -187,9 +193,20 @@ class _Channels:
             return
         sname = self.schemas.get(sid, ("", "", b""))[0]
         self.info[cid] = ChannelInfo(topic, sname, enc, metadata=meta)
-        self.keep[cid] = self.wanted is None or topic in self.wanted
+        ports = encoding.node_ports_from_metadata(meta) if "ports" in meta else None
+        self.port_topics[cid] = [t for t, _ in ports] if ports else []
+        names = [topic, *self.port_topics[cid]]
+        self.keep[cid] = self.wanted is None or any(t in self.wanted for t in names)
         self.payloads[cid] = []
         self.stamps[cid] = []
+        self.positions[cid] = []
+
+    def topics(self) -> set[str]:
+        """Every channel's topic and every node message's port topics."""
+        out = {i.topic for i in self.info.values()}
+        for names in self.port_topics.values():
+            out.update(names)
+        return out
 
     def messages(self, cid: int, block: np.ndarray, size: int) -> None:
         """``block``: (k, size) uint8 rows, each a whole Message record of channel ``cid``."""
@@ -208,6 +225,8 @@ class _Channels:
         if self.keep[cid] and self.collect:
             self.stamps[cid].append(stamps)
             self.payloads[cid].append(block[:, 31:size])
+            self.positions[cid].append((self.chunk_no << 24) + self.block_no)
+            self.block_no += 1
 
 
 def _run_length(u: np.ndarray, p: int, size: int, end: int) -> int:
@@ -428,6 +447,7 @@ def _scan_data(
             c = _Cursor(body)
             name = c.str()
             meta[name] = {k: _maybe_json(v) for k, v in c.map().items()}
+            sink.version = log_version(meta)
         elif op == 0x0F:  # data end: the CRC of every byte before it
             expect = int.from_bytes(body[:4], "little")
             # a damaged chunk fails this CRC too: it is named already
@@ -511,6 +531,7 @@ def _read_chunk(rec: bytes, p: int, chunk_no: int, sink: _Channels, contents: Lo
         contents.damage.append(Damage(f"chunk {chunk_no}", p, "its CRC does not match (the data is damaged)", t0, t1))
         return
     d = np.frombuffer(data, np.uint8)
+    sink.chunk_no, sink.block_no = chunk_no, 0
     try:
         _walk_records(d, 0, len(d), sink, other)
     except ValueError as exc:
@@ -527,49 +548,151 @@ def _maybe_json(v: str) -> Any:
 # ---------------------------------------------------------------------------------------- decoding
 
 
+def log_version(metadata: dict[str, dict[str, Any]]) -> int:
+    """The stage log format of a log's metadata: its ``fusionkit.log`` record's ``version`` (from format 4 on),
+    else the number its ``format`` text begins with (formats 2 and 3), else 1 (the JSON logs, which had no
+    such record). The readers dispatch on it: node messages (``/<node>``, whose channel metadata names their
+    ports) exist from format 4 on."""
+    log = metadata.get(META_LOG)
+    if not isinstance(log, dict):
+        return 1
+    v = log.get("version")
+    if isinstance(v, int) and not isinstance(v, bool) and v > 0:
+        return v
+    text = log.get("format")
+    if isinstance(text, str) and text.startswith("fusionkit stage log "):
+        word = text[len("fusionkit stage log ") :].split(":")[0].strip()
+        if word.isdigit():
+            return int(word)
+    return 3
+
+
 def _decoder_of(sink: _Channels, cid: int) -> encoding.ChannelDecoder | None:
     """Channel ``cid``'s decoder (kept: the chunk walker decodes a channel once per chunk), None for a
     channel that is not a fusionkit record stream (Foxglove transforms, foreign types)."""
     if cid not in sink.decoders:
         info = sink.info[cid]
         _, enc, data = next((s for sid, s in sink.schemas.items() if s[0] == info.schema), ("", "", b""))
-        sink.decoders[cid] = encoding.channel_decoder(info.encoding, info.schema, enc, data, info.metadata)
+        sink.decoders[cid] = encoding.channel_decoder(
+            info.encoding, info.schema, enc, data, info.metadata, version=sink.version
+        )
     return sink.decoders[cid]
 
 
-def _decode_channel(sink: _Channels, cid: int) -> tuple[RecordType, np.ndarray, np.ndarray, np.ndarray] | None:
-    """``(record type, t, values, log times)`` of the messages of channel ``cid`` collected so far (taken
-    out of ``sink``), in time order; None for a channel that is not chosen or not a fusionkit record type."""
+def _decode_channel(
+    sink: _Channels, cid: int
+) -> list[tuple[str, RecordType, np.ndarray, np.ndarray, np.ndarray, np.ndarray]]:
+    """``(topic, record type, t, values, log times, positions)`` per stream of the messages of channel ``cid``
+    collected so far (taken out of ``sink``), in log order: one stream, or a node message's ports (stage log 4)
+    each; none for a channel that is not chosen or not of fusionkit record types. ``positions``: each
+    record's place in the log (see _Channels.positions), by which streams on several channels merge."""
     info = sink.info[cid]
     if not sink.keep[cid]:
-        return None
+        return []
     decoder = _decoder_of(sink, cid)
     if decoder is None:
-        return None
+        return []
     blocks, sink.payloads[cid] = sink.payloads[cid], []
     stamp_blocks, sink.stamps[cid] = sink.stamps[cid], []
+    pos_blocks, sink.positions[cid] = sink.positions[cid], []
     try:
         t, values = decoder.decode(blocks, info.topic)
     except ValueError as exc:
         raise LogReadError(str(exc)) from None
     stamps = np.concatenate(stamp_blocks) if stamp_blocks else np.empty(0, np.uint64)
-    # chunks may hold a channel's records in any order among themselves; streams run forward in time
+    if pos_blocks and len(pos_blocks) == len(blocks):
+        positions = np.repeat(np.array(pos_blocks, np.int64), [len(b) for b in blocks])
+    else:  # (blocks collected without positions: none are)
+        positions = np.zeros(len(t), np.int64)
+    if decoder.ports is None:
+        return [(info.topic, decoder.rtype, t, values, stamps, positions)]
+    wanted = sink.wanted
+    return [
+        (topic, rt, t, np.ascontiguousarray(values[:, a:b]), stamps, positions)
+        for topic, rt, a, b in decoder.ports
+        if wanted is None or topic in wanted
+    ]
+
+
+def _in_order(t: np.ndarray, values: np.ndarray, stamps: np.ndarray, positions: np.ndarray):
+    """A stream's records in ``t`` order, ties in log order (chunks may hold a channel's records in any order
+    among themselves, and a node message's port also on its own channel; streams run forward in time)."""
     if len(t) > 1 and np.any(np.diff(t) <= 0):
-        order = np.argsort(t, kind="stable")
-        t, values, stamps = t[order], values[order], stamps[order]
-    return decoder.rtype, t, values, stamps
+        order = np.lexsort((positions, t))
+        t, values, stamps, positions = t[order], values[order], stamps[order], positions[order]
+    return t, values, stamps, positions
+
+
+def _merge(parts: list) -> tuple:
+    """``(t, values, log times, positions)`` of one stream from its parts (one channel's, or several)."""
+    if len(parts) == 1:
+        t, values, stamps, positions = parts[0]
+        if len(positions) > 1 and np.any(np.diff(positions) < 0):
+            order = np.argsort(positions, kind="stable")
+            t, values, stamps, positions = t[order], values[order], stamps[order], positions[order]
+    else:
+        t, values, stamps, positions = (np.concatenate(col) for col in zip(*parts))
+        order = np.argsort(positions, kind="stable")
+        t, values, stamps, positions = t[order], values[order], stamps[order], positions[order]
+    return _in_order(t, values, stamps, positions)
+
+
+def _port_info(topic: str, rtype: RecordType, node: ChannelInfo) -> ChannelInfo:
+    """The channel info of a port that a node message carries (stage log 4): its counts are the node's."""
+    meta = encoding.record_type_metadata(rtype) | {"node_message": node.topic}
+    return ChannelInfo(topic, node.schema, node.encoding, node.count, node.first_log_time, node.last_log_time, meta)
+
+
+def _add_info(channels: dict[str, ChannelInfo], info: ChannelInfo) -> None:
+    """``info`` into ``channels`` by topic; a port on two channels (its node's and its own) adds their counts."""
+    have = channels.get(info.topic)
+    if have is None:
+        channels[info.topic] = info
+        return
+    firsts = [x for x in (have.first_log_time, info.first_log_time) if x is not None]
+    lasts = [x for x in (have.last_log_time, info.last_log_time) if x is not None]
+    channels[info.topic] = ChannelInfo(
+        info.topic,
+        have.schema,
+        have.encoding,
+        have.count + info.count,
+        min(firsts) if firsts else None,
+        max(lasts) if lasts else None,
+        {**info.metadata, **have.metadata},
+    )
+
+
+def _channel_infos(sink: _Channels) -> dict[str, ChannelInfo]:
+    """Per topic the channel info the log's readers show: each channel's, but a node message's as one per port."""
+    out: dict[str, ChannelInfo] = {}
+    for cid, info in sink.info.items():
+        decoder = _decoder_of(sink, cid) if sink.port_topics.get(cid) else None
+        if decoder is not None and decoder.ports is not None:
+            for topic, rt, _, _ in decoder.ports:
+                _add_info(out, _port_info(topic, rt, info))
+        else:
+            _add_info(out, info)
+    return out
 
 
 def _decode(sink: _Channels, contents: LogContents) -> None:
-    for cid, info in sink.info.items():
-        contents.channels[info.topic] = info
-        got = _decode_channel(sink, cid)
-        if got is None:
-            continue
-        rtype, t, values, stamps = got
-        contents.streams[info.topic] = Chunk(rtype, t, values)
-        contents.record_types[info.topic] = rtype
-        contents.log_times[info.topic] = stamps
+    contents.channels.update(_channel_infos(sink))
+    streams: dict[str, list] = {}
+    types: dict[str, RecordType] = {}
+    for cid in sink.info:
+        for topic, rtype, t, values, stamps, positions in _decode_channel(sink, cid):
+            if topic in types and types[topic].columns != rtype.columns:
+                raise LogReadError(
+                    f"stream {topic}: records of type {rtype.name!r} on one channel and {types[topic].name!r} on "
+                    "another; the log is not a fusionkit stage log"
+                )
+            types.setdefault(topic, rtype)
+            streams.setdefault(topic, []).append((t, values, stamps, positions))
+    for topic, parts in streams.items():
+        t, values, stamps, _ = _merge(parts)
+        contents.streams[topic] = Chunk(types[topic], t, values)
+        contents.record_types[topic] = types[topic]
+        contents.log_times[topic] = stamps
 
 
 # ---------------------------------------------------------------------------------------- public
@@ -655,13 +778,13 @@ class ChunkWalker:
 
     def _find_channels(self) -> None:
         wanted = self.sink.wanted or set()
-        if not wanted - {i.topic for i in self.sink.info.values()}:
+        if not wanted - self.sink.topics():
             return
         self.sink.collect = False
         try:
             for ref in self._refs:
                 self._read(ref)
-                if not wanted - {i.topic for i in self.sink.info.values()}:
+                if not wanted - self.sink.topics():
                     break
         finally:
             self.sink.collect = True
@@ -704,10 +827,14 @@ class ChunkWalker:
         """Every channel's topic, with its fusionkit record type (None: another schema, not replayable)."""
         if self._whole is not None:
             return {t: self._whole.record_types.get(t) for t in self._whole.channels}
-        out = {}
+        out: dict[str, RecordType | None] = {}
         for cid, info in self.sink.info.items():
             decoder = _decoder_of(self.sink, cid)
-            out[info.topic] = None if decoder is None else decoder.rtype
+            if decoder is not None and decoder.ports is not None:  # a node message: its ports (stage log 4)
+                for topic, rt, _, _ in decoder.ports:
+                    out[topic] = out.get(topic) or rt
+            else:
+                out[info.topic] = out.get(info.topic) or (None if decoder is None else decoder.rtype)
         return out
 
     @property
@@ -738,23 +865,19 @@ class ChunkWalker:
             yield None, {t: (c, self._whole.log_times[t]) for t, c in self._whole.streams.items()}
             return
         refs = sorted(self._refs, key=lambda r: (r.start_ns, r.offset))
-        pending: dict[int, list[tuple[np.ndarray, np.ndarray, np.ndarray, int]]] = {}
-        types: dict[int, RecordType] = {}
+        # per stream (a port may come on its node's message channel and on its own): t, values, log times, positions
+        pending: dict[str, list[tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]]] = {}
+        types: dict[str, RecordType] = {}
         try:
             for i, ref in enumerate(refs):
                 if self._read(ref, i):
                     for cid in list(self.sink.info):
-                        got = _decode_channel(self.sink, cid)
-                        if got is not None:
-                            self._check_times(got[1], got[3], ref)
-                            types[cid] = got[0]
-                            number = np.full(len(got[1]), ref.number, np.int64)
-                            pending.setdefault(cid, []).append((got[1], got[2], got[3], number))
+                        for topic, rtype, t, values, stamps, positions in _decode_channel(self.sink, cid):
+                            self._check_times(t, stamps, ref)
+                            types.setdefault(topic, rtype)
+                            pending.setdefault(topic, []).append((t, values, stamps, positions))
                 bound = refs[i + 1].start_ns if i + 1 < len(refs) else None
-                yield (
-                    bound,
-                    {self.sink.info[cid].topic: _take(types[cid], parts, bound) for cid, parts in pending.items()},
-                )
+                yield bound, {topic: _take(types[topic], parts, bound) for topic, parts in pending.items()}
             if not refs:
                 yield None, {}
         finally:
@@ -779,8 +902,8 @@ def _ignore(op: int, pos: int, body) -> None:
 
 
 def _take(rtype: RecordType, parts: list, bound: int | None) -> tuple[Chunk, np.ndarray]:
-    """The records of ``parts`` (t, values, log times, chunk number) with log time before ``bound``, in t
-    order (ties in file order, as the whole reading's stable sort leaves them); ``parts`` keeps the rest."""
+    """The records of ``parts`` (t, values, log times, positions in the file) with log time before ``bound``,
+    in t order (ties in file order, as the whole reading's sort leaves them); ``parts`` keeps the rest."""
     if not parts:
         return Chunk.empty(rtype), np.empty(0, np.uint64)
     t, values, stamps, number = (np.concatenate(col) if len(parts) > 1 else col[0] for col in zip(*parts))

@@ -40,7 +40,12 @@ from . import chunk, encoding, foxglove
 META_RUN = "fusionkit"
 META_SUMMARY = "fusionkit.summary"
 META_LOG = "fusionkit.log"
-LOG_FORMAT = "fusionkit stage log 3: ros2msg schemas, cdr messages (t and the fields; the log time is origin + t)"
+LOG_FORMAT = (
+    "fusionkit stage log 4: ros2msg schemas, cdr messages (t and the fields; the log time is origin + t); "
+    "one message per node and time on /<node> for the ports of a node that share their times, the others per "
+    "port on /<node>/<port>"
+)
+LOG_VERSION = 4  # META_LOG's "version"; the readers dispatch on it (formats 1 to 3 have none: see reader.log_version)
 MAGIC = b"\x89MCAP0\r\n"
 COMPRESSIONS = ("zstd", "lz4", "")
 FILLERS = ("auto", "c", "numpy")
@@ -129,6 +134,9 @@ class _Channel:
     __slots__ = (
         "id",
         "topic",
+        "node",
+        "port",
+        "cost",
         "rtype",
         "itemsize",
         "tmpl",
@@ -141,6 +149,8 @@ class _Channel:
         "handed",
         "seq",
         "tf",
+        "last",
+        "calls",
         "last_bin",
         "free",
     )
@@ -148,10 +158,13 @@ class _Channel:
     def __init__(
         self, cid: int, topic: str, rtype: RecordType | None, dtype: np.dtype, block: np.ndarray | None = None
     ) -> None:
-        self.id = cid
+        self.id = cid  # 0: no Channel record yet (a port of a node message is declared only if it is used alone)
         self.topic = topic
+        parts = topic.strip("/").split("/")
+        self.node, self.port = (parts[0], parts[1]) if len(parts) == 2 and all(parts) else ("", "")
         self.rtype = rtype
         self.itemsize = dtype.itemsize
+        self.cost = dtype.itemsize  # staged bytes a record counts towards the chunk size
         rec = np.zeros(1, dtype)
         rec["op"] = 0x05
         rec["length"] = self.itemsize - 9
@@ -167,15 +180,22 @@ class _Channel:
             self.stamp_at = dtype.fields["sec"][1]
             self.cols = np.array([4, 5, 6, 3], np.int32)
         self.tmpl = rec.view(np.uint8).copy()
+        self.set_id(cid)
         self.n = 0
         self.seq = 0
         self.handed = 0
         self.tf: _Channel | None = None
+        self.last = 0  # records of the last log() call (the last window, which a chunk may have staged in part)
+        self.calls = 0  # log() calls with records, since the start
         self.last_bin = -np.inf
         # staging pairs (t, vals) the builder is done with (list ops are atomic)
         self.free: list[tuple[np.ndarray, np.ndarray]] = []
         self.t = np.empty(1024, np.float64) if rtype is not None else None
         self.vals = np.empty((1024, len(rtype.fields)), np.float64) if rtype is not None else None
+
+    def set_id(self, cid: int) -> None:
+        self.id = cid
+        self.tmpl[9:11] = np.frombuffer(struct.pack("<H", cid), np.uint8)
 
     def grow(self, size: int) -> None:
         t, vals = np.empty(size, np.float64), np.empty((size, self.vals.shape[1]), np.float64)
@@ -194,6 +214,55 @@ class _Channel:
         self.handed += self.n
         self.n = 0
         return t, vals
+
+
+class _Group:
+    """A node message channel ``/<node>`` (stage log 4): one message per time carrying the fields of every member
+    port (``t``, then each port's fields in member order), for the ports of one node that share their times.
+
+    The members are fixed when the node's first chunk is written (its ports whose staged times agree); a chunk
+    in which they do not (a member without records, other times) writes those members' records on their own
+    port channels instead, as the ports outside the group always are."""
+
+    __slots__ = ("id", "topic", "node", "members", "itemsize", "tmpl", "t_at", "offsets", "seq")
+
+    def __init__(self, node: str, members: list[_Channel]) -> None:
+        self.node = node
+        self.topic = "/" + node
+        self.members = members
+        widths = [len(m.rtype.fields) for m in members]
+        dtype = encoding.FlatLayout(1 + sum(widths)).record
+        self.itemsize = dtype.itemsize
+        rec = np.zeros(1, dtype)
+        rec["op"] = 0x05
+        rec["length"] = self.itemsize - 9
+        rec["cdr_header"] = encoding.CDR_LE_HEADER_U4
+        self.tmpl = rec.view(np.uint8).copy()
+        self.t_at = dtype.fields["values"][1]
+        self.offsets = list(self.t_at + 8 + 8 * np.concatenate([[0], np.cumsum(widths)[:-1]]).astype(int))
+        self.seq = 0
+        self.id = 0
+
+    def set_id(self, cid: int) -> None:
+        self.id = cid
+        self.tmpl[9:11] = np.frombuffer(struct.pack("<H", cid), np.uint8)
+
+
+def _shared(chans: list[_Channel]) -> int | None:
+    """How many staged records ``chans`` share from the start (``m``, the least count), or None when they do
+    not: their times agree there bit for bit, and each one's further records are those of its last window
+    alone (a window that the chunk's end staged in part: the other ports' records of it come next)."""
+    m = min(ch.n for ch in chans)
+    lead = chans[0].t[:m].view(np.int64)
+    for ch in chans:
+        if ch.n - m > ch.last:
+            return None
+        if ch is not chans[0] and not np.array_equal(ch.t[:m].view(np.int64), lead):  # bits: -0.0 is not 0.0
+            return None
+    return m
+
+
+FORM_AFTER_CALLS = 3  # a node's group forms once a port has logged this many windows (see StageLogger._plan)
 
 
 class StageLogger:
@@ -260,10 +329,12 @@ class StageLogger:
         self._offset = 0
         self._crc = 0
         self._data_crc = data_crc
-        self._channels: dict[str, _Channel] = {}
-        self._schemas: dict[str, int] = {}
+        self._channels: dict[str, _Channel] = {}  # the ports' staging, by topic (transforms hang on their attitude)
+        self._groups: dict[str, _Group | None] = {}  # per node its node message, once its first chunk is written
+        self._schemas: dict[tuple[str, bytes], int] = {}
         self._pending: list[bytes] = []  # schema and channel records for the next chunk
         self._staged_bytes = 0
+        self._staged_bytes_carried = 0  # of the records a chunk left staged (a node message's members' rest)
         self._buf = np.empty(0, np.uint8)  # the chunk builder's (one chunk at a time)
         self._fill = chunk.fill_numpy if filler == "numpy" else chunk.best_fill()
         self._schema_records: list[bytes] = []
@@ -280,6 +351,7 @@ class StageLogger:
             META_LOG,
             {
                 "format": LOG_FORMAT,
+                "version": LOG_VERSION,
                 "time_origin": self.origin.as_dict(),
                 "log_time": "origin + t (the record's own time t, s), ns since 1970 UTC",
                 "frames": foxglove.FRAME_CONVENTION,
@@ -334,9 +406,14 @@ class StageLogger:
         self._metadata_indexes.append(_record(0x0D, struct.pack("<QQ", offset, len(rec)) + _str(name)))
 
     def _schema(self, name: str, data: bytes) -> int:
-        sid = self._schemas.get(name)
+        key = (name, data)
+        sid = self._schemas.get(key)
         if sid is None:
-            sid = self._schemas[name] = len(self._schemas) + 1
+            taken = {n for n, _ in self._schemas}
+            base, k = name, 2
+            while name in taken:  # two node messages whose types CamelCase alike: the schemas differ
+                name, k = f"{base}{k}", k + 1
+            sid = self._schemas[key] = len(self._schemas) + 1
             rec = _record(
                 0x03,
                 struct.pack("<H", sid)
@@ -349,24 +426,26 @@ class StageLogger:
             self._pending.append(rec)
         return sid
 
-    def _new_channel(
-        self,
-        topic: str,
-        schema_id: int,
-        meta: dict[str, str],
-        rtype: RecordType | None,
-        dtype: np.dtype,
-        block: np.ndarray | None = None,
-    ) -> _Channel:
-        cid = len(self._channels) + 1
+    def _declare(self, target, topic: str, schema_id: int, meta: dict[str, str]) -> None:
+        """The Channel record of ``target`` (a port's channel, a node message's, a transform's): its id now."""
+        cid = len(self._channel_records) + 1
         rec = _record(
             0x04, struct.pack("<HH", cid, schema_id) + _str(topic) + _str(encoding.MESSAGE_ENCODING) + _map(meta)
         )
         self._channel_records.append(rec)
-        ch = _Channel(cid, topic, rtype, dtype, block)
         self._pending.append(rec)
-        self._channels[topic] = ch
-        return ch
+        target.set_id(cid)
+
+    def _declare_port(self, ch: _Channel) -> None:
+        """A port's own channel ``/<node>/<port>``, declared when its records are first written on it."""
+        rtype = ch.rtype
+        sid = self._schema(encoding.msg_type_name(rtype.name), encoding.ros2msg_schema(rtype))
+        self._declare(ch, ch.topic, sid, encoding.record_type_metadata(rtype))
+
+    def _declare_group(self, g: _Group) -> None:
+        ports = [(m.port, m.topic, m.rtype) for m in g.members]
+        sid = self._schema(encoding.node_msg_type_name(g.node), encoding.node_schema(g.node, ports))
+        self._declare(g, g.topic, sid, encoding.node_metadata(g.node, ports))
 
     def _channel(self, topic: str, rtype: RecordType) -> _Channel:
         ch = self._channels.get(topic)
@@ -376,26 +455,26 @@ class StageLogger:
                     f"channel {topic} carries {ch.rtype.name if ch.rtype else 'other'!r} records, not {rtype.name!r}"
                 )
             return ch
-        sid = self._schema(encoding.msg_type_name(rtype.name), encoding.ros2msg_schema(rtype))
-        ch = self._new_channel(
-            topic, sid, encoding.record_type_metadata(rtype), rtype, encoding.layout_of(rtype).record
-        )
+        ch = _Channel(0, topic, rtype, encoding.layout_of(rtype).record)
+        if not ch.node:  # not /<node>/<port>: never part of a node message
+            self._declare_port(ch)
+        self._channels[topic] = ch
         if self._foxglove and rtype.name == ATTITUDE.name and rtype.columns == ATTITUDE.columns:
             node = topic.strip("/").split("/")[0]
             tf_dtype, block = foxglove.transform_dtype(foxglove.NAV_FRAME, foxglove.body_frame(node), True)
             tsid = self._schema(foxglove.SCHEMA_NAME, foxglove.SCHEMA)
-            ch.tf = self._new_channel(
-                foxglove.topic_for(topic),
+            tf = _Channel(0, foxglove.topic_for(topic), None, tf_dtype, block)
+            self._declare(
+                tf,
+                tf.topic,
                 tsid,
                 {
                     "attitude_topic": topic,
                     "parent_frame_id": foxglove.NAV_FRAME,
                     "child_frame_id": foxglove.body_frame(node),
                 },
-                None,
-                tf_dtype,
-                block,
             )
+            ch.tf = tf
         return ch
 
     # -- records
@@ -416,7 +495,9 @@ class StageLogger:
         ch.t[k:m] = t
         ch.vals[k:m] = chunk.values
         ch.n = m
-        self._staged_bytes += n * ch.itemsize
+        ch.last = n
+        ch.calls += 1
+        self._staged_bytes += n * ch.cost
         if self._staged_bytes >= self._chunk_size:
             self.flush_chunk()
 
@@ -455,8 +536,59 @@ class StageLogger:
         ch.tf.last_bin = float(bins[-1])
         return np.flatnonzero(first)
 
-    def flush_chunk(self) -> None:
-        """Write every staged record as one chunk (with its message indexes).
+    def _plan(self, live: list[_Channel], carry: bool) -> list[tuple]:
+        """What the chunk of the ``live`` channels' staged records holds: ``("port", channel)`` for records on a
+        port's own channel, ``("group", group, m)`` for the first ``m`` staged records of each member of a node
+        message (their times agree bit for bit). A node's first chunk forms its group, of the ports whose
+        times agree with those of the first port that has the most such companions (at least two ports);
+        a later chunk writes the group when every member has records and their times agree on the first
+        ``m = min(counts)``, the rest of each member's staged records (a window staged in part) waiting for
+        the next chunk (``carry``; else, the last chunk, they go on the port channels); when the times do
+        not agree, or a member has none, every member's records of this chunk go on their port channels."""
+        plan: list[tuple] = []
+        by_node: dict[str, list[_Channel]] = {}
+        for ch in live:
+            if ch.node:
+                by_node.setdefault(ch.node, []).append(ch)
+            else:
+                plan.append(("port", ch))
+        for node, chans in by_node.items():
+            if node not in self._groups:
+                most = max(ch.calls for ch in chans)
+                if most < FORM_AFTER_CALLS and carry:  # too few windows to tell which ports share their times
+                    plan.extend(("port", ch) for ch in chans)
+                    continue
+                candidates = [ch for ch in chans if ch.calls >= most - 1]
+                best: list[_Channel] = []
+                for lead in candidates:
+                    together = [ch for ch in candidates if ch is lead or (_shared([lead, ch]) or 0) > 0]
+                    if len(together) > len(best):
+                        best = together
+                group = _Group(node, best) if len(best) >= 2 else None
+                self._groups[node] = group
+                if group is not None:
+                    for ch in best:
+                        ch.cost = 8 * len(ch.rtype.fields)
+                    best[0].cost += encoding.MESSAGE_RECORD_HEAD_SIZE + 4 + 8 + 16  # head, CDR, t, index entry
+            g = self._groups[node]
+            if g is None:
+                plan.extend(("port", ch) for ch in chans)
+                continue
+            m = _shared(g.members)
+            if m:
+                plan.append(("group", g, m))
+                if not carry:
+                    plan.extend(("rest", ch) for ch in g.members if ch.n > m)
+            elif m is None or not carry:  # the members' records of this chunk go on their port channels
+                plan.extend(("port", ch) for ch in g.members if ch.n)
+            # (m == 0: each member's records are of its last window, which the others have not logged yet: they wait)
+            members = set(map(id, g.members))
+            plan.extend(("port", ch) for ch in chans if id(ch) not in members)
+        return plan
+
+    def flush_chunk(self, carry: bool = True) -> None:
+        """Write every staged record as one chunk (with its message indexes); with ``carry``, records of a
+        node message's members past those all of them share wait for the next chunk (see :meth:`_plan`).
 
         On this (the nodes') thread only the time check (so that a bad time is raised here, with the
         records still staged) and the hand-over of each channel's staging arrays; the rest is the chunk
@@ -473,14 +605,37 @@ class StageLogger:
         if not live:  # schemas and channels with no message yet wait for the next chunk
             return
         # every time checked before any state changes: a bad one leaves the records staged
-        splits = [self._check_times(ch, ch.t[: ch.n]) for ch in live]
+        splits = {ch.topic: self._check_times(ch, ch.t[: ch.n]) for ch in live}
+        plan = self._plan(live, carry)
+        staged: list[tuple] = []
+        for item in plan:  # channels declared by the plan go into this chunk's head
+            if item[0] in ("port", "rest"):
+                ch = item[1]
+                if not ch.id:
+                    self._declare_port(ch)
+                n = ch.n
+                staged.append(("port", ch, n, *ch.take_staging(), splits[ch.topic]))
+            else:
+                g, m = item[1], item[2]
+                if not g.id:
+                    self._declare_group(g)
+                parts = []
+                for ch in g.members:
+                    n = ch.n
+                    t, vals = ch.take_staging()
+                    if n > m:  # records past the ones all members share wait for the next chunk
+                        rest = n - m
+                        ch.t[:rest] = t[m:n]
+                        ch.vals[:rest] = vals[m:n]
+                        ch.n = rest
+                        ch.handed -= rest
+                        if carry:
+                            self._staged_bytes_carried += rest * ch.cost
+                    parts.append((ch, t, vals))
+                staged.append(("group", g, m, parts, any(splits[ch.topic] for ch in g.members)))
         head = b"".join(self._pending)
         self._pending = []
-        staged = []
-        for ch, split in zip(live, splits):
-            n = ch.n
-            staged.append((ch, n, *ch.take_staging(), split))
-        self._staged_bytes = 0
+        self._staged_bytes, self._staged_bytes_carried = self._staged_bytes_carried, 0
         if self._pool is None:
             self._build_chunk(head, staged)
             return
@@ -496,10 +651,12 @@ class StageLogger:
         self._inflight.append(self._pool.submit(submit))
 
     def _layout(self, head: bytes, staged: list) -> tuple:
-        """The chunk of ``staged`` records (channel, count, t, values, split) after the records in ``head``:
-        its size, blocks, message index buffer, index heads (channel id, offset), the staging arrays to
-        free and the log-time arrays the filler writes. Sequence numbers, message counts and the
-        transform bins advance here, so chunks are laid out one after the other, in order."""
+        """The chunk of ``staged`` records after the records in ``head``: ``("port", channel, count, t, values,
+        split)`` or ``("group", group, count, [(member, t, values)], split)`` (a node message: the first
+        member's block writes the head, ``t``, its fields and the index entries, the others' only their fields).
+        Its size, blocks, message index buffer, index heads (channel id, offset), the staging arrays to free
+        and the log-time arrays the filler writes. Sequence numbers, message counts and the transform bins
+        advance here, so chunks are laid out one after the other, in order."""
         blocks = [chunk.Block(0, np.frombuffer(head, np.uint8), raw=True)] if head else []
         heads: list[tuple[int, int]] = []  # per message index: channel id, where in the index buffer
         index_heads: list[bytes] = []
@@ -508,38 +665,76 @@ class StageLogger:
         stamp_arrays = []
         counts = self._counts
         origin_ns = self._origin_ns
-        for ch, n, t, vals, split in staged:
-            release.append((ch, t, vals))
-            stamps = np.empty(n, np.int64)  # origin + t in ns, written by the filler (the channel's block)
+        for kind, target, n, *rest in staged:
+            stamps = np.empty(n, np.int64)  # origin + t in ns, written by the filler (the first block)
             stamp_arrays.append(stamps)
-            blocks.append(
-                chunk.Block(
-                    size,
-                    ch.tmpl,
-                    n,
-                    vals,
-                    stamps,
-                    None,
-                    ch.cols,
-                    ch.seq,
-                    ch.values_at + 8,
-                    isize + 15,
-                    make_stamps=True,
-                    origin_ns=origin_ns,
-                    split=split,
-                    t=t,
-                    t_at=ch.values_at,
+            if kind == "group":
+                parts, split = rest
+                ports = [(ch, vals) for ch, _, vals in parts]
+                t = parts[0][1]
+                release.extend(parts)
+                ch0, vals0 = ports[0]
+                blocks.append(
+                    chunk.Block(
+                        size,
+                        target.tmpl,
+                        n,
+                        vals0,
+                        stamps,
+                        None,
+                        ch0.cols,
+                        target.seq,
+                        target.offsets[0],
+                        isize + 15,
+                        make_stamps=True,
+                        origin_ns=origin_ns,
+                        split=split,
+                        t=t,
+                        t_at=target.t_at,
+                        rest_filled=True,
+                    )
                 )
-            )
-            targets = [(ch, n)]
-            tf = ch.tf
-            if tf is not None:  # the Foxglove transform of the attitude records just staged
+                for (ch, vals), at in zip(ports[1:], target.offsets[1:]):
+                    blocks.append(
+                        chunk.Block(size, target.tmpl, n, vals, None, None, ch.cols, values_at=at, values_only=True)
+                    )
+            else:
+                t, vals, split = rest
+                ch = target
+                ports = [(ch, vals)]
+                release.append((ch, t, vals))
+                blocks.append(
+                    chunk.Block(
+                        size,
+                        ch.tmpl,
+                        n,
+                        vals,
+                        stamps,
+                        None,
+                        ch.cols,
+                        ch.seq,
+                        ch.values_at + 8,
+                        isize + 15,
+                        make_stamps=True,
+                        origin_ns=origin_ns,
+                        split=split,
+                        t=t,
+                        t_at=ch.values_at,
+                    )
+                )
+            targets = [(target, n)]
+            at, iat = size + target.itemsize * n, isize + 15 + 16 * n
+            for ch, vals in ports:
+                tf = ch.tf
+                if tf is None:
+                    continue
+                # the Foxglove transform of the attitude records just staged
                 keep = self._transform_rows(ch, t[:n])
                 m = len(keep)
                 if m:
                     blocks.append(
                         chunk.Block(
-                            size + ch.itemsize * n,
+                            at,
                             tf.tmpl,
                             m,
                             vals,
@@ -548,18 +743,20 @@ class StageLogger:
                             tf.cols,
                             tf.seq,
                             tf.values_at,
-                            isize + 15 + 15 + 16 * n,
+                            iat + 15,
                             stamp_at=tf.stamp_at,
                         )
                     )
                     targets.append((tf, m))
-            for target, m in targets:
-                heads.append((target.id, isize))
-                index_heads.append(struct.pack("<BQHI", 0x07, 6 + 16 * m, target.id, 16 * m))
-                size += target.itemsize * m
+                    at += tf.itemsize * m
+                    iat += 15 + 16 * m
+            for tgt, m in targets:
+                heads.append((tgt.id, isize))
+                index_heads.append(struct.pack("<BQHI", 0x07, 6 + 16 * m, tgt.id, 16 * m))
+                size += tgt.itemsize * m
                 isize += 15 + 16 * m
-                counts[target.id] = counts.get(target.id, 0) + m
-                target.seq += m
+                counts[tgt.id] = counts.get(tgt.id, 0) + m
+                tgt.seq += m
         index = np.empty(isize, np.uint8)
         for (_, at), h in zip(heads, index_heads):
             index[at : at + 15] = np.frombuffer(h, np.uint8)
@@ -636,14 +833,14 @@ class StageLogger:
         ]
 
     def flush(self) -> None:
-        self.flush_chunk()
+        self.flush_chunk(carry=False)
         self._drain()
         self._fh.flush()
 
     # -- the end
 
     def _finish(self) -> None:
-        self.flush_chunk()
+        self.flush_chunk(carry=False)
         self._drain()
         if self._pending:  # channels registered but never written to
             data = b"".join(self._pending)
@@ -669,7 +866,7 @@ class StageLogger:
                 "<QHIIIIQQ",
                 sum(self._counts.values()),
                 len(self._schemas),
-                len(self._channels),
+                len(self._channel_records),
                 0,
                 len(self._metadata_indexes),
                 self._chunk_count,
@@ -711,7 +908,7 @@ class StageLogger:
         error = None
         try:
             try:
-                self.flush_chunk()
+                self.flush_chunk(carry=False)
             except LogWriteError as exc:
                 error = exc
                 for ch in self._channels.values():

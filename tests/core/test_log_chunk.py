@@ -224,7 +224,9 @@ def test_a_node_message_of_several_ports_gives_the_bytes_of_one_block_over_their
     longer = np.vstack([rng.standard_normal((5, 1)), ports[2]])
     apart = [
         chunk.Block(0, head, raw=True),
-        chunk.Block(11, tmpl, n, ports[0], np.empty(n, np.int64), None, np.arange(3), 9, at + 8, 0, rest_filled=True, **kw),
+        chunk.Block(
+            11, tmpl, n, ports[0], np.empty(n, np.int64), None, np.arange(3), 9, at + 8, 0, rest_filled=True, **kw
+        ),
         chunk.Block(11, tmpl, n, wide, None, None, np.array([3, 2, 1, 0]), values_at=at + 8 + 24, values_only=True),
         chunk.Block(
             11, tmpl, n, longer, None, np.arange(5, 5 + n), np.array([0]), values_at=at + 8 + 56, values_only=True

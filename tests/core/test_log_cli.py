@@ -185,11 +185,12 @@ def test_logs_of_the_stamped_cdr_format_2_work_everywhere(cli, tmp_path):
     assert code == 0
     exported = np.loadtxt(tmp_path / "g.csv", delimiter=",", skiprows=1)
     assert exported[:, 2:].tobytes() == old.streams["/sim/gyro"].values.tobytes()
-    # rerun rebuilds the graph from the log's metadata and writes a format 3 log of the same records
+    # rerun rebuilds the graph from the log's metadata and writes a log of the current format with the same records
     code, _, err = cli("rerun", V2_LOG, "-o", tmp_path / "again.mcap", "-q")
     assert code == 0, err
     new = read_log(tmp_path / "again.mcap")
-    assert new.metadata["fusionkit.log"]["format"].startswith("fusionkit stage log 3")
+    assert new.metadata["fusionkit.log"]["format"].startswith("fusionkit stage log 4")
+    assert new.metadata["fusionkit.log"]["version"] == 4
     for topic in ("/sim/gyro", "/mag_heading/heading"):
         assert new.streams[topic].values.tobytes() == old.streams[topic].values.tobytes()
         assert np.array_equal(new.log_times[topic], old.log_times[topic])
