@@ -238,9 +238,9 @@ def worker_split(graph, registry, output: Path) -> dict[str, float]:
 
 def bytes_per_sample(log: Path, samples: int) -> list[tuple[str, float]]:
     """What the log's bytes are, per IMU sample: the parts of the chunks' Message records (counted from
-    the summary's message counts and each channel's fixed message layout), the message indexes, the
-    compressed chunks and the file; and, computed from the same counts, what one message per node and
-    sample (the ports of a node that share their times in one wider message) would weigh."""
+    the summary's message counts and each channel's fixed message layout: a port's channel, a node message
+    of stage log 4, a Foxglove transform), the message indexes, the compressed chunks and the file; and,
+    computed from the same counts, what the stage log 3 layout (one message per port and record) weighed."""
     import json
 
     from mcap.reader import make_reader
@@ -251,31 +251,36 @@ def bytes_per_sample(log: Path, samples: int) -> list[tuple[str, float]]:
         summary = make_reader(fh).get_summary()
     counts = summary.statistics.channel_message_counts
     head = cdr = t = fields = tf = 0
-    node_rows: dict[str, int] = {}
-    node_fields: dict[str, int] = {}
+    per_port_msgs = 0  # the records as stage log 3 messages: one per port and record
+    per_port_fields = 0
+    tf_msgs = 0
     for cid, ch in summary.channels.items():
         m = counts.get(cid, 0)
         head += 31 * m
         cdr += 4 * m
-        if ch.metadata.get("fields"):
+        if ch.metadata.get("ports"):  # a node message: t and every port's fields
+            ports = json.loads(ch.metadata["ports"])
+            k = sum(len(p["fields"]) for p in ports)
+            t += 8 * m
+            fields += 8 * k * m
+            per_port_msgs += len(ports) * m
+            per_port_fields += k * m
+        elif ch.metadata.get("fields"):
             k = len(json.loads(ch.metadata["fields"]))
             t += 8 * m
             fields += 8 * k * m
-            node = ch.topic.strip("/").split("/")[0]
-            node_rows[node] = max(node_rows.get(node, 0), m)
-            node_fields[node] = node_fields.get(node, 0) + k
+            per_port_msgs += m
+            per_port_fields += k * m
         else:  # a Foxglove transform: stamp, frame names, translation, rotation after the encapsulation
             node = ch.metadata.get("child_frame_id", "x/body_frd").split("/")[0]
             tf += (foxglove.transform_dtype(foxglove.NAV_FRAME, foxglove.body_frame(node), False)[0].itemsize - 4) * m
-            node_rows.setdefault("_tf", 0)
-            node_rows["_tf"] += m
+            tf_msgs += m
     index = sum(ci.message_index_length for ci in summary.chunk_indexes)
     packed = sum(ci.compressed_size for ci in summary.chunk_indexes)
     records = head + cdr + t + fields + tf
-    tf_msgs = node_rows.pop("_tf", 0)
-    # a node's message: record head, encapsulation, one t, every port's fields; the transforms stay as they are
-    grouped = sum((31 + 4 + 8 + 8 * node_fields[nd]) * m for nd, m in node_rows.items()) + tf_msgs * (31 + 4) + tf
-    grouped_index = 16 * (sum(node_rows.values()) + tf_msgs)
+    # stage log 3: each port's record its own message (head, encapsulation, t, its fields); transforms as they are
+    per_port = per_port_msgs * (31 + 4 + 8) + 8 * per_port_fields + tf_msgs * (31 + 4) + tf
+    per_port_index = 16 * (per_port_msgs + tf_msgs)
     per = 1.0 / samples
     return [
         ("Message record heads (opcode, length, channel, sequence, log and publish time: 31 bytes)", head * per),
@@ -287,12 +292,19 @@ def bytes_per_sample(log: Path, samples: int) -> list[tuple[str, float]]:
         ("message indexes (16 bytes a message, uncompressed, beside the chunks)", index * per),
         (f"chunks as written ({codec_name(writer.DEFAULT_COMPRESSION)})", packed * per),
         ("**the file**", log.stat().st_size * per),
-        (
-            "computed: chunk records with one message per node and sample (the ports' fields side by side)",
-            grouped * per,
-        ),
-        ("computed: their message indexes", grouped_index * per),
+        ("computed: the same records in stage log 3's layout (one message per port and record)", per_port * per),
+        ("computed: their message indexes", per_port_index * per),
     ]
+
+
+def channel_topics(log: Path) -> list[str]:
+    """The topics of a log's channels that hold messages."""
+    from mcap.reader import make_reader
+
+    with open(log, "rb") as fh:
+        summary = make_reader(fh).get_summary()
+    counts = summary.statistics.channel_message_counts
+    return sorted(ch.topic for cid, ch in summary.channels.items() if counts.get(cid, 0))
 
 
 def codec_name(compression: str) -> str:
@@ -595,21 +607,6 @@ HOUR_VARIANTS = {
 }
 
 
-SUMMARY_CHANNELS = (
-    "gyro",
-    "accel",
-    "mag",
-    "reference",
-    "reference_tf",
-    "movement",
-    "heading",
-    "attitude",
-    "attitude_tf",
-    "innovation",
-    "gain",
-)
-
-
 def main(argv: list[str] | None = None) -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--md", default=str(ROOT / "benchmarks" / "speed.md"))
@@ -667,6 +664,7 @@ def main(argv: list[str] | None = None) -> None:
         hour_res = compare(hour, registry, tmp, HOUR_VARIANTS, args.hour_rounds)
         split = worker_split(hour, registry, tmp / "bench.mcap")  # the defaults' log, for its chunks too
         parts = bytes_per_sample(tmp / "bench.mcap", n)
+        n_channels = channel_topics(tmp / "bench.mcap")
         sample, raw_mb, packed_mb = log_chunks(tmp / "bench.mcap")
         codecs = codec_table(sample)
         gil = gil_table(sample, tmp)
@@ -722,7 +720,7 @@ def main(argv: list[str] | None = None) -> None:
     L += [
         f"Codecs on {len(sample)} chunks of that log ({sum(map(len, sample)) / 1e6:.1f} MB uncompressed; the "
         f"whole log: {raw_mb:,.0f} MB of chunk records, {raw_mb * 1e6 / n:,.0f} bytes per sample over its "
-        f"{len(SUMMARY_CHANNELS)} channels, {packed_mb:,.0f} MB as written with the defaults' "
+        f"{len(n_channels)} channels ({', '.join(n_channels)}), {packed_mb:,.0f} MB as written with the defaults' "
         f"{codec_name(writer.DEFAULT_COMPRESSION)}), one call per chunk, CPU time, "
         "best of 3:",
         "",
