@@ -591,7 +591,7 @@ PAPER_VARIANTS = {
     "log, zstd level -3": {"compression": "zstd", "level": -3},
     "log, zstd level -20": {"compression": "zstd", "level": -20},
     "log, lz4": {"compression": "lz4"},
-    "log, chunks of 4 MiB": {"chunk_size": 4 << 20},
+    "log, chunks of 1 MiB": {"chunk_size": 1 << 20},
 }
 HOUR_VARIANTS = {
     "no log": None,
@@ -603,7 +603,7 @@ HOUR_VARIANTS = {
     "log, zstd level -5": {"compression": "zstd", "level": -5},
     "log, zstd level -20": {"compression": "zstd", "level": -20},
     "log, lz4": {"compression": "lz4"},
-    "log, chunks of 4 MiB": {"chunk_size": 4 << 20},
+    "log, chunks of 1 MiB": {"chunk_size": 1 << 20},
 }
 
 

@@ -1,6 +1,7 @@
 """The stage log: every output port of every node in an MCAP file that Foxglove and ROS tools open as it is.
 
-- :mod:`.encoding`: ros2msg schemas generated from the record types, CDR messages as numpy layouts.
+- :mod:`.encoding`: ros2msg schemas generated from the record types, CDR messages as numpy layouts; from
+  format 4 on, one message per node and time for the ports of a node that share their times.
 - :mod:`.foxglove`: each attitude also as ``foxglove_msgs/msg/FrameTransform`` (NED -> body FRD).
 - :mod:`.writer`: :class:`StageLogger`, chunk-at-a-time serialisation, CRCs, the ``.partial`` file.
 - :mod:`.reader`: :func:`read_log` and friends, :class:`ChunkWalker` (a chunk at a time), CRC validation, clear errors for damaged or foreign files.
@@ -17,6 +18,7 @@ from .reader import (
     NotAnMcapError,
     channel_rows,
     log_info,
+    log_version,
     read_log,
     read_metadata,
     read_streams,
@@ -39,6 +41,7 @@ __all__ = [
     "StageLogger",
     "channel_rows",
     "log_info",
+    "log_version",
     "partial_path",
     "read_log",
     "read_metadata",

@@ -58,7 +58,10 @@ DEFAULT_COMPRESSION = ""
 # zstd's fast level -3 when zstd is asked for: on the hour log's own chunks about a fifth larger than level 1 at 1.7x
 # its speed, and lz4 neither faster nor smaller (benchmarks/speed.md, section 7: the codec table)
 DEFAULT_ZSTD_LEVEL = -3
-DEFAULT_CHUNK_SIZE = 1024 * 1024  # 4 MiB: a tenth larger at this level, for no clear saving (speed.md, section 7)
+# 4 MiB: fewer chunks, so fewer time checks, hand-overs and layouts on either thread; against 1 MiB, paper_test1's
+# logged wall 1.19 x instead of 1.45 x the unlogged run (format 3, idle) and 1.15 x instead of 1.37 x (format 4,
+# load 7-10), the hour's nodes' thread 1.52 x instead of 1.76 x and 1.87 x instead of 1.99 x (speed.md, section 7)
+DEFAULT_CHUNK_SIZE = 4 * 1024 * 1024
 DEFAULT_BACKGROUND = True  # compress and write in a worker thread (measured in speed.md, section 7)
 DEFAULT_TRANSFORM_RATE = 50.0  # Hz, Foxglove frame transforms of an attitude stream (None: one per record)
 

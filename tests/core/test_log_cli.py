@@ -103,7 +103,7 @@ def test_missing_files_folders_and_a_folder_as_output(cli, write, tmp_path):
 
 def test_a_damaged_log_is_named_and_the_rest_listed(cli, write, tmp_path):
     out = tmp_path / "run.mcap"
-    cli("run", write(GRAPH.replace("4 s", "60 s")), "-o", out, "-q")
+    cli("run", write(GRAPH.replace("4 s", "300 s")), "-o", out, "-q")
     from mcap.reader import make_reader
 
     with open(out, "rb") as fh:
