@@ -683,7 +683,9 @@ def main(argv: list[str] | None = None) -> None:
         f"{m['python']}, numpy {m['numpy']}, niceness {os.nice(0)}. Load (`uptime`): before `{load_before}`; after paper_test1 "
         f"`{load_mid}`; after `{load_after}`.",
         "",
-        f"Stage logger defaults: ros2msg/CDR messages, {codec_name(writer.DEFAULT_COMPRESSION)}, chunks of "
+        f"Stage logger defaults: stage log format {writer.LOG_VERSION} (ros2msg/CDR messages; from format 4 on "
+        "one message per node and time for the ports of a node that share their times), "
+        f"{codec_name(writer.DEFAULT_COMPRESSION)}, chunks of "
         f"{writer.DEFAULT_CHUNK_SIZE // 1024} KiB, worker thread {'on' if writer.DEFAULT_BACKGROUND else 'off'}, "
         f"Foxglove transforms at {writer.DEFAULT_TRANSFORM_RATE:g} Hz, chunk filler "
         f"{'C core' if log_chunk.c_available() else 'numpy (the C core did not load)'}. Times are medians of "
