@@ -199,6 +199,7 @@ class EvalRun:
 
     windows: tuple[str, ...] | None = None
     chunk_seconds: float | None = None
+    log_compression: str | None = None
 
     def __call__(self, config: str, spec: RunSpec, run_dir: Path) -> dict[str, Any]:
         from .evaluate import evaluate_run
@@ -207,6 +208,11 @@ class EvalRun:
         from .plugins import Registry
 
         log = Path(run_dir) / f"{spec.run_id}.mcap"
+        log_options = None
+        if self.log_compression is not None:
+            from .log.writer import compression_options
+
+            log_options = compression_options(self.log_compression)
         registry = Registry.load()
         summary = run_config(
             config,
@@ -215,6 +221,7 @@ class EvalRun:
             chunk_seconds=self.chunk_seconds,
             progress=False,
             registry=registry,
+            log_options=log_options,
         )
         empty = [
             n
@@ -879,6 +886,7 @@ def batch_command(
     run_function: RunFunction | None = None,
     results: str | None = None,
     max_result_bytes: int = MAX_RESULT_BYTES,
+    log_compression: str | None = None,
 ) -> BatchResult:
     """``fusionkit batch CONFIG (--inputs GLOB --input-param NODE.PARAM | --seeds A..B --seed-param NODE.PARAM)``.
 
@@ -896,6 +904,8 @@ def batch_command(
     windows: evaluation windows for every run ("A:B" specs); None: the graph's ``evaluate:`` section.
     run_function: replaces the default :class:`EvalRun` (``windows`` is then unused); for tests and studies.
     results, max_result_bytes: see :func:`run_batch`.
+    log_compression: the members' log compression, as ``fusionkit run --log-compression`` spells it (none, lz4,
+    zstd, zstd:LEVEL; None: the stage logger's default); checked here, before any member runs.
 
     Returns the :class:`BatchResult` (:func:`summary_text` says it in words); failed runs do not raise. Raises :class:`BatchError` (a FusionkitError and a ValueError) for a bad plan: no file
     matches, both or neither of inputs/seeds, bad seeds, a parameter not written NODE.PARAM.
@@ -904,6 +914,13 @@ def batch_command(
         raise BatchError(
             "give either --inputs GLOB with --input-param NODE.PARAM, or --seeds A..B with --seed-param NODE.PARAM"
         )
+    if log_compression is not None:
+        from .log.writer import LogWriteError, compression_options
+
+        try:
+            compression_options(log_compression)
+        except LogWriteError as exc:
+            raise BatchError(f"--log-compression: {exc}") from None
     specs = plan_inputs(inputs, input_param) if inputs is not None else plan_seeds(seeds, seed_param)
     if run_function is None and specs:
         # a bad --seed-param or --input-param fails once, here, not once per member
@@ -912,7 +929,11 @@ def batch_command(
 
         with tempfile.TemporaryDirectory(prefix="fusionkit-check-") as scratch:
             load_graph(config, Registry.load(), localize(specs[0], Path(scratch)).overrides)
-    fn = run_function if run_function is not None else EvalRun(tuple(windows) if windows else None)
+    fn = (
+        run_function
+        if run_function is not None
+        else EvalRun(tuple(windows) if windows else None, None, log_compression)
+    )
     return run_batch(
         config,
         specs,

@@ -347,6 +347,7 @@ def cmd_batch(args) -> int:
         progress=not args.quiet,
         results=args.results,
         max_result_bytes=limit,
+        log_compression=args.log_compression,
     )
     print(summary_text(args.config, result))
     return 0 if not getattr(result, "failed", None) else 1
@@ -572,6 +573,13 @@ def build_parser() -> argparse.ArgumentParser:
         metavar="MB",
         help="the most a member's log may weigh when it travels back from a worker "
         "(default 256, fusionkit.batch.MAX_RESULT_BYTES); a member above it fails, saying so",
+    )
+    p.add_argument(
+        "--log-compression",
+        default=None,
+        metavar="CODEC",
+        help="compress the members' logs as `fusionkit run --log-compression` does: none (the default), lz4, zstd "
+        "or zstd:LEVEL (docs/logs.md: the sizes and costs)",
     )
     p.set_defaults(func=cmd_batch)
 

@@ -521,11 +521,12 @@ def run_config(
     registry: Registry | None = None,
     disabled: Iterable[str] = (),
     command: Iterable[str] | None = None,
+    log_options: dict[str, Any] | None = None,
 ) -> RunSummary:
     """Load, validate and run a YAML graph file; see :func:`run_graph`."""
     registry = registry or Registry.load(disabled=disabled)
     graph = load_graph(config, registry, overrides)
-    return run_graph(graph, registry, output, chunk_seconds, progress, command)
+    return run_graph(graph, registry, output, chunk_seconds, progress, command, log_options=log_options)
 
 
 def graph_from_log(log: str | Path, registry: Registry) -> Graph:

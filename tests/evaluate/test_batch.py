@@ -202,6 +202,9 @@ def test_batch_command_validates_the_plan(tmp_path, config):
         batch.batch_command(config, out_dir=tmp_path)
     with pytest.raises(ValueError, match="either"):
         batch.batch_command(config, inputs="*.x", input_param="a.b", seeds="0..1", seed_param="a.c", out_dir=tmp_path)
+    with pytest.raises(batch.BatchError, match=r"--log-compression: .*'zip'.*none, lz4, zstd"):
+        batch.batch_command(config, seeds="0..1", seed_param="a.c", out_dir=tmp_path, log_compression="zip")
+    assert not (tmp_path / "runs").exists()  # refused before any member ran
 
 
 def test_run_batch_refuses_duplicate_ids(tmp_path, config):
@@ -309,3 +312,47 @@ nodes:
     )
     assert [x["run_id"] for x in r.failed] == ["bad"] and "seed" in r.failed[0]["error"]
     assert r.resumed == 1 and len(r.ok) == 1
+
+
+@pytest.mark.slow
+def test_batch_members_log_with_the_compression_asked_for(tmp_path):
+    est = available_estimator()
+    if est is None:
+        pytest.skip("needs the sim_vehicle source and one of the estimators ekf, bplpo, complementary")
+    from mcap.records import Chunk
+    from mcap.stream_reader import StreamReader
+
+    from fusionkit.evaluate import evaluate_run
+
+    cfg = tmp_path / "sim.yaml"
+    cfg.write_text(f"""name: seeds
+nodes:
+  sim:
+    plugin: sim_vehicle
+    params: {{preset: test1, duration: 6, seed: 0}}
+  course:
+    plugin: gps_course
+    inputs: {{gps: sim.gps}}
+  est:
+    plugin: {est}
+    inputs: {{gyro: sim.gyro, accel: sim.accel, {AID_PORT[est]}: course.heading}}
+""")
+    metrics = {}
+    for codec, expect in (("zstd:3", "zstd"), (None, "")):
+        out = tmp_path / f"batch-{expect or 'none'}"
+        r = batch.batch_command(
+            cfg, seeds="1", seed_param="sim.seed", out_dir=out, workers=1, progress=False, log_compression=codec
+        )
+        assert len(r.ok) == 1, r.failed
+        log = r.ok[0]["log"]
+        with open(log, "rb") as f:
+            chunks = [
+                rec for rec in StreamReader(f, skip_magic=False, emit_chunks=True).records if isinstance(rec, Chunk)
+            ]
+        assert chunks and {c.compression for c in chunks} == {expect}
+        metrics[expect] = r.ok[0]["metrics"]
+        window = next(iter(metrics[expect]))
+        again = evaluate_run(log, [window]).metrics()[window]["est"]["roll"]
+        assert again["rmse_deg"] == metrics[expect][window]["est"]["roll"]["rmse_deg"]
+    # the same seed: the codec changes the file's bytes, not what it holds
+    assert metrics["zstd"] == metrics[""]
