@@ -347,6 +347,7 @@ def cmd_batch(args) -> int:
         progress=not args.quiet,
         results=args.results,
         max_result_bytes=limit,
+        log_compression=args.log_compression,
     )
     print(summary_text(args.config, result))
     return 0 if not getattr(result, "failed", None) else 1
@@ -573,6 +574,13 @@ def build_parser() -> argparse.ArgumentParser:
         help="the most a member's log may weigh when it travels back from a worker "
         "(default 256, fusionkit.batch.MAX_RESULT_BYTES); a member above it fails, saying so",
     )
+    p.add_argument(
+        "--log-compression",
+        default=None,
+        metavar="CODEC",
+        help="compress the members' logs as `fusionkit run --log-compression` does: none (the default), lz4, zstd "
+        "or zstd:LEVEL (docs/logs.md: the sizes and costs)",
+    )
     p.set_defaults(func=cmd_batch)
 
     p = add("export-fmu", help="export an estimator node as an FMI 2.0 or 3.0 co-simulation FMU")
@@ -667,6 +675,18 @@ def main(argv: list[str] | None = None) -> int:
         elif not isinstance(exc, FusionkitError) or isinstance(exc, NodeRunError):
             print("fusionkit: run again with --traceback to see where it was raised", file=sys.stderr)
         return exit_code(exc)
+
+
+def console() -> int:
+    """The ``fusionkit`` program (the console script and ``python -m fusionkit``): :func:`main`, then the
+    process ends. The objects still alive are frozen first: the interpreter's finalization would otherwise
+    run the cyclic collector over all of them, about a twentieth of a short run's instructions (callgrind)
+    for garbage the process's exit frees anyway. (Not in :func:`main`, which tests call in-process.)"""
+    import gc
+
+    code = main()
+    gc.freeze()
+    return code
 
 
 def _stdout_to_devnull() -> None:
