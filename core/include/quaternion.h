@@ -138,6 +138,9 @@ typedef struct fkq_state {
     double accel_lp[3];              /* m/s^2, current body axes */
     double f_sum[3];                 /* integral of f dt since the last GPS fix, current body axes, m/s */
     double f_time;                   /* its duration, s */
+    /* innovation_norm: the angle between measured and predicted gravity at the last tilt update (rad); NaN
+     * after an accelerometer update, whose angle is acos(innovation_cos), computed only where a row is
+     * written (fkq_row; fkq_drive in blocks of rows, see rows_finish in quaternion.c) */
     double innovation_norm, mag_innovation;
     double mag_r;                    /* heading noise density of the last mag sample, rad^2 s; NaN: none */
     fkq_rest rest;
@@ -163,6 +166,7 @@ typedef struct fkq_state {
     double Pba[18];                  /* (6, 3) */
     double Pbb[9];                   /* (3, 3) */
     int tilt_leveled;                /* the tilt has been set from a GPS fix interval's gravity (gps_tilt) */
+    double innovation_cos;           /* the last accelerometer update's cosine of innovation_norm, in [-1, 1] */
 } fkq_state;
 
 /* Derived once from the params (fkq_init_workspace) and scratch; not part of the state. */

@@ -1881,7 +1881,9 @@ void fkq_accel(const fkq_params *p, const fkq_workspace *w, fkq_state *s, double
     for (int i = 0; i < 3; i++) y[i] = lp[i] * iln;
     accel_prediction(s->q, h);
     const double c = h[0] * y[0] + h[1] * y[1] + h[2] * y[2];
-    s->innovation_norm = fk_acos(fk_fmax(-1.0, fk_fmin(1.0, c)));
+    /* the angle acos(c) is only an output: computed where a row is written (innovation_norm NaN until then) */
+    s->innovation_cos = fk_fmax(-1.0, fk_fmin(1.0, c));
+    s->innovation_norm = NAN;
     for (int i = 0; i < 3; i++) nu[i] = y[i] - h[i];
     accel_jacobian(s->q, Hb);
     const double e = s->centripetal_lp * w->inv_gravity;   /* centripetal_noise_density */
@@ -2128,23 +2130,31 @@ static double wrap_pi(double a)
     return FKQ_PI - r;
 }
 
-/* _emit and _chunks: the output rows */
-void fkq_row(const fkq_params *p, const fkq_state *s, int has_mag, const fkq_out *o, long k)
+/* quat_to_euler of an output row's q (a[3..6], w >= 0) into a[0..2]: roll, pitch, heading */
+FKQ_INLINE void row_euler(double *a)
+{
+    const double *q = a + 3;
+    /* quat_to_euler normalises first */
+    const double k = inv_norm(q[0] * q[0] + q[1] * q[1] + q[2] * q[2] + q[3] * q[3]);
+    const double w = q[0] * k, x = q[1] * k, y = q[2] * k, z = q[3] * k;
+    a[0] = fk_atan2(2 * (w * x + y * z), 1 - 2 * (x * x + y * y));
+    a[1] = fk_asin(fk_fmax(-1.0, fk_fmin(1.0, 2 * (w * y - x * z))));
+    a[2] = wrap_pi(fk_atan2(2 * (w * z + x * y), 1 - 2 * (y * y + z * z)));
+}
+
+/* _emit and _chunks: the output row of the last gyro sample, all but its angles when late: the Euler angles
+ * (attitude[0..2]) and, when innovation_norm is pending (NaN: an accelerometer update), status[5] holds the
+ * cosine innovation_cos; rows_finish computes them. Returns 1 when status[5] is such a cosine. */
+FKQ_INLINE int emit_row(const fkq_params *p, const fkq_state *s, int has_mag, const fkq_out *o, long k, const int late)
 {
     const double t = s->t_gyro;
+    int cosine = 0;
     if (o->t) o->t[k] = t;
     if (o->attitude) {
         double *a = o->attitude + FKQ_ATTITUDE * k;
         const double sg = s->q[0] < 0 ? -1.0 : 1.0;
-        double q[4];
-        for (int i = 0; i < 4; i++) q[i] = sg * s->q[i];
-        /* quat_to_euler normalises first */
-        const double k = inv_norm(q[0] * q[0] + q[1] * q[1] + q[2] * q[2] + q[3] * q[3]);
-        const double w = q[0] * k, x = q[1] * k, y = q[2] * k, z = q[3] * k;
-        a[0] = fk_atan2(2 * (w * x + y * z), 1 - 2 * (x * x + y * y));
-        a[1] = fk_asin(fk_fmax(-1.0, fk_fmin(1.0, 2 * (w * y - x * z))));
-        a[2] = wrap_pi(fk_atan2(2 * (w * z + x * y), 1 - 2 * (y * y + z * z)));
-        memcpy(a + 3, q, sizeof q);
+        for (int i = 0; i < 4; i++) a[3 + i] = sg * s->q[i];
+        if (!late) row_euler(a);
     }
     if (o->bias) {
         double *b = o->bias + FKQ_BIAS * k;
@@ -2158,11 +2168,187 @@ void fkq_row(const fkq_params *p, const fkq_state *s, int has_mag, const fkq_out
         r[2] = s->mag.trust;
         r[3] = has_mag && mag_available(p, s, t);
         r[4] = course_available(p, s, t);
-        r[5] = s->innovation_norm;
+        if (!isnan(s->innovation_norm)) r[5] = s->innovation_norm;
+        else if (late) { r[5] = s->innovation_cos; cosine = 1; }
+        else r[5] = fk_acos(s->innovation_cos);
         r[6] = s->mag_innovation;
         r[7] = heading_sigma(s->P, s->q);
     }
+    return cosine;
 }
+
+void fkq_row(const fkq_params *p, const fkq_state *s, int has_mag, const fkq_out *o, long k)
+{
+    (void)emit_row(p, s, has_mag, o, k, 0);
+}
+
+/* The angles of a block of rows, after the rows: each row's three Euler angles and acos of a pending
+ * innovation cosine are output only (nothing in the filter reads them back), and their chains of a division,
+ * a square root and a polynomial each, computed row by row inside the filter's loop, cost more than their
+ * arithmetic (about a tenth of mekf's time on BROAD 02; benchmarks/callgrind_quaternion.py counts the same
+ * instructions either way). Written after the rows of a block, the rows are independent and four go
+ * through the same operations side by side, in lanes of the vector extension: each lane is the same IEEE
+ * operations as row_euler and fk_acos (the same bits: tests/estimators/test_mekf_c_updates.py compares the
+ * block path with fkq_row's per-row one, and the -DFKQ_SCALAR build, which takes row_euler for every row); a
+ * lane off the fast path's domain (a quaternion's norm off 1 by 1e-6 or more, a zero or non-finite argument,
+ * a heading the wrap would move) takes the scalar functions, which handle it. */
+enum { ROWS_BLOCK = 64 };
+
+#if (defined(__GNUC__) || defined(__clang__)) && !defined(FKQ_SCALAR)
+/* four lanes (one AVX register in the AVX2 clone, two SSE2 ones in the baseline), passed by address or in
+ * macros (GCC notes an ABI change for such vectors passed by value, though these functions are inlined) */
+typedef double fkv4 __attribute__((vector_size(32)));
+typedef long long fkm4 __attribute__((vector_size(32)));   /* a lane mask: all ones or zero */
+#define V4_IS(cmp) ((fkm4)(cmp))
+#define v4_1(a) ((fkv4){(a), (a), (a), (a)})
+#define V4_SIGN ((fkm4){-0x7fffffffffffffffLL - 1, -0x7fffffffffffffffLL - 1, -0x7fffffffffffffffLL - 1, \
+                        -0x7fffffffffffffffLL - 1})   /* the sign bit alone */
+#define v4_sel(m, a, b) ((fkv4)(((fkm4)(a) & (m)) | ((fkm4)(b) & ~(m))))
+#define v4_abs(a) ((fkv4)((fkm4)(a) & ~V4_SIGN))
+
+/* atan_core, lane by lane */
+FKQ_INLINE void v4_atan_core(const fkv4 *up, fkv4 *out)
+{
+    const fkv4 u = *up;
+    const fkv4 s = u * u;
+    const fkv4 s2 = s * s, s4 = s2 * s2, s8 = s4 * s4;
+    const fkv4 q0 = v4_1(-3.33333333333331899248e-1) + v4_1(1.99999999999518141405e-1) * s;
+    const fkv4 q1 = v4_1(-1.42857142800440266609e-1) + v4_1(1.11111107767594476053e-1) * s;
+    const fkv4 q2 = v4_1(-9.09089758541469540179e-2) + v4_1(7.69205743998845676677e-2) * s;
+    const fkv4 q3 = v4_1(-6.66307522958664922485e-2) + v4_1(5.84769632316560699509e-2) * s;
+    const fkv4 q4 = v4_1(-5.03849989453699450307e-2) + v4_1(3.80455489285658373572e-2) * s;
+    const fkv4 q5 = v4_1(-1.78877799256644657637e-2);
+    const fkv4 p = (q0 + q1 * s2) + (q2 + q3 * s2) * s4 + (q4 + q5 * s2) * s8;
+    *out = u + u * s * p;
+}
+
+/* fk_atan2, lane by lane: both of its reductions computed and chosen per lane (one division); *off marks the
+ * lanes fk_atan2 hands to libm */
+FKQ_INLINE void v4_atan2(const fkv4 *yp, const fkv4 *xp, fkm4 *off, fkv4 *out)
+{
+    const fkv4 y = *yp, x = *xp;
+    const fkv4 ax = v4_abs(x), ay = v4_abs(y);
+    const fkm4 swap = V4_IS(ay > ax);
+    const fkv4 num = v4_sel(swap, ax, ay), den = v4_sel(swap, ay, ax);
+    *off |= ~(V4_IS(den > v4_1(0.0)) & V4_IS(den <= v4_1(1.7976931348623157e308)));
+    const fkm4 big = V4_IS(num > v4_1(0.41421356237309503) * den);
+    const fkv4 u = v4_sel(big, num - den, num) / v4_sel(big, num + den, den);
+    fkv4 a;
+    v4_atan_core(&u, &a);
+    fkv4 r = v4_sel(big, v4_1(FKQ_PI / 4) + (a + v4_1(3.061616997868383e-17)), a);
+    r = v4_sel(swap, v4_1(FKQ_PI / 2) - (r - v4_1(6.123233995736766e-17)), r);
+    r = v4_sel(V4_IS(x < v4_1(0.0)), v4_1(FKQ_PI) - (r - v4_1(1.2246467991473532e-16)), r);
+    *out = (fkv4)((fkm4)r ^ ((fkm4)y & V4_SIGN));   /* signbit(y) ? -r : r */
+}
+
+/* sqrt((1 - x) (1 + x)), lane by lane: fk_asin's and fk_acos's cosine of x in [-1, 1] */
+FKQ_INLINE void v4_cosine_of(const fkv4 *xp, fkv4 *out)
+{
+    const fkv4 x = *xp, c = (v4_1(1.0) - x) * (v4_1(1.0) + x);
+    FKQ_UNROLL
+    for (int l = 0; l < 4; l++) (*out)[l] = sqrt(c[l]);
+}
+
+/* row_euler of the four rows at a (rows of FKQ_ATTITUDE), lane by lane */
+FKQ_INLINE void v4_row_euler(double *a)
+{
+    fkv4 w, x, y, z;
+    FKQ_UNROLL
+    for (int l = 0; l < 4; l++) {
+        const double *q = a + FKQ_ATTITUDE * l + 3;
+        w[l] = q[0];
+        x[l] = q[1];
+        y[l] = q[2];
+        z[l] = q[3];
+    }
+    const fkv4 one = v4_1(1.0), two = v4_1(2.0);
+    /* inv_norm's series (its domain |n - 1| < 1e-6; a NaN is outside too) */
+    const fkv4 e = (w * w + x * x + y * y + z * z) - one;
+    fkm4 off = ~V4_IS(v4_abs(e) < v4_1(1e-6));
+    const fkv4 k = one - e * (v4_1(0.5) - v4_1(0.375) * e);
+    const fkv4 W = w * k, X = x * k, Y = y * k, Z = z * k;
+    fkv4 roll, pitch, psi, ry = two * (W * X + Y * Z), rx = one - two * (X * X + Y * Y);
+    v4_atan2(&ry, &rx, &off, &roll);
+    /* fk_fmax(-1, fk_fmin(1, s)) of a finite s */
+    fkv4 sp = two * (W * Y - X * Z);
+    sp = v4_sel(V4_IS(one < sp), one, sp);
+    sp = v4_sel(V4_IS(-one > sp), -one, sp);
+    fkv4 cp;
+    v4_cosine_of(&sp, &cp);
+    v4_atan2(&sp, &cp, &off, &pitch);   /* fk_asin */
+    const fkv4 hy = two * (W * Z + X * Y), hx = one - two * (Y * Y + Z * Z);
+    v4_atan2(&hy, &hx, &off, &psi);
+    /* wrap_pi: pi - (pi - a) where 0 <= pi - a < 2 pi (fmod's range) */
+    const fkv4 wr = v4_1(FKQ_PI) - psi;
+    off |= ~(V4_IS(wr >= v4_1(0.0)) & V4_IS(wr < v4_1(2.0 * FKQ_PI)));
+    const fkv4 heading = v4_1(FKQ_PI) - wr;
+    FKQ_UNROLL
+    for (int l = 0; l < 4; l++) {
+        double *r = a + FKQ_ATTITUDE * l;
+        if (off[l]) {
+            row_euler(r);
+        } else {
+            r[0] = roll[l];
+            r[1] = pitch[l];
+            r[2] = heading[l];
+        }
+    }
+}
+#define FKQ_ROWS_V4 1
+#endif
+
+/* the angles of rows from..to - 1 written late by emit_row, one row at a time; bit i of cosines: row from +
+ * i's status[5] is a cosine (to - from <= ROWS_BLOCK) */
+static void rows_finish_scalar(const fkq_out *o, long from, long to, unsigned long long cosines)
+{
+    for (long k = from; k < to; k++) {
+        if (o->attitude) row_euler(o->attitude + FKQ_ATTITUDE * k);
+        if (cosines >> (k - from) & 1) {
+            double *r = o->status + FKQ_STATUS * k;
+            r[5] = fk_acos(r[5]);
+        }
+    }
+}
+
+#if defined(FKQ_ROWS_V4) && defined(FKQ_DISPATCH_AVX2) && defined(__GNUC__) && defined(__x86_64__)
+/* four rows at a time in AVX2's 4-lane registers, the CPU asked at run time (the libgcc check that
+ * FKQ_GAIN_CLONES's ifunc uses too). Without AVX2 the 4-lane vectors are split into SSE2 pairs whose lane
+ * moves cost more than they save (a baseline build of this function made mekf on BROAD 02 8 % slower than
+ * with the angles computed in the rows), so the rows take row_euler there. */
+__attribute__((target("avx2"))) static void rows_finish_avx2(const fkq_out *o, long from, long to,
+                                                              unsigned long long cosines)
+{
+    long k = from;
+    for (; k + 4 <= to; k += 4) {
+        if (o->attitude) v4_row_euler(o->attitude + FKQ_ATTITUDE * k);
+        const unsigned cs = (unsigned)(cosines >> (k - from)) & 15u;
+        if (cs) {
+            double *r = o->status + FKQ_STATUS * k + 5;
+            /* the four rows' status[5], the lanes without a cosine set to 1 (whose angle is not used) */
+            const fkv4 v = {r[0], r[FKQ_STATUS], r[2 * FKQ_STATUS], r[3 * FKQ_STATUS]};
+            const fkm4 is = {-(long long)(cs & 1), -(long long)(cs >> 1 & 1), -(long long)(cs >> 2 & 1),
+                             -(long long)(cs >> 3 & 1)};
+            const fkv4 c = v4_sel(is, v, v4_1(1.0));
+            fkm4 off = V4_IS(c != c);   /* none: c is in [-1, 1] */
+            fkv4 sn, angle;
+            v4_cosine_of(&c, &sn);
+            v4_atan2(&sn, &c, &off, &angle);   /* fk_acos */
+            FKQ_UNROLL
+            for (int l = 0; l < 4; l++)
+                if (cs >> l & 1) r[FKQ_STATUS * l] = off[l] ? fk_acos(c[l]) : angle[l];
+        }
+    }
+    rows_finish_scalar(o, k, to, k - from < 64 ? cosines >> (k - from) : 0);
+}
+
+static void rows_finish(const fkq_out *o, long from, long to, unsigned long long cosines)
+{
+    if (__builtin_cpu_supports("avx2")) rows_finish_avx2(o, from, to, cosines);
+    else rows_finish_scalar(o, from, to, cosines);
+}
+#else
+#define rows_finish rows_finish_scalar
+#endif
 
 /* ------------------------------------------------------------------------------------------ */
 /* the driver: QuaternionEstimator.process                                                     */
@@ -2181,12 +2367,30 @@ static const int port_width[FKQ_N_PORTS] = {3, 3, 3, FKQ_GPS_WIDTH, FKQ_HEADING_
 
 /* One event of the driver (the body of QuaternionEstimator.process's loop): the pending gyro sample's row
  * first when this event is later, then the sample's handler. */
+/* the rows of fkq_drive written since the last rows_finish: from done to out - 1 */
+typedef struct drive_rows {
+    long done;
+    unsigned long long cosines;   /* bit i: row done + i's status[5] is a cosine (emit_row) */
+} drive_rows;
+
+FKQ_INLINE void drive_emit(const fkq_params *p, const fkq_state *s, int has_mag, const fkq_out *o, long *out,
+                           drive_rows *rows)
+{
+    const long k = (*out)++;
+    if (emit_row(p, s, has_mag, o, k, 1)) rows->cosines |= 1ull << (k - rows->done);
+    if (*out - rows->done == ROWS_BLOCK) {
+        rows_finish(o, rows->done, *out, rows->cosines);
+        rows->done = *out;
+        rows->cosines = 0;
+    }
+}
+
 FKQ_INLINE void drive_event(const fkq_params *p, const fkq_workspace *w, fkq_state *s, int port, double t,
                             const double *v, int has_mag, const fkq_out *o, long *out, int *pending,
-                            long counts[FKQ_N_COUNTS])
+                            drive_rows *rows, long counts[FKQ_N_COUNTS])
 {
     if (*pending && t > s->t_gyro) {
-        fkq_row(p, s, has_mag, o, (*out)++);
+        drive_emit(p, s, has_mag, o, out, rows);
         *pending = 0;
     }
     if (port == FKQ_PORT_GPS ? !gps_usable(v) : !all_finite(v, port_width[port])) {
@@ -2235,6 +2439,7 @@ int fkq_drive(const fkq_params *p, const fkq_workspace *w, fkq_state *s, const f
 {
     long pos[FKQ_N_PORTS] = {0, 0, 0, 0, 0}, total = 0, out = 0;
     int pending = 0;
+    drive_rows rows = {0, 0};
     /* the ports with samples left, in PRIORITY order (a port leaves the list when it runs out) */
     int live[FKQ_N_PORTS], n_live = 0;
     for (int k = 0; k < FKQ_N_PORTS; k++) {
@@ -2249,7 +2454,7 @@ int fkq_drive(const fkq_params *p, const fkq_workspace *w, fkq_state *s, const f
         for (long ev = 0; ev < n_events; ev++) {
             const fkq_stream *st = &streams[ev_port[ev]];
             const long r = ev_row[ev];
-            drive_event(p, w, s, ev_port[ev], st->t[r], st->v + r * st->stride, has_mag, o, &out, &pending, counts);
+            drive_event(p, w, s, ev_port[ev], st->t[r], st->v + r * st->stride, has_mag, o, &out, &pending, &rows, counts);
         }
     } else if (n_live > 0 && lock_step(streams, live, n_live)) {
         const long n = streams[live[0]].n;
@@ -2260,16 +2465,16 @@ int fkq_drive(const fkq_params *p, const fkq_workspace *w, fkq_state *s, const f
             /* an IMU's 9D or 6D streams: the same loop with the ports known, so that each event's handler
              * is called directly */
             for (long i = 0; i < n; i++) {
-                drive_event(p, w, s, FKQ_PORT_GYRO, t[i], sg->v + i * sg->stride, has_mag, o, &out, &pending, counts);
-                drive_event(p, w, s, FKQ_PORT_ACCEL, t[i], sa->v + i * sa->stride, has_mag, o, &out, &pending, counts);
+                drive_event(p, w, s, FKQ_PORT_GYRO, t[i], sg->v + i * sg->stride, has_mag, o, &out, &pending, &rows, counts);
+                drive_event(p, w, s, FKQ_PORT_ACCEL, t[i], sa->v + i * sa->stride, has_mag, o, &out, &pending, &rows, counts);
                 if (n_live == 3)
-                    drive_event(p, w, s, FKQ_PORT_MAG, t[i], sm->v + i * sm->stride, has_mag, o, &out, &pending, counts);
+                    drive_event(p, w, s, FKQ_PORT_MAG, t[i], sm->v + i * sm->stride, has_mag, o, &out, &pending, &rows, counts);
             }
         } else
         for (long i = 0; i < n; i++)
             for (int a = 0; a < n_live; a++) {
                 const fkq_stream *st = &streams[live[a]];
-                drive_event(p, w, s, live[a], t[i], st->v + i * st->stride, has_mag, o, &out, &pending, counts);
+                drive_event(p, w, s, live[a], t[i], st->v + i * st->stride, has_mag, o, &out, &pending, &rows, counts);
             }
     } else {
         for (long ev = 0; ev < total; ev++) {
@@ -2287,10 +2492,11 @@ int fkq_drive(const fkq_params *p, const fkq_workspace *w, fkq_state *s, const f
                 n_live--;
             }
             const fkq_stream *st = &streams[port];
-            drive_event(p, w, s, port, st->t[r], st->v + r * st->stride, has_mag, o, &out, &pending, counts);
+            drive_event(p, w, s, port, st->t[r], st->v + r * st->stride, has_mag, o, &out, &pending, &rows, counts);
         }
     }
-    if (pending) fkq_row(p, s, has_mag, o, out++);
+    if (pending) drive_emit(p, s, has_mag, o, &out, &rows);
+    rows_finish(o, rows.done, out, rows.cosines);
     *n_rows = out;
     return FKQ_OK;
 }

@@ -178,6 +178,7 @@ class FkqState(ctypes.Structure):
         ("Pba", _d * 18),
         ("Pbb", _d * 9),
         ("tilt_leveled", _i),
+        ("innovation_cos", _d),
     ]
 
 

@@ -204,3 +204,41 @@ def test_c_tilt_update_of_an_overflowing_covariance_is_not_finite_like_the_refer
     P_c, dx_c = qcore.mekf_correct(q, P, "accel", nu, r, dt)
     assert not np.isfinite(dx_ref).all() and not np.isfinite(P_ref).all()
     assert not np.isfinite(dx_c).all() and not np.isfinite(P_c).all()
+
+
+@pytestmark_c
+def test_rows_angles_in_blocks_equal_the_angles_row_by_row():
+    """The driver writes the rows' Euler angles and the innovation angle (acos of the pending cosine) after
+    each block of up to 64 rows, four rows side by side in AVX2 lanes where the CPU has them, the rest with the
+    scalar functions (core/src/quaternion.c: rows_finish). One window of all samples takes the 4-lane path
+    for all but the last rows; windows of one gyro sample each give one row per drive call, which takes the
+    scalar path: the same bits."""
+    from fusionkit.records import ACCEL, GYRO, MAG, Chunk
+    from fusionkit.sources.broad import broad_sensor_to_frd, load_broad
+
+    d = load_broad(FIXTURE)
+    t = np.arange(d["imu_gyr"].shape[0]) / float(d["sampling_rate"])
+    inputs = {
+        name: Chunk(rt, t, broad_sensor_to_frd(d[key]))
+        for name, rt, key in (("gyro", GYRO, "imu_gyr"), ("accel", ACCEL, "imu_acc"), ("mag", MAG, "imu_mag"))
+    }
+    params = {**default_params(Mekf), "backend": "c"}
+    whole = Mekf(params, NodeContext("mekf")).process(inputs, float(t[-1]) + 1.0)
+    node = Mekf(params, NodeContext("mekf"))
+    parts: dict[str, list[np.ndarray]] = {k: [] for k in whole}
+    for i in range(len(t)):
+        one = {k: Chunk(c.rtype, c.t[i : i + 1], c.values[i : i + 1]) for k, c in inputs.items()}
+        for k, c in node.process(one, float(t[i])).items():
+            parts[k].append(c.values)
+    for k, c in node.process(
+        {k: Chunk(v.rtype, v.t[:0], v.values[:0]) for k, v in inputs.items()}, float(t[-1]) + 1.0
+    ).items():
+        parts[k].append(c.values)
+    for k, c in whole.items():
+        rows = np.concatenate(parts[k])
+        assert rows.shape == c.values.shape, k
+        assert np.array_equal(rows, c.values, equal_nan=True), k
+    # the angles are there: roll, pitch, heading turn, and the innovation angle is not all zero
+    att, status = whole["attitude"].values, whole["status"].values
+    assert np.ptp(att[:, 2]) > 0.05 and np.isfinite(att).all()
+    assert (status[:, 5] > 0).mean() > 0.9
