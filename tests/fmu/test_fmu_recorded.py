@@ -8,6 +8,7 @@ communication interval, so each recording is fed to both as uniformly sampled at
 
 from __future__ import annotations
 
+import functools
 from pathlib import Path
 
 import numpy as np
@@ -16,7 +17,6 @@ import pytest
 fmpy = pytest.importorskip("fmpy")
 
 from fusionkit.calibrators.tilt_heading import roll_pitch_from_specific_force, tilt_compensated_heading  # noqa: E402
-from fusionkit.fmu.export import export_fmu  # noqa: E402
 from fusionkit.node import NodeContext  # noqa: E402
 from fusionkit.plugins import Registry  # noqa: E402
 
@@ -75,25 +75,29 @@ RECORDINGS = {"sim_vehicle": sim_recording, "kitti_fixture": kitti_recording, "b
 
 
 @pytest.fixture(scope="module")
-def fmus(tmp_path_factory):
-    root = tmp_path_factory.mktemp("recorded")
-    cache = {}
+def fmus(fmu_build):
+    """The FMU of a case at the recording's step, built once per session (tests/conftest.py's fmu_build): the
+    FMI 2 builds at 0.02 s are test_fmu_export's."""
 
     def get(case, fmi, dt):
-        if (case, fmi, dt) not in cache:
-            est, extra = CASES[case]
-            cache[case, fmi, dt] = export_fmu(
-                est,
-                {"initial": "given", "initial_attitude": X0, **extra},
-                None,
-                fmi,
-                root / f"{case}-{fmi}-{dt}.fmu",
-                validate=False,
-                step_size=dt,
-            )
-        return cache[case, fmi, dt]
+        est, extra = CASES[case]
+        return fmu_build(
+            est, {"initial": "given", "initial_attitude": X0, **extra}, None, fmi, validate=False, step_size=dt
+        )
 
     return get
+
+
+@functools.cache
+def _read(recording):
+    return RECORDINGS[recording]()
+
+
+def _recorded(recording):
+    """A recording read once per session for the three estimator cases that run on it (the sim_vehicle
+    drive takes seconds to generate); each test gets its own copies of the arrays."""
+    dt, *arrays = _read(recording)
+    return (dt, *(a.copy() for a in arrays))
 
 
 # FMI 3 on the BROAD recording, FMI 2 on the others (the two versions wrap one model source)
@@ -102,7 +106,7 @@ RUNS = [(r, c, 3 if r == "broad_fixture" else 2) for r in RECORDINGS for c in CA
 
 @pytest.mark.parametrize("recording,case,fmi", RUNS)
 def test_fmu_equals_python_estimator_on_recorded_input(fmus, recording, case, fmi):
-    dt, gyro, accel, heading, valid = RECORDINGS[recording]()
+    dt, gyro, accel, heading, valid = _recorded(recording)
     t = np.arange(len(gyro)) * dt
     ref = _python(case, t, gyro, accel, heading, valid)
     # the natural input file: each sample at its own time stamp (see fusionkit/fmu/variables.py)
