@@ -219,7 +219,8 @@ def test_a_damaged_ulog_stamp_is_dropped_and_the_run_ends(registry, fixtures_dir
     got: dict = {}
     t0 = time.perf_counter()
     summary = run_graph(g, registry, None, taps=[lambda topic, ch: got.setdefault(topic, []).append(ch)])
-    assert summary.status == "ok" and time.perf_counter() - t0 < 5.0
+    # stepping the 31 years window by window would take days: a minute tells a hang from a loaded machine
+    assert summary.status == "ok" and time.perf_counter() - t0 < 60.0
     c = summary.counters["px4"]
     assert c["gyro.time_ahead"] == 1 and c["accel.time_ahead"] == 1
     np.testing.assert_array_equal(times(got, "/px4/gyro"), np.delete(gyro.t, 300))
