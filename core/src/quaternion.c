@@ -449,16 +449,19 @@ static void project_correction(double *rows, int k, const double q[4], int keep)
     project_along(rows, k, d, keep);
 }
 
-/* heading_sigma */
-static double heading_sigma(const double P[36], const double q[4])
+/* heading_sigma's variance, clamped at 0 (NaN too): sqrt of it is heading_sigma */
+FKQ_INLINE double heading_variance(const double P[36], const double q[4])
 {
     double d[3];
     down_in_body(q, d);
     /* d^T P d over the upper triangle of the symmetric attitude block */
     const double v = d[0] * d[0] * P[0] + d[1] * d[1] * P[7] + d[2] * d[2] * P[14]
                      + 2.0 * (d[0] * d[1] * P[1] + d[0] * d[2] * P[2] + d[1] * d[2] * P[8]);
-    return sqrt(v > 0.0 ? v : 0.0);
+    return v > 0.0 ? v : 0.0;
 }
+
+/* heading_sigma */
+static double heading_sigma(const double P[36], const double q[4]) { return sqrt(heading_variance(P, q)); }
 
 /* P = T P T^T + diag(add, 0) with T = diag(A, I): the attitude block's projections (reset_down_variance,
  * reset_tilt_variance) */
@@ -2182,9 +2185,10 @@ FKQ_INLINE void row_euler(double *a)
     a[2] = wrap_pi(fk_atan2(2 * (w * z + x * y), 1 - 2 * (y * y + z * z)));
 }
 
-/* _emit and _chunks: the output row of the last gyro sample, all but its angles when late: the Euler angles
- * (attitude[0..2]) and, when innovation_norm is pending (NaN: an accelerometer update), status[5] holds the
- * cosine innovation_cos; rows_finish computes them. Returns 1 when status[5] is such a cosine. */
+/* _emit and _chunks: the output row of the last gyro sample, all but its angles and sigmas when late: the
+ * Euler angles (attitude[0..2]) and, when innovation_norm is pending (NaN: an accelerometer update), status[5]
+ * holds the cosine innovation_cos; the bias sigmas (bias[3..5]) and the heading sigma (status[7]) hold their
+ * variances, clamped at 0; rows_finish computes them. Returns 1 when status[5] is such a cosine. */
 FKQ_INLINE int emit_row(const fkq_params *p, const fkq_state *s, int has_mag, const fkq_out *o, long k, const int late)
 {
     const double t = s->t_gyro;
@@ -2199,7 +2203,10 @@ FKQ_INLINE int emit_row(const fkq_params *p, const fkq_state *s, int has_mag, co
     if (o->bias) {
         double *b = o->bias + FKQ_BIAS * k;
         memcpy(b, s->b, 3 * sizeof(double));
-        for (int i = 0; i < 3; i++) b[3 + i] = sqrt(fk_fmax(s->P[7 * (3 + i)], 0.0));
+        for (int i = 0; i < 3; i++) {
+            const double v = fk_fmax(s->P[7 * (3 + i)], 0.0);
+            b[3 + i] = late ? v : sqrt(v);
+        }
     }
     if (o->status) {
         double *r = o->status + FKQ_STATUS * k;
@@ -2212,7 +2219,8 @@ FKQ_INLINE int emit_row(const fkq_params *p, const fkq_state *s, int has_mag, co
         else if (late) { r[5] = s->innovation_cos; cosine = 1; }
         else r[5] = fk_acos(s->innovation_cos);
         r[6] = s->mag_innovation;
-        r[7] = heading_sigma(s->P, s->q);
+        const double hv = heading_variance(s->P, s->q);
+        r[7] = late ? hv : sqrt(hv);
     }
     return cosine;
 }
@@ -2223,7 +2231,7 @@ void fkq_row(const fkq_params *p, const fkq_state *s, int has_mag, const fkq_out
 }
 
 /* The angles of a block of rows, after the rows: each row's three Euler angles and acos of a pending
- * innovation cosine are output only (nothing in the filter reads them back), and their chains of a division,
+ * innovation cosine (and the square roots of its bias and heading variances, the sigmas) are output only (nothing in the filter reads them back), and their chains of a division,
  * a square root and a polynomial each, computed row by row inside the filter's loop, cost more than their
  * arithmetic (about a tenth of mekf's time on BROAD 02; benchmarks/callgrind_quaternion.py counts the same
  * instructions either way). Written after the rows of a block, the rows are independent and four go
@@ -2334,6 +2342,29 @@ FKQ_INLINE void v4_row_euler(double *a)
         }
     }
 }
+/* the square roots of four rows' bias variances (b[0..2] of each row of FKQ_BIAS at b), three registers */
+FKQ_INLINE void v4_bias_sigmas(double *b)
+{
+    fkv4 v[3];
+    FKQ_UNROLL
+    for (int j = 0; j < 12; j++) v[j / 4][j % 4] = b[FKQ_BIAS * (j / 3) + j % 3];
+    FKQ_UNROLL
+    for (int j = 0; j < 12; j++) v[j / 4][j % 4] = sqrt(v[j / 4][j % 4]);
+    FKQ_UNROLL
+    for (int j = 0; j < 12; j++) b[FKQ_BIAS * (j / 3) + j % 3] = v[j / 4][j % 4];
+}
+
+/* the square roots of four rows' heading variances (r[0] of each row of FKQ_STATUS at r) */
+FKQ_INLINE void v4_heading_sigmas(double *r)
+{
+    fkv4 v;
+    FKQ_UNROLL
+    for (int l = 0; l < 4; l++) v[l] = r[FKQ_STATUS * l];
+    FKQ_UNROLL
+    for (int l = 0; l < 4; l++) v[l] = sqrt(v[l]);
+    FKQ_UNROLL
+    for (int l = 0; l < 4; l++) r[FKQ_STATUS * l] = v[l];
+}
 #define FKQ_ROWS_V4 1
 #endif
 
@@ -2343,9 +2374,14 @@ static void rows_finish_scalar(const fkq_out *o, long from, long to, unsigned lo
 {
     for (long k = from; k < to; k++) {
         if (o->attitude) row_euler(o->attitude + FKQ_ATTITUDE * k);
-        if (cosines >> (k - from) & 1) {
+        if (o->bias) {
+            double *b = o->bias + FKQ_BIAS * k + 3;
+            for (int i = 0; i < 3; i++) b[i] = sqrt(b[i]);
+        }
+        if (o->status) {
             double *r = o->status + FKQ_STATUS * k;
-            r[5] = fk_acos(r[5]);
+            if (cosines >> (k - from) & 1) r[5] = fk_acos(r[5]);
+            r[7] = sqrt(r[7]);
         }
     }
 }
@@ -2361,6 +2397,8 @@ __attribute__((target("avx2"))) static void rows_finish_avx2(const fkq_out *o, l
     long k = from;
     for (; k + 4 <= to; k += 4) {
         if (o->attitude) v4_row_euler(o->attitude + FKQ_ATTITUDE * k);
+        if (o->bias) v4_bias_sigmas(o->bias + FKQ_BIAS * k + 3);
+        if (o->status) v4_heading_sigmas(o->status + FKQ_STATUS * k + 7);
         const unsigned cs = (unsigned)(cosines >> (k - from)) & 15u;
         if (cs) {
             double *r = o->status + FKQ_STATUS * k + 5;

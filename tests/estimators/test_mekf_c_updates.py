@@ -208,8 +208,8 @@ def test_c_tilt_update_of_an_overflowing_covariance_is_not_finite_like_the_refer
 
 @pytestmark_c
 def test_rows_angles_in_blocks_equal_the_angles_row_by_row():
-    """The driver writes the rows' Euler angles and the innovation angle (acos of the pending cosine) after
-    each block of up to 64 rows, four rows side by side in AVX2 lanes where the CPU has them, the rest with the
+    """The driver writes the rows' Euler angles, the innovation angle (acos of the pending cosine) and the bias
+    and heading sigmas (square roots of the variances) after each block of up to 64 rows, four rows side by side in AVX2 lanes where the CPU has them, the rest with the
     scalar functions (core/src/quaternion.c: rows_finish). One window of all samples takes the 4-lane path
     for all but the last rows; windows of one gyro sample each give one row per drive call, which takes the
     scalar path: the same bits."""
