@@ -39,6 +39,12 @@
 #else
 #define FKQ_GAIN_CLONES
 #endif
+/* fkq_drive compiled the same way: its loop with the gyro, accelerometer and magnetometer handlers inlined
+ * (their own calls, mekf_correct and the rest, stay calls of the baseline code; flattening all of them into
+ * the driver made mekf 8.7 % slower), the same bits. On BROAD 02 (benchmarks/callgrind_quaternion.py) mekf
+ * takes 3,450 instead of 3,604 instructions per sample, bplpo quaternion (default refresh) 3,489 instead of
+ * 3,590. */
+#define FKQ_DRIVE_CLONES FKQ_GAIN_CLONES
 
 /* Pairs of doubles for the covariance's rows (6 = 3 pairs): GCC's and Clang's vector extension, which each
  * target compiles to its 2-lane instructions (SSE2 on x86-64, NEON on aarch64); plain C elsewhere (or with
@@ -1800,8 +1806,9 @@ static double interval(const fkq_state *s, double t, double t_prev)
     return fk_fmin(dt, 1.0);
 }
 
-int fkq_gyro(const fkq_params *p, const fkq_workspace *w, fkq_state *s, double t, const double g[3],
-             long counts[FKQ_N_COUNTS])
+/* fkq_gyro's body, inlined into fkq_drive (FKQ_DRIVE_CLONES) */
+FKQ_INLINE int gyro_handler(const fkq_params *p, const fkq_workspace *w, fkq_state *s, double t,
+                            const double g[3], long counts[FKQ_N_COUNTS])
 {
     const double dt = isnan(s->t_gyro) ? 0.0 : t - s->t_gyro;
     if (dt < 0) {
@@ -1851,6 +1858,12 @@ int fkq_gyro(const fkq_params *p, const fkq_workspace *w, fkq_state *s, double t
     return 1;
 }
 
+int fkq_gyro(const fkq_params *p, const fkq_workspace *w, fkq_state *s, double t, const double g[3],
+             long counts[FKQ_N_COUNTS])
+{
+    return gyro_handler(p, w, s, t, g, counts);
+}
+
 /* _initialize */
 static void initialize(const fkq_params *p, fkq_state *s, const double f[3])
 {
@@ -1867,8 +1880,9 @@ static void initialize(const fkq_params *p, fkq_state *s, const double f[3])
     for (int i = 3; i < 6; i++) s->P[7 * i] = p->gyro_bias_sigma0 * p->gyro_bias_sigma0;
 }
 
-void fkq_accel(const fkq_params *p, const fkq_workspace *w, fkq_state *s, double t, const double f[3],
-               long counts[FKQ_N_COUNTS])
+/* fkq_accel's body, inlined into fkq_drive (FKQ_DRIVE_CLONES) */
+FKQ_INLINE void accel_handler(const fkq_params *p, const fkq_workspace *w, fkq_state *s, double t,
+                              const double f[3], long counts[FKQ_N_COUNTS])
 {
     const double dt = interval(s, t, s->t_accel);
     s->t_accel = t;
@@ -1939,8 +1953,15 @@ void fkq_accel(const fkq_params *p, const fkq_workspace *w, fkq_state *s, double
     apply_correction(s, dx);
 }
 
-void fkq_mag(const fkq_params *p, const fkq_workspace *w, fkq_state *s, double t, const double m[3],
-             long counts[FKQ_N_COUNTS])
+void fkq_accel(const fkq_params *p, const fkq_workspace *w, fkq_state *s, double t, const double f[3],
+               long counts[FKQ_N_COUNTS])
+{
+    accel_handler(p, w, s, t, f, counts);
+}
+
+/* fkq_mag's body, inlined into fkq_drive (FKQ_DRIVE_CLONES) */
+FKQ_INLINE void mag_handler(const fkq_params *p, const fkq_workspace *w, fkq_state *s, double t,
+                            const double m[3], long counts[FKQ_N_COUNTS])
 {
     const double dt = interval(s, t, s->t_mag);
     s->t_mag = t;
@@ -1974,6 +1995,12 @@ void fkq_mag(const fkq_params *p, const fkq_workspace *w, fkq_state *s, double t
     down_in_body(s->q, d);
     correct(p, w, s, FKQ_MAG, d, 0, &nu, r, dt, KEEP_DOWN, dx);
     apply_correction(s, dx);
+}
+
+void fkq_mag(const fkq_params *p, const fkq_workspace *w, fkq_state *s, double t, const double m[3],
+             long counts[FKQ_N_COUNTS])
+{
+    mag_handler(p, w, s, t, m, counts);
 }
 
 /* heading aid (course or computed heading) of body x: the first fix sets the heading, later ones correct it */
@@ -2476,9 +2503,9 @@ FKQ_INLINE void drive_event(const fkq_params *p, const fkq_workspace *w, fkq_sta
         return;
     }
     switch (port) {
-    case FKQ_PORT_GYRO: *pending = fkq_gyro(p, w, s, t, v, counts) || *pending; break;
-    case FKQ_PORT_ACCEL: fkq_accel(p, w, s, t, v, counts); break;
-    case FKQ_PORT_MAG: fkq_mag(p, w, s, t, v, counts); break;
+    case FKQ_PORT_GYRO: *pending = gyro_handler(p, w, s, t, v, counts) || *pending; break;
+    case FKQ_PORT_ACCEL: accel_handler(p, w, s, t, v, counts); break;
+    case FKQ_PORT_MAG: mag_handler(p, w, s, t, v, counts); break;
     case FKQ_PORT_GPS: fkq_gps(p, w, s, t, v, counts); break;
     default: fkq_heading(p, w, s, t, v, counts); break;
     }
@@ -2511,6 +2538,7 @@ static int lock_step(const fkq_stream streams[FKQ_N_PORTS], const int *live, int
     return 1;
 }
 
+FKQ_DRIVE_CLONES
 int fkq_drive(const fkq_params *p, const fkq_workspace *w, fkq_state *s, const fkq_stream streams[FKQ_N_PORTS],
               int has_mag, long n_events, const int *ev_port, const long *ev_row, const fkq_out *o, long *n_rows,
               long counts[FKQ_N_COUNTS])
