@@ -265,8 +265,8 @@ def available_estimator() -> str | None:
     return next((e for e in AID_PORT if e in known), None)
 
 
-@pytest.mark.slow
-def test_batch_command_over_seeds_with_the_real_runtime(tmp_path, capsys):
+def sim_config(tmp_path: Path, duration: float) -> Path:
+    """A simulated drive into one estimator, written to ``tmp_path``; skips when the plugins are missing."""
     est = available_estimator()
     if est is None:
         pytest.skip("needs the sim_vehicle source and one of the estimators ekf, bplpo, complementary")
@@ -275,7 +275,7 @@ def test_batch_command_over_seeds_with_the_real_runtime(tmp_path, capsys):
 nodes:
   sim:
     plugin: sim_vehicle
-    params: {{preset: test1, duration: 12, seed: 0}}
+    params: {{preset: test1, duration: {duration}, seed: 0}}
   course:
     plugin: gps_course
     inputs: {{gps: sim.gps}}
@@ -283,6 +283,12 @@ nodes:
     plugin: {est}
     inputs: {{gyro: sim.gyro, accel: sim.accel, {AID_PORT[est]}: course.heading}}
 """)
+    return cfg
+
+
+@pytest.mark.slow
+def test_batch_command_over_seeds_with_the_real_runtime(tmp_path, capsys):
+    cfg = sim_config(tmp_path, duration=12)
     out = tmp_path / "batch"
     r = batch.batch_command(
         cfg, seeds="3..4", seed_param="sim.seed", out_dir=out, workers=2, progress=False, windows=["2:"]
@@ -316,27 +322,12 @@ nodes:
 
 @pytest.mark.slow
 def test_batch_members_log_with_the_compression_asked_for(tmp_path):
-    est = available_estimator()
-    if est is None:
-        pytest.skip("needs the sim_vehicle source and one of the estimators ekf, bplpo, complementary")
     from mcap.records import Chunk
     from mcap.stream_reader import StreamReader
 
     from fusionkit.evaluate import evaluate_run
 
-    cfg = tmp_path / "sim.yaml"
-    cfg.write_text(f"""name: seeds
-nodes:
-  sim:
-    plugin: sim_vehicle
-    params: {{preset: test1, duration: 6, seed: 0}}
-  course:
-    plugin: gps_course
-    inputs: {{gps: sim.gps}}
-  est:
-    plugin: {est}
-    inputs: {{gyro: sim.gyro, accel: sim.accel, {AID_PORT[est]}: course.heading}}
-""")
+    cfg = sim_config(tmp_path, duration=6)
     metrics = {}
     for codec, expect in (("zstd:3", "zstd"), (None, "")):
         out = tmp_path / f"batch-{expect or 'none'}"
