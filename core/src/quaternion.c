@@ -39,6 +39,12 @@
 #else
 #define FKQ_GAIN_CLONES
 #endif
+/* fkq_drive compiled the same way: its loop with the gyro, accelerometer and magnetometer handlers inlined
+ * (their own calls, mekf_correct and the rest, stay calls of the baseline code; flattening all of them into
+ * the driver made mekf 8.7 % slower), the same bits. On BROAD 02 (benchmarks/callgrind_quaternion.py) mekf
+ * takes 3,450 instead of 3,604 instructions per sample, bplpo quaternion (default refresh) 3,489 instead of
+ * 3,590. */
+#define FKQ_DRIVE_CLONES FKQ_GAIN_CLONES
 
 /* Pairs of doubles for the covariance's rows (6 = 3 pairs): GCC's and Clang's vector extension, which each
  * target compiles to its 2-lane instructions (SSE2 on x86-64, NEON on aarch64); plain C elsewhere (or with
@@ -449,16 +455,19 @@ static void project_correction(double *rows, int k, const double q[4], int keep)
     project_along(rows, k, d, keep);
 }
 
-/* heading_sigma */
-static double heading_sigma(const double P[36], const double q[4])
+/* heading_sigma's variance, clamped at 0 (NaN too): sqrt of it is heading_sigma */
+FKQ_INLINE double heading_variance(const double P[36], const double q[4])
 {
     double d[3];
     down_in_body(q, d);
     /* d^T P d over the upper triangle of the symmetric attitude block */
     const double v = d[0] * d[0] * P[0] + d[1] * d[1] * P[7] + d[2] * d[2] * P[14]
                      + 2.0 * (d[0] * d[1] * P[1] + d[0] * d[2] * P[2] + d[1] * d[2] * P[8]);
-    return sqrt(v > 0.0 ? v : 0.0);
+    return v > 0.0 ? v : 0.0;
 }
+
+/* heading_sigma */
+static double heading_sigma(const double P[36], const double q[4]) { return sqrt(heading_variance(P, q)); }
 
 /* P = T P T^T + diag(add, 0) with T = diag(A, I): the attitude block's projections (reset_down_variance,
  * reset_tilt_variance) */
@@ -1797,8 +1806,9 @@ static double interval(const fkq_state *s, double t, double t_prev)
     return fk_fmin(dt, 1.0);
 }
 
-int fkq_gyro(const fkq_params *p, const fkq_workspace *w, fkq_state *s, double t, const double g[3],
-             long counts[FKQ_N_COUNTS])
+/* fkq_gyro's body, inlined into fkq_drive (FKQ_DRIVE_CLONES) */
+FKQ_INLINE int gyro_handler(const fkq_params *p, const fkq_workspace *w, fkq_state *s, double t,
+                            const double g[3], long counts[FKQ_N_COUNTS])
 {
     const double dt = isnan(s->t_gyro) ? 0.0 : t - s->t_gyro;
     if (dt < 0) {
@@ -1848,6 +1858,12 @@ int fkq_gyro(const fkq_params *p, const fkq_workspace *w, fkq_state *s, double t
     return 1;
 }
 
+int fkq_gyro(const fkq_params *p, const fkq_workspace *w, fkq_state *s, double t, const double g[3],
+             long counts[FKQ_N_COUNTS])
+{
+    return gyro_handler(p, w, s, t, g, counts);
+}
+
 /* _initialize */
 static void initialize(const fkq_params *p, fkq_state *s, const double f[3])
 {
@@ -1864,8 +1880,9 @@ static void initialize(const fkq_params *p, fkq_state *s, const double f[3])
     for (int i = 3; i < 6; i++) s->P[7 * i] = p->gyro_bias_sigma0 * p->gyro_bias_sigma0;
 }
 
-void fkq_accel(const fkq_params *p, const fkq_workspace *w, fkq_state *s, double t, const double f[3],
-               long counts[FKQ_N_COUNTS])
+/* fkq_accel's body, inlined into fkq_drive (FKQ_DRIVE_CLONES) */
+FKQ_INLINE void accel_handler(const fkq_params *p, const fkq_workspace *w, fkq_state *s, double t,
+                              const double f[3], long counts[FKQ_N_COUNTS])
 {
     const double dt = interval(s, t, s->t_accel);
     s->t_accel = t;
@@ -1936,8 +1953,15 @@ void fkq_accel(const fkq_params *p, const fkq_workspace *w, fkq_state *s, double
     apply_correction(s, dx);
 }
 
-void fkq_mag(const fkq_params *p, const fkq_workspace *w, fkq_state *s, double t, const double m[3],
-             long counts[FKQ_N_COUNTS])
+void fkq_accel(const fkq_params *p, const fkq_workspace *w, fkq_state *s, double t, const double f[3],
+               long counts[FKQ_N_COUNTS])
+{
+    accel_handler(p, w, s, t, f, counts);
+}
+
+/* fkq_mag's body, inlined into fkq_drive (FKQ_DRIVE_CLONES) */
+FKQ_INLINE void mag_handler(const fkq_params *p, const fkq_workspace *w, fkq_state *s, double t,
+                            const double m[3], long counts[FKQ_N_COUNTS])
 {
     const double dt = interval(s, t, s->t_mag);
     s->t_mag = t;
@@ -1971,6 +1995,12 @@ void fkq_mag(const fkq_params *p, const fkq_workspace *w, fkq_state *s, double t
     down_in_body(s->q, d);
     correct(p, w, s, FKQ_MAG, d, 0, &nu, r, dt, KEEP_DOWN, dx);
     apply_correction(s, dx);
+}
+
+void fkq_mag(const fkq_params *p, const fkq_workspace *w, fkq_state *s, double t, const double m[3],
+             long counts[FKQ_N_COUNTS])
+{
+    mag_handler(p, w, s, t, m, counts);
 }
 
 /* heading aid (course or computed heading) of body x: the first fix sets the heading, later ones correct it */
@@ -2182,9 +2212,10 @@ FKQ_INLINE void row_euler(double *a)
     a[2] = wrap_pi(fk_atan2(2 * (w * z + x * y), 1 - 2 * (y * y + z * z)));
 }
 
-/* _emit and _chunks: the output row of the last gyro sample, all but its angles when late: the Euler angles
- * (attitude[0..2]) and, when innovation_norm is pending (NaN: an accelerometer update), status[5] holds the
- * cosine innovation_cos; rows_finish computes them. Returns 1 when status[5] is such a cosine. */
+/* _emit and _chunks: the output row of the last gyro sample, all but its angles and sigmas when late: the
+ * Euler angles (attitude[0..2]) and, when innovation_norm is pending (NaN: an accelerometer update), status[5]
+ * holds the cosine innovation_cos; the bias sigmas (bias[3..5]) and the heading sigma (status[7]) hold their
+ * variances, clamped at 0; rows_finish computes them. Returns 1 when status[5] is such a cosine. */
 FKQ_INLINE int emit_row(const fkq_params *p, const fkq_state *s, int has_mag, const fkq_out *o, long k, const int late)
 {
     const double t = s->t_gyro;
@@ -2199,7 +2230,10 @@ FKQ_INLINE int emit_row(const fkq_params *p, const fkq_state *s, int has_mag, co
     if (o->bias) {
         double *b = o->bias + FKQ_BIAS * k;
         memcpy(b, s->b, 3 * sizeof(double));
-        for (int i = 0; i < 3; i++) b[3 + i] = sqrt(fk_fmax(s->P[7 * (3 + i)], 0.0));
+        for (int i = 0; i < 3; i++) {
+            const double v = fk_fmax(s->P[7 * (3 + i)], 0.0);
+            b[3 + i] = late ? v : sqrt(v);
+        }
     }
     if (o->status) {
         double *r = o->status + FKQ_STATUS * k;
@@ -2212,7 +2246,8 @@ FKQ_INLINE int emit_row(const fkq_params *p, const fkq_state *s, int has_mag, co
         else if (late) { r[5] = s->innovation_cos; cosine = 1; }
         else r[5] = fk_acos(s->innovation_cos);
         r[6] = s->mag_innovation;
-        r[7] = heading_sigma(s->P, s->q);
+        const double hv = heading_variance(s->P, s->q);
+        r[7] = late ? hv : sqrt(hv);
     }
     return cosine;
 }
@@ -2223,7 +2258,7 @@ void fkq_row(const fkq_params *p, const fkq_state *s, int has_mag, const fkq_out
 }
 
 /* The angles of a block of rows, after the rows: each row's three Euler angles and acos of a pending
- * innovation cosine are output only (nothing in the filter reads them back), and their chains of a division,
+ * innovation cosine (and the square roots of its bias and heading variances, the sigmas) are output only (nothing in the filter reads them back), and their chains of a division,
  * a square root and a polynomial each, computed row by row inside the filter's loop, cost more than their
  * arithmetic (about a tenth of mekf's time on BROAD 02; benchmarks/callgrind_quaternion.py counts the same
  * instructions either way). Written after the rows of a block, the rows are independent and four go
@@ -2334,6 +2369,29 @@ FKQ_INLINE void v4_row_euler(double *a)
         }
     }
 }
+/* the square roots of four rows' bias variances (b[0..2] of each row of FKQ_BIAS at b), three registers */
+FKQ_INLINE void v4_bias_sigmas(double *b)
+{
+    fkv4 v[3];
+    FKQ_UNROLL
+    for (int j = 0; j < 12; j++) v[j / 4][j % 4] = b[FKQ_BIAS * (j / 3) + j % 3];
+    FKQ_UNROLL
+    for (int j = 0; j < 12; j++) v[j / 4][j % 4] = sqrt(v[j / 4][j % 4]);
+    FKQ_UNROLL
+    for (int j = 0; j < 12; j++) b[FKQ_BIAS * (j / 3) + j % 3] = v[j / 4][j % 4];
+}
+
+/* the square roots of four rows' heading variances (r[0] of each row of FKQ_STATUS at r) */
+FKQ_INLINE void v4_heading_sigmas(double *r)
+{
+    fkv4 v;
+    FKQ_UNROLL
+    for (int l = 0; l < 4; l++) v[l] = r[FKQ_STATUS * l];
+    FKQ_UNROLL
+    for (int l = 0; l < 4; l++) v[l] = sqrt(v[l]);
+    FKQ_UNROLL
+    for (int l = 0; l < 4; l++) r[FKQ_STATUS * l] = v[l];
+}
 #define FKQ_ROWS_V4 1
 #endif
 
@@ -2343,9 +2401,14 @@ static void rows_finish_scalar(const fkq_out *o, long from, long to, unsigned lo
 {
     for (long k = from; k < to; k++) {
         if (o->attitude) row_euler(o->attitude + FKQ_ATTITUDE * k);
-        if (cosines >> (k - from) & 1) {
+        if (o->bias) {
+            double *b = o->bias + FKQ_BIAS * k + 3;
+            for (int i = 0; i < 3; i++) b[i] = sqrt(b[i]);
+        }
+        if (o->status) {
             double *r = o->status + FKQ_STATUS * k;
-            r[5] = fk_acos(r[5]);
+            if (cosines >> (k - from) & 1) r[5] = fk_acos(r[5]);
+            r[7] = sqrt(r[7]);
         }
     }
 }
@@ -2361,6 +2424,8 @@ __attribute__((target("avx2"))) static void rows_finish_avx2(const fkq_out *o, l
     long k = from;
     for (; k + 4 <= to; k += 4) {
         if (o->attitude) v4_row_euler(o->attitude + FKQ_ATTITUDE * k);
+        if (o->bias) v4_bias_sigmas(o->bias + FKQ_BIAS * k + 3);
+        if (o->status) v4_heading_sigmas(o->status + FKQ_STATUS * k + 7);
         const unsigned cs = (unsigned)(cosines >> (k - from)) & 15u;
         if (cs) {
             double *r = o->status + FKQ_STATUS * k + 5;
@@ -2438,9 +2503,9 @@ FKQ_INLINE void drive_event(const fkq_params *p, const fkq_workspace *w, fkq_sta
         return;
     }
     switch (port) {
-    case FKQ_PORT_GYRO: *pending = fkq_gyro(p, w, s, t, v, counts) || *pending; break;
-    case FKQ_PORT_ACCEL: fkq_accel(p, w, s, t, v, counts); break;
-    case FKQ_PORT_MAG: fkq_mag(p, w, s, t, v, counts); break;
+    case FKQ_PORT_GYRO: *pending = gyro_handler(p, w, s, t, v, counts) || *pending; break;
+    case FKQ_PORT_ACCEL: accel_handler(p, w, s, t, v, counts); break;
+    case FKQ_PORT_MAG: mag_handler(p, w, s, t, v, counts); break;
     case FKQ_PORT_GPS: fkq_gps(p, w, s, t, v, counts); break;
     default: fkq_heading(p, w, s, t, v, counts); break;
     }
@@ -2473,6 +2538,7 @@ static int lock_step(const fkq_stream streams[FKQ_N_PORTS], const int *live, int
     return 1;
 }
 
+FKQ_DRIVE_CLONES
 int fkq_drive(const fkq_params *p, const fkq_workspace *w, fkq_state *s, const fkq_stream streams[FKQ_N_PORTS],
               int has_mag, long n_events, const int *ev_port, const long *ev_row, const fkq_out *o, long *n_rows,
               long counts[FKQ_N_COUNTS])
