@@ -932,7 +932,7 @@ def batch_command(
     fn = (
         run_function
         if run_function is not None
-        else EvalRun(tuple(windows) if windows else None, None, log_compression)
+        else EvalRun(tuple(windows) if windows else None, log_compression=log_compression)
     )
     return run_batch(
         config,
