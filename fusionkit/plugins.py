@@ -26,6 +26,7 @@ from typing import TYPE_CHECKING, Any, Iterable
 import pluggy
 
 from . import hookspec, plugin_cache
+from .plugin_cache import GROUP  # the entry-point group, defined once (the listing cache reads it too)
 from .hookspec import load_manifest
 from .errors import PluginError
 from .node import BASES, KINDS, Node, Param, Port
@@ -34,7 +35,6 @@ from .records import ANY, BUILTIN_TYPES, RecordType
 if TYPE_CHECKING:
     from importlib import metadata
 
-GROUP = "fusionkit"
 _KIND_HOOKS = {
     "source": "fusionkit_sources",
     "calibrator": "fusionkit_calibrators",

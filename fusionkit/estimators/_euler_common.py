@@ -383,8 +383,9 @@ class _Inputs:
 
 
 _NOT_IN_ORDER = native_euler.NOT_IN_ORDER
+# the C row flags that _warn_c turns into warnings: the pitch guard's only until it has warned once
 _MASK = native_euler.ROW_GAP | native_euler.ROW_INIT_NO_HEADING | native_euler.FLAG_PITCH_GUARD
-_MASK_GUARDED = native_euler.ROW_GAP | native_euler.ROW_INIT_NO_HEADING  # the pitch guard warned once already
+_MASK_GUARDED = native_euler.ROW_GAP | native_euler.ROW_INIT_NO_HEADING
 _of_arrays = Chunk.of_arrays
 
 
@@ -649,11 +650,6 @@ class EulerEstimator(Estimator):
             "innovation": _of_arrays(INNOVATION, t, out["innovation"], True),
             "gain": _of_arrays(GAIN, t, out["gain"], True),
         }
-
-    @property
-    def _warn_mask(self) -> int:
-        """The C row flags that _warn_c turns into warnings (the pitch guard only until warned once)."""
-        return _MASK_GUARDED if self._in.guard_warned else _MASK
 
     def _warn_c(self, out: Mapping[str, Any]) -> None:
         """The numpy driver's warnings, from the C driver's row flags, in the same order."""

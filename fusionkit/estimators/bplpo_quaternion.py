@@ -40,10 +40,10 @@ from typing import Any, Mapping
 import numpy as np
 
 from ..models import quaternion as qm
+from ..native.quaternion import CHANNELS  # the measurement channels, in the C core's order (fkq_channel)
 from ..node import NodeContext, Param
 from ._quaternion_common import COMMON_PARAMS, QuaternionEstimator, accel_noise_density, project_correction
 
-CHANNELS = ("accel", "mag", "course", "rest")
 _ONE_ROW = ("mag", "course")
 
 GAIN_SINGULAR_WARNING = (
@@ -110,6 +110,7 @@ class QuaternionBplpo(QuaternionEstimator):
         self.horizon = 0.0
         self.refreshes = 0
         self.gain_singular = 0  # refused refreshes (counted as gain.singular)
+        self._gain_singular_warned = False
 
     def predict(self, omega_hat: np.ndarray, dt: float) -> None:
         # Sigma is propagated by the hybrid-function step at each refresh, over the whole horizon
@@ -212,7 +213,7 @@ class QuaternionBplpo(QuaternionEstimator):
     def _count_gain_singular(self, n: int) -> None:
         self.gain_singular += n
         self.ctx.count("gain.singular", n)
-        if not getattr(self, "_gain_singular_warned", False):
+        if not self._gain_singular_warned:
             self._gain_singular_warned = True
             self.ctx.warn(GAIN_SINGULAR_WARNING.format(node=self.ctx.name))
 

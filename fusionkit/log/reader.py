@@ -624,16 +624,9 @@ def _in_order(t: np.ndarray, values: np.ndarray, stamps: np.ndarray, positions: 
 
 
 def _merge(parts: list) -> tuple:
-    """``(t, values, log times, positions)`` of one stream from its parts (one channel's, or several)."""
-    if len(parts) == 1:
-        t, values, stamps, positions = parts[0]
-        if len(positions) > 1 and np.any(np.diff(positions) < 0):
-            order = np.argsort(positions, kind="stable")
-            t, values, stamps, positions = t[order], values[order], stamps[order], positions[order]
-    else:
-        t, values, stamps, positions = (np.concatenate(col) for col in zip(*parts))
-        order = np.argsort(positions, kind="stable")
-        t, values, stamps, positions = t[order], values[order], stamps[order], positions[order]
+    """``(t, values, log times, positions)`` of one stream from its parts (one channel's, or several): in
+    ``t`` order, ties in log order (:func:`_in_order`; the blocks' positions are unique across channels)."""
+    t, values, stamps, positions = parts[0] if len(parts) == 1 else (np.concatenate(col) for col in zip(*parts))
     return _in_order(t, values, stamps, positions)
 
 

@@ -79,6 +79,7 @@ class FkState(ctypes.Structure):
 N_PORTS = 5
 PORTS = ("accel", "gps_heading", "mag_heading", "gyro_bias", "gyro")
 _PORT_INDEX = {name: i for i, name in enumerate(PORTS)}
+_GYRO = _PORT_INDEX["gyro"]  # the port whose samples are the steps: its count sizes the outputs
 """The driver's input ports in the C core's order (fk_port), which is ``_euler_common.PRIORITY``."""
 COUNT_NAMES = (
     "accel.nan",
@@ -562,7 +563,7 @@ class CoreDriver:
                 buf[1][:n] = v
                 tab[5 * port] = n
             given.append(port)
-            if port == 4:
+            if port == _GYRO:
                 m = n
         self._given = tuple(given)
         if not given:

@@ -441,7 +441,7 @@ def observer_gain(
 
 
 CHANNELS = ("accel", "mag", "course", "rest")
-"""The measurement channels in the C core's order (fkq_channel), as bplpo_quaternion.CHANNELS."""
+"""The measurement channels in the C core's order (fkq_channel); bplpo_quaternion's gains are kept per channel."""
 
 
 def mekf_correct(q: Any, P: Any, channel: str, nu: Any, r: float, dt: float) -> tuple[np.ndarray, np.ndarray]:
