@@ -2,6 +2,7 @@
 (inherited by the child processes the tests start), never into the user's cache."""
 
 import os
+from pathlib import Path
 
 import pytest
 
@@ -15,6 +16,36 @@ def _plugin_cache_dir(tmp_path_factory):
         os.environ.pop("FUSIONKIT_CACHE_DIR", None)
     else:
         os.environ["FUSIONKIT_CACHE_DIR"] = old
+
+
+@pytest.fixture(autouse=True, scope="session")
+def _fmu_compiler_cache(tmp_path_factory):
+    """The FMU exports made in the test processes (``export_fmu``, ``fusionkit export-fmu``) compile through
+    tests/cc_cache.py: the C core every FMU shares is compiled once per session (both xdist workers share the
+    cache, in the run's pytest tmp dir) and each FMU's own files every time, with the flags export_fmu passes.
+    The compiler is the one ``find_compiler`` finds; ``compile_library`` builds the command as always."""
+    import shlex
+    import stat
+    import sys
+
+    from fusionkit.fmu import export
+
+    real = export.find_compiler()
+    if real is None:  # the tests that need a compiler skip, or see export_fmu's own error
+        yield
+        return
+    base = tmp_path_factory.getbasetemp()
+    shared = base.parent if os.environ.get("PYTEST_XDIST_WORKER") else base  # the run's folder under xdist
+    cache = shared / "cc_cache"
+    cache.mkdir(exist_ok=True)
+    shim = tmp_path_factory.mktemp("cc") / "cc"
+    script = Path(__file__).with_name("cc_cache.py")
+    words = " ".join(shlex.quote(str(w)) for w in (sys.executable, script, real, cache))
+    shim.write_text(f'#!/bin/sh\nexec {words} "$@"\n')
+    shim.chmod(shim.stat().st_mode | stat.S_IXUSR)
+    with pytest.MonkeyPatch.context() as mp:
+        mp.setattr(export, "find_compiler", lambda: str(shim))
+        yield
 
 
 @pytest.fixture
@@ -79,3 +110,45 @@ def fmu_build(tmp_path_factory):
         return path
 
     return build
+
+
+# --- the order the files run in ---------------------------------------------------------------------------
+# `make test` deals whole files out to the workers (pytest-xdist, --dist loadfile) in the order collected, and
+# the slow files sit at the end of that order (tests/test_*.py): dealt last, one of them is the run's tail,
+# one worker busy and the other idle. So the files of SLOWEST (the slowest measured on the 2-core machine,
+# session 7, by the sum of their tests' setup, call and teardown seconds) run first, slowest first; every
+# other file keeps its collected place after them. Only the files' order changes, never a file's tests' order.
+SLOWEST = (
+    "tests/estimators/test_quaternion_c.py",
+    "tests/test_packaging.py",
+    "tests/test_wheel.py",
+    "tests/test_examples.py",
+    "tests/fmu/test_fmu_export.py",
+    "tests/fmu/test_fmu_quaternion.py",
+    "tests/fmu/test_fmu_recorded.py",
+    "tests/fmu/test_from_graph.py",
+    "tests/fmu/test_fmu_quaternion_gps.py",
+    "tests/estimators/test_backends.py",
+    "tests/fuzz/test_fuzz_fmu.py",
+    "tests/reliability/test_dask_no_shared_fs.py",
+    "tests/estimators/test_mekf_c_updates.py",
+    "tests/evaluate/test_batch.py",
+)
+
+
+def pytest_configure(config):
+    # xdist deals files out by their number of tests unless told to keep the order collected
+    if hasattr(config.option, "loadscopereorder"):
+        config.option.loadscopereorder = False
+    missing = [name for name in SLOWEST if not (config.rootpath / name).is_file()]
+    if missing:
+        raise pytest.UsageError(
+            f"tests/conftest.py: SLOWEST names {', '.join(missing)}, which is not a file of the suite "
+            "(renamed or removed? SLOWEST lists existing test files, relative to the repository root)"
+        )
+
+
+def pytest_collection_modifyitems(session, config, items):
+    rank = {name: i for i, name in enumerate(SLOWEST)}
+    first = len(SLOWEST)
+    items.sort(key=lambda item: rank.get(item.nodeid.split("::", 1)[0], first))  # stable: the rest keep order
