@@ -234,7 +234,8 @@ typedef struct fk_window_call {
 int fk_drive_window_call(const fk_window_call *a);
 
 /* sizeof of the structs, for bindings that mirror them: 0 fk_params, 1 fk_state, 2 fk_workspace,
- * (3 unused), 4 fk_calibration, 5 fk_drive_state, 6 fk_drive_config, 7 fk_stream, 8 fk_drive_out */
+ * (3 unused), 4 fk_calibration, 5 fk_drive_state, 6 fk_drive_config, 7 fk_stream, 8 fk_drive_out,
+ * 9 fk_tilt_config, 10 fk_tilt_call */
 size_t fk_struct_size(int which);
 /* hash of the sources this library was built from ("" when not recorded) */
 const char *fk_source_hash(void);
@@ -247,6 +248,46 @@ void fk_calibrate_gyro(const fk_calibration *c, const double raw[3], double out[
  * pitch levelled from the specific force. Returns 0 when the calibrated field's horizontal part is
  * zero or anything is not finite (no heading), 1 otherwise. */
 int fk_mag_heading(const fk_calibration *c, const double mag[3], const double accel[3], double *heading);
+
+/* ---- the tilt_heading node's C backend (fusionkit/native/tilt.py) ---- */
+/* The node's params; width: values per tilt row (3 accel, 7 attitude); roll_col, pitch_col: the attitude
+ * record's roll and pitch columns (from_attitude only). */
+typedef struct fk_tilt_config {
+    int from_attitude;       /* 0: roll and pitch levelled from the accelerometer (and the |f| test) */
+    int width;
+    int roll_col, pitch_col;
+    double declination;      /* rad, added to the heading */
+    double gravity;          /* m/s^2 */
+    double accel_tolerance;  /* m/s^2: valid only when | |f| - gravity | <= this */
+    double max_age;          /* s: the tilt record may be at most this old */
+} fk_tilt_config;
+/* the node's counters (tilt_heading.py's names), in order */
+enum fk_tilt_count { FK_TILT_NO_TILT, FK_TILT_NOT_GRAVITY, FK_TILT_INVALID, FK_TILT_N_COUNTS };
+#define FK_HEADING_SOURCE_MAG 2.0
+/* One window: n magnetometer rows (t, mag with row stride mag_stride, in doubles) and the window's n_tilt
+ * tilt rows (tilt_t, tilt_v with row stride tilt_stride); *hold_t, hold_v[width]: the latest tilt record of
+ * the windows before (t = -inf, values NaN before any), replaced by this window's last. out (n, 3): heading,
+ * valid, source per magnetometer row; counts[FK_TILT_N_COUNTS] are added to. */
+typedef struct fk_tilt_call {
+    const fk_tilt_config *c;
+    long n;
+    const double *t;
+    const double *mag;
+    long mag_stride;
+    long n_tilt;
+    const double *tilt_t;
+    const double *tilt_v;
+    long tilt_stride;
+    double *hold_t;
+    double *hold_v;
+    double *out;
+    long *counts;
+} fk_tilt_call;
+/* tilt_heading.TiltHeading.process over a window: the zero-order hold of the tilt stream at the magnetometer
+ * times (LatestHold.lookup), the heading of fk_mag_heading's per-sample function, the declination and the
+ * wrap as numpy computes them, the validity masks and the counters. FK_ERR_INPUT (nothing written, the hold
+ * unchanged) when the tilt times are not non-decreasing from *hold_t on (the caller's numpy path decides). */
+int fk_tilt_heading(const fk_tilt_call *a);
 
 /* ---- the model and the hybrid-function machinery (exposed for tests) ---- */
 double fk_wrap_pi(double a);

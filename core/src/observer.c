@@ -174,11 +174,14 @@ void fk_input_matrix(const double x[3], double cos_min, double B[9])
     input_matrix_t(&g, B);
 }
 
-/* ahrs.accel_roll_pitch: f = -g_body at rest = [g s_theta, -g c_theta s_phi, -g c_theta c_phi] */
+/* ahrs.accel_roll_pitch and tilt_heading.roll_pitch_from_specific_force: f = -g_body at rest =
+ * [g s_theta, -g c_theta s_phi, -g c_theta c_phi]. hypot, not sqrt(f_y^2 + f_z^2): against a 200-bit
+ * value hypot is correctly rounded on 99.7 % of BROAD's samples (sqrt of the sum 85 %), and it neither
+ * underflows nor overflows (sqrt's pitch is 1e-2 rad off at |f| ~ 1e-160 and 1.6 rad at 1e160) */
 FK_INLINE void accel_roll_pitch(const double f[3], double *roll, double *pitch)
 {
     *roll = atan2(-f[1], -f[2]);
-    *pitch = atan2(f[0], sqrt(f[1] * f[1] + f[2] * f[2]));
+    *pitch = atan2(f[0], hypot(f[1], f[2]));
 }
 
 /* ------------------------------------------------------------------------------------------ */
@@ -1407,19 +1410,113 @@ void fk_calibrate_gyro(const fk_calibration *c, const double raw[3], double out[
     for (int i = 0; i < 3; i++) out[i] = raw[i] - c->gyro_bias[i];
 }
 
+/* ------------------------------------------------------------------------------------------ */
+/* the tilt-compensated magnetometer heading (paper Eq. 10 to 12; design note section 6)        */
+/* ------------------------------------------------------------------------------------------ */
+
+/* The one per-sample heading computation, shared by fk_mag_heading (the FMUs' heading aid) and
+ * fk_tilt_heading (the tilt_heading node's C backend); its numpy twin is tilt_heading.py's
+ * horizontal_field and tilt_compensated_heading, operation for operation:
+ *   M_h_x = M_x cos theta + M_y sin theta sin phi + M_z cos phi sin theta
+ *   M_h_y = M_y cos phi - M_z sin phi          (not + M_z sin phi: 82 deg wrong at 20 deg roll)
+ * returns atan2(-M_h_y, M_h_x) (rad, [-pi, pi]); *zero = 1 when the horizontal field is zero. */
+FK_INLINE double level_heading(const double m[3], double roll, double pitch, int *zero)
+{
+    double sp = sin(roll), cp = cos(roll), st = sin(pitch), ct = cos(pitch);
+    double mhx = m[0] * ct + m[1] * st * sp + m[2] * cp * st;
+    double mhy = m[1] * cp - m[2] * sp;
+    *zero = (mhx == 0.0 && mhy == 0.0);
+    return atan2(-mhy, mhx);
+}
+
+/* numpy's np.mod(a, b) for b > 0 (npy_remainder: fmod, then the divisor's sign; +0 for a zero result) */
+FK_INLINE double np_mod(double a, double b)
+{
+    double mod = fmod(a, b);
+    if (mod != 0.0) {
+        if (mod < 0.0) mod += b;
+    } else {
+        mod = 0.0;
+    }
+    return mod;
+}
+
+/* rotations.wrap_pi as numpy computes it: pi - np.mod(pi - a, 2 pi), (-pi, pi]. Not wrap_pi above (the
+ * filters' exact remainder), so that the node's two backends give the same bits. */
+FK_INLINE double np_wrap_pi(double a) { return FK_PI - np_mod(FK_PI - a, FK_TWO_PI); }
+
+int fk_tilt_heading(const fk_tilt_call *a)
+{
+    const fk_tilt_config *c = a->c;
+    const long n = a->n, nt = a->n_tilt, ms = a->mag_stride, ts = a->tilt_stride;
+    const int w = c->width;
+    const double *tt = a->tilt_t, *tv = a->tilt_v;
+    /* the hold's row then the chunk's rows, in time order, as LatestHold.lookup concatenates them */
+    double prev = *a->hold_t;
+    for (long j = 0; j < nt; j++) {
+        if (!(tt[j] >= prev)) return FK_ERR_INPUT;   /* out of order (or NaN): the caller's numpy path */
+        prev = tt[j];
+    }
+    long counts[FK_TILT_N_COUNTS] = {0, 0, 0};
+    long j = -1;            /* the latest tilt row at or before the query: -1 the hold's, else the chunk's */
+    double t_last = -INFINITY;
+    for (long k = 0; k < n; k++) {
+        const double tq = a->t[k];
+        double *o = a->out + 3 * k;
+        if (tq < t_last) {  /* a query earlier than the one before: search again from the hold */
+            long lo = 0, hi = nt;   /* the first chunk row after tq */
+            while (lo < hi) { long mid = lo + (hi - lo) / 2; if (tt[mid] <= tq) lo = mid + 1; else hi = mid; }
+            j = lo - 1;
+        } else {
+            while (j + 1 < nt && tt[j + 1] <= tq) j++;
+        }
+        if (tq == tq) t_last = tq;
+        const double t_tilt = j < 0 ? *a->hold_t : tt[j];
+        const double *v = j < 0 ? a->hold_v : tv + ts * j;
+        double roll, pitch;
+        int norm_ok = 1;
+        if (c->from_attitude) {
+            roll = v[c->roll_col];
+            pitch = v[c->pitch_col];
+        } else {
+            accel_roll_pitch(v, &roll, &pitch);
+            double f2 = v[0] * v[0];
+            f2 += v[1] * v[1];
+            f2 += v[2] * v[2];
+            norm_ok = fabs(sqrt(f2) - c->gravity) <= c->accel_tolerance;
+        }
+        int zero;
+        double psi = level_heading(a->mag + ms * k, roll, pitch, &zero);
+        psi += psi < 0.0 ? FK_TWO_PI : 0.0;   /* [0, 2 pi), as tilt_compensated_heading */
+        const double heading = np_wrap_pi(psi + c->declination);
+        const int fresh = tq - t_tilt <= c->max_age;
+        const int computable = isfinite(heading) && fresh;
+        const int valid = computable && norm_ok;
+        counts[FK_TILT_NO_TILT] += !fresh;
+        counts[FK_TILT_NOT_GRAVITY] += computable && !norm_ok;
+        counts[FK_TILT_INVALID] += !valid;
+        o[0] = computable ? heading : NAN;
+        o[1] = valid ? 1.0 : 0.0;
+        o[2] = FK_HEADING_SOURCE_MAG;
+    }
+    if (nt > 0) {
+        *a->hold_t = tt[nt - 1];
+        memcpy(a->hold_v, tv + ts * (nt - 1), sizeof(double) * (size_t)w);
+    }
+    for (int i = 0; i < FK_TILT_N_COUNTS; i++) a->counts[i] += counts[i];
+    return FK_OK;
+}
+
 int fk_mag_heading(const fk_calibration *c, const double mag[3], const double accel[3], double *heading)
 {
     double d[3], m[3], roll, pitch;
+    int zero;
     if (!all_finite(mag, 3) || !all_finite(accel, 3)) return 0;
     for (int i = 0; i < 3; i++) d[i] = mag[i] - c->hard_iron[i];
     for (int i = 0; i < 3; i++) m[i] = c->soft_iron[i * 3] * d[0] + c->soft_iron[i * 3 + 1] * d[1] + c->soft_iron[i * 3 + 2] * d[2];
     accel_roll_pitch(accel, &roll, &pitch);
-    double sp = sin(roll), cp = cos(roll), st = sin(pitch), ct = cos(pitch);
-    /* paper section 2.2 (design note 6): M_h_y = M_y cos phi - M_z sin phi (not +) */
-    double mhx = m[0] * ct + m[1] * st * sp + m[2] * cp * st;
-    double mhy = m[1] * cp - m[2] * sp;
-    if (mhx == 0.0 && mhy == 0.0) return 0;
-    double raw = atan2(-mhy, mhx);
+    double raw = level_heading(m, roll, pitch, &zero);
+    if (zero) return 0;
     /* PAPER ERROR 5: psi_m = psi_raw + delta_psi(psi_raw), not delta_psi alone */
     const double *k = c->swing;
     double psi = raw + k[0] + k[1] * sin(raw) + k[2] * cos(raw) + k[3] * sin(2.0 * raw) + k[4] * cos(2.0 * raw);
@@ -1476,6 +1573,8 @@ size_t fk_struct_size(int which)
     case 6: return sizeof(fk_drive_config);
     case 7: return sizeof(fk_stream);
     case 8: return sizeof(fk_drive_out);
+    case 9: return sizeof(fk_tilt_config);
+    case 10: return sizeof(fk_tilt_call);
     default: return 0;
     }
 }

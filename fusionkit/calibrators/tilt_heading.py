@@ -3,7 +3,10 @@
 Roll and pitch come from the accelerometer by levelling or from an attitude estimate. With specific
 force f (m/s^2, body FRD), at rest f = -g_body = -R^T [0, 0, g], so
 
-    phi = atan2(-f_y, -f_z),   theta = atan2(f_x, sqrt(f_y^2 + f_z^2)).
+    phi = atan2(-f_y, -f_z),   theta = atan2(f_x, hypot(f_y, f_z)).
+
+(hypot, as the C core's accel_roll_pitch: correctly rounded far more often than sqrt(f_y^2 + f_z^2), and
+free of its underflow and overflow.)
 
 The field (body FRD) is levelled into the horizontal frame (NED, ZYX Euler):
 
@@ -14,6 +17,11 @@ The field (body FRD) is levelled into the horizontal frame (NED, ZYX Euler):
 The output heading is psi_raw + declination, wrapped to (-pi, pi]. Declination (east positive) makes a
 magnetic heading a true one; a heading_swing table fitted against GPS absorbs it in its constant term, so
 leave it 0 when one follows.
+
+Two backends, as the estimators have: ``numpy`` (the functions below, the readable reference) and ``c``,
+one call per window of the C core's ``fk_tilt_heading`` (:mod:`fusionkit.native.tilt`), whose per-sample
+heading is the function the FMUs' heading aid (``fk_mag_heading``) uses too; ``auto`` (the default) takes
+``c`` where the library is built. tests/calibrators/test_tilt_heading_c.py holds them together.
 """
 
 from __future__ import annotations
@@ -27,9 +35,10 @@ from ..math.rotations import TWO_PI, wrap_pi
 from ..node import Calibrator, NodeContext, Param, Port
 from ..records import ACCEL, ATTITUDE, HEADING, Chunk
 from ..units import STANDARD_GRAVITY
-from ._common import LatestHold
+from ._common import CalibrationError, LatestHold, who
 
 SOURCE_MAGNETOMETER = 2.0
+BACKENDS = ("auto", "numpy", "c")
 
 
 def roll_pitch_from_specific_force(f: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
@@ -96,6 +105,15 @@ class TiltHeading(Calibrator):
             doc="valid only when | |f| - gravity | is at most this",
         ),
         Param("max_age", "float", 0.5, unit="s", minimum=0.0, doc="the tilt record may be at most this old"),
+        Param(
+            "backend",
+            "str",
+            "auto",
+            choices=BACKENDS,
+            doc="'numpy': the Python reference; 'c': one C call per window (the same results, bit for bit "
+            "where the C library's and numpy's trigonometry agree); 'auto': 'c' when the C library is "
+            "available, else 'numpy' with one warning",
+        ),
     )
     inputs = (
         Port("mag", ("mag",), doc="calibrated magnetometer, body FRD"),
@@ -109,19 +127,49 @@ class TiltHeading(Calibrator):
         self.tilt_port = self.p["tilt_from"]
         width = len(ACCEL.fields) if self.tilt_port == "accel" else len(ATTITUDE.fields)
         self.hold = LatestHold(width)
+        self.backend, self._kernel = self._resolve_backend(self.p.get("backend", "auto"), width)
+
+    def _resolve_backend(self, backend: str, width: int):
+        """``("numpy", None)`` or ``("c", TiltKernel)`` for the ``backend`` param (module docstring)."""
+        if backend == "numpy":
+            return "numpy", None
+        from .. import native
+
+        if backend == "c" and native.unavailable_reason():
+            raise CalibrationError(
+                f"{who(self)}: backend 'c' requested, but the C core is unavailable "
+                f"({native.unavailable_reason()}); use backend 'numpy' or 'auto'"
+            )
+        if not native.available():  # 'auto': warns once per process, one line
+            return "numpy", None
+        from ..native.tilt import TiltKernel
+
+        p = self.p
+        return "c", TiltKernel(
+            from_attitude=self.tilt_port == "attitude",
+            width=width,
+            roll_col=ATTITUDE.index("roll"),
+            pitch_col=ATTITUDE.index("pitch"),
+            declination=float(p["declination"]),
+            gravity=float(p["gravity"]),
+            accel_tolerance=float(p["accel_tolerance"]),
+            max_age=float(p["max_age"]),
+        )
 
     def process(self, inputs: Mapping[str, Chunk], t_end: float) -> dict[str, Chunk]:
         mag = inputs.get("mag")
         tilt = inputs.get(self.tilt_port)
         if self.tilt_port not in inputs:
-            from ._common import CalibrationError, who
-
             raise CalibrationError(
                 f"{who(self)}: tilt_from={self.tilt_port!r} needs its {self.tilt_port!r} input connected"
             )
         if mag is None or len(mag) == 0:
             self.hold.lookup(tilt, np.empty(0))
             return {}
+        if self._kernel is not None:
+            done = self._process_c(mag, tilt)
+            if done is not None:
+                return done
         vals, t_tilt = self.hold.lookup(tilt, mag.t)
         p = self.p
         if self.tilt_port == "accel":
@@ -152,4 +200,20 @@ class TiltHeading(Calibrator):
         out[:, 1] = valid
         out[:, 2] = SOURCE_MAGNETOMETER
         # one record at each magnetometer time: in time order when the magnetometer's records are
+        return {"heading": Chunk.of_arrays(HEADING, mag.t.copy(), out, mag.ordered)}
+
+    def _process_c(self, mag: Chunk, tilt: Chunk | None) -> dict[str, Chunk] | None:
+        """``process`` by the C core (None when it refuses a tilt stream out of time order: then the numpy
+        path, which defines the result, runs instead)."""
+        hold = self.hold
+        if tilt is None:
+            tilt = Chunk.empty(ACCEL if self.tilt_port == "accel" else ATTITUDE)
+        res = self._kernel.run(mag.t, mag.values, tilt.t, tilt.values, hold.t, hold.values)
+        if res is None:
+            return None
+        out, hold.t, counts = res
+        from ..native.tilt import COUNT_NAMES
+
+        for name, k in zip(COUNT_NAMES, counts):
+            self.ctx.count(name, k)
         return {"heading": Chunk.of_arrays(HEADING, mag.t.copy(), out, mag.ordered)}

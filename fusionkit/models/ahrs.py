@@ -191,11 +191,13 @@ def specific_force_at_rest(x: np.ndarray, g: float = STANDARD_GRAVITY) -> np.nda
 def accel_roll_pitch(f: np.ndarray) -> tuple[float, float]:
     """Roll and pitch (rad) of a device at rest from its specific force ``f`` (m/s^2, body FRD).
 
-    ``roll = atan2(-f_y, -f_z)``, ``pitch = atan2(f_x, sqrt(f_y^2 + f_z^2))``: the inverse of
-    :func:`specific_force_at_rest` for ``|pitch| < pi/2``.
+    ``roll = atan2(-f_y, -f_z)``, ``pitch = atan2(f_x, hypot(f_y, f_z))``: the inverse of
+    :func:`specific_force_at_rest` for ``|pitch| < pi/2``. numpy's hypot, which is the C library's, as the
+    C core's accel_roll_pitch calls it (math.hypot is CPython's own, a different last bit on ~0.6 % of
+    samples); hypot rather than sqrt(f_y^2 + f_z^2): see core/src/observer.c.
     """
     fx, fy, fz = float(f[0]), float(f[1]), float(f[2])
-    return math.atan2(-fy, -fz), math.atan2(fx, math.sqrt(fy * fy + fz * fz))
+    return math.atan2(-fy, -fz), math.atan2(fx, float(np.hypot(fy, fz)))
 
 
 def measurement_size(model: str) -> int:
