@@ -1432,7 +1432,8 @@ FK_INLINE double level_heading(const double m[3], double roll, double pitch, int
 /* numpy's np.mod(a, b) for b > 0 (npy_remainder: fmod, then the divisor's sign; +0 for a zero result) */
 FK_INLINE double np_mod(double a, double b)
 {
-    double mod = fmod(a, b);
+    /* fmod(a, b) is a itself for |a| < b (an exact result): the common case skips the library call */
+    double mod = (a > -b && a < b) ? a : fmod(a, b);
     if (mod != 0.0) {
         if (mod < 0.0) mod += b;
     } else {
