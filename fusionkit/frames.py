@@ -181,16 +181,35 @@ def _sign_pattern(signs: tuple[float, ...], n: int) -> np.ndarray:
     return kept[: 3 * n]
 
 
+_NATIVE_MIN_ROWS = 64  # fewer rows: numpy (a C call's fixed cost is then most of it)
+
+
+def _native():
+    """:mod:`fusionkit.native.frames` when the C core is built, else None: the numpy code below, which gives
+    the same bits (tests/core/test_frames_c.py), only slower on long arrays."""
+    from . import native
+
+    if native.unavailable_reason():
+        return None
+    from .native import frames as native_frames
+
+    return native_frames
+
+
 def convert_attitude(q, nav_to_ned: np.ndarray, data_to_frd: np.ndarray) -> np.ndarray:
     """An attitude of a data frame relative to a navigation frame, as body FRD relative to NED.
 
     q: shape (..., 4), scalar first, rotating data-frame vectors into the navigation frame.
     nav_to_ned: ``C`` with ``v_ned = C v_nav``; data_to_frd: ``M`` with ``v_frd = M v_data``.
-    Returns ``q_C * q * conj(q_M)`` with a non-negative scalar part; NaN rows stay NaN.
+    Returns ``q_C * q * conj(q_M)`` with a non-negative scalar part; NaN rows stay NaN. Rows (n, 4) of
+    at least 64 go through the C core where it is built (the same products in the same order).
     """
     q_c = matrix_to_quat(check_rotation_matrix(nav_to_ned, "navigation-frame matrix"))
     q_m = matrix_to_quat(check_rotation_matrix(data_to_frd, "body-frame matrix"))
-    return quat_canonical(quat_mul(quat_mul(q_c, np.asarray(q, float)), quat_conj(q_m)))
+    q = np.asarray(q, float)
+    if q.ndim == 2 and q.shape[0] >= _NATIVE_MIN_ROWS and q.shape[1] == 4 and (c := _native()) is not None:
+        return c.convert_attitude(q, q_c, quat_conj(q_m))
+    return quat_canonical(quat_mul(quat_mul(q_c, q), quat_conj(q_m)))
 
 
 def enu_flu_to_ned_frd(q_enu_flu) -> np.ndarray:
@@ -227,8 +246,12 @@ def attitude_values(q) -> np.ndarray:
     """Rows of the ATTITUDE record type (roll, pitch, heading, qw, qx, qy, qz) of NED/FRD quaternions (n, 4).
 
     The quaternion is normalised and given a non-negative scalar part; rows with a NaN stay all NaN.
+    At least 64 rows go through the C core where it is built: one pass per row, scipy's Euler angles
+    computed as its compiled backend computes them (the same bits).
     """
     q = np.asarray(q, float).reshape(-1, 4)
+    if q.shape[0] >= _NATIVE_MIN_ROWS and (c := _native()) is not None:
+        return c.attitude_values(q)
     finite = np.isfinite(q)
     every = bool(finite.all())  # over the whole array first: much faster than row by row
     ok = np.ones(q.shape[0], bool) if every else np.all(finite, axis=1)
