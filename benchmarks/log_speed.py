@@ -66,7 +66,8 @@ def _speed_module():
 
 
 class _ThreadClock:
-    """CPU time spent inside the logger: the nodes' thread in ``log`` (which flushes chunks), the worker
+    """CPU time spent inside the logger: the nodes' thread in ``log_outputs`` (the runtime's hand-over of a
+    node's window, which flushes chunks; ``log`` calls it too), the worker
     thread in ``_build_chunk`` (layout, fill, compress, CRC, write), measured with ``time.thread_time``."""
 
     def __init__(self) -> None:
@@ -77,7 +78,7 @@ class _ThreadClock:
 
         from fusionkit.log import writer
 
-        saved = {name: getattr(writer.StageLogger, name) for name in ("log", "_build_chunk")}
+        saved = {name: getattr(writer.StageLogger, name) for name in ("log_outputs", "_build_chunk")}
 
         def wrap(name):
             orig = saved[name]
@@ -89,7 +90,7 @@ class _ThreadClock:
                 finally:
                     dt = time.thread_time() - c0
                     if threading.current_thread() is threading.main_thread():
-                        if name == "log":
+                        if name == "log_outputs":
                             self.main += dt
                     else:
                         self.worker += dt
@@ -109,6 +110,9 @@ class _NullLogger:
         self.written = Path(path)
 
     def log(self, topic, chunk) -> None:
+        return None
+
+    def log_outputs(self, topics, outs) -> None:
         return None
 
     def close(self, summary=None):

@@ -272,18 +272,20 @@ def run_graph(
                 topic = stage.topics[port]
                 samples[topic] = samples.get(topic, 0) + n
 
-    def emit(stage: _Stage, outs: dict[str, Chunk]) -> None:
+    def emit(stage: _Stage, outs: dict[str, Chunk], counted: bool = False) -> None:
+        """Log and tap a node's window (``counted``: its records are already counted, by the output check)."""
         nonlocal log_seconds
         c0 = clock()
-        for port, ch in outs.items():
-            n = ch.t.shape[0]
-            if n:
-                topic = stage.topics[port]
-                samples[topic] = samples.get(topic, 0) + n
-                if logger is not None:
-                    logger.log(topic, ch)
-                for tap in taps:
-                    tap(topic, ch)
+        if not counted:
+            count(stage, outs)
+        if logger is not None:
+            logger.log_outputs(stage.topics, outs)  # one call per node and window
+        if taps:
+            for port, ch in outs.items():
+                if ch.t.shape[0]:
+                    topic = stage.topics[port]
+                    for tap in taps:
+                        tap(topic, ch)
         log_seconds += clock() - c0
 
     recorded = [s for n, s in sources.items() if n not in live]
@@ -316,7 +318,7 @@ def run_graph(
             **(log_options or {}),
         )
     hand_on = emit if logger is not None or taps else count
-    counted = samples if hand_on is count else None  # counted by the output check itself
+    logged = hand_on is emit  # the window loop's records are counted by the output check itself
     try:
         if pacing is not None:
             for n in live:
@@ -364,9 +366,9 @@ def run_graph(
                     outs = st.node.process(ins, t_end)
                 node_seconds[st.name] += clock() - c0
                 if outs:
-                    _check_outputs(st.name, st.declared, outs, t, t_end, last_t, st.topics, counted)
-                    if counted is None:
-                        hand_on(st, outs)
+                    _check_outputs(st.name, st.declared, outs, t, t_end, last_t, st.topics, samples)
+                    if logged:
+                        emit(st, outs, True)
                     window[st.name] = outs
                 else:
                     window[st.name] = {}

@@ -484,23 +484,37 @@ class StageLogger:
 
     def log(self, topic: str, chunk: Chunk) -> None:
         """Stage the records of ``chunk`` on ``topic`` (a copy: the caller may reuse its arrays)."""
-        t = chunk.t
-        n = t.shape[0]
-        if n == 0:
-            return
-        ch = self._channels.get(topic)
-        if ch is None or ch.rtype is not chunk.rtype:
-            ch = self._channel(topic, chunk.rtype)
-        k = ch.n
-        m = k + n
-        if m > ch.t.shape[0]:
-            ch.grow(max(2 * ch.t.shape[0], m))
-        ch.t[k:m] = t
-        ch.vals[k:m] = chunk.values
-        ch.n = m
-        ch.last = n
-        ch.calls += 1
-        self._staged_bytes += n * ch.cost
+        self.log_outputs({"": topic}, {"": chunk})
+
+    def log_outputs(self, topics: dict[str, str], outs: dict[str, Chunk]) -> None:
+        """Stage one node's window: the records of every port of ``outs`` on its topic (``topics``: port ->
+        topic), as :meth:`log` of each would (copies), with one check of the chunk size after them all.
+
+        The runtime's hand-over: one call per node and window instead of one per port (the per-call cost is
+        most of what staging a short window costs), and a node's ports of one window are staged before a
+        chunk is written, so a node message's members seldom have a window staged in part."""
+        channels = self._channels
+        added = 0
+        for port, c in outs.items():
+            t = c.t
+            n = t.shape[0]
+            if n == 0:
+                continue
+            topic = topics[port]
+            ch = channels.get(topic)
+            if ch is None or ch.rtype is not c.rtype:
+                ch = self._channel(topic, c.rtype)
+            k = ch.n
+            m = k + n
+            if m > ch.t.shape[0]:
+                ch.grow(max(2 * ch.t.shape[0], m))
+            ch.t[k:m] = t
+            ch.vals[k:m] = c.values
+            ch.n = m
+            ch.last = n
+            ch.calls += 1
+            added += n * ch.cost
+        self._staged_bytes += added
         if self._staged_bytes >= self._chunk_size:
             self.flush_chunk()
 
