@@ -650,6 +650,8 @@ class StageLogger:
                             self._staged_bytes_carried += rest * ch.cost
                     parts.append((ch, t, vals))
                 staged.append(("group", g, m, parts, any(splits[ch.topic] for ch in g.members)))
+        if not staged:  # every port waits for the rest of its node's window (members that share no record yet)
+            return
         head = b"".join(self._pending)
         self._pending = []
         self._staged_bytes, self._staged_bytes_carried = self._staged_bytes_carried, 0

@@ -190,3 +190,60 @@ def test_the_readers_dispatch_on_the_format_version(tmp_path):
         reader.log_version = orig
     assert "/src" in old.streams and len(old.streams["/src/accel"]) < len(c.streams["/src/accel"])
     assert len(old.streams["/src"].rtype.fields) == 3 + 3 + 7
+
+
+def write_nodes(path, data, share, window=0.37, chunk_size=6000, skip=None, **kw):
+    """Log ``data`` as the runtime does, one ``log_outputs`` call per node and window; ports whose times equal
+    the node's first port's carry that port's very time array when ``share`` (as a C driver's ports do), else a
+    copy of it. ``skip``: (topic, first, last) windows in which that port logs nothing."""
+    t0 = min(float(c.t[0]) for c in data.values())
+    t1 = max(float(c.t[-1]) for c in data.values())
+    edges = np.arange(t0, t1 + window, window)
+    nodes: dict[str, list[str]] = {}
+    for topic in data:
+        nodes.setdefault(topic.split("/")[1], []).append(topic)
+    logged: dict[str, list[Chunk]] = {}
+    with StageLogger(path, {"graph": {"name": "nodes"}}, chunk_size=chunk_size, **kw) as log:
+        for k, (a, b) in enumerate(zip(edges[:-1], edges[1:])):
+            for topics in nodes.values():
+                outs, lead = {}, None
+                for topic in topics:
+                    ch = data[topic]
+                    if skip and topic == skip[0] and skip[1] <= k <= skip[2]:
+                        continue
+                    i, j = np.searchsorted(ch.t, [a, b], side="left")
+                    if j <= i:
+                        continue
+                    tw = ch.t[i:j]
+                    if lead is None:
+                        lead = tw
+                    elif tw.tobytes() == lead.tobytes():
+                        tw = lead if share else lead.copy()
+                    outs[topic] = Chunk.of_arrays(ch.rtype, tw, ch.values[i:j])
+                    logged.setdefault(topic, []).append(ch.slice(int(i), int(j)))
+                log.log_outputs({p: p for p in outs}, outs)
+        log.close({"status": "ok"})
+    return {
+        t: Chunk(p[0].rtype, np.concatenate([c.t for c in p]), np.vstack([c.values for c in p]))
+        for t, p in logged.items()
+    }
+
+
+@pytest.mark.parametrize(
+    "skip", [None, ("/src/gyro", 3, 7), ("/src/accel", 5, 9), ("/src/gyro", 0, 2), ("/src/reference", 50, 10_000)]
+)
+@pytest.mark.parametrize("kw", [{}, {"background": False}, {"filler": "numpy", "chunk_size": 2500}])
+def test_ports_that_share_their_time_array_stage_it_once_and_write_the_same_bytes(tmp_path, skip, kw):
+    """A port whose windows carry the node's first port's time array borrows that port's staged times instead
+    of copying them (StageLogger.log_outputs); the file is byte for byte the one written with copies, whichever
+    port skips windows (the lead too: another port leads then), across chunk ends and both fillers."""
+    data = streams(np.random.default_rng(7))
+    shared, copied = tmp_path / "shared.mcap", tmp_path / "copied.mcap"
+    want = write_nodes(shared, data, True, skip=skip, **kw)
+    write_nodes(copied, data, False, skip=skip, **kw)
+    assert shared.read_bytes() == copied.read_bytes()
+    c = read_log(shared)
+    assert not c.damage and c.status == "ok"
+    assert_same(c.streams, want)
+    counts, _ = channel_counts(shared)
+    assert counts.get("/src", 0) > 0
