@@ -192,10 +192,10 @@ def test_the_readers_dispatch_on_the_format_version(tmp_path):
     assert len(old.streams["/src"].rtype.fields) == 3 + 3 + 7
 
 
-def write_nodes(path, data, share, window=0.37, chunk_size=6000, skip=None, **kw):
+def write_nodes(path, data, window=0.37, chunk_size=6000, skip=None, **kw):
     """Log ``data`` as the runtime does, one ``log_outputs`` call per node and window; ports whose times equal
-    the node's first port's carry that port's very time array when ``share`` (as a C driver's ports do), else a
-    copy of it. ``skip``: (topic, first, last) windows in which that port logs nothing."""
+    the node's first port's carry that port's very time array (as a C driver's ports do). ``skip``: (topic,
+    first, last) windows in which that port logs nothing."""
     t0 = min(float(c.t[0]) for c in data.values())
     t1 = max(float(c.t[-1]) for c in data.values())
     edges = np.arange(t0, t1 + window, window)
@@ -218,7 +218,7 @@ def write_nodes(path, data, share, window=0.37, chunk_size=6000, skip=None, **kw
                     if lead is None:
                         lead = tw
                     elif tw.tobytes() == lead.tobytes():
-                        tw = lead if share else lead.copy()
+                        tw = lead
                     outs[topic] = Chunk.of_arrays(ch.rtype, tw, ch.values[i:j])
                     logged.setdefault(topic, []).append(ch.slice(int(i), int(j)))
                 log.log_outputs({p: p for p in outs}, outs)
@@ -233,17 +233,16 @@ def write_nodes(path, data, share, window=0.37, chunk_size=6000, skip=None, **kw
     "skip", [None, ("/src/gyro", 3, 7), ("/src/accel", 5, 9), ("/src/gyro", 0, 2), ("/src/reference", 50, 10_000)]
 )
 @pytest.mark.parametrize("kw", [{}, {"background": False}, {"filler": "numpy", "chunk_size": 2500}])
-def test_ports_that_share_their_time_array_stage_it_once_and_write_the_same_bytes(tmp_path, skip, kw):
-    """A port whose windows carry the node's first port's time array borrows that port's staged times instead
-    of copying them (StageLogger.log_outputs); the file is byte for byte the one written with copies, whichever
-    port skips windows (the lead too: another port leads then), across chunk ends and both fillers."""
+def test_a_node_s_window_logged_in_one_call_reads_back_bit_for_bit(tmp_path, skip, kw):
+    """The runtime's hand-over (StageLogger.log_outputs: every port of a node's window, then one chunk-size
+    check), whichever port skips windows (the first one too), across chunk ends at which every staged member
+    of the node message waits for the rest of a window (no chunk is written then), with either filler."""
     data = streams(np.random.default_rng(7))
-    shared, copied = tmp_path / "shared.mcap", tmp_path / "copied.mcap"
-    want = write_nodes(shared, data, True, skip=skip, **kw)
-    write_nodes(copied, data, False, skip=skip, **kw)
-    assert shared.read_bytes() == copied.read_bytes()
-    c = read_log(shared)
+    path = tmp_path / "x.mcap"
+    want = write_nodes(path, data, skip=skip, **kw)
+    c = read_log(path)
     assert not c.damage and c.status == "ok"
     assert_same(c.streams, want)
-    counts, _ = channel_counts(shared)
+    assert_same(walked(path, list(want)), want)
+    counts, _ = channel_counts(path)
     assert counts.get("/src", 0) > 0
