@@ -7,7 +7,7 @@ speed moves by 2x from one minute to the next, the ratios much less):
    log against the run that logs every port (the stage logger's defaults, then the variants that
    chose them: the chunk filler, the worker thread, codec and level). Wall time, process CPU time (all
    threads) and the CPU time of the nodes' thread (the one the run waits for), medians; and, inside
-   the logger, the nodes' thread's CPU in ``log`` (staging, each chunk's time check and hand-over) and the
+   the logger, the nodes' thread's CPU in ``log_outputs`` (the runtime's hand-over of a node's window: staging, each chunk's time check and hand-over) and the
    worker's CPU (filling, compressing, checksumming and writing the chunks).
 2. One hour at 286 Hz: a synthetic BROAD-format HDF5 trial (``speed.write_broad_hour``), graph
    broad -> tilt_heading -> ekf [c] (``speed.MEMORY_GRAPH``) in the runtime's 1 s windows, without and
@@ -104,7 +104,7 @@ class _ThreadClock:
 
 class _NullLogger:
     """A stage logger that writes nothing: with it the runtime computes every port (as for a log) and hands
-    each window to ``log``, which returns at once; ``output`` is never created."""
+    each node's window to ``log_outputs``, which returns at once; ``output`` is never created."""
 
     def __init__(self, path, *a, **kw) -> None:
         self.written = Path(path)
@@ -202,7 +202,7 @@ def log_chunks(log: Path, limit: int = 24) -> tuple[list[bytes], float, float]:
 
 def worker_split(graph, registry, output: Path) -> dict[str, float]:
     """One logged run with the defaults, the worker's CPU time per step (``time.thread_time`` around the
-    filler, the compressor, the CRC and the file write) and the nodes' thread's in ``log``."""
+    filler, the compressor, the CRC and the file write) and the nodes' thread's in ``log_outputs``."""
     import threading
     import types
     import zlib
@@ -223,20 +223,20 @@ def worker_split(graph, registry, output: Path) -> dict[str, float]:
 
         return g
 
-    saved_init, saved_log, saved_zlib = writer.StageLogger.__init__, writer.StageLogger.log, writer.zlib
+    saved_init, saved_log, saved_zlib = writer.StageLogger.__init__, writer.StageLogger.log_outputs, writer.zlib
 
     def init(logger, *a, **kw):
         saved_init(logger, *a, **kw)
         logger._compress, logger._fill = timed("compress", logger._compress), timed("fill", logger._fill)
         logger._write, logger._layout = timed("write", logger._write), timed("layout", logger._layout)
 
-    writer.StageLogger.__init__, writer.StageLogger.log = init, timed("log", saved_log)
+    writer.StageLogger.__init__, writer.StageLogger.log_outputs = init, timed("log", saved_log)
     writer.zlib = types.SimpleNamespace(crc32=timed("crc", zlib.crc32))
     try:
         output.unlink(missing_ok=True)
         rt.run_graph(graph, registry, output, command=["benchmark"])
     finally:
-        writer.StageLogger.__init__, writer.StageLogger.log, writer.zlib = saved_init, saved_log, saved_zlib
+        writer.StageLogger.__init__, writer.StageLogger.log_outputs, writer.zlib = saved_init, saved_log, saved_zlib
     return acc
 
 
@@ -695,7 +695,7 @@ def main(argv: list[str] | None = None) -> None:
         f"{'C core' if log_chunk.c_available() else 'numpy (the C core did not load)'}. Times are medians of "
         "interleaved rounds. *CPU* is the process's CPU time (all threads); *nodes' thread* the CPU time of "
         "the thread that runs the graph, which the run waits for (the worker's share overlaps it on the "
-        "second core); *log main* the part of it spent in the logger's `log` (staging, each chunk's time "
+        "second core); *log main* the part of it spent in the logger's `log_outputs` (the runtime's hand-over of each node's window: staging, each chunk's time "
         "check and hand-over, and the chunk's layout and bytes too without the worker or with the numpy "
         "filler); *every port computed, none logged*: a logger that drops every window, so the graph computes "
         "the ports only a log reads (without a log only the wired ones); *worker* "
@@ -756,7 +756,7 @@ def main(argv: list[str] | None = None) -> None:
     L += [f"| {name} | {ratio:.2f} |" for name, ratio in gil] + [""]
     L += [
         "Where the worker's CPU time goes, in one more logged run of the hour with the defaults "
-        "(`time.thread_time` around each step; the nodes' thread's time in `log` for comparison):",
+        "(`time.thread_time` around each step; the nodes' thread's time in `log_outputs` for comparison):",
         "",
         "| step | CPU s |",
         "|---|---:|",
@@ -769,7 +769,7 @@ def main(argv: list[str] | None = None) -> None:
             ("compress", f"compress ({codec_name(writer.DEFAULT_COMPRESSION)})"),
             ("crc", "CRC-32 by zlib (where the filler gave none)"),
             ("write", "write (file, one call a chunk)"),
-            ("log", "nodes' thread: `log` (staging, the time check and hand-over of each chunk)"),
+            ("log", "nodes' thread: `log_outputs` (staging, the time check and hand-over of each chunk)"),
         )
     ] + [""]
     logged = hour_res["log (defaults)"]
@@ -813,7 +813,7 @@ def main(argv: list[str] | None = None) -> None:
         f"{zstd_s:.2f} s of zstd level {writer.DEFAULT_ZSTD_LEVEL} ({zstd_s / hn['cpu']:.0%} of the unlogged run's "
         f"{hn['cpu']:.2f} s of CPU) and cost {crc_s:.2f} s of CRC-32 ({crc_name[8:-1]}); with the defaults "
         f"({codec_name(writer.DEFAULT_COMPRESSION)}) the worker took {hr['worker']:.2f} s in all, the nodes' thread "
-        f"{hr['log_main']:.2f} s in `log` and {hr['main'] - hn['main'] - hr['log_main']:.2f} s more outside it than "
+        f"{hr['log_main']:.2f} s in `log_outputs` and {hr['main'] - hn['main'] - hr['log_main']:.2f} s more outside it than "
         f"without a log, of which {nl['main'] - hn['main']:.2f} s are the graph computing every port for the log "
         "(the row 'every port computed, none logged': without a log only the wired ports are computed) and the "
         "rest its other work slowed by the log's (caches, memory traffic, the GIL's hand-overs). The whole "
