@@ -60,8 +60,8 @@ nodes:
     # each standstill a GPS fix confirms; prior 3 deg/s, the Table 1 turn-on bias), the raw accelerometer
     # (one gravity update per GPS fix: the interval's mean specific force minus the mean acceleration
     # delta v / T from two fixes, which holds the along-track, centripetal and vertical parts; in an
-    # outage the turn's centripetal acceleration, gyro rate times the last speed, gates the per-sample
-    # update), the GPS course as heading aid (a course 180 deg off the heading within 5 sigma, as a reversing
+    # outage the turn's centripetal acceleration, gyro rate times the speed dead-reckoned from the last fix, is
+    # removed before the per-sample update, whose noise grows with that speed's sigma), the GPS course as heading aid (a course 180 deg off the heading within 5 sigma, as a reversing
     # car reports, is rejected: gps_course_gate 25), no magnetometer. The accelerometer bias is estimated (three
     # body-fixed states from the first GPS record on, prior accel_bias_sigma0 0.02 g, Table 1's turn-on bias
     # at 1 sigma, not swept): observable through the per-fix gravity while the car turns, which rotates a

@@ -159,7 +159,10 @@ typedef struct fkq_state {
     long refreshes;
     long gain_singular;              /* refreshes refused: the gain's block system singular or its result not
                                       * finite (the gains, Sigma and the horizon kept; plugin count gain.singular) */
-    double centripetal_lp;           /* low-passed |omega x v| from the gyro and the GPS speed, m/s^2 */
+    double centripetal_lp[3];        /* low-passed omega x v (dead-reckoned speed along body x), body, m/s^2 */
+    double along_lp;                 /* low-passed along-track acceleration f_x - ba_x - g h_x, m/s^2 */
+    double speed;                    /* speed along body x (m/s, signed), set at a valid fix, dead-reckoned */
+    double speed_sigma;              /* its 1-sigma, m/s */
     /* mekf's accelerometer bias (accel_bias_sigma0 > 0, from the first GPS record on): the error state
      * [dtheta, db, dba]'s covariance is [[P, Pba], [Pba^T, Pbb]] */
     int ba_active;

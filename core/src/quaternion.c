@@ -677,10 +677,19 @@ static double course_prediction(const double q[4], const double w_hat[3], double
     return body_x_heading(q) + asin(fmax(-1.0, fmin(1.0, r * p->gps_lever_arm / speed)));
 }
 
-/* centripetal_magnitude: |omega x v| of a vehicle moving at speed along body x */
-FKQ_INLINE double centripetal_magnitude(const double w[3], double speed)
+/* along_track_variance (with along_track_row): the variance of the along-track acceleration's error
+   a_x = f_x - ba_x - g h_x under the error covariance; row (0, g h_z, -g h_y, 0, 0, 0, -1, 0, 0) over
+   [dtheta, db, dba]; the accelerometer-bias blocks while mekf estimates the bias (ba_active) */
+static double along_track_variance(const fkq_params *p, const fkq_state *s, const double h[3])
 {
-    return speed * sqrt(w[1] * w[1] + w[2] * w[2]);
+    const double r1 = p->gravity * h[2], r2 = -p->gravity * h[1];
+    const double *P = s->P;
+    double v = r1 * (P[7] * r1 + P[8] * r2) + r2 * (P[13] * r1 + P[14] * r2);
+    if (s->ba_active) {
+        /* 2 r6 Pba ra + ra Pbb ra with ra = (-1, 0, 0): -2 (r1 Pba[1][0] + r2 Pba[2][0]) + Pbb[0][0] */
+        v += 2.0 * (-(r1 * s->Pba[3] + r2 * s->Pba[6])) + s->Pbb[0];
+    }
+    return v;
 }
 
 /* rest_speed and GpsAid.standing: a fresh fix within 3 sigma of a zero velocity's speed */
@@ -1833,7 +1842,10 @@ FKQ_INLINE int gyro_handler(const fkq_params *p, const fkq_workspace *w, fkq_sta
         rot_step_init(w_step, dt, &st);
         propagate(s->q, &st);
         /* the low-passed specific force is fixed in the navigation frame: turn it with the body */
-        if (s->have_accel_lp) rotate_into_new_body(s->accel_lp, &st);
+        if (s->have_accel_lp) {
+            rotate_into_new_body(s->accel_lp, &st);
+            if (!isnan(s->gps.t_fix)) rotate_into_new_body(s->centripetal_lp, &st);
+        }
         if (s->f_time > 0) rotate_into_new_body(s->f_sum, &st);
         predict(p, w, s, &st, dt);
         if (gap) {
@@ -1910,10 +1922,19 @@ FKQ_INLINE void accel_handler(const fkq_params *p, const fkq_workspace *w, fkq_s
     } else {
         for (int i = 0; i < 3; i++) s->accel_lp[i] = s->accel_lp[i] + a_lp * (f[i] - s->accel_lp[i]);
     }
-    /* the centripetal acceleration from the gyro and the last GPS speed, through the same low-pass */
-    {
-        const double c = centripetal_magnitude(s->omega_hat, s->gps.speed);
-        s->centripetal_lp += a_lp * (c - s->centripetal_lp);
+    /* after a valid fix: the speed along body x dead-reckoned from a_x = f_x - ba_x - g h_x, its sigma grown by
+     * the along-track acceleration's sigma from the covariance (added linearly: correlated over an outage),
+     * and the centripetal (omega x v) and along-track accelerations through the same low-pass */
+    const int fixed = !isnan(s->gps.t_fix);
+    if (fixed) {
+        double h[3];
+        accel_prediction(s->q, h);
+        const double ax = f[0] - p->gravity * h[0];
+        s->speed += ax * dt;
+        s->speed_sigma += sqrt(fk_fmax(along_track_variance(p, s, h), 0.0)) * dt;
+        s->along_lp += a_lp * (ax - s->along_lp);
+        const double c[3] = {0.0, s->omega_hat[2] * s->speed, -s->omega_hat[1] * s->speed};
+        for (int i = 0; i < 3; i++) s->centripetal_lp[i] = s->centripetal_lp[i] + a_lp * (c[i] - s->centripetal_lp[i]);
     }
     if (s->heading_initialized && gps_fresh(&s->gps, t, p)) {
         /* with GPS the tilt is updated at each fix from the interval means (gps_tilt), whose dynamic
@@ -1923,11 +1944,17 @@ FKQ_INLINE void accel_handler(const fkq_params *p, const fkq_workspace *w, fkq_s
         s->accel_gated = 0;
         return;
     }
+    /* in an outage the turn's centripetal acceleration (gyro rate times the dead-reckoned speed) is removed;
+     * what its speed's error and the along-track acceleration leave is its noise (outage_noise_density) */
+    double lpc[3];
     const double *lp = s->accel_lp;
+    if (fixed) {
+        for (int i = 0; i < 3; i++) lpc[i] = s->accel_lp[i] - s->centripetal_lp[i];
+        lp = lpc;
+    }
     const double ln = sqrt(lp[0] * lp[0] + lp[1] * lp[1] + lp[2] * lp[2]);
-    if (fabs(ln - p->gravity) > p->accel_gate || ln < 1e-9 || s->centripetal_lp > p->accel_gate) {
-        /* a sustained acceleration that the low-pass does not remove: no tilt update (a turn's
-         * centripetal acceleration, perpendicular to gravity, from the gyro and the last GPS speed) */
+    if (fabs(ln - p->gravity) > p->accel_gate || ln < 1e-9) {
+        /* a sustained acceleration that the low-pass does not remove: no tilt update */
         s->accel_gated = 1;
         counts[FKQ_C_ACCEL_GATED]++;
         return;
@@ -1943,13 +1970,17 @@ FKQ_INLINE void accel_handler(const fkq_params *p, const fkq_workspace *w, fkq_s
     s->innovation_norm = NAN;
     for (int i = 0; i < 3; i++) nu[i] = y[i] - h[i];
     accel_jacobian(s->q, Hb);
-    const double e = s->centripetal_lp * w->inv_gravity;   /* centripetal_noise_density */
+    double r = accel_noise_density_w(ln, p, w);
+    if (fixed) {   /* outage_noise_density */
+        const double rate = hypot(s->omega_hat[1], s->omega_hat[2]), e = rate * s->speed_sigma;
+        r += (e * e + s->along_lp * s->along_lp) / (p->gravity * p->gravity) * p->accel_filter_time;
+    }
     double Ha[9];
     if (s->ba_active) accel_bias_jacobian(y, ln, Ha);
     /* in an outage the dynamic acceleration is unknown, and a long turn's centripetal acceleration is fixed in
      * the body like a bias: the bias is only considered here, learnt from the per-fix gravity (gps_tilt) */
     correct_ba(p, w, s, FKQ_ACCEL, Hb, 0, s->ba_active ? Ha : NULL, s->ba_active, nu,
-               accel_noise_density_w(ln, p, w) + e * e * p->accel_filter_time, dt, KEEP_TILT, dx);
+               r, dt, KEEP_TILT, dx);
     apply_correction(s, dx);
 }
 
@@ -2157,6 +2188,13 @@ void fkq_gps(const fkq_params *p, const fkq_workspace *w, fkq_state *s, double t
     a->t_fix = t;
     a->speed = speed;
     memcpy(a->velocity, g + 2, sizeof a->velocity);
+    /* the speed along body x restarts from the fix: reversing (the velocity behind body x) is negative */
+    s->speed = speed;
+    s->speed_sigma = p->gps_velocity_noise;
+    if (s->have_q && s->heading_initialized) {
+        const double psi = body_x_heading(s->q);
+        if (g[2] * cos(psi) + g[3] * sin(psi) < 0.0) s->speed = -speed;
+    }
     if (fresh && s->have_q && s->f_time > 0.5 * (t - t_prev)) {
         double a_nav[3], f_mean[3];
         for (int i = 0; i < 3; i++) {

@@ -15,8 +15,10 @@
 /* The serialized state's marker: change it whenever fkq_state, fk_state or this file's snapshot struct changes layout,
  * so that a state serialized by an FMU of an older build is refused ("not a state of this FMU") instead of
  * read with its fields shifted ("FKS3": fkq_state moved its covariance to a 16-byte boundary; "FKS4": fkq_state
- * gained innovation_cos and fkq_params gps_velocity_correlation_time, 2026-12-25) */
-#define FK_SNAPSHOT_MAGIC 0x464b5334u /* "FKS4" */
+ * gained innovation_cos and fkq_params gps_velocity_correlation_time, 2026-12-25; "FKS5": fkq_state's
+ * centripetal_lp became a vector, with along_lp, speed and speed_sigma after it, the outage's dead-reckoned speed,
+ * 2026-12-25) */
+#define FK_SNAPSHOT_MAGIC 0x464b5335u /* "FKS5" */
 
 const char *fk_state_name(int state)
 {

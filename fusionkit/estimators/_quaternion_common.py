@@ -42,10 +42,14 @@ obtained (discrete Kalman update, or the dual hybrid-function construction). Eve
   acceleration (tens of degrees in a turn, too far for a linear update); once a GPS
   record has arrived the body is at rest only while a fresh fix says it stands (:func:`rest_speed`),
   since a vehicle driving straight at a constant speed passes the inertial rest test; in an outage the
-  per-sample tilt update is gated while the turn's centripetal acceleration (gyro rate times the last GPS
-  speed, low-passed like the specific force, :func:`centripetal_magnitude`) exceeds ``accel_gate``, and
-  down-weighted below it (:func:`centripetal_noise_density`): perpendicular to gravity, it hardly
-  changes the magnitude the gate otherwise tests. With GPS
+  turn's centripetal acceleration (perpendicular to gravity, it hardly changes the magnitude the gate tests)
+  is removed from the low-passed specific force before the per-sample tilt update: the gyro rate times the
+  speed along body x, set at each valid fix (signed: reversing is negative) and dead-reckoned in between
+  from the along-track specific force with gravity removed at the filter's tilt and accelerometer bias,
+  f_x - ba_x - g h_x, whose sigma grows by that acceleration's sigma from the covariance
+  (:func:`along_track_row`, :meth:`QuaternionEstimator.along_track_variance`), low-passed like the specific
+  force (:func:`centripetal_acceleration`); the update's noise grows with the speed's sigma times the turn
+  rate and with the low-passed along-track acceleration (:func:`outage_noise_density`). With GPS
   and no magnetometer the heading comes from the first course fix; the gyro bias, a state, is observable
   without standstill through gravity (roll, pitch axes) and the course (yaw) while the vehicle drives.
   A course fix whose innovation fails a chi-square gate while the reversed heading passes it
@@ -561,11 +565,15 @@ def accel_noise_density(f_norm: float, s: QuaternionSettings) -> float:
     return (s.accel_noise / s.gravity) ** 2 + e * e * s.accel_dynamic_time
 
 
-def centripetal_noise_density(c_lp: float, s: QuaternionSettings) -> float:
-    """Direction noise density (rad^2 s) added by a low-passed centripetal acceleration c_lp (m/s^2) left in
-    the specific force: it turns the measured gravity by c_lp / g, an error held over the low-pass's memory."""
-    e = c_lp / s.gravity
-    return e * e * s.accel_filter_time
+def outage_noise_density(rate: float, speed_sigma: float, along_lp: float, s: QuaternionSettings) -> float:
+    """Direction noise density (rad^2 s) added in a GPS outage to the low-passed specific force with the
+    centripetal acceleration of the dead-reckoned speed removed (:meth:`QuaternionEstimator._on_accel`): the
+    centripetal part's error, the turn rate about the body's y and z axes (rad/s) times the speed's sigma (m/s),
+    and the along-track acceleration, whose low-passed estimate along_lp (m/s^2) is left in it (its body x
+    component measures the speed's derivative, not gravity); each turns the measured gravity by its size over
+    g, an error held over the low-pass's memory accel_filter_time."""
+    e2 = ((rate * speed_sigma) ** 2 + along_lp * along_lp) / (s.gravity * s.gravity)
+    return e2 * s.accel_filter_time
 
 
 def project_correction(dtheta_rows: np.ndarray, q: np.ndarray, keep: str) -> np.ndarray:
@@ -854,11 +862,19 @@ def body_x_heading(q: np.ndarray) -> float:
     return math.atan2(2 * (x * y + w * z), 1 - 2 * (y * y + z * z))
 
 
-def centripetal_magnitude(omega_hat: np.ndarray, speed: float) -> float:
-    """|omega x v| (m/s^2) of a vehicle moving at speed (m/s) along body x while turning at omega_hat (rad/s):
-    the dynamic acceleration of a turn, which the gyro sees without lag. speed 0 (no GPS): 0."""
-    wy, wz = float(omega_hat[1]), float(omega_hat[2])
-    return speed * math.sqrt(wy * wy + wz * wz)
+def centripetal_acceleration(omega_hat: np.ndarray, speed: float) -> np.ndarray:
+    """omega x v (m/s^2, body axes) of a vehicle moving at speed (m/s, signed: negative reversing) along body x
+    while turning at omega_hat (rad/s): the dynamic acceleration of a turn, which the gyro sees without lag;
+    (0, r v, -q v). speed 0 (no GPS): 0."""
+    return np.array([0.0, float(omega_hat[2]) * speed, -float(omega_hat[1]) * speed])
+
+
+def along_track_row(h: np.ndarray, s: QuaternionSettings) -> np.ndarray:
+    """The row (9,) of the along-track acceleration's error a_x = f_x - ba_x - g h_x (m/s^2) in the error state
+    [dtheta, db, dba] at the predicted gravity direction h (:func:`fusionkit.models.quaternion.accel_prediction`):
+    -g times accel_jacobian's first row, and -1 for the bias on body x (the sign of neither matters: a variance
+    is formed from it)."""
+    return np.array([0.0, s.gravity * float(h[2]), -s.gravity * float(h[1]), 0.0, 0.0, 0.0, -1.0, 0.0, 0.0])
 
 
 def course_prediction(q: np.ndarray, omega_hat: np.ndarray, speed: float, s: QuaternionSettings) -> float:
@@ -987,7 +1003,10 @@ class CommonState:
     accel_lp: np.ndarray | None = None  # low-passed specific force, current body axes, m/s^2
     f_sum: np.ndarray = field(default_factory=lambda: np.zeros(3))  # integral of f dt since the last GPS fix,
     f_time: float = 0.0  # current body axes (m/s), and its duration (s)
-    centripetal_lp: float = 0.0  # low-passed |omega x v| from the gyro and the GPS speed, m/s^2
+    centripetal_lp: np.ndarray = field(default_factory=lambda: np.zeros(3))  # low-passed omega x v, body, m/s^2
+    along_lp: float = 0.0  # low-passed along-track acceleration f_x - ba_x - g h_x (m/s^2), after a valid fix
+    speed: float = 0.0  # speed along body x (m/s, signed), set at each valid fix, dead-reckoned in between
+    speed_sigma: float = 0.0  # its 1-sigma (m/s): gps_velocity_noise at a fix, growing by the along-track sigma
     innovation_norm: float = 0.0
     mag_innovation: float = 0.0
     mag_r: float = math.nan  # heading noise density of the last mag sample, rad^2 s
@@ -1105,6 +1124,13 @@ class QuaternionEstimator(Estimator):
     def on_availability(self, available: dict[str, bool]) -> None:
         """Told, at each gyro sample, which measurement channels are currently in use."""
 
+    def along_track_variance(self, row: np.ndarray) -> float:
+        """Variance ((m/s^2)^2) of the along-track acceleration's error, row (9,) of :func:`along_track_row`, under
+        the error covariance: its attitude and gyro-bias part of P (bplpo: Sigma); mekf adds its
+        accelerometer-bias blocks while it estimates the bias."""
+        r6 = row[:6]
+        return float(r6 @ self.P @ r6)
+
     # ---- event loop -----------------------------------------------------------------------------
     def process(self, inputs: Mapping[str, Chunk], t_end: float) -> dict[str, Chunk]:
         if self._core is not None:
@@ -1191,6 +1217,8 @@ class QuaternionEstimator(Estimator):
             if st.accel_lp is not None:
                 # the low-passed specific force is fixed in the navigation frame: turn it with the body
                 st.accel_lp = qm.rotate_into_new_body(st.accel_lp, w_step, dt)
+                if not math.isnan(st.gps.t_fix):
+                    st.centripetal_lp = qm.rotate_into_new_body(st.centripetal_lp, w_step, dt)
             if st.f_time > 0:
                 st.f_sum = qm.rotate_into_new_body(st.f_sum, w_step, dt)
             self.predict(w_step, dt)
@@ -1235,11 +1263,26 @@ class QuaternionEstimator(Estimator):
             st.accel_lp = f
         else:
             st.accel_lp = st.accel_lp + min(dt / s.accel_filter_time, 1.0) * (f - st.accel_lp)
-        # the centripetal acceleration the gyro and the last GPS speed give, through the same low-pass
-        # (its direction stays across body x, so its magnitude low-passed is that of the low-passed vector)
-        c = centripetal_magnitude(st.omega_hat, st.gps.speed)
-        a_lp = 1.0 if s.accel_filter_time <= 0 else min(dt / s.accel_filter_time, 1.0)
-        st.centripetal_lp += a_lp * (c - st.centripetal_lp)
+        fixed = not math.isnan(st.gps.t_fix)
+        if fixed:
+            # after a valid fix: the speed along body x dead-reckoned from the along-track specific force with
+            # gravity removed at the filter's own tilt, a_x = f_x - ba_x - g h_x. Over the fixes the GPS velocity
+            # made that combination (not the tilt and the bias apart) agree with the measured acceleration, so
+            # the speed holds through an outage on a straight road; as the body turns the tilt's error, fixed in
+            # the navigation frame, and the bias's, fixed in the body, part, which the filter's covariance shows:
+            # the speed's sigma grows by the along-track acceleration's sigma from it (along_track_variance),
+            # added linearly (the error is correlated over the outage). Held at the last fix's speed, a car that
+            # slows by 6 m/s into a 15 deg/s turn in an outage puts 1.6 m/s^2 of centripetal error (9 deg) into
+            # the measured gravity (tests/estimators/test_gps_causes.py)
+            h = qm.accel_prediction(st.q)
+            ax = float(f[0]) - s.gravity * float(h[0])
+            st.speed += ax * dt
+            st.speed_sigma += math.sqrt(max(self.along_track_variance(along_track_row(h, s)), 0.0)) * dt
+            # the centripetal and along-track accelerations through the specific force's low-pass
+            a_lp = 1.0 if s.accel_filter_time <= 0 else min(dt / s.accel_filter_time, 1.0)
+            st.along_lp += a_lp * (ax - st.along_lp)
+            cv = centripetal_acceleration(st.omega_hat, st.speed)
+            st.centripetal_lp = st.centripetal_lp + a_lp * (cv - st.centripetal_lp)
         if st.heading_initialized and st.gps.fresh(t, s):
             # with GPS the tilt is updated at each fix from the interval means (_gps_tilt), whose dynamic
             # acceleration the velocity difference gives exactly, not per sample
@@ -1247,21 +1290,27 @@ class QuaternionEstimator(Estimator):
             st.f_time += dt
             st.accel_gated = False
             return
-        lx, ly, lz = st.accel_lp.tolist()
+        # in a GPS outage the turn's centripetal acceleration (the gyro rate times the dead-reckoned speed) is
+        # removed: perpendicular to gravity, it hardly changes the magnitude that the gate tests (4.5 m/s^2 adds
+        # 1 m/s^2) and would lean the tilt into the turn; what its speed's error and the along-track
+        # acceleration leave in the measured gravity is its noise (outage_noise_density). No GPS: nothing removed
+        y = st.accel_lp - st.centripetal_lp if fixed else st.accel_lp
+        lx, ly, lz = y.tolist()
         ln = math.sqrt(lx * lx + ly * ly + lz * lz)
-        if abs(ln - s.gravity) > s.accel_gate or ln < 1e-9 or st.centripetal_lp > s.accel_gate:
-            # a sustained acceleration that the low-pass does not remove: no tilt update. A turn's
-            # centripetal acceleration is perpendicular to gravity, so the magnitude hardly shows it
-            # (4.5 m/s^2 adds 1 m/s^2): in a GPS outage the gyro and the last GPS speed measure it
+        if abs(ln - s.gravity) > s.accel_gate or ln < 1e-9:
+            # a sustained acceleration that the low-pass does not remove: no tilt update
             st.accel_gated = True
             self.ctx.count("accel.gated")
             return
         st.accel_gated = False
-        y = st.accel_lp / ln
+        y = y / ln
         h = qm.accel_prediction(st.q)
         c = float(h @ y)
         st.innovation_norm = math.acos(max(-1.0, min(1.0, c)))
-        r = accel_noise_density(ln, s) + centripetal_noise_density(st.centripetal_lp, s)
+        r = accel_noise_density(ln, s)
+        if fixed:
+            w = st.omega_hat
+            r += outage_noise_density(math.hypot(float(w[1]), float(w[2])), st.speed_sigma, st.along_lp, s)
         # in an outage the dynamic acceleration is unknown, and a long turn's centripetal acceleration is fixed in
         # the body like a bias (KITTI 2011_10_03_drive_0042, 92 to 112 s): the bias is only considered here,
         # learnt from the per-fix gravity (_gps_tilt), whose dynamic acceleration the GPS velocity gives
@@ -1374,6 +1423,12 @@ class QuaternionEstimator(Estimator):
         dt = self._interval(t, st.gps.t_fix)
         v_prev, t_prev, fresh = st.gps.velocity, st.gps.t_fix, st.gps.fresh(t, s)
         st.gps.update(t, speed, vn, ve, vd, s)
+        # the speed along body x restarts from the fix: reversing (the velocity behind body x) is negative
+        st.speed, st.speed_sigma = speed, s.gps_velocity_noise
+        if st.q is not None and st.heading_initialized:
+            psi = body_x_heading(st.q)
+            if vn * math.cos(psi) + ve * math.sin(psi) < 0.0:
+                st.speed = -speed
         if fresh and st.q is not None and st.f_time > 0.5 * (t - t_prev):
             self._gps_tilt(gps_acceleration(st.gps.velocity, v_prev, t - t_prev), st.f_sum / st.f_time, st.f_time)
         st.f_sum = np.zeros(3)

@@ -94,6 +94,13 @@ class Mekf(QuaternionEstimator):
             self.Pba = Phi @ self.Pba
             self.Pbb = self.Pbb + np.eye(3) * (self.s.accel_bias_noise**2 * dt)
 
+    def along_track_variance(self, row: np.ndarray) -> float:
+        v = super().along_track_variance(row)
+        if self.st.ba_active:
+            r6, ra = row[:6], row[6:]
+            v += 2.0 * float(r6 @ self.Pba @ ra) + float(ra @ self.Pbb @ ra)
+        return v
+
     def start_accel_bias(self) -> None:
         self.Pba = np.zeros((6, 3))  # cross covariance of [dtheta, db] with the accelerometer-bias error
         self.Pbb = np.eye(3) * self.s.accel_bias_sigma0**2

@@ -12,7 +12,7 @@ from scipy.integrate import solve_ivp
 from fusionkit.estimators._quaternion_common import (
     QuaternionSettings,
     body_x_heading,
-    centripetal_magnitude,
+    centripetal_acceleration,
     course_prediction,
     course_variance,
     default_params,
@@ -111,7 +111,8 @@ def test_a_turn_in_an_outage_does_not_tilt_the_attitude(backend):
     # KITTI 2011_10_03_drive_0042: a 20 deg/s turn at 14 m/s (4.9 m/s^2 centripetal) with the GPS velocity
     # lost. The centripetal acceleration is perpendicular to gravity: the low-passed specific force's
     # magnitude grows by only 1.2 m/s^2, under accel_gate, and the old per-sample tilt update leaned
-    # the attitude into the turn; the gyro and the last GPS speed measure it, and gate the update
+    # the attitude into the turn; the gyro and the speed dead-reckoned since the last fix measure it, and it is
+    # removed
     rng = np.random.default_rng(3)
     v, w = 14.0, math.radians(20.0)
     n = int(60 * RATE)
@@ -130,11 +131,16 @@ def test_a_turn_in_an_outage_does_not_tilt_the_attitude(backend):
     _, out = _run(Mekf, backend, gyro, accel, t_gps, gps, gyro_bias_sigma0=math.radians(0.1))
     a = out["attitude"]
     roll = np.degrees(a.col("roll"))
-    # today's code: 1.4 deg, from the low-pass's tail after the turn (under the gate, down-weighted by
-    # centripetal_noise_density); before the fix: the attitude leaned into the turn by 20 deg and more
-    assert np.abs(roll[(a.t > 25.0) & (a.t < 60.0)]).max() < 2.0
+    # before the dead-reckoned speed: 1.4 deg, from the low-pass's tail after the turn (the update gated in it
+    # and down-weighted by the held speed's centripetal magnitude after it); before that the attitude leaned into
+    # the turn by 20 deg and more. Now the centripetal acceleration, the gyro rate times the speed dead-reckoned
+    # from the last fix (constant here), is removed from the low-passed specific force and the tilt update runs
+    # through the turn: 0.03 deg
+    sel = (a.t > 25.0) & (a.t < 60.0)
+    assert np.abs(roll[sel]).max() < 0.2
+    assert np.abs(np.degrees(a.col("pitch"))[sel]).max() < 0.2
     st = out["status"]
-    assert st.col("accel_gated")[(st.t > 31.0) & (st.t < 44.0)].min() == 1.0
+    assert st.col("accel_gated")[(st.t > 31.0) & (st.t < 44.0)].max() == 0.0
 
 
 def test_the_accelerometer_low_pass_is_current_when_an_outage_begins():
@@ -205,7 +211,7 @@ def test_centripetal_magnitude_and_rest_thresholds():
     rng = np.random.default_rng(4)
     for _ in range(5):
         w, v = rng.standard_normal(3), abs(rng.standard_normal()) * 10
-        assert centripetal_magnitude(w, v) == pytest.approx(np.linalg.norm(np.cross(w, [v, 0.0, 0.0])))
+        np.testing.assert_allclose(centripetal_acceleration(w, v), np.cross(w, [v, 0.0, 0.0]), rtol=0, atol=1e-12)
     s = QuaternionSettings.from_params(default_params(Mekf))
     # Rayleigh: P(speed > 3 sigma) = exp(-4.5) for a standing receiver
     speeds = np.hypot(*(s.gps_velocity_noise * rng.standard_normal((2, 200000))))
@@ -420,3 +426,41 @@ def test_the_correlated_course_variance_is_the_same_in_numpy_and_c():
     angle = 2.0 * np.linalg.norm(rot.quat_mul(rot.quat_conj(q_np), q_c)[:, 1:], axis=1)
     assert angle.max() < 1e-9, angle.max()
     np.testing.assert_allclose(o_c["bias"].values, o_np["bias"].values, atol=1e-12)
+
+
+@pytest.mark.parametrize("backend", BACKENDS)
+def test_a_turn_in_an_outage_with_a_speed_change_keeps_the_tilt(backend):
+    # KITTI 2011_10_03_drive_0042: the GPS velocity is lost at 19.7 m/s, the car slows to 14 m/s and turns 270
+    # deg, with an accelerometer bias the straight road before could not separate from the tilt. Held at the
+    # last fix's speed, the turn's centripetal acceleration (gyro rate times speed) was off by 6 m/s x 0.26 rad/s
+    # = 1.6 m/s^2: the filter distrusted gravity, the tilt was the gyro's, and its error, fixed in the navigation
+    # frame, turned with the body into a varying roll and pitch error. The speed dead-reckoned from the
+    # along-track specific force (gravity removed at the filter's tilt and bias, whose combination the fixes
+    # made consistent) gives the turn's centripetal acceleration: the tilt error stays the bias's, body-fixed
+    rng = np.random.default_rng(5)
+    n = int(90 * RATE)
+    t = np.arange(n) / RATE
+    # 20 m/s straight with fixes to 40 s; in the outage: slowing to 14 m/s by 45 s, a 15 deg/s right turn to
+    # 63 s (270 deg), speeding up to 18 m/s by 70 s, then straight
+    accel_x = np.select([(t >= 40.0) & (t < 45.0), (t >= 63.0) & (t < 70.0)], [-1.2, 4.0 / 7.0], 0.0)
+    speed = 20.0 + np.concatenate([[0.0], np.cumsum(accel_x[:-1]) / RATE])
+    rate = np.where((t >= 45.0) & (t < 63.0), math.radians(15.0), 0.0)
+    heading = np.concatenate([[0.0], np.cumsum(rate[:-1]) / RATE])
+    bias = np.array([0.2, -0.25, 0.0])  # m/s^2, about 0.02 g on each horizontal axis
+    gyro = np.column_stack([np.zeros(n), np.zeros(n), rate]) + 1e-4 * rng.standard_normal((n, 3))
+    # a level car, no roll: specific force = (v', r v, -g) in FRD
+    accel = np.column_stack([accel_x, speed * rate, np.full(n, -G)]) + bias + 0.01 * rng.standard_normal((n, 3))
+    t_gps = np.arange(0.0, 90.0, 1.0)
+    k = (t_gps * RATE).astype(int)
+    gps = _gps_rows(t_gps, speed[k])
+    gps[:, 0] = heading[k]
+    gps[:, 2], gps[:, 3] = speed[k] * np.cos(heading[k]), speed[k] * np.sin(heading[k])
+    gps[t_gps >= 40.0, 5] = 0.0
+    kw = {"gyro_bias_sigma0": math.radians(0.1), "accel_noise": 0.5, "gyro_noise": 0.001, "gps_min_speed": 0.5}
+    kw |= {"accel_dynamic_time": 0.2, "accel_bias_sigma0": 0.02 * G}
+    _, out = _run(Mekf, backend, gyro, accel, t_gps, gps, **kw)
+    a = out["attitude"]
+    sel = a.t > 40.0
+    sd = np.degrees([a.col("roll")[sel].std(), a.col("pitch")[sel].std()])
+    # the code before (the last fix's speed held): 1.17 / 1.26 deg; with the dead-reckoned speed 0.78 / 0.71
+    assert (sd < 1.0).all(), sd

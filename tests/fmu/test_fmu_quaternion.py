@@ -286,10 +286,10 @@ def test_quaternion_checkpoint_restored_mid_run_continues_exactly(fmus, tmp_path
     (f.setFMUstate if fmi == 2 else f.setFMUState)(state2)
     dr.t = t_mid
     np.testing.assert_array_equal(run(range(80, 160)), unbroken)
-    assert bytes(blob[:4]) == b"4SKF"  # the marker of this state layout, "FKS4" as a little-endian unsigned
+    assert bytes(blob[:4]) == b"5SKF"  # the marker of this state layout, "FKS5" as a little-endian unsigned
     with pytest.raises(FMICallException):  # a state of an older build (fields shifted) is refused
-        f.deSerializeFMUstate(b"3SKF" + bytes(blob[4:])) if fmi == 2 else f.deserializeFMUState(
-            b"3SKF" + bytes(blob[4:])
+        f.deSerializeFMUstate(b"4SKF" + bytes(blob[4:])) if fmi == 2 else f.deserializeFMUState(
+            b"4SKF" + bytes(blob[4:])
         )
     with pytest.raises(FMICallException):  # state-checked: a fixed parameter in step mode
         dr.set_real(["gyro_noise"], [0.02])
