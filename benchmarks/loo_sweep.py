@@ -132,8 +132,8 @@ KITTI_FIXED = {
 # The per-run cache's key holds this tag and KITTI_FIXED: entries of older code or other fixed values are never
 # reused (change the tag whenever the filter's GPS path changes what it computes: code_fingerprint does not see it)
 KITTI_CODE = (
-    "gps-v8:accel-bias-states,outage-considers-it,reversal-gate,vd-optional,first-fix-levels-tilt,gaps-dropped,"
-    "velocity-correlation"
+    "gps-v9:accel-bias-states,outage-considers-it,reversal-gate,vd-optional,first-fix-levels-tilt,gaps-dropped,"
+    "velocity-correlation,outage-dead-reckoned-speed"
 )
 NOTES_MARKER = "<!-- notes by hand: kept when the script rewrites the tables above -->"
 
