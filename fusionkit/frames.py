@@ -119,13 +119,17 @@ def nav_to_ned_matrix(nav: str) -> np.ndarray:
     raise FrameError(f"navigation frame {nav!r} is not one of {', '.join(NAV_FRAMES)}")
 
 
-def rotate_vectors(m: np.ndarray, v) -> np.ndarray:
-    """``m @ v`` for each row of ``v`` (shape (n, 3)); NaN rows stay NaN."""
+def rotate_vectors(m: np.ndarray, v, in_place: bool = False) -> np.ndarray:
+    """``m @ v`` for each row of ``v`` (shape (n, 3)); NaN rows stay NaN.
+
+    ``in_place``: ``v`` (a float64 array the caller owns and no longer needs) may be overwritten with the
+    result, which is then ``v`` itself, where ``m`` is diagonal (FLU <-> FRD, z up <-> down): one array and
+    one pass fewer, the same bits. Otherwise, or for any other ``m``, a new array as without it."""
     m = np.asarray(m, float)
     v = np.asarray(v, float)
     perm = _signed_permutation(m)
     if perm is not None and v.ndim == 2 and v.shape[1] == 3:
-        return _permute_signs(perm, v)
+        return _permute_signs(perm, v, in_place)
     # einsum, not ``v @ m.T``: a (n, 3) x (3, 3) matmul goes to a threaded BLAS, which took 1.2 s for an hour of
     # 286 Hz samples on a loaded 2-core machine against 0.1 s here (the same products and sums)
     return np.einsum("ij,nj->ni", m, v)
@@ -144,22 +148,31 @@ def _signed_permutation(m: np.ndarray) -> tuple[tuple[int, float], ...] | None:
     return tuple(out) if sorted(j for j, _ in out) == [0, 1, 2] else None
 
 
-def _permute_signs(perm: tuple[tuple[int, float], ...], v: np.ndarray) -> np.ndarray:
+def _permute_signs(perm: tuple[tuple[int, float], ...], v: np.ndarray, in_place: bool = False) -> np.ndarray:
     """:func:`rotate_vectors` by a signed permutation (the frame changes between ENU/NED, FLU/FRD, z up/down),
     with einsum's result bit for bit at a third of its time: einsum sums ``+0 + m_i0 v_0 + m_i1 v_1 + m_i2
     v_2``, so a -0 comes out +0, and a NaN or inf in one column makes the row's other columns NaN (0 * inf).
-    (Only the sign bit of a NaN may differ, which no comparison, sanitize or log reader sees.)"""
+    (Only the sign bit of a NaN may differ, which no comparison, sanitize or log reader sees.)
+    ``in_place``: see :func:`rotate_vectors` (a diagonal's signs are applied to ``v`` itself: each element is
+    read before it is written, and a sign change keeps an element finite or not, so the NaN rows below are
+    found the same in ``v`` after it)."""
     if tuple(j for j, _ in perm) == (0, 1, 2) and v.flags.c_contiguous and v.shape[0] <= _PATTERN_ROWS:
         # a diagonal (FLU <-> FRD, z up <-> down): one pass over the flat rows with a sign per element, not
         # three strided column passes (about 3 times faster on (n, 3) rows)
-        out = np.multiply(v.reshape(-1), _sign_pattern(tuple(s for _, s in perm), v.shape[0])).reshape(v.shape)
+        flat = v.reshape(-1)
+        signs = _sign_pattern(tuple(s for _, s in perm), v.shape[0])
+        if in_place and v.flags.writeable and v.dtype == np.float64:
+            out = v
+            np.multiply(flat, signs, out=flat)
+        else:
+            out = np.multiply(flat, signs).reshape(v.shape)
     else:
         out = np.empty(v.shape)
         for i, (j, sign) in enumerate(perm):
             np.multiply(v[:, j], sign, out=out[:, i])
     out += 0.0
-    finite = np.isfinite(v)
-    if not finite.all():
+    # a finite sum has no NaN or inf among its terms (one pass, no mask of the rows); only otherwise find them
+    if not np.isfinite(out.sum()) and not (finite := np.isfinite(v)).all():
         bad = ~finite
         for i, (j, _) in enumerate(perm):
             others = bad[:, [k for k in range(3) if k != j]].any(axis=1)

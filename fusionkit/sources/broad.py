@@ -101,13 +101,25 @@ def broad_blocks(path: Path, rows: int, fields: tuple[str, ...] = BROAD_FIELDS[:
 
     def blocks():
         with f:
+            dsets = {name: f[name] for name in fields}
             for a, b in row_blocks(n, rows):
-                out = {name: np.asarray(f[name][a:b], float) for name in fields}
+                out = {name: _read_rows(ds, a, b) for name, ds in dsets.items()}
                 if "movement" in out:
                     out["movement"] = out["movement"].reshape(-1)
                 yield out
 
     return n, rate, blocks()
+
+
+def _read_rows(ds, a: int, b: int) -> np.ndarray:
+    """Rows ``a:b`` of an HDF5 dataset as a new float64 array. A float64 dataset is read straight into an
+    uninitialised array (h5py's slicing zeroes its array before reading into it, a pass over every block);
+    any other type is converted by numpy, as :func:`load_broad` converts it."""
+    if ds.dtype != np.float64:
+        return np.asarray(ds[a:b], float)
+    out = np.empty((b - a, *ds.shape[1:]))
+    ds.read_direct(out, np.s_[a:b])
+    return out
 
 
 def _hdf5_rate(f, path: Path) -> float:
@@ -156,9 +168,10 @@ def _load_mat(path: Path) -> dict[str, np.ndarray]:
     return out
 
 
-def broad_sensor_to_frd(v_sensor) -> np.ndarray:
-    """BROAD sensor-frame vectors (z up) as body FRD vectors, shape (n, 3); same unit."""
-    return frames.rotate_vectors(SENSOR_TO_FRD, v_sensor)
+def broad_sensor_to_frd(v_sensor, in_place: bool = False) -> np.ndarray:
+    """BROAD sensor-frame vectors (z up) as body FRD vectors, shape (n, 3); same unit. ``in_place``: a float64
+    array the caller owns may be turned into the result (:func:`fusionkit.frames.rotate_vectors`)."""
+    return frames.rotate_vectors(SENSOR_TO_FRD, v_sensor, in_place)
 
 
 def broad_quat_to_ned_frd(q_enu_sensor) -> np.ndarray:
@@ -231,11 +244,14 @@ class BroadSource(RecordedSource):
             occluded = occluded_rows(d["opt_quat"])
             self.ctx.count("reference.nan_kept", int(np.count_nonzero(occluded)))
             # float64 arrays of the right shapes by construction; one time array for the five streams (so
-            # that the windows' time slices are shared too)
+            # that the windows' time slices are shared too). An HDF5 block's arrays are new ones, read for this
+            # block only: they become the FRD streams themselves (no second array); a .mat trial's blocks are
+            # views of the loaded file, converted into new arrays
+            gyr, acc, mag = d["imu_gyr"], d["imu_acc"], d["imu_mag"]
             yield {
-                "gyro": Chunk.of_arrays(GYRO, t, broad_sensor_to_frd(d["imu_gyr"])),
-                "accel": Chunk.of_arrays(ACCEL, t, broad_sensor_to_frd(d["imu_acc"])),
-                "mag": Chunk.of_arrays(MAG, t, broad_sensor_to_frd(d["imu_mag"])),
+                "gyro": Chunk.of_arrays(GYRO, t, broad_sensor_to_frd(gyr, gyr.flags.owndata)),
+                "accel": Chunk.of_arrays(ACCEL, t, broad_sensor_to_frd(acc, acc.flags.owndata)),
+                "mag": Chunk.of_arrays(MAG, t, broad_sensor_to_frd(mag, mag.flags.owndata)),
                 "reference": Chunk.of_arrays(
                     ATTITUDE, t, reference_values(d["opt_quat"], occluded) if want_ref else uncomputed(n, 7)
                 ),

@@ -164,19 +164,28 @@ def test_to_canonical_units_and_error_message():
     ids=["flu_frd", "enu_ned", "identity", "minus", "cycle"],
 )
 def test_rotate_vectors_by_a_signed_permutation_equals_einsum(m):
-    """The fast path for the frame changes gives einsum's products and sums, -0 and NaN included."""
+    """The fast path for the frame changes gives einsum's products and sums, -0 and NaN included, also when it
+    overwrites its input (``in_place``: a diagonal's result is the input array itself) and when finite values
+    sum to inf (the NaN rows are then looked for and none is found)."""
     rng = np.random.default_rng(7)
     specials = np.array([0.0, -0.0, np.nan, np.inf, -np.inf, 1.0, -1.0, 5e-324, -5e-324, 1e308, -1e308])
+    finite_specials = np.array([0.0, -0.0, 5e-324, 1e308, 1.7e308, -1e308])
     m = np.asarray(m, float)
     assert frames._signed_permutation(m) is not None
-    for _ in range(50):
+    diagonal = not (m - np.diag(np.diag(m))).any()
+    for k in range(60):
         v = rng.normal(size=(300, 3))
         mask = rng.random(v.shape) < 0.3
-        v[mask] = rng.choice(specials, size=int(mask.sum()))
-        got = frames.rotate_vectors(m, v)
+        v[mask] = rng.choice(specials if k < 50 else finite_specials, size=int(mask.sum()))
         want = np.einsum("ij,nj->ni", m, v)
-        same_bits = got.view(np.int64) == want.view(np.int64)
-        assert (same_bits | (np.isnan(got) & np.isnan(want))).all()
+        for in_place in (False, True):
+            arg = v.copy()
+            got = frames.rotate_vectors(m, arg, in_place=in_place)
+            same_bits = got.view(np.int64) == want.view(np.int64)
+            assert (same_bits | (np.isnan(got) & np.isnan(want))).all()
+            assert (got is arg) == (in_place and diagonal)
+            if got is not arg:
+                assert (arg.view(np.int64) == v.view(np.int64)).all()  # the input left as it was
 
 
 def test_rotate_vectors_general_matrix_unchanged():
