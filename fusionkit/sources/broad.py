@@ -63,13 +63,15 @@ def load_broad(path: Path) -> dict[str, np.ndarray]:
     return out
 
 
-def broad_blocks(path: Path, rows: int, fields: tuple[str, ...] = BROAD_FIELDS[:-1]):
+def broad_blocks(path: Path, rows: int, fields: tuple[str, ...] = BROAD_FIELDS[:-1], scratch: tuple[str, ...] = ()):
     """``(n, sampling_rate, blocks)``: the trial's row count, rate, and an iterator of its ``fields`` in blocks
     of ``rows`` rows (dicts as :func:`load_broad`'s without ``sampling_rate``).
 
-    An HDF5 trial is read by slices (only a block in memory, and only the fields asked for); a .mat file is
-    loaded whole (MATLAB v5 cannot be read in parts) and handed out in blocks. Every field's shape is checked
-    first, as :func:`load_broad` does.
+    An HDF5 trial is read by slices (only a block in memory, and only the fields asked for) into new arrays,
+    except the ``scratch`` fields: those of a float64 dataset are read into one array per field that the next
+    block overwrites (for a caller that has made what it keeps of them by then: no fresh memory per block); a
+    .mat file is loaded whole (MATLAB v5 cannot be read in parts) and handed out in blocks, views of it. Every
+    field's shape is checked first, as :func:`load_broad` does.
     """
     with open(path, "rb") as fh:
         magic = fh.read(8)
@@ -102,8 +104,9 @@ def broad_blocks(path: Path, rows: int, fields: tuple[str, ...] = BROAD_FIELDS[:
     def blocks():
         with f:
             dsets = {name: f[name] for name in fields}
+            kept = {name: np.empty((min(rows, n), *ds.shape[1:])) for name, ds in dsets.items() if name in scratch}
             for a, b in row_blocks(n, rows):
-                out = {name: _read_rows(ds, a, b) for name, ds in dsets.items()}
+                out = {name: _read_rows(ds, a, b, kept.get(name)) for name, ds in dsets.items()}
                 if "movement" in out:
                     out["movement"] = out["movement"].reshape(-1)
                 yield out
@@ -111,13 +114,14 @@ def broad_blocks(path: Path, rows: int, fields: tuple[str, ...] = BROAD_FIELDS[:
     return n, rate, blocks()
 
 
-def _read_rows(ds, a: int, b: int) -> np.ndarray:
-    """Rows ``a:b`` of an HDF5 dataset as a new float64 array. A float64 dataset is read straight into an
-    uninitialised array (h5py's slicing zeroes its array before reading into it, a pass over every block);
-    any other type is converted by numpy, as :func:`load_broad` converts it."""
+def _read_rows(ds, a: int, b: int, into: np.ndarray | None = None) -> np.ndarray:
+    """Rows ``a:b`` of an HDF5 dataset as a float64 array: a new one, or the first rows of ``into`` (an array of
+    at least ``b - a`` rows). A float64 dataset is read straight into an uninitialised array (h5py's slicing
+    zeroes its array before reading into it, a pass over every block); any other type is converted by numpy
+    into a new array, as :func:`load_broad` converts it."""
     if ds.dtype != np.float64:
         return np.asarray(ds[a:b], float)
-    out = np.empty((b - a, *ds.shape[1:]))
+    out = np.empty((b - a, *ds.shape[1:])) if into is None else into[: b - a]
     ds.read_direct(out, np.s_[a:b])
     return out
 
@@ -220,7 +224,8 @@ class BroadSource(RecordedSource):
         self.path = require_file(resolve_path(self.p["path"], ctx), "BROAD trial")
         # the movement flag is read only when something reads it; the reference always (its NaN rows are counted)
         fields = tuple(f for f in BROAD_FIELDS[:-1] if f != "movement" or ctx.wants("movement"))
-        n, self.sampling_rate, blocks = broad_blocks(self.path, self.p["block_rows"], fields)
+        # the optical quaternions are only read to make the reference (new arrays) and count its occluded rows
+        n, self.sampling_rate, blocks = broad_blocks(self.path, self.p["block_rows"], fields, scratch=("opt_quat",))
         self._set_blocks(
             self._convert(blocks),
             sanitized=("gyro", "accel", "mag"),
