@@ -21,7 +21,6 @@ node.param=value`` overrides pass through the same checks.
 
 from __future__ import annotations
 
-import difflib
 import math
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -37,6 +36,13 @@ from .units import UnitError, parse_quantity
 
 TOP_KEYS = ("name", "description", "chunk", "nodes", "evaluate", "log", "fusionkit")
 NODE_KEYS = ("plugin", "params", "inputs", "doc")
+
+
+def _close_matches(word: str, options: list[str], n: int = 1) -> list[str]:
+    """``difflib.get_close_matches``, imported only for an error message (a valid graph does not need it)."""
+    import difflib
+
+    return difflib.get_close_matches(word, options, n=n)
 
 
 @dataclass
@@ -206,7 +212,7 @@ def check_param(param: Param, value: Any, base_dir: str = ".") -> Any:
         if not isinstance(value, str):
             raise ValueError(f"{value!r} is not a string ({_allowed(param)})")
         if param.choices is not None and value not in param.choices:
-            close = difflib.get_close_matches(value, [str(c) for c in param.choices], n=1)
+            close = _close_matches(value, [str(c) for c in param.choices], n=1)
             hint = f"; did you mean {close[0]!r}?" if close else ""
             raise ValueError(f"{value!r} is not allowed: use one of {', '.join(map(repr, param.choices))}{hint}")
         return value
@@ -372,7 +378,7 @@ def parse_graph(
         for port, src in inputs_raw.items():
             pp = p + ("inputs", port)
             if port not in port_names:
-                close = difflib.get_close_matches(str(port), port_names, n=1)
+                close = _close_matches(str(port), port_names, n=1)
                 hint = f"; did you mean {close[0]!r}?" if close else ""
                 err(
                     f"plugin {info.name!r} has no input port {port!r}{hint} (inputs: "
@@ -409,7 +415,7 @@ def parse_graph(
             if a not in specs:
                 if a in nodes_raw:
                     continue  # that node's own error is reported already
-                close = difflib.get_close_matches(a, list(nodes_raw), n=1)
+                close = _close_matches(a, list(nodes_raw), n=1)
                 hint = f"; did you mean {close[0]!r}?" if close else ""
                 err(f"wire {a}.{b}: no node {a!r}{hint}", pp, name, fld)
                 continue
@@ -465,7 +471,7 @@ def _check_params(info: PluginInfo, raw: dict, base_dir: str, node: str, p: tupl
     values: dict[str, Any] = {}
     for k, v in raw.items():
         if k not in schema:
-            close = difflib.get_close_matches(str(k), list(schema), n=1)
+            close = _close_matches(str(k), list(schema), n=1)
             hint = f"; did you mean {close[0]!r}?" if close else ""
             err(
                 f"plugin {info.name!r} has no parameter {k!r}{hint} (parameters: {', '.join(schema) or 'none'})",

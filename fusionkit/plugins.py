@@ -18,7 +18,6 @@ that fails to import.
 
 from __future__ import annotations
 
-import difflib
 import os
 from dataclasses import dataclass, field
 from typing import TYPE_CHECKING, Any, Iterable
@@ -267,6 +266,8 @@ class Registry:
         raise KeyError(self.unknown_message(name))
 
     def unknown_message(self, name: str) -> str:
+        import difflib  # only for this message: a run that finds its plugins does not import it
+
         close = difflib.get_close_matches(name, [*self.plugins, *self.lazy], n=3, cutoff=0.5)
         hint = f"; did you mean {', '.join(repr(c) for c in close)}?" if close else ""
         if name in self.disabled:
