@@ -190,3 +190,59 @@ def test_the_readers_dispatch_on_the_format_version(tmp_path):
         reader.log_version = orig
     assert "/src" in old.streams and len(old.streams["/src/accel"]) < len(c.streams["/src/accel"])
     assert len(old.streams["/src"].rtype.fields) == 3 + 3 + 7
+
+
+def write_nodes(path, data, window=0.37, chunk_size=6000, skip=None, **kw):
+    """Log ``data`` as the runtime does, one ``log_outputs`` call per node and window; ports whose times equal
+    the node's first port's carry that port's very time array (as a C driver's ports do). ``skip``: (topic,
+    first, last) windows in which that port logs nothing."""
+    t0 = min(float(c.t[0]) for c in data.values())
+    t1 = max(float(c.t[-1]) for c in data.values())
+    edges = np.arange(t0, t1 + window, window)
+    nodes: dict[str, list[str]] = {}
+    for topic in data:
+        nodes.setdefault(topic.split("/")[1], []).append(topic)
+    logged: dict[str, list[Chunk]] = {}
+    with StageLogger(path, {"graph": {"name": "nodes"}}, chunk_size=chunk_size, **kw) as log:
+        for k, (a, b) in enumerate(zip(edges[:-1], edges[1:])):
+            for topics in nodes.values():
+                outs, lead = {}, None
+                for topic in topics:
+                    ch = data[topic]
+                    if skip and topic == skip[0] and skip[1] <= k <= skip[2]:
+                        continue
+                    i, j = np.searchsorted(ch.t, [a, b], side="left")
+                    if j <= i:
+                        continue
+                    tw = ch.t[i:j]
+                    if lead is None:
+                        lead = tw
+                    elif tw.tobytes() == lead.tobytes():
+                        tw = lead
+                    outs[topic] = Chunk.of_arrays(ch.rtype, tw, ch.values[i:j])
+                    logged.setdefault(topic, []).append(ch.slice(int(i), int(j)))
+                log.log_outputs({p: p for p in outs}, outs)
+        log.close({"status": "ok"})
+    return {
+        t: Chunk(p[0].rtype, np.concatenate([c.t for c in p]), np.vstack([c.values for c in p]))
+        for t, p in logged.items()
+    }
+
+
+@pytest.mark.parametrize(
+    "skip", [None, ("/src/gyro", 3, 7), ("/src/accel", 5, 9), ("/src/gyro", 0, 2), ("/src/reference", 50, 10_000)]
+)
+@pytest.mark.parametrize("kw", [{}, {"background": False}, {"filler": "numpy", "chunk_size": 2500}])
+def test_a_node_s_window_logged_in_one_call_reads_back_bit_for_bit(tmp_path, skip, kw):
+    """The runtime's hand-over (StageLogger.log_outputs: every port of a node's window, then one chunk-size
+    check), whichever port skips windows (the first one too), across chunk ends at which every staged member
+    of the node message waits for the rest of a window (no chunk is written then), with either filler."""
+    data = streams(np.random.default_rng(7))
+    path = tmp_path / "x.mcap"
+    want = write_nodes(path, data, skip=skip, **kw)
+    c = read_log(path)
+    assert not c.damage and c.status == "ok"
+    assert_same(c.streams, want)
+    assert_same(walked(path, list(want)), want)
+    counts, _ = channel_counts(path)
+    assert counts.get("/src", 0) > 0
