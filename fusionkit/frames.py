@@ -172,7 +172,9 @@ def _permute_signs(perm: tuple[tuple[int, float], ...], v: np.ndarray, in_place:
             np.multiply(v[:, j], sign, out=out[:, i])
     out += 0.0
     # a finite sum has no NaN or inf among its terms (one pass, no mask of the rows); only otherwise find them
-    if not np.isfinite(out.sum()) and not (finite := np.isfinite(v)).all():
+    with np.errstate(over="ignore", invalid="ignore"):  # inf, or huge values summed to inf: the mask below decides
+        total = out.sum()
+    if not np.isfinite(total) and not (finite := np.isfinite(v)).all():
         bad = ~finite
         for i, (j, _) in enumerate(perm):
             others = bad[:, [k for k in range(3) if k != j]].any(axis=1)

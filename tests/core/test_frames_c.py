@@ -8,6 +8,7 @@ from pathlib import Path
 
 import numpy as np
 import pytest
+import scipy
 
 from fusionkit import frames, native
 from fusionkit.math.rotations import euler_to_matrix, euler_to_quat
@@ -32,9 +33,19 @@ def both(fn, *args):
     return got, want
 
 
+# The kernel follows scipy 1.17's compiled as_euler operation for operation; another scipy may round its
+# last bit differently, which is no fault of the kernel: there the two must agree to 1e-15 (rad or unit
+# quaternion components), with NaN in the same places.
+SCIPY_CHECKED = "1.17."
+
+
 def assert_bits(got, want):
     assert got.shape == want.shape
-    assert (got.view(np.int64) == want.view(np.int64)).all(), "not bit-equal"
+    if scipy.__version__.startswith(SCIPY_CHECKED):
+        assert (got.view(np.int64) == want.view(np.int64)).all(), "not bit-equal"
+    else:
+        assert (np.isnan(got) == np.isnan(want)).all()
+        np.testing.assert_allclose(got, want, rtol=0, atol=1e-15, equal_nan=True)
 
 
 def quaternions(seed, n=20000):
