@@ -116,23 +116,23 @@ def fmu_build(tmp_path_factory):
 # `make test` deals whole files out to the workers (pytest-xdist, --dist loadfile) in the order collected, and
 # the slow files sit at the end of that order (tests/test_*.py): dealt last, one of them is the run's tail,
 # one worker busy and the other idle. So the files of SLOWEST (the slowest measured on the 2-core machine,
-# session 7, by the sum of their tests' setup, call and teardown seconds) run first, slowest first; every
+# session 7, with the compiler cache, by the sum of their tests' setup, call and teardown seconds) run first, slowest first; every
 # other file keeps its collected place after them. Only the files' order changes, never a file's tests' order.
 SLOWEST = (
     "tests/estimators/test_quaternion_c.py",
-    "tests/test_packaging.py",
-    "tests/test_wheel.py",
     "tests/test_examples.py",
+    "tests/test_packaging.py",
+    "tests/estimators/test_backends.py",
     "tests/fmu/test_fmu_export.py",
+    "tests/estimators/test_mekf_c_updates.py",
+    "tests/test_wheel.py",
+    "tests/evaluate/test_batch.py",
+    "tests/reliability/test_dask_cluster.py",
+    "tests/estimators/test_gps_causes.py",
+    "tests/core/test_log_cli.py",
+    "tests/reliability/test_dask_no_shared_fs.py",
     "tests/fmu/test_fmu_quaternion.py",
     "tests/fmu/test_fmu_recorded.py",
-    "tests/fmu/test_from_graph.py",
-    "tests/fmu/test_fmu_quaternion_gps.py",
-    "tests/estimators/test_backends.py",
-    "tests/fuzz/test_fuzz_fmu.py",
-    "tests/reliability/test_dask_no_shared_fs.py",
-    "tests/estimators/test_mekf_c_updates.py",
-    "tests/evaluate/test_batch.py",
 )
 
 
