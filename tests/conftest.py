@@ -116,8 +116,9 @@ def fmu_build(tmp_path_factory):
 # `make test` deals whole files out to the workers (pytest-xdist, --dist loadfile) in the order collected, and
 # the slow files sit at the end of that order (tests/test_*.py): dealt last, one of them is the run's tail,
 # one worker busy and the other idle. So the files of SLOWEST (the slowest measured on the 2-core machine,
-# session 7, with the compiler cache, by the sum of their tests' setup, call and teardown seconds) run first, slowest first; every
-# other file keeps its collected place after them. Only the files' order changes, never a file's tests' order.
+# session 7, with the compiler cache, by the sum of their tests' setup, call and teardown seconds) run
+# first, slowest first; every other file keeps its collected place after them. Only the files' order
+# changes, never a file's tests' order.
 SLOWEST = (
     "tests/estimators/test_quaternion_c.py",
     "tests/test_examples.py",
