@@ -222,7 +222,9 @@ def available() -> bool:
         if not getattr(available, "_warned", False):
             available._warned = True  # type: ignore[attr-defined]
             warnings.warn(
-                f"fusionkit C core unavailable, using the numpy estimators: {exc}", RuntimeWarning, stacklevel=2
+                f"fusionkit C core unavailable, using the numpy reference code (estimators, tilt_heading, frames): {exc}",
+                RuntimeWarning,
+                stacklevel=2,
             )
         return False
 
