@@ -146,7 +146,10 @@ def main() -> None:
             if ir / len(t) >= 20:
                 per = (
                     f", {ir / refreshes:,.0f} per refresh"
-                    if refreshes and ("value_matrix" in name or "refresh" in name or "observer_gain" in name)
+                    if refreshes
+                    and any(
+                        k in name for k in ("value_matrix", "refresh", "observer_gain", "lu_solve", "block_columns")
+                    )
                     else ""
                 )
                 print(f"  {name:40s} {ir / len(t):8,.0f} per sample{per}")

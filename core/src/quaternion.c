@@ -26,14 +26,16 @@
 #define FKQ_UNROLL
 #endif
 
-/* The observer gain's block solve (value_matrix_structured, with the 12x12 LU inlined into it) compiled twice where the
- * package build asks for it (CMakeLists.txt defines FKQ_DISPATCH_AVX2 for GCC and Clang on x86-64 Linux): an
- * AVX2 clone and the baseline one, chosen once at load time by the CPU (an ifunc), so the library stays
- * portable. Without FMA contraction (-ffp-contract=off) and with the same operations in the same order, the
+/* The observer gain's block solve (value_matrix_structured and the functions it calls, lu_solve and block_columns_*)
+ * compiled twice where the package build asks for it (CMakeLists.txt defines FKQ_DISPATCH_AVX2 for GCC and Clang on
+ * x86-64 Linux): an AVX2 clone and the baseline one, chosen once at load time by the CPU (an ifunc), so the library
+ * stays portable. Without FMA contraction (-ffp-contract=off) and with the same operations in the same order, the
  * two clones give the same bits (the AVX2 clone does two or four lanes per instruction where the baseline does
- * one or two; the attitude of a BROAD 02 run is identical to the last bit); with the gain refreshed every sample
- * on BROAD 02 the solve takes 3,756 instead of 5,807 instructions per refresh (benchmarks/callgrind_quaternion.py,
- * with and without --no-dispatch; 4,081 and 6,315 before pade2_closed_form). */
+ * one or two; tests/estimators/test_quaternion_dispatch.py compares the two builds on a BROAD trial); with the gain
+ * refreshed every sample on BROAD 02 the solve takes 3,386 instead of 5,603 instructions per refresh
+ * (benchmarks/callgrind_quaternion.py, with and without --no-dispatch: lu_solve, value_matrix_structured and
+ * block_columns_scalar_bias; 3,756 and 5,807 before session 7's block_columns_scalar_bias, 4,081 and 6,315 before
+ * pade2_closed_form). */
 #if defined(FKQ_DISPATCH_AVX2) && defined(__GNUC__) && defined(__x86_64__)
 #define FKQ_GAIN_CLONES __attribute__((target_clones("avx2", "default")))
 #else
@@ -43,7 +45,7 @@
  * (their own calls, mekf_correct and the rest, stay calls of the baseline code; flattening all of them into
  * the driver made mekf 8.7 % slower), the same bits. On BROAD 02 (benchmarks/callgrind_quaternion.py) mekf
  * takes 3,450 instead of 3,604 instructions per sample, bplpo quaternion (default refresh) 3,489 instead of
- * 3,590. */
+ * 3,590 (before session 7's block_columns_scalar_bias; 3,443 with it). */
 #define FKQ_DRIVE_CLONES FKQ_GAIN_CLONES
 
 /* Pairs of doubles for the covariance's rows (6 = 3 pairs): GCC's and Clang's vector extension, which each
@@ -1095,7 +1097,19 @@ static void mekf_correct(fkq_state *s, int channel, const double *Hb, const doub
 
 /* The block system of _value_matrix_structured, [A | B] with A (12, 12) and B (12, 6) side by side in
  * rows of 18: the last 6 rows of A^-1 B (the new W) by LU with partial pivoting, into X (6x6). One row
- * operation covers A and B together, and the back substitution stops after W (T is not needed). */
+ * operation covers A and B together, and the back substitution stops after W (T is not needed).
+ *
+ * Structure, checked (session 7) for a cheaper solve: in 3x3 blocks (rows r0..r3 of Nm and Np; unknowns T_att,
+ * T_bias, W_att, W_bias), with pade2_closed_form's blocks, A = [C | D], C = -Nm_x + Nm_lam W (12x6, dense: W = -Sigma0
+ * is dense), D = Np_lam = [[e02 + y02, -Ga c^2 g], [Ga c^2 g, -gb c I], [e22 + y22, K c^2 g + c I], [0, e33 I]]
+ * (bplpo_refresh's bias block Gb = gb I). A is not symmetric (D's row block 3 is [0, e33 I], A's column block 2 below
+ * row block 0 is not the transpose of its row), so LDL^T / Cholesky do not apply; no part of A is constant between
+ * refreshes (omega, Ga from the attitude, c from the horizon and W from the last Sigma all change), so there is
+ * nothing to factor once; the only exact zeros are D's block (3, 2) and the zeros of its scalar blocks, which the
+ * elimination fills in from the first column on, and a fixed pivot order on them (e.g. W_bias from row block 3
+ * through e33, a Schur complement of the rest) is not safe, as -gb c grows with the rest channel's weight 1 / r
+ * while e33 stays near 1: partial pivoting stays. What the structure does save is in the products that form C
+ * (block_columns, scalar_bias). */
 enum { LU_N = 12, LU_W = 18 };
 FKQ_INLINE int lu_solve_w(double (*restrict M)[LU_W], double X[36])
 {
@@ -1344,9 +1358,13 @@ static void pade_generic(const fkq_workspace *w, const double omega[3], const do
     }
 }
 
-/* Columns 0 to 5 of a block's system: -Nm[:, :l] + Nm[:, l:] W */
+/* Columns 0 to 5 of a block's system: -Nm[:, :l] + Nm[:, l:] W. With scalar_bias (a constant where it is
+ * inlined), for pade2_closed_form's Nm with a bias block Gb = gb I (bplpo_refresh's GRG: the rest channel's I / r, or
+ * 0): Nm[:, l:]'s row blocks 1 and 3 are [Ga c^2 g, gb c I] and [0, (1 + qb gb c^2 g) I], so the products with their
+ * structural zeros are left out; the other terms are added in the same order, which gives the same sums (a zero
+ * term changes at most the sign of a zero sum; tests/estimators/test_quaternion_gain_solve.py). */
 FKQ_INLINE void block_columns(double (*restrict Mx)[LU_W], double (*restrict NMX)[6], double (*restrict NML)[6],
-                              const double *restrict Wn)
+                              const double *restrict Wn, const int scalar_bias)
 {
     FKQ_UNROLL
     for (int i = 0; i < LU_N; i++) {
@@ -1356,6 +1374,8 @@ FKQ_INLINE void block_columns(double (*restrict Mx)[LU_W], double (*restrict NMX
         for (int j = 0; j < 6; j++) acc[j] = NMX[i][j];
         FKQ_UNROLL
         for (int n = 0; n < 6; n++) {
+            if (scalar_bias && i >= 3 && i < 6 && n >= 3 && n != i) continue;
+            if (scalar_bias && i >= 9 && n != i - 6) continue;
             const double cn = NML[i][n];
             FKQ_UNROLL
             for (int j = 0; j < 6; j++) acc[j] += cn * Wn[6 * n + j];
@@ -1365,11 +1385,49 @@ FKQ_INLINE void block_columns(double (*restrict Mx)[LU_W], double (*restrict NMX
     }
 }
 
+/* The two forms of block_columns and the LU, each compiled once (and each cloned for AVX2) and called: inlined into
+ * value_matrix_structured, at its two call sites (one interval, several), they made that function 58 KB in its AVX2
+ * clone, more than the first-level instruction cache (32 KB); a call costs a few instructions per refresh. */
+FKQ_GAIN_CLONES __attribute__((noinline))
+static void block_columns_full(double (*restrict Mx)[LU_W], double (*restrict NMX)[6], double (*restrict NML)[6],
+                               const double *restrict Wn)
+{
+    block_columns(Mx, NMX, NML, Wn, 0);
+}
+
+FKQ_GAIN_CLONES __attribute__((noinline))
+static void block_columns_scalar_bias(double (*restrict Mx)[LU_W], double (*restrict NMX)[6],
+                                      double (*restrict NML)[6], const double *restrict Wn)
+{
+    block_columns(Mx, NMX, NML, Wn, 1);
+}
+
+FKQ_GAIN_CLONES __attribute__((noinline))
+static int lu_solve(double (*restrict Mx)[LU_W], double *restrict Wn)
+{
+    return lu_solve_w(Mx, Wn);
+}
+
+/* which structure of GRG value_matrix_structured may use (bplpo_refresh knows it, fkq_observer_gain tests it) */
+enum { GRG_BLOCK_DIAGONAL = 1, GRG_SCALAR_BIAS = 2 };
+
+static int grg_structure(const double GRG[36])
+{
+    int st = GRG_BLOCK_DIAGONAL | GRG_SCALAR_BIAS;
+    for (int i = 0; i < 3; i++)
+        for (int j = 0; j < 3; j++) {
+            if (GRG[6 * i + j + 3] != 0.0 || GRG[6 * (i + 3) + j] != 0.0) st &= ~GRG_BLOCK_DIAGONAL;
+            if (i != j ? GRG[6 * (i + 3) + j + 3] != 0.0 : GRG[6 * (i + 3) + j + 3] != GRG[21]) st &= ~GRG_SCALAR_BIAS;
+        }
+    return st;
+}
+
 /* _value_matrix_structured(F_model^T, GRG, W, Sigma0, N, M, T) with W = diag(qg I, qb I) and
  * F_model = [[-[w x], -I], [0, 0]]: Sigma (6x6, symmetrised). */
 FKQ_GAIN_CLONES
 static int value_matrix_structured(const fkq_params *p, const fkq_workspace *w, const double omega[3],
-                                   const double GRG[36], const double S0[36], double T, double Sigma[36])
+                                   const double GRG[36], int structure, const double S0[36], double T,
+                                   double Sigma[36])
 {
     enum { L = 6, L2 = 12 };
     const int N = p->hybrid_intervals, M = p->hybrid_order;
@@ -1378,12 +1436,11 @@ static int value_matrix_structured(const fkq_params *p, const fkq_workspace *w, 
     /* TM: the block system's constant columns (Np[:, l:] and Np[:, :l], columns 6 to 17 of Mx below);
      * NMX = -Nm[:, :l] and NML = Nm[:, l:], from which each block forms columns 0 to 5 */
     double TM[LU_N][LU_W], NMX[LU_N][L], NML[LU_N][L];
-    int diagonal = 1;   /* GRG block-diagonal (each row touches the attitude or the bias block): M = 2 in closed form */
-    for (int i = 0; i < 3; i++)
-        for (int j = 0; j < 3; j++)
-            if (GRG[L * i + j + 3] != 0.0 || GRG[L * (i + 3) + j] != 0.0) diagonal = 0;
-    if (M == 2 && diagonal) pade2_closed_form(omega, GRG, qg, w->qb, c, w->pade[2], TM, NMX, NML);
+    /* GRG block-diagonal (each row touches the attitude or the bias block): M = 2 in closed form */
+    const int closed = M == 2 && (structure & GRG_BLOCK_DIAGONAL);
+    if (closed) pade2_closed_form(omega, GRG, qg, w->qb, c, w->pade[2], TM, NMX, NML);
     else pade_generic(w, omega, GRG, qg, c, M, TM, NMX, NML);
+    const int scalar_bias = closed && (structure & GRG_SCALAR_BIAS);
     /* [Np_lam, -Nm_x + Nm_lam W] [W_{n-1}; -T_n] = Np_x with W = -V, V_N = S0. The unknowns in the order
      * [-T_n; W_{n-1}] (the columns of A swapped): for the short horizons of the estimators the matrix is
      * then close to [[-I, 0], [-S, I]], so the pivoting seldom swaps rows. With one interval (the default)
@@ -1391,16 +1448,16 @@ static int value_matrix_structured(const fkq_params *p, const fkq_workspace *w, 
     double Wn[36];
     FKQ_UNROLL
     for (int i = 0; i < 36; i++) Wn[i] = -S0[i];
-    if (N == 1) {
-        block_columns(TM, NMX, NML, Wn);
-        if (lu_solve_w(TM, Wn) != FKQ_OK) return FKQ_ERR_SINGULAR;
-    } else {
-        for (int blk = 0; blk < N; blk++) {
-            double Mx[LU_N][LU_W];
+    double Mx[LU_N][LU_W];
+    for (int blk = 0; blk < N; blk++) {
+        double (*A)[LU_W] = TM;
+        if (N > 1) {
             memcpy(Mx, TM, sizeof Mx);
-            block_columns(Mx, NMX, NML, Wn);
-            if (lu_solve_w(Mx, Wn) != FKQ_OK) return FKQ_ERR_SINGULAR;
+            A = Mx;
         }
+        if (scalar_bias) block_columns_scalar_bias(A, NMX, NML, Wn);
+        else block_columns_full(A, NMX, NML, Wn);
+        if (lu_solve(A, Wn) != FKQ_OK) return FKQ_ERR_SINGULAR;
     }
     FKQ_UNROLL
     for (int i = 0; i < L; i++)
@@ -1422,7 +1479,7 @@ int fkq_observer_gain(const fkq_params *p, const fkq_workspace *w, const double 
     for (int i = 0; i < 6; i++)
         FKQ_UNROLL
         for (int j = i; j < 6; j++) S0[6 * i + j] = S0[6 * j + i] = 0.5 * (Sigma0[6 * i + j] + Sigma0[6 * j + i]);
-    int st = value_matrix_structured(p, w, omega_hat, GRG, S0, T, Sigma);
+    int st = value_matrix_structured(p, w, omega_hat, GRG, grg_structure(GRG), S0, T, Sigma);
     if (st != FKQ_OK) return st;
     /* L = Sigma HR, column by column over the block each row touches */
     for (int j = 0; j < e; j++) {
@@ -1490,7 +1547,8 @@ static int bplpo_refresh(const fkq_params *p, const fkq_workspace *w, fkq_state 
     }
     /* s->P is symmetric (every refresh stores a symmetric Sigma; _initialize and reset_down_variance write
      * symmetric ones), so it goes in as it is, without fkq_observer_gain's symmetrisation */
-    int st = value_matrix_structured(p, w, s->omega_hat, GRG, s->P, T, Sigma);
+    /* GRG as built here: block-diagonal, its bias block the rest channel's I / r or 0 */
+    int st = value_matrix_structured(p, w, s->omega_hat, GRG, GRG_BLOCK_DIAGONAL | GRG_SCALAR_BIAS, s->P, T, Sigma);
     if (st == FKQ_OK) {
         /* a non-finite Sigma (an overflow from an extreme input) is refused like a singular system */
         /* x * 0 is 0 for a finite x and NaN for inf or NaN: four independent sums of them (a cheap test) */

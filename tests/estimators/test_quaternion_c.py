@@ -409,7 +409,7 @@ def test_state_round_trip(cls, extra, magnet_sim):
 # ----------------------------------------------------------------------------------------------
 
 
-@pytest.mark.parametrize("N,M,T", [(1, 2, 0.0035), (1, 2, 0.028), (2, 3, 0.05), (3, 1, 0.2), (1, 4, 0.5)])
+@pytest.mark.parametrize("N,M,T", [(1, 2, 0.0035), (1, 2, 0.028), (2, 2, 0.05), (2, 3, 0.05), (3, 1, 0.2), (1, 4, 0.5)])
 @pytest.mark.parametrize(
     "channels", [("accel",), ("accel", "mag"), ("accel", "mag", "rest"), ("rest",), ("accel", "mixed")]
 )
