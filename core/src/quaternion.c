@@ -62,6 +62,7 @@ FKQ_INLINE fkv2 v2_1(double a) { const fkv2 v = {a, a}; return v; }
 FKQ_INLINE fkv2 v2_add(fkv2 a, fkv2 b) { return a + b; }
 FKQ_INLINE fkv2 v2_sub(fkv2 a, fkv2 b) { return a - b; }
 FKQ_INLINE fkv2 v2_mul(fkv2 a, fkv2 b) { return a * b; }
+FKQ_INLINE fkv2 v2_neg(fkv2 a) { return -a; }
 FKQ_INLINE double v2_lo(fkv2 v) { return v[0]; }
 FKQ_INLINE double v2_hi(fkv2 v) { return v[1]; }
 FKQ_INLINE fkv2 v2_make(double lo, double hi) { const fkv2 v = {lo, hi}; return v; }
@@ -73,6 +74,7 @@ FKQ_INLINE fkv2 v2_1(double a) { fkv2 v; v.lo = v.hi = a; return v; }
 FKQ_INLINE fkv2 v2_add(fkv2 a, fkv2 b) { a.lo = a.lo + b.lo; a.hi = a.hi + b.hi; return a; }
 FKQ_INLINE fkv2 v2_sub(fkv2 a, fkv2 b) { a.lo = a.lo - b.lo; a.hi = a.hi - b.hi; return a; }
 FKQ_INLINE fkv2 v2_mul(fkv2 a, fkv2 b) { a.lo = a.lo * b.lo; a.hi = a.hi * b.hi; return a; }
+FKQ_INLINE fkv2 v2_neg(fkv2 a) { a.lo = -a.lo; a.hi = -a.hi; return a; }
 FKQ_INLINE double v2_lo(fkv2 v) { return v.lo; }
 FKQ_INLINE double v2_hi(fkv2 v) { return v.hi; }
 FKQ_INLINE fkv2 v2_make(double lo, double hi) { fkv2 v; v.lo = lo; v.hi = hi; return v; }
@@ -1243,6 +1245,13 @@ static unsigned block_matmul(const double *restrict A, unsigned ma, const double
  * reads, without Y and Ev as 12x12 arrays: Np = Ev + Od into the block system's columns 6 to 17 (Np[:, 6:], then
  * Np[:, :6]), -Nm[:, :6] = Od - Ev and Nm[:, 6:] = Ev - Od, each entry the same sum of the same rounded Ev and Od entries as the generic path
  * (a structural zero of Y or Ev is written as 0.0, which changes at most the sign of a zero). */
+/* a pair's two lanes to p[0], p[1], or its low lane alone to p[0] (one: a constant where it is called) */
+FKQ_INLINE void pade2_store(double *p, fkv2 v, const int one)
+{
+    if (one) p[0] = v2_lo(v);
+    else v2_st(p, v);
+}
+
 FKQ_INLINE void pade2_closed_form(const double omega[3], const double GRG[36], double qg, double qb, double c,
                                   double g, double (*restrict TM)[LU_W], double (*restrict NMX)[6],
                                   double (*restrict NML)[6])
@@ -1270,37 +1279,72 @@ FKQ_INLINE void pade2_closed_form(const double omega[3], const double GRG[36], d
             KG[3 * i + j] = s;
         }
     const double c2 = c * c * g;
+    /* the entries (i, j) of the nine blocks, columns j = 0 and 1 as the two lanes of a pair and column 2 in a pair's
+     * low lane (two or four lanes an instruction; each lane the same operations, in the same order, as the scalar
+     * expressions written beside them, so the same bits) */
+    const fkv2 vc2 = v2_1(c2), vc = v2_1(c), vmc = v2_1(-c), vqg = v2_1(qg), vqb = v2_1(qb), vmqb = v2_1(-qb);
+    const fkv2 vm2qg = v2_1(-2.0 * qg);
     FKQ_UNROLL
     for (int i = 0; i < 3; i++)
         FKQ_UNROLL
-        for (int j = 0; j < 3; j++) {
-            const double eye = i == j ? 1.0 : 0.0;
-            const double a = (K2[3 * i + j] + qg * Ga[3 * i + j]) * c2;
+        for (int j = 0; j < 3; j += 2) {
+            const int one = j == 2;   /* column 2 alone: the pair's high lane repeats it and is not stored */
+            const int jh = one ? j : j + 1;
+            const fkv2 eye = v2_make(i == j ? 1.0 : 0.0, i == jh ? 1.0 : 0.0);
+            const fkv2 ga = v2_make(Ga[3 * i + j], Ga[3 * i + jh]), gb = v2_make(Gb[3 * i + j], Gb[3 * i + jh]);
+            /* K's row 1, columns 0 and 1, is (wz, 0): formed as wz (1, 0), not as {wz, 0.0}, which GCC builds with
+             * an AVX instruction that valgrind 3.19 cannot run (callgrind_quaternion.py); the same value up to the
+             * sign of the zero */
+            const fkv2 k = i == 1 && j == 0 ? v2_mul(v2_1(wz), v2_make(1.0, 0.0)) : v2_make(K[3 * i + j], K[3 * i + jh]);
+            const fkv2 k2 = v2_make(K2[3 * i + j], K2[3 * i + jh]);
+            const fkv2 kg = v2_make(KG[3 * i + j], KG[3 * i + jh]), kgt = v2_make(KG[3 * j + i], KG[3 * jh + i]);
+            const fkv2 mk = v2_neg(k), meye = v2_neg(eye);
+            /* a = (K2 + qg Ga) c2 */
+            const fkv2 a = v2_mul(v2_add(k2, v2_mul(vqg, ga)), vc2);
             /* Ev's blocks (row block r, column block b) as e_rb, Od = Y's as y_rb; Y's entries as the generic
              * path forms them: F_model^T c, GRG (-c), W (-c), -(F_model^T)^T (-c) */
-            const double k = K[3 * i + j];
-            const double e00 = eye + a, e02 = -(KG[3 * i + j] - KG[3 * j + i]) * c2, e03 = -Ga[3 * i + j] * c2;
-            const double e10 = -k * c2, e11 = eye + qb * Gb[3 * i + j] * c2, e12 = Ga[3 * i + j] * c2;
-            const double e20 = -2.0 * qg * k * c2, e21 = -qb * eye * c2, e22 = eye + a, e23 = k * c2;
-            const double e30 = qb * eye * c2, e33 = eye + qb * Gb[3 * i + j] * c2;
-            const double y00 = k * c, y02 = GRG[6 * i + j] * -c, y10 = -eye * c, y13 = GRG[6 * (i + 3) + j + 3] * -c;
-            const double y20 = (eye * qg) * -c, y22 = -k * -c, y23 = -eye * -c, y31 = (eye * qb) * -c;
+            const fkv2 e00 = v2_add(eye, a);                                   /* eye + a */
+            const fkv2 e02 = v2_mul(v2_neg(v2_sub(kg, kgt)), vc2);             /* -(KG[ij] - KG[ji]) * c2 */
+            const fkv2 e03 = v2_mul(v2_neg(ga), vc2);                          /* -Ga * c2 */
+            const fkv2 e10 = v2_mul(mk, vc2);                                  /* -k * c2 */
+            const fkv2 qgb = v2_mul(v2_mul(vqb, gb), vc2);                     /* qb * Gb * c2 */
+            const fkv2 e11 = v2_add(eye, qgb);                                 /* eye + qb * Gb * c2 */
+            const fkv2 e12 = v2_mul(ga, vc2);                                  /* Ga * c2 */
+            const fkv2 e20 = v2_mul(v2_mul(vm2qg, k), vc2);                    /* -2.0 * qg * k * c2 */
+            const fkv2 e21 = v2_mul(v2_mul(vmqb, eye), vc2);                   /* -qb * eye * c2 */
+            const fkv2 e22 = e00;                                              /* eye + a */
+            const fkv2 e23 = v2_mul(k, vc2);                                   /* k * c2 */
+            const fkv2 e30 = v2_mul(v2_mul(vqb, eye), vc2);                    /* qb * eye * c2 */
+            const fkv2 e33 = e11;                                              /* eye + qb * Gb * c2 */
+            const fkv2 y00 = v2_mul(k, vc);                                    /* k * c */
+            const fkv2 y02 = v2_mul(ga, vmc);                                  /* GRG * -c */
+            const fkv2 y10 = v2_mul(meye, vc);                                 /* -eye * c */
+            const fkv2 y13 = v2_mul(gb, vmc);                                  /* GRG * -c */
+            const fkv2 y20 = v2_mul(v2_mul(eye, vqg), vmc);                    /* (eye * qg) * -c */
+            const fkv2 y22 = v2_mul(mk, vmc);                                  /* -k * -c */
+            const fkv2 y23 = v2_mul(meye, vmc);                                /* -eye * -c */
+            const fkv2 y31 = v2_mul(v2_mul(eye, vqb), vmc);                    /* (eye * qb) * -c */
+            const fkv2 zero = v2_1(0.0);
             const int r0 = i, r1 = i + 3, r2 = i + 6, r3 = i + 9;
             /* Np = Ev + Od */
-            TM[r0][j + 12] = e00 + y00;     TM[r0][j + 15] = 0.0;        TM[r0][j + 6] = e02 + y02; TM[r0][j + 9] = e03;
-            TM[r1][j + 12] = e10 + y10;     TM[r1][j + 15] = e11;        TM[r1][j + 6] = e12;       TM[r1][j + 9] = y13;
-            TM[r2][j + 12] = e20 + y20;     TM[r2][j + 15] = e21;        TM[r2][j + 6] = e22 + y22; TM[r2][j + 9] = e23 + y23;
-            TM[r3][j + 12] = e30;           TM[r3][j + 15] = y31;        TM[r3][j + 6] = 0.0;       TM[r3][j + 9] = e33;
+            pade2_store(&TM[r0][j + 12], v2_add(e00, y00), one); pade2_store(&TM[r0][j + 15], zero, one);
+            pade2_store(&TM[r0][j + 6], v2_add(e02, y02), one);  pade2_store(&TM[r0][j + 9], e03, one);
+            pade2_store(&TM[r1][j + 12], v2_add(e10, y10), one); pade2_store(&TM[r1][j + 15], e11, one);
+            pade2_store(&TM[r1][j + 6], e12, one);               pade2_store(&TM[r1][j + 9], y13, one);
+            pade2_store(&TM[r2][j + 12], v2_add(e20, y20), one); pade2_store(&TM[r2][j + 15], e21, one);
+            pade2_store(&TM[r2][j + 6], v2_add(e22, y22), one);  pade2_store(&TM[r2][j + 9], v2_add(e23, y23), one);
+            pade2_store(&TM[r3][j + 12], e30, one);              pade2_store(&TM[r3][j + 15], y31, one);
+            pade2_store(&TM[r3][j + 6], zero, one);              pade2_store(&TM[r3][j + 9], e33, one);
             /* -Nm[:, :6] = Od - Ev */
-            NMX[r0][j] = y00 - e00;    NMX[r0][j + 3] = 0.0;
-            NMX[r1][j] = y10 - e10;    NMX[r1][j + 3] = -e11;
-            NMX[r2][j] = y20 - e20;    NMX[r2][j + 3] = -e21;
-            NMX[r3][j] = -e30;         NMX[r3][j + 3] = y31;
+            pade2_store(&NMX[r0][j], v2_sub(y00, e00), one);     pade2_store(&NMX[r0][j + 3], zero, one);
+            pade2_store(&NMX[r1][j], v2_sub(y10, e10), one);     pade2_store(&NMX[r1][j + 3], v2_neg(e11), one);
+            pade2_store(&NMX[r2][j], v2_sub(y20, e20), one);     pade2_store(&NMX[r2][j + 3], v2_neg(e21), one);
+            pade2_store(&NMX[r3][j], v2_neg(e30), one);          pade2_store(&NMX[r3][j + 3], y31, one);
             /* Nm[:, 6:] = Ev - Od */
-            NML[r0][j] = e02 - y02;    NML[r0][j + 3] = e03;
-            NML[r1][j] = e12;          NML[r1][j + 3] = -y13;
-            NML[r2][j] = e22 - y22;    NML[r2][j + 3] = e23 - y23;
-            NML[r3][j] = 0.0;          NML[r3][j + 3] = e33;
+            pade2_store(&NML[r0][j], v2_sub(e02, y02), one);     pade2_store(&NML[r0][j + 3], e03, one);
+            pade2_store(&NML[r1][j], e12, one);                  pade2_store(&NML[r1][j + 3], v2_neg(y13), one);
+            pade2_store(&NML[r2][j], v2_sub(e22, y22), one);     pade2_store(&NML[r2][j + 3], v2_sub(e23, y23), one);
+            pade2_store(&NML[r3][j], zero, one);                 pade2_store(&NML[r3][j + 3], e33, one);
         }
 }
 
