@@ -32,10 +32,10 @@
  * stays portable. Without FMA contraction (-ffp-contract=off) and with the same operations in the same order, the
  * two clones give the same bits (the AVX2 clone does two or four lanes per instruction where the baseline does
  * one or two; tests/estimators/test_quaternion_dispatch.py compares the two builds on a BROAD trial); with the gain
- * refreshed every sample on BROAD 02 the solve takes 3,386 instead of 5,603 instructions per refresh
- * (benchmarks/callgrind_quaternion.py, with and without --no-dispatch: lu_solve, value_matrix_structured and
- * block_columns_scalar_bias; 3,756 and 5,807 before session 7's block_columns_scalar_bias, 4,081 and 6,315 before
- * pade2_closed_form). */
+ * refreshed every sample on BROAD 02 the solve takes 3,207 instead of 5,549 instructions per refresh
+ * (benchmarks/callgrind_quaternion.py, with and without --no-dispatch: lu_solve 1,910 / 3,578,
+ * value_matrix_structured 947 / 1,228, block_columns_scalar_bias 350 / 743; 3,756 and 5,807 before session 7's
+ * block_columns_scalar_bias and pairs in pade2_closed_form, 4,081 and 6,315 before pade2_closed_form). */
 #if defined(FKQ_DISPATCH_AVX2) && defined(__GNUC__) && defined(__x86_64__)
 #define FKQ_GAIN_CLONES __attribute__((target_clones("avx2", "default")))
 #else
@@ -45,7 +45,7 @@
  * (their own calls, mekf_correct and the rest, stay calls of the baseline code; flattening all of them into
  * the driver made mekf 8.7 % slower), the same bits. On BROAD 02 (benchmarks/callgrind_quaternion.py) mekf
  * takes 3,450 instead of 3,604 instructions per sample, bplpo quaternion (default refresh) 3,489 instead of
- * 3,590 (before session 7's block_columns_scalar_bias; 3,443 with it). */
+ * 3,590 (before session 7's changes to the gain solve; 3,421 after them). */
 #define FKQ_DRIVE_CLONES FKQ_GAIN_CLONES
 
 /* Pairs of doubles for the covariance's rows (6 = 3 pairs): GCC's and Clang's vector extension, which each
