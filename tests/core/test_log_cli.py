@@ -221,14 +221,21 @@ def test_logs_of_the_per_port_cdr_format_3_work_everywhere(cli, tmp_path):
     assert code == 0
     exported = np.loadtxt(tmp_path / "g.csv", delimiter=",", skiprows=1)
     assert exported[:, 2:].tobytes() == old.streams["/sim/gyro"].values.tobytes()
-    # rerun rebuilds the graph from the log's metadata and writes today's format with the same records
+    # rerun rebuilds the graph from the log's metadata and writes today's format with the same records: the
+    # simulator's bit for bit; the nodes computed from them as today's code computes them, which may round
+    # differently from the code that wrote the fixture (accel_roll_pitch's hypot moved the ekf's innovation
+    # by 3.5e-18), so within the numpy/C parity tolerance
     code, _, err = cli("rerun", V3_LOG, "-o", tmp_path / "again.mcap", "-q")
     assert code == 0, err
     new = read_log(tmp_path / "again.mcap")
     assert set(new.streams) == set(old.streams)
     for topic in old.streams:
         assert new.streams[topic].t.tobytes() == old.streams[topic].t.tobytes(), topic
-        assert new.streams[topic].values.tobytes() == old.streams[topic].values.tobytes(), topic
+        got, want = new.streams[topic].values, old.streams[topic].values
+        if topic.startswith("/sim/"):
+            assert got.tobytes() == want.tobytes(), topic
+        else:
+            np.testing.assert_allclose(got, want, rtol=0, atol=1e-12, equal_nan=True, err_msg=topic)
         assert np.array_equal(new.log_times[topic], old.log_times[topic])
     # and the mcap source replays it
     replay = tmp_path / "replay.yaml"
