@@ -131,16 +131,9 @@ class TiltHeading(Calibrator):
 
     def _resolve_backend(self, backend: str, width: int):
         """``("numpy", None)`` or ``("c", TiltKernel)`` for the ``backend`` param (module docstring)."""
-        if backend == "numpy":
-            return "numpy", None
         from .. import native
 
-        if backend == "c" and native.unavailable_reason():
-            raise CalibrationError(
-                f"{who(self)}: backend 'c' requested, but the C core is unavailable "
-                f"({native.unavailable_reason()}); use backend 'numpy' or 'auto'"
-            )
-        if not native.available():  # 'auto': warns once per process, one line
+        if not native.use_core(backend, who(self), CalibrationError):
             return "numpy", None
         from ..native.tilt import TiltKernel
 

@@ -448,12 +448,7 @@ class EulerEstimator(Estimator):
             if backend == "c":
                 raise ValueError(f"{self.ctx.name}: backend 'c' exists for {', '.join(native_euler.ESTIMATORS)} only")
             return "numpy", None
-        if backend == "c" and native.unavailable_reason():
-            raise ValueError(
-                f"{self.ctx.name}: backend 'c' requested, but the C core is unavailable "
-                f"({native.unavailable_reason()}); use backend 'numpy' or 'auto'"
-            )
-        if not native.available():  # 'auto': warns once per process, one line
+        if not native.use_core(backend, self.ctx.name):
             return "numpy", None
         try:
             return "c", native_euler.CoreDriver(

@@ -229,6 +229,19 @@ def available() -> bool:
         return False
 
 
+def use_core(backend: str, who: str, error: type[Exception] = ValueError) -> bool:
+    """Whether a node whose ``backend`` param is "numpy", "c" or "auto" runs on the C core: "c" without the
+    core raises ``error`` naming ``who`` and the reason; "auto" without it is False (warned once, see
+    :func:`available`)."""
+    if backend == "numpy":
+        return False
+    if backend == "c" and (why := unavailable_reason()):
+        raise error(
+            f"{who}: backend 'c' requested, but the C core is unavailable ({why}); use backend 'numpy' or 'auto'"
+        )
+    return available()
+
+
 def status_text(status: int) -> str:
     """The core's text of a status code (enum fk_status; one table, in core/src/observer.c)."""
     return library().fk_status_text(int(status)).decode()
