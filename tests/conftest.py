@@ -125,7 +125,7 @@ SLOWEST = (
     "tests/test_packaging.py",
     "tests/estimators/test_backends.py",
     "tests/fmu/test_fmu_export.py",
-    "tests/estimators/test_mekf_c_updates.py",
+    "tests/estimators/test_quaternion_dispatch.py",
     "tests/test_wheel.py",
     "tests/evaluate/test_batch.py",
     "tests/reliability/test_dask_cluster.py",

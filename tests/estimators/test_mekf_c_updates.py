@@ -18,9 +18,6 @@ scalar updates; ``mekf_correct_heading``: the rank-one form). Here:
 
 from __future__ import annotations
 
-import os
-import subprocess
-import sys
 from pathlib import Path
 
 import numpy as np
@@ -144,51 +141,6 @@ def test_c_update_equals_the_reference_block_update(channel, seed):
     assert np.array_equal(P_c, P_c.T)  # exactly symmetric: the next update reads one triangle
     np.testing.assert_allclose(P_c, P_ref, rtol=0, atol=1e-14 * np.abs(P).max())
     np.testing.assert_allclose(dx_c, dx_ref, rtol=0, atol=1e-14 * max(np.abs(dx_ref).max(), 1e-300))
-
-
-_CHILD = r"""
-import sys
-import numpy as np
-from fusionkit.estimators._quaternion_common import default_params
-from fusionkit.estimators.mekf import Mekf
-from fusionkit.node import NodeContext
-from fusionkit.records import ACCEL, GYRO, MAG, Chunk
-from fusionkit.sources.broad import broad_sensor_to_frd, load_broad
-
-d = load_broad(sys.argv[1])
-t = np.arange(d["imu_gyr"].shape[0]) / float(d["sampling_rate"])
-inputs = {name: Chunk(rt, t, broad_sensor_to_frd(d[key]))
-          for name, rt, key in (("gyro", GYRO, "imu_gyr"), ("accel", ACCEL, "imu_acc"), ("mag", MAG, "imu_mag"))}
-node = Mekf({**default_params(Mekf), "backend": "c"}, NodeContext("mekf"))
-out = node.process(inputs, float(t[-1]) + 1.0)
-np.savez(sys.argv[2], **{k: c.values for k, c in out.items()}, P=node._core.P)
-"""
-
-
-@pytestmark_c
-def test_plain_c_build_gives_the_same_bits_as_the_vector_build(tmp_path):
-    """The vector extension's lanes are the scalar code's IEEE operations: -DFKQ_SCALAR changes no bit."""
-    from fusionkit import native as fk_native
-    from fusionkit.fmu.export import CFLAGS, find_compiler
-
-    cc = find_compiler()
-    if cc is None:
-        pytest.skip("no C compiler")
-    sources = sorted((ROOT / "core" / "src").glob("*.c"))
-    outs = {}
-    for name, extra in (("vector", []), ("scalar", ["-DFKQ_SCALAR"])):
-        lib = tmp_path / name / fk_native.library_filename()
-        lib.parent.mkdir()
-        flags = [f for f in CFLAGS if f != "-fvisibility=hidden"]
-        cmd = [cc, *flags, *extra, "-I", str(ROOT / "core" / "include"), "-o", str(lib), *map(str, sources), "-lm"]
-        subprocess.run(cmd, check=True, capture_output=True)
-        env = {**os.environ, "FUSIONKIT_CORE_LIB": str(lib)}
-        out = tmp_path / f"{name}.npz"
-        subprocess.run([sys.executable, "-c", _CHILD, str(FIXTURE), str(out)], check=True, env=env)
-        outs[name] = dict(np.load(out))
-    assert set(outs["vector"]) == {"attitude", "bias", "status", "P"}
-    for key, v in outs["vector"].items():
-        assert np.array_equal(v, outs["scalar"][key], equal_nan=True), key
 
 
 @pytestmark_c

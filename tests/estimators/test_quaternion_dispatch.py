@@ -5,6 +5,9 @@ fkq_drive twice (core/src/quaternion.c: FKQ_GAIN_CLONES, with ``-DFKQ_DISPATCH_A
 x86-64 Linux): an AVX2 clone chosen at load time on a CPU that has it, and the baseline code, which is all the
 FMUs' portable build has. Both are the same IEEE operations in the same order (no contraction), so bplpo
 quaternion with its gain refreshed every sample, and at its default refresh, and mekf give the same bits either way.
+The same holds for ``-DFKQ_SCALAR``, which replaces the GCC vector extension's lanes with the scalar code.
+Each variant is built from core/src with the FMUs' flags and run in a child process on a BROAD fixture; the
+portable build is made once for both comparisons.
 """
 
 from __future__ import annotations
@@ -57,9 +60,8 @@ def _has_avx2() -> bool:
         return False
 
 
-@pytest.mark.skipif(not qcore.quaternion_available(), reason="C core not built")
-@pytest.mark.skipif(not _has_avx2(), reason="no AVX2 on this CPU: the dispatched build would run the baseline code")
-def test_avx2_clones_give_the_bits_of_the_portable_build(tmp_path):
+def _build_and_run(folder: Path, extra: list[str]) -> dict[str, np.ndarray]:
+    """The core built from core/src with the FMUs' flags plus ``extra`` into ``folder``, and _CHILD's outputs on it."""
     from fusionkit import native as fk_native
     from fusionkit.fmu.export import CFLAGS, find_compiler
 
@@ -67,28 +69,52 @@ def test_avx2_clones_give_the_bits_of_the_portable_build(tmp_path):
     if cc is None:
         pytest.skip("no C compiler")
     sources = sorted((ROOT / "core" / "src").glob("*.c"))
-    outs = {}
-    for name, extra in (("portable", []), ("dispatch", ["-DFKQ_DISPATCH_AVX2"])):
-        lib = tmp_path / name / fk_native.library_filename()
-        lib.parent.mkdir()
-        flags = [f for f in CFLAGS if f != "-fvisibility=hidden"]
-        cmd = [cc, *flags, *extra, "-I", str(ROOT / "core" / "include"), "-o", str(lib), *map(str, sources), "-lm"]
-        subprocess.run(cmd, check=True, capture_output=True)
-        env = {**os.environ, "FUSIONKIT_CORE_LIB": str(lib)}
-        out = tmp_path / f"{name}.npz"
-        subprocess.run([sys.executable, "-c", _CHILD, str(FIXTURE), str(out)], check=True, env=env)
-        outs[name] = dict(np.load(out))
+    lib = folder / fk_native.library_filename()
+    folder.mkdir(parents=True)
+    flags = [f for f in CFLAGS if f != "-fvisibility=hidden"]
+    cmd = [cc, *flags, *extra, "-I", str(ROOT / "core" / "include"), "-o", str(lib), *map(str, sources), "-lm"]
+    subprocess.run(cmd, check=True, capture_output=True)
+    env = {**os.environ, "FUSIONKIT_CORE_LIB": str(lib)}
+    out = folder / "out.npz"
+    subprocess.run([sys.executable, "-c", _CHILD, str(FIXTURE), str(out)], check=True, env=env)
+    return dict(np.load(out))
+
+
+@pytest.fixture(scope="module")
+def portable(tmp_path_factory) -> tuple[Path, dict[str, np.ndarray]]:
+    folder = tmp_path_factory.mktemp("core") / "portable"
+    outs = _build_and_run(folder, [])
+    assert outs["every.refreshes"][0] > 1000  # the gain was refreshed at every sample
+    assert {"mekf.attitude", "mekf.bias", "mekf.status", "mekf.P", "default.attitude"} <= outs.keys()
+    return folder, outs
+
+
+def _assert_same_bits(got: dict[str, np.ndarray], want: dict[str, np.ndarray]) -> None:
+    assert got.keys() == want.keys()
+    for key, v in want.items():
+        assert np.array_equal(v, got[key], equal_nan=True), key
+
+
+pytestmark = pytest.mark.skipif(not qcore.quaternion_available(), reason="C core not built")
+
+
+@pytest.mark.skipif(not _has_avx2(), reason="no AVX2 on this CPU: the dispatched build would run the baseline code")
+def test_avx2_clones_give_the_bits_of_the_portable_build(portable, tmp_path):
+    from fusionkit import native as fk_native
+
+    folder, want = portable
+    got = _build_and_run(tmp_path / "dispatch", ["-DFKQ_DISPATCH_AVX2"])
     # the dispatched library has the clones (an ifunc resolver per cloned function), the portable one not
-    nm = [shutil.which("nm")]
-    if nm[0]:
+    nm = shutil.which("nm")
+    if nm:
         syms = {
-            n: subprocess.run(
-                [*nm, str(tmp_path / n / fk_native.library_filename())], capture_output=True, text=True
-            ).stdout
-            for n in outs
+            name: subprocess.run([nm, str(d / fk_native.library_filename())], capture_output=True, text=True).stdout
+            for name, d in (("dispatch", tmp_path / "dispatch"), ("portable", folder))
         }
         assert "lu_solve.avx2" in syms["dispatch"] and "lu_solve.avx2" not in syms["portable"]
-    assert outs["portable"].keys() == outs["dispatch"].keys()
-    assert outs["portable"]["every.refreshes"][0] > 1000  # the gain was refreshed at every sample
-    for key, v in outs["portable"].items():
-        assert np.array_equal(v, outs["dispatch"][key], equal_nan=True), key
+    _assert_same_bits(got, want)
+
+
+def test_plain_c_build_gives_the_same_bits_as_the_vector_build(portable, tmp_path):
+    """The vector extension's lanes are the scalar code's IEEE operations: -DFKQ_SCALAR changes no bit."""
+    _assert_same_bits(_build_and_run(tmp_path / "scalar", ["-DFKQ_SCALAR"]), portable[1])
