@@ -15,6 +15,7 @@ import time
 from pathlib import Path
 
 import numpy as np
+import pytest
 import yaml
 
 from fusionkit.graph import parse_graph
@@ -129,7 +130,13 @@ def test_ctrl_c_ends_a_live_run_cleanly_with_its_log_closed(tmp_path):
             s.sendto(line, ("127.0.0.1", port))
             time.sleep(0.005)
         proc.send_signal(signal.SIGINT)
-        stdout, stderr = proc.communicate(timeout=20)
+        try:
+            # generous: a loaded 2-core machine (CI beside other jobs) has made the clean end take over 20 s
+            stdout, stderr = proc.communicate(timeout=60)
+        except subprocess.TimeoutExpired:
+            proc.kill()
+            _, late = proc.communicate()
+            pytest.fail(f"the run did not end within 60 s of its SIGINT; its stderr:\n{late}")
     finally:
         s.close()
         if proc.poll() is None:
