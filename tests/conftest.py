@@ -65,8 +65,8 @@ def ecospy():
 @pytest.fixture(scope="session")
 def fmu_build(tmp_path_factory):
     """``export_fmu`` with a session cache: each FMU (estimator, params, calibration, FMI version, step, stop
-    time, validation, and the C sources it compiles) is built once per test session and shared by every test
-    that asks for the same one. The cache lives in the session's pytest tmp dir (never ~/.cache), and is keyed
+    time, validation, and the C sources it compiles) is built once per test process (each xdist worker has its
+    own session) and shared by every test in it that asks for the same one. The cache lives in the session's pytest tmp dir (never ~/.cache), and is keyed
     by a hash of the arguments and of the C sources' bytes, so a changed source is a new build.
 
     Callers must not modify the returned file (copy it to their tmp_path first)."""
