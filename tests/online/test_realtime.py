@@ -82,16 +82,37 @@ def test_paced_replay_gives_the_batch_estimates_at_the_recordings_rate(registry,
     assert meta["realtime"] == {"window_s": 0.02}
 
 
+def _terminal_signals() -> None:
+    """In the child before exec: SIGINT handled by default and no signal blocked, as a shell starts a command.
+    A disposition or mask that an earlier test left in this test process (a library's threads, a C extension)
+    would otherwise be inherited through fork and exec, and a SIGINT that is ignored or blocked never reaches
+    the run (the Ctrl-C test hung in 2 of 4 full suites of a clean clone, never alone)."""
+    signal.signal(signal.SIGINT, signal.SIG_DFL)
+    signal.pthread_sigmask(signal.SIG_SETMASK, [])
+
+
 def cli(*args, **kw):
-    env = dict(os.environ, PYTHONUNBUFFERED="1")
+    # faulthandler: a run that hangs is sent SIGABRT by the tests and dumps every thread's stack to stderr
+    env = dict(os.environ, PYTHONUNBUFFERED="1", PYTHONFAULTHANDLER="1")
     return subprocess.Popen(
         [sys.executable, "-m", "fusionkit", *args],
         stdout=subprocess.PIPE,
         stderr=subprocess.PIPE,
         text=True,
         env=env,
+        preexec_fn=_terminal_signals,
         **kw,
     )
+
+
+def _signal_state(pid: int) -> str:
+    """Process ``pid``'s blocked, ignored and caught signal masks (a SIGINT blocked or ignored by inheritance from
+    the test process would never reach the run)."""
+    try:
+        lines = Path(f"/proc/{pid}/status").read_text().splitlines()
+    except OSError:
+        return "no /proc status"
+    return ", ".join(line.replace("\t", " ") for line in lines if line.startswith(("SigBlk", "SigIgn", "SigCgt")))
 
 
 def test_ctrl_c_ends_a_live_run_cleanly_with_its_log_closed(tmp_path):
@@ -129,14 +150,23 @@ def test_ctrl_c_ends_a_live_run_cleanly_with_its_log_closed(tmp_path):
         while time.monotonic() - t0 < 2.0:  # about 2 s of data at 200 Hz
             s.sendto(line, ("127.0.0.1", port))
             time.sleep(0.005)
+        signals = _signal_state(proc.pid)
         proc.send_signal(signal.SIGINT)
         try:
             # generous: a loaded 2-core machine (CI beside other jobs) has made the clean end take over 20 s
             stdout, stderr = proc.communicate(timeout=60)
         except subprocess.TimeoutExpired:
-            proc.kill()
-            _, late = proc.communicate()
-            pytest.fail(f"the run did not end within 60 s of its SIGINT; its stderr:\n{late}")
+            proc.send_signal(signal.SIGABRT)  # faulthandler's stacks
+            try:
+                _, late = proc.communicate(timeout=10)
+            except subprocess.TimeoutExpired:
+                proc.kill()
+                _, late = proc.communicate()
+            here = _signal_state(os.getpid())
+            pytest.fail(
+                f"the run did not end within 60 s of its SIGINT (the run: {signals}; this test process: {here}); "
+                f"its stderr:\n{late}"
+            )
     finally:
         s.close()
         if proc.poll() is None:
