@@ -172,6 +172,8 @@ def _load() -> ctypes.CDLL:
     lib.fk_source_hash.restype = ctypes.c_char_p
     lib.fk_status_text.restype = ctypes.c_char_p
     lib.fk_status_text.argtypes = [ctypes.c_int]
+    lib.fk_struct_size.argtypes = [ctypes.c_int]  # every family's binding checks its mirrors with it
+    lib.fk_struct_size.restype = ctypes.c_size_t
     built_from = lib.fk_source_hash().decode()
     if not os.environ.get("FUSIONKIT_CORE_LIB"):
         try:
@@ -186,6 +188,18 @@ def _load() -> ctypes.CDLL:
     for declare in _declarers:
         declare(lib)
     return lib
+
+
+def check_mirrors(size_of, mirrors, binding: str) -> None:
+    """Each ``(name, which, ctypes class)`` of ``mirrors`` has the size the library gives for struct ``which``
+    (``size_of``: ``fk_struct_size`` or ``fkq_struct_size``); else :class:`CCoreError` naming the struct and
+    ``binding``, the module whose mirror is stale (run at load, before any call can misread a struct)."""
+    for name, which, cls in mirrors:
+        if size_of(which) != ctypes.sizeof(cls):
+            raise CCoreError(
+                f"struct {name} of the C core ({size_of(which)} bytes) does not match its ctypes mirror "
+                f"({ctypes.sizeof(cls)} bytes): update {binding}"
+            )
 
 
 def library() -> ctypes.CDLL:

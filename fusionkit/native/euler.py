@@ -24,7 +24,8 @@ from typing import Any, Mapping
 
 import numpy as np
 
-from . import CCoreError, address_reader, library as _library, on_load, status_text
+from . import CCoreError, address_reader, check_mirrors, on_load, status_text
+from . import library as _library
 
 ESTIMATORS = ("ekf", "bplpo")
 _MODEL = {"angles": 0, "vector": 1}
@@ -170,8 +171,6 @@ def _declare(lib: ctypes.CDLL) -> None:
     P = ctypes.POINTER
     dp = P(ctypes.c_double)
     vp = ctypes.c_void_p
-    lib.fk_struct_size.argtypes = [ctypes.c_int]
-    lib.fk_struct_size.restype = ctypes.c_size_t
     lib.fk_check_params.argtypes = [vp, ctypes.c_char_p, ctypes.c_size_t]
     lib.fk_init_state.argtypes = [vp, dp, vp]
     lib.fk_init_state.restype = None
@@ -242,19 +241,18 @@ def _declare(lib: ctypes.CDLL) -> None:
     lib.fk_integration_matrix.restype = None
     lib.fk_gram_diagonal.argtypes = [ctypes.c_int, ctypes.c_int, ctypes.c_double, dp]
     lib.fk_gram_diagonal.restype = None
-    for name, which, cls in (
-        ("fk_params", 0, FkParams),
-        ("fk_state", 1, FkState),
-        ("fk_drive_state", 5, FkDriveState),
-        ("fk_drive_config", 6, FkDriveConfig),
-        ("fk_stream", 7, FkStream),
-        ("fk_drive_out", 8, FkDriveOut),
-    ):
-        if lib.fk_struct_size(which) != ctypes.sizeof(cls):
-            raise CCoreError(
-                f"struct {name} of the C core ({lib.fk_struct_size(which)} bytes) does not match "
-                f"its ctypes mirror ({ctypes.sizeof(cls)} bytes): update fusionkit/native/euler.py"
-            )
+    check_mirrors(
+        lib.fk_struct_size,
+        (
+            ("fk_params", 0, FkParams),
+            ("fk_state", 1, FkState),
+            ("fk_drive_state", 5, FkDriveState),
+            ("fk_drive_config", 6, FkDriveConfig),
+            ("fk_stream", 7, FkStream),
+            ("fk_drive_out", 8, FkDriveOut),
+        ),
+        "fusionkit/native/euler.py",
+    )
 
 
 on_load(_declare)

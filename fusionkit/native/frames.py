@@ -11,7 +11,7 @@ import ctypes
 
 import numpy as np
 
-from . import address_reader, available, library, on_load
+from . import address_reader, library, on_load
 
 
 def _declare(lib: ctypes.CDLL) -> None:
@@ -24,11 +24,6 @@ def _declare(lib: ctypes.CDLL) -> None:
 
 on_load(_declare)
 _addr = address_reader()
-
-
-def usable() -> bool:
-    """Whether the C core is loaded (or loads); False (after one warning) when it is not built."""
-    return available()
 
 
 def _rows(q: np.ndarray) -> np.ndarray:

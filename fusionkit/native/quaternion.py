@@ -21,7 +21,16 @@ from typing import Any, Mapping
 
 import numpy as np
 
-from . import CCoreError, CoreUnavailable, address_reader, available, library, on_load, unavailable_reason
+from . import (
+    CCoreError,
+    CoreUnavailable,
+    address_reader,
+    available,
+    check_mirrors,
+    library,
+    on_load,
+    unavailable_reason,
+)
 
 ESTIMATORS = ("mekf", "bplpo_quaternion")
 _ESTIMATOR_CODE = {"mekf": 0, "bplpo_quaternion": 1}
@@ -217,17 +226,16 @@ def _declare(lib: ctypes.CDLL) -> None:
     lib.fkq_observer_gain.argtypes = [vp, vp, vp, ctypes.c_int, vp, vp, vp, _d, vp, vp]
     lib.fkq_libm.argtypes = [ctypes.c_int, _d, _d]
     lib.fkq_libm.restype = _d
-    for name, which, cls in (
-        ("fkq_params", 0, FkqParams),
-        ("fkq_state", 1, FkqState),
-        ("fkq_stream", 3, FkqStream),
-        ("fkq_out", 4, FkqOut),
-    ):
-        if lib.fkq_struct_size(which) != ctypes.sizeof(cls):
-            raise CCoreError(
-                f"struct {name} of the C core ({lib.fkq_struct_size(which)} bytes) does not match "
-                f"its ctypes mirror ({ctypes.sizeof(cls)} bytes): update fusionkit/native/quaternion.py"
-            )
+    check_mirrors(
+        lib.fkq_struct_size,
+        (
+            ("fkq_params", 0, FkqParams),
+            ("fkq_state", 1, FkqState),
+            ("fkq_stream", 3, FkqStream),
+            ("fkq_out", 4, FkqOut),
+        ),
+        "fusionkit/native/quaternion.py",
+    )
 
 
 on_load(_declare)

@@ -18,7 +18,7 @@ import ctypes
 
 import numpy as np
 
-from . import CCoreError, address_reader, library, on_load
+from . import CCoreError, address_reader, check_mirrors, library, on_load
 
 COUNT_NAMES = ("no_tilt", "accel_not_gravity", "invalid")
 """The node's counter names of the C core's counters (FK_TILT_*), in order."""
@@ -59,12 +59,11 @@ class FkTiltCall(ctypes.Structure):
 def _declare(lib: ctypes.CDLL) -> None:
     lib.fk_tilt_heading.argtypes = [ctypes.c_void_p]
     lib.fk_tilt_heading.restype = ctypes.c_int
-    for name, which, cls in (("fk_tilt_config", 9, FkTiltConfig), ("fk_tilt_call", 10, FkTiltCall)):
-        if lib.fk_struct_size(which) != ctypes.sizeof(cls):
-            raise CCoreError(
-                f"struct {name} of the C core ({lib.fk_struct_size(which)} bytes) does not match "
-                f"its ctypes mirror ({ctypes.sizeof(cls)} bytes): update fusionkit/native/tilt.py"
-            )
+    check_mirrors(
+        lib.fk_struct_size,
+        (("fk_tilt_config", 9, FkTiltConfig), ("fk_tilt_call", 10, FkTiltCall)),
+        "fusionkit/native/tilt.py",
+    )
 
 
 on_load(_declare)
